@@ -1,0 +1,90 @@
+"""The reconstruction output layout: a contract that scripts and other tools read.
+
+``OUT/``
+    ``normals.png``  16-bit RGB, n ↦ (n + 1)/2 · 65535, frame of DESIGN.md
+                     (R = x = image right, G = y = image up, B = z = toward camera);
+                     invalid pixels are 0.
+    ``albedo.png``   16-bit gray, albedo · 65535 (clipped to [0, 1]).
+    ``mask.png``     8-bit gray, 255 = valid.
+    ``result.json``  fitted values, statistics, timings, software version,
+                     resolved configuration.
+
+The simulator writes the truth of a simulated scan in the same layout under
+``SCAN/truth/`` (plus ``height.tif``, ``object_mask.png`` and ``color.png``).
+All files are written atomically (temporary name, then rename).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .imageio import read_image, write_json_atomic, write_png, write_tiff_float32
+
+NORMALS_FILE = "normals.png"
+ALBEDO_FILE = "albedo.png"
+MASK_FILE = "mask.png"
+RESULT_FILE = "result.json"
+
+
+def encode_normals(normals: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """(H, W, 3) unit normals → uint16 RGB image (n + 1)/2, 0 where invalid."""
+    img = np.round((np.clip(normals, -1.0, 1.0) + 1.0) * 0.5 * 65535.0).astype(np.uint16)
+    if valid is not None:
+        img[~valid] = 0
+    return img
+
+
+def decode_normals(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """uint16 RGB normal image → ((H, W, 3) float32 unit normals, (H, W) valid)."""
+    if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint16:
+        raise ValueError(f"a normal map must be 16-bit RGB, got {img.dtype} {img.shape}")
+    valid = np.any(img != 0, axis=-1)
+    n = img.astype(np.float32) / 65535.0 * 2.0 - 1.0
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0).astype(np.float32)
+    return n, valid
+
+
+def encode_unit(values: np.ndarray) -> np.ndarray:
+    """Values in [0, 1] → uint16 (clipped)."""
+    return np.round(np.clip(np.nan_to_num(values), 0.0, 1.0) * 65535.0).astype(np.uint16)
+
+
+@dataclass(frozen=True)
+class Maps:
+    """A reconstruction (or a truth) as read back from an output folder."""
+
+    normals: np.ndarray  # (H, W, 3) float32
+    albedo: np.ndarray  # (H, W) float32
+    mask: np.ndarray  # (H, W) bool
+    result: dict
+
+
+def write_maps(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.ndarray,
+               result: dict) -> None:
+    """Write normals.png, albedo.png, mask.png and result.json into an existing folder."""
+    folder = Path(folder)
+    write_png(folder / NORMALS_FILE, encode_normals(normals, mask))
+    write_png(folder / ALBEDO_FILE, encode_unit(np.where(mask, albedo, 0.0)))
+    write_png(folder / MASK_FILE, np.where(mask, 255, 0).astype(np.uint8))
+    write_json_atomic(folder / RESULT_FILE, result)
+
+
+def write_height(folder: Path, name: str, height_mm: np.ndarray, pixel_pitch_mm: float) -> None:
+    """float32 TIFF in mm (NaN in holes), with the pitch for ImageJ's calibration."""
+    write_tiff_float32(Path(folder) / name, height_mm.astype(np.float32),
+                       metadata={"unit": "mm", "pixel_pitch_mm": pixel_pitch_mm})
+
+
+def read_maps(folder: Path) -> Maps:
+    """Read normals, albedo, mask and result.json from an output (or truth) folder."""
+    folder = Path(folder)
+    normals, nvalid = decode_normals(read_image(folder / NORMALS_FILE))
+    albedo = read_image(folder / ALBEDO_FILE).astype(np.float32) / 65535.0
+    mask = read_image(folder / MASK_FILE) > 0
+    result = json.loads((folder / RESULT_FILE).read_text())
+    return Maps(normals, albedo, mask & nvalid, result)

@@ -1,0 +1,215 @@
+"""Stage orchestration: a scan folder in, the output layout out.
+
+``reconstruct(scan, out)`` runs the stages of DESIGN.md that exist so far —
+corrections and Lambertian photometric stereo — and writes the output layout
+of :mod:`acquisition.outputs`.  The outputs are assembled in a temporary
+sibling folder and renamed into place only when every stage succeeded, so a
+failed run writes nothing into ``out``.
+"""
+
+from __future__ import annotations
+
+import platform
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from kernels import runtime
+from kernels.lambertian import lambertian_stereo
+from kernels.phase_shift import carre_step, fringe_mean, fringe_mean_coefficients
+
+from . import __version__
+from .corrections import CorrectionConfig, Corrector
+from .errors import ReliefscanError
+from .outputs import write_maps
+from .scanformat import Scan, load_scan
+
+ProgressFn = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class PhotometricConfig:
+    """Lambertian photometric stereo (paper Eq. 1–3)."""
+
+    shadow_fraction: float = 0.1
+    """An observation below this fraction of the pixel's brightest is shadowed and dropped."""
+    min_observations: int = 3
+    """Fewer usable observations than this → the pixel is invalid."""
+    fringe_mean: bool = True
+    """Average the fringe frames' means (four steps of each period) into each azimuth's white
+    image, weighted by their noise: the same light direction, several times the photometric
+    signal.  Off, or without fringe frames, the white frames alone are used."""
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    """Everything that decides a reconstruction; saved in result.json."""
+
+    corrections: CorrectionConfig = field(default_factory=CorrectionConfig)
+    photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class Reconstruction:
+    """What :func:`reconstruct` produced (arrays as written, plus result.json's content)."""
+
+    normals: np.ndarray  # (H, W, 3) float32
+    albedo: np.ndarray  # (H, W) float32
+    mask: np.ndarray  # (H, W) bool
+    result: dict
+    out: Path | None
+
+
+def _with_fringe_means(white: np.ndarray, scan: Scan, corrector: Corrector, azimuth: float,
+                       stats: list) -> np.ndarray:
+    """Inverse-variance average of the white frame and each period's fringe mean.
+
+    The fringe mean a of four steps (any equal step, estimated Carré-style) is
+    r · white with r the pattern's mean level; r is the median ratio over
+    well-lit pixels.  In white units a/r has variance (var factor / r²) σ²,
+    so its weight is r² / var factor against the white frame's 1.
+    """
+    num = np.where(np.isfinite(white), white, 0.0).astype(np.float64)
+    den = np.isfinite(white).astype(np.float64)
+    lit = np.isfinite(white) & (white > 0.2 * np.nanmax(white))
+    for period in scan.periods("fringe"):
+        frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)
+        f = np.stack([corrector.corrected(fr) for fr in frames])
+        step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
+        a = fringe_mean(f, step)
+        ok = np.isfinite(a)
+        ratio = float(np.median(a[ok & lit] / white[ok & lit]))
+        if not np.isfinite(ratio) or ratio <= 0.05:
+            continue
+        weight = ratio ** 2 / fringe_mean_coefficients(step)[2]
+        num += np.where(ok, weight * a / ratio, 0.0)
+        den += np.where(ok, weight, 0.0)
+        stats.append({"azimuth_deg": azimuth, "period_mm": period,
+                      "step_deg": float(np.degrees(step)), "mean_level": ratio,
+                      "weight": float(weight)})
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / den, np.nan).astype(np.float32)
+
+
+def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfig = PhotometricConfig(),
+                      progress: ProgressFn | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, list]:
+    """Corrected photometric images (K, H, W) float32, light directions (K, 3), fringe-mean stats.
+
+    One image per azimuth: the white frame, averaged with the fringe means
+    when ``config.fringe_mean`` and the scan has fringe frames.  Frames are
+    read one at a time.
+    """
+    az = scan.geometry.azimuths_deg
+    lights = scan.geometry.light_directions()
+    stack = np.empty((len(az), scan.geometry.height, scan.geometry.width), np.float32)
+    use_fringes = config.fringe_mean and scan.has("fringe")
+    stats: list = []
+    for k, a in enumerate(az):
+        frames = scan.select("white", azimuth_deg=a)
+        if len(frames) != 1:
+            raise ReliefscanError(f"{scan.path}: expected one white frame at azimuth {a}°, "
+                                  f"found {len(frames)}")
+        stack[k] = corrector.corrected(frames[0])
+        if use_fringes:
+            stack[k] = _with_fringe_means(stack[k], scan, corrector, a, stats)
+        if progress:
+            progress("photometric frames", k + 1, len(az))
+    return stack, lights, stats
+
+
+def reconstruct(scan: str | Path | Scan, out: str | Path | None,
+                config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
+                progress: ProgressFn | None = None) -> Reconstruction:
+    """Reconstruct a scan folder into ``out`` (None: compute only, write nothing).
+
+    Raises
+    ------
+    ScanFormatError
+        The scan is invalid (nothing is written).
+    ReliefscanError
+        ``out`` exists and is not empty (without ``overwrite``).
+    """
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    out = Path(out) if out is not None else None
+    if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise ReliefscanError(f"{out}: exists and is not empty (use --overwrite)")
+    t = time.perf_counter()
+    if not isinstance(scan, Scan):
+        scan = load_scan(scan)
+    timings["load_scan"] = time.perf_counter() - t
+
+    rt = runtime.ensure_initialized()
+    t = time.perf_counter()
+    corrector = Corrector(scan, config.corrections)
+    images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress)
+    timings["corrections"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    pc = config.photometric
+    lam = lambertian_stereo(images, lights, shadow_fraction=pc.shadow_fraction,
+                            min_observations=pc.min_observations)
+    timings["lambertian"] = time.perf_counter() - t
+    if progress:
+        progress("lambertian", 1, 1)
+
+    valid = lam.valid
+    n_valid = int(valid.sum())
+    if n_valid == 0:
+        raise ReliefscanError(f"{scan.path}: no pixel has {pc.min_observations} usable white "
+                              "observations; check exposure, dark frames and the backgrounds")
+    alb = lam.albedo[valid]
+    counts = np.bincount(lam.n_used[valid], minlength=len(lights) + 1)
+    result = {
+        "kind": "reconstruction",
+        "software": {"name": "reliefscan", "version": __version__,
+                     "python": platform.python_version(), "taichi": rt.taichi_version},
+        "runtime": {"arch": rt.arch, "backend": rt.backend},
+        "scan": {"path": str(scan.path), "metadata": scan.metadata,
+                 "pixel_pitch_mm": scan.geometry.pixel_pitch_mm,
+                 "image_size": [scan.geometry.height, scan.geometry.width],
+                 "polar_angle_deg": scan.geometry.polar_angle_deg,
+                 "azimuths_deg": list(scan.geometry.azimuths_deg),
+                 "dark_frames": corrector.n_dark},
+        "config": config.to_dict(),
+        "photometric": {
+            "model": "lambertian",
+            "valid_fraction": n_valid / valid.size,
+            "albedo": {"median": float(np.median(alb)), "mean": float(alb.mean()),
+                       "p05": float(np.percentile(alb, 5)), "p95": float(np.percentile(alb, 95))},
+            "observations_used_histogram": counts.tolist(),
+            "residual_rms_median": float(np.median(lam.residual_rms[valid])),
+            "fringe_means_used": len(fringe_stats),
+            "fringe_means": fringe_stats,
+        },
+        "timings_s": timings,
+    }
+    rec = Reconstruction(lam.normals, lam.albedo, valid, result, out)
+    if out is None:
+        timings["total"] = time.perf_counter() - t_start
+        return rec
+
+    t = time.perf_counter()
+    tmp = out.parent / f".{out.name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        timings["total"] = time.perf_counter() - t_start
+        write_maps(tmp, lam.normals, lam.albedo, valid, result)
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    timings["write"] = time.perf_counter() - t
+    return rec

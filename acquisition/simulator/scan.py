@@ -1,0 +1,201 @@
+"""Simulate a complete scan (format v1) with its ground truth."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .. import __version__
+from ..errors import ReliefscanError
+from ..imageio import write_json_atomic, write_png
+from ..outputs import encode_unit, write_height, write_maps
+from ..scanformat import Camera, Geometry, Response, ScanWriter
+from .renderer import Optics, SimulatedRig
+from .targets import TARGETS, background_plane, make_target, plate
+
+ProgressFn = Callable[[int, int, str], None]
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """What to simulate.  Defaults reproduce the paper's rig."""
+
+    target: str = "mouseball"
+    """Built-in target: mouseball | ballbearing | flat | tablet."""
+    n_azimuths: int = 12
+    """Projector azimuths, evenly spaced from 0° (the paper: 12, 30° apart)."""
+    finest_period_mm: float = 0.6
+    """Finest fringe period on the reference plane (the paper: about 0.6 mm)."""
+    n_periods: int | None = None
+    """Number of doubled periods; None = enough that the coarsest never wraps over the depth range."""
+    nominal_step_deg: float = 90.0
+    """Nominal phase step between the four fringe frames."""
+    true_step_deg: float | None = None
+    """Actual projected step (None = nominal); a wrong step exercises Carré's step independence."""
+    n_dark: int = 16
+    """Dark frames (averaged; their noise is common to every corrected frame, so take many)."""
+    background_reflectance: float = 1.0
+    """Reflectance of the white background (object rests on it; flat-field reference)."""
+    calibration_height_mm: float = 2.0
+    """Height of the flat phase-to-height calibration plate."""
+    calibration_albedo: float = 0.7
+    """Reflectance of the calibration plate."""
+    color: bool = True
+    """Render red, green, blue frames (and their backgrounds)."""
+    fringes: bool = True
+    """Render object, reference-plane and calibration fringe frames."""
+    seed: int = 0
+    """Seed of noise, flicker and the tablet's wedges."""
+    optics: Optics = field(default_factory=Optics)
+    """Rig and camera effects."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def fringe_periods(cfg: SimulationConfig, max_height_mm: float, polar_deg: float) -> list[float]:
+    """Doubled periods, finest first, until the coarsest phase difference cannot wrap.
+
+    The phase difference against the reference plane is 2π h tanθ / p, so the
+    coarsest period must exceed 2 h_max tanθ (with 20% margin) to stay in (−π, π].
+    """
+    if cfg.n_periods is not None:
+        n = cfg.n_periods
+    else:
+        need = 2.0 * max_height_mm * np.tan(np.radians(polar_deg)) * 1.2
+        n = 1
+        while cfg.finest_period_mm * 2 ** (n - 1) < need:
+            n += 1
+    return [round(cfg.finest_period_mm * 2 ** k, 6) for k in range(n)]
+
+
+def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *,
+             overwrite: bool = False, progress: ProgressFn | None = None) -> Path:
+    """Render a scan of a built-in target into ``scan_dir`` (format v1) with ``truth/``.
+
+    The scan is assembled in a temporary sibling folder and renamed into place
+    at the end, so an interrupted simulation never leaves a half scan under
+    ``scan_dir``.
+
+    Returns
+    -------
+    Path of the scan folder.
+
+    Raises
+    ------
+    ReliefscanError
+        Unknown target, or ``scan_dir`` exists and is not empty (without overwrite).
+    """
+    if cfg.target not in TARGETS:
+        raise ReliefscanError(f"unknown target {cfg.target!r}; expected one of {', '.join(TARGETS)}")
+    scan_dir = Path(scan_dir)
+    if scan_dir.exists() and any(scan_dir.iterdir()) and not overwrite:
+        raise ReliefscanError(f"{scan_dir}: exists and is not empty (use --overwrite)")
+    t0 = time.perf_counter()
+    o = cfg.optics
+    surface = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance, seed=cfg.seed + 7)
+    H, W = surface.height.shape
+    azimuths = [round(360.0 * k / cfg.n_azimuths, 6) for k in range(cfg.n_azimuths)]
+    rig = SimulatedRig(surface, o, seed=cfg.seed)
+    rig.gain = rig.auto_gain(azimuths)
+    bg = SimulatedRig(background_plane((H, W), cfg.background_reflectance), o, seed=cfg.seed + 1,
+                      gain=rig.gain)
+    cal = SimulatedRig(plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo), o,
+                       seed=cfg.seed + 2, gain=rig.gain)
+    max_h = max(float(surface.height.max()), cfg.calibration_height_mm)
+    periods = fringe_periods(cfg, max_h, o.polar_angle_deg)[::-1] if cfg.fringes else []
+    step = np.radians(cfg.true_step_deg if cfg.true_step_deg is not None else cfg.nominal_step_deg)
+
+    # the projected phase increases toward the light: phase = 2π s / p with s along (cos φ, sin φ)
+    plan: list[tuple] = [("dark", rig, "dark", None, None, None) for _ in range(cfg.n_dark)]
+    for a in azimuths:
+        plan.append(("white", rig, "white", a, None, None))
+        if cfg.color:
+            plan += [(c, rig, c, a, None, None) for c in ("red", "green", "blue")]
+        for p in periods:
+            plan += [("fringe", rig, "fringe", a, p, k) for k in range(4)]
+    for a in azimuths:  # calibration session: background, reference plane, flat object
+        plan.append(("background_white", bg, "white", a, None, None))
+        if cfg.color:
+            plan += [("background_" + c, bg, c, a, None, None) for c in ("red", "green", "blue")]
+        for p in periods:
+            plan += [("reference_fringe", bg, "fringe", a, p, k) for k in range(4)]
+        for p in periods:
+            plan += [("calibration_fringe", cal, "fringe", a, p, k) for k in range(4)]
+
+    geometry = Geometry(pixel_pitch_mm=o.pixel_pitch_mm, height=H, width=W,
+                        polar_angle_deg=o.polar_angle_deg, azimuths_deg=tuple(azimuths))
+    response = Response("gamma", float(o.gamma), None) if o.gamma else Response("linear", None, None)
+    camera = Camera(bit_depth=o.bit_depth, response=response, exposures_averaged=o.exposures_averaged)
+    metadata = {"object": f"simulated {cfg.target}", "collection_number": "",
+                "operator": "reliefscan simulator", "date": time.strftime("%Y-%m-%d"),
+                "notes": f"reliefscan {__version__} simulate; settings in truth/result.json"}
+
+    tmp = scan_dir.parent / f".{scan_dir.name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        writer = ScanWriter(tmp, geometry=geometry, camera=camera,
+                            background_reflectance=cfg.background_reflectance,
+                            phase_increases="toward_light" if periods else None,
+                            calibration_height_mm=cfg.calibration_height_mm if periods else None,
+                            metadata=metadata)
+        with writer:
+            dark_i = 0
+            for i, (role, r, light, a, p, k) in enumerate(plan):
+                phase = 0.0 if k is None else k * step
+                key = (role, a, p, k, dark_i if role == "dark" else 0)
+                img = r.capture(light, a, p, phase, frame_key=key)
+                dark_i += role == "dark"
+                writer.add_frame(img, role, azimuth_deg=a, period_mm=p, step_index=k,
+                                 nominal_step_deg=cfg.nominal_step_deg if k is not None else None)
+                if progress:
+                    progress(i + 1, len(plan), role)
+        _write_truth(tmp / "truth", surface, cfg, rig, periods, time.perf_counter() - t0)
+        if scan_dir.exists():
+            shutil.rmtree(scan_dir)
+        tmp.rename(scan_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return scan_dir
+
+
+def _write_truth(folder: Path, s, cfg: SimulationConfig, rig: SimulatedRig, periods, seconds):
+    folder.mkdir(parents=True, exist_ok=True)
+    mask = np.ones(s.height.shape, bool)
+    result = {
+        "kind": "truth",
+        "software": {"name": "reliefscan", "version": __version__},
+        "target": s.name,
+        "brdf": {"model": "ward", "rho_L_object_mean": float(s.albedo[s.object_mask].mean())
+                 if s.object_mask.any() else None,
+                 "rho_s_object": float(s.rho_s[s.object_mask].max()) if s.object_mask.any() else 0.0,
+                 "beta": s.beta, "rho_L_map": "albedo.png",
+                 "note": "rho_L per pixel in albedo.png; rho_s and beta are the object's"},
+        "object": s.info,
+        "exposure_gain": rig.gain,
+        "fringe_periods_mm": periods,
+        "simulation": cfg.to_dict(),
+        "timings_s": {"simulate": seconds},
+    }
+    write_maps(folder, s.normals, s.albedo, mask, result)
+    write_height(folder, "height.tif", s.height, cfg.optics.pixel_pitch_mm)
+    write_png(folder / "object_mask.png", np.where(s.object_mask, 255, 0).astype(np.uint8))
+    write_png(folder / "color.png", encode_unit(s.albedo[..., None] * s.tint))
+
+
+def quick_config(target: str, pitch_mm: float | None = None, **overrides) -> SimulationConfig:
+    """A config for a target with an optional pitch and overrides of SimulationConfig/Optics fields."""
+    optics_fields = set(Optics.__dataclass_fields__)
+    o_over = {k: v for k, v in overrides.items() if k in optics_fields}
+    c_over = {k: v for k, v in overrides.items() if k not in optics_fields}
+    if pitch_mm is not None:
+        o_over["pixel_pitch_mm"] = pitch_mm
+    return replace(SimulationConfig(target=target, **c_over), optics=replace(Optics(), **o_over))

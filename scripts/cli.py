@@ -1,0 +1,247 @@
+"""``reliefscan`` command line: a thin layer over the acquisition/kernels API.
+
+Exit status: 0 success, 2 bad input or usage (one-line reason on stderr),
+1 unexpected internal error.  ``--debug`` shows tracebacks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+# Taichi prints a banner on import and may look for a newer version; a lab's
+# scripts want neither.
+os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+
+EXIT_OK, EXIT_INTERNAL, EXIT_INPUT = 0, 1, 2
+
+
+class _Progress:
+    """tqdm bars per stage on a terminal (or when forced), silent with --quiet."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.bar = None
+        self.desc = None
+
+    def __call__(self, desc: str, done: int, total: int):
+        if self.quiet:
+            return
+        from tqdm import tqdm
+        if self.bar is None or desc != self.desc:
+            self.close()
+            # disable=None: bars on a terminal only, no spam in a lab's log files
+            self.bar = tqdm(total=total, desc=desc, unit="frame" if total > 1 else "step",
+                            leave=False, file=sys.stderr, dynamic_ncols=True, disable=None)
+            self.desc = desc
+        self.bar.update(done - self.bar.n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def _init_runtime(args):
+    from kernels import runtime
+    runtime.init(args.arch, cache_dir=args.cache_dir, debug=False)
+
+
+def _float_list(text: str) -> list[float]:
+    return [float(v) for v in text.split(",") if v.strip()]
+
+
+# --- commands -------------------------------------------------------------------------
+
+def cmd_simulate(args) -> int:
+    from acquisition.simulator import quick_config, simulate
+    overrides = {}
+    if args.azimuths is not None:
+        overrides["n_azimuths"] = args.azimuths
+    if args.gamma is not None:
+        overrides["gamma"] = args.gamma
+    if args.noise is not None:
+        overrides["noise_sigma"] = args.noise
+    if args.no_fringes:
+        overrides["fringes"] = False
+    if args.no_color:
+        overrides["color"] = False
+    if args.no_shadows:
+        overrides["shadows"] = False
+    overrides["seed"] = args.seed
+    cfg = quick_config(args.target, args.pitch, **overrides)
+    _init_runtime(args)
+    prog = _Progress(args.quiet)
+    t = time.perf_counter()
+    try:
+        path = simulate(args.scan, cfg, overwrite=args.overwrite,
+                        progress=lambda d, n, role: prog("simulate", d, n))
+    finally:
+        prog.close()
+    if not args.quiet:
+        print(f"wrote simulated {args.target} scan to {path} "
+              f"({time.perf_counter() - t:.1f} s); truth in {path / 'truth'}")
+    return EXIT_OK
+
+
+def cmd_reconstruct(args) -> int:
+    from acquisition.pipeline import ReconstructConfig, PhotometricConfig, reconstruct
+    from acquisition.corrections import CorrectionConfig
+    cfg = ReconstructConfig(
+        corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma),
+        photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction))
+    from acquisition.scanformat import load_scan
+    scan = load_scan(args.scan)  # validate before the (slow) runtime start
+    _init_runtime(args)
+    prog = _Progress(args.quiet)
+    try:
+        rec = reconstruct(scan, args.out, cfg, overwrite=args.overwrite, progress=prog)
+    finally:
+        prog.close()
+    if not args.quiet:
+        p = rec.result["photometric"]
+        print(f"wrote {args.out}: normals.png albedo.png mask.png result.json "
+              f"(valid {100 * p['valid_fraction']:.1f}%, median albedo {p['albedo']['median']:.3f}, "
+              f"{rec.result['timings_s']['total']:.2f} s)")
+    return EXIT_OK
+
+
+def cmd_validate(args) -> int:
+    from acquisition.scanformat import load_scan
+    scan = load_scan(args.scan)
+    if args.deep:
+        scan.verify()
+    g = scan.geometry
+    roles = {}
+    for f in scan.frames:
+        roles[f.role] = roles.get(f.role, 0) + 1
+    if args.json:
+        print(json.dumps({"valid": True, "frames": len(scan.frames), "roles": roles}))
+    else:
+        print(f"{scan.path}: valid scan v1, {len(scan.frames)} frames, {g.width}x{g.height} px at "
+              f"{g.pixel_pitch_mm * 1000:.1f} µm, θ={g.polar_angle_deg}°, {len(g.azimuths_deg)} azimuths")
+        for r, n in sorted(roles.items()):
+            print(f"  {r:20s} {n}")
+    return EXIT_OK
+
+
+def cmd_evaluate(args) -> int:
+    from acquisition.evaluation import evaluate
+    report = evaluate(args.out, args.truth)
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return EXIT_OK
+    print(f"{'region':16s} {'valid':>7s} {'mean°':>8s} {'median°':>8s} {'std°':>8s} {'p95°':>8s}")
+    for name, r in report["regions"].items():
+        s = r["normals_deg"]
+        if s["count"] == 0:
+            print(f"{name:16s} {100 * r['valid_fraction']:6.1f}%  (no pixels)")
+            continue
+        print(f"{name:16s} {100 * r['valid_fraction']:6.1f}% {s['mean']:8.3f} {s['median']:8.3f} "
+              f"{s['std']:8.3f} {s['p95']:8.3f}")
+    if "albedo" in report:
+        a = report["albedo"]
+        print(f"albedo: median {a['median']:.4f} vs truth {a['truth_median']:.4f} "
+              f"(median relative error {100 * a['median_relative_error']:+.2f}%)")
+    return EXIT_OK
+
+
+# --- parser ---------------------------------------------------------------------------
+
+def build_parser() -> argparse.ArgumentParser:
+    from acquisition import __version__
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "auto"], default=None,
+                        help="Taichi backend (default: $RELIEFSCAN_ARCH or cpu)")
+    common.add_argument("--cache-dir", default=None,
+                        help="Taichi offline kernel cache folder (default: $RELIEFSCAN_CACHE_DIR "
+                             "or ~/.cache/reliefscan/taichi)")
+    common.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    common.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary")
+
+    p = argparse.ArgumentParser(
+        prog="reliefscan",
+        description="Non-laser 3D relief scanner: photometric stereo + structured light "
+                    "(Hahn, Baldwin & Duncan, Applied Optics 2007).")
+    p.add_argument("--version", action="version", version=f"reliefscan {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    s = sub.add_parser("simulate", parents=[common], help="render a simulated scan of a built-in target",
+                       description="Render a scan (format v1) of a built-in target with the paper's "
+                                   "rig, and its ground truth in SCAN/truth.")
+    s.add_argument("target", choices=["mouseball", "ballbearing", "flat", "tablet"])
+    s.add_argument("scan", type=Path, help="output scan folder")
+    s.add_argument("--pitch", type=float, default=None,
+                   help="pixel pitch on the object in mm (default 0.0268; coarser renders faster)")
+    s.add_argument("--azimuths", type=int, default=None, help="number of azimuths (default 12)")
+    s.add_argument("--gamma", type=float, default=None,
+                   help="camera response gamma (recorded in the manifest; default linear)")
+    s.add_argument("--noise", type=float, default=None,
+                   help="Gaussian noise σ as a fraction of full scale (default 0.005)")
+    s.add_argument("--no-fringes", action="store_true", help="skip structured-light frames")
+    s.add_argument("--no-color", action="store_true", help="skip red/green/blue frames")
+    s.add_argument("--no-shadows", action="store_true", help="disable cast shadows")
+    s.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    s.add_argument("--overwrite", action="store_true", help="replace an existing scan folder")
+    s.set_defaults(func=cmd_simulate)
+
+    r = sub.add_parser("reconstruct", parents=[common], help="reconstruct a scan folder",
+                       description="Corrections and photometric stereo on a scan folder; writes "
+                                   "normals.png, albedo.png, mask.png and result.json into OUT.")
+    r.add_argument("scan", type=Path, help="scan folder (with scan.json)")
+    r.add_argument("out", type=Path, help="output folder (must be empty or absent)")
+    r.add_argument("--shadow-fraction", type=float, default=0.1,
+                   help="drop observations below this fraction of the pixel's brightest (default 0.1)")
+    r.add_argument("--flatfield-sigma", type=float, default=2.0,
+                   help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    r.set_defaults(func=cmd_reconstruct)
+
+    v = sub.add_parser("validate", parents=[common], help="check a scan folder",
+                       description="Validate a scan's manifest and frame headers; --deep decodes "
+                                   "every frame.")
+    v.add_argument("scan", type=Path)
+    v.add_argument("--deep", action="store_true", help="decode every frame")
+    v.add_argument("--json", action="store_true", help="machine-readable output")
+    v.set_defaults(func=cmd_validate)
+
+    e = sub.add_parser("evaluate", parents=[common], help="compare a reconstruction with a simulated truth",
+                       description="Angular error of the normals and albedo error against SCAN/truth.")
+    e.add_argument("out", type=Path, help="reconstruction output folder")
+    e.add_argument("truth", type=Path, help="SCAN/truth (or the scan folder)")
+    e.add_argument("--json", action="store_true", help="print the full report as JSON")
+    e.set_defaults(func=cmd_evaluate)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from acquisition.errors import ReliefscanError
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print("reliefscan: interrupted", file=sys.stderr)
+        return 130
+    except (ReliefscanError, FileNotFoundError, NotADirectoryError, PermissionError,
+            ValueError, RuntimeError) as exc:
+        if args.debug:
+            raise
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"reliefscan: error: {msg}", file=sys.stderr)
+        return EXIT_INPUT
+    except Exception as exc:  # pragma: no cover - unexpected
+        if args.debug:
+            raise
+        print(f"reliefscan: internal error: {type(exc).__name__}: {exc} (rerun with --debug)",
+              file=sys.stderr)
+        return EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""End to end: simulated scans through the real command line and the Python API."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.evaluation import evaluate
+from acquisition.outputs import read_maps
+from scripts.cli import main
+
+# Done-when figures of the foundation issue (mouseball at pitch 0.1 mm)
+TILT50_MEAN_DEG = 0.3
+DISK_MEAN_DEG = 1.5
+ALBEDO_REL = 0.01
+
+
+@pytest.fixture(scope="module")
+def mouseball(tmp_path_factory):
+    """Mouseball at 0.1 mm with the default rig (noise, shadows, flicker, nonuniformity).
+
+    Fringe and colour frames are skipped: photometric stereo reads only white
+    frames, and every frame's noise is seeded by its own key, so these white
+    frames are the same as in a full scan.
+    """
+    scan = tmp_path_factory.mktemp("mb") / "scan"
+    assert main(["simulate", "mouseball", str(scan), "--pitch", "0.1", "--no-fringes",
+                 "--no-color", "-q"]) == 0
+    return scan
+
+
+@pytest.fixture(scope="module")
+def small_scan(tmp_path_factory):
+    scan = tmp_path_factory.mktemp("small") / "scan"
+    assert main(["simulate", "flat", str(scan), "--pitch", "0.4", "--no-fringes", "--no-color",
+                 "-q"]) == 0
+    return scan
+
+
+def test_mouseball_normals_and_albedo_meet_the_foundation_figures(mouseball, tmp_path):
+    out = tmp_path / "out"
+    assert main(["reconstruct", str(mouseball), str(out), "-q"]) == 0
+    rep = evaluate(out, mouseball / "truth")
+    t50 = rep["regions"]["object_tilt50"]
+    disk = rep["regions"]["object"]
+    assert t50["valid_fraction"] == 1.0
+    assert t50["normals_deg"]["mean"] <= TILT50_MEAN_DEG, t50
+    assert disk["valid_fraction"] > 0.98, disk
+    assert disk["normals_deg"]["mean"] <= DISK_MEAN_DEG, disk
+    assert abs(rep["albedo"]["median"] / 0.85 - 1) <= ALBEDO_REL, rep["albedo"]
+    # the layout
+    for name, dtype, shape in (("normals.png", np.uint16, 3), ("albedo.png", np.uint16, 2),
+                               ("mask.png", np.uint8, 2)):
+        from acquisition.imageio import read_image
+        img = read_image(out / name)
+        assert img.dtype == dtype and img.ndim == shape, name
+    result = json.loads((out / "result.json").read_text())
+    assert result["software"]["name"] == "reliefscan"
+    assert result["config"]["photometric"]["shadow_fraction"] == 0.1
+    assert result["runtime"]["arch"] == "cpu"
+    assert "lambertian" in result["timings_s"]
+
+
+def test_background_reads_flat_white(mouseball, tmp_path):
+    """Outside the ball the background plane must come out as n = z, albedo = 1."""
+    from acquisition import reconstruct
+    rec = reconstruct(mouseball, None)
+    truth = read_maps(mouseball / "truth")
+    from acquisition.imageio import read_image
+    obj = read_image(mouseball / "truth" / "object_mask.png") > 0
+    bg = rec.mask & ~obj & (rec.result is not None)
+    nz = rec.normals[..., 2][bg]
+    assert np.median(nz) > 0.9999
+    assert np.median(rec.albedo[bg]) == pytest.approx(1.0, abs=0.01)
+    assert truth.mask.all()
+
+
+def test_python_api_reconstruct_returns_the_written_maps(small_scan, tmp_path):
+    from acquisition import reconstruct
+    rec = reconstruct(small_scan, tmp_path / "o")
+    back = read_maps(tmp_path / "o")
+    np.testing.assert_array_equal(back.mask, rec.mask)
+    from acquisition.evaluation import angular_error_deg
+    ang = angular_error_deg(back.normals, rec.normals)[rec.mask]
+    assert ang.max() < 0.005  # 16-bit quantization only
+
+
+def test_reconstruct_refuses_a_non_empty_out(small_scan, tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    assert main(["reconstruct", str(small_scan), str(out), "-q"]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert [p.name for p in out.iterdir()] == ["keep.txt"]
+
+
+def _broken_copy(src: Path, dst: Path, how: str) -> Path:
+    shutil.copytree(src, dst)
+    manifest = json.loads((dst / "scan.json").read_text())
+    white = next(f for f in manifest["frames"] if f["role"] == "white")
+    if how == "missing_frame":
+        (dst / white["file"]).unlink()
+    elif how == "truncated_png":
+        p = dst / white["file"]
+        p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
+    elif how == "wrong_bit_depth":
+        import cv2
+        img = cv2.imread(str(dst / white["file"]), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(dst / white["file"]), (img >> 8).astype(np.uint8))
+    elif how == "no_theta":
+        del manifest["geometry"]["polar_angle_deg"]
+    elif how == "unknown_role":
+        white["role"] = "ultraviolet"
+    (dst / "scan.json").write_text(json.dumps(manifest))
+    return dst
+
+
+@pytest.mark.parametrize("how, expect", [
+    ("missing_frame", "frames["),
+    ("truncated_png", "frames/"),
+    ("wrong_bit_depth", "bit"),
+    ("no_theta", "polar_angle_deg"),
+    ("unknown_role", "ultraviolet"),
+])
+def test_broken_scans_fail_cleanly_and_write_nothing(small_scan, tmp_path, capsys, how, expect):
+    scan = _broken_copy(small_scan, tmp_path / "broken", how)
+    out = tmp_path / "out"
+    code = main(["reconstruct", str(scan), str(out), "-q"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("reliefscan: error: ") and err.count("\n") == 1, err
+    assert expect in err, err
+    assert "Traceback" not in err
+    assert not out.exists()
+    assert not any(p.name.startswith(".out") for p in tmp_path.iterdir())
+
+
+def test_validate_command(small_scan, capsys):
+    assert main(["validate", str(small_scan), "--deep", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["valid"] and rep["roles"]["white"] == 12
+
+
+def test_unknown_target_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["simulate", "teapot", str(tmp_path / "s")])
+    assert e.value.code == 2
