@@ -197,7 +197,6 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         timings["total"] = time.perf_counter() - t_start
         return rec
 
-    t = time.perf_counter()
     tmp = out.parent / f".{out.name}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -211,5 +210,4 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    timings["write"] = time.perf_counter() - t
     return rec

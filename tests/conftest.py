@@ -25,7 +25,9 @@ def _taichi_test_cache_dir(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session", autouse=True)
 def taichi_runtime(tmp_path_factory):
-    """Initialize Taichi once per session on the CPU backend (tests never run on a GPU)."""
+    """Initialize Taichi once per session: the CPU backend, unless
+    ``RELIEFSCAN_TEST_ARCH`` names another (``cuda`` on a machine with a GPU)."""
     from kernels import runtime
 
-    return runtime.init("cpu", cache_dir=_taichi_test_cache_dir(tmp_path_factory))
+    arch = os.environ.get("RELIEFSCAN_TEST_ARCH", "cpu")
+    return runtime.init(arch, cache_dir=_taichi_test_cache_dir(tmp_path_factory))

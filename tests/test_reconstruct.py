@@ -1,6 +1,7 @@
 """End to end: simulated scans through the real command line and the Python API."""
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -17,17 +18,19 @@ DISK_MEAN_DEG = 1.5
 ALBEDO_REL = 0.01
 
 
+# White frames alone: least squares over 12 lights at σ = 0.5 % of full scale has a
+# noise floor of ≈ 0.27° mean error (σ / (Q sinθ √(K/2)) per axis, Rayleigh mean);
+# the simulator's flicker, dark noise and beam nonuniformity add to it.
+WHITE_ONLY_TILT50_MEAN_DEG = 0.4
+
+
 @pytest.fixture(scope="module")
 def mouseball(tmp_path_factory):
-    """Mouseball at 0.1 mm with the default rig (noise, shadows, flicker, nonuniformity).
-
-    Fringe and colour frames are skipped: photometric stereo reads only white
-    frames, and every frame's noise is seeded by its own key, so these white
-    frames are the same as in a full scan.
-    """
+    """The done-when scan: mouseball at 0.1 mm, every default (noise, shadows, flicker,
+    nonuniformity, fringes).  Colour frames are skipped (photometric stereo does not
+    read them; every frame's noise is seeded by its own key)."""
     scan = tmp_path_factory.mktemp("mb") / "scan"
-    assert main(["simulate", "mouseball", str(scan), "--pitch", "0.1", "--no-fringes",
-                 "--no-color", "-q"]) == 0
+    assert main(["simulate", "mouseball", str(scan), "--pitch", "0.1", "--no-color", "-q"]) == 0
     return scan
 
 
@@ -59,8 +62,23 @@ def test_mouseball_normals_and_albedo_meet_the_foundation_figures(mouseball, tmp
     result = json.loads((out / "result.json").read_text())
     assert result["software"]["name"] == "reliefscan"
     assert result["config"]["photometric"]["shadow_fraction"] == 0.1
-    assert result["runtime"]["arch"] == "cpu"
+    assert result["runtime"]["arch"] == os.environ.get("RELIEFSCAN_TEST_ARCH", "cpu")
     assert "lambertian" in result["timings_s"]
+    # every azimuth averaged its fringe means in, with the nominal 90° step recovered
+    fm = result["photometric"]["fringe_means"]
+    assert result["photometric"]["fringe_means_used"] == 12 * len({f["period_mm"] for f in fm})
+    assert all(abs(f["step_deg"] - 90.0) < 1.0 for f in fm)
+
+
+def test_white_frames_alone_stay_near_the_noise_floor(mouseball):
+    from acquisition import reconstruct, ReconstructConfig
+    from acquisition.outputs import Maps
+    from acquisition.pipeline import PhotometricConfig
+    rec = reconstruct(mouseball, None, ReconstructConfig(photometric=PhotometricConfig(fringe_mean=False)))
+    assert rec.result["photometric"]["fringe_means_used"] == 0
+    rep = evaluate(Maps(rec.normals, rec.albedo, rec.mask, rec.result), mouseball / "truth")
+    assert rep["regions"]["object_tilt50"]["normals_deg"]["mean"] <= WHITE_ONLY_TILT50_MEAN_DEG
+    assert abs(rep["albedo"]["median"] / 0.85 - 1) <= ALBEDO_REL
 
 
 def test_background_reads_flat_white(mouseball, tmp_path):
