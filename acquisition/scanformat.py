@@ -25,6 +25,7 @@ import difflib
 import json
 import math
 import os
+import time
 import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -1201,6 +1202,13 @@ class ScanWriter:
         Allow a folder that already holds a scan.json or scan.json.partial.
     fsync : bool
         Flush each file to disk before it is renamed into place.
+    journal_interval_s : float
+        Rewrite ``scan.json.partial`` after a frame only if this long has
+        passed since the last rewrite (0 = after every frame, the default for
+        acquisitions, where a frame takes far longer than the rewrite).  The
+        journal is always written on an exception and when validation fails.
+        Rewriting the whole manifest per frame is O(N²) over a scan, which
+        dominates a fast simulated scan of a thousand frames.
 
     Examples
     --------
@@ -1211,7 +1219,8 @@ class ScanWriter:
     def __init__(self, folder: str | os.PathLike, *, geometry: Geometry, camera: Camera,
                  background_reflectance: float = 1.0, phase_increases: str | None = None,
                  calibration_height_mm: float | None = None, metadata: dict | None = None,
-                 frame_format: str = "png", overwrite: bool = False, fsync: bool = True):
+                 frame_format: str = "png", overwrite: bool = False, fsync: bool = True,
+                 journal_interval_s: float = 0.0):
         if not isinstance(geometry, Geometry):
             raise TypeError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(camera, Camera):
@@ -1239,6 +1248,8 @@ class ScanWriter:
         self.metadata = metadata
         self.frame_format = frame_format
         self.fsync = fsync
+        self.journal_interval_s = float(journal_interval_s)
+        self._last_journal = float("-inf")
         self.manifest_path = self.folder / MANIFEST_NAME
         self.partial_path = self.folder / PARTIAL_NAME
         for p in (self.manifest_path, self.partial_path):
@@ -1278,6 +1289,7 @@ class ScanWriter:
 
     def _journal(self) -> None:
         write_json_atomic(self.partial_path, self.manifest(), fsync=self.fsync)
+        self._last_journal = time.monotonic()
 
     def _name(self, role: str, az: float | None, period: float | None,
               step: int | None) -> str:
@@ -1388,7 +1400,8 @@ class ScanWriter:
             self._n_dark += 1
         else:
             self._keys[key] = frame
-        self._journal()
+        if time.monotonic() - self._last_journal >= self.journal_interval_s:
+            self._journal()
         return frame
 
     def close(self) -> Path:

@@ -165,3 +165,21 @@ def test_unknown_target_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["simulate", "teapot", str(tmp_path / "s")])
     assert e.value.code == 2
+
+
+def test_gamma_scan_with_recorded_response_matches_the_linear_scan(tmp_path):
+    """The response is linearized before anything else: a gamma-2.2 camera gives the same normals."""
+    from acquisition import reconstruct
+    from acquisition.outputs import Maps
+    errs = {}
+    for name, extra in (("linear", []), ("gamma", ["--gamma", "2.2"])):
+        scan = tmp_path / name
+        assert main(["simulate", "mouseball", str(scan), "--pitch", "0.25", "--no-color", "-q",
+                     *extra]) == 0
+        rec = reconstruct(scan, None)
+        rep = evaluate(Maps(rec.normals, rec.albedo, rec.mask, rec.result), scan / "truth")
+        errs[name] = rep["regions"]["object_tilt50"]["normals_deg"]["mean"]
+        assert abs(rep["albedo"]["median"] / 0.85 - 1) <= ALBEDO_REL
+    assert json.loads((tmp_path / "gamma" / "scan.json").read_text())["camera"]["response"] == \
+        {"type": "gamma", "gamma": 2.2}
+    assert errs["gamma"] <= 1.3 * errs["linear"] + 0.05, errs

@@ -145,7 +145,9 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
                             background_reflectance=cfg.background_reflectance,
                             phase_increases="toward_light" if periods else None,
                             calibration_height_mm=cfg.calibration_height_mm if periods else None,
-                            metadata=metadata)
+                            metadata=metadata,
+                            # a simulation is rebuilt, not recovered: skip per-frame fsync
+                            fsync=False, journal_interval_s=5.0)
         with writer:
             dark_i = 0
             for i, (role, r, light, a, p, k) in enumerate(plan):
