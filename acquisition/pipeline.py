@@ -140,8 +140,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     out = Path(out) if out is not None else None
-    if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise ReliefscanError(f"{out}: exists and is not empty (use --overwrite)")
+    _check_out(out, overwrite)
     t = time.perf_counter()
     if not isinstance(scan, Scan):
         scan = load_scan(scan)
@@ -170,8 +169,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     counts = np.bincount(lam.n_used[valid], minlength=len(lights) + 1)
     result = {
         "kind": "reconstruction",
-        "software": {"name": "reliefscan", "version": __version__,
-                     "python": platform.python_version(), "taichi": rt.taichi_version},
+        "software": _software(rt),
         "runtime": {"arch": rt.arch, "backend": rt.backend},
         "scan": {"path": str(scan.path), "metadata": scan.metadata,
                  "pixel_pitch_mm": scan.geometry.pixel_pitch_mm,
@@ -193,21 +191,86 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         "timings_s": timings,
     }
     rec = Reconstruction(lam.normals, lam.albedo, valid, result, out)
-    if out is None:
-        timings["total"] = time.perf_counter() - t_start
-        return rec
+    timings["total"] = time.perf_counter() - t_start
+    if out is not None:
+        _write_outputs(out, rec)
+    return rec
 
+
+def _check_out(out: Path | None, overwrite: bool) -> None:
+    if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+        raise ReliefscanError(f"{out}: exists and is not empty (use --overwrite)")
+
+
+def _write_outputs(out: Path, rec: Reconstruction) -> None:
+    """Assemble the layout in a temporary sibling folder, then rename it into place."""
     tmp = out.parent / f".{out.name}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        timings["total"] = time.perf_counter() - t_start
-        write_maps(tmp, lam.normals, lam.albedo, valid, result)
+        write_maps(tmp, rec.normals, rec.albedo, rec.mask, rec.result)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _software(rt) -> dict:
+    return {"name": "reliefscan", "version": __version__, "python": platform.python_version(),
+            "taichi": rt.taichi_version}
+
+
+def reconstruct_photos(photos: str | Path, out: str | Path | None,
+                       config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
+                       progress: ProgressFn | None = None) -> Reconstruction:
+    """Photometric stereo on photographs with known lights (DiLiGenT folder or RTI ``.lp``).
+
+    Same output layout as :func:`reconstruct`.  The images are used as they
+    are (no dark or flat-field frames exist for them); the view direction is
+    (0, 0, 1) at every pixel, as is customary for these data.
+    """
+    from .photos import load_photo_set
+    t_start = time.perf_counter()
+    out = Path(out) if out is not None else None
+    _check_out(out, overwrite)
+    t = time.perf_counter()
+    sat = config.corrections.saturation
+    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None)
+    timings = {"load_photos": time.perf_counter() - t}
+    rt = runtime.ensure_initialized()
+    pc = config.photometric
+    t = time.perf_counter()
+    # saturated observations are already NaN (judged on the raw channels)
+    lam = lambertian_stereo(ps.images, ps.lights, shadow_fraction=pc.shadow_fraction,
+                            min_observations=pc.min_observations, mask=ps.mask)
+    timings["lambertian"] = time.perf_counter() - t
+    if progress:
+        progress("lambertian", 1, 1)
+    valid = lam.valid
+    if not valid.any():
+        raise ReliefscanError(f"{ps.source}: no pixel has {pc.min_observations} usable observations")
+    alb = lam.albedo[valid]
+    result = {
+        "kind": "reconstruction",
+        "software": _software(rt),
+        "runtime": {"arch": rt.arch, "backend": rt.backend},
+        "photos": {"path": str(ps.source), "layout": ps.layout, "images": len(ps.files),
+                   "image_size": list(ps.images.shape[1:])},
+        "config": config.to_dict(),
+        "photometric": {
+            "model": "lambertian",
+            "valid_fraction_of_mask": float(valid.sum() / max(ps.mask.sum(), 1)),
+            "albedo": {"median": float(np.median(alb)), "mean": float(alb.mean())},
+            "observations_used_histogram": np.bincount(lam.n_used[valid],
+                                                       minlength=len(ps.lights) + 1).tolist(),
+        },
+        "timings_s": timings,
+    }
+    rec = Reconstruction(lam.normals, lam.albedo, valid, result, out)
+    timings["total"] = time.perf_counter() - t_start
+    if out is not None:
+        _write_outputs(out, rec)
     return rec

@@ -111,6 +111,24 @@ def cmd_reconstruct(args) -> int:
     return EXIT_OK
 
 
+def cmd_photometric(args) -> int:
+    from acquisition.pipeline import ReconstructConfig, PhotometricConfig, reconstruct_photos
+    from acquisition.photos import load_photo_set  # noqa: F401  (fail fast on import problems)
+    cfg = ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction))
+    _init_runtime(args)
+    prog = _Progress(args.quiet)
+    try:
+        rec = reconstruct_photos(args.photos, args.out, cfg, overwrite=args.overwrite, progress=prog)
+    finally:
+        prog.close()
+    if not args.quiet:
+        p = rec.result["photometric"]
+        print(f"wrote {args.out}: normals.png albedo.png mask.png result.json "
+              f"({rec.result['photos']['images']} images, valid {100 * p['valid_fraction_of_mask']:.1f}% "
+              f"of the mask, {rec.result['timings_s']['total']:.2f} s)")
+    return EXIT_OK
+
+
 def cmd_validate(args) -> int:
     from acquisition.scanformat import load_scan
     scan = load_scan(args.scan)
@@ -201,6 +219,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     r.set_defaults(func=cmd_reconstruct)
+
+    ph = sub.add_parser("photometric", parents=[common],
+                        help="photometric stereo on photographs with known light directions",
+                        description="Photometric stereo on a folder of photographs: the DiLiGenT "
+                                    "layout (filenames.txt, light_directions.txt, "
+                                    "light_intensities.txt, mask.png) or an RTI .lp light file. "
+                                    "Writes the same layout as reconstruct.")
+    ph.add_argument("photos", type=Path, help="DiLiGenT folder, folder with one .lp file, or a .lp file")
+    ph.add_argument("out", type=Path, help="output folder (must be empty or absent)")
+    ph.add_argument("--shadow-fraction", type=float, default=0.1,
+                    help="drop observations below this fraction of the pixel's brightest (default 0.1)")
+    ph.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    ph.set_defaults(func=cmd_photometric)
 
     v = sub.add_parser("validate", parents=[common], help="check a scan folder",
                        description="Validate a scan's manifest and frame headers; --deep decodes "

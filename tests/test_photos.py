@@ -1,0 +1,131 @@
+"""Photographs with known lights: the DiLiGenT layout, RTI .lp files, and the real data."""
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.corrections import CorrectionConfig
+from acquisition.evaluation import angular_error_deg
+from acquisition.imageio import write_png
+from acquisition.photos import PhotoSetError, load_photo_set
+from acquisition.pipeline import PhotometricConfig, ReconstructConfig, reconstruct_photos
+from scripts.cli import main
+
+DATA = Path(os.environ.get("RELIEFSCAN_DATA",
+                           Path(__file__).resolve().parents[2] / "shared" / "data")) / "DiLiGenT"
+needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
+
+# The benchmark's own least-squares baseline (Shi et al. 2016): every observation used,
+# no shadow handling.  Our least squares with shadow_fraction = 0 is the same estimator
+# up to preprocessing the paper does not pin down (gray = mean of the intensity-corrected
+# channels here; observations <= 0 are always dropped): measured ball 4.28°, cat 8.41°.
+BASELINE_DEG = {"ballPNG": 4.10, "catPNG": 8.41}
+BASELINE_TOL_DEG = 0.3
+
+
+def _truth(obj):
+    scipy_io = pytest.importorskip("scipy.io")
+    gt = scipy_io.loadmat(str(DATA / obj / "Normal_gt.mat"))["Normal_gt"]
+    return gt, np.linalg.norm(gt, axis=-1) > 0
+
+
+def _sphere_photos(folder: Path, lights, lp: bool, bits=16, color=True):
+    """Render a Lambertian sphere under the given lights into a photo folder."""
+    H = W = 48
+    yy, xx = np.mgrid[0:H, 0:W]
+    x = (xx + 0.5 - W / 2) / (W / 2.4)
+    y = -(yy + 0.5 - H / 2) / (H / 2.4)
+    r2 = x * x + y * y
+    inside = r2 < 1
+    n = np.zeros((H, W, 3))
+    n[..., 2] = 1
+    n[inside] = np.stack([x[inside], y[inside], np.sqrt(1 - r2[inside])], -1)
+    folder.mkdir(parents=True, exist_ok=True)
+    full = 2 ** bits - 1
+    names = []
+    for k, L in enumerate(lights):
+        L = np.asarray(L, float) / np.linalg.norm(L)
+        g = np.clip(0.8 * n @ L, 0, 1)
+        img = np.round(g * full).astype(np.uint16 if bits == 16 else np.uint8)
+        if color:
+            img = np.stack([img] * 3, -1)
+        name = f"img_{k:03d}.png"
+        write_png(folder / name, img)
+        names.append(name)
+    write_png(folder / "mask.png", np.where(inside, 255, 0).astype(np.uint8))
+    if lp:
+        lines = [str(len(lights))] + [f"{nm} {L[0]} {L[1]} {L[2]}" for nm, L in zip(names, lights)]
+        (folder / "lights.lp").write_text("\n".join(lines) + "\n")
+    else:
+        (folder / "filenames.txt").write_text("\n".join(names) + "\n")
+        (folder / "light_directions.txt").write_text(
+            "\n".join(" ".join(str(v) for v in L) for L in lights) + "\n")
+    return n, inside
+
+
+LIGHTS = [(0.3, 0.1, 0.9), (-0.3, 0.2, 0.9), (0.05, -0.4, 0.9), (0.4, -0.3, 0.85),
+          (-0.2, -0.3, 0.9), (0.0, 0.45, 0.88)]
+
+
+@pytest.mark.parametrize("lp", [False, True])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_synthetic_photo_folder_round_trip(tmp_path, lp, bits):
+    n, inside = _sphere_photos(tmp_path / "p", LIGHTS, lp=lp, bits=bits)
+    ps = load_photo_set(tmp_path / "p")
+    assert ps.layout == ("lp" if lp else "diligent")
+    assert ps.images.shape == (6, 48, 48) and np.array_equal(ps.mask, inside)
+    np.testing.assert_allclose(np.linalg.norm(ps.lights, axis=1), 1.0)
+    rec = reconstruct_photos(tmp_path / "p", None,
+                             ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=0.0)))
+    lit = inside & (np.sum((n @ ps.lights.T) > 0.05, axis=-1) == 6)
+    err = angular_error_deg(rec.normals, n)[lit]
+    assert err.max() < (0.5 if bits == 8 else 0.05)
+
+
+def test_photo_folder_errors(tmp_path):
+    _sphere_photos(tmp_path / "p", LIGHTS, lp=False)
+    (tmp_path / "p" / "light_directions.txt").write_text("0 0 1\n0.1 0 1\n")
+    with pytest.raises(PhotoSetError, match="6 images but 2 light directions"):
+        load_photo_set(tmp_path / "p")
+    (tmp_path / "p" / "light_directions.txt").write_text("0 0 1\n" * 5 + "0 x 1\n")
+    with pytest.raises(PhotoSetError, match=r"light_directions.txt:6: not a number"):
+        load_photo_set(tmp_path / "p")
+    _sphere_photos(tmp_path / "q", LIGHTS, lp=True)
+    (tmp_path / "q" / "lights.lp").write_text("7\nimg_000.png 0 0 1\n")
+    with pytest.raises(PhotoSetError, match="header says 7 images"):
+        load_photo_set(tmp_path / "q")
+    with pytest.raises(PhotoSetError, match="no such file"):
+        load_photo_set(tmp_path / "missing")
+
+
+def test_photometric_command_writes_the_layout(tmp_path, capsys):
+    _sphere_photos(tmp_path / "p", LIGHTS, lp=True)
+    assert main(["photometric", str(tmp_path / "p"), str(tmp_path / "o"), "-q"]) == 0
+    assert {p.name for p in (tmp_path / "o").iterdir()} == {"normals.png", "albedo.png",
+                                                            "mask.png", "result.json"}
+    assert main(["photometric", str(tmp_path / "nope"), str(tmp_path / "o2"), "-q"]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert not (tmp_path / "o2").exists()
+
+
+@needs_data
+def test_evaluator_reproduces_the_published_baseline_file():
+    scipy_io = pytest.importorskip("scipy.io")
+    gt, m = _truth("ballPNG")
+    l2 = scipy_io.loadmat(str(DATA / "estNormalNonLambert" / "ballPNG_Normal_l2.mat"))["Normal_L2"]
+    assert angular_error_deg(l2, gt)[m].mean() == pytest.approx(4.10, abs=0.01)
+
+
+@needs_data
+@pytest.mark.parametrize("obj", ["ballPNG", "catPNG"])
+def test_plain_least_squares_on_diligent_matches_the_published_baseline(obj):
+    gt, m = _truth(obj)
+    # every observation, clipped ones included: the baseline's estimator
+    cfg = ReconstructConfig(corrections=CorrectionConfig(saturation=1.0),
+                            photometric=PhotometricConfig(shadow_fraction=0.0))
+    rec = reconstruct_photos(DATA / obj, None, cfg)
+    assert rec.mask[m].all()
+    err = angular_error_deg(rec.normals, gt)[m].mean()
+    assert err == pytest.approx(BASELINE_DEG[obj], abs=BASELINE_TOL_DEG)
