@@ -28,6 +28,13 @@ NORMALS_FILE = "normals.png"
 ALBEDO_FILE = "albedo.png"
 MASK_FILE = "mask.png"
 RESULT_FILE = "result.json"
+SL_HEIGHT_FILE = "sl_height.tif"
+SL_AGREEMENT_FILE = "sl_agreement.png"
+SL_UNCERTAINTY_FILE = "sl_uncertainty.tif"
+HEIGHT_FILE = "height.tif"
+NORMALS_PHOTOMETRIC_FILE = "normals_photometric.png"
+COLOR_FILE = "color.png"
+MESH_FILE = "surface.ply"
 
 
 def encode_normals(normals: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
@@ -77,7 +84,8 @@ def write_maps(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.n
 def write_height(folder: Path, name: str, height_mm: np.ndarray, pixel_pitch_mm: float) -> None:
     """float32 TIFF in mm (NaN in holes), with the pitch for ImageJ's calibration."""
     write_tiff_float32(Path(folder) / name, height_mm.astype(np.float32),
-                       metadata={"unit": "mm", "pixel_pitch_mm": pixel_pitch_mm})
+                       metadata={"unit": "mm", "pixel_pitch_mm": pixel_pitch_mm},
+                       pixel_pitch_mm=pixel_pitch_mm)
 
 
 def read_maps(folder: Path) -> Maps:

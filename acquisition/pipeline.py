@@ -20,13 +20,19 @@ import numpy as np
 
 from kernels import runtime
 from kernels.lambertian import lambertian_stereo
+from kernels.color import color_map, encode_color16
 from kernels.phase_shift import carre_step, fringe_mean, fringe_mean_coefficients
 
 from . import __version__
 from .corrections import CorrectionConfig, Corrector
 from .errors import ReliefscanError
-from .outputs import write_maps
+from .calibration import Calibration, load_calibration
+from .imageio import write_png
+from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
+                      NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
+                      SL_UNCERTAINTY_FILE, encode_normals, write_height, write_maps)
 from .scanformat import Scan, load_scan
+from .structured import StructuredLightConfig, StructuredLightResult, structured_light
 
 ProgressFn = Callable[[str, int, int], None]
 
@@ -46,11 +52,23 @@ class PhotometricConfig:
 
 
 @dataclass(frozen=True)
+class OutputConfig:
+    """What is written besides the maps."""
+
+    mesh: bool = True
+    """Write surface.ply (binary PLY, mm, colours and normals) when a fused height exists."""
+    mesh_step: int = 1
+    """Decimation: keep every k-th row and column of the height map in the mesh."""
+
+
+@dataclass(frozen=True)
 class ReconstructConfig:
     """Everything that decides a reconstruction; saved in result.json."""
 
     corrections: CorrectionConfig = field(default_factory=CorrectionConfig)
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
+    structured: StructuredLightConfig = field(default_factory=StructuredLightConfig)
+    outputs: OutputConfig = field(default_factory=OutputConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -60,11 +78,17 @@ class ReconstructConfig:
 class Reconstruction:
     """What :func:`reconstruct` produced (arrays as written, plus result.json's content)."""
 
-    normals: np.ndarray  # (H, W, 3) float32
+    normals: np.ndarray  # (H, W, 3) float32: the final surface's if fused, else photometric
     albedo: np.ndarray  # (H, W) float32
     mask: np.ndarray  # (H, W) bool
     result: dict
     out: Path | None
+    normals_photometric: np.ndarray | None = None  # (H, W, 3) when the surface was fused
+    structured: StructuredLightResult | None = None
+    height: np.ndarray | None = None  # (H, W) float32 mm, the fused surface
+    color: np.ndarray | None = None  # (H, W, 3) float32 linear RGB reflectance
+    pixel_pitch_mm: float | None = None
+    metadata: dict = field(default_factory=dict)
 
 
 def _with_fringe_means(white: np.ndarray, scan: Scan, corrector: Corrector, azimuth: float,
@@ -127,15 +151,20 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
 
 def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                 config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
+                calibration: "Calibration | str | Path | None" = None,
                 progress: ProgressFn | None = None) -> Reconstruction:
     """Reconstruct a scan folder into ``out`` (None: compute only, write nothing).
+
+    Stages (each only when the scan has its frames): corrections; photometric stereo;
+    structured light (with the scan's calibration object, a stored ``calibration``, or
+    the nominal geometry); colour map.
 
     Raises
     ------
     ScanFormatError
         The scan is invalid (nothing is written).
     ReliefscanError
-        ``out`` exists and is not empty (without ``overwrite``).
+        ``out`` exists and is not empty (without ``overwrite``), or a stage cannot run.
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
@@ -144,6 +173,8 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     t = time.perf_counter()
     if not isinstance(scan, Scan):
         scan = load_scan(scan)
+    if calibration is not None and not isinstance(calibration, Calibration):
+        calibration = load_calibration(calibration)
     timings["load_scan"] = time.perf_counter() - t
 
     rt = runtime.ensure_initialized()
@@ -159,7 +190,6 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     timings["lambertian"] = time.perf_counter() - t
     if progress:
         progress("lambertian", 1, 1)
-
     valid = lam.valid
     n_valid = int(valid.sum())
     if n_valid == 0:
@@ -167,6 +197,33 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                               "observations; check exposure, dark frames and the backgrounds")
     alb = lam.albedo[valid]
     counts = np.bincount(lam.n_used[valid], minlength=len(lights) + 1)
+    photometric = {
+        "model": "lambertian",
+        "valid_fraction": n_valid / valid.size,
+        "albedo": {"median": float(np.median(alb)), "mean": float(alb.mean()),
+                   "p05": float(np.percentile(alb, 5)), "p95": float(np.percentile(alb, 95))},
+        "observations_used_histogram": counts.tolist(),
+        "residual_rms_median": float(np.median(lam.residual_rms[valid])),
+        "fringe_means_used": len(fringe_stats),
+        "fringe_means": fringe_stats,
+    }
+    del images
+    normals_ps, albedo = lam.normals, lam.albedo
+
+    sl = None
+    sl_report = None
+    if config.structured.enabled and scan.has("fringe"):
+        t = time.perf_counter()
+        sl = structured_light(scan, corrector, config.structured, calibration, progress)
+        timings["structured_light"] = time.perf_counter() - t
+        sl_report = _structured_report(sl)
+
+    color = None
+    if scan.has("red"):
+        t = time.perf_counter()
+        color = _color(scan, corrector, albedo, valid)
+        timings["color"] = time.perf_counter() - t
+
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
@@ -178,23 +235,63 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                  "azimuths_deg": list(scan.geometry.azimuths_deg),
                  "dark_frames": corrector.n_dark},
         "config": config.to_dict(),
-        "photometric": {
-            "model": "lambertian",
-            "valid_fraction": n_valid / valid.size,
-            "albedo": {"median": float(np.median(alb)), "mean": float(alb.mean()),
-                       "p05": float(np.percentile(alb, 5)), "p95": float(np.percentile(alb, 95))},
-            "observations_used_histogram": counts.tolist(),
-            "residual_rms_median": float(np.median(lam.residual_rms[valid])),
-            "fringe_means_used": len(fringe_stats),
-            "fringe_means": fringe_stats,
-        },
+        "photometric": photometric,
+        "structured_light": sl_report,
+        "outputs": _output_names(sl is not None, None, color is not None, config.outputs),
         "timings_s": timings,
     }
-    rec = Reconstruction(lam.normals, lam.albedo, valid, result, out)
+    rec = Reconstruction(normals_ps, albedo, valid, result, out, structured=sl, color=color,
+                         pixel_pitch_mm=scan.geometry.pixel_pitch_mm, metadata=scan.metadata)
     timings["total"] = time.perf_counter() - t_start
     if out is not None:
-        _write_outputs(out, rec)
+        _write_outputs(out, rec, config.outputs)
     return rec
+
+
+def _structured_report(sl: StructuredLightResult) -> dict:
+    h = sl.height
+    finite = np.isfinite(h)
+    cal = sl.calibration
+    return {
+        "calibration_source": sl.calibration_source,
+        "calibration": cal.to_json() if cal is not None else None,
+        "hole_fraction": float(1.0 - finite.mean()),
+        "height_mm": {"min": float(np.nanmin(h)) if finite.any() else None,
+                      "max": float(np.nanmax(h)) if finite.any() else None},
+        "agreeing_azimuths_histogram": np.bincount(sl.n_agree.reshape(-1)).tolist(),
+        "uncertainty_mm_median": float(np.nanmedian(sl.uncertainty))
+        if np.isfinite(sl.uncertainty).any() else None,
+        "per_azimuth": sl.per_azimuth,
+    }
+
+
+def _color(scan: Scan, corrector: Corrector, albedo: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Eq. 16–17: albedo × normalized sum over azimuths of the background-corrected R, G, B."""
+    H, W = scan.geometry.height, scan.geometry.width
+    sums = np.zeros((3, H, W), np.float64)
+    for a in scan.geometry.azimuths_deg:
+        chans = []
+        for c in ("red", "green", "blue"):
+            bg = f"background_{c}" if scan.has(f"background_{c}") else "background_white"
+            chans.append(corrector.corrected(scan.select(c, azimuth_deg=a)[0], background_role=bg))
+        ok = np.all(np.isfinite(chans), axis=0)  # an azimuth counts only with all three channels
+        for i in range(3):
+            sums[i] += np.where(ok, chans[i], 0.0)
+    return color_map(albedo, sums[0].astype(np.float32), sums[1].astype(np.float32),
+                     sums[2].astype(np.float32), valid)
+
+
+def _output_names(structured: bool, fused: bool | None, color: bool, oc: OutputConfig) -> list[str]:
+    names = [NORMALS_FILE, ALBEDO_FILE, MASK_FILE, RESULT_FILE]
+    if structured:
+        names += [SL_HEIGHT_FILE, SL_AGREEMENT_FILE, SL_UNCERTAINTY_FILE]
+    if fused:
+        names += [HEIGHT_FILE, NORMALS_PHOTOMETRIC_FILE]
+        if oc.mesh:
+            names.append(MESH_FILE)
+    if color:
+        names.append(COLOR_FILE)
+    return names
 
 
 def _check_out(out: Path | None, overwrite: bool) -> None:
@@ -202,13 +299,29 @@ def _check_out(out: Path | None, overwrite: bool) -> None:
         raise ReliefscanError(f"{out}: exists and is not empty (use --overwrite)")
 
 
-def _write_outputs(out: Path, rec: Reconstruction) -> None:
+def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConfig()) -> None:
     """Assemble the layout in a temporary sibling folder, then rename it into place."""
     tmp = out.parent / f".{out.name}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
+        pitch = rec.pixel_pitch_mm
+        if rec.structured is not None:
+            sl = rec.structured
+            write_height(tmp, SL_HEIGHT_FILE, sl.height, pitch)
+            write_png(tmp / SL_AGREEMENT_FILE, np.clip(sl.n_agree, 0, 255).astype(np.uint8))
+            write_height(tmp, SL_UNCERTAINTY_FILE, sl.uncertainty, pitch)
+        if rec.color is not None:
+            write_png(tmp / COLOR_FILE, encode_color16(rec.color))
+        if rec.height is not None:
+            write_height(tmp, HEIGHT_FILE, rec.height, pitch)
+            write_png(tmp / NORMALS_PHOTOMETRIC_FILE, encode_normals(rec.normals_photometric, rec.mask))
+            if oc.mesh:
+                from .mesh import height_to_mesh, write_ply
+                mesh = height_to_mesh(rec.height, pitch, colors=rec.color, normals=rec.normals,
+                                      step=oc.mesh_step)
+                write_ply(tmp / MESH_FILE, mesh, metadata=_flat_metadata(rec.metadata))
         write_maps(tmp, rec.normals, rec.albedo, rec.mask, rec.result)
         if out.exists():
             shutil.rmtree(out)
@@ -216,6 +329,10 @@ def _write_outputs(out: Path, rec: Reconstruction) -> None:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _flat_metadata(metadata: dict) -> dict:
+    return {str(k): " ".join(str(v).split()) for k, v in (metadata or {}).items() if str(v).strip()}
 
 
 def _software(rt) -> dict:
@@ -272,5 +389,5 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     rec = Reconstruction(lam.normals, lam.albedo, valid, result, out)
     timings["total"] = time.perf_counter() - t_start
     if out is not None:
-        _write_outputs(out, rec)
+        _write_outputs(out, rec, config.outputs)
     return rec

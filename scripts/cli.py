@@ -95,19 +95,51 @@ def cmd_reconstruct(args) -> int:
     cfg = ReconstructConfig(
         corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma),
         photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction))
+    from acquisition.calibration import load_calibration
     from acquisition.scanformat import load_scan
     scan = load_scan(args.scan)  # validate before the (slow) runtime start
+    calibration = load_calibration(args.calibration) if args.calibration else None
     _init_runtime(args)
     prog = _Progress(args.quiet)
     try:
-        rec = reconstruct(scan, args.out, cfg, overwrite=args.overwrite, progress=prog)
+        rec = reconstruct(scan, args.out, cfg, overwrite=args.overwrite, calibration=calibration,
+                          progress=prog)
     finally:
         prog.close()
     if not args.quiet:
-        p = rec.result["photometric"]
-        print(f"wrote {args.out}: normals.png albedo.png mask.png result.json "
-              f"(valid {100 * p['valid_fraction']:.1f}%, median albedo {p['albedo']['median']:.3f}, "
-              f"{rec.result['timings_s']['total']:.2f} s)")
+        r = rec.result
+        p = r["photometric"]
+        line = (f"wrote {args.out}: {' '.join(r['outputs'])} (valid {100 * p['valid_fraction']:.1f}%, "
+                f"median albedo {p['albedo']['median']:.3f}")
+        if r.get("structured_light"):
+            sl = r["structured_light"]
+            line += (f", structured-light holes {100 * sl['hole_fraction']:.2f}% "
+                     f"[calibration: {sl['calibration_source']}]")
+        print(line + f", {r['timings_s']['total']:.2f} s)")
+    return EXIT_OK
+
+
+def cmd_calibrate(args) -> int:
+    from acquisition.corrections import Corrector
+    from acquisition.scanformat import load_scan
+    from acquisition.structured import calibrate
+    scan = load_scan(args.scan)
+    if args.calibration.exists() and not args.overwrite:
+        from acquisition.errors import ReliefscanError
+        raise ReliefscanError(f"{args.calibration}: exists (use --overwrite)")
+    _init_runtime(args)
+    prog = _Progress(args.quiet)
+    try:
+        cal = calibrate(scan, Corrector(scan), progress=prog)
+    finally:
+        prog.close()
+    cal.save(args.calibration)
+    if not args.quiet:
+        worst = max(cal.azimuths, key=lambda a: abs(a.relative_difference))
+        print(f"wrote {args.calibration}: {len(cal.azimuths)} azimuths, known height "
+              f"{cal.known_height_mm} mm, finest period {cal.finest_period_mm} mm; calibrated vs "
+              f"geometric constant differ by at most {100 * abs(worst.relative_difference):.3f}% "
+              f"(azimuth {worst.azimuth_deg:g}°)")
     return EXIT_OK
 
 
@@ -217,8 +249,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop observations below this fraction of the pixel's brightest (default 0.1)")
     r.add_argument("--flatfield-sigma", type=float, default=2.0,
                    help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
+    r.add_argument("--calibration", type=Path, default=None,
+                   help="phase-to-height calibration from `reliefscan calibrate` (default: the "
+                        "scan's own calibration frames, else the nominal geometry)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     r.set_defaults(func=cmd_reconstruct)
+
+    c = sub.add_parser("calibrate", parents=[common], help="phase-to-height calibration from a scan",
+                       description="Measure the phase-to-height constant per azimuth from a scan's "
+                                   "flat calibration object of known height and store it for later "
+                                   "scans on the same rig (reconstruct --calibration).")
+    c.add_argument("scan", type=Path, help="scan folder with calibration_fringe frames")
+    c.add_argument("calibration", type=Path, help="calibration JSON to write")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing calibration file")
+    c.set_defaults(func=cmd_calibrate)
 
     ph = sub.add_parser("photometric", parents=[common],
                         help="photometric stereo on photographs with known light directions",

@@ -147,7 +147,7 @@ def test_simulate_writes_a_valid_scan_with_truth(tmp_path):
     assert scan.calibration_height_mm == 2.0
     assert scan.phase_increases == "toward_light"
     for name in ("normals.png", "albedo.png", "mask.png", "result.json", "height.tif",
-                 "object_mask.png", "color.png"):
+                 "object_mask.png", "color.png", "lit_count.png"):
         assert (path / "truth" / name).is_file(), name
     assert not (tmp_path / ".scan.partial").exists()
 

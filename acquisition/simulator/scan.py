@@ -103,6 +103,7 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
     azimuths = [round(360.0 * k / cfg.n_azimuths, 6) for k in range(cfg.n_azimuths)]
     rig = SimulatedRig(surface, o, seed=cfg.seed)
     rig.gain = rig.auto_gain(azimuths)
+    rig.azimuths_used = azimuths
     bg = SimulatedRig(background_plane((H, W), cfg.background_reflectance), o, seed=cfg.seed + 1,
                       gain=rig.gain)
     cal = SimulatedRig(plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo), o,
@@ -190,6 +191,11 @@ def _write_truth(folder: Path, s, cfg: SimulationConfig, rig: SimulatedRig, peri
     write_maps(folder, s.normals, s.albedo, mask, result)
     write_height(folder, "height.tif", s.height, cfg.optics.pixel_pitch_mm)
     write_png(folder / "object_mask.png", np.where(s.object_mask, 255, 0).astype(np.uint8))
+    # how many azimuths light each point (not in cast or attached shadow): where fewer
+    # than three do, structured light cannot vote and photometric stereo is underdetermined
+    lit = sum((rig._azimuth_terms(a)["diffuse_cos"] > 0).astype(np.uint8)
+              for a in rig.azimuths_used)
+    write_png(folder / "lit_count.png", lit.astype(np.uint8))
     write_png(folder / "color.png", encode_unit(s.albedo[..., None] * s.tint))
 
 

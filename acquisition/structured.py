@@ -1,0 +1,158 @@
+"""Structured-light stage (paper Section 3B) over a scan, streamed per azimuth and period.
+
+Per azimuth: for each period, coarsest first, Carré phase of the four reference-plane frames
+(the step δ estimated there) and of the four object frames with the same δ; their wrapped
+difference; hierarchical unwrapping over the periods (order errors → NaN); height =
+c · Δφ_finest with c from the calibration object (or a stored calibration, or the geometry
+as a fallback).  Then one height per pixel by the robust multi-azimuth rule of
+:func:`kernels.structured_light.select_height`.
+
+Only the four frames of one (azimuth, period) and the L phase differences of one azimuth
+are in memory at a time.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from kernels.structured_light import (calibrate_height_per_radian, carre_phase,
+                                      geometric_height_per_radian, phase_difference,
+                                      select_height, unwrap_phase)
+
+from .calibration import AzimuthCalibration, Calibration, CalibrationError
+from .corrections import Corrector
+from .errors import ReliefscanError
+from .scanformat import Scan
+
+ProgressFn = Callable[[str, int, int], None]
+
+
+@dataclass(frozen=True)
+class StructuredLightConfig:
+    """Structured light: thresholds of the per-azimuth heights and of their selection."""
+
+    enabled: bool = True
+    """Run the stage when the scan has fringe and reference-plane frames."""
+    min_modulation: float = 0.04
+    """Finest-period fringe amplitude B (corrected units; a white Lambertian facing the light
+    has mean 1) below which an azimuth's height is not used (cast shadows, grazing walls)."""
+    min_relative_modulation: float = 0.15
+    """…or below this fraction of the pixel's best azimuth."""
+    order_tolerance_rad: float = math.pi / 2
+    """Disagreement between a level and the coarser one's prediction that flags an order error."""
+    min_agree: int = 3
+    """Fewer agreeing azimuths than this → a hole."""
+    tolerance_mm: float = 0.05
+    """Azimuth heights farther than this from the weighted median are outliers."""
+
+
+@dataclass(frozen=True)
+class StructuredLightResult:
+    height: np.ndarray  # (H, W) float32 mm, NaN in holes
+    n_agree: np.ndarray  # (H, W) int32
+    uncertainty: np.ndarray  # (H, W) float32 mm
+    per_azimuth: list  # dicts of statistics
+    calibration: Calibration | None
+    calibration_source: str  # "scan" | "file" | "geometry"
+
+
+def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, periods,
+                   ref_phases: list | None, steps: list | None):
+    """Wrapped phases of one role at one azimuth for every period (coarsest first)."""
+    phases, mods, used_steps = [], [], []
+    for i, p in enumerate(periods):
+        frames = scan.select(role, azimuth_deg=azimuth, period_mm=p)
+        if len(frames) != 4:
+            raise ReliefscanError(f"{scan.path}: {role} at azimuth {azimuth}°, period {p} mm: "
+                                  f"expected 4 frames, found {len(frames)}")
+        stack = np.stack([corrector.corrected(f) for f in frames])
+        res = carre_phase(stack, step_rad=None if steps is None else steps[i])
+        phases.append(res.phase)
+        mods.append(res.modulation)
+        used_steps.append(res.step_rad)
+    return phases, mods, used_steps
+
+
+def _dphi_levels(obj_phases, ref_phases):
+    return np.stack([phase_difference(o, r) for o, r in zip(obj_phases, ref_phases)])
+
+
+def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = StructuredLightConfig(),
+              progress: ProgressFn | None = None) -> Calibration:
+    """Phase-to-height constants per azimuth from the scan's calibration object frames."""
+    if not scan.has("calibration_fringe") or scan.calibration_height_mm is None:
+        raise CalibrationError(f"{scan.path}: no calibration_fringe frames (or no "
+                               "calibration_object.height_mm) to calibrate from")
+    periods = scan.periods("calibration_fringe")
+    g = scan.geometry
+    out = []
+    for k, a in enumerate(g.azimuths_deg):
+        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None, None)
+        cal, mods, _ = _azimuth_phase(scan, corrector, "calibration_fringe", a, periods, ref, steps)
+        un = unwrap_phase(_dphi_levels(cal, ref), periods, tolerance_rad=config.order_tolerance_rad)
+        ok = np.isfinite(un.unwrapped) & (mods[-1] >= config.min_modulation)
+        c, spread = calibrate_height_per_radian(un.unwrapped, scan.calibration_height_mm, ok)
+        geo = geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases)
+        out.append(AzimuthCalibration(azimuth_deg=float(a), height_per_radian_mm=float(c),
+                                      geometric_height_per_radian_mm=float(geo),
+                                      relative_difference=float((c - geo) / geo),
+                                      spread_mm_per_radian=float(spread), pixels=int(ok.sum())))
+        if progress:
+            progress("calibration", k + 1, len(g.azimuths_deg))
+    return Calibration(polar_angle_deg=g.polar_angle_deg, pixel_pitch_mm=g.pixel_pitch_mm,
+                       finest_period_mm=float(periods[-1]), phase_increases=scan.phase_increases,
+                       known_height_mm=float(scan.calibration_height_mm), azimuths=tuple(out),
+                       source_scan=str(scan.path))
+
+
+def structured_light(scan: Scan, corrector: Corrector,
+                     config: StructuredLightConfig = StructuredLightConfig(),
+                     calibration: Calibration | None = None,
+                     progress: ProgressFn | None = None) -> StructuredLightResult:
+    """Per-azimuth heights and the selected structured-light height of a scan."""
+    g = scan.geometry
+    periods = scan.periods("fringe")
+    if not scan.has("reference_fringe"):
+        raise ReliefscanError(f"{scan.path}: fringe frames without reference_fringe frames")
+    source = "file"
+    if calibration is None and scan.has("calibration_fringe"):
+        calibration = calibrate(scan, corrector, config, progress)
+        source = "scan"
+    if calibration is not None:
+        calibration.check_fits(g, periods[-1], scan.phase_increases, str(scan.path))
+    else:
+        source = "geometry"
+    A, H, W = len(g.azimuths_deg), g.height, g.width
+    heights = np.full((A, H, W), np.nan, np.float32)
+    weights = np.zeros((A, H, W), np.float32)
+    stats = []
+    for k, a in enumerate(g.azimuths_deg):
+        t = time.perf_counter()
+        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None, None)
+        obj, mods, _ = _azimuth_phase(scan, corrector, "fringe", a, periods, ref, steps)
+        un = unwrap_phase(_dphi_levels(obj, ref), periods, tolerance_rad=config.order_tolerance_rad)
+        c = (calibration.constant(a) if calibration is not None
+             else geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases))
+        mod = np.nan_to_num(mods[-1], nan=0.0)
+        lit = mod >= config.min_modulation
+        h = np.where(lit, c * un.unwrapped, np.nan).astype(np.float32)
+        heights[k] = h
+        weights[k] = np.where(np.isfinite(h), mod, 0.0)
+        stats.append({"azimuth_deg": float(a), "height_per_radian_mm": float(c),
+                      "phase_steps_deg": [float(np.degrees(s)) for s in steps],
+                      "modulated_fraction": float(lit.mean()),
+                      "order_error_fraction_of_modulated": float(un.order_error[lit].mean())
+                      if lit.any() else 0.0,
+                      "valid_fraction": float(np.isfinite(h).mean()),
+                      "seconds": time.perf_counter() - t})
+        if progress:
+            progress("structured light", k + 1, A)
+    sel = select_height(heights, weights, min_agree=config.min_agree,
+                        tolerance_mm=config.tolerance_mm,
+                        min_relative_modulation=config.min_relative_modulation)
+    return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, stats, calibration, source)

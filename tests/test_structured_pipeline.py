@@ -1,0 +1,100 @@
+"""Structured light over simulated scans: the figures of the structured-light issue."""
+
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+from acquisition import reconstruct
+from acquisition.imageio import read_image
+from acquisition.simulator import quick_config, simulate
+from scripts.cli import main
+
+FLAT_MEAN_TOL_MM = 0.002  # block of 1.000 mm: mean within 2 µm
+FLAT_STD_MAX_MM = 0.005  # std over the central 2 × 2 mm
+BALL_MEAN_ABS_MAX_MM = 0.025
+BALL_WITHIN_0P1_MIN = 0.98
+ORDER_ERROR_MAX = 1e-4  # fraction of modulated pixels, per azimuth
+GAMMA_RATIO_MAX = 1.5
+
+
+def _sl(out):
+    return tifffile.imread(out / "sl_height.tif")
+
+
+@pytest.fixture(scope="module")
+def flat(tmp_path_factory):
+    base = tmp_path_factory.mktemp("flat")
+    scan = simulate(base / "scan", quick_config("flat", 0.05, color=False))
+    assert main(["reconstruct", str(scan), str(base / "out"), "-q"]) == 0
+    return scan, base / "out"
+
+
+@pytest.fixture(scope="module")
+def ball(tmp_path_factory):
+    base = tmp_path_factory.mktemp("ball")
+    scan = simulate(base / "scan", quick_config("mouseball", 0.1, color=False))
+    assert main(["reconstruct", str(scan), str(base / "out"), "-q"]) == 0
+    return scan, base / "out"
+
+
+def test_flat_block_height(flat):
+    scan, out = flat
+    h = _sl(out)
+    H, W = h.shape
+    c = int(round(1.0 / 0.05))  # ±1 mm around the centre
+    centre = h[H // 2 - c:H // 2 + c, W // 2 - c:W // 2 + c]
+    assert np.isfinite(centre).all()
+    assert abs(centre.mean() - 1.0) <= FLAT_MEAN_TOL_MM, centre.mean()
+    assert centre.std() <= FLAT_STD_MAX_MM, centre.std()
+    r = json.loads((out / "result.json").read_text())["structured_light"]
+    assert r["calibration_source"] == "scan"
+    for a in r["calibration"]["azimuths"]:  # calibration agrees with the geometry (the check)
+        assert abs(a["relative_difference"]) < 1e-3
+
+
+def test_mouseball_height_holes_and_order_errors(ball):
+    scan, out = ball
+    h = _sl(out)
+    truth = tifffile.imread(scan / "truth" / "height.tif")
+    obj = read_image(scan / "truth" / "object_mask.png") > 0
+    dev = np.abs(h - truth)[obj & np.isfinite(h)]
+    assert dev.mean() <= BALL_MEAN_ABS_MAX_MM, dev.mean()
+    assert (dev <= 0.1).mean() >= BALL_WITHIN_0P1_MIN
+    # no holes on the visible disk within 95 % of its radius
+    H, W = h.shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    r = np.hypot(xx + 0.5 - W / 2, yy + 0.5 - H / 2) * 0.1
+    assert np.isfinite(h[r < 0.95 * 22.7 / 2]).all()
+    # holes only where fewer than three azimuths light the point or modulation is too low
+    lit = read_image(scan / "truth" / "lit_count.png")
+    assert np.isnan(h[lit < 3]).all()
+    res = json.loads((out / "result.json").read_text())["structured_light"]
+    for az in res["per_azimuth"]:
+        assert az["order_error_fraction_of_modulated"] < ORDER_ERROR_MAX, az
+    agree = read_image(out / "sl_agreement.png")
+    assert agree.dtype == np.uint8 and agree[np.isfinite(h)].min() >= 3
+
+
+def test_gamma_scan_heights_match_the_linear_scan(tmp_path):
+    errs = {}
+    for name, gamma in (("linear", None), ("gamma", 2.2)):
+        scan = simulate(tmp_path / name, quick_config("flat", 0.1, color=False, gamma=gamma))
+        rec = reconstruct(scan, None)
+        truth = tifffile.imread(scan / "truth" / "height.tif")
+        errs[name] = float(np.sqrt(np.nanmean((rec.structured.height - truth) ** 2)))
+    assert errs["gamma"] <= GAMMA_RATIO_MAX * errs["linear"], errs
+
+
+def test_stored_calibration_is_reused(flat, tmp_path):
+    scan, _ = flat
+    cal = tmp_path / "cal.json"
+    assert main(["calibrate", str(scan), str(cal), "-q"]) == 0
+    assert main(["reconstruct", str(scan), str(tmp_path / "o"), "--calibration", str(cal), "-q"]) == 0
+    r = json.loads((tmp_path / "o" / "result.json").read_text())["structured_light"]
+    assert r["calibration_source"] == "file"
+    assert main(["calibrate", str(scan), str(cal), "-q"]) == 2  # refuses to overwrite
+    cal.write_text("{}")
+    assert main(["reconstruct", str(scan), str(tmp_path / "o2"), "--calibration", str(cal), "-q"]) == 2
+    assert not (tmp_path / "o2").exists()
