@@ -56,9 +56,11 @@ energy (same fixed point, see :func:`fuse_height`)."""
 MIN_NORMAL_Z = 0.05
 """Normals with n_z <= this (steeper than ~87 deg, slope > 20) give no slope constraint."""
 
-DEFAULT_OMEGA = 1.85
-"""Over-relaxation factor of ``method="sor"`` (measured best on the test sphere and the benchmark
-scene; anything in [1.6, 1.9] is within ~30 % of it)."""
+DEFAULT_OMEGA = 1.6
+"""Over-relaxation factor of ``method="sor"``.  Measured: the fewest sweeps to a tight tolerance
+at 1.6-1.7 on the benchmark scene (2448 x 2048) and the test sphere (256 x 256); 1.5-1.8 cost
+at most ~1.5x more sweeps.  The structured-light term keeps the problem well conditioned, so the
+classical near-2 optimum of a bare Poisson problem does not apply."""
 
 _PAD = 2
 """Halo of the device buffers: the sweep's stencil reaches two pixels (h[r, c+-2], h[r+-2, c])."""
@@ -314,23 +316,31 @@ def _energy_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    flags: ti.types.ndarray(dtype=ti.u8, ndim=2),
                    sx: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    sy: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   inv_2chi: ti.f32, inv_chi2: ti.f32) -> ti.types.vector(2, ti.f64):
+                   inv_2chi: ti.f32, inv_chi2: ti.f32,
+                   per_pixel: ti.template()) -> ti.types.vector(2, ti.f64):
+    """(slope energy, structured-light energy) of the padded height ``h``."""
     height = h.shape[0] - 2 * _PAD
     width = h.shape[1] - 2 * _PAD
     e_slope = ti.f64(0.0)
     e_sl = ti.f64(0.0)
-    for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
-        i = r + _PAD
-        j0 = t * _LANES + _PAD
-        n = ti.min(_LANES, width + _PAD - j0)
-        acc_s = 0.0
-        acc_l = 0.0
-        for u in range(n):
-            es, el = _energy_px(h, sx, sy, hsl, flags, i, j0 + u, inv_2chi, inv_chi2)
-            acc_s += es
-            acc_l += el
-        e_slope += acc_s
-        e_sl += acc_l
+    if ti.static(per_pixel):
+        for r, c in ti.ndrange(height, width):
+            es, el = _energy_px(h, sx, sy, hsl, flags, r + _PAD, c + _PAD, inv_2chi, inv_chi2)
+            e_slope += es
+            e_sl += el
+    else:
+        for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
+            i = r + _PAD
+            j0 = t * _LANES + _PAD
+            n = ti.min(_LANES, width + _PAD - j0)
+            acc_s = 0.0
+            acc_l = 0.0
+            for u in range(n):
+                es, el = _energy_px(h, sx, sy, hsl, flags, i, j0 + u, inv_2chi, inv_chi2)
+                acc_s += es
+                acc_l += el
+            e_slope += acc_s
+            e_sl += acc_l
     return ti.Vector([e_slope, e_sl], dt=ti.f64)
 
 
@@ -349,7 +359,7 @@ def _median_kernel(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
         if _is_finite(v):
             vals = ti.Vector([0.0] * (size * size), dt=ti.f32)
             n = 0
-            for di, dj in ti.static(ti.ndrange(size, size)):
+            for di, dj in ti.ndrange(size, size):
                 ii = i + di - half
                 jj = j + dj - half
                 if 0 <= ii < height and 0 <= jj < width:
@@ -625,21 +635,37 @@ def _block_origins(n: int, b: int) -> np.ndarray:
     return np.asarray(starts)
 
 
-def _fill_block_means(means: np.ndarray) -> np.ndarray:
-    """Give empty (NaN) blocks the mean of their finite 8-neighbours, repeated until all are
-    filled (a hole of blocks fills from its rim inward)."""
+def _fill_block_means(means: np.ndarray, slope_x: np.ndarray, slope_y: np.ndarray,
+                      centre_x: np.ndarray, centre_y: np.ndarray) -> np.ndarray:
+    """Give empty (NaN) blocks a mean height from their finite 8-neighbours, repeated until all
+    are filled (a hole of blocks fills from its rim inward).
+
+    Each neighbour A predicts mean_A + the mean of the two blocks' mean slopes times the step
+    between their centres (the normals carry the height across the hole); the block takes the
+    average of the predictions.  ``means``, ``slope_*`` are (nbr, nbc); ``centre_x`` (nbc,) and
+    ``centre_y`` (nbr,) are the block centres in mm (y up).
+    """
     m = means.copy()
+    nbr, nbc = m.shape
+    cx = np.broadcast_to(centre_x[None, :], m.shape)
+    cy = np.broadcast_to(centre_y[:, None], m.shape)
+
+    def shifted(a, di, dj, fill):
+        return np.pad(a, 1, constant_values=fill)[1 + di:1 + di + nbr, 1 + dj:1 + dj + nbc]
+
     while np.isnan(m).any():
-        pad = np.pad(m, 1, constant_values=np.nan)
         total = np.zeros_like(m)
         count = np.zeros_like(m)
         for di in (-1, 0, 1):
             for dj in (-1, 0, 1):
                 if di == 0 and dj == 0:
                     continue
-                nb = pad[1 + di:1 + di + m.shape[0], 1 + dj:1 + dj + m.shape[1]]
+                nb = shifted(m, di, dj, np.nan)
                 ok = np.isfinite(nb)
-                total += np.where(ok, nb, 0)
+                gx = 0.5 * (slope_x + shifted(slope_x, di, dj, 0.0))
+                gy = 0.5 * (slope_y + shifted(slope_y, di, dj, 0.0))
+                step = gx * (cx - shifted(cx, di, dj, 0.0)) + gy * (cy - shifted(cy, di, dj, 0.0))
+                total += np.where(ok, nb + step, 0)
                 count += ok
         fill = np.isnan(m) & (count > 0)
         m[fill] = total[fill] / count[fill]
@@ -680,11 +706,12 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
     (2 chi), g_y = [h(r, c) - h(r+1, c) + h(r, c+1) - h(r+1, c+1)] / (2 chi) (y up).  Per block
     of block x block pixels the heights are the least-squares solution of the Fried model (a
     fixed matrix for all blocks).  The model does not see piston or the waffle mode (-1)^(r+c);
-    piston is set by the block's mean, which is the mean of ``h_sl_filtered`` over the block's
-    finite pixels, and the waffle amplitude is the one that best fits the Southwell edge
+    piston is set so that the block's mean over its pixels with structured light equals the mean
+    of ``h_sl_filtered`` there (the block's mean is its structured-light mean when the block has
+    no hole), and the waffle amplitude is the one that best fits the Southwell edge
     differences h(r, c+1) - h(r, c) = chi (S_Px(r, c) + S_Px(r, c+1)) / 2 (and likewise in y).
-    Blocks without structured light take the mean of their neighbours' means, propagated
-    inward.  Blocks tile from the top-left; a partial last block row/column is shifted back to
+    Blocks without structured light take the means of their neighbours carried over by the
+    blocks' mean slopes, propagated inward.  Blocks tile from the top-left; a partial last block row/column is shifted back to
     end at the edge and overwrites the overlap.  Exact (to rounding) for any quadratic surface
     with exact slopes and exact structured light: the corner average is then the exact
     cell-centre slope and the edge average the exact difference quotient.
@@ -739,12 +766,18 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
         shape = np.zeros((nbr, nbc, 1))
     shape -= shape.mean(axis=2, keepdims=True)
 
-    # Block means of the structured light over finite pixels.
+    # Block offsets from the structured light.
+    # The offset matches the block's shape to the structured light on the same (finite) pixels,
+    # so that a block half in a hole is not shifted by the slope times the lost half.
+    ok = gather(finite, bh, bw)
     vals = gather(np.where(finite, hsl.astype(np.float64), 0.0), bh, bw)
-    cnt = gather(finite, bh, bw).sum(axis=2)
+    cnt = ok.sum(axis=2)
     with np.errstate(invalid="ignore", divide="ignore"):
-        means = vals.sum(axis=2) / cnt
-    means = _fill_block_means(np.where(cnt > 0, means, np.nan))
+        means = np.where(ok, vals - shape, 0.0).sum(axis=2) / cnt
+    n_used = gather(usable, bh, bw).sum(axis=2)
+    block_slope = [gather(s[..., k], bh, bw).sum(axis=2) / np.maximum(n_used, 1) for k in (0, 1)]
+    means = _fill_block_means(np.where(cnt > 0, means, np.nan), block_slope[0], block_slope[1],
+                              (cols + (bw - 1) / 2) * chi, -(rows + (bh - 1) / 2) * chi)
 
     blocks = (shape + means[..., None]).reshape(nbr, nbc, bh, bw)
     h0 = np.empty((height, width), np.float64)
@@ -935,9 +968,11 @@ class _Solver:
     no border tests: absent links have weight 0.
     """
 
-    def __init__(self, h_start: np.ndarray, p: _Problem):
+    def __init__(self, h_start: np.ndarray, p: _Problem, per_pixel: bool | None = None):
         info = runtime.ensure_initialized()
-        self.per_pixel = info.backend in _GPU_BACKENDS
+        # One thread per pixel on GPU backends, runs of _LANES pixels on CPU backends (the tests
+        # run both on the CPU).
+        self.per_pixel = info.backend in _GPU_BACKENDS if per_pixel is None else bool(per_pixel)
         self.shape = h_start.shape
         height, width = self.shape
         chi = p.chi
@@ -994,7 +1029,7 @@ class _Solver:
 
     def energy(self) -> float:
         out = _energy_kernel(self.h, self.hsl, self.flags, self.sx, self.sy, self.inv_2chi,
-                             self.inv_chi2)
+                             self.inv_chi2, self.per_pixel)
         return float(out[0] + out[1])
 
     def height(self) -> np.ndarray:

@@ -40,6 +40,7 @@ __all__ = [
     "MAX_TILT_DEG",
     "MIN_OBSERVATIONS",
     "MODES",
+    "PROFILE_STEPS",
     "WardFit",
     "WardNormals",
     "WardResult",
@@ -64,6 +65,9 @@ GN_STEPS = 8
 """Levenberg-Marquardt steps in slope coordinates after the grid."""
 MAX_TILT_DEG = 88.0
 """The refinement keeps tilt <= this (deg): slopes are clipped to tan(MAX_TILT_DEG)."""
+PROFILE_STEPS = 4
+"""LM steps that re-optimize each pixel's normal for every trial BRDF in the alternation's fit
+(0: normals fixed, the paper's plain alternation)."""
 MIN_OBSERVATIONS = 3
 """Fewest usable observations for a pixel to be searched and fitted (as the Lambertian step)."""
 
@@ -92,10 +96,12 @@ _BIG = 3.0e38           # "no candidate yet" (float32 max is 3.4e38)
 _FIT_MAX_ITERATIONS = 100
 _FIT_FTOL = 1e-10       # relative psi decrease that ends the fit
 _FIT_XTOL = 1e-9        # relative parameter step that ends the fit
-_FIT_CHUNK = 256        # pixels per thread in the fit reduction
+_FIT_RUNS = 16          # pixel runs per thread in the fit's reductions
 _ACC_SIZE = 13          # psi, A00 A01 A02 A11 A12 A22, g0 g1 g2, n_obs, sum_a, n_pix
 _LIGHT_UNIT_TOL = 1e-3
 
+_K_BLOCK = 4
+"""The search's observation axis is padded to a multiple of this (with unusable observations)."""
 _CPU_LANES = 32
 """Pixels per thread of the normal search on CPU backends (one per thread on GPU backends)."""
 _GPU_BACKENDS = ("cuda", "vulkan", "metal", "opengl", "gles", "amdgpu", "dx11", "dx12")
@@ -234,7 +240,8 @@ def _ward_value(mx, my, mz, ib2, lx, ly, lz):
     cz = hx * my - hy * mx
     imh = 1.0 / ti.select(lobe, mh, 1.0)
     tan2 = (cx * cx + cy * cy + cz * cz) * imh * imh
-    spec = _exp_nonpositive(-tan2 * ib2) * (0.25 * ib2) / ti.sqrt(ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
+    spec = _exp_nonpositive(-tan2 * ib2) * (0.25 * ib2) / ti.sqrt(
+        ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
     return ti.Vector([ti.select(lit, ci, 0.0), ti.select(lobe, spec * ci, 0.0),
                       ti.select(lobe, tan2, 0.0)])
 
@@ -243,7 +250,7 @@ def _ward_value(mx, my, mz, ib2, lx, ly, lz):
 def _slope_model(p, q, a, rho_s, ib2, lx, ly, lz):
     """I = a D + rho_s S at n = (-p, -q, 1) / sqrt(1 + p^2 + q^2) and its slope derivatives.
 
-    Returns (I, dI/dp, dI/dq, D); dI/da = D.
+    Returns (I, dI/dp, dI/dq, D, S, tan^2 d); dI/da = D, dI/d rho_s = S (0 outside the lobe).
     """
     hx, hy, hz = lx, ly, lz + 1.0
     ir2 = 1.0 / (1.0 + p * p + q * q)
@@ -258,7 +265,8 @@ def _slope_model(p, q, a, rho_s, ib2, lx, ly, lz):
     cz = hy * p - hx * q
     imh = 1.0 / ti.select(lobe, mh, 1.0)
     tan2 = (cx * cx + cy * cy + cz * cz) * imh * imh
-    spec = _exp_nonpositive(-tan2 * ib2) * (0.25 * ib2) / ti.sqrt(ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
+    spec = _exp_nonpositive(-tan2 * ib2) * (0.25 * ib2) / ti.sqrt(
+        ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
     dci_p = -(lx + ci * p * ir) * ir
     dci_q = -(ly + ci * q * ir) * ir
     # d tan^2 / dp from dm/dp = (-1, 0, 0): d(H x m)/dp = (0, -Hz, Hy), d(H.m)/dp = -Hx.
@@ -274,7 +282,7 @@ def _slope_model(p, q, a, rho_s, ib2, lx, ly, lz):
     i_model = a * d + rho_s * ti.select(lobe, s, 0.0)
     di_p = a * ti.select(lit, dci_p, 0.0) + rho_s * ti.select(lobe, s * dls_p + spec * dci_p, 0.0)
     di_q = a * ti.select(lit, dci_q, 0.0) + rho_s * ti.select(lobe, s * dls_q + spec * dci_q, 0.0)
-    return ti.Vector([i_model, di_p, di_q, d])
+    return ti.Vector([i_model, di_p, di_q, d, ti.select(lobe, s, 0.0), ti.select(lobe, tan2, 0.0)])
 
 
 @ti.kernel
@@ -306,13 +314,16 @@ def _prepare_kernel(images: ti.types.ndarray(dtype=ti.f32, ndim=3),
                     valid: ti.types.ndarray(dtype=ti.u8, ndim=2)):
     """obs = I where usable else 0 (usable observations are > 0, so 0 marks the others).
 
-    obs may be wider than images (padding for the search's pixel runs): the padding is 0.
+    obs may be wider than images (padding for the search's pixel runs) and have more planes
+    (padding to a multiple of _K_BLOCK): the padding is 0.
     """
     n_obs = images.shape[0]
     width = images.shape[2]
     for i, j in ti.ndrange(obs.shape[1], obs.shape[2] - width):
         for k in range(n_obs):
             obs[k, i, width + j] = 0.0
+    for k, i, j in ti.ndrange((n_obs, obs.shape[0]), obs.shape[1], obs.shape[2]):
+        obs[k, i, j] = 0.0
     for i, j in ti.ndrange(images.shape[1], width):
         brightest = 0.0
         for k in range(n_obs):
@@ -374,11 +385,10 @@ def _lm_step(app, apq, aqq, apa, aqa, aaa, bp, bq, ba, lam):
 @ti.func
 def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template(),
                   lights: ti.template(), grid_pq: ti.template(), tab_a: ti.template(),
-                  tab_b: ti.template(), rho_L, rho_s, ib2, n_steps, max_slope,
+                  tab_b: ti.template(), n_grid, rho_L, rho_s, ib2, n_steps, max_slope,
                   normals: ti.template(), albedo: ti.template(), psi: ti.template(),
                   i, j0, n_lanes, per_pixel_diffuse: ti.template(), lanes: ti.template()):
     n_obs = obs.shape[0]
-    n_grid = tab_a.shape[0]
     zero = ti.Vector([0.0] * lanes, dt=ti.f32)
 
     # 1. Grid.
@@ -393,24 +403,32 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
             acc0[t] = 0.0
             acc1[t] = 0.0
             acc2[t] = 0.0
-        for k in range(n_obs):
+        # Observations in blocks of _K_BLOCK (obs and the tables are padded with unusable
+        # observations to a multiple of it): fewer passes over the lane accumulators.
+        for kb in range(n_obs // _K_BLOCK):
+            k0 = kb * _K_BLOCK
             if ti.static(per_pixel_diffuse):
-                dg = tab_a[g, k]
-                d2 = dg * dg
-                sg = tab_b[g, k]
                 for t in range(lanes):
-                    o = obs[k, i, j0 + t]
-                    w = ti.select(o > 0.0, 1.0, 0.0)
-                    e = o - w * sg
-                    acc0[t] += w * d2
-                    acc1[t] += e * dg
-                    acc2[t] += e * e
+                    sdd, sde, see = 0.0, 0.0, 0.0
+                    for u in ti.static(range(_K_BLOCK)):
+                        dg = tab_a[g, k0 + u]
+                        o = obs[k0 + u, i, j0 + t]
+                        w = ti.select(o > 0.0, 1.0, 0.0)
+                        e = o - w * tab_b[g, k0 + u]
+                        sdd += w * (dg * dg)
+                        sde += e * dg
+                        see += e * e
+                    acc0[t] += sdd
+                    acc1[t] += sde
+                    acc2[t] += see
             else:
-                tg = tab_a[g, k]
                 for t in range(lanes):
-                    o = obs[k, i, j0 + t]
-                    r = o - ti.select(o > 0.0, tg, 0.0)
-                    acc0[t] += r * r
+                    ssq = 0.0
+                    for u in ti.static(range(_K_BLOCK)):
+                        o = obs[k0 + u, i, j0 + t]
+                        r = o - ti.select(o > 0.0, tab_a[g, k0 + u], 0.0)
+                        ssq += r * r
+                    acc0[t] += ssq
         for t in range(lanes):
             val = acc0[t]
             a = rho_L
@@ -559,7 +577,7 @@ def _search_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=3),
                    grid_pq: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    tab_a: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    tab_b: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, n_steps: ti.i32,
+                   n_grid: ti.i32, rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, n_steps: ti.i32,
                    max_slope: ti.f32,
                    normals: ti.types.ndarray(dtype=ti.f32, ndim=3),
                    albedo: ti.types.ndarray(dtype=ti.f32, ndim=2),
@@ -569,115 +587,226 @@ def _search_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=3),
     width = start.shape[1]     # obs is padded to a multiple of lanes: (K, H, >= width)
     for i, c in ti.ndrange(height, (width + lanes - 1) // lanes):
         j0 = c * lanes
-        _search_lanes(obs, valid, start, lights, grid_pq, tab_a, tab_b, rho_L, rho_s, ib2,
-                      n_steps, max_slope, normals, albedo, psi, i, j0,
+        _search_lanes(obs, valid, start, lights, grid_pq, tab_a, tab_b, n_grid, rho_L, rho_s,
+                      ib2, n_steps, max_slope, normals, albedo, psi, i, j0,
                       ti.min(lanes, width - j0), per_pixel_diffuse, lanes)
 
 
 # ----------------------------------------------------------------------------------------------
-# Taichi: the BRDF fit's reduction
+# Taichi: the BRDF fit's reductions
 # ----------------------------------------------------------------------------------------------
+# Both reduce over the fit pixels, stored compactly: obs (K, P) (0 = unusable), normals (3, P),
+# P padded to a multiple of the pixel run with pixels that have no usable observation.  They
+# return psi, J^T J (upper triangle) and J^T r for theta = (rho_L, rho_s, log beta), r = I -
+# I_model, J = d I_model / d theta, plus counts, in ``acc`` (float64):
+#   [psi, A00, A01, A02, A11, A12, A22, g0, g1, g2, n_observations, sum of a, n_pixels].
+# Per pixel the K terms are summed in float32, then added to float64 per-thread sums, then
+# atomically to ``acc``: 1e7 terms lose no more than the float32 rounding of 12-term sums.
 
 @ti.kernel
 def _fit_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
                 normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
                 lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, chunk: ti.i32,
+                rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, runs_per_thread: ti.i32,
                 acc: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                per_pixel_diffuse: ti.template()):
-    """psi, J^T J (upper triangle), J^T r over (obs (K, P), normals (P, 3)) for the parameters
-    (rho_L, rho_s, log beta); r = I - I_model, J = d I_model / d theta.
+                per_pixel_diffuse: ti.template(), lanes: ti.template()):
+    """Normals fixed.  In per_pixel mode each pixel's diffuse coefficient a takes its
+    closed-form value for theta (clamped >= 0) and the Jacobian is the projected one (variable
+    projection: J_theta minus its projection on D), d/d rho_L = 0.
 
-    Per pixel the K terms are summed in float32, then added to float64 per-thread sums (a chunk
-    of pixels), then atomically to ``acc`` (float64): 1e7 terms lose no more than float32
-    rounding of 12-term sums.  In per_pixel mode the pixel's diffuse coefficient a takes its
-    closed-form value (clamped >= 0) and the Jacobian is the projected one (variable
-    projection), d/d rho_L = 0.
+    A thread takes ``runs_per_thread`` runs of ``lanes`` pixels; loops over a run's pixels are
+    innermost, so that LLVM vectorizes them.
     """
     n_obs = obs.shape[0]
-    n_pix = obs.shape[1]
-    for c in range((n_pix + chunk - 1) // chunk):
-        t_psi = ti.cast(0.0, ti.f64)
-        t00, t01, t02 = ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64)
-        t11, t12, t22 = ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64)
-        tg0, tg1, tg2 = ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64)
-        t_n, t_a, t_p = ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64), ti.cast(0.0, ti.f64)
-        for u in range(c * chunk, ti.min(n_pix, (c + 1) * chunk)):
-            nx, ny, nz = normals[u, 0], normals[u, 1], normals[u, 2]
-            a = rho_L
-            c_s = 0.0    # projection coefficients sum wDS / sum wD^2, sum wDS_u / sum wD^2
-            c_u = 0.0
-            count = 0.0
+    n_runs = obs.shape[1] // lanes
+    for b in range((n_runs + runs_per_thread - 1) // runs_per_thread):
+        tot = ti.Vector([0.0] * _ACC_SIZE, dt=ti.f64)
+        for run in range(b * runs_per_thread, ti.min(n_runs, (b + 1) * runs_per_thread)):
+            u0 = run * lanes
+            zero = ti.Vector([0.0] * lanes, dt=ti.f32)
+            la = ti.Vector([rho_L] * lanes, dt=ti.f32)
+            cs = zero
+            cu = zero
             if ti.static(per_pixel_diffuse):
-                sdd, sdi, sds, sdu = 0.0, 0.0, 0.0, 0.0
+                sdd, sdi, sds, sdu = zero, zero, zero, zero
                 for k in range(n_obs):
-                    o = obs[k, u]
-                    w = ti.select(o > 0.0, 1.0, 0.0)
-                    v = _ward_value(nx, ny, nz, ib2, lights[k, 0], lights[k, 1], lights[k, 2])
-                    su = v[1] * (2.0 * v[2] * ib2 - 2.0)
-                    wd = w * v[0]
-                    sdd += wd * v[0]
-                    sdi += wd * o
-                    sds += wd * v[1]
-                    sdu += wd * su
-                    count += w
-                ok = sdd > 0.0
-                isdd = 1.0 / ti.select(ok, sdd, 1.0)
-                a_free = (sdi - rho_s * sds) * isdd
-                interior = ok & (a_free > 0.0)
-                a = ti.select(interior, a_free, 0.0)
-                c_s = ti.select(interior, sds * isdd, 0.0)
-                c_u = ti.select(interior, sdu * isdd, 0.0)
-            p_psi, p00, p01, p02, p11, p12, p22 = 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-            pg0, pg1, pg2, p_n = 0.0, 0.0, 0.0, 0.0
+                    lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
+                    for t in range(lanes):
+                        o = obs[k, u0 + t]
+                        w = ti.select(o > 0.0, 1.0, 0.0)
+                        v = _ward_value(normals[0, u0 + t], normals[1, u0 + t],
+                                        normals[2, u0 + t], ib2, lx, ly, lz)
+                        wd = w * v[0]
+                        sdd[t] += wd * v[0]
+                        sdi[t] += wd * o
+                        sds[t] += wd * v[1]
+                        sdu[t] += wd * (v[1] * (2.0 * v[2] * ib2 - 2.0))
+                for t in range(lanes):
+                    ok = sdd[t] > 0.0
+                    isdd = 1.0 / ti.select(ok, sdd[t], 1.0)
+                    a_free = (sdi[t] - rho_s * sds[t]) * isdd
+                    interior = ok & (a_free > 0.0)
+                    la[t] = ti.select(interior, a_free, 0.0)
+                    cs[t] = ti.select(interior, sds[t] * isdd, 0.0)
+                    cu[t] = ti.select(interior, sdu[t] * isdd, 0.0)
+            s_psi, s00, s01, s02, s11, s12, s22 = zero, zero, zero, zero, zero, zero, zero
+            s_g0, s_g1, s_g2, s_n = zero, zero, zero, zero
             for k in range(n_obs):
-                o = obs[k, u]
-                w = ti.select(o > 0.0, 1.0, 0.0)
-                v = _ward_value(nx, ny, nz, ib2, lights[k, 0], lights[k, 1], lights[k, 2])
-                su = v[1] * (2.0 * v[2] * ib2 - 2.0)
-                r = w * (o - a * v[0] - rho_s * v[1])
-                j0 = 0.0
+                lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
+                for t in range(lanes):
+                    o = obs[k, u0 + t]
+                    w = ti.select(o > 0.0, 1.0, 0.0)
+                    v = _ward_value(normals[0, u0 + t], normals[1, u0 + t], normals[2, u0 + t],
+                                    ib2, lx, ly, lz)
+                    su = v[1] * (2.0 * v[2] * ib2 - 2.0)
+                    r = w * (o - la[t] * v[0] - rho_s * v[1])
+                    j0 = 0.0
+                    if ti.static(not per_pixel_diffuse):
+                        j0 = w * v[0]
+                    j1 = w * (v[1] - cs[t] * v[0])
+                    j2 = w * rho_s * (su - cu[t] * v[0])
+                    s_psi[t] += r * r
+                    s00[t] += j0 * j0
+                    s01[t] += j0 * j1
+                    s02[t] += j0 * j2
+                    s11[t] += j1 * j1
+                    s12[t] += j1 * j2
+                    s22[t] += j2 * j2
+                    s_g0[t] += j0 * r
+                    s_g1[t] += j1 * r
+                    s_g2[t] += j2 * r
+                    s_n[t] += w
+            for t in range(lanes):
+                used = s_n[t] > 0.0
+                tot += ti.Vector([s_psi[t], s00[t], s01[t], s02[t], s11[t], s12[t], s22[t],
+                                  s_g0[t], s_g1[t], s_g2[t], s_n[t],
+                                  ti.select(used, la[t], 0.0), ti.select(used, 1.0, 0.0)],
+                                 dt=ti.f64)
+        for e in ti.static(range(_ACC_SIZE)):
+            acc[e] += tot[e]
+
+
+@ti.func
+def _sym3_inverse(m00, m01, m02, m11, m12, m22):
+    """Inverse of a symmetric positive definite 3x3 matrix as a ti.Matrix (by cofactors)."""
+    c00 = m11 * m22 - m12 * m12
+    c01 = m02 * m12 - m01 * m22
+    c02 = m01 * m12 - m02 * m11
+    c11 = m00 * m22 - m02 * m02
+    c12 = m01 * m02 - m00 * m12
+    c22 = m00 * m11 - m01 * m01
+    det = m00 * c00 + m01 * c01 + m02 * c02
+    inv = ti.select(det > 0.0, 1.0 / ti.select(det > 0.0, det, 1.0), 0.0)
+    return ti.Matrix([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]]) * inv
+
+
+@ti.kernel
+def _schur_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  diffuse: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                  lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, runs_per_thread: ti.i32,
+                  acc: ti.types.ndarray(dtype=ti.f64, ndim=1),
+                  per_pixel_diffuse: ti.template(), lanes: ti.template()):
+    """The reduced (Schur complement) normal equations of theta with each pixel's x = (p, q)
+    (and a, per_pixel) eliminated to first order, at the given normals (and a = ``diffuse``),
+    which should minimize the pixel's psi for theta (the normal search's output):
+
+        A = J_t^T J_t - J_t^T J_x (J_x^T J_x)^-1 J_x^T J_t,
+        g = J_t^T r - J_t^T J_x (J_x^T J_x)^-1 J_x^T r.
+
+    This is Gauss-Newton on the profile psi*(theta) = sum_p min_x psi_p(x; theta) (variable
+    projection).  In global mode a is rho_L (the x block's third row is the identity).  Pixel
+    runs as in _fit_kernel.
+    """
+    n_obs = obs.shape[0]
+    n_runs = obs.shape[1] // lanes
+    for b in range((n_runs + runs_per_thread - 1) // runs_per_thread):
+        tot = ti.Vector([0.0] * _ACC_SIZE, dt=ti.f64)
+        for run in range(b * runs_per_thread, ti.min(n_runs, (b + 1) * runs_per_thread)):
+            u0 = run * lanes
+            zero = ti.Vector([0.0] * lanes, dt=ti.f32)
+            cp, cq, ca = zero, zero, zero
+            for t in range(lanes):
+                nz = ti.max(normals[2, u0 + t], MIN_COS)
+                cp[t] = -normals[0, u0 + t] / nz
+                cq[t] = -normals[1, u0 + t] / nz
+                ca[t] = rho_L
+                if ti.static(per_pixel_diffuse):
+                    ca[t] = diffuse[u0 + t]
+            # x = (p, q, a), theta = (rho_L, rho_s, log beta): the blocks of [J_x J_t]^T [J_x J_t].
+            x00, x01, x02, x11, x12, x22 = zero, zero, zero, zero, zero, zero
+            c00, c01, c02, c10, c11, c12, c20, c21, c22 = (zero, zero, zero, zero, zero, zero,
+                                                           zero, zero, zero)
+            t00, t01, t02, t11, t12, t22 = zero, zero, zero, zero, zero, zero
+            bx0, bx1, bx2, bt0, bt1, bt2, s_psi, s_n = (zero, zero, zero, zero, zero, zero,
+                                                        zero, zero)
+            for k in range(n_obs):
+                lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
+                for t in range(lanes):
+                    o = obs[k, u0 + t]
+                    w = ti.select(o > 0.0, 1.0, 0.0)
+                    m = _slope_model(cp[t], cq[t], ca[t], rho_s, ib2, lx, ly, lz)
+                    r = w * (o - m[0])
+                    jp = w * m[1]
+                    jq = w * m[2]
+                    ja = 0.0
+                    jl = w * m[3]
+                    if ti.static(per_pixel_diffuse):
+                        ja = w * m[3]
+                        jl = 0.0
+                    js = w * m[4]
+                    ju = w * rho_s * m[4] * (2.0 * m[5] * ib2 - 2.0)
+                    x00[t] += jp * jp
+                    x01[t] += jp * jq
+                    x02[t] += jp * ja
+                    x11[t] += jq * jq
+                    x12[t] += jq * ja
+                    x22[t] += ja * ja
+                    c00[t] += jp * jl
+                    c01[t] += jp * js
+                    c02[t] += jp * ju
+                    c10[t] += jq * jl
+                    c11[t] += jq * js
+                    c12[t] += jq * ju
+                    c20[t] += ja * jl
+                    c21[t] += ja * js
+                    c22[t] += ja * ju
+                    t00[t] += jl * jl
+                    t01[t] += jl * js
+                    t02[t] += jl * ju
+                    t11[t] += js * js
+                    t12[t] += js * ju
+                    t22[t] += ju * ju
+                    bx0[t] += jp * r
+                    bx1[t] += jq * r
+                    bx2[t] += ja * r
+                    bt0[t] += jl * r
+                    bt1[t] += js * r
+                    bt2[t] += ju * r
+                    s_psi[t] += r * r
+                    s_n[t] += w
+            for t in range(lanes):
+                a22 = x22[t]
                 if ti.static(not per_pixel_diffuse):
-                    j0 = w * v[0]
-                j1 = w * (v[1] - c_s * v[0])
-                j2 = w * rho_s * (su - c_u * v[0])
-                p_psi += r * r
-                p00 += j0 * j0
-                p01 += j0 * j1
-                p02 += j0 * j2
-                p11 += j1 * j1
-                p12 += j1 * j2
-                p22 += j2 * j2
-                pg0 += j0 * r
-                pg1 += j1 * r
-                pg2 += j2 * r
-                p_n += w
-            t_psi += ti.cast(p_psi, ti.f64)
-            t00 += ti.cast(p00, ti.f64)
-            t01 += ti.cast(p01, ti.f64)
-            t02 += ti.cast(p02, ti.f64)
-            t11 += ti.cast(p11, ti.f64)
-            t12 += ti.cast(p12, ti.f64)
-            t22 += ti.cast(p22, ti.f64)
-            tg0 += ti.cast(pg0, ti.f64)
-            tg1 += ti.cast(pg1, ti.f64)
-            tg2 += ti.cast(pg2, ti.f64)
-            t_n += ti.cast(p_n, ti.f64)
-            t_a += ti.cast(ti.select(p_n > 0.0, a, 0.0), ti.f64)
-            t_p += ti.cast(ti.select(p_n > 0.0, 1.0, 0.0), ti.f64)
-        acc[0] += t_psi
-        acc[1] += t00
-        acc[2] += t01
-        acc[3] += t02
-        acc[4] += t11
-        acc[5] += t12
-        acc[6] += t22
-        acc[7] += tg0
-        acc[8] += tg1
-        acc[9] += tg2
-        acc[10] += t_n
-        acc[11] += t_a
-        acc[12] += t_p
+                    a22 = 1.0
+                reg = 1e-6 * (x00[t] + x11[t] + a22) + 1e-20
+                xinv = _sym3_inverse(x00[t] + reg, x01[t], x02[t], x11[t] + reg, x12[t],
+                                     a22 + reg)
+                cross = ti.Matrix([[c00[t], c01[t], c02[t]], [c10[t], c11[t], c12[t]],
+                                   [c20[t], c21[t], c22[t]]])
+                att = ti.Matrix([[t00[t], t01[t], t02[t]], [t01[t], t11[t], t12[t]],
+                                 [t02[t], t12[t], t22[t]]])
+                red = att - cross.transpose() @ (xinv @ cross)
+                gred = ti.Vector([bt0[t], bt1[t], bt2[t]]) - cross.transpose() @ (
+                    xinv @ ti.Vector([bx0[t], bx1[t], bx2[t]]))
+                used = s_n[t] > 0.0
+                tot += ti.Vector([s_psi[t], red[0, 0], red[0, 1], red[0, 2], red[1, 1],
+                                  red[1, 2], red[2, 2], gred[0], gred[1], gred[2], s_n[t],
+                                  ti.select(used, ca[t], 0.0), ti.select(used, 1.0, 0.0)],
+                                 dt=ti.f64)
+        for e in ti.static(range(_ACC_SIZE)):
+            acc[e] += tot[e]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -766,10 +895,10 @@ def _check_brdf(rho_L, rho_s, beta, per_pixel):
     return rho_L, rho_s, beta
 
 
-def _check_steps(gn_steps) -> int:
-    if isinstance(gn_steps, bool) or int(gn_steps) != gn_steps or int(gn_steps) < 0:
-        raise ValueError(f"gn_steps must be an integer >= 0, got {gn_steps!r}")
-    return int(gn_steps)
+def _check_steps(steps, name="gn_steps") -> int:
+    if isinstance(steps, bool) or np.ndim(steps) != 0 or int(steps) != steps or int(steps) < 0:
+        raise ValueError(f"{name} must be an integer >= 0, got {steps!r}")
+    return int(steps)
 
 
 def _grid_directions(grid) -> np.ndarray:
@@ -794,6 +923,32 @@ def _grid_directions(grid) -> np.ndarray:
 # Launch helpers
 # ----------------------------------------------------------------------------------------------
 
+def _padded_k(n_obs: int) -> int:
+    return -(-n_obs // _K_BLOCK) * _K_BLOCK
+
+
+def _pad_columns(a, n):
+    """(R, C) -> (R, n) with zero columns appended."""
+    out = np.zeros((a.shape[0], n), np.float32)
+    out[:, :a.shape[1]] = a
+    return out
+
+
+def _pad_lights(lights32):
+    """(K, 3) -> (Kp, 3), padded with (0, 0, 1) (their observations are all unusable)."""
+    out = np.zeros((_padded_k(lights32.shape[0]), 3), np.float32)
+    out[:, 2] = 1.0
+    out[:lights32.shape[0]] = lights32
+    return out
+
+
+_POLE = np.array([[0.0, 0.0, 1.0]])
+
+
+def _max_slope() -> float:
+    return float(np.float32(math.tan(math.radians(MAX_TILT_DEG))))
+
+
 def _lanes() -> int:
     info = runtime.ensure_initialized()
     return 1 if info.backend in _GPU_BACKENDS else _CPU_LANES
@@ -806,7 +961,7 @@ def _prepare_obs(images32, valid, shadow_fraction, saturation):
     """
     lanes = _lanes()
     n_obs, height, width = images32.shape
-    obs = np.empty((n_obs, height, -(-width // lanes) * lanes), np.float32)
+    obs = np.empty((_padded_k(n_obs), height, -(-width // lanes) * lanes), np.float32)
     n_used = np.empty((height, width), np.int32)
     valid_out = np.empty((height, width), np.uint8)
     if height * width:
@@ -835,6 +990,7 @@ class _SearchPlan:
     grid_pq: np.ndarray      # (G, 2) float32 slopes of the grid directions
     tab_a: np.ndarray        # (G, K) float32: I_model (global) or D (per_pixel)
     tab_b: np.ndarray        # (G, K) float32: rho_s S (per_pixel; unused in global)
+    lights: np.ndarray       # (K, 3) float32; K, tab_a and tab_b padded to a multiple of _K_BLOCK
     rho_L: float
     rho_s: float
     ib2: float
@@ -851,21 +1007,27 @@ def _search_plan(directions, lights32, rho_L, rho_s, beta, per_pixel, n_steps) -
         tab_a, tab_b = (r32 * d + s32 * s).astype(np.float32), np.zeros((1, 1), np.float32)
     g32 = directions.astype(np.float32)
     grid_pq = np.ascontiguousarray(-g32[:, :2] / g32[:, 2:3], dtype=np.float32)
-    return _SearchPlan(grid_pq, np.ascontiguousarray(tab_a), np.ascontiguousarray(tab_b),
+    kp = _padded_k(lights32.shape[0])
+    return _SearchPlan(grid_pq, _pad_columns(tab_a, kp),
+                       _pad_columns(tab_b, kp) if per_pixel else tab_b, _pad_lights(lights32),
                        float(r32), float(s32), float(np.float32(1.0 / (beta * beta))),
                        per_pixel, n_steps)
 
 
-def _launch_search(obs, valid, start, lights32, plan: _SearchPlan, out: WardNormals,
-                   lanes=None) -> None:
-    """Run the search kernel into the preallocated ``out`` (normals, albedo, psi)."""
+def _launch_search(obs, valid, start, plan: _SearchPlan, out: WardNormals,
+                   lanes=None, use_grid=True) -> None:
+    """Run the search kernel into the preallocated ``out`` (normals, albedo, psi).
+
+    obs comes from _prepare_obs (padded), plan from _search_plan.  ``use_grid=False``: LM
+    from the start normals only (the fit's profile).
+    """
     runtime.ensure_initialized()
     if start.shape[0] * start.shape[1] == 0:
         return
-    _search_kernel(obs, valid.view(np.uint8), start, lights32, plan.grid_pq, plan.tab_a,
-                   plan.tab_b, plan.rho_L, plan.rho_s, plan.ib2, plan.n_steps,
-                   float(np.float32(math.tan(math.radians(MAX_TILT_DEG)))),
-                   out.normals, out.albedo, out.psi, bool(plan.per_pixel),
+    _search_kernel(obs, valid.view(np.uint8), start, plan.lights, plan.grid_pq, plan.tab_a,
+                   plan.tab_b, plan.tab_a.shape[0] if use_grid else 0, plan.rho_L, plan.rho_s,
+                   plan.ib2, plan.n_steps,
+                   _max_slope(), out.normals, out.albedo, out.psi, bool(plan.per_pixel),
                    int(lanes if lanes is not None else _lanes()))
 
 
@@ -1179,7 +1341,7 @@ def ward_normal_search(images, lights, init_normals, valid, rho_L, rho_s, beta, 
     obs, n_used, valid_out = _prepare_obs(images32, valid, shadow_fraction, saturation)
     plan = _search_plan(directions, lights32, rho_L, rho_s, beta, per_pixel, n_steps)
     out = _empty_normals(images32.shape[1], images32.shape[2], n_used, valid_out)
-    _launch_search(obs, valid_out, start, lights32, plan, out)
+    _launch_search(obs, valid_out, start, plan, out)
     return out
 
 
@@ -1228,27 +1390,65 @@ def _fit_subsample(valid, max_pixels):
     return idx
 
 
-def _gather_obs(obs, idx, width):
-    """(K, P) observations of the pixels with flat indices idx from the padded (K, H, Wp) obs."""
-    return np.ascontiguousarray(obs[:, idx // width, idx % width])
+def _gather_obs(obs, idx, n_obs, width):
+    """(K, P) observations of the pixels with flat indices idx from the padded obs."""
+    return np.ascontiguousarray(obs[:n_obs, idx // width, idx % width])
 
 
 class _FitProblem:
-    """The reduction kernel bound to the fitted pixels (compact (K, P) obs, (P, 3) normals)."""
+    """The fit's reductions bound to the fitted pixels.
 
-    def __init__(self, obs_c, normals_c, lights32, per_pixel):
-        self.obs = np.ascontiguousarray(obs_c, dtype=np.float32)
-        self.normals = np.ascontiguousarray(normals_c, dtype=np.float32)
-        self.lights = lights32
+    Stores them compactly: obs (Kp, 1, Pp) (0 = unusable; a one-row image for the search
+    kernel), normals (1, Pp, 3) and (3, Pp), Pp padded to a multiple of the pixel run with
+    pixels that have no usable observation, Kp padded like the search's obs.
+    """
+
+    def __init__(self, obs_c, normals_c, lights32, per_pixel, profile_steps=0):
+        lanes = _lanes()
+        n_obs, n_pix = obs_c.shape
+        n_pad = max(-(-n_pix // lanes), 1) * lanes
+        self.obs = np.zeros((_padded_k(n_obs), 1, n_pad), np.float32)
+        self.obs[:n_obs, 0, :n_pix] = obs_c
+        self.obs2 = self.obs[:, 0, :]
+        start = np.zeros((1, n_pad, 3), np.float32)
+        start[..., 2] = 1.0
+        start[0, :n_pix] = normals_c
+        self.start = start
+        self.normals_t = np.ascontiguousarray(start[0].T)
+        self.valid = np.zeros((1, n_pad), bool)
+        self.valid[0, :n_pix] = True
+        self.lights32 = lights32
+        self.lights = _pad_lights(lights32)
         self.per_pixel = per_pixel
+        self.profile_steps = profile_steps
+        self.n_pix = n_pix
         self.evaluations = 0
+        self._work = None
 
-    def evaluate(self, theta):
-        """theta = (rho_L, rho_s, log beta) -> psi, A (3, 3), g (3,), n_obs, mean a, n_pix."""
+    def evaluate(self, theta, profile=True):
+        """theta = (rho_L, rho_s, log beta) -> psi, A (3, 3), g (3,), n_obs, mean a, n_pix.
+
+        Normals fixed (_fit_kernel), or with profile_steps > 0 (and ``profile``) the profile:
+        each pixel's normal (and a) re-optimized for theta by profile_steps LM steps of the
+        normal search from the stored normals, then the reduced normal equations
+        (_schur_kernel).
+        """
         acc = np.zeros(_ACC_SIZE, np.float64)
-        if self.obs.shape[1]:
-            _fit_kernel(self.obs, self.normals, self.lights, float(theta[0]), float(theta[1]),
-                        float(math.exp(-2.0 * theta[2])), _FIT_CHUNK, acc, bool(self.per_pixel))
+        ib2 = float(np.float32(math.exp(-2.0 * theta[2])))
+        if self.n_pix and profile and self.profile_steps > 0:
+            beta = math.exp(theta[2])
+            plan = _search_plan(_POLE, self.lights32, theta[0], theta[1], beta, self.per_pixel,
+                                self.profile_steps)
+            if self._work is None:
+                self._work = _empty_normals(1, self.obs.shape[2], None, None)
+            _launch_search(self.obs, self.valid, self.start, plan, self._work, use_grid=False)
+            normals_t = np.ascontiguousarray(self._work.normals[0].T)
+            _schur_kernel(self.obs2, normals_t, self._work.albedo[0], self.lights,
+                          plan.rho_L, plan.rho_s, plan.ib2, _FIT_RUNS, acc,
+                          bool(self.per_pixel), _lanes())
+        elif self.n_pix:
+            _fit_kernel(self.obs2, self.normals_t, self.lights, float(theta[0]),
+                        float(theta[1]), ib2, _FIT_RUNS, acc, bool(self.per_pixel), _lanes())
         self.evaluations += 1
         a = np.array([[acc[1], acc[2], acc[3]], [acc[2], acc[4], acc[5]],
                       [acc[3], acc[5], acc[6]]])
@@ -1359,8 +1559,9 @@ def _fit(problem: _FitProblem, betas, initial) -> WardFit:
     # reduction's J^T J and J^T r are that linear problem's Gram matrix and right-hand side.
     starts = []
     psi_lambertian = None
+    rho_lambertian = 0.0
     for beta in betas:
-        psi0, a, g, *_ = problem.evaluate(np.array([0.0, 0.0, math.log(beta)]))
+        psi0, a, g, *_ = problem.evaluate(np.array([0.0, 0.0, math.log(beta)]), profile=False)
         if per_pixel:
             x, v = _nnls2(a[1:2, 1:2], g[1:2])
             rho = np.array([0.0, x[0]])
@@ -1369,9 +1570,16 @@ def _fit(problem: _FitProblem, betas, initial) -> WardFit:
             x, v = _nnls2(a[:2, :2], g[:2])
             rho = x
             lam_psi = psi0 - (g[0] ** 2 / a[0, 0] if a[0, 0] > 0 else 0.0)
+            rho_lambertian = g[0] / a[0, 0] if a[0, 0] > 0 else 0.0
         psi_lambertian = lam_psi if psi_lambertian is None else min(psi_lambertian, lam_psi)
         starts.append((psi0 + v, np.array([rho[0], rho[1], math.log(beta)])))
     psi_start, theta0 = min(starts, key=lambda s: s[0])
+    if problem.profile_steps > 0:
+        # Profiled objectives: the grid's start and the Lambertian reference re-evaluated with
+        # the normals free.
+        psi_start = problem.evaluate(theta0)[0]
+        psi_lambertian = min(psi_lambertian, problem.evaluate(
+            np.array([min(max(rho_lambertian, 0.0), RHO_MAX), 0.0, theta0[2]]))[0])
     if initial is not None:
         th_i = np.clip(np.array([initial[0], initial[1], math.log(initial[2])]), lower, upper)
         psi_i = problem.evaluate(th_i)[0]
@@ -1380,7 +1588,11 @@ def _fit(problem: _FitProblem, betas, initial) -> WardFit:
 
     theta, psi, a, g, iterations, converged = _lm_fit(problem, theta0, free, lower, upper)
     _, _, _, n_obs, mean_a, n_pix = problem.evaluate(theta)
+    # Per-pixel unknowns count against the degrees of freedom: a (per_pixel), and the
+    # normal's two slopes when the fit is profiled.
     n_params = (2 + n_pix) if per_pixel else 3
+    if problem.profile_steps > 0:
+        n_params += 2 * n_pix
     sig = _sigmas(a, psi, n_obs, n_params, free)
     beta = math.exp(theta[2])
     rho_s = float(theta[1])
@@ -1411,7 +1623,7 @@ def _check_fit_options(max_pixels, betas, initial):
 
 def fit_ward_brdf(images, lights, normals, valid, *, mode="global", shadow_fraction=0.1,
                   saturation=None, max_pixels=FIT_MAX_PIXELS, betas=BETA_GRID,
-                  initial=None) -> WardFit:
+                  initial=None, profile_steps=0) -> WardFit:
     """Fit the Ward parameters (rho_L, rho_s, beta) with the normals fixed (Eq. 4-5).
 
     Minimizes psi = sum over pixels p and usable observations k of (I_pk - I_model)^2 by
@@ -1472,8 +1684,8 @@ def fit_ward_brdf(images, lights, normals, valid, *, mode="global", shadow_fract
     obs, _, valid_out = _prepare_obs(images32, valid, shadow_fraction, saturation)
     valid_out = valid_out & _usable_normals(normals32)
     idx = _fit_subsample(valid_out, max_pixels)
-    problem = _FitProblem(_gather_obs(obs, idx, width), normals32.reshape(-1, 3)[idx],
-                          lights32, per_pixel)
+    problem = _FitProblem(_gather_obs(obs, idx, n_obs, width), normals32.reshape(-1, 3)[idx],
+                          lights32, per_pixel, _check_steps(profile_steps, "profile_steps"))
     return _fit(problem, betas, initial)
 
 
@@ -1493,7 +1705,7 @@ def _lambertian_albedo(obs, normals32, lights32, valid, per_pixel, rho_L):
     """Diffuse coefficient for the Lambertian result: rho_L, or per pixel sum wDI / sum wD^2."""
     if not per_pixel:
         return np.where(valid, np.float32(rho_L), np.float32(0)).astype(np.float32)
-    obs = obs[:, :, :normals32.shape[1]]
+    obs = obs[:lights32.shape[0], :, :normals32.shape[1]]
     d = np.maximum(np.einsum("kc,hwc->khw", lights32, normals32), 0)
     w = obs > 0
     sdd = np.sum(w * d * d, axis=0)
@@ -1505,7 +1717,8 @@ def _lambertian_albedo(obs, normals32, lights32, valid, per_pixel, rho_L):
 def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global",
                             shadow_fraction=0.1, saturation=None, tol=1e-3, max_iterations=10,
                             grid=GRID_SIZE, gn_steps=GN_STEPS,
-                            max_fit_pixels=FIT_MAX_PIXELS) -> WardResult:
+                            max_fit_pixels=FIT_MAX_PIXELS,
+                            profile_steps=PROFILE_STEPS) -> WardResult:
     """Ward photometric stereo (paper Section 3A): alternate BRDF fit and normal search.
 
     Each iteration fits the BRDF with the normals fixed (:func:`fit_ward_brdf`), then searches
@@ -1565,6 +1778,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     shadow_fraction, saturation = _check_rule(shadow_fraction, saturation)
     directions = _grid_directions(grid)
     n_steps = _check_steps(gn_steps)
+    profile_steps = _check_steps(profile_steps, "profile_steps")
     tol = float(tol)
     if not tol > 0:
         raise ValueError(f"tol must be > 0, got {tol}")
@@ -1577,7 +1791,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     obs, n_used, valid_out = _prepare_obs(images32, valid, shadow_fraction, saturation)
     fit_valid = valid_out & _usable_normals(start)
     idx = _fit_subsample(fit_valid, max_fit_pixels)
-    obs_c = _gather_obs(obs, idx, width)
+    obs_c = _gather_obs(obs, idx, n_obs, width)
 
     normals = start
     history = []
@@ -1587,7 +1801,8 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     search = None
     iterations = 0
     for iterations in range(1, int(max_iterations) + 1):
-        problem = _FitProblem(obs_c, normals.reshape(-1, 3)[idx], lights32, per_pixel)
+        problem = _FitProblem(obs_c, normals.reshape(-1, 3)[idx], lights32, per_pixel,
+                              profile_steps)
         initial = None if previous is None else (previous.rho_L if not per_pixel else 0.0,
                                                  previous.rho_s, previous.beta)
         fit = _fit(problem, BETA_GRID, initial)
@@ -1600,7 +1815,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
         plan = _search_plan(directions, lights32, fit.rho_L, fit.rho_s, fit.beta, per_pixel,
                             n_steps)
         search = _empty_normals(height, width, n_used, valid_out)
-        _launch_search(obs, valid_out, normals, lights32, plan, search)
+        _launch_search(obs, valid_out, normals, plan, search)
         normals = search.normals
         entry["psi_normals"] = float(np.sum(search.psi[valid_out], dtype=np.float64))
         if previous is not None:

@@ -8,7 +8,8 @@ import pytest
 from kernels import runtime
 from scripts.cli import build_parser, main
 
-COMMANDS = ["simulate", "reconstruct", "calibrate", "photometric", "validate", "evaluate"]
+COMMANDS = ["simulate", "reconstruct", "calibrate", "photometric", "render", "export", "validate",
+            "evaluate"]
 
 
 def test_runtime_is_initialized_once_and_refuses_to_switch_arch():

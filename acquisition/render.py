@@ -1,0 +1,69 @@
+"""Views and exports of a reconstruction output folder: relit renderings and meshes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import tifffile
+
+from kernels.relight import RAKING_ELEVATION_DEG, render_relit, to_png8, to_png16
+
+from .errors import ReliefscanError
+from .imageio import read_image, write_png
+from .outputs import ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, RESULT_FILE
+
+
+def _load(out: Path):
+    out = Path(out)
+    hp = out / HEIGHT_FILE
+    if not hp.is_file():
+        raise ReliefscanError(f"{out}: no {HEIGHT_FILE} (reconstruct a scan with structured-light "
+                              "frames first)")
+    try:
+        result = json.loads((out / RESULT_FILE).read_text())
+        pitch = float(result["scan"]["pixel_pitch_mm"])
+    except (OSError, KeyError, ValueError) as e:
+        raise ReliefscanError(f"{out / RESULT_FILE}: cannot read the pixel pitch ({e})") from None
+    height = tifffile.imread(hp).astype(np.float32)
+    if (out / COLOR_FILE).is_file():
+        color = read_image(out / COLOR_FILE).astype(np.float32) / 65535.0
+    else:
+        color = read_image(out / ALBEDO_FILE).astype(np.float32) / 65535.0
+    return height, pitch, color, result
+
+
+def render_output(out: str | Path, *, azimuth_deg: float = 0.0, elevation_deg: float = 45.0,
+                  raking: bool = False, ambient: float = 0.1, shadows: bool = True,
+                  png16: bool = False, output: str | Path | None = None) -> Path:
+    """Render OUT's surface under a directional light; returns the PNG written."""
+    height, pitch, color, _ = _load(Path(out))
+    if raking:
+        elevation_deg = RAKING_ELEVATION_DEG
+    if not 0 < elevation_deg <= 90:
+        raise ReliefscanError(f"--elevation {elevation_deg}: expected 0 < E <= 90 degrees")
+    # shading from the surface itself (normals.png of a fused output is the surface's too)
+    img = render_relit(height, pitch, color, azimuth_deg, elevation_deg, shadows=shadows,
+                       ambient=ambient)
+    path = Path(output) if output else Path(out) / f"render_az{azimuth_deg:g}_el{elevation_deg:g}.png"
+    write_png(path, to_png16(img) if png16 else to_png8(img))
+    return path
+
+
+def export_mesh(out: str | Path, mesh_path: str | Path, *, step: int = 1) -> Path:
+    """Write OUT's surface as a mesh (format from the suffix)."""
+    from .mesh import MESH_SUFFIXES, height_to_mesh, write_mesh
+    mesh_path = Path(mesh_path)
+    if mesh_path.suffix.lower() not in MESH_SUFFIXES:
+        raise ReliefscanError(f"{mesh_path}: unknown mesh format; expected one of "
+                              f"{', '.join(MESH_SUFFIXES)}")
+    if step < 1:
+        raise ReliefscanError(f"--step {step}: expected an integer >= 1")
+    height, pitch, color, result = _load(Path(out))
+    rgb = color if color.ndim == 3 else np.repeat(color[..., None], 3, axis=2)
+    mesh = height_to_mesh(height, pitch, colors=rgb, step=step)  # normals from the surface
+    meta = {str(k): " ".join(str(v).split()) for k, v in result.get("scan", {}).get("metadata", {}).items()
+            if str(v).strip()}
+    write_mesh(mesh_path, mesh, metadata=meta)
+    return mesh_path

@@ -1,0 +1,168 @@
+"""``reliefscan scan``: acquire a scan with a rig (real or simulated), resumably.
+
+Wired into the ``reliefscan`` command line by ``scripts/cli.py`` calling
+:func:`register`; also runs alone as ``python -m scripts.cli_scan``.
+
+    reliefscan scan --rig RIG OUT [--plan PLAN.toml] [--resume] [--overwrite]
+
+``RIG`` is a rig TOML file or ``sim:TARGET[,key=value,...]`` (e.g.
+``sim:tablet,pitch=0.5,no_color,periods=2``).  An interrupted scan (Ctrl-C, a
+device fault, a crash) keeps every frame it captured; ``--resume`` continues it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+DESCRIPTION = ("Acquire a scan (format v1) with a rig: dark frames, then per azimuth white, "
+               "red, green, blue and fringes, then the calibration session (white background, "
+               "reference-plane fringes, calibration plate).  Each frame is written as it is "
+               "captured; an interrupted scan continues with --resume.")
+
+
+def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
+    """Add the ``scan`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
+    parents = [common_parent] if common_parent is not None else []
+    s = subparsers.add_parser("scan", parents=parents, help="acquire a scan with a rig (real or "
+                              "simulated); resumable", description=DESCRIPTION)
+    s.add_argument("out", type=Path, help="scan folder to write")
+    s.add_argument("--rig", required=True,
+                   help="rig TOML file, or sim:TARGET[,key=value,...] for the simulated rig "
+                        "(e.g. sim:tablet,pitch=0.5,no_color,periods=2)")
+    s.add_argument("--plan", type=Path, default=None,
+                   help="plan TOML (azimuths, colors, periods, exposures, averaging, ...); "
+                        "default: the rig's plan")
+    s.add_argument("--resume", action="store_true",
+                   help="continue the interrupted scan in OUT (start one if there is none)")
+    s.add_argument("--overwrite", action="store_true", help="replace a scan in OUT")
+    s.add_argument("--object", default=None, help="object name for the manifest metadata")
+    s.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
+                   help="more manifest metadata (repeatable), e.g. --meta operator='A. Scribe'")
+    s.set_defaults(func=cmd_scan)
+    return s
+
+
+class _Bar:
+    """A tqdm bar on a terminal; silent with --quiet."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.bar = None
+
+    def __call__(self, done: int, total: int, capture) -> None:
+        if self.quiet:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc="scan", unit="frame", leave=False,
+                            file=sys.stderr, dynamic_ncols=True, disable=None)
+        self.bar.set_postfix_str(capture.label, refresh=False)
+        self.bar.update(done - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
+
+
+def cmd_scan(args) -> int:
+    from acquisition.errors import ReliefscanError
+    from acquisition.rig import open_rig
+    from acquisition.sequence import load_plan, run_scan
+
+    if args.resume and args.overwrite:
+        raise ReliefscanError("--resume and --overwrite exclude each other")
+    metadata = {}
+    for item in args.meta:
+        if "=" not in item:
+            raise ReliefscanError(f"--meta {item!r}: expected KEY=VALUE")
+        k, v = item.split("=", 1)
+        metadata[k.strip()] = v
+    if args.object is not None:
+        metadata["object"] = args.object
+    plan = load_plan(args.plan) if args.plan is not None else None
+    quiet = getattr(args, "quiet", False)
+    rig_text = str(args.rig)
+    if rig_text.startswith("sim:") or (rig_text.endswith(".toml") and
+                                       _is_simulated_file(rig_text)):
+        from kernels import runtime
+
+        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+    bar = _Bar(quiet)
+    t = time.perf_counter()
+    try:
+        with open_rig(args.rig) as rig:
+            result = run_scan(rig, plan, args.out, resume=args.resume, overwrite=args.overwrite,
+                              progress=bar, metadata=metadata or None)
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"reliefscan: scan interrupted; the frames captured are kept in {args.out}; "
+              f"continue with: reliefscan scan --rig {args.rig} {args.out} --resume",
+              file=sys.stderr)
+        raise
+    finally:
+        bar.close()
+    if not quiet:
+        if result.already_complete:
+            print(f"{result.path}: the scan is complete already ({result.total} frames)")
+        else:
+            kept = f", {result.restored} kept from the interrupted run" if result.restored else ""
+            print(f"wrote scan {result.path}: {result.total} frames ({result.captured} "
+                  f"captured{kept}, {time.perf_counter() - t:.1f} s)")
+    return EXIT_OK
+
+
+def _is_simulated_file(path) -> bool:
+    try:
+        from acquisition.rig import load_rig_file
+
+        return "simulator" in load_rig_file(path)
+    except Exception:
+        return False  # open_rig reports the problem
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """A parser with only ``scan`` (for ``python -m scripts.cli_scan``)."""
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "auto"], default=None,
+                        help="Taichi backend of the simulator (default: $RELIEFSCAN_ARCH or cpu)")
+    common.add_argument("--cache-dir", default=None, help="Taichi offline kernel cache folder")
+    common.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    common.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    p = argparse.ArgumentParser(prog="reliefscan-scan", description=DESCRIPTION)
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    register(sub, common)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m scripts.cli_scan [scan] --rig RIG OUT ...`` (exit 0, 2 bad input, 130 Ctrl-C)."""
+    os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
+    os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] != "scan":
+        argv = ["scan", *argv] if argv[:1] not in (["-h"], ["--help"]) else argv
+    args = build_parser().parse_args(argv)
+    from acquisition.errors import ReliefscanError
+
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    except (ReliefscanError, FileNotFoundError, PermissionError, ValueError) as exc:
+        if args.debug:
+            raise
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"reliefscan: error: {msg}", file=sys.stderr)
+        return EXIT_INPUT
+
+
+if __name__ == "__main__":
+    sys.exit(main())
