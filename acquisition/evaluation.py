@@ -67,6 +67,10 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path) -> dict:
             "valid_fraction": float(sel.sum() / max(region.sum(), 1)),
             "normals_deg": _stats(err[sel]),
         }
+    heights = _height_reports(Path(reconstruction) if not isinstance(reconstruction, Maps) else None,
+                              truth, obj, tru.result)
+    if heights:
+        report["heights"] = heights
     sel = obj & rec.mask
     if sel.any():
         rel = rec.albedo[sel] / np.maximum(tru.albedo[sel], 1e-6) - 1.0
@@ -74,3 +78,40 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path) -> dict:
                             "median": float(np.median(rec.albedo[sel])),
                             "truth_median": float(np.median(tru.albedo[sel]))}
     return report
+
+
+def _height_stats(dev: np.ndarray) -> dict:
+    a = np.abs(dev)
+    return {"count": int(dev.size), "mean_abs_mm": float(a.mean()), "std_mm": float(dev.std()),
+            "rms_mm": float(np.sqrt(np.mean(dev ** 2))), "p98_abs_mm": float(np.percentile(a, 98)),
+            "within_0.1mm": float((a <= 0.1).mean()), "within_0.2mm": float((a <= 0.2).mean()),
+            "mean_signed_mm": float(dev.mean())}
+
+
+def _height_reports(out: Path | None, truth: Path, obj: np.ndarray, truth_result: dict) -> dict:
+    """Height deviations of sl_height.tif and height.tif against truth/height.tif."""
+    import tifffile
+    if out is None or not (truth / "height.tif").is_file():
+        return {}
+    h_true = tifffile.imread(truth / "height.tif")
+    pitch = float(truth_result.get("simulation", {}).get("optics", {}).get("pixel_pitch_mm", 0) or 0)
+    reports = {}
+    for name in ("sl_height.tif", "height.tif"):
+        if not (out / name).is_file():
+            continue
+        h = tifffile.imread(out / name)
+        finite = np.isfinite(h)
+        sel = obj & finite
+        rep = {"hole_fraction_object": float(1 - sel.sum() / max(obj.sum(), 1))}
+        if sel.any():
+            rep["object"] = _height_stats((h - h_true)[sel])
+        info = truth_result.get("object", {})
+        if info.get("kind") == "block" and pitch > 0:
+            H, W = h.shape
+            c = int(round(1.0 / pitch))
+            centre = h[H // 2 - c:H // 2 + c, W // 2 - c:W // 2 + c]
+            rep["block_centre_2x2mm"] = {"mean_mm": float(np.nanmean(centre)),
+                                         "std_mm": float(np.nanstd(centre)),
+                                         "true_mm": float(info.get("height_mm", np.nan))}
+        reports[name] = rep
+    return reports

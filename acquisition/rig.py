@@ -122,7 +122,7 @@ class Rig:
         return self
 
     def close(self) -> None:
-        """Close the devices in reverse order; a device that fails to close does not stop the rest."""
+        """Close the devices in reverse order; one that fails to close does not stop the rest."""
         while self._open:
             d = self._open.pop()
             try:

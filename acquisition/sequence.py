@@ -141,7 +141,7 @@ class Plan:
     colors: bool | None = None
     """Capture red, green and blue (and their backgrounds)."""
     periods_mm: tuple[float, ...] | None = None
-    """Fringe periods on the reference plane, in capture order (coarse → fine); () = no fringes."""
+    """Fringe periods on the reference plane in capture order (coarse → fine); () = none."""
     finest_period_mm: float | None = None
     """Alternative to periods_mm: the finest period, doubled n_periods − 1 times."""
     n_periods: int | None = None
@@ -346,7 +346,7 @@ def _toml_load(path: Path) -> dict:
 
 
 def load_plan(path: str | os.PathLike) -> Plan:
-    """Read a plan TOML file (keys as the :class:`Plan` fields; tables ``exposure_ms``, ``metadata``)."""
+    """Read a plan TOML file: keys as the :class:`Plan` fields; tables exposure_ms, metadata."""
     path = Path(path)
     data = _toml_load(path)
     if "plan" in data and len(data) == 1 and isinstance(data["plan"], dict):
@@ -660,8 +660,9 @@ def _restorable(journal: dict, captures: list[Capture], folder: Path, camera: Ca
                           f"only {len(captures)}; it was started with another plan")
     for i, (entry, cap) in enumerate(zip(entries, captures)):
         if not _matches(entry, cap):
-            raise ResumeError(f"{folder}: journaled frame {i} ({entry.get('file') if isinstance(entry, dict) else entry!r}) "
-                              f"is not the plan's frame {i} ({cap.label}); the scan was started "
+            name = entry.get("file") if isinstance(entry, dict) else repr(entry)
+            raise ResumeError(f"{folder}: journaled frame {i} ({name}) is not the plan's "
+                              f"frame {i} ({cap.label}); the scan was started "
                               "with another plan (pass the same plan, or none to use the "
                               "journal's)")
     with ThreadPoolExecutor(max_workers=min(8, (os.cpu_count() or 2))) as pool:

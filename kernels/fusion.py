@@ -346,39 +346,75 @@ def _energy_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
 
 _MEDIAN_MAX_SIZE = 9
 
+_BIG = 3.0e38
+"""Stands for a missing value in the median's sorting network (finite: fast math may assume
+that no infinities occur)."""
+
+
+def _sorting_network(m: int) -> tuple:
+    """Comparators (a, b), a < b, that sort m values: Batcher's odd-even merge sort on the next
+    power of two, less the comparators that touch the padding (which holds the largest values
+    and never moves)."""
+    n = 1
+    while n < m:
+        n *= 2
+    pairs = []
+    p = 1
+    while p < n:
+        k = p
+        while k >= 1:
+            for j in range(k % p, n - k, 2 * k):
+                for i in range(min(k, n - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p) and i + j + k < m:
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return tuple(pairs)
+
+
+_NETWORKS = {size: _sorting_network(size * size) for size in range(3, _MEDIAN_MAX_SIZE + 1, 2)}
+
 
 @ti.kernel
 def _median_kernel(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   out: ti.types.ndarray(dtype=ti.f32, ndim=2), size: ti.template()):
-    """Median of the finite values in the size x size window (truncated at the map's edges);
-    non-finite centres are copied through (a hole stays a hole)."""
-    height, width = src.shape[0], src.shape[1]
+                   out: ti.types.ndarray(dtype=ti.f32, ndim=2), size: ti.template(),
+                   network: ti.template()):
+    """Median of the finite values of each size x size window; ``src`` is the map padded by
+    size // 2 with NaN (so that windows are truncated at the edges), ``out`` is (H, W).
+
+    Branch-free: the window's values (missing ones as _BIG) go through a sorting network and
+    the median is picked by rank, so the loop over a run of pixels vectorizes.  Non-finite
+    centres are copied through (a hole stays a hole).
+    """
+    height, width = out.shape[0], out.shape[1]
     half = size // 2
-    for i, j in ti.ndrange(height, width):
-        v = src[i, j]
-        if _is_finite(v):
-            vals = ti.Vector([0.0] * (size * size), dt=ti.f32)
-            n = 0
-            for di, dj in ti.ndrange(size, size):
-                ii = i + di - half
-                jj = j + dj - half
-                if 0 <= ii < height and 0 <= jj < width:
-                    w = src[ii, jj]
-                    if _is_finite(w):
-                        # insertion into the sorted prefix vals[0:n]
-                        k = n
-                        while k > 0 and vals[k - 1] > w:
-                            vals[k] = vals[k - 1]
-                            k -= 1
-                        vals[k] = w
-                        n += 1
-            m = n // 2
-            med = vals[m]
-            if n % 2 == 0:
-                med = 0.5 * (vals[m - 1] + vals[m])
-            out[i, j] = med
-        else:
-            out[i, j] = v
+    for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
+        j0 = t * _LANES
+        n = ti.min(_LANES, width - j0)
+        res = ti.Vector([0.0] * _LANES, dt=ti.f32)
+        for u in range(n):
+            v = ti.Vector([0.0] * (size * size), dt=ti.f32)
+            count = 0
+            for k in ti.static(range(size * size)):
+                w = src[r + k // size, j0 + u + k % size]
+                fin = _is_finite(w)
+                v[k] = ti.select(fin, w, _BIG)
+                count += ti.select(fin, 1, 0)
+            for a, b in ti.static(network):
+                lo = ti.min(v[a], v[b])
+                v[b] = ti.max(v[a], v[b])
+                v[a] = lo
+            m = count // 2
+            upper = v[0]
+            lower = v[0]
+            for k in ti.static(range(1, size * size)):
+                upper = ti.select(k == m, v[k], upper)
+                lower = ti.select(k == m - 1, v[k], lower)
+            med = ti.select(count % 2 == 1, upper, 0.5 * (lower + upper))
+            centre = src[r + half, j0 + u + half]
+            res[u] = ti.select(_is_finite(centre), med, centre)
+        for u in range(n):
+            out[r, j0 + u] = res[u]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -488,7 +524,8 @@ def median_filter_sl(h_sl, size=5) -> np.ndarray:
 
     Notes
     -----
-    One thread per pixel; insertion sort of the window's finite values.
+    A sorting network over each window (missing values sorted to the end), the median picked
+    by the count of finite values; branch-free, so runs of a row vectorize on CPUs.
     :func:`median_filter_sl_reference` is the numpy version.
 
     References
@@ -501,8 +538,10 @@ def median_filter_sl(h_sl, size=5) -> np.ndarray:
     if size == 1:
         return src.copy()
     runtime.ensure_initialized()
+    half = size // 2
+    padded = np.pad(src, half, constant_values=np.float32(np.nan))
     out = np.empty_like(src)
-    _median_kernel(src, out, size)
+    _median_kernel(padded, out, size, _NETWORKS[size])
     return out
 
 

@@ -56,9 +56,11 @@ MODES = ("global", "per_pixel")
 """``global``: rho_L, rho_s, beta constant over the object (the paper).  ``per_pixel``: the diffuse
 coefficient is per pixel (solved in closed form), rho_s and beta global (beyond the paper)."""
 
-GRID_SIZE = 384
+GRID_SIZE = 640
 """Directions of the normal search's coarse grid (spherical Fibonacci points on the cap of polar
-radius GRID_MAX_TILT_DEG; about 6.6 deg apart)."""
+radius GRID_MAX_TILT_DEG, about 5 deg apart).  On the noise-free Ward sphere of the tests
+(rho_s = 0.15, beta = 0.25, the paper's ring of 12 lights) 384 directions leave 2 of 2480
+pixels in a wrong basin, 640 none."""
 GRID_MAX_TILT_DEG = 80.0
 """Largest tilt of a grid direction (deg)."""
 GN_STEPS = 8

@@ -212,6 +212,17 @@ def cmd_evaluate(args) -> int:
             continue
         print(f"{name:16s} {100 * r['valid_fraction']:6.1f}% {s['mean']:8.3f} {s['median']:8.3f} "
               f"{s['std']:8.3f} {s['p95']:8.3f}")
+    for name, h in report.get("heights", {}).items():
+        o = h.get("object")
+        if o:
+            print(f"{name}: object |dev| mean {1000 * o['mean_abs_mm']:.2f} µm, std "
+                  f"{1000 * o['std_mm']:.2f} µm, rms {1000 * o['rms_mm']:.2f} µm, "
+                  f"{100 * o['within_0.1mm']:.2f}% within 0.1 mm, holes on object "
+                  f"{100 * h['hole_fraction_object']:.2f}%")
+        if "block_centre_2x2mm" in h:
+            b = h["block_centre_2x2mm"]
+            print(f"{name}: block centre 2x2 mm mean {b['mean_mm']:.4f} mm (true {b['true_mm']}), "
+                  f"std {1000 * b['std_mm']:.2f} µm")
     if "albedo" in report:
         a = report["albedo"]
         print(f"albedo: median {a['median']:.4f} vs truth {a['truth_median']:.4f} "
@@ -336,6 +347,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("truth", type=Path, help="SCAN/truth (or the scan folder)")
     e.add_argument("--json", action="store_true", help="print the full report as JSON")
     e.set_defaults(func=cmd_evaluate)
+
+    from scripts import cli_scan
+    cli_scan.register(sub, common)
     return p
 
 

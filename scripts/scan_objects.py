@@ -92,7 +92,8 @@ def scan_objects(rig_source: str, names: list[str], out: str | os.PathLike, *, p
                 t = time.perf_counter()
                 result = run_scan(rig, plan, scan_dir, resume=True, metadata={"object": name},
                                   operator=ask if rig.needs_operator else None,
-                                  progress=(lambda d, n, c, name=name: frame_progress(name, d, n, c))
+                                  progress=(lambda d, n, c, name=name:
+                                            frame_progress(name, d, n, c))
                                   if frame_progress else None)
                 summary = {"name": name, "scan": str(scan_dir), "frames": result.total,
                            "restored": result.restored, "scan_s": time.perf_counter() - t}

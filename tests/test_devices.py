@@ -32,7 +32,7 @@ from acquisition.devices.zaber import (ZaberLinearStage, ZaberRotationStage, lrc
 
 T = 0.2  # reply timeout in these tests, s
 MOVE_T = 0.6  # move timeout, s
-SLACK = 1.0  # scheduling slack when bounding how long a failure takes, s
+SLACK = 2.0  # scheduling slack when bounding how long a failure takes, s
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import pytest
 from kernels import runtime
 from scripts.cli import build_parser, main
 
-COMMANDS = ["simulate", "reconstruct", "calibrate", "photometric", "render", "export", "validate",
+COMMANDS = ["simulate", "scan", "reconstruct", "calibrate", "photometric", "render", "export", "validate",
             "evaluate"]
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.devices import DeviceDisconnected, DeviceTimeout
+from acquisition.devices import DeviceDisconnected, DeviceProtocolError, DeviceTimeout
 from acquisition.errors import ReliefscanError, ScanFormatError
 from acquisition.rig import Rig, open_rig
 from acquisition.scanformat import PARTIAL_NAME, load_scan
@@ -341,8 +341,9 @@ retries = 1
 """
 
 
-@pytest.mark.parametrize("fault", ["disconnect_on_move", "never_idle", "silent"])
-def test_stage_fault_over_serial_then_resume(tmp_path, reference, fault):
+@pytest.mark.parametrize("fault, value", [("disconnect_on_move", True), ("never_idle", True),
+                                          ("silent", True), ("garble", 10 ** 6)])
+def test_stage_fault_over_serial_then_resume(tmp_path, reference, fault, value):
     pytest.importorskip("serial")
     from acquisition.devices.emulators import ZaberEmulator
 
@@ -350,7 +351,7 @@ def test_stage_fault_over_serial_then_resume(tmp_path, reference, fault):
 
     def progress(done, total, cap):
         if done == 30:  # mid-way through the second azimuth's object frames
-            setattr(emu, fault, True)
+            setattr(emu, fault, value)
 
     with ZaberEmulator(move_s=0.02) as emu:
         rig_file.write_text(STAGE_RIG.format(port=emu.port))
@@ -361,12 +362,12 @@ def test_stage_fault_over_serial_then_resume(tmp_path, reference, fault):
                                 progress=progress).value
             took = time.monotonic() - t
     cause = {"disconnect_on_move": DeviceDisconnected, "never_idle": DeviceTimeout,
-             "silent": DeviceTimeout}[fault]
+             "silent": DeviceTimeout, "garble": DeviceProtocolError}[fault]
     assert isinstance(exc.__cause__, cause), repr(exc.__cause__)
     assert "zaber" in str(exc) and "/dev/" in str(exc) and took < 30
-    # a silent stage fails at once (the simulated camera asks it where it is for every frame);
-    # the others on the move to the fourth azimuth
-    assert exc.frames_kept == (30 if fault == "silent" else 4 + 9 * 3)
+    # a silent or garbling stage fails at once (the simulated camera asks it where it is for
+    # every frame); the others on the move to the fourth azimuth
+    assert exc.frames_kept == (30 if fault in ("silent", "garble") else 4 + 9 * 3)
     with ZaberEmulator(move_s=0.02) as emu:  # the stage reconnected (a new port name)
         rig_file.write_text(STAGE_RIG.format(port=emu.port))
         with open_rig(rig_file) as rig:

@@ -89,4 +89,4 @@ class DeviceNotAvailable(DeviceError):
 
 
 class RigConfigError(ReliefscanError):
-    """A rig file or rig spec is invalid: the message names the file, the key and what was expected."""
+    """A rig file or spec is invalid; the message names the file, the key and what was expected."""

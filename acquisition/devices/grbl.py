@@ -346,7 +346,7 @@ class _GrblAxis:
 
 
 class GrblRotationStage(_GrblAxis, RotationStage):
-    """A rotary axis of a GRBL controller: azimuth φ at machine ``(φ + zero_offset) mod 360``°."""
+    """A rotary axis of a GRBL controller: azimuth φ at machine ``(φ + zero_offset) mod 360``."""
 
     unit = "°"
 

@@ -89,7 +89,8 @@ class OpenCVCamera(Camera):
             raise ValueError(f"opencv camera: exposure_units {exposure_units!r}; expected one of "
                              f"{', '.join(EXPOSURE_UNITS)}")
         if bit_depth not in (8, 10, 12, 14, 16):
-            raise ValueError(f"opencv camera: bit_depth {bit_depth!r}; expected 8, 10, 12, 14 or 16")
+            raise ValueError(f"opencv camera: bit_depth {bit_depth!r}; expected 8, 10, 12, 14 "
+                             "or 16")
         self.device = device
         self.port = str(device)
         self.width, self.height = width, height

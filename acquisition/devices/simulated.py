@@ -239,7 +239,8 @@ class SimulatedSetup:
     calibration_height_mm: float
 
 
-def build_simulated(cfg, *, delay_s: float = 0.0, stage: RotationStage | None = None) -> SimulatedSetup:
+def build_simulated(cfg, *, delay_s: float = 0.0,
+                    stage: RotationStage | None = None) -> SimulatedSetup:
     """Build the scenes of ``simulate(cfg)`` behind device interfaces.
 
     The scenes, seeds, exposure gain, azimuths and fringe periods are made
