@@ -91,25 +91,21 @@ class Reconstruction:
     metadata: dict = field(default_factory=dict)
 
 
-def _with_fringe_means(white: np.ndarray, scan: Scan, corrector: Corrector, azimuth: float,
-                       stats: list) -> np.ndarray:
+def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) -> np.ndarray:
     """Inverse-variance average of the white frame and each period's fringe mean.
 
-    The fringe mean a of four steps (any equal step, estimated Carré-style) is
-    r · white with r the pattern's mean level; r is the median ratio over
-    well-lit pixels.  In white units a/r has variance (var factor / r²) σ²,
-    so its weight is r² / var factor against the white frame's 1.
+    ``means`` yields (period_mm, fringe mean a (H, W), step δ in radians).  The
+    fringe mean of four steps (any equal step) is r · white with r the pattern's
+    mean level; r is the median ratio over well-lit pixels.  In white units a/r
+    has variance (var factor / r²) σ², so its weight is r² / var factor against
+    the white frame's 1.
     """
     num = np.where(np.isfinite(white), white, 0.0).astype(np.float64)
     den = np.isfinite(white).astype(np.float64)
     lit = np.isfinite(white) & (white > 0.2 * np.nanmax(white))
-    for period in scan.periods("fringe"):
-        frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)
-        f = np.stack([corrector.corrected(fr) for fr in frames])
-        step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
-        a = fringe_mean(f, step)
+    for period, a, step in means:
         ok = np.isfinite(a)
-        ratio = float(np.median(a[ok & lit] / white[ok & lit]))
+        ratio = float(np.median(a[ok & lit] / white[ok & lit])) if (ok & lit).any() else float("nan")
         if not np.isfinite(ratio) or ratio <= 0.05:
             continue
         weight = ratio ** 2 / fringe_mean_coefficients(step)[2]
@@ -122,19 +118,30 @@ def _with_fringe_means(white: np.ndarray, scan: Scan, corrector: Corrector, azim
         return np.where(den > 0, num / den, np.nan).astype(np.float32)
 
 
+def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: np.ndarray):
+    """(period, fringe mean, step) of the object fringes at one azimuth, read from the frames."""
+    for period in scan.periods("fringe"):
+        f = np.stack([corrector.corrected(fr)
+                      for fr in scan.select("fringe", azimuth_deg=azimuth, period_mm=period)])
+        step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
+        yield period, fringe_mean(f, step), step
+
+
 def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfig = PhotometricConfig(),
-                      progress: ProgressFn | None = None
+                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None
                       ) -> tuple[np.ndarray, np.ndarray, list]:
     """Corrected photometric images (K, H, W) float32, light directions (K, 3), fringe-mean stats.
 
-    One image per azimuth: the white frame, averaged with the fringe means
-    when ``config.fringe_mean`` and the scan has fringe frames.  Frames are
-    read one at a time.
+    One image per azimuth: the white frame, averaged with the object fringe
+    frames' means when ``config.fringe_mean`` and the scan has fringe frames
+    (``read_fringe_means=False`` leaves that to the structured-light stage,
+    which computes the same means from the frames it reads anyway).
     """
     az = scan.geometry.azimuths_deg
     lights = scan.geometry.light_directions()
     stack = np.empty((len(az), scan.geometry.height, scan.geometry.width), np.float32)
-    use_fringes = config.fringe_mean and scan.has("fringe")
+    if read_fringe_means is None:
+        read_fringe_means = config.fringe_mean and scan.has("fringe")
     stats: list = []
     for k, a in enumerate(az):
         frames = scan.select("white", azimuth_deg=a)
@@ -142,8 +149,10 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
             raise ReliefscanError(f"{scan.path}: expected one white frame at azimuth {a}°, "
                                   f"found {len(frames)}")
         stack[k] = corrector.corrected(frames[0])
-        if use_fringes:
-            stack[k] = _with_fringe_means(stack[k], scan, corrector, a, stats)
+        if read_fringe_means:
+            w = stack[k]
+            lit = np.isfinite(w) & (w > 0.2 * np.nanmax(w))
+            stack[k] = merge_fringe_means(w, _frame_fringe_means(scan, corrector, a, lit), a, stats)
         if progress:
             progress("photometric frames", k + 1, len(az))
     return stack, lights, stats
@@ -180,8 +189,25 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     rt = runtime.ensure_initialized()
     t = time.perf_counter()
     corrector = Corrector(scan, config.corrections)
-    images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress)
+    run_sl = config.structured.enabled and scan.has("fringe")
+    share = run_sl and config.photometric.fringe_mean
+    images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
+                                                     read_fringe_means=None if not share else False)
     timings["corrections"] = time.perf_counter() - t
+
+    sl = None
+    sl_report = None
+    if run_sl:
+        t = time.perf_counter()
+
+        def on_azimuth(k, means):  # the fringe means join the photometric images
+            images[k] = merge_fringe_means(images[k], means, scan.geometry.azimuths_deg[k],
+                                           fringe_stats)
+
+        sl = structured_light(scan, corrector, config.structured, calibration, progress,
+                              on_azimuth=on_azimuth if share else None)
+        timings["structured_light"] = time.perf_counter() - t
+        sl_report = _structured_report(sl)
 
     t = time.perf_counter()
     pc = config.photometric
@@ -209,14 +235,6 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     }
     del images
     normals_ps, albedo = lam.normals, lam.albedo
-
-    sl = None
-    sl_report = None
-    if config.structured.enabled and scan.has("fringe"):
-        t = time.perf_counter()
-        sl = structured_light(scan, corrector, config.structured, calibration, progress)
-        timings["structured_light"] = time.perf_counter() - t
-        sl_report = _structured_report(sl)
 
     color = None
     if scan.has("red"):

@@ -62,8 +62,12 @@ class StructuredLightResult:
 
 
 def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, periods,
-                   ref_phases: list | None, steps: list | None):
-    """Wrapped phases of one role at one azimuth for every period (coarsest first)."""
+                   steps: list | None, means: list | None = None):
+    """Wrapped phases of one role at one azimuth for every period (coarsest first).
+
+    ``steps``: the phase step per period (None: estimate from these frames).  ``means``:
+    a list that receives (period, fringe mean, step) per period.
+    """
     phases, mods, used_steps = [], [], []
     for i, p in enumerate(periods):
         frames = scan.select(role, azimuth_deg=azimuth, period_mm=p)
@@ -75,6 +79,8 @@ def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, 
         phases.append(res.phase)
         mods.append(res.modulation)
         used_steps.append(res.step_rad)
+        if means is not None:
+            means.append((float(p), res.mean, float(res.step_rad)))
     return phases, mods, used_steps
 
 
@@ -92,8 +98,8 @@ def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = 
     g = scan.geometry
     out = []
     for k, a in enumerate(g.azimuths_deg):
-        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None, None)
-        cal, mods, _ = _azimuth_phase(scan, corrector, "calibration_fringe", a, periods, ref, steps)
+        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
+        cal, mods, _ = _azimuth_phase(scan, corrector, "calibration_fringe", a, periods, steps)
         un = unwrap_phase(_dphi_levels(cal, ref), periods, tolerance_rad=config.order_tolerance_rad)
         ok = np.isfinite(un.unwrapped) & (mods[-1] >= config.min_modulation)
         c, spread = calibrate_height_per_radian(un.unwrapped, scan.calibration_height_mm, ok)
@@ -113,8 +119,13 @@ def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = 
 def structured_light(scan: Scan, corrector: Corrector,
                      config: StructuredLightConfig = StructuredLightConfig(),
                      calibration: Calibration | None = None,
-                     progress: ProgressFn | None = None) -> StructuredLightResult:
-    """Per-azimuth heights and the selected structured-light height of a scan."""
+                     progress: ProgressFn | None = None,
+                     on_azimuth: Callable[[int, list], None] | None = None) -> StructuredLightResult:
+    """Per-azimuth heights and the selected structured-light height of a scan.
+
+    ``on_azimuth(k, means)`` receives, after azimuth k, its object frames' fringe means
+    as (period, mean (H, W), step) — the photometric stage averages them in.
+    """
     g = scan.geometry
     periods = scan.periods("fringe")
     if not scan.has("reference_fringe"):
@@ -133,8 +144,12 @@ def structured_light(scan: Scan, corrector: Corrector,
     stats = []
     for k, a in enumerate(g.azimuths_deg):
         t = time.perf_counter()
-        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None, None)
-        obj, mods, _ = _azimuth_phase(scan, corrector, "fringe", a, periods, ref, steps)
+        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
+        means: list | None = [] if on_azimuth is not None else None
+        obj, mods, _ = _azimuth_phase(scan, corrector, "fringe", a, periods, steps, means)
+        if on_azimuth is not None:
+            on_azimuth(k, means)
+            del means
         un = unwrap_phase(_dphi_levels(obj, ref), periods, tolerance_rad=config.order_tolerance_rad)
         c = (calibration.constant(a) if calibration is not None
              else geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases))

@@ -40,6 +40,7 @@ __all__ = [
     "MIN_NORMAL_Z",
     "SweepResult",
     "fried_block_start",
+    "fried_block_start_reference",
     "fuse_height",
     "fusion_energy",
     "fusion_sweep",
@@ -417,6 +418,73 @@ def _median_kernel(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
             out[r, j0 + u] = res[u]
 
 
+@ti.kernel
+def _fried_kernel(slopes: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                  usable: ti.types.ndarray(dtype=ti.u8, ndim=2),
+                  hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  rows: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  cols: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  owner_r: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  owner_c: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                  solve: ti.types.ndarray(dtype=ti.f32, ndim=2), chi: ti.f32,
+                  shape_px: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  stats: ti.types.ndarray(dtype=ti.f64, ndim=3),
+                  bh: ti.template(), bw: ti.template()):
+    """One thread per block: the Fried solve (see :func:`_fried_matrix` for the layout of the
+    slope vector), the block's zero-mean shape into the pixels it owns, and its statistics."""
+    for a, b in ti.ndrange(rows.shape[0], cols.shape[0]):
+        r0, c0 = rows[a], cols[b]
+        s = ti.Vector([0.0] * (2 * bh * bw), dt=ti.f32)       # (S_Px, S_Py) per pixel
+        u = ti.Vector([0.0] * (bh * bw), dt=ti.f32)
+        for k in ti.static(range(bh * bw)):
+            w = ti.cast(usable[r0 + k // bw, c0 + k % bw] != 0, ti.f32)
+            u[k] = w
+            s[2 * k] = w * slopes[r0 + k // bw, c0 + k % bw, 0]
+            s[2 * k + 1] = w * slopes[r0 + k // bw, c0 + k % bw, 1]
+        n_c = ti.static((bh - 1) * (bw - 1))
+        n_g = ti.static(2 * n_c + bh * (bw - 1) + (bh - 1) * bw)
+        g = ti.Vector([0.0] * n_g, dt=ti.f32)
+        for k in ti.static(range(n_c)):
+            p00 = (k // (bw - 1)) * bw + k % (bw - 1)
+            cu = ti.max(u[p00] + u[p00 + 1] + u[p00 + bw] + u[p00 + bw + 1], 1.0)
+            g[k] = (s[2 * p00] + s[2 * p00 + 2] + s[2 * p00 + 2 * bw]
+                    + s[2 * p00 + 2 * bw + 2]) * chi / cu
+            g[n_c + k] = (s[2 * p00 + 1] + s[2 * p00 + 3] + s[2 * p00 + 2 * bw + 1]
+                          + s[2 * p00 + 2 * bw + 3]) * chi / cu
+        for k in ti.static(range(bh * (bw - 1))):
+            p = (k // (bw - 1)) * bw + k % (bw - 1)
+            g[2 * n_c + k] = (s[2 * p] + s[2 * p + 2]) * chi / ti.max(u[p] + u[p + 1], 1.0)
+        for k in ti.static(range((bh - 1) * bw)):
+            g[2 * n_c + bh * (bw - 1) + k] = (s[2 * k + 1] + s[2 * k + 2 * bw + 1]) * chi / \
+                ti.max(u[k] + u[k + bw], 1.0)
+        shape = ti.Vector([0.0] * (bh * bw), dt=ti.f32)
+        for k in ti.static(range(bh * bw)):
+            acc = 0.0
+            for m in ti.static(range(n_g)):
+                acc += solve[k, m] * g[m]
+            shape[k] = acc
+        mean = shape.sum() / (bh * bw)
+        cnt, res = ti.f64(0.0), ti.f64(0.0)
+        sum_x, sum_y, n_used = ti.f64(0.0), ti.f64(0.0), ti.f64(0.0)
+        for k in ti.static(range(bh * bw)):
+            r, c = r0 + k // bw, c0 + k % bw
+            v = shape[k] - mean
+            z = hsl[r, c]
+            fin = _is_finite(z)
+            cnt += ti.select(fin, 1.0, 0.0)
+            res += ti.select(fin, ti.cast(z, ti.f64) - ti.cast(v, ti.f64), 0.0)
+            sum_x += s[2 * k]
+            sum_y += s[2 * k + 1]
+            n_used += u[k]
+            if owner_r[r] == a and owner_c[c] == b:
+                shape_px[r, c] = v
+        stats[a, b, 0] = cnt
+        stats[a, b, 1] = res
+        stats[a, b, 2] = sum_x
+        stats[a, b, 3] = sum_y
+        stats[a, b, 4] = n_used
+
+
 # ----------------------------------------------------------------------------------------------
 # Argument checks
 # ----------------------------------------------------------------------------------------------
@@ -750,10 +818,14 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
     no hole), and the waffle amplitude is the one that best fits the Southwell edge
     differences h(r, c+1) - h(r, c) = chi (S_Px(r, c) + S_Px(r, c+1)) / 2 (and likewise in y).
     Blocks without structured light take the means of their neighbours carried over by the
-    blocks' mean slopes, propagated inward.  Blocks tile from the top-left; a partial last block row/column is shifted back to
-    end at the edge and overwrites the overlap.  Exact (to rounding) for any quadratic surface
+    blocks' mean slopes, propagated inward.  Blocks tile from the top-left; a partial last block
+    row/column is shifted back to end at the edge and owns the overlap with its neighbour.  Exact (to rounding) for any quadratic surface
     with exact slopes and exact structured light: the corner average is then the exact
     cell-centre slope and the edge average the exact difference quotient.
+
+    One Taichi thread per block solves it (float32, sums in float64); the block-mean
+    propagation runs on the host over the small block grid.
+    :func:`fried_block_start_reference` is the numpy version (float64).
 
     References
     ----------
@@ -761,30 +833,38 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
        phase-difference measurements", JOSA 67(3) (1977) 370-375.
     .. [2] Hahn, Baldwin & Duncan, Applied Optics 46 (2007), Section 3C.
     """
-    n = _check_normals(normals)
-    height, width = n.shape[:2]
-    hsl = _check_map(h_sl_filtered, "h_sl_filtered", (height, width))
-    chi = _check_pitch(pitch_mm)
-    block = _check_int(block, "block", 2)
-    slopes, usable = photometric_slopes(n, valid)
-    finite = np.isfinite(hsl)
-    if not finite.any():
-        raise ValueError("h_sl_filtered has no finite value: the block means need structured "
-                         "light somewhere")
+    prep = _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid)
+    if prep.bh < 2 or prep.bw < 2:           # a map one pixel thin: no Fried cells
+        return fried_block_start_reference(normals, h_sl_filtered, pitch_mm, block, valid=valid)
+    runtime.ensure_initialized()
+    nbr, nbc = len(prep.rows), len(prep.cols)
+    shape_px = np.zeros(prep.hsl.shape, np.float32)
+    stats = np.zeros((nbr, nbc, 5), np.float64)
+    with warnings.catch_warnings():
+        # The per-block solve is unrolled on purpose (a fixed 16 x 42 matrix for 4 x 4 blocks).
+        warnings.filterwarnings("ignore", message=".*unrolling", category=SyntaxWarning)
+        _fried_kernel(prep.slopes, prep.usable.view(np.uint8), prep.hsl,
+                      prep.rows.astype(np.int32), prep.cols.astype(np.int32),
+                      prep.owner_r.astype(np.int32), prep.owner_c.astype(np.int32),
+                      _fried_matrix(prep.bh, prep.bw).astype(np.float32), prep.chi, shape_px,
+                      stats, prep.bh, prep.bw)
+    return _finish_h0(prep, shape_px, stats)
 
+
+def fried_block_start_reference(normals, h_sl_filtered, pitch_mm, block=4, *,
+                                valid=None) -> np.ndarray:
+    """numpy reference of :func:`fried_block_start` (float64; same parameters, result, errors)."""
+    prep = _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid)
+    chi, bh, bw, rows, cols = prep.chi, prep.bh, prep.bw, prep.rows, prep.cols
+    nbr, nbc = len(rows), len(cols)
     # Cell slopes: mean over the usable corners; edge slopes: mean over the usable ends.
-    s = np.where(usable[..., None], slopes.astype(np.float64), 0.0)
-    u = usable.astype(np.float64)
+    s = np.where(prep.usable[..., None], prep.slopes.astype(np.float64), 0.0)
+    u = prep.usable.astype(np.float64)
     cs = s[:-1, :-1] + s[:-1, 1:] + s[1:, :-1] + s[1:, 1:]
     cu = u[:-1, :-1] + u[:-1, 1:] + u[1:, :-1] + u[1:, 1:]
     cell = cs / np.maximum(cu, 1.0)[..., None] * chi            # (H-1, W-1, 2), mm
     edge_h = (s[:, :-1, 0] + s[:, 1:, 0]) / np.maximum(u[:, :-1] + u[:, 1:], 1.0) * chi
     edge_v = (s[:-1, :, 1] + s[1:, :, 1]) / np.maximum(u[:-1, :] + u[1:, :], 1.0) * chi
-
-    bh, bw = min(block, height), min(block, width)
-    rows, cols = _block_origins(height, bh), _block_origins(width, bw)
-    nbr, nbc = len(rows), len(cols)
-    solve = _fried_matrix(bh, bw)
 
     def gather(a, nr, nc):
         """(nbr, nbc, nr * nc): the nr x nc sub-array of ``a`` at every block's origin."""
@@ -800,33 +880,75 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
     if bh > 1:
         parts.append(gather(edge_v, bh - 1, bw))
     if parts:
-        shape = np.concatenate(parts, axis=2) @ solve.T           # (nbr, nbc, bh*bw)
+        shape = np.concatenate(parts, axis=2) @ _fried_matrix(bh, bw).T   # (nbr, nbc, bh*bw)
     else:
         shape = np.zeros((nbr, nbc, 1))
     shape -= shape.mean(axis=2, keepdims=True)
 
-    # Block offsets from the structured light.
-    # The offset matches the block's shape to the structured light on the same (finite) pixels,
-    # so that a block half in a hole is not shifted by the slope times the lost half.
+    finite = np.isfinite(prep.hsl)
     ok = gather(finite, bh, bw)
-    vals = gather(np.where(finite, hsl.astype(np.float64), 0.0), bh, bw)
-    cnt = ok.sum(axis=2)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        means = np.where(ok, vals - shape, 0.0).sum(axis=2) / cnt
-    n_used = gather(usable, bh, bw).sum(axis=2)
-    block_slope = [gather(s[..., k], bh, bw).sum(axis=2) / np.maximum(n_used, 1) for k in (0, 1)]
-    means = _fill_block_means(np.where(cnt > 0, means, np.nan), block_slope[0], block_slope[1],
-                              (cols + (bw - 1) / 2) * chi, -(rows + (bh - 1) / 2) * chi)
+    vals = gather(np.where(finite, prep.hsl.astype(np.float64), 0.0), bh, bw)
+    stats = np.stack([ok.sum(axis=2), np.where(ok, vals - shape, 0.0).sum(axis=2),
+                      gather(s[..., 0], bh, bw).sum(axis=2), gather(s[..., 1], bh, bw).sum(axis=2),
+                      gather(u, bh, bw).sum(axis=2)], axis=2)
 
-    blocks = (shape + means[..., None]).reshape(nbr, nbc, bh, bw)
-    h0 = np.empty((height, width), np.float64)
-    # In order, so that a shifted last block overwrites the overlap with its neighbour.
+    # Assemble in order, so that a shifted last block overwrites (owns) the overlap.
+    blocks = shape.reshape(nbr, nbc, bh, bw)
+    shape_px = np.empty(prep.hsl.shape, np.float64)
     last_c = nbc - 1
     col_idx = cols[:last_c, None] + np.arange(bw)[None, :]         # (last_c, bw), disjoint
     for a, r0 in enumerate(rows):
-        h0[r0:r0 + bh, col_idx] = blocks[a, :last_c].transpose(1, 0, 2)
+        shape_px[r0:r0 + bh, col_idx] = blocks[a, :last_c].transpose(1, 0, 2)
         c0 = cols[last_c]
-        h0[r0:r0 + bh, c0:c0 + bw] = blocks[a, last_c]
+        shape_px[r0:r0 + bh, c0:c0 + bw] = blocks[a, last_c]
+    return _finish_h0(prep, shape_px, stats)
+
+
+@dataclass(frozen=True)
+class _FriedPrep:
+    slopes: np.ndarray      # (H, W, 2) float32, 0 where not usable
+    usable: np.ndarray      # (H, W) bool
+    hsl: np.ndarray         # (H, W) float32, NaN in holes
+    chi: float
+    bh: int                 # block shape (block, clipped to the map)
+    bw: int
+    rows: np.ndarray        # block origins
+    cols: np.ndarray
+    owner_r: np.ndarray     # (H,) block row owning each pixel row
+    owner_c: np.ndarray     # (W,)
+
+
+def _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid) -> _FriedPrep:
+    n = _check_normals(normals)
+    height, width = n.shape[:2]
+    hsl = _check_map(h_sl_filtered, "h_sl_filtered", (height, width))
+    chi = _check_pitch(pitch_mm)
+    block = _check_int(block, "block", 2)
+    slopes, usable = photometric_slopes(n, valid)
+    finite = np.isfinite(hsl)
+    if not finite.any():
+        raise ValueError("h_sl_filtered has no finite value: the block means need structured "
+                         "light somewhere")
+    bh, bw = min(block, height), min(block, width)
+    rows, cols = _block_origins(height, bh), _block_origins(width, bw)
+    return _FriedPrep(
+        slopes=slopes, usable=usable, hsl=np.where(finite, hsl, np.float32(np.nan)), chi=chi,
+        bh=bh, bw=bw, rows=rows, cols=cols,
+        owner_r=np.searchsorted(rows, np.arange(height), side="right") - 1,
+        owner_c=np.searchsorted(cols, np.arange(width), side="right") - 1)
+
+
+def _finish_h0(prep: _FriedPrep, shape_px: np.ndarray, stats: np.ndarray) -> np.ndarray:
+    """h0 = block shape + block offset.  ``stats`` (nbr, nbc, 5): count of finite structured
+    light, sum of (h_SL - shape) over it, sums of S_Px and S_Py and count of usable normals."""
+    cnt, res, sum_x, sum_y, n_used = np.moveaxis(stats, 2, 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        means = np.where(cnt > 0, res / cnt, np.nan)
+    n_used = np.maximum(n_used, 1)
+    means = _fill_block_means(means, sum_x / n_used, sum_y / n_used,
+                              (prep.cols + (prep.bw - 1) / 2) * prep.chi,
+                              -(prep.rows + (prep.bh - 1) / 2) * prep.chi)
+    h0 = shape_px + means[prep.owner_r[:, None], prep.owner_c[None, :]]
     return h0.astype(np.float32)
 
 

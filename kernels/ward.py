@@ -82,6 +82,12 @@ RHO_MAX = 10.0
 FIT_MAX_PIXELS = 200_000
 """The BRDF fit uses at most this many valid pixels, evenly strided over the valid pixels in
 row-major order (deterministic); the normal search always runs on every valid pixel."""
+SCAN_BETAS = tuple(float(b) for b in np.geomspace(0.05, 0.6, 6))
+SCAN_PEAK_RATIOS = (0.1, 0.3, 1.0, 3.0)
+SCAN_MAX_PIXELS = 4096
+"""The alternation's start scan: BRDF candidates beta in SCAN_BETAS, rho_s = R 4 beta^2 Q (lobe
+peak R times the median Lambertian albedo Q) for R in SCAN_PEAK_RATIOS, and rho_s = 0, scored by
+the normal search on at most SCAN_MAX_PIXELS of the fit pixels."""
 LOBE_SIGMAS = 3.0
 LOBE_MIN_IMPROVEMENT = 0.01
 """The specular lobe counts as observed when rho_s > LOBE_SIGMAS * sigma(rho_s) and the Ward fit
@@ -1397,6 +1403,22 @@ def _gather_obs(obs, idx, n_obs, width):
     return np.ascontiguousarray(obs[:n_obs, idx // width, idx % width])
 
 
+def _compact(obs_c, normals_c):
+    """Pixels as a one-row image for the search kernel: obs (Kp, 1, Pp), start (1, Pp, 3),
+    valid (1, Pp), padded like _prepare_obs (padding: no usable observation, normal +z)."""
+    lanes = _lanes()
+    n_obs, n_pix = obs_c.shape
+    n_pad = max(-(-n_pix // lanes), 1) * lanes
+    obs = np.zeros((_padded_k(n_obs), 1, n_pad), np.float32)
+    obs[:n_obs, 0, :n_pix] = obs_c
+    start = np.zeros((1, n_pad, 3), np.float32)
+    start[..., 2] = 1.0
+    start[0, :n_pix] = normals_c
+    valid = np.zeros((1, n_pad), bool)
+    valid[0, :n_pix] = True
+    return obs, start, valid
+
+
 class _FitProblem:
     """The fit's reductions bound to the fitted pixels.
 
@@ -1406,19 +1428,10 @@ class _FitProblem:
     """
 
     def __init__(self, obs_c, normals_c, lights32, per_pixel, profile_steps=0):
-        lanes = _lanes()
-        n_obs, n_pix = obs_c.shape
-        n_pad = max(-(-n_pix // lanes), 1) * lanes
-        self.obs = np.zeros((_padded_k(n_obs), 1, n_pad), np.float32)
-        self.obs[:n_obs, 0, :n_pix] = obs_c
+        self.obs, self.start, self.valid = _compact(obs_c, normals_c)
+        n_pix = obs_c.shape[1]
         self.obs2 = self.obs[:, 0, :]
-        start = np.zeros((1, n_pad, 3), np.float32)
-        start[..., 2] = 1.0
-        start[0, :n_pix] = normals_c
-        self.start = start
-        self.normals_t = np.ascontiguousarray(start[0].T)
-        self.valid = np.zeros((1, n_pad), bool)
-        self.valid[0, :n_pix] = True
+        self.normals_t = np.ascontiguousarray(self.start[0].T)
         self.lights32 = lights32
         self.lights = _pad_lights(lights32)
         self.per_pixel = per_pixel
@@ -1703,6 +1716,47 @@ def _usable_normals(normals32) -> np.ndarray:
 # Public API: the alternation
 # ----------------------------------------------------------------------------------------------
 
+def _brdf_scan(obs_c, normals_c, lights32, directions, n_steps):
+    """Pick a start BRDF for the alternation by scoring a coarse BRDF grid with the normal
+    search.
+
+    Starting from Lambertian normals a fit can miss a strong lobe entirely: the Lambertian
+    normals tilt toward the highlights and absorb it (on a relief of small tilts the fit
+    returns rho_s = 0 at a psi 200x that of the true BRDF).  So each candidate (rho_s, beta),
+    rho_s = R 4 beta^2 Q with Q the median Lambertian albedo and R in SCAN_PEAK_RATIOS, beta in
+    SCAN_BETAS, and the Lambertian candidate rho_s = 0 are scored by sum psi after the full
+    normal search (grid and LM) with a per-pixel diffuse coefficient (so that rho_L needs no
+    grid of its own) on the given pixels (at most SCAN_MAX_PIXELS of the fit pixels).
+
+    Returns (rho_L, rho_s, beta) of the best candidate, rho_L the median of its per-pixel
+    diffuse coefficients, or None when the Lambertian candidate is within
+    LOBE_MIN_IMPROVEMENT of the best.
+    """
+    n_obs, n_pix = obs_c.shape
+    if n_pix == 0:
+        return None
+    d = np.maximum(normals_c.astype(np.float64) @ lights32.T.astype(np.float64), 0).T  # (K, P)
+    w = obs_c > 0
+    sdd = np.sum(w * d * d, axis=0)
+    q = np.median(np.sum(d * obs_c, axis=0)[sdd > 0] / sdd[sdd > 0]) if np.any(sdd > 0) else 0
+    if not q > 0:
+        return None
+    obs, start, valid = _compact(obs_c, normals_c)
+    work = _empty_normals(1, obs.shape[2], None, None)
+    candidates = [(0.0, BETA_GRID[0])] + [(ratio * 4 * b * b * q, b) for b in SCAN_BETAS
+                                          for ratio in SCAN_PEAK_RATIOS]
+    scores = []
+    for rho_s, beta in candidates:
+        plan = _search_plan(directions, lights32, 0.0, rho_s, beta, True, n_steps)
+        _launch_search(obs, valid, start, plan, work)
+        scores.append((float(np.sum(work.psi[0, :n_pix], dtype=np.float64)),
+                       float(np.median(work.albedo[0, :n_pix]))))
+    best = int(np.argmin([sc[0] for sc in scores]))
+    if best == 0 or scores[best][0] > (1 - LOBE_MIN_IMPROVEMENT) * scores[0][0]:
+        return None
+    return scores[best][1], candidates[best][0], candidates[best][1]
+
+
 def _lambertian_albedo(obs, normals32, lights32, valid, per_pixel, rho_L):
     """Diffuse coefficient for the Lambertian result: rho_L, or per pixel sum wDI / sum wD^2."""
     if not per_pixel:
@@ -1720,7 +1774,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
                             shadow_fraction=0.1, saturation=None, tol=1e-3, max_iterations=10,
                             grid=GRID_SIZE, gn_steps=GN_STEPS,
                             max_fit_pixels=FIT_MAX_PIXELS,
-                            profile_steps=PROFILE_STEPS) -> WardResult:
+                            profile_steps=PROFILE_STEPS, scan=True) -> WardResult:
     """Ward photometric stereo (paper Section 3A): alternate BRDF fit and normal search.
 
     Each iteration fits the BRDF with the normals fixed (:func:`fit_ward_brdf`), then searches
@@ -1796,6 +1850,18 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     obs_c = _gather_obs(obs, idx, n_obs, width)
 
     normals = start
+    scanned = None
+    if scan:
+        sub = idx[_fit_subsample(np.ones(idx.size, bool), SCAN_MAX_PIXELS)]
+        scanned = _brdf_scan(_gather_obs(obs, sub, n_obs, width), start.reshape(-1, 3)[sub],
+                             lights32, directions, n_steps)
+    if scanned is not None:
+        # The scan's BRDF found a lobe: start the alternation from its normal map.
+        plan = _search_plan(directions, lights32, scanned[0], scanned[1], scanned[2],
+                            per_pixel, n_steps)
+        search0 = _empty_normals(height, width, n_used, valid_out)
+        _launch_search(obs, valid_out, start, plan, search0)
+        normals = search0.normals
     history = []
     previous = None
     converged = False
@@ -1805,8 +1871,8 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     for iterations in range(1, int(max_iterations) + 1):
         problem = _FitProblem(obs_c, normals.reshape(-1, 3)[idx], lights32, per_pixel,
                               profile_steps)
-        initial = None if previous is None else (previous.rho_L if not per_pixel else 0.0,
-                                                 previous.rho_s, previous.beta)
+        initial = scanned if previous is None else (previous.rho_L if not per_pixel else 0.0,
+                                                    previous.rho_s, previous.beta)
         fit = _fit(problem, BETA_GRID, initial)
         entry = {"rho_L": fit.rho_L, "rho_s": fit.rho_s, "beta": fit.beta, "psi": fit.psi,
                  "psi_normals": None}
@@ -1828,7 +1894,9 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
                 break
         previous = fit
 
-    params = dict(fit.params(), psi=fit.psi, psi_lambertian=fit.psi_lambertian)
+    params = dict(fit.params(), psi=fit.psi, psi_lambertian=fit.psi_lambertian,
+                  scan_rho_s=0.0 if scanned is None else float(scanned[1]),
+                  scan_beta=float("nan") if scanned is None else float(scanned[2]))
     if search is None:      # no lobe: the Lambertian result stands
         lam_rho = _lambertian_rho(obs_c, start.reshape(-1, 3)[idx], lights32) if not per_pixel \
             else 0.0

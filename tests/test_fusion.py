@@ -9,6 +9,7 @@ from kernels import fusion
 from kernels.fusion import (
     FusionResult,
     fried_block_start,
+    fried_block_start_reference,
     fuse_height,
     fusion_energy,
     fusion_sweep,
@@ -22,6 +23,7 @@ SWEEP_ATOL_MM = 1e-6
 SWEEP_RTOL = 1e-5           # also for the mean adjustment
 ENERGY_RTOL = 1e-5          # Taichi energy (float32 terms, float64 sums) vs numpy float64
 MEDIAN_RTOL = 1e-6
+FRIED_KERNEL_ATOL_MM = 1e-6  # Taichi (float32 solve) vs numpy (float64) Fried start
 DRIVER_ATOL_MM = 1e-6       # CPU pixel-run driver vs one-pixel-per-thread (GPU) driver
 # Fried start on exact quadratic data (float32 output of heights up to ~5 mm).
 FRIED_ATOL_MM = 2e-6
@@ -214,16 +216,36 @@ QUADRATICS = {
 }
 
 
+FRIED = {"kernel": fried_block_start, "reference": fried_block_start_reference}
+
+
+@pytest.mark.parametrize("impl", list(FRIED))
 @pytest.mark.parametrize("name", list(QUADRATICS))
 @pytest.mark.parametrize("shape", [(32, 40), (30, 41)])      # whole and shifted last blocks
-def test_fried_start_exact_on_quadratics(name, shape):
+def test_fried_start_exact_on_quadratics(impl, name, shape):
     f, fx, fy = QUADRATICS[name]
     x, y = grid(shape, 0.1)
     truth = f(x, y)
     n = normals_from_slopes(fx(x, y), fy(x, y))
-    h0 = fried_block_start(n, truth.astype(np.float32), 0.1)
+    h0 = FRIED[impl](n, truth.astype(np.float32), 0.1)
     assert h0.dtype == np.float32 and h0.shape == shape
     np.testing.assert_allclose(h0, truth, atol=FRIED_ATOL_MM)
+
+
+@pytest.mark.parametrize("shape, block", [((30, 41), 4), ((32, 40), 4), ((13, 22), 3),
+                                          ((5, 7), 4), ((2, 9), 4)])
+def test_fried_kernel_matches_reference(shape, block):
+    """Random normals (some unusable) and structured light with holes, whole empty blocks."""
+    rng = np.random.default_rng(7)
+    n = np.dstack([rng.normal(0, 0.3, shape), rng.normal(0, 0.3, shape), np.ones(shape)])
+    valid = rng.uniform(size=shape) > 0.1
+    h_sl = (1.0 + rng.normal(0, 0.05, shape)).astype(np.float32)
+    h_sl[rng.uniform(size=shape) < 0.3] = np.nan
+    h_sl[:8, :8] = np.nan
+    h_sl[-1, -1] = 1.0
+    got = fried_block_start(n, h_sl, 0.1, block, valid=valid)
+    ref = fried_block_start_reference(n, h_sl, 0.1, block, valid=valid)
+    np.testing.assert_allclose(got, ref, atol=FRIED_KERNEL_ATOL_MM)
 
 
 @pytest.mark.parametrize("name", ["plane", "paraboloid"])
