@@ -71,6 +71,22 @@ class Maps:
     result: dict
 
 
+def json_safe(obj):
+    """A copy of ``obj`` with numpy scalars as Python numbers and NaN/inf as None (JSON has neither)."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if np.isfinite(v) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
 def write_maps(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.ndarray,
                result: dict) -> None:
     """Write normals.png, albedo.png, mask.png and result.json into an existing folder."""
@@ -78,7 +94,7 @@ def write_maps(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.n
     write_png(folder / NORMALS_FILE, encode_normals(normals, mask))
     write_png(folder / ALBEDO_FILE, encode_unit(np.where(mask, albedo, 0.0)))
     write_png(folder / MASK_FILE, np.where(mask, 255, 0).astype(np.uint8))
-    write_json_atomic(folder / RESULT_FILE, result)
+    write_json_atomic(folder / RESULT_FILE, json_safe(result))
 
 
 def write_height(folder: Path, name: str, height_mm: np.ndarray, pixel_pitch_mm: float) -> None:

@@ -45,10 +45,47 @@ class PhotometricConfig:
     """An observation below this fraction of the pixel's brightest is shadowed and dropped."""
     min_observations: int = 3
     """Fewer usable observations than this → the pixel is invalid."""
+    model: str = "ward"
+    """"ward": Lambertian start, then the Ward BRDF fit and normal search on the object
+    (kept Lambertian where the fit finds no specular lobe); "lambertian": Eq. 1–3 only."""
+    ward_mode: str = "global"
+    """"global": ρ_L, ρ_s, β constant over the object (the paper); "per_pixel": per-pixel
+    diffuse coefficient with a global lobe (ρ_s, β)."""
+    ward_tol: float = 1e-3
+    """Alternation ends when all three parameters change by less than this (relative)."""
+    ward_max_iterations: int = 10
+    """Most BRDF fits of the alternation."""
+    object_min_height_mm: float = 0.1
+    """With structured light, the object (where the one BRDF is fitted) is where the height
+    exceeds this; the background plane keeps its Lambertian normals."""
     fringe_mean: bool = True
     """Average the fringe frames' means (four steps of each period) into each azimuth's white
     image, weighted by their noise: the same light direction, several times the photometric
     signal.  Off, or without fringe frames, the white frames alone are used."""
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Surface fusion (paper Eq. 9–15) of the photometric normals and the structured-light height."""
+
+    enabled: bool = True
+    """Fuse when a structured-light height exists."""
+    method: str = "paper"
+    """"paper": the paper's Jacobi sweep of Eq. 9; "sor": red-black over-relaxed sweeps on the
+    same energy (reaches its minimizer in far fewer sweeps)."""
+    min_sweeps: int = 10
+    """The paper's minimum number of sweeps."""
+    max_sweeps: int = 2000
+    """Cap on sweeps."""
+    tol_fraction_of_pitch: float = 0.01
+    """Stop when the mean adjustment is below this × χ (the paper: χ/100)."""
+    median_size: int = 5
+    """Median filter window of the structured-light height (holes excluded, not spread)."""
+    max_slope_deg: float = 80.0
+    """Slope terms are dropped where the structured light sees a steeper step across the
+    central difference (a silhouette or a cliff the normals cannot represent), and where
+    the photometric normal is tilted beyond this: there the height follows the structured
+    light alone."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +105,7 @@ class ReconstructConfig:
     corrections: CorrectionConfig = field(default_factory=CorrectionConfig)
     photometric: PhotometricConfig = field(default_factory=PhotometricConfig)
     structured: StructuredLightConfig = field(default_factory=StructuredLightConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
     outputs: OutputConfig = field(default_factory=OutputConfig)
 
     def to_dict(self) -> dict:
@@ -233,8 +271,31 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         "fringe_means_used": len(fringe_stats),
         "fringe_means": fringe_stats,
     }
-    del images
     normals_ps, albedo = lam.normals, lam.albedo
+    if pc.model == "ward":
+        t = time.perf_counter()
+        region = valid
+        if sl is not None:
+            region = valid & (np.nan_to_num(sl.height, nan=0.0) > pc.object_min_height_mm)
+        normals_ps, albedo, photometric["ward"] = _ward(images, lights, lam, region, pc, progress)
+        photometric["model"] = "ward" if photometric["ward"]["lobe_observed"] else "lambertian"
+        timings["ward"] = time.perf_counter() - t
+    elif pc.model != "lambertian":
+        raise ReliefscanError(f"photometric.model {pc.model!r}: expected 'ward' or 'lambertian'")
+    del images
+
+    height = None
+    normals_final = normals_ps
+    fusion_report = None
+    mask = valid
+    if sl is not None and config.fusion.enabled:
+        t = time.perf_counter()
+        height, normals_final, fusion_report = _fuse(normals_ps, sl.height, valid,
+                                                      scan.geometry.pixel_pitch_mm, config.fusion)
+        mask = valid & np.isfinite(height)
+        timings["fusion"] = time.perf_counter() - t
+        if progress:
+            progress("fusion", 1, 1)
 
     color = None
     if scan.has("red"):
@@ -255,15 +316,76 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         "config": config.to_dict(),
         "photometric": photometric,
         "structured_light": sl_report,
-        "outputs": _output_names(sl is not None, None, color is not None, config.outputs),
+        "fusion": fusion_report,
+        "outputs": _output_names(sl is not None, height is not None, color is not None, config.outputs),
         "timings_s": timings,
     }
-    rec = Reconstruction(normals_ps, albedo, valid, result, out, structured=sl, color=color,
+    rec = Reconstruction(normals_final, albedo, mask, result, out,
+                         normals_photometric=normals_ps if height is not None else None,
+                         structured=sl, height=height, color=color,
                          pixel_pitch_mm=scan.geometry.pixel_pitch_mm, metadata=scan.metadata)
     timings["total"] = time.perf_counter() - t_start
     if out is not None:
         _write_outputs(out, rec, config.outputs)
     return rec
+
+
+def _ward(images, lights, lam, region, pc: PhotometricConfig, progress=None):
+    """Ward alternation on ``region``; returns (normals, albedo, report)."""
+    from kernels.ward import ward_photometric_stereo
+    if region.sum() < 16:
+        return lam.normals, lam.albedo, {"lobe_observed": False, "skipped": "object too small",
+                                         "pixels": int(region.sum())}
+    w = ward_photometric_stereo(images, lights, lam.normals, region, mode=pc.ward_mode,
+                                shadow_fraction=pc.shadow_fraction, tol=pc.ward_tol,
+                                max_iterations=pc.ward_max_iterations)
+    if progress:
+        progress("ward", 1, 1)
+    report = {"lobe_observed": bool(w.lobe_observed), "mode": pc.ward_mode,
+              "pixels": int(region.sum()), "iterations": int(w.iterations),
+              "converged": bool(w.converged),
+              "params": {k: (float(v) if v is not None else None) for k, v in w.params.items()},
+              "history": w.history}
+    if not w.lobe_observed:
+        report["note"] = ("no specular lobe observed: the Lambertian normals and albedo are kept")
+        return lam.normals, lam.albedo, report
+    use = region & w.valid
+    normals = np.where(use[..., None], w.normals, lam.normals).astype(np.float32)
+    albedo = np.where(use, w.albedo, lam.albedo).astype(np.float32)
+    return normals, albedo, report
+
+
+def _fuse(normals, h_sl, valid, pitch, fc: FusionConfig):
+    """Fused height, the final surface's normals, and the fusion report."""
+    from kernels.fusion import fuse_height
+    from kernels.relight import normals_from_height
+    if fc.method not in ("paper", "sor"):
+        raise ReliefscanError(f"fusion.method {fc.method!r}: expected 'paper' or 'sor'")
+    slope_ok = valid & _no_cliff(h_sl, pitch, fc.max_slope_deg)
+    slope_ok &= np.nan_to_num(normals[..., 2]) > np.cos(np.radians(fc.max_slope_deg))
+    f = fuse_height(normals, h_sl, pitch, slope_ok, method=fc.method, min_sweeps=fc.min_sweeps,
+                    max_sweeps=fc.max_sweeps, tol=fc.tol_fraction_of_pitch * pitch,
+                    median_size=fc.median_size)
+    height = f.height.astype(np.float32)
+    n = normals_from_height(height, pitch).astype(np.float32)
+    report = {"method": f.method, "sweeps": int(f.sweeps), "converged": bool(f.converged),
+              "slope_terms_dropped_fraction": float(1.0 - slope_ok.mean()),
+              "tol_mm": float(f.tol_mm), "energy_start": float(f.energy_start),
+              "seconds": float(f.seconds_total),
+              "history": [{k: (float(v) if isinstance(v, (float, np.floating)) else v)
+                           for k, v in h.items()} for h in f.history]}
+    return height, n, report
+
+
+def _no_cliff(h_sl: np.ndarray, pitch: float, max_slope_deg: float) -> np.ndarray:
+    """False where the structured-light height steps by more than tan(max) · 2χ across a
+    pixel's central difference, horizontally or vertically (NaN neighbours: no evidence)."""
+    limit = 2.0 * pitch * np.tan(np.radians(max_slope_deg))
+    h = np.pad(h_sl.astype(np.float64), 1, mode="edge")
+    with np.errstate(invalid="ignore"):
+        dx = np.abs(h[1:-1, 2:] - h[1:-1, :-2])
+        dy = np.abs(h[2:, 1:-1] - h[:-2, 1:-1])
+    return ~((dx > limit) | (dy > limit))
 
 
 def _structured_report(sl: StructuredLightResult) -> dict:
@@ -387,7 +509,13 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     valid = lam.valid
     if not valid.any():
         raise ReliefscanError(f"{ps.source}: no pixel has {pc.min_observations} usable observations")
-    alb = lam.albedo[valid]
+    normals, albedo = lam.normals, lam.albedo
+    ward_report = None
+    if pc.model == "ward":
+        t = time.perf_counter()
+        normals, albedo, ward_report = _ward(ps.images, ps.lights, lam, valid & ps.mask, pc, progress)
+        timings["ward"] = time.perf_counter() - t
+    alb = albedo[valid]
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
@@ -396,7 +524,8 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
                    "image_size": list(ps.images.shape[1:])},
         "config": config.to_dict(),
         "photometric": {
-            "model": "lambertian",
+            "model": "ward" if ward_report and ward_report["lobe_observed"] else "lambertian",
+            "ward": ward_report,
             "valid_fraction_of_mask": float(valid.sum() / max(ps.mask.sum(), 1)),
             "albedo": {"median": float(np.median(alb)), "mean": float(alb.mean())},
             "observations_used_histogram": np.bincount(lam.n_used[valid],
@@ -404,7 +533,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
         },
         "timings_s": timings,
     }
-    rec = Reconstruction(lam.normals, lam.albedo, valid, result, out)
+    rec = Reconstruction(normals, albedo, valid, result, out)
     timings["total"] = time.perf_counter() - t_start
     if out is not None:
         _write_outputs(out, rec, config.outputs)

@@ -14,9 +14,11 @@ share; the derivation is in :func:`fusion_energy` and :func:`fusion_sweep`):
   ``S_y[r, c] = (h[r-1, c] - h[r+1, c]) / (2 chi)`` (dh/dy with y up).  Both S and S_P are
   +grad h, so dS = S - S_P (Eq. 13) is the slope error of the current surface.
 * Eq. 12 in this frame: ``dh_P = (chi/4) [dS_x[r, c+1] - dS_x[r, c-1] + dS_y[r-1, c] -
-  dS_y[r+1, c]]`` = (chi^2 / 2) x central-difference divergence of dS.  The paper's bracket,
-  ``dS_x(x-1) - dS_x(x+1) + ...``, is the same rule for its S = -grad h; taken literally with
-  S = +grad h it would climb the slope error instead of descending it.
+  dS_y[r+1, c]]`` = (chi^2 / 2) x central-difference divergence of dS (x+1 -> col+1,
+  y+1 -> row-1).  The paper's bracket, ``dS_x(x-1) - dS_x(x+1) + dS_y(y-1) - dS_y(y+1)``, is
+  this rule when S and S_P are both -grad h, as its Eq. 14 is (dS changes sign); with both
+  +grad h, as here, the literal bracket would climb the slope error instead of descending it.
+  ``tests/test_fusion.py`` checks that a sweep lowers the energy of :func:`fusion_energy`.
 * Slope terms exist only where the central difference lies inside the map and the pixel's normal
   is usable (zero-flux, i.e. natural Neumann, border: no replicate padding, which would halve the
   border slopes and bias the fixed point).
@@ -109,7 +111,7 @@ class FusionResult:
     height: np.ndarray
     """Fused height h_n after the last sweep."""
     h0: np.ndarray
-    """Initial guess: 4x4 block Fried integration (:func:`fried_block_start`)."""
+    """Initial guess: block Fried integration (:func:`fried_block_start`)."""
     h_sl_filtered: np.ndarray
     """Median-filtered structured-light height (NaN in holes), the h_SL of Eq. 10."""
     sweeps: int
@@ -119,7 +121,7 @@ class FusionResult:
     h_(n-1)|, "energy": E(h_n)}`` (E of :func:`fusion_energy`; None for sweeps skipped by
     ``energy_every``)."""
     converged: bool
-    """The stop rule (mean adjustment < tol after >= min_sweeps) was met before max_sweeps."""
+    """The stop rule (mean adjustment < tol after >= min_sweeps) was met within max_sweeps."""
     method: str
     """``paper`` or ``sor``."""
     seconds: float
@@ -180,8 +182,8 @@ def _paper_step(h: ti.template(), b: ti.template(), hsl: ti.template(), flags: t
 
 @ti.func
 def _kappa(q):
-    """(chi^2 / 4) Phi'' (in units of 4 / chi^2) at q = (dh_SL / chi)^2: the curvature of the
-    structured-light term, (6 q - q^2) / (2 - q)^2 below q = 1 (rising from 0 to 5), 1 beyond."""
+    """Phi''(e) at q = (e / chi)^2: the curvature of the structured-light term of the scaled
+    energy (chi^2 / 4) E, (6 q - q^2) / (2 - q)^2 below q = 1 (rising from 0 to 5), 1 beyond."""
     qc = ti.min(q, 1.0)
     return ti.select(q < 1.0, (6.0 * qc - qc * qc) / ((2.0 - qc) * (2.0 - qc)), 1.0)
 
@@ -609,7 +611,10 @@ def median_filter_sl(h_sl, size=5) -> np.ndarray:
     half = size // 2
     padded = np.pad(src, half, constant_values=np.float32(np.nan))
     out = np.empty_like(src)
-    _median_kernel(padded, out, size, _NETWORKS[size])
+    with warnings.catch_warnings():
+        # The sorting network is unrolled on purpose (140 comparators for 5 x 5).
+        warnings.filterwarnings("ignore", message=".*unrolling", category=SyntaxWarning)
+        _median_kernel(padded, out, size, _NETWORKS[size])
     return out
 
 
@@ -819,9 +824,11 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
     differences h(r, c+1) - h(r, c) = chi (S_Px(r, c) + S_Px(r, c+1)) / 2 (and likewise in y).
     Blocks without structured light take the means of their neighbours carried over by the
     blocks' mean slopes, propagated inward.  Blocks tile from the top-left; a partial last block
-    row/column is shifted back to end at the edge and owns the overlap with its neighbour.  Exact (to rounding) for any quadratic surface
-    with exact slopes and exact structured light: the corner average is then the exact
-    cell-centre slope and the edge average the exact difference quotient.
+    row/column is shifted back to end at the edge and owns the overlap with its neighbour.
+    Exact (to rounding) for any quadratic surface with exact slopes and exact structured light,
+    holes included: the corner average is then the exact cell-centre slope, the edge average
+    the exact difference quotient, and the mean slopes of two blocks carry the exact difference
+    of their means.
 
     One Taichi thread per block solves it (float32, sums in float64); the block-mean
     propagation runs on the host over the small block grid.
@@ -833,9 +840,13 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
        phase-difference measurements", JOSA 67(3) (1977) 370-375.
     .. [2] Hahn, Baldwin & Duncan, Applied Optics 46 (2007), Section 3C.
     """
-    prep = _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid)
+    return _fried_start(_fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid))
+
+
+def _fried_start(prep: "_FriedPrep") -> np.ndarray:
+    """The Taichi path of :func:`fried_block_start` on checked inputs."""
     if prep.bh < 2 or prep.bw < 2:           # a map one pixel thin: no Fried cells
-        return fried_block_start_reference(normals, h_sl_filtered, pitch_mm, block, valid=valid)
+        return _fried_start_reference(prep)
     runtime.ensure_initialized()
     nbr, nbc = len(prep.rows), len(prep.cols)
     shape_px = np.zeros(prep.hsl.shape, np.float32)
@@ -854,7 +865,10 @@ def fried_block_start(normals, h_sl_filtered, pitch_mm, block=4, *, valid=None) 
 def fried_block_start_reference(normals, h_sl_filtered, pitch_mm, block=4, *,
                                 valid=None) -> np.ndarray:
     """numpy reference of :func:`fried_block_start` (float64; same parameters, result, errors)."""
-    prep = _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid)
+    return _fried_start_reference(_fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid))
+
+
+def _fried_start_reference(prep: "_FriedPrep") -> np.ndarray:
     chi, bh, bw, rows, cols = prep.chi, prep.bh, prep.bw, prep.rows, prep.cols
     nbr, nbc = len(rows), len(cols)
     # Cell slopes: mean over the usable corners; edge slopes: mean over the usable ends.
@@ -918,13 +932,17 @@ class _FriedPrep:
     owner_c: np.ndarray     # (W,)
 
 
-def _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid) -> _FriedPrep:
+def _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid, slopes=None,
+                   usable=None) -> _FriedPrep:
+    """Checked inputs of the Fried start (``slopes, usable`` of :func:`photometric_slopes` may
+    be passed in when already known)."""
     n = _check_normals(normals)
     height, width = n.shape[:2]
     hsl = _check_map(h_sl_filtered, "h_sl_filtered", (height, width))
     chi = _check_pitch(pitch_mm)
     block = _check_int(block, "block", 2)
-    slopes, usable = photometric_slopes(n, valid)
+    if slopes is None:
+        slopes, usable = photometric_slopes(n, valid)
     finite = np.isfinite(hsl)
     if not finite.any():
         raise ValueError("h_sl_filtered has no finite value: the block means need structured "
@@ -1237,12 +1255,19 @@ def fusion_sweep(height, normals, h_sl, pitch_mm, valid=None, *, method="paper",
 
     ``sor``: pixels are coloured (r // 2 + c // 2) mod 2; the stencil of Eq. 12-14 couples a
     pixel only to (r, c +- 2) and (r +- 2, c), always of the other colour, so a colour is
-    updated in parallel as a Gauss-Seidel step.  Each pixel takes an over-relaxed Newton step on
-    the energy of :func:`fusion_energy` in its own height: h += omega G / K with
-    G = dh_P + lambda / (1 - lambda) dh_SL = -(chi^2 / 4) dE/dh and K = n_links / 8 + kappa,
-    kappa = (6 q - q^2) / (2 - q)^2 (q = (dh_SL / chi)^2 < 1) or 1 (q >= 1), 0 in holes,
-    = (chi^2 / 4) d2E/dh2.  G = 0 exactly where the paper's step is 0, so both methods share
-    their fixed points.
+    updated in parallel as a Gauss-Seidel step (red from h_n, then black from the new red).
+    Each pixel takes an over-relaxed Newton step on the energy E of :func:`fusion_energy` in
+    its own height, h += omega G / K, with
+
+    * G = dh_P + lambda / (1 - lambda) dh_SL = -(chi^2 / 4) dE/dh (G = 0 exactly where the
+      paper's step (1 - lambda) G is 0, so both methods have the same fixed points);
+    * K = n_links / 8 + max kappa, the largest curvature (chi^2 / 4) d2E/dh2 between h and the
+      plain step h + omega G / K_0 (K_0 the curvature at h), with the structured-light part
+      kappa(q) = (6 q - q^2) / (2 - q)^2 for q = (dh_SL / chi)^2 < 1, 1 beyond, 0 in holes.
+
+    K majorizes the curvature along the step, so each update lowers E for any omega in (0, 2)
+    and the sweep is monotone in E like the paper's; without the safeguard, steps that push
+    |dh_SL| up toward chi (where kappa reaches 5) overshoot, and omega > ~1.8 oscillates.
     """
     method = _check_method(method)
     omega = _check_omega(omega)
@@ -1280,7 +1305,8 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
     max_sweeps : int
         Cap on the sweeps, >= max(min_sweeps, 1).
     tol : float, optional
-        Stop when the mean |adjustment| of a sweep is below this, mm.  Default chi / 100.
+        Stop when the mean |adjustment| of a sweep is below this, mm.  Default chi / 100 (the
+        paper's).  Float32 heights put a floor near 1e-7 |h| under the adjustments.
     median_size : int
         Window of the structured-light median filter (:func:`median_filter_sl`); 1 = none.
     block : int
@@ -1289,7 +1315,7 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
         Over-relaxation factor of ``sor``.
     energy_every : int
         Record E(h_n) in the history every this many sweeps (and after the last); 0: only after
-        the last.  Computing it costs ~40 % of a paper sweep on a CPU.
+        the last.  Computing it costs about half a paper sweep on a CPU.
 
     Returns
     -------
@@ -1310,6 +1336,11 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
     from the minimizer than SOR, which converges in far fewer sweeps.  Pixels with neither a
     slope link nor structured light keep h0 and do not count in the mean adjustment.
 
+    Measured on the 256 x 256 test sphere (chi = 0.1 mm): with the paper's rule both stop after
+    10 sweeps, the paper's at 9.4 um RMS from the truth (structured light: 31 um), SOR's at
+    8.8 um, which is the minimizer's error (paper: 2.6 um RMS from the minimizer, SOR: 0.16 um);
+    to come within 0.01 um of the minimizer the paper's sweep needs ~350 sweeps, SOR 19.  ``scripts/bench_fusion.py`` measures the 2448 x 2048 case.
+
     References
     ----------
     .. [1] Hahn, Baldwin & Duncan, Applied Optics 46 (2007), Section 3C, Eq. 9-15.
@@ -1320,6 +1351,7 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
     min_sweeps = _check_int(min_sweeps, "min_sweeps", 0)
     max_sweeps = _check_int(max_sweeps, "max_sweeps", max(min_sweeps, 1))
     median_size = _check_median_size(median_size)
+    block = _check_int(block, "block", 2)
     energy_every = _check_int(energy_every, "energy_every", 0)
     p = _problem(normals, h_sl, pitch_mm, valid)
     chi = p.chi
@@ -1332,7 +1364,7 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
         raise ValueError("h_sl has no finite value")
 
     h_sl_f = median_filter_sl(p.h_sl, median_size)
-    h0 = fried_block_start(normals, h_sl_f, chi, block, valid=valid)
+    h0 = _fried_start(_fried_prepare(normals, h_sl_f, chi, block, valid, p.slopes, p.usable))
     pf = _Problem(slopes=p.slopes, usable=p.usable, h_sl=h_sl_f, chi=chi)
     solver = _Solver(h0, pf)
     n_active = max(solver.n_active, 1)
@@ -1341,16 +1373,17 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
         return energy_every > 0 and n % energy_every == 0
 
     history = []
-    energy_start = None
+    energy_start = None if wants_energy(0) else solver.energy()   # else from the first sweep
     converged = False
     runtime.sync()
     t0 = time.perf_counter()
     for n in range(1, max_sweeps + 1):
         total, e_prev = solver.sweep(method, omega, with_energy=wants_energy(n - 1))
-        if n == 1:
-            energy_start = e_prev
-        elif e_prev is not None:
-            history[-1]["energy"] = e_prev
+        if e_prev is not None:                     # E(h_(n-1)), computed by this sweep
+            if n == 1:
+                energy_start = e_prev
+            else:
+                history[-1]["energy"] = e_prev
         mean = total / n_active
         history.append({"sweep": n, "mean_adjustment_mm": mean, "energy": None})
         if n >= min_sweeps and mean < tol:
@@ -1359,9 +1392,6 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
     history[-1]["energy"] = solver.energy()
     runtime.sync()
     seconds = time.perf_counter() - t0
-    if energy_start is None:
-        s0 = _Solver(h0, pf)
-        energy_start = s0.energy()
     height = solver.height()
     return FusionResult(
         height=height, h0=h0, h_sl_filtered=h_sl_f, sweeps=len(history), history=tuple(history),

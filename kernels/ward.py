@@ -16,6 +16,19 @@ Intensities are the pipeline's corrected, reflectance-normalized intensities I =
 for cos_i = n.L > 0 (else 0); the lobe is 0 where n.H <= 0.  H = L + V (unnormalized),
 tan^2 d = |H x n|^2 / (H.n)^2, cos_r = n_z; both cosines are clamped to >= MIN_COS (1e-3) inside
 the square root.  This is :func:`kernels.brdf.ward_shading`.
+
+Public functions:
+
+* :func:`ward_photometric_stereo`: the alternation of the paper (BRDF fit with the normals
+  fixed, normal search with the BRDF fixed), with a profiled fit and a start scan;
+* :func:`fit_ward_brdf`: (rho_L, rho_s, beta) by bounded Levenberg-Marquardt (Taichi reduction,
+  host LM in float64), with uncertainties and a lobe-detection verdict;
+* :func:`ward_normal_search` (Taichi) and :func:`ward_normal_search_reference` (numpy): per-pixel
+  normals by a hemisphere grid and LM in slope coordinates;
+* :func:`ward_intensity`, :func:`hemisphere_grid`: the numpy model and the search grid.
+
+``mode="global"`` is the paper's BRDF, constant over the object; ``mode="per_pixel"`` gives every
+pixel its own diffuse coefficient (solved in closed form) with a global lobe.
 """
 
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
@@ -84,10 +97,16 @@ FIT_MAX_PIXELS = 200_000
 row-major order (deterministic); the normal search always runs on every valid pixel."""
 SCAN_BETAS = tuple(float(b) for b in np.geomspace(0.05, 0.6, 6))
 SCAN_PEAK_RATIOS = (0.1, 0.3, 1.0, 3.0)
-SCAN_MAX_PIXELS = 4096
+SCAN_DIFFUSE_FRACTIONS = (0.2, 0.35, 0.5, 0.7, 0.9)
+SCAN_MAX_PIXELS = 1024
 """The alternation's start scan: BRDF candidates beta in SCAN_BETAS, rho_s = R 4 beta^2 Q (lobe
-peak R times the median Lambertian albedo Q) for R in SCAN_PEAK_RATIOS, and rho_s = 0, scored by
-the normal search on at most SCAN_MAX_PIXELS of the fit pixels."""
+peak R times the median Lambertian albedo Q) for R in SCAN_PEAK_RATIOS, rho_L = F Q for F in
+SCAN_DIFFUSE_FRACTIONS (global mode), and rho_s = 0, each scored by the normal search on at most
+SCAN_MAX_PIXELS of the fit pixels (121 candidates in global mode, 25 per pixel)."""
+COARSE_MAX_PIXELS = 4096
+COARSE_MAX_ITERATIONS = 10
+"""The alternation from the scan's BRDF on at most COARSE_MAX_PIXELS of the fit pixels, its fit
+profiled over the whole normal search, before the alternation on all pixels."""
 LOBE_SIGMAS = 3.0
 LOBE_MIN_IMPROVEMENT = 0.01
 """The specular lobe counts as observed when rho_s > LOBE_SIGMAS * sigma(rho_s) and the Ward fit
@@ -102,8 +121,8 @@ _BIG = 3.0e38           # "no candidate yet" (float32 max is 3.4e38)
 
 # BRDF fit (host LM, float64).
 _FIT_MAX_ITERATIONS = 100
-_FIT_FTOL = 1e-10       # relative psi decrease that ends the fit
-_FIT_XTOL = 1e-9        # relative parameter step that ends the fit
+_FIT_FTOL = 1e-9        # relative psi decrease that ends the fit
+_FIT_XTOL = 1e-7        # relative parameter step that ends the fit
 _FIT_RUNS = 16          # pixel runs per thread in the fit's reductions
 _ACC_SIZE = 13          # psi, A00 A01 A02 A11 A12 A22, g0 g1 g2, n_obs, sum_a, n_pix
 _LIGHT_UNIT_TOL = 1e-3
@@ -187,8 +206,10 @@ class WardResult:
     albedo: np.ndarray
     """(H, W) float32 diffuse coefficient (rho_L, or per pixel); 0 where invalid."""
     params: dict
-    """rho_L, rho_s, beta, sigma_rho_L, sigma_rho_s, sigma_beta of the last BRDF fit, plus psi and
-    psi_lambertian of that fit."""
+    """Floats: rho_L, rho_s, beta, sigma_rho_L, sigma_rho_s, sigma_beta of the last BRDF fit (in
+    per_pixel mode rho_L is the mean diffuse coefficient and sigma_rho_L NaN), psi and
+    psi_lambertian of that fit, and scan_rho_s, scan_beta: the start BRDF found by the scan and
+    the coarse alternation (0 and NaN when the scan chose no lobe or was off)."""
     lobe_observed: bool
     """False: the last fit found no significant specular lobe; normals are the input ones."""
     history: list
@@ -351,10 +372,13 @@ def _prepare_kernel(images: ti.types.ndarray(dtype=ti.f32, ndim=3),
 # ----------------------------------------------------------------------------------------------
 # Taichi: the normal search
 # ----------------------------------------------------------------------------------------------
-# A thread takes a run of `lanes` adjacent pixels of a row (32 on CPU backends, so that LLVM
-# vectorizes the grid loop across pixels; 1 on GPU backends).  Per pixel:
+# A thread takes a run of `lanes` adjacent pixels of a row (32 on CPU backends, 1 on GPU
+# backends).  Every loop over a run's pixels is innermost with the constant trip count `lanes`
+# (obs is padded to a multiple of it), so that LLVM vectorizes it across pixels; the model's
+# exp is a polynomial for the same reason.  Per pixel:
 #   1. grid: psi of every grid direction from a precomputed (G, K) table of the model (in
-#      per_pixel mode the tables D and rho_s S, the diffuse coefficient in closed form);
+#      per_pixel mode the tables D and rho_s S, the diffuse coefficient in closed form), the
+#      observations taken _K_BLOCK at a time; n_grid = 0 skips it (the fit's profile);
 #   2. the start normal (init_normals) as one more candidate;
 #   3. LM in slope coordinates (p, q) (and the diffuse coefficient a in per_pixel mode) from the
 #      best candidate, n_steps steps, a step kept only when it lowers psi.
@@ -406,7 +430,12 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
     acc0 = zero
     acc1 = zero
     acc2 = zero
-    for g in range(n_grid):
+    # Global mode scores two grid directions per pass (g and g2 = g + 1, into acc0 and acc1):
+    # each observation loaded once for both.
+    g_step = 1 if ti.static(per_pixel_diffuse) else 2
+    for gb in range((n_grid + g_step - 1) // g_step):
+        g = gb * g_step
+        g2 = ti.min(g + 1, n_grid - 1)
         for t in range(lanes):
             acc0[t] = 0.0
             acc1[t] = 0.0
@@ -432,11 +461,16 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
             else:
                 for t in range(lanes):
                     ssq = 0.0
+                    ssq2 = 0.0
                     for u in ti.static(range(_K_BLOCK)):
                         o = obs[k0 + u, i, j0 + t]
-                        r = o - ti.select(o > 0.0, tab_a[g, k0 + u], 0.0)
+                        lit = o > 0.0
+                        r = o - ti.select(lit, tab_a[g, k0 + u], 0.0)
+                        r2 = o - ti.select(lit, tab_a[g2, k0 + u], 0.0)
                         ssq += r * r
+                        ssq2 += r2 * r2
                     acc0[t] += ssq
+                    acc1[t] += ssq2
         for t in range(lanes):
             val = acc0[t]
             a = rho_L
@@ -448,6 +482,10 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
             best[t] = ti.select(better, val, best[t])
             best_g[t] = ti.select(better, g, best_g[t])
             best_a[t] = ti.select(better, a, best_a[t])
+            if ti.static(not per_pixel_diffuse):
+                better2 = acc1[t] < best[t]
+                best[t] = ti.select(better2, acc1[t], best[t])
+                best_g[t] = ti.select(better2, g2, best_g[t])
 
     # 2. The start normal as a candidate.
     cp = zero
@@ -1069,8 +1107,8 @@ def _np_value(m, lights, ib2):
     cross = np.cross(H.reshape((L.shape[0],) + (1,) * (m.ndim - 1) + (3,)), m)
     mh_safe = np.where(lobe, mh, 1.0)
     tan2 = np.sum(cross ** 2, axis=-1) / mh_safe ** 2
-    spec = np.exp(-tan2 * ib2) * (0.25 * ib2) / np.sqrt(np.maximum(ci, MIN_COS)
-                                                       * np.maximum(cr, MIN_COS))
+    spec = np.exp(-tan2 * ib2) * (0.25 * ib2) / np.sqrt(
+        np.maximum(ci, MIN_COS) * np.maximum(cr, MIN_COS))
     return np.where(lit, ci, 0.0), np.where(lobe, spec * ci, 0.0), np.where(lobe, tan2, 0.0)
 
 
@@ -1091,8 +1129,8 @@ def _np_slope_model(p, q, a, rho_s, ib2, lights):
     cz = hy * p - hx * q
     imh = 1.0 / np.where(lobe, mh, 1.0)
     tan2 = (cx * cx + cy * cy + cz * cz) * imh * imh
-    spec = np.exp(-tan2 * ib2) * (0.25 * ib2) / np.sqrt(np.maximum(ci, MIN_COS)
-                                                       * np.maximum(cr, MIN_COS))
+    spec = np.exp(-tan2 * ib2) * (0.25 * ib2) / np.sqrt(
+        np.maximum(ci, MIN_COS) * np.maximum(cr, MIN_COS))
     dci_p = -(lx + ci * p * ir) * ir
     dci_q = -(ly + ci * q * ir) * ir
     dt_p = 2.0 * imh * imh * (cz * hy - cy * hz) + 2.0 * tan2 * hx * imh
@@ -1331,9 +1369,15 @@ def ward_normal_search(images, lights, init_normals, valid, rho_L, rho_s, beta, 
     The grid costs G * K multiply-adds per pixel against a (G, K) table of the model that does
     not depend on the pixel (``global``); in ``per_pixel`` mode the tables are D = max(0, n.L)
     and rho_s S and each candidate's a is max(0, sum w D (I - rho_s S) / sum w D^2).  Slopes
-    are kept within tan(MAX_TILT_DEG).  On CPU backends a thread takes 32 adjacent pixels of
-    a row, so that LLVM vectorizes the grid loop across pixels.
-    :func:`ward_normal_search_reference` is the same search in numpy float64.
+    are kept within tan(MAX_TILT_DEG).  The LM damping starts at 1e-3 (Marquardt, relative to
+    diag(J^T J)), x0.2 after a kept step, x10 after a rejected one.  On CPU backends a thread
+    takes 32 adjacent pixels of a row, so that LLVM vectorizes every pass across pixels (one
+    pixel per thread on GPU backends).  :func:`ward_normal_search_reference` is the same
+    search in numpy float64.
+
+    A pixel whose psi has several minima can be left in a wrong one when the grid misses the
+    right one's basin: GRID_SIZE = 640 leaves none on the tests' noise-free Ward sphere; a
+    narrower lobe needs a finer grid (``grid``).
 
     References
     ----------
@@ -1373,11 +1417,11 @@ def ward_normal_search_reference(images, lights, init_normals, valid, rho_L, rho
     psi = np.zeros((height, width))
     if ok.any():
         # The kernel's parameters are float32: use the same values.
-        f32 = lambda x: float(np.float32(x))  # noqa: E731
+        rho_L32, rho_s32 = float(np.float32(rho_L)), float(np.float32(rho_s))
+        beta32 = 1.0 / math.sqrt(float(np.float32(1.0 / beta ** 2)))
         n, a, p = _reference_search(obs[:, ok], start[ok], lights32.astype(np.float64),
                                     directions.astype(np.float32).astype(np.float64),
-                                    f32(rho_L), f32(rho_s), 1.0 / math.sqrt(f32(1 / beta ** 2)),
-                                    per_pixel, n_steps)
+                                    rho_L32, rho_s32, beta32, per_pixel, n_steps)
         normals[ok], albedo[ok], psi[ok] = n, a, p
     return WardNormals(normals=normals.astype(np.float32), albedo=albedo.astype(np.float32),
                        psi=psi.astype(np.float32), n_used=np.where(valid, n_used, 0),
@@ -1427,7 +1471,8 @@ class _FitProblem:
     pixels that have no usable observation, Kp padded like the search's obs.
     """
 
-    def __init__(self, obs_c, normals_c, lights32, per_pixel, profile_steps=0):
+    def __init__(self, obs_c, normals_c, lights32, per_pixel, profile_steps=0,
+                 profile_grid=None):
         self.obs, self.start, self.valid = _compact(obs_c, normals_c)
         n_pix = obs_c.shape[1]
         self.obs2 = self.obs[:, 0, :]
@@ -1436,6 +1481,7 @@ class _FitProblem:
         self.lights = _pad_lights(lights32)
         self.per_pixel = per_pixel
         self.profile_steps = profile_steps
+        self.profile_grid = profile_grid     # (G, 3) directions: the profile searches the grid
         self.n_pix = n_pix
         self.evaluations = 0
         self._work = None
@@ -1445,18 +1491,20 @@ class _FitProblem:
 
         Normals fixed (_fit_kernel), or with profile_steps > 0 (and ``profile``) the profile:
         each pixel's normal (and a) re-optimized for theta by profile_steps LM steps of the
-        normal search from the stored normals, then the reduced normal equations
-        (_schur_kernel).
+        normal search from the stored normals (after the grid too, with ``profile_grid``),
+        then the reduced normal equations (_schur_kernel).
         """
         acc = np.zeros(_ACC_SIZE, np.float64)
         ib2 = float(np.float32(math.exp(-2.0 * theta[2])))
         if self.n_pix and profile and self.profile_steps > 0:
             beta = math.exp(theta[2])
-            plan = _search_plan(_POLE, self.lights32, theta[0], theta[1], beta, self.per_pixel,
+            grid = _POLE if self.profile_grid is None else self.profile_grid
+            plan = _search_plan(grid, self.lights32, theta[0], theta[1], beta, self.per_pixel,
                                 self.profile_steps)
             if self._work is None:
                 self._work = _empty_normals(1, self.obs.shape[2], None, None)
-            _launch_search(self.obs, self.valid, self.start, plan, self._work, use_grid=False)
+            _launch_search(self.obs, self.valid, self.start, plan, self._work,
+                           use_grid=self.profile_grid is not None)
             normals_t = np.ascontiguousarray(self._work.normals[0].T)
             _schur_kernel(self.obs2, normals_t, self._work.albedo[0], self.lights,
                           plan.rho_L, plan.rho_s, plan.ib2, _FIT_RUNS, acc,
@@ -1668,6 +1716,12 @@ def fit_ward_brdf(images, lights, normals, valid, *, mode="global", shadow_fract
         The beta grid.  Default BETA_GRID (0.05 ... 0.6, 16 values, log spaced).
     initial : (rho_L, rho_s, beta), optional
         One more start (e.g. the previous iteration's fit), used when its psi is lower.
+    profile_steps : int
+        0 (default): normals fixed.  > 0: the profile, each pixel's normal (and diffuse
+        coefficient) re-optimized for every trial BRDF by this many LM steps of the normal
+        search from ``normals``; the LM step uses the reduced (Schur complement) normal
+        equations, the normals eliminated to first order (variable projection).  What the
+        alternation uses (PROFILE_STEPS).
 
     Returns
     -------
@@ -1681,11 +1735,25 @@ def fit_ward_brdf(images, lights, normals, valid, *, mode="global", shadow_fract
     Notes
     -----
     psi, J^T J and J^T r come from one Taichi reduction over the fitted pixels (float32 per
-    pixel, float64 sums); the LM step runs on the host in float64.  Standard errors are
-    sqrt(diag((J^T J)^-1) psi / (N - n_params)) at the optimum, n_params = 3 (global) or
-    2 + pixels (per_pixel); sigma_beta = beta sigma(log beta) and is inf when rho_s = 0.
-    ``lobe_observed`` is rho_s > LOBE_SIGMAS sigma(rho_s) and psi below psi_lambertian by more
-    than LOBE_MIN_IMPROVEMENT of it.
+    pixel, float64 per-thread and global sums: 1e7 terms lose no more than the float32
+    rounding of a pixel's K-term sums); the bounded LM step runs on the host in float64
+    (active bounds held fixed, up to 100 iterations, relative psi decrease < 1e-9 or step
+    < 1e-7 ends it).  The beta grid's starts need no LM: for fixed beta the model is linear
+    in (rho_L, rho_s), and the reduction evaluated at rho = 0 returns that problem's Gram
+    matrix and right-hand side; non-negative least squares by enumerating the active sets.
+
+    Standard errors are sqrt(diag((J^T J)^-1) psi / (N - n_params)) at the optimum, N the
+    usable observations, n_params = 3 (global) or 2 + pixels (per_pixel), plus 2 per pixel
+    when profiled (J^T J then the reduced matrix: the normals' uncertainty included);
+    sigma_beta = beta sigma(log beta) and is inf when rho_s = 0 (beta undetermined).  With
+    subsampling they are those of the fitted subsample.  ``lobe_observed`` is
+    rho_s > LOBE_SIGMAS sigma(rho_s) and psi below psi_lambertian (the best fit with
+    rho_s = 0) by more than LOBE_MIN_IMPROVEMENT of it.
+
+    References
+    ----------
+    .. [1] E. Hahn, J. Baldwin, P. Duncan, Applied Optics 46 (2007), Section 3A, Eq. 4-5.
+    .. [2] G. J. Ward, "Measuring and modeling anisotropic reflection", SIGGRAPH 1992.
     """
     per_pixel = _check_mode(mode)
     images32 = _check_images(images)
@@ -1716,20 +1784,22 @@ def _usable_normals(normals32) -> np.ndarray:
 # Public API: the alternation
 # ----------------------------------------------------------------------------------------------
 
-def _brdf_scan(obs_c, normals_c, lights32, directions, n_steps):
+def _brdf_scan(obs_c, normals_c, lights32, directions, n_steps, per_pixel):
     """Pick a start BRDF for the alternation by scoring a coarse BRDF grid with the normal
     search.
 
-    Starting from Lambertian normals a fit can miss a strong lobe entirely: the Lambertian
-    normals tilt toward the highlights and absorb it (on a relief of small tilts the fit
-    returns rho_s = 0 at a psi 200x that of the true BRDF).  So each candidate (rho_s, beta),
-    rho_s = R 4 beta^2 Q with Q the median Lambertian albedo and R in SCAN_PEAK_RATIOS, beta in
-    SCAN_BETAS, and the Lambertian candidate rho_s = 0 are scored by sum psi after the full
-    normal search (grid and LM) with a per-pixel diffuse coefficient (so that rho_L needs no
-    grid of its own) on the given pixels (at most SCAN_MAX_PIXELS of the fit pixels).
+    From Lambertian normals the alternation can miss a strong lobe, or settle in a wrong
+    minimum: the Lambertian normals tilt toward the highlights and absorb the lobe (on a relief
+    of small tilts a fit from them returns rho_s = 0 at a psi 200x that of the true BRDF).  So
+    BRDF candidates are scored by sum psi after the full normal search (grid and LM) on the
+    given pixels (at most SCAN_MAX_PIXELS of the fit pixels): beta in SCAN_BETAS, rho_s =
+    R 4 beta^2 Q (the lobe's peak R times the median Lambertian albedo Q) for R in
+    SCAN_PEAK_RATIOS, rho_L = F Q for F in SCAN_DIFFUSE_FRACTIONS (global mode; per_pixel mode
+    searches with the per-pixel diffuse coefficient instead), and the Lambertian candidate
+    rho_s = 0.
 
-    Returns (rho_L, rho_s, beta) of the best candidate, rho_L the median of its per-pixel
-    diffuse coefficients, or None when the Lambertian candidate is within
+    Returns (rho_L, rho_s, beta) of the best candidate (per_pixel: rho_L the median of its
+    per-pixel coefficients), or None when the Lambertian candidate is within
     LOBE_MIN_IMPROVEMENT of the best.
     """
     n_obs, n_pix = obs_c.shape
@@ -1743,18 +1813,49 @@ def _brdf_scan(obs_c, normals_c, lights32, directions, n_steps):
         return None
     obs, start, valid = _compact(obs_c, normals_c)
     work = _empty_normals(1, obs.shape[2], None, None)
-    candidates = [(0.0, BETA_GRID[0])] + [(ratio * 4 * b * b * q, b) for b in SCAN_BETAS
-                                          for ratio in SCAN_PEAK_RATIOS]
+    fractions = (1.0,) if per_pixel else SCAN_DIFFUSE_FRACTIONS
+    candidates = [(q, 0.0, BETA_GRID[0])] + [
+        (f * q, r * 4 * b * b * q, b) for b in SCAN_BETAS for r in SCAN_PEAK_RATIOS
+        for f in fractions]
     scores = []
-    for rho_s, beta in candidates:
-        plan = _search_plan(directions, lights32, 0.0, rho_s, beta, True, n_steps)
+    for rho_L, rho_s, beta in candidates:
+        plan = _search_plan(directions, lights32, rho_L, rho_s, beta, per_pixel, n_steps)
         _launch_search(obs, valid, start, plan, work)
         scores.append((float(np.sum(work.psi[0, :n_pix], dtype=np.float64)),
                        float(np.median(work.albedo[0, :n_pix]))))
     best = int(np.argmin([sc[0] for sc in scores]))
     if best == 0 or scores[best][0] > (1 - LOBE_MIN_IMPROVEMENT) * scores[0][0]:
         return None
-    return scores[best][1], candidates[best][0], candidates[best][1]
+    rho_L = scores[best][1] if per_pixel else candidates[best][0]
+    return rho_L, candidates[best][1], candidates[best][2]
+
+
+def _coarse_alternation(obs_c, normals_c, lights32, directions, n_steps, per_pixel,
+                        profile_steps, theta, tol):
+    """The alternation on the scan's pixels from the scan's BRDF: normal search, then a fit
+    whose profile searches the whole grid (basin changes happen inside the fit, affordable on
+    SCAN_MAX_PIXELS pixels), until the parameters change by less than ``tol``.
+
+    Returns (rho_L, rho_s, beta), or None when a fit finds no lobe.
+    """
+    obs, start, valid = _compact(obs_c, normals_c)
+    n_pix = obs_c.shape[1]
+    work = _empty_normals(1, obs.shape[2], None, None)
+    for _ in range(COARSE_MAX_ITERATIONS):
+        plan = _search_plan(directions, lights32, theta[0], theta[1], theta[2], per_pixel,
+                            n_steps)
+        _launch_search(obs, valid, start, plan, work)
+        problem = _FitProblem(obs_c, work.normals[0, :n_pix], lights32, per_pixel,
+                              max(profile_steps, 1), profile_grid=directions)
+        fit = _fit(problem, BETA_GRID, theta)
+        if not fit.lobe_observed:
+            return None
+        new = (fit.rho_L, fit.rho_s, fit.beta)
+        done = np.all(np.abs(np.subtract(new, theta)) <= tol * np.abs(theta))
+        theta = new
+        if done:
+            break
+    return theta
 
 
 def _lambertian_albedo(obs, normals32, lights32, valid, per_pixel, rho_L):
@@ -1777,10 +1878,10 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
                             profile_steps=PROFILE_STEPS, scan=True) -> WardResult:
     """Ward photometric stereo (paper Section 3A): alternate BRDF fit and normal search.
 
-    Each iteration fits the BRDF with the normals fixed (:func:`fit_ward_brdf`), then searches
-    every valid pixel's normal with the BRDF fixed (:func:`ward_normal_search`), until rho_L,
-    rho_s and beta all change by less than ``tol`` (relative) from one fit to the next, or
-    ``max_iterations`` fits.
+    Each iteration fits the BRDF (:func:`fit_ward_brdf`), then searches every valid pixel's
+    normal with the BRDF fixed (:func:`ward_normal_search`), until rho_L, rho_s and beta all
+    change by less than ``tol`` (relative) from one fit to the next, or ``max_iterations``
+    fits.
 
     Parameters
     ----------
@@ -1800,15 +1901,25 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     tol : float
         Relative change of every parameter that ends the alternation (paper: 0.1%).
     max_iterations : int
-        Most BRDF fits.
+        Most BRDF fits on all pixels.
     grid, gn_steps :
         Of the normal search.
     max_fit_pixels : int
         Of the BRDF fit (subsampling).
+    profile_steps : int
+        LM steps re-optimizing each pixel's normal for every trial BRDF inside the fit
+        (default PROFILE_STEPS); 0 keeps the normals fixed in the fit, as the paper.
+    scan : bool
+        Choose the start BRDF by a coarse scan scored with the normal search, and run the
+        alternation on a few thousand pixels first (default).  False starts from the fit on
+        the input normals, as the paper.
 
     Returns
     -------
     WardResult
+        ``params`` also holds ``psi`` and ``psi_lambertian`` of the last fit and the start
+        BRDF of the scan and coarse alternation, ``scan_rho_s`` (0 when the scan chose no
+        lobe or was off) and ``scan_beta``.
 
     Raises
     ------
@@ -1817,13 +1928,44 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
 
     Notes
     -----
+    Two departures from the paper's plain alternation, both measured on rendered Ward scenes
+    (the tests):
+
+    * The fit profiles the normals (``profile_steps``): for every trial BRDF each fitted
+      pixel's normal (and diffuse coefficient) is re-optimized by a few LM steps of the normal
+      search, and the LM step uses the reduced normal equations with the normals eliminated
+      (variable projection).  Alternating with the normals fixed converges linearly in a
+      narrow valley: on the tests' Ward sphere 37 iterations to reach the truth, 10 leave
+      rho_s 77 % off; profiled, 2-4.
+    * The start (``scan``): from Lambertian normals, which tilt toward the highlights and
+      absorb much of the lobe, the fit can find no lobe at all (a relief of small tilts:
+      rho_s = 0 at 200x the true BRDF's psi) or settle in a wrong minimum.  So BRDF
+      candidates (121 in global mode, 25 per pixel; see _brdf_scan) are scored by the full
+      normal search on SCAN_MAX_PIXELS pixels, and the alternation first runs from the best
+      on COARSE_MAX_PIXELS pixels with fits profiled over the whole search, where basin
+      changes are cheap.  Its result seeds a full normal search, then the alternation on
+      all pixels starts.
+
     When a fit finds no significant lobe (``WardFit.lobe_observed`` False), the alternation
     stops and returns the input normals with the Lambertian diffuse coefficient (global rho_L
     of the rho_s = 0 fit, or per pixel sum w D I / sum w D^2) and ``lobe_observed`` False: the
     caller keeps the Lambertian result.  ``params`` still reports that Ward fit (the evidence).
     In ``per_pixel`` mode rho_L is the mean per-pixel diffuse coefficient of the fit pixels.
     The usable observations are computed once and shared by all fits and searches.  Each fit
-    after the first also tries the previous fit as a start.
+    also tries the previous fit (or the scan's BRDF) as a start.
+
+    Limits (measured): the grid must resolve the lobe: with beta = 0.1 (narrower than the
+    ~9 deg between the half vectors of the paper's ring) even the true BRDF's search errs by
+    ~4 deg on a relief and rho_s comes out half its value.  ``per_pixel`` mode needs a range
+    of tilts: on a relief of small tilts (median ~10 deg) the diffuse coefficient and the
+    lobe trade off (the per-pixel search with the true BRDF errs by ~10 deg there); on a
+    sphere it recovers albedo and lobe.
+
+    References
+    ----------
+    .. [1] E. Hahn, J. Baldwin, P. Duncan, Applied Optics 46 (2007), Section 3A, Eq. 4-5.
+    .. [2] G. H. Golub, V. Pereyra, "Separable nonlinear least squares: the variable
+       projection method and its applications", Inverse Problems 19 (2003) R1-R26.
     """
     per_pixel = _check_mode(mode)
     images32 = _check_images(images)
@@ -1854,7 +1996,12 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     if scan:
         sub = idx[_fit_subsample(np.ones(idx.size, bool), SCAN_MAX_PIXELS)]
         scanned = _brdf_scan(_gather_obs(obs, sub, n_obs, width), start.reshape(-1, 3)[sub],
-                             lights32, directions, n_steps)
+                             lights32, directions, n_steps, per_pixel)
+        if scanned is not None:
+            sub = idx[_fit_subsample(np.ones(idx.size, bool), COARSE_MAX_PIXELS)]
+            scanned = _coarse_alternation(_gather_obs(obs, sub, n_obs, width),
+                                          start.reshape(-1, 3)[sub], lights32, directions,
+                                          n_steps, per_pixel, profile_steps, scanned, tol)
     if scanned is not None:
         # The scan's BRDF found a lobe: start the alternation from its normal map.
         plan = _search_plan(directions, lights32, scanned[0], scanned[1], scanned[2],

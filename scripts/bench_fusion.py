@@ -1,7 +1,7 @@
 """Benchmark of the fusion sweeps (paper Eq. 9-15) and of the whole fusion (not a test).
 
     python -m scripts.bench_fusion [--arch cpu] [--height 2048 --width 2448] [--repeats 10]
-                                   [--omega 1.85] [--json out.json]
+                                   [--fuse-repeats 3] [--omega 1.6] [--json out.json]
 
 1. Sweep throughput, Mpx*sweeps/s, after a warm-up launch (compile or cache load, reported
    apart), ``runtime.sync()`` inside the timed region, the cases interleaved round by round:
@@ -14,7 +14,9 @@
    structured light blurred over ~3 px, 10 um noise, holes in the grooves), each with the
    paper's stop rule (mean adjustment < chi/100 after >= 10 sweeps) and with a tight one
    (chi/10^4), and the RMS error of each final surface against the truth and against the
-   converged minimizer of the energy (a long SOR run).
+   converged minimizer of the energy (a long SOR run).  Sweep time (the loop of sweeps, energy
+   recorded every sweep as by default) and total time (median filter, Fried start, set-up,
+   sweeps, read-back) are medians over ``--fuse-repeats`` runs.
 3. Sweeps each method needs, from the same h0 and without a stop rule, to come within
    3, 1, 0.3, 0.1, 0.03, 0.01 um RMS of that minimizer, and the sweep time this takes (sweeps x
    the median sweep time of part 1).
@@ -209,6 +211,8 @@ def main(argv=None):
     ap.add_argument("--pitch", type=float, default=PAPER_PITCH_MM, help="chi, mm")
     ap.add_argument("--repeats", type=int, default=10, help="timed sweeps of each case")
     ap.add_argument("--omega", type=float, default=fusion.DEFAULT_OMEGA)
+    ap.add_argument("--fuse-repeats", type=int, default=3,
+                    help="runs of each fuse_height case (median time reported)")
     ap.add_argument("--reference-sweeps", type=int, default=600,
                     help="SOR sweeps for the converged minimizer (0 skips the comparison)")
     ap.add_argument("--reach-max-sweeps", type=int, default=1500,
@@ -263,12 +267,18 @@ def main(argv=None):
     runs = {}
     for rule, tol in (("chi/100", chi / 100), ("chi/1e4", chi / 1e4)):
         for method in fusion.METHODS:
-            print(f"fuse_height method={method} tol={rule} ...", flush=True)
-            res = fusion.fuse_height(normals, h_sl, chi, valid, method=method, omega=args.omega,
-                                     tol=tol, max_sweeps=5000)
+            print(f"fuse_height method={method} tol={rule}, {args.fuse_repeats} runs ...",
+                  flush=True)
+            results = [fusion.fuse_height(normals, h_sl, chi, valid, method=method,
+                                          omega=args.omega, tol=tol, max_sweeps=5000)
+                       for _ in range(args.fuse_repeats)]
+            res = results[0]
+            sweep_s = [r.seconds for r in results]
+            total_s = [r.seconds_total for r in results]
             row = {"method": method, "tol_rule": rule, "tol_mm": tol, "sweeps": res.sweeps,
-                   "converged": res.converged, "sweep_seconds": res.seconds,
-                   "total_seconds": res.seconds_total,
+                   "converged": res.converged, "sweep_seconds": float(np.median(sweep_s)),
+                   "sweep_seconds_min": min(sweep_s), "sweep_seconds_max": max(sweep_s),
+                   "total_seconds": float(np.median(total_s)),
                    "energy": res.history[-1]["energy"],
                    "rms_vs_truth_um": rms_um(res.height, truth, inner),
                    "rms_h0_vs_truth_um": rms_um(res.h0, truth, inner)}

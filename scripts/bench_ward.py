@@ -1,25 +1,30 @@
 """Benchmark of the Ward BRDF kernels (not a test).
 
-    python -m scripts.bench_ward [--arch cpu] [--size 1024] [--k 12] [--repeats 5]
-                                 [--fit-repeats 3] [--scipy-pixels 200] [--json out.json]
+    python -m scripts.bench_ward [--arch cpu] [--size 1024] [--k 12] [--mode global]
+                                 [--repeats 5] [--fit-repeats 3] [--alternation-repeats 1]
+                                 [--scipy-pixels 200] [--json out.json]
 
-Scene: a size x size relief (a dome with bumps, tilts up to ~70 deg) rendered with the Ward model
-of the simulated "ballbearing" (rho_L 0.22, rho_s 0.15, beta 0.25) under the paper's ring of K
-lights (polar 35.8 deg), 0.5 % Gaussian noise, Lambertian start from ``lambertian_stereo``.
+Scene: a size x size relief (a dome with bumps; tilts mostly below 30 deg, where the lobe
+dominates and the Lambertian start is ~30 deg off) rendered with the Ward model of the simulated
+"ballbearing" (rho_L 0.22, rho_s 0.15, beta 0.25) under the paper's ring of K lights (polar
+35.8 deg), 0.5 % Gaussian noise, Lambertian start from ``lambertian_stereo``.
 
 Times, after a warm-up call (compile or cache load included, reported apart), with
 ``runtime.sync()`` inside the timed region, median / min / max over the repeats:
 
 * ``ward_normal_search``: the public wrapper (checks, usable observations, grid table, kernel);
-* ``search kernel only``: the kernel on prepared inputs into preallocated outputs;
+* ``search kernel only``: the kernel on prepared inputs into preallocated outputs (the two
+  interleaved round by round: a shared machine's slow spells hit both alike);
 * ``fit_ward_brdf``: the LM fit of (rho_L, rho_s, beta) with the normals fixed (the Lambertian
   start), on at most FIT_MAX_PIXELS of the pixels;
 * ``fit_ward_brdf profiled``: the same with the normals re-optimized per trial BRDF (the
   alternation's fit, ``profile_steps=PROFILE_STEPS``);
 * ``ward_photometric_stereo``: the whole alternation, once (``--alternation-repeats``);
 * ``scipy least_squares``: beside them, on ``--scipy-pixels`` of the same pixels, a per-pixel
-  normal search with the same grid (numpy) and scipy.optimize.least_squares from its best
-  direction: ms per pixel and the implied Mpx/s.  Skipped, with a message, without scipy.
+  normal search (global mode, the true BRDF) with the same grid (numpy) and
+  scipy.optimize.least_squares ("lm", analytic Jacobian) from its best direction: ms per
+  pixel, the implied Mpx/s, and its angle to the kernel's normals.  Skipped, with a message,
+  without scipy (imported only there).
 
 Targets (from the issue): normal search >= 0.5 Mpx/s for K = 12 on the 2-core CPU; LM fit on
 1 Mpx <= 3 s.
@@ -61,9 +66,9 @@ def relief_scene(size, k, seed=0):
         cx, cy = rng.uniform(0, 1, 2)
         s = rng.uniform(0.01, 0.05)
         h += rng.uniform(-1, 1) * 0.6 * s * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s * s))
-    hy, hx = np.gradient(h, 1.0 / size)
-    # x = +column, y = -row: dh/dy = -dh/drow
-    n = np.stack([-hx, hy, np.ones_like(h)], axis=-1)
+    d_row, d_col = np.gradient(h, 1.0 / size)
+    # x = +column, y = -row: n = (-dh/dx, -dh/dy, 1) = (-dh/dcol, dh/drow, 1)
+    n = np.stack([-d_col, d_row, np.ones_like(h)], axis=-1)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     lights = ring_lights(k)
     images = ward.ward_intensity(n, lights, *BALLBEARING)
@@ -93,6 +98,24 @@ def time_case(name, fn, repeats, warm_up=True):
             "max_s": max(times), "repeats": len(times)}
 
 
+def time_interleaved(cases, repeats):
+    """As time_case for several cases, the timed runs interleaved round by round, so that a
+    slow spell of a shared machine hits all of them alike."""
+    first = {}
+    for name, fn in cases:
+        print(f"warming up {name} ...", flush=True)
+        first[name] = timed(fn)
+    print(f"timing {', '.join(n for n, _ in cases)}, {repeats} interleaved rounds ...",
+          flush=True)
+    times = {name: [] for name, _ in cases}
+    for _ in range(repeats):
+        for name, fn in cases:
+            times[name].append(timed(fn))
+    return {name: {"first_call_s": first[name], "median_s": float(np.median(t)),
+                   "min_s": min(t), "max_s": max(t), "repeats": len(t)}
+            for name, t in times.items()}
+
+
 def angle_deg(a, b):
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
@@ -100,7 +123,7 @@ def angle_deg(a, b):
                                  np.sum(a * b, axis=-1)))
 
 
-def scipy_search(images, lights, start, pixels, rho, grid):
+def scipy_search(images, lights, pixels, rho, grid):
     """Per-pixel normal search with scipy.optimize.least_squares: grid (numpy, the kernel's
     grid and rule), then least_squares on the slopes from the best grid direction.
 
@@ -180,6 +203,8 @@ def main(argv=None):
     ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
     ap.add_argument("--size", type=int, default=1024, help="image is size x size pixels")
     ap.add_argument("--k", type=int, default=12, help="number of lights / images")
+    ap.add_argument("--mode", default="global", choices=ward.MODES,
+                    help="BRDF mode of the search, the fits and the alternation")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs of the normal search")
     ap.add_argument("--fit-repeats", type=int, default=3, help="timed runs of each fit")
     ap.add_argument("--alternation-repeats", type=int, default=1,
@@ -203,34 +228,34 @@ def main(argv=None):
     # Prepared inputs for the bare kernel (what ward_normal_search does before launching).
     lights32 = lights.astype(np.float32)
     obs, n_used, v = ward._prepare_obs(images, valid, 0.1, None)
+    per_pixel = args.mode == "per_pixel"
     plan = ward._search_plan(ward.hemisphere_grid(ward.GRID_SIZE), lights32, rho_L, rho_s, beta,
-                             False, ward.GN_STEPS)
+                             per_pixel, ward.GN_STEPS)
     out = ward._empty_normals(size, size, n_used, v)
     holder = {}
 
-    rows = {}
-    rows["ward_normal_search"] = time_case(
-        "ward_normal_search",
-        lambda: holder.__setitem__("search", ward.ward_normal_search(
-            images, lights, lam.normals, valid, rho_L, rho_s, beta)), args.repeats)
-    rows["search kernel only"] = time_case(
-        "search kernel only", lambda: ward._launch_search(obs, v, lam.normals, plan, out),
-        args.repeats)
+    rows = time_interleaved([
+        ("ward_normal_search", lambda: holder.__setitem__("search", ward.ward_normal_search(
+            images, lights, lam.normals, valid, rho_L, rho_s, beta, mode=args.mode))),
+        ("search kernel only", lambda: ward._launch_search(obs, v, lam.normals, plan, out)),
+    ], args.repeats)
     for name in ("ward_normal_search", "search kernel only"):
         rows[name]["mpx_per_s"] = pixels / rows[name]["median_s"] / 1e6
         rows[name]["valid_mpx_per_s"] = n_valid / rows[name]["median_s"] / 1e6
     rows["fit_ward_brdf"] = time_case(
         "fit_ward_brdf", lambda: holder.__setitem__("fit", ward.fit_ward_brdf(
-            images, lights, lam.normals, valid)), args.fit_repeats)
+            images, lights, lam.normals, valid, mode=args.mode)), args.fit_repeats)
     rows["fit_ward_brdf profiled"] = time_case(
         "fit_ward_brdf profiled", lambda: holder.__setitem__("fit_p", ward.fit_ward_brdf(
-            images, lights, lam.normals, valid, profile_steps=ward.PROFILE_STEPS)),
+            images, lights, lam.normals, valid, mode=args.mode,
+            profile_steps=ward.PROFILE_STEPS)),
         args.fit_repeats)
     if args.alternation_repeats > 0:
         # Its kernels were all compiled by the cases above: no separate warm-up.
         rows["ward_photometric_stereo"] = time_case(
             "ward_photometric_stereo", lambda: holder.__setitem__(
-                "alt", ward.ward_photometric_stereo(images, lights, lam.normals, valid)),
+                "alt", ward.ward_photometric_stereo(images, lights, lam.normals, valid,
+                                                    mode=args.mode)),
             args.alternation_repeats, warm_up=False)
 
     search = holder["search"]
@@ -257,7 +282,7 @@ def main(argv=None):
         cand = np.argwhere(valid)
         pick = cand[rng.choice(len(cand), min(args.scipy_pixels, len(cand)), replace=False)]
         print(f"scipy least_squares on {len(pick)} pixels ...", flush=True)
-        res = scipy_search(images, lights, lam.normals, pick, BALLBEARING,
+        res = scipy_search(images, lights, pick, BALLBEARING,
                            ward.hemisphere_grid(ward.GRID_SIZE))
         if res is None:
             print("scipy is not installed: skipping the scipy comparison "
@@ -274,7 +299,8 @@ def main(argv=None):
                          "max_angle_to_kernel_deg": float(agree.max())}
 
     print()
-    print(f"arch={info.arch} backend={info.backend} images=({k}, {size}, {size}) float32, "
+    print(f"arch={info.arch} backend={info.backend} mode={args.mode} "
+          f"images=({k}, {size}, {size}) float32, "
           f"{pixels / 1e6:.2f} Mpx ({n_valid / 1e6:.2f} Mpx valid), grid {ward.GRID_SIZE}, "
           f"{ward.GN_STEPS} LM steps")
     header = f"{'case':<26}{'first s':>9}{'median s':>10}{'min s':>8}{'max s':>8}{'Mpx/s':>8}"
@@ -308,14 +334,15 @@ def main(argv=None):
     print(f"target normal search >= {TARGET_SEARCH_MPX_PER_S} Mpx/s: "
           f"{targets['search_mpx_per_s']['measured']:.2f} "
           f"({'met' if targets['search_mpx_per_s']['met'] else 'MISSED'})")
+    fit_verdict = "met" if targets["fit_s"]["met"] else "MISSED"
     print(f"target LM fit on {pixels / 1e6:.2f} Mpx <= {TARGET_FIT_S} s: "
-          f"{targets['fit_s']['measured']:.2f} s ({'met' if targets['fit_s']['met'] else 'MISSED'})")
+          f"{targets['fit_s']['measured']:.2f} s ({fit_verdict})")
 
     if args.json:
         result = {
             "benchmark": "ward",
             "shape": {"k": k, "height": size, "width": size, "valid_pixels": n_valid},
-            "settings": {"grid": ward.GRID_SIZE, "gn_steps": ward.GN_STEPS,
+            "settings": {"mode": args.mode, "grid": ward.GRID_SIZE, "gn_steps": ward.GN_STEPS,
                          "fit_max_pixels": ward.FIT_MAX_PIXELS,
                          "profile_steps": ward.PROFILE_STEPS, "brdf": BALLBEARING,
                          "noise": NOISE},

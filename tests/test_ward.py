@@ -45,7 +45,7 @@ PARAM_RTOL = 0.05                # rho_L, rho_s, beta within 5 %
 NOISY_MEAN_ANGLE_DEG = 1.0       # mean angular error over tilt <= 60 deg, 0.5 % noise
 IMPROVEMENT_FACTOR = 5.0         # at least 5x below the Lambertian start's error
 EVAL_MAX_TILT_DEG = 60.0
-# Noise free, the alternation should be exact (the measured errors are ~1e-5 deg, 1e-7 rel).
+# Noise free, the alternation should be exact (measured: 2e-6 deg, parameters to 1e-7 rel).
 CLEAN_PARAM_RTOL = 1e-3
 CLEAN_MEAN_ANGLE_DEG = 0.02
 # Per-pixel diffuse mode (spatially varying albedo, noisy).
@@ -218,13 +218,14 @@ def test_hemisphere_grid():
 # Normal search
 # ----------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("mode", ["global", "per_pixel"])
-def test_search_matches_reference(mode):
+@pytest.mark.parametrize("mode, grid", [("global", ward.GRID_SIZE), ("global", 201),
+                                        ("per_pixel", ward.GRID_SIZE)])
+def test_search_matches_reference(mode, grid):
     images, lights, _, lam, valid = ward_sphere(NOISE)
     patch = (slice(None), slice(8, 28), slice(20, 44))          # limb to centre, 20 x 24
     args = (images[patch], lights, lam.normals[patch[1:]], valid[patch[1:]], *BALLBEARING)
-    got = ward_normal_search(*args, mode=mode)
-    ref = ward_normal_search_reference(*args, mode=mode)
+    got = ward_normal_search(*args, mode=mode, grid=grid)
+    ref = ward_normal_search_reference(*args, mode=mode, grid=grid)
     assert isinstance(got, WardNormals)
     np.testing.assert_array_equal(got.valid, ref.valid)
     np.testing.assert_array_equal(got.n_used, ref.n_used)
@@ -404,19 +405,54 @@ def test_alternation_recovers_ward_sphere(noise):
 
 
 def test_plain_alternation_decreases_psi():
-    """profile_steps=0 is the paper's alternation (normals fixed in the fit): slower, monotone."""
+    """profile_steps=0, scan=False is the paper's alternation (normals fixed in the fit, from
+    the Lambertian start): slower, and psi never increases."""
     images, lights, _, lam, valid = ward_sphere(NOISE)
     res = ward_photometric_stereo(images, lights, lam.normals, valid, profile_steps=0,
-                                  max_iterations=4)
+                                  scan=False, max_iterations=4)
     psi = [h["psi"] for h in res.history]
     psi_n = [h["psi_normals"] for h in res.history]
     assert res.iterations == 4 and not res.converged
     for i in range(3):
         assert psi_n[i] <= psi[i] * (1 + 1e-6)          # the search lowers psi ...
         assert psi[i + 1] <= psi_n[i] * (1 + 1e-6)      # ... and so does the next fit
-    # The profiled fit (the default) gets much further in the same number of fits.
-    fast = ward_photometric_stereo(images, lights, lam.normals, valid, max_iterations=4)
+    # The profiled fit gets much further in the same number of fits.
+    fast = ward_photometric_stereo(images, lights, lam.normals, valid, scan=False,
+                                   max_iterations=4)
     assert fast.history[-1]["psi"] < 0.2 * psi[-1]
+
+
+def relief(shape=SHAPE, seed=0):
+    """Normals of a dome with bumps: tilts mostly below 20 deg, where the lobe dominates."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64) / shape[0]
+    h = 0.35 * np.sqrt(np.clip(1.2 - (x - 0.5) ** 2 - (y - 0.5) ** 2, 0, None))
+    for _ in range(12):
+        cx, cy = rng.uniform(0, 1, 2)
+        s = rng.uniform(0.04, 0.12)
+        h += rng.uniform(-1, 1) * 0.6 * s * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s * s))
+    d_row, d_col = np.gradient(h, 1.0 / shape[0])
+    n = np.stack([-d_col, d_row, np.ones_like(h)], axis=-1)       # y = -row
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def test_scan_finds_the_lobe_the_lambertian_start_hides():
+    """On a relief of small tilts the Lambertian normals tilt toward the highlights and absorb
+    the lobe: a fit from them finds rho_s = 0.  The start scan (the default) finds it."""
+    lights = ring_lights()
+    normals = relief(seed=1)
+    everywhere = np.ones(SHAPE, bool)
+    images = render(normals, everywhere, lights, *BALLBEARING, noise=NOISE)
+    lam, valid = lambertian_start(images, lights, everywhere)
+    plain = ward_photometric_stereo(images, lights, lam.normals, valid, scan=False)
+    assert not plain.lobe_observed
+    res = ward_photometric_stereo(images, lights, lam.normals, valid)
+    assert res.lobe_observed and res.converged and res.params["scan_rho_s"] > 0
+    np.testing.assert_allclose([res.params[k] for k in ("rho_L", "rho_s", "beta")],
+                               BALLBEARING, rtol=PARAM_RTOL)
+    err = angle_deg(res.normals, normals)[res.valid].mean()
+    assert err <= NOISY_MEAN_ANGLE_DEG
+    assert err * IMPROVEMENT_FACTOR <= angle_deg(lam.normals, normals)[res.valid].mean()
 
 
 @pytest.mark.parametrize("mode", ["global", "per_pixel"])
