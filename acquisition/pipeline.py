@@ -48,7 +48,7 @@ class PhotometricConfig:
     model: str = "ward"
     """"ward": Lambertian start, then the Ward BRDF fit and normal search on the object
     (kept Lambertian where the fit finds no specular lobe); "lambertian": Eq. 1–3 only."""
-    ward_mode: str = "global"
+    ward_mode: str = "per_pixel"
     """"global": ρ_L, ρ_s, β constant over the object (the paper); "per_pixel": per-pixel
     diffuse coefficient with a global lobe (ρ_s, β)."""
     ward_tol: float = 1e-3

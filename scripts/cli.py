@@ -90,11 +90,13 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_reconstruct(args) -> int:
-    from acquisition.pipeline import ReconstructConfig, PhotometricConfig, reconstruct
+    from acquisition.pipeline import FusionConfig, ReconstructConfig, PhotometricConfig, reconstruct
     from acquisition.corrections import CorrectionConfig
     cfg = ReconstructConfig(
         corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma),
-        photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction))
+        photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction, model=args.model,
+                                      ward_mode=args.ward_mode),
+        fusion=FusionConfig(method=args.fusion))
     from acquisition.calibration import load_calibration
     from acquisition.scanformat import load_scan
     scan = load_scan(args.scan)  # validate before the (slow) runtime start
@@ -145,8 +147,8 @@ def cmd_calibrate(args) -> int:
 
 def cmd_photometric(args) -> int:
     from acquisition.pipeline import ReconstructConfig, PhotometricConfig, reconstruct_photos
-    from acquisition.photos import load_photo_set  # noqa: F401  (fail fast on import problems)
-    cfg = ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction))
+    cfg = ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction,
+                                                          model=args.model, ward_mode=args.ward_mode))
     _init_runtime(args)
     prog = _Progress(args.quiet)
     try:
@@ -232,6 +234,14 @@ def cmd_evaluate(args) -> int:
 
 # --- parser ---------------------------------------------------------------------------
 
+def _photometric_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", choices=["ward", "lambertian"], default="ward",
+                   help="photometric model: Lambertian start then Ward BRDF (default), or Lambertian only")
+    p.add_argument("--ward-mode", choices=["per_pixel", "global"], default="per_pixel",
+                   help="per_pixel: per-pixel diffuse coefficient with a global lobe (default); "
+                        "global: one (rho_L, rho_s, beta) over the object, as the paper")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from acquisition import __version__
     common = argparse.ArgumentParser(add_help=False)
@@ -278,6 +288,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drop observations below this fraction of the pixel's brightest (default 0.1)")
     r.add_argument("--flatfield-sigma", type=float, default=2.0,
                    help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
+    _photometric_args(r)
+    r.add_argument("--fusion", choices=["paper", "sor"], default="paper",
+                   help="fusion solver: the paper's sweep (default) or red-black SOR on the same energy")
     r.add_argument("--calibration", type=Path, default=None,
                    help="phase-to-height calibration from `reliefscan calibrate` (default: the "
                         "scan's own calibration frames, else the nominal geometry)")
@@ -303,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     ph.add_argument("out", type=Path, help="output folder (must be empty or absent)")
     ph.add_argument("--shadow-fraction", type=float, default=0.1,
                     help="drop observations below this fraction of the pixel's brightest (default 0.1)")
+    _photometric_args(ph)
     ph.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     ph.set_defaults(func=cmd_photometric)
 
