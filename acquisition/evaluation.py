@@ -67,6 +67,16 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path) -> dict:
             "valid_fraction": float(sel.sum() / max(region.sum(), 1)),
             "normals_deg": _stats(err[sel]),
         }
+    if not isinstance(reconstruction, Maps) and (Path(reconstruction) / "normals_photometric.png").is_file():
+        from .outputs import decode_normals
+        n_ps, v_ps = decode_normals(read_image(Path(reconstruction) / "normals_photometric.png"))
+        err_ps = angular_error_deg(n_ps, tru.normals)
+        report["regions_photometric"] = {}
+        for name, region in regions.items():
+            sel = region & v_ps
+            report["regions_photometric"][name] = {
+                "valid_fraction": float(sel.sum() / max(region.sum(), 1)),
+                "normals_deg": _stats(err_ps[sel])}
     heights = _height_reports(Path(reconstruction) if not isinstance(reconstruction, Maps) else None,
                               truth, obj, tru.result)
     if heights:

@@ -79,8 +79,10 @@ class FusionConfig:
     """Cap on sweeps."""
     tol_fraction_of_pitch: float = 0.01
     """Stop when the mean adjustment is below this × χ (the paper: χ/100)."""
-    median_size: int = 5
-    """Median filter window of the structured-light height (holes excluded, not spread)."""
+    median_size: int = 3
+    """Median filter window of the structured-light height (holes excluded, not spread).  3×3
+    removes isolated outliers; 5×5 lifts V-groove bottoms (tablet at 26.8 µm: wedges 22 µm
+    shallow with 5×5, 7 µm with 3×3)."""
     max_slope_deg: float = 80.0
     """Slope terms are dropped where the structured light sees a steeper step across the
     central difference (a silhouette or a cliff the normals cannot represent), and where

@@ -200,20 +200,26 @@ def cmd_validate(args) -> int:
     return EXIT_OK
 
 
+def _print_regions(title: str, regions: dict) -> None:
+    print(f"{title:16s} {'valid':>7s} {'mean°':>8s} {'median°':>8s} {'std°':>8s} {'p95°':>8s}")
+    for name, r in regions.items():
+        s = r["normals_deg"]
+        if s["count"] == 0:
+            print(f"  {name:14s} {100 * r['valid_fraction']:6.1f}%  (no pixels)")
+            continue
+        print(f"  {name:14s} {100 * r['valid_fraction']:6.1f}% {s['mean']:8.3f} {s['median']:8.3f} "
+              f"{s['std']:8.3f} {s['p95']:8.3f}")
+
+
 def cmd_evaluate(args) -> int:
     from acquisition.evaluation import evaluate
     report = evaluate(args.out, args.truth)
     if args.json:
         print(json.dumps(report, indent=2))
         return EXIT_OK
-    print(f"{'region':16s} {'valid':>7s} {'mean°':>8s} {'median°':>8s} {'std°':>8s} {'p95°':>8s}")
-    for name, r in report["regions"].items():
-        s = r["normals_deg"]
-        if s["count"] == 0:
-            print(f"{name:16s} {100 * r['valid_fraction']:6.1f}%  (no pixels)")
-            continue
-        print(f"{name:16s} {100 * r['valid_fraction']:6.1f}% {s['mean']:8.3f} {s['median']:8.3f} "
-              f"{s['std']:8.3f} {s['p95']:8.3f}")
+    for title, key in (("normals.png", "regions"), ("normals_photometric.png", "regions_photometric")):
+        if key in report:
+            _print_regions(title, report[key])
     for name, h in report.get("heights", {}).items():
         o = h.get("object")
         if o:

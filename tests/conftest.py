@@ -31,3 +31,40 @@ def taichi_runtime(tmp_path_factory):
 
     arch = os.environ.get("RELIEFSCAN_TEST_ARCH", "cpu")
     return runtime.init(arch, cache_dir=_taichi_test_cache_dir(tmp_path_factory))
+
+
+class _SimCache:
+    """Simulated scans and their default reconstructions, made once per test session.
+
+    Several test modules check different figures of the same scan (the done-when
+    mouseball at 0.1 mm, the flat block at 0.05 mm, ...); simulating it once keeps the
+    suite within its time budget.
+    """
+
+    def __init__(self, base: Path):
+        self.base = base
+        self._scans: dict = {}
+        self._outs: dict = {}
+
+    def scan(self, target: str, pitch: float, **overrides) -> Path:
+        from acquisition.simulator import quick_config, simulate
+        key = (target, pitch, tuple(sorted(overrides.items())))
+        if key not in self._scans:
+            name = f"{target}_{pitch}_" + "_".join(f"{k}{v}" for k, v in sorted(overrides.items()))
+            self._scans[key] = simulate(self.base / name, quick_config(target, pitch, **overrides))
+        return self._scans[key]
+
+    def out(self, target: str, pitch: float, **overrides) -> Path:
+        """OUT of ``reliefscan reconstruct`` with every default, through the command line."""
+        from scripts.cli import main
+        scan = self.scan(target, pitch, **overrides)
+        if scan not in self._outs:
+            out = scan.parent / (scan.name + "_out")
+            assert main(["reconstruct", str(scan), str(out), "-q"]) == 0
+            self._outs[scan] = out
+        return self._outs[scan]
+
+
+@pytest.fixture(scope="session")
+def sims(tmp_path_factory):
+    return _SimCache(tmp_path_factory.mktemp("sims"))

@@ -10,7 +10,6 @@ from acquisition.evaluation import angular_error_deg
 from acquisition.imageio import read_image
 from acquisition.mesh import read_ply_comments
 from acquisition.outputs import read_maps
-from acquisition.simulator import quick_config, simulate
 from scripts.cli import main
 
 BALL_MEAN_ABS_MAX_MM = 0.020
@@ -23,21 +22,14 @@ COLOR_REL_MAX = 0.03
 EXTENT_REL = 0.01
 
 
-def _run(tmp_path_factory, target, pitch):
-    base = tmp_path_factory.mktemp(target)
-    scan = simulate(base / "scan", quick_config(target, pitch))
-    assert main(["reconstruct", str(scan), str(base / "out"), "-q"]) == 0
-    return scan, base / "out"
+@pytest.fixture(scope="module")
+def ball(sims):
+    return sims.scan("mouseball", 0.1), sims.out("mouseball", 0.1)
 
 
 @pytest.fixture(scope="module")
-def ball(tmp_path_factory):
-    return _run(tmp_path_factory, "mouseball", 0.1)
-
-
-@pytest.fixture(scope="module")
-def tablet(tmp_path_factory):
-    return _run(tmp_path_factory, "tablet", 0.05)
+def tablet(sims):
+    return sims.scan("tablet", 0.05), sims.out("tablet", 0.05)
 
 
 def test_mouseball_final_surface(ball):
@@ -58,8 +50,8 @@ def test_mouseball_final_surface(ball):
     assert f["history"][-1]["mean_adjustment_mm"] < 0.1 / 100  # χ/100
 
 
-def test_flat_block_final_std(tmp_path_factory):
-    scan, out = _run(tmp_path_factory, "flat", 0.05)
+def test_flat_block_final_std(sims):
+    out = sims.out("flat", 0.05)
     h = tifffile.imread(out / "height.tif")
     H, W = h.shape
     c = 20  # ±1 mm at 0.05 mm

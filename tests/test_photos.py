@@ -77,8 +77,8 @@ def test_synthetic_photo_folder_round_trip(tmp_path, lp, bits):
     assert ps.layout == ("lp" if lp else "diligent")
     assert ps.images.shape == (6, 48, 48) and np.array_equal(ps.mask, inside)
     np.testing.assert_allclose(np.linalg.norm(ps.lights, axis=1), 1.0)
-    rec = reconstruct_photos(tmp_path / "p", None,
-                             ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=0.0)))
+    rec = reconstruct_photos(tmp_path / "p", None, ReconstructConfig(
+        photometric=PhotometricConfig(shadow_fraction=0.0, model="lambertian")))
     lit = inside & (np.sum((n @ ps.lights.T) > 0.05, axis=-1) == 6)
     err = angular_error_deg(rec.normals, n)[lit]
     assert err.max() < (0.5 if bits == 8 else 0.05)
@@ -124,7 +124,7 @@ def test_plain_least_squares_on_diligent_matches_the_published_baseline(obj):
     gt, m = _truth(obj)
     # every observation, clipped ones included: the baseline's estimator
     cfg = ReconstructConfig(corrections=CorrectionConfig(saturation=1.0),
-                            photometric=PhotometricConfig(shadow_fraction=0.0))
+                            photometric=PhotometricConfig(shadow_fraction=0.0, model="lambertian"))
     rec = reconstruct_photos(DATA / obj, None, cfg)
     assert rec.mask[m].all()
     err = angular_error_deg(rec.normals, gt)[m].mean()

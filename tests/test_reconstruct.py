@@ -24,14 +24,16 @@ ALBEDO_REL = 0.01
 WHITE_ONLY_TILT50_MEAN_DEG = 0.4
 
 
+def _ps(rec):
+    """The photometric normals (the fused surface's are in rec.normals when fused)."""
+    return rec.normals_photometric if rec.normals_photometric is not None else rec.normals
+
+
 @pytest.fixture(scope="module")
-def mouseball(tmp_path_factory):
-    """The done-when scan: mouseball at 0.1 mm, every default (noise, shadows, flicker,
-    nonuniformity, fringes).  Colour frames are skipped (photometric stereo does not
-    read them; every frame's noise is seeded by its own key)."""
-    scan = tmp_path_factory.mktemp("mb") / "scan"
-    assert main(["simulate", "mouseball", str(scan), "--pitch", "0.1", "--no-color", "-q"]) == 0
-    return scan
+def mouseball(sims):
+    """The done-when scan: ``reliefscan simulate mouseball S --pitch 0.1``, every default
+    (noise, shadows, flicker, nonuniformity, fringes, colour)."""
+    return sims.scan("mouseball", 0.1)
 
 
 @pytest.fixture(scope="module")
@@ -44,10 +46,11 @@ def small_scan(tmp_path_factory):
 
 def test_mouseball_normals_and_albedo_meet_the_foundation_figures(mouseball, tmp_path):
     out = tmp_path / "out"
-    assert main(["reconstruct", str(mouseball), str(out), "-q"]) == 0
+    assert main(["reconstruct", str(mouseball), str(out), "--model", "lambertian", "-q"]) == 0
     rep = evaluate(out, mouseball / "truth")
-    t50 = rep["regions"]["object_tilt50"]
-    disk = rep["regions"]["object"]
+    # the Lambertian photometric normals (normals.png then holds the fused surface's)
+    t50 = rep["regions_photometric"]["object_tilt50"]
+    disk = rep["regions_photometric"]["object"]
     assert t50["valid_fraction"] == 1.0
     assert t50["normals_deg"]["mean"] <= TILT50_MEAN_DEG, t50
     assert disk["valid_fraction"] > 0.98, disk
@@ -74,9 +77,10 @@ def test_white_frames_alone_stay_near_the_noise_floor(mouseball):
     from acquisition import reconstruct, ReconstructConfig
     from acquisition.outputs import Maps
     from acquisition.pipeline import PhotometricConfig
-    rec = reconstruct(mouseball, None, ReconstructConfig(photometric=PhotometricConfig(fringe_mean=False)))
+    rec = reconstruct(mouseball, None, ReconstructConfig(
+        photometric=PhotometricConfig(fringe_mean=False, model="lambertian")))
     assert rec.result["photometric"]["fringe_means_used"] == 0
-    rep = evaluate(Maps(rec.normals, rec.albedo, rec.mask, rec.result), mouseball / "truth")
+    rep = evaluate(Maps(_ps(rec), rec.albedo, rec.mask, rec.result), mouseball / "truth")
     assert rep["regions"]["object_tilt50"]["normals_deg"]["mean"] <= WHITE_ONLY_TILT50_MEAN_DEG
     assert abs(rep["albedo"]["median"] / 0.85 - 1) <= ALBEDO_REL
 
@@ -89,7 +93,7 @@ def test_background_reads_flat_white(mouseball, tmp_path):
     from acquisition.imageio import read_image
     obj = read_image(mouseball / "truth" / "object_mask.png") > 0
     bg = rec.mask & ~obj & (rec.result is not None)
-    nz = rec.normals[..., 2][bg]
+    nz = _ps(rec)[..., 2][bg]
     assert np.median(nz) > 0.9999
     assert np.median(rec.albedo[bg]) == pytest.approx(1.0, abs=0.01)
     assert truth.mask.all()
@@ -177,7 +181,7 @@ def test_gamma_scan_with_recorded_response_matches_the_linear_scan(tmp_path):
         assert main(["simulate", "mouseball", str(scan), "--pitch", "0.25", "--no-color", "-q",
                      *extra]) == 0
         rec = reconstruct(scan, None)
-        rep = evaluate(Maps(rec.normals, rec.albedo, rec.mask, rec.result), scan / "truth")
+        rep = evaluate(Maps(_ps(rec), rec.albedo, rec.mask, rec.result), scan / "truth")
         errs[name] = rep["regions"]["object_tilt50"]["normals_deg"]["mean"]
         assert abs(rep["albedo"]["median"] / 0.85 - 1) <= ALBEDO_REL
     assert json.loads((tmp_path / "gamma" / "scan.json").read_text())["camera"]["response"] == \

@@ -24,19 +24,13 @@ def _sl(out):
 
 
 @pytest.fixture(scope="module")
-def flat(tmp_path_factory):
-    base = tmp_path_factory.mktemp("flat")
-    scan = simulate(base / "scan", quick_config("flat", 0.05, color=False))
-    assert main(["reconstruct", str(scan), str(base / "out"), "-q"]) == 0
-    return scan, base / "out"
+def flat(sims):
+    return sims.scan("flat", 0.05), sims.out("flat", 0.05)
 
 
 @pytest.fixture(scope="module")
-def ball(tmp_path_factory):
-    base = tmp_path_factory.mktemp("ball")
-    scan = simulate(base / "scan", quick_config("mouseball", 0.1, color=False))
-    assert main(["reconstruct", str(scan), str(base / "out"), "-q"]) == 0
-    return scan, base / "out"
+def ball(sims):
+    return sims.scan("mouseball", 0.1), sims.out("mouseball", 0.1)
 
 
 def test_flat_block_height(flat):
