@@ -34,6 +34,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
+from kernels._checks import _as_real_array, _shape_str
 
 __all__ = [
     "DEFAULT_OMEGA",
@@ -490,18 +491,6 @@ def _fried_kernel(slopes: ti.types.ndarray(dtype=ti.f32, ndim=3),
 # ----------------------------------------------------------------------------------------------
 # Argument checks
 # ----------------------------------------------------------------------------------------------
-
-def _shape_str(a: np.ndarray) -> str:
-    return str(tuple(int(n) for n in a.shape))
-
-
-def _as_real_array(x, name: str) -> np.ndarray:
-    a = np.asarray(x)
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.floating)
-                               or np.issubdtype(a.dtype, np.integer)):
-        raise ValueError(f"{name} must be a real numeric array, got dtype {a.dtype}")
-    return a
-
 
 def _check_map(x, name: str, shape=None) -> np.ndarray:
     a = _as_real_array(x, name)

@@ -14,6 +14,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
+from kernels._checks import _as_real_array, _shape_str
 
 __all__ = [
     "LambertianResult",
@@ -335,18 +336,6 @@ class _Prepared:
     shadow_fraction: float    # exactly representable in float32
     saturation: float | None  # exactly representable in float32, or None
     min_observations: int
-
-
-def _shape_str(a: np.ndarray) -> str:
-    return str(tuple(int(n) for n in a.shape))
-
-
-def _as_real_array(x, name: str) -> np.ndarray:
-    a = np.asarray(x)
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.floating)
-                               or np.issubdtype(a.dtype, np.integer)):
-        raise ValueError(f"{name} must be a real numeric array, got dtype {a.dtype}")
-    return a
 
 
 def _prepare(images, lights, shadow_fraction, saturation, min_observations, mask) -> _Prepared:

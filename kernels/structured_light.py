@@ -33,6 +33,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
+from kernels._checks import _as_real_array, _shape_str
 from kernels.phase_shift import carre_step, fringe_mean_coefficients
 
 __all__ = [
@@ -296,18 +297,6 @@ class _CarrePrepared:
     frames: np.ndarray          # (4, H, W) float32, C-contiguous
     saturation: float | None    # exactly representable in float32, or None
     step_rad: float | None      # given step, or None (estimate)
-
-
-def _shape_str(a: np.ndarray) -> str:
-    return str(tuple(int(n) for n in a.shape))
-
-
-def _as_real_array(x, name: str) -> np.ndarray:
-    a = np.asarray(x)
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.floating)
-                               or np.issubdtype(a.dtype, np.integer)):
-        raise ValueError(f"{name} must be a real numeric array, got dtype {a.dtype}")
-    return a
 
 
 def _check_step(step_rad) -> float:

@@ -39,6 +39,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
+from kernels._checks import _as_real_array
 from kernels.brdf import MIN_COS
 
 __all__ = [
@@ -861,14 +862,6 @@ def _schur_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
 
 def _shape_str(a) -> str:
     return str(tuple(int(n) for n in np.shape(a)))
-
-
-def _as_real_array(x, name: str) -> np.ndarray:
-    a = np.asarray(x)
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.floating)
-                               or np.issubdtype(a.dtype, np.integer)):
-        raise ValueError(f"{name} must be a real numeric array, got dtype {a.dtype}")
-    return a
 
 
 def _check_mode(mode) -> bool:

@@ -25,18 +25,14 @@ Target (from the issue): paper sweep >= 200 Mpx*sweeps/s at 2448 x 2048 on the 2
 """
 
 import argparse
-import json
-import os
-import platform
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import taichi as ti
 
 from kernels import fusion, runtime
+from scripts.benchmarking import (args_dict, machine_info, print_header, time_interleaved,
+                                  timing_stats, write_json)
 
 TARGET_MPX_SWEEPS = 200.0
 PAPER_PITCH_MM = 0.0268          # 6.7 um / 4x (the paper's chi)
@@ -129,52 +125,6 @@ def synthetic_scene(height: int, width: int, pitch_mm: float = PAPER_PITCH_MM, s
     return h.astype(np.float32), normals, h_sl, valid
 
 
-def timed(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    runtime.sync()
-    return time.perf_counter() - t0
-
-
-def time_cases(cases, repeats):
-    first = {name: timed(fn) for name, fn in cases}
-    times = {name: [] for name, _ in cases}
-    for _ in range(repeats):
-        for name, fn in cases:
-            times[name].append(timed(fn))
-    return first, times
-
-
-def git_commit():
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1],
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and commit else None
-
-
-def machine_info(info):
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus,
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "taichi": info.taichi_version,
-        "arch": info.arch,
-        "backend": info.backend,
-        "git_commit": git_commit(),
-    }
-
-
 REACH_UM = (3.0, 1.0, 0.3, 0.1, 0.03, 0.01)
 
 
@@ -242,13 +192,13 @@ def main(argv=None):
         ("taichi copy", lambda: _copy_kernel(copy_src, copy_dst)),
     ]
     print(f"timing sweeps, {args.repeats} interleaved rounds ...", flush=True)
-    first, times = time_cases(cases, args.repeats)
+    first, times = time_interleaved([(name, fn, args.repeats) for name, fn in cases],
+                                    announce=False)
     sweep_rows = {}
     for name, _ in cases:
         t = times[name]
         med = float(np.median(t))
-        sweep_rows[name] = {"first_call_s": first[name], "median_ms": med * 1e3,
-                            "min_ms": min(t) * 1e3, "max_ms": max(t) * 1e3, "repeats": len(t),
+        sweep_rows[name] = {"first_call_s": first[name], **timing_stats(t, "ms"),
                             "mpx_sweeps_per_s": pixels / med / 1e6}
 
     # 2. Time to converge.  Warm-up on a crop compiles every kernel variant first.
@@ -308,8 +258,7 @@ def main(argv=None):
           f"chi = {chi} mm, omega = {args.omega}")
     header = (f"{'sweep case':<16}{'first s':>9}{'median ms':>11}{'min ms':>9}{'max ms':>9}"
               f"{'Mpx*sweeps/s':>14}")
-    print(header)
-    print("-" * len(header))
+    print_header(header)
     for name, r in sweep_rows.items():
         print(f"{name:<16}{r['first_call_s']:>9.2f}{r['median_ms']:>11.2f}{r['min_ms']:>9.2f}"
               f"{r['max_ms']:>9.2f}{r['mpx_sweeps_per_s']:>14.0f}")
@@ -322,8 +271,7 @@ def main(argv=None):
               f"E = {minimizer.history[-1]['energy']:.6g}")
     header = (f"{'fusion':<18}{'sweeps':>7}{'conv':>6}{'sweeps s':>10}{'total s':>9}"
               f"{'energy':>12}{'RMS truth um':>14}{'RMS min. um':>13}")
-    print(header)
-    print("-" * len(header))
+    print_header(header)
     for name, r in runs.items():
         vs_min = f"{r['rms_vs_minimizer_um']:.3f}" if "rms_vs_minimizer_um" in r else "-"
         print(f"{name:<18}{r['sweeps']:>7}{str(r['converged']):>6}{r['sweep_seconds']:>10.2f}"
@@ -340,8 +288,7 @@ def main(argv=None):
         print()
         header = (f"{'within um of min.':<18}{'paper sweeps':>13}{'paper s':>9}{'sor sweeps':>12}"
                   f"{'sor s':>8}{'time ratio':>12}")
-        print(header)
-        print("-" * len(header))
+        print_header(header)
         for p_row, s_row in zip(reach["paper"], reach["sor"]):
             def cell(row, key, fmt):
                 return fmt.format(row[key]) if row[key] is not None else "-"
@@ -368,11 +315,9 @@ def main(argv=None):
             "minimizer_rms_vs_truth_um": (rms_um(minimizer.height, truth, inner)
                                           if minimizer is not None else None),
             "target": {"paper_mpx_sweeps_per_s": TARGET_MPX_SWEEPS, "measured": measured},
-            "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+            "args": args_dict(args),
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":

@@ -20,18 +20,14 @@ effective bandwidth.
 """
 
 import argparse
-import json
-import os
-import platform
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import taichi as ti
 
 from kernels import lambertian, runtime
+from scripts.benchmarking import (args_dict, machine_info, print_header, time_interleaved,
+                                  timing_stats, write_json)
 
 TARGET_SPEEDUP = 2.0
 TARGET_COPY_FRACTION = 0.5
@@ -71,64 +67,6 @@ def synthetic_stack(k: int, height: int, width: int, seed: int = 0):
         img += rng.normal(0, 2e-3, (height, width)).astype(np.float32)
         images[i] = img
     return images, lights
-
-
-def timed(fn) -> float:
-    """Seconds for one call, ``runtime.sync()`` inside the timed region."""
-    t0 = time.perf_counter()
-    fn()
-    runtime.sync()
-    return time.perf_counter() - t0
-
-
-def time_cases(cases):
-    """First-call seconds and timed seconds per case.
-
-    After one warm-up call of each case (compile or cache load included), the timed runs are
-    interleaved round by round, so that a slow spell of a shared machine hits all cases alike
-    and the ratios between them stay meaningful.
-    """
-    first = {}
-    for name, fn, _, repeats in cases:
-        if repeats > 0:
-            print(f"warming up {name} ...", flush=True)
-            first[name] = timed(fn)
-    times = {name: [] for name in first}
-    for r in range(max(c[3] for c in cases)):
-        for name, fn, _, repeats in cases:
-            if r < repeats:
-                times[name].append(timed(fn))
-    return first, times
-
-
-def git_commit():
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1],
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and commit else None
-
-
-def machine_info(info):
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus,
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "taichi": info.taichi_version,
-        "arch": info.arch,
-        "backend": info.backend,
-        "git_commit": git_commit(),
-    }
 
 
 def main(argv=None):
@@ -171,7 +109,8 @@ def main(argv=None):
         ("numpy copyto", lambda: np.copyto(copy_dst, images), copy_bytes, args.repeats),
     ]
     print(f"timing, {args.repeats} interleaved rounds ...", flush=True)
-    first, times = time_cases(cases)
+    first, times = time_interleaved([(name, fn, repeats) for name, fn, _, repeats in cases],
+                                    skip_unrepeated=True)
     rows = {}
     for name, _, nbytes, _ in cases:
         if name not in times:
@@ -179,9 +118,8 @@ def main(argv=None):
         t = times[name]
         med = float(np.median(t))
         rows[name] = {
-            "first_call_s": first[name], "median_s": med, "min_s": min(t), "max_s": max(t),
-            "repeats": len(t), "bytes": nbytes, "mpx_per_s": pixels / med / 1e6,
-            "gb_per_s": nbytes / med / 1e9,
+            "first_call_s": first[name], **timing_stats(t), "bytes": nbytes,
+            "mpx_per_s": pixels / med / 1e6, "gb_per_s": nbytes / med / 1e9,
         }
 
     # Check the kernel's output once against the reference on a crop (cheap, catches a
@@ -205,8 +143,7 @@ def main(argv=None):
           f"copy = 2*K*H*W*4 = {copy_bytes / 1e6:.1f} MB")
     header = (f"{'case':<20}{'first s':>9}{'median ms':>11}{'min ms':>9}{'max ms':>9}"
               f"{'Mpx/s':>9}{'GB/s':>8}{'x numpy':>9}{'of copy':>9}")
-    print(header)
-    print("-" * len(header))
+    print_header(header)
     for name, r in rows.items():
         speed = f"{r['speedup_vs_numpy']:.1f}" if r["speedup_vs_numpy"] else "-"
         print(f"{name:<20}{r['first_call_s']:>9.2f}{r['median_s'] * 1e3:>11.1f}"
@@ -236,11 +173,9 @@ def main(argv=None):
             "results": rows,
             "targets": targets,
             "agrees_with_reference": agree,
-            "args": {key: str(v) if isinstance(v, Path) else v for key, v in vars(args).items()},
+            "args": args_dict(args),
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":

@@ -21,18 +21,14 @@ Target (from the issue): the Taichi versions >= 3x the numpy versions of the sam
 """
 
 import argparse
-import json
-import os
-import platform
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from kernels import runtime
 from kernels import structured_light as sl
+from scripts.benchmarking import (args_dict, machine_info, print_header, time_interleaved,
+                                  timing_stats, write_json)
 
 TARGET_SPEEDUP = 3.0
 NOMINAL_STEP = np.pi / 2
@@ -73,53 +69,6 @@ def synthetic_wrapped(levels: int, height: int, width: int, seed: int = 1):
         dphi = dphi + rng.normal(0, 0.05, (height, width))
         wrapped[i] = np.angle(np.exp(1j * dphi))
     return wrapped, periods
-
-
-def timed(fn) -> float:
-    """Seconds for one call, ``runtime.sync()`` inside the timed region."""
-    t0 = time.perf_counter()
-    fn()
-    runtime.sync()
-    return time.perf_counter() - t0
-
-
-def time_cases(cases):
-    """Warm-up seconds and timed seconds per case (timed runs interleaved round by round, so a
-    slow spell of a shared machine hits all cases alike)."""
-    first = {}
-    for name, fn, repeats, _ in cases:
-        print(f"warming up {name} ...", flush=True)
-        first[name] = timed(fn)
-    times = {name: [] for name, *_ in cases}
-    for r in range(max(c[2] for c in cases)):
-        for name, fn, repeats, _ in cases:
-            if r < repeats:
-                times[name].append(timed(fn))
-    return first, times
-
-
-def git_commit():
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1],
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and commit else None
-
-
-def machine_info(info):
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
-    return {
-        "platform": platform.platform(), "machine": platform.machine(),
-        "processor": platform.processor(), "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus, "python": sys.version.split()[0], "numpy": np.__version__,
-        "taichi": info.taichi_version, "arch": info.arch, "backend": info.backend,
-        "git_commit": git_commit(),
-    }
 
 
 def main(argv=None):
@@ -173,7 +122,7 @@ def main(argv=None):
          args.numpy_repeats, "unwrap"),
     ]
     print(f"timing, {args.repeats} interleaved rounds ...", flush=True)
-    first, times = time_cases(cases)
+    first, times = time_interleaved([(name, fn, repeats) for name, fn, repeats, _ in cases])
 
     baseline = {"carre": "carre numpy", "unwrap": "unwrap numpy"}
     baseline_est = {"carre_phase est. step": "carre numpy est. step"}
@@ -181,8 +130,7 @@ def main(argv=None):
     for name, _, _, group in cases:
         t = times[name]
         med = float(np.median(t))
-        rows[name] = {"group": group, "first_call_s": first[name], "median_s": med,
-                      "min_s": min(t), "max_s": max(t), "repeats": len(t),
+        rows[name] = {"group": group, "first_call_s": first[name], **timing_stats(t),
                       "mpx_per_s": pixels / med / 1e6}
         if group == "unwrap":
             rows[name]["mpx_levels_per_s"] = pixels * levels / med / 1e6
@@ -207,8 +155,7 @@ def main(argv=None):
           f"(periods {', '.join(f'{p:g}' for p in periods)} mm) of one azimuth")
     header = (f"{'case':<27}{'first s':>9}{'median ms':>11}{'min ms':>9}{'max ms':>9}"
               f"{'Mpx/s':>9}{'Mpx*lvl/s':>11}{'x numpy':>9}")
-    print(header)
-    print("-" * len(header))
+    print_header(header)
     for name, r in rows.items():
         lvl = f"{r['mpx_levels_per_s']:.0f}" if "mpx_levels_per_s" in r else "-"
         print(f"{name:<27}{r['first_call_s']:>9.2f}{r['median_s'] * 1e3:>11.1f}"
@@ -232,11 +179,9 @@ def main(argv=None):
             "results": rows,
             "targets": targets,
             "agrees_with_reference": {"carre": agree_c, "unwrap": agree_u},
-            "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+            "args": args_dict(args),
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
-        print(f"wrote {args.json}")
+        write_json(args.json, result)
 
 
 if __name__ == "__main__":

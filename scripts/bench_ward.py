@@ -31,17 +31,14 @@ Targets (from the issue): normal search >= 0.5 Mpx/s for K = 12 on the 2-core CP
 """
 
 import argparse
-import json
-import os
-import platform
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from kernels import lambertian, runtime, ward
+from scripts import benchmarking
+from scripts.benchmarking import args_dict, print_header, timed, timing_stats, write_json
 
 TARGET_SEARCH_MPX_PER_S = 0.5
 TARGET_FIT_S = 3.0
@@ -76,13 +73,6 @@ def relief_scene(size, k, seed=0):
     return images.astype(np.float32), n.astype(np.float32), lights
 
 
-def timed(fn) -> float:
-    t0 = time.perf_counter()
-    fn()
-    runtime.sync()
-    return time.perf_counter() - t0
-
-
 def time_case(name, fn, repeats, warm_up=True):
     """First-call seconds (compile or cache load included) and the timed runs after it.
 
@@ -94,26 +84,16 @@ def time_case(name, fn, repeats, warm_up=True):
         first = timed(fn)
     print(f"timing {name}, {repeats} runs ...", flush=True)
     times = [timed(fn) for _ in range(repeats)]
-    return {"first_call_s": first, "median_s": float(np.median(times)), "min_s": min(times),
-            "max_s": max(times), "repeats": len(times)}
+    return {"first_call_s": first, **timing_stats(times)}
 
 
 def time_interleaved(cases, repeats):
     """As time_case for several cases, the timed runs interleaved round by round, so that a
     slow spell of a shared machine hits all of them alike."""
-    first = {}
-    for name, fn in cases:
-        print(f"warming up {name} ...", flush=True)
-        first[name] = timed(fn)
-    print(f"timing {', '.join(n for n, _ in cases)}, {repeats} interleaved rounds ...",
-          flush=True)
-    times = {name: [] for name, _ in cases}
-    for _ in range(repeats):
-        for name, fn in cases:
-            times[name].append(timed(fn))
-    return {name: {"first_call_s": first[name], "median_s": float(np.median(t)),
-                   "min_s": min(t), "max_s": max(t), "repeats": len(t)}
-            for name, t in times.items()}
+    first, times = benchmarking.time_interleaved(
+        [(name, fn, repeats) for name, fn in cases],
+        timing_message=f"timing {', '.join(n for n, _ in cases)}, {repeats} interleaved rounds ...")
+    return {name: {"first_call_s": first[name], **timing_stats(t)} for name, t in times.items()}
 
 
 def angle_deg(a, b):
@@ -162,40 +142,14 @@ def scipy_search(images, lights, pixels, rho, grid):
     return time.perf_counter() - t0, out
 
 
-def git_commit():
-    try:
-        res = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parents[1],
-                             capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    commit = res.stdout.strip()
-    return commit if res.returncode == 0 and commit else None
-
-
 def machine_info(info):
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
+    """benchmarking.machine_info with the scipy version (None without scipy)."""
     try:
         import scipy
         scipy_version = scipy.__version__
     except ImportError:
         scipy_version = None
-    return {
-        "platform": platform.platform(),
-        "machine": platform.machine(),
-        "processor": platform.processor(),
-        "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus,
-        "python": sys.version.split()[0],
-        "numpy": np.__version__,
-        "taichi": info.taichi_version,
-        "scipy": scipy_version,
-        "arch": info.arch,
-        "backend": info.backend,
-        "git_commit": git_commit(),
-    }
+    return benchmarking.machine_info(info, {"scipy": scipy_version})
 
 
 def main(argv=None):
@@ -304,8 +258,7 @@ def main(argv=None):
           f"{pixels / 1e6:.2f} Mpx ({n_valid / 1e6:.2f} Mpx valid), grid {ward.GRID_SIZE}, "
           f"{ward.GN_STEPS} LM steps")
     header = f"{'case':<26}{'first s':>9}{'median s':>10}{'min s':>8}{'max s':>8}{'Mpx/s':>8}"
-    print(header)
-    print("-" * len(header))
+    print_header(header)
     for name, r in rows.items():
         mpx = f"{r['mpx_per_s']:.2f}" if "mpx_per_s" in r else "-"
         first = "-" if r["first_call_s"] is None else f"{r['first_call_s']:.2f}"
@@ -351,12 +304,9 @@ def main(argv=None):
             "scipy_least_squares": scipy_row,
             "accuracy": accuracy,
             "targets": targets,
-            "args": {key: str(val) if isinstance(val, Path) else val
-                     for key, val in vars(args).items()},
+            "args": args_dict(args),
         }
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2, default=float))
-        print(f"wrote {args.json}")
+        write_json(args.json, result, default=float)
 
 
 if __name__ == "__main__":
