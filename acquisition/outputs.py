@@ -87,6 +87,11 @@ def json_safe(obj):
     return obj
 
 
+def flat_metadata(metadata: dict | None) -> dict:
+    """Scan metadata as one-line strings (for PLY header comments); empty values dropped."""
+    return {str(k): " ".join(str(v).split()) for k, v in (metadata or {}).items() if str(v).strip()}
+
+
 def write_maps(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.ndarray,
                result: dict) -> None:
     """Write normals.png, albedo.png, mask.png and result.json into an existing folder."""

@@ -1,8 +1,10 @@
 """Stage orchestration: a scan folder in, the output layout out.
 
-``reconstruct(scan, out)`` runs the stages of DESIGN.md that exist so far —
-corrections and Lambertian photometric stereo — and writes the output layout
-of :mod:`acquisition.outputs`.  The outputs are assembled in a temporary
+``reconstruct(scan, out)`` runs the stages of DESIGN.md — corrections,
+structured light, photometric stereo (Lambertian, then Ward), fusion, colour —
+each where the scan has its frames, and writes the output layout of
+:mod:`acquisition.outputs` (``reconstruct_photos`` does photometric stereo on
+photographs with known lights).  The outputs are assembled in a temporary
 sibling folder and renamed into place only when every stage succeeded, so a
 failed run writes nothing into ``out``.
 """
@@ -30,7 +32,8 @@ from .calibration import Calibration, load_calibration
 from .imageio import write_png
 from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
-                      SL_UNCERTAINTY_FILE, encode_normals, write_height, write_maps)
+                      SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, write_height,
+                      write_maps)
 from .scanformat import Scan, load_scan
 from .structured import StructuredLightConfig, StructuredLightResult, structured_light
 
@@ -463,7 +466,7 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
                 from .mesh import height_to_mesh, write_ply
                 mesh = height_to_mesh(rec.height, pitch, colors=rec.color, normals=rec.normals,
                                       step=oc.mesh_step)
-                write_ply(tmp / MESH_FILE, mesh, metadata=_flat_metadata(rec.metadata))
+                write_ply(tmp / MESH_FILE, mesh, metadata=flat_metadata(rec.metadata))
         write_maps(tmp, rec.normals, rec.albedo, rec.mask, rec.result)
         if out.exists():
             shutil.rmtree(out)
@@ -471,10 +474,6 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-
-
-def _flat_metadata(metadata: dict) -> dict:
-    return {str(k): " ".join(str(v).split()) for k, v in (metadata or {}).items() if str(v).strip()}
 
 
 def _software(rt) -> dict:

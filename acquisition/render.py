@@ -12,7 +12,7 @@ from kernels.relight import RAKING_ELEVATION_DEG, render_relit, to_png8, to_png1
 
 from .errors import ReliefscanError
 from .imageio import read_image, write_png
-from .outputs import ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, RESULT_FILE
+from .outputs import ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, RESULT_FILE, flat_metadata
 
 
 def _load(out: Path):
@@ -63,7 +63,5 @@ def export_mesh(out: str | Path, mesh_path: str | Path, *, step: int = 1) -> Pat
     height, pitch, color, result = _load(Path(out))
     rgb = color if color.ndim == 3 else np.repeat(color[..., None], 3, axis=2)
     mesh = height_to_mesh(height, pitch, colors=rgb, step=step)  # normals from the surface
-    meta = {str(k): " ".join(str(v).split()) for k, v in result.get("scan", {}).get("metadata", {}).items()
-            if str(v).strip()}
-    write_mesh(mesh_path, mesh, metadata=meta)
+    write_mesh(mesh_path, mesh, metadata=flat_metadata(result.get("scan", {}).get("metadata")))
     return mesh_path
