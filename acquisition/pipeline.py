@@ -34,6 +34,7 @@ from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
                       SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, write_height,
                       write_maps)
+from .recording import OFF as _RECORDING_OFF, Recorder
 from .scanformat import Scan, load_scan
 from .structured import StructuredLightConfig, StructuredLightResult, structured_light
 
@@ -204,12 +205,14 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
 def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                 config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
                 calibration: "Calibration | str | Path | None" = None,
-                progress: ProgressFn | None = None) -> Reconstruction:
+                progress: ProgressFn | None = None,
+                recorder: Recorder | None = None) -> Reconstruction:
     """Reconstruct a scan folder into ``out`` (None: compute only, write nothing).
 
     Stages (each only when the scan has its frames): corrections; photometric stereo;
     structured light (with the scan's calibration object, a stored ``calibration``, or
-    the nominal geometry); colour map.
+    the nominal geometry); colour map.  ``recorder`` (:mod:`acquisition.recording`,
+    default off) logs each stage's outputs to a Rerun recording.
 
     Raises
     ------
@@ -220,6 +223,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
+    rr = recorder if recorder is not None else _RECORDING_OFF
     out = Path(out) if out is not None else None
     _check_out(out, overwrite)
     t = time.perf_counter()
@@ -251,6 +255,10 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                               on_azimuth=on_azimuth if share else None)
         timings["structured_light"] = time.perf_counter() - t
         sl_report = _structured_report(sl)
+        rr.depth("structured_light/height", sl.height)
+        rr.segmentation("structured_light/agreement", sl.n_agree)
+    if rr.enabled:
+        _record_inputs(rr, scan, images, lights)
 
     t = time.perf_counter()
     pc = config.photometric
@@ -277,6 +285,9 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         "fringe_means": fringe_stats,
     }
     normals_ps, albedo = lam.normals, lam.albedo
+    rr.normals("photometric/lambertian/normals", lam.normals, valid)
+    rr.image("photometric/lambertian/albedo", lam.albedo)
+    rr.segmentation("photometric/lambertian/valid", valid)
     if pc.model == "ward":
         t = time.perf_counter()
         region = valid
@@ -285,9 +296,13 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         normals_ps, albedo, photometric["ward"] = _ward(images, lights, lam, region, pc, progress)
         photometric["model"] = "ward" if photometric["ward"]["lobe_observed"] else "lambertian"
         timings["ward"] = time.perf_counter() - t
+        rr.series("iteration", photometric["ward"].get("history", ()),
+                  {f"photometric/ward/{k}": k for k in WARD_SERIES})
     elif pc.model != "lambertian":
         raise ReliefscanError(f"photometric.model {pc.model!r}: expected 'ward' or 'lambertian'")
     del images
+    rr.normals("photometric/normals", normals_ps, valid)
+    rr.image("photometric/albedo", albedo)
 
     height = None
     normals_final = normals_ps
@@ -301,6 +316,8 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         timings["fusion"] = time.perf_counter() - t
         if progress:
             progress("fusion", 1, 1)
+        rr.series("sweep", fusion_report["history"],
+                  {"fusion/mean_adjustment_mm": "mean_adjustment_mm", "fusion/energy": "energy"})
 
     color = None
     if scan.has("red"):
@@ -330,9 +347,38 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                          structured=sl, height=height, color=color,
                          pixel_pitch_mm=scan.geometry.pixel_pitch_mm, metadata=scan.metadata)
     timings["total"] = time.perf_counter() - t_start
+    if rr.enabled:
+        _record_result(rr, scan, rec, config.outputs)
     if out is not None:
         _write_outputs(out, rec, config.outputs)
     return rec
+
+
+WARD_SERIES = ("rho_L", "rho_s", "beta", "psi")
+"""The Ward history's keys recorded as scalars (photometric/ward/<key>) per iteration."""
+
+
+def _record_inputs(rr: Recorder, scan: Scan, images: np.ndarray, lights: np.ndarray) -> None:
+    """The manifest, the light directions and the corrected photometric image per azimuth."""
+    manifest = Path(scan.path) / "scan.json"
+    if manifest.is_file():
+        rr.text("documents/scan.json", manifest.read_text(encoding="utf-8"), "application/json")
+    rr.tensor("photometric/lights", lights)
+    for k, a in enumerate(scan.geometry.azimuths_deg):
+        rr.image(f"frames/white/az_{round(a):03d}", images[k])
+
+
+def _record_result(rr: Recorder, scan: Scan, rec: Reconstruction, oc: OutputConfig) -> None:
+    """The final maps, the mesh and result.json."""
+    if rec.height is not None:
+        rr.depth("surface/height", rec.height, meter=1000.0)
+        rr.mesh("surface/mesh", rec.height, scan.geometry.pixel_pitch_mm, colors=rec.color,
+                normals=rec.normals, step=oc.mesh_step)
+    rr.normals("surface/normals", rec.normals, rec.mask)
+    rr.segmentation("surface/mask", rec.mask)
+    if rec.color is not None:
+        rr.color("surface/color", rec.color)
+    rr.text("documents/result.json", rec.result)
 
 
 def _ward(images, lights, lam, region, pc: PhotometricConfig, progress=None):
@@ -483,14 +529,17 @@ def _software(rt) -> dict:
 
 def reconstruct_photos(photos: str | Path, out: str | Path | None,
                        config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
-                       progress: ProgressFn | None = None) -> Reconstruction:
+                       progress: ProgressFn | None = None,
+                       recorder: Recorder | None = None) -> Reconstruction:
     """Photometric stereo on photographs with known lights (DiLiGenT folder or RTI ``.lp``).
 
     Same output layout as :func:`reconstruct`.  The images are used as they
     are (no dark or flat-field frames exist for them); the view direction is
-    (0, 0, 1) at every pixel, as is customary for these data.
+    (0, 0, 1) at every pixel, as is customary for these data.  ``recorder`` as for
+    :func:`reconstruct` (the photometric entities only).
     """
     from .photos import load_photo_set
+    rr = recorder if recorder is not None else _RECORDING_OFF
     t_start = time.perf_counter()
     out = Path(out) if out is not None else None
     _check_out(out, overwrite)
@@ -511,11 +560,19 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     if not valid.any():
         raise ReliefscanError(f"{ps.source}: no pixel has {pc.min_observations} usable observations")
     normals, albedo = lam.normals, lam.albedo
+    rr.tensor("photometric/lights", ps.lights)
+    rr.normals("photometric/lambertian/normals", lam.normals, valid)
+    rr.image("photometric/lambertian/albedo", lam.albedo)
+    rr.segmentation("photometric/lambertian/valid", valid)
     ward_report = None
     if pc.model == "ward":
         t = time.perf_counter()
         normals, albedo, ward_report = _ward(ps.images, ps.lights, lam, valid & ps.mask, pc, progress)
         timings["ward"] = time.perf_counter() - t
+        rr.series("iteration", ward_report.get("history", ()),
+                  {f"photometric/ward/{k}": k for k in WARD_SERIES})
+    rr.normals("photometric/normals", normals, valid)
+    rr.image("photometric/albedo", albedo)
     alb = albedo[valid]
     result = {
         "kind": "reconstruction",
@@ -536,6 +593,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     }
     rec = Reconstruction(normals, albedo, valid, result, out)
     timings["total"] = time.perf_counter() - t_start
+    rr.text("documents/result.json", result)
     if out is not None:
         _write_outputs(out, rec, config.outputs)
     return rec

@@ -52,6 +52,52 @@ def _init_runtime(args):
     runtime.init(args.arch, cache_dir=args.cache_dir, debug=False)
 
 
+def _recorder(args):
+    """The Rerun recorder of --rrd / --rerun-spawn, or None (recording off).
+
+    The recording is written under a temporary name beside OUT (so that ``--rrd OUT/rec.rrd``
+    works although OUT must be empty) and moved into place by :func:`_finish_recording`
+    only when the command succeeded; a failed run leaves no half recording.
+    """
+    rrd, spawn = getattr(args, "rrd", None), getattr(args, "rerun_spawn", False)
+    if rrd is None and not spawn:
+        return None
+    from acquisition.recording import Recorder
+    name = str(getattr(args, "scan", None) or getattr(args, "photos", ""))
+    if rrd is None:
+        return Recorder.spawn(name)
+    out = Path(args.out).resolve()
+    final = Path(rrd).resolve()
+    where = out.parent if out in final.parents or final == out else final.parent
+    where.mkdir(parents=True, exist_ok=True)
+    args._rrd_tmp = where / f".{final.name}.{os.getpid()}.partial"
+    args._rrd_final = final
+    return Recorder.to_file(args._rrd_tmp, recording_name=name, spawn=spawn)
+
+
+def _finish_recording(args, recorder, ok: bool) -> None:
+    if recorder is None:
+        return
+    recorder.close()
+    tmp = getattr(args, "_rrd_tmp", None)
+    if tmp is None:
+        return
+    if ok:
+        args._rrd_final.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp, args._rrd_final)
+    else:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def _recording_args(p: argparse.ArgumentParser, spawn: bool = True) -> None:
+    p.add_argument("--rrd", type=Path, default=None, metavar="FILE",
+                   help="record the stages' images, maps, mesh and convergence series into a "
+                        "Rerun .rrd file (needs reliefscan[rerun])")
+    if spawn:
+        p.add_argument("--rerun-spawn", action="store_true",
+                       help="stream the same recording to a spawned Rerun viewer (best effort)")
+
+
 def _float_list(text: str) -> list[float]:
     return [float(v) for v in text.split(",") if v.strip()]
 
@@ -103,11 +149,15 @@ def cmd_reconstruct(args) -> int:
     calibration = load_calibration(args.calibration) if args.calibration else None
     _init_runtime(args)
     prog = _Progress(args.quiet)
+    recorder = _recorder(args)
+    ok = False
     try:
         rec = reconstruct(scan, args.out, cfg, overwrite=args.overwrite, calibration=calibration,
-                          progress=prog)
+                          progress=prog, recorder=recorder)
+        ok = True
     finally:
         prog.close()
+        _finish_recording(args, recorder, ok)
     if not args.quiet:
         r = rec.result
         p = r["photometric"]
@@ -151,10 +201,15 @@ def cmd_photometric(args) -> int:
                                                           model=args.model, ward_mode=args.ward_mode))
     _init_runtime(args)
     prog = _Progress(args.quiet)
+    recorder = _recorder(args)
+    ok = False
     try:
-        rec = reconstruct_photos(args.photos, args.out, cfg, overwrite=args.overwrite, progress=prog)
+        rec = reconstruct_photos(args.photos, args.out, cfg, overwrite=args.overwrite, progress=prog,
+                                 recorder=recorder)
+        ok = True
     finally:
         prog.close()
+        _finish_recording(args, recorder, ok)
     if not args.quiet:
         p = rec.result["photometric"]
         print(f"wrote {args.out}: normals.png albedo.png mask.png result.json "
@@ -301,6 +356,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="phase-to-height calibration from `reliefscan calibrate` (default: the "
                         "scan's own calibration frames, else the nominal geometry)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    _recording_args(r)
     r.set_defaults(func=cmd_reconstruct)
 
     c = sub.add_parser("calibrate", parents=[common], help="phase-to-height calibration from a scan",
@@ -324,6 +380,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="drop observations below this fraction of the pixel's brightest (default 0.1)")
     _photometric_args(ph)
     ph.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    _recording_args(ph, spawn=False)
     ph.set_defaults(func=cmd_photometric)
 
     rd = sub.add_parser("render", parents=[common], help="relit rendering of a reconstructed surface",
