@@ -88,32 +88,48 @@ def _dphi_levels(obj_phases, ref_phases):
     return np.stack([phase_difference(o, r) for o, r in zip(obj_phases, ref_phases)])
 
 
-def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = StructuredLightConfig(),
-              progress: ProgressFn | None = None) -> Calibration:
-    """Phase-to-height constants per azimuth from the scan's calibration object frames."""
+def _calibration_scan_ok(scan: Scan) -> None:
     if not scan.has("calibration_fringe") or scan.calibration_height_mm is None:
         raise CalibrationError(f"{scan.path}: no calibration_fringe frames (or no "
                                "calibration_object.height_mm) to calibrate from")
-    periods = scan.periods("calibration_fringe")
+
+
+def _azimuth_calibration(scan: Scan, corrector: Corrector, config: StructuredLightConfig,
+                         azimuth: float, periods, ref, steps) -> AzimuthCalibration:
+    """c of one azimuth from its calibration frames, given the reference phases and steps."""
     g = scan.geometry
-    out = []
-    for k, a in enumerate(g.azimuths_deg):
-        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
-        cal, mods, _ = _azimuth_phase(scan, corrector, "calibration_fringe", a, periods, steps)
-        un = unwrap_phase(_dphi_levels(cal, ref), periods, tolerance_rad=config.order_tolerance_rad)
-        ok = np.isfinite(un.unwrapped) & (mods[-1] >= config.min_modulation)
-        c, spread = calibrate_height_per_radian(un.unwrapped, scan.calibration_height_mm, ok)
-        geo = geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases)
-        out.append(AzimuthCalibration(azimuth_deg=float(a), height_per_radian_mm=float(c),
-                                      geometric_height_per_radian_mm=float(geo),
-                                      relative_difference=float((c - geo) / geo),
-                                      spread_mm_per_radian=float(spread), pixels=int(ok.sum())))
-        if progress:
-            progress("calibration", k + 1, len(g.azimuths_deg))
+    cal, mods, _ = _azimuth_phase(scan, corrector, "calibration_fringe", azimuth, periods, steps)
+    un = unwrap_phase(_dphi_levels(cal, ref), periods, tolerance_rad=config.order_tolerance_rad)
+    ok = np.isfinite(un.unwrapped) & (mods[-1] >= config.min_modulation)
+    c, spread = calibrate_height_per_radian(un.unwrapped, scan.calibration_height_mm, ok)
+    geo = geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases)
+    return AzimuthCalibration(azimuth_deg=float(azimuth), height_per_radian_mm=float(c),
+                              geometric_height_per_radian_mm=float(geo),
+                              relative_difference=float((c - geo) / geo),
+                              spread_mm_per_radian=float(spread), pixels=int(ok.sum()))
+
+
+def _calibration(scan: Scan, periods, azimuths) -> Calibration:
+    g = scan.geometry
     return Calibration(polar_angle_deg=g.polar_angle_deg, pixel_pitch_mm=g.pixel_pitch_mm,
                        finest_period_mm=float(periods[-1]), phase_increases=scan.phase_increases,
-                       known_height_mm=float(scan.calibration_height_mm), azimuths=tuple(out),
+                       known_height_mm=float(scan.calibration_height_mm), azimuths=tuple(azimuths),
                        source_scan=str(scan.path))
+
+
+def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = StructuredLightConfig(),
+              progress: ProgressFn | None = None) -> Calibration:
+    """Phase-to-height constants per azimuth from the scan's calibration object frames."""
+    _calibration_scan_ok(scan)
+    periods = scan.periods("calibration_fringe")
+    azimuths = scan.geometry.azimuths_deg
+    out = []
+    for k, a in enumerate(azimuths):
+        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
+        out.append(_azimuth_calibration(scan, corrector, config, a, periods, ref, steps))
+        if progress:
+            progress("calibration", k + 1, len(azimuths))
+    return _calibration(scan, periods, out)
 
 
 def structured_light(scan: Scan, corrector: Corrector,
@@ -130,14 +146,18 @@ def structured_light(scan: Scan, corrector: Corrector,
     periods = scan.periods("fringe")
     if not scan.has("reference_fringe"):
         raise ReliefscanError(f"{scan.path}: fringe frames without reference_fringe frames")
-    source = "file"
-    if calibration is None and scan.has("calibration_fringe"):
-        calibration = calibrate(scan, corrector, config, progress)
+    # a scan with its own calibration object is calibrated in the same pass over the
+    # azimuths, from the reference phases computed for the object anyway (read once)
+    self_calibrate = calibration is None and scan.has("calibration_fringe")
+    if self_calibrate:
+        _calibration_scan_ok(scan)
         source = "scan"
-    if calibration is not None:
+    elif calibration is not None:
         calibration.check_fits(g, periods[-1], scan.phase_increases, str(scan.path))
+        source = "file"
     else:
         source = "geometry"
+    own: list[AzimuthCalibration] = []
     A, H, W = len(g.azimuths_deg), g.height, g.width
     heights = np.full((A, H, W), np.nan, np.float32)
     weights = np.zeros((A, H, W), np.float32)
@@ -151,8 +171,13 @@ def structured_light(scan: Scan, corrector: Corrector,
             on_azimuth(k, means)
             del means
         un = unwrap_phase(_dphi_levels(obj, ref), periods, tolerance_rad=config.order_tolerance_rad)
-        c = (calibration.constant(a) if calibration is not None
-             else geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases))
+        if self_calibrate:
+            own.append(_azimuth_calibration(scan, corrector, config, a, periods, ref, steps))
+            c = own[-1].height_per_radian_mm
+        elif calibration is not None:
+            c = calibration.constant(a)
+        else:
+            c = geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases)
         mod = np.nan_to_num(mods[-1], nan=0.0)
         lit = mod >= config.min_modulation
         h = np.where(lit, c * un.unwrapped, np.nan).astype(np.float32)
@@ -167,6 +192,8 @@ def structured_light(scan: Scan, corrector: Corrector,
                       "seconds": time.perf_counter() - t})
         if progress:
             progress("structured light", k + 1, A)
+    if self_calibrate:
+        calibration = _calibration(scan, periods, own)
     sel = select_height(heights, weights, min_agree=config.min_agree,
                         tolerance_mm=config.tolerance_mm,
                         min_relative_modulation=config.min_relative_modulation)

@@ -15,3 +15,16 @@ def _as_real_array(x, name: str) -> np.ndarray:
                                or np.issubdtype(a.dtype, np.integer)):
         raise ValueError(f"{name} must be a real numeric array, got dtype {a.dtype}")
     return a
+
+
+def _check_light_matrix(lights, n_obs: int) -> np.ndarray:
+    """(K, 3) finite light directions with K = ``n_obs``, else ValueError; returned as an array."""
+    lights = _as_real_array(lights, "lights")
+    if lights.ndim != 2 or lights.shape[1] != 3:
+        raise ValueError(f"lights must be (K, 3), got {_shape_str(lights)}")
+    if lights.shape[0] != n_obs:
+        raise ValueError(f"lights must be (K, 3) with K = images.shape[0] = {n_obs}, "
+                         f"got {_shape_str(lights)}")
+    if not np.all(np.isfinite(lights)):
+        raise ValueError("lights must be finite")
+    return lights

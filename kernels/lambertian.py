@@ -14,7 +14,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
-from kernels._checks import _as_real_array, _shape_str
+from kernels._checks import _as_real_array, _check_light_matrix, _shape_str
 
 __all__ = [
     "LambertianResult",
@@ -343,14 +343,7 @@ def _prepare(images, lights, shadow_fraction, saturation, min_observations, mask
     if images.ndim != 3 or images.shape[0] < 3:
         raise ValueError(f"images must be (K, H, W) with K >= 3, got {_shape_str(images)}")
     n_obs, height, width = images.shape
-    lights = _as_real_array(lights, "lights")
-    if lights.ndim != 2 or lights.shape[1] != 3:
-        raise ValueError(f"lights must be (K, 3), got {_shape_str(lights)}")
-    if lights.shape[0] != n_obs:
-        raise ValueError(f"lights must be (K, 3) with K = images.shape[0] = {n_obs}, "
-                         f"got {_shape_str(lights)}")
-    if not np.all(np.isfinite(lights)):
-        raise ValueError("lights must be finite")
+    lights = _check_light_matrix(lights, n_obs)
     shadow_fraction = float(shadow_fraction)
     if not 0.0 <= shadow_fraction <= 1.0:
         raise ValueError(f"shadow_fraction must be in [0, 1], got {shadow_fraction}")

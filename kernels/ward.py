@@ -39,7 +39,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
-from kernels._checks import _as_real_array
+from kernels._checks import _as_real_array, _check_light_matrix
 from kernels.brdf import MIN_COS
 
 __all__ = [
@@ -871,14 +871,7 @@ def _check_mode(mode) -> bool:
 
 
 def _check_lights(lights, n_obs) -> np.ndarray:
-    lights = _as_real_array(lights, "lights")
-    if lights.ndim != 2 or lights.shape[1] != 3:
-        raise ValueError(f"lights must be (K, 3), got {_shape_str(lights)}")
-    if lights.shape[0] != n_obs:
-        raise ValueError(f"lights must be (K, 3) with K = images.shape[0] = {n_obs}, "
-                         f"got {_shape_str(lights)}")
-    if not np.all(np.isfinite(lights)):
-        raise ValueError("lights must be finite")
+    lights = _check_light_matrix(lights, n_obs)
     norms = np.linalg.norm(lights.astype(np.float64), axis=1)
     if np.any(np.abs(norms - 1.0) > _LIGHT_UNIT_TOL):
         raise ValueError("lights must be unit vectors (the half vector L + V assumes |L| = 1), "
