@@ -31,19 +31,11 @@ import numpy as np
 import taichi as ti
 
 from kernels import fusion, runtime
-from scripts.benchmarking import (args_dict, machine_info, print_header, time_interleaved,
-                                  timing_stats, write_json)
+from scripts.benchmarking import (args_dict, machine_info, print_header, taichi_copy_2d,
+                                  time_interleaved, timing_stats, write_json)
 
 TARGET_MPX_SWEEPS = 200.0
 PAPER_PITCH_MM = 0.0268          # 6.7 um / 4x (the paper's chi)
-
-
-@ti.kernel
-def _copy_kernel(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                 dst: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-    for i in range(src.shape[0]):
-        for j in range(src.shape[1]):
-            dst[i, j] = src[i, j]
 
 
 def _box_blur(a: np.ndarray, radius: int, axis: int) -> np.ndarray:
@@ -189,7 +181,7 @@ def main(argv=None):
         ("paper+energy", lambda: solver.sweep("paper", with_energy=True)),
         ("sor", lambda: solver.sweep("sor", args.omega)),
         ("energy", lambda: solver.energy()),
-        ("taichi copy", lambda: _copy_kernel(copy_src, copy_dst)),
+        ("taichi copy", lambda: taichi_copy_2d(copy_src, copy_dst)),
     ]
     print(f"timing sweeps, {args.repeats} interleaved rounds ...", flush=True)
     first, times = time_interleaved([(name, fn, args.repeats) for name, fn in cases],

@@ -23,25 +23,14 @@ import argparse
 from pathlib import Path
 
 import numpy as np
-import taichi as ti
 
 from kernels import lambertian, runtime
-from scripts.benchmarking import (args_dict, machine_info, print_header, time_interleaved,
-                                  timing_stats, write_json)
+from scripts.benchmarking import (args_dict, machine_info, print_header, taichi_copy_3d,
+                                  time_interleaved, timing_stats, write_json)
 
 TARGET_SPEEDUP = 2.0
 TARGET_COPY_FRACTION = 0.5
 OUTPUT_BYTES_PER_PIXEL = 3 * 4 + 4 + 4 + 1 + 4   # normals, albedo, n_used, valid, residual_rms
-
-
-@ti.kernel
-def _copy_kernel(src: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                 dst: ti.types.ndarray(dtype=ti.f32, ndim=3)):
-    # One thread per (k, row), a plain loop along the row: the fastest simple Taichi copy on
-    # CPUs (a thread per element runs at a fraction of this).
-    for k, i in ti.ndrange(src.shape[0], src.shape[1]):
-        for j in range(src.shape[2]):
-            dst[k, i, j] = src[k, i, j]
 
 
 def synthetic_stack(k: int, height: int, width: int, seed: int = 0):
@@ -105,7 +94,7 @@ def main(argv=None):
          lam_bytes, args.repeats),
         ("numpy reference", lambda: lambertian.lambertian_stereo_reference(images, lights),
          lam_bytes, args.numpy_repeats),
-        ("taichi copy", lambda: _copy_kernel(images, copy_dst), copy_bytes, args.repeats),
+        ("taichi copy", lambda: taichi_copy_3d(images, copy_dst), copy_bytes, args.repeats),
         ("numpy copyto", lambda: np.copyto(copy_dst, images), copy_bytes, args.repeats),
     ]
     print(f"timing, {args.repeats} interleaved rounds ...", flush=True)

@@ -71,6 +71,28 @@ def synthetic_wrapped(levels: int, height: int, width: int, seed: int = 1):
     return wrapped, periods
 
 
+def synthetic_azimuth_heights(n_azimuths: int, height: int, width: int, seed: int = 2):
+    """(A, H, W) per-azimuth heights (mm) and (A, H, W) modulation for :func:`select_height`.
+
+    A smooth relief up to 3 mm seen by every azimuth with 10 um noise; 5 % of the observations
+    are outliers (a wrong fringe order: +-0.6 mm), 3 % NaN (flagged), and the modulation is
+    0.05-0.5 with 5 % of it weak (below a tenth of the best).
+    """
+    rng = np.random.default_rng(seed)
+    rows = np.arange(height, dtype=np.float32)[:, None]
+    cols = np.arange(width, dtype=np.float32)[None, :]
+    truth = 1.5 + 1.5 * np.sin(cols / 350.0) * np.cos(rows / 300.0)
+    shape = (n_azimuths, height, width)
+    heights = (truth[None] + rng.normal(0, 0.010, shape)).astype(np.float32)
+    wrong = rng.uniform(size=shape) < 0.05
+    heights[wrong] += rng.choice(np.float32([-0.6, 0.6]), size=int(wrong.sum()))
+    heights[rng.uniform(size=shape) < 0.03] = np.nan
+    modulation = rng.uniform(0.05, 0.5, shape).astype(np.float32)
+    weak = rng.uniform(size=shape) < 0.05
+    modulation[weak] *= np.float32(0.05)
+    return heights, modulation
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)

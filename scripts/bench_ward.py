@@ -54,16 +54,23 @@ def ring_lights(k, polar_deg=PAPER_POLAR_DEG):
                      np.full(k, np.cos(th))], axis=1)
 
 
-def relief_scene(size, k, seed=0):
-    """Images (K, H, W) float32, true normals (H, W, 3), lights (K, 3) of a rendered relief."""
+def relief_scene(size, k, seed=0, width=None):
+    """Images (K, H, W) float32, true normals (H, W, 3), lights (K, 3) of a rendered relief.
+
+    The image is ``size`` x ``size`` pixels, or ``size`` rows by ``width`` columns (the relief
+    stretched over the frame).
+    """
     rng = np.random.default_rng(seed)
-    y, x = np.mgrid[0:size, 0:size].astype(np.float64) / size
+    height, width = size, (size if width is None else width)
+    y, x = np.mgrid[0:height, 0:width].astype(np.float64)
+    y /= height
+    x /= width
     h = 0.35 * np.sqrt(np.clip(1.2 - (x - 0.5) ** 2 - (y - 0.5) ** 2, 0, None))   # a dome
     for _ in range(40):                                                            # bumps
         cx, cy = rng.uniform(0, 1, 2)
         s = rng.uniform(0.01, 0.05)
         h += rng.uniform(-1, 1) * 0.6 * s * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * s * s))
-    d_row, d_col = np.gradient(h, 1.0 / size)
+    d_row, d_col = np.gradient(h, 1.0 / height, 1.0 / width)
     # x = +column, y = -row: n = (-dh/dx, -dh/dy, 1) = (-dh/dcol, dh/drow, 1)
     n = np.stack([-d_col, d_row, np.ones_like(h)], axis=-1)
     n /= np.linalg.norm(n, axis=-1, keepdims=True)

@@ -1,16 +1,23 @@
-"""Helpers shared by the benchmark scripts (``scripts/bench_*.py``): machine and version info,
+"""Helpers shared by the benchmark scripts (``scripts/bench*.py``): machine and version info,
 timing with ``runtime.sync()`` inside the timed region, interleaved warm-up/timing, summary
-statistics, table headers and JSON output."""
+statistics, the Taichi copy kernels that serve as the bandwidth yardstick, process memory
+(available memory, RSS high-water mark), table headers and atomic JSON output.
+
+No ``from __future__ import annotations`` here: the module defines Taichi kernels.
+"""
 
 import json
 import os
 import platform
+import resource
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+import taichi as ti
 
 from kernels import runtime
 
@@ -106,8 +113,118 @@ def args_dict(args) -> dict:
     return {key: str(val) if isinstance(val, Path) else val for key, val in vars(args).items()}
 
 
-def write_json(path: Path, result, default=None) -> None:
-    """Write ``result`` as indented JSON to ``path`` (parents created) and say so."""
+def write_json(path: Path, result, default=None, announce=True) -> None:
+    """Write ``result`` as indented JSON to ``path`` (parents created) and say so.
+
+    Atomic: the text goes to a temporary file beside ``path`` that is then renamed over it, so
+    a reader never sees half a file and an interrupted run leaves the previous one intact.
+    """
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2, default=default))
-    print(f"wrote {path}")
+    text = json.dumps(result, indent=2, default=default)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    if announce:
+        print(f"wrote {path}")
+
+
+# --- the bandwidth yardstick ------------------------------------------------------------------
+
+@ti.kernel
+def taichi_copy_3d(src: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                   dst: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+    """dst = src for a (K, H, W) float32 stack: reads and writes 4 B per element."""
+    # One thread per (k, row), a plain loop along the row: the fastest simple Taichi copy on
+    # CPUs (a thread per element runs at a fraction of this).
+    for k, i in ti.ndrange(src.shape[0], src.shape[1]):
+        for j in range(src.shape[2]):
+            dst[k, i, j] = src[k, i, j]
+
+
+@ti.kernel
+def taichi_copy_2d(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   dst: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    """dst = src for an (H, W) float32 map (numpy array or ``ti.ndarray``)."""
+    for i in range(src.shape[0]):
+        for j in range(src.shape[1]):
+            dst[i, j] = src[i, j]
+
+
+# --- process memory ----------------------------------------------------------------------------
+
+def mem_available_bytes():
+    """``MemAvailable`` of /proc/meminfo in bytes, or None where there is no such file."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _status_bytes(key):
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(key + ":"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def current_rss_bytes():
+    """Resident set size now (VmRSS), or None."""
+    return _status_bytes("VmRSS")
+
+
+class PeakMemory:
+    """The process's RSS high-water mark over a stretch of code.
+
+    Linux: ``reset()`` writes "5" to /proc/self/clear_refs, which resets VmHWM to the current
+    RSS, and ``peak()`` reads VmHWM (method ``"vmhwm"``).  Where that is not permitted, the
+    peak is the lifetime ``ru_maxrss``, which only shows a stretch that set a new record
+    (method ``"ru_maxrss"``; ``peak()`` then reports max(ru_maxrss, RSS at reset)).
+    """
+
+    def __init__(self):
+        self.method = "vmhwm" if self._try_reset() else "ru_maxrss"
+        self.rss_at_reset = None
+
+    @staticmethod
+    def _try_reset() -> bool:
+        if _status_bytes("VmHWM") is None:
+            return False
+        try:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+            return True
+        except OSError:
+            return False
+
+    def reset(self) -> None:
+        if self.method == "vmhwm":
+            self._try_reset()
+        self.rss_at_reset = current_rss_bytes()
+
+    def peak(self):
+        """Peak RSS in bytes since the last ``reset()`` (see the class notes)."""
+        if self.method == "vmhwm":
+            return _status_bytes("VmHWM")
+        maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024   # KiB on Linux
+        return max(maxrss, self.rss_at_reset or 0)
+
+    def description(self) -> str:
+        if self.method == "vmhwm":
+            return ("VmHWM of /proc/self/status, reset before each measurement by writing 5 "
+                    "to /proc/self/clear_refs")
+        return ("ru_maxrss (lifetime high-water mark; /proc/self/clear_refs not writable), "
+                "so a measurement shows only a new record")
