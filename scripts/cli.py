@@ -268,29 +268,80 @@ def _print_regions(title: str, regions: dict) -> None:
 
 def cmd_evaluate(args) -> int:
     from acquisition.evaluation import evaluate
-    report = evaluate(args.out, args.truth)
+    report_dir = None
+    if not args.no_report:
+        report_dir = args.report or (args.out / "evaluation" if args.out.is_dir() else None)
+    report = evaluate(args.out, args.truth, report_dir=report_dir)
     if args.json:
-        print(json.dumps(report, indent=2))
+        from acquisition.outputs import json_safe
+        print(json.dumps(json_safe(report), indent=2))
         return EXIT_OK
-    for title, key in (("normals.png", "regions"), ("normals_photometric.png", "regions_photometric")):
-        if key in report:
-            _print_regions(title, report[key])
-    for name, h in report.get("heights", {}).items():
-        o = h.get("object")
-        if o:
-            print(f"{name}: object |dev| mean {1000 * o['mean_abs_mm']:.2f} µm, std "
-                  f"{1000 * o['std_mm']:.2f} µm, rms {1000 * o['rms_mm']:.2f} µm, "
-                  f"{100 * o['within_0.1mm']:.2f}% within 0.1 mm, holes on object "
-                  f"{100 * h['hole_fraction_object']:.2f}%")
-        if "block_centre_2x2mm" in h:
-            b = h["block_centre_2x2mm"]
-            print(f"{name}: block centre 2x2 mm mean {b['mean_mm']:.4f} mm (true {b['true_mm']}), "
-                  f"std {1000 * b['std_mm']:.2f} µm")
-    if "albedo" in report:
-        a = report["albedo"]
-        print(f"albedo: median {a['median']:.4f} vs truth {a['truth_median']:.4f} "
-              f"(median relative error {100 * a['median_relative_error']:+.2f}%)")
+    print(format_evaluation(report))
     return EXIT_OK
+
+
+def _um(v) -> str:
+    import math
+    return "—" if v is None or not math.isfinite(v) else f"{1000 * v:.2f} µm"
+
+
+def format_evaluation(report: dict) -> str:
+    """The human-readable summary of an evaluation report (``reliefscan evaluate``)."""
+    import io
+    from contextlib import redirect_stdout
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        if report.get("object_kind") == "photographs":
+            s = report["normals_deg"]
+            print(f"normals vs Normal_gt over the mask ({report['mask_pixels']} px, valid "
+                  f"{100 * report['valid_fraction']:.1f}%): mean {report['mean_deg']:.3f}°, median "
+                  f"{s['median']:.3f}°, std {s['std']:.3f}°")
+        for title, key in (("normals.png", "regions"), ("normals_photometric.png", "regions_photometric")):
+            if key in report:
+                _print_regions(title, report[key])
+        for name, h in report.get("heights", {}).items():
+            o = h.get("object", {})
+            if o.get("count"):
+                print(f"{name}: object |dev| mean {_um(o['mean_abs_mm'])}, std {_um(o['std_mm'])}, "
+                      f"rms {_um(o['rms_mm'])}, 98% within {_um(o['p98_abs_mm'])}, "
+                      f"{100 * o['within_0.2mm']:.2f}% within 0.2 mm, holes on object "
+                      f"{100 * h['hole_fraction_object']:.2f}%")
+        sph = report.get("sphere")
+        if sph:
+            print(f"sphere {sph['diameter_mm']} mm, top half, top set equal to the measured top:")
+            for key in ("structured_light", "final"):
+                if key in sph:
+                    d, f = sph[key]["deviation"], sph[key]["fit"]
+                    print(f"  {key:16s} |dev| mean {_um(d['mean_abs_mm'])}, std {_um(d['std_mm'])}, "
+                          f"98th pct {_um(d['p98_abs_mm'])}, {100 * d['within_0.2mm']:.2f}% within 0.2 mm "
+                          f"(centre off by {_um(f['center_offset_mm'])}, holes "
+                          f"{100 * sph[key]['hole_fraction']:.2f}%)")
+            s = sph["normals_top_half"]["normals_deg"]
+            if s.get("count"):
+                print(f"  final normals    mean {s['mean']:.3f}°, std {s['std']:.3f}°, median "
+                      f"{s['median']:.3f}°, p98 {s['p98']:.3f}° (valid "
+                      f"{100 * sph['normals_top_half']['valid_fraction']:.1f}%)")
+        for key, b in report.get("block", {}).items():
+            if "std_mm" in b:
+                print(f"block {key}: central {b['region_mm'][0]:.2f} × {b['region_mm'][1]:.2f} mm mean "
+                      f"{b['mean_mm']:.4f} mm (true {b['true_mm']}), std {_um(b['std_mm'])} "
+                      f"(about the best plane {_um(b['std_detrended_mm'])})")
+        tab = report.get("tablet")
+        if tab:
+            rms = ", ".join(f"{k} {_um(v)}" for k, v in tab["rms_mm"].items())
+            print(f"tablet RMS height error: {rms}")
+            summ = tab["wedge_summary"]
+            for col, v in summ.items():
+                if isinstance(v, dict):
+                    print(f"  wedge depth {col[:-3]:16s} mean |·| {_um(v['mean_abs'])}, max |·| "
+                          f"{_um(v['max_abs'])}, mean {_um(v['mean_signed'])} over {v['count']} wedges")
+        if "albedo" in report:
+            a = report["albedo"]
+            print(f"albedo: median {a['median']:.4f} vs truth {a['truth_median']:.4f} "
+                  f"(median relative error {100 * a['median_relative_error']:+.2f}%)")
+        for key, path in report.get("files", {}).items():
+            print(f"wrote {path}")
+    return buf.getvalue().rstrip("\n")
 
 
 # --- parser ---------------------------------------------------------------------------
@@ -418,11 +469,22 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="machine-readable output")
     v.set_defaults(func=cmd_validate)
 
-    e = sub.add_parser("evaluate", parents=[common], help="compare a reconstruction with a simulated truth",
-                       description="Angular error of the normals and albedo error against SCAN/truth.")
-    e.add_argument("out", type=Path, help="reconstruction output folder")
-    e.add_argument("truth", type=Path, help="SCAN/truth (or the scan folder)")
+    e = sub.add_parser("evaluate", parents=[common], help="accuracy of a reconstruction against a truth",
+                       description="The paper's accuracy figures against a simulated truth (SCAN/truth): "
+                                   "normal angular errors; height deviations of the structured light and the "
+                                   "final surface; for spheres the paper's comparison (top height set equal, "
+                                   "top half: |dev| mean, std, 98th percentile, within 0.2 mm); for the flat "
+                                   "block the std over the central 2 x 2 mm; for the tablet RMS and wedge "
+                                   "depths.  Against photographs with Normal_gt.mat (DiLiGenT) the mean "
+                                   "angular error over the mask.  Writes evaluation.json and a histogram "
+                                   "of the normal errors to OUT/evaluation/ (see --report).")
+    e.add_argument("out", type=Path, help="reconstruction output folder (or, against Normal_gt.mat, a "
+                                          "normal map file: .mat, .npy or normals.png)")
+    e.add_argument("truth", type=Path, help="SCAN/truth (or the scan folder), or a DiLiGenT object folder")
     e.add_argument("--json", action="store_true", help="print the full report as JSON")
+    e.add_argument("--report", type=Path, default=None,
+                   help="folder for evaluation.json and the histogram PNG (default OUT/evaluation)")
+    e.add_argument("--no-report", action="store_true", help="write no files, only print")
     e.set_defaults(func=cmd_evaluate)
 
     from scripts import cli_scan
