@@ -344,6 +344,27 @@ def format_evaluation(report: dict) -> str:
     return buf.getvalue().rstrip("\n")
 
 
+def cmd_paper(args) -> int:
+    from acquisition.imageio import write_bytes_atomic, write_json_atomic
+    from acquisition.outputs import json_safe
+    from acquisition.paper import markdown_table, run_paper
+    _init_runtime(args)
+    say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    targets = [t.strip() for t in args.targets.split(",") if t.strip()]
+    report = run_paper(args.work_dir, targets=targets, pitch_mm=args.pitch, seed=args.seed,
+                       keep=args.work_dir is not None, message=say)
+    table = markdown_table(report)
+    if args.json:
+        write_json_atomic(args.json, json_safe(report))
+    if args.markdown:
+        write_bytes_atomic(args.markdown, (table + "\n").encode())
+    print(table)
+    for path in (args.json, args.markdown):
+        if path:
+            say(f"wrote {path}")
+    return EXIT_OK
+
+
 # --- parser ---------------------------------------------------------------------------
 
 def _photometric_args(p: argparse.ArgumentParser) -> None:
@@ -487,8 +508,27 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--no-report", action="store_true", help="write no files, only print")
     e.set_defaults(func=cmd_evaluate)
 
-    from scripts import cli_scan
+    pa = sub.add_parser("paper", parents=[common], help="the paper's Section 4 experiments, ours beside theirs",
+                        description="Simulate the paper's targets with the paper's rig (26.8 µm, 35.8°, 12 "
+                                    "azimuths), reconstruct and evaluate them, and print the paper's Section 4 "
+                                    "figures beside ours as a markdown table (takes several minutes at the "
+                                    "paper's pitch).")
+    pa.add_argument("--targets", default=",".join(("mouseball", "ballbearing", "flat", "tablet")),
+                    help="comma-separated subset of mouseball,ballbearing,flat,tablet (default all)")
+    pa.add_argument("--pitch", type=float, default=0.0268,
+                    help="pixel pitch in mm (default the paper's 0.0268; coarser is faster, and the "
+                         "table says it is not the paper's rig)")
+    pa.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
+    pa.add_argument("--work-dir", type=Path, default=None,
+                    help="keep scans and outputs here (TARGET/scan, TARGET/out; existing scans are "
+                         "reused); default a temporary folder, removed")
+    pa.add_argument("--json", type=Path, default=None, help="write the full report as JSON")
+    pa.add_argument("--markdown", type=Path, default=None, help="write the table as a markdown file")
+    pa.set_defaults(func=cmd_paper)
+
+    from scripts import bench, cli_scan
     cli_scan.register(sub, common)
+    bench.register(sub, common)
     return p
 
 
