@@ -728,6 +728,7 @@ def run_case(name, sc: _Scenes, repeats, numpy_repeats, copy_src, copy_dst, memo
     h, w = sc.height, sc.width
     pixels = h * w
     memory.reset()
+    case_start = memory.rss_at_reset
     case = spec.setup(sc)
     cases = [("kernel", case.taichi, repeats), ("copy", lambda: taichi_copy_3d(copy_src, copy_dst),
                                                 repeats)]
@@ -803,6 +804,7 @@ def run_case(name, sc: _Scenes, repeats, numpy_repeats, copy_src, copy_dst, memo
         "peak_rss_bytes": peak, "rss_before_call_bytes": base,
         "peak_rss_increase_bytes": (peak - base) if peak and base else None,
         "numpy_peak_rss_bytes": np_peak, "case_peak_rss_bytes": case_peak,
+        "case_rss_increase_bytes": (case_peak - case_start) if case_peak and case_start else None,
         "agreement": agreement, **{k: v for k, v in case.extra.items()
                                    if k != "implementation"},
     }
