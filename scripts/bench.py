@@ -582,8 +582,9 @@ class KernelSpec:
     bytes_model: str
     bytes_per_pixel: int
     memory_per_pixel: float
-    """Estimated peak bytes per frame pixel of the whole case (scene, inputs, outputs, kernel and
-    numpy temporaries on the full frame), measured at 1.3 Mpx with some margin."""
+    """Estimated peak bytes per frame pixel of the whole case: scene build (the Ward scene's
+    float64 rendering dominates its kernels), inputs, outputs, kernel temporaries; from the RSS
+    increases measured at 1.3 Mpx, rounded up."""
     numpy_memory_per_pixel: float
     """Further bytes per numpy pixel (the numpy version's temporaries)."""
     setup: Callable
@@ -595,54 +596,54 @@ KERNELS = {
         "Lambertian solve", "kernels/lambertian.py", "memory",
         f"{K * 4 + 25} B and a 3x3 solve per pixel: far below the CPU's flop-per-byte balance",
         f"K*4 read (K = {K} images) + 25 written (normals 12, albedo 4, n_used 4, valid 1, "
-        "residual 4)", K * 4 + 25, 260, 900, setup_lambertian),
+        "residual 4)", K * 4 + 25, 400, 600, setup_lambertian),
     "ward_fit": KernelSpec(
         "Ward BRDF fit", "kernels/ward.py", "compute",
         "~40 reductions over the fitted pixels, each K model evaluations (exp, sqrt) per pixel",
         f"K*4 images + 12 normals + 1 valid read once per frame pixel (K = {K}); the fit's "
-        "repeated passes over its compact copy are not counted", K * 4 + 13, 500, 400,
+        "repeated passes over its compact copy are not counted", K * 4 + 13, 1300, 7000,
         setup_ward_fit),
     "ward_search": KernelSpec(
         "Ward normal search (global)", "kernels/ward.py", "compute",
         f"{640} grid candidates x K multiply-adds plus 8 LM steps per pixel",
         f"K*4 images + 12 start normals + 1 valid read; normals 12, albedo 4, psi 4, n_used 4, "
-        f"valid 1 written (K = {K})", K * 4 + 13 + 25, 500, 200_000, setup_ward_search),
+        f"valid 1 written (K = {K})", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search),
     "ward_search_per_pixel": KernelSpec(
         "Ward normal search (per-pixel)", "kernels/ward.py", "compute",
         "as the global search, with a closed-form diffuse coefficient per candidate",
-        "as ward_search", K * 4 + 13 + 25, 500, 400_000, setup_ward_search_per_pixel),
+        "as ward_search", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search_per_pixel),
     "carre": KernelSpec(
         "Carré phase", "kernels/structured_light.py", "memory",
         "one atan2 and two square roots for 33 B per pixel",
         "4 frames x 4 read + phase 4, modulation 4, mean 4, ratio 4, saturated 1 written",
-        33, 150, 300, setup_carre),
+        33, 200, 150, setup_carre),
     "unwrap": KernelSpec(
         "Temporal unwrapping", "kernels/structured_light.py", "memory",
         f"a few flops per level for 4 B per level",
         f"L*4 read (L = {L} levels) + unwrapped 4, order_error 1, max_disagreement 4, "
-        "first_error_level 4 written", L * 4 + 13, 150, 300, setup_unwrap),
+        "first_error_level 4 written", L * 4 + 13, 200, 200, setup_unwrap),
     "select": KernelSpec(
         "Multi-azimuth selection", "kernels/structured_light.py", "memory",
         f"O(A^2) = {A * A} comparisons for {8 * A + 16} B per pixel: about the CPU's balance, "
         "below a GPU's",
         f"A*4 heights + A*4 weights read (A = {A}) + height 4, n_agree 4, n_valid 4, "
-        "uncertainty 4 written", 8 * A + 16, 250, 1000, setup_select),
+        "uncertainty 4 written", 8 * A + 16, 350, 1000, setup_select),
     "fried": KernelSpec(
         "Fried block start", "kernels/fusion.py", "memory",
         "a fixed 16 x 42 matrix-vector product per 4 x 4 block (~40 multiply-adds per pixel) "
         "for 17 B per pixel",
         "slopes 8 + usable 1 + h_SL 4 read, h0 4 written (the kernel's block-shape map written "
-        "and read back by the host pass is not counted)", 17, 700, 400, setup_fried),
+        "and read back by the host pass is not counted)", 17, 400, 400, setup_fried),
     "fusion_sweep": KernelSpec(
         "Fusion sweep (paper)", "kernels/fusion.py", "memory",
         "a 9-point stencil (neighbours from cache) and ~30 flops for 17 B per pixel",
-        "h 4 + b 4 + h_SL 4 + flags 1 read, h_next 4 written", 17, 700, 400,
+        "h 4 + b 4 + h_SL 4 + flags 1 read, h_next 4 written", 17, 400, 400,
         setup_fusion_sweep),
     "color": KernelSpec(
         "Colour map", "kernels/color.py", "memory",
         "a sum over azimuths and one division per pixel (numpy)",
         f"3*A*4 read (red, green, blue stacks, A = {A}) + albedo 4 read + RGB 12 written",
-        12 * A + 16, 500, 0, setup_color),
+        12 * A + 16, 300, 0, setup_color),
 }
 """The benchmarked kernels, in the order they run."""
 
