@@ -159,3 +159,22 @@ def test_fringe_periods_cover_the_depth_range():
     assert periods[0] == 0.6
     assert all(b == pytest.approx(2 * a) for a, b in zip(periods, periods[1:]))
     assert periods[-1] > 2 * 22.7 * np.tan(THETA)
+
+
+def test_image_shape_and_tablet_size_options(tmp_path):
+    """An explicit camera shape centres the target in it; the tablet takes its size."""
+    s = make_target("tablet", 0.2, shape=(100, 140), tablet_size_mm=(20.0, 12.0))
+    assert s.height.shape == (100, 140)
+    x, y = pixel_grid(100, 140, 0.2)
+    inside = s.object_mask
+    assert np.abs(x[inside]).max() == pytest.approx(10.0, abs=0.2)
+    assert np.abs(y[inside]).max() == pytest.approx(6.0, abs=0.2)
+    assert s.info["size_mm"] == [20.0, 12.0]
+    assert make_target("mouseball", 0.5, shape=(64, 80)).height.shape == (64, 80)
+    with pytest.raises(ValueError, match="tablet_size_mm"):
+        make_target("flat", 0.2, tablet_size_mm=(5.0, 5.0))
+    cfg = quick_config("tablet", 0.5, image_shape=(48, 72), tablet_size_mm=(16.0, 10.0),
+                       n_azimuths=3, n_periods=2, n_dark=1, color=False)
+    scan = load_scan(simulate(tmp_path / "s", cfg))
+    assert scan.geometry.shape == (48, 72)
+    assert scan.periods("fringe") == (1.2, 0.6)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -51,6 +52,11 @@ class SimulationConfig:
     """Render object, reference-plane and calibration fringe frames."""
     seed: int = 0
     """Seed of noise, flicker and the tablet's wedges."""
+    image_shape: tuple[int, int] | None = None
+    """Camera (rows, columns), centred on the target; None = the target's own field (target
+    plus a 2 mm margin).  E.g. (2048, 2448) for a 5 Mpx camera."""
+    tablet_size_mm: tuple[float, float] | None = None
+    """Tablet (width along x, height along y) in mm; None = 24 × 16 (tablet target only)."""
     optics: Optics = field(default_factory=Optics)
     """Rig and camera effects."""
 
@@ -98,7 +104,12 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
         raise ReliefscanError(f"{scan_dir}: exists and is not empty (use --overwrite)")
     t0 = time.perf_counter()
     o = cfg.optics
-    surface = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance, seed=cfg.seed + 7)
+    try:
+        surface = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance,
+                              seed=cfg.seed + 7, shape=cfg.image_shape,
+                              tablet_size_mm=cfg.tablet_size_mm)
+    except ValueError as e:
+        raise ReliefscanError(f"simulation config: {e}") from None
     H, W = surface.height.shape
     azimuths = [round(360.0 * k / cfg.n_azimuths, 6) for k in range(cfg.n_azimuths)]
     rig = SimulatedRig(surface, o, seed=cfg.seed)
@@ -149,17 +160,25 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
                             metadata=metadata,
                             # a simulation is rebuilt, not recovered: skip per-frame fsync
                             fsync=False, journal_interval_s=5.0)
-        with writer:
+        # one writer thread encodes frame i (PNG compression releases the GIL) while frame
+        # i + 1 renders; frames are added in plan order, so the scan is the same either way
+        with writer, ThreadPoolExecutor(max_workers=1) as encoder:
             dark_i = 0
+            pending = None
             for i, (role, r, light, a, p, k) in enumerate(plan):
                 phase = 0.0 if k is None else k * step
                 key = (role, a, p, k, dark_i if role == "dark" else 0)
                 img = r.capture(light, a, p, phase, frame_key=key)
                 dark_i += role == "dark"
-                writer.add_frame(img, role, azimuth_deg=a, period_mm=p, step_index=k,
-                                 nominal_step_deg=cfg.nominal_step_deg if k is not None else None)
+                if pending is not None:
+                    pending.result()
+                pending = encoder.submit(
+                    writer.add_frame, img, role, azimuth_deg=a, period_mm=p, step_index=k,
+                    nominal_step_deg=cfg.nominal_step_deg if k is not None else None)
                 if progress:
                     progress(i + 1, len(plan), role)
+            if pending is not None:
+                pending.result()
         _write_truth(tmp / "truth", surface, cfg, rig, periods, time.perf_counter() - t0)
         if scan_dir.exists():
             shutil.rmtree(scan_dir)

@@ -40,8 +40,15 @@ def pixel_grid(height: int, width: int, pitch: float) -> tuple[np.ndarray, np.nd
     return np.meshgrid(x, y)  # each (H, W)
 
 
-def _size(extent_mm: tuple[float, float], pitch: float) -> tuple[int, int]:
-    """(H, W) for a field of view (height_mm, width_mm); even sizes."""
+def _size(extent_mm: tuple[float, float], pitch: float,
+          shape: tuple[int, int] | None = None) -> tuple[int, int]:
+    """(H, W) for a field of view (height_mm, width_mm); even sizes.  An explicit camera
+    ``shape`` (rows, columns) wins."""
+    if shape is not None:
+        H, W = (int(v) for v in shape)
+        if H < 8 or W < 8:
+            raise ValueError(f"image shape {shape}: expected at least 8 x 8 pixels")
+        return H, W
     h = int(np.ceil(extent_mm[0] / pitch / 2.0)) * 2
     w = int(np.ceil(extent_mm[1] / pitch / 2.0)) * 2
     return max(h, 8), max(w, 8)
@@ -61,10 +68,10 @@ def _background(shape, reflectance: float):
 
 def sphere(name: str, diameter_mm: float, pitch: float, albedo: float, rho_s: float,
            beta: float, background_reflectance: float, tint=(1.0, 1.0, 1.0),
-           margin_mm: float = 2.0) -> Surface:
+           margin_mm: float = 2.0, shape: tuple[int, int] | None = None) -> Surface:
     """A sphere resting on the background plane (centre at height R)."""
     R = diameter_mm / 2.0
-    H, W = _size((diameter_mm + 2 * margin_mm,) * 2, pitch)
+    H, W = _size((diameter_mm + 2 * margin_mm,) * 2, pitch, shape)
     x, y = pixel_grid(H, W, pitch)
     r2 = x * x + y * y
     inside = r2 < R * R
@@ -86,9 +93,9 @@ def sphere(name: str, diameter_mm: float, pitch: float, albedo: float, rho_s: fl
 
 def flat_block(pitch: float, height_mm: float = 1.0, side_mm: float = 6.0,
                albedo: float = 0.6, background_reflectance: float = 1.0,
-               margin_mm: float = 2.0) -> Surface:
+               margin_mm: float = 2.0, shape: tuple[int, int] | None = None) -> Surface:
     """A square block of known height on the background plane."""
-    H, W = _size((side_mm + 2 * margin_mm,) * 2, pitch)
+    H, W = _size((side_mm + 2 * margin_mm,) * 2, pitch, shape)
     x, y = pixel_grid(H, W, pitch)
     inside = (np.abs(x) < side_mm / 2) & (np.abs(y) < side_mm / 2)
     height = np.where(inside, height_mm, 0.0)
@@ -144,6 +151,23 @@ class Wedge:
         return np.clip(d, 0.0, None)
 
 
+def _wedge_window(w: Wedge, xx: np.ndarray, yy: np.ndarray) -> tuple[slice, slice]:
+    """Row and column slices of a pixel grid (``pixel_grid`` layout: x along columns, y
+    along rows) that cover the wedge's footprint, u in [−width/4, length], |t| <= width/2."""
+    c, s = np.cos(w.angle), np.sin(w.angle)
+    us = np.array([-0.25 * w.width, w.length])
+    ts = np.array([-0.5 * w.width, 0.5 * w.width])
+    px = w.x + us[:, None] * c - ts[None, :] * s
+    py = w.y + us[:, None] * s + ts[None, :] * c
+    pad = 1e-3
+    xs, ys = xx[0, :], yy[:, 0]
+    cols = np.nonzero((xs >= px.min() - pad) & (xs <= px.max() + pad))[0]
+    rows = np.nonzero((ys >= py.min() - pad) & (ys <= py.max() + pad))[0]
+    if cols.size == 0 or rows.size == 0:
+        return slice(0, 0), slice(0, 0)
+    return slice(rows[0], rows[-1] + 1), slice(cols[0], cols[-1] + 1)
+
+
 def _wave_noise(x, y, rng, n_waves: int, lam_min: float, lam_max: float) -> np.ndarray:
     """Pitch-independent smooth noise: a sum of random plane waves, unit RMS."""
     out = np.zeros_like(x)
@@ -183,11 +207,16 @@ def tablet_wedges(a: float, b: float, rng: np.random.Generator) -> list[Wedge]:
 
 
 def tablet(pitch: float, seed: int = 7, size_mm=(24.0, 16.0), thickness_mm: float = 6.0,
-           background_reflectance: float = 1.0, margin_mm: float = 2.0) -> Surface:
-    """A pillow-shaped clay tablet with wedge impressions, clay texture and colour."""
+           background_reflectance: float = 1.0, margin_mm: float = 2.0,
+           shape: tuple[int, int] | None = None) -> Surface:
+    """A pillow-shaped clay tablet with wedge impressions, clay texture and colour.
+
+    ``size_mm`` is (width along x, height along y); the field is the tablet plus
+    ``margin_mm`` on every side unless a camera ``shape`` (rows, columns) is given.
+    """
     rng = np.random.default_rng(seed)
     a, b = size_mm[0] / 2.0, size_mm[1] / 2.0
-    H, W = _size((size_mm[1] + 2 * margin_mm, size_mm[0] + 2 * margin_mm), pitch)
+    H, W = _size((size_mm[1] + 2 * margin_mm, size_mm[0] + 2 * margin_mm), pitch, shape)
     x, y = pixel_grid(H, W, pitch)
     wedges = tablet_wedges(a, b, rng)
 
@@ -195,8 +224,9 @@ def tablet(pitch: float, seed: int = 7, size_mm=(24.0, 16.0), thickness_mm: floa
         rho4 = (xx / a) ** 4 + (yy / b) ** 4
         base = thickness_mm * np.sqrt(np.clip(1.0 - rho4, 0.0, None))
         cut = np.zeros_like(xx)
-        for w in wedges:
-            cut = np.maximum(cut, w.depth_at(xx, yy))
+        for w in wedges:  # each wedge only on its bounding box: it is zero outside
+            rows, cols = _wedge_window(w, xx, yy)
+            cut[rows, cols] = np.maximum(cut[rows, cols], w.depth_at(xx[rows, cols], yy[rows, cols]))
         inner = rho4 < 0.85 ** 4
         return np.where(rho4 < 1.0, base - np.where(inner, cut, 0.0), 0.0), rho4 < 1.0
 
@@ -225,16 +255,30 @@ def tablet(pitch: float, seed: int = 7, size_mm=(24.0, 16.0), thickness_mm: floa
 
 
 def make_target(name: str, pitch: float, background_reflectance: float = 1.0,
-                seed: int = 7) -> Surface:
-    """Build a named built-in target at the given pixel pitch (mm)."""
+                seed: int = 7, shape: tuple[int, int] | None = None,
+                tablet_size_mm: tuple[float, float] | None = None) -> Surface:
+    """Build a named built-in target at the given pixel pitch (mm).
+
+    ``shape``: camera (rows, columns), centred on the target (default: the target's own
+    field with a 2 mm margin).  ``tablet_size_mm``: the tablet's (width, height) in mm
+    (default 24 × 16).
+    """
+    if tablet_size_mm is not None and name != "tablet":
+        raise ValueError(f"tablet_size_mm is for the tablet target, not {name!r}")
     if name == "mouseball":
         return sphere("mouseball", 22.7, pitch, albedo=0.85, rho_s=0.0, beta=0.2,
-                      background_reflectance=background_reflectance, tint=(1.0, 1.0, 1.0))
+                      background_reflectance=background_reflectance, tint=(1.0, 1.0, 1.0),
+                      shape=shape)
     if name == "ballbearing":
         return sphere("ballbearing", 12.7, pitch, albedo=0.22, rho_s=0.15, beta=0.25,
-                      background_reflectance=background_reflectance, tint=(0.95, 1.0, 1.05))
+                      background_reflectance=background_reflectance, tint=(0.95, 1.0, 1.05),
+                      shape=shape)
     if name == "flat":
-        return flat_block(pitch, background_reflectance=background_reflectance)
+        return flat_block(pitch, background_reflectance=background_reflectance, shape=shape)
     if name == "tablet":
-        return tablet(pitch, seed=seed, background_reflectance=background_reflectance)
+        size = tuple(float(v) for v in tablet_size_mm) if tablet_size_mm is not None else (24.0, 16.0)
+        if len(size) != 2 or min(size) <= 0:
+            raise ValueError(f"tablet_size_mm {tablet_size_mm!r}: expected (width, height) > 0")
+        return tablet(pitch, seed=seed, size_mm=size, background_reflectance=background_reflectance,
+                      shape=shape)
     raise ValueError(f"unknown target {name!r}; expected one of {', '.join(TARGETS)}")
