@@ -14,16 +14,30 @@ is smooth, and blurring keeps the background's own noise out of every frame.
 
 Saturated pixels (raw value at or above ``saturation`` × full scale) are
 returned as NaN so that every later stage drops them.
+
+Reading is the cost of a large scan (a 5 Mpx 16-bit PNG takes ~0.1 s to decode),
+so a stage may announce the frames it will read, in order, with
+:meth:`Corrector.prefetch`: a few worker threads then decode and correct them ahead
+(OpenCV's decoder and numpy's array loops release the GIL) while the stage's
+kernels run, at most ``prefetch_depth`` groups ahead so memory stays bounded.
 """
 
 from __future__ import annotations
 
+import os
+import threading
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
 
 from .scanformat import Frame, Scan
+
+Group = tuple[tuple[Frame, ...], str]
+"""Frames read together into one (K, H, W) stack, and their background role."""
 
 
 @dataclass(frozen=True)
@@ -36,29 +50,67 @@ class CorrectionConfig:
     """Raw values at or above this fraction of full scale are saturated (→ NaN)."""
     min_background: float = 0.02
     """Background (linear, dark-subtracted) below this fraction of full scale → NaN (no light)."""
+    read_workers: int = 0
+    """Threads that decode and correct announced frames ahead; 0 = one per CPU (at most 4)."""
+    prefetch_depth: int = 3
+    """Announced frame groups (e.g. the four steps of one period) decoded ahead at most."""
 
 
 class Corrector:
     """Applies the corrections of one scan; caches the dark frame and flat-fields.
 
-    Frames are read one at a time (never the whole scan in memory).
+    Frames are read one group at a time (never the whole scan in memory); groups
+    announced with :meth:`prefetch` are read ahead on worker threads.  Use it as a
+    context manager, or call :meth:`close`, to stop the workers.
     """
 
     def __init__(self, scan: Scan, config: CorrectionConfig = CorrectionConfig()):
         self.scan = scan
         self.config = config
         self.cos_theta = float(np.cos(np.radians(scan.geometry.polar_angle_deg)))
+        fs = scan.camera.full_scale
+        # the smallest raw count whose normalized value reaches the saturation level (the
+        # test on integers is exact and cheaper than on the float frame)
+        levels = np.arange(fs + 1, dtype=np.float32) / np.float32(fs)
+        above = np.nonzero(levels >= config.saturation)[0]
+        self._saturated_count = int(above[0]) if above.size else fs + 1
+        workers = config.read_workers or min(4, os.cpu_count() or 1)
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="frames") \
+            if workers > 1 else None
+        self._lock = threading.Lock()
+        self._flat: dict[tuple[str, float], np.ndarray] = {}
+        self._plan: deque[Group] = deque()
+        self._ahead: dict[tuple, Future] = {}
+        self._ahead_order: deque[tuple] = deque()
         darks = scan.select("dark")
         H, W = scan.geometry.height, scan.geometry.width
         if darks:
             acc = np.zeros((H, W), np.float64)
-            for f in darks:
-                acc += self.linear(f)
+            lin = self._pool.map(self.linear, darks) if self._pool else map(self.linear, darks)
+            for d in lin:  # summed in manifest order, whichever thread decoded it
+                acc += d
             self.dark = (acc / len(darks)).astype(np.float32)
         else:
             self.dark = np.zeros((H, W), np.float32)
         self.n_dark = len(darks)
-        self._flat: dict[tuple[str, float], np.ndarray] = {}
+
+    def __enter__(self) -> "Corrector":
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        self.close()
+        return False
+
+    def close(self) -> None:
+        """Drop what was read ahead and stop the worker threads."""
+        self._plan.clear()
+        for fut in self._ahead.values():
+            fut.cancel()
+        self._ahead.clear()
+        self._ahead_order.clear()
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
     def linear(self, frame: Frame) -> np.ndarray:
         """Raw frame → linear float32 in [0, 1] through the recorded response."""
@@ -68,24 +120,81 @@ class Corrector:
     def flat(self, role: str, azimuth_deg: float) -> np.ndarray:
         """ρ_bg cos θ / smooth(B − D) for a background role at an azimuth (cached)."""
         key = (role, float(azimuth_deg))
-        if key not in self._flat:
-            frames = self.scan.select(role, azimuth_deg=azimuth_deg)
-            if not frames:
-                raise KeyError(f"no {role} frame at azimuth {azimuth_deg}")
-            b = self.linear(frames[0]) - self.dark
-            s = self.config.flatfield_sigma_px
-            if s > 0:
-                b = cv2.GaussianBlur(b, (0, 0), sigmaX=s, sigmaY=s, borderType=cv2.BORDER_REFLECT)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                g = np.where(b > self.config.min_background,
-                             self.scan.background_reflectance * self.cos_theta / b, np.nan)
-            self._flat[key] = g.astype(np.float32)
-        return self._flat[key]
+        got = self._flat.get(key)
+        if got is not None:
+            return got
+        with self._lock:  # worker threads may ask for the same flat at once
+            if key not in self._flat:
+                self._flat[key] = self._make_flat(role, azimuth_deg)
+            return self._flat[key]
+
+    def _make_flat(self, role: str, azimuth_deg: float) -> np.ndarray:
+        frames = self.scan.select(role, azimuth_deg=azimuth_deg)
+        if not frames:
+            raise KeyError(f"no {role} frame at azimuth {azimuth_deg}")
+        b = self.linear(frames[0]) - self.dark
+        s = self.config.flatfield_sigma_px
+        if s > 0:
+            b = cv2.GaussianBlur(b, (0, 0), sigmaX=s, sigmaY=s, borderType=cv2.BORDER_REFLECT)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = np.where(b > self.config.min_background,
+                         self.scan.background_reflectance * self.cos_theta / b, np.nan)
+        return g.astype(np.float32)
 
     def corrected(self, frame: Frame, background_role: str = "background_white") -> np.ndarray:
         """Dark-subtracted, linearized, flat-fielded frame; NaN where saturated or unlit background."""
-        raw = self.scan.read_normalized(frame)
-        lin = self.scan.camera.response.linearize(raw).astype(np.float32, copy=False)
-        out = (lin - self.dark) * self.flat(background_role, frame.azimuth_deg)
-        out[raw >= self.config.saturation] = np.nan
+        return self.corrected_stack((frame,), background_role)[0]
+
+    def corrected_stack(self, frames: Sequence[Frame],
+                        background_role: str = "background_white") -> np.ndarray:
+        """:meth:`corrected` of several frames as one (K, H, W) float32 stack.
+
+        Taken from the read-ahead when this group was announced with :meth:`prefetch`,
+        else read now.
+        """
+        key = (tuple(f.index for f in frames), background_role)
+        fut = self._ahead.pop(key, None)
+        if fut is not None:
+            self._ahead_order.remove(key)
+        self._top_up()
+        if fut is not None:
+            return fut.result()
+        return self._read_group(tuple(frames), background_role)
+
+    def prefetch(self, groups: Iterable[Group]) -> None:
+        """Announce groups of frames that will be read, in order, with :meth:`corrected_stack`
+        (one frame: :meth:`corrected`).  A group read out of order is read then; the
+        read-ahead of the others stays queued."""
+        self._plan.extend((tuple(f), role) for f, role in groups)
+        self._top_up()
+
+    def _top_up(self) -> None:
+        if self._pool is None:
+            self._plan.clear()
+            return
+        while self._plan and len(self._ahead) < self.config.prefetch_depth:
+            frames, role = self._plan.popleft()
+            key = (tuple(f.index for f in frames), role)
+            if key in self._ahead:
+                continue
+            self._ahead[key] = self._pool.submit(self._read_group, frames, role)
+            self._ahead_order.append(key)
+
+    def _read_group(self, frames: tuple[Frame, ...], background_role: str) -> np.ndarray:
+        g = self.scan.geometry
+        out = np.empty((len(frames), g.height, g.width), np.float32)
+        for i, f in enumerate(frames):
+            self._correct_into(f, background_role, out[i])
         return out
+
+    def _correct_into(self, frame: Frame, background_role: str, out: np.ndarray) -> None:
+        """(linearize(raw / full scale) − dark) · flat into ``out``; NaN where saturated."""
+        raw = self.scan.read(frame)
+        flat = self.flat(background_role, frame.azimuth_deg)
+        response = self.scan.camera.response
+        np.divide(raw, np.float32(self.scan.camera.full_scale), out=out, dtype=np.float32)
+        if response.kind != "linear":
+            out[...] = response.linearize(out)
+        np.subtract(out, self.dark, out=out)
+        np.multiply(out, flat, out=out)
+        out[raw >= self._saturated_count] = np.nan

@@ -29,10 +29,10 @@ from . import __version__
 from .corrections import CorrectionConfig, Corrector
 from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
-from .imageio import write_png
+from .imageio import write_json_atomic, write_png
 from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
-                      SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, write_height,
+                      SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, json_safe, write_height,
                       write_maps)
 from .recording import OFF as _RECORDING_OFF, Recorder
 from .scanformat import Scan, load_scan
@@ -165,8 +165,7 @@ def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) ->
 def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: np.ndarray):
     """(period, fringe mean, step) of the object fringes at one azimuth, read from the frames."""
     for period in scan.periods("fringe"):
-        f = np.stack([corrector.corrected(fr)
-                      for fr in scan.select("fringe", azimuth_deg=azimuth, period_mm=period)])
+        f = corrector.corrected_stack(scan.select("fringe", azimuth_deg=azimuth, period_mm=period))
         step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
         yield period, fringe_mean(f, step), step
 
@@ -235,9 +234,38 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
 
     rt = runtime.ensure_initialized()
     t = time.perf_counter()
-    corrector = Corrector(scan, config.corrections)
+    with Corrector(scan, config.corrections) as corrector:
+        return _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector,
+                            timings, t_start, t)
+
+
+def _read_plan(scan: Scan, run_sl: bool, share: bool, self_calibrate: bool,
+               read_fringe_means: bool) -> list:
+    """Every frame group :func:`reconstruct` reads after the dark frames, in its order."""
+    from .structured import frame_groups
+    plan = []
+    for a in scan.geometry.azimuths_deg:
+        plan.append(((scan.select("white", azimuth_deg=a)[0],), "background_white"))
+        if read_fringe_means:
+            plan += [(tuple(scan.select("fringe", azimuth_deg=a, period_mm=p)), "background_white")
+                     for p in scan.periods("fringe")]
+    if run_sl:
+        plan += frame_groups(scan, self_calibrate)
+    if scan.has("red"):
+        for a in scan.geometry.azimuths_deg:
+            for c in ("red", "green", "blue"):
+                bg = f"background_{c}" if scan.has(f"background_{c}") else "background_white"
+                plan.append(((scan.select(c, azimuth_deg=a)[0],), bg))
+    return plan
+
+
+def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t):
+    """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     run_sl = config.structured.enabled and scan.has("fringe")
     share = run_sl and config.photometric.fringe_mean
+    corrector.prefetch(_read_plan(
+        scan, run_sl, share, self_calibrate=calibration is None and scan.has("calibration_fringe"),
+        read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share))
     images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
                                                      read_fringe_means=None if not share else False)
     timings["corrections"] = time.perf_counter() - t
@@ -492,6 +520,7 @@ def _check_out(out: Path | None, overwrite: bool) -> None:
 
 def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConfig()) -> None:
     """Assemble the layout in a temporary sibling folder, then rename it into place."""
+    t = time.perf_counter()
     tmp = out.parent / f".{out.name}.partial"
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -514,6 +543,10 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
                                       step=oc.mesh_step)
                 write_ply(tmp / MESH_FILE, mesh, metadata=flat_metadata(rec.metadata))
         write_maps(tmp, rec.normals, rec.albedo, rec.mask, rec.result)
+        timings = rec.result.get("timings_s")
+        if timings is not None:  # the seconds spent writing every output but result.json
+            timings["write_outputs"] = time.perf_counter() - t
+            write_json_atomic(tmp / RESULT_FILE, json_safe(rec.result))
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)

@@ -74,7 +74,7 @@ def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, 
         if len(frames) != 4:
             raise ReliefscanError(f"{scan.path}: {role} at azimuth {azimuth}°, period {p} mm: "
                                   f"expected 4 frames, found {len(frames)}")
-        stack = np.stack([corrector.corrected(f) for f in frames])
+        stack = corrector.corrected_stack(frames)
         res = carre_phase(stack, step_rad=None if steps is None else steps[i])
         phases.append(res.phase)
         mods.append(res.modulation)
@@ -82,6 +82,29 @@ def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, 
         if means is not None:
             means.append((float(p), res.mean, float(res.step_rad)))
     return phases, mods, used_steps
+
+
+def frame_groups(scan: Scan, self_calibrate: bool | None = None,
+                 calibrate_only: bool = False) -> list:
+    """The frame groups (four steps of one role, azimuth and period) in the order
+    :func:`structured_light` (or, ``calibrate_only``, :func:`calibrate`) reads them, for
+    :meth:`Corrector.prefetch`.  ``self_calibrate`` None: when the scan has calibration
+    frames."""
+    if self_calibrate is None:
+        self_calibrate = scan.has("calibration_fringe")
+    if calibrate_only:
+        periods = scan.periods("calibration_fringe")
+        roles = ("reference_fringe", "calibration_fringe")
+    else:
+        periods = scan.periods("fringe")
+        roles = ("reference_fringe", "fringe") + (("calibration_fringe",) if self_calibrate else ())
+    groups = []
+    for a in scan.geometry.azimuths_deg:
+        for role in roles:
+            for p in periods:
+                groups.append((tuple(scan.select(role, azimuth_deg=a, period_mm=p)),
+                               "background_white"))
+    return groups
 
 
 def _dphi_levels(obj_phases, ref_phases):
@@ -123,6 +146,7 @@ def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = 
     _calibration_scan_ok(scan)
     periods = scan.periods("calibration_fringe")
     azimuths = scan.geometry.azimuths_deg
+    corrector.prefetch(frame_groups(scan, calibrate_only=True))
     out = []
     for k, a in enumerate(azimuths):
         ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
