@@ -1,0 +1,354 @@
+"""End-to-end benchmark: ``reliefscan reconstruct`` on a 5 Mpx simulated scan.
+
+The figure is what a user waits for: a fresh ``reliefscan reconstruct`` process
+(interpreter start, Taichi init and kernel-cache load, reading and correcting every
+frame, every stage, writing every output), its wall time and its peak resident
+memory (the child's own ``ru_maxrss`` from ``wait4``, cross-checked by polling
+``/proc/<pid>/status`` VmHWM).  Targets: ≤ 60 s and ≤ 3 GB on the 2-core CPU.
+
+The benchmark scan — a clay tablet of 56 × 44 mm filling the paper's field
+(2448 × 2048 camera pixels at χ = 26.8 µm: 65.6 × 54.9 mm), 12 azimuths,
+5 fringe periods × 4 steps, red/green/blue frames, 832 frames, about 7 GB of
+16-bit PNG — takes many minutes to render, so it is cached
+(default ``~/.cache/reliefscan/bench-scan-v1``) and reused when its manifest
+validates and its settings hash matches.
+
+``python -m scripts.bench_reconstruct [--work-dir D] [--scan-dir S] [--quick]
+[--json F] [--repeats N] [--calibration-file]``
+
+``--calibration-file`` adds a second variant: the rig's phase-to-height calibration
+saved once (``reliefscan calibrate``) and passed with ``--calibration``, so the scan's
+own calibration-object frames are not read.  Both figures are reported.
+"""
+
+import argparse
+import hashlib
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+BENCH_SCAN_VERSION = 1
+TARGET_WALL_S = 60.0
+TARGET_PEAK_BYTES = 3 * 10 ** 9  # "3 GB", decimal: the stricter reading
+SETTINGS_FILE = "bench_settings.json"
+
+
+def default_scan_dir(quick: bool = False) -> Path:
+    """Where the benchmark scan is cached (``$RELIEFSCAN_BENCH_SCAN_DIR`` overrides)."""
+    env = os.environ.get("RELIEFSCAN_BENCH_SCAN_DIR")
+    base = Path(env) if env else Path.home() / ".cache" / "reliefscan"
+    return base / (f"bench-scan-v{BENCH_SCAN_VERSION}" + ("-quick" if quick else ""))
+
+
+def bench_scan_config(quick: bool = False):
+    """The benchmark scan's SimulationConfig (``quick``: a tiny tablet for tests)."""
+    from acquisition.simulator import quick_config
+    if quick:
+        # 0.4 mm pitch: a 70 x 50 px tablet, every role present, seconds end to end
+        return quick_config("tablet", 0.4, n_azimuths=4, n_dark=2)
+    return quick_config("tablet", 0.0268, image_shape=(2048, 2448), tablet_size_mm=(56.0, 44.0),
+                        n_azimuths=12, n_periods=5, color=True, fringes=True, n_dark=16)
+
+
+def settings_hash(cfg) -> str:
+    text = json.dumps({"bench_scan_version": BENCH_SCAN_VERSION, "simulation": cfg.to_dict()},
+                      sort_keys=True, default=list)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _scan_complete(scan_dir: Path, digest: str) -> bool:
+    """The cached scan validates (manifest and every frame header) and has these settings."""
+    from acquisition.errors import ReliefscanError
+    from acquisition.scanformat import load_scan
+    try:
+        stored = json.loads((scan_dir / SETTINGS_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    if stored.get("settings_hash") != digest:
+        return False
+    try:
+        load_scan(scan_dir)
+    except ReliefscanError:
+        return False
+    return (scan_dir / "truth" / "result.json").is_file()
+
+
+def ensure_scan(scan_dir: Path, quick: bool = False, log=print) -> tuple[Path, dict]:
+    """The benchmark scan at ``scan_dir``: reused when complete, else (re)rendered.
+
+    Returns (scan folder, {"reused": bool, "simulate_s": float | None, "settings_hash": str}).
+    """
+    from acquisition.imageio import write_json_atomic
+    from acquisition.simulator import simulate
+    cfg = bench_scan_config(quick)
+    digest = settings_hash(cfg)
+    scan_dir = Path(scan_dir)
+    if _scan_complete(scan_dir, digest):
+        return scan_dir, {"reused": True, "simulate_s": None, "settings_hash": digest}
+    log(f"rendering the benchmark scan into {scan_dir} (cached for later runs) ...")
+    scan_dir.parent.mkdir(parents=True, exist_ok=True)
+    t = time.perf_counter()
+    last = [0.0]
+
+    def progress(done, total, role):
+        now = time.perf_counter()
+        if now - last[0] > 30 or done == total:
+            last[0] = now
+            log(f"  {done}/{total} frames ({now - t:.0f} s)")
+
+    simulate(scan_dir, cfg, overwrite=True, progress=None if quick else progress)
+    seconds = time.perf_counter() - t
+    write_json_atomic(scan_dir / SETTINGS_FILE, {"settings_hash": digest,
+                                                 "bench_scan_version": BENCH_SCAN_VERSION,
+                                                 "simulation": cfg.to_dict(),
+                                                 "simulate_s": seconds})
+    return scan_dir, {"reused": False, "simulate_s": seconds, "settings_hash": digest}
+
+
+def scan_frames(scan_dir: Path) -> dict:
+    """Frame count and bytes per role, from the manifest."""
+    manifest = json.loads((scan_dir / "scan.json").read_text())
+    roles: dict = {}
+    for f in manifest["frames"]:
+        r = roles.setdefault(f["role"], {"frames": 0, "bytes": 0})
+        r["frames"] += 1
+        r["bytes"] += (scan_dir / f["file"]).stat().st_size
+    g = manifest["geometry"]
+    return {"image_size": [g["image_height"], g["image_width"]],
+            "megapixels": g["image_height"] * g["image_width"] / 1e6,
+            "azimuths": len(g["azimuths_deg"]),
+            "frames": sum(r["frames"] for r in roles.values()),
+            "bytes": sum(r["bytes"] for r in roles.values()), "by_role": roles}
+
+
+def reliefscan_command() -> list[str]:
+    """The installed ``reliefscan`` beside this interpreter, else ``python -m scripts.cli``."""
+    exe = Path(sys.executable).with_name("reliefscan")
+    if exe.is_file():
+        return [str(exe)]
+    return [sys.executable, "-c", "import sys; from scripts.cli import main; sys.exit(main())"]
+
+
+def _vm_hwm_bytes(pid: int) -> int | None:
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        return None
+    return None
+
+
+def run_child(args: list[str], log_path: Path) -> dict:
+    """Run one command; wall seconds, peak RSS (bytes) and exit status of that child."""
+    peak = [0]
+    with open(log_path, "wb") as log:
+        t = time.perf_counter()
+        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT,
+                                cwd=Path(__file__).resolve().parents[1])
+        done = threading.Event()
+
+        def poll():  # VmHWM while it runs: a cross-check of ru_maxrss
+            while not done.wait(0.05):
+                v = _vm_hwm_bytes(proc.pid)
+                if v:
+                    peak[0] = max(peak[0], v)
+
+        poller = threading.Thread(target=poll, daemon=True)
+        poller.start()
+        _, status, usage = os.wait4(proc.pid, 0)
+        wall = time.perf_counter() - t
+        done.set()
+        poller.join()
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    return {"wall_s": wall, "peak_rss_bytes": int(usage.ru_maxrss) * 1024,
+            "peak_rss_polled_bytes": peak[0] or None, "user_s": usage.ru_utime,
+            "system_s": usage.ru_stime, "returncode": proc.returncode}
+
+
+def _tail(path: Path, n: int = 2000) -> str:
+    try:
+        return path.read_text(errors="replace")[-n:]
+    except OSError:
+        return ""
+
+
+def reconstruct_once(scan_dir: Path, out: Path, log_path: Path,
+                     calibration: Path | None = None) -> dict:
+    """One timed ``reliefscan reconstruct`` into ``out`` (removed first)."""
+    if out.exists():
+        shutil.rmtree(out)
+    cmd = reliefscan_command() + ["reconstruct", str(scan_dir), str(out), "-q"]
+    if calibration is not None:
+        cmd += ["--calibration", str(calibration)]
+    load_before = os.getloadavg()
+    run = run_child(cmd, log_path)
+    run["load_avg_before"] = list(load_before)
+    run["load_avg_after"] = list(os.getloadavg())
+    run["command"] = " ".join(cmd)
+    if run["returncode"] != 0:
+        raise RuntimeError(f"reconstruct failed (exit {run['returncode']}); log {log_path}:\n"
+                           + _tail(log_path))
+    result = json.loads((out / "result.json").read_text())
+    run["timings_s"] = result.get("timings_s", {})
+    # what result.json cannot see: interpreter start, imports, Taichi init, argument parsing
+    inside = run["timings_s"].get("total", 0.0) + run["timings_s"].get("write_outputs", 0.0)
+    run["outside_pipeline_s"] = run["wall_s"] - inside
+    run["outputs"] = {p.name: p.stat().st_size for p in sorted(out.iterdir()) if p.is_file()}
+    run["output_bytes"] = sum(run["outputs"].values())
+    run["meets_wall_target"] = run["wall_s"] <= TARGET_WALL_S
+    run["meets_memory_target"] = run["peak_rss_bytes"] <= TARGET_PEAK_BYTES
+    return run
+
+
+def _summary(runs: list[dict]) -> dict:
+    walls = [r["wall_s"] for r in runs]
+    peaks = [r["peak_rss_bytes"] for r in runs]
+    stages = sorted({k for r in runs for k in r["timings_s"]})
+    median_wall = statistics.median(walls)
+    return {"repeats": len(runs), "wall_s_median": median_wall, "wall_s_min": min(walls),
+            "wall_s_max": max(walls), "peak_rss_bytes_max": max(peaks),
+            "peak_rss_gb_max": max(peaks) / 1e9,
+            "stage_s_median": {k: statistics.median(r["timings_s"][k] for r in runs
+                                                    if k in r["timings_s"]) for k in stages},
+            "meets_wall_target": median_wall <= TARGET_WALL_S,
+            "meets_memory_target": max(peaks) <= TARGET_PEAK_BYTES}
+
+
+def _machine() -> dict:
+    from scripts.benchmarking import git_commit
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cpus = os.cpu_count()
+    return {"platform": platform.platform(), "machine": platform.machine(),
+            "cpu_count": os.cpu_count(), "usable_cpus": cpus,
+            "python": platform.python_version(), "git_commit": git_commit()}
+
+
+def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
+                   scan_dir: Path | None = None, calibration_file: bool = False,
+                   warmup: bool = True, log=print) -> dict:
+    """Benchmark ``reliefscan reconstruct`` end to end; a JSON-able dict.
+
+    Parameters
+    ----------
+    work_dir : Path
+        Outputs and child logs go here (the cached scan does not, unless ``scan_dir``
+        points here).
+    quick : bool
+        A tiny scan (seconds), for tests; the figures then say nothing about the target.
+    repeats : int
+        Timed runs (each a fresh process); the summary reports medians.
+    scan_dir : Path, optional
+        Where the benchmark scan is cached (default :func:`default_scan_dir`).
+    calibration_file : bool
+        Also time the variant with a saved rig calibration (``--calibration``), after
+        writing it once with ``reliefscan calibrate`` (not timed).
+    warmup : bool
+        One untimed run first (fills Taichi's offline kernel cache).
+
+    Returns
+    -------
+    dict
+        ``scan`` (size, frames, bytes per role, cache), ``runs`` and ``summary`` (wall,
+        peak RSS, per-stage seconds from result.json, targets met), ``targets``,
+        ``machine``; with ``calibration_file`` also ``calibration_file_runs`` and
+        ``calibration_file_summary``.
+    """
+    work_dir = Path(work_dir)
+    work_dir.mkdir(parents=True, exist_ok=True)
+    if scan_dir is None:
+        scan_dir = work_dir / "quick-scan" if quick else default_scan_dir()
+    scan_dir, cache = ensure_scan(Path(scan_dir), quick, log)
+    result = {"kind": "bench_end_to_end", "quick": quick,
+              "targets": {"wall_s": TARGET_WALL_S, "peak_rss_bytes": TARGET_PEAK_BYTES},
+              "machine": _machine(),
+              "scan": {"path": str(scan_dir), **cache, **scan_frames(scan_dir)}}
+    # warm-up: one untimed run fills Taichi's offline kernel cache, so the timed runs measure
+    # what a user sees from the second scan on (cache load, not first compile)
+    result["warmup_wall_s"] = None
+    if warmup:
+        log("warm-up run (fills the kernel cache; not timed) ...")
+        warm = reconstruct_once(scan_dir, work_dir / "warmup-out", work_dir / "warmup.log")
+        result["warmup_wall_s"] = warm["wall_s"]
+        shutil.rmtree(work_dir / "warmup-out", ignore_errors=True)
+    runs = []
+    for i in range(max(1, repeats)):
+        log(f"timed run {i + 1}/{max(1, repeats)} ...")
+        runs.append(reconstruct_once(scan_dir, work_dir / "out", work_dir / f"run{i}.log"))
+        log(f"  {runs[-1]['wall_s']:.1f} s, peak {runs[-1]['peak_rss_bytes'] / 1e9:.2f} GB, "
+            f"load {runs[-1]['load_avg_before'][0]:.2f}")
+    result["runs"] = runs
+    result["summary"] = _summary(runs)
+    if calibration_file:
+        cal = work_dir / "rig-calibration.json"
+        c = run_child(reliefscan_command() + ["calibrate", str(scan_dir), str(cal), "--overwrite",
+                                              "-q"], work_dir / "calibrate.log")
+        if c["returncode"] != 0:
+            raise RuntimeError("reliefscan calibrate failed:\n" + _tail(work_dir / "calibrate.log"))
+        result["calibrate_s"] = c["wall_s"]
+        cruns = []
+        for i in range(max(1, repeats)):
+            log(f"timed run with the saved calibration {i + 1}/{max(1, repeats)} ...")
+            cruns.append(reconstruct_once(scan_dir, work_dir / "out-cal", work_dir / f"cal{i}.log",
+                                          calibration=cal))
+            log(f"  {cruns[-1]['wall_s']:.1f} s, peak {cruns[-1]['peak_rss_bytes'] / 1e9:.2f} GB")
+        result["calibration_file_runs"] = cruns
+        result["calibration_file_summary"] = _summary(cruns)
+    return result
+
+
+def _report(res: dict) -> None:
+    s, sc = res["summary"], res["scan"]
+    print(f"\nscan {sc['image_size'][1]}x{sc['image_size'][0]} ({sc['megapixels']:.2f} Mpx), "
+          f"{sc['frames']} frames, {sc['bytes'] / 1e9:.2f} GB")
+    for name, key in (("scan's own calibration frames", "summary"),
+                      ("saved rig calibration", "calibration_file_summary")):
+        if key not in res:
+            continue
+        s = res[key]
+        print(f"{name}: wall {s['wall_s_median']:.1f} s (median of {s['repeats']}; "
+              f"{s['wall_s_min']:.1f}-{s['wall_s_max']:.1f}), peak RSS {s['peak_rss_gb_max']:.2f} GB; "
+              f"targets: wall {'met' if s['meets_wall_target'] else 'NOT met'}, memory "
+              f"{'met' if s['meets_memory_target'] else 'NOT met'}")
+        for k, v in s["stage_s_median"].items():
+            print(f"  {k:<18} {v:8.2f} s")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m scripts.bench_reconstruct", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--work-dir", type=Path, default=None,
+                   help="outputs and logs (default: a folder under the system temp dir)")
+    p.add_argument("--scan-dir", type=Path, default=None,
+                   help="benchmark scan cache (default ~/.cache/reliefscan/bench-scan-v1)")
+    p.add_argument("--quick", action="store_true", help="tiny scan (seconds); for smoke tests")
+    p.add_argument("--json", type=Path, default=None, help="write the result here")
+    p.add_argument("--repeats", type=int, default=1, help="timed runs, each a fresh process")
+    p.add_argument("--calibration-file", action="store_true",
+                   help="also time reconstruct --calibration with a saved rig calibration")
+    args = p.parse_args(argv)
+    work = args.work_dir
+    if work is None:
+        import tempfile
+        work = Path(tempfile.gettempdir()) / "reliefscan-bench-e2e"
+    res = run_end_to_end(work, args.quick, repeats=args.repeats, scan_dir=args.scan_dir,
+                         calibration_file=args.calibration_file)
+    _report(res)
+    if args.json is not None:
+        from scripts.benchmarking import write_json
+        write_json(args.json, res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
