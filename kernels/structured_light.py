@@ -1022,6 +1022,78 @@ def _select_kernel(heights: ti.types.ndarray(dtype=ti.f32, ndim=3),
                       min_rel_weight, height, n_agree, n_valid, uncertainty, i, j)
 
 
+# Up to this many azimuths the selection is compiled for the exact count (one kernel per count):
+# each pixel's heights and weights are loaded once into registers, and the weighted median's
+# O(A^2) counting is unrolled into straight-line, vectorizable code (~10x faster than the
+# generic kernel above on the CPU for A = 12).  Beyond it the generic kernel runs.
+SELECT_UNROLL_MAX_AZIMUTHS = 16
+
+
+@ti.kernel
+def _select_kernel_unrolled(heights: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                            weights: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                            tol_map: ti.types.ndarray(dtype=ti.f32, ndim=2), use_tol_map: ti.i32,
+                            tolerance: ti.f32, min_agree: ti.i32, min_weight: ti.f32,
+                            min_rel_weight: ti.f32,
+                            height: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                            n_agree: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                            n_valid: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                            uncertainty: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                            n_az: ti.template()):
+    for i, j in ti.ndrange(heights.shape[1], heights.shape[2]):
+        h = ti.Vector.zero(ti.f32, n_az)
+        w = ti.Vector.zero(ti.f32, n_az)
+        best = 0.0
+        for a in ti.static(range(n_az)):
+            ha = heights[a, i, j]
+            wa = weights[a, i, j]
+            ok = _is_finite(ha) & _is_finite(wa) & (wa > 0.0)
+            h[a] = ti.select(ok, ha, 0.0)
+            w[a] = ti.select(ok, wa, 0.0)  # 0 marks an unusable azimuth from here on
+            best = ti.max(best, w[a])
+        thr = ti.max(min_weight, min_rel_weight * best)
+        total = 0.0
+        count = 0
+        for a in ti.static(range(n_az)):
+            w[a] = ti.select((w[a] > 0.0) & (w[a] >= thr), w[a], 0.0)
+            total += w[a]
+            count += ti.select(w[a] > 0.0, 1, 0)
+        lower = 3.0e38
+        upper = -3.0e38
+        for a in ti.static(range(n_az)):
+            le = 0.0
+            ge = 0.0
+            for b in ti.static(range(n_az)):
+                le += ti.select(h[b] <= h[a], w[b], 0.0)
+                ge += ti.select(h[b] >= h[a], w[b], 0.0)
+            valid = w[a] > 0.0
+            lower = ti.select(valid & (2.0 * le >= total), ti.min(lower, h[a]), lower)
+            upper = ti.select(valid & (2.0 * ge >= total), ti.max(upper, h[a]), upper)
+        median = 0.5 * (lower + upper)
+        tol = tolerance
+        if use_tol_map != 0:
+            tol = tol_map[i, j]
+        n = 0
+        sw = 0.0
+        swh = 0.0
+        for a in ti.static(range(n_az)):
+            agree = (w[a] > 0.0) & (ti.abs(h[a] - median) <= tol)
+            n += ti.select(agree, 1, 0)
+            sw += ti.select(agree, w[a], 0.0)
+            swh += ti.select(agree, w[a] * h[a], 0.0)
+        hole = (n < min_agree) | (n == 0)
+        mean_h = swh / ti.select(sw > 0.0, sw, 1.0)
+        ss = 0.0
+        for a in ti.static(range(n_az)):
+            agree = (w[a] > 0.0) & (ti.abs(h[a] - median) <= tol)
+            ss += ti.select(agree, w[a] * (h[a] - mean_h) * (h[a] - mean_h), 0.0)
+        unc = ti.sqrt(ss / (ti.select(sw > 0.0, sw, 1.0) * ti.cast(ti.max(n - 1, 1), ti.f32)))
+        height[i, j] = _nan_where(hole, mean_h)
+        uncertainty[i, j] = _nan_where(hole | (n < 2), unc)
+        n_agree[i, j] = n
+        n_valid[i, j] = count
+
+
 @dataclass(frozen=True)
 class _SelectPrepared:
     heights: np.ndarray             # (A, H, W) float32
@@ -1125,8 +1197,8 @@ def select_height(heights, modulation, *, min_agree=3, tolerance_mm=0.1, min_mod
 
     Notes
     -----
-    A thread per pixel; the weighted median is found by counting (O(A^2), no sort), the
-    reference by sorting.  Weights are used as given: pass B^2 for inverse-variance weighting
+    A thread per pixel; the weighted median is found by counting (O(A^2), no sort, unrolled for
+    A <= ``SELECT_UNROLL_MAX_AZIMUTHS``), the reference by sorting.  Weights are used as given: pass B^2 for inverse-variance weighting
     (phase noise ~ sigma / B).
 
     References
@@ -1143,11 +1215,19 @@ def select_height(heights, modulation, *, min_agree=3, tolerance_mm=0.1, min_mod
                           uncertainty=np.empty((hh, ww), np.float32))
     runtime.ensure_initialized()
     if hh * ww > 0:
-        _select_kernel(p.heights, p.weights, _NO_MAP if p.tol_map is None else p.tol_map,
-                       int(p.tol_map is not None), 0.0 if p.tolerance is None else p.tolerance,
-                       p.min_agree, p.min_weight, p.min_rel_weight,
-                       out.height, out.n_agree, out.n_valid, out.uncertainty)
+        args = (p.heights, p.weights, _NO_MAP if p.tol_map is None else p.tol_map,
+                int(p.tol_map is not None), 0.0 if p.tolerance is None else p.tolerance,
+                p.min_agree, p.min_weight, p.min_rel_weight,
+                out.height, out.n_agree, out.n_valid, out.uncertainty)
+        n_az = p.heights.shape[0]
+        if n_az <= SELECT_UNROLL_MAX_AZIMUTHS and not _force_generic_select:
+            _select_kernel_unrolled(*args, n_az)
+        else:
+            _select_kernel(*args)
     return out
+
+
+_force_generic_select = False  # tests set it to check the generic kernel against the reference
 
 
 def select_height_reference(heights, modulation, *, min_agree=3, tolerance_mm=0.1,

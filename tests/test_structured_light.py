@@ -518,3 +518,22 @@ def test_selection_errors():
         select_height(h, h, min_relative_modulation=1.5)
     with pytest.raises(ValueError, match="min_modulation"):
         select_height(h, h, min_modulation=-1.0)
+
+
+@pytest.mark.parametrize("n_az,generic", [(12, True), (20, False), (5, False)])
+def test_selection_generic_and_unrolled_kernels_match_reference(n_az, generic, monkeypatch):
+    import kernels.structured_light as sl
+    monkeypatch.setattr(sl, "_force_generic_select", generic)
+    rng = np.random.default_rng(n_az)
+    shape = (17, 23)
+    h = rng.uniform(0, 3, shape)[None] + 0.01 * rng.standard_normal((n_az,) + shape)
+    out = rng.uniform(size=h.shape) < 0.2
+    h[out] += rng.uniform(0.3, 1.0, out.sum())
+    h[rng.uniform(size=h.shape) < 0.25] = np.nan
+    w = rng.uniform(0.05, 1.0, h.shape)
+    h, w = h.astype(np.float32), w.astype(np.float32)
+    res = select_height(h, w, min_agree=3, tolerance_mm=0.05)
+    ref = select_height_reference(h, w, min_agree=3, tolerance_mm=0.05)
+    assert np.array_equal(res.n_agree, ref.n_agree) and np.array_equal(res.n_valid, ref.n_valid)
+    np.testing.assert_allclose(res.height, ref.height, atol=SELECT_TOL_MM, equal_nan=True)
+    np.testing.assert_allclose(res.uncertainty, ref.uncertainty, atol=SELECT_TOL_MM, equal_nan=True)
