@@ -1,7 +1,7 @@
 """Color map (paper Section 3D, Eq. 16-17): albedo Q times a normalized RGB map.
 
-Numpy only: the computation is a sum over azimuths and a per-pixel division, memory bound and
-elementwise, so a Taichi kernel would add a compile step and nothing else.
+A Taichi kernel (one thread per pixel: the sum over azimuths, then the division) with the
+plain numpy version beside it (``color_map_reference``), which the tests compare it with.
 
 Stack layout: ``red``, ``green``, ``blue`` are ``(A, H, W)``, one background-corrected
 (dark-subtracted, linearized, flat-fielded) image per azimuth, in the order of acquisition.
@@ -29,8 +29,11 @@ channel's observation alone would bias the chromaticity.
 """
 
 import numpy as np
+import taichi as ti
 
-__all__ = ["NORMALIZATIONS", "MIN_COLOR_SUM", "color_map", "encode_color16"]
+from . import runtime
+
+__all__ = ["NORMALIZATIONS", "MIN_COLOR_SUM", "color_map", "color_map_reference", "encode_color16"]
 
 NORMALIZATIONS = ("mean", "norm")
 """How Eq. 16's denominator is taken: channel mean (default) or Euclidean norm / sqrt(3)."""
@@ -56,7 +59,7 @@ def _stack(name: str, stack, shape_hw) -> np.ndarray:
 def color_map(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray,
               blue_stack: np.ndarray, valid: np.ndarray | None = None, *,
               normalization: str = "mean") -> np.ndarray:
-    """Color map C_bar = Q x normalized [C_R, C_G, C_B] (Eq. 16-17).
+    """Color map C_bar = Q x normalized [C_R, C_G, C_B] (Eq. 16-17), Taichi kernel.
 
     Parameters
     ----------
@@ -99,10 +102,64 @@ def color_map(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray
     >>> color_map(Q, grey, grey, grey)[0, 0]
     array([0.5, 0.5, 0.5], dtype=float32)
     """
+    Q, R, G, B, ok_px = _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization)
+    out = np.empty(Q.shape + (3,), np.float32)
+    runtime.ensure_initialized()
+    if Q.size:
+        _color_kernel(np.ascontiguousarray(Q, dtype=np.float32), _as_f32(R), _as_f32(G), _as_f32(B),
+                      np.ascontiguousarray(ok_px, dtype=np.uint8), int(normalization == "norm"),
+                      float(MIN_COLOR_SUM), out)
+    return out
+
+
+def _as_f32(a: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+@ti.func
+def _finite(v):
+    # on the bits: Taichi compiles with fast math, which folds ``v != v`` away
+    return (ti.bit_cast(v, ti.i32) & 0x7F800000) != 0x7F800000
+
+
+@ti.kernel
+def _color_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=2), R: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                  G: ti.types.ndarray(dtype=ti.f32, ndim=3), B: ti.types.ndarray(dtype=ti.f32, ndim=3),
+                  valid: ti.types.ndarray(dtype=ti.u8, ndim=2), use_norm: ti.i32, min_sum: ti.f32,
+                  out: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+    for i, j in ti.ndrange(Q.shape[0], Q.shape[1]):
+        cr = 0.0
+        cg = 0.0
+        cb = 0.0
+        for a in range(R.shape[0]):
+            r = R[a, i, j]
+            g = G[a, i, j]
+            b = B[a, i, j]
+            obs = _finite(r) & _finite(g) & _finite(b)
+            cr += ti.select(obs, r, 0.0)
+            cg += ti.select(obs, g, 0.0)
+            cb += ti.select(obs, b, 0.0)
+        cr = ti.max(cr, 0.0)
+        cg = ti.max(cg, 0.0)
+        cb = ti.max(cb, 0.0)
+        total = cr + cg + cb
+        q = Q[i, j]
+        ok = (valid[i, j] != 0) & _finite(q) & (total > min_sum)
+        denom = total / 3.0
+        if use_norm != 0:
+            denom = ti.sqrt(cr * cr + cg * cg + cb * cb) / ti.sqrt(3.0)
+        scale = ti.select(ok, q / ti.select(denom > 0.0, denom, 1.0), 0.0)
+        out[i, j, 0] = scale * cr
+        out[i, j, 1] = scale * cg
+        out[i, j, 2] = scale * cb
+
+
+def _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization):
+    """Checked inputs of :func:`color_map`: Q (H, W), the three (A, H, W) stacks, valid (H, W) bool."""
     if normalization not in NORMALIZATIONS:
         raise ValueError(f"unknown normalization {normalization!r}; expected one of "
                          f"{', '.join(NORMALIZATIONS)}")
-    Q = np.asarray(albedo, dtype=np.float64)
+    Q = np.asarray(albedo)
     if Q.ndim != 2:
         raise ValueError(f"albedo must be (H, W), got shape {Q.shape}")
     hw = Q.shape
@@ -119,7 +176,16 @@ def color_map(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray
         if ok_px.shape != hw:
             raise ValueError(f"valid has shape {ok_px.shape}, expected {hw}")
         ok_px = ok_px.astype(bool)
+    return Q, R, G, B, ok_px
 
+
+def color_map_reference(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray,
+                        blue_stack: np.ndarray, valid: np.ndarray | None = None, *,
+                        normalization: str = "mean") -> np.ndarray:
+    """Plain numpy (float64) version of :func:`color_map`; same parameters and result."""
+    Q, R, G, B, ok_px = _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization)
+    Q = Q.astype(np.float64)
+    hw = Q.shape
     # Eq. 17: sum over azimuths, only where the observation exists in all three channels.
     # One azimuth at a time keeps the memory at a few (H, W) float64 maps for a full-size scan.
     C = np.zeros(hw + (3,), dtype=np.float64)
