@@ -163,3 +163,19 @@ def test_evaluate_cli_errors_name_the_file(tmp_path, capsys, sims):
         # a simulated output against DiLiGenT: sizes differ
         assert main(["evaluate", str(out), str(DATA / "ballPNG"), "--no-report"]) == 2
         assert "differ in size" in capsys.readouterr().err
+
+
+@needs_data
+def test_evaluate_a_photometric_output_folder_against_normal_gt(tmp_path, capsys):
+    scipy_io = pytest.importorskip("scipy.io")
+    obj = DATA / "ballPNG"
+    assert main(["photometric", str(obj), str(tmp_path / "o"), "--model", "lambertian", "-q"]) == 0
+    assert main(["evaluate", str(tmp_path / "o"), str(obj), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    gt = scipy_io.loadmat(str(obj / "Normal_gt.mat"))["Normal_gt"]
+    m = read_image(obj / "mask.png").max(axis=-1) > 0
+    maps = read_maps(tmp_path / "o")
+    err = np.where(maps.mask, angular_error_deg(maps.normals, gt), 90.0)[m]
+    assert rep["mean_deg"] == pytest.approx(err.mean(), rel=1e-9)
+    assert rep["mean_deg"] < 4.10  # shadow-aware least squares beats the plain baseline
+    assert (tmp_path / "o" / "evaluation" / "normal_error_histogram.png").is_file()
