@@ -6,13 +6,23 @@ from the scan's flat calibration object of known height, beside the geometric
 value −p/(2π tan θ) (sign from ``fringes.phase_increases``) as a check.
 ``reliefscan reconstruct --calibration CALIB.json`` uses it for later scans on
 the same rig (which then need no calibration frames of their own).
+
+A calibration may also carry the rig's *maps* (:class:`RigMaps`, written by
+:func:`acquisition.structured.save_rig_maps`): per azimuth and period the
+reference-plane phase and Carré step, and per background role and azimuth the
+flat-field.  They depend on the rig alone (projector, lens, background), so a lab
+measures them once; a reconstruction with them reads neither the scan's
+reference-plane nor its background frames.  The maps are ``.npy`` files in a folder
+beside the JSON, named in its ``maps`` entry.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from .errors import ReliefscanError
 from .imageio import write_json_atomic
@@ -47,6 +57,8 @@ class Calibration:
     known_height_mm: float
     azimuths: tuple[AzimuthCalibration, ...]
     source_scan: str = ""
+    maps: "RigMaps | None" = field(default=None, compare=False)
+    """The rig's reference phases and flat-fields, when saved with the calibration."""
 
     def constant(self, azimuth_deg: float) -> float:
         for a in self.azimuths:
@@ -73,8 +85,10 @@ class Calibration:
             raise CalibrationError(f"{where}: calibration does not fit this scan: " + "; ".join(problems))
 
     def to_json(self) -> dict:
-        d = asdict(self)
+        d = {k: v for k, v in asdict(self).items() if k != "maps"}
         d["azimuths"] = [asdict(a) for a in self.azimuths]
+        if self.maps is not None:
+            d["maps"] = self.maps.to_json()
         return {"format": CALIBRATION_FORMAT, "format_version": 1, **d}
 
     def save(self, path: str | Path) -> Path:
@@ -95,11 +109,105 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationError(f"{path}: format_version: expected 1, found {d.get('format_version')!r}")
     try:
         az = tuple(AzimuthCalibration(**a) for a in d["azimuths"])
+        maps = RigMaps.from_json(d["maps"], path) if d.get("maps") is not None else None
         return Calibration(polar_angle_deg=float(d["polar_angle_deg"]),
                            pixel_pitch_mm=float(d["pixel_pitch_mm"]),
                            finest_period_mm=float(d["finest_period_mm"]),
                            phase_increases=str(d["phase_increases"]),
                            known_height_mm=float(d["known_height_mm"]), azimuths=az,
-                           source_scan=str(d.get("source_scan", "")))
+                           source_scan=str(d.get("source_scan", "")), maps=maps)
     except (KeyError, TypeError, ValueError) as e:
         raise CalibrationError(f"{path}: malformed calibration ({type(e).__name__}: {e})") from None
+
+
+def _same_azimuth(a: float, b: float) -> bool:
+    return abs((a - b + 180.0) % 360.0 - 180.0) < 1e-6
+
+
+@dataclass(frozen=True)
+class RigMaps:
+    """Reference-plane phases (with their Carré steps) and flat-fields of a rig, on disk.
+
+    ``reference[k][i]`` is (step_rad, file) of azimuth ``azimuths_deg[k]`` and period
+    ``periods_mm[i]`` (coarsest first); ``flats[k]`` maps a background role to its file.
+    Arrays are (H, W) float32 ``.npy`` files in ``folder``, read memory-mapped.
+    """
+
+    folder: Path
+    shape: tuple[int, int]
+    azimuths_deg: tuple[float, ...]
+    periods_mm: tuple[float, ...]
+    reference: tuple[tuple[tuple[float, str], ...], ...]
+    flats: tuple[dict, ...]
+
+    def _index(self, azimuth_deg: float) -> int:
+        for k, a in enumerate(self.azimuths_deg):
+            if _same_azimuth(a, azimuth_deg):
+                return k
+        raise CalibrationError(f"{self.folder}: rig maps have no azimuth {azimuth_deg}°")
+
+    def _load(self, name: str) -> np.ndarray:
+        path = self.folder / name
+        try:
+            a = np.load(path, mmap_mode="r")
+        except FileNotFoundError:
+            raise CalibrationError(f"{path}: rig map not found") from None
+        except ValueError as e:
+            raise CalibrationError(f"{path}: not a .npy array ({e})") from None
+        if a.shape != self.shape or a.dtype != np.float32:
+            raise CalibrationError(f"{path}: {a.dtype} {a.shape}, expected float32 {self.shape}")
+        return a
+
+    def reference_phases(self, azimuth_deg: float) -> tuple[list[np.ndarray], list[float]]:
+        """Wrapped reference phases (coarsest period first) and their steps at an azimuth."""
+        entries = self.reference[self._index(azimuth_deg)]
+        return ([np.ascontiguousarray(self._load(f)) for _, f in entries],
+                [float(s) for s, _ in entries])
+
+    def flat(self, role: str, azimuth_deg: float) -> np.ndarray | None:
+        """The flat-field of a background role at an azimuth, or None if not saved."""
+        name = self.flats[self._index(azimuth_deg)].get(role)
+        return None if name is None else np.ascontiguousarray(self._load(name))
+
+    def check_fits(self, geometry, periods_mm, where: str) -> None:
+        problems = []
+        if tuple(self.shape) != tuple(geometry.shape):
+            problems.append(f"maps.shape {list(self.shape)} vs the scan's {list(geometry.shape)}")
+        if len(periods_mm) != len(self.periods_mm) or any(
+                abs(a - b) > 1e-9 for a, b in zip(periods_mm, self.periods_mm)):
+            problems.append(f"maps.periods_mm {list(self.periods_mm)} vs the scan's fringe "
+                            f"periods {list(periods_mm)}")
+        for a in geometry.azimuths_deg:
+            if not any(_same_azimuth(a, b) for b in self.azimuths_deg):
+                problems.append(f"maps have no azimuth {a}°")
+        if problems:
+            raise CalibrationError(f"{where}: rig maps in {self.folder} do not fit this scan: "
+                                   + "; ".join(problems))
+
+    def to_json(self) -> dict:
+        return {"folder": self.folder.name, "shape": list(self.shape),
+                "periods_mm": list(self.periods_mm),
+                "azimuths": [{"azimuth_deg": a,
+                              "reference": [{"period_mm": p, "step_rad": s, "file": f}
+                                            for p, (s, f) in zip(self.periods_mm, ref)],
+                              "flats": dict(fl)}
+                             for a, ref, fl in zip(self.azimuths_deg, self.reference, self.flats)]}
+
+    @staticmethod
+    def from_json(d: dict, calibration_path: Path) -> "RigMaps":
+        periods = tuple(float(p) for p in d["periods_mm"])
+        az, ref, flats = [], [], []
+        for e in d["azimuths"]:
+            az.append(float(e["azimuth_deg"]))
+            entries = tuple((float(r["step_rad"]), str(r["file"])) for r in e["reference"])
+            if len(entries) != len(periods):
+                raise ValueError(f"maps: azimuth {e['azimuth_deg']}: {len(entries)} reference "
+                                 f"phases for {len(periods)} periods")
+            ref.append(entries)
+            flats.append({str(k): str(v) for k, v in e["flats"].items()})
+        folder = Path(d["folder"])
+        if folder.is_absolute() or ".." in folder.parts:
+            raise ValueError(f"maps.folder {d['folder']!r}: expected a folder name beside the file")
+        return RigMaps(folder=calibration_path.parent / folder,
+                       shape=tuple(int(v) for v in d["shape"]), azimuths_deg=tuple(az),
+                       periods_mm=periods, reference=tuple(ref), flats=tuple(flats))

@@ -29,7 +29,7 @@ import threading
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
@@ -64,9 +64,12 @@ class Corrector:
     context manager, or call :meth:`close`, to stop the workers.
     """
 
-    def __init__(self, scan: Scan, config: CorrectionConfig = CorrectionConfig()):
+    def __init__(self, scan: Scan, config: CorrectionConfig = CorrectionConfig(),
+                 saved_flats: Callable[[str, float], np.ndarray | None] | None = None):
         self.scan = scan
         self.config = config
+        # saved_flats(role, azimuth): the rig's stored flat-field (None: from the scan's frames)
+        self.saved_flats = saved_flats
         self.cos_theta = float(np.cos(np.radians(scan.geometry.polar_angle_deg)))
         fs = scan.camera.full_scale
         # the smallest raw count whose normalized value reaches the saturation level (the
@@ -79,6 +82,9 @@ class Corrector:
             if workers > 1 else None
         self._lock = threading.Lock()
         self._flat: dict[tuple[str, float], np.ndarray] = {}
+        # announced frames still to be corrected with each flat: at zero it is dropped (a
+        # 5 Mpx scan with colour has 48 flat-fields, ~1 GB); unannounced use keeps it cached
+        self._flat_uses: dict[tuple[str, float], int] = {}
         self._plan: deque[Group] = deque()
         self._ahead: dict[tuple, Future] = {}
         self._ahead_order: deque[tuple] = deque()
@@ -104,6 +110,7 @@ class Corrector:
     def close(self) -> None:
         """Drop what was read ahead and stop the worker threads."""
         self._plan.clear()
+        self._flat_uses.clear()
         for fut in self._ahead.values():
             fut.cancel()
         self._ahead.clear()
@@ -129,6 +136,10 @@ class Corrector:
             return self._flat[key]
 
     def _make_flat(self, role: str, azimuth_deg: float) -> np.ndarray:
+        if self.saved_flats is not None:
+            saved = self.saved_flats(role, azimuth_deg)
+            if saved is not None:
+                return saved
         frames = self.scan.select(role, azimuth_deg=azimuth_deg)
         if not frames:
             raise KeyError(f"no {role} frame at azimuth {azimuth_deg}")
@@ -165,7 +176,13 @@ class Corrector:
         """Announce groups of frames that will be read, in order, with :meth:`corrected_stack`
         (one frame: :meth:`corrected`).  A group read out of order is read then; the
         read-ahead of the others stays queued."""
-        self._plan.extend((tuple(f), role) for f, role in groups)
+        groups = [(tuple(f), role) for f, role in groups]
+        with self._lock:
+            for frames, role in groups:
+                for f in frames:
+                    key = (role, float(f.azimuth_deg))
+                    self._flat_uses[key] = self._flat_uses.get(key, 0) + 1
+        self._plan.extend(groups)
         self._top_up()
 
     def _top_up(self) -> None:
@@ -185,7 +202,19 @@ class Corrector:
         out = np.empty((len(frames), g.height, g.width), np.float32)
         for i, f in enumerate(frames):
             self._correct_into(f, background_role, out[i])
+            self._flat_used((background_role, float(f.azimuth_deg)))
         return out
+
+    def _flat_used(self, key: tuple[str, float]) -> None:
+        with self._lock:
+            n = self._flat_uses.get(key)
+            if n is None:
+                return
+            if n > 1:
+                self._flat_uses[key] = n - 1
+            else:  # its last announced frame: a later unannounced use recomputes it
+                del self._flat_uses[key]
+                self._flat.pop(key, None)
 
     def _correct_into(self, frame: Frame, background_role: str, out: np.ndarray) -> None:
         """(linearize(raw / full scale) − dark) · flat into ``out``; NaN where saturated."""
@@ -198,3 +227,24 @@ class Corrector:
         np.subtract(out, self.dark, out=out)
         np.multiply(out, flat, out=out)
         out[raw >= self._saturated_count] = np.nan
+
+
+def release_freed_memory() -> None:
+    """Hand freed heap memory back to the system (glibc ``malloc_trim``; elsewhere nothing).
+
+    Stages free many 5 Mpx temporaries, several on worker threads whose malloc arenas
+    otherwise keep them resident; trimming at stage boundaries keeps the peak RSS that
+    of the live arrays."""
+    global _malloc_trim
+    if _malloc_trim is None:
+        _malloc_trim = False
+        try:
+            import ctypes
+            _malloc_trim = ctypes.CDLL("libc.so.6").malloc_trim
+        except (OSError, AttributeError):
+            pass
+    if _malloc_trim:
+        _malloc_trim(0)
+
+
+_malloc_trim = None

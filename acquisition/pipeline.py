@@ -14,6 +14,7 @@ from __future__ import annotations
 import platform
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -26,7 +27,7 @@ from kernels.color import color_map, encode_color16
 from kernels.phase_shift import carre_step, fringe_mean, fringe_mean_coefficients
 
 from . import __version__
-from .corrections import CorrectionConfig, Corrector
+from .corrections import CorrectionConfig, Corrector, release_freed_memory as _release_freed_memory
 from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
 from .imageio import write_json_atomic, write_png
@@ -234,13 +235,15 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
 
     rt = runtime.ensure_initialized()
     t = time.perf_counter()
-    with Corrector(scan, config.corrections) as corrector:
+    maps = calibration.maps if calibration is not None else None
+    with Corrector(scan, config.corrections,
+                   saved_flats=maps.flat if maps is not None else None) as corrector:
         return _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector,
                             timings, t_start, t)
 
 
 def _read_plan(scan: Scan, run_sl: bool, share: bool, self_calibrate: bool,
-               read_fringe_means: bool) -> list:
+               read_fringe_means: bool, reference: bool = True) -> list:
     """Every frame group :func:`reconstruct` reads after the dark frames, in its order."""
     from .structured import frame_groups
     plan = []
@@ -250,7 +253,7 @@ def _read_plan(scan: Scan, run_sl: bool, share: bool, self_calibrate: bool,
             plan += [(tuple(scan.select("fringe", azimuth_deg=a, period_mm=p)), "background_white")
                      for p in scan.periods("fringe")]
     if run_sl:
-        plan += frame_groups(scan, self_calibrate)
+        plan += frame_groups(scan, self_calibrate, reference=reference)
     if scan.has("red"):
         for a in scan.geometry.azimuths_deg:
             for c in ("red", "green", "blue"):
@@ -265,7 +268,8 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
     share = run_sl and config.photometric.fringe_mean
     corrector.prefetch(_read_plan(
         scan, run_sl, share, self_calibrate=calibration is None and scan.has("calibration_fringe"),
-        read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share))
+        read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
+        reference=calibration is None or calibration.maps is None))
     images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
                                                      read_fringe_means=None if not share else False)
     timings["corrections"] = time.perf_counter() - t
@@ -282,6 +286,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         sl = structured_light(scan, corrector, config.structured, calibration, progress,
                               on_azimuth=on_azimuth if share else None)
         timings["structured_light"] = time.perf_counter() - t
+        _release_freed_memory()
         sl_report = _structured_report(sl)
         rr.depth("structured_light/height", sl.height)
         rr.segmentation("structured_light/agreement", sl.n_agree)
@@ -324,6 +329,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         normals_ps, albedo, photometric["ward"] = _ward(images, lights, lam, region, pc, progress)
         photometric["model"] = "ward" if photometric["ward"]["lobe_observed"] else "lambertian"
         timings["ward"] = time.perf_counter() - t
+        _release_freed_memory()
         rr.series("iteration", photometric["ward"].get("history", ()),
                   {f"photometric/ward/{k}": k for k in WARD_SERIES})
     elif pc.model != "lambertian":
@@ -342,6 +348,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
                                                       scan.geometry.pixel_pitch_mm, config.fusion)
         mask = valid & np.isfinite(height)
         timings["fusion"] = time.perf_counter() - t
+        _release_freed_memory()
         if progress:
             progress("fusion", 1, 1)
         rr.series("sweep", fusion_report["history"],
@@ -352,6 +359,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         t = time.perf_counter()
         color = _color(scan, corrector, albedo, valid)
         timings["color"] = time.perf_counter() - t
+        _release_freed_memory()
 
     result = {
         "kind": "reconstruction",
@@ -520,6 +528,7 @@ def _check_out(out: Path | None, overwrite: bool) -> None:
 
 def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConfig()) -> None:
     """Assemble the layout in a temporary sibling folder, then rename it into place."""
+    _release_freed_memory()
     t = time.perf_counter()
     tmp = out.parent / f".{out.name}.partial"
     if tmp.exists():
@@ -527,21 +536,29 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
     tmp.mkdir(parents=True)
     try:
         pitch = rec.pixel_pitch_mm
-        if rec.structured is not None:
-            sl = rec.structured
-            write_height(tmp, SL_HEIGHT_FILE, sl.height, pitch)
-            write_png(tmp / SL_AGREEMENT_FILE, np.clip(sl.n_agree, 0, 255).astype(np.uint8))
-            write_height(tmp, SL_UNCERTAINTY_FILE, sl.uncertainty, pitch)
-        if rec.color is not None:
-            write_png(tmp / COLOR_FILE, encode_color16(rec.color))
-        if rec.height is not None:
-            write_height(tmp, HEIGHT_FILE, rec.height, pitch)
-            write_png(tmp / NORMALS_PHOTOMETRIC_FILE, encode_normals(rec.normals_photometric, rec.mask))
-            if oc.mesh:
+        jobs: list = []  # independent files, encoded on two threads (zlib releases the GIL)
+        if rec.height is not None and oc.mesh:
+            def mesh_job():
                 from .mesh import height_to_mesh, write_ply
                 mesh = height_to_mesh(rec.height, pitch, colors=rec.color, normals=rec.normals,
                                       step=oc.mesh_step)
                 write_ply(tmp / MESH_FILE, mesh, metadata=flat_metadata(rec.metadata))
+            jobs.append(mesh_job)
+        if rec.structured is not None:
+            sl = rec.structured
+            jobs.append(lambda: write_height(tmp, SL_HEIGHT_FILE, sl.height, pitch))
+            jobs.append(lambda: write_png(tmp / SL_AGREEMENT_FILE,
+                                          np.clip(sl.n_agree, 0, 255).astype(np.uint8)))
+            jobs.append(lambda: write_height(tmp, SL_UNCERTAINTY_FILE, sl.uncertainty, pitch))
+        if rec.color is not None:
+            jobs.append(lambda: write_png(tmp / COLOR_FILE, encode_color16(rec.color)))
+        if rec.height is not None:
+            jobs.append(lambda: write_height(tmp, HEIGHT_FILE, rec.height, pitch))
+            jobs.append(lambda: write_png(tmp / NORMALS_PHOTOMETRIC_FILE,
+                                          encode_normals(rec.normals_photometric, rec.mask)))
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            for fut in [pool.submit(job) for job in jobs]:
+                fut.result()  # the first failure propagates
         write_maps(tmp, rec.normals, rec.albedo, rec.mask, rec.result)
         timings = rec.result.get("timings_s")
         if timings is not None:  # the seconds spent writing every output but result.json

@@ -25,7 +25,7 @@ from kernels.structured_light import (calibrate_height_per_radian, carre_phase,
                                       select_height, unwrap_phase)
 
 from .calibration import AzimuthCalibration, Calibration, CalibrationError
-from .corrections import Corrector
+from .corrections import Corrector, release_freed_memory
 from .errors import ReliefscanError
 from .scanformat import Scan
 
@@ -58,7 +58,7 @@ class StructuredLightResult:
     uncertainty: np.ndarray  # (H, W) float32 mm
     per_azimuth: list  # dicts of statistics
     calibration: Calibration | None
-    calibration_source: str  # "scan" | "file" | "geometry"
+    calibration_source: str  # "scan" | "file" | "file+maps" | "geometry"
 
 
 def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, periods,
@@ -85,11 +85,11 @@ def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, 
 
 
 def frame_groups(scan: Scan, self_calibrate: bool | None = None,
-                 calibrate_only: bool = False) -> list:
+                 calibrate_only: bool = False, reference: bool = True) -> list:
     """The frame groups (four steps of one role, azimuth and period) in the order
     :func:`structured_light` (or, ``calibrate_only``, :func:`calibrate`) reads them, for
     :meth:`Corrector.prefetch`.  ``self_calibrate`` None: when the scan has calibration
-    frames."""
+    frames; ``reference=False``: the reference phases come from saved rig maps)."""
     if self_calibrate is None:
         self_calibrate = scan.has("calibration_fringe")
     if calibrate_only:
@@ -97,7 +97,8 @@ def frame_groups(scan: Scan, self_calibrate: bool | None = None,
         roles = ("reference_fringe", "calibration_fringe")
     else:
         periods = scan.periods("fringe")
-        roles = ("reference_fringe", "fringe") + (("calibration_fringe",) if self_calibrate else ())
+        roles = ((("reference_fringe",) if reference else ()) + ("fringe",)
+                 + (("calibration_fringe",) if self_calibrate else ()))
     groups = []
     for a in scan.geometry.azimuths_deg:
         for role in roles:
@@ -179,6 +180,9 @@ def structured_light(scan: Scan, corrector: Corrector,
     elif calibration is not None:
         calibration.check_fits(g, periods[-1], scan.phase_increases, str(scan.path))
         source = "file"
+        if calibration.maps is not None:
+            calibration.maps.check_fits(g, periods, str(scan.path))
+            source = "file+maps"
     else:
         source = "geometry"
     own: list[AzimuthCalibration] = []
@@ -188,7 +192,10 @@ def structured_light(scan: Scan, corrector: Corrector,
     stats = []
     for k, a in enumerate(g.azimuths_deg):
         t = time.perf_counter()
-        ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
+        if source == "file+maps":  # the rig's saved reference phases: no frames read
+            ref, steps = calibration.maps.reference_phases(a)
+        else:
+            ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
         means: list | None = [] if on_azimuth is not None else None
         obj, mods, _ = _azimuth_phase(scan, corrector, "fringe", a, periods, steps, means)
         if on_azimuth is not None:
@@ -214,6 +221,7 @@ def structured_light(scan: Scan, corrector: Corrector,
                       if lit.any() else 0.0,
                       "valid_fraction": float(np.isfinite(h).mean()),
                       "seconds": time.perf_counter() - t})
+        release_freed_memory()  # this azimuth's temporaries, some freed on reader threads
         if progress:
             progress("structured light", k + 1, A)
     if self_calibrate:
@@ -222,3 +230,66 @@ def structured_light(scan: Scan, corrector: Corrector,
                         tolerance_mm=config.tolerance_mm,
                         min_relative_modulation=config.min_relative_modulation)
     return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, stats, calibration, source)
+
+
+def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, path,
+                  progress: ProgressFn | None = None) -> Calibration:
+    """Save ``calibration`` at ``path`` with the rig's maps measured on ``scan``.
+
+    The maps (see :class:`acquisition.calibration.RigMaps`): per azimuth and fringe period
+    the reference-plane phase and Carré step, exactly as :func:`structured_light` computes
+    them from the reference frames, and the flat-field of every background role.  They go
+    to ``<path stem>.maps/`` beside the JSON (written under a temporary name, then renamed).
+
+    Returns the calibration with its maps.
+    """
+    import shutil
+    from pathlib import Path
+
+    from .calibration import RigMaps
+
+    path = Path(path)
+    g = scan.geometry
+    periods = scan.periods("fringe")
+    if not scan.has("reference_fringe"):
+        raise ReliefscanError(f"{scan.path}: no reference_fringe frames to measure rig maps from")
+    folder = path.parent / f"{path.stem}.maps"
+    tmp = path.parent / f".{folder.name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    backgrounds = [r for r in ("background_white", "background_red", "background_green",
+                               "background_blue") if scan.has(r)]
+    corrector.prefetch(grp for grp in frame_groups(scan, False)
+                       if grp[0][0].role == "reference_fringe")
+    reference, flats = [], []
+    try:
+        for k, a in enumerate(g.azimuths_deg):
+            fl = {}
+            for role in backgrounds:
+                name = f"flat_{role}_az{k:02d}.npy"
+                np.save(tmp / name, corrector.flat(role, a))
+                fl[role] = name
+            flats.append(fl)
+            ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
+            entries = []
+            for i, (phase, step) in enumerate(zip(ref, steps)):
+                name = f"reference_phase_az{k:02d}_p{i}.npy"
+                np.save(tmp / name, np.ascontiguousarray(phase, np.float32))
+                entries.append((float(step), name))
+            reference.append(tuple(entries))
+            if progress:
+                progress("rig maps", k + 1, len(g.azimuths_deg))
+        if folder.exists():
+            shutil.rmtree(folder)
+        tmp.rename(folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    maps = RigMaps(folder=folder, shape=g.shape, azimuths_deg=tuple(float(a) for a in g.azimuths_deg),
+                   periods_mm=tuple(float(p) for p in periods), reference=tuple(reference),
+                   flats=tuple(flats))
+    from dataclasses import replace
+    cal = replace(calibration, maps=maps)
+    cal.save(path)
+    return cal

@@ -16,9 +16,12 @@ validates and its settings hash matches.
 ``python -m scripts.bench_reconstruct [--work-dir D] [--scan-dir S] [--quick]
 [--json F] [--repeats N] [--calibration-file]``
 
-``--calibration-file`` adds a second variant: the rig's phase-to-height calibration
-saved once (``reliefscan calibrate``) and passed with ``--calibration``, so the scan's
-own calibration-object frames are not read.  Both figures are reported.
+``--calibration-file`` adds a second variant: the rig calibration a lab saves once —
+phase-to-height constants plus the rig maps (reference-plane phases and flat-fields,
+:func:`acquisition.structured.save_rig_maps`) — passed with ``--calibration``, so the
+scan's calibration-object, reference-plane and background frames are not read.  Both
+figures are reported; the first (the scan's own calibration frames) is the full
+end-to-end figure.
 """
 
 import argparse
@@ -147,13 +150,14 @@ def _vm_hwm_bytes(pid: int) -> int | None:
     return None
 
 
-def run_child(args: list[str], log_path: Path) -> dict:
-    """Run one command; wall seconds, peak RSS (bytes) and exit status of that child."""
+def run_child(args: list[str], log_path: Path, cwd: Path | None = None) -> dict:
+    """Run one command (in ``cwd``, default the repository root); wall seconds, peak RSS
+    (bytes) and exit status of that child."""
     peak = [0]
     with open(log_path, "wb") as log:
         t = time.perf_counter()
         proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT,
-                                cwd=Path(__file__).resolve().parents[1])
+                                cwd=cwd or Path(__file__).resolve().parents[1])
         done = threading.Event()
 
         def poll():  # VmHWM while it runs: a cross-check of ru_maxrss
@@ -234,6 +238,20 @@ def _machine() -> dict:
             "python": platform.python_version(), "git_commit": git_commit()}
 
 
+# the rig calibration a lab saves once: phase-to-height constants (as `reliefscan calibrate`)
+# plus the rig maps (reference-plane phases and steps, flat-fields) of
+# acquisition.structured.save_rig_maps
+_RIG_CALIBRATION = """
+import sys
+from acquisition.corrections import Corrector
+from acquisition.scanformat import load_scan
+from acquisition.structured import calibrate, save_rig_maps
+scan = load_scan(sys.argv[1])
+with Corrector(scan) as c:
+    save_rig_maps(scan, c, calibrate(scan, c), sys.argv[2])
+"""
+
+
 def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
                    scan_dir: Path | None = None, calibration_file: bool = False,
                    warmup: bool = True, log=print) -> dict:
@@ -251,8 +269,8 @@ def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
     scan_dir : Path, optional
         Where the benchmark scan is cached (default :func:`default_scan_dir`).
     calibration_file : bool
-        Also time the variant with a saved rig calibration (``--calibration``), after
-        writing it once with ``reliefscan calibrate`` (not timed).
+        Also time the variant with a saved rig calibration (``--calibration``: constants
+        and rig maps), after writing it once from the same scan (not timed).
     warmup : bool
         One untimed run first (fills Taichi's offline kernel cache).
 
@@ -277,8 +295,11 @@ def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
     # what a user sees from the second scan on (cache load, not first compile)
     result["warmup_wall_s"] = None
     if warmup:
-        log("warm-up run (fills the kernel cache; not timed) ...")
-        warm = reconstruct_once(scan_dir, work_dir / "warmup-out", work_dir / "warmup.log")
+        # on the tiny scan: Taichi's kernels do not depend on the image size, so it fills
+        # the same cache as a 5 Mpx run would, in seconds
+        log("warm-up run on the tiny scan (fills the kernel cache; not timed) ...")
+        small = scan_dir if quick else ensure_scan(work_dir / "quick-scan", True, log)[0]
+        warm = reconstruct_once(small, work_dir / "warmup-out", work_dir / "warmup.log")
         result["warmup_wall_s"] = warm["wall_s"]
         shutil.rmtree(work_dir / "warmup-out", ignore_errors=True)
     runs = []
@@ -291,11 +312,14 @@ def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
     result["summary"] = _summary(runs)
     if calibration_file:
         cal = work_dir / "rig-calibration.json"
-        c = run_child(reliefscan_command() + ["calibrate", str(scan_dir), str(cal), "--overwrite",
-                                              "-q"], work_dir / "calibrate.log")
+        c = run_child([sys.executable, "-c", _RIG_CALIBRATION, str(scan_dir), str(cal)],
+                      work_dir / "calibrate.log")
         if c["returncode"] != 0:
-            raise RuntimeError("reliefscan calibrate failed:\n" + _tail(work_dir / "calibrate.log"))
+            raise RuntimeError("saving the rig calibration failed:\n"
+                               + _tail(work_dir / "calibrate.log"))
         result["calibrate_s"] = c["wall_s"]
+        maps = cal.parent / f"{cal.stem}.maps"
+        result["calibration_maps_bytes"] = sum(p.stat().st_size for p in maps.iterdir())
         cruns = []
         for i in range(max(1, repeats)):
             log(f"timed run with the saved calibration {i + 1}/{max(1, repeats)} ...")

@@ -92,3 +92,32 @@ def test_stored_calibration_is_reused(flat, tmp_path):
     cal.write_text("{}")
     assert main(["reconstruct", str(scan), str(tmp_path / "o2"), "--calibration", str(cal), "-q"]) == 2
     assert not (tmp_path / "o2").exists()
+
+
+def test_saved_rig_maps_reproduce_the_scan_calibration(tmp_path):
+    """Constants + rig maps (reference phases, flat-fields) saved from a scan give that scan's
+    reconstruction exactly, without reading its reference-plane or background frames."""
+    from dataclasses import replace
+
+    from acquisition.calibration import CalibrationError, load_calibration
+    from acquisition.corrections import Corrector
+    from acquisition.scanformat import load_scan
+    from acquisition.structured import calibrate, save_rig_maps
+
+    scan = load_scan(simulate(tmp_path / "s", quick_config("tablet", 0.4, n_azimuths=4, n_dark=2)))
+    with Corrector(scan) as c:
+        save_rig_maps(scan, c, calibrate(scan, c), tmp_path / "rig.json")
+    cal = load_calibration(tmp_path / "rig.json")
+    assert cal.maps is not None and cal.maps.shape == scan.geometry.shape
+    own = reconstruct(scan, None)
+    saved = reconstruct(scan, None, calibration=cal)
+    assert saved.result["structured_light"]["calibration_source"] == "file+maps"
+    for name in ("height", "normals", "albedo", "color"):
+        np.testing.assert_array_equal(getattr(saved, name), getattr(own, name))
+    # maps of another rig geometry are refused, naming the field
+    other = replace(cal, maps=replace(cal.maps, periods_mm=cal.maps.periods_mm[1:]))
+    with pytest.raises(CalibrationError, match="periods_mm"):
+        reconstruct(scan, None, calibration=other)
+    (cal.maps.folder / cal.maps.reference[0][0][1]).unlink()
+    with pytest.raises(CalibrationError, match="rig map not found"):
+        reconstruct(scan, None, calibration=load_calibration(tmp_path / "rig.json"))
