@@ -1857,11 +1857,16 @@ def _lambertian_albedo(obs, normals32, lights32, valid, per_pixel, rho_L):
     return np.where(valid, a, 0).astype(np.float32)
 
 
+WARM_SEARCH_MAX_CHANGE = 0.05
+"""Largest relative change of rho_L, rho_s and beta between two searches of the alternation for
+which the later one starts from the earlier one's normals without the grid (``warm_search``)."""
+
+
 def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global",
                             shadow_fraction=0.1, saturation=None, tol=1e-3, max_iterations=10,
                             grid=GRID_SIZE, gn_steps=GN_STEPS,
                             max_fit_pixels=FIT_MAX_PIXELS,
-                            profile_steps=PROFILE_STEPS, scan=True) -> WardResult:
+                            profile_steps=PROFILE_STEPS, scan=True, warm_search=True) -> WardResult:
     """Ward photometric stereo (paper Section 3A): alternate BRDF fit and normal search.
 
     Each iteration fits the BRDF (:func:`fit_ward_brdf`), then searches every valid pixel's
@@ -1899,6 +1904,11 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
         Choose the start BRDF by a coarse scan scored with the normal search, and run the
         alternation on a few thousand pixels first (default).  False starts from the fit on
         the input normals, as the paper.
+    warm_search : bool
+        A search whose BRDF differs from the previous full-frame search's by at most
+        ``WARM_SEARCH_MAX_CHANGE`` (relative, every parameter) runs only the LM steps from the
+        previous normals, without the grid (default): the normals then move little, and the
+        grid is most of the search's cost.  False searches the grid every time.
 
     Returns
     -------
@@ -1979,6 +1989,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
 
     normals = start
     scanned = None
+    searched_with = None  # the BRDF of the last full-frame search (None: none yet)
     if scan:
         sub = idx[_fit_subsample(np.ones(idx.size, bool), SCAN_MAX_PIXELS)]
         scanned = _brdf_scan(_gather_obs(obs, sub, n_obs, width), start.reshape(-1, 3)[sub],
@@ -1995,6 +2006,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
         search0 = _empty_normals(height, width, n_used, valid_out)
         _launch_search(obs, valid_out, start, plan, search0)
         normals = search0.normals
+        searched_with = np.array(scanned[:3], dtype=np.float64)
     history = []
     previous = None
     converged = False
@@ -2016,7 +2028,12 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
         plan = _search_plan(directions, lights32, fit.rho_L, fit.rho_s, fit.beta, per_pixel,
                             n_steps)
         search = _empty_normals(height, width, n_used, valid_out)
-        _launch_search(obs, valid_out, normals, plan, search)
+        brdf = np.array([fit.rho_L, fit.rho_s, fit.beta])
+        used = slice(1, 3) if per_pixel else slice(0, 3)  # per pixel, the search solves rho_L
+        warm = warm_search and searched_with is not None and bool(np.all(
+            np.abs(brdf - searched_with)[used] <= WARM_SEARCH_MAX_CHANGE * np.abs(searched_with)[used]))
+        _launch_search(obs, valid_out, normals, plan, search, use_grid=not warm)
+        searched_with = brdf
         normals = search.normals
         entry["psi_normals"] = float(np.sum(search.psi[valid_out], dtype=np.float64))
         if previous is not None:

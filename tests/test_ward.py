@@ -579,3 +579,18 @@ def test_reference_errors_like_kernel():
                                      0.2, 0.1, 0.2)
     with pytest.raises(ValueError, match=r"beta must be > 0"):
         ward_intensity(_NORMALS, _LIGHTS, 0.2, 0.1, 0.0)
+
+
+@pytest.mark.parametrize("mode", ["global", "per_pixel"])
+def test_warm_searches_give_the_gridded_result(mode):
+    """Searches whose BRDF barely moved skip the grid (warm_search): same BRDF, same normals."""
+    images, lights, truth, lam, valid = ward_sphere(NOISE)
+    warm = ward_photometric_stereo(images, lights, lam.normals, valid, mode=mode)
+    cold = ward_photometric_stereo(images, lights, lam.normals, valid, mode=mode, warm_search=False)
+    for key in ("rho_s", "beta") + (("rho_L",) if mode == "global" else ()):
+        assert warm.params[key] == pytest.approx(cold.params[key], rel=1e-3), key
+    m = valid & (tilt_deg(truth) <= 60)
+    e_warm = angle_deg(warm.normals, truth)[m].mean()
+    e_cold = angle_deg(cold.normals, truth)[m].mean()
+    assert e_warm <= e_cold + 0.02, (e_warm, e_cold)
+    assert np.percentile(angle_deg(warm.normals, cold.normals)[m], 99) < 0.1
