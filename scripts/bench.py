@@ -974,7 +974,10 @@ def cmd_bench(args) -> int:
             prefix="reliefscan-bench-e2e-"))
         log(f"end-to-end reconstruction in {work} ...")
         try:
-            out["end_to_end"] = run_end_to_end(work, quick=quick)
+            out["end_to_end"] = run_end_to_end(work, quick=quick, repeats=args.e2e_repeats,
+                                               scan_dir=args.scan_dir,
+                                               calibration_file=args.calibration_file,
+                                               log=lambda line: print(line, file=sys.stderr, flush=True))
         finally:
             if not args.work_dir:
                 shutil.rmtree(work, ignore_errors=True)
@@ -1016,6 +1019,14 @@ def register(subparsers, common_parent=None):
                         "(scripts/bench_reconstruct.py); JSON key end_to_end")
     b.add_argument("--work-dir", type=Path, default=None,
                    help="folder for --end-to-end (default: a temporary one, removed after)")
+    b.add_argument("--scan-dir", type=Path, default=None,
+                   help="where --end-to-end caches its 5 Mpx benchmark scan (default "
+                        "~/.cache/reliefscan/bench-scan-v1; rendering it takes ~30 min once)")
+    b.add_argument("--e2e-repeats", type=int, default=1,
+                   help="timed end-to-end runs, each a fresh process (default 1)")
+    b.add_argument("--calibration-file", action="store_true",
+                   help="--end-to-end also times reconstruct --calibration with saved rig maps "
+                        "(reference-plane phases, flat-fields), as a lab reuses them across scans")
     b.add_argument("--seed", type=int, default=0, help="seed of the synthetic scenes")
     b.add_argument("--json", type=Path, default=None, metavar="FILE",
                    help="write every figure, machine info, versions and commit here")

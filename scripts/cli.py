@@ -104,6 +104,26 @@ def _float_list(text: str) -> list[float]:
 
 # --- commands -------------------------------------------------------------------------
 
+def _shape_arg(text: str) -> tuple[int, int]:
+    try:
+        rows, cols = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ROWSxCOLS, e.g. 2048x2448, got {text!r}") from None
+    if rows < 8 or cols < 8:
+        raise argparse.ArgumentTypeError(f"a frame of at least 8x8 pixels, got {text!r}")
+    return rows, cols
+
+
+def _size_arg(text: str) -> tuple[float, float]:
+    try:
+        w, h = (float(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in mm, e.g. 56x44, got {text!r}") from None
+    if not (w > 0 and h > 0):
+        raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
+    return w, h
+
+
 def cmd_simulate(args) -> int:
     from acquisition.simulator import quick_config, simulate
     overrides = {}
@@ -120,6 +140,12 @@ def cmd_simulate(args) -> int:
     if args.no_shadows:
         overrides["shadows"] = False
     overrides["seed"] = args.seed
+    if args.shape is not None:
+        overrides["image_shape"] = args.shape
+    if args.tablet_size is not None:
+        overrides["tablet_size_mm"] = args.tablet_size
+    if args.periods is not None:
+        overrides["n_periods"] = args.periods
     cfg = quick_config(args.target, args.pitch, **overrides)
     _init_runtime(args)
     prog = _Progress(args.quiet)
@@ -185,8 +211,19 @@ def cmd_calibrate(args) -> int:
         cal = calibrate(scan, Corrector(scan), progress=prog)
     finally:
         prog.close()
-    cal.save(args.calibration)
+    if args.maps:
+        from acquisition.structured import save_rig_maps
+        prog = _Progress(args.quiet)
+        try:
+            cal = save_rig_maps(scan, Corrector(scan), cal, args.calibration, progress=prog)
+        finally:
+            prog.close()
+    else:
+        cal.save(args.calibration)
     if not args.quiet:
+        if args.maps:
+            print(f"wrote the rig maps (reference-plane phases, flat-fields) to "
+                  f"{args.calibration.parent / (args.calibration.stem + '.maps')}")
         worst = max(cal.azimuths, key=lambda a: abs(a.relative_difference))
         print(f"wrote {args.calibration}: {len(cal.azimuths)} azimuths, known height "
               f"{cal.known_height_mm} mm, finest period {cal.finest_period_mm} mm; calibrated vs "
@@ -409,6 +446,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--no-color", action="store_true", help="skip red/green/blue frames")
     s.add_argument("--no-shadows", action="store_true", help="disable cast shadows")
     s.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+    s.add_argument("--shape", type=_shape_arg, default=None, metavar="ROWSxCOLS",
+                   help="camera frame in pixels (default: the target with a 2 mm margin)")
+    s.add_argument("--tablet-size", type=_size_arg, default=None, metavar="WxH",
+                   help="tablet width x height in mm (default 24x16)")
+    s.add_argument("--periods", type=int, default=None,
+                   help="number of doubled fringe periods (default: enough for the target's depth)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing scan folder")
     s.set_defaults(func=cmd_simulate)
 
@@ -438,6 +481,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("scan", type=Path, help="scan folder with calibration_fringe frames")
     c.add_argument("calibration", type=Path, help="calibration JSON to write")
     c.add_argument("--overwrite", action="store_true", help="replace an existing calibration file")
+    c.add_argument("--maps", action="store_true",
+                   help="also save the rig maps (reference-plane phase and step per azimuth and "
+                        "period, flat-fields) in CALIBRATION.maps/: reconstruct --calibration then "
+                        "reads no reference-plane or background frames of later scans")
     c.set_defaults(func=cmd_calibrate)
 
     ph = sub.add_parser("photometric", parents=[common],

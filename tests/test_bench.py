@@ -116,16 +116,17 @@ def test_case_beyond_available_memory_is_skipped(monkeypatch):
 def test_end_to_end_calls_bench_reconstruct(tmp_path, monkeypatch):
     calls = []
 
-    def fake(work_dir, quick=False):
-        calls.append((work_dir, quick))
+    def fake(work_dir, quick=False, *, repeats=1, scan_dir=None, calibration_file=False, log=print):
+        calls.append((work_dir, quick, repeats, scan_dir, calibration_file))
         return {"total_s": 1.5, "mpx": 5.0}
 
     monkeypatch.setitem(sys.modules, "scripts.bench_reconstruct",
                         types.SimpleNamespace(run_end_to_end=fake))
     path = tmp_path / "e2e.json"
     _run(["--quick", "--sizes", "16x32", "--kernels", "carre", "--end-to-end", "--work-dir",
-          str(tmp_path / "work"), "--json", str(path), "-q"])
-    assert calls == [(tmp_path / "work", True)]
+          str(tmp_path / "work"), "--json", str(path), "-q", "--e2e-repeats", "2",
+          "--calibration-file", "--scan-dir", str(tmp_path / "scan")])
+    assert calls == [(tmp_path / "work", True, 2, tmp_path / "scan", True)]
     assert json.loads(path.read_text())["end_to_end"] == {"total_s": 1.5, "mpx": 5.0}
 
 
