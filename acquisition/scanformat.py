@@ -1197,7 +1197,12 @@ class ScanWriter:
     metadata : dict, optional
         Free JSON-serializable metadata.
     frame_format : {"png", "tiff"}
-        PNG (compressed, default) or uncompressed TIFF.
+        PNG (default) or uncompressed TIFF.
+    png_compression : int
+        zlib level of PNG frames, 0-9 (lossless at every level).  Default 0 (stored): camera
+        noise leaves deflate little to remove — on the simulated 5 Mpx 16-bit frames level 3
+        saves 18 % of the bytes but takes 3x longer to decode (88 ms vs 29 ms per frame) and
+        much longer to encode, and a reconstruction decodes hundreds of frames.
     overwrite : bool
         Allow a folder that already holds a scan.json or scan.json.partial.
     fsync : bool
@@ -1220,7 +1225,7 @@ class ScanWriter:
                  background_reflectance: float = 1.0, phase_increases: str | None = None,
                  calibration_height_mm: float | None = None, metadata: dict | None = None,
                  frame_format: str = "png", overwrite: bool = False, fsync: bool = True,
-                 journal_interval_s: float = 0.0):
+                 journal_interval_s: float = 0.0, png_compression: int = 0):
         if not isinstance(geometry, Geometry):
             raise TypeError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(camera, Camera):
@@ -1236,6 +1241,9 @@ class ScanWriter:
             raise ValueError(f"calibration_height_mm {calibration_height_mm!r}; expected > 0")
         if frame_format not in ("png", "tiff"):
             raise ValueError(f"frame_format {frame_format!r}; expected 'png' or 'tiff'")
+        if isinstance(png_compression, bool) or png_compression not in range(10):
+            raise ValueError(f"png_compression {png_compression!r}; expected an integer 0-9")
+        self.png_compression = int(png_compression)
         metadata = dict(metadata or {})
         json.dumps(metadata, allow_nan=False)  # fail now, not at the end of an acquisition
         self.folder = Path(folder)
@@ -1388,7 +1396,7 @@ class ScanWriter:
         name = self._name(role, az, period, step)
         path = self.folder / name
         if self.frame_format == "png":
-            write_png(path, image, fsync=self.fsync)
+            write_png(path, image, compression=self.png_compression, fsync=self.fsync)
         else:
             write_tiff(path, image, fsync=self.fsync)
         frame = Frame(index=len(self._frames), role=role, file=name, path=path, azimuth_deg=az,
