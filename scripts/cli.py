@@ -126,26 +126,15 @@ def _size_arg(text: str) -> tuple[float, float]:
 
 def cmd_simulate(args) -> int:
     from acquisition.simulator import quick_config, simulate
-    overrides = {}
-    if args.azimuths is not None:
-        overrides["n_azimuths"] = args.azimuths
-    if args.gamma is not None:
-        overrides["gamma"] = args.gamma
-    if args.noise is not None:
-        overrides["noise_sigma"] = args.noise
-    if args.no_fringes:
-        overrides["fringes"] = False
-    if args.no_color:
-        overrides["color"] = False
-    if args.no_shadows:
-        overrides["shadows"] = False
+    options = {"n_azimuths": args.azimuths, "gamma": args.gamma, "noise_sigma": args.noise,
+               "image_shape": args.shape, "tablet_size_mm": args.tablet_size,
+               "n_periods": args.periods}
+    overrides = {key: val for key, val in options.items() if val is not None}
+    for flag, key in ((args.no_fringes, "fringes"), (args.no_color, "color"),
+                      (args.no_shadows, "shadows")):
+        if flag:
+            overrides[key] = False
     overrides["seed"] = args.seed
-    if args.shape is not None:
-        overrides["image_shape"] = args.shape
-    if args.tablet_size is not None:
-        overrides["tablet_size_mm"] = args.tablet_size
-    if args.periods is not None:
-        overrides["n_periods"] = args.periods
     cfg = quick_config(args.target, args.pitch, **overrides)
     _init_runtime(args)
     prog = _Progress(args.quiet)
