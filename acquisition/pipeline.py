@@ -136,6 +136,10 @@ class Reconstruction:
     metadata: dict = field(default_factory=dict)
 
 
+RATIO_SAMPLE_PIXELS = 262144
+"""At most about this many lit pixels (an even stride over them) give a fringe mean's level."""
+
+
 def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) -> np.ndarray:
     """Inverse-variance average of the white frame and each period's fringe mean.
 
@@ -145,17 +149,22 @@ def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) ->
     has variance (var factor / r²) σ², so its weight is r² / var factor against
     the white frame's 1.
     """
-    num = np.where(np.isfinite(white), white, 0.0).astype(np.float64)
-    den = np.isfinite(white).astype(np.float64)
-    lit = np.isfinite(white) & (white > 0.2 * np.nanmax(white))
+    finite = np.isfinite(white)
+    num = np.where(finite, white, np.float32(0.0)).astype(np.float32)
+    den = finite.astype(np.float32)
+    lit = finite & (white > 0.2 * np.nanmax(white))
     for period, a, step in means:
         ok = np.isfinite(a)
-        ratio = float(np.median(a[ok & lit] / white[ok & lit])) if (ok & lit).any() else float("nan")
+        sel = np.flatnonzero(ok & lit)
+        # the median ratio of a few hundred thousand lit pixels is as good as all of them
+        # (its relative standard error ~1e-5 at the frames' noise) and far cheaper at 5 Mpx
+        sel = sel[::max(1, sel.size // RATIO_SAMPLE_PIXELS)]
+        ratio = float(np.median(a.ravel()[sel] / white.ravel()[sel])) if sel.size else float("nan")
         if not np.isfinite(ratio) or ratio <= 0.05:
             continue
         weight = ratio ** 2 / fringe_mean_coefficients(step)[2]
-        num += np.where(ok, weight * a / ratio, 0.0)
-        den += np.where(ok, weight, 0.0)
+        num += np.where(ok, np.float32(weight / ratio) * a, np.float32(0.0))
+        den += np.where(ok, np.float32(weight), np.float32(0.0))
         stats.append({"azimuth_deg": azimuth, "period_mm": period,
                       "step_deg": float(np.degrees(step)), "mean_level": ratio,
                       "weight": float(weight)})
