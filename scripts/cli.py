@@ -196,18 +196,16 @@ def cmd_calibrate(args) -> int:
         raise ReliefscanError(f"{args.calibration}: exists (use --overwrite)")
     _init_runtime(args)
     prog = _Progress(args.quiet)
-    try:
-        cal = calibrate(scan, Corrector(scan), progress=prog)
-    finally:
-        prog.close()
-    if args.maps:
-        from acquisition.structured import save_rig_maps
-        prog = _Progress(args.quiet)
+    # one corrector (its dark frame, flat-fields and reader threads) for both steps
+    with Corrector(scan) as corrector:
         try:
-            cal = save_rig_maps(scan, Corrector(scan), cal, args.calibration, progress=prog)
+            cal = calibrate(scan, corrector, progress=prog)
+            if args.maps:
+                from acquisition.structured import save_rig_maps
+                cal = save_rig_maps(scan, corrector, cal, args.calibration, progress=prog)
         finally:
             prog.close()
-    else:
+    if not args.maps:
         cal.save(args.calibration)
     if not args.quiet:
         if args.maps:
