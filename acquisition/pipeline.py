@@ -251,7 +251,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                             timings, t_start, t)
 
 
-def _read_plan(scan: Scan, run_sl: bool, share: bool, self_calibrate: bool,
+def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
                read_fringe_means: bool, reference: bool = True) -> list:
     """Every frame group :func:`reconstruct` reads after the dark frames, in its order."""
     from .structured import frame_groups
@@ -276,7 +276,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
     run_sl = config.structured.enabled and scan.has("fringe")
     share = run_sl and config.photometric.fringe_mean
     corrector.prefetch(_read_plan(
-        scan, run_sl, share, self_calibrate=calibration is None and scan.has("calibration_fringe"),
+        scan, run_sl, self_calibrate=calibration is None and scan.has("calibration_fringe"),
         read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
         reference=calibration is None or calibration.maps is None))
     images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
