@@ -8,6 +8,8 @@
     ``mask.png``     8-bit gray, 255 = valid.
     ``result.json``  fitted values, statistics, timings, software version,
                      resolved configuration.
+    ``.reliefscan-output.json``  the marker of :mod:`acquisition.safety` (kind
+                     "reconstruction"): ``--overwrite`` replaces only marked folders.
 
 The simulator writes the truth of a simulated scan in the same layout under
 ``SCAN/truth/`` (plus ``height.tif``, ``object_mask.png`` and ``color.png``).

@@ -130,6 +130,38 @@ def _load_mask(path: Path, shape) -> np.ndarray:
     return m > 0
 
 
+def _listed_names(path: Path) -> list[str]:
+    """Image names a DiLiGenT folder or a .lp file lists (best effort: [] if unreadable)."""
+    try:
+        if path.is_dir() and (path / "filenames.txt").is_file():
+            return [n.strip() for n in (path / "filenames.txt").read_text().splitlines() if n.strip()]
+        if path.is_file():
+            lines = [ln for ln in path.read_text().splitlines() if ln.strip()][1:]
+            return [" ".join(ln.split()[:-3]) for ln in lines if len(ln.split()) >= 4]
+    except (OSError, ValueError):
+        pass
+    return []
+
+
+def photo_inputs(path: str | Path) -> list:
+    """What :func:`load_photo_set` reads, for :mod:`acquisition.safety`: the photo folder
+    (whole), or a ``.lp`` file, the photographs it lists and the mask beside it."""
+    from .safety import Input
+    path = Path(path)
+    if path.is_dir():
+        out = [Input(path, "photo folder", whole=True)]
+        lps = sorted(path.glob("*.lp"))
+        listing = path if (path / "light_directions.txt").is_file() or len(lps) != 1 else lps[0]
+        base = path if listing is path else lps[0].parent
+        out += [Input(base / n, "photograph") for n in _listed_names(listing)]
+        return out
+    out = [Input(path, "light file")]
+    out += [Input(path.parent / n, "photograph") for n in _listed_names(path)]
+    if (path.parent / "mask.png").exists():
+        out.append(Input(path.parent / "mask.png", "mask"))
+    return out
+
+
 def load_photo_set(path: str | Path, saturation: float | None = SATURATION) -> PhotoSet:
     """Load a DiLiGenT folder, a folder holding one ``.lp`` file, or a ``.lp`` file.
 

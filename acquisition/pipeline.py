@@ -26,7 +26,7 @@ from kernels.lambertian import lambertian_stereo
 from kernels.color import color_map, encode_color16
 from kernels.phase_shift import carre_step, fringe_mean, fringe_mean_coefficients
 
-from . import __version__
+from . import __version__, safety
 from .corrections import CorrectionConfig, Corrector, release_freed_memory as _release_freed_memory
 from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
@@ -227,19 +227,29 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     ------
     ScanFormatError
         The scan is invalid (nothing is written).
+    OutputSafetyError
+        Before any work: ``out`` is, contains or lies inside the scan (or the calibration
+        and its maps), is a file, cannot be written, or exists and is not empty (without
+        ``overwrite``; with it, unless it is a reconstruction reliefscan wrote: see
+        :mod:`acquisition.safety`).
     ReliefscanError
-        ``out`` exists and is not empty (without ``overwrite``), or a stage cannot run.
+        A stage cannot run.
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     rr = recorder if recorder is not None else _RECORDING_OFF
     out = Path(out) if out is not None else None
-    _check_out(out, overwrite)
     t = time.perf_counter()
     if not isinstance(scan, Scan):
         scan = load_scan(scan)
+    cal_path = None
     if calibration is not None and not isinstance(calibration, Calibration):
+        cal_path = calibration
         calibration = load_calibration(calibration)
+    if out is not None:  # before any work: OUT must not touch the scan or the calibration
+        safety.check_output(out, safety.scan_inputs(scan)
+                            + safety.calibration_inputs(cal_path, calibration),
+                            kinds=OUTPUT_KINDS, overwrite=overwrite)
     timings["load_scan"] = time.perf_counter() - t
 
     rt = runtime.ensure_initialized()
@@ -530,19 +540,15 @@ def _output_names(structured: bool, fused: bool | None, color: bool, oc: OutputC
     return names
 
 
-def _check_out(out: Path | None, overwrite: bool) -> None:
-    if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise ReliefscanError(f"{out}: exists and is not empty (use --overwrite)")
+OUTPUT_KINDS = ("reconstruction",)
+"""The folder kinds (:mod:`acquisition.safety` markers) ``overwrite`` may replace."""
 
 
 def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConfig()) -> None:
     """Assemble the layout in a temporary sibling folder, then rename it into place."""
     _release_freed_memory()
     t = time.perf_counter()
-    tmp = out.parent / f".{out.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    tmp = safety.prepare_partial(out, "reconstruction")  # the marker is its first file
     try:
         pitch = rec.pixel_pitch_mm
         jobs: list = []  # independent files, encoded on two threads (zlib releases the GIL)
@@ -573,9 +579,7 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
         if timings is not None:  # the seconds spent writing every output but result.json
             timings["write_outputs"] = time.perf_counter() - t
             write_json_atomic(tmp / RESULT_FILE, json_safe(rec.result))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+        safety.replace_folder(tmp, out, OUTPUT_KINDS)  # an old OUT only if reliefscan wrote it
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -597,11 +601,12 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     (0, 0, 1) at every pixel, as is customary for these data.  ``recorder`` as for
     :func:`reconstruct` (the photometric entities only).
     """
-    from .photos import load_photo_set
+    from .photos import load_photo_set, photo_inputs
     rr = recorder if recorder is not None else _RECORDING_OFF
     t_start = time.perf_counter()
     out = Path(out) if out is not None else None
-    _check_out(out, overwrite)
+    if out is not None:  # before any work: OUT must not touch the photographs
+        safety.check_output(out, photo_inputs(photos), kinds=OUTPUT_KINDS, overwrite=overwrite)
     t = time.perf_counter()
     sat = config.corrections.saturation
     ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None)

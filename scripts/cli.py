@@ -75,6 +75,20 @@ def _recorder(args):
     return Recorder.to_file(args._rrd_tmp, recording_name=name, spawn=spawn)
 
 
+def _check_rrd(args, inputs) -> None:
+    """--rrd FILE (and its temporary sibling) must not touch an input; checked before work."""
+    rrd = getattr(args, "rrd", None)
+    if rrd is None:
+        return
+    from acquisition import safety
+    safety.check_file_output(rrd, inputs, what="recording file")
+    final = Path(rrd).resolve()
+    out = Path(args.out).resolve()
+    if not (out in final.parents or final == out):
+        safety.check_file_output(final.parent / f".{final.name}.{os.getpid()}.partial", inputs,
+                                 what="temporary recording file")
+
+
 def _finish_recording(args, recorder, ok: bool) -> None:
     if recorder is None:
         return
@@ -136,6 +150,8 @@ def cmd_simulate(args) -> int:
             overrides[key] = False
     overrides["seed"] = args.seed
     cfg = quick_config(args.target, args.pitch, **overrides)
+    from acquisition import safety
+    safety.check_output(args.scan, kinds=("simulated-scan",), overwrite=args.overwrite)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     t = time.perf_counter()
@@ -160,8 +176,13 @@ def cmd_reconstruct(args) -> int:
         fusion=FusionConfig(method=args.fusion))
     from acquisition.calibration import load_calibration
     from acquisition.scanformat import load_scan
+    from acquisition import safety
+    from acquisition.pipeline import OUTPUT_KINDS
     scan = load_scan(args.scan)  # validate before the (slow) runtime start
     calibration = load_calibration(args.calibration) if args.calibration else None
+    inputs = safety.scan_inputs(scan) + safety.calibration_inputs(args.calibration, calibration)
+    safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
+    _check_rrd(args, inputs)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     recorder = _recorder(args)
@@ -223,6 +244,12 @@ def cmd_photometric(args) -> int:
     from acquisition.pipeline import ReconstructConfig, PhotometricConfig, reconstruct_photos
     cfg = ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction,
                                                           model=args.model, ward_mode=args.ward_mode))
+    from acquisition import safety
+    from acquisition.photos import photo_inputs
+    from acquisition.pipeline import OUTPUT_KINDS
+    inputs = photo_inputs(args.photos)
+    safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
+    _check_rrd(args, inputs)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     recorder = _recorder(args)
@@ -569,7 +596,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from acquisition import safety
     from acquisition.errors import ReliefscanError
+    safety.set_command(sys.argv[1:] if argv is None else argv)
     try:
         return args.func(args)
     except KeyboardInterrupt:

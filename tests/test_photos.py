@@ -104,7 +104,8 @@ def test_photometric_command_writes_the_layout(tmp_path, capsys):
     _sphere_photos(tmp_path / "p", LIGHTS, lp=True)
     assert main(["photometric", str(tmp_path / "p"), str(tmp_path / "o"), "-q"]) == 0
     assert {p.name for p in (tmp_path / "o").iterdir()} == {"normals.png", "albedo.png",
-                                                            "mask.png", "result.json"}
+                                                            "mask.png", "result.json",
+                                                            ".reliefscan-output.json"}
     assert main(["photometric", str(tmp_path / "nope"), str(tmp_path / "o2"), "-q"]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "o2").exists()

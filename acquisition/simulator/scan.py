@@ -11,7 +11,7 @@ from typing import Callable
 
 import numpy as np
 
-from .. import __version__
+from .. import __version__, safety
 from ..errors import ReliefscanError
 from ..imageio import write_json_atomic, write_png
 from ..outputs import encode_unit, write_height, write_maps
@@ -95,13 +95,14 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
     Raises
     ------
     ReliefscanError
-        Unknown target, or ``scan_dir`` exists and is not empty (without overwrite).
+        Unknown target, or ``scan_dir`` exists and is not empty (without overwrite; with
+        it, unless it is a simulated scan reliefscan wrote: :mod:`acquisition.safety`).
     """
     if cfg.target not in TARGETS:
         raise ReliefscanError(f"unknown target {cfg.target!r}; expected one of {', '.join(TARGETS)}")
     scan_dir = Path(scan_dir)
-    if scan_dir.exists() and any(scan_dir.iterdir()) and not overwrite:
-        raise ReliefscanError(f"{scan_dir}: exists and is not empty (use --overwrite)")
+    # before any work; overwrite replaces only a simulated scan reliefscan wrote
+    safety.check_output(scan_dir, kinds=("simulated-scan",), overwrite=overwrite)
     t0 = time.perf_counter()
     o = cfg.optics
     try:
@@ -148,10 +149,7 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
                 "operator": "reliefscan simulator", "date": time.strftime("%Y-%m-%d"),
                 "notes": f"reliefscan {__version__} simulate; settings in truth/result.json"}
 
-    tmp = scan_dir.parent / f".{scan_dir.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    tmp = safety.prepare_partial(scan_dir, "simulated-scan")  # the marker is its first file
     try:
         writer = ScanWriter(tmp, geometry=geometry, camera=camera,
                             background_reflectance=cfg.background_reflectance,
@@ -180,9 +178,7 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
             if pending is not None:
                 pending.result()
         _write_truth(tmp / "truth", surface, cfg, rig, periods, time.perf_counter() - t0)
-        if scan_dir.exists():
-            shutil.rmtree(scan_dir)
-        tmp.rename(scan_dir)
+        safety.replace_folder(tmp, scan_dir, ("simulated-scan",))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -1,0 +1,339 @@
+"""Hostile but fair inputs (issue 14): every case exits with its documented status, names the
+file or field at fault, and leaves every input byte as it was (sha256 before and after).
+
+Exit status contract (README): 0 success, 2 bad input or usage, 1 internal error.
+The scans here are tiny (48 x 48 px, 4 azimuths) and built once per module.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from acquisition.imageio import write_png
+from scripts.cli import main
+
+# ---------------------------------------------------------------------------------- helpers
+
+
+def digest(root: Path) -> dict:
+    """sha256 of every file under ``root`` (or of ``root`` itself), symlinks as their target
+    text: the snapshot a case compares before and after."""
+    root = Path(root)
+    if root.is_file():
+        return {".": hashlib.sha256(root.read_bytes()).hexdigest()}
+    out = {}
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            rel = str(p.relative_to(root))
+            if p.is_symlink():
+                out[rel] = "link:" + os.readlink(p)
+            elif p.is_file():
+                out[rel] = hashlib.sha256(p.read_bytes()).hexdigest()
+            elif name in dirnames:
+                out[rel] = "dir"
+    return out
+
+
+def run(capsys, *argv) -> tuple[int, str]:
+    """``reliefscan ARGV`` in process: (exit status, stderr)."""
+    code = main([str(a) for a in argv])
+    return code, capsys.readouterr().err
+
+
+def refused(capsys, names: str | Path | list, *argv, code: int = 2) -> str:
+    """Run, and assert the exit status and that the one-line message names every path given."""
+    rc, err = run(capsys, *argv)
+    assert rc == code, err
+    assert err.startswith("reliefscan: error:"), err
+    assert err.count("\n") == 1, err
+    for name in (names if isinstance(names, list) else [names]):
+        assert str(name) in err, (name, err)
+    return err
+
+
+# ---------------------------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("hostile")
+
+
+@pytest.fixture(scope="module")
+def scan_fringes(base) -> Path:
+    """A tiny simulated mouseball scan with fringes and calibration frames (built once)."""
+    from acquisition.simulator import quick_config, simulate
+    return simulate(base / "pristine" / "scan_fringes",
+                    quick_config("mouseball", 0.5, n_azimuths=4, color=False, image_shape=(48, 48)))
+
+
+@pytest.fixture(scope="module")
+def scan_ps(base) -> Path:
+    """A tiny photometric-only scan (no fringes, no colour)."""
+    from acquisition.simulator import quick_config, simulate
+    return simulate(base / "pristine" / "scan_ps",
+                    quick_config("mouseball", 0.5, n_azimuths=4, color=False, fringes=False,
+                                 image_shape=(48, 48)))
+
+
+def _sphere(H=32, W=32):
+    yy, xx = np.mgrid[0:H, 0:W]
+    x = (xx + 0.5 - W / 2) / (W / 2.4)
+    y = -(yy + 0.5 - H / 2) / (H / 2.4)
+    r2 = x * x + y * y
+    inside = r2 < 1
+    n = np.zeros((H, W, 3))
+    n[..., 2] = 1
+    n[inside] = np.stack([x[inside], y[inside], np.sqrt(1 - r2[inside])], -1)
+    return n, inside
+
+
+LIGHTS = [(0.3, 0.1, 0.9), (-0.3, 0.2, 0.9), (0.05, -0.4, 0.9), (0.4, -0.3, 0.85),
+          (-0.2, -0.3, 0.9), (0.0, 0.45, 0.88)]
+
+
+def make_photos(folder: Path, lp: bool = False, bits: int = 16, ext: str = ".png") -> Path:
+    """A DiLiGenT-layout folder (or one with a .lp file) of a Lambertian sphere."""
+    n, inside = _sphere()
+    folder.mkdir(parents=True, exist_ok=True)
+    full = 2 ** bits - 1
+    names = []
+    for k, L in enumerate(LIGHTS):
+        L = np.asarray(L, float) / np.linalg.norm(L)
+        img = np.round(np.clip(0.8 * n @ L, 0, 1) * full).astype(np.uint16 if bits == 16 else np.uint8)
+        name = f"img_{k:03d}{ext}"
+        if ext == ".png":
+            write_png(folder / name, np.stack([img] * 3, -1))
+        else:
+            import cv2
+            ok, buf = cv2.imencode(ext, np.stack([img] * 3, -1))
+            assert ok
+            (folder / name).write_bytes(buf.tobytes())
+        names.append(name)
+    write_png(folder / "mask.png", np.where(inside, 255, 0).astype(np.uint8))
+    if lp:
+        lines = [str(len(LIGHTS))] + [f"{nm} {L[0]} {L[1]} {L[2]}" for nm, L in zip(names, LIGHTS)]
+        (folder / "lights.lp").write_text("\n".join(lines) + "\n")
+    else:
+        (folder / "filenames.txt").write_text("\n".join(names) + "\n")
+        (folder / "light_directions.txt").write_text(
+            "\n".join(" ".join(str(v) for v in L) for L in LIGHTS) + "\n")
+    return folder
+
+
+@pytest.fixture
+def no_work(monkeypatch):
+    """Refusals must come before any work: starting the compute runtime fails the case."""
+    def started(*a, **k):
+        raise AssertionError("the command started working before refusing")
+    monkeypatch.setattr("scripts.cli._init_runtime", started)
+
+
+@pytest.fixture
+def work(tmp_path, scan_fringes, scan_ps):
+    """A fresh copy of the scans (cases may try to destroy them) and a photo folder, with a
+    sibling file that must survive too."""
+    w = tmp_path / "w"
+    w.mkdir()
+    shutil.copytree(scan_fringes, w / "S")
+    shutil.copytree(scan_ps, w / "SP")
+    make_photos(w / "P")
+    make_photos(w / "LP", lp=True)
+    (w / "notes.txt").write_text("a sibling file of the scans that must survive\n")
+    return w
+
+
+# ------------------------------------------------------------------- 1. output safety (data loss)
+
+def test_reconstruct_into_its_own_scan_with_overwrite_is_refused(work, no_work, capsys):
+    before = digest(work)
+    refused(capsys, work / "S", "reconstruct", work / "S", work / "S", "--overwrite", "-q")
+    assert digest(work) == before
+
+
+def test_reconstruct_into_the_scans_parent_with_overwrite_is_refused(work, no_work, capsys):
+    before = digest(work)
+    refused(capsys, work, "reconstruct", work / "S", work, "--overwrite", "-q")
+    assert digest(work) == before
+
+
+@pytest.mark.parametrize("overwrite", [False, True])
+def test_reconstruct_into_a_folder_inside_the_scan_is_refused(work, no_work, capsys, overwrite):
+    before = digest(work)
+    out = work / "S" / "frames" / "out"
+    refused(capsys, out, "reconstruct", work / "S", out, "-q", *(["--overwrite"] if overwrite else []))
+    assert digest(work) == before and not out.exists()
+
+
+def test_reconstruct_through_a_symlink_to_the_scan_is_refused(work, no_work, capsys):
+    (work / "link").symlink_to(work / "S")
+    before = digest(work)
+    refused(capsys, work / "link", "reconstruct", work / "S", work / "link", "--overwrite", "-q")
+    refused(capsys, work / "link" / "o", "reconstruct", work / "S", work / "link" / "o", "-q")
+    assert digest(work) == before
+
+
+def test_reconstruct_into_the_folder_of_symlinked_frames_is_refused(work, no_work, capsys, tmp_path):
+    """The scan's frames/ is a link to a folder elsewhere: that folder is an input too."""
+    elsewhere = tmp_path / "frames_store"
+    shutil.move(str(work / "S" / "frames"), elsewhere)
+    (work / "S" / "frames").symlink_to(elsewhere)
+    before, before_store = digest(work), digest(elsewhere)
+    refused(capsys, elsewhere, "reconstruct", work / "S", elsewhere, "--overwrite", "-q")
+    refused(capsys, tmp_path, "reconstruct", work / "S", tmp_path, "--overwrite", "-q")
+    assert digest(work) == before and digest(elsewhere) == before_store
+
+
+def test_the_temporary_sibling_may_not_be_the_scan(work, no_work, capsys):
+    """reconstruct writes OUT via .OUT.partial: a scan named so must not be removed."""
+    shutil.move(str(work / "S"), work / ".o.partial")
+    before = digest(work)
+    refused(capsys, work / ".o.partial", "reconstruct", work / ".o.partial", work / "o", "-q")
+    assert digest(work) == before and not (work / "o").exists()
+
+
+def test_overwrite_refuses_a_folder_reliefscan_did_not_write(work, no_work, capsys):
+    other = work / "mine"
+    other.mkdir()
+    (other / "thesis.tex").write_text("years of work\n")
+    before = digest(work)
+    err = refused(capsys, other, "reconstruct", work / "S", other, "--overwrite", "-q")
+    assert ".reliefscan-output.json" in err
+    assert digest(work) == before
+
+
+def test_overwrite_refuses_a_reliefscan_scan_as_reconstruction_output(work, no_work, capsys):
+    """A (simulated or captured) scan is reliefscan's, but not a reconstruction: kept."""
+    before = digest(work)
+    err = refused(capsys, work / "SP", "reconstruct", work / "S", work / "SP", "--overwrite", "-q")
+    assert "simulated-scan" in err
+    assert digest(work) == before
+
+
+def test_simulate_over_a_foreign_folder_with_overwrite_is_refused(work, no_work, capsys):
+    other = work / "mine"
+    other.mkdir()
+    (other / "data.csv").write_text("1,2,3\n")
+    before = digest(work)
+    refused(capsys, other, "simulate", "flat", other, "--pitch", "0.5", "--overwrite", "-q")
+    refused(capsys, work, "simulate", "flat", work, "--pitch", "0.5", "--overwrite", "-q")
+    assert digest(work) == before
+
+
+def test_photometric_into_its_photo_folder_is_refused(work, no_work, capsys):
+    before = digest(work)
+    refused(capsys, work / "P", "photometric", work / "P", work / "P", "--overwrite", "-q")
+    refused(capsys, work, "photometric", work / "P", work, "--overwrite", "-q")
+    refused(capsys, work / "P" / "out", "photometric", work / "P", work / "P" / "out", "-q")
+    assert digest(work) == before
+
+
+def test_photometric_lp_file_outputs_that_hold_its_photographs_are_refused(work, no_work, capsys):
+    lp = work / "LP" / "lights.lp"
+    before = digest(work)
+    refused(capsys, work / "LP", "photometric", lp, work / "LP", "--overwrite", "-q")
+    refused(capsys, work, "photometric", lp, work, "--overwrite", "-q")
+    refused(capsys, lp, "photometric", lp, lp, "--overwrite", "-q")
+    assert digest(work) == before
+
+
+def test_photometric_lp_listing_photographs_elsewhere_protects_them(work, no_work, capsys, tmp_path):
+    """A .lp file may list images in another folder: that folder is an input as well."""
+    store = tmp_path / "store"
+    make_photos(store, lp=True)
+    (work / "sub").mkdir()
+    lp = work / "sub" / "far.lp"  # lp.parent/../../store is tmp_path/store
+    lines = (store / "lights.lp").read_text().splitlines()
+    lp.write_text("\n".join([lines[0]] + [f"../../store/{ln}" for ln in lines[1:]]) + "\n")
+    before = digest(store)
+    refused(capsys, store, "photometric", lp, store, "--overwrite", "-q")
+    assert digest(store) == before
+
+
+def test_output_that_is_a_file_is_refused_before_any_work(work, no_work, capsys):
+    f = work / "notes.txt"
+    before = digest(work)
+    err = refused(capsys, f, "reconstruct", work / "S", f, "--overwrite", "-q")
+    assert "file" in err
+    refused(capsys, f, "photometric", work / "P", f, "--overwrite", "-q")
+    refused(capsys, f, "simulate", "flat", f, "--pitch", "0.5", "--overwrite", "-q")
+    assert digest(work) == before
+
+
+def test_output_below_a_file_is_refused_before_any_work(work, no_work, capsys):
+    out = work / "notes.txt" / "out"
+    before = digest(work)
+    err = refused(capsys, out, "reconstruct", work / "S", out, "-q")
+    assert str(work / "notes.txt") in err
+    assert digest(work) == before
+
+
+def test_read_only_parent_is_refused_before_any_work(work, no_work, capsys, monkeypatch):
+    """A parent folder that cannot be written (simulated: the tests may run as root, whom
+    chmod does not stop) is named before the computation starts."""
+    from acquisition import safety
+    ro = work / "ro"
+    ro.mkdir()
+    monkeypatch.setattr(safety, "_writable", lambda p: Path(p) != ro)
+    err = refused(capsys, ro, "reconstruct", work / "S", ro / "out", "-q")
+    assert "not writable" in err
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root ignores permissions")
+def test_read_only_parent_really(work, no_work, capsys):
+    ro = work / "ro"
+    ro.mkdir()
+    ro.chmod(0o555)
+    try:
+        refused(capsys, ro, "reconstruct", work / "S", ro / "out", "-q")
+    finally:
+        ro.chmod(0o755)
+
+
+def test_rrd_inside_the_scan_is_refused(work, no_work, capsys):
+    before = digest(work)
+    refused(capsys, work / "S", "reconstruct", work / "S", work / "o", "--rrd",
+            work / "S" / "rec.rrd", "-q")
+    assert digest(work) == before and not (work / "o").exists()
+
+
+@pytest.fixture(scope="module")
+def reconstructed(base, scan_ps) -> Path:
+    """One photometric-only reconstruction (Lambertian, the fastest), through the CLI."""
+    out = base / "pristine" / "out_ps"
+    assert main(["reconstruct", str(scan_ps), str(out), "--model", "lambertian", "-q"]) == 0
+    return out
+
+
+def test_overwrite_replaces_a_marked_reconstruction(reconstructed, scan_ps, tmp_path, capsys):
+    out = tmp_path / "o"
+    shutil.copytree(reconstructed, out)
+    marker = json.loads((out / ".reliefscan-output.json").read_text())
+    assert marker["kind"] == "reconstruction" and marker["software"]["name"] == "reliefscan"
+    assert "reconstruct" in marker["command"] and marker["run_id"]
+    rc, err = run(capsys, "reconstruct", scan_ps, out, "--model", "lambertian", "--overwrite", "-q")
+    assert rc == 0, err
+    assert (out / "result.json").is_file() and (out / ".reliefscan-output.json").is_file()
+
+
+def test_overwrite_replaces_a_legacy_reconstruction_only_when_all_names_are_ours(
+        reconstructed, scan_ps, tmp_path, capsys):
+    out = tmp_path / "o"
+    shutil.copytree(reconstructed, out)
+    (out / ".reliefscan-output.json").unlink()  # as written before the marker existed
+    (out / "notes.txt").write_text("mine\n")
+    before = digest(out)
+    err = refused(capsys, out, "reconstruct", scan_ps, out, "--model", "lambertian",
+                  "--overwrite", "-q")
+    assert digest(out) == before and "not written by reliefscan" in err
+    (out / "notes.txt").unlink()
+    rc, err = run(capsys, "reconstruct", scan_ps, out, "--model", "lambertian", "--overwrite", "-q")
+    assert rc == 0, err
+    assert (out / ".reliefscan-output.json").is_file()
