@@ -1,11 +1,16 @@
-"""Argument-checking helpers shared by the kernel modules (plain numpy, no Taichi)."""
+"""Argument-checking helpers shared by the kernel modules (plain numpy, no Taichi).
+
+The photometric kernels (Lambertian and Ward) take the same image stack, light matrix, pixel
+mask and drop rule (shadow fraction, saturation); their checks live here once, so that both
+raise the same errors for the same mistakes.
+"""
 
 import numpy as np
 
 
-def _shape_str(a: np.ndarray) -> str:
-    """``a.shape`` as a tuple of plain ints, for error messages."""
-    return str(tuple(int(n) for n in a.shape))
+def _shape_str(a) -> str:
+    """``np.shape(a)`` as a tuple of plain ints, for error messages."""
+    return str(tuple(int(n) for n in np.shape(a)))
 
 
 def _as_real_array(x, name: str) -> np.ndarray:
@@ -28,3 +33,36 @@ def _check_light_matrix(lights, n_obs: int) -> np.ndarray:
     if not np.all(np.isfinite(lights)):
         raise ValueError("lights must be finite")
     return lights
+
+
+def _check_image_stack(images, contiguous: bool = True) -> np.ndarray:
+    """(K, H, W) real images with K >= 3, as float32 (C-contiguous unless ``contiguous=False``,
+    which converts without copying a float32 view)."""
+    images = _as_real_array(images, "images")
+    if images.ndim != 3 or images.shape[0] < 3:
+        raise ValueError(f"images must be (K, H, W) with K >= 3, got {_shape_str(images)}")
+    if contiguous:
+        return np.ascontiguousarray(images, dtype=np.float32)
+    return images.astype(np.float32, copy=False)
+
+
+def _check_pixel_mask(mask, height: int, width: int, name: str) -> np.ndarray:
+    """(H, W) pixel mask as a C-contiguous bool array; ValueError naming ``name`` otherwise."""
+    mask = np.asarray(mask)
+    if mask.shape != (height, width):
+        raise ValueError(f"{name} must be (H, W) = ({height}, {width}), got {_shape_str(mask)}")
+    return np.ascontiguousarray(mask, dtype=bool)
+
+
+def _check_drop_rule(shadow_fraction, saturation):
+    """The photometric drop rule's options: (shadow_fraction, saturation) as floats exactly
+    representable in float32 (saturation may be None), else ValueError."""
+    shadow_fraction = float(shadow_fraction)
+    if not 0.0 <= shadow_fraction <= 1.0:
+        raise ValueError(f"shadow_fraction must be in [0, 1], got {shadow_fraction}")
+    if saturation is not None:
+        saturation = float(saturation)
+        if not np.isfinite(saturation):
+            raise ValueError(f"saturation must be finite or None, got {saturation}")
+        saturation = float(np.float32(saturation))
+    return float(np.float32(shadow_fraction)), saturation

@@ -31,7 +31,8 @@ channel's observation alone would bias the chromaticity.
 import numpy as np
 import taichi as ti
 
-from . import runtime
+from kernels import runtime
+from kernels._tifuncs import is_finite
 
 __all__ = ["NORMALIZATIONS", "MIN_COLOR_SUM", "color_map", "color_map_reference", "encode_color16"]
 
@@ -116,12 +117,6 @@ def _as_f32(a: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=np.float32)
 
 
-@ti.func
-def _finite(v):
-    # on the bits: Taichi compiles with fast math, which folds ``v != v`` away
-    return (ti.bit_cast(v, ti.i32) & 0x7F800000) != 0x7F800000
-
-
 @ti.kernel
 def _color_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=2), R: ti.types.ndarray(dtype=ti.f32, ndim=3),
                   G: ti.types.ndarray(dtype=ti.f32, ndim=3), B: ti.types.ndarray(dtype=ti.f32, ndim=3),
@@ -135,7 +130,7 @@ def _color_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=2), R: ti.types.ndarray
             r = R[a, i, j]
             g = G[a, i, j]
             b = B[a, i, j]
-            obs = _finite(r) & _finite(g) & _finite(b)
+            obs = is_finite(r) & is_finite(g) & is_finite(b)
             cr += ti.select(obs, r, 0.0)
             cg += ti.select(obs, g, 0.0)
             cb += ti.select(obs, b, 0.0)
@@ -144,7 +139,7 @@ def _color_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=2), R: ti.types.ndarray
         cb = ti.max(cb, 0.0)
         total = cr + cg + cb
         q = Q[i, j]
-        ok = (valid[i, j] != 0) & _finite(q) & (total > min_sum)
+        ok = (valid[i, j] != 0) & is_finite(q) & (total > min_sum)
         denom = total / 3.0
         if use_norm != 0:
             denom = ti.sqrt(cr * cr + cg * cg + cb * cb) / ti.sqrt(3.0)

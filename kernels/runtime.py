@@ -23,6 +23,10 @@ from pathlib import Path
 
 ARCHES = ("cpu", "cuda", "vulkan", "auto")
 
+GPU_BACKENDS = ("cuda", "vulkan", "metal", "opengl", "gles", "amdgpu", "dx11", "dx12")
+"""Taichi backends that run on a GPU: kernels take one pixel per thread there (and runs of
+adjacent pixels per thread, for LLVM to vectorize, on the CPU backends)."""
+
 _state: "RuntimeInfo | None" = None
 
 
@@ -37,6 +41,11 @@ class RuntimeInfo:
     cache_dir: str
     """Offline cache folder."""
     taichi_version: str
+
+    @property
+    def on_gpu(self) -> bool:
+        """The backend is one of :data:`GPU_BACKENDS`."""
+        return self.backend in GPU_BACKENDS
 
 
 def default_cache_dir() -> Path:
