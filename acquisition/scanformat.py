@@ -35,6 +35,8 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
+from kernels.frames import light_direction
+
 from .errors import ImageFileError, ScanFormatError
 from .imageio import read_header, read_image, write_json_atomic, write_png, write_tiff
 
@@ -201,14 +203,13 @@ class Geometry:
         Returns
         -------
         ndarray, float64, shape (A, 3)
-            ``L = (sin θ cos φ, sin θ sin φ, cos θ)`` in the DESIGN.md frame
-            (x image right, y image up, z toward the camera), pointing from
-            the surface toward the light.
+            ``L = (sin θ cos φ, sin θ sin φ, cos θ)`` in the frame of
+            ``kernels/CONVENTIONS.md`` (x image right, y image up, z toward
+            the camera), pointing from the surface toward the light
+            (:func:`kernels.frames.light_direction`).
         """
-        t = math.radians(self.polar_angle_deg)
-        p = np.radians(np.asarray(self.azimuths_deg, dtype=np.float64))
-        return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p),
-                         np.full_like(p, np.cos(t))], axis=1)
+        return light_direction(self.polar_angle_deg,
+                               np.asarray(self.azimuths_deg, dtype=np.float64))
 
     def find_azimuth(self, azimuth_deg: float) -> int | None:
         """Index of the geometry azimuth within 1e-6° of ``azimuth_deg`` (mod 360), or None."""

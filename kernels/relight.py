@@ -7,9 +7,10 @@ shadows come from the Taichi kernel in :mod:`kernels.render`.
 
 Light
 -----
-Azimuth φ in the DESIGN.md frame (from +x = image right toward +y = image up) and elevation E
-above the horizontal plane, so the polar angle is θ = 90° − E and
-``L = (cos E cos φ, cos E sin φ, sin E)``.
+Azimuth φ in the CONVENTIONS.md frame (from +x = image right toward +y = image up) and
+elevation E above the horizontal plane, so the polar angle is θ = 90° − E and
+``L = (sin θ cos φ, sin θ sin φ, cos θ) = (cos E cos φ, cos E sin φ, sin E)``
+(:func:`kernels.frames.light_direction`).
 
 Shading
 -------
@@ -29,12 +30,12 @@ the flat parts of the tablet stay at n·L ≈ sin 12° ≈ 0.21 of full brightne
 # follows the same rule so that it can hold one later.
 import numpy as np
 
-from . import render
+from kernels import render
+from kernels.frames import light_direction
 
 __all__ = [
     "RAKING_ELEVATION_DEG",
     "DEFAULT_AMBIENT",
-    "light_direction",
     "normals_from_height",
     "render_relit",
     "render_raking",
@@ -49,11 +50,8 @@ DEFAULT_AMBIENT = 0.1
 """Ambient fraction: shadowed surface renders at this fraction of its color."""
 
 
-def light_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
-    """Unit vector toward a collimated source, DESIGN.md frame.
-
-    ``L = (cos E cos φ, cos E sin φ, sin E)``, i.e. ``(sin θ cos φ, sin θ sin φ, cos θ)`` with the
-    polar angle θ = 90° − E.
+def _raking_light(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """L of a light at azimuth φ and elevation E above the horizontal (θ = 90° − E).
 
     Raises
     ------
@@ -63,8 +61,7 @@ def light_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
     el = float(elevation_deg)
     if not 0.0 < el <= 90.0:
         raise ValueError(f"elevation must be in (0, 90] degrees above the horizontal, got {el}")
-    phi, e = np.deg2rad(float(azimuth_deg)), np.deg2rad(el)
-    return np.array([np.cos(e) * np.cos(phi), np.cos(e) * np.sin(phi), np.sin(e)])
+    return light_direction(90.0 - el, float(azimuth_deg))
 
 
 def _derivative(h: np.ndarray, axis: int) -> np.ndarray:
@@ -83,7 +80,7 @@ def _derivative(h: np.ndarray, axis: int) -> np.ndarray:
 
 
 def normals_from_height(height: np.ndarray, pixel_pitch_mm: float) -> np.ndarray:
-    """Unit normals of a height field from central differences, DESIGN.md frame.
+    """Unit normals of a height field from central differences, CONVENTIONS.md frame.
 
     Parameters
     ----------
@@ -123,7 +120,7 @@ def _color(albedo_or_rgb, shape_hw) -> np.ndarray:
                      f"got shape {c.shape}")
 
 
-def render_relit(height: np.ndarray, pitch_mm: float, albedo_or_rgb, azimuth_deg: float,
+def render_relit(height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb, azimuth_deg: float,
                  elevation_deg: float, *, shadows: bool = True, ambient: float = DEFAULT_AMBIENT,
                  normals: np.ndarray | None = None) -> np.ndarray:
     """Lambertian rendering of a height field under a collimated light, with cast shadows.
@@ -132,12 +129,12 @@ def render_relit(height: np.ndarray, pitch_mm: float, albedo_or_rgb, azimuth_deg
     ----------
     height : (H, W) array
         Height in mm (z toward the camera); NaN marks holes (rendered black; they cast no shadow).
-    pitch_mm : float
+    pixel_pitch_mm : float
         χ in mm.
     albedo_or_rgb : float, (H, W) or (H, W, 3) array
         Linear reflectance: the color map (Eq. 16), or the albedo Q for a grey rendering.
     azimuth_deg, elevation_deg : float
-        Light azimuth φ (DESIGN.md frame: 0 = from image right, 90 = from image top) and
+        Light azimuth φ (CONVENTIONS.md frame: 0 = from image right, 90 = from image top) and
         elevation E above the horizontal, in (0, 90].
     shadows : bool
         Cast shadows from :func:`kernels.render.cast_shadows`.  Attached shadow (n·L ≤ 0) is
@@ -162,14 +159,14 @@ def render_relit(height: np.ndarray, pitch_mm: float, albedo_or_rgb, azimuth_deg
     h = np.asarray(height, dtype=np.float32)
     if h.ndim != 2 or min(h.shape) < 2:
         raise ValueError(f"height must be (H, W) with H, W >= 2, got shape {h.shape}")
-    if not pitch_mm > 0:
-        raise ValueError(f"pitch_mm must be > 0, got {pitch_mm}")
+    if not pixel_pitch_mm > 0:
+        raise ValueError(f"pixel_pitch_mm must be > 0, got {pixel_pitch_mm}")
     if not 0.0 <= ambient <= 1.0:
         raise ValueError(f"ambient must be in [0, 1], got {ambient}")
-    L = light_direction(azimuth_deg, elevation_deg)
+    L = _raking_light(azimuth_deg, elevation_deg)
     rho = _color(albedo_or_rgb, h.shape)
     if normals is None:
-        n = normals_from_height(h, pitch_mm).astype(np.float64)
+        n = normals_from_height(h, pixel_pitch_mm).astype(np.float64)
     else:
         n = np.asarray(normals, dtype=np.float64)
         if n.shape != h.shape + (3,):
@@ -179,7 +176,7 @@ def render_relit(height: np.ndarray, pitch_mm: float, albedo_or_rgb, azimuth_deg
     finite = np.isfinite(h) & np.all(np.isfinite(n), axis=-1) & np.any(n != 0, axis=-1)
     ndotl = np.clip(np.nan_to_num(n) @ L, 0.0, None)
     if shadows and finite.any():
-        vis = render.cast_shadows(h, pitch_mm, L).astype(np.float64)
+        vis = render.cast_shadows(h, pixel_pitch_mm, L).astype(np.float64)
     else:
         vis = 1.0
     shade = ambient + (1.0 - ambient) * vis * ndotl
@@ -188,14 +185,14 @@ def render_relit(height: np.ndarray, pitch_mm: float, albedo_or_rgb, azimuth_deg
     return out.astype(np.float32)
 
 
-def render_raking(height: np.ndarray, pitch_mm: float, albedo_or_rgb, azimuth_deg: float = 0.0,
-                  **kwargs) -> np.ndarray:
+def render_raking(height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb,
+                  azimuth_deg: float = 0.0, **kwargs) -> np.ndarray:
     """:func:`render_relit` at the raking-light preset elevation :data:`RAKING_ELEVATION_DEG`.
 
     The default azimuth 0 lights from the image right, as in the paper's Fig. 11(b).
     """
-    return render_relit(height, pitch_mm, albedo_or_rgb, azimuth_deg, RAKING_ELEVATION_DEG,
-                        **kwargs)
+    return render_relit(height, pixel_pitch_mm, albedo_or_rgb, azimuth_deg,
+                        RAKING_ELEVATION_DEG, **kwargs)
 
 
 def _srgb(x: np.ndarray) -> np.ndarray:

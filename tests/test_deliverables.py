@@ -16,9 +16,9 @@ from acquisition.mesh import (
     write_ply,
 )
 from kernels.color import MIN_COLOR_SUM, color_map, encode_color16
+from kernels.frames import light_direction
 from kernels.relight import (
     RAKING_ELEVATION_DEG,
-    light_direction,
     normals_from_height,
     render_raking,
     render_relit,
@@ -447,13 +447,16 @@ def plane(slope_x, H=32, W=32, pitch=PITCH):
 
 
 def test_light_direction():
-    np.testing.assert_allclose(light_direction(0, 90), [0, 0, 1], atol=1e-12)
-    np.testing.assert_allclose(light_direction(90, 30), [0, np.cos(np.pi / 6), 0.5], atol=1e-12)
-    np.testing.assert_allclose(light_direction(180, 0.0 + 45),
+    """The relit views' light at azimuth az and elevation el is light_direction(90 - el, az)."""
+    np.testing.assert_allclose(light_direction(90 - 90, 0), [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(light_direction(90 - 30, 90), [0, np.cos(np.pi / 6), 0.5],
+                               atol=1e-12)
+    np.testing.assert_allclose(light_direction(90 - (0.0 + 45), 180),
                                [-np.sqrt(0.5), 0, np.sqrt(0.5)], atol=1e-12)
+    h = plane(0.0, 8, 8)
     for bad in (0.0, -5.0, 91.0):
         with pytest.raises(ValueError, match="elevation"):
-            light_direction(0, bad)
+            render_relit(h, PITCH, 1.0, 0, bad)
 
 
 def test_normals_from_height_plane_and_hole():
@@ -472,7 +475,7 @@ def test_normals_from_height_plane_and_hole():
 
 def test_relit_plane_toward_light_is_brighter_and_analytic():
     az, el, rho = 0.0, 45.0, 0.8
-    L = light_direction(az, el)
+    L = light_direction(90.0 - el, az)
     toward = plane(-0.3)  # descends toward +x: faces the light at azimuth 0
     away = plane(+0.3)
     for ambient in (0.0, 0.1):

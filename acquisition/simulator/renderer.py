@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from kernels.brdf import ward_shading
+from kernels.frames import light_direction  # noqa: F401 (re-exported by the simulator)
 from kernels.render import cast_shadows
 
 from .targets import Surface, pixel_grid
@@ -71,12 +72,6 @@ class Optics:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def light_direction(polar_deg: float, azimuth_deg: float) -> np.ndarray:
-    """L = (sin θ cos φ, sin θ sin φ, cos θ) of DESIGN.md."""
-    t, p = np.radians(polar_deg), np.radians(azimuth_deg)
-    return np.array([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)])
 
 
 class SimulatedRig:
