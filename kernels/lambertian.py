@@ -1,10 +1,11 @@
 """Lambertian photometric stereo (paper Eq. 1-3): per-pixel least squares for albedo and normal.
 
-Public functions take and return numpy arrays; the Taichi kernel and its launch helper are private.
+Public functions and :class:`LambertianSolve` (the prepare/launch object) take and return numpy
+arrays; the Taichi kernel is private.  :func:`lambertian_stereo_reference` is the numpy version.
 
 Stack layout: ``images`` is ``(K, H, W)`` (one corrected image per light), ``lights`` is ``(K, 3)``
-in the DESIGN.md world frame (x = +column, y = -row, z toward the camera), pointing from the
-surface toward the source.  Outputs are per pixel, ``(H, W)`` or ``(H, W, 3)``.
+in the world frame of ``kernels/CONVENTIONS.md`` (x = +column, y = -row, z toward the camera),
+pointing from the surface toward the source.  Outputs are per pixel, ``(H, W)`` or ``(H, W, 3)``.
 """
 
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
@@ -14,10 +15,14 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
-from kernels._checks import _as_real_array, _check_light_matrix, _shape_str
+from kernels._checks import (_check_drop_rule, _check_image_stack, _check_light_matrix,
+                             _check_pixel_mask)
+from kernels._drop_rule import _drop_rule_reference
+from kernels._tifuncs import finite_or_zero, sym3_cofactors
 
 __all__ = [
     "LambertianResult",
+    "LambertianSolve",
     "MIN_RELATIVE_DETERMINANT",
     "lambertian_stereo",
     "lambertian_stereo_reference",
@@ -35,7 +40,7 @@ class LambertianResult:
     """Per-pixel output of the Lambertian solve.  All arrays are ``(H, W)`` unless stated."""
 
     normals: np.ndarray
-    """(H, W, 3) float32 unit normals in the DESIGN.md frame; (0, 0, 0) where invalid."""
+    """(H, W, 3) float32 unit normals (CONVENTIONS.md frame); (0, 0, 0) where invalid."""
     albedo: np.ndarray
     """(H, W) float32 albedo Q = |b| (relative to the lights' lengths); 0 where invalid."""
     n_used: np.ndarray
@@ -62,10 +67,7 @@ _LANES = 32
 @ti.func
 def _observation(images: ti.template(), k, i, j):
     """I_k at pixel (i, j), or 0 (never usable) when not finite."""
-    v = images[k, i, j]
-    # Bit test, not ``v != v``: Taichi compiles with fast math, which folds NaN tests away.
-    bits = ti.bit_cast(v, ti.i32)
-    return ti.select((bits & 0x7F800000) != 0x7F800000, v, 0.0)
+    return finite_or_zero(images[k, i, j])
 
 
 @ti.func
@@ -82,8 +84,7 @@ def _inverse_det(m00, m01, m02, m11, m12, m22, count, inside, min_observations, 
     Solvable: inside the mask, enough observations, and 27 det(M) / trace(M)^3 > min_rel_det,
     tested without a division so that no inf or NaN appears in any lane.
     """
-    det = (m00 * (m11 * m22 - m12 * m12) + m01 * (m02 * m12 - m01 * m22)
-           + m02 * (m01 * m12 - m02 * m11))
+    det = sym3_cofactors(m00, m01, m02, m11, m12, m22)[6]
     trace = m00 + m11 + m22
     ok = (inside != 0) & (count >= min_observations) & \
         (27.0 * det > min_rel_det * (trace * trace * trace))
@@ -93,15 +94,10 @@ def _inverse_det(m00, m01, m02, m11, m12, m22, count, inside, min_observations, 
 @ti.func
 def _solve3(m00, m01, m02, m11, m12, m22, x0, x1, x2, inv_det):
     """M^-1 x for the symmetric M, by cofactors (adj(M) x / det(M))."""
-    c00 = m11 * m22 - m12 * m12
-    c01 = m02 * m12 - m01 * m22
-    c02 = m01 * m12 - m02 * m11
-    c11 = m00 * m22 - m02 * m02
-    c12 = m01 * m02 - m00 * m12
-    c22 = m00 * m11 - m01 * m01
-    return ti.Vector([(c00 * x0 + c01 * x1 + c02 * x2) * inv_det,
-                      (c01 * x0 + c11 * x1 + c12 * x2) * inv_det,
-                      (c02 * x0 + c12 * x1 + c22 * x2) * inv_det])
+    c = sym3_cofactors(m00, m01, m02, m11, m12, m22)
+    return ti.Vector([(c[0] * x0 + c[1] * x1 + c[2] * x2) * inv_det,
+                      (c[1] * x0 + c[3] * x1 + c[4] * x2) * inv_det,
+                      (c[2] * x0 + c[4] * x1 + c[5] * x2) * inv_det])
 
 
 @ti.func
@@ -339,19 +335,10 @@ class _Prepared:
 
 
 def _prepare(images, lights, shadow_fraction, saturation, min_observations, mask) -> _Prepared:
-    images = _as_real_array(images, "images")
-    if images.ndim != 3 or images.shape[0] < 3:
-        raise ValueError(f"images must be (K, H, W) with K >= 3, got {_shape_str(images)}")
+    images = _check_image_stack(images)
     n_obs, height, width = images.shape
     lights = _check_light_matrix(lights, n_obs)
-    shadow_fraction = float(shadow_fraction)
-    if not 0.0 <= shadow_fraction <= 1.0:
-        raise ValueError(f"shadow_fraction must be in [0, 1], got {shadow_fraction}")
-    if saturation is not None:
-        saturation = float(saturation)
-        if not np.isfinite(saturation):
-            raise ValueError(f"saturation must be finite or None, got {saturation}")
-        saturation = float(np.float32(saturation))
+    shadow_fraction, saturation = _check_drop_rule(shadow_fraction, saturation)
     if isinstance(min_observations, bool) or int(min_observations) != min_observations:
         raise ValueError(f"min_observations must be an integer, got {min_observations!r}")
     min_observations = int(min_observations)
@@ -359,18 +346,10 @@ def _prepare(images, lights, shadow_fraction, saturation, min_observations, mask
         raise ValueError("min_observations must be >= 3 (albedo and normal are three unknowns), "
                          f"got {min_observations}")
     if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != (height, width):
-            raise ValueError(f"mask must be (H, W) = ({height}, {width}), got {_shape_str(mask)}")
-        mask = np.ascontiguousarray(mask, dtype=bool)
-    return _Prepared(
-        images=np.ascontiguousarray(images, dtype=np.float32),
-        lights=np.ascontiguousarray(lights, dtype=np.float32),
-        mask=mask,
-        shadow_fraction=float(np.float32(shadow_fraction)),
-        saturation=saturation,
-        min_observations=min_observations,
-    )
+        mask = _check_pixel_mask(mask, height, width, "mask")
+    return _Prepared(images=images, lights=np.ascontiguousarray(lights, dtype=np.float32),
+                     mask=mask, shadow_fraction=shadow_fraction, saturation=saturation,
+                     min_observations=min_observations)
 
 
 def _empty_result(height: int, width: int) -> LambertianResult:
@@ -386,22 +365,18 @@ def _empty_result(height: int, width: int) -> LambertianResult:
 _NO_MASK = np.ones((1, 1), np.uint8)
 
 
-_GPU_BACKENDS = ("cuda", "vulkan", "metal", "opengl", "gles", "amdgpu", "dx11", "dx12")
-
-
 def _launch(p: _Prepared, out: LambertianResult, per_pixel: bool | None = None) -> None:
     """Run the kernel on prepared inputs, writing into preallocated ``out`` (no allocation).
 
-    Private; the benchmark uses it to time the bare kernel.  ``out`` arrays must be
-    C-contiguous with the shapes and dtypes of :func:`_empty_result`.  ``per_pixel`` picks the
-    driver (default: one thread per pixel on GPU backends, pixel runs on CPU backends); the
-    tests run both on the CPU.
+    ``out`` arrays must be C-contiguous with the shapes and dtypes of :func:`_empty_result`.
+    ``per_pixel`` picks the driver (default: one thread per pixel on GPU backends, pixel runs on
+    CPU backends).
     """
     info = runtime.ensure_initialized()
     if p.images.shape[1] * p.images.shape[2] == 0:
         return
     if per_pixel is None:
-        per_pixel = info.backend in _GPU_BACKENDS
+        per_pixel = info.on_gpu
     mask = _NO_MASK if p.mask is None else p.mask.view(np.uint8)
     _lambertian_kernel(
         p.images, p.lights, mask, int(p.mask is not None), p.shadow_fraction,
@@ -409,6 +384,94 @@ def _launch(p: _Prepared, out: LambertianResult, per_pixel: bool | None = None) 
         p.min_observations, MIN_RELATIVE_DETERMINANT,
         out.normals, out.albedo, out.n_used, out.valid.view(np.uint8), out.residual_rms,
         bool(per_pixel))
+
+
+_OUTPUT_LAYOUT = (("normals", (3,), np.float32), ("albedo", (), np.float32),
+                  ("n_used", (), np.int32), ("valid", (), np.bool_),
+                  ("residual_rms", (), np.float32))
+
+
+class LambertianSolve:
+    """The Lambertian solve prepared on one image stack: check and convert once, then launch.
+
+    Construction checks the arguments and converts the stack and the lights to contiguous
+    float32 once; :meth:`run` launches the kernel into preallocated outputs (no allocation, no
+    conversion per launch).  :func:`lambertian_stereo` is the one-call version; the benchmarks
+    time :meth:`run` to measure the bare kernel.
+
+    Parameters
+    ----------
+    images, lights, shadow_fraction, saturation, min_observations, mask :
+        As :func:`lambertian_stereo`.
+
+    Attributes
+    ----------
+    shape : (int, int)
+        (H, W).
+    output : LambertianResult
+        The preallocated result :meth:`run` fills by default and returns (allocated on first
+        use; the next run overwrites it).
+
+    Raises
+    ------
+    ValueError
+        As :func:`lambertian_stereo`; :meth:`run` also for an ``out`` of the wrong layout.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from kernels.frames import light_direction
+    >>> lights = light_direction(35.8, np.arange(0, 360, 30))
+    >>> solve = LambertianSolve(np.broadcast_to(0.8 * lights[:, 2, None, None], (12, 4, 5)),
+    ...                         lights)
+    >>> res = solve.run()
+    >>> bool(res.valid.all()), round(float(res.albedo[0, 0]), 5)
+    (True, 0.8)
+    """
+
+    def __init__(self, images, lights, *, shadow_fraction=0.1, saturation=None,
+                 min_observations=3, mask=None):
+        self._prepared = _prepare(images, lights, shadow_fraction, saturation,
+                                  min_observations, mask)
+        self.shape = (self._prepared.images.shape[1], self._prepared.images.shape[2])
+        self._output = None
+
+    @property
+    def output(self) -> LambertianResult:
+        """The preallocated result :meth:`run` fills by default."""
+        if self._output is None:
+            self._output = self.new_output()
+        return self._output
+
+    def new_output(self) -> LambertianResult:
+        """A freshly allocated result, for a caller that keeps several."""
+        return _empty_result(*self.shape)
+
+    def run(self, *, per_pixel=None, out=None) -> LambertianResult:
+        """Launch the kernel; returns the filled result (``out``, or :attr:`output`).
+
+        ``per_pixel`` picks the driver: None (default) one thread per pixel on GPU backends
+        and runs of 32 adjacent pixels per thread on CPU backends; True or False forces one
+        (the tests run both on the CPU).  ``out``: a result from :meth:`new_output`.
+        """
+        if out is None:
+            out = self.output
+        else:
+            _check_output(out, self.shape)
+        _launch(self._prepared, out, per_pixel=None if per_pixel is None else bool(per_pixel))
+        return out
+
+
+def _check_output(out, shape):
+    if not isinstance(out, LambertianResult):
+        raise ValueError("out must be a LambertianResult (from new_output()), "
+                         f"got {type(out).__name__}")
+    for name, tail, dtype in _OUTPUT_LAYOUT:
+        a = getattr(out, name)
+        if (not isinstance(a, np.ndarray) or a.shape != shape + tail or a.dtype != dtype
+                or not a.flags.c_contiguous):
+            raise ValueError(f"out.{name} must be a C-contiguous {np.dtype(dtype).name} array "
+                             f"of shape {shape + tail}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -428,7 +491,7 @@ def lambertian_stereo(images, lights, *, shadow_fraction=0.1, saturation=None,
         Corrected linear intensities, one image per light, K >= 3.  Converted to contiguous
         float32.  Non-finite values are ignored.
     lights : (K, 3) array_like
-        Light directions from the surface toward the source, in the DESIGN.md frame
+        Light directions from the surface toward the source, in the CONVENTIONS.md frame
         (x = +column, y = -row, z toward the camera).  Any directions; each pixel solves over its
         own usable subset.  Rows are normally unit vectors; a row's length acts as that light's
         relative irradiance, so the albedo is relative to it.
@@ -493,10 +556,8 @@ def lambertian_stereo(images, lights, *, shadow_fraction=0.1, saturation=None,
     >>> bool(np.allclose(res.normals[0, 0], [0, 0, 1], atol=1e-6))
     True
     """
-    p = _prepare(images, lights, shadow_fraction, saturation, min_observations, mask)
-    out = _empty_result(p.images.shape[1], p.images.shape[2])
-    _launch(p, out)
-    return out
+    return LambertianSolve(images, lights, shadow_fraction=shadow_fraction, saturation=saturation,
+                           min_observations=min_observations, mask=mask).run()
 
 
 def lambertian_stereo_reference(images, lights, *, shadow_fraction=0.1, saturation=None,
@@ -505,38 +566,8 @@ def lambertian_stereo_reference(images, lights, *, shadow_fraction=0.1, saturati
 
     Vectorized numpy: a (K, H, W) mask of used observations, batched normal equations and
     ``np.linalg.solve``.  Slow and memory hungry (several float64 copies of the stack); meant for
-    tests and as the benchmark's baseline.
-
-    Parameters
-    ----------
-    images : (K, H, W) array_like
-        Corrected linear intensities, one image per light, K >= 3.  Converted to contiguous
-        float32.  Non-finite values are ignored.
-    lights : (K, 3) array_like
-        Light directions from the surface toward the source, in the DESIGN.md frame
-        (x = +column, y = -row, z toward the camera).  Any directions; each pixel solves over its
-        own usable subset.  Rows are normally unit vectors; a row's length acts as that light's
-        relative irradiance, so the albedo is relative to it.
-    shadow_fraction : float, optional
-        Observation k of a pixel is shadowed, and dropped, when I_k <= 0 or
-        I_k < shadow_fraction * max_k I_k (the pixel's brightest finite observation, computed in
-        float32).  In [0, 1].  Default 0.1.
-    saturation : float, optional
-        When given, observations with I_k >= saturation are dropped.  Default None (no test).
-    min_observations : int, optional
-        Fewest usable observations for a valid pixel, >= 3.  Default 3.
-    mask : (H, W) array_like of bool, optional
-        Pixels to solve; pixels outside are invalid with n_used = 0.
-
-    Returns
-    -------
-    LambertianResult
-        As :func:`lambertian_stereo`.
-
-    Raises
-    ------
-    ValueError
-        As :func:`lambertian_stereo`.
+    tests and as the benchmark's baseline.  Parameters, returns and errors as
+    :func:`lambertian_stereo`.
 
     Notes
     -----
@@ -551,17 +582,7 @@ def lambertian_stereo_reference(images, lights, *, shadow_fraction=0.1, saturati
     p = _prepare(images, lights, shadow_fraction, saturation, min_observations, mask)
     images32 = p.images
     n_obs, height, width = images32.shape
-
-    # Drop rule, in float32 like the kernel.
-    finite = np.isfinite(images32)
-    intensity = np.where(finite, images32, np.float32(0))
-    brightest = np.maximum(intensity.max(axis=0), np.float32(0))
-    threshold = np.float32(p.shadow_fraction) * brightest
-    used = finite & (intensity > 0) & (intensity >= threshold[None])
-    if p.saturation is not None:
-        used &= intensity < np.float32(p.saturation)
-    if p.mask is not None:
-        used &= p.mask[None]
+    intensity, used = _drop_rule_reference(images32, p.shadow_fraction, p.saturation, p.mask)
     n_used = used.sum(axis=0).astype(np.int32)
 
     # Normal equations per pixel: M = sum_k w_k L_k L_k^T, g = sum_k w_k I_k L_k (Eq. 2).

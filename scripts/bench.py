@@ -216,8 +216,8 @@ def setup_lambertian(sc: _Scenes) -> Case:
 
     h, w = sc.height, sc.width
     images, lights = bench_lambertian.synthetic_stack(N_LIGHTS, h, w, sc.seed)
-    prepared = lambertian._prepare(images, lights, 0.1, None, 3, None)
-    out = lambertian._empty_result(h, w)
+    solve = lambertian.LambertianSolve(images, lights)
+    out = solve.output
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
@@ -229,11 +229,11 @@ def setup_lambertian(sc: _Scenes) -> Case:
         return _agreement(diff, 1e-4, int(np.sum(valid != ref.valid)), valid.size, "normal")
 
     return Case(
-        taichi=lambda: lambertian._launch(prepared, out),
+        taichi=lambda: solve.run(),
         numpy_parts=[("lambertian_stereo_reference", last.keep("numpy", lambda: (
             lambertian.lambertian_stereo_reference(images[:, :rows], lights))), h / rows)],
         numpy_pixels=rows * w, check=check,
-        timed="lambertian._launch: the kernel on prepared inputs into preallocated outputs",
+        timed="LambertianSolve.run: the kernel on prepared inputs into preallocated outputs",
         numpy_timed="lambertian_stereo_reference")
 
 

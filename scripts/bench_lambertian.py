@@ -81,16 +81,16 @@ def main(argv=None):
     lam_bytes = stack_bytes + pixels * OUTPUT_BYTES_PER_PIXEL
     copy_bytes = 2 * stack_bytes
 
-    prepared = lambertian._prepare(images, lights, 0.1, None, 3, None)
-    out = lambertian._empty_result(h, w)
-    out_pp = lambertian._empty_result(h, w)
+    solve = lambertian.LambertianSolve(images, lights)
+    out = solve.output
+    out_pp = solve.new_output()
     copy_dst = np.empty_like(images)
 
     cases = [
         ("lambertian_stereo", lambda: lambertian.lambertian_stereo(images, lights),
          lam_bytes, args.repeats),
-        ("kernel only", lambda: lambertian._launch(prepared, out), lam_bytes, args.repeats),
-        ("kernel 1 px/thread", lambda: lambertian._launch(prepared, out_pp, per_pixel=True),
+        ("kernel only", lambda: solve.run(), lam_bytes, args.repeats),
+        ("kernel 1 px/thread", lambda: solve.run(per_pixel=True, out=out_pp),
          lam_bytes, args.repeats),
         ("numpy reference", lambda: lambertian.lambertian_stereo_reference(images, lights),
          lam_bytes, args.numpy_repeats),

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from kernels import lambertian
 from kernels.lambertian import (
     MIN_RELATIVE_DETERMINANT,
     LambertianResult,
+    LambertianSolve,
     lambertian_stereo,
     lambertian_stereo_reference,
 )
@@ -197,11 +197,9 @@ def test_drivers_agree():
     """The per-pixel driver (used on GPUs) and the pixel-run driver (CPUs) give one answer."""
     rng = np.random.default_rng(7)
     images, lights = scene_with_drops(rng, 12, shape=(9, 70))
-    p = lambertian._prepare(images, lights, 0.1, 0.95, 3, None)
-    runs = lambertian._empty_result(9, 70)
-    pixels = lambertian._empty_result(9, 70)
-    lambertian._launch(p, runs, per_pixel=False)
-    lambertian._launch(p, pixels, per_pixel=True)
+    solve = LambertianSolve(images, lights, saturation=0.95)
+    runs = solve.run(per_pixel=False, out=solve.new_output())
+    pixels = solve.run(per_pixel=True, out=solve.new_output())
     np.testing.assert_array_equal(runs.valid, pixels.valid)
     np.testing.assert_array_equal(runs.n_used, pixels.n_used)
     for name in ("normals", "albedo", "residual_rms"):
@@ -345,3 +343,52 @@ _LIGHTS = ring_lights(n=4)
 def test_errors(fn, images, lights, kwargs, match):
     with pytest.raises(ValueError, match=match):
         fn(images, lights, **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------
+# The prepare/launch object
+# ----------------------------------------------------------------------------------------------
+
+def _assert_same_result(a, b):
+    for name in LambertianResult.__dataclass_fields__:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+def test_solve_object_is_the_one_call_version():
+    """LambertianSolve.run gives lambertian_stereo's result bit for bit, into one preallocated
+    output that every run reuses; new_output() gives independent ones."""
+    rng = np.random.default_rng(5)
+    images, lights = scene_with_drops(rng, 12, shape=(9, 70))
+    mask = rng.uniform(size=images.shape[1:]) < 0.8
+    want = lambertian_stereo(images, lights, saturation=0.95, mask=mask)
+    solve = LambertianSolve(images, lights, saturation=0.95, mask=mask)
+    assert solve.shape == (9, 70)
+    first = solve.run()
+    assert first is solve.output and isinstance(first, LambertianResult)
+    _assert_same_result(first, want)
+    first.normals[:] = np.nan                       # the next run overwrites the same arrays
+    assert solve.run() is first
+    _assert_same_result(first, want)
+    other = solve.run(out=solve.new_output())
+    assert other is not first and other.normals is not first.normals
+    _assert_same_result(other, want)
+    # Against the numpy reference too (the kernel's tolerances).
+    ref = lambertian_stereo_reference(images, lights, saturation=0.95, mask=mask)
+    both = first.valid & ref.valid
+    assert both.sum() > 0.5 * mask.sum()
+    assert_results_close(first, ref, both)
+
+
+def test_solve_object_errors():
+    with pytest.raises(ValueError, match=r"K >= 3"):
+        LambertianSolve(np.ones((2, 4, 5)), _LIGHTS[:2])
+    with pytest.raises(ValueError, match=r"mask must be \(H, W\)"):
+        LambertianSolve(_IMAGES, _LIGHTS, mask=np.ones((2, 2), bool))
+    solve = LambertianSolve(_IMAGES, _LIGHTS)
+    with pytest.raises(ValueError, match="out must be a LambertianResult"):
+        solve.run(out=np.empty((5, 6, 3), np.float32))
+    wrong = LambertianSolve(np.ones((4, 3, 3), np.float32), _LIGHTS).new_output()
+    with pytest.raises(ValueError, match=r"out.normals must be .* shape \(5, 6, 3\)"):
+        solve.run(out=wrong)
