@@ -3,11 +3,19 @@
 No I/O, logging or hardware here.  Taichi is initialized only by
 :mod:`kernels.runtime`; importing this package does not initialize it.
 
-Modules: ``runtime`` (Taichi init), ``lambertian`` (photometric stereo, Eq. 1–3),
-``brdf`` (Ward model in numpy, Eq. 4), ``ward`` (Ward fit and normal search, Eq. 4–5),
-``phase_shift`` (four-frame step and fringe mean), ``structured_light`` (Carré, unwrapping,
-phase to height, selection, Eq. 6–8), ``fusion`` (Eq. 9–15), ``color`` (Eq. 16–17),
-``render`` (cast shadows), ``relight`` (relit views).
+Modules: ``runtime`` (Taichi init), ``frames`` (light directions in the one world frame),
+``lambertian`` (photometric stereo, Eq. 1–3), ``brdf`` (Ward model in numpy, Eq. 4),
+``ward`` (subpackage: Ward fit and normal search, Eq. 4–5), ``phase_shift`` (four-frame step
+and fringe mean), ``structured_light`` (Carré, unwrapping, phase to height, selection,
+Eq. 6–8), ``fusion`` (Eq. 9–15), ``color`` (Eq. 16–17), ``render`` (cast shadows),
+``relight`` (relit views).  Private helpers shared by the kernel modules: ``_checks``
+(argument checks), ``_tifuncs`` (tiny ``ti.func``s: the finite-value bit test, ...),
+``_drop_rule`` (the photometric drop rule in numpy).
+
+Frames, units and array layouts: ``kernels/CONVENTIONS.md``.  Kernels that benchmarks and
+tests drive step by step have a public prepare/launch object (``LambertianSolve``,
+``ward.WardSearch``, ``ward.WardFitProblem``): inputs checked and laid out once, then launched;
+each kernel has its numpy reference beside it.
 """
 
 import os as _os

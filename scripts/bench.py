@@ -287,72 +287,27 @@ def setup_ward_search_per_pixel(sc: _Scenes) -> Case:
     return _setup_ward_search(sc, "per_pixel")
 
 
-class NumpyFitProblem:
-    """The fixed-normal, global-mode reduction of ``ward._FitProblem`` written in numpy float64.
-
-    ``ward._fit`` drives it exactly as it drives the Taichi problem (same beta grid, same
-    bounded LM), so that the two differ only in where psi, J^T J and J^T r are summed.
-    obs (K, P) with 0 for unusable observations, normals (P, 3), lights (K, 3).
-    """
-
-    per_pixel = False
-    profile_steps = 0
-
-    def __init__(self, obs, normals, lights):
-        self.obs = np.asarray(obs, np.float64)
-        self.normals = np.asarray(normals, np.float64)
-        self.lights = np.asarray(lights, np.float64)
-        self.used = self.obs > 0
-        self.n_obs = int(self.used.sum())
-        self.n_pix = self.obs.shape[1]
-        self.evaluations = 0
-
-    def evaluate(self, theta, profile=True):
-        from kernels import ward
-
-        rho_L, rho_s = float(theta[0]), float(theta[1])
-        ib2 = float(np.float32(math.exp(-2.0 * theta[2])))    # as the kernel gets it
-        diffuse, lobe, tan2 = ward._np_value(self.normals, self.lights, ib2)    # (K, P) each
-        w = self.used
-        # I = rho_L D + rho_s S; dS / d(log beta) = S (2 tan^2 / beta^2 - 2).
-        jac = np.stack([np.where(w, diffuse, 0.0), np.where(w, lobe, 0.0),
-                        np.where(w, rho_s * lobe * (2.0 * tan2 * ib2 - 2.0), 0.0)], axis=-1)
-        r = np.where(w, self.obs - rho_L * diffuse - rho_s * lobe, 0.0)
-        self.evaluations += 1
-        a = np.einsum("kpi,kpj->ij", jac, jac)
-        g = np.einsum("kpi,kp->i", jac, r)
-        return float(np.sum(r * r)), a, g, self.n_obs, rho_L, self.n_pix
-
-
 def setup_ward_fit(sc: _Scenes) -> Case:
     from kernels import ward
 
     images, lights, lam = _ward_scene(sc)
     h, w = sc.height, sc.width
     images32 = np.ascontiguousarray(images, np.float32)
-    lights32 = np.ascontiguousarray(lights, np.float32)
     # The fitted pixels and the reduction count of fit_ward_brdf, found as it does (once,
     # untimed), so that the numpy time can be scaled per pixel and per reduction.
-    obs, _, v = ward._prepare_obs(images32, lam.valid, 0.1, None)
-    v = v & ward._usable_normals(lam.normals)
-    idx = ward._fit_subsample(v, ward.FIT_MAX_PIXELS)
-    normals_flat = lam.normals.reshape(-1, 3)
-    full = ward._FitProblem(ward._gather_obs(obs, idx, N_LIGHTS, w), normals_flat[idx],
-                            lights32, False)
-    ward._fit(full, ward.BETA_GRID, None)
-    pick = np.round(np.linspace(0, idx.size - 1, min(WARD_FIT_NUMPY_PIXELS, idx.size)))
-    sub = idx[pick.astype(np.int64)]
-    obs_sub = ward._gather_obs(obs, sub, N_LIGHTS, w)
-    taichi_sub = ward._fit(ward._FitProblem(obs_sub, normals_flat[sub], lights32, False),
-                           ward.BETA_GRID, None)
-    probe = NumpyFitProblem(obs_sub, normals_flat[sub], lights32)
-    ward._fit(probe, ward.BETA_GRID, None)
+    full = ward.WardFitProblem.from_images(images32, lights, lam.normals, lam.valid)
+    full.fit()
+    n_fit = full.n_pixels
+    pick = np.round(np.linspace(0, n_fit - 1, min(WARD_FIT_NUMPY_PIXELS, n_fit))).astype(np.int64)
+    obs_sub, normals_sub = full.observations[:, pick], full.normals[pick]
+    taichi_sub = ward.WardFitProblem(obs_sub, normals_sub, lights).fit()
+    probe = ward.WardFitProblemReference(obs_sub, normals_sub, lights)
+    probe.fit()
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
     def numpy_fit():
-        return ward._fit(NumpyFitProblem(obs_sub, normals_flat[sub], lights32), ward.BETA_GRID,
-                         None)
+        return ward.WardFitProblemReference(obs_sub, normals_sub, lights).fit()
 
     def check():
         got = last["numpy_fit"]
@@ -360,26 +315,26 @@ def setup_ward_fit(sc: _Scenes) -> Case:
         theirs = np.array([got.rho_L, got.rho_s, got.beta])
         out = _agreement(np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-12), 1e-3,
                          unit="relative (rho_L, rho_s, beta)")
-        out["note"] = (f"Taichi and numpy reductions under the same LM (ward._fit) on the "
-                       f"same {sub.size} fitted pixels")
+        out["note"] = (f"Taichi and numpy reductions under the same LM (WardFitProblem.fit, "
+                       f"WardFitProblemReference.fit) on the same {pick.size} fitted pixels")
         return out
 
-    scale_fit = (idx.size * full.evaluations) / (sub.size * probe.evaluations)
+    scale_fit = (n_fit * full.evaluations) / (pick.size * probe.evaluations)
     return Case(
         taichi=lambda: ward.fit_ward_brdf(images, lights, lam.normals, lam.valid),
         numpy_parts=[
-            ("drop rule (ward._usable_reference)",
-             lambda: ward._usable_reference(images32[:, :rows], lam.valid[:rows], 0.1, None),
+            ("drop rule (ward.usable_observations_reference)",
+             lambda: ward.usable_observations_reference(images32[:, :rows], lam.valid[:rows]),
              h / rows),
             ("LM fit, numpy reductions", last.keep("numpy_fit", numpy_fit), scale_fit)],
-        numpy_pixels=int(sub.size), check=check,
+        numpy_pixels=int(pick.size), check=check,
         timed=(f"fit_ward_brdf (mode=global; drop rule over the frame, then the LM fit on "
-               f"{idx.size} fitted pixels)"),
+               f"{n_fit} fitted pixels)"),
         numpy_timed=(f"the drop rule in numpy on {rows * w} pixels (scaled to the frame) + "
-                     f"ward._fit with numpy float64 reductions on {sub.size} of the fitted "
-                     f"pixels, scaled by fitted pixels x reductions ({idx.size} x "
-                     f"{full.evaluations} / {sub.size} x {probe.evaluations})"),
-        extra={"fitted_pixels": int(idx.size), "reductions": full.evaluations,
+                     f"the same LM with numpy float64 reductions (WardFitProblemReference) on "
+                     f"{pick.size} of the fitted pixels, scaled by fitted pixels x reductions "
+                     f"({n_fit} x {full.evaluations} / {pick.size} x {probe.evaluations})"),
+        extra={"fitted_pixels": int(n_fit), "reductions": full.evaluations,
                "numpy_reductions": probe.evaluations})
 
 
@@ -598,18 +553,18 @@ KERNELS = {
         f"K*4 read (K = {K} images) + 25 written (normals 12, albedo 4, n_used 4, valid 1, "
         "residual 4)", K * 4 + 25, 400, 600, setup_lambertian),
     "ward_fit": KernelSpec(
-        "Ward BRDF fit", "kernels/ward.py", "compute",
+        "Ward BRDF fit", "kernels/ward/fit.py", "compute",
         "~40 reductions over the fitted pixels, each K model evaluations (exp, sqrt) per pixel",
         f"K*4 images + 12 normals + 1 valid read once per frame pixel (K = {K}); the fit's "
         "repeated passes over its compact copy are not counted", K * 4 + 13, 1300, 7000,
         setup_ward_fit),
     "ward_search": KernelSpec(
-        "Ward normal search (global)", "kernels/ward.py", "compute",
+        "Ward normal search (global)", "kernels/ward/search.py", "compute",
         f"{640} grid candidates x K multiply-adds plus 8 LM steps per pixel",
         f"K*4 images + 12 start normals + 1 valid read; normals 12, albedo 4, psi 4, n_used 4, "
         f"valid 1 written (K = {K})", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search),
     "ward_search_per_pixel": KernelSpec(
-        "Ward normal search (per-pixel)", "kernels/ward.py", "compute",
+        "Ward normal search (per-pixel)", "kernels/ward/search.py", "compute",
         "as the global search, with a closed-form diffuse coefficient per candidate",
         "as ward_search", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search_per_pixel),
     "carre": KernelSpec(

@@ -121,9 +121,8 @@ def scipy_search(images, lights, pixels, rho, grid):
     except ImportError:
         return None
     rho_L, rho_s, beta = rho
-    ib2 = 1.0 / beta ** 2
-    obs, _ = ward._usable_reference(images[:, pixels[:, 0], pixels[:, 1]][:, :, None],
-                                    np.ones((len(pixels), 1), bool), 0.1, None)
+    obs, _ = ward.usable_observations_reference(images[:, pixels[:, 0], pixels[:, 1]][:, :, None],
+                                                np.ones((len(pixels), 1), bool))
     obs = obs[:, :, 0].astype(np.float64)
     table = ward.ward_intensity(grid, lights, rho_L, rho_s, beta)     # (K, G)
     out = np.zeros((len(pixels), 3))
@@ -136,11 +135,11 @@ def scipy_search(images, lights, pixels, rho, grid):
         x0 = np.array([-g[0] / g[2], -g[1] / g[2]])
 
         def residual(x, o=o, w=w):
-            i_m = ward._np_slope_model(x[:1], x[1:], rho_L, rho_s, ib2, lights)[0][:, 0]
+            i_m = ward.slope_model_reference(x[:1], x[1:], rho_L, rho_s, beta, lights)[0][:, 0]
             return w * (o - i_m)
 
         def jacobian(x, w=w):
-            _, dp, dq, _ = ward._np_slope_model(x[:1], x[1:], rho_L, rho_s, ib2, lights)
+            _, dp, dq, _ = ward.slope_model_reference(x[:1], x[1:], rho_L, rho_s, beta, lights)
             return -w[:, None] * np.concatenate([dp, dq], axis=1)
 
         sol = least_squares(residual, x0, jac=jacobian, method="lm")
@@ -187,18 +186,13 @@ def main(argv=None):
     rho_L, rho_s, beta = BALLBEARING
 
     # Prepared inputs for the bare kernel (what ward_normal_search does before launching).
-    lights32 = lights.astype(np.float32)
-    obs, n_used, v = ward._prepare_obs(images, valid, 0.1, None)
-    per_pixel = args.mode == "per_pixel"
-    plan = ward._search_plan(ward.hemisphere_grid(ward.GRID_SIZE), lights32, rho_L, rho_s, beta,
-                             per_pixel, ward.GN_STEPS)
-    out = ward._empty_normals(size, size, n_used, v)
+    prepared = ward.WardSearch(images, lights, valid, mode=args.mode).set_brdf(rho_L, rho_s, beta)
     holder = {}
 
     rows = time_interleaved([
         ("ward_normal_search", lambda: holder.__setitem__("search", ward.ward_normal_search(
             images, lights, lam.normals, valid, rho_L, rho_s, beta, mode=args.mode))),
-        ("search kernel only", lambda: ward._launch_search(obs, v, lam.normals, plan, out)),
+        ("search kernel only", lambda: prepared.run(lam.normals)),
     ], args.repeats)
     for name in ("ward_normal_search", "search kernel only"):
         rows[name]["mpx_per_s"] = pixels / rows[name]["median_s"] / 1e6

@@ -1,15 +1,20 @@
 """Tests for kernels.ward: model, normal search kernel vs reference, BRDF fit, alternation."""
 
+import dataclasses
+
 import numpy as np
 import pytest
-import taichi as ti
 
-from kernels import lambertian, runtime, ward
+from kernels import lambertian, ward
 from kernels.brdf import ward_shading
 from kernels.ward import (
+    FitReduction,
     WardFit,
+    WardFitProblem,
+    WardFitProblemReference,
     WardNormals,
     WardResult,
+    WardSearch,
     fit_ward_brdf,
     hemisphere_grid,
     ward_intensity,
@@ -145,7 +150,7 @@ def test_taichi_model_matches_ward_shading():
                               [[0.0, 0.0, 1.0]]])
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     for rho_L, rho_s, beta in [BALLBEARING, (0.85, 0.0, 0.2), (0.1, 0.6, 0.05), (0.3, 0.2, 0.9)]:
-        d, s, _ = ward._model_tables(normals, lights.astype(np.float32), rho_s, beta)
+        d, s, _ = ward.ward_terms(normals, lights, beta)
         got = rho_L * d.astype(np.float64) + rho_s * s.astype(np.float64)      # (N, K)
         want = np.stack([ward_shading(normals, lights[k], rho_L, rho_s, beta)
                          for k in range(len(lights))], axis=1)
@@ -155,33 +160,19 @@ def test_taichi_model_matches_ward_shading():
         assert np.all(np.isfinite(got))
 
 
-@ti.kernel
-def _slope_model_kernel(pqa: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                        lights: ti.types.ndarray(dtype=ti.f32, ndim=2), rho_s: ti.f32,
-                        ib2: ti.f32, out: ti.types.ndarray(dtype=ti.f32, ndim=3)):
-    for u, k in ti.ndrange(pqa.shape[0], lights.shape[0]):
-        m = ward._slope_model(pqa[u, 0], pqa[u, 1], pqa[u, 2], rho_s, ib2, lights[k, 0],
-                              lights[k, 1], lights[k, 2])
-        for c in ti.static(range(6)):
-            out[u, k, c] = m[c]
-
-
 def test_slope_model_derivatives():
-    runtime.ensure_initialized()
     rng = np.random.default_rng(1)
     lights = ring_lights()
     rho_s, beta = 0.15, 0.25
-    ib2 = 1.0 / beta ** 2
     n = 600
     tilt = np.deg2rad(rng.uniform(0, 70, n))
     az = rng.uniform(0, 2 * np.pi, n)
     p, q = -np.tan(tilt) * np.cos(az), -np.tan(tilt) * np.sin(az)
     a = rng.uniform(0.1, 0.9, n)
-    i_m, di_p, di_q, d = ward._np_slope_model(p, q, a, rho_s, ib2, lights)
+    i_m, di_p, di_q, d = ward.slope_model_reference(p, q, a, rho_s, beta, lights)
     # Taichi == numpy (value, both derivatives, D)
-    out = np.empty((n, len(lights), 6), np.float32)
-    _slope_model_kernel(np.stack([p, q, a], 1).astype(np.float32), lights.astype(np.float32),
-                        rho_s, ib2, out)
+    out = ward.slope_model_terms(p, q, a, rho_s, beta, lights)
+    assert out.shape == (n, len(lights), 6) and out.dtype == np.float32
     for c, ref in enumerate([i_m, di_p, di_q, d]):
         np.testing.assert_allclose(out[:, :, c], ref.T, rtol=0, atol=DERIV_ATOL_F32)
     # The value is the model at n = (-p, -q, 1) / r
@@ -189,10 +180,10 @@ def test_slope_model_derivatives():
     np.testing.assert_allclose(i_m, ward_intensity(m, lights, a, rho_s, beta), atol=1e-12)
     # numpy derivatives == central differences, away from the kinks (n.L = 0, the clamps)
     h = 1e-6
-    fd_p = (ward._np_slope_model(p + h, q, a, rho_s, ib2, lights)[0]
-            - ward._np_slope_model(p - h, q, a, rho_s, ib2, lights)[0]) / (2 * h)
-    fd_q = (ward._np_slope_model(p, q + h, a, rho_s, ib2, lights)[0]
-            - ward._np_slope_model(p, q - h, a, rho_s, ib2, lights)[0]) / (2 * h)
+    fd_p = (ward.slope_model_reference(p + h, q, a, rho_s, beta, lights)[0]
+            - ward.slope_model_reference(p - h, q, a, rho_s, beta, lights)[0]) / (2 * h)
+    fd_q = (ward.slope_model_reference(p, q + h, a, rho_s, beta, lights)[0]
+            - ward.slope_model_reference(p, q - h, a, rho_s, beta, lights)[0]) / (2 * h)
     ci = ward_intensity(m, lights, 1.0, 0.0, beta)
     smooth = ci > 0.01
     assert smooth.mean() > 0.5
@@ -243,15 +234,10 @@ def test_search_matches_reference(mode, grid):
 def test_search_drivers_agree(mode):
     """The pixel-run driver (CPU) and one pixel per thread (GPU), both on this backend."""
     images, lights, _, lam, valid = ward_sphere(NOISE)
-    images32 = images.astype(np.float32)
-    obs, n_used, v = ward._prepare_obs(images32, valid, 0.1, None)
-    plan = ward._search_plan(hemisphere_grid(ward.GRID_SIZE), lights.astype(np.float32),
-                             *BALLBEARING, mode == "per_pixel", ward.GN_STEPS)
-    outs = []
-    for lanes in (ward._CPU_LANES, 1):
-        out = ward._empty_normals(*SHAPE, n_used, v)
-        ward._launch_search(obs, v, lam.normals, plan, out, lanes=lanes)
-        outs.append(out)
+    search = WardSearch(images, lights, valid, mode=mode).set_brdf(*BALLBEARING)
+    v = search.valid
+    outs = [search.run(lam.normals, lanes=lanes, out=search.new_output())
+            for lanes in (ward.CPU_LANES, 1)]
     diff = np.radians(angle_deg(outs[0].normals[v], outs[1].normals[v]))
     # Rounding differs (vectorized vs scalar code, FMA contraction); where it flips an LM
     # step's acceptance the two stop at slightly different points of the same minimum.
@@ -302,7 +288,7 @@ def _numpy_reduction(obs, normals, lights, theta, per_pixel):
     """psi, J^T J, J^T r of the fixed-normal fit in numpy float64 (the reduction restated)."""
     rho_L, rho_s, beta = theta[0], theta[1], np.exp(theta[2])
     ib2 = 1 / beta ** 2
-    d, s, t = ward._np_value(normals, lights, ib2)              # (K, P)
+    d, s, t = ward.ward_terms_reference(normals, lights, beta)  # (K, P)
     w = (obs > 0).astype(np.float64)
     su = s * (2 * t * ib2 - 2)
     if per_pixel:
@@ -323,16 +309,15 @@ def _numpy_reduction(obs, normals, lights, theta, per_pixel):
 @pytest.mark.parametrize("per_pixel", [False, True])
 def test_fit_reduction_matches_numpy_and_gradient(per_pixel):
     images, lights, normals, _, valid = ward_sphere(NOISE)
-    obs, _, v = ward._prepare_obs(images, valid, 0.1, None)
-    idx = ward._fit_subsample(v, 10 ** 6)
-    obs_c = ward._gather_obs(obs, idx, len(lights), SHAPE[1])
-    n_c = normals.reshape(-1, 3)[idx].astype(np.float32)
-    problem = ward._FitProblem(obs_c, n_c, lights.astype(np.float32), per_pixel)
+    obs, _, v = ward.usable_observations(images, valid)
+    obs_c = obs[:, v]                                           # (K, P), row-major pixels
+    n_c = normals[v].astype(np.float32)
+    problem = WardFitProblem(obs_c, n_c, lights, mode="per_pixel" if per_pixel else "global")
     theta = np.array([0.25, 0.18, np.log(0.3)])
     psi, a, g, n_obs, _, n_pix = problem.evaluate(theta)
     psi_r, a_r, g_r = _numpy_reduction(obs_c.astype(np.float64), n_c.astype(np.float64),
                                        lights, theta, per_pixel)
-    assert n_pix == len(idx) and n_obs == int(np.sum(obs_c > 0))
+    assert n_pix == v.sum() and n_obs == int(np.sum(obs_c > 0))
     np.testing.assert_allclose(psi, psi_r, rtol=REDUCTION_RTOL)
     np.testing.assert_allclose(a, a_r, rtol=REDUCTION_RTOL, atol=REDUCTION_RTOL * abs(a_r).max())
     np.testing.assert_allclose(g, g_r, rtol=REDUCTION_RTOL, atol=REDUCTION_RTOL * abs(g_r).max())
@@ -594,3 +579,185 @@ def test_warm_searches_give_the_gridded_result(mode):
     e_cold = angle_deg(cold.normals, truth)[m].mean()
     assert e_warm <= e_cold + 0.02, (e_warm, e_cold)
     assert np.percentile(angle_deg(warm.normals, cold.normals)[m], 99) < 0.1
+
+
+# ----------------------------------------------------------------------------------------------
+# The prepare/launch objects and the public model and rule
+# ----------------------------------------------------------------------------------------------
+
+def assert_same_fit(a, b):
+    """Every field equal (NaN equal to NaN: sigma_rho_L in per_pixel mode)."""
+    np.testing.assert_equal(dataclasses.asdict(a), dataclasses.asdict(b))
+
+
+def _assert_same(a, b, fields):
+    for name in fields:
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype and x.shape == y.shape, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+
+
+@pytest.mark.parametrize("mode", ["global", "per_pixel"])
+def test_search_object_is_the_one_call_version(mode):
+    """WardSearch.run gives ward_normal_search's result bit for bit; runs reuse one output,
+    new_output() gives independent ones; set_brdf switches the BRDF without re-preparing."""
+    images, lights, truth, lam, valid = ward_sphere(NOISE)
+    want = ward_normal_search(images, lights, lam.normals, valid, *BALLBEARING, mode=mode)
+    search = WardSearch(images, lights, valid, mode=mode)
+    assert search.shape == SHAPE and search.mode == mode and search.brdf is None
+    np.testing.assert_array_equal(search.valid, want.valid)
+    np.testing.assert_array_equal(search.n_used, want.n_used)
+    got = search.set_brdf(*BALLBEARING).run(lam.normals)
+    assert got is search.output and search.brdf == BALLBEARING
+    _assert_same(got, want, WardNormals.__dataclass_fields__)
+    other = search.set_brdf(0.3, 0.05, 0.4).run(lam.normals, out=search.new_output())
+    assert other.normals is not got.normals
+    assert not np.array_equal(other.normals[got.valid], got.normals[got.valid])
+    again = search.set_brdf(*BALLBEARING).run(lam.normals)
+    assert again is got
+    _assert_same(again, want, ("normals", "albedo", "psi"))
+    # LM from the start normals only (no grid): started at the search's minima it stays there
+    # (per pixel, a few pixels slide along the valley where albedo and lobe trade off; psi does
+    # not rise).
+    warm = search.run(want.normals, use_grid=False, out=search.new_output())
+    moved = np.radians(angle_deg(warm.normals, want.normals)[want.valid])
+    assert np.median(moved) < DRIVERS_ANGLE_TOL
+    if mode == "global":
+        assert moved.max() < SEARCH_ANGLE_TOL
+    assert np.all(warm.psi[want.valid] <= want.psi[want.valid] * (1 + SEARCH_PSI_RTOL)
+                  + SEARCH_PSI_ATOL)
+
+
+def test_search_object_errors():
+    search = WardSearch(_IMAGES, _LIGHTS, _VALID)
+    with pytest.raises(RuntimeError, match="set_brdf"):
+        search.run(_NORMALS)
+    with pytest.raises(ValueError, match="beta"):
+        search.set_brdf(0.2, 0.1, 0.0)
+    search.set_brdf(0.2, 0.1, 0.2)
+    with pytest.raises(ValueError, match=r"init_normals must be \(H, W, 3\)"):
+        search.run(np.ones((5, 6)))
+    with pytest.raises(ValueError, match="lanes"):
+        search.run(_NORMALS, lanes=0)
+    with pytest.raises(ValueError, match="out must be a WardNormals"):
+        search.run(_NORMALS, out=np.zeros((5, 6, 3), np.float32))
+    small = WardSearch(_IMAGES[:, :2, :2], _LIGHTS, _VALID[:2, :2]).new_output()
+    with pytest.raises(ValueError, match=r"out.normals must be .* shape \(5, 6, 3\)"):
+        search.run(_NORMALS, out=small)
+    for kwargs, match in ((dict(images=np.ones((2, 5, 6))), "K >= 3"),
+                          (dict(valid=np.ones((6, 5), bool)), r"valid must be \(H, W\)"),
+                          (dict(lights=2 * _LIGHTS), "unit vectors"),
+                          (dict(mode="both"), "mode must be one of")):
+        args = dict(images=_IMAGES, lights=_LIGHTS, valid=_VALID) | kwargs
+        with pytest.raises(ValueError, match=match):
+            WardSearch(**args)
+
+
+@pytest.mark.parametrize("mode", ["global", "per_pixel"])
+def test_fit_problem_is_the_one_call_version(mode):
+    """WardFitProblem.from_images(...).fit() is fit_ward_brdf exactly; the problem built from
+    its observations and normals gives the same fit."""
+    images, lights, _, lam, valid = ward_sphere(NOISE)
+    want = fit_ward_brdf(images, lights, lam.normals, valid, mode=mode, max_pixels=900)
+    problem = WardFitProblem.from_images(images, lights, lam.normals, valid, mode=mode,
+                                         max_pixels=900)
+    assert problem.n_pixels == 900 == problem.pixel_indices.size
+    assert problem.observations.shape == (len(lights), 900)
+    np.testing.assert_array_equal(problem.normals,
+                                  lam.normals.reshape(-1, 3)[problem.pixel_indices])
+    assert_same_fit(problem.fit(), want)
+    evaluations = problem.evaluations
+    assert evaluations > len(ward.BETA_GRID)
+    again = WardFitProblem(problem.observations, problem.normals, lights, mode=mode)
+    assert_same_fit(again.fit(), want)
+    assert again.evaluations == evaluations
+    red = again.evaluate(np.array([0.2, 0.1, np.log(0.3)]))
+    assert isinstance(red, FitReduction) and red.jtj.shape == (3, 3) and red.jtr.shape == (3,)
+    assert red.n_pixels == 900 and red.n_observations == int(np.sum(problem.observations > 0))
+
+
+def test_fit_problem_matches_numpy_reference():
+    """The Taichi reduction and the numpy one under the same LM: the same fit (global mode,
+    normals fixed), within the reduction's float32 rounding."""
+    images, lights, normals, _, valid = ward_sphere(NOISE)
+    problem = WardFitProblem.from_images(images, lights, normals, valid)
+    ref = WardFitProblemReference(problem.observations, problem.normals, lights)
+    theta = np.array([0.25, 0.18, np.log(0.3)])
+    got, want = problem.evaluate(theta), ref.evaluate(theta)
+    np.testing.assert_allclose(got.psi, want.psi, rtol=REDUCTION_RTOL)
+    np.testing.assert_allclose(got.jtj, want.jtj, rtol=REDUCTION_RTOL,
+                               atol=REDUCTION_RTOL * abs(want.jtj).max())
+    np.testing.assert_allclose(got.jtr, want.jtr, rtol=REDUCTION_RTOL,
+                               atol=REDUCTION_RTOL * abs(want.jtr).max())
+    assert (got.n_observations, got.n_pixels) == (want.n_observations, want.n_pixels)
+    a, b = problem.fit(), ref.fit()
+    np.testing.assert_allclose([a.rho_L, a.rho_s, a.beta], [b.rho_L, b.rho_s, b.beta],
+                               rtol=1e-4)
+    np.testing.assert_allclose([b.rho_L, b.rho_s, b.beta], BALLBEARING, rtol=PARAM_RTOL)
+
+
+def test_fit_problem_errors():
+    obs = np.full((4, 7), 0.5)
+    n = np.tile([0.0, 0.0, 1.0], (7, 1))
+    for args, kwargs, match in (
+            ((np.ones(7), n, _LIGHTS), {}, r"observations must be \(K, P\)"),
+            ((-obs, n, _LIGHTS), {}, "finite and >= 0"),
+            ((np.where(obs > 0, np.nan, obs), n, _LIGHTS), {}, "finite and >= 0"),
+            ((obs, n[:5], _LIGHTS), {}, r"normals must be \(P, 3\) = \(7, 3\)"),
+            ((obs, n, _LIGHTS[:3]), {}, r"K = images.shape\[0\] = 4"),
+            ((obs, n, 2 * _LIGHTS), {}, "unit vectors"),
+            ((obs, n, _LIGHTS), dict(mode="local"), "mode must be one of"),
+            ((obs, n, _LIGHTS), dict(profile_steps=-1), "profile_steps")):
+        with pytest.raises(ValueError, match=match):
+            WardFitProblem(*args, **kwargs)
+    with pytest.raises(ValueError, match=r"observations must be \(K, P\)"):
+        WardFitProblemReference(np.ones(7), n, _LIGHTS)
+    with pytest.raises(ValueError, match="betas"):
+        WardFitProblem(obs, n, _LIGHTS).fit(betas=[])
+    with pytest.raises(ValueError, match="max_pixels"):
+        WardFitProblem.from_images(_IMAGES, _LIGHTS, _NORMALS, _VALID, max_pixels=0)
+
+
+def test_usable_observations_kernel_matches_reference():
+    rng = np.random.default_rng(9)
+    images = rng.uniform(-0.1, 1.2, (6, 7, 45)).astype(np.float32)
+    images[rng.uniform(size=images.shape) < 0.05] = np.nan
+    images[rng.uniform(size=images.shape) < 0.02] = np.inf
+    valid = rng.uniform(size=images.shape[1:]) < 0.8
+    for sat in (None, 1.0):
+        obs, n_used, v = ward.usable_observations(images, valid, shadow_fraction=0.3,
+                                                  saturation=sat)
+        ref, n_ref = ward.usable_observations_reference(images, valid, shadow_fraction=0.3,
+                                                        saturation=sat)
+        assert obs.shape == images.shape and obs.dtype == np.float32
+        np.testing.assert_array_equal(obs, ref)
+        np.testing.assert_array_equal(n_used, n_ref)
+        np.testing.assert_array_equal(v, valid & (n_ref >= ward.MIN_OBSERVATIONS))
+        assert np.all(obs[:, ~valid] == 0) and np.all(np.isfinite(obs))
+        assert 0 < v.sum() < v.size
+    with pytest.raises(ValueError, match=r"valid must be \(H, W\)"):
+        ward.usable_observations(images, valid.T)
+    with pytest.raises(ValueError, match="shadow_fraction"):
+        ward.usable_observations_reference(images, valid, shadow_fraction=-1)
+
+
+def test_model_terms_shapes_and_errors():
+    normals = hemisphere_grid(20)
+    lights = ring_lights(n=5)
+    d, s, t = ward.ward_terms(normals, lights, 0.3)
+    assert d.shape == s.shape == t.shape == (20, 5) and d.dtype == np.float32
+    dr, sr, tr = ward.ward_terms_reference(normals, lights, 0.3)
+    assert dr.shape == (5, 20)
+    np.testing.assert_allclose(d, dr.T, atol=MODEL_ATOL)
+    np.testing.assert_allclose(s, sr.T, rtol=MODEL_RTOL, atol=MODEL_ATOL)
+    np.testing.assert_allclose(t, tr.T, rtol=MODEL_RTOL, atol=MODEL_ATOL)
+    with pytest.raises(ValueError, match=r"normals must be \(N, 3\)"):
+        ward.ward_terms(normals[:, :2], lights, 0.3)
+    with pytest.raises(ValueError, match="unit vectors"):
+        ward.ward_terms(normals, 2 * lights, 0.3)
+    with pytest.raises(ValueError, match="beta"):
+        ward.ward_terms_reference(normals, lights, -1.0)
+    with pytest.raises(ValueError, match="one length"):
+        ward.slope_model_terms(np.zeros(3), np.zeros(4), np.zeros(3), 0.1, 0.3, lights)
+    assert ward.slope_model_terms(np.zeros(0), np.zeros(0), np.zeros(0), 0.1, 0.3,
+                                  lights).shape == (0, 5, 6)
