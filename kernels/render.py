@@ -1,15 +1,20 @@
 """Rendering kernels shared by the simulator and the relighting views.
 
-Cast shadows of a height field under a collimated light.  The simulator uses
-this to make frames in which the object shadows itself and the background, as
-the paper's rig does at every azimuth.
+Cast shadows of a height field under a collimated light (:func:`cast_shadows`, Taichi; its numpy
+twin :func:`cast_shadows_reference` beside it).  The simulator uses this to make frames in which
+the object shadows itself and the background, as the paper's rig does at every azimuth.
 """
 
-
+# No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
 import numpy as np
 import taichi as ti
 
-from . import runtime
+from kernels import runtime
+
+__all__ = ["cast_shadows", "cast_shadows_reference"]
+
+_STEP_PX = 0.5
+"""The ray is marched in steps of this many pixels (horizontally)."""
 
 
 @ti.func
@@ -57,7 +62,7 @@ def cast_shadows(height: np.ndarray, pixel_pitch_mm: float, light: np.ndarray) -
     Parameters
     ----------
     height : (H, W) array
-        Height in mm (z toward the camera, DESIGN.md frame).
+        Height in mm (z toward the camera, CONVENTIONS.md frame).
     pixel_pitch_mm : float
         Lateral sampling χ in mm.
     light : (3,) array
@@ -76,24 +81,69 @@ def cast_shadows(height: np.ndarray, pixel_pitch_mm: float, light: np.ndarray) -
     tolerance of a quarter pixel's worth of rise avoids self-shadowing on lit
     slopes from interpolation error.
     """
+    march = _march(height, pixel_pitch_mm, light)
+    if march is None:
+        return np.ones(np.shape(height), dtype=bool)  # light straight overhead: no cast shadows
+    h, dcol, drow, rise, h_max, max_steps = march
+    lit = np.ones(h.shape, dtype=np.uint8)
+    runtime.ensure_initialized()
+    _cast_shadow_kernel(h, lit, dcol, drow, rise, h_max, 0.5 * rise, max_steps)
+    return lit.astype(bool)
+
+
+def _march(height, pixel_pitch_mm, light):
+    """Checked inputs and the march's steps: (h float32, dcol, drow, rise, h_max, max_steps),
+    or None when the light is straight overhead."""
     h = np.ascontiguousarray(height, dtype=np.float32)
     if h.ndim != 2 or min(h.shape) < 2:
-        raise ValueError(f"height must be (H, W) with H, W >= 2, got {height.shape}")
+        raise ValueError(f"height must be (H, W) with H, W >= 2, got {np.shape(height)}")
     L = np.asarray(light, dtype=np.float64).reshape(-1)
     if L.shape != (3,) or L[2] <= 0:
         raise ValueError(f"light must be a (3,) direction with z > 0, got {light}")
     L = L / np.linalg.norm(L)
     horiz = np.hypot(L[0], L[1])
-    lit = np.ones(h.shape, dtype=np.uint8)
     if horiz < 1e-9:
-        return lit.astype(bool)  # light straight overhead: no cast shadows
-    runtime.ensure_initialized()
-    step_px = 0.5
+        return None
     # x = +col, y = -row
-    dcol = float(L[0] / horiz * step_px)
-    drow = float(-L[1] / horiz * step_px)
-    rise = float(step_px * pixel_pitch_mm * L[2] / horiz)
+    dcol = float(L[0] / horiz * _STEP_PX)
+    drow = float(-L[1] / horiz * _STEP_PX)
+    rise = float(_STEP_PX * pixel_pitch_mm * L[2] / horiz)
     h_max = float(np.nanmax(h))
-    max_steps = int(np.ceil(np.hypot(*h.shape) / step_px)) + 2
-    _cast_shadow_kernel(h, lit, dcol, drow, rise, h_max, 0.5 * rise, max_steps)
-    return lit.astype(bool)
+    max_steps = int(np.ceil(np.hypot(*h.shape) / _STEP_PX)) + 2
+    return h, dcol, drow, rise, h_max, max_steps
+
+
+def cast_shadows_reference(height: np.ndarray, pixel_pitch_mm: float,
+                           light: np.ndarray) -> np.ndarray:
+    """numpy (float64) twin of :func:`cast_shadows`: the same march, all pixels at once.
+
+    Parameters, result and errors as :func:`cast_shadows`.  Where a sampled height ties with
+    the ray within rounding the two may disagree; elsewhere they agree exactly.
+    """
+    march = _march(height, pixel_pitch_mm, light)
+    if march is None:
+        return np.ones(np.shape(height), dtype=bool)
+    h32, dcol, drow, rise, h_max, max_steps = march
+    h = h32.astype(np.float64)
+    n_rows, n_cols = h.shape
+    rows, cols = np.indices(h.shape, dtype=np.float64)
+    h0 = h.copy()
+    tol = 0.5 * rise
+    visible = np.ones(h.shape, dtype=bool)
+    for s in range(2, max_steps + 1):      # from one pixel away, as the kernel
+        ray = h0 + s * rise
+        with np.errstate(invalid="ignore"):
+            active = visible & ~(ray > h_max)
+        if not active.any():
+            break
+        r = np.clip(rows + s * drow, 0.0, n_rows - 1.0)
+        c = np.clip(cols + s * dcol, 0.0, n_cols - 1.0)
+        r0 = np.clip(np.floor(r).astype(np.int64), 0, n_rows - 2)
+        c0 = np.clip(np.floor(c).astype(np.int64), 0, n_cols - 2)
+        fr, fc = r - r0, c - c0
+        top = h[r0, c0] * (1.0 - fc) + h[r0, c0 + 1] * fc
+        bot = h[r0 + 1, c0] * (1.0 - fc) + h[r0 + 1, c0 + 1] * fc
+        with np.errstate(invalid="ignore"):
+            hit = (top * (1.0 - fr) + bot * fr) > ray + tol
+        visible &= ~(active & hit)
+    return visible
