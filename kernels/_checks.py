@@ -66,3 +66,18 @@ def _check_drop_rule(shadow_fraction, saturation):
             raise ValueError(f"saturation must be finite or None, got {saturation}")
         saturation = float(np.float32(saturation))
     return float(np.float32(shadow_fraction)), saturation
+
+
+def _check_output(out, result_type, shape, layout) -> None:
+    """A caller's preallocated result for a launch object's ``run(out=...)``: an instance of
+    ``result_type`` whose arrays ``layout`` = [(field, trailing shape, dtype)] are C-contiguous
+    with shape ``shape + trailing`` and that dtype; ValueError naming the field otherwise."""
+    if not isinstance(out, result_type):
+        raise ValueError(f"out must be a {result_type.__name__} (from new_output()), "
+                         f"got {type(out).__name__}")
+    for name, tail, dtype in layout:
+        a = getattr(out, name)
+        if (not isinstance(a, np.ndarray) or a.shape != tuple(shape) + tail
+                or a.dtype != dtype or not a.flags.c_contiguous):
+            raise ValueError(f"out.{name} must be a C-contiguous {np.dtype(dtype).name} array "
+                             f"of shape {tuple(shape) + tail}")

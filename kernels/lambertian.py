@@ -16,7 +16,7 @@ import taichi as ti
 
 from kernels import runtime
 from kernels._checks import (_check_drop_rule, _check_image_stack, _check_light_matrix,
-                             _check_pixel_mask)
+                             _check_output, _check_pixel_mask)
 from kernels._drop_rule import _drop_rule_reference
 from kernels._tifuncs import finite_or_zero, sym3_cofactors
 
@@ -457,21 +457,9 @@ class LambertianSolve:
         if out is None:
             out = self.output
         else:
-            _check_output(out, self.shape)
+            _check_output(out, LambertianResult, self.shape, _OUTPUT_LAYOUT)
         _launch(self._prepared, out, per_pixel=None if per_pixel is None else bool(per_pixel))
         return out
-
-
-def _check_output(out, shape):
-    if not isinstance(out, LambertianResult):
-        raise ValueError("out must be a LambertianResult (from new_output()), "
-                         f"got {type(out).__name__}")
-    for name, tail, dtype in _OUTPUT_LAYOUT:
-        a = getattr(out, name)
-        if (not isinstance(a, np.ndarray) or a.shape != shape + tail or a.dtype != dtype
-                or not a.flags.c_contiguous):
-            raise ValueError(f"out.{name} must be a C-contiguous {np.dtype(dtype).name} array "
-                             f"of shape {shape + tail}")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -616,6 +616,9 @@ def test_search_object_is_the_one_call_version(mode):
     again = search.set_brdf(*BALLBEARING).run(lam.normals)
     assert again is got
     _assert_same(again, want, ("normals", "albedo", "psi"))
+    # Starting from its own output (the alternation's next search) reads a copy of it.
+    chained = search.run(got.normals, out=search.new_output())
+    np.testing.assert_array_equal(search.run(got.normals).normals, chained.normals)
     # LM from the start normals only (no grid): started at the search's minima it stays there
     # (per pixel, a few pixels slide along the valley where albedo and lobe trade off; psi does
     # not rise).

@@ -22,6 +22,12 @@ def _check_lights(lights, n_obs) -> np.ndarray:
     return np.ascontiguousarray(lights, dtype=np.float32)
 
 
+def _check_unit_lights(lights) -> np.ndarray:
+    """(K, 3) unit light directions of any K >= 1 (no image stack to match)."""
+    n_obs = np.shape(lights)[0] if np.ndim(lights) == 2 else -1
+    return _check_lights(lights, n_obs)
+
+
 def _check_normals(normals, height, width, name) -> np.ndarray:
     normals = _as_real_array(normals, name)
     if normals.shape != (height, width, 3):

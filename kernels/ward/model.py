@@ -22,7 +22,7 @@ from kernels import runtime
 from kernels._checks import _as_real_array, _shape_str
 from kernels._tifuncs import exp_nonpositive
 from kernels.brdf import MIN_COS
-from kernels.ward._checks import _check_lights
+from kernels.ward._checks import _check_unit_lights
 
 __all__ = ["slope_model_reference", "slope_model_terms", "ward_intensity", "ward_terms",
            "ward_terms_reference"]
@@ -269,7 +269,7 @@ def ward_terms(normals, lights, beta):
         ``normals`` not (N, 3), ``lights`` not unit (K, 3), ``beta`` not > 0.
     """
     normals = _check_directions(normals)
-    lights32 = _check_lights(lights, np.shape(lights)[0] if np.ndim(lights) == 2 else -1)
+    lights32 = _check_unit_lights(lights)
     return _model_tables(normals, lights32, _check_beta(beta))
 
 
@@ -320,17 +320,17 @@ def slope_model_terms(p, q, a, rho_s, beta, lights):
     ValueError
         p, q, a not 1-D of one length, ``lights`` not unit (K, 3), ``beta`` not > 0.
     """
-    pqa = [np.asarray(_as_real_array(x, name), np.float32).reshape(-1) if np.ndim(x) == 1
-           else None for x, name in ((p, "p"), (q, "q"), (a, "a"))]
-    if any(x is None for x in pqa) or len({x.size for x in pqa}) != 1:
+    pqa = [_as_real_array(x, name) for x, name in ((p, "p"), (q, "q"), (a, "a"))]
+    if any(x.ndim != 1 for x in pqa) or len({x.size for x in pqa}) != 1:
         raise ValueError("p, q and a must be 1-D arrays of one length, got shapes "
                          f"{_shape_str(p)}, {_shape_str(q)}, {_shape_str(a)}")
-    lights32 = _check_lights(lights, np.shape(lights)[0] if np.ndim(lights) == 2 else -1)
+    pqa = np.ascontiguousarray(np.stack(pqa, 1), dtype=np.float32)
+    lights32 = _check_unit_lights(lights)
     beta = _check_beta(beta)
     runtime.ensure_initialized()
-    out = np.empty((pqa[0].size, lights32.shape[0], 6), np.float32)
+    out = np.empty((pqa.shape[0], lights32.shape[0], 6), np.float32)
     if out.size:
-        _slope_model_kernel(np.ascontiguousarray(np.stack(pqa, 1)), lights32,
+        _slope_model_kernel(pqa, lights32,
                             float(np.float32(rho_s)), float(np.float32(1.0 / (beta * beta))),
                             out)
     return out

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from kernels import runtime
-from kernels._checks import _check_drop_rule, _check_image_stack, _check_pixel_mask
+from kernels._checks import _check_drop_rule, _check_image_stack, _check_output
+from kernels._checks import _check_pixel_mask
 from kernels.ward._checks import _check_brdf, _check_lights, _check_mode, _check_normals
 from kernels.ward._checks import _check_steps
 from kernels.ward.constants import GN_STEPS, GRID_SIZE, MAX_TILT_DEG
@@ -23,6 +24,10 @@ from kernels.ward.results import WardNormals
 from kernels.ward.search_kernel import _search_kernel
 
 __all__ = ["WardSearch", "ward_normal_search"]
+
+_OUTPUT_LAYOUT = (("normals", (3,), np.float32), ("albedo", (), np.float32),
+                  ("psi", (), np.float32))
+"""The arrays of a WardNormals the kernel writes (``run(out=...)`` checks them)."""
 
 
 def _max_slope() -> float:
@@ -267,7 +272,6 @@ class WardSearch:
         self._lights32 = lights32
         self._directions = directions
         self._n_steps = n_steps
-        self._n_obs = images32.shape[0]
         self._obs, self.n_used, self.valid = _prepare_obs(images32, valid, shadow_fraction,
                                                           saturation)
         self.shape = (images32.shape[1], images32.shape[2])
@@ -315,7 +319,9 @@ class WardSearch:
                                   or int(lanes) < 1):
             raise ValueError(f"lanes must be a positive integer or None, got {lanes!r}")
         if out is not None:
-            _check_output(out, self.shape)
+            _check_output(out, WardNormals, self.shape, _OUTPUT_LAYOUT)
+        if np.may_share_memory(start, (self.output if out is None else out).normals):
+            start = start.copy()        # the kernel reads the start while writing the normals
         return self._launch(start, use_grid=bool(use_grid), lanes=lanes, out=out)
 
     def _launch(self, start, use_grid=True, lanes=None, out=None) -> WardNormals:
@@ -323,14 +329,3 @@ class WardSearch:
         _launch_search(self._obs, self.valid, start, self._plan, out, lanes=lanes,
                        use_grid=use_grid)
         return out
-
-
-def _check_output(out, shape):
-    if not isinstance(out, WardNormals):
-        raise ValueError(f"out must be a WardNormals (from new_output()), got {type(out).__name__}")
-    for name, tail in (("normals", (3,)), ("albedo", ()), ("psi", ())):
-        a = getattr(out, name)
-        if (not isinstance(a, np.ndarray) or a.shape != shape + tail or a.dtype != np.float32
-                or not a.flags.c_contiguous):
-            raise ValueError(f"out.{name} must be a C-contiguous float32 array of shape "
-                             f"{shape + tail}")
