@@ -17,8 +17,10 @@ frame keys, so the same frames).  Simulator settings: every field of
 :class:`~acquisition.simulator.SimulationConfig` and
 :class:`~acquisition.simulator.Optics`, plus the short names ``pitch``,
 ``azimuths``, ``periods``, ``finest``, ``noise``, ``dark``, ``step``,
-``delay`` (seconds per capture) and the flags ``no_color``, ``no_fringes``,
-``no_shadows``.
+``delay`` (seconds per capture), ``shape`` (camera ROWSxCOLS), ``tablet_size``
+(WxH mm), ``profile`` (a rig profile of :data:`~acquisition.simulator.RIG_PROFILES`, e.g.
+``sim:tablet,profile=realistic``; the other settings apply on top of it) and the flags
+``no_color``, ``no_fringes``, ``no_shadows``.
 """
 
 from __future__ import annotations
@@ -40,7 +42,8 @@ _TOP_KEYS = ("name", "geometry", "background", "calibration_object", "camera", "
              "stage", "elevation", "plan", "metadata", "simulator")
 _SIM_ALIASES = {"pitch": "pixel_pitch_mm", "azimuths": "n_azimuths", "periods": "n_periods",
                 "finest": "finest_period_mm", "noise": "noise_sigma", "dark": "n_dark",
-                "step": "true_step_deg", "delay": "delay_s", "averaging": "exposures_averaged"}
+                "step": "true_step_deg", "delay": "delay_s", "averaging": "exposures_averaged",
+                "shape": "image_shape", "tablet_size": "tablet_size_mm", "profile": "rig_profile"}
 _SIM_FLAGS = {"no_color": ("color", False), "no_fringes": ("fringes", False),
               "no_shadows": ("shadows", False)}
 
@@ -346,8 +349,19 @@ def parse_sim_spec(spec: str) -> dict:
     return table
 
 
+def _pair(v, what: str, where: str, kind=float):
+    """(a, b) from ``"AxB"`` or a two-item list."""
+    try:
+        items = v.lower().split("x") if isinstance(v, str) else list(v)
+        if len(items) != 2:
+            raise ValueError
+        return tuple(kind(x) for x in items)
+    except (TypeError, ValueError, AttributeError):
+        _fail(where, f"{what} {v!r}: expected AxB (e.g. 216x216) or a list of two numbers")
+
+
 def _sim_config(table: Mapping, where: str):
-    from .simulator import Optics, SimulationConfig
+    from .simulator import Optics, SimulationConfig, profile_optics
 
     cfg_fields = {f.name for f in dataclasses.fields(SimulationConfig)} - {"optics"}
     opt_fields = {f.name for f in dataclasses.fields(Optics)}
@@ -363,6 +377,10 @@ def _sim_config(table: Mapping, where: str):
         k = _SIM_ALIASES.get(k, k)
         if k == "delay_s":
             delay = float(v)
+        elif k == "image_shape" and v is not None:
+            cfg_kw[k] = _pair(v, "shape", where, int)
+        elif k == "tablet_size_mm" and v is not None:
+            cfg_kw[k] = _pair(v, "tablet_size", where, float)
         elif k in cfg_fields:
             cfg_kw[k] = v
         elif k in opt_fields:
@@ -375,7 +393,8 @@ def _sim_config(table: Mapping, where: str):
     if "target" not in cfg_kw:
         _fail(where, "missing the simulated target (sim:TARGET, or target = ... in [simulator])")
     try:
-        cfg = SimulationConfig(**cfg_kw, optics=Optics(**opt_kw))
+        optics = profile_optics(cfg_kw.get("rig_profile", "ideal"), **opt_kw)
+        cfg = SimulationConfig(**cfg_kw, optics=optics)
     except (TypeError, ValueError) as exc:
         _fail(where, str(exc))
     return cfg, delay

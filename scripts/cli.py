@@ -128,14 +128,21 @@ def cmd_simulate(args) -> int:
     from acquisition.simulator import quick_config, simulate
     options = {"n_azimuths": args.azimuths, "gamma": args.gamma, "noise_sigma": args.noise,
                "image_shape": args.shape, "tablet_size_mm": args.tablet_size,
-               "n_periods": args.periods}
+               "n_periods": args.periods,
+               # rig fidelity (issue 13): over the --rig-profile
+               "projector_gamma": args.projector_gamma, "fringe_black": args.projector_black,
+               "psf": args.psf, "psf_sigma_px": args.psf_sigma,
+               "stage_zero_offset_deg": args.stage_zero_offset,
+               "stage_offset_sigma_deg": args.stage_offset_sigma,
+               "stage_repeatability_deg": args.stage_repeatability,
+               "polar_error_deg": args.polar_error}
     overrides = {key: val for key, val in options.items() if val is not None}
     for flag, key in ((args.no_fringes, "fringes"), (args.no_color, "color"),
                       (args.no_shadows, "shadows")):
         if flag:
             overrides[key] = False
     overrides["seed"] = args.seed
-    cfg = quick_config(args.target, args.pitch, **overrides)
+    cfg = quick_config(args.target, args.pitch, profile=args.rig_profile, **overrides)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     t = time.perf_counter()
@@ -440,6 +447,30 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--periods", type=int, default=None,
                    help="number of doubled fringe periods (default: enough for the target's depth)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing scan folder")
+    rf = s.add_argument_group(
+        "rig fidelity", "what real rigs add (the true values go to SCAN/truth/result.json; the "
+                        "manifest keeps the nominal geometry).  Each option overrides the profile.")
+    rf.add_argument("--rig-profile", choices=["ideal", "realistic"], default="ideal",
+                    help="ideal: the paper's rig as always simulated (default); realistic: "
+                         "projector gamma 2.2 with a 2%% black level, camera PSF σ 0.7 px, stage "
+                         "azimuth offsets N(0, 0.2°) repeatable + 0.02° per visit, polar +0.5°")
+    rf.add_argument("--projector-gamma", type=float, default=None, metavar="GAMMA",
+                    help="projector response R(v) = b + (1-b) v^GAMMA on every pattern "
+                         "(typical 1.8-2.6)")
+    rf.add_argument("--projector-black", type=float, default=None, metavar="B",
+                    help="projector black level b relative to white (default 0.02)")
+    rf.add_argument("--psf", choices=["gaussian", "airy"], default=None,
+                    help="camera optics point-spread shape (default gaussian)")
+    rf.add_argument("--psf-sigma", type=float, default=None, metavar="PX",
+                    help="camera optics point spread σ in camera pixels (typical 0.3-1; 0 = off)")
+    rf.add_argument("--stage-zero-offset", type=float, default=None, metavar="DEG",
+                    help="stage azimuth error common to every position, degrees")
+    rf.add_argument("--stage-offset-sigma", type=float, default=None, metavar="DEG",
+                    help="std of the repeatable per-position stage azimuth error, degrees")
+    rf.add_argument("--stage-repeatability", type=float, default=None, metavar="DEG",
+                    help="std of the random stage azimuth error per visit, degrees")
+    rf.add_argument("--polar-error", type=float, default=None, metavar="DEG",
+                    help="true polar angle minus the nominal 35.8°, degrees")
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("reconstruct", parents=[common], help="reconstruct a scan folder",

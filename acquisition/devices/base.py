@@ -33,8 +33,9 @@ __all__ = ["PATTERN_KINDS", "COLORS", "Pattern", "Device", "Camera", "Projector"
            "wait_until"]
 
 COLORS = ("red", "green", "blue")
-#: What a projector can show.  ``black`` is the projector's darkest image (dark frames).
-PATTERN_KINDS = ("black", "white") + COLORS + ("fringe",)
+#: What a projector can show.  ``black`` is the projector's darkest image (dark frames);
+#: ``gray`` a uniform drive level (the projector calibration's ramp, never pre-compensated).
+PATTERN_KINDS = ("black", "white") + COLORS + ("fringe", "gray")
 
 
 @dataclass(frozen=True)
@@ -58,11 +59,18 @@ class Pattern:
     """Fringe phase offset (the k-th Carré step is k·δ)."""
     azimuth_deg: float | None = None
     """The light azimuth the fringes are projected from."""
+    level: float | None = None
+    """``gray``: the drive level in [0, 1] (8-bit value / 255), shown as it is."""
 
     def __post_init__(self):
         if self.kind not in PATTERN_KINDS:
             raise ValueError(f"unknown pattern {self.kind!r}; expected one of "
                              f"{', '.join(PATTERN_KINDS)}")
+        if self.kind == "gray":
+            if self.level is None or not (0.0 <= float(self.level) <= 1.0):
+                raise ValueError(f"gray pattern: level {self.level!r}; expected 0 <= level <= 1")
+        elif self.level is not None:
+            raise ValueError(f"{self.kind} pattern: takes no level")
         if self.kind == "fringe":
             if self.period_mm is None or not (float(self.period_mm) > 0):
                 raise ValueError(f"fringe pattern: period_mm {self.period_mm!r}; expected > 0")
@@ -70,6 +78,8 @@ class Pattern:
             raise ValueError(f"{self.kind} pattern: takes no period_mm")
 
     def describe(self) -> str:
+        if self.kind == "gray":
+            return f"gray {self.level:g}"
         if self.kind != "fringe":
             return self.kind
         return (f"fringes p={self.period_mm:g} mm phase={math.degrees(self.phase_rad):g}° "
@@ -184,6 +194,13 @@ class Projector(Device):
     kind = "projector"
     #: Sign of the projected phase (SCAN_FORMAT.md §6): "toward_light" or "away_from_light".
     phase_increases: str = "toward_light"
+    #: The measured response (:class:`~acquisition.projector.ProjectorResponse`) the fringes
+    #: are pre-compensated with, in the projector's 8-bit levels; None: none.
+    compensation = None
+
+    def precompensate(self, response) -> None:
+        """Pre-compensate every later fringe pattern with ``response`` (None: stop)."""
+        self.compensation = response
 
     @abc.abstractmethod
     def show(self, pattern: Pattern) -> None:

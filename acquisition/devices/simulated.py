@@ -5,7 +5,11 @@ this module only puts it behind :class:`~.base.Camera`, :class:`~.base.Projector
 and :class:`~.base.RotationStage`:
 
 * the projector records the requested :class:`~.base.Pattern`;
-* the stage records the azimuth (moves are instantaneous and exact);
+* the stage records the azimuth (moves are instantaneous and report the target exactly; a
+  stage *error* — ``Optics.stage_*`` — is the physics of the renderer, which lights the scene
+  from the true azimuth, as a real stage reports its target and sits slightly off it);
+* the projector pre-compensates its fringes with a measured response when told to
+  (:meth:`~.base.Projector.precompensate`), and shows ``gray`` ramp levels as they are;
 * the camera renders the current scene under the recorded pattern at the
   stage's azimuth, with the frame ``key`` the scan sequence passes, which is the
   key :func:`acquisition.simulator.simulate` uses, so a scripted scan of a
@@ -88,8 +92,15 @@ class SimulatedProjector(Projector):
         self.pattern = pattern
         self.shown += 1
 
+    def drive(self, t):
+        """Drive levels of the wanted fringe pattern t ∈ [0, 1] (pre-compensated, if set)."""
+        return t if self.compensation is None else self.compensation.drive(t)
+
     def describe(self) -> dict:
-        return {"driver": self.driver, "phase_increases": self.phase_increases}
+        d = {"driver": self.driver, "phase_increases": self.phase_increases}
+        if self.compensation is not None:
+            d["precompensation"] = self.compensation.to_manifest()
+        return d
 
 
 class SimulatedStage(RotationStage):
@@ -198,8 +209,7 @@ class SimulatedCamera(Camera):
             raise DeviceError(self.name, "the projector has shown nothing yet")
         scene = self.bench.scene
         rig = self.bench.rig_for(scene)
-        light = "dark" if (pattern.kind == "black" or scene == "lens_capped") else \
-            ("fringe" if pattern.kind == "fringe" else pattern.kind)
+        light = "dark" if (pattern.kind == "black" or scene == "lens_capped") else pattern.kind
         az = None
         if light != "dark":
             az = float(self.stage.position_deg())
@@ -211,9 +221,12 @@ class SimulatedCamera(Camera):
         factor = (self._exposure_ms / NOMINAL_EXPOSURE_MS) * self._gain
         base = self.bench.base_gain[scene if scene in self.bench.scenes else "object"]
         rig.gain = base if factor == 1.0 else base * factor
+        comp = getattr(self.projector, "compensation", None)
         img = rig.capture(light, az, pattern.period_mm if light == "fringe" else None,
                           pattern.phase_rad if light == "fringe" else 0.0,
-                          frame_key=tuple(key) if key is not None else ())
+                          frame_key=tuple(key) if key is not None else (),
+                          drive=comp.drive if (comp is not None and light == "fringe") else None,
+                          level=pattern.level if light == "gray" else None)
         self.captures += 1
         if self.delay_s > 0:
             time.sleep(self.delay_s)
@@ -256,24 +269,21 @@ def build_simulated(cfg, *, delay_s: float = 0.0,
         driver talking to an emulated controller).
     """
     from ..errors import ReliefscanError
-    from ..simulator.renderer import SimulatedRig
-    from ..simulator.scan import fringe_periods
-    from ..simulator.targets import TARGETS, background_plane, make_target, plate
+    from ..simulator.scan import fringe_periods, make_scenes
+    from ..simulator.targets import TARGETS, make_target
 
     if cfg.target not in TARGETS:
         raise ReliefscanError(f"unknown simulated target {cfg.target!r}; expected one of "
                               f"{', '.join(TARGETS)}")
     o = cfg.optics
-    surface = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance,
-                          seed=cfg.seed + 7)
-    H, W = surface.height.shape
+    try:
+        surface = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance,
+                              seed=cfg.seed + 7, shape=cfg.image_shape,
+                              tablet_size_mm=cfg.tablet_size_mm)
+    except ValueError as e:
+        raise ReliefscanError(f"simulated rig: {e}") from None
     azimuths = tuple(round(360.0 * k / cfg.n_azimuths, 6) for k in range(cfg.n_azimuths))
-    obj = SimulatedRig(surface, o, seed=cfg.seed)
-    obj.gain = obj.auto_gain(list(azimuths))
-    bg = SimulatedRig(background_plane((H, W), cfg.background_reflectance), o,
-                      seed=cfg.seed + 1, gain=obj.gain)
-    cal = SimulatedRig(plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo), o,
-                       seed=cfg.seed + 2, gain=obj.gain)
+    obj, bg, cal = make_scenes(cfg, surface, list(azimuths))
     max_h = max(float(surface.height.max()), cfg.calibration_height_mm)
     periods = tuple(fringe_periods(cfg, max_h, o.polar_angle_deg)[::-1]) if cfg.fringes else ()
     bench = SimulatedBench({"object": obj, "background": bg, "calibration": cal})

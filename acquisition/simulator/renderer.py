@@ -19,11 +19,14 @@ import numpy as np
 from kernels.brdf import ward_shading
 from kernels.render import cast_shadows
 
+from ..projector import ProjectorResponse
 from .targets import Surface, pixel_grid
 
 # projector primaries' irradiance relative to white (white = the full lamp)
 PRIMARY_IRRADIANCE = {"red": 0.45, "green": 0.55, "blue": 0.35}
 CHANNEL = {"red": 0, "green": 1, "blue": 2}
+SCENES = ("object", "background", "calibration")
+"""What lies under the camera; each is a separate visit of the stage at every azimuth."""
 
 
 @dataclass(frozen=True)
@@ -67,7 +70,85 @@ class Optics:
     projector_levels: int = 256
     """Projector intensity levels (8-bit); 0 = continuous."""
     fringe_black: float = 0.02
-    """Projector black level relative to white (limits fringe contrast)."""
+    """Projector black level b relative to white (limits fringe contrast).  The linear
+    projector (no ``projector_gamma``/``projector_lut``) has it on the fringes only; with a
+    projector response it is the response's R(0), on every pattern."""
+    # --- rig fidelity (issue 13): every effect off by default; see RIG_PROFILES in scan.py
+    projector_gamma: float | None = None
+    """Projector intensity response R(v) = b + (1 − b)·v^γ (unitless γ; real projectors
+    1.8–2.6; b = ``fringe_black``) from the 8-bit drive level v ∈ [0, 1] to irradiance,
+    applied to every projected pattern: fringes, gray, white, and the dark channels of the
+    colours.  None (with no ``projector_lut``): the linear projector."""
+    projector_lut: tuple[float, ...] | None = None
+    """A measured projector response instead: relative irradiance at drive levels evenly
+    spaced over [0, 1], non-decreasing, normalized to white = 1; its first entry is the black
+    level (``fringe_black`` is then unused)."""
+    psf: str = "gaussian"
+    """Camera optics' point spread: ``"gaussian"``, or ``"airy"`` (a diffraction-limited lens,
+    sized by the σ of its best-fitting Gaussian, σ ≈ 0.42 λN)."""
+    psf_sigma_px: float = 0.0
+    """σ of the camera optics' point spread in camera pixels (0 = sharp; real lenses 0.3–1 px),
+    applied to the irradiance image before noise."""
+    stage_zero_offset_deg: float = 0.0
+    """Stage azimuth error common to every position (a mis-set zero), degrees."""
+    stage_offset_sigma_deg: float = 0.0
+    """Std of the stage's repeatable per-position azimuth error, degrees: drawn once per
+    position (seeded by the scan seed and the nominal azimuth), the same at every visit."""
+    stage_repeatability_deg: float = 0.0
+    """Std of the stage's random azimuth error per visit, degrees: drawn anew for each scene
+    (object, background, calibration plate) at each position."""
+    polar_error_deg: float = 0.0
+    """True polar angle minus the nominal ``polar_angle_deg`` (the manifest keeps the nominal),
+    degrees."""
+
+    def __post_init__(self):
+        problems = []
+        if self.projector_gamma is not None and not (0.2 <= float(self.projector_gamma) <= 6.0):
+            problems.append(f"projector_gamma {self.projector_gamma!r}: expected 0.2 <= γ <= 6")
+        if self.projector_lut is not None:
+            if self.projector_gamma is not None:
+                problems.append("give projector_gamma or projector_lut, not both")
+            try:
+                lut = tuple(float(v) for v in self.projector_lut)
+                object.__setattr__(self, "projector_lut", lut)
+                self.projector_response()
+            except (TypeError, ValueError) as e:
+                problems.append(f"projector_lut: {e}")
+        if self.psf not in ("gaussian", "airy"):
+            problems.append(f"psf {self.psf!r}: expected 'gaussian' or 'airy'")
+        if not (0.0 <= float(self.psf_sigma_px) <= 5.0):
+            problems.append(f"psf_sigma_px {self.psf_sigma_px!r}: expected 0 <= σ <= 5 px")
+        for name in ("stage_offset_sigma_deg", "stage_repeatability_deg"):
+            if not float(getattr(self, name)) >= 0:
+                problems.append(f"{name} {getattr(self, name)!r}: expected >= 0")
+        if not (0 < self.polar_angle_deg + self.polar_error_deg < 90):
+            problems.append(f"polar_error_deg {self.polar_error_deg!r}: the true polar angle "
+                            "must stay within (0°, 90°)")
+        if problems:
+            raise ValueError("Optics: " + "; ".join(problems))
+
+    @property
+    def has_projector_response(self) -> bool:
+        return self.projector_gamma is not None or self.projector_lut is not None
+
+    def projector_response(self) -> ProjectorResponse | None:
+        """The projector's response model (None: the linear projector)."""
+        if self.projector_lut is not None:
+            n = len(self.projector_lut)
+            return ProjectorResponse("lut", levels=tuple(np.linspace(0.0, 1.0, n)),
+                                     table=tuple(self.projector_lut))
+        if self.projector_gamma is not None:
+            return ProjectorResponse("gamma", float(self.projector_gamma), float(self.fringe_black))
+        return None
+
+    @property
+    def true_polar_angle_deg(self) -> float:
+        return float(self.polar_angle_deg + self.polar_error_deg)
+
+    @property
+    def has_stage_error(self) -> bool:
+        return bool(self.stage_zero_offset_deg or self.stage_offset_sigma_deg
+                    or self.stage_repeatability_deg)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -93,16 +174,29 @@ class SimulatedRig:
         Exposure gain (linear irradiance → fraction of full scale).  Pass the
         gain of the object scene to calibration scenes so that all frames of a
         scan share one exposure, as on the rig.
+    visit : {"object", "background", "calibration"}
+        Which scene of the scan this is: the stage's random repeatability is drawn per
+        visit (scene) and position.
+    stage_seed : int, optional
+        Seed of the stage's errors (default ``seed``); the scenes of one scan share it, so
+        the repeatable per-position offsets are the same in all of them.
     """
 
-    def __init__(self, scene: Surface, optics: Optics, seed: int = 0, gain: float | None = None):
+    def __init__(self, scene: Surface, optics: Optics, seed: int = 0, gain: float | None = None,
+                 visit: str = "object", stage_seed: int | None = None):
+        if visit not in SCENES:
+            raise ValueError(f"visit {visit!r}: expected one of {', '.join(SCENES)}")
         self.scene = scene
         self.optics = optics
         self.seed = seed
+        self.visit = visit
+        self.stage_seed = seed if stage_seed is None else int(stage_seed)
         H, W = scene.height.shape
         self.shape = (H, W)
         self.x, self.y = pixel_grid(H, W, optics.pixel_pitch_mm)
-        self.tan_theta = np.tan(np.radians(optics.polar_angle_deg))
+        # the rig's true polar angle (the manifest records the nominal one)
+        self.tan_theta = np.tan(np.radians(optics.true_polar_angle_deg))
+        self.response = optics.projector_response()
         fp_rng = np.random.default_rng([seed, 991])
         self.dark = (optics.dark_level
                      + optics.dark_fixed_pattern * fp_rng.standard_normal((H, W))).astype(np.float32)
@@ -111,12 +205,41 @@ class SimulatedRig:
         self.gain = gain if gain is not None else self.auto_gain()
 
     # --- geometry ------------------------------------------------------------------
+    def stage_error_deg(self, azimuth_deg: float) -> float:
+        """True minus nominal azimuth of this visit at a stage position, degrees.
+
+        A common zero offset, plus a repeatable per-position offset (the same for every
+        scene of the scan), plus this visit's random repeatability.
+        """
+        o = self.optics
+        if not o.has_stage_error:
+            return 0.0
+        pos = int(round(float(azimuth_deg) * 1000.0)) % 360000
+        err = float(o.stage_zero_offset_deg)
+        if o.stage_offset_sigma_deg:
+            err += o.stage_offset_sigma_deg * float(
+                np.random.default_rng([self.stage_seed, 5107, pos]).standard_normal())
+        if o.stage_repeatability_deg:
+            err += o.stage_repeatability_deg * float(np.random.default_rng(
+                [self.stage_seed, 5108, SCENES.index(self.visit), pos]).standard_normal())
+        return err
+
+    def true_azimuth_deg(self, azimuth_deg: float) -> float:
+        """The azimuth the projector really has when the stage is sent to ``azimuth_deg``."""
+        return float(azimuth_deg) + self.stage_error_deg(azimuth_deg)
+
     def _azimuth_terms(self, azimuth_deg: float) -> dict:
-        """Per-azimuth shading, visibility, beam irradiance and fringe coordinate (cached)."""
+        """Per-azimuth shading, visibility, beam irradiance and fringe coordinate (cached).
+
+        ``azimuth_deg`` is the nominal azimuth (the stage's target); the geometry is the
+        true one (stage error, true polar angle).
+        """
         if self._cache_az == azimuth_deg:
             return self._cache
         o, s = self.optics, self.scene
-        L = light_direction(o.polar_angle_deg, azimuth_deg)
+        nominal = azimuth_deg
+        azimuth_deg = self.true_azimuth_deg(nominal)
+        L = light_direction(o.true_polar_angle_deg, azimuth_deg)
         u = np.array([np.cos(np.radians(azimuth_deg)), np.sin(np.radians(azimuth_deg))])
         n = s.normals.astype(np.float64)
         vis = cast_shadows(s.height, o.pixel_pitch_mm, L) if o.shadows else np.ones(self.shape, bool)
@@ -136,7 +259,7 @@ class SimulatedRig:
             # fringe coordinate along u on the reference plane, mm
             "s": bx * u[0] + by * u[1],
         }
-        self._cache_az, self._cache = azimuth_deg, terms
+        self._cache_az, self._cache = nominal, terms
         return terms
 
     def _beam_irradiance(self, bx, by, azimuth_deg):
@@ -151,8 +274,14 @@ class SimulatedRig:
         return 1.0 - o.nonuniformity * r2
 
     # --- light patterns ------------------------------------------------------------
-    def _fringe_pattern(self, s: np.ndarray, period_mm: float, phase_rad: float) -> np.ndarray:
-        """Projected 1-D sinusoid at fringe coordinate s: pixelated, quantized, blurred."""
+    def _fringe_pattern(self, s: np.ndarray, period_mm: float, phase_rad: float,
+                        drive=None) -> np.ndarray:
+        """Projected 1-D sinusoid at fringe coordinate s: pixelated, quantized, blurred.
+
+        ``drive`` (the projector driver's pre-compensation) maps the wanted pattern
+        t ∈ [0, 1] to the drive level before quantization; with a projector response the
+        drive levels then pass through it (per projector pixel, before the defocus).
+        """
         o = self.optics
         lo, hi = float(s.min()), float(s.max())
         pad = 4 * o.projector_blur_mm + o.projector_pixel_mm + 1e-3
@@ -163,21 +292,39 @@ class SimulatedRig:
         if o.projector_pixel_mm > 0:
             sc = (np.floor(grid / o.projector_pixel_mm) + 0.5) * o.projector_pixel_mm
         pat = 0.5 * (1.0 + np.cos(2 * np.pi * sc / period_mm + phase_rad))
+        if drive is not None:
+            pat = np.asarray(drive(pat), dtype=np.float64)
         if o.projector_levels:
             q = o.projector_levels - 1
             pat = np.round(pat * q) / q
+        if self.response is not None:
+            pat = self.response.irradiance(pat)
         if o.projector_blur_mm > 0:
             half = int(np.ceil(4 * o.projector_blur_mm / step))
             k = np.exp(-0.5 * (np.arange(-half, half + 1) * step / o.projector_blur_mm) ** 2)
             pat = np.convolve(np.pad(pat, half, mode="edge"), k / k.sum(), mode="valid")
-        pat = o.fringe_black + (1.0 - o.fringe_black) * pat
+        if self.response is None:
+            pat = o.fringe_black + (1.0 - o.fringe_black) * pat
         return np.interp(s, grid, pat)
 
-    def irradiance(self, light: str, azimuth_deg: float | None = None, period_mm: float | None = None,
-                   phase_rad: float = 0.0) -> np.ndarray:
-        """Noise-free linear image (before gain) for a projector setting.
+    def _drive_irradiance(self, level: float) -> float:
+        """Relative irradiance of a uniform drive level (quantized to the projector's levels)."""
+        o = self.optics
+        v = float(np.clip(level, 0.0, 1.0))
+        if o.projector_levels:
+            v = round(v * (o.projector_levels - 1)) / (o.projector_levels - 1)
+        if self.response is not None:
+            return float(self.response.irradiance(v))
+        return o.fringe_black + (1.0 - o.fringe_black) * v
 
-        light: ``dark`` | ``white`` | ``red`` | ``green`` | ``blue`` | ``fringe``.
+    def irradiance(self, light: str, azimuth_deg: float | None = None, period_mm: float | None = None,
+                   phase_rad: float = 0.0, *, drive=None, level: float | None = None) -> np.ndarray:
+        """Noise-free linear image (before gain and camera optics) for a projector setting.
+
+        light: ``dark`` | ``white`` | ``red`` | ``green`` | ``blue`` | ``fringe`` | ``gray``
+        (a uniform drive ``level`` in [0, 1]).  ``dark`` is no light at all (lens capped or
+        lamp off).  ``drive``: the projector's pre-compensation of fringes (see
+        :meth:`_fringe_pattern`).
         """
         if light == "dark":
             return np.zeros(self.shape)
@@ -186,12 +333,22 @@ class SimulatedRig:
         if light in CHANNEL:
             refl = s.albedo * s.tint[..., CHANNEL[light]]
             img = PRIMARY_IRRADIANCE[light] * t["beam"] * (refl * t["diffuse_cos"] + t["spec"])
+            if self.response is not None:  # the other two primaries at their black level
+                b = float(self.response.irradiance(0.0))
+                for c, k in CHANNEL.items():
+                    if c != light:
+                        img = img + b * PRIMARY_IRRADIANCE[c] * t["beam"] * (
+                            s.albedo * s.tint[..., k] * t["diffuse_cos"] + t["spec"])
             return img
         img = t["beam"] * (s.albedo * t["diffuse_cos"] + t["spec"])
         if light == "white":
-            return img
+            return img if self.response is None else img * float(self.response.irradiance(1.0))
         if light == "fringe":
-            return img * self._fringe_pattern(t["s"], float(period_mm), phase_rad)
+            return img * self._fringe_pattern(t["s"], float(period_mm), phase_rad, drive)
+        if light == "gray":
+            if level is None:
+                raise ValueError("gray light needs a drive level")
+            return img * self._drive_irradiance(level)
         raise ValueError(f"unknown light setting {light!r}")
 
     def auto_gain(self, azimuths=None) -> float:
@@ -203,6 +360,13 @@ class SimulatedRig:
         return (o.exposure_target - o.dark_level) / max(peak, 1e-6)
 
     # --- camera --------------------------------------------------------------------
+    def camera_optics(self, linear: np.ndarray) -> np.ndarray:
+        """The camera lens's point spread applied to an irradiance image (``psf_sigma_px``)."""
+        o = self.optics
+        if o.psf_sigma_px <= 0:
+            return linear
+        return apply_psf(linear, o.psf, o.psf_sigma_px)
+
     def expose(self, linear: np.ndarray, frame_key) -> np.ndarray:
         """Camera: gain, flicker, offset, noise (averaged), response, quantization → uint."""
         o = self.optics
@@ -222,9 +386,79 @@ class SimulatedRig:
         return counts.astype(dtype)
 
     def capture(self, light: str, azimuth_deg: float | None = None, period_mm: float | None = None,
-                phase_rad: float = 0.0, frame_key=()) -> np.ndarray:
-        """One recorded frame for a projector setting (see :meth:`irradiance`)."""
-        return self.expose(self.irradiance(light, azimuth_deg, period_mm, phase_rad), frame_key)
+                phase_rad: float = 0.0, frame_key=(), *, drive=None,
+                level: float | None = None) -> np.ndarray:
+        """One recorded frame for a projector setting (see :meth:`irradiance`): the irradiance
+        through the camera optics, then the sensor (:meth:`expose`)."""
+        img = self.irradiance(light, azimuth_deg, period_mm, phase_rad, drive=drive, level=level)
+        if light != "dark":
+            img = self.camera_optics(img)
+        return self.expose(img, frame_key)
+
+    def truth(self, azimuths) -> dict:
+        """The rig's true geometry at ``azimuths`` (nominal, degrees), for truth/result.json."""
+        return {"visit": self.visit,
+                "azimuths_true_deg": [self.true_azimuth_deg(a) for a in azimuths],
+                "polar_angle_true_deg": self.optics.true_polar_angle_deg}
+
+
+# --- camera optics ----------------------------------------------------------------------
+
+AIRY_SIGMA_PER_LAMBDA_N = 0.42
+"""σ of the Gaussian that best fits an Airy pattern, in units of λN (wavelength × f-number)."""
+
+
+def _gaussian_taps(sigma_px: float) -> np.ndarray:
+    """1-D Gaussian integrated over each pixel (exact flux: the taps sum to 1)."""
+    from scipy.special import erf
+    r = int(np.ceil(4.0 * sigma_px)) + 1
+    edges = (np.arange(-r, r + 2) - 0.5) / (np.sqrt(2.0) * sigma_px)
+    taps = 0.5 * np.diff(erf(edges))
+    return taps / taps.sum()
+
+
+def airy_intensity(r_px, sigma_px: float) -> np.ndarray:
+    """Airy pattern [2 J1(v)/v]² (peak 1) at radius r (px), v = π r / (λN), λN = σ / 0.42."""
+    from scipy.special import j1
+    v = np.pi * np.asarray(r_px, dtype=np.float64) * AIRY_SIGMA_PER_LAMBDA_N / sigma_px
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = np.where(v > 1e-8, (2.0 * j1(v) / np.where(v > 1e-8, v, 1.0)) ** 2, 1.0)
+    return out
+
+
+def psf_kernel(kind: str, sigma_px: float, supersample: int = 9) -> np.ndarray:
+    """The camera's point spread integrated over camera pixels: (2R+1, 2R+1), sum 1.
+
+    ``gaussian``: the product of two pixel-integrated 1-D Gaussians.  ``airy``: the Airy
+    pattern (sized so that its best-fitting Gaussian has ``sigma_px``) averaged over
+    ``supersample``² points per pixel, out to its third dark ring, renormalized (the rings
+    beyond hold ~2 % of the flux).
+    """
+    if kind == "gaussian":
+        g = _gaussian_taps(sigma_px)
+        return np.outer(g, g)
+    if kind != "airy":
+        raise ValueError(f"psf {kind!r}: expected 'gaussian' or 'airy'")
+    lam_n = sigma_px / AIRY_SIGMA_PER_LAMBDA_N
+    r = int(np.ceil(3.24 * lam_n)) + 1  # third zero of J1 at v = 10.17 → r = 3.24 λN
+    sub = (np.arange(supersample) + 0.5) / supersample - 0.5
+    c = np.arange(-r, r + 1)
+    fine = (c[:, None] + sub[None, :]).reshape(-1)
+    xx, yy = np.meshgrid(fine, fine)
+    k = airy_intensity(np.hypot(xx, yy), sigma_px)
+    k = k.reshape(2 * r + 1, supersample, 2 * r + 1, supersample).mean(axis=(1, 3))
+    return k / k.sum()
+
+
+def apply_psf(img: np.ndarray, kind: str, sigma_px: float) -> np.ndarray:
+    """Convolve an (H, W) image with :func:`psf_kernel` (edges: nearest pixel repeated)."""
+    from scipy import ndimage
+    img = np.asarray(img, dtype=np.float64)
+    if kind == "gaussian":
+        g = _gaussian_taps(sigma_px)
+        out = ndimage.correlate1d(img, g, axis=0, mode="nearest")
+        return ndimage.correlate1d(out, g, axis=1, mode="nearest")
+    return ndimage.convolve(img, psf_kernel(kind, sigma_px), mode="nearest")
 
 
 def _key_ints(key) -> list[int]:

@@ -21,6 +21,22 @@ from .targets import TARGETS, background_plane, make_target, plate
 
 ProgressFn = Callable[[int, int, str], None]
 
+RIG_PROFILES: dict[str, dict] = {
+    "ideal": {},
+    "realistic": {
+        "projector_gamma": 2.2,  # a typical uncorrected digital projector
+        "fringe_black": 0.02,  # 2 % black level, on every pattern with the response on
+        "psf": "gaussian",
+        "psf_sigma_px": 0.7,  # a good lens at f/8 or so on a few-µm pixel
+        "stage_offset_sigma_deg": 0.2,  # repeatable per-position error of a small stage
+        "stage_repeatability_deg": 0.02,  # random per visit
+        "polar_error_deg": 0.5,  # the projector mounted half a degree off its nominal θ
+    },
+}
+"""Rig profiles: Optics settings on top of the defaults.  ``ideal`` is the paper's rig as
+the simulator has always rendered it; ``realistic`` adds what real rigs add (issue 13):
+a projector response, camera optics, stage error and a polar angle off the nominal."""
+
 
 @dataclass(frozen=True)
 class SimulationConfig:
@@ -59,6 +75,14 @@ class SimulationConfig:
     """Tablet (width along x, height along y) in mm; None = 24 × 16 (tablet target only)."""
     optics: Optics = field(default_factory=Optics)
     """Rig and camera effects."""
+    rig_profile: str = "ideal"
+    """The profile (``RIG_PROFILES``) the optics were built from: a record (``quick_config``
+    and ``--rig-profile`` apply it; the optics fields say what was rendered)."""
+
+    def __post_init__(self):
+        if self.rig_profile not in RIG_PROFILES:
+            raise ValueError(f"rig_profile {self.rig_profile!r}: expected one of "
+                             f"{', '.join(RIG_PROFILES)}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -112,13 +136,7 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
         raise ReliefscanError(f"simulation config: {e}") from None
     H, W = surface.height.shape
     azimuths = [round(360.0 * k / cfg.n_azimuths, 6) for k in range(cfg.n_azimuths)]
-    rig = SimulatedRig(surface, o, seed=cfg.seed)
-    rig.gain = rig.auto_gain(azimuths)
-    rig.azimuths_used = azimuths
-    bg = SimulatedRig(background_plane((H, W), cfg.background_reflectance), o, seed=cfg.seed + 1,
-                      gain=rig.gain)
-    cal = SimulatedRig(plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo), o,
-                       seed=cfg.seed + 2, gain=rig.gain)
+    rig, bg, cal = make_scenes(cfg, surface, azimuths)
     max_h = max(float(surface.height.max()), cfg.calibration_height_mm)
     periods = fringe_periods(cfg, max_h, o.polar_angle_deg)[::-1] if cfg.fringes else []
     step = np.radians(cfg.true_step_deg if cfg.true_step_deg is not None else cfg.nominal_step_deg)
@@ -179,7 +197,8 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
                     progress(i + 1, len(plan), role)
             if pending is not None:
                 pending.result()
-        _write_truth(tmp / "truth", surface, cfg, rig, periods, time.perf_counter() - t0)
+        _write_truth(tmp / "truth", surface, cfg, (rig, bg, cal), periods,
+                     time.perf_counter() - t0)
         if scan_dir.exists():
             shutil.rmtree(scan_dir)
         tmp.rename(scan_dir)
@@ -189,8 +208,46 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
     return scan_dir
 
 
-def _write_truth(folder: Path, s, cfg: SimulationConfig, rig: SimulatedRig, periods, seconds):
+def make_scenes(cfg: SimulationConfig, surface, azimuths) -> tuple[SimulatedRig, ...]:
+    """The object, background and calibration-plate rigs of a scan, one exposure, one stage."""
+    o = cfg.optics
+    H, W = surface.height.shape
+    rig = SimulatedRig(surface, o, seed=cfg.seed, visit="object", stage_seed=cfg.seed)
+    rig.gain = rig.auto_gain(azimuths)
+    rig.azimuths_used = list(azimuths)
+    bg = SimulatedRig(background_plane((H, W), cfg.background_reflectance), o, seed=cfg.seed + 1,
+                      gain=rig.gain, visit="background", stage_seed=cfg.seed)
+    cal = SimulatedRig(plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo), o,
+                       seed=cfg.seed + 2, gain=rig.gain, visit="calibration", stage_seed=cfg.seed)
+    return rig, bg, cal
+
+
+def rig_truth(cfg: SimulationConfig, scenes, azimuths) -> dict:
+    """The true rig behind a simulated scan: what the manifest's nominal geometry misses."""
+    o = cfg.optics
+    resp = o.projector_response()
+    per_visit = {r.visit: r.truth(azimuths)["azimuths_true_deg"] for r in scenes}
+    return {
+        "profile": cfg.rig_profile,
+        "polar_angle_nominal_deg": o.polar_angle_deg,
+        "polar_angle_true_deg": o.true_polar_angle_deg,
+        "azimuths_nominal_deg": list(azimuths),
+        "azimuths_true_deg": per_visit,
+        "note": ("azimuths_true_deg per visit of the stage (object session, background with "
+                 "the reference plane, calibration plate); the manifest keeps the nominal "
+                 "geometry"),
+        "projector_response": resp.to_manifest() if resp is not None else
+        {"type": "linear", "black_level_fringes_only": o.fringe_black},
+        "projector_harmonic_ratio": {"B2/B1": resp.harmonic_ratio(2), "B3/B1":
+                                     resp.harmonic_ratio(3)} if resp is not None else None,
+        "camera_psf": {"kind": o.psf, "sigma_px": o.psf_sigma_px} if o.psf_sigma_px > 0
+        else None,
+    }
+
+
+def _write_truth(folder: Path, s, cfg: SimulationConfig, scenes, periods, seconds):
     folder.mkdir(parents=True, exist_ok=True)
+    rig = scenes[0]
     mask = np.ones(s.height.shape, bool)
     result = {
         "kind": "truth",
@@ -204,6 +261,7 @@ def _write_truth(folder: Path, s, cfg: SimulationConfig, rig: SimulatedRig, peri
         "object": s.info,
         "exposure_gain": rig.gain,
         "fringe_periods_mm": periods,
+        "rig": rig_truth(cfg, scenes, rig.azimuths_used),
         "simulation": cfg.to_dict(),
         "timings_s": {"simulate": seconds},
     }
@@ -218,11 +276,21 @@ def _write_truth(folder: Path, s, cfg: SimulationConfig, rig: SimulatedRig, peri
     write_png(folder / "color.png", encode_unit(s.albedo[..., None] * s.tint))
 
 
-def quick_config(target: str, pitch_mm: float | None = None, **overrides) -> SimulationConfig:
-    """A config for a target with an optional pitch and overrides of SimulationConfig/Optics fields."""
+def profile_optics(profile: str = "ideal", **overrides) -> Optics:
+    """The Optics of a rig profile (``RIG_PROFILES``) with field overrides on top."""
+    if profile not in RIG_PROFILES:
+        raise ValueError(f"rig profile {profile!r}: expected one of {', '.join(RIG_PROFILES)}")
+    return Optics(**{**RIG_PROFILES[profile], **overrides})
+
+
+def quick_config(target: str, pitch_mm: float | None = None, *, profile: str = "ideal",
+                 **overrides) -> SimulationConfig:
+    """A config for a target with an optional pitch, a rig profile (``RIG_PROFILES``) and
+    overrides of SimulationConfig/Optics fields (applied over the profile)."""
     optics_fields = set(Optics.__dataclass_fields__)
     o_over = {k: v for k, v in overrides.items() if k in optics_fields}
     c_over = {k: v for k, v in overrides.items() if k not in optics_fields}
     if pitch_mm is not None:
         o_over["pixel_pitch_mm"] = pitch_mm
-    return replace(SimulationConfig(target=target, **c_over), optics=replace(Optics(), **o_over))
+    return replace(SimulationConfig(target=target, rig_profile=profile, **c_over),
+                   optics=profile_optics(profile, **o_over))
