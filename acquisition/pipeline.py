@@ -30,6 +30,7 @@ from . import __version__
 from .corrections import CorrectionConfig, Corrector, release_freed_memory as _release_freed_memory
 from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
+from .geometry import LightGeometryConfig, light_geometry as _light_geometry
 from .imageio import write_json_atomic, write_png
 from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
@@ -114,6 +115,7 @@ class ReconstructConfig:
     structured: StructuredLightConfig = field(default_factory=StructuredLightConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     outputs: OutputConfig = field(default_factory=OutputConfig)
+    light_geometry: LightGeometryConfig = field(default_factory=LightGeometryConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -285,6 +287,8 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
 
     sl = None
     sl_report = None
+    warnings: list[str] = []
+    lights_source = "nominal"
     if run_sl:
         t = time.perf_counter()
 
@@ -292,11 +296,22 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
             images[k] = merge_fringe_means(images[k], means, scan.geometry.azimuths_deg[k],
                                            fringe_stats)
 
+        lgc = config.light_geometry
         sl = structured_light(scan, corrector, config.structured, calibration, progress,
-                              on_azimuth=on_azimuth if share else None)
+                              on_azimuth=on_azimuth if share else None,
+                              light_geometry=lgc if lgc.measure else None)
         timings["structured_light"] = time.perf_counter() - t
         _release_freed_memory()
         sl_report = _structured_report(sl)
+        if sl.reference_directions:  # the true light directions, from the scan itself
+            geo = _light_geometry(list(sl.reference_directions), scan.geometry.polar_angle_deg,
+                                  sl.calibration, sl.calibration_source, scan.phase_increases,
+                                  lgc)
+            sl_report["light_geometry"] = geo.to_json()
+            warnings += list(geo.warnings)
+            if lgc.use_measured:
+                lights = geo.light_directions()
+                lights_source = "measured"
         rr.depth("structured_light/height", sl.height)
         rr.segmentation("structured_light/agreement", sl.n_agree)
     if rr.enabled:
@@ -325,6 +340,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         "residual_rms_median": float(np.median(lam.residual_rms[valid])),
         "fringe_means_used": len(fringe_stats),
         "fringe_means": fringe_stats,
+        "light_directions": {"source": lights_source, "L": np.asarray(lights).tolist()},
     }
     normals_ps, albedo = lam.normals, lam.albedo
     rr.normals("photometric/lambertian/normals", lam.normals, valid)
@@ -385,6 +401,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         "structured_light": sl_report,
         "fusion": fusion_report,
         "outputs": _output_names(sl is not None, height is not None, color is not None, config.outputs),
+        "warnings": warnings,
         "timings_s": timings,
     }
     rec = Reconstruction(normals_final, albedo, mask, result, out,

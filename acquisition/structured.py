@@ -59,6 +59,7 @@ class StructuredLightResult:
     per_azimuth: list  # dicts of statistics
     calibration: Calibration | None
     calibration_source: str  # "scan" | "file" | "file+maps" | "geometry"
+    reference_directions: tuple = ()  # AzimuthEstimate per azimuth (acquisition.geometry)
 
 
 def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, periods,
@@ -161,12 +162,19 @@ def structured_light(scan: Scan, corrector: Corrector,
                      config: StructuredLightConfig = StructuredLightConfig(),
                      calibration: Calibration | None = None,
                      progress: ProgressFn | None = None,
-                     on_azimuth: Callable[[int, list], None] | None = None) -> StructuredLightResult:
+                     on_azimuth: Callable[[int, list], None] | None = None,
+                     light_geometry=None) -> StructuredLightResult:
     """Per-azimuth heights and the selected structured-light height of a scan.
 
     ``on_azimuth(k, means)`` receives, after azimuth k, its object frames' fringe means
     as (period, mean (H, W), step) — the photometric stage averages them in.
+    ``light_geometry`` (a :class:`~acquisition.geometry.LightGeometryConfig`, optional):
+    measure each azimuth's true φ and fringe period from its reference-plane phase
+    (``reference_directions``); the geometric phase-to-height fallback then uses the
+    measured period.
     """
+    from .geometry import measure_azimuth
+    directions = []
     g = scan.geometry
     periods = scan.periods("fringe")
     if not scan.has("reference_fringe"):
@@ -196,6 +204,9 @@ def structured_light(scan: Scan, corrector: Corrector,
             ref, steps = calibration.maps.reference_phases(a)
         else:
             ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
+        if light_geometry is not None and light_geometry.measure:
+            directions.append(measure_azimuth(ref, periods, g.pixel_pitch_mm,
+                                              scan.phase_increases, a, light_geometry.stride))
         means: list | None = [] if on_azimuth is not None else None
         obj, mods, _ = _azimuth_phase(scan, corrector, "fringe", a, periods, steps, means)
         if on_azimuth is not None:
@@ -207,8 +218,10 @@ def structured_light(scan: Scan, corrector: Corrector,
             c = own[-1].height_per_radian_mm
         elif calibration is not None:
             c = calibration.constant(a)
-        else:
-            c = geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases)
+        else:  # the nominal θ, and the finest period as measured on the reference plane
+            d = directions[-1] if directions else None
+            p_fine = periods[-1] * d.period_scale if d is not None else periods[-1]
+            c = geometric_height_per_radian(p_fine, g.polar_angle_deg, scan.phase_increases)
         mod = np.nan_to_num(mods[-1], nan=0.0)
         lit = mod >= config.min_modulation
         h = np.where(lit, c * un.unwrapped, np.nan).astype(np.float32)
@@ -229,7 +242,8 @@ def structured_light(scan: Scan, corrector: Corrector,
     sel = select_height(heights, weights, min_agree=config.min_agree,
                         tolerance_mm=config.tolerance_mm,
                         min_relative_modulation=config.min_relative_modulation)
-    return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, stats, calibration, source)
+    return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, stats, calibration, source,
+                                 tuple(directions) if all(directions) else ())
 
 
 def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, path,

@@ -160,11 +160,15 @@ def cmd_simulate(args) -> int:
 def cmd_reconstruct(args) -> int:
     from acquisition.pipeline import FusionConfig, ReconstructConfig, PhotometricConfig, reconstruct
     from acquisition.corrections import CorrectionConfig
+    from acquisition.geometry import LightGeometryConfig
     cfg = ReconstructConfig(
         corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma),
         photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction, model=args.model,
                                       ward_mode=args.ward_mode),
-        fusion=FusionConfig(method=args.fusion))
+        fusion=FusionConfig(method=args.fusion),
+        light_geometry=LightGeometryConfig(use_measured=args.light_geometry == "measured",
+                                           azimuth_tolerance_deg=args.azimuth_tolerance,
+                                           polar_tolerance_deg=args.polar_tolerance))
     from acquisition.calibration import load_calibration
     from acquisition.scanformat import load_scan
     scan = load_scan(args.scan)  # validate before the (slow) runtime start
@@ -180,6 +184,8 @@ def cmd_reconstruct(args) -> int:
     finally:
         prog.close()
         _finish_recording(args, recorder, ok)
+    for w in rec.result.get("warnings", ()):  # e.g. the light geometry measured off the manifest's
+        print(f"reliefscan: warning: {w}", file=sys.stderr)
     if not args.quiet:
         r = rec.result
         p = r["photometric"]
@@ -488,6 +494,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--calibration", type=Path, default=None,
                    help="phase-to-height calibration from `reliefscan calibrate` (default: the "
                         "scan's own calibration frames, else the nominal geometry)")
+    r.add_argument("--light-geometry", choices=["measured", "nominal"], default="measured",
+                   help="light directions of photometric stereo: measured from the scan "
+                        "(azimuths from the reference-plane fringes, the polar angle from the "
+                        "calibration constants; default) or the manifest's nominal ones")
+    r.add_argument("--azimuth-tolerance", type=float, default=0.1, metavar="DEG",
+                   help="warn when a measured azimuth differs from the manifest's by more "
+                        "(default 0.1°)")
+    r.add_argument("--polar-tolerance", type=float, default=0.2, metavar="DEG",
+                   help="warn when the measured polar angle differs from the manifest's by "
+                        "more (default 0.2°)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     _recording_args(r)
     r.set_defaults(func=cmd_reconstruct)
