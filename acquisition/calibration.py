@@ -14,6 +14,12 @@ flat-field.  They depend on the rig alone (projector, lens, background), so a la
 measures them once; a reconstruction with them reads neither the scan's
 reference-plane nor its background frames.  The maps are ``.npy`` files in a folder
 beside the JSON, named in its ``maps`` entry.
+
+The projector's intensity response (``reliefscan calibrate-projector``, a gray ramp on the
+white background) is stored as a :class:`ProjectorCalibration` file
+(``reliefscan-projector-calibration``); a rig calibration carries it too, as its optional
+``projector`` entry, when the scan it was measured from records one
+(:func:`load_projector_response` reads either file).
 """
 
 from __future__ import annotations
@@ -26,8 +32,10 @@ import numpy as np
 
 from .errors import ReliefscanError
 from .imageio import write_json_atomic
+from .projector import ProjectorResponse
 
 CALIBRATION_FORMAT = "reliefscan-calibration"
+PROJECTOR_CALIBRATION_FORMAT = "reliefscan-projector-calibration"
 
 
 class CalibrationError(ReliefscanError):
@@ -59,6 +67,8 @@ class Calibration:
     source_scan: str = ""
     maps: "RigMaps | None" = field(default=None, compare=False)
     """The rig's reference phases and flat-fields, when saved with the calibration."""
+    projector: ProjectorResponse | None = None
+    """The projector's measured response, when the calibration scan's manifest records one."""
 
     def constant(self, azimuth_deg: float) -> float:
         for a in self.azimuths:
@@ -85,10 +95,12 @@ class Calibration:
             raise CalibrationError(f"{where}: calibration does not fit this scan: " + "; ".join(problems))
 
     def to_json(self) -> dict:
-        d = {k: v for k, v in asdict(self).items() if k != "maps"}
+        d = {k: v for k, v in asdict(self).items() if k not in ("maps", "projector")}
         d["azimuths"] = [asdict(a) for a in self.azimuths]
         if self.maps is not None:
             d["maps"] = self.maps.to_json()
+        if self.projector is not None:
+            d["projector"] = {"response": self.projector.to_manifest()}
         return {"format": CALIBRATION_FORMAT, "format_version": 1, **d}
 
     def save(self, path: str | Path) -> Path:
@@ -110,14 +122,94 @@ def load_calibration(path: str | Path) -> Calibration:
     try:
         az = tuple(AzimuthCalibration(**a) for a in d["azimuths"])
         maps = RigMaps.from_json(d["maps"], path) if d.get("maps") is not None else None
+        projector = (ProjectorResponse.from_manifest(d["projector"]["response"],
+                                                     "projector.response")
+                     if d.get("projector") is not None else None)
         return Calibration(polar_angle_deg=float(d["polar_angle_deg"]),
                            pixel_pitch_mm=float(d["pixel_pitch_mm"]),
                            finest_period_mm=float(d["finest_period_mm"]),
                            phase_increases=str(d["phase_increases"]),
                            known_height_mm=float(d["known_height_mm"]), azimuths=az,
-                           source_scan=str(d.get("source_scan", "")), maps=maps)
+                           source_scan=str(d.get("source_scan", "")), maps=maps,
+                           projector=projector)
     except (KeyError, TypeError, ValueError) as e:
         raise CalibrationError(f"{path}: malformed calibration ({type(e).__name__}: {e})") from None
+
+
+@dataclass(frozen=True)
+class ProjectorCalibration:
+    """A projector's response measured from a gray ramp on the white background.
+
+    ``levels`` are the drive levels shown, ``signal`` the linear camera signal there
+    (dark-subtracted, relative to the white level); ``response`` is the fit of
+    :func:`~acquisition.projector.fit_projector_response`, ``residual_rms`` its RMS residual.
+    """
+
+    response: ProjectorResponse
+    residual_rms: float
+    levels: tuple[float, ...]
+    signal: tuple[float, ...]
+    azimuth_deg: float
+    pixels: int
+    rig: str = ""
+    date: str = ""
+
+    def to_json(self) -> dict:
+        return {"format": PROJECTOR_CALIBRATION_FORMAT, "format_version": 1,
+                "response": self.response.to_manifest(), "residual_rms": self.residual_rms,
+                "ramp": {"levels": list(self.levels), "signal": list(self.signal),
+                         "azimuth_deg": self.azimuth_deg, "pixels": self.pixels},
+                "rig": self.rig, "date": self.date}
+
+    def save(self, path: str | Path) -> Path:
+        return write_json_atomic(Path(path), self.to_json())
+
+
+def load_projector_calibration(path: str | Path) -> ProjectorCalibration:
+    """Read a ``reliefscan calibrate-projector`` file."""
+    path = Path(path)
+    d = _read_json(path)
+    if not isinstance(d, dict) or d.get("format") != PROJECTOR_CALIBRATION_FORMAT:
+        raise CalibrationError(f"{path}: format: expected {PROJECTOR_CALIBRATION_FORMAT!r}")
+    if d.get("format_version") != 1:
+        raise CalibrationError(f"{path}: format_version: expected 1, found {d.get('format_version')!r}")
+    try:
+        ramp = d["ramp"]
+        return ProjectorCalibration(
+            response=ProjectorResponse.from_manifest(d["response"], "response"),
+            residual_rms=float(d["residual_rms"]), levels=tuple(map(float, ramp["levels"])),
+            signal=tuple(map(float, ramp["signal"])), azimuth_deg=float(ramp["azimuth_deg"]),
+            pixels=int(ramp["pixels"]), rig=str(d.get("rig", "")), date=str(d.get("date", "")))
+    except (KeyError, TypeError, ValueError) as e:
+        raise CalibrationError(f"{path}: malformed projector calibration "
+                               f"({type(e).__name__}: {e})") from None
+
+
+def load_projector_response(path: str | Path) -> ProjectorResponse:
+    """The projector response in a projector calibration, or in a rig calibration's
+    ``projector`` entry."""
+    path = Path(path)
+    d = _read_json(path)
+    fmt = d.get("format") if isinstance(d, dict) else None
+    if fmt == PROJECTOR_CALIBRATION_FORMAT:
+        return load_projector_calibration(path).response
+    if fmt == CALIBRATION_FORMAT:
+        cal = load_calibration(path)
+        if cal.projector is None:
+            raise CalibrationError(f"{path}: this rig calibration has no projector response "
+                                   "(run reliefscan calibrate-projector)")
+        return cal.projector
+    raise CalibrationError(f"{path}: format: expected {PROJECTOR_CALIBRATION_FORMAT!r} or "
+                           f"{CALIBRATION_FORMAT!r}")
+
+
+def _read_json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CalibrationError(f"{path}: calibration file not found") from None
+    except json.JSONDecodeError as e:
+        raise CalibrationError(f"{path}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
 
 
 def _same_azimuth(a: float, b: float) -> bool:

@@ -37,12 +37,13 @@ import numpy as np
 
 from .errors import ImageFileError, ScanFormatError
 from .imageio import read_header, read_image, write_json_atomic, write_png, write_tiff
+from .projector import ProjectorResponse
 
 __all__ = [
     "FORMAT", "FORMAT_VERSION", "MANIFEST_NAME", "PARTIAL_NAME", "ROLES", "PER_AZIMUTH_ROLES",
     "FRINGE_ROLES", "COLOR_ROLES", "BACKGROUND_COLOR_ROLES", "BIT_DEPTHS", "CARRE_STEPS",
     "Geometry", "Response", "Camera", "Frame", "Scan", "ScanWriter",
-    "load_scan", "manifest_problems", "schema",
+    "load_scan", "manifest_problems", "schema", "projector_section",
 ]
 
 FORMAT = "reliefscan-scan"
@@ -68,7 +69,7 @@ AZIMUTH_TOL_DEG = 1e-6
 PERIOD_TOL_MM = 1e-6
 
 _SECTION_ORDER = ("format", "format_version", "geometry", "camera", "background", "fringes",
-                  "calibration_object", "metadata", "frames")
+                  "calibration_object", "projector", "metadata", "frames")
 _SHOW_MAX = 6  # items listed in one message before "... and N more"
 
 
@@ -470,6 +471,7 @@ class _Checked:
     geometry: Geometry | None = None
     camera: Camera | None = None
     frames: list[Frame] = field(default_factory=list)
+    projector: "ProjectorResponse | None" = None
 
 
 def _frame_label(manifest: Any, i: int) -> str:
@@ -663,6 +665,14 @@ def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _
             response = Response(r["type"], r.get("gamma"), None)
         if response is not None:
             out.camera = Camera(int(c["bit_depth"]), response, int(c.get("exposures_averaged", 1)))
+
+    # projector (optional): its response's rules beyond the schema (a LUT's order)
+    pr = manifest.get("projector")
+    if isinstance(pr, dict) and _clean(bad, ("projector",)):
+        try:
+            out.projector = ProjectorResponse.from_manifest(pr["response"])
+        except ValueError as e:
+            problems.append(str(e))
 
     frames = manifest.get("frames")
     if isinstance(frames, list):
@@ -1004,7 +1014,8 @@ def load_scan(path: str | os.PathLike) -> "Scan":
     problems = duplicates + checked.problems
     if problems:
         raise ScanFormatError(folder, problems)
-    return Scan(folder, manifest, checked.geometry, checked.camera, tuple(checked.frames))
+    return Scan(folder, manifest, checked.geometry, checked.camera, tuple(checked.frames),
+                checked.projector)
 
 
 class Scan:
@@ -1023,13 +1034,17 @@ class Scan:
     phase_increases : {"toward_light", "away_from_light"} or None
         None when the scan has no fringe frames and no ``fringes`` section.
     calibration_height_mm : float or None
+    projector_response : ProjectorResponse or None
+        The projector's measured response (manifest ``projector``, optional).
+    projector_precompensated : bool
+        True when the fringes were pre-compensated with it.
     metadata : dict
     frames : tuple of Frame
         In manifest order.
     """
 
     def __init__(self, path: Path, manifest: dict, geometry: Geometry, camera: Camera,
-                 frames: tuple[Frame, ...]):
+                 frames: tuple[Frame, ...], projector: ProjectorResponse | None = None):
         self.path = Path(path)
         self.manifest = manifest
         self.geometry = geometry
@@ -1038,6 +1053,9 @@ class Scan:
         self.phase_increases = manifest.get("fringes", {}).get("phase_increases")
         cal = manifest.get("calibration_object")
         self.calibration_height_mm = float(cal["height_mm"]) if cal is not None else None
+        self.projector_response = projector
+        self.projector_precompensated = bool(manifest.get("projector", {}).get("precompensated",
+                                                                               False))
         self.metadata = dict(manifest.get("metadata", {}))
         self.frames = frames
 
@@ -1173,6 +1191,24 @@ class Scan:
 
 # ----------------------------------------------------------------------------- writing
 
+def projector_section(projector: dict) -> dict:
+    """The manifest's ``projector`` section from ``{"response", "precompensated", "source"}``.
+
+    Raises ValueError (naming the key) on a bad response or keys."""
+    if not isinstance(projector, dict):
+        raise ValueError(f"projector: expected a dict, got {projector!r}")
+    extra = sorted(set(projector) - {"response", "precompensated", "source"})
+    if extra or "response" not in projector or "precompensated" not in projector:
+        raise ValueError(f"projector: expected keys response, precompensated (and source), got "
+                         f"{sorted(projector)}")
+    r = projector["response"]
+    r = r if isinstance(r, ProjectorResponse) else ProjectorResponse.from_manifest(r)
+    out = {"response": r.to_manifest(), "precompensated": bool(projector["precompensated"])}
+    if projector.get("source") is not None:
+        out["source"] = str(projector["source"])
+    return out
+
+
 class ScanWriter:
     """Writes a scan folder frame by frame.
 
@@ -1196,6 +1232,9 @@ class ScanWriter:
         Required when calibration_fringe frames are written.
     metadata : dict, optional
         Free JSON-serializable metadata.
+    projector : dict, optional
+        The manifest's optional ``projector`` section: ``{"response": ProjectorResponse or its
+        manifest dict, "precompensated": bool, "source": str (optional)}``.
     frame_format : {"png", "tiff"}
         PNG (default) or uncompressed TIFF.
     png_compression : int
@@ -1225,7 +1264,8 @@ class ScanWriter:
                  background_reflectance: float = 1.0, phase_increases: str | None = None,
                  calibration_height_mm: float | None = None, metadata: dict | None = None,
                  frame_format: str = "png", overwrite: bool = False, fsync: bool = True,
-                 journal_interval_s: float = 0.0, png_compression: int = 0):
+                 journal_interval_s: float = 0.0, png_compression: int = 0,
+                 projector: dict | None = None):
         if not isinstance(geometry, Geometry):
             raise TypeError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(camera, Camera):
@@ -1244,6 +1284,7 @@ class ScanWriter:
         if isinstance(png_compression, bool) or png_compression not in range(10):
             raise ValueError(f"png_compression {png_compression!r}; expected an integer 0-9")
         self.png_compression = int(png_compression)
+        self.projector = projector_section(projector) if projector is not None else None
         metadata = dict(metadata or {})
         json.dumps(metadata, allow_nan=False)  # fail now, not at the end of an acquisition
         self.folder = Path(folder)
@@ -1291,6 +1332,8 @@ class ScanWriter:
             m["fringes"] = {"phase_increases": self.phase_increases}
         if self.calibration_height_mm is not None:
             m["calibration_object"] = {"height_mm": _num(self.calibration_height_mm)}
+        if self.projector is not None:
+            m["projector"] = dict(self.projector)
         m["metadata"] = dict(self.metadata)
         m["frames"] = [f.to_manifest() for f in self._frames]
         return m

@@ -169,6 +169,11 @@ class Plan:
     """Home the rotation stage at the start of every run (also on resume)."""
     elevation_mm: float | None = None
     """Move the elevation stage here at the start (None: leave it)."""
+    projector_calibration: str | None = None
+    """Pre-compensate the fringes with a measured projector response: the path of a
+    ``reliefscan calibrate-projector`` file (or of a rig calibration carrying one), or
+    ``"ramp"`` to measure it at the start of the scan (a gray ramp on the background).
+    Recorded in the manifest's ``projector`` section.  None: patterns as computed."""
     metadata: Mapping[str, Any] | None = None
     """Manifest metadata (object, collection_number, operator, date, notes, ...)."""
 
@@ -216,6 +221,8 @@ class Plan:
             conv(name, _bool)
         conv("exposure_ms", lambda v: {str(k): float(x) for k, x in dict(v).items()})
         conv("metadata", dict)
+        conv("projector_calibration", lambda v: str(v) if isinstance(v, (str, os.PathLike))
+             else _bad(v))
         problems = []
         if self.azimuths_deg is not None and self.n_azimuths is not None:
             problems.append("give azimuths_deg or n_azimuths, not both")
@@ -299,6 +306,10 @@ class Plan:
             out[f.name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, Mapping)
                                                                  else v)
         return out
+
+
+def _bad(v):
+    raise ValueError(v)
 
 
 def _int(v) -> int:
@@ -674,13 +685,16 @@ def _restorable(journal: dict, captures: list[Capture], folder: Path, camera: Ca
 
 
 def _manifest_sections(geometry: Geometry, camera: Camera, background: float,
-                       phase_increases, calibration_height) -> dict:
+                       phase_increases, calibration_height, projector=None) -> dict:
     m = {"geometry": geometry.to_manifest(), "camera": camera.to_manifest(),
          "background": {"reflectance": background}}
     if phase_increases is not None:
         m["fringes"] = {"phase_increases": phase_increases}
     if calibration_height is not None:
         m["calibration_object"] = {"height_mm": calibration_height}
+    if projector is not None:
+        from .scanformat import projector_section
+        m["projector"] = projector_section(projector)
     return json.loads(json.dumps(m))
 
 
@@ -690,7 +704,7 @@ def _compare_journal(journal: dict, expected: dict, plan_dict: dict, folder: Pat
         got = journal.get(k)
         if json.loads(json.dumps(got)) != v and not _close(got, v):
             problems.append(f"{k} {json.dumps(got)} (the rig now gives {json.dumps(v)})")
-    for k in ("fringes", "calibration_object"):
+    for k in ("fringes", "calibration_object", "projector"):
         if k in journal and k not in expected:
             problems.append(f"{k} {json.dumps(journal[k])} (the plan now has none)")
     old = (journal.get("metadata") or {}).get("acquisition", {}).get("plan")
@@ -834,9 +848,18 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
     cal_height = rig.calibration_height_mm if (periods and resolved.calibration_plate) else None
     background = float(rig.background_reflectance)
 
+    if resolved.projector_calibration is not None and resolved.projector_calibration != "ramp":
+        projector = _projector_section(resolved, rig, journal, operator, None)
+    elif resolved.projector_calibration == "ramp" and journal is not None:
+        projector = journal.get("projector")
+        if not isinstance(projector, dict):
+            raise ResumeError(f"{folder}: the plan measures the projector response at the "
+                              "start, but the interrupted scan's journal records none")
+    else:
+        projector = None  # none, or the ramp still to be measured (under the folder lock)
     if journal is not None:
         _compare_journal(journal, _manifest_sections(geometry, cam, background, phase_increases,
-                                                     cal_height), plan_dict, folder)
+                                                     cal_height, projector), plan_dict, folder)
         meta = dict(journal.get("metadata") or {})
     else:
         meta = {"object": "", "collection_number": "", "operator": "",
@@ -859,11 +882,18 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
         else:
             _prepare_folder(folder, overwrite)
             log("start", total=len(captures), rig=getattr(rig, "source", None))
+        if resolved.projector_calibration == "ramp" and projector is None:
+            projector = _projector_section(resolved, rig, None, operator, log)
+        if projector is not None:  # the fringes are pre-compensated from the first frame on
+            from .projector import ProjectorResponse
+            rig.projector.precompensate(ProjectorResponse.from_manifest(projector["response"]))
+            if journal is None:  # record the driver's state with its pre-compensation
+                meta.setdefault("acquisition", {})["rig"] = rig.describe()
         writer = _ResumingWriter(folder, adopt=adopt, geometry=geometry, camera=cam,
                                  background_reflectance=background,
                                  phase_increases=phase_increases,
                                  calibration_height_mm=cal_height, metadata=meta,
-                                 overwrite=True, fsync=fsync)
+                                 overwrite=True, fsync=fsync, projector=projector)
         done = len(adopt)
         if progress and done:
             progress(done, len(captures), captures[done - 1])
@@ -892,6 +922,127 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
         (folder / LOCK_NAME).unlink()
     return ScanResult(folder, len(captures), len(adopt), len(captures) - len(adopt),
                       time.perf_counter() - t0)
+
+
+# ----------------------------------------------------------------------------- projector response
+
+def measure_projector_response(rig, *, levels: int = 17, kind: str = "gamma",
+                               azimuth_deg: float | None = None, n_dark: int = 8,
+                               averaging: int = 1, repeats: int = 4,
+                               operator: OperatorFn | None = None,
+                               progress: Callable[[int, int, str], None] | None = None):
+    """Measure the projector's intensity response with a gray ramp on the white background.
+
+    ``levels`` (>= 17) uniform gray drive levels from 0 to 1 (8-bit values) at
+    ``azimuth_deg`` (default the rig's first), shown as they are (any pre-compensation is
+    suspended), on the background alone, ``repeats`` frames each (the projector's
+    frame-to-frame flicker averages down), at an exposure lowered until white does not
+    saturate (restored afterwards); then dark frames with the lens capped at that exposure.
+    The linear camera signal
+    (the camera response undone, dark subtracted) is averaged over the pixels that are well
+    lit and unsaturated at white, and :func:`~acquisition.projector.fit_projector_response`
+    fits ``kind`` (``gamma``: γ and black level; ``lut``: a monotone table).
+
+    Returns
+    -------
+    acquisition.calibration.ProjectorCalibration
+
+    Raises
+    ------
+    ReliefscanError
+        Too few usable pixels (nothing lit, or everything saturated), or a device error.
+    """
+    from .calibration import ProjectorCalibration
+    from .projector import fit_projector_response, ramp_levels
+
+    v = ramp_levels(levels)
+    cam, proj = rig.camera, rig.projector
+    if getattr(rig, "needs_operator", False) and operator is None:
+        if sys.stdin is not None and sys.stdin.isatty():
+            operator = console_operator
+        else:
+            raise ReliefscanError("the projector calibration needs an operator (cap the lens, "
+                                  "then show the bare background); run on a terminal")
+    az = float(azimuth_deg if azimuth_deg is not None else rig.azimuths_deg[0])
+    total = n_dark + len(v) * repeats
+    saved, proj.compensation = getattr(proj, "compensation", None), None
+    exposure = cam.exposure_ms
+    fs = 2 ** cam.bit_depth - 1
+    try:
+        if getattr(rig, "needs_operator", False):
+            operator("background", SCENE_PROMPTS["background"])
+        rig.set_scene("background")
+        rig.stage.move_to(az)
+        # an exposure at which the bare white background does not saturate: the levels near
+        # white would read low (clipped noise) and bend the fitted response
+        proj.show(Pattern("gray", level=1.0))
+        for _ in range(8):
+            probe = cam.capture(averaging, key=("projector_ramp", az, None, len(v), 99))
+            if float(np.percentile(probe, 99.5)) < 0.85 * fs or cam.exposure_ms is None:
+                break
+            cam.exposure_ms = cam.exposure_ms * 0.6
+        frames = []
+        for i, level in enumerate(v):
+            proj.show(Pattern("gray", level=float(level)))
+            raws = [cam.capture(averaging, key=("projector_ramp", az, None, i, n))
+                    for n in range(max(1, repeats))]
+            frames.append((np.max(raws, axis=0),
+                           np.mean([cam.response.linearize(r / fs) for r in raws], axis=0)))
+            if progress:
+                progress((i + 1) * repeats, total, f"gray {level:.3f}")
+        if getattr(rig, "needs_operator", False):
+            operator("lens_capped", SCENE_PROMPTS["lens_capped"])
+        rig.set_scene("lens_capped")
+        proj.show(Pattern("black"))
+        dark = np.mean([cam.capture(averaging, key=("projector_dark", None, None, None, i))
+                        .astype(np.float64) for i in range(max(1, n_dark))], axis=0)
+        if progress:
+            progress(total, total, "dark")
+    finally:
+        proj.compensation = saved
+        if exposure is not None and cam.exposure_ms != exposure:
+            cam.exposure_ms = exposure
+    lin_dark = cam.response.linearize(dark / fs).astype(np.float64)
+    frames = [(raw, lin - lin_dark) for raw, lin in frames]
+    white_raw, white = frames[-1]
+    use = (white_raw < 0.98 * fs) & (white > 0.2 * float(np.percentile(white, 99)))
+    for raw, _ in frames:
+        use &= raw < 0.98 * fs
+    if use.sum() < 16:
+        raise ReliefscanError(f"projector calibration: only {int(use.sum())} pixels are lit and "
+                              "unsaturated at white; check the exposure and the background")
+    signal = np.array([float(np.mean(f[use])) for _, f in frames])
+    try:
+        response, rms = fit_projector_response(v, signal, kind)
+    except ValueError as e:
+        raise ReliefscanError(f"projector calibration: {e}") from None
+    return ProjectorCalibration(response=response, residual_rms=rms, levels=tuple(map(float, v)),
+                                signal=tuple(float(x / signal[-1]) for x in signal),
+                                azimuth_deg=az, pixels=int(use.sum()),
+                                rig=str(getattr(rig, "source", "")),
+                                date=time.strftime("%Y-%m-%d"))
+
+
+def _projector_section(plan: Plan, rig, journal: dict | None, operator, log) -> dict | None:
+    """The manifest's ``projector`` section the plan asks for (None: none), measuring the
+    response first for ``"ramp"`` (on resume: the journal's)."""
+    what = plan.projector_calibration
+    if what is None:
+        return None
+    if what == "ramp":
+        if journal is not None and isinstance(journal.get("projector"), dict):
+            return journal["projector"]
+        cal = measure_projector_response(rig, operator=operator)
+        log("projector calibration", response=cal.response.to_manifest(),
+            residual_rms=cal.residual_rms)
+        return {"response": cal.response.to_manifest(), "precompensated": True,
+                "source": "ramp at the start of the scan"}
+    from .calibration import CalibrationError, load_projector_response
+    try:
+        response = load_projector_response(what)
+    except CalibrationError as exc:
+        raise PlanError(f"plan: projector_calibration: {exc}") from None
+    return {"response": response.to_manifest(), "precompensated": True, "source": str(what)}
 
 
 def _journal_count(path: Path) -> int | str:

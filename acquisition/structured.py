@@ -139,7 +139,7 @@ def _calibration(scan: Scan, periods, azimuths) -> Calibration:
     return Calibration(polar_angle_deg=g.polar_angle_deg, pixel_pitch_mm=g.pixel_pitch_mm,
                        finest_period_mm=float(periods[-1]), phase_increases=scan.phase_increases,
                        known_height_mm=float(scan.calibration_height_mm), azimuths=tuple(azimuths),
-                       source_scan=str(scan.path))
+                       source_scan=str(scan.path), projector=scan.projector_response)
 
 
 def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = StructuredLightConfig(),

@@ -44,8 +44,68 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     s.add_argument("--object", default=None, help="object name for the manifest metadata")
     s.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
                    help="more manifest metadata (repeatable), e.g. --meta operator='A. Scribe'")
+    s.add_argument("--projector-calibration", default=None, metavar="FILE|ramp",
+                   help="pre-compensate the fringes with the projector response in FILE "
+                        "(from reliefscan calibrate-projector), or measure it first with "
+                        "'ramp'; recorded in the manifest (the plan's projector_calibration)")
     s.set_defaults(func=cmd_scan)
+
+    c = subparsers.add_parser(
+        "calibrate-projector", parents=parents,
+        help="measure the projector's intensity response (gray ramp on the background)",
+        description="Cap the lens for dark frames, then show a gray ramp (>= 17 levels from 0 "
+                    "to 1, 8-bit) on the bare white background and fit the projector's "
+                    "response R(v) = b + (1 - b) v^gamma (or a monotone table).  Scans "
+                    "pre-compensate their fringes with it: reliefscan scan "
+                    "--projector-calibration FILE (or plan projector_calibration = FILE).")
+    c.add_argument("calibration", type=Path, help="projector calibration JSON to write")
+    c.add_argument("--rig", required=True, help="rig TOML file, or sim:TARGET[,key=value,...]")
+    c.add_argument("--levels", type=int, default=17, help="gray levels of the ramp (>= 17)")
+    c.add_argument("--model", choices=["gamma", "lut"], default="gamma",
+                   help="gamma: gamma and black level (default); lut: the measured levels as a "
+                        "monotone table")
+    c.add_argument("--azimuth", type=float, default=None, metavar="DEG",
+                   help="stage azimuth of the ramp (default the rig's first)")
+    c.add_argument("--dark", type=int, default=8, help="dark frames averaged (default 8)")
+    c.add_argument("--averaging", type=int, default=1, help="exposures averaged per frame")
+    c.add_argument("--repeats", type=int, default=4,
+                   help="frames per gray level, averaged (the projector flickers; default 4)")
+    c.add_argument("--overwrite", action="store_true", help="replace an existing file")
+    c.set_defaults(func=cmd_calibrate_projector)
     return s
+
+
+def cmd_calibrate_projector(args) -> int:
+    from acquisition.errors import ReliefscanError
+    from acquisition.rig import open_rig
+    from acquisition.sequence import measure_projector_response
+
+    if args.calibration.exists() and not args.overwrite:
+        raise ReliefscanError(f"{args.calibration}: exists (use --overwrite)")
+    _init_sim_runtime(args)
+    with open_rig(args.rig) as rig:
+        cal = measure_projector_response(rig, levels=args.levels, kind=args.model,
+                                         azimuth_deg=args.azimuth, n_dark=args.dark,
+                                         averaging=args.averaging, repeats=args.repeats)
+    cal.save(args.calibration)
+    if not getattr(args, "quiet", False):
+        r = cal.response
+        what = (f"gamma {r.gamma:.4f}, black level {100 * r.black_level:.3f}%" if r.kind == "gamma"
+                else f"table of {len(r.table)} levels, black level {100 * r.black:.3f}%")
+        print(f"wrote {args.calibration}: {what} (RMS residual {100 * cal.residual_rms:.3f}% of "
+              f"white over {cal.pixels} pixels, {len(cal.levels)} levels at "
+              f"{cal.azimuth_deg:g}°)")
+    return EXIT_OK
+
+
+def _init_sim_runtime(args) -> None:
+    """The simulator renders with Taichi kernels (shadows): initialize it for simulated rigs."""
+    rig_text = str(args.rig)
+    if rig_text.startswith("sim:") or (rig_text.endswith(".toml") and
+                                       _is_simulated_file(rig_text)):
+        from kernels import runtime
+
+        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
 
 
 class _Bar:
@@ -88,6 +148,11 @@ def cmd_scan(args) -> int:
     if args.object is not None:
         metadata["object"] = args.object
     plan = load_plan(args.plan) if args.plan is not None else None
+    if getattr(args, "projector_calibration", None) is not None:
+        import dataclasses
+
+        from acquisition.sequence import Plan
+        plan = dataclasses.replace(plan or Plan(), projector_calibration=args.projector_calibration)
     quiet = getattr(args, "quiet", False)
     rig_text = str(args.rig)
     if rig_text.startswith("sim:") or (rig_text.endswith(".toml") and

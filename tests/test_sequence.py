@@ -506,4 +506,4 @@ def test_builtin_plan_constant_is_complete():
     # every field but the alternatives and optional settings has a built-in default
     unset = {k for k, v in BUILTIN_PLAN.__dict__.items() if v is None}
     assert unset == {"azimuths_deg", "n_azimuths", "periods_mm", "phase_step_deg", "gain",
-                     "elevation_mm"}
+                     "elevation_mm", "projector_calibration"}

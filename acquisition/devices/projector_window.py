@@ -18,8 +18,13 @@ projector is mounted: set ``fringe_sign`` (+1/−1) and record the outcome as
 ``phase_increases`` (SCAN_FORMAT.md §6); a scan of a tilted plane shows which.
 
 Projector response.  Fringes must be sinusoidal in *irradiance*; a projector
-maps pixel values through its own gamma, so the intensities are pre-compensated
-as v = I^(1/gamma) (``gamma = 1`` for a linear projector).
+maps pixel values through its own response, so the intensities are pre-compensated.
+With a measured response (``reliefscan calibrate-projector``, then
+:meth:`~.base.Projector.precompensate` — the plan's ``projector_calibration`` does it)
+the drive level is its inverse, v = r⁻¹(I) in the projector's 8-bit levels
+(:meth:`~acquisition.projector.ProjectorResponse.drive`); otherwise the rig file's
+``gamma`` gives v = I^(1/gamma) (``gamma = 1`` for a linear projector).  ``gray``
+patterns (the calibration ramp) are shown as they are.
 """
 
 from __future__ import annotations
@@ -38,7 +43,7 @@ _PRIMARY = {"red": 0, "green": 1, "blue": 2}
 
 def pattern_image(pattern: Pattern, width: int, height: int, *, mm_per_pixel: float,
                   fringe_axis: str = "x", fringe_sign: int = 1, gamma: float = 1.0,
-                  levels: int = 256) -> np.ndarray:
+                  levels: int = 256, response=None) -> np.ndarray:
     """The projector image of a pattern.
 
     Parameters
@@ -53,9 +58,11 @@ def pattern_image(pattern: Pattern, width: int, height: int, *, mm_per_pixel: fl
     fringe_sign : {1, -1}
         Direction of increasing phase along that axis.
     gamma : float
-        Projector gamma to pre-compensate.
+        Projector gamma to pre-compensate (when no ``response`` is given).
     levels : int
         Output levels (256 for 8 bits).
+    response : ProjectorResponse, optional
+        The projector's measured response: fringes are driven at its inverse.
 
     Returns
     -------
@@ -74,11 +81,17 @@ def pattern_image(pattern: Pattern, width: int, height: int, *, mm_per_pixel: fl
     if pattern.kind in _PRIMARY:
         img[..., _PRIMARY[pattern.kind]] = top
         return img
+    if pattern.kind == "gray":
+        img[...] = int(round(float(pattern.level) * top))
+        return img
     n = width if fringe_axis == "x" else height
     s = (np.arange(n) + 0.5) * float(mm_per_pixel)  # mm along the axis on the reference plane
     phase = fringe_sign * 2.0 * np.pi * s / float(pattern.period_mm) + float(pattern.phase_rad)
     irradiance = 0.5 * (1.0 + np.cos(phase))
-    line = np.round(irradiance ** (1.0 / float(gamma)) * top).astype(np.uint8)
+    if response is not None:
+        line = np.round(response.drive(irradiance, levels=levels) * top).astype(np.uint8)
+    else:
+        line = np.round(irradiance ** (1.0 / float(gamma)) * top).astype(np.uint8)
     img[...] = (line[None, :, None] if fringe_axis == "x" else line[:, None, None])
     return img
 
@@ -158,10 +171,13 @@ class WindowProjector(Projector):
         self._pg = self._screen = None
 
     def describe(self) -> dict:
-        return {"driver": self.driver, "display": self.display, "size": list(self.size or ()),
-                "mm_per_pixel": self.mm_per_pixel, "fringe_axis": self.fringe_axis,
-                "fringe_sign": self.fringe_sign, "gamma": self.gamma,
-                "phase_increases": self.phase_increases}
+        d = {"driver": self.driver, "display": self.display, "size": list(self.size or ()),
+             "mm_per_pixel": self.mm_per_pixel, "fringe_axis": self.fringe_axis,
+             "fringe_sign": self.fringe_sign, "gamma": self.gamma,
+             "phase_increases": self.phase_increases}
+        if self.compensation is not None:
+            d["precompensation"] = self.compensation.to_manifest()
+        return d
 
     def show(self, pattern: Pattern) -> None:
         if self._screen is None:
@@ -173,7 +189,7 @@ class WindowProjector(Projector):
         w, h = self.size
         img = pattern_image(pattern, w, h, mm_per_pixel=self.mm_per_pixel,
                             fringe_axis=self.fringe_axis, fringe_sign=self.fringe_sign,
-                            gamma=self.gamma)
+                            gamma=self.gamma, response=self.compensation)
         surface = pg.surfarray.make_surface(np.ascontiguousarray(img.transpose(1, 0, 2)))
         self._screen.blit(surface, (0, 0))
         pg.display.flip()
