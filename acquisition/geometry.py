@@ -49,7 +49,10 @@ class LightGeometryConfig:
     polar_tolerance_deg: float = 0.2
     """Warn when the measured polar angle differs from the manifest's by more than this."""
     stride: int = 2
-    """Use every stride-th row and column of the reference phase (speed at 5 Mpx)."""
+    """Use at least every stride-th row and column of the reference phase."""
+    max_samples: int = 250_000
+    """…and a larger stride where the frame has more pixels than stride² × this (5 Mpx:
+    stride 5, 0.2 s per azimuth; the direction is still known to about 0.001°)."""
 
 
 @dataclass(frozen=True)
@@ -93,8 +96,9 @@ def _plane_fit(x, y, z):
     """Least squares z ≈ gx x + gy y + z0 on 1-D samples; returns (gx, gy, z0, rms)."""
     xm, ym, zm = x.mean(), y.mean(), z.mean()
     dx, dy, dz = x - xm, y - ym, z - zm
-    sxx, syy, sxy = np.dot(dx, dx), np.dot(dy, dy), np.dot(dx, dy)
-    sxz, syz = np.dot(dx, dz), np.dot(dy, dz)
+    dot = lambda a, b: float(np.einsum("i,i", a, b))  # noqa: E731 (BLAS dot threads badly here)
+    sxx, syy, sxy = dot(dx, dx), dot(dy, dy), dot(dx, dy)
+    sxz, syz = dot(dx, dz), dot(dy, dz)
     det = sxx * syy - sxy * sxy
     gx = (syy * sxz - sxy * syz) / det
     gy = (sxx * syz - sxy * sxz) / det
@@ -132,17 +136,17 @@ def reference_fringe_direction(phase, period_mm: float, pixel_pitch_mm: float,
     ValueError
         Too few usable pixels, or fringes finer than 2 pixels.
     """
-    phi = np.asarray(phase, dtype=np.float64)
-    if phi.ndim != 2:
-        raise ValueError(f"phase: expected (H, W), got shape {phi.shape}")
+    phase = np.asarray(phase)
+    if phase.ndim != 2:
+        raise ValueError(f"phase: expected (H, W), got shape {phase.shape}")
     if period_mm / pixel_pitch_mm <= 2.0 * stride:
         raise ValueError(f"period {period_mm} mm spans {period_mm / pixel_pitch_mm:.2f} px: "
                          "the fringe direction needs more than 2 samples per period")
-    H, W = phi.shape
+    H, W = phase.shape
+    phi = phase[::stride, ::stride].astype(np.float64)
     ok = np.isfinite(phi)
     if valid is not None:
-        ok &= np.asarray(valid, bool)
-    phi, ok = phi[::stride, ::stride], ok[::stride, ::stride]
+        ok &= np.asarray(valid, bool)[::stride, ::stride]
     step = pixel_pitch_mm * stride
     # world x, y of the sampled pixel centres (DESIGN.md: x = +col, y = −row, centre origin)
     cols = np.arange(0, W, stride, dtype=np.float64)
@@ -214,15 +218,20 @@ MIN_SAMPLES_PER_PERIOD = 5.0
 
 
 def measure_azimuth(phases, periods_mm, pixel_pitch_mm: float, phase_increases: str,
-                    nominal_deg: float, stride: int = 1) -> AzimuthEstimate | None:
+                    nominal_deg: float, stride: int = 1,
+                    max_samples: int | None = None) -> AzimuthEstimate | None:
     """:func:`reference_fringe_direction` of the finest period with at least
     :data:`MIN_SAMPLES_PER_PERIOD` samples per period (at ``stride``, else at stride 1).
+    ``max_samples``: raise the stride until at most about this many pixels are used.
 
     ``phases``: the reference-plane wrapped phases, one per period of ``periods_mm`` (any
     order).  None when no period is coarse enough or the phase is unusable.
     """
     order = np.argsort(periods_mm)
-    for st in dict.fromkeys((max(1, int(stride)), 1)):
+    stride = max(1, int(stride))
+    if max_samples:
+        stride = max(stride, int(math.ceil(math.sqrt(np.asarray(phases[0]).size / max_samples))))
+    for st in dict.fromkeys((stride, 1)):
         for i in order:
             if periods_mm[i] / (pixel_pitch_mm * st) >= MIN_SAMPLES_PER_PERIOD:
                 try:

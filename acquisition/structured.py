@@ -206,7 +206,8 @@ def structured_light(scan: Scan, corrector: Corrector,
             ref, _, steps = _azimuth_phase(scan, corrector, "reference_fringe", a, periods, None)
         if light_geometry is not None and light_geometry.measure:
             directions.append(measure_azimuth(ref, periods, g.pixel_pitch_mm,
-                                              scan.phase_increases, a, light_geometry.stride))
+                                              scan.phase_increases, a, light_geometry.stride,
+                                              light_geometry.max_samples))
         means: list | None = [] if on_azimuth is not None else None
         obj, mods, _ = _azimuth_phase(scan, corrector, "fringe", a, periods, steps, means)
         if on_azimuth is not None:
