@@ -128,3 +128,17 @@ def test_reconstruct_measures_the_simulated_rig_geometry(sims, capsys):
     e_meas = evaluate(out, scan / "truth")["regions_photometric"]["object"]["normals_deg"]
     e_nom = evaluate(nominal, scan / "truth")["regions_photometric"]["object"]["normals_deg"]
     assert e_meas["mean"] < 0.5 * e_nom["mean"], (e_meas, e_nom)
+
+
+def test_realistic_profile_light_geometry_within_the_bars(sims):
+    """The realistic rig: azimuths within 0.05° of the true reference-plane azimuths, the polar
+    angle within 0.1° (the projector response uncorrected, which biases it most)."""
+    out = sims.out("flat", 0.1, "realistic", n_azimuths=6, color=False)
+    scan = sims.scan("flat", 0.1, "realistic", n_azimuths=6, color=False)
+    truth = json.loads((scan / "truth" / "result.json").read_text())["rig"]
+    lg = json.loads((out / "result.json").read_text())["structured_light"]["light_geometry"]
+    measured = np.array([a["measured_deg"] for a in lg["azimuths"]])
+    err = (measured - np.array(truth["azimuths_true_deg"]["background"]) + 180) % 360 - 180
+    assert np.abs(err).max() < 0.05
+    assert np.all([a["uncertainty_deg"] < 0.05 for a in lg["azimuths"]])
+    assert abs(lg["polar_angle"]["measured_deg"] - truth["polar_angle_true_deg"]) < 0.1

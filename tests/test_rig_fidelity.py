@@ -9,7 +9,7 @@ import pytest
 
 from acquisition.projector import ProjectorResponse
 from acquisition.scanformat import load_scan
-from acquisition.simulator import (RIG_PROFILES, Optics, SimulatedRig, quick_config, simulate)
+from acquisition.simulator import RIG_PROFILES, Optics, SimulatedRig, quick_config
 from acquisition.simulator.renderer import (PRIMARY_IRRADIANCE, airy_intensity, apply_psf,
                                             psf_kernel)
 from acquisition.simulator.targets import background_plane, make_target, pixel_grid, plate
@@ -17,7 +17,6 @@ from acquisition.simulator.targets import background_plane, make_target, pixel_g
 IDEAL = Optics(pixel_pitch_mm=0.2, noise_sigma=0.0, quantize=False, dark_level=0.0,
                dark_fixed_pattern=0.0, nonuniformity=0.0, flicker=0.0, projector_pixel_mm=0.0,
                projector_blur_mm=0.0, projector_levels=0, fringe_black=0.0, shadows=False)
-FS = 65535.0
 
 
 def _four_step(frames):
