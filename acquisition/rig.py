@@ -210,8 +210,16 @@ def _response(table, where: str) -> Response:
 
 _CAMERA_KEYS = ("driver", "device", "width", "height", "bit_depth", "response", "exposure_ms",
                 "gain", "exposure_units", "flush_frames", "timeout_s", "backend", "convert_rgb")
+_GENICAM_KEYS = ("driver", "device", "pixel_format", "bit_depth", "response", "exposure_ms",
+                 "gain", "black_level", "trigger", "flush_frames", "buffers", "timeout_s",
+                 "retries", "width", "height", "offset_x", "offset_y", "binning", "packet_size",
+                 "features")
 _PROJECTOR_KEYS = ("driver", "display", "width", "height", "mm_per_pixel", "fringe_axis",
-                   "fringe_sign", "gamma", "phase_increases", "settle_s", "windowed")
+                   "fringe_sign", "gamma", "phase_increases", "settle_s", "windowed", "verify")
+# stand-ins for a dry run with a real camera (or a test against an emulated one): they show
+# and move nothing, and record what they were asked
+_SIM_PROJECTOR_KEYS = ("driver", "phase_increases")
+_SIM_STAGE_KEYS = ("driver",)
 _ZABER_KEYS = ("driver", "port", "baudrate", "device", "axis", "steps_per_degree", "steps_per_mm",
                "zero_offset_deg", "zero_offset_mm", "timeout_s", "move_timeout_s", "poll_s",
                "settle_s", "retries", "message_ids", "checksum", "home_on_open",
@@ -222,10 +230,45 @@ _GRBL_KEYS = ("driver", "port", "baudrate", "axis", "units_per_degree", "units_p
               "home_on_open", "tolerance_deg", "tolerance_mm")
 
 
+def _make_genicam(t: Mapping, where: str) -> Camera:
+    _check_keys(t, _GENICAM_KEYS, where)
+    from .devices.genicam import GenICamCamera
+
+    kw: dict[str, Any] = {}
+    for k, kind in (("pixel_format", str), ("bit_depth", int), ("exposure_ms", float),
+                    ("gain", float), ("black_level", float), ("trigger", str),
+                    ("flush_frames", int), ("buffers", int), ("timeout_s", float),
+                    ("retries", int), ("width", int), ("height", int), ("offset_x", int),
+                    ("offset_y", int), ("binning", int)):
+        if k in t:
+            kw[k] = _get(t, k, where, kind)
+    if "packet_size" in t:
+        v = t["packet_size"]
+        if not (v == "auto" or (isinstance(v, int) and not isinstance(v, bool))):
+            _fail(where, f"packet_size = {v!r}: expected bytes (an integer) or 'auto'")
+        kw["packet_size"] = v
+    if "features" in t:
+        f = t["features"]
+        if not isinstance(f, Mapping) or not all(
+                isinstance(v, (bool, int, float, str)) for v in f.values()):
+            _fail(where, "features: expected a table of GenICam feature = value (boolean, "
+                         'number or string), e.g. {ReverseX = false, LUTEnable = false}')
+        kw["features"] = dict(f)
+    device = _get(t, "device", where, "port", None)
+    try:
+        return GenICamCamera(None if device is None else str(device),
+                             response=_response(t.get("response"), where), **kw)
+    except (TypeError, ValueError) as exc:
+        _fail(where, str(exc).replace("genicam camera: ", ""))
+
+
 def _make_camera(t: Mapping, where: str) -> Camera:
     driver = _get(t, "driver", where, str, required=True)
+    if driver == "genicam":
+        return _make_genicam(t, where)
     if driver != "opencv":
-        _fail(where, f"driver {driver!r}: expected 'opencv' (or a [simulator] rig)")
+        _fail(where, f"driver {driver!r}: expected 'genicam' (GigE Vision / USB3 Vision "
+                     "through Aravis) or 'opencv' (or a [simulator] rig)")
     _check_keys(t, _CAMERA_KEYS, where)
     from .devices.opencv_camera import OpenCVCamera
 
@@ -241,14 +284,23 @@ def _make_camera(t: Mapping, where: str) -> Camera:
 
 def _make_projector(t: Mapping, where: str) -> Projector:
     driver = _get(t, "driver", where, str, required=True)
+    if driver == "simulated":
+        _check_keys(t, _SIM_PROJECTOR_KEYS, where)
+        from .devices.simulated import SimulatedProjector
+
+        pi = _get(t, "phase_increases", where, str, "toward_light")
+        if pi not in ("toward_light", "away_from_light"):
+            _fail(where, f"phase_increases {pi!r}: expected 'toward_light' or 'away_from_light'")
+        return SimulatedProjector(pi)
     if driver not in ("window", "pygame"):
-        _fail(where, f"driver {driver!r}: expected 'window' (a full-screen pygame window)")
+        _fail(where, f"driver {driver!r}: expected 'window' (a full-screen pygame window) or "
+                     "'simulated' (shows nothing: a dry run)")
     _check_keys(t, _PROJECTOR_KEYS, where)
     from .devices.projector_window import WindowProjector
 
     size = (int(t["width"]), int(t["height"])) if "width" in t and "height" in t else None
     kw = {k: t[k] for k in ("display", "mm_per_pixel", "fringe_axis", "fringe_sign", "gamma",
-                            "phase_increases", "settle_s", "windowed") if k in t}
+                            "phase_increases", "settle_s", "windowed", "verify") if k in t}
     if kw.get("phase_increases", "toward_light") not in ("toward_light", "away_from_light"):
         _fail(where, f"phase_increases {kw['phase_increases']!r}: expected 'toward_light' or "
                      "'away_from_light'")
@@ -264,12 +316,21 @@ def _make_axis(t: Mapping, where: str, rotary: bool, links: dict):
     driver = _get(t, "driver", where, str, required=True)
     unit = "degree" if rotary else "mm"
     suffix = "deg" if rotary else "mm"
+    if driver == "simulated":
+        if not rotary:
+            _fail(where, "driver 'simulated': only the rotation stage has a simulated stand-in; "
+                         "leave [elevation] out")
+        _check_keys(t, _SIM_STAGE_KEYS, where)
+        from .devices.simulated import SimulatedStage
+
+        return SimulatedStage()
     if driver == "zaber":
         _check_keys(t, _ZABER_KEYS, where)
     elif driver == "grbl":
         _check_keys(t, _GRBL_KEYS, where)
     else:
-        _fail(where, f"driver {driver!r}: expected 'zaber' or 'grbl'")
+        _fail(where, f"driver {driver!r}: expected 'zaber' or 'grbl' (or 'simulated', which "
+                     "moves nothing: a dry run)")
     port = str(_get(t, "port", where, "port", required=True))
     baud = _get(t, "baudrate", where, int, 115200)
     timeout = _get(t, "timeout_s", where, float, 1.0)

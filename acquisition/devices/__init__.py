@@ -16,8 +16,11 @@ stage
 Zaber ASCII stages            :mod:`.zaber`          pyserial (extra ``stage``)
 GRBL stages                   :mod:`.grbl`           pyserial (extra ``stage``)
 OpenCV camera                 :mod:`.opencv_camera`  opencv (a dependency)
+GenICam camera (Aravis)       :mod:`.genicam`        PyGObject + Aravis 0.8 (extra ``genicam``)
 full-screen projector window  :mod:`.projector_window`  pygame (extra ``projector``)
 emulated controllers (tests)  :mod:`.emulators`      a POSIX pseudo-terminal
+fake GigE Vision camera       :mod:`.emulators`      ``arv-fake-gv-camera-0.8`` (aravis-tools)
+what is attached              :mod:`.discovery`      each section its driver's library
 ============================  =====================  ==============================
 """
 
@@ -32,14 +35,16 @@ __all__ = ["COLORS", "PATTERN_KINDS", "Camera", "Device", "ElevationStage", "Pat
            "DeviceTimeout", "RigConfigError",
            "SimulatedCamera", "SimulatedProjector", "SimulatedStage",
            "ZaberRotationStage", "ZaberLinearStage", "GrblRotationStage", "GrblLinearStage",
-           "OpenCVCamera", "WindowProjector", "SerialLink"]
+           "OpenCVCamera", "GenICamCamera", "WindowProjector", "SerialLink",
+           "FakeGigECamera"]
 
 _LAZY = {
     "SimulatedCamera": "simulated", "SimulatedProjector": "simulated",
     "SimulatedStage": "simulated",
     "ZaberRotationStage": "zaber", "ZaberLinearStage": "zaber",
     "GrblRotationStage": "grbl", "GrblLinearStage": "grbl",
-    "OpenCVCamera": "opencv_camera", "WindowProjector": "projector_window",
+    "OpenCVCamera": "opencv_camera", "GenICamCamera": "genicam",
+    "WindowProjector": "projector_window", "FakeGigECamera": "emulators",
     "SerialLink": "serial_link",
 }
 

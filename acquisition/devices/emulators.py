@@ -1,4 +1,7 @@
-"""Emulated stage controllers on a pseudo-terminal, for tests and dry runs without hardware.
+"""Emulated devices for tests and dry runs without hardware.
+
+Stage controllers on a pseudo-terminal, and Aravis's fake GigE Vision camera
+(:class:`FakeGigECamera`, below) as a child process on a loopback address.
 
 :class:`ZaberEmulator` and :class:`GrblEmulator` open a pseudo-terminal pair
 (POSIX only) and answer the protocol subset of :mod:`.zaber` / :mod:`.grbl` in
@@ -26,7 +29,8 @@ import select
 import threading
 import time
 
-__all__ = ["PtyEmulator", "ZaberEmulator", "GrblEmulator"]
+__all__ = ["PtyEmulator", "ZaberEmulator", "GrblEmulator", "FakeGigECamera",
+           "gvcp_read_register"]
 
 
 class PtyEmulator:
@@ -322,3 +326,134 @@ class GrblEmulator(PtyEmulator):
                 self.hang_up()
             return
         self.send("error:20\r\n")
+
+
+# ----------------------------------------------------------------------------- GigE Vision
+
+GVCP_PORT = 3956
+
+
+def gvcp_read_register(host: str, address: int = 0x0000, timeout_s: float = 0.2,
+                       port: int = GVCP_PORT) -> int | None:
+    """Read one register of a GigE Vision device with one GVCP READREG request (no library).
+
+    Returns the 32-bit value, or None when nothing answers within ``timeout_s``.
+    """
+    import socket
+    import struct
+
+    # GVCP command header: key 0x42, flags (0x01: acknowledge), command, length, request id
+    packet = struct.pack(">BBHHHI", 0x42, 0x01, 0x0080, 4, 0x5253, address)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.settimeout(timeout_s)
+        try:
+            s.sendto(packet, (host, port))
+            reply, _ = s.recvfrom(64)
+        except OSError:  # timeout, refused, unreachable
+            return None
+    if len(reply) < 12:
+        return None
+    status, answer, length, ack_id = struct.unpack(">HHHH", reply[:8])
+    if answer != 0x0081 or ack_id != 0x5253 or status != 0:
+        return None
+    return struct.unpack(">I", reply[8:12])[0]
+
+
+class FakeGigECamera:
+    """Aravis's fake GigE Vision camera (``arv-fake-gv-camera-0.8``) on a local address.
+
+    A real GigE Vision device on the wire: GVCP control on UDP port 3956 and a
+    GVSP image stream, with a GenICam feature tree (``PixelFormat`` Mono8 and
+    Mono16, ``ExposureTimeAbs``, ``GainRaw``, software trigger).  Its test
+    pattern is a diagonal ramp that moves by one level per frame:
+    Mono8 ``(x + y + frame_id) mod 255``, Mono16 ``256 (x + y + frame_id) mod
+    65535``, times ``1 + gain + log10(exposure_us / 10000)`` (1 at the default
+    10 ms and gain 0).  Debian/Ubuntu ship the program in ``aravis-tools``.
+
+    Parameters
+    ----------
+    interface : str
+        Address (of a local interface) the camera listens on; ``127.0.0.1`` keeps
+        it on this machine.  One camera per address: a second is refused.
+    serial : str
+        Its serial number (the device id is ``Aravis-Fake-SERIAL``).
+    lost_packets_per_thousand : int
+        Image packets it drops on purpose (``--gvsp-lost-ratio``).
+    executable : str
+        The program (default: found on PATH).
+    """
+
+    PROGRAM = "arv-fake-gv-camera-0.8"
+
+    def __init__(self, interface: str = "127.0.0.1", serial: str = "RELIEFSCAN",
+                 lost_packets_per_thousand: int = 0, executable: str | None = None):
+        self.interface = interface
+        self.serial = serial
+        self.lost = int(lost_packets_per_thousand)
+        self.executable = executable
+        self.process = None
+
+    @classmethod
+    def available(cls) -> str | None:
+        """The program's path, or None when it is not installed."""
+        import shutil
+
+        return shutil.which(cls.PROGRAM)
+
+    @property
+    def device_id(self) -> str:
+        return f"Aravis-Fake-{self.serial}"
+
+    def start(self, timeout_s: float = 5.0) -> "FakeGigECamera":
+        import subprocess
+
+        exe = self.executable or self.available()
+        if exe is None:
+            raise RuntimeError(f"{self.PROGRAM} is not installed (Debian/Ubuntu: apt install "
+                               "aravis-tools)")
+        if gvcp_read_register(self.interface) is not None:
+            raise RuntimeError(f"a GigE Vision device answers on {self.interface}:{GVCP_PORT} "
+                               "already; one fake camera per address")
+        cmd = [exe, "-i", self.interface, "-s", self.serial]
+        if self.lost:
+            cmd += ["-r", str(self.lost)]
+        self.process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
+                                        stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                err = self.process.stderr.read().decode("utf-8", "replace").strip()
+                raise RuntimeError(f"{self.PROGRAM} exited ({self.process.returncode}): "
+                                   f"{err or 'no message'}")
+            if gvcp_read_register(self.interface, timeout_s=0.1) is not None:
+                return self
+            time.sleep(0.02)
+        self.stop()
+        raise RuntimeError(f"{self.PROGRAM} did not answer on {self.interface} within "
+                           f"{timeout_s:g} s")
+
+    def kill(self) -> None:
+        """SIGKILL: the camera vanishes mid-frame, as when its power or cable goes."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+
+    def stop(self) -> None:
+        if self.process is None:
+            return
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=2.0)
+            except Exception:
+                self.process.kill()
+                self.process.wait()
+        if self.process.stderr is not None:
+            self.process.stderr.close()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+        return False

@@ -1,0 +1,789 @@
+"""A GenICam machine-vision camera (GigE Vision, USB3 Vision) through Aravis.
+
+Scientific cameras — 12-bit mono sensors, fixed exposure, software trigger —
+speak GenICam: every setting is a named feature (``PixelFormat``,
+``ExposureTime``, ``Gain``, ``TriggerSoftware``) described by an XML file the
+camera serves.  `Aravis <https://github.com/AravisProject/aravis>`_ (LGPL)
+implements the GigE Vision and USB3 Vision protocols and that feature tree; this
+driver reaches it through GObject introspection (PyGObject and the system's
+``Aravis-0.8`` typelib: Debian/Ubuntu ``gir1.2-aravis-0.8``; ``pip install
+'reliefscan[genicam]'`` brings PyGObject).  They are imported when the camera
+opens, never before.
+
+Frames.  ``pixel_format`` chooses the sensor format; its bit depth is the
+manifest's (values right-aligned, as the format defines them):
+
+=================================  =====  =========================================
+pixel_format                       bits   layout
+=================================  =====  =========================================
+Mono8                              8      one byte per pixel
+Mono10, Mono12, Mono14, Mono16     10-16  little-endian uint16, right-aligned
+Mono10Packed, Mono12Packed         10/12  GigE Vision: 2 pixels in 3 bytes
+Mono10p, Mono12p                   10/12  PFNC: LSB-first bit stream (5 / 3 bytes)
+=================================  =====  =========================================
+
+Triggering.  ``trigger = "software"`` (the default) arms the camera's
+``FrameStart`` trigger: each frame is exposed after the projector has shown its
+pattern, so no stale frame can be taken.  ``trigger = "off"`` lets the camera
+run free; each capture then drops the queued frames and ``flush_frames`` more,
+whose exposure may have begun under the previous pattern.  ``averaging`` (the
+plan's) averages that many frames into one.
+
+Faults.  Every call that talks to the camera runs on one worker thread with a
+deadline (``timeout_s``): a camera that stops answering (power, cable) is an
+error within ``timeout_s`` of the unanswered request — at most twice
+``timeout_s`` after its last frame — never a hang; later calls fail at once.
+An incomplete buffer (missing packets, size mismatch, aborted) or a frame that
+does not arrive while the camera still answers is taken again, at most
+``retries`` times, then the capture fails naming every attempt.
+
+:meth:`GenICamCamera.describe` records the camera (vendor, model, serial,
+firmware, address) and its feature values (pixel format, region, exposure,
+gain, black level, temperature where the camera has one) in the scan's
+manifest metadata.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ..scanformat import Response
+from .base import Camera, average_frames
+from .errors import DeviceDisconnected, DeviceError, DeviceNotAvailable, DeviceTimeout
+
+__all__ = ["PIXEL_FORMATS", "TRIGGERS", "GenICamCamera", "decode_pixels", "load_aravis"]
+
+#: Supported pixel formats: name → (bits per pixel value, byte layout).
+PIXEL_FORMATS: dict[str, tuple[int, str]] = {
+    "Mono8": (8, "u8"), "Mono10": (10, "u16"), "Mono12": (12, "u16"), "Mono14": (14, "u16"),
+    "Mono16": (16, "u16"), "Mono10Packed": (10, "gige"), "Mono12Packed": (12, "gige"),
+    "Mono10p": (10, "pfnc"), "Mono12p": (12, "pfnc"),
+}
+TRIGGERS = ("software", "off")
+
+
+def load_aravis():
+    """Import Aravis 0.8 through PyGObject; DeviceNotAvailable (with how to install) if absent."""
+    try:
+        import gi
+    except ImportError:
+        raise DeviceNotAvailable("genicam camera", "the GenICam driver needs PyGObject (pip "
+                                 "install 'reliefscan[genicam]') and Aravis 0.8 (Debian/Ubuntu: "
+                                 "apt install gir1.2-aravis-0.8)") from None
+    try:
+        gi.require_version("Aravis", "0.8")
+        from gi.repository import Aravis
+    except (ValueError, ImportError) as exc:
+        raise DeviceNotAvailable("genicam camera", f"Aravis 0.8 is not installed ({exc}); "
+                                 "Debian/Ubuntu: apt install gir1.2-aravis-0.8") from None
+    return Aravis
+
+
+# ----------------------------------------------------------------------------- pixel formats
+
+def decode_pixels(data: bytes | memoryview, width: int, height: int, pixel_format: str,
+                  padding: int = 0) -> np.ndarray:
+    """The (height, width) image in a GenICam buffer, values right-aligned.
+
+    Parameters
+    ----------
+    data : bytes
+        The buffer's image data (at least ``height`` lines).
+    width, height : int
+    pixel_format : str
+        A key of :data:`PIXEL_FORMATS`.
+    padding : int
+        Bytes after each line (GigE Vision ``padding_x``).
+
+    Returns
+    -------
+    ndarray, (height, width)
+        uint8 for Mono8, else uint16 with values < 2**bits.
+
+    Raises
+    ------
+    ValueError
+        Unknown format, or fewer bytes than the image needs.
+    """
+    if pixel_format not in PIXEL_FORMATS:
+        raise ValueError(f"pixel format {pixel_format!r}; supported: {', '.join(PIXEL_FORMATS)}")
+    bits, layout = PIXEL_FORMATS[pixel_format]
+    line = {"u8": width, "u16": 2 * width, "gige": (3 * width + 1) // 2,
+            "pfnc": (bits * width + 7) // 8}[layout] + int(padding)
+    raw = np.frombuffer(data, np.uint8)
+    if raw.size < line * height:
+        raise ValueError(f"{pixel_format} {width}x{height}: {raw.size} bytes, expected at least "
+                         f"{line * height}")
+    rows = raw[: line * height].reshape(height, line)[:, : line - int(padding)]
+    if layout == "u8":
+        return rows.copy()
+    if layout == "u16":
+        img = rows.copy().view("<u2").astype(np.uint16, copy=False)
+        return img & np.uint16(2 ** bits - 1)  # bits above the format's are not data
+    if layout == "gige":
+        return _unpack_gige(rows, width, bits)
+    return _unpack_lsb(rows, width, bits)
+
+
+def _unpack_gige(rows: np.ndarray, width: int, bits: int) -> np.ndarray:
+    """GigE Vision MonoNPacked: pixels 2k, 2k+1 in bytes 3k..3k+2 = hi(P0), lo(P0)|lo(P1)<<4, hi(P1)."""
+    h = rows.shape[0]
+    n = (width + 1) // 2
+    b = np.zeros((h, 3 * n), np.uint16)
+    b[:, : rows.shape[1]] = rows
+    b0, b1, b2 = b[:, 0::3], b[:, 1::3], b[:, 2::3]
+    low = bits - 8  # 4 for Mono12Packed, 2 for Mono10Packed
+    mask = (1 << low) - 1
+    out = np.empty((h, 2 * n), np.uint16)
+    out[:, 0::2] = (b0 << low) | (b1 & mask)
+    out[:, 1::2] = (b2 << low) | ((b1 >> 4) & mask)
+    return out[:, :width]
+
+
+def _unpack_lsb(rows: np.ndarray, width: int, bits: int) -> np.ndarray:
+    """PFNC MonoNp: one little-endian bit stream, pixel i in bits [i·N, (i+1)·N)."""
+    h = rows.shape[0]
+    if bits == 12:  # 2 pixels in 3 bytes
+        n = (width + 1) // 2
+        b = np.zeros((h, 3 * n), np.uint16)
+        b[:, : rows.shape[1]] = rows
+        out = np.empty((h, 2 * n), np.uint16)
+        out[:, 0::2] = b[:, 0::3] | ((b[:, 1::3] & 0x0F) << 8)
+        out[:, 1::2] = (b[:, 1::3] >> 4) | (b[:, 2::3] << 4)
+        return out[:, :width]
+    if bits == 10:  # 4 pixels in 5 bytes
+        n = (width + 3) // 4
+        b = np.zeros((h, 5 * n), np.uint16)
+        b[:, : rows.shape[1]] = rows
+        g = [b[:, k::5] for k in range(5)]
+        out = np.empty((h, 4 * n), np.uint16)
+        out[:, 0::4] = g[0] | ((g[1] & 0x03) << 8)
+        out[:, 1::4] = (g[1] >> 2) | ((g[2] & 0x0F) << 6)
+        out[:, 2::4] = (g[2] >> 4) | ((g[3] & 0x3F) << 4)
+        out[:, 3::4] = (g[3] >> 6) | (g[4] << 2)
+        return out[:, :width]
+    raise ValueError(f"no LSB-packed layout for {bits} bits")  # pragma: no cover
+
+
+# ----------------------------------------------------------------------------- worker
+
+def _without_tracebacks(exc: BaseException) -> BaseException:
+    """``exc`` with the tracebacks of its chain dropped: their frames would keep the camera
+    objects alive (and the camera taken: a GigE Vision camera serves one controller)."""
+    seen = set()
+    e = exc
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        e.__traceback__ = None
+        e = e.__cause__ or e.__context__
+    return exc
+
+
+class _Worker:
+    """One daemon thread that runs the camera's calls in order, each waited for with a deadline.
+
+    Aravis blocks in its own protocol timeouts (2.5 s per unanswered GigE Vision
+    request, retried); a deadline on our side reports a dead camera sooner and the
+    abandoned call finishes (and fails) in the background.
+    """
+
+    def __init__(self, name: str):
+        self._jobs: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+        self.stuck: str | None = None
+
+    def _run(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            fn, box, done = job
+            try:
+                box["value"] = fn()
+            except BaseException as exc:  # handed to the waiting caller
+                box["error"] = _without_tracebacks(exc)
+            del fn, job
+            done.set()
+
+    def call(self, fn: Callable, timeout_s: float):
+        """``fn()`` on the worker; (True, value or exception) or (False, None) past the deadline."""
+        box: dict = {}
+        done = threading.Event()
+        self._jobs.put((fn, box, done))
+        if not done.wait(timeout_s):
+            return False, None
+        return True, box.get("error", box.get("value"))
+
+    def submit(self, fn: Callable) -> None:
+        """Run ``fn()`` later without waiting (release of resources after a fault)."""
+        self._jobs.put((fn, {}, threading.Event()))
+
+    def stop(self) -> None:
+        self._jobs.put(None)
+
+
+# ----------------------------------------------------------------------------- the camera
+
+class GenICamCamera(Camera):
+    """A GenICam camera (GigE Vision / USB3 Vision) read through Aravis.
+
+    Parameters
+    ----------
+    device : str, optional
+        Which camera: an Aravis device id (``Basler-21512345``), a serial number,
+        an IP address or host name (GigE Vision), as ``reliefscan devices``
+        lists them; None: the first camera found.
+    pixel_format : str
+        One of :data:`PIXEL_FORMATS`; fixes :attr:`bit_depth`.
+    bit_depth : int, optional
+        Must equal the format's depth when given (a check of the rig file).
+    response : Response
+        The camera's response (machine-vision sensors: linear, the default).
+    exposure_ms, gain, black_level : float, optional
+        Set on open (automatic exposure and gain are switched off first) and
+        read back; the camera's own units for gain and black level.
+    trigger : {"software", "off"}
+        Software ``FrameStart`` trigger per frame, or a free-running camera.
+    flush_frames : int
+        Free-running only: frames dropped after the queued ones, before each capture.
+    buffers : int
+        Frame buffers queued on the stream.
+    timeout_s : float
+        Deadline of one frame and of every camera request.
+    retries : int
+        Extra attempts at a frame after an incomplete buffer or a frame that
+        did not arrive (the camera still answering).
+    width, height, offset_x, offset_y : int, optional
+        Sensor region (default: the camera's current one).
+    binning : int, optional
+        Horizontal and vertical binning.
+    packet_size : int or "auto", optional
+        GigE Vision stream packet size in bytes, or negotiate the largest the
+        network carries (jumbo frames).
+    features : dict, optional
+        More GenICam features set on open by name, after the ones above
+        (``{"ReverseX": false, "LUTEnable": false}``); their values are recorded.
+    """
+
+    driver = "genicam"
+
+    def __init__(self, device: str | None = None, *, pixel_format: str = "Mono12",
+                 bit_depth: int | None = None, response: Response | None = None,
+                 exposure_ms: float | None = None, gain: float | None = None,
+                 black_level: float | None = None, trigger: str = "software",
+                 flush_frames: int = 1, buffers: int = 4, timeout_s: float = 2.0,
+                 retries: int = 2, width: int | None = None, height: int | None = None,
+                 offset_x: int | None = None, offset_y: int | None = None,
+                 binning: int | None = None, packet_size: int | str | None = None,
+                 features: Mapping[str, Any] | None = None):
+        if pixel_format not in PIXEL_FORMATS:
+            raise ValueError(f"genicam camera: pixel_format {pixel_format!r}; supported: "
+                             f"{', '.join(PIXEL_FORMATS)}")
+        bits = PIXEL_FORMATS[pixel_format][0]
+        if bit_depth is not None and int(bit_depth) != bits:
+            raise ValueError(f"genicam camera: bit_depth {bit_depth} does not match pixel_format "
+                             f"{pixel_format} ({bits} bits); leave bit_depth out or change one")
+        if trigger not in TRIGGERS:
+            raise ValueError(f"genicam camera: trigger {trigger!r}; expected one of "
+                             f"{', '.join(TRIGGERS)}")
+        for name, v, lo in (("buffers", buffers, 1), ("retries", retries, 0),
+                            ("flush_frames", flush_frames, 0)):
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
+                raise ValueError(f"genicam camera: {name} {v!r}; expected an integer >= {lo}")
+        if not (float(timeout_s) > 0):
+            raise ValueError(f"genicam camera: timeout_s {timeout_s!r}; expected > 0")
+        if packet_size is not None and packet_size != "auto" and not (
+                isinstance(packet_size, int) and packet_size > 0):
+            raise ValueError(f"genicam camera: packet_size {packet_size!r}; expected bytes > 0 "
+                             "or 'auto'")
+        self.device = None if device in (None, "") else str(device)
+        self.port = self.device or "first camera found"
+        self.pixel_format = pixel_format
+        self._bit_depth = bits
+        self._response = response or Response()
+        self._want = {"exposure_ms": exposure_ms, "gain": gain, "black_level": black_level}
+        self.trigger = trigger
+        self.flush_frames = int(flush_frames)
+        self.buffers = int(buffers)
+        self.timeout_s = float(timeout_s)
+        self.retries = int(retries)
+        self.region = {"width": width, "height": height, "offset_x": offset_x,
+                       "offset_y": offset_y}
+        self.binning = binning
+        self.packet_size = packet_size
+        self.features = dict(features or {})
+        self._ar = None
+        self._cam = None
+        self._dev = None
+        self._stream = None
+        self._worker: _Worker | None = None
+        self._format_code: int | None = None
+        self._shape: tuple[int, int] | None = None
+        self._exposure_ms: float | None = None
+        self._gain: float | None = None
+        self._info: dict = {}
+        self._lost = False
+        self.frames_taken = 0
+        self.attempts_failed = 0
+        #: The last frames' problems (status names, timeouts) that led to a retry.
+        self.last_problems: list[str] = []
+
+    # -- plumbing
+    def _err(self, cls, message: str) -> DeviceError:
+        return cls(self.name, message, port=self.port)
+
+    def _call(self, fn: Callable, what: str, timeout_s: float | None = None):
+        """``fn()`` on the worker thread within the deadline; Aravis errors become DeviceErrors."""
+        w = self._worker
+        if w is None:
+            raise self._err(DeviceError, "the camera is not open")
+        if w.stuck is not None:
+            raise self._err(DeviceDisconnected, f"the camera stopped answering earlier "
+                            f"({w.stuck}); check its power and cable, then resume the scan")
+        if self._lost:
+            raise self._err(DeviceDisconnected, "the camera's control connection was lost "
+                            "(heartbeat); check its power and cable, then resume the scan")
+        t = self.timeout_s if timeout_s is None else timeout_s
+        finished, value = w.call(fn, t)
+        if not finished:
+            w.stuck = f"no answer to {what} within {t:g} s"
+            raise self._err(DeviceDisconnected, f"no answer to {what} within {t:g} s: the "
+                            "camera is off, unplugged or unreachable")
+        if isinstance(value, BaseException):
+            if isinstance(value, DeviceError):
+                raise value
+            from gi.repository import GLib
+
+            if isinstance(value, GLib.Error):
+                msg = value.message
+                cls = DeviceDisconnected if "timeout" in msg.lower() else DeviceError
+                if cls is DeviceDisconnected:
+                    w.stuck = f"{what}: {msg}"
+                raise self._err(cls, f"{what} failed: {msg}") from None
+            raise value
+        return value
+
+    # -- connection
+    def open(self) -> "GenICamCamera":
+        if self._cam is not None:
+            return self
+        self._ar = ar = load_aravis()
+        self._worker = _Worker("genicam-camera")
+        self._lost = False
+        try:
+            # opening searches the network when the camera is named by id or not at all
+            self._call(self._open_on_worker, "opening the camera",
+                       timeout_s=max(self.timeout_s, 5.0))
+        except DeviceDisconnected as exc:
+            self.close()
+            raise DeviceNotAvailable(self.name, exc.message, port=self.port) from None
+        except BaseException:
+            self.close()
+            raise
+        del ar
+        return self
+
+    def _open_on_worker(self) -> None:
+        ar = self._ar
+        from gi.repository import GLib
+
+        try:
+            cam = ar.Camera.new(self.device)
+        except GLib.Error as exc:
+            raise DeviceNotAvailable(self.name, f"cannot open the camera: {exc.message} "
+                                     "(reliefscan devices lists the cameras found)",
+                                     port=self.port) from None
+        if cam is None:  # pragma: no cover - older Aravis returns None instead of raising
+            raise DeviceNotAvailable(self.name, "no GenICam camera found (reliefscan devices "
+                                     "lists the cameras found)", port=self.port)
+        self._cam, self._dev = cam, cam.get_device()
+        try:
+            self._dev.connect("control-lost", self._on_control_lost)
+        except TypeError:  # pragma: no cover - a device without the signal
+            pass
+        self._configure()
+        self._info = self._read_info()
+        self._start_stream()
+
+    def _on_control_lost(self, *_args) -> None:
+        self._lost = True
+
+    def _configure(self) -> None:
+        cam, ar = self._cam, self._ar
+        from gi.repository import GLib
+
+        def refuse(what: str, exc) -> DeviceError:
+            return self._err(DeviceError, f"the camera refused {what}: "
+                             f"{getattr(exc, 'message', exc)}")
+
+        available = list(cam.dup_available_pixel_formats_as_strings() or [])
+        if self.pixel_format not in available:
+            raise self._err(DeviceError, f"pixel_format {self.pixel_format} is not offered by "
+                            f"this camera; it offers {', '.join(available) or 'none'}")
+        try:
+            cam.set_pixel_format_from_string(self.pixel_format)
+        except GLib.Error as exc:
+            raise refuse(f"pixel format {self.pixel_format}", exc) from None
+        self._format_code = int(cam.get_pixel_format())
+        if self.binning is not None:
+            try:
+                cam.set_binning(int(self.binning), int(self.binning))
+            except GLib.Error as exc:
+                raise refuse(f"binning {self.binning}", exc) from None
+        if any(v is not None for v in self.region.values()):
+            x, y, w, h = cam.get_region()
+            r = self.region
+            want = (r["offset_x"] if r["offset_x"] is not None else x,
+                    r["offset_y"] if r["offset_y"] is not None else y,
+                    r["width"] if r["width"] is not None else w,
+                    r["height"] if r["height"] is not None else h)
+            try:
+                cam.set_region(*[int(v) for v in want])
+            except GLib.Error as exc:
+                raise refuse(f"region {want}", exc) from None
+            got = tuple(int(v) for v in cam.get_region())
+            if got != tuple(int(v) for v in want):
+                raise self._err(DeviceError, f"asked for region x={want[0]} y={want[1]} "
+                                f"{want[2]}x{want[3]}, the camera set x={got[0]} y={got[1]} "
+                                f"{got[2]}x{got[3]} (steps and limits: reliefscan devices)")
+        if self._want["exposure_ms"] is not None:
+            if cam.is_exposure_auto_available():
+                cam.set_exposure_time_auto(ar.Auto.OFF)
+            self._set_exposure(self._want["exposure_ms"])
+        if self._want["gain"] is not None:
+            if cam.is_gain_auto_available():
+                cam.set_gain_auto(ar.Auto.OFF)
+            self._set_gain(self._want["gain"])
+        if self._want["black_level"] is not None:
+            if not cam.is_black_level_available():
+                raise self._err(DeviceError, "black_level: the camera has no BlackLevel feature")
+            try:
+                cam.set_black_level(float(self._want["black_level"]))
+            except GLib.Error as exc:
+                raise refuse(f"black level {self._want['black_level']}", exc) from None
+        for name, value in self.features.items():
+            self._set_feature(name, value)
+        if cam.is_gv_device() and self.packet_size is not None:
+            try:
+                if self.packet_size == "auto":
+                    cam.gv_auto_packet_size()
+                else:
+                    cam.gv_set_packet_size(int(self.packet_size))
+            except GLib.Error as exc:
+                raise refuse(f"packet size {self.packet_size}", exc) from None
+        cam.set_acquisition_mode(ar.AcquisitionMode.CONTINUOUS)
+        if self.trigger == "software":
+            if not cam.is_software_trigger_supported():
+                raise self._err(DeviceError, "trigger = 'software': the camera has no software "
+                                "trigger (TriggerSoftware); use trigger = 'off'")
+            cam.set_trigger("Software")
+        else:
+            cam.clear_triggers()
+        x, y, w, h = cam.get_region()
+        self._shape = (int(h), int(w))
+        self._exposure_ms = (cam.get_exposure_time() / 1000.0
+                             if cam.is_exposure_time_available() else None)
+        self._gain = cam.get_gain() if cam.is_gain_available() else None
+
+    def _set_exposure(self, ms: float) -> None:
+        from gi.repository import GLib
+
+        cam = self._cam
+        if not cam.is_exposure_time_available():
+            raise self._err(DeviceError, "exposure_ms: the camera has no ExposureTime feature")
+        lo, hi = cam.get_exposure_time_bounds()
+        us = float(ms) * 1000.0
+        if not (lo <= us <= hi):
+            raise self._err(DeviceError, f"exposure {ms:g} ms is outside the camera's range "
+                            f"{lo / 1000:g}-{hi / 1000:g} ms")
+        try:
+            cam.set_exposure_time(us)
+        except GLib.Error as exc:
+            raise self._err(DeviceError, f"the camera refused exposure {ms:g} ms: "
+                            f"{exc.message}") from None
+        self._exposure_ms = cam.get_exposure_time() / 1000.0
+
+    def _set_gain(self, gain: float) -> None:
+        from gi.repository import GLib
+
+        cam = self._cam
+        if not cam.is_gain_available():
+            raise self._err(DeviceError, "gain: the camera has no Gain feature")
+        lo, hi = cam.get_gain_bounds()
+        if not (lo <= float(gain) <= hi):
+            raise self._err(DeviceError, f"gain {gain:g} is outside the camera's range "
+                            f"{lo:g}-{hi:g}")
+        try:
+            cam.set_gain(float(gain))
+        except GLib.Error as exc:
+            raise self._err(DeviceError, f"the camera refused gain {gain:g}: "
+                            f"{exc.message}") from None
+        self._gain = cam.get_gain()
+
+    def _set_feature(self, name: str, value) -> None:
+        from gi.repository import GLib
+
+        cam = self._cam
+        if not cam.is_feature_available(name):
+            raise self._err(DeviceError, f"features.{name}: the camera has no such feature")
+        try:
+            if isinstance(value, bool):
+                cam.set_boolean(name, value)
+            elif isinstance(value, int):
+                cam.set_integer(name, value)
+            elif isinstance(value, float):
+                cam.set_float(name, value)
+            elif isinstance(value, str):
+                cam.set_string(name, value)
+            else:
+                raise self._err(DeviceError, f"features.{name} = {value!r}: expected a boolean, "
+                                "number or string")
+        except GLib.Error as exc:
+            raise self._err(DeviceError, f"the camera refused {name} = {value!r}: "
+                            f"{exc.message}") from None
+
+    def _feature(self, name: str):
+        """A feature's value as the camera reports it, or None where it has none."""
+        from gi.repository import GLib
+
+        cam = self._cam
+        try:
+            if not cam.is_feature_available(name):
+                return None
+            node, ar = self._dev.get_feature(name), self._ar
+            if isinstance(node, ar.GcBoolean):
+                return bool(cam.get_boolean(name))
+            if isinstance(node, (ar.GcEnumeration, ar.GcString)):
+                return cam.get_string(name)
+            if isinstance(node, ar.GcFloat):
+                return float(cam.get_float(name))
+            if isinstance(node, ar.GcInteger):
+                return int(cam.get_integer(name))
+            for get in (cam.get_float, cam.get_integer, cam.get_string):  # converters and such
+                try:
+                    return get(name)
+                except GLib.Error:
+                    pass
+            return None
+        except (GLib.Error, TypeError):
+            return None
+
+    def _read_info(self) -> dict:
+        cam = self._cam
+        info = {"vendor": cam.get_vendor_name(), "model": cam.get_model_name(),
+                "serial": cam.get_device_serial_number(), "id": cam.get_device_id(),
+                "protocol": "GigEVision" if cam.is_gv_device() else
+                            ("USB3Vision" if cam.is_uv_device() else "other")}
+        for key, names in (("firmware", ("DeviceFirmwareVersion", "DeviceVersion")),
+                           ("manufacturer_info", ("DeviceManufacturerInfo",))):
+            for n in names:
+                v = self._feature(n)
+                if v not in (None, ""):
+                    info[key] = v
+                    break
+        if cam.is_gv_device():
+            try:
+                info["address"] = self._dev.get_device_address().to_string()
+            except Exception:  # pragma: no cover - address not reported
+                pass
+        return {k: v for k, v in info.items() if v not in (None, "")}
+
+    def _start_stream(self) -> None:
+        ar, cam = self._ar, self._cam
+        from gi.repository import GLib
+
+        try:
+            stream = cam.create_stream(None, None)
+        except GLib.Error as exc:
+            raise self._err(DeviceError, f"cannot open the image stream: {exc.message}") from None
+        if stream is None:  # pragma: no cover
+            raise self._err(DeviceError, "cannot open the image stream")
+        payload = int(cam.get_payload())
+        for _ in range(self.buffers):
+            stream.push_buffer(ar.Buffer.new_allocate(payload))
+        self._stream = stream
+        cam.start_acquisition()
+
+    def close(self) -> None:
+        w, self._worker = self._worker, None
+        if w is None:
+            return
+        # the last references go on the worker: freeing a GigE Vision device says goodbye to
+        # the camera, which waits on the network when the camera is gone
+        held = [self._stream, self._cam, self._dev]
+        self._cam = self._dev = self._stream = None
+        healthy = w.stuck is None and not self._lost
+
+        def release():
+            if healthy and held[1] is not None:
+                try:
+                    held[1].stop_acquisition()
+                except Exception:
+                    pass
+            held.clear()
+
+        if healthy:
+            w.call(release, self.timeout_s)
+        else:
+            w.submit(release)
+        w.stop()
+
+    def describe(self) -> dict:
+        d = {"driver": self.driver, "device": self.device, "pixel_format": self.pixel_format,
+             "bit_depth": self._bit_depth, "trigger": self.trigger, "buffers": self.buffers,
+             "timeout_s": self.timeout_s, "retries": self.retries}
+        if self.trigger == "off":
+            d["flush_frames"] = self.flush_frames
+        if self._cam is not None and self._worker is not None and self._worker.stuck is None:
+            try:
+                d.update(self._info)
+                d.update(self._call(self._read_features, "reading the camera's features"))
+            except DeviceError:
+                d["features_unread"] = True
+        return d
+
+    def _read_features(self) -> dict:
+        cam = self._cam
+        x, y, w, h = cam.get_region()
+        out: dict[str, Any] = {"width": int(w), "height": int(h), "offset_x": int(x),
+                               "offset_y": int(y)}
+        if cam.is_exposure_time_available():
+            out["exposure_ms"] = round(cam.get_exposure_time() / 1000.0, 9)
+        if cam.is_gain_available():
+            out["gain"] = float(cam.get_gain())
+        if cam.is_black_level_available():
+            out["black_level"] = float(cam.get_black_level())
+        if cam.is_binning_available():
+            out["binning"] = list(cam.get_binning())
+        for key, name in (("temperature_c", "DeviceTemperature"),
+                          ("sensor_width", "SensorWidth"), ("sensor_height", "SensorHeight")):
+            v = self._feature(name)
+            if v is not None:
+                out[key] = v
+        if self.features:
+            out["features"] = {n: self._feature(n) for n in self.features}
+        return out
+
+    # -- settings
+    @property
+    def bit_depth(self) -> int:
+        return self._bit_depth
+
+    @property
+    def response(self) -> Response:
+        return self._response
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        if self._shape is None:
+            raise self._err(DeviceError, "the camera is not open")
+        return self._shape
+
+    @property
+    def exposure_ms(self) -> float | None:
+        return self._exposure_ms if self._cam is not None else self._want["exposure_ms"]
+
+    @exposure_ms.setter
+    def exposure_ms(self, value: float) -> None:
+        self._want["exposure_ms"] = float(value)
+        if self._cam is not None:
+            self._call(lambda: self._set_exposure(value), f"setting exposure {value:g} ms")
+
+    @property
+    def gain(self) -> float | None:
+        return self._gain if self._cam is not None else self._want["gain"]
+
+    @gain.setter
+    def gain(self, value: float) -> None:
+        self._want["gain"] = float(value)
+        if self._cam is not None:
+            self._call(lambda: self._set_gain(value), f"setting gain {value:g}")
+
+    # -- frames
+    def _drain(self) -> int:
+        """Requeue the frames waiting in the stream's output queue (taken before this capture)."""
+        n = 0
+        while True:
+            buf = self._stream.try_pop_buffer()
+            if buf is None:
+                return n
+            self._stream.push_buffer(buf)
+            n += 1
+
+    def _pop(self):
+        return self._stream.timeout_pop_buffer(int(self.timeout_s * 1e6))
+
+    def _take(self):
+        """One buffer's image, or a str saying what went wrong with it (the buffer requeued)."""
+        buf = self._pop()
+        if buf is None:
+            return None
+        ar = self._ar
+        try:
+            status = buf.get_status()
+            if status != ar.BufferStatus.SUCCESS:
+                return status.value_nick.upper().replace("-", "_")
+            if buf.get_payload_type() not in (ar.BufferPayloadType.IMAGE,
+                                              getattr(ar.BufferPayloadType, "EXTENDED_CHUNK_DATA",
+                                                      ar.BufferPayloadType.IMAGE)):
+                return f"payload type {buf.get_payload_type().value_nick}"
+            w, h = int(buf.get_image_width()), int(buf.get_image_height())
+            code = int(buf.get_image_pixel_format())
+            if (h, w) != self._shape or code != self._format_code:
+                return DeviceError(self.name, f"the camera sent a {w}x{h} frame in pixel format "
+                                   f"0x{code:08x}, expected {self._shape[1]}x{self._shape[0]} "
+                                   f"{self.pixel_format} (0x{self._format_code:08x})",
+                                   port=self.port)
+            try:
+                pad = int(buf.get_image_padding()[0])
+            except (AttributeError, TypeError):  # pragma: no cover - older Aravis
+                pad = 0
+            data = buf.get_image_data() if hasattr(buf, "get_image_data") else buf.get_data()
+            try:
+                return decode_pixels(data, w, h, self.pixel_format, pad)
+            except ValueError as exc:
+                return f"incomplete image ({exc})"
+        finally:
+            self._stream.push_buffer(buf)
+
+    def _grab(self) -> np.ndarray:
+        problems: list[str] = []
+        for attempt in range(self.retries + 1):
+            if self.trigger == "software":
+                self._call(self._drain, "reading the stream")
+                self._call(self._cam.software_trigger, "the software trigger")
+            result = self._call(self._take, "waiting for a frame",
+                                timeout_s=self.timeout_s + 1.0)
+            if isinstance(result, np.ndarray):
+                self.frames_taken += 1
+                self.last_problems = problems
+                return result
+            if isinstance(result, DeviceError):
+                raise result
+            if result is None:
+                # no frame: is the camera still there?  (a register read, on its control channel)
+                self._call(lambda: self._dev.read_register(0x0000),
+                           "a register read after a missing frame")
+                problems.append(f"no frame within {self.timeout_s:g} s")
+            else:
+                problems.append(str(result))
+            self.attempts_failed += 1
+        raise self._err(DeviceError, f"no complete frame in {self.retries + 1} attempts ("
+                        + "; ".join(problems) + "): the camera answers, but its images do not "
+                        "arrive whole (network: cable, switch, packet size, firewall; or a too "
+                        "short timeout_s)")
+
+    def capture(self, averaging: int = 1, *, key: tuple | None = None) -> np.ndarray:
+        if self._cam is None:
+            raise self._err(DeviceError, "the camera is not open")
+        if self.trigger == "off":
+            self._call(self._drain, "reading the stream")
+            for _ in range(self.flush_frames):
+                self._grab()
+        return average_frames(self._grab, averaging, self._bit_depth, self.name)
