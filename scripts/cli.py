@@ -634,8 +634,9 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("--markdown", type=Path, default=None, help="write the table as a markdown file")
     pa.set_defaults(func=cmd_paper)
 
-    from scripts import bench, cli_scan
+    from scripts import bench, cli_devices, cli_scan
     cli_scan.register(sub, common)
+    cli_devices.register(sub, common)
     bench.register(sub, common)
     return p
 
