@@ -357,19 +357,15 @@ def test_pattern_image_solid_colors():
     pytest.raises(ValueError, Pattern, "fringe")  # no period
 
 
-def test_projector_window_without_pygame_is_a_clear_error():
-    try:
-        import pygame  # noqa: F401
-        pytest.skip("pygame is installed")
-    except ImportError:
-        pass
+def test_projector_window_without_pygame_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "pygame", None)  # import pygame now fails, installed or not
     exc = pytest.raises(DeviceNotAvailable, WindowProjector().open).value
     assert "reliefscan[projector]" in str(exc)
 
 
 def test_importing_the_devices_needs_no_hardware_library():
     code = ("import sys, acquisition.devices, acquisition.rig, acquisition.sequence;"
-            "bad = [m for m in ('serial', 'pygame') if m in sys.modules];"
+            "bad = [m for m in ('serial', 'pygame', 'gi') if m in sys.modules];"
             "sys.exit(3 if bad else 0)")
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
