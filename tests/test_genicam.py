@@ -482,3 +482,25 @@ def test_devices_lists_the_fake_camera(gige):
             "serial": "LISTED", "protocol": "GigEVision", "address": "127.0.0.1"}.items() \
         <= cams[0].items()
     assert len(cams) == 1 and r["report"]["serial"]["available"] in (True, False)
+
+
+def test_the_worked_rig_file_in_acquisition_md_builds(tmp_path):
+    """ACQUISITION.md's GigE camera + USB stage + second-display projector rig file is valid."""
+    import re
+
+    from acquisition.devices.projector_window import WindowProjector
+    from acquisition.devices.zaber import ZaberRotationStage
+    from acquisition.rig import open_rig
+
+    pytest.importorskip("serial")
+    text = (ROOT / "acquisition" / "ACQUISITION.md").read_text("utf-8")
+    section = text[text.index("### A worked rig file: GigE camera"):]
+    (tmp_path / "bench2.toml").write_text(re.findall(r"```toml\n(.*?)```", section, re.S)[0],
+                                          "utf-8")
+    rig = open_rig(tmp_path / "bench2.toml", open_devices=False)
+    assert isinstance(rig.camera, GenICamCamera)
+    assert (rig.camera.pixel_format, rig.camera.bit_depth) == ("Mono12Packed", 12)
+    assert isinstance(rig.projector, WindowProjector) and rig.projector.display == 1
+    assert rig.projector.size == (1280, 800) and rig.projector.verify
+    assert isinstance(rig.stage, ZaberRotationStage)
+    assert rig.default_plan.averaging == 2 and len(rig.azimuths_deg) == 12

@@ -4,9 +4,9 @@ OpenCV (``opencv-python-headless``, already a dependency) reads most USB
 cameras and frame grabbers.  It is a pragmatic driver: 8-bit frames (16-bit
 where the backend delivers them with ``convert_rgb = false``), exposure and gain
 through ``CAP_PROP_EXPOSURE`` / ``CAP_PROP_GAIN``, whose units depend on the
-backend (``exposure_units``).  Scientific cameras with 12–16-bit sensors,
-hardware triggers and exact exposure control belong to a GenICam driver
-(Harvester / Aravis), planned behind the same :class:`~.base.Camera` interface.
+backend (``exposure_units``).  Machine-vision cameras with 10–16-bit sensors,
+software triggers and exact exposure control go through the GenICam driver
+(:mod:`.genicam`, Aravis) behind the same :class:`~.base.Camera` interface.
 
 ``device`` is a camera index (``0``), a device path (``/dev/video2``), a video
 file or an image sequence (``frames/img_%03d.png``), or a GStreamer pipeline.
