@@ -47,14 +47,13 @@ from __future__ import annotations
 
 import queue
 import threading
-import time
 from typing import Any, Callable, Mapping
 
 import numpy as np
 
 from ..scanformat import Response
 from .base import Camera, average_frames
-from .errors import DeviceDisconnected, DeviceError, DeviceNotAvailable, DeviceTimeout
+from .errors import DeviceDisconnected, DeviceError, DeviceNotAvailable
 
 __all__ = ["PIXEL_FORMATS", "TRIGGERS", "GenICamCamera", "decode_pixels", "load_aravis"]
 
@@ -131,7 +130,8 @@ def decode_pixels(data: bytes | memoryview, width: int, height: int, pixel_forma
 
 
 def _unpack_gige(rows: np.ndarray, width: int, bits: int) -> np.ndarray:
-    """GigE Vision MonoNPacked: pixels 2k, 2k+1 in bytes 3k..3k+2 = hi(P0), lo(P0)|lo(P1)<<4, hi(P1)."""
+    """GigE Vision MonoNPacked: pixels 2k, 2k+1 in bytes 3k..3k+2 = hi(P0), lo(P0) | lo(P1) << 4,
+    hi(P1)."""
     h = rows.shape[0]
     n = (width + 1) // 2
     b = np.zeros((h, 3 * n), np.uint16)
@@ -373,7 +373,7 @@ class GenICamCamera(Camera):
     def open(self) -> "GenICamCamera":
         if self._cam is not None:
             return self
-        self._ar = ar = load_aravis()
+        self._ar = load_aravis()
         self._worker = _Worker("genicam-camera")
         self._lost = False
         try:
@@ -386,7 +386,6 @@ class GenICamCamera(Camera):
         except BaseException:
             self.close()
             raise
-        del ar
         return self
 
     def _open_on_worker(self) -> None:
@@ -729,10 +728,12 @@ class GenICamCamera(Camera):
             status = buf.get_status()
             if status != ar.BufferStatus.SUCCESS:
                 return status.value_nick.upper().replace("-", "_")
-            if buf.get_payload_type() not in (ar.BufferPayloadType.IMAGE,
-                                              getattr(ar.BufferPayloadType, "EXTENDED_CHUNK_DATA",
-                                                      ar.BufferPayloadType.IMAGE)):
-                return f"payload type {buf.get_payload_type().value_nick}"
+            kinds = ar.BufferPayloadType
+            images = (kinds.IMAGE, getattr(kinds, "EXTENDED_CHUNK_DATA", kinds.IMAGE))  # + chunks
+            if buf.get_payload_type() not in images:
+                return DeviceError(self.name, f"the camera sent a {buf.get_payload_type()} "
+                                   "buffer, not an image (multipart or compressed streams are "
+                                   "not supported)", port=self.port)
             w, h = int(buf.get_image_width()), int(buf.get_image_height())
             code = int(buf.get_image_pixel_format())
             if (h, w) != self._shape or code != self._format_code:
