@@ -638,6 +638,7 @@ def build_parser() -> argparse.ArgumentParser:
     cli_scan.register(sub, common)
     cli_devices.register(sub, common)
     bench.register(sub, common)
+    from scripts import cli_view; cli_view.register(sub, common)  # noqa: E702
     return p
 
 
