@@ -360,7 +360,9 @@
     tiles: new Map(), loaded: 0, global: null, complete: false,
   }));
   // whole-level textures for levels that fit (the finest of them shadows the finer ones)
-  const GMAX = Math.min(MAXTEX, 4096);
+  // ?gmax=N (diagnostics, tests): hold only levels of at most N pixels a side whole
+  const gmaxArg = Number(new URLSearchParams(location.search).get("gmax"));
+  const GMAX = Math.min(MAXTEX, 4096, gmaxArg > 0 ? gmaxArg : Infinity);
   let SL = lv.findIndex((L) => L.w <= GMAX && L.h <= GMAX);
   if (SL < 0) SL = NL - 1;
   for (let i = SL; i < NL; i++) lv[i].global = texSet(lv[i].w, lv[i].h, null);
@@ -499,6 +501,7 @@
     // one image pixel per device pixel, image pixels on whole canvas pixels
     const [cw, ch] = canvasSize();
     const ix = (cw / 2 - S.ox) / S.zoom, iy = (ch / 2 - S.oy) / S.zoom;
+    if (S.zoom === 1 && Number.isInteger(S.ox) && Number.isInteger(S.oy)) return;   // already
     S.zoom = 1;
     S.ox = Math.round(cw / 2 - ix);
     S.oy = Math.round(ch / 2 - iy);
