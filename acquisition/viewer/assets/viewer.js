@@ -62,6 +62,7 @@
 
   // ----------------------------------------------------------------------------- decoding
   function b64bytes(s) {
+    if (typeof Uint8Array.fromBase64 === "function") return Uint8Array.fromBase64(s);
     const bin = atob(s);
     const n = bin.length, u = new Uint8Array(n);
     for (let i = 0; i < n; i++) u[i] = bin.charCodeAt(i);
@@ -389,13 +390,19 @@
   }
   function pump() {
     queue.sort((a, b) => a.prio - b.prio);
+    // until the view is complete, finer whole levels than it needs wait: the first picture
+    // comes first, the sharper shadows of the finer levels after it
+    const need = Math.max(SL, displayLevel());
     while (inflight.size < MAX_INFLIGHT && queue.length) {
-      const e = queue.shift();
+      const k = queue.findIndex((e) => api.ready || e.prio < 1000 || e.l >= need);
+      if (k < 0) break;
+      const e = queue.splice(k, 1)[0];
       inflight.add(e.key);
       loadTile(e).catch((err) => fatal(String(err && err.message || err))).finally(() => {
         inflight.delete(e.key);
         pump();
-        schedule();
+        // a tile of a level finer than the view uses changes nothing on the screen
+        if (e.l >= Math.max(SL, displayLevel()) || e.l === displayLevel() || !api.ready) schedule();
       });
     }
     updateStatus();
@@ -430,6 +437,10 @@
     if (L.global && L.loaded === L.tx * L.ty) {
       buildMax(L);
       L.complete = true;
+      if (!api.levelsComplete && lv.every((x) => !x.global || x.complete)) {
+        api.levelsComplete = true;
+        api.timing.levelsComplete = performance.now();
+      }
     }
   }
   // per-block maxima of a whole level's height, for the march's skips (see visibility())
@@ -597,6 +608,11 @@
     let m = g;
     if (fast && m >= 0 && m + 1 < NL && lv[m + 1].complete) m = m + 1;
     let complete = g === Math.max(SL, d);
+    const vis = d < SL ? visibleTiles(d) : [];
+    vis.forEach((v, k) => {
+      const t = tileRec(d, v.ty, v.tx);
+      if (t) t.used = ++lruClock; else { complete = false; request(d, v.ty, v.tx, k); }
+    });
     gl.useProgram(prog.p);
     gl.bindVertexArray(vao);
     const u = prog.u;
@@ -615,7 +631,8 @@
     gl.uniform3fv(u.uMarch, flatM);
     gl.uniform1i(u.uNL, Ls.length);
     gl.uniform1i(u.uMode, MODE[S.mode]);
-    gl.uniform1i(u.uShadows, S.shadows && hasH && m >= 0 ? 1 : 0);
+    // a preview while the data of the view is still coming: no shadows (cheap), not "ready"
+    gl.uniform1i(u.uShadows, S.shadows && hasH && m >= 0 && complete ? 1 : 0);
     gl.uniform1i(u.uHasHeight, hasH ? 1 : 0);
     gl.uniform1f(u.uAmbient, S.ambient);
     gl.uniform1f(u.uGain, Math.pow(2, S.ev));
@@ -642,19 +659,12 @@
       bindSet(lv[g].global, [0, 0], [lv[g].w, lv[g].h], lv[g].scale);
       drawRect(0, 0, W, H);
     }
-    if (d < SL) {   // finer tiles over it, as they arrive
-      const vis = visibleTiles(d);
-      let all = true;
-      vis.forEach((v, k) => {
-        const t = tileRec(d, v.ty, v.tx);
-        if (!t) { all = false; request(d, v.ty, v.tx, k); return; }
-        t.used = ++lruClock;
-        bindSet(t.tex, [t.x0, t.y0], [t.w, t.h], lv[d].scale);
-        const s = lv[d].scale;
-        drawRect(t.x0 * s, t.y0 * s, Math.min(W, (t.x0 + t.w) * s), Math.min(H, (t.y0 + t.h) * s));
-      });
-      complete = complete && all;
-      pump();
+    for (const v of vis) {   // finer tiles over it, as they arrive
+      const t = tileRec(d, v.ty, v.tx);
+      if (!t) continue;
+      bindSet(t.tex, [t.x0, t.y0], [t.w, t.h], lv[d].scale);
+      const s = lv[d].scale;
+      drawRect(t.x0 * s, t.y0 * s, Math.min(W, (t.x0 + t.w) * s), Math.min(H, (t.y0 + t.h) * s));
     }
     drawOverlay();
     updateScalebar();
@@ -662,9 +672,13 @@
     api.view = { zoom: S.zoom, ox: S.ox, oy: S.oy, level: d, shadowLevel: m, dpr: DPR() };
     if (complete && !fast && !queueHasVisible()) {
       api.ready = true;
-      if (api.timing.firstReady === undefined) api.timing.firstReady = performance.now();
+      if (api.timing.firstReady === undefined) {
+        api.timing.firstReady = performance.now();
+        api.timing.firstPicture = api.sync();   // once: when the GPU has finished it
+      }
       for (const f of readyWaiters.splice(0)) f();
     }
+    pump();
   }
   function queueHasVisible() {
     return queue.some((e) => e.prio < 1000) || [...inflight].some((k) => +k.slice(1, k.indexOf("/")) < SL);
