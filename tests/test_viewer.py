@@ -540,3 +540,47 @@ def test_view_is_as_safe_as_every_output(tmp_path):
         write_viewer(wrong)
     assert not (wrong / "viewer").exists() and not (wrong / ".viewer.partial").exists()
     assert main(["view", str(tmp_path / "missing"), "-q"]) == 2
+
+
+def test_view_serve_command_serves_only_the_viewer_on_loopback(tmp_path):
+    import subprocess
+    import sys
+    import urllib.error
+    import urllib.request
+    out = _tiny_out(tmp_path / "out")
+    assert main(["view", str(out), "-q"]) == 0
+    proc = subprocess.Popen([sys.executable, "-m", "scripts.cli", "view", str(out), "--serve",
+                             "--no-build"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, cwd=Path(__file__).resolve().parents[1])
+    try:
+        line = proc.stdout.readline()
+        url = re.search(r"(http://127\.0\.0\.1:\d+)/index\.html", line)
+        assert url, line + proc.stderr.read() if proc.poll() is not None else line
+        root = url.group(1)
+        with urllib.request.urlopen(root + "/index.html", timeout=30) as r:
+            assert r.status == 200 and b"assets/viewer.js" in r.read()
+        with urllib.request.urlopen(root + "/data/manifest.js", timeout=30) as r:
+            assert r.headers["Content-Type"].startswith("text/javascript")
+        for path in ("/../result.json", "/%2e%2e/result.json", "/data/"):   # nothing outside,
+            # no folder listings
+            with pytest.raises(urllib.error.HTTPError) as e:
+                urllib.request.urlopen(root + path, timeout=30)
+            assert e.value.code == 404
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def test_view_help_and_errors(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["view", "--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    for opt in ("--open", "--serve", "--overwrite", "--tile", "--mesh-vertices", "--arch"):
+        assert opt in text
+    assert main(["view", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("reliefscan: error:") and err.count("\n") == 1 and "nope" in err
+    out = _tiny_out(tmp_path / "out")
+    assert main(["view", str(out), "--tile", "100"]) == 2
+    assert "--tile 100" in capsys.readouterr().err

@@ -821,7 +821,7 @@
     if (hasH) {
       meas.profile = await profile(a, b);
       const h0 = meas.profile[0].height, h1 = meas.profile[meas.profile.length - 1].height;
-      txt.textContent += `\nheight A ${fmtH(h0)}  B ${fmtH(h1)}  Δh ${fmtH(h1 - h0)}`;
+      txt.textContent += `\nheight A ${fmtH(h0)}  B ${fmtH(h1)}\nΔh ${fmtH(h1 - h0)}`;
       $("profile-csv").disabled = false;
     }
     meas.distance = dist;
