@@ -584,3 +584,30 @@ def test_view_help_and_errors(tmp_path, capsys):
     out = _tiny_out(tmp_path / "out")
     assert main(["view", str(out), "--tile", "100"]) == 2
     assert "--tile 100" in capsys.readouterr().err
+
+
+@needs_browser
+def test_photometric_output_without_height(browser, tmp_path):
+    """An output of photographs (normals and albedo, no height, no pitch): the page relights
+    it from normals.png without shadows; height modes, shadows and the 3D tab are off."""
+    from acquisition.outputs import decode_normals
+    from kernels.relight import render_relit, to_png8
+    out = _tiny_out(tmp_path / "out", shape=(60, 80), holes=False)
+    (out / "height.tif").unlink()
+    r = json.loads((out / "result.json").read_text())
+    del r["scan"]
+    (out / "result.json").write_text(json.dumps(r))
+    assert main(["view", str(out), "-q"]) == 0
+    page, log = _open(browser, (out / "viewer" / "index.html").resolve().as_uri())
+    assert page.is_disabled("#tab-3d") and page.is_disabled("#shadows")
+    assert page.is_disabled("#mode option[value=height]")
+    theta, phi = 50.0, 200.0
+    _set_light(page, theta, phi)
+    n, valid = decode_normals(read_image(out / "normals.png"))
+    albedo = read_image(out / "albedo.png").astype(np.float32) / 65535.0
+    ref = render_relit(np.zeros(valid.shape, np.float32), 1.0, albedo, phi, 90 - theta,
+                       shadows=False, normals=n)
+    assert _diff(_image_shot(page, valid.shape), to_png8(ref))[0] <= EXACT_MEAN_TOL
+    assert "px" in page.inner_text("#scalebar-text")
+    assert log.console_errors() == [] and log.errors == []
+    page.close()
