@@ -14,8 +14,9 @@
    shadows is drawn and the GPU has finished it (the page reads a pixel back then:
    ``open_s``, what "opens in <= 3 s" means here), until every
    whole level is loaded, and then the time of a light change at that view (polar 45° to 78°,
-   raking), of zooming to 1:1 in the centre (level-0 tiles load) and of a light change there
-   (to 60°), each until the frame is complete and read back.
+   raking), the frame rate while the light is dragged there (``drag_fit_fps``), of zooming to
+   1:1 in the centre (level-0 tiles load) and of a light change there (to 60°), each until the
+   frame is complete and read back.
 
 The browser renders with SwiftShader (the CPU) on a machine without a GPU: frame times are the
 CPU's, a GPU is much faster.
@@ -115,6 +116,7 @@ def measure(index: Path, repeats: int) -> list[dict]:
                         page.press("#theta", "Enter")
                     return act
                 r["light_change_fit_s"] = timed(light(78))
+                r["drag_fit_fps"] = drag_fps(page)
                 r["zoom_1to1_s"] = timed(lambda: page.click("#zoom-1"))
                 r["view_1to1"] = page.evaluate("() => window.reliefscanViewer.view")
                 r["light_change_1to1_s"] = timed(light(60))
@@ -124,6 +126,27 @@ def measure(index: Path, repeats: int) -> list[dict]:
                 ctx.close()
                 shutil.rmtree(profile, ignore_errors=True)
     return runs
+
+
+def drag_fps(page, moves: int = 20) -> float:
+    """Frames per second while the light is dragged round the hemisphere widget (the page
+    draws at half resolution meanwhile); each move waits for the frame it caused."""
+    import math
+    box = page.locator("#hemisphere").bounding_box()
+    cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+    page.mouse.move(cx + 60, cy)
+    page.mouse.down()
+    f0 = page.evaluate("() => window.reliefscanViewer.frames")
+    t0 = time.perf_counter()
+    for k in range(moves):
+        a = math.radians(9 * k)
+        page.mouse.move(cx + 60 * math.cos(a), cy - 60 * math.sin(a))
+        page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+    dt = time.perf_counter() - t0
+    frames = page.evaluate("() => window.reliefscanViewer.frames") - f0
+    page.mouse.up()
+    page.wait_for_function("() => window.reliefscanViewer.ready", timeout=600_000)
+    return frames / dt
 
 
 def _shape(text: str) -> tuple[int, int]:
@@ -160,7 +183,8 @@ def main(argv=None) -> int:
         report["chromium"] = None
     runs = measure(index, args.repeats)
     report["runs"] = runs
-    for k in ("open_s", "all_whole_levels_s", "light_change_fit_s", "zoom_1to1_s", "light_change_1to1_s"):
+    for k in ("open_s", "all_whole_levels_s", "light_change_fit_s", "drag_fit_fps", "zoom_1to1_s",
+              "light_change_1to1_s"):
         report[f"median_{k}"] = statistics.median(r[k] for r in runs)
     print(json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=1))
     if args.json:

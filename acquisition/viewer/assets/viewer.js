@@ -594,11 +594,27 @@
     gl.uniform4f(prog.u.uRect, x0, y0, x1, y1);
     gl.drawArrays(gl.TRIANGLE_STRIP, 0, 4);
   }
+  // while the light is dragged: half the resolution (a quarter of the fragments), then scaled
+  let fbo = null, fboTex = null, fboW = 0, fboH = 0;
+  function bindTarget(w, h) {
+    if (!fbo) { fbo = gl.createFramebuffer(); fboTex = gl.createTexture(); }
+    if (fboW !== w || fboH !== h) {
+      gl.bindTexture(gl.TEXTURE_2D, fboTex);
+      gl.texImage2D(gl.TEXTURE_2D, 0, gl.RGBA8, w, h, 0, gl.RGBA, gl.UNSIGNED_BYTE, null);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+      gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, fboTex, 0);
+      fboW = w; fboH = h;
+    }
+    gl.bindFramebuffer(gl.FRAMEBUFFER, fbo);
+  }
   function frame() {
     pending = false;
     resize();
     const [cw, ch] = canvasSize();
-    gl.viewport(0, 0, cw, ch);
+    const sc = fast ? 0.5 : 1;
+    const rw = Math.max(1, Math.round(cw * sc)), rh = Math.max(1, Math.round(ch * sc));
+    if (fast) bindTarget(rw, rh); else gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.viewport(0, 0, rw, rh);
     gl.clearColor(0.125, 0.129, 0.141, 1);
     gl.clear(gl.COLOR_BUFFER_BIT);
     const d = displayLevel();
@@ -618,8 +634,8 @@
     const u = prog.u;
     gl.uniform1i(u.uColor, 0); gl.uniform1i(u.uNormal, 1); gl.uniform1i(u.uHeight, 2);
     gl.uniform1i(u.uShadowH, 3);
-    gl.uniform3f(u.uView, S.zoom, S.ox, S.oy);
-    gl.uniform2f(u.uCanvas, cw, ch);
+    gl.uniform3f(u.uView, S.zoom * rw / cw, S.ox * rw / cw, S.oy * rh / ch);
+    gl.uniform2f(u.uCanvas, rw, rh);
     const Ls = lights();
     const flatL = new Float32Array(24), flatM = new Float32Array(24);
     const mm = m >= 0 ? m : 0;
@@ -665,6 +681,12 @@
       bindSet(t.tex, [t.x0, t.y0], [t.w, t.h], lv[d].scale);
       const s = lv[d].scale;
       drawRect(t.x0 * s, t.y0 * s, Math.min(W, (t.x0 + t.w) * s), Math.min(H, (t.y0 + t.h) * s));
+    }
+    if (fast) {
+      gl.bindFramebuffer(gl.READ_FRAMEBUFFER, fbo);
+      gl.bindFramebuffer(gl.DRAW_FRAMEBUFFER, null);
+      gl.blitFramebuffer(0, 0, rw, rh, 0, 0, cw, ch, gl.COLOR_BUFFER_BIT, gl.LINEAR);
+      gl.bindFramebuffer(gl.FRAMEBUFFER, null);
     }
     drawOverlay();
     updateScalebar();
