@@ -389,8 +389,8 @@ def setup_carre(sc: _Scenes) -> Case:
 
     h, w = sc.height, sc.width
     frames = synthetic_frames(h, w, seed=sc.seed)
-    prepared = sl._carre_prepare(frames, NOMINAL_STEP, 1.0)
-    out = sl._carre_empty(h, w, NOMINAL_STEP)
+    kernel = sl.CarreKernel(frames, step_rad=NOMINAL_STEP, saturation=1.0)
+    out = kernel.out
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
@@ -403,12 +403,12 @@ def setup_carre(sc: _Scenes) -> Case:
         return _agreement(d, 1e-4, mism, ref.saturated.size, "rad (wrapped)")
 
     return Case(
-        taichi=lambda: sl._launch_carre(prepared, out),
+        taichi=kernel.launch,
         numpy_parts=[("carre_phase_reference", last.keep("numpy", lambda: (
             sl.carre_phase_reference(frames[:, :rows], step_rad=NOMINAL_STEP,
                                      saturation=1.0))), h / rows)],
         numpy_pixels=rows * w, check=check,
-        timed="structured_light._launch_carre: the kernel on prepared frames, step given",
+        timed="structured_light.CarreKernel.launch: the kernel on prepared frames, step given",
         numpy_timed="carre_phase_reference, step given")
 
 
@@ -418,8 +418,8 @@ def setup_unwrap(sc: _Scenes) -> Case:
 
     h, w = sc.height, sc.width
     wrapped, periods = synthetic_wrapped(N_LEVELS, h, w, seed=sc.seed + 1)
-    prepared = sl._unwrap_prepare(wrapped, periods, sl.DEFAULT_ORDER_TOLERANCE_RAD, np.pi)
-    out = sl._unwrap_empty(h, w)
+    kernel = sl.UnwrapKernel(wrapped, periods)
+    out = kernel.out
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
@@ -430,11 +430,11 @@ def setup_unwrap(sc: _Scenes) -> Case:
         return _agreement(d, 1e-4, mism, 2 * n, "rad")
 
     return Case(
-        taichi=lambda: sl._launch_unwrap(prepared, out),
+        taichi=kernel.launch,
         numpy_parts=[("unwrap_phase_reference", last.keep("numpy", lambda: (
             sl.unwrap_phase_reference(wrapped[:, :rows], periods))), h / rows)],
         numpy_pixels=rows * w, check=check,
-        timed=f"structured_light._launch_unwrap: the kernel on {N_LEVELS} prepared levels",
+        timed=f"structured_light.UnwrapKernel.launch: the kernel on {N_LEVELS} prepared levels",
         numpy_timed="unwrap_phase_reference", extra={"levels": N_LEVELS})
 
 

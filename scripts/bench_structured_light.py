@@ -115,12 +115,12 @@ def main(argv=None):
     frames = synthetic_frames(h, w, seed=args.seed)
     wrapped, periods = synthetic_wrapped(levels, h, w, seed=args.seed + 1)
 
-    cp = sl._carre_prepare(frames, NOMINAL_STEP, 1.0)
-    c_out = sl._carre_empty(h, w, NOMINAL_STEP)
-    c_out_pp = sl._carre_empty(h, w, NOMINAL_STEP)
-    up = sl._unwrap_prepare(wrapped, periods, sl.DEFAULT_ORDER_TOLERANCE_RAD, np.pi)
-    u_out = sl._unwrap_empty(h, w)
-    u_out_pp = sl._unwrap_empty(h, w)
+    ck = sl.CarreKernel(frames, step_rad=NOMINAL_STEP, saturation=1.0)
+    ck_pp = sl.CarreKernel(frames, step_rad=NOMINAL_STEP, saturation=1.0, per_pixel=True)
+    c_out = ck.out
+    uk = sl.UnwrapKernel(wrapped, periods)
+    uk_pp = sl.UnwrapKernel(wrapped, periods, per_pixel=True)
+    u_out = uk.out
 
     # (name, fn, repeats, group)
     cases = [
@@ -128,8 +128,8 @@ def main(argv=None):
          args.repeats, "carre"),
         ("carre_phase est. step", lambda: sl.carre_phase(frames, saturation=1.0),
          args.repeats, "carre"),
-        ("carre kernel", lambda: sl._launch_carre(cp, c_out), args.repeats, "carre"),
-        ("carre kernel 1 px/thread", lambda: sl._launch_carre(cp, c_out_pp, per_pixel=True),
+        ("carre kernel", ck.launch, args.repeats, "carre"),
+        ("carre kernel 1 px/thread", ck_pp.launch,
          args.repeats, "carre"),
         ("carre numpy", lambda: sl.carre_phase_reference(frames, step_rad=NOMINAL_STEP,
                                                          saturation=1.0),
@@ -137,8 +137,8 @@ def main(argv=None):
         ("carre numpy est. step", lambda: sl.carre_phase_reference(frames, saturation=1.0),
          args.numpy_repeats, "carre"),
         ("unwrap_phase", lambda: sl.unwrap_phase(wrapped, periods), args.repeats, "unwrap"),
-        ("unwrap kernel", lambda: sl._launch_unwrap(up, u_out), args.repeats, "unwrap"),
-        ("unwrap kernel 1 px/thread", lambda: sl._launch_unwrap(up, u_out_pp, per_pixel=True),
+        ("unwrap kernel", uk.launch, args.repeats, "unwrap"),
+        ("unwrap kernel 1 px/thread", uk_pp.launch,
          args.repeats, "unwrap"),
         ("unwrap numpy", lambda: sl.unwrap_phase_reference(wrapped, periods),
          args.numpy_repeats, "unwrap"),

@@ -12,11 +12,10 @@ import pytest
 from acquisition.simulator import Optics, SimulatedRig
 from acquisition.simulator.targets import background_plane, plate
 from kernels import structured_light as sl
-from kernels.phase_shift import fringe_mean
 from kernels.structured_light import (
     DEFAULT_ORDER_TOLERANCE_RAD, calibrate_height_per_radian, carre_phase, carre_phase_reference,
-    estimate_carre_step, geometric_height_per_radian, phase_difference, phase_to_height,
-    select_height, select_height_reference, unwrap_phase, unwrap_phase_reference)
+    estimate_carre_step, fringe_mean, geometric_height_per_radian, phase_difference,
+    phase_to_height, select_height, select_height_reference, unwrap_phase, unwrap_phase_reference)
 
 # Tolerances, stated once.
 PHASE_TOL = 1e-4          # rad: analytic noise-free phase (the brief's ~1e-4)
@@ -97,9 +96,7 @@ def test_carre_kernel_matches_reference_on_random_fringes():
 def test_carre_both_drivers_agree(per_pixel):
     frames, *_ = _random_fringes(shape=(9, 70), seed=8)    # width not a multiple of the run
     frames[3, 2, 69] = np.nan
-    p = sl._carre_prepare(frames, np.pi / 2, 0.9)
-    out = sl._carre_empty(9, 70, np.pi / 2)
-    sl._launch_carre(p, out, per_pixel=per_pixel)
+    out = sl.CarreKernel(frames, step_rad=np.pi / 2, saturation=0.9, per_pixel=per_pixel).launch()
     _assert_carre_equal(out, carre_phase_reference(frames, step_rad=np.pi / 2, saturation=0.9))
 
 
@@ -293,9 +290,8 @@ def test_unwrap_both_drivers_and_non_finite_input(per_pixel):
     wrapped = rng.uniform(-np.pi, np.pi, (5, 7, 45)).astype(np.float32)   # many order errors
     wrapped[2, 1, 3] = np.nan
     wrapped[0, 6, 44] = np.inf
-    p = sl._unwrap_prepare(wrapped, periods, DEFAULT_ORDER_TOLERANCE_RAD, 3.0)
-    out = sl._unwrap_empty(7, 45)
-    sl._launch_unwrap(p, out, per_pixel=per_pixel)
+    out = sl.UnwrapKernel(wrapped, periods, tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD,
+                          coarsest_limit_rad=3.0, per_pixel=per_pixel).launch()
     ref = unwrap_phase_reference(wrapped, periods, coarsest_limit_rad=3.0)
     assert ref.order_error.sum() > 100 and (ref.first_error_level == 0).sum() > 5
     _assert_unwrap_equal(out, ref)
@@ -521,9 +517,7 @@ def test_selection_errors():
 
 
 @pytest.mark.parametrize("n_az,generic", [(12, True), (20, False), (5, False)])
-def test_selection_generic_and_unrolled_kernels_match_reference(n_az, generic, monkeypatch):
-    import kernels.structured_light as sl
-    monkeypatch.setattr(sl, "_force_generic_select", generic)
+def test_selection_generic_and_unrolled_kernels_match_reference(n_az, generic):
     rng = np.random.default_rng(n_az)
     shape = (17, 23)
     h = rng.uniform(0, 3, shape)[None] + 0.01 * rng.standard_normal((n_az,) + shape)
@@ -532,7 +526,7 @@ def test_selection_generic_and_unrolled_kernels_match_reference(n_az, generic, m
     h[rng.uniform(size=h.shape) < 0.25] = np.nan
     w = rng.uniform(0.05, 1.0, h.shape)
     h, w = h.astype(np.float32), w.astype(np.float32)
-    res = select_height(h, w, min_agree=3, tolerance_mm=0.05)
+    res = sl.SelectKernel(h, w, min_agree=3, tolerance_mm=0.05, generic=generic).launch()
     ref = select_height_reference(h, w, min_agree=3, tolerance_mm=0.05)
     assert np.array_equal(res.n_agree, ref.n_agree) and np.array_equal(res.n_valid, ref.n_valid)
     np.testing.assert_allclose(res.height, ref.height, atol=SELECT_TOL_MM, equal_nan=True)

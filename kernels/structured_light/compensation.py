@@ -1,0 +1,449 @@
+"""Phase-error compensation from the reference plane (issue 13): the phase error of a
+known-step or Carré estimator under a nonlinear projector, and the ripple of the fringe mean,
+as functions of the wrapped phase, estimated on the flat reference plane and removed from the
+object's phase (and fringe mean) of the same (azimuth, period).
+
+Why it works: with a projector response g, a frame is ``I_k = a(x) + b(x) w(Phi + delta_k)``
+where the fringe profile ``w`` (a distorted sinusoid) is the same at every pixel of every
+surface lit by that pattern; any estimator's output then depends on the pixel's phase alone,
+``Phi_est = Phi + e(Phi)``, and so does the fringe mean's relative error ``m(Phi)``.  The
+reference plane is flat, so its true phase is locally linear: a local linear fit over a
+window of about two fringe periods gives the true phase, the residual is ``e`` (plus noise),
+and a Fourier series in the phase (``HarmonicCurve``) summarizes it.  Removing it from a
+phase map inverts ``Phi_est = Phi + e(Phi)`` by fixed-point iteration (``Phi <- Phi_est -
+e(Phi)``, :class:`CompensationKernel`).  With four frames the error sits at 4x the fringe
+frequency (harmonics 3 and 5); nothing per pixel can see it, the plane does.
+
+Estimation is host-side numpy on a sample of windows (at most ``max_samples`` pixels); the
+correction is a Taichi kernel through a lookup table, with a numpy reference.
+
+References
+----------
+.. [1] S. Zhang, P. S. Huang, "Phase error compensation for a 3-D shape measurement system
+   based on the phase-shifting method", Optical Engineering 46 (2007) 063601 (a phase-error
+   lookup table measured on a flat board).
+.. [2] B. Pan, Q. Kemao, L. Huang, A. Asundi, "Phase error analysis and compensation for
+   nonsinusoidal waveforms in phase-shifting digital fringe projection profilometry",
+   Optics Letters 34 (2009) 416-418 (the error as a Fourier series in the phase).
+"""
+
+# No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from kernels import runtime
+from kernels._checks import _as_real_array, _shape_str
+
+from ._common import TWO_PI, is_finite, nan_where, wrap, wrap_np
+
+DEFAULT_HARMONICS = 8
+"""Fourier orders 1..M of a fitted curve (four steps: the ripple is at 4 and 8)."""
+DEFAULT_MAX_SAMPLES = 1 << 18
+"""Pixels (in windows) used for a fit at most."""
+DEFAULT_WINDOW_PERIODS = 2.0
+"""Side of a local-fit window, in fringe periods."""
+LUT_SIZE = 1024
+"""Entries over one period of the correction's lookup table (linear interpolation)."""
+MIN_PERIODS_ACROSS = 4.0
+"""A phase map with fewer fringe periods across its shorter side is not estimated (its error
+does not average out in any window)."""
+COMPENSATION_ITERATIONS = 3
+"""Fixed-point iterations of the inversion Phi <- Phi_est - e(Phi) (|e'| << 1: converges fast)."""
+
+
+@dataclass(frozen=True)
+class HarmonicCurve:
+    """A periodic function of the wrapped phase, ``f(t) = sum_m a_m cos(m t) + b_m sin(m t)``,
+    m = 1..M, with how it was measured."""
+
+    coefficients: np.ndarray
+    """(M, 2) float64: row m - 1 is (a_m, b_m)."""
+    samples: int
+    """Pixels of the fit."""
+    period_px: float
+    """Fringe period on the image (pixels, along the phase gradient), measured."""
+    residual_rms: float
+    """RMS of the samples about the curve (noise and whatever is not a function of phase)."""
+
+    @property
+    def harmonics(self) -> int:
+        return int(self.coefficients.shape[0])
+
+    @property
+    def rms(self) -> float:
+        """RMS of the curve over a period, sqrt(sum (a^2 + b^2) / 2)."""
+        return float(math.sqrt(0.5 * float(np.sum(self.coefficients ** 2))))
+
+    def __call__(self, t) -> np.ndarray:
+        t = np.asarray(t, dtype=np.float64)
+        m = np.arange(1, self.harmonics + 1, dtype=np.float64)
+        mt = t[..., None] * m
+        return np.cos(mt) @ self.coefficients[:, 0] + np.sin(mt) @ self.coefficients[:, 1]
+
+    def lut(self, size: int = LUT_SIZE) -> np.ndarray:
+        """(size + 1,) float32 samples of the curve at t = -pi + 2 pi i / size (last = first)."""
+        t = -math.pi + TWO_PI * np.arange(size + 1) / size
+        v = self(t)
+        v[-1] = v[0]
+        return v.astype(np.float32)
+
+    def to_json(self) -> dict:
+        return {"harmonics_cos_sin": [[float(a), float(b)] for a, b in self.coefficients],
+                "rms": self.rms, "samples": int(self.samples), "period_px": float(self.period_px),
+                "residual_rms": float(self.residual_rms)}
+
+
+# ----------------------------------------------------------------------------------------------
+# Estimation (numpy, on a sample of windows)
+# ----------------------------------------------------------------------------------------------
+
+def _check_phase_map(phase, name: str = "phase") -> np.ndarray:
+    phase = _as_real_array(phase, name)
+    if phase.ndim != 2:
+        raise ValueError(f"{name} must be (H, W), got {_shape_str(phase)}")
+    return np.asarray(phase, dtype=np.float32)
+
+
+def _valid_map(phase: np.ndarray, valid) -> np.ndarray:
+    ok = np.isfinite(phase)
+    if valid is not None:
+        valid = np.asarray(valid)
+        if valid.shape != phase.shape:
+            raise ValueError(f"valid must be (H, W) = {phase.shape}, got {_shape_str(valid)}")
+        ok &= valid.astype(bool)
+    return ok
+
+
+def fringe_period_px(phase, valid=None, *, max_rows: int = 64) -> float:
+    """Fringe period (pixels) of a wrapped phase map: 2 pi / median |grad Phi| over a sample of
+    rows; inf where the phase does not vary."""
+    phase = _check_phase_map(phase)
+    ok = _valid_map(phase, valid)
+    h, w = phase.shape
+    if h < 2 or w < 2:
+        return math.inf
+    rows = np.unique(np.linspace(0, h - 2, min(max_rows, h - 1)).astype(int))
+    p = phase[rows].astype(np.float64)
+    q = phase[rows + 1].astype(np.float64)
+    gx = np.angle(np.exp(1j * (p[:, 1:] - p[:, :-1])))
+    gy = np.angle(np.exp(1j * (q[:, :-1] - p[:, :-1])))
+    both = ok[rows][:, 1:] & ok[rows][:, :-1] & ok[rows + 1][:, :-1]
+    if not both.any():
+        return math.inf
+    g = float(np.median(np.hypot(gx[both], gy[both])))
+    return TWO_PI / g if g > 0 else math.inf
+
+
+@dataclass(frozen=True)
+class _Windows:
+    t: np.ndarray           # (S,) float64 local-linear (true) phase of each sampled pixel
+    r: np.ndarray           # (S,) float64 residual phase (estimate minus true)
+    values: np.ndarray      # (S,) float64 relative residual of the optional values map
+    period_px: float
+
+
+def _window_samples(phase: np.ndarray, ok: np.ndarray, values, max_samples: int,
+                    window_periods: float) -> "_Windows | None":
+    """Local linear fits of the phase over windows of ~window_periods periods (module doc)."""
+    h, w = phase.shape
+    period = fringe_period_px(phase, ok)
+    if not math.isfinite(period) or period * MIN_PERIODS_ACROSS > min(h, w):
+        return None
+    side = int(max(5, math.ceil(window_periods * period)))
+    side = min(side, min(h, w))
+    n_win = max(1, int(max_samples // (side * side)))
+    # a grid of window corners spread over the image
+    ny = max(1, int(round(math.sqrt(n_win * h / w))))
+    nx = max(1, n_win // ny)
+    r0 = np.linspace(0, h - side, ny).round().astype(np.int64)
+    c0 = np.linspace(0, w - side, nx).round().astype(np.int64)
+    r0, c0 = (a.reshape(-1) for a in np.meshgrid(r0, c0, indexing="ij"))
+    u = np.arange(side)
+    rows = r0[:, None, None] + u[None, :, None]
+    cols = c0[:, None, None] + u[None, None, :]
+    ph = phase[rows, cols].astype(np.float64)            # (n, side, side)
+    good = ok[rows, cols]
+    # local gradient: mean wrapped differences between valid neighbours
+    dx = np.angle(np.exp(1j * (ph[:, :, 1:] - ph[:, :, :-1])))
+    mx = good[:, :, 1:] & good[:, :, :-1]
+    dy = np.angle(np.exp(1j * (ph[:, 1:, :] - ph[:, :-1, :])))
+    my = good[:, 1:, :] & good[:, :-1, :]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        gx = np.where(mx, dx, 0.0).sum(axis=(1, 2)) / mx.sum(axis=(1, 2))
+        gy = np.where(my, dy, 0.0).sum(axis=(1, 2)) / my.sum(axis=(1, 2))
+    uu = (u - 0.5 * (side - 1)).astype(np.float64)
+    carrier = gy[:, None, None] * uu[None, :, None] + gx[:, None, None] * uu[None, None, :]
+    z = np.where(good, np.exp(1j * (ph - carrier)), 0.0).sum(axis=(1, 2))
+    centre = np.angle(z)
+    model = centre[:, None, None] + carrier              # the true phase under the linear fit
+    use = good & (good.reshape(len(r0), -1).mean(axis=1) >= 0.5)[:, None, None]
+    use &= np.isfinite(gx)[:, None, None] & np.isfinite(gy)[:, None, None]
+    t = np.angle(np.exp(1j * model[use]))
+    r = np.angle(np.exp(1j * (ph[use] - model[use])))
+    vals = np.zeros(0)
+    if values is not None:
+        v = values[rows, cols].astype(np.float64)
+        vuse = use & np.isfinite(v)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            level = np.where(vuse, v, 0.0).sum(axis=(1, 2)) / vuse.sum(axis=(1, 2))
+            rel = v / level[:, None, None] - 1.0
+        vals = np.where(vuse, rel, np.nan)[use]
+    return _Windows(t, r, vals, float(period))
+
+
+def _fit_curve(t: np.ndarray, r: np.ndarray, harmonics: int, period_px: float,
+               clip: float) -> "HarmonicCurve | None":
+    keep = np.isfinite(t) & np.isfinite(r)
+    t, r = t[keep], r[keep]
+    if t.size < 8 * harmonics:
+        return None
+    m = np.arange(1, harmonics + 1, dtype=np.float64)
+    design = np.concatenate([np.cos(t[:, None] * m), np.sin(t[:, None] * m)], axis=1)
+    r = r - np.median(r)
+    inl = np.abs(r) <= clip
+    coef = None
+    for _ in range(2):          # fit, drop outliers (5 robust sigmas), refit
+        if inl.sum() < 8 * harmonics:
+            return None
+        coef, *_ = np.linalg.lstsq(design[inl], r[inl] - r[inl].mean(), rcond=None)
+        res = r - design @ coef
+        res = res - np.median(res[inl])
+        sigma = 1.4826 * float(np.median(np.abs(res[inl])))
+        inl = np.abs(res) <= max(5.0 * sigma, 1e-12)
+    res = (r - design @ coef)[inl]
+    coefficients = np.stack([coef[:harmonics], coef[harmonics:]], axis=1)
+    return HarmonicCurve(coefficients=coefficients, samples=int(inl.sum()), period_px=period_px,
+                         residual_rms=float(np.sqrt(np.mean((res - res.mean()) ** 2))))
+
+
+def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
+                         max_samples=DEFAULT_MAX_SAMPLES,
+                         window_periods=DEFAULT_WINDOW_PERIODS) -> "HarmonicCurve | None":
+    """The phase error e(Phi) of a flat reference plane's wrapped phase map (numpy).
+
+    Parameters
+    ----------
+    phase : (H, W) array_like
+        Wrapped phase of a flat plane (e.g. the reference plane's ``PhaseResult.phase``).
+    valid : (H, W) bool array_like, optional
+        Pixels to use (e.g. well modulated and unsaturated); non-finite phases never are.
+    harmonics : int
+        Fourier orders 1..M of the fitted curve.  Default :data:`DEFAULT_HARMONICS`.
+    max_samples : int
+        Pixels used at most (in whole windows).
+    window_periods : float
+        Side of the local-fit windows in fringe periods (>= 1; default 2).
+
+    Returns
+    -------
+    HarmonicCurve or None
+        e as a Fourier series in the true wrapped phase (radians); None when the map has fewer
+        than :data:`MIN_PERIODS_ACROSS` periods across or too few valid pixels.
+
+    Raises
+    ------
+    ValueError
+        ``phase`` not (H, W) real, ``valid`` of another shape, bad options.
+
+    Notes
+    -----
+    In each window the phase is modelled as linear: its gradient is the mean wrapped
+    difference between neighbours, its centre value the angle of the demodulated mean of
+    exp(i Phi).  A ripple at m times the fringe frequency averages out of both over a window of
+    whole periods (to ~1/(pi m) of a period's remainder).  The residual of every valid pixel,
+    against the window's linear phase at that pixel, is fitted by least squares in
+    cos(m t), sin(m t), twice, dropping 5-sigma outliers.  The curve's constant term is not
+    kept (a constant phase cancels against the reference).
+    """
+    phase = _check_phase_map(phase)
+    ok = _valid_map(phase, valid)
+    _check_fit_options(harmonics, max_samples, window_periods)
+    win = _window_samples(phase, ok, None, int(max_samples), float(window_periods))
+    if win is None:
+        return None
+    return _fit_curve(win.t, win.r, int(harmonics), win.period_px, clip=0.5)
+
+
+def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
+                         max_samples=DEFAULT_MAX_SAMPLES,
+                         window_periods=DEFAULT_WINDOW_PERIODS) -> "HarmonicCurve | None":
+    """The relative ripple m(Phi) of a flat plane's fringe mean, A = A_true (1 + m(Phi)) (numpy).
+
+    ``mean`` is the plane's fringe mean (``PhaseResult.mean``, flat-fielded so that it is
+    locally constant); ``phase`` its (compensated) wrapped phase, which fixes the windows and
+    gives each pixel's true phase as in :func:`estimate_phase_error`.  A / (window mean of A)
+    - 1 is fitted by its Fourier series in that phase.  Returns None like
+    :func:`estimate_phase_error`.
+    """
+    phase = _check_phase_map(phase)
+    mean = _check_phase_map(mean, "mean")
+    if mean.shape != phase.shape:
+        raise ValueError(f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have the "
+                         "same shape")
+    ok = _valid_map(phase, valid) & np.isfinite(mean) & (np.nan_to_num(mean) > 0)
+    _check_fit_options(harmonics, max_samples, window_periods)
+    win = _window_samples(phase, ok, mean, int(max_samples), float(window_periods))
+    if win is None:
+        return None
+    return _fit_curve(win.t, win.values, int(harmonics), win.period_px, clip=0.5)
+
+
+def _check_fit_options(harmonics, max_samples, window_periods) -> None:
+    if isinstance(harmonics, bool) or int(harmonics) != harmonics or not 1 <= harmonics <= 32:
+        raise ValueError(f"harmonics must be an integer in [1, 32], got {harmonics!r}")
+    if int(max_samples) < 1024:
+        raise ValueError(f"max_samples must be >= 1024, got {max_samples!r}")
+    if not (np.isfinite(window_periods) and window_periods >= 1.0):
+        raise ValueError(f"window_periods must be >= 1, got {window_periods!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Correction (Taichi kernel through a lookup table, numpy reference)
+# ----------------------------------------------------------------------------------------------
+
+@ti.func
+def _lut_at(lut: ti.template(), t, size):
+    """Linear interpolation of lut (size + 1 entries over [-pi, pi]) at wrapped t."""
+    x = (t + math.pi) * (size / TWO_PI)
+    x = ti.min(ti.max(x, 0.0), size - 1e-3)
+    i0 = ti.cast(ti.floor(x), ti.i32)
+    f = x - ti.cast(i0, ti.f32)
+    return lut[i0] + f * (lut[i0 + 1] - lut[i0])
+
+
+@ti.kernel
+def _compensate_phase_kernel(phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                             lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                             out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                             iterations: ti.template()):
+    size = lut.shape[0] - 1
+    for i, j in ti.ndrange(phase.shape[0], phase.shape[1]):
+        v = phase[i, j]
+        ok = is_finite(v)
+        v = ti.select(ok, v, 0.0)
+        t = v
+        for _ in ti.static(range(iterations)):
+            t = wrap(v - _lut_at(lut, t, size))
+        out[i, j] = nan_where(not ok, t)
+
+
+@ti.kernel
+def _correct_mean_kernel(mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                         phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                         lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                         out: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+    size = lut.shape[0] - 1
+    for i, j in ti.ndrange(mean.shape[0], mean.shape[1]):
+        t = phase[i, j]
+        ok = is_finite(t)
+        m = _lut_at(lut, ti.select(ok, t, 0.0), size)
+        out[i, j] = nan_where(not ok, mean[i, j] / (1.0 + m))
+
+
+class CompensationKernel:
+    """Removes a phase-error curve from wrapped phase maps (and a ripple from fringe means),
+    prepared once per curve, launched per map.
+
+    Parameters
+    ----------
+    curve : HarmonicCurve
+        The phase error e (radians) of :func:`estimate_phase_error`.
+    mean_curve : HarmonicCurve, optional
+        The fringe mean's relative ripple m of :func:`estimate_mean_ripple`.
+    iterations : int
+        Fixed-point iterations of the phase inversion.
+
+    Attributes
+    ----------
+    lut, mean_lut : (LUT_SIZE + 1,) float32
+        The curves sampled over one period.
+    """
+
+    def __init__(self, curve: "HarmonicCurve | None", mean_curve: "HarmonicCurve | None" = None,
+                 *, iterations: int = COMPENSATION_ITERATIONS):
+        self.curve = curve
+        self.mean_curve = mean_curve
+        self.lut = None if curve is None else np.ascontiguousarray(curve.lut(), np.float32)
+        self.mean_lut = (None if mean_curve is None
+                         else np.ascontiguousarray(mean_curve.lut(), np.float32))
+        if isinstance(iterations, bool) or int(iterations) != iterations or iterations < 1:
+            raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+        self.iterations = int(iterations)
+
+    def phase(self, phase, out=None) -> np.ndarray:
+        """The compensated (H, W) float32 phase Phi with Phi + e(Phi) = ``phase`` (wrapped);
+        ``phase`` itself (as float32) when there is no curve.  ``out`` may be ``phase``."""
+        phase = np.ascontiguousarray(_check_phase_map(phase))
+        if self.lut is None:
+            return phase
+        out = np.empty_like(phase) if out is None else out
+        runtime.ensure_initialized()
+        if phase.size:
+            _compensate_phase_kernel(phase, self.lut, out, self.iterations)
+        return out
+
+    def mean(self, mean, phase, out=None) -> np.ndarray:
+        """The corrected (H, W) float32 fringe mean A / (1 + m(Phi)) (``phase``: the
+        compensated phase); ``mean`` itself when there is no mean curve; NaN where ``phase``
+        is not finite."""
+        mean = np.ascontiguousarray(_check_phase_map(mean, "mean"))
+        phase = np.ascontiguousarray(_check_phase_map(phase))
+        if mean.shape != phase.shape:
+            raise ValueError(f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have "
+                             "the same shape")
+        if self.mean_lut is None:
+            return mean
+        out = np.empty_like(mean) if out is None else out
+        runtime.ensure_initialized()
+        if mean.size:
+            _correct_mean_kernel(mean, phase, self.mean_lut, out)
+        return out
+
+
+def compensate_phase(phase, curve: "HarmonicCurve | None", *,
+                     iterations=COMPENSATION_ITERATIONS) -> np.ndarray:
+    """``phase`` with the phase error ``curve`` removed (Taichi; see :class:`CompensationKernel`).
+
+    Parameters
+    ----------
+    phase : (H, W) array_like
+        Wrapped phase of the same (azimuth, period) as the curve's reference plane (object or
+        reference itself).
+    curve : HarmonicCurve or None
+        From :func:`estimate_phase_error`; None returns ``phase`` unchanged (float32).
+
+    Returns
+    -------
+    (H, W) float32
+        Phi in (-pi, pi] with Phi + e(Phi) = phase (mod 2 pi), by ``iterations`` fixed-point
+        steps Phi <- phase - e(Phi) through a lookup table of :data:`LUT_SIZE` entries; NaN
+        where ``phase`` is not finite.
+    """
+    return CompensationKernel(curve, iterations=iterations).phase(phase)
+
+
+def compensate_phase_reference(phase, curve: "HarmonicCurve | None", *,
+                               iterations=COMPENSATION_ITERATIONS) -> np.ndarray:
+    """Plain numpy reference for :func:`compensate_phase` (the curve itself, no table)."""
+    phase = _check_phase_map(phase)
+    if curve is None:
+        return phase.copy()
+    v = np.where(np.isfinite(phase), phase, 0.0).astype(np.float64)
+    t = v.copy()
+    for _ in range(int(iterations)):
+        t = np.angle(np.exp(1j * (v - curve(t))))
+    return np.where(np.isfinite(phase), wrap_np(t.astype(np.float32)), np.nan).astype(np.float32)
+
+
+def correct_mean_reference(mean, phase, curve: "HarmonicCurve | None") -> np.ndarray:
+    """Plain numpy reference for :meth:`CompensationKernel.mean`."""
+    mean = _check_phase_map(mean, "mean")
+    phase = _check_phase_map(phase)
+    if curve is None:
+        return mean.copy()
+    with np.errstate(invalid="ignore"):
+        m = curve(np.where(np.isfinite(phase), phase, 0.0))
+        return np.where(np.isfinite(phase), mean / (1.0 + m), np.nan).astype(np.float32)
