@@ -43,8 +43,8 @@ import numpy as np
 EXIT_OK, EXIT_INPUT = 0, 2
 
 DESCRIPTION = ("Benchmark every compute kernel (Lambertian solve, Ward fit and normal search, "
-               "Carré phase, unwrapping, selection, Fried start, fusion sweep, colour) at "
-               "camera-like sizes against numpy versions of the same math and a Taichi copy "
+               "Carré, 4-step and least-squares phase, unwrapping, selection, Fried start, "
+               "fusion sweep, colour) at camera-like sizes against numpy versions of the same math and a Taichi copy "
                "(the bandwidth yardstick); table on stdout, everything with --json.")
 
 NAMED_SIZES = {"0.3": (480, 640), "1.3": (1024, 1280), "5": (2048, 2448), "20": (3648, 5472)}
@@ -388,7 +388,7 @@ def setup_carre(sc: _Scenes) -> Case:
     from scripts.bench_structured_light import NOMINAL_STEP, synthetic_frames
 
     h, w = sc.height, sc.width
-    frames = synthetic_frames(h, w, seed=sc.seed)
+    frames = sc.get("frames", lambda: synthetic_frames(h, w, seed=sc.seed))
     kernel = sl.CarreKernel(frames, step_rad=NOMINAL_STEP, saturation=1.0)
     out = kernel.out
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
@@ -410,6 +410,46 @@ def setup_carre(sc: _Scenes) -> Case:
         numpy_pixels=rows * w, check=check,
         timed="structured_light.CarreKernel.launch: the kernel on prepared frames, step given",
         numpy_timed="carre_phase_reference, step given")
+
+
+def _one_liner(frames):
+    """The numpy one-liner the phase kernels are measured against (issue 13)."""
+    return np.arctan2(frames[3] - frames[1], frames[0] - frames[2])
+
+
+def _setup_known_step(sc: _Scenes, estimator: str, outputs) -> Case:
+    from kernels import structured_light as sl
+    from scripts.bench_structured_light import synthetic_frames
+
+    h, w = sc.height, sc.width
+    frames = sc.get("frames", lambda: synthetic_frames(h, w, seed=sc.seed))
+    kernel = sl.PhaseKernel(frames, estimator=estimator, outputs=outputs)
+    out = kernel.out
+    last = _Last()
+
+    def check():
+        ref = last["numpy"]
+        ok = np.isfinite(ref) & np.isfinite(out.phase)
+        d = np.abs(np.angle(np.exp(1j * (out.phase[ok].astype(np.float64) - ref[ok]))))
+        return _agreement(d, 1e-4, 0, 1, "rad (wrapped)")
+
+    names = ", ".join(outputs)
+    return Case(
+        taichi=kernel.launch,
+        numpy_parts=[("atan2(I3 - I1, I0 - I2)", last.keep("numpy", lambda: _one_liner(frames)),
+                      1.0)],
+        numpy_pixels=h * w, check=check,
+        timed=f"structured_light.PhaseKernel(estimator={estimator!r}, outputs=({names})).launch",
+        numpy_timed="the numpy one-liner np.arctan2(I3 - I1, I0 - I2) (phase only)",
+        extra={"outputs": list(outputs)})
+
+
+def setup_four_step(sc: _Scenes) -> Case:
+    return _setup_known_step(sc, "four_step", ("phase",))
+
+
+def setup_lsq(sc: _Scenes) -> Case:
+    return _setup_known_step(sc, "lsq", ("phase", "modulation", "mean"))
 
 
 def setup_unwrap(sc: _Scenes) -> Case:
@@ -613,17 +653,26 @@ KERNELS = {
         "as the global search, with a closed-form diffuse coefficient per candidate",
         "as ward_search", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search_per_pixel),
     "carre": KernelSpec(
-        "Carré phase", "kernels/structured_light.py", "memory",
+        "Carré phase", "kernels/structured_light/carre.py", "memory",
         "one atan2 and two square roots for 33 B per pixel",
         "4 frames x 4 read + phase 4, modulation 4, mean 4, ratio 4, saturated 1 written",
         33, 200, 150, setup_carre),
+    "four_step": KernelSpec(
+        "4-step phase (phase only)", "kernels/structured_light/phase.py", "memory",
+        "one atan2 for 20 B per pixel",
+        "4 frames x 4 read + phase 4 written", 20, 120, 100, setup_four_step),
+    "lsq": KernelSpec(
+        "N-step least-squares phase (N = 4, as the pipeline runs it)",
+        "kernels/structured_light/phase.py", "memory",
+        "one atan2, a square root and 12 multiply-adds for 28 B per pixel",
+        "4 frames x 4 read + phase 4, modulation 4, mean 4 written", 28, 130, 100, setup_lsq),
     "unwrap": KernelSpec(
-        "Temporal unwrapping", "kernels/structured_light.py", "memory",
+        "Temporal unwrapping", "kernels/structured_light/unwrap.py", "memory",
         f"a few flops per level for 4 B per level",
         f"L*4 read (L = {L} levels) + unwrapped 4, order_error 1, max_disagreement 4, "
         "first_error_level 4 written", L * 4 + 13, 200, 200, setup_unwrap),
     "select": KernelSpec(
-        "Multi-azimuth selection", "kernels/structured_light.py", "memory",
+        "Multi-azimuth selection", "kernels/structured_light/select.py", "memory",
         f"O(A^2) = {A * A} comparisons for {8 * A + 16} B per pixel: about the CPU's balance, "
         "below a GPU's",
         f"A*4 heights + A*4 weights read (A = {A}) + height 4, n_agree 4, n_valid 4, "
@@ -858,6 +907,8 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
                 scenes.drop("ward")
             if name == "fusion_sweep":
                 scenes.drop("fusion")
+            if name == "lsq":
+                scenes.drop("frames")
         del copy_src, copy_dst, scenes
         if copy_times:
             med = float(np.median(copy_times))

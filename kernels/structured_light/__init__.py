@@ -40,12 +40,13 @@ y = -row, mm).  The object minus reference phase difference is therefore
 returns ``Phi``, the phase of frame 0.
 """
 
-from .carre import (CARRE_FRAMES, CarreKernel, CarreResult, PhaseResult, carre_phase,
+from .carre import (CARRE_FRAMES, PHASE_OUTPUTS, CarreKernel, CarreResult, PhaseResult, carre_phase,
                     carre_phase_reference, carre_step, estimate_carre_step, fringe_mean,
                     fringe_mean_coefficients)
 from .compensation import (CompensationKernel, HarmonicCurve, compensate_phase,
                            compensate_phase_reference, correct_mean_reference,
-                           estimate_mean_ripple, estimate_phase_error, fringe_period_px)
+                           estimate_mean_ripple, estimate_phase_error, fringe_period_px,
+                           ripple_orders)
 from .height import (PHASE_INCREASES, HeightCalibration, calibrate_height_per_radian,
                      geometric_height_per_radian, phase_to_height)
 from .phase import (DEFAULT_ESTIMATOR, ESTIMATORS, MAX_FRAMES, LsqKernel, PhaseKernel,
@@ -71,6 +72,7 @@ __all__ = [
     "LsqKernel",
     "MAX_FRAMES",
     "PHASE_INCREASES",
+    "PHASE_OUTPUTS",
     "PhaseKernel",
     "PhaseResult",
     "PhaseSteps",
@@ -102,6 +104,7 @@ __all__ = [
     "mean_variance_factor",
     "phase_difference",
     "phase_to_height",
+    "ripple_orders",
     "select_height",
     "select_height_reference",
     "unwrap_phase",

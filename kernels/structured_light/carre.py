@@ -40,7 +40,10 @@ class PhaseResult:
     """float32 modulation / mean, B / A; 0 where A <= 0, NaN where any frame is not finite."""
     saturated: np.ndarray
     """bool: any frame not finite, or >= ``saturation`` when one was given.  Finite saturated
-    pixels keep their (biased) phase; drop them downstream."""
+    pixels keep their (biased) phase; drop them downstream.
+
+    ``modulation``, ``mean``, ``ratio`` and ``saturated`` are None when a kernel was asked not
+    to compute them (``outputs`` of :class:`kernels.structured_light.LsqKernel`)."""
     step_rad: float
     """The phase step delta used (given, or estimated from the frames)."""
     estimator: str = "carre"
@@ -51,13 +54,18 @@ CarreResult = PhaseResult
 """The name :func:`carre_phase` has always returned; the same type as :class:`PhaseResult`."""
 
 
-def empty_result(height: int, width: int, step: float, estimator: str) -> PhaseResult:
-    """Uninitialized (H, W) outputs for a phase kernel to fill."""
-    return PhaseResult(phase=np.empty((height, width), np.float32),
-                       modulation=np.empty((height, width), np.float32),
-                       mean=np.empty((height, width), np.float32),
-                       ratio=np.empty((height, width), np.float32),
-                       saturated=np.empty((height, width), bool), step_rad=float(step),
+PHASE_OUTPUTS = ("phase", "modulation", "mean", "ratio", "saturated")
+"""The fields of a :class:`PhaseResult` a kernel can compute (``phase`` always)."""
+
+
+def empty_result(height: int, width: int, step: float, estimator: str,
+                 outputs=PHASE_OUTPUTS) -> PhaseResult:
+    """Uninitialized (H, W) outputs for a phase kernel to fill (None where not in outputs)."""
+    def make(name, dtype):
+        return np.empty((height, width), dtype) if name in outputs else None
+    return PhaseResult(phase=make("phase", np.float32), modulation=make("modulation", np.float32),
+                       mean=make("mean", np.float32), ratio=make("ratio", np.float32),
+                       saturated=make("saturated", bool), step_rad=float(step),
                        estimator=estimator)
 
 

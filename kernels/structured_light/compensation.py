@@ -40,7 +40,8 @@ from kernels._checks import _as_real_array, _shape_str
 from ._common import TWO_PI, is_finite, nan_where, wrap, wrap_np
 
 DEFAULT_HARMONICS = 8
-"""Fourier orders 1..M of a fitted curve (four steps: the ripple is at 4 and 8)."""
+"""Fourier orders 1..M of a fitted curve when the estimator does not say which
+(:func:`ripple_orders`)."""
 DEFAULT_MAX_SAMPLES = 1 << 18
 """Pixels (in windows) used for a fit at most."""
 DEFAULT_WINDOW_PERIODS = 2.0
@@ -54,13 +55,45 @@ COMPENSATION_ITERATIONS = 3
 """Fixed-point iterations of the inversion Phi <- Phi_est - e(Phi) (|e'| << 1: converges fast)."""
 
 
+def ripple_orders(estimator: str, n_steps: int, max_order: int = 16) -> tuple:
+    """The Fourier orders at which an estimator's phase error lives under a distorted (but
+    equal-step) fringe profile.
+
+    N-step least squares (and the 4-step formula) cancels the profile's harmonics 2 .. N - 2;
+    harmonics kN - 1 and kN + 1 alias into an error at kN times the fringe frequency, so the
+    orders are N, 2N, ... <= ``max_order``.  Carré's error has no such structure: orders
+    1..:data:`DEFAULT_HARMONICS`.  Fitting only the orders that can carry the error keeps the
+    fit blind to what the plane's local-linear model leaves at low orders (its curvature).
+    """
+    if estimator == "carre":
+        return tuple(range(1, DEFAULT_HARMONICS + 1))
+    n = int(n_steps)
+    if n < 3:
+        raise ValueError(f"n_steps must be >= 3, got {n_steps!r}")
+    return tuple(range(n, max(n, int(max_order)) + 1, n))
+
+
+def _check_orders(harmonics) -> tuple:
+    if isinstance(harmonics, (int, np.integer)) and not isinstance(harmonics, bool):
+        if not 1 <= harmonics <= 32:
+            raise ValueError(f"harmonics must be in [1, 32], got {harmonics!r}")
+        return tuple(range(1, int(harmonics) + 1))
+    orders = tuple(int(m) for m in harmonics)
+    if not orders or any(m < 1 or m > 64 for m in orders) or len(set(orders)) != len(orders):
+        raise ValueError(f"harmonics must be an order count or distinct orders in [1, 64], "
+                         f"got {harmonics!r}")
+    return tuple(sorted(orders))
+
+
 @dataclass(frozen=True)
 class HarmonicCurve:
-    """A periodic function of the wrapped phase, ``f(t) = sum_m a_m cos(m t) + b_m sin(m t)``,
-    m = 1..M, with how it was measured."""
+    """A periodic function of the wrapped phase, ``f(t) = sum_m a_m cos(m t) + b_m sin(m t)``
+    over the orders m in ``orders``, with how it was measured."""
 
+    orders: tuple
+    """The Fourier orders m (ascending)."""
     coefficients: np.ndarray
-    """(M, 2) float64: row m - 1 is (a_m, b_m)."""
+    """(len(orders), 2) float64: (a_m, b_m) per order."""
     samples: int
     """Pixels of the fit."""
     period_px: float
@@ -69,17 +102,13 @@ class HarmonicCurve:
     """RMS of the samples about the curve (noise and whatever is not a function of phase)."""
 
     @property
-    def harmonics(self) -> int:
-        return int(self.coefficients.shape[0])
-
-    @property
     def rms(self) -> float:
         """RMS of the curve over a period, sqrt(sum (a^2 + b^2) / 2)."""
         return float(math.sqrt(0.5 * float(np.sum(self.coefficients ** 2))))
 
     def __call__(self, t) -> np.ndarray:
         t = np.asarray(t, dtype=np.float64)
-        m = np.arange(1, self.harmonics + 1, dtype=np.float64)
+        m = np.asarray(self.orders, dtype=np.float64)
         mt = t[..., None] * m
         return np.cos(mt) @ self.coefficients[:, 0] + np.sin(mt) @ self.coefficients[:, 1]
 
@@ -91,7 +120,8 @@ class HarmonicCurve:
         return v.astype(np.float32)
 
     def to_json(self) -> dict:
-        return {"harmonics_cos_sin": [[float(a), float(b)] for a, b in self.coefficients],
+        return {"orders": [int(m) for m in self.orders],
+                "cos_sin": [[float(a), float(b)] for a, b in self.coefficients],
                 "rms": self.rms, "samples": int(self.samples), "period_px": float(self.period_px),
                 "residual_rms": float(self.residual_rms)}
 
@@ -194,13 +224,14 @@ def _window_samples(phase: np.ndarray, ok: np.ndarray, values, max_samples: int,
     return _Windows(t, r, vals, float(period))
 
 
-def _fit_curve(t: np.ndarray, r: np.ndarray, harmonics: int, period_px: float,
+def _fit_curve(t: np.ndarray, r: np.ndarray, orders: tuple, period_px: float,
                clip: float) -> "HarmonicCurve | None":
     keep = np.isfinite(t) & np.isfinite(r)
     t, r = t[keep], r[keep]
+    harmonics = len(orders)
     if t.size < 8 * harmonics:
         return None
-    m = np.arange(1, harmonics + 1, dtype=np.float64)
+    m = np.asarray(orders, dtype=np.float64)
     design = np.concatenate([np.cos(t[:, None] * m), np.sin(t[:, None] * m)], axis=1)
     r = r - np.median(r)
     inl = np.abs(r) <= clip
@@ -215,7 +246,8 @@ def _fit_curve(t: np.ndarray, r: np.ndarray, harmonics: int, period_px: float,
         inl = np.abs(res) <= max(5.0 * sigma, 1e-12)
     res = (r - design @ coef)[inl]
     coefficients = np.stack([coef[:harmonics], coef[harmonics:]], axis=1)
-    return HarmonicCurve(coefficients=coefficients, samples=int(inl.sum()), period_px=period_px,
+    return HarmonicCurve(orders=tuple(orders), coefficients=coefficients, samples=int(inl.sum()),
+                         period_px=period_px,
                          residual_rms=float(np.sqrt(np.mean((res - res.mean()) ** 2))))
 
 
@@ -230,8 +262,10 @@ def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
         Wrapped phase of a flat plane (e.g. the reference plane's ``PhaseResult.phase``).
     valid : (H, W) bool array_like, optional
         Pixels to use (e.g. well modulated and unsaturated); non-finite phases never are.
-    harmonics : int
-        Fourier orders 1..M of the fitted curve.  Default :data:`DEFAULT_HARMONICS`.
+    harmonics : int or sequence of int
+        The Fourier orders of the fitted curve: M for 1..M (default
+        :data:`DEFAULT_HARMONICS`), or the orders themselves, e.g. :func:`ripple_orders` of the
+        estimator that produced ``phase`` (the better choice: fewer orders, no low-order bias).
     max_samples : int
         Pixels used at most (in whole windows).
     window_periods : float
@@ -260,11 +294,11 @@ def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
     """
     phase = _check_phase_map(phase)
     ok = _valid_map(phase, valid)
-    _check_fit_options(harmonics, max_samples, window_periods)
+    orders = _check_fit_options(harmonics, max_samples, window_periods)
     win = _window_samples(phase, ok, None, int(max_samples), float(window_periods))
     if win is None:
         return None
-    return _fit_curve(win.t, win.r, int(harmonics), win.period_px, clip=0.5)
+    return _fit_curve(win.t, win.r, orders, win.period_px, clip=0.5)
 
 
 def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
@@ -284,20 +318,20 @@ def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS
         raise ValueError(f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have the "
                          "same shape")
     ok = _valid_map(phase, valid) & np.isfinite(mean) & (np.nan_to_num(mean) > 0)
-    _check_fit_options(harmonics, max_samples, window_periods)
+    orders = _check_fit_options(harmonics, max_samples, window_periods)
     win = _window_samples(phase, ok, mean, int(max_samples), float(window_periods))
     if win is None:
         return None
-    return _fit_curve(win.t, win.values, int(harmonics), win.period_px, clip=0.5)
+    return _fit_curve(win.t, win.values, orders, win.period_px, clip=0.5)
 
 
-def _check_fit_options(harmonics, max_samples, window_periods) -> None:
-    if isinstance(harmonics, bool) or int(harmonics) != harmonics or not 1 <= harmonics <= 32:
-        raise ValueError(f"harmonics must be an integer in [1, 32], got {harmonics!r}")
+def _check_fit_options(harmonics, max_samples, window_periods) -> tuple:
+    orders = _check_orders(harmonics)
     if int(max_samples) < 1024:
         raise ValueError(f"max_samples must be >= 1024, got {max_samples!r}")
     if not (np.isfinite(window_periods) and window_periods >= 1.0):
         raise ValueError(f"window_periods must be >= 1, got {window_periods!r}")
+    return orders
 
 
 # ----------------------------------------------------------------------------------------------

@@ -33,9 +33,9 @@ from kernels import runtime
 from kernels._checks import _as_real_array, _shape_str
 
 from ._common import (LANES, PI32, RUN, TWO_PI, atan2, check_saturation, is_finite,
-                      per_pixel_driver)
-from .carre import CARRE_FRAMES, CarreKernel, PhaseResult, carre_phase_reference, empty_result
-from .carre import store_phase
+                      nan_where, per_pixel_driver)
+from .carre import (CARRE_FRAMES, PHASE_OUTPUTS, CarreKernel, PhaseResult,
+                    carre_phase_reference, empty_result)
 
 ESTIMATORS = ("lsq", "four_step", "carre")
 """The phase estimators of :func:`estimate_phase` (module docstring)."""
@@ -85,7 +85,11 @@ def lsq_weights(n_frames: int, step_rad=None, steps_rad=None) -> np.ndarray:
     if not cond < MAX_CONDITION:
         raise ValueError(f"phase steps {np.degrees(deltas).round(3).tolist()} deg do not "
                          f"determine the phase (condition number {cond:.3g})")
-    return np.linalg.pinv(m)
+    w = np.linalg.pinv(m)
+    # pinv's rounding residue (~1e-17) on weights that are exactly 0 (e.g. I_1 in B cos Phi for
+    # 90-degree steps) would give a zero-modulation pixel an arbitrary phase: drop it
+    w[np.abs(w) < 1e-12 * np.abs(w).max()] = 0.0
+    return w
 
 
 def mean_variance_factor(weights: np.ndarray) -> float:
@@ -155,6 +159,14 @@ def _load_weights(weights: ti.template(), n: ti.template()):
     return wa, wc, ws
 
 
+@ti.func
+def _store_runs(out: ti.template(), i, j0, m, vals, enabled: ti.template()):
+    """out[i, j0 + u] = vals[u] for u < m, in its own loop (which vectorizes)."""
+    if ti.static(enabled):
+        for u in range(m):
+            out[i, j0 + u] = vals[u]
+
+
 @ti.kernel
 def _lsq_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
                 weights: ti.types.ndarray(dtype=ti.f32, ndim=2),
@@ -164,7 +176,9 @@ def _lsq_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
                 mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
                 ratio: ti.types.ndarray(dtype=ti.f32, ndim=2),
                 saturated: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                n: ti.template(), four: ti.template(), per_pixel: ti.template()):
+                n: ti.template(), four: ti.template(), per_pixel: ti.template(),
+                want_mod: ti.template(), want_mean: ti.template(), want_ratio: ti.template(),
+                want_sat: ti.template()):
     height = frames.shape[1]
     width = frames.shape[2]
     if ti.static(per_pixel):
@@ -172,9 +186,19 @@ def _lsq_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
             wa, wc, ws = _load_weights(weights, n)
             phi, b, a, q, flag = _lsq_math(frames, i, j, wa, wc, ws, n, four, has_saturation,
                                            saturation)
-            store_phase(phase, modulation, mean, ratio, saturated, i, j, phi, b, a, q, flag)
+            bad = flag > 1.5
+            phase[i, j] = nan_where(bad, phi)
+            if ti.static(want_mod):
+                modulation[i, j] = nan_where(bad, b)
+            if ti.static(want_mean):
+                mean[i, j] = nan_where(bad, a)
+            if ti.static(want_ratio):
+                ratio[i, j] = nan_where(bad, q)
+            if ti.static(want_sat):
+                saturated[i, j] = ti.cast(ti.select(flag > 0.5, 1, 0), ti.u8)
     else:
-        # runs of LANES pixels, results in local arrays (see carre._carre_kernel)
+        # runs of LANES pixels, results (NaN applied) in local arrays, one plain store loop per
+        # output (see carre._carre_kernel: a store inside the math loop would keep it scalar)
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
             wa, wc, ws = _load_weights(weights, n)
             j0 = t * LANES
@@ -185,11 +209,25 @@ def _lsq_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
             q = ti.Vector([0.0] * LANES, dt=ti.f32)
             flag = ti.Vector([0.0] * LANES, dt=ti.f32)
             for u in range(m):
-                phi[u], b[u], a[u], q[u], flag[u] = _lsq_math(
-                    frames, i, j0 + u, wa, wc, ws, n, four, has_saturation, saturation)
-            for u in range(m):
-                store_phase(phase, modulation, mean, ratio, saturated, i, j0 + u,
-                            phi[u], b[u], a[u], q[u], flag[u])
+                pu, bu, au, qu, fu = _lsq_math(frames, i, j0 + u, wa, wc, ws, n, four,
+                                               has_saturation, saturation)
+                bad = fu > 1.5
+                phi[u] = nan_where(bad, pu)
+                if ti.static(want_mod):
+                    b[u] = nan_where(bad, bu)
+                if ti.static(want_mean):
+                    a[u] = nan_where(bad, au)
+                if ti.static(want_ratio):
+                    q[u] = nan_where(bad, qu)
+                if ti.static(want_sat):
+                    flag[u] = fu
+            _store_runs(phase, i, j0, m, phi, True)
+            _store_runs(modulation, i, j0, m, b, want_mod)
+            _store_runs(mean, i, j0, m, a, want_mean)
+            _store_runs(ratio, i, j0, m, q, want_ratio)
+            if ti.static(want_sat):
+                for u in range(m):
+                    saturated[i, j0 + u] = ti.cast(ti.select(flag[u] > 0.5, 1, 0), ti.u8)
 
 
 @ti.kernel
@@ -236,6 +274,22 @@ def _step_moments_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
 # Prepared kernel objects
 # ----------------------------------------------------------------------------------------------
 
+_DUMMY_F32 = np.zeros((1, 1), np.float32)
+_DUMMY_U8 = np.zeros((1, 1), np.uint8)
+
+
+def check_outputs(outputs) -> tuple:
+    """``outputs`` as a tuple in :data:`PHASE_OUTPUTS` order (None: all of them)."""
+    if outputs is None:
+        return PHASE_OUTPUTS
+    names = tuple(outputs)
+    unknown = [o for o in names if o not in PHASE_OUTPUTS]
+    if unknown or "phase" not in names:
+        raise ValueError(f"outputs must include 'phase' and name only "
+                         f"{', '.join(PHASE_OUTPUTS)}; got {list(names)!r}")
+    return tuple(o for o in PHASE_OUTPUTS if o in names)
+
+
 def check_estimator(estimator: str) -> str:
     if estimator not in ESTIMATORS:
         raise ValueError(f"estimator must be one of {', '.join(ESTIMATORS)}, got {estimator!r}")
@@ -267,6 +321,9 @@ class LsqKernel:
         Level at or above which a frame counts as saturated.
     four_step : bool
         The textbook formula ``atan2(I_3 - I_1, I_0 - I_2)`` (N = 4, 90 degrees only).
+    outputs : sequence of str, optional
+        The outputs to compute, a subset of :data:`PHASE_OUTPUTS` that includes ``"phase"``
+        (default all); the others are None in ``out`` and cost nothing.
     per_pixel : bool, optional
         Force the driver (default by backend, as :class:`CarreKernel`).
 
@@ -279,8 +336,9 @@ class LsqKernel:
     """
 
     def __init__(self, frames, *, step_rad=None, steps_rad=None, saturation=None,
-                 four_step=False, per_pixel=None):
+                 four_step=False, outputs=None, per_pixel=None):
         self.frames = _check_frames(frames, 4 if four_step else 3)
+        self.outputs = check_outputs(outputs)
         n = self.frames.shape[0]
         if step_rad is not None and steps_rad is not None:
             raise ValueError("give step_rad or steps_rad, not both")
@@ -301,7 +359,7 @@ class LsqKernel:
         step = (TWO_PI / n if step_rad is None else float(step_rad)) if steps_rad is None else \
             float(np.polyfit(np.arange(n), np.asarray(steps_rad, np.float64), 1)[0])
         self.out = empty_result(self.frames.shape[1], self.frames.shape[2], step,
-                                "four_step" if four_step else "lsq")
+                                "four_step" if four_step else "lsq", self.outputs)
 
     def launch(self) -> PhaseResult:
         """Run the kernel into ``out`` and return it."""
@@ -310,10 +368,13 @@ class LsqKernel:
         if h * w == 0:
             return self.out
         o = self.out
+        want = [name in self.outputs for name in PHASE_OUTPUTS[1:]]
         _lsq_kernel(self.frames, self.weights, int(self.saturation is not None),
-                    0.0 if self.saturation is None else self.saturation, o.phase, o.modulation,
-                    o.mean, o.ratio, o.saturated.view(np.uint8), n, self.four_step,
-                    bool(per_pixel))
+                    0.0 if self.saturation is None else self.saturation, o.phase,
+                    *(_DUMMY_F32 if getattr(o, name) is None else getattr(o, name)
+                      for name in ("modulation", "mean", "ratio")),
+                    _DUMMY_U8 if o.saturated is None else o.saturated.view(np.uint8),
+                    n, self.four_step, bool(per_pixel), *want)
         return self.out
 
 
@@ -321,13 +382,14 @@ class PhaseKernel:
     """Any estimator of :data:`ESTIMATORS` behind one prepare/launch object.
 
     ``PhaseKernel(frames, estimator=..., step_rad=..., steps_rad=..., saturation=...,
-    per_pixel=...)`` builds a :class:`LsqKernel` or a :class:`CarreKernel` (``kernel``);
-    :meth:`launch` runs it and returns the shared ``out``.  For ``"carre"`` a missing
-    ``step_rad`` is estimated from the frames at each launch.
+    outputs=..., per_pixel=...)`` builds a :class:`LsqKernel` or a :class:`CarreKernel`
+    (``kernel``); :meth:`launch` runs it and returns the shared ``out``.  For ``"carre"`` a
+    missing ``step_rad`` is estimated from the frames at each launch, and every output is
+    computed whatever ``outputs`` says.
     """
 
     def __init__(self, frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_rad=None,
-                 saturation=None, per_pixel=None):
+                 saturation=None, outputs=None, per_pixel=None):
         self.estimator = check_estimator(estimator)
         if estimator == "carre":
             if steps_rad is not None:
@@ -337,7 +399,7 @@ class PhaseKernel:
         else:
             self.kernel = LsqKernel(frames, step_rad=step_rad, steps_rad=steps_rad,
                                     saturation=saturation, four_step=estimator == "four_step",
-                                    per_pixel=per_pixel)
+                                    outputs=outputs, per_pixel=per_pixel)
 
     @property
     def out(self) -> PhaseResult:
@@ -348,7 +410,7 @@ class PhaseKernel:
 
 
 def estimate_phase(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_rad=None,
-                   saturation=None) -> PhaseResult:
+                   saturation=None, outputs=None) -> PhaseResult:
     """Wrapped phase, modulation and mean of N frames of one (azimuth, period) (Taichi).
 
     Parameters
@@ -365,6 +427,9 @@ def estimate_phase(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_
         ``"lsq"`` only: known per-frame steps delta_k (e.g. :func:`estimate_phase_steps`).
     saturation : float, optional
         Level at or above which a frame counts as saturated.
+    outputs : sequence of str, optional
+        ``"lsq"`` and ``"four_step"``: the fields to compute (with ``"phase"``; default all,
+        see :data:`PHASE_OUTPUTS`); the others are None.
 
     Returns
     -------
@@ -408,7 +473,7 @@ def estimate_phase(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_
     (True, True)
     """
     return PhaseKernel(frames, estimator=estimator, step_rad=step_rad, steps_rad=steps_rad,
-                       saturation=saturation).launch()
+                       saturation=saturation, outputs=outputs).launch()
 
 
 def estimate_phase_reference(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None,
