@@ -982,6 +982,13 @@ def cmd_bench(args) -> int:
     from scripts.benchmarking import (PeakMemory, args_dict, machine_info, mem_available_bytes,
                                       write_json)
 
+    if getattr(args, "phase_real", None) is not None:
+        from scripts.bench_phase_real import run as run_phase_real   # lazily: only for this
+
+        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+        folder = None if args.phase_real is True else args.phase_real
+        run_phase_real(folder, args.json, quiet=getattr(args, "quiet", False))
+        return EXIT_OK
     quick = bool(getattr(args, "quick", False))
     sizes = parse_sizes(args.sizes or (QUICK_SIZES if quick else DEFAULT_SIZES))
     kernels = _kernel_list(args.kernels)
@@ -1078,6 +1085,11 @@ def register(subparsers, common_parent=None):
     b.add_argument("--calibration-file", action="store_true",
                    help="--end-to-end also times reconstruct --calibration with saved rig maps "
                         "(reference-plane phases, flat-fields), as a lab reuses them across scans")
+    b.add_argument("--phase-real", nargs="?", type=Path, const=True, default=None,
+                   metavar="DIR",
+                   help="instead of the kernels: every phase estimator's error on the real board "
+                        "(DIR: the fringes-real folder, default $RELIEFSCAN_DATA/fringes-real or "
+                        "../shared/data/fringes-real); scripts/bench_phase_real.py")
     b.add_argument("--seed", type=int, default=0, help="seed of the synthetic scenes")
     b.add_argument("--json", type=Path, default=None, metavar="FILE",
                    help="write every figure, machine info, versions and commit here")
