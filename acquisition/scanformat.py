@@ -41,6 +41,7 @@ from .imageio import read_header, read_image, write_json_atomic, write_png, writ
 __all__ = [
     "FORMAT", "FORMAT_VERSION", "MANIFEST_NAME", "PARTIAL_NAME", "ROLES", "PER_AZIMUTH_ROLES",
     "FRINGE_ROLES", "COLOR_ROLES", "BACKGROUND_COLOR_ROLES", "BIT_DEPTHS", "CARRE_STEPS",
+    "MIN_PHASE_STEPS", "MAX_PHASE_STEPS",
     "Geometry", "Response", "Camera", "Frame", "Scan", "ScanWriter",
     "load_scan", "manifest_problems", "schema",
 ]
@@ -62,8 +63,12 @@ ROLES = ("dark",) + PER_AZIMUTH_ROLES + FRINGE_ROLES
 BIT_DEPTHS = (8, 10, 12, 14, 16)
 RESPONSE_TYPES = ("linear", "gamma", "lut")
 PHASE_DIRECTIONS = ("toward_light", "away_from_light")
-#: Carré's algorithm (Eq. 6) uses exactly four phase steps, indices 0..3.
+#: Carré's algorithm (Eq. 6) uses exactly four phase steps, indices 0..3 (the paper's patterns).
 CARRE_STEPS = 4
+#: Equal phase steps per (role, azimuth, period): N in [MIN_PHASE_STEPS, MAX_PHASE_STEPS],
+#: step indices 0..N-1, the same N for every fringe role of a scan.
+MIN_PHASE_STEPS = 3
+MAX_PHASE_STEPS = 32
 AZIMUTH_TOL_DEG = 1e-6
 PERIOD_TOL_MM = 1e-6
 
@@ -833,6 +838,19 @@ def _check_sets(frames: list[Frame], geometry: Geometry, problems: list[str]) ->
         if role in by_role:
             consistent[role] = _check_fringe_role(role, by_role[role], geometry, problems)
 
+    counts: dict[int, list[str]] = {}
+    for role in FRINGE_ROLES:
+        groups: dict[tuple, int] = {}
+        for f in by_role.get(role, []):
+            key = (f.azimuth_index, f.period_mm)
+            groups[key] = groups.get(key, 0) + 1
+        for n in set(groups.values()):
+            counts.setdefault(n, []).append(role)
+    if len(counts) > 1:
+        found = "; ".join(f"{n} in {', '.join(sorted(set(r)))}" for n, r in sorted(counts.items()))
+        problems.append(f"fringe frames: different numbers of phase steps per period ({found}); "
+                        "every fringe role uses the same N steps at every azimuth and period")
+
     fr_periods = sorted({f.period_mm for f in by_role.get("fringe", [])}, reverse=True)
     for role in ("reference_fringe", "calibration_fringe"):
         if "fringe" not in by_role:
@@ -874,13 +892,16 @@ def _check_fringe_role(role: str, frames: list[Frame], geometry: Geometry,
     for (ai, p), group in sorted(groups.items(), key=lambda kv: (kv[0][0], -kv[0][1])):
         where = f"{role} at azimuth {_fmt(geometry.azimuths_deg[ai])}, period {_fmt(p)} mm"
         steps = sorted(f.step_index for f in group)
-        if steps != list(range(CARRE_STEPS)):
+        if steps != list(range(len(steps))) or not (MIN_PHASE_STEPS <= len(steps)
+                                                    <= MAX_PHASE_STEPS):
             problems.append(f"{where}: step indices {', '.join(map(str, steps))}; expected "
-                            f"exactly 0, 1, 2, 3 (Carré's four phase steps)")
+                            f"0 .. N-1 for N = {MIN_PHASE_STEPS} to {MAX_PHASE_STEPS} equal phase "
+                            "steps, each once (the paper's patterns: 0, 1, 2, 3)")
         nominal = sorted({f.nominal_step_deg for f in group})
         if nominal[-1] - nominal[0] > 1e-6:
             problems.append(f"{where}: nominal_step_deg differs between steps "
-                            f"({_fmt_list(nominal)}); the four steps share one nominal step")
+                            f"({_fmt_list(nominal)}); the steps of a period share one nominal "
+                            "step")
     complete = len(problems) == n0
     if complete:
         azimuths = {a for (a, _) in groups}
@@ -1082,6 +1103,27 @@ class Scan:
         if role not in FRINGE_ROLES:
             raise ValueError(f"periods: {role!r} is not a fringe role ({', '.join(FRINGE_ROLES)})")
         return tuple(sorted({f.period_mm for f in self.frames if f.role == role}, reverse=True))
+
+    def phase_steps(self, role: str = "fringe") -> int | None:
+        """N, the phase steps per (azimuth, period) of a fringe role (the same for all its
+        periods and azimuths in a valid scan); None without frames of the role."""
+        if role not in FRINGE_ROLES:
+            raise ValueError(f"phase_steps: {role!r} is not a fringe role "
+                             f"({', '.join(FRINGE_ROLES)})")
+        steps = {f.step_index for f in self.frames if f.role == role}
+        return len(steps) if steps else None
+
+    def nominal_step_deg(self, role: str = "fringe") -> float | None:
+        """The nominal phase step of a fringe role (degrees; None without frames of the role).
+        A valid scan has one per period; this is that of the finest period."""
+        if role not in FRINGE_ROLES:
+            raise ValueError(f"nominal_step_deg: {role!r} is not a fringe role "
+                             f"({', '.join(FRINGE_ROLES)})")
+        frames = [f for f in self.frames if f.role == role]
+        if not frames:
+            return None
+        finest = min(f.period_mm for f in frames)
+        return next(f.nominal_step_deg for f in frames if f.period_mm == finest)
 
     # -- pixel data
     def _frame(self, frame: Frame | int) -> Frame:
@@ -1332,7 +1374,8 @@ class ScanWriter:
         azimuth_deg : float
             Required for every role but dark; must be a geometry azimuth.
         period_mm, step_index, nominal_step_deg
-            Required for fringe roles, not allowed otherwise.  step_index 0..3.
+            Required for fringe roles, not allowed otherwise.  step_index 0..N-1 for the
+            scan's N equal steps per period (MIN_PHASE_STEPS <= N <= MAX_PHASE_STEPS).
 
         Returns
         -------
@@ -1367,9 +1410,9 @@ class ScanWriter:
         if role in FRINGE_ROLES:
             if not (_is_number(period_mm) and period_mm > 0):
                 raise ValueError(f"period_mm {period_mm!r}; expected a number > 0")
-            if not (_is_int(step_index) and 0 <= step_index < CARRE_STEPS):
-                raise ValueError(f"step_index {step_index!r}; expected 0, 1, 2 or 3 "
-                                 "(format v1 stores Carré's four phase steps)")
+            if not (_is_int(step_index) and 0 <= step_index < MAX_PHASE_STEPS):
+                raise ValueError(f"step_index {step_index!r}; expected an integer 0 .. "
+                                 f"{MAX_PHASE_STEPS - 1} (0-based, N equal steps per period)")
             if not (_is_number(nominal_step_deg) and 0 < nominal_step_deg < 180):
                 raise ValueError(f"nominal_step_deg {nominal_step_deg!r}; expected 0 < step < 180")
             period = next((q for q in self._periods if abs(q - period_mm) <= PERIOD_TOL_MM), None)

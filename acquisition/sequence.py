@@ -8,7 +8,7 @@ list of :class:`Capture` steps; :func:`run_scan` drives a rig
 Order (the paper's, and ``reliefscan simulate``'s)::
 
     dark frames                                  (projector black; lens capped if asked)
-    per azimuth: white, red, green, blue, fringes coarse → fine × 4 steps      [object]
+    per azimuth: white, red, green, blue, fringes coarse → fine × N steps      [object]
     calibration session:
       per azimuth: background white, background colors, reference fringes    [background]
                    calibration-plate fringes                                 [calibration]
@@ -53,7 +53,7 @@ from .devices.base import Pattern, angle_difference
 from .devices.errors import DeviceError
 from .errors import ImageFileError, ReliefscanError
 from .imageio import read_image
-from .scanformat import (CARRE_STEPS, FRINGE_ROLES, MANIFEST_NAME, PARTIAL_NAME, PERIOD_TOL_MM,
+from .scanformat import (FRINGE_ROLES, MAX_PHASE_STEPS, MIN_PHASE_STEPS, MANIFEST_NAME, PARTIAL_NAME, PERIOD_TOL_MM,
                          Camera, Frame, Geometry, ScanWriter)
 
 __all__ = ["Plan", "Capture", "ScanResult", "PlanError", "ResumeError", "ScanInterrupted",
@@ -129,7 +129,8 @@ class Plan:
 
     Built-in defaults reproduce the paper: 16 darks, colors, periods 4.8, 2.4,
     1.2, 0.6 mm (four doublings of the finest 0.6 mm), four steps of 90°,
-    the calibration plate, no averaging.
+    the calibration plate, no averaging.  A plan (or rig plan) that sets ``steps`` N without
+    ``nominal_step_deg`` gets N steps of 360°/N.
     """
 
     azimuths_deg: tuple[float, ...] | None = None
@@ -146,7 +147,8 @@ class Plan:
     """Alternative to periods_mm: the finest period, doubled n_periods − 1 times."""
     n_periods: int | None = None
     steps: int | None = None
-    """Phase steps per period; format v1 stores Carré's four."""
+    """Phase steps per period, N = 3 .. 32 (the paper: 4; N >= 5 equal steps of 360°/N cancel a
+    projector's harmonics up to N - 2 with the least-squares estimator)."""
     nominal_step_deg: float | None = None
     """Nominal phase step recorded with each fringe frame."""
     phase_step_deg: float | None = None
@@ -243,9 +245,9 @@ class Plan:
             problems.append(f"n_periods {self.n_periods}: expected >= 0")
         if self.n_dark is not None and self.n_dark < 0:
             problems.append(f"n_dark {self.n_dark}: expected >= 0")
-        if self.steps is not None and self.steps != CARRE_STEPS:
-            problems.append(f"steps {self.steps}: format v1 stores exactly {CARRE_STEPS} phase "
-                            "steps per period (Carré)")
+        if self.steps is not None and not MIN_PHASE_STEPS <= self.steps <= MAX_PHASE_STEPS:
+            problems.append(f"steps {self.steps}: expected {MIN_PHASE_STEPS} to "
+                            f"{MAX_PHASE_STEPS} phase steps per period")
         for name in ("nominal_step_deg", "phase_step_deg"):
             v = getattr(self, name)
             if v is not None and not (0 < v < 180):
@@ -373,10 +375,17 @@ def resolve_plan(plan: Plan | None, rig) -> Plan:
     periods = p.periods_mm
     if periods is None:
         periods = tuple(round(p.finest_period_mm * 2 ** k, 6) for k in range(p.n_periods))[::-1]
+    nominal = p.nominal_step_deg
+    for q in (plan, default):       # the nominal step comes with the steps that set N
+        if q is not None and (q.steps is not None or q.nominal_step_deg is not None):
+            if q.nominal_step_deg is None:
+                nominal = round(360.0 / q.steps, 9)     # N steps over one period
+            break
     out = dataclasses.replace(p, azimuths_deg=tuple(az), n_azimuths=None,
                               periods_mm=tuple(periods), finest_period_mm=None, n_periods=None,
+                              nominal_step_deg=nominal,
                               phase_step_deg=p.phase_step_deg if p.phase_step_deg is not None
-                              else p.nominal_step_deg)
+                              else nominal)
     try:
         Geometry(1.0, 1, 1, 45.0, out.azimuths_deg)
     except ValueError as exc:
@@ -445,7 +454,7 @@ def build_sequence(plan: Plan) -> list[Capture]:
 
     def fringes(role, scene, a):
         for p in plan.periods_mm:
-            for k in range(CARRE_STEPS):
+            for k in range(plan.steps):
                 add(role, scene, Pattern("fringe", p, k * steps, a), a, p, k)
 
     dark_scene = "lens_capped" if plan.cap_lens_for_darks else "object"

@@ -38,7 +38,7 @@ def _image(camera: Camera, seed: int) -> np.ndarray:
 
 def _write_scan(folder, *, camera: Camera | None = None, fringes: bool = True,
                 color: bool = False, calibration: bool = True, n_dark: int = 2,
-                frame_format: str = "png"):
+                frame_format: str = "png", n_steps: int = 4):
     """Write a complete valid scan; return (folder, {frame index: image})."""
     camera = camera or Camera(16, Response("gamma", 2.2), exposures_averaged=4)
     images = {}
@@ -61,10 +61,10 @@ def _write_scan(folder, *, camera: Camera | None = None, fringes: bool = True,
             if fringes:
                 for r in fr:
                     for p in PERIODS:
-                        for s in range(4):
+                        for s in range(n_steps):
                             img = _image(camera, len(images))
                             f = w.add_frame(img, r, azimuth_deg=a, period_mm=p, step_index=s,
-                                            nominal_step_deg=90)
+                                            nominal_step_deg=360.0 / n_steps)
                             images[f.index] = img
     return folder, images
 
@@ -348,8 +348,32 @@ def test_fringe_step_set_mismatch(scan_dir):
     i = _index(m, "fringe", 120, 0.6, 3)
     del m["frames"][i]
     _save(scan_dir, m)
-    assert _problems(scan_dir) == ["fringe at azimuth 120, period 0.6 mm: step indices 0, 1, 2; "
-                                   "expected exactly 0, 1, 2, 3 (Carré's four phase steps)"]
+    assert _problems(scan_dir) == ["fringe frames: different numbers of phase steps per period "
+                                   "(3 in fringe; 4 in calibration_fringe, fringe, "
+                                   "reference_fringe); every fringe role uses the same N steps "
+                                   "at every azimuth and period"]
+
+
+@pytest.mark.parametrize("n_steps", [3, 6, 12])
+def test_n_step_scans_load(tmp_path, n_steps):
+    folder, _ = _write_scan(tmp_path / "scan", n_steps=n_steps)
+    scan = load_scan(folder)
+    assert scan.phase_steps("fringe") == n_steps == scan.phase_steps("reference_fringe")
+    assert scan.nominal_step_deg() == pytest.approx(360.0 / n_steps)
+    group = scan.select("fringe", azimuth_deg=120, period_mm=0.6)
+    assert [f.step_index for f in group] == list(range(n_steps))
+    assert manifest_problems(_manifest(folder), folder) == []
+
+
+def test_fringe_step_indices_must_be_0_to_n_minus_1(scan_dir):
+    m = _manifest(scan_dir)
+    i = _index(m, "fringe", 120, 0.6, 2)
+    del m["frames"][i]
+    _save(scan_dir, m)
+    problems = _problems(scan_dir)
+    assert ("fringe at azimuth 120, period 0.6 mm: step indices 0, 1, 3; expected 0 .. N-1 for "
+            "N = 3 to 32 equal phase steps, each once (the paper's patterns: 0, 1, 2, 3)"
+            in problems)
 
 
 def test_fringe_period_sets(scan_dir):
@@ -517,8 +541,10 @@ def test_writer_rejects_bad_frames(tmp_path):
         w.add_frame(img, "fringe", azimuth_deg=0)
     with pytest.raises(ValueError, match="does not take azimuth_deg"):
         w.add_frame(img, "dark", azimuth_deg=0)
-    with pytest.raises(ValueError, match="step_index 4"):
-        w.add_frame(img, "fringe", azimuth_deg=0, period_mm=1, step_index=4, nominal_step_deg=90)
+    with pytest.raises(ValueError, match="step_index 32"):
+        w.add_frame(img, "fringe", azimuth_deg=0, period_mm=1, step_index=32, nominal_step_deg=90)
+    with pytest.raises(ValueError, match="step_index -1"):
+        w.add_frame(img, "fringe", azimuth_deg=0, period_mm=1, step_index=-1, nominal_step_deg=90)
     with pytest.raises(ValueError, match="unknown role"):
         w.add_frame(img, "ultraviolet", azimuth_deg=0)
     # incomplete: close() refuses, names what is missing, keeps the journal

@@ -143,6 +143,22 @@ def test_plan_fields_override_the_rigs_defaults():
     assert resolve_plan(Plan(periods_mm=()), rig).periods_mm == ()
 
 
+def test_plan_with_six_phase_steps(tmp_path):
+    rig = open_rig(SPEC, open_devices=False)
+    p = resolve_plan(Plan(steps=6), rig)
+    assert p.steps == 6 and p.nominal_step_deg == pytest.approx(60.0) == p.phase_step_deg
+    seq = build_sequence(p)
+    fr = [c for c in seq if c.role == "fringe" and c.azimuth_deg == p.azimuths_deg[0]]
+    assert [(c.period_mm, c.step_index) for c in fr] == [(q, k) for q in p.periods_mm
+                                                         for k in range(6)]
+    assert fr[1].pattern.phase_rad == pytest.approx(np.pi / 3)
+    # a nominal step the plan sets is kept
+    assert resolve_plan(Plan(steps=5, nominal_step_deg=72.0), rig).nominal_step_deg == 72.0
+    r = _scan(tmp_path / "scan", plan=Plan(steps=3))
+    scan = load_scan(tmp_path / "scan")
+    assert scan.phase_steps("reference_fringe") == 3 and r.total == 4 + 4 * (1 + 6) + 4 * 13
+
+
 def test_plan_toml(tmp_path):
     path = tmp_path / "plan.toml"
     path.write_text('azimuths_deg = [0, 90, 180, 270]\nperiods_mm = [2.4, 1.2]\n'
@@ -157,7 +173,7 @@ def test_plan_toml(tmp_path):
 
 @pytest.mark.parametrize("text, message", [
     ("n_drak = 3", "did you mean 'n_dark'"),
-    ("steps = 3", "exactly 4 phase steps"),
+    ("steps = 2", "expected 3 to 32 phase steps"),
     ("azimuths_deg = [0, 90]", "at least 3"),
     ("azimuths_deg = [0, 90, 180]\nn_azimuths = 4", "not both"),
     ("periods_mm = [1.2, 1.2]", "appears twice"),
