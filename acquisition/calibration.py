@@ -139,6 +139,10 @@ class RigMaps:
     periods_mm: tuple[float, ...]
     reference: tuple[tuple[tuple[float, str], ...], ...]
     flats: tuple[dict, ...]
+    estimator: str = "carre"
+    """The phase estimator that measured the reference phases (maps saved before estimators
+    were selectable were Carré's).  Object phases must come from a compatible one: a phase's
+    constant offset depends on the estimator (Carré's on its estimated step)."""
 
     def _index(self, azimuth_deg: float) -> int:
         for k, a in enumerate(self.azimuths_deg):
@@ -186,7 +190,7 @@ class RigMaps:
 
     def to_json(self) -> dict:
         return {"folder": self.folder.name, "shape": list(self.shape),
-                "periods_mm": list(self.periods_mm),
+                "periods_mm": list(self.periods_mm), "estimator": self.estimator,
                 "azimuths": [{"azimuth_deg": a,
                               "reference": [{"period_mm": p, "step_rad": s, "file": f}
                                             for p, (s, f) in zip(self.periods_mm, ref)],
@@ -210,4 +214,5 @@ class RigMaps:
             raise ValueError(f"maps.folder {d['folder']!r}: expected a folder name beside the file")
         return RigMaps(folder=calibration_path.parent / folder,
                        shape=tuple(int(v) for v in d["shape"]), azimuths_deg=tuple(az),
-                       periods_mm=periods, reference=tuple(ref), flats=tuple(flats))
+                       periods_mm=periods, reference=tuple(ref), flats=tuple(flats),
+                       estimator=str(d.get("estimator", "carre")))

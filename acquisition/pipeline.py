@@ -24,7 +24,7 @@ import numpy as np
 from kernels import runtime
 from kernels.lambertian import lambertian_stereo
 from kernels.color import color_map, encode_color16
-from kernels.phase_shift import carre_step, fringe_mean, fringe_mean_coefficients
+from kernels.structured_light import fringe_mean_coefficients
 
 from . import __version__
 from .corrections import CorrectionConfig, Corrector, release_freed_memory as _release_freed_memory
@@ -138,51 +138,100 @@ class Reconstruction:
 
 RATIO_SAMPLE_PIXELS = 262144
 """At most about this many lit pixels (an even stride over them) give a fringe mean's level."""
+RIPPLE_SAMPLE_PIXELS = 1 << 16
+"""Lit pixels whose fringe-mean-to-white ratio measures the mean's ripple."""
 
 
-def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) -> np.ndarray:
+def _as_fringe_mean(item):
+    """A FringeMean, or a legacy (period_mm, mean, step_rad) tuple of four 90°-style frames."""
+    from .structured import FringeMean
+    if isinstance(item, FringeMean):
+        return item
+    period, a, step = item
+    return FringeMean(float(period), a, fringe_mean_coefficients(step)[2], None, (), float(step))
+
+
+def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list,
+                       max_ripple: float | None = None) -> np.ndarray:
     """Inverse-variance average of the white frame and each period's fringe mean.
 
-    ``means`` yields (period_mm, fringe mean a (H, W), step δ in radians).  The
-    fringe mean of four steps (any equal step) is r · white with r the pattern's
-    mean level; r is the median ratio over well-lit pixels.  In white units a/r
-    has variance (var factor / r²) σ², so its weight is r² / var factor against
-    the white frame's 1.
+    ``means`` yields :class:`acquisition.structured.FringeMean` (or legacy (period_mm, fringe
+    mean a (H, W), step δ) tuples).  The fringe mean of N equal steps is r · white with r the
+    pattern's mean level; r is the median ratio over well-lit pixels.  In white units a/r has
+    variance (var factor / r²) σ², so its weight is r² / var factor against the white frame's 1.
+
+    The guard (issue 13): a nonlinear projector leaves a ripple in the fringe mean, a function
+    of the fringe phase (harmonics at multiples of N for least squares).  With a phase, the
+    ratio a / (r · white) − 1 is fitted by that Fourier series over lit pixels (each pixel is its
+    own reference: the same light, the same surface); a ripple above a tenth of ``max_ripple``
+    is divided out, and the mean joins only where what remains (measured again) is at most
+    ``max_ripple`` RMS (None: no guard).  ``stats`` receives one entry per period.
     """
+    from kernels.structured_light import CompensationKernel, estimate_ratio_ripple
     finite = np.isfinite(white)
     num = np.where(finite, white, np.float32(0.0)).astype(np.float32)
     den = finite.astype(np.float32)
     lit = finite & (white > 0.2 * np.nanmax(white))
-    for period, a, step in means:
+    for item in means:
+        fm = _as_fringe_mean(item)
+        a = fm.mean
         ok = np.isfinite(a)
         sel = np.flatnonzero(ok & lit)
         # the median ratio of a few hundred thousand lit pixels is as good as all of them
         # (its relative standard error ~1e-5 at the frames' noise) and far cheaper at 5 Mpx
         sel = sel[::max(1, sel.size // RATIO_SAMPLE_PIXELS)]
         ratio = float(np.median(a.ravel()[sel] / white.ravel()[sel])) if sel.size else float("nan")
+        entry = {"azimuth_deg": azimuth, "period_mm": fm.period_mm,
+                 "step_deg": float(np.degrees(fm.step_rad)), "mean_level": ratio}
         if not np.isfinite(ratio) or ratio <= 0.05:
+            stats.append({**entry, "used": False, "reason": "no fringe mean level"})
             continue
-        weight = ratio ** 2 / fringe_mean_coefficients(step)[2]
+        if max_ripple is not None and fm.phase is not None and fm.orders:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                q = a / white
+            before = estimate_ratio_ripple(q, fm.phase, lit, harmonics=fm.orders,
+                                           max_samples=RIPPLE_SAMPLE_PIXELS)
+            after = before
+            if before is not None and before.rms > 0.1 * max_ripple:
+                a = CompensationKernel(None, mean_curve=before).mean(a, fm.phase)
+                ok = np.isfinite(a)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    after = estimate_ratio_ripple(a / white, fm.phase, lit, harmonics=fm.orders,
+                                                  max_samples=RIPPLE_SAMPLE_PIXELS)
+            entry["ripple_rms_before"] = None if before is None else before.rms
+            entry["ripple_rms_after"] = None if after is None else after.rms
+            entry["ripple_corrected"] = after is not before
+            if after is None or after.rms > max_ripple:
+                stats.append({**entry, "used": False,
+                              "reason": "no ripple measurement" if after is None else
+                              f"ripple {after.rms:.2e} > {max_ripple:g} after correction"})
+                continue
+        weight = ratio ** 2 / fm.variance_factor
         num += np.where(ok, np.float32(weight / ratio) * a, np.float32(0.0))
         den += np.where(ok, np.float32(weight), np.float32(0.0))
-        stats.append({"azimuth_deg": azimuth, "period_mm": period,
-                      "step_deg": float(np.degrees(step)), "mean_level": ratio,
-                      "weight": float(weight)})
+        stats.append({**entry, "weight": float(weight), "used": True})
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / den, np.nan).astype(np.float32)
 
 
 def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: np.ndarray):
-    """(period, fringe mean, step) of the object fringes at one azimuth, read from the frames."""
+    """The object fringes' means at one azimuth, read from the frames (no structured light):
+    least squares with the nominal step, uncompensated phase."""
+    from kernels.structured_light import estimate_phase, ripple_orders
+    from .structured import FringeMean
+    n = scan.phase_steps("fringe")
     for period in scan.periods("fringe"):
-        f = corrector.corrected_stack(scan.select("fringe", azimuth_deg=azimuth, period_mm=period))
-        step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
-        yield period, fringe_mean(f, step), step
+        frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)
+        f = corrector.corrected_stack(frames)
+        step = float(np.radians(frames[0].nominal_step_deg))
+        res = estimate_phase(f, estimator="lsq", step_rad=step, outputs=("phase", "mean"))
+        yield FringeMean(float(period), res.mean, 1.0 / n, res.phase,
+                         ripple_orders("lsq", n), step)
 
 
 def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfig = PhotometricConfig(),
-                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, list]:
+                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None,
+                      max_ripple: float | None = None) -> tuple[np.ndarray, np.ndarray, list]:
     """Corrected photometric images (K, H, W) float32, light directions (K, 3), fringe-mean stats.
 
     One image per azimuth: the white frame, averaged with the object fringe
@@ -205,7 +254,8 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
         if read_fringe_means:
             w = stack[k]
             lit = np.isfinite(w) & (w > 0.2 * np.nanmax(w))
-            stack[k] = merge_fringe_means(w, _frame_fringe_means(scan, corrector, a, lit), a, stats)
+            stack[k] = merge_fringe_means(w, _frame_fringe_means(scan, corrector, a, lit), a, stats,
+                                          max_ripple=max_ripple)
         if progress:
             progress("photometric frames", k + 1, len(az))
     return stack, lights, stats
@@ -279,8 +329,10 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         scan, run_sl, self_calibrate=calibration is None and scan.has("calibration_fringe"),
         read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
         reference=calibration is None or calibration.maps is None))
+    max_ripple = config.structured.fringe_mean_max_ripple
     images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
-                                                     read_fringe_means=None if not share else False)
+                                                     read_fringe_means=None if not share else False,
+                                                     max_ripple=max_ripple)
     timings["corrections"] = time.perf_counter() - t
 
     sl = None
@@ -290,10 +342,10 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
 
         def on_azimuth(k, means):  # the fringe means join the photometric images
             images[k] = merge_fringe_means(images[k], means, scan.geometry.azimuths_deg[k],
-                                           fringe_stats)
+                                           fringe_stats, max_ripple=max_ripple)
 
         sl = structured_light(scan, corrector, config.structured, calibration, progress,
-                              on_azimuth=on_azimuth if share else None)
+                              on_azimuth=on_azimuth if share else None, recorder=rr)
         timings["structured_light"] = time.perf_counter() - t
         _release_freed_memory()
         sl_report = _structured_report(sl)
@@ -323,7 +375,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
                    "p05": float(np.percentile(alb, 5)), "p95": float(np.percentile(alb, 95))},
         "observations_used_histogram": counts.tolist(),
         "residual_rms_median": float(np.median(lam.residual_rms[valid])),
-        "fringe_means_used": len(fringe_stats),
+        "fringe_means_used": sum(1 for s in fringe_stats if s.get("used")),
         "fringe_means": fringe_stats,
     }
     normals_ps, albedo = lam.normals, lam.albedo
@@ -488,7 +540,19 @@ def _structured_report(sl: StructuredLightResult) -> dict:
     h = sl.height
     finite = np.isfinite(h)
     cal = sl.calibration
+    comp = [s.get("phase_compensation", {}) for s in sl.per_azimuth]
+    est = [c for c in comp if c.get("estimated")]
     return {
+        "estimator": sl.estimator,
+        "step_warnings": sl.step_warnings,
+        "phase_ripple_rad": {
+            "what": "finest period, reference plane: RMS of the phase error as a function of the "
+                    "wrapped phase before compensation, and what remains after it (cross-"
+                    "validated on half the windows); per azimuth in per_azimuth",
+            "azimuths_compensated": len(est),
+            "before_rms_max": max((c["before_rms_rad"] for c in est), default=None),
+            "after_rms_max": max((c["after_rms_rad"] for c in est
+                                  if c.get("after_rms_rad") is not None), default=None)},
         "calibration_source": sl.calibration_source,
         "calibration": cal.to_json() if cal is not None else None,
         "hole_fraction": float(1.0 - finite.mean()),

@@ -168,6 +168,13 @@ class Recorder:
             media_type = "application/json" if media_type == "text/plain" else media_type
         self._stream.log(path, self._rr.TextDocument(text, media_type=media_type), static=True)
 
+    def curve(self, path: str, x: np.ndarray, y: np.ndarray) -> None:
+        """A static curve y(x) as a 2-D line strip (e.g. a phase-error curve over the phase)."""
+        if self._stream is None:
+            return
+        pts = np.stack([np.asarray(x, np.float32), np.asarray(y, np.float32)], axis=1)
+        self._stream.log(path, self._rr.LineStrips2D([pts]), static=True)
+
     def series(self, timeline: str, rows, fields: dict[str, str]) -> None:
         """Scalars per row on a sequence timeline.
 

@@ -150,13 +150,29 @@ def cmd_simulate(args) -> int:
     return EXIT_OK
 
 
+def _phase_args(p) -> None:
+    """The structured-light phase options (issue 13) of reconstruct and calibrate."""
+    from kernels.structured_light import DEFAULT_ESTIMATOR, ESTIMATORS
+    p.add_argument("--phase-estimator", choices=list(ESTIMATORS), default=DEFAULT_ESTIMATOR,
+                   help="fringe phase estimator: lsq (N-step least squares with the nominal step, "
+                        "the default; for four 90° steps the textbook 4-step formula), four_step, "
+                        "or carre (the paper's, for an unknown step; far less accurate with a "
+                        "nonlinear projector)")
+    p.add_argument("--no-phase-compensation", action="store_true",
+                   help="do not remove the phase error that the reference plane shows as a "
+                        "function of the wrapped phase (a nonlinear projector's ripple)")
+
+
 def cmd_reconstruct(args) -> int:
     from acquisition.pipeline import FusionConfig, ReconstructConfig, PhotometricConfig, reconstruct
     from acquisition.corrections import CorrectionConfig
+    from acquisition.structured import StructuredLightConfig
     cfg = ReconstructConfig(
         corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma),
         photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction, model=args.model,
                                       ward_mode=args.ward_mode),
+        structured=StructuredLightConfig(estimator=args.phase_estimator,
+                                         compensation=not args.no_phase_compensation),
         fusion=FusionConfig(method=args.fusion))
     from acquisition.calibration import load_calibration
     from acquisition.scanformat import load_scan
@@ -197,12 +213,16 @@ def cmd_calibrate(args) -> int:
     _init_runtime(args)
     prog = _Progress(args.quiet)
     # one corrector (its dark frame, flat-fields and reader threads) for both steps
+    from acquisition.structured import StructuredLightConfig
+    sc = StructuredLightConfig(estimator=args.phase_estimator,
+                               compensation=not args.no_phase_compensation)
     with Corrector(scan) as corrector:
         try:
-            cal = calibrate(scan, corrector, progress=prog)
+            cal = calibrate(scan, corrector, sc, progress=prog)
             if args.maps:
                 from acquisition.structured import save_rig_maps
-                cal = save_rig_maps(scan, corrector, cal, args.calibration, progress=prog)
+                cal = save_rig_maps(scan, corrector, cal, args.calibration, progress=prog,
+                                    config=sc)
         finally:
             prog.close()
     if not args.maps:
@@ -454,6 +474,7 @@ def build_parser() -> argparse.ArgumentParser:
     _photometric_args(r)
     r.add_argument("--fusion", choices=["paper", "sor"], default="paper",
                    help="fusion solver: the paper's sweep (default) or red-black SOR on the same energy")
+    _phase_args(r)
     r.add_argument("--calibration", type=Path, default=None,
                    help="phase-to-height calibration from `reliefscan calibrate` (default: the "
                         "scan's own calibration frames, else the nominal geometry)")
@@ -468,6 +489,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("scan", type=Path, help="scan folder with calibration_fringe frames")
     c.add_argument("calibration", type=Path, help="calibration JSON to write")
     c.add_argument("--overwrite", action="store_true", help="replace an existing calibration file")
+    _phase_args(c)
     c.add_argument("--maps", action="store_true",
                    help="also save the rig maps (reference-plane phase and step per azimuth and "
                         "period, flat-fields) in CALIBRATION.maps/: reconstruct --calibration then "

@@ -45,8 +45,8 @@ from .carre import (CARRE_FRAMES, PHASE_OUTPUTS, CarreKernel, CarreResult, Phase
                     fringe_mean_coefficients)
 from .compensation import (CompensationKernel, HarmonicCurve, compensate_phase,
                            compensate_phase_reference, correct_mean_reference,
-                           estimate_mean_ripple, estimate_phase_error, fringe_period_px,
-                           ripple_orders)
+                           estimate_mean_ripple, estimate_phase_error, estimate_ratio_ripple,
+                           fringe_period_px, ripple_orders)
 from .height import (PHASE_INCREASES, HeightCalibration, calibrate_height_per_radian,
                      geometric_height_per_radian, phase_to_height)
 from .phase import (DEFAULT_ESTIMATOR, ESTIMATORS, MAX_FRAMES, LsqKernel, PhaseKernel,
@@ -94,6 +94,7 @@ __all__ = [
     "estimate_phase_reference",
     "estimate_phase_steps",
     "estimate_phase_steps_reference",
+    "estimate_ratio_ripple",
     "four_step_phase",
     "fringe_mean",
     "fringe_mean_coefficients",

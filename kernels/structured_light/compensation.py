@@ -34,10 +34,9 @@ from dataclasses import dataclass
 import numpy as np
 import taichi as ti
 
-from kernels import runtime
 from kernels._checks import _as_real_array, _shape_str
 
-from ._common import TWO_PI, is_finite, nan_where, wrap, wrap_np
+from ._common import LANES, TWO_PI, is_finite, nan_where, per_pixel_driver, wrap, wrap_np
 
 DEFAULT_HARMONICS = 8
 """Fourier orders 1..M of a fitted curve when the estimator does not say which
@@ -51,8 +50,9 @@ LUT_SIZE = 1024
 MIN_PERIODS_ACROSS = 4.0
 """A phase map with fewer fringe periods across its shorter side is not estimated (its error
 does not average out in any window)."""
-COMPENSATION_ITERATIONS = 3
-"""Fixed-point iterations of the inversion Phi <- Phi_est - e(Phi) (|e'| << 1: converges fast)."""
+COMPENSATION_ITERATIONS = 2
+"""Fixed-point iterations of the inversion Phi <- Phi_est - e(Phi): the error after k of them is
+~ |e'|^k |e| (|e'| = m |e| << 1; for a 0.02 rad ripple at m = 4, 2 iterations leave ~1e-4 of it)."""
 
 
 def ripple_orders(estimator: str, n_steps: int, max_order: int = 16) -> tuple:
@@ -100,6 +100,10 @@ class HarmonicCurve:
     """Fringe period on the image (pixels, along the phase gradient), measured."""
     residual_rms: float
     """RMS of the samples about the curve (noise and whatever is not a function of phase)."""
+    validated_rms: "float | None" = None
+    """RMS of the curve that remains in half the samples (odd windows) once a curve fitted on
+    the other half is removed: the ripple a compensation by such a curve leaves (estimation
+    error included); None where not measured."""
 
     @property
     def rms(self) -> float:
@@ -123,7 +127,8 @@ class HarmonicCurve:
         return {"orders": [int(m) for m in self.orders],
                 "cos_sin": [[float(a), float(b)] for a, b in self.coefficients],
                 "rms": self.rms, "samples": int(self.samples), "period_px": float(self.period_px),
-                "residual_rms": float(self.residual_rms)}
+                "residual_rms": float(self.residual_rms),
+                "validated_rms": None if self.validated_rms is None else float(self.validated_rms)}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -137,30 +142,38 @@ def _check_phase_map(phase, name: str = "phase") -> np.ndarray:
     return np.asarray(phase, dtype=np.float32)
 
 
-def _valid_map(phase: np.ndarray, valid) -> np.ndarray:
-    ok = np.isfinite(phase)
-    if valid is not None:
-        valid = np.asarray(valid)
-        if valid.shape != phase.shape:
-            raise ValueError(f"valid must be (H, W) = {phase.shape}, got {_shape_str(valid)}")
-        ok &= valid.astype(bool)
-    return ok
+def _check_valid(phase: np.ndarray, valid) -> "np.ndarray | None":
+    """``valid`` as an (H, W) bool array (None stays None: every finite pixel)."""
+    if valid is None:
+        return None
+    valid = np.asarray(valid)
+    if valid.shape != phase.shape:
+        raise ValueError(f"valid must be (H, W) = {phase.shape}, got {_shape_str(valid)}")
+    return valid.astype(bool, copy=False)
 
 
-def fringe_period_px(phase, valid=None, *, max_rows: int = 64) -> float:
+def _usable(phase_values: np.ndarray, valid_values) -> np.ndarray:
+    ok = np.isfinite(phase_values)
+    return ok if valid_values is None else ok & valid_values
+
+
+def fringe_period_px(phase, valid=None, *, max_rows: int = 32, max_cols: int = 4096) -> float:
     """Fringe period (pixels) of a wrapped phase map: 2 pi / median |grad Phi| over a sample of
-    rows; inf where the phase does not vary."""
+    pixel pairs on a few rows; inf where the phase does not vary."""
     phase = _check_phase_map(phase)
-    ok = _valid_map(phase, valid)
+    valid = _check_valid(phase, valid)
     h, w = phase.shape
     if h < 2 or w < 2:
         return math.inf
     rows = np.unique(np.linspace(0, h - 2, min(max_rows, h - 1)).astype(int))
-    p = phase[rows].astype(np.float64)
-    q = phase[rows + 1].astype(np.float64)
-    gx = np.angle(np.exp(1j * (p[:, 1:] - p[:, :-1])))
-    gy = np.angle(np.exp(1j * (q[:, :-1] - p[:, :-1])))
-    both = ok[rows][:, 1:] & ok[rows][:, :-1] & ok[rows + 1][:, :-1]
+    cols = np.unique(np.linspace(0, w - 2, min(max_cols, w - 1)).astype(int))
+    p = phase[np.ix_(rows, cols)].astype(np.float64)
+    gx = np.angle(np.exp(1j * (phase[np.ix_(rows, cols + 1)] - p)))
+    gy = np.angle(np.exp(1j * (phase[np.ix_(rows + 1, cols)] - p)))
+    both = np.isfinite(gx) & np.isfinite(gy)
+    if valid is not None:
+        both &= (valid[np.ix_(rows, cols)] & valid[np.ix_(rows, cols + 1)]
+                 & valid[np.ix_(rows + 1, cols)])
     if not both.any():
         return math.inf
     g = float(np.median(np.hypot(gx[both], gy[both])))
@@ -172,19 +185,20 @@ class _Windows:
     t: np.ndarray           # (S,) float64 local-linear (true) phase of each sampled pixel
     r: np.ndarray           # (S,) float64 residual phase (estimate minus true)
     values: np.ndarray      # (S,) float64 relative residual of the optional values map
+    window: np.ndarray      # (S,) int window index of each sample (for cross-validation)
     period_px: float
 
 
-def _window_samples(phase: np.ndarray, ok: np.ndarray, values, max_samples: int,
+def _window_samples(phase: np.ndarray, valid, values, max_samples: int,
                     window_periods: float) -> "_Windows | None":
     """Local linear fits of the phase over windows of ~window_periods periods (module doc)."""
     h, w = phase.shape
-    period = fringe_period_px(phase, ok)
+    period = fringe_period_px(phase, valid)
     if not math.isfinite(period) or period * MIN_PERIODS_ACROSS > min(h, w):
         return None
     side = int(max(5, math.ceil(window_periods * period)))
     side = min(side, min(h, w))
-    n_win = max(1, int(max_samples // (side * side)))
+    n_win = max(2, int(max_samples // (side * side)))
     # a grid of window corners spread over the image
     ny = max(1, int(round(math.sqrt(n_win * h / w))))
     nx = max(1, n_win // ny)
@@ -195,7 +209,8 @@ def _window_samples(phase: np.ndarray, ok: np.ndarray, values, max_samples: int,
     rows = r0[:, None, None] + u[None, :, None]
     cols = c0[:, None, None] + u[None, None, :]
     ph = phase[rows, cols].astype(np.float64)            # (n, side, side)
-    good = ok[rows, cols]
+    good = _usable(ph, None if valid is None else valid[rows, cols])
+    ph = np.where(good, ph, 0.0)
     # local gradient: mean wrapped differences between valid neighbours
     dx = np.angle(np.exp(1j * (ph[:, :, 1:] - ph[:, :, :-1])))
     mx = good[:, :, 1:] & good[:, :, :-1]
@@ -213,6 +228,7 @@ def _window_samples(phase: np.ndarray, ok: np.ndarray, values, max_samples: int,
     use &= np.isfinite(gx)[:, None, None] & np.isfinite(gy)[:, None, None]
     t = np.angle(np.exp(1j * model[use]))
     r = np.angle(np.exp(1j * (ph[use] - model[use])))
+    window = np.broadcast_to(np.arange(len(r0))[:, None, None], use.shape)[use]
     vals = np.zeros(0)
     if values is not None:
         v = values[rows, cols].astype(np.float64)
@@ -221,34 +237,83 @@ def _window_samples(phase: np.ndarray, ok: np.ndarray, values, max_samples: int,
             level = np.where(vuse, v, 0.0).sum(axis=(1, 2)) / vuse.sum(axis=(1, 2))
             rel = v / level[:, None, None] - 1.0
         vals = np.where(vuse, rel, np.nan)[use]
-    return _Windows(t, r, vals, float(period))
+    return _Windows(t, r, vals, window, float(period))
 
 
-def _fit_curve(t: np.ndarray, r: np.ndarray, orders: tuple, period_px: float,
-               clip: float) -> "HarmonicCurve | None":
+def _design(t: np.ndarray, orders: tuple) -> np.ndarray:
+    m = np.asarray(orders, dtype=np.float64)
+    mt = t[:, None] * m
+    return np.concatenate([np.cos(mt), np.sin(mt)], axis=1)
+
+
+MAX_ORDER_CONDITION = 100.0
+"""An order joins a fit only while the samples keep its (constant, cos, sin) design matrix
+better conditioned than this (well-spread phases: ~2)."""
+
+
+def _identifiable_orders(t: np.ndarray, orders: tuple) -> tuple:
+    """The orders the samples' phases can tell apart, in ascending order.
+
+    A flat plane's phase can be sampled on a lattice: fringes aligned with the pixel grid and
+    a period of a whole number P of pixels give P distinct phases, on which orders m and P - m
+    (and P itself, a constant) coincide.  Such an order cannot be estimated: it is left out
+    (the curve then holds what the lattice shows of it in the lower order)."""
+    if t.size == 0:
+        return ()
+    sample = t[::max(1, t.size // 16384)]
+    kept: list = []
+    for m in orders:
+        cand = kept + [m]
+        d = np.concatenate([np.ones((sample.size, 1)), _design(sample, tuple(cand))], axis=1)
+        g = d.T @ d / sample.size
+        if np.linalg.cond(g) < MAX_ORDER_CONDITION:
+            kept = cand
+    return tuple(kept)
+
+
+def _solve(design: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Least squares through the normal equations (the design is well conditioned: its
+    columns are near-orthogonal over many fringes)."""
+    return np.linalg.solve(design.T @ design + 1e-12 * np.eye(design.shape[1]), design.T @ r)
+
+
+def _fit_curve(t: np.ndarray, r: np.ndarray, orders: tuple, period_px: float, clip: float,
+               groups: "np.ndarray | None" = None) -> "HarmonicCurve | None":
+    """Robust least squares of r by the Fourier series in t; ``groups`` (e.g. the window of
+    each sample) splits the samples in two halves for the cross-validated residual."""
     keep = np.isfinite(t) & np.isfinite(r)
     t, r = t[keep], r[keep]
+    orders = _identifiable_orders(t, orders)
     harmonics = len(orders)
-    if t.size < 8 * harmonics:
+    if harmonics == 0 or t.size < 8 * harmonics:
         return None
-    m = np.asarray(orders, dtype=np.float64)
-    design = np.concatenate([np.cos(t[:, None] * m), np.sin(t[:, None] * m)], axis=1)
+    design = _design(t, orders)
     r = r - np.median(r)
     inl = np.abs(r) <= clip
     coef = None
     for _ in range(2):          # fit, drop outliers (5 robust sigmas), refit
         if inl.sum() < 8 * harmonics:
             return None
-        coef, *_ = np.linalg.lstsq(design[inl], r[inl] - r[inl].mean(), rcond=None)
+        coef = _solve(design[inl], r[inl] - r[inl].mean())
         res = r - design @ coef
         res = res - np.median(res[inl])
         sigma = 1.4826 * float(np.median(np.abs(res[inl])))
         inl = np.abs(res) <= max(5.0 * sigma, 1e-12)
     res = (r - design @ coef)[inl]
+    validated = None
+    if groups is not None:
+        half = (groups[keep] % 2 == 0) & inl
+        other = ~(groups[keep] % 2 == 0) & inl
+        if half.sum() >= 8 * harmonics and other.sum() >= 8 * harmonics:
+            ca = _solve(design[half], r[half] - r[half].mean())
+            rb = r[other] - design[other] @ ca
+            cb = _solve(design[other], rb - rb.mean())
+            validated = float(math.sqrt(0.5 * float(np.sum(cb ** 2))))
     coefficients = np.stack([coef[:harmonics], coef[harmonics:]], axis=1)
     return HarmonicCurve(orders=tuple(orders), coefficients=coefficients, samples=int(inl.sum()),
                          period_px=period_px,
-                         residual_rms=float(np.sqrt(np.mean((res - res.mean()) ** 2))))
+                         residual_rms=float(np.sqrt(np.mean((res - res.mean()) ** 2))),
+                         validated_rms=validated)
 
 
 def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
@@ -293,12 +358,12 @@ def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
     kept (a constant phase cancels against the reference).
     """
     phase = _check_phase_map(phase)
-    ok = _valid_map(phase, valid)
+    valid = _check_valid(phase, valid)
     orders = _check_fit_options(harmonics, max_samples, window_periods)
-    win = _window_samples(phase, ok, None, int(max_samples), float(window_periods))
+    win = _window_samples(phase, valid, None, int(max_samples), float(window_periods))
     if win is None:
         return None
-    return _fit_curve(win.t, win.r, orders, win.period_px, clip=0.5)
+    return _fit_curve(win.t, win.r, orders, win.period_px, clip=0.5, groups=win.window)
 
 
 def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
@@ -317,12 +382,52 @@ def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS
     if mean.shape != phase.shape:
         raise ValueError(f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have the "
                          "same shape")
-    ok = _valid_map(phase, valid) & np.isfinite(mean) & (np.nan_to_num(mean) > 0)
+    valid = _check_valid(phase, valid)
+    ok = np.isfinite(mean) & (np.nan_to_num(mean) > 0)
+    ok = ok if valid is None else ok & valid
     orders = _check_fit_options(harmonics, max_samples, window_periods)
     win = _window_samples(phase, ok, mean, int(max_samples), float(window_periods))
     if win is None:
         return None
-    return _fit_curve(win.t, win.values, orders, win.period_px, clip=0.5)
+    return _fit_curve(win.t, win.values, orders, win.period_px, clip=0.5, groups=win.window)
+
+
+def estimate_ratio_ripple(ratio, phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
+                          max_samples=DEFAULT_MAX_SAMPLES) -> "HarmonicCurve | None":
+    """The relative ripple m(Phi) of a ratio that should be constant, q = q0 (1 + m(Phi)) (numpy).
+
+    For a fringe mean against the white frame of the same light (``ratio`` = A / white, the
+    pattern's mean level q0 at every pixel of any surface): no window is needed, each pixel is
+    its own reference.  ``phase`` is the pixels' (compensated) wrapped phase; ``valid`` the
+    pixels to use (lit, well modulated).  ``ratio / median(ratio) - 1`` of an even sample of
+    at most ``max_samples`` pixels is fitted by its Fourier series (orders as
+    :func:`estimate_phase_error`).  None with too few pixels.
+    """
+    phase = _check_phase_map(phase)
+    ratio = _check_phase_map(ratio, "ratio")
+    if ratio.shape != phase.shape:
+        raise ValueError(f"ratio {_shape_str(ratio)} and phase {_shape_str(phase)} must have "
+                         "the same shape")
+    valid = _check_valid(phase, valid)
+    orders = _check_fit_options(harmonics, max_samples, 1.0)
+    # an even sample of the pixels first, the validity tests on the sample only
+    step = max(1, phase.size // (4 * int(max_samples)))
+    idx = np.arange(0, phase.size, step)
+    t = phase.ravel()[idx].astype(np.float64)
+    q = ratio.ravel()[idx].astype(np.float64)
+    ok = np.isfinite(t) & np.isfinite(q)
+    if valid is not None:
+        ok &= valid.ravel()[idx]
+    idx_ok = np.flatnonzero(ok)
+    idx_ok = idx_ok[::max(1, idx_ok.size // int(max_samples))]
+    if idx_ok.size == 0:
+        return None
+    t, q = t[idx_ok], q[idx_ok]
+    level = float(np.median(q))
+    if not level > 0:
+        return None
+    return _fit_curve(t, q / level - 1.0, orders, math.nan, clip=0.5,
+                      groups=np.arange(t.size) // 64)
 
 
 def _check_fit_options(harmonics, max_samples, window_periods) -> tuple:
@@ -343,38 +448,71 @@ def _lut_at(lut: ti.template(), t, size):
     """Linear interpolation of lut (size + 1 entries over [-pi, pi]) at wrapped t."""
     x = (t + math.pi) * (size / TWO_PI)
     x = ti.min(ti.max(x, 0.0), size - 1e-3)
-    i0 = ti.cast(ti.floor(x), ti.i32)
+    i0 = ti.cast(x, ti.i32)                 # x >= 0: truncation is the floor
     f = x - ti.cast(i0, ti.f32)
     return lut[i0] + f * (lut[i0 + 1] - lut[i0])
+
+
+@ti.func
+def _invert(v, lut: ti.template(), size, iterations: ti.template()):
+    """Phi with Phi + e(Phi) = v: fixed-point steps Phi <- wrap(v - e(Phi)) from Phi = v."""
+    ok = is_finite(v)
+    v = ti.select(ok, v, 0.0)
+    t = v
+    for _ in ti.static(range(iterations)):
+        t = wrap(v - _lut_at(lut, t, size))
+    return nan_where(not ok, t)
+
+
+@ti.func
+def _divide(a, t, lut: ti.template(), size):
+    """a / (1 + m(t)), NaN where t is not finite."""
+    ok = is_finite(t)
+    m = _lut_at(lut, ti.select(ok, t, 0.0), size)
+    return nan_where(not ok, a / (1.0 + m))
 
 
 @ti.kernel
 def _compensate_phase_kernel(phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
                              lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
                              out: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                             iterations: ti.template()):
+                             iterations: ti.template(), per_pixel: ti.template()):
     size = lut.shape[0] - 1
-    for i, j in ti.ndrange(phase.shape[0], phase.shape[1]):
-        v = phase[i, j]
-        ok = is_finite(v)
-        v = ti.select(ok, v, 0.0)
-        t = v
-        for _ in ti.static(range(iterations)):
-            t = wrap(v - _lut_at(lut, t, size))
-        out[i, j] = nan_where(not ok, t)
+    width = phase.shape[1]
+    if ti.static(per_pixel):
+        for i, j in ti.ndrange(phase.shape[0], width):
+            out[i, j] = _invert(phase[i, j], lut, size, iterations)
+    else:
+        # runs of LANES pixels, results in a local array, then one store loop (vectorizes)
+        for i, s in ti.ndrange(phase.shape[0], (width + LANES - 1) // LANES):
+            j0 = s * LANES
+            m = ti.min(LANES, width - j0)
+            r = ti.Vector([0.0] * LANES, dt=ti.f32)
+            for u in range(m):
+                r[u] = _invert(phase[i, j0 + u], lut, size, iterations)
+            for u in range(m):
+                out[i, j0 + u] = r[u]
 
 
 @ti.kernel
 def _correct_mean_kernel(mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
                          phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
                          lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                         out: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+                         out: ti.types.ndarray(dtype=ti.f32, ndim=2), per_pixel: ti.template()):
     size = lut.shape[0] - 1
-    for i, j in ti.ndrange(mean.shape[0], mean.shape[1]):
-        t = phase[i, j]
-        ok = is_finite(t)
-        m = _lut_at(lut, ti.select(ok, t, 0.0), size)
-        out[i, j] = nan_where(not ok, mean[i, j] / (1.0 + m))
+    width = mean.shape[1]
+    if ti.static(per_pixel):
+        for i, j in ti.ndrange(mean.shape[0], width):
+            out[i, j] = _divide(mean[i, j], phase[i, j], lut, size)
+    else:
+        for i, s in ti.ndrange(mean.shape[0], (width + LANES - 1) // LANES):
+            j0 = s * LANES
+            m = ti.min(LANES, width - j0)
+            r = ti.Vector([0.0] * LANES, dt=ti.f32)
+            for u in range(m):
+                r[u] = _divide(mean[i, j0 + u], phase[i, j0 + u], lut, size)
+            for u in range(m):
+                out[i, j0 + u] = r[u]
 
 
 class CompensationKernel:
@@ -389,6 +527,9 @@ class CompensationKernel:
         The fringe mean's relative ripple m of :func:`estimate_mean_ripple`.
     iterations : int
         Fixed-point iterations of the phase inversion.
+    per_pixel : bool, optional
+        Force the driver (default by backend: a thread per pixel on GPUs, runs of 32 pixels
+        on CPUs).
 
     Attributes
     ----------
@@ -397,8 +538,9 @@ class CompensationKernel:
     """
 
     def __init__(self, curve: "HarmonicCurve | None", mean_curve: "HarmonicCurve | None" = None,
-                 *, iterations: int = COMPENSATION_ITERATIONS):
+                 *, iterations: int = COMPENSATION_ITERATIONS, per_pixel=None):
         self.curve = curve
+        self.per_pixel = per_pixel
         self.mean_curve = mean_curve
         self.lut = None if curve is None else np.ascontiguousarray(curve.lut(), np.float32)
         self.mean_lut = (None if mean_curve is None
@@ -414,9 +556,9 @@ class CompensationKernel:
         if self.lut is None:
             return phase
         out = np.empty_like(phase) if out is None else out
-        runtime.ensure_initialized()
+        per_pixel = per_pixel_driver(self.per_pixel)
         if phase.size:
-            _compensate_phase_kernel(phase, self.lut, out, self.iterations)
+            _compensate_phase_kernel(phase, self.lut, out, self.iterations, per_pixel)
         return out
 
     def mean(self, mean, phase, out=None) -> np.ndarray:
@@ -431,9 +573,9 @@ class CompensationKernel:
         if self.mean_lut is None:
             return mean
         out = np.empty_like(mean) if out is None else out
-        runtime.ensure_initialized()
+        per_pixel = per_pixel_driver(self.per_pixel)
         if mean.size:
-            _correct_mean_kernel(mean, phase, self.mean_lut, out)
+            _correct_mean_kernel(mean, phase, self.mean_lut, out, per_pixel)
         return out
 
 
