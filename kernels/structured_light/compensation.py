@@ -10,8 +10,8 @@ surface lit by that pattern; any estimator's output then depends on the pixel's 
 reference plane is flat, so its true phase is locally linear: a local linear fit over a
 window of about two fringe periods gives the true phase, the residual is ``e`` (plus noise),
 and a Fourier series in the phase (``HarmonicCurve``) summarizes it.  Removing it from a
-phase map inverts ``Phi_est = Phi + e(Phi)`` by fixed-point iteration (``Phi <- Phi_est -
-e(Phi)``, :class:`CompensationKernel`).  With four frames the error sits at 4x the fringe
+phase map inverts ``Phi_est = Phi + e(Phi)`` by Newton's method through a lookup table
+(:class:`CompensationKernel`).  With four frames the error sits at 4x the fringe
 frequency (harmonics 3 and 5); nothing per pixel can see it, the plane does.
 
 Estimation is host-side numpy on a sample of windows (at most ``max_samples`` pixels); the
@@ -45,14 +45,21 @@ DEFAULT_MAX_SAMPLES = 1 << 18
 """Pixels (in windows) used for a fit at most."""
 DEFAULT_WINDOW_PERIODS = 2.0
 """Side of a local-fit window, in fringe periods."""
+REFINE_ABOVE_RAD = 0.02
+"""A fitted phase-error curve larger than this (RMS) is refined on the compensated phase."""
+REFINE_PASSES = 2
+"""Refinement passes at most."""
 LUT_SIZE = 1024
 """Entries over one period of the correction's lookup table (linear interpolation)."""
 MIN_PERIODS_ACROSS = 4.0
 """A phase map with fewer fringe periods across its shorter side is not estimated (its error
 does not average out in any window)."""
 COMPENSATION_ITERATIONS = 2
-"""Fixed-point iterations of the inversion Phi <- Phi_est - e(Phi): the error after k of them is
-~ |e'|^k |e| (|e'| = m |e| << 1; for a 0.02 rad ripple at m = 4, 2 iterations leave ~1e-4 of it)."""
+"""Newton steps of the inversion of Phi_est = Phi + e(Phi) after the first guess Phi_est -
+e(Phi_est) (quadratic: a 0.02 rad ripple at m = 4 is inverted to ~1e-7 rad, a 0.3 rad one at
+m = 3, the 3-step estimator's, to ~1e-3)."""
+MIN_SLOPE = 0.1
+"""Lower bound of 1 + e'(Phi) in the Newton steps (the estimate is monotone in the phase)."""
 
 
 def ripple_orders(estimator: str, n_steps: int, max_order: int = 16) -> tuple:
@@ -115,6 +122,14 @@ class HarmonicCurve:
         m = np.asarray(self.orders, dtype=np.float64)
         mt = t[..., None] * m
         return np.cos(mt) @ self.coefficients[:, 0] + np.sin(mt) @ self.coefficients[:, 1]
+
+    def derivative(self, t) -> np.ndarray:
+        """f'(t)."""
+        t = np.asarray(t, dtype=np.float64)
+        m = np.asarray(self.orders, dtype=np.float64)
+        mt = t[..., None] * m
+        return (np.cos(mt) @ (m * self.coefficients[:, 1])
+                - np.sin(mt) @ (m * self.coefficients[:, 0]))
 
     def lut(self, size: int = LUT_SIZE) -> np.ndarray:
         """(size + 1,) float32 samples of the curve at t = -pi + 2 pi i / size (last = first)."""
@@ -363,7 +378,26 @@ def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
     win = _window_samples(phase, valid, None, int(max_samples), float(window_periods))
     if win is None:
         return None
-    return _fit_curve(win.t, win.r, orders, win.period_px, clip=0.5, groups=win.window)
+    curve = _fit_curve(win.t, win.r, orders, win.period_px, clip=0.5, groups=win.window)
+    for _ in range(REFINE_PASSES):
+        # a large ripple biases the windows' linear fits a little: fit again what remains
+        # after removing the curve (the same windows' pixels, compensated), and add it
+        if curve is None or curve.rms < REFINE_ABOVE_RAD:
+            break
+        fixed = compensate_phase_reference(phase, curve)
+        again = _window_samples(fixed, valid, None, int(max_samples), float(window_periods))
+        if again is None:
+            break
+        extra = _fit_curve(again.t, again.r, curve.orders, again.period_px, clip=0.5,
+                           groups=again.window)
+        if extra is None or extra.orders != curve.orders:
+            break
+        curve = HarmonicCurve(orders=curve.orders,
+                              coefficients=curve.coefficients + extra.coefficients,
+                              samples=extra.samples, period_px=curve.period_px,
+                              residual_rms=extra.residual_rms,
+                              validated_rms=extra.validated_rms)
+    return curve
 
 
 def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
@@ -454,13 +488,27 @@ def _lut_at(lut: ti.template(), t, size):
 
 
 @ti.func
+def _lut_value_slope(lut: ti.template(), t, size):
+    """(value, derivative d/dt) of the interpolated table at wrapped t."""
+    x = (t + math.pi) * (size / TWO_PI)
+    x = ti.min(ti.max(x, 0.0), size - 1e-3)
+    i0 = ti.cast(x, ti.i32)
+    f = x - ti.cast(i0, ti.f32)
+    d = lut[i0 + 1] - lut[i0]
+    return lut[i0] + f * d, d * (size / TWO_PI)
+
+
+@ti.func
 def _invert(v, lut: ti.template(), size, iterations: ti.template()):
-    """Phi with Phi + e(Phi) = v: fixed-point steps Phi <- wrap(v - e(Phi)) from Phi = v."""
+    """Phi with Phi + e(Phi) = v (mod 2 pi): Phi = v - e(v), then Newton steps
+    Phi <- Phi - wrap(Phi + e(Phi) - v) / (1 + e'(Phi)) (1 + e' > 0: the estimate is monotone
+    in the true phase)."""
     ok = is_finite(v)
-    v = ti.select(ok, v, 0.0)
-    t = v
+    v = wrap(ti.select(ok, v, 0.0))
+    t = wrap(v - _lut_at(lut, v, size))
     for _ in ti.static(range(iterations)):
-        t = wrap(v - _lut_at(lut, t, size))
+        e, de = _lut_value_slope(lut, t, size)
+        t = wrap(t - wrap(t + e - v) / ti.max(1.0 + de, MIN_SLOPE))
     return nan_where(not ok, t)
 
 
@@ -468,7 +516,7 @@ def _invert(v, lut: ti.template(), size, iterations: ti.template()):
 def _divide(a, t, lut: ti.template(), size):
     """a / (1 + m(t)), NaN where t is not finite."""
     ok = is_finite(t)
-    m = _lut_at(lut, ti.select(ok, t, 0.0), size)
+    m = _lut_at(lut, wrap(ti.select(ok, t, 0.0)), size)
     return nan_where(not ok, a / (1.0 + m))
 
 
@@ -526,7 +574,7 @@ class CompensationKernel:
     mean_curve : HarmonicCurve, optional
         The fringe mean's relative ripple m of :func:`estimate_mean_ripple`.
     iterations : int
-        Fixed-point iterations of the phase inversion.
+        Newton steps of the phase inversion.
     per_pixel : bool, optional
         Force the driver (default by backend: a thread per pixel on GPUs, runs of 32 pixels
         on CPUs).
@@ -594,24 +642,30 @@ def compensate_phase(phase, curve: "HarmonicCurve | None", *,
     Returns
     -------
     (H, W) float32
-        Phi in (-pi, pi] with Phi + e(Phi) = phase (mod 2 pi), by ``iterations`` fixed-point
-        steps Phi <- phase - e(Phi) through a lookup table of :data:`LUT_SIZE` entries; NaN
-        where ``phase`` is not finite.
+        Phi in (-pi, pi] with Phi + e(Phi) = phase (mod 2 pi): the first guess phase -
+        e(phase), then ``iterations`` Newton steps, through a lookup table of :data:`LUT_SIZE`
+        entries; NaN where ``phase`` is not finite.
     """
     return CompensationKernel(curve, iterations=iterations).phase(phase)
 
 
 def compensate_phase_reference(phase, curve: "HarmonicCurve | None", *,
                                iterations=COMPENSATION_ITERATIONS) -> np.ndarray:
-    """Plain numpy reference for :func:`compensate_phase` (the curve itself, no table)."""
+    """Plain numpy reference for :func:`compensate_phase` (the curve and its derivative
+    themselves, no table)."""
     phase = _check_phase_map(phase)
     if curve is None:
         return phase.copy()
     v = np.where(np.isfinite(phase), phase, 0.0).astype(np.float64)
-    t = v.copy()
+    t = _wrap64(v - curve(v))
     for _ in range(int(iterations)):
-        t = np.angle(np.exp(1j * (v - curve(t))))
+        t = _wrap64(t - _wrap64(t + curve(t) - v) / np.maximum(1.0 + curve.derivative(t),
+                                                                  MIN_SLOPE))
     return np.where(np.isfinite(phase), wrap_np(t.astype(np.float32)), np.nan).astype(np.float32)
+
+
+def _wrap64(x):
+    return np.angle(np.exp(1j * x))
 
 
 def correct_mean_reference(mean, phase, curve: "HarmonicCurve | None") -> np.ndarray:

@@ -235,20 +235,20 @@ def _step_moments_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
                          weights: ti.types.ndarray(dtype=ti.f32, ndim=2),
                          has_saturation: ti.i32, saturation: ti.f32, row_stride: ti.i32,
                          sums: ti.types.ndarray(dtype=ti.f64, ndim=1), n: ti.template()):
-    """sums[k] += sum (I_k - A) C, sums[n + k] += sum (I_k - A) S over usable pixels, with A, C,
-    S the least-squares estimates of the given weights; sums[2n] += the pixel count."""
+    """The sums of the frame-wise regression I_k = a_k + p_k cos Phi + q_k sin Phi over the
+    usable pixels, with cos Phi, sin Phi = (C, S) / |(C, S)| of the least-squares estimate:
+    sums[0..5] the Gram matrix of (1, c, s) (11, 1c, 1s, cc, cs, ss), sums[6 + 3k ..] the
+    right-hand sides (I_k, I_k c, I_k s); the last entry the pixel count."""
     height = frames.shape[1]
     width = frames.shape[2]
     for r, t in ti.ndrange((height + row_stride - 1) // row_stride, (width + RUN - 1) // RUN):
         i = r * row_stride
         wa, wc, ws = _load_weights(weights, n)
-        mc = ti.Vector.zero(ti.f32, n)
-        ms = ti.Vector.zero(ti.f32, n)
-        count = 0
+        g = ti.Vector.zero(ti.f32, 6)
+        rhs = ti.Vector.zero(ti.f32, 3 * n)
         for j in range(t * RUN, ti.min(t * RUN + RUN, width)):
             v = ti.Vector.zero(ti.f32, n)
             ok = True
-            a = 0.0
             c = 0.0
             s = 0.0
             for k in ti.static(range(n)):
@@ -256,18 +256,24 @@ def _step_moments_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
                 fin = is_finite(x)
                 ok = ok & fin & ((has_saturation == 0) | (x < saturation))
                 v[k] = ti.select(fin, x, 0.0)
-                a += wa[k] * v[k]
                 c += wc[k] * v[k]
                 s += ws[k] * v[k]
+            mag = ti.sqrt(c * c + s * s)
+            ok = ok & (mag > 0.0)
+            inv = ti.select(ok, 1.0 / ti.select(mag > 0.0, mag, 1.0), 0.0)
+            c *= inv
+            s *= inv
+            one = ti.select(ok, 1.0, 0.0)
+            g += ti.Vector([one, c, s, c * c, c * s, s * s])
             for k in ti.static(range(n)):
-                d = ti.select(ok, v[k] - a, 0.0)
-                mc[k] += d * c
-                ms[k] += d * s
-            count += ti.select(ok, 1, 0)
-        for k in ti.static(range(n)):
-            sums[k] += ti.cast(mc[k], ti.f64)
-            sums[n + k] += ti.cast(ms[k], ti.f64)
-        sums[2 * n] += ti.cast(count, ti.f64)
+                x = v[k] * one
+                rhs[3 * k] += x
+                rhs[3 * k + 1] += x * c
+                rhs[3 * k + 2] += x * s
+        for q in ti.static(range(6)):
+            sums[q] += ti.cast(g[q], ti.f64)
+        for q in ti.static(range(3 * n)):
+            sums[6 + q] += ti.cast(rhs[q], ti.f64)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -538,11 +544,15 @@ class PhaseSteps:
     """Pixels used (finite, unsaturated)."""
 
 
-def _steps_from_moments(sums: np.ndarray, n: int, nominal: float, pixels: int) -> PhaseSteps:
-    mc, ms = sums[:n], sums[n:2 * n]
-    if pixels == 0 or not np.all(np.isfinite(sums)) or np.hypot(mc[0], ms[0]) <= 0.0:
+def _steps_from_moments(sums: np.ndarray, n: int, nominal: float) -> PhaseSteps:
+    """Solve the frame-wise regressions of :func:`_step_moments_kernel`'s sums."""
+    g11, g1c, g1s, gcc, gcs, gss = sums[:6]
+    pixels = int(round(g11))
+    gram = np.array([[g11, g1c, g1s], [g1c, gcc, gcs], [g1s, gcs, gss]])
+    if pixels < 3 or not np.all(np.isfinite(sums)) or np.linalg.cond(gram) > 1e8:
         raise ValueError("no fringe modulation to estimate the phase steps from")
-    delta = np.arctan2(-ms, mc)
+    coef = np.linalg.solve(gram, sums[6:6 + 3 * n].reshape(n, 3).T)     # (3, n): a, p, q
+    delta = np.arctan2(-coef[2], coef[1])            # p = b cos(delta), q = -b sin(delta)
     k = np.arange(n, dtype=np.float64)
     rel = delta - delta[0]
     rel = k * nominal + np.angle(np.exp(1j * (rel - k * nominal)))   # unwrapped near nominal
@@ -550,22 +560,21 @@ def _steps_from_moments(sums: np.ndarray, n: int, nominal: float, pixels: int) -
     return PhaseSteps(steps_rad=tuple(float(v) for v in rel), step_rad=slope,
                       nominal_rad=float(nominal),
                       max_deviation_rad=float(np.max(np.abs(rel - k * nominal))),
-                      pixels=int(pixels))
+                      pixels=pixels)
 
 
 def estimate_phase_steps(frames, *, nominal_step_rad=None, saturation=None, row_stride=1,
-                         iterations=2) -> PhaseSteps:
+                         iterations=4) -> PhaseSteps:
     """The phase step of each frame, measured on the frames (Taichi reduction).
 
-    Per frame k, the correlation of I_k - A with the pixels' own phase (the least-squares A,
-    C = B cos Phi, S = B sin Phi of the current steps): sum (I_k - A) C ~ B^2 cos(delta_k) / 2,
-    sum (I_k - A) S ~ -B^2 sin(delta_k) / 2 over the pixels, so delta_k = atan2(-sum (I_k - A) S,
-    sum (I_k - A) C); then least squares again with the measured steps (``iterations`` passes:
-    the advanced iterative algorithm of Wang & Han, its frame-wise half).
+    The advanced iterative algorithm of Wang & Han: the pixels' phase Phi by least squares with
+    the current steps (nominal at first), then per frame the regression over the pixels
+    I_k = a_k + p_k cos Phi + q_k sin Phi, whose p_k = b cos(delta_k), q_k = -b sin(delta_k)
+    give the step delta_k; ``iterations`` times.
 
     Unlike Carré's step (:func:`estimate_carre_step`), harmonics of the fringe profile do not
     bias it: a harmonic m of the frame correlates with cos(m Phi), which averages out against
-    cos Phi over the many fringes of a field.
+    cos Phi and sin Phi over the many fringes of a field.
 
     Parameters
     ----------
@@ -578,7 +587,7 @@ def estimate_phase_steps(frames, *, nominal_step_rad=None, saturation=None, row_
     row_stride : int
         Use every ``row_stride``-th row (a flat field needs few rows).  Default 1.
     iterations : int
-        Passes, >= 1.  Default 2.
+        Passes, >= 1.  Default 4 (a 6-degree step error is then within ~0.1 degree).
 
     Returns
     -------
@@ -609,17 +618,17 @@ def estimate_phase_steps(frames, *, nominal_step_rad=None, saturation=None, row_
     result = None
     for _ in range(its):
         w = lsq_weights(n, nominal if deltas is None else None, deltas)
-        sums = np.zeros(2 * n + 1, np.float64)
+        sums = np.zeros(6 + 3 * n, np.float64)
         if f.shape[1] * f.shape[2] > 0:
             _step_moments_kernel(f, np.ascontiguousarray(w, np.float32), int(sat is not None),
                                  0.0 if sat is None else sat, stride, sums, n)
-        result = _steps_from_moments(sums, n, nominal, int(sums[2 * n]))
+        result = _steps_from_moments(sums, n, nominal)
         deltas = np.asarray(result.steps_rad)
     return result
 
 
 def estimate_phase_steps_reference(frames, *, nominal_step_rad=None, saturation=None,
-                                   row_stride=1, iterations=2) -> PhaseSteps:
+                                   row_stride=1, iterations=4) -> PhaseSteps:
     """Plain numpy reference for :func:`estimate_phase_steps` (float64 sums)."""
     f = _check_frames(frames)[:, ::int(row_stride)].astype(np.float64)
     n = f.shape[0]
@@ -634,10 +643,15 @@ def estimate_phase_steps_reference(frames, *, nominal_step_rad=None, saturation=
     result = None
     for _ in range(int(iterations)):
         w = lsq_weights(n, nominal if deltas is None else None, deltas)
-        a, c, s = w @ x
-        d = x - a
-        sums = np.concatenate([d @ c, d @ s, [x.shape[1]]])
-        result = _steps_from_moments(sums, n, nominal, x.shape[1])
+        _, c, s = w @ x
+        mag = np.hypot(c, s)
+        use = mag > 0
+        c, s, xx = c[use] / mag[use], s[use] / mag[use], x[:, use]
+        basis = np.stack([np.ones_like(c), c, s])                 # (3, P)
+        gram = basis @ basis.T
+        sums = np.concatenate([[gram[0, 0], gram[0, 1], gram[0, 2], gram[1, 1], gram[1, 2],
+                                gram[2, 2]], (xx @ basis.T).reshape(-1)])
+        result = _steps_from_moments(sums, n, nominal)
         deltas = np.asarray(result.steps_rad)
     return result
 
