@@ -47,6 +47,9 @@ REPRODUCIBLE = 0.5
 """A phase-error curve is removed only when what a curve fitted on half the reference plane
 leaves in the other half is below this fraction of it (else it is noise, not ripple)."""
 STEP_SAMPLE_ROW_STRIDE = 4
+STEP_CHECK_MIN_PERIODS = 3.0
+"""A period with fewer fringes than this across the field does not judge the projected step
+(the frame-wise regression needs the phase spread over many fringes)."""
 """Every this-many rows of the reference frames measure the projected phase steps."""
 
 
@@ -373,10 +376,17 @@ def _step_report(azimuth: float, periods, ref: _RolePhases, obj: _RolePhases | N
                         "measured_on": "reference_fringe" if ref.measured[i] else "fringe",
                         "frame_steps_deg": [math.degrees(s) for s in m.steps_rad],
                         "max_frame_deviation_deg": math.degrees(m.max_deviation_rad)})
-            far = abs(m.step_rad - nominal) > tol or m.max_deviation_rad > tol
-            row["far_from_nominal"] = bool(far)
-            if far:
-                warnings.append({"azimuth_deg": float(azimuth), **row})
+            g = scan.geometry
+            across = max(g.height, g.width) * g.pixel_pitch_mm / float(p)
+            if across < STEP_CHECK_MIN_PERIODS:
+                row["far_from_nominal"] = None
+                row["step_check"] = (f"not judged: {across:.1f} fringe periods across the field "
+                                     f"(< {STEP_CHECK_MIN_PERIODS})")
+            else:
+                far = abs(m.step_rad - nominal) > tol or m.max_deviation_rad > tol
+                row["far_from_nominal"] = bool(far)
+                if far:
+                    warnings.append({"azimuth_deg": float(azimuth), **row})
         rows.append(row)
     return rows
 

@@ -101,6 +101,30 @@ def test_recording_holds_every_stage(recorded, flat_scan):
     assert docs["result.json"]["fusion"]["sweeps"] == result["fusion"]["sweeps"]
 
 
+def test_recording_holds_the_structured_light_per_azimuth_and_period(recorded):
+    """Issue 13, item 6: per azimuth and period the wrapped phases, per azimuth the unwrapped
+    phase, the modulation, the order errors, the height and the phase-error curve."""
+    entities, result = recorded
+    H, W = result["scan"]["image_size"]
+    sl = result["structured_light"]
+    periods = [row["period_mm"] for row in sl["per_azimuth"][0]["steps"]]
+    for az in sl["per_azimuth"]:
+        base = f"structured_light/az_{round(az['azimuth_deg']):03d}"
+        for p in periods:
+            for name in ("object_phase", "reference_phase", "wrapped_difference"):
+                e = entities[f"{base}/p{p:.3f}/{name}"]
+                assert "Image" in e["archetypes"] and _image_size(e, "Image")[:2] == (H, W)
+        for name, arch in (("unwrapped", "Image"), ("modulation", "Image"),
+                           ("order_error", "SegmentationImage"), ("height", "DepthImage")):
+            e = entities[f"{base}/{name}"]
+            assert arch in e["archetypes"] and _image_size(e, arch)[:2] == (H, W), name
+        curve = f"{base}/phase_error_curve"
+        if az["phase_compensation"]["estimated"]:
+            assert "LineStrips2D" in entities[curve]["archetypes"]
+        else:
+            assert curve not in entities
+
+
 def test_recording_series_follow_the_histories(recorded):
     entities, result = recorded
     history = result["fusion"]["history"]
