@@ -53,8 +53,8 @@ from .devices.base import Pattern, angle_difference
 from .devices.errors import DeviceError
 from .errors import ImageFileError, ReliefscanError
 from .imageio import read_image
-from .scanformat import (FRINGE_ROLES, MAX_PHASE_STEPS, MIN_PHASE_STEPS, MANIFEST_NAME, PARTIAL_NAME, PERIOD_TOL_MM,
-                         Camera, Frame, Geometry, ScanWriter)
+from .scanformat import (FRINGE_ROLES, MANIFEST_NAME, MAX_PHASE_STEPS, MIN_PHASE_STEPS,
+                         PARTIAL_NAME, PERIOD_TOL_MM, Camera, Frame, Geometry, ScanWriter)
 
 __all__ = ["Plan", "Capture", "ScanResult", "PlanError", "ResumeError", "ScanInterrupted",
            "SCENE_PROMPTS", "LOG_NAME", "build_sequence", "resolve_plan", "run_scan",

@@ -5,9 +5,10 @@ No I/O, logging or hardware here.  Taichi is initialized only by
 
 Modules: ``runtime`` (Taichi init), ``lambertian`` (photometric stereo, Eq. 1–3),
 ``brdf`` (Ward model in numpy, Eq. 4), ``ward`` (Ward fit and normal search, Eq. 4–5),
-``phase_shift`` (four-frame step and fringe mean), ``structured_light`` (Carré, unwrapping,
-phase to height, selection, Eq. 6–8), ``fusion`` (Eq. 9–15), ``color`` (Eq. 16–17),
-``render`` (cast shadows), ``relight`` (relit views).
+``structured_light`` (a package: phase estimators — N-step least squares, the 4-step formula,
+Carré — phase-error compensation, unwrapping, phase to height, selection, Eq. 6–8;
+``phase_shift`` is the old name of its four-frame helpers), ``fusion`` (Eq. 9–15),
+``color`` (Eq. 16–17), ``render`` (cast shadows), ``relight`` (relit views).
 """
 
 import os as _os
