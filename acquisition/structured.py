@@ -40,17 +40,19 @@ KNOWN_STEP_ESTIMATORS = ("lsq", "four_step")
 """Estimators whose phases share one convention for a given step (the 4-step formula is the
 least-squares solution of four 90-degree frames): reference phases of one serve the other."""
 
-COMPENSATION_SAMPLES = 1 << 15
+COMPENSATION_SAMPLES = 1 << 14
 """Reference-plane pixels (in windows) a phase-error curve is fitted on (its coefficients'
-noise ~ sigma_phi sqrt(2 / samples): ~1e-4 rad at 0.02 rad phase noise)."""
+noise ~ sigma_phi sqrt(2 / samples): ~1e-4 rad at 0.01 rad phase noise)."""
 REPRODUCIBLE = 0.5
 """A phase-error curve is removed only when what a curve fitted on half the reference plane
 leaves in the other half is below this fraction of it (else it is noise, not ripple)."""
-STEP_SAMPLE_ROW_STRIDE = 4
+STEP_SAMPLE_ROW_STRIDE = 8
+STEP_SAMPLE_MIN_ROWS = 256
+"""Every STEP_SAMPLE_ROW_STRIDE-th row of the reference frames (but at least this many rows)
+measures the projected phase steps."""
 STEP_CHECK_MIN_PERIODS = 3.0
 """A period with fewer fringes than this across the field does not judge the projected step
 (the frame-wise regression needs the phase spread over many fringes)."""
-"""Every this-many rows of the reference frames measure the projected phase steps."""
 
 
 @dataclass(frozen=True)
@@ -183,10 +185,13 @@ def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig
         nominal = math.radians(frames[0].nominal_step_deg)
         stack = corrector.corrected_stack(frames)
         measured = None
-        if measure_steps:
+        g = scan.geometry
+        if measure_steps and (max(g.height, g.width) * g.pixel_pitch_mm / float(p)
+                              >= STEP_CHECK_MIN_PERIODS):
             try:
+                stride = max(1, min(STEP_SAMPLE_ROW_STRIDE, g.height // STEP_SAMPLE_MIN_ROWS))
                 measured = estimate_phase_steps(stack, nominal_step_rad=nominal,
-                                                row_stride=STEP_SAMPLE_ROW_STRIDE)
+                                                row_stride=stride)
             except ValueError:
                 measured = None        # no modulation: nothing to report
         step = steps[i] if steps is not None else _estimator_step(config, nominal, n, where)
@@ -233,9 +238,9 @@ def _compensations(config: StructuredLightConfig, ref: _RolePhases, n_steps: int
     phase = ref.phases[-1]
     valid = None
     if ref_modulation is not None:
-        mod = np.nan_to_num(ref_modulation, nan=0.0)
-        med = float(np.median(mod[::7, ::7]))
-        valid = mod >= 0.5 * med
+        med = float(np.nanmedian(ref_modulation[::7, ::7]))
+        with np.errstate(invalid="ignore"):
+            valid = ref_modulation >= 0.5 * med         # NaN compares False
     curve = estimate_phase_error(phase, valid, harmonics=ripple_orders(config.estimator, n_steps),
                                  max_samples=COMPENSATION_SAMPLES)
     if curve is None:
@@ -371,22 +376,22 @@ def _step_report(azimuth: float, periods, ref: _RolePhases, obj: _RolePhases | N
         nominal = math.radians(frames[0].nominal_step_deg)
         row = {"period_mm": float(p), "nominal_step_deg": math.degrees(nominal),
                "estimator_step_deg": math.degrees(ref.steps[i])}
-        if m is not None:
+        g = scan.geometry
+        across = max(g.height, g.width) * g.pixel_pitch_mm / float(p)
+        if m is None:
+            row["far_from_nominal"] = None
+            row["step_check"] = (f"not measured: {across:.1f} fringe periods across the field "
+                                 f"(< {STEP_CHECK_MIN_PERIODS})" if across < STEP_CHECK_MIN_PERIODS
+                                 else "not measured: no fringe modulation")
+        else:
             row.update({"measured_step_deg": math.degrees(m.step_rad),
                         "measured_on": "reference_fringe" if ref.measured[i] else "fringe",
                         "frame_steps_deg": [math.degrees(s) for s in m.steps_rad],
                         "max_frame_deviation_deg": math.degrees(m.max_deviation_rad)})
-            g = scan.geometry
-            across = max(g.height, g.width) * g.pixel_pitch_mm / float(p)
-            if across < STEP_CHECK_MIN_PERIODS:
-                row["far_from_nominal"] = None
-                row["step_check"] = (f"not judged: {across:.1f} fringe periods across the field "
-                                     f"(< {STEP_CHECK_MIN_PERIODS})")
-            else:
-                far = abs(m.step_rad - nominal) > tol or m.max_deviation_rad > tol
-                row["far_from_nominal"] = bool(far)
-                if far:
-                    warnings.append({"azimuth_deg": float(azimuth), **row})
+            far = abs(m.step_rad - nominal) > tol or m.max_deviation_rad > tol
+            row["far_from_nominal"] = bool(far)
+            if far:
+                warnings.append({"azimuth_deg": float(azimuth), **row})
         rows.append(row)
     return rows
 

@@ -103,8 +103,8 @@ def test_gamma_ripple_compensated_over_a_scan(gamma_scan):
                 assert not pc["estimated"] and pc["reason"] == "off"
             judged = [row for row in az["steps"] if row["far_from_nominal"] is not None]
             assert len(judged) >= 2                 # the coarse periods have too few fringes
-            for row in judged:
-                assert abs(row["measured_step_deg"] - 90.0) < 0.2
+            for row in judged:     # 6.7 to 13 fringes across 160 px, B2/B1 = 0.29: within 0.5
+                assert abs(row["measured_step_deg"] - 90.0) < 0.5
         if comp:
             assert r["phase_ripple_rad"]["azimuths_compensated"] == len(AZIMUTHS)
         # the guard: the fringe means' ripple against the white frame is tiny for 4 steps
@@ -146,9 +146,11 @@ def test_six_step_scan_of_the_simulated_rig(tmp_path):
     for az in r["per_azimuth"]:
         for row in az["steps"]:
             assert row["nominal_step_deg"] == pytest.approx(60.0)
-            assert len(row["frame_steps_deg"]) == 6
             if row["far_from_nominal"] is not None:
+                assert len(row["frame_steps_deg"]) == 6
                 assert abs(row["measured_step_deg"] - 60.0) < 0.2
+            else:
+                assert row["step_check"].startswith("not measured")
     h = rec.structured.height
     H, W = h.shape
     c = int(round(1.0 / 0.2))

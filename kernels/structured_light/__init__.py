@@ -46,7 +46,7 @@ from .carre import (CARRE_FRAMES, PHASE_OUTPUTS, CarreKernel, CarreResult, Phase
 from .compensation import (CompensationKernel, HarmonicCurve, compensate_phase,
                            compensate_phase_reference, correct_mean_reference,
                            estimate_mean_ripple, estimate_phase_error, estimate_ratio_ripple,
-                           fringe_period_px, ripple_orders)
+                           fringe_period_px, newton_steps, ripple_orders)
 from .height import (PHASE_INCREASES, HeightCalibration, calibrate_height_per_radian,
                      geometric_height_per_radian, phase_to_height)
 from .phase import (DEFAULT_ESTIMATOR, ESTIMATORS, MAX_FRAMES, LsqKernel, PhaseKernel,
@@ -103,6 +103,7 @@ __all__ = [
     "lsq_phase",
     "lsq_weights",
     "mean_variance_factor",
+    "newton_steps",
     "phase_difference",
     "phase_to_height",
     "ripple_orders",

@@ -54,10 +54,10 @@ LUT_SIZE = 1024
 MIN_PERIODS_ACROSS = 4.0
 """A phase map with fewer fringe periods across its shorter side is not estimated (its error
 does not average out in any window)."""
-COMPENSATION_ITERATIONS = 2
+COMPENSATION_ITERATIONS = 3
 """Newton steps of the inversion of Phi_est = Phi + e(Phi) after the first guess Phi_est -
-e(Phi_est) (quadratic: a 0.02 rad ripple at m = 4 is inverted to ~1e-7 rad, a 0.3 rad one at
-m = 3, the 3-step estimator's, to ~1e-3)."""
+e(Phi_est) for a large curve (:func:`newton_steps`; a 0.3 rad ripple at m = 3, the 3-step
+estimator's, is inverted to ~1e-4 rad)."""
 MIN_SLOPE = 0.1
 """Lower bound of 1 + e'(Phi) in the Newton steps (the estimate is monotone in the phase)."""
 
@@ -275,7 +275,7 @@ def _identifiable_orders(t: np.ndarray, orders: tuple) -> tuple:
     (the curve then holds what the lattice shows of it in the lower order)."""
     if t.size == 0:
         return ()
-    sample = t[::max(1, t.size // 16384)]
+    sample = t[::max(1, t.size // 4096)]
     kept: list = []
     for m in orders:
         cand = kept + [m]
@@ -573,8 +573,8 @@ class CompensationKernel:
         The phase error e (radians) of :func:`estimate_phase_error`.
     mean_curve : HarmonicCurve, optional
         The fringe mean's relative ripple m of :func:`estimate_mean_ripple`.
-    iterations : int
-        Newton steps of the phase inversion.
+    iterations : int, optional
+        Newton steps of the phase inversion (default :func:`newton_steps` of the curve).
     per_pixel : bool, optional
         Force the driver (default by backend: a thread per pixel on GPUs, runs of 32 pixels
         on CPUs).
@@ -586,9 +586,11 @@ class CompensationKernel:
     """
 
     def __init__(self, curve: "HarmonicCurve | None", mean_curve: "HarmonicCurve | None" = None,
-                 *, iterations: int = COMPENSATION_ITERATIONS, per_pixel=None):
+                 *, iterations: "int | None" = None, per_pixel=None):
         self.curve = curve
         self.per_pixel = per_pixel
+        if iterations is None:
+            iterations = newton_steps(curve)
         self.mean_curve = mean_curve
         self.lut = None if curve is None else np.ascontiguousarray(curve.lut(), np.float32)
         self.mean_lut = (None if mean_curve is None
@@ -627,8 +629,28 @@ class CompensationKernel:
         return out
 
 
+def newton_steps(curve: "HarmonicCurve | None") -> int:
+    """Newton steps that invert Phi + e(Phi) to well below 1e-4 rad: the first guess
+    Phi_est - e(Phi_est) is off by at most max|e'| max|e|, each Newton step squares that (times
+    ~max|e''|); one step for the 4-step estimator's ripple of ~0.01 rad, up to
+    :data:`COMPENSATION_ITERATIONS` for large ones."""
+    if curve is None:
+        return 1
+    m = np.asarray(curve.orders, np.float64)
+    amp = np.hypot(curve.coefficients[:, 0], curve.coefficients[:, 1])
+    e_max, d1, d2 = float(amp.sum()), float((m * amp).sum()), float((m * m * amp).sum())
+    err = d1 * e_max
+    steps = 1
+    while steps < COMPENSATION_ITERATIONS:
+        err = d2 * err * err
+        if err < 1e-5:
+            break
+        steps += 1
+    return steps
+
+
 def compensate_phase(phase, curve: "HarmonicCurve | None", *,
-                     iterations=COMPENSATION_ITERATIONS) -> np.ndarray:
+                     iterations=None) -> np.ndarray:
     """``phase`` with the phase error ``curve`` removed (Taichi; see :class:`CompensationKernel`).
 
     Parameters
@@ -643,14 +665,14 @@ def compensate_phase(phase, curve: "HarmonicCurve | None", *,
     -------
     (H, W) float32
         Phi in (-pi, pi] with Phi + e(Phi) = phase (mod 2 pi): the first guess phase -
-        e(phase), then ``iterations`` Newton steps, through a lookup table of :data:`LUT_SIZE`
-        entries; NaN where ``phase`` is not finite.
+        e(phase), then ``iterations`` Newton steps (default :func:`newton_steps`), through a
+        lookup table of :data:`LUT_SIZE` entries; NaN where ``phase`` is not finite.
     """
     return CompensationKernel(curve, iterations=iterations).phase(phase)
 
 
 def compensate_phase_reference(phase, curve: "HarmonicCurve | None", *,
-                               iterations=COMPENSATION_ITERATIONS) -> np.ndarray:
+                               iterations=None) -> np.ndarray:
     """Plain numpy reference for :func:`compensate_phase` (the curve and its derivative
     themselves, no table)."""
     phase = _check_phase_map(phase)
@@ -658,7 +680,7 @@ def compensate_phase_reference(phase, curve: "HarmonicCurve | None", *,
         return phase.copy()
     v = np.where(np.isfinite(phase), phase, 0.0).astype(np.float64)
     t = _wrap64(v - curve(v))
-    for _ in range(int(iterations)):
+    for _ in range(int(newton_steps(curve) if iterations is None else iterations)):
         t = _wrap64(t - _wrap64(t + curve(t) - v) / np.maximum(1.0 + curve.derivative(t),
                                                                   MIN_SLOPE))
     return np.where(np.isfinite(phase), wrap_np(t.astype(np.float32)), np.nan).astype(np.float32)

@@ -1,0 +1,137 @@
+"""What the phase-error compensation costs the structured-light stage at 5 Mpx (not a test).
+
+    python -m scripts.bench_phase_stage [--work-dir DIR] [--azimuths 3] [--repeats 3]
+                                        [--height 2048 --width 2448] [--json FILE]
+
+Writes once (cached in ``--work-dir``, default ``~/.cache/reliefscan/bench-phase-stage-v1``) a
+scan of a dome through a projector gamma of 2.2: ``--azimuths`` azimuths (default 3, the fewest a scan may have), 5 doubled
+periods from 0.6 mm, 4 steps, reference plane, white and background frames, 16-bit PNG at
+26.8 um, no colour and no calibration plate (geometric constant).  Then reconstructs it with
+the structured-light stage's phase compensation on and off, alternately, ``--repeats`` times
+each (photometric stereo Lambertian, fusion off), and reports the median of result.json's
+``timings_s.structured_light`` (which includes reading and correcting the frames, as the stage
+does) for both, and their ratio.  Target (issue 13): compensation adds <= 10 %.
+"""
+
+import argparse
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+TARGET_OVERHEAD = 0.10
+PITCH = 0.0268
+THETA = 35.8
+GAMMA = 2.2
+
+
+def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
+    from acquisition.scanformat import Camera, Geometry, Response, ScanWriter
+
+    if (folder / "scan.json").is_file():
+        return folder
+    periods = [0.6 * 2 ** k for k in range(4, -1, -1)]
+    azs = tuple(round(360.0 * k / azimuths, 6) for k in range(azimuths))
+    rows = np.arange(height, dtype=np.float32)[:, None]
+    cols = np.arange(width, dtype=np.float32)[None, :]
+    x, y = cols * PITCH, -rows * PITCH
+    r2 = ((cols - width / 2) / (0.4 * width)) ** 2 + ((rows - height / 2) / (0.4 * height)) ** 2
+    h = (1.5 * np.clip(1 - r2, 0, None) ** 2).astype(np.float32)
+    albedo = (0.6 + 0.2 * np.sin(cols / 40.0) * np.cos(rows / 35.0)).astype(np.float32)
+    rng = np.random.default_rng(0)
+    fs = 65535
+    tan = math.tan(math.radians(THETA))
+
+    def frame(v):
+        img = 0.85 * v + 0.002 * rng.standard_normal(v.shape, dtype=np.float32)
+        return np.clip(np.round(img * fs), 0, fs).astype(np.uint16)
+
+    geometry = Geometry(pixel_pitch_mm=PITCH, height=height, width=width, polar_angle_deg=THETA,
+                        azimuths_deg=azs)
+    with ScanWriter(folder, geometry=geometry, camera=Camera(16, Response("linear")),
+                    phase_increases="toward_light", metadata={"object": "bench dome, gamma 2.2"},
+                    fsync=False) as w:
+        w.add_frame(np.zeros((height, width), np.uint16), "dark")
+        for a in azs:
+            c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
+            w.add_frame(frame(albedo), "white", azimuth_deg=a)
+            w.add_frame(frame(np.ones_like(albedo)), "background_white", azimuth_deg=a)
+            for role, refl, height_map in (("fringe", albedo, h), ("reference_fringe", 1.0, 0 * h)):
+                for p in periods:
+                    phi = (2 * np.pi / p) * (x * c + y * s - height_map * tan)
+                    for k in range(4):
+                        v = (0.5 + 0.5 * np.cos(phi + k * np.pi / 2)) ** GAMMA
+                        w.add_frame(frame(refl * v), role, azimuth_deg=a, period_mm=p,
+                                    step_index=k, nominal_step_deg=90)
+    return folder
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work-dir", type=Path,
+                    default=Path.home() / ".cache" / "reliefscan" / "bench-phase-stage-v1")
+    ap.add_argument("--azimuths", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--height", type=int, default=2048)
+    ap.add_argument("--width", type=int, default=2448)
+    ap.add_argument("--arch", default="cpu")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+
+    from acquisition.pipeline import (FusionConfig, PhotometricConfig, ReconstructConfig,
+                                      reconstruct)
+    from acquisition.structured import StructuredLightConfig
+    from kernels import runtime
+    from scripts.benchmarking import machine_info, write_json
+
+    info = runtime.init(args.arch)
+    folder = args.work_dir / f"scan_{args.height}x{args.width}_a{args.azimuths}"
+    t = time.perf_counter()
+    build_scan(folder, args.height, args.width, args.azimuths)
+    print(f"scan {folder} ready ({time.perf_counter() - t:.0f} s)", flush=True)
+    runs = {True: [], False: []}
+    per_az = {True: [], False: []}
+    ripple = None
+    for r in range(args.repeats + 1):          # round 0 warms up (compiles, page cache)
+        for comp in (False, True):
+            cfg = ReconstructConfig(photometric=PhotometricConfig(model="lambertian",
+                                                                  fringe_mean=False),
+                                    structured=StructuredLightConfig(compensation=comp),
+                                    fusion=FusionConfig(enabled=False))
+            rec = reconstruct(folder, None, cfg)
+            if r == 0:
+                continue
+            runs[comp].append(rec.result["timings_s"]["structured_light"])
+            per_az[comp] += [a["seconds"] for a in rec.result["structured_light"]["per_azimuth"]]
+            if comp:
+                ripple = rec.result["structured_light"]["phase_ripple_rad"]
+            print(f"  round {r} compensation {comp}: structured light "
+                  f"{runs[comp][-1]:.2f} s", flush=True)
+    off, on = float(np.median(runs[False])), float(np.median(runs[True]))
+    overhead = on / off - 1.0
+    # a shared machine's load spikes inflate single runs: the fastest run of each is the other
+    # estimate (both are printed)
+    off_min, on_min = float(np.min(runs[False])), float(np.min(runs[True]))
+    print(f"fastest runs: {off_min:.2f} s without, {on_min:.2f} s with: "
+          f"+{100 * (on_min / off_min - 1):.1f} %")
+    print(f"{args.height} x {args.width}, {args.azimuths} azimuths, 5 periods x 4 steps: "
+          f"structured-light stage median {off:.2f} s without, {on:.2f} s with compensation: "
+          f"+{100 * overhead:.1f} % (target <= {100 * TARGET_OVERHEAD:.0f} %: "
+          f"{'met' if overhead <= TARGET_OVERHEAD else 'MISSED'})")
+    print(f"reference-plane ripple (finest period): before {ripple['before_rms_max']:.4f} rad, "
+          f"after {ripple['after_rms_max']:.5f} rad RMS (worst azimuth)")
+    if args.json:
+        write_json(args.json, {"benchmark": "phase compensation, structured-light stage",
+                               "machine": machine_info(info), "shape": [args.height, args.width],
+                               "azimuths": args.azimuths, "stage_s": {"off": runs[False],
+                                                                      "on": runs[True]},
+                               "per_azimuth_s": {"off": per_az[False], "on": per_az[True]},
+                               "median_s": {"off": off, "on": on}, "overhead": overhead,
+                               "min_s": {"off": off_min, "on": on_min},
+                               "overhead_of_fastest": on_min / off_min - 1.0,
+                               "ripple": ripple})
+
+
+if __name__ == "__main__":
+    main()
