@@ -170,8 +170,12 @@ def _estimator_step(config: StructuredLightConfig, nominal_rad: float, n: int, w
 
 def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig, role: str,
                  azimuth: float, periods, *, steps: list | None = None, comps=None,
-                 measure_steps: bool = False, want_means: bool = False) -> _RolePhases:
+                 measure_steps: bool = False, want_means: bool = False,
+                 all_modulations: bool = False) -> _RolePhases:
     """Phases of one role at one azimuth for every period (coarsest first).
+
+    The modulation is kept for the finest period (for every period: ``all_modulations``, when
+    a recording wants it).
 
     ``steps``: per period, the estimator's step (Carré: the reference plane's estimate; None:
     estimate / nominal).  ``comps``: per period, a CompensationKernel or None.
@@ -196,7 +200,8 @@ def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig
                 measured = None        # no modulation: nothing to report
         step = steps[i] if steps is not None else _estimator_step(config, nominal, n, where)
         finest = i == n_levels - 1
-        outputs = ("phase", "modulation", "mean") if (finest or want_means) else ("phase",)
+        outputs = (("phase", "modulation", "mean") if (finest or want_means)
+                   else ("phase", "modulation") if all_modulations else ("phase",))
         res = PhaseKernel(stack, estimator=config.estimator, step_rad=step,
                           outputs=outputs).launch()
         del stack
@@ -205,7 +210,7 @@ def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig
         if comp is not None:
             phase = comp.phase(phase, out=phase)
         out.phases.append(phase)
-        out.modulation.append(res.modulation if finest else None)
+        out.modulation.append(res.modulation if (finest or all_modulations) else None)
         out.steps.append(float(res.step_rad))
         out.measured.append(measured)
         if want_means:
@@ -447,7 +452,7 @@ def structured_light(scan: Scan, corrector: Corrector,
             ref, comps, comp_report, curve = _reference(scan, corrector, config, a, periods)
         obj = _role_phases(scan, corrector, config, "fringe", a, periods, steps=ref.steps,
                            comps=comps, measure_steps=source == "file+maps",
-                           want_means=on_azimuth is not None)
+                           want_means=on_azimuth is not None, all_modulations=rr.enabled)
         if on_azimuth is not None:
             on_azimuth(k, [m for m in obj.means if m is not None])
         dphi = _dphi_levels(obj.phases, ref.phases)
@@ -490,13 +495,27 @@ def structured_light(scan: Scan, corrector: Corrector,
 
 
 def _record_azimuth(rr, azimuth, periods, ref, obj, dphi, un, mod, height, curve) -> None:
-    """Per azimuth and period: wrapped and unwrapped phase, modulation, height, error curve."""
+    """Per azimuth and period: the wrapped object and reference phases, their difference, its
+    unwrapped value at that level and the object's modulation; per azimuth the finest
+    unwrapped difference, the order errors, the height and the phase-error curve."""
     base = f"structured_light/az_{round(azimuth):03d}"
+    ratios = [1.0] + [periods[i - 1] / periods[i] for i in range(1, len(periods))]
+    prev = None
     for i, p in enumerate(periods):
         lvl = f"{base}/p{p:.3f}"
         rr.image(f"{lvl}/object_phase", obj.phases[i])
         rr.image(f"{lvl}/reference_phase", ref.phases[i])
         rr.image(f"{lvl}/wrapped_difference", dphi[i])
+        # the hierarchical unwrapping's value at this level (the kernel keeps only the finest)
+        if prev is None:
+            level = np.angle(np.exp(1j * dphi[i])).astype(np.float32)
+        else:
+            order = np.round((ratios[i] * prev - dphi[i]) / (2 * np.pi))
+            level = (dphi[i] + 2 * np.pi * order).astype(np.float32)
+        rr.image(f"{lvl}/unwrapped_difference", level)
+        prev = level
+        if obj.modulation[i] is not None:
+            rr.image(f"{lvl}/modulation", obj.modulation[i])
     rr.image(f"{base}/unwrapped", un.unwrapped)
     rr.image(f"{base}/modulation", mod)
     rr.segmentation(f"{base}/order_error", un.order_error)

@@ -11,9 +11,17 @@ the structured-light stage's phase compensation on and off, alternately, ``--rep
 each (photometric stereo Lambertian, fusion off), and reports the median of result.json's
 ``timings_s.structured_light`` (which includes reading and correcting the frames, as the stage
 does) for both, and their ratio.  Target (issue 13): compensation adds <= 10 %.
+
+On a shared machine the stage's wall time varies by tens of percent from run to run, so the
+script also times, in one process on frames already in memory (one azimuth, interleaved, min
+and median of ``--repeats`` x 3), the stage's compute for that azimuth (every period's phase of
+the reference and object frames, the step measurement, the unwrapping) and the compensation's
+own work (the curve fitted on the reference plane, the reference's and the object's finest
+phase corrected).
 """
 
 import argparse
+import json
 import math
 import time
 from pathlib import Path
@@ -67,6 +75,59 @@ def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
     return folder
 
 
+def time_components(folder: Path, repeats: int) -> dict:
+    """Compute of one azimuth of the stage vs the compensation's own work (frames in memory)."""
+    from acquisition.corrections import Corrector
+    from acquisition.scanformat import load_scan
+    from kernels import runtime
+    from kernels.structured_light import (CompensationKernel, PhaseKernel, estimate_phase_error,
+                                          estimate_phase_steps, phase_difference, ripple_orders,
+                                          unwrap_phase)
+    from scripts.benchmarking import time_interleaved
+
+    scan = load_scan(folder)
+    periods = scan.periods("fringe")
+    a = scan.geometry.azimuths_deg[0]
+    with Corrector(scan) as c:
+        stacks = {(r, p): c.corrected_stack(scan.select(r, azimuth_deg=a, period_mm=p))
+                  for r in ("reference_fringe", "fringe") for p in periods}
+    kernels = {k: PhaseKernel(s, outputs=("phase", "modulation", "mean") if k[1] == periods[-1]
+                              else ("phase",)) for k, s in stacks.items()}
+    state = {}
+
+    def stage():
+        ref = [kernels[("reference_fringe", p)].launch().phase.copy() for p in periods]
+        obj = [kernels[("fringe", p)].launch().phase.copy() for p in periods]
+        for p in periods[1:]:
+            estimate_phase_steps(stacks[("reference_fringe", p)], nominal_step_rad=np.pi / 2,
+                                 row_stride=8)
+        unwrap_phase(np.stack([phase_difference(o, r) for o, r in zip(obj, ref)]), periods)
+        runtime.sync()
+        state["ref"], state["obj"] = ref[-1], obj[-1]
+        state["mod"] = kernels[("reference_fringe", periods[-1])].out.modulation
+
+    def compensation():
+        mod = state["mod"]
+        with np.errstate(invalid="ignore"):
+            valid = mod >= 0.5 * float(np.nanmedian(mod[::7, ::7]))
+        curve = estimate_phase_error(state["ref"], valid, harmonics=ripple_orders("lsq", 4),
+                                     max_samples=1 << 14)
+        k = CompensationKernel(curve)
+        k.phase(state["ref"].copy())
+        k.phase(state["obj"].copy())
+        runtime.sync()
+
+    stage()
+    first, times = time_interleaved([("stage compute", stage, 3 * repeats),
+                                     ("compensation", compensation, 3 * repeats)],
+                                    announce=False)
+    s, c = times["stage compute"], times["compensation"]
+    return {"stage_compute_s": {"min": float(np.min(s)), "median": float(np.median(s))},
+            "compensation_s": {"min": float(np.min(c)), "median": float(np.median(c))},
+            "ratio_of_min": float(np.min(c) / np.min(s)),
+            "ratio_of_median": float(np.median(c) / np.median(s))}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work-dir", type=Path,
@@ -77,6 +138,8 @@ def main(argv=None):
     ap.add_argument("--width", type=int, default=2448)
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--components-only", action="store_true",
+                    help="only the in-memory component timing (no reconstructions)")
     args = ap.parse_args(argv)
 
     from acquisition.pipeline import (FusionConfig, PhotometricConfig, ReconstructConfig,
@@ -90,6 +153,12 @@ def main(argv=None):
     t = time.perf_counter()
     build_scan(folder, args.height, args.width, args.azimuths)
     print(f"scan {folder} ready ({time.perf_counter() - t:.0f} s)", flush=True)
+    if args.components_only:
+        comp = time_components(folder, args.repeats)
+        print(json.dumps(comp, indent=1))
+        if args.json:
+            write_json(args.json, {"components_one_azimuth": comp, "machine": machine_info(info)})
+        return
     runs = {True: [], False: []}
     per_az = {True: [], False: []}
     ripple = None
@@ -121,8 +190,14 @@ def main(argv=None):
           f"{'met' if overhead <= TARGET_OVERHEAD else 'MISSED'})")
     print(f"reference-plane ripple (finest period): before {ripple['before_rms_max']:.4f} rad, "
           f"after {ripple['after_rms_max']:.5f} rad RMS (worst azimuth)")
+    comp = time_components(folder, args.repeats)
+    print(f"one azimuth, frames in memory: the stage's compute {comp['stage_compute_s']['min']:.3f}"
+          f" s (min; median {comp['stage_compute_s']['median']:.3f}), the compensation "
+          f"{comp['compensation_s']['min']:.3f} s (median {comp['compensation_s']['median']:.3f}): "
+          f"{100 * comp['ratio_of_min']:.1f} % of the compute (min), "
+          f"{100 * comp['ratio_of_median']:.1f} % (median)")
     if args.json:
-        write_json(args.json, {"benchmark": "phase compensation, structured-light stage",
+        write_json(args.json, {"components_one_azimuth": comp,"benchmark": "phase compensation, structured-light stage",
                                "machine": machine_info(info), "shape": [args.height, args.width],
                                "azimuths": args.azimuths, "stage_s": {"off": runs[False],
                                                                       "on": runs[True]},

@@ -111,7 +111,8 @@ def test_recording_holds_the_structured_light_per_azimuth_and_period(recorded):
     for az in sl["per_azimuth"]:
         base = f"structured_light/az_{round(az['azimuth_deg']):03d}"
         for p in periods:
-            for name in ("object_phase", "reference_phase", "wrapped_difference"):
+            for name in ("object_phase", "reference_phase", "wrapped_difference",
+                         "unwrapped_difference", "modulation"):
                 e = entities[f"{base}/p{p:.3f}/{name}"]
                 assert "Image" in e["archetypes"] and _image_size(e, "Image")[:2] == (H, W)
         for name, arch in (("unwrapped", "Image"), ("modulation", "Image"),
