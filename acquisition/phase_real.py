@@ -129,8 +129,9 @@ def evaluate_board(board: Board) -> dict:
     (a label), ``n_steps``, ``frames_J`` (1-based, as the file names), ``rms_rad`` and, where
     the estimator measures one, ``step_deg``.
     """
-    from kernels.structured_light import (compensate_phase, estimate_phase, estimate_phase_error,
-                                          estimate_phase_steps, ripple_orders)
+    from kernels.structured_light import (compensable, compensate_phase, estimate_phase,
+                                          estimate_phase_error, estimate_phase_steps,
+                                          ripple_orders)
 
     rows = []
     reference = {}
@@ -161,8 +162,10 @@ def evaluate_board(board: Board) -> dict:
                 add("lsq", lsq)
                 valid = mask
                 curve = estimate_phase_error(lsq, valid, harmonics=ripple_orders("lsq", n))
-                add("lsq + compensation", compensate_phase(lsq, curve),
-                    ripple_rms_rad=None if curve is None else curve.rms)
+                ok, why = compensable(curve)
+                add("lsq + compensation", compensate_phase(lsq, curve if ok else None),
+                    ripple_rms_rad=None if curve is None else curve.rms,
+                    compensated=ok, reason=why)
                 steps = estimate_phase_steps(sub, nominal_step_rad=math.radians(360.0 / n))
                 add("lsq, measured steps",
                     estimate_phase(sub, estimator="lsq", steps_rad=steps.steps_rad).phase,
@@ -174,7 +177,11 @@ def evaluate_board(board: Board) -> dict:
                     add("carre", carre.phase, step_deg=math.degrees(carre.step_rad))
                     ccurve = estimate_phase_error(carre.phase, valid,
                                                   harmonics=ripple_orders("carre", 4))
-                    add("carre + compensation", compensate_phase(carre.phase, ccurve))
+                    ok, why = compensable(ccurve)
+                    add("carre + compensation",
+                        compensate_phase(carre.phase, ccurve if ok else None),
+                        compensated=ok, reason=why,
+                        curve_min_slope=None if ccurve is None else ccurve.min_slope())
     return {"rows": rows, "reference": reference, "folder": str(board.folder),
             "surface_degree": SURFACE_DEGREE}
 

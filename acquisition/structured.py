@@ -24,7 +24,7 @@ from typing import Callable
 import numpy as np
 
 from kernels.structured_light import (DEFAULT_ESTIMATOR, ESTIMATORS, CompensationKernel,
-                                      PhaseKernel, calibrate_height_per_radian,
+                                      PhaseKernel, calibrate_height_per_radian, compensable,
                                       estimate_phase_error, estimate_phase_steps,
                                       geometric_height_per_radian, phase_difference,
                                       ripple_orders, select_height, unwrap_phase)
@@ -43,9 +43,6 @@ least-squares solution of four 90-degree frames): reference phases of one serve 
 COMPENSATION_SAMPLES = 1 << 14
 """Reference-plane pixels (in windows) a phase-error curve is fitted on (its coefficients'
 noise ~ sigma_phi sqrt(2 / samples): ~1e-4 rad at 0.01 rad phase noise)."""
-REPRODUCIBLE = 0.5
-"""A phase-error curve is removed only when what a curve fitted on half the reference plane
-leaves in the other half is below this fraction of it (else it is noise, not ripple)."""
 STEP_SAMPLE_ROW_STRIDE = 8
 STEP_SAMPLE_MIN_ROWS = 256
 """Every STEP_SAMPLE_ROW_STRIDE-th row of the reference frames (but at least this many rows)
@@ -248,13 +245,11 @@ def _compensations(config: StructuredLightConfig, ref: _RolePhases, n_steps: int
             valid = ref_modulation >= 0.5 * med         # NaN compares False
     curve = estimate_phase_error(phase, valid, harmonics=ripple_orders(config.estimator, n_steps),
                                  max_samples=COMPENSATION_SAMPLES)
-    if curve is None:
-        report["reason"] = "too few fringes or valid pixels on the reference plane"
-        return comps, report, None
-    if curve.validated_rms is None or not curve.validated_rms < REPRODUCIBLE * curve.rms:
-        # the two halves of the plane disagree about the curve: noise, nothing to remove
-        report.update({"reason": "no reproducible phase error", "before_rms_rad": curve.rms,
-                       "validated_rms_rad": curve.validated_rms})
+    ok, why = compensable(curve)
+    if not ok:
+        report["reason"] = why
+        if curve is not None:
+            report.update({"before_rms_rad": curve.rms, "validated_rms_rad": curve.validated_rms})
         return comps, report, None
     kern = CompensationKernel(curve)
     comps[-1] = kern

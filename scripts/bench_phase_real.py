@@ -19,7 +19,8 @@ ESTIMATOR_NOTES = {
     "four_step": "atan2(I3 - I1, I0 - I2)",
     "carre": "Carré, step estimated (as the pipeline ran it before)",
     "lsq + compensation": "phase-error curve (orders N, 2N, ...) estimated on the board itself",
-    "carre + compensation": "phase-error curve (orders 1..8) estimated on the board itself",
+    "carre + compensation": "phase-error curve (orders 1..8) estimated on the board itself; "
+                            "refused where it folds the phase over (not invertible)",
     "lsq, measured steps": "least squares with the per-frame steps measured on the frames",
 }
 
@@ -28,6 +29,8 @@ def format_table(result: dict) -> str:
     from acquisition.phase_real import summary_table
 
     rows = summary_table(result)
+    refused = {(r["estimator"], r["n_steps"]) for r in result["rows"]
+               if r.get("compensated") is False}
     freqs = sorted({f for r in rows for f in r if isinstance(f, int)}, reverse=True)
     head = "| estimator | N | " + " | ".join(f"F={f} worst / mean (rad RMS)" for f in freqs)
     lines = [head + " |", "|---|---|" + "---|" * len(freqs)]
@@ -37,6 +40,9 @@ def format_table(result: dict) -> str:
             v = r.get(f)
             cells.append("-" if v is None else f"{v['max']:.4f} / {v['mean']:.4f} ({v['sets']})")
         name = r["estimator"] + (" (split halves)" if r["n_steps"] == 12 else "")
+        if (r["estimator"], r["n_steps"]) in refused:
+            name += " (refused on some or all sets: the curve is not invertible or not "\
+                    "reproducible; those sets stay uncompensated)"
         lines.append(f"| {name} | {r['n_steps']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -15,7 +15,8 @@ import pytest
 
 from acquisition.pipeline import merge_fringe_means
 from acquisition.structured import FringeMean
-from kernels.structured_light import (CompensationKernel, HarmonicCurve, compensate_phase,
+from kernels.structured_light import (CompensationKernel, HarmonicCurve, compensable,
+                                      compensate_phase,
                                       compensate_phase_reference, correct_mean_reference,
                                       estimate_phase, estimate_phase_error, estimate_ratio_ripple,
                                       ripple_orders)
@@ -124,6 +125,21 @@ def test_compensation_kernel_matches_reference_and_inverts():
     np.testing.assert_allclose(got, correct_mean_reference(mean, truth.astype(np.float32), curve),
                                rtol=1e-4)
     assert compensate_phase(measured, None) is not None      # no curve: the phase unchanged
+
+
+def test_only_reproducible_invertible_curves_are_compensable():
+    def curve(coef, validated):
+        return HarmonicCurve(orders=(3,), coefficients=np.array([coef]), samples=1,
+                             period_px=10.0, residual_rms=0.0, validated_rms=validated)
+    assert compensable(curve([0.05, 0.0], 0.001)) == (True, "")
+    ok, why = compensable(curve([0.05, 0.0], 0.03))         # halves disagree: noise
+    assert not ok and "reproducible" in why
+    ok, why = compensable(curve([0.3, 0.0], 0.001))         # 1 + e' = 1 - 0.9 somewhere
+    assert not ok and "folds" in why
+    assert compensable(curve([0.25, 0.0], 0.001))[0]       # 1 + e' >= 0.25: Newton inverts it
+    ok, why = compensable(curve([0.34, 0.0], 0.001))
+    assert not ok and "folds" in why
+    assert not compensable(None)[0]
 
 
 def test_a_lattice_sampled_plane_keeps_only_identifiable_orders():

@@ -13,8 +13,8 @@ import pytest
 
 from acquisition.phase_real import (FREQUENCIES, default_data_dir, frame_sets, load_board,
                                     phase_error_rms, surface_residual)
-from kernels.structured_light import (DEFAULT_ESTIMATOR, compensate_phase, estimate_phase,
-                                      estimate_phase_error, ripple_orders)
+from kernels.structured_light import (DEFAULT_ESTIMATOR, compensable, compensate_phase,
+                                      estimate_phase, estimate_phase_error, ripple_orders)
 
 DATA = default_data_dir()
 needs_data = pytest.mark.skipif(not (DATA / "plane").is_dir(),
@@ -45,10 +45,13 @@ def test_default_estimator_on_every_90_degree_set(board, references, frequency):
         res = estimate_phase(stack[idx])                     # the default estimator
         rms = phase_error_rms(res.phase, ref, offset, board.mask)
         assert rms <= DEFAULT_4_FRAME_MAX_RAD, (frequency, idx, rms)
-        # and with the pipeline's compensation, curve estimated on the board (the flat plane)
+        # and with the pipeline's compensation, curve estimated on the board (the flat plane),
+        # removed where the pipeline would remove it (reproducible and invertible)
         curve = estimate_phase_error(res.phase, board.mask, harmonics=ripple_orders("lsq", 4))
         assert curve is not None and curve.rms < 0.01
-        rms_c = phase_error_rms(compensate_phase(res.phase, curve), ref, offset, board.mask)
+        ok, _ = compensable(curve)
+        rms_c = phase_error_rms(compensate_phase(res.phase, curve if ok else None), ref, offset,
+                                board.mask)
         assert rms_c <= DEFAULT_4_FRAME_MAX_RAD, (frequency, idx, rms_c)
         # the textbook 4-step formula is the same estimate
         four = estimate_phase(stack[idx], estimator="four_step").phase
@@ -77,3 +80,7 @@ def test_carre_is_far_worse_on_the_real_board(board, references):
     e_carre = phase_error_rms(carre.phase, ref, 0.0, board.mask)
     e_lsq = phase_error_rms(lsq.phase, ref, 0.0, board.mask)
     assert e_carre > CARRE_MIN_RATIO * e_lsq, (e_carre, e_lsq)
+    # and its error is no function of the phase that could be removed: it folds the phase over
+    curve = estimate_phase_error(carre.phase, board.mask, harmonics=ripple_orders("carre", 4))
+    ok, why = compensable(curve)
+    assert not ok and "folds the phase over" in why

@@ -43,7 +43,7 @@ returns ``Phi``, the phase of frame 0.
 from .carre import (CARRE_FRAMES, PHASE_OUTPUTS, CarreKernel, CarreResult, PhaseResult, carre_phase,
                     carre_phase_reference, carre_step, estimate_carre_step, fringe_mean,
                     fringe_mean_coefficients)
-from .compensation import (CompensationKernel, HarmonicCurve, compensate_phase,
+from .compensation import (CompensationKernel, HarmonicCurve, compensable, compensate_phase,
                            compensate_phase_reference, correct_mean_reference,
                            estimate_mean_ripple, estimate_phase_error, estimate_ratio_ripple,
                            fringe_period_px, newton_steps, ripple_orders)
@@ -84,6 +84,7 @@ __all__ = [
     "carre_phase",
     "carre_phase_reference",
     "carre_step",
+    "compensable",
     "compensate_phase",
     "compensate_phase_reference",
     "correct_mean_reference",

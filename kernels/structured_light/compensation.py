@@ -131,6 +131,12 @@ class HarmonicCurve:
         return (np.cos(mt) @ (m * self.coefficients[:, 1])
                 - np.sin(mt) @ (m * self.coefficients[:, 0]))
 
+    def min_slope(self, samples: int = 4096) -> float:
+        """min over the period of 1 + f'(t): where <= 0, Phi + f(Phi) folds over and cannot be
+        inverted (Carré's error under a strong second harmonic does)."""
+        t = np.linspace(-math.pi, math.pi, samples, endpoint=False)
+        return float(np.min(1.0 + self.derivative(t)))
+
     def lut(self, size: int = LUT_SIZE) -> np.ndarray:
         """(size + 1,) float32 samples of the curve at t = -pi + 2 pi i / size (last = first)."""
         t = -math.pi + TWO_PI * np.arange(size + 1) / size
@@ -627,6 +633,27 @@ class CompensationKernel:
         if mean.size:
             _correct_mean_kernel(mean, phase, self.mean_lut, out, per_pixel)
         return out
+
+
+MIN_INVERTIBLE_SLOPE = 0.2
+"""A phase-error curve is removed only where 1 + e' stays above this everywhere."""
+REPRODUCIBLE = 0.5
+"""...and where what a curve fitted on half the plane leaves in the other half is below this
+fraction of it (else it is noise, not ripple)."""
+
+
+def compensable(curve: "HarmonicCurve | None") -> tuple:
+    """(True, "") when a fitted phase-error curve may be removed, else (False, why): it must
+    be reproducible across the two halves of the plane (:data:`REPRODUCIBLE`) and invertible
+    (1 + e' >= :data:`MIN_INVERTIBLE_SLOPE`)."""
+    if curve is None:
+        return False, "too few fringes or valid pixels on the reference plane"
+    if curve.validated_rms is None or not curve.validated_rms < REPRODUCIBLE * curve.rms:
+        return False, "no reproducible phase error"
+    if curve.min_slope() < MIN_INVERTIBLE_SLOPE:
+        return False, (f"the phase error folds the phase over (1 + e' down to "
+                       f"{curve.min_slope():.2f}): it cannot be inverted")
+    return True, ""
 
 
 def newton_steps(curve: "HarmonicCurve | None") -> int:
