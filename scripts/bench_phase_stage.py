@@ -34,6 +34,41 @@ THETA = 35.8
 GAMMA = 2.2
 
 
+def dome_height(height: int, width: int) -> np.ndarray:
+    """The benchmark dome's true height (mm), (H, W) float32."""
+    rows = np.arange(height, dtype=np.float32)[:, None]
+    cols = np.arange(width, dtype=np.float32)[None, :]
+    r2 = ((cols - width / 2) / (0.4 * width)) ** 2 + ((rows - height / 2) / (0.4 * height)) ** 2
+    return (1.5 * np.clip(1 - r2, 0, None) ** 2).astype(np.float32)
+
+
+def accuracy(folders: dict, log=print) -> list:
+    """Structured-light height RMS against the truth for every estimator, compensation on
+    and off: ``folders`` maps a label to (scan folder, truth (H, W) mm, evaluation mask)."""
+    from acquisition.pipeline import (FusionConfig, PhotometricConfig, ReconstructConfig,
+                                      reconstruct)
+    from acquisition.structured import StructuredLightConfig
+    from kernels.structured_light import ESTIMATORS
+
+    rows = []
+    for label, (folder, truth, mask) in folders.items():
+        for est in ESTIMATORS:
+            for comp in (False, True):
+                cfg = ReconstructConfig(
+                    photometric=PhotometricConfig(model="lambertian", fringe_mean=False),
+                    structured=StructuredLightConfig(estimator=est, compensation=comp),
+                    fusion=FusionConfig(enabled=False))
+                h = reconstruct(folder, None, cfg).structured.height
+                ok = mask & np.isfinite(h)
+                d = (h - truth)[ok]
+                rows.append({"scan": label, "estimator": est, "compensation": comp,
+                             "rms_um": 1000 * float(np.sqrt(np.mean(d ** 2))),
+                             "holes": float(1 - ok.sum() / mask.sum())})
+                log(f"  {label}: {est:9s} compensation {str(comp):5s}: structured-light RMS "
+                    f"{rows[-1]['rms_um']:.3f} um, holes {100 * rows[-1]['holes']:.2f} %")
+    return rows
+
+
 def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
     from acquisition.scanformat import Camera, Geometry, Response, ScanWriter
 
@@ -44,8 +79,7 @@ def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
     rows = np.arange(height, dtype=np.float32)[:, None]
     cols = np.arange(width, dtype=np.float32)[None, :]
     x, y = cols * PITCH, -rows * PITCH
-    r2 = ((cols - width / 2) / (0.4 * width)) ** 2 + ((rows - height / 2) / (0.4 * height)) ** 2
-    h = (1.5 * np.clip(1 - r2, 0, None) ** 2).astype(np.float32)
+    h = dome_height(height, width)
     albedo = (0.6 + 0.2 * np.sin(cols / 40.0) * np.cos(rows / 35.0)).astype(np.float32)
     rng = np.random.default_rng(0)
     fs = 65535
@@ -140,6 +174,10 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--components-only", action="store_true",
                     help="only the in-memory component timing (no reconstructions)")
+    ap.add_argument("--accuracy", action="store_true",
+                    help="instead: every estimator with and without compensation, structured-"
+                         "light RMS against the truth, on this gamma-2.2 dome scan and on the "
+                         "simulator's flat block at 0.05 mm (rendered into --work-dir)")
     args = ap.parse_args(argv)
 
     from acquisition.pipeline import (FusionConfig, PhotometricConfig, ReconstructConfig,
@@ -153,6 +191,24 @@ def main(argv=None):
     t = time.perf_counter()
     build_scan(folder, args.height, args.width, args.azimuths)
     print(f"scan {folder} ready ({time.perf_counter() - t:.0f} s)", flush=True)
+    if args.accuracy:
+        from acquisition.imageio import read_image
+        from acquisition.simulator import quick_config, simulate
+        import tifffile
+        sim = args.work_dir / "sim_flat_0.05"
+        if not (sim / "scan.json").is_file():
+            simulate(sim, quick_config("flat", 0.05))
+        inner = np.zeros((args.height, args.width), bool)
+        inner[args.height // 10:-args.height // 10, args.width // 10:-args.width // 10] = True
+        folders = {"gamma 2.2 dome (this script)": (folder, dome_height(args.height, args.width),
+                                                    inner),
+                   "simulator flat block 0.05 mm": (
+                       sim, tifffile.imread(sim / "truth" / "height.tif"),
+                       read_image(sim / "truth" / "object_mask.png") > 0)}
+        rows = accuracy(folders)
+        if args.json:
+            write_json(args.json, {"accuracy": rows, "machine": machine_info(info)})
+        return
     if args.components_only:
         comp = time_components(folder, args.repeats)
         print(json.dumps(comp, indent=1))
