@@ -9,8 +9,8 @@ the same rig (which then need no calibration frames of their own).
 
 A calibration may also carry the rig's *maps* (:class:`RigMaps`, written by
 :func:`acquisition.structured.save_rig_maps`): per azimuth and period the
-reference-plane phase and Carré step, and per background role and azimuth the
-flat-field.  They depend on the rig alone (projector, lens, background), so a lab
+reference-plane phase and step (and the estimator that measured them), and per
+background role and azimuth the flat-field.  They depend on the rig alone (projector, lens, background), so a lab
 measures them once; a reconstruction with them reads neither the scan's
 reference-plane nor its background frames.  The maps are ``.npy`` files in a folder
 beside the JSON, named in its ``maps`` entry.
@@ -126,7 +126,7 @@ def _same_azimuth(a: float, b: float) -> bool:
 
 @dataclass(frozen=True)
 class RigMaps:
-    """Reference-plane phases (with their Carré steps) and flat-fields of a rig, on disk.
+    """Reference-plane phases (with their steps and estimator) and flat-fields of a rig, on disk.
 
     ``reference[k][i]`` is (step_rad, file) of azimuth ``azimuths_deg[k]`` and period
     ``periods_mm[i]`` (coarsest first); ``flats[k]`` maps a background role to its file.

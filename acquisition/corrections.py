@@ -53,7 +53,7 @@ class CorrectionConfig:
     read_workers: int = 0
     """Threads that decode and correct announced frames ahead; 0 = one per CPU (at most 4)."""
     prefetch_depth: int = 3
-    """Announced frame groups (e.g. the four steps of one period) decoded ahead at most."""
+    """Announced frame groups (e.g. the N steps of one period) decoded ahead at most."""
 
 
 class Corrector:

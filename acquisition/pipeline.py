@@ -64,7 +64,7 @@ class PhotometricConfig:
     """With structured light, the object (where the one BRDF is fitted) is where the height
     exceeds this; the background plane keeps its Lambertian normals."""
     fringe_mean: bool = True
-    """Average the fringe frames' means (four steps of each period) into each azimuth's white
+    """Average the fringe frames' means (the N steps of each period) into each azimuth's white
     image, weighted by their noise: the same light direction, several times the photometric
     signal.  Off, or without fringe frames, the white frames alone are used."""
 
