@@ -10,12 +10,18 @@ Modules
 -------
 ``phase``
     :func:`estimate_phase` (``"lsq"`` N-step least squares, ``"four_step"``, ``"carre"``),
-    :class:`PhaseKernel`, :class:`LsqKernel`, :func:`estimate_phase_steps`.
+    :class:`PhaseKernel`, :class:`LsqKernel`.
+``steps``
+    :func:`estimate_phase_steps`: the steps actually projected.
 ``carre``
     :func:`carre_phase`, :class:`CarreKernel`, :func:`estimate_carre_step` and the four-frame
     numpy helpers :func:`carre_step`, :func:`fringe_mean`, :func:`fringe_mean_coefficients`.
+``ripple``
+    :func:`estimate_phase_error`, :func:`estimate_mean_ripple`, :func:`estimate_ratio_ripple`
+    (a flat plane's phase error and fringe-mean ripple as :class:`HarmonicCurve`),
+    :func:`compensable`.
 ``compensation``
-    :func:`estimate_phase_error`, :func:`estimate_mean_ripple`, :class:`CompensationKernel`.
+    :class:`CompensationKernel`, :func:`compensate_phase`: their removal.
 ``unwrap``
     :func:`phase_difference`, :func:`unwrap_phase`, :class:`UnwrapKernel`.
 ``height``
@@ -43,16 +49,16 @@ returns ``Phi``, the phase of frame 0.
 from .carre import (CARRE_FRAMES, PHASE_OUTPUTS, CarreKernel, CarreResult, PhaseResult, carre_phase,
                     carre_phase_reference, carre_step, estimate_carre_step, fringe_mean,
                     fringe_mean_coefficients)
-from .compensation import (CompensationKernel, HarmonicCurve, compensable, compensate_phase,
-                           compensate_phase_reference, correct_mean_reference,
-                           estimate_mean_ripple, estimate_phase_error, estimate_ratio_ripple,
-                           fringe_period_px, newton_steps, ripple_orders)
+from .compensation import (CompensationKernel, compensate_phase, compensate_phase_reference,
+                           correct_mean_reference, newton_steps)
 from .height import (PHASE_INCREASES, HeightCalibration, calibrate_height_per_radian,
                      geometric_height_per_radian, phase_to_height)
 from .phase import (DEFAULT_ESTIMATOR, ESTIMATORS, MAX_FRAMES, LsqKernel, PhaseKernel,
-                    PhaseSteps, estimate_phase, estimate_phase_reference, estimate_phase_steps,
-                    estimate_phase_steps_reference, four_step_phase, lsq_phase, lsq_weights,
-                    mean_variance_factor)
+                    estimate_phase, estimate_phase_reference, four_step_phase, lsq_phase,
+                    lsq_weights, mean_variance_factor)
+from .ripple import (HarmonicCurve, compensable, estimate_mean_ripple, estimate_phase_error,
+                     estimate_ratio_ripple, fringe_period_px, ripple_orders)
+from .steps import PhaseSteps, estimate_phase_steps, estimate_phase_steps_reference
 from .select import (SELECT_UNROLL_MAX_AZIMUTHS, HeightSelection, SelectKernel, select_height,
                      select_height_reference)
 from .unwrap import (DEFAULT_ORDER_TOLERANCE_RAD, UnwrapKernel, UnwrapResult, phase_difference,
