@@ -25,6 +25,7 @@ radius of the true centre).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -95,6 +96,10 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
         truth = truth / "truth"
     if not truth.is_dir():
         raise EvaluationError(f"{truth}: no such truth folder")
+    if report_dir is not None:  # before any work: the report must not touch an input
+        from .safety import check_output
+        check_output(report_dir, report_inputs(reconstruction, truth), partial=False,
+                     allow_nonempty=True)
     if (truth / "Normal_gt.mat").is_file():
         report = evaluate_photos(reconstruction, truth)
         errors = {"": report.pop("_errors")}
@@ -106,6 +111,20 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
     if report_dir is not None:
         report["files"] = _write_report(Path(report_dir), report, errors)
     return report
+
+
+def report_inputs(reconstruction, truth: Path) -> list:
+    """What :func:`evaluate` reads, for :mod:`acquisition.safety`: the truth folder (whole)
+    and the reconstruction's files (a report folder inside the output folder is fine)."""
+    from .safety import Input
+    out = [Input(Path(truth), "truth folder", whole=True)]
+    if isinstance(reconstruction, (str, os.PathLike)):
+        rec = Path(reconstruction)
+        if rec.is_dir():
+            out += [Input(p, "reconstruction file") for p in sorted(rec.iterdir()) if p.is_file()]
+        else:
+            out.append(Input(rec, "normal map"))
+    return out
 
 
 def _write_report(folder: Path, report: dict, errors: dict[str, np.ndarray]) -> dict:

@@ -144,6 +144,13 @@ def run_paper(work_dir: str | Path | None = None, *, targets=TARGETS, pitch_mm: 
     say = message or (lambda s: None)
     temp = work_dir is None
     base = Path(tempfile.mkdtemp(prefix="reliefscan-paper-")) if temp else Path(work_dir)
+    from . import safety
+    safety.check_output(base, partial=False, allow_nonempty=True)
+    for target in targets:  # before any work: what would be replaced must be our own
+        scan, out = base / target / "scan", base / target / "out"
+        if not (scan / "scan.json").is_file():
+            safety.check_output(scan, kinds=("simulated-scan",), overwrite=True)
+        safety.check_output(out, [safety.Input(scan, "scan folder", whole=True)], overwrite=True)
     base.mkdir(parents=True, exist_ok=True)
     evaluations: dict[str, dict] = {}
     timings: dict[str, dict] = {}

@@ -34,19 +34,28 @@ def _load(out: Path):
     return height, pitch, color, result
 
 
+def _inputs(out: Path) -> list:
+    """The files of OUT that render and export read (a new file beside them is fine)."""
+    from .safety import Input
+    return [Input(out / n, f"reconstruction file") for n in
+            (HEIGHT_FILE, RESULT_FILE, COLOR_FILE, ALBEDO_FILE) if (out / n).exists()]
+
+
 def render_output(out: str | Path, *, azimuth_deg: float = 0.0, elevation_deg: float = 45.0,
                   raking: bool = False, ambient: float = 0.1, shadows: bool = True,
                   png16: bool = False, output: str | Path | None = None) -> Path:
     """Render OUT's surface under a directional light; returns the PNG written."""
-    height, pitch, color, _ = _load(Path(out))
+    from .safety import check_file_output
     if raking:
         elevation_deg = RAKING_ELEVATION_DEG
     if not 0 < elevation_deg <= 90:
         raise ReliefscanError(f"--elevation {elevation_deg}: expected 0 < E <= 90 degrees")
+    path = Path(output) if output else Path(out) / f"render_az{azimuth_deg:g}_el{elevation_deg:g}.png"
+    check_file_output(path, _inputs(Path(out)), what="rendering file")  # before any work
+    height, pitch, color, _ = _load(Path(out))
     # shading from the surface itself (normals.png of a fused output is the surface's too)
     img = render_relit(height, pitch, color, azimuth_deg, elevation_deg, shadows=shadows,
                        ambient=ambient)
-    path = Path(output) if output else Path(out) / f"render_az{azimuth_deg:g}_el{elevation_deg:g}.png"
     write_png(path, to_png16(img) if png16 else to_png8(img))
     return path
 
@@ -60,6 +69,8 @@ def export_mesh(out: str | Path, mesh_path: str | Path, *, step: int = 1) -> Pat
                               f"{', '.join(MESH_SUFFIXES)}")
     if step < 1:
         raise ReliefscanError(f"--step {step}: expected an integer >= 1")
+    from .safety import check_file_output
+    check_file_output(mesh_path, _inputs(Path(out)), what="mesh file")  # before any work
     height, pitch, color, result = _load(Path(out))
     rgb = color if color.ndim == 3 else np.repeat(color[..., None], 3, axis=2)
     mesh = height_to_mesh(height, pitch, colors=rgb, step=step)  # normals from the surface

@@ -208,7 +208,7 @@ _SCAN_NAMES = {"scan.json", "scan.json.partial", "acquisition.log", "frames", ".
 _MAPS_NAME = re.compile(r"(flat_background_[a-z]+_az\d+|reference_phase_az\d+_p\d+)\.npy$")
 
 
-def _json(path: Path) -> dict:
+def json_object(path: Path) -> dict:
     try:
         d = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -253,22 +253,22 @@ def legacy_kind(folder: str | os.PathLike) -> str | None:
                     and all(_EVALUATION_NAME.match(e) for e in _names(folder / n)):
                 continue
             return False
-        r = _json(folder / "result.json")
+        r = json_object(folder / "result.json")
         return (r.get("kind") == "reconstruction"
                 and (r.get("software") or {}).get("name") == "reliefscan")
 
     if "result.json" in entries and reconstruction():
         return "reconstruction"
     if entries <= _SIM_SCAN_NAMES and {"scan.json", "truth"} <= entries:
-        m = _json(folder / "scan.json")
-        t = _json(folder / "truth" / "result.json")
+        m = json_object(folder / "scan.json")
+        t = json_object(folder / "truth" / "result.json")
         if ((m.get("metadata") or {}).get("operator") == "reliefscan simulator"
                 and t.get("kind") == "truth"
                 and (t.get("software") or {}).get("name") == "reliefscan"):
             return "simulated-scan"
     if entries <= _SCAN_NAMES and entries & {"scan.json", "scan.json.partial"}:
         for name in ("scan.json", "scan.json.partial"):
-            acq = ((_json(folder / name).get("metadata") or {}).get("acquisition") or {})
+            acq = ((json_object(folder / name).get("metadata") or {}).get("acquisition") or {})
             if str(acq.get("software", "")).startswith("reliefscan"):
                 return "scan"
     if all(_MAPS_NAME.match(n) for n in names):

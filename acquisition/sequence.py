@@ -717,6 +717,54 @@ def _close(a, b) -> bool:
     return a == b
 
 
+_SCAN_ENTRIES = (MANIFEST_NAME, PARTIAL_NAME, LOG_NAME, "frames")
+"""What ``overwrite`` removes from a scan folder (nothing else in it is touched)."""
+
+
+def rig_inputs(rig_source) -> list:
+    """What a scan reads besides its devices, for :mod:`acquisition.safety`: the rig file,
+    and the folder of a camera that replays an image sequence (``device = "dir/img_%03d.png"``)."""
+    from .safety import Input
+    if rig_source is None or isinstance(rig_source, Mapping):
+        return []
+    text = os.fspath(rig_source)
+    if text.startswith("sim:"):
+        return []
+    out = [Input(Path(text), "rig file")]
+    try:
+        from .rig import load_rig_file
+        device = (load_rig_file(text).get("camera") or {}).get("device")
+    except Exception:  # noqa: BLE001 - open_rig reports a bad rig file
+        device = None
+    if isinstance(device, str) and not device.startswith("/dev/") and os.sep in device:
+        folder = Path(device).parent
+        if not folder.is_absolute():
+            folder = Path(text).parent / folder
+        if folder.is_dir():
+            out.append(Input(folder, "camera image-sequence folder", whole=True))
+    return out
+
+
+def check_scan_folder(folder, inputs=(), *, overwrite: bool = False) -> None:
+    """Output safety of a scan folder (:mod:`acquisition.safety`), before any device moves:
+    the folder must not be, contain or lie inside an input; ``overwrite`` replaces only a scan
+    reliefscan wrote (marker kind "scan", or a legacy reliefscan scan), and removes only the
+    scan's own entries (scan.json, its journal, the log, frames/)."""
+    from . import safety
+    folder = Path(folder)
+    safety.check_output(folder, inputs, kinds=("scan",), overwrite=False, partial=False,
+                        allow_nonempty=True)
+    if overwrite and os.path.isdir(folder) and any(
+            os.path.lexists(folder / n) for n in _SCAN_ENTRIES):
+        kind, _ = safety.folder_kind(folder)
+        if kind != "scan":
+            what = f"a reliefscan {kind} folder" if kind else "not a scan reliefscan wrote"
+            raise safety.OutputSafetyError(
+                folder, f"is {what} (no {safety.MARKER_NAME} of kind scan); --overwrite only "
+                        "replaces a scan captured by reliefscan scan: remove it yourself or "
+                        "choose another folder")
+
+
 def _prepare_folder(folder: Path, overwrite: bool) -> None:
     if overwrite:
         import shutil
@@ -788,6 +836,7 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
     if verify not in ("decode", "header"):
         raise ValueError(f"verify {verify!r}; expected 'decode' or 'header'")
     folder = Path(folder)
+    check_scan_folder(folder, rig_inputs(getattr(rig, "source", None)), overwrite=overwrite)
     manifest_path, partial_path = folder / MANIFEST_NAME, folder / PARTIAL_NAME
     journal = None
     if not overwrite:
@@ -858,6 +907,8 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
                 dropped=why)
         else:
             _prepare_folder(folder, overwrite)
+            from .safety import write_marker
+            write_marker(folder, "scan")
             log("start", total=len(captures), rig=getattr(rig, "source", None))
         writer = _ResumingWriter(folder, adopt=adopt, geometry=geometry, camera=cam,
                                  background_reflectance=background,

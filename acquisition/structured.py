@@ -253,11 +253,13 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
     periods = scan.periods("fringe")
     if not scan.has("reference_fringe"):
         raise ReliefscanError(f"{scan.path}: no reference_fringe frames to measure rig maps from")
+    from . import safety
     folder = path.parent / f"{path.stem}.maps"
-    tmp = path.parent / f".{folder.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    inputs = safety.scan_inputs(scan)
+    safety.check_file_output(path, inputs, what="calibration file")
+    # an existing maps folder is replaced only if reliefscan wrote it (kind rig-maps)
+    safety.check_output(folder, inputs, kinds=("rig-maps",), overwrite=True)
+    tmp = safety.prepare_partial(folder, "rig-maps")
     backgrounds = [r for r in ("background_white", "background_red", "background_green",
                                "background_blue") if scan.has(r)]
     corrector.prefetch(grp for grp in frame_groups(scan, False)
@@ -280,9 +282,7 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
             reference.append(tuple(entries))
             if progress:
                 progress("rig maps", k + 1, len(g.azimuths_deg))
-        if folder.exists():
-            shutil.rmtree(folder)
-        tmp.rename(folder)
+        safety.replace_folder(tmp, folder, ("rig-maps",))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -926,6 +926,18 @@ def _kernel_list(text):
     return [n for n in KERNELS if n in names]      # the suite's order
 
 
+def _check_outputs(args) -> None:
+    """--json FILE and --scan-dir (re-rendered only if it is a simulated scan reliefscan
+    wrote) checked up front by the output-safety rule of :mod:`acquisition.safety`."""
+    from acquisition import safety
+    inputs = []
+    if getattr(args, "end_to_end", False) and getattr(args, "scan_dir", None) is not None:
+        safety.check_output(args.scan_dir, kinds=("simulated-scan",), overwrite=True)
+        inputs.append(safety.Input(Path(args.scan_dir), "benchmark scan folder", whole=True))
+    if getattr(args, "json", None) is not None:
+        safety.check_file_output(args.json, inputs, what="JSON file")
+
+
 def cmd_bench(args) -> int:
     from kernels import runtime
     from scripts.benchmarking import (PeakMemory, args_dict, machine_info, mem_available_bytes,
@@ -938,7 +950,9 @@ def cmd_bench(args) -> int:
     numpy_repeats = (args.numpy_repeats if args.numpy_repeats is not None
                      else (1 if quick else 3))
     if repeats < 1 or numpy_repeats < 1:
-        raise ValueError("--repeats and --numpy-repeats must be >= 1")
+        from acquisition.errors import ReliefscanError
+        raise ReliefscanError("--repeats and --numpy-repeats must be >= 1")
+    _check_outputs(args)  # before any work
     log = _Log(getattr(args, "quiet", False))
     info = runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None),
                         kernel_profiler=bool(args.profile))

@@ -29,7 +29,6 @@ import hashlib
 import json
 import os
 import platform
-import shutil
 import statistics
 import subprocess
 import sys
@@ -187,9 +186,11 @@ def _tail(path: Path, n: int = 2000) -> str:
 
 def reconstruct_once(scan_dir: Path, out: Path, log_path: Path,
                      calibration: Path | None = None) -> dict:
-    """One timed ``reliefscan reconstruct`` into ``out`` (removed first)."""
+    """One timed ``reliefscan reconstruct`` into ``out`` (removed first, only if it is a
+    reconstruction reliefscan wrote)."""
     if out.exists():
-        shutil.rmtree(out)
+        from acquisition.safety import remove_output_folder
+        remove_output_folder(out, ("reconstruction",))
     cmd = reliefscan_command() + ["reconstruct", str(scan_dir), str(out), "-q"]
     if calibration is not None:
         cmd += ["--calibration", str(calibration)]
@@ -301,7 +302,8 @@ def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
         small = scan_dir if quick else ensure_scan(work_dir / "quick-scan", True, log)[0]
         warm = reconstruct_once(small, work_dir / "warmup-out", work_dir / "warmup.log")
         result["warmup_wall_s"] = warm["wall_s"]
-        shutil.rmtree(work_dir / "warmup-out", ignore_errors=True)
+        from acquisition.safety import remove_output_folder
+        remove_output_folder(work_dir / "warmup-out", ("reconstruction",))
     runs = []
     for i in range(max(1, repeats)):
         log(f"timed run {i + 1}/{max(1, repeats)} ...")

@@ -212,9 +212,21 @@ def cmd_calibrate(args) -> int:
     from acquisition.scanformat import load_scan
     from acquisition.structured import calibrate
     scan = load_scan(args.scan)
-    if args.calibration.exists() and not args.overwrite:
-        from acquisition.errors import ReliefscanError
-        raise ReliefscanError(f"{args.calibration}: exists (use --overwrite)")
+    from acquisition import safety
+    inputs = safety.scan_inputs(scan)
+    safety.check_file_output(args.calibration, inputs, what="calibration file")
+    if args.calibration.exists():
+        if not args.overwrite:
+            raise safety.OutputSafetyError(args.calibration, "exists (use --overwrite)")
+        from acquisition.calibration import CALIBRATION_FORMAT
+        if safety.json_object(args.calibration).get("format") != CALIBRATION_FORMAT:
+            raise safety.OutputSafetyError(
+                args.calibration, f"exists and is not a reliefscan calibration (format "
+                                  f"{CALIBRATION_FORMAT!r}); --overwrite replaces only a "
+                                  "calibration file: remove it yourself or choose another name")
+    if args.maps:
+        maps = args.calibration.parent / f"{args.calibration.stem}.maps"
+        safety.check_output(maps, inputs, kinds=("rig-maps",), overwrite=args.overwrite)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     # one corrector (its dark frame, flat-fields and reader threads) for both steps
@@ -399,9 +411,15 @@ def cmd_paper(args) -> int:
     from acquisition.imageio import write_bytes_atomic, write_json_atomic
     from acquisition.outputs import json_safe
     from acquisition.paper import markdown_table, run_paper
+    from acquisition import safety
+    targets = [t.strip() for t in args.targets.split(",") if t.strip()]
+    inputs = ([safety.Input(args.work_dir / t / "scan", "scan folder", whole=True) for t in targets]
+              if args.work_dir is not None else [])
+    for path, what in ((args.json, "JSON file"), (args.markdown, "markdown file")):
+        if path is not None:
+            safety.check_file_output(path, inputs, what=what)
     _init_runtime(args)
     say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    targets = [t.strip() for t in args.targets.split(",") if t.strip()]
     report = run_paper(args.work_dir, targets=targets, pitch_mm=args.pitch, seed=args.seed,
                        keep=args.work_dir is not None, message=say)
     table = markdown_table(report)

@@ -88,6 +88,10 @@ def cmd_scan(args) -> int:
     if args.object is not None:
         metadata["object"] = args.object
     plan = load_plan(args.plan) if args.plan is not None else None
+    from acquisition.safety import Input
+    from acquisition.sequence import check_scan_folder, rig_inputs
+    inputs = rig_inputs(args.rig) + ([Input(args.plan, "plan file")] if args.plan else [])
+    check_scan_folder(args.out, inputs, overwrite=args.overwrite)  # before a device moves
     quiet = getattr(args, "quiet", False)
     rig_text = str(args.rig)
     if rig_text.startswith("sim:") or (rig_text.endswith(".toml") and

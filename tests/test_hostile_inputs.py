@@ -337,3 +337,110 @@ def test_overwrite_replaces_a_legacy_reconstruction_only_when_all_names_are_ours
     rc, err = run(capsys, "reconstruct", scan_ps, out, "--model", "lambertian", "--overwrite", "-q")
     assert rc == 0, err
     assert (out / ".reliefscan-output.json").is_file()
+
+
+# ---------------------------------------------- 1b. output safety of the other writing commands
+
+SIM_RIG = "sim:flat,pitch=1.0,no_color,periods=1,azimuths=4,dark=1"
+
+
+def test_scan_overwrite_refuses_a_folder_that_is_not_a_reliefscan_scan(work, no_work, capsys):
+    other = work / "mine"
+    (other / "frames").mkdir(parents=True)
+    (other / "frames" / "precious.png").write_bytes(b"not ours")
+    (other / "scan.json").write_text("{}")
+    before = digest(work)
+    refused(capsys, other, "scan", "--rig", SIM_RIG, other, "--overwrite", "-q")
+    # a simulated scan is reliefscan's, but not a captured scan: kept as well
+    refused(capsys, work / "SP", "scan", "--rig", SIM_RIG, work / "SP", "--overwrite", "-q")
+    assert digest(work) == before
+
+
+def test_scan_into_the_folder_holding_its_rig_file_is_refused(work, no_work, capsys):
+    rig = work / "rig.toml"
+    rig.write_text('[simulator]\ntarget = "flat"\npitch = 1.0\n')
+    before = digest(work)
+    refused(capsys, [work, rig], "scan", "--rig", rig, work, "-q")
+    assert digest(work) == before
+
+
+def test_scan_writes_its_marker_and_overwrite_then_replaces_it(tmp_path, capsys):
+    out = tmp_path / "scan"
+    rc, err = run(capsys, "scan", "--rig", SIM_RIG, out, "-q")
+    assert rc == 0, err
+    assert json.loads((out / ".reliefscan-output.json").read_text())["kind"] == "scan"
+    rc, err = run(capsys, "scan", "--rig", SIM_RIG, out, "-q", "--overwrite")
+    assert rc == 0, err
+
+
+def test_calibrate_outputs_are_checked_before_any_work(work, no_work, capsys):
+    before = digest(work)
+    refused(capsys, work / "S", "calibrate", work / "S", work / "S" / "cal.json", "-q")
+    refused(capsys, work / "S", "calibrate", work / "S", work / "S" / "scan.json", "--overwrite",
+            "-q")
+    (work / "cal.json").mkdir()
+    refused(capsys, work / "cal.json", "calibrate", work / "S", work / "cal.json", "-q")
+    (work / "cal.json").rmdir()
+    # an existing file that is not a calibration is not replaced by --overwrite
+    err = refused(capsys, work / "notes.txt", "calibrate", work / "S", work / "notes.txt",
+                  "--overwrite", "-q")
+    assert "not a reliefscan calibration" in err
+    # the rig-maps folder beside it: a foreign folder of that name is not replaced
+    (work / "cal.maps").mkdir()
+    (work / "cal.maps" / "mine.txt").write_text("mine\n")
+    before = digest(work)
+    refused(capsys, work / "cal.maps", "calibrate", work / "S", work / "cal.json", "--maps",
+            "--overwrite", "-q")
+    assert digest(work) == before and not (work / "cal.json").exists()
+
+
+def _fake_output(folder: Path) -> Path:
+    """A minimal fused output folder (height.tif, result.json, maps) for render/export/evaluate."""
+    from acquisition.outputs import write_height, write_maps
+    n, inside = _sphere()
+    folder.mkdir(parents=True)
+    h = np.where(inside, 1.0, 0.0).astype(np.float32)
+    write_maps(folder, n.astype(np.float32), np.full(inside.shape, 0.5, np.float32), inside,
+               {"kind": "reconstruction", "software": {"name": "reliefscan"},
+                "scan": {"pixel_pitch_mm": 0.5}})
+    write_height(folder, "height.tif", h, 0.5)
+    return folder
+
+
+def test_render_and_export_never_write_over_the_maps_they_read(work, capsys):
+    out = _fake_output(work / "O")
+    (work / "m.ply").mkdir()
+    before = digest(work)
+    refused(capsys, out / "height.tif", "render", out, "-o", out / "height.tif", "-q")
+    refused(capsys, out / "albedo.png", "render", out, "-o", out / "albedo.png", "-q")
+    refused(capsys, out, "render", out, "-o", out, "-q")
+    refused(capsys, out, "export", out, out, "-q")
+    refused(capsys, work / "m.ply", "export", out, work / "m.ply", "-q")
+    refused(capsys, work / "notes.txt", "export", out, work / "notes.txt" / "m.ply", "-q")
+    assert digest(work) == before
+
+
+def test_evaluate_report_may_not_touch_the_truth_or_the_maps(work, capsys):
+    out = _fake_output(work / "O")
+    truth = work / "S" / "truth"
+    before = digest(work)
+    refused(capsys, truth, "evaluate", out, truth, "--report", truth, "-q")
+    refused(capsys, truth, "evaluate", out, truth, "--report", truth / "sub", "-q")
+    refused(capsys, out, "evaluate", out, truth, "--report", out, "-q")
+    refused(capsys, work / "notes.txt", "evaluate", out, truth, "--report", work / "notes.txt", "-q")
+    assert digest(work) == before
+
+
+def test_paper_and_bench_outputs_are_checked_before_any_work(work, no_work, capsys, monkeypatch):
+    monkeypatch.setattr("acquisition.paper.run_paper", lambda *a, **k: pytest.fail("work started"))
+    (work / "d.json").mkdir()
+    refused(capsys, work / "d.json", "paper", "--json", work / "d.json", "-q")
+    refused(capsys, work / "notes.txt", "paper", "--markdown", work / "notes.txt" / "t.md", "-q")
+    monkeypatch.setattr("kernels.runtime.init", lambda *a, **k: pytest.fail("work started"))
+    refused(capsys, work / "d.json", "bench", "--quick", "--json", work / "d.json", "-q")
+    mine = work / "mine"
+    mine.mkdir()
+    (mine / "data.csv").write_text("1\n")
+    before = digest(work)
+    refused(capsys, mine, "bench", "--quick", "--end-to-end", "--scan-dir", mine, "-q")
+    assert digest(work) == before
