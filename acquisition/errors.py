@@ -10,11 +10,17 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-__all__ = ["ReliefscanError", "ScanFormatError", "ImageFileError"]
+__all__ = ["ReliefscanError", "InputValueError", "ScanFormatError", "ImageFileError"]
 
 
 class ReliefscanError(Exception):
     """Base class of the errors a user can cause; ``str()`` is a one-line summary."""
+
+
+class InputValueError(ReliefscanError, ValueError):
+    """Bad input found where the Python API has always raised ``ValueError`` (an option's
+    value, a map of the wrong size): still a ``ValueError`` for callers, and a user error
+    (exit status 2) on the command line, unlike a ``ValueError`` from inside the code."""
 
 
 class ScanFormatError(ReliefscanError):

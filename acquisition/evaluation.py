@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputValueError
 from .imageio import read_image
 from .outputs import Maps, decode_normals, read_maps
 
@@ -38,7 +39,7 @@ HISTOGRAM_PHOTOMETRIC_FILE = "normal_error_histogram_photometric.png"
 REPORT_FILE = "evaluation.json"
 
 
-class EvaluationError(ValueError):
+class EvaluationError(InputValueError):
     """A truth or reconstruction that cannot be compared (missing file, wrong shape)."""
 
 

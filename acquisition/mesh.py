@@ -52,6 +52,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputValueError
 from .imageio import atomic_write
 
 __all__ = [
@@ -123,7 +124,7 @@ def height_to_mesh(height: np.ndarray, pixel_pitch_mm: float, *, colors: np.ndar
     """
     h = np.asarray(height, dtype=np.float32)
     if h.ndim != 2 or min(h.shape) < 2:
-        raise ValueError(f"height must be (H, W) with H, W >= 2, got shape {h.shape}")
+        raise InputValueError(f"height must be (H, W) with H, W >= 2, got shape {h.shape}")
     if not pixel_pitch_mm > 0:
         raise ValueError(f"pixel_pitch_mm must be > 0, got {pixel_pitch_mm}")
     step = int(step)
@@ -150,7 +151,7 @@ def height_to_mesh(height: np.ndarray, pixel_pitch_mm: float, *, colors: np.ndar
     h_sub = h[keep]
     n_vert = int(sub.sum())
     if n_vert > np.iinfo(np.int32).max:
-        raise ValueError(f"{n_vert} vertices do not fit 32-bit indices; use a larger step")
+        raise InputValueError(f"{n_vert} vertices do not fit 32-bit indices; use a larger step")
 
     # vertex index of each kept pixel, -1 in holes
     index = np.full(sub.shape, -1, dtype=np.int64)
@@ -299,7 +300,7 @@ def read_ply_comments(path: str | os.PathLike) -> list[str]:
         while b"end_header" not in head:
             chunk = f.read(4096)
             if not chunk:
-                raise ValueError(f"{path}: no end_header in the PLY header")
+                raise InputValueError(f"{path}: no end_header in the PLY header")
             head += chunk
     text = head.split(b"end_header", 1)[0].decode("ascii", errors="replace")
     return [line[len("comment "):] for line in text.splitlines() if line.startswith("comment ")]
@@ -337,7 +338,7 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, comments: Sequence[str] =
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
-        raise ValueError(f"unsupported mesh file type {path.suffix!r}; expected one of "
+        raise InputValueError(f"unsupported mesh file type {path.suffix!r}; expected one of "
                          f"{', '.join(MESH_SUFFIXES)}")
     if suffix == ".ply":
         return write_ply(path, mesh, comments=comments, metadata=metadata, fsync=fsync)

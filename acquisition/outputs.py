@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import InputValueError
 from .imageio import read_image, write_json_atomic, write_png, write_tiff_float32
 
 NORMALS_FILE = "normals.png"
@@ -50,7 +51,7 @@ def encode_normals(normals: np.ndarray, valid: np.ndarray | None = None) -> np.n
 def decode_normals(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """uint16 RGB normal image → ((H, W, 3) float32 unit normals, (H, W) valid)."""
     if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint16:
-        raise ValueError(f"a normal map must be 16-bit RGB, got {img.dtype} {img.shape}")
+        raise InputValueError(f"a normal map must be 16-bit RGB, got {img.dtype} {img.shape}")
     valid = np.any(img != 0, axis=-1)
     n = img.astype(np.float32) / 65535.0 * 2.0 - 1.0
     norm = np.linalg.norm(n, axis=-1, keepdims=True)

@@ -40,6 +40,8 @@ from typing import Callable
 
 import numpy as np
 
+from acquisition.errors import InputValueError
+
 EXIT_OK, EXIT_INPUT = 0, 2
 
 DESCRIPTION = ("Benchmark every compute kernel (Lambertian solve, Ward fit and normal search, "
@@ -84,18 +86,18 @@ def parse_sizes(text: str) -> list:
             try:
                 rows, cols = (int(v) for v in item.lower().split("x"))
             except ValueError:
-                raise ValueError(f"--sizes: {item!r} is not ROWSxCOLS") from None
+                raise InputValueError(f"--sizes: {item!r} is not ROWSxCOLS") from None
             if rows < 8 or cols < 8:
-                raise ValueError(f"--sizes: {item!r} is smaller than 8 x 8")
+                raise InputValueError(f"--sizes: {item!r} is smaller than 8 x 8")
             sizes.append((f"{rows}x{cols}", rows, cols))
             continue
         try:
             mpx = float(item)
         except ValueError:
-            raise ValueError(f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS") \
+            raise InputValueError(f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS") \
                 from None
         if not (math.isfinite(mpx) and mpx > 0):
-            raise ValueError(f"--sizes: {item!r} must be a positive number of Mpx")
+            raise InputValueError(f"--sizes: {item!r} must be a positive number of Mpx")
         named = next((k for k in NAMED_SIZES if abs(float(k) - mpx) < 1e-9), None)
         if named is not None:
             sizes.append((named, *NAMED_SIZES[named]))
@@ -104,7 +106,7 @@ def parse_sizes(text: str) -> list:
         rows = max(16, 8 * round(cols * 3 / 4 / 8))
         sizes.append((f"{mpx:g}", rows, cols))
     if not sizes:
-        raise ValueError("--sizes: no size given")
+        raise InputValueError("--sizes: no size given")
     return sizes
 
 
@@ -921,7 +923,7 @@ def _kernel_list(text):
     names = [t.strip() for t in text.split(",") if t.strip()]
     unknown = [n for n in names if n not in KERNELS]
     if unknown or not names:
-        raise ValueError(f"--kernels: unknown {', '.join(unknown) or '(none given)'}; choose "
+        raise InputValueError(f"--kernels: unknown {', '.join(unknown) or '(none given)'}; choose "
                          f"from {', '.join(KERNELS)}")
     return [n for n in KERNELS if n in names]      # the suite's order
 
@@ -950,8 +952,7 @@ def cmd_bench(args) -> int:
     numpy_repeats = (args.numpy_repeats if args.numpy_repeats is not None
                      else (1 if quick else 3))
     if repeats < 1 or numpy_repeats < 1:
-        from acquisition.errors import ReliefscanError
-        raise ReliefscanError("--repeats and --numpy-repeats must be >= 1")
+        raise InputValueError("--repeats and --numpy-repeats must be >= 1")
     _check_outputs(args)  # before any work
     log = _Log(getattr(args, "quiet", False))
     info = runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None),
@@ -1010,6 +1011,16 @@ def cmd_bench(args) -> int:
 # Command line
 # ----------------------------------------------------------------------------------------------
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
 def register(subparsers, common_parent=None):
     """Add the ``bench`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
     parents = [common_parent] if common_parent is not None else []
@@ -1036,7 +1047,7 @@ def register(subparsers, common_parent=None):
     b.add_argument("--scan-dir", type=Path, default=None,
                    help="where --end-to-end caches its 5 Mpx benchmark scan (default "
                         "~/.cache/reliefscan/bench-scan-v1; rendering it takes ~30 min once)")
-    b.add_argument("--e2e-repeats", type=int, default=1,
+    b.add_argument("--e2e-repeats", type=_positive_int, default=1,
                    help="timed end-to-end runs, each a fresh process (default 1)")
     b.add_argument("--calibration-file", action="store_true",
                    help="--end-to-end also times reconstruct --calibration with saved rig maps "
@@ -1065,21 +1076,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """``python -m scripts.bench [bench] [options]`` (exit 0, 2 on bad input)."""
+    """``python -m scripts.bench [bench] [options]`` (exit 0, 2 on bad input, 1 internal error)."""
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] != ["bench"] and argv[:1] not in (["-h"], ["--help"]):
         argv = ["bench", *argv]
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (ValueError, RuntimeError, ImportError) as exc:
-        if args.debug:
-            raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"reliefscan: error: {msg}", file=sys.stderr)
-        return EXIT_INPUT
+    from scripts.cli import run_command
+    return run_command(args)  # the exit-status contract of reliefscan (0, 2, 1, 130)
 
 
 if __name__ == "__main__":

@@ -112,6 +112,30 @@ def _recording_args(p: argparse.ArgumentParser, spawn: bool = True) -> None:
                        help="stream the same recording to a spawned Rerun viewer (best effort)")
 
 
+def _number(kind, *, low=None, high=None, low_open=False, what="a number"):
+    """An argparse type: a finite number of ``kind`` within [low, high] (low excluded with
+    ``low_open``), refused with the usage message (exit 2) otherwise."""
+    import math
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not math.isfinite(v) or (low is not None and (v < low or (low_open and v == low))) \
+                or (high is not None and v > high):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return v
+    return parse
+
+
+POSITIVE = _number(float, low=0.0, low_open=True, what="a number > 0")
+NON_NEGATIVE = _number(float, low=0.0, what="a number >= 0")
+FRACTION = _number(float, low=0.0, high=1.0, what="a number in [0, 1]")
+FINITE = _number(float, what="a finite number")
+POSITIVE_INT = _number(int, low=1, what="an integer >= 1")
+
+
 def _float_list(text: str) -> list[float]:
     return [float(v) for v in text.split(",") if v.strip()]
 
@@ -467,12 +491,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "rig, and its ground truth in SCAN/truth.")
     s.add_argument("target", choices=["mouseball", "ballbearing", "flat", "tablet"])
     s.add_argument("scan", type=Path, help="output scan folder")
-    s.add_argument("--pitch", type=float, default=None,
+    s.add_argument("--pitch", type=POSITIVE, default=None,
                    help="pixel pitch on the object in mm (default 0.0268; coarser renders faster)")
-    s.add_argument("--azimuths", type=int, default=None, help="number of azimuths (default 12)")
-    s.add_argument("--gamma", type=float, default=None,
+    s.add_argument("--azimuths", type=_number(int, low=3, what="an integer >= 3"), default=None, help="number of azimuths (default 12)")
+    s.add_argument("--gamma", type=POSITIVE, default=None,
                    help="camera response gamma (recorded in the manifest; default linear)")
-    s.add_argument("--noise", type=float, default=None,
+    s.add_argument("--noise", type=NON_NEGATIVE, default=None,
                    help="Gaussian noise σ as a fraction of full scale (default 0.005)")
     s.add_argument("--no-fringes", action="store_true", help="skip structured-light frames")
     s.add_argument("--no-color", action="store_true", help="skip red/green/blue frames")
@@ -482,7 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera frame in pixels (default: the target with a 2 mm margin)")
     s.add_argument("--tablet-size", type=_size_arg, default=None, metavar="WxH",
                    help="tablet width x height in mm (default 24x16)")
-    s.add_argument("--periods", type=int, default=None,
+    s.add_argument("--periods", type=_number(int, low=1, high=12, what="an integer 1-12"), default=None,
                    help="number of doubled fringe periods (default: enough for the target's depth)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing scan folder")
     s.set_defaults(func=cmd_simulate)
@@ -492,9 +516,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "normals.png, albedo.png, mask.png and result.json into OUT.")
     r.add_argument("scan", type=Path, help="scan folder (with scan.json)")
     r.add_argument("out", type=Path, help="output folder (must be empty or absent)")
-    r.add_argument("--shadow-fraction", type=float, default=0.1,
+    r.add_argument("--shadow-fraction", type=FRACTION, default=0.1,
                    help="drop observations below this fraction of the pixel's brightest (default 0.1)")
-    r.add_argument("--flatfield-sigma", type=float, default=2.0,
+    r.add_argument("--flatfield-sigma", type=NON_NEGATIVE, default=2.0,
                    help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
     _photometric_args(r)
     r.add_argument("--fusion", choices=["paper", "sor"], default="paper",
@@ -527,7 +551,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "Writes the same layout as reconstruct.")
     ph.add_argument("photos", type=Path, help="DiLiGenT folder, folder with one .lp file, or a .lp file")
     ph.add_argument("out", type=Path, help="output folder (must be empty or absent)")
-    ph.add_argument("--shadow-fraction", type=float, default=0.1,
+    ph.add_argument("--shadow-fraction", type=FRACTION, default=0.1,
                     help="drop observations below this fraction of the pixel's brightest (default 0.1)")
     _photometric_args(ph)
     ph.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
@@ -539,13 +563,13 @@ def build_parser() -> argparse.ArgumentParser:
                                     "directional light with cast shadows: the view the paper compares "
                                     "with a photograph (Fig. 11).")
     rd.add_argument("out", type=Path, help="reconstruction output folder (with height.tif)")
-    rd.add_argument("--azimuth", type=float, default=0.0,
+    rd.add_argument("--azimuth", type=FINITE, default=0.0,
                     help="light azimuth in degrees from image right toward image up (default 0)")
-    rd.add_argument("--elevation", type=float, default=45.0,
+    rd.add_argument("--elevation", type=FINITE, default=45.0,
                     help="light elevation above the horizontal in degrees (default 45)")
     rd.add_argument("--raking", action="store_true",
                     help="raking-light preset: elevation 12° (wedges throw long shadows)")
-    rd.add_argument("--ambient", type=float, default=0.1, help="ambient fraction (default 0.1)")
+    rd.add_argument("--ambient", type=FRACTION, default=0.1, help="ambient fraction (default 0.1)")
     rd.add_argument("--no-shadows", action="store_true", help="no cast shadows")
     rd.add_argument("--png16", action="store_true", help="16-bit linear PNG instead of 8-bit sRGB")
     rd.add_argument("-o", "--output", type=Path, default=None,
@@ -558,7 +582,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "header comments), .obj, .glb or .stl.")
     ex.add_argument("out", type=Path, help="reconstruction output folder (with height.tif)")
     ex.add_argument("mesh", type=Path, help="mesh file to write (.ply, .obj, .glb, .stl)")
-    ex.add_argument("--step", type=int, default=1, help="decimation: every k-th row/column (default 1)")
+    ex.add_argument("--step", type=POSITIVE_INT, default=1, help="decimation: every k-th row/column (default 1)")
     ex.set_defaults(func=cmd_export)
 
     v = sub.add_parser("validate", parents=[common], help="check a scan folder",
@@ -594,7 +618,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "paper's pitch).")
     pa.add_argument("--targets", default=",".join(("mouseball", "ballbearing", "flat", "tablet")),
                     help="comma-separated subset of mouseball,ballbearing,flat,tablet (default all)")
-    pa.add_argument("--pitch", type=float, default=0.0268,
+    pa.add_argument("--pitch", type=POSITIVE, default=0.0268,
                     help="pixel pitch in mm (default the paper's 0.0268; coarser is faster, and the "
                          "table says it is not the paper's rig)")
     pa.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
@@ -611,30 +635,57 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    from acquisition import safety
+PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
+               FileExistsError)
+"""OS errors about a path the user gave: bad input (exit 2), reported with the path."""
+
+
+def error_message(exc: BaseException) -> str:
+    """The one-line reason of a bad-input error (an OS error with its path)."""
+    if isinstance(exc, OSError) and exc.filename is not None:
+        where = os.fsdecode(exc.filename)
+        if exc.filename2 is not None:
+            where = f"{where} -> {os.fsdecode(exc.filename2)}"
+        return f"{where}: {exc.strerror or type(exc).__name__}"
+    text = str(exc)
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def run_command(args) -> int:
+    """Run ``args.func(args)`` with reliefscan's exit-status contract.
+
+    0 success; 2 bad input or usage: a :class:`~acquisition.errors.ReliefscanError` (every
+    error a user can cause derives from it) or an OS error about a path (missing, not a
+    folder, a folder, permission denied), printed as one line naming the file or field;
+    1 anything else, an internal error (a bug: please report it), printed with its type and
+    "rerun with --debug"; 130 Ctrl-C.  ``--debug`` re-raises with the traceback.
+    """
     from acquisition.errors import ReliefscanError
-    safety.set_command(sys.argv[1:] if argv is None else argv)
     try:
         return args.func(args)
     except KeyboardInterrupt:
         print("reliefscan: interrupted", file=sys.stderr)
         return 130
-    except (ReliefscanError, FileNotFoundError, NotADirectoryError, PermissionError,
-            ValueError, RuntimeError) as exc:
-        if args.debug:
+    except (ReliefscanError, *PATH_ERRORS) as exc:
+        if getattr(args, "debug", False):
             raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"reliefscan: error: {msg}", file=sys.stderr)
+        print(f"reliefscan: error: {error_message(exc)}", file=sys.stderr)
         return EXIT_INPUT
-    except Exception as exc:  # pragma: no cover - unexpected
-        if args.debug:
+    except Exception as exc:  # noqa: BLE001 - every other exception is ours
+        if getattr(args, "debug", False):
             raise
-        print(f"reliefscan: internal error: {type(exc).__name__}: {exc} (rerun with --debug)",
-              file=sys.stderr)
+        text = " ".join(str(exc).split())
+        print(f"reliefscan: internal error: {type(exc).__name__}: {text[:500]} (rerun with "
+              "--debug for the traceback, and please report it)", file=sys.stderr)
         return EXIT_INTERNAL
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from acquisition import safety
+    safety.set_command(sys.argv[1:] if argv is None else argv)
+    return run_command(args)
 
 
 if __name__ == "__main__":

@@ -154,18 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] != "scan":
         argv = ["scan", *argv] if argv[:1] not in (["-h"], ["--help"]) else argv
     args = build_parser().parse_args(argv)
-    from acquisition.errors import ReliefscanError
-
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
-    except (ReliefscanError, FileNotFoundError, PermissionError, ValueError) as exc:
-        if args.debug:
-            raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"reliefscan: error: {msg}", file=sys.stderr)
-        return EXIT_INPUT
+    from acquisition import safety
+    from scripts.cli import run_command
+    safety.set_command(argv)
+    return run_command(args)  # the exit-status contract of reliefscan (0, 2, 1, 130)
 
 
 if __name__ == "__main__":

@@ -444,3 +444,47 @@ def test_paper_and_bench_outputs_are_checked_before_any_work(work, no_work, caps
     before = digest(work)
     refused(capsys, mine, "bench", "--quick", "--end-to-end", "--scan-dir", mine, "-q")
     assert digest(work) == before
+
+
+# ---------------------------------------------------------------------------- 6. exit statuses
+
+@pytest.mark.parametrize("exc", [ValueError("x must be > 0"), RuntimeError("kernel failed"),
+                                 KeyError("k"), ZeroDivisionError("float division by zero")])
+def test_an_exception_from_inside_the_code_is_an_internal_error(work, capsys, monkeypatch, exc):
+    """README: 1 = internal error.  A ValueError/RuntimeError from our own code is a bug, not
+    bad input (today these exit 2, "bad input")."""
+    def boom(*a, **k):
+        raise exc
+    monkeypatch.setattr("acquisition.scanformat.load_scan", boom)
+    rc, err = run(capsys, "validate", work / "S")
+    assert rc == 1, err
+    assert err.startswith("reliefscan: internal error: " + type(exc).__name__), err
+    assert "--debug" in err and err.count("\n") == 1
+
+
+def test_a_missing_path_from_the_os_is_bad_input_naming_the_path(work, capsys, monkeypatch):
+    def gone(*a, **k):
+        raise FileNotFoundError(2, "No such file or directory", str(work / "gone.png"))
+    monkeypatch.setattr("acquisition.scanformat.load_scan", gone)
+    refused(capsys, work / "gone.png", "validate", work / "S")
+
+
+@pytest.mark.parametrize("argv, field", [
+    (["simulate", "flat", "{w}/x", "--pitch", "0"], "--pitch"),
+    (["simulate", "flat", "{w}/x", "--azimuths", "0"], "--azimuths"),
+    (["simulate", "flat", "{w}/x", "--pitch", "-1"], "--pitch"),
+    (["reconstruct", "{w}/S", "{w}/o", "--shadow-fraction", "2"], "--shadow-fraction"),
+    (["reconstruct", "{w}/S", "{w}/o", "--flatfield-sigma", "nan"], "--flatfield-sigma"),
+    (["render", "{w}/S", "--ambient", "5"], "--ambient"),
+    (["render", "{w}/S", "--azimuth", "inf"], "--azimuth"),
+    (["export", "{w}/S", "{w}/m.ply", "--step", "0"], "--step"),
+])
+def test_option_values_out_of_range_are_usage_errors(work, no_work, capsys, argv, field):
+    """Refused by the parser (exit 2, naming the option), not by a ZeroDivisionError or a
+    ValueError deep inside (exit 1 today for --pitch 0 and --azimuths 0)."""
+    before = digest(work)
+    with pytest.raises(SystemExit) as e:
+        main([a.format(w=work) for a in argv])
+    assert e.value.code == 2
+    assert field in capsys.readouterr().err
+    assert digest(work) == before and not (work / "x").exists()
