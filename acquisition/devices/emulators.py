@@ -167,13 +167,20 @@ class ZaberEmulator(PtyEmulator):
         Duration of every move and of homing.
     require_home : bool
         Report warning WR (no reference position) until homed.
+    reply_ids : {"always", "never", "not_on_rejection"}
+        Whether replies echo the command's message id: always (the protocol), never
+        (firmware that ignores ids), or not in RJ replies (seen on real devices).
     """
 
     _CMD = re.compile(r"^/(\d+)(?: (\d+))?(?: (\d{1,2}))?(?: ([a-z][a-z .0-9-]*?))?"
                       r"(?::([0-9A-Fa-f]{2}))?$")
 
-    def __init__(self, device: int = 1, move_s: float = 0.05, require_home: bool = False):
+    def __init__(self, device: int = 1, move_s: float = 0.05, require_home: bool = False,
+                 reply_ids: str = "always"):
         super().__init__(move_s)
+        if reply_ids not in ("always", "never", "not_on_rejection"):
+            raise ValueError(f"reply_ids {reply_ids!r}")
+        self.reply_ids = reply_ids
         self.device = int(device)
         self.motion = _Motion()
         self.homed = not require_home
@@ -191,6 +198,8 @@ class ZaberEmulator(PtyEmulator):
     def _reply(self, axis: int, mid: str | None, ok: bool, data: str) -> None:
         busy = self.never_idle or self.motion.moving()
         warn = "--" if self.homed else "WR"
+        if self.reply_ids == "never" or (self.reply_ids == "not_on_rejection" and not ok):
+            mid = None
         head = f"@{self.device:02d} {axis}" + (f" {mid}" if mid is not None else "")
         self.send(f"{head} {'OK' if ok else 'RJ'} {'BUSY' if busy else 'IDLE'} {warn} {data}\r\n")
 

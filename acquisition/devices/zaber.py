@@ -24,7 +24,12 @@ stalled, FD driver disabled, FQ encoder error, FT excessive twist, …), ``W…`
 warnings (WR/WH no reference position, WL unexpected limit, …), ``N…`` notices.
 Info (``#…``) and alert (``!…``) lines are skipped.  The optional message id
 (0–99) pairs a reply with its command, so a late reply to a command that timed
-out is recognized and dropped.  The optional checksum is the LRC: the two's
+out is recognized and dropped.  A device that answers without the id (firmware
+that ignores ids, or that leaves them out of a rejection: ``@01 1 RJ IDLE --
+BADCOMMAND``) is still heard: a reply from the right device and axis (or axis 0,
+the device itself) without an id is taken as the command's answer, and the
+driver then stops sending ids (``ids_ignored``).  A rejection is reported with
+the device's reason word and its reply line verbatim.  The optional checksum is the LRC: the two's
 complement of the byte sum of the text between the ``/`` or ``@`` and the
 ``:``, in two upper-case hex digits; replies that carry one are checked.
 
@@ -167,6 +172,8 @@ class _ZaberAxis:
         if tolerance is not None:
             self.tolerance = float(tolerance)
         self._next_id = 0
+        self.ids_ignored = False
+        """True once the device answered without a message id (ids are no longer sent)."""
         self._opened = False
         self.last_reply: ZaberReply | None = None
 
@@ -228,16 +235,25 @@ class _ZaberAxis:
                 if reply is None:
                     raise self._error(DeviceProtocolError, "garbled reply (not a Zaber ASCII "
                                       "reply, or a bad checksum)", line, text)
-                if (reply.device, reply.axis) != (self.device, self.axis) or \
-                        (mid is not None and reply.message_id != mid):
-                    continue  # another device's reply, or a late reply to an earlier command
+                if reply.device != self.device or reply.axis not in (self.axis, 0):
+                    continue  # another device's (or axis') reply
+                if mid is not None and reply.message_id is None:
+                    # the device does not echo ids (at least not in this reply): this is the
+                    # answer to what was just sent (stale input was discarded before sending);
+                    # stop sending ids, which it does not use to pair replies anyway
+                    self.ids_ignored = True
+                    self.message_ids = False
+                    break
+                if mid is not None and reply.message_id != mid:
+                    continue  # a late reply to an earlier command
                 break
         self.last_reply = reply
         if not reply.ok:
-            why = REJECTIONS.get(reply.data, "")
-            exc = self._error(DeviceError, f"command rejected ({reply.data}"
-                              + (f": {why})" if why else ")"), line, reply)
-            exc.rejection = reply.data
+            word = reply.data.split()[0] if reply.data.split() else "(no reason given)"
+            why = REJECTIONS.get(word, "")
+            exc = self._error(DeviceError, f"command rejected: the device replied RJ {reply.data}"
+                              + (f" ({why})" if why else ""), line, reply)
+            exc.rejection = word
             raise exc
         if reply.warning and reply.warning in FAULTS:
             raise self._error(DeviceError, f"fault {reply.warning} "
