@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import io
 import json
+import logging
 import os
 import secrets
 import struct
@@ -28,6 +29,10 @@ import numpy as np
 
 from .errors import ImageFileError
 
+# tifffile logs what it finds wrong in a damaged file (and then raises, which is reported as
+# one ImageFileError); without a handler, Python would print those records on stderr
+logging.getLogger("tifffile").addHandler(logging.NullHandler())
+
 __all__ = [
     "ImageHeader", "image_kind", "read_header", "read_image", "write_png", "write_tiff",
     "write_tiff_float32", "atomic_write", "write_bytes_atomic", "write_json_atomic",
@@ -35,6 +40,13 @@ __all__ = [
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TIFF_SIGNATURES = (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")  # classic and BigTIFF
+JPEG_SIGNATURE = b"\xff\xd8\xff"
+
+MAX_IMAGE_PIXELS = 1 << 30
+"""Most pixels an image may have (OpenCV's decoder limit, ``CV_IO_MAX_IMAGE_PIXELS``): a
+header claiming more is refused before anything is allocated."""
+MAX_IMAGE_SIDE = 1 << 20
+"""Most rows or columns an image may have (OpenCV's ``CV_IO_MAX_IMAGE_WIDTH``)."""
 
 # PNG color type -> (name, channels of the decoded image)
 _PNG_COLOR = {0: ("gray", 1), 2: ("rgb", 3), 3: ("palette", 3), 4: ("gray+alpha", 2),
@@ -73,12 +85,82 @@ class ImageHeader:
 
 
 def image_kind(signature: bytes) -> str | None:
-    """``"png"``, ``"tiff"`` or None, from a file's first 8 bytes."""
+    """``"png"``, ``"tiff"``, ``"jpeg"`` or None, from a file's first 8 bytes."""
     if signature.startswith(PNG_SIGNATURE):
         return "png"
     if signature[:4] in TIFF_SIGNATURES:
         return "tiff"
+    if signature.startswith(JPEG_SIGNATURE):
+        return "jpeg"
     return None
+
+
+def size_problem(width: int, height: int) -> str | None:
+    """Why an image of ``width`` x ``height`` pixels cannot be decoded, or None."""
+    if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE or width * height > MAX_IMAGE_PIXELS:
+        return (f"{width} x {height} pixels ({width * height / 1e6:.0f} Mpx) exceeds the "
+                f"{MAX_IMAGE_PIXELS / 1e6:.0f} Mpx (and {MAX_IMAGE_SIDE} pixels a side) an "
+                "image may have")
+    return None
+
+
+def check_png_chunks(path: Path, data: bytes) -> tuple[int, int]:
+    """Walk a PNG's chunks in memory: IHDR first, every length inside the file, every CRC
+    right, at least one IDAT, IEND last.  Returns (width, height) from IHDR.
+
+    libpng checks the same while decoding, but reports a failure by printing to the
+    process's standard error ("libpng error: IDAT: CRC error") before OpenCV returns
+    None; checked here first, a damaged file gets one error naming it and what is wrong,
+    and nothing is printed.  ``zlib.crc32`` releases the GIL, so this runs in parallel on
+    the frame reader threads (about 7 ms for a 10 MB frame).
+    """
+    view = memoryview(data)
+    n = len(data)
+    pos = len(PNG_SIGNATURE)
+    size = None
+    seen_idat = False
+    first = True
+    while True:
+        if pos + 8 > n:
+            raise ImageFileError(path, f"truncated PNG: the file ends at byte {n} inside a "
+                                       "chunk header (no IEND chunk)")
+        length, ctype = struct.unpack_from(">I4s", data, pos)
+        end = pos + 12 + length
+        name = ctype.decode("latin-1")
+        if not ctype.isalpha():
+            raise ImageFileError(path, f"corrupt PNG: invalid chunk type {ctype!r} at byte {pos}")
+        if end > n:
+            raise ImageFileError(path, f"truncated PNG: chunk {name} at byte {pos} needs "
+                                       f"{length} bytes, the file ends at byte {n}")
+        (crc,) = struct.unpack_from(">I", data, pos + 8 + length)
+        if zlib.crc32(view[pos + 4:pos + 8 + length]) & 0xFFFFFFFF != crc:
+            raise ImageFileError(path, f"corrupt PNG: chunk {name} at byte {pos} fails its "
+                                       "CRC check (the file is damaged)")
+        if first:
+            if ctype != b"IHDR" or length != 13:
+                raise ImageFileError(path, "corrupt PNG (first chunk is not a 13-byte IHDR)")
+            size = struct.unpack_from(">II", data, pos + 8)
+            first = False
+        elif ctype == b"IDAT":
+            seen_idat = True
+        elif ctype == b"IEND":
+            if not seen_idat:
+                raise ImageFileError(path, "corrupt PNG: no IDAT (image data) chunk")
+            return size
+        pos = end
+
+
+def _imdecode(path: Path, data: bytes, what: str) -> np.ndarray:
+    import cv2
+
+    try:
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as exc:  # OpenCV's size and format assertions
+        msg = " ".join(str(exc).split())
+        raise ImageFileError(path, f"cannot decode {what} ({msg.split('error: ')[-1]})") from None
+    if image is None:
+        raise ImageFileError(path, f"cannot decode {what} (truncated or corrupt file)")
+    return image
 
 
 def _one_line(exc: BaseException) -> str:
@@ -127,6 +209,8 @@ def read_header(path: str | os.PathLike) -> ImageHeader:
         return _png_header(path, head)
     if kind == "tiff":
         return _tiff_header(path)
+    if kind == "jpeg":
+        raise ImageFileError(path, "a JPEG file; a scan's frames must be lossless (PNG or TIFF)")
     raise ImageFileError(path, "not a PNG or TIFF file (unrecognized signature)")
 
 
@@ -174,13 +258,52 @@ def _tiff_header(path: Path) -> ImageHeader:
         raise ImageFileError(path, f"corrupt TIFF header ({_one_line(exc)})") from None
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
+def jpeg_size(path: Path, data: bytes) -> tuple[int, int]:
+    """(width, height) from a JPEG's start-of-frame marker, without decoding."""
+    pos, n = 2, len(data)
+    while pos + 4 <= n:
+        if data[pos] != 0xFF:
+            raise ImageFileError(path, f"corrupt JPEG (no marker at byte {pos})")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        (length,) = struct.unpack_from(">H", data, pos + 2)
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if pos + 9 > n:
+                break
+            height, width = struct.unpack_from(">HH", data, pos + 5)
+            return width, height
+        pos += 2 + length
+    raise ImageFileError(path, "truncated or corrupt JPEG (no frame header)")
+
+
+def image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """(width, height) of a PNG, TIFF or JPEG file from its header (nothing decoded)."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(1 << 16)
+    except OSError as exc:
+        raise _open_error(path, exc) from None
+    if image_kind(head[:8]) == "jpeg":
+        return jpeg_size(path, head)
+    h = read_header(path)
+    return h.width, h.height
+
+
+def read_image(path: str | os.PathLike, *, allow_jpeg: bool = False) -> np.ndarray:
     """Decode a PNG or TIFF image completely.
 
     Parameters
     ----------
     path : path
         The image file; its kind is taken from its signature, not its name.
+    allow_jpeg : bool
+        Also decode (8-bit, lossy) JPEG files: photographs, never a scan's frames.
 
     Returns
     -------
@@ -194,7 +317,10 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     Raises
     ------
     ImageFileError
-        Missing file, unknown signature, truncated or corrupt data.
+        Missing file, unknown signature, truncated or corrupt data, or more pixels than
+        :data:`MAX_IMAGE_PIXELS` (refused from the header, before anything is allocated).
+        Nothing is printed: a damaged PNG is found by :func:`check_png_chunks` before
+        libpng (which would print its own error line) sees it.
     """
     path = Path(path)
     try:
@@ -202,12 +328,15 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     except OSError as exc:
         raise _open_error(path, exc) from None
     kind = image_kind(data[:8])
-    if kind == "png":
+    if kind == "png" or (kind == "jpeg" and allow_jpeg):
         import cv2
 
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if image is None:
-            raise ImageFileError(path, "cannot decode PNG (truncated or corrupt file)")
+        if kind == "png":
+            size = check_png_chunks(path, data)
+            problem = size_problem(*size)
+            if problem:
+                raise ImageFileError(path, problem)
+        image = _imdecode(path, data, kind.upper())
         if image.ndim == 3 and image.shape[2] == 3:
             image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
         elif image.ndim == 3 and image.shape[2] == 4:
@@ -215,7 +344,17 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         return np.ascontiguousarray(image)
     if kind == "tiff":
         return _read_tiff(path, data)
-    raise ImageFileError(path, "not a PNG or TIFF file (unrecognized signature)")
+    if kind == "jpeg":
+        raise ImageFileError(path, "a JPEG file; expected a lossless PNG or TIFF")
+    raise ImageFileError(path, "not a PNG or TIFF file (unrecognized signature)"
+                               + (" nor JPEG" if allow_jpeg else ""))
+
+
+def _tiff_width_height(shape) -> tuple[int, int]:
+    """(width, height) of a TIFF page or series shape (the two largest axes; planes and
+    samples are few), without decoding anything."""
+    dims = sorted((int(d) for d in shape), reverse=True)[:2] + [1, 1]
+    return dims[1], dims[0]
 
 
 def _read_tiff(path: Path, data: bytes) -> np.ndarray:
@@ -223,6 +362,10 @@ def _read_tiff(path: Path, data: bytes) -> np.ndarray:
 
     try:
         with tifffile.TiffFile(io.BytesIO(data)) as tf:
+            shape = tf.series[0].shape if len(tf.pages) > 1 else tf.pages[0].shape
+            problem = size_problem(*_tiff_width_height(shape))
+            if problem:
+                raise ImageFileError(path, problem)
             if len(tf.pages) == 1:
                 page = tf.pages[0]
                 image = page.asarray()

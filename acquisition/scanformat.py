@@ -36,7 +36,8 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from .errors import ImageFileError, ScanFormatError
-from .imageio import read_header, read_image, write_json_atomic, write_png, write_tiff
+from .imageio import (read_header, read_image, size_problem, write_json_atomic, write_png,
+                      write_tiff)
 
 __all__ = [
     "FORMAT", "FORMAT_VERSION", "MANIFEST_NAME", "PARTIAL_NAME", "ROLES", "PER_AZIMUTH_ROLES",
@@ -638,6 +639,11 @@ def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _
     size = None
     if all(k in g and _clean(bad, ("geometry", k)) for k in ("image_width", "image_height")):
         size = (int(g["image_width"]), int(g["image_height"]))
+        too_big = size_problem(*size)
+        if too_big:  # refused here, before a frame is decoded or an array allocated
+            problems.append(f"geometry.image_width x geometry.image_height: {too_big}")
+            bad.add(("geometry",))
+            size = None
     if azimuths is not None and size is not None and _clean(bad, ("geometry",)):
         out.geometry = Geometry(pixel_pitch_mm=g["pixel_pitch_mm"], height=size[1],
                                 width=size[0], polar_angle_deg=g["polar_angle_deg"],

@@ -198,10 +198,12 @@ def test_truncated_png_is_found_at_read_and_verify(scan_dir):
     with pytest.raises(ScanFormatError) as info:
         scan.read(scan.frames[i])
     assert m["frames"][i]["file"] in str(info.value)
-    assert info.value.problems == [f"{_label(m, i)}: cannot decode PNG (truncated or corrupt file)"]
+    # found by the chunk walk before libpng sees the file (which would print to stderr)
+    expected = f"{_label(m, i)}: truncated PNG: chunk IDAT at byte 33 needs "
+    assert len(info.value.problems) == 1 and info.value.problems[0].startswith(expected)
     with pytest.raises(ScanFormatError) as info:
         scan.verify()
-    assert info.value.problems == [f"{_label(m, i)}: cannot decode PNG (truncated or corrupt file)"]
+    assert len(info.value.problems) == 1 and info.value.problems[0].startswith(expected)
     with pytest.raises(ReliefscanError):
         scan.read_normalized(i)
 
