@@ -76,7 +76,7 @@ def height_stats(dev: np.ndarray) -> dict:
 # --- entry point -----------------------------------------------------------------------
 
 def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
-             report_dir: str | Path | None = None) -> dict:
+             report_dir: str | Path | None = None, *, force: bool = False) -> dict:
     """Compare a reconstruction with a truth (see the module docstring for what is measured).
 
     Parameters
@@ -86,11 +86,14 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
     truth : ``SCAN/truth``, the scan folder, or a DiLiGenT object folder
     report_dir : if given, ``evaluation.json`` and the normal-error histogram PNG(s) are
         written there (atomically); their names are in the report's ``files``
+    force : compare even when the reconstruction's result.json says it is of another object
+        than the truth (:func:`check_same_object`); maps of different sizes are never compared
 
     Raises
     ------
     EvaluationError
-        A missing or unreadable truth or reconstruction file, or maps of different sizes.
+        A missing or unreadable truth or reconstruction file, maps of different sizes, or
+        (without ``force``) a truth of another object than the reconstruction's input.
     """
     truth = Path(truth)
     if (truth / "truth").is_dir():
@@ -101,6 +104,7 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
         from .safety import check_output
         check_output(report_dir, report_inputs(reconstruction, truth), partial=False,
                      allow_nonempty=True)
+    check_same_object(reconstruction, truth, force=force)
     if (truth / "Normal_gt.mat").is_file():
         report = evaluate_photos(reconstruction, truth)
         errors = {"": report.pop("_errors")}
@@ -112,6 +116,82 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
     if report_dir is not None:
         report["files"] = _write_report(Path(report_dir), report, errors)
     return report
+
+
+def _same_path(a, b) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_same_object(reconstruction, truth: Path, *, force: bool = False) -> None:
+    """Refuse a truth of another object or size than the one the reconstruction was made from.
+
+    The reconstruction's ``result.json`` records its input: for photographs the photo folder
+    (its name is the object, e.g. DiLiGenT's ``catPNG``) and the image size; for a scan its
+    folder, its metadata ``object`` (a simulated scan: "simulated mouseball") and the image
+    size.  The truth: a DiLiGenT folder (its name, ``Normal_gt.mat``), or ``SCAN/truth``
+    (``result.json`` with the target, ``mask.png`` with the size).  The same real path always
+    matches.  ``force`` skips the object test; a size mismatch is refused anyway.
+    """
+    if isinstance(reconstruction, Maps):
+        result = reconstruction.result or {}
+        rec_name = "the reconstruction"
+    else:
+        rec = Path(reconstruction)
+        if not rec.is_dir() or not (rec / "result.json").is_file():
+            return  # a bare normal map: nothing recorded to compare
+        try:
+            result = json.loads((rec / "result.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return  # read_maps reports an unreadable result.json
+        rec_name = str(rec / "result.json")
+    if not isinstance(result, dict):
+        return
+    photos_truth = (truth / "Normal_gt.mat").is_file()
+    photos, scan = result.get("photos"), result.get("scan")
+    problems = []
+    recorded = photos if isinstance(photos, dict) else scan if isinstance(scan, dict) else {}
+    size = recorded.get("image_size")
+    if photos_truth:
+        if isinstance(scan, dict) and not isinstance(photos, dict):
+            problems.append(f"it was reconstructed from the scan {scan.get('path')}, the truth "
+                            f"{truth} is a photo set")
+        elif isinstance(photos, dict) and photos.get("path"):
+            src = Path(str(photos["path"]))
+            if not _same_path(src, truth) and src.name != truth.name:
+                problems.append(f"it was reconstructed from the photographs in {src} (object "
+                                f"{src.name!r}), the truth is {truth} (object {truth.name!r})")
+    else:
+        truth_result = {}
+        try:
+            truth_result = json.loads((truth / "result.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            pass
+        if isinstance(photos, dict) and not isinstance(scan, dict):
+            problems.append(f"it was reconstructed from the photographs in {photos.get('path')}, "
+                            f"the truth {truth} is a simulated scan's")
+        elif isinstance(scan, dict) and isinstance(truth_result, dict):
+            target = truth_result.get("target")
+            obj = (scan.get("metadata") or {}).get("object")
+            src = scan.get("path")
+            same = src is not None and _same_path(Path(str(src)) / "truth", truth)
+            if not same and target and isinstance(obj, str) and obj.startswith("simulated ") \
+                    and obj != f"simulated {target}":
+                problems.append(f"it was reconstructed from {src} ({obj}), the truth {truth} is "
+                                f"of a simulated {target}")
+    if isinstance(size, (list, tuple)) and len(size) == 2 and (truth / "mask.png").is_file():
+        try:
+            from .imageio import image_size
+            w, h = image_size(truth / "mask.png")
+            if [h, w] != list(size):
+                raise EvaluationError(f"{rec_name}: image size {size[1]} x {size[0]}, but the "
+                                      f"truth {truth} is {w} x {h}: the maps differ in size")
+        except EvaluationError:
+            raise
+        except Exception:  # noqa: BLE001 - the full read reports an unreadable mask
+            pass
+    if problems and not force:
+        raise EvaluationError(f"{rec_name}: {problems[0]}: not the same object (pass --force to "
+                              "compare anyway)")
 
 
 def report_inputs(reconstruction, truth: Path) -> list:

@@ -26,11 +26,12 @@ from kernels.lambertian import lambertian_stereo
 from kernels.color import color_map, encode_color16
 from kernels.phase_shift import carre_step, fringe_mean, fringe_mean_coefficients
 
-from . import __version__, safety
+from . import __version__, preflight, safety
 from .corrections import CorrectionConfig, Corrector, release_freed_memory as _release_freed_memory
 from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
 from .imageio import write_json_atomic, write_png
+from .preflight import ChecksConfig
 from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
                       SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, json_safe, write_height,
@@ -114,6 +115,7 @@ class ReconstructConfig:
     structured: StructuredLightConfig = field(default_factory=StructuredLightConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     outputs: OutputConfig = field(default_factory=OutputConfig)
+    checks: ChecksConfig = field(default_factory=ChecksConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -181,7 +183,8 @@ def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: n
 
 
 def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfig = PhotometricConfig(),
-                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None
+                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None,
+                      checks: ChecksConfig | None = None, lit_stats: list | None = None
                       ) -> tuple[np.ndarray, np.ndarray, list]:
     """Corrected photometric images (K, H, W) float32, light directions (K, 3), fringe-mean stats.
 
@@ -202,6 +205,9 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
             raise ReliefscanError(f"{scan.path}: expected one white frame at azimuth {a}°, "
                                   f"found {len(frames)}")
         stack[k] = corrector.corrected(frames[0])
+        lit = preflight.check_lit(stack[k], frames[0], a, scan, corrector, checks or ChecksConfig())
+        if lit_stats is not None:
+            lit_stats.append(lit)
         if read_fringe_means:
             w = stack[k]
             lit = np.isfinite(w) & (w > 0.2 * np.nanmax(w))
@@ -215,8 +221,15 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                 config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
                 calibration: "Calibration | str | Path | None" = None,
                 progress: ProgressFn | None = None,
-                recorder: Recorder | None = None) -> Reconstruction:
+                recorder: Recorder | None = None, max_memory: int | None = None,
+                allow_partial: bool = False) -> Reconstruction:
     """Reconstruct a scan folder into ``out`` (None: compute only, write nothing).
+
+    Before any work: the output-safety rule (:mod:`acquisition.safety`) and the memory
+    estimate (:mod:`acquisition.preflight`; refused above ``max_memory`` bytes when given,
+    else above the memory available).  Signal checks refuse a white frame that is not lit
+    and fringe frames without fringes; a result valid on less than
+    ``config.checks.min_valid_fraction`` of the object is refused unless ``allow_partial``.
 
     Stages (each only when the scan has its frames): corrections; photometric stereo;
     structured light (with the scan's calibration object, a stored ``calibration``, or
@@ -251,6 +264,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                             + safety.calibration_inputs(cal_path, calibration),
                             kinds=OUTPUT_KINDS, overwrite=overwrite)
     timings["load_scan"] = time.perf_counter() - t
+    preflight.check_reconstruct_memory(scan, max_memory)
 
     rt = runtime.ensure_initialized()
     t = time.perf_counter()
@@ -258,7 +272,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     with Corrector(scan, config.corrections,
                    saved_flats=maps.flat if maps is not None else None) as corrector:
         return _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector,
-                            timings, t_start, t)
+                            timings, t_start, t, allow_partial)
 
 
 def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
@@ -281,7 +295,8 @@ def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
     return plan
 
 
-def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t):
+def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t,
+                 allow_partial=False):
     """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     run_sl = config.structured.enabled and scan.has("fringe")
     share = run_sl and config.photometric.fringe_mean
@@ -289,8 +304,10 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         scan, run_sl, self_calibrate=calibration is None and scan.has("calibration_fringe"),
         read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
         reference=calibration is None or calibration.maps is None))
+    lit_stats: list = []
     images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
-                                                     read_fringe_means=None if not share else False)
+                                                     read_fringe_means=None if not share else False,
+                                                     checks=config.checks, lit_stats=lit_stats)
     timings["corrections"] = time.perf_counter() - t
 
     sl = None
@@ -305,6 +322,8 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         sl = structured_light(scan, corrector, config.structured, calibration, progress,
                               on_azimuth=on_azimuth if share else None)
         timings["structured_light"] = time.perf_counter() - t
+        preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
+                                          str(scan.path))
         _release_freed_memory()
         sl_report = _structured_report(sl)
         rr.depth("structured_light/height", sl.height)
@@ -380,6 +399,16 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         timings["color"] = time.perf_counter() - t
         _release_freed_memory()
 
+    if sl is not None:  # the object: where the structured light sees it above the plane
+        region = np.nan_to_num(sl.height, nan=0.0) > pc.object_min_height_mm
+        what = f"object (structured-light height above {pc.object_min_height_mm:g} mm)"
+        if not region.any():
+            region, what = np.ones_like(mask), "frame"
+    else:
+        region, what = np.ones_like(mask), "frame"
+    checks = preflight.check_valid_fraction(mask, region, what, str(scan.path), config.checks,
+                                            allow_partial)
+    checks["white_frames"] = lit_stats
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
@@ -395,6 +424,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         "structured_light": sl_report,
         "fusion": fusion_report,
         "outputs": _output_names(sl is not None, height is not None, color is not None, config.outputs),
+        "checks": checks,
         "timings_s": timings,
     }
     rec = Reconstruction(normals_final, albedo, mask, result, out,
@@ -593,13 +623,18 @@ def _software(rt) -> dict:
 def reconstruct_photos(photos: str | Path, out: str | Path | None,
                        config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
                        progress: ProgressFn | None = None,
-                       recorder: Recorder | None = None) -> Reconstruction:
+                       recorder: Recorder | None = None, images: str | None = None,
+                       response: str = "auto", max_memory: int | None = None,
+                       allow_partial: bool = False) -> Reconstruction:
     """Photometric stereo on photographs with known lights (DiLiGenT folder or RTI ``.lp``).
 
     Same output layout as :func:`reconstruct`.  The images are used as they
     are (no dark or flat-field frames exist for them); the view direction is
     (0, 0, 1) at every pixel, as is customary for these data.  ``recorder`` as for
-    :func:`reconstruct` (the photometric entities only).
+    :func:`reconstruct` (the photometric entities only).  ``images``: the subset to use,
+    1-based ("21-96", "1,3,5-9"); ``response``: "auto", "linear" or "srgb"
+    (:func:`acquisition.photos.load_photo_set`); ``max_memory`` and ``allow_partial`` as
+    for :func:`reconstruct` (the object is the photo set's mask).
     """
     from .photos import load_photo_set, photo_inputs
     rr = recorder if recorder is not None else _RECORDING_OFF
@@ -607,9 +642,11 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     out = Path(out) if out is not None else None
     if out is not None:  # before any work: OUT must not touch the photographs
         safety.check_output(out, photo_inputs(photos), kinds=OUTPUT_KINDS, overwrite=overwrite)
+    preflight.check_photometric_memory(photos, images, max_memory)
     t = time.perf_counter()
     sat = config.corrections.saturation
-    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None)
+    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None, images=images,
+                        response=response)
     timings = {"load_photos": time.perf_counter() - t}
     rt = runtime.ensure_initialized()
     pc = config.photometric
@@ -638,12 +675,15 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     rr.normals("photometric/normals", normals, valid)
     rr.image("photometric/albedo", albedo)
     alb = albedo[valid]
+    checks = preflight.check_valid_fraction(valid, ps.mask, "mask", str(ps.source),
+                                            config.checks, allow_partial)
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
         "runtime": {"arch": rt.arch, "backend": rt.backend},
         "photos": {"path": str(ps.source), "layout": ps.layout, "images": len(ps.files),
-                   "image_size": list(ps.images.shape[1:])},
+                   "image_size": list(ps.images.shape[1:]), "image_numbers": list(ps.numbers),
+                   "selection": images, "response": ps.response},
         "config": config.to_dict(),
         "photometric": {
             "model": "ward" if ward_report and ward_report["lobe_observed"] else "lambertian",
@@ -653,6 +693,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
             "observations_used_histogram": np.bincount(lam.n_used[valid],
                                                        minlength=len(ps.lights) + 1).tolist(),
         },
+        "checks": checks,
         "timings_s": timings,
     }
     rec = Reconstruction(normals, albedo, valid, result, out)

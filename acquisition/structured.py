@@ -27,6 +27,7 @@ from kernels.structured_light import (calibrate_height_per_radian, carre_phase,
 from .calibration import AzimuthCalibration, Calibration, CalibrationError
 from .corrections import Corrector, release_freed_memory
 from .errors import ReliefscanError
+from .preflight import check_fringes
 from .scanformat import Scan
 
 ProgressFn = Callable[[str, int, int], None]
@@ -75,6 +76,7 @@ def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, 
             raise ReliefscanError(f"{scan.path}: {role} at azimuth {azimuth}°, period {p} mm: "
                                   f"expected 4 frames, found {len(frames)}")
         stack = corrector.corrected_stack(frames)
+        check_fringes(stack, frames, role, azimuth, p, StructuredLightConfig.min_modulation)
         res = carre_phase(stack, step_rad=None if steps is None else steps[i])
         phases.append(res.phase)
         mods.append(res.modulation)

@@ -7,6 +7,7 @@ Exit status: 0 success, 2 bad input or usage (one-line reason on stderr),
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -207,13 +208,16 @@ def cmd_reconstruct(args) -> int:
     inputs = safety.scan_inputs(scan) + safety.calibration_inputs(args.calibration, calibration)
     safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
     _check_rrd(args, inputs)
+    from acquisition.preflight import check_reconstruct_memory
+    check_reconstruct_memory(scan, args.max_memory)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     recorder = _recorder(args)
     ok = False
     try:
         rec = reconstruct(scan, args.out, cfg, overwrite=args.overwrite, calibration=calibration,
-                          progress=prog, recorder=recorder)
+                          progress=prog, recorder=recorder, max_memory=args.max_memory,
+                          allow_partial=args.allow_partial)
         ok = True
     finally:
         prog.close()
@@ -286,13 +290,16 @@ def cmd_photometric(args) -> int:
     inputs = photo_inputs(args.photos)
     safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
     _check_rrd(args, inputs)
+    from acquisition.preflight import check_photometric_memory
+    check_photometric_memory(args.photos, args.images, args.max_memory)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     recorder = _recorder(args)
     ok = False
     try:
         rec = reconstruct_photos(args.photos, args.out, cfg, overwrite=args.overwrite, progress=prog,
-                                 recorder=recorder)
+                                 recorder=recorder, images=args.images, response=args.response,
+                                 max_memory=args.max_memory, allow_partial=args.allow_partial)
         ok = True
     finally:
         prog.close()
@@ -358,7 +365,7 @@ def cmd_evaluate(args) -> int:
     report_dir = None
     if not args.no_report:
         report_dir = args.report or (args.out / "evaluation" if args.out.is_dir() else None)
-    report = evaluate(args.out, args.truth, report_dir=report_dir)
+    report = evaluate(args.out, args.truth, report_dir=report_dir, force=args.force)
     if args.json:
         from acquisition.outputs import json_safe
         print(json.dumps(json_safe(report), indent=2))
@@ -460,6 +467,24 @@ def cmd_paper(args) -> int:
 
 # --- parser ---------------------------------------------------------------------------
 
+def _memory_arg(text: str) -> int:
+    from acquisition.errors import ReliefscanError
+    from acquisition.preflight import parse_bytes
+    try:
+        return parse_bytes(text)
+    except ReliefscanError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _preflight_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-memory", type=_memory_arg, default=None, metavar="SIZE",
+                   help="refuse before the work when the estimated peak memory exceeds SIZE "
+                        "(e.g. 8G, 512M; powers of 1024); default: the memory available now")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="keep a result that is valid on less than checks.min_valid_fraction "
+                        "(default 50 %%) of the object instead of failing with exit status 2")
+
+
 def _photometric_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", choices=["ward", "lambertian"], default="ward",
                    help="photometric model: Lambertian start then Ward BRDF (default), or Lambertian only")
@@ -526,7 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--calibration", type=Path, default=None,
                    help="phase-to-height calibration from `reliefscan calibrate` (default: the "
                         "scan's own calibration frames, else the nominal geometry)")
-    r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output folder (only one reliefscan wrote)")
+    _preflight_args(r)
     _recording_args(r)
     r.set_defaults(func=cmd_reconstruct)
 
@@ -554,7 +581,15 @@ def build_parser() -> argparse.ArgumentParser:
     ph.add_argument("--shadow-fraction", type=FRACTION, default=0.1,
                     help="drop observations below this fraction of the pixel's brightest (default 0.1)")
     _photometric_args(ph)
-    ph.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    ph.add_argument("--overwrite", action="store_true",
+                    help="replace an existing output folder (only one reliefscan wrote)")
+    ph.add_argument("--images", default=None, metavar="LIST",
+                    help="the images to use, 1-based as DiLiGenT numbers them: ranges and lists, "
+                         "e.g. 21-96 or 1,3,5-9 (default all)")
+    ph.add_argument("--response", choices=["auto", "linear", "srgb"], default="auto",
+                    help="how pixel values relate to light: linear (raw, DiLiGenT's 16-bit PNG), "
+                         "srgb (camera JPEG), auto: srgb for JPEG files, linear otherwise")
+    _preflight_args(ph)
     _recording_args(ph, spawn=False)
     ph.set_defaults(func=cmd_photometric)
 
@@ -609,6 +644,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--report", type=Path, default=None,
                    help="folder for evaluation.json and the histogram PNG (default OUT/evaluation)")
     e.add_argument("--no-report", action="store_true", help="write no files, only print")
+    e.add_argument("--force", action="store_true",
+                   help="compare even when OUT/result.json says OUT was made from another object "
+                        "than the truth's (sizes must still match)")
     e.set_defaults(func=cmd_evaluate)
 
     pa = sub.add_parser("paper", parents=[common], help="the paper's Section 4 experiments, ours beside theirs",
@@ -671,6 +709,10 @@ def run_command(args) -> int:
             raise
         print(f"reliefscan: error: {error_message(exc)}", file=sys.stderr)
         return EXIT_INPUT
+    except BrokenPipeError:  # the reader of stdout went away (`| head`): not our error
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     except Exception as exc:  # noqa: BLE001 - every other exception is ours
         if getattr(args, "debug", False):
             raise

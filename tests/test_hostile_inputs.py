@@ -71,7 +71,8 @@ def scan_fringes(base) -> Path:
     """A tiny simulated mouseball scan with fringes and calibration frames (built once)."""
     from acquisition.simulator import quick_config, simulate
     return simulate(base / "pristine" / "scan_fringes",
-                    quick_config("mouseball", 0.5, n_azimuths=4, color=False, image_shape=(48, 48)))
+                    quick_config("mouseball", 0.5, n_azimuths=4, color=False, image_shape=(48, 48),
+                                 n_periods=2, n_dark=2))
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +81,7 @@ def scan_ps(base) -> Path:
     from acquisition.simulator import quick_config, simulate
     return simulate(base / "pristine" / "scan_ps",
                     quick_config("mouseball", 0.5, n_azimuths=4, color=False, fringes=False,
-                                 image_shape=(48, 48)))
+                                 image_shape=(48, 48), n_dark=2))
 
 
 def _sphere(H=32, W=32):
@@ -488,3 +489,669 @@ def test_option_values_out_of_range_are_usage_errors(work, no_work, capsys, argv
     assert e.value.code == 2
     assert field in capsys.readouterr().err
     assert digest(work) == before and not (work / "x").exists()
+
+
+# ------------------------------------------------------ helpers that break a copy of a scan
+
+def manifest(scan: Path) -> dict:
+    return json.loads((scan / "scan.json").read_text())
+
+
+def frames_of(scan: Path, role: str, azimuth=None, period=None) -> list[Path]:
+    return [scan / f["file"] for f in manifest(scan)["frames"] if f["role"] == role
+            and (azimuth is None or abs(f.get("azimuth_deg", -1) - azimuth) < 1e-6)
+            and (period is None or abs(f.get("period_mm", -1) - period) < 1e-9)]
+
+
+def periods_of(scan: Path, role: str = "fringe") -> list[float]:
+    return sorted({f["period_mm"] for f in manifest(scan)["frames"] if f["role"] == role},
+                  reverse=True)
+
+
+def overwrite_frames(paths, value=None, like: Path | None = None):
+    """Replace frame files by a constant 16-bit image or by a copy of another frame."""
+    import cv2
+    for p in paths:
+        if like is not None:
+            shutil.copyfile(like, p)
+        else:
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            write_png(p, np.full_like(img, value))
+
+
+def png_with_header(path: Path, width: int, height: int, bit_depth=16, color_type=0):
+    """A valid tiny PNG whose IHDR claims ``width`` x ``height`` (a few hundred bytes)."""
+    import struct
+    import zlib
+    ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, color_type, 0, 0, 0)
+    idat = zlib.compress(b"\0" * 64)
+    chunk = lambda t, d: struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat)
+                     + chunk(b"IEND", b""))
+
+
+# ------------------------------------------------------------ 2. pre-flight: memory, huge frames
+
+def test_max_memory_refuses_before_any_work_with_the_figure(work, no_work, capsys):
+    err = refused(capsys, work / "S", "reconstruct", work / "S", work / "o", "--max-memory", "10M",
+                  "-q")
+    assert "needs about" in err and "--max-memory" in err and "MiB" in err
+    err = refused(capsys, work / "P", "photometric", work / "P", work / "o", "--max-memory", "1M",
+                  "-q")
+    assert "6 images of 32 x 32 px" in err and not (work / "o").exists()
+
+
+def test_memory_above_what_is_available_is_refused(work, no_work, capsys, monkeypatch):
+    monkeypatch.setattr("acquisition.preflight.available_memory_bytes", lambda: 50 << 20)
+    err = refused(capsys, work / "S", "reconstruct", work / "S", work / "o", "-q")
+    assert "MemAvailable" in err and "50 MiB" in err
+    # --max-memory replaces the limit (run anyway on a machine with swap): gets past it
+    monkeypatch.setattr("acquisition.preflight.available_memory_bytes", lambda: 1 << 40)
+
+
+def test_manifest_claiming_60000_square_frames_is_refused_naming_the_field(work, no_work, capsys):
+    s = work / "S"
+    m = manifest(s)
+    m["geometry"]["image_width"] = m["geometry"]["image_height"] = 60000
+    (s / "scan.json").write_text(json.dumps(m))
+    for f in frames_of(s, "dark")[:1]:  # one frame that really claims the size
+        png_with_header(f, 60000, 60000)
+    before = digest(work)
+    for argv in (["validate", s, "--deep"], ["reconstruct", s, work / "o", "-q"]):
+        err = refused(capsys, "geometry.image_width x geometry.image_height", *argv)
+        assert "60000 x 60000" in err
+    assert digest(work) == before and not (work / "o").exists()
+
+
+def test_frames_too_large_for_this_machine_are_refused_before_allocating(work, no_work, capsys):
+    from acquisition import preflight
+    s = work / "SP"
+    m = manifest(s)
+    m["geometry"]["image_width"] = m["geometry"]["image_height"] = 30000
+    (s / "scan.json").write_text(json.dumps(m))
+    for f in m["frames"]:
+        png_with_header(s / f["file"], 30000, 30000)
+    avail = preflight.available_memory_bytes()
+    if avail is None or avail > 200 << 30:
+        pytest.skip("this machine could hold a 30000 x 30000 reconstruction")
+    err = refused(capsys, s, "reconstruct", s, work / "o", "-q")
+    assert "30000 x 30000 px" in err and "MemAvailable" in err
+
+
+def test_a_photograph_claiming_60000_square_pixels_is_refused_naming_it(work, no_work, capsys):
+    png_with_header(work / "P" / "img_002.png", 60000, 60000)
+    before = digest(work)
+    err = refused(capsys, work / "P" / "img_002.png", "photometric", work / "P", work / "o", "-q")
+    assert "60000 x 60000" in err
+    png_with_header(work / "P" / "img_000.png", 60000, 60000)  # the first: sized pre-flight
+    refused(capsys, work / "P" / "img_000.png", "photometric", work / "P", work / "o", "-q")
+    assert not (work / "o").exists()
+
+
+@pytest.mark.parametrize("damage", ["crc", "truncate", "no_iend", "garbage"])
+def test_a_damaged_png_frame_is_one_line_naming_it_without_libpng_noise(work, capfd, damage):
+    """libpng prints "libpng error: IDAT: CRC error" to fd 2 from C; the frames are checked
+    first, so the one line of reliefscan is all that is printed (on worker threads too)."""
+    s = work / "SP"
+    f = frames_of(s, "white")[1]
+    data = bytearray(f.read_bytes())
+    if damage == "crc":
+        data[len(data) // 2] ^= 0x55
+    elif damage == "truncate":
+        data = data[: len(data) * 2 // 3]
+    elif damage == "no_iend":
+        data = data[:-12]
+    else:
+        data[60:80] = b"\xff" * 20
+    f.write_bytes(bytes(data))
+    before = digest(work)
+    for argv in (["validate", s, "--deep"], ["reconstruct", s, work / "o", "-q"]):
+        code = main([str(a) for a in argv])
+        out = capfd.readouterr()
+        assert code == 2, out.err
+        assert "libpng" not in out.err and out.err.count("\n") == 1, out.err
+        assert f.name in out.err and "PNG" in out.err, out.err
+    assert digest(work) == before and not (work / "o").exists()
+
+
+# --------------------------------------------------------------------- 3. signal-level checks
+
+def test_a_scan_whose_white_frames_are_dark_is_refused_naming_azimuth_and_figure(work, capsys):
+    """Today: exit 0, "valid 49.5 %, median albedo 0.004", normals fitted to noise."""
+    s = work / "SP"
+    overwrite_frames(frames_of(s, "white"), like=frames_of(s, "dark")[0])
+    before = digest(work)
+    err = refused(capsys, "azimuth 0°", "reconstruct", s, work / "o", "-q")
+    assert frames_of(s, "white", 0.0)[0].name in err
+    assert "of the background" in err and "dark frames' noise" in err and "not lit" in err
+    assert digest(work) == before and not (work / "o").exists()
+
+
+def test_one_dark_azimuth_is_named(work, capsys):
+    s = work / "SP"
+    az = manifest(s)["geometry"]["azimuths_deg"][2]
+    overwrite_frames(frames_of(s, "white", az), like=frames_of(s, "dark")[0])
+    err = refused(capsys, f"azimuth {az:g}°", "reconstruct", s, work / "o", "-q")
+    assert "white frame" in err
+
+
+@pytest.mark.parametrize("how, cause", [("black", "dark"), ("saturated", "saturated"),
+                                        ("uniform", "uniform")])
+def test_fringe_frames_without_fringes_are_refused_naming_the_frames(work, capsys, how, cause):
+    """Today: "no fringe modulation to estimate the phase step from" (no frame, no cause), or
+    a height from noise."""
+    s = work / "S"
+    az = manifest(s)["geometry"]["azimuths_deg"][1]
+    p = periods_of(s)[-1]
+    group = frames_of(s, "fringe", az, p)
+    if how == "black":
+        overwrite_frames(group, like=frames_of(s, "dark")[0])
+    elif how == "saturated":
+        overwrite_frames(group, value=65535)
+    else:
+        overwrite_frames(group, like=frames_of(s, "white", az)[0])
+    before = digest(work)
+    err = refused(capsys, [f"azimuth {az:g}°", f"period {p:g} mm", group[0].name], "reconstruct",
+                  s, work / "o", "-q")
+    assert cause in err
+    assert digest(work) == before and not (work / "o").exists()
+
+
+def test_no_structured_light_height_names_the_cause_per_azimuth(scan_fringes, tmp_path):
+    """Today: ValueError "h_sl has no finite value" from the fusion kernel."""
+    from acquisition.errors import ReliefscanError
+    from acquisition.pipeline import ReconstructConfig, reconstruct
+    from acquisition.structured import StructuredLightConfig
+    cfg = ReconstructConfig(structured=StructuredLightConfig(min_agree=9))  # 4 azimuths
+    with pytest.raises(ReliefscanError) as e:
+        reconstruct(scan_fringes, tmp_path / "o", cfg)
+    msg = str(e.value)
+    assert "structured light found no height" in msg and "fewer than 9 azimuths agree" in msg
+    assert "0°: modulated" in msg and not (tmp_path / "o").exists()
+
+
+def test_a_mostly_invalid_photo_set_fails_unless_allow_partial(work, capsys):
+    """The mask says the whole frame is the object, but the upper 60 % of every image is
+    black: the result is valid on ~30 % of the object.  Today: exit 0."""
+    import cv2
+    p = work / "P"
+    for name in (p / "filenames.txt").read_text().split():
+        img = cv2.imread(str(p / name), cv2.IMREAD_UNCHANGED)
+        img[: int(0.6 * img.shape[0])] = 0
+        write_png(p / name, img[..., ::-1])
+    write_png(p / "mask.png", np.full((32, 32), 255, np.uint8))
+    err = refused(capsys, p, "photometric", p, work / "o", "-q")
+    assert "valid on" in err and "--allow-partial" in err and not (work / "o").exists()
+    rc, err = run(capsys, "photometric", p, work / "o", "-q", "--allow-partial")
+    assert rc == 0, err
+    checks = json.loads((work / "o" / "result.json").read_text())["checks"]
+    assert checks["partial"] and checks["allow_partial"] and checks["valid_fraction_of_object"] < 0.5
+
+
+def test_valid_fraction_threshold_is_a_config_field(scan_ps, tmp_path):
+    from acquisition.pipeline import ReconstructConfig, reconstruct
+    from acquisition.preflight import ChecksConfig, PartialResultError
+    cfg = ReconstructConfig(checks=ChecksConfig(min_valid_fraction=1.01))
+    with pytest.raises(PartialResultError, match="valid on"):
+        reconstruct(scan_ps, tmp_path / "o", cfg)
+    assert not (tmp_path / "o").exists()
+    rec = reconstruct(scan_ps, None, cfg, allow_partial=True)
+    assert rec.result["checks"]["partial"] and rec.result["config"]["checks"]["min_valid_fraction"] == 1.01
+
+
+# ------------------------------------------------------------------------- 4. the Zaber driver
+
+@pytest.fixture
+def zaber_factory():
+    pytest.importorskip("serial", reason="the stage drivers need pyserial (extra 'stage')")
+    if not hasattr(os, "openpty"):
+        pytest.skip("emulated controllers need a POSIX pseudo-terminal")
+    from acquisition.devices.emulators import ZaberEmulator
+    emus = []
+
+    def make(**kw):
+        emu = ZaberEmulator(move_s=0.03, **kw).start()
+        emus.append(emu)
+        return emu
+    yield make
+    for e in emus:
+        e.stop()
+
+
+def _stage(emu, **kw):
+    from acquisition.devices.zaber import ZaberRotationStage
+    return ZaberRotationStage(emu.port, steps_per_unit=1000, timeout_s=0.2, move_timeout_s=0.6,
+                              poll_s=0.01, retries=0, **kw)
+
+
+def test_zaber_rejection_without_a_message_id_is_reported_verbatim(zaber_factory):
+    """Today: the id-less ``RJ ... BADCOMMAND`` is dropped as late: "no reply within 0.2 s"."""
+    from acquisition.devices import DeviceError, DeviceTimeout
+    emu = zaber_factory(reply_ids="not_on_rejection")
+    with _stage(emu) as stage:
+        exc = pytest.raises(DeviceError, stage._command, "frobnicate").value
+        assert not isinstance(exc, DeviceTimeout), str(exc)
+        text = str(exc)
+        assert "RJ IDLE -- BADCOMMAND" in text and "the device replied RJ BADCOMMAND" in text
+        assert "frobnicate" in text and emu.port in text
+        assert stage.ids_ignored  # and it carries on without ids
+        stage.move_to(45.0)
+        assert stage.position_deg() == pytest.approx(45.0)
+
+
+def test_zaber_device_that_never_echoes_ids_is_heard(zaber_factory):
+    emu = zaber_factory(reply_ids="never")
+    with _stage(emu) as stage:  # opening queries the position: answered without an id
+        assert stage.ids_ignored
+        stage.move_to(30.0)
+        assert stage.position_deg() == pytest.approx(30.0)
+    assert not any(len(c.split()) > 2 and c.split()[2].isdigit() for c in emu.received[1:])
+
+
+def test_zaber_rejection_reason_words_are_verbatim(zaber_factory):
+    from acquisition.devices import DeviceError
+    emu = zaber_factory()
+    with _stage(emu) as stage:
+        exc = pytest.raises(DeviceError, stage._command, "move abs -5").value
+        assert "RJ BADDATA" in str(exc) and "BADDATA" == exc.rejection
+
+
+# ------------------------------------------- 5. JPEG photographs, --images, evaluate's object check
+
+def test_an_lp_file_of_8bit_jpeg_photographs_is_accepted(work, capsys):
+    """The usual RTI capture (and photos.py's own docstring example): refused today."""
+    lp_dir = make_photos(work / "J", lp=True, bits=8, ext=".jpg")
+    rc, err = run(capsys, "photometric", lp_dir / "lights.lp", work / "o", "-q", "--model",
+                  "lambertian")
+    assert rc == 0, err
+    r = json.loads((work / "o" / "result.json").read_text())
+    assert r["photos"]["response"] == "srgb"  # auto: JPEG is sRGB-encoded camera output
+    rc, err = run(capsys, "photometric", lp_dir, work / "o2", "-q", "--model", "lambertian",
+                  "--response", "linear")
+    assert rc == 0, err
+    assert json.loads((work / "o2" / "result.json").read_text())["photos"]["response"] == "linear"
+
+
+def test_srgb_response_recovers_the_normals_of_an_srgb_encoded_sphere(tmp_path):
+    """Photographs encoded with the sRGB curve: with --response srgb the Lambertian normals
+    match the sphere's (linear data would bend them)."""
+    from acquisition.evaluation import angular_error_deg
+    from acquisition.pipeline import PhotometricConfig, ReconstructConfig, reconstruct_photos
+    n, inside = _sphere(48, 48)
+    folder = tmp_path / "srgb"
+    folder.mkdir()
+    lines = [str(len(LIGHTS))]
+    for k, L in enumerate(LIGHTS):
+        L = np.asarray(L, float) / np.linalg.norm(L)
+        lin = np.clip(0.8 * n @ L, 0, 1)
+        enc = np.where(lin <= 0.0031308, 12.92 * lin, 1.055 * lin ** (1 / 2.4) - 0.055)
+        write_png(folder / f"i{k}.png", np.round(enc * 65535).astype(np.uint16))
+        lines.append(f"i{k}.png {L[0]} {L[1]} {L[2]}")
+    (folder / "l.lp").write_text("\n".join(lines) + "\n")
+    write_png(folder / "mask.png", np.where(inside, 255, 0).astype(np.uint8))
+    cfg = ReconstructConfig(photometric=PhotometricConfig(model="lambertian", shadow_fraction=0.0))
+    good = reconstruct_photos(folder / "l.lp", None, cfg, response="srgb")
+    bad = reconstruct_photos(folder / "l.lp", None, cfg, response="linear")
+    sel = good.mask & bad.mask & inside & (n[..., 2] > 0.5)
+    e_good = angular_error_deg(good.normals, n)[sel].mean()
+    e_bad = angular_error_deg(bad.normals, n)[sel].mean()
+    assert e_good < 0.5 and e_bad > 3 * e_good, (e_good, e_bad)
+
+
+def test_a_truncated_jpeg_is_named(work, capsys):
+    lp_dir = make_photos(work / "J", lp=True, bits=8, ext=".jpg")
+    f = lp_dir / "img_003.jpg"
+    f.write_bytes(f.read_bytes()[:200])
+    refused(capsys, f, "photometric", lp_dir, work / "o", "-q")
+
+
+@pytest.mark.parametrize("spec, numbers", [("2-5", [2, 3, 4, 5]), ("1,3,5-6", [1, 3, 5, 6]),
+                                           ("6,1-3", [1, 2, 3, 6])])
+def test_images_selects_a_subset_numbered_from_one(work, capsys, spec, numbers):
+    rc, err = run(capsys, "photometric", work / "P", work / "o", "-q", "--model", "lambertian",
+                  "--images", spec)
+    assert rc == 0, err
+    r = json.loads((work / "o" / "result.json").read_text())
+    assert r["photos"]["image_numbers"] == numbers and r["photos"]["images"] == len(numbers)
+    assert r["photos"]["selection"] == spec
+
+
+@pytest.mark.parametrize("spec, why", [("0-3", "1 <= FIRST"), ("4-2", "1 <= FIRST"),
+                                       ("1-7", "has 6 images"), ("a-b", "not an image number"),
+                                       ("1,2", "at least 3"), ("1--3", "not an image number")])
+def test_bad_image_selections_are_refused_naming_the_option(work, no_work, capsys, spec, why):
+    err = refused(capsys, "--images", "photometric", work / "P", work / "o", "-q", "--images", spec)
+    assert why in err and not (work / "o").exists()
+
+
+def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_path):
+    """Today: DiLiGenT cat's normals scored against ball's truth without a word."""
+    from acquisition.evaluation import EvaluationError, evaluate
+    from acquisition.outputs import write_maps
+    scipy_io = pytest.importorskip("scipy.io")
+    n, inside = _sphere()
+    truths = {}
+    for name in ("ballPNG", "catPNG"):
+        t = tmp_path / name
+        t.mkdir()
+        scipy_io.savemat(str(t / "Normal_gt.mat"), {"Normal_gt": np.where(inside[..., None], n, 0)})
+        write_png(t / "mask.png", np.where(inside, 255, 0).astype(np.uint8))
+        truths[name] = t
+    out = tmp_path / "out"
+    out.mkdir()
+    write_maps(out, n.astype(np.float32), np.full(inside.shape, 0.5, np.float32), inside,
+               {"kind": "reconstruction", "software": {"name": "reliefscan"},
+                "photos": {"path": str(truths["catPNG"]), "image_size": [32, 32]}})
+    assert evaluate(out, truths["catPNG"])["mean_deg"] < 0.1
+    before = digest(tmp_path)
+    err = refused(capsys, [out / "result.json", "catPNG", "ballPNG", "--force"], "evaluate", out,
+                  truths["ballPNG"], "--no-report")
+    assert digest(tmp_path) == before
+    rc, err = run(capsys, "evaluate", out, truths["ballPNG"], "--no-report", "--force")
+    assert rc == 0, err
+    # sizes must match, --force or not
+    r = json.loads((out / "result.json").read_text())
+    r["photos"]["image_size"] = [64, 64]
+    (out / "result.json").write_text(json.dumps(r))
+    with pytest.raises(EvaluationError, match="image size"):
+        evaluate(out, truths["catPNG"], force=True)
+
+
+def test_evaluate_refuses_a_simulated_truth_of_another_target(work, capsys, reconstructed):
+    """A mouseball reconstruction against a flat block's truth of the same size."""
+    from acquisition.simulator import quick_config, simulate
+    flat = simulate(work / "F", quick_config("flat", 0.5, n_azimuths=4, color=False,
+                                             fringes=False, image_shape=(48, 48)))
+    err = refused(capsys, [reconstructed / "result.json", "simulated mouseball", "flat"],
+                  "evaluate", reconstructed, flat, "--no-report")
+    assert "--force" in err
+    rc, err = run(capsys, "evaluate", reconstructed, flat, "--no-report", "--force")
+    assert rc == 0, err
+
+
+# --------------------------------------- 8. the ordinary broken inputs (most were refused already)
+
+def _set(path: list, value):
+    def edit(m):
+        node = m
+        for k in path[:-1]:
+            node = node[k]
+        node[path[-1]] = value
+    return edit
+
+
+def _del(path: list):
+    def edit(m):
+        node = m
+        for k in path[:-1]:
+            node = node[k]
+        del node[path[-1]]
+    return edit
+
+
+def _frame_index(m, role, k=0):
+    return [i for i, f in enumerate(m["frames"]) if f["role"] == role][k]
+
+
+def _edit_frames(fn):
+    def edit(m):
+        fn(m["frames"], m)
+    return edit
+
+
+MANIFEST_CASES = {
+    # name: (edit of the parsed manifest, text the message must hold)
+    "negative pitch": (_set(["geometry", "pixel_pitch_mm"], -0.5), "geometry.pixel_pitch_mm"),
+    "pitch as text": (_set(["geometry", "pixel_pitch_mm"], "0.5"), "geometry.pixel_pitch_mm"),
+    "zero width": (_set(["geometry", "image_width"], 0), "geometry.image_width"),
+    "polar angle 95": (_set(["geometry", "polar_angle_deg"], 95), "geometry.polar_angle_deg"),
+    "two azimuths": (_set(["geometry", "azimuths_deg"], [0, 180]), "azimuths_deg"),
+    "duplicate azimuths": (_set(["geometry", "azimuths_deg"], [0, 90, 90, 270]), "azimuths_deg"),
+    "no polar angle": (_del(["geometry", "polar_angle_deg"]), "polar_angle_deg"),
+    "bit depth 7": (_set(["camera", "bit_depth"], 7), "camera.bit_depth"),
+    "negative gamma": (_set(["camera", "response"], {"type": "gamma", "gamma": -2.2}),
+                       "camera.response"),
+    "unknown response": (_set(["camera", "response"], {"type": "log"}), "camera.response"),
+    "no frames": (_del(["frames"]), "frames"),
+    "frames not a list": (_set(["frames"], {"a": 1}), "frames"),
+    "unknown role": (_edit_frames(lambda fr, m: fr[_frame_index(m, "white")].update(role="uv")),
+                     "uv"),
+    "duplicate frame": (_edit_frames(lambda fr, m: fr.append(dict(fr[_frame_index(m, "white")]))),
+                        "duplicate"),
+    "missing white entry": (_edit_frames(lambda fr, m: fr.pop(_frame_index(m, "white", 1))),
+                            "white"),
+    "frame outside the folder": (_edit_frames(lambda fr, m: fr[0].update(file="../notes.txt")),
+                                 "../notes.txt"),
+    "absolute frame path": (_edit_frames(lambda fr, m: fr[0].update(file="/etc/hostname")),
+                            "/etc/hostname"),
+    "frame azimuth not in geometry": (_edit_frames(
+        lambda fr, m: fr[_frame_index(m, "white")].update(azimuth_deg=45)), "45"),
+    "wrong format": (_set(["format"], "someone-else"), "format"),
+    "format version 2": (_set(["format_version"], 2), "format_version"),
+    "negative reflectance": (_set(["background", "reflectance"], -1), "background.reflectance"),
+    "metadata not an object": (_set(["metadata"], [1, 2]), "metadata"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(MANIFEST_CASES))
+def test_broken_manifests_are_refused_naming_the_field(work, no_work, capsys, case):
+    edit, expect = MANIFEST_CASES[case]
+    s = work / "SP"
+    m = manifest(s)
+    edit(m)
+    (s / "scan.json").write_text(json.dumps(m))
+    before = digest(work)
+    for argv in (["validate", s], ["reconstruct", s, work / "o", "-q"]):
+        err = refused(capsys, [s, expect], *argv)
+        assert "Traceback" not in err
+    assert digest(work) == before and not (work / "o").exists()
+
+
+TEXT_CASES = {
+    "invalid JSON": (lambda t: t[: len(t) // 2], "invalid JSON at line"),
+    "not UTF-8": (lambda t: b"\xff\xfe" + t, "not UTF-8"),
+    "top-level list": (lambda t: b"[" + t + b"]", "JSON object"),
+    "NaN pitch": (lambda t: t.replace(b'"pixel_pitch_mm": 0.5', b'"pixel_pitch_mm": NaN'),
+                  "NaN"),
+    "Infinity": (lambda t: t.replace(b'"polar_angle_deg": 35.8', b'"polar_angle_deg": Infinity'),
+                 "Infinity"),
+    "duplicate key": (lambda t: t.replace(b'"format_version": 1', b'"format_version": 1, '
+                                          b'"format_version": 1'), "appears twice"),
+    "empty file": (lambda t: b"", "scan.json"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(TEXT_CASES))
+def test_unparsable_manifests_are_refused_naming_the_file(work, no_work, capsys, case):
+    change, expect = TEXT_CASES[case]
+    s = work / "SP"
+    text = json.dumps(manifest(s), indent=1).encode()
+    assert b'"pixel_pitch_mm": 0.5' in text
+    (s / "scan.json").write_bytes(change(text))
+    before = digest(work)
+    refused(capsys, ["scan.json", expect], "reconstruct", s, work / "o", "-q")
+    assert digest(work) == before and not (work / "o").exists()
+
+
+def _rgb_frame(p):
+    import cv2
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    write_png(p, np.stack([img] * 3, -1))
+
+
+def _eight_bit(p):
+    import cv2
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    write_png(p, (img >> 8).astype(np.uint8))
+
+
+def _resized(p):
+    import cv2
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    write_png(p, img[:-2])
+
+
+def _jpeg(p):
+    import cv2
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    p.write_bytes(cv2.imencode(".jpg", (img >> 8).astype(np.uint8))[1].tobytes())
+
+
+def _corrupt_tiff(p):
+    from acquisition.imageio import write_tiff
+    import cv2
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    write_tiff(p, img)
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 3])
+
+
+def _dangling(p):
+    p.unlink()
+    p.symlink_to(p.parent / "nowhere.png")
+
+
+def _folder(p):
+    p.unlink()
+    p.mkdir()
+
+
+FILE_CASES = {
+    # name: (damage to the first white frame, text the message must hold, decoded only by --deep)
+    "missing file": (lambda p: p.unlink(), "file not found", False),
+    "dangling symlink": (_dangling, "file not found", False),
+    "a folder": (_folder, "not a regular file", False),
+    "empty file": (lambda p: p.write_bytes(b""), "empty", False),
+    "text file": (lambda p: p.write_text("hello"), "not a PNG or TIFF", False),
+    "truncated header": (lambda p: p.write_bytes(p.read_bytes()[:20]), "truncated PNG", False),
+    "truncated data": (lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]),
+                       "truncated PNG", True),
+    "8-bit in a 16-bit scan": (_eight_bit, "8-bit", False),
+    "RGB frame": (_rgb_frame, "grayscale", False),
+    "wrong size": (_resized, "expected 48x48", False),
+    "JPEG frame": (_jpeg, "JPEG", False),
+    "corrupt TIFF": (_corrupt_tiff, "cannot decode TIFF", True),
+}
+
+
+@pytest.mark.parametrize("case", sorted(FILE_CASES))
+def test_broken_frame_files_are_refused_naming_the_frame(work, capsys, case):
+    damage, expect, deep = FILE_CASES[case]
+    s = work / "SP"
+    f = frames_of(s, "white")[0]
+    damage(f)
+    before = digest(work)
+    argv = [["validate", s, "--deep"]] + ([] if deep else [["validate", s]])
+    argv.append(["reconstruct", s, work / "o", "-q"])
+    for a in argv:
+        refused(capsys, [f.name, expect], *a)
+    assert digest(work) == before and not (work / "o").exists()
+
+
+def test_an_unreadable_frame_is_named(work, capsys):
+    if os.geteuid() == 0:
+        pytest.skip("root reads every file")
+    f = frames_of(work / "SP", "white")[0]
+    f.chmod(0)
+    try:
+        refused(capsys, [f.name, "cannot be read"], "validate", work / "SP")
+    finally:
+        f.chmod(0o644)
+
+
+def test_scan_folder_problems_are_named(work, no_work, capsys):
+    refused(capsys, [work / "nope", "not found"], "reconstruct", work / "nope", work / "o", "-q")
+    refused(capsys, [work / "notes.txt", "not a folder"], "reconstruct", work / "notes.txt",
+            work / "o", "-q")
+    (work / "SP" / "scan.json").rename(work / "SP" / "scan.json.partial")
+    refused(capsys, ["did not finish"], "reconstruct", work / "SP", work / "o", "-q")
+
+
+def test_fringe_frames_without_reference_frames_are_refused(work, no_work, capsys):
+    s = work / "S"
+    m = manifest(s)
+    m["frames"] = [f for f in m["frames"] if f["role"] != "reference_fringe"]
+    (s / "scan.json").write_text(json.dumps(m))
+    refused(capsys, "reference_fringe", "reconstruct", s, work / "o", "-q")
+
+
+def test_bad_step_index_is_named(work, no_work, capsys):
+    s = work / "S"
+    m = manifest(s)
+    m["frames"][_frame_index(m, "fringe")]["step_index"] = 5
+    (s / "scan.json").write_text(json.dumps(m))
+    refused(capsys, "step_index", "reconstruct", s, work / "o", "-q")
+
+
+PHOTO_CASES = {
+    # name: (damage to the DiLiGenT folder P, text the message must hold)
+    "NaN light": (lambda p: (p / "light_directions.txt").write_text(
+        (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "nan 0.1 0.9")), "finite"),
+    "light below the object": (lambda p: (p / "light_directions.txt").write_text(
+        (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1 -0.9")), "z <= 0"),
+    "two numbers": (lambda p: (p / "light_directions.txt").write_text(
+        (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1")),
+        "light_directions.txt:1"),
+    "more names than lights": (lambda p: (p / "filenames.txt").write_text(
+        (p / "filenames.txt").read_text() + "img_000.png\n"), "7 images but 6 light directions"),
+    "missing image": (lambda p: (p / "img_003.png").unlink(), "img_003.png"),
+    "image of another size": (lambda p: write_png(p / "img_004.png", np.zeros((16, 16), np.uint16)),
+                              "img_004.png"),
+    "zero intensity": (lambda p: (p / "light_intensities.txt").write_text(
+        "\n".join(["1 1 1"] * 5 + ["0 1 1"])), "light_intensities.txt:6"),
+    "binary light file": (lambda p: (p / "light_directions.txt").write_bytes(b"\xff\xd8\xff\x00"),
+                          "not UTF-8"),
+    "mask of another size": (lambda p: write_png(p / "mask.png", np.zeros((8, 8), np.uint8)),
+                             "mask.png"),
+    "float TIFF photo": (lambda p: __import__("acquisition.imageio", fromlist=["x"]).write_tiff_float32(
+        p / "img_001.png", np.zeros((32, 32), np.float32)), "img_001.png"),
+    "corrupt PNG photo": (lambda p: (p / "img_002.png").write_bytes(
+        (p / "img_002.png").read_bytes()[:60]), "img_002.png"),
+    "neither layout": (lambda p: (p / "light_directions.txt").unlink(), "one .lp file"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PHOTO_CASES))
+def test_broken_photo_sets_are_refused_naming_the_file(work, capsys, case):
+    damage, expect = PHOTO_CASES[case]
+    damage(work / "P")
+    before = digest(work)
+    refused(capsys, expect, "photometric", work / "P", work / "o", "-q")
+    assert digest(work) == before and not (work / "o").exists()
+
+
+LP_CASES = {
+    "count too large": (lambda t: "9" + t[1:], "header says 9 images"),
+    "not a number": (lambda t: t.replace("0.3", "x", 1), "not a number"),
+    "no count": (lambda t: t.split("\n", 1)[1], "expected the number of images"),
+    "missing photograph": (lambda t: t.replace("img_000.png", "gone.png"), "gone.png"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(LP_CASES))
+def test_broken_lp_files_are_refused_naming_the_line(work, capsys, case):
+    change, expect = LP_CASES[case]
+    lp = work / "LP" / "lights.lp"
+    lp.write_text(change(lp.read_text()))
+    before = digest(work)
+    refused(capsys, expect, "photometric", lp, work / "o", "-q")
+    assert digest(work) == before and not (work / "o").exists()
+
+
+def test_broken_calibration_files_are_named(work, no_work, capsys):
+    s = work / "S"
+    cal = work / "cal.json"
+    refused(capsys, [cal, "not found"], "reconstruct", s, work / "o", "--calibration", cal, "-q")
+    cal.write_text("{not json")
+    refused(capsys, [cal, "not JSON"], "reconstruct", s, work / "o", "--calibration", cal, "-q")
+    cal.write_text(json.dumps({"format": "reliefscan-calibration", "format_version": 1}))
+    refused(capsys, [cal, "malformed"], "reconstruct", s, work / "o", "--calibration", cal, "-q")
+    assert not (work / "o").exists()
+
+
+def test_broken_rig_and_plan_files_are_named(work, no_work, capsys, tmp_path):
+    refused(capsys, work / "rig.toml", "scan", "--rig", work / "rig.toml", tmp_path / "o", "-q")
+    plan = work / "plan.toml"
+    plan.write_text("azimuths_deg = [0, 90\n")
+    refused(capsys, plan, "scan", "--rig", SIM_RIG, "--plan", plan, tmp_path / "o", "-q")
+    assert not (tmp_path / "o").exists()
