@@ -112,7 +112,7 @@ def check_png_chunks(path: Path, data: bytes) -> tuple[int, int]:
     process's standard error ("libpng error: IDAT: CRC error") before OpenCV returns
     None; checked here first, a damaged file gets one error naming it and what is wrong,
     and nothing is printed.  ``zlib.crc32`` releases the GIL, so this runs in parallel on
-    the frame reader threads (about 7 ms for a 10 MB frame).
+    the frame reader threads (about 5 ms for a 10 MB frame, against ~29 ms of decoding).
     """
     view = memoryview(data)
     n = len(data)

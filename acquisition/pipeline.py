@@ -177,7 +177,10 @@ def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) ->
 def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: np.ndarray):
     """(period, fringe mean, step) of the object fringes at one azimuth, read from the frames."""
     for period in scan.periods("fringe"):
-        f = corrector.corrected_stack(scan.select("fringe", azimuth_deg=azimuth, period_mm=period))
+        frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)
+        f = corrector.corrected_stack(frames)
+        preflight.check_fringes(f, frames, "fringe", azimuth, period,
+                                StructuredLightConfig.min_modulation)
         step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
         yield period, fringe_mean(f, step), step
 
@@ -205,9 +208,10 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
             raise ReliefscanError(f"{scan.path}: expected one white frame at azimuth {a}°, "
                                   f"found {len(frames)}")
         stack[k] = corrector.corrected(frames[0])
-        lit = preflight.check_lit(stack[k], frames[0], a, scan, corrector, checks or ChecksConfig())
+        figures = preflight.check_lit(stack[k], frames[0], a, scan, corrector,
+                                      checks or ChecksConfig())  # refuses an unlit azimuth
         if lit_stats is not None:
-            lit_stats.append(lit)
+            lit_stats.append(figures)
         if read_fringe_means:
             w = stack[k]
             lit = np.isfinite(w) & (w > 0.2 * np.nanmax(w))

@@ -37,7 +37,7 @@ def _load(out: Path):
 def _inputs(out: Path) -> list:
     """The files of OUT that render and export read (a new file beside them is fine)."""
     from .safety import Input
-    return [Input(out / n, f"reconstruction file") for n in
+    return [Input(out / n, "reconstruction file") for n in
             (HEIGHT_FILE, RESULT_FILE, COLOR_FILE, ALBEDO_FILE) if (out / n).exists()]
 
 

@@ -347,6 +347,7 @@ def check_output(out: str | os.PathLike, inputs: Iterable[Input] = (), *,
                 raise OutputSafetyError(out, "exists and is not empty (use --overwrite to replace "
                                              "a folder reliefscan wrote)")
             _overwritable(out, kinds)
+            _check_no_mounts(out)
         if allow_nonempty and not _writable(out):
             raise OutputSafetyError(out, "exists but is not writable")
     _check_parent(out)
@@ -373,9 +374,7 @@ def check_file_output(path: str | os.PathLike, inputs: Iterable[Input] = (), *,
     _conflict(path, list(inputs))
     if os.path.isdir(path):
         raise OutputSafetyError(path, f"is a folder; expected the {what} name")
-    if os.path.lexists(path) and not os.access(path, os.W_OK) and not _writable(path.parent):
-        raise OutputSafetyError(path, "exists and cannot be replaced (not writable)")
-    _check_parent(path)
+    _check_parent(path)  # replaced by a rename: its folder must be writable
     return path
 
 
@@ -384,13 +383,25 @@ def prepare_partial(out: str | os.PathLike, kind: str) -> Path:
     the marker of ``kind`` written first."""
     tmp = partial_folder(out)
     if os.path.lexists(tmp):
-        if os.path.islink(tmp) or not tmp.is_dir() or (_names(tmp) and read_marker(tmp) is None):
+        marker = read_marker(tmp)
+        if os.path.islink(tmp) or not tmp.is_dir() or (_names(tmp) and (
+                marker is None or marker["kind"] != kind)):
             raise OutputSafetyError(tmp, "the temporary folder name is taken by something "
-                                         "reliefscan did not write: remove it")
-        shutil.rmtree(tmp)
+                                         f"that is not a {kind} reliefscan left: remove it")
+        shutil.rmtree(tmp)  # the leftover of a killed run of ours
     tmp.mkdir(parents=True)
     write_marker(tmp, kind)
     return tmp
+
+
+def _check_no_mounts(folder: Path) -> None:
+    """``shutil.rmtree`` crosses mount points: refuse to remove a folder holding one (a bind
+    mount of an input inside an old output would be emptied)."""
+    for dirpath, dirnames, _ in os.walk(folder):
+        for d in dirnames:
+            p = Path(dirpath) / d
+            if os.path.ismount(p):
+                raise OutputSafetyError(folder, f"holds the mount point {p}; not removed")
 
 
 def remove_output_folder(folder: str | os.PathLike, kinds: Sequence[str]) -> None:
@@ -400,6 +411,7 @@ def remove_output_folder(folder: str | os.PathLike, kinds: Sequence[str]) -> Non
         raise OutputSafetyError(folder, "is not a folder; not removed")
     if _names(folder):
         _overwritable(folder, kinds)
+    _check_no_mounts(folder)
     shutil.rmtree(folder)
 
 
@@ -414,6 +426,7 @@ def replace_folder(tmp: Path, out: Path, kinds: Sequence[str]) -> None:
             raise OutputSafetyError(out, "is not a folder; not replaced")
         if _names(out):
             _overwritable(out, kinds)
+            _check_no_mounts(out)
             old = out.parent / f".{out.name}.old-{_RUN_ID[:12]}"
             os.rename(out, old)
         else:

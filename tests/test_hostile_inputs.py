@@ -545,8 +545,10 @@ def test_memory_above_what_is_available_is_refused(work, no_work, capsys, monkey
     monkeypatch.setattr("acquisition.preflight.available_memory_bytes", lambda: 50 << 20)
     err = refused(capsys, work / "S", "reconstruct", work / "S", work / "o", "-q")
     assert "MemAvailable" in err and "50 MiB" in err
-    # --max-memory replaces the limit (run anyway on a machine with swap): gets past it
-    monkeypatch.setattr("acquisition.preflight.available_memory_bytes", lambda: 1 << 40)
+    # --max-memory replaces the limit (to run anyway on a machine with swap): the command gets
+    # past the check and starts working (which the no_work fixture turns into an error)
+    rc, err = run(capsys, "reconstruct", work / "S", work / "o", "-q", "--max-memory", "64G")
+    assert rc == 1 and "started working" in err
 
 
 def test_manifest_claiming_60000_square_frames_is_refused_naming_the_field(work, no_work, capsys):
@@ -584,8 +586,9 @@ def test_a_photograph_claiming_60000_square_pixels_is_refused_naming_it(work, no
     err = refused(capsys, work / "P" / "img_002.png", "photometric", work / "P", work / "o", "-q")
     assert "60000 x 60000" in err
     png_with_header(work / "P" / "img_000.png", 60000, 60000)  # the first: sized pre-flight
+    before = digest(work)
     refused(capsys, work / "P" / "img_000.png", "photometric", work / "P", work / "o", "-q")
-    assert not (work / "o").exists()
+    assert digest(work) == before and not (work / "o").exists()
 
 
 @pytest.mark.parametrize("damage", ["crc", "truncate", "no_iend", "garbage"])
@@ -1155,3 +1158,17 @@ def test_broken_rig_and_plan_files_are_named(work, no_work, capsys, tmp_path):
     plan.write_text("azimuths_deg = [0, 90\n")
     refused(capsys, plan, "scan", "--rig", SIM_RIG, "--plan", plan, tmp_path / "o", "-q")
     assert not (tmp_path / "o").exists()
+
+
+def test_dead_fringe_frames_read_only_for_their_mean_are_named_too(work, capsys):
+    """Structured light off: the photometric stage still averages the fringe frames' means
+    (the Carré step of each group); dark ones must be named, not a kernel's ValueError."""
+    from acquisition.pipeline import ReconstructConfig, reconstruct
+    from acquisition.preflight import SignalError
+    from acquisition.structured import StructuredLightConfig
+    s = work / "S"
+    az = manifest(s)["geometry"]["azimuths_deg"][0]
+    group = frames_of(s, "fringe", az, periods_of(s)[0])
+    overwrite_frames(group, like=frames_of(s, "dark")[0])
+    with pytest.raises(SignalError, match=group[0].name):
+        reconstruct(s, None, ReconstructConfig(structured=StructuredLightConfig(enabled=False)))
