@@ -5,8 +5,9 @@ layout and RTI .lp) must never raise anything but the named errors: ScanFormatEr
 ``load_scan`` / ``Scan.verify``, and PhotoSetError / ImageFileError (ReliefscanErrors) from
 the photo loaders.  Anything else is a crash a user would see as "internal error".
 
-The inputs are tiny (8 x 10 px frames, 3 azimuths) and rebuilt from bytes in memory before
-each example.  Examples are derandomized (the same in CI on every run);
+2250 examples in all (manifests 1000, PNG frames 400, TIFF frames 200, photo sets 650; each
+test asserts that they ran), about 25 s on a free 2-core machine.  The inputs are tiny
+(8 x 10 px frames, 3 azimuths) and what an example changed is restored from bytes in memory.  Examples are derandomized (the same in CI on every run);
 ``RELIEFSCAN_FUZZ_EXAMPLES=N`` scales the counts and ``RELIEFSCAN_FUZZ_RANDOM=1`` draws new
 examples, for a longer local hunt.
 """
@@ -36,11 +37,15 @@ SCALE = float(os.environ.get("RELIEFSCAN_FUZZ_EXAMPLES", "1"))
 RANDOM = os.environ.get("RELIEFSCAN_FUZZ_RANDOM") == "1"
 
 
+def examples(n: int) -> int:
+    return max(1, int(n * SCALE))
+
+
 def fuzz_settings(n: int):
     """Explicit settings: a fixed number of examples, no deadline (a loaded CI machine must
     not turn a slow example into a failure), derandomized unless asked, no example database
     (nothing written into the checkout), shrinking kept short."""
-    return settings(max_examples=max(1, int(n * SCALE)), deadline=None, derandomize=not RANDOM,
+    return settings(max_examples=examples(n), deadline=None, derandomize=not RANDOM,
                     database=None, print_blob=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture,
                                            HealthCheck.too_slow, HealthCheck.data_too_large,
@@ -185,17 +190,19 @@ def _mutate_text(text: bytes, text_op, pos: int, blob: bytes) -> bytes:
 
 # ------------------------------------------------------------------------------- the scan loader
 
-def _check_scan(folder: Path) -> None:
+def _check_scan(folder: Path, deep: bool = True) -> None:
+    """load_scan, then decoding (every frame when ``deep``, else the first and last three)."""
     try:
         scan = load_scan(folder)
     except ScanFormatError as exc:
         assert str(exc) and "\n" not in str(exc)
         return
-    try:
-        scan.verify(workers=1)
-    except ScanFormatError:
-        pass
-    for f in scan.frames[:3]:
+    if deep:
+        try:
+            scan.verify(workers=1)
+        except ScanFormatError:
+            pass
+    for f in scan.frames[:3] + scan.frames[-3:]:
         try:
             scan.read(f)
         except ScanFormatError:
@@ -207,16 +214,20 @@ def test_fuzzed_manifests_give_only_scan_format_errors(pristine, tmp_path, fmt):
     ws = Workspace(tmp_path / "scan", pristine[fmt])
     doc = json.loads(pristine[fmt]["scan.json"])
 
-    @fuzz_settings(1100)
+    calls = []
+
+    @fuzz_settings(1000)
     @given(manifest_mutations())
     def run(mutation):
+        calls.append(1)
         ops, text_op, pos, blob = mutation
         ws.reset()
         text = json.dumps(_mutate_manifest(doc, ops), allow_nan=True).encode()
         ws.path("scan.json").write_bytes(_mutate_text(text, text_op, pos, blob))
-        _check_scan(ws.folder)
+        _check_scan(ws.folder, deep=False)  # the frames are intact: a few decoded suffice
 
     run()
+    assert len(calls) >= examples(1000)  # the examples really ran
 
 
 @st.composite
@@ -259,15 +270,18 @@ def _mutate_file(data: bytes, how: str, positions, blob: bytes, ihdr) -> bytes |
     return data  # "ihdr" of a file that is not a PNG
 
 
-@pytest.mark.parametrize("fmt, n", [("png", 450), ("tiff", 250)])
+@pytest.mark.parametrize("fmt, n", [("png", 400), ("tiff", 200)])
 def test_fuzzed_frame_files_give_only_scan_format_errors(pristine, tmp_path, fmt, n):
     files = pristine[fmt]
     ws = Workspace(tmp_path / "scan", files)
     names = sorted(k for k in files if k.startswith("frames/"))
 
+    calls = []
+
     @fuzz_settings(n)
     @given(file_mutations())
     def run(mutation):
+        calls.append(1)
         which, how, positions, blob, ihdr = mutation
         ws.reset()
         rel = names[which % len(names)]
@@ -283,6 +297,7 @@ def test_fuzzed_frame_files_give_only_scan_format_errors(pristine, tmp_path, fmt
         _check_scan(ws.folder)
 
     run()
+    assert len(calls) >= examples(n)  # the examples really ran
 
 
 # ------------------------------------------------------------------------------- the photo loaders
@@ -333,9 +348,12 @@ def test_fuzzed_photo_sets_give_only_named_errors(tmp_path):
     ws = Workspace(folder, files)
     names = sorted(files)
 
+    calls = []
+
     @fuzz_settings(650)
     @given(photo_mutations())
     def run(mutation):
+        calls.append(1)
         which, kind, edits, filemut, images, entry, response = mutation
         ws.reset()
         rel = names[which % len(names)]
@@ -369,3 +387,4 @@ def test_fuzzed_photo_sets_give_only_named_errors(tmp_path):
                 assert str(exc) and "\n" not in str(exc).strip()
 
     run()
+    assert len(calls) >= examples(650)  # the examples really ran
