@@ -25,10 +25,12 @@ radius of the true centre).
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 
+from .errors import InputValueError
 from .imageio import read_image
 from .outputs import Maps, decode_normals, read_maps
 
@@ -37,7 +39,7 @@ HISTOGRAM_PHOTOMETRIC_FILE = "normal_error_histogram_photometric.png"
 REPORT_FILE = "evaluation.json"
 
 
-class EvaluationError(ValueError):
+class EvaluationError(InputValueError):
     """A truth or reconstruction that cannot be compared (missing file, wrong shape)."""
 
 
@@ -74,7 +76,7 @@ def height_stats(dev: np.ndarray) -> dict:
 # --- entry point -----------------------------------------------------------------------
 
 def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
-             report_dir: str | Path | None = None) -> dict:
+             report_dir: str | Path | None = None, *, force: bool = False) -> dict:
     """Compare a reconstruction with a truth (see the module docstring for what is measured).
 
     Parameters
@@ -84,17 +86,25 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
     truth : ``SCAN/truth``, the scan folder, or a DiLiGenT object folder
     report_dir : if given, ``evaluation.json`` and the normal-error histogram PNG(s) are
         written there (atomically); their names are in the report's ``files``
+    force : compare even when the reconstruction's result.json says it is of another object
+        than the truth (:func:`check_same_object`); maps of different sizes are never compared
 
     Raises
     ------
     EvaluationError
-        A missing or unreadable truth or reconstruction file, or maps of different sizes.
+        A missing or unreadable truth or reconstruction file, maps of different sizes, or
+        (without ``force``) a truth of another object than the reconstruction's input.
     """
     truth = Path(truth)
     if (truth / "truth").is_dir():
         truth = truth / "truth"
     if not truth.is_dir():
         raise EvaluationError(f"{truth}: no such truth folder")
+    if report_dir is not None:  # before any work: the report must not touch an input
+        from .safety import check_output
+        check_output(report_dir, report_inputs(reconstruction, truth), partial=False,
+                     allow_nonempty=True)
+    check_same_object(reconstruction, truth, force=force)
     if (truth / "Normal_gt.mat").is_file():
         report = evaluate_photos(reconstruction, truth)
         errors = {"": report.pop("_errors")}
@@ -106,6 +116,96 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
     if report_dir is not None:
         report["files"] = _write_report(Path(report_dir), report, errors)
     return report
+
+
+def _same_path(a, b) -> bool:
+    return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_same_object(reconstruction, truth: Path, *, force: bool = False) -> None:
+    """Refuse a truth of another object or size than the one the reconstruction was made from.
+
+    The reconstruction's ``result.json`` records its input: for photographs the photo folder
+    (its name is the object, e.g. DiLiGenT's ``catPNG``) and the image size; for a scan its
+    folder, its metadata ``object`` (a simulated scan: "simulated mouseball") and the image
+    size.  The truth: a DiLiGenT folder (its name, ``Normal_gt.mat``), or ``SCAN/truth``
+    (``result.json`` with the target, ``mask.png`` with the size).  The same real path always
+    matches.  ``force`` skips the object test; a size mismatch is refused anyway.
+    """
+    if isinstance(reconstruction, Maps):
+        result = reconstruction.result or {}
+        rec_name = "the reconstruction"
+    else:
+        rec = Path(reconstruction)
+        if not rec.is_dir() or not (rec / "result.json").is_file():
+            return  # a bare normal map: nothing recorded to compare
+        try:
+            result = json.loads((rec / "result.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            return  # read_maps reports an unreadable result.json
+        rec_name = str(rec / "result.json")
+    if not isinstance(result, dict):
+        return
+    photos_truth = (truth / "Normal_gt.mat").is_file()
+    photos, scan = result.get("photos"), result.get("scan")
+    problems = []
+    recorded = photos if isinstance(photos, dict) else scan if isinstance(scan, dict) else {}
+    size = recorded.get("image_size")
+    if photos_truth:
+        if isinstance(scan, dict) and not isinstance(photos, dict):
+            problems.append(f"it was reconstructed from the scan {scan.get('path')}, the truth "
+                            f"{truth} is a photo set")
+        elif isinstance(photos, dict) and photos.get("path"):
+            src = Path(str(photos["path"]))
+            if not _same_path(src, truth) and src.name != truth.name:
+                problems.append(f"it was reconstructed from the photographs in {src} (object "
+                                f"{src.name!r}), the truth is {truth} (object {truth.name!r})")
+    else:
+        truth_result = {}
+        try:
+            truth_result = json.loads((truth / "result.json").read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            pass
+        if isinstance(photos, dict) and not isinstance(scan, dict):
+            problems.append(f"it was reconstructed from the photographs in {photos.get('path')}, "
+                            f"the truth {truth} is a simulated scan's")
+        elif isinstance(scan, dict) and isinstance(truth_result, dict):
+            target = truth_result.get("target")
+            obj = (scan.get("metadata") or {}).get("object")
+            src = scan.get("path")
+            same = src is not None and _same_path(Path(str(src)) / "truth", truth)
+            if not same and target and isinstance(obj, str) and obj.startswith("simulated ") \
+                    and obj != f"simulated {target}":
+                problems.append(f"it was reconstructed from {src} ({obj}), the truth {truth} is "
+                                f"of a simulated {target}")
+    if isinstance(size, (list, tuple)) and len(size) == 2 and (truth / "mask.png").is_file():
+        try:
+            from .imageio import image_size
+            w, h = image_size(truth / "mask.png")
+            if [h, w] != list(size):
+                raise EvaluationError(f"{rec_name}: image size {size[1]} x {size[0]}, but the "
+                                      f"truth {truth} is {w} x {h}: the maps differ in size")
+        except EvaluationError:
+            raise
+        except Exception:  # noqa: BLE001 - the full read reports an unreadable mask
+            pass
+    if problems and not force:
+        raise EvaluationError(f"{rec_name}: {problems[0]}: not the same object (pass --force to "
+                              "compare anyway)")
+
+
+def report_inputs(reconstruction, truth: Path) -> list:
+    """What :func:`evaluate` reads, for :mod:`acquisition.safety`: the truth folder (whole)
+    and the reconstruction's files (a report folder inside the output folder is fine)."""
+    from .safety import Input
+    out = [Input(Path(truth), "truth folder", whole=True)]
+    if isinstance(reconstruction, (str, os.PathLike)):
+        rec = Path(reconstruction)
+        if rec.is_dir():
+            out += [Input(p, "reconstruction file") for p in sorted(rec.iterdir()) if p.is_file()]
+        else:
+            out.append(Input(rec, "normal map"))
+    return out
 
 
 def _write_report(folder: Path, report: dict, errors: dict[str, np.ndarray]) -> dict:

@@ -27,6 +27,7 @@ from kernels.structured_light import (calibrate_height_per_radian, carre_phase,
 from .calibration import AzimuthCalibration, Calibration, CalibrationError
 from .corrections import Corrector, release_freed_memory
 from .errors import ReliefscanError
+from .preflight import check_fringes
 from .scanformat import Scan
 
 ProgressFn = Callable[[str, int, int], None]
@@ -76,6 +77,7 @@ def _azimuth_phase(scan: Scan, corrector: Corrector, role: str, azimuth: float, 
             raise ReliefscanError(f"{scan.path}: {role} at azimuth {azimuth}°, period {p} mm: "
                                   f"expected 4 frames, found {len(frames)}")
         stack = corrector.corrected_stack(frames)
+        check_fringes(stack, frames, role, azimuth, p, StructuredLightConfig.min_modulation)
         res = carre_phase(stack, step_rad=None if steps is None else steps[i])
         phases.append(res.phase)
         mods.append(res.modulation)
@@ -268,11 +270,13 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
     periods = scan.periods("fringe")
     if not scan.has("reference_fringe"):
         raise ReliefscanError(f"{scan.path}: no reference_fringe frames to measure rig maps from")
+    from . import safety
     folder = path.parent / f"{path.stem}.maps"
-    tmp = path.parent / f".{folder.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    inputs = safety.scan_inputs(scan)
+    safety.check_file_output(path, inputs, what="calibration file")
+    # an existing maps folder is replaced only if reliefscan wrote it (kind rig-maps)
+    safety.check_output(folder, inputs, kinds=("rig-maps",), overwrite=True)
+    tmp = safety.prepare_partial(folder, "rig-maps")
     backgrounds = [r for r in ("background_white", "background_red", "background_green",
                                "background_blue") if scan.has(r)]
     corrector.prefetch(grp for grp in frame_groups(scan, False)
@@ -295,9 +299,7 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
             reference.append(tuple(entries))
             if progress:
                 progress("rig maps", k + 1, len(g.azimuths_deg))
-        if folder.exists():
-            shutil.rmtree(folder)
-        tmp.rename(folder)
+        safety.replace_folder(tmp, folder, ("rig-maps",))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
