@@ -80,6 +80,10 @@ def cmd_calibrate_projector(args) -> int:
     from acquisition.rig import open_rig
     from acquisition.sequence import measure_projector_response
 
+    from acquisition.safety import check_file_output
+    from acquisition.sequence import rig_inputs
+
+    check_file_output(args.calibration, rig_inputs(args.rig), what="projector calibration file")
     if args.calibration.exists() and not args.overwrite:
         raise ReliefscanError(f"{args.calibration}: exists (use --overwrite)")
     _init_sim_runtime(args)

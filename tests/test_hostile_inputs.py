@@ -365,6 +365,14 @@ def test_scan_into_the_folder_holding_its_rig_file_is_refused(work, no_work, cap
     assert digest(work) == before
 
 
+def test_calibrate_projector_onto_its_own_rig_file_is_refused(work, capsys):
+    rig = work / "rig.toml"
+    rig.write_text('[simulator]\ntarget = "flat"\npitch = 1.0\n')
+    before = digest(work)
+    refused(capsys, rig, "calibrate-projector", "--rig", rig, rig, "--overwrite", "-q")
+    assert digest(work) == before
+
+
 def test_scan_writes_its_marker_and_overwrite_then_replaces_it(tmp_path, capsys):
     out = tmp_path / "scan"
     rc, err = run(capsys, "scan", "--rig", SIM_RIG, out, "-q")
