@@ -26,11 +26,13 @@ from kernels.lambertian import lambertian_stereo
 from kernels.color import color_map, encode_color16
 from kernels.structured_light import fringe_mean_coefficients
 
-from . import __version__
+from . import __version__, preflight, safety
 from .corrections import CorrectionConfig, Corrector, release_freed_memory as _release_freed_memory
 from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
+from .geometry import LightGeometryConfig, light_geometry as _light_geometry
 from .imageio import write_json_atomic, write_png
+from .preflight import ChecksConfig
 from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
                       SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, json_safe, write_height,
@@ -114,6 +116,8 @@ class ReconstructConfig:
     structured: StructuredLightConfig = field(default_factory=StructuredLightConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     outputs: OutputConfig = field(default_factory=OutputConfig)
+    light_geometry: LightGeometryConfig = field(default_factory=LightGeometryConfig)
+    checks: ChecksConfig = field(default_factory=ChecksConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -223,6 +227,8 @@ def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: n
     for period in scan.periods("fringe"):
         frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)
         f = corrector.corrected_stack(frames)
+        preflight.check_fringes(f, frames, "fringe", azimuth, period,
+                                StructuredLightConfig.min_modulation)
         step = float(np.radians(frames[0].nominal_step_deg))
         res = estimate_phase(f, estimator="lsq", step_rad=step, outputs=("phase", "mean"))
         yield FringeMean(float(period), res.mean, 1.0 / n, res.phase,
@@ -231,6 +237,7 @@ def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: n
 
 def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfig = PhotometricConfig(),
                       progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None,
+                      checks: ChecksConfig | None = None, lit_stats: list | None = None,
                       max_ripple: float | None = None) -> tuple[np.ndarray, np.ndarray, list]:
     """Corrected photometric images (K, H, W) float32, light directions (K, 3), fringe-mean stats.
 
@@ -251,6 +258,10 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
             raise ReliefscanError(f"{scan.path}: expected one white frame at azimuth {a}°, "
                                   f"found {len(frames)}")
         stack[k] = corrector.corrected(frames[0])
+        figures = preflight.check_lit(stack[k], frames[0], a, scan, corrector,
+                                      checks or ChecksConfig())  # refuses an unlit azimuth
+        if lit_stats is not None:
+            lit_stats.append(figures)
         if read_fringe_means:
             w = stack[k]
             lit = np.isfinite(w) & (w > 0.2 * np.nanmax(w))
@@ -265,8 +276,15 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                 config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
                 calibration: "Calibration | str | Path | None" = None,
                 progress: ProgressFn | None = None,
-                recorder: Recorder | None = None) -> Reconstruction:
+                recorder: Recorder | None = None, max_memory: int | None = None,
+                allow_partial: bool = False) -> Reconstruction:
     """Reconstruct a scan folder into ``out`` (None: compute only, write nothing).
+
+    Before any work: the output-safety rule (:mod:`acquisition.safety`) and the memory
+    estimate (:mod:`acquisition.preflight`; refused above ``max_memory`` bytes when given,
+    else above the memory available).  Signal checks refuse a white frame that is not lit
+    and fringe frames without fringes; a result valid on less than
+    ``config.checks.min_valid_fraction`` of the object is refused unless ``allow_partial``.
 
     Stages (each only when the scan has its frames): corrections; photometric stereo;
     structured light (with the scan's calibration object, a stored ``calibration``, or
@@ -277,20 +295,31 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     ------
     ScanFormatError
         The scan is invalid (nothing is written).
+    OutputSafetyError
+        Before any work: ``out`` is, contains or lies inside the scan (or the calibration
+        and its maps), is a file, cannot be written, or exists and is not empty (without
+        ``overwrite``; with it, unless it is a reconstruction reliefscan wrote: see
+        :mod:`acquisition.safety`).
     ReliefscanError
-        ``out`` exists and is not empty (without ``overwrite``), or a stage cannot run.
+        A stage cannot run.
     """
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     rr = recorder if recorder is not None else _RECORDING_OFF
     out = Path(out) if out is not None else None
-    _check_out(out, overwrite)
     t = time.perf_counter()
     if not isinstance(scan, Scan):
         scan = load_scan(scan)
+    cal_path = None
     if calibration is not None and not isinstance(calibration, Calibration):
+        cal_path = calibration
         calibration = load_calibration(calibration)
+    if out is not None:  # before any work: OUT must not touch the scan or the calibration
+        safety.check_output(out, safety.scan_inputs(scan)
+                            + safety.calibration_inputs(cal_path, calibration),
+                            kinds=OUTPUT_KINDS, overwrite=overwrite)
     timings["load_scan"] = time.perf_counter() - t
+    preflight.check_reconstruct_memory(scan, max_memory)
 
     rt = runtime.ensure_initialized()
     t = time.perf_counter()
@@ -298,7 +327,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     with Corrector(scan, config.corrections,
                    saved_flats=maps.flat if maps is not None else None) as corrector:
         return _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector,
-                            timings, t_start, t)
+                            timings, t_start, t, allow_partial)
 
 
 def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
@@ -321,7 +350,8 @@ def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
     return plan
 
 
-def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t):
+def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t,
+                 allow_partial=False):
     """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     run_sl = config.structured.enabled and scan.has("fringe")
     share = run_sl and config.photometric.fringe_mean
@@ -330,13 +360,17 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
         reference=calibration is None or calibration.maps is None))
     max_ripple = config.structured.fringe_mean_max_ripple
+    lit_stats: list = []
     images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
                                                      read_fringe_means=None if not share else False,
+                                                     checks=config.checks, lit_stats=lit_stats,
                                                      max_ripple=max_ripple)
     timings["corrections"] = time.perf_counter() - t
 
     sl = None
     sl_report = None
+    warnings: list[str] = []
+    lights_source = "nominal"
     if run_sl:
         t = time.perf_counter()
 
@@ -344,11 +378,24 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
             images[k] = merge_fringe_means(images[k], means, scan.geometry.azimuths_deg[k],
                                            fringe_stats, max_ripple=max_ripple)
 
+        lgc = config.light_geometry
         sl = structured_light(scan, corrector, config.structured, calibration, progress,
-                              on_azimuth=on_azimuth if share else None, recorder=rr)
+                              on_azimuth=on_azimuth if share else None, recorder=rr,
+                              light_geometry=lgc if lgc.measure else None)
         timings["structured_light"] = time.perf_counter() - t
+        preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
+                                          str(scan.path))
         _release_freed_memory()
         sl_report = _structured_report(sl)
+        if sl.reference_directions:  # the true light directions, from the scan itself
+            geo = _light_geometry(list(sl.reference_directions), scan.geometry.polar_angle_deg,
+                                  sl.calibration, sl.calibration_source, scan.phase_increases,
+                                  lgc)
+            sl_report["light_geometry"] = geo.to_json()
+            warnings += list(geo.warnings)
+            if lgc.use_measured:
+                lights = geo.light_directions()
+                lights_source = "measured"
         rr.depth("structured_light/height", sl.height)
         rr.segmentation("structured_light/agreement", sl.n_agree)
     if rr.enabled:
@@ -377,6 +424,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         "residual_rms_median": float(np.median(lam.residual_rms[valid])),
         "fringe_means_used": sum(1 for s in fringe_stats if s.get("used")),
         "fringe_means": fringe_stats,
+        "light_directions": {"source": lights_source, "L": np.asarray(lights).tolist()},
     }
     normals_ps, albedo = lam.normals, lam.albedo
     rr.normals("photometric/lambertian/normals", lam.normals, valid)
@@ -422,6 +470,16 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         timings["color"] = time.perf_counter() - t
         _release_freed_memory()
 
+    if sl is not None:  # the object: where the structured light sees it above the plane
+        region = np.nan_to_num(sl.height, nan=0.0) > pc.object_min_height_mm
+        what = f"object (structured-light height above {pc.object_min_height_mm:g} mm)"
+        if not region.any():
+            region, what = np.ones_like(mask), "frame"
+    else:
+        region, what = np.ones_like(mask), "frame"
+    checks = preflight.check_valid_fraction(mask, region, what, str(scan.path), config.checks,
+                                            allow_partial)
+    checks["white_frames"] = lit_stats
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
@@ -437,6 +495,8 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         "structured_light": sl_report,
         "fusion": fusion_report,
         "outputs": _output_names(sl is not None, height is not None, color is not None, config.outputs),
+        "warnings": warnings,
+        "checks": checks,
         "timings_s": timings,
     }
     rec = Reconstruction(normals_final, albedo, mask, result, out,
@@ -594,19 +654,15 @@ def _output_names(structured: bool, fused: bool | None, color: bool, oc: OutputC
     return names
 
 
-def _check_out(out: Path | None, overwrite: bool) -> None:
-    if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise ReliefscanError(f"{out}: exists and is not empty (use --overwrite)")
+OUTPUT_KINDS = ("reconstruction",)
+"""The folder kinds (:mod:`acquisition.safety` markers) ``overwrite`` may replace."""
 
 
 def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConfig()) -> None:
     """Assemble the layout in a temporary sibling folder, then rename it into place."""
     _release_freed_memory()
     t = time.perf_counter()
-    tmp = out.parent / f".{out.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    tmp = safety.prepare_partial(out, "reconstruction")  # the marker is its first file
     try:
         pitch = rec.pixel_pitch_mm
         jobs: list = []  # independent files, encoded on two threads (zlib releases the GIL)
@@ -637,9 +693,7 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
         if timings is not None:  # the seconds spent writing every output but result.json
             timings["write_outputs"] = time.perf_counter() - t
             write_json_atomic(tmp / RESULT_FILE, json_safe(rec.result))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
+        safety.replace_folder(tmp, out, OUTPUT_KINDS)  # an old OUT only if reliefscan wrote it
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -653,22 +707,30 @@ def _software(rt) -> dict:
 def reconstruct_photos(photos: str | Path, out: str | Path | None,
                        config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
                        progress: ProgressFn | None = None,
-                       recorder: Recorder | None = None) -> Reconstruction:
+                       recorder: Recorder | None = None, images: str | None = None,
+                       response: str = "auto", max_memory: int | None = None,
+                       allow_partial: bool = False) -> Reconstruction:
     """Photometric stereo on photographs with known lights (DiLiGenT folder or RTI ``.lp``).
 
     Same output layout as :func:`reconstruct`.  The images are used as they
     are (no dark or flat-field frames exist for them); the view direction is
     (0, 0, 1) at every pixel, as is customary for these data.  ``recorder`` as for
-    :func:`reconstruct` (the photometric entities only).
+    :func:`reconstruct` (the photometric entities only).  ``images``: the subset to use,
+    1-based ("21-96", "1,3,5-9"); ``response``: "auto", "linear" or "srgb"
+    (:func:`acquisition.photos.load_photo_set`); ``max_memory`` and ``allow_partial`` as
+    for :func:`reconstruct` (the object is the photo set's mask).
     """
-    from .photos import load_photo_set
+    from .photos import load_photo_set, photo_inputs
     rr = recorder if recorder is not None else _RECORDING_OFF
     t_start = time.perf_counter()
     out = Path(out) if out is not None else None
-    _check_out(out, overwrite)
+    if out is not None:  # before any work: OUT must not touch the photographs
+        safety.check_output(out, photo_inputs(photos), kinds=OUTPUT_KINDS, overwrite=overwrite)
+    preflight.check_photometric_memory(photos, images, max_memory)
     t = time.perf_counter()
     sat = config.corrections.saturation
-    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None)
+    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None, images=images,
+                        response=response)
     timings = {"load_photos": time.perf_counter() - t}
     rt = runtime.ensure_initialized()
     pc = config.photometric
@@ -697,12 +759,15 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     rr.normals("photometric/normals", normals, valid)
     rr.image("photometric/albedo", albedo)
     alb = albedo[valid]
+    checks = preflight.check_valid_fraction(valid, ps.mask, "mask", str(ps.source),
+                                            config.checks, allow_partial)
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
         "runtime": {"arch": rt.arch, "backend": rt.backend},
         "photos": {"path": str(ps.source), "layout": ps.layout, "images": len(ps.files),
-                   "image_size": list(ps.images.shape[1:])},
+                   "image_size": list(ps.images.shape[1:]), "image_numbers": list(ps.numbers),
+                   "selection": images, "response": ps.response},
         "config": config.to_dict(),
         "photometric": {
             "model": "ward" if ward_report and ward_report["lobe_observed"] else "lambertian",
@@ -712,6 +777,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
             "observations_used_histogram": np.bincount(lam.n_used[valid],
                                                        minlength=len(ps.lights) + 1).tolist(),
         },
+        "checks": checks,
         "timings_s": timings,
     }
     rec = Reconstruction(normals, albedo, valid, result, out)

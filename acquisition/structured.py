@@ -32,6 +32,7 @@ from kernels.structured_light import (DEFAULT_ESTIMATOR, ESTIMATORS, Compensatio
 from .calibration import AzimuthCalibration, Calibration, CalibrationError
 from .corrections import Corrector, release_freed_memory
 from .errors import ReliefscanError
+from .preflight import check_fringes
 from .scanformat import Scan
 
 ProgressFn = Callable[[str, int, int], None]
@@ -126,6 +127,7 @@ class StructuredLightResult:
     calibration_source: str  # "scan" | "file" | "file+maps" | "geometry"
     step_warnings: list = field(default_factory=list)
     estimator: str = DEFAULT_ESTIMATOR
+    reference_directions: tuple = ()  # AzimuthEstimate per azimuth (acquisition.geometry)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -185,6 +187,7 @@ def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig
         n = len(frames)
         nominal = math.radians(frames[0].nominal_step_deg)
         stack = corrector.corrected_stack(frames)
+        check_fringes(stack, frames, role, azimuth, p, StructuredLightConfig.min_modulation)
         measured = None
         g = scan.geometry
         if measure_steps and (max(g.height, g.width) * g.pixel_pitch_mm / float(p)
@@ -315,7 +318,7 @@ def _calibration(scan: Scan, periods, azimuths) -> Calibration:
     return Calibration(polar_angle_deg=g.polar_angle_deg, pixel_pitch_mm=g.pixel_pitch_mm,
                        finest_period_mm=float(periods[-1]), phase_increases=scan.phase_increases,
                        known_height_mm=float(scan.calibration_height_mm), azimuths=tuple(azimuths),
-                       source_scan=str(scan.path))
+                       source_scan=str(scan.path), projector=scan.projector_response)
 
 
 def _reference(scan, corrector, config, azimuth, periods, measure_steps=True):
@@ -401,7 +404,7 @@ def structured_light(scan: Scan, corrector: Corrector,
                      calibration: Calibration | None = None,
                      progress: ProgressFn | None = None,
                      on_azimuth: Callable[[int, list], None] | None = None,
-                     recorder=None) -> StructuredLightResult:
+                     recorder=None, light_geometry=None) -> StructuredLightResult:
     """Per-azimuth heights and the selected structured-light height of a scan.
 
     ``on_azimuth(k, means)`` receives, after azimuth k, its object frames' fringe means as
@@ -409,9 +412,14 @@ def structured_light(scan: Scan, corrector: Corrector,
     (:mod:`acquisition.recording`, default off: nothing is converted) gets, per azimuth and
     period, the wrapped object and reference phases and their difference, and per azimuth the
     unwrapped phase difference, the finest modulation, the order errors, the height and the
-    phase-error curve.
+    phase-error curve.  ``light_geometry`` (a :class:`~acquisition.geometry.LightGeometryConfig`,
+    optional): measure each azimuth's true φ and fringe period from its reference-plane phase
+    (``reference_directions``); the geometric phase-to-height fallback then uses the measured
+    period.
     """
+    from .geometry import measure_azimuth
     from .recording import OFF
+    directions = []
     rr = recorder if recorder is not None else OFF
     config.check()
     g = scan.geometry
@@ -445,6 +453,10 @@ def structured_light(scan: Scan, corrector: Corrector,
                                                              periods)
         else:
             ref, comps, comp_report, curve = _reference(scan, corrector, config, a, periods)
+        if light_geometry is not None and light_geometry.measure:
+            directions.append(measure_azimuth(ref.phases, periods, g.pixel_pitch_mm,
+                                              scan.phase_increases, a, light_geometry.stride,
+                                              light_geometry.max_samples))
         obj = _role_phases(scan, corrector, config, "fringe", a, periods, steps=ref.steps,
                            comps=comps, measure_steps=source == "file+maps",
                            want_means=on_azimuth is not None, all_modulations=rr.enabled)
@@ -457,8 +469,10 @@ def structured_light(scan: Scan, corrector: Corrector,
             c = own[-1].height_per_radian_mm
         elif calibration is not None:
             c = calibration.constant(a)
-        else:
-            c = geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases)
+        else:  # the nominal θ, and the finest period as measured on the reference plane
+            d = directions[-1] if directions else None
+            p_fine = periods[-1] * d.period_scale if d is not None else periods[-1]
+            c = geometric_height_per_radian(p_fine, g.polar_angle_deg, scan.phase_increases)
         mod = np.nan_to_num(obj.modulation[-1], nan=0.0)
         lit = mod >= config.min_modulation
         h = np.where(lit, c * un.unwrapped, np.nan).astype(np.float32)
@@ -486,7 +500,8 @@ def structured_light(scan: Scan, corrector: Corrector,
                         tolerance_mm=config.tolerance_mm,
                         min_relative_modulation=config.min_relative_modulation)
     return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, stats, calibration,
-                                 source, warnings, config.estimator)
+                                 source, warnings, config.estimator,
+                                 tuple(directions) if all(directions) else ())
 
 
 def _record_azimuth(rr, azimuth, periods, ref, obj, dphi, un, mod, height, curve) -> None:
@@ -545,11 +560,13 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
     periods = scan.periods("fringe")
     if not scan.has("reference_fringe"):
         raise ReliefscanError(f"{scan.path}: no reference_fringe frames to measure rig maps from")
+    from . import safety
     folder = path.parent / f"{path.stem}.maps"
-    tmp = path.parent / f".{folder.name}.partial"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
+    inputs = safety.scan_inputs(scan)
+    safety.check_file_output(path, inputs, what="calibration file")
+    # an existing maps folder is replaced only if reliefscan wrote it (kind rig-maps)
+    safety.check_output(folder, inputs, kinds=("rig-maps",), overwrite=True)
+    tmp = safety.prepare_partial(folder, "rig-maps")
     backgrounds = [r for r in ("background_white", "background_red", "background_green",
                                "background_blue") if scan.has(r)]
     corrector.prefetch(grp for grp in frame_groups(scan, False)
@@ -573,9 +590,7 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
             reference.append(tuple(entries))
             if progress:
                 progress("rig maps", k + 1, len(g.azimuths_deg))
-        if folder.exists():
-            shutil.rmtree(folder)
-        tmp.rename(folder)
+        safety.replace_folder(tmp, folder, ("rig-maps",))
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -40,6 +40,8 @@ from typing import Callable
 
 import numpy as np
 
+from acquisition.errors import InputValueError
+
 EXIT_OK, EXIT_INPUT = 0, 2
 
 DESCRIPTION = ("Benchmark every compute kernel (Lambertian solve, Ward fit and normal search, "
@@ -84,18 +86,18 @@ def parse_sizes(text: str) -> list:
             try:
                 rows, cols = (int(v) for v in item.lower().split("x"))
             except ValueError:
-                raise ValueError(f"--sizes: {item!r} is not ROWSxCOLS") from None
+                raise InputValueError(f"--sizes: {item!r} is not ROWSxCOLS") from None
             if rows < 8 or cols < 8:
-                raise ValueError(f"--sizes: {item!r} is smaller than 8 x 8")
+                raise InputValueError(f"--sizes: {item!r} is smaller than 8 x 8")
             sizes.append((f"{rows}x{cols}", rows, cols))
             continue
         try:
             mpx = float(item)
         except ValueError:
-            raise ValueError(f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS") \
+            raise InputValueError(f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS") \
                 from None
         if not (math.isfinite(mpx) and mpx > 0):
-            raise ValueError(f"--sizes: {item!r} must be a positive number of Mpx")
+            raise InputValueError(f"--sizes: {item!r} must be a positive number of Mpx")
         named = next((k for k in NAMED_SIZES if abs(float(k) - mpx) < 1e-9), None)
         if named is not None:
             sizes.append((named, *NAMED_SIZES[named]))
@@ -104,7 +106,7 @@ def parse_sizes(text: str) -> list:
         rows = max(16, 8 * round(cols * 3 / 4 / 8))
         sizes.append((f"{mpx:g}", rows, cols))
     if not sizes:
-        raise ValueError("--sizes: no size given")
+        raise InputValueError("--sizes: no size given")
     return sizes
 
 
@@ -216,8 +218,8 @@ def setup_lambertian(sc: _Scenes) -> Case:
 
     h, w = sc.height, sc.width
     images, lights = bench_lambertian.synthetic_stack(N_LIGHTS, h, w, sc.seed)
-    prepared = lambertian._prepare(images, lights, 0.1, None, 3, None)
-    out = lambertian._empty_result(h, w)
+    solve = lambertian.LambertianSolve(images, lights)
+    out = solve.output
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
@@ -229,11 +231,11 @@ def setup_lambertian(sc: _Scenes) -> Case:
         return _agreement(diff, 1e-4, int(np.sum(valid != ref.valid)), valid.size, "normal")
 
     return Case(
-        taichi=lambda: lambertian._launch(prepared, out),
+        taichi=lambda: solve.run(),
         numpy_parts=[("lambertian_stereo_reference", last.keep("numpy", lambda: (
             lambertian.lambertian_stereo_reference(images[:, :rows], lights))), h / rows)],
         numpy_pixels=rows * w, check=check,
-        timed="lambertian._launch: the kernel on prepared inputs into preallocated outputs",
+        timed="LambertianSolve.run: the kernel on prepared inputs into preallocated outputs",
         numpy_timed="lambertian_stereo_reference")
 
 
@@ -287,72 +289,27 @@ def setup_ward_search_per_pixel(sc: _Scenes) -> Case:
     return _setup_ward_search(sc, "per_pixel")
 
 
-class NumpyFitProblem:
-    """The fixed-normal, global-mode reduction of ``ward._FitProblem`` written in numpy float64.
-
-    ``ward._fit`` drives it exactly as it drives the Taichi problem (same beta grid, same
-    bounded LM), so that the two differ only in where psi, J^T J and J^T r are summed.
-    obs (K, P) with 0 for unusable observations, normals (P, 3), lights (K, 3).
-    """
-
-    per_pixel = False
-    profile_steps = 0
-
-    def __init__(self, obs, normals, lights):
-        self.obs = np.asarray(obs, np.float64)
-        self.normals = np.asarray(normals, np.float64)
-        self.lights = np.asarray(lights, np.float64)
-        self.used = self.obs > 0
-        self.n_obs = int(self.used.sum())
-        self.n_pix = self.obs.shape[1]
-        self.evaluations = 0
-
-    def evaluate(self, theta, profile=True):
-        from kernels import ward
-
-        rho_L, rho_s = float(theta[0]), float(theta[1])
-        ib2 = float(np.float32(math.exp(-2.0 * theta[2])))    # as the kernel gets it
-        diffuse, lobe, tan2 = ward._np_value(self.normals, self.lights, ib2)    # (K, P) each
-        w = self.used
-        # I = rho_L D + rho_s S; dS / d(log beta) = S (2 tan^2 / beta^2 - 2).
-        jac = np.stack([np.where(w, diffuse, 0.0), np.where(w, lobe, 0.0),
-                        np.where(w, rho_s * lobe * (2.0 * tan2 * ib2 - 2.0), 0.0)], axis=-1)
-        r = np.where(w, self.obs - rho_L * diffuse - rho_s * lobe, 0.0)
-        self.evaluations += 1
-        a = np.einsum("kpi,kpj->ij", jac, jac)
-        g = np.einsum("kpi,kp->i", jac, r)
-        return float(np.sum(r * r)), a, g, self.n_obs, rho_L, self.n_pix
-
-
 def setup_ward_fit(sc: _Scenes) -> Case:
     from kernels import ward
 
     images, lights, lam = _ward_scene(sc)
     h, w = sc.height, sc.width
     images32 = np.ascontiguousarray(images, np.float32)
-    lights32 = np.ascontiguousarray(lights, np.float32)
     # The fitted pixels and the reduction count of fit_ward_brdf, found as it does (once,
     # untimed), so that the numpy time can be scaled per pixel and per reduction.
-    obs, _, v = ward._prepare_obs(images32, lam.valid, 0.1, None)
-    v = v & ward._usable_normals(lam.normals)
-    idx = ward._fit_subsample(v, ward.FIT_MAX_PIXELS)
-    normals_flat = lam.normals.reshape(-1, 3)
-    full = ward._FitProblem(ward._gather_obs(obs, idx, N_LIGHTS, w), normals_flat[idx],
-                            lights32, False)
-    ward._fit(full, ward.BETA_GRID, None)
-    pick = np.round(np.linspace(0, idx.size - 1, min(WARD_FIT_NUMPY_PIXELS, idx.size)))
-    sub = idx[pick.astype(np.int64)]
-    obs_sub = ward._gather_obs(obs, sub, N_LIGHTS, w)
-    taichi_sub = ward._fit(ward._FitProblem(obs_sub, normals_flat[sub], lights32, False),
-                           ward.BETA_GRID, None)
-    probe = NumpyFitProblem(obs_sub, normals_flat[sub], lights32)
-    ward._fit(probe, ward.BETA_GRID, None)
+    full = ward.WardFitProblem.from_images(images32, lights, lam.normals, lam.valid)
+    full.fit()
+    n_fit = full.n_pixels
+    pick = np.round(np.linspace(0, n_fit - 1, min(WARD_FIT_NUMPY_PIXELS, n_fit))).astype(np.int64)
+    obs_sub, normals_sub = full.observations[:, pick], full.normals[pick]
+    taichi_sub = ward.WardFitProblem(obs_sub, normals_sub, lights).fit()
+    probe = ward.WardFitProblemReference(obs_sub, normals_sub, lights)
+    probe.fit()
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
     def numpy_fit():
-        return ward._fit(NumpyFitProblem(obs_sub, normals_flat[sub], lights32), ward.BETA_GRID,
-                         None)
+        return ward.WardFitProblemReference(obs_sub, normals_sub, lights).fit()
 
     def check():
         got = last["numpy_fit"]
@@ -360,26 +317,26 @@ def setup_ward_fit(sc: _Scenes) -> Case:
         theirs = np.array([got.rho_L, got.rho_s, got.beta])
         out = _agreement(np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-12), 1e-3,
                          unit="relative (rho_L, rho_s, beta)")
-        out["note"] = (f"Taichi and numpy reductions under the same LM (ward._fit) on the "
-                       f"same {sub.size} fitted pixels")
+        out["note"] = (f"Taichi and numpy reductions under the same LM (WardFitProblem.fit, "
+                       f"WardFitProblemReference.fit) on the same {pick.size} fitted pixels")
         return out
 
-    scale_fit = (idx.size * full.evaluations) / (sub.size * probe.evaluations)
+    scale_fit = (n_fit * full.evaluations) / (pick.size * probe.evaluations)
     return Case(
         taichi=lambda: ward.fit_ward_brdf(images, lights, lam.normals, lam.valid),
         numpy_parts=[
-            ("drop rule (ward._usable_reference)",
-             lambda: ward._usable_reference(images32[:, :rows], lam.valid[:rows], 0.1, None),
+            ("drop rule (ward.usable_observations_reference)",
+             lambda: ward.usable_observations_reference(images32[:, :rows], lam.valid[:rows]),
              h / rows),
             ("LM fit, numpy reductions", last.keep("numpy_fit", numpy_fit), scale_fit)],
-        numpy_pixels=int(sub.size), check=check,
+        numpy_pixels=int(pick.size), check=check,
         timed=(f"fit_ward_brdf (mode=global; drop rule over the frame, then the LM fit on "
-               f"{idx.size} fitted pixels)"),
+               f"{n_fit} fitted pixels)"),
         numpy_timed=(f"the drop rule in numpy on {rows * w} pixels (scaled to the frame) + "
-                     f"ward._fit with numpy float64 reductions on {sub.size} of the fitted "
-                     f"pixels, scaled by fitted pixels x reductions ({idx.size} x "
-                     f"{full.evaluations} / {sub.size} x {probe.evaluations})"),
-        extra={"fitted_pixels": int(idx.size), "reductions": full.evaluations,
+                     f"the same LM with numpy float64 reductions (WardFitProblemReference) on "
+                     f"{pick.size} of the fitted pixels, scaled by fitted pixels x reductions "
+                     f"({n_fit} x {full.evaluations} / {pick.size} x {probe.evaluations})"),
+        extra={"fitted_pixels": int(n_fit), "reductions": full.evaluations,
                "numpy_reductions": probe.evaluations})
 
 
@@ -638,18 +595,18 @@ KERNELS = {
         f"K*4 read (K = {K} images) + 25 written (normals 12, albedo 4, n_used 4, valid 1, "
         "residual 4)", K * 4 + 25, 400, 600, setup_lambertian),
     "ward_fit": KernelSpec(
-        "Ward BRDF fit", "kernels/ward.py", "compute",
+        "Ward BRDF fit", "kernels/ward/fit.py", "compute",
         "~40 reductions over the fitted pixels, each K model evaluations (exp, sqrt) per pixel",
         f"K*4 images + 12 normals + 1 valid read once per frame pixel (K = {K}); the fit's "
         "repeated passes over its compact copy are not counted", K * 4 + 13, 1300, 7000,
         setup_ward_fit),
     "ward_search": KernelSpec(
-        "Ward normal search (global)", "kernels/ward.py", "compute",
+        "Ward normal search (global)", "kernels/ward/search.py", "compute",
         f"{640} grid candidates x K multiply-adds plus 8 LM steps per pixel",
         f"K*4 images + 12 start normals + 1 valid read; normals 12, albedo 4, psi 4, n_used 4, "
         f"valid 1 written (K = {K})", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search),
     "ward_search_per_pixel": KernelSpec(
-        "Ward normal search (per-pixel)", "kernels/ward.py", "compute",
+        "Ward normal search (per-pixel)", "kernels/ward/search.py", "compute",
         "as the global search, with a closed-form diffuse coefficient per candidate",
         "as ward_search", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search_per_pixel),
     "carre": KernelSpec(
@@ -972,9 +929,21 @@ def _kernel_list(text):
     names = [t.strip() for t in text.split(",") if t.strip()]
     unknown = [n for n in names if n not in KERNELS]
     if unknown or not names:
-        raise ValueError(f"--kernels: unknown {', '.join(unknown) or '(none given)'}; choose "
+        raise InputValueError(f"--kernels: unknown {', '.join(unknown) or '(none given)'}; choose "
                          f"from {', '.join(KERNELS)}")
     return [n for n in KERNELS if n in names]      # the suite's order
+
+
+def _check_outputs(args) -> None:
+    """--json FILE and --scan-dir (re-rendered only if it is a simulated scan reliefscan
+    wrote) checked up front by the output-safety rule of :mod:`acquisition.safety`."""
+    from acquisition import safety
+    inputs = []
+    if getattr(args, "end_to_end", False) and getattr(args, "scan_dir", None) is not None:
+        safety.check_output(args.scan_dir, kinds=("simulated-scan",), overwrite=True)
+        inputs.append(safety.Input(Path(args.scan_dir), "benchmark scan folder", whole=True))
+    if getattr(args, "json", None) is not None:
+        safety.check_file_output(args.json, inputs, what="JSON file")
 
 
 def cmd_bench(args) -> int:
@@ -996,7 +965,8 @@ def cmd_bench(args) -> int:
     numpy_repeats = (args.numpy_repeats if args.numpy_repeats is not None
                      else (1 if quick else 3))
     if repeats < 1 or numpy_repeats < 1:
-        raise ValueError("--repeats and --numpy-repeats must be >= 1")
+        raise InputValueError("--repeats and --numpy-repeats must be >= 1")
+    _check_outputs(args)  # before any work
     log = _Log(getattr(args, "quiet", False))
     info = runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None),
                         kernel_profiler=bool(args.profile))
@@ -1054,6 +1024,16 @@ def cmd_bench(args) -> int:
 # Command line
 # ----------------------------------------------------------------------------------------------
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
 def register(subparsers, common_parent=None):
     """Add the ``bench`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
     parents = [common_parent] if common_parent is not None else []
@@ -1080,7 +1060,7 @@ def register(subparsers, common_parent=None):
     b.add_argument("--scan-dir", type=Path, default=None,
                    help="where --end-to-end caches its 5 Mpx benchmark scan (default "
                         "~/.cache/reliefscan/bench-scan-v1; rendering it takes ~30 min once)")
-    b.add_argument("--e2e-repeats", type=int, default=1,
+    b.add_argument("--e2e-repeats", type=_positive_int, default=1,
                    help="timed end-to-end runs, each a fresh process (default 1)")
     b.add_argument("--calibration-file", action="store_true",
                    help="--end-to-end also times reconstruct --calibration with saved rig maps "
@@ -1114,21 +1094,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """``python -m scripts.bench [bench] [options]`` (exit 0, 2 on bad input)."""
+    """``python -m scripts.bench [bench] [options]`` (exit 0, 2 on bad input, 1 internal error)."""
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] != ["bench"] and argv[:1] not in (["-h"], ["--help"]):
         argv = ["bench", *argv]
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (ValueError, RuntimeError, ImportError) as exc:
-        if args.debug:
-            raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"reliefscan: error: {msg}", file=sys.stderr)
-        return EXIT_INPUT
+    from scripts.cli import run_command
+    return run_command(args)  # the exit-status contract of reliefscan (0, 2, 1, 130)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ Exit status: 0 success, 2 bad input or usage (one-line reason on stderr),
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -75,6 +76,20 @@ def _recorder(args):
     return Recorder.to_file(args._rrd_tmp, recording_name=name, spawn=spawn)
 
 
+def _check_rrd(args, inputs) -> None:
+    """--rrd FILE (and its temporary sibling) must not touch an input; checked before work."""
+    rrd = getattr(args, "rrd", None)
+    if rrd is None:
+        return
+    from acquisition import safety
+    safety.check_file_output(rrd, inputs, what="recording file")
+    final = Path(rrd).resolve()
+    out = Path(args.out).resolve()
+    if not (out in final.parents or final == out):
+        safety.check_file_output(final.parent / f".{final.name}.{os.getpid()}.partial", inputs,
+                                 what="temporary recording file")
+
+
 def _finish_recording(args, recorder, ok: bool) -> None:
     if recorder is None:
         return
@@ -96,6 +111,30 @@ def _recording_args(p: argparse.ArgumentParser, spawn: bool = True) -> None:
     if spawn:
         p.add_argument("--rerun-spawn", action="store_true",
                        help="stream the same recording to a spawned Rerun viewer (best effort)")
+
+
+def _number(kind, *, low=None, high=None, low_open=False, what="a number"):
+    """An argparse type: a finite number of ``kind`` within [low, high] (low excluded with
+    ``low_open``), refused with the usage message (exit 2) otherwise."""
+    import math
+
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+        if not math.isfinite(v) or (low is not None and (v < low or (low_open and v == low))) \
+                or (high is not None and v > high):
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
+        return v
+    return parse
+
+
+POSITIVE = _number(float, low=0.0, low_open=True, what="a number > 0")
+NON_NEGATIVE = _number(float, low=0.0, what="a number >= 0")
+FRACTION = _number(float, low=0.0, high=1.0, what="a number in [0, 1]")
+FINITE = _number(float, what="a finite number")
+POSITIVE_INT = _number(int, low=1, what="an integer >= 1")
 
 
 def _float_list(text: str) -> list[float]:
@@ -128,14 +167,23 @@ def cmd_simulate(args) -> int:
     from acquisition.simulator import quick_config, simulate
     options = {"n_azimuths": args.azimuths, "gamma": args.gamma, "noise_sigma": args.noise,
                "image_shape": args.shape, "tablet_size_mm": args.tablet_size,
-               "n_periods": args.periods}
+               "n_periods": args.periods,
+               # rig fidelity (issue 13): over the --rig-profile
+               "projector_gamma": args.projector_gamma, "fringe_black": args.projector_black,
+               "psf": args.psf, "psf_sigma_px": args.psf_sigma,
+               "stage_zero_offset_deg": args.stage_zero_offset,
+               "stage_offset_sigma_deg": args.stage_offset_sigma,
+               "stage_repeatability_deg": args.stage_repeatability,
+               "polar_error_deg": args.polar_error}
     overrides = {key: val for key, val in options.items() if val is not None}
     for flag, key in ((args.no_fringes, "fringes"), (args.no_color, "color"),
                       (args.no_shadows, "shadows")):
         if flag:
             overrides[key] = False
     overrides["seed"] = args.seed
-    cfg = quick_config(args.target, args.pitch, **overrides)
+    cfg = quick_config(args.target, args.pitch, profile=args.rig_profile, **overrides)
+    from acquisition import safety
+    safety.check_output(args.scan, kinds=("simulated-scan",), overwrite=args.overwrite)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     t = time.perf_counter()
@@ -166,6 +214,7 @@ def _phase_args(p) -> None:
 def cmd_reconstruct(args) -> int:
     from acquisition.pipeline import FusionConfig, ReconstructConfig, PhotometricConfig, reconstruct
     from acquisition.corrections import CorrectionConfig
+    from acquisition.geometry import LightGeometryConfig
     from acquisition.structured import StructuredLightConfig
     cfg = ReconstructConfig(
         corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma),
@@ -173,22 +222,35 @@ def cmd_reconstruct(args) -> int:
                                       ward_mode=args.ward_mode),
         structured=StructuredLightConfig(estimator=args.phase_estimator,
                                          compensation=not args.no_phase_compensation),
-        fusion=FusionConfig(method=args.fusion))
+        fusion=FusionConfig(method=args.fusion),
+        light_geometry=LightGeometryConfig(use_measured=args.light_geometry == "measured",
+                                           azimuth_tolerance_deg=args.azimuth_tolerance,
+                                           polar_tolerance_deg=args.polar_tolerance))
     from acquisition.calibration import load_calibration
     from acquisition.scanformat import load_scan
+    from acquisition import safety
+    from acquisition.pipeline import OUTPUT_KINDS
     scan = load_scan(args.scan)  # validate before the (slow) runtime start
     calibration = load_calibration(args.calibration) if args.calibration else None
+    inputs = safety.scan_inputs(scan) + safety.calibration_inputs(args.calibration, calibration)
+    safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
+    _check_rrd(args, inputs)
+    from acquisition.preflight import check_reconstruct_memory
+    check_reconstruct_memory(scan, args.max_memory)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     recorder = _recorder(args)
     ok = False
     try:
         rec = reconstruct(scan, args.out, cfg, overwrite=args.overwrite, calibration=calibration,
-                          progress=prog, recorder=recorder)
+                          progress=prog, recorder=recorder, max_memory=args.max_memory,
+                          allow_partial=args.allow_partial)
         ok = True
     finally:
         prog.close()
         _finish_recording(args, recorder, ok)
+    for w in rec.result.get("warnings", ()):  # e.g. the light geometry measured off the manifest's
+        print(f"reliefscan: warning: {w}", file=sys.stderr)
     if not args.quiet:
         r = rec.result
         p = r["photometric"]
@@ -207,9 +269,21 @@ def cmd_calibrate(args) -> int:
     from acquisition.scanformat import load_scan
     from acquisition.structured import calibrate
     scan = load_scan(args.scan)
-    if args.calibration.exists() and not args.overwrite:
-        from acquisition.errors import ReliefscanError
-        raise ReliefscanError(f"{args.calibration}: exists (use --overwrite)")
+    from acquisition import safety
+    inputs = safety.scan_inputs(scan)
+    safety.check_file_output(args.calibration, inputs, what="calibration file")
+    if args.calibration.exists():
+        if not args.overwrite:
+            raise safety.OutputSafetyError(args.calibration, "exists (use --overwrite)")
+        from acquisition.calibration import CALIBRATION_FORMAT
+        if safety.json_object(args.calibration).get("format") != CALIBRATION_FORMAT:
+            raise safety.OutputSafetyError(
+                args.calibration, f"exists and is not a reliefscan calibration (format "
+                                  f"{CALIBRATION_FORMAT!r}); --overwrite replaces only a "
+                                  "calibration file: remove it yourself or choose another name")
+    if args.maps:
+        maps = args.calibration.parent / f"{args.calibration.stem}.maps"
+        safety.check_output(maps, inputs, kinds=("rig-maps",), overwrite=args.overwrite)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     # one corrector (its dark frame, flat-fields and reader threads) for both steps
@@ -243,13 +317,22 @@ def cmd_photometric(args) -> int:
     from acquisition.pipeline import ReconstructConfig, PhotometricConfig, reconstruct_photos
     cfg = ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction,
                                                           model=args.model, ward_mode=args.ward_mode))
+    from acquisition import safety
+    from acquisition.photos import photo_inputs
+    from acquisition.pipeline import OUTPUT_KINDS
+    inputs = photo_inputs(args.photos)
+    safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
+    _check_rrd(args, inputs)
+    from acquisition.preflight import check_photometric_memory
+    check_photometric_memory(args.photos, args.images, args.max_memory)
     _init_runtime(args)
     prog = _Progress(args.quiet)
     recorder = _recorder(args)
     ok = False
     try:
         rec = reconstruct_photos(args.photos, args.out, cfg, overwrite=args.overwrite, progress=prog,
-                                 recorder=recorder)
+                                 recorder=recorder, images=args.images, response=args.response,
+                                 max_memory=args.max_memory, allow_partial=args.allow_partial)
         ok = True
     finally:
         prog.close()
@@ -315,7 +398,7 @@ def cmd_evaluate(args) -> int:
     report_dir = None
     if not args.no_report:
         report_dir = args.report or (args.out / "evaluation" if args.out.is_dir() else None)
-    report = evaluate(args.out, args.truth, report_dir=report_dir)
+    report = evaluate(args.out, args.truth, report_dir=report_dir, force=args.force)
     if args.json:
         from acquisition.outputs import json_safe
         print(json.dumps(json_safe(report), indent=2))
@@ -392,9 +475,15 @@ def cmd_paper(args) -> int:
     from acquisition.imageio import write_bytes_atomic, write_json_atomic
     from acquisition.outputs import json_safe
     from acquisition.paper import markdown_table, run_paper
+    from acquisition import safety
+    targets = [t.strip() for t in args.targets.split(",") if t.strip()]
+    inputs = ([safety.Input(args.work_dir / t / "scan", "scan folder", whole=True) for t in targets]
+              if args.work_dir is not None else [])
+    for path, what in ((args.json, "JSON file"), (args.markdown, "markdown file")):
+        if path is not None:
+            safety.check_file_output(path, inputs, what=what)
     _init_runtime(args)
     say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
-    targets = [t.strip() for t in args.targets.split(",") if t.strip()]
     report = run_paper(args.work_dir, targets=targets, pitch_mm=args.pitch, seed=args.seed,
                        keep=args.work_dir is not None, message=say)
     table = markdown_table(report)
@@ -410,6 +499,24 @@ def cmd_paper(args) -> int:
 
 
 # --- parser ---------------------------------------------------------------------------
+
+def _memory_arg(text: str) -> int:
+    from acquisition.errors import ReliefscanError
+    from acquisition.preflight import parse_bytes
+    try:
+        return parse_bytes(text)
+    except ReliefscanError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _preflight_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--max-memory", type=_memory_arg, default=None, metavar="SIZE",
+                   help="refuse before the work when the estimated peak memory exceeds SIZE "
+                        "(e.g. 8G, 512M; powers of 1024); default: the memory available now")
+    p.add_argument("--allow-partial", action="store_true",
+                   help="keep a result that is valid on less than checks.min_valid_fraction "
+                        "(default 50 %%) of the object instead of failing with exit status 2")
+
 
 def _photometric_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", choices=["ward", "lambertian"], default="ward",
@@ -442,12 +549,12 @@ def build_parser() -> argparse.ArgumentParser:
                                    "rig, and its ground truth in SCAN/truth.")
     s.add_argument("target", choices=["mouseball", "ballbearing", "flat", "tablet"])
     s.add_argument("scan", type=Path, help="output scan folder")
-    s.add_argument("--pitch", type=float, default=None,
+    s.add_argument("--pitch", type=POSITIVE, default=None,
                    help="pixel pitch on the object in mm (default 0.0268; coarser renders faster)")
-    s.add_argument("--azimuths", type=int, default=None, help="number of azimuths (default 12)")
-    s.add_argument("--gamma", type=float, default=None,
+    s.add_argument("--azimuths", type=_number(int, low=3, what="an integer >= 3"), default=None, help="number of azimuths (default 12)")
+    s.add_argument("--gamma", type=POSITIVE, default=None,
                    help="camera response gamma (recorded in the manifest; default linear)")
-    s.add_argument("--noise", type=float, default=None,
+    s.add_argument("--noise", type=NON_NEGATIVE, default=None,
                    help="Gaussian noise σ as a fraction of full scale (default 0.005)")
     s.add_argument("--no-fringes", action="store_true", help="skip structured-light frames")
     s.add_argument("--no-color", action="store_true", help="skip red/green/blue frames")
@@ -457,9 +564,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="camera frame in pixels (default: the target with a 2 mm margin)")
     s.add_argument("--tablet-size", type=_size_arg, default=None, metavar="WxH",
                    help="tablet width x height in mm (default 24x16)")
-    s.add_argument("--periods", type=int, default=None,
+    s.add_argument("--periods", type=_number(int, low=1, high=12, what="an integer 1-12"), default=None,
                    help="number of doubled fringe periods (default: enough for the target's depth)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing scan folder")
+    rf = s.add_argument_group(
+        "rig fidelity", "what real rigs add (the true values go to SCAN/truth/result.json; the "
+                        "manifest keeps the nominal geometry).  Each option overrides the profile.")
+    rf.add_argument("--rig-profile", choices=["ideal", "realistic"], default="ideal",
+                    help="ideal: the paper's rig as always simulated (default); realistic: "
+                         "projector gamma 2.2 with a 2%% black level, camera PSF σ 0.7 px, stage "
+                         "azimuth offsets N(0, 0.2°) repeatable + 0.02° per visit, polar +0.5°")
+    rf.add_argument("--projector-gamma", type=float, default=None, metavar="GAMMA",
+                    help="projector response R(v) = b + (1-b) v^GAMMA on every pattern "
+                         "(typical 1.8-2.6)")
+    rf.add_argument("--projector-black", type=float, default=None, metavar="B",
+                    help="projector black level b relative to white (default 0.02)")
+    rf.add_argument("--psf", choices=["gaussian", "airy"], default=None,
+                    help="camera optics point-spread shape (default gaussian)")
+    rf.add_argument("--psf-sigma", type=float, default=None, metavar="PX",
+                    help="camera optics point spread σ in camera pixels (typical 0.3-1; 0 = off)")
+    rf.add_argument("--stage-zero-offset", type=float, default=None, metavar="DEG",
+                    help="stage azimuth error common to every position, degrees")
+    rf.add_argument("--stage-offset-sigma", type=float, default=None, metavar="DEG",
+                    help="std of the repeatable per-position stage azimuth error, degrees")
+    rf.add_argument("--stage-repeatability", type=float, default=None, metavar="DEG",
+                    help="std of the random stage azimuth error per visit, degrees")
+    rf.add_argument("--polar-error", type=float, default=None, metavar="DEG",
+                    help="true polar angle minus the nominal 35.8°, degrees")
     s.set_defaults(func=cmd_simulate)
 
     r = sub.add_parser("reconstruct", parents=[common], help="reconstruct a scan folder",
@@ -467,9 +598,9 @@ def build_parser() -> argparse.ArgumentParser:
                                    "normals.png, albedo.png, mask.png and result.json into OUT.")
     r.add_argument("scan", type=Path, help="scan folder (with scan.json)")
     r.add_argument("out", type=Path, help="output folder (must be empty or absent)")
-    r.add_argument("--shadow-fraction", type=float, default=0.1,
+    r.add_argument("--shadow-fraction", type=FRACTION, default=0.1,
                    help="drop observations below this fraction of the pixel's brightest (default 0.1)")
-    r.add_argument("--flatfield-sigma", type=float, default=2.0,
+    r.add_argument("--flatfield-sigma", type=NON_NEGATIVE, default=2.0,
                    help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
     _photometric_args(r)
     r.add_argument("--fusion", choices=["paper", "sor"], default="paper",
@@ -478,7 +609,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--calibration", type=Path, default=None,
                    help="phase-to-height calibration from `reliefscan calibrate` (default: the "
                         "scan's own calibration frames, else the nominal geometry)")
-    r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    r.add_argument("--light-geometry", choices=["measured", "nominal"], default="measured",
+                   help="light directions of photometric stereo: measured from the scan "
+                        "(azimuths from the reference-plane fringes, the polar angle from the "
+                        "calibration constants; default) or the manifest's nominal ones")
+    r.add_argument("--azimuth-tolerance", type=float, default=0.1, metavar="DEG",
+                   help="warn when a measured azimuth differs from the manifest's by more "
+                        "(default 0.1°)")
+    r.add_argument("--polar-tolerance", type=float, default=0.2, metavar="DEG",
+                   help="warn when the measured polar angle differs from the manifest's by "
+                        "more (default 0.2°)")
+    r.add_argument("--overwrite", action="store_true",
+                   help="replace an existing output folder (only one reliefscan wrote)")
+    _preflight_args(r)
     _recording_args(r)
     r.set_defaults(func=cmd_reconstruct)
 
@@ -504,10 +647,18 @@ def build_parser() -> argparse.ArgumentParser:
                                     "Writes the same layout as reconstruct.")
     ph.add_argument("photos", type=Path, help="DiLiGenT folder, folder with one .lp file, or a .lp file")
     ph.add_argument("out", type=Path, help="output folder (must be empty or absent)")
-    ph.add_argument("--shadow-fraction", type=float, default=0.1,
+    ph.add_argument("--shadow-fraction", type=FRACTION, default=0.1,
                     help="drop observations below this fraction of the pixel's brightest (default 0.1)")
     _photometric_args(ph)
-    ph.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    ph.add_argument("--overwrite", action="store_true",
+                    help="replace an existing output folder (only one reliefscan wrote)")
+    ph.add_argument("--images", default=None, metavar="LIST",
+                    help="the images to use, 1-based as DiLiGenT numbers them: ranges and lists, "
+                         "e.g. 21-96 or 1,3,5-9 (default all)")
+    ph.add_argument("--response", choices=["auto", "linear", "srgb"], default="auto",
+                    help="how pixel values relate to light: linear (raw, DiLiGenT's 16-bit PNG), "
+                         "srgb (camera JPEG), auto: srgb for JPEG files, linear otherwise")
+    _preflight_args(ph)
     _recording_args(ph, spawn=False)
     ph.set_defaults(func=cmd_photometric)
 
@@ -516,13 +667,13 @@ def build_parser() -> argparse.ArgumentParser:
                                     "directional light with cast shadows: the view the paper compares "
                                     "with a photograph (Fig. 11).")
     rd.add_argument("out", type=Path, help="reconstruction output folder (with height.tif)")
-    rd.add_argument("--azimuth", type=float, default=0.0,
+    rd.add_argument("--azimuth", type=FINITE, default=0.0,
                     help="light azimuth in degrees from image right toward image up (default 0)")
-    rd.add_argument("--elevation", type=float, default=45.0,
+    rd.add_argument("--elevation", type=FINITE, default=45.0,
                     help="light elevation above the horizontal in degrees (default 45)")
     rd.add_argument("--raking", action="store_true",
                     help="raking-light preset: elevation 12° (wedges throw long shadows)")
-    rd.add_argument("--ambient", type=float, default=0.1, help="ambient fraction (default 0.1)")
+    rd.add_argument("--ambient", type=FRACTION, default=0.1, help="ambient fraction (default 0.1)")
     rd.add_argument("--no-shadows", action="store_true", help="no cast shadows")
     rd.add_argument("--png16", action="store_true", help="16-bit linear PNG instead of 8-bit sRGB")
     rd.add_argument("-o", "--output", type=Path, default=None,
@@ -535,7 +686,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "header comments), .obj, .glb or .stl.")
     ex.add_argument("out", type=Path, help="reconstruction output folder (with height.tif)")
     ex.add_argument("mesh", type=Path, help="mesh file to write (.ply, .obj, .glb, .stl)")
-    ex.add_argument("--step", type=int, default=1, help="decimation: every k-th row/column (default 1)")
+    ex.add_argument("--step", type=POSITIVE_INT, default=1, help="decimation: every k-th row/column (default 1)")
     ex.set_defaults(func=cmd_export)
 
     v = sub.add_parser("validate", parents=[common], help="check a scan folder",
@@ -562,6 +713,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--report", type=Path, default=None,
                    help="folder for evaluation.json and the histogram PNG (default OUT/evaluation)")
     e.add_argument("--no-report", action="store_true", help="write no files, only print")
+    e.add_argument("--force", action="store_true",
+                   help="compare even when OUT/result.json says OUT was made from another object "
+                        "than the truth's (sizes must still match)")
     e.set_defaults(func=cmd_evaluate)
 
     pa = sub.add_parser("paper", parents=[common], help="the paper's Section 4 experiments, ours beside theirs",
@@ -571,7 +725,7 @@ def build_parser() -> argparse.ArgumentParser:
                                     "paper's pitch).")
     pa.add_argument("--targets", default=",".join(("mouseball", "ballbearing", "flat", "tablet")),
                     help="comma-separated subset of mouseball,ballbearing,flat,tablet (default all)")
-    pa.add_argument("--pitch", type=float, default=0.0268,
+    pa.add_argument("--pitch", type=POSITIVE, default=0.0268,
                     help="pixel pitch in mm (default the paper's 0.0268; coarser is faster, and the "
                          "table says it is not the paper's rig)")
     pa.add_argument("--seed", type=int, default=0, help="simulation noise seed (default 0)")
@@ -582,34 +736,68 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("--markdown", type=Path, default=None, help="write the table as a markdown file")
     pa.set_defaults(func=cmd_paper)
 
-    from scripts import bench, cli_scan
+    from scripts import bench, cli_devices, cli_scan
     cli_scan.register(sub, common)
+    cli_devices.register(sub, common)
     bench.register(sub, common)
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
+               FileExistsError)
+"""OS errors about a path the user gave: bad input (exit 2), reported with the path."""
+
+
+def error_message(exc: BaseException) -> str:
+    """The one-line reason of a bad-input error (an OS error with its path)."""
+    if isinstance(exc, OSError) and exc.filename is not None:
+        where = os.fsdecode(exc.filename)
+        if exc.filename2 is not None:
+            where = f"{where} -> {os.fsdecode(exc.filename2)}"
+        return f"{where}: {exc.strerror or type(exc).__name__}"
+    text = str(exc)
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def run_command(args) -> int:
+    """Run ``args.func(args)`` with reliefscan's exit-status contract.
+
+    0 success; 2 bad input or usage: a :class:`~acquisition.errors.ReliefscanError` (every
+    error a user can cause derives from it) or an OS error about a path (missing, not a
+    folder, a folder, permission denied), printed as one line naming the file or field;
+    1 anything else, an internal error (a bug: please report it), printed with its type and
+    "rerun with --debug"; 130 Ctrl-C.  ``--debug`` re-raises with the traceback.
+    """
     from acquisition.errors import ReliefscanError
     try:
         return args.func(args)
     except KeyboardInterrupt:
         print("reliefscan: interrupted", file=sys.stderr)
         return 130
-    except (ReliefscanError, FileNotFoundError, NotADirectoryError, PermissionError,
-            ValueError, RuntimeError) as exc:
-        if args.debug:
+    except (ReliefscanError, *PATH_ERRORS) as exc:
+        if getattr(args, "debug", False):
             raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"reliefscan: error: {msg}", file=sys.stderr)
+        print(f"reliefscan: error: {error_message(exc)}", file=sys.stderr)
         return EXIT_INPUT
-    except Exception as exc:  # pragma: no cover - unexpected
-        if args.debug:
+    except BrokenPipeError:  # the reader of stdout went away (`| head`): not our error
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+    except Exception as exc:  # noqa: BLE001 - every other exception is ours
+        if getattr(args, "debug", False):
             raise
-        print(f"reliefscan: internal error: {type(exc).__name__}: {exc} (rerun with --debug)",
-              file=sys.stderr)
+        text = " ".join(str(exc).split())
+        print(f"reliefscan: internal error: {type(exc).__name__}: {text[:500]} (rerun with "
+              "--debug for the traceback, and please report it)", file=sys.stderr)
         return EXIT_INTERNAL
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from acquisition import safety
+    safety.set_command(sys.argv[1:] if argv is None else argv)
+    return run_command(args)
 
 
 if __name__ == "__main__":
