@@ -7,13 +7,14 @@ compensation, on the simulator (issue 13's done-when; not a test).
 
 Simulates (once, cached in ``--work-dir``) the target with the given rig options (default a
 projector gamma of 2.2 alone), then per azimuth computes the finest period's phases exactly as
-the structured-light stage does, with the compensation on and off, and compares the unwrapped
-object-minus-reference phase difference with the truth, ``-s 2 pi h tan(theta) / p`` from
-``truth/height.tif``.  Its error is ``e(Phi_object) - e(Phi_reference)`` plus noise: the ripple
-on the object is the Fourier series of the error in the object's phase at the estimator's
-orders (N, 2N, ...), on the reference the same in the reference's phase (both RMS, over the
-modulated pixels of the object and of the background respectively); the reference plane's own
-ripple as the stage measures it (cross-validated) is reported too.
+the structured-light stage does, with the compensation on and off, against the truth: the
+reference plane's phase is exactly linear (collimated fringes, telecentric camera; the format's
+``s 2 pi (x cos phi + y sin phi) / p`` plus a fitted plane for the offset), the object's is that
+minus ``s 2 pi h tan(theta) / p`` with h from ``truth/height.tif``.  The ripple is the RMS of the
+error's Fourier series in the true phase at the estimator's orders (N, 2N, ...), on the whole
+reference plane and on the object where its height is smooth (no edge within a few pixels).
+The reference plane's ripple as the stage itself measures it (cross-validated) is reported
+too.
 """
 
 import argparse
@@ -24,70 +25,99 @@ import numpy as np
 
 
 def _ripple(err, phase, orders):
+    """RMS of the Fourier series of ``err`` in ``phase`` at ``orders`` (least squares)."""
     t = phase.reshape(-1).astype(np.float64)
     cols = [np.ones_like(t)]
     for m in orders:
         cols += [np.cos(m * t), np.sin(m * t)]
     d = np.stack(cols, axis=1)
-    c, *_ = np.linalg.lstsq(d, err.reshape(-1).astype(np.float64), rcond=None)
-    return math.sqrt(0.5 * float(np.sum(c[1:] ** 2)))
+    c, *_ = np.linalg.lstsq(d, err.reshape(-1).astype(np.float64), rcond=1e-6)
+    # the fitted curve's RMS over the samples (well defined also where a lattice of phases,
+    # fringes aligned with the pixels, makes some orders coincide)
+    return float(np.std(d[:, 1:] @ c[1:]))
 
 
-def measure(scan_dir: Path, estimator: str = "lsq") -> dict:
+def _wrap(x):
+    return np.angle(np.exp(1j * x))
+
+
+def _true_reference_phase(measured, nominal, ok):
+    """The reference plane's phase is exactly linear (collimated fringes, telecentric camera):
+    ``nominal`` (the format's s 2 pi (x cos phi + y sin phi) / p) plus a plane fitted to the
+    wrapped residual (the unknown offset and any small scale or direction difference)."""
+    res = _wrap(measured - nominal)
+    h, w = res.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    d = np.stack([np.ones(ok.sum()), xx[ok], yy[ok]], axis=1).astype(np.float64)
+    # the residual may sit near +-pi: fit it around its circular mean
+    c0 = float(np.angle(np.mean(np.exp(1j * res[ok]))))
+    r = _wrap(res - c0)
+    coef, *_ = np.linalg.lstsq(d, r[ok], rcond=None)
+    return nominal + c0 + coef[0] + coef[1] * xx + coef[2] * yy
+
+
+def measure(scan_dir: Path, estimator: str = "lsq", erode_px: int = 4) -> dict:
     import tifffile
+    from scipy.ndimage import binary_erosion
 
     from acquisition.corrections import Corrector
     from acquisition.imageio import read_image
     from acquisition.scanformat import load_scan
-    from acquisition.structured import (StructuredLightConfig, _dphi_levels, _reference,
-                                        _role_phases)
-    from kernels.structured_light import PHASE_INCREASES, ripple_orders, unwrap_phase
+    from acquisition.simulator.targets import pixel_grid
+    from acquisition.structured import StructuredLightConfig, _reference, _role_phases
+    from kernels.structured_light import PHASE_INCREASES, ripple_orders
 
     scan = load_scan(scan_dir)
     g = scan.geometry
-    periods = scan.periods("fringe")
+    p = scan.periods("fringe")[-1]
     truth = tifffile.imread(scan_dir / "truth" / "height.tif").astype(np.float64)
     obj_mask = read_image(scan_dir / "truth" / "object_mask.png") > 0
+    # the object where its height is smooth: no edge, wall or groove within erode_px
+    gy, gx = np.gradient(truth)
+    smooth = binary_erosion(np.hypot(gx, gy) < 0.05 * g.pixel_pitch_mm, iterations=erode_px)
     s = PHASE_INCREASES[scan.phase_increases]
     tan = math.tan(math.radians(g.polar_angle_deg))
-    dphi_true = -s * 2 * math.pi * truth * tan / periods[-1]
+    x, y = pixel_grid(g.height, g.width, g.pixel_pitch_mm)
     orders = ripple_orders(estimator, scan.phase_steps("fringe"))
     rows = []
     with Corrector(scan) as corrector:
         for a in g.azimuths_deg:
+            c, sn = math.cos(math.radians(a)), math.sin(math.radians(a))
+            nominal = s * 2 * math.pi * (x * c + y * sn) / p
             row = {"azimuth_deg": float(a)}
             for comp in (False, True):
                 cfg = StructuredLightConfig(estimator=estimator, compensation=comp)
-                ref, comps, report, _ = _reference(scan, corrector, cfg, a, periods,
+                ref, comps, report, _ = _reference(scan, corrector, cfg, a, scan.periods("fringe"),
                                                    measure_steps=False)
-                obj = _role_phases(scan, corrector, cfg, "fringe", a, periods, steps=ref.steps,
-                                   comps=comps)
-                un = unwrap_phase(_dphi_levels(obj.phases, ref.phases), periods)
-                err = un.unwrapped - dphi_true
+                obj = _role_phases(scan, corrector, cfg, "fringe", a, scan.periods("fringe"),
+                                   steps=ref.steps, comps=comps)
+                rp, op = ref.phases[-1].astype(np.float64), obj.phases[-1].astype(np.float64)
+                ok_r = np.isfinite(rp)
+                if not comp:
+                    true_ref = _true_reference_phase(rp, nominal, ok_r)
+                true_obj = true_ref - s * 2 * math.pi * truth * tan / p
                 mod = np.nan_to_num(obj.modulation[-1], nan=0.0)
-                ok = np.isfinite(err) & (mod >= cfg.min_modulation)
-                e = err - np.median(err[ok])
-                on_obj, on_bg = ok & obj_mask, ok & ~obj_mask
+                ok_o = np.isfinite(op) & (mod >= cfg.min_modulation) & obj_mask & smooth
+                e_r = _wrap(rp - true_ref)
+                e_o = _wrap(op - true_obj)
                 key = "compensated" if comp else "uncompensated"
-                row[key] = {
-                    "object_ripple_rad": _ripple(e[on_obj], obj.phases[-1][on_obj], orders),
-                    "reference_ripple_rad": _ripple(e[on_bg], ref.phases[-1][on_bg], orders),
-                    "error_rms_rad": float(np.sqrt(np.mean(e[ok] ** 2))),
-                    "reference_plane": report}
+                row[key] = {"reference_ripple_rad": _ripple(e_r[ok_r], true_ref[ok_r], orders),
+                            "object_ripple_rad": _ripple(e_o[ok_o], true_obj[ok_o], orders),
+                            "object_pixels": int(ok_o.sum()),
+                            "reference_plane_report": report}
             rows.append(row)
     out = {"scan": str(scan_dir), "estimator": estimator, "orders": list(orders),
            "azimuths": rows}
-    for where in ("object_ripple_rad", "reference_ripple_rad", "error_rms_rad"):
+    for where in ("reference_ripple_rad", "object_ripple_rad"):
         before = float(np.mean([r["uncompensated"][where] for r in rows]))
         after = float(np.mean([r["compensated"][where] for r in rows]))
         out[where] = {"before": before, "after": after, "ratio": after / before}
-    plane = [r["compensated"]["reference_plane"] for r in rows
-             if r["compensated"]["reference_plane"].get("estimated")]
-    if plane:
-        out["reference_plane_measured"] = {
-            "before": float(np.mean([p["before_rms_rad"] for p in plane])),
-            "after": float(np.mean([p["after_rms_rad"] for p in plane])),
-            "azimuths": len(plane)}
+    plane = [r["compensated"]["reference_plane_report"] for r in rows
+             if r["compensated"]["reference_plane_report"].get("estimated")]
+    out["reference_plane_as_the_stage_measures_it"] = {
+        "before": float(np.mean([q["before_rms_rad"] for q in plane])) if plane else None,
+        "after": float(np.mean([q["after_rms_rad"] for q in plane])) if plane else None,
+        "azimuths_compensated": len(plane)}
     return out
 
 
@@ -125,13 +155,13 @@ def main(argv=None):
         simulate(scan_dir, quick_config(args.target, args.pitch, profile=profile,
                                         image_shape=(rows, cols), **over))
     out = measure(scan_dir, args.estimator)
-    for where in ("object_ripple_rad", "reference_ripple_rad", "error_rms_rad"):
+    for where in ("reference_ripple_rad", "object_ripple_rad"):
         r = out[where]
-        print(f"{where}: {r['before']:.5f} -> {r['after']:.5f} rad ({100 * r['ratio']:.1f} %)")
-    if "reference_plane_measured" in out:
-        r = out["reference_plane_measured"]
-        print(f"reference plane as the stage measures it ({r['azimuths']} azimuths): "
-              f"{r['before']:.5f} -> {r['after']:.5f} rad")
+        print(f"{where} (against the true phase, mean over the azimuths): {r['before']:.5f} -> "
+              f"{r['after']:.5f} rad ({100 * r['ratio']:.1f} %)")
+    r = out["reference_plane_as_the_stage_measures_it"]
+    print(f"reference plane as the stage measures it ({r['azimuths_compensated']} azimuths "
+          f"compensated): {r['before']} -> {r['after']}")
     if args.json:
         write_json(args.json, out, default=float)
 

@@ -248,7 +248,9 @@ def _identifiable_orders(t: np.ndarray, orders: tuple) -> tuple:
     (the curve then holds what the lattice shows of it in the lower order)."""
     if t.size == 0:
         return ()
-    sample = t[::max(1, t.size // 4096)]
+    # a random subset, not a stride: a stride can alias with a lattice of phases
+    rng = np.random.default_rng(0)
+    sample = t if t.size <= 4096 else t[rng.integers(0, t.size, 4096)]
     kept: list = []
     for m in orders:
         cand = kept + [m]
@@ -418,16 +420,17 @@ def estimate_ratio_ripple(ratio, phase, valid=None, *, harmonics=DEFAULT_HARMONI
                          "the same shape")
     valid = _check_valid(phase, valid)
     orders = _check_fit_options(harmonics, max_samples, 1.0)
-    # an even sample of the pixels first, the validity tests on the sample only
-    step = max(1, phase.size // (4 * int(max_samples)))
-    idx = np.arange(0, phase.size, step)
+    # a random sample of the pixels first (a stride could alias with a lattice of phases),
+    # the validity tests on the sample only
+    rng = np.random.default_rng(0)
+    n = min(phase.size, 4 * int(max_samples))
+    idx = np.sort(rng.integers(0, phase.size, n)) if n < phase.size else np.arange(phase.size)
     t = phase.ravel()[idx].astype(np.float64)
     q = ratio.ravel()[idx].astype(np.float64)
     ok = np.isfinite(t) & np.isfinite(q)
     if valid is not None:
         ok &= valid.ravel()[idx]
-    idx_ok = np.flatnonzero(ok)
-    idx_ok = idx_ok[::max(1, idx_ok.size // int(max_samples))]
+    idx_ok = np.flatnonzero(ok)[:int(max_samples)]
     if idx_ok.size == 0:
         return None
     t, q = t[idx_ok], q[idx_ok]
