@@ -101,14 +101,18 @@ def measure(scan_dir: Path, estimator: str = "lsq", erode_px: int = 4) -> dict:
                 e_r = _wrap(rp - true_ref)
                 e_o = _wrap(op - true_obj)
                 key = "compensated" if comp else "uncompensated"
+                region = ok_r & obj_mask & smooth      # the reference over the object's pixels
                 row[key] = {"reference_ripple_rad": _ripple(e_r[ok_r], true_ref[ok_r], orders),
+                            "reference_ripple_object_region_rad": _ripple(
+                                e_r[region], true_ref[region], orders),
                             "object_ripple_rad": _ripple(e_o[ok_o], true_obj[ok_o], orders),
                             "object_pixels": int(ok_o.sum()),
                             "reference_plane_report": report}
             rows.append(row)
     out = {"scan": str(scan_dir), "estimator": estimator, "orders": list(orders),
            "azimuths": rows}
-    for where in ("reference_ripple_rad", "object_ripple_rad"):
+    for where in ("reference_ripple_rad", "reference_ripple_object_region_rad",
+                  "object_ripple_rad"):
         before = float(np.mean([r["uncompensated"][where] for r in rows]))
         after = float(np.mean([r["compensated"][where] for r in rows]))
         out[where] = {"before": before, "after": after, "ratio": after / before}
@@ -129,6 +133,9 @@ def main(argv=None):
     ap.add_argument("--options", default="projector_gamma=2.2",
                     help="comma-separated SimulationConfig/Optics overrides (KEY=VALUE)")
     ap.add_argument("--estimator", default="lsq")
+    ap.add_argument("--samples", type=int, default=None,
+                    help="reference-plane pixels the stage fits its curve on (default the "
+                         "stage's COMPENSATION_SAMPLES)")
     ap.add_argument("--work-dir", type=Path,
                     default=Path.home() / ".cache" / "reliefscan" / "bench-phase-ripple")
     ap.add_argument("--json", type=Path, default=None)
@@ -154,8 +161,12 @@ def main(argv=None):
         profile = over.pop("profile", "ideal")
         simulate(scan_dir, quick_config(args.target, args.pitch, profile=profile,
                                         image_shape=(rows, cols), **over))
+    if args.samples:
+        import acquisition.structured as structured
+        structured.COMPENSATION_SAMPLES = int(args.samples)
     out = measure(scan_dir, args.estimator)
-    for where in ("reference_ripple_rad", "object_ripple_rad"):
+    for where in ("reference_ripple_rad", "reference_ripple_object_region_rad",
+                  "object_ripple_rad"):
         r = out[where]
         print(f"{where} (against the true phase, mean over the azimuths): {r['before']:.5f} -> "
               f"{r['after']:.5f} rad ({100 * r['ratio']:.1f} %)")
