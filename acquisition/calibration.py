@@ -9,8 +9,8 @@ the same rig (which then need no calibration frames of their own).
 
 A calibration may also carry the rig's *maps* (:class:`RigMaps`, written by
 :func:`acquisition.structured.save_rig_maps`): per azimuth and period the
-reference-plane phase and Carré step, and per background role and azimuth the
-flat-field.  They depend on the rig alone (projector, lens, background), so a lab
+reference-plane phase and step (and the estimator that measured them), and per
+background role and azimuth the flat-field.  They depend on the rig alone (projector, lens, background), so a lab
 measures them once; a reconstruction with them reads neither the scan's
 reference-plane nor its background frames.  The maps are ``.npy`` files in a folder
 beside the JSON, named in its ``maps`` entry.
@@ -218,7 +218,7 @@ def _same_azimuth(a: float, b: float) -> bool:
 
 @dataclass(frozen=True)
 class RigMaps:
-    """Reference-plane phases (with their Carré steps) and flat-fields of a rig, on disk.
+    """Reference-plane phases (with their steps and estimator) and flat-fields of a rig, on disk.
 
     ``reference[k][i]`` is (step_rad, file) of azimuth ``azimuths_deg[k]`` and period
     ``periods_mm[i]`` (coarsest first); ``flats[k]`` maps a background role to its file.
@@ -231,6 +231,10 @@ class RigMaps:
     periods_mm: tuple[float, ...]
     reference: tuple[tuple[tuple[float, str], ...], ...]
     flats: tuple[dict, ...]
+    estimator: str = "carre"
+    """The phase estimator that measured the reference phases (maps saved before estimators
+    were selectable were Carré's).  Object phases must come from a compatible one: a phase's
+    constant offset depends on the estimator (Carré's on its estimated step)."""
 
     def _index(self, azimuth_deg: float) -> int:
         for k, a in enumerate(self.azimuths_deg):
@@ -278,7 +282,7 @@ class RigMaps:
 
     def to_json(self) -> dict:
         return {"folder": self.folder.name, "shape": list(self.shape),
-                "periods_mm": list(self.periods_mm),
+                "periods_mm": list(self.periods_mm), "estimator": self.estimator,
                 "azimuths": [{"azimuth_deg": a,
                               "reference": [{"period_mm": p, "step_rad": s, "file": f}
                                             for p, (s, f) in zip(self.periods_mm, ref)],
@@ -302,4 +306,5 @@ class RigMaps:
             raise ValueError(f"maps.folder {d['folder']!r}: expected a folder name beside the file")
         return RigMaps(folder=calibration_path.parent / folder,
                        shape=tuple(int(v) for v in d["shape"]), azimuths_deg=tuple(az),
-                       periods_mm=periods, reference=tuple(ref), flats=tuple(flats))
+                       periods_mm=periods, reference=tuple(ref), flats=tuple(flats),
+                       estimator=str(d.get("estimator", "carre")))

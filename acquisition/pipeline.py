@@ -24,14 +24,15 @@ import numpy as np
 from kernels import runtime
 from kernels.lambertian import lambertian_stereo
 from kernels.color import color_map, encode_color16
-from kernels.phase_shift import carre_step, fringe_mean, fringe_mean_coefficients
+from kernels.structured_light import fringe_mean_coefficients
 
-from . import __version__, safety
+from . import __version__, preflight, safety
 from .corrections import CorrectionConfig, Corrector, release_freed_memory as _release_freed_memory
 from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
 from .geometry import LightGeometryConfig, light_geometry as _light_geometry
 from .imageio import write_json_atomic, write_png
+from .preflight import ChecksConfig
 from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
                       SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, json_safe, write_height,
@@ -65,7 +66,7 @@ class PhotometricConfig:
     """With structured light, the object (where the one BRDF is fitted) is where the height
     exceeds this; the background plane keeps its Lambertian normals."""
     fringe_mean: bool = True
-    """Average the fringe frames' means (four steps of each period) into each azimuth's white
+    """Average the fringe frames' means (the N steps of each period) into each azimuth's white
     image, weighted by their noise: the same light direction, several times the photometric
     signal.  Off, or without fringe frames, the white frames alone are used."""
 
@@ -116,6 +117,7 @@ class ReconstructConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     outputs: OutputConfig = field(default_factory=OutputConfig)
     light_geometry: LightGeometryConfig = field(default_factory=LightGeometryConfig)
+    checks: ChecksConfig = field(default_factory=ChecksConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -140,51 +142,103 @@ class Reconstruction:
 
 RATIO_SAMPLE_PIXELS = 262144
 """At most about this many lit pixels (an even stride over them) give a fringe mean's level."""
+RIPPLE_SAMPLE_PIXELS = 1 << 16
+"""Lit pixels whose fringe-mean-to-white ratio measures the mean's ripple."""
 
 
-def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) -> np.ndarray:
+def _as_fringe_mean(item):
+    """A FringeMean, or a legacy (period_mm, mean, step_rad) tuple of four 90°-style frames."""
+    from .structured import FringeMean
+    if isinstance(item, FringeMean):
+        return item
+    period, a, step = item
+    return FringeMean(float(period), a, fringe_mean_coefficients(step)[2], None, (), float(step))
+
+
+def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list,
+                       max_ripple: float | None = None) -> np.ndarray:
     """Inverse-variance average of the white frame and each period's fringe mean.
 
-    ``means`` yields (period_mm, fringe mean a (H, W), step δ in radians).  The
-    fringe mean of four steps (any equal step) is r · white with r the pattern's
-    mean level; r is the median ratio over well-lit pixels.  In white units a/r
-    has variance (var factor / r²) σ², so its weight is r² / var factor against
-    the white frame's 1.
+    ``means`` yields :class:`acquisition.structured.FringeMean` (or legacy (period_mm, fringe
+    mean a (H, W), step δ) tuples).  The fringe mean of N equal steps is r · white with r the
+    pattern's mean level; r is the median ratio over well-lit pixels.  In white units a/r has
+    variance (var factor / r²) σ², so its weight is r² / var factor against the white frame's 1.
+
+    The guard (issue 13): a nonlinear projector leaves a ripple in the fringe mean, a function
+    of the fringe phase (harmonics at multiples of N for least squares).  With a phase, the
+    ratio a / (r · white) − 1 is fitted by that Fourier series over lit pixels (each pixel is its
+    own reference: the same light, the same surface); a ripple above a tenth of ``max_ripple``
+    is divided out, and the mean joins only where what remains (measured again) is at most
+    ``max_ripple`` RMS (None: no guard).  ``stats`` receives one entry per period.
     """
+    from kernels.structured_light import CompensationKernel, estimate_ratio_ripple
     finite = np.isfinite(white)
     num = np.where(finite, white, np.float32(0.0)).astype(np.float32)
     den = finite.astype(np.float32)
     lit = finite & (white > 0.2 * np.nanmax(white))
-    for period, a, step in means:
+    for item in means:
+        fm = _as_fringe_mean(item)
+        a = fm.mean
         ok = np.isfinite(a)
         sel = np.flatnonzero(ok & lit)
         # the median ratio of a few hundred thousand lit pixels is as good as all of them
         # (its relative standard error ~1e-5 at the frames' noise) and far cheaper at 5 Mpx
         sel = sel[::max(1, sel.size // RATIO_SAMPLE_PIXELS)]
         ratio = float(np.median(a.ravel()[sel] / white.ravel()[sel])) if sel.size else float("nan")
+        entry = {"azimuth_deg": azimuth, "period_mm": fm.period_mm,
+                 "step_deg": float(np.degrees(fm.step_rad)), "mean_level": ratio}
         if not np.isfinite(ratio) or ratio <= 0.05:
+            stats.append({**entry, "used": False, "reason": "no fringe mean level"})
             continue
-        weight = ratio ** 2 / fringe_mean_coefficients(step)[2]
+        if max_ripple is not None and fm.phase is not None and fm.orders:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                q = a / white
+            before = estimate_ratio_ripple(q, fm.phase, lit, harmonics=fm.orders,
+                                           max_samples=RIPPLE_SAMPLE_PIXELS)
+            after = before
+            if before is not None and before.rms > 0.1 * max_ripple:
+                a = CompensationKernel(None, mean_curve=before).mean(a, fm.phase)
+                ok = np.isfinite(a)
+                with np.errstate(invalid="ignore", divide="ignore"):
+                    after = estimate_ratio_ripple(a / white, fm.phase, lit, harmonics=fm.orders,
+                                                  max_samples=RIPPLE_SAMPLE_PIXELS)
+            entry["ripple_rms_before"] = None if before is None else before.rms
+            entry["ripple_rms_after"] = None if after is None else after.rms
+            entry["ripple_corrected"] = after is not before
+            if after is None or after.rms > max_ripple:
+                stats.append({**entry, "used": False,
+                              "reason": "no ripple measurement" if after is None else
+                              f"ripple {after.rms:.2e} > {max_ripple:g} after correction"})
+                continue
+        weight = ratio ** 2 / fm.variance_factor
         num += np.where(ok, np.float32(weight / ratio) * a, np.float32(0.0))
         den += np.where(ok, np.float32(weight), np.float32(0.0))
-        stats.append({"azimuth_deg": azimuth, "period_mm": period,
-                      "step_deg": float(np.degrees(step)), "mean_level": ratio,
-                      "weight": float(weight)})
+        stats.append({**entry, "weight": float(weight), "used": True})
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / den, np.nan).astype(np.float32)
 
 
 def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: np.ndarray):
-    """(period, fringe mean, step) of the object fringes at one azimuth, read from the frames."""
+    """The object fringes' means at one azimuth, read from the frames (no structured light):
+    least squares with the nominal step, uncompensated phase."""
+    from kernels.structured_light import estimate_phase, ripple_orders
+    from .structured import FringeMean
+    n = scan.phase_steps("fringe")
     for period in scan.periods("fringe"):
-        f = corrector.corrected_stack(scan.select("fringe", azimuth_deg=azimuth, period_mm=period))
-        step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
-        yield period, fringe_mean(f, step), step
+        frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)
+        f = corrector.corrected_stack(frames)
+        preflight.check_fringes(f, frames, "fringe", azimuth, period,
+                                StructuredLightConfig.min_modulation)
+        step = float(np.radians(frames[0].nominal_step_deg))
+        res = estimate_phase(f, estimator="lsq", step_rad=step, outputs=("phase", "mean"))
+        yield FringeMean(float(period), res.mean, 1.0 / n, res.phase,
+                         ripple_orders("lsq", n), step)
 
 
 def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfig = PhotometricConfig(),
-                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None
-                      ) -> tuple[np.ndarray, np.ndarray, list]:
+                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None,
+                      checks: ChecksConfig | None = None, lit_stats: list | None = None,
+                      max_ripple: float | None = None) -> tuple[np.ndarray, np.ndarray, list]:
     """Corrected photometric images (K, H, W) float32, light directions (K, 3), fringe-mean stats.
 
     One image per azimuth: the white frame, averaged with the object fringe
@@ -204,10 +258,15 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
             raise ReliefscanError(f"{scan.path}: expected one white frame at azimuth {a}°, "
                                   f"found {len(frames)}")
         stack[k] = corrector.corrected(frames[0])
+        figures = preflight.check_lit(stack[k], frames[0], a, scan, corrector,
+                                      checks or ChecksConfig())  # refuses an unlit azimuth
+        if lit_stats is not None:
+            lit_stats.append(figures)
         if read_fringe_means:
             w = stack[k]
             lit = np.isfinite(w) & (w > 0.2 * np.nanmax(w))
-            stack[k] = merge_fringe_means(w, _frame_fringe_means(scan, corrector, a, lit), a, stats)
+            stack[k] = merge_fringe_means(w, _frame_fringe_means(scan, corrector, a, lit), a, stats,
+                                          max_ripple=max_ripple)
         if progress:
             progress("photometric frames", k + 1, len(az))
     return stack, lights, stats
@@ -217,8 +276,15 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                 config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
                 calibration: "Calibration | str | Path | None" = None,
                 progress: ProgressFn | None = None,
-                recorder: Recorder | None = None) -> Reconstruction:
+                recorder: Recorder | None = None, max_memory: int | None = None,
+                allow_partial: bool = False) -> Reconstruction:
     """Reconstruct a scan folder into ``out`` (None: compute only, write nothing).
+
+    Before any work: the output-safety rule (:mod:`acquisition.safety`) and the memory
+    estimate (:mod:`acquisition.preflight`; refused above ``max_memory`` bytes when given,
+    else above the memory available).  Signal checks refuse a white frame that is not lit
+    and fringe frames without fringes; a result valid on less than
+    ``config.checks.min_valid_fraction`` of the object is refused unless ``allow_partial``.
 
     Stages (each only when the scan has its frames): corrections; photometric stereo;
     structured light (with the scan's calibration object, a stored ``calibration``, or
@@ -253,6 +319,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                             + safety.calibration_inputs(cal_path, calibration),
                             kinds=OUTPUT_KINDS, overwrite=overwrite)
     timings["load_scan"] = time.perf_counter() - t
+    preflight.check_reconstruct_memory(scan, max_memory)
 
     rt = runtime.ensure_initialized()
     t = time.perf_counter()
@@ -260,7 +327,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     with Corrector(scan, config.corrections,
                    saved_flats=maps.flat if maps is not None else None) as corrector:
         return _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector,
-                            timings, t_start, t)
+                            timings, t_start, t, allow_partial)
 
 
 def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
@@ -283,7 +350,8 @@ def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
     return plan
 
 
-def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t):
+def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t,
+                 allow_partial=False):
     """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     run_sl = config.structured.enabled and scan.has("fringe")
     share = run_sl and config.photometric.fringe_mean
@@ -291,8 +359,12 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         scan, run_sl, self_calibrate=calibration is None and scan.has("calibration_fringe"),
         read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
         reference=calibration is None or calibration.maps is None))
+    max_ripple = config.structured.fringe_mean_max_ripple
+    lit_stats: list = []
     images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric, progress,
-                                                     read_fringe_means=None if not share else False)
+                                                     read_fringe_means=None if not share else False,
+                                                     checks=config.checks, lit_stats=lit_stats,
+                                                     max_ripple=max_ripple)
     timings["corrections"] = time.perf_counter() - t
 
     sl = None
@@ -304,13 +376,15 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
 
         def on_azimuth(k, means):  # the fringe means join the photometric images
             images[k] = merge_fringe_means(images[k], means, scan.geometry.azimuths_deg[k],
-                                           fringe_stats)
+                                           fringe_stats, max_ripple=max_ripple)
 
         lgc = config.light_geometry
         sl = structured_light(scan, corrector, config.structured, calibration, progress,
-                              on_azimuth=on_azimuth if share else None,
+                              on_azimuth=on_azimuth if share else None, recorder=rr,
                               light_geometry=lgc if lgc.measure else None)
         timings["structured_light"] = time.perf_counter() - t
+        preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
+                                          str(scan.path))
         _release_freed_memory()
         sl_report = _structured_report(sl)
         if sl.reference_directions:  # the true light directions, from the scan itself
@@ -348,7 +422,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
                    "p05": float(np.percentile(alb, 5)), "p95": float(np.percentile(alb, 95))},
         "observations_used_histogram": counts.tolist(),
         "residual_rms_median": float(np.median(lam.residual_rms[valid])),
-        "fringe_means_used": len(fringe_stats),
+        "fringe_means_used": sum(1 for s in fringe_stats if s.get("used")),
         "fringe_means": fringe_stats,
         "light_directions": {"source": lights_source, "L": np.asarray(lights).tolist()},
     }
@@ -396,6 +470,16 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         timings["color"] = time.perf_counter() - t
         _release_freed_memory()
 
+    if sl is not None:  # the object: where the structured light sees it above the plane
+        region = np.nan_to_num(sl.height, nan=0.0) > pc.object_min_height_mm
+        what = f"object (structured-light height above {pc.object_min_height_mm:g} mm)"
+        if not region.any():
+            region, what = np.ones_like(mask), "frame"
+    else:
+        region, what = np.ones_like(mask), "frame"
+    checks = preflight.check_valid_fraction(mask, region, what, str(scan.path), config.checks,
+                                            allow_partial)
+    checks["white_frames"] = lit_stats
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
@@ -412,6 +496,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         "fusion": fusion_report,
         "outputs": _output_names(sl is not None, height is not None, color is not None, config.outputs),
         "warnings": warnings,
+        "checks": checks,
         "timings_s": timings,
     }
     rec = Reconstruction(normals_final, albedo, mask, result, out,
@@ -515,7 +600,19 @@ def _structured_report(sl: StructuredLightResult) -> dict:
     h = sl.height
     finite = np.isfinite(h)
     cal = sl.calibration
+    comp = [s.get("phase_compensation", {}) for s in sl.per_azimuth]
+    est = [c for c in comp if c.get("estimated")]
     return {
+        "estimator": sl.estimator,
+        "step_warnings": sl.step_warnings,
+        "phase_ripple_rad": {
+            "what": "finest period, reference plane: RMS of the phase error as a function of the "
+                    "wrapped phase before compensation, and what remains after it (cross-"
+                    "validated on half the windows); per azimuth in per_azimuth",
+            "azimuths_compensated": len(est),
+            "before_rms_max": max((c["before_rms_rad"] for c in est), default=None),
+            "after_rms_max": max((c["after_rms_rad"] for c in est
+                                  if c.get("after_rms_rad") is not None), default=None)},
         "calibration_source": sl.calibration_source,
         "calibration": cal.to_json() if cal is not None else None,
         "hole_fraction": float(1.0 - finite.mean()),
@@ -610,13 +707,18 @@ def _software(rt) -> dict:
 def reconstruct_photos(photos: str | Path, out: str | Path | None,
                        config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
                        progress: ProgressFn | None = None,
-                       recorder: Recorder | None = None) -> Reconstruction:
+                       recorder: Recorder | None = None, images: str | None = None,
+                       response: str = "auto", max_memory: int | None = None,
+                       allow_partial: bool = False) -> Reconstruction:
     """Photometric stereo on photographs with known lights (DiLiGenT folder or RTI ``.lp``).
 
     Same output layout as :func:`reconstruct`.  The images are used as they
     are (no dark or flat-field frames exist for them); the view direction is
     (0, 0, 1) at every pixel, as is customary for these data.  ``recorder`` as for
-    :func:`reconstruct` (the photometric entities only).
+    :func:`reconstruct` (the photometric entities only).  ``images``: the subset to use,
+    1-based ("21-96", "1,3,5-9"); ``response``: "auto", "linear" or "srgb"
+    (:func:`acquisition.photos.load_photo_set`); ``max_memory`` and ``allow_partial`` as
+    for :func:`reconstruct` (the object is the photo set's mask).
     """
     from .photos import load_photo_set, photo_inputs
     rr = recorder if recorder is not None else _RECORDING_OFF
@@ -624,9 +726,11 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     out = Path(out) if out is not None else None
     if out is not None:  # before any work: OUT must not touch the photographs
         safety.check_output(out, photo_inputs(photos), kinds=OUTPUT_KINDS, overwrite=overwrite)
+    preflight.check_photometric_memory(photos, images, max_memory)
     t = time.perf_counter()
     sat = config.corrections.saturation
-    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None)
+    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None, images=images,
+                        response=response)
     timings = {"load_photos": time.perf_counter() - t}
     rt = runtime.ensure_initialized()
     pc = config.photometric
@@ -655,12 +759,15 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     rr.normals("photometric/normals", normals, valid)
     rr.image("photometric/albedo", albedo)
     alb = albedo[valid]
+    checks = preflight.check_valid_fraction(valid, ps.mask, "mask", str(ps.source),
+                                            config.checks, allow_partial)
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
         "runtime": {"arch": rt.arch, "backend": rt.backend},
         "photos": {"path": str(ps.source), "layout": ps.layout, "images": len(ps.files),
-                   "image_size": list(ps.images.shape[1:])},
+                   "image_size": list(ps.images.shape[1:]), "image_numbers": list(ps.numbers),
+                   "selection": images, "response": ps.response},
         "config": config.to_dict(),
         "photometric": {
             "model": "ward" if ward_report and ward_report["lobe_observed"] else "lambertian",
@@ -670,6 +777,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
             "observations_used_histogram": np.bincount(lam.n_used[valid],
                                                        minlength=len(ps.lights) + 1).tolist(),
         },
+        "checks": checks,
         "timings_s": timings,
     }
     rec = Reconstruction(normals, albedo, valid, result, out)

@@ -40,11 +40,13 @@ from typing import Callable
 
 import numpy as np
 
+from acquisition.errors import InputValueError
+
 EXIT_OK, EXIT_INPUT = 0, 2
 
 DESCRIPTION = ("Benchmark every compute kernel (Lambertian solve, Ward fit and normal search, "
-               "Carré phase, unwrapping, selection, Fried start, fusion sweep, colour) at "
-               "camera-like sizes against numpy versions of the same math and a Taichi copy "
+               "Carré, 4-step and least-squares phase, unwrapping, selection, Fried start, "
+               "fusion sweep, colour) at camera-like sizes against numpy versions of the same math and a Taichi copy "
                "(the bandwidth yardstick); table on stdout, everything with --json.")
 
 NAMED_SIZES = {"0.3": (480, 640), "1.3": (1024, 1280), "5": (2048, 2448), "20": (3648, 5472)}
@@ -84,18 +86,18 @@ def parse_sizes(text: str) -> list:
             try:
                 rows, cols = (int(v) for v in item.lower().split("x"))
             except ValueError:
-                raise ValueError(f"--sizes: {item!r} is not ROWSxCOLS") from None
+                raise InputValueError(f"--sizes: {item!r} is not ROWSxCOLS") from None
             if rows < 8 or cols < 8:
-                raise ValueError(f"--sizes: {item!r} is smaller than 8 x 8")
+                raise InputValueError(f"--sizes: {item!r} is smaller than 8 x 8")
             sizes.append((f"{rows}x{cols}", rows, cols))
             continue
         try:
             mpx = float(item)
         except ValueError:
-            raise ValueError(f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS") \
+            raise InputValueError(f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS") \
                 from None
         if not (math.isfinite(mpx) and mpx > 0):
-            raise ValueError(f"--sizes: {item!r} must be a positive number of Mpx")
+            raise InputValueError(f"--sizes: {item!r} must be a positive number of Mpx")
         named = next((k for k in NAMED_SIZES if abs(float(k) - mpx) < 1e-9), None)
         if named is not None:
             sizes.append((named, *NAMED_SIZES[named]))
@@ -104,7 +106,7 @@ def parse_sizes(text: str) -> list:
         rows = max(16, 8 * round(cols * 3 / 4 / 8))
         sizes.append((f"{mpx:g}", rows, cols))
     if not sizes:
-        raise ValueError("--sizes: no size given")
+        raise InputValueError("--sizes: no size given")
     return sizes
 
 
@@ -343,9 +345,9 @@ def setup_carre(sc: _Scenes) -> Case:
     from scripts.bench_structured_light import NOMINAL_STEP, synthetic_frames
 
     h, w = sc.height, sc.width
-    frames = synthetic_frames(h, w, seed=sc.seed)
-    prepared = sl._carre_prepare(frames, NOMINAL_STEP, 1.0)
-    out = sl._carre_empty(h, w, NOMINAL_STEP)
+    frames = sc.get("frames", lambda: synthetic_frames(h, w, seed=sc.seed))
+    kernel = sl.CarreKernel(frames, step_rad=NOMINAL_STEP, saturation=1.0)
+    out = kernel.out
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
@@ -358,13 +360,53 @@ def setup_carre(sc: _Scenes) -> Case:
         return _agreement(d, 1e-4, mism, ref.saturated.size, "rad (wrapped)")
 
     return Case(
-        taichi=lambda: sl._launch_carre(prepared, out),
+        taichi=kernel.launch,
         numpy_parts=[("carre_phase_reference", last.keep("numpy", lambda: (
             sl.carre_phase_reference(frames[:, :rows], step_rad=NOMINAL_STEP,
                                      saturation=1.0))), h / rows)],
         numpy_pixels=rows * w, check=check,
-        timed="structured_light._launch_carre: the kernel on prepared frames, step given",
+        timed="structured_light.CarreKernel.launch: the kernel on prepared frames, step given",
         numpy_timed="carre_phase_reference, step given")
+
+
+def _one_liner(frames):
+    """The numpy one-liner the phase kernels are measured against (issue 13)."""
+    return np.arctan2(frames[3] - frames[1], frames[0] - frames[2])
+
+
+def _setup_known_step(sc: _Scenes, estimator: str, outputs) -> Case:
+    from kernels import structured_light as sl
+    from scripts.bench_structured_light import synthetic_frames
+
+    h, w = sc.height, sc.width
+    frames = sc.get("frames", lambda: synthetic_frames(h, w, seed=sc.seed))
+    kernel = sl.PhaseKernel(frames, estimator=estimator, outputs=outputs)
+    out = kernel.out
+    last = _Last()
+
+    def check():
+        ref = last["numpy"]
+        ok = np.isfinite(ref) & np.isfinite(out.phase)
+        d = np.abs(np.angle(np.exp(1j * (out.phase[ok].astype(np.float64) - ref[ok]))))
+        return _agreement(d, 1e-4, 0, 1, "rad (wrapped)")
+
+    names = ", ".join(outputs)
+    return Case(
+        taichi=kernel.launch,
+        numpy_parts=[("atan2(I3 - I1, I0 - I2)", last.keep("numpy", lambda: _one_liner(frames)),
+                      1.0)],
+        numpy_pixels=h * w, check=check,
+        timed=f"structured_light.PhaseKernel(estimator={estimator!r}, outputs=({names})).launch",
+        numpy_timed="the numpy one-liner np.arctan2(I3 - I1, I0 - I2) (phase only)",
+        extra={"outputs": list(outputs)})
+
+
+def setup_four_step(sc: _Scenes) -> Case:
+    return _setup_known_step(sc, "four_step", ("phase",))
+
+
+def setup_lsq(sc: _Scenes) -> Case:
+    return _setup_known_step(sc, "lsq", ("phase", "modulation", "mean"))
 
 
 def setup_unwrap(sc: _Scenes) -> Case:
@@ -373,8 +415,8 @@ def setup_unwrap(sc: _Scenes) -> Case:
 
     h, w = sc.height, sc.width
     wrapped, periods = synthetic_wrapped(N_LEVELS, h, w, seed=sc.seed + 1)
-    prepared = sl._unwrap_prepare(wrapped, periods, sl.DEFAULT_ORDER_TOLERANCE_RAD, np.pi)
-    out = sl._unwrap_empty(h, w)
+    kernel = sl.UnwrapKernel(wrapped, periods)
+    out = kernel.out
     rows = _crop_rows(h, w, NUMPY_MAX_PIXELS)
     last = _Last()
 
@@ -385,11 +427,11 @@ def setup_unwrap(sc: _Scenes) -> Case:
         return _agreement(d, 1e-4, mism, 2 * n, "rad")
 
     return Case(
-        taichi=lambda: sl._launch_unwrap(prepared, out),
+        taichi=kernel.launch,
         numpy_parts=[("unwrap_phase_reference", last.keep("numpy", lambda: (
             sl.unwrap_phase_reference(wrapped[:, :rows], periods))), h / rows)],
         numpy_pixels=rows * w, check=check,
-        timed=f"structured_light._launch_unwrap: the kernel on {N_LEVELS} prepared levels",
+        timed=f"structured_light.UnwrapKernel.launch: the kernel on {N_LEVELS} prepared levels",
         numpy_timed="unwrap_phase_reference", extra={"levels": N_LEVELS})
 
 
@@ -568,17 +610,26 @@ KERNELS = {
         "as the global search, with a closed-form diffuse coefficient per candidate",
         "as ward_search", K * 4 + 13 + 25, 1300, 50_000, setup_ward_search_per_pixel),
     "carre": KernelSpec(
-        "Carré phase", "kernels/structured_light.py", "memory",
+        "Carré phase", "kernels/structured_light/carre.py", "memory",
         "one atan2 and two square roots for 33 B per pixel",
         "4 frames x 4 read + phase 4, modulation 4, mean 4, ratio 4, saturated 1 written",
         33, 200, 150, setup_carre),
+    "four_step": KernelSpec(
+        "4-step phase (phase only)", "kernels/structured_light/phase.py", "memory",
+        "one atan2 for 20 B per pixel",
+        "4 frames x 4 read + phase 4 written", 20, 120, 100, setup_four_step),
+    "lsq": KernelSpec(
+        "N-step least-squares phase (N = 4, as the pipeline runs it)",
+        "kernels/structured_light/phase.py", "memory",
+        "one atan2, a square root and 12 multiply-adds for 28 B per pixel",
+        "4 frames x 4 read + phase 4, modulation 4, mean 4 written", 28, 130, 100, setup_lsq),
     "unwrap": KernelSpec(
-        "Temporal unwrapping", "kernels/structured_light.py", "memory",
+        "Temporal unwrapping", "kernels/structured_light/unwrap.py", "memory",
         f"a few flops per level for 4 B per level",
         f"L*4 read (L = {L} levels) + unwrapped 4, order_error 1, max_disagreement 4, "
         "first_error_level 4 written", L * 4 + 13, 200, 200, setup_unwrap),
     "select": KernelSpec(
-        "Multi-azimuth selection", "kernels/structured_light.py", "memory",
+        "Multi-azimuth selection", "kernels/structured_light/select.py", "memory",
         f"O(A^2) = {A * A} comparisons for {8 * A + 16} B per pixel: about the CPU's balance, "
         "below a GPU's",
         f"A*4 heights + A*4 weights read (A = {A}) + height 4, n_agree 4, n_valid 4, "
@@ -813,6 +864,8 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
                 scenes.drop("ward")
             if name == "fusion_sweep":
                 scenes.drop("fusion")
+            if name == "lsq":
+                scenes.drop("frames")
         del copy_src, copy_dst, scenes
         if copy_times:
             med = float(np.median(copy_times))
@@ -876,9 +929,21 @@ def _kernel_list(text):
     names = [t.strip() for t in text.split(",") if t.strip()]
     unknown = [n for n in names if n not in KERNELS]
     if unknown or not names:
-        raise ValueError(f"--kernels: unknown {', '.join(unknown) or '(none given)'}; choose "
+        raise InputValueError(f"--kernels: unknown {', '.join(unknown) or '(none given)'}; choose "
                          f"from {', '.join(KERNELS)}")
     return [n for n in KERNELS if n in names]      # the suite's order
+
+
+def _check_outputs(args) -> None:
+    """--json FILE and --scan-dir (re-rendered only if it is a simulated scan reliefscan
+    wrote) checked up front by the output-safety rule of :mod:`acquisition.safety`."""
+    from acquisition import safety
+    inputs = []
+    if getattr(args, "end_to_end", False) and getattr(args, "scan_dir", None) is not None:
+        safety.check_output(args.scan_dir, kinds=("simulated-scan",), overwrite=True)
+        inputs.append(safety.Input(Path(args.scan_dir), "benchmark scan folder", whole=True))
+    if getattr(args, "json", None) is not None:
+        safety.check_file_output(args.json, inputs, what="JSON file")
 
 
 def cmd_bench(args) -> int:
@@ -886,6 +951,13 @@ def cmd_bench(args) -> int:
     from scripts.benchmarking import (PeakMemory, args_dict, machine_info, mem_available_bytes,
                                       write_json)
 
+    if getattr(args, "phase_real", None) is not None:
+        from scripts.bench_phase_real import run as run_phase_real   # lazily: only for this
+
+        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+        folder = None if args.phase_real is True else args.phase_real
+        run_phase_real(folder, args.json, quiet=getattr(args, "quiet", False))
+        return EXIT_OK
     quick = bool(getattr(args, "quick", False))
     sizes = parse_sizes(args.sizes or (QUICK_SIZES if quick else DEFAULT_SIZES))
     kernels = _kernel_list(args.kernels)
@@ -893,7 +965,8 @@ def cmd_bench(args) -> int:
     numpy_repeats = (args.numpy_repeats if args.numpy_repeats is not None
                      else (1 if quick else 3))
     if repeats < 1 or numpy_repeats < 1:
-        raise ValueError("--repeats and --numpy-repeats must be >= 1")
+        raise InputValueError("--repeats and --numpy-repeats must be >= 1")
+    _check_outputs(args)  # before any work
     log = _Log(getattr(args, "quiet", False))
     info = runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None),
                         kernel_profiler=bool(args.profile))
@@ -951,6 +1024,16 @@ def cmd_bench(args) -> int:
 # Command line
 # ----------------------------------------------------------------------------------------------
 
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = 0
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return v
+
+
 def register(subparsers, common_parent=None):
     """Add the ``bench`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
     parents = [common_parent] if common_parent is not None else []
@@ -977,11 +1060,16 @@ def register(subparsers, common_parent=None):
     b.add_argument("--scan-dir", type=Path, default=None,
                    help="where --end-to-end caches its 5 Mpx benchmark scan (default "
                         "~/.cache/reliefscan/bench-scan-v1; rendering it takes ~30 min once)")
-    b.add_argument("--e2e-repeats", type=int, default=1,
+    b.add_argument("--e2e-repeats", type=_positive_int, default=1,
                    help="timed end-to-end runs, each a fresh process (default 1)")
     b.add_argument("--calibration-file", action="store_true",
                    help="--end-to-end also times reconstruct --calibration with saved rig maps "
                         "(reference-plane phases, flat-fields), as a lab reuses them across scans")
+    b.add_argument("--phase-real", nargs="?", type=Path, const=True, default=None,
+                   metavar="DIR",
+                   help="instead of the kernels: every phase estimator's error on the real board "
+                        "(DIR: the fringes-real folder, default $RELIEFSCAN_DATA/fringes-real or "
+                        "../shared/data/fringes-real); scripts/bench_phase_real.py")
     b.add_argument("--seed", type=int, default=0, help="seed of the synthetic scenes")
     b.add_argument("--json", type=Path, default=None, metavar="FILE",
                    help="write every figure, machine info, versions and commit here")
@@ -1006,21 +1094,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
-    """``python -m scripts.bench [bench] [options]`` (exit 0, 2 on bad input)."""
+    """``python -m scripts.bench [bench] [options]`` (exit 0, 2 on bad input, 1 internal error)."""
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] != ["bench"] and argv[:1] not in (["-h"], ["--help"]):
         argv = ["bench", *argv]
     args = build_parser().parse_args(argv)
-    try:
-        return args.func(args)
-    except (ValueError, RuntimeError, ImportError) as exc:
-        if args.debug:
-            raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"reliefscan: error: {msg}", file=sys.stderr)
-        return EXIT_INPUT
+    from scripts.cli import run_command
+    return run_command(args)  # the exit-status contract of reliefscan (0, 2, 1, 130)
 
 
 if __name__ == "__main__":

@@ -80,6 +80,10 @@ def cmd_calibrate_projector(args) -> int:
     from acquisition.rig import open_rig
     from acquisition.sequence import measure_projector_response
 
+    from acquisition.safety import check_file_output
+    from acquisition.sequence import rig_inputs
+
+    check_file_output(args.calibration, rig_inputs(args.rig), what="projector calibration file")
     if args.calibration.exists() and not args.overwrite:
         raise ReliefscanError(f"{args.calibration}: exists (use --overwrite)")
     _init_sim_runtime(args)
@@ -153,6 +157,10 @@ def cmd_scan(args) -> int:
 
         from acquisition.sequence import Plan
         plan = dataclasses.replace(plan or Plan(), projector_calibration=args.projector_calibration)
+    from acquisition.safety import Input
+    from acquisition.sequence import check_scan_folder, rig_inputs
+    inputs = rig_inputs(args.rig) + ([Input(args.plan, "plan file")] if args.plan else [])
+    check_scan_folder(args.out, inputs, overwrite=args.overwrite)  # before a device moves
     quiet = getattr(args, "quiet", False)
     rig_text = str(args.rig)
     if rig_text.startswith("sim:") or (rig_text.endswith(".toml") and
@@ -215,18 +223,10 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] != "scan":
         argv = ["scan", *argv] if argv[:1] not in (["-h"], ["--help"]) else argv
     args = build_parser().parse_args(argv)
-    from acquisition.errors import ReliefscanError
-
-    try:
-        return args.func(args)
-    except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
-    except (ReliefscanError, FileNotFoundError, PermissionError, ValueError) as exc:
-        if args.debug:
-            raise
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        print(f"reliefscan: error: {msg}", file=sys.stderr)
-        return EXIT_INPUT
+    from acquisition import safety
+    from scripts.cli import run_command
+    safety.set_command(argv)
+    return run_command(args)  # the exit-status contract of reliefscan (0, 2, 1, 130)
 
 
 if __name__ == "__main__":
