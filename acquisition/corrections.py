@@ -54,6 +54,33 @@ class CorrectionConfig:
     """Threads that decode and correct announced frames ahead; 0 = one per CPU (at most 4)."""
     prefetch_depth: int = 3
     """Announced frame groups (e.g. the four steps of one period) decoded ahead at most."""
+    # --- camera optics (acquisition/optics.py): off unless a camera PSF is given
+    camera_psf_sigma_px: float = 0.0
+    """σ (camera pixels) of the camera lens's Gaussian point spread, integrated over the
+    pixels, to compensate (``reliefscan calibrate-camera`` measures it from a slanted edge);
+    0 = none: the frames are used as captured."""
+    camera_psf_source: str = ""
+    """Where ``camera_psf_sigma_px`` came from (a camera calibration file, declared); recorded
+    in result.json."""
+    photometric_deconvolution: str = "tv"
+    """With a camera PSF, how the photometric images (per azimuth, fringe means averaged in)
+    are restored before photometric stereo: ``tv`` (joint total-variation deconvolution of
+    the K images, edges kept), ``wiener`` (linear, ``photometric_wiener_regularization``) or
+    ``off``."""
+    tv_weight: float = 0.4
+    """Weight μ of the TV deconvolution in units of the photometric images' noise σ (estimated
+    from the images themselves)."""
+    tv_iterations: int = 300
+    """Primal-dual iterations of the TV deconvolution."""
+    photometric_wiener_regularization: float = 0.01
+    """λ of the linear restoration of the photometric images (``wiener``): smaller restores
+    more and amplifies noise more."""
+    fringe_deconvolution: str = "off"
+    """With a camera PSF: ``wiener`` also restores every fringe frame (object, reference
+    plane, calibration plate) linearly before its phase is estimated (the fine fringes'
+    modulation on steep flanks); ``off`` leaves them as captured."""
+    fringe_wiener_regularization: float = 0.01
+    """λ of the fringe frames' restoration (see ``kernels.deconvolution.wiener_filter``)."""
 
 
 class Corrector:
@@ -68,6 +95,9 @@ class Corrector:
                  saved_flats: Callable[[str, float], np.ndarray | None] | None = None):
         self.scan = scan
         self.config = config
+        from .optics import FrameRestorer
+        # the camera PSF's linear restoration of fringe frames (None: off)
+        self.restorer = FrameRestorer.from_config(config)
         # saved_flats(role, azimuth): the rig's stored flat-field (None: from the scan's frames)
         self.saved_flats = saved_flats
         self.cos_theta = float(np.cos(np.radians(scan.geometry.polar_angle_deg)))
@@ -157,20 +187,24 @@ class Corrector:
         return self.corrected_stack((frame,), background_role)[0]
 
     def corrected_stack(self, frames: Sequence[Frame],
-                        background_role: str = "background_white") -> np.ndarray:
+                        background_role: str = "background_white", *,
+                        restore: bool = True) -> np.ndarray:
         """:meth:`corrected` of several frames as one (K, H, W) float32 stack.
 
         Taken from the read-ahead when this group was announced with :meth:`prefetch`,
-        else read now.
+        else read now.  Fringe frames are restored by the camera PSF when the config asks
+        (``fringe_deconvolution``; on this thread) unless ``restore`` is False.
         """
         key = (tuple(f.index for f in frames), background_role)
         fut = self._ahead.pop(key, None)
         if fut is not None:
             self._ahead_order.remove(key)
         self._top_up()
-        if fut is not None:
-            return fut.result()
-        return self._read_group(tuple(frames), background_role)
+        stack = fut.result() if fut is not None else self._read_group(tuple(frames),
+                                                                      background_role)
+        if restore and self.restorer is not None and self.restorer.applies(frames):
+            stack = self.restorer.restore(stack)
+        return stack
 
     def prefetch(self, groups: Iterable[Group]) -> None:
         """Announce groups of frames that will be read, in order, with :meth:`corrected_stack`

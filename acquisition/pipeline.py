@@ -32,6 +32,7 @@ from .errors import ReliefscanError
 from .calibration import Calibration, load_calibration
 from .geometry import LightGeometryConfig, light_geometry as _light_geometry
 from .imageio import write_json_atomic, write_png
+from .optics import optics_report, restore_photometric, restoring_fringes
 from .outputs import (ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, MASK_FILE, MESH_FILE, NORMALS_FILE,
                       NORMALS_PHOTOMETRIC_FILE, RESULT_FILE, SL_AGREEMENT_FILE, SL_HEIGHT_FILE,
                       SL_UNCERTAINTY_FILE, encode_normals, flat_metadata, json_safe, write_height,
@@ -177,7 +178,9 @@ def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list) ->
 def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: np.ndarray):
     """(period, fringe mean, step) of the object fringes at one azimuth, read from the frames."""
     for period in scan.periods("fringe"):
-        f = corrector.corrected_stack(scan.select("fringe", azimuth_deg=azimuth, period_mm=period))
+        # unrestored: the photometric images are deconvolved as a whole (restore_photometric)
+        f = corrector.corrected_stack(scan.select("fringe", azimuth_deg=azimuth, period_mm=period),
+                                      restore=False)
         step = carre_step(f, lit & np.all(np.isfinite(f), axis=0))
         yield period, fringe_mean(f, step), step
 
@@ -286,7 +289,9 @@ def _read_plan(scan: Scan, run_sl: bool, self_calibrate: bool,
 def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, timings, t_start, t):
     """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     run_sl = config.structured.enabled and scan.has("fringe")
-    share = run_sl and config.photometric.fringe_mean
+    # restored fringe frames (camera PSF) must not reach the photometric images: read their
+    # means apart, from the frames as captured
+    share = run_sl and config.photometric.fringe_mean and not restoring_fringes(config.corrections)
     corrector.prefetch(_read_plan(
         scan, run_sl, self_calibrate=calibration is None and scan.has("calibration_fringe"),
         read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
@@ -328,6 +333,10 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
         _record_inputs(rr, scan, images, lights)
 
     t = time.perf_counter()
+    images, deconvolution = restore_photometric(images, config.corrections)  # camera PSF
+    if deconvolution is not None:
+        timings["photometric_deconvolution"] = time.perf_counter() - t
+        t = time.perf_counter()
     pc = config.photometric
     lam = lambertian_stereo(images, lights, shadow_fraction=pc.shadow_fraction,
                             min_observations=pc.min_observations)
@@ -407,6 +416,7 @@ def _reconstruct(scan, out, config, calibration, progress, rr, rt, corrector, ti
                  "azimuths_deg": list(scan.geometry.azimuths_deg),
                  "dark_frames": corrector.n_dark},
         "config": config.to_dict(),
+        "optics": optics_report(config.corrections, corrector.restorer, deconvolution),
         "photometric": photometric,
         "structured_light": sl_report,
         "fusion": fusion_report,

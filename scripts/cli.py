@@ -177,8 +177,10 @@ def cmd_reconstruct(args) -> int:
     from acquisition.pipeline import FusionConfig, ReconstructConfig, PhotometricConfig, reconstruct
     from acquisition.corrections import CorrectionConfig
     from acquisition.geometry import LightGeometryConfig
+    from scripts import cli_optics
     cfg = ReconstructConfig(
-        corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma),
+        corrections=CorrectionConfig(flatfield_sigma_px=args.flatfield_sigma,
+                                     **cli_optics.correction_options(args)),
         photometric=PhotometricConfig(shadow_fraction=args.shadow_fraction, model=args.model,
                                       ward_mode=args.ward_mode),
         fusion=FusionConfig(method=args.fusion),
@@ -192,6 +194,7 @@ def cmd_reconstruct(args) -> int:
     scan = load_scan(args.scan)  # validate before the (slow) runtime start
     calibration = load_calibration(args.calibration) if args.calibration else None
     inputs = safety.scan_inputs(scan) + safety.calibration_inputs(args.calibration, calibration)
+    inputs += cli_optics.camera_psf_inputs(args)
     safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
     _check_rrd(args, inputs)
     _init_runtime(args)
@@ -533,6 +536,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "more (default 0.2°)")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
     _recording_args(r)
+    from scripts import cli_optics
+    cli_optics.add_reconstruct_args(r)
     r.set_defaults(func=cmd_reconstruct)
 
     c = sub.add_parser("calibrate", parents=[common], help="phase-to-height calibration from a scan",
@@ -634,8 +639,9 @@ def build_parser() -> argparse.ArgumentParser:
     pa.add_argument("--markdown", type=Path, default=None, help="write the table as a markdown file")
     pa.set_defaults(func=cmd_paper)
 
-    from scripts import bench, cli_scan
+    from scripts import bench, cli_optics, cli_scan
     cli_scan.register(sub, common)
+    cli_optics.register(sub, common)
     bench.register(sub, common)
     return p
 
