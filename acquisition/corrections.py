@@ -79,7 +79,7 @@ class CorrectionConfig:
     """With a camera PSF: ``wiener`` also restores every fringe frame (object, reference
     plane, calibration plate) linearly before its phase is estimated (the fine fringes'
     modulation on steep flanks); ``off`` leaves them as captured."""
-    fringe_wiener_regularization: float = 0.01
+    fringe_wiener_regularization: float = 0.003
     """λ of the fringe frames' restoration (see ``kernels.deconvolution.wiener_filter``)."""
 
 
