@@ -89,7 +89,9 @@ class EdgeMeasurement:
 
     psf: CameraPSF
     edge_angle_deg: float
-    """Angle of the edge from the pixel columns (near-vertical edge) or rows, degrees."""
+    """Angle of the edge from the pixel columns (near-vertical edge) or rows, degrees, in the
+    image's [row, col] frame: positive when a near-vertical edge moves to larger columns down
+    the rows (a near-horizontal one to larger rows along the columns)."""
     orientation: str
     """``vertical`` or ``horizontal``: which pixel axis the edge runs near."""
     dark_level: float

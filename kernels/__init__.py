@@ -8,7 +8,7 @@ Modules: ``runtime`` (Taichi init), ``frames`` (light directions in the one worl
 ``ward`` (subpackage: Ward fit and normal search, Eq. 4–5), ``phase_shift`` (four-frame step
 and fringe mean), ``structured_light`` (Carré, unwrapping, phase to height, selection,
 Eq. 6–8), ``fusion`` (Eq. 9–15), ``color`` (Eq. 16–17), ``render`` (cast shadows),
-``relight`` (relit views).  Private helpers shared by the kernel modules: ``_checks``
+``relight`` (relit views), ``deconvolution`` (the camera PSF and its regularised inverses).  Private helpers shared by the kernel modules: ``_checks``
 (argument checks), ``_tifuncs`` (tiny ``ti.func``s: the finite-value bit test, ...),
 ``_drop_rule`` (the photometric drop rule in numpy).
 

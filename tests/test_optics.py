@@ -202,3 +202,28 @@ def test_reconstruct_refuses_a_bad_camera_psf(blurred_tablet, tmp_path, capsys):
                  "--camera-psf", str(tmp_path / "nope.json")]) == 2
     assert "camera calibration file not found" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_calibrate_camera_from_frame_files(tmp_path, capsys):
+    """The real-rig path: an edge frame and dark frames as PNG files."""
+    from acquisition.imageio import write_png
+    from acquisition.simulator import quick_config
+    from acquisition.simulator.edge import render_slanted_edge
+    from scripts.cli import main
+    cfg = quick_config("tablet", 0.05, image_shape=(96, 120), psf_sigma_px=0.6)
+    edge, darks = render_slanted_edge(cfg, angle_deg=-6.0)
+    write_png(tmp_path / "edge.png", edge)
+    args = ["calibrate-camera", str(tmp_path / "cam.json"), "--edge", str(tmp_path / "edge.png")]
+    for k, d in enumerate(darks[:4]):
+        write_png(tmp_path / f"dark{k}.png", d)
+        args += ["--dark", str(tmp_path / f"dark{k}.png")]
+    assert main(args) == 0
+    assert "camera PSF Gaussian sigma 0.59" in capsys.readouterr().out
+    cal = load_camera_calibration(tmp_path / "cam.json")
+    assert cal.psf.sigma_px == pytest.approx(0.6, abs=0.01) and "edge.png" in cal.source
+    assert main(args) == 2  # exists: refused without --overwrite
+    assert "exists" in capsys.readouterr().err
+    write_png(tmp_path / "flat.png", np.full((64, 64), 30000, np.uint16))
+    assert main(["calibrate-camera", str(tmp_path / "c2.json"), "--edge",
+                 str(tmp_path / "flat.png")]) == 2
+    assert not (tmp_path / "c2.json").exists()
