@@ -9,7 +9,8 @@ Modules: ``runtime`` (Taichi init), ``frames`` (light directions in the one worl
 (subpackage: phase estimators — N-step least squares, the 4-step formula, Carré —
 phase-error compensation, unwrapping, phase to height, selection, Eq. 6–8; ``phase_shift`` is
 the old name of its four-frame helpers), ``fusion`` (Eq. 9–15), ``color`` (Eq. 16–17),
-``render`` (cast shadows), ``relight`` (relit views).  Private helpers shared by the kernel
+``render`` (cast shadows), ``relight`` (relit views), ``deconvolution`` (the camera PSF and its regularised
+inverses).  Private helpers shared by the kernel
 modules: ``_checks`` (argument checks), ``_tifuncs`` (tiny ``ti.func``s: the finite-value bit
 test, ...), ``_drop_rule`` (the photometric drop rule in numpy).
 
