@@ -467,7 +467,7 @@ def setup_fried(sc: _Scenes) -> Case:
     from scripts.bench_fusion import PAPER_PITCH_MM
 
     normals, h_sl_f, valid = _fusion_scene(sc)
-    prep = fusion._fried_prepare(normals, h_sl_f, PAPER_PITCH_MM, 4, valid)
+    start = fusion.FriedStart(normals, h_sl_f, PAPER_PITCH_MM, 4, valid=valid)
     last = _Last()
 
     def check():
@@ -477,13 +477,13 @@ def setup_fried(sc: _Scenes) -> Case:
     # Block-wise with a propagation of block means across holes: a crop would change the
     # result, so the numpy version always runs on the whole frame.
     return Case(
-        taichi=last.keep("taichi", lambda: fusion._fried_start(prep)),
-        numpy_parts=[("_fried_start_reference", last.keep(
-            "numpy", lambda: fusion._fried_start_reference(prep)), 1.0)],
+        taichi=last.keep("taichi", start.solve),
+        numpy_parts=[("FriedStart.solve_reference", last.keep(
+            "numpy", start.solve_reference), 1.0)],
         numpy_pixels=sc.height * sc.width, check=check,
-        timed=("fusion._fried_start: the block-solve kernel and the host's block-mean pass, "
+        timed=("fusion.FriedStart.solve: the block-solve kernel and the host's block-mean pass, "
                "on prepared slopes (fried_block_start minus its checks)"),
-        numpy_timed="fusion._fried_start_reference on the same prepared inputs",
+        numpy_timed="fusion.FriedStart.solve_reference on the same prepared inputs",
         extra={"block": 4, "pitch_mm": PAPER_PITCH_MM})
 
 
@@ -494,12 +494,12 @@ def setup_fusion_sweep(sc: _Scenes) -> Case:
     normals, h_sl_f, valid = _fusion_scene(sc)
     chi = PAPER_PITCH_MM
     h0 = fusion.fried_block_start(normals, h_sl_f, chi, valid=valid)
-    problem = fusion._problem(normals, h_sl_f, chi, valid)
-    solver = fusion._Solver(h0, problem)
+    problem = fusion.sweep_problem(normals, h_sl_f, chi, valid)
+    solver = fusion.SweepSolver(h0, problem)
     last = _Last()
 
     def check():
-        once = fusion._Solver(h0, problem)
+        once = fusion.SweepSolver(h0, problem)
         once.sweep("paper")
         d, mism, n = _nan_pattern_diff(once.height(), last["numpy"].height)
         return _agreement(d, 1e-4, mism, n, "mm")
@@ -510,7 +510,7 @@ def setup_fusion_sweep(sc: _Scenes) -> Case:
             fusion.fusion_sweep_reference(h0, normals, h_sl_f, chi, valid,
                                           method="paper"))), 1.0)],
         numpy_pixels=sc.height * sc.width, check=check,
-        timed="fusion._Solver.sweep('paper'): one Jacobi sweep on device buffers",
+        timed="fusion.SweepSolver.sweep('paper'): one Jacobi sweep on device buffers",
         numpy_timed=("fusion_sweep_reference(method='paper'), its per-call set-up (slopes "
                      "from the normals) included"),
         extra={"method": "paper", "pitch_mm": chi})
@@ -629,13 +629,13 @@ KERNELS = {
         f"A*4 heights + A*4 weights read (A = {A}) + height 4, n_agree 4, n_valid 4, "
         "uncertainty 4 written", 8 * A + 16, 350, 1000, setup_select),
     "fried": KernelSpec(
-        "Fried block start", "kernels/fusion.py", "memory",
+        "Fried block start", "kernels/fusion/fried.py", "memory",
         "a fixed 16 x 42 matrix-vector product per 4 x 4 block (~40 multiply-adds per pixel) "
         "for 17 B per pixel",
         "slopes 8 + usable 1 + h_SL 4 read, h0 4 written (the kernel's block-shape map written "
         "and read back by the host pass is not counted)", 17, 400, 400, setup_fried),
     "fusion_sweep": KernelSpec(
-        "Fusion sweep (paper)", "kernels/fusion.py", "memory",
+        "Fusion sweep (paper)", "kernels/fusion/paper.py", "memory",
         "a 9-point stencil (neighbours from cache) and ~30 flops for 17 B per pixel",
         "h 4 + b 4 + h_SL 4 + flags 1 read, h_next 4 written", 17, 400, 400,
         setup_fusion_sweep),

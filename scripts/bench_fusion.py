@@ -122,13 +122,13 @@ REACH_UM = (3.0, 1.0, 0.3, 0.1, 0.03, 0.01)
 
 def problem_raw(normals, h_sl, chi, valid):
     """The problem ``fuse_height`` solves: median-filtered structured light, usable normals."""
-    return fusion._problem(normals, fusion.median_filter_sl(h_sl, 5), chi, valid)
+    return fusion.sweep_problem(normals, fusion.median_filter_sl(h_sl, 5), chi, valid)
 
 
 def sweeps_to_reach(method, h0, problem, target, mask, omega, max_sweeps):
     """First sweep at which the RMS distance to ``target`` over ``mask`` is below each of
     REACH_UM (None if not within ``max_sweeps``)."""
-    solver = fusion._Solver(h0, problem)
+    solver = fusion.SweepSolver(h0, problem)
     todo = list(REACH_UM)
     found = {}
     for n in range(1, max_sweeps + 1):
@@ -172,8 +172,8 @@ def main(argv=None):
     # 1. Sweep throughput on the scene's own buffers.
     h_sl_f = fusion.median_filter_sl(h_sl, 5)
     h0 = fusion.fried_block_start(normals, h_sl_f, chi, valid=valid)
-    problem = fusion._problem(normals, h_sl_f, chi, valid)
-    solver = fusion._Solver(h0, problem)
+    problem = fusion.sweep_problem(normals, h_sl_f, chi, valid)
+    solver = fusion.SweepSolver(h0, problem)
     copy_src = solver.h
     copy_dst = ti.ndarray(dtype=ti.f32, shape=copy_src.shape)
     cases = [

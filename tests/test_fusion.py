@@ -136,10 +136,10 @@ def test_sweep_kernel_matches_reference(method, seed):
 def test_sweep_drivers_agree(method):
     """The CPU pixel-run driver and the one-pixel-per-thread (GPU) driver, both on the CPU."""
     h, n, h_sl, valid, chi = random_problem(np.random.default_rng(2), shape=(29, 83))
-    p = fusion._problem(n, h_sl, chi, valid)
+    p = fusion.sweep_problem(n, h_sl, chi, valid)
     out = []
     for per_pixel in (False, True):
-        solver = fusion._Solver(h, p, per_pixel=per_pixel)
+        solver = fusion.SweepSolver(h, p, per_pixel=per_pixel)
         total, energy = solver.sweep(method, fusion.DEFAULT_OMEGA, with_energy=True)
         out.append((solver.height(), total, energy, solver.energy()))
     np.testing.assert_allclose(out[0][0], out[1][0], atol=DRIVER_ATOL_MM)
@@ -149,8 +149,8 @@ def test_sweep_drivers_agree(method):
 
 def test_energy_kernel_matches_reference():
     h, n, h_sl, valid, chi = random_problem(np.random.default_rng(3))
-    p = fusion._problem(n, h_sl, chi, valid)
-    solver = fusion._Solver(h, p)
+    p = fusion.sweep_problem(n, h_sl, chi, valid)
+    solver = fusion.SweepSolver(h, p)
     assert solver.energy() == pytest.approx(fusion_energy(h, n, h_sl, chi, valid),
                                             rel=ENERGY_RTOL)
     _, e_in = solver.sweep("paper", with_energy=True)       # E of the sweep's input
@@ -166,12 +166,12 @@ def test_energy_small_residuals_no_cancellation():
     n[..., 2] = 1
     e = np.linspace(1e-4, 1.5, shape[1]) * chi                 # |e| / chi from 1e-4 to 1.5
     h_sl = np.broadcast_to(e, shape).astype(np.float32)
-    p = fusion._problem(n, h_sl, chi, None)
-    got = fusion._Solver(h, p).energy()
+    p = fusion.sweep_problem(n, h_sl, chi, None)
+    got = fusion.SweepSolver(h, p).energy()
     ref = fusion_energy(h, n, h_sl, chi)
     assert got == pytest.approx(ref, rel=ENERGY_RTOL)
     tiny = np.full(shape, 1e-3 * chi, np.float32)             # x = 5e-7
-    got = fusion._Solver(h, fusion._problem(n, tiny, chi, None)).energy()
+    got = fusion.SweepSolver(h, fusion.sweep_problem(n, tiny, chi, None)).energy()
     assert got == pytest.approx(4 * shape[0] * shape[1] * (5e-7 ** 2 / 2), rel=1e-4)
 
 

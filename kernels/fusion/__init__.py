@@ -1,0 +1,49 @@
+"""Fusion of photometric normals and structured-light height.
+
+Two families of methods (see ``README.md``, Fusion):
+
+* the paper's (Hahn, Baldwin & Duncan 2007, Section 3C, Eq. 9-15): a 4x4 Fried block start
+  (:mod:`.fried`), a median-filtered structured-light height (:mod:`.median`) and sweeps of the
+  update rule, Jacobi (``paper``) or red-black SOR (``sor``) on the same energy
+  (:mod:`.paper`, references in :mod:`.paper_reference`);
+* ``lsq``: one weighted least-squares problem over the whole map (positions and
+  forward-difference normal constraints, weights from the measured uncertainties,
+  discontinuities cut), solved by multigrid-preconditioned conjugate gradients
+  (:mod:`.lsq`, :mod:`.multigrid`; scipy.sparse reference in :mod:`.lsq_reference`), its
+  surface's normals (:mod:`.surface`) and the frequency split report (:mod:`.bands`).
+
+This package only re-exports; public functions take and return numpy arrays, and each kernel
+has a prepare/launch object that allocates device buffers once (:class:`SweepSolver`,
+:class:`FriedStart`, :class:`MedianFilter`, :class:`LsqSolver`).
+"""
+
+from ._common import METHODS
+from .fried import FriedStart, fried_block_start, fried_block_start_reference
+from .median import MEDIAN_MAX_SIZE, MedianFilter, median_filter_sl, median_filter_sl_reference
+from .paper import (DEFAULT_OMEGA, FusionResult, SweepProblem, SweepResult, SweepSolver,
+                    fuse_height, fusion_sweep, sweep_problem)
+from .paper_reference import fusion_energy, fusion_sweep_reference
+from .slopes import MIN_NORMAL_Z, photometric_slopes
+
+__all__ = [
+    "DEFAULT_OMEGA",
+    "FriedStart",
+    "FusionResult",
+    "MEDIAN_MAX_SIZE",
+    "METHODS",
+    "MedianFilter",
+    "MIN_NORMAL_Z",
+    "SweepProblem",
+    "SweepResult",
+    "SweepSolver",
+    "fried_block_start",
+    "fried_block_start_reference",
+    "fuse_height",
+    "fusion_energy",
+    "fusion_sweep",
+    "fusion_sweep_reference",
+    "median_filter_sl",
+    "median_filter_sl_reference",
+    "photometric_slopes",
+    "sweep_problem",
+]

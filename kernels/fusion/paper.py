@@ -1,0 +1,638 @@
+"""Fusion of photometric normals and structured-light height (paper Section 3C, Eq. 9-15).
+
+Public functions take and return numpy arrays; the Taichi kernels, their device buffers and the
+launch helpers are private.
+
+Frame (DESIGN.md): arrays are ``[row, col]``; x = +col, y = -row (up in the image), z toward the
+camera, heights increase toward the camera.  Maps are ``(H, W)``, normals ``(H, W, 3)``.
+
+Conventions fixed here (the paper's Eq. 12 and 14 are written for a frame whose signs we do not
+share; the derivation is in :func:`fusion_energy` and :func:`fusion_sweep`):
+
+* Photometric slopes (Eq. 15): ``S_P = (-n_x / n_z, -n_y / n_z) = (dh/dx, dh/dy)``.
+* Surface slopes (Eq. 14, denominator 2 chi): ``S_x[r, c] = (h[r, c+1] - h[r, c-1]) / (2 chi)``,
+  ``S_y[r, c] = (h[r-1, c] - h[r+1, c]) / (2 chi)`` (dh/dy with y up).  Both S and S_P are
+  +grad h, so dS = S - S_P (Eq. 13) is the slope error of the current surface.
+* Eq. 12 in this frame: ``dh_P = (chi/4) [dS_x[r, c+1] - dS_x[r, c-1] + dS_y[r-1, c] -
+  dS_y[r+1, c]]`` = (chi^2 / 2) x central-difference divergence of dS (x+1 -> col+1,
+  y+1 -> row-1).  The paper's bracket, ``dS_x(x-1) - dS_x(x+1) + dS_y(y-1) - dS_y(y+1)``, is
+  this rule when S and S_P are both -grad h, as its Eq. 14 is (dS changes sign); with both
+  +grad h, as here, the literal bracket would climb the slope error instead of descending it.
+  ``tests/test_fusion.py`` checks that a sweep lowers the energy of :func:`fusion_energy`.
+* Slope terms exist only where the central difference lies inside the map and the pixel's normal
+  is usable (zero-flux, i.e. natural Neumann, border: no replicate padding, which would halve the
+  border slopes and bias the fixed point).
+"""
+
+# No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from kernels import runtime
+
+from ._common import (_GPU_BACKENDS, _LANES, _check_int, _check_map, _check_median_size,
+                      METHODS, _check_method, _check_normals, _check_omega, _check_pitch, _is_finite)
+from .fried import FriedStart
+from .median import median_filter_sl
+from .slopes import MIN_NORMAL_Z, photometric_slopes
+
+__all__ = ["DEFAULT_OMEGA", "FusionResult", "METHODS", "SweepProblem", "SweepResult",
+           "SweepSolver", "fuse_height", "fusion_sweep", "sweep_problem"]
+
+DEFAULT_OMEGA = 1.6
+"""Over-relaxation factor of ``method="sor"``.  Measured: the fewest sweeps to a tight tolerance
+at 1.6-1.7 on the benchmark scene (2448 x 2048) and the test sphere (256 x 256); 1.5-1.8 cost
+at most ~1.5x more sweeps.  The structured-light term keeps the problem well conditioned, so the
+classical near-2 optimum of a bare Poisson problem does not apply."""
+
+_PAD = 2
+"""Halo of the device buffers: the sweep's stencil reaches two pixels (h[r, c+-2], h[r+-2, c])."""
+
+# Bits of the per-pixel flag byte.  A "link" is a slope term of a neighbour that involves this
+# pixel: the x slope at (r, c+1) couples h[r, c] and h[r, c+2], and so on.
+_LINK_E = 1      # x slope term at (r, c+1) exists
+_LINK_W = 2      # x slope term at (r, c-1) exists
+_LINK_N = 4      # y slope term at (r-1, c) exists
+_LINK_S = 8      # y slope term at (r+1, c) exists
+_HAS_SL = 16     # structured-light height present (not a hole)
+_OWN_X = 32      # x slope term at this pixel exists (energy)
+_OWN_Y = 64      # y slope term at this pixel exists (energy)
+_ACTIVE = _LINK_E | _LINK_W | _LINK_N | _LINK_S | _HAS_SL
+
+
+_LN2_MINUS_1 = math.log(2.0) - 1.0
+
+
+# ----------------------------------------------------------------------------------------------
+# Results
+# ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SweepResult:
+    """One sweep of :func:`fusion_sweep` / :func:`fusion_sweep_reference`."""
+
+    height: np.ndarray
+    """(H, W) float32 h_{n+1}."""
+    mean_adjustment_mm: float
+    """Mean |h_{n+1} - h_n| over the active pixels (those with a slope link or a structured-light
+    height), mm."""
+
+
+@dataclass(frozen=True)
+class FusionResult:
+    """Output of :func:`fuse_height`.  Maps are ``(H, W)`` float32, mm."""
+
+    height: np.ndarray
+    """Fused height h_n after the last sweep."""
+    h0: np.ndarray
+    """Initial guess: block Fried integration (:func:`fried_block_start`)."""
+    h_sl_filtered: np.ndarray
+    """Median-filtered structured-light height (NaN in holes), the h_SL of Eq. 10."""
+    sweeps: int
+    """Number of sweeps performed (a sor sweep = one red and one black half-sweep)."""
+    history: tuple
+    """One dict per sweep n = 1..sweeps: ``{"sweep": n, "mean_adjustment_mm": mean |h_n -
+    h_(n-1)|, "energy": E(h_n)}`` (E of :func:`fusion_energy`; None for sweeps skipped by
+    ``energy_every``)."""
+    converged: bool
+    """The stop rule (mean adjustment < tol after >= min_sweeps) was met within max_sweeps."""
+    method: str
+    """``paper`` or ``sor``."""
+    seconds: float
+    """Wall time of the sweeps (device set-up and h0 excluded; see ``seconds_total``)."""
+    seconds_total: float
+    """Wall time of the whole call (median filter, h0, set-up, sweeps, read-back)."""
+    tol_mm: float
+    """Stop threshold on the mean adjustment, mm."""
+    energy_start: float
+    """E(h0)."""
+    omega: float | None
+    """Over-relaxation factor (sor), else None."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Taichi kernels
+# ----------------------------------------------------------------------------------------------
+@ti.func
+def _links(f):
+    """Slope-link weights (E, W, N, S) of a flag byte, as 0.0 / 1.0."""
+    return (ti.cast(f & _LINK_E, ti.f32), ti.cast((f >> 1) & 1, ti.f32),
+            ti.cast((f >> 2) & 1, ti.f32), ti.cast((f >> 3) & 1, ti.f32))
+
+
+@ti.func
+def _dh_p(h: ti.template(), b: ti.template(), f, i, j):
+    """Eq. 12 at padded pixel (i, j): the slope-error correction dh_P.
+
+    With dS = w (S - S_P) and S from Eq. 14, Eq. 12 (in our frame) expands to a weighted wide
+    Laplacian plus a constant: dh_P = (1/8) sum_k w_k (h_k - h) + b, h_k = h at (i, j+-2),
+    (i-+2, j), b = -(chi/4) div(w S_P) (precomputed).
+    """
+    we, ww, wn, ws = _links(f)
+    c = h[i, j]
+    lap = (we * (h[i, j + 2] - c) + ww * (h[i, j - 2] - c)
+           + wn * (h[i - 2, j] - c) + ws * (h[i + 2, j] - c))
+    return 0.125 * lap + b[i, j], we + ww + wn + ws
+
+
+@ti.func
+def _paper_step(h: ti.template(), b: ti.template(), hsl: ti.template(), flags: ti.template(),
+                i, j, inv_chi2):
+    """Eq. 9-11: (1 - lambda) dh_P + lambda dh_SL at padded pixel (i, j)."""
+    f = ti.cast(flags[i, j], ti.i32)
+    dp, nl = _dh_p(h, b, f, i, j)
+    d = hsl[i, j] - h[i, j]                                   # Eq. 10
+    has_sl = ti.cast((f >> 4) & 1, ti.f32)
+    lam = has_sl * ti.min(0.5 * d * d * inv_chi2, 0.5)        # Eq. 11; 0 in holes
+    return (1.0 - lam) * dp + lam * d
+
+
+@ti.func
+def _kappa(q):
+    """Phi''(e) at q = (e / chi)^2: the curvature of the structured-light term of the scaled
+    energy (chi^2 / 4) E, (6 q - q^2) / (2 - q)^2 below q = 1 (rising from 0 to 5), 1 beyond."""
+    qc = ti.min(q, 1.0)
+    return ti.select(q < 1.0, (6.0 * qc - qc * qc) / ((2.0 - qc) * (2.0 - qc)), 1.0)
+
+
+@ti.func
+def _sor_step(h: ti.template(), b: ti.template(), hsl: ti.template(), flags: ti.template(),
+              i, j, inv_chi2, omega, color):
+    """Over-relaxed, curvature-safeguarded Newton step on the fusion energy at padded pixel
+    (i, j); 0 unless the pixel has the colour being updated.  See :func:`fusion_sweep`."""
+    f = ti.cast(flags[i, j], ti.i32)
+    dp, nl = _dh_p(h, b, f, i, j)
+    d = hsl[i, j] - h[i, j]
+    has_sl = ti.cast((f >> 4) & 1, ti.f32)
+    q = d * d * inv_chi2                                      # (dh_SL / chi)^2
+    lam = has_sl * ti.min(0.5 * q, 0.5)
+    grad = dp + (lam / (1.0 - lam)) * d                       # -(chi^2/4) dE/dh
+    k_slope = 0.125 * nl
+    curv = k_slope + has_sl * _kappa(q)                       # (chi^2/4) d2E/dh2 at h
+    trial = omega * grad / ti.max(curv, 1e-30)
+    # Largest structured-light curvature between h and h + trial (kappa rises with |e| up to
+    # chi, then drops to 1): a majorizer, so the step below lowers the energy for omega < 2.
+    d2 = d - trial
+    q2 = d2 * d2 * inv_chi2
+    q_hi = ti.max(q, q2)
+    q_lo = ti.select(d * d2 < 0.0, 0.0, ti.min(q, q2))
+    k_max = ti.select(q_hi < 1.0, _kappa(q_hi), ti.select(q_lo < 1.0, 5.0, 1.0))
+    bound = k_slope + has_sl * k_max
+    mine = (((i >> 1) + (j >> 1)) & 1) == color
+    ok = mine & (curv > 1e-20)
+    return ti.select(ok, omega * grad / ti.select(ok, bound, 1.0), 0.0)
+
+
+@ti.func
+def _phi_scaled(x):
+    """Phi / chi^2 as a function of x = dh^2 / (2 chi^2): F(x) = -ln(1 - x) - x for x < 1/2,
+    else ln 2 - 1 + x.
+
+    No log (a libm call would keep the loop scalar) and no cancellation: with t = x / (2 - x),
+    -ln(1 - x) = 2 artanh(t) and 2 t - x = x^2 / (2 - x), so F = x^2 / (2 - x) + 2 (t^3 / 3 +
+    t^5 / 5 + ...); t <= 1/3, and the series to t^15 is exact to float32.
+    """
+    xl = ti.min(x, 0.5)
+    inv = 1.0 / (2.0 - xl)
+    t = xl * inv
+    t2 = t * t
+    tail = 2.0 * t * t2 * (1.0 / 3.0 + t2 * (0.2 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0 + t2 * (
+        1.0 / 11.0 + t2 * (1.0 / 13.0 + t2 * (1.0 / 15.0)))))))
+    return ti.select(x < 0.5, xl * xl * inv + tail, _LN2_MINUS_1 + x)
+
+
+@ti.func
+def _energy_px(h: ti.template(), sx: ti.template(), sy: ti.template(), hsl: ti.template(),
+               flags: ti.template(), i, j, inv_2chi, inv_chi2):
+    """Energy terms of padded pixel (i, j): (slope part, structured-light part)."""
+    f = ti.cast(flags[i, j], ti.i32)
+    wx = ti.cast((f >> 5) & 1, ti.f32)
+    wy = ti.cast((f >> 6) & 1, ti.f32)
+    dsx = wx * ((h[i, j + 1] - h[i, j - 1]) * inv_2chi - sx[i, j])
+    dsy = wy * ((h[i - 1, j] - h[i + 1, j]) * inv_2chi - sy[i, j])
+    d = hsl[i, j] - h[i, j]
+    has_sl = ti.cast((f >> 4) & 1, ti.f32)
+    return dsx * dsx + dsy * dsy, has_sl * 4.0 * _phi_scaled(0.5 * d * d * inv_chi2)
+
+
+@ti.kernel
+def _sweep_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  b: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  flags: ti.types.ndarray(dtype=ti.u8, ndim=2),
+                  sx: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  sy: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                  inv_chi2: ti.f32, inv_2chi: ti.f32, omega: ti.f32, color: ti.i32,
+                  sor: ti.template(), with_energy: ti.template(),
+                  per_pixel: ti.template()) -> ti.types.vector(3, ti.f64):
+    """One Jacobi sweep (``sor`` False) or one SOR half-sweep of ``color`` (``sor`` True), from
+    ``h`` into ``out`` (padded (H+4, W+4) buffers; the halo is never written).
+
+    Returns (sum |step|, slope energy of h, structured-light energy of h); the energies are 0
+    unless ``with_energy``.
+    """
+    height = h.shape[0] - 2 * _PAD
+    width = h.shape[1] - 2 * _PAD
+    total = ti.f64(0.0)
+    e_slope = ti.f64(0.0)
+    e_sl = ti.f64(0.0)
+    if ti.static(per_pixel):
+        for r, c in ti.ndrange(height, width):
+            i, j = r + _PAD, c + _PAD
+            step = 0.0
+            if ti.static(sor):
+                step = _sor_step(h, b, hsl, flags, i, j, inv_chi2, omega, color)
+            else:
+                step = _paper_step(h, b, hsl, flags, i, j, inv_chi2)
+            out[i, j] = h[i, j] + step
+            total += ti.abs(step)
+            if ti.static(with_energy):
+                es, el = _energy_px(h, sx, sy, hsl, flags, i, j, inv_2chi, inv_chi2)
+                e_slope += es
+                e_sl += el
+    else:
+        for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
+            i = r + _PAD
+            j0 = t * _LANES + _PAD
+            n = ti.min(_LANES, width + _PAD - j0)
+            step = ti.Vector([0.0] * _LANES, dt=ti.f32)
+            for u in range(n):
+                if ti.static(sor):
+                    step[u] = _sor_step(h, b, hsl, flags, i, j0 + u, inv_chi2, omega, color)
+                else:
+                    step[u] = _paper_step(h, b, hsl, flags, i, j0 + u, inv_chi2)
+            acc = 0.0
+            for u in range(n):
+                acc += ti.abs(step[u])
+            for u in range(n):
+                out[i, j0 + u] = h[i, j0 + u] + step[u]
+            total += acc
+            if ti.static(with_energy):
+                acc_s = 0.0
+                acc_l = 0.0
+                for u in range(n):
+                    es, el = _energy_px(h, sx, sy, hsl, flags, i, j0 + u, inv_2chi, inv_chi2)
+                    acc_s += es
+                    acc_l += el
+                e_slope += acc_s
+                e_sl += acc_l
+    return ti.Vector([total, e_slope, e_sl], dt=ti.f64)
+
+
+@ti.kernel
+def _energy_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   flags: ti.types.ndarray(dtype=ti.u8, ndim=2),
+                   sx: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   sy: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   inv_2chi: ti.f32, inv_chi2: ti.f32,
+                   per_pixel: ti.template()) -> ti.types.vector(2, ti.f64):
+    """(slope energy, structured-light energy) of the padded height ``h``."""
+    height = h.shape[0] - 2 * _PAD
+    width = h.shape[1] - 2 * _PAD
+    e_slope = ti.f64(0.0)
+    e_sl = ti.f64(0.0)
+    if ti.static(per_pixel):
+        for r, c in ti.ndrange(height, width):
+            es, el = _energy_px(h, sx, sy, hsl, flags, r + _PAD, c + _PAD, inv_2chi, inv_chi2)
+            e_slope += es
+            e_sl += el
+    else:
+        for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
+            i = r + _PAD
+            j0 = t * _LANES + _PAD
+            n = ti.min(_LANES, width + _PAD - j0)
+            acc_s = 0.0
+            acc_l = 0.0
+            for u in range(n):
+                es, el = _energy_px(h, sx, sy, hsl, flags, i, j0 + u, inv_2chi, inv_chi2)
+                acc_s += es
+                acc_l += el
+            e_slope += acc_s
+            e_sl += acc_l
+    return ti.Vector([e_slope, e_sl], dt=ti.f64)
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Steps 3-4: the energy, the sweeps and their numpy references
+# ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SweepProblem:
+    """Checked inputs of the paper's sweep (:func:`sweep_problem`), float32, C-contiguous."""
+
+    slopes: np.ndarray     # (H, W, 2) S_P, 0 where not usable
+    usable: np.ndarray     # (H, W) bool
+    h_sl: np.ndarray       # (H, W) float32, NaN in holes
+    chi: float
+
+
+def sweep_problem(normals, h_sl, pitch_mm, valid=None) -> SweepProblem:
+    """Check and convert the inputs of a sweep: slopes S_P (Eq. 15), usable normals, h_SL.
+
+    ``normals`` (H, W, 3), ``h_sl`` (H, W) mm (NaN in holes; already median filtered for
+    Eq. 10), ``pitch_mm`` chi, ``valid`` (H, W) bool or None.  Raises ValueError on bad shapes.
+    """
+    n = _check_normals(normals)
+    hsl = _check_map(h_sl, "h_sl", n.shape[:2])
+    chi = _check_pitch(pitch_mm)
+    slopes, usable = photometric_slopes(n, valid)
+    hsl = np.where(np.isfinite(hsl), hsl, np.float32(np.nan)).astype(np.float32)
+    return SweepProblem(slopes=slopes, usable=usable, h_sl=hsl, chi=chi)
+
+
+def _slope_weights(usable: np.ndarray):
+    """Where the x and y slope terms exist: usable normal and the central difference inside."""
+    wx = usable.copy()
+    wx[:, 0] = wx[:, -1] = False
+    wy = usable.copy()
+    wy[0, :] = wy[-1, :] = False
+    return wx, wy
+
+
+def _links_np(wx: np.ndarray, wy: np.ndarray):
+    """Link weights (E, W, N, S) per pixel, float64 (see the flag bits)."""
+    px = np.pad(wx.astype(np.float64), 1)
+    py = np.pad(wy.astype(np.float64), 1)
+    return px[1:-1, 2:], px[1:-1, :-2], py[:-2, 1:-1], py[2:, 1:-1]
+
+
+
+class SweepSolver:
+    """Prepare/launch object of the paper's sweep: device buffers allocated once from
+    ``h_start`` (H, W) and a :class:`SweepProblem`; :meth:`sweep` launches one sweep,
+    :meth:`energy` evaluates E of :func:`~kernels.fusion.fusion_energy`, :meth:`height` reads
+    h back.
+
+    ``per_pixel``: one thread per pixel (the GPU driver) or runs of pixels per thread (the CPU
+    driver); default by backend.  All buffers are padded by ``_PAD`` pixels (halo zero, never
+    written), so the stencils need no border tests: absent links have weight 0.
+
+    Example
+    -------
+    >>> solver = SweepSolver(h0, sweep_problem(normals, h_sl_filtered, chi, valid))
+    >>> for _ in range(10):
+    ...     total_mm, _ = solver.sweep("paper")
+    >>> h = solver.height()
+    """
+
+    def __init__(self, h_start: np.ndarray, p: SweepProblem, per_pixel: bool | None = None):
+        info = runtime.ensure_initialized()
+        # One thread per pixel on GPU backends, runs of _LANES pixels on CPU backends (the tests
+        # run both on the CPU).
+        self.per_pixel = info.backend in _GPU_BACKENDS if per_pixel is None else bool(per_pixel)
+        self.shape = h_start.shape
+        height, width = self.shape
+        chi = p.chi
+        self.inv_chi2 = float(1.0 / (chi * chi))
+        self.inv_2chi = float(0.5 / chi)
+
+        wx, wy = _slope_weights(p.usable)
+        le, lw, ln, ls = _links_np(wx, wy)
+        has = np.isfinite(p.h_sl)
+        flags = (le * _LINK_E + lw * _LINK_W + ln * _LINK_N + ls * _LINK_S).astype(np.uint8)
+        flags |= np.where(has, _HAS_SL, 0).astype(np.uint8)
+        flags |= np.where(wx, _OWN_X, 0).astype(np.uint8)
+        flags |= np.where(wy, _OWN_Y, 0).astype(np.uint8)
+        self.n_active = int(np.count_nonzero(flags & _ACTIVE))
+        # b = -(chi/4) div(w S_P): the constant part of dh_P (see _dh_p).
+        spx = np.pad(np.where(wx, p.slopes[..., 0].astype(np.float64), 0.0), 1)
+        spy = np.pad(np.where(wy, p.slopes[..., 1].astype(np.float64), 0.0), 1)
+        b = (chi / 4) * (-spx[1:-1, 2:] + spx[1:-1, :-2] - spy[:-2, 1:-1] + spy[2:, 1:-1])
+
+        def dev(a, dtype, ti_dtype):
+            padded = np.zeros((height + 2 * _PAD, width + 2 * _PAD), dtype)
+            padded[_PAD:-_PAD, _PAD:-_PAD] = a
+            arr = ti.ndarray(dtype=ti_dtype, shape=padded.shape)
+            arr.from_numpy(padded)
+            return arr
+
+        self.flags = dev(flags, np.uint8, ti.u8)
+        self.b = dev(b, np.float32, ti.f32)
+        self.hsl = dev(np.where(has, p.h_sl, 0), np.float32, ti.f32)
+        self.sx = dev(spx[1:-1, 1:-1], np.float32, ti.f32)
+        self.sy = dev(spy[1:-1, 1:-1], np.float32, ti.f32)
+        self.h = dev(h_start, np.float32, ti.f32)
+        self.h_next = dev(h_start, np.float32, ti.f32)
+
+    def _launch(self, src, dst, sor: bool, omega: float, colour: int, with_energy: bool):
+        return _sweep_kernel(src, self.b, self.hsl, self.flags, self.sx, self.sy, dst,
+                             self.inv_chi2, self.inv_2chi, omega, colour, sor, with_energy,
+                             self.per_pixel)
+
+    def sweep(self, method: str, omega: float = DEFAULT_OMEGA, with_energy: bool = False):
+        """One sweep.  Returns (sum |adjustment| in mm, E of the input or None)."""
+        if method == "paper":
+            out = self._launch(self.h, self.h_next, False, 0.0, 0, with_energy)
+            self.h, self.h_next = self.h_next, self.h
+            total = float(out[0])
+        else:
+            # Red into h_next (black copied), then black back into h: no buffer is read and
+            # written by the same launch.
+            out = self._launch(self.h, self.h_next, True, omega, 0, with_energy)
+            out2 = self._launch(self.h_next, self.h, True, omega, 1, False)
+            total = float(out[0]) + float(out2[0])
+        energy = float(out[1] + out[2]) if with_energy else None
+        return total, energy
+
+    def energy(self) -> float:
+        """E(h) of the current height (dimensionless)."""
+        out = _energy_kernel(self.h, self.hsl, self.flags, self.sx, self.sy, self.inv_2chi,
+                             self.inv_chi2, self.per_pixel)
+        return float(out[0] + out[1])
+
+    def height(self) -> np.ndarray:
+        """The current height (H, W) float32, mm (a copy)."""
+        return np.ascontiguousarray(self.h.to_numpy()[_PAD:-_PAD, _PAD:-_PAD])
+
+
+def fusion_sweep(height, normals, h_sl, pitch_mm, valid=None, *, method="paper",
+                 omega=DEFAULT_OMEGA) -> SweepResult:
+    """One fusion sweep h_n -> h_(n+1) (Taichi kernel).
+
+    Parameters
+    ----------
+    height : (H, W) array_like
+        h_n, mm.
+    normals : (H, W, 3) array_like
+        Photometric normals (DESIGN.md frame), giving S_P of Eq. 15.
+    h_sl : (H, W) array_like
+        Structured-light height h_SL of Eq. 10 (already median filtered), mm, NaN in holes.
+    pitch_mm : float
+        chi, mm.
+    valid : (H, W) array_like of bool, optional
+        Usable normals (see :func:`photometric_slopes`).
+    method : {"paper", "sor"}
+        ``paper``: Eq. 9 at every pixel from h_n (Jacobi).  ``sor``: one red and one black
+        half-sweep of nonlinear SOR (see Notes).
+    omega : float
+        Over-relaxation factor of ``sor``, in (0, 2).
+
+    Returns
+    -------
+    SweepResult
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, pitch, method or omega.
+
+    Notes
+    -----
+    ``paper``: with dh_SL = h_SL - h_n (Eq. 10), lambda = min((dh_SL / chi)^2 / 2, 1/2), 0 in
+    holes (Eq. 11, with |dh_SL|), dh_P of Eq. 12 in our frame (module notes),
+    h_(n+1) = h_n + (1 - lambda) dh_P + lambda dh_SL (Eq. 9), all pixels from h_n.  Only the
+    slope terms inside the map count (zero-flux border).
+
+    ``sor``: pixels are coloured (r // 2 + c // 2) mod 2; the stencil of Eq. 12-14 couples a
+    pixel only to (r, c +- 2) and (r +- 2, c), always of the other colour, so a colour is
+    updated in parallel as a Gauss-Seidel step (red from h_n, then black from the new red).
+    Each pixel takes an over-relaxed Newton step on the energy E of :func:`fusion_energy` in
+    its own height, h += omega G / K, with
+
+    * G = dh_P + lambda / (1 - lambda) dh_SL = -(chi^2 / 4) dE/dh (G = 0 exactly where the
+      paper's step (1 - lambda) G is 0, so both methods have the same fixed points);
+    * K = n_links / 8 + max kappa, the largest curvature (chi^2 / 4) d2E/dh2 between h and the
+      plain step h + omega G / K_0 (K_0 the curvature at h), with the structured-light part
+      kappa(q) = (6 q - q^2) / (2 - q)^2 for q = (dh_SL / chi)^2 < 1, 1 beyond, 0 in holes.
+
+    K majorizes the curvature along the step, so each update lowers E for any omega in (0, 2)
+    and the sweep is monotone in E like the paper's; without the safeguard, steps that push
+    |dh_SL| up toward chi (where kappa reaches 5) overshoot, and omega > ~1.8 oscillates.
+    """
+    method = _check_method(method)
+    omega = _check_omega(omega)
+    p = sweep_problem(normals, h_sl, pitch_mm, valid)
+    h = _check_map(height, "height", p.usable.shape)
+    solver = SweepSolver(h, p)
+    total, _ = solver.sweep(method, omega)
+    mean = total / solver.n_active if solver.n_active else 0.0
+    return SweepResult(height=solver.height(), mean_adjustment_mm=mean)
+
+
+# ----------------------------------------------------------------------------------------------
+# The whole fusion
+# ----------------------------------------------------------------------------------------------
+
+def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_sweeps=10,
+                max_sweeps=2000, tol=None, median_size=5, block=4, omega=DEFAULT_OMEGA,
+                energy_every=1) -> FusionResult:
+    """Fuse photometric normals and structured-light height into one surface (Eq. 9-15).
+
+    Parameters
+    ----------
+    normals : (H, W, 3) array_like
+        Photometric normals (DESIGN.md frame: x = +col, y = -row, z toward the camera).
+    h_sl : (H, W) array_like
+        Structured-light height, mm, NaN in holes.
+    pitch_mm : float
+        chi, the lateral sampling on the object, mm.
+    valid : (H, W) array_like of bool, optional
+        Pixels whose normal may be used (also needs n_z > :data:`MIN_NORMAL_Z`).  Default: all.
+    method : {"paper", "sor"}
+        The paper's Jacobi sweep, or red-black nonlinear SOR on the same energy (faster).
+    min_sweeps : int
+        Sweeps before the stop rule may end the loop (paper: 10).
+    max_sweeps : int
+        Cap on the sweeps, >= max(min_sweeps, 1).
+    tol : float, optional
+        Stop when the mean |adjustment| of a sweep is below this, mm.  Default chi / 100 (the
+        paper's).  Float32 heights put a floor near 1e-7 |h| under the adjustments.
+    median_size : int
+        Window of the structured-light median filter (:func:`median_filter_sl`); 1 = none.
+    block : int
+        Block side of the Fried start (:func:`fried_block_start`).
+    omega : float
+        Over-relaxation factor of ``sor``.
+    energy_every : int
+        Record E(h_n) in the history every this many sweeps (and after the last); 0: only after
+        the last.  Computing it costs about half a paper sweep on a CPU.
+
+    Returns
+    -------
+    FusionResult
+
+    Raises
+    ------
+    ValueError
+        Bad shapes or options, or ``h_sl`` without a finite value.
+
+    Notes
+    -----
+    The paper's method is a preconditioned gradient descent on the convex energy E of
+    :func:`fusion_energy`; ``sor`` is a nonlinear Gauss-Seidel on E with over-relaxation
+    (:func:`fusion_sweep`).  "The same surface" is the minimizer of E, which both approach; the
+    stop rule (mean adjustment < tol after ``min_sweeps``) is the same for both.  A Jacobi
+    sweep's adjustment is small when the error is smooth, so the paper's rule stops it farther
+    from the minimizer than SOR, which converges in far fewer sweeps.  Pixels with neither a
+    slope link nor structured light keep h0 and do not count in the mean adjustment.
+
+    Measured on the 256 x 256 test sphere (chi = 0.1 mm): with the paper's rule both stop after
+    10 sweeps, the paper's at 9.4 um RMS from the truth (structured light: 31 um), SOR's at
+    8.8 um, which is the minimizer's error (paper: 2.6 um RMS from the minimizer, SOR: 0.16 um);
+    to come within 0.01 um of the minimizer the paper's sweep needs ~350 sweeps, SOR 19.  ``scripts/bench_fusion.py`` measures the 2448 x 2048 case.
+
+    References
+    ----------
+    .. [1] Hahn, Baldwin & Duncan, Applied Optics 46 (2007), Section 3C, Eq. 9-15.
+    """
+    t_all = time.perf_counter()
+    method = _check_method(method)
+    omega = _check_omega(omega)
+    min_sweeps = _check_int(min_sweeps, "min_sweeps", 0)
+    max_sweeps = _check_int(max_sweeps, "max_sweeps", max(min_sweeps, 1))
+    median_size = _check_median_size(median_size)
+    block = _check_int(block, "block", 2)
+    energy_every = _check_int(energy_every, "energy_every", 0)
+    p = sweep_problem(normals, h_sl, pitch_mm, valid)
+    chi = p.chi
+    if tol is None:
+        tol = chi / 100
+    tol = float(tol)
+    if not (np.isfinite(tol) and tol > 0):
+        raise ValueError(f"tol must be positive and finite, got {tol}")
+    if not np.isfinite(p.h_sl).any():
+        raise ValueError("h_sl has no finite value")
+
+    h_sl_f = median_filter_sl(p.h_sl, median_size)
+    h0 = FriedStart(normals, h_sl_f, chi, block, valid=valid, slopes=p.slopes,
+                    usable=p.usable).solve()
+    pf = SweepProblem(slopes=p.slopes, usable=p.usable, h_sl=h_sl_f, chi=chi)
+    solver = SweepSolver(h0, pf)
+    n_active = max(solver.n_active, 1)
+
+    def wants_energy(n):            # record E(h_n)?
+        return energy_every > 0 and n % energy_every == 0
+
+    history = []
+    energy_start = None if wants_energy(0) else solver.energy()   # else from the first sweep
+    converged = False
+    runtime.sync()
+    t0 = time.perf_counter()
+    for n in range(1, max_sweeps + 1):
+        total, e_prev = solver.sweep(method, omega, with_energy=wants_energy(n - 1))
+        if e_prev is not None:                     # E(h_(n-1)), computed by this sweep
+            if n == 1:
+                energy_start = e_prev
+            else:
+                history[-1]["energy"] = e_prev
+        mean = total / n_active
+        history.append({"sweep": n, "mean_adjustment_mm": mean, "energy": None})
+        if n >= min_sweeps and mean < tol:
+            converged = True
+            break
+    history[-1]["energy"] = solver.energy()
+    runtime.sync()
+    seconds = time.perf_counter() - t0
+    height = solver.height()
+    return FusionResult(
+        height=height, h0=h0, h_sl_filtered=h_sl_f, sweeps=len(history), history=tuple(history),
+        converged=converged, method=method, seconds=seconds,
+        seconds_total=time.perf_counter() - t_all, tol_mm=tol, energy_start=energy_start,
+        omega=omega if method == "sor" else None)
