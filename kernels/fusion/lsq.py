@@ -1,0 +1,358 @@
+"""Least-squares fusion of photometric normals and structured-light height (method ``lsq``).
+
+One weighted least-squares problem over the whole map (after Nehab, Rusinkiewicz, Davis &
+Ramamoorthi 2005), solved by multigrid-preconditioned conjugate gradients (:mod:`.multigrid`):
+
+``E(h) = sum_edges w_e (h_q - h_p - d_e)^2 + sum_pixels mu_p (h_p - t_p)^2``
+
+* Normal constraints on forward differences (edges between 4-neighbours, :mod:`.lsq_terms`):
+  d_e = chi (S_p + S_q) / 2 with the photometric slopes S of Eq. 15.  Forward differences
+  couple neighbours, so no mode of h escapes the normals (the paper's central differences
+  leave the odd-even modes to the structured light alone).
+* Weights are inverse variances.  w_e = 1 / (sigma_n^2 ev_e): ev_e is the variance factor of
+  d_e for an angular error of the normals (it grows as 1 / n_z^4 on steep slopes), sigma_n the
+  angular noise of the normals, estimated from their curl (a true surface's slopes are curl
+  free, so the curl measures their noise).  mu_p = 1 / u_p^2 from the structured light's
+  per-pixel uncertainty (its standard error over the azimuths), floored at a fraction of its
+  median; holes have no position term (a weak pull toward a smooth fill keeps isolated pixels
+  defined).  The split between the inputs follows: positions own the scales longer than about
+  2 pi sqrt(w / mu) pixels, normals the shorter ones.
+* Discontinuities are cut (no normal constraint across them, and the final surface's normals
+  do not difference across them, :mod:`.surface`): creases where neighbouring normals differ
+  by more than ``crease_deg``, steps where the structured light's difference disagrees with
+  the normals' by more than ``step_sigmas`` standard deviations (silhouettes, cliffs).
+  Cut and missing normal constraints are the Bilateral Normal Integration idea (Cao et al.
+  2022) made explicit from the measurements.
+* Optional Nehab-style bias correction: the normals' targets are corrected by the box-smoothed
+  (``bias_window_px``) difference between the structured light's and the normals' edge
+  differences, so that the normals carry no low-frequency bias into the fusion.
+* One reweighting step (``robust_iterations``): a pixel whose normal disagrees with the fused
+  surface by far more than its noise (outliers of the photometric fit) is down-weighted
+  (Cauchy weight); and if the structured light's residual in a band of 3-9 pixels is
+  ``sl_noise_ratio`` times larger than its uncertainty predicts (noise the uncertainty map
+  does not see), the position weights are scaled down by that ratio.
+* Pixels without structured light that no chain of normal links ties to a measured one are
+  left unmeasured (NaN).
+"""
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from kernels import runtime
+
+from ._common import _GPU_BACKENDS, _LANES, _check_map, _check_normals, _check_pitch, _check_valid
+from .fill import push_pull_fill, unanchored_holes
+from .lsq_terms import (CREASE_X, CREASE_Y, CUT_X, CUT_Y, LINK_X, LINK_Y, USABLE,
+                        _band_kernel, _bias_apply_kernel, _bias_residual_kernel, _curl_kernel,
+                        _robust_kernel, _sl_residual_kernel, _system_kernel, _terms_kernel,
+                        box_sum)
+from .multigrid import LsqSolver
+from .surface import surface_normals
+
+__all__ = ["LSQ_DEFAULTS", "LsqResult", "fuse_lsq", "estimate_sl_sigma"]
+
+LSQ_DEFAULTS = dict(
+    max_slope_deg=87.0, crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3,
+    uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=45,
+    robust_iterations=1, robust_c=3.0, sl_noise_ratio=4.0, fill_weight=1e-6,
+    tol_sl_fraction=0.1, max_iterations=100, levels=None)
+"""Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
+targets, see README (Fusion)."""
+
+_SAMPLE = 1 << 18
+"""Robust statistics (medians) use at most about this many values (an even stride)."""
+
+
+@dataclass(frozen=True)
+class LsqResult:
+    """Output of :func:`fuse_lsq`.  Maps are (H, W); edges as in :mod:`.lsq_terms`."""
+
+    height: np.ndarray
+    """Fused height, float32 mm; NaN where unmeasured (no structured light, no link to it)."""
+    normals: np.ndarray
+    """(H, W, 3) float32 normals of the fused surface (:func:`~kernels.fusion.surface_normals`
+    with the cuts); (0, 0, 0) where unmeasured."""
+    link_x: np.ndarray
+    """bool: the x edge (r, c)-(r, c+1) carries a normal constraint."""
+    link_y: np.ndarray
+    """bool: the y edge (r, c)-(r+1, c) carries a normal constraint."""
+    cut_x: np.ndarray
+    """bool: the x edge is a discontinuity (crease or step)."""
+    cut_y: np.ndarray
+    """bool: the y edge is a discontinuity."""
+    normal_sigma_deg: float
+    """Angular noise of the normals used in the weights (estimated from the curl unless
+    given)."""
+    sl_sigma_median_mm: float
+    """Median structured-light standard deviation used in the weights (after the floor)."""
+    sl_noise_ratio: float | None
+    """Band residual of the structured light over its prediction (None: not checked)."""
+    sl_weight_scale: float
+    """Scale applied to the position weights after the check (1 unless the ratio exceeded
+    ``sl_noise_ratio``)."""
+    crossover_px: float
+    """2 pi sqrt(median w / median mu): the wavelength (pixels) below which the normals own
+    the surface."""
+    solves: tuple
+    """One dict per linear solve: iterations, converged, seconds, residuals (|b - A h| at the
+    start and after each iteration), rms_update_mm (per iteration)."""
+    counts: dict
+    """Pixels / edges: usable normals, links, creases, steps, unmeasured, down-weighted."""
+    bias_rms_mm: float | None
+    """RMS of the bias correction over the linked edges (None: off)."""
+    seconds: float
+    """Wall time of the whole call."""
+    timings: dict = field(default_factory=dict)
+    """Seconds per phase (terms, weights, solves, normals)."""
+
+
+def _sample(a: np.ndarray) -> np.ndarray:
+    a = a.ravel()
+    return a[::max(1, a.size // _SAMPLE)]
+
+
+def estimate_sl_sigma(h_sl: np.ndarray) -> float:
+    """Noise of a structured-light height from itself: 1.4826 MAD of h minus the mean of its
+    4 neighbours, over sqrt(1 + 1/4) (white noise; curvature adds a little)."""
+    h = np.asarray(h_sl, np.float64)
+    c = h[1:-1, 1:-1]
+    d = c - 0.25 * (h[:-2, 1:-1] + h[2:, 1:-1] + h[1:-1, :-2] + h[1:-1, 2:])
+    d = _sample(d[np.isfinite(d)])
+    if d.size == 0:
+        return float("nan")
+    return float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(1.25))
+
+
+def _check_options(opts: dict) -> dict:
+    unknown = set(opts) - set(LSQ_DEFAULTS)
+    if unknown:
+        raise ValueError(f"unknown lsq option(s) {sorted(unknown)}; expected {sorted(LSQ_DEFAULTS)}")
+    o = {**LSQ_DEFAULTS, **opts}
+    for name in ("max_slope_deg", "crease_deg"):
+        if not 0.0 < float(o[name]) < 90.0:
+            raise ValueError(f"{name} must be in (0, 90) degrees, got {o[name]}")
+    for name in ("step_sigmas", "sl_weight", "robust_c", "tol_sl_fraction", "sl_noise_ratio"):
+        if not (np.isfinite(float(o[name])) and float(o[name]) > 0):
+            raise ValueError(f"{name} must be positive, got {o[name]}")
+    for name in ("step_normal_sigma_deg", "uncertainty_floor", "fill_weight"):
+        if not (np.isfinite(float(o[name])) and float(o[name]) >= 0):
+            raise ValueError(f"{name} must be >= 0, got {o[name]}")
+    if o["normal_sigma_deg"] is not None and not float(o["normal_sigma_deg"]) > 0:
+        raise ValueError(f"normal_sigma_deg must be positive or None, got {o['normal_sigma_deg']}")
+    for name, low in (("bias_window_px", 0), ("robust_iterations", 0), ("max_iterations", 1)):
+        v = o[name]
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+            raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
+    if o["bias_window_px"] and o["bias_window_px"] % 2 == 0:
+        raise ValueError(f"bias_window_px must be odd (or 0), got {o['bias_window_px']}")
+    return o
+
+
+def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, **options) -> LsqResult:
+    """Fuse photometric normals and structured-light height by weighted least squares (Taichi).
+
+    Parameters
+    ----------
+    normals : (H, W, 3) array_like
+        Photometric normals (DESIGN.md frame: x = +col, y = -row, z toward the camera).
+    h_sl : (H, W) array_like
+        Structured-light height, mm, NaN in holes (not median filtered: the fusion weighs it).
+    pitch_mm : float
+        chi, mm.
+    sl_uncertainty : (H, W) array_like, optional
+        Standard deviation of ``h_sl`` per pixel, mm (the pipeline's ``sl_uncertainty.tif``;
+        NaN: the median).  Default: one value for the map, :func:`estimate_sl_sigma`.
+    valid : (H, W) array_like of bool, optional
+        Pixels whose normal may be used (photometric validity, shadows).  Default: all.
+    **options
+        ``max_slope_deg`` (87): normals tilted more are not used.  ``crease_deg`` (10): a
+        normal jump above this between neighbours cuts the edge.  ``step_sigmas`` (8),
+        ``step_normal_sigma_deg`` (0.3): the step test (see module notes).
+        ``uncertainty_floor`` (0.25): u is at least this x its median.  ``sl_weight`` (1):
+        scale of mu.  ``normal_sigma_deg`` (None: from the curl).  ``bias_window_px`` (45;
+        0 = off): the bias correction's box.  ``robust_iterations`` (1), ``robust_c`` (3):
+        reweighting.  ``sl_noise_ratio`` (4): the structured-light noise check.
+        ``fill_weight`` (1e-6): the holes' pull toward the fill, relative to the median mu.
+        ``tol_sl_fraction`` (0.1), ``max_iterations`` (100): each solve stops when an
+        iteration changes h by less (RMS) than this x the structured light's median sigma,
+        well below the noise that bounds the result.  ``levels`` (None): multigrid levels.
+
+    Returns
+    -------
+    LsqResult
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, options, or no finite structured light.
+
+    References
+    ----------
+    .. [1] D. Nehab, S. Rusinkiewicz, J. Davis, R. Ramamoorthi, "Efficiently combining
+       positions and normals for precise 3D geometry", ACM TOG 24(3) (SIGGRAPH 2005).
+    .. [2] X. Cao, H. Santo, B. Shi, F. Okura, Y. Matsushita, "Bilateral Normal Integration",
+       ECCV 2022.
+    .. [3] Hahn, Baldwin & Duncan, Applied Optics 46 (2007), Section 3C (the inputs, Eq. 15).
+    """
+    t_all = time.perf_counter()
+    o = _check_options(options)
+    n = _check_normals(normals)
+    shape = n.shape[:2]
+    hsl = _check_map(h_sl, "h_sl", shape)
+    chi = _check_pitch(pitch_mm)
+    v = _check_valid(valid, shape)
+    v = np.ones(shape, np.uint8) if v is None else v.view(np.uint8)
+    has = np.isfinite(hsl)
+    if not has.any():
+        raise ValueError("h_sl has no finite value")
+    hsl = np.where(has, hsl, np.float32(np.nan)).astype(np.float32)
+    info = runtime.ensure_initialized()
+    lanes = 1 if info.backend in _GPU_BACKENDS else _LANES
+    timings = {}
+
+    # Structured-light standard deviation per pixel.
+    t = time.perf_counter()
+    if sl_uncertainty is None:
+        sigma = estimate_sl_sigma(hsl)
+        u = np.full(shape, sigma if np.isfinite(sigma) and sigma > 0 else chi / 100, np.float32)
+    else:
+        u = _check_map(sl_uncertainty, "sl_uncertainty", shape)
+        fin = np.isfinite(u) & (u > 0)
+        med = float(np.median(_sample(u[fin]))) if fin.any() else chi / 100
+        u = np.where(fin, u, np.float32(med))
+    u_med = float(np.median(_sample(u[has])))
+    u = np.maximum(u, np.float32(o["uncertainty_floor"] * u_med)).astype(np.float32)
+    u_med = float(np.median(_sample(u[has])))
+
+    # Terms: targets, variance factors, links and cuts.
+    dx, dy, evx, evy = (np.empty(shape, np.float32) for _ in range(4))
+    flags = np.empty(shape, np.uint8)
+    _terms_kernel(n, v, hsl, u, dx, dy, evx, evy, flags, chi,
+                  math.cos(math.radians(o["max_slope_deg"])),
+                  math.cos(math.radians(o["crease_deg"])), o["step_sigmas"] ** 2,
+                  math.radians(o["step_normal_sigma_deg"]) ** 2, lanes)
+    timings["terms"] = time.perf_counter() - t
+
+    # Angular noise of the normals, from the normalized curl.
+    t = time.perf_counter()
+    if o["normal_sigma_deg"] is None:
+        sig = float("nan")
+        if min(shape) >= 2:
+            curl = np.empty((shape[0] - 1, shape[1] - 1), np.float32)
+            _curl_kernel(dx, dy, evx, evy, flags, curl)
+            c = _sample(curl)
+            c = c[np.isfinite(c)]
+            if c.size >= 16:
+                sig = 1.4826 * float(np.median(np.abs(c - np.median(c))))
+        sigma_n = sig if np.isfinite(sig) and sig > 0 else math.radians(0.5)
+    else:
+        sigma_n = math.radians(float(o["normal_sigma_deg"]))
+
+    # Optional correction of the normals' low-frequency bias from the positions.
+    bias_rms = None
+    if o["bias_window_px"] > 0:
+        k = o["bias_window_px"]
+        rx, okx, ry, oky = (np.empty(shape, np.float32) for _ in range(4))
+        _bias_residual_kernel(dx, dy, hsl, flags, rx, okx, ry, oky)
+        sq = _bias_apply_kernel(dx, box_sum(rx, k, lanes), box_sum(okx, k, lanes), flags, LINK_X)
+        sq += _bias_apply_kernel(dy, box_sum(ry, k, lanes), box_sum(oky, k, lanes), flags, LINK_Y)
+        n_links = int(np.count_nonzero(flags & LINK_X) + np.count_nonzero(flags & LINK_Y))
+        bias_rms = float(math.sqrt(sq / max(n_links, 1)))
+        del rx, okx, ry, oky
+
+    # Pixels no measurement reaches (islands of normals without structured light): their
+    # links are dropped and they are pinned to the fill, so the solver does not chase their
+    # free constants; they are reported unmeasured (NaN).
+    unmeasured = unanchored_holes(has, (flags & LINK_X) != 0, (flags & LINK_Y) != 0)
+    if unmeasured.any():
+        drop_x = unmeasured | np.roll(unmeasured, -1, axis=1)
+        drop_y = unmeasured | np.roll(unmeasured, -1, axis=0)
+        flags &= ~(drop_x * np.uint8(LINK_X) | drop_y * np.uint8(LINK_Y)).astype(np.uint8)
+    timings["weights"] = time.perf_counter() - t
+
+    # The linear system, written into the solver's device buffers.
+    t = time.perf_counter()
+    fill = push_pull_fill(hsl, has)
+    inv_var = 1.0 / (sigma_n * sigma_n)
+    mu_med = o["sl_weight"] / (u_med * u_med)
+    wp = np.ones(shape, np.float32)
+    pinned = unmeasured.view(np.uint8)
+    solver = LsqSolver(shape, levels=o["levels"], per_pixel=lanes == 1)
+    buf = solver.buffers
+
+    def system(sl_scale, start):
+        _system_kernel(flags, evx, evy, wp, u, hsl, fill, pinned, dx, dy, inv_var, sl_scale,
+                       o["fill_weight"] * mu_med, mu_med, 1 if start else 0, buf["wx"],
+                       buf["wy"], buf["mu"], buf["b"], buf["x"])
+        solver.rebuild()
+
+    system(o["sl_weight"], True)
+    ev_links = _sample(evx[(flags & LINK_X) != 0])
+    crossover = (2 * math.pi * math.sqrt(inv_var / float(np.median(ev_links)) / mu_med)
+                 if ev_links.size else float("inf"))
+    solves = []
+    tol_mm = o["tol_sl_fraction"] * u_med
+
+    def solve():
+        res = solver.solve(tol=tol_mm, max_iter=o["max_iterations"])
+        solves.append({"iterations": res.iterations, "converged": bool(res.converged),
+                       "seconds": res.seconds, "residuals": [float(x) for x in res.residuals],
+                       "rms_update_mm": [float(x) for x in res.steps]})
+        return res.x
+
+    h = solve()
+    timings["solve"] = time.perf_counter() - t
+
+    # Check, reweight, solve again.
+    t = time.perf_counter()
+    ratio = None
+    scale = o["sl_weight"]
+    down = 0
+    for _ in range(o["robust_iterations"]):
+        # structured-light noise beyond its uncertainty, in the 3-9 px band
+        res, hf = np.empty(shape, np.float32), np.empty(shape, np.float32)
+        _sl_residual_kernel(h, hsl, res, hf)
+        q = np.empty(shape, np.float32)
+        _band_kernel(h, hsl, u, box_sum(res, 9, lanes), box_sum(hf, 9, lanes), q)
+        q = _sample(q)
+        q = q[np.isfinite(q)]
+        ratio = float(np.median(q) / 0.4549) if q.size else None
+        if ratio is not None and ratio > o["sl_noise_ratio"]:
+            scale = o["sl_weight"] / ratio
+        down = int(_robust_kernel(h, n, flags, chi, inv_var, 1.0 / o["robust_c"] ** 2, wp))
+        system(scale, False)
+        h = solve()
+    timings["reweight"] = time.perf_counter() - t
+
+    # Unmeasured islands, the final surface's normals.
+    t = time.perf_counter()
+    h[unmeasured] = np.nan
+    cut_x = (flags & CUT_X) != 0
+    cut_y = (flags & CUT_Y) != 0
+    # where both sides are cut the photometric normal stands in, however steep (a silhouette's
+    # rim pixels are steeper than max_slope_deg yet measured)
+    fallback = n if valid is None else np.where(v.astype(bool)[..., None], n, np.float32(np.nan))
+    normals_out = surface_normals(h, chi, cut_x, cut_y, fallback)
+    timings["normals"] = time.perf_counter() - t
+    usable = (flags & USABLE) != 0
+    link_x, link_y = (flags & LINK_X) != 0, (flags & LINK_Y) != 0
+
+    counts = {
+        "pixels": int(h.size), "usable_normals": int(usable.sum()),
+        "links": int(link_x.sum() + link_y.sum()),
+        "creases": int(np.count_nonzero(flags & CREASE_X) + np.count_nonzero(flags & CREASE_Y)),
+        "steps": int(np.count_nonzero(cut_x & ((flags & CREASE_X) == 0))
+                     + np.count_nonzero(cut_y & ((flags & CREASE_Y) == 0))),
+        "holes": int((~has).sum()), "unmeasured": int(unmeasured.sum()),
+        "downweighted_fraction": down / max(int(usable.sum()), 1),
+    }
+    return LsqResult(
+        height=h, normals=normals_out, link_x=link_x, link_y=link_y, cut_x=cut_x, cut_y=cut_y,
+        normal_sigma_deg=math.degrees(sigma_n), sl_sigma_median_mm=u_med,
+        sl_noise_ratio=ratio, sl_weight_scale=scale / o["sl_weight"], crossover_px=crossover,
+        solves=tuple(solves), counts=counts, bias_rms_mm=bias_rms,
+        seconds=time.perf_counter() - t_all, timings=timings)
+

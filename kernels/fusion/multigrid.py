@@ -1,0 +1,620 @@
+"""Sparse solver of the least-squares fusion: multigrid-preconditioned conjugate gradients (Taichi).
+
+The system is ``A h = b`` with ``A = L_w + diag(mu)``: ``L_w`` the weighted graph Laplacian of
+the 4-neighbour pixel grid (edge weights ``wx`` between (r, c) and (r, c+1), ``wy`` between
+(r, c) and (r+1, c)), ``mu >= 0`` a diagonal.  It is the normal matrix of any energy
+``sum_e w_e (h_q - h_p - d_e)^2 + sum_p mu_p (h_p - t_p)^2`` (:mod:`.lsq`); it is symmetric,
+and positive definite when every connected part of the grid has some ``mu > 0``.
+
+The preconditioner is one V-cycle of aggregation multigrid: level l+1 has one unknown per 2 x 2
+block of level l, piecewise-constant prolongation P and the Galerkin operator P^T A P (coarse
+edge weight = sum of the two fine edges between two blocks, coarse mu = sum of the four), so
+cuts (zero weights) and holes (mu = 0) carry over to every level without special cases; a
+red-black Gauss-Seidel smoother, red then black before the coarse correction and black then
+red after it, keeps the V-cycle symmetric as conjugate gradients needs.  Piecewise-constant
+prolongation makes the coarse operator about twice as stiff as the fine one on smooth error;
+the coarse correction is scaled by :data:`COARSE_SCALE` to compensate.
+
+Device arrays are padded by one pixel (halo of zero weights), so stencils need no border
+tests.  On CPU backends a thread takes a run of :data:`~kernels.fusion._common._LANES` pixels
+of a row (vectorized loops); on GPU backends one pixel.
+
+References
+----------
+.. [1] W. L. Briggs, V. E. Henson, S. F. McCormick, *A Multigrid Tutorial*, 2nd ed., SIAM 2000
+   (V-cycle, Galerkin coarse operators, red-black Gauss-Seidel).
+.. [2] Y. Notay, "Aggregation-based algebraic multigrid for convection-diffusion equations",
+   SIAM J. Sci. Comput. 34 (2012): plain aggregation and the scaling of its coarse correction.
+"""
+
+# No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import taichi as ti
+
+from kernels import runtime
+
+from ._common import _GPU_BACKENDS, _LANES
+
+__all__ = ["COARSE_SCALE", "LsqSolver", "SolveResult", "apply_operator_reference"]
+
+COARSE_SCALE = 1.6
+"""Scale of the coarse-grid correction (piecewise-constant prolongation; see module notes).
+Measured on the fusion test problems: 1.4-1.8 all take the fewest iterations."""
+
+_MIN_COARSE = 4
+"""Coarsening stops when a level would have fewer rows or columns than this."""
+
+_COARSE_SWEEPS = 100
+"""Gauss-Seidel sweeps (each way) on the coarsest level (at most a few hundred unknowns,
+one serial thread)."""
+
+_SERIAL_MAX = 4096
+"""The coarsest level is solved by the serial kernel up to this many pixels."""
+
+F32 = ti.types.ndarray(dtype=ti.f32, ndim=2)
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels (padded (h+2, w+2) arrays; interior i in [1, h], j in [1, w])
+# ----------------------------------------------------------------------------------------------
+
+@ti.func
+def _neighbours(x: ti.template(), wx: ti.template(), wy: ti.template(), i, j):
+    """sum_q w_pq x_q over the 4 neighbours of (i, j)."""
+    return (wx[i, j] * x[i, j + 1] + wx[i, j - 1] * x[i, j - 1]
+            + wy[i, j] * x[i + 1, j] + wy[i - 1, j] * x[i - 1, j])
+
+
+@ti.kernel
+def _diag_kernel(wx: F32, wy: F32, mu: F32, dinv: F32):
+    """dinv = 1 / (mu + sum of incident weights), 0 where that is 0."""
+    for i, j in ti.ndrange((1, mu.shape[0] - 1), (1, mu.shape[1] - 1)):
+        d = mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+        dinv[i, j] = ti.select(d > 0.0, 1.0 / ti.max(d, 1e-30), 0.0)
+
+
+@ti.kernel
+def _apply_kernel(x: F32, wx: F32, wy: F32, mu: F32, dinv: F32, out: F32,
+                  lanes: ti.template()) -> ti.f64:
+    """out = A x; returns x . A x."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    total = ti.f64(0.0)
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        acc = 0.0
+        for u in range(n):
+            j = j0 + u
+            c = x[i, j]
+            d = mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+            a = d * c - _neighbours(x, wx, wy, i, j)
+            v[u] = a
+            acc += a * c
+        for u in range(n):
+            out[i, j0 + u] = v[u]
+        total += acc
+    return total
+
+
+@ti.kernel
+def _residual_kernel(x: F32, b: F32, wx: F32, wy: F32, mu: F32, out: F32,
+                     lanes: ti.template()) -> ti.f64:
+    """out = b - A x; returns |out|^2."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    total = ti.f64(0.0)
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        acc = 0.0
+        for u in range(n):
+            j = j0 + u
+            d = mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+            a = b[i, j] - d * x[i, j] + _neighbours(x, wx, wy, i, j)
+            v[u] = a
+            acc += a * a
+        for u in range(n):
+            out[i, j0 + u] = v[u]
+        total += acc
+    return total
+
+
+@ti.kernel
+def _gs_kernel(x: F32, f: F32, wx: F32, wy: F32, dinv: F32, colour: ti.template(),
+               from_zero: ti.template(), lanes: ti.template()):
+    """Red-black Gauss-Seidel half-sweep in place: pixels with (i + j) % 2 == colour get
+    x = (f + sum w x_q) / diag.  ``from_zero``: the first half-sweep from x = 0 (x of the
+    other colour is set to 0 and no neighbour is read)."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        for u in range(n):
+            j = j0 + u
+            mine = ((i + j) & 1) == colour
+            if ti.static(from_zero):
+                v[u] = ti.select(mine, f[i, j] * dinv[i, j], 0.0)
+            else:
+                new = (f[i, j] + _neighbours(x, wx, wy, i, j)) * dinv[i, j]
+                v[u] = ti.select(mine, new, x[i, j])
+        for u in range(n):
+            x[i, j0 + u] = v[u]
+
+
+@ti.kernel
+def _coarsest_kernel(x: F32, f: F32, wx: F32, wy: F32, dinv: F32, sweeps: ti.i32):
+    """Symmetric red-black Gauss-Seidel sweeps from x = 0 on a small level, in one serial
+    thread: ``sweeps`` times red, black, then the same number black, red."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    ti.loop_config(serialize=True)
+    for k in range(4 * sweeps + 1):
+        if k == 0:
+            for i, j in ti.ndrange((1, h + 1), (1, w + 1)):
+                x[i, j] = 0.0
+        else:
+            m = k - 1
+            colour = (m & 1) if m < 2 * sweeps else 1 - (m & 1)
+            for i, j in ti.ndrange((1, h + 1), (1, w + 1)):
+                if ((i + j) & 1) == colour:
+                    x[i, j] = (f[i, j] + _neighbours(x, wx, wy, i, j)) * dinv[i, j]
+
+
+@ti.func
+def _red_from_zero(f: ti.template(), dinv: ti.template(), i, j):
+    """x of a red pixel after the first half-sweep from x = 0."""
+    return f[i, j] * dinv[i, j]
+
+
+@ti.func
+def _black_after_red(f: ti.template(), dinv: ti.template(), wx: ti.template(),
+                     wy: ti.template(), i, j):
+    """x of a black pixel after the pre-smoothing (red from 0, then black).  (i, j) may be
+    a halo pixel (its weights are 0, its value is never used): the indices are clamped so
+    that no read leaves the array."""
+    i_lo, i_hi = ti.max(i - 1, 0), ti.min(i + 1, f.shape[0] - 1)
+    j_lo, j_hi = ti.max(j - 1, 0), ti.min(j + 1, f.shape[1] - 1)
+    ii, jj = ti.min(ti.max(i, 0), f.shape[0] - 1), ti.min(ti.max(j, 0), f.shape[1] - 1)
+    jw = ti.max(jj - 1, 0)
+    iw = ti.max(ii - 1, 0)
+    nb = (wx[ii, jj] * _red_from_zero(f, dinv, ii, j_hi)
+          + wx[ii, jw] * _red_from_zero(f, dinv, ii, j_lo)
+          + wy[ii, jj] * _red_from_zero(f, dinv, i_hi, jj)
+          + wy[iw, jj] * _red_from_zero(f, dinv, i_lo, jj))
+    return (f[ii, jj] + nb) * dinv[ii, jj]
+
+
+@ti.kernel
+def _presmooth_restrict_kernel(f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32,
+                               lanes: ti.template()):
+    """Pre-smoothing from x = 0 (red, then black half-sweep) and the restriction of its
+    residual, in one pass that stores no fine x: coarse[I, J] = sum over block (I, J) of
+    f - A x.  After the black half-sweep only the block's two red pixels have a residual,
+    sum_q w_pq x_q (plus f_p where the pixel has no weight at all).  Levels have even
+    interiors (see :class:`_Level`), so every block is whole."""
+    h, w = coarse.shape[0] - 2, coarse.shape[1] - 2
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        a, b0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - b0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        for u in range(n):
+            acc = 0.0
+            for di in ti.static(range(2)):
+                i, j = 2 * a - 1 + di, 2 * (b0 + u) - 1 + di       # the red pixels
+                res = (wx[i, j] * _black_after_red(f, dinv, wx, wy, i, j + 1)
+                       + wx[i, j - 1] * _black_after_red(f, dinv, wx, wy, i, j - 1)
+                       + wy[i, j] * _black_after_red(f, dinv, wx, wy, i + 1, j)
+                       + wy[i - 1, j] * _black_after_red(f, dinv, wx, wy, i - 1, j))
+                acc += res + ti.select(dinv[i, j] == 0.0, f[i, j], 0.0)
+            v[u] = acc
+        for u in range(n):
+            coarse[a, b0 + u] = v[u]
+
+
+@ti.kernel
+def _prolong_black_kernel(x: F32, f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32,
+                          scale: ti.f32, lanes: ti.template()):
+    """The coarse correction and the first post-smoothing half-sweep (black) in one pass:
+    black x = (f + sum_q w_q (x_q + scale e_c(q))) / diag with the red x_q of the
+    pre-smoothing (formed on the fly) and e_c(q) the coarse value of q's block.  Red pixels
+    get 0: the next (red) half-sweep recomputes them from their black neighbours alone."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        for u in range(n):
+            j = j0 + u
+            black = ((i + j) & 1) == 1
+            nb = (wx[i, j] * (_red_from_zero(f, dinv, i, j + 1)
+                              + scale * coarse[(i + 1) // 2, (j + 2) // 2])
+                  + wx[i, j - 1] * (_red_from_zero(f, dinv, i, j - 1)
+                                    + scale * coarse[(i + 1) // 2, j // 2])
+                  + wy[i, j] * (_red_from_zero(f, dinv, i + 1, j)
+                                + scale * coarse[(i + 2) // 2, (j + 1) // 2])
+                  + wy[i - 1, j] * (_red_from_zero(f, dinv, i - 1, j)
+                                    + scale * coarse[i // 2, (j + 1) // 2]))
+            v[u] = ti.select(black, (f[i, j] + nb) * dinv[i, j], 0.0)
+        for u in range(n):
+            x[i, j0 + u] = v[u]
+
+
+@ti.kernel
+def _red_kernel(x: F32, f: F32, wx: F32, wy: F32, dinv: F32, lanes: ti.template()) -> ti.f64:
+    """The last half-sweep (red) of a V-cycle: red x = (f + sum w x_black) / diag, black x
+    kept; returns f . x (r . z for conjugate gradients)."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    total = ti.f64(0.0)
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        acc = 0.0
+        for u in range(n):
+            j = j0 + u
+            red = ((i + j) & 1) == 0
+            fv = f[i, j]
+            new = (fv + _neighbours(x, wx, wy, i, j)) * dinv[i, j]
+            val = ti.select(red, new, x[i, j])
+            v[u] = val
+            acc += fv * val
+        for u in range(n):
+            x[i, j0 + u] = v[u]
+        total += acc
+    return total
+
+
+@ti.kernel
+def _coarse_weights_kernel(wx: F32, wy: F32, mu: F32, cwx: F32, cwy: F32, cmu: F32):
+    """Galerkin coarse operator of piecewise-constant prolongation over 2 x 2 blocks."""
+    for a, b in ti.ndrange((1, cmu.shape[0] - 1), (1, cmu.shape[1] - 1)):
+        i, j = 2 * a - 1, 2 * b - 1
+        cmu[a, b] = mu[i, j] + mu[i, j + 1] + mu[i + 1, j] + mu[i + 1, j + 1]
+        # edges leaving the block to the right (fine column j+1 -> j+2) and downward
+        cwx[a, b] = wx[i, j + 1] + wx[i + 1, j + 1]
+        cwy[a, b] = wy[i + 1, j] + wy[i + 1, j + 1]
+
+
+@ti.kernel
+def _cg_update_kernel(x: F32, r: F32, p: F32, q: F32, alpha: ti.f32,
+                      lanes: ti.template()) -> ti.types.vector(2, ti.f64):
+    """x += alpha p, r -= alpha q; returns (|r|^2, |alpha p|^2)."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    total = ti.f64(0.0)
+    step = ti.f64(0.0)
+    for rr, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = rr + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        vx = ti.Vector([0.0] * lanes, dt=ti.f32)
+        vr = ti.Vector([0.0] * lanes, dt=ti.f32)
+        acc = 0.0
+        acc2 = 0.0
+        for u in range(n):
+            j = j0 + u
+            dxv = alpha * p[i, j]
+            vx[u] = x[i, j] + dxv
+            a = r[i, j] - alpha * q[i, j]
+            vr[u] = a
+            acc += a * a
+            acc2 += dxv * dxv
+        for u in range(n):
+            x[i, j0 + u] = vx[u]
+            r[i, j0 + u] = vr[u]
+        total += acc
+        step += acc2
+    return ti.Vector([total, step], dt=ti.f64)
+
+
+@ti.kernel
+def _dot_kernel(a: F32, b: F32, lanes: ti.template()) -> ti.f64:
+    h, w = a.shape[0] - 2, a.shape[1] - 2
+    total = ti.f64(0.0)
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        acc = 0.0
+        for u in range(n):
+            acc += a[i, j0 + u] * b[i, j0 + u]
+        total += acc
+    return total
+
+
+@ti.kernel
+def _direction_apply_kernel(z: F32, p_old: F32, beta: ti.f32, wx: F32, wy: F32, mu: F32,
+                            p: F32, q: F32, lanes: ti.template()) -> ti.f64:
+    """p = z + beta p_old and q = A p in one pass (p_old and p are different buffers, so
+    neighbours' p are formed on the fly); returns p . q."""
+    h, w = p.shape[0] - 2, p.shape[1] - 2
+    total = ti.f64(0.0)
+    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, t * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        vp = ti.Vector([0.0] * lanes, dt=ti.f32)
+        vq = ti.Vector([0.0] * lanes, dt=ti.f32)
+        acc = 0.0
+        for u in range(n):
+            j = j0 + u
+            c = z[i, j] + beta * p_old[i, j]
+            e = z[i, j + 1] + beta * p_old[i, j + 1]
+            ww = z[i, j - 1] + beta * p_old[i, j - 1]
+            s_ = z[i + 1, j] + beta * p_old[i + 1, j]
+            nn = z[i - 1, j] + beta * p_old[i - 1, j]
+            d = mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+            a = d * c - (wx[i, j] * e + wx[i, j - 1] * ww + wy[i, j] * s_ + wy[i - 1, j] * nn)
+            vp[u] = c
+            vq[u] = a
+            acc += a * c
+        for u in range(n):
+            p[i, j0 + u] = vp[u]
+            q[i, j0 + u] = vq[u]
+        total += acc
+    return total
+
+
+@ti.kernel
+def _fill_kernel(a: F32, value: ti.f32):
+    for i, j in a:
+        a[i, j] = value
+
+
+# ----------------------------------------------------------------------------------------------
+# Host side
+# ----------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class SolveResult:
+    """Output of :meth:`LsqSolver.solve`."""
+
+    x: np.ndarray
+    """(H, W) float32 solution."""
+    iterations: int
+    """Conjugate-gradient iterations run."""
+    residuals: tuple
+    """|b - A x| after each iteration (index 0: the start), float."""
+    steps: tuple
+    """RMS update of x of each iteration (units of x)."""
+    converged: bool
+    """The residual fell below the tolerance within ``max_iter``."""
+    seconds: float
+    """Wall time of the iterations (device synchronized)."""
+
+
+class _Level:
+    """Arrays of one level: interior rounded up to even sides (a dead row / column of zero
+    weights, mu and right-hand side, where x stays 0), plus the one-pixel halo.  Taichi
+    ndarrays are zero-filled on creation."""
+
+    def __init__(self, h, w):
+        self.h, self.w = h + h % 2, w + w % 2
+        shape = (self.h + 2, self.w + 2)
+        self.wx, self.wy, self.mu, self.dinv, self.x, self.f = (
+            ti.ndarray(dtype=ti.f32, shape=shape) for _ in range(6))
+
+
+def _padded(a: np.ndarray, lv: "_Level") -> np.ndarray:
+    out = np.zeros((lv.h + 2, lv.w + 2), np.float32)
+    out[1:1 + a.shape[0], 1:1 + a.shape[1]] = a
+    return out
+
+
+class LsqSolver:
+    """Prepare/launch object of the sparse solve: ``(L_w + diag(mu)) x = b`` on an (H, W) grid.
+
+    Parameters
+    ----------
+    shape : (H, W)
+        Grid size.  Device arrays (about 12 floats per pixel on the fine level, 1/3 more on
+        the coarse ones) are allocated once.
+    levels : int, optional
+        Multigrid levels including the fine one (default: coarsen while both sides stay
+        >= 4 pixels).  ``levels=1`` is symmetric Gauss-Seidel-preconditioned CG.
+    coarse_scale : float
+        Scale of the coarse correction (:data:`COARSE_SCALE`).
+    per_pixel : bool, optional
+        One thread per pixel (GPU driver) instead of runs of pixels; default by backend.
+
+    Notes
+    -----
+    Weights: ``wx[r, c]`` of the edge (r, c)-(r, c+1) (the last column is ignored),
+    ``wy[r, c]`` of the edge (r, c)-(r+1, c) (the last row is ignored), and the diagonal
+    ``mu``, all >= 0.  Either :meth:`set_weights` from numpy, or kernels write the padded
+    device arrays of :attr:`buffers` (pixel (r, c) at [r + 1, c + 1]) and call
+    :meth:`rebuild`.  The same holds for the right-hand side and the start (``b``, ``x``
+    buffers; :meth:`solve` with ``b=None, x0=None`` uses them as they are).  The operator
+    must be positive definite (each connected part of the grid needs some ``mu > 0``); a pixel
+    with no weight at all keeps its start value.
+
+    Example
+    -------
+    >>> solver = LsqSolver((H, W))
+    >>> solver.set_weights(wx, wy, mu)
+    >>> res = solver.solve(b, x0, tol=1e-5)
+    >>> res.x, res.iterations
+    """
+
+    def __init__(self, shape, *, levels=None, coarse_scale=COARSE_SCALE, per_pixel=None):
+        info = runtime.ensure_initialized()
+        gpu = info.backend in _GPU_BACKENDS if per_pixel is None else bool(per_pixel)
+        self.lanes = 1 if gpu else _LANES
+        shape = tuple(int(n) for n in shape)
+        if len(shape) != 2 or min(shape) < 1:
+            raise ValueError(f"shape must be (H, W) with H, W >= 1, got {shape}")
+        self.shape = shape
+        self.coarse_scale = float(coarse_scale)
+        h, w = self.shape
+        self.levels = [_Level(h, w)]
+        max_levels = 64 if levels is None else int(levels)
+        if max_levels < 1:
+            raise ValueError(f"levels must be >= 1, got {levels}")
+        while len(self.levels) < max_levels:
+            h, w = self.levels[-1].h // 2, self.levels[-1].w // 2
+            if min(h, w) < _MIN_COARSE:
+                break
+            self.levels.append(_Level(h, w))
+        fine = self.levels[0]
+        self.r, self.p, self.p_old, self.b, self.xs = (
+            ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2)) for _ in range(5))
+
+    @property
+    def buffers(self) -> dict:
+        """The fine level's padded device arrays: ``wx``, ``wy``, ``mu`` (weights), ``b``
+        (right-hand side) and ``x`` (start, then solution)."""
+        fine = self.levels[0]
+        return {"wx": fine.wx, "wy": fine.wy, "mu": fine.mu, "b": self.b, "x": self.xs}
+
+    def set_weights(self, wx, wy, mu) -> None:
+        """Load the weights from (H, W) arrays and :meth:`rebuild`."""
+        h, w = self.shape
+        wx = np.array(wx, np.float32, copy=True)
+        wy = np.array(wy, np.float32, copy=True)
+        mu = np.asarray(mu, np.float32)
+        for name, a in (("wx", wx), ("wy", wy), ("mu", mu)):
+            if a.shape != self.shape:
+                raise ValueError(f"{name} must be (H, W) = {self.shape}, got {a.shape}")
+            if not np.all(np.isfinite(a)) or (a < 0).any():
+                raise ValueError(f"{name} must be finite and >= 0")
+        wx[:, w - 1] = 0.0
+        wy[h - 1, :] = 0.0
+        fine = self.levels[0]
+        fine.wx.from_numpy(_padded(wx, fine))
+        fine.wy.from_numpy(_padded(wy, fine))
+        fine.mu.from_numpy(_padded(mu, fine))
+        self.rebuild()
+
+    def rebuild(self) -> None:
+        """Recompute the diagonal and the coarse operators from the fine weights."""
+        fine = self.levels[0]
+        _diag_kernel(fine.wx, fine.wy, fine.mu, fine.dinv)
+        for a, b in zip(self.levels[:-1], self.levels[1:]):
+            _coarse_weights_kernel(a.wx, a.wy, a.mu, b.wx, b.wy, b.mu)
+            _diag_kernel(b.wx, b.wy, b.mu, b.dinv)
+
+    # -- the preconditioner ----------------------------------------------------------------
+
+    def _smooth(self, lv: _Level, f, order, first_from_zero: bool) -> None:
+        for k, colour in enumerate(order):
+            _gs_kernel(lv.x, f, lv.wx, lv.wy, lv.dinv, colour, first_from_zero and k == 0,
+                       self.lanes)
+
+    def _vcycle(self, k: int, f=None, with_dot: bool = False):
+        """Approximate solve of A_k x = f on level k from x = 0, into ``levels[k].x``
+        (``f``: the right-hand side, default ``levels[k].f``).  ``with_dot``: return f . x.
+
+        Smoothing: red from 0, black; coarse correction; black, red (symmetric).  The first
+        three steps are formed on the fly by two fused kernels, which store no fine x."""
+        lv = self.levels[k]
+        f = lv.f if f is None else f
+        if k == len(self.levels) - 1:
+            if lv.h * lv.w <= _SERIAL_MAX:
+                _coarsest_kernel(lv.x, f, lv.wx, lv.wy, lv.dinv, _COARSE_SWEEPS)
+            else:                       # a one-level solver: one symmetric sweep
+                self._smooth(lv, f, (0, 1, 1, 0), True)
+            return _dot_kernel(f, lv.x, self.lanes) if with_dot else None
+        nxt = self.levels[k + 1]
+        _presmooth_restrict_kernel(f, lv.dinv, lv.wx, lv.wy, nxt.f, self.lanes)
+        self._vcycle(k + 1)
+        _prolong_black_kernel(lv.x, f, lv.dinv, lv.wx, lv.wy, nxt.x, self.coarse_scale,
+                              self.lanes)
+        dot = _red_kernel(lv.x, f, lv.wx, lv.wy, lv.dinv, self.lanes)
+        return dot if with_dot else None
+
+    def precondition(self, r) -> np.ndarray:
+        """z = M r (one V-cycle) for an (H, W) array ``r``; for tests (symmetry, definiteness)."""
+        fine = self.levels[0]
+        self.r.from_numpy(_padded(np.asarray(r, np.float32), fine))
+        self._vcycle(0, self.r)
+        return self._crop(fine.x)
+
+    def apply(self, x) -> np.ndarray:
+        """A x for an (H, W) array ``x`` (Taichi)."""
+        fine = self.levels[0]
+        self.p_old.from_numpy(_padded(np.asarray(x, np.float32), fine))
+        _direction_apply_kernel(self.p_old, self.p_old, 0.0, fine.wx, fine.wy, fine.mu, self.p,
+                                self.r, self.lanes)
+        return self._crop(self.r)
+
+    def _crop(self, a) -> np.ndarray:
+        h, w = self.shape
+        return a.to_numpy()[1:1 + h, 1:1 + w].copy()
+
+    def solution(self) -> np.ndarray:
+        """The current x (H, W) float32 (a copy)."""
+        return self._crop(self.xs)
+
+    # -- conjugate gradients -------------------------------------------------------------
+
+    def solve(self, b=None, x0=None, *, tol=1e-5, rtol=0.0, max_iter=200) -> SolveResult:
+        """Preconditioned conjugate gradients.
+
+        ``b`` (H, W): the right-hand side (None: the ``b`` buffer as filled); ``x0``: the
+        start (None: the ``x`` buffer as filled, e.g. the last solution).  Stops after an
+        iteration whose update of x has an RMS (over the H x W pixels) below ``tol`` (units
+        of x), or whose residual ``|b - A x|`` is below ``rtol |b - A x0|``, or after
+        ``max_iter`` iterations.  With the multigrid preconditioner the update of an
+        iteration is close to the remaining error, so ``tol`` bounds the error in x; a
+        residual norm mixes the heavily and the lightly weighted terms and says little about
+        x.  Returns a :class:`SolveResult` (residual and update histories included).
+        """
+        fine = self.levels[0]
+        lanes = self.lanes
+        for name, a in (("b", b), ("x0", x0)):
+            if a is not None:
+                a = np.asarray(a, np.float32)
+                if a.shape != self.shape:
+                    raise ValueError(f"{name} must be (H, W) = {self.shape}, got {a.shape}")
+                if not np.all(np.isfinite(a)):
+                    raise ValueError(f"{name} must be finite")
+                (self.b if name == "b" else self.xs).from_numpy(_padded(a, fine))
+        n_px = float(self.shape[0] * self.shape[1])
+        xs = self.xs
+        runtime.sync()
+        t0 = time.perf_counter()
+        rr = _residual_kernel(xs, self.b, fine.wx, fine.wy, fine.mu, self.r, lanes)
+        res0 = math.sqrt(max(rr, 0.0))
+        history = [res0]
+        steps = []
+        converged = res0 == 0.0
+        it = 0
+        rz = 0.0
+        _fill_kernel(self.p, 0.0)          # the first direction is z: p_old = 0
+        while not converged and it < max_iter:
+            rz_new = self._vcycle(0, self.r, with_dot=True)   # z = M r in fine.x, r . z
+            beta = rz_new / rz if it > 0 else 0.0
+            self.p, self.p_old = self.p_old, self.p
+            pq = _direction_apply_kernel(fine.x, self.p_old, beta, fine.wx, fine.wy, fine.mu,
+                                         self.p, self.b, lanes)
+            rz = rz_new
+            if not pq > 0.0:
+                converged = rz == 0.0
+                break            # the operator is singular on p (or rounding); stop here
+            out = _cg_update_kernel(xs, self.r, self.p, self.b, rz / pq, lanes)
+            it += 1
+            history.append(math.sqrt(max(float(out[0]), 0.0)))
+            steps.append(math.sqrt(max(float(out[1]), 0.0) / n_px))
+            converged = steps[-1] < tol or history[-1] <= rtol * res0
+        runtime.sync()
+        seconds = time.perf_counter() - t0
+        return SolveResult(x=self.solution(), iterations=it, residuals=tuple(history),
+                           steps=tuple(steps), converged=converged, seconds=seconds)
+
+
+def apply_operator_reference(x, wx, wy, mu) -> np.ndarray:
+    """numpy reference of ``A x`` (float64), same conventions as :class:`LsqSolver`."""
+    x = np.asarray(x, np.float64)
+    wx = np.array(wx, np.float64, copy=True)
+    wy = np.array(wy, np.float64, copy=True)
+    wx[:, -1] = 0.0
+    wy[-1, :] = 0.0
+    out = np.asarray(mu, np.float64) * x
+    dxx = wx[:, :-1] * (x[:, :-1] - x[:, 1:])
+    out[:, :-1] += dxx
+    out[:, 1:] -= dxx
+    dyy = wy[:-1, :] * (x[:-1, :] - x[1:, :])
+    out[:-1, :] += dyy
+    out[1:, :] -= dyy
+    return out
