@@ -47,8 +47,8 @@ from ._common import _GPU_BACKENDS, _LANES, _check_map, _check_normals, _check_p
 from .fill import push_pull_fill, unanchored_holes
 from .lsq_terms import (CREASE_X, CREASE_Y, CUT_X, CUT_Y, LINK_X, LINK_Y, USABLE,
                         _band_kernel, _bias_apply_kernel, _bias_residual_kernel, _curl_kernel,
-                        _robust_kernel, _sl_residual_kernel, _system_kernel, _terms_kernel,
-                        box_sum)
+                        _robust_weights_kernel, _sl_residual_kernel, _slope_residual_kernel,
+                        _system_kernel, _terms_kernel, box_sum)
 from .multigrid import LsqSolver
 from .surface import surface_normals
 
@@ -322,7 +322,12 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, **opti
         ratio = float(np.median(q) / 0.4549) if q.size else None
         if ratio is not None and ratio > o["sl_noise_ratio"]:
             scale = o["sl_weight"] / ratio
-        down = int(_robust_kernel(h, n, flags, chi, inv_var, 1.0 / o["robust_c"] ** 2, wp))
+        # Cauchy weights on the normals' misfit in units of their noise sigma_n (a scale
+        # taken from the misfit itself, which smooth photometric errors widen, let the
+        # ball bearing's clustered outliers through: measured, README)
+        rho2 = np.empty(shape, np.float32)
+        _slope_residual_kernel(h, n, flags, chi, inv_var, rho2)
+        down = int(_robust_weights_kernel(rho2, 1.0 / o["robust_c"] ** 2, wp))
         system(scale, False)
         h = solve()
     timings["reweight"] = time.perf_counter() - t

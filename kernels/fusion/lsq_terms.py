@@ -219,16 +219,15 @@ def _system_kernel(flags: U8, evx: F32, evy: F32, wp: F32, unc: F32, hsl: F32, f
 
 
 @ti.kernel
-def _robust_kernel(h: F32, n: N3, flags: U8, chi: ti.f32, inv_var_angle: ti.f32,
-                   inv_c2: ti.f32, wp: F32) -> ti.i32:
-    """Per-pixel robust weight 1 / (1 + rho^2 / c^2): rho^2 = the squared difference between
-    the surface's slope at the pixel (mean of its linked forward differences, per axis) and the
-    photometric slope, over their variance.  Returns the count of weights below 1/2."""
+def _slope_residual_kernel(h: F32, n: N3, flags: U8, chi: ti.f32, inv_var_angle: ti.f32,
+                           rho2: F32):
+    """rho^2 per pixel: the squared difference between the surface's slope at the pixel (mean
+    of its linked forward differences, per axis) and the photometric slope, over its variance
+    (NaN where the normal is not usable)."""
     height, width = h.shape[0], h.shape[1]
-    low = 0
     for r, c in ti.ndrange(height, width):
         f = ti.cast(flags[r, c], ti.i32)
-        w = 1.0
+        val = ti.math.nan
         if (f & USABLE) != 0:
             sx, sy, vx, vy = _slope_var(n[r, c, 0], n[r, c, 1], n[r, c, 2])
             gx, cx, gy, cy = 0.0, 0.0, 0.0, 0.0
@@ -248,10 +247,20 @@ def _robust_kernel(h: F32, n: N3, flags: U8, chi: ti.f32, inv_var_angle: ti.f32,
                     cy += 1.0
             ex = ti.select(cx > 0.0, gx / (ti.max(cx, 1.0) * chi) - sx, 0.0)
             ey = ti.select(cy > 0.0, gy / (ti.max(cy, 1.0) * chi) - sy, 0.0)
-            rho2 = (ex * ex / vx + ey * ey / vy) * inv_var_angle
-            w = 1.0 / (1.0 + rho2 * inv_c2)
-            if w < 0.5:
-                low += 1
+            val = (ex * ex / vx + ey * ey / vy) * inv_var_angle
+        rho2[r, c] = val
+
+
+@ti.kernel
+def _robust_weights_kernel(rho2: F32, inv_c2: ti.f32, wp: F32) -> ti.i32:
+    """Cauchy weights 1 / (1 + rho^2 / c^2) (1 where rho^2 is NaN); returns the count below
+    1/2."""
+    low = 0
+    for r, c in rho2:
+        q = rho2[r, c]
+        w = ti.select(_is_finite(q), 1.0 / (1.0 + q * inv_c2), 1.0)
+        if w < 0.5:
+            low += 1
         wp[r, c] = w
     return low
 
