@@ -452,8 +452,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--flatfield-sigma", type=float, default=2.0,
                    help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
     _photometric_args(r)
-    r.add_argument("--fusion", choices=["paper", "sor"], default="paper",
-                   help="fusion solver: the paper's sweep (default) or red-black SOR on the same energy")
+    r.add_argument("--fusion", choices=["lsq", "paper", "sor"], default="lsq",
+                   help="fusion: weighted least squares solved by multigrid CG (default), the "
+                        "paper's sweep of Eq. 9-15, or red-black SOR on the paper's energy")
     r.add_argument("--calibration", type=Path, default=None,
                    help="phase-to-height calibration from `reliefscan calibrate` (default: the "
                         "scan's own calibration frames, else the nominal geometry)")

@@ -56,7 +56,7 @@ __all__ = ["LSQ_DEFAULTS", "LsqResult", "fuse_lsq", "estimate_sl_sigma"]
 
 LSQ_DEFAULTS = dict(
     max_slope_deg=87.0, crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3,
-    uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=45,
+    uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=0,
     robust_iterations=1, robust_c=3.0, sl_noise_ratio=4.0, fill_weight=1e-6,
     tol_sl_fraction=0.1, max_iterations=100, levels=None)
 """Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
@@ -151,7 +151,8 @@ def _check_options(opts: dict) -> dict:
     return o
 
 
-def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, **options) -> LsqResult:
+def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal_weight=None,
+             **options) -> LsqResult:
     """Fuse photometric normals and structured-light height by weighted least squares (Taichi).
 
     Parameters
@@ -167,13 +168,17 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, **opti
         NaN: the median).  Default: one value for the map, :func:`estimate_sl_sigma`.
     valid : (H, W) array_like of bool, optional
         Pixels whose normal may be used (photometric validity, shadows).  Default: all.
+    normal_weight : (H, W) array_like, optional
+        Relative confidence of each pixel's normal in [0, 1] (e.g. its share of unshadowed
+        observations: a least-squares normal from fewer lights is noisier); an edge takes the
+        smaller of its two pixels'.  Default: 1.
     **options
         ``max_slope_deg`` (87): normals tilted more are not used.  ``crease_deg`` (10): a
         normal jump above this between neighbours cuts the edge.  ``step_sigmas`` (8),
         ``step_normal_sigma_deg`` (0.3): the step test (see module notes).
         ``uncertainty_floor`` (0.25): u is at least this x its median.  ``sl_weight`` (1):
-        scale of mu.  ``normal_sigma_deg`` (None: from the curl).  ``bias_window_px`` (45;
-        0 = off): the bias correction's box.  ``robust_iterations`` (1), ``robust_c`` (3):
+        scale of mu.  ``normal_sigma_deg`` (None: from the curl).  ``bias_window_px`` (0 = off): the
+        bias correction's box (odd).  ``robust_iterations`` (1), ``robust_c`` (3):
         reweighting.  ``sl_noise_ratio`` (4): the structured-light noise check.
         ``fill_weight`` (1e-6): the holes' pull toward the fill, relative to the median mu.
         ``tol_sl_fraction`` (0.1), ``max_iterations`` (100): each solve stops when an
@@ -278,7 +283,13 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, **opti
     fill = push_pull_fill(hsl, has)
     inv_var = 1.0 / (sigma_n * sigma_n)
     mu_med = o["sl_weight"] / (u_med * u_med)
-    wp = np.ones(shape, np.float32)
+    if normal_weight is None:
+        nw = np.ones(shape, np.float32)
+    else:
+        nw = _check_map(normal_weight, "normal_weight", shape)
+        if not (np.all(np.isfinite(nw)) and nw.min() >= 0.0 and nw.max() <= 1.0):
+            raise ValueError("normal_weight must be finite and in [0, 1]")
+    wp = nw.copy()
     pinned = unmeasured.view(np.uint8)
     solver = LsqSolver(shape, levels=o["levels"], per_pixel=lanes == 1)
     buf = solver.buffers
@@ -328,6 +339,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, **opti
         rho2 = np.empty(shape, np.float32)
         _slope_residual_kernel(h, n, flags, chi, inv_var, rho2)
         down = int(_robust_weights_kernel(rho2, 1.0 / o["robust_c"] ** 2, wp))
+        wp *= nw
         system(scale, False)
         h = solve()
     timings["reweight"] = time.perf_counter() - t

@@ -94,7 +94,7 @@ def _box(a, k):
 
 
 def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None,
-                       **options) -> dict:
+                       normal_weight=None, **options) -> dict:
     """numpy / scipy reference of :func:`~kernels.fusion.fuse_lsq` (direct sparse solves).
 
     Same parameters.  Returns a dict: ``height``, ``normals``, ``link_x``, ``link_y``,
@@ -168,7 +168,8 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         b[1:, :] -= (wy * dy)[:-1, :]
         return normal_matrix_reference(wx, wy, mu), b
 
-    a, b = system(np.ones(shape), o["sl_weight"])
+    nw = np.ones(shape) if normal_weight is None else np.asarray(normal_weight, np.float64)
+    a, b = system(nw, o["sl_weight"])
     h = spsolve(a.tocsc(), b.ravel()).reshape(shape)
     ratio = None
     for _ in range(o["robust_iterations"]):
@@ -203,7 +204,7 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         ex = np.where(cx > 0, gx / (np.maximum(cx, 1) * chi) - sx, 0.0)
         ey = np.where(cy > 0, gy / (np.maximum(cy, 1) * chi) - sy, 0.0)
         rho2 = (ex ** 2 / vx + ey ** 2 / vy) * inv_var
-        wp = np.where(us, 1.0 / (1.0 + rho2 / o["robust_c"] ** 2), 1.0)
+        wp = np.where(us, 1.0 / (1.0 + rho2 / o["robust_c"] ** 2), 1.0) * nw
         a, b = system(wp, scale)
         h = spsolve(a.tocsc(), b.ravel()).reshape(shape)
     h = np.where(unmeasured, np.nan, h)
