@@ -492,7 +492,8 @@ def _ward(images, lights, lam, region, pc: PhotometricConfig, progress=None):
 
 
 FUSION_SERIES = {
-    "lsq": ("iteration", {"fusion/residual": "residual", "fusion/rms_update_mm": "rms_update_mm"}),
+    "lsq": ("cg_iteration", {"fusion/residual": "residual",
+                             "fusion/rms_update_mm": "rms_update_mm"}),
     "paper": ("sweep", {"fusion/mean_adjustment_mm": "mean_adjustment_mm", "fusion/energy": "energy"}),
 }
 """Rerun timeline and scalar series of each fusion method's history (sor as paper)."""
@@ -534,7 +535,7 @@ def _fuse_lsq(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty, n_u
     for s, solve in enumerate(f.solves):
         for it, (res, upd) in enumerate(zip(solve["residuals"][1:], solve["rms_update_mm"])):
             k += 1
-            history.append({"iteration": k, "solve": s + 1, "solve_iteration": it + 1,
+            history.append({"cg_iteration": k, "solve": s + 1, "solve_iteration": it + 1,
                             "residual": res, "rms_update_mm": upd})
     report = {"method": "lsq", "iterations": k, "converged": all(s["converged"] for s in f.solves),
               "solves": [{key: s[key] for key in ("iterations", "converged", "seconds")}

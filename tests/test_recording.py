@@ -98,20 +98,19 @@ def test_recording_holds_every_stage(recorded, flat_scan):
     docs = {p: json.loads(arch(f"documents/{p}", "TextDocument")["columns"]["TextDocument:text"][-1][0])
             for p in ("scan.json", "result.json")}
     assert docs["scan.json"] == manifest
-    assert docs["result.json"]["fusion"]["sweeps"] == result["fusion"]["sweeps"]
+    assert docs["result.json"]["fusion"]["iterations"] == result["fusion"]["iterations"]
 
 
 def test_recording_series_follow_the_histories(recorded):
     entities, result = recorded
-    history = result["fusion"]["history"]
-    assert len(history) == result["fusion"]["sweeps"] > 0
-    e = entities["fusion/mean_adjustment_mm"]
-    assert "Scalars" in e["archetypes"]
-    assert sorted(e["timelines"]["sweep"]) == [h["sweep"] for h in history]
-    values = [v[0] for v in e["columns"]["Scalars:scalars"]]
-    assert values == pytest.approx([h["mean_adjustment_mm"] for h in history])
-    energies = [h for h in history if h["energy"] is not None]
-    assert len(entities["fusion/energy"]["timelines"]["sweep"]) == len(energies)
+    history = result["fusion"]["history"]          # the default fusion (lsq): one row per
+    assert len(history) == result["fusion"]["iterations"] > 0     # conjugate-gradient iteration
+    for path, key in (("fusion/residual", "residual"), ("fusion/rms_update_mm", "rms_update_mm")):
+        e = entities[path]
+        assert "Scalars" in e["archetypes"]
+        assert sorted(e["timelines"]["cg_iteration"]) == [h["cg_iteration"] for h in history]
+        values = [v[0] for v in e["columns"]["Scalars:scalars"]]
+        assert values == pytest.approx([h[key] for h in history])
 
     ward = result["photometric"]["ward"]
     ward_history = ward.get("history", [])
@@ -126,6 +125,25 @@ def test_recording_series_follow_the_histories(recorded):
         assert [v[0] for v in entities[path]["columns"]["Scalars:scalars"]] == \
             pytest.approx([h[key] for h in rows])
 
+
+
+def test_recording_of_the_paper_fusion_follows_its_sweeps(flat_scan, tmp_path):
+    pytest.importorskip("rerun")
+    pytest.importorskip("rerun.chunk")
+    out, rrd = tmp_path / "out", tmp_path / "paper.rrd"
+    assert main(["reconstruct", str(flat_scan), str(out), "--fusion", "paper", "--rrd", str(rrd),
+                 "-q"]) == 0
+    result = json.loads((out / "result.json").read_text())
+    entities = _read(rrd)
+    history = result["fusion"]["history"]
+    assert result["fusion"]["method"] == "paper"
+    assert len(history) == result["fusion"]["sweeps"] >= 10
+    e = entities["fusion/mean_adjustment_mm"]
+    assert sorted(e["timelines"]["sweep"]) == [h["sweep"] for h in history]
+    values = [v[0] for v in e["columns"]["Scalars:scalars"]]
+    assert values == pytest.approx([h["mean_adjustment_mm"] for h in history])
+    energies = [h for h in history if h["energy"] is not None]
+    assert len(entities["fusion/energy"]["timelines"]["sweep"]) == len(energies)
 
 def test_recording_off_imports_no_rerun(flat_scan, tmp_path):
     """A reconstruct without a recorder never imports rerun (fresh interpreter)."""
@@ -198,9 +216,10 @@ def test_tablet_recording_inside_out_verifies_and_counts_iterations(tmp_path):
     entities = _read(out / "rec.rrd")
     ward = result["photometric"]["ward"]
     assert ward["lobe_observed"]
-    # one row per Ward iteration and per fusion sweep, as recorded in result.json
+    # one row per Ward iteration and per fusion (conjugate-gradient) iteration, as in result.json
     assert len(entities["photometric/ward/rho_s"]["timelines"]["iteration"]) == len(ward["history"])
-    assert len(entities["fusion/mean_adjustment_mm"]["timelines"]["sweep"]) == result["fusion"]["sweeps"]
+    assert len(entities["fusion/residual"]["timelines"]["cg_iteration"]) == \
+        result["fusion"]["iterations"]
     rerun_cli = shutil.which("rerun", path=str(Path(sys.executable).parent))
     if rerun_cli:
         v = subprocess.run([rerun_cli, "rrd", "verify", str(out / "rec.rrd")], capture_output=True,

@@ -62,6 +62,12 @@ LSQ_DEFAULTS = dict(
 """Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
 targets, see README (Fusion)."""
 
+NORMAL_SIGMA_FLOOR_DEG = 0.01
+"""The normals' noise estimate is at least this (exact normals have no curl at all)."""
+
+NORMAL_SIGMA_FALLBACK_DEG = 0.5
+"""The normals' noise when the map has too few linked plaquettes to estimate it."""
+
 _SAMPLE = 1 << 18
 """Robust statistics (medians) use at most about this many values (an even stride)."""
 
@@ -252,7 +258,8 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
             c = c[np.isfinite(c)]
             if c.size >= 16:
                 sig = 1.4826 * float(np.median(np.abs(c - np.median(c))))
-        sigma_n = sig if np.isfinite(sig) and sig > 0 else math.radians(0.5)
+        sigma_n = max(sig, math.radians(NORMAL_SIGMA_FLOOR_DEG)) if np.isfinite(sig) else \
+            math.radians(NORMAL_SIGMA_FALLBACK_DEG)
     else:
         sigma_n = math.radians(float(o["normal_sigma_deg"]))
 
@@ -297,7 +304,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     def system(sl_scale, start):
         _system_kernel(flags, evx, evy, wp, u, hsl, fill, pinned, dx, dy, inv_var, sl_scale,
                        o["fill_weight"] * mu_med, mu_med, 1 if start else 0, buf["wx"],
-                       buf["wy"], buf["mu"], buf["b"], buf["x"])
+                       buf["wy"], buf["mu"], buf["t"], buf["dx"], buf["dy"], buf["x"])
         solver.rebuild()
 
     system(o["sl_weight"], True)
@@ -308,7 +315,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     tol_mm = o["tol_sl_fraction"] * u_med
 
     def solve():
-        res = solver.solve(tol=tol_mm, max_iter=o["max_iterations"])
+        res = solver.solve(tol=tol_mm, max_iter=o["max_iterations"], energy=True)
         solves.append({"iterations": res.iterations, "converged": bool(res.converged),
                        "seconds": res.seconds, "residuals": [float(x) for x in res.residuals],
                        "rms_update_mm": [float(x) for x in res.steps]})
@@ -317,22 +324,11 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     h = solve()
     timings["solve"] = time.perf_counter() - t
 
-    # Check, reweight, solve again.
+    # Reweight (outlier normals), solve again; then check the structured light's noise.
     t = time.perf_counter()
-    ratio = None
     scale = o["sl_weight"]
     down = 0
     for _ in range(o["robust_iterations"]):
-        # structured-light noise beyond its uncertainty, in the 3-9 px band
-        res, hf = np.empty(shape, np.float32), np.empty(shape, np.float32)
-        _sl_residual_kernel(h, hsl, res, hf)
-        q = np.empty(shape, np.float32)
-        _band_kernel(h, hsl, u, box_sum(res, 9, lanes), box_sum(hf, 9, lanes), q)
-        q = _sample(q)
-        q = q[np.isfinite(q)]
-        ratio = float(np.median(q) / 0.4549) if q.size else None
-        if ratio is not None and ratio > o["sl_noise_ratio"]:
-            scale = o["sl_weight"] / ratio
         # Cauchy weights on the normals' misfit in units of their noise sigma_n (a scale
         # taken from the misfit itself, which smooth photometric errors widen, let the
         # ball bearing's clustered outliers through: measured, README)
@@ -340,6 +336,19 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
         _slope_residual_kernel(h, n, flags, chi, inv_var, rho2)
         down = int(_robust_weights_kernel(rho2, 1.0 / o["robust_c"] ** 2, wp))
         wp *= nw
+        system(scale, False)
+        h = solve()
+    # Structured-light noise beyond its uncertainty, in the 3-9 px band of the residual (after
+    # the reweighting: outlier normals would otherwise bend the surface and pass for it).
+    res, hf = np.empty(shape, np.float32), np.empty(shape, np.float32)
+    _sl_residual_kernel(h, hsl, res, hf)
+    q = np.empty(shape, np.float32)
+    _band_kernel(h, hsl, u, box_sum(res, 9, lanes), box_sum(hf, 9, lanes), q)
+    q = _sample(q)
+    q = q[np.isfinite(q)]
+    ratio = float(np.median(q) / 0.4549) if q.size else None
+    if ratio is not None and ratio > o["sl_noise_ratio"]:
+        scale = o["sl_weight"] / ratio
         system(scale, False)
         h = solve()
     timings["reweight"] = time.perf_counter() - t

@@ -11,7 +11,7 @@ import numpy as np
 
 from ._common import _check_map, _check_normals, _check_pitch, _check_valid
 from .fill import push_pull_fill_reference, unanchored_holes
-from .lsq import _check_options
+from .lsq import NORMAL_SIGMA_FALLBACK_DEG, NORMAL_SIGMA_FLOOR_DEG, _check_options
 from .surface import surface_normals_reference
 
 __all__ = ["fuse_lsq_reference", "lsq_terms_reference", "normal_matrix_reference"]
@@ -134,7 +134,8 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         var = evx[:-1, :-1] + evx[1:, :-1] + evy[:-1, :-1] + evy[:-1, 1:]
         c = (curl / np.sqrt(np.maximum(var, 1e-30)))[ok & (var > 0)]
         sig = 1.4826 * np.median(np.abs(c - np.median(c))) if c.size >= 16 else math.nan
-        sigma_n = sig if np.isfinite(sig) and sig > 0 else math.radians(0.5)
+        sigma_n = max(sig, math.radians(NORMAL_SIGMA_FLOOR_DEG)) if np.isfinite(sig) else \
+            math.radians(NORMAL_SIGMA_FALLBACK_DEG)
     else:
         sigma_n = math.radians(o["normal_sigma_deg"])
 
@@ -171,15 +172,9 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
     nw = np.ones(shape) if normal_weight is None else np.asarray(normal_weight, np.float64)
     a, b = system(nw, o["sl_weight"])
     h = spsolve(a.tocsc(), b.ravel()).reshape(shape)
-    ratio = None
+    scale = o["sl_weight"]
+    wp = nw
     for _ in range(o["robust_iterations"]):
-        res = np.where(has, hsl - h, 0.0)
-        s3, n3 = _box(res, 3), _box(has, 3)
-        s9, n9 = _box(res, 9), np.maximum(_box(has, 9), 1.0)
-        band = s3 / np.maximum(n3, 1.0) - s9 / n9
-        expected = u ** 2 * np.maximum(1.0 / np.maximum(n3, 1.0) - 1.0 / n9, 1e-6)
-        ratio = float(np.median((band ** 2 / expected)[has]) / 0.4549)
-        scale = o["sl_weight"] / ratio if ratio > o["sl_noise_ratio"] else o["sl_weight"]
         # robust weights from the surface's slopes at the pixels
         gx = np.zeros(shape)
         cx = np.zeros(shape)
@@ -206,6 +201,16 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         rho2 = (ex ** 2 / vx + ey ** 2 / vy) * inv_var
         wp = np.where(us, 1.0 / (1.0 + rho2 / o["robust_c"] ** 2), 1.0) * nw
         a, b = system(wp, scale)
+        h = spsolve(a.tocsc(), b.ravel()).reshape(shape)
+    # the structured light's noise check, after the reweighting
+    res = np.where(has, hsl - h, 0.0)
+    s3, n3 = _box(res, 3), _box(has, 3)
+    s9, n9 = _box(res, 9), np.maximum(_box(has, 9), 1.0)
+    band = s3 / np.maximum(n3, 1.0) - s9 / n9
+    expected = u ** 2 * np.maximum(1.0 / np.maximum(n3, 1.0) - 1.0 / n9, 1e-6)
+    ratio = float(np.median((band ** 2 / expected)[has]) / 0.4549)
+    if ratio > o["sl_noise_ratio"]:
+        a, b = system(wp, o["sl_weight"] / ratio)
         h = spsolve(a.tocsc(), b.ravel()).reshape(shape)
     h = np.where(unmeasured, np.nan, h)
     fb = n if v is None else np.where(v[..., None], n, np.nan)

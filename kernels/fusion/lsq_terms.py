@@ -187,33 +187,28 @@ def _system_kernel(flags: U8, evx: F32, evy: F32, wp: F32, unc: F32, hsl: F32, f
                    wxp: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    wyp: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    mup: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   bp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   tp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   dxp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   dyp: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    xp: ti.types.ndarray(dtype=ti.f32, ndim=2)):
-    """The linear system into the solver's padded buffers (pixel (r, c) at [r+1, c+1]):
-    edge weights, mu = scale / u^2 (``fill_mu`` in holes, ``pin_mu`` where pinned), the
-    right-hand side b = mu t + D^T (w d) (t = h_SL, or the fill in holes), and, with
-    ``set_start``, the start x = t."""
+    """The energy into the solver's padded buffers (pixel (r, c) at [r+1, c+1]): edge weights,
+    mu = scale / u^2 (``fill_mu`` in holes, ``pin_mu`` where pinned), the target t (h_SL, or
+    the fill in holes), the edge targets, and, with ``set_start``, the start x = t."""
     height, width = hsl.shape[0], hsl.shape[1]
     for r, c in ti.ndrange(height, width):
         cr = ti.min(c + 1, width - 1)
         rd = ti.min(r + 1, height - 1)
-        wx = _edge_weight(flags, evx, wp, r, c, r, cr, LINK_X, inv_var_angle)
-        wy = _edge_weight(flags, evy, wp, r, c, rd, c, LINK_Y, inv_var_angle)
         f = ti.cast(flags[r, c], ti.i32)
         has = (f & HAS_SL) != 0
         u = unc[r, c]
         mu = ti.select(has, sl_scale / ti.max(u * u, 1e-30), fill_mu)
-        mu = ti.select(pinned[r, c] != 0, pin_mu, mu)
         t = ti.select(has, hsl[r, c], fill[r, c])
-        b = mu * t - wx * dx[r, c] + wy * dy[r, c]
-        if c > 0:
-            b += _edge_weight(flags, evx, wp, r, c - 1, r, c, LINK_X, inv_var_angle) * dx[r, c - 1]
-        if r > 0:
-            b -= _edge_weight(flags, evy, wp, r - 1, c, r, c, LINK_Y, inv_var_angle) * dy[r - 1, c]
-        wxp[r + 1, c + 1] = wx
-        wyp[r + 1, c + 1] = wy
-        mup[r + 1, c + 1] = mu
-        bp[r + 1, c + 1] = b
+        wxp[r + 1, c + 1] = _edge_weight(flags, evx, wp, r, c, r, cr, LINK_X, inv_var_angle)
+        wyp[r + 1, c + 1] = _edge_weight(flags, evy, wp, r, c, rd, c, LINK_Y, inv_var_angle)
+        mup[r + 1, c + 1] = ti.select(pinned[r, c] != 0, pin_mu, mu)
+        tp[r + 1, c + 1] = t
+        dxp[r + 1, c + 1] = dx[r, c]
+        dyp[r + 1, c + 1] = dy[r, c]
         if set_start != 0:
             xp[r + 1, c + 1] = t
 

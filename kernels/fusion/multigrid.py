@@ -45,8 +45,10 @@ COARSE_SCALE = 1.6
 """Scale of the coarse-grid correction (piecewise-constant prolongation; see module notes).
 Measured on the fusion test problems: 1.4-1.8 all take the fewest iterations."""
 
-_MIN_COARSE = 4
-"""Coarsening stops when a level would have fewer rows or columns than this."""
+_DIRECT_MAX = 64
+"""Coarsening goes on until a level has at most this many pixels; that level is solved
+exactly (dense Cholesky in one serial thread): the smooth modes that only the position terms
+hold, the map's piston above all, must be solved exactly there."""
 
 _COARSE_SWEEPS = 100
 """Gauss-Seidel sweeps (each way) on the coarsest level (at most a few hundred unknowns,
@@ -125,6 +127,37 @@ def _residual_kernel(x: F32, b: F32, wx: F32, wy: F32, mu: F32, out: F32,
 
 
 @ti.kernel
+def _edge_residual_kernel(x: F32, t: F32, dx: F32, dy: F32, wx: F32, wy: F32, mu: F32, out: F32,
+                          lanes: ti.template()) -> ti.f64:
+    """out = b - A x for the energy sum w (x_q - x_p - d)^2 + sum mu (x - t)^2, formed from
+    the terms' own residuals (mu (t - x) and w (x_q - x_p - d)), not as b - A x: heights are
+    differenced before the large weights multiply them, so no float32 cancellation swamps the
+    small position terms.  x edge d: x[r, c+1] - x[r, c]; y edge d: x[r, c] - x[r+1, c].
+    Returns |out|^2."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    total = ti.f64(0.0)
+    for r, tt in ti.ndrange(h, (w + lanes - 1) // lanes):
+        i, j0 = r + 1, tt * lanes + 1
+        n = ti.min(lanes, w + 1 - j0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        acc = 0.0
+        for u in range(n):
+            j = j0 + u
+            c = x[i, j]
+            a = mu[i, j] * (t[i, j] - c)
+            a += wx[i, j] * ((x[i, j + 1] - c) - dx[i, j])          # edge to the right
+            a -= wx[i, j - 1] * ((c - x[i, j - 1]) - dx[i, j - 1])  # edge from the left
+            a -= wy[i, j] * ((c - x[i + 1, j]) - dy[i, j])          # edge downward
+            a += wy[i - 1, j] * ((x[i - 1, j] - c) - dy[i - 1, j])  # edge from above
+            v[u] = a
+            acc += a * a
+        for u in range(n):
+            out[i, j0 + u] = v[u]
+        total += acc
+    return total
+
+
+@ti.kernel
 def _gs_kernel(x: F32, f: F32, wx: F32, wy: F32, dinv: F32, colour: ti.template(),
                from_zero: ti.template(), lanes: ti.template()):
     """Red-black Gauss-Seidel half-sweep in place: pixels with (i + j) % 2 == colour get
@@ -187,6 +220,49 @@ def _black_after_red(f: ti.template(), dinv: ti.template(), wx: ti.template(),
           + wy[ii, jj] * _red_from_zero(f, dinv, i_hi, jj)
           + wy[iw, jj] * _red_from_zero(f, dinv, i_lo, jj))
     return (f[ii, jj] + nb) * dinv[ii, jj]
+
+
+@ti.kernel
+def _direct_kernel(x: F32, f: F32, wx: F32, wy: F32, mu: F32,
+                   a: ti.types.ndarray(dtype=ti.f64, ndim=2)):
+    """Exact solve of a small level (h w <= _DIRECT_MAX pixels) in one serial thread: the
+    dense matrix with the right-hand side as its last column, Cholesky-like elimination in
+    float64 (symmetric positive definite; a pixel without any weight gets x = 0)."""
+    h, w = x.shape[0] - 2, x.shape[1] - 2
+    m = h * w
+    ti.loop_config(serialize=True)
+    for step in range(1):
+        for k in range(m):
+            for l in range(m + 1):
+                a[k, l] = 0.0
+        for k in range(m):
+            i, j = k // w + 1, k % w + 1
+            d = ti.cast(mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j], ti.f64)
+            a[k, k] = ti.select(d > 0.0, d, 1.0)
+            a[k, m] = ti.select(d > 0.0, ti.cast(f[i, j], ti.f64), 0.0)
+            if j < w:
+                a[k, k + 1] = -ti.cast(wx[i, j], ti.f64)
+            if j > 1:
+                a[k, k - 1] = -ti.cast(wx[i, j - 1], ti.f64)
+            if i < h:
+                a[k, k + w] = -ti.cast(wy[i, j], ti.f64)
+            if i > 1:
+                a[k, k - w] = -ti.cast(wy[i - 1, j], ti.f64)
+        for p in range(m):                                   # forward elimination
+            piv = a[p, p]
+            for q in range(p + 1, m):
+                g = a[q, p] / piv
+                if g != 0.0:
+                    for l in range(p, m + 1):
+                        a[q, l] -= g * a[p, l]
+        for pp in range(m):                                  # back substitution
+            p = m - 1 - pp
+            acc = a[p, m]
+            for l in range(p + 1, m):
+                acc -= a[p, l] * a[l, m]
+            a[p, m] = acc / a[p, p]
+        for k in range(m):
+            x[k // w + 1, k % w + 1] = ti.cast(a[k, m], ti.f32)
 
 
 @ti.kernel
@@ -411,8 +487,8 @@ class LsqSolver:
         Grid size.  Device arrays (about 12 floats per pixel on the fine level, 1/3 more on
         the coarse ones) are allocated once.
     levels : int, optional
-        Multigrid levels including the fine one (default: coarsen while both sides stay
-        >= 4 pixels).  ``levels=1`` is symmetric Gauss-Seidel-preconditioned CG.
+        Multigrid levels including the fine one (default: coarsen until a level has at most
+        64 pixels, solved exactly).  ``levels=1`` is symmetric Gauss-Seidel-preconditioned CG.
     coarse_scale : float
         Scale of the coarse correction (:data:`COARSE_SCALE`).
     per_pixel : bool, optional
@@ -452,20 +528,31 @@ class LsqSolver:
         if max_levels < 1:
             raise ValueError(f"levels must be >= 1, got {levels}")
         while len(self.levels) < max_levels:
-            h, w = self.levels[-1].h // 2, self.levels[-1].w // 2
-            if min(h, w) < _MIN_COARSE:
+            last = self.levels[-1]
+            if last.h * last.w <= _DIRECT_MAX:
                 break
-            self.levels.append(_Level(h, w))
+            nxt = _Level(max(last.h // 2, 1), max(last.w // 2, 1))
+            if nxt.h * nxt.w >= last.h * last.w:
+                break
+            self.levels.append(nxt)
+        self._dense = ti.ndarray(dtype=ti.f64, shape=(_DIRECT_MAX, _DIRECT_MAX + 1))
         fine = self.levels[0]
         self.r, self.p, self.p_old, self.b, self.xs = (
             ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2)) for _ in range(5))
+        self._terms = None                 # t, dx, dy of the energy form (see buffers)
 
     @property
     def buffers(self) -> dict:
         """The fine level's padded device arrays: ``wx``, ``wy``, ``mu`` (weights), ``b``
-        (right-hand side) and ``x`` (start, then solution)."""
+        (right-hand side, consumed by :meth:`solve`), ``x`` (start, then solution) and, for
+        :meth:`solve` with ``energy=True``, ``t``, ``dx``, ``dy`` (allocated on first use)."""
         fine = self.levels[0]
-        return {"wx": fine.wx, "wy": fine.wy, "mu": fine.mu, "b": self.b, "x": self.xs}
+        if self._terms is None:
+            self._terms = tuple(ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2))
+                                for _ in range(3))
+        t, dx, dy = self._terms
+        return {"wx": fine.wx, "wy": fine.wy, "mu": fine.mu, "b": self.b, "x": self.xs,
+                "t": t, "dx": dx, "dy": dy}
 
     def set_weights(self, wx, wy, mu) -> None:
         """Load the weights from (H, W) arrays and :meth:`rebuild`."""
@@ -510,7 +597,9 @@ class LsqSolver:
         lv = self.levels[k]
         f = lv.f if f is None else f
         if k == len(self.levels) - 1:
-            if lv.h * lv.w <= _SERIAL_MAX:
+            if lv.h * lv.w <= _DIRECT_MAX:
+                _direct_kernel(lv.x, f, lv.wx, lv.wy, lv.mu, self._dense)
+            elif lv.h * lv.w <= _SERIAL_MAX:
                 _coarsest_kernel(lv.x, f, lv.wx, lv.wy, lv.dinv, _COARSE_SWEEPS)
             else:                       # a one-level solver: one symmetric sweep
                 self._smooth(lv, f, (0, 1, 1, 0), True)
@@ -548,11 +637,15 @@ class LsqSolver:
 
     # -- conjugate gradients -------------------------------------------------------------
 
-    def solve(self, b=None, x0=None, *, tol=1e-5, rtol=0.0, max_iter=200) -> SolveResult:
+    def solve(self, b=None, x0=None, *, tol=1e-5, rtol=0.0, max_iter=200,
+              energy=False) -> SolveResult:
         """Preconditioned conjugate gradients.
 
         ``b`` (H, W): the right-hand side (None: the ``b`` buffer as filled); ``x0``: the
-        start (None: the ``x`` buffer as filled, e.g. the last solution).  Stops after an
+        start (None: the ``x`` buffer as filled, e.g. the last solution).  ``energy=True``:
+        the system is the normal equations of ``sum w (x_q - x_p - d)^2 + sum mu (x - t)^2``
+        with ``t``, ``dx``, ``dy`` in :attr:`buffers`, and the start residual is formed from
+        those terms (precise where the normal weights dwarf mu; ``b`` is not used).  Stops after an
         iteration whose update of x has an RMS (over the H x W pixels) below ``tol`` (units
         of x), or whose residual ``|b - A x|`` is below ``rtol |b - A x0|``, or after
         ``max_iter`` iterations.  With the multigrid preconditioner the update of an
@@ -574,7 +667,11 @@ class LsqSolver:
         xs = self.xs
         runtime.sync()
         t0 = time.perf_counter()
-        rr = _residual_kernel(xs, self.b, fine.wx, fine.wy, fine.mu, self.r, lanes)
+        if energy:
+            t, dx, dy = self._terms
+            rr = _edge_residual_kernel(xs, t, dx, dy, fine.wx, fine.wy, fine.mu, self.r, lanes)
+        else:
+            rr = _residual_kernel(xs, self.b, fine.wx, fine.wy, fine.mu, self.r, lanes)
         res0 = math.sqrt(max(rr, 0.0))
         history = [res0]
         steps = []
