@@ -256,7 +256,7 @@ def test_noise_in_structured_light_only_is_suppressed_where_normals_own():
     xo = noisy.crossover_px
     assert 16 < xo < 128
     # below the crossover the normals own the surface: the noise is suppressed there ...
-    assert band_rms_um(leak, 2, xo / 2) <= 0.05 * band_rms_um(noise, 2, xo / 2)
+    assert band_rms_um(leak, 1, xo / 2) <= 0.05 * band_rms_um(noise, 1, xo / 2)
     # ... and it passes only where the positions own the surface (long wavelengths)
     assert band_rms_um(leak, 2 * xo, 1e9) >= 0.5 * band_rms_um(noise, 2 * xo, 1e9)
     assert rms_um(leak, 0) <= 0.2 * sigma * 1e3

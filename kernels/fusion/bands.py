@@ -25,9 +25,10 @@ __all__ = ["frequency_bands"]
 
 
 def _band_edges(shape) -> list:
-    """Octave wavelength bands in pixels, from 2 (Nyquist) to beyond the map's diagonal."""
+    """Octave wavelength bands in pixels: [1, 4) (down to the shortest wavelength of the grid,
+    sqrt(2) px on the diagonal), then [4, 8), [8, 16), ... to beyond the map's diagonal."""
     longest = 2.0 * math.hypot(*shape)
-    edges = [2.0]
+    edges = [1.0, 4.0]
     while edges[-1] < longest:
         edges.append(edges[-1] * 2.0)
     return edges
