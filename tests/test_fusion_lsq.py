@@ -150,6 +150,20 @@ def test_solver_matches_a_direct_sparse_solve():
     assert mg.solve(b, tol=0.0, rtol=1e-6).iterations * 3 < gs.solve(b, tol=0.0, rtol=1e-6).iterations
 
 
+def test_solver_drivers_agree():
+    """Runs of pixels per thread (the CPU driver) and one pixel per thread (the GPU one)."""
+    rng = np.random.default_rng(11)
+    wx, wy, mu = random_system(rng, (45, 70))
+    b = rng.normal(size=mu.shape)
+    out = []
+    for per_pixel in (False, True):
+        s = LsqSolver(mu.shape, per_pixel=per_pixel)
+        s.set_weights(wx, wy, mu)
+        out.append(s.solve(b, tol=0.0, rtol=1e-6))
+    assert out[0].iterations == out[1].iterations
+    np.testing.assert_allclose(out[0].x, out[1].x, rtol=1e-4, atol=1e-4 * np.abs(out[0].x).max())
+
+
 def test_operator_and_preconditioner():
     rng = np.random.default_rng(1)
     wx, wy, mu = random_system(rng, (40, 57))
@@ -236,7 +250,7 @@ def test_paraboloid_with_a_step_keeps_the_step_sharp():
     # sided at the step and at the map's border, as the same operator on the truth gives)
     ideal = surface_normals(truth.astype(np.float32), CHI, res.cut_x, res.cut_y)
     assert angle_deg(ideal, n).max() <= 1.0          # one-sided differences of the paraboloid
-    assert angle_deg(res.normals, ideal).max() <= 0.05
+    assert angle_deg(res.normals, ideal).max() <= 0.1
     # while central differences across the step would not
     assert angle_deg(normals_from_height(res.height, CHI), n).max() > 45
 

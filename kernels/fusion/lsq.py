@@ -252,9 +252,10 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     if o["normal_sigma_deg"] is None:
         sig = float("nan")
         if min(shape) >= 2:
-            curl = np.empty((shape[0] - 1, shape[1] - 1), np.float32)
-            _curl_kernel(dx, dy, evx, evy, flags, curl)
-            c = _sample(curl)
+            stride = max(1, (shape[0] - 1) * (shape[1] - 1) // _SAMPLE)
+            curl = np.empty(((shape[0] - 2) // stride + 1, shape[1] - 1), np.float32)
+            _curl_kernel(dx, dy, evx, evy, flags, curl, stride)
+            c = curl.ravel()
             c = c[np.isfinite(c)]
             if c.size >= 16:
                 sig = 1.4826 * float(np.median(np.abs(c - np.median(c))))
@@ -304,8 +305,9 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     def system(sl_scale, start):
         _system_kernel(flags, evx, evy, wp, u, hsl, fill, pinned, dx, dy, inv_var, sl_scale,
                        o["fill_weight"] * mu_med, mu_med, 1 if start else 0, buf["wx"],
-                       buf["wy"], buf["mu"], buf["t"], buf["dx"], buf["dy"], buf["x"])
-        solver.rebuild()
+                       buf["wy"], buf["mu"], buf["t"], buf["dx"], buf["dy"], buf["dinv"],
+                       buf["x"], lanes)
+        solver.rebuild(with_diagonal=False)
 
     system(o["sl_weight"], True)
     ev_links = _sample(evx[(flags & LINK_X) != 0])
@@ -343,7 +345,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     res, hf = np.empty(shape, np.float32), np.empty(shape, np.float32)
     _sl_residual_kernel(h, hsl, res, hf)
     q = np.empty(shape, np.float32)
-    _band_kernel(h, hsl, u, box_sum(res, 9, lanes), box_sum(hf, 9, lanes), q)
+    _band_kernel(h, hsl, u, box_sum(res, 9, lanes), box_sum(hf, 9, lanes), q, lanes)
     q = _sample(q)
     q = q[np.isfinite(q)]
     ratio = float(np.median(q) / 0.4549) if q.size else None

@@ -127,15 +127,17 @@ def _terms_kernel(n: N3, valid: U8, hsl: F32, unc: F32, dx: F32, dy: F32, evx: F
 
 
 @ti.kernel
-def _curl_kernel(dx: F32, dy: F32, evx: F32, evy: F32, flags: U8, out: F32):
-    """Normalized curl of the edge targets around each 2 x 2 plaquette whose four edges are
-    linked (else NaN): (dx[r] - dy[r, c+1] - dx[r+1] + dy[r, c]) / sqrt(sum of ev)."""
-    for r, c in ti.ndrange(out.shape[0], out.shape[1]):
+def _curl_kernel(dx: F32, dy: F32, evx: F32, evy: F32, flags: U8, out: F32, stride: ti.i32):
+    """Normalized curl of the edge targets around the 2 x 2 plaquettes of every ``stride``-th
+    row (out row k: plaquette row k stride) whose four edges are linked (else NaN):
+    (dx[r] - dy[r, c+1] - dx[r+1] + dy[r, c]) / sqrt(sum of ev)."""
+    for k, c in ti.ndrange(out.shape[0], out.shape[1]):
+        r = k * stride
         ok = ((flags[r, c] & LINK_X) != 0) & ((flags[r + 1, c] & LINK_X) != 0) & \
              ((flags[r, c] & LINK_Y) != 0) & ((flags[r, c + 1] & LINK_Y) != 0)
         curl = dx[r, c] - dy[r, c + 1] - dx[r + 1, c] + dy[r, c]
         var = evx[r, c] + evx[r + 1, c] + evy[r, c] + evy[r, c + 1]
-        out[r, c] = ti.select(ok & (var > 0.0), curl / ti.sqrt(ti.max(var, 1e-30)), ti.math.nan)
+        out[k, c] = ti.select(ok & (var > 0.0), curl / ti.sqrt(ti.max(var, 1e-30)), ti.math.nan)
 
 
 @ti.kernel
@@ -180,6 +182,30 @@ def _edge_weight(flags: ti.template(), ev: ti.template(), wp: ti.template(), r, 
     return ti.select(link, rw * inv_var_angle / ti.max(ev[r, c], 1e-30), 0.0)
 
 
+@ti.func
+def _system_px(flags: ti.template(), evx: ti.template(), evy: ti.template(), wp: ti.template(),
+               unc: ti.template(), hsl: ti.template(), fill: ti.template(), pinned: ti.template(),
+               r, c, inv_var_angle, sl_scale, fill_mu, pin_mu):
+    """(wx, wy, mu, t, 1 / diag) of pixel (r, c) (see :func:`_system_kernel`)."""
+    height, width = hsl.shape[0], hsl.shape[1]
+    cr = ti.min(c + 1, width - 1)
+    rd = ti.min(r + 1, height - 1)
+    cl = ti.max(c - 1, 0)
+    ru = ti.max(r - 1, 0)
+    f = ti.cast(flags[r, c], ti.i32)
+    has = (f & HAS_SL) != 0
+    u = unc[r, c]
+    mu = ti.select(has, sl_scale / ti.max(u * u, 1e-30), fill_mu)
+    mu = ti.select(pinned[r, c] != 0, pin_mu, mu)
+    t = ti.select(has, hsl[r, c], fill[r, c])
+    wx = _edge_weight(flags, evx, wp, r, c, r, cr, LINK_X, inv_var_angle)
+    wy = _edge_weight(flags, evy, wp, r, c, rd, c, LINK_Y, inv_var_angle)
+    wl = ti.select(c > 0, _edge_weight(flags, evx, wp, r, cl, r, c, LINK_X, inv_var_angle), 0.0)
+    wu = ti.select(r > 0, _edge_weight(flags, evy, wp, ru, c, r, c, LINK_Y, inv_var_angle), 0.0)
+    d = mu + wx + wy + wl + wu
+    return wx, wy, mu, t, ti.select(d > 0.0, 1.0 / ti.max(d, 1e-30), 0.0)
+
+
 @ti.kernel
 def _system_kernel(flags: U8, evx: F32, evy: F32, wp: F32, unc: F32, hsl: F32, fill: F32,
                    pinned: U8, dx: F32, dy: F32, inv_var_angle: ti.f32, sl_scale: ti.f32,
@@ -190,27 +216,36 @@ def _system_kernel(flags: U8, evx: F32, evy: F32, wp: F32, unc: F32, hsl: F32, f
                    tp: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    dxp: ti.types.ndarray(dtype=ti.f32, ndim=2),
                    dyp: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   xp: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+                   dinvp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                   xp: ti.types.ndarray(dtype=ti.f32, ndim=2), lanes: ti.template()):
     """The energy into the solver's padded buffers (pixel (r, c) at [r+1, c+1]): edge weights,
     mu = scale / u^2 (``fill_mu`` in holes, ``pin_mu`` where pinned), the target t (h_SL, or
-    the fill in holes), the edge targets, and, with ``set_start``, the start x = t."""
+    the fill in holes), the edge targets, 1 / diag of the normal matrix, and, with
+    ``set_start``, the start x = t."""
     height, width = hsl.shape[0], hsl.shape[1]
-    for r, c in ti.ndrange(height, width):
-        cr = ti.min(c + 1, width - 1)
-        rd = ti.min(r + 1, height - 1)
-        f = ti.cast(flags[r, c], ti.i32)
-        has = (f & HAS_SL) != 0
-        u = unc[r, c]
-        mu = ti.select(has, sl_scale / ti.max(u * u, 1e-30), fill_mu)
-        t = ti.select(has, hsl[r, c], fill[r, c])
-        wxp[r + 1, c + 1] = _edge_weight(flags, evx, wp, r, c, r, cr, LINK_X, inv_var_angle)
-        wyp[r + 1, c + 1] = _edge_weight(flags, evy, wp, r, c, rd, c, LINK_Y, inv_var_angle)
-        mup[r + 1, c + 1] = ti.select(pinned[r, c] != 0, pin_mu, mu)
-        tp[r + 1, c + 1] = t
-        dxp[r + 1, c + 1] = dx[r, c]
-        dyp[r + 1, c + 1] = dy[r, c]
-        if set_start != 0:
-            xp[r + 1, c + 1] = t
+    for r, tt in ti.ndrange(height, (width + lanes - 1) // lanes):
+        c0 = tt * lanes
+        m = ti.min(lanes, width - c0)
+        vwx = ti.Vector([0.0] * lanes, dt=ti.f32)
+        vwy = ti.Vector([0.0] * lanes, dt=ti.f32)
+        vmu = ti.Vector([0.0] * lanes, dt=ti.f32)
+        vt = ti.Vector([0.0] * lanes, dt=ti.f32)
+        vd = ti.Vector([0.0] * lanes, dt=ti.f32)
+        for u in range(m):
+            vwx[u], vwy[u], vmu[u], vt[u], vd[u] = _system_px(
+                flags, evx, evy, wp, unc, hsl, fill, pinned, r, c0 + u, inv_var_angle,
+                sl_scale, fill_mu, pin_mu)
+        for u in range(m):
+            c = c0 + u
+            wxp[r + 1, c + 1] = vwx[u]
+            wyp[r + 1, c + 1] = vwy[u]
+            mup[r + 1, c + 1] = vmu[u]
+            tp[r + 1, c + 1] = vt[u]
+            dxp[r + 1, c + 1] = dx[r, c]
+            dyp[r + 1, c + 1] = dy[r, c]
+            dinvp[r + 1, c + 1] = vd[u]
+            if set_start != 0:
+                xp[r + 1, c + 1] = vt[u]
 
 
 @ti.kernel
@@ -260,30 +295,44 @@ def _robust_weights_kernel(rho2: F32, inv_c2: ti.f32, wp: F32) -> ti.i32:
     return low
 
 
+@ti.func
+def _band_px(h: ti.template(), hsl: ti.template(), unc: ti.template(), box_res: ti.template(),
+             box_has: ti.template(), r, c):
+    height, width = h.shape[0], h.shape[1]
+    z = hsl[r, c]
+    val = ti.math.nan
+    if _is_finite(z):
+        s3, n3 = 0.0, 0.0
+        for di, dj in ti.static(ti.ndrange((-1, 2), (-1, 2))):
+            rr, cc = ti.min(ti.max(r + di, 0), height - 1), ti.min(ti.max(c + dj, 0), width - 1)
+            inside = (r + di >= 0) & (r + di < height) & (c + dj >= 0) & (c + dj < width)
+            zz = hsl[rr, cc]
+            ok = inside & _is_finite(zz)
+            s3 += ti.select(ok, zz - h[rr, cc], 0.0)
+            n3 += ti.select(ok, 1.0, 0.0)
+        n9 = ti.max(box_has[r, c], 1.0)
+        band = s3 / ti.max(n3, 1.0) - box_res[r, c] / n9
+        u = unc[r, c]
+        expected = u * u * ti.max(1.0 / ti.max(n3, 1.0) - 1.0 / n9, 1e-6)
+        val = band * band / expected
+    return val
+
+
 @ti.kernel
-def _band_kernel(h: F32, hsl: F32, unc: F32, box_res: F32, box_has: F32, out: F32):
+def _band_kernel(h: F32, hsl: F32, unc: F32, box_res: F32, box_has: F32, out: F32,
+                 lanes: ti.template()):
     """Structured-light residual t - h in the 3-9 px band, squared, over its prediction for
     white noise of the pixel's variance u^2: (m3 - m9)^2 / (u^2 (1/n3 - 1/n9)), m_k the mean
     residual over the k x k box (``box_res`` / ``box_has``: the 9 x 9 sums), NaN in holes."""
     height, width = h.shape[0], h.shape[1]
-    for r, c in ti.ndrange(height, width):
-        z = hsl[r, c]
-        val = ti.math.nan
-        if _is_finite(z):
-            s3, n3 = 0.0, 0.0
-            for di, dj in ti.static(ti.ndrange((-1, 2), (-1, 2))):
-                rr, cc = ti.min(ti.max(r + di, 0), height - 1), ti.min(ti.max(c + dj, 0), width - 1)
-                inside = (r + di >= 0) & (r + di < height) & (c + dj >= 0) & (c + dj < width)
-                zz = hsl[rr, cc]
-                ok = inside & _is_finite(zz)
-                s3 += ti.select(ok, zz - h[rr, cc], 0.0)
-                n3 += ti.select(ok, 1.0, 0.0)
-            n9 = ti.max(box_has[r, c], 1.0)
-            band = s3 / ti.max(n3, 1.0) - box_res[r, c] / n9
-            u = unc[r, c]
-            expected = u * u * ti.max(1.0 / ti.max(n3, 1.0) - 1.0 / n9, 1e-6)
-            val = band * band / expected
-        out[r, c] = val
+    for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
+        c0 = t * lanes
+        m = ti.min(lanes, width - c0)
+        v = ti.Vector([0.0] * lanes, dt=ti.f32)
+        for u in range(m):
+            v[u] = _band_px(h, hsl, unc, box_res, box_has, r, c0 + u)
+        for u in range(m):
+            out[r, c0 + u] = v[u]
 
 
 @ti.kernel
@@ -313,25 +362,18 @@ def _box_rows_kernel(src: F32, out: F32, half: ti.i32):
 
 @ti.kernel
 def _box_cols_kernel(src: F32, out: F32, half: ti.i32, lanes: ti.template()):
-    """out[r, c] = sum of src[r - half .. r + half, c] (zero outside): running sums down the
-    columns, a run of ``lanes`` adjacent columns per thread (contiguous loads)."""
+    """out[r, c] = sum of src[r - half .. r + half, c] (zero outside): 2 half + 1 loads per
+    pixel from cache, a run of ``lanes`` adjacent columns per thread (vectorized)."""
     height, width = src.shape[0], src.shape[1]
-    for t in range((width + lanes - 1) // lanes):
+    for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
         c0 = t * lanes
         m = ti.min(lanes, width - c0)
         acc = ti.Vector([0.0] * lanes, dt=ti.f32)
-        for r in range(ti.min(half, height)):
+        for k in range(ti.max(r - half, 0), ti.min(r + half + 1, height)):
             for u in range(m):
-                acc[u] += src[r, c0 + u]
-        for r in range(height):
-            if r + half < height:
-                for u in range(m):
-                    acc[u] += src[r + half, c0 + u]
-            if r - half - 1 >= 0:
-                for u in range(m):
-                    acc[u] -= src[r - half - 1, c0 + u]
-            for u in range(m):
-                out[r, c0 + u] = acc[u]
+                acc[u] += src[k, c0 + u]
+        for u in range(m):
+            out[r, c0 + u] = acc[u]
 
 
 def box_sum(a: np.ndarray, size: int, lanes: int = 32) -> np.ndarray:

@@ -13,7 +13,7 @@ cuts (zero weights) and holes (mu = 0) carry over to every level without special
 red-black Gauss-Seidel smoother, red then black before the coarse correction and black then
 red after it, keeps the V-cycle symmetric as conjugate gradients needs.  Piecewise-constant
 prolongation makes the coarse operator about twice as stiff as the fine one on smooth error;
-the coarse correction is scaled by :data:`COARSE_SCALE` to compensate.
+the coarse correction may be scaled by :data:`COARSE_SCALE` (1: none, see there).
 
 Device arrays are padded by one pixel (halo of zero weights), so stencils need no border
 tests.  On CPU backends a thread takes a run of :data:`~kernels.fusion._common._LANES` pixels
@@ -41,9 +41,12 @@ from ._common import _GPU_BACKENDS, _LANES
 
 __all__ = ["COARSE_SCALE", "LsqSolver", "SolveResult", "apply_operator_reference"]
 
-COARSE_SCALE = 1.6
+COARSE_SCALE = 1.0
 """Scale of the coarse-grid correction (piecewise-constant prolongation; see module notes).
-Measured on the fusion test problems: 1.4-1.8 all take the fewest iterations."""
+Over-correction (1.4-1.8) saves a third of the iterations on a random Laplacian, but on the
+fusion problems, whose creases cut the grid into strips that 2 x 2 blocks straddle, it
+overshoots: measured on the 1.25 Mpx synthetic tablet, 1.0 / 1.3 / 1.6 / 2.0 took 7 / 12 /
+16 / 19 iterations to the same tolerance."""
 
 _DIRECT_MAX = 64
 """Coarsening goes on until a level has at most this many pixels; that level is solved
@@ -544,15 +547,16 @@ class LsqSolver:
     @property
     def buffers(self) -> dict:
         """The fine level's padded device arrays: ``wx``, ``wy``, ``mu`` (weights), ``b``
-        (right-hand side, consumed by :meth:`solve`), ``x`` (start, then solution) and, for
+        (right-hand side, consumed by :meth:`solve`), ``x`` (start, then solution), ``dinv``
+        (1 / diagonal; :meth:`rebuild` recomputes it unless told not to) and, for
         :meth:`solve` with ``energy=True``, ``t``, ``dx``, ``dy`` (allocated on first use)."""
         fine = self.levels[0]
         if self._terms is None:
             self._terms = tuple(ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2))
                                 for _ in range(3))
         t, dx, dy = self._terms
-        return {"wx": fine.wx, "wy": fine.wy, "mu": fine.mu, "b": self.b, "x": self.xs,
-                "t": t, "dx": dx, "dy": dy}
+        return {"wx": fine.wx, "wy": fine.wy, "mu": fine.mu, "dinv": fine.dinv, "b": self.b,
+                "x": self.xs, "t": t, "dx": dx, "dy": dy}
 
     def set_weights(self, wx, wy, mu) -> None:
         """Load the weights from (H, W) arrays and :meth:`rebuild`."""
@@ -573,10 +577,12 @@ class LsqSolver:
         fine.mu.from_numpy(_padded(mu, fine))
         self.rebuild()
 
-    def rebuild(self) -> None:
-        """Recompute the diagonal and the coarse operators from the fine weights."""
+    def rebuild(self, with_diagonal: bool = True) -> None:
+        """Recompute the diagonal (unless the caller wrote ``dinv``, ``with_diagonal=False``)
+        and the coarse operators from the fine weights."""
         fine = self.levels[0]
-        _diag_kernel(fine.wx, fine.wy, fine.mu, fine.dinv)
+        if with_diagonal:
+            _diag_kernel(fine.wx, fine.wy, fine.mu, fine.dinv)
         for a, b in zip(self.levels[:-1], self.levels[1:]):
             _coarse_weights_kernel(a.wx, a.wy, a.mu, b.wx, b.wy, b.mu)
             _diag_kernel(b.wx, b.wy, b.mu, b.dinv)
