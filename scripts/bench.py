@@ -516,6 +516,47 @@ def setup_fusion_sweep(sc: _Scenes) -> Case:
         extra={"method": "paper", "pitch_mm": chi})
 
 
+LSQ_NUMPY_PIXELS = 60_000
+"""Pixels (a top crop) the direct sparse solve of the lsq reference works on."""
+
+
+def setup_fusion_lsq(sc: _Scenes) -> Case:
+    from kernels import fusion
+    from scripts import bench_fusion
+    from scripts.bench_fusion import PAPER_PITCH_MM, SYNTHETIC_SL_SIGMA_MM
+
+    def build():
+        _, normals, h_sl, valid = bench_fusion.synthetic_scene(sc.height, sc.width, seed=sc.seed)
+        return normals, h_sl, valid, np.full(h_sl.shape, SYNTHETIC_SL_SIGMA_MM, np.float32)
+    normals, h_sl, valid, unc = sc.get("fusion_lsq", build)
+    chi = PAPER_PITCH_MM
+    h, w = sc.height, sc.width
+    rows = _crop_rows(h, w, LSQ_NUMPY_PIXELS)
+    crop = (slice(0, rows), slice(None))
+    last = _Last()
+
+    def check():
+        # the same crop through the Taichi path, solved tightly, against the direct solve
+        got = fusion.fuse_lsq(normals[crop], h_sl[crop], chi, sl_uncertainty=unc[crop],
+                              valid=valid[crop], tol_sl_fraction=1e-4)
+        d, mism, n = _nan_pattern_diff(got.height, last["numpy"]["height"])
+        return _agreement(d, 2e-4, mism, n, "mm")
+
+    return Case(
+        taichi=last.keep("taichi", lambda: fusion.fuse_lsq(normals, h_sl, chi, sl_uncertainty=unc,
+                                                           valid=valid)),
+        numpy_parts=[("fuse_lsq_reference (scipy spsolve, top crop; time scaled by area, "
+                      "which flatters a direct solve)", last.keep("numpy", lambda: (
+                          fusion.fuse_lsq_reference(normals[crop], h_sl[crop], chi,
+                                                    sl_uncertainty=unc[crop],
+                                                    valid=valid[crop]))), h / rows)],
+        numpy_pixels=rows * w, check=check,
+        timed=("fusion.fuse_lsq: the whole least-squares fusion (terms, weights, multigrid-CG "
+               "solves, reweighting, surface normals), default options"),
+        numpy_timed="fusion.fuse_lsq_reference on a top crop (direct sparse solves)",
+        extra={"pitch_mm": chi, "numpy_rows": rows})
+
+
 def synthetic_color_stacks(n_azimuths: int, height: int, width: int, seed: int = 3):
     """Albedo (H, W) and red, green, blue (A, H, W) float32 stacks for :func:`color_map`:
     a clay-like chromaticity varying over the frame, Lambertian shading per azimuth, 0.5 %
@@ -639,6 +680,12 @@ KERNELS = {
         "a 9-point stencil (neighbours from cache) and ~30 flops for 17 B per pixel",
         "h 4 + b 4 + h_SL 4 + flags 1 read, h_next 4 written", 17, 400, 400,
         setup_fusion_sweep),
+    "fusion_lsq": KernelSpec(
+        "Fusion, least squares (lsq)", "kernels/fusion/lsq.py", "compute",
+        "an iterative solver: each conjugate-gradient iteration passes over the map about 14 "
+        "times (multigrid V-cycle, operator, updates), plus set-up and normals",
+        "normals 12 + h_SL 4 + uncertainty 4 + valid 1 read, height 4 + normals 12 written "
+        "(once; the solver's passes are not counted)", 37, 400, 3000, setup_fusion_lsq),
     "color": KernelSpec(
         "Colour map", "kernels/color.py", "memory",
         "a sum over azimuths and one division per pixel (numpy)",
@@ -717,6 +764,8 @@ def _numpy_pixels_estimate(name: str, pixels: int) -> int:
         return min(pixels, WARD_FIT_NUMPY_PIXELS)
     if name in ("fried", "fusion_sweep"):
         return pixels
+    if name == "fusion_lsq":
+        return min(pixels, LSQ_NUMPY_PIXELS)
     return min(pixels, NUMPY_MAX_PIXELS)
 
 
@@ -858,6 +907,8 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
                 scenes.drop("ward")
             if name == "fusion_sweep":
                 scenes.drop("fusion")
+            if name == "fusion_lsq":
+                scenes.drop("fusion_lsq")
         del copy_src, copy_dst, scenes
         if copy_times:
             med = float(np.median(copy_times))

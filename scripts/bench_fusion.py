@@ -21,10 +21,17 @@
    3, 1, 0.3, 0.1, 0.03, 0.01 um RMS of that minimizer, and the sweep time this takes (sweeps x
    the median sweep time of part 1).
 
-Target (from the issue): paper sweep >= 200 Mpx*sweeps/s at 2448 x 2048 on the 2-core CPU.
+4. ``fuse_lsq`` (the default fusion, kernels/fusion/lsq.py) on the same scene with its
+   uncertainty map (10 um everywhere): wall time of the whole call (median over
+   ``--lsq-repeats`` runs after a warm-up that compiles or loads every kernel), its phases,
+   iterations per solve, and the RMS error against the truth beside the other methods'.
+
+Targets (from the issues): paper sweep >= 200 Mpx*sweeps/s, and the lsq fusion <= 5 s, at
+2448 x 2048 on the 2-core CPU.  ``--only-lsq`` runs part 4 alone.
 """
 
 import argparse
+import time
 from pathlib import Path
 
 import numpy as np
@@ -35,7 +42,9 @@ from scripts.benchmarking import (args_dict, machine_info, print_header, taichi_
                                   time_interleaved, timing_stats, write_json)
 
 TARGET_MPX_SWEEPS = 200.0
+TARGET_LSQ_SECONDS = 5.0         # the fusion issue: lsq fusion of a 5 Mpx scan <= 5 s (2 cores)
 PAPER_PITCH_MM = 0.0268          # 6.7 um / 4x (the paper's chi)
+SYNTHETIC_SL_SIGMA_MM = 0.010    # the scene's structured-light noise (its uncertainty map)
 
 
 def _box_blur(a: np.ndarray, radius: int, axis: int) -> np.ndarray:
@@ -145,6 +154,46 @@ def rms_um(a, b, mask):
     return float(np.sqrt(np.mean((a.astype(np.float64) - b)[mask] ** 2)) * 1e3)
 
 
+def lsq_benchmark(normals, h_sl, valid, chi, truth, inner, repeats) -> dict:
+    """Part 4: fuse_lsq timed (warm-up on a crop first), its phases and accuracy."""
+    unc = np.full(h_sl.shape, SYNTHETIC_SL_SIGMA_MM, np.float32)
+    crop = (slice(0, 96), slice(0, 128))
+    t = time.perf_counter()
+    fusion.fuse_lsq(normals[crop], h_sl[crop], chi, sl_uncertainty=unc[crop], valid=valid[crop])
+    first_s = time.perf_counter() - t
+    print(f"fuse_lsq, {repeats} runs ...", flush=True)
+    runs = []
+    for _ in range(repeats):
+        runtime.sync()
+        t = time.perf_counter()
+        res = fusion.fuse_lsq(normals, h_sl, chi, sl_uncertainty=unc, valid=valid)
+        runtime.sync()
+        runs.append((time.perf_counter() - t, res))
+    runs.sort(key=lambda x: x[0])
+    med_s, res = runs[len(runs) // 2]
+    err = (res.height.astype(np.float64) - truth)[inner & np.isfinite(res.height)]
+    return {"warm_up_s": first_s, "median_s": med_s, "min_s": runs[0][0], "max_s": runs[-1][0],
+            "runs": repeats, "phases_s": res.timings,
+            "iterations": [s["iterations"] for s in res.solves],
+            "solve_seconds": [s["seconds"] for s in res.solves],
+            "rms_vs_truth_um": float(np.sqrt(np.mean(err ** 2)) * 1e3),
+            "normal_sigma_deg": res.normal_sigma_deg, "crossover_px": res.crossover_px,
+            "counts": res.counts}
+
+
+def print_lsq(info, h, w, lsq, sl_rms):
+    print()
+    print(f"arch={info.arch} backend={info.backend} map {h} x {w} ({h * w / 1e6:.2f} Mpx)")
+    print(f"fuse_lsq: median {lsq['median_s']:.2f} s (min {lsq['min_s']:.2f}, max "
+          f"{lsq['max_s']:.2f}, {lsq['runs']} runs; warm-up {lsq['warm_up_s']:.2f} s), "
+          f"iterations per solve {lsq['iterations']}")
+    print("  phases: " + ", ".join(f"{k} {v:.2f} s" for k, v in lsq["phases_s"].items()))
+    print(f"  RMS vs truth {lsq['rms_vs_truth_um']:.2f} um (structured light alone "
+          f"{sl_rms:.2f} um); crossover {lsq['crossover_px']:.0f} px")
+    verdict = "met" if lsq["median_s"] <= TARGET_LSQ_SECONDS else "MISSED"
+    print(f"target fuse_lsq <= {TARGET_LSQ_SECONDS:.0f} s: {lsq['median_s']:.2f} s ({verdict})")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
@@ -159,6 +208,8 @@ def main(argv=None):
                     help="SOR sweeps for the converged minimizer (0 skips the comparison)")
     ap.add_argument("--reach-max-sweeps", type=int, default=1500,
                     help="cap on the sweeps of the distance-to-minimizer table")
+    ap.add_argument("--lsq-repeats", type=int, default=3, help="timed runs of fuse_lsq")
+    ap.add_argument("--only-lsq", action="store_true", help="part 4 (fuse_lsq) only")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", type=Path, help="write results and machine info here")
     args = ap.parse_args(argv)
@@ -168,6 +219,20 @@ def main(argv=None):
     pixels = h * w
     print(f"building a {h} x {w} scene at chi = {chi} mm ...", flush=True)
     truth, normals, h_sl, valid = synthetic_scene(h, w, chi, args.seed)
+
+    inner = np.zeros((h, w), bool)
+    inner[16:-16, 16:-16] = True
+    finite = np.isfinite(h_sl) & inner
+    sl_rms = float(np.sqrt(np.mean((h_sl[finite].astype(np.float64) - truth[finite]) ** 2)) * 1e3)
+    lsq = lsq_benchmark(normals, h_sl, valid, chi, truth, inner, args.lsq_repeats)
+    print_lsq(info, h, w, lsq, sl_rms)
+    if args.only_lsq:
+        if args.json:
+            write_json(args.json, {"benchmark": "fusion", "shape": {"height": h, "width": w,
+                                                                    "pitch_mm": chi},
+                                   "machine": machine_info(info), "lsq": lsq,
+                                   "structured_light_rms_um": sl_rms, "args": args_dict(args)})
+        return
 
     # 1. Sweep throughput on the scene's own buffers.
     h_sl_f = fusion.median_filter_sl(h_sl, 5)
@@ -198,8 +263,6 @@ def main(argv=None):
     for method in fusion.METHODS:
         fusion.fuse_height(normals[crop], h_sl[crop], chi, valid[crop], method=method,
                            omega=args.omega, max_sweeps=12)
-    inner = np.zeros((h, w), bool)
-    inner[16:-16, 16:-16] = True
     minimizer = None
     if args.reference_sweeps > 0:
         print(f"converged minimizer: {args.reference_sweeps} SOR sweeps ...", flush=True)
@@ -242,9 +305,6 @@ def main(argv=None):
             for row in rows:
                 row["sweep_seconds"] = (row["sweeps"] * med[method]
                                         if row["sweeps"] is not None else None)
-    finite = np.isfinite(h_sl) & inner
-    sl_rms = float(np.sqrt(np.mean((h_sl[finite].astype(np.float64) - truth[finite]) ** 2)) * 1e3)
-
     print()
     print(f"arch={info.arch} backend={info.backend} map {h} x {w} ({pixels / 1e6:.2f} Mpx), "
           f"chi = {chi} mm, omega = {args.omega}")
@@ -303,10 +363,12 @@ def main(argv=None):
             "fusion": runs,
             "speedup_sor_vs_paper": speedups,
             "sweeps_to_reach_minimizer": reach,
+            "lsq": lsq,
             "structured_light_rms_um": sl_rms,
             "minimizer_rms_vs_truth_um": (rms_um(minimizer.height, truth, inner)
                                           if minimizer is not None else None),
-            "target": {"paper_mpx_sweeps_per_s": TARGET_MPX_SWEEPS, "measured": measured},
+            "target": {"paper_mpx_sweeps_per_s": TARGET_MPX_SWEEPS, "measured": measured,
+                       "lsq_seconds": TARGET_LSQ_SECONDS, "lsq_measured": lsq["median_s"]},
             "args": args_dict(args),
         }
         write_json(args.json, result)

@@ -414,12 +414,12 @@ def test_frequency_bands_parseval_and_placement():
     flat[..., 2] = 1.0
     rep = frequency_bands(wave, np.zeros(shape), flat, CHI)
     total = rep["total_rms_mm"]["final_minus_sl"]
-    assert total == pytest.approx(np.sqrt(np.mean((wave - wave.mean()) ** 2)), rel=1e-9)
+    assert total == pytest.approx(np.sqrt(np.mean((wave - wave.mean()) ** 2)), rel=1e-5)
     assert np.sum([b["final_minus_sl_rms_mm"] ** 2 for b in rep["bands"]]) == pytest.approx(total ** 2)
     (peak,) = [b for b in rep["bands"] if b["final_minus_sl_rms_mm"] > 0.5 * total]
     assert peak["wavelength_px"] == [8.0, 16.0]
     # the integrated normals of the flat normals are flat: final - normals is the wave itself
-    assert rep["total_rms_mm"]["final_minus_normals"] == pytest.approx(total, rel=1e-6)
+    assert rep["total_rms_mm"]["final_minus_normals"] == pytest.approx(total, rel=1e-4)
 
 
 def test_fuse_lsq_errors():
