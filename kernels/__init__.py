@@ -6,8 +6,8 @@ No I/O, logging or hardware here.  Taichi is initialized only by
 Modules: ``runtime`` (Taichi init), ``lambertian`` (photometric stereo, Eq. 1–3),
 ``brdf`` (Ward model in numpy, Eq. 4), ``ward`` (Ward fit and normal search, Eq. 4–5),
 ``phase_shift`` (four-frame step and fringe mean), ``structured_light`` (Carré, unwrapping,
-phase to height, selection, Eq. 6–8), ``fusion`` (Eq. 9–15), ``color`` (Eq. 16–17),
-``render`` (cast shadows), ``relight`` (relit views).
+phase to height, selection, Eq. 6–8), ``fusion`` (least-squares fusion, and the paper's
+Eq. 9–15), ``color`` (Eq. 16–17), ``render`` (cast shadows), ``relight`` (relit views).
 """
 
 import os as _os
