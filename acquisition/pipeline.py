@@ -113,10 +113,10 @@ class FusionConfig:
     corrected toward the structured light's (their low-frequency bias, after Nehab et al.
     2005).  Off by default: on the simulated ball bearing it imports the structured light's
     own mid-scale errors at the apex (README, Fusion)."""
-    lsq_robust_iterations: int = 1
-    """lsq: reweighting steps (outlier normals down-weighted, structured-light noise beyond
-    its uncertainty detected)."""
-    lsq_robust_c: float = 3.0
+    lsq_robust_iterations: int = 2
+    """lsq: reweighting steps (outlier normals down-weighted), then the check for
+    structured-light noise beyond its uncertainty."""
+    lsq_robust_c: float = 2.0
     """lsq: Cauchy scale of the normals' misfit, in units of their noise."""
     lsq_sl_noise_ratio: float = 4.0
     """lsq: position weights are scaled down by the structured light's band residual over

@@ -26,11 +26,12 @@ Ramamoorthi 2005), solved by multigrid-preconditioned conjugate gradients (:mod:
 * Optional Nehab-style bias correction: the normals' targets are corrected by the box-smoothed
   (``bias_window_px``) difference between the structured light's and the normals' edge
   differences, so that the normals carry no low-frequency bias into the fusion.
-* One reweighting step (``robust_iterations``): a pixel whose normal disagrees with the fused
+* Reweighting steps (``robust_iterations``, 2): a pixel whose normal disagrees with the fused
   surface by far more than its noise (outliers of the photometric fit) is down-weighted
-  (Cauchy weight); and if the structured light's residual in a band of 3-9 pixels is
-  ``sl_noise_ratio`` times larger than its uncertainty predicts (noise the uncertainty map
-  does not see), the position weights are scaled down by that ratio.
+  (Cauchy weight, scale ``robust_c`` sigma_n) and the map solved again; then, if the
+  structured light's residual in a band of 3-9 pixels is ``sl_noise_ratio`` times larger than
+  its uncertainty predicts (noise the uncertainty map does not see), the position weights are
+  scaled down by that ratio and the map solved once more.
 * Pixels without structured light that no chain of normal links ties to a measured one are
   left unmeasured (NaN).
 """
@@ -57,7 +58,7 @@ __all__ = ["LSQ_DEFAULTS", "LsqResult", "fuse_lsq", "estimate_sl_sigma"]
 LSQ_DEFAULTS = dict(
     max_slope_deg=87.0, crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3,
     uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=0,
-    robust_iterations=1, robust_c=3.0, sl_noise_ratio=4.0, fill_weight=1e-6,
+    robust_iterations=2, robust_c=2.0, sl_noise_ratio=4.0, fill_weight=1e-6,
     tol_sl_fraction=0.1, max_iterations=100, levels=None)
 """Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
 targets, see README (Fusion)."""
@@ -184,7 +185,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
         ``step_normal_sigma_deg`` (0.3): the step test (see module notes).
         ``uncertainty_floor`` (0.25): u is at least this x its median.  ``sl_weight`` (1):
         scale of mu.  ``normal_sigma_deg`` (None: from the curl).  ``bias_window_px`` (0 = off): the
-        bias correction's box (odd).  ``robust_iterations`` (1), ``robust_c`` (3):
+        bias correction's box (odd).  ``robust_iterations`` (2), ``robust_c`` (2):
         reweighting.  ``sl_noise_ratio`` (4): the structured-light noise check.
         ``fill_weight`` (1e-6): the holes' pull toward the fill, relative to the median mu.
         ``tol_sl_fraction`` (0.1), ``max_iterations`` (100): each solve stops when an
