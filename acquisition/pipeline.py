@@ -524,13 +524,17 @@ def _fuse_lsq(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty, n_u
     weight = None
     if fc.lsq_shadow_weight and n_used is not None and n_used.max() > 0:
         weight = np.clip(n_used.astype(np.float32) / float(n_used.max()), 0.0, 1.0)
-    f = fuse_lsq(normals, h_sl, pitch, sl_uncertainty=sl_uncertainty, valid=valid,
-                 normal_weight=weight, max_slope_deg=fc.lsq_max_slope_deg,
-                 crease_deg=fc.lsq_crease_deg, step_sigmas=fc.lsq_step_sigmas,
-                 sl_weight=fc.lsq_sl_weight, bias_window_px=fc.lsq_bias_window_px,
-                 robust_iterations=fc.lsq_robust_iterations, robust_c=fc.lsq_robust_c,
-                 sl_noise_ratio=fc.lsq_sl_noise_ratio, tol_sl_fraction=fc.lsq_tol_sl_fraction,
-                 max_iterations=fc.lsq_max_iterations)
+    try:
+        f = fuse_lsq(normals, h_sl, pitch, sl_uncertainty=sl_uncertainty, valid=valid,
+                     normal_weight=weight, max_slope_deg=fc.lsq_max_slope_deg,
+                     crease_deg=fc.lsq_crease_deg, step_sigmas=fc.lsq_step_sigmas,
+                     sl_weight=fc.lsq_sl_weight, bias_window_px=fc.lsq_bias_window_px,
+                     robust_iterations=fc.lsq_robust_iterations, robust_c=fc.lsq_robust_c,
+                     sl_noise_ratio=fc.lsq_sl_noise_ratio,
+                     tol_sl_fraction=fc.lsq_tol_sl_fraction,
+                     max_iterations=fc.lsq_max_iterations)
+    except ValueError as exc:       # an option out of range (the fields are lsq_<option>)
+        raise ReliefscanError(f"fusion (lsq): {exc}") from None
     history, k = [], 0
     for s, solve in enumerate(f.solves):
         for it, (res, upd) in enumerate(zip(solve["residuals"][1:], solve["rms_update_mm"])):
