@@ -8,7 +8,7 @@ Modules: ``runtime`` (Taichi init), ``frames`` (light directions in the one worl
 ``ward`` (subpackage: Ward fit and normal search, Eq. 4–5), ``structured_light``
 (subpackage: phase estimators — N-step least squares, the 4-step formula, Carré —
 phase-error compensation, unwrapping, phase to height, selection, Eq. 6–8; ``phase_shift`` is
-the old name of its four-frame helpers), ``fusion`` (Eq. 9–15), ``color`` (Eq. 16–17),
+the old name of its four-frame helpers), ``fusion`` (subpackage: least-squares fusion, multigrid CG, and the paper's Eq. 9–15), ``color`` (Eq. 16–17),
 ``render`` (cast shadows), ``relight`` (relit views), ``deconvolution`` (the camera PSF and its regularised
 inverses).  Private helpers shared by the kernel
 modules: ``_checks`` (argument checks), ``_tifuncs`` (tiny ``ti.func``s: the finite-value bit
@@ -17,7 +17,8 @@ test, ...), ``_drop_rule`` (the photometric drop rule in numpy).
 Frames, units and array layouts: ``kernels/CONVENTIONS.md``.  Kernels that benchmarks and
 tests drive step by step have a public prepare/launch object (``LambertianSolve``,
 ``ward.WardSearch``, ``ward.WardFitProblem``, ``structured_light.PhaseKernel``,
-``CarreKernel``, ``UnwrapKernel``, ``SelectKernel``, ``CompensationKernel``): inputs checked and
+``CarreKernel``, ``UnwrapKernel``, ``SelectKernel``, ``CompensationKernel``, ``fusion.LsqSolver``, ``SweepSolver``,
+``FriedStart``, ``MedianFilter``): inputs checked and
 laid out once, then launched; each kernel has its numpy reference beside it.
 """
 

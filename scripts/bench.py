@@ -464,7 +464,7 @@ def setup_fried(sc: _Scenes) -> Case:
     from scripts.bench_fusion import PAPER_PITCH_MM
 
     normals, h_sl_f, valid = _fusion_scene(sc)
-    prep = fusion._fried_prepare(normals, h_sl_f, PAPER_PITCH_MM, 4, valid)
+    start = fusion.FriedStart(normals, h_sl_f, PAPER_PITCH_MM, 4, valid=valid)
     last = _Last()
 
     def check():
@@ -474,13 +474,13 @@ def setup_fried(sc: _Scenes) -> Case:
     # Block-wise with a propagation of block means across holes: a crop would change the
     # result, so the numpy version always runs on the whole frame.
     return Case(
-        taichi=last.keep("taichi", lambda: fusion._fried_start(prep)),
-        numpy_parts=[("_fried_start_reference", last.keep(
-            "numpy", lambda: fusion._fried_start_reference(prep)), 1.0)],
+        taichi=last.keep("taichi", start.solve),
+        numpy_parts=[("FriedStart.solve_reference", last.keep(
+            "numpy", start.solve_reference), 1.0)],
         numpy_pixels=sc.height * sc.width, check=check,
-        timed=("fusion._fried_start: the block-solve kernel and the host's block-mean pass, "
+        timed=("fusion.FriedStart.solve: the block-solve kernel and the host's block-mean pass, "
                "on prepared slopes (fried_block_start minus its checks)"),
-        numpy_timed="fusion._fried_start_reference on the same prepared inputs",
+        numpy_timed="fusion.FriedStart.solve_reference on the same prepared inputs",
         extra={"block": 4, "pitch_mm": PAPER_PITCH_MM})
 
 
@@ -491,12 +491,12 @@ def setup_fusion_sweep(sc: _Scenes) -> Case:
     normals, h_sl_f, valid = _fusion_scene(sc)
     chi = PAPER_PITCH_MM
     h0 = fusion.fried_block_start(normals, h_sl_f, chi, valid=valid)
-    problem = fusion._problem(normals, h_sl_f, chi, valid)
-    solver = fusion._Solver(h0, problem)
+    problem = fusion.sweep_problem(normals, h_sl_f, chi, valid)
+    solver = fusion.SweepSolver(h0, problem)
     last = _Last()
 
     def check():
-        once = fusion._Solver(h0, problem)
+        once = fusion.SweepSolver(h0, problem)
         once.sweep("paper")
         d, mism, n = _nan_pattern_diff(once.height(), last["numpy"].height)
         return _agreement(d, 1e-4, mism, n, "mm")
@@ -507,10 +507,51 @@ def setup_fusion_sweep(sc: _Scenes) -> Case:
             fusion.fusion_sweep_reference(h0, normals, h_sl_f, chi, valid,
                                           method="paper"))), 1.0)],
         numpy_pixels=sc.height * sc.width, check=check,
-        timed="fusion._Solver.sweep('paper'): one Jacobi sweep on device buffers",
+        timed="fusion.SweepSolver.sweep('paper'): one Jacobi sweep on device buffers",
         numpy_timed=("fusion_sweep_reference(method='paper'), its per-call set-up (slopes "
                      "from the normals) included"),
         extra={"method": "paper", "pitch_mm": chi})
+
+
+LSQ_NUMPY_PIXELS = 60_000
+"""Pixels (a top crop) the direct sparse solve of the lsq reference works on."""
+
+
+def setup_fusion_lsq(sc: _Scenes) -> Case:
+    from kernels import fusion
+    from scripts import bench_fusion
+    from scripts.bench_fusion import PAPER_PITCH_MM, SYNTHETIC_SL_SIGMA_MM
+
+    def build():
+        _, normals, h_sl, valid = bench_fusion.synthetic_scene(sc.height, sc.width, seed=sc.seed)
+        return normals, h_sl, valid, np.full(h_sl.shape, SYNTHETIC_SL_SIGMA_MM, np.float32)
+    normals, h_sl, valid, unc = sc.get("fusion_lsq", build)
+    chi = PAPER_PITCH_MM
+    h, w = sc.height, sc.width
+    rows = _crop_rows(h, w, LSQ_NUMPY_PIXELS)
+    crop = (slice(0, rows), slice(None))
+    last = _Last()
+
+    def check():
+        # the same crop through the Taichi path, solved tightly, against the direct solve
+        got = fusion.fuse_lsq(normals[crop], h_sl[crop], chi, sl_uncertainty=unc[crop],
+                              valid=valid[crop], tol_sl_fraction=1e-4)
+        d, mism, n = _nan_pattern_diff(got.height, last["numpy"]["height"])
+        return _agreement(d, 2e-4, mism, n, "mm")
+
+    return Case(
+        taichi=last.keep("taichi", lambda: fusion.fuse_lsq(normals, h_sl, chi, sl_uncertainty=unc,
+                                                           valid=valid)),
+        numpy_parts=[("fuse_lsq_reference (scipy spsolve, top crop; time scaled by area, "
+                      "which flatters a direct solve)", last.keep("numpy", lambda: (
+                          fusion.fuse_lsq_reference(normals[crop], h_sl[crop], chi,
+                                                    sl_uncertainty=unc[crop],
+                                                    valid=valid[crop]))), h / rows)],
+        numpy_pixels=rows * w, check=check,
+        timed=("fusion.fuse_lsq: the whole least-squares fusion (terms, weights, multigrid-CG "
+               "solves, reweighting, surface normals), default options"),
+        numpy_timed="fusion.fuse_lsq_reference on a top crop (direct sparse solves)",
+        extra={"pitch_mm": chi, "numpy_rows": rows})
 
 
 def synthetic_color_stacks(n_azimuths: int, height: int, width: int, seed: int = 3):
@@ -635,16 +676,22 @@ KERNELS = {
         f"A*4 heights + A*4 weights read (A = {A}) + height 4, n_agree 4, n_valid 4, "
         "uncertainty 4 written", 8 * A + 16, 350, 1000, setup_select),
     "fried": KernelSpec(
-        "Fried block start", "kernels/fusion.py", "memory",
+        "Fried block start", "kernels/fusion/fried.py", "memory",
         "a fixed 16 x 42 matrix-vector product per 4 x 4 block (~40 multiply-adds per pixel) "
         "for 17 B per pixel",
         "slopes 8 + usable 1 + h_SL 4 read, h0 4 written (the kernel's block-shape map written "
         "and read back by the host pass is not counted)", 17, 400, 400, setup_fried),
     "fusion_sweep": KernelSpec(
-        "Fusion sweep (paper)", "kernels/fusion.py", "memory",
+        "Fusion sweep (paper)", "kernels/fusion/paper.py", "memory",
         "a 9-point stencil (neighbours from cache) and ~30 flops for 17 B per pixel",
         "h 4 + b 4 + h_SL 4 + flags 1 read, h_next 4 written", 17, 400, 400,
         setup_fusion_sweep),
+    "fusion_lsq": KernelSpec(
+        "Fusion, least squares (lsq)", "kernels/fusion/lsq.py", "compute",
+        "an iterative solver: each conjugate-gradient iteration passes over the map about 14 "
+        "times (multigrid V-cycle, operator, updates), plus set-up and normals",
+        "normals 12 + h_SL 4 + uncertainty 4 + valid 1 read, height 4 + normals 12 written "
+        "(once; the solver's passes are not counted)", 37, 400, 3000, setup_fusion_lsq),
     "color": KernelSpec(
         "Colour map", "kernels/color.py", "memory",
         "a sum over azimuths and one division per pixel (numpy)",
@@ -723,6 +770,8 @@ def _numpy_pixels_estimate(name: str, pixels: int) -> int:
         return min(pixels, WARD_FIT_NUMPY_PIXELS)
     if name in ("fried", "fusion_sweep"):
         return pixels
+    if name == "fusion_lsq":
+        return min(pixels, LSQ_NUMPY_PIXELS)
     return min(pixels, NUMPY_MAX_PIXELS)
 
 
@@ -866,6 +915,8 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
                 scenes.drop("fusion")
             if name == "lsq":
                 scenes.drop("frames")
+            if name == "fusion_lsq":
+                scenes.drop("fusion_lsq")
         del copy_src, copy_dst, scenes
         if copy_times:
             med = float(np.median(copy_times))
