@@ -34,11 +34,34 @@ def _load(out: Path):
     return height, pitch, color, result
 
 
+def output_normals(out: Path, height: np.ndarray, pitch: float) -> np.ndarray:
+    """The final surface's normals: ``normals.png`` of a fused output (the fusion's one-sided
+    differences at creases and silhouettes), and the height's own normals where it has none
+    (or when there is no normals.png) -- the normals ``reliefscan view`` shades with."""
+    from kernels.relight import normals_from_height
+
+    from .outputs import NORMALS_FILE, decode_normals
+    n = normals_from_height(height, pitch).astype(np.float32)
+    path = out / NORMALS_FILE
+    if path.is_file():
+        img = read_image(path)
+        try:
+            decoded, valid = decode_normals(img)
+        except ValueError as e:
+            raise ReliefscanError(f"{path}: {e}") from None
+        if decoded.shape[:2] != height.shape:
+            raise ReliefscanError(f"{path}: {decoded.shape[1]}x{decoded.shape[0]} pixels, but "
+                                  f"{HEIGHT_FILE} has {height.shape[1]}x{height.shape[0]}")
+        n[valid] = decoded[valid]
+    return n
+
+
 def _inputs(out: Path) -> list:
     """The files of OUT that render and export read (a new file beside them is fine)."""
     from .safety import Input
     return [Input(out / n, "reconstruction file") for n in
-            (HEIGHT_FILE, RESULT_FILE, COLOR_FILE, ALBEDO_FILE) if (out / n).exists()]
+            (HEIGHT_FILE, RESULT_FILE, COLOR_FILE, ALBEDO_FILE, "normals.png")
+            if (out / n).exists()]
 
 
 def render_output(out: str | Path, *, azimuth_deg: float = 0.0, elevation_deg: float = 45.0,
@@ -53,9 +76,8 @@ def render_output(out: str | Path, *, azimuth_deg: float = 0.0, elevation_deg: f
     path = Path(output) if output else Path(out) / f"render_az{azimuth_deg:g}_el{elevation_deg:g}.png"
     check_file_output(path, _inputs(Path(out)), what="rendering file")  # before any work
     height, pitch, color, _ = _load(Path(out))
-    # shading from the surface itself (normals.png of a fused output is the surface's too)
     img = render_relit(height, pitch, color, azimuth_deg, elevation_deg, shadows=shadows,
-                       ambient=ambient)
+                       ambient=ambient, normals=output_normals(Path(out), height, pitch))
     write_png(path, to_png16(img) if png16 else to_png8(img))
     return path
 

@@ -180,6 +180,12 @@ def _maps(out):
     return height, pitch, color, result
 
 
+def _normals(out, height, pitch):
+    """The normals reliefscan render and the page shade with (normals.png, else the height's)."""
+    from acquisition.render import output_normals
+    return output_normals(out, height, pitch)
+
+
 # --- the page against reliefscan render ----------------------------------------------------
 
 @needs_browser
@@ -216,27 +222,28 @@ def test_modes_match_their_references(viewer_page, tablet_out):
     fitted Ward lobe, each against numpy from the kernels."""
     from kernels.brdf import ward_specular
     from kernels.frames import light_direction
-    from kernels.relight import DEFAULT_AMBIENT as A, RAKING_ELEVATION_DEG, normals_from_height, \
+    from kernels.relight import DEFAULT_AMBIENT as A, RAKING_ELEVATION_DEG, \
         render_relit, to_png8
     from kernels.render import cast_shadows
     page, log = viewer_page
     height, pitch, color, result = _maps(tablet_out)
+    nrm = _normals(tablet_out, height, pitch)
     shape = height.shape
     theta, phi = 60.0, 300.0
     _set_light(page, theta, phi)
     el = 90.0 - theta
-    base = render_relit(height, pitch, color, phi, el)
+    base = render_relit(height, pitch, color, phi, el, normals=nrm)
 
     page.select_option("#mode", "shading")
     _wait_ready(page)
-    ref = to_png8(render_relit(height, pitch, 1.0, phi, el))
+    ref = to_png8(render_relit(height, pitch, 1.0, phi, el, normals=nrm))
     assert _diff(_image_shot(page, shape), ref)[0] <= EXACT_MEAN_TOL
 
     page.fill("#raking-elevation", "30")
     page.press("#raking-elevation", "Enter")
     page.select_option("#mode", "allsides")
     _wait_ready(page)
-    sides = [render_relit(height, pitch, color, phi + 45 * k, 30.0) for k in range(8)]
+    sides = [render_relit(height, pitch, color, phi + 45 * k, 30.0, normals=nrm) for k in range(8)]
     mean, off = _diff(_image_shot(page, shape), to_png8(np.mean(sides, axis=0)))
     assert mean <= EXACT_MEAN_TOL and off <= 8 * SHADOW_TIE_FRACTION, (mean, off)
     page.select_option("#mode", "color")
@@ -259,7 +266,7 @@ def test_modes_match_their_references(viewer_page, tablet_out):
     page.select_option("#mode", "ward")
     _wait_ready(page)
     L = light_direction(theta, phi)
-    n = normals_from_height(height, pitch).astype(np.float64)
+    n = nrm.astype(np.float64)
     ndl = np.clip(n @ L, 0.0, None)
     vis = cast_shadows(height, pitch, L)
     spec = ward_specular(n, L, ward["rho_s"], ward["beta"])
@@ -417,7 +424,8 @@ def test_tiled_levels_and_coarse_shadows(browser, tablet_out, tmp_path):
     _wait_ready(page)
     from kernels.relight import render_relit, to_png8
     height, pitch, color, _ = _maps(out)
-    ref = to_png8(render_relit(height, pitch, color, phi, 90 - theta, shadows=False))
+    ref = to_png8(render_relit(height, pitch, color, phi, 90 - theta, shadows=False,
+                               normals=_normals(out, height, pitch)))
     assert _diff(_image_shot(page, (400, 560)), ref)[0] <= EXACT_MEAN_TOL
     assert log.console_errors() == [] and log.errors == []
     page.close()

@@ -184,8 +184,8 @@ def load_maps(out: str | os.PathLike) -> ViewerMaps:
     else:
         raise ReliefscanError(f"{out}: neither {COLOR_FILE} nor {ALBEDO_FILE}")
     if height is not None:
-        # reliefscan render shades every finite height pixel with the height's own normals;
-        # normals.png of a fused output holds the same normals (16-bit) where the mask is set
+        # as reliefscan render: normals.png (the final surface's) where set, elsewhere on a
+        # finite height the height's own normals
         valid = np.isfinite(height)
         fill = valid & ~nvalid
         if fill.any():
