@@ -1,8 +1,9 @@
 """Argument-checking helpers shared by the kernel modules (plain numpy, no Taichi).
 
 The photometric kernels (Lambertian and Ward) take the same image stack, light matrix, pixel
-mask and drop rule (shadow fraction, saturation); their checks live here once, so that both
-raise the same errors for the same mistakes.
+mask and drop rule (shadow fraction, saturation); the structured-light kernels the same
+saturation level and integer options.  Their checks live here once, so that all raise the same
+errors for the same mistakes.  Private to :mod:`kernels`.
 """
 
 import numpy as np
@@ -54,18 +55,32 @@ def _check_pixel_mask(mask, height: int, width: int, name: str) -> np.ndarray:
     return np.ascontiguousarray(mask, dtype=bool)
 
 
+def _check_saturation(saturation) -> "float | None":
+    """A saturation level as a float exactly representable in float32, or None (no test);
+    ValueError unless finite."""
+    if saturation is None:
+        return None
+    value = float(saturation)
+    if not np.isfinite(value):
+        raise ValueError(f"saturation must be finite or None, got {value}")
+    return float(np.float32(value))
+
+
 def _check_drop_rule(shadow_fraction, saturation):
     """The photometric drop rule's options: (shadow_fraction, saturation) as floats exactly
     representable in float32 (saturation may be None), else ValueError."""
     shadow_fraction = float(shadow_fraction)
     if not 0.0 <= shadow_fraction <= 1.0:
         raise ValueError(f"shadow_fraction must be in [0, 1], got {shadow_fraction}")
-    if saturation is not None:
-        saturation = float(saturation)
-        if not np.isfinite(saturation):
-            raise ValueError(f"saturation must be finite or None, got {saturation}")
-        saturation = float(np.float32(saturation))
-    return float(np.float32(shadow_fraction)), saturation
+    return float(np.float32(shadow_fraction)), _check_saturation(saturation)
+
+
+def _check_integer(value, name: str, minimum: int) -> int:
+    """``value`` as an int, ValueError naming ``name`` unless it is an integer (not a bool)
+    >= ``minimum``."""
+    if isinstance(value, bool) or int(value) != value or int(value) < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 def _check_output(out, result_type, shape, layout) -> None:

@@ -1,5 +1,9 @@
-"""Helpers shared by the structured-light kernels: NaN-safe bit tests, a vectorizable atan2,
-phase wrapping, the driver choice and the kernels' constants.  Private to the package."""
+"""Helpers shared by the structured-light kernels: a NaN store on the bits, a vectorizable
+atan2, phase wrapping, the driver choice and the kernels' constants.  Private to the package.
+
+The finite-value bit test is :func:`kernels._tifuncs.is_finite` and the saturation check
+:func:`kernels._checks._check_saturation`, the ones every kernel module shares.
+"""
 
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
 import math
@@ -12,8 +16,6 @@ from kernels import runtime
 TWO_PI = 2.0 * math.pi
 PI32 = float(np.float32(math.pi))
 QNAN_BITS = 0x7FC00000
-EXP_MASK = 0x7F800000
-GPU_BACKENDS = ("cuda", "vulkan", "metal", "opengl", "gles", "amdgpu", "dx11", "dx12")
 
 RUN = 64
 """Pixels of one row per thread of the reductions (a straight run that LLVM vectorizes)."""
@@ -27,14 +29,8 @@ def per_pixel_driver(per_pixel: bool | None) -> bool:
     (``per_pixel`` forces one).  Initializes Taichi."""
     info = runtime.ensure_initialized()
     if per_pixel is None:
-        return info.backend in GPU_BACKENDS
+        return info.on_gpu
     return bool(per_pixel)
-
-
-@ti.func
-def is_finite(v):
-    # Bit test, not ``v != v``: Taichi compiles with fast math, which folds NaN tests away.
-    return (ti.bit_cast(v, ti.i32) & EXP_MASK) != EXP_MASK
 
 
 @ti.func
@@ -74,13 +70,3 @@ def wrap_np(x: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float32)
     two_pi = np.float32(TWO_PI)
     return (x - two_pi * np.ceil((x - np.float32(math.pi)) / two_pi)).astype(np.float32)
-
-
-def check_saturation(saturation) -> float | None:
-    """``saturation`` as a float32-exact float, or None; ValueError unless finite."""
-    if saturation is None:
-        return None
-    value = float(saturation)
-    if not np.isfinite(value):
-        raise ValueError(f"saturation must be finite or None, got {saturation}")
-    return float(np.float32(value))

@@ -14,10 +14,10 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
-from kernels._checks import _as_real_array, _shape_str
+from kernels._checks import _as_real_array, _check_saturation, _shape_str
+from kernels._tifuncs import is_finite
 
-from ._common import (LANES, PI32, RUN, atan2, check_saturation, is_finite, nan_where,
-                      per_pixel_driver)
+from ._common import LANES, PI32, RUN, atan2, nan_where, per_pixel_driver
 
 CARRE_FRAMES = 4
 """Carré's formula takes exactly four frames."""
@@ -320,7 +320,7 @@ class CarreKernel:
     def __init__(self, frames, *, step_rad=None, saturation=None, per_pixel=None):
         self.frames = _check_frames(frames)
         self.step_rad = None if step_rad is None else check_carre_step(step_rad)
-        self.saturation = check_saturation(saturation)
+        self.saturation = _check_saturation(saturation)
         self.per_pixel = per_pixel
         _, h, w = self.frames.shape
         self.out = empty_result(h, w, math.pi / 2 if self.step_rad is None else self.step_rad,
@@ -462,7 +462,7 @@ def carre_phase_reference(frames, *, step_rad=None, saturation=None) -> PhaseRes
     """
     f = _check_frames(frames)
     step = None if step_rad is None else check_carre_step(step_rad)
-    sat_level = check_saturation(saturation)
+    sat_level = _check_saturation(saturation)
     finite = np.isfinite(f).all(axis=0)
     saturated = ~finite
     if sat_level is not None:

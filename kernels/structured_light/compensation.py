@@ -33,8 +33,10 @@ import math
 import numpy as np
 import taichi as ti
 
-from ._common import LANES, TWO_PI, is_finite, nan_where, per_pixel_driver, wrap, wrap_np
-from kernels._checks import _shape_str
+from kernels._checks import _check_integer, _shape_str
+from kernels._tifuncs import is_finite
+
+from ._common import LANES, TWO_PI, nan_where, per_pixel_driver, wrap, wrap_np
 
 from .ripple import HarmonicCurve, _check_phase_map
 
@@ -168,9 +170,7 @@ class CompensationKernel:
         self.lut = None if curve is None else np.ascontiguousarray(curve.lut(), np.float32)
         self.mean_lut = (None if mean_curve is None
                          else np.ascontiguousarray(mean_curve.lut(), np.float32))
-        if isinstance(iterations, bool) or int(iterations) != iterations or iterations < 1:
-            raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
-        self.iterations = int(iterations)
+        self.iterations = _check_integer(iterations, "iterations", 1)
 
     def phase(self, phase, out=None) -> np.ndarray:
         """The compensated (H, W) float32 phase Phi with Phi + e(Phi) = ``phase`` (wrapped);

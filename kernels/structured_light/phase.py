@@ -28,10 +28,10 @@ import math
 import numpy as np
 import taichi as ti
 
-from kernels._checks import _as_real_array, _shape_str
+from kernels._checks import _as_real_array, _check_saturation, _shape_str
+from kernels._tifuncs import is_finite
 
-from ._common import (LANES, PI32, TWO_PI, atan2, check_saturation, is_finite,
-                      nan_where, per_pixel_driver)
+from ._common import LANES, PI32, TWO_PI, atan2, nan_where, per_pixel_driver
 from .carre import (PHASE_OUTPUTS, CarreKernel, PhaseResult,
                     carre_phase_reference, empty_result)
 
@@ -312,7 +312,7 @@ class LsqKernel:
         self.weights = np.ascontiguousarray(w, dtype=np.float32)
         self.mean_variance_factor = mean_variance_factor(w)
         self.four_step = bool(four_step)
-        self.saturation = check_saturation(saturation)
+        self.saturation = _check_saturation(saturation)
         self.per_pixel = per_pixel
         step = (TWO_PI / n if step_rad is None else float(step_rad)) if steps_rad is None else \
             float(np.polyfit(np.arange(n), np.asarray(steps_rad, np.float64), 1)[0])

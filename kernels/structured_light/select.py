@@ -8,9 +8,10 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
-from kernels._checks import _as_real_array, _shape_str
+from kernels._checks import _as_real_array, _check_integer, _shape_str
+from kernels._tifuncs import is_finite
 
-from ._common import is_finite, nan_where
+from ._common import nan_where
 
 
 @dataclass(frozen=True)
@@ -223,9 +224,7 @@ class SelectKernel:
         if modulation.shape != heights.shape:
             raise ValueError(f"modulation must have the shape of heights {_shape_str(heights)}, "
                              f"got {_shape_str(modulation)}")
-        if isinstance(min_agree, bool) or int(min_agree) != min_agree or int(min_agree) < 1:
-            raise ValueError(f"min_agree must be an integer >= 1, got {min_agree!r}")
-        min_agree = int(min_agree)
+        min_agree = _check_integer(min_agree, "min_agree", 1)
         tol_map = None
         tolerance = None
         tol = np.asarray(tolerance_mm, dtype=np.float64)

@@ -10,8 +10,10 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
+from kernels._checks import _check_integer, _check_saturation
+from kernels._tifuncs import is_finite
 
-from ._common import RUN, TWO_PI, check_saturation, is_finite
+from ._common import RUN, TWO_PI
 from .phase import _check_frames, _load_weights, lsq_weights
 
 
@@ -139,13 +141,9 @@ def estimate_phase_steps(frames, *, nominal_step_rad=None, saturation=None, row_
     f = _check_frames(frames)
     n = f.shape[0]
     nominal = TWO_PI / n if nominal_step_rad is None else float(nominal_step_rad)
-    sat = check_saturation(saturation)
-    stride = int(row_stride)
-    if stride < 1 or stride != row_stride:
-        raise ValueError(f"row_stride must be an integer >= 1, got {row_stride!r}")
-    its = int(iterations)
-    if its < 1 or its != iterations:
-        raise ValueError(f"iterations must be an integer >= 1, got {iterations!r}")
+    sat = _check_saturation(saturation)
+    stride = _check_integer(row_stride, "row_stride", 1)
+    its = _check_integer(iterations, "iterations", 1)
     runtime.ensure_initialized()
     deltas = None
     result = None
@@ -166,7 +164,7 @@ def estimate_phase_steps_reference(frames, *, nominal_step_rad=None, saturation=
     f = _check_frames(frames)[:, ::int(row_stride)].astype(np.float64)
     n = f.shape[0]
     nominal = TWO_PI / n if nominal_step_rad is None else float(nominal_step_rad)
-    sat = check_saturation(saturation)
+    sat = _check_saturation(saturation)
     ok = np.isfinite(f).all(axis=0)
     if sat is not None:
         with np.errstate(invalid="ignore"):

@@ -9,8 +9,9 @@ import numpy as np
 import taichi as ti
 
 from kernels._checks import _as_real_array, _shape_str
+from kernels._tifuncs import is_finite
 
-from ._common import LANES, TWO_PI, is_finite, nan_where, per_pixel_driver, wrap, wrap_np
+from ._common import LANES, TWO_PI, nan_where, per_pixel_driver, wrap, wrap_np
 
 DEFAULT_ORDER_TOLERANCE_RAD = math.pi / 2
 """Default fringe-order tolerance of :func:`unwrap_phase`: a pixel is flagged when, at any level,
