@@ -3,7 +3,7 @@
 A Lambertian image of the height field under one collimated light, with cast shadows, times the
 color map (or the albedo).  The camera is the scanner's: orthographic, looking down -z, so the
 rendering is registered pixel for pixel with the maps.  The shading is elementwise numpy; the cast
-shadows come from the Taichi kernel in :mod:`kernels.render`.
+shadows come from the Taichi kernel in :mod:`kernels.shadows`.
 
 Light
 -----
@@ -26,11 +26,11 @@ Raking light
 the flat parts of the tablet stay at n·L ≈ sin 12° ≈ 0.21 of full brightness (legible, not black).
 """
 
-# No ``from __future__ import annotations``: kernels.render holds Taichi kernels, and this module
+# No ``from __future__ import annotations``: kernels.shadows holds Taichi kernels, and this module
 # follows the same rule so that it can hold one later.
 import numpy as np
 
-from kernels import render
+from kernels.shadows import cast_shadows
 from kernels.frames import light_direction
 
 __all__ = [
@@ -137,7 +137,7 @@ def render_relit(height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb, azimu
         Light azimuth φ (CONVENTIONS.md frame: 0 = from image right, 90 = from image top) and
         elevation E above the horizontal, in (0, 90].
     shadows : bool
-        Cast shadows from :func:`kernels.render.cast_shadows`.  Attached shadow (n·L ≤ 0) is
+        Cast shadows from :func:`kernels.shadows.cast_shadows`.  Attached shadow (n·L ≤ 0) is
         always applied.
     ambient : float
         Ambient fraction ``a`` in [0, 1] (see the module notes).
@@ -176,7 +176,7 @@ def render_relit(height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb, azimu
     finite = np.isfinite(h) & np.all(np.isfinite(n), axis=-1) & np.any(n != 0, axis=-1)
     ndotl = np.clip(np.nan_to_num(n) @ L, 0.0, None)
     if shadows and finite.any():
-        vis = render.cast_shadows(h, pixel_pitch_mm, L).astype(np.float64)
+        vis = cast_shadows(h, pixel_pitch_mm, L).astype(np.float64)
     else:
         vis = 1.0
     shade = ambient + (1.0 - ambient) * vis * ndotl
