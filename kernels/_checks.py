@@ -76,9 +76,10 @@ def _check_drop_rule(shadow_fraction, saturation):
 
 
 def _check_integer(value, name: str, minimum: int) -> int:
-    """``value`` as an int, ValueError naming ``name`` unless it is an integer (not a bool)
-    >= ``minimum``."""
-    if isinstance(value, bool) or int(value) != value or int(value) < minimum:
+    """``value`` as an int, ValueError naming ``name`` unless it is a scalar integer (not a
+    bool) >= ``minimum``."""
+    if (isinstance(value, bool) or np.ndim(value) != 0 or int(value) != value
+            or int(value) < minimum):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 

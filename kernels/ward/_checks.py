@@ -3,7 +3,7 @@
 
 import numpy as np
 
-from kernels._checks import _as_real_array, _check_light_matrix, _shape_str
+from kernels._checks import _as_real_array, _check_integer, _check_light_matrix, _shape_str
 from kernels.ward.constants import _LIGHT_UNIT_TOL, MODES
 
 
@@ -51,9 +51,7 @@ def _check_brdf(rho_L, rho_s, beta, per_pixel):
 
 
 def _check_steps(steps, name="gn_steps") -> int:
-    if isinstance(steps, bool) or np.ndim(steps) != 0 or int(steps) != steps or int(steps) < 0:
-        raise ValueError(f"{name} must be an integer >= 0, got {steps!r}")
-    return int(steps)
+    return _check_integer(steps, name, 0)
 
 
 def _check_max_pixels(max_pixels) -> int:

@@ -8,7 +8,7 @@ the work.
 
 import numpy as np
 
-from kernels._checks import _check_drop_rule, _check_image_stack, _check_pixel_mask
+from kernels._checks import _check_drop_rule, _check_image_stack, _check_integer, _check_pixel_mask
 from kernels.ward._checks import _check_fit_options, _check_lights, _check_mode, _check_normals
 from kernels.ward._checks import _check_steps
 from kernels.ward.constants import (BETA_GRID, COARSE_MAX_ITERATIONS, COARSE_MAX_PIXELS,
@@ -226,9 +226,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     tol = float(tol)
     if not tol > 0:
         raise ValueError(f"tol must be > 0, got {tol}")
-    if isinstance(max_iterations, bool) or int(max_iterations) != max_iterations \
-            or int(max_iterations) < 1:
-        raise ValueError(f"max_iterations must be an integer >= 1, got {max_iterations!r}")
+    _check_integer(max_iterations, "max_iterations", 1)
     max_fit_pixels, _, _ = _check_fit_options(max_fit_pixels, BETA_GRID, None)
 
     # The frame's search holds the usable observations, shared by all fits and searches.
