@@ -100,7 +100,7 @@ def color_map(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray
     --------
     >>> Q = np.full((2, 2), 0.5)
     >>> grey = np.full((12, 2, 2), 0.3)
-    >>> color_map(Q, grey, grey, grey)[0, 0]
+    >>> color_map(Q, grey, grey, grey)[0, 0].round(6)  # float32 sums: 0.49999997
     array([0.5, 0.5, 0.5], dtype=float32)
     """
     Q, R, G, B, ok_px = _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization)

@@ -31,7 +31,7 @@ def light_direction(polar_deg, azimuth_deg) -> np.ndarray:
 
     Examples
     --------
-    >>> light_direction(0.0, 123.0).round(12).tolist()
+    >>> (light_direction(0.0, 123.0).round(12) + 0.0).tolist()  # + 0.0: -0.0 printed as 0.0
     [0.0, 0.0, 1.0]
     >>> light_direction(90.0, [0.0, 90.0]).round(12).tolist()
     [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]

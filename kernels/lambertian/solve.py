@@ -249,9 +249,8 @@ def lambertian_stereo(images, lights, *, shadow_fraction=0.1, saturation=None,
     Examples
     --------
     >>> import numpy as np
-    >>> th, ph = np.deg2rad(35.8), np.deg2rad(np.arange(0, 360, 30))
-    >>> lights = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph),
-    ...                    np.full(12, np.cos(th))], axis=1)
+    >>> from kernels.frames import light_direction
+    >>> lights = light_direction(35.8, np.arange(0, 360, 30))
     >>> images = np.broadcast_to(0.8 * lights[:, 2, None, None], (12, 4, 5))
     >>> res = lambertian_stereo(images, lights)
     >>> bool(res.valid.all()), round(float(res.albedo[0, 0]), 5)

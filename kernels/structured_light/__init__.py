@@ -35,12 +35,13 @@ The stages stream: a phase estimator takes the N frames of one (azimuth, period)
 A per-azimuth heights of a scan.  Images are ``(H, W)``, stacks ``(N, H, W)`` (plane, row,
 column), all float32 unless stated.
 
-Conventions (acquisition/SCAN_FORMAT.md section 6)
----------------------------------------------------
-Frame k = 0..N-1 (0-based everywhere) of period p at azimuth phi is
-``I_k = A + B cos(Phi + k delta)`` with ``Phi = 2 pi s / p`` and, for ``phase_increases =
-"toward_light"``, ``s = x cos(phi) + y sin(phi) - h tan(theta)`` on the object (x = +column,
-y = -row, mm).  The object minus reference phase difference is therefore
+Conventions
+-----------
+The frame, units and 0-based indices of kernels/CONVENTIONS.md; the fringes as the scan format
+defines them (acquisition/SCAN_FORMAT.md section 6).  Frame k = 0..N-1 of period p at azimuth
+phi is ``I_k = A + B cos(Phi + k delta)`` with ``Phi = 2 pi s / p`` and, for
+``phase_increases = "toward_light"``, ``s = x cos(phi) + y sin(phi) - h tan(theta)`` on the
+object (x = +column, y = -row, mm).  The object minus reference phase difference is therefore
 ``dphi = -2 pi h tan(theta) / p`` (``+`` for ``"away_from_light"``) and ``h = c dphi`` with
 ``c = -p / (2 pi tan(theta))`` (``+p / ...`` for ``"away_from_light"``).  Every estimator
 returns ``Phi``, the phase of frame 0.
