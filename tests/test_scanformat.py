@@ -693,7 +693,7 @@ def test_schema_validates_good_and_rejects_bad(scan_dir):
 def test_schema_shipped_with_package():
     from pathlib import Path
 
-    import acquisition.scanformat as sf
+    import acquisition.scan as sf  # the schema ships inside the scan package
 
     path = Path(sf.__file__).parent / "schema" / "scan-v1.schema.json"
     assert json.loads(path.read_text("utf-8")) == schema()

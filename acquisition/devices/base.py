@@ -11,7 +11,7 @@ Every device is a context manager: ``open()`` connects, ``close()`` releases
 timeout and raises :class:`~acquisition.devices.errors.DeviceTimeout` when it
 passes; no call blocks forever.
 
-Conventions (DESIGN.md): frames are ``(H, W)`` arrays indexed ``[row, col]``;
+Conventions (kernels/CONVENTIONS.md): frames are ``(H, W)`` arrays indexed ``[row, col]``;
 azimuths in degrees, φ from +x (image right) toward +y (image up); lengths in mm.
 """
 
@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..scanformat import Response
+from ..scan import Response
 from .errors import DeviceError, DeviceTimeout
 
 __all__ = ["PATTERN_KINDS", "COLORS", "Pattern", "Device", "Camera", "Projector",

@@ -51,7 +51,7 @@ from typing import Any, Callable, Mapping
 
 import numpy as np
 
-from ..scanformat import Response
+from ..scan import Response
 from .base import Camera, average_frames
 from .errors import DeviceDisconnected, DeviceError, DeviceNotAvailable
 

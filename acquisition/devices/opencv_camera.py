@@ -23,7 +23,7 @@ import threading
 
 import numpy as np
 
-from ..scanformat import Response
+from ..scan import Response
 from .base import Camera, average_frames
 from .errors import DeviceError, DeviceNotAvailable, DeviceTimeout
 

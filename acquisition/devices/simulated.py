@@ -29,7 +29,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from ..scanformat import Response
+from ..scan import Response
 from .base import Camera, Pattern, Projector, RotationStage, angle_difference
 from .errors import DeviceError
 
