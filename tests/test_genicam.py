@@ -493,7 +493,7 @@ def test_the_worked_rig_file_in_acquisition_md_builds(tmp_path):
     from acquisition.rig import open_rig
 
     pytest.importorskip("serial")
-    text = (ROOT / "acquisition" / "ACQUISITION.md").read_text("utf-8")
+    text = (ROOT / "acquisition" / "capture" / "ACQUISITION.md").read_text("utf-8")
     section = text[text.index("### A worked rig file: GigE camera"):]
     (tmp_path / "bench2.toml").write_text(re.findall(r"```toml\n(.*?)```", section, re.S)[0],
                                           "utf-8")
