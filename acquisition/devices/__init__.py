@@ -18,10 +18,11 @@ GRBL stages                   :mod:`.grbl`           pyserial (extra ``stage``)
 OpenCV camera                 :mod:`.opencv_camera`  opencv (a dependency)
 GenICam camera (Aravis)       :mod:`.genicam`        PyGObject + Aravis 0.8 (extra ``genicam``)
 full-screen projector window  :mod:`.projector_window`  pygame (extra ``projector``)
-emulated controllers (tests)  :mod:`.emulators`      a POSIX pseudo-terminal
-fake GigE Vision camera       :mod:`.emulators`      ``arv-fake-gv-camera-0.8`` (aravis-tools)
 what is attached              :mod:`.discovery`      each section its driver's library
 ============================  =====================  ==============================
+
+The emulated Zaber and GRBL controllers and Aravis's fake GigE Vision camera, which the
+tests run the real drivers against, are test tools: ``tests/emulators.py``.
 """
 
 from .base import (COLORS, PATTERN_KINDS, Camera, Device, ElevationStage, Pattern, Projector,
@@ -35,8 +36,7 @@ __all__ = ["COLORS", "PATTERN_KINDS", "Camera", "Device", "ElevationStage", "Pat
            "DeviceTimeout", "RigConfigError",
            "SimulatedCamera", "SimulatedProjector", "SimulatedStage",
            "ZaberRotationStage", "ZaberLinearStage", "GrblRotationStage", "GrblLinearStage",
-           "OpenCVCamera", "GenICamCamera", "WindowProjector", "SerialLink",
-           "FakeGigECamera"]
+           "OpenCVCamera", "GenICamCamera", "WindowProjector", "SerialLink"]
 
 _LAZY = {
     "SimulatedCamera": "simulated", "SimulatedProjector": "simulated",
@@ -44,7 +44,7 @@ _LAZY = {
     "ZaberRotationStage": "zaber", "ZaberLinearStage": "zaber",
     "GrblRotationStage": "grbl", "GrblLinearStage": "grbl",
     "OpenCVCamera": "opencv_camera", "GenICamCamera": "genicam",
-    "WindowProjector": "projector_window", "FakeGigECamera": "emulators",
+    "WindowProjector": "projector_window",
     "SerialLink": "serial_link",
 }
 
