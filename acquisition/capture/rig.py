@@ -3,8 +3,7 @@
 ``open_rig(source)`` opens every device and returns a :class:`Rig`, a context
 manager that closes them again::
 
-    from acquisition.rig import open_rig
-    from acquisition.sequence import run_scan
+    from acquisition.capture import open_rig, run_scan
 
     with open_rig("rig.toml") as rig:          # or open_rig("sim:tablet,pitch=0.5")
         run_scan(rig, None, "scan_folder", progress=print)
@@ -34,7 +33,7 @@ from typing import Any, Mapping
 from ..devices.base import Camera, ElevationStage, Projector, RotationStage
 from ..devices.errors import RigConfigError
 from ..scan import Response
-from .sequence import Plan, PlanError
+from .plan import Plan, PlanError
 
 __all__ = ["Rig", "open_rig", "load_rig_file", "parse_sim_spec"]
 
@@ -488,7 +487,7 @@ def _simulated_rig(table: Mapping, where: str, source: str, stage=None, name: st
 
 def load_rig_file(path: str | os.PathLike) -> dict:
     """Parse a rig TOML file into a dict (no devices opened)."""
-    from .sequence import _toml_load
+    from .plan import _toml_load
 
     path = Path(path)
     try:

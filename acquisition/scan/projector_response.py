@@ -14,8 +14,8 @@ R(0) + (R(1) − R(0)) · t, the pattern t ∈ [0, 1] linear over the projector'
 (the black level only lowers the contrast, as on a linear projector).
 
 :func:`fit_projector_response` fits either model to a gray ramp (``reliefscan
-calibrate-projector``, :mod:`acquisition.projector_calibration`).  The scan manifest records
-the response in its optional ``projector`` section (SCAN_FORMAT.md §3.3).
+calibrate-projector``, :func:`acquisition.capture.projector.measure_projector_response`).  The
+scan manifest records the response in its optional ``projector`` section (SCAN_FORMAT.md §3.3).
 """
 
 from __future__ import annotations
