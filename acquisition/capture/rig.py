@@ -463,14 +463,11 @@ def _sim_config(table: Mapping, where: str):
 def _simulated_rig(table: Mapping, where: str, source: str, stage=None, name: str = "",
                    plan: Plan | None = None, metadata: Mapping | None = None) -> Rig:
     from ..devices.simulated import build_simulated
+    from ..simulator.scan import simulation_plan
 
     cfg, delay = _sim_config(table, where)
     setup = build_simulated(cfg, delay_s=delay, stage=stage)
-    default = Plan(azimuths_deg=setup.azimuths_deg, n_dark=cfg.n_dark, colors=cfg.color,
-                   periods_mm=setup.periods_mm, nominal_step_deg=cfg.nominal_step_deg,
-                   phase_step_deg=cfg.true_step_deg,
-                   averaging=cfg.optics.exposures_averaged, calibration_plate=True,
-                   calibration_order="azimuth")
+    default = simulation_plan(cfg, setup.azimuths_deg, setup.periods_mm)  # simulate's frames
     meta = {"object": f"simulated {cfg.target}", "operator": "reliefscan simulator"}
     meta.update(metadata or {})
     return Rig(camera=setup.camera, projector=setup.projector, stage=setup.stage,

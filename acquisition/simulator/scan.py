@@ -12,6 +12,8 @@ from typing import Callable
 import numpy as np
 
 from .. import __version__, safety
+from ..capture.plan import Plan
+from ..capture.sequence import build_sequence
 from ..errors import ReliefscanError
 from ..imageio import write_json_atomic, write_png
 from ..outputs import encode_unit, write_height, write_maps
@@ -140,27 +142,18 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
     rig, bg, cal = make_scenes(cfg, surface, azimuths)
     max_h = max(float(surface.height.max()), cfg.calibration_height_mm)
     periods = fringe_periods(cfg, max_h, o.polar_angle_deg)[::-1] if cfg.fringes else []
-    step = np.radians(cfg.true_step_deg if cfg.true_step_deg is not None else cfg.nominal_step_deg)
-
-    # the projected phase increases toward the light: phase = 2π s / p with s along (cos φ, sin φ)
-    plan: list[tuple] = [("dark", rig, "dark", None, None, None) for _ in range(cfg.n_dark)]
-    for a in azimuths:
-        plan.append(("white", rig, "white", a, None, None))
-        if cfg.color:
-            plan += [(c, rig, c, a, None, None) for c in ("red", "green", "blue")]
-        for p in periods:
-            plan += [("fringe", rig, "fringe", a, p, k) for k in range(4)]
-    for a in azimuths:  # calibration session: background, reference plane, flat object
-        plan.append(("background_white", bg, "white", a, None, None))
-        if cfg.color:
-            plan += [("background_" + c, bg, c, a, None, None) for c in ("red", "green", "blue")]
-        for p in periods:
-            plan += [("reference_fringe", bg, "fringe", a, p, k) for k in range(4)]
-        for p in periods:
-            plan += [("calibration_fringe", cal, "fringe", a, p, k) for k in range(4)]
 
     geometry = Geometry(pixel_pitch_mm=o.pixel_pitch_mm, height=H, width=W,
                         polar_angle_deg=o.polar_angle_deg, azimuths_deg=tuple(azimuths))
+    # the frames in the order of every scan (capture.sequence.build_sequence): four steps
+    # (Carré's), darks under the object's light; the projected phase increases toward the
+    # light: phase = 2π s / p with s along (cos φ, sin φ)
+    plan = simulation_plan(cfg, azimuths, periods)
+    captures = build_sequence(replace(
+        plan, steps=4, cap_lens_for_darks=False,
+        phase_step_deg=plan.nominal_step_deg if plan.phase_step_deg is None
+        else plan.phase_step_deg))
+    scenes = {"object": rig, "lens_capped": rig, "background": bg, "calibration": cal}
     response = Response("gamma", float(o.gamma), None) if o.gamma else Response("linear", None, None)
     camera = Camera(bit_depth=o.bit_depth, response=response, exposures_averaged=o.exposures_averaged)
     metadata = {"object": f"simulated {cfg.target}", "collection_number": "",
@@ -179,20 +172,15 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
         # one writer thread encodes frame i (PNG compression releases the GIL) while frame
         # i + 1 renders; frames are added in plan order, so the scan is the same either way
         with writer, ThreadPoolExecutor(max_workers=1) as encoder:
-            dark_i = 0
             pending = None
-            for i, (role, r, light, a, p, k) in enumerate(plan):
-                phase = 0.0 if k is None else k * step
-                key = (role, a, p, k, dark_i if role == "dark" else 0)
-                img = r.capture(light, a, p, phase, frame_key=key)
-                dark_i += role == "dark"
+            for i, cap in enumerate(captures):
+                img = scenes[cap.scene].capture(cap.light, cap.azimuth_deg, cap.period_mm,
+                                                cap.pattern.phase_rad, frame_key=cap.key)
                 if pending is not None:
                     pending.result()
-                pending = encoder.submit(
-                    writer.add_frame, img, role, azimuth_deg=a, period_mm=p, step_index=k,
-                    nominal_step_deg=cfg.nominal_step_deg if k is not None else None)
+                pending = encoder.submit(writer.add_frame, img, cap.role, **cap.writer_args())
                 if progress:
-                    progress(i + 1, len(plan), role)
+                    progress(i + 1, len(captures), cap.role)
             if pending is not None:
                 pending.result()
         _write_truth(tmp / "truth", surface, cfg, (rig, bg, cal), periods,
@@ -202,6 +190,20 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return scan_dir
+
+
+def simulation_plan(cfg: SimulationConfig, azimuths, periods) -> Plan:
+    """The plan of a simulated scan: what ``simulate`` captures, and the default plan of the
+    simulated rig (``reliefscan scan --rig sim:TARGET``), so that both take the same frames.
+
+    ``azimuths`` and ``periods`` (coarse to fine) are the scan's.  The number of steps is left
+    unset (four unless a user's plan on the simulated rig sets it), and so is the true phase
+    step unless ``cfg.true_step_deg`` sets it (the nominal one).
+    """
+    return Plan(azimuths_deg=tuple(azimuths), n_dark=cfg.n_dark, colors=cfg.color,
+                periods_mm=tuple(periods), nominal_step_deg=cfg.nominal_step_deg,
+                phase_step_deg=cfg.true_step_deg, averaging=cfg.optics.exposures_averaged,
+                calibration_plate=True, calibration_order="azimuth")
 
 
 def make_scenes(cfg: SimulationConfig, surface, azimuths) -> tuple[SimulatedRig, ...]:
