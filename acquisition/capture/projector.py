@@ -35,8 +35,9 @@ def measure_projector_response(rig, *, levels: int = 17, kind: str = "gamma",
     saturate (restored afterwards); then dark frames with the lens capped at that exposure.
     The linear camera signal
     (the camera response undone, dark subtracted) is averaged over the pixels that are well
-    lit and unsaturated at white, and :func:`~acquisition.projector.fit_projector_response`
-    fits ``kind`` (``gamma``: γ and black level; ``lut``: a monotone table).
+    lit and unsaturated at white, and
+    :func:`~acquisition.scan.projector_response.fit_projector_response` fits ``kind``
+    (``gamma``: γ and black level; ``lut``: a monotone table).
 
     Returns
     -------

@@ -155,8 +155,8 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
 
     Parameters
     ----------
-    rig : acquisition.rig.Rig
-        An open rig (:func:`acquisition.rig.open_rig`).
+    rig : acquisition.capture.rig.Rig
+        An open rig (:func:`acquisition.capture.rig.open_rig`).
     plan : Plan or None
         What to capture; unset fields come from the rig's default plan and the
         built-in one.  On resume, None means the plan the scan was started with.

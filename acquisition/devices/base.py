@@ -1,6 +1,6 @@
 """The device interfaces of the rig: camera, projector (the light), rotation and elevation stage.
 
-A scan (:mod:`acquisition.sequence`) talks to the hardware only through these
+A scan (:mod:`acquisition.capture.run`) talks to the hardware only through these
 small abstract classes; the drivers (simulated, OpenCV camera, full-screen
 projector window, Zaber and GRBL stages) implement them.  Hardware libraries
 (pyserial, OpenCV capture, pygame) are imported by the drivers only, lazily, and
@@ -194,7 +194,7 @@ class Projector(Device):
     kind = "projector"
     #: Sign of the projected phase (SCAN_FORMAT.md §6): "toward_light" or "away_from_light".
     phase_increases: str = "toward_light"
-    #: The measured response (:class:`~acquisition.projector.ProjectorResponse`) the fringes
+    #: The measured response (:class:`~acquisition.scan.ProjectorResponse`) the fringes
     #: are pre-compensated with, in the projector's 8-bit levels; None: none.
     compensation = None
 

@@ -1,4 +1,5 @@
-"""Deprecated path, kept until the import rewrite: use tests.emulators (test tools, not the package)."""
+"""Deprecated path, kept until the import rewrite: use tests.emulators (test tools)."""
 
 # ruff: noqa: F401
-from tests.emulators import FakeGigECamera, GrblEmulator, PtyEmulator, ZaberEmulator, gvcp_read_register
+from tests.emulators import (FakeGigECamera, GrblEmulator, PtyEmulator, ZaberEmulator,
+                             gvcp_read_register)

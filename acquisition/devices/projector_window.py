@@ -22,7 +22,7 @@ maps pixel values through its own response, so the intensities are pre-compensat
 With a measured response (``reliefscan calibrate-projector``, then
 :meth:`~.base.Projector.precompensate` — the plan's ``projector_calibration`` does it)
 the drive level is its inverse, v = r⁻¹(I) in the projector's 8-bit levels
-(:meth:`~acquisition.projector.ProjectorResponse.drive`); otherwise the rig file's
+(:meth:`~acquisition.scan.ProjectorResponse.drive`); otherwise the rig file's
 ``gamma`` gives v = I^(1/gamma) (``gamma = 1`` for a linear projector).  ``gray``
 patterns (the calibration ramp) are shown as they are.
 """

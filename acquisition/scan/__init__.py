@@ -19,6 +19,7 @@ from .model import (BACKGROUND_COLOR_ROLES, BIT_DEPTHS, CARRE_STEPS, COLOR_ROLES
                     FORMAT_VERSION, FRINGE_ROLES, MANIFEST_NAME, MAX_PHASE_STEPS,
                     MIN_PHASE_STEPS, PARTIAL_NAME, PER_AZIMUTH_ROLES, ROLES, Camera, Frame,
                     Geometry, Response)
+from .projector_response import ProjectorResponse
 from .reader import Scan, load_scan
 from .validation import manifest_problems, schema
 from .writer import ScanWriter, projector_section
@@ -27,6 +28,6 @@ __all__ = [
     "FORMAT", "FORMAT_VERSION", "MANIFEST_NAME", "PARTIAL_NAME", "ROLES", "PER_AZIMUTH_ROLES",
     "FRINGE_ROLES", "COLOR_ROLES", "BACKGROUND_COLOR_ROLES", "BIT_DEPTHS", "CARRE_STEPS",
     "MIN_PHASE_STEPS", "MAX_PHASE_STEPS",
-    "Geometry", "Response", "Camera", "Frame", "Scan", "ScanWriter",
+    "Geometry", "Response", "Camera", "Frame", "Scan", "ScanWriter", "ProjectorResponse",
     "load_scan", "manifest_problems", "schema", "projector_section",
 ]
