@@ -1,6 +1,6 @@
 """The device interfaces of the rig: camera, projector (the light), rotation and elevation stage.
 
-A scan (:mod:`acquisition.sequence`) talks to the hardware only through these
+A scan (:mod:`acquisition.capture.run`) talks to the hardware only through these
 small abstract classes; the drivers (simulated, OpenCV camera, full-screen
 projector window, Zaber and GRBL stages) implement them.  Hardware libraries
 (pyserial, OpenCV capture, pygame) are imported by the drivers only, lazily, and
@@ -11,7 +11,7 @@ Every device is a context manager: ``open()`` connects, ``close()`` releases
 timeout and raises :class:`~acquisition.devices.errors.DeviceTimeout` when it
 passes; no call blocks forever.
 
-Conventions (DESIGN.md): frames are ``(H, W)`` arrays indexed ``[row, col]``;
+Conventions (kernels/CONVENTIONS.md): frames are ``(H, W)`` arrays indexed ``[row, col]``;
 azimuths in degrees, φ from +x (image right) toward +y (image up); lengths in mm.
 """
 
@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..scanformat import Response
+from ..scan import Response
 from .errors import DeviceError, DeviceTimeout
 
 __all__ = ["PATTERN_KINDS", "COLORS", "Pattern", "Device", "Camera", "Projector",
@@ -194,7 +194,7 @@ class Projector(Device):
     kind = "projector"
     #: Sign of the projected phase (SCAN_FORMAT.md §6): "toward_light" or "away_from_light".
     phase_increases: str = "toward_light"
-    #: The measured response (:class:`~acquisition.projector.ProjectorResponse`) the fringes
+    #: The measured response (:class:`~acquisition.scan.ProjectorResponse`) the fringes
     #: are pre-compensated with, in the projector's 8-bit levels; None: none.
     compensation = None
 
