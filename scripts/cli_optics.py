@@ -110,18 +110,21 @@ def cmd_calibrate_camera(args) -> int:
 def add_reconstruct_args(p: argparse.ArgumentParser) -> None:
     """The camera-PSF options of ``reconstruct``."""
     g = p.add_argument_group(
-        "camera optics", "compensate the camera lens's blur (off unless --camera-psf is given)")
+        "camera optics", "compensate the camera lens's blur: a PSF given by --camera-psf, else "
+        "the one measured on the calibration object's printed slanted edges when the scan's "
+        "manifest names them (calibration_object.edge_regions_px) and its sigma is at least "
+        "0.3 px; --camera-psf 0 turns it off")
     g.add_argument("--camera-psf", default=None, metavar="FILE|SIGMA",
                    help="the camera PSF: a camera calibration from `reliefscan calibrate-camera`, "
                         "or a Gaussian sigma in camera pixels; the photometric images (and, "
                         "with --fringe-deconvolution, the fringe frames) are deconvolved by it")
-    g.add_argument("--deconvolution", choices=["tv", "wiener", "off"], default="tv",
+    g.add_argument("--deconvolution", choices=["tv", "wiener", "off"], default=None,
                    help="how the photometric images are restored: tv (joint total-variation "
                         "deconvolution, default), wiener (linear) or off")
     g.add_argument("--tv-weight", type=float, default=None, metavar="K",
                    help="TV weight in units of the photometric images' noise sigma (default "
                         "0.4; larger smooths more)")
-    g.add_argument("--fringe-deconvolution", choices=["off", "wiener"], default="off",
+    g.add_argument("--fringe-deconvolution", choices=["off", "wiener"], default=None,
                    help="wiener: also restore the fringe frames before the phase is estimated "
                         "(fine fringes on steep flanks keep their modulation; default off)")
 
@@ -131,14 +134,17 @@ def correction_options(args) -> dict:
     from acquisition.reconstruction.optics import camera_psf_option
 
     out: dict = {}
+    # how to compensate: for a declared PSF and for one measured from the scan alike
+    if getattr(args, "deconvolution", None) is not None:
+        out["photometric_deconvolution"] = args.deconvolution
+    if getattr(args, "fringe_deconvolution", None) is not None:
+        out["fringe_deconvolution"] = args.fringe_deconvolution
+    if getattr(args, "tv_weight", None) is not None:
+        out["tv_weight"] = args.tv_weight
     if getattr(args, "camera_psf", None) is None:
         return out
     sigma, source = camera_psf_option(args.camera_psf)
-    out.update(camera_psf_sigma_px=sigma, camera_psf_source=source,
-               photometric_deconvolution=args.deconvolution,
-               fringe_deconvolution=args.fringe_deconvolution)
-    if args.tv_weight is not None:
-        out["tv_weight"] = args.tv_weight
+    out.update(camera_psf_sigma_px=sigma, camera_psf_source=source)
     return out
 
 

@@ -42,7 +42,8 @@ def register(sub, common) -> None:
     rf.add_argument("--rig-profile", choices=["ideal", "realistic"], default="ideal",
                     help="ideal: the paper's rig as always simulated (default); realistic: "
                          "projector gamma 2.2 with a 2%% black level, camera PSF σ 0.7 px, stage "
-                         "azimuth offsets N(0, 0.2°) repeatable + 0.02° per visit, polar +0.5°")
+                         "azimuth offsets N(0, 0.2°) repeatable + 0.02° per visit, polar +0.5°, "
+                         "a 5 mm slanted-edge square printed on the calibration plate")
     rf.add_argument("--projector-gamma", type=float, default=None, metavar="GAMMA",
                     help="projector response R(v) = b + (1-b) v^GAMMA on every pattern "
                          "(typical 1.8-2.6)")
@@ -60,6 +61,10 @@ def register(sub, common) -> None:
                     help="std of the random stage azimuth error per visit, degrees")
     rf.add_argument("--polar-error", type=float, default=None, metavar="DEG",
                     help="true polar angle minus the nominal 35.8°, degrees")
+    rf.add_argument("--plate-edge-target", type=float, default=None, metavar="MM",
+                    help="side of a dark square printed on the calibration plate, its edges 5° "
+                         "off the pixel axes, for the camera PSF measured from the scan "
+                         "(realistic: 5 mm; 0 = a bare plate)")
     s.set_defaults(func=cmd_simulate)
 
 
@@ -74,7 +79,8 @@ def cmd_simulate(args) -> int:
                "stage_zero_offset_deg": args.stage_zero_offset,
                "stage_offset_sigma_deg": args.stage_offset_sigma,
                "stage_repeatability_deg": args.stage_repeatability,
-               "polar_error_deg": args.polar_error}
+               "polar_error_deg": args.polar_error,
+               "plate_edge_target_mm": args.plate_edge_target}
     overrides = {key: val for key, val in options.items() if val is not None}
     for flag, key in ((args.no_fringes, "fringes"), (args.no_color, "color"),
                       (args.no_shadows, "shadows")):

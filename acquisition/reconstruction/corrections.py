@@ -81,6 +81,13 @@ class CorrectionConfig:
     modulation on steep flanks); ``off`` leaves them as captured."""
     fringe_wiener_regularization: float = 0.003
     """λ of the fringe frames' restoration (see ``kernels.deconvolution.wiener_filter``)."""
+    camera_psf_from_scan: bool = True
+    """When no camera PSF is given (σ 0, no source), measure it on the calibration object's
+    printed slanted edges if the manifest names them (``calibration_object.edge_regions_px``;
+    :mod:`.scan_psf`) and compensate it."""
+    camera_psf_min_px: float = 0.3
+    """A PSF measured from the scan is compensated only when its σ is at least this (and
+    three times its uncertainty): a sharper camera's frames are used as captured."""
 
 
 class Corrector:
@@ -129,6 +136,13 @@ class Corrector:
         else:
             self.dark = np.zeros((H, W), np.float32)
         self.n_dark = len(darks)
+
+    def use_camera_psf(self, config: CorrectionConfig) -> None:
+        """Switch to ``config`` (the same one with a camera PSF measured from the scan), before
+        any frame group is announced: the fringe frames are restored from now on."""
+        from .optics import FrameRestorer
+        self.config = config
+        self.restorer = FrameRestorer.from_config(config)
 
     def __enter__(self) -> "Corrector":
         return self

@@ -414,6 +414,8 @@ def check_config(config) -> None:
         problems.append(f"tv_weight {config.tv_weight!r}: expected >= 0")
     if not (int(config.tv_iterations) >= 1):
         problems.append(f"tv_iterations {config.tv_iterations!r}: expected >= 1")
+    if not (0.0 <= float(config.camera_psf_min_px) <= 5.0):
+        problems.append(f"camera_psf_min_px {config.camera_psf_min_px!r}: expected 0 <= σ <= 5 px")
     for name in ("photometric_wiener_regularization", "fringe_wiener_regularization"):
         if not (float(getattr(config, name)) > 0):
             problems.append(f"{name} {getattr(config, name)!r}: expected > 0")

@@ -89,6 +89,8 @@ class _Run:
     recorder: Recorder
     runtime: object
     allow_partial: bool
+    psf_measured: dict | None = None
+    """The camera PSF measured on the calibration object's printed edges (:mod:`.scan_psf`)."""
     t_start: float = field(default_factory=time.perf_counter)
     timings: dict = field(default_factory=dict)
 
@@ -149,7 +151,34 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     maps = calibration.maps if calibration is not None else None
     with Corrector(scan, config.corrections,
                    saved_flats=maps.flat if maps is not None else None) as corrector:
+        config = _measure_camera_psf(scan, config, corrector, run)
         return _stages(scan, out, config, calibration, corrector, run, t)
+
+
+def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Corrector,
+                        run: _Run) -> ReconstructConfig:
+    """With no camera PSF given, the one measured from the scan's calibration object (when
+    its manifest names printed edges), switched on when it is large enough to compensate."""
+    from dataclasses import replace
+
+    from .scan_psf import SOURCE, measure_scan_psf
+    cc = config.corrections
+    if not cc.camera_psf_from_scan or cc.camera_psf_sigma_px > 0 or cc.camera_psf_source:
+        return config
+    t = time.perf_counter()
+    m = measure_scan_psf(scan, corrector)
+    if m is None:
+        return config
+    run.timings["camera_psf_measurement"] = time.perf_counter() - t
+    sigma, unc = m["sigma_px"], m["sigma_uncertainty_px"]
+    m["compensated"] = bool(sigma is not None and sigma >= cc.camera_psf_min_px
+                            and sigma >= 3.0 * unc)
+    run.psf_measured = m
+    if not m["compensated"]:
+        return config
+    cc = replace(cc, camera_psf_sigma_px=float(sigma), camera_psf_source=SOURCE)
+    corrector.use_camera_psf(cc)
+    return replace(config, corrections=cc)
 
 
 def _frame_plan(scan: Scan, config: ReconstructConfig, calibration, run_sl: bool,
@@ -246,6 +275,8 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                          sl_report, fused.report if fused is not None else None,
                          _output_names(sl is not None, fused is not None, color is not None,
                                        config.outputs), warnings, checks, timings)
+    if run.psf_measured is not None:
+        result["optics"]["camera_psf_measured"] = run.psf_measured
     rec = Reconstruction(fused.normals if fused is not None else ps.normals, ps.albedo, mask,
                          result, out, normals_photometric=ps.normals if fused is not None else None,
                          structured=sl, height=fused.height if fused is not None else None,

@@ -148,6 +148,9 @@ class Scan:
     phase_increases : {"toward_light", "away_from_light"} or None
         None when the scan has no fringe frames and no ``fringes`` section.
     calibration_height_mm : float or None
+    calibration_edge_regions : tuple of (row0, row1, col0, col1)
+        Windows of the calibration object's frames that each hold one printed slanted edge
+        (manifest ``calibration_object.edge_regions_px``; empty when it has none).
     projector_response : ProjectorResponse or None
         The projector's measured response (manifest ``projector``, optional).
     projector_precompensated : bool
@@ -167,6 +170,8 @@ class Scan:
         self.phase_increases = manifest.get("fringes", {}).get("phase_increases")
         cal = manifest.get("calibration_object")
         self.calibration_height_mm = float(cal["height_mm"]) if cal is not None else None
+        self.calibration_edge_regions = tuple(tuple(int(v) for v in r) for r in
+                                              (cal or {}).get("edge_regions_px", ()))
         self.projector_response = projector
         self.projector_precompensated = bool(manifest.get("projector", {}).get("precompensated",
                                                                                False))

@@ -289,6 +289,12 @@ def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _
         if response is not None:
             out.camera = Camera(int(c["bit_depth"]), response, int(c.get("exposures_averaged", 1)))
 
+    # calibration object's edge windows (optional): inside the frame, big enough
+    co = manifest.get("calibration_object")
+    if isinstance(co, dict) and "edge_regions_px" in co and size is not None \
+            and _clean(bad, ("calibration_object",)):
+        problems += _edge_region_problems(co["edge_regions_px"], (size[1], size[0]))
+
     # projector (optional): its response's rules beyond the schema (a LUT's order)
     pr = manifest.get("projector")
     if isinstance(pr, dict) and _clean(bad, ("projector",)):
@@ -303,6 +309,20 @@ def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _
                                    problems, check_files)
         if matcher is not None:
             _check_sets(out.frames, matcher, problems)
+    return out
+
+
+def _edge_region_problems(regions: list, size: tuple[int, int]) -> list[str]:
+    """``calibration_object.edge_regions_px``: each window inside the frame, >= 16 x 16 px."""
+    H, W = size
+    out = []
+    for i, (r0, r1, c0, c1) in enumerate(regions):
+        if not (0 <= r0 < r1 <= H and 0 <= c0 < c1 <= W):
+            out.append(f"calibration_object.edge_regions_px[{i}] {[r0, r1, c0, c1]}: expected "
+                       f"0 <= row0 < row1 <= {H} and 0 <= col0 < col1 <= {W} (the frame)")
+        elif min(r1 - r0, c1 - c0) < 16:
+            out.append(f"calibration_object.edge_regions_px[{i}] {[r0, r1, c0, c1]}: expected "
+                       "a window of at least 16 x 16 pixels")
     return out
 
 

@@ -81,6 +81,9 @@ class ScanWriter:
         Required when fringe frames are written.
     calibration_height_mm : float, optional
         Required when calibration_fringe frames are written.
+    calibration_edge_regions : list of [row0, row1, col0, col1], optional
+        Windows of the calibration object's frames that each hold one printed slanted edge
+        (manifest ``calibration_object.edge_regions_px``; needs ``calibration_height_mm``).
     metadata : dict, optional
         Free JSON-serializable metadata.
     projector : dict, optional
@@ -116,7 +119,8 @@ class ScanWriter:
                  calibration_height_mm: float | None = None, metadata: dict | None = None,
                  frame_format: str = "png", overwrite: bool = False, fsync: bool = True,
                  journal_interval_s: float = 0.0, png_compression: int = 0,
-                 projector: dict | None = None):
+                 projector: dict | None = None,
+                 calibration_edge_regions: list | None = None):
         if not isinstance(geometry, Geometry):
             raise TypeError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(camera, Camera):
@@ -130,6 +134,11 @@ class ScanWriter:
         if calibration_height_mm is not None and not (_is_number(calibration_height_mm)
                                                       and calibration_height_mm > 0):
             raise ValueError(f"calibration_height_mm {calibration_height_mm!r}; expected > 0")
+        if calibration_edge_regions and calibration_height_mm is None:
+            raise ValueError("calibration_edge_regions need calibration_height_mm (the "
+                             "calibration object they lie on)")
+        self.calibration_edge_regions = [[int(v) for v in r] for r in
+                                         (calibration_edge_regions or [])]
         if frame_format not in ("png", "tiff"):
             raise ValueError(f"frame_format {frame_format!r}; expected 'png' or 'tiff'")
         if isinstance(png_compression, bool) or png_compression not in range(10):
@@ -183,6 +192,8 @@ class ScanWriter:
             m["fringes"] = {"phase_increases": self.phase_increases}
         if self.calibration_height_mm is not None:
             m["calibration_object"] = {"height_mm": _num(self.calibration_height_mm)}
+            if self.calibration_edge_regions:
+                m["calibration_object"]["edge_regions_px"] = self.calibration_edge_regions
         if self.projector is not None:
             m["projector"] = dict(self.projector)
         m["metadata"] = dict(self.metadata)

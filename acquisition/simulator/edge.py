@@ -19,7 +19,8 @@ import math
 
 import numpy as np
 
-from .renderer import AIRY_SIGMA_PER_LAMBDA_N, SimulatedRig, airy_intensity
+from .plate_target import continuous_blur
+from .renderer import SimulatedRig
 from .targets import background_plane, pixel_grid
 
 
@@ -33,19 +34,6 @@ def edge_albedo(shape: tuple[int, int], angle_deg: float, bright: float, dark: f
     x, y = pixel_grid(H * s, W * s, 1.0 / s)  # pixel units, centred on the frame
     a = math.radians(angle_deg)
     return np.where(x * math.cos(a) - y * math.sin(a) < 0.0, dark, bright)
-
-
-def _continuous_blur(fine: np.ndarray, kind: str, sigma_px: float, s: int) -> np.ndarray:
-    from scipy import ndimage
-    if sigma_px <= 0:
-        return fine
-    if kind == "gaussian":
-        return ndimage.gaussian_filter(fine, sigma_px * s, mode="nearest", truncate=5.0)
-    lam_n = sigma_px / AIRY_SIGMA_PER_LAMBDA_N
-    r = int(math.ceil(3.24 * lam_n * s)) + 1
-    c = np.arange(-r, r + 1) / s
-    k = airy_intensity(np.hypot(*np.meshgrid(c, c)), sigma_px)
-    return ndimage.convolve(fine, k / k.sum(), mode="nearest")
 
 
 def render_slanted_edge(cfg, *, angle_deg: float = 5.0, dark_reflectance: float = 0.1,
@@ -81,7 +69,7 @@ def render_slanted_edge(cfg, *, angle_deg: float = 5.0, dark_reflectance: float 
                        visit="background")
     s = int(supersample)
     fine = edge_albedo(shape, angle_deg, cfg.background_reflectance, dark_reflectance, s)
-    fine = _continuous_blur(fine, o.psf, o.psf_sigma_px, s)
+    fine = continuous_blur(fine, o.psf, o.psf_sigma_px, s)
     H, W = shape
     pixel = fine.reshape(H, s, W, s).mean(axis=(1, 3))  # integrated over each pixel
     lit = rig.irradiance("white", azimuth_deg)  # beam, cos θ, projector response; reflectance

@@ -101,6 +101,10 @@ class Optics:
     polar_error_deg: float = 0.0
     """True polar angle minus the nominal ``polar_angle_deg`` (the manifest keeps the nominal),
     degrees."""
+    plate_edge_target_mm: float = 0.0
+    """Side (mm) of a dark square printed on the calibration plate, its edges 5° off the pixel
+    axes (ISO 12233 slanted edges), for the camera PSF measured from the scan itself
+    (``simulator/plate_target.py``; the manifest names its edge windows); 0 = a bare plate."""
 
     def __post_init__(self):
         problems = []
@@ -125,6 +129,8 @@ class Optics:
         if not (0 < self.polar_angle_deg + self.polar_error_deg < 90):
             problems.append(f"polar_error_deg {self.polar_error_deg!r}: the true polar angle "
                             "must stay within (0°, 90°)")
+        if not float(self.plate_edge_target_mm) >= 0:
+            problems.append(f"plate_edge_target_mm {self.plate_edge_target_mm!r}: expected >= 0")
         if problems:
             raise ValueError("Optics: " + "; ".join(problems))
 
@@ -197,6 +203,9 @@ class SimulatedRig:
                      + optics.dark_fixed_pattern * fp_rng.standard_normal((H, W))).astype(np.float32)
         self._cache_az: float | None = None
         self._cache: dict = {}
+        self.sharp_print = None
+        """A :class:`~.plate_target.PlateEdgeTarget` printed on this scene (its frames are
+        rendered from the continuous scene around it), or None."""
         self.gain = gain if gain is not None else self.auto_gain()
 
     # --- geometry ------------------------------------------------------------------
@@ -360,7 +369,12 @@ class SimulatedRig:
         o = self.optics
         if o.psf_sigma_px <= 0:
             return linear
-        return apply_psf(linear, o.psf, o.psf_sigma_px)
+        out = apply_psf(linear, o.psf, o.psf_sigma_px)
+        if self.sharp_print is not None:
+            from .plate_target import render_print
+            out = render_print(linear, out, self.sharp_print, self._print_reflectance, o.psf,
+                               o.psf_sigma_px)
+        return out
 
     def expose(self, linear: np.ndarray, frame_key) -> np.ndarray:
         """Camera: gain, flicker, offset, noise (averaged), response, quantization → uint."""

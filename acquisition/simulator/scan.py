@@ -18,6 +18,7 @@ from ..errors import ReliefscanError
 from ..export.outputs import encode_unit, write_height, write_maps
 from ..scan import Camera, Geometry, Response, ScanWriter
 from ..scan.imageio import write_png
+from .plate_target import PlateEdgeTarget
 from .renderer import Optics, SimulatedRig
 from .targets import TARGETS, background_plane, make_target, plate
 
@@ -33,11 +34,13 @@ RIG_PROFILES: dict[str, dict] = {
         "stage_offset_sigma_deg": 0.2,  # repeatable per-position error of a small stage
         "stage_repeatability_deg": 0.02,  # random per visit
         "polar_error_deg": 0.5,  # the projector mounted half a degree off its nominal θ
+        "plate_edge_target_mm": 5.0,  # a slanted-edge square printed on the plate (PSF)
     },
 }
 """Rig profiles: Optics settings on top of the defaults.  ``ideal`` is the paper's rig as
 the simulator has always rendered it; ``realistic`` adds what real rigs add (issue 13):
-a projector response, camera optics, stage error and a polar angle off the nominal."""
+a projector response, camera optics, stage error and a polar angle off the nominal, and a
+calibration plate carrying a printed slanted edge to measure the camera's blur on."""
 
 
 @dataclass(frozen=True)
@@ -172,6 +175,8 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
                             background_reflectance=cfg.background_reflectance,
                             phase_increases="toward_light" if periods else None,
                             calibration_height_mm=cfg.calibration_height_mm if periods else None,
+                            calibration_edge_regions=(cal.sharp_print.regions() if periods and
+                                                      cal.sharp_print is not None else None),
                             metadata=metadata,
                             # a simulation is rebuilt, not recovered: skip per-frame fsync
                             fsync=False, journal_interval_s=5.0)
@@ -223,8 +228,22 @@ def make_scenes(cfg: SimulationConfig, surface, azimuths) -> tuple[SimulatedRig,
     rig.azimuths_used = list(azimuths)
     bg = SimulatedRig(background_plane((H, W), cfg.background_reflectance), o, seed=cfg.seed + 1,
                       gain=rig.gain, visit="background", stage_seed=cfg.seed)
-    cal = SimulatedRig(plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo), o,
-                       seed=cfg.seed + 2, gain=rig.gain, visit="calibration", stage_seed=cfg.seed)
+    cal_plate = plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo)
+    target, skipped = None, None
+    if o.plate_edge_target_mm > 0:  # a slanted-edge square printed on the plate
+        try:
+            target = PlateEdgeTarget((H, W), o.pixel_pitch_mm, o.plate_edge_target_mm)
+        except ValueError as e:  # a field too small (or too coarse) for it: a bare plate
+            skipped = str(e)
+    if target is not None:
+        print_reflectance = target.pixel_reflectance()
+        cal_plate = replace(cal_plate, albedo=(cal_plate.albedo * print_reflectance)
+                            .astype(np.float32))
+    cal = SimulatedRig(cal_plate, o, seed=cfg.seed + 2, gain=rig.gain, visit="calibration",
+                       stage_seed=cfg.seed)
+    if target is not None:
+        cal.sharp_print, cal._print_reflectance = target, print_reflectance
+    cal.print_skipped = skipped
     return rig, bg, cal
 
 
@@ -247,6 +266,10 @@ def rig_truth(cfg: SimulationConfig, scenes, azimuths) -> dict:
         "projector_harmonic_ratio": {"B2/B1": resp.harmonic_ratio(2), "B3/B1":
                                      resp.harmonic_ratio(3)} if resp is not None else None,
         "camera_psf": {"kind": o.psf, "sigma_px": o.psf_sigma_px} if o.psf_sigma_px > 0
+        else None,
+        "plate_edge_target": scenes[2].sharp_print.to_json()
+        if scenes[2].sharp_print is not None else
+        {"skipped": scenes[2].print_skipped} if getattr(scenes[2], "print_skipped", None)
         else None,
     }
 
