@@ -72,13 +72,13 @@ def cmd_calibrate_camera(args) -> int:
     if args.calibration.exists() and not args.overwrite:
         raise OpticsError(f"{args.calibration}: exists (use --overwrite)")
     if args.rig is not None:
-        from acquisition.capture.rig import _sim_config, parse_sim_spec
+        from acquisition.capture.rig_config import parse_sim_spec, sim_config
         from acquisition.simulator.edge import render_slanted_edge
 
         if not str(args.rig).startswith("sim:"):
             raise OpticsError(f"--rig {args.rig!r}: only simulated rigs (sim:TARGET,...) render "
                               "an edge frame; with a real rig capture one and pass --edge")
-        cfg, _ = _sim_config(parse_sim_spec(args.rig), f"--rig {args.rig}")
+        cfg, _ = sim_config(parse_sim_spec(args.rig), f"--rig {args.rig}")
         edge, darks = render_slanted_edge(cfg, angle_deg=args.angle)
         full_scale = 2 ** cfg.optics.bit_depth - 1
         gamma = cfg.optics.gamma

@@ -1,6 +1,7 @@
 """The scanner: its devices opened as a rig, the scan plan, the frame order, the resumable run.
 
-* :mod:`.rig`: :class:`Rig` and :func:`open_rig` (a rig file, or ``sim:TARGET``);
+* :mod:`.rig`: :class:`Rig` and :func:`open_rig` (a rig file, or ``sim:TARGET``), with
+  :mod:`.rig_config` (rig tables checked and made into devices; the simulated rig's settings);
 * :mod:`.plan`: :class:`Plan`, :func:`load_plan`, :func:`resolve_plan` (what to capture);
 * :mod:`.sequence`: :func:`build_sequence`, the scan's frame order (the simulator's too);
 * :mod:`.run`: :func:`run_scan` (format-v1 scan folder), with :mod:`.journal` (resume);

@@ -242,11 +242,11 @@ class _Stream:
 
 
 def _stubbed_camera(script, retries=2, alive=True):
-    from acquisition.devices import genicam
+    from acquisition.devices.genicam_link import CallWorker
 
     cam = GenICamCamera("stub", pixel_format="Mono8", timeout_s=0.2, retries=retries)
     cam._ar = _FakeAravis
-    cam._worker = genicam._Worker("test-genicam")
+    cam._worker = CallWorker("test-genicam")
     cam._stream = _Stream(script)
     cam._shape, cam._format_code = (2, 4), 0x01080001
     triggers = []
