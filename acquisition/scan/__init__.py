@@ -5,7 +5,8 @@ the structural truth is the JSON Schema ``schema/scan-v1.schema.json``.
 
 * :mod:`.model`: the format's constants, :class:`Geometry`, :class:`Camera`,
   :class:`Response`, :class:`Frame`;
-* :mod:`.validation`: the schema and the rules beyond it (:func:`manifest_problems`);
+* :mod:`.validation`: the schema and the rules beyond it (:func:`manifest_problems`), the
+  frames' rules in :mod:`.frame_rules`;
 * :mod:`.reader`: :func:`load_scan` and :class:`Scan`;
 * :mod:`.writer`: :class:`ScanWriter` (atomic, journaled) and :func:`projector_section`;
 * :mod:`.projector_response`: the projector's response (the manifest's ``projector``
