@@ -93,7 +93,7 @@ def _print_regions(title: str, regions: dict) -> None:
 
 
 def cmd_evaluate(args) -> int:
-    from acquisition.evaluation import evaluate
+    from acquisition.evaluation.metrics import evaluate
     report_dir = None
     if not args.no_report:
         report_dir = args.report or (args.out / "evaluation" if args.out.is_dir() else None)

@@ -53,7 +53,7 @@ def _run_once(photos: Path, out: Path, extra: list[str]) -> dict:
 
 
 def bench_object(folder: Path, name: str, work: Path, extra: list[str]) -> dict:
-    from acquisition.evaluation import evaluate_photos
+    from acquisition.evaluation.metrics import evaluate_photos
     out = work / name
     _run_once(folder / name, out, extra)            # warm the kernel cache (not timed)
     run = _run_once(folder / name, out, extra)

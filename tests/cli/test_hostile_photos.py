@@ -96,7 +96,7 @@ def test_an_lp_file_of_8bit_jpeg_photographs_is_accepted(work, capsys):
 def test_srgb_response_recovers_the_normals_of_an_srgb_encoded_sphere(tmp_path):
     """Photographs encoded with the sRGB curve: with --response srgb the Lambertian normals
     match the sphere's (linear data would bend them)."""
-    from acquisition.evaluation import angular_error_deg
+    from acquisition.evaluation.figures import angular_error_deg
     from acquisition.reconstruction.pipeline import (
         PhotometricConfig,
         ReconstructConfig,
@@ -151,7 +151,8 @@ def test_bad_image_selections_are_refused_naming_the_option(work, no_work, capsy
 
 def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_path):
     """Today: DiLiGenT cat's normals scored against ball's truth without a word."""
-    from acquisition.evaluation import EvaluationError, evaluate
+    from acquisition.evaluation.figures import EvaluationError
+    from acquisition.evaluation.metrics import evaluate
     from acquisition.export.outputs import write_maps
     scipy_io = pytest.importorskip("scipy.io")
     n, inside = _sphere()

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 import tifffile
 
-from acquisition.evaluation import (
+from acquisition.evaluation.figures import (
     angular_error_deg,
-    evaluate,
     fit_sphere_center,
     sphere_deviation,
     wedge_depth,
 )
+from acquisition.evaluation.metrics import evaluate
 from acquisition.export.outputs import read_maps
 from acquisition.scan.imageio import read_image
 from acquisition.simulator.targets import Wedge, pixel_grid

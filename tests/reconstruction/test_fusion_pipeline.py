@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import tifffile
 
-from acquisition.evaluation import angular_error_deg, evaluate
+from acquisition.evaluation.figures import angular_error_deg
+from acquisition.evaluation.metrics import evaluate
 from acquisition.export.mesh import read_ply_comments
 from acquisition.export.outputs import read_maps
 from acquisition.scan.imageio import read_image

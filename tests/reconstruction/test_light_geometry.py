@@ -130,7 +130,7 @@ def test_reconstruct_measures_the_simulated_rig_geometry(sims, capsys):
     nominal = scan.parent / (scan.name + "_lg_nominal")
     assert main(["reconstruct", str(scan), str(nominal), "-q", "--light-geometry",
                  "nominal"]) == 0
-    from acquisition.evaluation import evaluate
+    from acquisition.evaluation.metrics import evaluate
     e_meas = evaluate(out, scan / "truth")["regions_photometric"]["object"]["normals_deg"]
     e_nom = evaluate(nominal, scan / "truth")["regions_photometric"]["object"]["normals_deg"]
     assert e_meas["mean"] < 0.5 * e_nom["mean"], (e_meas, e_nom)

@@ -179,7 +179,7 @@ def test_compensation_from_a_camera_calibration(blurred_tablet, tmp_path):
     """calibrate-camera on the simulated rig's slanted edge, then reconstruct --camera-psf:
     the photometric normals' mean error drops from ~3.8° to under 1.1°, and result.json says
     which PSF was used and where it came from."""
-    from acquisition.evaluation import evaluate
+    from acquisition.evaluation.metrics import evaluate
     from scripts.cli import main
     cam = tmp_path / "camera.json"
     assert main(["calibrate-camera", str(cam), "--rig",

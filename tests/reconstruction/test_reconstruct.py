@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.evaluation import evaluate
+from acquisition.evaluation.metrics import evaluate
 from acquisition.export.outputs import read_maps
 from scripts.cli import main
 
@@ -106,7 +106,7 @@ def test_python_api_reconstruct_returns_the_written_maps(small_scan, tmp_path):
     rec = reconstruct(small_scan, tmp_path / "o")
     back = read_maps(tmp_path / "o")
     np.testing.assert_array_equal(back.mask, rec.mask)
-    from acquisition.evaluation import angular_error_deg
+    from acquisition.evaluation.figures import angular_error_deg
     ang = angular_error_deg(back.normals, rec.normals)[rec.mask]
     assert ang.max() < 0.005  # 16-bit quantization only
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.evaluation import angular_error_deg
+from acquisition.evaluation.figures import angular_error_deg
 from kernels.lambertian import lambertian_stereo
 from kernels.ward.robust import rejection_rule, robust_ward_refine
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.evaluation import angular_error_deg
+from acquisition.evaluation.figures import angular_error_deg
 from acquisition.export.outputs import read_maps
 from acquisition.reconstruction.pipeline import (
     PhotometricConfig,

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from acquisition.evaluation import angular_error_deg
+from acquisition.evaluation.figures import angular_error_deg
 from acquisition.reconstruction.corrections import CorrectionConfig
 from acquisition.reconstruction.pipeline import (
     PhotometricConfig,
