@@ -7,7 +7,7 @@ reads no frames.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -94,6 +94,74 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class LsqFusionReport:
+    """The lsq fusion's figures (``result.json``'s ``fusion`` with method "lsq")."""
+
+    iterations: int
+    """Conjugate-gradient iterations over all solves."""
+    converged: bool
+    solves: list
+    """Per solve: iterations, converged, seconds, start_residual."""
+    normal_sigma_deg: float
+    sl_sigma_median_mm: float
+    sl_noise_ratio: float
+    sl_weight_scale: float
+    crossover_wavelength_px: float
+    crossover_wavelength_mm: float
+    bias_correction_rms_mm: float
+    sl_blur_px: float
+    sl_blur_rms_mm: float | None
+    counts: dict
+    unmeasured_fraction: float
+    seconds: float
+    timings_s: dict
+    history: list
+    """Per CG iteration: solve, residual, RMS update (mm)."""
+    frequency_bands: dict | None = None
+    method: str = "lsq"
+
+    def to_json(self) -> dict:
+        d = {"method": self.method, "iterations": self.iterations, "converged": self.converged,
+             "solves": self.solves, "normal_sigma_deg": self.normal_sigma_deg,
+             "sl_sigma_median_mm": self.sl_sigma_median_mm,
+             "sl_noise_ratio": self.sl_noise_ratio, "sl_weight_scale": self.sl_weight_scale,
+             "crossover_wavelength_px": self.crossover_wavelength_px,
+             "crossover_wavelength_mm": self.crossover_wavelength_mm,
+             "bias_correction_rms_mm": self.bias_correction_rms_mm,
+             "sl_blur_px": self.sl_blur_px, "sl_blur_rms_mm": self.sl_blur_rms_mm,
+             "counts": self.counts, "unmeasured_fraction": self.unmeasured_fraction,
+             "seconds": self.seconds, "timings_s": self.timings_s, "history": self.history}
+        if self.frequency_bands is not None:
+            d["frequency_bands"] = self.frequency_bands
+        return d
+
+
+@dataclass(frozen=True)
+class PaperFusionReport:
+    """The paper's fusion's figures (``result.json``'s ``fusion`` with its sweep method)."""
+
+    method: str
+    sweeps: int
+    converged: bool
+    slope_terms_dropped_fraction: float
+    tol_mm: float
+    energy_start: float
+    seconds: float
+    history: list
+    """Per sweep: mean adjustment (mm), energy."""
+    frequency_bands: dict | None = None
+
+    def to_json(self) -> dict:
+        d = {"method": self.method, "sweeps": self.sweeps, "converged": self.converged,
+             "slope_terms_dropped_fraction": self.slope_terms_dropped_fraction,
+             "tol_mm": self.tol_mm, "energy_start": self.energy_start,
+             "seconds": self.seconds, "history": self.history}
+        if self.frequency_bands is not None:
+            d["frequency_bands"] = self.frequency_bands
+        return d
+
+
+@dataclass(frozen=True)
 class FusionResult:
     """What :func:`fuse` produced."""
 
@@ -101,8 +169,9 @@ class FusionResult:
     """(H, W) float32 mm, the fused surface (NaN where undetermined)."""
     normals: np.ndarray
     """(H, W, 3) float32, the fused surface's normals."""
-    report: dict
-    """``result.json``'s ``fusion``: the method's figures, history and frequency bands."""
+    report: LsqFusionReport | PaperFusionReport
+    """``result.json``'s ``fusion`` (``report.to_json()``): the method's figures, history and
+    frequency bands."""
     seconds: float
 
 
@@ -119,7 +188,7 @@ def fuse(normals, h_sl, valid, pitch, config: "FusionConfig", sl_uncertainty=Non
     if progress:
         progress("fusion", 1, 1)
     timeline, fields = FUSION_SERIES["lsq" if config.method == "lsq" else "paper"]
-    rr.series(timeline, report["history"], fields)
+    rr.series(timeline, report.history, fields)
     return FusionResult(height, n, report, seconds)
 
 
@@ -145,9 +214,10 @@ def _fuse(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty=None, n_
     if fc.band_report:
         from kernels.fusion import frequency_bands
         t = time.perf_counter()
-        report["frequency_bands"] = frequency_bands(height, h_sl, normals, pitch,
-                                                    use_x=links[0], use_y=links[1], valid=valid)
-        report["frequency_bands"]["seconds"] = time.perf_counter() - t
+        bands = frequency_bands(height, h_sl, normals, pitch, use_x=links[0], use_y=links[1],
+                                valid=valid)
+        bands["seconds"] = time.perf_counter() - t
+        report = replace(report, frequency_bands=bands)
     return height, n, report
 
 
@@ -174,18 +244,17 @@ def _fuse_lsq(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty, n_u
             k += 1
             history.append({"cg_iteration": k, "solve": s + 1, "solve_iteration": it + 1,
                             "residual": res, "rms_update_mm": upd})
-    report = {"method": "lsq", "iterations": k, "converged": all(s["converged"] for s in f.solves),
-              "solves": [{key: s[key] for key in ("iterations", "converged", "seconds")}
-                         | {"start_residual": s["residuals"][0]} for s in f.solves],
-              "normal_sigma_deg": f.normal_sigma_deg,
-              "sl_sigma_median_mm": f.sl_sigma_median_mm,
-              "sl_noise_ratio": f.sl_noise_ratio, "sl_weight_scale": f.sl_weight_scale,
-              "crossover_wavelength_px": f.crossover_px,
-              "crossover_wavelength_mm": f.crossover_px * pitch,
-              "bias_correction_rms_mm": f.bias_rms_mm, "sl_blur_px": blur,
-              "sl_blur_rms_mm": f.sl_blur_rms_mm, "counts": f.counts,
-              "unmeasured_fraction": f.counts["unmeasured"] / max(f.counts["pixels"], 1),
-              "seconds": float(f.seconds), "timings_s": f.timings, "history": history}
+    report = LsqFusionReport(
+        iterations=k, converged=all(s["converged"] for s in f.solves),
+        solves=[{key: s[key] for key in ("iterations", "converged", "seconds")}
+                | {"start_residual": s["residuals"][0]} for s in f.solves],
+        normal_sigma_deg=f.normal_sigma_deg, sl_sigma_median_mm=f.sl_sigma_median_mm,
+        sl_noise_ratio=f.sl_noise_ratio, sl_weight_scale=f.sl_weight_scale,
+        crossover_wavelength_px=f.crossover_px, crossover_wavelength_mm=f.crossover_px * pitch,
+        bias_correction_rms_mm=f.bias_rms_mm, sl_blur_px=blur, sl_blur_rms_mm=f.sl_blur_rms_mm,
+        counts=f.counts,
+        unmeasured_fraction=f.counts["unmeasured"] / max(f.counts["pixels"], 1),
+        seconds=float(f.seconds), timings_s=f.timings, history=history)
     return f.height.astype(np.float32), f.normals, report, (f.link_x, f.link_y)
 
 
@@ -199,12 +268,12 @@ def _fuse_paper(normals, h_sl, valid, pitch, fc: FusionConfig):
                     median_size=fc.median_size)
     height = f.height.astype(np.float32)
     n = normals_from_height(height, pitch).astype(np.float32)
-    report = {"method": f.method, "sweeps": int(f.sweeps), "converged": bool(f.converged),
-              "slope_terms_dropped_fraction": float(1.0 - slope_ok.mean()),
-              "tol_mm": float(f.tol_mm), "energy_start": float(f.energy_start),
-              "seconds": float(f.seconds_total),
-              "history": [{k: (float(v) if isinstance(v, (float, np.floating)) else v)
-                           for k, v in h.items()} for h in f.history]}
+    report = PaperFusionReport(
+        method=f.method, sweeps=int(f.sweeps), converged=bool(f.converged),
+        slope_terms_dropped_fraction=float(1.0 - slope_ok.mean()), tol_mm=float(f.tol_mm),
+        energy_start=float(f.energy_start), seconds=float(f.seconds_total),
+        history=[{k: (float(v) if isinstance(v, (float, np.floating)) else v)
+                  for k, v in h.items()} for h in f.history])
     links = (slope_ok & np.roll(slope_ok, -1, axis=1), slope_ok & np.roll(slope_ok, -1, axis=0))
     return height, n, report, links
 

@@ -87,7 +87,7 @@ RIPPLE_SAMPLE_PIXELS = 1 << 16
 
 def _as_fringe_mean(item):
     """A FringeMean, or a legacy (period_mm, mean, step_rad) tuple of four 90°-style frames."""
-    from .structured_light import FringeMean
+    from .fringe_phases import FringeMean
     if isinstance(item, FringeMean):
         return item
     period, a, step = item
@@ -166,7 +166,7 @@ def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: n
     (``min_modulation`` and ``checks``: the run's thresholds)."""
     from kernels.structured_light import estimate_phase, ripple_orders
 
-    from .structured_light import FringeMean
+    from .fringe_phases import FringeMean
     n = scan.phase_steps("fringe")
     for period in scan.periods("fringe"):
         frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)

@@ -27,6 +27,7 @@ from ..scan import Scan, load_scan
 from . import colour as colour_stage
 from . import photometric, preflight
 from .calibration import Calibration, load_calibration
+from .colour import ColourConfig
 from .corrections import CorrectionConfig, Corrector
 from .corrections import release_freed_memory as _release_freed_memory
 from .fusion import FUSION_SERIES, FusionConfig, fuse
@@ -46,9 +47,9 @@ from .results import (
     _software,
     _write_outputs,
     scan_result,
-    structured_report,
 )
 from .structured_light import StructuredLightConfig, frame_groups, structured_light
+from .structured_light_report import structured_light_report
 
 __all__ = ["FUSION_SERIES", "OUTPUT_KINDS", "FusionConfig", "OutputConfig", "PhotometricConfig",
            "ProgressFn", "ReconstructConfig", "Reconstruction", "merge_fringe_means",
@@ -66,6 +67,7 @@ class ReconstructConfig:
     outputs: OutputConfig = field(default_factory=OutputConfig)
     light_geometry: LightGeometryConfig = field(default_factory=LightGeometryConfig)
     checks: ChecksConfig = field(default_factory=ChecksConfig)
+    colour: ColourConfig = field(default_factory=ColourConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,6 +81,7 @@ class ReconstructConfig:
             self.structured.check()
         if self.fusion.enabled:
             self.fusion.check()
+        self.colour.check()
 
 
 @dataclass
@@ -161,7 +164,7 @@ def _frame_plan(scan: Scan, config: ReconstructConfig, calibration, run_sl: bool
     if run_sl:
         plan += frame_groups(scan, calibration is None and scan.has("calibration_fringe"),
                              reference=calibration is None or calibration.maps is None)
-    return plan + colour_stage.frames(scan)
+    return plan + colour_stage.frames(scan, config.colour)
 
 
 def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration,
@@ -201,7 +204,7 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
         preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
                                           str(scan.path))
         _release_freed_memory()
-        sl_report, measured, warnings = structured_report(sl, scan, lgc)
+        sl_report, measured, warnings = structured_light_report(sl, scan, lgc)
         if measured is not None:  # the true light directions, from the scan itself
             lights, lights_source = measured, "measured"
         rr.depth("structured_light/height", sl.height)
@@ -229,7 +232,7 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
         mask = valid & np.isfinite(fused.height)
         timings["fusion"] = fused.seconds
 
-    color, seconds = colour_stage.colour(scan, corrector, ps.albedo, valid)
+    color, seconds = colour_stage.colour(scan, corrector, ps.albedo, valid, config.colour)
     if color is not None:
         timings["color"] = seconds
 
@@ -243,7 +246,8 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
     result = scan_result(scan, config, run.runtime, corrector, deconvolution,
                          ps.report.to_json(fringe_stats=fringe_stats,
                                            lights_source=lights_source, lights=lights),
-                         sl_report, fused.report if fused is not None else None,
+                         sl_report.to_json() if sl_report is not None else None,
+                         fused.report.to_json() if fused is not None else None,
                          _output_names(sl is not None, fused is not None, color is not None,
                                        config.outputs), warnings, checks, timings)
     rec = Reconstruction(fused.normals if fused is not None else ps.normals, ps.albedo, mask,

@@ -292,17 +292,18 @@ def check_fringes(stack: np.ndarray, frames, role: str, azimuth_deg: float, peri
                           f"{float(np.median(amp)):.3g}, mean level {level:.3g}): {cause}")
 
 
-def check_structured_height(height: np.ndarray, per_azimuth: list, min_agree: int,
+def check_structured_height(height: np.ndarray, per_azimuth, min_agree: int,
                             where: str) -> None:
-    """Refuse a structured-light height with no finite value, naming why per azimuth."""
+    """Refuse a structured-light height with no finite value, naming why per azimuth
+    (``per_azimuth``: the stage's :class:`~.structured_light_report.AzimuthReport` items)."""
     if np.isfinite(height).any():
         return
-    figures = "; ".join(f"{a['azimuth_deg']:g}°: modulated {_pct(a['modulated_fraction'])}, "
-                        f"order errors {_pct(a['order_error_fraction_of_modulated'])}, valid "
-                        f"{_pct(a['valid_fraction'])}" for a in per_azimuth)
-    if all(a["valid_fraction"] == 0 for a in per_azimuth):
+    figures = "; ".join(f"{a.azimuth_deg:g}°: modulated {_pct(a.modulated_fraction)}, "
+                        f"order errors {_pct(a.order_error_fraction_of_modulated)}, valid "
+                        f"{_pct(a.valid_fraction)}" for a in per_azimuth)
+    if all(a.valid_fraction == 0 for a in per_azimuth):
         cause = ("no azimuth has a height anywhere: "
-                 + ("the fringes are unmodulated" if all(a["modulated_fraction"] < 1e-3
+                 + ("the fringes are unmodulated" if all(a.modulated_fraction < 1e-3
                                                           for a in per_azimuth)
                     else "unwrapping failed everywhere (order errors: is the coarsest period "
                          "longer than the field of view?)"))

@@ -96,50 +96,6 @@ def _record_result(rr: Recorder, scan: Scan, rec: Reconstruction, oc: OutputConf
     rr.text("documents/result.json", rec.result)
 
 
-def _structured_report(sl: StructuredLightResult) -> dict:
-    h = sl.height
-    finite = np.isfinite(h)
-    cal = sl.calibration
-    comp = [s.get("phase_compensation", {}) for s in sl.per_azimuth]
-    est = [c for c in comp if c.get("estimated")]
-    return {
-        "estimator": sl.estimator,
-        "step_warnings": sl.step_warnings,
-        "phase_ripple_rad": {
-            "what": "finest period, reference plane: RMS of the phase error as a function of the "
-                    "wrapped phase before compensation, and what remains after it (cross-"
-                    "validated on half the windows); per azimuth in per_azimuth",
-            "azimuths_compensated": len(est),
-            "before_rms_max": max((c["before_rms_rad"] for c in est), default=None),
-            "after_rms_max": max((c["after_rms_rad"] for c in est
-                                  if c.get("after_rms_rad") is not None), default=None)},
-        "calibration_source": sl.calibration_source,
-        "calibration": cal.to_json() if cal is not None else None,
-        "hole_fraction": float(1.0 - finite.mean()),
-        "height_mm": {"min": float(np.nanmin(h)) if finite.any() else None,
-                      "max": float(np.nanmax(h)) if finite.any() else None},
-        "agreeing_azimuths_histogram": np.bincount(sl.n_agree.reshape(-1)).tolist(),
-        "uncertainty_mm_median": float(np.nanmedian(sl.uncertainty))
-        if np.isfinite(sl.uncertainty).any() else None,
-        "per_azimuth": sl.per_azimuth,
-    }
-
-
-def structured_report(sl: StructuredLightResult, scan: Scan, lgc) -> tuple[dict, object, list]:
-    """``result.json``'s ``structured_light``, the light directions measured from the scan
-    (None unless ``lgc.use_measured`` and the stage measured them) and the warnings."""
-    from .geometry import light_geometry
-    report, lights, warnings = _structured_report(sl), None, []
-    if sl.reference_directions:  # the true light directions, from the scan itself
-        geo = light_geometry(list(sl.reference_directions), scan.geometry.polar_angle_deg,
-                             sl.calibration, sl.calibration_source, scan.phase_increases, lgc)
-        report["light_geometry"] = geo.to_json()
-        warnings += list(geo.warnings)
-        if lgc.use_measured:
-            lights = geo.light_directions()
-    return report, lights, warnings
-
-
 def _output_names(structured: bool, fused: bool | None, color: bool, oc: OutputConfig) -> list[str]:
     names = [NORMALS_FILE, ALBEDO_FILE, MASK_FILE, RESULT_FILE]
     if structured:

@@ -14,6 +14,7 @@ from ..errors import ReliefscanError
 from ..scan import Scan
 from .calibration import Calibration
 from .corrections import Corrector
+from .fringe_phases import _reference, _role_phases
 from .preflight import ChecksConfig
 from .structured_light import (
     ProgressFn,
@@ -21,8 +22,6 @@ from .structured_light import (
     _azimuth_calibration,
     _calibration,
     _calibration_scan_ok,
-    _reference,
-    _role_phases,
     frame_groups,
 )
 

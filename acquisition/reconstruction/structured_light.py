@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -26,15 +26,8 @@ import numpy as np
 from kernels.structured_light import (
     DEFAULT_ESTIMATOR,
     ESTIMATORS,
-    CompensationKernel,
-    PhaseKernel,
     calibrate_height_per_radian,
-    compensable,
-    estimate_phase_error,
-    estimate_phase_steps,
     geometric_height_per_radian,
-    phase_difference,
-    ripple_orders,
     select_height,
     unwrap_phase,
 )
@@ -43,24 +36,11 @@ from ..errors import ReliefscanError
 from ..scan import Scan
 from .calibration import AzimuthCalibration, Calibration, CalibrationError
 from .corrections import Corrector, release_freed_memory
-from .preflight import ChecksConfig, check_fringes
+from .fringe_phases import _dphi_levels, _maps_reference, _reference, _role_phases, _RolePhases
+from .preflight import ChecksConfig
+from .structured_light_report import AzimuthReport, step_report
 
 ProgressFn = Callable[[str, int, int], None]
-
-KNOWN_STEP_ESTIMATORS = ("lsq", "four_step")
-"""Estimators whose phases share one convention for a given step (the 4-step formula is the
-least-squares solution of four 90-degree frames): reference phases of one serve the other."""
-
-COMPENSATION_SAMPLES = 1 << 14
-"""Reference-plane pixels (in windows) a phase-error curve is fitted on (its coefficients'
-noise ~ sigma_phi sqrt(2 / samples): ~1e-4 rad at 0.01 rad phase noise)."""
-STEP_SAMPLE_ROW_STRIDE = 8
-STEP_SAMPLE_MIN_ROWS = 256
-"""Every STEP_SAMPLE_ROW_STRIDE-th row of the reference frames (but at least this many rows)
-measures the projected phase steps."""
-STEP_CHECK_MIN_PERIODS = 3.0
-"""A period with fewer fringes than this across the field does not judge the projected step
-(the frame-wise regression needs the phase spread over many fringes)."""
 
 
 @dataclass(frozen=True)
@@ -112,167 +92,16 @@ class StructuredLightConfig:
 
 
 @dataclass(frozen=True)
-class FringeMean:
-    """The fringe mean of one (azimuth, period) of the object, for the photometric images."""
-
-    period_mm: float
-    mean: np.ndarray
-    """(H, W) float32 fringe mean A (corrected units), NaN where unusable."""
-    variance_factor: float
-    """var(A) / sigma^2 for independent frame noise sigma."""
-    phase: np.ndarray
-    """(H, W) float32 wrapped (compensated) phase: the abscissa of the mean's ripple."""
-    orders: tuple
-    """Fourier orders at which the estimator's mean can carry a ripple."""
-    step_rad: float
-
-
-@dataclass(frozen=True)
 class StructuredLightResult:
     height: np.ndarray  # (H, W) float32 mm, NaN in holes
     n_agree: np.ndarray  # (H, W) int32
     uncertainty: np.ndarray  # (H, W) float32 mm
-    per_azimuth: list  # dicts of statistics
+    per_azimuth: tuple  # AzimuthReport per azimuth (structured_light_report)
     calibration: Calibration | None
     calibration_source: str  # "scan" | "file" | "file+maps" | "geometry"
     step_warnings: list = field(default_factory=list)
     estimator: str = DEFAULT_ESTIMATOR
     reference_directions: tuple = ()  # AzimuthEstimate per azimuth (acquisition.reconstruction.geometry)
-
-
-# ----------------------------------------------------------------------------------------------
-# One role's phases at one azimuth
-# ----------------------------------------------------------------------------------------------
-
-@dataclass
-class _RolePhases:
-    phases: list          # per period (coarsest first), (H, W) float32
-    modulation: list      # per period (H, W) float32 (None where not computed)
-    steps: list           # per period: the step the estimator used (rad)
-    measured: list        # per period: PhaseSteps or None
-    means: list           # per period: FringeMean or None
-
-
-def _group(scan: Scan, role: str, azimuth: float, period: float):
-    frames = scan.select(role, azimuth_deg=azimuth, period_mm=period)
-    n = scan.phase_steps(role)
-    if len(frames) != n or n is None or n < 3:
-        raise ReliefscanError(f"{scan.path}: {role} at azimuth {azimuth}°, period {period} mm: "
-                              f"expected {n} phase-step frames, found {len(frames)}")
-    return frames
-
-
-def _estimator_step(config: StructuredLightConfig, nominal_rad: float, n: int, where: str):
-    """The step passed to the estimator: the nominal one for the known-step estimators,
-    None (estimated from the frames) for Carré."""
-    if config.estimator == "carre":
-        if n != 4:
-            raise ReliefscanError(f"{where}: the carre estimator takes 4 phase steps, the scan "
-                                  f"has {n}; use --phase-estimator lsq")
-        return None
-    if config.estimator == "four_step" and (n != 4 or abs(nominal_rad - math.pi / 2) > 1e-6):
-        raise ReliefscanError(f"{where}: the four_step estimator takes 4 steps of 90°, the scan "
-                              f"has {n} of {math.degrees(nominal_rad):g}°; use --phase-estimator "
-                              "lsq")
-    return nominal_rad
-
-
-def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig, role: str,
-                 azimuth: float, periods, *, steps: list | None = None, comps=None,
-                 measure_steps: bool = False, want_means: bool = False,
-                 all_modulations: bool = False, checks: ChecksConfig | None = None) -> _RolePhases:
-    """Phases of one role at one azimuth for every period (coarsest first).
-
-    The modulation is kept for the finest period (for every period: ``all_modulations``, when
-    a recording wants it).
-
-    ``steps``: per period, the estimator's step (Carré: the reference plane's estimate; None:
-    estimate / nominal).  ``comps``: per period, a CompensationKernel or None.  Each group
-    of frames must show fringes (:func:`~acquisition.reconstruction.preflight.check_fringes` with the run's
-    ``config.min_modulation`` and ``checks``, the run's thresholds; default ones when None).
-    """
-    out = _RolePhases([], [], [], [], [])
-    n_levels = len(periods)
-    for i, p in enumerate(periods):
-        frames = _group(scan, role, azimuth, p)
-        where = f"{scan.path}: {role} at azimuth {azimuth}°, period {p} mm"
-        n = len(frames)
-        nominal = math.radians(frames[0].nominal_step_deg)
-        stack = corrector.corrected_stack(frames)
-        check_fringes(stack, frames, role, azimuth, p, config.min_modulation,
-                      checks or ChecksConfig())
-        measured = None
-        g = scan.geometry
-        if measure_steps and (max(g.height, g.width) * g.pixel_pitch_mm / float(p)
-                              >= STEP_CHECK_MIN_PERIODS):
-            try:
-                stride = max(1, min(STEP_SAMPLE_ROW_STRIDE, g.height // STEP_SAMPLE_MIN_ROWS))
-                measured = estimate_phase_steps(stack, nominal_step_rad=nominal,
-                                                row_stride=stride)
-            except ValueError:
-                measured = None        # no modulation: nothing to report
-        step = steps[i] if steps is not None else _estimator_step(config, nominal, n, where)
-        finest = i == n_levels - 1
-        outputs = (("phase", "modulation", "mean") if (finest or want_means)
-                   else ("phase", "modulation") if all_modulations else ("phase",))
-        res = PhaseKernel(stack, estimator=config.estimator, step_rad=step,
-                          outputs=outputs).launch()
-        del stack
-        phase = res.phase
-        comp = comps[i] if comps is not None else None
-        if comp is not None:
-            phase = comp.phase(phase, out=phase)
-        out.phases.append(phase)
-        out.modulation.append(res.modulation if (finest or all_modulations) else None)
-        out.steps.append(float(res.step_rad))
-        out.measured.append(measured)
-        if want_means:
-            vf = (1.0 / n if config.estimator != "carre"
-                  else _carre_mean_variance(res.step_rad))
-            out.means.append(FringeMean(float(p), res.mean, vf, phase,
-                                        ripple_orders(config.estimator, n), float(res.step_rad)))
-        else:
-            out.means.append(None)
-    return out
-
-
-def _carre_mean_variance(step: float) -> float:
-    from kernels.structured_light import fringe_mean_coefficients
-    return fringe_mean_coefficients(step)[2]
-
-
-def _compensations(config: StructuredLightConfig, ref: _RolePhases, n_steps: int,
-                   ref_modulation: np.ndarray | None):
-    """Per period a CompensationKernel (the finest period only) and the curve's report.
-
-    The curve is fitted on the reference plane's finest phase where its modulation is at least
-    half the median (the plane is uniform; shadows and the field's edge are left out)."""
-    n_levels = len(ref.phases)
-    comps = [None] * n_levels
-    report = {"estimated": False}
-    if not config.compensation:
-        report["reason"] = "off"
-        return comps, report, None
-    phase = ref.phases[-1]
-    valid = None
-    if ref_modulation is not None:
-        med = float(np.nanmedian(ref_modulation[::7, ::7]))
-        with np.errstate(invalid="ignore"):
-            valid = ref_modulation >= 0.5 * med         # NaN compares False
-    curve = estimate_phase_error(phase, valid, harmonics=ripple_orders(config.estimator, n_steps),
-                                 max_samples=COMPENSATION_SAMPLES)
-    ok, why = compensable(curve)
-    if not ok:
-        report["reason"] = why
-        if curve is not None:
-            report.update({"before_rms_rad": curve.rms, "validated_rms_rad": curve.validated_rms})
-        return comps, report, None
-    kern = CompensationKernel(curve)
-    comps[-1] = kern
-    ref.phases[-1] = kern.phase(phase, out=phase)
-    report = {"estimated": True, "before_rms_rad": curve.rms,
-              "after_rms_rad": curve.validated_rms, "curve": curve.to_json()}
-    return comps, report, curve
 
 
 def frame_groups(scan: Scan, self_calibrate: bool | None = None,
@@ -298,10 +127,6 @@ def frame_groups(scan: Scan, self_calibrate: bool | None = None,
                 groups.append((tuple(scan.select(role, azimuth_deg=a, period_mm=p)),
                                "background_white"))
     return groups
-
-
-def _dphi_levels(obj_phases, ref_phases):
-    return np.stack([phase_difference(o, r) for o, r in zip(obj_phases, ref_phases)])
 
 
 def _calibration_scan_ok(scan: Scan) -> None:
@@ -335,66 +160,6 @@ def _calibration(scan: Scan, periods, azimuths) -> Calibration:
                        known_height_mm=float(scan.calibration_height_mm), azimuths=tuple(azimuths),
                        source_scan=str(scan.path), projector=scan.projector_response)
 
-
-def _reference(scan, corrector, config, azimuth, periods, measure_steps=True, checks=None):
-    """The reference plane's phases at one azimuth, compensated, with the compensation."""
-    ref = _role_phases(scan, corrector, config, "reference_fringe", azimuth, periods,
-                       measure_steps=measure_steps, checks=checks)
-    comps, report, curve = _compensations(config, ref, scan.phase_steps("reference_fringe"),
-                                          ref.modulation[-1])
-    return ref, comps, report, curve
-
-
-def _maps_reference(scan: Scan, config: StructuredLightConfig, calibration: Calibration,
-                    azimuth: float, periods):
-    """The saved rig maps' reference phases at one azimuth, compensated like measured ones."""
-    maps = calibration.maps
-    compatible = (maps.estimator == config.estimator
-                  or {maps.estimator, config.estimator} <= set(KNOWN_STEP_ESTIMATORS))
-    if not compatible:
-        raise CalibrationError(
-            f"{scan.path}: the rig maps in {maps.folder} hold reference phases of the "
-            f"{maps.estimator!r} estimator, this reconstruction uses {config.estimator!r} (their "
-            f"phase offsets differ); reconstruct with --phase-estimator {maps.estimator} or save "
-            "the maps again (reliefscan calibrate ... --maps)")
-    phases, steps = maps.reference_phases(azimuth)
-    phases[-1] = np.array(phases[-1], np.float32)      # its own copy: compensated in place
-    ref = _RolePhases(list(phases), [None] * len(phases),
-                      list(steps), [None] * len(phases), [None] * len(phases))
-    comps, report, curve = _compensations(config, ref, scan.phase_steps("fringe"), None)
-    return ref, comps, report, curve
-
-
-def _step_report(azimuth: float, periods, ref: _RolePhases, obj: _RolePhases | None,
-                 scan: Scan, config: StructuredLightConfig, warnings: list) -> list:
-    """Per period: the nominal step, the step the estimator used, the step measured on the
-    reference frames (or, without them, on the object's); far ones go to ``warnings``."""
-    rows = []
-    tol = math.radians(config.step_tolerance_deg)
-    for i, p in enumerate(periods):
-        m = ref.measured[i] or (obj.measured[i] if obj is not None else None)
-        frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=p)
-        nominal = math.radians(frames[0].nominal_step_deg)
-        row = {"period_mm": float(p), "nominal_step_deg": math.degrees(nominal),
-               "estimator_step_deg": math.degrees(ref.steps[i])}
-        g = scan.geometry
-        across = max(g.height, g.width) * g.pixel_pitch_mm / float(p)
-        if m is None:
-            row["far_from_nominal"] = None
-            row["step_check"] = (f"not measured: {across:.1f} fringe periods across the field "
-                                 f"(< {STEP_CHECK_MIN_PERIODS})" if across < STEP_CHECK_MIN_PERIODS
-                                 else "not measured: no fringe modulation")
-        else:
-            row.update({"measured_step_deg": math.degrees(m.step_rad),
-                        "measured_on": "reference_fringe" if ref.measured[i] else "fringe",
-                        "frame_steps_deg": [math.degrees(s) for s in m.steps_rad],
-                        "max_frame_deviation_deg": math.degrees(m.max_deviation_rad)})
-            far = abs(m.step_rad - nominal) > tol or m.max_deviation_rad > tol
-            row["far_from_nominal"] = bool(far)
-            if far:
-                warnings.append({"azimuth_deg": float(azimuth), **row})
-        rows.append(row)
-    return rows
 
 
 def structured_light(scan: Scan, corrector: Corrector,
@@ -485,16 +250,14 @@ def structured_light(scan: Scan, corrector: Corrector,
         weights[k] = np.where(np.isfinite(h), mod, 0.0)
         if rr.enabled:
             _record_azimuth(rr, a, periods, ref, obj, dphi, un, mod, h, curve)
-        stats.append({"azimuth_deg": float(a), "height_per_radian_mm": float(c),
-                      "estimator": config.estimator,
-                      "phase_steps_deg": [float(np.degrees(s)) for s in ref.steps],
-                      "steps": _step_report(a, periods, ref, obj, scan, config, warnings),
-                      "phase_compensation": comp_report,
-                      "modulated_fraction": float(lit.mean()),
-                      "order_error_fraction_of_modulated": float(un.order_error[lit].mean())
-                      if lit.any() else 0.0,
-                      "valid_fraction": float(np.isfinite(h).mean()),
-                      "seconds": time.perf_counter() - t})
+        stats.append(AzimuthReport(
+            azimuth_deg=float(a), height_per_radian_mm=float(c), estimator=config.estimator,
+            phase_steps_deg=[float(np.degrees(s)) for s in ref.steps],
+            steps=step_report(a, periods, ref, obj, scan, config, warnings),
+            phase_compensation=comp_report, modulated_fraction=float(lit.mean()),
+            order_error_fraction_of_modulated=float(un.order_error[lit].mean())
+            if lit.any() else 0.0,
+            valid_fraction=float(np.isfinite(h).mean()), seconds=time.perf_counter() - t))
         del ref, obj, dphi, un
         release_freed_memory()  # this azimuth's temporaries, some freed on reader threads
         if progress:
@@ -505,14 +268,15 @@ def structured_light(scan: Scan, corrector: Corrector,
             and all(directions)):  # the stage's repeatability between the two visits
         from .geometry import correct_object_visit
         directions, visit = correct_object_visit(
-            heights, directions, [st["height_per_radian_mm"] for st in stats], periods[-1],
+            heights, directions, [st.height_per_radian_mm for st in stats], periods[-1],
             g.pixel_pitch_mm, scan.phase_increases, light_geometry.visit_max_samples)
-        for st, v in zip(stats, visit or ()):
-            st["object_visit"] = v
+        for i, v in enumerate(visit or ()):
+            stats[i] = replace(stats[i], object_visit=v)
     sel = select_height(heights, weights, min_agree=config.min_agree,
                         tolerance_mm=config.tolerance_mm,
                         min_relative_modulation=config.min_relative_modulation)
-    return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, stats, calibration,
+    return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, tuple(stats),
+                                 calibration,
                                  source, warnings, config.estimator,
                                  tuple(directions) if all(directions) else ())
 

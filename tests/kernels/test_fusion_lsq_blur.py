@@ -107,9 +107,9 @@ def test_fusion_config_passes_the_blur_option_and_reports_it():
     valid = np.ones(h_sl.shape, bool)
     off = fuse(n, h_sl, valid, CHI, FusionConfig(band_report=False), u)
     on = fuse(n, h_sl, valid, CHI, FusionConfig(band_report=False, lsq_sl_blur_px=BLUR_PX), u)
-    assert off.report["sl_blur_px"] == 0.0 and off.report["sl_blur_rms_mm"] is None
-    assert len(off.report["solves"]) == 3                      # the default: unchanged
-    assert on.report["sl_blur_px"] == BLUR_PX and on.report["sl_blur_rms_mm"] > 0
-    assert len(on.report["solves"]) == 4                       # one more solve
+    assert off.report.sl_blur_px == 0.0 and off.report.sl_blur_rms_mm is None
+    assert len(off.report.solves) == 3                         # the default: unchanged
+    assert on.report.sl_blur_px == BLUR_PX and on.report.sl_blur_rms_mm > 0
+    assert len(on.report.solves) == 4                          # one more solve
     ring = inside & (tilt > 60) & (tilt < 78)
     assert rms_um(on.height, truth, ring) < rms_um(off.height, truth, ring)

@@ -13,8 +13,8 @@ import math
 import numpy as np
 import pytest
 
+from acquisition.reconstruction.fringe_phases import FringeMean
 from acquisition.reconstruction.pipeline import merge_fringe_means
-from acquisition.reconstruction.structured_light import FringeMean
 from kernels.structured_light import (
     CompensationKernel,
     HarmonicCurve,

@@ -5,6 +5,7 @@ import pytest
 
 from acquisition.errors import ReliefscanError
 from acquisition.reconstruction import colour, photometric
+from acquisition.reconstruction.colour import ColourConfig
 from acquisition.reconstruction.fusion import FusionConfig
 from acquisition.reconstruction.photometric import PhotometricConfig
 from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct
@@ -33,6 +34,7 @@ def reads(monkeypatch):
      "photometric.ward_mode 'local'"),
     (ReconstructConfig(photometric=PhotometricConfig(model="phong")),
      "photometric.model 'phong'"),
+    (ReconstructConfig(colour=ColourConfig(enabled="no")), "colour.enabled 'no'"),
 ])
 def test_bad_mode_fails_before_any_frame_is_read(sims, reads, tmp_path, config, field):
     scan = sims.scan("flat", 0.5)
@@ -65,3 +67,13 @@ def test_old_module_paths_are_gone_and_the_viewer_assets_resolve():
         with pytest.raises(ModuleNotFoundError):
             importlib.import_module(f"acquisition.{old}")
     assert resources.files("acquisition.export.viewer").joinpath("assets", "viewer.js").is_file()
+
+
+def test_colour_disabled_reads_no_colour_frame(sims, reads):
+    scan = load_scan(sims.scan("flat", 0.5))
+    assert scan.has("red")
+    rec = reconstruct(scan, None, ReconstructConfig(colour=ColourConfig(enabled=False)))
+    colour_frames = {f.index for f in scan.frames if f.role in colour.CHANNELS}
+    assert rec.color is None and colour.frames(scan, ColourConfig(enabled=False)) == []
+    assert colour_frames and colour_frames.isdisjoint(reads)
+    assert rec.result["config"]["colour"] == {"enabled": False}
