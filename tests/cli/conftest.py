@@ -1,4 +1,4 @@
-"""Fixtures of the hostile-input tests (issue 14): tiny simulated scans built once per module,
+"""Fixtures of the hostile-input tests (issue 14): tiny simulated scans built once for the package,
 a fresh copy of them per case, and the guard that refusals come before any work."""
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from scripts.cli import main
 from ._hostile_helpers import make_photos
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="package")
 def base(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("hostile")
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="package")
 def scan_fringes(base) -> Path:
     """A tiny simulated mouseball scan with fringes and calibration frames (built once)."""
     from acquisition.simulator import quick_config, simulate
@@ -27,7 +27,7 @@ def scan_fringes(base) -> Path:
                                  n_periods=2, n_dark=2))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="package")
 def scan_ps(base) -> Path:
     """A tiny photometric-only scan (no fringes, no colour)."""
     from acquisition.simulator import quick_config, simulate
@@ -58,7 +58,7 @@ def work(tmp_path, scan_fringes, scan_ps):
     return w
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="package")
 def reconstructed(base, scan_ps) -> Path:
     """One photometric-only reconstruction (Lambertian, the fastest), through the CLI."""
     out = base / "pristine" / "out_ps"

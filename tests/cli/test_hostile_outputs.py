@@ -175,14 +175,6 @@ def test_rrd_inside_the_scan_is_refused(work, no_work, capsys):
     assert digest(work) == before and not (work / "o").exists()
 
 
-@pytest.fixture(scope="module")
-def reconstructed(base, scan_ps) -> Path:
-    """One photometric-only reconstruction (Lambertian, the fastest), through the CLI."""
-    out = base / "pristine" / "out_ps"
-    assert main(["reconstruct", str(scan_ps), str(out), "--model", "lambertian", "-q"]) == 0
-    return out
-
-
 def test_overwrite_replaces_a_marked_reconstruction(reconstructed, scan_ps, tmp_path, capsys):
     out = tmp_path / "o"
     shutil.copytree(reconstructed, out)
