@@ -43,13 +43,13 @@ from kernels._checks import _check_drop_rule, _check_image_stack, _check_pixel_m
 from kernels._drop_rule import _drop_rule_reference
 from kernels.ward._checks import _check_lights, _check_mode, _check_normals
 from kernels.ward.constants import MIN_OBSERVATIONS
+from kernels.ward.falloff import falloff, fit_falloff
 from kernels.ward.fit import fit_ward_brdf
 from kernels.ward.model import _model_tables
 from kernels.ward.search import WardSearch
 
-__all__ = ["ROBUST_FIT_PIXELS", "ROBUST_MIN_LIGHTS", "ROBUST_MIN_SCALE", "ROBUST_ROUNDS",
-           "ROBUST_TOL",
-           "ROBUST_SPECULAR_CONE_DEG", "ROBUST_THRESHOLD", "RobustWardResult",
+__all__ = ["FALLOFF_FIT_PIXELS", "ROBUST_FIT_PIXELS", "ROBUST_MIN_LIGHTS", "ROBUST_MIN_SCALE",
+           "ROBUST_ROUNDS", "ROBUST_TOL", "ROBUST_SPECULAR_CONE_DEG", "ROBUST_THRESHOLD", "RobustWardResult",
            "rejection_rule", "robust_ward_refine"]
 
 ROBUST_MIN_LIGHTS = 20
@@ -71,6 +71,9 @@ ROBUST_SPECULAR_CONE_DEG = 5.0
 """Observations whose half vector is within this angle of the normal are rejected."""
 ROBUST_FIT_PIXELS = 4096
 """Pixels (evenly strided) of each round's BRDF refit."""
+FALLOFF_FIT_PIXELS = 2048
+"""Pixels (evenly strided) on which the first round chooses the diffuse falloff
+(:mod:`kernels.ward.falloff`)."""
 
 _MAD_TO_SIGMA = 1.4826
 
@@ -154,7 +157,7 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
                        mode="per_pixel", shadow_fraction=0.1, saturation=None,
                        rounds=ROBUST_ROUNDS, tol=ROBUST_TOL, threshold=ROBUST_THRESHOLD,
                        min_scale=ROBUST_MIN_SCALE, specular_cone_deg=ROBUST_SPECULAR_CONE_DEG,
-                       fit_pixels=ROBUST_FIT_PIXELS, refit=True,
+                       fit_pixels=ROBUST_FIT_PIXELS, refit=True, diffuse_falloff=True,
                        progress=None) -> RobustWardResult:
     """Trimmed Ward photometric stereo from a first estimate (module docstring).
 
@@ -180,6 +183,10 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
         rejected total that ends them; 0 runs all).
     refit : bool
         Refit the lobe each round (default); False keeps (rho_L, rho_s, beta).
+    diffuse_falloff : bool
+        Choose a diffuse falloff f(cos_i) in the first round (:mod:`kernels.ward.falloff`,
+        on FALLOFF_FIT_PIXELS pixels) and fit the model f (rho_L D + rho_s S) (default);
+        False: f = 1.
     progress : callable, optional
         ``progress(stage, i, n)`` after each round.
 
@@ -222,24 +229,47 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
     history = []
     bad = np.zeros_like(u_c)
     one = np.ones((1, idx.size), bool)
+    fall, fall_fit = (0.0, 1.0), None
+
+    def floor(a):
+        return a if per_pixel else np.full(a.shape, theta[0], np.float32)
+
+    def reject(i, model, u, n, a):
+        return rejection_rule(i, model, u, n, lights32, floor(a), threshold=threshold,
+                              min_scale=min_scale, specular_cone_deg=specular_cone_deg)
+
+    def run_search(clean, n):
+        s = WardSearch(clean[:, None, :], lights32, np.ones((1, n.shape[0]), bool), mode=mode,
+                       shadow_fraction=0.0)
+        return s.set_brdf(theta[0] if not per_pixel else 0.0, theta[1], theta[2]).run(
+            n[None], use_grid=False)
+
+    def search(clean, n):
+        out = run_search(clean, n)
+        return out.normals[0], out.albedo[0], out.valid[0]
+
     for k in range(1, rounds + 1):
         if idx.size == 0:
             break
+        if k == 1 and diffuse_falloff and idx.size >= 16:
+            fs = np.round(np.linspace(0, idx.size - 1, min(idx.size, FALLOFF_FIT_PIXELS))
+                          ).astype(int)
+            fall_fit = fit_falloff(i_c[:, fs], u_c[:, fs], n_c[fs], a_c[fs], lights32,
+                                   tuple(theta), per_pixel=per_pixel, reject=reject,
+                                   search=search)
+            fall = (fall_fit.a, fall_fit.b)
         d, sp, _ = _model_tables(n_c, lights32, max(theta[2], 1e-6))  # (P, K), Taichi
+        f = falloff(d, *fall).T
         diffuse = a_c[:, None] if per_pixel else np.float32(theta[0])
-        model = (diffuse * d + np.float32(theta[1]) * sp).T
-        bad = rejection_rule(i_c, model, u_c, n_c, lights32, a_c if per_pixel else
-                             np.full(idx.size, theta[0], np.float32), threshold=threshold,
-                             min_scale=min_scale, specular_cone_deg=specular_cone_deg)
-        clean = np.where(u_c & ~bad, i_c, np.float32(np.nan)).astype(np.float32)[:, None, :]
+        model = f * (diffuse * d + np.float32(theta[1]) * sp).T
+        bad = reject(i_c, model, u_c, n_c, a_c)
+        clean = np.where(u_c & ~bad, i_c / f, np.float32(np.nan)).astype(np.float32)[:, None, :]
         if refit and sample.size >= 16:
             fit = fit_ward_brdf(clean[:, :, sample], lights32, n_c[None, sample],
                                 one[:, sample], mode=mode, shadow_fraction=0.0,
                                 initial=(theta[0] if not per_pixel else 0.0, theta[1], theta[2]))
             theta = [fit.rho_L if not per_pixel else 0.0, fit.rho_s, fit.beta]
-        search = WardSearch(clean, lights32, one, mode=mode, shadow_fraction=0.0)
-        out = search.set_brdf(theta[0] if not per_pixel else 0.0, theta[1], theta[2]).run(
-            n_c[None], use_grid=False)
+        out = run_search(clean[:, 0, :], n_c)
         ok = out.valid[0]
         n_c = np.where(ok[:, None], out.normals[0], n_c).astype(np.float32)
         if per_pixel:
@@ -263,7 +293,8 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
     n_u = np.where(valid, n_usable, 0).astype(np.int32)
     conf = np.zeros(height * width, np.float32)
     conf[idx] = 1.0 - rej[idx] / np.maximum(n_usable.reshape(-1)[idx], 1)
-    params = {"rho_L": theta[0] if not per_pixel else None, "rho_s": theta[1], "beta": theta[2]}
+    params = {"rho_L": theta[0] if not per_pixel else None, "rho_s": theta[1], "beta": theta[2],
+              "falloff_a": fall[0], "falloff_b": fall[1]}
     return RobustWardResult(normals=n_out.reshape(height, width, 3),
                             albedo=a_out.reshape(height, width),
                             rejected=rej.reshape(height, width), usable=n_u,

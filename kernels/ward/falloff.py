@@ -1,0 +1,120 @@
+"""The diffuse falloff of real materials: a global factor f(cos_i) on the Ward model's diffuse
+term, fitted from the photographs.
+
+Real diffuse reflection falls off faster than cos_i toward grazing incidence: light entering a
+dielectric is partly reflected at its surface (Fresnel transmission, Wolff 1994), and rough
+surfaces mask and shadow themselves (Oren and Nayar 1994).  On DiLiGenT ball, with the
+ground-truth normals, I / (rho cos_i) is 0.84 at cos_i = 0.2, 0.96 at 0.5 and 0.99 at 0.8; on
+cat 0.91 at 0.4 to 0.98 at 0.9.  Fitted with the Lambertian cos_i, the normals absorb that
+deficit: they tilt away from the grazing lights, by about 2 deg at 30-60 deg tilt on ball (the
+bias the robust rounds cannot remove, since it is no outlier).
+
+The model, with the view direction fixed per pixel (any factor of the view angle alone is
+absorbed by the pixel's diffuse coefficient)::
+
+    I = f(cos_i) (rho_L cos_i + rho_s S),    f(c) = 1 - a (1 - c)^b,  f(1) = 1
+
+with (a, b) global, a = 0 the plain model.  :func:`fit_falloff` chooses (a, b) among
+FALLOFF_CANDIDATES by the profiled residual: for each candidate the sample pixels' normals and
+diffuse coefficients are re-optimized (a few fixed-point passes of the normal search on the
+observations divided by f), the rejection rule of :mod:`kernels.ward.robust` is applied
+afresh, and the candidate with the least mean squared residual of the kept observations wins.
+The normal search then sees the data divided by f at the current normal (a fixed point: the
+passes converge since c f'(c) / f(c) is small, < 0.4 over the candidates).
+
+References
+----------
+.. [1] L. B. Wolff, "Diffuse-reflectance model for smooth dielectric surfaces", JOSA A 11
+   (1994) 2956-2968.
+.. [2] M. Oren, S. K. Nayar, "Generalization of Lambert's reflectance model", SIGGRAPH 1994.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from kernels.ward.model import _model_tables
+
+__all__ = ["FALLOFF_CANDIDATES", "FALLOFF_PASSES", "FalloffFit", "falloff", "fit_falloff"]
+
+FALLOFF_CANDIDATES = ((0.0, 1.0),) + tuple(
+    (a, b) for a in (0.1, 0.2, 0.3, 0.4, 0.5) for b in (1.0, 1.5, 2.0, 3.0, 4.0))
+"""(a, b) of f(c) = 1 - a (1 - c)^b tried by :func:`fit_falloff` (the first: no falloff)."""
+FALLOFF_PASSES = 3
+"""Fixed-point passes (divide by f, search) per candidate in :func:`fit_falloff`."""
+
+
+def falloff(cos_i, a, b):
+    """f(c) = 1 - a (1 - c)^b at c = clip(cos_i, 0, 1) (float32 for float32 input)."""
+    c = np.clip(cos_i, 0, 1)
+    if a == 0:
+        return np.ones_like(c)
+    return (1 - np.float32(a) * (1 - c) ** np.float32(b)).astype(c.dtype)
+
+
+@dataclass(frozen=True)
+class FalloffFit:
+    """What :func:`fit_falloff` chose, and each candidate's score."""
+
+    a: float
+    b: float
+    scores: tuple
+    """((a, b, mean squared residual of the kept observations), ...) per candidate."""
+
+
+def _model(n, alb, theta, lights32, per_pixel, ab):
+    """(f, I_model), (K, P) each, at normals n (P, 3)."""
+    d, sp, _ = _model_tables(n, lights32, max(theta[2], 1e-6))  # (P, K)
+    f = falloff(d, *ab)
+    diffuse = alb[:, None] if per_pixel else np.float32(theta[0])
+    return f.T, (f * (diffuse * d + np.float32(theta[1]) * sp)).T
+
+
+def fit_falloff(intensity, use, normals, albedo, lights32, theta, *, per_pixel, reject,
+                search, candidates=FALLOFF_CANDIDATES, passes=FALLOFF_PASSES) -> FalloffFit:
+    """Choose the falloff (a, b) by the profiled residual on a pixel sample (module doc).
+
+    Parameters
+    ----------
+    intensity, use : (K, P)
+        The sample's observations and their usable mask (the drop rule).
+    normals : (P, 3) float32
+        Start normals.
+    albedo : (P,) float32
+        Start diffuse coefficients (per pixel; the rule's scale floor in global mode).
+    lights32 : (K, 3) float32
+        Unit light directions.
+    theta : (rho_L, rho_s, beta)
+        The BRDF, fixed during the choice.
+    per_pixel : bool
+        Per-pixel diffuse coefficient (else the global rho_L).
+    reject : callable
+        ``reject(intensity, model, use, normals, albedo) -> (K, P) bool``: the robust rule.
+    search : callable
+        ``search(clean, normals) -> (normals, albedo, ok)``: the normal search (LM steps
+        from ``normals``) on ``clean`` (K, P) with non-finite values unusable.
+    candidates, passes :
+        FALLOFF_CANDIDATES, FALLOFF_PASSES.
+
+    Returns
+    -------
+    FalloffFit
+    """
+    scores = []
+    for ab in candidates:
+        n, alb = normals, albedo
+        for _ in range(int(passes)):
+            f, model = _model(n, alb, theta, lights32, per_pixel, ab)
+            bad = reject(intensity, model, use, n, alb)
+            clean = np.where(use & ~bad, intensity / f, np.float32(np.nan)).astype(np.float32)
+            n_new, a_new, ok = search(clean, n)
+            n = np.where(ok[:, None], n_new, n).astype(np.float32)
+            if per_pixel:
+                alb = np.where(ok, a_new, alb).astype(np.float32)
+        f, model = _model(n, alb, theta, lights32, per_pixel, ab)
+        keep = use & ~reject(intensity, model, use, n, alb)
+        r = np.where(keep, intensity - model, 0.0)
+        scores.append((float(ab[0]), float(ab[1]),
+                       float(np.sum(r * r, dtype=np.float64) / max(int(keep.sum()), 1))))
+    best = min(range(len(scores)), key=lambda i: scores[i][2])
+    return FalloffFit(scores[best][0], scores[best][1], tuple(scores))
