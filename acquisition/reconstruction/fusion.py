@@ -81,6 +81,12 @@ class FusionConfig:
     rig it rescues a sphere's blurred rim (mouseball: final normals 2.4 -> 0.72 x the
     photometric ones) but hides true steps from the step test (flat block with --camera-psf:
     RMS 0.39 -> 28 um) and costs the ideal ball bearing 3x in height (README, Fusion)."""
+    lsq_rim_test: bool = True
+    """lsq: the rim test (kernels.fusion.rim): structured-light pixels that the normals tie to
+    no surface of their own (a strip along a step: a blurred silhouette's or cliff's mixed
+    pixels) keep their part in the step test but lose their position term, and holes across
+    a silhouette are not filled from the normals; what no normal link ties to a trusted pixel
+    is left out of the surface and the mask (README, Fusion)."""
     band_report: bool = True
     """Report the frequency split in result.json (band table of final − SL and final −
     integrated normals)."""
@@ -165,7 +171,8 @@ def _fuse_lsq(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty, n_u
                      robust_iterations=fc.lsq_robust_iterations, robust_c=fc.lsq_robust_c,
                      sl_noise_ratio=fc.lsq_sl_noise_ratio,
                      tol_sl_fraction=fc.lsq_tol_sl_fraction,
-                     max_iterations=fc.lsq_max_iterations, sl_blur_px=blur)
+                     max_iterations=fc.lsq_max_iterations, sl_blur_px=blur,
+                     rim_test=fc.lsq_rim_test)
     except ValueError as exc:       # an option out of range (the fields are lsq_<option>)
         raise ReliefscanError(f"fusion (lsq): {exc}") from None
     history, k = [], 0
@@ -183,7 +190,8 @@ def _fuse_lsq(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty, n_u
               "crossover_wavelength_px": f.crossover_px,
               "crossover_wavelength_mm": f.crossover_px * pitch,
               "bias_correction_rms_mm": f.bias_rms_mm, "sl_blur_px": blur,
-              "sl_blur_rms_mm": f.sl_blur_rms_mm, "counts": f.counts,
+              "sl_blur_rms_mm": f.sl_blur_rms_mm, "rim_test": fc.lsq_rim_test,
+              "counts": f.counts,
               "unmeasured_fraction": f.counts["unmeasured"] / max(f.counts["pixels"], 1),
               "seconds": float(f.seconds), "timings_s": f.timings, "history": history}
     return f.height.astype(np.float32), f.normals, report, (f.link_x, f.link_y)

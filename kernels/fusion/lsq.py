@@ -57,6 +57,7 @@ from .lsq_terms import (
     CREASE_Y,
     CUT_X,
     CUT_Y,
+    HAS_SL,
     LINK_X,
     LINK_Y,
     USABLE,
@@ -73,6 +74,7 @@ from .lsq_terms import (
     box_sum,
 )
 from .multigrid import LsqSolver
+from .rim import rim_strips, silhouette_holes
 from .surface import surface_normals
 
 __all__ = ["LSQ_DEFAULTS", "LsqResult", "fuse_lsq", "estimate_sl_sigma"]
@@ -81,7 +83,7 @@ LSQ_DEFAULTS = dict(
     max_slope_deg=87.0, crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3,
     uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=0,
     robust_iterations=2, robust_c=2.0, sl_noise_ratio=4.0, fill_weight=1e-6, sl_blur_px=0.0,
-    tol_sl_fraction=0.1, max_iterations=100, levels=None)
+    tol_sl_fraction=0.1, max_iterations=100, levels=None, rim_test=True)
 """Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
 targets, see README (Fusion)."""
 
@@ -174,6 +176,8 @@ def _check_options(opts: dict) -> dict:
             raise ValueError(f"{name} must be >= 0, got {o[name]}")
     if o["normal_sigma_deg"] is not None and not float(o["normal_sigma_deg"]) > 0:
         raise ValueError(f"normal_sigma_deg must be positive or None, got {o['normal_sigma_deg']}")
+    if not isinstance(o["rim_test"], (bool, np.bool_)):
+        raise ValueError(f"rim_test must be True or False, got {o['rim_test']!r}")
     for name, low in (("bias_window_px", 0), ("robust_iterations", 0), ("max_iterations", 1)):
         v = o[name]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
@@ -272,11 +276,27 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     dx, dy, evx, evy = (np.empty(shape, np.float32) for _ in range(4))
     flags = np.empty(shape, np.uint8)
 
+    distrust = np.zeros(shape, bool)
+    hpos = hsl      # the structured light trusted as positions (NaN: hole or distrusted)
+
     def terms(u):
+        nonlocal hpos
         _terms_kernel(n, v, hsl, u, dx, dy, evx, evy, flags, chi,
                       math.cos(math.radians(o["max_slope_deg"])),
                       math.cos(math.radians(o["crease_deg"])), o["step_sigmas"] ** 2,
                       math.radians(o["step_normal_sigma_deg"]) ** 2, lanes)
+        if o["rim_test"]:
+            # the rim test (:mod:`.rim`): the cuts stay where the structured light put them,
+            # the pixels of a blurred step lose their position term (no HAS_SL: the system
+            # treats them as holes)
+            distrust[...] = rim_strips((flags & HAS_SL) != 0, (flags & LINK_X) != 0,
+                                       (flags & LINK_Y) != 0, (flags & CUT_X) != 0,
+                                       (flags & CUT_Y) != 0)
+            if distrust.any():
+                flags[distrust] &= np.uint8(~HAS_SL & 0xFF)
+                hpos = np.where(distrust, np.float32(np.nan), hsl)
+            else:
+                hpos = hsl
 
     terms(u)
     timings["terms"] = time.perf_counter() - t
@@ -302,7 +322,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     def bias():
         k = o["bias_window_px"]
         rx, okx, ry, oky = (np.empty(shape, np.float32) for _ in range(4))
-        _bias_residual_kernel(dx, dy, hsl, flags, rx, okx, ry, oky)
+        _bias_residual_kernel(dx, dy, hpos, flags, rx, okx, ry, oky)
         sq = _bias_apply_kernel(dx, box_sum(rx, k, lanes), box_sum(okx, k, lanes), flags, LINK_X)
         sq += _bias_apply_kernel(dy, box_sum(ry, k, lanes), box_sum(oky, k, lanes), flags, LINK_Y)
         n_links = int(np.count_nonzero(flags & LINK_X) + np.count_nonzero(flags & LINK_Y))
@@ -314,7 +334,16 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     # links are dropped and they are pinned to the fill, so the solver does not chase their
     # free constants; they are reported unmeasured (NaN).
     def drop_unmeasured():
-        um = unanchored_holes(has, (flags & LINK_X) != 0, (flags & LINK_Y) != 0)
+        if o["rim_test"]:
+            # holes across a silhouette are not filled (:func:`.rim.silhouette_holes`)
+            sil = silhouette_holes(hpos, n, (flags & USABLE) != 0, chi, u, k=o["step_sigmas"],
+                                   max_slope_deg=o["max_slope_deg"])
+            if sil.any():
+                drop_x = sil | np.roll(sil, -1, axis=1)
+                drop_y = sil | np.roll(sil, -1, axis=0)
+                flags[...] &= ~(drop_x * np.uint8(LINK_X)
+                                | drop_y * np.uint8(LINK_Y)).astype(np.uint8)
+        um = unanchored_holes(np.isfinite(hpos), (flags & LINK_X) != 0, (flags & LINK_Y) != 0)
         if um.any():
             drop_x = um | np.roll(um, -1, axis=1)
             drop_y = um | np.roll(um, -1, axis=0)
@@ -326,7 +355,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
 
     # The linear system, written into the solver's device buffers.
     t = time.perf_counter()
-    fill = push_pull_fill(hsl, has)
+    fill = push_pull_fill(hpos, np.isfinite(hpos))
     inv_var = 1.0 / (sigma_n * sigma_n)
     mu_med = o["sl_weight"] / (u_med * u_med)
     if normal_weight is None:
@@ -341,7 +370,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     buf = solver.buffers
 
     def system(sl_scale, start):
-        _system_kernel(flags, evx, evy, wp, u, hsl, fill, pinned, dx, dy, inv_var, sl_scale,
+        _system_kernel(flags, evx, evy, wp, u, hpos, fill, pinned, dx, dy, inv_var, sl_scale,
                        o["fill_weight"] * mu_med, mu_med, 1 if start else 0, buf["wx"],
                        buf["wy"], buf["mu"], buf["t"], buf["dx"], buf["dy"], buf["dinv"],
                        buf["x"], lanes)
@@ -405,9 +434,9 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     # Structured-light noise beyond its uncertainty, in the 3-9 px band of the residual (after
     # the reweighting: outlier normals would otherwise bend the surface and pass for it).
     res, hf = np.empty(shape, np.float32), np.empty(shape, np.float32)
-    _sl_residual_kernel(h, hsl, res, hf)
+    _sl_residual_kernel(h, hpos, res, hf)
     q = np.empty(shape, np.float32)
-    _band_kernel(h, hsl, u, box_sum(res, 9, lanes), box_sum(hf, 9, lanes), q, lanes)
+    _band_kernel(h, hpos, u, box_sum(res, 9, lanes), box_sum(hf, 9, lanes), q, lanes)
     q = _sample(q)
     q = q[np.isfinite(q)]
     ratio = float(np.median(q) / 0.4549) if q.size else None
@@ -437,6 +466,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
         "steps": int(np.count_nonzero(cut_x & ((flags & CREASE_X) == 0))
                      + np.count_nonzero(cut_y & ((flags & CREASE_Y) == 0))),
         "holes": int((~has).sum()), "unmeasured": int(unmeasured.sum()),
+        "rim_distrusted": int(distrust.sum()),
         "downweighted_fraction": down / max(int(usable.sum()), 1),
     }
     return LsqResult(

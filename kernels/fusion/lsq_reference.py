@@ -12,6 +12,7 @@ import numpy as np
 from ._common import _check_map, _check_normals, _check_pitch, _check_valid
 from .fill import push_pull_fill_reference, unanchored_holes
 from .lsq import NORMAL_SIGMA_FALLBACK_DEG, NORMAL_SIGMA_FLOOR_DEG, _check_options
+from .rim import rim_strips, silhouette_holes
 from .surface import surface_normals_reference
 
 __all__ = ["fuse_lsq_reference", "lsq_terms_reference", "normal_matrix_reference"]
@@ -107,12 +108,13 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
     o = _check_options(options)
     n = _check_normals(normals).astype(np.float64)
     shape = n.shape[:2]
-    hsl = _check_map(h_sl, "h_sl", shape).astype(np.float64)
+    hsl_all = _check_map(h_sl, "h_sl", shape).astype(np.float64)
     chi = _check_pitch(pitch_mm)
     v = _check_valid(valid, shape)
-    has = np.isfinite(hsl)
+    has = np.isfinite(hsl_all)
     if not has.any():
         raise ValueError("h_sl has no finite value")
+    hsl = hsl_all
     if sl_uncertainty is None:
         u = np.full(shape, estimate_sl_sigma(hsl))
     else:
@@ -121,11 +123,21 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         u = np.where(fin, u, np.median(u[fin]))
     u = np.maximum(u, o["uncertainty_floor"] * np.median(u[has]))
     u_med = float(np.median(u[has]))
+    has_all = has
 
     def terms(u):
-        return lsq_terms_reference(n, hsl, u, chi, v, max_slope_deg=o["max_slope_deg"],
-                                   crease_deg=o["crease_deg"], step_sigmas=o["step_sigmas"],
-                                   step_normal_sigma_deg=o["step_normal_sigma_deg"])
+        # the step test sees all the structured light; the rim test's pixels then lose their
+        # position term (hsl, has: the trusted positions)
+        nonlocal hsl, has
+        t = lsq_terms_reference(n, hsl_all, u, chi, v, max_slope_deg=o["max_slope_deg"],
+                                crease_deg=o["crease_deg"], step_sigmas=o["step_sigmas"],
+                                step_normal_sigma_deg=o["step_normal_sigma_deg"])
+        t["distrust"] = np.zeros(shape, bool)
+        if o["rim_test"]:
+            t["distrust"] = rim_strips(has_all, t["link_x"], t["link_y"], t["cut_x"], t["cut_y"])
+        has = has_all & ~t["distrust"]
+        hsl = np.where(has, hsl_all, np.nan)
+        return t
 
     t = terms(u)
     dx, dy, evx, evy = t["dx"], t["dy"], t["evx"], t["evy"]
@@ -153,6 +165,11 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
             d += np.where(link & (den > 1e-6), num / np.maximum(den, 1e-6), 0.0)
 
     def drop_unmeasured(lx, ly):
+        if o["rim_test"]:
+            sil = silhouette_holes(hsl, n, t["usable"], chi, u, k=o["step_sigmas"],
+                                   max_slope_deg=o["max_slope_deg"])
+            lx = lx & ~(sil | np.roll(sil, -1, axis=1))
+            ly = ly & ~(sil | np.roll(sil, -1, axis=0))
         um = unanchored_holes(has, lx, ly)
         return (um, lx & ~(um | np.roll(um, -1, axis=1)), ly & ~(um | np.roll(um, -1, axis=0)))
 
@@ -244,4 +261,4 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
     normals_out = surface_normals_reference(h.astype(np.float32), chi, t["cut_x"], t["cut_y"], fb)
     return {"height": h.astype(np.float32), "normals": normals_out, "link_x": lx, "link_y": ly,
             "cut_x": t["cut_x"], "cut_y": t["cut_y"], "normal_sigma_deg": math.degrees(sigma_n),
-            "sl_noise_ratio": ratio, "unmeasured": unmeasured}
+            "sl_noise_ratio": ratio, "unmeasured": unmeasured, "distrust": t["distrust"]}
