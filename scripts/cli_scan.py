@@ -43,6 +43,9 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     s.add_argument("--object", default=None, help="object name for the manifest metadata")
     s.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE",
                    help="more manifest metadata (repeatable), e.g. --meta operator='A. Scribe'")
+    s.add_argument("--frame-format", choices=["tiff", "png"], default=None,
+                   help="frame files: uncompressed TIFF (default; mapped, not decoded, when "
+                        "read) or PNG; --resume goes on in the kind the scan began with")
     s.add_argument("--projector-calibration", default=None, metavar="FILE|ramp",
                    help="pre-compensate the fringes with the projector response in FILE "
                         "(from reliefscan calibrate-projector), or measure it first with "
@@ -172,7 +175,8 @@ def cmd_scan(args) -> int:
     try:
         with open_rig(args.rig) as rig:
             result = run_scan(rig, plan, args.out, resume=args.resume, overwrite=args.overwrite,
-                              progress=bar, metadata=metadata or None)
+                              progress=bar, metadata=metadata or None,
+                              frame_format=getattr(args, "frame_format", None))
     except KeyboardInterrupt:
         bar.close()
         print(f"reliefscan: scan interrupted; the frames captured are kept in {args.out}; "

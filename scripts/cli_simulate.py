@@ -36,6 +36,9 @@ def register(sub, common) -> None:
                    default=None,
                    help="number of doubled fringe periods (default: enough for the target's depth)")
     s.add_argument("--overwrite", action="store_true", help="replace an existing scan folder")
+    s.add_argument("--frame-format", choices=["tiff", "png"], default="tiff",
+                   help="frame files: uncompressed TIFF (default; read by memory-mapping, "
+                        "nothing decoded) or PNG (smaller, decoded when read)")
     rf = s.add_argument_group(
         "rig fidelity", "what real rigs add (the true values go to SCAN/truth/result.json; the "
                         "manifest keeps the nominal geometry).  Each option overrides the profile.")
@@ -88,7 +91,7 @@ def cmd_simulate(args) -> int:
     prog = cli_common.Progress(args.quiet)
     t = time.perf_counter()
     try:
-        path = simulate(args.scan, cfg, overwrite=args.overwrite,
+        path = simulate(args.scan, cfg, overwrite=args.overwrite, frame_format=args.frame_format,
                         progress=lambda d, n, role: prog("simulate", d, n))
     finally:
         prog.close()

@@ -161,7 +161,8 @@ def _prepare_folder(folder: Path, overwrite: bool) -> None:
 def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool = False,
              overwrite: bool = False, progress: ProgressFn | None = None,
              operator: OperatorFn | None = None, metadata: Mapping[str, Any] | None = None,
-             fsync: bool = True, verify: str = "decode") -> ScanResult:
+             fsync: bool = True, verify: str = "decode",
+             frame_format: str | None = None) -> ScanResult:
     """Scan with ``rig`` into ``folder`` (format v1), or continue an interrupted scan.
 
     Parameters
@@ -192,6 +193,9 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
         Flush every frame to disk before it counts as captured.
     verify : {"decode", "header"}
         How resume checks the journaled frames: decode every one, or read headers only.
+    frame_format : {"tiff", "png"}, optional
+        How frames are stored (:class:`~acquisition.scan.writer.ScanWriter`); default
+        uncompressed TIFF, or on resume the kind of the frames already captured.
 
     Returns
     -------
@@ -303,7 +307,11 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
             rig.projector.precompensate(ProjectorResponse.from_manifest(projector["response"]))
             if journal is None:  # record the driver's state with its pre-compensation
                 meta.setdefault("acquisition", {})["rig"] = rig.describe()
+        if frame_format is None:  # a resumed scan goes on as it began
+            frame_format = ("png" if adopt and str(adopt[-1].get("file", "")).endswith(".png")
+                            else "tiff")
         writer = _ResumingWriter(folder, adopt=adopt, geometry=geometry, camera=cam,
+                                 frame_format=frame_format,
                                  background_reflectance=background,
                                  phase_increases=phase_increases,
                                  calibration_height_mm=cal_height, metadata=meta,

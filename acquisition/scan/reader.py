@@ -246,7 +246,7 @@ class Scan:
 
     def _decode(self, frame: Frame) -> tuple[np.ndarray | None, list[str]]:
         try:
-            image = read_image(frame.path)
+            image = read_image(frame.path, mapped=True)  # uncompressed TIFF: a memory map
         except ImageFileError as exc:
             return None, [f"{frame.label}: {exc.reason}"]
         g, cam = self.geometry, self.camera
@@ -279,7 +279,9 @@ class Scan:
         Returns
         -------
         ndarray, shape (H, W), uint8 (8-bit camera) or uint16
-            Raw stored values, at most ``camera.full_scale``.
+            Raw stored values, at most ``camera.full_scale``.  An uncompressed TIFF frame
+            comes back as a copy-on-write memory map of its file (nothing decoded; writing
+            into it never changes the file), any other as a decoded array.
 
         Raises
         ------

@@ -37,7 +37,10 @@ from .model import (
 from .projector_response import ProjectorResponse
 from .validation import manifest_problems
 
-__all__ = ["ScanWriter", "projector_section"]
+__all__ = ["FRAME_FORMATS", "ScanWriter", "projector_section"]
+
+FRAME_FORMATS = ("tiff", "png")
+"""How ScanWriter stores frames: uncompressed TIFF (the default) or PNG."""
 
 
 # ----------------------------------------------------------------------------- writing
@@ -86,8 +89,9 @@ class ScanWriter:
     projector : dict, optional
         The manifest's optional ``projector`` section: ``{"response": ProjectorResponse or its
         manifest dict, "precompensated": bool, "source": str (optional)}``.
-    frame_format : {"png", "tiff"}
-        PNG (default) or uncompressed TIFF.
+    frame_format : {"tiff", "png"}
+        Uncompressed TIFF (default: a reader maps it into memory, nothing to decode; see the
+        read-cost table in the README) or PNG.
     png_compression : int
         zlib level of PNG frames, 0-9 (lossless at every level).  Default 0 (stored): camera
         noise leaves deflate little to remove — on the simulated 5 Mpx 16-bit frames level 3
@@ -114,7 +118,7 @@ class ScanWriter:
     def __init__(self, folder: str | os.PathLike, *, geometry: Geometry, camera: Camera,
                  background_reflectance: float = 1.0, phase_increases: str | None = None,
                  calibration_height_mm: float | None = None, metadata: dict | None = None,
-                 frame_format: str = "png", overwrite: bool = False, fsync: bool = True,
+                 frame_format: str = "tiff", overwrite: bool = False, fsync: bool = True,
                  journal_interval_s: float = 0.0, png_compression: int = 0,
                  projector: dict | None = None):
         if not isinstance(geometry, Geometry):
@@ -130,8 +134,9 @@ class ScanWriter:
         if calibration_height_mm is not None and not (_is_number(calibration_height_mm)
                                                       and calibration_height_mm > 0):
             raise ValueError(f"calibration_height_mm {calibration_height_mm!r}; expected > 0")
-        if frame_format not in ("png", "tiff"):
-            raise ValueError(f"frame_format {frame_format!r}; expected 'png' or 'tiff'")
+        if frame_format not in FRAME_FORMATS:
+            raise ValueError(f"frame_format {frame_format!r}; expected one of "
+                             f"{', '.join(FRAME_FORMATS)}")
         if isinstance(png_compression, bool) or png_compression not in range(10):
             raise ValueError(f"png_compression {png_compression!r}; expected an integer 0-9")
         self.png_compression = int(png_compression)

@@ -108,8 +108,12 @@ def fringe_periods(cfg: SimulationConfig, max_height_mm: float, polar_deg: float
 
 def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *,
              overwrite: bool = False, progress: ProgressFn | None = None,
-             surface=None, truth_extra: Callable[[Path], None] | None = None) -> Path:
+             surface=None, truth_extra: Callable[[Path], None] | None = None,
+             frame_format: str = "tiff") -> Path:
     """Render a scan of a built-in target into ``scan_dir`` (format v1) with ``truth/``.
+
+    ``frame_format``: ``"tiff"`` (uncompressed, the default: mapped, not decoded, when read)
+    or ``"png"``; the frames' values are the same either way.
 
     ``surface``: a :class:`~.targets.Surface` to render instead of ``cfg.target`` (e.g. a
     posed solid, :func:`.solid.posed_surface`); ``truth_extra(truth_folder)`` writes more
@@ -172,10 +176,10 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
                             background_reflectance=cfg.background_reflectance,
                             phase_increases="toward_light" if periods else None,
                             calibration_height_mm=cfg.calibration_height_mm if periods else None,
-                            metadata=metadata,
+                            metadata=metadata, frame_format=frame_format,
                             # a simulation is rebuilt, not recovered: skip per-frame fsync
                             fsync=False, journal_interval_s=5.0)
-        # one writer thread encodes frame i (PNG compression releases the GIL) while frame
+        # one writer thread encodes frame i (PNG compression and file writes release the GIL) while frame
         # i + 1 renders; frames are added in plan order, so the scan is the same either way
         with writer, ThreadPoolExecutor(max_workers=1) as encoder:
             pending = None

@@ -6,7 +6,7 @@ agreement, scenes), ``cases`` / ``cases_fusion`` (one ``setup_*`` per kernel), `
 :data:`KERNELS` table), ``suite`` (timing), ``command`` (options, table, JSON); and the
 stand-alone benchmarks, each also ``python -m scripts.bench.NAME``: ``lambertian``, ``ward``,
 ``structured_light``, ``fusion``, ``phase_stage``, ``phase_ripple``, ``phase_real``,
-``reconstruct`` (end to end), ``viewer``, ``batch``, ``png_check``; ``benchmarking`` holds
+``reconstruct`` (end to end), ``viewer``, ``batch``, ``png_check``, ``read_cost``; ``benchmarking`` holds
 the timing and machine-info helpers they share.
 
     reliefscan bench [--sizes 0.3,1.3,5] [--kernels lambertian,carre,...] [--repeats 5]

@@ -118,6 +118,11 @@ def cmd_bench(args) -> int:
         run_merge(args.work_dir, args.merge_pitch, args.merge_shape, args.json,
                   quiet=getattr(args, "quiet", False))
         return EXIT_OK
+    if getattr(args, "read_cost", False):  # issue 20: scripts/bench/read_cost.py
+        from scripts.bench.read_cost import run as run_read_cost  # lazily: only for this
+        run_read_cost(tuple((args.sizes or "1.3,5").split(",")), args.repeats or 7, args.json,
+                      quiet=getattr(args, "quiet", False))
+        return EXIT_OK
     if getattr(args, "phase_real", None) is not None:
         from scripts.bench.phase_real import (
             run as run_phase_real,  # lazily: only for this
@@ -258,6 +263,9 @@ def register(subparsers, common_parent=None):
                    help="--photometric-real: the object folders (default ballPNG,catPNG)")
     from scripts.bench import batch
     batch.add_args(b)  # the --batch options (reliefscan batch's benchmark)
+    b.add_argument("--read-cost", action="store_true",
+                   help="what reading one frame costs per layout (PNG deflate / stored, TIFF "
+                        "read / mapped) at --sizes (default 1.3,5)")
     b.add_argument("--merge", action="store_true",
                    help="instead of the kernels: time `merge` of six faces of the simulated "
                         "tablet (scripts/bench/merge.py; faces cached in --work-dir)")

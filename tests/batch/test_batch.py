@@ -48,7 +48,8 @@ def scans(tmp_path_factory):
     paths = {}
     for i, name in enumerate(GOOD):
         cfg = quick_config("flat", 0.4, fringes=False, color=False, n_azimuths=4, seed=i)
-        paths[name] = simulate(base / "scans" / name, cfg)
+        # PNG frames: the corrupt one below is a truncated PNG, named in the report
+        paths[name] = simulate(base / "scans" / name, cfg, frame_format="png")
     bad = base / "scans" / "bad"
     shutil.copytree(paths["t5"], bad)
     (bad / ".reliefscan-output.json").unlink()

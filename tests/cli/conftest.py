@@ -24,7 +24,8 @@ def scan_fringes(base) -> Path:
     from acquisition.simulator import quick_config, simulate
     return simulate(base / "pristine" / "scan_fringes",
                     quick_config("mouseball", 0.5, n_azimuths=4, color=False, image_shape=(48, 48),
-                                 n_periods=2, n_dark=2))
+                                 n_periods=2, n_dark=2),
+                    frame_format="png")  # the hostile tests damage PNG frames (TIFF: test_tiff_map)
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +34,7 @@ def scan_ps(base) -> Path:
     from acquisition.simulator import quick_config, simulate
     return simulate(base / "pristine" / "scan_ps",
                     quick_config("mouseball", 0.5, n_azimuths=4, color=False, fringes=False,
-                                 image_shape=(48, 48), n_dark=2))
+                                 image_shape=(48, 48), n_dark=2), frame_format="png")
 
 
 @pytest.fixture

@@ -83,8 +83,8 @@ def test_partial_journal_after_exception_in_writer(tmp_path):
             raise RuntimeError("stage jammed")
     assert not (folder / "scan.json").exists()
     journal = json.loads((folder / "scan.json.partial").read_text())
-    assert [f["file"] for f in journal["frames"]] == ["frames/dark_000.png",
-                                                       "frames/a000_white.png"]
+    assert [f["file"] for f in journal["frames"]] == ["frames/dark_000.tif",  # the default
+                                                       "frames/a000_white.tif"]
     assert all((folder / f["file"]).is_file() for f in journal["frames"])
     # the journal is a valid-but-incomplete manifest: renamed, it reports only what is missing
     problems = manifest_problems(journal, folder)
@@ -273,7 +273,10 @@ def test_truncated_tiff_frame_found_by_verify(tmp_path):
     with pytest.raises(ScanFormatError) as info:
         scan.verify()
     (problem,) = info.value.problems
-    assert problem.startswith(f"{_label(m, i)}: cannot decode TIFF (truncated or corrupt file")
+    # an uncompressed frame is mapped, not decoded: its header says where the pixels end
+    size = p.stat().st_size
+    assert problem == (f"{_label(m, i)}: truncated TIFF (pixel data end at byte {size + 40}, "
+                       f"the file has {size} bytes)")
     assert "\n" not in str(info.value)
 
 
