@@ -16,8 +16,6 @@ One kernel variant per raw dtype (uint8, uint16); frame sizes do not recompile. 
 caller reads (or maps) the raw frame.
 """
 
-from __future__ import annotations
-
 import numpy as np
 import taichi as ti
 

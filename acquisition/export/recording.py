@@ -192,6 +192,22 @@ class Recorder:
                     self._stream.log(path, self._rr.Scalars(float(v)))
         self._stream.reset_time()
 
+    def stage_timeline(self, timeline: dict) -> None:
+        """A reconstruction's timeline (result.json ``timeline``) on the ``run_s`` timeline:
+        ``timeline/stage/NAME`` is 1 while the stage runs, ``timeline/reading/read`` and
+        ``timeline/reading/wait`` 1 while a worker reads frames / a stage waits for them."""
+        if self._stream is None:
+            return
+        rows = [(f"timeline/stage/{name}", a, b) for name, a, b in timeline.get("stages", [])]
+        reading = timeline.get("reading", {})
+        rows += [("timeline/reading/read", r[0], r[1]) for r in reading.get("reads", [])]
+        rows += [("timeline/reading/wait", w[0], w[1]) for w in reading.get("waits", [])]
+        for path, a, b in sorted(rows, key=lambda r: r[1]):
+            for t, v in ((a, 1.0), (b, 0.0)):
+                self._stream.set_time("run_s", duration=float(t))
+                self._stream.log(path, self._rr.Scalars(v))
+        self._stream.reset_time()
+
     def mesh(self, path: str, height_mm: np.ndarray, pixel_pitch_mm: float, *,
              colors: np.ndarray | None = None, normals: np.ndarray | None = None,
              step: int = 1) -> None:

@@ -15,17 +15,25 @@ is smooth, and blurring keeps the background's own noise out of every frame.
 Saturated pixels (raw value at or above ``saturation`` × full scale) are
 returned as NaN so that every later stage drops them.
 
-Reading is the cost of a large scan (a 5 Mpx 16-bit PNG takes ~0.1 s to decode),
+Reading was the cost of a large scan (a 5 Mpx 16-bit PNG takes ~0.03-0.1 s to decode; an
+uncompressed TIFF frame is memory-mapped instead, :func:`acquisition.scan.imageio.map_tiff`),
 so a stage may announce the frames it will read, in order, with
-:meth:`Corrector.prefetch`: a few worker threads then decode and correct them ahead
-(OpenCV's decoder and numpy's array loops release the GIL) while the stage's
-kernels run, at most ``prefetch_depth`` groups ahead so memory stays bounded.
+:meth:`Corrector.prefetch`: a few worker threads then read (decode, or map and fault in)
+them and make their flat-fields ahead (OpenCV's decoder releases the GIL) while the stage's
+kernels run, at most ``prefetch_depth`` groups ahead so memory stays bounded.  The
+correction itself is one Taichi pass per frame (:class:`kernels.corrections.CorrectFrame`:
+the response and the saturation test through a table of one value per count, the dark frame,
+the flat-field), run where the stage takes the frames, on the thread that launches the
+stage's kernels; it equals the numpy computation (:meth:`Corrector.corrected_reference`)
+exactly.  :attr:`Corrector.timeline` records when frames were read and how long the stages
+waited for them.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -33,6 +41,8 @@ from typing import Callable, Iterable, Sequence
 
 import cv2
 import numpy as np
+
+from kernels.corrections import CorrectFrame, count_table
 
 from ..scan import Frame, Scan
 
@@ -51,9 +61,9 @@ class CorrectionConfig:
     min_background: float = 0.02
     """Background (linear, dark-subtracted) below this fraction of full scale → NaN (no light)."""
     read_workers: int = 0
-    """Threads that decode and correct announced frames ahead; 0 = one per CPU (at most 4)."""
+    """Threads that read (decode or map) announced frames ahead; 0 = one per CPU (at most 4)."""
     prefetch_depth: int = 3
-    """Announced frame groups (e.g. the N steps of one period) decoded ahead at most."""
+    """Announced frame groups (e.g. the N steps of one period) read ahead at most."""
     # --- camera optics (acquisition/optics.py): off unless a camera PSF is given
     camera_psf_sigma_px: float = 0.0
     """σ (camera pixels) of the camera lens's Gaussian point spread, integrated over the
@@ -129,6 +139,10 @@ class Corrector:
         else:
             self.dark = np.zeros((H, W), np.float32)
         self.n_dark = len(darks)
+        # one float32 per count: linearize(count / full scale), NaN from the saturation level
+        self._table = count_table(fs, scan.camera.response.linearize, self._saturated_count)
+        self._kernel = CorrectFrame(self._table, self.dark)
+        self.timeline = ReadTimeline()
 
     def __enter__(self) -> "Corrector":
         return self
@@ -200,11 +214,35 @@ class Corrector:
         if fut is not None:
             self._ahead_order.remove(key)
         self._top_up()
-        stack = fut.result() if fut is not None else self._read_group(tuple(frames),
-                                                                      background_role)
+        t = time.perf_counter()
+        raws, flats = fut.result() if fut is not None else self._read_group(tuple(frames),
+                                                                            background_role)
+        t_got = time.perf_counter()
+        g = self.scan.geometry
+        stack = np.empty((len(frames), g.height, g.width), np.float32)
+        for i, (raw, flat) in enumerate(zip(raws, flats)):
+            self._kernel.launch(raw, flat, stack[i])
+        del raws  # unmap / free the raw frames now
+        self.timeline.consumed(t, t_got, time.perf_counter(), len(frames), fut is not None)
         if restore and self.restorer is not None and self.restorer.applies(frames):
             stack = self.restorer.restore(stack)
         return stack
+
+    def corrected_reference(self, frame: Frame,
+                            background_role: str = "background_white") -> np.ndarray:
+        """:meth:`corrected` computed per pixel in numpy, as before issue 20 (no table, no
+        kernel): the reference the kernel path is tested against."""
+        raw = self.scan.read(frame)
+        flat = self.flat(background_role, frame.azimuth_deg)
+        response = self.scan.camera.response
+        out = np.empty(raw.shape, np.float32)
+        np.divide(raw, np.float32(self.scan.camera.full_scale), out=out, dtype=np.float32)
+        if response.kind != "linear":
+            out[...] = response.linearize(out)
+        np.subtract(out, self.dark, out=out)
+        np.multiply(out, flat, out=out)
+        out[raw >= self._saturated_count] = np.nan
+        return out
 
     def prefetch(self, groups: Iterable[Group]) -> None:
         """Announce groups of frames that will be read, in order, with :meth:`corrected_stack`
@@ -231,13 +269,21 @@ class Corrector:
             self._ahead[key] = self._pool.submit(self._read_group, frames, role)
             self._ahead_order.append(key)
 
-    def _read_group(self, frames: tuple[Frame, ...], background_role: str) -> np.ndarray:
-        g = self.scan.geometry
-        out = np.empty((len(frames), g.height, g.width), np.float32)
-        for i, f in enumerate(frames):
-            self._correct_into(f, background_role, out[i])
+    def _read_group(self, frames: tuple[Frame, ...], background_role: str
+                    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """The raw frames (decoded, or mapped with their pages faulted in) and their
+        flat-fields; on a worker thread when announced."""
+        t = time.perf_counter()
+        raws, flats = [], []
+        for f in frames:
+            raw = self.scan.read(f)
+            if not raw.flags.owndata:  # a map: read its pages here, not in the kernel
+                np.bitwise_or.reduce(raw.reshape(-1)[::2048])
+            raws.append(raw)
+            flats.append(self.flat(background_role, f.azimuth_deg))
             self._flat_used((background_role, float(f.azimuth_deg)))
-        return out
+        self.timeline.read(t, time.perf_counter(), len(frames))
+        return raws, flats
 
     def _flat_used(self, key: tuple[str, float]) -> None:
         with self._lock:
@@ -250,17 +296,45 @@ class Corrector:
                 del self._flat_uses[key]
                 self._flat.pop(key, None)
 
-    def _correct_into(self, frame: Frame, background_role: str, out: np.ndarray) -> None:
-        """(linearize(raw / full scale) − dark) · flat into ``out``; NaN where saturated."""
-        raw = self.scan.read(frame)
-        flat = self.flat(background_role, frame.azimuth_deg)
-        response = self.scan.camera.response
-        np.divide(raw, np.float32(self.scan.camera.full_scale), out=out, dtype=np.float32)
-        if response.kind != "linear":
-            out[...] = response.linearize(out)
-        np.subtract(out, self.dark, out=out)
-        np.multiply(out, flat, out=out)
-        out[raw >= self._saturated_count] = np.nan
+
+
+class ReadTimeline:
+    """When frames were read (worker threads or the caller) and how long the stages waited
+    for them; the pipeline puts :meth:`to_json` in result.json (``timeline.reading``)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.origin = time.perf_counter()
+        self.reads: list[tuple[float, float, int, str]] = []
+        self.waits: list[tuple[float, float, int, bool]] = []
+        self.correct_s = 0.0
+
+    def read(self, t0: float, t1: float, n: int) -> None:
+        with self._lock:
+            self.reads.append((t0, t1, n, threading.current_thread().name))
+
+    def consumed(self, t0: float, t_got: float, t1: float, n: int, ahead: bool) -> None:
+        with self._lock:
+            self.waits.append((t0, t_got, n, ahead))
+            self.correct_s += t1 - t_got
+
+    def to_json(self, origin: float | None = None) -> dict:
+        """Seconds from ``origin`` (perf_counter; default this timeline's creation)."""
+        o = self.origin if origin is None else origin
+        with self._lock:
+            reads, waits = list(self.reads), list(self.waits)
+        return {
+            "frames_read": sum(r[2] for r in reads),
+            "read_busy_s": sum(r[1] - r[0] for r in reads),
+            "wait_s": sum(w[1] - w[0] for w in waits),
+            "correct_s": self.correct_s,
+            "groups_read_ahead": sum(1 for w in waits if w[3]),
+            "groups_read_on_demand": sum(1 for w in waits if not w[3]),
+            # [start, end, frames, thread] of each group read; [start, end] of each wait
+            "reads": [[round(r[0] - o, 4), round(r[1] - o, 4), r[2], r[3]] for r in reads],
+            "waits": [[round(w[0] - o, 4), round(w[1] - o, 4)] for w in waits
+                      if w[1] - w[0] > 1e-3],
+        }
 
 
 def release_freed_memory() -> None:

@@ -91,6 +91,14 @@ class _Run:
     allow_partial: bool
     t_start: float = field(default_factory=time.perf_counter)
     timings: dict = field(default_factory=dict)
+    spans: list = field(default_factory=list)
+    """[name, start, end] in seconds from ``t_start``: the run's timeline (result.json)."""
+    c_start: float = field(default_factory=time.process_time)
+
+    def span(self, name: str, t0: float) -> None:
+        """Record that ``name`` ran from ``t0`` (perf_counter) until now."""
+        self.spans.append([name, round(t0 - self.t_start, 4),
+                           round(time.perf_counter() - self.t_start, 4)])
 
 
 def reconstruct(scan: str | Path | Scan, out: str | Path | None,
@@ -142,13 +150,17 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                             + safety.calibration_inputs(cal_path, calibration),
                             kinds=OUTPUT_KINDS, overwrite=overwrite)
     run.timings["load_scan"] = time.perf_counter() - t
+    run.span("load_scan", t)
     preflight.check_reconstruct_memory(scan, max_memory)
 
+    t = time.perf_counter()
     run.runtime = runtime.ensure_initialized()
+    run.span("taichi_init", t)
     t = time.perf_counter()
     maps = calibration.maps if calibration is not None else None
     with Corrector(scan, config.corrections,
                    saved_flats=maps.flat if maps is not None else None) as corrector:
+        run.span("dark_frames", t)
         return _stages(scan, out, config, calibration, corrector, run, t)
 
 
@@ -168,6 +180,7 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
             corrector: Corrector, run: _Run, t_corrections: float) -> Reconstruction:
     """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     rr, timings = run.recorder, run.timings
+    t_photometric_frames = time.perf_counter()
     run_sl = config.structured.enabled and scan.has("fringe")
     # restored fringe frames (camera PSF) must not reach the photometric images: read their
     # means apart, from the frames as captured
@@ -182,6 +195,7 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                                                      max_ripple=max_ripple,
                                                      min_modulation=config.structured.min_modulation)
     timings["corrections"] = time.perf_counter() - t_corrections
+    run.span("photometric_frames", t_photometric_frames)
 
     sl = sl_report = None
     warnings: list = []
@@ -198,6 +212,7 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                               on_azimuth=on_azimuth if share else None, recorder=rr,
                               light_geometry=lgc if lgc.measure else None, checks=config.checks)
         timings["structured_light"] = time.perf_counter() - t
+        run.span("structured_light", t)
         preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
                                           str(scan.path))
         _release_freed_memory()
@@ -213,25 +228,32 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
     images, deconvolution = restore_photometric(images, config.corrections)  # camera PSF
     if deconvolution is not None:
         timings["photometric_deconvolution"] = time.perf_counter() - t
+        run.span("photometric_deconvolution", t)
+    t = time.perf_counter()
     pc = config.photometric
     obj = None if sl is None else np.nan_to_num(sl.height, nan=0.0) > pc.object_min_height_mm
     ps = photometric.solve(images, lights, pc, where=str(scan.path), hint="white ",
                            object_region=obj, progress=run.progress, recorder=rr)
     timings.update(ps.timings)
+    run.span("photometric", t)
     images = None  # the photometric images are not needed again (frees them)
     valid = ps.valid
 
     fused = None
     mask = valid
     if sl is not None and config.fusion.enabled:
+        t = time.perf_counter()
         fused = fuse(ps.normals, sl.height, valid, scan.geometry.pixel_pitch_mm, config.fusion,
                      sl.uncertainty, ps.n_used, progress=run.progress, recorder=rr)
         mask = valid & np.isfinite(fused.height)
         timings["fusion"] = fused.seconds
+        run.span("fusion", t)
 
+    t = time.perf_counter()
     color, seconds = colour_stage.colour(scan, corrector, ps.albedo, valid)
     if color is not None:
         timings["color"] = seconds
+        run.span("color", t)
 
     if obj is not None and obj.any():  # the object: where the structured light sees it
         region, what = obj, f"object (structured-light height above {pc.object_min_height_mm:g} mm)"
@@ -252,11 +274,33 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                          color=color, pixel_pitch_mm=scan.geometry.pixel_pitch_mm,
                          metadata=scan.metadata)
     timings["total"] = time.perf_counter() - run.t_start
+    result["timeline"] = _timeline(run, corrector)
     if rr.enabled:
+        rr.stage_timeline(result["timeline"])
         _record_result(rr, scan, rec, config.outputs)
     if out is not None:
         _write_outputs(out, rec, config.outputs)
     return rec
+
+
+def _timeline(run: _Run, corrector: Corrector) -> dict:
+    """Where the run's seconds went (result.json ``timeline``): each stage's [name, start,
+    end] from the start of :func:`reconstruct`, the gaps between them, the reading of frames
+    (worker threads' busy spans, the stages' waits for frames) and CPU seconds."""
+    spans = sorted(run.spans, key=lambda s: s[1])
+    total = time.perf_counter() - run.t_start
+    covered, gaps, last = 0.0, [], 0.0
+    for _, a, b in spans:
+        if a > last + 1e-3:
+            gaps.append([round(last, 4), round(a, 4)])
+        covered += max(0.0, b - max(a, last))
+        last = max(last, b)
+    reading = corrector.timeline.to_json(run.t_start)
+    return {"stages": spans, "total_s": round(total, 4),
+            "outside_stages_s": round(total - covered, 4), "gaps": gaps,
+            "reading": reading, "cpu_s": round(time.process_time() - run.c_start, 3),
+            "note": "seconds from the start of reconstruct (the process's own start, imports "
+                    "and writing the outputs are outside: timings_s.write_outputs)"}
 
 
 def reconstruct_photos(photos: str | Path, out: str | Path | None,

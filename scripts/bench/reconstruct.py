@@ -204,6 +204,9 @@ def reconstruct_once(scan_dir: Path, out: Path, log_path: Path,
                            + _tail(log_path))
     result = json.loads((out / "result.json").read_text())
     run["timings_s"] = result.get("timings_s", {})
+    # where each second went: stages' [name, start, end], gaps, frame reading and waits
+    run["timeline"] = result.get("timeline")
+    run["cpu_s"] = run["user_s"] + run["system_s"]
     # what result.json cannot see: interpreter start, imports, Taichi init, argument parsing
     inside = run["timings_s"].get("total", 0.0) + run["timings_s"].get("write_outputs", 0.0)
     run["outside_pipeline_s"] = run["wall_s"] - inside
