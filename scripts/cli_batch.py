@@ -98,6 +98,10 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
                    help="also build each item's relighting viewer (OUT/viewer, reliefscan view)")
     c.add_argument("--no-thumbnails", action="store_true",
                    help="no relit thumbnails in OUTROOT/thumbnails for the report page")
+    c.add_argument("--merge", action="store_true",
+                   help="then merge the faces of every object into OUTROOT/<object>/merged.ply "
+                        "(reliefscan merge; each face's pose from its 'pose' field, or its face "
+                        "name when that is a pose name such as obverse or right-edge)")
     b.set_defaults(func=cmd_batch)
     return b
 
@@ -120,7 +124,7 @@ def cmd_batch(args) -> int:
                            thumbnails=not args.no_thumbnails, scheduler=args.scheduler,
                            scheduler_file=args.scheduler_file, workers=args.workers,
                            dashboard_address=args.dashboard_address, arch=args.arch,
-                           cache_dir=args.cache_dir, command=command)
+                           cache_dir=args.cache_dir, command=command, merge=args.merge)
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     records = batch(args.collection, args.outroot, options=options,
                     progress=None if not args.quiet else False, log=say)
@@ -129,13 +133,16 @@ def cmd_batch(args) -> int:
             print(f"reliefscan: {r['key']}: {r['status']}"
                   + (f" [{r['exit_class']}] {r['error']}" if r.get("error") else ""),
                   file=sys.stderr)
+    for m in options.merges:
+        if m["status"] == "failed":
+            print(f"reliefscan: {m['object']}: merge failed: {m['error']}", file=sys.stderr)
     if not args.quiet:
         n = {s: sum(r["status"] == s for r in records) for s in ("ok", "skipped", "failed",
                                                                    "pending")}
         print(f"{len(records)} items: {n['ok']} reconstructed, {n['skipped']} already done, "
               f"{n['failed']} failed" + (f", {n['pending']} not run" if n["pending"] else "")
               + f"; report {Path(args.outroot) / 'index.html'}")
-    return exit_status(records)
+    return exit_status(records, options.merges)
 
 
 if __name__ == "__main__":  # pragma: no cover

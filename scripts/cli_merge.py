@@ -72,6 +72,10 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
                         "merge's accuracy apart from the reconstruction's")
     s.add_argument("--reconstruct", action="store_true",
                    help="also reconstruct every scan into DIR/POSE-out")
+    s.add_argument("--resume", action="store_true",
+                   help="keep the poses already written (a scan folder, or a reconstruction "
+                        "with --reconstruct, is renamed into place only when complete) and do "
+                        "the rest: an interrupted long run goes on where it stopped")
     s.set_defaults(func=cmd_simulate_solid)
 
     r = subparsers.add_parser("render-mesh", parents=parents,
@@ -152,14 +156,19 @@ def cmd_simulate_solid(args) -> int:
         d *= args.shift / np.linalg.norm(d)
         pose = place(mesh[0], rot, tuple(d), name)
         scan = args.dir / name
+        out = args.dir / f"{name}-out"
+        done_scan = args.resume and (scan / ("truth/pose.json" if args.truth_only
+                                             else "scan.json")).is_file()
         if args.truth_only:
-            write_truth_face(scan / "truth", solid, pose, args.pitch, mesh=mesh)
+            if not done_scan:
+                write_truth_face(scan / "truth", solid, pose, args.pitch, mesh=mesh)
         else:
-            simulate_solid_pose(scan, cfg, name, solid=solid, mesh=mesh, pose=pose)
-            if args.reconstruct:
+            if not done_scan:
+                simulate_solid_pose(scan, cfg, name, solid=solid, mesh=mesh, pose=pose)
+            if args.reconstruct and not (args.resume and (out / "result.json").is_file()):
                 from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct
                 from acquisition.scan import load_scan
-                reconstruct(load_scan(scan), args.dir / f"{name}-out", ReconstructConfig())
+                reconstruct(load_scan(scan), out, ReconstructConfig())
         if not getattr(args, "quiet", False):
             print(f"wrote {scan}", file=sys.stderr)
     return EXIT_OK

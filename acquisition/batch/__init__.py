@@ -57,7 +57,13 @@ class BatchOptions:
     arch: str | None = None
     cache_dir: str | None = None
     command: str | None = None
+    merge: bool = False
+    """After the reconstructions, merge the faces of every object (:mod:`.merging`)."""
+    merge_config: object = None
+    """:class:`acquisition.merge.MergeConfig` of those merges (None: its defaults)."""
     config_hash: str = field(default="", init=False)
+    merges: list = field(default_factory=list, init=False)
+    """Filled by :func:`batch` with one record per merged object (:func:`.merging.merge_objects`)."""
 
     def __post_init__(self):
         from acquisition.reconstruction.pipeline import ReconstructConfig
@@ -103,13 +109,14 @@ def _check_outroot(outroot: Path, collection: Collection, options: BatchOptions)
                          "): choose an empty or new OUTROOT")
 
 
-def exit_status(records) -> int:
-    """0 when every item succeeded (reconstructed now or already done); else 1 when an item
-    failed for an internal reason (a bug, a worker lost more than ``retries`` times), else 2
-    (bad input: a corrupt scan, an unsafe output, not enough memory)."""
+def exit_status(records, merges=()) -> int:
+    """0 when every item succeeded (reconstructed now or already done) and every merge of
+    ``merges`` (:attr:`BatchOptions.merges`) too; else 1 when an item failed for an internal
+    reason (a bug, a worker lost more than ``retries`` times), else 2 (bad input: a corrupt
+    scan, an unsafe output, not enough memory, an object whose faces could not be merged)."""
     failed = [r for r in records if r["status"] not in ("ok", "skipped")]
     if not failed:
-        return 0
+        return 2 if any(m["status"] == "failed" for m in merges) else 0
     return 1 if any(r.get("exit_status") == 1 or r["status"] == "pending" for r in failed) else 2
 
 
@@ -170,6 +177,12 @@ def batch(collection, outroot, client=None, *, options: BatchOptions | None = No
     facts = {}
     try:
         facts = run_tasks(plan, options, log=log, on_record=lambda r: bar.update(1))
+        if options.merge:
+            from .merging import merge_objects
+            base = collection.source if collection.kind == "folder" else collection.source.parent
+            options.merges = merge_objects(plan.records, outroot, base,
+                                           cfg_hash=options.config_hash, force=options.force,
+                                           config=options.merge_config, log=log)
     finally:
         bar.close()
         for rec in plan.records:
@@ -188,7 +201,8 @@ def batch(collection, outroot, client=None, *, options: BatchOptions | None = No
                    "cluster": facts.get("cluster"), "dashboard": facts.get("dashboard"),
                    "seconds": time.perf_counter() - t0,
                    "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-                   "exit_status": exit_status(plan.records)}
+                   "merges": options.merges if options.merge else None,
+                   "exit_status": exit_status(plan.records, options.merges)}
         write_report(outroot, plan.records, summary)
     return plan.records
 

@@ -50,6 +50,9 @@ class FaceCloud:
     for projective correspondences (:mod:`.refine`)."""
     grid_normals: np.ndarray | None = None
     """(H, W, 3) normals on ``grid``."""
+    grid_inv_var: np.ndarray | None = None
+    """(H, W) ``1 / (σ² + σ_0²)`` on ``grid`` (0 where ``grid`` is NaN): the weights without
+    their grazing-angle factor, which :func:`.surface.project_to_faces` takes from the model."""
 
     def __len__(self) -> int:
         return len(self.points)
@@ -124,8 +127,10 @@ def heightmap_cloud(height: np.ndarray, pitch_mm: float, *, normals: np.ndarray 
         np.asarray(sigma_mm, dtype=np.float64)[rows, cols], nan=1.0)
     w = nn[:, 2] ** 2 / (s ** 2 + SIGMA_FLOOR_MM ** 2)
     grid = np.where(keep, h, np.nan)
+    gw = np.zeros(h.shape)
+    gw[rows, cols] = 1.0 / (s ** 2 + SIGMA_FLOOR_MM ** 2)
     return FaceCloud(source, pts, nn, np.clip(col, 0, 1), w, float(pitch_mm), center, grid,
-                     n.astype(np.float64))
+                     n.astype(np.float64), gw)
 
 
 def load_face(folder: str | Path, **options) -> FaceCloud:

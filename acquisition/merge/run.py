@@ -36,7 +36,7 @@ from .poses import (
     pose_errors,
 )
 from .refine import refine
-from .surface import Model, poisson, select
+from .surface import Model, poisson, select, sharpen
 
 
 @dataclass
@@ -54,6 +54,9 @@ class MergeConfig:
     depth: int | None = None
     """Poisson octree depth (None: cells of about one pixel)."""
     trim_px: float = 4.0
+    sharpen_px: float = 3.0
+    """Vertices are moved onto the sharpest faces' own surfaces by at most this many pixels
+    (:func:`.surface.sharpen`; 0: the Poisson surface as it is)."""
     sweeps: int = 3
     """ICP sweeps after a feature-based start (:func:`.register.star_sweeps`); a declared
     start goes to the joint refinement directly."""
@@ -195,6 +198,9 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
     nrm = np.concatenate([c.normals[k] for c, k in zip(moved, keep)])
     col = np.concatenate([c.colors[k] for c, k in zip(moved, keep)])
     model = poisson(pts, nrm, col, pitch, depth=config.depth, trim_px=config.trim_px)
+    if config.sharpen_px > 0:
+        model = sharpen(model, clouds, T, pitch, keep_ratio=config.keep_ratio,
+                        max_move_px=config.sharpen_px)
     timings["surface"] = time.perf_counter() - t
     decl = [str(d) if not isinstance(d, (np.ndarray, Pose)) else "matrix" for d in poses] \
         if poses is not None else None

@@ -10,6 +10,18 @@ oriented points, with their colours; the octree depth gives cells of about one p
 Poisson closes the surface everywhere; vertices farther than ``trim_px`` pixels from every
 selected point (regions no scan saw) are removed with their triangles, so the model is
 watertight exactly when every region was seen.
+
+*Sharpening* (:func:`project_to_faces`): Poisson's implicit function is smooth on the scale of
+its octree cells and rounds a wedge of a few pixels' width (at 0.1 mm, 8 pixels across a
+0.8 mm wedge: up to 56 µm off in its walls while the points there are right to 2 µm), so
+every vertex is then moved onto the exact surface of the faces that see it best: carried into
+face i's scan frame, the face's surface under it is the bilinear interpolation of i's height
+map, with i's confidence there; the new vertex is the confidence-weighted mean of those
+surface points over the faces within ``keep_ratio`` of the best one at that vertex (the same
+rule as the selection, but per vertex and from each face's own map).  A face counts only
+where it sees the vertex (the vertex normal within ``max_view_deg`` of its view) and its
+surface is within ``max_move_mm`` (not the other side of the object).  Poisson keeps the
+topology (closed, watertight); the faces give the shape.
 """
 
 from __future__ import annotations
@@ -116,3 +128,128 @@ def watertightness(vertices: np.ndarray, faces: np.ndarray) -> dict:
             "consistently_oriented": bool(oriented),
             "euler_characteristic": int(len(vertices) - len(counts) + len(f)),
             "volume_mm3": vol}
+
+
+def _sample(stack: np.ndarray, pitch: float, x: np.ndarray, y: np.ndarray):
+    """Bilinear samples of an (H, W, C) scan-frame map at points (x, y): (values (N, C),
+    inside the grid with all four neighbours finite)."""
+    H, W = stack.shape[:2]
+    c = x / pitch + W / 2.0 - 0.5
+    r = H / 2.0 - 0.5 - y / pitch
+    c0, r0 = np.floor(c).astype(np.int64), np.floor(r).astype(np.int64)
+    inside = (c0 >= 0) & (c0 < W - 1) & (r0 >= 0) & (r0 < H - 1)
+    c0, r0 = np.where(inside, c0, 0), np.where(inside, r0, 0)
+    fc, fr = (c - c0)[:, None], (r - r0)[:, None]
+    v = ((1 - fr) * ((1 - fc) * stack[r0, c0] + fc * stack[r0, c0 + 1])
+         + fr * ((1 - fc) * stack[r0 + 1, c0] + fc * stack[r0 + 1, c0 + 1]))
+    return v, inside & np.isfinite(v).all(1)
+
+
+def smooth_normals(vertices: np.ndarray, faces: np.ndarray, radius_mm: float) -> np.ndarray:
+    """Vertex normals of a mesh averaged over about ``radius_mm``: the orientation of a
+    region, not of each wedge wall in it.  The area-weighted normals are summed in cubes of
+    ``radius_mm / 2``, box-filtered over 3 x 3 x 3 cubes and interpolated trilinearly at the
+    vertices (from the cube centres)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])  # 2 x area x normal
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    cell = radius_mm / 2.0
+    lo = v.min(0) - 2 * cell
+    ijk = np.floor((v - lo) / cell).astype(np.int64)
+    dims = ijk.max(0) + 3
+
+    def key(i):
+        return (i[:, 0] * dims[1] + i[:, 1]) * dims[2] + i[:, 2]
+
+    cells, inv = np.unique(key(ijk), return_inverse=True)
+    sums = np.zeros((len(cells), 3))
+    np.add.at(sums, inv.ravel(), n)
+    c_ijk = np.stack(np.unravel_index(cells, tuple(dims)), 1)
+
+    def lookup(keys):
+        pos = np.clip(np.searchsorted(cells, keys), 0, len(cells) - 1)
+        return pos, cells[pos] == keys
+
+    box = np.zeros_like(sums)
+    for off in np.stack(np.meshgrid(*[(-1, 0, 1)] * 3, indexing="ij"), -1).reshape(-1, 3):
+        pos, ok = lookup(key(c_ijk + off))
+        box[ok] += sums[pos[ok]]
+    t = (v - lo) / cell - 0.5  # in units of cells, from the first cube's centre
+    base = np.floor(t).astype(np.int64)
+    fr = t - base
+    out = np.zeros_like(v)
+    for corner in np.stack(np.meshgrid(*[(0, 1)] * 3, indexing="ij"), -1).reshape(-1, 3):
+        pos, ok = lookup(key(base + corner))
+        w = np.prod(np.where(corner, fr, 1 - fr), axis=1)
+        out[ok] += w[ok, None] * box[pos[ok]]
+    return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
+
+
+def project_to_faces(vertices: np.ndarray, normals: np.ndarray, clouds, transforms, *,
+                     keep_ratio: float = 0.5, max_move_mm: float = 0.3,
+                     max_view_deg: float = 75.0) -> tuple[np.ndarray, dict]:
+    """Vertices (model frame) moved onto the faces' own surfaces (module notes).
+
+    ``normals``: the region's orientation at each vertex (:func:`smooth_normals`): face k's
+    confidence there is ``(n · view_k)² / (σ_k² + σ_0²)``.  ``clouds``: the faces
+    (:class:`.clouds.FaceCloud` with their grids, scan frames); ``transforms``: their scan →
+    model 4 x 4.  Returns (new vertices, report: vertices moved, the RMS and largest move in
+    µm, how many vertices each face shaped).
+    """
+    v = np.asarray(vertices, np.float64)
+    nrm = np.asarray(normals, np.float64)
+    n_faces = len(clouds)
+    wts = np.zeros((n_faces, len(v)), np.float32)
+    found = []
+    cos_view = np.cos(np.radians(max_view_deg))
+    for k, (c, m) in enumerate(zip(clouds, transforms)):
+        found.append(None)
+        if c.grid is None or c.grid_inv_var is None:
+            continue
+        R, t = m[:3, :3], m[:3, 3]
+        nz = (nrm @ R)[:, 2]
+        idx = np.nonzero(nz > cos_view)[0]
+        q = (v[idx] - t) @ R  # model → scan k
+        stack = np.concatenate([c.grid[..., None], c.grid_inv_var[..., None]], -1)
+        val, ok = _sample(stack, c.pitch_mm, q[:, 0], q[:, 1])
+        ok &= (np.abs(val[:, 0] - q[:, 2]) < max_move_mm) & (val[:, 1] > 0)
+        idx, q, val = idx[ok], q[ok], val[ok]
+        wts[k, idx] = nz[idx] ** 2 * val[:, 1]
+        found[k] = (idx, np.stack([q[:, 0], q[:, 1], val[:, 0]], 1) @ R.T + t)
+    best = wts.max(0)
+    wts[wts < keep_ratio * best[None]] = 0.0
+    total = wts.sum(0, dtype=np.float64)
+    acc = np.zeros_like(v)
+    for k, fk in enumerate(found):
+        if fk is not None:
+            acc[fk[0]] += wts[k, fk[0], None] * fk[1]
+    moved = total > 0
+    new = v.copy()
+    new[moved] = acc[moved] / total[moved, None]
+    d = 1e3 * np.linalg.norm(new - v, axis=1)[moved]
+    report = {"moved_vertices": int(moved.sum()), "unmoved_vertices": int((~moved).sum()),
+              "move_rms_um": float(np.sqrt(np.mean(d ** 2))) if d.size else 0.0,
+              "move_p99_um": float(np.percentile(d, 99)) if d.size else 0.0,
+              "move_max_um": float(d.max()) if d.size else 0.0,
+              "vertices_per_face": [int(x) for x in (wts > 0).sum(1)]}
+    return new, report
+
+
+def sharpen(model: Model, clouds, transforms, pitch_mm: float, *, keep_ratio: float = 0.5,
+            max_move_px: float = 3.0, region_mm: float = 1.0) -> Model:
+    """``model`` with its vertices on the faces' surfaces (:func:`project_to_faces`, the
+    confidences from the normals smoothed over ``region_mm``) and its normals recomputed;
+    the report gains ``sharpen``."""
+    o3d = open3d()
+    region = smooth_normals(model.vertices, model.faces, region_mm)
+    v, rep = project_to_faces(model.vertices, region, clouds, transforms,
+                              keep_ratio=keep_ratio, max_move_mm=max_move_px * pitch_mm)
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
+                                  o3d.utility.Vector3iVector(model.faces))
+    m.compute_vertex_normals()
+    report = {**model.report, "sharpen": {**rep, "region_mm": region_mm},
+              **watertightness(v, model.faces)}
+    return Model(v, model.faces, np.asarray(m.vertex_normals), model.colors, report)
