@@ -27,6 +27,7 @@ from ..scan import Scan, load_scan
 from . import colour as colour_stage
 from . import photometric, preflight
 from .calibration import Calibration, load_calibration
+from .colour import ColourConfig
 from .corrections import CorrectionConfig, Corrector
 from .corrections import release_freed_memory as _release_freed_memory
 from .fusion import FUSION_SERIES, FusionConfig, fuse
@@ -46,9 +47,9 @@ from .results import (
     _software,
     _write_outputs,
     scan_result,
-    structured_report,
 )
 from .structured_light import StructuredLightConfig, frame_groups, structured_light
+from .structured_light_report import structured_light_report
 
 __all__ = ["FUSION_SERIES", "OUTPUT_KINDS", "FusionConfig", "OutputConfig", "PhotometricConfig",
            "ProgressFn", "ReconstructConfig", "Reconstruction", "merge_fringe_means",
@@ -66,6 +67,7 @@ class ReconstructConfig:
     outputs: OutputConfig = field(default_factory=OutputConfig)
     light_geometry: LightGeometryConfig = field(default_factory=LightGeometryConfig)
     checks: ChecksConfig = field(default_factory=ChecksConfig)
+    colour: ColourConfig = field(default_factory=ColourConfig)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -79,6 +81,7 @@ class ReconstructConfig:
             self.structured.check()
         if self.fusion.enabled:
             self.fusion.check()
+        self.colour.check()
 
 
 @dataclass
@@ -93,6 +96,14 @@ class _Run:
     """The camera PSF measured on the calibration object's printed edges (:mod:`.scan_psf`)."""
     t_start: float = field(default_factory=time.perf_counter)
     timings: dict = field(default_factory=dict)
+    spans: list = field(default_factory=list)
+    """[name, start, end] in seconds from ``t_start``: the run's timeline (result.json)."""
+    c_start: float = field(default_factory=time.process_time)
+
+    def span(self, name: str, t0: float) -> None:
+        """Record that ``name`` ran from ``t0`` (perf_counter) until now."""
+        self.spans.append([name, round(t0 - self.t_start, 4),
+                           round(time.perf_counter() - self.t_start, 4)])
 
 
 def reconstruct(scan: str | Path | Scan, out: str | Path | None,
@@ -144,13 +155,17 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
                             + safety.calibration_inputs(cal_path, calibration),
                             kinds=OUTPUT_KINDS, overwrite=overwrite)
     run.timings["load_scan"] = time.perf_counter() - t
+    run.span("load_scan", t)
     preflight.check_reconstruct_memory(scan, max_memory)
 
+    t = time.perf_counter()
     run.runtime = runtime.ensure_initialized()
+    run.span("taichi_init", t)
     t = time.perf_counter()
     maps = calibration.maps if calibration is not None else None
     with Corrector(scan, config.corrections,
                    saved_flats=maps.flat if maps is not None else None) as corrector:
+        run.span("dark_frames", t)
         config = _measure_camera_psf(scan, config, corrector, run)
         return _stages(scan, out, config, calibration, corrector, run, t)
 
@@ -170,6 +185,7 @@ def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Correc
     if m is None:
         return config
     run.timings["camera_psf_measurement"] = time.perf_counter() - t
+    run.span("camera_psf_measurement", t)
     sigma, unc = m["sigma_px"], m["sigma_uncertainty_px"]
     m["compensated"] = bool(sigma is not None and sigma >= cc.camera_psf_min_px
                             and sigma >= 3.0 * unc)
@@ -190,13 +206,14 @@ def _frame_plan(scan: Scan, config: ReconstructConfig, calibration, run_sl: bool
     if run_sl:
         plan += frame_groups(scan, calibration is None and scan.has("calibration_fringe"),
                              reference=calibration is None or calibration.maps is None)
-    return plan + colour_stage.frames(scan)
+    return plan + colour_stage.frames(scan, config.colour)
 
 
 def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration,
             corrector: Corrector, run: _Run, t_corrections: float) -> Reconstruction:
     """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     rr, timings = run.recorder, run.timings
+    t_photometric_frames = time.perf_counter()
     run_sl = config.structured.enabled and scan.has("fringe")
     # restored fringe frames (camera PSF) must not reach the photometric images: read their
     # means apart, from the frames as captured
@@ -211,6 +228,7 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                                                      max_ripple=max_ripple,
                                                      min_modulation=config.structured.min_modulation)
     timings["corrections"] = time.perf_counter() - t_corrections
+    run.span("photometric_frames", t_photometric_frames)
 
     sl = sl_report = None
     warnings: list = []
@@ -227,10 +245,11 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                               on_azimuth=on_azimuth if share else None, recorder=rr,
                               light_geometry=lgc if lgc.measure else None, checks=config.checks)
         timings["structured_light"] = time.perf_counter() - t
+        run.span("structured_light", t)
         preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
                                           str(scan.path))
         _release_freed_memory()
-        sl_report, measured, warnings = structured_report(sl, scan, lgc)
+        sl_report, measured, warnings = structured_light_report(sl, scan, lgc)
         if measured is not None:  # the true light directions, from the scan itself
             lights, lights_source = measured, "measured"
         rr.depth("structured_light/height", sl.height)
@@ -242,25 +261,32 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
     images, deconvolution = restore_photometric(images, config.corrections)  # camera PSF
     if deconvolution is not None:
         timings["photometric_deconvolution"] = time.perf_counter() - t
+        run.span("photometric_deconvolution", t)
+    t = time.perf_counter()
     pc = config.photometric
     obj = None if sl is None else np.nan_to_num(sl.height, nan=0.0) > pc.object_min_height_mm
     ps = photometric.solve(images, lights, pc, where=str(scan.path), hint="white ",
                            object_region=obj, progress=run.progress, recorder=rr)
     timings.update(ps.timings)
+    run.span("photometric", t)
     images = None  # the photometric images are not needed again (frees them)
     valid = ps.valid
 
     fused = None
     mask = valid
     if sl is not None and config.fusion.enabled:
+        t = time.perf_counter()
         fused = fuse(ps.normals, sl.height, valid, scan.geometry.pixel_pitch_mm, config.fusion,
                      sl.uncertainty, ps.n_used, progress=run.progress, recorder=rr)
         mask = valid & np.isfinite(fused.height)
         timings["fusion"] = fused.seconds
+        run.span("fusion", t)
 
-    color, seconds = colour_stage.colour(scan, corrector, ps.albedo, valid)
+    t = time.perf_counter()
+    color, seconds = colour_stage.colour(scan, corrector, ps.albedo, valid, config.colour)
     if color is not None:
         timings["color"] = seconds
+        run.span("color", t)
 
     if obj is not None and obj.any():  # the object: where the structured light sees it
         region, what = obj, f"object (structured-light height above {pc.object_min_height_mm:g} mm)"
@@ -272,7 +298,8 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
     result = scan_result(scan, config, run.runtime, corrector, deconvolution,
                          ps.report.to_json(fringe_stats=fringe_stats,
                                            lights_source=lights_source, lights=lights),
-                         sl_report, fused.report if fused is not None else None,
+                         sl_report.to_json() if sl_report is not None else None,
+                         fused.report.to_json() if fused is not None else None,
                          _output_names(sl is not None, fused is not None, color is not None,
                                        config.outputs), warnings, checks, timings)
     if run.psf_measured is not None:
@@ -283,11 +310,33 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                          color=color, pixel_pitch_mm=scan.geometry.pixel_pitch_mm,
                          metadata=scan.metadata)
     timings["total"] = time.perf_counter() - run.t_start
+    result["timeline"] = _timeline(run, corrector)
     if rr.enabled:
+        rr.stage_timeline(result["timeline"])
         _record_result(rr, scan, rec, config.outputs)
     if out is not None:
         _write_outputs(out, rec, config.outputs)
     return rec
+
+
+def _timeline(run: _Run, corrector: Corrector) -> dict:
+    """Where the run's seconds went (result.json ``timeline``): each stage's [name, start,
+    end] from the start of :func:`reconstruct`, the gaps between them, the reading of frames
+    (worker threads' busy spans, the stages' waits for frames) and CPU seconds."""
+    spans = sorted(run.spans, key=lambda s: s[1])
+    total = time.perf_counter() - run.t_start
+    covered, gaps, last = 0.0, [], 0.0
+    for _, a, b in spans:
+        if a > last + 1e-3:
+            gaps.append([round(last, 4), round(a, 4)])
+        covered += max(0.0, b - max(a, last))
+        last = max(last, b)
+    reading = corrector.timeline.to_json(run.t_start)
+    return {"stages": spans, "total_s": round(total, 4),
+            "outside_stages_s": round(total - covered, 4), "gaps": gaps,
+            "reading": reading, "cpu_s": round(time.process_time() - run.c_start, 3),
+            "note": "seconds from the start of reconstruct (the process's own start, imports "
+                    "and writing the outputs are outside: timings_s.write_outputs)"}
 
 
 def reconstruct_photos(photos: str | Path, out: str | Path | None,
