@@ -116,8 +116,8 @@ def add_reconstruct_args(p: argparse.ArgumentParser) -> None:
         "0.3 px; --camera-psf 0 turns it off")
     g.add_argument("--camera-psf", default=None, metavar="FILE|SIGMA",
                    help="the camera PSF: a camera calibration from `reliefscan calibrate-camera`, "
-                        "or a Gaussian sigma in camera pixels; the photometric images (and, "
-                        "with --fringe-deconvolution, the fringe frames) are deconvolved by it")
+                        "or a Gaussian sigma in camera pixels; the photometric images and the "
+                        "fringe frames are deconvolved by it")
     g.add_argument("--deconvolution", choices=["tv", "wiener", "off"], default=None,
                    help="how the photometric images are restored: tv (joint total-variation "
                         "deconvolution, default), wiener (linear) or off")
@@ -125,8 +125,8 @@ def add_reconstruct_args(p: argparse.ArgumentParser) -> None:
                    help="TV weight in units of the photometric images' noise sigma (default "
                         "0.4; larger smooths more)")
     g.add_argument("--fringe-deconvolution", choices=["off", "wiener"], default=None,
-                   help="wiener: also restore the fringe frames before the phase is estimated "
-                        "(fine fringes on steep flanks keep their modulation; default off)")
+                   help="wiener (default): also restore the fringe frames before the phase is "
+                        "estimated (the phase at creases and silhouettes); off: as captured")
 
 
 def correction_options(args) -> dict:
