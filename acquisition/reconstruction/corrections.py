@@ -93,6 +93,11 @@ class CorrectionConfig:
     captured."""
     fringe_wiener_regularization: float = 0.003
     """λ of the fringe frames' restoration (see ``kernels.deconvolution.wiener_filter``)."""
+    fringe_restoration_select_k: float = 3.0
+    """With restored fringe frames, the structured-light height is also computed from the
+    frames as captured, and kept where the two agree within this many combined uncertainties
+    (the blur does not move a locally linear phase; the restoration only adds noise there);
+    0 = the restored height everywhere (one structured-light pass)."""
     camera_psf_from_scan: bool = True
     """When no camera PSF is given (σ 0, no source), measure it on the calibration object's
     printed slanted edges if the manifest names them (``calibration_object.edge_regions_px``;

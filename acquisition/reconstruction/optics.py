@@ -494,3 +494,32 @@ def optics_report(config, restorer: FrameRestorer | None, photometric: dict | No
                "pixel_integrated": True, "source": config.camera_psf_source or "declared"}
     return {"camera_psf": psf, "photometric_deconvolution": photometric,
             "fringe_deconvolution": restorer.report() if restorer is not None else None}
+
+
+def select_restored_heights(restored, plain, k: float):
+    """Per pixel, the structured-light height from restored fringe frames where it differs
+    from the as-captured one by more than ``k`` combined uncertainties, else the as-captured.
+
+    The camera's blur leaves the phase of a fringe whose phase is locally linear unchanged
+    (it lowers its modulation only), so where the two agree the restoration has only added
+    its noise (its noise gain, ~3 at σ 0.7 px); where they differ (creases, silhouettes,
+    albedo edges) the blur moved the phase and the restored height is the better one.  A
+    hole of the restored result stays a hole (the as-captured height there is the blur's
+    mix of the object and what lies beside it).
+
+    Returns (result, report): ``restored`` with height, uncertainty and agreement count
+    combined, and the fraction of valid pixels that kept the restored height.
+    """
+    from dataclasses import replace
+    hr, hp = restored.height, plain.height
+    with np.errstate(invalid="ignore"):
+        tol = k * np.sqrt(np.square(restored.uncertainty) + np.square(plain.uncertainty))
+        keep_plain = np.isfinite(hr) & np.isfinite(hp) & (np.abs(hr - hp) <= tol)
+    out = replace(restored, height=np.where(keep_plain, hp, hr).astype(np.float32),
+                  uncertainty=np.where(keep_plain, plain.uncertainty,
+                                       restored.uncertainty).astype(np.float32),
+                  n_agree=np.where(keep_plain, plain.n_agree, restored.n_agree))
+    valid = int(np.count_nonzero(np.isfinite(hr)))
+    return out, {"select_k": float(k), "restored_fraction":
+                 float(1.0 - np.count_nonzero(keep_plain) / max(1, valid))}
+

@@ -94,6 +94,8 @@ class _Run:
     allow_partial: bool
     psf_measured: dict | None = None
     """The camera PSF measured on the calibration object's printed edges (:mod:`.scan_psf`)."""
+    psf_selection: dict | None = None
+    """Where the restored fringe frames' heights were kept (:func:`_select_restored`)."""
     t_start: float = field(default_factory=time.perf_counter)
     timings: dict = field(default_factory=dict)
     spans: list = field(default_factory=list)
@@ -170,6 +172,27 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         return _stages(scan, out, config, calibration, corrector, run, t)
 
 
+def _select_restored(scan: Scan, corrector: Corrector, config: ReconstructConfig, calibration,
+                     sl, run: _Run):
+    """The structured-light heights of the frames as captured beside the restored ones, and
+    per pixel the better of the two (:func:`.optics.select_restored_heights`)."""
+    from .optics import select_restored_heights
+    t = time.perf_counter()
+    restorer, corrector.restorer = corrector.restorer, None
+    try:
+        lgc = config.light_geometry
+        plain = structured_light(scan, corrector, config.structured, calibration, None,
+                                 light_geometry=lgc if lgc.measure else None,
+                                 checks=config.checks)
+    finally:
+        corrector.restorer = restorer
+    sl, report = select_restored_heights(sl, plain, config.corrections.fringe_restoration_select_k)
+    report["seconds"] = time.perf_counter() - t
+    run.psf_selection = report
+    run.span("structured_light_as_captured", t)
+    return sl
+
+
 def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Corrector,
                         run: _Run) -> ReconstructConfig:
     """With no camera PSF given, the one measured from the scan's calibration object (when
@@ -244,6 +267,9 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
         sl = structured_light(scan, corrector, config.structured, calibration, run.progress,
                               on_azimuth=on_azimuth if share else None, recorder=rr,
                               light_geometry=lgc if lgc.measure else None, checks=config.checks)
+        if restoring_fringes(config.corrections) \
+                and config.corrections.fringe_restoration_select_k > 0:
+            sl = _select_restored(scan, corrector, config, calibration, sl, run)
         timings["structured_light"] = time.perf_counter() - t
         run.span("structured_light", t)
         preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
@@ -304,6 +330,8 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                                        config.outputs), warnings, checks, timings)
     if run.psf_measured is not None:
         result["optics"]["camera_psf_measured"] = run.psf_measured
+    if run.psf_selection is not None and result["optics"].get("fringe_deconvolution"):
+        result["optics"]["fringe_deconvolution"]["height_selection"] = run.psf_selection
     rec = Reconstruction(fused.normals if fused is not None else ps.normals, ps.albedo, mask,
                          result, out, normals_photometric=ps.normals if fused is not None else None,
                          structured=sl, height=fused.height if fused is not None else None,

@@ -134,3 +134,27 @@ def test_edge_regions_outside_the_frame_are_named(tmp_path):
     assert any("edge_regions_px[1]" in p and "16 x 16" in p for p in problems)
     m["calibration_object"]["edge_regions_px"] = [[0, 20, 0]]
     assert any("edge_regions_px" in p for p in manifest_problems(m, scan))
+
+
+# --- restored fringe frames: kept only where the blur moved the phase -------------------------
+
+def test_selection_keeps_the_as_captured_height_where_both_agree():
+    """Where the restored and the as-captured heights agree within k combined uncertainties the
+    as-captured one (less noisy) is kept, elsewhere the restored one; restored holes stay."""
+    from acquisition.reconstruction.optics import select_restored_heights
+    from acquisition.reconstruction.structured_light import StructuredLightResult
+
+    def result(h, u, n):
+        return StructuredLightResult(height=np.array(h, np.float32),
+                                     n_agree=np.array(n, np.int32),
+                                     uncertainty=np.array(u, np.float32), per_azimuth=(),
+                                     calibration=None, calibration_source="geometry")
+    u = 0.001
+    restored = result([1.000, 1.010, np.nan, 2.0], [u, u, u, u], [9, 9, 0, 8])
+    plain = result([1.002, 1.000, 1.0, np.nan], [u, u, u, u], [7, 7, 7, 0])
+    out, rep = select_restored_heights(restored, plain, 3.0)
+    # 0.002 <= 3·√2·0.001 = 0.0042: as captured; 0.010 > 0.0042: restored
+    np.testing.assert_allclose(out.height[[0, 1, 3]], [1.002, 1.010, 2.0], rtol=0, atol=1e-6)
+    assert np.isnan(out.height[2])
+    np.testing.assert_array_equal(out.n_agree, [7, 9, 0, 8])
+    assert rep["restored_fraction"] == pytest.approx(2 / 3)
