@@ -28,7 +28,7 @@ import numpy as np
 from ..scan import Response
 from .errors import DeviceError, DeviceTimeout
 
-__all__ = ["PATTERN_KINDS", "COLORS", "Pattern", "Device", "Camera", "Projector",
+__all__ = ["PATTERN_KINDS", "COLORS", "Pattern", "Device", "Camera", "DriverCamera", "Projector",
            "RotationStage", "ElevationStage", "average_frames", "angle_difference",
            "wait_until"]
 
@@ -186,6 +186,28 @@ class Camera(Device):
         ------
         DeviceError, DeviceTimeout
         """
+
+
+class DriverCamera(Camera):
+    """A camera driver whose format is set when it is made (``_bit_depth``, ``_response``) and
+    whose frame size it learns when it opens (``_shape``, None until then); the OpenCV and
+    GenICam drivers."""
+
+    _shape: tuple[int, int] | None = None
+
+    @property
+    def bit_depth(self) -> int:
+        return self._bit_depth
+
+    @property
+    def response(self) -> Response:
+        return self._response
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        if self._shape is None:
+            raise DeviceError(self.name, "the camera is not open", port=self.port)
+        return self._shape
 
 
 class Projector(Device):

@@ -54,7 +54,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 
 from ..scan import Response
-from .base import Camera, average_frames
+from .base import DriverCamera, average_frames
 from .errors import DeviceDisconnected, DeviceError, DeviceNotAvailable
 from .genicam_features import GenICamFeatures
 from .genicam_link import CallWorker, load_aravis
@@ -67,7 +67,7 @@ TRIGGERS = ("software", "off")
 
 # ----------------------------------------------------------------------------- the camera
 
-class GenICamCamera(GenICamFeatures, Camera):
+class GenICamCamera(GenICamFeatures, DriverCamera):
     """A GenICam camera (GigE Vision / USB3 Vision) read through Aravis.
 
     Parameters
@@ -305,20 +305,6 @@ class GenICamCamera(GenICamFeatures, Camera):
         return d
 
     # -- settings
-    @property
-    def bit_depth(self) -> int:
-        return self._bit_depth
-
-    @property
-    def response(self) -> Response:
-        return self._response
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        if self._shape is None:
-            raise self._err(DeviceError, "the camera is not open")
-        return self._shape
-
     @property
     def exposure_ms(self) -> float | None:
         return self._exposure_ms if self._cam is not None else self._want["exposure_ms"]

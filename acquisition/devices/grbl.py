@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 from .base import ElevationStage, RotationStage
 from .errors import DeviceError, DeviceProtocolError, DeviceTimeout
-from .serial_link import SerialLink
+from .serial_link import SerialAxis, SerialLink
 
 __all__ = ["GrblStatus", "GrblRotationStage", "GrblLinearStage", "parse_status", "GRBL_ERRORS"]
 
@@ -84,7 +84,7 @@ def parse_status(line: str) -> GrblStatus | None:
                       fields.get("WCO"), line.strip())
 
 
-class _GrblAxis:
+class _GrblAxis(SerialAxis):
     """Commands and waiting shared by the rotary and the linear GRBL axis.
 
     Parameters
@@ -127,54 +127,28 @@ class _GrblAxis:
             raise ValueError(f"grbl stage: axis {axis!r}; expected one of {', '.join(AXES)}")
         if not (float(units_per_unit) > 0):
             raise ValueError(f"grbl stage: units_per_unit {units_per_unit!r}; expected > 0")
-        self.link = link if link is not None else SerialLink(
-            port, baudrate=baudrate, device=f"grbl {self.kind}", timeout_s=timeout_s)
-        self.port = self.link.port
+        self._setup_link(port, link, baudrate, zero_offset=zero_offset, timeout_s=timeout_s,
+                         move_timeout_s=move_timeout_s, poll_s=poll_s, settle_s=settle_s,
+                         retries=retries, home_on_open=home_on_open, tolerance=tolerance)
         self.axis = axis
         self.units_per_unit = float(units_per_unit)
-        self.zero_offset = float(zero_offset)
-        self.timeout_s = float(timeout_s)
-        self.move_timeout_s = float(move_timeout_s)
-        self.poll_s = float(poll_s)
-        self.settle_s = float(settle_s)
-        self.retries = int(retries)
         self.home_command = str(home_command)
         self.startup_s = float(startup_s)
         self.unlock_on_open = bool(unlock_on_open)
-        self.home_on_open = bool(home_on_open)
-        if tolerance is not None:
-            self.tolerance = float(tolerance)
         self._wco: tuple[float, ...] | None = None
-        self._opened = False
         self.last_status: GrblStatus | None = None
         self.banner: str | None = None
 
-    # -- connection
-    def open(self):
-        if self._opened:
-            return self
-        self.link.open()
-        self._opened = True
-        try:
-            self._await_banner()
-            st = self.status()
-            if st.state == "Alarm":
-                if not self.unlock_on_open:
-                    raise self._error(DeviceError, "the controller is in Alarm state; home it "
-                                      "($H) or clear the alarm ($X) once it is safe, or set "
-                                      "unlock_on_open = true", "?", st.line)
-                self._send("$X")
-            if self.home_on_open:
-                self.home()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def close(self) -> None:
-        if self._opened:
-            self._opened = False
-            self.link.close()
+    # -- connection (open and close: SerialAxis)
+    def _on_open(self) -> None:
+        self._await_banner()
+        st = self.status()
+        if st.state == "Alarm":
+            if not self.unlock_on_open:
+                raise self._error(DeviceError, "the controller is in Alarm state; home it "
+                                  "($H) or clear the alarm ($X) once it is safe, or set "
+                                  "unlock_on_open = true", "?", st.line)
+            self._send("$X")
 
     def describe(self) -> dict:
         return {"driver": self.driver, "port": self.port, "axis": self.axis,

@@ -24,7 +24,7 @@ import threading
 import numpy as np
 
 from ..scan import Response
-from .base import Camera, average_frames
+from .base import DriverCamera, average_frames
 from .errors import DeviceError, DeviceNotAvailable, DeviceTimeout
 
 __all__ = ["OpenCVCamera", "EXPOSURE_UNITS"]
@@ -50,7 +50,7 @@ def _from_driver(v: float, units: str) -> float:
     return 1000.0 * 2.0 ** float(v)
 
 
-class OpenCVCamera(Camera):
+class OpenCVCamera(DriverCamera):
     """A camera read with ``cv2.VideoCapture``.
 
     Parameters
@@ -155,20 +155,6 @@ class OpenCVCamera(Camera):
                 "exposure_units": self.exposure_units, "flush_frames": self.flush_frames}
 
     # -- settings
-    @property
-    def bit_depth(self) -> int:
-        return self._bit_depth
-
-    @property
-    def response(self) -> Response:
-        return self._response
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        if self._shape is None:
-            raise DeviceError(self.name, "the camera is not open", port=self.port)
-        return self._shape
-
     @property
     def exposure_ms(self) -> float | None:
         if self._cap is not None:

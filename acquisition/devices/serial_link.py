@@ -19,7 +19,7 @@ import time
 
 from .errors import DeviceDisconnected, DeviceNotAvailable, DeviceProtocolError, DeviceTimeout
 
-__all__ = ["SerialLink", "open_serial"]
+__all__ = ["SerialAxis", "SerialLink", "open_serial"]
 
 #: The pyserial read slice: how often a waiting read looks at the deadline.
 POLL_S = 0.02
@@ -208,3 +208,59 @@ class SerialLink:
 
     def __repr__(self) -> str:
         return f"SerialLink({self.port!r}, {self.baudrate} baud, {self.device})"
+
+
+class SerialAxis:
+    """What the serial stage drivers (Zaber, GRBL) share: the link (their own or a shared one),
+    the timing settings, and opening and closing.
+
+    A driver calls :meth:`_setup_link` from its constructor and implements :meth:`_on_open`
+    (the first exchange with the controller) and ``home``; :meth:`open` homes after it when
+    ``home_on_open``, and closes the link again when either fails.
+    """
+
+    # ``driver`` comes from the driver class, ``kind`` from the stage class (RotationStage,
+    # ElevationStage) it is mixed with: none here, or it would shadow theirs
+
+    def _setup_link(self, port: str | None, link: SerialLink | None, baudrate: int, *,
+                    zero_offset: float, timeout_s: float, move_timeout_s: float, poll_s: float,
+                    settle_s: float, retries: int, home_on_open: bool,
+                    tolerance: float | None) -> None:
+        if link is None and port is None:
+            raise ValueError(f"{self.driver} stage: give a port or a link")
+        self.link = link if link is not None else SerialLink(
+            port, baudrate=baudrate, device=f"{self.driver} {self.kind}", timeout_s=timeout_s)
+        self.port = self.link.port
+        self.zero_offset = float(zero_offset)
+        self.timeout_s = float(timeout_s)
+        self.move_timeout_s = float(move_timeout_s)
+        self.poll_s = float(poll_s)
+        self.settle_s = float(settle_s)
+        self.retries = int(retries)
+        self.home_on_open = bool(home_on_open)
+        if tolerance is not None:
+            self.tolerance = float(tolerance)
+        self._opened = False
+
+    def _on_open(self) -> None:
+        """The first exchange once the link is open (is the controller there, in what state)."""
+        raise NotImplementedError
+
+    def open(self):
+        if self._opened:
+            return self
+        self.link.open()
+        self._opened = True
+        try:
+            self._on_open()
+            if self.home_on_open:
+                self.home()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        if self._opened:
+            self._opened = False
+            self.link.close()

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 from .base import ElevationStage, RotationStage
 from .errors import DeviceError, DeviceProtocolError, DeviceTimeout
-from .serial_link import SerialLink
+from .serial_link import SerialAxis, SerialLink
 
 __all__ = ["ZaberReply", "ZaberRotationStage", "ZaberLinearStage", "parse_reply", "lrc"]
 
@@ -107,7 +107,7 @@ def parse_reply(line: str) -> ZaberReply | None:
                       None if w == "--" else w, m.group("data").strip(), line)
 
 
-class _ZaberAxis:
+class _ZaberAxis(SerialAxis):
     """Commands and waiting shared by the rotary and the linear Zaber stage.
 
     Parameters
@@ -154,48 +154,22 @@ class _ZaberAxis:
             raise ValueError("zaber stage: give a port or a link")
         if not (float(steps_per_unit) > 0):
             raise ValueError(f"zaber stage: steps_per_unit {steps_per_unit!r}; expected > 0")
-        self.link = link if link is not None else SerialLink(
-            port, baudrate=baudrate, device=f"zaber {self.kind}", timeout_s=timeout_s)
-        self.port = self.link.port
+        self._setup_link(port, link, baudrate, zero_offset=zero_offset, timeout_s=timeout_s,
+                         move_timeout_s=move_timeout_s, poll_s=poll_s, settle_s=settle_s,
+                         retries=retries, home_on_open=home_on_open, tolerance=tolerance)
         self.device = int(device)
         self.axis = int(axis)
         self.steps_per_unit = float(steps_per_unit)
-        self.zero_offset = float(zero_offset)
-        self.timeout_s = float(timeout_s)
-        self.move_timeout_s = float(move_timeout_s)
-        self.poll_s = float(poll_s)
-        self.settle_s = float(settle_s)
-        self.retries = int(retries)
         self.message_ids = bool(message_ids)
         self.checksum = bool(checksum)
-        self.home_on_open = bool(home_on_open)
-        if tolerance is not None:
-            self.tolerance = float(tolerance)
         self._next_id = 0
         self.ids_ignored = False
         """True once the device answered without a message id (ids are no longer sent)."""
-        self._opened = False
         self.last_reply: ZaberReply | None = None
 
-    # -- connection
-    def open(self):
-        if self._opened:
-            return self
-        self.link.open()
-        self._opened = True
-        try:
-            self._query("get pos")  # is anybody there?
-            if self.home_on_open:
-                self.home()
-        except BaseException:
-            self.close()
-            raise
-        return self
-
-    def close(self) -> None:
-        if self._opened:
-            self._opened = False
-            self.link.close()
+    # -- connection (open and close: SerialAxis)
+    def _on_open(self) -> None:
+        self._query("get pos")  # is anybody there?
 
     def describe(self) -> dict:
         return {"driver": self.driver, "port": self.port, "device": self.device,
