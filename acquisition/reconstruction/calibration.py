@@ -109,16 +109,7 @@ class Calibration:
 
 def load_calibration(path: str | Path) -> Calibration:
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise CalibrationError(f"{path}: calibration file not found") from None
-    except json.JSONDecodeError as e:
-        raise CalibrationError(f"{path}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
-    if not isinstance(d, dict) or d.get("format") != CALIBRATION_FORMAT:
-        raise CalibrationError(f"{path}: format: expected {CALIBRATION_FORMAT!r}")
-    if d.get("format_version") != 1:
-        raise CalibrationError(f"{path}: format_version: expected 1, found {d.get('format_version')!r}")
+    d = read_document(path, fmt=CALIBRATION_FORMAT)
     try:
         az = tuple(AzimuthCalibration(**a) for a in d["azimuths"])
         maps = RigMaps.from_json(d["maps"], path) if d.get("maps") is not None else None
@@ -168,11 +159,7 @@ class ProjectorCalibration:
 def load_projector_calibration(path: str | Path) -> ProjectorCalibration:
     """Read a ``reliefscan calibrate-projector`` file."""
     path = Path(path)
-    d = _read_json(path)
-    if not isinstance(d, dict) or d.get("format") != PROJECTOR_CALIBRATION_FORMAT:
-        raise CalibrationError(f"{path}: format: expected {PROJECTOR_CALIBRATION_FORMAT!r}")
-    if d.get("format_version") != 1:
-        raise CalibrationError(f"{path}: format_version: expected 1, found {d.get('format_version')!r}")
+    d = read_document(path, fmt=PROJECTOR_CALIBRATION_FORMAT)
     try:
         ramp = d["ramp"]
         return ProjectorCalibration(
@@ -189,7 +176,7 @@ def load_projector_response(path: str | Path) -> ProjectorResponse:
     """The projector response in a projector calibration, or in a rig calibration's
     ``projector`` entry."""
     path = Path(path)
-    d = _read_json(path)
+    d = read_document(path)
     fmt = d.get("format") if isinstance(d, dict) else None
     if fmt == PROJECTOR_CALIBRATION_FORMAT:
         return load_projector_calibration(path).response
@@ -203,13 +190,26 @@ def load_projector_response(path: str | Path) -> ProjectorResponse:
                            f"{CALIBRATION_FORMAT!r}")
 
 
-def _read_json(path: Path):
+def read_document(path: Path, what: str = "calibration", fmt: str | None = None,
+                  error: type = CalibrationError):
+    """The parsed JSON of one of reliefscan's documents (a rig, projector or camera
+    calibration), with the checks every loader makes: the file exists and is JSON, and (with
+    ``fmt``) its ``format`` is ``fmt`` and its ``format_version`` 1.  ``what`` names the
+    document in the ``error`` raised."""
     try:
-        return json.loads(path.read_text())
+        d = json.loads(path.read_text())
     except FileNotFoundError:
-        raise CalibrationError(f"{path}: calibration file not found") from None
+        raise error(f"{path}: {what} file not found") from None
     except json.JSONDecodeError as e:
-        raise CalibrationError(f"{path}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+        raise error(f"{path}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise error(f"{path}: cannot read the {what} ({e})") from None
+    if fmt is not None:
+        if not isinstance(d, dict) or d.get("format") != fmt:
+            raise error(f"{path}: format: expected {fmt!r}")
+        if d.get("format_version") != 1:
+            raise error(f"{path}: format_version: expected 1, found {d.get('format_version')!r}")
+    return d
 
 
 def _same_azimuth(a: float, b: float) -> bool:

@@ -36,7 +36,6 @@ How it is compensated (:func:`restore_photometric`, :class:`FrameRestorer`):
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -46,6 +45,7 @@ import numpy as np
 
 from ..errors import ReliefscanError
 from ..scan.imageio import write_json_atomic
+from .calibration import read_document
 
 CAMERA_CALIBRATION_FORMAT = "reliefscan-camera-calibration"
 PHOTOMETRIC_METHODS = ("tv", "wiener", "off")
@@ -140,18 +140,7 @@ def load_camera_calibration(path: str | Path) -> CameraCalibration:
         Missing file, not JSON, wrong format or a malformed PSF (the message names the field).
     """
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise OpticsError(f"{path}: camera calibration file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise OpticsError(f"{path}: cannot read the camera calibration ({e})") from None
-    except json.JSONDecodeError as e:
-        raise OpticsError(f"{path}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
-    if not isinstance(d, dict) or d.get("format") != CAMERA_CALIBRATION_FORMAT:
-        raise OpticsError(f"{path}: format: expected {CAMERA_CALIBRATION_FORMAT!r}")
-    if d.get("format_version") != 1:
-        raise OpticsError(f"{path}: format_version: expected 1, found {d.get('format_version')!r}")
+    d = read_document(path, "camera calibration", CAMERA_CALIBRATION_FORMAT, OpticsError)
     try:
         p = d["psf"]
         psf = CameraPSF(sigma_px=float(p["sigma_px"]), kind=str(p.get("kind", "gaussian")),

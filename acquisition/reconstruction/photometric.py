@@ -9,12 +9,12 @@ stereo (paper Eq. 1-3), then on the object the Ward BRDF fit and normal search (
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from kernels.lambertian import lambertian_stereo
+from kernels.lambertian import LambertianResult, lambertian_stereo
 from kernels.structured_light import fringe_mean_coefficients
 
 from ..errors import ReliefscanError
@@ -325,36 +325,43 @@ class PhotometricResult:
     report: PhotometricReport
     timings: dict
     """Seconds of the Lambertian solve and of the Ward fit (``result.json``'s timings)."""
+    cpu: dict = field(default_factory=dict)
+    """CPU seconds (all threads) of the same steps."""
+    lambertian: LambertianResult | None = None
+    """The Lambertian solve itself (the photographs' solve continues from it)."""
 
 
 def solve(images: np.ndarray, lights: np.ndarray, config: PhotometricConfig, *, where: str,
           hint: str = "", mask: np.ndarray | None = None,
           object_region: np.ndarray | None = None, progress: ProgressFn | None = None,
-          recorder=None) -> PhotometricResult:
+          recorder=None, ward_options: dict | None = None,
+          advice: str = "; check exposure, dark frames and the backgrounds"
+          ) -> PhotometricResult:
     """Lambertian photometric stereo, then (``config.model == "ward"``) the Ward fit.
 
     ``mask``: pixels to solve (None: all); the Ward fit runs on the valid pixels inside
     ``object_region`` (None: all valid pixels; with ``mask`` given, inside it).  ``where``
-    names the input in the error raised when no pixel is valid (``hint`` follows it).
-    ``recorder`` gets the Lambertian and final normals and albedo and the Ward history.
+    names the input in the error raised when no pixel is valid (``hint`` follows it, and
+    ``advice`` when no ``mask`` is given).  ``recorder`` gets the Lambertian and final normals
+    and albedo and the Ward history.  ``ward_options`` go to the Ward fit
+    (:func:`kernels.ward.ward_photometric_stereo`; the photographs' solve passes its own).
     """
     from ..export.recording import OFF
     rr = recorder if recorder is not None else OFF
     pc = config
-    timings = {}
-    t = time.perf_counter()
+    timings, cpu = {}, {}
+    t, c = time.perf_counter(), time.process_time()
     kw = {} if mask is None else {"mask": mask}
     lam = lambertian_stereo(images, lights, shadow_fraction=pc.shadow_fraction,
                             min_observations=pc.min_observations, **kw)
-    timings["lambertian"] = time.perf_counter() - t
+    timings["lambertian"], cpu["lambertian"] = time.perf_counter() - t, time.process_time() - c
     if progress:
         progress("lambertian", 1, 1)
     valid = lam.valid
     n_valid = int(valid.sum())
     if n_valid == 0:
         raise ReliefscanError(f"{where}: no pixel has {pc.min_observations} usable "
-                              f"{hint}observations" + ("" if mask is not None else
-                              "; check exposure, dark frames and the backgrounds"))
+                              f"{hint}observations" + ("" if mask is not None else advice))
     alb = lam.albedo[valid]
     albedo_stats = {"median": float(np.median(alb)), "mean": float(alb.mean()),
                     "p05": float(np.percentile(alb, 5)), "p95": float(np.percentile(alb, 95))}
@@ -365,12 +372,13 @@ def solve(images: np.ndarray, lights: np.ndarray, config: PhotometricConfig, *, 
     rr.segmentation("photometric/lambertian/valid", valid)
     ward = None
     if pc.model == "ward":
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         region = valid if mask is None else valid & mask
         if object_region is not None:
             region = region & object_region
-        normals, albedo, ward = _ward(images, lights, lam, region, pc, progress)
-        timings["ward"] = time.perf_counter() - t
+        normals, albedo, ward = _ward(images, lights, lam, region, pc, progress,
+                                      **(ward_options or {}))
+        timings["ward"], cpu["ward"] = time.perf_counter() - t, time.process_time() - c
         release_freed_memory()
         rr.series("iteration", ward.get("history", ()),
                   {f"photometric/ward/{k}": k for k in WARD_SERIES})
@@ -381,4 +389,4 @@ def solve(images: np.ndarray, lights: np.ndarray, config: PhotometricConfig, *, 
         valid=n_valid, pixels=int(mask.sum()) if mask is not None else valid.size,
         albedo=albedo_stats, observations_used_histogram=counts.tolist(),
         residual_rms_median=float(np.median(lam.residual_rms[valid])), ward=ward)
-    return PhotometricResult(normals, albedo, valid, lam.n_used, report, timings)
+    return PhotometricResult(normals, albedo, valid, lam.n_used, report, timings, cpu, lam)

@@ -2,8 +2,9 @@
 hole-free.
 
 :func:`solve_photos` runs on the object's pixels only (the photo set's mask, laid out as one
-row for the kernels): the Lambertian solve, a fallback for pixels the drop rule leaves with too
-few observations, the Ward alternation (BRDF fits on a pixel sample), and, with at least
+row for the kernels): the photometric stage's :func:`~.photometric.solve` (the Lambertian
+solve, then the Ward alternation with BRDF fits on a pixel sample), a fallback for pixels the
+drop rule leaves with too few observations, and, with at least
 ROBUST_MIN_LIGHTS lights, the robust rounds of :mod:`kernels.ward.robust` that reject the
 observations the model cannot explain.  It returns full-frame maps plus a confidence map and
 the rejected-observation count.
@@ -19,8 +20,7 @@ import numpy as np
 from kernels.lambertian import lambertian_stereo
 from kernels.ward.robust import ROBUST_MIN_LIGHTS
 
-from ..errors import ReliefscanError
-from .photometric import WARD_SERIES, PhotometricConfig, ProgressFn, _ward
+from .photometric import WARD_SERIES, PhotometricConfig, ProgressFn, solve
 
 __all__ = ["PhotoSolve", "solve_photos"]
 
@@ -94,16 +94,27 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     """
     from ..export.recording import OFF
     rr = recorder if recorder is not None else OFF
-    timings, cpu = {}, {}
     t, c = time.perf_counter(), time.process_time()
     pix = np.flatnonzero(mask)
     n_lights = len(lights)
     stack = np.ascontiguousarray(images.reshape(n_lights, -1)[:, pix])[:, None, :]
-    lam = lambertian_stereo(stack, lights, shadow_fraction=pc.shadow_fraction,
-                            min_observations=pc.min_observations)
+    t_lay, c_lay = time.perf_counter() - t, time.process_time() - c
+    robust = pc.robust and n_lights >= ROBUST_MIN_LIGHTS
+    # With the robust rounds after it (their lobe refit starts from the alternation's BRDF),
+    # the alternation needs no start scan and two iterations: on ball and cat the final
+    # normals are within 0.01 deg of those after the scan and up to ten iterations, at a third
+    # of the time (README, Photometric stereo on photographs).
+    fast = dict(scan=False, max_iterations=min(2, pc.ward_max_iterations)) if robust \
+        else dict(coarse_max_pixels=1024)
+    # the photometric stage's solve (Lambertian, then Ward) on the compact stack; it records
+    # nothing (its maps are (1, P)): the full-frame maps are recorded here
+    ps = solve(stack, lights, pc, where=where, progress=progress, advice="",
+               ward_options=dict(max_fit_pixels=pc.photo_fit_pixels, **fast))
+    lam = ps.lambertian
     lam_normals, lam_albedo, lam_valid = lam.normals, lam.albedo, lam.valid.copy()
     fallback = ~lam_valid
     measured = lam_valid.copy()
+    t, c = time.perf_counter(), time.process_time()
     if fallback.any():
         # No pixel is left out for want of a threshold: where the drop rule leaves too few
         # observations, all the pixel's observations (shadow_fraction 0) give its normal
@@ -114,31 +125,18 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
         lam_normals = np.where(use0[..., None], lam0.normals, lam_normals)
         lam_albedo = np.where(use0, lam0.albedo, lam_albedo)
         measured |= use0
-    timings["lambertian"], cpu["lambertian"] = time.perf_counter() - t, time.process_time() - c
-    if progress:
-        progress("lambertian", 1, 1)
-    if not lam_valid.any():
-        raise ReliefscanError(f"{where}: no pixel has {pc.min_observations} usable observations")
+    timings = {"lambertian": t_lay + ps.timings["lambertian"] + time.perf_counter() - t}
+    cpu = {"lambertian": c_lay + ps.cpu["lambertian"] + time.process_time() - c}
     shape = mask.shape
     rr.normals("photometric/lambertian/normals", _frame(pix, shape, lam.normals),
                _frame(pix, shape, lam.valid, False))
     rr.image("photometric/lambertian/albedo", _frame(pix, shape, lam.albedo))
     rr.segmentation("photometric/lambertian/valid", _frame(pix, shape, lam.valid, False))
-    normals, albedo = lam_normals, lam_albedo
+    normals, albedo = ps.normals, ps.albedo
     confidence = np.where(lam_valid, 1.0, 0.0).astype(np.float32)
-    ward_report = robust_report = rejected = None
-    robust = pc.robust and n_lights >= ROBUST_MIN_LIGHTS
+    ward_report, robust_report, rejected = ps.report.ward, None, None
     if pc.model == "ward":
-        t, c = time.perf_counter(), time.process_time()
-        # With the robust rounds after it (their lobe refit starts from the alternation's
-        # BRDF), the alternation needs no start scan and two iterations: on ball and cat the
-        # final normals are within 0.01 deg of those after the scan and up to ten iterations,
-        # at a third of the time (README, Photometric stereo on photographs).
-        fast = dict(scan=False, max_iterations=min(2, pc.ward_max_iterations)) if robust \
-            else dict(coarse_max_pixels=1024)
-        normals, albedo, ward_report = _ward(stack, lights, lam, lam_valid, pc, progress,
-                                             max_fit_pixels=pc.photo_fit_pixels, **fast)
-        timings["ward"], cpu["ward"] = time.perf_counter() - t, time.process_time() - c
+        timings["ward"], cpu["ward"] = ps.timings["ward"], ps.cpu["ward"]
         rr.series("iteration", ward_report.get("history", ()),
                   {f"photometric/ward/{k}": k for k in WARD_SERIES})
     if robust:
