@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ..errors import ReliefscanError
+from .report_json import fields_json
 
 
 @dataclass(frozen=True)
@@ -129,20 +130,7 @@ class LsqFusionReport:
     method: str = "lsq"
 
     def to_json(self) -> dict:
-        d = {"method": self.method, "iterations": self.iterations, "converged": self.converged,
-             "solves": self.solves, "normal_sigma_deg": self.normal_sigma_deg,
-             "sl_sigma_median_mm": self.sl_sigma_median_mm,
-             "sl_noise_ratio": self.sl_noise_ratio, "sl_weight_scale": self.sl_weight_scale,
-             "crossover_wavelength_px": self.crossover_wavelength_px,
-             "crossover_wavelength_mm": self.crossover_wavelength_mm,
-             "bias_correction_rms_mm": self.bias_correction_rms_mm,
-             "sl_blur_px": self.sl_blur_px, "sl_blur_rms_mm": self.sl_blur_rms_mm,
-             "rim_test": self.rim_test, "counts": self.counts,
-             "unmeasured_fraction": self.unmeasured_fraction,
-             "seconds": self.seconds, "timings_s": self.timings_s, "history": self.history}
-        if self.frequency_bands is not None:
-            d["frequency_bands"] = self.frequency_bands
-        return d
+        return fields_json(self, optional=("frequency_bands",), first=("method",))
 
 
 @dataclass(frozen=True)
@@ -161,13 +149,7 @@ class PaperFusionReport:
     frequency_bands: dict | None = None
 
     def to_json(self) -> dict:
-        d = {"method": self.method, "sweeps": self.sweeps, "converged": self.converged,
-             "slope_terms_dropped_fraction": self.slope_terms_dropped_fraction,
-             "tol_mm": self.tol_mm, "energy_start": self.energy_start,
-             "seconds": self.seconds, "history": self.history}
-        if self.frequency_bands is not None:
-            d["frequency_bands"] = self.frequency_bands
-        return d
+        return fields_json(self, optional=("frequency_bands",))
 
 
 @dataclass(frozen=True)

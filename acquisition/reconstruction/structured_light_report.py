@@ -12,6 +12,7 @@ import numpy as np
 
 from ..scan import Scan
 from .fringe_phases import STEP_CHECK_MIN_PERIODS, _RolePhases
+from .report_json import fields_json
 
 if TYPE_CHECKING:
     from .structured_light import StructuredLightConfig, StructuredLightResult
@@ -41,15 +42,7 @@ class AzimuthReport:
     """The object visit's tilt and azimuth offset (only when it was measured)."""
 
     def to_json(self) -> dict:
-        d = {"azimuth_deg": self.azimuth_deg, "height_per_radian_mm": self.height_per_radian_mm,
-             "estimator": self.estimator, "phase_steps_deg": self.phase_steps_deg,
-             "steps": self.steps, "phase_compensation": self.phase_compensation,
-             "modulated_fraction": self.modulated_fraction,
-             "order_error_fraction_of_modulated": self.order_error_fraction_of_modulated,
-             "valid_fraction": self.valid_fraction, "seconds": self.seconds}
-        if self.object_visit is not None:
-            d["object_visit"] = self.object_visit
-        return d
+        return fields_json(self, optional=("object_visit",))
 
 
 @dataclass(frozen=True)

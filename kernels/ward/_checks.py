@@ -3,7 +3,15 @@
 
 import numpy as np
 
-from kernels._checks import _as_real_array, _check_integer, _check_light_matrix, _shape_str
+from kernels._checks import (
+    _as_real_array,
+    _check_drop_rule,
+    _check_image_stack,
+    _check_integer,
+    _check_light_matrix,
+    _check_pixel_mask,
+    _shape_str,
+)
 from kernels.ward.constants import _LIGHT_UNIT_TOL, MODES
 
 
@@ -34,6 +42,21 @@ def _check_normals(normals, height, width, name) -> np.ndarray:
         raise ValueError(f"{name} must be (H, W, 3) = ({height}, {width}, 3), "
                          f"got {_shape_str(normals)}")
     return np.ascontiguousarray(normals, dtype=np.float32)
+
+
+def _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation,
+                        normals_name="normals"):
+    """The checks every Ward entry point makes, in order: the mode, the (K, H, W) image stack,
+    K unit lights, (H, W, 3) normals, the (H, W) ``valid`` mask and the drop rule.  Returns
+    (per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation)."""
+    per_pixel = _check_mode(mode)
+    images32 = _check_image_stack(images)
+    n_obs, height, width = images32.shape
+    lights32 = _check_lights(lights, n_obs)
+    normals32 = _check_normals(normals, height, width, normals_name)
+    valid = _check_pixel_mask(valid, height, width, "valid")
+    shadow_fraction, saturation = _check_drop_rule(shadow_fraction, saturation)
+    return per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation
 
 
 def _check_brdf(rho_L, rho_s, beta, per_pixel):

@@ -8,12 +8,10 @@ the work.
 
 import numpy as np
 
-from kernels._checks import _check_drop_rule, _check_image_stack, _check_integer, _check_pixel_mask
+from kernels._checks import _check_integer
 from kernels.ward._checks import (
     _check_fit_options,
-    _check_lights,
-    _check_mode,
-    _check_normals,
+    _check_observations,
     _check_steps,
 )
 from kernels.ward.constants import (
@@ -230,13 +228,10 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     .. [2] G. H. Golub, V. Pereyra, "Separable nonlinear least squares: the variable
        projection method and its applications", Inverse Problems 19 (2003) R1-R26.
     """
-    per_pixel = _check_mode(mode)
-    images32 = _check_image_stack(images)
+    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = \
+        _check_observations(mode, images, lights, init_normals, valid, shadow_fraction,
+                            saturation, normals_name="init_normals")
     n_obs, height, width = images32.shape
-    lights32 = _check_lights(lights, n_obs)
-    start = _check_normals(init_normals, height, width, "init_normals")
-    valid = _check_pixel_mask(valid, height, width, "valid")
-    shadow_fraction, saturation = _check_drop_rule(shadow_fraction, saturation)
     directions = _grid_directions(grid)
     n_steps = _check_steps(gn_steps)
     profile_steps = _check_steps(profile_steps, "profile_steps")

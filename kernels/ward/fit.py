@@ -15,9 +15,6 @@ import numpy as np
 from kernels import runtime
 from kernels._checks import (
     _as_real_array,
-    _check_drop_rule,
-    _check_image_stack,
-    _check_pixel_mask,
     _shape_str,
 )
 from kernels.ward._checks import (
@@ -26,7 +23,7 @@ from kernels.ward._checks import (
     _check_lights,
     _check_max_pixels,
     _check_mode,
-    _check_normals,
+    _check_observations,
     _check_steps,
 )
 from kernels.ward.constants import (
@@ -185,13 +182,9 @@ class WardFitProblem:
         Parameters, defaults and errors as :func:`fit_ward_brdf`; ``pixel_indices`` records
         the chosen pixels.
         """
-        per_pixel = _check_mode(mode)
-        images32 = _check_image_stack(images)
+        per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = \
+            _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation)
         n_obs, height, width = images32.shape
-        lights32 = _check_lights(lights, n_obs)
-        normals32 = _check_normals(normals, height, width, "normals")
-        valid = _check_pixel_mask(valid, height, width, "valid")
-        shadow_fraction, saturation = _check_drop_rule(shadow_fraction, saturation)
         max_pixels = _check_max_pixels(max_pixels)
         return cls._from_stack(per_pixel, images32, lights32, normals32, valid,
                                shadow_fraction, saturation, max_pixels,
@@ -475,13 +468,9 @@ def fit_ward_brdf(images, lights, normals, valid, *, mode="global", shadow_fract
     .. [1] E. Hahn, J. Baldwin, P. Duncan, Applied Optics 46 (2007), Section 3A, Eq. 4-5.
     .. [2] G. J. Ward, "Measuring and modeling anisotropic reflection", SIGGRAPH 1992.
     """
-    per_pixel = _check_mode(mode)
-    images32 = _check_image_stack(images)
+    per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = \
+        _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation)
     n_obs, height, width = images32.shape
-    lights32 = _check_lights(lights, n_obs)
-    normals32 = _check_normals(normals, height, width, "normals")
-    valid = _check_pixel_mask(valid, height, width, "valid")
-    shadow_fraction, saturation = _check_drop_rule(shadow_fraction, saturation)
     max_pixels, betas, initial = _check_fit_options(max_pixels, betas, initial)
     problem = WardFitProblem._from_stack(per_pixel, images32, lights32, normals32, valid,
                                          shadow_fraction, saturation, max_pixels,

@@ -18,6 +18,7 @@ from kernels.ward._checks import (
     _check_lights,
     _check_mode,
     _check_normals,
+    _check_observations,
     _check_steps,
 )
 from kernels.ward.constants import GN_STEPS, GRID_SIZE, MAX_TILT_DEG
@@ -88,14 +89,11 @@ def _launch_search(obs, valid, start, plan: _SearchPlan, out: WardNormals,
 
 def _search_args(images, lights, init_normals, valid, rho_L, rho_s, beta, mode, shadow_fraction,
                  saturation, grid, gn_steps):
-    per_pixel = _check_mode(mode)
-    images32 = _check_image_stack(images)
+    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = \
+        _check_observations(mode, images, lights, init_normals, valid, shadow_fraction,
+                            saturation, normals_name="init_normals")
     n_obs, height, width = images32.shape
-    lights32 = _check_lights(lights, n_obs)
-    start = _check_normals(init_normals, height, width, "init_normals")
-    valid = _check_pixel_mask(valid, height, width, "valid")
     rho_L, rho_s, beta = _check_brdf(rho_L, rho_s, beta, per_pixel)
-    shadow_fraction, saturation = _check_drop_rule(shadow_fraction, saturation)
     directions = _grid_directions(grid)
     n_steps = _check_steps(gn_steps)
     return (per_pixel, images32, lights32, start, valid, rho_L, rho_s, beta, shadow_fraction,
