@@ -132,6 +132,18 @@ def format_evaluation(report: dict) -> str:
                       f"rms {_um(o['rms_mm'])}, 98% within {_um(o['p98_abs_mm'])}, "
                       f"{100 * o['within_0.2mm']:.2f}% within 0.2 mm, holes on object "
                       f"{100 * h['hole_fraction_object']:.2f}%")
+        c = report.get("heights", {}).get("common")
+        if c and c["pixels"]:
+            a, b, cov = c["structured_light"], c["final"], c["coverage_object"]
+            print(f"common object pixels ({100 * c['object_fraction']:.2f}%; coverage SL "
+                  f"{100 * cov['structured_light']:.2f}%, final {100 * cov['final']:.2f}%): SL "
+                  f"rms {_um(a['rms_mm'])} |dev| {_um(a['mean_abs_mm'])}, final rms "
+                  f"{_um(b['rms_mm'])} |dev| {_um(b['mean_abs_mm'])}; final only: rms "
+                  f"{_um(c['final_only'].get('rms_mm'))} ({c['final_only']['count']} px)")
+        nc = report.get("normals_common")
+        if nc and nc["pixels"]:
+            print(f"normals on the object pixels both cover ({nc['pixels']} px): photometric mean "
+                  f"{nc['photometric']['mean']:.3f}°, final {nc['final']['mean']:.3f}°")
         sph = report.get("sphere")
         if sph:
             print(f"sphere {sph['diameter_mm']} mm, top half, top set equal to the measured top:")

@@ -275,6 +275,10 @@ def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
         err_ps = angular_error_deg(n_ps, tru.normals)
         report["regions_photometric"] = _region_reports(err_ps, v_ps, regions)
         errors["photometric"] = err_ps[obj & v_ps]
+        both = obj & v_ps & rec.mask   # the object pixels both normal maps cover
+        report["normals_common"] = {"pixels": int(both.sum()),
+                                    "photometric": angle_stats(err_ps[both]),
+                                    "final": angle_stats(err[both])}
 
     h_true = _read_height(truth / "height.tif")
     maps = {}
@@ -290,6 +294,8 @@ def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
             sel = obj & np.isfinite(h)
             report["heights"][name] = {"hole_fraction_object": float(1 - sel.sum() / max(obj.sum(), 1)),
                                        "object": height_stats((h - h_true)[sel])}
+        if len(maps) == 2:
+            report["heights"]["common"] = common_heights(maps, h_true, obj)
 
     kind = info.get("kind")
     if kind == "sphere" and x is not None:
@@ -308,6 +314,24 @@ def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
                             "median": float(np.median(rec.albedo[sel])),
                             "truth_median": float(np.median(tru.albedo[sel]))}
     return report, errors
+
+
+def common_heights(maps: dict, h_true: np.ndarray, obj: np.ndarray) -> dict:
+    """The structured-light and final heights compared over honest pixel sets: each one's
+    coverage of the object, both over the object pixels they both measure (``common``), and
+    each over the pixels only it measures (the final surface's fills from the normals, the
+    structured light's pixels the fusion left out)."""
+    (_, h_sl), (_, h_fin) = maps["structured_light"], maps["final"]
+    has_sl, has_fin = obj & np.isfinite(h_sl), obj & np.isfinite(h_fin)
+    both = has_sl & has_fin
+    n_obj = max(int(obj.sum()), 1)
+    return {"pixels": int(both.sum()), "object_fraction": float(both.sum() / n_obj),
+            "coverage_object": {"structured_light": float(has_sl.sum() / n_obj),
+                                "final": float(has_fin.sum() / n_obj)},
+            "structured_light": height_stats((h_sl - h_true)[both]),
+            "final": height_stats((h_fin - h_true)[both]),
+            "final_only": height_stats((h_fin - h_true)[has_fin & ~has_sl]),
+            "structured_light_only": height_stats((h_sl - h_true)[has_sl & ~has_fin])}
 
 
 def _pixel_grid(H: int, W: int, pitch: float) -> tuple[np.ndarray, np.ndarray]:

@@ -38,6 +38,13 @@ Ramamoorthi 2005), solved by multigrid-preconditioned conjugate gradients (:mod:
   um on a sphere's last pixels, which then pass the step test and are cut loose from the
   normals).  After the reweighting that bias, from the fused surface's curvature, joins u in
   quadrature, the links and cuts are decided again and the map solved once more.
+* The rim test (``rim_test``, :mod:`.rim`): structured-light pixels in a piece of the link
+  graph without a core pixel (a strip along a step: a blurred silhouette's or cliff's mixed
+  pixels, whose stated uncertainty is blind to the mixing) keep their part in the step test
+  but lose their position term; holes across a silhouette (the trusted structured light
+  around them spans more than the normals can climb, and ``rim_grow_px`` more pixels of the
+  same hole) and holes whose every link is too steep to carry the height to within
+  ``fill_sigma_ratio`` x the structured light's median sigma are not filled.
 * Pixels without structured light that no chain of normal links ties to a measured one are
   left unmeasured (NaN).
 """
@@ -74,7 +81,7 @@ from .lsq_terms import (
     box_sum,
 )
 from .multigrid import LsqSolver
-from .rim import rim_strips, silhouette_holes
+from .rim import rim_strips, silhouette_holes, steep_holes
 from .surface import surface_normals
 
 __all__ = ["LSQ_DEFAULTS", "LsqResult", "fuse_lsq", "estimate_sl_sigma"]
@@ -83,7 +90,7 @@ LSQ_DEFAULTS = dict(
     max_slope_deg=87.0, crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3,
     uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=0,
     robust_iterations=2, robust_c=2.0, sl_noise_ratio=4.0, fill_weight=1e-6, sl_blur_px=0.0,
-    tol_sl_fraction=0.1, max_iterations=100, levels=None, rim_test=True)
+    tol_sl_fraction=0.1, max_iterations=100, levels=None, rim_test=True, rim_grow_px=2, fill_sigma_ratio=2.0)
 """Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
 targets, see README (Fusion)."""
 
@@ -171,14 +178,16 @@ def _check_options(opts: dict) -> dict:
     for name in ("step_sigmas", "sl_weight", "robust_c", "tol_sl_fraction", "sl_noise_ratio"):
         if not (np.isfinite(float(o[name])) and float(o[name]) > 0):
             raise ValueError(f"{name} must be positive, got {o[name]}")
-    for name in ("step_normal_sigma_deg", "uncertainty_floor", "fill_weight", "sl_blur_px"):
+    for name in ("step_normal_sigma_deg", "uncertainty_floor", "fill_weight", "sl_blur_px",
+                 "fill_sigma_ratio"):
         if not (np.isfinite(float(o[name])) and float(o[name]) >= 0):
             raise ValueError(f"{name} must be >= 0, got {o[name]}")
     if o["normal_sigma_deg"] is not None and not float(o["normal_sigma_deg"]) > 0:
         raise ValueError(f"normal_sigma_deg must be positive or None, got {o['normal_sigma_deg']}")
     if not isinstance(o["rim_test"], (bool, np.bool_)):
         raise ValueError(f"rim_test must be True or False, got {o['rim_test']!r}")
-    for name, low in (("bias_window_px", 0), ("robust_iterations", 0), ("max_iterations", 1)):
+    for name, low in (("bias_window_px", 0), ("robust_iterations", 0), ("max_iterations", 1),
+                      ("rim_grow_px", 0)):
         v = o[name]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
@@ -224,6 +233,8 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
         ``tol_sl_fraction`` (0.1), ``max_iterations`` (100): each solve stops when an
         iteration changes h by less (RMS) than this x the structured light's median sigma,
         well below the noise that bounds the result.  ``levels`` (None): multigrid levels.
+        ``rim_test`` (True), ``rim_grow_px`` (2), ``fill_sigma_ratio`` (2; 0 = off): the rim
+        test and the holes left unfilled (see module notes).
 
     Returns
     -------
@@ -337,7 +348,12 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
         if o["rim_test"]:
             # holes across a silhouette are not filled (:func:`.rim.silhouette_holes`)
             sil = silhouette_holes(hpos, n, (flags & USABLE) != 0, chi, u, k=o["step_sigmas"],
-                                   max_slope_deg=o["max_slope_deg"])
+                                   max_slope_deg=o["max_slope_deg"], grow_px=o["rim_grow_px"])
+            if o["fill_sigma_ratio"] > 0:   # holes the normals cannot carry the height into
+                sil |= steep_holes(np.isfinite(hpos), evx, evy, (flags & LINK_X) != 0,
+                                   (flags & LINK_Y) != 0,
+                                   (o["fill_sigma_ratio"] * u_med) ** 2
+                                   / math.radians(o["step_normal_sigma_deg"]) ** 2)
             if sil.any():
                 drop_x = sil | np.roll(sil, -1, axis=1)
                 drop_y = sil | np.roll(sil, -1, axis=0)

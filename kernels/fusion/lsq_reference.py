@@ -12,7 +12,7 @@ import numpy as np
 from ._common import _check_map, _check_normals, _check_pitch, _check_valid
 from .fill import push_pull_fill_reference, unanchored_holes
 from .lsq import NORMAL_SIGMA_FALLBACK_DEG, NORMAL_SIGMA_FLOOR_DEG, _check_options
-from .rim import rim_strips, silhouette_holes
+from .rim import rim_strips, silhouette_holes, steep_holes
 from .surface import surface_normals_reference
 
 __all__ = ["fuse_lsq_reference", "lsq_terms_reference", "normal_matrix_reference"]
@@ -167,7 +167,10 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
     def drop_unmeasured(lx, ly):
         if o["rim_test"]:
             sil = silhouette_holes(hsl, n, t["usable"], chi, u, k=o["step_sigmas"],
-                                   max_slope_deg=o["max_slope_deg"])
+                                   max_slope_deg=o["max_slope_deg"], grow_px=o["rim_grow_px"])
+            if o["fill_sigma_ratio"] > 0:
+                sil |= steep_holes(has, evx, evy, lx, ly, (o["fill_sigma_ratio"] * u_med) ** 2
+                                   / math.radians(o["step_normal_sigma_deg"]) ** 2)
             lx = lx & ~(sil | np.roll(sil, -1, axis=1))
             ly = ly & ~(sil | np.roll(sil, -1, axis=0))
         um = unanchored_holes(has, lx, ly)

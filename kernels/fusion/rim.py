@@ -20,7 +20,7 @@ outlier (a spike) is two cuts in a row and is distrusted too, which is what it d
 
 import numpy as np
 
-__all__ = ["rim_strips", "silhouette_holes"]
+__all__ = ["rim_strips", "silhouette_holes", "steep_holes"]
 
 
 def rim_strips(has_sl, link_x, link_y, cut_x, cut_y) -> np.ndarray:
@@ -118,3 +118,34 @@ def silhouette_holes(h_sl: np.ndarray, normals: np.ndarray, usable: np.ndarray, 
     if sil.any() and grow_px > 0:   # the hole's pixels near them: the same extrapolation
         sil = ndimage.binary_dilation(sil, iterations=int(grow_px), mask=hole)
     return sil
+
+
+def steep_holes(has_sl, evx, evy, link_x, link_y, max_ev) -> np.ndarray:
+    """Holes whose every normal link has a variance factor above ``max_ev``.
+
+    A fill from the normals is only as good as its links: at a grazing normal the slope's
+    variance per unit angular variance (``ev``, mm^2 / rad^2, :mod:`.lsq_terms`) grows as
+    1 / n_z^4, and a hole reached only through such links is not filled.
+
+    Parameters
+    ----------
+    has_sl : (H, W) bool
+        Trusted structured light.
+    evx, evy : (H, W) float
+        Variance factors of the x and y edges.
+    link_x, link_y : (H, W) bool
+        Normal links of the same edges.
+    max_ev : float
+        Largest variance factor a fill may rest on (mm^2 / rad^2).
+
+    Returns
+    -------
+    (H, W) bool
+    """
+    hole = ~np.asarray(has_sl, bool)
+    lx, ly = np.asarray(link_x, bool), np.asarray(link_y, bool)
+    best = np.where(lx, evx, np.inf)
+    best[:, 1:] = np.minimum(best[:, 1:], np.where(lx, evx, np.inf)[:, :-1])
+    best = np.minimum(best, np.where(ly, evy, np.inf))
+    best[1:, :] = np.minimum(best[1:, :], np.where(ly, evy, np.inf)[:-1, :])
+    return hole & np.isfinite(best) & (best > max_ev)
