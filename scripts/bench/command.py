@@ -242,7 +242,7 @@ def register(subparsers, common_parent=None):
                    help="folder for --end-to-end (default: a temporary one, removed after)")
     b.add_argument("--scan-dir", type=Path, default=None,
                    help="where --end-to-end caches its 5 Mpx benchmark scan (default "
-                        "~/.cache/reliefscan/bench-scan-v1; rendering it takes ~30 min once)")
+                        "~/.cache/reliefscan/bench-scan-v2; rendering it takes ~30 min once)")
     b.add_argument("--e2e-repeats", type=positive_int, default=1,
                    help="timed end-to-end runs, each a fresh process (default 1)")
     b.add_argument("--calibration-file", action="store_true",

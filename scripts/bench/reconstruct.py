@@ -8,10 +8,13 @@ memory (the child's own ``ru_maxrss`` from ``wait4``, cross-checked by polling
 
 The benchmark scan — a clay tablet of 56 × 44 mm filling the paper's field
 (2448 × 2048 camera pixels at χ = 26.8 µm: 65.6 × 54.9 mm), 12 azimuths,
-5 fringe periods × 4 steps, red/green/blue frames, 832 frames, about 7 GB of
-16-bit PNG — takes many minutes to render, so it is cached
-(default ``~/.cache/reliefscan/bench-scan-v1``) and reused when its manifest
-validates and its settings hash matches.
+5 fringe periods × 4 steps, red/green/blue frames, 832 frames, 8.4 GB of
+16-bit uncompressed TIFF (mapped, not decoded, when read; version 1 of the cache held PNG) —
+takes many minutes to render, so it is cached
+(default ``~/.cache/reliefscan/bench-scan-v2``) and reused when its manifest
+validates and its settings hash matches.  Each run's JSON holds the run's ``timeline``
+(result.json: every stage's start and end, the gaps, the frames' reading and the stages'
+waits for them) and its CPU seconds.
 
 ``python -m scripts.bench.reconstruct [--work-dir D] [--scan-dir S] [--quick]
 [--json F] [--repeats N] [--calibration-file]``
@@ -36,7 +39,9 @@ import threading
 import time
 from pathlib import Path
 
-BENCH_SCAN_VERSION = 1
+BENCH_SCAN_VERSION = 2
+"""2: frames as uncompressed TIFF (issue 20; 1 was 16-bit PNG, stored)."""
+BENCH_FRAME_FORMAT = "tiff"
 TARGET_WALL_S = 60.0
 TARGET_PEAK_BYTES = 3 * 10 ** 9  # "3 GB", decimal: the stricter reading
 SETTINGS_FILE = "bench_settings.json"
@@ -60,8 +65,8 @@ def bench_scan_config(quick: bool = False):
 
 
 def settings_hash(cfg) -> str:
-    text = json.dumps({"bench_scan_version": BENCH_SCAN_VERSION, "simulation": cfg.to_dict()},
-                      sort_keys=True, default=list)
+    text = json.dumps({"bench_scan_version": BENCH_SCAN_VERSION, "simulation": cfg.to_dict(),
+                       "frame_format": BENCH_FRAME_FORMAT}, sort_keys=True, default=list)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -105,7 +110,8 @@ def ensure_scan(scan_dir: Path, quick: bool = False, log=print) -> tuple[Path, d
             last[0] = now
             log(f"  {done}/{total} frames ({now - t:.0f} s)")
 
-    simulate(scan_dir, cfg, overwrite=True, progress=None if quick else progress)
+    simulate(scan_dir, cfg, overwrite=True, progress=None if quick else progress,
+             frame_format=BENCH_FRAME_FORMAT)
     seconds = time.perf_counter() - t
     write_json_atomic(scan_dir / SETTINGS_FILE, {"settings_hash": digest,
                                                  "bench_scan_version": BENCH_SCAN_VERSION,
@@ -359,7 +365,7 @@ def main(argv=None) -> int:
     p.add_argument("--work-dir", type=Path, default=None,
                    help="outputs and logs (default: a folder under the system temp dir)")
     p.add_argument("--scan-dir", type=Path, default=None,
-                   help="benchmark scan cache (default ~/.cache/reliefscan/bench-scan-v1)")
+                   help="benchmark scan cache (default ~/.cache/reliefscan/bench-scan-v2)")
     p.add_argument("--quick", action="store_true", help="tiny scan (seconds); for smoke tests")
     p.add_argument("--json", type=Path, default=None, help="write the result here")
     p.add_argument("--repeats", type=int, default=1, help="timed runs, each a fresh process")
