@@ -156,11 +156,13 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
     for p in paths.values():
         safety.check_file_output(p, inputs)
     say = progress or (lambda stage: None)
-    t0 = time.perf_counter()
-    timings = {}
+    t0, c0 = time.perf_counter(), time.process_time()
+    timings, cpu = {}, {}
+    mark = c0
     say("load")
     clouds = [load_face(f) for f in folders]
     timings["load"] = time.perf_counter() - t0
+    cpu["load"], mark = time.process_time() - mark, time.process_time()
     pitch = max(c.pitch_mm for c in clouds)
     voxel = config.voxel_px * pitch
     t = time.perf_counter()
@@ -183,11 +185,13 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
     if len(clouds) > 2 and config.graph_rounds:
         T = reg.pose_graph(clouds, T, voxel_mm=voxel, rounds=config.graph_rounds)
     timings["register_icp"] = time.perf_counter() - t
+    cpu["register_icp"], mark = time.process_time() - mark, time.process_time()
     t = time.perf_counter()
     say("refine")
     T, refine_report = refine(clouds, T, iterations=config.refine_iterations,
                               max_points=config.refine_points, start_mm=config.init_error_mm)
     timings["refine"] = time.perf_counter() - t
+    cpu["refine"], mark = time.process_time() - mark, time.process_time()
     stats = reg.final_stats(clouds, T)
     t = time.perf_counter()
     say("surface")
@@ -202,6 +206,7 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
         model = sharpen(model, clouds, T, pitch, keep_ratio=config.keep_ratio,
                         max_move_px=config.sharpen_px)
     timings["surface"] = time.perf_counter() - t
+    cpu["surface"], mark = time.process_time() - mark, time.process_time()
     decl = [str(d) if not isinstance(d, (np.ndarray, Pose)) else "matrix" for d in poses] \
         if poses is not None else None
     report = {
@@ -212,6 +217,7 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
         "start": start, "feature_tree": tree, "pitch_mm": pitch, "refine": refine_report,
         "pairs": _pairs(stats, refine_report), "surface": model.report,
         "config": config.__dict__, "timings_s": timings,
+        "cpu_s": cpu,
     }
     if evaluate:
         truths = [_truth_of(f) for f in folders]
@@ -222,6 +228,7 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
     say("write")
     _write(paths, model, report, folders, decl, render)
     timings["total"] = time.perf_counter() - t0
+    cpu["total"] = time.process_time() - c0
     write_json_atomic(paths["report"], report)
     return MergeResult(model, T, report, paths)
 

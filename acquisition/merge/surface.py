@@ -76,8 +76,30 @@ def poisson_depth(extent_mm: float, pitch_mm: float, scale: float = 1.1) -> int:
     return int(np.clip(np.ceil(np.log2(extent_mm * scale / pitch_mm)), 5, 12))
 
 
+def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray,
+                     weights: np.ndarray, voxel_mm: float):
+    """One point per occupied cube of ``voxel_mm``: the confidence-weighted mean position,
+    normal (renormalised) and colour of the points in it; (points, normals, colors)."""
+    key = np.floor((points - points.min(0)) / voxel_mm).astype(np.int64)
+    dims = key.max(0) + 1
+    cell = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+    _, inv = np.unique(cell, return_inverse=True)
+    inv = inv.ravel()
+    w = np.asarray(weights, np.float64)
+    tot = np.bincount(inv, weights=w)
+
+    def mean(a):
+        return np.stack([np.bincount(inv, weights=w * a[:, k]) for k in range(a.shape[1])],
+                        1) / tot[:, None]
+
+    n = mean(normals)
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    return mean(points), n, mean(colors)
+
+
 def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_mm: float, *,
-            depth: int | None = None, trim_px: float = 4.0, threads: int = -1) -> Model:
+            depth: int | None = None, trim_px: float = 4.0, threads: int = -1,
+            samples_per_node: float = 1.5, trim_points: np.ndarray | None = None) -> Model:
     """Screened Poisson surface of oriented, coloured points, trimmed where unseen."""
     o3d = open3d()
     if len(points) < 100:
@@ -88,11 +110,13 @@ def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_m
     extent = float(np.max(points.max(0) - points.min(0)))
     depth = depth or poisson_depth(extent, pitch_mm)
     mesh, _density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        pc, depth=depth, scale=1.1, linear_fit=False, n_threads=threads)
+        pc, depth=depth, scale=1.1, linear_fit=False, n_threads=threads,
+        samples_per_node=samples_per_node)
     v = np.asarray(mesh.vertices)
     f = np.asarray(mesh.triangles)
     c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full_like(v, 0.5)
-    d, _ = cKDTree(points).query(v, distance_upper_bound=trim_px * pitch_mm)
+    d, _ = cKDTree(points if trim_points is None else trim_points).query(
+        v, distance_upper_bound=trim_px * pitch_mm)
     seen = np.isfinite(d)
     trimmed = int((~seen).sum())
     if trimmed:
@@ -236,6 +260,21 @@ def project_to_faces(vertices: np.ndarray, normals: np.ndarray, clouds, transfor
               "move_max_um": float(d.max()) if d.size else 0.0,
               "vertices_per_face": [int(x) for x in (wts > 0).sum(1)]}
     return new, report
+
+
+def subdivide(model: Model, iterations: int = 1) -> Model:
+    """``model`` with every triangle split in four (midpoints), ``iterations`` times: more
+    vertices for :func:`sharpen` to place than the Poisson octree gave."""
+    o3d = open3d()
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices),
+                                  o3d.utility.Vector3iVector(model.faces))
+    m.vertex_colors = o3d.utility.Vector3dVector(np.clip(model.colors, 0, 1))
+    m = m.subdivide_midpoint(number_of_iterations=iterations)
+    m.compute_vertex_normals()
+    v, f = np.asarray(m.vertices), np.asarray(m.triangles)
+    report = {**model.report, "subdivided": iterations, "vertices": len(v), "triangles": len(f),
+              **watertightness(v, f)}
+    return Model(v, f, np.asarray(m.vertex_normals), np.asarray(m.vertex_colors), report)
 
 
 def sharpen(model: Model, clouds, transforms, pitch_mm: float, *, keep_ratio: float = 0.5,

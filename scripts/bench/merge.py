@@ -61,7 +61,8 @@ def run(work: Path | None, pitch_mm: float, shape: tuple[int, int], json_path: P
            shape[0] * shape[1] / 1e6, "pitch_mm": pitch_mm,
            "object_points_per_face": [len(c) for c in clouds], "merge_s": seconds,
            "merge_cpu_s": cpu, "load_average": _loadavg(),
-           "timings_s": res.report["timings_s"], "prepare_faces_s": prep,
+           "timings_s": res.report["timings_s"], "cpu_s": res.report["cpu_s"],
+           "prepare_faces_s": prep,
            "surface": res.report["surface"], "truth": truth}
     if not quiet:
         d = truth["distances"]
@@ -69,7 +70,8 @@ def run(work: Path | None, pitch_mm: float, shape: tuple[int, int], json_path: P
               f"(pitch {pitch_mm} mm, {sum(out['object_points_per_face'])} object points): "
               f"{seconds:.1f} s wall, {cpu:.1f} s CPU (all threads; load average "
               f"{out['load_average']})  [" + ", ".join(f"{k} {v:.1f}" for k, v in
-                                               res.report['timings_s'].items()) + "]")
+                                               res.report['timings_s'].items()) + "]  [CPU s: "
+              + ", ".join(f"{k} {v:.1f}" for k, v in res.report["cpu_s"].items()) + "]")
         print(f"  watertight {res.report['surface']['watertight']}; vs truth RMS "
               f"{d['model_to_truth_rms_um']:.2f} um, p99 {d['model_to_truth_p99_um']:.2f} um; "
               "pose errors " + ", ".join(f"{e['rms_um']:.2f}" for e in truth["pose_errors"])
