@@ -93,11 +93,13 @@ class CorrectionConfig:
     captured."""
     fringe_wiener_regularization: float = 0.003
     """λ of the fringe frames' restoration (see ``kernels.deconvolution.wiener_filter``)."""
-    fringe_restoration_select_k: float = 3.0
+    fringe_restoration_select_k: float = 1.5
     """With restored fringe frames, the structured-light height is also computed from the
     frames as captured, and kept where the two agree within this many combined uncertainties
     (the blur does not move a locally linear phase; the restoration only adds noise there);
-    0 = the restored height everywhere (one structured-light pass)."""
+    0 = the restored height everywhere (one structured-light pass).  1.5 was the best of
+    0 / 1 / 1.5 / 2 / 3 / 5 on two realistic tablet scans (full field: SL RMS 7.74 → 7.49 µm,
+    beyond 4.5 px of the rim 3.63 → 3.02 µm)."""
     camera_psf_from_scan: bool = True
     """When no camera PSF is given (σ 0, no source), measure it on the calibration object's
     printed slanted edges if the manifest names them (``calibration_object.edge_regions_px``;

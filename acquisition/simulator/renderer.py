@@ -101,6 +101,13 @@ class Optics:
     polar_error_deg: float = 0.0
     """True polar angle minus the nominal ``polar_angle_deg`` (the manifest keeps the nominal),
     degrees."""
+    lens_k1_per_mm2: float = 0.0
+    """Radial distortion of the camera lens, mm⁻²: the object point at radius r (mm from the
+    optical axis, on the reference plane) is imaged at radius r·(1 + k1·r²) (k1 > 0:
+    pincushion, < 0: barrel).  5e-6 mm⁻² moves the corner of a 28 × 20 mm field (r = 17.2 mm)
+    outward by 0.15 % (25 µm, half a pixel at 0.05 mm); 0 = none.  Applied to the irradiance
+    before the PSF; the reconstruction does not model it (its heights and normals are where
+    the camera saw them)."""
     plate_edge_target_mm: float = 0.0
     """Side (mm) of a dark square printed on the calibration plate, its edges 5° off the pixel
     axes (ISO 12233 slanted edges), for the camera PSF measured from the scan itself
@@ -129,6 +136,9 @@ class Optics:
         if not (0 < self.polar_angle_deg + self.polar_error_deg < 90):
             problems.append(f"polar_error_deg {self.polar_error_deg!r}: the true polar angle "
                             "must stay within (0°, 90°)")
+        if not abs(float(self.lens_k1_per_mm2)) <= 1e-3:
+            problems.append(f"lens_k1_per_mm2 {self.lens_k1_per_mm2!r}: expected |k1| <= 1e-3 "
+                            "mm^-2")
         if not float(self.plate_edge_target_mm) >= 0:
             problems.append(f"plate_edge_target_mm {self.plate_edge_target_mm!r}: expected >= 0")
         if problems:
@@ -367,6 +377,8 @@ class SimulatedRig:
     def camera_optics(self, linear: np.ndarray) -> np.ndarray:
         """The camera lens's point spread applied to an irradiance image (``psf_sigma_px``)."""
         o = self.optics
+        if o.lens_k1_per_mm2:
+            linear = self.distort(linear)
         if o.psf_sigma_px <= 0:
             return linear
         out = apply_psf(linear, o.psf, o.psf_sigma_px)
@@ -375,6 +387,26 @@ class SimulatedRig:
             out = render_print(linear, out, self.sharp_print, self._print_reflectance, o.psf,
                                o.psf_sigma_px)
         return out
+
+    def distort(self, img: np.ndarray) -> np.ndarray:
+        """The image through the lens's radial distortion (``lens_k1_per_mm2``): pixel p shows
+        the scene point q with p = q (1 + k1 |q|²) (mm from the optical axis), q found by
+        fixed-point iteration and the scene resampled there (cubic; edges repeated)."""
+        from scipy import ndimage
+        k1, pitch = float(self.optics.lens_k1_per_mm2), self.optics.pixel_pitch_mm
+        qx, qy = self.x, self.y
+        for _ in range(30):  # q = p / (1 + k1 |q|²): contracts by ~2 k1 r² per step
+            f = 1.0 + k1 * (qx * qx + qy * qy)
+            nx, ny = self.x / f, self.y / f
+            done = max(np.abs(nx - qx).max(), np.abs(ny - qy).max()) < 1e-12
+            qx, qy = nx, ny
+            if done:
+                break
+        H, W = self.shape
+        cols = qx / pitch + W / 2.0 - 0.5  # pixel_grid inverted
+        rows = H / 2.0 - 0.5 - qy / pitch
+        return ndimage.map_coordinates(np.asarray(img, np.float64), [rows, cols], order=3,
+                                       mode="nearest")
 
     def expose(self, linear: np.ndarray, frame_key) -> np.ndarray:
         """Camera: gain, flicker, offset, noise (averaged), response, quantization → uint."""
