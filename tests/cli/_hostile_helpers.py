@@ -13,6 +13,7 @@ import numpy as np
 
 from acquisition.scan.imageio import write_png
 from scripts.cli import main
+from tests.photo_sets import write_photo_set
 
 
 def digest(root: Path) -> dict:
@@ -52,48 +53,13 @@ def refused(capsys, names: str | Path | list, *argv, code: int = 2) -> str:
     return err
 
 
-def _sphere(H=32, W=32):
-    yy, xx = np.mgrid[0:H, 0:W]
-    x = (xx + 0.5 - W / 2) / (W / 2.4)
-    y = -(yy + 0.5 - H / 2) / (H / 2.4)
-    r2 = x * x + y * y
-    inside = r2 < 1
-    n = np.zeros((H, W, 3))
-    n[..., 2] = 1
-    n[inside] = np.stack([x[inside], y[inside], np.sqrt(1 - r2[inside])], -1)
-    return n, inside
-
-
 LIGHTS = [(0.3, 0.1, 0.9), (-0.3, 0.2, 0.9), (0.05, -0.4, 0.9), (0.4, -0.3, 0.85),
           (-0.2, -0.3, 0.9), (0.0, 0.45, 0.88)]
 
 
 def make_photos(folder: Path, lp: bool = False, bits: int = 16, ext: str = ".png") -> Path:
     """A DiLiGenT-layout folder (or one with a .lp file) of a Lambertian sphere."""
-    n, inside = _sphere()
-    folder.mkdir(parents=True, exist_ok=True)
-    full = 2 ** bits - 1
-    names = []
-    for k, L in enumerate(LIGHTS):
-        L = np.asarray(L, float) / np.linalg.norm(L)
-        img = np.round(np.clip(0.8 * n @ L, 0, 1) * full).astype(np.uint16 if bits == 16 else np.uint8)
-        name = f"img_{k:03d}{ext}"
-        if ext == ".png":
-            write_png(folder / name, np.stack([img] * 3, -1))
-        else:
-            import cv2
-            ok, buf = cv2.imencode(ext, np.stack([img] * 3, -1))
-            assert ok
-            (folder / name).write_bytes(buf.tobytes())
-        names.append(name)
-    write_png(folder / "mask.png", np.where(inside, 255, 0).astype(np.uint8))
-    if lp:
-        lines = [str(len(LIGHTS))] + [f"{nm} {L[0]} {L[1]} {L[2]}" for nm, L in zip(names, LIGHTS)]
-        (folder / "lights.lp").write_text("\n".join(lines) + "\n")
-    else:
-        (folder / "filenames.txt").write_text("\n".join(names) + "\n")
-        (folder / "light_directions.txt").write_text(
-            "\n".join(" ".join(str(v) for v in L) for L in LIGHTS) + "\n")
+    write_photo_set(folder, LIGHTS, lp=lp, bits=bits, ext=ext)
     return folder
 
 

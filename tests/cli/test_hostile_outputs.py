@@ -18,8 +18,9 @@ import numpy as np
 import pytest
 
 from scripts.cli import main
+from tests.photo_sets import sphere_normals
 
-from ._hostile_helpers import SIM_RIG, _sphere, digest, make_photos, refused, run
+from ._hostile_helpers import SIM_RIG, digest, make_photos, refused, run
 
 # ------------------------------------------------------------------- 1. output safety (data loss)
 
@@ -263,7 +264,7 @@ def test_calibrate_outputs_are_checked_before_any_work(work, no_work, capsys):
 def _fake_output(folder: Path) -> Path:
     """A minimal fused output folder (height.tif, result.json, maps) for render/export/evaluate."""
     from acquisition.export.outputs import write_height, write_maps
-    n, inside = _sphere()
+    n, inside = sphere_normals()
     folder.mkdir(parents=True)
     h = np.where(inside, 1.0, 0.0).astype(np.float32)
     write_maps(folder, n.astype(np.float32), np.full(inside.shape, 0.5, np.float32), inside,

@@ -17,8 +17,9 @@ import numpy as np
 import pytest
 
 from acquisition.scan.imageio import write_png
+from tests.photo_sets import sphere_normals
 
-from ._hostile_helpers import LIGHTS, _sphere, digest, make_photos, refused, run
+from ._hostile_helpers import LIGHTS, digest, make_photos, refused, run
 
 # ------------------------------------------------------------------------- 4. the Zaber driver
 
@@ -93,7 +94,7 @@ def test_an_lp_file_of_8bit_jpeg_photographs_is_accepted(work, capsys):
     assert json.loads((work / "o2" / "result.json").read_text())["photos"]["response"] == "linear"
 
 
-def test_srgb_response_recovers_the_normals_of_an_srgb_encoded_sphere(tmp_path):
+def test_srgb_response_recovers_the_normals_of_an_srgb_encodedsphere_normals(tmp_path):
     """Photographs encoded with the sRGB curve: with --response srgb the Lambertian normals
     match the sphere's (linear data would bend them)."""
     from acquisition.evaluation.figures import angular_error_deg
@@ -102,7 +103,7 @@ def test_srgb_response_recovers_the_normals_of_an_srgb_encoded_sphere(tmp_path):
         ReconstructConfig,
         reconstruct_photos,
     )
-    n, inside = _sphere(48, 48)
+    n, inside = sphere_normals(48, 48)
     folder = tmp_path / "srgb"
     folder.mkdir()
     lines = [str(len(LIGHTS))]
@@ -155,7 +156,7 @@ def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_
     from acquisition.evaluation.metrics import evaluate
     from acquisition.export.outputs import write_maps
     scipy_io = pytest.importorskip("scipy.io")
-    n, inside = _sphere()
+    n, inside = sphere_normals()
     truths = {}
     for name in ("ballPNG", "catPNG"):
         t = tmp_path / name

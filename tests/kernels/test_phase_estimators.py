@@ -70,7 +70,9 @@ def _random_phase(shape=(24, 70), seed=1):
     return np.random.default_rng(seed).uniform(-np.pi, np.pi, shape)
 
 
-def _assert_same(res, ref):
+def assert_same_phase_result(res, ref):
+    """A phase kernel's result equals its numpy reference's (NaNs, wrapped phase, modulation,
+    mean, ratio, saturation); test_structured_light uses it for Carré too."""
     for name in ("phase", "modulation", "mean", "ratio"):
         x, y = getattr(res, name), getattr(ref, name)
         assert np.array_equal(np.isnan(x), np.isnan(y)), name
@@ -95,7 +97,7 @@ def test_lsq_kernel_matches_reference_and_truth(n, per_pixel):
     f[0, 7, 9] = 0.95                           # saturated, finite
     res = PhaseKernel(f, estimator="lsq", saturation=0.9, per_pixel=per_pixel).launch()
     ref = estimate_phase_reference(f, estimator="lsq", saturation=0.9)
-    _assert_same(res, ref)
+    assert_same_phase_result(res, ref)
     ok = np.ones(phi.shape, bool)
     ok[3, 5] = ok[7, 9] = False
     assert np.abs(_wrap(res.phase[ok] - phi[ok])).max() < PHASE_TOL
@@ -113,7 +115,7 @@ def test_four_step_is_the_textbook_formula_and_lsq_equals_it():
     assert np.abs(_wrap(four.phase - textbook)).max() < KERNEL_PHASE_TOL
     lsq = estimate_phase(f)
     assert np.abs(_wrap(four.phase - lsq.phase)).max() < KERNEL_PHASE_TOL
-    _assert_same(four, estimate_phase_reference(f, estimator="four_step"))
+    assert_same_phase_result(four, estimate_phase_reference(f, estimator="four_step"))
     np.testing.assert_allclose(four.mean, f.mean(axis=0), atol=1e-6)
 
 

@@ -27,6 +27,7 @@ from kernels.structured_light import (
     unwrap_phase,
     unwrap_phase_reference,
 )
+from tests.kernels.test_phase_estimators import assert_same_phase_result
 
 # Tolerances, stated once.
 PHASE_TOL = 1e-4          # rad: analytic noise-free phase (the brief's ~1e-4)
@@ -72,17 +73,11 @@ def _random_fringes(shape=(40, 52), step=np.pi / 2, noise=0.003, seed=3):
 # ----------------------------------------------------------------------------------------------
 
 def _assert_carre_equal(res, ref):
-    assert np.array_equal(res.saturated, ref.saturated)
     for name in ("phase", "modulation", "mean", "ratio"):
         x, y = getattr(res, name), getattr(ref, name)
         assert x.dtype == np.float32 and x.shape == y.shape
-        assert np.array_equal(np.isnan(x), np.isnan(y)), name
-    ok = ~np.isnan(ref.phase)
-    # 2 pi wrap differences are allowed near +-pi
-    assert np.abs(_wrap(res.phase[ok] - ref.phase[ok])).max() < KERNEL_PHASE_TOL
-    for name in ("modulation", "mean", "ratio"):
-        np.testing.assert_allclose(getattr(res, name)[ok], getattr(ref, name)[ok],
-                                   atol=AMPLITUDE_TOL, rtol=1e-5, err_msg=name)
+    # 2 pi wrap differences are allowed near +-pi (the shared check wraps them)
+    assert_same_phase_result(res, ref)
 
 
 def test_carre_kernel_matches_reference_on_random_fringes():

@@ -13,9 +13,9 @@ from acquisition.reconstruction.pipeline import (
     ReconstructConfig,
     reconstruct_photos,
 )
-from acquisition.scan.imageio import write_png
 from acquisition.scan.photos import PhotoSetError, load_photo_set
 from scripts.cli import main
+from tests.photo_sets import write_photo_set
 
 DATA = Path(os.environ.get("RELIEFSCAN_DATA",
                            Path(__file__).resolve().parents[3] / "shared" / "data")) / "DiLiGenT"
@@ -37,36 +37,7 @@ def _truth(obj):
 
 def _sphere_photos(folder: Path, lights, lp: bool, bits=16, color=True):
     """Render a Lambertian sphere under the given lights into a photo folder."""
-    H = W = 48
-    yy, xx = np.mgrid[0:H, 0:W]
-    x = (xx + 0.5 - W / 2) / (W / 2.4)
-    y = -(yy + 0.5 - H / 2) / (H / 2.4)
-    r2 = x * x + y * y
-    inside = r2 < 1
-    n = np.zeros((H, W, 3))
-    n[..., 2] = 1
-    n[inside] = np.stack([x[inside], y[inside], np.sqrt(1 - r2[inside])], -1)
-    folder.mkdir(parents=True, exist_ok=True)
-    full = 2 ** bits - 1
-    names = []
-    for k, L in enumerate(lights):
-        L = np.asarray(L, float) / np.linalg.norm(L)
-        g = np.clip(0.8 * n @ L, 0, 1)
-        img = np.round(g * full).astype(np.uint16 if bits == 16 else np.uint8)
-        if color:
-            img = np.stack([img] * 3, -1)
-        name = f"img_{k:03d}.png"
-        write_png(folder / name, img)
-        names.append(name)
-    write_png(folder / "mask.png", np.where(inside, 255, 0).astype(np.uint8))
-    if lp:
-        lines = [str(len(lights))] + [f"{nm} {L[0]} {L[1]} {L[2]}" for nm, L in zip(names, lights)]
-        (folder / "lights.lp").write_text("\n".join(lines) + "\n")
-    else:
-        (folder / "filenames.txt").write_text("\n".join(names) + "\n")
-        (folder / "light_directions.txt").write_text(
-            "\n".join(" ".join(str(v) for v in L) for L in lights) + "\n")
-    return n, inside
+    return write_photo_set(folder, lights, lp=lp, bits=bits, color=color, size=48)
 
 
 LIGHTS = [(0.3, 0.1, 0.9), (-0.3, 0.2, 0.9), (0.05, -0.4, 0.9), (0.4, -0.3, 0.85),
