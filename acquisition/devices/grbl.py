@@ -326,10 +326,7 @@ class GrblRotationStage(_GrblAxis, RotationStage):
 
     def move_to(self, azimuth_deg: float, *, wait: bool = True,
                 timeout_s: float | None = None) -> None:
-        a = float(azimuth_deg)
-        if not (0.0 <= a < 360.0):
-            raise ValueError(f"azimuth {azimuth_deg!r}; expected 0 <= φ < 360")
-        self._move_machine((a + self.zero_offset) % 360.0, wait, timeout_s)
+        self._move_machine(self._stage_azimuth(azimuth_deg), wait, timeout_s)
 
     def position_deg(self) -> float:
         return (self._machine_position(self.status()) / self.units_per_unit

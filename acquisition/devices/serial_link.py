@@ -246,6 +246,14 @@ class SerialAxis:
         """The first exchange once the link is open (is the controller there, in what state)."""
         raise NotImplementedError
 
+    def _stage_azimuth(self, azimuth_deg: float) -> float:
+        """The stage angle (degrees, in [0, 360)) of azimuth φ: ``(φ + zero_offset) mod 360``,
+        so a rotary stage never turns more than one revolution."""
+        a = float(azimuth_deg)
+        if not (0.0 <= a < 360.0):
+            raise ValueError(f"azimuth {azimuth_deg!r}; expected 0 <= φ < 360")
+        return (a + self.zero_offset) % 360.0
+
     def open(self):
         if self._opened:
             return self

@@ -335,10 +335,7 @@ class ZaberRotationStage(_ZaberAxis, RotationStage):
 
     def move_to(self, azimuth_deg: float, *, wait: bool = True,
                 timeout_s: float | None = None) -> None:
-        a = float(azimuth_deg)
-        if not (0.0 <= a < 360.0):
-            raise ValueError(f"azimuth {azimuth_deg!r}; expected 0 <= φ < 360")
-        stage_deg = (a + self.zero_offset) % 360.0
+        stage_deg = self._stage_azimuth(azimuth_deg)
         self._move_steps(int(round(stage_deg * self.steps_per_unit)), wait, timeout_s)
 
     def position_deg(self) -> float:
