@@ -131,10 +131,10 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     if pc.model == "ward":
         t, c = time.perf_counter(), time.process_time()
         # With the robust rounds after it (their lobe refit starts from the alternation's
-        # BRDF), the alternation needs no start scan and two iterations: on ball and cat the
-        # final normals are within 0.01 deg of those after the scan and up to ten iterations,
-        # at a third of the time (README, Photometric stereo on photographs).
-        fast = dict(scan=False, max_iterations=min(2, pc.ward_max_iterations)) if robust \
+        # BRDF), the alternation needs no start scan and one iteration: on ball and cat the
+        # final normals are within 0.01 deg of those after two (README, Photometric stereo on
+        # photographs).
+        fast = dict(scan=False, max_iterations=min(1, pc.ward_max_iterations)) if robust \
             else dict(coarse_max_pixels=1024)
         normals, albedo, ward_report = _ward(stack, lights, lam, lam_valid, pc, progress,
                                              max_fit_pixels=pc.photo_fit_pixels, **fast)

@@ -157,12 +157,19 @@ def _to_gray(img: np.ndarray, scale: np.ndarray | None, path: Path,
     elif img.ndim not in (2, 3):
         raise PhotoSetError(f"{path}: decoded to shape {img.shape}; expected one image")
     if not srgb and img.ndim == 3:  # linear RGB: one weighted sum (the mean of c / scale_c)
+        import cv2  # its transform is ~8x numpy's (H, W, 3) @ (3,) and releases the GIL
         rgb = img[..., :3]
-        sat = np.inf if saturation is None else saturation
-        saturated = rgb.max(axis=2).astype(np.float32) / np.float32(full) >= sat
         w = np.ones(3, np.float64) if scale is None else 1.0 / scale.astype(np.float64)[:3]
-        v = rgb.astype(np.float32) @ (w / (3.0 * full)).astype(np.float32)
-        v[saturated] = np.nan  # clipped at the sensor: dropped by every later stage
+        v = cv2.transform(np.ascontiguousarray(rgb, np.float32),
+                          (w / (3.0 * full)).astype(np.float32).reshape(1, 3))
+        if saturation is not None:
+            # The smallest raw value x with x / full >= saturation (in float32, as the
+            # other branch compares), so that integer comparisons find the same pixels.
+            x = np.arange(max(int(saturation * full) - 2, 0), int(full) + 1)
+            hit = x[x.astype(np.float32) / np.float32(full) >= saturation]
+            if hit.size:
+                t = img.dtype.type(hit[0])
+                v[(rgb[..., 0] >= t) | (rgb[..., 1] >= t) | (rgb[..., 2] >= t)] = np.nan
         return v
     v = img.astype(np.float32) / full
     if v.ndim == 3:

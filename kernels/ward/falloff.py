@@ -40,7 +40,7 @@ __all__ = ["FALLOFF_CANDIDATES", "FALLOFF_PASSES", "FalloffFit", "falloff", "fit
 FALLOFF_CANDIDATES = ((0.0, 1.0),) + tuple(
     (a, b) for a in (0.1, 0.2, 0.3, 0.4, 0.5) for b in (1.0, 1.5, 2.0, 3.0, 4.0))
 """(a, b) of f(c) = 1 - a (1 - c)^b tried by :func:`fit_falloff` (the first: no falloff)."""
-FALLOFF_PASSES = 3
+FALLOFF_PASSES = 2
 """Fixed-point passes (divide by f, search) per candidate in :func:`fit_falloff`."""
 
 

@@ -56,9 +56,10 @@ ROBUST_MIN_LIGHTS = 20
 """Fewest lights for which the pipeline runs the robust refinement: with fewer, rejecting a few
 observations leaves too few for the four unknowns (normal, diffuse coefficient) to stay
 determined, and the scale (a median) is too noisy."""
-ROBUST_ROUNDS = 8
-"""Most reject-refit-search rounds (DiLiGenT ball / cat: 1.93 / 5.02 deg after 3, 1.91 / 5.00
-after 5, each later round < 0.01 deg)."""
+ROBUST_ROUNDS = 3
+"""Most reject-refit-search rounds (DiLiGenT ball / cat with the diffuse falloff: 1.036 / 4.735
+deg after 3 rounds, 1.026 / 4.736 after 4; without it 1.93 / 5.02 after 3, 1.91 / 5.00 after
+5).  Each round costs about 1.2 s CPU on cat (45 k pixels)."""
 ROBUST_TOL = 0.005
 """The rounds stop when the total of rejected observations changes by less than this share from
 one round to the next (ball: after 4 rounds; cat: the rejections still creep by ~1 % a round at
@@ -71,7 +72,7 @@ ROBUST_SPECULAR_CONE_DEG = 5.0
 """Observations whose half vector is within this angle of the normal are rejected."""
 ROBUST_FIT_PIXELS = 4096
 """Pixels (evenly strided) of each round's BRDF refit."""
-FALLOFF_FIT_PIXELS = 2048
+FALLOFF_FIT_PIXELS = 1024
 """Pixels (evenly strided) on which the first round chooses the diffuse falloff
 (:mod:`kernels.ward.falloff`)."""
 
