@@ -22,7 +22,7 @@ from kernels.ward.robust import ROBUST_MIN_LIGHTS
 
 from .photometric import WARD_SERIES, PhotometricConfig, ProgressFn, solve
 
-__all__ = ["PhotoSolve", "solve_photos"]
+__all__ = ["PhotoSolve", "solve_photos", "warm_up"]
 
 
 @dataclass(frozen=True)
@@ -175,3 +175,37 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
                        "min": float(confidence[valid].min())},
     }
     return PhotoSolve(normals, albedo, valid, confidence, rejected, report, timings, cpu)
+
+
+WARM_UP_SIZE = 24
+"""Side (pixels) of the rendered sphere :func:`warm_up` solves."""
+
+
+def _warm_up(lights: np.ndarray, pc: PhotometricConfig) -> None:
+    from kernels.ward.model import ward_intensity
+    s = WARM_UP_SIZE
+    yy, xx = np.mgrid[0:s, 0:s]
+    x, y = (xx + 0.5 - s / 2) / (s / 2.2), -(yy + 0.5 - s / 2) / (s / 2.2)
+    mask = x * x + y * y < 0.8
+    n = np.stack([x, y, np.sqrt(np.clip(1 - x * x - y * y, 0, 1))], -1)
+    img = ward_intensity(n, lights, 0.5, 0.2, 0.15).astype(np.float32)
+    solve_photos(img, lights, mask, pc, where="kernel warm-up")
+
+
+def warm_up(lights: np.ndarray | None, pc: PhotometricConfig) -> None:
+    """Materialize the solve's Taichi kernels while the photographs decode on other threads.
+
+    A fresh process spends ~3 s of one core loading the kernels from Taichi's offline cache
+    (the Python front end and the JIT of the cached code) on their first launch.  Taichi
+    compiles on the main thread only, and the PNG decoder releases the GIL, so the caller
+    decodes on a thread and calls this meanwhile: it solves a small rendered Ward sphere under
+    the photo set's own ``lights`` (the kernels do not depend on the pixel count), and on two
+    cores the two overlap.  Errors are ignored (an optimisation only: the real solve reports
+    its own); nothing to do without lights.
+    """
+    if lights is None or len(lights) < 3:
+        return
+    try:
+        _warm_up(np.asarray(lights, np.float64), pc)
+    except Exception:  # noqa: BLE001, S110 - see the docstring
+        pass

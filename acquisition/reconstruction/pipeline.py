@@ -12,6 +12,7 @@ is read; the frames the stages declare are read ahead in their order.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from .geometry import LightGeometryConfig
 from .optics import check_config as _check_corrections
 from .optics import restore_photometric, restoring_fringes
 from .photometric import PhotometricConfig, ProgressFn, merge_fringe_means, photometric_stack
-from .photometric_photos import solve_photos
+from .photometric_photos import solve_photos, warm_up
 from .preflight import ChecksConfig
 from .results import (
     OUTPUT_KINDS,
@@ -356,7 +357,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     (:func:`acquisition.scan.photos.load_photo_set`); ``max_memory`` and ``allow_partial`` as
     for :func:`reconstruct` (the object is the photo set's mask).
     """
-    from ..scan.photos import load_photo_set, photo_inputs
+    from ..scan.photos import load_photo_set, photo_inputs, photo_lights
     config.photometric.check()
     rr = recorder if recorder is not None else _RECORDING_OFF
     t_start, c_start = time.perf_counter(), time.process_time()
@@ -364,13 +365,18 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     if out is not None:  # before any work: OUT must not touch the photographs
         safety.check_output(out, photo_inputs(photos), kinds=OUTPUT_KINDS, overwrite=overwrite)
     preflight.check_photometric_memory(photos, images, max_memory)
+    rt = runtime.ensure_initialized()
     t, c = time.perf_counter(), time.process_time()
     sat = config.corrections.saturation
-    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None, images=images,
-                        response=response)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        # the photographs decode on threads while the solve's kernels load from Taichi's
+        # cache on this one (Taichi compiles on the main thread only)
+        loading = pool.submit(load_photo_set, photos, saturation=sat if sat < 1.0 else None,
+                              images=images, response=response)
+        warm_up(photo_lights(photos, images), config.photometric)
+        ps = loading.result()
     timings = {"load_photos": time.perf_counter() - t}
-    cpu = {"load_photos": time.process_time() - c}  # CPU seconds, all threads
-    rt = runtime.ensure_initialized()
+    cpu = {"load_photos": time.process_time() - c}  # CPU seconds, all threads (+ warm-up)
     rr.tensor("photometric/lights", ps.lights)
     # saturated observations are already NaN (judged on the raw channels)
     res = solve_photos(ps.images, ps.lights, ps.mask, config.photometric,

@@ -354,6 +354,18 @@ def photo_geometry(path: str | Path, images: str | None = None) -> tuple[int, in
     return len(files), size[1], size[0]
 
 
+def photo_lights(path: str | Path, images: str | None = None) -> np.ndarray | None:
+    """The unit light directions (K, 3) :func:`load_photo_set` will return, from the listing
+    alone (nothing decoded), or None where the listing is malformed (the loader says why)."""
+    try:
+        listing = _listing(Path(path))
+        sel = parse_image_selection(images, len(listing.files))
+        keep = list(range(len(listing.files))) if sel is None else sel
+        return _unit_lights(listing.lights[keep], str(listing.lights_file))
+    except Exception:  # noqa: BLE001 - a look-ahead only: load_photo_set reports the fault
+        return None
+
+
 def load_photo_set(path: str | Path, saturation: float | None = SATURATION, *,
                    images: str | None = None, response: str = "auto") -> PhotoSet:
     """Load a DiLiGenT folder, a folder holding one ``.lp`` file, or a ``.lp`` file.
