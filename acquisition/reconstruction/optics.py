@@ -1,4 +1,4 @@
-"""The camera's optics: its point spread, measured once from a slanted edge, and compensated.
+"""The camera's optics: its point spread, measured from a slanted edge, and compensated.
 
 A camera lens blurs the image by a point spread function (PSF) of a fraction of a pixel to a
 pixel.  Photometric stereo suffers most: where the surface normal changes within a pixel or two
@@ -14,14 +14,15 @@ Where the PSF comes from (``CorrectionConfig.camera_psf_sigma_px`` and ``_source
   light) and fits the pixel-integrated Gaussian PSF to it (:func:`measure_slanted_edge`).  The
   PSF belongs to the lens, its aperture and focus, so a lab measures it once per rig setup,
   as it does the phase-to-height calibration.
-* declared on the command line (``reconstruct --camera-psf SIGMA``).
-
-Why not from the scan itself: a scan of a tablet holds no sharp albedo or silhouette edge in
-its field, and the one sharp pattern every scan has, the reference-plane fringes, cannot tell
-the camera's blur from the projector's: on the flat reference plane both act as convolutions
-in the same plane, so the fringes' modulation over the periods measures only their product
-(for Gaussian blurs σ_cam² + σ_proj²), while photometric stereo needs the camera's alone (the
-projector's defocus does not blur a uniform white frame).
+* declared on the command line (``reconstruct --camera-psf SIGMA``);
+* **the scan itself**, when its calibration plate carries a printed slanted edge (the
+  manifest's ``calibration_object.edge_regions_px``; :mod:`.scan_psf`, on by default when no
+  PSF is declared): the mean of the plate's phase-shifted frames is a uniformly lit edge
+  frame in every scan.  Without such a print the scan cannot give it: a tablet field holds no
+  sharp albedo or silhouette edge, and the reference-plane fringes cannot tell the camera's
+  blur from the projector's (on the flat plane both act as convolutions in the same plane, so
+  the fringes' modulation over the periods measures only σ_cam² + σ_proj² for Gaussians),
+  while photometric stereo needs the camera's alone.
 
 How it is compensated (:func:`restore_photometric`, :class:`FrameRestorer`):
 
@@ -29,9 +30,13 @@ How it is compensated (:func:`restore_photometric`, :class:`FrameRestorer`):
   restored jointly by a total-variation deconvolution (:func:`kernels.deconvolution.
   tv_deconvolve`) whose weight follows the images' own noise level (:func:`noise_sigma`):
   it restores the creases the linear inverse would trade against noise;
-* optionally the fringe frames (object, reference plane, calibration plate) are restored by a
-  linear Wiener-type filter before the phase is estimated (the modulation of fine fringes on
-  steep flanks comes back over the structured light's thresholds).
+* the fringe frames (object, reference plane, calibration plate) are restored by a linear
+  Wiener-type filter before the phase is estimated (default with a PSF; the phase at creases
+  and silhouettes, and the fine fringes' modulation on steep flanks); the structured-light
+  height is also computed from the frames as captured and kept where both agree within
+  ``fringe_restoration_select_k`` combined uncertainties (:func:`select_restored_heights`):
+  the blur does not move a locally linear phase, and the filter's noise gain (~3) would
+  only add noise there.
 """
 
 from __future__ import annotations
