@@ -209,7 +209,7 @@ def test_fit_subsampling_is_deterministic():
 # The alternation
 # ----------------------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("noise", [0.0, NOISE])
+@pytest.mark.parametrize("noise", [0.0, pytest.param(NOISE, marks=pytest.mark.slow)])
 def test_alternation_recovers_ward_sphere(noise):
     images, lights, normals, lam, valid = ward_sphere(noise)
     res = ward_photometric_stereo(images, lights, lam.normals, valid)
@@ -283,8 +283,11 @@ def test_scan_finds_the_lobe_the_lambertian_start_hides():
     assert err * IMPROVEMENT_FACTOR <= angle_deg(lam.normals, normals)[res.valid].mean()
 
 
-@pytest.mark.parametrize("mode", ["global", "per_pixel"])
-@pytest.mark.parametrize("noise", [0.0, NOISE])
+# each mode once in the quick run (with noise, without); the other two cases are slow
+@pytest.mark.parametrize("noise, mode", [
+    (NOISE, "global"), (0.0, "per_pixel"),
+    pytest.param(0.0, "global", marks=pytest.mark.slow),
+    pytest.param(NOISE, "per_pixel", marks=pytest.mark.slow)])
 def test_lambertian_sphere_has_no_lobe(mode, noise):
     lights = ring_lights()
     normals, inside = sphere_normals()

@@ -79,6 +79,7 @@ def test_batch_merges_each_object_from_its_declared_poses(outroot, first_run):
     assert exit_status(recs, merges) == 2 and exit_status(recs) == 0
 
 
+@pytest.mark.slow  # a second merge (~9 s CPU); the quick run keeps the first one above
 def test_batch_merge_skips_an_unchanged_object_and_redoes_a_changed_one(outroot, first_run):
     recs = [r for r in first_run[0] if r["object"] in ("t1", "t2")]
     first = {m["object"]: m for m in first_run[1]}

@@ -134,6 +134,7 @@ def faces(tmp_path_factory):
     return root, out
 
 
+@pytest.mark.slow  # six faces (~5 s CPU); batch's three-face merge is in the quick run
 def test_merge_six_faces_from_named_poses(faces):
     from acquisition.export.mesh import read_ply_comments
     from acquisition.merge import POSES, MergeConfig, merge

@@ -36,8 +36,11 @@ def analytic_edge(shape, angle_deg, sigma, lo=0.1, hi=0.8, sub=12):
     return lo + (hi - lo) * norm.cdf(d / sigma).mean(axis=(2, 3))
 
 
-@pytest.mark.parametrize("sigma", [0.4, 0.7, 1.0])
-@pytest.mark.parametrize("angle", [5.0, -8.0])
+# two of the six (angle, sigma) cases in the quick run; the other four are slow (CI runs them)
+@pytest.mark.parametrize("angle, sigma", [
+    (5.0, 0.4), (-8.0, 0.7),
+    *[pytest.param(a, s, marks=pytest.mark.slow)
+      for a, s in ((5.0, 0.7), (5.0, 1.0), (-8.0, 0.4), (-8.0, 1.0))]])
 def test_slanted_edge_recovers_the_psf(sigma, angle):
     img = analytic_edge((96, 80), angle, sigma)
     m = measure_slanted_edge(img)

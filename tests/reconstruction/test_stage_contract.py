@@ -69,11 +69,15 @@ def test_old_module_paths_are_gone_and_the_viewer_assets_resolve():
     assert resources.files("acquisition.export.viewer").joinpath("assets", "viewer.js").is_file()
 
 
-def test_colour_disabled_reads_no_colour_frame(sims, reads):
+def test_colour_disabled_reads_no_colour_frame(sims):
     scan = load_scan(sims.scan("flat", 0.5))
-    assert scan.has("red")
-    rec = reconstruct(scan, None, ReconstructConfig(colour=ColourConfig(enabled=False)))
-    colour_frames = {f.index for f in scan.frames if f.role in colour.CHANNELS}
-    assert rec.color is None and colour.frames(scan, ColourConfig(enabled=False)) == []
-    assert colour_frames and colour_frames.isdisjoint(reads)
-    assert rec.result["config"]["colour"] == {"enabled": False}
+    assert scan.has("red") and colour.frames(scan)
+    off = ColourConfig(enabled=False)
+    assert colour.frames(scan, off) == []
+
+    class NoReads:  # the stage must not ask the corrector for any frame
+        def __getattr__(self, name):
+            raise AssertionError(f"colour stage used the corrector ({name}) while disabled")
+
+    assert colour.colour(scan, NoReads(), None, None, off) == (None, None)
+    assert ReconstructConfig(colour=off).to_dict()["colour"] == {"enabled": False}

@@ -42,8 +42,11 @@ from ._scanformat_helpers import (
 
 # ----------------------------------------------------------------------------- round trip
 
-@pytest.mark.parametrize("bit_depth, frame_format", [(16, "png"), (12, "png"), (8, "png"),
-                                                     (16, "tiff"), (10, "tiff")])
+# the quick run keeps one PNG and one TIFF depth; the others are slow (CI runs them)
+@pytest.mark.parametrize("bit_depth, frame_format", [
+    (8, "png"), (16, "tiff"),
+    *[pytest.param(b, f, marks=pytest.mark.slow)
+      for b, f in ((16, "png"), (12, "png"), (10, "tiff"))]])
 def test_round_trip(tmp_path, bit_depth, frame_format):
     camera = Camera(bit_depth, Response("lut", None, (0.0, 0.2, 0.7, 1.0)), exposures_averaged=3)
     folder, images = _write_scan(tmp_path / "s", camera=camera, color=True,
