@@ -132,6 +132,7 @@ def test_sweep_kernel_matches_reference(method, seed):
     assert np.abs(got.height - h).max() > 1e-3          # the sweep did something
 
 
+@pytest.mark.slow  # the one-pixel-per-thread (GPU) driver's compile: ~2 s CPU; CI runs it
 @pytest.mark.parametrize("method", fusion.METHODS)
 def test_sweep_drivers_agree(method):
     """The CPU pixel-run driver and the one-pixel-per-thread (GPU) driver, both on the CPU."""

@@ -151,6 +151,7 @@ def test_solver_matches_a_direct_sparse_solve():
     assert mg.solve(b, tol=0.0, rtol=1e-6).iterations * 3 < gs.solve(b, tol=0.0, rtol=1e-6).iterations
 
 
+@pytest.mark.slow  # the one-pixel-per-thread (GPU) driver's compile: ~4 s CPU; CI runs it
 def test_solver_drivers_agree():
     """Runs of pixels per thread (the CPU driver) and one pixel per thread (the GPU one)."""
     rng = np.random.default_rng(11)
