@@ -234,21 +234,11 @@ class _GrblAxis(SerialAxis):
 
     def status(self) -> GrblStatus:
         """The status report, retried after a timeout or a garbled reply."""
-        attempts = 1 + max(0, self.retries)
-        for i in range(attempts):
-            try:
-                st = self._status_once()
-                if st.wco is not None:
-                    self._wco = st.wco
-                self.last_status = st
-                return st
-            except (DeviceTimeout, DeviceProtocolError) as exc:
-                last = exc
-                if i + 1 < attempts:
-                    time.sleep(min(self.poll_s, 0.1))
-        if attempts > 1:
-            last.message += f" (after {attempts} attempts)"
-        raise last
+        st = self._retried(self._status_once)
+        if st.wco is not None:
+            self._wco = st.wco
+        self.last_status = st
+        return st
 
     def _machine_position(self, st: GrblStatus) -> float:
         i = AXES.index(self.axis)

@@ -17,7 +17,13 @@ from __future__ import annotations
 import threading
 import time
 
-from .errors import DeviceDisconnected, DeviceNotAvailable, DeviceProtocolError, DeviceTimeout
+from .errors import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceNotAvailable,
+    DeviceProtocolError,
+    DeviceTimeout,
+)
 
 __all__ = ["SerialAxis", "SerialLink", "open_serial"]
 
@@ -253,6 +259,26 @@ class SerialAxis:
         if not (0.0 <= a < 360.0):
             raise ValueError(f"azimuth {azimuth_deg!r}; expected 0 <= φ < 360")
         return (a + self.zero_offset) % 360.0
+
+    def _retried(self, attempt, *, also=lambda exc: False):
+        """``attempt()`` (an idempotent query) retried ``retries`` times after a timeout, a
+        garbled reply, or a DeviceError ``also(exc)`` accepts; the last error, saying how many
+        attempts were made, when none succeeds."""
+        attempts = 1 + max(0, self.retries)
+        for i in range(attempts):
+            try:
+                return attempt()
+            except (DeviceTimeout, DeviceProtocolError) as exc:
+                last = exc
+            except DeviceError as exc:
+                if not also(exc):
+                    raise
+                last = exc
+            if i + 1 < attempts:
+                time.sleep(min(self.poll_s, 0.1))
+        if attempts > 1:
+            last.message += f" (after {attempts} attempts)"
+        raise last
 
     def open(self):
         if self._opened:

@@ -239,21 +239,8 @@ class _ZaberAxis(SerialAxis):
 
     def _query(self, command: str) -> ZaberReply:
         """An idempotent query, retried after a timeout, a garbled reply or RJ AGAIN."""
-        attempts = 1 + max(0, self.retries)
-        for i in range(attempts):
-            try:
-                return self._command(command)
-            except (DeviceTimeout, DeviceProtocolError) as exc:
-                last = exc
-            except DeviceError as exc:
-                if getattr(exc, "rejection", None) != "AGAIN":
-                    raise
-                last = exc
-            if i + 1 < attempts:
-                time.sleep(min(self.poll_s, 0.1))
-        if attempts > 1:
-            last.message += f" (after {attempts} attempts)"
-        raise last
+        return self._retried(lambda: self._command(command),
+                             also=lambda exc: getattr(exc, "rejection", None) == "AGAIN")
 
     def _position_steps(self) -> tuple[float, bool]:
         reply = self._query("get pos")
