@@ -71,19 +71,15 @@ class PtyEmulator:
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
-        for attr in ("_master", "_slave"):
-            fd = getattr(self, attr)
-            if fd is not None:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-                setattr(self, attr, None)
+        self._close_ends()
 
     def hang_up(self) -> None:
         """Close both ends now: the driver's next read or write fails (an unplugged cable)."""
         self.disconnected = True
         self._stop.set()
+        self._close_ends()
+
+    def _close_ends(self) -> None:
         for attr in ("_master", "_slave"):
             fd = getattr(self, attr)
             if fd is not None:
