@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 IGNORED_KEYS = {"timings_s", "timeline", "cpu_s", "software", "runtime", "seconds", "path",
+                "source_scan",
                 "scan", "created", "date", "elapsed_s"}
 """result.json keys whose values depend on the run, not on the numbers (anywhere in the tree)."""
 
