@@ -36,7 +36,6 @@ How it is compensated (:func:`restore_photometric`, :class:`FrameRestorer`):
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -46,6 +45,7 @@ import numpy as np
 
 from ..errors import ReliefscanError
 from ..scan.imageio import write_json_atomic
+from .calibration import read_document
 
 CAMERA_CALIBRATION_FORMAT = "reliefscan-camera-calibration"
 PHOTOMETRIC_METHODS = ("tv", "wiener", "off")
@@ -140,18 +140,7 @@ def load_camera_calibration(path: str | Path) -> CameraCalibration:
         Missing file, not JSON, wrong format or a malformed PSF (the message names the field).
     """
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise OpticsError(f"{path}: camera calibration file not found") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise OpticsError(f"{path}: cannot read the camera calibration ({e})") from None
-    except json.JSONDecodeError as e:
-        raise OpticsError(f"{path}: not JSON (line {e.lineno}, column {e.colno}: {e.msg})") from None
-    if not isinstance(d, dict) or d.get("format") != CAMERA_CALIBRATION_FORMAT:
-        raise OpticsError(f"{path}: format: expected {CAMERA_CALIBRATION_FORMAT!r}")
-    if d.get("format_version") != 1:
-        raise OpticsError(f"{path}: format_version: expected 1, found {d.get('format_version')!r}")
+    d = read_document(path, "camera calibration", CAMERA_CALIBRATION_FORMAT, OpticsError)
     try:
         p = d["psf"]
         psf = CameraPSF(sigma_px=float(p["sigma_px"]), kind=str(p.get("kind", "gaussian")),
@@ -414,6 +403,8 @@ def check_config(config) -> None:
         problems.append(f"tv_weight {config.tv_weight!r}: expected >= 0")
     if not (int(config.tv_iterations) >= 1):
         problems.append(f"tv_iterations {config.tv_iterations!r}: expected >= 1")
+    if not (0.0 <= float(config.camera_psf_min_px) <= 5.0):
+        problems.append(f"camera_psf_min_px {config.camera_psf_min_px!r}: expected 0 <= σ <= 5 px")
     for name in ("photometric_wiener_regularization", "fringe_wiener_regularization"):
         if not (float(getattr(config, name)) > 0):
             problems.append(f"{name} {getattr(config, name)!r}: expected > 0")
@@ -492,3 +483,32 @@ def optics_report(config, restorer: FrameRestorer | None, photometric: dict | No
                "pixel_integrated": True, "source": config.camera_psf_source or "declared"}
     return {"camera_psf": psf, "photometric_deconvolution": photometric,
             "fringe_deconvolution": restorer.report() if restorer is not None else None}
+
+
+def select_restored_heights(restored, plain, k: float):
+    """Per pixel, the structured-light height from restored fringe frames where it differs
+    from the as-captured one by more than ``k`` combined uncertainties, else the as-captured.
+
+    The camera's blur leaves the phase of a fringe whose phase is locally linear unchanged
+    (it lowers its modulation only), so where the two agree the restoration has only added
+    its noise (its noise gain, ~3 at σ 0.7 px); where they differ (creases, silhouettes,
+    albedo edges) the blur moved the phase and the restored height is the better one.  A
+    hole of the restored result stays a hole (the as-captured height there is the blur's
+    mix of the object and what lies beside it).
+
+    Returns (result, report): ``restored`` with height, uncertainty and agreement count
+    combined, and the fraction of valid pixels that kept the restored height.
+    """
+    from dataclasses import replace
+    hr, hp = restored.height, plain.height
+    with np.errstate(invalid="ignore"):
+        tol = k * np.sqrt(np.square(restored.uncertainty) + np.square(plain.uncertainty))
+        keep_plain = np.isfinite(hr) & np.isfinite(hp) & (np.abs(hr - hp) <= tol)
+    out = replace(restored, height=np.where(keep_plain, hp, hr).astype(np.float32),
+                  uncertainty=np.where(keep_plain, plain.uncertainty,
+                                       restored.uncertainty).astype(np.float32),
+                  n_agree=np.where(keep_plain, plain.n_agree, restored.n_agree))
+    valid = int(np.count_nonzero(np.isfinite(hr)))
+    return out, {"select_k": float(k), "restored_fraction":
+                 float(1.0 - np.count_nonzero(keep_plain) / max(1, valid))}
+

@@ -12,6 +12,7 @@ is read; the frames the stages declare are read ahead in their order.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -35,7 +36,7 @@ from .geometry import LightGeometryConfig
 from .optics import check_config as _check_corrections
 from .optics import restore_photometric, restoring_fringes
 from .photometric import PhotometricConfig, ProgressFn, merge_fringe_means, photometric_stack
-from .photometric_photos import solve_photos
+from .photometric_photos import solve_photos, warm_up
 from .preflight import ChecksConfig
 from .results import (
     OUTPUT_KINDS,
@@ -92,6 +93,10 @@ class _Run:
     recorder: Recorder
     runtime: object
     allow_partial: bool
+    psf_measured: dict | None = None
+    """The camera PSF measured on the calibration object's printed edges (:mod:`.scan_psf`)."""
+    psf_selection: dict | None = None
+    """Where the restored fringe frames' heights were kept (:func:`_select_restored`)."""
     t_start: float = field(default_factory=time.perf_counter)
     timings: dict = field(default_factory=dict)
     spans: list = field(default_factory=list)
@@ -164,7 +169,56 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     with Corrector(scan, config.corrections,
                    saved_flats=maps.flat if maps is not None else None) as corrector:
         run.span("dark_frames", t)
+        config = _measure_camera_psf(scan, config, corrector, run)
         return _stages(scan, out, config, calibration, corrector, run, t)
+
+
+def _select_restored(scan: Scan, corrector: Corrector, config: ReconstructConfig, calibration,
+                     sl, run: _Run):
+    """The structured-light heights of the frames as captured beside the restored ones, and
+    per pixel the better of the two (:func:`.optics.select_restored_heights`)."""
+    from .optics import select_restored_heights
+    t = time.perf_counter()
+    restorer, corrector.restorer = corrector.restorer, None
+    try:
+        lgc = config.light_geometry
+        plain = structured_light(scan, corrector, config.structured, calibration, None,
+                                 light_geometry=lgc if lgc.measure else None,
+                                 checks=config.checks)
+    finally:
+        corrector.restorer = restorer
+    sl, report = select_restored_heights(sl, plain, config.corrections.fringe_restoration_select_k)
+    report["seconds"] = time.perf_counter() - t
+    run.psf_selection = report
+    run.span("structured_light_as_captured", t)
+    return sl
+
+
+def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Corrector,
+                        run: _Run) -> ReconstructConfig:
+    """With no camera PSF given, the one measured from the scan's calibration object (when
+    its manifest names printed edges), switched on when it is large enough to compensate."""
+    from dataclasses import replace
+
+    from .scan_psf import SOURCE, measure_scan_psf
+    cc = config.corrections
+    if not cc.camera_psf_from_scan or cc.camera_psf_sigma_px > 0 or cc.camera_psf_source:
+        return config
+    t = time.perf_counter()
+    m = measure_scan_psf(scan, corrector)
+    if m is None:
+        return config
+    run.timings["camera_psf_measurement"] = time.perf_counter() - t
+    run.span("camera_psf_measurement", t)
+    sigma, unc = m["sigma_px"], m["sigma_uncertainty_px"]
+    m["compensated"] = bool(sigma is not None and sigma >= cc.camera_psf_min_px
+                            and sigma >= 3.0 * unc)
+    run.psf_measured = m
+    if not m["compensated"]:
+        return config
+    cc = replace(cc, camera_psf_sigma_px=float(sigma), camera_psf_source=SOURCE)
+    corrector.use_camera_psf(cc)
+    return replace(config, corrections=cc)
 
 
 def _frame_plan(scan: Scan, config: ReconstructConfig, calibration, run_sl: bool,
@@ -214,6 +268,9 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
         sl = structured_light(scan, corrector, config.structured, calibration, run.progress,
                               on_azimuth=on_azimuth if share else None, recorder=rr,
                               light_geometry=lgc if lgc.measure else None, checks=config.checks)
+        if restoring_fringes(config.corrections) \
+                and config.corrections.fringe_restoration_select_k > 0:
+            sl = _select_restored(scan, corrector, config, calibration, sl, run)
         timings["structured_light"] = time.perf_counter() - t
         run.span("structured_light", t)
         preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
@@ -272,6 +329,10 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
                          fused.report.to_json() if fused is not None else None,
                          _output_names(sl is not None, fused is not None, color is not None,
                                        config.outputs), warnings, checks, timings)
+    if run.psf_measured is not None:
+        result["optics"]["camera_psf_measured"] = run.psf_measured
+    if run.psf_selection is not None and result["optics"].get("fringe_deconvolution"):
+        result["optics"]["fringe_deconvolution"]["height_selection"] = run.psf_selection
     rec = Reconstruction(fused.normals if fused is not None else ps.normals, ps.albedo, mask,
                          result, out, normals_photometric=ps.normals if fused is not None else None,
                          structured=sl, height=fused.height if fused is not None else None,
@@ -324,7 +385,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     (:func:`acquisition.scan.photos.load_photo_set`); ``max_memory`` and ``allow_partial`` as
     for :func:`reconstruct` (the object is the photo set's mask).
     """
-    from ..scan.photos import load_photo_set, photo_inputs
+    from ..scan.photos import load_photo_set, photo_inputs, photo_lights
     config.photometric.check()
     rr = recorder if recorder is not None else _RECORDING_OFF
     t_start, c_start = time.perf_counter(), time.process_time()
@@ -332,13 +393,18 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     if out is not None:  # before any work: OUT must not touch the photographs
         safety.check_output(out, photo_inputs(photos), kinds=OUTPUT_KINDS, overwrite=overwrite)
     preflight.check_photometric_memory(photos, images, max_memory)
+    rt = runtime.ensure_initialized()
     t, c = time.perf_counter(), time.process_time()
     sat = config.corrections.saturation
-    ps = load_photo_set(photos, saturation=sat if sat < 1.0 else None, images=images,
-                        response=response)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        # the photographs decode on threads while the solve's kernels load from Taichi's
+        # cache on this one (Taichi compiles on the main thread only)
+        loading = pool.submit(load_photo_set, photos, saturation=sat if sat < 1.0 else None,
+                              images=images, response=response)
+        warm_up(photo_lights(photos, images), config.photometric)
+        ps = loading.result()
     timings = {"load_photos": time.perf_counter() - t}
-    cpu = {"load_photos": time.process_time() - c}  # CPU seconds, all threads
-    rt = runtime.ensure_initialized()
+    cpu = {"load_photos": time.process_time() - c}  # CPU seconds, all threads (+ warm-up)
     rr.tensor("photometric/lights", ps.lights)
     # saturated observations are already NaN (judged on the raw channels)
     res = solve_photos(ps.images, ps.lights, ps.mask, config.photometric,
