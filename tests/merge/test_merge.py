@@ -176,3 +176,52 @@ def test_open3d_that_cannot_load_is_a_clear_error(monkeypatch):
     monkeypatch.setitem(sys.modules, "open3d", None)  # `import open3d` raises ImportError
     with pytest.raises(ReliefscanError, match=r"needs Open3D .*libgl1 libegl1"):
         open3d()
+
+
+# --- sharpening: vertices put on the faces' own surfaces ---------------------------------
+
+def test_sharpen_puts_vertices_on_the_sharpest_face_and_ignores_the_far_side():
+    """Two faces of a tilted plane z = a x + b y + c (bilinear interpolation is exact on it):
+    face A sees it frontally (σ 1 µm), face B is the same plane seen through a 40° turn with
+    a 10 µm bias and σ 20 µm (much less confident), face C is 2 mm away (another sheet)."""
+    from acquisition.merge.surface import project_to_faces
+    pitch, shape = 0.05, (80, 100)
+    H, W = shape
+    X, Y = np.meshgrid((np.arange(W) + 0.5 - W / 2) * pitch, (H / 2 - np.arange(H) - 0.5) * pitch)
+    a, b, c = 0.12, -0.07, 1.5
+
+    def plane(x, y):
+        return a * x + b * y + c
+
+    A = heightmap_cloud(plane(X, Y), pitch, sigma_mm=np.full(shape, 0.001), min_height_mm=-9,
+                        erode_px=0)
+    turn = np.eye(4)  # model → scan B: turned 40° about y
+    ang = np.radians(40.0)
+    turn[:3, :3] = np.array([[np.cos(ang), 0, np.sin(ang)], [0, 1, 0], [-np.sin(ang), 0, np.cos(ang)]])
+    m_b = invert(turn)  # scan B → model
+    # the plane in B's frame, read as a height map (plus B's bias along its view)
+    n_plane = np.array([-a, -b, 1.0]) / np.linalg.norm([-a, -b, 1.0])
+    nb = turn[:3, :3] @ n_plane
+    p0b = turn[:3, :3] @ np.array([0, 0, c])
+    hb = p0b[2] - (nb[0] * (X - p0b[0]) + nb[1] * (Y - p0b[1])) / nb[2] + 0.010
+    B = heightmap_cloud(hb, pitch, sigma_mm=np.full(shape, 0.020), min_height_mm=-9, erode_px=0)
+    C = heightmap_cloud(plane(X, Y) + 2.0, pitch, sigma_mm=np.full(shape, 0.0005),
+                        min_height_mm=-9, erode_px=0)
+    rng = np.random.default_rng(1)
+    vx, vy = rng.uniform(-1.5, 1.5, 400), rng.uniform(-1.2, 1.2, 400)
+    v = np.stack([vx, vy, plane(vx, vy) + rng.uniform(-0.04, 0.04, 400)], 1)  # Poisson-like error
+    nrm = np.tile(n_plane, (400, 1))
+    new, rep = project_to_faces(v, nrm, [A, B, C], [np.eye(4), m_b, np.eye(4)],
+                                keep_ratio=0.5, max_move_mm=0.15)
+    assert np.abs(new[:, 2] - plane(new[:, 0], new[:, 1])).max() < 1e-9  # on face A exactly
+    assert np.allclose(new[:, :2], v[:, :2])  # moved along A's view only
+    assert rep["vertices_per_face"] == [400, 0, 0]  # B too unsure, C too far
+    # with B as sure as A, both shape the vertices: half of B's 10 µm bias along its view
+    B.grid_inv_var[:] = A.grid_inv_var.max()
+    new2, rep2 = project_to_faces(v, nrm, [A, B], [np.eye(4), m_b], keep_ratio=0.1,
+                                  max_move_mm=0.15)
+    assert rep2["vertices_per_face"] == [400, 400]
+    off = (new2 - new) @ n_plane  # A's and B's weights: cos² of their views of the plane
+    wa, wb = n_plane[2] ** 2, (turn[:3, :3] @ n_plane)[2] ** 2
+    expect = 0.010 * nb[2] * wb / (wa + wb)  # B's bias, normal to the plane, weighted
+    assert np.allclose(off, expect, atol=2e-6), (off.mean(), expect)
