@@ -67,6 +67,9 @@ def register(sub, common) -> None:
     rf.add_argument("--lens-k1", type=float, default=None, metavar="PER_MM2",
                     help="radial lens distortion k1 in mm^-2: radius r imaged at r(1 + k1 r^2) "
                          "(5e-6: 0.15 %% at the corner of a 28 x 20 mm field; default 0)")
+    rf.add_argument("--interreflection", type=float, default=None, metavar="MM",
+                    help="one diffuse bounce between facing surfaces up to MM apart (a groove's "
+                         "walls; e.g. 1); default off")
     rf.add_argument("--plate-edge-target", type=float, default=None, metavar="MM",
                     help="side of a dark square printed on the calibration plate, its edges 5° "
                          "off the pixel axes, for the camera PSF measured from the scan "
@@ -87,7 +90,8 @@ def cmd_simulate(args) -> int:
                "stage_repeatability_deg": args.stage_repeatability,
                "polar_error_deg": args.polar_error,
                "plate_edge_target_mm": args.plate_edge_target,
-               "lens_k1_per_mm2": args.lens_k1}
+               "lens_k1_per_mm2": args.lens_k1,
+               "interreflection_radius_mm": args.interreflection}
     overrides = {key: val for key, val in options.items() if val is not None}
     for flag, key in ((args.no_fringes, "fringes"), (args.no_color, "color"),
                       (args.no_shadows, "shadows")):

@@ -108,6 +108,10 @@ class Optics:
     outward by 0.15 % (25 µm, half a pixel at 0.05 mm); 0 = none.  Applied to the irradiance
     before the PSF; the reconstruction does not model it (its heights and normals are where
     the camera saw them)."""
+    interreflection_radius_mm: float = 0.0
+    """One bounce of diffuse light between facing surfaces (a groove's walls), counted between
+    points up to this distance apart, mm (``simulator/interreflection.py``: form factor
+    cos θ cos θ' / (π r²) dA, no visibility test); 0 = off.  A wedge's walls are within ~1 mm."""
     plate_edge_target_mm: float = 0.0
     """Side (mm) of a dark square printed on the calibration plate, its edges 5° off the pixel
     axes (ISO 12233 slanted edges), for the camera PSF measured from the scan itself
@@ -139,6 +143,9 @@ class Optics:
         if not abs(float(self.lens_k1_per_mm2)) <= 1e-3:
             problems.append(f"lens_k1_per_mm2 {self.lens_k1_per_mm2!r}: expected |k1| <= 1e-3 "
                             "mm^-2")
+        if not 0 <= float(self.interreflection_radius_mm) <= 5.0:
+            problems.append(f"interreflection_radius_mm {self.interreflection_radius_mm!r}: "
+                            "expected 0 <= r <= 5 mm")
         if not float(self.plate_edge_target_mm) >= 0:
             problems.append(f"plate_edge_target_mm {self.plate_edge_target_mm!r}: expected >= 0")
         if problems:
@@ -388,6 +395,22 @@ class SimulatedRig:
                                o.psf_sigma_px)
         return out
 
+    def second_bounce(self, img: np.ndarray, light: str) -> np.ndarray:
+        """``img`` plus one diffuse bounce between the scene's facing surfaces
+        (``interreflection_radius_mm``; the operator is built once per scene, none for a flat
+        one)."""
+        from .interreflection import add_bounce, one_bounce_operator
+        if not hasattr(self, "_bounce"):
+            s = self.scene
+            flat = float(np.ptp(s.height)) < 1e-9
+            self._bounce = None if flat else one_bounce_operator(
+                s.height, s.normals, self.optics.pixel_pitch_mm,
+                self.optics.interreflection_radius_mm)
+        refl = self.scene.albedo
+        if light in CHANNEL:
+            refl = refl * self.scene.tint[..., CHANNEL[light]]
+        return add_bounce(img, refl, self._bounce)
+
     def distort(self, img: np.ndarray) -> np.ndarray:
         """The image through the lens's radial distortion (``lens_k1_per_mm2``): pixel p shows
         the scene point q with p = q (1 + k1 |q|²) (mm from the optical axis), q found by
@@ -433,6 +456,8 @@ class SimulatedRig:
         through the camera optics, then the sensor (:meth:`expose`)."""
         img = self.irradiance(light, azimuth_deg, period_mm, phase_rad, drive=drive, level=level)
         if light != "dark":
+            if self.optics.interreflection_radius_mm > 0:
+                img = self.second_bounce(img, light)
             img = self.camera_optics(img)
         return self.expose(img, frame_key)
 
