@@ -214,13 +214,16 @@ def _restorable(journal: dict, captures: list[Capture], folder: Path, camera: Ca
 
 
 def _manifest_sections(geometry: Geometry, camera: Camera, background: float,
-                       phase_increases, calibration_height, projector=None) -> dict:
+                       phase_increases, calibration_height, projector=None,
+                       edge_regions=None) -> dict:
     m = {"geometry": geometry.to_manifest(), "camera": camera.to_manifest(),
          "background": {"reflectance": background}}
     if phase_increases is not None:
         m["fringes"] = {"phase_increases": phase_increases}
     if calibration_height is not None:
         m["calibration_object"] = {"height_mm": calibration_height}
+        if edge_regions:
+            m["calibration_object"]["edge_regions_px"] = [list(r) for r in edge_regions]
     if projector is not None:
         from ..scan import projector_section
         m["projector"] = projector_section(projector)

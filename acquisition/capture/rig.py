@@ -66,6 +66,10 @@ class Rig:
     background_reflectance : float
     calibration_height_mm : float or None
         Height of the flat calibration object.
+    calibration_edge_regions : tuple of (row0, row1, col0, col1)
+        Pixel windows of the calibration object's frames that each hold one printed slanted
+        edge (the rig file's ``calibration_object.edge_regions_px``; the manifest records
+        them, and ``reconstruct`` measures the camera PSF on them); empty: none.
     default_plan : Plan or None
         The rig's plan defaults (the rig file's ``[plan]``; for a simulated rig,
         the plan of ``reliefscan simulate``).
@@ -81,6 +85,7 @@ class Rig:
                  elevation: ElevationStage | None = None, pixel_pitch_mm: float,
                  polar_angle_deg: float, azimuths_deg, background_reflectance: float = 1.0,
                  calibration_height_mm: float | None = None, default_plan: Plan | None = None,
+                 calibration_edge_regions=(),
                  metadata: Mapping[str, Any] | None = None, name: str = "",
                  source: str = "", settings: Mapping[str, Any] | None = None, bench=None):
         self.camera, self.projector, self.stage, self.elevation = camera, projector, stage, \
@@ -91,6 +96,8 @@ class Rig:
         self.background_reflectance = float(background_reflectance)
         self.calibration_height_mm = (float(calibration_height_mm)
                                       if calibration_height_mm is not None else None)
+        self.calibration_edge_regions = tuple(tuple(int(v) for v in r)
+                                              for r in calibration_edge_regions or ())
         self.default_plan = default_plan
         self.metadata = dict(metadata or {})
         self.name = name
@@ -178,6 +185,7 @@ def _simulated_rig(table: Mapping, where: str, source: str, stage=None, name: st
                azimuths_deg=setup.azimuths_deg,
                background_reflectance=setup.background_reflectance,
                calibration_height_mm=setup.calibration_height_mm,
+               calibration_edge_regions=setup.calibration_edge_regions,
                default_plan=plan.merged(default) if plan is not None else default,
                metadata=meta, name=name or f"simulated {cfg.target}", source=source,
                settings={"simulator": dict(table)}, bench=setup.bench)
@@ -242,7 +250,14 @@ def _rig_from_table(data: Mapping, where: str, source: str) -> Rig:
     bg = data.get("background", {})
     _check_keys(bg, ("reflectance",), f"{where} [background]")
     cal = data.get("calibration_object", {})
-    _check_keys(cal, ("height_mm",), f"{where} [calibration_object]")
+    _check_keys(cal, ("height_mm", "edge_regions_px"), f"{where} [calibration_object]")
+    edges = cal.get("edge_regions_px", [])
+    if not (isinstance(edges, list) and all(
+            isinstance(r, list) and len(r) == 4 and all(isinstance(v, int) and not
+                                                        isinstance(v, bool) and v >= 0 for v in r)
+            and r[0] < r[1] and r[2] < r[3] for r in edges)):
+        _fail(f"{where} [calibration_object]", f"edge_regions_px = {edges!r}: expected a list "
+              "of [row0, row1, col0, col1] pixel windows (integers, row0 < row1, col0 < col1)")
     try:
         from ..scan import Geometry
 
@@ -259,6 +274,7 @@ def _rig_from_table(data: Mapping, where: str, source: str) -> Rig:
                background_reflectance=_get(bg, "reflectance", f"{where} [background]", float, 1.0),
                calibration_height_mm=_get(cal, "height_mm", f"{where} [calibration_object]",
                                           float, None),
+               calibration_edge_regions=edges,
                default_plan=plan, metadata=metadata, name=name, source=source,
                settings=dict(data))
 

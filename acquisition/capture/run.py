@@ -262,6 +262,8 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
     periods = bool(resolved.periods_mm)
     phase_increases = rig.phase_increases if periods else None
     cal_height = rig.calibration_height_mm if (periods and resolved.calibration_plate) else None
+    cal_edges = ([list(r) for r in getattr(rig, "calibration_edge_regions", ())]
+                 if cal_height is not None else [])
     background = float(rig.background_reflectance)
 
     if resolved.projector_calibration is not None and resolved.projector_calibration != "ramp":
@@ -275,7 +277,8 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
         projector = None  # none, or the ramp still to be measured (under the folder lock)
     if journal is not None:
         _compare_journal(journal, _manifest_sections(geometry, cam, background, phase_increases,
-                                                     cal_height, projector), plan_dict, folder)
+                                                     cal_height, projector, cal_edges),
+                         plan_dict, folder)
         meta = dict(journal.get("metadata") or {})
     else:
         meta = {"object": "", "collection_number": "", "operator": "",
@@ -314,7 +317,8 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
                                  frame_format=frame_format,
                                  background_reflectance=background,
                                  phase_increases=phase_increases,
-                                 calibration_height_mm=cal_height, metadata=meta,
+                                 calibration_height_mm=cal_height,
+                                 calibration_edge_regions=cal_edges or None, metadata=meta,
                                  overwrite=True, fsync=fsync, projector=projector)
         done = len(adopt)
         if progress and done:

@@ -250,6 +250,8 @@ class SimulatedSetup:
     polar_angle_deg: float
     background_reflectance: float
     calibration_height_mm: float
+    calibration_edge_regions: tuple = ()
+    """The plate's printed edge windows (``Optics.plate_edge_target_mm``), as simulate's."""
 
 
 def build_simulated(cfg, *, delay_s: float = 0.0,
@@ -295,4 +297,7 @@ def build_simulated(cfg, *, delay_s: float = 0.0,
                           pixel_pitch_mm=float(o.pixel_pitch_mm),
                           polar_angle_deg=float(o.polar_angle_deg),
                           background_reflectance=float(cfg.background_reflectance),
-                          calibration_height_mm=float(cfg.calibration_height_mm))
+                          calibration_height_mm=float(cfg.calibration_height_mm),
+                          calibration_edge_regions=tuple(
+                              tuple(r) for r in cal.sharp_print.regions())
+                          if cal.sharp_print is not None else ())

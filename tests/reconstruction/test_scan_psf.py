@@ -158,3 +158,32 @@ def test_selection_keeps_the_as_captured_height_where_both_agree():
     assert np.isnan(out.height[2])
     np.testing.assert_array_equal(out.n_agree, [7, 9, 0, 8])
     assert rep["restored_fraction"] == pytest.approx(2 / 3)
+
+
+@pytest.mark.slow
+def test_scan_on_the_simulated_rig_records_the_print_as_simulate_does(blurred_plate, tmp_path):
+    """``reliefscan scan --rig sim:...`` with the print writes the same edge windows (and the
+    same plate frames) as ``reliefscan simulate``; a rig file names them in
+    ``[calibration_object]`` and a malformed list is refused naming the key."""
+    from acquisition.capture.rig import open_rig
+    from acquisition.devices.errors import RigConfigError
+    from acquisition.scan import load_scan
+    from scripts import cli_scan
+    out = tmp_path / "scan"
+    assert cli_scan.main(["--rig", "sim:flat,pitch=0.1,azimuths=3,periods=1,no_color,"
+                          "psf_sigma_px=0.7,plate_edge_target_mm=5", str(out), "-q"]) == 0
+    A, B = load_scan(blurred_plate), load_scan(out)
+    assert B.manifest["calibration_object"] == A.manifest["calibration_object"]
+    fa = A.select("calibration_fringe")[0]
+    np.testing.assert_array_equal(A.read(fa), B.read(B.select("calibration_fringe")[0]))
+    from tests.devices.test_devices import RIG_TOML
+    rig_file = tmp_path / "rig.toml"
+    text = RIG_TOML.format(camera="x", port="/dev/null")
+    rig_file.write_text(text.replace("height_mm = 2.0", "height_mm = 2.0\n"
+                                     "edge_regions_px = [[10, 40, 5, 30]]"))
+    assert open_rig(str(rig_file), open_devices=False).calibration_edge_regions == \
+        ((10, 40, 5, 30),)
+    rig_file.write_text(text.replace("height_mm = 2.0", "height_mm = 2.0\n"
+                                     "edge_regions_px = [[1, 2, 3]]"))
+    with pytest.raises(RigConfigError, match="edge_regions_px"):
+        open_rig(str(rig_file), open_devices=False)
