@@ -15,7 +15,9 @@ absorbed by the pixel's diffuse coefficient)::
     I = f(cos_i) (rho_L cos_i + rho_s S),    f(c) = 1 - a (1 - c)^b,  f(1) = 1
 
 with (a, b) global, a = 0 the plain model.  :func:`fit_falloff` chooses (a, b) among
-FALLOFF_CANDIDATES by the profiled residual: for each candidate the sample pixels' normals and
+FALLOFF_CANDIDATES (by a coordinate then downhill search over their grid, the plain model
+always scored) by
+the profiled residual: for each candidate scored the sample pixels' normals and
 diffuse coefficients are re-optimized (a few fixed-point passes of the normal search on the
 observations divided by f), the rejection rule of :mod:`kernels.ward.robust` is applied
 afresh, and the candidate with the least mean squared residual of the kept observations wins.
@@ -59,7 +61,7 @@ class FalloffFit:
     a: float
     b: float
     scores: tuple
-    """((a, b, mean squared residual of the kept observations), ...) per candidate."""
+    """((a, b, mean squared residual of the kept observations), ...) per candidate scored."""
 
 
 def _model(n, alb, theta, lights32, per_pixel, ab):
@@ -100,8 +102,7 @@ def fit_falloff(intensity, use, normals, albedo, lights32, theta, *, per_pixel, 
     -------
     FalloffFit
     """
-    scores = []
-    for ab in candidates:
+    def score(ab):
         n, alb = normals, albedo
         for _ in range(int(passes)):
             f, model = _model(n, alb, theta, lights32, per_pixel, ab)
@@ -114,7 +115,38 @@ def fit_falloff(intensity, use, normals, albedo, lights32, theta, *, per_pixel, 
         f, model = _model(n, alb, theta, lights32, per_pixel, ab)
         keep = use & ~reject(intensity, model, use, n, alb)
         r = np.where(keep, intensity - model, 0.0)
-        scores.append((float(ab[0]), float(ab[1]),
-                       float(np.sum(r * r, dtype=np.float64) / max(int(keep.sum()), 1))))
-    best = min(range(len(scores)), key=lambda i: scores[i][2])
-    return FalloffFit(scores[best][0], scores[best][1], tuple(scores))
+        return float(np.sum(r * r, dtype=np.float64) / max(int(keep.sum()), 1))
+
+    # A search over the candidates' grid of a and b (the plain model always scored): b at
+    # the middle a, then a at the best b, then b at the best a, then downhill over the
+    # neighbours.  On DiLiGenT ball and cat and the tests' spheres it ends where scoring every
+    # candidate does, with fewer evaluations.
+    scored = {}
+
+    def best_of(options):
+        for ab in options:
+            if ab not in scored:
+                scored[ab] = score(ab)
+        return min(options, key=lambda ab: scored[ab])
+
+    grid = [ab for ab in candidates if ab[0] > 0]
+    options = [ab for ab in candidates if ab[0] == 0]  # the plain model
+    if grid:
+        a_values = sorted({a for a, _ in grid})
+        b_values = sorted({b for _, b in grid})
+        a_mid = a_values[len(a_values) // 2]
+        b_best = best_of([ab for ab in grid if ab[0] == a_mid])[1]
+        a_best = best_of([ab for ab in grid if ab[1] == b_best])[0]
+        here = best_of([ab for ab in grid if ab[0] == a_best])
+        while True:  # then downhill over the grid's 8 neighbours (the valley runs diagonally)
+            i, j = a_values.index(here[0]), b_values.index(here[1])
+            near = [ab for ab in grid if abs(a_values.index(ab[0]) - i) <= 1
+                    and abs(b_values.index(ab[1]) - j) <= 1]
+            step = best_of(near)
+            if step == here:
+                break
+            here = step
+        options.append(here)
+    best = best_of(options)
+    scores = tuple((float(a), float(b), v) for (a, b), v in scored.items())
+    return FalloffFit(float(best[0]), float(best[1]), scores)

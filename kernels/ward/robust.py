@@ -295,7 +295,8 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
     conf = np.zeros(height * width, np.float32)
     conf[idx] = 1.0 - rej[idx] / np.maximum(n_usable.reshape(-1)[idx], 1)
     params = {"rho_L": theta[0] if not per_pixel else None, "rho_s": theta[1], "beta": theta[2],
-              "falloff_a": fall[0], "falloff_b": fall[1]}
+              "falloff_a": fall[0], "falloff_b": fall[1],
+              "falloff_scored": len(fall_fit.scores) if fall_fit is not None else 0}
     return RobustWardResult(normals=n_out.reshape(height, width, 3),
                             albedo=a_out.reshape(height, width),
                             rejected=rej.reshape(height, width), usable=n_u,
