@@ -6,8 +6,10 @@ row for the kernels): the photometric stage's :func:`~.photometric.solve` (the L
 solve, then the Ward alternation with BRDF fits on a pixel sample), a fallback for pixels the
 drop rule leaves with too few observations, and, with at least
 ROBUST_MIN_LIGHTS lights, the robust rounds of :mod:`kernels.ward.robust` that reject the
-observations the model cannot explain.  It returns full-frame maps plus a confidence map and
-the rejected-observation count.
+observations the model cannot explain and fit the diffuse falloff of real materials
+(:mod:`kernels.ward.falloff`).  It returns full-frame maps plus a confidence map and the
+rejected-observation count.  :func:`warm_up` loads the solve's kernels while the photographs
+decode.
 """
 
 from __future__ import annotations

@@ -5,6 +5,8 @@ explain (cast shadows, highlights off the Ward lobe, interreflections) and searc
 coefficient, global lobe) and runs a few rounds of a trimmed fit, an iteratively reweighted
 least squares with 0/1 weights:
 
+0. (first round) the diffuse falloff f(cos_i) is chosen on a pixel sample
+   (:mod:`kernels.ward.falloff`); the model is then f (rho_L D + rho_s S);
 1. every usable observation (the drop rule of the Lambertian step) gets its residual
    r_k = I_k - I_model(n, L_k) under the current normal and BRDF;
 2. the pixel's robust scale is s = 1.4826 median_k |r_k| (the MAD, a standard deviation for
@@ -15,9 +17,10 @@ least squares with 0/1 weights:
    highlight's peak is narrower, brighter and more often clipped than any Ward lobe fitted
    over the object, and a perspective camera's view direction already differs from the
    telecentric V by a degree or two over the object);
-4. the BRDF lobe is refitted on a pixel sample of the kept observations, and every pixel's
-   normal and diffuse coefficient are re-optimized by the search's Levenberg-Marquardt steps
-   from the previous normal (no grid: the normals move little).
+4. the BRDF lobe is refitted on a pixel sample of the kept observations divided by f, and
+   every pixel's normal and diffuse coefficient are re-optimized by the search's
+   Levenberg-Marquardt steps from the previous normal on them (no grid: the normals move
+   little).
 
 Rejections are decided afresh every round from all usable observations, so an observation
 rejected against a wrong early normal comes back once the normal is right.  A pixel never

@@ -27,6 +27,28 @@ PUBLISHED_DEG = {"ballPNG": {"LS": 4.10, "PS-FCN": 2.82, "ST14": 1.74},
                  "catPNG": {"LS": 8.41, "PS-FCN": 6.16, "ST14": 6.12}}
 """Published mean angular errors (Shi et al. 2016's table; PS-FCN: Chen et al. 2018)."""
 STAGES = ("load_photos", "lambertian", "ward", "robust")
+TARGET_WALL_S = 8.0
+"""Issue 18's done-when: each object in at most this many wall seconds (warm kernel cache,
+loading included) on the 2-core machine."""
+TARGET_DEG = {"ballPNG": 1.8, "catPNG": 5.0}
+"""Issue 18's done-when: the mean angular error of each object at most this (degrees)."""
+
+
+def verdict(rows: list[dict], load=None) -> str:
+    """One line per object: the issue's done-when figures (process wall, warm cache; mean
+    error) against their targets, and the load average they were measured at."""
+    lines = []
+    for r in rows:
+        wall, deg = r["process"]["wall_s"], r["mean_deg"]
+        target = TARGET_DEG.get(r["object"])
+        acc = "" if target is None else \
+            f", mean error {deg:.2f}° {'<=' if deg <= target else '>'} {target}°"
+        lines.append(f"done-when {r['object']}: wall {wall:.2f} s "
+                     f"{'<=' if wall <= TARGET_WALL_S else '>'} {TARGET_WALL_S:.0f} s{acc}")
+    if load is not None and load[0] > 1.0:
+        lines.append(f"(load average {load[0]:.1f}: other work shared the cores, so the wall "
+                     "times are not the quiet machine's)")
+    return "\n".join(lines)
 
 
 def default_folder() -> Path:
@@ -112,6 +134,7 @@ def run(folder=None, json_path=None, quiet=False, objects=DEFAULT_OBJECTS, extra
         print(f"photometric stereo on {folder} (default command, warm kernel cache, fresh "
               f"process; CPU 200 % = 2 cores; load average {load})")
         print(format_table(rows))
+        print(verdict(rows, load))
     if json_path:
         write_json(json_path, result, default=float, announce=not quiet)
     return result

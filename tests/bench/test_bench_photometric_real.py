@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from scripts.bench.photometric_real import PUBLISHED_DEG, format_table, run
+from scripts.bench.photometric_real import PUBLISHED_DEG, format_table, run, verdict
 from scripts.cli import build_parser
 
 
@@ -29,3 +29,13 @@ def test_table_shows_stages_cpu_and_published_means():
 def test_missing_folder_is_a_clear_error(tmp_path):
     with pytest.raises(SystemExit, match="no DiLiGenT folder"):
         run(tmp_path / "nowhere", quiet=True)
+
+
+def test_verdict_states_the_done_when_figures():
+    rows = [{"object": "ballPNG", "mean_deg": 1.05, "process": {"wall_s": 7.2}},
+            {"object": "catPNG", "mean_deg": 4.69, "process": {"wall_s": 9.5}}]
+    text = verdict(rows, (0.3, 0.2, 0.1))
+    assert "done-when ballPNG: wall 7.20 s <= 8 s, mean error 1.05° <= 1.8°" in text
+    assert "done-when catPNG: wall 9.50 s > 8 s, mean error 4.69° <= 5.0°" in text
+    assert "load average" not in text
+    assert "load average 15.7" in verdict(rows, (15.66, 15.2, 14.8))
