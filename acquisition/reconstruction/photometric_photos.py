@@ -103,12 +103,10 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     t_lay, c_lay = time.perf_counter() - t, time.process_time() - c
     robust = pc.robust and n_lights >= ROBUST_MIN_LIGHTS
     # With the robust rounds after it (their lobe refit starts from the alternation's BRDF),
-    # the alternation needs no start scan, one iteration and no grid in its normal search
-    # (LM steps from the Lambertian normals): on ball and cat the final normals are within
-    # 0.05 deg of those after two iterations with the grid, at a third of the time (README,
-    # Photometric stereo on photographs).
-    fast = dict(scan=False, max_iterations=min(1, pc.ward_max_iterations),
-                grid_search=False) if robust \
+    # the alternation needs no start scan and one iteration: on ball and cat the final
+    # normals are within 0.01 deg of those after two (README, Photometric stereo on
+    # photographs).
+    fast = dict(scan=False, max_iterations=min(1, pc.ward_max_iterations)) if robust \
         else dict(coarse_max_pixels=1024)
     # the photometric stage's solve (Lambertian, then Ward) on the compact stack; it records
     # nothing (its maps are (1, P)): the full-frame maps are recorded here

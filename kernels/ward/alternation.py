@@ -131,8 +131,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
                             grid=GRID_SIZE, gn_steps=GN_STEPS,
                             max_fit_pixels=FIT_MAX_PIXELS,
                             profile_steps=PROFILE_STEPS, scan=True, warm_search=True,
-                            coarse_max_pixels=COARSE_MAX_PIXELS, grid_search=True,
-                            progress=None) -> WardResult:
+                            coarse_max_pixels=COARSE_MAX_PIXELS, progress=None) -> WardResult:
     """Ward photometric stereo (paper Section 3A): alternate BRDF fit and normal search.
 
     Each iteration fits the BRDF (:func:`fit_ward_brdf`), then searches every valid pixel's
@@ -175,10 +174,6 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
         ``WARM_SEARCH_MAX_CHANGE`` (relative, every parameter) runs only the LM steps from the
         previous normals, without the grid (default): the normals then move little, and the
         grid is most of the search's cost.  False searches the grid every time.
-    grid_search : bool
-        False: no full-frame search uses the grid, each runs the LM steps from the previous
-        normals (the input normals first), for a caller that refines the result further from
-        a close start (the robust rounds of :mod:`kernels.ward.robust`).  Default True.
 
     Returns
     -------
@@ -296,8 +291,7 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
         used = slice(1, 3) if per_pixel else slice(0, 3)  # per pixel, the search solves rho_L
         warm = warm_search and searched_with is not None and bool(np.all(
             np.abs(brdf - searched_with)[used] <= WARM_SEARCH_MAX_CHANGE * np.abs(searched_with)[used]))
-        search = frame._launch(normals, use_grid=grid_search and not warm,
-                               out=frame.new_output())
+        search = frame._launch(normals, use_grid=not warm, out=frame.new_output())
         searched_with = brdf
         normals = search.normals
         entry["psi_normals"] = float(np.sum(search.psi[valid_out], dtype=np.float64))
