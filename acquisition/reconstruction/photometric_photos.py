@@ -6,8 +6,10 @@ row for the kernels): the photometric stage's :func:`~.photometric.solve` (the L
 solve, then the Ward alternation with BRDF fits on a pixel sample), a fallback for pixels the
 drop rule leaves with too few observations, and, with at least
 ROBUST_MIN_LIGHTS lights, the robust rounds of :mod:`kernels.ward.robust` that reject the
-observations the model cannot explain.  It returns full-frame maps plus a confidence map and
-the rejected-observation count.
+observations the model cannot explain and fit the diffuse falloff of real materials
+(:mod:`kernels.ward.falloff`).  It returns full-frame maps plus a confidence map and the
+rejected-observation count.  :func:`warm_up` loads the solve's kernels while the photographs
+decode.
 """
 
 from __future__ import annotations
@@ -101,12 +103,10 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     t_lay, c_lay = time.perf_counter() - t, time.process_time() - c
     robust = pc.robust and n_lights >= ROBUST_MIN_LIGHTS
     # With the robust rounds after it (their lobe refit starts from the alternation's BRDF),
-    # the alternation needs no start scan, one iteration and no grid in its normal search
-    # (LM steps from the Lambertian normals): on ball and cat the final normals are within
-    # 0.05 deg of those after two iterations with the grid, at a third of the time (README,
-    # Photometric stereo on photographs).
-    fast = dict(scan=False, max_iterations=min(1, pc.ward_max_iterations),
-                grid_search=False) if robust \
+    # the alternation needs no start scan and one iteration: on ball and cat the final
+    # normals are within 0.01 deg of those after two (README, Photometric stereo on
+    # photographs).
+    fast = dict(scan=False, max_iterations=min(1, pc.ward_max_iterations)) if robust \
         else dict(coarse_max_pixels=1024)
     # the photometric stage's solve (Lambertian, then Ward) on the compact stack; it records
     # nothing (its maps are (1, P)): the full-frame maps are recorded here
