@@ -30,7 +30,9 @@ def map_tiff(path: str | os.PathLike) -> np.ndarray | None:
     no predictor, in one contiguous run of exactly ``height × width`` samples (one strip,
     or strips that follow each other, as :func:`write_tiff` writes them), in either byte
     order (big-endian samples are copied into native order: no map).  Writing into the
-    result changes only this process's pages, never the file.
+    result changes only this process's pages, never the file.  The file must not shrink while
+    the map is alive (as for any memory map, reading past a truncated end stops the process):
+    a scan's frames are written once, atomically, and never rewritten in place.
 
     Returns
     -------
