@@ -16,6 +16,11 @@ scan may hold, and read back the way :meth:`acquisition.scan.Scan.read` reads it
   (``map_ms``) and with one pass over every sample (``ms``: the page faults that a
   consumer pays on first touch; the other layouts' figures include their whole decode).
 
+Then the correction of the same frame (dark, response, flat-field, saturation) by the Taichi
+pass the pipeline uses (:class:`kernels.corrections.CorrectFrame`) and by the numpy passes it
+replaced (:func:`kernels.corrections.correct_frame_reference`), for a linear and a gamma 2.2
+camera (``corrections`` in the JSON; CPU ms is the figure on a shared machine).
+
 Files are read from the page cache (just written): the cost of the layout, not of the disk.
 For each: the median and best of ``--repeats`` reads (wall ms) and the median CPU ms
 (``time.process_time``, all threads), the file size, and that the samples equal the frame.
@@ -97,6 +102,30 @@ def measure(shape: tuple[int, int], repeats: int = 7, folder: Path | None = None
     return out
 
 
+def measure_corrections(shape: tuple[int, int], repeats: int = 7) -> dict:
+    """CPU / wall ms of one frame's correction: the Taichi pass and the numpy passes."""
+    from acquisition.scan import Response
+    from kernels.corrections import CorrectFrame, correct_frame_reference, count_table
+    rng = np.random.default_rng(1)
+    raw = synthetic_frame(shape)
+    dark = rng.uniform(0, 0.02, shape).astype(np.float32)
+    flat = rng.uniform(0.5, 2.0, shape).astype(np.float32)
+    out: dict = {}
+    for name, response in (("linear", Response("linear")), ("gamma", Response("gamma", 2.2))):
+        k = CorrectFrame(count_table(65535, response.linearize, 65405), dark)
+        plane = np.empty(shape, np.float32)
+        k.launch(raw, flat, plane)  # compile / cache load, not timed
+        ref = correct_frame_reference(raw, 65535, response.linearize, 65405, dark, flat)
+        same = bool(np.array_equal(plane, ref, equal_nan=True))
+        for label, fn in (("taichi", lambda k=k, p=plane: k.launch(raw, flat, p)),
+                          ("numpy", lambda r=response: correct_frame_reference(
+                              raw, 65535, r.linearize, 65405, dark, flat))):
+            walls, cpus = _time(fn, repeats)
+            out[f"{name}_{label}"] = {"ms": statistics.median(walls),
+                                      "cpu_ms": statistics.median(cpus), "equal": same}
+    return out
+
+
 def run(sizes=("1.3", "5"), repeats: int = 7, json_path: Path | None = None,
         quiet: bool = False) -> dict:
     from scripts.bench.benchmarking import git_commit
@@ -106,6 +135,7 @@ def run(sizes=("1.3", "5"), repeats: int = 7, json_path: Path | None = None,
     for s in sizes:
         shape = SIZES.get(s) or tuple(int(v) for v in s.split("x"))
         result["sizes"][s] = measure(shape, repeats)
+        result["sizes"][s]["corrections"] = measure_corrections(shape, repeats)
     result["load_avg_after"] = list(os.getloadavg())
     if not quiet:
         print(format_table(result))
@@ -124,6 +154,10 @@ def format_table(result: dict) -> str:
             lines.append(f"| {r['megapixels']:.1f} Mpx 16-bit | {layout} | {e['mb']:.1f} | "
                          f"{e['ms']:.1f} / {e['ms_best']:.1f} | {e['cpu_ms']:.1f} | {extra} |"
                          + ("" if e["equal"] else " (samples DIFFER)"))
+    for r in result["sizes"].values():
+        for name, e in r.get("corrections", {}).items():
+            lines.append(f"| {r['megapixels']:.1f} Mpx | correct ({name}) | — | {e['ms']:.1f} | "
+                         f"{e['cpu_ms']:.1f} | — |" + ("" if e["equal"] else " (DIFFER)"))
     la = result["load_avg_before"]
     lines.append(f"(load average before: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f}; "
                  f"{result['repeats']} reads each, page cache warm)")
