@@ -52,7 +52,8 @@ class MergeConfig:
     """Confidence selection (:mod:`.surface`)."""
     cell_px: float = 3.0
     depth: int | None = None
-    """Poisson octree depth (None: cells of about one pixel)."""
+    """Poisson octree depth (None: from the pitch, :func:`.surface.poisson_depth`: cells of
+    about one pixel when the model is sharpened, else at most one pixel)."""
     trim_px: float = 4.0
     sharpen_px: float = 3.0
     """Vertices are moved onto the sharpest faces' own surfaces by at most this many pixels
@@ -201,7 +202,8 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
     pts = np.concatenate([c.points[k] for c, k in zip(moved, keep)])
     nrm = np.concatenate([c.normals[k] for c, k in zip(moved, keep)])
     col = np.concatenate([c.colors[k] for c, k in zip(moved, keep)])
-    model = poisson(pts, nrm, col, pitch, depth=config.depth, trim_px=config.trim_px)
+    model = poisson(pts, nrm, col, pitch, depth=config.depth, trim_px=config.trim_px,
+                    coarse=config.sharpen_px > 0)
     if config.sharpen_px > 0:
         model = sharpen(model, clouds, T, pitch, keep_ratio=config.keep_ratio,
                         max_move_px=config.sharpen_px)

@@ -71,9 +71,14 @@ def select(points: list[np.ndarray], weights: list[np.ndarray], cell_mm: float,
     return out
 
 
-def poisson_depth(extent_mm: float, pitch_mm: float, scale: float = 1.1) -> int:
-    """Octree depth whose cells are at most one pixel over the padded extent."""
-    return int(np.clip(np.ceil(np.log2(extent_mm * scale / pitch_mm)), 5, 12))
+def poisson_depth(extent_mm: float, pitch_mm: float, scale: float = 1.1, *,
+                  at_most_one_pixel: bool = True) -> int:
+    """Octree depth whose cells are at most one pixel over the padded extent, or (with
+    ``at_most_one_pixel`` off: a model :func:`sharpen` will shape) the nearest to one pixel,
+    which is up to 2³ times fewer cells: at 0.05 and 0.1 mm, depth 9 and 8 gave the same
+    distances and wedge depths as 10 and 9 once sharpened (README)."""
+    d = np.log2(extent_mm * scale / pitch_mm)
+    return int(np.clip(np.ceil(d) if at_most_one_pixel else np.round(d), 5, 12))
 
 
 def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray,
@@ -99,8 +104,13 @@ def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
 
 def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_mm: float, *,
             depth: int | None = None, trim_px: float = 4.0, threads: int = -1,
-            samples_per_node: float = 1.5, trim_points: np.ndarray | None = None) -> Model:
-    """Screened Poisson surface of oriented, coloured points, trimmed where unseen."""
+            samples_per_node: float = 1.5, trim_points: np.ndarray | None = None,
+            coarse: bool = False) -> Model:
+    """Screened Poisson surface of oriented, coloured points, trimmed where unseen.
+
+    ``depth`` None: from the pitch (:func:`poisson_depth`; ``coarse``: cells of about one
+    pixel rather than at most one).  ``trim_points``: the points whose distance trims the
+    surface (default ``points``)."""
     o3d = open3d()
     if len(points) < 100:
         raise ReliefscanError(f"merge: only {len(points)} points to mesh")
@@ -108,7 +118,7 @@ def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_m
     pc.normals = o3d.utility.Vector3dVector(normals)
     pc.colors = o3d.utility.Vector3dVector(np.clip(colors, 0, 1))
     extent = float(np.max(points.max(0) - points.min(0)))
-    depth = depth or poisson_depth(extent, pitch_mm)
+    depth = depth or poisson_depth(extent, pitch_mm, at_most_one_pixel=not coarse)
     mesh, _density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
         pc, depth=depth, scale=1.1, linear_fit=False, n_threads=threads,
         samples_per_node=samples_per_node)
