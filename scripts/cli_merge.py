@@ -46,6 +46,12 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
                         "'none': found by feature registration")
     m.add_argument("--depth", type=int, default=None,
                    help="Poisson octree depth (default: cells of about one pixel)")
+    m.add_argument("--poisson-voxel", type=float, default=0.0, metavar="PX",
+                   help="give Poisson one confidence-weighted point per cube of PX pixels "
+                        "(faster, coarser; default 0: every selected point)")
+    m.add_argument("--no-sharpen", action="store_true",
+                   help="keep the Poisson surface as it is (default: every vertex is put on "
+                        "the sharpest faces' own height maps)")
     m.add_argument("--no-render", action="store_true", help="skip MODEL.views.png")
     m.add_argument("--no-truth", action="store_true",
                    help="skip the comparison with a simulated solid's truth")
@@ -104,7 +110,9 @@ def cmd_merge(args) -> int:
     say = (lambda stage: None) if quiet else (
         lambda stage: print(f"merge: {stage} ({time.perf_counter() - t:.1f} s)", file=sys.stderr))
     from acquisition.merge.run import MergeConfig
-    res = merge(folders, model, poses=poses, config=MergeConfig(depth=args.depth),
+    config = MergeConfig(depth=args.depth, poisson_voxel_px=args.poisson_voxel,
+                         sharpen_px=0.0 if args.no_sharpen else MergeConfig.sharpen_px)
+    res = merge(folders, model, poses=poses, config=config,
                 render=not args.no_render, evaluate=not args.no_truth, progress=say)
     if not quiet:
         r = res.report

@@ -36,7 +36,7 @@ from .poses import (
     pose_errors,
 )
 from .refine import refine
-from .surface import Model, poisson, select, sharpen
+from .surface import Model, poisson, select, sharpen, voxel_downsample
 
 
 @dataclass
@@ -55,6 +55,10 @@ class MergeConfig:
     """Poisson octree depth (None: from the pitch, :func:`.surface.poisson_depth`: cells of
     about one pixel when the model is sharpened, else at most one pixel)."""
     trim_px: float = 4.0
+    poisson_voxel_px: float = 0.0
+    """> 0: Poisson gets one confidence-weighted point per cube of this many pixels (faster,
+    coarser: at 0.05 mm, 2 px took the benchmark from 44 to 22 s of CPU but its edge wedges
+    from 7.3 to 14.6 µm, README); 0: every selected point."""
     sharpen_px: float = 3.0
     """Vertices are moved onto the sharpest faces' own surfaces by at most this many pixels
     (:func:`.surface.sharpen`; 0: the Poisson surface as it is)."""
@@ -202,6 +206,9 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
     pts = np.concatenate([c.points[k] for c, k in zip(moved, keep)])
     nrm = np.concatenate([c.normals[k] for c, k in zip(moved, keep)])
     col = np.concatenate([c.colors[k] for c, k in zip(moved, keep)])
+    if config.poisson_voxel_px > 0:
+        w = np.concatenate([c.weights[k] for c, k in zip(moved, keep)])
+        pts, nrm, col = voxel_downsample(pts, nrm, col, w, config.poisson_voxel_px * pitch)
     model = poisson(pts, nrm, col, pitch, depth=config.depth, trim_px=config.trim_px,
                     coarse=config.sharpen_px > 0)
     if config.sharpen_px > 0:

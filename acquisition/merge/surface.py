@@ -104,13 +104,11 @@ def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
 
 def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_mm: float, *,
             depth: int | None = None, trim_px: float = 4.0, threads: int = -1,
-            samples_per_node: float = 1.5, trim_points: np.ndarray | None = None,
-            coarse: bool = False) -> Model:
+            samples_per_node: float = 1.5, coarse: bool = False) -> Model:
     """Screened Poisson surface of oriented, coloured points, trimmed where unseen.
 
     ``depth`` None: from the pitch (:func:`poisson_depth`; ``coarse``: cells of about one
-    pixel rather than at most one).  ``trim_points``: the points whose distance trims the
-    surface (default ``points``)."""
+    pixel rather than at most one)."""
     o3d = open3d()
     if len(points) < 100:
         raise ReliefscanError(f"merge: only {len(points)} points to mesh")
@@ -125,8 +123,7 @@ def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_m
     v = np.asarray(mesh.vertices)
     f = np.asarray(mesh.triangles)
     c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full_like(v, 0.5)
-    d, _ = cKDTree(points if trim_points is None else trim_points).query(
-        v, distance_upper_bound=trim_px * pitch_mm)
+    d, _ = cKDTree(points).query(v, distance_upper_bound=trim_px * pitch_mm)
     seen = np.isfinite(d)
     trimmed = int((~seen).sum())
     if trimmed:
@@ -270,21 +267,6 @@ def project_to_faces(vertices: np.ndarray, normals: np.ndarray, clouds, transfor
               "move_max_um": float(d.max()) if d.size else 0.0,
               "vertices_per_face": [int(x) for x in (wts > 0).sum(1)]}
     return new, report
-
-
-def subdivide(model: Model, iterations: int = 1) -> Model:
-    """``model`` with every triangle split in four (midpoints), ``iterations`` times: more
-    vertices for :func:`sharpen` to place than the Poisson octree gave."""
-    o3d = open3d()
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices),
-                                  o3d.utility.Vector3iVector(model.faces))
-    m.vertex_colors = o3d.utility.Vector3dVector(np.clip(model.colors, 0, 1))
-    m = m.subdivide_midpoint(number_of_iterations=iterations)
-    m.compute_vertex_normals()
-    v, f = np.asarray(m.vertices), np.asarray(m.triangles)
-    report = {**model.report, "subdivided": iterations, "vertices": len(v), "triangles": len(f),
-              **watertightness(v, f)}
-    return Model(v, f, np.asarray(m.vertex_normals), np.asarray(m.vertex_colors), report)
 
 
 def sharpen(model: Model, clouds, transforms, pitch_mm: float, *, keep_ratio: float = 0.5,

@@ -226,3 +226,16 @@ def test_sharpen_puts_vertices_on_the_sharpest_face_and_ignores_the_far_side():
     wa, wb = n_plane[2] ** 2, (turn[:3, :3] @ n_plane)[2] ** 2
     expect = 0.010 * nb[2] * wb / (wa + wb)  # B's bias, normal to the plane, weighted
     assert np.allclose(off, expect, atol=2e-6), (off.mean(), expect)
+
+
+def test_voxel_downsample_is_the_confidence_weighted_mean_per_cube():
+    from acquisition.merge.surface import voxel_downsample
+    pts = np.array([[0.01, 0.01, 0.01], [0.03, 0.02, 0.04], [0.31, 0.0, 0.0]])
+    nrm = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    col = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.5, 0.5, 0.5]])
+    p, n, c = voxel_downsample(pts, nrm, col, np.array([1.0, 3.0, 2.0]), 0.1)
+    order = np.argsort(p[:, 0])
+    p, n, c = p[order], n[order], c[order]
+    assert np.allclose(p, [[0.025, 0.0175, 0.0325], [0.31, 0.0, 0.0]])
+    assert np.allclose(n[0], np.array([3.0, 0.0, 1.0]) / np.sqrt(10.0)) and np.allclose(n[1], [0, 1, 0])
+    assert np.allclose(c[0], [0.25, 0.0, 0.75])
