@@ -2,7 +2,8 @@
 
 Steps: each folder → a face cloud (:mod:`.clouds`); initial scan → model transforms from the
 declared poses (:mod:`.poses`) or, with none, from feature registration; star sweeps and a
-pose graph (:mod:`.register`); confidence selection and screened Poisson (:mod:`.surface`);
+pose graph (:mod:`.register`); confidence selection, screened Poisson and sharpening
+(every vertex put on the sharpest faces' own height maps, :mod:`.surface`);
 the PLY (its header names every face and its pose), a JSON report (per-pair overlap and RMS,
 watertightness, and against the truth of a simulated solid its distances, wedge depths and
 pose errors) and the six-direction render, written beside the model.

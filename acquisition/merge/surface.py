@@ -16,11 +16,13 @@ its octree cells and rounds a wedge of a few pixels' width (at 0.1 mm, 8 pixels 
 0.8 mm wedge: up to 56 µm off in its walls while the points there are right to 2 µm), so
 every vertex is then moved onto the exact surface of the faces that see it best: carried into
 face i's scan frame, the face's surface under it is the bilinear interpolation of i's height
-map, with i's confidence there; the new vertex is the confidence-weighted mean of those
-surface points over the faces within ``keep_ratio`` of the best one at that vertex (the same
-rule as the selection, but per vertex and from each face's own map).  A face counts only
-where it sees the vertex (the vertex normal within ``max_view_deg`` of its view) and its
-surface is within ``max_move_mm`` (not the other side of the object).  Poisson keeps the
+map, with i's confidence there, ``(n · view_i)² / (σ_i² + σ_0²)`` with ``n`` the model's
+normal smoothed over ``region_mm`` (:func:`smooth_normals`: the orientation of the region, so
+that a steep view of one wedge wall does not count as frontal); the new vertex is the
+confidence-weighted mean of those surface points over the faces within ``keep_ratio`` of the
+best one at that vertex (the selection's rule, per vertex and from each face's own map).  A
+face counts only where it sees the region (within ``max_view_deg``) and its surface is within
+``max_move_mm`` (not the other side of the object).  Poisson keeps the
 topology (closed, watertight); the faces give the shape.
 """
 
