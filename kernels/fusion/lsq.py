@@ -81,7 +81,7 @@ from .lsq_terms import (
     box_sum,
 )
 from .multigrid import LsqSolver
-from .rim import rim_strips, silhouette_holes, steep_holes
+from .rim import rim_strips, silhouette_holes, silhouette_zone, steep_holes
 from .surface import surface_normals
 
 __all__ = ["LSQ_DEFAULTS", "LsqResult", "fuse_lsq", "estimate_sl_sigma"]
@@ -288,6 +288,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     flags = np.empty(shape, np.uint8)
 
     distrust = np.zeros(shape, bool)
+    strip_holes = np.zeros(shape, bool)
     hpos = hsl      # the structured light trusted as positions (NaN: hole or distrusted)
 
     def terms(u):
@@ -300,9 +301,13 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
             # the rim test (:mod:`.rim`): the cuts stay where the structured light put them,
             # the pixels of a blurred step lose their position term (no HAS_SL: the system
             # treats them as holes)
-            distrust[...] = rim_strips((flags & HAS_SL) != 0, (flags & LINK_X) != 0,
-                                       (flags & LINK_Y) != 0, (flags & CUT_X) != 0,
-                                       (flags & CUT_Y) != 0)
+            distrust[...], strip_holes[...] = rim_strips((flags & HAS_SL) != 0, (flags & LINK_X) != 0,
+                                       (flags & LINK_Y) != 0,
+                                       ((flags & CUT_X) != 0) & ((flags & CREASE_X) == 0),
+                                       ((flags & CUT_Y) != 0) & ((flags & CREASE_Y) == 0),
+                                       silhouette_zone(hsl, n, (flags & USABLE) != 0, chi, u,
+                                                       k=o["step_sigmas"],
+                                                       max_slope_deg=o["max_slope_deg"]))
             if distrust.any():
                 flags[distrust] &= np.uint8(~HAS_SL & 0xFF)
                 hpos = np.where(distrust, np.float32(np.nan), hsl)
@@ -349,6 +354,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
             # holes across a silhouette are not filled (:func:`.rim.silhouette_holes`)
             sil = silhouette_holes(hpos, n, (flags & USABLE) != 0, chi, u, k=o["step_sigmas"],
                                    max_slope_deg=o["max_slope_deg"], grow_px=o["rim_grow_px"])
+            sil |= strip_holes
             if o["fill_sigma_ratio"] > 0:   # holes the normals cannot carry the height into
                 sil |= steep_holes(np.isfinite(hpos), evx, evy, (flags & LINK_X) != 0,
                                    (flags & LINK_Y) != 0,

@@ -12,7 +12,7 @@ import numpy as np
 from ._common import _check_map, _check_normals, _check_pitch, _check_valid
 from .fill import push_pull_fill_reference, unanchored_holes
 from .lsq import NORMAL_SIGMA_FALLBACK_DEG, NORMAL_SIGMA_FLOOR_DEG, _check_options
-from .rim import rim_strips, silhouette_holes, steep_holes
+from .rim import rim_strips, silhouette_holes, silhouette_zone, steep_holes
 from .surface import surface_normals_reference
 
 __all__ = ["fuse_lsq_reference", "lsq_terms_reference", "normal_matrix_reference"]
@@ -133,8 +133,13 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
                                 crease_deg=o["crease_deg"], step_sigmas=o["step_sigmas"],
                                 step_normal_sigma_deg=o["step_normal_sigma_deg"])
         t["distrust"] = np.zeros(shape, bool)
+        t["strip_holes"] = np.zeros(shape, bool)
         if o["rim_test"]:
-            t["distrust"] = rim_strips(has_all, t["link_x"], t["link_y"], t["cut_x"], t["cut_y"])
+            t["distrust"], t["strip_holes"] = rim_strips(has_all, t["link_x"], t["link_y"],
+                                       t["cut_x"] & ~t["crease_x"], t["cut_y"] & ~t["crease_y"],
+                                       silhouette_zone(hsl_all, n, t["usable"], chi, u,
+                                                       k=o["step_sigmas"],
+                                                       max_slope_deg=o["max_slope_deg"]))
         has = has_all & ~t["distrust"]
         hsl = np.where(has, hsl_all, np.nan)
         return t
@@ -168,6 +173,7 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         if o["rim_test"]:
             sil = silhouette_holes(hsl, n, t["usable"], chi, u, k=o["step_sigmas"],
                                    max_slope_deg=o["max_slope_deg"], grow_px=o["rim_grow_px"])
+            sil |= t["strip_holes"]
             if o["fill_sigma_ratio"] > 0:
                 sil |= steep_holes(has, evx, evy, lx, ly, (o["fill_sigma_ratio"] * u_med) ** 2
                                    / math.radians(o["step_normal_sigma_deg"]) ** 2)

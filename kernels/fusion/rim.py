@@ -20,18 +20,20 @@ outlier (a spike) is two cuts in a row and is distrusted too, which is what it d
 
 import numpy as np
 
-__all__ = ["rim_strips", "silhouette_holes", "steep_holes"]
+__all__ = ["rim_strips", "silhouette_holes", "silhouette_zone", "steep_holes"]
 
 
-def rim_strips(has_sl, link_x, link_y, cut_x, cut_y) -> np.ndarray:
+def rim_strips(has_sl, link_x, link_y, step_x, step_y, zone=None):
     """Structured-light pixels that the normals tie to no surface of their own.
 
     The link graph (normal constraints between 4-neighbours) splits the map into pieces at
     the cuts.  A piece in which no pixel is linked on all four sides is at most about two
     pixels wide: a strip along a step (the ramp of a blurred silhouette or cliff) or a lone
     pixel; a piece that is a surface has such core pixels.  The structured-light pixels of
-    core-less pieces, and structured-light pixels without any link that touch a cut, are
-    returned: their positions are not trusted.
+    core-less pieces that touch a step (the structured light's difference disagreeing with
+    the normals'; a strip between creases only, such as a V-groove's bottom, is a true
+    feature), and structured-light pixels without any link that touch a step, are returned:
+    their positions are not trusted.
 
     Parameters
     ----------
@@ -39,18 +41,25 @@ def rim_strips(has_sl, link_x, link_y, cut_x, cut_y) -> np.ndarray:
         Structured light present.
     link_x, link_y : (H, W) bool
         Normal links of the x edge (r, c)-(r, c+1) and the y edge (r, c)-(r+1, c).
-    cut_x, cut_y : (H, W) bool
-        Discontinuities (creases or steps) on the same edges.
+    step_x, step_y : (H, W) bool
+        Steps (cuts that are not creases) on the same edges.
+    zone : (H, W) bool, optional
+        Pixels near a silhouette (:func:`silhouette_zone`): a core-less piece with a pixel
+        there is a rim strip too, steps or not.
 
     Returns
     -------
-    (H, W) bool
+    distrusted : (H, W) bool
+        Structured-light pixels whose position is not trusted.
+    strip_holes : (H, W) bool
+        Holes in core-less pieces: a fill along a strip from its ends is an extrapolation,
+        they are not filled.
     """
     from scipy import ndimage
 
     has = np.asarray(has_sl, bool)
     lx, ly = np.asarray(link_x, bool), np.asarray(link_y, bool)
-    cx, cy = np.asarray(cut_x, bool), np.asarray(cut_y, bool)
+    cx, cy = np.asarray(step_x, bool), np.asarray(step_y, bool)
     H, W = has.shape
     nl = lx.astype(np.int8) + ly
     nl[:, 1:] += lx[:, :-1]
@@ -66,7 +75,12 @@ def rim_strips(has_sl, link_x, link_y, cut_x, cut_y) -> np.ndarray:
     touches = cx | cy
     touches[:, 1:] |= cx[:, :-1]
     touches[1:, :] |= cy[:-1, :]
-    return has & np.where(nl > 0, ~with_core[lab], touches)
+    with_step = np.zeros_like(with_core)
+    with_step[lab[touches]] = True
+    if zone is not None:
+        with_step[lab[np.asarray(zone, bool)]] = True
+    distrusted = has & np.where(nl > 0, ~with_core[lab] & with_step[lab], touches)
+    return distrusted, ~has & (nl > 0) & ~with_core[lab]
 
 
 def silhouette_holes(h_sl: np.ndarray, normals: np.ndarray, usable: np.ndarray, chi: float,
@@ -103,6 +117,22 @@ def silhouette_holes(h_sl: np.ndarray, normals: np.ndarray, usable: np.ndarray, 
     hole = ~np.isfinite(h)
     if not hole.any():
         return hole
+    sil = hole & silhouette_zone(h, normals, usable, chi, sigma, radius_px=radius_px, k=k,
+                                 max_slope_deg=max_slope_deg)
+    if sil.any() and grow_px > 0:   # the hole's pixels near them: the same extrapolation
+        sil = ndimage.binary_dilation(sil, iterations=int(grow_px), mask=hole)
+    return sil
+
+
+def silhouette_zone(h_sl, normals, usable, chi, sigma, *, radius_px: int = 2, k: float = 8.0,
+                    max_slope_deg: float = 87.0) -> np.ndarray:
+    """Pixels within ``radius_px`` of which the trusted structured light spans more height
+    than the photometric slopes there can climb over the window (plus ``k`` sigma): a
+    silhouette or a cliff is near (see :func:`silhouette_holes`)."""
+    from scipy import ndimage
+
+    h = np.asarray(h_sl, np.float32)
+    hole = ~np.isfinite(h)
     size = 2 * int(radius_px) + 1
     hi = ndimage.maximum_filter(np.where(hole, -np.inf, h), size=size, mode="nearest")
     lo = ndimage.minimum_filter(np.where(hole, np.inf, h), size=size, mode="nearest")
@@ -114,10 +144,7 @@ def silhouette_holes(h_sl: np.ndarray, normals: np.ndarray, usable: np.ndarray, 
     s = ndimage.maximum_filter(np.where(hole, 0.0, np.asarray(sigma, np.float32)), size=size,
                                mode="nearest")
     with np.errstate(invalid="ignore"):
-        sil = hole & np.isfinite(hi) & np.isfinite(lo) & (hi - lo > climb + k * s)
-    if sil.any() and grow_px > 0:   # the hole's pixels near them: the same extrapolation
-        sil = ndimage.binary_dilation(sil, iterations=int(grow_px), mask=hole)
-    return sil
+        return np.isfinite(hi) & np.isfinite(lo) & (hi - lo > climb + k * s)
 
 
 def steep_holes(has_sl, evx, evy, link_x, link_y, max_ev) -> np.ndarray:

@@ -89,14 +89,14 @@ def test_rim_strips_and_silhouette_holes_on_small_maps():
     for c in (2, 3):                   # cuts on the edges 2|3 and 3|4: column 3 is a strip
         lx[:, c] = False
         cx[:, c] = True
-    out = rim_strips(has, lx, ly, cx, cy)
+    out = rim_strips(has, lx, ly, cx, cy)[0]   # the cuts are steps
     assert out[:, 3].all() and out.sum() == H
     # a lone pixel without links that touches a cut is not trusted; one that touches none is
     lx2, ly2, cx2 = lx.copy(), ly.copy(), cx.copy()
     lx2[1, 0] = ly2[0, 0] = ly2[1, 0] = False
-    assert not rim_strips(has, lx2, ly2, cx2, cy)[1, 0]
+    assert not rim_strips(has, lx2, ly2, cx2, cy)[0][1, 0]
     cx2[1, 0] = True
-    assert rim_strips(has, lx2, ly2, cx2, cy)[1, 0]
+    assert rim_strips(has, lx2, ly2, cx2, cy)[0][1, 0]
     # holes between a 3 mm plateau and the background are across a silhouette; a hole inside
     # the plateau is not
     h = np.zeros((20, 20), np.float32)
