@@ -144,6 +144,8 @@ class Corrector:
         self._plan: deque[Group] = deque()
         self._ahead: dict[tuple, Future] = {}
         self._ahead_order: deque[tuple] = deque()
+        # linearize(count / full scale) of every count (no saturation): linear() in one gather
+        self._linear_table = count_table(fs, scan.camera.response.linearize, fs + 1)
         darks = scan.select("dark")
         H, W = scan.geometry.height, scan.geometry.width
         if darks:
@@ -187,9 +189,9 @@ class Corrector:
             self._pool = None
 
     def linear(self, frame: Frame) -> np.ndarray:
-        """Raw frame → linear float32 in [0, 1] through the recorded response."""
-        v = self.scan.read_normalized(frame)
-        return self.scan.camera.response.linearize(v).astype(np.float32, copy=False)
+        """Raw frame → linear float32 in [0, 1] through the recorded response (a table of
+        one value per count: the same float32 values as ``linearize(raw / full_scale)``)."""
+        return np.take(self._linear_table, self.scan.read(frame))
 
     def flat(self, role: str, azimuth_deg: float) -> np.ndarray:
         """ρ_bg cos θ / smooth(B − D) for a background role at an azimuth (cached)."""

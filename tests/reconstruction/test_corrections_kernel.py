@@ -90,3 +90,16 @@ def test_kernel_equals_the_reference_function_on_random_frames():
     _same(got, correct_frame_reference(raw, 65535, r.linearize, 65400, dark, flat))
     with pytest.raises(ValueError, match="expected"):
         k.launch(raw[:, :-1], flat, np.empty(raw.shape, np.float32))
+
+
+@pytest.mark.parametrize("name", list(CAMERAS))
+def test_linear_by_table_equals_the_response_applied_per_pixel(tmp_path, name):
+    """``Corrector.linear`` (darks, backgrounds) gathers from a table: the same values as the
+    response's linearize on raw / full scale, bit for bit."""
+    scan = _scan(tmp_path / "s", CAMERAS[name], "tiff")
+    with Corrector(scan, CorrectionConfig(read_workers=1)) as c:
+        for f in scan.select("dark") + scan.select("background_white"):
+            want = scan.camera.response.linearize(scan.read_normalized(f))
+            got = c.linear(f)
+            assert got.dtype == np.float32
+            np.testing.assert_array_equal(got, want)
