@@ -184,7 +184,7 @@ FILE_CASES = {
     "RGB frame": (_rgb_frame, "grayscale", False),
     "wrong size": (_resized, "expected 48x48", False),
     "JPEG frame": (_jpeg, "JPEG", False),
-    "corrupt TIFF": (_corrupt_tiff, "cannot decode TIFF", True),
+    "corrupt TIFF": (_corrupt_tiff, "truncated TIFF", True),
 }
 
 
