@@ -16,11 +16,13 @@ its octree cells and rounds a wedge of a few pixels' width (at 0.1 mm, 8 pixels 
 0.8 mm wedge: up to 56 µm off in its walls while the points there are right to 2 µm), so
 every vertex is then moved onto the exact surface of the faces that see it best: carried into
 face i's scan frame, the face's surface under it is the bilinear interpolation of i's height
-map, with i's confidence there; the new vertex is the confidence-weighted mean of those
-surface points over the faces within ``keep_ratio`` of the best one at that vertex (the same
-rule as the selection, but per vertex and from each face's own map).  A face counts only
-where it sees the vertex (the vertex normal within ``max_view_deg`` of its view) and its
-surface is within ``max_move_mm`` (not the other side of the object).  Poisson keeps the
+map, with i's confidence there, ``(n · view_i)² / (σ_i² + σ_0²)`` with ``n`` the model's
+normal smoothed over ``region_mm`` (:func:`smooth_normals`: the orientation of the region, so
+that a steep view of one wedge wall does not count as frontal); the new vertex is the
+confidence-weighted mean of those surface points over the faces within ``keep_ratio`` of the
+best one at that vertex (the selection's rule, per vertex and from each face's own map).  A
+face counts only where it sees the region (within ``max_view_deg``) and its surface is within
+``max_move_mm`` (not the other side of the object).  Poisson keeps the
 topology (closed, watertight); the faces give the shape.
 """
 
@@ -71,9 +73,14 @@ def select(points: list[np.ndarray], weights: list[np.ndarray], cell_mm: float,
     return out
 
 
-def poisson_depth(extent_mm: float, pitch_mm: float, scale: float = 1.1) -> int:
-    """Octree depth whose cells are at most one pixel over the padded extent."""
-    return int(np.clip(np.ceil(np.log2(extent_mm * scale / pitch_mm)), 5, 12))
+def poisson_depth(extent_mm: float, pitch_mm: float, scale: float = 1.1, *,
+                  at_most_one_pixel: bool = True) -> int:
+    """Octree depth whose cells are at most one pixel over the padded extent, or (with
+    ``at_most_one_pixel`` off: a model :func:`sharpen` will shape) the nearest to one pixel,
+    which is up to 2³ times fewer cells: at 0.05 and 0.1 mm, depth 9 and 8 gave the same
+    distances and wedge depths as 10 and 9 once sharpened (README)."""
+    d = np.log2(extent_mm * scale / pitch_mm)
+    return int(np.clip(np.ceil(d) if at_most_one_pixel else np.round(d), 5, 12))
 
 
 def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray,
@@ -99,8 +106,11 @@ def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
 
 def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_mm: float, *,
             depth: int | None = None, trim_px: float = 4.0, threads: int = -1,
-            samples_per_node: float = 1.5, trim_points: np.ndarray | None = None) -> Model:
-    """Screened Poisson surface of oriented, coloured points, trimmed where unseen."""
+            samples_per_node: float = 1.5, coarse: bool = False) -> Model:
+    """Screened Poisson surface of oriented, coloured points, trimmed where unseen.
+
+    ``depth`` None: from the pitch (:func:`poisson_depth`; ``coarse``: cells of about one
+    pixel rather than at most one)."""
     o3d = open3d()
     if len(points) < 100:
         raise ReliefscanError(f"merge: only {len(points)} points to mesh")
@@ -108,15 +118,14 @@ def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_m
     pc.normals = o3d.utility.Vector3dVector(normals)
     pc.colors = o3d.utility.Vector3dVector(np.clip(colors, 0, 1))
     extent = float(np.max(points.max(0) - points.min(0)))
-    depth = depth or poisson_depth(extent, pitch_mm)
+    depth = depth or poisson_depth(extent, pitch_mm, at_most_one_pixel=not coarse)
     mesh, _density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
         pc, depth=depth, scale=1.1, linear_fit=False, n_threads=threads,
         samples_per_node=samples_per_node)
     v = np.asarray(mesh.vertices)
     f = np.asarray(mesh.triangles)
     c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full_like(v, 0.5)
-    d, _ = cKDTree(points if trim_points is None else trim_points).query(
-        v, distance_upper_bound=trim_px * pitch_mm)
+    d, _ = cKDTree(points).query(v, distance_upper_bound=trim_px * pitch_mm)
     seen = np.isfinite(d)
     trimmed = int((~seen).sum())
     if trimmed:
@@ -260,21 +269,6 @@ def project_to_faces(vertices: np.ndarray, normals: np.ndarray, clouds, transfor
               "move_max_um": float(d.max()) if d.size else 0.0,
               "vertices_per_face": [int(x) for x in (wts > 0).sum(1)]}
     return new, report
-
-
-def subdivide(model: Model, iterations: int = 1) -> Model:
-    """``model`` with every triangle split in four (midpoints), ``iterations`` times: more
-    vertices for :func:`sharpen` to place than the Poisson octree gave."""
-    o3d = open3d()
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(model.vertices),
-                                  o3d.utility.Vector3iVector(model.faces))
-    m.vertex_colors = o3d.utility.Vector3dVector(np.clip(model.colors, 0, 1))
-    m = m.subdivide_midpoint(number_of_iterations=iterations)
-    m.compute_vertex_normals()
-    v, f = np.asarray(m.vertices), np.asarray(m.triangles)
-    report = {**model.report, "subdivided": iterations, "vertices": len(v), "triangles": len(f),
-              **watertightness(v, f)}
-    return Model(v, f, np.asarray(m.vertex_normals), np.asarray(m.vertex_colors), report)
 
 
 def sharpen(model: Model, clouds, transforms, pitch_mm: float, *, keep_ratio: float = 0.5,
