@@ -412,24 +412,10 @@ class SimulatedRig:
         return add_bounce(img, refl, self._bounce)
 
     def distort(self, img: np.ndarray) -> np.ndarray:
-        """The image through the lens's radial distortion (``lens_k1_per_mm2``): pixel p shows
-        the scene point q with p = q (1 + k1 |q|²) (mm from the optical axis), q found by
-        fixed-point iteration and the scene resampled there (cubic; edges repeated)."""
-        from scipy import ndimage
-        k1, pitch = float(self.optics.lens_k1_per_mm2), self.optics.pixel_pitch_mm
-        qx, qy = self.x, self.y
-        for _ in range(30):  # q = p / (1 + k1 |q|²): contracts by ~2 k1 r² per step
-            f = 1.0 + k1 * (qx * qx + qy * qy)
-            nx, ny = self.x / f, self.y / f
-            done = max(np.abs(nx - qx).max(), np.abs(ny - qy).max()) < 1e-12
-            qx, qy = nx, ny
-            if done:
-                break
-        H, W = self.shape
-        cols = qx / pitch + W / 2.0 - 0.5  # pixel_grid inverted
-        rows = H / 2.0 - 0.5 - qy / pitch
-        return ndimage.map_coordinates(np.asarray(img, np.float64), [rows, cols], order=3,
-                                       mode="nearest")
+        """The image through the lens's radial distortion (:func:`.lens.radial_distortion`)."""
+        from .lens import radial_distortion
+        return radial_distortion(img, self.x, self.y, self.optics.lens_k1_per_mm2,
+                                 self.optics.pixel_pitch_mm)
 
     def expose(self, linear: np.ndarray, frame_key) -> np.ndarray:
         """Camera: gain, flicker, offset, noise (averaged), response, quantization → uint."""
