@@ -90,7 +90,8 @@ LSQ_DEFAULTS = dict(
     max_slope_deg=87.0, crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3,
     uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=0,
     robust_iterations=2, robust_c=2.0, sl_noise_ratio=4.0, fill_weight=1e-6, sl_blur_px=0.0,
-    tol_sl_fraction=0.1, max_iterations=100, levels=None, rim_test=True, rim_grow_px=2, fill_sigma_ratio=2.0)
+    tol_sl_fraction=0.1, max_iterations=100, levels=None, rim_test=True, rim_grow_px=2,
+    rim_zone_px=2, fill_sigma_ratio=2.0)
 """Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
 targets, see README (Fusion)."""
 
@@ -187,7 +188,7 @@ def _check_options(opts: dict) -> dict:
     if not isinstance(o["rim_test"], (bool, np.bool_)):
         raise ValueError(f"rim_test must be True or False, got {o['rim_test']!r}")
     for name, low in (("bias_window_px", 0), ("robust_iterations", 0), ("max_iterations", 1),
-                      ("rim_grow_px", 0)):
+                      ("rim_grow_px", 0), ("rim_zone_px", 1)):
         v = o[name]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")
@@ -233,8 +234,9 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
         ``tol_sl_fraction`` (0.1), ``max_iterations`` (100): each solve stops when an
         iteration changes h by less (RMS) than this x the structured light's median sigma,
         well below the noise that bounds the result.  ``levels`` (None): multigrid levels.
-        ``rim_test`` (True), ``rim_grow_px`` (2), ``fill_sigma_ratio`` (2; 0 = off): the rim
-        test and the holes left unfilled (see module notes).
+        ``rim_test`` (True), ``rim_grow_px`` (2), ``rim_zone_px`` (2: the silhouette window's
+        radius), ``fill_sigma_ratio`` (2; 0 = off): the rim test and the holes left unfilled
+        (see module notes).
 
     Returns
     -------
@@ -307,6 +309,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
                                        ((flags & CUT_Y) != 0) & ((flags & CREASE_Y) == 0),
                                        silhouette_zone(hsl, n, (flags & USABLE) != 0, chi, u,
                                                        k=o["step_sigmas"],
+                                                       radius_px=o["rim_zone_px"],
                                                        max_slope_deg=o["max_slope_deg"]))
             if distrust.any():
                 flags[distrust] &= np.uint8(~HAS_SL & 0xFF)

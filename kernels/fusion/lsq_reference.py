@@ -139,6 +139,7 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
                                        t["cut_x"] & ~t["crease_x"], t["cut_y"] & ~t["crease_y"],
                                        silhouette_zone(hsl_all, n, t["usable"], chi, u,
                                                        k=o["step_sigmas"],
+                                                       radius_px=o["rim_zone_px"],
                                                        max_slope_deg=o["max_slope_deg"]))
         has = has_all & ~t["distrust"]
         hsl = np.where(has, hsl_all, np.nan)

@@ -31,9 +31,10 @@ def rim_strips(has_sl, link_x, link_y, step_x, step_y, zone=None):
     pixels wide: a strip along a step (the ramp of a blurred silhouette or cliff) or a lone
     pixel; a piece that is a surface has such core pixels.  The structured-light pixels of
     core-less pieces that touch a step (the structured light's difference disagreeing with
-    the normals'; a strip between creases only, such as a V-groove's bottom, is a true
-    feature), and structured-light pixels without any link that touch a step, are returned:
-    their positions are not trusted.
+    the normals'), a silhouette zone or a hole of the structured light (a strip between
+    trusted creases only, such as a V-groove's bottom, is a true feature), and
+    structured-light pixels without any link that touch a step, are returned: their
+    positions are not trusted.
 
     Parameters
     ----------
@@ -77,6 +78,15 @@ def rim_strips(has_sl, link_x, link_y, step_x, step_y, zone=None):
     touches[1:, :] |= cy[:-1, :]
     with_step = np.zeros_like(with_core)
     with_step[lab[touches]] = True
+    # a piece that borders a hole of the structured light (the ramp of a silhouette whose
+    # steep side the structured light lost)
+    hole = ~has
+    near = hole.copy()
+    near[:, 1:] |= hole[:, :-1]
+    near[:, :-1] |= hole[:, 1:]
+    near[1:, :] |= hole[:-1, :]
+    near[:-1, :] |= hole[1:, :]
+    with_step[lab[has & near]] = True
     if zone is not None:
         with_step[lab[np.asarray(zone, bool)]] = True
     distrusted = has & np.where(nl > 0, ~with_core[lab] & with_step[lab], touches)
