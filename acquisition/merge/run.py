@@ -70,8 +70,10 @@ class MergeConfig:
     """Rounds of Open3D's pose graph between the sweeps and the joint refinement (0: none;
     the joint refinement of :mod:`.refine` optimises all poses together, on every pair)."""
     refine_iterations: int = 30
-    refine_points: int = 80_000
-    """Points per face in the joint refinement (a random subset)."""
+    refine_points: int = 40_000
+    """Points per face in the joint refinement (a random subset; 40 000 instead of 80 000
+    took the benchmark's refinement from 7.4 to 2.8 s of CPU, its pose errors from 0.17 to
+    0.24 µm, and those of the reconstructed 0.05 mm faces from 1.65 to 1.67 µm)."""
     truth_samples: int = 400_000
     """Surface samples per direction of the comparison with a simulated solid's truth."""
     feature_voxel_mm: float = 0.6

@@ -27,7 +27,7 @@ from scripts.cli import main
 CFG = ReconstructConfig(photometric=PhotometricConfig(model="lambertian"))
 GOOD = [f"t{i}" for i in range(1, 6)]
 MAP_FILES = ("normals.png", "albedo.png", "mask.png")
-IGNORED_KEYS = {"timings_s", "seconds", "batch", "path"}  # run-dependent, not result numbers
+IGNORED_KEYS = {"timings_s", "seconds", "batch", "path", "timeline"}  # run-dependent, not result numbers
 
 
 def _numbers(d):
