@@ -88,8 +88,12 @@ def test_evaluate_reproduces_the_mouseball_figures_of_the_pipeline_tests(sims, t
     h = tifffile.imread(out / "height.tif").astype(np.float64)
     truth = tifffile.imread(scan / "truth" / "height.tif").astype(np.float64)
     obj = read_image(scan / "truth" / "object_mask.png") > 0
-    d = (h - truth)[obj]
+    # (over the object pixels the final measures: the fusion's rim test may leave some out)
+    has = obj & np.isfinite(h)
+    d = (h - truth)[has]
     o = rep["heights"]["height.tif"]["object"]
+    assert rep["heights"]["height.tif"]["hole_fraction_object"] == pytest.approx(
+        1 - has.sum() / obj.sum(), **SAME)
     assert o["mean_abs_mm"] == pytest.approx(np.abs(d).mean(), **SAME)
     assert o["std_mm"] == pytest.approx(d.std(), **SAME)
     H, W = h.shape

@@ -106,7 +106,8 @@ def test_mouseball_final_surface(ball):
     truth = tifffile.imread(scan / "truth" / "height.tif")
     obj = read_image(scan / "truth" / "object_mask.png") > 0
     d = (h - truth)[obj]
-    assert np.isfinite(d).all()
+    assert np.isfinite(d).mean() >= 1 - RIM_TRIM_MAX    # the rim test leaves out a few rim pixels
+    d = d[np.isfinite(d)]
     assert np.abs(d).mean() <= BALL_MEAN_ABS_MAX_MM and d.std() <= BALL_STD_MAX_MM, (d.mean(), d.std())
     H, W = h.shape
     yy, xx = np.mgrid[0:H, 0:W]
