@@ -88,6 +88,13 @@ class FusionConfig:
     pixels) keep their part in the step test but lose their position term, and holes across
     a silhouette are not filled from the normals; what no normal link ties to a trusted pixel
     is left out of the surface and the mask (README, Fusion)."""
+    lsq_rim_min_blur_px: float = 0.3
+    """lsq: the rim test runs on a scan only when its camera PSF (declared with --camera-psf or
+    measured on the calibration plate's printed edge; ``CorrectionConfig.camera_psf_sigma_px``)
+    is at least this sigma, in camera pixels: mixed pixels come from the blur.  On a sharp
+    image the test has nothing to find and would only cost narrow true features: at a coarse
+    pitch (a 0.25 mm tablet preview) the wedges are one or two pixels wide and it left a third
+    of the object out.  0: run it whatever the blur."""
     band_report: bool = True
     """Report the frequency split in result.json (band table of final − SL and final −
     integrated normals)."""
@@ -98,6 +105,9 @@ class FusionConfig:
         if self.method not in FUSION_METHODS:
             raise ReliefscanError(f"fusion.method {self.method!r}: expected one of "
                                   f"{', '.join(repr(m) for m in FUSION_METHODS)}")
+        if not float(self.lsq_rim_min_blur_px) >= 0.0:
+            raise ReliefscanError(f"fusion.lsq_rim_min_blur_px {self.lsq_rim_min_blur_px!r}: "
+                                  "expected a sigma >= 0 camera pixels")
 
 
 @dataclass(frozen=True)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -198,7 +198,6 @@ def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Correc
                         run: _Run) -> ReconstructConfig:
     """With no camera PSF given, the one measured from the scan's calibration object (when
     its manifest names printed edges), switched on when it is large enough to compensate."""
-    from dataclasses import replace
 
     from .scan_psf import SOURCE, measure_scan_psf
     cc = config.corrections
@@ -303,7 +302,10 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
     mask = valid
     if sl is not None and config.fusion.enabled:
         t = time.perf_counter()
-        fused = fuse(ps.normals, sl.height, valid, scan.geometry.pixel_pitch_mm, config.fusion,
+        fc = config.fusion  # the rim test only where a blur made mixed pixels
+        if fc.lsq_rim_test and config.corrections.camera_psf_sigma_px < fc.lsq_rim_min_blur_px:
+            fc = replace(fc, lsq_rim_test=False)
+        fused = fuse(ps.normals, sl.height, valid, scan.geometry.pixel_pitch_mm, fc,
                      sl.uncertainty, ps.n_used, progress=run.progress, recorder=rr)
         mask = valid & np.isfinite(fused.height)
         timings["fusion"] = fused.seconds
