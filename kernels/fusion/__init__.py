@@ -9,7 +9,8 @@ Two families of methods (see ``README.md``, Fusion):
 * ``lsq``: one weighted least-squares problem over the whole map (positions and
   forward-difference normal constraints, weights from the measured uncertainties,
   discontinuities cut), solved by multigrid-preconditioned conjugate gradients
-  (:mod:`.lsq`, :mod:`.multigrid`; scipy.sparse reference in :mod:`.lsq_reference`), its
+  (:mod:`.lsq`, its options and result in :mod:`.lsq_options`, :mod:`.multigrid`, the rim
+  test :mod:`.rim`; scipy.sparse reference in :mod:`.lsq_reference`), its
   surface's normals (:mod:`.surface`) and the frequency split report (:mod:`.bands`).
 
 This package only re-exports; public functions take and return numpy arrays, and each kernel
@@ -21,7 +22,8 @@ from ._common import METHODS
 from .bands import frequency_bands
 from .fill import push_pull_fill, push_pull_fill_reference, unanchored_holes
 from .fried import FriedStart, fried_block_start, fried_block_start_reference
-from .lsq import LSQ_DEFAULTS, LsqResult, estimate_sl_sigma, fuse_lsq
+from .lsq import fuse_lsq
+from .lsq_options import LSQ_DEFAULTS, LsqResult, estimate_sl_sigma
 from .lsq_reference import fuse_lsq_reference, lsq_terms_reference, normal_matrix_reference
 from .median import MEDIAN_MAX_SIZE, MedianFilter, median_filter_sl, median_filter_sl_reference
 from .multigrid import COARSE_SCALE, LsqSolver, SolveResult, apply_operator_reference

@@ -11,7 +11,7 @@ import numpy as np
 
 from ._common import _check_map, _check_normals, _check_pitch, _check_valid
 from .fill import push_pull_fill_reference, unanchored_holes
-from .lsq import NORMAL_SIGMA_FALLBACK_DEG, NORMAL_SIGMA_FLOOR_DEG, _check_options
+from .lsq_options import NORMAL_SIGMA_FALLBACK_DEG, NORMAL_SIGMA_FLOOR_DEG, _check_options
 from .rim import rim_strips, silhouette_holes, silhouette_zone, steep_holes
 from .surface import surface_normals_reference
 
@@ -103,7 +103,7 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
     """
     from scipy.sparse.linalg import spsolve
 
-    from .lsq import estimate_sl_sigma
+    from .lsq_options import estimate_sl_sigma
 
     o = _check_options(options)
     n = _check_normals(normals).astype(np.float64)
