@@ -18,9 +18,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def main() -> int:
-    files = subprocess.run(["git", "ls-files", "-co", "--exclude-standard", "*.py",
-                            "pyproject.toml"], cwd=ROOT, check=True, capture_output=True,
-                           text=True).stdout.split()
+    files = subprocess.run(
+        ["git", "ls-files", "-co", "--exclude-standard", "*.py", "pyproject.toml"],
+        cwd=ROOT,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.split()
     with tempfile.TemporaryDirectory() as tmp:
         for f in files:
             if (ROOT / f).is_file():
@@ -36,8 +40,10 @@ def main() -> int:
                     long.append(f"{f}: {before} lines, {n} after ruff format")
     for line in long:
         print(line)
-    print(f"{len(long)} Python file(s) of {LIMIT}+ lines after ruff format "
-          f"({len([f for f in files if f.endswith('.py')])} checked)")
+    print(
+        f"{len(long)} Python file(s) of {LIMIT}+ lines after ruff format "
+        f"({len([f for f in files if f.endswith('.py')])} checked)"
+    )
     return 1 if long else 0
 
 

@@ -17,6 +17,7 @@ def _version() -> str:
     """The installed distribution's version: pyproject.toml is its one source.  A checkout
     run without installing it (no metadata) reports ``0+unknown``."""
     from importlib.metadata import PackageNotFoundError, version
+
     try:
         return version("reliefscan")
     except PackageNotFoundError:
@@ -46,6 +47,7 @@ __all__ = ["__version__", *_EXPORTS]
 def __getattr__(name):
     if name in _EXPORTS:
         import importlib
+
         mod, attr = _EXPORTS[name]
         return getattr(importlib.import_module(f"{__name__}.{mod}"), attr)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

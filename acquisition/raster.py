@@ -31,8 +31,13 @@ def _chunks(n: int, size: int):
         yield s, min(n, s + size)
 
 
-def rasterize(vertices: np.ndarray, faces: np.ndarray, shape: tuple[int, int],
-              pitch_mm: float, chunk: int = 400_000) -> Raster:
+def rasterize(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    shape: tuple[int, int],
+    pitch_mm: float,
+    chunk: int = 400_000,
+) -> Raster:
     """Z-buffer ``faces`` of ``vertices`` (mm, already in the camera frame) on a grid.
 
     Parameters

@@ -47,10 +47,25 @@ from typing import Iterable, Sequence
 
 from .errors import ReliefscanError
 
-__all__ = ["MARKER_NAME", "KINDS", "OutputSafetyError", "Input", "check_output", "check_file_output",
-           "write_marker", "read_marker", "legacy_kind", "folder_kind", "partial_folder",
-           "remove_output_folder", "replace_folder", "set_command", "run_id", "scan_inputs",
-           "calibration_inputs"]
+__all__ = [
+    "MARKER_NAME",
+    "KINDS",
+    "OutputSafetyError",
+    "Input",
+    "check_output",
+    "check_file_output",
+    "write_marker",
+    "read_marker",
+    "legacy_kind",
+    "folder_kind",
+    "partial_folder",
+    "remove_output_folder",
+    "replace_folder",
+    "set_command",
+    "run_id",
+    "scan_inputs",
+    "calibration_inputs",
+]
 
 MARKER_NAME = ".reliefscan-output.json"
 """The marker file in every folder reliefscan creates as a whole."""
@@ -104,6 +119,7 @@ def run_id() -> str:
 
 # --- path identity ------------------------------------------------------------------------
 
+
 def _real(path: str | os.PathLike) -> Path:
     return Path(os.path.realpath(os.path.abspath(os.fspath(path))))
 
@@ -122,7 +138,7 @@ def _chain(path: Path) -> list[tuple[Path, tuple[int, int] | None]]:
 
 
 def _relation(out: Path, inp: Path) -> str | None:
-    """"is", "contains" or "inside" when ``out`` is, contains or lies inside ``inp``
+    """ "is", "contains" or "inside" when ``out`` is, contains or lies inside ``inp``
     (both real paths), by name or by inode; else None."""
     out_chain, in_chain = _chain(out), _chain(inp)
     o_id, i_id = out_chain[0][1], in_chain[0][1]
@@ -142,11 +158,16 @@ def _conflict(out: Path, inputs: Iterable[Input], shown: Path | None = None) -> 
         if rel is None or (rel == "inside" and not inp.whole):
             continue
         where = shown if shown is not None else out
-        text = {"is": f"is the {inp.what} {inp.path}",
-                "contains": f"contains the {inp.what} {inp.path}",
-                "inside": f"lies inside the {inp.what} {inp.path}"}[rel]
-        raise OutputSafetyError(where, f"the output {text}; writing there could destroy the "
-                                       "input: choose an output outside every input")
+        text = {
+            "is": f"is the {inp.what} {inp.path}",
+            "contains": f"contains the {inp.what} {inp.path}",
+            "inside": f"lies inside the {inp.what} {inp.path}",
+        }[rel]
+        raise OutputSafetyError(
+            where,
+            f"the output {text}; writing there could destroy the "
+            "input: choose an output outside every input",
+        )
 
 
 def _writable(folder: Path) -> bool:
@@ -168,19 +189,30 @@ def _check_parent(out: Path) -> None:
 
 # --- markers -------------------------------------------------------------------------------
 
-def write_marker(folder: str | os.PathLike, kind: str, command: str | None = None,
-                 **extra) -> Path:
+
+def write_marker(folder: str | os.PathLike, kind: str, command: str | None = None, **extra) -> Path:
     """Write the marker of ``kind`` into ``folder`` (which must exist); return its path."""
     from . import __version__
     from .scan.imageio import write_json_atomic
+
     if kind not in KINDS:
         raise ValueError(f"marker kind {kind!r}; expected one of {', '.join(KINDS)}")
-    body = {"format": MARKER_FORMAT, "format_version": 1, "kind": kind,
-            "command": command or _COMMAND or "python API",
-            "software": {"name": "reliefscan", "version": __version__,
-                         "python": platform.python_version()},
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "run_id": _RUN_ID,
-            "host": socket.gethostname(), "pid": os.getpid(), **extra}
+    body = {
+        "format": MARKER_FORMAT,
+        "format_version": 1,
+        "kind": kind,
+        "command": command or _COMMAND or "python API",
+        "software": {
+            "name": "reliefscan",
+            "version": __version__,
+            "python": platform.python_version(),
+        },
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "run_id": _RUN_ID,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        **extra,
+    }
     return write_json_atomic(Path(folder) / MARKER_NAME, body, fsync=False)
 
 
@@ -198,9 +230,19 @@ def read_marker(folder: str | os.PathLike) -> dict | None:
 
 # --- legacy folders (written before the marker) ---------------------------------------------
 
-_RECONSTRUCTION_NAMES = {"normals.png", "albedo.png", "mask.png", "result.json", "sl_height.tif",
-                         "sl_agreement.png", "sl_uncertainty.tif", "height.tif",
-                         "normals_photometric.png", "color.png", "surface.ply"}
+_RECONSTRUCTION_NAMES = {
+    "normals.png",
+    "albedo.png",
+    "mask.png",
+    "result.json",
+    "sl_height.tif",
+    "sl_agreement.png",
+    "sl_uncertainty.tif",
+    "height.tif",
+    "normals_photometric.png",
+    "color.png",
+    "surface.ply",
+}
 _RENDER_NAME = re.compile(r"render_az-?[0-9.e+-]+_el[0-9.e+-]+\.png$")
 _EVALUATION_NAME = re.compile(r"(evaluation\.json|[A-Za-z0-9_.-]+\.png)$")
 _SIM_SCAN_NAMES = {"scan.json", "frames", "truth", "bench_settings.json"}
@@ -249,26 +291,34 @@ def legacy_kind(folder: str | os.PathLike) -> str | None:
         for n in names:
             if n in _RECONSTRUCTION_NAMES or _RENDER_NAME.match(n):
                 continue
-            if n == "evaluation" and (folder / n).is_dir() and not (folder / n).is_symlink() \
-                    and all(_EVALUATION_NAME.match(e) for e in _names(folder / n)):
+            if (
+                n == "evaluation"
+                and (folder / n).is_dir()
+                and not (folder / n).is_symlink()
+                and all(_EVALUATION_NAME.match(e) for e in _names(folder / n))
+            ):
                 continue
             return False
         r = json_object(folder / "result.json")
-        return (r.get("kind") == "reconstruction"
-                and (r.get("software") or {}).get("name") == "reliefscan")
+        return (
+            r.get("kind") == "reconstruction"
+            and (r.get("software") or {}).get("name") == "reliefscan"
+        )
 
     if "result.json" in entries and reconstruction():
         return "reconstruction"
     if entries <= _SIM_SCAN_NAMES and {"scan.json", "truth"} <= entries:
         m = json_object(folder / "scan.json")
         t = json_object(folder / "truth" / "result.json")
-        if ((m.get("metadata") or {}).get("operator") == "reliefscan simulator"
-                and t.get("kind") == "truth"
-                and (t.get("software") or {}).get("name") == "reliefscan"):
+        if (
+            (m.get("metadata") or {}).get("operator") == "reliefscan simulator"
+            and t.get("kind") == "truth"
+            and (t.get("software") or {}).get("name") == "reliefscan"
+        ):
             return "simulated-scan"
     if entries <= _SCAN_NAMES and entries & {"scan.json", "scan.json.partial"}:
         for name in ("scan.json", "scan.json.partial"):
-            acq = ((json_object(folder / name).get("metadata") or {}).get("acquisition") or {})
+            acq = (json_object(folder / name).get("metadata") or {}).get("acquisition") or {}
             if str(acq.get("software", "")).startswith("reliefscan"):
                 return "scan"
     if all(_MAPS_NAME.match(n) for n in names):
@@ -290,16 +340,23 @@ def _overwritable(folder: Path, kinds: Sequence[str]) -> None:
     kind, how = folder_kind(folder)
     wanted = " or ".join(kinds)
     if kind is None:
-        raise OutputSafetyError(folder, f"exists, is not empty and was not written by reliefscan "
-                                        f"(no {MARKER_NAME}); --overwrite only replaces a "
-                                        f"{wanted} folder that reliefscan wrote: remove it "
-                                        "yourself or choose another output")
+        raise OutputSafetyError(
+            folder,
+            f"exists, is not empty and was not written by reliefscan "
+            f"(no {MARKER_NAME}); --overwrite only replaces a "
+            f"{wanted} folder that reliefscan wrote: remove it "
+            "yourself or choose another output",
+        )
     if kind not in kinds:
-        raise OutputSafetyError(folder, f"is a reliefscan {kind} folder, not a {wanted} folder; "
-                                        f"--overwrite only replaces a {wanted} folder")
+        raise OutputSafetyError(
+            folder,
+            f"is a reliefscan {kind} folder, not a {wanted} folder; "
+            f"--overwrite only replaces a {wanted} folder",
+        )
 
 
 # --- the checks ------------------------------------------------------------------------------
+
 
 def partial_folder(out: str | os.PathLike) -> Path:
     """The temporary sibling an output folder is assembled in: ``.OUT.partial``."""
@@ -307,9 +364,15 @@ def partial_folder(out: str | os.PathLike) -> Path:
     return out.parent / f".{out.name}.partial"
 
 
-def check_output(out: str | os.PathLike, inputs: Iterable[Input] = (), *,
-                 kinds: Sequence[str] = ("reconstruction",), overwrite: bool = False,
-                 partial: bool = True, allow_nonempty: bool = False) -> Path:
+def check_output(
+    out: str | os.PathLike,
+    inputs: Iterable[Input] = (),
+    *,
+    kinds: Sequence[str] = ("reconstruction",),
+    overwrite: bool = False,
+    partial: bool = True,
+    allow_nonempty: bool = False,
+) -> Path:
     """Refuse (raise :class:`OutputSafetyError`) unless writing the output folder ``out`` is safe.
 
     Parameters
@@ -337,15 +400,19 @@ def check_output(out: str | os.PathLike, inputs: Iterable[Input] = (), *,
     inputs = list(inputs)
     _conflict(out, inputs)
     if os.path.islink(out):
-        raise OutputSafetyError(out, "is a symbolic link; give the folder it points to, or "
-                                     "another output")
+        raise OutputSafetyError(
+            out, "is a symbolic link; give the folder it points to, or another output"
+        )
     if os.path.lexists(out):
         if not out.is_dir():
             raise OutputSafetyError(out, "exists and is a file, not a folder")
         if _names(out) and not allow_nonempty:
             if not overwrite:
-                raise OutputSafetyError(out, "exists and is not empty (use --overwrite to replace "
-                                             "a folder reliefscan wrote)")
+                raise OutputSafetyError(
+                    out,
+                    "exists and is not empty (use --overwrite to replace "
+                    "a folder reliefscan wrote)",
+                )
             _overwritable(out, kinds)
             _check_no_mounts(out)
         if allow_nonempty and not _writable(out):
@@ -356,17 +423,22 @@ def check_output(out: str | os.PathLike, inputs: Iterable[Input] = (), *,
         _conflict(tmp, inputs, shown=tmp)
         if os.path.lexists(tmp):
             if os.path.islink(tmp) or not tmp.is_dir():
-                raise OutputSafetyError(tmp, "the temporary folder name is taken by a file or "
-                                             "link: remove it")
+                raise OutputSafetyError(
+                    tmp, "the temporary folder name is taken by a file or link: remove it"
+                )
             if _names(tmp) and read_marker(tmp) is None:
-                raise OutputSafetyError(tmp, "the temporary folder name is taken by a folder "
-                                             "reliefscan did not write: remove it or choose "
-                                             "another output")
+                raise OutputSafetyError(
+                    tmp,
+                    "the temporary folder name is taken by a folder "
+                    "reliefscan did not write: remove it or choose "
+                    "another output",
+                )
     return out
 
 
-def check_file_output(path: str | os.PathLike, inputs: Iterable[Input] = (), *,
-                      what: str = "output file") -> Path:
+def check_file_output(
+    path: str | os.PathLike, inputs: Iterable[Input] = (), *, what: str = "output file"
+) -> Path:
     """Refuse an output *file* that is, contains or lies inside an input, is a folder, or
     cannot be written (its parent is a file or read-only).  An existing file is replaced
     (atomically) by the writers."""
@@ -384,10 +456,16 @@ def prepare_partial(out: str | os.PathLike, kind: str) -> Path:
     tmp = partial_folder(out)
     if os.path.lexists(tmp):
         marker = read_marker(tmp)
-        if os.path.islink(tmp) or not tmp.is_dir() or (_names(tmp) and (
-                marker is None or marker["kind"] != kind)):
-            raise OutputSafetyError(tmp, "the temporary folder name is taken by something "
-                                         f"that is not a {kind} reliefscan left: remove it")
+        if (
+            os.path.islink(tmp)
+            or not tmp.is_dir()
+            or (_names(tmp) and (marker is None or marker["kind"] != kind))
+        ):
+            raise OutputSafetyError(
+                tmp,
+                "the temporary folder name is taken by something "
+                f"that is not a {kind} reliefscan left: remove it",
+            )
         shutil.rmtree(tmp)  # the leftover of a killed run of ours
     tmp.mkdir(parents=True)
     write_marker(tmp, kind)
@@ -430,8 +508,11 @@ def set_aside_leftovers(out: Path) -> list[Path]:
         names = os.listdir(out.parent)
     except OSError:
         return []
-    return sorted(out.parent / n for n in names if pattern.fullmatch(n)
-                  and not os.path.islink(out.parent / n) and (out.parent / n).is_dir())
+    return sorted(
+        out.parent / n
+        for n in names
+        if pattern.fullmatch(n) and not os.path.islink(out.parent / n) and (out.parent / n).is_dir()
+    )
 
 
 def remove_set_aside(out: Path) -> list[Path]:
@@ -487,6 +568,7 @@ def replace_folder(tmp: Path, out: Path, kinds: Sequence[str]) -> None:
 
 
 # --- what commands read ------------------------------------------------------------------------
+
 
 def scan_inputs(scan) -> list[Input]:
     """The scan folder (whole) and every frame file whose real path lies outside it."""

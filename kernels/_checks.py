@@ -17,8 +17,9 @@ def _shape_str(a) -> str:
 def _as_real_array(x, name: str) -> np.ndarray:
     """``np.asarray(x)``, raising ValueError unless its dtype is real numeric (not bool)."""
     a = np.asarray(x)
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.floating)
-                               or np.issubdtype(a.dtype, np.integer)):
+    if a.dtype == bool or not (
+        np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)
+    ):
         raise ValueError(f"{name} must be a real numeric array, got dtype {a.dtype}")
     return a
 
@@ -29,8 +30,9 @@ def _check_light_matrix(lights, n_obs: int) -> np.ndarray:
     if lights.ndim != 2 or lights.shape[1] != 3:
         raise ValueError(f"lights must be (K, 3), got {_shape_str(lights)}")
     if lights.shape[0] != n_obs:
-        raise ValueError(f"lights must be (K, 3) with K = images.shape[0] = {n_obs}, "
-                         f"got {_shape_str(lights)}")
+        raise ValueError(
+            f"lights must be (K, 3) with K = images.shape[0] = {n_obs}, got {_shape_str(lights)}"
+        )
     if not np.all(np.isfinite(lights)):
         raise ValueError("lights must be finite")
     return lights
@@ -78,8 +80,12 @@ def _check_drop_rule(shadow_fraction, saturation):
 def _check_integer(value, name: str, minimum: int) -> int:
     """``value`` as an int, ValueError naming ``name`` unless it is a scalar integer (not a
     bool) >= ``minimum``."""
-    if (isinstance(value, bool) or np.ndim(value) != 0 or int(value) != value
-            or int(value) < minimum):
+    if (
+        isinstance(value, bool)
+        or np.ndim(value) != 0
+        or int(value) != value
+        or int(value) < minimum
+    ):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
     return int(value)
 
@@ -89,11 +95,18 @@ def _check_output(out, result_type, shape, layout) -> None:
     ``result_type`` whose arrays ``layout`` = [(field, trailing shape, dtype)] are C-contiguous
     with shape ``shape + trailing`` and that dtype; ValueError naming the field otherwise."""
     if not isinstance(out, result_type):
-        raise ValueError(f"out must be a {result_type.__name__} (from new_output()), "
-                         f"got {type(out).__name__}")
+        raise ValueError(
+            f"out must be a {result_type.__name__} (from new_output()), got {type(out).__name__}"
+        )
     for name, tail, dtype in layout:
         a = getattr(out, name)
-        if (not isinstance(a, np.ndarray) or a.shape != tuple(shape) + tail
-                or a.dtype != dtype or not a.flags.c_contiguous):
-            raise ValueError(f"out.{name} must be a C-contiguous {np.dtype(dtype).name} array "
-                             f"of shape {tuple(shape) + tail}")
+        if (
+            not isinstance(a, np.ndarray)
+            or a.shape != tuple(shape) + tail
+            or a.dtype != dtype
+            or not a.flags.c_contiguous
+        ):
+            raise ValueError(
+                f"out.{name} must be a C-contiguous {np.dtype(dtype).name} array "
+                f"of shape {tuple(shape) + tail}"
+            )

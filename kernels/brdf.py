@@ -18,8 +18,9 @@ import numpy as np
 MIN_COS = 1e-3
 
 
-def ward_specular(normals: np.ndarray, light: np.ndarray, rho_s, beta,
-                  view=(0.0, 0.0, 1.0)) -> np.ndarray:
+def ward_specular(
+    normals: np.ndarray, light: np.ndarray, rho_s, beta, view=(0.0, 0.0, 1.0)
+) -> np.ndarray:
     """Specular part of Eq. 4 times π (so that π·f = ρ_L + this).
 
     Parameters
@@ -55,14 +56,15 @@ def ward_specular(normals: np.ndarray, light: np.ndarray, rho_s, beta,
     cos_r = n @ V
     ok = (cos_i > 0) & (hn > 0)
     hn_safe = np.where(ok, hn, 1.0)
-    tan2 = (h2 - hn_safe ** 2) / hn_safe ** 2
+    tan2 = (h2 - hn_safe**2) / hn_safe**2
     root = np.sqrt(np.clip(cos_i, MIN_COS, None) * np.clip(cos_r, MIN_COS, None))
-    spec = np.asarray(rho_s) * np.exp(-tan2 / beta ** 2) / (4.0 * beta ** 2 * root)
+    spec = np.asarray(rho_s) * np.exp(-tan2 / beta**2) / (4.0 * beta**2 * root)
     return np.where(ok, spec, 0.0)
 
 
-def ward_shading(normals: np.ndarray, light: np.ndarray, rho_L, rho_s=0.0, beta=0.2,
-                 view=(0.0, 0.0, 1.0)) -> np.ndarray:
+def ward_shading(
+    normals: np.ndarray, light: np.ndarray, rho_L, rho_s=0.0, beta=0.2, view=(0.0, 0.0, 1.0)
+) -> np.ndarray:
     """Reflectance-normalized intensity π · f · max(0, n·L) of Eq. 4.
 
     Parameters are those of :func:`ward_specular`; ``rho_L`` is the Lambertian

@@ -52,14 +52,21 @@ def _stack(name: str, stack, shape_hw) -> np.ndarray:
     if a.ndim != 3 or a.shape[0] < 1:
         raise ValueError(f"{name} must be an (A, H, W) stack, got shape {np.shape(stack)}")
     if a.shape[1:] != shape_hw:
-        raise ValueError(f"{name} has images of shape {a.shape[1:]}, expected {shape_hw} "
-                         "(the albedo's shape)")
+        raise ValueError(
+            f"{name} has images of shape {a.shape[1:]}, expected {shape_hw} (the albedo's shape)"
+        )
     return a
 
 
-def color_map(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray,
-              blue_stack: np.ndarray, valid: np.ndarray | None = None, *,
-              normalization: str = "mean") -> np.ndarray:
+def color_map(
+    albedo: np.ndarray,
+    red_stack: np.ndarray,
+    green_stack: np.ndarray,
+    blue_stack: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    normalization: str = "mean",
+) -> np.ndarray:
     """Color map C_bar = Q x normalized [C_R, C_G, C_B] (Eq. 16-17), Taichi kernel.
 
     Parameters
@@ -107,9 +114,16 @@ def color_map(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray
     out = np.empty(Q.shape + (3,), np.float32)
     runtime.ensure_initialized()
     if Q.size:
-        _color_kernel(np.ascontiguousarray(Q, dtype=np.float32), _as_f32(R), _as_f32(G), _as_f32(B),
-                      np.ascontiguousarray(ok_px, dtype=np.uint8), int(normalization == "norm"),
-                      float(MIN_COLOR_SUM), out)
+        _color_kernel(
+            np.ascontiguousarray(Q, dtype=np.float32),
+            _as_f32(R),
+            _as_f32(G),
+            _as_f32(B),
+            np.ascontiguousarray(ok_px, dtype=np.uint8),
+            int(normalization == "norm"),
+            float(MIN_COLOR_SUM),
+            out,
+        )
     return out
 
 
@@ -118,10 +132,16 @@ def _as_f32(a: np.ndarray) -> np.ndarray:
 
 
 @ti.kernel
-def _color_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=2), R: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                  G: ti.types.ndarray(dtype=ti.f32, ndim=3), B: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                  valid: ti.types.ndarray(dtype=ti.u8, ndim=2), use_norm: ti.i32, min_sum: ti.f32,
-                  out: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+def _color_kernel(
+    Q: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    R: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    G: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    B: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    valid: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    use_norm: ti.i32,
+    min_sum: ti.f32,
+    out: ti.types.ndarray(dtype=ti.f32, ndim=3),
+):
     for i, j in ti.ndrange(Q.shape[0], Q.shape[1]):
         cr = 0.0
         cg = 0.0
@@ -152,8 +172,9 @@ def _color_kernel(Q: ti.types.ndarray(dtype=ti.f32, ndim=2), R: ti.types.ndarray
 def _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization):
     """Checked inputs of :func:`color_map`: Q (H, W), the three (A, H, W) stacks, valid (H, W) bool."""
     if normalization not in NORMALIZATIONS:
-        raise ValueError(f"unknown normalization {normalization!r}; expected one of "
-                         f"{', '.join(NORMALIZATIONS)}")
+        raise ValueError(
+            f"unknown normalization {normalization!r}; expected one of {', '.join(NORMALIZATIONS)}"
+        )
     Q = np.asarray(albedo)
     if Q.ndim != 2:
         raise ValueError(f"albedo must be (H, W), got shape {Q.shape}")
@@ -162,8 +183,10 @@ def _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization):
     G = _stack("green_stack", green_stack, hw)
     B = _stack("blue_stack", blue_stack, hw)
     if not (R.shape[0] == G.shape[0] == B.shape[0]):
-        raise ValueError(f"the color stacks hold different numbers of azimuths: red {R.shape[0]}, "
-                         f"green {G.shape[0]}, blue {B.shape[0]}")
+        raise ValueError(
+            f"the color stacks hold different numbers of azimuths: red {R.shape[0]}, "
+            f"green {G.shape[0]}, blue {B.shape[0]}"
+        )
     if valid is None:
         ok_px = np.ones(hw, dtype=bool)
     else:
@@ -174,9 +197,15 @@ def _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization):
     return Q, R, G, B, ok_px
 
 
-def color_map_reference(albedo: np.ndarray, red_stack: np.ndarray, green_stack: np.ndarray,
-                        blue_stack: np.ndarray, valid: np.ndarray | None = None, *,
-                        normalization: str = "mean") -> np.ndarray:
+def color_map_reference(
+    albedo: np.ndarray,
+    red_stack: np.ndarray,
+    green_stack: np.ndarray,
+    blue_stack: np.ndarray,
+    valid: np.ndarray | None = None,
+    *,
+    normalization: str = "mean",
+) -> np.ndarray:
     """Plain numpy (float64) version of :func:`color_map`; same parameters and result."""
     Q, R, G, B, ok_px = _prepare(albedo, red_stack, green_stack, blue_stack, valid, normalization)
     Q = Q.astype(np.float64)

@@ -31,13 +31,19 @@ def count_table(full_scale: int, linearize, saturated_count: int) -> np.ndarray:
     n = 256 if full_scale <= 255 else 1 << 16
     v = np.divide(np.arange(full_scale + 1), np.float32(full_scale), dtype=np.float32)
     t = np.full(n, np.nan, np.float32)
-    t[:full_scale + 1] = np.asarray(linearize(v), dtype=np.float32)
-    t[min(saturated_count, full_scale + 1):] = np.nan
+    t[: full_scale + 1] = np.asarray(linearize(v), dtype=np.float32)
+    t[min(saturated_count, full_scale + 1) :] = np.nan
     return t
 
 
-def correct_frame_reference(raw: np.ndarray, full_scale: int, linearize, saturated_count: int,
-                            dark: np.ndarray, flat: np.ndarray) -> np.ndarray:
+def correct_frame_reference(
+    raw: np.ndarray,
+    full_scale: int,
+    linearize,
+    saturated_count: int,
+    dark: np.ndarray,
+    flat: np.ndarray,
+) -> np.ndarray:
     """The numpy computation (per pixel, no table) that :class:`CorrectFrame` reproduces."""
     out = np.divide(raw, np.float32(full_scale), dtype=np.float32)
     out = np.asarray(linearize(out), dtype=np.float32)
@@ -47,22 +53,26 @@ def correct_frame_reference(raw: np.ndarray, full_scale: int, linearize, saturat
 
 
 @ti.kernel
-def _correct_u16(raw: ti.types.ndarray(dtype=ti.u16, ndim=2),
-                 table: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                 dark: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                 flat: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                 out: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+def _correct_u16(
+    raw: ti.types.ndarray(dtype=ti.u16, ndim=2),
+    table: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    dark: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    flat: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+):
     for i in range(raw.shape[0]):  # a row per thread: LLVM vectorizes the row on the CPU
         for j in range(raw.shape[1]):
             out[i, j] = (table[ti.cast(raw[i, j], ti.i32)] - dark[i, j]) * flat[i, j]
 
 
 @ti.kernel
-def _correct_u8(raw: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                table: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                dark: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                flat: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                out: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+def _correct_u8(
+    raw: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    table: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    dark: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    flat: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+):
     for i in range(raw.shape[0]):
         for j in range(raw.shape[1]):
             out[i, j] = (table[ti.cast(raw[i, j], ti.i32)] - dark[i, j]) * flat[i, j]
@@ -89,8 +99,9 @@ class CorrectFrame:
         self.table = np.ascontiguousarray(table, dtype=np.float32)
         self.dark = np.ascontiguousarray(dark, dtype=np.float32)
         if self.table.ndim != 1 or self.table.size not in (256, 1 << 16):
-            raise ValueError(f"table: shape {self.table.shape}, expected (256,) or (65536,) "
-                             "(count_table)")
+            raise ValueError(
+                f"table: shape {self.table.shape}, expected (256,) or (65536,) (count_table)"
+            )
         if self.dark.ndim != 2:
             raise ValueError(f"dark: shape {self.dark.shape}, expected (H, W)")
 
@@ -103,8 +114,10 @@ class CorrectFrame:
         stack)."""
         shape = self.dark.shape
         if raw.shape != shape or flat.shape != shape or out.shape != shape:
-            raise ValueError(f"raw {raw.shape}, flat {flat.shape}, out {out.shape}: expected "
-                             f"{shape}, the dark frame's")
+            raise ValueError(
+                f"raw {raw.shape}, flat {flat.shape}, out {out.shape}: expected "
+                f"{shape}, the dark frame's"
+            )
         if out.dtype != np.float32 or not out.flags.c_contiguous:
             raise ValueError("out must be C-contiguous float32")
         raw = np.ascontiguousarray(raw)
@@ -114,6 +127,7 @@ class CorrectFrame:
         elif raw.dtype == np.uint8:
             _correct_u8(raw, self.table, self.dark, flat, out)
         else:
-            raise ValueError(f"raw: dtype {raw.dtype}, expected uint8 (or uint16 with a "
-                             "65536-entry table)")
+            raise ValueError(
+                f"raw: dtype {raw.dtype}, expected uint8 (or uint16 with a 65536-entry table)"
+            )
         return out

@@ -72,10 +72,13 @@ def _derivative(h: np.ndarray, axis: int) -> np.ndarray:
     bwd = np.full(h.shape, np.nan)
     d = h[1:] - h[:-1]
     fwd[:-1] = d  # h[i+1] - h[i]
-    bwd[1:] = d   # h[i] - h[i-1]
+    bwd[1:] = d  # h[i] - h[i-1]
     ff, fb = np.isfinite(fwd), np.isfinite(bwd)
-    out = np.where(ff & fb, 0.5 * (np.where(ff, fwd, 0.0) + np.where(fb, bwd, 0.0)),
-                   np.where(ff, fwd, np.where(fb, bwd, 0.0)))
+    out = np.where(
+        ff & fb,
+        0.5 * (np.where(ff, fwd, 0.0) + np.where(fb, bwd, 0.0)),
+        np.where(ff, fwd, np.where(fb, bwd, 0.0)),
+    )
     return np.moveaxis(out, 0, axis)
 
 
@@ -116,13 +119,22 @@ def _color(albedo_or_rgb, shape_hw) -> np.ndarray:
         return np.repeat(c[..., None], 3, axis=-1)
     if c.shape == shape_hw + (3,):
         return c
-    raise ValueError(f"albedo_or_rgb must be a scalar, {shape_hw} or {shape_hw + (3,)}, "
-                     f"got shape {c.shape}")
+    raise ValueError(
+        f"albedo_or_rgb must be a scalar, {shape_hw} or {shape_hw + (3,)}, got shape {c.shape}"
+    )
 
 
-def render_relit(height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb, azimuth_deg: float,
-                 elevation_deg: float, *, shadows: bool = True, ambient: float = DEFAULT_AMBIENT,
-                 normals: np.ndarray | None = None) -> np.ndarray:
+def render_relit(
+    height: np.ndarray,
+    pixel_pitch_mm: float,
+    albedo_or_rgb,
+    azimuth_deg: float,
+    elevation_deg: float,
+    *,
+    shadows: bool = True,
+    ambient: float = DEFAULT_AMBIENT,
+    normals: np.ndarray | None = None,
+) -> np.ndarray:
     """Lambertian rendering of a height field under a collimated light, with cast shadows.
 
     Parameters
@@ -185,14 +197,16 @@ def render_relit(height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb, azimu
     return out.astype(np.float32)
 
 
-def render_raking(height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb,
-                  azimuth_deg: float = 0.0, **kwargs) -> np.ndarray:
+def render_raking(
+    height: np.ndarray, pixel_pitch_mm: float, albedo_or_rgb, azimuth_deg: float = 0.0, **kwargs
+) -> np.ndarray:
     """:func:`render_relit` at the raking-light preset elevation :data:`RAKING_ELEVATION_DEG`.
 
     The default azimuth 0 lights from the image right, as in the paper's Fig. 11(b).
     """
-    return render_relit(height, pixel_pitch_mm, albedo_or_rgb, azimuth_deg,
-                        RAKING_ELEVATION_DEG, **kwargs)
+    return render_relit(
+        height, pixel_pitch_mm, albedo_or_rgb, azimuth_deg, RAKING_ELEVATION_DEG, **kwargs
+    )
 
 
 def _srgb(x: np.ndarray) -> np.ndarray:

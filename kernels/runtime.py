@@ -55,8 +55,12 @@ def default_cache_dir() -> Path:
     return Path.home() / ".cache" / "reliefscan" / "taichi"
 
 
-def init(arch: str | None = None, cache_dir: str | os.PathLike | None = None,
-         debug: bool = False, kernel_profiler: bool = False) -> RuntimeInfo:
+def init(
+    arch: str | None = None,
+    cache_dir: str | os.PathLike | None = None,
+    debug: bool = False,
+    kernel_profiler: bool = False,
+) -> RuntimeInfo:
     """Initialize Taichi once.
 
     Parameters
@@ -92,16 +96,22 @@ def init(arch: str | None = None, cache_dir: str | os.PathLike | None = None,
         if arch != _state.arch:
             raise RuntimeError(
                 f"Taichi already initialized with arch={_state.arch}; cannot switch to {arch} "
-                "in the same process")
+                "in the same process"
+            )
         return _state
 
     import taichi as ti
 
     cache.mkdir(parents=True, exist_ok=True)
     ti_arch = {"cpu": ti.cpu, "cuda": ti.cuda, "vulkan": ti.vulkan, "auto": None}[arch]
-    kwargs = dict(offline_cache=True, offline_cache_file_path=str(cache),
-                  log_level=ti.WARN, debug=debug, kernel_profiler=kernel_profiler,
-                  default_fp=ti.f32)
+    kwargs = dict(
+        offline_cache=True,
+        offline_cache_file_path=str(cache),
+        log_level=ti.WARN,
+        debug=debug,
+        kernel_profiler=kernel_profiler,
+        default_fp=ti.f32,
+    )
     # ti.init prints "[Taichi] Starting on arch=..." to stdout unconditionally;
     # keep stdout clean for scripts that parse our output (RuntimeInfo says it).
     with contextlib.redirect_stdout(io.StringIO()):
@@ -114,10 +124,15 @@ def init(arch: str | None = None, cache_dir: str | os.PathLike | None = None,
         # Taichi silently falls back to the CPU when the GPU arch is missing;
         # a user who asked for a GPU must hear about it.
         ti.reset()
-        raise RuntimeError(f"arch {arch} was requested but is not available here "
-                           f"(Taichi fell back to {backend})")
-    _state = RuntimeInfo(arch=arch, backend=backend, cache_dir=str(cache),
-                         taichi_version=".".join(map(str, ti.__version__)))
+        raise RuntimeError(
+            f"arch {arch} was requested but is not available here (Taichi fell back to {backend})"
+        )
+    _state = RuntimeInfo(
+        arch=arch,
+        backend=backend,
+        cache_dir=str(cache),
+        taichi_version=".".join(map(str, ti.__version__)),
+    )
     return _state
 
 
@@ -135,4 +150,5 @@ def sync() -> None:
     """Wait for all launched kernels (for timing on asynchronous GPU backends)."""
     if _state is not None:
         import taichi as ti
+
         ti.sync()

@@ -37,10 +37,16 @@ def _bilinear(h: ti.template(), r: ti.f32, c: ti.f32) -> ti.f32:
 
 
 @ti.kernel
-def _cast_shadow_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                        lit: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                        dcol: ti.f32, drow: ti.f32, rise_per_step: ti.f32,
-                        h_max: ti.f32, tol: ti.f32, max_steps: ti.i32):
+def _cast_shadow_kernel(
+    h: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    lit: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    dcol: ti.f32,
+    drow: ti.f32,
+    rise_per_step: ti.f32,
+    h_max: ti.f32,
+    tol: ti.f32,
+    max_steps: ti.i32,
+):
     for r, c in lit:
         h0 = h[r, c]
         visible = 1
@@ -115,8 +121,9 @@ def _march(height, pixel_pitch_mm, light):
     return h, dcol, drow, rise, h_max, max_steps
 
 
-def cast_shadows_reference(height: np.ndarray, pixel_pitch_mm: float,
-                           light: np.ndarray) -> np.ndarray:
+def cast_shadows_reference(
+    height: np.ndarray, pixel_pitch_mm: float, light: np.ndarray
+) -> np.ndarray:
     """numpy (float64) twin of :func:`cast_shadows`: the same march, all pixels at once.
 
     Parameters, result and errors as :func:`cast_shadows`.  Where a sampled height ties with
@@ -132,7 +139,7 @@ def cast_shadows_reference(height: np.ndarray, pixel_pitch_mm: float,
     h0 = h.copy()
     tol = 0.5 * rise
     visible = np.ones(h.shape, dtype=bool)
-    for s in range(2, max_steps + 1):      # from one pixel away, as the kernel
+    for s in range(2, max_steps + 1):  # from one pixel away, as the kernel
         ray = h0 + s * rise
         with np.errstate(invalid="ignore"):
             active = visible & ~(ray > h_max)

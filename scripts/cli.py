@@ -19,21 +19,28 @@ import sys
 from scripts import cli_common
 from scripts.cli_common import EXIT_INPUT, EXIT_INTERNAL, EXIT_OK, run_command
 
-__all__ = ["COMMANDS", "EXIT_INPUT", "EXIT_INTERNAL", "EXIT_OK", "build_parser", "main",
-           "run_command"]
+__all__ = [
+    "COMMANDS",
+    "EXIT_INPUT",
+    "EXIT_INTERNAL",
+    "EXIT_OK",
+    "build_parser",
+    "main",
+    "run_command",
+]
 
 COMMANDS = (
-    "scripts.cli_simulate",      # simulate
-    "scripts.cli_reconstruct",   # reconstruct, calibrate, photometric
-    "scripts.cli_export",        # render, export
-    "scripts.cli_evaluate",      # validate, evaluate, paper
-    "scripts.cli_scan",          # scan, calibrate-projector
-    "scripts.cli_devices",       # devices
-    "scripts.cli_optics",        # calibrate-camera
-    "scripts.bench",             # bench
-    "scripts.cli_view",          # view
-    "scripts.cli_batch",         # batch
-    "scripts.cli_merge",         # merge, simulate-solid, render-mesh
+    "scripts.cli_simulate",  # simulate
+    "scripts.cli_reconstruct",  # reconstruct, calibrate, photometric
+    "scripts.cli_export",  # render, export
+    "scripts.cli_evaluate",  # validate, evaluate, paper
+    "scripts.cli_scan",  # scan, calibrate-projector
+    "scripts.cli_devices",  # devices
+    "scripts.cli_optics",  # calibrate-camera
+    "scripts.bench",  # bench
+    "scripts.cli_view",  # view
+    "scripts.cli_batch",  # batch
+    "scripts.cli_merge",  # merge, simulate-solid, render-mesh
 )
 """The modules whose ``register(subparsers, common_parent)`` adds the subcommands, in order."""
 
@@ -41,11 +48,13 @@ COMMANDS = (
 def build_parser() -> argparse.ArgumentParser:
     """The ``reliefscan`` parser: every module of :data:`COMMANDS` registered on it."""
     from acquisition import __version__
+
     common = cli_common.common_parser()
     p = argparse.ArgumentParser(
         prog="reliefscan",
         description="Non-laser 3D relief scanner: photometric stereo + structured light "
-                    "(Hahn, Baldwin & Duncan, Applied Optics 2007).")
+        "(Hahn, Baldwin & Duncan, Applied Optics 2007).",
+    )
     p.add_argument("--version", action="version", version=f"reliefscan {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
@@ -58,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from acquisition import safety
+
     safety.set_command(sys.argv[1:] if argv is None else argv)
     return run_command(args)
 

@@ -19,13 +19,15 @@ import argparse
 import sys
 from pathlib import Path
 
-DESCRIPTION = ("Reconstruct every scan of a collection (a CSV or TOML file listing scans, or a "
-               "folder of scan folders) into OUTROOT/<object>/<face>/ with the options of "
-               "reconstruct, on an embedded local Dask cluster sized from this machine's cores "
-               "and memory, or on an existing Dask cluster (--scheduler).  Items already done "
-               "(same inputs and configuration) are skipped; a bad scan fails alone.  Writes "
-               "OUTROOT/collection.json, collection.csv and index.html (a sortable page with a "
-               "relit thumbnail per item).")
+DESCRIPTION = (
+    "Reconstruct every scan of a collection (a CSV or TOML file listing scans, or a "
+    "folder of scan folders) into OUTROOT/<object>/<face>/ with the options of "
+    "reconstruct, on an embedded local Dask cluster sized from this machine's cores "
+    "and memory, or on an existing Dask cluster (--scheduler).  Items already done "
+    "(same inputs and configuration) are skipped; a bad scan fails alone.  Writes "
+    "OUTROOT/collection.json, collection.csv and index.html (a sortable page with a "
+    "relit thumbnail per item)."
+)
 
 
 def _nonneg_int(text: str) -> int:
@@ -49,59 +51,131 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         photometric_args,
         preflight_args,
     )
+
     parents = [common_parent] if common_parent is not None else []
-    b = subparsers.add_parser("batch", parents=parents, help="reconstruct a collection of scans "
-                              "(local or Dask cluster)", description=DESCRIPTION)
-    b.add_argument("collection", type=Path,
-                   help="collection: a .csv or .toml file (columns/keys path, object, face, any "
-                        "metadata) or a folder of scan folders")
+    b = subparsers.add_parser(
+        "batch",
+        parents=parents,
+        help="reconstruct a collection of scans (local or Dask cluster)",
+        description=DESCRIPTION,
+    )
+    b.add_argument(
+        "collection",
+        type=Path,
+        help="collection: a .csv or .toml file (columns/keys path, object, face, any "
+        "metadata) or a folder of scan folders",
+    )
     b.add_argument("outroot", type=Path, help="output root: OUTROOT/<object>/<face>/ per item")
     g = b.add_argument_group("reconstruction (as reconstruct)")
-    g.add_argument("--shadow-fraction", type=FRACTION, default=0.1,
-                   help="drop observations below this fraction of the pixel's brightest (default 0.1)")
-    g.add_argument("--flatfield-sigma", type=NON_NEGATIVE, default=2.0,
-                   help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)")
+    g.add_argument(
+        "--shadow-fraction",
+        type=FRACTION,
+        default=0.1,
+        help="drop observations below this fraction of the pixel's brightest (default 0.1)",
+    )
+    g.add_argument(
+        "--flatfield-sigma",
+        type=NON_NEGATIVE,
+        default=2.0,
+        help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)",
+    )
     photometric_args(g)
-    g.add_argument("--fusion", choices=["lsq", "paper", "sor"], default="lsq",
-                   help="fusion method (default lsq; see reconstruct --help)")
+    g.add_argument(
+        "--fusion",
+        choices=["lsq", "paper", "sor"],
+        default="lsq",
+        help="fusion method (default lsq; see reconstruct --help)",
+    )
     phase_args(g)
-    g.add_argument("--calibration", type=Path, default=None,
-                   help="one phase-to-height calibration (reliefscan calibrate) for every scan")
-    g.add_argument("--light-geometry", choices=["measured", "nominal"], default="measured",
-                   help="light directions measured from each scan (default) or the manifest's")
-    g.add_argument("--no-object-visit", action="store_true",
-                   help="do not measure the object visit's azimuths from the per-azimuth "
-                        "heights' relative tilts nor remove those tilts (as reconstruct)")
-    g.add_argument("--azimuth-tolerance", type=float, default=0.1, metavar="DEG",
-                   help="warn when a measured azimuth differs from the manifest's by more (0.1°)")
-    g.add_argument("--polar-tolerance", type=float, default=0.2, metavar="DEG",
-                   help="warn when the measured polar angle differs from the manifest's by more "
-                        "(0.2°)")
+    g.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        help="one phase-to-height calibration (reliefscan calibrate) for every scan",
+    )
+    g.add_argument(
+        "--light-geometry",
+        choices=["measured", "nominal"],
+        default="measured",
+        help="light directions measured from each scan (default) or the manifest's",
+    )
+    g.add_argument(
+        "--no-object-visit",
+        action="store_true",
+        help="do not measure the object visit's azimuths from the per-azimuth "
+        "heights' relative tilts nor remove those tilts (as reconstruct)",
+    )
+    g.add_argument(
+        "--azimuth-tolerance",
+        type=float,
+        default=0.1,
+        metavar="DEG",
+        help="warn when a measured azimuth differs from the manifest's by more (0.1°)",
+    )
+    g.add_argument(
+        "--polar-tolerance",
+        type=float,
+        default=0.2,
+        metavar="DEG",
+        help="warn when the measured polar angle differs from the manifest's by more (0.2°)",
+    )
     preflight_args(g)
     cli_optics.add_reconstruct_args(b)
     c = b.add_argument_group("batch")
-    c.add_argument("--force", action="store_true",
-                   help="reconstruct every item, also those already done")
-    c.add_argument("--retries", type=_nonneg_int, default=2, metavar="N",
-                   help="run an item again at most N times when its worker died (default 2)")
-    c.add_argument("--workers", type=POSITIVE_INT, default=None, metavar="N",
-                   help="worker processes of the embedded cluster (default: from the cores and "
-                        "the memory, at the largest scan's memory estimate)")
-    c.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                   help="submit to this running Dask scheduler (dask scheduler / dask worker, "
-                        "dask-jobqueue) instead of an embedded cluster")
-    c.add_argument("--scheduler-file", default=None, metavar="FILE",
-                   help="the scheduler's address from its --scheduler-file")
-    c.add_argument("--dashboard-address", default="127.0.0.1:0", metavar="HOST:PORT",
-                   help="the embedded cluster's dashboard (default a free port on 127.0.0.1)")
-    c.add_argument("--viewer", action="store_true",
-                   help="also build each item's relighting viewer (OUT/viewer, reliefscan view)")
-    c.add_argument("--no-thumbnails", action="store_true",
-                   help="no relit thumbnails in OUTROOT/thumbnails for the report page")
-    c.add_argument("--merge", action="store_true",
-                   help="then merge the faces of every object into OUTROOT/<object>/merged.ply "
-                        "(reliefscan merge; each face's pose from its 'pose' field, or its face "
-                        "name when that is a pose name such as obverse or right-edge)")
+    c.add_argument(
+        "--force", action="store_true", help="reconstruct every item, also those already done"
+    )
+    c.add_argument(
+        "--retries",
+        type=_nonneg_int,
+        default=2,
+        metavar="N",
+        help="run an item again at most N times when its worker died (default 2)",
+    )
+    c.add_argument(
+        "--workers",
+        type=POSITIVE_INT,
+        default=None,
+        metavar="N",
+        help="worker processes of the embedded cluster (default: from the cores and "
+        "the memory, at the largest scan's memory estimate)",
+    )
+    c.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="submit to this running Dask scheduler (dask scheduler / dask worker, "
+        "dask-jobqueue) instead of an embedded cluster",
+    )
+    c.add_argument(
+        "--scheduler-file",
+        default=None,
+        metavar="FILE",
+        help="the scheduler's address from its --scheduler-file",
+    )
+    c.add_argument(
+        "--dashboard-address",
+        default="127.0.0.1:0",
+        metavar="HOST:PORT",
+        help="the embedded cluster's dashboard (default a free port on 127.0.0.1)",
+    )
+    c.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also build each item's relighting viewer (OUT/viewer, reliefscan view)",
+    )
+    c.add_argument(
+        "--no-thumbnails",
+        action="store_true",
+        help="no relit thumbnails in OUTROOT/thumbnails for the report page",
+    )
+    c.add_argument(
+        "--merge",
+        action="store_true",
+        help="then merge the faces of every object into OUTROOT/<object>/merged.ply "
+        "(reliefscan merge; each face's pose from its 'pose' field, or its face "
+        "name when that is a pose name such as obverse or right-edge)",
+    )
     b.set_defaults(func=cmd_batch)
     return b
 
@@ -109,42 +183,70 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
 def cmd_batch(args) -> int:
     from acquisition.batch import BatchOptions, batch, exit_status
     from acquisition.errors import ReliefscanError
+
     if args.scheduler and args.scheduler_file:
         raise ReliefscanError("--scheduler and --scheduler-file: give one")
     if args.workers is not None and (args.scheduler or args.scheduler_file):
-        raise ReliefscanError("--workers sizes the embedded cluster; an existing cluster "
-                              "(--scheduler) has its own workers")
+        raise ReliefscanError(
+            "--workers sizes the embedded cluster; an existing cluster "
+            "(--scheduler) has its own workers"
+        )
     if args.calibration is not None and not args.calibration.is_file():
         raise FileNotFoundError(2, "no such calibration file", str(args.calibration))
     command = " ".join(["reliefscan", *sys.argv[1:]])
     from scripts.cli_reconstruct import reconstruct_config
-    options = BatchOptions(config=reconstruct_config(args), calibration=args.calibration,
-                           allow_partial=args.allow_partial, max_memory=args.max_memory,
-                           force=args.force, retries=args.retries, viewer=args.viewer,
-                           thumbnails=not args.no_thumbnails, scheduler=args.scheduler,
-                           scheduler_file=args.scheduler_file, workers=args.workers,
-                           dashboard_address=args.dashboard_address, arch=args.arch,
-                           cache_dir=args.cache_dir, command=command, merge=args.merge)
+
+    options = BatchOptions(
+        config=reconstruct_config(args),
+        calibration=args.calibration,
+        allow_partial=args.allow_partial,
+        max_memory=args.max_memory,
+        force=args.force,
+        retries=args.retries,
+        viewer=args.viewer,
+        thumbnails=not args.no_thumbnails,
+        scheduler=args.scheduler,
+        scheduler_file=args.scheduler_file,
+        workers=args.workers,
+        dashboard_address=args.dashboard_address,
+        arch=args.arch,
+        cache_dir=args.cache_dir,
+        command=command,
+        merge=args.merge,
+    )
     say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    records = batch(args.collection, args.outroot, options=options,
-                    progress=None if not args.quiet else False, log=say)
+    records = batch(
+        args.collection,
+        args.outroot,
+        options=options,
+        progress=None if not args.quiet else False,
+        log=say,
+    )
     for r in records:
         if r["status"] not in ("ok", "skipped"):
-            print(f"reliefscan: {r['key']}: {r['status']}"
-                  + (f" [{r['exit_class']}] {r['error']}" if r.get("error") else ""),
-                  file=sys.stderr)
+            print(
+                f"reliefscan: {r['key']}: {r['status']}"
+                + (f" [{r['exit_class']}] {r['error']}" if r.get("error") else ""),
+                file=sys.stderr,
+            )
     for m in options.merges:
         if m["status"] == "failed":
             print(f"reliefscan: {m['object']}: merge failed: {m['error']}", file=sys.stderr)
     if not args.quiet:
-        n = {s: sum(r["status"] == s for r in records) for s in ("ok", "skipped", "failed",
-                                                                   "pending")}
-        print(f"{len(records)} items: {n['ok']} reconstructed, {n['skipped']} already done, "
-              f"{n['failed']} failed" + (f", {n['pending']} not run" if n["pending"] else "")
-              + f"; report {Path(args.outroot) / 'index.html'}")
+        n = {
+            s: sum(r["status"] == s for r in records)
+            for s in ("ok", "skipped", "failed", "pending")
+        }
+        print(
+            f"{len(records)} items: {n['ok']} reconstructed, {n['skipped']} already done, "
+            f"{n['failed']} failed"
+            + (f", {n['pending']} not run" if n["pending"] else "")
+            + f"; report {Path(args.outroot) / 'index.html'}"
+        )
     return exit_status(records, options.merges)
 
 
 if __name__ == "__main__":  # pragma: no cover
     from scripts.cli import main
+
     sys.exit(main(["batch", *sys.argv[1:]]))

@@ -25,12 +25,20 @@ EXIT_OK, EXIT_INTERNAL, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_BROKEN_PIPE = 0, 1, 2
 def common_parser() -> argparse.ArgumentParser:
     """The options every subcommand takes (an argparse parent parser)."""
     from kernels.runtime import ARCHES
+
     common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--arch", choices=list(ARCHES), default=None,
-                        help="Taichi backend (default: $RELIEFSCAN_ARCH or cpu)")
-    common.add_argument("--cache-dir", default=None,
-                        help="Taichi offline kernel cache folder (default: $RELIEFSCAN_CACHE_DIR "
-                             "or ~/.cache/reliefscan/taichi)")
+    common.add_argument(
+        "--arch",
+        choices=list(ARCHES),
+        default=None,
+        help="Taichi backend (default: $RELIEFSCAN_ARCH or cpu)",
+    )
+    common.add_argument(
+        "--cache-dir",
+        default=None,
+        help="Taichi offline kernel cache folder (default: $RELIEFSCAN_CACHE_DIR "
+        "or ~/.cache/reliefscan/taichi)",
+    )
     common.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     common.add_argument("-q", "--quiet", action="store_true", help="no progress bars or summary")
     return common
@@ -55,14 +63,24 @@ class Progress:
             return
         name, _, detail = desc.partition(": ")
         if not self.tty:
-            print(f"{name}: {done}/{total}" + (f" ({detail})" if detail else ""),
-                  file=sys.stderr, flush=True)
+            print(
+                f"{name}: {done}/{total}" + (f" ({detail})" if detail else ""),
+                file=sys.stderr,
+                flush=True,
+            )
             return
         from tqdm import tqdm
+
         if self.bar is None or name != self.desc:
             self.close()
-            self.bar = tqdm(total=total, desc=name, unit="frame" if total > 1 else "step",
-                            leave=False, file=sys.stderr, dynamic_ncols=True)
+            self.bar = tqdm(
+                total=total,
+                desc=name,
+                unit="frame" if total > 1 else "step",
+                leave=False,
+                file=sys.stderr,
+                dynamic_ncols=True,
+            )
             self.desc = name
         if detail:
             self.bar.set_postfix_str(detail, refresh=False)
@@ -77,6 +95,7 @@ class Progress:
 def init_runtime(args):
     """Start the Taichi runtime with the command's ``--arch`` and ``--cache-dir``."""
     from kernels import runtime
+
     runtime.init(args.arch, cache_dir=args.cache_dir, debug=False)
 
 
@@ -91,6 +110,7 @@ def recorder(args):
     if rrd is None and not spawn:
         return None
     from acquisition.export.recording import Recorder
+
     name = str(getattr(args, "scan", None) or getattr(args, "photos", ""))
     if rrd is None:
         return Recorder.spawn(name)
@@ -109,12 +129,16 @@ def check_rrd(args, inputs) -> None:
     if rrd is None:
         return
     from acquisition import safety
+
     safety.check_file_output(rrd, inputs, what="recording file")
     final = Path(rrd).resolve()
     out = Path(args.out).resolve()
     if not (out in final.parents or final == out):
-        safety.check_file_output(final.parent / f".{final.name}.{os.getpid()}.partial", inputs,
-                                 what="temporary recording file")
+        safety.check_file_output(
+            final.parent / f".{final.name}.{os.getpid()}.partial",
+            inputs,
+            what="temporary recording file",
+        )
 
 
 def finish_recording(args, recorder, ok: bool) -> None:
@@ -132,12 +156,20 @@ def finish_recording(args, recorder, ok: bool) -> None:
 
 
 def recording_args(p: argparse.ArgumentParser, spawn: bool = True) -> None:
-    p.add_argument("--rrd", type=Path, default=None, metavar="FILE",
-                   help="record the stages' images, maps, mesh and convergence series into a "
-                        "Rerun .rrd file (needs reliefscan[rerun])")
+    p.add_argument(
+        "--rrd",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="record the stages' images, maps, mesh and convergence series into a "
+        "Rerun .rrd file (needs reliefscan[rerun])",
+    )
     if spawn:
-        p.add_argument("--rerun-spawn", action="store_true",
-                       help="stream the same recording to a spawned Rerun viewer (best effort)")
+        p.add_argument(
+            "--rerun-spawn",
+            action="store_true",
+            help="stream the same recording to a spawned Rerun viewer (best effort)",
+        )
 
 
 def number(kind, *, low=None, high=None, low_open=False, what="a number"):
@@ -150,10 +182,14 @@ def number(kind, *, low=None, high=None, low_open=False, what="a number"):
             v = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
-        if not math.isfinite(v) or (low is not None and (v < low or (low_open and v == low))) \
-                or (high is not None and v > high):
+        if (
+            not math.isfinite(v)
+            or (low is not None and (v < low or (low_open and v == low)))
+            or (high is not None and v > high)
+        ):
             raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
         return v
+
     return parse
 
 
@@ -169,7 +205,9 @@ def shape_arg(text: str) -> tuple[int, int]:
     try:
         rows, cols = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected ROWSxCOLS, e.g. 2048x2448, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected ROWSxCOLS, e.g. 2048x2448, got {text!r}"
+        ) from None
     if rows < 8 or cols < 8:
         raise argparse.ArgumentTypeError(f"a frame of at least 8x8 pixels, got {text!r}")
     return rows, cols
@@ -180,7 +218,9 @@ def size_arg(text: str) -> tuple[float, float]:
     try:
         w, h = (float(v) for v in text.lower().split("x"))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected WIDTHxHEIGHT in mm, e.g. 56x44, got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected WIDTHxHEIGHT in mm, e.g. 56x44, got {text!r}"
+        ) from None
     if not (w > 0 and h > 0):
         raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
     return w, h
@@ -189,6 +229,7 @@ def size_arg(text: str) -> tuple[float, float]:
 def memory_arg(text: str) -> int:
     from acquisition.errors import ReliefscanError
     from acquisition.reconstruction.preflight import parse_bytes
+
     try:
         return parse_bytes(text)
     except ReliefscanError as exc:
@@ -196,37 +237,66 @@ def memory_arg(text: str) -> int:
 
 
 def preflight_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--max-memory", type=memory_arg, default=None, metavar="SIZE",
-                   help="refuse before the work when the estimated peak memory exceeds SIZE "
-                        "(e.g. 8G, 512M; powers of 1024); default: the memory available now")
-    p.add_argument("--allow-partial", action="store_true",
-                   help="keep a result that is valid on less than checks.min_valid_fraction "
-                        "(default 50 %%) of the object instead of failing with exit status 2")
+    p.add_argument(
+        "--max-memory",
+        type=memory_arg,
+        default=None,
+        metavar="SIZE",
+        help="refuse before the work when the estimated peak memory exceeds SIZE "
+        "(e.g. 8G, 512M; powers of 1024); default: the memory available now",
+    )
+    p.add_argument(
+        "--allow-partial",
+        action="store_true",
+        help="keep a result that is valid on less than checks.min_valid_fraction "
+        "(default 50 %%) of the object instead of failing with exit status 2",
+    )
 
 
 def photometric_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", choices=["ward", "lambertian"], default="ward",
-                   help="photometric model: Lambertian start then Ward BRDF (default), or Lambertian only")
-    p.add_argument("--ward-mode", choices=["per_pixel", "global"], default="per_pixel",
-                   help="per_pixel: per-pixel diffuse coefficient with a global lobe (default); "
-                        "global: one (rho_L, rho_s, beta) over the object, as the paper")
+    p.add_argument(
+        "--model",
+        choices=["ward", "lambertian"],
+        default="ward",
+        help="photometric model: Lambertian start then Ward BRDF (default), or Lambertian only",
+    )
+    p.add_argument(
+        "--ward-mode",
+        choices=["per_pixel", "global"],
+        default="per_pixel",
+        help="per_pixel: per-pixel diffuse coefficient with a global lobe (default); "
+        "global: one (rho_L, rho_s, beta) over the object, as the paper",
+    )
 
 
 def phase_args(p) -> None:
     """The structured-light phase options (issue 13) of reconstruct and calibrate."""
     from kernels.structured_light import DEFAULT_ESTIMATOR, ESTIMATORS
-    p.add_argument("--phase-estimator", choices=list(ESTIMATORS), default=DEFAULT_ESTIMATOR,
-                   help="fringe phase estimator: lsq (N-step least squares with the nominal step, "
-                        "the default; for four 90° steps the textbook 4-step formula), four_step, "
-                        "or carre (the paper's, for an unknown step; far less accurate with a "
-                        "nonlinear projector)")
-    p.add_argument("--no-phase-compensation", action="store_true",
-                   help="do not remove the phase error that the reference plane shows as a "
-                        "function of the wrapped phase (a nonlinear projector's ripple)")
+
+    p.add_argument(
+        "--phase-estimator",
+        choices=list(ESTIMATORS),
+        default=DEFAULT_ESTIMATOR,
+        help="fringe phase estimator: lsq (N-step least squares with the nominal step, "
+        "the default; for four 90° steps the textbook 4-step formula), four_step, "
+        "or carre (the paper's, for an unknown step; far less accurate with a "
+        "nonlinear projector)",
+    )
+    p.add_argument(
+        "--no-phase-compensation",
+        action="store_true",
+        help="do not remove the phase error that the reference plane shows as a "
+        "function of the wrapped phase (a nonlinear projector's ripple)",
+    )
 
 
-PATH_ERRORS = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
-               FileExistsError)
+PATH_ERRORS = (
+    FileNotFoundError,
+    NotADirectoryError,
+    IsADirectoryError,
+    PermissionError,
+    FileExistsError,
+)
 """OS errors about a path the user gave: bad input (exit 2), reported with the path."""
 
 
@@ -251,6 +321,7 @@ def run_command(args) -> int:
     "rerun with --debug"; 130 Ctrl-C.  ``--debug`` re-raises with the traceback.
     """
     from acquisition.errors import ReliefscanError
+
     try:
         return args.func(args)
     except KeyboardInterrupt:
@@ -269,7 +340,9 @@ def run_command(args) -> int:
         if getattr(args, "debug", False):
             raise
         text = " ".join(str(exc).split())
-        print(f"reliefscan: internal error: {type(exc).__name__}: {text[:500]} (rerun with "
-              "--debug for the traceback, and please report it)", file=sys.stderr)
+        print(
+            f"reliefscan: internal error: {type(exc).__name__}: {text[:500]} (rerun with "
+            "--debug for the traceback, and please report it)",
+            file=sys.stderr,
+        )
         return EXIT_INTERNAL
-

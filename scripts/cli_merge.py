@@ -22,7 +22,8 @@ MERGE_DESCRIPTION = (
     "and the four edges) and merge them into one closed, coloured PLY model.  Writes MODEL.ply "
     "(its header names every face and its pose), MODEL.merge.json (per-pair overlap and RMS, "
     "watertightness; against the truth of a simulated solid: distances, edge wedge depths, "
-    "pose errors) and MODEL.views.png (six directions).")
+    "pose errors) and MODEL.views.png (six directions)."
+)
 
 
 def _poses_arg(text: str):
@@ -34,63 +35,116 @@ def _poses_arg(text: str):
 def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     """Add ``merge``, ``simulate-solid`` and ``render-mesh`` to ``subparsers``."""
     parents = [common_parent] if common_parent is not None else []
-    m = subparsers.add_parser("merge", parents=parents, help="merge the faces of an object into "
-                              "one watertight model", description=MERGE_DESCRIPTION)
-    m.add_argument("paths", nargs="+", type=Path, metavar="OUT... MODEL.ply",
-                   help="reconstruction folders (two or more), then the model file (.ply)")
-    m.add_argument("--poses", type=_poses_arg, default=None, metavar="LIST",
-                   help="how each face lay on the stage, in input order: the face toward the "
-                        "camera (obverse, reverse, right-edge, left-edge, top-edge, "
-                        "bottom-edge), a pose JSON file, or 'truth' (a simulated scan's own "
-                        "pose); one word alone applies to every input ('truth'); default or "
-                        "'none': found by feature registration")
-    m.add_argument("--depth", type=int, default=None,
-                   help="Poisson octree depth (default: cells of about one pixel)")
-    m.add_argument("--poisson-voxel", type=float, default=0.0, metavar="PX",
-                   help="give Poisson one confidence-weighted point per cube of PX pixels "
-                        "(faster, coarser; default 0: every selected point)")
-    m.add_argument("--no-sharpen", action="store_true",
-                   help="keep the Poisson surface as it is (default: every vertex is put on "
-                        "the sharpest faces' own height maps)")
+    m = subparsers.add_parser(
+        "merge",
+        parents=parents,
+        help="merge the faces of an object into one watertight model",
+        description=MERGE_DESCRIPTION,
+    )
+    m.add_argument(
+        "paths",
+        nargs="+",
+        type=Path,
+        metavar="OUT... MODEL.ply",
+        help="reconstruction folders (two or more), then the model file (.ply)",
+    )
+    m.add_argument(
+        "--poses",
+        type=_poses_arg,
+        default=None,
+        metavar="LIST",
+        help="how each face lay on the stage, in input order: the face toward the "
+        "camera (obverse, reverse, right-edge, left-edge, top-edge, "
+        "bottom-edge), a pose JSON file, or 'truth' (a simulated scan's own "
+        "pose); one word alone applies to every input ('truth'); default or "
+        "'none': found by feature registration",
+    )
+    m.add_argument(
+        "--depth",
+        type=int,
+        default=None,
+        help="Poisson octree depth (default: cells of about one pixel)",
+    )
+    m.add_argument(
+        "--poisson-voxel",
+        type=float,
+        default=0.0,
+        metavar="PX",
+        help="give Poisson one confidence-weighted point per cube of PX pixels "
+        "(faster, coarser; default 0: every selected point)",
+    )
+    m.add_argument(
+        "--no-sharpen",
+        action="store_true",
+        help="keep the Poisson surface as it is (default: every vertex is put on "
+        "the sharpest faces' own height maps)",
+    )
     m.add_argument("--no-render", action="store_true", help="skip MODEL.views.png")
-    m.add_argument("--no-truth", action="store_true",
-                   help="skip the comparison with a simulated solid's truth")
+    m.add_argument(
+        "--no-truth", action="store_true", help="skip the comparison with a simulated solid's truth"
+    )
     m.set_defaults(func=cmd_merge)
 
-    s = subparsers.add_parser("simulate-solid", parents=parents,
-                              help="simulate scans of the closed tablet in several poses",
-                              description="Simulate the closed tablet (wedges on every face) "
-                                          "lying in each pose: DIR/POSE is a scan folder "
-                                          "(truth in DIR/POSE/truth: solid.json, pose.json, "
-                                          "solid.ply); --reconstruct adds DIR/POSE-out.")
+    s = subparsers.add_parser(
+        "simulate-solid",
+        parents=parents,
+        help="simulate scans of the closed tablet in several poses",
+        description="Simulate the closed tablet (wedges on every face) "
+        "lying in each pose: DIR/POSE is a scan folder "
+        "(truth in DIR/POSE/truth: solid.json, pose.json, "
+        "solid.ply); --reconstruct adds DIR/POSE-out.",
+    )
     s.add_argument("dir", type=Path, help="output folder (one scan per pose inside)")
-    s.add_argument("--poses", default="obverse,reverse,right-edge,left-edge,top-edge,bottom-edge",
-                   help="comma-separated named poses (default all six)")
+    s.add_argument(
+        "--poses",
+        default="obverse,reverse,right-edge,left-edge,top-edge,bottom-edge",
+        help="comma-separated named poses (default all six)",
+    )
     s.add_argument("--pitch", type=float, default=0.2, help="pixel pitch in mm (default 0.2)")
-    s.add_argument("--tilt", type=float, default=0.0, metavar="DEG",
-                   help="tilt every pose by DEG about a random axis (seeded), as a tablet lies "
-                        "askew")
-    s.add_argument("--shift", type=float, default=0.0, metavar="MM",
-                   help="move every pose by MM on the stage in a random direction")
+    s.add_argument(
+        "--tilt",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="tilt every pose by DEG about a random axis (seeded), as a tablet lies askew",
+    )
+    s.add_argument(
+        "--shift",
+        type=float,
+        default=0.0,
+        metavar="MM",
+        help="move every pose by MM on the stage in a random direction",
+    )
     s.add_argument("--seed", type=int, default=0, help="seed of the tilts, shifts and noise")
-    s.add_argument("--truth-only", action="store_true",
-                   help="write only each pose's truth maps (DIR/POSE/truth), no frames: the "
-                        "merge's accuracy apart from the reconstruction's")
-    s.add_argument("--reconstruct", action="store_true",
-                   help="also reconstruct every scan into DIR/POSE-out")
-    s.add_argument("--resume", action="store_true",
-                   help="keep the poses already written (a scan folder, or a reconstruction "
-                        "with --reconstruct, is renamed into place only when complete) and do "
-                        "the rest: an interrupted long run goes on where it stopped")
+    s.add_argument(
+        "--truth-only",
+        action="store_true",
+        help="write only each pose's truth maps (DIR/POSE/truth), no frames: the "
+        "merge's accuracy apart from the reconstruction's",
+    )
+    s.add_argument(
+        "--reconstruct", action="store_true", help="also reconstruct every scan into DIR/POSE-out"
+    )
+    s.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the poses already written (a scan folder, or a reconstruction "
+        "with --reconstruct, is renamed into place only when complete) and do "
+        "the rest: an interrupted long run goes on where it stopped",
+    )
     s.set_defaults(func=cmd_simulate_solid)
 
-    r = subparsers.add_parser("render-mesh", parents=parents,
-                              help="six-direction render of a closed mesh",
-                              description="Render a PLY model from its six sides (obverse, "
-                                          "reverse, four edges) into one PNG.")
+    r = subparsers.add_parser(
+        "render-mesh",
+        parents=parents,
+        help="six-direction render of a closed mesh",
+        description="Render a PLY model from its six sides (obverse, "
+        "reverse, four edges) into one PNG.",
+    )
     r.add_argument("mesh", type=Path, help="model file (.ply)")
-    r.add_argument("-o", "--output", type=Path, default=None,
-                   help="PNG to write (default MESH.views.png)")
+    r.add_argument(
+        "-o", "--output", type=Path, default=None, help="PNG to write (default MESH.views.png)"
+    )
     r.add_argument("--tile", type=int, default=320, help="pixels per view (default 320)")
     r.set_defaults(func=cmd_render_mesh)
     return m
@@ -99,6 +153,7 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
 def cmd_merge(args) -> int:
     from acquisition.errors import ReliefscanError
     from acquisition.merge import merge
+
     if len(args.paths) < 3:
         raise ReliefscanError("merge: give two or more reconstruction folders and MODEL.ply")
     *folders, model = args.paths
@@ -107,31 +162,56 @@ def cmd_merge(args) -> int:
         poses = poses * len(folders)
     t = time.perf_counter()
     quiet = getattr(args, "quiet", False)
-    say = (lambda stage: None) if quiet else (
-        lambda stage: print(f"merge: {stage} ({time.perf_counter() - t:.1f} s)", file=sys.stderr))
+    say = (
+        (lambda stage: None)
+        if quiet
+        else (
+            lambda stage: print(
+                f"merge: {stage} ({time.perf_counter() - t:.1f} s)", file=sys.stderr
+            )
+        )
+    )
     from acquisition.merge.run import MergeConfig
-    config = MergeConfig(depth=args.depth, poisson_voxel_px=args.poisson_voxel,
-                         sharpen_px=0.0 if args.no_sharpen else MergeConfig.sharpen_px)
-    res = merge(folders, model, poses=poses, config=config,
-                render=not args.no_render, evaluate=not args.no_truth, progress=say)
+
+    config = MergeConfig(
+        depth=args.depth,
+        poisson_voxel_px=args.poisson_voxel,
+        sharpen_px=0.0 if args.no_sharpen else MergeConfig.sharpen_px,
+    )
+    res = merge(
+        folders,
+        model,
+        poses=poses,
+        config=config,
+        render=not args.no_render,
+        evaluate=not args.no_truth,
+        progress=say,
+    )
     if not quiet:
         r = res.report
         s = r["surface"]
-        print(f"wrote {res.paths['model']} ({s['vertices']} vertices, watertight "
-              f"{s['watertight']}), {res.paths['report']}"
-              + (f", {res.paths['views']}" if not args.no_render else "")
-              + f" in {r['timings_s']['total']:.1f} s")
+        print(
+            f"wrote {res.paths['model']} ({s['vertices']} vertices, watertight "
+            f"{s['watertight']}), {res.paths['report']}"
+            + (f", {res.paths['views']}" if not args.no_render else "")
+            + f" in {r['timings_s']['total']:.1f} s"
+        )
         for p in r["pairs"]:
             sig = p["refine_sigma_um"]
-            print(f"  faces {p['faces'][0]}-{p['faces'][1]}: overlap {p['overlap']:.3f}, "
-                  f"nearest-neighbour RMS {p['rms_um']:.1f} um, surface residual "
-                  + (f"{sig:.2f} um" if sig is not None else "-"))
+            print(
+                f"  faces {p['faces'][0]}-{p['faces'][1]}: overlap {p['overlap']:.3f}, "
+                f"nearest-neighbour RMS {p['rms_um']:.1f} um, surface residual "
+                + (f"{sig:.2f} um" if sig is not None else "-")
+            )
         if "truth" in r:
             d = r["truth"]["distances"]
-            print(f"  vs truth: RMS {d['model_to_truth_rms_um']:.1f} um, p99 "
-                  f"{d['model_to_truth_p99_um']:.1f} um, Hausdorff {d['hausdorff_um']:.1f} um; "
-                  "pose errors " + ", ".join(f"{e['rms_um']:.1f}" for e in
-                                             r["truth"]["pose_errors"]) + " um")
+            print(
+                f"  vs truth: RMS {d['model_to_truth_rms_um']:.1f} um, p99 "
+                f"{d['model_to_truth_p99_um']:.1f} um, Hausdorff {d['hausdorff_um']:.1f} um; "
+                "pose errors "
+                + ", ".join(f"{e['rms_um']:.1f}" for e in r["truth"]["pose_errors"])
+                + " um"
+            )
     return EXIT_OK
 
 
@@ -143,6 +223,7 @@ def cmd_simulate_solid(args) -> int:
     from acquisition.simulator import quick_config
     from acquisition.simulator.solid import POSES, make_solid, place
     from acquisition.simulator.solid_scan import pose_for, simulate_solid_pose, write_truth_face
+
     poses = [p.strip() for p in args.poses.split(",") if p.strip()]
     bad = [p for p in poses if p not in POSES]
     if bad:
@@ -156,6 +237,7 @@ def cmd_simulate_solid(args) -> int:
     args.dir.mkdir(parents=True, exist_ok=True)
     if not args.truth_only or args.reconstruct:
         from kernels import runtime
+
         runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
     for name in poses:
         base = pose_for(name, mesh[0])
@@ -165,8 +247,10 @@ def cmd_simulate_solid(args) -> int:
         pose = place(mesh[0], rot, tuple(d), name)
         scan = args.dir / name
         out = args.dir / f"{name}-out"
-        done_scan = args.resume and (scan / ("truth/pose.json" if args.truth_only
-                                             else "scan.json")).is_file()
+        done_scan = (
+            args.resume
+            and (scan / ("truth/pose.json" if args.truth_only else "scan.json")).is_file()
+        )
         if args.truth_only:
             if not done_scan:
                 write_truth_face(scan / "truth", solid, pose, args.pitch, mesh=mesh)
@@ -176,6 +260,7 @@ def cmd_simulate_solid(args) -> int:
             if args.reconstruct and not (args.resume and (out / "result.json").is_file()):
                 from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct
                 from acquisition.scan import load_scan
+
                 reconstruct(load_scan(scan), out, ReconstructConfig())
         if not getattr(args, "quiet", False):
             print(f"wrote {scan}", file=sys.stderr)
@@ -189,6 +274,7 @@ def cmd_render_mesh(args) -> int:
     from acquisition import safety
     from acquisition.errors import ReliefscanError
     from acquisition.merge.views import write_six_views
+
     out = args.output or args.mesh.with_suffix(".views.png")
     safety.check_file_output(out, [safety.Input(args.mesh, "mesh file")])
     try:
@@ -198,8 +284,11 @@ def cmd_render_mesh(args) -> int:
     if len(m.faces) == 0:
         raise ReliefscanError(f"{args.mesh}: no triangles")
     colors = getattr(m.visual, "vertex_colors", None)
-    c = (np.asarray(colors)[:, :3] / 255.0) if colors is not None and len(colors) == len(m.vertices) \
+    c = (
+        (np.asarray(colors)[:, :3] / 255.0)
+        if colors is not None and len(colors) == len(m.vertices)
         else None
+    )
     if c is None:
         c = np.full((len(m.vertices), 3), 0.7)
     write_six_views(out, np.asarray(m.vertices), np.asarray(m.faces), c, tile=args.tile)

@@ -39,9 +39,17 @@ from typing import Callable
 ObjectProgress = Callable[[int, int, str, str], None]
 
 
-def scan_objects(rig_source: str, names: list[str], out: str | os.PathLike, *, plan=None,
-                 reconstruct: bool = True, frame_progress=None,
-                 object_progress: ObjectProgress | None = None, operator=None) -> list[dict]:
+def scan_objects(
+    rig_source: str,
+    names: list[str],
+    out: str | os.PathLike,
+    *,
+    plan=None,
+    reconstruct: bool = True,
+    frame_progress=None,
+    object_progress: ObjectProgress | None = None,
+    operator=None,
+) -> list[dict]:
     """Scan (resumably) and reconstruct each object; return one summary dict per object.
 
     Parameters
@@ -76,8 +84,9 @@ def scan_objects(rig_source: str, names: list[str], out: str | os.PathLike, *, p
         for i, name in enumerate(names):
             scan_dir, rec_dir = out / name / "scan", out / name / "reconstruction"
             report = object_progress or (lambda *a: None)
-            if (rec_dir / "result.json").exists() or (not reconstruct and
-                                                       (scan_dir / "scan.json").exists()):
+            if (rec_dir / "result.json").exists() or (
+                not reconstruct and (scan_dir / "scan.json").exists()
+            ):
                 report(i, len(names), name, "skipped")
                 summaries.append({"name": name, "skipped": True})
                 continue
@@ -91,13 +100,24 @@ def scan_objects(rig_source: str, names: list[str], out: str | os.PathLike, *, p
                     (operator or console_operator)(scene, message)
 
                 t = time.perf_counter()
-                result = run_scan(rig, plan, scan_dir, resume=True, metadata={"object": name},
-                                  operator=ask if rig.needs_operator else None,
-                                  progress=(lambda d, n, c, name=name:
-                                            frame_progress(name, d, n, c))
-                                  if frame_progress else None)
-                summary = {"name": name, "scan": str(scan_dir), "frames": result.total,
-                           "restored": result.restored, "scan_s": time.perf_counter() - t}
+                result = run_scan(
+                    rig,
+                    plan,
+                    scan_dir,
+                    resume=True,
+                    metadata={"object": name},
+                    operator=ask if rig.needs_operator else None,
+                    progress=(lambda d, n, c, name=name: frame_progress(name, d, n, c))
+                    if frame_progress
+                    else None,
+                )
+                summary = {
+                    "name": name,
+                    "scan": str(scan_dir),
+                    "frames": result.total,
+                    "restored": result.restored,
+                    "scan_s": time.perf_counter() - t,
+                }
             finally:
                 if per_object:
                     rig.close()
@@ -107,8 +127,7 @@ def scan_objects(rig_source: str, names: list[str], out: str | os.PathLike, *, p
                 report(i, len(names), name, "reconstruct")
                 t = time.perf_counter()
                 run_reconstruct(scan_dir, rec_dir, overwrite=True)
-                summary.update(reconstruction=str(rec_dir),
-                               reconstruct_s=time.perf_counter() - t)
+                summary.update(reconstruction=str(rec_dir), reconstruct_s=time.perf_counter() - t)
             report(i, len(names), name, "done")
             summaries.append(summary)
     finally:
@@ -147,17 +166,21 @@ def main(argv: list[str] | None = None) -> int:
         step = max(1, total // 10)
         if not args.quiet and (done == total or done // step != last.get(name, -1)):
             last[name] = done // step
-            print(f"      {name}: frame {done}/{total} ({cap.label})", file=sys.stderr,
-                  flush=True)
+            print(f"      {name}: frame {done}/{total} ({cap.label})", file=sys.stderr, flush=True)
 
     try:
         plan = load_plan(args.plan) if args.plan else None
-        summaries = scan_objects(args.rig, args.names, args.out, plan=plan,
-                                 reconstruct=not args.no_reconstruct, frame_progress=on_frame,
-                                 object_progress=on_object)
+        summaries = scan_objects(
+            args.rig,
+            args.names,
+            args.out,
+            plan=plan,
+            reconstruct=not args.no_reconstruct,
+            frame_progress=on_frame,
+            object_progress=on_object,
+        )
     except KeyboardInterrupt:
-        print("scan_objects: interrupted; run the same command again to continue",
-              file=sys.stderr)
+        print("scan_objects: interrupted; run the same command again to continue", file=sys.stderr)
         return 130
     except ReliefscanError as exc:
         print(f"scan_objects: error: {str(exc).splitlines()[0]}", file=sys.stderr)
@@ -168,9 +191,14 @@ def main(argv: list[str] | None = None) -> int:
             if s.get("skipped"):
                 print(f"{s['name']}: already done")
             else:
-                print(f"{s['name']}: {s['frames']} frames in {s['scan']}"
-                      + (f", reconstruction in {s['reconstruction']}" if "reconstruction" in s
-                         else ""))
+                print(
+                    f"{s['name']}: {s['frames']} frames in {s['scan']}"
+                    + (
+                        f", reconstruction in {s['reconstruction']}"
+                        if "reconstruction" in s
+                        else ""
+                    )
+                )
     return 0
 
 

@@ -50,18 +50,21 @@ class _SimCache:
         """A simulated scan; ``profile``: a rig profile (``ideal``, ``realistic``: projector
         gamma, camera blur, stage and polar errors), ``overrides`` on top of it."""
         from acquisition.simulator import quick_config, simulate
+
         key = (target, pitch, profile, tuple(sorted(overrides.items())))
         if key not in self._scans:
-            name = f"{target}_{pitch}_{profile}_" + "_".join(f"{k}{v}" for k, v in
-                                                             sorted(overrides.items()))
-            self._scans[key] = simulate(self.base / name, quick_config(target, pitch,
-                                                                       profile=profile,
-                                                                       **overrides))
+            name = f"{target}_{pitch}_{profile}_" + "_".join(
+                f"{k}{v}" for k, v in sorted(overrides.items())
+            )
+            self._scans[key] = simulate(
+                self.base / name, quick_config(target, pitch, profile=profile, **overrides)
+            )
         return self._scans[key]
 
     def out(self, target: str, pitch: float, profile: str = "ideal", **overrides) -> Path:
         """OUT of ``reliefscan reconstruct`` with every default, through the command line."""
         from scripts.cli import main
+
         scan = self.scan(target, pitch, profile, **overrides)
         if scan not in self._outs:
             out = scan.parent / (scan.name + "_out")

@@ -35,8 +35,7 @@ import select
 import threading
 import time
 
-__all__ = ["PtyEmulator", "ZaberEmulator", "GrblEmulator", "FakeGigECamera",
-           "gvcp_read_register"]
+__all__ = ["PtyEmulator", "ZaberEmulator", "GrblEmulator", "FakeGigECamera", "gvcp_read_register"]
 
 
 class PtyEmulator:
@@ -178,11 +177,18 @@ class ZaberEmulator(PtyEmulator):
         (firmware that ignores ids), or not in RJ replies (seen on real devices).
     """
 
-    _CMD = re.compile(r"^/(\d+)(?: (\d+))?(?: (\d{1,2}))?(?: ([a-z][a-z .0-9-]*?))?"
-                      r"(?::([0-9A-Fa-f]{2}))?$")
+    _CMD = re.compile(
+        r"^/(\d+)(?: (\d+))?(?: (\d{1,2}))?(?: ([a-z][a-z .0-9-]*?))?"
+        r"(?::([0-9A-Fa-f]{2}))?$"
+    )
 
-    def __init__(self, device: int = 1, move_s: float = 0.05, require_home: bool = False,
-                 reply_ids: str = "always"):
+    def __init__(
+        self,
+        device: int = 1,
+        move_s: float = 0.05,
+        require_home: bool = False,
+        reply_ids: str = "always",
+    ):
         super().__init__(move_s)
         if reply_ids not in ("always", "never", "not_on_rejection"):
             raise ValueError(f"reply_ids {reply_ids!r}")
@@ -213,12 +219,16 @@ class ZaberEmulator(PtyEmulator):
         m = self._CMD.match(line)
         if not m:
             return  # a real device ignores what it cannot parse as a command to it
-        dev, axis, mid, cmd = int(m.group(1)), int(m.group(2) or 0), m.group(3), \
-            (m.group(4) or "").strip()
+        dev, axis, mid, cmd = (
+            int(m.group(1)),
+            int(m.group(2) or 0),
+            m.group(3),
+            (m.group(4) or "").strip(),
+        )
         if dev not in (0, self.device):
             return
         if m.group(5) is not None:
-            body = line[1:line.rindex(":")]
+            body = line[1 : line.rindex(":")]
             if (sum(body.encode()) + int(m.group(5), 16)) & 0xFF:
                 self._reply(axis, mid, False, "BADDATA")
                 return
@@ -309,8 +319,11 @@ class GrblEmulator(PtyEmulator):
         if line == "":
             if self.banner_on_wake:
                 self.banner_on_wake = False
-                self.send(f"\r\n{self.BANNER}\r\n[MSG:'$H'|'$X' to unlock]\r\n"
-                          if self.state == "Alarm" else f"\r\n{self.BANNER}\r\n")
+                self.send(
+                    f"\r\n{self.BANNER}\r\n[MSG:'$H'|'$X' to unlock]\r\n"
+                    if self.state == "Alarm"
+                    else f"\r\n{self.BANNER}\r\n"
+                )
             else:
                 self.send("ok\r\n")
             return
@@ -344,8 +357,9 @@ class GrblEmulator(PtyEmulator):
 GVCP_PORT = 3956
 
 
-def gvcp_read_register(host: str, address: int = 0x0000, timeout_s: float = 0.2,
-                       port: int = GVCP_PORT) -> int | None:
+def gvcp_read_register(
+    host: str, address: int = 0x0000, timeout_s: float = 0.2, port: int = GVCP_PORT
+) -> int | None:
     """Read one register of a GigE Vision device with one GVCP READREG request (no library).
 
     Returns the 32-bit value, or None when nothing answers within ``timeout_s``.
@@ -396,8 +410,13 @@ class FakeGigECamera:
 
     PROGRAM = "arv-fake-gv-camera-0.8"
 
-    def __init__(self, interface: str = "127.0.0.1", serial: str = "RELIEFSCAN",
-                 lost_packets_per_thousand: int = 0, executable: str | None = None):
+    def __init__(
+        self,
+        interface: str = "127.0.0.1",
+        serial: str = "RELIEFSCAN",
+        lost_packets_per_thousand: int = 0,
+        executable: str | None = None,
+    ):
         self.interface = interface
         self.serial = serial
         self.lost = int(lost_packets_per_thousand)
@@ -420,28 +439,34 @@ class FakeGigECamera:
 
         exe = self.executable or self.available()
         if exe is None:
-            raise RuntimeError(f"{self.PROGRAM} is not installed (Debian/Ubuntu: apt install "
-                               "aravis-tools)")
+            raise RuntimeError(
+                f"{self.PROGRAM} is not installed (Debian/Ubuntu: apt install aravis-tools)"
+            )
         if gvcp_read_register(self.interface) is not None:
-            raise RuntimeError(f"a GigE Vision device answers on {self.interface}:{GVCP_PORT} "
-                               "already; one fake camera per address")
+            raise RuntimeError(
+                f"a GigE Vision device answers on {self.interface}:{GVCP_PORT} "
+                "already; one fake camera per address"
+            )
         cmd = [exe, "-i", self.interface, "-s", self.serial]
         if self.lost:
             cmd += ["-r", str(self.lost)]
-        self.process = subprocess.Popen(cmd, stdout=subprocess.DEVNULL,
-                                        stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)
+        self.process = subprocess.Popen(
+            cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL
+        )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if self.process.poll() is not None:
                 err = self.process.stderr.read().decode("utf-8", "replace").strip()
-                raise RuntimeError(f"{self.PROGRAM} exited ({self.process.returncode}): "
-                                   f"{err or 'no message'}")
+                raise RuntimeError(
+                    f"{self.PROGRAM} exited ({self.process.returncode}): {err or 'no message'}"
+                )
             if gvcp_read_register(self.interface, timeout_s=0.1) is not None:
                 return self
             time.sleep(0.02)
         self.stop()
-        raise RuntimeError(f"{self.PROGRAM} did not answer on {self.interface} within "
-                           f"{timeout_s:g} s")
+        raise RuntimeError(
+            f"{self.PROGRAM} did not answer on {self.interface} within {timeout_s:g} s"
+        )
 
     def kill(self) -> None:
         """SIGKILL: the camera vanishes mid-frame, as when its power or cable goes."""

@@ -24,18 +24,26 @@ def sphere_normals(H: int = 32, W: int = 32) -> tuple[np.ndarray, np.ndarray]:
     return n, inside
 
 
-def write_photo_set(folder: Path, lights, *, lp: bool = False, bits: int = 16,
-                    color: bool = True, ext: str = ".png",
-                    size: int = 32) -> tuple[np.ndarray, np.ndarray]:
+def write_photo_set(
+    folder: Path,
+    lights,
+    *,
+    lp: bool = False,
+    bits: int = 16,
+    color: bool = True,
+    ext: str = ".png",
+    size: int = 32,
+) -> tuple[np.ndarray, np.ndarray]:
     """Render the sphere under ``lights`` into ``folder``; returns its normals and mask."""
     n, inside = sphere_normals(size, size)
     folder.mkdir(parents=True, exist_ok=True)
-    full = 2 ** bits - 1
+    full = 2**bits - 1
     names = []
     for k, L in enumerate(lights):
         L = np.asarray(L, float) / np.linalg.norm(L)
-        img = np.round(np.clip(0.8 * n @ L, 0, 1) * full).astype(np.uint16 if bits == 16
-                                                                   else np.uint8)
+        img = np.round(np.clip(0.8 * n @ L, 0, 1) * full).astype(
+            np.uint16 if bits == 16 else np.uint8
+        )
         if color:
             img = np.stack([img] * 3, -1)
         name = f"img_{k:03d}{ext}"
@@ -43,6 +51,7 @@ def write_photo_set(folder: Path, lights, *, lp: bool = False, bits: int = 16,
             write_png(folder / name, img)
         else:
             import cv2
+
             ok, buf = cv2.imencode(ext, img)
             assert ok
             (folder / name).write_bytes(buf.tobytes())
@@ -54,5 +63,6 @@ def write_photo_set(folder: Path, lights, *, lp: bool = False, bits: int = 16,
     else:
         (folder / "filenames.txt").write_text("\n".join(names) + "\n")
         (folder / "light_directions.txt").write_text(
-            "\n".join(" ".join(str(v) for v in L) for L in lights) + "\n")
+            "\n".join(" ".join(str(v) for v in L) for L in lights) + "\n"
+        )
     return n, inside

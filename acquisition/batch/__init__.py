@@ -28,8 +28,16 @@ from pathlib import Path
 
 from .collection import Collection, CollectionError, Item, load_collection
 
-__all__ = ["batch", "BatchOptions", "Collection", "CollectionError", "Item", "load_collection",
-           "exit_status", "OUTROOT_KIND"]
+__all__ = [
+    "batch",
+    "BatchOptions",
+    "Collection",
+    "CollectionError",
+    "Item",
+    "load_collection",
+    "exit_status",
+    "OUTROOT_KIND",
+]
 
 OUTROOT_KIND = "collection"
 """The marker kind of an OUTROOT."""
@@ -69,32 +77,49 @@ class BatchOptions:
         from acquisition.reconstruction.pipeline import ReconstructConfig
 
         from .fingerprint import config_hash
+
         if self.config is None:
             self.config = ReconstructConfig()
         if self.calibration is not None:
             self.calibration = Path(os.path.abspath(self.calibration))
         if not (isinstance(self.retries, int) and self.retries >= 0):
             raise ValueError(f"retries {self.retries!r}: expected an integer >= 0")
-        self.config_hash = config_hash(self.config.to_dict(), allow_partial=self.allow_partial,
-                                       calibration=self.calibration)
+        self.config_hash = config_hash(
+            self.config.to_dict(), allow_partial=self.allow_partial, calibration=self.calibration
+        )
 
     def task(self, scan: Path, out: Path, outroot: Path) -> dict:
         """The payload of one item's task (:func:`acquisition.batch.worker.run_item`)."""
         from .report import thumbnail_path
-        thumb = (thumbnail_path(outroot, out.parent.name, out.name) if self.thumbnails else None)
-        return {"scan": str(scan), "out": str(out), "config": self.config,
-                "calibration": str(self.calibration) if self.calibration else None,
-                "allow_partial": self.allow_partial, "max_memory": self.max_memory,
-                "viewer": self.viewer, "config_hash": self.config_hash, "arch": self.arch,
-                "cache_dir": self.cache_dir, "command": self.command,
-                "thumbnail": str(thumb) if thumb else None}
+
+        thumb = thumbnail_path(outroot, out.parent.name, out.name) if self.thumbnails else None
+        return {
+            "scan": str(scan),
+            "out": str(out),
+            "config": self.config,
+            "calibration": str(self.calibration) if self.calibration else None,
+            "allow_partial": self.allow_partial,
+            "max_memory": self.max_memory,
+            "viewer": self.viewer,
+            "config_hash": self.config_hash,
+            "arch": self.arch,
+            "cache_dir": self.cache_dir,
+            "command": self.command,
+            "thumbnail": str(thumb) if thumb else None,
+        }
 
 
 def _check_outroot(outroot: Path, collection: Collection, options: BatchOptions) -> None:
     """OUTROOT: not an input, and absent, empty or an earlier batch's (see the module notes)."""
     from acquisition import safety
-    inputs = [safety.Input(collection.source, "collection " + (
-        "folder" if collection.kind == "folder" else "file"), whole=collection.kind == "folder")]
+
+    inputs = [
+        safety.Input(
+            collection.source,
+            "collection " + ("folder" if collection.kind == "folder" else "file"),
+            whole=collection.kind == "folder",
+        )
+    ]
     inputs += [safety.Input(it.scan, f"scan folder of {it.key}", whole=True) for it in collection]
     if options.calibration is not None:
         inputs += safety.calibration_inputs(options.calibration)
@@ -103,10 +128,12 @@ def _check_outroot(outroot: Path, collection: Collection, options: BatchOptions)
         kind, _ = safety.folder_kind(outroot)
         if kind != OUTROOT_KIND:
             raise safety.OutputSafetyError(
-                outroot, f"exists, is not empty and is not the output of an earlier reliefscan "
-                         f"batch (no {safety.MARKER_NAME} of kind {OUTROOT_KIND!r}"
-                         + (f"; it is a {kind} folder" if kind else "") +
-                         "): choose an empty or new OUTROOT")
+                outroot,
+                f"exists, is not empty and is not the output of an earlier reliefscan "
+                f"batch (no {safety.MARKER_NAME} of kind {OUTROOT_KIND!r}"
+                + (f"; it is a {kind} folder" if kind else "")
+                + "): choose an empty or new OUTROOT",
+            )
 
 
 def exit_status(records, merges=()) -> int:
@@ -120,8 +147,16 @@ def exit_status(records, merges=()) -> int:
     return 1 if any(r.get("exit_status") == 1 or r["status"] == "pending" for r in failed) else 2
 
 
-def batch(collection, outroot, client=None, *, options: BatchOptions | None = None,
-          progress: bool | None = None, log=None, **kwargs) -> list[dict]:
+def batch(
+    collection,
+    outroot,
+    client=None,
+    *,
+    options: BatchOptions | None = None,
+    progress: bool | None = None,
+    log=None,
+    **kwargs,
+) -> list[dict]:
     """Reconstruct every item of a collection into ``OUTROOT/<object>/<face>/``.
 
     Parameters
@@ -157,6 +192,7 @@ def batch(collection, outroot, client=None, *, options: BatchOptions | None = No
 
     from .engine import plan_items, run_tasks
     from .report import figures, write_report
+
     if options is None:
         options = BatchOptions(client=client, **kwargs)
     elif client is not None or kwargs:
@@ -179,35 +215,56 @@ def batch(collection, outroot, client=None, *, options: BatchOptions | None = No
         facts = run_tasks(plan, options, log=log, on_record=lambda r: bar.update(1))
         if options.merge:
             from .merging import merge_objects
+
             base = collection.source if collection.kind == "folder" else collection.source.parent
-            options.merges = merge_objects(plan.records, outroot, base,
-                                           cfg_hash=options.config_hash, force=options.force,
-                                           config=options.merge_config, log=log)
+            options.merges = merge_objects(
+                plan.records,
+                outroot,
+                base,
+                cfg_hash=options.config_hash,
+                force=options.force,
+                config=options.merge_config,
+                log=log,
+            )
     finally:
         bar.close()
         for rec in plan.records:
             if rec["status"] in ("ok", "skipped"):
                 rec["figures"] = figures(rec.get("result"))
-        counts = {s: sum(r["status"] == s for r in plan.records)
-                  for s in ("ok", "skipped", "failed", "pending", "queued")}
+        counts = {
+            s: sum(r["status"] == s for r in plan.records)
+            for s in ("ok", "skipped", "failed", "pending", "queued")
+        }
         counts["pending"] += counts.pop("queued")
         for rec in plan.records:
             if rec["status"] == "queued":
                 rec["status"] = "pending"
-        summary = {"collection": str(collection.source), "outroot": str(outroot),
-                   "items": len(plan.records), "counts": counts,
-                   "config_hash": options.config_hash,
-                   "calibration": str(options.calibration) if options.calibration else None,
-                   "cluster": facts.get("cluster"), "dashboard": facts.get("dashboard"),
-                   "seconds": time.perf_counter() - t0,
-                   "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-                   "merges": options.merges if options.merge else None,
-                   "exit_status": exit_status(plan.records, options.merges)}
+        summary = {
+            "collection": str(collection.source),
+            "outroot": str(outroot),
+            "items": len(plan.records),
+            "counts": counts,
+            "config_hash": options.config_hash,
+            "calibration": str(options.calibration) if options.calibration else None,
+            "cluster": facts.get("cluster"),
+            "dashboard": facts.get("dashboard"),
+            "seconds": time.perf_counter() - t0,
+            "finished": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+            "merges": options.merges if options.merge else None,
+            "exit_status": exit_status(plan.records, options.merges),
+        }
         write_report(outroot, plan.records, summary)
     return plan.records
 
 
 def _bar(total: int, progress: bool | None):
     from tqdm import tqdm
-    return tqdm(total=total, desc="batch", unit="item", file=sys.stderr, dynamic_ncols=True,
-                disable=None if progress is None else not progress)
+
+    return tqdm(
+        total=total,
+        desc="batch",
+        unit="item",
+        file=sys.stderr,
+        dynamic_ncols=True,
+        disable=None if progress is None else not progress,
+    )

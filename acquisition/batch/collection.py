@@ -29,8 +29,14 @@ from pathlib import Path
 
 from ..errors import ReliefscanError
 
-__all__ = ["CollectionError", "Item", "Collection", "load_collection", "DEFAULT_FACE",
-           "RESERVED_NAMES"]
+__all__ = [
+    "CollectionError",
+    "Item",
+    "Collection",
+    "load_collection",
+    "DEFAULT_FACE",
+    "RESERVED_NAMES",
+]
 
 DEFAULT_FACE = "main"
 """The face of an item that names none."""
@@ -92,16 +98,21 @@ class Collection:
 
 def _check_name(value, where: str, what: str) -> str:
     if not isinstance(value, str):
-        raise CollectionError(f"{where}: field {what!r} must be a string, got "
-                              f"{type(value).__name__} {value!r}")
+        raise CollectionError(
+            f"{where}: field {what!r} must be a string, got {type(value).__name__} {value!r}"
+        )
     text = value.strip()
     if not _NAME.fullmatch(text) or text.endswith(" ") or text in (".", ".."):
-        raise CollectionError(f"{where}: field {what!r} = {value!r}: expected a folder name "
-                              "(letters, digits, . _ - + @ and inner spaces, not starting with a "
-                              "dot, at most 128 characters): it names OUTROOT/<object>/<face>/")
+        raise CollectionError(
+            f"{where}: field {what!r} = {value!r}: expected a folder name "
+            "(letters, digits, . _ - + @ and inner spaces, not starting with a "
+            "dot, at most 128 characters): it names OUTROOT/<object>/<face>/"
+        )
     if what == "object" and text in RESERVED_NAMES:
-        raise CollectionError(f"{where}: field 'object' = {value!r} is a name batch writes in "
-                              f"OUTROOT itself ({', '.join(sorted(RESERVED_NAMES))})")
+        raise CollectionError(
+            f"{where}: field 'object' = {value!r} is a name batch writes in "
+            f"OUTROOT itself ({', '.join(sorted(RESERVED_NAMES))})"
+        )
     return text
 
 
@@ -110,8 +121,9 @@ def _make_item(row: dict, base: Path, where: str) -> Item:
     if raw is None or (isinstance(raw, str) and not raw.strip()):
         raise CollectionError(f"{where}: field 'path' is missing or empty (the scan folder)")
     if not isinstance(raw, str):
-        raise CollectionError(f"{where}: field 'path' must be a string, got "
-                              f"{type(raw).__name__} {raw!r}")
+        raise CollectionError(
+            f"{where}: field 'path' must be a string, got {type(raw).__name__} {raw!r}"
+        )
     scan = Path(os.path.expanduser(raw.strip()))
     if not scan.is_absolute():
         scan = base / scan
@@ -123,17 +135,24 @@ def _make_item(row: dict, base: Path, where: str) -> Item:
     face = row.get("face")
     face = DEFAULT_FACE if face is None or face == "" else face
     meta = {k: v for k, v in row.items() if k not in _KNOWN}
-    return Item(scan=scan, object=_check_name(obj, where, "object"),
-                face=_check_name(face, where, "face"), metadata=meta, source=where)
+    return Item(
+        scan=scan,
+        object=_check_name(obj, where, "object"),
+        face=_check_name(face, where, "face"),
+        metadata=meta,
+        source=where,
+    )
 
 
 def _unique(items: list[Item]) -> tuple:
     seen: dict[str, Item] = {}
     for it in items:
         if it.key in seen:
-            raise CollectionError(f"{it.source}: object {it.object!r}, face {it.face!r} is "
-                                  f"listed twice (first at {seen[it.key].source}): each item needs "
-                                  "its own OUTROOT/<object>/<face>/")
+            raise CollectionError(
+                f"{it.source}: object {it.object!r}, face {it.face!r} is "
+                f"listed twice (first at {seen[it.key].source}): each item needs "
+                "its own OUTROOT/<object>/<face>/"
+            )
         seen[it.key] = it
     return tuple(items)
 
@@ -143,11 +162,15 @@ def _read_csv(path: Path) -> list[Item]:
         text = path.read_text(encoding="utf-8-sig")
     except UnicodeDecodeError as e:
         raise CollectionError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
-    lines = [(n, line) for n, line in enumerate(text.splitlines(), 1)
-             if line.strip() and not line.lstrip().startswith("#")]
+    lines = [
+        (n, line)
+        for n, line in enumerate(text.splitlines(), 1)
+        if line.strip() and not line.lstrip().startswith("#")
+    ]
     if not lines:
-        raise CollectionError(f"{path}: empty; expected a header row with a 'path' column and "
-                              "one row per scan")
+        raise CollectionError(
+            f"{path}: empty; expected a header row with a 'path' column and one row per scan"
+        )
     reader = csv.reader([line for _, line in lines])
     try:
         header = [h.strip() for h in next(reader)]
@@ -155,8 +178,10 @@ def _read_csv(path: Path) -> list[Item]:
         raise CollectionError(f"{path}:{lines[0][0]}: {e}") from None
     hline = lines[0][0]
     if "path" not in header:
-        raise CollectionError(f"{path}:{hline}: the header {','.join(header)!r} has no 'path' "
-                              "column (the scan folder); expected e.g. path,object,face")
+        raise CollectionError(
+            f"{path}:{hline}: the header {','.join(header)!r} has no 'path' "
+            "column (the scan folder); expected e.g. path,object,face"
+        )
     for i, h in enumerate(header):
         if not h:
             raise CollectionError(f"{path}:{hline}: column {i + 1} of the header has no name")
@@ -166,10 +191,11 @@ def _read_csv(path: Path) -> list[Item]:
     for (n, _), cells in zip(lines[1:], reader):
         where = f"{path}:{n}"
         if len(cells) != len(header):
-            raise CollectionError(f"{where}: {len(cells)} fields, but the header has "
-                                  f"{len(header)} ({','.join(header)})")
-        items.append(_make_item({h: c.strip() for h, c in zip(header, cells)}, path.parent,
-                                where))
+            raise CollectionError(
+                f"{where}: {len(cells)} fields, but the header has "
+                f"{len(header)} ({','.join(header)})"
+            )
+        items.append(_make_item({h: c.strip() for h, c in zip(header, cells)}, path.parent, where))
     if not items:
         raise CollectionError(f"{path}: a header but no scan rows")
     return items
@@ -188,12 +214,15 @@ def _read_toml(path: Path) -> list[Item]:
         raise CollectionError(f"{path}: not valid TOML: {e}") from None
     unknown = sorted(set(doc) - {"scan"})
     if unknown:
-        raise CollectionError(f"{path}: unknown top-level key {unknown[0]!r}; expected only "
-                              "[[scan]] tables")
+        raise CollectionError(
+            f"{path}: unknown top-level key {unknown[0]!r}; expected only [[scan]] tables"
+        )
     scans = doc.get("scan")
     if not isinstance(scans, list) or not scans:
-        raise CollectionError(f"{path}: no [[scan]] tables; expected one per scan, e.g. "
-                              "[[scan]] path = \"scans/t1-obv\" object = \"t1\" face = \"obverse\"")
+        raise CollectionError(
+            f"{path}: no [[scan]] tables; expected one per scan, e.g. "
+            '[[scan]] path = "scans/t1-obv" object = "t1" face = "obverse"'
+        )
     items = []
     for i, row in enumerate(scans, 1):
         where = f"{path} [[scan]] #{i}"
@@ -209,15 +238,21 @@ def _read_folder(root: Path) -> list[Item]:
         if (sub / MANIFEST_NAME).is_file():
             items.append(_make_item({"path": str(sub), "object": sub.name}, root, str(sub)))
             continue
-        faces = sorted(p for p in sub.iterdir() if p.is_dir() and not p.name.startswith(".")
-                       and (p / MANIFEST_NAME).is_file())
+        faces = sorted(
+            p
+            for p in sub.iterdir()
+            if p.is_dir() and not p.name.startswith(".") and (p / MANIFEST_NAME).is_file()
+        )
         for f in faces:
-            items.append(_make_item({"path": str(f), "object": sub.name, "face": f.name}, root,
-                                    str(f)))
+            items.append(
+                _make_item({"path": str(f), "object": sub.name, "face": f.name}, root, str(f))
+            )
     if not items:
-        raise CollectionError(f"{root}: no scans found (expected sub-folders holding "
-                              f"{MANIFEST_NAME}: ROOT/<object>/{MANIFEST_NAME} or "
-                              f"ROOT/<object>/<face>/{MANIFEST_NAME})")
+        raise CollectionError(
+            f"{root}: no scans found (expected sub-folders holding "
+            f"{MANIFEST_NAME}: ROOT/<object>/{MANIFEST_NAME} or "
+            f"ROOT/<object>/<face>/{MANIFEST_NAME})"
+        )
     return items
 
 
@@ -239,14 +274,18 @@ def load_collection(source: str | os.PathLike) -> Collection:
     path = Path(os.path.abspath(path))
     if path.is_dir():
         if (path / MANIFEST_NAME).is_file():
-            raise CollectionError(f"{path}: is a single scan (it holds {MANIFEST_NAME}); a "
-                                  "collection folder holds scans in sub-folders (or use "
-                                  "reliefscan reconstruct)")
+            raise CollectionError(
+                f"{path}: is a single scan (it holds {MANIFEST_NAME}); a "
+                "collection folder holds scans in sub-folders (or use "
+                "reliefscan reconstruct)"
+            )
         return Collection(_unique(_read_folder(path)), path, "folder")
     suffix = path.suffix.lower()
     if suffix == ".csv":
         return Collection(_unique(_read_csv(path)), path, "csv")
     if suffix == ".toml":
         return Collection(_unique(_read_toml(path)), path, "toml")
-    raise CollectionError(f"{path}: unknown collection file type {path.suffix!r}; expected a "
-                          ".csv or .toml file, or a folder of scans")
+    raise CollectionError(
+        f"{path}: unknown collection file type {path.suffix!r}; expected a "
+        ".csv or .toml file, or a folder of scans"
+    )

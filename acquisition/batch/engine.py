@@ -46,10 +46,23 @@ class Plan:
 
 
 def _base_record(item, out: Path, outroot: Path) -> dict:
-    return {"object": item.object, "face": item.face, "key": item.key, "scan": str(item.scan),
-            "out": str(out), "out_rel": os.path.relpath(out, outroot), "metadata": item.metadata,
-            "source": item.source, "status": "pending", "error": None, "exit_class": None,
-            "exit_status": None, "attempts": 0, "seconds": None, "warnings": []}
+    return {
+        "object": item.object,
+        "face": item.face,
+        "key": item.key,
+        "scan": str(item.scan),
+        "out": str(out),
+        "out_rel": os.path.relpath(out, outroot),
+        "metadata": item.metadata,
+        "source": item.source,
+        "status": "pending",
+        "error": None,
+        "exit_class": None,
+        "exit_status": None,
+        "attempts": 0,
+        "seconds": None,
+        "warnings": [],
+    }
 
 
 def plan_items(collection, outroot: Path, options) -> Plan:
@@ -60,6 +73,7 @@ def plan_items(collection, outroot: Path, options) -> Plan:
 
     from .fingerprint import done_state, folder_fingerprint, scan_fingerprint
     from .worker import error_text, exit_class_of, remove_set_aside
+
     plan = Plan()
     previous = _previous_records(outroot)
     cal_inputs = safety.calibration_inputs(options.calibration) if options.calibration else []
@@ -87,15 +101,21 @@ def plan_items(collection, outroot: Path, options) -> Plan:
                 remove_set_aside(out, outroot)  # left by a worker killed in replace_folder
                 continue
             rec["previous"] = state
-            safety.check_output(out, safety.scan_inputs(scan) + cal_inputs,
-                                kinds=("reconstruction",), overwrite=True)
+            safety.check_output(
+                out,
+                safety.scan_inputs(scan) + cal_inputs,
+                kinds=("reconstruction",),
+                overwrite=True,
+            )
             est = reconstruct_memory_bytes(scan)
             rec["memory_estimate_bytes"] = est
             if options.max_memory is not None and est > options.max_memory:
                 from acquisition.reconstruction.preflight import PreflightError, format_bytes
+
                 raise PreflightError(
                     f"{item.scan}: needs about {format_bytes(est)} of memory, more than "
-                    f"--max-memory {format_bytes(options.max_memory)}")
+                    f"--max-memory {format_bytes(options.max_memory)}"
+                )
         except Exception as e:  # noqa: BLE001 - a bad item is recorded, the rest go on
             cls, code = exit_class_of(e)
             rec.update(status="failed", error=error_text(e), exit_class=cls, exit_status=code)
@@ -108,6 +128,7 @@ def plan_items(collection, outroot: Path, options) -> Plan:
 def _previous_records(outroot: Path) -> dict:
     """The records of the last run's OUTROOT/collection.json by item key ({} if none)."""
     import json
+
     try:
         doc = json.loads((outroot / "collection.json").read_text(encoding="utf-8"))
         return {r["key"]: r for r in doc.get("items", ()) if isinstance(r, dict) and "key" in r}
@@ -119,19 +140,30 @@ def _failed_before(prev: dict | None, rec: dict, options) -> bool:
     """Copy the earlier failure into ``rec`` (and return True) when the item failed on bad
     input before with the same fingerprint and configuration: running it again would fail
     again.  Failures of other classes (internal, worker lost, resources) are retried."""
-    if (options.force or not prev or prev.get("status") != "failed"
-            or prev.get("exit_class") != "input" or rec.get("fingerprint") is None
-            or prev.get("fingerprint") != rec["fingerprint"]
-            or prev.get("config_hash") != options.config_hash):
+    if (
+        options.force
+        or not prev
+        or prev.get("status") != "failed"
+        or prev.get("exit_class") != "input"
+        or rec.get("fingerprint") is None
+        or prev.get("fingerprint") != rec["fingerprint"]
+        or prev.get("config_hash") != options.config_hash
+    ):
         return False
-    rec.update(status="failed", error=prev.get("error"), exit_class="input",
-               exit_status=prev.get("exit_status", 2), seconds=prev.get("seconds"),
-               previous="failed (unchanged since; not run again: fix the scan or use --force)")
+    rec.update(
+        status="failed",
+        error=prev.get("error"),
+        exit_class="input",
+        exit_status=prev.get("exit_status", 2),
+        seconds=prev.get("seconds"),
+        previous="failed (unchanged since; not run again: fix the scan or use --force)",
+    )
     return True
 
 
-def local_cluster_size(estimates, cores: int | None = None, available: int | None = None,
-                       workers: int | None = None) -> tuple[int, int]:
+def local_cluster_size(
+    estimates, cores: int | None = None, available: int | None = None, workers: int | None = None
+) -> tuple[int, int]:
     """(number of workers, memory resource per worker in bytes) of the embedded cluster.
 
     As many workers as cores and pending items, fewer when ``workers × (largest estimate +
@@ -140,6 +172,7 @@ def local_cluster_size(estimates, cores: int | None = None, available: int | Non
     available memory (less its overhead) as its ``memory`` resource.
     """
     from acquisition.reconstruction.preflight import available_memory_bytes
+
     if cores is None:
         try:
             cores = len(os.sched_getaffinity(0))
@@ -158,43 +191,62 @@ def _connect(stack: ExitStack, options, estimates, log):
     """A Client: the given one, one to an existing scheduler, or to a new LocalCluster."""
     import dask
     from distributed import Client, LocalCluster
+
     if options.client is not None:
         return options.client, "given client"
     if options.scheduler or options.scheduler_file:
         from acquisition.errors import ReliefscanError
+
         where = options.scheduler or f"the scheduler file {options.scheduler_file}"
         try:
-            client = stack.enter_context(Client(address=options.scheduler,
-                                                scheduler_file=options.scheduler_file,
-                                                timeout=options.connect_timeout))
+            client = stack.enter_context(
+                Client(
+                    address=options.scheduler,
+                    scheduler_file=options.scheduler_file,
+                    timeout=options.connect_timeout,
+                )
+            )
         except (OSError, ValueError, TimeoutError) as e:
-            raise ReliefscanError(f"cannot reach the Dask scheduler at {where} within "
-                                  f"{options.connect_timeout:g} s: {' '.join(str(e).split())}"
-                                  ) from None
+            raise ReliefscanError(
+                f"cannot reach the Dask scheduler at {where} within "
+                f"{options.connect_timeout:g} s: {' '.join(str(e).split())}"
+            ) from None
         if options.wait_for_workers:
             try:
                 client.wait_for_workers(1, timeout=options.connect_timeout)
             except (TimeoutError, OSError) as e:
-                raise ReliefscanError(f"no Dask worker joined the scheduler at {where} within "
-                                      f"{options.connect_timeout:g} s ({type(e).__name__})"
-                                      ) from None
+                raise ReliefscanError(
+                    f"no Dask worker joined the scheduler at {where} within "
+                    f"{options.connect_timeout:g} s ({type(e).__name__})"
+                ) from None
         return client, f"scheduler {client.scheduler.address}"
     n, share = local_cluster_size(list(estimates.values()), workers=options.workers)
     # the scheduler runs in this process: give up on a task at the first worker death, so
     # that our own resubmission (at most --retries) is the only retry
     stack.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": 0}))
-    cluster = stack.enter_context(LocalCluster(
-        n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-        dashboard_address=options.dashboard_address, memory_limit=0,
-        resources={"memory": share}, silence_logs=50))
+    cluster = stack.enter_context(
+        LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=options.dashboard_address,
+            memory_limit=0,
+            resources={"memory": share},
+            silence_logs=50,
+        )
+    )
     client = stack.enter_context(Client(cluster))
     from acquisition.reconstruction.preflight import format_bytes
+
     return client, f"local cluster: {n} worker process(es), {format_bytes(share)} each"
 
 
 def _worker_memory(client) -> list[float] | None:
     """The ``memory`` resource of every worker, or None when none declares one."""
-    info = client.scheduler_info(n_workers=-1) if _takes_n_workers(client) else client.scheduler_info()
+    info = (
+        client.scheduler_info(n_workers=-1) if _takes_n_workers(client) else client.scheduler_info()
+    )
     mem = [w.get("resources", {}).get("memory") for w in info.get("workers", {}).values()]
     mem = [m for m in mem if m is not None]
     return mem or None
@@ -202,6 +254,7 @@ def _worker_memory(client) -> list[float] | None:
 
 def _takes_n_workers(client) -> bool:
     import inspect
+
     try:
         return "n_workers" in inspect.signature(client.scheduler_info).parameters
     except (TypeError, ValueError):
@@ -224,6 +277,7 @@ def run_tasks(plan: Plan, options, log=None, on_record=None) -> dict:
     from distributed import as_completed
 
     from .worker import run_item
+
     log = log or (lambda s: print(s, file=sys.stderr))
     facts = {"cluster": None, "dashboard": None}
     if not plan.tasks:
@@ -232,21 +286,29 @@ def run_tasks(plan: Plan, options, log=None, on_record=None) -> dict:
         client, what = _connect(stack, options, plan.estimates, log)
         facts["cluster"] = what
         facts["dashboard"] = _dashboard(client)
-        log(f"reliefscan batch: {len(plan.tasks)} item(s) to run on {what}"
-            + (f"; dashboard {facts['dashboard']}" if facts["dashboard"] else ""))
+        log(
+            f"reliefscan batch: {len(plan.tasks)} item(s) to run on {what}"
+            + (f"; dashboard {facts['dashboard']}" if facts["dashboard"] else "")
+        )
         mem = _worker_memory(client)
         if mem is None:
-            log("reliefscan batch: warning: no worker declares a 'memory' resource (dask worker "
-                "--resources memory=BYTES): items are scheduled by count only")
+            log(
+                "reliefscan batch: warning: no worker declares a 'memory' resource (dask worker "
+                "--resources memory=BYTES): items are scheduled by count only"
+            )
         futures = {}
         from acquisition.reconstruction.preflight import format_bytes
+
         for i, task in plan.tasks.items():
             est = plan.estimates[i]
             if mem is not None and est > max(mem):
                 plan.records[i].update(
-                    status="failed", exit_class="resources", exit_status=2,
+                    status="failed",
+                    exit_class="resources",
+                    exit_status=2,
                     error=f"needs about {format_bytes(est)} of memory; the largest worker "
-                          f"offers {format_bytes(max(mem))} (its 'memory' resource)")
+                    f"offers {format_bytes(max(mem))} (its 'memory' resource)",
+                )
                 if on_record:
                     on_record(plan.records[i])
                 continue
@@ -262,19 +324,25 @@ def run_tasks(plan: Plan, options, log=None, on_record=None) -> dict:
             except Exception as e:  # noqa: BLE001 - worker death, lost scheduler, ...
                 name = type(e).__name__
                 if name == "KilledWorker" and rec["attempts"] <= options.retries:
-                    log(f"reliefscan batch: {rec['key']}: its worker died; retrying "
-                        f"(attempt {rec['attempts'] + 1} of {options.retries + 1})")
+                    log(
+                        f"reliefscan batch: {rec['key']}: its worker died; retrying "
+                        f"(attempt {rec['attempts'] + 1} of {options.retries + 1})"
+                    )
                     rec["attempts"] += 1
-                    nf = _submit(client, run_item, plan.tasks[i],
-                                 plan.estimates[i] if mem else None)
+                    nf = _submit(
+                        client, run_item, plan.tasks[i], plan.estimates[i] if mem else None
+                    )
                     futures[nf] = i
                     pending.add(nf)
                     continue
                 cls = "worker-lost" if name == "KilledWorker" else "internal"
-                rec.update(status="failed", exit_class=cls, exit_status=1,
-                           error=f"{name}: {' '.join(str(e).split())[:500]}"
-                                 + (f" (after {rec['attempts']} attempt(s))"
-                                    if cls == "worker-lost" else ""))
+                rec.update(
+                    status="failed",
+                    exit_class=cls,
+                    exit_status=1,
+                    error=f"{name}: {' '.join(str(e).split())[:500]}"
+                    + (f" (after {rec['attempts']} attempt(s))" if cls == "worker-lost" else ""),
+                )
             else:
                 warnings = rec["warnings"] + out.pop("warnings", [])
                 rec.update(out)
@@ -289,8 +357,11 @@ def run_tasks(plan: Plan, options, log=None, on_record=None) -> dict:
 
 
 def _submit(client, fn, task, memory):
-    kw = {"pure": False, "key": f"reliefscan-batch-{Path(task['out']).parent.name}-"
-                                f"{Path(task['out']).name}-{os.urandom(4).hex()}"}
+    kw = {
+        "pure": False,
+        "key": f"reliefscan-batch-{Path(task['out']).parent.name}-"
+        f"{Path(task['out']).name}-{os.urandom(4).hex()}",
+    }
     if memory is not None:
         kw["resources"] = {"memory": memory}
     return client.submit(fn, task, **kw)

@@ -16,8 +16,14 @@ import json
 import os
 from pathlib import Path
 
-__all__ = ["FINGERPRINT_VERSION", "scan_fingerprint", "folder_fingerprint", "config_hash",
-           "done_state", "BATCH_SECTION"]
+__all__ = [
+    "FINGERPRINT_VERSION",
+    "scan_fingerprint",
+    "folder_fingerprint",
+    "config_hash",
+    "done_state",
+    "BATCH_SECTION",
+]
 
 FINGERPRINT_VERSION = 1
 """Changes when what the fingerprint covers changes (every item is then stale)."""
@@ -80,8 +86,9 @@ def _canonical(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str).encode()
 
 
-def config_hash(config_dict: dict, *, allow_partial: bool = False,
-                calibration: str | os.PathLike | None = None) -> str:
+def config_hash(
+    config_dict: dict, *, allow_partial: bool = False, calibration: str | os.PathLike | None = None
+) -> str:
     """``<sha256>`` of the reconstruction configuration as it decides the result.
 
     Parameters
@@ -106,7 +113,9 @@ def config_hash(config_dict: dict, *, allow_partial: bool = False,
     return h.hexdigest()
 
 
-def done_state(out: str | os.PathLike, fingerprint: str | None, cfg_hash: str) -> tuple[str, dict | None]:
+def done_state(
+    out: str | os.PathLike, fingerprint: str | None, cfg_hash: str
+) -> tuple[str, dict | None]:
     """Whether the item whose output folder is ``out`` is done.
 
     Returns
@@ -128,8 +137,11 @@ def done_state(out: str | os.PathLike, fingerprint: str | None, cfg_hash: str) -
     if not isinstance(result, dict):
         return "stale", None
     section = result.get(BATCH_SECTION)
-    if (fingerprint is not None and isinstance(section, dict)
-            and section.get("fingerprint") == fingerprint
-            and section.get("config_hash") == cfg_hash):
+    if (
+        fingerprint is not None
+        and isinstance(section, dict)
+        and section.get("fingerprint") == fingerprint
+        and section.get("config_hash") == cfg_hash
+    ):
         return "done", result
     return "stale", result

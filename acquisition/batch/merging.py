@@ -29,6 +29,7 @@ _SIDE_FILES = ("merged.ply", "merged.merge.json", "merged.views.png")
 
 def _pose_of(rec: dict, base: Path):
     from acquisition.merge.poses import POSES
+
     decl = (rec.get("metadata") or {}).get("pose")
     if decl is None or (isinstance(decl, str) and not decl.strip()):
         return rec["face"] if rec["face"] in POSES else None
@@ -53,12 +54,22 @@ def _done_before(report_path: Path, inputs: dict, cfg_hash: str) -> bool:
     except (OSError, ValueError):
         return False
     sec = doc.get("batch") if isinstance(doc, dict) else None
-    return (isinstance(sec, dict) and sec.get("inputs") == inputs
-            and sec.get("config_hash") == cfg_hash)
+    return (
+        isinstance(sec, dict) and sec.get("inputs") == inputs and sec.get("config_hash") == cfg_hash
+    )
 
 
-def merge_objects(records: list, outroot: Path, base: Path, *, cfg_hash: str = "",
-                  force: bool = False, render: bool = True, config=None, log=None) -> list[dict]:
+def merge_objects(
+    records: list,
+    outroot: Path,
+    base: Path,
+    *,
+    cfg_hash: str = "",
+    force: bool = False,
+    render: bool = True,
+    config=None,
+    log=None,
+) -> list[dict]:
     """Merge the faces of every object of ``records`` (the batch records, see the module notes).
 
     ``base``: the collection file's folder (relative pose files); ``cfg_hash``: the batch's
@@ -70,15 +81,22 @@ def merge_objects(records: list, outroot: Path, base: Path, *, cfg_hash: str = "
     """
     from acquisition.errors import ReliefscanError
     from acquisition.merge import MergeConfig, merge
+
     log = log or (lambda s: None)
     results = []
     for obj, faces in object_faces(records, base).items():
         if len(faces) < 2:
             continue
         model = Path(outroot) / obj / MODEL_NAME
-        rec = {"object": obj, "model": str(model), "faces": [r["face"] for r, _ in faces],
-               "poses": [p for _, p in faces], "status": "failed", "error": None,
-               "seconds": None}
+        rec = {
+            "object": obj,
+            "model": str(model),
+            "faces": [r["face"] for r, _ in faces],
+            "poses": [p for _, p in faces],
+            "status": "failed",
+            "error": None,
+            "seconds": None,
+        }
         results.append(rec)
         bad = [r["face"] for r, _ in faces if r["status"] not in ("ok", "skipped")]
         clash = [r["face"] for r, _ in faces if r["face"] in _SIDE_FILES]
@@ -86,38 +104,52 @@ def merge_objects(records: list, outroot: Path, base: Path, *, cfg_hash: str = "
         if bad:
             rec["error"] = f"not merged: face(s) {', '.join(bad)} not reconstructed"
         elif clash:
-            rec["error"] = (f"not merged: face {clash[0]!r} has the name of the merged model's "
-                            "files; rename the face")
+            rec["error"] = (
+                f"not merged: face {clash[0]!r} has the name of the merged model's "
+                "files; rename the face"
+            )
         elif any(declared) and not all(declared):
             missing = [r["face"] for (r, p) in faces if p is None]
-            rec["error"] = (f"not merged: face(s) {', '.join(missing)} declare no pose while "
-                            "the others do; give every face a 'pose' (obverse, reverse, "
-                            "right-edge, left-edge, top-edge, bottom-edge, truth or a pose file) "
-                            "or none (feature registration)")
+            rec["error"] = (
+                f"not merged: face(s) {', '.join(missing)} declare no pose while "
+                "the others do; give every face a 'pose' (obverse, reverse, "
+                "right-edge, left-edge, top-edge, bottom-edge, truth or a pose file) "
+                "or none (feature registration)"
+            )
         if rec["error"]:
             log(f"reliefscan batch: {obj}: {rec['error']}")
             continue
         inputs = {r["face"]: r.get("fingerprint") for r, _ in faces}
         report_path = model.with_suffix(".merge.json")
-        if not force and all(r["status"] == "skipped" for r, _ in faces) \
-                and _done_before(report_path, inputs, cfg_hash):
+        if (
+            not force
+            and all(r["status"] == "skipped" for r, _ in faces)
+            and _done_before(report_path, inputs, cfg_hash)
+        ):
             rec.update(status="skipped", **_figures(report_path))
             continue
         t = time.perf_counter()
         try:
-            res = merge([r["out"] for r, _ in faces], model,
-                        poses=[p for _, p in faces] if all(declared) else None,
-                        config=config or MergeConfig(), render=render)
+            res = merge(
+                [r["out"] for r, _ in faces],
+                model,
+                poses=[p for _, p in faces] if all(declared) else None,
+                config=config or MergeConfig(),
+                render=render,
+            )
         except ReliefscanError as e:
             rec.update(error=str(e), seconds=time.perf_counter() - t)
             log(f"reliefscan batch: {obj}: merge failed: {e}")
             continue
         res.report["batch"] = {"inputs": inputs, "config_hash": cfg_hash}
         from acquisition.scan.imageio import write_json_atomic
+
         write_json_atomic(report_path, res.report)
         rec.update(status="ok", seconds=time.perf_counter() - t, **_figures(report_path))
-        log(f"reliefscan batch: {obj}: merged {len(faces)} faces into {model} "
-            f"({rec['seconds']:.1f} s)")
+        log(
+            f"reliefscan batch: {obj}: merged {len(faces)} faces into {model} "
+            f"({rec['seconds']:.1f} s)"
+        )
     return results
 
 
@@ -126,10 +158,13 @@ def _figures(report_path: Path) -> dict:
         r = json.loads(report_path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return {}
-    pairs = [p.get("refine_sigma_um") for p in r.get("pairs", ())
-             if p.get("refine_sigma_um") is not None]
-    out = {"watertight": (r.get("surface") or {}).get("watertight"),
-           "worst_pair_residual_um": max(pairs) if pairs else None}
+    pairs = [
+        p.get("refine_sigma_um") for p in r.get("pairs", ()) if p.get("refine_sigma_um") is not None
+    ]
+    out = {
+        "watertight": (r.get("surface") or {}).get("watertight"),
+        "worst_pair_residual_um": max(pairs) if pairs else None,
+    }
     tr = r.get("truth")
     if tr:
         out["truth_rms_um"] = tr["distances"]["model_to_truth_rms_um"]

@@ -22,8 +22,14 @@ import numpy as np
 
 from kernels.frames import light_direction
 
-__all__ = ["figures", "write_thumbnail", "write_report", "CSV_COLUMNS", "THUMBNAIL_SIDE",
-           "thumbnail_path"]
+__all__ = [
+    "figures",
+    "write_thumbnail",
+    "write_report",
+    "CSV_COLUMNS",
+    "THUMBNAIL_SIDE",
+    "thumbnail_path",
+]
 
 THUMBNAIL_SIDE = 192
 """The longer side of a thumbnail, in pixels."""
@@ -31,15 +37,38 @@ THUMBNAIL_LIGHT = (45.0, 35.0)
 """(azimuth, elevation) in degrees of the thumbnail's light: from the upper right, low enough
 for the relief to throw shadows."""
 
-CSV_COLUMNS = ("object", "face", "status", "exit_class", "exit_status", "attempts", "seconds",
-               "reconstruct_s", "valid_fraction", "sl_hole_fraction", "brdf_model", "ward_rho_s",
-               "ward_beta", "albedo_median", "residual_rms_median", "fusion_normal_sigma_deg",
-               "image_width", "image_height", "pixel_pitch_mm", "scan", "out", "error")
+CSV_COLUMNS = (
+    "object",
+    "face",
+    "status",
+    "exit_class",
+    "exit_status",
+    "attempts",
+    "seconds",
+    "reconstruct_s",
+    "valid_fraction",
+    "sl_hole_fraction",
+    "brdf_model",
+    "ward_rho_s",
+    "ward_beta",
+    "albedo_median",
+    "residual_rms_median",
+    "fusion_normal_sigma_deg",
+    "image_width",
+    "image_height",
+    "pixel_pitch_mm",
+    "scan",
+    "out",
+    "error",
+)
 
 
 def _num(v):
-    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) \
-        and math.isfinite(v) else None
+    return (
+        float(v)
+        if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+        else None
+    )
 
 
 def figures(result: dict | None) -> dict:
@@ -53,8 +82,9 @@ def figures(result: dict | None) -> dict:
     lobe = bool(ward.get("lobe_observed"))
     size = (r.get("scan") or {}).get("image_size") or [None, None]
     return {
-        "valid_fraction": _num((r.get("checks") or {}).get("valid_fraction_of_object",
-                                                           ph.get("valid_fraction"))),
+        "valid_fraction": _num(
+            (r.get("checks") or {}).get("valid_fraction_of_object", ph.get("valid_fraction"))
+        ),
         "sl_hole_fraction": _num(sl.get("hole_fraction")),
         "brdf_model": ph.get("model"),
         "ward_rho_s": _num(params.get("rho_s")) if lobe else None,
@@ -63,7 +93,8 @@ def figures(result: dict | None) -> dict:
         "residual_rms_median": _num(ph.get("residual_rms_median")),
         "fusion_normal_sigma_deg": _num(fu.get("normal_sigma_deg")),
         "reconstruct_s": _num((r.get("timings_s") or {}).get("total")),
-        "image_height": size[0], "image_width": size[1],
+        "image_height": size[0],
+        "image_width": size[1],
         "pixel_pitch_mm": _num((r.get("scan") or {}).get("pixel_pitch_mm")),
     }
 
@@ -92,12 +123,20 @@ def write_thumbnail(out: Path, path: Path) -> Path:
     from acquisition.export.outputs import decode_normals
     from acquisition.scan.imageio import read_image, write_png
     from kernels.relight import render_relit, to_png8
+
     out = Path(out)
     if (out / "height.tif").is_file():
         from acquisition.export.render import _load, output_normals
+
         height, pitch, color, _ = _load(out)
-        img = render_relit(height, pitch, color, THUMBNAIL_LIGHT[0], THUMBNAIL_LIGHT[1],
-                           normals=output_normals(out, height, pitch))
+        img = render_relit(
+            height,
+            pitch,
+            color,
+            THUMBNAIL_LIGHT[0],
+            THUMBNAIL_LIGHT[1],
+            normals=output_normals(out, height, pitch),
+        )
     else:
         normals, valid = decode_normals(read_image(out / "normals.png"))
         albedo = read_image(out / "albedo.png").astype(np.float32) / 65535.0
@@ -105,8 +144,11 @@ def write_thumbnail(out: Path, path: Path) -> Path:
     h, w = img.shape[:2]
     s = THUMBNAIL_SIDE / max(h, w)
     size = (max(1, round(w * s)), max(1, round(h * s)))
-    img = cv2.resize(np.ascontiguousarray(img, dtype=np.float32), size,
-                     interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_NEAREST)
+    img = cv2.resize(
+        np.ascontiguousarray(img, dtype=np.float32),
+        size,
+        interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_NEAREST,
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     return write_png(path, to_png8(np.clip(img, 0.0, 1.0)), fsync=False)
 
@@ -122,8 +164,12 @@ def _csv_text(records) -> str:
     w = csv.DictWriter(buf, fieldnames=CSV_COLUMNS, lineterminator="\n")
     w.writeheader()
     for rec in records:
-        w.writerow({k: ("" if v is None else f"{v:.6g}" if isinstance(v, float) else v)
-                    for k, v in _row(rec).items()})
+        w.writerow(
+            {
+                k: ("" if v is None else f"{v:.6g}" if isinstance(v, float) else v)
+                for k, v in _row(rec).items()
+            }
+        )
     return buf.getvalue()
 
 
@@ -160,7 +206,8 @@ document.querySelectorAll('th[data-k]').forEach(function(th,ci){
 """
 
 _COLUMNS = (  # (key, header, numeric, format)
-    ("object", "object", False, None), ("face", "face", False, None),
+    ("object", "object", False, None),
+    ("face", "face", False, None),
     ("status", "status", False, None),
     ("valid_fraction", "valid %", True, lambda v: f"{100 * v:.1f}"),
     ("sl_hole_fraction", "SL holes %", True, lambda v: f"{100 * v:.2f}"),
@@ -178,22 +225,37 @@ def _cell(value, numeric: bool, fmt) -> str:
     if value is None or value == "":
         return f'<td{" class=n" if numeric else ""} data-v="">–</td>'
     shown = fmt(value) if fmt else str(value)
-    cls = " class=n" if numeric else (f' class="{html.escape(str(value))}"'
-                                      if value in ("ok", "skipped", "failed", "pending") else "")
+    cls = (
+        " class=n"
+        if numeric
+        else (
+            f' class="{html.escape(str(value))}"'
+            if value in ("ok", "skipped", "failed", "pending")
+            else ""
+        )
+    )
     return f'<td{cls} data-v="{html.escape(str(value))}">{html.escape(shown)}</td>'
 
 
 def _html(records, summary: dict, outroot: Path) -> str:
-    head = ['<th>thumbnail</th>'] + [
-        f'<th data-k="{k}" data-t="{"n" if n else "s"}">{html.escape(h)}</th>'
-        for k, h, n, _ in _COLUMNS] + ['<th>links</th>', '<th data-k="error" data-t="s">error</th>']
+    head = (
+        ["<th>thumbnail</th>"]
+        + [
+            f'<th data-k="{k}" data-t="{"n" if n else "s"}">{html.escape(h)}</th>'
+            for k, h, n, _ in _COLUMNS
+        ]
+        + ["<th>links</th>", '<th data-k="error" data-t="s">error</th>']
+    )
     body = []
     for rec in records:
         row = _row(rec)
         row["seconds"] = rec.get("seconds")
         thumb = rec.get("thumbnail_rel")
-        img = (f'<img src="{html.escape(thumb)}" alt="{html.escape(rec["key"])}" loading="lazy">'
-               if thumb and (outroot / thumb).is_file() else "")
+        img = (
+            f'<img src="{html.escape(thumb)}" alt="{html.escape(rec["key"])}" loading="lazy">'
+            if thumb and (outroot / thumb).is_file()
+            else ""
+        )
         cells = [f"<td>{img}</td>"] + [_cell(row.get(k), n, f) for k, _, n, f in _COLUMNS]
         links = []
         if rec.get("status") in ("ok", "skipped"):
@@ -207,16 +269,19 @@ def _html(records, summary: dict, outroot: Path) -> str:
         cells.append(f'<td class=err data-v="{html.escape(err)}">{html.escape(err)}</td>')
         body.append("<tr>" + "".join(cells) + "</tr>")
     counts = ", ".join(f"{v} {k}" for k, v in summary["counts"].items() if v)
-    return ("<!DOCTYPE html>\n<html lang=en><head><meta charset=utf-8>"
-            f"<title>reliefscan batch: {html.escape(summary['collection'])}</title>"
-            f"<style>{_CSS}</style></head><body>"
-            f"<h1>{html.escape(Path(summary['collection']).name)}</h1>"
-            f'<p class=sum>{len(records)} items: {html.escape(counts)}. Run finished '
-            f"{html.escape(summary['finished'])} in {summary['seconds']:.1f} s on "
-            f"{html.escape(str(summary.get('cluster') or 'no cluster (nothing to run)'))}. "
-            "Click a column header to sort.</p>"
-            f"<table><thead><tr>{''.join(head)}</tr></thead><tbody>\n"
-            + "\n".join(body) + f"\n</tbody></table><script>{_JS}</script></body></html>\n")
+    return (
+        "<!DOCTYPE html>\n<html lang=en><head><meta charset=utf-8>"
+        f"<title>reliefscan batch: {html.escape(summary['collection'])}</title>"
+        f"<style>{_CSS}</style></head><body>"
+        f"<h1>{html.escape(Path(summary['collection']).name)}</h1>"
+        f"<p class=sum>{len(records)} items: {html.escape(counts)}. Run finished "
+        f"{html.escape(summary['finished'])} in {summary['seconds']:.1f} s on "
+        f"{html.escape(str(summary.get('cluster') or 'no cluster (nothing to run)'))}. "
+        "Click a column header to sort.</p>"
+        f"<table><thead><tr>{''.join(head)}</tr></thead><tbody>\n"
+        + "\n".join(body)
+        + f"\n</tbody></table><script>{_JS}</script></body></html>\n"
+    )
 
 
 def write_report(outroot: Path, records: list, summary: dict) -> dict:
@@ -224,21 +289,33 @@ def write_report(outroot: Path, records: list, summary: dict) -> dict:
     returns their paths."""
     from acquisition.export.outputs import json_safe
     from acquisition.scan.imageio import write_bytes_atomic, write_json_atomic
+
     outroot = Path(outroot)
     for rec in records:
         thumb = thumbnail_path(outroot, rec["object"], rec["face"])
-        rec["thumbnail_rel"] = (os.path.relpath(thumb, outroot)
-                                if rec.get("status") in ("ok", "skipped") and thumb.is_file()
-                                else None)
+        rec["thumbnail_rel"] = (
+            os.path.relpath(thumb, outroot)
+            if rec.get("status") in ("ok", "skipped") and thumb.is_file()
+            else None
+        )
         viewer = Path(rec["out"]) / "viewer" / "index.html"
-        rec["viewer_rel"] = (os.path.relpath(viewer, outroot)
-                             if rec.get("status") in ("ok", "skipped") and viewer.is_file()
-                             else None)
-    doc = {"format": "reliefscan-collection-report", "format_version": 1, **summary,
-           "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-           "items": [{k: v for k, v in rec.items() if k != "result"} for rec in records]}
-    paths = {"json": outroot / "collection.json", "csv": outroot / "collection.csv",
-             "html": outroot / "index.html"}
+        rec["viewer_rel"] = (
+            os.path.relpath(viewer, outroot)
+            if rec.get("status") in ("ok", "skipped") and viewer.is_file()
+            else None
+        )
+    doc = {
+        "format": "reliefscan-collection-report",
+        "format_version": 1,
+        **summary,
+        "written": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "items": [{k: v for k, v in rec.items() if k != "result"} for rec in records],
+    }
+    paths = {
+        "json": outroot / "collection.json",
+        "csv": outroot / "collection.csv",
+        "html": outroot / "index.html",
+    }
     write_json_atomic(paths["json"], json_safe(doc), fsync=False)
     write_bytes_atomic(paths["csv"], _csv_text(records).encode(), fsync=False)
     write_bytes_atomic(paths["html"], _html(records, summary, outroot).encode(), fsync=False)

@@ -29,8 +29,7 @@ import traceback
 import uuid
 from pathlib import Path
 
-__all__ = ["run_item", "STAGING_INFIX", "staging_leftovers", "remove_set_aside",
-           "exit_class_of"]
+__all__ = ["run_item", "STAGING_INFIX", "staging_leftovers", "remove_set_aside", "exit_class_of"]
 
 STAGING_INFIX = ".batch-"
 """Staging folders are ``.<face>.batch-<pid>-<hex>`` beside ``OUT`` (reconstruct's own
@@ -47,8 +46,14 @@ def exit_class_of(exc: BaseException) -> tuple[str, int]:
     """(exit class, exit status) of an exception, as ``reliefscan reconstruct`` would exit:
     ``input`` (2) for a ReliefscanError or an OS error about a path, else ``internal`` (1)."""
     from acquisition.errors import ReliefscanError
-    path_errors = (FileNotFoundError, NotADirectoryError, IsADirectoryError, PermissionError,
-                   FileExistsError)
+
+    path_errors = (
+        FileNotFoundError,
+        NotADirectoryError,
+        IsADirectoryError,
+        PermissionError,
+        FileExistsError,
+    )
     if isinstance(exc, (ReliefscanError, *path_errors)):
         return "input", 2
     return "internal", 1
@@ -80,6 +85,7 @@ def staging_leftovers(out: Path) -> list[Path]:
 def _remove_leftover(path: Path) -> None:
     """Remove a staging folder only if it is empty or a reliefscan reconstruction folder."""
     from acquisition import safety
+
     if os.path.islink(path) or not path.is_dir():
         return
     if not os.listdir(path) or (safety.read_marker(path) or {}).get("kind") == "reconstruction":
@@ -96,10 +102,15 @@ def remove_set_aside(out: Path, outroot: Path) -> list[Path]:
     folders removed.
     """
     from acquisition import safety
+
     out, outroot = Path(out), Path(outroot)
-    if (os.path.islink(out) or not out.is_dir() or os.path.islink(out.parent)
-            or os.path.realpath(out.parent.parent) != os.path.realpath(outroot)
-            or (safety.read_marker(out) or {}).get("kind") != "reconstruction"):
+    if (
+        os.path.islink(out)
+        or not out.is_dir()
+        or os.path.islink(out.parent)
+        or os.path.realpath(out.parent.parent) != os.path.realpath(outroot)
+        or (safety.read_marker(out) or {}).get("kind") != "reconstruction"
+    ):
         return []
     return safety.remove_set_aside(out)
 
@@ -109,6 +120,7 @@ def _calibration(path):
     if path is None:
         return None
     from acquisition.reconstruction.calibration import load_calibration
+
     key = (str(path), os.stat(path).st_mtime_ns)
     if key not in _CALIBRATIONS:
         _CALIBRATIONS.clear()
@@ -138,8 +150,13 @@ def _run_item(task: dict) -> dict:
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
     os.environ.setdefault("TI_SKIP_VERSION_CHECK", "ON")
     t0 = time.perf_counter()
-    rec = {"status": "failed", "host": socket.gethostname(), "pid": os.getpid(),
-           "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "warnings": []}
+    rec = {
+        "status": "failed",
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "warnings": [],
+    }
     out = Path(task["out"])
     staging = out.parent / f".{out.name}{STAGING_INFIX}{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
@@ -150,6 +167,7 @@ def _run_item(task: dict) -> dict:
         from kernels import runtime
 
         from .fingerprint import BATCH_SECTION, scan_fingerprint
+
         if task.get("command"):
             safety.set_command(task["command"])
         t = time.perf_counter()
@@ -160,20 +178,30 @@ def _run_item(task: dict) -> dict:
         calibration = _calibration(task.get("calibration"))
         out.parent.mkdir(parents=True, exist_ok=True)
         staging.mkdir()  # the claim: empty until reconstruct renames its output onto it
-        result_rec = reconstruct(scan, staging, task["config"], calibration=calibration,
-                                 max_memory=task.get("max_memory"),
-                                 allow_partial=bool(task.get("allow_partial")))
+        result_rec = reconstruct(
+            scan,
+            staging,
+            task["config"],
+            calibration=calibration,
+            max_memory=task.get("max_memory"),
+            allow_partial=bool(task.get("allow_partial")),
+        )
         del result_rec  # the arrays; result.json on disk is what reconstruct wrote
         result_path = staging / "result.json"
         result = json.loads(result_path.read_text(encoding="utf-8"))
-        result[BATCH_SECTION] = {"fingerprint": fingerprint, "config_hash": task["config_hash"],
-                                 "calibration": task.get("calibration"),
-                                 "run_id": safety.run_id(), "host": rec["host"],
-                                 "pid": rec["pid"]}
+        result[BATCH_SECTION] = {
+            "fingerprint": fingerprint,
+            "config_hash": task["config_hash"],
+            "calibration": task.get("calibration"),
+            "run_id": safety.run_id(),
+            "host": rec["host"],
+            "pid": rec["pid"],
+        }
         write_json_atomic(result_path, result, fsync=False)
         if task.get("viewer"):
             try:
                 from acquisition.export.viewer import write_viewer
+
                 write_viewer(staging)
             except Exception as e:  # noqa: BLE001 - the reconstruction stands without it
                 rec["warnings"].append(f"viewer not built: {error_text(e)}")
@@ -183,6 +211,7 @@ def _run_item(task: dict) -> dict:
         if task.get("thumbnail"):
             try:
                 from .report import write_thumbnail
+
                 write_thumbnail(out, Path(task["thumbnail"]))
             except Exception as e:  # noqa: BLE001 - a missing thumbnail is not a failure
                 rec["warnings"].append(f"thumbnail not written: {error_text(e)}")

@@ -18,8 +18,26 @@ from .rig import Rig, load_rig_file, open_rig, parse_sim_spec
 from .run import ScanInterrupted, ScanResult, check_scan_folder, rig_inputs, run_scan
 from .sequence import SCENE_PROMPTS, Capture, build_sequence, console_operator
 
-__all__ = ["Rig", "open_rig", "load_rig_file", "parse_sim_spec",
-           "Plan", "PlanError", "BUILTIN_PLAN", "load_plan", "resolve_plan",
-           "Capture", "SCENE_PROMPTS", "build_sequence", "console_operator",
-           "ScanResult", "ScanInterrupted", "ResumeError", "LOG_NAME", "run_scan", "rig_inputs",
-           "check_scan_folder", "measure_projector_response"]
+__all__ = [
+    "Rig",
+    "open_rig",
+    "load_rig_file",
+    "parse_sim_spec",
+    "Plan",
+    "PlanError",
+    "BUILTIN_PLAN",
+    "load_plan",
+    "resolve_plan",
+    "Capture",
+    "SCENE_PROMPTS",
+    "build_sequence",
+    "console_operator",
+    "ScanResult",
+    "ScanInterrupted",
+    "ResumeError",
+    "LOG_NAME",
+    "run_scan",
+    "rig_inputs",
+    "check_scan_folder",
+    "measure_projector_response",
+]

@@ -58,8 +58,10 @@ class _ResumingWriter(ScanWriter):
         finally:
             self._adopting = False
         if [f.to_manifest() for f in self._frames] != list(adopt):
-            raise RuntimeError("resuming: the restored frame list differs from the journal "
-                               "(ScanWriter's bookkeeping changed?)")
+            raise RuntimeError(
+                "resuming: the restored frame list differs from the journal "
+                "(ScanWriter's bookkeeping changed?)"
+            )
         self._journal()
 
     def _journal(self) -> None:
@@ -80,9 +82,17 @@ class _ResumingWriter(ScanWriter):
                 period = p
                 self._periods.append(period)
             step, nominal = int(entry["step_index"]), float(entry["nominal_step_deg"])
-        frame = Frame(index=len(self._frames), role=role, file=entry["file"],
-                      path=self.folder / entry["file"], azimuth_deg=az, period_mm=period,
-                      step_index=step, nominal_step_deg=nominal, azimuth_index=az_idx)
+        frame = Frame(
+            index=len(self._frames),
+            role=role,
+            file=entry["file"],
+            path=self.folder / entry["file"],
+            azimuth_deg=az,
+            period_mm=period,
+            step_index=step,
+            nominal_step_deg=nominal,
+            azimuth_index=az_idx,
+        )
         self._frames.append(frame)
         self._names.add(entry["file"])
         if role == "dark":
@@ -142,8 +152,10 @@ def _read_journal(path: Path) -> dict:
     try:
         journal = json.loads(path.read_text("utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ResumeError(f"{path}: the journal cannot be read ({exc}); the frames are still "
-                          "in frames/, but this scan cannot be resumed automatically") from None
+        raise ResumeError(
+            f"{path}: the journal cannot be read ({exc}); the frames are still "
+            "in frames/, but this scan cannot be resumed automatically"
+        ) from None
     if not isinstance(journal, dict) or not isinstance(journal.get("frames"), list):
         raise ResumeError(f"{path}: not a scan journal (no frames list)")
     return journal
@@ -160,11 +172,13 @@ def _matches(entry: Any, cap: Capture) -> bool:
         return False
     if cap.azimuth_deg is None:
         return "azimuth_deg" not in entry
-    return (isinstance(entry.get("azimuth_deg"), (int, float))
-            and angle_difference(entry["azimuth_deg"], cap.azimuth_deg) <= 1e-6
-            and _same(entry.get("period_mm"), cap.period_mm)
-            and entry.get("step_index") == cap.step_index
-            and _same(entry.get("nominal_step_deg"), cap.nominal_step_deg))
+    return (
+        isinstance(entry.get("azimuth_deg"), (int, float))
+        and angle_difference(entry["azimuth_deg"], cap.azimuth_deg) <= 1e-6
+        and _same(entry.get("period_mm"), cap.period_mm)
+        and entry.get("step_index") == cap.step_index
+        and _same(entry.get("nominal_step_deg"), cap.nominal_step_deg)
+    )
 
 
 def _frame_ok(folder: Path, entry: dict, camera: Camera, shape, verify: str) -> str | None:
@@ -191,20 +205,25 @@ def _frame_ok(folder: Path, entry: dict, camera: Camera, shape, verify: str) -> 
     return None
 
 
-def _restorable(journal: dict, captures: list[Capture], folder: Path, camera: Camera, shape,
-                verify: str) -> tuple[list[dict], str | None]:
+def _restorable(
+    journal: dict, captures: list[Capture], folder: Path, camera: Camera, shape, verify: str
+) -> tuple[list[dict], str | None]:
     """The journaled frames to keep (the longest intact prefix) and why the rest is not kept."""
     entries = journal["frames"]
     if len(entries) > len(captures):
-        raise ResumeError(f"{folder}: the journal lists {len(entries)} frames but the plan has "
-                          f"only {len(captures)}; it was started with another plan")
+        raise ResumeError(
+            f"{folder}: the journal lists {len(entries)} frames but the plan has "
+            f"only {len(captures)}; it was started with another plan"
+        )
     for i, (entry, cap) in enumerate(zip(entries, captures)):
         if not _matches(entry, cap):
             name = entry.get("file") if isinstance(entry, dict) else repr(entry)
-            raise ResumeError(f"{folder}: journaled frame {i} ({name}) is not the plan's "
-                              f"frame {i} ({cap.label}); the scan was started "
-                              "with another plan (pass the same plan, or none to use the "
-                              "journal's)")
+            raise ResumeError(
+                f"{folder}: journaled frame {i} ({name}) is not the plan's "
+                f"frame {i} ({cap.label}); the scan was started "
+                "with another plan (pass the same plan, or none to use the "
+                "journal's)"
+            )
     with ThreadPoolExecutor(max_workers=min(8, (os.cpu_count() or 2))) as pool:
         problems = list(pool.map(lambda e: _frame_ok(folder, e, camera, shape, verify), entries))
     for i, p in enumerate(problems):
@@ -213,11 +232,20 @@ def _restorable(journal: dict, captures: list[Capture], folder: Path, camera: Ca
     return list(entries), None
 
 
-def _manifest_sections(geometry: Geometry, camera: Camera, background: float,
-                       phase_increases, calibration_height, projector=None,
-                       edge_regions=None) -> dict:
-    m = {"geometry": geometry.to_manifest(), "camera": camera.to_manifest(),
-         "background": {"reflectance": background}}
+def _manifest_sections(
+    geometry: Geometry,
+    camera: Camera,
+    background: float,
+    phase_increases,
+    calibration_height,
+    projector=None,
+    edge_regions=None,
+) -> dict:
+    m = {
+        "geometry": geometry.to_manifest(),
+        "camera": camera.to_manifest(),
+        "background": {"reflectance": background},
+    }
     if phase_increases is not None:
         m["fringes"] = {"phase_increases": phase_increases}
     if calibration_height is not None:
@@ -226,6 +254,7 @@ def _manifest_sections(geometry: Geometry, camera: Camera, background: float,
             m["calibration_object"]["edge_regions_px"] = [list(r) for r in edge_regions]
     if projector is not None:
         from ..scan import projector_section
+
         m["projector"] = projector_section(projector)
     return json.loads(json.dumps(m))
 
@@ -242,14 +271,18 @@ def _compare_journal(journal: dict, expected: dict, plan_dict: dict, folder: Pat
     old = (journal.get("metadata") or {}).get("acquisition", {}).get("plan")
     if isinstance(old, dict):
         skip = {"home_stage", "elevation_mm"}
-        diff = sorted(k for k in set(old) | set(plan_dict)
-                      if k not in skip and old.get(k) != plan_dict.get(k))
+        diff = sorted(
+            k for k in set(old) | set(plan_dict) if k not in skip and old.get(k) != plan_dict.get(k)
+        )
         if diff:
-            problems.append("plan " + ", ".join(f"{k}: {old.get(k)!r} → {plan_dict.get(k)!r}"
-                                                for k in diff))
+            problems.append(
+                "plan " + ", ".join(f"{k}: {old.get(k)!r} → {plan_dict.get(k)!r}" for k in diff)
+            )
     if problems:
-        raise ResumeError(f"{folder}: cannot resume: the interrupted scan was taken with other "
-                          "settings: " + "; ".join(problems))
+        raise ResumeError(
+            f"{folder}: cannot resume: the interrupted scan was taken with other "
+            "settings: " + "; ".join(problems)
+        )
 
 
 def _close(a, b) -> bool:
@@ -257,8 +290,12 @@ def _close(a, b) -> bool:
         return a.keys() == b.keys() and all(_close(a[k], b[k]) for k in a)
     if isinstance(a, list) and isinstance(b, list):
         return len(a) == len(b) and all(_close(x, y) for x, y in zip(a, b))
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and \
-            not isinstance(a, bool) and not isinstance(b, bool):
+    if (
+        isinstance(a, (int, float))
+        and isinstance(b, (int, float))
+        and not isinstance(a, bool)
+        and not isinstance(b, bool)
+    ):
         return abs(a - b) <= 1e-9 * max(1.0, abs(a), abs(b))
     return a == b
 

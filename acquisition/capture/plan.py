@@ -21,8 +21,15 @@ from typing import Any, Mapping
 from ..errors import ReliefscanError
 from ..scan.model import MAX_PHASE_STEPS, MIN_PHASE_STEPS, PERIOD_TOL_MM, Geometry
 
-__all__ = ["Plan", "PlanError", "BUILTIN_PLAN", "LIGHTS", "CALIBRATION_ORDERS", "load_plan",
-           "resolve_plan"]
+__all__ = [
+    "Plan",
+    "PlanError",
+    "BUILTIN_PLAN",
+    "LIGHTS",
+    "CALIBRATION_ORDERS",
+    "load_plan",
+    "resolve_plan",
+]
 
 LIGHTS = ("dark", "white", "red", "green", "blue", "fringe")
 CALIBRATION_ORDERS = ("scene", "azimuth")
@@ -32,11 +39,12 @@ class PlanError(ReliefscanError):
     """A plan (file or arguments) is invalid."""
 
 
-
 # ----------------------------------------------------------------------------- the plan
 
-_GROUPS = {"azimuths": ("azimuths_deg", "n_azimuths"),
-           "periods": ("periods_mm", "finest_period_mm", "n_periods")}
+_GROUPS = {
+    "azimuths": ("azimuths_deg", "n_azimuths"),
+    "periods": ("periods_mm", "finest_period_mm", "n_periods"),
+}
 
 
 @dataclass(frozen=True)
@@ -107,13 +115,15 @@ class Plan:
         for k, v in d.items():
             if k not in names:
                 near = difflib.get_close_matches(k, names, n=1)
-                problems.append(f"unknown key {k!r}" + (f" (did you mean {near[0]!r}?)"
-                                                        if near else ""))
+                problems.append(
+                    f"unknown key {k!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+                )
                 continue
             kw[k] = v
         if problems:
-            raise PlanError(f"{where}: " + "; ".join(problems)
-                            + f" (known keys: {', '.join(names)})")
+            raise PlanError(
+                f"{where}: " + "; ".join(problems) + f" (known keys: {', '.join(names)})"
+            )
         try:
             return cls(**kw)
         except (TypeError, ValueError) as exc:
@@ -132,20 +142,28 @@ class Plan:
         conv("periods_mm", lambda v: tuple(float(p) for p in v))
         for name in ("n_azimuths", "n_dark", "n_periods", "steps", "averaging"):
             conv(name, _int)
-        for name in ("finest_period_mm", "nominal_step_deg", "phase_step_deg", "gain",
-                     "elevation_mm"):
+        for name in (
+            "finest_period_mm",
+            "nominal_step_deg",
+            "phase_step_deg",
+            "gain",
+            "elevation_mm",
+        ):
             conv(name, _float)
         for name in ("colors", "calibration_plate", "cap_lens_for_darks", "home_stage"):
             conv(name, _bool)
         conv("exposure_ms", lambda v: {str(k): float(x) for k, x in dict(v).items()})
         conv("metadata", dict)
-        conv("projector_calibration", lambda v: str(v) if isinstance(v, (str, os.PathLike))
-             else _bad(v))
+        conv(
+            "projector_calibration",
+            lambda v: str(v) if isinstance(v, (str, os.PathLike)) else _bad(v),
+        )
         problems = []
         if self.azimuths_deg is not None and self.n_azimuths is not None:
             problems.append("give azimuths_deg or n_azimuths, not both")
-        if self.periods_mm is not None and (self.finest_period_mm is not None
-                                            or self.n_periods is not None):
+        if self.periods_mm is not None and (
+            self.finest_period_mm is not None or self.n_periods is not None
+        ):
             problems.append("give periods_mm or finest_period_mm with n_periods, not both")
         if self.azimuths_deg is not None:
             try:
@@ -169,8 +187,10 @@ class Plan:
         if self.n_dark is not None and self.n_dark < 0:
             problems.append(f"n_dark {self.n_dark}: expected >= 0")
         if self.steps is not None and not MIN_PHASE_STEPS <= self.steps <= MAX_PHASE_STEPS:
-            problems.append(f"steps {self.steps}: expected {MIN_PHASE_STEPS} to "
-                            f"{MAX_PHASE_STEPS} phase steps per period")
+            problems.append(
+                f"steps {self.steps}: expected {MIN_PHASE_STEPS} to "
+                f"{MAX_PHASE_STEPS} phase steps per period"
+            )
         for name in ("nominal_step_deg", "phase_step_deg"):
             v = getattr(self, name)
             if v is not None and not (0 < v < 180):
@@ -180,16 +200,19 @@ class Plan:
         if self.exposure_ms is not None:
             for k, v in self.exposure_ms.items():
                 if k not in LIGHTS + ("default",):
-                    problems.append(f"exposure_ms: unknown light {k!r} (expected "
-                                    f"{', '.join(LIGHTS + ('default',))})")
+                    problems.append(
+                        f"exposure_ms: unknown light {k!r} (expected "
+                        f"{', '.join(LIGHTS + ('default',))})"
+                    )
                 elif not v > 0:
                     problems.append(f"exposure_ms.{k} {v:g}: expected > 0")
         if self.gain is not None and not self.gain > 0:
             problems.append(f"gain {self.gain:g}: expected > 0")
-        if self.calibration_order is not None and self.calibration_order not in \
-                CALIBRATION_ORDERS:
-            problems.append(f"calibration_order {self.calibration_order!r}: expected "
-                            f"{' or '.join(map(repr, CALIBRATION_ORDERS))}")
+        if self.calibration_order is not None and self.calibration_order not in CALIBRATION_ORDERS:
+            problems.append(
+                f"calibration_order {self.calibration_order!r}: expected "
+                f"{' or '.join(map(repr, CALIBRATION_ORDERS))}"
+            )
         if self.metadata is not None:
             try:
                 json.dumps(self.metadata, allow_nan=False)
@@ -221,8 +244,9 @@ class Plan:
             v = getattr(self, f.name)
             if v is None or f.name == "metadata":
                 continue
-            out[f.name] = list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, Mapping)
-                                                                 else v)
+            out[f.name] = (
+                list(v) if isinstance(v, tuple) else (dict(v) if isinstance(v, Mapping) else v)
+            )
         return out
 
 
@@ -252,10 +276,21 @@ def _bool(v) -> bool:
 
 
 #: The paper's scan.
-BUILTIN_PLAN = Plan(n_dark=16, colors=True, finest_period_mm=0.6, n_periods=4, steps=4,
-                    nominal_step_deg=90.0, averaging=1, exposure_ms={}, calibration_plate=True,
-                    calibration_order="scene", cap_lens_for_darks=False, home_stage=True,
-                    metadata={})
+BUILTIN_PLAN = Plan(
+    n_dark=16,
+    colors=True,
+    finest_period_mm=0.6,
+    n_periods=4,
+    steps=4,
+    nominal_step_deg=90.0,
+    averaging=1,
+    exposure_ms={},
+    calibration_plate=True,
+    calibration_order="scene",
+    cap_lens_for_darks=False,
+    home_stage=True,
+    metadata={},
+)
 
 
 def _toml_load(path: Path) -> dict:
@@ -294,32 +329,45 @@ def resolve_plan(plan: Plan | None, rig) -> Plan:
     PlanError
     """
     default = getattr(rig, "default_plan", None)
-    p = (plan or Plan()).merged(default, Plan(azimuths_deg=tuple(rig.azimuths_deg))
-                                if getattr(rig, "azimuths_deg", None) else None, BUILTIN_PLAN)
+    p = (plan or Plan()).merged(
+        default,
+        Plan(azimuths_deg=tuple(rig.azimuths_deg)) if getattr(rig, "azimuths_deg", None) else None,
+        BUILTIN_PLAN,
+    )
     az = p.azimuths_deg
     if az is None:
         az = tuple(round(360.0 * k / p.n_azimuths, 6) for k in range(p.n_azimuths))
     periods = p.periods_mm
     if periods is None:
-        periods = tuple(round(p.finest_period_mm * 2 ** k, 6) for k in range(p.n_periods))[::-1]
+        periods = tuple(round(p.finest_period_mm * 2**k, 6) for k in range(p.n_periods))[::-1]
     nominal = p.nominal_step_deg
-    for q in (plan, default):       # the nominal step comes with the steps that set N
+    for q in (plan, default):  # the nominal step comes with the steps that set N
         if q is not None and (q.steps is not None or q.nominal_step_deg is not None):
             if q.nominal_step_deg is None:
-                nominal = round(360.0 / q.steps, 9)     # N steps over one period
+                nominal = round(360.0 / q.steps, 9)  # N steps over one period
             break
-    out = dataclasses.replace(p, azimuths_deg=tuple(az), n_azimuths=None,
-                              periods_mm=tuple(periods), finest_period_mm=None, n_periods=None,
-                              nominal_step_deg=nominal,
-                              phase_step_deg=p.phase_step_deg if p.phase_step_deg is not None
-                              else nominal)
+    out = dataclasses.replace(
+        p,
+        azimuths_deg=tuple(az),
+        n_azimuths=None,
+        periods_mm=tuple(periods),
+        finest_period_mm=None,
+        n_periods=None,
+        nominal_step_deg=nominal,
+        phase_step_deg=p.phase_step_deg if p.phase_step_deg is not None else nominal,
+    )
     try:
         Geometry(1.0, 1, 1, 45.0, out.azimuths_deg)
     except ValueError as exc:
         raise PlanError(f"plan: {str(exc).replace('Geometry: ', '')}") from None
-    if out.calibration_plate and out.periods_mm and getattr(rig, "calibration_height_mm",
-                                                            None) is None:
-        raise PlanError("plan: calibration_plate needs the height of the calibration object; "
-                        "set calibration_object.height_mm in the rig file, or "
-                        "calibration_plate = false")
+    if (
+        out.calibration_plate
+        and out.periods_mm
+        and getattr(rig, "calibration_height_mm", None) is None
+    ):
+        raise PlanError(
+            "plan: calibration_plate needs the height of the calibration object; "
+            "set calibration_object.height_mm in the rig file, or "
+            "calibration_plate = false"
+        )
     return out

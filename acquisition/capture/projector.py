@@ -21,11 +21,18 @@ from .sequence import SCENE_PROMPTS, OperatorFn, console_operator
 __all__ = ["measure_projector_response"]
 
 
-def measure_projector_response(rig, *, levels: int = 17, kind: str = "gamma",
-                               azimuth_deg: float | None = None, n_dark: int = 8,
-                               averaging: int = 1, repeats: int = 4,
-                               operator: OperatorFn | None = None,
-                               progress: Callable[[int, int, str], None] | None = None):
+def measure_projector_response(
+    rig,
+    *,
+    levels: int = 17,
+    kind: str = "gamma",
+    azimuth_deg: float | None = None,
+    n_dark: int = 8,
+    averaging: int = 1,
+    repeats: int = 4,
+    operator: OperatorFn | None = None,
+    progress: Callable[[int, int, str], None] | None = None,
+):
     """Measure the projector's intensity response with a gray ramp on the white background.
 
     ``levels`` (>= 17) uniform gray drive levels from 0 to 1 (8-bit values) at
@@ -57,13 +64,15 @@ def measure_projector_response(rig, *, levels: int = 17, kind: str = "gamma",
         if sys.stdin is not None and sys.stdin.isatty():
             operator = console_operator
         else:
-            raise ReliefscanError("the projector calibration needs an operator (cap the lens, "
-                                  "then show the bare background); run on a terminal")
+            raise ReliefscanError(
+                "the projector calibration needs an operator (cap the lens, "
+                "then show the bare background); run on a terminal"
+            )
     az = float(azimuth_deg if azimuth_deg is not None else rig.azimuths_deg[0])
     total = n_dark + len(v) * repeats
     saved, proj.compensation = getattr(proj, "compensation", None), None
     exposure = cam.exposure_ms
-    fs = 2 ** cam.bit_depth - 1
+    fs = 2**cam.bit_depth - 1
     try:
         if getattr(rig, "needs_operator", False):
             operator("background", SCENE_PROMPTS["background"])
@@ -80,18 +89,31 @@ def measure_projector_response(rig, *, levels: int = 17, kind: str = "gamma",
         frames = []
         for i, level in enumerate(v):
             proj.show(Pattern("gray", level=float(level)))
-            raws = [cam.capture(averaging, key=("projector_ramp", az, None, i, n))
-                    for n in range(max(1, repeats))]
-            frames.append((np.max(raws, axis=0),
-                           np.mean([cam.response.linearize(r / fs) for r in raws], axis=0)))
+            raws = [
+                cam.capture(averaging, key=("projector_ramp", az, None, i, n))
+                for n in range(max(1, repeats))
+            ]
+            frames.append(
+                (
+                    np.max(raws, axis=0),
+                    np.mean([cam.response.linearize(r / fs) for r in raws], axis=0),
+                )
+            )
             if progress:
                 progress((i + 1) * repeats, total, f"gray {level:.3f}")
         if getattr(rig, "needs_operator", False):
             operator("lens_capped", SCENE_PROMPTS["lens_capped"])
         rig.set_scene("lens_capped")
         proj.show(Pattern("black"))
-        dark = np.mean([cam.capture(averaging, key=("projector_dark", None, None, None, i))
-                        .astype(np.float64) for i in range(max(1, n_dark))], axis=0)
+        dark = np.mean(
+            [
+                cam.capture(averaging, key=("projector_dark", None, None, None, i)).astype(
+                    np.float64
+                )
+                for i in range(max(1, n_dark))
+            ],
+            axis=0,
+        )
         if progress:
             progress(total, total, "dark")
     finally:
@@ -105,15 +127,22 @@ def measure_projector_response(rig, *, levels: int = 17, kind: str = "gamma",
     for raw, _ in frames:
         use &= raw < 0.98 * fs
     if use.sum() < 16:
-        raise ReliefscanError(f"projector calibration: only {int(use.sum())} pixels are lit and "
-                              "unsaturated at white; check the exposure and the background")
+        raise ReliefscanError(
+            f"projector calibration: only {int(use.sum())} pixels are lit and "
+            "unsaturated at white; check the exposure and the background"
+        )
     signal = np.array([float(np.mean(f[use])) for _, f in frames])
     try:
         response, rms = fit_projector_response(v, signal, kind)
     except ValueError as e:
         raise ReliefscanError(f"projector calibration: {e}") from None
-    return ProjectorCalibration(response=response, residual_rms=rms, levels=tuple(map(float, v)),
-                                signal=tuple(float(x / signal[-1]) for x in signal),
-                                azimuth_deg=az, pixels=int(use.sum()),
-                                rig=str(getattr(rig, "source", "")),
-                                date=time.strftime("%Y-%m-%d"))
+    return ProjectorCalibration(
+        response=response,
+        residual_rms=rms,
+        levels=tuple(map(float, v)),
+        signal=tuple(float(x / signal[-1]) for x in signal),
+        azimuth_deg=az,
+        pixels=int(use.sum()),
+        rig=str(getattr(rig, "source", "")),
+        date=time.strftime("%Y-%m-%d"),
+    )

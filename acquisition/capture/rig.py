@@ -44,8 +44,19 @@ from .rig_config import (
 
 __all__ = ["Rig", "open_rig", "load_rig_file", "parse_sim_spec"]
 
-_TOP_KEYS = ("name", "geometry", "background", "calibration_object", "camera", "projector",
-             "stage", "elevation", "plan", "metadata", "simulator")
+_TOP_KEYS = (
+    "name",
+    "geometry",
+    "background",
+    "calibration_object",
+    "camera",
+    "projector",
+    "stage",
+    "elevation",
+    "plan",
+    "metadata",
+    "simulator",
+)
 
 
 class Rig:
@@ -81,23 +92,42 @@ class Rig:
         The rig file or spec it was opened from.
     """
 
-    def __init__(self, *, camera: Camera, projector: Projector, stage: RotationStage,
-                 elevation: ElevationStage | None = None, pixel_pitch_mm: float,
-                 polar_angle_deg: float, azimuths_deg, background_reflectance: float = 1.0,
-                 calibration_height_mm: float | None = None, default_plan: Plan | None = None,
-                 calibration_edge_regions=(),
-                 metadata: Mapping[str, Any] | None = None, name: str = "",
-                 source: str = "", settings: Mapping[str, Any] | None = None, bench=None):
-        self.camera, self.projector, self.stage, self.elevation = camera, projector, stage, \
-            elevation
+    def __init__(
+        self,
+        *,
+        camera: Camera,
+        projector: Projector,
+        stage: RotationStage,
+        elevation: ElevationStage | None = None,
+        pixel_pitch_mm: float,
+        polar_angle_deg: float,
+        azimuths_deg,
+        background_reflectance: float = 1.0,
+        calibration_height_mm: float | None = None,
+        default_plan: Plan | None = None,
+        calibration_edge_regions=(),
+        metadata: Mapping[str, Any] | None = None,
+        name: str = "",
+        source: str = "",
+        settings: Mapping[str, Any] | None = None,
+        bench=None,
+    ):
+        self.camera, self.projector, self.stage, self.elevation = (
+            camera,
+            projector,
+            stage,
+            elevation,
+        )
         self.pixel_pitch_mm = float(pixel_pitch_mm)
         self.polar_angle_deg = float(polar_angle_deg)
         self.azimuths_deg = tuple(float(a) for a in azimuths_deg)
         self.background_reflectance = float(background_reflectance)
-        self.calibration_height_mm = (float(calibration_height_mm)
-                                      if calibration_height_mm is not None else None)
-        self.calibration_edge_regions = tuple(tuple(int(v) for v in r)
-                                              for r in calibration_edge_regions or ())
+        self.calibration_height_mm = (
+            float(calibration_height_mm) if calibration_height_mm is not None else None
+        )
+        self.calibration_edge_regions = tuple(
+            tuple(int(v) for v in r) for r in calibration_edge_regions or ()
+        )
         self.default_plan = default_plan
         self.metadata = dict(metadata or {})
         self.name = name
@@ -116,8 +146,9 @@ class Rig:
 
     @property
     def devices(self) -> list:
-        return [d for d in (self.stage, self.elevation, self.projector, self.camera)
-                if d is not None]
+        return [
+            d for d in (self.stage, self.elevation, self.projector, self.camera) if d is not None
+        ]
 
     def open(self) -> "Rig":
         """Open every device (stage first, camera last); on failure close those opened."""
@@ -148,9 +179,13 @@ class Rig:
 
     def describe(self) -> dict:
         """What to record with a scan: the source and every device's settings."""
-        out = {"name": self.name, "source": self.source,
-               "camera": self.camera.describe(), "projector": self.projector.describe(),
-               "stage": self.stage.describe()}
+        out = {
+            "name": self.name,
+            "source": self.source,
+            "camera": self.camera.describe(),
+            "projector": self.projector.describe(),
+            "stage": self.stage.describe(),
+        }
         if self.elevation is not None:
             out["elevation"] = self.elevation.describe()
         if self.bench is not None and self.settings.get("simulator"):
@@ -165,13 +200,18 @@ class Rig:
         return False
 
     def __repr__(self) -> str:
-        return (f"Rig({self.source!r}: {self.camera.name}, {self.projector.name}, "
-                f"{self.stage.name})")
+        return f"Rig({self.source!r}: {self.camera.name}, {self.projector.name}, {self.stage.name})"
 
 
-
-def _simulated_rig(table: Mapping, where: str, source: str, stage=None, name: str = "",
-                   plan: Plan | None = None, metadata: Mapping | None = None) -> Rig:
+def _simulated_rig(
+    table: Mapping,
+    where: str,
+    source: str,
+    stage=None,
+    name: str = "",
+    plan: Plan | None = None,
+    metadata: Mapping | None = None,
+) -> Rig:
     from ..devices.simulated import build_simulated
     from ..simulator.scan import simulation_plan
 
@@ -180,18 +220,27 @@ def _simulated_rig(table: Mapping, where: str, source: str, stage=None, name: st
     default = simulation_plan(cfg, setup.azimuths_deg, setup.periods_mm)  # simulate's frames
     meta = {"object": f"simulated {cfg.target}", "operator": "reliefscan simulator"}
     meta.update(metadata or {})
-    return Rig(camera=setup.camera, projector=setup.projector, stage=setup.stage,
-               pixel_pitch_mm=setup.pixel_pitch_mm, polar_angle_deg=setup.polar_angle_deg,
-               azimuths_deg=setup.azimuths_deg,
-               background_reflectance=setup.background_reflectance,
-               calibration_height_mm=setup.calibration_height_mm,
-               calibration_edge_regions=setup.calibration_edge_regions,
-               default_plan=plan.merged(default) if plan is not None else default,
-               metadata=meta, name=name or f"simulated {cfg.target}", source=source,
-               settings={"simulator": dict(table)}, bench=setup.bench)
+    return Rig(
+        camera=setup.camera,
+        projector=setup.projector,
+        stage=setup.stage,
+        pixel_pitch_mm=setup.pixel_pitch_mm,
+        polar_angle_deg=setup.polar_angle_deg,
+        azimuths_deg=setup.azimuths_deg,
+        background_reflectance=setup.background_reflectance,
+        calibration_height_mm=setup.calibration_height_mm,
+        calibration_edge_regions=setup.calibration_edge_regions,
+        default_plan=plan.merged(default) if plan is not None else default,
+        metadata=meta,
+        name=name or f"simulated {cfg.target}",
+        source=source,
+        settings={"simulator": dict(table)},
+        bench=setup.bench,
+    )
 
 
 # ----------------------------------------------------------------------------- rig files
+
 
 def load_rig_file(path: str | os.PathLike) -> dict:
     """Parse a rig TOML file into a dict (no devices opened)."""
@@ -221,16 +270,27 @@ def _rig_from_table(data: Mapping, where: str, source: str) -> Rig:
     if "simulator" in data:
         for section in ("geometry", "camera", "projector"):
             t = data.get(section)
-            if t is not None and not (section != "geometry" and t.get("driver") == "simulated"
-                                      and len(t) == 1):
-                _fail(f"{where} [{section}]", "a [simulator] rig takes its camera, projector and "
-                      "geometry from the simulator; leave this section out")
+            if t is not None and not (
+                section != "geometry" and t.get("driver") == "simulated" and len(t) == 1
+            ):
+                _fail(
+                    f"{where} [{section}]",
+                    "a [simulator] rig takes its camera, projector and "
+                    "geometry from the simulator; leave this section out",
+                )
         stage = None
         st = data.get("stage")
         if st is not None and st.get("driver") != "simulated":
             stage = _make_axis(st, f"{where} [stage]", True, links)
-        return _simulated_rig(data["simulator"], f"{where} [simulator]", source, stage=stage,
-                              name=name, plan=plan, metadata=metadata)
+        return _simulated_rig(
+            data["simulator"],
+            f"{where} [simulator]",
+            source,
+            stage=stage,
+            name=name,
+            plan=plan,
+            metadata=metadata,
+        )
 
     for section in ("geometry", "camera", "projector", "stage"):
         if section not in data:
@@ -252,12 +312,22 @@ def _rig_from_table(data: Mapping, where: str, source: str) -> Rig:
     cal = data.get("calibration_object", {})
     _check_keys(cal, ("height_mm", "edge_regions_px"), f"{where} [calibration_object]")
     edges = cal.get("edge_regions_px", [])
-    if not (isinstance(edges, list) and all(
-            isinstance(r, list) and len(r) == 4 and all(isinstance(v, int) and not
-                                                        isinstance(v, bool) and v >= 0 for v in r)
-            and r[0] < r[1] and r[2] < r[3] for r in edges)):
-        _fail(f"{where} [calibration_object]", f"edge_regions_px = {edges!r}: expected a list "
-              "of [row0, row1, col0, col1] pixel windows (integers, row0 < row1, col0 < col1)")
+    if not (
+        isinstance(edges, list)
+        and all(
+            isinstance(r, list)
+            and len(r) == 4
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in r)
+            and r[0] < r[1]
+            and r[2] < r[3]
+            for r in edges
+        )
+    ):
+        _fail(
+            f"{where} [calibration_object]",
+            f"edge_regions_px = {edges!r}: expected a list "
+            "of [row0, row1, col0, col1] pixel windows (integers, row0 < row1, col0 < col1)",
+        )
     try:
         from ..scan import Geometry
 
@@ -267,16 +337,28 @@ def _rig_from_table(data: Mapping, where: str, source: str) -> Rig:
     camera = _make_camera(data["camera"], f"{where} [camera]")
     projector = _make_projector(data["projector"], f"{where} [projector]")
     stage = _make_axis(data["stage"], f"{where} [stage]", True, links)
-    elevation = (_make_axis(data["elevation"], f"{where} [elevation]", False, links)
-                 if "elevation" in data else None)
-    return Rig(camera=camera, projector=projector, stage=stage, elevation=elevation,
-               pixel_pitch_mm=pitch, polar_angle_deg=polar, azimuths_deg=az,
-               background_reflectance=_get(bg, "reflectance", f"{where} [background]", float, 1.0),
-               calibration_height_mm=_get(cal, "height_mm", f"{where} [calibration_object]",
-                                          float, None),
-               calibration_edge_regions=edges,
-               default_plan=plan, metadata=metadata, name=name, source=source,
-               settings=dict(data))
+    elevation = (
+        _make_axis(data["elevation"], f"{where} [elevation]", False, links)
+        if "elevation" in data
+        else None
+    )
+    return Rig(
+        camera=camera,
+        projector=projector,
+        stage=stage,
+        elevation=elevation,
+        pixel_pitch_mm=pitch,
+        polar_angle_deg=polar,
+        azimuths_deg=az,
+        background_reflectance=_get(bg, "reflectance", f"{where} [background]", float, 1.0),
+        calibration_height_mm=_get(cal, "height_mm", f"{where} [calibration_object]", float, None),
+        calibration_edge_regions=edges,
+        default_plan=plan,
+        metadata=metadata,
+        name=name,
+        source=source,
+        settings=dict(data),
+    )
 
 
 def open_rig(source: str | os.PathLike | Mapping, *, open_devices: bool = True) -> Rig:

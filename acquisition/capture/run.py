@@ -59,8 +59,9 @@ class ScanInterrupted(ReliefscanError):
         The device error (also ``__cause__``).
     """
 
-    def __init__(self, folder, frames_kept: int, total: int, capture: "Capture | None",
-                 cause: BaseException):
+    def __init__(
+        self, folder, frames_kept: int, total: int, capture: "Capture | None", cause: BaseException
+    ):
         self.folder = Path(folder)
         self.frames_kept = frames_kept
         self.total = total
@@ -70,8 +71,10 @@ class ScanInterrupted(ReliefscanError):
 
     def __str__(self) -> str:
         at = f" at {self.capture.label}" if self.capture is not None else ""
-        return (f"scan stopped{at}: {self.cause}; {self.frames_kept} of {self.total} frames "
-                f"are kept in {self.folder}; continue with resume (reliefscan scan ... --resume)")
+        return (
+            f"scan stopped{at}: {self.cause}; {self.frames_kept} of {self.total} frames "
+            f"are kept in {self.folder}; continue with resume (reliefscan scan ... --resume)"
+        )
 
     def __reduce__(self):
         return (ReliefscanError, (str(self),))
@@ -102,6 +105,7 @@ def rig_inputs(rig_source) -> list:
     """What a scan reads besides its devices, for :mod:`acquisition.safety`: the rig file,
     and the folder of a camera that replays an image sequence (``device = "dir/img_%03d.png"``)."""
     from ..safety import Input
+
     if rig_source is None or isinstance(rig_source, Mapping):
         return []
     text = os.fspath(rig_source)
@@ -110,6 +114,7 @@ def rig_inputs(rig_source) -> list:
     out = [Input(Path(text), "rig file")]
     try:
         from .rig import load_rig_file
+
         device = (load_rig_file(text).get("camera") or {}).get("device")
     except Exception:  # noqa: BLE001 - open_rig reports a bad rig file
         device = None
@@ -128,18 +133,25 @@ def check_scan_folder(folder, inputs=(), *, overwrite: bool = False) -> None:
     reliefscan wrote (marker kind "scan", or a legacy reliefscan scan), and removes only the
     scan's own entries (scan.json, its journal, the log, frames/)."""
     from .. import safety
+
     folder = Path(folder)
-    safety.check_output(folder, inputs, kinds=("scan",), overwrite=False, partial=False,
-                        allow_nonempty=True)
-    if overwrite and os.path.isdir(folder) and any(
-            os.path.lexists(folder / n) for n in _SCAN_ENTRIES):
+    safety.check_output(
+        folder, inputs, kinds=("scan",), overwrite=False, partial=False, allow_nonempty=True
+    )
+    if (
+        overwrite
+        and os.path.isdir(folder)
+        and any(os.path.lexists(folder / n) for n in _SCAN_ENTRIES)
+    ):
         kind, _ = safety.folder_kind(folder)
         if kind != "scan":
             what = f"a reliefscan {kind} folder" if kind else "not a scan reliefscan wrote"
             raise safety.OutputSafetyError(
-                folder, f"is {what} (no {safety.MARKER_NAME} of kind scan); --overwrite only "
-                        "replaces a scan captured by reliefscan scan: remove it yourself or "
-                        "choose another folder")
+                folder,
+                f"is {what} (no {safety.MARKER_NAME} of kind scan); --overwrite only "
+                "replaces a scan captured by reliefscan scan: remove it yourself or "
+                "choose another folder",
+            )
 
 
 def _prepare_folder(folder: Path, overwrite: bool) -> None:
@@ -154,15 +166,26 @@ def _prepare_folder(folder: Path, overwrite: bool) -> None:
         return
     frames = folder / "frames"
     if frames.is_dir() and any(frames.iterdir()):
-        raise ResumeError(f"{folder}: holds frames/ but no scan journal; refusing to mix scans "
-                          "(choose another folder, or overwrite)")
+        raise ResumeError(
+            f"{folder}: holds frames/ but no scan journal; refusing to mix scans "
+            "(choose another folder, or overwrite)"
+        )
 
 
-def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool = False,
-             overwrite: bool = False, progress: ProgressFn | None = None,
-             operator: OperatorFn | None = None, metadata: Mapping[str, Any] | None = None,
-             fsync: bool = True, verify: str = "decode",
-             frame_format: str | None = None) -> ScanResult:
+def run_scan(
+    rig,
+    plan: Plan | None,
+    folder: str | os.PathLike,
+    *,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: ProgressFn | None = None,
+    operator: OperatorFn | None = None,
+    metadata: Mapping[str, Any] | None = None,
+    fsync: bool = True,
+    verify: str = "decode",
+    frame_format: str | None = None,
+) -> ScanResult:
     """Scan with ``rig`` into ``folder`` (format v1), or continue an interrupted scan.
 
     Parameters
@@ -226,16 +249,26 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
                 from ..scan import load_scan
 
                 scan = load_scan(folder)
-                return ScanResult(folder, len(scan.frames), len(scan.frames), 0,
-                                  time.perf_counter() - t0, already_complete=True)
-            raise ResumeError(f"{folder}: holds a complete scan (scan.json); choose another "
-                              "folder or overwrite it")
+                return ScanResult(
+                    folder,
+                    len(scan.frames),
+                    len(scan.frames),
+                    0,
+                    time.perf_counter() - t0,
+                    already_complete=True,
+                )
+            raise ResumeError(
+                f"{folder}: holds a complete scan (scan.json); choose another "
+                "folder or overwrite it"
+            )
         if partial_path.exists():
             if not resume:
                 n = _journal_count(partial_path)
-                raise ResumeError(f"{folder}: holds an interrupted scan ({PARTIAL_NAME}, {n} "
-                                  "frames); continue it with resume (--resume) or start over "
-                                  "with overwrite (--overwrite)")
+                raise ResumeError(
+                    f"{folder}: holds an interrupted scan ({PARTIAL_NAME}, {n} "
+                    "frames); continue it with resume (--resume) or start over "
+                    "with overwrite (--overwrite)"
+                )
             journal = _read_journal(partial_path)
     if journal is not None and plan is None:
         old = (journal.get("metadata") or {}).get("acquisition", {}).get("plan")
@@ -249,21 +282,32 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
         if sys.stdin is not None and sys.stdin.isatty():
             operator = console_operator
         else:
-            raise ReliefscanError("this rig needs an operator to change what lies under the "
-                                  "camera (object, background, calibration plate); pass an "
-                                  "operator callback, or run on a terminal")
+            raise ReliefscanError(
+                "this rig needs an operator to change what lies under the "
+                "camera (object, background, calibration plate); pass an "
+                "operator callback, or run on a terminal"
+            )
 
     camera = rig.camera
     shape = tuple(camera.shape)
-    geometry = Geometry(pixel_pitch_mm=rig.pixel_pitch_mm, height=shape[0], width=shape[1],
-                        polar_angle_deg=rig.polar_angle_deg, azimuths_deg=resolved.azimuths_deg)
-    cam = Camera(bit_depth=camera.bit_depth, response=camera.response,
-                 exposures_averaged=resolved.averaging)
+    geometry = Geometry(
+        pixel_pitch_mm=rig.pixel_pitch_mm,
+        height=shape[0],
+        width=shape[1],
+        polar_angle_deg=rig.polar_angle_deg,
+        azimuths_deg=resolved.azimuths_deg,
+    )
+    cam = Camera(
+        bit_depth=camera.bit_depth, response=camera.response, exposures_averaged=resolved.averaging
+    )
     periods = bool(resolved.periods_mm)
     phase_increases = rig.phase_increases if periods else None
     cal_height = rig.calibration_height_mm if (periods and resolved.calibration_plate) else None
-    cal_edges = ([list(r) for r in getattr(rig, "calibration_edge_regions", ())]
-                 if cal_height is not None else [])
+    cal_edges = (
+        [list(r) for r in getattr(rig, "calibration_edge_regions", ())]
+        if cal_height is not None
+        else []
+    )
     background = float(rig.background_reflectance)
 
     if resolved.projector_calibration is not None and resolved.projector_calibration != "ramp":
@@ -271,23 +315,38 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
     elif resolved.projector_calibration == "ramp" and journal is not None:
         projector = journal.get("projector")
         if not isinstance(projector, dict):
-            raise ResumeError(f"{folder}: the plan measures the projector response at the "
-                              "start, but the interrupted scan's journal records none")
+            raise ResumeError(
+                f"{folder}: the plan measures the projector response at the "
+                "start, but the interrupted scan's journal records none"
+            )
     else:
         projector = None  # none, or the ramp still to be measured (under the folder lock)
     if journal is not None:
-        _compare_journal(journal, _manifest_sections(geometry, cam, background, phase_increases,
-                                                     cal_height, projector, cal_edges),
-                         plan_dict, folder)
+        _compare_journal(
+            journal,
+            _manifest_sections(
+                geometry, cam, background, phase_increases, cal_height, projector, cal_edges
+            ),
+            plan_dict,
+            folder,
+        )
         meta = dict(journal.get("metadata") or {})
     else:
-        meta = {"object": "", "collection_number": "", "operator": "",
-                "date": time.strftime("%Y-%m-%d"), "notes": ""}
+        meta = {
+            "object": "",
+            "collection_number": "",
+            "operator": "",
+            "date": time.strftime("%Y-%m-%d"),
+            "notes": "",
+        }
         meta.update(getattr(rig, "metadata", None) or {})
         meta.update(resolved.metadata or {})
         meta.update(metadata or {})
-        meta["acquisition"] = {"software": f"reliefscan {__version__}", "rig": rig.describe(),
-                               "plan": plan_dict}
+        meta["acquisition"] = {
+            "software": f"reliefscan {__version__}",
+            "rig": rig.describe(),
+            "plan": plan_dict,
+        }
 
     folder.mkdir(parents=True, exist_ok=True)
     log = _Log(folder)
@@ -296,30 +355,46 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
         if journal is not None:
             _clean_temporaries(folder)
             adopt, why = _restorable(journal, captures, folder, cam, shape, verify)
-            log("resume", kept=len(adopt), journaled=len(journal["frames"]), total=len(captures),
-                dropped=why)
+            log(
+                "resume",
+                kept=len(adopt),
+                journaled=len(journal["frames"]),
+                total=len(captures),
+                dropped=why,
+            )
         else:
             _prepare_folder(folder, overwrite)
             from ..safety import write_marker
+
             write_marker(folder, "scan")
             log("start", total=len(captures), rig=getattr(rig, "source", None))
         if resolved.projector_calibration == "ramp" and projector is None:
             projector = _projector_section(resolved, rig, None, operator, log)
         if projector is not None:  # the fringes are pre-compensated from the first frame on
             from ..scan.projector_response import ProjectorResponse
+
             rig.projector.precompensate(ProjectorResponse.from_manifest(projector["response"]))
             if journal is None:  # record the driver's state with its pre-compensation
                 meta.setdefault("acquisition", {})["rig"] = rig.describe()
         if frame_format is None:  # a resumed scan goes on as it began
-            frame_format = ("png" if adopt and str(adopt[-1].get("file", "")).endswith(".png")
-                            else "tiff")
-        writer = _ResumingWriter(folder, adopt=adopt, geometry=geometry, camera=cam,
-                                 frame_format=frame_format,
-                                 background_reflectance=background,
-                                 phase_increases=phase_increases,
-                                 calibration_height_mm=cal_height,
-                                 calibration_edge_regions=cal_edges or None, metadata=meta,
-                                 overwrite=True, fsync=fsync, projector=projector)
+            frame_format = (
+                "png" if adopt and str(adopt[-1].get("file", "")).endswith(".png") else "tiff"
+            )
+        writer = _ResumingWriter(
+            folder,
+            adopt=adopt,
+            geometry=geometry,
+            camera=cam,
+            frame_format=frame_format,
+            background_reflectance=background,
+            phase_increases=phase_increases,
+            calibration_height_mm=cal_height,
+            calibration_edge_regions=cal_edges or None,
+            metadata=meta,
+            overwrite=True,
+            fsync=fsync,
+            projector=projector,
+        )
         done = len(adopt)
         if progress and done:
             progress(done, len(captures), captures[done - 1])
@@ -346,8 +421,9 @@ def run_scan(rig, plan: Plan | None, folder: str | os.PathLike, *, resume: bool 
         log("complete", frames=done)
     with contextlib.suppress(OSError):
         (folder / LOCK_NAME).unlink()
-    return ScanResult(folder, len(captures), len(adopt), len(captures) - len(adopt),
-                      time.perf_counter() - t0)
+    return ScanResult(
+        folder, len(captures), len(adopt), len(captures) - len(adopt), time.perf_counter() - t0
+    )
 
 
 def _projector_section(plan: Plan, rig, journal: dict | None, operator, log) -> dict | None:
@@ -360,11 +436,18 @@ def _projector_section(plan: Plan, rig, journal: dict | None, operator, log) -> 
         if journal is not None and isinstance(journal.get("projector"), dict):
             return journal["projector"]
         cal = measure_projector_response(rig, operator=operator)
-        log("projector calibration", response=cal.response.to_manifest(),
-            residual_rms=cal.residual_rms)
-        return {"response": cal.response.to_manifest(), "precompensated": True,
-                "source": "ramp at the start of the scan"}
+        log(
+            "projector calibration",
+            response=cal.response.to_manifest(),
+            residual_rms=cal.residual_rms,
+        )
+        return {
+            "response": cal.response.to_manifest(),
+            "precompensated": True,
+            "source": "ramp at the start of the scan",
+        }
     from ..reconstruction.calibration import CalibrationError, load_projector_response
+
     try:
         response = load_projector_response(what)
     except CalibrationError as exc:
@@ -410,15 +493,18 @@ class _Runner:
             rig.set_scene(cap.scene)
             self.log("scene", scene=cap.scene, frame=cap.index)
             self.scene = cap.scene
-        if cap.azimuth_deg is not None and (self.azimuth is None or
-                                            angle_difference(self.azimuth, cap.azimuth_deg) > 1e-9):
+        if cap.azimuth_deg is not None and (
+            self.azimuth is None or angle_difference(self.azimuth, cap.azimuth_deg) > 1e-9
+        ):
             self.azimuth = None
             rig.stage.move_to(cap.azimuth_deg)
             pos = rig.stage.position_deg()
             if angle_difference(pos, cap.azimuth_deg) > rig.stage.tolerance:
-                raise DeviceError(rig.stage.name, f"at {pos:g}° after the move to "
-                                                  f"{cap.azimuth_deg:g}°",
-                                  port=getattr(rig.stage, "port", None))
+                raise DeviceError(
+                    rig.stage.name,
+                    f"at {pos:g}° after the move to {cap.azimuth_deg:g}°",
+                    port=getattr(rig.stage, "port", None),
+                )
             self.azimuth = cap.azimuth_deg
         exp = plan.exposure_ms or {}
         want = exp.get(cap.light, exp.get("default"))

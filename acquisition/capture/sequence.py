@@ -69,8 +69,13 @@ class Capture:
     @property
     def key(self) -> tuple:
         """``(role, azimuth_deg, period_mm, step_index, n)``: the simulator's frame key."""
-        return (self.role, self.azimuth_deg, self.period_mm, self.step_index,
-                self.dark_index if self.role == "dark" else 0)
+        return (
+            self.role,
+            self.azimuth_deg,
+            self.period_mm,
+            self.step_index,
+            self.dark_index if self.role == "dark" else 0,
+        )
 
     @property
     def label(self) -> str:
@@ -82,8 +87,12 @@ class Capture:
         return text
 
     def writer_args(self) -> dict:
-        return {"azimuth_deg": self.azimuth_deg, "period_mm": self.period_mm,
-                "step_index": self.step_index, "nominal_step_deg": self.nominal_step_deg}
+        return {
+            "azimuth_deg": self.azimuth_deg,
+            "period_mm": self.period_mm,
+            "step_index": self.step_index,
+            "nominal_step_deg": self.nominal_step_deg,
+        }
 
 
 def build_sequence(plan: Plan) -> list[Capture]:
@@ -94,8 +103,19 @@ def build_sequence(plan: Plan) -> list[Capture]:
     out: list[Capture] = []
 
     def add(role, scene, pattern, a=None, p=None, k=None, dark=None):
-        out.append(Capture(len(out), role, scene, pattern, a, p, k,
-                           plan.nominal_step_deg if k is not None else None, dark))
+        out.append(
+            Capture(
+                len(out),
+                role,
+                scene,
+                pattern,
+                a,
+                p,
+                k,
+                plan.nominal_step_deg if k is not None else None,
+                dark,
+            )
+        )
 
     def fringes(role, scene, a):
         for p in plan.periods_mm:
@@ -130,5 +150,6 @@ def console_operator(scene: str, message: str) -> None:
     try:
         input(f"\n[reliefscan] {message}\n            Press Enter when ready (Ctrl-C aborts). ")
     except EOFError:
-        raise ReliefscanError(f"the scan needs the operator ({message}) but standard input "
-                              "is closed") from None
+        raise ReliefscanError(
+            f"the scan needs the operator ({message}) but standard input is closed"
+        ) from None

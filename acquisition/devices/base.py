@@ -28,9 +28,20 @@ import numpy as np
 from ..scan import Response
 from .errors import DeviceError, DeviceTimeout
 
-__all__ = ["PATTERN_KINDS", "COLORS", "Pattern", "Device", "Camera", "DriverCamera", "Projector",
-           "RotationStage", "ElevationStage", "average_frames", "angle_difference",
-           "wait_until"]
+__all__ = [
+    "PATTERN_KINDS",
+    "COLORS",
+    "Pattern",
+    "Device",
+    "Camera",
+    "DriverCamera",
+    "Projector",
+    "RotationStage",
+    "ElevationStage",
+    "average_frames",
+    "angle_difference",
+    "wait_until",
+]
 
 COLORS = ("red", "green", "blue")
 #: What a projector can show.  ``black`` is the projector's darkest image (dark frames);
@@ -64,8 +75,9 @@ class Pattern:
 
     def __post_init__(self):
         if self.kind not in PATTERN_KINDS:
-            raise ValueError(f"unknown pattern {self.kind!r}; expected one of "
-                             f"{', '.join(PATTERN_KINDS)}")
+            raise ValueError(
+                f"unknown pattern {self.kind!r}; expected one of {', '.join(PATTERN_KINDS)}"
+            )
         if self.kind == "gray":
             if self.level is None or not (0.0 <= float(self.level) <= 1.0):
                 raise ValueError(f"gray pattern: level {self.level!r}; expected 0 <= level <= 1")
@@ -82,9 +94,12 @@ class Pattern:
             return f"gray {self.level:g}"
         if self.kind != "fringe":
             return self.kind
-        return (f"fringes p={self.period_mm:g} mm phase={math.degrees(self.phase_rad):g}° "
-                f"az={self.azimuth_deg:g}°" if self.azimuth_deg is not None else
-                f"fringes p={self.period_mm:g} mm phase={math.degrees(self.phase_rad):g}°")
+        return (
+            f"fringes p={self.period_mm:g} mm phase={math.degrees(self.phase_rad):g}° "
+            f"az={self.azimuth_deg:g}°"
+            if self.azimuth_deg is not None
+            else f"fringes p={self.period_mm:g} mm phase={math.degrees(self.phase_rad):g}°"
+        )
 
 
 class Device(abc.ABC):  # noqa: B024 (abstract by role; every method has a harmless default)
@@ -240,8 +255,9 @@ class Projector(Device):
             raise ValueError(f"unknown color {color!r}; expected one of {', '.join(COLORS)}")
         self.show(Pattern(color))
 
-    def show_fringes(self, period_mm: float, phase_rad: float,
-                     azimuth_deg: float | None = None) -> None:
+    def show_fringes(
+        self, period_mm: float, phase_rad: float, azimuth_deg: float | None = None
+    ) -> None:
         self.show(Pattern("fringe", float(period_mm), float(phase_rad), azimuth_deg))
 
 
@@ -264,8 +280,11 @@ class _Axis(Device):
     def wait_settled(self, timeout_s: float | None = None) -> None:
         """Return once the axis has stopped; DeviceTimeout after ``timeout_s``."""
         timeout = self.move_timeout_s if timeout_s is None else timeout_s
-        wait_until(lambda: not self.is_moving(), timeout,
-                   lambda: DeviceTimeout(self.name, f"still moving after {timeout:g} s"))
+        wait_until(
+            lambda: not self.is_moving(),
+            timeout,
+            lambda: DeviceTimeout(self.name, f"still moving after {timeout:g} s"),
+        )
 
 
 class RotationStage(_Axis):
@@ -275,8 +294,9 @@ class RotationStage(_Axis):
     tolerance = 0.01
 
     @abc.abstractmethod
-    def move_to(self, azimuth_deg: float, *, wait: bool = True,
-                timeout_s: float | None = None) -> None:
+    def move_to(
+        self, azimuth_deg: float, *, wait: bool = True, timeout_s: float | None = None
+    ) -> None:
         """Start a move to ``azimuth_deg`` (0 ≤ φ < 360); with ``wait``, return once settled."""
 
     @abc.abstractmethod
@@ -301,14 +321,19 @@ class ElevationStage(_Axis):
 
 # ----------------------------------------------------------------------------- helpers
 
+
 def angle_difference(a: float, b: float) -> float:
     """|a − b| in degrees modulo 360, in [0, 180]."""
     d = abs(float(a) - float(b)) % 360.0
     return min(d, 360.0 - d)
 
 
-def wait_until(condition: Callable[[], bool], timeout_s: float,
-               on_timeout: Callable[[], Exception], poll_s: float = 0.05) -> None:
+def wait_until(
+    condition: Callable[[], bool],
+    timeout_s: float,
+    on_timeout: Callable[[], Exception],
+    poll_s: float = 0.05,
+) -> None:
     """Poll ``condition`` until it holds; raise ``on_timeout()`` after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -319,8 +344,9 @@ def wait_until(condition: Callable[[], bool], timeout_s: float,
         time.sleep(min(poll_s, max(0.0, deadline - time.monotonic())))
 
 
-def average_frames(grab: Callable[[], np.ndarray], n: int, bit_depth: int,
-                   device: str = "camera") -> np.ndarray:
+def average_frames(
+    grab: Callable[[], np.ndarray], n: int, bit_depth: int, device: str = "camera"
+) -> np.ndarray:
     """Mean of ``n`` frames from ``grab()``, rounded to the camera's integer type.
 
     Parameters
@@ -342,12 +368,13 @@ def average_frames(grab: Callable[[], np.ndarray], n: int, bit_depth: int,
     dtype = np.uint8 if bit_depth == 8 else np.uint16
     first = np.asarray(grab())
     if n == 1:
-        return np.clip(first, 0, 2 ** bit_depth - 1).astype(dtype, copy=False)
+        return np.clip(first, 0, 2**bit_depth - 1).astype(dtype, copy=False)
     total = first.astype(np.float64)
     for _ in range(n - 1):
         f = np.asarray(grab())
         if f.shape != first.shape:
-            raise DeviceError(device, f"frame size changed while averaging: {f.shape} after "
-                                      f"{first.shape}")
+            raise DeviceError(
+                device, f"frame size changed while averaging: {f.shape} after {first.shape}"
+            )
         total += f
-    return np.clip(np.rint(total / n), 0, 2 ** bit_depth - 1).astype(dtype)
+    return np.clip(np.rint(total / n), 0, 2**bit_depth - 1).astype(dtype)

@@ -25,8 +25,15 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["KINDS", "discover", "list_genicam", "list_opencv", "list_serial", "list_displays",
-           "format_report"]
+__all__ = [
+    "KINDS",
+    "discover",
+    "list_genicam",
+    "list_opencv",
+    "list_serial",
+    "list_displays",
+    "format_report",
+]
 
 KINDS = ("genicam", "opencv", "serial", "displays")
 
@@ -52,16 +59,22 @@ def list_genicam() -> dict:
     ar.update_device_list()
     found = []
     for i in range(ar.get_n_devices()):
-        entry = {"id": ar.get_device_id(i), "vendor": ar.get_device_vendor(i),
-                 "model": ar.get_device_model(i), "serial": ar.get_device_serial_nbr(i),
-                 "protocol": ar.get_device_protocol(i), "address": ar.get_device_address(i),
-                 "physical_id": ar.get_device_physical_id(i)}
+        entry = {
+            "id": ar.get_device_id(i),
+            "vendor": ar.get_device_vendor(i),
+            "model": ar.get_device_model(i),
+            "serial": ar.get_device_serial_nbr(i),
+            "protocol": ar.get_device_protocol(i),
+            "address": ar.get_device_address(i),
+            "physical_id": ar.get_device_physical_id(i),
+        }
         found.append({k: v for k, v in entry.items() if v not in (None, "")})
     return _section(found)
 
 
-def list_opencv(probe: bool = False, sysfs: str | os.PathLike = "/sys/class/video4linux",
-                max_index: int = 4) -> dict:
+def list_opencv(
+    probe: bool = False, sysfs: str | os.PathLike = "/sys/class/video4linux", max_index: int = 4
+) -> dict:
     """OpenCV cameras: V4L2 capture nodes (Linux), or with ``probe`` the indices that open."""
     root = Path(sysfs)
     found = []
@@ -80,8 +93,10 @@ def list_opencv(probe: bool = False, sysfs: str | os.PathLike = "/sys/class/vide
             found.append(entry)
         return _section(found, method="v4l2")
     if not probe:
-        return _section(reason=f"no {root} here; pass --probe to try OpenCV camera indices "
-                        f"0-{max_index - 1}", method="none")
+        return _section(
+            reason=f"no {root} here; pass --probe to try OpenCV camera indices 0-{max_index - 1}",
+            method="none",
+        )
     for i in range(max_index):
         entry = {"device": i, **_probe_opencv(i)}
         if entry.get("opens"):
@@ -132,17 +147,24 @@ def list_serial() -> dict:
         from serial.tools import list_ports
     except ImportError:
         fallback = sorted(glob.glob("/dev/ttyUSB*") + glob.glob("/dev/ttyACM*"))
-        return _section([{"device": d} for d in fallback],
-                        reason="pyserial is not installed (pip install 'reliefscan[stage]'); "
-                               "USB ids need it")
+        return _section(
+            [{"device": d} for d in fallback],
+            reason="pyserial is not installed (pip install 'reliefscan[stage]'); USB ids need it",
+        )
     found = []
     for p in sorted(list_ports.comports(), key=lambda p: p.device):
-        entry = {"device": p.device,
-                 "description": p.description if p.description not in (None, "n/a") else ""}
+        entry = {
+            "device": p.device,
+            "description": p.description if p.description not in (None, "n/a") else "",
+        }
         if p.vid is not None and p.pid is not None:
             entry["usb"] = f"{p.vid:04x}:{p.pid:04x}"
-        for key, val in (("serial_number", p.serial_number), ("manufacturer", p.manufacturer),
-                         ("product", p.product), ("location", p.location)):
+        for key, val in (
+            ("serial_number", p.serial_number),
+            ("manufacturer", p.manufacturer),
+            ("product", p.product),
+            ("location", p.location),
+        ):
             if val:
                 entry[key] = val
         found.append(entry)
@@ -156,8 +178,9 @@ def list_displays() -> dict:
         import pygame
     except ImportError:
         return _section(reason="pygame is not installed (pip install 'reliefscan[projector]')")
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or
-                                                 os.environ.get("WAYLAND_DISPLAY")):
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
         return _section(reason="no display: neither DISPLAY nor WAYLAND_DISPLAY is set")
     try:
         pygame.display.init()
@@ -166,10 +189,12 @@ def list_displays() -> dict:
     try:
         sizes = pygame.display.get_desktop_sizes()
         driver = pygame.display.get_driver()
-        found = [{"index": i, "width": int(w), "height": int(h)} for i, (w, h) in
-                 enumerate(sizes)]
-        return _section(found, driver=driver,
-                        server=os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+        found = [{"index": i, "width": int(w), "height": int(h)} for i, (w, h) in enumerate(sizes)]
+        return _section(
+            found,
+            driver=driver,
+            server=os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"),
+        )
     finally:
         pygame.display.quit()
 
@@ -181,8 +206,9 @@ def discover(kinds=KINDS, *, probe: bool = False) -> dict:
     """
     unknown = [k for k in kinds if k not in KINDS]
     if unknown:
-        raise ValueError(f"unknown device kind(s) {', '.join(unknown)}; expected "
-                         f"{', '.join(KINDS)}")
+        raise ValueError(
+            f"unknown device kind(s) {', '.join(unknown)}; expected {', '.join(KINDS)}"
+        )
     out = {}
     for k in kinds:
         if k == "genicam":
@@ -196,10 +222,12 @@ def discover(kinds=KINDS, *, probe: bool = False) -> dict:
     return out
 
 
-_TITLES = {"genicam": "GenICam cameras (rig: [camera] driver = \"genicam\", device = ID)",
-           "opencv": "OpenCV cameras (rig: [camera] driver = \"opencv\", device = DEVICE)",
-           "serial": "Serial ports (rig: [stage] port = DEVICE)",
-           "displays": "Displays (rig: [projector] driver = \"window\", display = INDEX)"}
+_TITLES = {
+    "genicam": 'GenICam cameras (rig: [camera] driver = "genicam", device = ID)',
+    "opencv": 'OpenCV cameras (rig: [camera] driver = "opencv", device = DEVICE)',
+    "serial": "Serial ports (rig: [stage] port = DEVICE)",
+    "displays": 'Displays (rig: [projector] driver = "window", display = INDEX)',
+}
 
 
 def format_report(report: dict) -> str:
@@ -209,17 +237,25 @@ def format_report(report: dict) -> str:
         lines.append(_TITLES.get(kind, kind))
         for d in sec["devices"]:
             if kind == "genicam":
-                lines.append(f"  {d.get('id', '?')}: {d.get('vendor', '')} {d.get('model', '')}"
-                             f", serial {d.get('serial', '?')}, {d.get('protocol', '')}"
-                             + (f" at {d['address']}" if d.get("address") else ""))
+                lines.append(
+                    f"  {d.get('id', '?')}: {d.get('vendor', '')} {d.get('model', '')}"
+                    f", serial {d.get('serial', '?')}, {d.get('protocol', '')}"
+                    + (f" at {d['address']}" if d.get("address") else "")
+                )
             elif kind == "opencv":
-                extra = [d.get("name") or "", f"USB {d['usb']}" if d.get("usb") else "",
-                         f"{d['frame']} frames" if d.get("frame") else ""]
+                extra = [
+                    d.get("name") or "",
+                    f"USB {d['usb']}" if d.get("usb") else "",
+                    f"{d['frame']} frames" if d.get("frame") else "",
+                ]
                 lines.append(f"  {d['device']}: " + ", ".join(x for x in extra if x))
             elif kind == "serial":
-                extra = [d.get("description") or "", f"USB {d['usb']}" if d.get("usb") else "",
-                         f"serial {d['serial_number']}" if d.get("serial_number") else "",
-                         d.get("manufacturer") or ""]
+                extra = [
+                    d.get("description") or "",
+                    f"USB {d['usb']}" if d.get("usb") else "",
+                    f"serial {d['serial_number']}" if d.get("serial_number") else "",
+                    d.get("manufacturer") or "",
+                ]
                 lines.append(f"  {d['device']}: " + ", ".join(x for x in extra if x))
             else:
                 lines.append(f"  {d['index']}: {d['width']}x{d['height']}")

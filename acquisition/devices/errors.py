@@ -11,13 +11,22 @@ from __future__ import annotations
 
 from ..errors import ReliefscanError
 
-__all__ = ["DeviceError", "DeviceTimeout", "DeviceProtocolError", "DeviceDisconnected",
-           "DeviceNotAvailable", "RigConfigError"]
+__all__ = [
+    "DeviceError",
+    "DeviceTimeout",
+    "DeviceProtocolError",
+    "DeviceDisconnected",
+    "DeviceNotAvailable",
+    "RigConfigError",
+]
 
 
 def _short(value, limit: int = 80) -> str:
-    text = value.decode("ascii", "backslashreplace") if isinstance(value, (bytes, bytearray)) \
+    text = (
+        value.decode("ascii", "backslashreplace")
+        if isinstance(value, (bytes, bytearray))
         else str(value)
+    )
     text = " ".join(text.split()) if text.strip() else repr(text)
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
@@ -43,8 +52,15 @@ class DeviceError(ReliefscanError):
     device, port, command, reply, message
     """
 
-    def __init__(self, device: str, message: str, *, port: str | None = None,
-                 command: str | None = None, reply: str | bytes | None = None):
+    def __init__(
+        self,
+        device: str,
+        message: str,
+        *,
+        port: str | None = None,
+        command: str | None = None,
+        reply: str | bytes | None = None,
+    ):
         self.device = device
         self.message = message
         self.port = port
@@ -57,15 +73,16 @@ class DeviceError(ReliefscanError):
         text = f"{where}: {' '.join(self.message.split())}"
         if self.command is not None:
             text += f" (command {_short(self.command)!r}"
-            text += (f", reply {_short(self.reply)!r})" if self.reply not in (None, b"", "")
-                     else ")")
+            text += f", reply {_short(self.reply)!r})" if self.reply not in (None, b"", "") else ")"
         elif self.reply not in (None, b"", ""):
             text += f" (reply {_short(self.reply)!r})"
         return text
 
     def __reduce__(self):
-        return (_rebuild, (type(self), self.device, self.message, self.port, self.command,
-                           self.reply))
+        return (
+            _rebuild,
+            (type(self), self.device, self.message, self.port, self.command, self.reply),
+        )
 
 
 def _rebuild(cls, device, message, port, command, reply):

@@ -67,6 +67,7 @@ TRIGGERS = ("software", "off")
 
 # ----------------------------------------------------------------------------- the camera
 
+
 class GenICamCamera(GenICamFeatures, DriverCamera):
     """A GenICam camera (GigE Vision / USB3 Vision) read through Aravis.
 
@@ -110,35 +111,61 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
 
     driver = "genicam"
 
-    def __init__(self, device: str | None = None, *, pixel_format: str = "Mono12",
-                 bit_depth: int | None = None, response: Response | None = None,
-                 exposure_ms: float | None = None, gain: float | None = None,
-                 black_level: float | None = None, trigger: str = "software",
-                 flush_frames: int = 1, buffers: int = 4, timeout_s: float = 2.0,
-                 retries: int = 2, width: int | None = None, height: int | None = None,
-                 offset_x: int | None = None, offset_y: int | None = None,
-                 binning: int | None = None, packet_size: int | str | None = None,
-                 features: Mapping[str, Any] | None = None):
+    def __init__(
+        self,
+        device: str | None = None,
+        *,
+        pixel_format: str = "Mono12",
+        bit_depth: int | None = None,
+        response: Response | None = None,
+        exposure_ms: float | None = None,
+        gain: float | None = None,
+        black_level: float | None = None,
+        trigger: str = "software",
+        flush_frames: int = 1,
+        buffers: int = 4,
+        timeout_s: float = 2.0,
+        retries: int = 2,
+        width: int | None = None,
+        height: int | None = None,
+        offset_x: int | None = None,
+        offset_y: int | None = None,
+        binning: int | None = None,
+        packet_size: int | str | None = None,
+        features: Mapping[str, Any] | None = None,
+    ):
         if pixel_format not in PIXEL_FORMATS:
-            raise ValueError(f"genicam camera: pixel_format {pixel_format!r}; supported: "
-                             f"{', '.join(PIXEL_FORMATS)}")
+            raise ValueError(
+                f"genicam camera: pixel_format {pixel_format!r}; supported: "
+                f"{', '.join(PIXEL_FORMATS)}"
+            )
         bits = PIXEL_FORMATS[pixel_format][0]
         if bit_depth is not None and int(bit_depth) != bits:
-            raise ValueError(f"genicam camera: bit_depth {bit_depth} does not match pixel_format "
-                             f"{pixel_format} ({bits} bits); leave bit_depth out or change one")
+            raise ValueError(
+                f"genicam camera: bit_depth {bit_depth} does not match pixel_format "
+                f"{pixel_format} ({bits} bits); leave bit_depth out or change one"
+            )
         if trigger not in TRIGGERS:
-            raise ValueError(f"genicam camera: trigger {trigger!r}; expected one of "
-                             f"{', '.join(TRIGGERS)}")
-        for name, v, lo in (("buffers", buffers, 1), ("retries", retries, 0),
-                            ("flush_frames", flush_frames, 0)):
+            raise ValueError(
+                f"genicam camera: trigger {trigger!r}; expected one of {', '.join(TRIGGERS)}"
+            )
+        for name, v, lo in (
+            ("buffers", buffers, 1),
+            ("retries", retries, 0),
+            ("flush_frames", flush_frames, 0),
+        ):
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
                 raise ValueError(f"genicam camera: {name} {v!r}; expected an integer >= {lo}")
         if not (float(timeout_s) > 0):
             raise ValueError(f"genicam camera: timeout_s {timeout_s!r}; expected > 0")
-        if packet_size is not None and packet_size != "auto" and not (
-                isinstance(packet_size, int) and packet_size > 0):
-            raise ValueError(f"genicam camera: packet_size {packet_size!r}; expected bytes > 0 "
-                             "or 'auto'")
+        if (
+            packet_size is not None
+            and packet_size != "auto"
+            and not (isinstance(packet_size, int) and packet_size > 0)
+        ):
+            raise ValueError(
+                f"genicam camera: packet_size {packet_size!r}; expected bytes > 0 or 'auto'"
+            )
         self.device = None if device in (None, "") else str(device)
         self.port = self.device or "first camera found"
         self.pixel_format = pixel_format
@@ -150,8 +177,7 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
         self.buffers = int(buffers)
         self.timeout_s = float(timeout_s)
         self.retries = int(retries)
-        self.region = {"width": width, "height": height, "offset_x": offset_x,
-                       "offset_y": offset_y}
+        self.region = {"width": width, "height": height, "offset_x": offset_x, "offset_y": offset_y}
         self.binning = binning
         self.packet_size = packet_size
         self.features = dict(features or {})
@@ -181,17 +207,25 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
         if w is None:
             raise self._err(DeviceError, "the camera is not open")
         if w.stuck is not None:
-            raise self._err(DeviceDisconnected, f"the camera stopped answering earlier "
-                            f"({w.stuck}); check its power and cable, then resume the scan")
+            raise self._err(
+                DeviceDisconnected,
+                f"the camera stopped answering earlier "
+                f"({w.stuck}); check its power and cable, then resume the scan",
+            )
         if self._lost:
-            raise self._err(DeviceDisconnected, "the camera's control connection was lost "
-                            "(heartbeat); check its power and cable, then resume the scan")
+            raise self._err(
+                DeviceDisconnected,
+                "the camera's control connection was lost "
+                "(heartbeat); check its power and cable, then resume the scan",
+            )
         t = self.timeout_s if timeout_s is None else timeout_s
         finished, value = w.call(fn, t)
         if not finished:
             w.stuck = f"no answer to {what} within {t:g} s"
-            raise self._err(DeviceDisconnected, f"no answer to {what} within {t:g} s: the "
-                            "camera is off, unplugged or unreachable")
+            raise self._err(
+                DeviceDisconnected,
+                f"no answer to {what} within {t:g} s: the camera is off, unplugged or unreachable",
+            )
         if isinstance(value, BaseException):
             if isinstance(value, DeviceError):
                 raise value
@@ -215,8 +249,9 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
         self._lost = False
         try:
             # opening searches the network when the camera is named by id or not at all
-            self._call(self._open_on_worker, "opening the camera",
-                       timeout_s=max(self.timeout_s, 5.0))
+            self._call(
+                self._open_on_worker, "opening the camera", timeout_s=max(self.timeout_s, 5.0)
+            )
         except DeviceDisconnected as exc:
             self.close()
             raise DeviceNotAvailable(self.name, exc.message, port=self.port) from None
@@ -232,12 +267,18 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
         try:
             cam = ar.Camera.new(self.device)
         except GLib.Error as exc:
-            raise DeviceNotAvailable(self.name, f"cannot open the camera: {exc.message} "
-                                     "(reliefscan devices lists the cameras found)",
-                                     port=self.port) from None
+            raise DeviceNotAvailable(
+                self.name,
+                f"cannot open the camera: {exc.message} "
+                "(reliefscan devices lists the cameras found)",
+                port=self.port,
+            ) from None
         if cam is None:  # pragma: no cover - older Aravis returns None instead of raising
-            raise DeviceNotAvailable(self.name, "no GenICam camera found (reliefscan devices "
-                                     "lists the cameras found)", port=self.port)
+            raise DeviceNotAvailable(
+                self.name,
+                "no GenICam camera found (reliefscan devices lists the cameras found)",
+                port=self.port,
+            )
         self._cam, self._dev = cam, cam.get_device()
         try:
             self._dev.connect("control-lost", self._on_control_lost)
@@ -291,9 +332,16 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
         w.stop()
 
     def describe(self) -> dict:
-        d = {"driver": self.driver, "device": self.device, "pixel_format": self.pixel_format,
-             "bit_depth": self._bit_depth, "trigger": self.trigger, "buffers": self.buffers,
-             "timeout_s": self.timeout_s, "retries": self.retries}
+        d = {
+            "driver": self.driver,
+            "device": self.device,
+            "pixel_format": self.pixel_format,
+            "bit_depth": self._bit_depth,
+            "trigger": self.trigger,
+            "buffers": self.buffers,
+            "timeout_s": self.timeout_s,
+            "retries": self.retries,
+        }
         if self.trigger == "off":
             d["flush_frames"] = self.flush_frames
         if self._cam is not None and self._worker is not None and self._worker.stuck is None:
@@ -352,16 +400,23 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
             kinds = ar.BufferPayloadType
             images = (kinds.IMAGE, getattr(kinds, "EXTENDED_CHUNK_DATA", kinds.IMAGE))  # + chunks
             if buf.get_payload_type() not in images:
-                return DeviceError(self.name, f"the camera sent a {buf.get_payload_type()} "
-                                   "buffer, not an image (multipart or compressed streams are "
-                                   "not supported)", port=self.port)
+                return DeviceError(
+                    self.name,
+                    f"the camera sent a {buf.get_payload_type()} "
+                    "buffer, not an image (multipart or compressed streams are "
+                    "not supported)",
+                    port=self.port,
+                )
             w, h = int(buf.get_image_width()), int(buf.get_image_height())
             code = int(buf.get_image_pixel_format())
             if (h, w) != self._shape or code != self._format_code:
-                return DeviceError(self.name, f"the camera sent a {w}x{h} frame in pixel format "
-                                   f"0x{code:08x}, expected {self._shape[1]}x{self._shape[0]} "
-                                   f"{self.pixel_format} (0x{self._format_code:08x})",
-                                   port=self.port)
+                return DeviceError(
+                    self.name,
+                    f"the camera sent a {w}x{h} frame in pixel format "
+                    f"0x{code:08x}, expected {self._shape[1]}x{self._shape[0]} "
+                    f"{self.pixel_format} (0x{self._format_code:08x})",
+                    port=self.port,
+                )
             try:
                 pad = int(buf.get_image_padding()[0])
             except (AttributeError, TypeError):  # pragma: no cover - older Aravis
@@ -380,8 +435,7 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
             if self.trigger == "software":
                 self._call(self._drain, "reading the stream")
                 self._call(self._cam.software_trigger, "the software trigger")
-            result = self._call(self._take, "waiting for a frame",
-                                timeout_s=self.timeout_s + 1.0)
+            result = self._call(self._take, "waiting for a frame", timeout_s=self.timeout_s + 1.0)
             if isinstance(result, np.ndarray):
                 self.frames_taken += 1
                 self.last_problems = problems
@@ -390,16 +444,21 @@ class GenICamCamera(GenICamFeatures, DriverCamera):
                 raise result
             if result is None:
                 # no frame: is the camera still there?  (a register read, on its control channel)
-                self._call(lambda: self._dev.read_register(0x0000),
-                           "a register read after a missing frame")
+                self._call(
+                    lambda: self._dev.read_register(0x0000), "a register read after a missing frame"
+                )
                 problems.append(f"no frame within {self.timeout_s:g} s")
             else:
                 problems.append(str(result))
             self.attempts_failed += 1
-        raise self._err(DeviceError, f"no complete frame in {self.retries + 1} attempts ("
-                        + "; ".join(problems) + "): the camera answers, but its images do not "
-                        "arrive whole (network: cable, switch, packet size, firewall; or a too "
-                        "short timeout_s)")
+        raise self._err(
+            DeviceError,
+            f"no complete frame in {self.retries + 1} attempts ("
+            + "; ".join(problems)
+            + "): the camera answers, but its images do not "
+            "arrive whole (network: cable, switch, packet size, firewall; or a too "
+            "short timeout_s)",
+        )
 
     def capture(self, averaging: int = 1, *, key: tuple | None = None) -> np.ndarray:
         if self._cam is None:

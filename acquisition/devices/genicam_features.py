@@ -22,13 +22,17 @@ class GenICamFeatures:
         from gi.repository import GLib
 
         def refuse(what: str, exc) -> DeviceError:
-            return self._err(DeviceError, f"the camera refused {what}: "
-                             f"{getattr(exc, 'message', exc)}")
+            return self._err(
+                DeviceError, f"the camera refused {what}: {getattr(exc, 'message', exc)}"
+            )
 
         available = list(cam.dup_available_pixel_formats_as_strings() or [])
         if self.pixel_format not in available:
-            raise self._err(DeviceError, f"pixel_format {self.pixel_format} is not offered by "
-                            f"this camera; it offers {', '.join(available) or 'none'}")
+            raise self._err(
+                DeviceError,
+                f"pixel_format {self.pixel_format} is not offered by "
+                f"this camera; it offers {', '.join(available) or 'none'}",
+            )
         try:
             cam.set_pixel_format_from_string(self.pixel_format)
         except GLib.Error as exc:
@@ -42,19 +46,24 @@ class GenICamFeatures:
         if any(v is not None for v in self.region.values()):
             x, y, w, h = cam.get_region()
             r = self.region
-            want = (r["offset_x"] if r["offset_x"] is not None else x,
-                    r["offset_y"] if r["offset_y"] is not None else y,
-                    r["width"] if r["width"] is not None else w,
-                    r["height"] if r["height"] is not None else h)
+            want = (
+                r["offset_x"] if r["offset_x"] is not None else x,
+                r["offset_y"] if r["offset_y"] is not None else y,
+                r["width"] if r["width"] is not None else w,
+                r["height"] if r["height"] is not None else h,
+            )
             try:
                 cam.set_region(*[int(v) for v in want])
             except GLib.Error as exc:
                 raise refuse(f"region {want}", exc) from None
             got = tuple(int(v) for v in cam.get_region())
             if got != tuple(int(v) for v in want):
-                raise self._err(DeviceError, f"asked for region x={want[0]} y={want[1]} "
-                                f"{want[2]}x{want[3]}, the camera set x={got[0]} y={got[1]} "
-                                f"{got[2]}x{got[3]} (steps and limits: reliefscan devices)")
+                raise self._err(
+                    DeviceError,
+                    f"asked for region x={want[0]} y={want[1]} "
+                    f"{want[2]}x{want[3]}, the camera set x={got[0]} y={got[1]} "
+                    f"{got[2]}x{got[3]} (steps and limits: reliefscan devices)",
+                )
         if self._want["exposure_ms"] is not None:
             if cam.is_exposure_auto_available():
                 cam.set_exposure_time_auto(ar.Auto.OFF)
@@ -83,15 +92,19 @@ class GenICamFeatures:
         cam.set_acquisition_mode(ar.AcquisitionMode.CONTINUOUS)
         if self.trigger == "software":
             if not cam.is_software_trigger_supported():
-                raise self._err(DeviceError, "trigger = 'software': the camera has no software "
-                                "trigger (TriggerSoftware); use trigger = 'off'")
+                raise self._err(
+                    DeviceError,
+                    "trigger = 'software': the camera has no software "
+                    "trigger (TriggerSoftware); use trigger = 'off'",
+                )
             cam.set_trigger("Software")
         else:
             cam.clear_triggers()
         x, y, w, h = cam.get_region()
         self._shape = (int(h), int(w))
-        self._exposure_ms = (cam.get_exposure_time() / 1000.0
-                             if cam.is_exposure_time_available() else None)
+        self._exposure_ms = (
+            cam.get_exposure_time() / 1000.0 if cam.is_exposure_time_available() else None
+        )
         self._gain = cam.get_gain() if cam.is_gain_available() else None
 
     def _set_exposure(self, ms: float) -> None:
@@ -103,13 +116,16 @@ class GenICamFeatures:
         lo, hi = cam.get_exposure_time_bounds()
         us = float(ms) * 1000.0
         if not (lo <= us <= hi):
-            raise self._err(DeviceError, f"exposure {ms:g} ms is outside the camera's range "
-                            f"{lo / 1000:g}-{hi / 1000:g} ms")
+            raise self._err(
+                DeviceError,
+                f"exposure {ms:g} ms is outside the camera's range {lo / 1000:g}-{hi / 1000:g} ms",
+            )
         try:
             cam.set_exposure_time(us)
         except GLib.Error as exc:
-            raise self._err(DeviceError, f"the camera refused exposure {ms:g} ms: "
-                            f"{exc.message}") from None
+            raise self._err(
+                DeviceError, f"the camera refused exposure {ms:g} ms: {exc.message}"
+            ) from None
         self._exposure_ms = cam.get_exposure_time() / 1000.0
 
     def _set_gain(self, gain: float) -> None:
@@ -120,13 +136,15 @@ class GenICamFeatures:
             raise self._err(DeviceError, "gain: the camera has no Gain feature")
         lo, hi = cam.get_gain_bounds()
         if not (lo <= float(gain) <= hi):
-            raise self._err(DeviceError, f"gain {gain:g} is outside the camera's range "
-                            f"{lo:g}-{hi:g}")
+            raise self._err(
+                DeviceError, f"gain {gain:g} is outside the camera's range {lo:g}-{hi:g}"
+            )
         try:
             cam.set_gain(float(gain))
         except GLib.Error as exc:
-            raise self._err(DeviceError, f"the camera refused gain {gain:g}: "
-                            f"{exc.message}") from None
+            raise self._err(
+                DeviceError, f"the camera refused gain {gain:g}: {exc.message}"
+            ) from None
         self._gain = cam.get_gain()
 
     def _set_feature(self, name: str, value) -> None:
@@ -145,11 +163,14 @@ class GenICamFeatures:
             elif isinstance(value, str):
                 cam.set_string(name, value)
             else:
-                raise self._err(DeviceError, f"features.{name} = {value!r}: expected a boolean, "
-                                "number or string")
+                raise self._err(
+                    DeviceError,
+                    f"features.{name} = {value!r}: expected a boolean, number or string",
+                )
         except GLib.Error as exc:
-            raise self._err(DeviceError, f"the camera refused {name} = {value!r}: "
-                            f"{exc.message}") from None
+            raise self._err(
+                DeviceError, f"the camera refused {name} = {value!r}: {exc.message}"
+            ) from None
 
     def _feature(self, name: str):
         """A feature's value as the camera reports it, or None where it has none."""
@@ -179,12 +200,19 @@ class GenICamFeatures:
 
     def _read_info(self) -> dict:
         cam = self._cam
-        info = {"vendor": cam.get_vendor_name(), "model": cam.get_model_name(),
-                "serial": cam.get_device_serial_number(), "id": cam.get_device_id(),
-                "protocol": "GigEVision" if cam.is_gv_device() else
-                            ("USB3Vision" if cam.is_uv_device() else "other")}
-        for key, names in (("firmware", ("DeviceFirmwareVersion", "DeviceVersion")),
-                           ("manufacturer_info", ("DeviceManufacturerInfo",))):
+        info = {
+            "vendor": cam.get_vendor_name(),
+            "model": cam.get_model_name(),
+            "serial": cam.get_device_serial_number(),
+            "id": cam.get_device_id(),
+            "protocol": "GigEVision"
+            if cam.is_gv_device()
+            else ("USB3Vision" if cam.is_uv_device() else "other"),
+        }
+        for key, names in (
+            ("firmware", ("DeviceFirmwareVersion", "DeviceVersion")),
+            ("manufacturer_info", ("DeviceManufacturerInfo",)),
+        ):
             for n in names:
                 v = self._feature(n)
                 if v not in (None, ""):
@@ -200,8 +228,12 @@ class GenICamFeatures:
     def _read_features(self) -> dict:
         cam = self._cam
         x, y, w, h = cam.get_region()
-        out: dict[str, Any] = {"width": int(w), "height": int(h), "offset_x": int(x),
-                               "offset_y": int(y)}
+        out: dict[str, Any] = {
+            "width": int(w),
+            "height": int(h),
+            "offset_x": int(x),
+            "offset_y": int(y),
+        }
         if cam.is_exposure_time_available():
             out["exposure_ms"] = round(cam.get_exposure_time() / 1000.0, 9)
         if cam.is_gain_available():
@@ -210,8 +242,11 @@ class GenICamFeatures:
             out["black_level"] = float(cam.get_black_level())
         if cam.is_binning_available():
             out["binning"] = list(cam.get_binning())
-        for key, name in (("temperature_c", "DeviceTemperature"),
-                          ("sensor_width", "SensorWidth"), ("sensor_height", "SensorHeight")):
+        for key, name in (
+            ("temperature_c", "DeviceTemperature"),
+            ("sensor_width", "SensorWidth"),
+            ("sensor_height", "SensorHeight"),
+        ):
             v = self._feature(name)
             if v is not None:
                 out[key] = v

@@ -17,15 +17,20 @@ def load_aravis():
     try:
         import gi
     except ImportError:
-        raise DeviceNotAvailable("genicam camera", "the GenICam driver needs PyGObject (pip "
-                                 "install 'reliefscan[genicam]') and Aravis 0.8 (Debian/Ubuntu: "
-                                 "apt install gir1.2-aravis-0.8)") from None
+        raise DeviceNotAvailable(
+            "genicam camera",
+            "the GenICam driver needs PyGObject (pip "
+            "install 'reliefscan[genicam]') and Aravis 0.8 (Debian/Ubuntu: "
+            "apt install gir1.2-aravis-0.8)",
+        ) from None
     try:
         gi.require_version("Aravis", "0.8")
         from gi.repository import Aravis
     except (ValueError, ImportError) as exc:
-        raise DeviceNotAvailable("genicam camera", f"Aravis 0.8 is not installed ({exc}); "
-                                 "Debian/Ubuntu: apt install gir1.2-aravis-0.8") from None
+        raise DeviceNotAvailable(
+            "genicam camera",
+            f"Aravis 0.8 is not installed ({exc}); Debian/Ubuntu: apt install gir1.2-aravis-0.8",
+        ) from None
     return Aravis
 
 

@@ -51,10 +51,15 @@ GRBL_ERRORS = {
     33: "invalid motion target",
 }
 GRBL_ALARMS = {
-    1: "hard limit triggered", 2: "soft limit: the target exceeds machine travel",
-    3: "reset while in motion", 4: "probe fail", 5: "probe fail",
-    6: "homing fail: reset during homing", 7: "homing fail: door opened",
-    8: "homing fail: could not clear the limit switch", 9: "homing fail: limit switch not found",
+    1: "hard limit triggered",
+    2: "soft limit: the target exceeds machine travel",
+    3: "reset while in motion",
+    4: "probe fail",
+    5: "probe fail",
+    6: "homing fail: reset during homing",
+    7: "homing fail: door opened",
+    8: "homing fail: could not clear the limit switch",
+    9: "homing fail: limit switch not found",
 }
 STATES = ("Idle", "Run", "Jog", "Home", "Hold", "Door", "Alarm", "Check", "Sleep")
 _STATUS = re.compile(r"^<(?P<state>[A-Za-z]+)(?::\d+)?(?P<rest>(?:[|,].*)?)>$")
@@ -78,10 +83,12 @@ def parse_status(line: str) -> GrblStatus | None:
     m = _STATUS.match(line.strip())
     if not m or m.group("state") not in STATES:
         return None
-    fields = {k: tuple(float(v) for v in vals.split(",")) for k, vals in
-              _FIELD.findall(m.group("rest"))}
-    return GrblStatus(m.group("state"), fields.get("MPos"), fields.get("WPos"),
-                      fields.get("WCO"), line.strip())
+    fields = {
+        k: tuple(float(v) for v in vals.split(",")) for k, vals in _FIELD.findall(m.group("rest"))
+    }
+    return GrblStatus(
+        m.group("state"), fields.get("MPos"), fields.get("WPos"), fields.get("WCO"), line.strip()
+    )
 
 
 class _GrblAxis(SerialAxis):
@@ -114,12 +121,26 @@ class _GrblAxis(SerialAxis):
 
     driver = "grbl"
 
-    def __init__(self, port: str | None = None, *, link: SerialLink | None = None,
-                 baudrate: int = 115200, axis: str = "X", units_per_unit: float = 1.0,
-                 zero_offset: float = 0.0, timeout_s: float = 1.0, move_timeout_s: float = 60.0,
-                 poll_s: float = 0.05, settle_s: float = 0.0, retries: int = 2,
-                 home_command: str = "$H", startup_s: float = 2.5, unlock_on_open: bool = False,
-                 home_on_open: bool = False, tolerance: float | None = None):
+    def __init__(
+        self,
+        port: str | None = None,
+        *,
+        link: SerialLink | None = None,
+        baudrate: int = 115200,
+        axis: str = "X",
+        units_per_unit: float = 1.0,
+        zero_offset: float = 0.0,
+        timeout_s: float = 1.0,
+        move_timeout_s: float = 60.0,
+        poll_s: float = 0.05,
+        settle_s: float = 0.0,
+        retries: int = 2,
+        home_command: str = "$H",
+        startup_s: float = 2.5,
+        unlock_on_open: bool = False,
+        home_on_open: bool = False,
+        tolerance: float | None = None,
+    ):
         if link is None and port is None:
             raise ValueError("grbl stage: give a port or a link")
         axis = str(axis).upper()
@@ -127,9 +148,19 @@ class _GrblAxis(SerialAxis):
             raise ValueError(f"grbl stage: axis {axis!r}; expected one of {', '.join(AXES)}")
         if not (float(units_per_unit) > 0):
             raise ValueError(f"grbl stage: units_per_unit {units_per_unit!r}; expected > 0")
-        self._setup_link(port, link, baudrate, zero_offset=zero_offset, timeout_s=timeout_s,
-                         move_timeout_s=move_timeout_s, poll_s=poll_s, settle_s=settle_s,
-                         retries=retries, home_on_open=home_on_open, tolerance=tolerance)
+        self._setup_link(
+            port,
+            link,
+            baudrate,
+            zero_offset=zero_offset,
+            timeout_s=timeout_s,
+            move_timeout_s=move_timeout_s,
+            poll_s=poll_s,
+            settle_s=settle_s,
+            retries=retries,
+            home_on_open=home_on_open,
+            tolerance=tolerance,
+        )
         self.axis = axis
         self.units_per_unit = float(units_per_unit)
         self.home_command = str(home_command)
@@ -145,15 +176,25 @@ class _GrblAxis(SerialAxis):
         st = self.status()
         if st.state == "Alarm":
             if not self.unlock_on_open:
-                raise self._error(DeviceError, "the controller is in Alarm state; home it "
-                                  "($H) or clear the alarm ($X) once it is safe, or set "
-                                  "unlock_on_open = true", "?", st.line)
+                raise self._error(
+                    DeviceError,
+                    "the controller is in Alarm state; home it "
+                    "($H) or clear the alarm ($X) once it is safe, or set "
+                    "unlock_on_open = true",
+                    "?",
+                    st.line,
+                )
             self._send("$X")
 
     def describe(self) -> dict:
-        return {"driver": self.driver, "port": self.port, "axis": self.axis,
-                "units_per_unit": self.units_per_unit, "zero_offset": self.zero_offset,
-                "banner": self.banner}
+        return {
+            "driver": self.driver,
+            "port": self.port,
+            "axis": self.axis,
+            "units_per_unit": self.units_per_unit,
+            "zero_offset": self.zero_offset,
+            "banner": self.banner,
+        }
 
     def _await_banner(self) -> None:
         """Wait (bounded) for the banner an Arduino prints after the reset that opening causes."""
@@ -164,8 +205,9 @@ class _GrblAxis(SerialAxis):
             deadline = time.monotonic() + self.startup_s
             while time.monotonic() < deadline:
                 try:
-                    line = self.link.read_line(min(0.25, max(0.0, deadline - time.monotonic())),
-                                               "(start-up)")
+                    line = self.link.read_line(
+                        min(0.25, max(0.0, deadline - time.monotonic())), "(start-up)"
+                    )
                 except (DeviceTimeout, DeviceProtocolError):
                     continue  # a controller that does not reset says nothing; noise at reset
                 if line.lower().startswith("grbl"):
@@ -185,9 +227,14 @@ class _GrblAxis(SerialAxis):
         if line.startswith("ALARM:"):
             code = line[6:].strip()
             why = GRBL_ALARMS.get(int(code), "") if code.isdigit() else code
-            raise self._error(DeviceError, f"alarm {code}" + (f" ({why})" if why else "")
-                              + "; the controller is locked until homed ($H) or unlocked ($X)",
-                              command, line)
+            raise self._error(
+                DeviceError,
+                f"alarm {code}"
+                + (f" ({why})" if why else "")
+                + "; the controller is locked until homed ($H) or unlocked ($X)",
+                command,
+                line,
+            )
         return line.startswith("[") or line.lower().startswith("grbl") or line.startswith("<")
 
     def _send(self, line: str, timeout_s: float | None = None) -> None:
@@ -198,20 +245,23 @@ class _GrblAxis(SerialAxis):
             timeout = self.timeout_s if timeout_s is None else timeout_s
             deadline = time.monotonic() + timeout
             while True:
-                text = self.link.read_line(timeout, line, waiting_for="'ok'",
-                                           deadline=deadline)
+                text = self.link.read_line(timeout, line, waiting_for="'ok'", deadline=deadline)
                 if text == "ok":
                     return
                 if text.startswith("error:"):
                     code = text[6:].strip()
                     why = GRBL_ERRORS.get(int(code), "") if code.isdigit() else code
-                    raise self._error(DeviceError, f"error {code}" + (f" ({why})" if why and
-                                                                     why != code else ""),
-                                      line, text)
+                    raise self._error(
+                        DeviceError,
+                        f"error {code}" + (f" ({why})" if why and why != code else ""),
+                        line,
+                        text,
+                    )
                 if self._check_unsolicited(text, line):
                     continue
-                raise self._error(DeviceProtocolError, "garbled reply (expected 'ok' or "
-                                  "'error:N')", line, text)
+                raise self._error(
+                    DeviceProtocolError, "garbled reply (expected 'ok' or 'error:N')", line, text
+                )
 
     def _status_once(self) -> GrblStatus:
         with self.link.lock:
@@ -219,18 +269,19 @@ class _GrblAxis(SerialAxis):
             self.link.write(b"?", "?")
             deadline = time.monotonic() + self.timeout_s
             while True:
-                text = self.link.read_line(self.timeout_s, "?", waiting_for="status report",
-                                           deadline=deadline)
+                text = self.link.read_line(
+                    self.timeout_s, "?", waiting_for="status report", deadline=deadline
+                )
                 if text.startswith("<"):
                     st = parse_status(text)
                     if st is None:
-                        raise self._error(DeviceProtocolError, "garbled status report", "?",
-                                          text)
+                        raise self._error(DeviceProtocolError, "garbled status report", "?", text)
                     return st
                 if text == "ok" or self._check_unsolicited(text, "?"):
                     continue
-                raise self._error(DeviceProtocolError, "garbled reply (expected a "
-                                  "<status> report)", "?", text)
+                raise self._error(
+                    DeviceProtocolError, "garbled reply (expected a <status> report)", "?", text
+                )
 
     def status(self) -> GrblStatus:
         """The status report, retried after a timeout or a garbled reply."""
@@ -247,9 +298,13 @@ class _GrblAxis(SerialAxis):
         wco = st.wco or self._wco
         if st.wpos is not None and wco is not None and len(st.wpos) > i and len(wco) > i:
             return st.wpos[i] + wco[i]
-        raise self._error(DeviceProtocolError, f"the status report has no machine position of "
-                          f"axis {self.axis}; set $10=1 so that reports carry MPos", "?",
-                          st.line)
+        raise self._error(
+            DeviceProtocolError,
+            f"the status report has no machine position of "
+            f"axis {self.axis}; set $10=1 so that reports carry MPos",
+            "?",
+            st.line,
+        )
 
     def is_moving(self) -> bool:
         return self.status().state in ("Run", "Jog", "Home")
@@ -260,8 +315,9 @@ class _GrblAxis(SerialAxis):
         except Exception:
             pass
 
-    def wait_settled(self, timeout_s: float | None = None, target: float | None = None,
-                     what: str = "move") -> None:
+    def wait_settled(
+        self, timeout_s: float | None = None, target: float | None = None, what: str = "move"
+    ) -> None:
         """Wait for Idle (at ``target``, machine units); DeviceTimeout after ``timeout_s``.
 
         Idle away from the target is accepted only after a short grace period
@@ -282,16 +338,26 @@ class _GrblAxis(SerialAxis):
                 now = time.monotonic()
                 idle_off_target_since = idle_off_target_since or now
                 if now - idle_off_target_since > max(0.5, 5 * self.poll_s):
-                    raise self._error(DeviceError, f"{what} stopped at "
-                                      f"{pos / self.units_per_unit:g}, not at the target "
-                                      f"{target / self.units_per_unit:g} (in machine "
-                                      f"{self.unit})", "?", st.line)
+                    raise self._error(
+                        DeviceError,
+                        f"{what} stopped at "
+                        f"{pos / self.units_per_unit:g}, not at the target "
+                        f"{target / self.units_per_unit:g} (in machine "
+                        f"{self.unit})",
+                        "?",
+                        st.line,
+                    )
             else:
                 idle_off_target_since = None
             if time.monotonic() >= deadline:
                 self._hold_quietly()
-                raise self._error(DeviceTimeout, f"{what} not finished after {timeout:g} s "
-                                  f"(state {st.state}); a feed hold was sent", "?", st.line)
+                raise self._error(
+                    DeviceTimeout,
+                    f"{what} not finished after {timeout:g} s "
+                    f"(state {st.state}); a feed hold was sent",
+                    "?",
+                    st.line,
+                )
             time.sleep(min(self.poll_s, max(0.0, deadline - time.monotonic())))
         if self.settle_s > 0:
             time.sleep(self.settle_s)
@@ -314,13 +380,15 @@ class GrblRotationStage(_GrblAxis, RotationStage):
 
     unit = "°"
 
-    def move_to(self, azimuth_deg: float, *, wait: bool = True,
-                timeout_s: float | None = None) -> None:
+    def move_to(
+        self, azimuth_deg: float, *, wait: bool = True, timeout_s: float | None = None
+    ) -> None:
         self._move_machine(self._stage_azimuth(azimuth_deg), wait, timeout_s)
 
     def position_deg(self) -> float:
-        return (self._machine_position(self.status()) / self.units_per_unit
-                - self.zero_offset) % 360.0
+        return (
+            self._machine_position(self.status()) / self.units_per_unit - self.zero_offset
+        ) % 360.0
 
 
 class GrblLinearStage(_GrblAxis, ElevationStage):

@@ -80,17 +80,31 @@ class OpenCVCamera(DriverCamera):
 
     driver = "opencv"
 
-    def __init__(self, device: int | str = 0, *, width: int | None = None,
-                 height: int | None = None, bit_depth: int = 8,
-                 response: Response | None = None, exposure_ms: float | None = None,
-                 gain: float | None = None, exposure_units: str = "raw", flush_frames: int = 1,
-                 timeout_s: float = 5.0, backend: str | None = None, convert_rgb: bool = True):
+    def __init__(
+        self,
+        device: int | str = 0,
+        *,
+        width: int | None = None,
+        height: int | None = None,
+        bit_depth: int = 8,
+        response: Response | None = None,
+        exposure_ms: float | None = None,
+        gain: float | None = None,
+        exposure_units: str = "raw",
+        flush_frames: int = 1,
+        timeout_s: float = 5.0,
+        backend: str | None = None,
+        convert_rgb: bool = True,
+    ):
         if exposure_units not in EXPOSURE_UNITS:
-            raise ValueError(f"opencv camera: exposure_units {exposure_units!r}; expected one of "
-                             f"{', '.join(EXPOSURE_UNITS)}")
+            raise ValueError(
+                f"opencv camera: exposure_units {exposure_units!r}; expected one of "
+                f"{', '.join(EXPOSURE_UNITS)}"
+            )
         if bit_depth not in (8, 10, 12, 14, 16):
-            raise ValueError(f"opencv camera: bit_depth {bit_depth!r}; expected 8, 10, 12, 14 "
-                             "or 16")
+            raise ValueError(
+                f"opencv camera: bit_depth {bit_depth!r}; expected 8, 10, 12, 14 or 16"
+            )
         self.device = device
         self.port = str(device)
         self.width, self.height = width, height
@@ -116,13 +130,18 @@ class OpenCVCamera(DriverCamera):
         if self.backend:
             api = getattr(cv2, f"CAP_{str(self.backend).upper()}", None)
             if api is None:
-                raise DeviceNotAvailable(self.name, f"unknown OpenCV backend {self.backend!r}",
-                                         port=self.port)
+                raise DeviceNotAvailable(
+                    self.name, f"unknown OpenCV backend {self.backend!r}", port=self.port
+                )
         cap = self._call(lambda: cv2.VideoCapture(self.device, api), "opening the camera")
         if not cap.isOpened():
             cap.release()
-            raise DeviceNotAvailable(self.name, "cannot open the camera (not connected, in use "
-                                     "by another program, or no permission)", port=self.port)
+            raise DeviceNotAvailable(
+                self.name,
+                "cannot open the camera (not connected, in use "
+                "by another program, or no permission)",
+                port=self.port,
+            )
         self._cap = cap
         try:
             if not self.convert_rgb:
@@ -150,9 +169,15 @@ class OpenCVCamera(DriverCamera):
                 pass
 
     def describe(self) -> dict:
-        return {"driver": self.driver, "device": self.port, "bit_depth": self._bit_depth,
-                "exposure_ms": self._exposure_ms, "gain": self._gain,
-                "exposure_units": self.exposure_units, "flush_frames": self.flush_frames}
+        return {
+            "driver": self.driver,
+            "device": self.port,
+            "bit_depth": self._bit_depth,
+            "exposure_ms": self._exposure_ms,
+            "gain": self._gain,
+            "exposure_units": self.exposure_units,
+            "flush_frames": self.flush_frames,
+        }
 
     # -- settings
     @property
@@ -177,8 +202,11 @@ class OpenCVCamera(DriverCamera):
             if self._cap.set(cv2.CAP_PROP_AUTO_EXPOSURE, manual):
                 break
         if not self._cap.set(cv2.CAP_PROP_EXPOSURE, _to_driver(value, self.exposure_units)):
-            raise DeviceError(self.name, f"the camera refused exposure {value:g} ms "
-                              f"({self.exposure_units} units)", port=self.port)
+            raise DeviceError(
+                self.name,
+                f"the camera refused exposure {value:g} ms ({self.exposure_units} units)",
+                port=self.port,
+            )
 
     @property
     def gain(self) -> float | None:
@@ -209,8 +237,9 @@ class OpenCVCamera(DriverCamera):
         t.start()
         t.join(self.timeout_s)
         if t.is_alive():
-            raise DeviceTimeout(self.name, f"{what} did not finish within {self.timeout_s:g} s",
-                                port=self.port)
+            raise DeviceTimeout(
+                self.name, f"{what} did not finish within {self.timeout_s:g} s", port=self.port
+            )
         if "error" in box:
             raise DeviceError(self.name, f"{what} failed: {box['error']}", port=self.port)
         return box["value"]
@@ -220,25 +249,36 @@ class OpenCVCamera(DriverCamera):
             raise DeviceError(self.name, "the camera is not open", port=self.port)
         ok, frame = self._call(self._cap.read, "reading a frame")
         if not ok or frame is None:
-            raise DeviceError(self.name, "no frame (the camera stopped delivering, or the "
-                              "stream ended)", port=self.port)
+            raise DeviceError(
+                self.name,
+                "no frame (the camera stopped delivering, or the stream ended)",
+                port=self.port,
+            )
         frame = np.asarray(frame)
         if frame.ndim == 3:
             import cv2
 
-            frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY if frame.shape[2] == 3
-                                 else cv2.COLOR_BGRA2GRAY)
+            frame = cv2.cvtColor(
+                frame, cv2.COLOR_BGR2GRAY if frame.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+            )
         if self._bit_depth == 8 and frame.dtype != np.uint8:
-            raise DeviceError(self.name, f"frames are {frame.dtype}, but bit_depth is 8",
-                              port=self.port)
+            raise DeviceError(
+                self.name, f"frames are {frame.dtype}, but bit_depth is 8", port=self.port
+            )
         if self._bit_depth > 8 and frame.dtype != np.uint16:
-            raise DeviceError(self.name, f"frames are {frame.dtype}, but bit_depth "
-                              f"{self._bit_depth} needs uint16 frames (convert_rgb = false?)",
-                              port=self.port)
+            raise DeviceError(
+                self.name,
+                f"frames are {frame.dtype}, but bit_depth "
+                f"{self._bit_depth} needs uint16 frames (convert_rgb = false?)",
+                port=self.port,
+            )
         if self._shape is not None and frame.shape != self._shape:
-            raise DeviceError(self.name, f"frame size changed to {frame.shape[1]}x"
-                              f"{frame.shape[0]} from {self._shape[1]}x{self._shape[0]}",
-                              port=self.port)
+            raise DeviceError(
+                self.name,
+                f"frame size changed to {frame.shape[1]}x"
+                f"{frame.shape[0]} from {self._shape[1]}x{self._shape[0]}",
+                port=self.port,
+            )
         return frame
 
     def capture(self, averaging: int = 1, *, key: tuple | None = None) -> np.ndarray:

@@ -15,14 +15,21 @@ __all__ = ["PIXEL_FORMATS", "decode_pixels"]
 
 #: Supported pixel formats: name → (bits per pixel value, byte layout).
 PIXEL_FORMATS: dict[str, tuple[int, str]] = {
-    "Mono8": (8, "u8"), "Mono10": (10, "u16"), "Mono12": (12, "u16"), "Mono14": (14, "u16"),
-    "Mono16": (16, "u16"), "Mono10Packed": (10, "gige"), "Mono12Packed": (12, "gige"),
-    "Mono10p": (10, "pfnc"), "Mono12p": (12, "pfnc"),
+    "Mono8": (8, "u8"),
+    "Mono10": (10, "u16"),
+    "Mono12": (12, "u16"),
+    "Mono14": (14, "u16"),
+    "Mono16": (16, "u16"),
+    "Mono10Packed": (10, "gige"),
+    "Mono12Packed": (12, "gige"),
+    "Mono10p": (10, "pfnc"),
+    "Mono12p": (12, "pfnc"),
 }
 
 
-def decode_pixels(data: bytes | memoryview, width: int, height: int, pixel_format: str,
-                  padding: int = 0) -> np.ndarray:
+def decode_pixels(
+    data: bytes | memoryview, width: int, height: int, pixel_format: str, padding: int = 0
+) -> np.ndarray:
     """The (height, width) image in a GenICam buffer, values right-aligned.
 
     Parameters
@@ -48,18 +55,23 @@ def decode_pixels(data: bytes | memoryview, width: int, height: int, pixel_forma
     if pixel_format not in PIXEL_FORMATS:
         raise ValueError(f"pixel format {pixel_format!r}; supported: {', '.join(PIXEL_FORMATS)}")
     bits, layout = PIXEL_FORMATS[pixel_format]
-    line = {"u8": width, "u16": 2 * width, "gige": (3 * width + 1) // 2,
-            "pfnc": (bits * width + 7) // 8}[layout] + int(padding)
+    line = {
+        "u8": width,
+        "u16": 2 * width,
+        "gige": (3 * width + 1) // 2,
+        "pfnc": (bits * width + 7) // 8,
+    }[layout] + int(padding)
     raw = np.frombuffer(data, np.uint8)
     if raw.size < line * height:
-        raise ValueError(f"{pixel_format} {width}x{height}: {raw.size} bytes, expected at least "
-                         f"{line * height}")
+        raise ValueError(
+            f"{pixel_format} {width}x{height}: {raw.size} bytes, expected at least {line * height}"
+        )
     rows = raw[: line * height].reshape(height, line)[:, : line - int(padding)]
     if layout == "u8":
         return rows.copy()
     if layout == "u16":
         img = rows.copy().view("<u2").astype(np.uint16, copy=False)
-        return img & np.uint16(2 ** bits - 1)  # bits above the format's are not data
+        return img & np.uint16(2**bits - 1)  # bits above the format's are not data
     if layout == "gige":
         return _unpack_gige(rows, width, bits)
     return _unpack_lsb(rows, width, bits)

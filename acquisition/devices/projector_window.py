@@ -41,9 +41,18 @@ __all__ = ["pattern_image", "WindowProjector"]
 _PRIMARY = {"red": 0, "green": 1, "blue": 2}
 
 
-def pattern_image(pattern: Pattern, width: int, height: int, *, mm_per_pixel: float,
-                  fringe_axis: str = "x", fringe_sign: int = 1, gamma: float = 1.0,
-                  levels: int = 256, response=None) -> np.ndarray:
+def pattern_image(
+    pattern: Pattern,
+    width: int,
+    height: int,
+    *,
+    mm_per_pixel: float,
+    fringe_axis: str = "x",
+    fringe_sign: int = 1,
+    gamma: float = 1.0,
+    levels: int = 256,
+    response=None,
+) -> np.ndarray:
     """The projector image of a pattern.
 
     Parameters
@@ -92,7 +101,7 @@ def pattern_image(pattern: Pattern, width: int, height: int, *, mm_per_pixel: fl
         line = np.round(response.drive(irradiance, levels=levels) * top).astype(np.uint8)
     else:
         line = np.round(irradiance ** (1.0 / float(gamma)) * top).astype(np.uint8)
-    img[...] = (line[None, :, None] if fringe_axis == "x" else line[:, None, None])
+    img[...] = line[None, :, None] if fringe_axis == "x" else line[:, None, None]
     return img
 
 
@@ -130,10 +139,20 @@ class WindowProjector(Projector):
 
     driver = "window"
 
-    def __init__(self, *, display: int = 0, size: tuple[int, int] | None = None,
-                 mm_per_pixel: float = 0.05, fringe_axis: str = "x", fringe_sign: int = 1,
-                 gamma: float = 1.0, phase_increases: str = "toward_light",
-                 settle_s: float = 0.25, windowed: bool = False, verify: bool = True):
+    def __init__(
+        self,
+        *,
+        display: int = 0,
+        size: tuple[int, int] | None = None,
+        mm_per_pixel: float = 0.05,
+        fringe_axis: str = "x",
+        fringe_sign: int = 1,
+        gamma: float = 1.0,
+        phase_increases: str = "toward_light",
+        settle_s: float = 0.25,
+        windowed: bool = False,
+        verify: bool = True,
+    ):
         if fringe_sign not in (1, -1):
             raise ValueError(f"fringe_sign {fringe_sign!r}; expected 1 or -1")
         if not (float(mm_per_pixel) > 0):
@@ -178,14 +197,20 @@ class WindowProjector(Projector):
         try:
             import pygame
         except ImportError:
-            raise DeviceNotAvailable(self.name, "the projector window needs pygame; install it "
-                                     "with pip install 'reliefscan[projector]'") from None
+            raise DeviceNotAvailable(
+                self.name,
+                "the projector window needs pygame; install it "
+                "with pip install 'reliefscan[projector]'",
+            ) from None
         try:
             pygame.display.init()
         except pygame.error as exc:
-            raise DeviceNotAvailable(self.name, f"no display to open a window on ({exc}); on "
-                                     "Linux is DISPLAY (X11) or WAYLAND_DISPLAY set?",
-                                     port=self.port) from None
+            raise DeviceNotAvailable(
+                self.name,
+                f"no display to open a window on ({exc}); on "
+                "Linux is DISPLAY (X11) or WAYLAND_DISPLAY set?",
+                port=self.port,
+            ) from None
         self._pg = pygame
         try:
             self._open_window(pygame)
@@ -199,8 +224,11 @@ class WindowProjector(Projector):
         sizes = [tuple(s) for s in pg.display.get_desktop_sizes()]
         listed = ", ".join(f"{i}: {w}x{h}" for i, (w, h) in enumerate(sizes)) or "none"
         if self.display >= len(sizes):
-            raise DeviceNotAvailable(self.name, f"there is no display {self.display}; the "
-                                     f"displays are {listed}", port=self.port)
+            raise DeviceNotAvailable(
+                self.name,
+                f"there is no display {self.display}; the displays are {listed}",
+                port=self.port,
+            )
         desk = sizes[self.display]
         if self.windowed:
             size = self.size or desk
@@ -208,30 +236,45 @@ class WindowProjector(Projector):
         else:
             if self.size is not None and self.size != desk:
                 raise DeviceNotAvailable(
-                    self.name, f"display {self.display} is {desk[0]}x{desk[1]}, the rig file "
+                    self.name,
+                    f"display {self.display} is {desk[0]}x{desk[1]}, the rig file "
                     f"asks for {self.size[0]}x{self.size[1]}: set the projector's resolution "
                     "in the operating system (the window never scales its pixels), or leave "
-                    "width and height out", port=self.port)
+                    "width and height out",
+                    port=self.port,
+                )
             size = desk
             flags = pg.FULLSCREEN | pg.NOFRAME
         try:
             screen = pg.display.set_mode(size, flags, display=self.display)
         except pg.error as exc:
-            raise DeviceNotAvailable(self.name, f"cannot open a window on display "
-                                     f"{self.display}: {exc}", port=self.port) from None
+            raise DeviceNotAvailable(
+                self.name, f"cannot open a window on display {self.display}: {exc}", port=self.port
+            ) from None
         pg.mouse.set_visible(False)
         pg.display.set_caption("reliefscan projector")
         got = tuple(screen.get_size())
         if got != tuple(size):
-            raise DeviceError(self.name, f"the window is {got[0]}x{got[1]}, expected "
-                              f"{size[0]}x{size[1]} (displays: {listed})", port=self.port)
+            raise DeviceError(
+                self.name,
+                f"the window is {got[0]}x{got[1]}, expected "
+                f"{size[0]}x{size[1]} (displays: {listed})",
+                port=self.port,
+            )
         if screen.get_bitsize() < 24:
-            raise DeviceError(self.name, f"display {self.display} has {screen.get_bitsize()}-bit "
-                              "colour; 8-bit fringes need 24-bit colour", port=self.port)
+            raise DeviceError(
+                self.name,
+                f"display {self.display} has {screen.get_bitsize()}-bit "
+                "colour; 8-bit fringes need 24-bit colour",
+                port=self.port,
+            )
         self._window, index = _window_display_index()
         if index is not None and index != self.display:
-            raise DeviceError(self.name, f"the window opened on display {index}, not on "
-                              f"{self.display} (displays: {listed})", port=self.port)
+            raise DeviceError(
+                self.name,
+                f"the window opened on display {index}, not on {self.display} (displays: {listed})",
+                port=self.port,
+            )
         self._screen = screen
         self.size = got
 
@@ -244,11 +287,18 @@ class WindowProjector(Projector):
         self._pg = self._screen = self._window = None
 
     def describe(self) -> dict:
-        d = {"driver": self.driver, "display": self.display, "size": list(self.size or ()),
-             "mm_per_pixel": self.mm_per_pixel, "fringe_axis": self.fringe_axis,
-             "fringe_sign": self.fringe_sign, "gamma": self.gamma,
-             "phase_increases": self.phase_increases, "windowed": self.windowed,
-             "verify": self.verify}
+        d = {
+            "driver": self.driver,
+            "display": self.display,
+            "size": list(self.size or ()),
+            "mm_per_pixel": self.mm_per_pixel,
+            "fringe_axis": self.fringe_axis,
+            "fringe_sign": self.fringe_sign,
+            "gamma": self.gamma,
+            "phase_increases": self.phase_increases,
+            "windowed": self.windowed,
+            "verify": self.verify,
+        }
         if self.compensation is not None:
             d["precompensation"] = self.compensation.to_manifest()
         return d
@@ -258,9 +308,16 @@ class WindowProjector(Projector):
         if self.size is None:
             raise DeviceError(self.name, "the projector window is not open (its size is unknown)")
         w, h = self.size
-        return pattern_image(pattern, w, h, mm_per_pixel=self.mm_per_pixel,
-                             fringe_axis=self.fringe_axis, fringe_sign=self.fringe_sign,
-                             gamma=self.gamma, response=self.compensation)
+        return pattern_image(
+            pattern,
+            w,
+            h,
+            mm_per_pixel=self.mm_per_pixel,
+            fringe_axis=self.fringe_axis,
+            fringe_sign=self.fringe_sign,
+            gamma=self.gamma,
+            response=self.compensation,
+        )
 
     def framebuffer(self) -> np.ndarray:
         """The window's framebuffer read back, (H, W, 3) uint8 RGB."""
@@ -278,12 +335,17 @@ class WindowProjector(Projector):
                 what = f"its size is {back.shape[1]}x{back.shape[0]}"
             else:
                 d = np.abs(back.astype(np.int16) - self.image.astype(np.int16)).max(axis=2)
-                what = (f"{np.count_nonzero(d)} of {d.size} pixels differ, by up to "
-                        f"{int(d.max())} levels")
+                what = (
+                    f"{np.count_nonzero(d)} of {d.size} pixels differ, by up to "
+                    f"{int(d.max())} levels"
+                )
             shown = self.pattern.describe() if self.pattern is not None else "a pattern"
-            raise DeviceError(self.name, f"the window does not hold the {shown} it was given: "
-                              f"{what} (colour depth, scaling or another program drawing)",
-                              port=self.port)
+            raise DeviceError(
+                self.name,
+                f"the window does not hold the {shown} it was given: "
+                f"{what} (colour depth, scaling or another program drawing)",
+                port=self.port,
+            )
 
     def show(self, pattern: Pattern) -> None:
         if self._screen is None:
@@ -311,9 +373,15 @@ class WindowProjector(Projector):
         p_mm = float(period_px) * self.mm_per_pixel
         out = {}
         try:
-            for pat in (Pattern("black"), Pattern("white"), Pattern("red"), Pattern("green"),
-                        Pattern("blue"), Pattern("fringe", p_mm, 0.0),
-                        Pattern("fringe", p_mm, 2.0)):
+            for pat in (
+                Pattern("black"),
+                Pattern("white"),
+                Pattern("red"),
+                Pattern("green"),
+                Pattern("blue"),
+                Pattern("fringe", p_mm, 0.0),
+                Pattern("fringe", p_mm, 2.0),
+            ):
                 self.show(pat)
                 self.check_framebuffer()
                 out[pat.describe()] = int(self.image.shape[0] * self.image.shape[1])

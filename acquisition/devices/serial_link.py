@@ -37,14 +37,21 @@ def _import_serial():
     try:
         import serial  # noqa: F401
     except ImportError:  # pragma: no cover - depends on the install
-        raise DeviceNotAvailable("serial port", "pyserial is not installed; install it with "
-                                 "pip install 'reliefscan[stage]' (or pip install pyserial)") \
-            from None
+        raise DeviceNotAvailable(
+            "serial port",
+            "pyserial is not installed; install it with "
+            "pip install 'reliefscan[stage]' (or pip install pyserial)",
+        ) from None
     return serial
 
 
-def open_serial(port: str, *, baudrate: int = 115200, device: str = "serial device",
-                write_timeout_s: float = 1.0):
+def open_serial(
+    port: str,
+    *,
+    baudrate: int = 115200,
+    device: str = "serial device",
+    write_timeout_s: float = 1.0,
+):
     """Open ``port`` with pyserial (a device path or any pyserial URL).
 
     Raises
@@ -54,11 +61,13 @@ def open_serial(port: str, *, baudrate: int = 115200, device: str = "serial devi
     """
     serial = _import_serial()
     try:
-        return serial.serial_for_url(port, baudrate=baudrate, timeout=POLL_S,
-                                     write_timeout=write_timeout_s)
+        return serial.serial_for_url(
+            port, baudrate=baudrate, timeout=POLL_S, write_timeout=write_timeout_s
+        )
     except (serial.SerialException, OSError, ValueError) as exc:
-        raise DeviceNotAvailable(device, f"cannot open the port: {' '.join(str(exc).split())}",
-                                 port=port) from None
+        raise DeviceNotAvailable(
+            device, f"cannot open the port: {' '.join(str(exc).split())}", port=port
+        ) from None
 
 
 class SerialLink:
@@ -79,8 +88,16 @@ class SerialLink:
         An already open pyserial object to use instead of opening ``port``.
     """
 
-    def __init__(self, port: str, *, baudrate: int = 115200, device: str = "serial device",
-                 timeout_s: float = 1.0, eol: bytes = b"\n", serial=None):
+    def __init__(
+        self,
+        port: str,
+        *,
+        baudrate: int = 115200,
+        device: str = "serial device",
+        timeout_s: float = 1.0,
+        eol: bytes = b"\n",
+        serial=None,
+    ):
         self.port = str(port)
         self.baudrate = int(baudrate)
         self.device = device
@@ -100,8 +117,12 @@ class SerialLink:
         """Open the port (counted: each ``open`` needs one ``close``)."""
         with self.lock:
             if self._ser is None:
-                self._ser = open_serial(self.port, baudrate=self.baudrate, device=self.device,
-                                        write_timeout_s=self.timeout_s)
+                self._ser = open_serial(
+                    self.port,
+                    baudrate=self.baudrate,
+                    device=self.device,
+                    write_timeout_s=self.timeout_s,
+                )
                 self._buf.clear()
             self._users += 1
         return self
@@ -118,17 +139,21 @@ class SerialLink:
 
     def _require(self, command: str | None):
         if self._ser is None:
-            raise DeviceDisconnected(self.device, "the port is not open", port=self.port,
-                                     command=command)
+            raise DeviceDisconnected(
+                self.device, "the port is not open", port=self.port, command=command
+            )
         return self._ser
 
     def _broken(self, exc: BaseException, command: str | None, what: str):
         serial = _import_serial()
         if isinstance(exc, serial.SerialTimeoutException):
             return DeviceTimeout(self.device, f"{what} timed out", port=self.port, command=command)
-        return DeviceDisconnected(self.device, f"connection lost while {what} "
-                                               f"({' '.join(str(exc).split())})",
-                                  port=self.port, command=command)
+        return DeviceDisconnected(
+            self.device,
+            f"connection lost while {what} ({' '.join(str(exc).split())})",
+            port=self.port,
+            command=command,
+        )
 
     # -- I/O
     def discard_input(self) -> None:
@@ -156,8 +181,13 @@ class SerialLink:
         """Write ``text`` followed by the line terminator."""
         self.write(text.encode("ascii") + self.eol, text)
 
-    def read_line(self, timeout_s: float | None = None, command: str | None = None,
-                  waiting_for: str = "reply", deadline: float | None = None) -> str:
+    def read_line(
+        self,
+        timeout_s: float | None = None,
+        command: str | None = None,
+        waiting_for: str = "reply",
+        deadline: float | None = None,
+    ) -> str:
         """The next non-empty line, without its terminator (``\\r`` and ``\\n`` stripped).
 
         Raises
@@ -180,31 +210,49 @@ class SerialLink:
             nl = self._buf.find(b"\n")
             if nl >= 0:
                 raw = bytes(self._buf[:nl])
-                del self._buf[:nl + 1]
+                del self._buf[: nl + 1]
                 raw = raw.strip(b"\r")
                 if not raw.strip():
                     continue
                 try:
                     text = raw.decode("ascii")
                 except UnicodeDecodeError:
-                    raise DeviceProtocolError(self.device, "garbled reply (not ASCII text)",
-                                              port=self.port, command=command,
-                                              reply=raw) from None
+                    raise DeviceProtocolError(
+                        self.device,
+                        "garbled reply (not ASCII text)",
+                        port=self.port,
+                        command=command,
+                        reply=raw,
+                    ) from None
                 if not text.isprintable():
-                    raise DeviceProtocolError(self.device, "garbled reply (control characters)",
-                                              port=self.port, command=command, reply=raw)
+                    raise DeviceProtocolError(
+                        self.device,
+                        "garbled reply (control characters)",
+                        port=self.port,
+                        command=command,
+                        reply=raw,
+                    )
                 return text
             if len(self._buf) > MAX_LINE:
                 raw = bytes(self._buf[:80])
                 self._buf.clear()
-                raise DeviceProtocolError(self.device, f"garbled reply (more than {MAX_LINE} "
-                                          "bytes without a line end)", port=self.port,
-                                          command=command, reply=raw)
+                raise DeviceProtocolError(
+                    self.device,
+                    f"garbled reply (more than {MAX_LINE} bytes without a line end)",
+                    port=self.port,
+                    command=command,
+                    reply=raw,
+                )
             if time.monotonic() >= deadline:
                 partial = bytes(self._buf)
-                raise DeviceTimeout(self.device, f"no {waiting_for} within {timeout:.3g} s"
-                                    + (" (only a partial line)" if partial.strip() else ""),
-                                    port=self.port, command=command, reply=partial or None)
+                raise DeviceTimeout(
+                    self.device,
+                    f"no {waiting_for} within {timeout:.3g} s"
+                    + (" (only a partial line)" if partial.strip() else ""),
+                    port=self.port,
+                    command=command,
+                    reply=partial or None,
+                )
             try:
                 chunk = ser.read(max(1, ser.in_waiting))
             except Exception as exc:
@@ -228,14 +276,30 @@ class SerialAxis:
     # ``driver`` comes from the driver class, ``kind`` from the stage class (RotationStage,
     # ElevationStage) it is mixed with: none here, or it would shadow theirs
 
-    def _setup_link(self, port: str | None, link: SerialLink | None, baudrate: int, *,
-                    zero_offset: float, timeout_s: float, move_timeout_s: float, poll_s: float,
-                    settle_s: float, retries: int, home_on_open: bool,
-                    tolerance: float | None) -> None:
+    def _setup_link(
+        self,
+        port: str | None,
+        link: SerialLink | None,
+        baudrate: int,
+        *,
+        zero_offset: float,
+        timeout_s: float,
+        move_timeout_s: float,
+        poll_s: float,
+        settle_s: float,
+        retries: int,
+        home_on_open: bool,
+        tolerance: float | None,
+    ) -> None:
         if link is None and port is None:
             raise ValueError(f"{self.driver} stage: give a port or a link")
-        self.link = link if link is not None else SerialLink(
-            port, baudrate=baudrate, device=f"{self.driver} {self.kind}", timeout_s=timeout_s)
+        self.link = (
+            link
+            if link is not None
+            else SerialLink(
+                port, baudrate=baudrate, device=f"{self.driver} {self.kind}", timeout_s=timeout_s
+            )
+        )
         self.port = self.link.port
         self.zero_offset = float(zero_offset)
         self.timeout_s = float(timeout_s)

@@ -33,8 +33,16 @@ from ..scan import Response
 from .base import Camera, Pattern, Projector, RotationStage, angle_difference
 from .errors import DeviceError
 
-__all__ = ["SCENES", "NOMINAL_EXPOSURE_MS", "SimulatedBench", "SimulatedCamera",
-           "SimulatedProjector", "SimulatedStage", "SimulatedSetup", "build_simulated"]
+__all__ = [
+    "SCENES",
+    "NOMINAL_EXPOSURE_MS",
+    "SimulatedBench",
+    "SimulatedCamera",
+    "SimulatedProjector",
+    "SimulatedStage",
+    "SimulatedSetup",
+    "build_simulated",
+]
 
 #: The scenes of a scan, in the order they first appear.
 SCENES = ("lens_capped", "object", "background", "calibration")
@@ -66,8 +74,10 @@ class SimulatedBench:
     def set_scene(self, scene: str) -> None:
         """Put ``scene`` under the camera (what the operator does on a real rig)."""
         if scene != "lens_capped" and scene not in self.scenes:
-            raise DeviceError("simulated rig", f"no scene {scene!r}; it has "
-                                               f"{', '.join(['lens_capped', *self.scenes])}")
+            raise DeviceError(
+                "simulated rig",
+                f"no scene {scene!r}; it has {', '.join(['lens_capped', *self.scenes])}",
+            )
         if scene != self.scene:
             self.scene_changes += 1
         self.scene = scene
@@ -117,8 +127,9 @@ class SimulatedStage(RotationStage):
         self._pos = 0.0
         self.homed = True
 
-    def move_to(self, azimuth_deg: float, *, wait: bool = True,
-                timeout_s: float | None = None) -> None:
+    def move_to(
+        self, azimuth_deg: float, *, wait: bool = True, timeout_s: float | None = None
+    ) -> None:
         a = float(azimuth_deg)
         if not (0.0 <= a < 360.0):
             raise ValueError(f"azimuth {azimuth_deg!r}; expected 0 <= φ < 360")
@@ -150,8 +161,13 @@ class SimulatedCamera(Camera):
 
     driver = "simulated"
 
-    def __init__(self, bench: SimulatedBench, projector: Projector, stage: RotationStage,
-                 delay_s: float = 0.0):
+    def __init__(
+        self,
+        bench: SimulatedBench,
+        projector: Projector,
+        stage: RotationStage,
+        delay_s: float = 0.0,
+    ):
         self.bench = bench
         self.projector = projector
         self.stage = stage
@@ -197,8 +213,12 @@ class SimulatedCamera(Camera):
         self._gain = float(value)
 
     def describe(self) -> dict:
-        return {"driver": self.driver, "bit_depth": self.bit_depth,
-                "exposure_ms": self._exposure_ms, "gain": self._gain}
+        return {
+            "driver": self.driver,
+            "bit_depth": self.bit_depth,
+            "exposure_ms": self._exposure_ms,
+            "gain": self._gain,
+        }
 
     # -- capture
     def capture(self, averaging: int = 1, *, key: tuple | None = None) -> np.ndarray:
@@ -214,19 +234,26 @@ class SimulatedCamera(Camera):
         if light != "dark":
             az = float(self.stage.position_deg())
             if pattern.azimuth_deg is not None and angle_difference(az, pattern.azimuth_deg) > 1e-6:
-                raise DeviceError(self.name, f"the stage is at {az:g}° but the fringes were "
-                                             f"made for azimuth {pattern.azimuth_deg:g}°")
+                raise DeviceError(
+                    self.name,
+                    f"the stage is at {az:g}° but the fringes were "
+                    f"made for azimuth {pattern.azimuth_deg:g}°",
+                )
         if rig.optics.exposures_averaged != averaging:
             rig.optics = replace(rig.optics, exposures_averaged=int(averaging))
         factor = (self._exposure_ms / NOMINAL_EXPOSURE_MS) * self._gain
         base = self.bench.base_gain[scene if scene in self.bench.scenes else "object"]
         rig.gain = base if factor == 1.0 else base * factor
         comp = getattr(self.projector, "compensation", None)
-        img = rig.capture(light, az, pattern.period_mm if light == "fringe" else None,
-                          pattern.phase_rad if light == "fringe" else 0.0,
-                          frame_key=tuple(key) if key is not None else (),
-                          drive=comp.drive if (comp is not None and light == "fringe") else None,
-                          level=pattern.level if light == "gray" else None)
+        img = rig.capture(
+            light,
+            az,
+            pattern.period_mm if light == "fringe" else None,
+            pattern.phase_rad if light == "fringe" else 0.0,
+            frame_key=tuple(key) if key is not None else (),
+            drive=comp.drive if (comp is not None and light == "fringe") else None,
+            level=pattern.level if light == "gray" else None,
+        )
         self.captures += 1
         if self.delay_s > 0:
             time.sleep(self.delay_s)
@@ -254,8 +281,9 @@ class SimulatedSetup:
     """The plate's printed edge windows (``Optics.plate_edge_target_mm``), as simulate's."""
 
 
-def build_simulated(cfg, *, delay_s: float = 0.0,
-                    stage: RotationStage | None = None) -> SimulatedSetup:
+def build_simulated(
+    cfg, *, delay_s: float = 0.0, stage: RotationStage | None = None
+) -> SimulatedSetup:
     """Build the scenes of ``simulate(cfg)`` behind device interfaces.
 
     The scenes, seeds, exposure gain, azimuths and fringe periods are made
@@ -275,13 +303,19 @@ def build_simulated(cfg, *, delay_s: float = 0.0,
     from ..simulator.targets import TARGETS, make_target
 
     if cfg.target not in TARGETS:
-        raise ReliefscanError(f"unknown simulated target {cfg.target!r}; expected one of "
-                              f"{', '.join(TARGETS)}")
+        raise ReliefscanError(
+            f"unknown simulated target {cfg.target!r}; expected one of {', '.join(TARGETS)}"
+        )
     o = cfg.optics
     try:
-        surface = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance,
-                              seed=cfg.seed + 7, shape=cfg.image_shape,
-                              tablet_size_mm=cfg.tablet_size_mm)
+        surface = make_target(
+            cfg.target,
+            o.pixel_pitch_mm,
+            cfg.background_reflectance,
+            seed=cfg.seed + 7,
+            shape=cfg.image_shape,
+            tablet_size_mm=cfg.tablet_size_mm,
+        )
     except ValueError as e:
         raise ReliefscanError(f"simulated rig: {e}") from None
     azimuths = tuple(round(360.0 * k / cfg.n_azimuths, 6) for k in range(cfg.n_azimuths))
@@ -292,12 +326,19 @@ def build_simulated(cfg, *, delay_s: float = 0.0,
     projector = SimulatedProjector("toward_light")
     stage = stage if stage is not None else SimulatedStage()
     camera = SimulatedCamera(bench, projector, stage, delay_s=delay_s)
-    return SimulatedSetup(config=cfg, bench=bench, camera=camera, projector=projector,
-                          stage=stage, azimuths_deg=azimuths, periods_mm=periods,
-                          pixel_pitch_mm=float(o.pixel_pitch_mm),
-                          polar_angle_deg=float(o.polar_angle_deg),
-                          background_reflectance=float(cfg.background_reflectance),
-                          calibration_height_mm=float(cfg.calibration_height_mm),
-                          calibration_edge_regions=tuple(
-                              tuple(r) for r in cal.sharp_print.regions())
-                          if cal.sharp_print is not None else ())
+    return SimulatedSetup(
+        config=cfg,
+        bench=bench,
+        camera=camera,
+        projector=projector,
+        stage=stage,
+        azimuths_deg=azimuths,
+        periods_mm=periods,
+        pixel_pitch_mm=float(o.pixel_pitch_mm),
+        polar_angle_deg=float(o.polar_angle_deg),
+        background_reflectance=float(cfg.background_reflectance),
+        calibration_height_mm=float(cfg.calibration_height_mm),
+        calibration_edge_regions=tuple(tuple(r) for r in cal.sharp_print.regions())
+        if cal.sharp_print is not None
+        else (),
+    )

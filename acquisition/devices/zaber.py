@@ -52,23 +52,37 @@ from .serial_link import SerialAxis, SerialLink
 
 __all__ = ["ZaberReply", "ZaberRotationStage", "ZaberLinearStage", "parse_reply", "lrc"]
 
-_REPLY = re.compile(r"^@(?P<device>\d{2}) (?P<axis>\d+) (?:(?P<id>\d{1,2}) )?(?P<flag>OK|RJ) "
-                    r"(?P<status>IDLE|BUSY) (?P<warning>--|[A-Z]{2}) ?(?P<data>[^:]*?)"
-                    r"(?::(?P<checksum>[0-9A-Fa-f]{2}))?$")
+_REPLY = re.compile(
+    r"^@(?P<device>\d{2}) (?P<axis>\d+) (?:(?P<id>\d{1,2}) )?(?P<flag>OK|RJ) "
+    r"(?P<status>IDLE|BUSY) (?P<warning>--|[A-Z]{2}) ?(?P<data>[^:]*?)"
+    r"(?::(?P<checksum>[0-9A-Fa-f]{2}))?$"
+)
 
-FAULTS = {"FD": "driver disabled", "FQ": "encoder error", "FS": "stalled and stopped",
-          "FT": "excessive twist", "FB": "stream bounds error", "FP": "interpolated path "
-          "deviation", "FE": "limit error", "FM": "peripheral mismatch", "FR": "unexpected "
-          "limit trigger", "FO": "driver overheated or overcurrent", "FH": "hardware "
-          "emergency stop"}
+FAULTS = {
+    "FD": "driver disabled",
+    "FQ": "encoder error",
+    "FS": "stalled and stopped",
+    "FT": "excessive twist",
+    "FB": "stream bounds error",
+    "FP": "interpolated path deviation",
+    "FE": "limit error",
+    "FM": "peripheral mismatch",
+    "FR": "unexpected limit trigger",
+    "FO": "driver overheated or overcurrent",
+    "FH": "hardware emergency stop",
+}
 NO_REFERENCE = {"WR": "no reference position", "WH": "device not homed"}
-REJECTIONS = {"BADDATA": "the value is out of range or malformed",
-              "BADCOMMAND": "the device does not know the command",
-              "BADAXIS": "the axis number does not exist",
-              "DEVICEONLY": "the command is for the device, not an axis",
-              "AGAIN": "the device is busy; try again", "PARKED": "the axis is parked",
-              "DRIVERDISABLED": "the driver is disabled (check the motor power)",
-              "STATUSBUSY": "the axis is busy", "LOCKSTEP": "the axis is in lockstep mode"}
+REJECTIONS = {
+    "BADDATA": "the value is out of range or malformed",
+    "BADCOMMAND": "the device does not know the command",
+    "BADAXIS": "the axis number does not exist",
+    "DEVICEONLY": "the command is for the device, not an axis",
+    "AGAIN": "the device is busy; try again",
+    "PARKED": "the axis is parked",
+    "DRIVERDISABLED": "the driver is disabled (check the motor power)",
+    "STATUSBUSY": "the axis is busy",
+    "LOCKSTEP": "the axis is in lockstep mode",
+}
 
 
 def lrc(text: str) -> str:
@@ -97,14 +111,20 @@ def parse_reply(line: str) -> ZaberReply | None:
         return None
     cs = m.group("checksum")
     if cs is not None:
-        body = line[1:line.rindex(":")]
+        body = line[1 : line.rindex(":")]
         if (sum(body.encode("ascii")) + int(cs, 16)) & 0xFF:
             return None
     w = m.group("warning")
-    return ZaberReply(int(m.group("device")), int(m.group("axis")),
-                      int(m.group("id")) if m.group("id") is not None else None,
-                      m.group("flag") == "OK", m.group("status") == "BUSY",
-                      None if w == "--" else w, m.group("data").strip(), line)
+    return ZaberReply(
+        int(m.group("device")),
+        int(m.group("axis")),
+        int(m.group("id")) if m.group("id") is not None else None,
+        m.group("flag") == "OK",
+        m.group("status") == "BUSY",
+        None if w == "--" else w,
+        m.group("data").strip(),
+        line,
+    )
 
 
 class _ZaberAxis(SerialAxis):
@@ -144,19 +164,43 @@ class _ZaberAxis(SerialAxis):
 
     driver = "zaber"
 
-    def __init__(self, port: str | None = None, *, link: SerialLink | None = None,
-                 baudrate: int = 115200, device: int = 1, axis: int = 1,
-                 steps_per_unit: float = 1.0, zero_offset: float = 0.0, timeout_s: float = 1.0,
-                 move_timeout_s: float = 60.0, poll_s: float = 0.05, settle_s: float = 0.0,
-                 retries: int = 2, message_ids: bool = True, checksum: bool = False,
-                 home_on_open: bool = False, tolerance: float | None = None):
+    def __init__(
+        self,
+        port: str | None = None,
+        *,
+        link: SerialLink | None = None,
+        baudrate: int = 115200,
+        device: int = 1,
+        axis: int = 1,
+        steps_per_unit: float = 1.0,
+        zero_offset: float = 0.0,
+        timeout_s: float = 1.0,
+        move_timeout_s: float = 60.0,
+        poll_s: float = 0.05,
+        settle_s: float = 0.0,
+        retries: int = 2,
+        message_ids: bool = True,
+        checksum: bool = False,
+        home_on_open: bool = False,
+        tolerance: float | None = None,
+    ):
         if link is None and port is None:
             raise ValueError("zaber stage: give a port or a link")
         if not (float(steps_per_unit) > 0):
             raise ValueError(f"zaber stage: steps_per_unit {steps_per_unit!r}; expected > 0")
-        self._setup_link(port, link, baudrate, zero_offset=zero_offset, timeout_s=timeout_s,
-                         move_timeout_s=move_timeout_s, poll_s=poll_s, settle_s=settle_s,
-                         retries=retries, home_on_open=home_on_open, tolerance=tolerance)
+        self._setup_link(
+            port,
+            link,
+            baudrate,
+            zero_offset=zero_offset,
+            timeout_s=timeout_s,
+            move_timeout_s=move_timeout_s,
+            poll_s=poll_s,
+            settle_s=settle_s,
+            retries=retries,
+            home_on_open=home_on_open,
+            tolerance=tolerance,
+        )
         self.device = int(device)
         self.axis = int(axis)
         self.steps_per_unit = float(steps_per_unit)
@@ -172,14 +216,24 @@ class _ZaberAxis(SerialAxis):
         self._query("get pos")  # is anybody there?
 
     def describe(self) -> dict:
-        return {"driver": self.driver, "port": self.port, "device": self.device,
-                "axis": self.axis, "steps_per_unit": self.steps_per_unit,
-                "zero_offset": self.zero_offset}
+        return {
+            "driver": self.driver,
+            "port": self.port,
+            "device": self.device,
+            "axis": self.axis,
+            "steps_per_unit": self.steps_per_unit,
+            "zero_offset": self.zero_offset,
+        }
 
     # -- protocol
     def _error(self, cls, message, command, reply=None):
-        return cls(self.name, message, port=self.port, command=command,
-                   reply=reply.line if isinstance(reply, ZaberReply) else reply)
+        return cls(
+            self.name,
+            message,
+            port=self.port,
+            command=command,
+            reply=reply.line if isinstance(reply, ZaberReply) else reply,
+        )
 
     def _format(self, command: str) -> tuple[str, int | None]:
         mid = None
@@ -207,8 +261,12 @@ class _ZaberAxis(SerialAxis):
                     continue  # info and alert messages
                 reply = parse_reply(text)
                 if reply is None:
-                    raise self._error(DeviceProtocolError, "garbled reply (not a Zaber ASCII "
-                                      "reply, or a bad checksum)", line, text)
+                    raise self._error(
+                        DeviceProtocolError,
+                        "garbled reply (not a Zaber ASCII reply, or a bad checksum)",
+                        line,
+                        text,
+                    )
                 if reply.device != self.device or reply.axis not in (self.axis, 0):
                     continue  # another device's (or axis') reply
                 if mid is not None and reply.message_id is None:
@@ -225,30 +283,43 @@ class _ZaberAxis(SerialAxis):
         if not reply.ok:
             word = reply.data.split()[0] if reply.data.split() else "(no reason given)"
             why = REJECTIONS.get(word, "")
-            exc = self._error(DeviceError, f"command rejected: the device replied RJ {reply.data}"
-                              + (f" ({why})" if why else ""), line, reply)
+            exc = self._error(
+                DeviceError,
+                f"command rejected: the device replied RJ {reply.data}"
+                + (f" ({why})" if why else ""),
+                line,
+                reply,
+            )
             exc.rejection = word
             raise exc
         if reply.warning and reply.warning in FAULTS:
-            raise self._error(DeviceError, f"fault {reply.warning} "
-                              f"({FAULTS[reply.warning]}); clear it at the stage "
-                              "('warnings clear') once the cause is fixed", line, reply)
+            raise self._error(
+                DeviceError,
+                f"fault {reply.warning} "
+                f"({FAULTS[reply.warning]}); clear it at the stage "
+                "('warnings clear') once the cause is fixed",
+                line,
+                reply,
+            )
         if reply.warning and reply.warning.startswith("F"):
             raise self._error(DeviceError, f"fault flag {reply.warning}", line, reply)
         return reply
 
     def _query(self, command: str) -> ZaberReply:
         """An idempotent query, retried after a timeout, a garbled reply or RJ AGAIN."""
-        return self._retried(lambda: self._command(command),
-                             also=lambda exc: getattr(exc, "rejection", None) == "AGAIN")
+        return self._retried(
+            lambda: self._command(command),
+            also=lambda exc: getattr(exc, "rejection", None) == "AGAIN",
+        )
 
     def _position_steps(self) -> tuple[float, bool]:
         reply = self._query("get pos")
         try:
             steps = float(reply.data.split()[0])
         except (ValueError, IndexError):
-            raise self._error(DeviceProtocolError, "garbled position (not a number)",
-                              "get pos", reply) from None
+            raise self._error(
+                DeviceProtocolError, "garbled position (not a number)", "get pos", reply
+            ) from None
         return steps, reply.busy
 
     def is_moving(self) -> bool:
@@ -260,8 +331,9 @@ class _ZaberAxis(SerialAxis):
         except Exception:
             pass
 
-    def wait_settled(self, timeout_s: float | None = None, target_steps: float | None = None,
-                     what: str = "move") -> None:
+    def wait_settled(
+        self, timeout_s: float | None = None, target_steps: float | None = None, what: str = "move"
+    ) -> None:
         timeout = self.move_timeout_s if timeout_s is None else float(timeout_s)
         deadline = time.monotonic() + timeout
         while True:
@@ -270,17 +342,27 @@ class _ZaberAxis(SerialAxis):
                 break
             if time.monotonic() >= deadline:
                 self._stop_quietly()
-                raise self._error(DeviceTimeout, f"{what} not finished after {timeout:g} s: "
-                                  f"still BUSY at {self._from_steps(steps):g} {self.unit}; "
-                                  "the stage was told to stop", "get pos", self.last_reply)
+                raise self._error(
+                    DeviceTimeout,
+                    f"{what} not finished after {timeout:g} s: "
+                    f"still BUSY at {self._from_steps(steps):g} {self.unit}; "
+                    "the stage was told to stop",
+                    "get pos",
+                    self.last_reply,
+                )
             time.sleep(min(self.poll_s, max(0.0, deadline - time.monotonic())))
         if target_steps is not None:
             tol = max(1.0, self.tolerance * self.steps_per_unit)
             if abs(steps - target_steps) > tol:
-                raise self._error(DeviceError, f"{what} stopped at "
-                                  f"{self._from_steps(steps):g} {self.unit}, not at the target "
-                                  f"{self._from_steps(target_steps):g} {self.unit} (stalled or "
-                                  "out of range?)", "get pos", self.last_reply)
+                raise self._error(
+                    DeviceError,
+                    f"{what} stopped at "
+                    f"{self._from_steps(steps):g} {self.unit}, not at the target "
+                    f"{self._from_steps(target_steps):g} {self.unit} (stalled or "
+                    "out of range?)",
+                    "get pos",
+                    self.last_reply,
+                )
         if self.settle_s > 0:
             time.sleep(self.settle_s)
 
@@ -288,17 +370,25 @@ class _ZaberAxis(SerialAxis):
         self._command("home")
         self.wait_settled(timeout_s, what="homing")
         if self.last_reply is not None and self.last_reply.warning in NO_REFERENCE:
-            raise self._error(DeviceError, "homing finished without a reference position "
-                              f"(warning {self.last_reply.warning})", "home", self.last_reply)
+            raise self._error(
+                DeviceError,
+                f"homing finished without a reference position (warning {self.last_reply.warning})",
+                "home",
+                self.last_reply,
+            )
 
     def _move_steps(self, steps: int, wait: bool, timeout_s: float | None) -> None:
         reply = self._command(f"move abs {steps}")
         if reply.warning in NO_REFERENCE:
             self._stop_quietly()
-            raise self._error(DeviceError, f"the stage has no reference position (warning "
-                              f"{reply.warning}); home it first (home_on_open = true in the "
-                              "rig file, or home_stage = true in the plan)",
-                              f"move abs {steps}", reply)
+            raise self._error(
+                DeviceError,
+                f"the stage has no reference position (warning "
+                f"{reply.warning}); home it first (home_on_open = true in the "
+                "rig file, or home_stage = true in the plan)",
+                f"move abs {steps}",
+                reply,
+            )
         if wait:
             self.wait_settled(timeout_s, target_steps=steps)
 
@@ -320,8 +410,9 @@ class ZaberRotationStage(_ZaberAxis, RotationStage):
 
     unit = "°"
 
-    def move_to(self, azimuth_deg: float, *, wait: bool = True,
-                timeout_s: float | None = None) -> None:
+    def move_to(
+        self, azimuth_deg: float, *, wait: bool = True, timeout_s: float | None = None
+    ) -> None:
         stage_deg = self._stage_azimuth(azimuth_deg)
         self._move_steps(int(round(stage_deg * self.steps_per_unit)), wait, timeout_s)
 

@@ -48,9 +48,13 @@ HISTOGRAM_PHOTOMETRIC_FILE = "normal_error_histogram_photometric.png"
 REPORT_FILE = "evaluation.json"
 
 
-
-def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
-             report_dir: str | Path | None = None, *, force: bool = False) -> dict:
+def evaluate(
+    reconstruction: str | Path | Maps,
+    truth: str | Path,
+    report_dir: str | Path | None = None,
+    *,
+    force: bool = False,
+) -> dict:
     """Compare a reconstruction with a truth (see the module docstring for what is measured).
 
     Parameters
@@ -76,8 +80,10 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
         raise EvaluationError(f"{truth}: no such truth folder")
     if report_dir is not None:  # before any work: the report must not touch an input
         from ..safety import check_output
-        check_output(report_dir, report_inputs(reconstruction, truth), partial=False,
-                     allow_nonempty=True)
+
+        check_output(
+            report_dir, report_inputs(reconstruction, truth), partial=False, allow_nonempty=True
+        )
     check_same_object(reconstruction, truth, force=force)
     if (truth / "Normal_gt.mat").is_file():
         report = evaluate_photos(reconstruction, truth)
@@ -85,8 +91,9 @@ def evaluate(reconstruction: str | Path | Maps, truth: str | Path,
     elif (truth / "result.json").is_file():
         report, errors = _evaluate_simulated(reconstruction, truth)
     else:
-        raise EvaluationError(f"{truth}: neither a simulated truth (result.json) nor a photo set "
-                              f"with Normal_gt.mat")
+        raise EvaluationError(
+            f"{truth}: neither a simulated truth (result.json) nor a photo set with Normal_gt.mat"
+        )
     if report_dir is not None:
         report["files"] = _write_report(Path(report_dir), report, errors)
     return report
@@ -127,13 +134,17 @@ def check_same_object(reconstruction, truth: Path, *, force: bool = False) -> No
     size = recorded.get("image_size")
     if photos_truth:
         if isinstance(scan, dict) and not isinstance(photos, dict):
-            problems.append(f"it was reconstructed from the scan {scan.get('path')}, the truth "
-                            f"{truth} is a photo set")
+            problems.append(
+                f"it was reconstructed from the scan {scan.get('path')}, the truth "
+                f"{truth} is a photo set"
+            )
         elif isinstance(photos, dict) and photos.get("path"):
             src = Path(str(photos["path"]))
             if not _same_path(src, truth) and src.name != truth.name:
-                problems.append(f"it was reconstructed from the photographs in {src} (object "
-                                f"{src.name!r}), the truth is {truth} (object {truth.name!r})")
+                problems.append(
+                    f"it was reconstructed from the photographs in {src} (object "
+                    f"{src.name!r}), the truth is {truth} (object {truth.name!r})"
+                )
     else:
         truth_result = {}
         try:
@@ -141,37 +152,51 @@ def check_same_object(reconstruction, truth: Path, *, force: bool = False) -> No
         except (OSError, ValueError):
             pass
         if isinstance(photos, dict) and not isinstance(scan, dict):
-            problems.append(f"it was reconstructed from the photographs in {photos.get('path')}, "
-                            f"the truth {truth} is a simulated scan's")
+            problems.append(
+                f"it was reconstructed from the photographs in {photos.get('path')}, "
+                f"the truth {truth} is a simulated scan's"
+            )
         elif isinstance(scan, dict) and isinstance(truth_result, dict):
             target = truth_result.get("target")
             obj = (scan.get("metadata") or {}).get("object")
             src = scan.get("path")
             same = src is not None and _same_path(Path(str(src)) / "truth", truth)
-            if not same and target and isinstance(obj, str) and obj.startswith("simulated ") \
-                    and obj != f"simulated {target}":
-                problems.append(f"it was reconstructed from {src} ({obj}), the truth {truth} is "
-                                f"of a simulated {target}")
+            if (
+                not same
+                and target
+                and isinstance(obj, str)
+                and obj.startswith("simulated ")
+                and obj != f"simulated {target}"
+            ):
+                problems.append(
+                    f"it was reconstructed from {src} ({obj}), the truth {truth} is "
+                    f"of a simulated {target}"
+                )
     if isinstance(size, (list, tuple)) and len(size) == 2 and (truth / "mask.png").is_file():
         try:
             from ..scan.imageio import image_size
+
             w, h = image_size(truth / "mask.png")
             if [h, w] != list(size):
-                raise EvaluationError(f"{rec_name}: image size {size[1]} x {size[0]}, but the "
-                                      f"truth {truth} is {w} x {h}: the maps differ in size")
+                raise EvaluationError(
+                    f"{rec_name}: image size {size[1]} x {size[0]}, but the "
+                    f"truth {truth} is {w} x {h}: the maps differ in size"
+                )
         except EvaluationError:
             raise
         except Exception:  # noqa: BLE001 - the full read reports an unreadable mask
             pass
     if problems and not force:
-        raise EvaluationError(f"{rec_name}: {problems[0]}: not the same object (pass --force to "
-                              "compare anyway)")
+        raise EvaluationError(
+            f"{rec_name}: {problems[0]}: not the same object (pass --force to compare anyway)"
+        )
 
 
 def report_inputs(reconstruction, truth: Path) -> list:
     """What :func:`evaluate` reads, for :mod:`acquisition.safety`: the truth folder (whole)
     and the reconstruction's files (a report folder inside the output folder is fine)."""
     from ..safety import Input
+
     out = [Input(Path(truth), "truth folder", whole=True)]
     if isinstance(reconstruction, (str, os.PathLike)):
         rec = Path(reconstruction)
@@ -194,10 +219,14 @@ def _write_report(folder: Path, report: dict, errors: dict[str, np.ndarray]) -> 
             continue
         name = HISTOGRAM_PHOTOMETRIC_FILE if key == "photometric" else HISTOGRAM_FILE
         what = "photometric normals" if key == "photometric" else "normals"
-        write_histogram_png(folder / name, err, bins=60,
-                            title=f"angular error of the {what} ({err.size} px)",
-                            xlabel="degrees",
-                            markers={"mean": float(err.mean()), "median": float(np.median(err))})
+        write_histogram_png(
+            folder / name,
+            err,
+            bins=60,
+            title=f"angular error of the {what} ({err.size} px)",
+            xlabel="degrees",
+            markers={"mean": float(err.mean()), "median": float(np.median(err))},
+        )
         files[f"histogram{'_' + key if key else ''}"] = str(folder / name)
     files["report"] = str(folder / REPORT_FILE)
     write_json_atomic(folder / REPORT_FILE, json_safe({**report, "files": files}))
@@ -206,8 +235,10 @@ def _write_report(folder: Path, report: dict, errors: dict[str, np.ndarray]) -> 
 
 # --- simulated truth -------------------------------------------------------------------
 
+
 def _read_height(path: Path) -> np.ndarray | None:
     import tifffile
+
     if not path.is_file():
         return None
     try:
@@ -218,14 +249,18 @@ def _read_height(path: Path) -> np.ndarray | None:
 
 def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
     try:
-        rec = reconstruction if isinstance(reconstruction, Maps) else read_maps(Path(reconstruction))
+        rec = (
+            reconstruction if isinstance(reconstruction, Maps) else read_maps(Path(reconstruction))
+        )
         tru = read_maps(truth)
         obj = read_image(truth / "object_mask.png") > 0
     except (OSError, ValueError) as exc:
         raise EvaluationError(str(exc)) from None
     if rec.normals.shape != tru.normals.shape:
-        raise EvaluationError(f"reconstruction {rec.normals.shape[:2]} and truth "
-                              f"{tru.normals.shape[:2]} differ in size")
+        raise EvaluationError(
+            f"reconstruction {rec.normals.shape[:2]} and truth "
+            f"{tru.normals.shape[:2]} differ in size"
+        )
     info = tru.result.get("object", {})
     pitch = float(tru.result.get("simulation", {}).get("optics", {}).get("pixel_pitch_mm", 0) or 0)
     H, W = obj.shape
@@ -237,8 +272,12 @@ def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
         R = 0.5 * float(info["diameter_mm"])
         cx, cy = info.get("center_mm", [0.0, 0.0])[:2]
         regions["sphere_r95"] = np.hypot(x - cx, y - cy) < 0.95 * R
-    report: dict = {"truth": str(truth), "target": tru.result.get("target"),
-                    "object_kind": info.get("kind"), "pixel_pitch_mm": pitch or None}
+    report: dict = {
+        "truth": str(truth),
+        "target": tru.result.get("target"),
+        "object_kind": info.get("kind"),
+        "pixel_pitch_mm": pitch or None,
+    }
     err = angular_error_deg(rec.normals, tru.normals)
     report["regions"] = _region_reports(err, rec.mask, regions)
     errors = {"": err[obj & rec.mask]}
@@ -249,10 +288,12 @@ def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
         err_ps = angular_error_deg(n_ps, tru.normals)
         report["regions_photometric"] = _region_reports(err_ps, v_ps, regions)
         errors["photometric"] = err_ps[obj & v_ps]
-        both = obj & v_ps & rec.mask   # the object pixels both normal maps cover
-        report["normals_common"] = {"pixels": int(both.sum()),
-                                    "photometric": angle_stats(err_ps[both]),
-                                    "final": angle_stats(err[both])}
+        both = obj & v_ps & rec.mask  # the object pixels both normal maps cover
+        report["normals_common"] = {
+            "pixels": int(both.sum()),
+            "photometric": angle_stats(err_ps[both]),
+            "final": angle_stats(err[both]),
+        }
 
     h_true = _read_height(truth / "height.tif")
     maps = {}
@@ -261,13 +302,17 @@ def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
             h = _read_height(out / name)
             if h is not None:
                 if h.shape != h_true.shape:
-                    raise EvaluationError(f"{out / name}: {h.shape} but the truth is {h_true.shape}")
+                    raise EvaluationError(
+                        f"{out / name}: {h.shape} but the truth is {h_true.shape}"
+                    )
                 maps[key] = (name, h)
         report["heights"] = {}
         for name, h in maps.values():
             sel = obj & np.isfinite(h)
-            report["heights"][name] = {"hole_fraction_object": float(1 - sel.sum() / max(obj.sum(), 1)),
-                                       "object": height_stats((h - h_true)[sel])}
+            report["heights"][name] = {
+                "hole_fraction_object": float(1 - sel.sum() / max(obj.sum(), 1)),
+                "object": height_stats((h - h_true)[sel]),
+            }
         if len(maps) == 2:
             report["heights"]["common"] = common_heights(maps, h_true, obj)
 
@@ -284,9 +329,11 @@ def _evaluate_simulated(reconstruction, truth: Path) -> tuple[dict, dict]:
     sel = obj & rec.mask
     if sel.any():
         rel = rec.albedo[sel] / np.maximum(tru.albedo[sel], 1e-6) - 1.0
-        report["albedo"] = {"median_relative_error": float(np.median(rel)),
-                            "median": float(np.median(rec.albedo[sel])),
-                            "truth_median": float(np.median(tru.albedo[sel]))}
+        report["albedo"] = {
+            "median_relative_error": float(np.median(rel)),
+            "median": float(np.median(rec.albedo[sel])),
+            "truth_median": float(np.median(tru.albedo[sel])),
+        }
     return report, errors
 
 
@@ -299,35 +346,46 @@ def common_heights(maps: dict, h_true: np.ndarray, obj: np.ndarray) -> dict:
     has_sl, has_fin = obj & np.isfinite(h_sl), obj & np.isfinite(h_fin)
     both = has_sl & has_fin
     n_obj = max(int(obj.sum()), 1)
-    return {"pixels": int(both.sum()), "object_fraction": float(both.sum() / n_obj),
-            "coverage_object": {"structured_light": float(has_sl.sum() / n_obj),
-                                "final": float(has_fin.sum() / n_obj)},
-            "structured_light": height_stats((h_sl - h_true)[both]),
-            "final": height_stats((h_fin - h_true)[both]),
-            "final_only": height_stats((h_fin - h_true)[has_fin & ~has_sl]),
-            "structured_light_only": height_stats((h_sl - h_true)[has_sl & ~has_fin])}
+    return {
+        "pixels": int(both.sum()),
+        "object_fraction": float(both.sum() / n_obj),
+        "coverage_object": {
+            "structured_light": float(has_sl.sum() / n_obj),
+            "final": float(has_fin.sum() / n_obj),
+        },
+        "structured_light": height_stats((h_sl - h_true)[both]),
+        "final": height_stats((h_fin - h_true)[both]),
+        "final_only": height_stats((h_fin - h_true)[has_fin & ~has_sl]),
+        "structured_light_only": height_stats((h_sl - h_true)[has_sl & ~has_fin]),
+    }
 
 
 def _pixel_grid(H: int, W: int, pitch: float) -> tuple[np.ndarray, np.ndarray]:
     from ..simulator.targets import pixel_grid
-    return pixel_grid(H, W, pitch)
 
+    return pixel_grid(H, W, pitch)
 
 
 def _loadmat_normals(path: Path) -> np.ndarray:
     try:
         from scipy import io as scipy_io
     except ImportError:
-        raise EvaluationError(f"{path}: reading MATLAB files needs scipy (pip install scipy)") from None
+        raise EvaluationError(
+            f"{path}: reading MATLAB files needs scipy (pip install scipy)"
+        ) from None
     try:
         data = scipy_io.loadmat(str(path))
     except Exception as exc:  # noqa: BLE001
         raise EvaluationError(f"{path}: not a readable MATLAB file ({exc})") from None
-    arrays = {k: v for k, v in data.items() if not k.startswith("__") and isinstance(v, np.ndarray)
-              and v.ndim == 3 and v.shape[2] == 3}
+    arrays = {
+        k: v
+        for k, v in data.items()
+        if not k.startswith("__") and isinstance(v, np.ndarray) and v.ndim == 3 and v.shape[2] == 3
+    }
     if len(arrays) != 1:
-        raise EvaluationError(f"{path}: expected one H×W×3 normal array, found "
-                              f"{sorted(arrays) or 'none'}")
+        raise EvaluationError(
+            f"{path}: expected one H×W×3 normal array, found {sorted(arrays) or 'none'}"
+        )
     return np.asarray(next(iter(arrays.values())), dtype=np.float64)
 
 
@@ -371,17 +429,24 @@ def evaluate_photos(reconstruction: str | Path | Maps, truth: Path) -> dict:
     else:
         n, valid = read_normal_map(reconstruction)
     if n.shape != gt.shape:
-        raise EvaluationError(f"normals {n.shape[:2]} and {truth / 'Normal_gt.mat'} "
-                              f"{gt.shape[:2]} differ in size")
+        raise EvaluationError(
+            f"normals {n.shape[:2]} and {truth / 'Normal_gt.mat'} {gt.shape[:2]} differ in size"
+        )
     if m.shape != gt.shape[:2]:
         raise EvaluationError(f"{mask_file}: {m.shape} but Normal_gt is {gt.shape[:2]}")
     err = angular_error_deg(n, gt)
     err = np.where(valid, err, 90.0)
     e = err[m]
-    return {"truth": str(truth), "object_kind": "photographs",
-            "mask_pixels": int(m.sum()), "valid_fraction": float(valid[m].mean()),
-            "mean_deg": float(e.mean()), "normals_deg": angle_stats(e),
-            "valid_only_deg": angle_stats(err[m & valid]), "_errors": err[m & valid]}
+    return {
+        "truth": str(truth),
+        "object_kind": "photographs",
+        "mask_pixels": int(m.sum()),
+        "valid_fraction": float(valid[m].mean()),
+        "mean_deg": float(e.mean()),
+        "normals_deg": angle_stats(e),
+        "valid_only_deg": angle_stats(err[m & valid]),
+        "_errors": err[m & valid],
+    }
 
 
 def load_report(path: str | Path) -> dict:

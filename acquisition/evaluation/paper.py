@@ -65,46 +65,146 @@ def _pct(v):
 
 
 ROWS: tuple[Row, ...] = (
-    Row("mouseball", "structured light mean absolute height deviation", 67, "µm", "lower",
-        lambda e: _um(_get(e, "sphere", "structured_light", "deviation", "mean_abs_mm"))),
-    Row("mouseball", "structured light height deviation std", 85, "µm", "lower",
-        lambda e: _um(_get(e, "sphere", "structured_light", "deviation", "std_mm"))),
-    Row("mouseball", "structured light: share within 0.2 mm", 98, "%", "higher",
-        lambda e: _pct(_get(e, "sphere", "structured_light", "deviation", "within_0.2mm"))),
-    Row("mouseball", "final surface mean absolute height deviation", 59, "µm", "lower",
-        lambda e: _um(_get(e, "sphere", "final", "deviation", "mean_abs_mm"))),
-    Row("mouseball", "final surface height deviation std", 76, "µm", "lower",
-        lambda e: _um(_get(e, "sphere", "final", "deviation", "std_mm"))),
-    Row("mouseball", "final surface: share within 0.2 mm", 98, "%", "higher",
-        lambda e: _pct(_get(e, "sphere", "final", "deviation", "within_0.2mm"))),
-    Row("mouseball", "final normals angular error mean", 3.3, "°", "lower",
-        lambda e: _get(e, "sphere", "normals_top_half", "normals_deg", "mean")),
-    Row("mouseball", "final normals angular error std", 4.8, "°", "lower",
-        lambda e: _get(e, "sphere", "normals_top_half", "normals_deg", "std")),
-    Row("ballbearing", "Lambertian component ρ_L of the Ward BRDF", 0.22, "", "near",
-        lambda e: _get(e, "ward", "rho_L"), note="simulated truth 0.22"),
-    Row("ballbearing", "Lambertian normals angular error mean (\"grossly misshapen\")", float("nan"), "°",
-        "higher", lambda e: _get(e, "lambertian_normals", "mean"), note="paper: a figure, no number"),
-    Row("ballbearing", "Ward normals angular error mean (\"much improved\")", float("nan"), "°", "lower",
+    Row(
+        "mouseball",
+        "structured light mean absolute height deviation",
+        67,
+        "µm",
+        "lower",
+        lambda e: _um(_get(e, "sphere", "structured_light", "deviation", "mean_abs_mm")),
+    ),
+    Row(
+        "mouseball",
+        "structured light height deviation std",
+        85,
+        "µm",
+        "lower",
+        lambda e: _um(_get(e, "sphere", "structured_light", "deviation", "std_mm")),
+    ),
+    Row(
+        "mouseball",
+        "structured light: share within 0.2 mm",
+        98,
+        "%",
+        "higher",
+        lambda e: _pct(_get(e, "sphere", "structured_light", "deviation", "within_0.2mm")),
+    ),
+    Row(
+        "mouseball",
+        "final surface mean absolute height deviation",
+        59,
+        "µm",
+        "lower",
+        lambda e: _um(_get(e, "sphere", "final", "deviation", "mean_abs_mm")),
+    ),
+    Row(
+        "mouseball",
+        "final surface height deviation std",
+        76,
+        "µm",
+        "lower",
+        lambda e: _um(_get(e, "sphere", "final", "deviation", "std_mm")),
+    ),
+    Row(
+        "mouseball",
+        "final surface: share within 0.2 mm",
+        98,
+        "%",
+        "higher",
+        lambda e: _pct(_get(e, "sphere", "final", "deviation", "within_0.2mm")),
+    ),
+    Row(
+        "mouseball",
+        "final normals angular error mean",
+        3.3,
+        "°",
+        "lower",
+        lambda e: _get(e, "sphere", "normals_top_half", "normals_deg", "mean"),
+    ),
+    Row(
+        "mouseball",
+        "final normals angular error std",
+        4.8,
+        "°",
+        "lower",
+        lambda e: _get(e, "sphere", "normals_top_half", "normals_deg", "std"),
+    ),
+    Row(
+        "ballbearing",
+        "Lambertian component ρ_L of the Ward BRDF",
+        0.22,
+        "",
+        "near",
+        lambda e: _get(e, "ward", "rho_L"),
+        note="simulated truth 0.22",
+    ),
+    Row(
+        "ballbearing",
+        'Lambertian normals angular error mean ("grossly misshapen")',
+        float("nan"),
+        "°",
+        "higher",
+        lambda e: _get(e, "lambertian_normals", "mean"),
+        note="paper: a figure, no number",
+    ),
+    Row(
+        "ballbearing",
+        'Ward normals angular error mean ("much improved")',
+        float("nan"),
+        "°",
+        "lower",
         lambda e: _get(e, "regions_photometric", "object", "normals_deg", "mean"),
-        note="paper: a figure, no number"),
-    Row("flat", "structured light height std over 2 × 2 mm", 9, "µm", "lower",
-        lambda e: _um(_get(e, "block", "structured_light", "std_mm"))),
-    Row("flat", "final surface height std over 2 × 2 mm", 2, "µm", "lower",
-        lambda e: _um(_get(e, "block", "final", "std_mm"))),
-    Row("tablet", "largest final − structured-light wedge depth difference (absolute)", 50, "µm", "lower",
+        note="paper: a figure, no number",
+    ),
+    Row(
+        "flat",
+        "structured light height std over 2 × 2 mm",
+        9,
+        "µm",
+        "lower",
+        lambda e: _um(_get(e, "block", "structured_light", "std_mm")),
+    ),
+    Row(
+        "flat",
+        "final surface height std over 2 × 2 mm",
+        2,
+        "µm",
+        "lower",
+        lambda e: _um(_get(e, "block", "final", "std_mm")),
+    ),
+    Row(
+        "tablet",
+        "largest final − structured-light wedge depth difference (absolute)",
+        50,
+        "µm",
+        "lower",
         lambda e: _um(_get(e, "tablet", "wedge_summary", "final_minus_sl_mm", "max_abs")),
-        note="paper: within ~50 µm"),
-    Row("tablet", "largest final wedge depth error (absolute)", float("nan"), "µm", "lower",
+        note="paper: within ~50 µm",
+    ),
+    Row(
+        "tablet",
+        "largest final wedge depth error (absolute)",
+        float("nan"),
+        "µm",
+        "lower",
         lambda e: _um(_get(e, "tablet", "wedge_summary", "final_error_mm", "max_abs")),
-        note="needs the truth: simulator only"),
-    Row("tablet", "final surface RMS height error", float("nan"), "µm", "lower",
-        lambda e: _um(_get(e, "tablet", "rms_mm", "final")), note="needs the truth: simulator only"),
+        note="needs the truth: simulator only",
+    ),
+    Row(
+        "tablet",
+        "final surface RMS height error",
+        float("nan"),
+        "µm",
+        "lower",
+        lambda e: _um(_get(e, "tablet", "rms_mm", "final")),
+        note="needs the truth: simulator only",
+    ),
 )
 
 
 def _verdict(row: Row, ours: float | None) -> bool | None:
     import math
+
     if ours is None or math.isnan(row.paper):
         return None
     if row.better == "lower":
@@ -114,8 +214,15 @@ def _verdict(row: Row, ours: float | None) -> bool | None:
     return abs(ours - row.paper) <= 0.1 * abs(row.paper)
 
 
-def run_paper(work_dir: str | Path | None = None, *, targets=TARGETS, pitch_mm: float = PAPER_PITCH_MM,
-              seed: int = 0, keep: bool = False, message: Message | None = None) -> dict:
+def run_paper(
+    work_dir: str | Path | None = None,
+    *,
+    targets=TARGETS,
+    pitch_mm: float = PAPER_PITCH_MM,
+    seed: int = 0,
+    keep: bool = False,
+    message: Message | None = None,
+) -> dict:
     """Simulate, reconstruct and evaluate the paper's targets; return the side-by-side report.
 
     Parameters
@@ -145,11 +252,14 @@ def run_paper(work_dir: str | Path | None = None, *, targets=TARGETS, pitch_mm: 
 
     unknown = [t for t in targets if t not in TARGETS]
     if unknown:
-        raise ReliefscanError(f"unknown target(s) {', '.join(unknown)}; expected {', '.join(TARGETS)}")
+        raise ReliefscanError(
+            f"unknown target(s) {', '.join(unknown)}; expected {', '.join(TARGETS)}"
+        )
     say = message or (lambda s: None)
     temp = work_dir is None
     base = Path(tempfile.mkdtemp(prefix="reliefscan-paper-")) if temp else Path(work_dir)
     from .. import safety
+
     safety.check_output(base, partial=False, allow_nonempty=True)
     for target in targets:  # before any work: what would be replaced must be our own
         scan, out = base / target / "scan", base / target / "out"
@@ -170,7 +280,9 @@ def run_paper(work_dir: str | Path | None = None, *, targets=TARGETS, pitch_mm: 
             t_sim = time.perf_counter() - t
             config = ReconstructConfig()
             if target == "ballbearing":  # the paper's method: one Ward BRDF over the object
-                config = replace(config, photometric=replace(config.photometric, ward_mode="global"))
+                config = replace(
+                    config, photometric=replace(config.photometric, ward_mode="global")
+                )
             say(f"{target}: reconstructing ...")
             t = time.perf_counter()
             rec = reconstruct(scan, out, config, overwrite=True)
@@ -180,13 +292,21 @@ def run_paper(work_dir: str | Path | None = None, *, targets=TARGETS, pitch_mm: 
                 ward = rec.result.get("photometric", {}).get("ward", {})
                 ev["ward"] = {"mode": ward.get("mode"), **ward.get("params", {})}
                 say(f"{target}: reconstructing with the Lambertian model for comparison ...")
-                lam_cfg = replace(config, photometric=PhotometricConfig(model="lambertian"),
-                                  fusion=FusionConfig(enabled=False))
-                lam = reconstruct(scan, None, lam_cfg)  # no fusion: its normals are the photometric ones
+                lam_cfg = replace(
+                    config,
+                    photometric=PhotometricConfig(model="lambertian"),
+                    fusion=FusionConfig(enabled=False),
+                )
+                lam = reconstruct(
+                    scan, None, lam_cfg
+                )  # no fusion: its normals are the photometric ones
                 lam_ev = evaluate(Maps(lam.normals, lam.albedo, lam.mask, lam.result), scan)
                 ev["lambertian_normals"] = lam_ev["regions"]["object"]["normals_deg"]
-            timings[target] = {"simulate": t_sim, "reconstruct": t_rec,
-                               "reconstruct_stages": rec.result.get("timings_s", {})}
+            timings[target] = {
+                "simulate": t_sim,
+                "reconstruct": t_rec,
+                "reconstruct_stages": rec.result.get("timings_s", {}),
+            }
             evaluations[target] = ev
             say(f"{target}: done ({t_sim:.0f} s simulate, {t_rec:.0f} s reconstruct)")
     finally:
@@ -197,13 +317,29 @@ def run_paper(work_dir: str | Path | None = None, *, targets=TARGETS, pitch_mm: 
         if row.target not in evaluations:
             continue
         ours = row.ours(evaluations[row.target])
-        rows.append({"target": row.target, "quantity": row.quantity, "unit": row.unit,
-                     "paper": None if row.paper != row.paper else row.paper, "ours": ours,
-                     "at_least_as_good": _verdict(row, ours), "note": row.note})
-    return {"rows": rows, "evaluations": evaluations, "timings_s": timings,
-            "settings": {"pixel_pitch_mm": pitch_mm, "paper_pitch": abs(pitch_mm - PAPER_PITCH_MM) < 1e-9,
-                         "seed": seed, "targets": list(targets),
-                         "work_dir": None if temp and not keep else str(base)}}
+        rows.append(
+            {
+                "target": row.target,
+                "quantity": row.quantity,
+                "unit": row.unit,
+                "paper": None if row.paper != row.paper else row.paper,
+                "ours": ours,
+                "at_least_as_good": _verdict(row, ours),
+                "note": row.note,
+            }
+        )
+    return {
+        "rows": rows,
+        "evaluations": evaluations,
+        "timings_s": timings,
+        "settings": {
+            "pixel_pitch_mm": pitch_mm,
+            "paper_pitch": abs(pitch_mm - PAPER_PITCH_MM) < 1e-9,
+            "seed": seed,
+            "targets": list(targets),
+            "work_dir": None if temp and not keep else str(base),
+        },
+    }
 
 
 def _fmt(v, unit: str) -> str:
@@ -221,13 +357,15 @@ def _fmt(v, unit: str) -> str:
 def markdown_table(report: dict) -> str:
     """The side-by-side table as GitHub markdown."""
     s = report["settings"]
-    lines = [f"Simulated rig at {1000 * s['pixel_pitch_mm']:.1f} µm pitch"
-             + ("" if s["paper_pitch"] else " (NOT the paper's 26.8 µm)")
-             + ", 35.8° polar angle, 12 azimuths; "
-             "paper: Hahn, Baldwin & Duncan 2007, Section 4 (real hardware).",
-             "",
-             "| target | quantity | paper | reliefscan | at least as good |",
-             "|---|---|---|---|---|"]
+    lines = [
+        f"Simulated rig at {1000 * s['pixel_pitch_mm']:.1f} µm pitch"
+        + ("" if s["paper_pitch"] else " (NOT the paper's 26.8 µm)")
+        + ", 35.8° polar angle, 12 azimuths; "
+        "paper: Hahn, Baldwin & Duncan 2007, Section 4 (real hardware).",
+        "",
+        "| target | quantity | paper | reliefscan | at least as good |",
+        "|---|---|---|---|---|",
+    ]
     for r in report["rows"]:
         paper = _fmt(r["paper"], r["unit"]) if r["paper"] is not None else "—"
         if r["note"]:

@@ -63,8 +63,10 @@ def load_board(folder: str | os.PathLike | None = None, frequencies=FREQUENCIES)
     folder = Path(folder) if folder is not None else default_data_dir()
     plane = folder / "plane"
     if not plane.is_dir():
-        raise ReliefscanError(f"{plane}: no such folder (the real fringe captures; set "
-                              "RELIEFSCAN_DATA or pass the folder)")
+        raise ReliefscanError(
+            f"{plane}: no such folder (the real fringe captures; set "
+            "RELIEFSCAN_DATA or pass the folder)"
+        )
     mask_file = plane / "mask_17.png"
     try:
         mask = read_image(mask_file)
@@ -82,15 +84,17 @@ def load_board(folder: str | os.PathLike | None = None, frequencies=FREQUENCIES)
             except (OSError, ValueError) as exc:
                 raise ReliefscanError(f"{path}: {exc}") from None
             if img.shape != mask.shape:
-                raise ReliefscanError(f"{path}: shape {img.shape}, expected {mask.shape} "
-                                      "(the mask's)")
+                raise ReliefscanError(
+                    f"{path}: shape {img.shape}, expected {mask.shape} (the mask's)"
+                )
             stack[j - 1] = img
         frames[int(f)] = stack
     return Board(frames=frames, mask=mask > 0, folder=folder)
 
 
-def surface_residual(error: np.ndarray, mask: np.ndarray,
-                     degree: int = SURFACE_DEGREE) -> tuple[np.ndarray, float]:
+def surface_residual(
+    error: np.ndarray, mask: np.ndarray, degree: int = SURFACE_DEGREE
+) -> tuple[np.ndarray, float]:
     """``error`` less its least-squares polynomial surface of ``degree`` over ``mask`` (and
     finite pixels); returns (residual map, RMS over those pixels)."""
     h, w = error.shape
@@ -98,7 +102,7 @@ def surface_residual(error: np.ndarray, mask: np.ndarray,
     xn = (xx - 0.5 * w) / w
     yn = (yy - 0.5 * h) / h
     use = mask & np.isfinite(error)
-    cols = [xn ** i * yn ** j for i in range(degree + 1) for j in range(degree + 1 - i)]
+    cols = [xn**i * yn**j for i in range(degree + 1) for j in range(degree + 1 - i)]
     design = np.stack([c[use] for c in cols], axis=1)
     coef, *_ = np.linalg.lstsq(design, error[use].astype(np.float64), rcond=None)
     fit = sum(c * k for c, k in zip(cols, coef))
@@ -147,49 +151,79 @@ def evaluate_board(board: Board) -> dict:
         even = estimate_phase(stack[1::2], estimator="lsq").phase
         half = 0.5 * _wrap(even - odd - math.radians(STEP_DEG))
         split = surface_residual(half, mask)[1]
-        reference[f] = {"split_half_rms_rad": split,
-                        "note": "half the difference of the odd-J and even-J 6-step phases"}
-        rows.append({"frequency": f, "estimator": "lsq", "n_steps": 12,
-                     "frames_J": list(range(1, 13)), "rms_rad": split,
-                     "how": "split-half estimate of its own error"})
+        reference[f] = {
+            "split_half_rms_rad": split,
+            "note": "half the difference of the odd-J and even-J 6-step phases",
+        }
+        rows.append(
+            {
+                "frequency": f,
+                "estimator": "lsq",
+                "n_steps": 12,
+                "frames_J": list(range(1, 13)),
+                "rms_rad": split,
+                "how": "split-half estimate of its own error",
+            }
+        )
         for n in (6, 4, 3):
             for idx in frame_sets(n):
                 sub = stack[idx]
                 offset = math.radians(STEP_DEG * idx[0])
                 js = [i + 1 for i in idx]
 
-                # add() is called within this iteration only: its loop variables are current
-                def add(label, phase, **extra):
-                    rows.append({"frequency": f, "estimator": label, "n_steps": n,  # noqa: B023
-                                 "frames_J": js,  # noqa: B023
-                                 "rms_rad": phase_error_rms(phase, ref, offset, mask), **extra})  # noqa: B023
+                # add() binds this iteration's values (it is called within the iteration only)
+                def add(label, phase, *, f=f, n=n, js=js, ref=ref, offset=offset, **extra):
+                    rows.append(
+                        {
+                            "frequency": f,
+                            "estimator": label,
+                            "n_steps": n,
+                            "frames_J": js,
+                            "rms_rad": phase_error_rms(phase, ref, offset, mask),
+                            **extra,
+                        }
+                    )
 
                 lsq = estimate_phase(sub, estimator="lsq").phase
                 add("lsq", lsq)
                 valid = mask
                 curve = estimate_phase_error(lsq, valid, harmonics=ripple_orders("lsq", n))
                 ok, why = compensable(curve)
-                add("lsq + compensation", compensate_phase(lsq, curve if ok else None),
+                add(
+                    "lsq + compensation",
+                    compensate_phase(lsq, curve if ok else None),
                     ripple_rms_rad=None if curve is None else curve.rms,
-                    compensated=ok, reason=why)
+                    compensated=ok,
+                    reason=why,
+                )
                 steps = estimate_phase_steps(sub, nominal_step_rad=math.radians(360.0 / n))
-                add("lsq, measured steps",
+                add(
+                    "lsq, measured steps",
                     estimate_phase(sub, estimator="lsq", steps_rad=steps.steps_rad).phase,
                     step_deg=math.degrees(steps.step_rad),
-                    max_step_deviation_deg=math.degrees(steps.max_deviation_rad))
+                    max_step_deviation_deg=math.degrees(steps.max_deviation_rad),
+                )
                 if n == 4:
                     add("four_step", estimate_phase(sub, estimator="four_step").phase)
                     carre = estimate_phase(sub, estimator="carre")
                     add("carre", carre.phase, step_deg=math.degrees(carre.step_rad))
-                    ccurve = estimate_phase_error(carre.phase, valid,
-                                                  harmonics=ripple_orders("carre", 4))
+                    ccurve = estimate_phase_error(
+                        carre.phase, valid, harmonics=ripple_orders("carre", 4)
+                    )
                     ok, why = compensable(ccurve)
-                    add("carre + compensation",
+                    add(
+                        "carre + compensation",
                         compensate_phase(carre.phase, ccurve if ok else None),
-                        compensated=ok, reason=why,
-                        curve_min_slope=None if ccurve is None else ccurve.min_slope())
-    return {"rows": rows, "reference": reference, "folder": str(board.folder),
-            "surface_degree": SURFACE_DEGREE}
+                        compensated=ok,
+                        reason=why,
+                        curve_min_slope=None if ccurve is None else ccurve.min_slope(),
+                    )
+    return {
+        "rows": rows,
+        "reference": reference,
+        "folder": str(board.folder),
+        "surface_degree": SURFACE_DEGREE,
+    }
 
 
 def summary_table(result: dict) -> list[dict]:

@@ -29,9 +29,16 @@ def _nice_step(span: float, target_ticks: int) -> float:
     return float(10.0 * mag)
 
 
-def histogram_image(values: np.ndarray, *, bins: int = 60, value_range: tuple[float, float] | None = None,
-                    title: str = "", xlabel: str = "", markers: dict[str, float] | None = None,
-                    size: tuple[int, int] = (480, 720)) -> np.ndarray:
+def histogram_image(
+    values: np.ndarray,
+    *,
+    bins: int = 60,
+    value_range: tuple[float, float] | None = None,
+    title: str = "",
+    xlabel: str = "",
+    markers: dict[str, float] | None = None,
+    size: tuple[int, int] = (480, 720),
+) -> np.ndarray:
     """Render a histogram of ``values`` as an (H, W, 3) uint8 RGB image.
 
     Parameters
@@ -59,7 +66,11 @@ def histogram_image(values: np.ndarray, *, bins: int = 60, value_range: tuple[fl
     counts, edges = np.histogram(np.clip(v, lo, hi), bins=bins, range=(lo, hi))
     over = int((v > hi).sum())
     if over:
-        title = f"{title}  (last bin: {over} values > {hi:.3g})" if title else f"last bin: {over} > {hi:.3g}"
+        title = (
+            f"{title}  (last bin: {over} values > {hi:.3g})"
+            if title
+            else f"last bin: {over} > {hi:.3g}"
+        )
     frac = counts / v.size
 
     H, W = size
@@ -79,8 +90,16 @@ def histogram_image(values: np.ndarray, *, bins: int = 60, value_range: tuple[fl
     for k in range(1, int(ymax / ystep) + 1):  # horizontal grid + y labels
         y = k * ystep
         cv2.line(img, (left, py(y)), (left + pw, py(y)), _GRID, 1)
-        cv2.putText(img, f"{100 * y:g}%", (5, py(y) + 4), cv2.FONT_HERSHEY_SIMPLEX, _FONT_SCALE, _INK, 1,
-                    cv2.LINE_AA)
+        cv2.putText(
+            img,
+            f"{100 * y:g}%",
+            (5, py(y) + 4),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            _FONT_SCALE,
+            _INK,
+            1,
+            cv2.LINE_AA,
+        )
     for i, f in enumerate(frac):
         x0, x1 = px(edges[i]), px(edges[i + 1])
         if f > 0:
@@ -91,19 +110,43 @@ def histogram_image(values: np.ndarray, *, bins: int = 60, value_range: tuple[fl
     while x <= hi + 1e-9 * (hi - lo):
         cv2.line(img, (px(x), top + ph), (px(x), top + ph + 5), _INK, 1)
         label = f"{x:g}"
-        cv2.putText(img, label, (px(x) - 4 * len(label), top + ph + 20), cv2.FONT_HERSHEY_SIMPLEX,
-                    _FONT_SCALE, _INK, 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            label,
+            (px(x) - 4 * len(label), top + ph + 20),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            _FONT_SCALE,
+            _INK,
+            1,
+            cv2.LINE_AA,
+        )
         x += xstep
     for i, (label, xm) in enumerate((markers or {}).items()):
         if lo <= xm <= hi:
             cv2.line(img, (px(xm), top), (px(xm), top + ph), _MARK, 1)
-            cv2.putText(img, f"{label} {xm:.3g}", (px(xm) + 4, top + 14 + 16 * i), cv2.FONT_HERSHEY_SIMPLEX,
-                        _FONT_SCALE, _MARK, 1, cv2.LINE_AA)
+            cv2.putText(
+                img,
+                f"{label} {xm:.3g}",
+                (px(xm) + 4, top + 14 + 16 * i),
+                cv2.FONT_HERSHEY_SIMPLEX,
+                _FONT_SCALE,
+                _MARK,
+                1,
+                cv2.LINE_AA,
+            )
     if title:
         cv2.putText(img, title, (left, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.55, _INK, 1, cv2.LINE_AA)
     if xlabel:
-        cv2.putText(img, xlabel, (left + pw // 2 - 4 * len(xlabel), H - 10), cv2.FONT_HERSHEY_SIMPLEX,
-                    _FONT_SCALE, _INK, 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            xlabel,
+            (left + pw // 2 - 4 * len(xlabel), H - 10),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            _FONT_SCALE,
+            _INK,
+            1,
+            cv2.LINE_AA,
+        )
     return img
 
 

@@ -57,7 +57,12 @@ from ..errors import InputValueError
 from ..scan.imageio import atomic_write
 
 __all__ = [
-    "Mesh", "MESH_SUFFIXES", "height_to_mesh", "write_ply", "write_mesh", "read_ply_comments",
+    "Mesh",
+    "MESH_SUFFIXES",
+    "height_to_mesh",
+    "write_ply",
+    "write_mesh",
+    "read_ply_comments",
     "ply_header_comments",
 ]
 
@@ -92,9 +97,15 @@ def _colors_u8(colors: np.ndarray) -> np.ndarray:
     return np.rint(c, out=c).astype(np.uint8)
 
 
-def height_to_mesh(height: np.ndarray, pixel_pitch_mm: float, *, colors: np.ndarray | None = None,
-                   normals: np.ndarray | None = None, valid: np.ndarray | None = None,
-                   step: int = 1) -> Mesh:
+def height_to_mesh(
+    height: np.ndarray,
+    pixel_pitch_mm: float,
+    *,
+    colors: np.ndarray | None = None,
+    normals: np.ndarray | None = None,
+    valid: np.ndarray | None = None,
+    step: int = 1,
+) -> Mesh:
     """Triangulate a height map on its pixel grid.
 
     Parameters
@@ -143,6 +154,7 @@ def height_to_mesh(height: np.ndarray, pixel_pitch_mm: float, *, colors: np.ndar
 
     if normals is None:
         from kernels.relight import normals_from_height  # numpy only; no Taichi launch
+
         normals = normals_from_height(np.where(finite, h, np.nan), pixel_pitch_mm)
 
     rows = np.arange(0, H, step)
@@ -186,21 +198,34 @@ def height_to_mesh(height: np.ndarray, pixel_pitch_mm: float, *, colors: np.ndar
     col_u8 = None
     if colors is not None:
         col_u8 = _colors_u8(np.asarray(colors)[keep][sub])
-    return Mesh(vertices=vertices, faces=faces, normals=n, colors=col_u8,
-                pixel_pitch_mm=float(pixel_pitch_mm), step=step, grid_shape=(H, W))
+    return Mesh(
+        vertices=vertices,
+        faces=faces,
+        normals=n,
+        colors=col_u8,
+        pixel_pitch_mm=float(pixel_pitch_mm),
+        step=step,
+        grid_shape=(H, W),
+    )
 
 
 # ----------------------------------------------------------------------------- PLY
+
 
 def _one_line(text) -> str:
     return " ".join(str(text).split())
 
 
-def ply_header_comments(mesh: Mesh, metadata: Mapping | None = None,
-                        comments: Sequence[str] = ()) -> list[str]:
+def ply_header_comments(
+    mesh: Mesh, metadata: Mapping | None = None, comments: Sequence[str] = ()
+) -> list[str]:
     """The comment lines (without ``comment ``) a PLY header gets, in order."""
-    lines = [f"generator reliefscan {__version__}", "units mm",
-             f"pixel_pitch_mm {mesh.pixel_pitch_mm!r}", f"decimation_step {mesh.step}"]
+    lines = [
+        f"generator reliefscan {__version__}",
+        "units mm",
+        f"pixel_pitch_mm {mesh.pixel_pitch_mm!r}",
+        f"decimation_step {mesh.step}",
+    ]
     if mesh.grid_shape != (0, 0):
         lines += [f"grid_rows {mesh.grid_shape[0]}", f"grid_cols {mesh.grid_shape[1]}"]
     for key, value in (metadata or {}).items():
@@ -255,8 +280,14 @@ def _check_mesh(mesh: Mesh) -> None:
         raise ValueError("mesh faces must be (F, 3)")
 
 
-def write_ply(path: str | os.PathLike, mesh: Mesh, *, comments: Sequence[str] = (),
-              metadata: Mapping | None = None, fsync: bool = True) -> Path:
+def write_ply(
+    path: str | os.PathLike,
+    mesh: Mesh,
+    *,
+    comments: Sequence[str] = (),
+    metadata: Mapping | None = None,
+    fsync: bool = True,
+) -> Path:
     """Write a binary little-endian PLY atomically (layout in the module notes).
 
     Parameters
@@ -296,10 +327,11 @@ def read_ply_comments(path: str | os.PathLike) -> list[str]:
                 raise InputValueError(f"{path}: no end_header in the PLY header")
             head += chunk
     text = head.split(b"end_header", 1)[0].decode("ascii", errors="replace")
-    return [line[len("comment "):] for line in text.splitlines() if line.startswith("comment ")]
+    return [line[len("comment ") :] for line in text.splitlines() if line.startswith("comment ")]
 
 
 # ----------------------------------------------------------------------------- other formats
+
 
 def _trimesh(mesh: Mesh):
     import trimesh
@@ -308,12 +340,24 @@ def _trimesh(mesh: Mesh):
     if mesh.colors is not None:
         rgba = np.concatenate([mesh.colors, np.full((len(mesh.colors), 1), 255, np.uint8)], axis=1)
         kwargs["vertex_colors"] = rgba
-    return trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, vertex_normals=mesh.normals,
-                           process=False, validate=False, **kwargs)
+    return trimesh.Trimesh(
+        vertices=mesh.vertices,
+        faces=mesh.faces,
+        vertex_normals=mesh.normals,
+        process=False,
+        validate=False,
+        **kwargs,
+    )
 
 
-def write_mesh(path: str | os.PathLike, mesh: Mesh, *, comments: Sequence[str] = (),
-               metadata: Mapping | None = None, fsync: bool = True) -> Path:
+def write_mesh(
+    path: str | os.PathLike,
+    mesh: Mesh,
+    *,
+    comments: Sequence[str] = (),
+    metadata: Mapping | None = None,
+    fsync: bool = True,
+) -> Path:
     """Write a mesh atomically, the format chosen by the suffix.
 
     ``.ply``: :func:`write_ply` (metadata in the header).  ``.obj``: trimesh's writer, with
@@ -331,8 +375,10 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, comments: Sequence[str] =
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
-        raise InputValueError(f"unsupported mesh file type {path.suffix!r}; expected one of "
-                         f"{', '.join(MESH_SUFFIXES)}")
+        raise InputValueError(
+            f"unsupported mesh file type {path.suffix!r}; expected one of "
+            f"{', '.join(MESH_SUFFIXES)}"
+        )
     if suffix == ".ply":
         return write_ply(path, mesh, comments=comments, metadata=metadata, fsync=fsync)
     _check_mesh(mesh)
@@ -341,8 +387,13 @@ def write_mesh(path: str | os.PathLike, mesh: Mesh, *, comments: Sequence[str] =
         if suffix == ".obj":
             from trimesh.exchange.obj import export_obj
 
-            text = export_obj(tm, include_normals=True, include_color=mesh.colors is not None,
-                              include_texture=False, header=None)
+            text = export_obj(
+                tm,
+                include_normals=True,
+                include_color=mesh.colors is not None,
+                include_texture=False,
+                header=None,
+            )
             lines = "".join(f"# {c}\n" for c in ply_header_comments(mesh, metadata, comments))
             tmp.write_text(lines + text, encoding="utf-8")
         elif suffix == ".glb":

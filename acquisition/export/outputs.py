@@ -102,8 +102,9 @@ def flat_metadata(metadata: dict | None) -> dict:
     return {str(k): " ".join(str(v).split()) for k, v in (metadata or {}).items() if str(v).strip()}
 
 
-def write_maps(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.ndarray,
-               result: dict) -> None:
+def write_maps(
+    folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.ndarray, result: dict
+) -> None:
     """Write normals.png, albedo.png, mask.png and result.json into an existing folder."""
     folder = Path(folder)
     write_png(folder / NORMALS_FILE, encode_normals(normals, mask))
@@ -114,9 +115,12 @@ def write_maps(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.n
 
 def write_height(folder: Path, name: str, height_mm: np.ndarray, pixel_pitch_mm: float) -> None:
     """float32 TIFF in mm (NaN in holes), with the pitch for ImageJ's calibration."""
-    write_tiff_float32(Path(folder) / name, height_mm.astype(np.float32),
-                       metadata={"unit": "mm", "pixel_pitch_mm": pixel_pitch_mm},
-                       pixel_pitch_mm=pixel_pitch_mm)
+    write_tiff_float32(
+        Path(folder) / name,
+        height_mm.astype(np.float32),
+        metadata={"unit": "mm", "pixel_pitch_mm": pixel_pitch_mm},
+        pixel_pitch_mm=pixel_pitch_mm,
+    )
 
 
 def read_maps(folder: Path) -> Maps:

@@ -33,6 +33,7 @@ def _import_rerun():
         import rerun as rr
     except ImportError as exc:  # pragma: no cover - depends on the environment
         from ..errors import ReliefscanError
+
         raise ReliefscanError("recording needs rerun-sdk: pip install 'reliefscan[rerun]'") from exc
     return rr
 
@@ -74,8 +75,9 @@ class Recorder:
         return rr, stream
 
     @classmethod
-    def to_file(cls, path: str | Path, recording_name: str | None = None, *,
-                spawn: bool = False) -> "Recorder":
+    def to_file(
+        cls, path: str | Path, recording_name: str | None = None, *, spawn: bool = False
+    ) -> "Recorder":
         """Record into an ``.rrd`` file (no viewer; ``spawn``: also to a spawned viewer)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -144,15 +146,17 @@ class Recorder:
         """A height map; ``meter`` is its units per metre (mm: 1000)."""
         if self._stream is None:
             return
-        self._stream.log(path, self._rr.DepthImage(np.asarray(height_mm, np.float32), meter=meter),
-                         static=True)
+        self._stream.log(
+            path, self._rr.DepthImage(np.asarray(height_mm, np.float32), meter=meter), static=True
+        )
 
     def segmentation(self, path: str, labels: np.ndarray) -> None:
         """Class ids per pixel (a bool mask: 0 / 1)."""
         if self._stream is None:
             return
-        self._stream.log(path, self._rr.SegmentationImage(np.asarray(labels).astype(np.uint8)),
-                         static=True)
+        self._stream.log(
+            path, self._rr.SegmentationImage(np.asarray(labels).astype(np.uint8)), static=True
+        )
 
     def tensor(self, path: str, array: np.ndarray) -> None:
         if self._stream is None:
@@ -208,19 +212,33 @@ class Recorder:
                 self._stream.log(path, self._rr.Scalars(v))
         self._stream.reset_time()
 
-    def mesh(self, path: str, height_mm: np.ndarray, pixel_pitch_mm: float, *,
-             colors: np.ndarray | None = None, normals: np.ndarray | None = None,
-             step: int = 1) -> None:
+    def mesh(
+        self,
+        path: str,
+        height_mm: np.ndarray,
+        pixel_pitch_mm: float,
+        *,
+        colors: np.ndarray | None = None,
+        normals: np.ndarray | None = None,
+        step: int = 1,
+    ) -> None:
         """The surface as a triangle mesh in mm (decimated to ≤ MESH_MAX_SIDE per side)."""
         if self._stream is None:
             return
         from .mesh import height_to_mesh
+
         step = max(int(step), math.ceil(max(height_mm.shape) / MESH_MAX_SIDE))
         m = height_to_mesh(height_mm, pixel_pitch_mm, colors=colors, normals=normals, step=step)
-        self._stream.log(path, self._rr.Mesh3D(vertex_positions=m.vertices,
-                                               triangle_indices=m.faces,
-                                               vertex_normals=m.normals,
-                                               vertex_colors=m.colors), static=True)
+        self._stream.log(
+            path,
+            self._rr.Mesh3D(
+                vertex_positions=m.vertices,
+                triangle_indices=m.faces,
+                vertex_normals=m.normals,
+                vertex_colors=m.colors,
+            ),
+            static=True,
+        )
 
 
 OFF = Recorder()

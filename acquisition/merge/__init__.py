@@ -7,5 +7,14 @@ from .clouds import FaceCloud, heightmap_cloud, load_face
 from .poses import POSES, Pose, named_rotation
 from .run import MergeConfig, MergeResult, merge
 
-__all__ = ["FaceCloud", "heightmap_cloud", "load_face", "POSES", "Pose", "named_rotation",
-           "MergeConfig", "MergeResult", "merge"]
+__all__ = [
+    "FaceCloud",
+    "heightmap_cloud",
+    "load_face",
+    "POSES",
+    "Pose",
+    "named_rotation",
+    "MergeConfig",
+    "MergeResult",
+    "merge",
+]

@@ -60,8 +60,15 @@ class FaceCloud:
     def transformed(self, m: np.ndarray) -> "FaceCloud":
         """This face moved by the 4 x 4 rigid transform ``m``."""
         r, t = m[:3, :3], m[:3, 3]
-        return FaceCloud(self.source, self.points @ r.T + t, self.normals @ r.T, self.colors,
-                         self.weights, self.pitch_mm, r @ self.center_mm + t)  # no grid: moved
+        return FaceCloud(
+            self.source,
+            self.points @ r.T + t,
+            self.normals @ r.T,
+            self.colors,
+            self.weights,
+            self.pitch_mm,
+            r @ self.center_mm + t,
+        )  # no grid: moved
 
 
 def _pitch(result: dict, where: Path) -> float:
@@ -80,15 +87,24 @@ def _erode(mask: np.ndarray, px: int) -> np.ndarray:
     if px <= 0:
         return mask
     import cv2
+
     k = np.ones((2 * px + 1, 2 * px + 1), np.uint8)
     return cv2.erode(mask.astype(np.uint8), k, borderValue=0).astype(bool)
 
 
-def heightmap_cloud(height: np.ndarray, pitch_mm: float, *, normals: np.ndarray | None = None,
-                    colors: np.ndarray | None = None, mask: np.ndarray | None = None,
-                    sigma_mm: np.ndarray | None = None, source: str = "",
-                    min_height_mm: float = 0.3, max_grazing_deg: float = 75.0,
-                    erode_px: int = 2) -> FaceCloud:
+def heightmap_cloud(
+    height: np.ndarray,
+    pitch_mm: float,
+    *,
+    normals: np.ndarray | None = None,
+    colors: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    sigma_mm: np.ndarray | None = None,
+    source: str = "",
+    min_height_mm: float = 0.3,
+    max_grazing_deg: float = 75.0,
+    erode_px: int = 2,
+) -> FaceCloud:
     """A height map (mm, NaN holes) on the scan grid as a :class:`FaceCloud`.
 
     ``normals`` default to the height's central differences; ``colors`` to mid grey.
@@ -101,8 +117,9 @@ def heightmap_cloud(height: np.ndarray, pitch_mm: float, *, normals: np.ndarray 
     if mask is not None:
         seen &= mask
     if not seen.any():
-        raise ReliefscanError(f"{source}: no valid pixel above the stage (min_height_mm "
-                              f"{min_height_mm})")
+        raise ReliefscanError(
+            f"{source}: no valid pixel above the stage (min_height_mm {min_height_mm})"
+        )
     rows, cols = np.nonzero(seen)
     x = (cols + 0.5 - W / 2.0) * pitch_mm
     y = (H / 2.0 - rows - 0.5) * pitch_mm
@@ -117,20 +134,37 @@ def heightmap_cloud(height: np.ndarray, pitch_mm: float, *, normals: np.ndarray 
     if not keep.any():
         raise ReliefscanError(f"{source}: every pixel is on a silhouette or too steep")
     rows, cols = np.nonzero(keep)
-    pts = np.stack([(cols + 0.5 - W / 2.0) * pitch_mm, (H / 2.0 - rows - 0.5) * pitch_mm,
-                    h[rows, cols]], -1)
+    pts = np.stack(
+        [(cols + 0.5 - W / 2.0) * pitch_mm, (H / 2.0 - rows - 0.5) * pitch_mm, h[rows, cols]], -1
+    )
     nn = n[rows, cols]
     nn = nn / np.linalg.norm(nn, axis=1, keepdims=True)
-    col = (np.asarray(colors, dtype=np.float64)[rows, cols] if colors is not None
-           else np.full((len(rows), 3), 0.5))
-    s = np.zeros(len(rows)) if sigma_mm is None else np.nan_to_num(
-        np.asarray(sigma_mm, dtype=np.float64)[rows, cols], nan=1.0)
-    w = nn[:, 2] ** 2 / (s ** 2 + SIGMA_FLOOR_MM ** 2)
+    col = (
+        np.asarray(colors, dtype=np.float64)[rows, cols]
+        if colors is not None
+        else np.full((len(rows), 3), 0.5)
+    )
+    s = (
+        np.zeros(len(rows))
+        if sigma_mm is None
+        else np.nan_to_num(np.asarray(sigma_mm, dtype=np.float64)[rows, cols], nan=1.0)
+    )
+    w = nn[:, 2] ** 2 / (s**2 + SIGMA_FLOOR_MM**2)
     grid = np.where(keep, h, np.nan)
     gw = np.zeros(h.shape)
-    gw[rows, cols] = 1.0 / (s ** 2 + SIGMA_FLOOR_MM ** 2)
-    return FaceCloud(source, pts, nn, np.clip(col, 0, 1), w, float(pitch_mm), center, grid,
-                     n.astype(np.float64), gw)
+    gw[rows, cols] = 1.0 / (s**2 + SIGMA_FLOOR_MM**2)
+    return FaceCloud(
+        source,
+        pts,
+        nn,
+        np.clip(col, 0, 1),
+        w,
+        float(pitch_mm),
+        center,
+        grid,
+        n.astype(np.float64),
+        gw,
+    )
 
 
 def load_face(folder: str | Path, **options) -> FaceCloud:
@@ -139,11 +173,13 @@ def load_face(folder: str | Path, **options) -> FaceCloud:
     import tifffile
 
     from ..export.outputs import decode_normals
+
     folder = Path(folder)
     hp = folder / HEIGHT_FILE
     if not hp.is_file():
-        raise ReliefscanError(f"{folder}: no {HEIGHT_FILE} (reconstruct the scan with "
-                              "structured-light frames first)")
+        raise ReliefscanError(
+            f"{folder}: no {HEIGHT_FILE} (reconstruct the scan with structured-light frames first)"
+        )
     try:
         result = json.loads((folder / "result.json").read_text())
     except (OSError, ValueError) as e:
@@ -155,11 +191,17 @@ def load_face(folder: str | Path, **options) -> FaceCloud:
 
     def same(img, name):
         if img.shape[:2] != height.shape:
-            raise ReliefscanError(f"{folder / name}: {img.shape[1]}x{img.shape[0]} pixels, but "
-                                  f"{HEIGHT_FILE} has {height.shape[1]}x{height.shape[0]}")
+            raise ReliefscanError(
+                f"{folder / name}: {img.shape[1]}x{img.shape[0]} pixels, but "
+                f"{HEIGHT_FILE} has {height.shape[1]}x{height.shape[0]}"
+            )
         return img
 
-    mask = same(read_image(folder / "mask.png"), "mask.png") > 0 if (folder / "mask.png").is_file() else None
+    mask = (
+        same(read_image(folder / "mask.png"), "mask.png") > 0
+        if (folder / "mask.png").is_file()
+        else None
+    )
     normals = None
     if (folder / "normals.png").is_file():
         n, valid = decode_normals(same(read_image(folder / "normals.png"), "normals.png"))
@@ -176,5 +218,13 @@ def load_face(folder: str | Path, **options) -> FaceCloud:
     sigma = None
     if (folder / "sl_uncertainty.tif").is_file():
         sigma = same(tifffile.imread(folder / "sl_uncertainty.tif"), "sl_uncertainty.tif")
-    return heightmap_cloud(height, pitch, normals=normals, colors=colors, mask=mask,
-                           sigma_mm=sigma, source=str(folder), **options)
+    return heightmap_cloud(
+        height,
+        pitch,
+        normals=normals,
+        colors=colors,
+        mask=mask,
+        sigma_mm=sigma,
+        source=str(folder),
+        **options,
+    )

@@ -70,15 +70,20 @@ class Pose:
         return m
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "rotation": self.rotation.tolist(),
-                "translation_mm": self.translation.tolist(),
-                "convention": "p_scan = rotation @ p_object + translation_mm (mm)"}
+        return {
+            "name": self.name,
+            "rotation": self.rotation.tolist(),
+            "translation_mm": self.translation.tolist(),
+            "convention": "p_scan = rotation @ p_object + translation_mm (mm)",
+        }
 
     @staticmethod
     def from_dict(d: dict) -> "Pose":
-        return Pose(np.asarray(d["rotation"], dtype=np.float64),
-                    np.asarray(d["translation_mm"], dtype=np.float64), str(d.get("name", "")))
-
+        return Pose(
+            np.asarray(d["rotation"], dtype=np.float64),
+            np.asarray(d["translation_mm"], dtype=np.float64),
+            str(d.get("name", "")),
+        )
 
 
 def invert(m: np.ndarray) -> np.ndarray:
@@ -120,8 +125,9 @@ def rotation_angle_deg(r: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(r[:3, :3]) - 1) / 2, -1.0, 1.0))))
 
 
-def pose_errors(estimated: list[np.ndarray], truth: list[np.ndarray],
-                points: list[np.ndarray]) -> list[dict]:
+def pose_errors(
+    estimated: list[np.ndarray], truth: list[np.ndarray], points: list[np.ndarray]
+) -> list[dict]:
     """Errors of estimated scan → model transforms against true scan → object ones, in the
     gauge of face 0 (the model is put on the truth by face 0's pair: the merge fixes face 0,
     so face 0's own error is the declared one and the others' are relative to it).
@@ -135,13 +141,20 @@ def pose_errors(estimated: list[np.ndarray], truth: list[np.ndarray],
         q = p @ t[:3, :3].T + t[:3, 3]
         moved = q @ d[:3, :3].T + d[:3, 3]
         disp = np.linalg.norm(moved - q, axis=1) * 1000.0
-        out.append({"face": k, "rotation_deg": rotation_angle_deg(d),
-                    "rms_um": float(np.sqrt(np.mean(disp ** 2))), "max_um": float(disp.max())})
+        out.append(
+            {
+                "face": k,
+                "rotation_deg": rotation_angle_deg(d),
+                "rms_um": float(np.sqrt(np.mean(disp**2))),
+                "max_um": float(disp.max()),
+            }
+        )
     return out
 
 
-def measured_rotation(points: np.ndarray, normals: np.ndarray, declared: np.ndarray,
-                      max_correction_deg: float = 25.0) -> tuple[np.ndarray, float]:
+def measured_rotation(
+    points: np.ndarray, normals: np.ndarray, declared: np.ndarray, max_correction_deg: float = 25.0
+) -> tuple[np.ndarray, float]:
     """The declared rotation (object → scan) corrected by what the face shows of its axes.
 
     For a tablet lying on a face (or standing on an edge) the face toward the camera is

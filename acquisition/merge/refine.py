@@ -33,10 +33,12 @@ def bilinear(grid: np.ndarray, normals: np.ndarray, pitch: float, x: np.ndarray,
     inside = (c0 >= 0) & (c0 < W - 1) & (r0 >= 0) & (r0 < H - 1)
     c0, r0 = np.where(inside, c0, 0), np.where(inside, r0, 0)
     fc, fr = (c - c0)[:, None], (r - r0)[:, None]
-    z = ((1 - fr[:, 0]) * ((1 - fc[:, 0]) * grid[r0, c0] + fc[:, 0] * grid[r0, c0 + 1])
-         + fr[:, 0] * ((1 - fc[:, 0]) * grid[r0 + 1, c0] + fc[:, 0] * grid[r0 + 1, c0 + 1]))
-    n = ((1 - fr) * ((1 - fc) * normals[r0, c0] + fc * normals[r0, c0 + 1])
-         + fr * ((1 - fc) * normals[r0 + 1, c0] + fc * normals[r0 + 1, c0 + 1]))
+    z = (1 - fr[:, 0]) * ((1 - fc[:, 0]) * grid[r0, c0] + fc[:, 0] * grid[r0, c0 + 1]) + fr[
+        :, 0
+    ] * ((1 - fc[:, 0]) * grid[r0 + 1, c0] + fc[:, 0] * grid[r0 + 1, c0 + 1])
+    n = (1 - fr) * ((1 - fc) * normals[r0, c0] + fc * normals[r0, c0 + 1]) + fr * (
+        (1 - fc) * normals[r0 + 1, c0] + fc * normals[r0 + 1, c0 + 1]
+    )
     valid = inside & np.isfinite(z)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     return z, n, valid
@@ -51,10 +53,19 @@ def _rodrigues(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * (K @ K)
 
 
-def refine(clouds: list[FaceCloud], transforms: list[np.ndarray], *, iterations: int = 30,
-           max_points: int = 150_000, start_mm: float = 0.3, floor_mm: float = 0.002,
-           max_normal_deg: float = 30.0, tol_um: float = 0.05, max_step_mm: float = 0.05,
-           seed: int = 0) -> tuple[list, dict]:
+def refine(
+    clouds: list[FaceCloud],
+    transforms: list[np.ndarray],
+    *,
+    iterations: int = 30,
+    max_points: int = 150_000,
+    start_mm: float = 0.3,
+    floor_mm: float = 0.002,
+    max_normal_deg: float = 30.0,
+    tol_um: float = 0.05,
+    max_step_mm: float = 0.05,
+    seed: int = 0,
+) -> tuple[list, dict]:
     """Refine scan → model transforms of all faces jointly (module notes).
 
     Returns (transforms, report: iterations run, final robust residual spread per pair).
@@ -83,14 +94,17 @@ def refine(clouds: list[FaceCloud], transforms: list[np.ndarray], *, iterations:
                 Ri, ti = T[i][:3, :3], T[i][:3, 3]
                 if refresh:
                     q = (x_all - ti) @ Ri
-                    z, _n, ok = bilinear(clouds[i].grid, clouds[i].grid_normals,
-                                         clouds[i].pitch_mm, q[:, 0], q[:, 1])
-                    cand[(i, j)] = np.nonzero(ok & (np.abs(q[:, 2] - np.where(ok, z, 0.0))
-                                                    < 4 * thr[(i, j)]))[0]
+                    z, _n, ok = bilinear(
+                        clouds[i].grid, clouds[i].grid_normals, clouds[i].pitch_mm, q[:, 0], q[:, 1]
+                    )
+                    cand[(i, j)] = np.nonzero(
+                        ok & (np.abs(q[:, 2] - np.where(ok, z, 0.0)) < 4 * thr[(i, j)])
+                    )[0]
                 x, nj = x_all[cand[(i, j)]], nj_all[cand[(i, j)]]
                 q = (x - ti) @ Ri  # model → scan i
-                z, ni, ok = bilinear(clouds[i].grid, clouds[i].grid_normals, clouds[i].pitch_mm,
-                                     q[:, 0], q[:, 1])
+                z, ni, ok = bilinear(
+                    clouds[i].grid, clouds[i].grid_normals, clouds[i].pitch_mm, q[:, 0], q[:, 1]
+                )
                 r = (q[:, 2] - np.where(ok, z, 0.0)) * ni[:, 2]
                 m = ni @ Ri.T
                 ok &= (np.einsum("ij,ij->i", m, nj) > cos_max) & (np.abs(r) < thr[(i, j)])
@@ -102,26 +116,31 @@ def refine(clouds: list[FaceCloud], transforms: list[np.ndarray], *, iterations:
                 s = np.stack([qo[:, 0], qo[:, 1], z[ok]], 1) @ Ri.T + ti
                 sigma = 1.4826 * np.median(np.abs(r))
                 pairs_stats[(i, j)] = (float(sigma), int(ok.sum()))
-                thr[(i, j)] = float(np.clip(4.685 * max(sigma, floor_mm / 4.685), floor_mm,
-                                            thr[(i, j)]))
+                thr[(i, j)] = float(
+                    np.clip(4.685 * max(sigma, floor_mm / 4.685), floor_mm, thr[(i, j)])
+                )
                 w = (1 - (r / thr[(i, j)]) ** 2) ** 2 * ni[ok, 2] ** 2 * nj[ok, 2] ** 2
                 Jj = np.concatenate([np.cross(xo, m), m], 1)
                 Ji = -np.concatenate([np.cross(s, m), m], 1)
-                for (a, Ja) in ((j, Jj), (i, Ji)):
-                    b[6 * a:6 * a + 6] += Ja.T @ (w * r)
-                    for (c, Jc) in ((j, Jj), (i, Ji)):
-                        A[6 * a:6 * a + 6, 6 * c:6 * c + 6] += (Ja * w[:, None]).T @ Jc
+                for a, Ja in ((j, Jj), (i, Ji)):
+                    b[6 * a : 6 * a + 6] += Ja.T @ (w * r)
+                    for c, Jc in ((j, Jj), (i, Ji)):
+                        A[6 * a : 6 * a + 6, 6 * c : 6 * c + 6] += (Ja * w[:, None]).T @ Jc
         free = slice(6, 6 * n)
         Af = A[free, free]
         # Levenberg-Marquardt damping: a face held by few correspondences moves little
-        Af = Af + 1e-3 * np.diag(np.diag(Af)) + 1e-9 * np.trace(Af) / Af.shape[0] * np.eye(Af.shape[0])
+        Af = (
+            Af
+            + 1e-3 * np.diag(np.diag(Af))
+            + 1e-9 * np.trace(Af) / Af.shape[0] * np.eye(Af.shape[0])
+        )
         try:
             xi = np.linalg.solve(Af, -b[free])
         except np.linalg.LinAlgError:
             break
         step = 0.0
         for k in range(1, n):
-            w_, t_ = xi[6 * (k - 1):6 * (k - 1) + 3], xi[6 * (k - 1) + 3:6 * k]
+            w_, t_ = xi[6 * (k - 1) : 6 * (k - 1) + 3], xi[6 * (k - 1) + 3 : 6 * k]
             ext = np.max(np.linalg.norm(P[k], axis=1)) if len(P[k]) else 0.0
             motion = np.linalg.norm(t_) + np.linalg.norm(w_) * ext
             if motion > max_step_mm:  # a step past the correspondences' reach is not trusted
@@ -133,7 +152,11 @@ def refine(clouds: list[FaceCloud], transforms: list[np.ndarray], *, iterations:
             step = max(step, 1e3 * (np.linalg.norm(t_) + np.linalg.norm(w_) * ext))
         if step < tol_um:
             break
-    report = {"iterations": it, "pairs": [
-        {"target": i, "source": j, "robust_sigma_um": 1e3 * s, "points": c}
-        for (i, j), (s, c) in sorted(pairs_stats.items())]}
+    report = {
+        "iterations": it,
+        "pairs": [
+            {"target": i, "source": j, "robust_sigma_um": 1e3 * s, "points": c}
+            for (i, j), (s, c) in sorted(pairs_stats.items())
+        ],
+    }
     return T, report

@@ -63,12 +63,23 @@ class PairStats:
     n: int
 
     def to_dict(self) -> dict:
-        return {"faces": [self.i, self.j], "overlap": self.overlap,
-                "rms_um": self.rms_mm * 1000.0, "points": self.n}
+        return {
+            "faces": [self.i, self.j],
+            "overlap": self.overlap,
+            "rms_um": self.rms_mm * 1000.0,
+            "points": self.n,
+        }
 
 
-def pair_stats(a: np.ndarray, b: np.ndarray, nb: np.ndarray, distance: float,
-               i: int = 0, j: int = 1, tree: cKDTree | None = None) -> PairStats:
+def pair_stats(
+    a: np.ndarray,
+    b: np.ndarray,
+    nb: np.ndarray,
+    distance: float,
+    i: int = 0,
+    j: int = 1,
+    tree: cKDTree | None = None,
+) -> PairStats:
     """Overlap and point-to-plane RMS of points ``a`` against surface points ``b`` (normals
     ``nb``)."""
     tree = tree if tree is not None else cKDTree(b)
@@ -77,11 +88,12 @@ def pair_stats(a: np.ndarray, b: np.ndarray, nb: np.ndarray, distance: float,
     if not ok.any():
         return PairStats(i, j, 0.0, float("nan"), 0)
     r = np.einsum("ij,ij->i", a[ok] - b[k[ok]], nb[k[ok]])
-    return PairStats(i, j, float(ok.mean()), float(np.sqrt(np.mean(r ** 2))), int(ok.sum()))
+    return PairStats(i, j, float(ok.mean()), float(np.sqrt(np.mean(r**2))), int(ok.sum()))
 
 
-def icp(source, target, init: np.ndarray, distances, *, tukey: float | None = None,
-        iterations: int = 40) -> np.ndarray:
+def icp(
+    source, target, init: np.ndarray, distances, *, tukey: float | None = None, iterations: int = 40
+) -> np.ndarray:
     """Point-to-plane ICP of ``source`` onto ``target`` (Open3D clouds with normals), once per
     correspondence distance in ``distances`` (coarse to fine); returns the 4 x 4 transform."""
     o3d = _o3d()
@@ -90,9 +102,15 @@ def icp(source, target, init: np.ndarray, distances, *, tukey: float | None = No
     for dist in distances:
         loss = reg.TukeyLoss(k=tukey if tukey else dist / 2.0)
         res = reg.registration_icp(
-            source, target, dist, m, reg.TransformationEstimationPointToPlane(loss),
-            reg.ICPConvergenceCriteria(relative_fitness=1e-9, relative_rmse=1e-9,
-                                       max_iteration=iterations))
+            source,
+            target,
+            dist,
+            m,
+            reg.TransformationEstimationPointToPlane(loss),
+            reg.ICPConvergenceCriteria(
+                relative_fitness=1e-9, relative_rmse=1e-9, max_iteration=iterations
+            ),
+        )
         m = np.asarray(res.transformation)
     return m
 
@@ -128,16 +146,26 @@ def grow_order(transforms: list[np.ndarray]) -> list[int]:
     placed, order = [0], []
     rest = list(range(1, len(transforms)))
     while rest:
-        best = max(rest, key=lambda j: max(float(_view_axis(transforms[j]) @ _view_axis(transforms[k]))
-                                           for k in placed))
+        best = max(
+            rest,
+            key=lambda j: max(
+                float(_view_axis(transforms[j]) @ _view_axis(transforms[k])) for k in placed
+            ),
+        )
         rest.remove(best)
         placed.append(best)
         order.append(best)
     return order
 
 
-def star_sweeps(clouds: list[FaceCloud], transforms: list[np.ndarray], *, init_error_mm: float,
-                voxel_mm: float, sweeps: int = 3) -> list[np.ndarray]:
+def star_sweeps(
+    clouds: list[FaceCloud],
+    transforms: list[np.ndarray],
+    *,
+    init_error_mm: float,
+    voxel_mm: float,
+    sweeps: int = 3,
+) -> list[np.ndarray]:
     """Step 1 of the module notes.  The first sweep grows the model from face 0
     (:func:`grow_order`), each face to the union of those already placed, coarse to fine;
     later sweeps take each face (but 0) to the union of all the others at the fine end."""
@@ -160,8 +188,14 @@ def star_sweeps(clouds: list[FaceCloud], transforms: list[np.ndarray], *, init_e
     return T
 
 
-def pose_graph(clouds: list[FaceCloud], transforms: list[np.ndarray], *, voxel_mm: float,
-               min_overlap: float = 0.02, rounds: int = 2) -> list[np.ndarray]:
+def pose_graph(
+    clouds: list[FaceCloud],
+    transforms: list[np.ndarray],
+    *,
+    voxel_mm: float,
+    min_overlap: float = 0.02,
+    rounds: int = 2,
+) -> list[np.ndarray]:
     """Step 2 of the module notes: pairwise ICP edges, Open3D's global optimisation."""
     o3d = _o3d()
     reg = o3d.pipelines.registration
@@ -170,8 +204,10 @@ def pose_graph(clouds: list[FaceCloud], transforms: list[np.ndarray], *, voxel_m
     pitch = max(c.pitch_mm for c in clouds)
     dist = 3.0 * max(pitch, voxel_mm)
     for _ in range(rounds):
-        down = [to_o3d(_apply(T[k], c.points), c.normals @ T[k][:3, :3].T, voxel_mm)
-                for k, c in enumerate(clouds)]
+        down = [
+            to_o3d(_apply(T[k], c.points), c.normals @ T[k][:3, :3].T, voxel_mm)
+            for k, c in enumerate(clouds)
+        ]
         g = reg.PoseGraph()
         for _k in range(n):
             g.nodes.append(reg.PoseGraphNode(np.eye(4)))
@@ -187,18 +223,31 @@ def pose_graph(clouds: list[FaceCloud], transforms: list[np.ndarray], *, voxel_m
                 g.edges.append(reg.PoseGraphEdge(j, i, m, info, uncertain=False))
                 edges += 1
         if edges < n - 1:
-            raise ReliefscanError(f"pose graph: only {edges} overlapping pairs among {n} faces; "
-                                  "the faces do not connect (declare poses, or scan more overlap)")
-        option = reg.GlobalOptimizationOption(max_correspondence_distance=dist,
-                                              edge_prune_threshold=0.25, reference_node=0)
-        reg.global_optimization(g, reg.GlobalOptimizationLevenbergMarquardt(),
-                                reg.GlobalOptimizationConvergenceCriteria(), option)
+            raise ReliefscanError(
+                f"pose graph: only {edges} overlapping pairs among {n} faces; "
+                "the faces do not connect (declare poses, or scan more overlap)"
+            )
+        option = reg.GlobalOptimizationOption(
+            max_correspondence_distance=dist, edge_prune_threshold=0.25, reference_node=0
+        )
+        reg.global_optimization(
+            g,
+            reg.GlobalOptimizationLevenbergMarquardt(),
+            reg.GlobalOptimizationConvergenceCriteria(),
+            option,
+        )
         T = [np.asarray(g.nodes[k].pose) @ T[k] for k in range(n)]
     return T
 
 
-def feature_pair(source: FaceCloud, target: FaceCloud, voxel_mm: float, seed: int = 0,
-                 tries: int = 6, min_view_angle_deg: float = 45.0):
+def feature_pair(
+    source: FaceCloud,
+    target: FaceCloud,
+    voxel_mm: float,
+    seed: int = 0,
+    tries: int = 6,
+    min_view_angle_deg: float = 45.0,
+):
     """FPFH + RANSAC start of ``source`` onto ``target`` (their scan frames), refined by ICP.
 
     Faces of a closed object are scans from different sides: a hypothesis that puts the two
@@ -217,16 +266,26 @@ def feature_pair(source: FaceCloud, target: FaceCloud, voxel_mm: float, seed: in
     for k in range(tries):
         o3d.utility.random.seed(seed + k)
         res = reg.registration_ransac_based_on_feature_matching(
-            s, t, fs, ft, k % 2 == 0, 1.5 * voxel_mm,
-            reg.TransformationEstimationPointToPoint(False), 3,
-            [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
-             reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_mm)],
-            reg.RANSACConvergenceCriteria(100_000, 0.999))
+            s,
+            t,
+            fs,
+            ft,
+            k % 2 == 0,
+            1.5 * voxel_mm,
+            reg.TransformationEstimationPointToPoint(False),
+            3,
+            [
+                reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+                reg.CorrespondenceCheckerBasedOnDistance(1.5 * voxel_mm),
+            ],
+            reg.RANSACConvergenceCriteria(100_000, 0.999),
+        )
         m = icp(s, t, np.asarray(res.transformation), [2 * voxel_mm, voxel_mm])
         if m[2, 2] > cos_min:  # the source's camera axis, seen from the target, too close
             continue
-        st = pair_stats(_apply(m, np.asarray(s.points)), np.asarray(t.points),
-                        np.asarray(t.normals), voxel_mm)
+        st = pair_stats(
+            _apply(m, np.asarray(s.points)), np.asarray(t.points), np.asarray(t.normals), voxel_mm
+        )
         if st.overlap > best[1]:
             best = (m, st.overlap)
     return best
@@ -249,18 +308,26 @@ def feature_start(clouds: list[FaceCloud], voxel_mm: float) -> tuple[list[np.nda
     T[0] = np.eye(4)
     tree = []
     while any(t is None for t in T):  # Prim: attach the best-overlapping face next
-        s, i, j = max((score[i, j], i, j) for i in range(n) if T[i] is not None
-                      for j in range(n) if T[j] is None)
+        s, i, j = max(
+            (score[i, j], i, j)
+            for i in range(n)
+            if T[i] is not None
+            for j in range(n)
+            if T[j] is None
+        )
         if s <= 0:
-            raise ReliefscanError(f"feature registration: face {j} matches no placed face "
-                                  "(declare the poses with --poses)")
+            raise ReliefscanError(
+                f"feature registration: face {j} matches no placed face "
+                "(declare the poses with --poses)"
+            )
         T[j] = T[i] @ rel[(i, j)]
         tree.append((i, j, float(s)))
     return T, tree
 
 
-def final_stats(clouds: list[FaceCloud], transforms: list[np.ndarray],
-                distance_px: float = 2.0) -> list[PairStats]:
+def final_stats(
+    clouds: list[FaceCloud], transforms: list[np.ndarray], distance_px: float = 2.0
+) -> list[PairStats]:
     """Overlap and RMS of every pair of faces in their final placement."""
     moved = [(_apply(m, c.points), c.normals @ m[:3, :3].T) for c, m in zip(clouds, transforms)]
     trees = [cKDTree(p) for p, _ in moved]

@@ -94,13 +94,17 @@ def outputs_for(model_path: Path) -> dict:
     if model_path.suffix.lower() != ".ply":
         raise ReliefscanError(f"{model_path}: the merged model is written as PLY (.ply)")
     stem = model_path.with_suffix("")
-    return {"model": model_path, "report": Path(f"{stem}.merge.json"),
-            "views": Path(f"{stem}.views.png")}
+    return {
+        "model": model_path,
+        "report": Path(f"{stem}.merge.json"),
+        "views": Path(f"{stem}.views.png"),
+    }
 
 
 def _truth_of(folder: Path):
     """(solid, pose) of a simulated solid behind a reconstruction (or truth) folder, or None."""
     from ..simulator.solid_scan import POSE_FILE, load_truth
+
     cands = [folder, folder / "truth"]
     try:
         res = json.loads((folder / "result.json").read_text())
@@ -130,8 +134,10 @@ def declared_transform(decl, face: FaceCloud, folder: Path) -> np.ndarray:
     if decl == "truth":
         t = _truth_of(folder)
         if t is None:
-            raise ReliefscanError(f"{folder}: --poses truth, but no truth pose.json found "
-                                  "(only simulated solid scans have one)")
+            raise ReliefscanError(
+                f"{folder}: --poses truth, but no truth pose.json found "
+                "(only simulated solid scans have one)"
+            )
         return invert(t[1].matrix())
     p = Path(decl)
     if p.is_file():
@@ -139,13 +145,23 @@ def declared_transform(decl, face: FaceCloud, folder: Path) -> np.ndarray:
             return invert(Pose.from_dict(json.loads(p.read_text())).matrix())
         except (KeyError, TypeError, ValueError) as e:
             raise ReliefscanError(f"{p}: not a pose file ({e})") from None
-    raise ReliefscanError(f"pose {decl!r} for {folder}: expected one of {', '.join(POSES)}, "
-                          "'truth' or a pose JSON file")
+    raise ReliefscanError(
+        f"pose {decl!r} for {folder}: expected one of {', '.join(POSES)}, "
+        "'truth' or a pose JSON file"
+    )
 
 
-def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Sequence | None = None,
-          config: MergeConfig | None = None, render: bool = True, evaluate: bool = True,
-          initial: Sequence[np.ndarray] | None = None, progress=None) -> MergeResult:
+def merge(
+    folders: Sequence[str | Path],
+    model_path: str | Path,
+    *,
+    poses: Sequence | None = None,
+    config: MergeConfig | None = None,
+    render: bool = True,
+    evaluate: bool = True,
+    initial: Sequence[np.ndarray] | None = None,
+    progress=None,
+) -> MergeResult:
     """Merge reconstruction folders (one per face) into ``model_path`` (PLY); see the module.
 
     ``config``: :class:`MergeConfig` (default settings when None).  ``poses``: one
@@ -188,55 +204,91 @@ def merge(folders: Sequence[str | Path], model_path: str | Path, *, poses: Seque
         start = "features"
     T = T0
     if start == "features" and config.sweeps:
-        T = reg.star_sweeps(clouds, T0, init_error_mm=3 * config.feature_voxel_mm,
-                            voxel_mm=voxel, sweeps=config.sweeps)
+        T = reg.star_sweeps(
+            clouds,
+            T0,
+            init_error_mm=3 * config.feature_voxel_mm,
+            voxel_mm=voxel,
+            sweeps=config.sweeps,
+        )
     if len(clouds) > 2 and config.graph_rounds:
         T = reg.pose_graph(clouds, T, voxel_mm=voxel, rounds=config.graph_rounds)
     timings["register_icp"] = time.perf_counter() - t
     cpu["register_icp"], mark = time.process_time() - mark, time.process_time()
     t = time.perf_counter()
     say("refine")
-    T, refine_report = refine(clouds, T, iterations=config.refine_iterations,
-                              max_points=config.refine_points, start_mm=config.init_error_mm)
+    T, refine_report = refine(
+        clouds,
+        T,
+        iterations=config.refine_iterations,
+        max_points=config.refine_points,
+        start_mm=config.init_error_mm,
+    )
     timings["refine"] = time.perf_counter() - t
     cpu["refine"], mark = time.process_time() - mark, time.process_time()
     stats = reg.final_stats(clouds, T)
     t = time.perf_counter()
     say("surface")
     moved = [c.transformed(m) for c, m in zip(clouds, T)]
-    keep = select([c.points for c in moved], [c.weights for c in moved],
-                  config.cell_px * pitch, config.keep_ratio)
+    keep = select(
+        [c.points for c in moved],
+        [c.weights for c in moved],
+        config.cell_px * pitch,
+        config.keep_ratio,
+    )
     pts = np.concatenate([c.points[k] for c, k in zip(moved, keep)])
     nrm = np.concatenate([c.normals[k] for c, k in zip(moved, keep)])
     col = np.concatenate([c.colors[k] for c, k in zip(moved, keep)])
     if config.poisson_voxel_px > 0:
         w = np.concatenate([c.weights[k] for c, k in zip(moved, keep)])
         pts, nrm, col = voxel_downsample(pts, nrm, col, w, config.poisson_voxel_px * pitch)
-    model = poisson(pts, nrm, col, pitch, depth=config.depth, trim_px=config.trim_px,
-                    coarse=config.sharpen_px > 0)
+    model = poisson(
+        pts,
+        nrm,
+        col,
+        pitch,
+        depth=config.depth,
+        trim_px=config.trim_px,
+        coarse=config.sharpen_px > 0,
+    )
     if config.sharpen_px > 0:
-        model = sharpen(model, clouds, T, pitch, keep_ratio=config.keep_ratio,
-                        max_move_px=config.sharpen_px)
+        model = sharpen(
+            model, clouds, T, pitch, keep_ratio=config.keep_ratio, max_move_px=config.sharpen_px
+        )
     timings["surface"] = time.perf_counter() - t
     cpu["surface"], mark = time.process_time() - mark, time.process_time()
-    decl = [str(d) if not isinstance(d, (np.ndarray, Pose)) else "matrix" for d in poses] \
-        if poses is not None else None
+    decl = (
+        [str(d) if not isinstance(d, (np.ndarray, Pose)) else "matrix" for d in poses]
+        if poses is not None
+        else None
+    )
     report = {
-        "kind": "merge", "faces": [{"folder": str(f), "pose": decl[k] if decl else None,
-                                    "points": len(c), "selected": int(keep[k].sum()),
-                                    "scan_to_model": T[k].tolist()}
-                                   for k, (f, c) in enumerate(zip(folders, clouds))],
-        "start": start, "feature_tree": tree, "pitch_mm": pitch, "refine": refine_report,
-        "pairs": _pairs(stats, refine_report), "surface": model.report,
-        "config": config.__dict__, "timings_s": timings,
+        "kind": "merge",
+        "faces": [
+            {
+                "folder": str(f),
+                "pose": decl[k] if decl else None,
+                "points": len(c),
+                "selected": int(keep[k].sum()),
+                "scan_to_model": T[k].tolist(),
+            }
+            for k, (f, c) in enumerate(zip(folders, clouds))
+        ],
+        "start": start,
+        "feature_tree": tree,
+        "pitch_mm": pitch,
+        "refine": refine_report,
+        "pairs": _pairs(stats, refine_report),
+        "surface": model.report,
+        "config": config.__dict__,
+        "timings_s": timings,
         "cpu_s": cpu,
     }
     if evaluate:
         truths = [_truth_of(f) for f in folders]
         if all(tr is not None for tr in truths):
             say("truth")
-            report["truth"] = evaluate_truth(model, T, truths, clouds,
-                                             samples=config.truth_samples)
+            report["truth"] = evaluate_truth(model, T, truths, clouds, samples=config.truth_samples)
     say("write")
     _write(paths, model, report, folders, decl, render)
     timings["total"] = time.perf_counter() - t0
@@ -261,35 +313,50 @@ def _pairs(stats, refine_report) -> list[dict]:
     return out
 
 
-def evaluate_truth(model: Model, T, truths, clouds, spacing_mm: float | None = None,
-                   samples: int = 400_000) -> dict:
+def evaluate_truth(
+    model: Model, T, truths, clouds, spacing_mm: float | None = None, samples: int = 400_000
+) -> dict:
     """The model against the simulated solid (:mod:`.truth`), in face 0's gauge."""
     from . import truth as tr
+
     solid = truths[0][0]
     t_true = [invert(p.matrix()) for _s, p in truths]  # scan → object
     gauge = t_true[0] @ invert(T[0])  # model → object
     v = model.vertices @ gauge[:3, :3].T + gauge[:3, 3]
     pitch = max(c.pitch_mm for c in clouds)
     tv, tf, _ = solid.mesh(spacing_mm or min(pitch / 2, 0.05))
-    out = {"gauge": "face 0's true pose", "distances": tr.distances(v, model.faces, tv, tf, samples),
-           "edge_wedges": tr.wedge_depth_errors(solid, v, model.faces, tv, tf),
-           "pose_errors": pose_errors(T, t_true, [c.points for c in clouds])}
+    out = {
+        "gauge": "face 0's true pose",
+        "distances": tr.distances(v, model.faces, tv, tf, samples),
+        "edge_wedges": tr.wedge_depth_errors(solid, v, model.faces, tv, tf),
+        "pose_errors": pose_errors(T, t_true, [c.points for c in clouds]),
+    }
     return out
 
 
 def _write(paths, model: Model, report: dict, folders, decl, render: bool) -> None:
     from ..export.mesh import Mesh, write_ply
-    comments = [f"merged_from {k} {f} pose {decl[k] if decl else 'features'}"
-                for k, f in enumerate(folders)]
+
+    comments = [
+        f"merged_from {k} {f} pose {decl[k] if decl else 'features'}" for k, f in enumerate(folders)
+    ]
     comments.append(f"merge_faces {len(folders)} watertight {model.report['watertight']}")
-    comments += [f"merge_pair {p['faces'][0]} {p['faces'][1]} overlap {p['overlap']:.3f} "
-                 f"rms_um {p['rms_um']:.2f} refine_sigma_um "
-                 + (f"{p['refine_sigma_um']:.2f}" if p["refine_sigma_um"] is not None else "-")
-                 for p in report["pairs"]]
+    comments += [
+        f"merge_pair {p['faces'][0]} {p['faces'][1]} overlap {p['overlap']:.3f} "
+        f"rms_um {p['rms_um']:.2f} refine_sigma_um "
+        + (f"{p['refine_sigma_um']:.2f}" if p["refine_sigma_um"] is not None else "-")
+        for p in report["pairs"]
+    ]
     colors = np.round(np.clip(model.colors, 0, 1) * 255).astype(np.uint8)
-    mesh = Mesh(model.vertices.astype(np.float32), model.faces.astype(np.int32),
-                model.normals.astype(np.float32), colors, float(report["pitch_mm"]))
+    mesh = Mesh(
+        model.vertices.astype(np.float32),
+        model.faces.astype(np.int32),
+        model.normals.astype(np.float32),
+        colors,
+        float(report["pitch_mm"]),
+    )
     write_ply(paths["model"], mesh, comments=comments)
     if render:
         from .views import write_six_views
+
         write_six_views(paths["views"], model.vertices, model.faces, model.colors)

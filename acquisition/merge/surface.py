@@ -49,8 +49,9 @@ class Model:
     report: dict
 
 
-def select(points: list[np.ndarray], weights: list[np.ndarray], cell_mm: float,
-           keep_ratio: float = 0.5) -> list[np.ndarray]:
+def select(
+    points: list[np.ndarray], weights: list[np.ndarray], cell_mm: float, keep_ratio: float = 0.5
+) -> list[np.ndarray]:
     """Per face, the boolean mask of its points that survive the confidence selection."""
     allp = np.concatenate(points)
     face = np.concatenate([np.full(len(p), k) for k, p in enumerate(points)])
@@ -68,13 +69,14 @@ def select(points: list[np.ndarray], weights: list[np.ndarray], cell_mm: float,
     keep = mean[inv, face] >= keep_ratio * best[inv]
     out, s = [], 0
     for p in points:
-        out.append(keep[s:s + len(p)])
+        out.append(keep[s : s + len(p)])
         s += len(p)
     return out
 
 
-def poisson_depth(extent_mm: float, pitch_mm: float, scale: float = 1.1, *,
-                  at_most_one_pixel: bool = True) -> int:
+def poisson_depth(
+    extent_mm: float, pitch_mm: float, scale: float = 1.1, *, at_most_one_pixel: bool = True
+) -> int:
     """Octree depth whose cells are at most one pixel over the padded extent, or (with
     ``at_most_one_pixel`` off: a model :func:`sharpen` will shape) the nearest to one pixel,
     which is up to 2³ times fewer cells: at 0.05 and 0.1 mm, depth 9 and 8 gave the same
@@ -83,8 +85,13 @@ def poisson_depth(extent_mm: float, pitch_mm: float, scale: float = 1.1, *,
     return int(np.clip(np.ceil(d) if at_most_one_pixel else np.round(d), 5, 12))
 
 
-def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray,
-                     weights: np.ndarray, voxel_mm: float):
+def voxel_downsample(
+    points: np.ndarray,
+    normals: np.ndarray,
+    colors: np.ndarray,
+    weights: np.ndarray,
+    voxel_mm: float,
+):
     """One point per occupied cube of ``voxel_mm``: the confidence-weighted mean position,
     normal (renormalised) and colour of the points in it; (points, normals, colors)."""
     key = np.floor((points - points.min(0)) / voxel_mm).astype(np.int64)
@@ -96,17 +103,28 @@ def voxel_downsample(points: np.ndarray, normals: np.ndarray, colors: np.ndarray
     tot = np.bincount(inv, weights=w)
 
     def mean(a):
-        return np.stack([np.bincount(inv, weights=w * a[:, k]) for k in range(a.shape[1])],
-                        1) / tot[:, None]
+        return (
+            np.stack([np.bincount(inv, weights=w * a[:, k]) for k in range(a.shape[1])], 1)
+            / tot[:, None]
+        )
 
     n = mean(normals)
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     return mean(points), n, mean(colors)
 
 
-def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_mm: float, *,
-            depth: int | None = None, trim_px: float = 4.0, threads: int = -1,
-            samples_per_node: float = 1.5, coarse: bool = False) -> Model:
+def poisson(
+    points: np.ndarray,
+    normals: np.ndarray,
+    colors: np.ndarray,
+    pitch_mm: float,
+    *,
+    depth: int | None = None,
+    trim_px: float = 4.0,
+    threads: int = -1,
+    samples_per_node: float = 1.5,
+    coarse: bool = False,
+) -> Model:
     """Screened Poisson surface of oriented, coloured points, trimmed where unseen.
 
     ``depth`` None: from the pitch (:func:`poisson_depth`; ``coarse``: cells of about one
@@ -120,8 +138,13 @@ def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_m
     extent = float(np.max(points.max(0) - points.min(0)))
     depth = depth or poisson_depth(extent, pitch_mm, at_most_one_pixel=not coarse)
     mesh, _density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-        pc, depth=depth, scale=1.1, linear_fit=False, n_threads=threads,
-        samples_per_node=samples_per_node)
+        pc,
+        depth=depth,
+        scale=1.1,
+        linear_fit=False,
+        n_threads=threads,
+        samples_per_node=samples_per_node,
+    )
     v = np.asarray(mesh.vertices)
     f = np.asarray(mesh.triangles)
     c = np.asarray(mesh.vertex_colors) if mesh.has_vertex_colors() else np.full_like(v, 0.5)
@@ -137,9 +160,14 @@ def poisson(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, pitch_m
         v, c, f = v[used], c[used], remap[f]
     m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(f))
     m.compute_vertex_normals()
-    report = {"poisson_depth": depth, "poisson_cell_mm": extent * 1.1 / 2 ** depth,
-              "vertices": len(v), "triangles": len(f), "trimmed_vertices": trimmed,
-              **watertightness(v, f)}
+    report = {
+        "poisson_depth": depth,
+        "poisson_cell_mm": extent * 1.1 / 2**depth,
+        "vertices": len(v),
+        "triangles": len(f),
+        "trimmed_vertices": trimmed,
+        **watertightness(v, f),
+    }
     return Model(v, f, np.asarray(m.vertex_normals), c, report)
 
 
@@ -156,11 +184,14 @@ def watertightness(vertices: np.ndarray, faces: np.ndarray) -> dict:
     nonmanifold = int((counts > 2).sum())
     v = np.asarray(vertices, dtype=np.float64)
     vol = float(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6.0)
-    return {"watertight": bool(boundary == 0 and nonmanifold == 0 and oriented),
-            "boundary_edges": boundary, "nonmanifold_edges": nonmanifold,
-            "consistently_oriented": bool(oriented),
-            "euler_characteristic": int(len(vertices) - len(counts) + len(f)),
-            "volume_mm3": vol}
+    return {
+        "watertight": bool(boundary == 0 and nonmanifold == 0 and oriented),
+        "boundary_edges": boundary,
+        "nonmanifold_edges": nonmanifold,
+        "consistently_oriented": bool(oriented),
+        "euler_characteristic": int(len(vertices) - len(counts) + len(f)),
+        "volume_mm3": vol,
+    }
 
 
 def _sample(stack: np.ndarray, pitch: float, x: np.ndarray, y: np.ndarray):
@@ -173,8 +204,9 @@ def _sample(stack: np.ndarray, pitch: float, x: np.ndarray, y: np.ndarray):
     inside = (c0 >= 0) & (c0 < W - 1) & (r0 >= 0) & (r0 < H - 1)
     c0, r0 = np.where(inside, c0, 0), np.where(inside, r0, 0)
     fc, fr = (c - c0)[:, None], (r - r0)[:, None]
-    v = ((1 - fr) * ((1 - fc) * stack[r0, c0] + fc * stack[r0, c0 + 1])
-         + fr * ((1 - fc) * stack[r0 + 1, c0] + fc * stack[r0 + 1, c0 + 1]))
+    v = (1 - fr) * ((1 - fc) * stack[r0, c0] + fc * stack[r0, c0 + 1]) + fr * (
+        (1 - fc) * stack[r0 + 1, c0] + fc * stack[r0 + 1, c0 + 1]
+    )
     return v, inside & np.isfinite(v).all(1)
 
 
@@ -221,9 +253,16 @@ def smooth_normals(vertices: np.ndarray, faces: np.ndarray, radius_mm: float) ->
     return out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-300)
 
 
-def project_to_faces(vertices: np.ndarray, normals: np.ndarray, clouds, transforms, *,
-                     keep_ratio: float = 0.5, max_move_mm: float = 0.3,
-                     max_view_deg: float = 75.0) -> tuple[np.ndarray, dict]:
+def project_to_faces(
+    vertices: np.ndarray,
+    normals: np.ndarray,
+    clouds,
+    transforms,
+    *,
+    keep_ratio: float = 0.5,
+    max_move_mm: float = 0.3,
+    max_view_deg: float = 75.0,
+) -> tuple[np.ndarray, dict]:
     """Vertices (model frame) moved onto the faces' own surfaces (module notes).
 
     ``normals``: the region's orientation at each vertex (:func:`smooth_normals`): face k's
@@ -263,26 +302,47 @@ def project_to_faces(vertices: np.ndarray, normals: np.ndarray, clouds, transfor
     new = v.copy()
     new[moved] = acc[moved] / total[moved, None]
     d = 1e3 * np.linalg.norm(new - v, axis=1)[moved]
-    report = {"moved_vertices": int(moved.sum()), "unmoved_vertices": int((~moved).sum()),
-              "move_rms_um": float(np.sqrt(np.mean(d ** 2))) if d.size else 0.0,
-              "move_p99_um": float(np.percentile(d, 99)) if d.size else 0.0,
-              "move_max_um": float(d.max()) if d.size else 0.0,
-              "vertices_per_face": [int(x) for x in (wts > 0).sum(1)]}
+    report = {
+        "moved_vertices": int(moved.sum()),
+        "unmoved_vertices": int((~moved).sum()),
+        "move_rms_um": float(np.sqrt(np.mean(d**2))) if d.size else 0.0,
+        "move_p99_um": float(np.percentile(d, 99)) if d.size else 0.0,
+        "move_max_um": float(d.max()) if d.size else 0.0,
+        "vertices_per_face": [int(x) for x in (wts > 0).sum(1)],
+    }
     return new, report
 
 
-def sharpen(model: Model, clouds, transforms, pitch_mm: float, *, keep_ratio: float = 0.5,
-            max_move_px: float = 3.0, region_mm: float = 1.0) -> Model:
+def sharpen(
+    model: Model,
+    clouds,
+    transforms,
+    pitch_mm: float,
+    *,
+    keep_ratio: float = 0.5,
+    max_move_px: float = 3.0,
+    region_mm: float = 1.0,
+) -> Model:
     """``model`` with its vertices on the faces' surfaces (:func:`project_to_faces`, the
     confidences from the normals smoothed over ``region_mm``) and its normals recomputed;
     the report gains ``sharpen``."""
     o3d = open3d()
     region = smooth_normals(model.vertices, model.faces, region_mm)
-    v, rep = project_to_faces(model.vertices, region, clouds, transforms,
-                              keep_ratio=keep_ratio, max_move_mm=max_move_px * pitch_mm)
-    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v),
-                                  o3d.utility.Vector3iVector(model.faces))
+    v, rep = project_to_faces(
+        model.vertices,
+        region,
+        clouds,
+        transforms,
+        keep_ratio=keep_ratio,
+        max_move_mm=max_move_px * pitch_mm,
+    )
+    m = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(model.faces)
+    )
     m.compute_vertex_normals()
-    report = {**model.report, "sharpen": {**rep, "region_mm": region_mm},
-              **watertightness(v, model.faces)}
+    report = {
+        **model.report,
+        "sharpen": {**rep, "region_mm": region_mm},
+        **watertightness(v, model.faces),
+    }
     return Model(v, model.faces, np.asarray(m.vertex_normals), model.colors, report)

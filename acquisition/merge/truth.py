@@ -28,8 +28,10 @@ EDGE_FACES = ("right-edge", "left-edge", "top-edge", "bottom-edge")
 def _scene(vertices, faces):
     o3d = open3d()
     s = o3d.t.geometry.RaycastingScene()
-    s.add_triangles(o3d.core.Tensor(np.asarray(vertices, np.float32)),
-                    o3d.core.Tensor(np.asarray(faces, np.uint32)))
+    s.add_triangles(
+        o3d.core.Tensor(np.asarray(vertices, np.float32)),
+        o3d.core.Tensor(np.asarray(faces, np.uint32)),
+    )
     return s
 
 
@@ -42,8 +44,7 @@ def sample_surface(vertices, faces, n: int, seed: int = 0) -> np.ndarray:
     tri = rng.choice(len(f), size=n, p=area / area.sum())
     r1, r2 = rng.random(n), rng.random(n)
     s = np.sqrt(r1)
-    return (a[tri] * (1 - s)[:, None] + b[tri] * (s * (1 - r2))[:, None]
-            + c[tri] * (s * r2)[:, None])
+    return a[tri] * (1 - s)[:, None] + b[tri] * (s * (1 - r2))[:, None] + c[tri] * (s * r2)[:, None]
 
 
 def distances(model_v, model_f, truth_v, truth_f, n: int = 400_000) -> dict:
@@ -52,16 +53,22 @@ def distances(model_v, model_f, truth_v, truth_f, n: int = 400_000) -> dict:
     st, sm = _scene(truth_v, truth_f), _scene(model_v, model_f)
     pm = sample_surface(model_v, model_f, n, 1)
     pt = sample_surface(truth_v, truth_f, n, 2)
-    d_mt = st.compute_distance(o3d.core.Tensor(pm.astype(np.float32))).numpy().astype(np.float64) * 1e3
-    d_tm = sm.compute_distance(o3d.core.Tensor(pt.astype(np.float32))).numpy().astype(np.float64) * 1e3
-    return {"samples": n,
-            "model_to_truth_rms_um": float(np.sqrt(np.mean(d_mt ** 2))),
-            "model_to_truth_p99_um": float(np.percentile(d_mt, 99)),
-            "model_to_truth_median_um": float(np.median(d_mt)),
-            "truth_to_model_rms_um": float(np.sqrt(np.mean(d_tm ** 2))),
-            "truth_to_model_p99_um": float(np.percentile(d_tm, 99)),
-            "hausdorff_um": float(max(d_mt.max(), d_tm.max())),
-            "chamfer_um": float(0.5 * (d_mt.mean() + d_tm.mean()))}
+    d_mt = (
+        st.compute_distance(o3d.core.Tensor(pm.astype(np.float32))).numpy().astype(np.float64) * 1e3
+    )
+    d_tm = (
+        sm.compute_distance(o3d.core.Tensor(pt.astype(np.float32))).numpy().astype(np.float64) * 1e3
+    )
+    return {
+        "samples": n,
+        "model_to_truth_rms_um": float(np.sqrt(np.mean(d_mt**2))),
+        "model_to_truth_p99_um": float(np.percentile(d_mt, 99)),
+        "model_to_truth_median_um": float(np.median(d_mt)),
+        "truth_to_model_rms_um": float(np.sqrt(np.mean(d_tm**2))),
+        "truth_to_model_p99_um": float(np.percentile(d_tm, 99)),
+        "hausdorff_um": float(max(d_mt.max(), d_tm.max())),
+        "chamfer_um": float(0.5 * (d_mt.mean() + d_tm.mean())),
+    }
 
 
 def _cast(scene, origins: np.ndarray, direction: np.ndarray) -> np.ndarray:
@@ -83,8 +90,9 @@ def wedge_depths(solid: TabletSolid, vertices, faces, names=EDGE_FACES) -> list[
             ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
             cu = w.x + 0.5 * w.length * np.cos(w.angle)
             cv = w.y + 0.5 * w.length * np.sin(w.angle)
-            uv = np.concatenate([[[w.x, w.y]], np.stack([cu + ring_r * np.cos(ang),
-                                                         cv + ring_r * np.sin(ang)], 1)])
+            uv = np.concatenate(
+                [[[w.x, w.y]], np.stack([cu + ring_r * np.cos(ang), cv + ring_r * np.sin(ang)], 1)]
+            )
             # stay where the surface is seen along e_f (inside the face's outline)
             origins = uv[:, :1] * eu + uv[:, 1:] * ev + far * ef
             t = _cast(scene, origins, -ef)
@@ -100,9 +108,15 @@ def wedge_depths(solid: TabletSolid, vertices, faces, names=EDGE_FACES) -> list[
                 if ring.sum() < 12:
                     break
             ref = coef[0] * w.x + coef[1] * w.y + coef[2]
-            out.append({"face": name, "wedge": k, "depth_mm": float(ref - s[0]),
-                        "walls_depth_mm": _walls_bottom(scene, w, eu, ev, ef, far, ref),
-                        "nominal_depth_mm": w.depth})
+            out.append(
+                {
+                    "face": name,
+                    "wedge": k,
+                    "depth_mm": float(ref - s[0]),
+                    "walls_depth_mm": _walls_bottom(scene, w, eu, ev, ef, far, ref),
+                    "nominal_depth_mm": w.depth,
+                }
+            )
     return out
 
 
@@ -128,20 +142,28 @@ def _walls_bottom(scene, w, eu, ev, ef, far, ref) -> float | None:
     return float(ref - np.mean(bottoms))
 
 
-def wedge_depth_errors(solid: TabletSolid, model_v, model_f, truth_v, truth_f,
-                       names=EDGE_FACES) -> dict:
+def wedge_depth_errors(
+    solid: TabletSolid, model_v, model_f, truth_v, truth_f, names=EDGE_FACES
+) -> dict:
     """Model − truth wedge depths (µm) on faces ``names``."""
     m = wedge_depths(solid, model_v, model_f, names)
     t = wedge_depths(solid, truth_v, truth_f, names)
     out = {"faces": list(names), "wedges": len(t)}
     for key, label in (("walls_depth_mm", ""), ("depth_mm", "apex_")):
-        err = [1e3 * (a[key] - b[key]) for a, b in zip(m, t)
-               if a.get(key) is not None and b.get(key) is not None]
+        err = [
+            1e3 * (a[key] - b[key])
+            for a, b in zip(m, t)
+            if a.get(key) is not None and b.get(key) is not None
+        ]
         e = np.abs(np.asarray(err)) if err else np.zeros(0)
-        out.update({f"{label}measured": len(err),
-                    f"{label}max_abs_error_um": float(e.max()) if err else None,
-                    f"{label}rms_error_um": float(np.sqrt(np.mean(e ** 2))) if err else None,
-                    f"{label}mean_error_um": float(np.mean(err)) if err else None})
+        out.update(
+            {
+                f"{label}measured": len(err),
+                f"{label}max_abs_error_um": float(e.max()) if err else None,
+                f"{label}rms_error_um": float(np.sqrt(np.mean(e**2))) if err else None,
+                f"{label}mean_error_um": float(np.mean(err)) if err else None,
+            }
+        )
     return out
 
 

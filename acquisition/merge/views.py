@@ -17,8 +17,14 @@ from ..raster import face_normals, rasterize
 from ..scan.imageio import write_png
 from .poses import named_rotation
 
-LAYOUT = (("top-edge", 0, 1), ("left-edge", 1, 0), ("obverse", 1, 1), ("right-edge", 1, 2),
-          ("bottom-edge", 2, 1), ("reverse", 3, 1))
+LAYOUT = (
+    ("top-edge", 0, 1),
+    ("left-edge", 1, 0),
+    ("obverse", 1, 1),
+    ("right-edge", 1, 2),
+    ("bottom-edge", 2, 1),
+    ("reverse", 3, 1),
+)
 """(face, grid row, grid column) of the unfolded layout."""
 
 LIGHT = np.array([-1.0, 1.0, 1.5]) / np.linalg.norm([-1.0, 1.0, 1.5])
@@ -45,17 +51,27 @@ def render_view(vertices, faces, colors, rotation, pitch_mm: float, size: int) -
 def six_views(vertices, faces, colors, tile: int = 320) -> np.ndarray:
     """The unfolded six-view image (uint8 RGB)."""
     import cv2
+
     v = np.asarray(vertices, np.float64)
     extent = float(np.max(v.max(0) - v.min(0))) * 1.05
     pitch = extent / tile
     out = np.ones((4 * tile, 3 * tile, 3))
     for name, r, c in LAYOUT:
-        out[r * tile:(r + 1) * tile, c * tile:(c + 1) * tile] = render_view(
-            v, faces, colors, named_rotation(name), pitch, tile)
+        out[r * tile : (r + 1) * tile, c * tile : (c + 1) * tile] = render_view(
+            v, faces, colors, named_rotation(name), pitch, tile
+        )
     img = np.round(255 * out ** (1 / 2.2)).astype(np.uint8)
     for name, r, c in LAYOUT:
-        cv2.putText(img, name, (c * tile + 6, r * tile + 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
-                    (40, 40, 40), 1, cv2.LINE_AA)
+        cv2.putText(
+            img,
+            name,
+            (c * tile + 6, r * tile + 18),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.5,
+            (40, 40, 40),
+            1,
+            cv2.LINE_AA,
+        )
     return img
 
 

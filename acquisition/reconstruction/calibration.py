@@ -74,25 +74,37 @@ class Calibration:
         for a in self.azimuths:
             if abs((a.azimuth_deg - azimuth_deg + 180.0) % 360.0 - 180.0) < 1e-6:
                 return a.height_per_radian_mm
-        raise CalibrationError(f"calibration has no azimuth {azimuth_deg}° "
-                               f"(it has {', '.join(f'{a.azimuth_deg:g}' for a in self.azimuths)})")
+        raise CalibrationError(
+            f"calibration has no azimuth {azimuth_deg}° "
+            f"(it has {', '.join(f'{a.azimuth_deg:g}' for a in self.azimuths)})"
+        )
 
-    def check_fits(self, geometry, finest_period_mm: float, phase_increases: str, where: str) -> None:
+    def check_fits(
+        self, geometry, finest_period_mm: float, phase_increases: str, where: str
+    ) -> None:
         """Raise CalibrationError if the scan's rig differs from the calibrated one."""
         problems = []
         if abs(geometry.polar_angle_deg - self.polar_angle_deg) > 1e-6:
-            problems.append(f"polar angle {geometry.polar_angle_deg}° vs calibrated {self.polar_angle_deg}°")
+            problems.append(
+                f"polar angle {geometry.polar_angle_deg}° vs calibrated {self.polar_angle_deg}°"
+            )
         if abs(finest_period_mm - self.finest_period_mm) > 1e-9:
-            problems.append(f"finest period {finest_period_mm} mm vs calibrated {self.finest_period_mm} mm")
+            problems.append(
+                f"finest period {finest_period_mm} mm vs calibrated {self.finest_period_mm} mm"
+            )
         if phase_increases != self.phase_increases:
-            problems.append(f"phase_increases {phase_increases} vs calibrated {self.phase_increases}")
+            problems.append(
+                f"phase_increases {phase_increases} vs calibrated {self.phase_increases}"
+            )
         for a in geometry.azimuths_deg:
             try:
                 self.constant(a)
             except CalibrationError as e:
                 problems.append(str(e))
         if problems:
-            raise CalibrationError(f"{where}: calibration does not fit this scan: " + "; ".join(problems))
+            raise CalibrationError(
+                f"{where}: calibration does not fit this scan: " + "; ".join(problems)
+            )
 
     def to_json(self) -> dict:
         d = {k: v for k, v in asdict(self).items() if k not in ("maps", "projector")}
@@ -113,16 +125,22 @@ def load_calibration(path: str | Path) -> Calibration:
     try:
         az = tuple(AzimuthCalibration(**a) for a in d["azimuths"])
         maps = RigMaps.from_json(d["maps"], path) if d.get("maps") is not None else None
-        projector = (ProjectorResponse.from_manifest(d["projector"]["response"],
-                                                     "projector.response")
-                     if d.get("projector") is not None else None)
-        return Calibration(polar_angle_deg=float(d["polar_angle_deg"]),
-                           pixel_pitch_mm=float(d["pixel_pitch_mm"]),
-                           finest_period_mm=float(d["finest_period_mm"]),
-                           phase_increases=str(d["phase_increases"]),
-                           known_height_mm=float(d["known_height_mm"]), azimuths=az,
-                           source_scan=str(d.get("source_scan", "")), maps=maps,
-                           projector=projector)
+        projector = (
+            ProjectorResponse.from_manifest(d["projector"]["response"], "projector.response")
+            if d.get("projector") is not None
+            else None
+        )
+        return Calibration(
+            polar_angle_deg=float(d["polar_angle_deg"]),
+            pixel_pitch_mm=float(d["pixel_pitch_mm"]),
+            finest_period_mm=float(d["finest_period_mm"]),
+            phase_increases=str(d["phase_increases"]),
+            known_height_mm=float(d["known_height_mm"]),
+            azimuths=az,
+            source_scan=str(d.get("source_scan", "")),
+            maps=maps,
+            projector=projector,
+        )
     except (KeyError, TypeError, ValueError) as e:
         raise CalibrationError(f"{path}: malformed calibration ({type(e).__name__}: {e})") from None
 
@@ -146,11 +164,20 @@ class ProjectorCalibration:
     date: str = ""
 
     def to_json(self) -> dict:
-        return {"format": PROJECTOR_CALIBRATION_FORMAT, "format_version": 1,
-                "response": self.response.to_manifest(), "residual_rms": self.residual_rms,
-                "ramp": {"levels": list(self.levels), "signal": list(self.signal),
-                         "azimuth_deg": self.azimuth_deg, "pixels": self.pixels},
-                "rig": self.rig, "date": self.date}
+        return {
+            "format": PROJECTOR_CALIBRATION_FORMAT,
+            "format_version": 1,
+            "response": self.response.to_manifest(),
+            "residual_rms": self.residual_rms,
+            "ramp": {
+                "levels": list(self.levels),
+                "signal": list(self.signal),
+                "azimuth_deg": self.azimuth_deg,
+                "pixels": self.pixels,
+            },
+            "rig": self.rig,
+            "date": self.date,
+        }
 
     def save(self, path: str | Path) -> Path:
         return write_json_atomic(Path(path), self.to_json())
@@ -164,12 +191,18 @@ def load_projector_calibration(path: str | Path) -> ProjectorCalibration:
         ramp = d["ramp"]
         return ProjectorCalibration(
             response=ProjectorResponse.from_manifest(d["response"], "response"),
-            residual_rms=float(d["residual_rms"]), levels=tuple(map(float, ramp["levels"])),
-            signal=tuple(map(float, ramp["signal"])), azimuth_deg=float(ramp["azimuth_deg"]),
-            pixels=int(ramp["pixels"]), rig=str(d.get("rig", "")), date=str(d.get("date", "")))
+            residual_rms=float(d["residual_rms"]),
+            levels=tuple(map(float, ramp["levels"])),
+            signal=tuple(map(float, ramp["signal"])),
+            azimuth_deg=float(ramp["azimuth_deg"]),
+            pixels=int(ramp["pixels"]),
+            rig=str(d.get("rig", "")),
+            date=str(d.get("date", "")),
+        )
     except (KeyError, TypeError, ValueError) as e:
-        raise CalibrationError(f"{path}: malformed projector calibration "
-                               f"({type(e).__name__}: {e})") from None
+        raise CalibrationError(
+            f"{path}: malformed projector calibration ({type(e).__name__}: {e})"
+        ) from None
 
 
 def load_projector_response(path: str | Path) -> ProjectorResponse:
@@ -183,15 +216,19 @@ def load_projector_response(path: str | Path) -> ProjectorResponse:
     if fmt == CALIBRATION_FORMAT:
         cal = load_calibration(path)
         if cal.projector is None:
-            raise CalibrationError(f"{path}: this rig calibration has no projector response "
-                                   "(run reliefscan calibrate-projector)")
+            raise CalibrationError(
+                f"{path}: this rig calibration has no projector response "
+                "(run reliefscan calibrate-projector)"
+            )
         return cal.projector
-    raise CalibrationError(f"{path}: format: expected {PROJECTOR_CALIBRATION_FORMAT!r} or "
-                           f"{CALIBRATION_FORMAT!r}")
+    raise CalibrationError(
+        f"{path}: format: expected {PROJECTOR_CALIBRATION_FORMAT!r} or {CALIBRATION_FORMAT!r}"
+    )
 
 
-def read_document(path: Path, what: str = "calibration", fmt: str | None = None,
-                  error: type = CalibrationError):
+def read_document(
+    path: Path, what: str = "calibration", fmt: str | None = None, error: type = CalibrationError
+):
     """The parsed JSON of one of reliefscan's documents (a rig, projector or camera
     calibration), with the checks every loader makes: the file exists and is JSON, and (with
     ``fmt``) its ``format`` is ``fmt`` and its ``format_version`` 1.  ``what`` names the
@@ -257,8 +294,10 @@ class RigMaps:
     def reference_phases(self, azimuth_deg: float) -> tuple[list[np.ndarray], list[float]]:
         """Wrapped reference phases (coarsest period first) and their steps at an azimuth."""
         entries = self.reference[self._index(azimuth_deg)]
-        return ([np.ascontiguousarray(self._load(f)) for _, f in entries],
-                [float(s) for s, _ in entries])
+        return (
+            [np.ascontiguousarray(self._load(f)) for _, f in entries],
+            [float(s) for s, _ in entries],
+        )
 
     def flat(self, role: str, azimuth_deg: float) -> np.ndarray | None:
         """The flat-field of a background role at an azimuth, or None if not saved."""
@@ -270,24 +309,38 @@ class RigMaps:
         if tuple(self.shape) != tuple(geometry.shape):
             problems.append(f"maps.shape {list(self.shape)} vs the scan's {list(geometry.shape)}")
         if len(periods_mm) != len(self.periods_mm) or any(
-                abs(a - b) > 1e-9 for a, b in zip(periods_mm, self.periods_mm)):
-            problems.append(f"maps.periods_mm {list(self.periods_mm)} vs the scan's fringe "
-                            f"periods {list(periods_mm)}")
+            abs(a - b) > 1e-9 for a, b in zip(periods_mm, self.periods_mm)
+        ):
+            problems.append(
+                f"maps.periods_mm {list(self.periods_mm)} vs the scan's fringe "
+                f"periods {list(periods_mm)}"
+            )
         for a in geometry.azimuths_deg:
             if not any(_same_azimuth(a, b) for b in self.azimuths_deg):
                 problems.append(f"maps have no azimuth {a}°")
         if problems:
-            raise CalibrationError(f"{where}: rig maps in {self.folder} do not fit this scan: "
-                                   + "; ".join(problems))
+            raise CalibrationError(
+                f"{where}: rig maps in {self.folder} do not fit this scan: " + "; ".join(problems)
+            )
 
     def to_json(self) -> dict:
-        return {"folder": self.folder.name, "shape": list(self.shape),
-                "periods_mm": list(self.periods_mm), "estimator": self.estimator,
-                "azimuths": [{"azimuth_deg": a,
-                              "reference": [{"period_mm": p, "step_rad": s, "file": f}
-                                            for p, (s, f) in zip(self.periods_mm, ref)],
-                              "flats": dict(fl)}
-                             for a, ref, fl in zip(self.azimuths_deg, self.reference, self.flats)]}
+        return {
+            "folder": self.folder.name,
+            "shape": list(self.shape),
+            "periods_mm": list(self.periods_mm),
+            "estimator": self.estimator,
+            "azimuths": [
+                {
+                    "azimuth_deg": a,
+                    "reference": [
+                        {"period_mm": p, "step_rad": s, "file": f}
+                        for p, (s, f) in zip(self.periods_mm, ref)
+                    ],
+                    "flats": dict(fl),
+                }
+                for a, ref, fl in zip(self.azimuths_deg, self.reference, self.flats)
+            ],
+        }
 
     @staticmethod
     def from_json(d: dict, calibration_path: Path) -> "RigMaps":
@@ -297,14 +350,21 @@ class RigMaps:
             az.append(float(e["azimuth_deg"]))
             entries = tuple((float(r["step_rad"]), str(r["file"])) for r in e["reference"])
             if len(entries) != len(periods):
-                raise ValueError(f"maps: azimuth {e['azimuth_deg']}: {len(entries)} reference "
-                                 f"phases for {len(periods)} periods")
+                raise ValueError(
+                    f"maps: azimuth {e['azimuth_deg']}: {len(entries)} reference "
+                    f"phases for {len(periods)} periods"
+                )
             ref.append(entries)
             flats.append({str(k): str(v) for k, v in e["flats"].items()})
         folder = Path(d["folder"])
         if folder.is_absolute() or ".." in folder.parts:
             raise ValueError(f"maps.folder {d['folder']!r}: expected a folder name beside the file")
-        return RigMaps(folder=calibration_path.parent / folder,
-                       shape=tuple(int(v) for v in d["shape"]), azimuths_deg=tuple(az),
-                       periods_mm=periods, reference=tuple(ref), flats=tuple(flats),
-                       estimator=str(d.get("estimator", "carre")))
+        return RigMaps(
+            folder=calibration_path.parent / folder,
+            shape=tuple(int(v) for v in d["shape"]),
+            azimuths_deg=tuple(az),
+            periods_mm=periods,
+            reference=tuple(ref),
+            flats=tuple(flats),
+            estimator=str(d.get("estimator", "carre")),
+        )

@@ -38,20 +38,29 @@ def frames(scan: Scan, config: ColourConfig = ColourConfig()) -> list:
     """The frame groups :func:`colour` reads, in its order (for :meth:`Corrector.prefetch`)."""
     if not (config.enabled and scan.has("red")):
         return []
-    return [((scan.select(c, azimuth_deg=a)[0],), _background(scan, c))
-            for a in scan.geometry.azimuths_deg for c in CHANNELS]
+    return [
+        ((scan.select(c, azimuth_deg=a)[0],), _background(scan, c))
+        for a in scan.geometry.azimuths_deg
+        for c in CHANNELS
+    ]
 
 
 CHANNELS = ("red", "green", "blue")
 
 
-def colour(scan: Scan, corrector: Corrector, albedo: np.ndarray, valid: np.ndarray,
-           config: ColourConfig = ColourConfig()) -> tuple[np.ndarray | None, float | None]:
+def colour(
+    scan: Scan,
+    corrector: Corrector,
+    albedo: np.ndarray,
+    valid: np.ndarray,
+    config: ColourConfig = ColourConfig(),
+) -> tuple[np.ndarray | None, float | None]:
     """The colour map (H, W, 3) float32 and its seconds, or (None, None) without colour
     frames (or with ``config.enabled`` False)."""
     if not (config.enabled and scan.has("red")):
         return None, None
     from .corrections import release_freed_memory
+
     t = time.perf_counter()
     color = _color(scan, corrector, albedo, valid)
     seconds = time.perf_counter() - t
@@ -66,10 +75,18 @@ def _color(scan: Scan, corrector: Corrector, albedo: np.ndarray, valid: np.ndarr
     for a in scan.geometry.azimuths_deg:
         chans = []
         for c in CHANNELS:
-            chans.append(corrector.corrected(scan.select(c, azimuth_deg=a)[0],
-                                             background_role=_background(scan, c)))
+            chans.append(
+                corrector.corrected(
+                    scan.select(c, azimuth_deg=a)[0], background_role=_background(scan, c)
+                )
+            )
         ok = np.all(np.isfinite(chans), axis=0)  # an azimuth counts only with all three channels
         for i in range(3):
             sums[i] += np.where(ok, chans[i], 0.0)
-    return color_map(albedo, sums[0].astype(np.float32), sums[1].astype(np.float32),
-                     sums[2].astype(np.float32), valid)
+    return color_map(
+        albedo,
+        sums[0].astype(np.float32),
+        sums[1].astype(np.float32),
+        sums[2].astype(np.float32),
+        valid,
+    )

@@ -117,11 +117,16 @@ class Corrector:
     context manager, or call :meth:`close`, to stop the workers.
     """
 
-    def __init__(self, scan: Scan, config: CorrectionConfig = CorrectionConfig(),
-                 saved_flats: Callable[[str, float], np.ndarray | None] | None = None):
+    def __init__(
+        self,
+        scan: Scan,
+        config: CorrectionConfig = CorrectionConfig(),
+        saved_flats: Callable[[str, float], np.ndarray | None] | None = None,
+    ):
         self.scan = scan
         self.config = config
         from .optics import FrameRestorer
+
         # the camera PSF's linear restoration of fringe frames (None: off)
         self.restorer = FrameRestorer.from_config(config)
         # saved_flats(role, azimuth): the rig's stored flat-field (None: from the scan's frames)
@@ -134,8 +139,11 @@ class Corrector:
         above = np.nonzero(levels >= config.saturation)[0]
         self._saturated_count = int(above[0]) if above.size else fs + 1
         workers = config.read_workers or min(4, os.cpu_count() or 1)
-        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="frames") \
-            if workers > 1 else None
+        self._pool = (
+            ThreadPoolExecutor(max_workers=workers, thread_name_prefix="frames")
+            if workers > 1
+            else None
+        )
         self._lock = threading.Lock()
         self._flat: dict[tuple[str, float], np.ndarray] = {}
         # announced frames still to be corrected with each flat: at zero it is dropped (a
@@ -166,6 +174,7 @@ class Corrector:
         """Switch to ``config`` (the same one with a camera PSF measured from the scan), before
         any frame group is announced: the fringe frames are restored from now on."""
         from .optics import FrameRestorer
+
         self.config = config
         self.restorer = FrameRestorer.from_config(config)
 
@@ -217,17 +226,24 @@ class Corrector:
         if s > 0:
             b = cv2.GaussianBlur(b, (0, 0), sigmaX=s, sigmaY=s, borderType=cv2.BORDER_REFLECT)
         with np.errstate(divide="ignore", invalid="ignore"):
-            g = np.where(b > self.config.min_background,
-                         self.scan.background_reflectance * self.cos_theta / b, np.nan)
+            g = np.where(
+                b > self.config.min_background,
+                self.scan.background_reflectance * self.cos_theta / b,
+                np.nan,
+            )
         return g.astype(np.float32)
 
     def corrected(self, frame: Frame, background_role: str = "background_white") -> np.ndarray:
         """Dark-subtracted, linearized, flat-fielded frame; NaN where saturated or unlit background."""
         return self.corrected_stack((frame,), background_role)[0]
 
-    def corrected_stack(self, frames: Sequence[Frame],
-                        background_role: str = "background_white", *,
-                        restore: bool = True) -> np.ndarray:
+    def corrected_stack(
+        self,
+        frames: Sequence[Frame],
+        background_role: str = "background_white",
+        *,
+        restore: bool = True,
+    ) -> np.ndarray:
         """:meth:`corrected` of several frames as one (K, H, W) float32 stack.
 
         Taken from the read-ahead when this group was announced with :meth:`prefetch`,
@@ -240,8 +256,9 @@ class Corrector:
             self._ahead_order.remove(key)
         self._top_up()
         t = time.perf_counter()
-        raws, flats = fut.result() if fut is not None else self._read_group(tuple(frames),
-                                                                            background_role)
+        raws, flats = (
+            fut.result() if fut is not None else self._read_group(tuple(frames), background_role)
+        )
         t_got = time.perf_counter()
         g = self.scan.geometry
         stack = np.empty((len(frames), g.height, g.width), np.float32)
@@ -253,8 +270,9 @@ class Corrector:
             stack = self.restorer.restore(stack)
         return stack
 
-    def corrected_reference(self, frame: Frame,
-                            background_role: str = "background_white") -> np.ndarray:
+    def corrected_reference(
+        self, frame: Frame, background_role: str = "background_white"
+    ) -> np.ndarray:
         """:meth:`corrected` computed per pixel in numpy, as before issue 20 (no table, no
         kernel): the reference the kernel path is tested against."""
         raw = self.scan.read(frame)
@@ -294,8 +312,9 @@ class Corrector:
             self._ahead[key] = self._pool.submit(self._read_group, frames, role)
             self._ahead_order.append(key)
 
-    def _read_group(self, frames: tuple[Frame, ...], background_role: str
-                    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    def _read_group(
+        self, frames: tuple[Frame, ...], background_role: str
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """The raw frames (decoded, or mapped with their pages faulted in) and their
         flat-fields; on a worker thread when announced."""
         t = time.perf_counter()
@@ -320,7 +339,6 @@ class Corrector:
             else:  # its last announced frame: a later unannounced use recomputes it
                 del self._flat_uses[key]
                 self._flat.pop(key, None)
-
 
 
 class ReadTimeline:
@@ -357,8 +375,9 @@ class ReadTimeline:
             "groups_read_on_demand": sum(1 for w in waits if not w[3]),
             # [start, end, frames, thread] of each group read; [start, end] of each wait
             "reads": [[round(r[0] - o, 4), round(r[1] - o, 4), r[2], r[3]] for r in reads],
-            "waits": [[round(w[0] - o, 4), round(w[1] - o, 4)] for w in waits
-                      if w[1] - w[0] > 1e-3],
+            "waits": [
+                [round(w[0] - o, 4), round(w[1] - o, 4)] for w in waits if w[1] - w[0] > 1e-3
+            ],
         }
 
 
@@ -373,6 +392,7 @@ def release_freed_memory() -> None:
         _malloc_trim = False
         try:
             import ctypes
+
             _malloc_trim = ctypes.CDLL("libc.so.6").malloc_trim
         except (OSError, AttributeError):
             pass

@@ -31,8 +31,7 @@ from .preflight import ChecksConfig, check_fringes
 if TYPE_CHECKING:
     from .structured_light import StructuredLightConfig
 
-__all__ = ["FringeMean", "KNOWN_STEP_ESTIMATORS", "COMPENSATION_SAMPLES",
-           "STEP_CHECK_MIN_PERIODS"]
+__all__ = ["FringeMean", "KNOWN_STEP_ESTIMATORS", "COMPENSATION_SAMPLES", "STEP_CHECK_MIN_PERIODS"]
 
 KNOWN_STEP_ESTIMATORS = ("lsq", "four_step")
 """Estimators whose phases share one convention for a given step (the 4-step formula is the
@@ -48,6 +47,7 @@ measures the projected phase steps."""
 STEP_CHECK_MIN_PERIODS = 3.0
 """A period with fewer fringes than this across the field does not judge the projected step
 (the frame-wise regression needs the phase spread over many fringes)."""
+
 
 @dataclass(frozen=True)
 class FringeMean:
@@ -67,19 +67,21 @@ class FringeMean:
 
 @dataclass
 class _RolePhases:
-    phases: list          # per period (coarsest first), (H, W) float32
-    modulation: list      # per period (H, W) float32 (None where not computed)
-    steps: list           # per period: the step the estimator used (rad)
-    measured: list        # per period: PhaseSteps or None
-    means: list           # per period: FringeMean or None
+    phases: list  # per period (coarsest first), (H, W) float32
+    modulation: list  # per period (H, W) float32 (None where not computed)
+    steps: list  # per period: the step the estimator used (rad)
+    measured: list  # per period: PhaseSteps or None
+    means: list  # per period: FringeMean or None
 
 
 def _group(scan: Scan, role: str, azimuth: float, period: float):
     frames = scan.select(role, azimuth_deg=azimuth, period_mm=period)
     n = scan.phase_steps(role)
     if len(frames) != n or n is None or n < 3:
-        raise ReliefscanError(f"{scan.path}: {role} at azimuth {azimuth}°, period {period} mm: "
-                              f"expected {n} phase-step frames, found {len(frames)}")
+        raise ReliefscanError(
+            f"{scan.path}: {role} at azimuth {azimuth}°, period {period} mm: "
+            f"expected {n} phase-step frames, found {len(frames)}"
+        )
     return frames
 
 
@@ -88,20 +90,35 @@ def _estimator_step(config: StructuredLightConfig, nominal_rad: float, n: int, w
     None (estimated from the frames) for Carré."""
     if config.estimator == "carre":
         if n != 4:
-            raise ReliefscanError(f"{where}: the carre estimator takes 4 phase steps, the scan "
-                                  f"has {n}; use --phase-estimator lsq")
+            raise ReliefscanError(
+                f"{where}: the carre estimator takes 4 phase steps, the scan "
+                f"has {n}; use --phase-estimator lsq"
+            )
         return None
     if config.estimator == "four_step" and (n != 4 or abs(nominal_rad - math.pi / 2) > 1e-6):
-        raise ReliefscanError(f"{where}: the four_step estimator takes 4 steps of 90°, the scan "
-                              f"has {n} of {math.degrees(nominal_rad):g}°; use --phase-estimator "
-                              "lsq")
+        raise ReliefscanError(
+            f"{where}: the four_step estimator takes 4 steps of 90°, the scan "
+            f"has {n} of {math.degrees(nominal_rad):g}°; use --phase-estimator "
+            "lsq"
+        )
     return nominal_rad
 
 
-def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig, role: str,
-                 azimuth: float, periods, *, steps: list | None = None, comps=None,
-                 measure_steps: bool = False, want_means: bool = False,
-                 all_modulations: bool = False, checks: ChecksConfig | None = None) -> _RolePhases:
+def _role_phases(
+    scan: Scan,
+    corrector: Corrector,
+    config: StructuredLightConfig,
+    role: str,
+    azimuth: float,
+    periods,
+    *,
+    steps: list | None = None,
+    comps=None,
+    measure_steps: bool = False,
+    want_means: bool = False,
+    all_modulations: bool = False,
+    checks: ChecksConfig | None = None,
+) -> _RolePhases:
     """Phases of one role at one azimuth for every period (coarsest first).
 
     The modulation is kept for the finest period (for every period: ``all_modulations``, when
@@ -120,24 +137,31 @@ def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig
         n = len(frames)
         nominal = math.radians(frames[0].nominal_step_deg)
         stack = corrector.corrected_stack(frames)
-        check_fringes(stack, frames, role, azimuth, p, config.min_modulation,
-                      checks or ChecksConfig())
+        check_fringes(
+            stack, frames, role, azimuth, p, config.min_modulation, checks or ChecksConfig()
+        )
         measured = None
         g = scan.geometry
-        if measure_steps and (max(g.height, g.width) * g.pixel_pitch_mm / float(p)
-                              >= STEP_CHECK_MIN_PERIODS):
+        if measure_steps and (
+            max(g.height, g.width) * g.pixel_pitch_mm / float(p) >= STEP_CHECK_MIN_PERIODS
+        ):
             try:
                 stride = max(1, min(STEP_SAMPLE_ROW_STRIDE, g.height // STEP_SAMPLE_MIN_ROWS))
-                measured = estimate_phase_steps(stack, nominal_step_rad=nominal,
-                                                row_stride=stride)
+                measured = estimate_phase_steps(stack, nominal_step_rad=nominal, row_stride=stride)
             except ValueError:
-                measured = None        # no modulation: nothing to report
+                measured = None  # no modulation: nothing to report
         step = steps[i] if steps is not None else _estimator_step(config, nominal, n, where)
         finest = i == n_levels - 1
-        outputs = (("phase", "modulation", "mean") if (finest or want_means)
-                   else ("phase", "modulation") if all_modulations else ("phase",))
-        res = PhaseKernel(stack, estimator=config.estimator, step_rad=step,
-                          outputs=outputs).launch()
+        outputs = (
+            ("phase", "modulation", "mean")
+            if (finest or want_means)
+            else ("phase", "modulation")
+            if all_modulations
+            else ("phase",)
+        )
+        res = PhaseKernel(
+            stack, estimator=config.estimator, step_rad=step, outputs=outputs
+        ).launch()
         del stack
         phase = res.phase
         comp = comps[i] if comps is not None else None
@@ -148,10 +172,17 @@ def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig
         out.steps.append(float(res.step_rad))
         out.measured.append(measured)
         if want_means:
-            vf = (1.0 / n if config.estimator != "carre"
-                  else _carre_mean_variance(res.step_rad))
-            out.means.append(FringeMean(float(p), res.mean, vf, phase,
-                                        ripple_orders(config.estimator, n), float(res.step_rad)))
+            vf = 1.0 / n if config.estimator != "carre" else _carre_mean_variance(res.step_rad)
+            out.means.append(
+                FringeMean(
+                    float(p),
+                    res.mean,
+                    vf,
+                    phase,
+                    ripple_orders(config.estimator, n),
+                    float(res.step_rad),
+                )
+            )
         else:
             out.means.append(None)
     return out
@@ -159,11 +190,13 @@ def _role_phases(scan: Scan, corrector: Corrector, config: StructuredLightConfig
 
 def _carre_mean_variance(step: float) -> float:
     from kernels.structured_light import fringe_mean_coefficients
+
     return fringe_mean_coefficients(step)[2]
 
 
-def _compensations(config: StructuredLightConfig, ref: _RolePhases, n_steps: int,
-                   ref_modulation: np.ndarray | None):
+def _compensations(
+    config: StructuredLightConfig, ref: _RolePhases, n_steps: int, ref_modulation: np.ndarray | None
+):
     """Per period a CompensationKernel (the finest period only) and the curve's report.
 
     The curve is fitted on the reference plane's finest phase where its modulation is at least
@@ -179,9 +212,13 @@ def _compensations(config: StructuredLightConfig, ref: _RolePhases, n_steps: int
     if ref_modulation is not None:
         med = float(np.nanmedian(ref_modulation[::7, ::7]))
         with np.errstate(invalid="ignore"):
-            valid = ref_modulation >= 0.5 * med         # NaN compares False
-    curve = estimate_phase_error(phase, valid, harmonics=ripple_orders(config.estimator, n_steps),
-                                 max_samples=COMPENSATION_SAMPLES)
+            valid = ref_modulation >= 0.5 * med  # NaN compares False
+    curve = estimate_phase_error(
+        phase,
+        valid,
+        harmonics=ripple_orders(config.estimator, n_steps),
+        max_samples=COMPENSATION_SAMPLES,
+    )
     ok, why = compensable(curve)
     if not ok:
         report["reason"] = why
@@ -191,8 +228,12 @@ def _compensations(config: StructuredLightConfig, ref: _RolePhases, n_steps: int
     kern = CompensationKernel(curve)
     comps[-1] = kern
     ref.phases[-1] = kern.phase(phase, out=phase)
-    report = {"estimated": True, "before_rms_rad": curve.rms,
-              "after_rms_rad": curve.validated_rms, "curve": curve.to_json()}
+    report = {
+        "estimated": True,
+        "before_rms_rad": curve.rms,
+        "after_rms_rad": curve.validated_rms,
+        "curve": curve.to_json(),
+    }
     return comps, report, curve
 
 
@@ -202,28 +243,41 @@ def _dphi_levels(obj_phases, ref_phases):
 
 def _reference(scan, corrector, config, azimuth, periods, measure_steps=True, checks=None):
     """The reference plane's phases at one azimuth, compensated, with the compensation."""
-    ref = _role_phases(scan, corrector, config, "reference_fringe", azimuth, periods,
-                       measure_steps=measure_steps, checks=checks)
-    comps, report, curve = _compensations(config, ref, scan.phase_steps("reference_fringe"),
-                                          ref.modulation[-1])
+    ref = _role_phases(
+        scan,
+        corrector,
+        config,
+        "reference_fringe",
+        azimuth,
+        periods,
+        measure_steps=measure_steps,
+        checks=checks,
+    )
+    comps, report, curve = _compensations(
+        config, ref, scan.phase_steps("reference_fringe"), ref.modulation[-1]
+    )
     return ref, comps, report, curve
 
 
-def _maps_reference(scan: Scan, config: StructuredLightConfig, calibration: Calibration,
-                    azimuth: float, periods):
+def _maps_reference(
+    scan: Scan, config: StructuredLightConfig, calibration: Calibration, azimuth: float, periods
+):
     """The saved rig maps' reference phases at one azimuth, compensated like measured ones."""
     maps = calibration.maps
-    compatible = (maps.estimator == config.estimator
-                  or {maps.estimator, config.estimator} <= set(KNOWN_STEP_ESTIMATORS))
+    compatible = maps.estimator == config.estimator or {maps.estimator, config.estimator} <= set(
+        KNOWN_STEP_ESTIMATORS
+    )
     if not compatible:
         raise CalibrationError(
             f"{scan.path}: the rig maps in {maps.folder} hold reference phases of the "
             f"{maps.estimator!r} estimator, this reconstruction uses {config.estimator!r} (their "
             f"phase offsets differ); reconstruct with --phase-estimator {maps.estimator} or save "
-            "the maps again (reliefscan calibrate ... --maps)")
+            "the maps again (reliefscan calibrate ... --maps)"
+        )
     phases, steps = maps.reference_phases(azimuth)
-    phases[-1] = np.array(phases[-1], np.float32)      # its own copy: compensated in place
-    ref = _RolePhases(list(phases), [None] * len(phases),
-                      list(steps), [None] * len(phases), [None] * len(phases))
+    phases[-1] = np.array(phases[-1], np.float32)  # its own copy: compensated in place
+    ref = _RolePhases(
+        list(phases), [None] * len(phases), list(steps), [None] * len(phases), [None] * len(phases)
+    )
     comps, report, curve = _compensations(config, ref, scan.phase_steps("fringe"), None)
     return ref, comps, report, curve

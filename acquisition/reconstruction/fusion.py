@@ -102,12 +102,17 @@ class FusionConfig:
     def check(self) -> None:
         """ReliefscanError naming the method when it is not one of kernels.fusion's."""
         from kernels.fusion import FUSION_METHODS
+
         if self.method not in FUSION_METHODS:
-            raise ReliefscanError(f"fusion.method {self.method!r}: expected one of "
-                                  f"{', '.join(repr(m) for m in FUSION_METHODS)}")
+            raise ReliefscanError(
+                f"fusion.method {self.method!r}: expected one of "
+                f"{', '.join(repr(m) for m in FUSION_METHODS)}"
+            )
         if not float(self.lsq_rim_min_blur_px) >= 0.0:
-            raise ReliefscanError(f"fusion.lsq_rim_min_blur_px {self.lsq_rim_min_blur_px!r}: "
-                                  "expected a sigma >= 0 camera pixels")
+            raise ReliefscanError(
+                f"fusion.lsq_rim_min_blur_px {self.lsq_rim_min_blur_px!r}: "
+                "expected a sigma >= 0 camera pixels"
+            )
 
 
 @dataclass(frozen=True)
@@ -176,11 +181,22 @@ class FusionResult:
     seconds: float
 
 
-def fuse(normals, h_sl, valid, pitch, config: "FusionConfig", sl_uncertainty=None, n_used=None,
-         *, progress=None, recorder=None) -> FusionResult:
+def fuse(
+    normals,
+    h_sl,
+    valid,
+    pitch,
+    config: "FusionConfig",
+    sl_uncertainty=None,
+    n_used=None,
+    *,
+    progress=None,
+    recorder=None,
+) -> FusionResult:
     """The fusion stage: :func:`_fuse` timed, its history recorded (``recorder``)."""
     from ..export.recording import OFF
     from .corrections import release_freed_memory
+
     rr = recorder if recorder is not None else OFF
     t = time.perf_counter()
     height, n, report = _fuse(normals, h_sl, valid, pitch, config, sl_uncertainty, n_used)
@@ -194,9 +210,14 @@ def fuse(normals, h_sl, valid, pitch, config: "FusionConfig", sl_uncertainty=Non
 
 
 FUSION_SERIES = {
-    "lsq": ("cg_iteration", {"fusion/residual": "residual",
-                             "fusion/rms_update_mm": "rms_update_mm"}),
-    "paper": ("sweep", {"fusion/mean_adjustment_mm": "mean_adjustment_mm", "fusion/energy": "energy"}),
+    "lsq": (
+        "cg_iteration",
+        {"fusion/residual": "residual", "fusion/rms_update_mm": "rms_update_mm"},
+    ),
+    "paper": (
+        "sweep",
+        {"fusion/mean_adjustment_mm": "mean_adjustment_mm", "fusion/energy": "energy"},
+    ),
 }
 """Rerun timeline and scalar series of each fusion method's history (sor as paper)."""
 
@@ -204,19 +225,25 @@ FUSION_SERIES = {
 def _fuse(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty=None, n_used=None):
     """Fused height, the final surface's normals, and the fusion report."""
     from kernels.fusion import FUSION_METHODS
+
     if fc.method not in FUSION_METHODS:
-        raise ReliefscanError(f"fusion.method {fc.method!r}: expected one of "
-                              f"{', '.join(repr(m) for m in FUSION_METHODS)}")
+        raise ReliefscanError(
+            f"fusion.method {fc.method!r}: expected one of "
+            f"{', '.join(repr(m) for m in FUSION_METHODS)}"
+        )
     if fc.method == "lsq":
-        height, n, report, links = _fuse_lsq(normals, h_sl, valid, pitch, fc, sl_uncertainty,
-                                              n_used)
+        height, n, report, links = _fuse_lsq(
+            normals, h_sl, valid, pitch, fc, sl_uncertainty, n_used
+        )
     else:
         height, n, report, links = _fuse_paper(normals, h_sl, valid, pitch, fc)
     if fc.band_report:
         from kernels.fusion import frequency_bands
+
         t = time.perf_counter()
-        bands = frequency_bands(height, h_sl, normals, pitch, use_x=links[0], use_y=links[1],
-                                valid=valid)
+        bands = frequency_bands(
+            height, h_sl, normals, pitch, use_x=links[0], use_y=links[1], valid=valid
+        )
         bands["seconds"] = time.perf_counter() - t
         report = replace(report, frequency_bands=bands)
     return height, n, report
@@ -224,58 +251,106 @@ def _fuse(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty=None, n_
 
 def _fuse_lsq(normals, h_sl, valid, pitch, fc: FusionConfig, sl_uncertainty, n_used):
     from kernels.fusion import fuse_lsq
+
     blur = fc.lsq_sl_blur_px
     weight = None
     if fc.lsq_shadow_weight and n_used is not None and n_used.max() > 0:
         weight = np.clip(n_used.astype(np.float32) / float(n_used.max()), 0.0, 1.0)
     try:
-        f = fuse_lsq(normals, h_sl, pitch, sl_uncertainty=sl_uncertainty, valid=valid,
-                     normal_weight=weight, max_slope_deg=fc.lsq_max_slope_deg,
-                     crease_deg=fc.lsq_crease_deg, step_sigmas=fc.lsq_step_sigmas,
-                     sl_weight=fc.lsq_sl_weight, bias_window_px=fc.lsq_bias_window_px,
-                     robust_iterations=fc.lsq_robust_iterations, robust_c=fc.lsq_robust_c,
-                     sl_noise_ratio=fc.lsq_sl_noise_ratio,
-                     tol_sl_fraction=fc.lsq_tol_sl_fraction,
-                     max_iterations=fc.lsq_max_iterations, sl_blur_px=blur,
-                     rim_test=fc.lsq_rim_test)
-    except ValueError as exc:       # an option out of range (the fields are lsq_<option>)
+        f = fuse_lsq(
+            normals,
+            h_sl,
+            pitch,
+            sl_uncertainty=sl_uncertainty,
+            valid=valid,
+            normal_weight=weight,
+            max_slope_deg=fc.lsq_max_slope_deg,
+            crease_deg=fc.lsq_crease_deg,
+            step_sigmas=fc.lsq_step_sigmas,
+            sl_weight=fc.lsq_sl_weight,
+            bias_window_px=fc.lsq_bias_window_px,
+            robust_iterations=fc.lsq_robust_iterations,
+            robust_c=fc.lsq_robust_c,
+            sl_noise_ratio=fc.lsq_sl_noise_ratio,
+            tol_sl_fraction=fc.lsq_tol_sl_fraction,
+            max_iterations=fc.lsq_max_iterations,
+            sl_blur_px=blur,
+            rim_test=fc.lsq_rim_test,
+        )
+    except ValueError as exc:  # an option out of range (the fields are lsq_<option>)
         raise ReliefscanError(f"fusion (lsq): {exc}") from None
     history, k = [], 0
     for s, solve in enumerate(f.solves):
         for it, (res, upd) in enumerate(zip(solve["residuals"][1:], solve["rms_update_mm"])):
             k += 1
-            history.append({"cg_iteration": k, "solve": s + 1, "solve_iteration": it + 1,
-                            "residual": res, "rms_update_mm": upd})
+            history.append(
+                {
+                    "cg_iteration": k,
+                    "solve": s + 1,
+                    "solve_iteration": it + 1,
+                    "residual": res,
+                    "rms_update_mm": upd,
+                }
+            )
     report = LsqFusionReport(
-        iterations=k, converged=all(s["converged"] for s in f.solves),
-        solves=[{key: s[key] for key in ("iterations", "converged", "seconds")}
-                | {"start_residual": s["residuals"][0]} for s in f.solves],
-        normal_sigma_deg=f.normal_sigma_deg, sl_sigma_median_mm=f.sl_sigma_median_mm,
-        sl_noise_ratio=f.sl_noise_ratio, sl_weight_scale=f.sl_weight_scale,
-        crossover_wavelength_px=f.crossover_px, crossover_wavelength_mm=f.crossover_px * pitch,
-        bias_correction_rms_mm=f.bias_rms_mm, sl_blur_px=blur, sl_blur_rms_mm=f.sl_blur_rms_mm,
-        rim_test=fc.lsq_rim_test, counts=f.counts,
+        iterations=k,
+        converged=all(s["converged"] for s in f.solves),
+        solves=[
+            {key: s[key] for key in ("iterations", "converged", "seconds")}
+            | {"start_residual": s["residuals"][0]}
+            for s in f.solves
+        ],
+        normal_sigma_deg=f.normal_sigma_deg,
+        sl_sigma_median_mm=f.sl_sigma_median_mm,
+        sl_noise_ratio=f.sl_noise_ratio,
+        sl_weight_scale=f.sl_weight_scale,
+        crossover_wavelength_px=f.crossover_px,
+        crossover_wavelength_mm=f.crossover_px * pitch,
+        bias_correction_rms_mm=f.bias_rms_mm,
+        sl_blur_px=blur,
+        sl_blur_rms_mm=f.sl_blur_rms_mm,
+        rim_test=fc.lsq_rim_test,
+        counts=f.counts,
         unmeasured_fraction=f.counts["unmeasured"] / max(f.counts["pixels"], 1),
-        seconds=float(f.seconds), timings_s=f.timings, history=history)
+        seconds=float(f.seconds),
+        timings_s=f.timings,
+        history=history,
+    )
     return f.height.astype(np.float32), f.normals, report, (f.link_x, f.link_y)
 
 
 def _fuse_paper(normals, h_sl, valid, pitch, fc: FusionConfig):
     from kernels.fusion import fuse_height
     from kernels.relight import normals_from_height
+
     slope_ok = valid & _no_cliff(h_sl, pitch, fc.max_slope_deg)
     slope_ok &= np.nan_to_num(normals[..., 2]) > np.cos(np.radians(fc.max_slope_deg))
-    f = fuse_height(normals, h_sl, pitch, slope_ok, method=fc.method, min_sweeps=fc.min_sweeps,
-                    max_sweeps=fc.max_sweeps, tol=fc.tol_fraction_of_pitch * pitch,
-                    median_size=fc.median_size)
+    f = fuse_height(
+        normals,
+        h_sl,
+        pitch,
+        slope_ok,
+        method=fc.method,
+        min_sweeps=fc.min_sweeps,
+        max_sweeps=fc.max_sweeps,
+        tol=fc.tol_fraction_of_pitch * pitch,
+        median_size=fc.median_size,
+    )
     height = f.height.astype(np.float32)
     n = normals_from_height(height, pitch).astype(np.float32)
     report = PaperFusionReport(
-        method=f.method, sweeps=int(f.sweeps), converged=bool(f.converged),
-        slope_terms_dropped_fraction=float(1.0 - slope_ok.mean()), tol_mm=float(f.tol_mm),
-        energy_start=float(f.energy_start), seconds=float(f.seconds_total),
-        history=[{k: (float(v) if isinstance(v, (float, np.floating)) else v)
-                  for k, v in h.items()} for h in f.history])
+        method=f.method,
+        sweeps=int(f.sweeps),
+        converged=bool(f.converged),
+        slope_terms_dropped_fraction=float(1.0 - slope_ok.mean()),
+        tol_mm=float(f.tol_mm),
+        energy_start=float(f.energy_start),
+        seconds=float(f.seconds_total),
+        history=[
+            {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in h.items()}
+            for h in f.history
+        ],
+    )
     links = (slope_ok & np.roll(slope_ok, -1, axis=1), slope_ok & np.roll(slope_ok, -1, axis=0))
     return height, n, report, links
 

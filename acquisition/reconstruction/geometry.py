@@ -39,9 +39,19 @@ import numpy as np
 
 from .object_visit import VisitTilts, correct_object_visit, perpendicular_coordinate, visit_tilts
 
-__all__ = ["LightGeometryConfig", "AzimuthEstimate", "LightGeometry", "reference_fringe_direction",
-           "measure_azimuth", "polar_from_constants", "light_geometry", "VisitTilts",
-           "visit_tilts", "perpendicular_coordinate", "correct_object_visit"]
+__all__ = [
+    "LightGeometryConfig",
+    "AzimuthEstimate",
+    "LightGeometry",
+    "reference_fringe_direction",
+    "measure_azimuth",
+    "polar_from_constants",
+    "light_geometry",
+    "VisitTilts",
+    "visit_tilts",
+    "perpendicular_coordinate",
+    "correct_object_visit",
+]
 
 
 @dataclass(frozen=True)
@@ -103,14 +113,21 @@ class AzimuthEstimate:
         return _angle_diff(self.measured_deg, self.nominal_deg)
 
     def to_json(self) -> dict:
-        return {"nominal_deg": self.nominal_deg, "measured_deg": self.measured_deg,
-                "difference_deg": self.difference_deg, "uncertainty_deg": self.uncertainty_deg,
-                "period_mm": self.period_mm, "period_uncertainty_mm": self.period_uncertainty_mm,
-                "nominal_period_mm": self.nominal_period_mm, "pixels": self.pixels,
-                "object_offset_deg": self.object_offset_deg,
-                "object_offset_uncertainty_deg": self.object_offset_uncertainty_deg,
-                "object_measured_deg": self.object_measured_deg
-                if self.object_offset_deg is not None else None}
+        return {
+            "nominal_deg": self.nominal_deg,
+            "measured_deg": self.measured_deg,
+            "difference_deg": self.difference_deg,
+            "uncertainty_deg": self.uncertainty_deg,
+            "period_mm": self.period_mm,
+            "period_uncertainty_mm": self.period_uncertainty_mm,
+            "nominal_period_mm": self.nominal_period_mm,
+            "pixels": self.pixels,
+            "object_offset_deg": self.object_offset_deg,
+            "object_offset_uncertainty_deg": self.object_offset_uncertainty_deg,
+            "object_measured_deg": self.object_measured_deg
+            if self.object_offset_deg is not None
+            else None,
+        }
 
 
 def _angle_diff(a: float, b: float) -> float:
@@ -136,9 +153,15 @@ def _plane_fit(x, y, z):
     return gx, gy, zm - gx * xm - gy * ym, float(np.sqrt(np.mean(res * res)))
 
 
-def reference_fringe_direction(phase, period_mm: float, pixel_pitch_mm: float,
-                               phase_increases: str = "toward_light", nominal_deg: float = 0.0,
-                               valid=None, stride: int = 1) -> AzimuthEstimate:
+def reference_fringe_direction(
+    phase,
+    period_mm: float,
+    pixel_pitch_mm: float,
+    phase_increases: str = "toward_light",
+    nominal_deg: float = 0.0,
+    valid=None,
+    stride: int = 1,
+) -> AzimuthEstimate:
     """The light's azimuth and the fringe period from a reference-plane phase.
 
     Parameters
@@ -170,8 +193,10 @@ def reference_fringe_direction(phase, period_mm: float, pixel_pitch_mm: float,
     if phase.ndim != 2:
         raise ValueError(f"phase: expected (H, W), got shape {phase.shape}")
     if period_mm / pixel_pitch_mm <= 2.0 * stride:
-        raise ValueError(f"period {period_mm} mm spans {period_mm / pixel_pitch_mm:.2f} px: "
-                         "the fringe direction needs more than 2 samples per period")
+        raise ValueError(
+            f"period {period_mm} mm spans {period_mm / pixel_pitch_mm:.2f} px: "
+            "the fringe direction needs more than 2 samples per period"
+        )
     H, W = phase.shape
     phi = phase[::stride, ::stride].astype(np.float64)
     ok = np.isfinite(phi)
@@ -189,8 +214,10 @@ def reference_fringe_direction(phase, period_mm: float, pixel_pitch_mm: float,
         dyp = _wrap(phi[:-1, :] - phi[1:, :])  # +y is up: row r−1 minus row r
     okx, oky = ok[:, 1:] & ok[:, :-1], ok[:-1, :] & ok[1:, :]
     if okx.sum() < 64 or oky.sum() < 64:
-        raise ValueError(f"reference phase: {int(ok.sum())} usable pixels; too few to measure "
-                         "the fringe direction")
+        raise ValueError(
+            f"reference phase: {int(ok.sum())} usable pixels; too few to measure "
+            "the fringe direction"
+        )
     # (the mean, not the median: a phase-error ripple skews the differences' distribution,
     # while their mean telescopes to the end-to-end phase change)
     gx0 = float(np.mean(dxp[okx])) / step
@@ -236,20 +263,31 @@ def reference_fringe_direction(phase, period_mm: float, pixel_pitch_mm: float,
     spread = math.sqrt(np.var(x[keep]) + np.var(y[keep]))
     formal_g = rms / (spread * math.sqrt(max(n, 1) / 2.0))
     u_az = max(u_az if math.isfinite(u_az) else 0.0, math.degrees(formal_g / g))
-    u_p = max(u_p if math.isfinite(u_p) else 0.0, 2 * np.pi / g ** 2 * formal_g)
-    return AzimuthEstimate(nominal_deg=float(nominal_deg), measured_deg=float(az % 360.0),
-                           uncertainty_deg=float(u_az), period_mm=float(2 * np.pi / g),
-                           period_uncertainty_mm=float(u_p), pixels=n,
-                           nominal_period_mm=float(period_mm))
+    u_p = max(u_p if math.isfinite(u_p) else 0.0, 2 * np.pi / g**2 * formal_g)
+    return AzimuthEstimate(
+        nominal_deg=float(nominal_deg),
+        measured_deg=float(az % 360.0),
+        uncertainty_deg=float(u_az),
+        period_mm=float(2 * np.pi / g),
+        period_uncertainty_mm=float(u_p),
+        pixels=n,
+        nominal_period_mm=float(period_mm),
+    )
 
 
 MIN_SAMPLES_PER_PERIOD = 5.0
 """The fringe direction is measured on the finest period sampled at least this finely."""
 
 
-def measure_azimuth(phases, periods_mm, pixel_pitch_mm: float, phase_increases: str,
-                    nominal_deg: float, stride: int = 1,
-                    max_samples: int | None = None) -> AzimuthEstimate | None:
+def measure_azimuth(
+    phases,
+    periods_mm,
+    pixel_pitch_mm: float,
+    phase_increases: str,
+    nominal_deg: float,
+    stride: int = 1,
+    max_samples: int | None = None,
+) -> AzimuthEstimate | None:
     """:func:`reference_fringe_direction` of the finest period with at least
     :data:`MIN_SAMPLES_PER_PERIOD` samples per period (at ``stride``, else at stride 1).
     ``max_samples``: raise the stride until at most about this many pixels are used.
@@ -265,8 +303,14 @@ def measure_azimuth(phases, periods_mm, pixel_pitch_mm: float, phase_increases: 
         for i in order:
             if periods_mm[i] / (pixel_pitch_mm * st) >= MIN_SAMPLES_PER_PERIOD:
                 try:
-                    return reference_fringe_direction(phases[i], periods_mm[i], pixel_pitch_mm,
-                                                      phase_increases, nominal_deg, stride=st)
+                    return reference_fringe_direction(
+                        phases[i],
+                        periods_mm[i],
+                        pixel_pitch_mm,
+                        phase_increases,
+                        nominal_deg,
+                        stride=st,
+                    )
                 except ValueError:
                     return None
     return None
@@ -283,8 +327,10 @@ def polar_from_constants(constants, periods_mm, phase_increases: str = "toward_l
     p = np.asarray(periods_mm, dtype=np.float64)
     tan_t = -s * p / (2 * np.pi * c)
     if np.any(~np.isfinite(tan_t)) or np.any(tan_t <= 0):
-        raise ValueError(f"phase-to-height constants {c.tolist()} do not fit phase_increases "
-                         f"{phase_increases!r} (their sign gives no polar angle in (0°, 90°))")
+        raise ValueError(
+            f"phase-to-height constants {c.tolist()} do not fit phase_increases "
+            f"{phase_increases!r} (their sign gives no polar angle in (0°, 90°))"
+        )
     theta = np.degrees(np.arctan(tan_t))
     k = theta.size
     unc = float(np.std(theta, ddof=1) / np.sqrt(k)) if k >= 2 else float("nan")
@@ -307,8 +353,11 @@ class LightGeometry:
     @property
     def polar_deg(self) -> float:
         """The polar angle to use: measured if there is one, else the nominal."""
-        return self.polar_measured_deg if self.polar_measured_deg is not None else \
-            self.polar_nominal_deg
+        return (
+            self.polar_measured_deg
+            if self.polar_measured_deg is not None
+            else self.polar_nominal_deg
+        )
 
     def light_directions(self) -> np.ndarray:
         """(A, 3) float64 L = (sin θ cos φ, sin θ sin φ, cos θ) with the measured φ, θ.
@@ -318,26 +367,40 @@ class LightGeometry:
         """
         t = math.radians(self.polar_deg)
         p = np.radians([a.object_measured_deg for a in self.azimuths])
-        return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p),
-                         np.full_like(p, math.cos(t))], axis=1)
+        return np.stack(
+            [np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.full_like(p, math.cos(t))], axis=1
+        )
 
     def to_json(self) -> dict:
-        return {"azimuths": [a.to_json() for a in self.azimuths],
-                "polar_angle": {"nominal_deg": self.polar_nominal_deg,
-                                "measured_deg": self.polar_measured_deg,
-                                "difference_deg": (self.polar_measured_deg - self.polar_nominal_deg
-                                                   if self.polar_measured_deg is not None else None),
-                                "uncertainty_deg": self.polar_uncertainty_deg,
-                                "per_azimuth_deg": list(self.polar_per_azimuth_deg)
-                                if self.polar_per_azimuth_deg is not None else None,
-                                "source": self.polar_source},
-                "max_azimuth_difference_deg": max(abs(a.difference_deg) for a in self.azimuths),
-                "warnings": list(self.warnings)}
+        return {
+            "azimuths": [a.to_json() for a in self.azimuths],
+            "polar_angle": {
+                "nominal_deg": self.polar_nominal_deg,
+                "measured_deg": self.polar_measured_deg,
+                "difference_deg": (
+                    self.polar_measured_deg - self.polar_nominal_deg
+                    if self.polar_measured_deg is not None
+                    else None
+                ),
+                "uncertainty_deg": self.polar_uncertainty_deg,
+                "per_azimuth_deg": list(self.polar_per_azimuth_deg)
+                if self.polar_per_azimuth_deg is not None
+                else None,
+                "source": self.polar_source,
+            },
+            "max_azimuth_difference_deg": max(abs(a.difference_deg) for a in self.azimuths),
+            "warnings": list(self.warnings),
+        }
 
 
-def light_geometry(azimuths: list[AzimuthEstimate], polar_nominal_deg: float, calibration,
-                   calibration_source: str, phase_increases: str,
-                   config: LightGeometryConfig = LightGeometryConfig()) -> LightGeometry:
+def light_geometry(
+    azimuths: list[AzimuthEstimate],
+    polar_nominal_deg: float,
+    calibration,
+    calibration_source: str,
+    phase_increases: str,
+    config: LightGeometryConfig = LightGeometryConfig(),
+) -> LightGeometry:
     """Pool the per-azimuth estimates and the calibration constants into a LightGeometry.
 
     ``calibration``: the :class:`~acquisition.reconstruction.calibration.Calibration` the heights used (the
@@ -363,12 +426,15 @@ def light_geometry(azimuths: list[AzimuthEstimate], polar_nominal_deg: float, ca
             f"{len(off)} of {len(azimuths)} azimuths differ from the manifest by more than "
             f"{config.azimuth_tolerance_deg:g}° (measured from the reference-plane fringes; "
             f"worst {worst.nominal_deg:g}° → {worst.measured_deg:.3f}° ± "
-            f"{worst.uncertainty_deg:.3f}°)")
+            f"{worst.uncertainty_deg:.3f}°)"
+        )
     if theta is not None and abs(theta - polar_nominal_deg) > config.polar_tolerance_deg:
         warnings.append(
             f"the polar angle measured from the calibration constants, {theta:.3f}° ± "
             f"{unc if unc is not None and math.isfinite(unc) else float('nan'):.3f}°, differs "
             f"from the manifest's {polar_nominal_deg:g}° by more than "
-            f"{config.polar_tolerance_deg:g}°")
-    return LightGeometry(tuple(azimuths), float(polar_nominal_deg), theta, unc, per, source,
-                         tuple(warnings))
+            f"{config.polar_tolerance_deg:g}°"
+        )
+    return LightGeometry(
+        tuple(azimuths), float(polar_nominal_deg), theta, unc, per, source, tuple(warnings)
+    )

@@ -17,8 +17,9 @@ import numpy as np
 __all__ = ["VisitTilts", "visit_tilts", "perpendicular_coordinate", "correct_object_visit"]
 
 
-def perpendicular_coordinate(shape, pixel_pitch_mm: float, azimuth_deg: float,
-                             stride: int = 1) -> np.ndarray:
+def perpendicular_coordinate(
+    shape, pixel_pitch_mm: float, azimuth_deg: float, stride: int = 1
+) -> np.ndarray:
     """n · (x, y) in mm at the pixel centres, n = (−sin φ, cos φ) ⟂ the light's azimuth φ.
 
     World x = +column, y = −row, origin at the frame centre (the stage axis, CONVENTIONS.md);
@@ -44,8 +45,9 @@ class VisitTilts:
     pixels: int
     iterations: int
 
-    def azimuth_offsets_deg(self, height_per_radian_mm, periods_mm,
-                            phase_increases: str = "toward_light"):
+    def azimuth_offsets_deg(
+        self, height_per_radian_mm, periods_mm, phase_increases: str = "toward_light"
+    ):
         """The offsets δ_a (degrees) of the object visit's azimuths from the reference's.
 
         On the plane a visit turned by δ adds s (2π/p) δ n·r to the object-minus-reference
@@ -54,8 +56,11 @@ class VisitTilts:
         Returns (offsets, uncertainties), each (A,) float64.
         """
         s = 1.0 if phase_increases == "toward_light" else -1.0
-        k = s * np.asarray(periods_mm, np.float64) / (2 * np.pi *
-                                                     np.asarray(height_per_radian_mm, np.float64))
+        k = (
+            s
+            * np.asarray(periods_mm, np.float64)
+            / (2 * np.pi * np.asarray(height_per_radian_mm, np.float64))
+        )
         return np.degrees(self.slopes * k), np.degrees(self.uncertainties * np.abs(k))
 
 
@@ -107,8 +112,14 @@ def _nanmedian0(a):
     return med
 
 
-def visit_tilts(heights, azimuths_deg, pixel_pitch_mm: float, max_samples: int = 40_000,
-                max_iterations: int = 60, tolerance: float = 1e-9) -> VisitTilts | None:
+def visit_tilts(
+    heights,
+    azimuths_deg,
+    pixel_pitch_mm: float,
+    max_samples: int = 40_000,
+    max_iterations: int = 60,
+    tolerance: float = 1e-9,
+) -> VisitTilts | None:
     """The tilt of each azimuth's height that the others do not share.
 
     The stage lands each visit a little off the last one (its repeatability): the object is
@@ -203,9 +214,15 @@ def visit_tilts(heights, azimuths_deg, pixel_pitch_mm: float, max_samples: int =
     return VisitTilts(slopes=t, uncertainties=unc, pixels=int(use.sum()), iterations=it)
 
 
-def correct_object_visit(heights, directions, height_per_radian_mm, finest_period_mm: float,
-                         pixel_pitch_mm: float, phase_increases: str,
-                         max_samples: int = 40_000):
+def correct_object_visit(
+    heights,
+    directions,
+    height_per_radian_mm,
+    finest_period_mm: float,
+    pixel_pitch_mm: float,
+    phase_increases: str,
+    max_samples: int = 40_000,
+):
     """Measure the object visit's azimuth offsets and remove their tilt from the heights.
 
     ``heights`` (A, H, W) float32 is corrected in place (h_a −= t_a n_a·r, see
@@ -216,9 +233,11 @@ def correct_object_visit(heights, directions, height_per_radian_mm, finest_perio
     directions unchanged and None where the offsets cannot be measured.
     """
     from dataclasses import replace
+
     A, H, W = heights.shape
-    tilts = visit_tilts(heights, [d.measured_deg for d in directions], pixel_pitch_mm,
-                        max_samples=max_samples)
+    tilts = visit_tilts(
+        heights, [d.measured_deg for d in directions], pixel_pitch_mm, max_samples=max_samples
+    )
     if tilts is None:
         return list(directions), None
     periods = [finest_period_mm * d.period_scale for d in directions]
@@ -233,12 +252,18 @@ def correct_object_visit(heights, directions, height_per_radian_mm, finest_perio
         cy = (tilts.slopes[a] * math.cos(phi) * ys).astype(np.float32)
         heights[a] -= cx[None, :]
         heights[a] -= cy[:, None]
-        out.append(replace(d, object_offset_deg=float(off[a]),
-                           object_offset_uncertainty_deg=float(unc[a])))
-        reports.append({"height_slope": float(tilts.slopes[a]),
-                        "height_slope_uncertainty": float(tilts.uncertainties[a]),
-                        "azimuth_offset_deg": float(off[a]),
-                        "azimuth_offset_uncertainty_deg": float(unc[a]),
-                        "pixels": tilts.pixels, "iterations": tilts.iterations,
-                        "height_removed": True})
+        out.append(
+            replace(d, object_offset_deg=float(off[a]), object_offset_uncertainty_deg=float(unc[a]))
+        )
+        reports.append(
+            {
+                "height_slope": float(tilts.slopes[a]),
+                "height_slope_uncertainty": float(tilts.uncertainties[a]),
+                "azimuth_offset_deg": float(off[a]),
+                "azimuth_offset_uncertainty_deg": float(unc[a]),
+                "pixels": tilts.pixels,
+                "iterations": tilts.iterations,
+                "height_removed": True,
+            }
+        )
     return out, reports

@@ -69,6 +69,7 @@ class OpticsError(ReliefscanError):
 # The PSF and its calibration file
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class CameraPSF:
     """The camera's point spread: a Gaussian of ``sigma_px`` camera pixels, integrated over
@@ -127,10 +128,14 @@ class CameraCalibration:
     date: str = ""
 
     def to_json(self) -> dict:
-        return {"format": CAMERA_CALIBRATION_FORMAT, "format_version": 1,
-                "psf": self.psf.to_json(),
-                "edge": self.edge.to_json() if self.edge is not None else None,
-                "source": self.source, "date": self.date}
+        return {
+            "format": CAMERA_CALIBRATION_FORMAT,
+            "format_version": 1,
+            "psf": self.psf.to_json(),
+            "edge": self.edge.to_json() if self.edge is not None else None,
+            "source": self.source,
+            "date": self.date,
+        }
 
     def save(self, path: str | Path) -> Path:
         return write_json_atomic(Path(path), self.to_json())
@@ -148,15 +153,23 @@ def load_camera_calibration(path: str | Path) -> CameraCalibration:
     d = read_document(path, "camera calibration", CAMERA_CALIBRATION_FORMAT, OpticsError)
     try:
         p = d["psf"]
-        psf = CameraPSF(sigma_px=float(p["sigma_px"]), kind=str(p.get("kind", "gaussian")),
-                        sigma_uncertainty_px=(float(p["sigma_uncertainty_px"])
-                                              if p.get("sigma_uncertainty_px") is not None
-                                              else None))
+        psf = CameraPSF(
+            sigma_px=float(p["sigma_px"]),
+            kind=str(p.get("kind", "gaussian")),
+            sigma_uncertainty_px=(
+                float(p["sigma_uncertainty_px"])
+                if p.get("sigma_uncertainty_px") is not None
+                else None
+            ),
+        )
     except (KeyError, TypeError, ValueError) as e:
-        raise OpticsError(f"{path}: psf: malformed ({type(e).__name__}: {e}); expected "
-                          "{'kind': 'gaussian', 'sigma_px': σ}") from None
-    return CameraCalibration(psf=psf, edge=None, source=str(d.get("source", "")),
-                             date=str(d.get("date", "")))
+        raise OpticsError(
+            f"{path}: psf: malformed ({type(e).__name__}: {e}); expected "
+            "{'kind': 'gaussian', 'sigma_px': σ}"
+        ) from None
+    return CameraCalibration(
+        psf=psf, edge=None, source=str(d.get("source", "")), date=str(d.get("date", ""))
+    )
 
 
 def camera_psf_option(text: str) -> tuple[float, str]:
@@ -168,8 +181,10 @@ def camera_psf_option(text: str) -> tuple[float, str]:
         cal = load_camera_calibration(text)
         return cal.psf.sigma_px, f"camera calibration {text}"
     if not (0.0 <= sigma <= 5.0):
-        raise OpticsError(f"--camera-psf {text!r}: expected a σ in pixels in [0, 5] or a "
-                          "camera calibration file (reliefscan calibrate-camera)")
+        raise OpticsError(
+            f"--camera-psf {text!r}: expected a σ in pixels in [0, 5] or a "
+            "camera calibration file (reliefscan calibrate-camera)"
+        )
     return sigma, "declared (--camera-psf)"
 
 
@@ -186,13 +201,19 @@ def _edge_model(d: np.ndarray, sigma: float, angle_rad: float) -> np.ndarray:
     lens PSF of σ px and a square pixel aperture: E_s[Φ((d − s)/σ)], s the position of a point of
     the pixel projected onto the edge normal (pixel tilted by the edge angle)."""
     from scipy.special import ndtr
+
     q = (np.arange(_APERTURE_SUBSAMPLES) + 0.5) / _APERTURE_SUBSAMPLES - 0.5
     s = (q[:, None] * math.cos(angle_rad) - q[None, :] * math.sin(angle_rad)).ravel()
     return ndtr((d[:, None] - s[None, :]) / max(sigma, 1e-6)).mean(axis=1)
 
 
-def measure_slanted_edge(image: np.ndarray, *, max_distance_px: float = 8.0,
-                         bin_px: float = 0.25, name: str = "edge frame") -> EdgeMeasurement:
+def measure_slanted_edge(
+    image: np.ndarray,
+    *,
+    max_distance_px: float = 8.0,
+    bin_px: float = 0.25,
+    name: str = "edge frame",
+) -> EdgeMeasurement:
     """The camera PSF from one linear image of a slanted straight edge.
 
     Parameters
@@ -231,8 +252,9 @@ def measure_slanted_edge(image: np.ndarray, *, max_distance_px: float = 8.0,
 
     img = np.asarray(image, dtype=np.float64)
     if img.ndim != 2 or min(img.shape) < 16:
-        raise OpticsError(f"{name}: expected an (H, W) image of at least 16 x 16 pixels, got "
-                          f"shape {img.shape}")
+        raise OpticsError(
+            f"{name}: expected an (H, W) image of at least 16 x 16 pixels, got shape {img.shape}"
+        )
     if not np.all(np.isfinite(img)):
         raise OpticsError(f"{name}: has non-finite pixels (saturated or unlit?)")
     gx = np.abs(np.diff(img, axis=1)).mean()
@@ -243,8 +265,9 @@ def measure_slanted_edge(image: np.ndarray, *, max_distance_px: float = 8.0,
     lo0, hi0 = np.percentile(a, 5), np.percentile(a, 95)
     contrast = hi0 - lo0
     if not contrast > 10.0 * noise_sigma(a):
-        raise OpticsError(f"{name}: no edge with enough contrast (5-95 % levels {lo0:.4g} to "
-                          f"{hi0:.4g})")
+        raise OpticsError(
+            f"{name}: no edge with enough contrast (5-95 % levels {lo0:.4g} to {hi0:.4g})"
+        )
     # edge position per row: centroid of |d/dx| within ±4 px of its maximum
     d = np.abs(np.diff(a, axis=1))
     pos = np.full(n_rows, np.nan)
@@ -266,12 +289,15 @@ def measure_slanted_edge(image: np.ndarray, *, max_distance_px: float = 8.0,
     slope, icpt = np.polyfit(rows, pos[rows], 1)
     angle = math.atan(slope)
     if abs(math.degrees(angle)) < 1.0 or abs(slope) * rows.size < 2.0:
-        raise OpticsError(f"{name}: the edge is {math.degrees(angle):.2f}° off the pixel "
-                          f"{'columns' if orientation == 'vertical' else 'rows'}; slant it by "
-                          "2-20° (ISO 12233: about 5°) so that its sub-pixel positions are sampled")
+        raise OpticsError(
+            f"{name}: the edge is {math.degrees(angle):.2f}° off the pixel "
+            f"{'columns' if orientation == 'vertical' else 'rows'}; slant it by "
+            "2-20° (ISO 12233: about 5°) so that its sub-pixel positions are sampled"
+        )
     if abs(math.degrees(angle)) > 30.0:
-        raise OpticsError(f"{name}: the edge is {math.degrees(angle):.1f}° off the pixel axes; "
-                          "expected 2-20°")
+        raise OpticsError(
+            f"{name}: the edge is {math.degrees(angle):.1f}° off the pixel axes; expected 2-20°"
+        )
     cos_a = math.cos(angle)
     jj = np.arange(n_cols) + 0.5
     dist = (jj[None, :] - np.polyval([slope, icpt], rows)[:, None]) * cos_a  # ⊥ distance
@@ -287,16 +313,23 @@ def measure_slanted_edge(image: np.ndarray, *, max_distance_px: float = 8.0,
         lo_, hi_, d0, log_s = p
         return lo_ + (hi_ - lo_) * _edge_model(dist - d0, math.exp(log_s), angle) - vals
 
-    start = [np.median(vals[dist < -3]) if np.any(dist < -3) else lo0,
-             np.median(vals[dist > 3]) if np.any(dist > 3) else hi0, 0.0, math.log(0.7)]
-    fit = least_squares(resid, start, x_scale=[contrast, contrast, 0.1, 0.1],
-                        bounds=([-np.inf, -np.inf, -2.0, math.log(0.02)],
-                                [np.inf, np.inf, 2.0, math.log(5.0)]))
+    start = [
+        np.median(vals[dist < -3]) if np.any(dist < -3) else lo0,
+        np.median(vals[dist > 3]) if np.any(dist > 3) else hi0,
+        0.0,
+        math.log(0.7),
+    ]
+    fit = least_squares(
+        resid,
+        start,
+        x_scale=[contrast, contrast, 0.1, 0.1],
+        bounds=([-np.inf, -np.inf, -2.0, math.log(0.02)], [np.inf, np.inf, 2.0, math.log(5.0)]),
+    )
     lo_, hi_, d0, log_s = fit.x
     sigma = math.exp(log_s)
     r = fit.fun
     dof = max(1, r.size - 4)
-    s2 = float(np.sum(r ** 2) / dof)
+    s2 = float(np.sum(r**2) / dof)
     try:
         cov = np.linalg.inv(fit.jac.T @ fit.jac) * s2
         sigma_err = sigma * math.sqrt(max(cov[3, 3], 0.0))  # d σ = σ d log σ
@@ -314,11 +347,16 @@ def measure_slanted_edge(image: np.ndarray, *, max_distance_px: float = 8.0,
     mtf50 = _mtf50(sigma)
     return EdgeMeasurement(
         psf=CameraPSF(sigma_px=float(sigma), sigma_uncertainty_px=float(sigma_err)),
-        edge_angle_deg=float(math.degrees(angle)), orientation=orientation,
-        dark_level=float(lo_), bright_level=float(hi_),
-        residual_rms=float(math.sqrt(np.mean(r ** 2)) / max(abs(hi_ - lo_), 1e-12)),
-        samples=int(vals.size), rows_used=int(rows.size), mtf50_cycles_per_px=mtf50,
-        esf={"distance_px": centres, "level": means})
+        edge_angle_deg=float(math.degrees(angle)),
+        orientation=orientation,
+        dark_level=float(lo_),
+        bright_level=float(hi_),
+        residual_rms=float(math.sqrt(np.mean(r**2)) / max(abs(hi_ - lo_), 1e-12)),
+        samples=int(vals.size),
+        rows_used=int(rows.size),
+        mtf50_cycles_per_px=mtf50,
+        esf={"distance_px": centres, "level": means},
+    )
 
 
 def _mtf50(sigma_px: float) -> float:
@@ -329,8 +367,9 @@ def _mtf50(sigma_px: float) -> float:
     return float(f[below[0]]) if below.size else float("nan")
 
 
-def linear_frame(raw: np.ndarray, full_scale: int, gamma: float | None = None,
-                 dark: np.ndarray | None = None) -> np.ndarray:
+def linear_frame(
+    raw: np.ndarray, full_scale: int, gamma: float | None = None, dark: np.ndarray | None = None
+) -> np.ndarray:
     """Raw counts → linear, dark-subtracted float64 (stored = linear^(1/γ) when γ is given)."""
     v = np.asarray(raw, dtype=np.float64) / float(full_scale)
     if gamma:
@@ -340,23 +379,29 @@ def linear_frame(raw: np.ndarray, full_scale: int, gamma: float | None = None,
     return v
 
 
-def calibrate_camera_from_frames(edge_raw: np.ndarray, dark_raw: list, full_scale: int,
-                                 gamma: float | None = None, source: str = "",
-                                 name: str = "edge frame") -> CameraCalibration:
+def calibrate_camera_from_frames(
+    edge_raw: np.ndarray,
+    dark_raw: list,
+    full_scale: int,
+    gamma: float | None = None,
+    source: str = "",
+    name: str = "edge frame",
+) -> CameraCalibration:
     """A :class:`CameraCalibration` from a raw edge frame and raw dark frames (averaged)."""
     dark = None
     if dark_raw:
         dark = np.mean([linear_frame(d, full_scale, gamma) for d in dark_raw], axis=0)
         if dark.shape != np.shape(edge_raw):
-            raise OpticsError(f"dark frames {dark.shape} and the {name} {np.shape(edge_raw)} "
-                              "differ in size")
+            raise OpticsError(
+                f"dark frames {dark.shape} and the {name} {np.shape(edge_raw)} differ in size"
+            )
     sat = np.asarray(edge_raw) >= full_scale
     if sat.mean() > 0.001:
-        raise OpticsError(f"{name}: {100 * sat.mean():.1f} % of the pixels are saturated; "
-                          "lower the exposure")
+        raise OpticsError(
+            f"{name}: {100 * sat.mean():.1f} % of the pixels are saturated; lower the exposure"
+        )
     m = measure_slanted_edge(linear_frame(edge_raw, full_scale, gamma, dark), name=name)
-    return CameraCalibration(psf=m.psf, edge=m, source=source,
-                             date=time.strftime("%Y-%m-%d"))
+    return CameraCalibration(psf=m.psf, edge=m, source=source, date=time.strftime("%Y-%m-%d"))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -372,6 +417,7 @@ def noise_sigma(images: np.ndarray) -> float:
     the images; non-finite pixels and their neighbours are left out.  Image structure biases it
     upward a little (about +10 % on the simulated tablet's photometric images)."""
     from scipy import ndimage
+
     stack = np.asarray(images, dtype=np.float64)
     if stack.ndim == 2:
         stack = stack[None]
@@ -389,6 +435,7 @@ def noise_sigma(images: np.ndarray) -> float:
 
 def _psf_taps(config):
     from kernels.deconvolution import gaussian_psf_taps
+
     return gaussian_psf_taps(config.camera_psf_sigma_px)
 
 
@@ -396,14 +443,19 @@ def check_config(config) -> None:
     """ValueError naming the CorrectionConfig field that is out of range."""
     problems = []
     if not (0.0 <= float(config.camera_psf_sigma_px) <= 5.0):
-        problems.append(f"camera_psf_sigma_px {config.camera_psf_sigma_px!r}: expected "
-                        "0 <= σ <= 5 px")
+        problems.append(
+            f"camera_psf_sigma_px {config.camera_psf_sigma_px!r}: expected 0 <= σ <= 5 px"
+        )
     if config.photometric_deconvolution not in PHOTOMETRIC_METHODS:
-        problems.append(f"photometric_deconvolution {config.photometric_deconvolution!r}: "
-                        f"expected one of {', '.join(PHOTOMETRIC_METHODS)}")
+        problems.append(
+            f"photometric_deconvolution {config.photometric_deconvolution!r}: "
+            f"expected one of {', '.join(PHOTOMETRIC_METHODS)}"
+        )
     if config.fringe_deconvolution not in FRINGE_METHODS:
-        problems.append(f"fringe_deconvolution {config.fringe_deconvolution!r}: expected one "
-                        f"of {', '.join(FRINGE_METHODS)}")
+        problems.append(
+            f"fringe_deconvolution {config.fringe_deconvolution!r}: expected one "
+            f"of {', '.join(FRINGE_METHODS)}"
+        )
     if not (float(config.tv_weight) >= 0):
         problems.append(f"tv_weight {config.tv_weight!r}: expected >= 0")
     if not (int(config.tv_iterations) >= 1):
@@ -424,6 +476,7 @@ class FrameRestorer:
 
     def __init__(self, config):
         from kernels.deconvolution import wiener_filter
+
         self.filter = wiener_filter(_psf_taps(config), config.fringe_wiener_regularization)
         self.roles = frozenset(FRINGE_ROLES)
 
@@ -440,12 +493,17 @@ class FrameRestorer:
     def restore(self, stack: np.ndarray) -> np.ndarray:
         """(K, H, W) float32 → restored, NaN kept (Taichi kernel on the calling thread)."""
         from kernels.deconvolution import filter_stack
+
         return filter_stack(stack, self.filter)
 
     def report(self) -> dict:
         f = self.filter
-        return {"method": "wiener", "roles": sorted(self.roles), **f.design,
-                "noise_gain": f.noise_gain}
+        return {
+            "method": "wiener",
+            "roles": sorted(self.roles),
+            **f.design,
+            "noise_gain": f.noise_gain,
+        }
 
 
 def restoring_fringes(config) -> bool:
@@ -463,6 +521,7 @@ def restore_photometric(images: np.ndarray, config) -> tuple[np.ndarray, dict | 
     if config.camera_psf_sigma_px <= 0 or config.photometric_deconvolution == "off":
         return images, None
     from kernels.deconvolution import filter_stack, tv_deconvolve, wiener_filter
+
     taps = _psf_taps(config)
     t = time.perf_counter()
     sigma = noise_sigma(images)
@@ -470,8 +529,13 @@ def restore_photometric(images: np.ndarray, config) -> tuple[np.ndarray, dict | 
     if config.photometric_deconvolution == "tv":
         weight = config.tv_weight * sigma
         images[...] = tv_deconvolve(images, taps, weight, config.tv_iterations)
-        rep.update({"tv_weight": float(weight), "tv_weight_per_noise_sigma": config.tv_weight,
-                    "iterations": int(config.tv_iterations)})
+        rep.update(
+            {
+                "tv_weight": float(weight),
+                "tv_weight_per_noise_sigma": config.tv_weight,
+                "iterations": int(config.tv_iterations),
+            }
+        )
     else:
         filt = wiener_filter(taps, config.photometric_wiener_regularization)
         images[...] = filter_stack(images, filt)
@@ -484,10 +548,17 @@ def optics_report(config, restorer: FrameRestorer | None, photometric: dict | No
     """result.json's ``optics`` entry: the PSF used, its source, and what was restored."""
     psf = None
     if config.camera_psf_sigma_px > 0:
-        psf = {"kind": "gaussian", "sigma_px": float(config.camera_psf_sigma_px),
-               "pixel_integrated": True, "source": config.camera_psf_source or "declared"}
-    return {"camera_psf": psf, "photometric_deconvolution": photometric,
-            "fringe_deconvolution": restorer.report() if restorer is not None else None}
+        psf = {
+            "kind": "gaussian",
+            "sigma_px": float(config.camera_psf_sigma_px),
+            "pixel_integrated": True,
+            "source": config.camera_psf_source or "declared",
+        }
+    return {
+        "camera_psf": psf,
+        "photometric_deconvolution": photometric,
+        "fringe_deconvolution": restorer.report() if restorer is not None else None,
+    }
 
 
 def select_restored_heights(restored, plain, k: float):
@@ -505,15 +576,21 @@ def select_restored_heights(restored, plain, k: float):
     combined, and the fraction of valid pixels that kept the restored height.
     """
     from dataclasses import replace
+
     hr, hp = restored.height, plain.height
     with np.errstate(invalid="ignore"):
         tol = k * np.sqrt(np.square(restored.uncertainty) + np.square(plain.uncertainty))
         keep_plain = np.isfinite(hr) & np.isfinite(hp) & (np.abs(hr - hp) <= tol)
-    out = replace(restored, height=np.where(keep_plain, hp, hr).astype(np.float32),
-                  uncertainty=np.where(keep_plain, plain.uncertainty,
-                                       restored.uncertainty).astype(np.float32),
-                  n_agree=np.where(keep_plain, plain.n_agree, restored.n_agree))
+    out = replace(
+        restored,
+        height=np.where(keep_plain, hp, hr).astype(np.float32),
+        uncertainty=np.where(keep_plain, plain.uncertainty, restored.uncertainty).astype(
+            np.float32
+        ),
+        n_agree=np.where(keep_plain, plain.n_agree, restored.n_agree),
+    )
     valid = int(np.count_nonzero(np.isfinite(hr)))
-    return out, {"select_k": float(k), "restored_fraction":
-                 float(1.0 - np.count_nonzero(keep_plain) / max(1, valid))}
-
+    return out, {
+        "select_k": float(k),
+        "restored_fraction": float(1.0 - np.count_nonzero(keep_plain) / max(1, valid)),
+    }

@@ -66,13 +66,17 @@ class PhotometricConfig:
     def check(self) -> None:
         """ReliefscanError naming the mode string that is not one of its choices."""
         if self.model not in MODELS:
-            raise ReliefscanError(f"photometric.model {self.model!r}: expected 'ward' or "
-                                  "'lambertian'")
+            raise ReliefscanError(
+                f"photometric.model {self.model!r}: expected 'ward' or 'lambertian'"
+            )
         if self.model == "ward":
             from kernels.ward.constants import MODES
+
             if self.ward_mode not in MODES:
-                raise ReliefscanError(f"photometric.ward_mode {self.ward_mode!r}: expected one "
-                                      f"of {', '.join(repr(m) for m in MODES)}")
+                raise ReliefscanError(
+                    f"photometric.ward_mode {self.ward_mode!r}: expected one "
+                    f"of {', '.join(repr(m) for m in MODES)}"
+                )
 
 
 MODELS = ("ward", "lambertian")
@@ -88,14 +92,16 @@ RIPPLE_SAMPLE_PIXELS = 1 << 16
 def _as_fringe_mean(item):
     """A FringeMean, or a legacy (period_mm, mean, step_rad) tuple of four 90°-style frames."""
     from .fringe_phases import FringeMean
+
     if isinstance(item, FringeMean):
         return item
     period, a, step = item
     return FringeMean(float(period), a, fringe_mean_coefficients(step)[2], None, (), float(step))
 
 
-def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list,
-                       max_ripple: float | None = None) -> np.ndarray:
+def merge_fringe_means(
+    white: np.ndarray, means, azimuth: float, stats: list, max_ripple: float | None = None
+) -> np.ndarray:
     """Inverse-variance average of the white frame and each period's fringe mean.
 
     ``means`` yields :class:`acquisition.reconstruction.structured_light.FringeMean` (or legacy
@@ -112,6 +118,7 @@ def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list,
     ``max_ripple`` RMS (None: no guard).  ``stats`` receives one entry per period.
     """
     from kernels.structured_light import CompensationKernel, estimate_ratio_ripple
+
     finite = np.isfinite(white)
     num = np.where(finite, white, np.float32(0.0)).astype(np.float32)
     den = finite.astype(np.float32)
@@ -123,34 +130,50 @@ def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list,
         sel = np.flatnonzero(ok & lit)
         # the median ratio of a few hundred thousand lit pixels is as good as all of them
         # (its relative standard error ~1e-5 at the frames' noise) and far cheaper at 5 Mpx
-        sel = sel[::max(1, sel.size // RATIO_SAMPLE_PIXELS)]
+        sel = sel[:: max(1, sel.size // RATIO_SAMPLE_PIXELS)]
         ratio = float(np.median(a.ravel()[sel] / white.ravel()[sel])) if sel.size else float("nan")
-        entry = {"azimuth_deg": azimuth, "period_mm": fm.period_mm,
-                 "step_deg": float(np.degrees(fm.step_rad)), "mean_level": ratio}
+        entry = {
+            "azimuth_deg": azimuth,
+            "period_mm": fm.period_mm,
+            "step_deg": float(np.degrees(fm.step_rad)),
+            "mean_level": ratio,
+        }
         if not np.isfinite(ratio) or ratio <= 0.05:
             stats.append({**entry, "used": False, "reason": "no fringe mean level"})
             continue
         if max_ripple is not None and fm.phase is not None and fm.orders:
             with np.errstate(invalid="ignore", divide="ignore"):
                 q = a / white
-            before = estimate_ratio_ripple(q, fm.phase, lit, harmonics=fm.orders,
-                                           max_samples=RIPPLE_SAMPLE_PIXELS)
+            before = estimate_ratio_ripple(
+                q, fm.phase, lit, harmonics=fm.orders, max_samples=RIPPLE_SAMPLE_PIXELS
+            )
             after = before
             if before is not None and before.rms > 0.1 * max_ripple:
                 a = CompensationKernel(None, mean_curve=before).mean(a, fm.phase)
                 ok = np.isfinite(a)
                 with np.errstate(invalid="ignore", divide="ignore"):
-                    after = estimate_ratio_ripple(a / white, fm.phase, lit, harmonics=fm.orders,
-                                                  max_samples=RIPPLE_SAMPLE_PIXELS)
+                    after = estimate_ratio_ripple(
+                        a / white,
+                        fm.phase,
+                        lit,
+                        harmonics=fm.orders,
+                        max_samples=RIPPLE_SAMPLE_PIXELS,
+                    )
             entry["ripple_rms_before"] = None if before is None else before.rms
             entry["ripple_rms_after"] = None if after is None else after.rms
             entry["ripple_corrected"] = after is not before
             if after is None or after.rms > max_ripple:
-                stats.append({**entry, "used": False,
-                              "reason": "no ripple measurement" if after is None else
-                              f"ripple {after.rms:.2e} > {max_ripple:g} after correction"})
+                stats.append(
+                    {
+                        **entry,
+                        "used": False,
+                        "reason": "no ripple measurement"
+                        if after is None
+                        else f"ripple {after.rms:.2e} > {max_ripple:g} after correction",
+                    }
+                )
                 continue
-        weight = ratio ** 2 / fm.variance_factor
+        weight = ratio**2 / fm.variance_factor
         num += np.where(ok, np.float32(weight / ratio) * a, np.float32(0.0))
         den += np.where(ok, np.float32(weight), np.float32(0.0))
         stats.append({**entry, "weight": float(weight), "used": True})
@@ -158,26 +181,32 @@ def merge_fringe_means(white: np.ndarray, means, azimuth: float, stats: list,
         return np.where(den > 0, num / den, np.nan).astype(np.float32)
 
 
-def _frame_fringe_means(scan: Scan, corrector: Corrector, azimuth: float, lit: np.ndarray,
-                        min_modulation: float = StructuredLightConfig.min_modulation,
-                        checks: ChecksConfig | None = None):
+def _frame_fringe_means(
+    scan: Scan,
+    corrector: Corrector,
+    azimuth: float,
+    lit: np.ndarray,
+    min_modulation: float = StructuredLightConfig.min_modulation,
+    checks: ChecksConfig | None = None,
+):
     """The object fringes' means at one azimuth, read from the frames (no structured light):
     least squares with the nominal step, uncompensated phase.  Each group must show fringes
     (``min_modulation`` and ``checks``: the run's thresholds)."""
     from kernels.structured_light import estimate_phase, ripple_orders
 
     from .fringe_phases import FringeMean
+
     n = scan.phase_steps("fringe")
     for period in scan.periods("fringe"):
         frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=period)
         # unrestored: the photometric images are deconvolved as a whole (restore_photometric)
         f = corrector.corrected_stack(frames, restore=False)
-        preflight.check_fringes(f, frames, "fringe", azimuth, period, min_modulation,
-                                checks or ChecksConfig())
+        preflight.check_fringes(
+            f, frames, "fringe", azimuth, period, min_modulation, checks or ChecksConfig()
+        )
         step = float(np.radians(frames[0].nominal_step_deg))
         res = estimate_phase(f, estimator="lsq", step_rad=step, outputs=("phase", "mean"))
-        yield FringeMean(float(period), res.mean, 1.0 / n, res.phase,
-                         ripple_orders("lsq", n), step)
+        yield FringeMean(float(period), res.mean, 1.0 / n, res.phase, ripple_orders("lsq", n), step)
 
 
 def frames(scan: Scan, read_fringe_means: bool) -> list:
@@ -188,17 +217,25 @@ def frames(scan: Scan, read_fringe_means: bool) -> list:
     for a in scan.geometry.azimuths_deg:
         groups.append(((scan.select("white", azimuth_deg=a)[0],), "background_white"))
         if read_fringe_means:
-            groups += [(tuple(scan.select("fringe", azimuth_deg=a, period_mm=p)),
-                        "background_white") for p in scan.periods("fringe")]
+            groups += [
+                (tuple(scan.select("fringe", azimuth_deg=a, period_mm=p)), "background_white")
+                for p in scan.periods("fringe")
+            ]
     return groups
 
 
-def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfig = PhotometricConfig(),
-                      progress: ProgressFn | None = None, *, read_fringe_means: bool | None = None,
-                      checks: ChecksConfig | None = None, lit_stats: list | None = None,
-                      max_ripple: float | None = None,
-                      min_modulation: float = StructuredLightConfig.min_modulation
-                      ) -> tuple[np.ndarray, np.ndarray, list]:
+def photometric_stack(
+    scan: Scan,
+    corrector: Corrector,
+    config: PhotometricConfig = PhotometricConfig(),
+    progress: ProgressFn | None = None,
+    *,
+    read_fringe_means: bool | None = None,
+    checks: ChecksConfig | None = None,
+    lit_stats: list | None = None,
+    max_ripple: float | None = None,
+    min_modulation: float = StructuredLightConfig.min_modulation,
+) -> tuple[np.ndarray, np.ndarray, list]:
     """Corrected photometric images (K, H, W) float32, light directions (K, 3), fringe-mean stats.
 
     One image per azimuth: the white frame, averaged with the object fringe
@@ -217,11 +254,13 @@ def photometric_stack(scan: Scan, corrector: Corrector, config: PhotometricConfi
     for k, a in enumerate(az):
         frames = scan.select("white", azimuth_deg=a)
         if len(frames) != 1:
-            raise ReliefscanError(f"{scan.path}: expected one white frame at azimuth {a}°, "
-                                  f"found {len(frames)}")
+            raise ReliefscanError(
+                f"{scan.path}: expected one white frame at azimuth {a}°, found {len(frames)}"
+            )
         stack[k] = corrector.corrected(frames[0])
-        figures = preflight.check_lit(stack[k], frames[0], a, scan, corrector,
-                                      checks or ChecksConfig())  # refuses an unlit azimuth
+        figures = preflight.check_lit(
+            stack[k], frames[0], a, scan, corrector, checks or ChecksConfig()
+        )  # refuses an unlit azimuth
         if lit_stats is not None:
             lit_stats.append(figures)
         if read_fringe_means:
@@ -242,22 +281,38 @@ def _ward(images, lights, lam, region, pc: PhotometricConfig, progress=None, **o
     """Ward alternation on ``region``; returns (normals, albedo, report).  ``options`` go to
     :func:`kernels.ward.ward_photometric_stereo` (``progress`` there too)."""
     from kernels.ward import ward_photometric_stereo
+
     if region.sum() < 16:
-        return lam.normals, lam.albedo, {"lobe_observed": False, "skipped": "object too small",
-                                         "pixels": int(region.sum())}
+        return (
+            lam.normals,
+            lam.albedo,
+            {"lobe_observed": False, "skipped": "object too small", "pixels": int(region.sum())},
+        )
     options = {"max_iterations": pc.ward_max_iterations, **options}
-    w = ward_photometric_stereo(images, lights, lam.normals, region, mode=pc.ward_mode,
-                                shadow_fraction=pc.shadow_fraction, tol=pc.ward_tol,
-                                progress=progress, **options)
+    w = ward_photometric_stereo(
+        images,
+        lights,
+        lam.normals,
+        region,
+        mode=pc.ward_mode,
+        shadow_fraction=pc.shadow_fraction,
+        tol=pc.ward_tol,
+        progress=progress,
+        **options,
+    )
     if progress:
         progress("ward", 1, 1)
-    report = {"lobe_observed": bool(w.lobe_observed), "mode": pc.ward_mode,
-              "pixels": int(region.sum()), "iterations": int(w.iterations),
-              "converged": bool(w.converged),
-              "params": {k: (float(v) if v is not None else None) for k, v in w.params.items()},
-              "history": w.history}
+    report = {
+        "lobe_observed": bool(w.lobe_observed),
+        "mode": pc.ward_mode,
+        "pixels": int(region.sum()),
+        "iterations": int(w.iterations),
+        "converged": bool(w.converged),
+        "params": {k: (float(v) if v is not None else None) for k, v in w.params.items()},
+        "history": w.history,
+    }
     if not w.lobe_observed:
-        report["note"] = ("no specular lobe observed: the Lambertian normals and albedo are kept")
+        report["note"] = "no specular lobe observed: the Lambertian normals and albedo are kept"
         return lam.normals, lam.albedo, report
     use = region & w.valid
     normals = np.where(use[..., None], w.normals, lam.normals).astype(np.float32)
@@ -285,18 +340,21 @@ class PhotometricReport:
     ward: dict | None
     """The Ward alternation's report (None: Lambertian model)."""
 
-    def to_json(self, *, fringe_stats: list | None = None, lights_source: str = "nominal",
-                lights=None) -> dict:
+    def to_json(
+        self, *, fringe_stats: list | None = None, lights_source: str = "nominal", lights=None
+    ) -> dict:
         """``result.json``'s ``photometric`` of a scan (its fringe-mean stats and light
         directions given)."""
-        d = {"model": "lambertian",
-             "valid_fraction": self.valid / self.pixels,
-             "albedo": self.albedo,
-             "observations_used_histogram": self.observations_used_histogram,
-             "residual_rms_median": self.residual_rms_median,
-             "fringe_means_used": sum(1 for s in fringe_stats or () if s.get("used")),
-             "fringe_means": fringe_stats if fringe_stats is not None else [],
-             "light_directions": {"source": lights_source, "L": np.asarray(lights).tolist()}}
+        d = {
+            "model": "lambertian",
+            "valid_fraction": self.valid / self.pixels,
+            "albedo": self.albedo,
+            "observations_used_histogram": self.observations_used_histogram,
+            "residual_rms_median": self.residual_rms_median,
+            "fringe_means_used": sum(1 for s in fringe_stats or () if s.get("used")),
+            "fringe_means": fringe_stats if fringe_stats is not None else [],
+            "light_directions": {"source": lights_source, "L": np.asarray(lights).tolist()},
+        }
         if self.ward is not None:
             d["ward"] = self.ward
             d["model"] = self.model
@@ -304,10 +362,13 @@ class PhotometricReport:
 
     def to_json_photos(self) -> dict:
         """``result.json``'s ``photometric`` of a photo set."""
-        return {"model": self.model, "ward": self.ward,
-                "valid_fraction_of_mask": float(self.valid / max(self.pixels, 1)),
-                "albedo": {k: self.albedo[k] for k in ("median", "mean")},
-                "observations_used_histogram": self.observations_used_histogram}
+        return {
+            "model": self.model,
+            "ward": self.ward,
+            "valid_fraction_of_mask": float(self.valid / max(self.pixels, 1)),
+            "albedo": {k: self.albedo[k] for k in ("median", "mean")},
+            "observations_used_histogram": self.observations_used_histogram,
+        }
 
 
 @dataclass(frozen=True)
@@ -331,12 +392,20 @@ class PhotometricResult:
     """The Lambertian solve itself (the photographs' solve continues from it)."""
 
 
-def solve(images: np.ndarray, lights: np.ndarray, config: PhotometricConfig, *, where: str,
-          hint: str = "", mask: np.ndarray | None = None,
-          object_region: np.ndarray | None = None, progress: ProgressFn | None = None,
-          recorder=None, ward_options: dict | None = None,
-          advice: str = "; check exposure, dark frames and the backgrounds"
-          ) -> PhotometricResult:
+def solve(
+    images: np.ndarray,
+    lights: np.ndarray,
+    config: PhotometricConfig,
+    *,
+    where: str,
+    hint: str = "",
+    mask: np.ndarray | None = None,
+    object_region: np.ndarray | None = None,
+    progress: ProgressFn | None = None,
+    recorder=None,
+    ward_options: dict | None = None,
+    advice: str = "; check exposure, dark frames and the backgrounds",
+) -> PhotometricResult:
     """Lambertian photometric stereo, then (``config.model == "ward"``) the Ward fit.
 
     ``mask``: pixels to solve (None: all); the Ward fit runs on the valid pixels inside
@@ -347,24 +416,36 @@ def solve(images: np.ndarray, lights: np.ndarray, config: PhotometricConfig, *, 
     (:func:`kernels.ward.ward_photometric_stereo`; the photographs' solve passes its own).
     """
     from ..export.recording import OFF
+
     rr = recorder if recorder is not None else OFF
     pc = config
     timings, cpu = {}, {}
     t, c = time.perf_counter(), time.process_time()
     kw = {} if mask is None else {"mask": mask}
-    lam = lambertian_stereo(images, lights, shadow_fraction=pc.shadow_fraction,
-                            min_observations=pc.min_observations, **kw)
+    lam = lambertian_stereo(
+        images,
+        lights,
+        shadow_fraction=pc.shadow_fraction,
+        min_observations=pc.min_observations,
+        **kw,
+    )
     timings["lambertian"], cpu["lambertian"] = time.perf_counter() - t, time.process_time() - c
     if progress:
         progress("lambertian", 1, 1)
     valid = lam.valid
     n_valid = int(valid.sum())
     if n_valid == 0:
-        raise ReliefscanError(f"{where}: no pixel has {pc.min_observations} usable "
-                              f"{hint}observations" + ("" if mask is not None else advice))
+        raise ReliefscanError(
+            f"{where}: no pixel has {pc.min_observations} usable "
+            f"{hint}observations" + ("" if mask is not None else advice)
+        )
     alb = lam.albedo[valid]
-    albedo_stats = {"median": float(np.median(alb)), "mean": float(alb.mean()),
-                    "p05": float(np.percentile(alb, 5)), "p95": float(np.percentile(alb, 95))}
+    albedo_stats = {
+        "median": float(np.median(alb)),
+        "mean": float(alb.mean()),
+        "p05": float(np.percentile(alb, 5)),
+        "p95": float(np.percentile(alb, 95)),
+    }
     counts = np.bincount(lam.n_used[valid], minlength=len(lights) + 1)
     normals, albedo = lam.normals, lam.albedo
     rr.normals("photometric/lambertian/normals", lam.normals, valid)
@@ -376,17 +457,23 @@ def solve(images: np.ndarray, lights: np.ndarray, config: PhotometricConfig, *, 
         region = valid if mask is None else valid & mask
         if object_region is not None:
             region = region & object_region
-        normals, albedo, ward = _ward(images, lights, lam, region, pc, progress,
-                                      **(ward_options or {}))
+        normals, albedo, ward = _ward(
+            images, lights, lam, region, pc, progress, **(ward_options or {})
+        )
         timings["ward"], cpu["ward"] = time.perf_counter() - t, time.process_time() - c
         release_freed_memory()
-        rr.series("iteration", ward.get("history", ()),
-                  {f"photometric/ward/{k}": k for k in WARD_SERIES})
+        rr.series(
+            "iteration", ward.get("history", ()), {f"photometric/ward/{k}": k for k in WARD_SERIES}
+        )
     rr.normals("photometric/normals", normals, valid)
     rr.image("photometric/albedo", albedo)
     report = PhotometricReport(
         model="ward" if ward and ward["lobe_observed"] else "lambertian",
-        valid=n_valid, pixels=int(mask.sum()) if mask is not None else valid.size,
-        albedo=albedo_stats, observations_used_histogram=counts.tolist(),
-        residual_rms_median=float(np.median(lam.residual_rms[valid])), ward=ward)
+        valid=n_valid,
+        pixels=int(mask.sum()) if mask is not None else valid.size,
+        albedo=albedo_stats,
+        observations_used_histogram=counts.tolist(),
+        residual_rms_median=float(np.median(lam.residual_rms[valid])),
+        ward=ward,
+    )
     return PhotometricResult(normals, albedo, valid, lam.n_used, report, timings, cpu, lam)

@@ -58,35 +58,60 @@ def _frame(pix, shape, a, fill=0):
     return out.reshape(tuple(shape) + a.shape[2:])
 
 
-def _robust(stack, lights, normals, albedo, valid, ward_report, pc: PhotometricConfig,
-            progress=None):
+def _robust(
+    stack, lights, normals, albedo, valid, ward_report, pc: PhotometricConfig, progress=None
+):
     """The robust rounds on the compact stack: (normals, albedo, confidence, rejected,
     report), the maps (1, P)."""
     from kernels.ward.robust import robust_ward_refine
+
     lobe = bool(ward_report and ward_report.get("lobe_observed"))
     params = ward_report["params"] if lobe else {}
     per_pixel = pc.ward_mode == "per_pixel" or not lobe
     rho_L = float(params.get("rho_L") or np.median(albedo[valid]))
-    r = robust_ward_refine(stack, lights, normals, albedo, valid, rho_L,
-                           float(params.get("rho_s", 0.0)), float(params.get("beta", 1.0)),
-                           mode="per_pixel" if per_pixel else "global",
-                           shadow_fraction=pc.shadow_fraction, refit=lobe, progress=progress)
+    r = robust_ward_refine(
+        stack,
+        lights,
+        normals,
+        albedo,
+        valid,
+        rho_L,
+        float(params.get("rho_s", 0.0)),
+        float(params.get("beta", 1.0)),
+        mode="per_pixel" if per_pixel else "global",
+        shadow_fraction=pc.shadow_fraction,
+        refit=lobe,
+        progress=progress,
+    )
     use = r.valid
     n = np.where(use[..., None], r.normals, normals).astype(np.float32)
     a = np.where(use, r.albedo, albedo).astype(np.float32)
     conf = np.where(use, r.confidence, 0.0).astype(np.float32)
     n_rej = r.rejected[use]
-    report = {"pixels": int(use.sum()), "params": r.params, "history": r.history,
-              "rejected_observations": int(n_rej.sum()),
-              "rejected_per_pixel": {"mean": float(n_rej.mean()) if n_rej.size else 0.0,
-                                     "max": int(n_rej.max()) if n_rej.size else 0},
-              "per_light_rejected": r.rejected_observations[:, 0, :].sum(axis=1).tolist()}
+    report = {
+        "pixels": int(use.sum()),
+        "params": r.params,
+        "history": r.history,
+        "rejected_observations": int(n_rej.sum()),
+        "rejected_per_pixel": {
+            "mean": float(n_rej.mean()) if n_rej.size else 0.0,
+            "max": int(n_rej.max()) if n_rej.size else 0,
+        },
+        "per_light_rejected": r.rejected_observations[:, 0, :].sum(axis=1).tolist(),
+    }
     return n, a, conf, r.rejected, report
 
 
-def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
-                 pc: PhotometricConfig, *, where: str, progress: ProgressFn | None = None,
-                 recorder=None) -> PhotoSolve:
+def solve_photos(
+    images: np.ndarray,
+    lights: np.ndarray,
+    mask: np.ndarray,
+    pc: PhotometricConfig,
+    *,
+    where: str,
+    progress: ProgressFn | None = None,
+    recorder=None,
+) -> PhotoSolve:
     """Photometric stereo on the ``mask`` pixels of a (K, H, W) photo stack (module doc).
 
     Raises
@@ -95,6 +120,7 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
         No pixel has ``pc.min_observations`` usable observations (``where`` names the input).
     """
     from ..export.recording import OFF
+
     rr = recorder if recorder is not None else OFF
     t, c = time.perf_counter(), time.process_time()
     pix = np.flatnonzero(mask)
@@ -106,12 +132,22 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     # the alternation needs no start scan and one iteration: on ball and cat the final
     # normals are within 0.01 deg of those after two (README, Photometric stereo on
     # photographs).
-    fast = dict(scan=False, max_iterations=min(1, pc.ward_max_iterations)) if robust \
+    fast = (
+        dict(scan=False, max_iterations=min(1, pc.ward_max_iterations))
+        if robust
         else dict(coarse_max_pixels=1024)
+    )
     # the photometric stage's solve (Lambertian, then Ward) on the compact stack; it records
     # nothing (its maps are (1, P)): the full-frame maps are recorded here
-    ps = solve(stack, lights, pc, where=where, progress=progress, advice="",
-               ward_options=dict(max_fit_pixels=pc.photo_fit_pixels, **fast))
+    ps = solve(
+        stack,
+        lights,
+        pc,
+        where=where,
+        progress=progress,
+        advice="",
+        ward_options=dict(max_fit_pixels=pc.photo_fit_pixels, **fast),
+    )
     lam = ps.lambertian
     lam_normals, lam_albedo, lam_valid = lam.normals, lam.albedo, lam.valid.copy()
     fallback = ~lam_valid
@@ -121,8 +157,9 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
         # No pixel is left out for want of a threshold: where the drop rule leaves too few
         # observations, all the pixel's observations (shadow_fraction 0) give its normal
         # (confidence 0).  Pixels without 3 positive observations stay invalid: no data.
-        lam0 = lambertian_stereo(stack, lights, shadow_fraction=0.0, min_observations=3,
-                                 mask=fallback)
+        lam0 = lambertian_stereo(
+            stack, lights, shadow_fraction=0.0, min_observations=3, mask=fallback
+        )
         use0 = fallback & lam0.valid
         lam_normals = np.where(use0[..., None], lam0.normals, lam_normals)
         lam_albedo = np.where(use0, lam0.albedo, lam_albedo)
@@ -130,8 +167,11 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     timings = {"lambertian": t_lay + ps.timings["lambertian"] + time.perf_counter() - t}
     cpu = {"lambertian": c_lay + ps.cpu["lambertian"] + time.process_time() - c}
     shape = mask.shape
-    rr.normals("photometric/lambertian/normals", _frame(pix, shape, lam.normals),
-               _frame(pix, shape, lam.valid, False))
+    rr.normals(
+        "photometric/lambertian/normals",
+        _frame(pix, shape, lam.normals),
+        _frame(pix, shape, lam.valid, False),
+    )
     rr.image("photometric/lambertian/albedo", _frame(pix, shape, lam.albedo))
     rr.segmentation("photometric/lambertian/valid", _frame(pix, shape, lam.valid, False))
     normals, albedo = ps.normals, ps.albedo
@@ -139,16 +179,22 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
     ward_report, robust_report, rejected = ps.report.ward, None, None
     if pc.model == "ward":
         timings["ward"], cpu["ward"] = ps.timings["ward"], ps.cpu["ward"]
-        rr.series("iteration", ward_report.get("history", ()),
-                  {f"photometric/ward/{k}": k for k in WARD_SERIES})
+        rr.series(
+            "iteration",
+            ward_report.get("history", ()),
+            {f"photometric/ward/{k}": k for k in WARD_SERIES},
+        )
     if robust:
         t, c = time.perf_counter(), time.process_time()
         normals, albedo, confidence, rejected, robust_report = _robust(
-            stack, lights, normals, albedo, lam_valid, ward_report, pc, progress)
+            stack, lights, normals, albedo, lam_valid, ward_report, pc, progress
+        )
         timings["robust"], cpu["robust"] = time.perf_counter() - t, time.process_time() - c
-        rr.series("round", robust_report["history"],
-                  {"photometric/robust/rejected": "rejected",
-                   "photometric/robust/psi_kept": "psi_kept"})
+        rr.series(
+            "round",
+            robust_report["history"],
+            {"photometric/robust/rejected": "rejected", "photometric/robust/psi_kept": "psi_kept"},
+        )
     normals = np.where(fallback[..., None], lam_normals, normals)
     albedo = np.where(fallback, lam_albedo, albedo)
     confidence = np.where(fallback, 0.0, confidence).astype(np.float32)
@@ -173,8 +219,10 @@ def solve_photos(images: np.ndarray, lights: np.ndarray, mask: np.ndarray,
         "observations_used_histogram": counts.tolist(),
         "fallback_pixels": int(fallback.sum()),
         "robust": robust_report,
-        "confidence": {"mean": float(confidence[valid].mean()),
-                       "min": float(confidence[valid].min())},
+        "confidence": {
+            "mean": float(confidence[valid].mean()),
+            "min": float(confidence[valid].min()),
+        },
     }
     return PhotoSolve(normals, albedo, valid, confidence, rejected, report, timings, cpu)
 
@@ -185,6 +233,7 @@ WARM_UP_SIZE = 24
 
 def _warm_up(lights: np.ndarray, pc: PhotometricConfig) -> None:
     from kernels.ward.model import ward_intensity
+
     s = WARM_UP_SIZE
     yy, xx = np.mgrid[0:s, 0:s]
     x, y = (xx + 0.5 - s / 2) / (s / 2.2), -(yy + 0.5 - s / 2) / (s / 2.2)

@@ -52,9 +52,20 @@ from .results import (
 from .structured_light import StructuredLightConfig, frame_groups, structured_light
 from .structured_light_report import structured_light_report
 
-__all__ = ["FUSION_SERIES", "OUTPUT_KINDS", "FusionConfig", "OutputConfig", "PhotometricConfig",
-           "ProgressFn", "ReconstructConfig", "Reconstruction", "merge_fringe_means",
-           "photometric_stack", "reconstruct", "reconstruct_photos"]
+__all__ = [
+    "FUSION_SERIES",
+    "OUTPUT_KINDS",
+    "FusionConfig",
+    "OutputConfig",
+    "PhotometricConfig",
+    "ProgressFn",
+    "ReconstructConfig",
+    "Reconstruction",
+    "merge_fringe_means",
+    "photometric_stack",
+    "reconstruct",
+    "reconstruct_photos",
+]
 
 
 @dataclass(frozen=True)
@@ -105,16 +116,23 @@ class _Run:
 
     def span(self, name: str, t0: float) -> None:
         """Record that ``name`` ran from ``t0`` (perf_counter) until now."""
-        self.spans.append([name, round(t0 - self.t_start, 4),
-                           round(time.perf_counter() - self.t_start, 4)])
+        self.spans.append(
+            [name, round(t0 - self.t_start, 4), round(time.perf_counter() - self.t_start, 4)]
+        )
 
 
-def reconstruct(scan: str | Path | Scan, out: str | Path | None,
-                config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
-                calibration: "Calibration | str | Path | None" = None,
-                progress: ProgressFn | None = None,
-                recorder: Recorder | None = None, max_memory: int | None = None,
-                allow_partial: bool = False) -> Reconstruction:
+def reconstruct(
+    scan: str | Path | Scan,
+    out: str | Path | None,
+    config: ReconstructConfig = ReconstructConfig(),
+    *,
+    overwrite: bool = False,
+    calibration: "Calibration | str | Path | None" = None,
+    progress: ProgressFn | None = None,
+    recorder: Recorder | None = None,
+    max_memory: int | None = None,
+    allow_partial: bool = False,
+) -> Reconstruction:
     """Reconstruct a scan folder into ``out`` (None: compute only, write nothing).
 
     Before any work: the settings of every stage (:meth:`ReconstructConfig.check`), the
@@ -143,8 +161,7 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         A setting is out of range (before anything is read), or a stage cannot run.
     """
     config.check()
-    run = _Run(progress, recorder if recorder is not None else _RECORDING_OFF, None,
-               allow_partial)
+    run = _Run(progress, recorder if recorder is not None else _RECORDING_OFF, None, allow_partial)
     out = Path(out) if out is not None else None
     t = time.perf_counter()
     if not isinstance(scan, Scan):
@@ -154,9 +171,12 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
         cal_path = calibration
         calibration = load_calibration(calibration)
     if out is not None:  # before any work: OUT must not touch the scan or the calibration
-        safety.check_output(out, safety.scan_inputs(scan)
-                            + safety.calibration_inputs(cal_path, calibration),
-                            kinds=OUTPUT_KINDS, overwrite=overwrite)
+        safety.check_output(
+            out,
+            safety.scan_inputs(scan) + safety.calibration_inputs(cal_path, calibration),
+            kinds=OUTPUT_KINDS,
+            overwrite=overwrite,
+        )
     run.timings["load_scan"] = time.perf_counter() - t
     run.span("load_scan", t)
     preflight.check_reconstruct_memory(scan, max_memory)
@@ -166,25 +186,34 @@ def reconstruct(scan: str | Path | Scan, out: str | Path | None,
     run.span("taichi_init", t)
     t = time.perf_counter()
     maps = calibration.maps if calibration is not None else None
-    with Corrector(scan, config.corrections,
-                   saved_flats=maps.flat if maps is not None else None) as corrector:
+    with Corrector(
+        scan, config.corrections, saved_flats=maps.flat if maps is not None else None
+    ) as corrector:
         run.span("dark_frames", t)
         config = _measure_camera_psf(scan, config, corrector, run)
         return _stages(scan, out, config, calibration, corrector, run, t)
 
 
-def _select_restored(scan: Scan, corrector: Corrector, config: ReconstructConfig, calibration,
-                     sl, run: _Run):
+def _select_restored(
+    scan: Scan, corrector: Corrector, config: ReconstructConfig, calibration, sl, run: _Run
+):
     """The structured-light heights of the frames as captured beside the restored ones, and
     per pixel the better of the two (:func:`.optics.select_restored_heights`)."""
     from .optics import select_restored_heights
+
     t = time.perf_counter()
     restorer, corrector.restorer = corrector.restorer, None
     try:
         lgc = config.light_geometry
-        plain = structured_light(scan, corrector, config.structured, calibration, None,
-                                 light_geometry=lgc if lgc.measure else None,
-                                 checks=config.checks)
+        plain = structured_light(
+            scan,
+            corrector,
+            config.structured,
+            calibration,
+            None,
+            light_geometry=lgc if lgc.measure else None,
+            checks=config.checks,
+        )
     finally:
         corrector.restorer = restorer
     sl, report = select_restored_heights(sl, plain, config.corrections.fringe_restoration_select_k)
@@ -194,12 +223,14 @@ def _select_restored(scan: Scan, corrector: Corrector, config: ReconstructConfig
     return sl
 
 
-def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Corrector,
-                        run: _Run) -> ReconstructConfig:
+def _measure_camera_psf(
+    scan: Scan, config: ReconstructConfig, corrector: Corrector, run: _Run
+) -> ReconstructConfig:
     """With no camera PSF given, the one measured from the scan's calibration object (when
     its manifest names printed edges), switched on when it is large enough to compensate."""
 
     from .scan_psf import SOURCE, measure_scan_psf
+
     cc = config.corrections
     if not cc.camera_psf_from_scan or cc.camera_psf_sigma_px > 0 or cc.camera_psf_source:
         return config
@@ -210,8 +241,9 @@ def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Correc
     run.timings["camera_psf_measurement"] = time.perf_counter() - t
     run.span("camera_psf_measurement", t)
     sigma, unc = m["sigma_px"], m["sigma_uncertainty_px"]
-    m["compensated"] = bool(sigma is not None and sigma >= cc.camera_psf_min_px
-                            and sigma >= 3.0 * unc)
+    m["compensated"] = bool(
+        sigma is not None and sigma >= cc.camera_psf_min_px and sigma >= 3.0 * unc
+    )
     run.psf_measured = m
     if not m["compensated"]:
         return config
@@ -220,20 +252,33 @@ def _measure_camera_psf(scan: Scan, config: ReconstructConfig, corrector: Correc
     return replace(config, corrections=cc)
 
 
-def _frame_plan(scan: Scan, config: ReconstructConfig, calibration, run_sl: bool,
-                share: bool) -> list:
+def _frame_plan(
+    scan: Scan, config: ReconstructConfig, calibration, run_sl: bool, share: bool
+) -> list:
     """Every frame group the stages read after the dark frames, in their order, as each
     stage declares it (photometric images, structured light, colour)."""
-    plan = photometric.frames(scan, read_fringe_means=(config.photometric.fringe_mean
-                                                       and scan.has("fringe")) and not share)
+    plan = photometric.frames(
+        scan,
+        read_fringe_means=(config.photometric.fringe_mean and scan.has("fringe")) and not share,
+    )
     if run_sl:
-        plan += frame_groups(scan, calibration is None and scan.has("calibration_fringe"),
-                             reference=calibration is None or calibration.maps is None)
+        plan += frame_groups(
+            scan,
+            calibration is None and scan.has("calibration_fringe"),
+            reference=calibration is None or calibration.maps is None,
+        )
     return plan + colour_stage.frames(scan, config.colour)
 
 
-def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration,
-            corrector: Corrector, run: _Run, t_corrections: float) -> Reconstruction:
+def _stages(
+    scan: Scan,
+    out: Path | None,
+    config: ReconstructConfig,
+    calibration,
+    corrector: Corrector,
+    run: _Run,
+    t_corrections: float,
+) -> Reconstruction:
     """The stages of :func:`reconstruct` once the scan is loaded and its corrector made."""
     rr, timings = run.recorder, run.timings
     t_photometric_frames = time.perf_counter()
@@ -244,12 +289,17 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
     corrector.prefetch(_frame_plan(scan, config, calibration, run_sl, share))
     max_ripple = config.structured.fringe_mean_max_ripple
     lit_stats: list = []
-    images, lights, fringe_stats = photometric_stack(scan, corrector, config.photometric,
-                                                     run.progress,
-                                                     read_fringe_means=None if not share else False,
-                                                     checks=config.checks, lit_stats=lit_stats,
-                                                     max_ripple=max_ripple,
-                                                     min_modulation=config.structured.min_modulation)
+    images, lights, fringe_stats = photometric_stack(
+        scan,
+        corrector,
+        config.photometric,
+        run.progress,
+        read_fringe_means=None if not share else False,
+        checks=config.checks,
+        lit_stats=lit_stats,
+        max_ripple=max_ripple,
+        min_modulation=config.structured.min_modulation,
+    )
     timings["corrections"] = time.perf_counter() - t_corrections
     run.span("photometric_frames", t_photometric_frames)
 
@@ -260,20 +310,32 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
         t = time.perf_counter()
 
         def on_azimuth(k, means):  # the fringe means join the photometric images
-            images[k] = merge_fringe_means(images[k], means, scan.geometry.azimuths_deg[k],
-                                           fringe_stats, max_ripple=max_ripple)
+            images[k] = merge_fringe_means(
+                images[k], means, scan.geometry.azimuths_deg[k], fringe_stats, max_ripple=max_ripple
+            )
 
         lgc = config.light_geometry
-        sl = structured_light(scan, corrector, config.structured, calibration, run.progress,
-                              on_azimuth=on_azimuth if share else None, recorder=rr,
-                              light_geometry=lgc if lgc.measure else None, checks=config.checks)
-        if restoring_fringes(config.corrections) \
-                and config.corrections.fringe_restoration_select_k > 0:
+        sl = structured_light(
+            scan,
+            corrector,
+            config.structured,
+            calibration,
+            run.progress,
+            on_azimuth=on_azimuth if share else None,
+            recorder=rr,
+            light_geometry=lgc if lgc.measure else None,
+            checks=config.checks,
+        )
+        if (
+            restoring_fringes(config.corrections)
+            and config.corrections.fringe_restoration_select_k > 0
+        ):
             sl = _select_restored(scan, corrector, config, calibration, sl, run)
         timings["structured_light"] = time.perf_counter() - t
         run.span("structured_light", t)
-        preflight.check_structured_height(sl.height, sl.per_azimuth, config.structured.min_agree,
-                                          str(scan.path))
+        preflight.check_structured_height(
+            sl.height, sl.per_azimuth, config.structured.min_agree, str(scan.path)
+        )
         _release_freed_memory()
         sl_report, measured, warnings = structured_light_report(sl, scan, lgc)
         if measured is not None:  # the true light directions, from the scan itself
@@ -291,8 +353,16 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
     t = time.perf_counter()
     pc = config.photometric
     obj = None if sl is None else np.nan_to_num(sl.height, nan=0.0) > pc.object_min_height_mm
-    ps = photometric.solve(images, lights, pc, where=str(scan.path), hint="white ",
-                           object_region=obj, progress=run.progress, recorder=rr)
+    ps = photometric.solve(
+        images,
+        lights,
+        pc,
+        where=str(scan.path),
+        hint="white ",
+        object_region=obj,
+        progress=run.progress,
+        recorder=rr,
+    )
     timings.update(ps.timings)
     run.span("photometric", t)
     images = None  # the photometric images are not needed again (frees them)
@@ -305,8 +375,17 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
         fc = config.fusion  # the rim test only where a blur made mixed pixels
         if fc.lsq_rim_test and config.corrections.camera_psf_sigma_px < fc.lsq_rim_min_blur_px:
             fc = replace(fc, lsq_rim_test=False)
-        fused = fuse(ps.normals, sl.height, valid, scan.geometry.pixel_pitch_mm, fc,
-                     sl.uncertainty, ps.n_used, progress=run.progress, recorder=rr)
+        fused = fuse(
+            ps.normals,
+            sl.height,
+            valid,
+            scan.geometry.pixel_pitch_mm,
+            fc,
+            sl.uncertainty,
+            ps.n_used,
+            progress=run.progress,
+            recorder=rr,
+        )
         mask = valid & np.isfinite(fused.height)
         timings["fusion"] = fused.seconds
         run.span("fusion", t)
@@ -321,25 +400,41 @@ def _stages(scan: Scan, out: Path | None, config: ReconstructConfig, calibration
         region, what = obj, f"object (structured-light height above {pc.object_min_height_mm:g} mm)"
     else:
         region, what = np.ones_like(mask), "frame"
-    checks = preflight.check_valid_fraction(mask, region, what, str(scan.path), config.checks,
-                                            run.allow_partial)
+    checks = preflight.check_valid_fraction(
+        mask, region, what, str(scan.path), config.checks, run.allow_partial
+    )
     checks["white_frames"] = lit_stats
-    result = scan_result(scan, config, run.runtime, corrector, deconvolution,
-                         ps.report.to_json(fringe_stats=fringe_stats,
-                                           lights_source=lights_source, lights=lights),
-                         sl_report.to_json() if sl_report is not None else None,
-                         fused.report.to_json() if fused is not None else None,
-                         _output_names(sl is not None, fused is not None, color is not None,
-                                       config.outputs), warnings, checks, timings)
+    result = scan_result(
+        scan,
+        config,
+        run.runtime,
+        corrector,
+        deconvolution,
+        ps.report.to_json(fringe_stats=fringe_stats, lights_source=lights_source, lights=lights),
+        sl_report.to_json() if sl_report is not None else None,
+        fused.report.to_json() if fused is not None else None,
+        _output_names(sl is not None, fused is not None, color is not None, config.outputs),
+        warnings,
+        checks,
+        timings,
+    )
     if run.psf_measured is not None:
         result["optics"]["camera_psf_measured"] = run.psf_measured
     if run.psf_selection is not None and result["optics"].get("fringe_deconvolution"):
         result["optics"]["fringe_deconvolution"]["height_selection"] = run.psf_selection
-    rec = Reconstruction(fused.normals if fused is not None else ps.normals, ps.albedo, mask,
-                         result, out, normals_photometric=ps.normals if fused is not None else None,
-                         structured=sl, height=fused.height if fused is not None else None,
-                         color=color, pixel_pitch_mm=scan.geometry.pixel_pitch_mm,
-                         metadata=scan.metadata)
+    rec = Reconstruction(
+        fused.normals if fused is not None else ps.normals,
+        ps.albedo,
+        mask,
+        result,
+        out,
+        normals_photometric=ps.normals if fused is not None else None,
+        structured=sl,
+        height=fused.height if fused is not None else None,
+        color=color,
+        pixel_pitch_mm=scan.geometry.pixel_pitch_mm,
+        metadata=scan.metadata,
+    )
     timings["total"] = time.perf_counter() - run.t_start
     result["timeline"] = _timeline(run, corrector)
     if rr.enabled:
@@ -363,19 +458,31 @@ def _timeline(run: _Run, corrector: Corrector) -> dict:
         covered += max(0.0, b - max(a, last))
         last = max(last, b)
     reading = corrector.timeline.to_json(run.t_start)
-    return {"stages": spans, "total_s": round(total, 4),
-            "outside_stages_s": round(total - covered, 4), "gaps": gaps,
-            "reading": reading, "cpu_s": round(time.process_time() - run.c_start, 3),
-            "note": "seconds from the start of reconstruct (the process's own start, imports "
-                    "and writing the outputs are outside: timings_s.write_outputs)"}
+    return {
+        "stages": spans,
+        "total_s": round(total, 4),
+        "outside_stages_s": round(total - covered, 4),
+        "gaps": gaps,
+        "reading": reading,
+        "cpu_s": round(time.process_time() - run.c_start, 3),
+        "note": "seconds from the start of reconstruct (the process's own start, imports "
+        "and writing the outputs are outside: timings_s.write_outputs)",
+    }
 
 
-def reconstruct_photos(photos: str | Path, out: str | Path | None,
-                       config: ReconstructConfig = ReconstructConfig(), *, overwrite: bool = False,
-                       progress: ProgressFn | None = None,
-                       recorder: Recorder | None = None, images: str | None = None,
-                       response: str = "auto", max_memory: int | None = None,
-                       allow_partial: bool = False) -> Reconstruction:
+def reconstruct_photos(
+    photos: str | Path,
+    out: str | Path | None,
+    config: ReconstructConfig = ReconstructConfig(),
+    *,
+    overwrite: bool = False,
+    progress: ProgressFn | None = None,
+    recorder: Recorder | None = None,
+    images: str | None = None,
+    response: str = "auto",
+    max_memory: int | None = None,
+    allow_partial: bool = False,
+) -> Reconstruction:
     """Photometric stereo on photographs with known lights (DiLiGenT folder or RTI ``.lp``).
 
     Same output layout as :func:`reconstruct`, from the same photometric stage
@@ -388,6 +495,7 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     for :func:`reconstruct` (the object is the photo set's mask).
     """
     from ..scan.photos import load_photo_set, photo_inputs, photo_lights
+
     config.photometric.check()
     rr = recorder if recorder is not None else _RECORDING_OFF
     t_start, c_start = time.perf_counter(), time.process_time()
@@ -401,27 +509,46 @@ def reconstruct_photos(photos: str | Path, out: str | Path | None,
     with ThreadPoolExecutor(max_workers=1) as pool:
         # the photographs decode on threads while the solve's kernels load from Taichi's
         # cache on this one (Taichi compiles on the main thread only)
-        loading = pool.submit(load_photo_set, photos, saturation=sat if sat < 1.0 else None,
-                              images=images, response=response)
+        loading = pool.submit(
+            load_photo_set,
+            photos,
+            saturation=sat if sat < 1.0 else None,
+            images=images,
+            response=response,
+        )
         warm_up(photo_lights(photos, images), config.photometric)
         ps = loading.result()
     timings = {"load_photos": time.perf_counter() - t}
     cpu = {"load_photos": time.process_time() - c}  # CPU seconds, all threads (+ warm-up)
     rr.tensor("photometric/lights", ps.lights)
     # saturated observations are already NaN (judged on the raw channels)
-    res = solve_photos(ps.images, ps.lights, ps.mask, config.photometric,
-                       where=str(ps.source), progress=progress, recorder=rr)
+    res = solve_photos(
+        ps.images,
+        ps.lights,
+        ps.mask,
+        config.photometric,
+        where=str(ps.source),
+        progress=progress,
+        recorder=rr,
+    )
     timings.update(res.timings)
     cpu.update(res.cpu)
-    checks = preflight.check_valid_fraction(res.valid, ps.mask, "mask", str(ps.source),
-                                            config.checks, allow_partial)
+    checks = preflight.check_valid_fraction(
+        res.valid, ps.mask, "mask", str(ps.source), config.checks, allow_partial
+    )
     result = {
         "kind": "reconstruction",
         "software": _software(rt),
         "runtime": {"arch": rt.arch, "backend": rt.backend},
-        "photos": {"path": str(ps.source), "layout": ps.layout, "images": len(ps.files),
-                   "image_size": list(ps.images.shape[1:]), "image_numbers": list(ps.numbers),
-                   "selection": images, "response": ps.response},
+        "photos": {
+            "path": str(ps.source),
+            "layout": ps.layout,
+            "images": len(ps.files),
+            "image_size": list(ps.images.shape[1:]),
+            "image_numbers": list(ps.numbers),
+            "selection": images,
+            "response": ps.response,
+        },
         "config": config.to_dict(),
         "photometric": res.report,
         "checks": checks,

@@ -27,9 +27,19 @@ import numpy as np
 
 from ..errors import ReliefscanError
 
-__all__ = ["PreflightError", "SignalError", "PartialResultError", "parse_bytes", "format_bytes",
-           "available_memory_bytes", "reconstruct_memory_bytes", "photometric_memory_bytes",
-           "check_memory", "RECONSTRUCT_MODEL", "PHOTOMETRIC_MODEL"]
+__all__ = [
+    "PreflightError",
+    "SignalError",
+    "PartialResultError",
+    "parse_bytes",
+    "format_bytes",
+    "available_memory_bytes",
+    "reconstruct_memory_bytes",
+    "photometric_memory_bytes",
+    "check_memory",
+    "RECONSTRUCT_MODEL",
+    "PHOTOMETRIC_MODEL",
+]
 
 
 class PreflightError(ReliefscanError):
@@ -53,8 +63,7 @@ def parse_bytes(text: str) -> int:
     """``"8G"``, ``"512M"``, ``"1.5GiB"``, ``"2000000000"`` → bytes (K, M, G, T are powers of 1024)."""
     m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([kKmMgGtT]?)(i?[bB])?\s*", str(text))
     if not m:
-        raise ReliefscanError(f"--max-memory {text!r}: expected a size such as 8G, 512M or "
-                              "1.5GiB")
+        raise ReliefscanError(f"--max-memory {text!r}: expected a size such as 8G, 512M or 1.5GiB")
     v = float(m.group(1)) * _UNITS[m.group(2).lower()]
     if not v > 0:
         raise ReliefscanError(f"--max-memory {text!r}: expected a size > 0")
@@ -79,6 +88,7 @@ def available_memory_bytes() -> int | None:
 
 # --- the memory models -----------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class MemoryModel:
     """peak RSS ≈ base + pixels · (per_pixel + per_azimuth · A + per_period · P + per_color · A_c).
@@ -96,10 +106,21 @@ class MemoryModel:
     margin: float = 1.1
     """The estimate is the model times this (measurements spread by a few per cent)."""
 
-    def estimate(self, pixels: int, azimuths: int = 0, periods: int = 0,
-                 color_azimuths: int = 0, images: int = 0) -> int:
-        per = (self.per_pixel + self.per_azimuth * azimuths + self.per_period * periods
-               + self.per_color_azimuth * color_azimuths + self.per_image * images)
+    def estimate(
+        self,
+        pixels: int,
+        azimuths: int = 0,
+        periods: int = 0,
+        color_azimuths: int = 0,
+        images: int = 0,
+    ) -> int:
+        per = (
+            self.per_pixel
+            + self.per_azimuth * azimuths
+            + self.per_period * periods
+            + self.per_color_azimuth * color_azimuths
+            + self.per_image * images
+        )
         return int(self.margin * (self.base + pixels * per))
 
 
@@ -140,16 +161,22 @@ def check_reconstruct_memory(scan, max_memory: int | None = None) -> int:
     g = scan.geometry
     periods = len(scan.periods("fringe")) if scan.has("fringe") else 0
     need = reconstruct_memory_bytes(scan)
-    check_memory(need, f"reconstructing {scan.path} ({g.width} x {g.height} px, "
-                       f"{len(g.azimuths_deg)} azimuths, {periods} fringe periods)", max_memory)
+    check_memory(
+        need,
+        f"reconstructing {scan.path} ({g.width} x {g.height} px, "
+        f"{len(g.azimuths_deg)} azimuths, {periods} fringe periods)",
+        max_memory,
+    )
     return need
 
 
-def check_photometric_memory(photos, images: str | None = None,
-                             max_memory: int | None = None) -> int | None:
+def check_photometric_memory(
+    photos, images: str | None = None, max_memory: int | None = None
+) -> int | None:
     """:func:`check_memory` of photometric stereo on a photo set (sized from its listing and
     the first image's header; None when that cannot be told before loading)."""
     from ..scan.photos import photo_geometry
+
     geo = photo_geometry(photos, images)
     if geo is None:
         return None
@@ -159,23 +186,29 @@ def check_photometric_memory(photos, images: str | None = None,
     return need
 
 
-def check_memory(need: int, what: str, max_memory: int | None = None,
-                 available: int | None = None) -> None:
+def check_memory(
+    need: int, what: str, max_memory: int | None = None, available: int | None = None
+) -> None:
     """Refuse (:class:`PreflightError`) when ``need`` bytes exceed ``max_memory`` (when given)
     or else the memory available now.  ``what`` says what was estimated."""
     if max_memory is not None:
         if need > max_memory:
-            raise PreflightError(f"{what} needs about {format_bytes(need)} of memory, more than "
-                                 f"--max-memory {format_bytes(max_memory)}")
+            raise PreflightError(
+                f"{what} needs about {format_bytes(need)} of memory, more than "
+                f"--max-memory {format_bytes(max_memory)}"
+            )
         return
     avail = available_memory_bytes() if available is None else available
     if avail is not None and need > avail:
-        raise PreflightError(f"{what} needs about {format_bytes(need)} of memory, more than "
-                             f"the {format_bytes(avail)} available (MemAvailable); free "
-                             "memory, use a larger machine, or set --max-memory to run anyway")
+        raise PreflightError(
+            f"{what} needs about {format_bytes(need)} of memory, more than "
+            f"the {format_bytes(avail)} available (MemAvailable); free "
+            "memory, use a larger machine, or set --max-memory to run anyway"
+        )
 
 
 # --- signal checks -----------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class ChecksConfig:
@@ -214,8 +247,14 @@ def _pct(v: float) -> str:
     return f"{100 * v:.2g} %" if v < 0.1 else f"{100 * v:.1f} %"
 
 
-def check_lit(white: np.ndarray, frame, azimuth_deg: float, scan, corrector,
-              config: ChecksConfig = ChecksConfig()) -> dict:
+def check_lit(
+    white: np.ndarray,
+    frame,
+    azimuth_deg: float,
+    scan,
+    corrector,
+    config: ChecksConfig = ChecksConfig(),
+) -> dict:
     """Refuse (:class:`SignalError`) an azimuth whose corrected white frame is not lit.
 
     ``white`` is the corrected frame ``(F − D) · ρ cos θ / smooth(B − D)``; its mean over the
@@ -230,38 +269,57 @@ def check_lit(white: np.ndarray, frame, azimuth_deg: float, scan, corrector,
     usable = np.isfinite(ws)
     scale = scan.background_reflectance * corrector.cos_theta
     fraction = float(np.mean(ws[usable])) / scale if usable.any() else None
-    stats = {"azimuth_deg": float(azimuth_deg), "white_mean_of_background": fraction,
-             "usable_fraction": float(usable.mean())}
+    stats = {
+        "azimuth_deg": float(azimuth_deg),
+        "white_mean_of_background": fraction,
+        "usable_fraction": float(usable.mean()),
+    }
     if fraction is not None and fraction >= 5 * config.min_lit_fraction:
         return stats
     fs = _sample(corrector.flat("background_white", azimuth_deg))
     lit_bg = np.isfinite(fs)
     if not lit_bg.any():
         bg = scan.select("background_white", azimuth_deg=azimuth_deg)
-        raise SignalError(f"azimuth {azimuth_deg:g}°: the white background frame "
-                          f"{bg[0].label if bg else '(none)'} is not lit anywhere (below "
-                          f"{_pct(corrector.config.min_background)} of full scale after the dark "
-                          "frame): nothing can be flat-fielded")
+        raise SignalError(
+            f"azimuth {azimuth_deg:g}°: the white background frame "
+            f"{bg[0].label if bg else '(none)'} is not lit anywhere (below "
+            f"{_pct(corrector.config.min_background)} of full scale after the dark "
+            "frame): nothing can be flat-fielded"
+        )
     usable &= lit_bg
     if not usable.any():
-        raise SignalError(f"{where}: saturated wherever the background is lit (raw values at "
-                          f"{_pct(corrector.config.saturation)} of full scale or more): lower the "
-                          "exposure")
+        raise SignalError(
+            f"{where}: saturated wherever the background is lit (raw values at "
+            f"{_pct(corrector.config.saturation)} of full scale or more): lower the "
+            "exposure"
+        )
     signal = float(np.mean(ws[usable] / fs[usable]))  # mean(F − D), in units of full scale
     noise = float(np.std(_sample(corrector.dark))) if corrector.n_dark else 0.0
     snr = signal / noise if noise > 0 else None
     stats["snr_over_dark"] = snr
     if fraction < config.min_lit_fraction or (snr is not None and snr < config.min_snr):
-        snr_text = "" if snr is None else (f", {snr:.2g} times the dark frames' noise "
-                                           f"(at least {config.min_snr:g})")
-        raise SignalError(f"{where}: mean {_pct(max(fraction, 0.0))} of the background (at least "
-                          f"{_pct(config.min_lit_fraction)}){snr_text}: the object was not lit "
-                          "(projector off or blocked, shutter closed, wrong exposure?)")
+        snr_text = (
+            ""
+            if snr is None
+            else (f", {snr:.2g} times the dark frames' noise (at least {config.min_snr:g})")
+        )
+        raise SignalError(
+            f"{where}: mean {_pct(max(fraction, 0.0))} of the background (at least "
+            f"{_pct(config.min_lit_fraction)}){snr_text}: the object was not lit "
+            "(projector off or blocked, shutter closed, wrong exposure?)"
+        )
     return stats
 
 
-def check_fringes(stack: np.ndarray, frames, role: str, azimuth_deg: float, period_mm: float,
-                  min_modulation: float, config: ChecksConfig = ChecksConfig()) -> None:
+def check_fringes(
+    stack: np.ndarray,
+    frames,
+    role: str,
+    azimuth_deg: float,
+    period_mm: float,
+    min_modulation: float,
+    config: ChecksConfig = ChecksConfig(),
+) -> None:
     """Refuse (:class:`SignalError`) N corrected fringe frames that show no fringes.
 
     The amplitude ``B = (2/N) |Σ_k I_k exp(−2πik/N)|`` (for four frames
@@ -274,56 +332,81 @@ def check_fringes(stack: np.ndarray, frames, role: str, azimuth_deg: float, peri
     names = ", ".join(f.file for f in frames)
     where = f"{role} frames at azimuth {azimuth_deg:g}°, period {period_mm:g} mm ({names})"
     if ok.mean() < 1e-3:
-        raise SignalError(f"{where}: no pixel is usable in all its frames (saturated, or the "
-                          "background unlit): nothing to measure a phase from")
+        raise SignalError(
+            f"{where}: no pixel is usable in all its frames (saturated, or the "
+            "background unlit): nothing to measure a phase from"
+        )
     v = s[:, ok]
     n = v.shape[0]
     k = np.arange(n)[:, None]
-    amp = (2.0 / n) * np.hypot(np.sum(v * np.cos(2 * np.pi * k / n), axis=0),
-                               np.sum(v * np.sin(2 * np.pi * k / n), axis=0))
+    amp = (2.0 / n) * np.hypot(
+        np.sum(v * np.cos(2 * np.pi * k / n), axis=0), np.sum(v * np.sin(2 * np.pi * k / n), axis=0)
+    )
     level = float(np.mean(v))
     frac = float(np.mean(amp >= min_modulation))
     if frac < config.min_modulated_fraction:
-        cause = ("the frames are dark" if level < config.min_lit_fraction else
-                 "the frames are uniform (no fringe pattern was projected, or it is out of focus)")
-        raise SignalError(f"{where}: fringe amplitude reaches {min_modulation:g} on "
-                          f"{_pct(frac)} of the usable pixels (at least "
-                          f"{_pct(config.min_modulated_fraction)}; median amplitude "
-                          f"{float(np.median(amp)):.3g}, mean level {level:.3g}): {cause}")
+        cause = (
+            "the frames are dark"
+            if level < config.min_lit_fraction
+            else "the frames are uniform (no fringe pattern was projected, or it is out of focus)"
+        )
+        raise SignalError(
+            f"{where}: fringe amplitude reaches {min_modulation:g} on "
+            f"{_pct(frac)} of the usable pixels (at least "
+            f"{_pct(config.min_modulated_fraction)}; median amplitude "
+            f"{float(np.median(amp)):.3g}, mean level {level:.3g}): {cause}"
+        )
 
 
-def check_structured_height(height: np.ndarray, per_azimuth, min_agree: int,
-                            where: str) -> None:
+def check_structured_height(height: np.ndarray, per_azimuth, min_agree: int, where: str) -> None:
     """Refuse a structured-light height with no finite value, naming why per azimuth
     (``per_azimuth``: the stage's :class:`~.structured_light_report.AzimuthReport` items)."""
     if np.isfinite(height).any():
         return
-    figures = "; ".join(f"{a.azimuth_deg:g}°: modulated {_pct(a.modulated_fraction)}, "
-                        f"order errors {_pct(a.order_error_fraction_of_modulated)}, valid "
-                        f"{_pct(a.valid_fraction)}" for a in per_azimuth)
+    figures = "; ".join(
+        f"{a.azimuth_deg:g}°: modulated {_pct(a.modulated_fraction)}, "
+        f"order errors {_pct(a.order_error_fraction_of_modulated)}, valid "
+        f"{_pct(a.valid_fraction)}"
+        for a in per_azimuth
+    )
     if all(a.valid_fraction == 0 for a in per_azimuth):
-        cause = ("no azimuth has a height anywhere: "
-                 + ("the fringes are unmodulated" if all(a.modulated_fraction < 1e-3
-                                                          for a in per_azimuth)
-                    else "unwrapping failed everywhere (order errors: is the coarsest period "
-                         "longer than the field of view?)"))
+        cause = "no azimuth has a height anywhere: " + (
+            "the fringes are unmodulated"
+            if all(a.modulated_fraction < 1e-3 for a in per_azimuth)
+            else "unwrapping failed everywhere (order errors: is the coarsest period "
+            "longer than the field of view?)"
+        )
     else:
         cause = f"fewer than {min_agree} azimuths agree on a height at any pixel"
-    raise SignalError(f"{where}: structured light found no height at any pixel ({cause}; per "
-                      f"azimuth {figures})")
+    raise SignalError(
+        f"{where}: structured light found no height at any pixel ({cause}; per azimuth {figures})"
+    )
 
 
-def check_valid_fraction(valid: np.ndarray, region: np.ndarray, what: str, where: str,
-                         config: ChecksConfig, allow_partial: bool) -> dict:
+def check_valid_fraction(
+    valid: np.ndarray,
+    region: np.ndarray,
+    what: str,
+    where: str,
+    config: ChecksConfig,
+    allow_partial: bool,
+) -> dict:
     """The fraction of ``region`` (the object) that is valid; refused below the threshold."""
     n = int(region.sum())
     frac = float((valid & region).sum() / n) if n else 0.0
-    report = {"valid_fraction_of_object": frac, "object": what, "object_pixels": n,
-              "min_valid_fraction": config.min_valid_fraction, "allow_partial": bool(allow_partial),
-              "partial": frac < config.min_valid_fraction}
+    report = {
+        "valid_fraction_of_object": frac,
+        "object": what,
+        "object_pixels": n,
+        "min_valid_fraction": config.min_valid_fraction,
+        "allow_partial": bool(allow_partial),
+        "partial": frac < config.min_valid_fraction,
+    }
     if frac < config.min_valid_fraction and not allow_partial:
-        raise PartialResultError(f"{where}: the reconstruction is valid on {_pct(frac)} of the "
-                                 f"{what} ({n} px; at least {_pct(config.min_valid_fraction)} "
-                                 "required): nothing written; pass --allow-partial to keep a "
-                                 "partial result")
+        raise PartialResultError(
+            f"{where}: the reconstruction is valid on {_pct(frac)} of the "
+            f"{what} ({n} px; at least {_pct(config.min_valid_fraction)} "
+            "required): nothing written; pass --allow-partial to keep a "
+            "partial result"
+        )
     return report

@@ -87,8 +87,14 @@ def _record_result(rr: Recorder, scan: Scan, rec: Reconstruction, oc: OutputConf
     """The final maps, the mesh and result.json."""
     if rec.height is not None:
         rr.depth("surface/height", rec.height, meter=1000.0)
-        rr.mesh("surface/mesh", rec.height, scan.geometry.pixel_pitch_mm, colors=rec.color,
-                normals=rec.normals, step=oc.mesh_step)
+        rr.mesh(
+            "surface/mesh",
+            rec.height,
+            scan.geometry.pixel_pitch_mm,
+            colors=rec.color,
+            normals=rec.normals,
+            step=oc.mesh_step,
+        )
     rr.normals("surface/normals", rec.normals, rec.mask)
     rr.segmentation("surface/mask", rec.mask)
     if rec.color is not None:
@@ -122,24 +128,35 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
         pitch = rec.pixel_pitch_mm
         jobs: list = []  # independent files, encoded on two threads (zlib releases the GIL)
         if rec.height is not None and oc.mesh:
+
             def mesh_job():
                 from ..export.mesh import height_to_mesh, write_ply
-                mesh = height_to_mesh(rec.height, pitch, colors=rec.color, normals=rec.normals,
-                                      step=oc.mesh_step)
+
+                mesh = height_to_mesh(
+                    rec.height, pitch, colors=rec.color, normals=rec.normals, step=oc.mesh_step
+                )
                 write_ply(tmp / MESH_FILE, mesh, metadata=flat_metadata(rec.metadata))
+
             jobs.append(mesh_job)
         if rec.structured is not None:
             sl = rec.structured
             jobs.append(lambda: write_height(tmp, SL_HEIGHT_FILE, sl.height, pitch))
-            jobs.append(lambda: write_png(tmp / SL_AGREEMENT_FILE,
-                                          np.clip(sl.n_agree, 0, 255).astype(np.uint8)))
+            jobs.append(
+                lambda: write_png(
+                    tmp / SL_AGREEMENT_FILE, np.clip(sl.n_agree, 0, 255).astype(np.uint8)
+                )
+            )
             jobs.append(lambda: write_height(tmp, SL_UNCERTAINTY_FILE, sl.uncertainty, pitch))
         if rec.color is not None:
             jobs.append(lambda: write_png(tmp / COLOR_FILE, encode_color16(rec.color)))
         if rec.height is not None:
             jobs.append(lambda: write_height(tmp, HEIGHT_FILE, rec.height, pitch))
-            jobs.append(lambda: write_png(tmp / NORMALS_PHOTOMETRIC_FILE,
-                                          encode_normals(rec.normals_photometric, rec.mask)))
+            jobs.append(
+                lambda: write_png(
+                    tmp / NORMALS_PHOTOMETRIC_FILE,
+                    encode_normals(rec.normals_photometric, rec.mask),
+                )
+            )
         for name, image in rec.extra_png.items():
             jobs.append(lambda name=name, image=image: write_png(tmp / name, image))
         with ThreadPoolExecutor(max_workers=2) as pool:
@@ -157,24 +174,42 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
 
 
 def _software(rt) -> dict:
-    return {"name": "reliefscan", "version": __version__, "python": platform.python_version(),
-            "taichi": rt.taichi_version}
+    return {
+        "name": "reliefscan",
+        "version": __version__,
+        "python": platform.python_version(),
+        "taichi": rt.taichi_version,
+    }
 
 
-def scan_result(scan: Scan, config, rt, corrector, deconvolution, photometric: dict,
-                structured: dict | None, fusion: dict | None, outputs: list, warnings: list,
-                checks: dict, timings: dict) -> dict:
+def scan_result(
+    scan: Scan,
+    config,
+    rt,
+    corrector,
+    deconvolution,
+    photometric: dict,
+    structured: dict | None,
+    fusion: dict | None,
+    outputs: list,
+    warnings: list,
+    checks: dict,
+    timings: dict,
+) -> dict:
     """``result.json`` of a scan's reconstruction, from the stages' reports."""
     return {
         "kind": "reconstruction",
         "software": _software(rt),
         "runtime": {"arch": rt.arch, "backend": rt.backend},
-        "scan": {"path": str(scan.path), "metadata": scan.metadata,
-                 "pixel_pitch_mm": scan.geometry.pixel_pitch_mm,
-                 "image_size": [scan.geometry.height, scan.geometry.width],
-                 "polar_angle_deg": scan.geometry.polar_angle_deg,
-                 "azimuths_deg": list(scan.geometry.azimuths_deg),
-                 "dark_frames": corrector.n_dark},
+        "scan": {
+            "path": str(scan.path),
+            "metadata": scan.metadata,
+            "pixel_pitch_mm": scan.geometry.pixel_pitch_mm,
+            "image_size": [scan.geometry.height, scan.geometry.width],
+            "polar_angle_deg": scan.geometry.polar_angle_deg,
+            "azimuths_deg": list(scan.geometry.azimuths_deg),
+            "dark_frames": corrector.n_dark,
+        },
         "config": config.to_dict(),
         "optics": optics_report(config.corrections, corrector.restorer, deconvolution),
         "photometric": photometric,

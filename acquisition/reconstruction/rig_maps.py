@@ -26,9 +26,14 @@ from .structured_light import (
 )
 
 
-def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = StructuredLightConfig(),
-              progress: ProgressFn | None = None, *,
-              checks: ChecksConfig | None = None) -> Calibration:
+def calibrate(
+    scan: Scan,
+    corrector: Corrector,
+    config: StructuredLightConfig = StructuredLightConfig(),
+    progress: ProgressFn | None = None,
+    *,
+    checks: ChecksConfig | None = None,
+) -> Calibration:
     """Phase-to-height constants per azimuth from the scan's calibration object frames
     (``checks``: the signal checks' thresholds, see :func:`structured_light`)."""
     config.check()
@@ -38,17 +43,23 @@ def calibrate(scan: Scan, corrector: Corrector, config: StructuredLightConfig = 
     corrector.prefetch(frame_groups(scan, calibrate_only=True))
     out = []
     for k, a in enumerate(azimuths):
-        ref, comps, _, _ = _reference(scan, corrector, config, a, periods, measure_steps=False,
-                                      checks=checks)
+        ref, comps, _, _ = _reference(
+            scan, corrector, config, a, periods, measure_steps=False, checks=checks
+        )
         out.append(_azimuth_calibration(scan, corrector, config, a, periods, ref, comps, checks))
         if progress:
             progress("calibration", k + 1, len(azimuths))
     return _calibration(scan, periods, out)
 
 
-def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, path,
-                  progress: ProgressFn | None = None,
-                  config: StructuredLightConfig = StructuredLightConfig()) -> Calibration:
+def save_rig_maps(
+    scan: Scan,
+    corrector: Corrector,
+    calibration: Calibration,
+    path,
+    progress: ProgressFn | None = None,
+    config: StructuredLightConfig = StructuredLightConfig(),
+) -> Calibration:
     """Save ``calibration`` at ``path`` with the rig's maps measured on ``scan``.
 
     The maps (see :class:`acquisition.reconstruction.calibration.RigMaps`): per azimuth and fringe period
@@ -72,16 +83,21 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
     if not scan.has("reference_fringe"):
         raise ReliefscanError(f"{scan.path}: no reference_fringe frames to measure rig maps from")
     from .. import safety
+
     folder = path.parent / f"{path.stem}.maps"
     inputs = safety.scan_inputs(scan)
     safety.check_file_output(path, inputs, what="calibration file")
     # an existing maps folder is replaced only if reliefscan wrote it (kind rig-maps)
     safety.check_output(folder, inputs, kinds=("rig-maps",), overwrite=True)
     tmp = safety.prepare_partial(folder, "rig-maps")
-    backgrounds = [r for r in ("background_white", "background_red", "background_green",
-                               "background_blue") if scan.has(r)]
-    corrector.prefetch(grp for grp in frame_groups(scan, False)
-                       if grp[0][0].role == "reference_fringe")
+    backgrounds = [
+        r
+        for r in ("background_white", "background_red", "background_green", "background_blue")
+        if scan.has(r)
+    ]
+    corrector.prefetch(
+        grp for grp in frame_groups(scan, False) if grp[0][0].role == "reference_fringe"
+    )
     reference, flats = [], []
     uncompensated = replace(config, compensation=False)
     try:
@@ -105,9 +121,15 @@ def save_rig_maps(scan: Scan, corrector: Corrector, calibration: Calibration, pa
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    maps = RigMaps(folder=folder, shape=g.shape, azimuths_deg=tuple(float(a) for a in g.azimuths_deg),
-                   periods_mm=tuple(float(p) for p in periods), reference=tuple(reference),
-                   flats=tuple(flats), estimator=config.estimator)
+    maps = RigMaps(
+        folder=folder,
+        shape=g.shape,
+        azimuths_deg=tuple(float(a) for a in g.azimuths_deg),
+        periods_mm=tuple(float(p) for p in periods),
+        reference=tuple(reference),
+        flats=tuple(flats),
+        estimator=config.estimator,
+    )
     cal = replace(calibration, maps=maps)
     cal.save(path)
     return cal

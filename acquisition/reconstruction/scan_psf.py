@@ -46,8 +46,7 @@ def plate_uniform_image(scan: Scan, corrector) -> tuple[np.ndarray, int]:
         n += len(frames)
         n_az += 1
     if acc is None:
-        raise OpticsError(f"{scan.path}: no calibration_fringe frames to measure the camera "
-                          "PSF on")
+        raise OpticsError(f"{scan.path}: no calibration_fringe frames to measure the camera PSF on")
     return acc / n_az, n
 
 
@@ -72,22 +71,39 @@ def measure_scan_psf(scan: Scan, corrector) -> dict | None:
         except OpticsError as e:
             errors.append({"window": [r0, r1, c0, c1], "error": str(e)})
             continue
-        fits.append({"window": [r0, r1, c0, c1], "sigma_px": m.psf.sigma_px,
-                     "sigma_uncertainty_px": m.psf.sigma_uncertainty_px,
-                     "orientation": m.orientation, "edge_angle_deg": m.edge_angle_deg,
-                     "residual_rms": m.residual_rms, "rows_used": m.rows_used,
-                     "mtf50_cycles_per_px": m.mtf50_cycles_per_px})
-    out = {"source": SOURCE, "frames_averaged": n_frames, "windows": fits, "failed": errors,
-           "sigma_px": None, "sigma_uncertainty_px": None}
+        fits.append(
+            {
+                "window": [r0, r1, c0, c1],
+                "sigma_px": m.psf.sigma_px,
+                "sigma_uncertainty_px": m.psf.sigma_uncertainty_px,
+                "orientation": m.orientation,
+                "edge_angle_deg": m.edge_angle_deg,
+                "residual_rms": m.residual_rms,
+                "rows_used": m.rows_used,
+                "mtf50_cycles_per_px": m.mtf50_cycles_per_px,
+            }
+        )
+    out = {
+        "source": SOURCE,
+        "frames_averaged": n_frames,
+        "windows": fits,
+        "failed": errors,
+        "sigma_px": None,
+        "sigma_uncertainty_px": None,
+    }
     if not fits:
         return out
     s = np.array([f["sigma_px"] for f in fits])
     e = np.array([f["sigma_uncertainty_px"] for f in fits])
     e = np.where(np.isfinite(e) & (e > 0), e, max(1e-3, float(np.nanmax(e, initial=1e-3))))
-    w = 1.0 / e ** 2
+    w = 1.0 / e**2
     sigma = float(np.sum(w * s) / np.sum(w))
     stat = float(1.0 / math.sqrt(np.sum(w)))
     spread = float(np.std(s, ddof=1) / math.sqrt(s.size)) if s.size >= 2 else 0.0
-    out.update(sigma_px=sigma, sigma_uncertainty_px=max(stat, spread),
-               sigma_standard_error_px=stat, sigma_spread_px=spread)
+    out.update(
+        sigma_px=sigma,
+        sigma_uncertainty_px=max(stat, spread),
+        sigma_standard_error_px=stat,
+        sigma_spread_px=spread,
+    )
     return out

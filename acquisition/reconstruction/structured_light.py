@@ -81,14 +81,17 @@ class StructuredLightConfig:
 
     def check(self) -> None:
         if self.estimator not in ESTIMATORS:
-            raise ReliefscanError(f"structured.estimator {self.estimator!r}: expected one of "
-                                  f"{', '.join(ESTIMATORS)}")
+            raise ReliefscanError(
+                f"structured.estimator {self.estimator!r}: expected one of {', '.join(ESTIMATORS)}"
+            )
         if not (math.isfinite(self.step_tolerance_deg) and self.step_tolerance_deg > 0):
-            raise ReliefscanError(f"structured.step_tolerance_deg {self.step_tolerance_deg!r}: "
-                                  "expected > 0")
+            raise ReliefscanError(
+                f"structured.step_tolerance_deg {self.step_tolerance_deg!r}: expected > 0"
+            )
         if not (math.isfinite(self.fringe_mean_max_ripple) and self.fringe_mean_max_ripple >= 0):
-            raise ReliefscanError(f"structured.fringe_mean_max_ripple "
-                                  f"{self.fringe_mean_max_ripple!r}: expected >= 0")
+            raise ReliefscanError(
+                f"structured.fringe_mean_max_ripple {self.fringe_mean_max_ripple!r}: expected >= 0"
+            )
 
 
 @dataclass(frozen=True)
@@ -104,8 +107,12 @@ class StructuredLightResult:
     reference_directions: tuple = ()  # AzimuthEstimate per azimuth (acquisition.reconstruction.geometry)
 
 
-def frame_groups(scan: Scan, self_calibrate: bool | None = None,
-                 calibrate_only: bool = False, reference: bool = True) -> list:
+def frame_groups(
+    scan: Scan,
+    self_calibrate: bool | None = None,
+    calibrate_only: bool = False,
+    reference: bool = True,
+) -> list:
     """The frame groups (the N steps of one role, azimuth and period) in the order
     :func:`structured_light` (or, ``calibrate_only``,
     :func:`~acquisition.reconstruction.rig_maps.calibrate`) reads them, for
@@ -118,57 +125,93 @@ def frame_groups(scan: Scan, self_calibrate: bool | None = None,
         roles = ("reference_fringe", "calibration_fringe")
     else:
         periods = scan.periods("fringe")
-        roles = ((("reference_fringe",) if reference else ()) + ("fringe",)
-                 + (("calibration_fringe",) if self_calibrate else ()))
+        roles = (
+            (("reference_fringe",) if reference else ())
+            + ("fringe",)
+            + (("calibration_fringe",) if self_calibrate else ())
+        )
     groups = []
     for a in scan.geometry.azimuths_deg:
         for role in roles:
             for p in periods:
-                groups.append((tuple(scan.select(role, azimuth_deg=a, period_mm=p)),
-                               "background_white"))
+                groups.append(
+                    (tuple(scan.select(role, azimuth_deg=a, period_mm=p)), "background_white")
+                )
     return groups
 
 
 def _calibration_scan_ok(scan: Scan) -> None:
     if not scan.has("calibration_fringe") or scan.calibration_height_mm is None:
-        raise CalibrationError(f"{scan.path}: no calibration_fringe frames (or no "
-                               "calibration_object.height_mm) to calibrate from")
+        raise CalibrationError(
+            f"{scan.path}: no calibration_fringe frames (or no "
+            "calibration_object.height_mm) to calibrate from"
+        )
 
 
-def _azimuth_calibration(scan: Scan, corrector: Corrector, config: StructuredLightConfig,
-                         azimuth: float, periods, ref: _RolePhases, comps,
-                         checks: ChecksConfig | None = None) -> AzimuthCalibration:
+def _azimuth_calibration(
+    scan: Scan,
+    corrector: Corrector,
+    config: StructuredLightConfig,
+    azimuth: float,
+    periods,
+    ref: _RolePhases,
+    comps,
+    checks: ChecksConfig | None = None,
+) -> AzimuthCalibration:
     """c of one azimuth from its calibration frames, given the reference phases and steps."""
     g = scan.geometry
-    cal = _role_phases(scan, corrector, config, "calibration_fringe", azimuth, periods,
-                       steps=ref.steps, comps=comps, checks=checks)
-    un = unwrap_phase(_dphi_levels(cal.phases, ref.phases), periods,
-                      tolerance_rad=config.order_tolerance_rad)
+    cal = _role_phases(
+        scan,
+        corrector,
+        config,
+        "calibration_fringe",
+        azimuth,
+        periods,
+        steps=ref.steps,
+        comps=comps,
+        checks=checks,
+    )
+    un = unwrap_phase(
+        _dphi_levels(cal.phases, ref.phases), periods, tolerance_rad=config.order_tolerance_rad
+    )
     ok = np.isfinite(un.unwrapped) & (np.nan_to_num(cal.modulation[-1]) >= config.min_modulation)
     c, spread = calibrate_height_per_radian(un.unwrapped, scan.calibration_height_mm, ok)
     geo = geometric_height_per_radian(periods[-1], g.polar_angle_deg, scan.phase_increases)
-    return AzimuthCalibration(azimuth_deg=float(azimuth), height_per_radian_mm=float(c),
-                              geometric_height_per_radian_mm=float(geo),
-                              relative_difference=float((c - geo) / geo),
-                              spread_mm_per_radian=float(spread), pixels=int(ok.sum()))
+    return AzimuthCalibration(
+        azimuth_deg=float(azimuth),
+        height_per_radian_mm=float(c),
+        geometric_height_per_radian_mm=float(geo),
+        relative_difference=float((c - geo) / geo),
+        spread_mm_per_radian=float(spread),
+        pixels=int(ok.sum()),
+    )
 
 
 def _calibration(scan: Scan, periods, azimuths) -> Calibration:
     g = scan.geometry
-    return Calibration(polar_angle_deg=g.polar_angle_deg, pixel_pitch_mm=g.pixel_pitch_mm,
-                       finest_period_mm=float(periods[-1]), phase_increases=scan.phase_increases,
-                       known_height_mm=float(scan.calibration_height_mm), azimuths=tuple(azimuths),
-                       source_scan=str(scan.path), projector=scan.projector_response)
+    return Calibration(
+        polar_angle_deg=g.polar_angle_deg,
+        pixel_pitch_mm=g.pixel_pitch_mm,
+        finest_period_mm=float(periods[-1]),
+        phase_increases=scan.phase_increases,
+        known_height_mm=float(scan.calibration_height_mm),
+        azimuths=tuple(azimuths),
+        source_scan=str(scan.path),
+        projector=scan.projector_response,
+    )
 
 
-
-def structured_light(scan: Scan, corrector: Corrector,
-                     config: StructuredLightConfig = StructuredLightConfig(),
-                     calibration: Calibration | None = None,
-                     progress: ProgressFn | None = None,
-                     on_azimuth: Callable[[int, list], None] | None = None,
-                     recorder=None, light_geometry=None,
-                     checks: ChecksConfig | None = None) -> StructuredLightResult:
+def structured_light(
+    scan: Scan,
+    corrector: Corrector,
+    config: StructuredLightConfig = StructuredLightConfig(),
+    calibration: Calibration | None = None,
+    progress: ProgressFn | None = None,
+    on_azimuth: Callable[[int, list], None] | None = None,
+    recorder=None,
+    light_geometry=None,
+    checks: ChecksConfig | None = None,
+) -> StructuredLightResult:
     """Per-azimuth heights and the selected structured-light height of a scan.
 
     ``on_azimuth(k, means)`` receives, after azimuth k, its object frames' fringe means as
@@ -186,6 +229,7 @@ def structured_light(scan: Scan, corrector: Corrector,
     """
     from ..export.recording import OFF
     from .geometry import measure_azimuth
+
     directions = []
     rr = recorder if recorder is not None else OFF
     config.check()
@@ -216,26 +260,45 @@ def structured_light(scan: Scan, corrector: Corrector,
     for k, a in enumerate(g.azimuths_deg):
         t = time.perf_counter()
         if source == "file+maps":  # the rig's saved reference phases: no frames read
-            ref, comps, comp_report, curve = _maps_reference(scan, config, calibration, a,
-                                                             periods)
+            ref, comps, comp_report, curve = _maps_reference(scan, config, calibration, a, periods)
         else:
-            ref, comps, comp_report, curve = _reference(scan, corrector, config, a, periods,
-                                                        checks=checks)
+            ref, comps, comp_report, curve = _reference(
+                scan, corrector, config, a, periods, checks=checks
+            )
         if light_geometry is not None and light_geometry.measure:
-            directions.append(measure_azimuth(ref.phases, periods, g.pixel_pitch_mm,
-                                              scan.phase_increases, a, light_geometry.stride,
-                                              light_geometry.max_samples))
-        obj = _role_phases(scan, corrector, config, "fringe", a, periods, steps=ref.steps,
-                           comps=comps, measure_steps=source == "file+maps",
-                           want_means=on_azimuth is not None, all_modulations=rr.enabled,
-                           checks=checks)
+            directions.append(
+                measure_azimuth(
+                    ref.phases,
+                    periods,
+                    g.pixel_pitch_mm,
+                    scan.phase_increases,
+                    a,
+                    light_geometry.stride,
+                    light_geometry.max_samples,
+                )
+            )
+        obj = _role_phases(
+            scan,
+            corrector,
+            config,
+            "fringe",
+            a,
+            periods,
+            steps=ref.steps,
+            comps=comps,
+            measure_steps=source == "file+maps",
+            want_means=on_azimuth is not None,
+            all_modulations=rr.enabled,
+            checks=checks,
+        )
         if on_azimuth is not None:
             on_azimuth(k, [m for m in obj.means if m is not None])
         dphi = _dphi_levels(obj.phases, ref.phases)
         un = unwrap_phase(dphi, periods, tolerance_rad=config.order_tolerance_rad)
         if self_calibrate:
-            own.append(_azimuth_calibration(scan, corrector, config, a, periods, ref, comps,
-                                            checks))
+            own.append(
+                _azimuth_calibration(scan, corrector, config, a, periods, ref, comps, checks)
+            )
             c = own[-1].height_per_radian_mm
         elif calibration is not None:
             c = calibration.constant(a)
@@ -250,35 +313,65 @@ def structured_light(scan: Scan, corrector: Corrector,
         weights[k] = np.where(np.isfinite(h), mod, 0.0)
         if rr.enabled:
             _record_azimuth(rr, a, periods, ref, obj, dphi, un, mod, h, curve)
-        stats.append(AzimuthReport(
-            azimuth_deg=float(a), height_per_radian_mm=float(c), estimator=config.estimator,
-            phase_steps_deg=[float(np.degrees(s)) for s in ref.steps],
-            steps=step_report(a, periods, ref, obj, scan, config, warnings),
-            phase_compensation=comp_report, modulated_fraction=float(lit.mean()),
-            order_error_fraction_of_modulated=float(un.order_error[lit].mean())
-            if lit.any() else 0.0,
-            valid_fraction=float(np.isfinite(h).mean()), seconds=time.perf_counter() - t))
+        stats.append(
+            AzimuthReport(
+                azimuth_deg=float(a),
+                height_per_radian_mm=float(c),
+                estimator=config.estimator,
+                phase_steps_deg=[float(np.degrees(s)) for s in ref.steps],
+                steps=step_report(a, periods, ref, obj, scan, config, warnings),
+                phase_compensation=comp_report,
+                modulated_fraction=float(lit.mean()),
+                order_error_fraction_of_modulated=float(un.order_error[lit].mean())
+                if lit.any()
+                else 0.0,
+                valid_fraction=float(np.isfinite(h).mean()),
+                seconds=time.perf_counter() - t,
+            )
+        )
         del ref, obj, dphi, un
         release_freed_memory()  # this azimuth's temporaries, some freed on reader threads
         if progress:
             progress("structured light", k + 1, A)
     if self_calibrate:
         calibration = _calibration(scan, periods, own)
-    if (light_geometry is not None and light_geometry.object_visit and directions
-            and all(directions)):  # the stage's repeatability between the two visits
+    if (
+        light_geometry is not None
+        and light_geometry.object_visit
+        and directions
+        and all(directions)
+    ):  # the stage's repeatability between the two visits
         from .geometry import correct_object_visit
+
         directions, visit = correct_object_visit(
-            heights, directions, [st.height_per_radian_mm for st in stats], periods[-1],
-            g.pixel_pitch_mm, scan.phase_increases, light_geometry.visit_max_samples)
+            heights,
+            directions,
+            [st.height_per_radian_mm for st in stats],
+            periods[-1],
+            g.pixel_pitch_mm,
+            scan.phase_increases,
+            light_geometry.visit_max_samples,
+        )
         for i, v in enumerate(visit or ()):
             stats[i] = replace(stats[i], object_visit=v)
-    sel = select_height(heights, weights, min_agree=config.min_agree,
-                        tolerance_mm=config.tolerance_mm,
-                        min_relative_modulation=config.min_relative_modulation)
-    return StructuredLightResult(sel.height, sel.n_agree, sel.uncertainty, tuple(stats),
-                                 calibration,
-                                 source, warnings, config.estimator,
-                                 tuple(directions) if all(directions) else ())
+    sel = select_height(
+        heights,
+        weights,
+        min_agree=config.min_agree,
+        tolerance_mm=config.tolerance_mm,
+        min_relative_modulation=config.min_relative_modulation,
+    )
+    return StructuredLightResult(
+        sel.height,
+        sel.n_agree,
+        sel.uncertainty,
+        tuple(stats),
+        calibration,
+        source,
+        warnings,
+        config.estimator,
+        tuple(directions) if all(directions) else (),
+    )
 
 
 def _record_azimuth(rr, azimuth, periods, ref, obj, dphi, un, mod, height, curve) -> None:

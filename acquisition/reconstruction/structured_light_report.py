@@ -73,11 +73,12 @@ class StructuredLightReport:
             "step_warnings": self.step_warnings,
             "phase_ripple_rad": {
                 "what": "finest period, reference plane: RMS of the phase error as a function "
-                        "of the wrapped phase before compensation, and what remains after it "
-                        "(cross-validated on half the windows); per azimuth in per_azimuth",
+                "of the wrapped phase before compensation, and what remains after it "
+                "(cross-validated on half the windows); per azimuth in per_azimuth",
                 "azimuths_compensated": self.azimuths_compensated,
                 "before_rms_max": self.ripple_before_rms_max,
-                "after_rms_max": self.ripple_after_rms_max},
+                "after_rms_max": self.ripple_after_rms_max,
+            },
             "calibration_source": self.calibration_source,
             "calibration": self.calibration,
             "hole_fraction": self.hole_fraction,
@@ -95,14 +96,15 @@ def _summary(sl: StructuredLightResult, light_geometry: dict | None) -> Structur
     h = sl.height
     finite = np.isfinite(h)
     cal = sl.calibration
-    est = [a.phase_compensation for a in sl.per_azimuth
-           if a.phase_compensation.get("estimated")]
+    est = [a.phase_compensation for a in sl.per_azimuth if a.phase_compensation.get("estimated")]
     return StructuredLightReport(
-        estimator=sl.estimator, step_warnings=sl.step_warnings,
+        estimator=sl.estimator,
+        step_warnings=sl.step_warnings,
         azimuths_compensated=len(est),
         ripple_before_rms_max=max((c["before_rms_rad"] for c in est), default=None),
-        ripple_after_rms_max=max((c["after_rms_rad"] for c in est
-                                  if c.get("after_rms_rad") is not None), default=None),
+        ripple_after_rms_max=max(
+            (c["after_rms_rad"] for c in est if c.get("after_rms_rad") is not None), default=None
+        ),
         calibration_source=sl.calibration_source,
         calibration=cal.to_json() if cal is not None else None,
         hole_fraction=float(1.0 - finite.mean()),
@@ -110,19 +112,30 @@ def _summary(sl: StructuredLightResult, light_geometry: dict | None) -> Structur
         height_max_mm=float(np.nanmax(h)) if finite.any() else None,
         agreeing_azimuths_histogram=np.bincount(sl.n_agree.reshape(-1)).tolist(),
         uncertainty_mm_median=float(np.nanmedian(sl.uncertainty))
-        if np.isfinite(sl.uncertainty).any() else None,
-        per_azimuth=tuple(sl.per_azimuth), light_geometry=light_geometry)
+        if np.isfinite(sl.uncertainty).any()
+        else None,
+        per_azimuth=tuple(sl.per_azimuth),
+        light_geometry=light_geometry,
+    )
 
 
-def structured_light_report(sl: StructuredLightResult, scan: Scan,
-                            lgc) -> tuple[StructuredLightReport, object, list]:
+def structured_light_report(
+    sl: StructuredLightResult, scan: Scan, lgc
+) -> tuple[StructuredLightReport, object, list]:
     """The stage's report, the light directions measured from the scan (None unless
     ``lgc.use_measured`` and the stage measured them) and the warnings."""
     from .geometry import light_geometry
+
     geo_json, lights, warnings = None, None, []
     if sl.reference_directions:  # the true light directions, from the scan itself
-        geo = light_geometry(list(sl.reference_directions), scan.geometry.polar_angle_deg,
-                             sl.calibration, sl.calibration_source, scan.phase_increases, lgc)
+        geo = light_geometry(
+            list(sl.reference_directions),
+            scan.geometry.polar_angle_deg,
+            sl.calibration,
+            sl.calibration_source,
+            scan.phase_increases,
+            lgc,
+        )
         geo_json = geo.to_json()
         warnings += list(geo.warnings)
         if lgc.use_measured:
@@ -130,8 +143,15 @@ def structured_light_report(sl: StructuredLightResult, scan: Scan,
     return _summary(sl, geo_json), lights, warnings
 
 
-def step_report(azimuth: float, periods, ref: _RolePhases, obj: _RolePhases | None,
-                scan: Scan, config: StructuredLightConfig, warnings: list) -> list:
+def step_report(
+    azimuth: float,
+    periods,
+    ref: _RolePhases,
+    obj: _RolePhases | None,
+    scan: Scan,
+    config: StructuredLightConfig,
+    warnings: list,
+) -> list:
     """Per period: the nominal step, the step the estimator used, the step measured on the
     reference frames (or, without them, on the object's); far ones go to ``warnings``."""
     rows = []
@@ -140,20 +160,30 @@ def step_report(azimuth: float, periods, ref: _RolePhases, obj: _RolePhases | No
         m = ref.measured[i] or (obj.measured[i] if obj is not None else None)
         frames = scan.select("fringe", azimuth_deg=azimuth, period_mm=p)
         nominal = math.radians(frames[0].nominal_step_deg)
-        row = {"period_mm": float(p), "nominal_step_deg": math.degrees(nominal),
-               "estimator_step_deg": math.degrees(ref.steps[i])}
+        row = {
+            "period_mm": float(p),
+            "nominal_step_deg": math.degrees(nominal),
+            "estimator_step_deg": math.degrees(ref.steps[i]),
+        }
         g = scan.geometry
         across = max(g.height, g.width) * g.pixel_pitch_mm / float(p)
         if m is None:
             row["far_from_nominal"] = None
-            row["step_check"] = (f"not measured: {across:.1f} fringe periods across the field "
-                                 f"(< {STEP_CHECK_MIN_PERIODS})" if across < STEP_CHECK_MIN_PERIODS
-                                 else "not measured: no fringe modulation")
+            row["step_check"] = (
+                f"not measured: {across:.1f} fringe periods across the field "
+                f"(< {STEP_CHECK_MIN_PERIODS})"
+                if across < STEP_CHECK_MIN_PERIODS
+                else "not measured: no fringe modulation"
+            )
         else:
-            row.update({"measured_step_deg": math.degrees(m.step_rad),
-                        "measured_on": "reference_fringe" if ref.measured[i] else "fringe",
-                        "frame_steps_deg": [math.degrees(s) for s in m.steps_rad],
-                        "max_frame_deviation_deg": math.degrees(m.max_deviation_rad)})
+            row.update(
+                {
+                    "measured_step_deg": math.degrees(m.step_rad),
+                    "measured_on": "reference_fringe" if ref.measured[i] else "fringe",
+                    "frame_steps_deg": [math.degrees(s) for s in m.steps_rad],
+                    "max_frame_deviation_deg": math.degrees(m.max_deviation_rad),
+                }
+            )
             far = abs(m.step_rad - nominal) > tol or m.max_deviation_rad > tol
             row["far_from_nominal"] = bool(far)
             if far:

@@ -36,8 +36,17 @@ from .tiff_map import map_tiff
 logging.getLogger("tifffile").addHandler(logging.NullHandler())
 
 __all__ = [
-    "ImageHeader", "image_kind", "read_header", "read_image", "map_tiff", "write_png", "write_tiff",
-    "write_tiff_float32", "atomic_write", "write_bytes_atomic", "write_json_atomic",
+    "ImageHeader",
+    "image_kind",
+    "read_header",
+    "read_image",
+    "map_tiff",
+    "write_png",
+    "write_tiff",
+    "write_tiff_float32",
+    "atomic_write",
+    "write_bytes_atomic",
+    "write_json_atomic",
 ]
 
 TIFF_SIGNATURES = (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+")  # classic and BigTIFF
@@ -160,10 +169,17 @@ def _png_header(path: Path, head: bytes) -> ImageHeader:
     if zlib.crc32(b"IHDR" + ihdr) & 0xFFFFFFFF != crc:
         raise ImageFileError(path, "corrupt PNG (IHDR checksum mismatch)")
     width, height, depth, color_type = struct.unpack(">IIBB", ihdr[:10])
-    if color_type not in _PNG_COLOR or depth not in _PNG_DEPTHS[color_type] or not width \
-            or not height:
-        raise ImageFileError(path, f"corrupt PNG (invalid IHDR: {width}x{height}, bit depth "
-                                   f"{depth}, color type {color_type})")
+    if (
+        color_type not in _PNG_COLOR
+        or depth not in _PNG_DEPTHS[color_type]
+        or not width
+        or not height
+    ):
+        raise ImageFileError(
+            path,
+            f"corrupt PNG (invalid IHDR: {width}x{height}, bit depth "
+            f"{depth}, color type {color_type})",
+        )
     color, channels = _PNG_COLOR[color_type]
     dtype = "uint16" if depth == 16 else "uint8"
     return ImageHeader(width, height, depth, channels, "png", dtype, color)
@@ -185,8 +201,16 @@ def _tiff_header(path: Path) -> ImageHeader:
             else:  # miniswhite (inverted gray), palette, separated (CMYK), ...
                 color = photometric
             dtype = str(page.dtype) if page.dtype is not None else "unknown"
-            return ImageHeader(int(page.imagewidth), int(page.imagelength),
-                               int(page.bitspersample), channels, "tiff", dtype, color, pages)
+            return ImageHeader(
+                int(page.imagewidth),
+                int(page.imagelength),
+                int(page.bitspersample),
+                channels,
+                "tiff",
+                dtype,
+                color,
+                pages,
+            )
     except ImageFileError:
         raise
     except Exception as exc:  # tifffile raises several types for damaged files
@@ -230,8 +254,9 @@ def image_size(path: str | os.PathLike) -> tuple[int, int]:
     return h.width, h.height
 
 
-def read_image(path: str | os.PathLike, *, allow_jpeg: bool = False,
-               mapped: bool = False) -> np.ndarray:
+def read_image(
+    path: str | os.PathLike, *, allow_jpeg: bool = False, mapped: bool = False
+) -> np.ndarray:
     """Decode a PNG or TIFF image completely.
 
     Parameters
@@ -290,8 +315,10 @@ def read_image(path: str | os.PathLike, *, allow_jpeg: bool = False,
         return _read_tiff(path, data)
     if kind == "jpeg":
         raise ImageFileError(path, "a JPEG file; expected a lossless PNG or TIFF")
-    raise ImageFileError(path, "not a PNG or TIFF file (unrecognized signature)"
-                               + (" nor JPEG" if allow_jpeg else ""))
+    raise ImageFileError(
+        path,
+        "not a PNG or TIFF file (unrecognized signature)" + (" nor JPEG" if allow_jpeg else ""),
+    )
 
 
 def _tiff_width_height(shape) -> tuple[int, int]:
@@ -323,12 +350,14 @@ def _read_tiff(path: Path, data: bytes) -> np.ndarray:
     except ImageFileError:
         raise
     except Exception as exc:
-        raise ImageFileError(path, "cannot decode TIFF (truncated or corrupt file: "
-                                   f"{_one_line(exc)})") from None
+        raise ImageFileError(
+            path, f"cannot decode TIFF (truncated or corrupt file: {_one_line(exc)})"
+        ) from None
     return np.ascontiguousarray(image)
 
 
 # ----------------------------------------------------------------------------- atomic writes
+
 
 def _fsync_dir(folder: Path) -> None:
     if os.name != "posix":
@@ -405,8 +434,9 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes, *, fsync: bool = Tr
     return path
 
 
-def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int = 2,
-                      fsync: bool = True) -> Path:
+def write_json_atomic(
+    path: str | os.PathLike, obj: Any, *, indent: int = 2, fsync: bool = True
+) -> Path:
     """Write ``obj`` as UTF-8 JSON atomically; NaN and infinity are refused (not JSON)."""
     text = json.dumps(obj, indent=indent, ensure_ascii=False, allow_nan=False) + "\n"
     return write_bytes_atomic(path, text.encode("utf-8"), fsync=fsync)
@@ -425,8 +455,9 @@ def _check_integer_image(image: np.ndarray, what: str) -> np.ndarray:
     return np.ascontiguousarray(image)
 
 
-def write_png(path: str | os.PathLike, image: np.ndarray, *, compression: int = 3,
-              fsync: bool = True) -> Path:
+def write_png(
+    path: str | os.PathLike, image: np.ndarray, *, compression: int = 3, fsync: bool = True
+) -> Path:
     """Write a lossless PNG atomically.
 
     Parameters
@@ -473,10 +504,15 @@ def write_tiff(path: str | os.PathLike, image: np.ndarray, *, fsync: bool = True
     return Path(path)
 
 
-def write_tiff_float32(path: str | os.PathLike, image: np.ndarray, *,
-                       description: str | None = None,
-                       metadata: dict[str, str | int | float | bool] | None = None,
-                       pixel_pitch_mm: float | None = None, fsync: bool = True) -> Path:
+def write_tiff_float32(
+    path: str | os.PathLike,
+    image: np.ndarray,
+    *,
+    description: str | None = None,
+    metadata: dict[str, str | int | float | bool] | None = None,
+    pixel_pitch_mm: float | None = None,
+    fsync: bool = True,
+) -> Path:
     """Write a float32 map as an ImageJ-compatible TIFF atomically.
 
     Parameters

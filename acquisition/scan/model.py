@@ -25,10 +25,28 @@ import numpy as np
 from kernels.frames import light_direction
 
 __all__ = [
-    "FORMAT", "FORMAT_VERSION", "MANIFEST_NAME", "PARTIAL_NAME", "FRAMES_DIR", "ROLES",
-    "PER_AZIMUTH_ROLES", "FRINGE_ROLES", "COLOR_ROLES", "BACKGROUND_COLOR_ROLES", "BIT_DEPTHS",
-    "RESPONSE_TYPES", "PHASE_DIRECTIONS", "CARRE_STEPS", "MIN_PHASE_STEPS", "MAX_PHASE_STEPS",
-    "AZIMUTH_TOL_DEG", "PERIOD_TOL_MM", "Geometry", "Response", "Camera", "Frame",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "MANIFEST_NAME",
+    "PARTIAL_NAME",
+    "FRAMES_DIR",
+    "ROLES",
+    "PER_AZIMUTH_ROLES",
+    "FRINGE_ROLES",
+    "COLOR_ROLES",
+    "BACKGROUND_COLOR_ROLES",
+    "BIT_DEPTHS",
+    "RESPONSE_TYPES",
+    "PHASE_DIRECTIONS",
+    "CARRE_STEPS",
+    "MIN_PHASE_STEPS",
+    "MAX_PHASE_STEPS",
+    "AZIMUTH_TOL_DEG",
+    "PERIOD_TOL_MM",
+    "Geometry",
+    "Response",
+    "Camera",
+    "Frame",
 ]
 
 FORMAT = "reliefscan-scan"
@@ -62,9 +80,13 @@ _SHOW_MAX = 6  # items listed in one message before "... and N more"
 
 # ----------------------------------------------------------------------------- small helpers
 
+
 def _is_number(x: Any) -> bool:
-    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) \
+    return (
+        isinstance(x, (int, float, np.integer, np.floating))
+        and not isinstance(x, bool)
         and math.isfinite(float(x))
+    )
 
 
 def _is_int(x: Any) -> bool:
@@ -78,7 +100,7 @@ def _is_int(x: Any) -> bool:
 def _num(x: float) -> int | float:
     """A number for the manifest: integral floats written as integers (30, not 30.0)."""
     x = float(x)
-    return int(x) if x.is_integer() and abs(x) < 2 ** 53 else x
+    return int(x) if x.is_integer() and abs(x) < 2**53 else x
 
 
 def _fmt(x: float) -> str:
@@ -109,6 +131,7 @@ def _angle_diff(a: float, b: float) -> float:
 
 
 # ----------------------------------------------------------------------------- data classes
+
 
 @dataclass(frozen=True)
 class Geometry:
@@ -167,8 +190,9 @@ class Geometry:
             the camera), pointing from the surface toward the light
             (:func:`kernels.frames.light_direction`).
         """
-        return light_direction(self.polar_angle_deg,
-                               np.asarray(self.azimuths_deg, dtype=np.float64))
+        return light_direction(
+            self.polar_angle_deg, np.asarray(self.azimuths_deg, dtype=np.float64)
+        )
 
     def find_azimuth(self, azimuth_deg: float) -> int | None:
         """Index of the geometry azimuth within 1e-6° of ``azimuth_deg`` (mod 360), or None."""
@@ -183,14 +207,20 @@ class Geometry:
         """Like :meth:`find_azimuth` but raises ValueError when there is no match."""
         i = self.find_azimuth(azimuth_deg)
         if i is None:
-            raise ValueError(f"azimuth {azimuth_deg!r}° is not one of the geometry azimuths "
-                             f"({_fmt_list(self.azimuths_deg)})")
+            raise ValueError(
+                f"azimuth {azimuth_deg!r}° is not one of the geometry azimuths "
+                f"({_fmt_list(self.azimuths_deg)})"
+            )
         return i
 
     def to_manifest(self) -> dict:
-        return {"pixel_pitch_mm": _num(self.pixel_pitch_mm), "image_height": self.height,
-                "image_width": self.width, "polar_angle_deg": _num(self.polar_angle_deg),
-                "azimuths_deg": [_num(a) for a in self.azimuths_deg]}
+        return {
+            "pixel_pitch_mm": _num(self.pixel_pitch_mm),
+            "image_height": self.height,
+            "image_width": self.width,
+            "polar_angle_deg": _num(self.polar_angle_deg),
+            "azimuths_deg": [_num(a) for a in self.azimuths_deg],
+        }
 
 
 def _azimuth_problems(az: Sequence[float], where: str) -> list[str]:
@@ -204,8 +234,10 @@ def _azimuth_problems(az: Sequence[float], where: str) -> list[str]:
     for k, (i, a) in enumerate(good):
         for j, b in good[:k]:
             if _angle_diff(a, b) <= AZIMUTH_TOL_DEG:
-                problems.append(f"{where}: [{j}] = {_fmt(b)} and [{i}] = {_fmt(a)} are the same "
-                                f"azimuth (within {AZIMUTH_TOL_DEG:g}°); azimuths must be unique")
+                problems.append(
+                    f"{where}: [{j}] = {_fmt(b)} and [{i}] = {_fmt(a)} are the same "
+                    f"azimuth (within {AZIMUTH_TOL_DEG:g}°); azimuths must be unique"
+                )
                 break
     return problems
 
@@ -226,8 +258,9 @@ class Response:
 
     def __post_init__(self):
         if self.kind not in RESPONSE_TYPES:
-            raise ValueError(f"Response: unknown kind {self.kind!r}; expected one of "
-                             f"{', '.join(RESPONSE_TYPES)}")
+            raise ValueError(
+                f"Response: unknown kind {self.kind!r}; expected one of {', '.join(RESPONSE_TYPES)}"
+            )
         if self.kind == "gamma":
             if not (_is_number(self.gamma) and self.gamma > 0):
                 raise ValueError(f"Response: gamma {self.gamma!r}, expected a number > 0")
@@ -313,14 +346,17 @@ class Response:
 def _table_problems(table: Sequence[float]) -> list[str]:
     if len(table) < 2:
         return [f"has {len(table)} entries; expected at least 2"]
-    problems = [f"[{i}] = {t!r} is not a finite number" for i, t in enumerate(table)
-                if not _is_number(t)]
+    problems = [
+        f"[{i}] = {t!r} is not a finite number" for i, t in enumerate(table) if not _is_number(t)
+    ]
     if problems:
         return problems
     for i in range(1, len(table)):
         if table[i] < table[i - 1]:
-            problems.append(f"must be non-decreasing, but [{i}] = {_fmt(table[i])} < "
-                            f"[{i - 1}] = {_fmt(table[i - 1])}")
+            problems.append(
+                f"must be non-decreasing, but [{i}] = {_fmt(table[i])} < "
+                f"[{i - 1}] = {_fmt(table[i - 1])}"
+            )
             break
     if table[-1] <= table[0]:
         problems.append("must increase overall (last entry > first)")
@@ -340,20 +376,23 @@ class Camera:
 
     def __post_init__(self):
         if not (_is_int(self.bit_depth) and int(self.bit_depth) in BIT_DEPTHS):
-            raise ValueError(f"Camera: bit_depth {self.bit_depth!r}; expected one of "
-                             f"{', '.join(map(str, BIT_DEPTHS))}")
+            raise ValueError(
+                f"Camera: bit_depth {self.bit_depth!r}; expected one of "
+                f"{', '.join(map(str, BIT_DEPTHS))}"
+            )
         if not isinstance(self.response, Response):
             raise ValueError(f"Camera: response must be a Response, got {self.response!r}")
         if not (_is_int(self.exposures_averaged) and self.exposures_averaged >= 1):
-            raise ValueError(f"Camera: exposures_averaged {self.exposures_averaged!r}; "
-                             "expected an integer >= 1")
+            raise ValueError(
+                f"Camera: exposures_averaged {self.exposures_averaged!r}; expected an integer >= 1"
+            )
         object.__setattr__(self, "bit_depth", int(self.bit_depth))
         object.__setattr__(self, "exposures_averaged", int(self.exposures_averaged))
 
     @property
     def full_scale(self) -> int:
         """The largest stored value, ``2**bit_depth - 1``."""
-        return 2 ** self.bit_depth - 1
+        return 2**self.bit_depth - 1
 
     @property
     def dtype(self) -> np.dtype:
@@ -361,8 +400,11 @@ class Camera:
         return np.dtype(np.uint8 if self.bit_depth == 8 else np.uint16)
 
     def to_manifest(self) -> dict:
-        return {"bit_depth": self.bit_depth, "response": self.response.to_manifest(),
-                "exposures_averaged": self.exposures_averaged}
+        return {
+            "bit_depth": self.bit_depth,
+            "response": self.response.to_manifest(),
+            "exposures_averaged": self.exposures_averaged,
+        }
 
 
 @dataclass(frozen=True)

@@ -74,7 +74,9 @@ def _read_text(path: Path) -> str:
     try:
         return data.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise PhotoSetError(f"{path}: not UTF-8 text (invalid byte at offset {exc.start})") from None
+        raise PhotoSetError(
+            f"{path}: not UTF-8 text (invalid byte at offset {exc.start})"
+        ) from None
 
 
 def _read_rows(path: Path, ncols: int, what: str) -> np.ndarray:
@@ -84,7 +86,9 @@ def _read_rows(path: Path, ncols: int, what: str) -> np.ndarray:
             continue
         parts = line.split()
         if len(parts) != ncols:
-            raise PhotoSetError(f"{path}:{i}: expected {ncols} numbers ({what}), found {len(parts)}")
+            raise PhotoSetError(
+                f"{path}:{i}: expected {ncols} numbers ({what}), found {len(parts)}"
+            )
         try:
             row = [float(p) for p in parts]
         except ValueError:
@@ -95,7 +99,9 @@ def _read_rows(path: Path, ncols: int, what: str) -> np.ndarray:
     return np.asarray(rows, dtype=np.float64).reshape(-1, ncols)
 
 
-def parse_image_selection(text: str | None, count: int, where: str = "--images") -> list[int] | None:
+def parse_image_selection(
+    text: str | None, count: int, where: str = "--images"
+) -> list[int] | None:
     """``"21-96"``, ``"1,3,5-9"`` (1-based, inclusive, as DiLiGenT numbers its images) → sorted
     0-based indices into ``count`` images; None/"" → None (all)."""
     if text is None or not str(text).strip():
@@ -105,19 +111,22 @@ def parse_image_selection(text: str | None, count: int, where: str = "--images")
         item = item.strip()
         m = re.fullmatch(r"(\d+)(?:\s*-\s*(\d+))?", item)
         if not m:
-            raise PhotoSetError(f"{where} {text!r}: {item!r} is not an image number or a range "
-                                "FIRST-LAST (1-based)")
+            raise PhotoSetError(
+                f"{where} {text!r}: {item!r} is not an image number or a range FIRST-LAST (1-based)"
+            )
         a = int(m.group(1))
         b = int(m.group(2)) if m.group(2) is not None else a
         if a < 1 or b < a:
             raise PhotoSetError(f"{where} {text!r}: {item!r}: expected 1 <= FIRST <= LAST")
         if b > count:
-            raise PhotoSetError(f"{where} {text!r}: {item!r}: the photo set has {count} images "
-                                "(numbered from 1)")
+            raise PhotoSetError(
+                f"{where} {text!r}: {item!r}: the photo set has {count} images (numbered from 1)"
+            )
         chosen.update(range(a - 1, b))
     if len(chosen) < 3:
-        raise PhotoSetError(f"{where} {text!r}: {len(chosen)} image(s); photometric stereo needs "
-                            "at least 3")
+        raise PhotoSetError(
+            f"{where} {text!r}: {len(chosen)} image(s); photometric stereo needs at least 3"
+        )
     return sorted(chosen)
 
 
@@ -130,20 +139,29 @@ def _unit_lights(lights: np.ndarray, where: str) -> np.ndarray:
         raise PhotoSetError(f"{where}: light {bad[0] + 1} has no direction")
     if np.any(lights[:, 2] <= 0):
         k = int(np.flatnonzero(lights[:, 2] <= 0)[0]) + 1
-        raise PhotoSetError(f"{where}: light {k} has z <= 0 (expected lights above the object, "
-                            "z toward the camera)")
+        raise PhotoSetError(
+            f"{where}: light {k} has z <= 0 (expected lights above the object, z toward the camera)"
+        )
     return lights / norm[:, None]
 
 
 def srgb_to_linear(v: np.ndarray) -> np.ndarray:
     """The sRGB transfer curve undone (IEC 61966-2-1), values in [0, 1]."""
     v = np.asarray(v, np.float32)
-    return np.where(v <= 0.04045, v / np.float32(12.92),
-                    ((v + np.float32(0.055)) / np.float32(1.055)) ** np.float32(2.4)).astype(np.float32)
+    return np.where(
+        v <= 0.04045,
+        v / np.float32(12.92),
+        ((v + np.float32(0.055)) / np.float32(1.055)) ** np.float32(2.4),
+    ).astype(np.float32)
 
 
-def _to_gray(img: np.ndarray, scale: np.ndarray | None, path: Path,
-             saturation: float | None, srgb: bool = False) -> np.ndarray:
+def _to_gray(
+    img: np.ndarray,
+    scale: np.ndarray | None,
+    path: Path,
+    saturation: float | None,
+    srgb: bool = False,
+) -> np.ndarray:
     if img.dtype == np.uint8:
         full = 255.0
     elif img.dtype == np.uint16:
@@ -158,10 +176,13 @@ def _to_gray(img: np.ndarray, scale: np.ndarray | None, path: Path,
         raise PhotoSetError(f"{path}: decoded to shape {img.shape}; expected one image")
     if not srgb and img.ndim == 3:  # linear RGB: one weighted sum (the mean of c / scale_c)
         import cv2  # its transform is ~8x numpy's (H, W, 3) @ (3,) and releases the GIL
+
         rgb = img[..., :3]
         w = np.ones(3, np.float64) if scale is None else 1.0 / scale.astype(np.float64)[:3]
-        v = cv2.transform(np.ascontiguousarray(rgb, np.float32),
-                          (w / (3.0 * full)).astype(np.float32).reshape(1, 3))
+        v = cv2.transform(
+            np.ascontiguousarray(rgb, np.float32),
+            (w / (3.0 * full)).astype(np.float32).reshape(1, 3),
+        )
         if saturation is not None:
             # The smallest raw value x with x / full >= saturation (in float32, as the
             # other branch compares), so that integer comparisons find the same pixels.
@@ -190,6 +211,7 @@ def _to_gray(img: np.ndarray, scale: np.ndarray | None, path: Path,
 
 def _is_jpeg(path: Path) -> bool:
     from .imageio import image_kind
+
     try:
         with open(path, "rb") as f:
             return image_kind(f.read(8)) == "jpeg"
@@ -197,8 +219,13 @@ def _is_jpeg(path: Path) -> bool:
         return False
 
 
-def _load_images(files: list[Path], scales: np.ndarray | None, saturation: float | None,
-                 response: str = "auto", used: list | None = None) -> np.ndarray:
+def _load_images(
+    files: list[Path],
+    scales: np.ndarray | None,
+    saturation: float | None,
+    response: str = "auto",
+    used: list | None = None,
+) -> np.ndarray:
     """Decode and convert the images on two threads (the PNG/JPEG decoder and numpy release
     the GIL); the first error in file order propagates."""
     if not files:
@@ -220,8 +247,10 @@ def _load_images(files: list[Path], scales: np.ndarray | None, saturation: float
     with ThreadPoolExecutor(max_workers=2) as pool:
         for k, (srgb, g) in enumerate(pool.map(one, range(1, len(files))), start=1):
             if g.shape != out.shape[1:]:
-                raise PhotoSetError(f"{files[k]}: size {g.shape[1]}x{g.shape[0]}, expected "
-                                    f"{out.shape[2]}x{out.shape[1]} like {files[0].name}")
+                raise PhotoSetError(
+                    f"{files[k]}: size {g.shape[1]}x{g.shape[0]}, expected "
+                    f"{out.shape[2]}x{out.shape[1]} like {files[0].name}"
+                )
             out[k] = g
             kinds.append(srgb)
     if used is not None:
@@ -235,7 +264,9 @@ def _load_mask(path: Path, shape) -> np.ndarray:
     m = read_image(path)
     m = m.max(axis=2) if m.ndim == 3 else m
     if m.shape != tuple(shape):
-        raise PhotoSetError(f"{path}: size {m.shape[1]}x{m.shape[0]}, expected {shape[1]}x{shape[0]}")
+        raise PhotoSetError(
+            f"{path}: size {m.shape[1]}x{m.shape[0]}, expected {shape[1]}x{shape[0]}"
+        )
     return m > 0
 
 
@@ -262,29 +293,46 @@ def _listing(path: Path) -> _Listing:
         if names_file.is_file():
             names = [n.strip() for n in _read_text(names_file).splitlines() if n.strip()]
         else:
-            names = sorted(p.name for p in path.iterdir()
-                           if p.suffix.lower() in (".png", ".tif", ".tiff", ".jpg", ".jpeg")
-                           and p.name != "mask.png" and not p.name.startswith("Normal"))
+            names = sorted(
+                p.name
+                for p in path.iterdir()
+                if p.suffix.lower() in (".png", ".tif", ".tiff", ".jpg", ".jpeg")
+                and p.name != "mask.png"
+                and not p.name.startswith("Normal")
+            )
         if len(names) != len(lights):
             raise PhotoSetError(f"{path}: {len(names)} images but {len(lights)} light directions")
         scales = None
         if (path / "light_intensities.txt").is_file():
             scales = _read_rows(path / "light_intensities.txt", 3, "light intensity r g b")
             if len(scales) != len(lights):
-                raise PhotoSetError(f"{path / 'light_intensities.txt'}: {len(scales)} lines, "
-                                    f"expected {len(lights)}")
+                raise PhotoSetError(
+                    f"{path / 'light_intensities.txt'}: {len(scales)} lines, expected {len(lights)}"
+                )
             if np.any(scales <= 0):
                 k = int(np.flatnonzero(np.any(scales <= 0, axis=1))[0]) + 1
-                raise PhotoSetError(f"{path / 'light_intensities.txt'}:{k}: intensities must be "
-                                    "> 0 (each image's channels are divided by them)")
-        return _Listing(tuple(path / n for n in names), tuple(names), lights, scales,
-                        path / "mask.png", path, "diligent", path / "light_directions.txt")
+                raise PhotoSetError(
+                    f"{path / 'light_intensities.txt'}:{k}: intensities must be "
+                    "> 0 (each image's channels are divided by them)"
+                )
+        return _Listing(
+            tuple(path / n for n in names),
+            tuple(names),
+            lights,
+            scales,
+            path / "mask.png",
+            path,
+            "diligent",
+            path / "light_directions.txt",
+        )
     lp = path
     if path.is_dir():
         found = sorted(path.glob("*.lp"))
         if len(found) != 1:
-            raise PhotoSetError(f"{path}: expected light_directions.txt (DiLiGenT) or one .lp file, "
-                                f"found {len(found)} .lp files")
+            raise PhotoSetError(
+                f"{path}: expected light_directions.txt (DiLiGenT) or one .lp file, "
+                f"found {len(found)} .lp files"
+            )
         lp = found[0]
     numbered = [(i, ln) for i, ln in enumerate(_read_text(lp).splitlines(), 1) if ln.strip()]
     try:
@@ -306,17 +354,27 @@ def _listing(path: Path) -> _Listing:
             raise PhotoSetError(f"{lp}:{i}: {ln.strip()!r}: every value must be finite")
         rows.append(row)
         files.append(" ".join(parts[:-3]))
-    return _Listing(tuple(lp.parent / f for f in files), tuple(files),
-                    np.asarray(rows, np.float64).reshape(-1, 3), None, lp.parent / "mask.png",
-                    lp.parent, "lp", lp)
+    return _Listing(
+        tuple(lp.parent / f for f in files),
+        tuple(files),
+        np.asarray(rows, np.float64).reshape(-1, 3),
+        None,
+        lp.parent / "mask.png",
+        lp.parent,
+        "lp",
+        lp,
+    )
 
 
 def photo_inputs(path: str | Path) -> list:
     """What :func:`load_photo_set` reads, for :mod:`acquisition.safety`: the photo folder
     (whole), or a ``.lp`` file, the photographs it lists and the mask beside it."""
     from ..safety import Input
+
     path = Path(path)
-    out = [Input(path, "photo folder", whole=True)] if path.is_dir() else [Input(path, "light file")]
+    out = (
+        [Input(path, "photo folder", whole=True)] if path.is_dir() else [Input(path, "light file")]
+    )
     try:
         listing = _listing(path)
     except ReliefscanError:
@@ -333,6 +391,7 @@ def photo_geometry(path: str | Path, images: str | None = None) -> tuple[int, in
     from ..errors import ImageFileError
     from .imageio import image_size
     from .png_check import size_problem
+
     try:
         listing = _listing(Path(path))
     except ReliefscanError:
@@ -366,8 +425,13 @@ def photo_lights(path: str | Path, images: str | None = None) -> np.ndarray | No
         return None
 
 
-def load_photo_set(path: str | Path, saturation: float | None = SATURATION, *,
-                   images: str | None = None, response: str = "auto") -> PhotoSet:
+def load_photo_set(
+    path: str | Path,
+    saturation: float | None = SATURATION,
+    *,
+    images: str | None = None,
+    response: str = "auto",
+) -> PhotoSet:
     """Load a DiLiGenT folder, a folder holding one ``.lp`` file, or a ``.lp`` file.
 
     Parameters
@@ -396,6 +460,13 @@ def load_photo_set(path: str | Path, saturation: float | None = SATURATION, *,
     scales = listing.scales[keep] if listing.scales is not None else None
     used: list = []
     stack = _load_images([listing.files[k] for k in keep], scales, saturation, response, used)
-    return PhotoSet(stack, lights, _load_mask(listing.mask, stack.shape[1:]),
-                    tuple(listing.names[k] for k in keep), listing.source, listing.layout,
-                    tuple(k + 1 for k in keep), used[0] if len(set(used)) == 1 else "mixed")
+    return PhotoSet(
+        stack,
+        lights,
+        _load_mask(listing.mask, stack.shape[1:]),
+        tuple(listing.names[k] for k in keep),
+        listing.source,
+        listing.layout,
+        tuple(k + 1 for k in keep),
+        used[0] if len(set(used)) == 1 else "mixed",
+    )

@@ -23,17 +23,24 @@ MAX_IMAGE_SIDE = 1 << 20
 """Most rows or columns an image may have (OpenCV's ``CV_IO_MAX_IMAGE_WIDTH``)."""
 
 # PNG color type -> (name, channels of the decoded image)
-_PNG_COLOR = {0: ("gray", 1), 2: ("rgb", 3), 3: ("palette", 3), 4: ("gray+alpha", 2),
-              6: ("rgba", 4)}
+_PNG_COLOR = {
+    0: ("gray", 1),
+    2: ("rgb", 3),
+    3: ("palette", 3),
+    4: ("gray+alpha", 2),
+    6: ("rgba", 4),
+}
 _PNG_DEPTHS = {0: (1, 2, 4, 8, 16), 2: (8, 16), 3: (1, 2, 4, 8), 4: (8, 16), 6: (8, 16)}
 
 
 def size_problem(width: int, height: int) -> str | None:
     """Why an image of ``width`` x ``height`` pixels cannot be decoded, or None."""
     if width > MAX_IMAGE_SIDE or height > MAX_IMAGE_SIDE or width * height > MAX_IMAGE_PIXELS:
-        return (f"{width} x {height} pixels ({width * height / 1e6:.0f} Mpx) exceeds the "
-                f"{MAX_IMAGE_PIXELS / 1e6:.0f} Mpx (and {MAX_IMAGE_SIDE} pixels a side) an "
-                "image may have")
+        return (
+            f"{width} x {height} pixels ({width * height / 1e6:.0f} Mpx) exceeds the "
+            f"{MAX_IMAGE_PIXELS / 1e6:.0f} Mpx (and {MAX_IMAGE_SIDE} pixels a side) an "
+            "image may have"
+        )
     return None
 
 
@@ -57,20 +64,28 @@ def check_png_chunks(path: Path, data: bytes) -> tuple[int, int]:
     first = True
     while True:
         if pos + 8 > n:
-            raise ImageFileError(path, f"truncated PNG: the file ends at byte {n} inside a "
-                                       "chunk header (no IEND chunk)")
+            raise ImageFileError(
+                path,
+                f"truncated PNG: the file ends at byte {n} inside a chunk header (no IEND chunk)",
+            )
         length, ctype = struct.unpack_from(">I4s", data, pos)
         end = pos + 12 + length
         name = ctype.decode("latin-1")
         if not ctype.isalpha():
             raise ImageFileError(path, f"corrupt PNG: invalid chunk type {ctype!r} at byte {pos}")
         if end > n:
-            raise ImageFileError(path, f"truncated PNG: chunk {name} at byte {pos} needs "
-                                       f"{length} bytes, the file ends at byte {n}")
+            raise ImageFileError(
+                path,
+                f"truncated PNG: chunk {name} at byte {pos} needs "
+                f"{length} bytes, the file ends at byte {n}",
+            )
         (crc,) = struct.unpack_from(">I", data, pos + 8 + length)
-        if zlib.crc32(view[pos + 4:pos + 8 + length]) & 0xFFFFFFFF != crc:
-            raise ImageFileError(path, f"corrupt PNG: chunk {name} at byte {pos} fails its "
-                                       "CRC check (the file is damaged)")
+        if zlib.crc32(view[pos + 4 : pos + 8 + length]) & 0xFFFFFFFF != crc:
+            raise ImageFileError(
+                path,
+                f"corrupt PNG: chunk {name} at byte {pos} fails its "
+                "CRC check (the file is damaged)",
+            )
         if first:
             if ctype != b"IHDR" or length != 13:
                 raise ImageFileError(path, "corrupt PNG (first chunk is not a 13-byte IHDR)")
@@ -78,7 +93,7 @@ def check_png_chunks(path: Path, data: bytes) -> tuple[int, int]:
             first = False
         elif ctype == b"IDAT":
             seen_idat = True
-            idat.append(view[pos + 8:pos + 8 + length])
+            idat.append(view[pos + 8 : pos + 8 + length])
         elif ctype == b"IEND":
             if not seen_idat:
                 raise ImageFileError(path, "corrupt PNG: no IDAT (image data) chunk")
@@ -89,13 +104,19 @@ def check_png_chunks(path: Path, data: bytes) -> tuple[int, int]:
 
 def _adam7_passes(width: int, height: int):
     """(columns, rows) of the seven reduced images of an Adam7-interlaced PNG (empty ones too)."""
-    for x0, y0, dx, dy in ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4),
-                           (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2)):
+    for x0, y0, dx, dy in (
+        (0, 0, 8, 8),
+        (4, 0, 8, 8),
+        (0, 4, 4, 8),
+        (2, 0, 4, 4),
+        (0, 2, 2, 4),
+        (1, 0, 2, 2),
+        (0, 1, 1, 2),
+    ):
         yield (width - x0 + dx - 1) // dx, (height - y0 + dy - 1) // dy
 
 
-def png_data_size(width: int, height: int, bit_depth: int, color_type: int,
-                  interlace: int) -> int:
+def png_data_size(width: int, height: int, bit_depth: int, color_type: int, interlace: int) -> int:
     """Bytes the IDAT stream of a PNG must inflate to: one filter byte plus the packed samples
     per row, ``height · (1 + ceil(width · samples · bit_depth / 8))``; for Adam7 the sum over
     the non-empty passes (PNG specification, sections 7.2 and 8.2)."""
@@ -114,8 +135,11 @@ def _check_idat_stream(path: Path, idat: list, data: bytes) -> None:
     "libpng error: ..." line on standard error.  zlib releases the GIL while inflating."""
     width, height, depth, color_type, _, _, interlace = struct.unpack_from(">IIBBBBB", data, 16)
     if color_type not in _PNG_COLOR or depth not in _PNG_DEPTHS[color_type] or interlace > 1:
-        raise ImageFileError(path, f"corrupt PNG (invalid IHDR: bit depth {depth}, color type "
-                                   f"{color_type}, interlace method {interlace})")
+        raise ImageFileError(
+            path,
+            f"corrupt PNG (invalid IHDR: bit depth {depth}, color type "
+            f"{color_type}, interlace method {interlace})",
+        )
     problem = size_problem(width, height)  # before inflating: the claim alone is refused
     if problem:
         raise ImageFileError(path, problem)
@@ -128,24 +152,36 @@ def _check_idat_stream(path: Path, idat: list, data: bytes) -> None:
             while True:
                 produced += len(chunk)
                 if produced > expected:
-                    raise ImageFileError(path, f"corrupt PNG: the image data inflate to more "
-                                               f"than the {expected} bytes a {width} x {height} "
-                                               "image holds")
+                    raise ImageFileError(
+                        path,
+                        f"corrupt PNG: the image data inflate to more "
+                        f"than the {expected} bytes a {width} x {height} "
+                        "image holds",
+                    )
                 if not inflater.unconsumed_tail:
                     break
                 chunk = inflater.decompress(inflater.unconsumed_tail, _INFLATE_CHUNK)
             if inflater.eof:
-                if inflater.unused_data or any(len(rest) for rest in idat[k + 1:]):
-                    raise ImageFileError(path, "corrupt PNG: data follow the end of the image "
-                                               "data's zlib stream in IDAT")
+                if inflater.unused_data or any(len(rest) for rest in idat[k + 1 :]):
+                    raise ImageFileError(
+                        path,
+                        "corrupt PNG: data follow the end of the image data's zlib stream in IDAT",
+                    )
                 break
     except zlib.error as exc:
-        raise ImageFileError(path, f"corrupt PNG: the image data (IDAT) are not a valid zlib "
-                                   f"stream ({exc})") from None
+        raise ImageFileError(
+            path, f"corrupt PNG: the image data (IDAT) are not a valid zlib stream ({exc})"
+        ) from None
     if not inflater.eof:
-        raise ImageFileError(path, f"corrupt PNG: the image data (IDAT) end before their zlib "
-                                   f"stream does ({produced} of {expected} bytes)")
+        raise ImageFileError(
+            path,
+            f"corrupt PNG: the image data (IDAT) end before their zlib "
+            f"stream does ({produced} of {expected} bytes)",
+        )
     if produced != expected:
-        raise ImageFileError(path, f"corrupt PNG: the image data inflate to {produced} bytes, "
-                                   f"a {width} x {height} image of bit depth {depth} needs "
-                                   f"{expected}")
+        raise ImageFileError(
+            path,
+            f"corrupt PNG: the image data inflate to {produced} bytes, "
+            f"a {width} x {height} image of bit depth {depth} needs "
+            f"{expected}",
+        )

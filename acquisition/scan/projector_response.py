@@ -25,8 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RESPONSE_KINDS", "MIN_RAMP_LEVELS", "ProjectorResponse", "fit_projector_response",
-           "ramp_levels"]
+__all__ = [
+    "RESPONSE_KINDS",
+    "MIN_RAMP_LEVELS",
+    "ProjectorResponse",
+    "fit_projector_response",
+    "ramp_levels",
+]
 
 RESPONSE_KINDS = ("gamma", "lut")
 MIN_RAMP_LEVELS = 17
@@ -82,20 +87,25 @@ class ProjectorResponse:
                 lv = tuple(float(v) for v in self.levels)
                 tb = tuple(float(v) for v in self.table)
             except (TypeError, ValueError):
-                raise ValueError(f"ProjectorResponse: lut needs numeric levels and table, got "
-                                 f"{self.levels!r}, {self.table!r}") from None
+                raise ValueError(
+                    f"ProjectorResponse: lut needs numeric levels and table, got "
+                    f"{self.levels!r}, {self.table!r}"
+                ) from None
             if len(lv) != len(tb) or len(lv) < 2:
-                problems.append(f"levels ({len(lv)}) and table ({len(tb)}): expected the same "
-                                "length, at least 2")
+                problems.append(
+                    f"levels ({len(lv)}) and table ({len(tb)}): expected the same "
+                    "length, at least 2"
+                )
             elif not all(map(math.isfinite, lv + tb)):
                 problems.append("levels and table must be finite numbers")
             else:
                 if lv[0] != 0.0 or lv[-1] != 1.0 or any(b <= a for a, b in zip(lv, lv[1:])):
-                    problems.append(f"levels {list(lv)}: expected strictly increasing from 0 "
-                                    "to 1")
+                    problems.append(f"levels {list(lv)}: expected strictly increasing from 0 to 1")
                 if any(b < a for a, b in zip(tb, tb[1:])) or not tb[-1] > tb[0] or tb[0] < 0:
-                    problems.append(f"table {list(tb)}: expected non-decreasing, >= 0, with "
-                                    "its last entry above its first")
+                    problems.append(
+                        f"table {list(tb)}: expected non-decreasing, >= 0, with "
+                        "its last entry above its first"
+                    )
             if not problems:
                 tb = tuple(t / tb[-1] for t in tb)  # white = 1
             object.__setattr__(self, "levels", lv)
@@ -113,7 +123,7 @@ class ProjectorResponse:
         """R(v): relative irradiance (white = 1) at drive levels v (clipped to [0, 1])."""
         v = np.clip(np.asarray(v, dtype=np.float64), 0.0, 1.0)
         if self.kind == "gamma":
-            return self.black_level + (1.0 - self.black_level) * v ** self.gamma
+            return self.black_level + (1.0 - self.black_level) * v**self.gamma
         return np.interp(v, self.levels, self.table)
 
     def drive(self, t, levels: int | None = None) -> np.ndarray:
@@ -150,10 +160,16 @@ class ProjectorResponse:
     # -- files
     def to_manifest(self) -> dict:
         if self.kind == "gamma":
-            return {"type": "gamma", "gamma": _num(self.gamma),
-                    "black_level": _num(self.black_level)}
-        return {"type": "lut", "levels": [_num(v) for v in self.levels],
-                "table": [_num(t) for t in self.table]}
+            return {
+                "type": "gamma",
+                "gamma": _num(self.gamma),
+                "black_level": _num(self.black_level),
+            }
+        return {
+            "type": "lut",
+            "levels": [_num(v) for v in self.levels],
+            "table": [_num(t) for t in self.table],
+        }
 
     @staticmethod
     def from_manifest(d, where: str = "projector.response") -> "ProjectorResponse":
@@ -161,8 +177,10 @@ class ProjectorResponse:
         if not isinstance(d, dict):
             raise ValueError(f"{where}: expected an object, found {d!r}")
         kind = d.get("type")
-        allowed = {"gamma": {"type", "gamma", "black_level"},
-                   "lut": {"type", "levels", "table"}}.get(kind)
+        allowed = {
+            "gamma": {"type", "gamma", "black_level"},
+            "lut": {"type", "levels", "table"},
+        }.get(kind)
         if allowed is None:
             raise ValueError(f"{where}.type: expected 'gamma' or 'lut', found {kind!r}")
         extra = sorted(set(d) - allowed)
@@ -189,7 +207,7 @@ def ramp_levels(n: int = MIN_RAMP_LEVELS, bits: int = 8) -> np.ndarray:
     """``n`` drive levels from 0 to 1, evenly spaced and rounded to the projector's ``bits``."""
     if n < MIN_RAMP_LEVELS:
         raise ValueError(f"ramp of {n} levels: expected at least {MIN_RAMP_LEVELS}")
-    q = 2 ** bits - 1
+    q = 2**bits - 1
     return np.unique(np.round(np.linspace(0.0, 1.0, n) * q)) / q
 
 
@@ -234,12 +252,13 @@ def fit_projector_response(levels, signal, kind: str = "gamma") -> tuple[Project
     from scipy.optimize import minimize_scalar
 
     def solve(g):
-        X = np.stack([np.ones_like(v), v ** g], axis=1)
+        X = np.stack([np.ones_like(v), v**g], axis=1)
         coef, *_ = np.linalg.lstsq(X, s, rcond=None)
         return coef, float(np.sum((X @ coef - s) ** 2))
 
-    best = minimize_scalar(lambda g: solve(g)[1], bounds=(0.2, 6.0), method="bounded",
-                           options={"xatol": 1e-6})
+    best = minimize_scalar(
+        lambda g: solve(g)[1], bounds=(0.2, 6.0), method="bounded", options={"xatol": 1e-6}
+    )
     g = float(best.x)
     (a, b), sse = solve(g)
     white = a + b

@@ -34,6 +34,7 @@ __all__ = ["load_scan", "Scan"]
 
 # ----------------------------------------------------------------------------- loading
 
+
 class _BadConstant(ValueError):
     pass
 
@@ -52,8 +53,9 @@ def _read_manifest(manifest_path: Path, folder: Path) -> tuple[Any, list[str]]:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise ScanFormatError(folder, [f"{name}: not UTF-8 text (invalid byte at offset "
-                                       f"{exc.start})"]) from None
+        raise ScanFormatError(
+            folder, [f"{name}: not UTF-8 text (invalid byte at offset {exc.start})"]
+        ) from None
     duplicates: list[str] = []
 
     def hook(pairs):
@@ -64,20 +66,27 @@ def _read_manifest(manifest_path: Path, folder: Path) -> tuple[Any, list[str]]:
                 dup.append(k)
             obj[k] = v
         for k in dup:
-            ctx = (f" (the entry with file {obj['file']!r})"
-                   if isinstance(obj.get("file"), str) else "")
-            duplicates.append(f"{name}: key {k!r} appears twice in one object{ctx}; JSON keeps "
-                              "only the last")
+            ctx = (
+                f" (the entry with file {obj['file']!r})"
+                if isinstance(obj.get("file"), str)
+                else ""
+            )
+            duplicates.append(
+                f"{name}: key {k!r} appears twice in one object{ctx}; JSON keeps only the last"
+            )
         return obj
 
     try:
         manifest = json.loads(text, object_pairs_hook=hook, parse_constant=_reject_constant)
     except json.JSONDecodeError as exc:
-        raise ScanFormatError(folder, [f"{name}: invalid JSON at line {exc.lineno}, column "
-                                       f"{exc.colno}: {exc.msg}"]) from None
+        raise ScanFormatError(
+            folder, [f"{name}: invalid JSON at line {exc.lineno}, column {exc.colno}: {exc.msg}"]
+        ) from None
     except _BadConstant as exc:
-        raise ScanFormatError(folder, [f"{name}: invalid JSON: {exc} is not a JSON number "
-                                       "(JSON has no NaN or infinity)"]) from None
+        raise ScanFormatError(
+            folder,
+            [f"{name}: invalid JSON: {exc} is not a JSON number (JSON has no NaN or infinity)"],
+        ) from None
     except RecursionError:
         raise ScanFormatError(folder, [f"{name}: invalid JSON: nested too deeply"]) from None
     return manifest, duplicates
@@ -115,21 +124,25 @@ def load_scan(path: str | os.PathLike) -> "Scan":
     if not folder.exists():
         raise ScanFormatError(folder, ["scan folder not found"])
     if not folder.is_dir():
-        raise ScanFormatError(folder, ["not a folder (a scan is a folder holding scan.json "
-                                       "and its frames)"])
+        raise ScanFormatError(
+            folder, ["not a folder (a scan is a folder holding scan.json and its frames)"]
+        )
     if not manifest_path.is_file():
         msg = f"{MANIFEST_NAME}: not found in the scan folder"
         if (folder / PARTIAL_NAME).exists():
-            msg += (f"; {PARTIAL_NAME} exists, so the acquisition did not finish (see "
-                    "SCAN_FORMAT.md, 'Interrupted acquisitions')")
+            msg += (
+                f"; {PARTIAL_NAME} exists, so the acquisition did not finish (see "
+                "SCAN_FORMAT.md, 'Interrupted acquisitions')"
+            )
         raise ScanFormatError(folder, [msg])
     manifest, duplicates = _read_manifest(manifest_path, folder)
     checked = _check(manifest, folder)
     problems = duplicates + checked.problems
     if problems:
         raise ScanFormatError(folder, problems)
-    return Scan(folder, manifest, checked.geometry, checked.camera, tuple(checked.frames),
-                checked.projector)
+    return Scan(
+        folder, manifest, checked.geometry, checked.camera, tuple(checked.frames), checked.projector
+    )
 
 
 class Scan:
@@ -160,8 +173,15 @@ class Scan:
         In manifest order.
     """
 
-    def __init__(self, path: Path, manifest: dict, geometry: Geometry, camera: Camera,
-                 frames: tuple[Frame, ...], projector: ProjectorResponse | None = None):
+    def __init__(
+        self,
+        path: Path,
+        manifest: dict,
+        geometry: Geometry,
+        camera: Camera,
+        frames: tuple[Frame, ...],
+        projector: ProjectorResponse | None = None,
+    ):
         self.path = Path(path)
         self.manifest = manifest
         self.geometry = geometry
@@ -170,22 +190,27 @@ class Scan:
         self.phase_increases = manifest.get("fringes", {}).get("phase_increases")
         cal = manifest.get("calibration_object")
         self.calibration_height_mm = float(cal["height_mm"]) if cal is not None else None
-        self.calibration_edge_regions = tuple(tuple(int(v) for v in r) for r in
-                                              (cal or {}).get("edge_regions_px", ()))
+        self.calibration_edge_regions = tuple(
+            tuple(int(v) for v in r) for r in (cal or {}).get("edge_regions_px", ())
+        )
         self.projector_response = projector
-        self.projector_precompensated = bool(manifest.get("projector", {}).get("precompensated",
-                                                                               False))
+        self.projector_precompensated = bool(
+            manifest.get("projector", {}).get("precompensated", False)
+        )
         self.metadata = dict(manifest.get("metadata", {}))
         self.frames = frames
 
     def __repr__(self) -> str:
         g = self.geometry
-        return (f"Scan({str(self.path)!r}: {len(self.frames)} frames, {len(g.azimuths_deg)} "
-                f"azimuths, {g.width}x{g.height}, {self.camera.bit_depth}-bit)")
+        return (
+            f"Scan({str(self.path)!r}: {len(self.frames)} frames, {len(g.azimuths_deg)} "
+            f"azimuths, {g.width}x{g.height}, {self.camera.bit_depth}-bit)"
+        )
 
     # -- selection
-    def select(self, role: str, azimuth_deg: float | None = None,
-               period_mm: float | None = None) -> list[Frame]:
+    def select(
+        self, role: str, azimuth_deg: float | None = None, period_mm: float | None = None
+    ) -> list[Frame]:
         """Frames of one role, optionally at one azimuth and/or one period.
 
         Azimuth (mod 360) and period match within 1e-6.  Sorted by azimuth in
@@ -200,12 +225,24 @@ class Scan:
         if role not in ROLES:
             raise ValueError(f"unknown role {role!r}; expected one of {', '.join(ROLES)}")
         ai = self.geometry.azimuth_index(azimuth_deg) if azimuth_deg is not None else None
-        out = [f for f in self.frames if f.role == role
-               and (ai is None or f.azimuth_index == ai)
-               and (period_mm is None or (f.period_mm is not None
-                                          and abs(f.period_mm - period_mm) <= PERIOD_TOL_MM))]
-        out.sort(key=lambda f: (-1 if f.azimuth_index is None else f.azimuth_index,
-                                -(f.period_mm or 0.0), f.step_index or 0, f.index))
+        out = [
+            f
+            for f in self.frames
+            if f.role == role
+            and (ai is None or f.azimuth_index == ai)
+            and (
+                period_mm is None
+                or (f.period_mm is not None and abs(f.period_mm - period_mm) <= PERIOD_TOL_MM)
+            )
+        ]
+        out.sort(
+            key=lambda f: (
+                -1 if f.azimuth_index is None else f.azimuth_index,
+                -(f.period_mm or 0.0),
+                f.step_index or 0,
+                f.index,
+            )
+        )
         return out
 
     def has(self, role: str) -> bool:
@@ -224,8 +261,9 @@ class Scan:
         """N, the phase steps per (azimuth, period) of a fringe role (the same for all its
         periods and azimuths in a valid scan); None without frames of the role."""
         if role not in FRINGE_ROLES:
-            raise ValueError(f"phase_steps: {role!r} is not a fringe role "
-                             f"({', '.join(FRINGE_ROLES)})")
+            raise ValueError(
+                f"phase_steps: {role!r} is not a fringe role ({', '.join(FRINGE_ROLES)})"
+            )
         steps = {f.step_index for f in self.frames if f.role == role}
         return len(steps) if steps else None
 
@@ -233,8 +271,9 @@ class Scan:
         """The nominal phase step of a fringe role (degrees; None without frames of the role).
         A valid scan has one per period; this is that of the finest period."""
         if role not in FRINGE_ROLES:
-            raise ValueError(f"nominal_step_deg: {role!r} is not a fringe role "
-                             f"({', '.join(FRINGE_ROLES)})")
+            raise ValueError(
+                f"nominal_step_deg: {role!r} is not a fringe role ({', '.join(FRINGE_ROLES)})"
+            )
         frames = [f for f in self.frames if f.role == role]
         if not frames:
             return None
@@ -257,20 +296,27 @@ class Scan:
         g, cam = self.geometry, self.camera
         problems = []
         if image.ndim != 2:
-            problems.append(f"{frame.label}: decoded to shape {image.shape}; expected a "
-                            "grayscale (H, W) image")
+            problems.append(
+                f"{frame.label}: decoded to shape {image.shape}; expected a grayscale (H, W) image"
+            )
         elif image.shape != g.shape:
-            problems.append(f"{frame.label}: size {image.shape[1]}x{image.shape[0]} (width x "
-                            f"height), expected {g.width}x{g.height} from geometry")
+            problems.append(
+                f"{frame.label}: size {image.shape[1]}x{image.shape[0]} (width x "
+                f"height), expected {g.width}x{g.height} from geometry"
+            )
         if image.dtype != cam.dtype:
-            problems.append(f"{frame.label}: decoded to {image.dtype}, expected {cam.dtype} for "
-                            f"camera.bit_depth {cam.bit_depth}")
+            problems.append(
+                f"{frame.label}: decoded to {image.dtype}, expected {cam.dtype} for "
+                f"camera.bit_depth {cam.bit_depth}"
+            )
         elif cam.bit_depth not in (8, 16) and image.size:
             peak = int(image.max())
             if peak > cam.full_scale:
-                problems.append(f"{frame.label}: value {peak} exceeds the {cam.bit_depth}-bit "
-                                f"full scale {cam.full_scale} (values are stored as raw counts, "
-                                "not scaled to 16 bits)")
+                problems.append(
+                    f"{frame.label}: value {peak} exceeds the {cam.bit_depth}-bit "
+                    f"full scale {cam.full_scale} (values are stored as raw counts, "
+                    "not scaled to 16 bits)"
+                )
         return (None if problems else image), problems
 
     def read(self, frame: Frame | int) -> np.ndarray:

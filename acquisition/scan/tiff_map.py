@@ -64,18 +64,44 @@ def map_tiff(path: str | os.PathLike) -> np.ndarray | None:
                         return None
                     page = tf.pages[0]
                     byteorder = tf.byteorder
-                    layout = (int(page.compression), int(page.predictor), page.is_tiled,
-                              int(page.samplesperpixel), int(page.planarconfig),
-                              int(page.fillorder), page.dtype, int(page.imagelength),
-                              int(page.imagewidth), tuple(int(o) for o in page.dataoffsets),
-                              tuple(int(c) for c in page.databytecounts))
+                    layout = (
+                        int(page.compression),
+                        int(page.predictor),
+                        page.is_tiled,
+                        int(page.samplesperpixel),
+                        int(page.planarconfig),
+                        int(page.fillorder),
+                        page.dtype,
+                        int(page.imagelength),
+                        int(page.imagewidth),
+                        tuple(int(o) for o in page.dataoffsets),
+                        tuple(int(c) for c in page.databytecounts),
+                    )
             except Exception as exc:  # tifffile raises several types for damaged headers
                 raise ImageFileError(path, f"corrupt TIFF header ({_one_line(exc)})") from None
-            (compression, predictor, tiled, samples, planar, fillorder, dtype, height, width,
-             offsets, counts) = layout
-            if (compression != _COMPRESSION_NONE or predictor != 1 or tiled or samples != 1
-                    or fillorder != 1 or dtype not in (np.uint8, np.uint16)
-                    or not offsets or len(offsets) != len(counts)):
+            (
+                compression,
+                predictor,
+                tiled,
+                samples,
+                planar,
+                fillorder,
+                dtype,
+                height,
+                width,
+                offsets,
+                counts,
+            ) = layout
+            if (
+                compression != _COMPRESSION_NONE
+                or predictor != 1
+                or tiled
+                or samples != 1
+                or fillorder != 1
+                or dtype not in (np.uint8, np.uint16)
+                or not offsets
+                or len(offsets) != len(counts)
+            ):
                 return None
             problem = size_problem(width, height)
             if problem:
@@ -87,12 +113,18 @@ def map_tiff(path: str | os.PathLike) -> np.ndarray | None:
                 if offsets[k] != offsets[k - 1] + counts[k - 1]:
                     return None
             if sum(counts) != need:
-                raise ImageFileError(path, f"corrupt TIFF (the strips hold {sum(counts)} bytes; "
-                                           f"{width}x{height} {dtype.itemsize * 8}-bit samples "
-                                           f"need {need})")
+                raise ImageFileError(
+                    path,
+                    f"corrupt TIFF (the strips hold {sum(counts)} bytes; "
+                    f"{width}x{height} {dtype.itemsize * 8}-bit samples "
+                    f"need {need})",
+                )
             if start + need > size:
-                raise ImageFileError(path, f"truncated TIFF (pixel data end at byte "
-                                           f"{start + need}, the file has {size} bytes)")
+                raise ImageFileError(
+                    path,
+                    f"truncated TIFF (pixel data end at byte "
+                    f"{start + need}, the file has {size} bytes)",
+                )
             if not dtype.isnative:
                 return None
             mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_COPY)
@@ -100,5 +132,4 @@ def map_tiff(path: str | os.PathLike) -> np.ndarray | None:
         raise _open_error(path, exc) from None
     with contextlib.suppress(AttributeError, OSError):  # Linux: start reading it in now
         mm.madvise(mmap.MADV_WILLNEED, (start // mmap.PAGESIZE) * mmap.PAGESIZE)
-    return np.frombuffer(mm, dtype=dtype, count=height * width, offset=start).reshape(
-        height, width)
+    return np.frombuffer(mm, dtype=dtype, count=height * width, offset=start).reshape(height, width)

@@ -37,8 +37,18 @@ from .projector_response import ProjectorResponse
 
 __all__ = ["schema", "manifest_problems"]
 
-_SECTION_ORDER = ("format", "format_version", "geometry", "camera", "background", "fringes",
-                  "calibration_object", "projector", "metadata", "frames")
+_SECTION_ORDER = (
+    "format",
+    "format_version",
+    "geometry",
+    "camera",
+    "background",
+    "fringes",
+    "calibration_object",
+    "projector",
+    "metadata",
+    "frames",
+)
 
 
 @lru_cache(maxsize=None)
@@ -69,6 +79,7 @@ def _validator():
 
 
 # ----------------------------------------------------------------------------- validation
+
 
 @dataclass
 class _Checked:
@@ -147,21 +158,31 @@ def _schema_problems(manifest: Any) -> tuple[list[str], set]:
                 near = difflib.get_close_matches(str(k), allowed, n=1, cutoff=0.6)
                 hint = f"; did you mean {near[0]!r}?" if near else ""
                 if path:
-                    msg = (f"{_label(manifest, path)}: unknown key {k!r}{hint} "
-                           f"(allowed: {', '.join(allowed)})")
+                    msg = (
+                        f"{_label(manifest, path)}: unknown key {k!r}{hint} "
+                        f"(allowed: {', '.join(allowed)})"
+                    )
                 else:
-                    msg = (f"unknown top-level key {k!r}{hint} (allowed: {', '.join(allowed)}; "
-                           "free information belongs in metadata)")
+                    msg = (
+                        f"unknown top-level key {k!r}{hint} (allowed: {', '.join(allowed)}; "
+                        "free information belongs in metadata)"
+                    )
                 items.append((path + (k,), v, msg))
             continue
-        if v == "not" and isinstance(e.validator_value, dict) \
-                and list(e.validator_value) == ["required"]:
+        if (
+            v == "not"
+            and isinstance(e.validator_value, dict)
+            and list(e.validator_value) == ["required"]
+        ):
             k = e.validator_value["required"][0]
             if path[:1] == ("frames",):
                 why = f"is not used by role {inst.get('role')!r}" if isinstance(inst, dict) else ""
             elif path == ("camera", "response"):
-                why = f"is not used by response type {inst.get('type')!r}" \
-                    if isinstance(inst, dict) else ""
+                why = (
+                    f"is not used by response type {inst.get('type')!r}"
+                    if isinstance(inst, dict)
+                    else ""
+                )
             else:
                 why = "is not allowed here"
             items.append((path + (k,), v, f"{_label(manifest, path)}: key {k!r} {why}"))
@@ -171,15 +192,27 @@ def _schema_problems(manifest: Any) -> tuple[list[str], set]:
             msg = f"{label}: expected {_show(e.validator_value)}, found {_show(inst)}"
         elif v == "enum" and path[:1] == ("frames",) and path[-1:] == ("role",):
             head = _frame_label(manifest, path[1])
-            msg = (f"{head}: unknown role {_show(inst)}; expected one of "
-                   f"{', '.join(e.validator_value)}")
-        elif v in ("type", "enum", "minimum", "maximum", "exclusiveMinimum",
-                   "exclusiveMaximum", "minLength", "uniqueItems"):
+            msg = (
+                f"{head}: unknown role {_show(inst)}; expected one of "
+                f"{', '.join(e.validator_value)}"
+            )
+        elif v in (
+            "type",
+            "enum",
+            "minimum",
+            "maximum",
+            "exclusiveMinimum",
+            "exclusiveMaximum",
+            "minLength",
+            "uniqueItems",
+        ):
             what = "duplicate entries" if v == "uniqueItems" else _found(inst)
             msg = f"{label}: found {what}{_expected(path)}"
         elif v == "minItems":
-            msg = f"{label}: found {len(inst)} entr{'y' if len(inst) == 1 else 'ies'}" \
-                  f"{_expected(path)}"
+            msg = (
+                f"{label}: found {len(inst)} entr{'y' if len(inst) == 1 else 'ies'}"
+                f"{_expected(path)}"
+            )
         else:
             msg = f"{label}: {e.message}"
         items.append((path, v, msg))
@@ -210,15 +243,17 @@ def _clean(bad: set, prefix: tuple) -> bool:
 
 def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _Checked:
     if not isinstance(manifest, dict):
-        return _Checked([f"scan.json: expected a JSON object at the top level, found "
-                         f"{_found(manifest)}"])
+        return _Checked(
+            [f"scan.json: expected a JSON object at the top level, found {_found(manifest)}"]
+        )
     version = manifest.get("format_version")
     if _is_int(version) and int(version) != FORMAT_VERSION:
         # Another version's manifest cannot be judged by v1 rules: say only that.
         problems = [f"format_version: expected {FORMAT_VERSION}, found {_show(version)}"]
         if manifest.get("format") != FORMAT:
-            problems.insert(0, f"format: expected {_show(FORMAT)}, found "
-                               f"{_show(manifest.get('format'))}")
+            problems.insert(
+                0, f"format: expected {_show(FORMAT)}, found {_show(manifest.get('format'))}"
+            )
         return _Checked(problems)
 
     problems, bad = _schema_problems(manifest)
@@ -243,17 +278,24 @@ def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _
             bad.add(("geometry",))
             size = None
     if azimuths is not None and size is not None and _clean(bad, ("geometry",)):
-        out.geometry = Geometry(pixel_pitch_mm=g["pixel_pitch_mm"], height=size[1],
-                                width=size[0], polar_angle_deg=g["polar_angle_deg"],
-                                azimuths_deg=azimuths)
+        out.geometry = Geometry(
+            pixel_pitch_mm=g["pixel_pitch_mm"],
+            height=size[1],
+            width=size[0],
+            polar_angle_deg=g["polar_angle_deg"],
+            azimuths_deg=azimuths,
+        )
     # a stand-in carrying only the azimuths, for matching frames to them
-    matcher = (Geometry(1.0, 1, 1, 45.0, azimuths) if azimuths is not None else None)
+    matcher = Geometry(1.0, 1, 1, 45.0, azimuths) if azimuths is not None else None
 
     # camera
     c = manifest.get("camera")
     bit_depth = None
-    if isinstance(c, dict) and c.get("bit_depth") in BIT_DEPTHS \
-            and _clean(bad, ("camera", "bit_depth")):
+    if (
+        isinstance(c, dict)
+        and c.get("bit_depth") in BIT_DEPTHS
+        and _clean(bad, ("camera", "bit_depth"))
+    ):
         bit_depth = int(c["bit_depth"])
     if isinstance(c, dict) and _clean(bad, ("camera",)):
         r = c["response"]
@@ -270,8 +312,12 @@ def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _
 
     # calibration object's edge windows (optional): inside the frame, big enough
     co = manifest.get("calibration_object")
-    if isinstance(co, dict) and "edge_regions_px" in co and size is not None \
-            and _clean(bad, ("calibration_object",)):
+    if (
+        isinstance(co, dict)
+        and "edge_regions_px" in co
+        and size is not None
+        and _clean(bad, ("calibration_object",))
+    ):
         problems += _edge_region_problems(co["edge_regions_px"], (size[1], size[0]))
 
     # projector (optional): its response's rules beyond the schema (a LUT's order)
@@ -284,8 +330,9 @@ def _check(manifest: Any, folder: Path | None, *, check_files: bool = True) -> _
 
     frames = manifest.get("frames")
     if isinstance(frames, list):
-        out.frames = _check_frames(manifest, frames, matcher, size, bit_depth, folder,
-                                   problems, check_files)
+        out.frames = _check_frames(
+            manifest, frames, matcher, size, bit_depth, folder, problems, check_files
+        )
         if matcher is not None:
             _check_sets(out.frames, matcher, problems)
     return out
@@ -297,13 +344,16 @@ def _edge_region_problems(regions: list, size: tuple[int, int]) -> list[str]:
     out = []
     for i, (r0, r1, c0, c1) in enumerate(regions):
         if not (0 <= r0 < r1 <= H and 0 <= c0 < c1 <= W):
-            out.append(f"calibration_object.edge_regions_px[{i}] {[r0, r1, c0, c1]}: expected "
-                       f"0 <= row0 < row1 <= {H} and 0 <= col0 < col1 <= {W} (the frame)")
+            out.append(
+                f"calibration_object.edge_regions_px[{i}] {[r0, r1, c0, c1]}: expected "
+                f"0 <= row0 < row1 <= {H} and 0 <= col0 < col1 <= {W} (the frame)"
+            )
         elif min(r1 - r0, c1 - c0) < 16:
-            out.append(f"calibration_object.edge_regions_px[{i}] {[r0, r1, c0, c1]}: expected "
-                       "a window of at least 16 x 16 pixels")
+            out.append(
+                f"calibration_object.edge_regions_px[{i}] {[r0, r1, c0, c1]}: expected "
+                "a window of at least 16 x 16 pixels"
+            )
     return out
-
 
 
 def manifest_problems(manifest: dict, folder: str | os.PathLike | None) -> list[str]:

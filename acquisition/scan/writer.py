@@ -45,6 +45,7 @@ FRAME_FORMATS = ("tiff", "png")
 
 # ----------------------------------------------------------------------------- writing
 
+
 def projector_section(projector: dict) -> dict:
     """The manifest's ``projector`` section from ``{"response", "precompensated", "source"}``.
 
@@ -53,8 +54,10 @@ def projector_section(projector: dict) -> dict:
         raise ValueError(f"projector: expected a dict, got {projector!r}")
     extra = sorted(set(projector) - {"response", "precompensated", "source"})
     if extra or "response" not in projector or "precompensated" not in projector:
-        raise ValueError(f"projector: expected keys response, precompensated (and source), got "
-                         f"{sorted(projector)}")
+        raise ValueError(
+            f"projector: expected keys response, precompensated (and source), got "
+            f"{sorted(projector)}"
+        )
     r = projector["response"]
     r = r if isinstance(r, ProjectorResponse) else ProjectorResponse.from_manifest(r)
     out = {"response": r.to_manifest(), "precompensated": bool(projector["precompensated"])}
@@ -118,34 +121,53 @@ class ScanWriter:
     ...     w.add_frame(img, "white", azimuth_deg=0)
     """
 
-    def __init__(self, folder: str | os.PathLike, *, geometry: Geometry, camera: Camera,
-                 background_reflectance: float = 1.0, phase_increases: str | None = None,
-                 calibration_height_mm: float | None = None, metadata: dict | None = None,
-                 frame_format: str = "tiff", overwrite: bool = False, fsync: bool = True,
-                 journal_interval_s: float = 0.0, png_compression: int = 0,
-                 projector: dict | None = None,
-                 calibration_edge_regions: list | None = None):
+    def __init__(
+        self,
+        folder: str | os.PathLike,
+        *,
+        geometry: Geometry,
+        camera: Camera,
+        background_reflectance: float = 1.0,
+        phase_increases: str | None = None,
+        calibration_height_mm: float | None = None,
+        metadata: dict | None = None,
+        frame_format: str = "tiff",
+        overwrite: bool = False,
+        fsync: bool = True,
+        journal_interval_s: float = 0.0,
+        png_compression: int = 0,
+        projector: dict | None = None,
+        calibration_edge_regions: list | None = None,
+    ):
         if not isinstance(geometry, Geometry):
             raise TypeError(f"geometry must be a Geometry, got {type(geometry).__name__}")
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a Camera, got {type(camera).__name__}")
         if not (_is_number(background_reflectance) and 0 < background_reflectance <= 1):
-            raise ValueError(f"background_reflectance {background_reflectance!r}; "
-                             "expected 0 < r <= 1")
+            raise ValueError(
+                f"background_reflectance {background_reflectance!r}; expected 0 < r <= 1"
+            )
         if phase_increases is not None and phase_increases not in PHASE_DIRECTIONS:
-            raise ValueError(f"phase_increases {phase_increases!r}; expected one of "
-                             f"{', '.join(PHASE_DIRECTIONS)}")
-        if calibration_height_mm is not None and not (_is_number(calibration_height_mm)
-                                                      and calibration_height_mm > 0):
+            raise ValueError(
+                f"phase_increases {phase_increases!r}; expected one of "
+                f"{', '.join(PHASE_DIRECTIONS)}"
+            )
+        if calibration_height_mm is not None and not (
+            _is_number(calibration_height_mm) and calibration_height_mm > 0
+        ):
             raise ValueError(f"calibration_height_mm {calibration_height_mm!r}; expected > 0")
         if calibration_edge_regions and calibration_height_mm is None:
-            raise ValueError("calibration_edge_regions need calibration_height_mm (the "
-                             "calibration object they lie on)")
-        self.calibration_edge_regions = [[int(v) for v in r] for r in
-                                         (calibration_edge_regions or [])]
+            raise ValueError(
+                "calibration_edge_regions need calibration_height_mm (the "
+                "calibration object they lie on)"
+            )
+        self.calibration_edge_regions = [
+            [int(v) for v in r] for r in (calibration_edge_regions or [])
+        ]
         if frame_format not in FRAME_FORMATS:
-            raise ValueError(f"frame_format {frame_format!r}; expected one of "
-                             f"{', '.join(FRAME_FORMATS)}")
+            raise ValueError(
+                f"frame_format {frame_format!r}; expected one of {', '.join(FRAME_FORMATS)}"
+            )
         if isinstance(png_compression, bool) or png_compression not in range(10):
             raise ValueError(f"png_compression {png_compression!r}; expected an integer 0-9")
         self.png_compression = int(png_compression)
@@ -157,8 +179,9 @@ class ScanWriter:
         self.camera = camera
         self.background_reflectance = float(background_reflectance)
         self.phase_increases = phase_increases
-        self.calibration_height_mm = (float(calibration_height_mm)
-                                      if calibration_height_mm is not None else None)
+        self.calibration_height_mm = (
+            float(calibration_height_mm) if calibration_height_mm is not None else None
+        )
         self.metadata = metadata
         self.frame_format = frame_format
         self.fsync = fsync
@@ -168,8 +191,9 @@ class ScanWriter:
         self.partial_path = self.folder / PARTIAL_NAME
         for p in (self.manifest_path, self.partial_path):
             if p.exists() and not overwrite:
-                raise FileExistsError(f"{p} exists; refusing to overwrite a scan "
-                                      "(pass overwrite=True)")
+                raise FileExistsError(
+                    f"{p} exists; refusing to overwrite a scan (pass overwrite=True)"
+                )
         if overwrite and self.manifest_path.exists():
             # the old manifest would describe frames this writer is about to replace
             self.manifest_path.unlink()
@@ -189,8 +213,10 @@ class ScanWriter:
     def manifest(self) -> dict:
         """The manifest of the frames written so far."""
         m: dict[str, Any] = {
-            "format": FORMAT, "format_version": FORMAT_VERSION,
-            "geometry": self.geometry.to_manifest(), "camera": self.camera.to_manifest(),
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "geometry": self.geometry.to_manifest(),
+            "camera": self.camera.to_manifest(),
             "background": {"reflectance": _num(self.background_reflectance)},
         }
         if self.phase_increases is not None:
@@ -209,8 +235,7 @@ class ScanWriter:
         write_json_atomic(self.partial_path, self.manifest(), fsync=self.fsync)
         self._last_journal = time.monotonic()
 
-    def _name(self, role: str, az: float | None, period: float | None,
-              step: int | None) -> str:
+    def _name(self, role: str, az: float | None, period: float | None, step: int | None) -> str:
         ext = ".png" if self.frame_format == "png" else ".tif"
         if role == "dark":
             stem = f"dark_{self._n_dark:03d}"
@@ -227,9 +252,16 @@ class ScanWriter:
             name = f"{FRAMES_DIR}/{stem}_{len(self._frames):04d}{ext}"
         return name
 
-    def add_frame(self, image: np.ndarray, role: str, *, azimuth_deg: float | None = None,
-                  period_mm: float | None = None, step_index: int | None = None,
-                  nominal_step_deg: float | None = None) -> Frame:
+    def add_frame(
+        self,
+        image: np.ndarray,
+        role: str,
+        *,
+        azimuth_deg: float | None = None,
+        period_mm: float | None = None,
+        step_index: int | None = None,
+        nominal_step_deg: float | None = None,
+    ) -> Frame:
         """Write one frame and record it.
 
         Parameters
@@ -261,16 +293,29 @@ class ScanWriter:
             raise RuntimeError("ScanWriter is closed")
         if role not in ROLES:
             raise ValueError(f"unknown role {role!r}; expected one of {', '.join(ROLES)}")
-        given = {"azimuth_deg": azimuth_deg, "period_mm": period_mm, "step_index": step_index,
-                 "nominal_step_deg": nominal_step_deg}
-        needed = (set() if role == "dark" else {"azimuth_deg"} if role in PER_AZIMUTH_ROLES
-                  else set(given))
+        given = {
+            "azimuth_deg": azimuth_deg,
+            "period_mm": period_mm,
+            "step_index": step_index,
+            "nominal_step_deg": nominal_step_deg,
+        }
+        needed = (
+            set()
+            if role == "dark"
+            else {"azimuth_deg"}
+            if role in PER_AZIMUTH_ROLES
+            else set(given)
+        )
         missing = [k for k in given if k in needed and given[k] is None]
         extra = [k for k in given if k not in needed and given[k] is not None]
         if missing or extra:
-            raise ValueError(f"add_frame({role!r}): " + "; ".join(
-                ([f"needs {', '.join(missing)}"] if missing else [])
-                + ([f"does not take {', '.join(extra)}"] if extra else [])))
+            raise ValueError(
+                f"add_frame({role!r}): "
+                + "; ".join(
+                    ([f"needs {', '.join(missing)}"] if missing else [])
+                    + ([f"does not take {', '.join(extra)}"] if extra else [])
+                )
+            )
         az_idx = az = period = step = nominal = None
         if role != "dark":
             az_idx = self.geometry.azimuth_index(azimuth_deg)
@@ -279,8 +324,10 @@ class ScanWriter:
             if not (_is_number(period_mm) and period_mm > 0):
                 raise ValueError(f"period_mm {period_mm!r}; expected a number > 0")
             if not (_is_int(step_index) and 0 <= step_index < MAX_PHASE_STEPS):
-                raise ValueError(f"step_index {step_index!r}; expected an integer 0 .. "
-                                 f"{MAX_PHASE_STEPS - 1} (0-based, N equal steps per period)")
+                raise ValueError(
+                    f"step_index {step_index!r}; expected an integer 0 .. "
+                    f"{MAX_PHASE_STEPS - 1} (0-based, N equal steps per period)"
+                )
             if not (_is_number(nominal_step_deg) and 0 < nominal_step_deg < 180):
                 raise ValueError(f"nominal_step_deg {nominal_step_deg!r}; expected 0 < step < 180")
             period = next((q for q in self._periods if abs(q - period_mm) <= PERIOD_TOL_MM), None)
@@ -290,19 +337,30 @@ class ScanWriter:
             step, nominal = int(step_index), float(nominal_step_deg)
         key = (role, az_idx, period, step)
         if role != "dark" and key in self._keys:
-            raise ValueError(f"duplicate frame: {_describe_key(role, az, period, step)} was "
-                             f"already added as {self._keys[key].file}")
+            raise ValueError(
+                f"duplicate frame: {_describe_key(role, az, period, step)} was "
+                f"already added as {self._keys[key].file}"
+            )
         image = np.asarray(image)
         if image.dtype != self.camera.dtype:
-            raise ValueError(f"add_frame({role!r}): dtype {image.dtype}, expected "
-                             f"{self.camera.dtype} for a {self.camera.bit_depth}-bit camera")
+            raise ValueError(
+                f"add_frame({role!r}): dtype {image.dtype}, expected "
+                f"{self.camera.dtype} for a {self.camera.bit_depth}-bit camera"
+            )
         if image.shape != self.geometry.shape:
-            raise ValueError(f"add_frame({role!r}): shape {image.shape}, expected "
-                             f"{self.geometry.shape} (height, width) from geometry")
-        if self.camera.bit_depth not in (8, 16) and image.size and int(image.max()) > \
-                self.camera.full_scale:
-            raise ValueError(f"add_frame({role!r}): value {int(image.max())} exceeds the "
-                             f"{self.camera.bit_depth}-bit full scale {self.camera.full_scale}")
+            raise ValueError(
+                f"add_frame({role!r}): shape {image.shape}, expected "
+                f"{self.geometry.shape} (height, width) from geometry"
+            )
+        if (
+            self.camera.bit_depth not in (8, 16)
+            and image.size
+            and int(image.max()) > self.camera.full_scale
+        ):
+            raise ValueError(
+                f"add_frame({role!r}): value {int(image.max())} exceeds the "
+                f"{self.camera.bit_depth}-bit full scale {self.camera.full_scale}"
+            )
 
         name = self._name(role, az, period, step)
         path = self.folder / name
@@ -310,9 +368,17 @@ class ScanWriter:
             write_png(path, image, compression=self.png_compression, fsync=self.fsync)
         else:
             write_tiff(path, image, fsync=self.fsync)
-        frame = Frame(index=len(self._frames), role=role, file=name, path=path, azimuth_deg=az,
-                      period_mm=period, step_index=step, nominal_step_deg=nominal,
-                      azimuth_index=az_idx)
+        frame = Frame(
+            index=len(self._frames),
+            role=role,
+            file=name,
+            path=path,
+            azimuth_deg=az,
+            period_mm=period,
+            step_index=step,
+            nominal_step_deg=nominal,
+            azimuth_index=az_idx,
+        )
         self._frames.append(frame)
         self._names.add(name)
         if role == "dark":

@@ -24,8 +24,9 @@ from .renderer import SimulatedRig
 from .targets import background_plane, pixel_grid
 
 
-def edge_albedo(shape: tuple[int, int], angle_deg: float, bright: float, dark: float,
-                supersample: int = 8) -> np.ndarray:
+def edge_albedo(
+    shape: tuple[int, int], angle_deg: float, bright: float, dark: float, supersample: int = 8
+) -> np.ndarray:
     """Reflectance of the edge card on a grid ``supersample`` times finer than the pixels:
     (H·s, W·s), dark where x cos α − y sin α < 0 (α from the pixel columns, x right, y up, mm
     and pixels alike), bright elsewhere."""
@@ -36,9 +37,16 @@ def edge_albedo(shape: tuple[int, int], angle_deg: float, bright: float, dark: f
     return np.where(x * math.cos(a) - y * math.sin(a) < 0.0, dark, bright)
 
 
-def render_slanted_edge(cfg, *, angle_deg: float = 5.0, dark_reflectance: float = 0.1,
-                        azimuth_deg: float = 0.0, n_dark: int = 8, supersample: int = 8,
-                        seed: int | None = None) -> tuple[np.ndarray, list[np.ndarray]]:
+def render_slanted_edge(
+    cfg,
+    *,
+    angle_deg: float = 5.0,
+    dark_reflectance: float = 0.1,
+    azimuth_deg: float = 0.0,
+    n_dark: int = 8,
+    supersample: int = 8,
+    seed: int | None = None,
+) -> tuple[np.ndarray, list[np.ndarray]]:
     """Raw frames of the slanted-edge card on the simulated rig of ``cfg``.
 
     Parameters
@@ -62,11 +70,17 @@ def render_slanted_edge(cfg, *, angle_deg: float = 5.0, dark_reflectance: float 
     if cfg.image_shape is not None:
         shape = tuple(int(v) for v in cfg.image_shape)
     else:
-        shape = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance,
-                            seed=cfg.seed + 7, tablet_size_mm=cfg.tablet_size_mm).height.shape
+        shape = make_target(
+            cfg.target,
+            o.pixel_pitch_mm,
+            cfg.background_reflectance,
+            seed=cfg.seed + 7,
+            tablet_size_mm=cfg.tablet_size_mm,
+        ).height.shape
     seed = cfg.seed if seed is None else int(seed)
-    rig = SimulatedRig(background_plane(shape, cfg.background_reflectance), o, seed=seed + 31,
-                       visit="background")
+    rig = SimulatedRig(
+        background_plane(shape, cfg.background_reflectance), o, seed=seed + 31, visit="background"
+    )
     s = int(supersample)
     fine = edge_albedo(shape, angle_deg, cfg.background_reflectance, dark_reflectance, s)
     fine = continuous_blur(fine, o.psf, o.psf_sigma_px, s)

@@ -26,8 +26,7 @@ import math
 import numpy as np
 
 
-def one_bounce_operator(height: np.ndarray, normals: np.ndarray, pitch_mm: float,
-                        radius_mm: float):
+def one_bounce_operator(height: np.ndarray, normals: np.ndarray, pitch_mm: float, radius_mm: float):
     """The sparse (N, N) matrix K of E2 = K B over the pixels of an (H, W) height field
     (N = H·W, row-major), for pairs within ``radius_mm`` that face each other.
 
@@ -35,11 +34,12 @@ def one_bounce_operator(height: np.ndarray, normals: np.ndarray, pitch_mm: float
     ``height``: (H, W) mm.  Rows are pixels [row, col] with y = −row · pitch.
     """
     from scipy import sparse
+
     h = np.asarray(height, np.float64)
     n = np.asarray(normals, np.float64)
     H, W = h.shape
     R = int(math.floor(radius_mm / pitch_mm))
-    area = pitch_mm ** 2 / np.clip(n[..., 2], 0.05, None)  # a pixel's area on the surface
+    area = pitch_mm**2 / np.clip(n[..., 2], 0.05, None)  # a pixel's area on the surface
     rows_all, cols_all, vals_all = [], [], []
     idx = np.arange(H * W).reshape(H, W)
     for di in range(-R, R + 1):
@@ -52,26 +52,31 @@ def one_bounce_operator(height: np.ndarray, normals: np.ndarray, pitch_mm: float
             if i0 >= i1 or j0 >= j1:
                 continue
             hx = h[i0:i1, j0:j1]
-            hy = h[i0 + di:i1 + di, j0 + dj:j1 + dj]
+            hy = h[i0 + di : i1 + di, j0 + dj : j1 + dj]
             d = np.stack(np.broadcast_arrays(dj * pitch_mm, -di * pitch_mm, hy - hx), axis=-1)
             r2 = np.sum(d * d, axis=-1)
             nx = n[i0:i1, j0:j1]
-            ny = n[i0 + di:i1 + di, j0 + dj:j1 + dj]
-            cx = np.sum(nx * d, axis=-1)       # r cos θ_x
-            cy = -np.sum(ny * d, axis=-1)      # r cos θ_y
+            ny = n[i0 + di : i1 + di, j0 + dj : j1 + dj]
+            cx = np.sum(nx * d, axis=-1)  # r cos θ_x
+            cy = -np.sum(ny * d, axis=-1)  # r cos θ_y
             ok = (cx > 0) & (cy > 0)
             if not ok.any():
                 continue
-            w = cx[ok] * cy[ok] / (math.pi * r2[ok] ** 2) * area[i0 + di:i1 + di,
-                                                                  j0 + dj:j1 + dj][ok]
+            w = (
+                cx[ok]
+                * cy[ok]
+                / (math.pi * r2[ok] ** 2)
+                * area[i0 + di : i1 + di, j0 + dj : j1 + dj][ok]
+            )
             rows_all.append(idx[i0:i1, j0:j1][ok])
-            cols_all.append(idx[i0 + di:i1 + di, j0 + dj:j1 + dj][ok])
+            cols_all.append(idx[i0 + di : i1 + di, j0 + dj : j1 + dj][ok])
             vals_all.append(w)
     if not rows_all:
         return sparse.csr_matrix((H * W, H * W))
-    return sparse.csr_matrix((np.concatenate(vals_all), (np.concatenate(rows_all),
-                                                          np.concatenate(cols_all))),
-                             shape=(H * W, H * W))
+    return sparse.csr_matrix(
+        (np.concatenate(vals_all), (np.concatenate(rows_all), np.concatenate(cols_all))),
+        shape=(H * W, H * W),
+    )
 
 
 def add_bounce(img: np.ndarray, reflectance: np.ndarray, operator) -> np.ndarray:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 
-def radial_distortion(img: np.ndarray, x: np.ndarray, y: np.ndarray, k1_per_mm2: float,
-                      pitch_mm: float) -> np.ndarray:
+def radial_distortion(
+    img: np.ndarray, x: np.ndarray, y: np.ndarray, k1_per_mm2: float, pitch_mm: float
+) -> np.ndarray:
     """``img`` (H, W) as a lens with radial distortion k1 (mm⁻²) images it.
 
     Pixel p (its centre at ``x``, ``y`` mm from the optical axis, :func:`.targets.pixel_grid`)
@@ -14,6 +15,7 @@ def radial_distortion(img: np.ndarray, x: np.ndarray, y: np.ndarray, k1_per_mm2:
     by ~2 k1 r² a step), the scene resampled there (cubic spline; edge pixels repeated).
     """
     from scipy import ndimage
+
     k1 = float(k1_per_mm2)
     qx, qy = x, y
     for _ in range(30):
@@ -26,5 +28,6 @@ def radial_distortion(img: np.ndarray, x: np.ndarray, y: np.ndarray, k1_per_mm2:
     H, W = img.shape
     cols = qx / pitch_mm + W / 2.0 - 0.5  # pixel_grid inverted
     rows = H / 2.0 - 0.5 - qy / pitch_mm
-    return ndimage.map_coordinates(np.asarray(img, np.float64), [rows, cols], order=3,
-                                   mode="nearest")
+    return ndimage.map_coordinates(
+        np.asarray(img, np.float64), [rows, cols], order=3, mode="nearest"
+    )

@@ -52,11 +52,15 @@ class PlateEdgeTarget:
         H, W = self.shape
         need = self.side_px + 2 * REGION_HALF_WIDTH_PX + 4
         if not (self.side_mm > 0 and need <= min(H, W)):
-            raise ValueError(f"plate edge target of {self.side_mm} mm ({self.side_px:.0f} px) "
-                             f"does not fit a {H} x {W} frame with its margins")
+            raise ValueError(
+                f"plate edge target of {self.side_mm} mm ({self.side_px:.0f} px) "
+                f"does not fit a {H} x {W} frame with its margins"
+            )
         if 0.6 * self.side_px < 16:
-            raise ValueError(f"plate edge target of {self.side_mm} mm is {self.side_px:.1f} px "
-                             "at this pitch: its edges need at least 27 px (16 rows measured)")
+            raise ValueError(
+                f"plate edge target of {self.side_mm} mm is {self.side_px:.1f} px "
+                "at this pitch: its edges need at least 27 px (16 rows measured)"
+            )
 
     @property
     def side_px(self) -> float:
@@ -83,8 +87,12 @@ class PlateEdgeTarget:
         a = math.radians(self.angle_deg)
         half = 0.5 * self.side_px * (abs(math.cos(a)) + abs(math.sin(a))) + 1
         H, W = self.shape
-        return (max(0, int(math.floor(cr - half)) - pad), min(H, int(math.ceil(cr + half)) + pad + 1),
-                max(0, int(math.floor(cc - half)) - pad), min(W, int(math.ceil(cc + half)) + pad + 1))
+        return (
+            max(0, int(math.floor(cr - half)) - pad),
+            min(H, int(math.ceil(cr + half)) + pad + 1),
+            max(0, int(math.floor(cc - half)) - pad),
+            min(W, int(math.ceil(cc + half)) + pad + 1),
+        )
 
     def fine(self, box: tuple[int, int, int, int], s: int = SUPERSAMPLE) -> np.ndarray:
         """The relative reflectance at s × s points per pixel of ``box``: (rows·s, cols·s)."""
@@ -119,15 +127,20 @@ class PlateEdgeTarget:
                 box = (mr - half_len, mr + half_len, mc - w, mc + w)
             else:
                 box = (mr - w, mr + w, mc - half_len, mc + half_len)
-            out.append([int(round(box[0])), int(round(box[1])), int(round(box[2])),
-                        int(round(box[3]))])
+            out.append(
+                [int(round(box[0])), int(round(box[1])), int(round(box[2])), int(round(box[3]))]
+            )
         return out
 
     def to_json(self) -> dict:
-        return {"kind": "printed dark square (slanted edges, ISO 12233 style)",
-                "side_mm": self.side_mm, "angle_deg": self.angle_deg,
-                "relative_reflectance": self.relative_reflectance,
-                "centre_px": list(self.centre), "regions_px": self.regions()}
+        return {
+            "kind": "printed dark square (slanted edges, ISO 12233 style)",
+            "side_mm": self.side_mm,
+            "angle_deg": self.angle_deg,
+            "relative_reflectance": self.relative_reflectance,
+            "centre_px": list(self.centre),
+            "regions_px": self.regions(),
+        }
 
 
 def continuous_blur(fine: np.ndarray, kind: str, sigma_px: float, s: int) -> np.ndarray:
@@ -135,6 +148,7 @@ def continuous_blur(fine: np.ndarray, kind: str, sigma_px: float, s: int) -> np.
     from scipy import ndimage
 
     from .renderer import AIRY_SIGMA_PER_LAMBDA_N, airy_intensity
+
     if sigma_px <= 0:
         return fine
     if kind == "gaussian":
@@ -146,9 +160,15 @@ def continuous_blur(fine: np.ndarray, kind: str, sigma_px: float, s: int) -> np.
     return ndimage.convolve(fine, k / k.sum(), mode="nearest")
 
 
-def render_print(linear: np.ndarray, blurred: np.ndarray, target: PlateEdgeTarget,
-                 pixel_reflectance: np.ndarray, kind: str, sigma_px: float,
-                 s: int = SUPERSAMPLE) -> np.ndarray:
+def render_print(
+    linear: np.ndarray,
+    blurred: np.ndarray,
+    target: PlateEdgeTarget,
+    pixel_reflectance: np.ndarray,
+    kind: str,
+    sigma_px: float,
+    s: int = SUPERSAMPLE,
+) -> np.ndarray:
     """Replace the print's neighbourhood of ``blurred`` (the pixel-sampled blur of ``linear``)
     by the continuous scene's blur integrated over each pixel.
 
@@ -158,6 +178,7 @@ def render_print(linear: np.ndarray, blurred: np.ndarray, target: PlateEdgeTarge
     rendered reaches two PSF radii beyond the print; the inner one is written back.
     """
     from scipy import ndimage
+
     pad = int(math.ceil(5.0 * sigma_px)) + 2
     H, W = linear.shape
     r0, r1, c0, c1 = target.bbox(2 * pad)
@@ -171,5 +192,5 @@ def render_print(linear: np.ndarray, blurred: np.ndarray, target: PlateEdgeTarge
     pix = fine.reshape(r1 - r0, s, c1 - c0, s).mean(axis=(1, 3))
     out = np.array(blurred, dtype=np.float64, copy=True)
     ir0, ir1, ic0, ic1 = target.bbox(pad)
-    out[ir0:ir1, ic0:ic1] = pix[ir0 - r0:ir1 - r0, ic0 - c0:ic1 - c0]
+    out[ir0:ir1, ic0:ic1] = pix[ir0 - r0 : ir1 - r0, ic0 - c0 : ic1 - c0]
     return out

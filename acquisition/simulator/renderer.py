@@ -138,14 +138,19 @@ class Optics:
             if not float(getattr(self, name)) >= 0:
                 problems.append(f"{name} {getattr(self, name)!r}: expected >= 0")
         if not (0 < self.polar_angle_deg + self.polar_error_deg < 90):
-            problems.append(f"polar_error_deg {self.polar_error_deg!r}: the true polar angle "
-                            "must stay within (0°, 90°)")
+            problems.append(
+                f"polar_error_deg {self.polar_error_deg!r}: the true polar angle "
+                "must stay within (0°, 90°)"
+            )
         if not abs(float(self.lens_k1_per_mm2)) <= 1e-3:
-            problems.append(f"lens_k1_per_mm2 {self.lens_k1_per_mm2!r}: expected |k1| <= 1e-3 "
-                            "mm^-2")
+            problems.append(
+                f"lens_k1_per_mm2 {self.lens_k1_per_mm2!r}: expected |k1| <= 1e-3 mm^-2"
+            )
         if not 0 <= float(self.interreflection_radius_mm) <= 5.0:
-            problems.append(f"interreflection_radius_mm {self.interreflection_radius_mm!r}: "
-                            "expected 0 <= r <= 5 mm")
+            problems.append(
+                f"interreflection_radius_mm {self.interreflection_radius_mm!r}: "
+                "expected 0 <= r <= 5 mm"
+            )
         if not float(self.plate_edge_target_mm) >= 0:
             problems.append(f"plate_edge_target_mm {self.plate_edge_target_mm!r}: expected >= 0")
         if problems:
@@ -159,8 +164,9 @@ class Optics:
         """The projector's response model (None: the linear projector)."""
         if self.projector_lut is not None:
             n = len(self.projector_lut)
-            return ProjectorResponse("lut", levels=tuple(np.linspace(0.0, 1.0, n)),
-                                     table=tuple(self.projector_lut))
+            return ProjectorResponse(
+                "lut", levels=tuple(np.linspace(0.0, 1.0, n)), table=tuple(self.projector_lut)
+            )
         if self.projector_gamma is not None:
             return ProjectorResponse("gamma", float(self.projector_gamma), float(self.fringe_black))
         return None
@@ -171,8 +177,11 @@ class Optics:
 
     @property
     def has_stage_error(self) -> bool:
-        return bool(self.stage_zero_offset_deg or self.stage_offset_sigma_deg
-                    or self.stage_repeatability_deg)
+        return bool(
+            self.stage_zero_offset_deg
+            or self.stage_offset_sigma_deg
+            or self.stage_repeatability_deg
+        )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -200,8 +209,15 @@ class SimulatedRig:
         the repeatable per-position offsets are the same in all of them.
     """
 
-    def __init__(self, scene: Surface, optics: Optics, seed: int = 0, gain: float | None = None,
-                 visit: str = "object", stage_seed: int | None = None):
+    def __init__(
+        self,
+        scene: Surface,
+        optics: Optics,
+        seed: int = 0,
+        gain: float | None = None,
+        visit: str = "object",
+        stage_seed: int | None = None,
+    ):
         if visit not in SCENES:
             raise ValueError(f"visit {visit!r}: expected one of {', '.join(SCENES)}")
         self.scene = scene
@@ -216,8 +232,9 @@ class SimulatedRig:
         self.tan_theta = np.tan(np.radians(optics.true_polar_angle_deg))
         self.response = optics.projector_response()
         fp_rng = np.random.default_rng([seed, 991])
-        self.dark = (optics.dark_level
-                     + optics.dark_fixed_pattern * fp_rng.standard_normal((H, W))).astype(np.float32)
+        self.dark = (
+            optics.dark_level + optics.dark_fixed_pattern * fp_rng.standard_normal((H, W))
+        ).astype(np.float32)
         self._cache_az: float | None = None
         self._cache: dict = {}
         self.sharp_print = None
@@ -239,10 +256,14 @@ class SimulatedRig:
         err = float(o.stage_zero_offset_deg)
         if o.stage_offset_sigma_deg:
             err += o.stage_offset_sigma_deg * float(
-                np.random.default_rng([self.stage_seed, 5107, pos]).standard_normal())
+                np.random.default_rng([self.stage_seed, 5107, pos]).standard_normal()
+            )
         if o.stage_repeatability_deg:
-            err += o.stage_repeatability_deg * float(np.random.default_rng(
-                [self.stage_seed, 5108, SCENES.index(self.visit), pos]).standard_normal())
+            err += o.stage_repeatability_deg * float(
+                np.random.default_rng(
+                    [self.stage_seed, 5108, SCENES.index(self.visit), pos]
+                ).standard_normal()
+            )
         return err
 
     def true_azimuth_deg(self, azimuth_deg: float) -> float:
@@ -263,7 +284,9 @@ class SimulatedRig:
         L = light_direction(o.true_polar_angle_deg, azimuth_deg)
         u = np.array([np.cos(np.radians(azimuth_deg)), np.sin(np.radians(azimuth_deg))])
         n = s.normals.astype(np.float64)
-        vis = cast_shadows(s.height, o.pixel_pitch_mm, L) if o.shadows else np.ones(self.shape, bool)
+        vis = (
+            cast_shadows(s.height, o.pixel_pitch_mm, L) if o.shadows else np.ones(self.shape, bool)
+        )
         spec = ward_shading(n, L, 0.0, s.rho_s, s.beta) if np.any(s.rho_s > 0) else 0.0
         cos_i = np.clip(n @ L, 0.0, None)
         # the point (x, y, h) is lit by the beam ray that meets z = 0 at (x, y) - h tanθ u
@@ -291,12 +314,13 @@ class SimulatedRig:
         # the beam centre rotates with the projector
         c = np.radians(azimuth_deg + 90.0)
         cx, cy = o.beam_offset_mm * np.cos(c), o.beam_offset_mm * np.sin(c)
-        r2 = ((bx - cx) ** 2 + (by - cy) ** 2) / o.beam_radius_mm ** 2
+        r2 = ((bx - cx) ** 2 + (by - cy) ** 2) / o.beam_radius_mm**2
         return 1.0 - o.nonuniformity * r2
 
     # --- light patterns ------------------------------------------------------------
-    def _fringe_pattern(self, s: np.ndarray, period_mm: float, phase_rad: float,
-                        drive=None) -> np.ndarray:
+    def _fringe_pattern(
+        self, s: np.ndarray, period_mm: float, phase_rad: float, drive=None
+    ) -> np.ndarray:
         """Projected 1-D sinusoid at fringe coordinate s: pixelated, quantized, blurred.
 
         ``drive`` (the projector driver's pre-compensation) maps the wanted pattern
@@ -306,8 +330,11 @@ class SimulatedRig:
         o = self.optics
         lo, hi = float(s.min()), float(s.max())
         pad = 4 * o.projector_blur_mm + o.projector_pixel_mm + 1e-3
-        step = min(period_mm / 64.0, (o.projector_pixel_mm or period_mm) / 8.0,
-                   (o.projector_blur_mm or period_mm) / 4.0)
+        step = min(
+            period_mm / 64.0,
+            (o.projector_pixel_mm or period_mm) / 8.0,
+            (o.projector_blur_mm or period_mm) / 4.0,
+        )
         grid = np.arange(lo - pad, hi + pad + step, step)
         sc = grid
         if o.projector_pixel_mm > 0:
@@ -338,8 +365,16 @@ class SimulatedRig:
             return float(self.response.irradiance(v))
         return o.fringe_black + (1.0 - o.fringe_black) * v
 
-    def irradiance(self, light: str, azimuth_deg: float | None = None, period_mm: float | None = None,
-                   phase_rad: float = 0.0, *, drive=None, level: float | None = None) -> np.ndarray:
+    def irradiance(
+        self,
+        light: str,
+        azimuth_deg: float | None = None,
+        period_mm: float | None = None,
+        phase_rad: float = 0.0,
+        *,
+        drive=None,
+        level: float | None = None,
+    ) -> np.ndarray:
         """Noise-free linear image (before gain and camera optics) for a projector setting.
 
         light: ``dark`` | ``white`` | ``red`` | ``green`` | ``blue`` | ``fringe`` | ``gray``
@@ -359,7 +394,8 @@ class SimulatedRig:
                 for c, k in CHANNEL.items():
                     if c != light:
                         img = img + b * PRIMARY_IRRADIANCE[c] * t["beam"] * (
-                            s.albedo * s.tint[..., k] * t["diffuse_cos"] + t["spec"])
+                            s.albedo * s.tint[..., k] * t["diffuse_cos"] + t["spec"]
+                        )
             return img
         img = t["beam"] * (s.albedo * t["diffuse_cos"] + t["spec"])
         if light == "white":
@@ -391,8 +427,10 @@ class SimulatedRig:
         out = apply_psf(linear, o.psf, o.psf_sigma_px)
         if self.sharp_print is not None:
             from .plate_target import render_print
-            out = render_print(linear, out, self.sharp_print, self._print_reflectance, o.psf,
-                               o.psf_sigma_px)
+
+            out = render_print(
+                linear, out, self.sharp_print, self._print_reflectance, o.psf, o.psf_sigma_px
+            )
         return out
 
     def second_bounce(self, img: np.ndarray, light: str) -> np.ndarray:
@@ -400,12 +438,20 @@ class SimulatedRig:
         (``interreflection_radius_mm``; the operator is built once per scene, none for a flat
         one)."""
         from .interreflection import add_bounce, one_bounce_operator
+
         if not hasattr(self, "_bounce"):
             s = self.scene
             flat = float(np.ptp(s.height)) < 1e-9
-            self._bounce = None if flat else one_bounce_operator(
-                s.height, s.normals, self.optics.pixel_pitch_mm,
-                self.optics.interreflection_radius_mm)
+            self._bounce = (
+                None
+                if flat
+                else one_bounce_operator(
+                    s.height,
+                    s.normals,
+                    self.optics.pixel_pitch_mm,
+                    self.optics.interreflection_radius_mm,
+                )
+            )
         refl = self.scene.albedo
         if light in CHANNEL:
             refl = refl * self.scene.tint[..., CHANNEL[light]]
@@ -414,8 +460,10 @@ class SimulatedRig:
     def distort(self, img: np.ndarray) -> np.ndarray:
         """The image through the lens's radial distortion (:func:`.lens.radial_distortion`)."""
         from .lens import radial_distortion
-        return radial_distortion(img, self.x, self.y, self.optics.lens_k1_per_mm2,
-                                 self.optics.pixel_pitch_mm)
+
+        return radial_distortion(
+            img, self.x, self.y, self.optics.lens_k1_per_mm2, self.optics.pixel_pitch_mm
+        )
 
     def expose(self, linear: np.ndarray, frame_key) -> np.ndarray:
         """Camera: gain, flicker, offset, noise (averaged), response, quantization → uint."""
@@ -424,20 +472,30 @@ class SimulatedRig:
         flick = 1.0 + o.flicker * rng.standard_normal() if o.flicker else 1.0
         sig = self.gain * flick * linear + self.dark
         if o.noise_sigma > 0:
-            sig = sig + (o.noise_sigma / np.sqrt(o.exposures_averaged)) * rng.standard_normal(self.shape)
+            sig = sig + (o.noise_sigma / np.sqrt(o.exposures_averaged)) * rng.standard_normal(
+                self.shape
+            )
         sig = np.clip(sig, 0.0, 1.0)
         if o.gamma:
             sig = sig ** (1.0 / o.gamma)
-        fs = 2 ** o.bit_depth - 1
+        fs = 2**o.bit_depth - 1
         counts = sig * fs
         if o.quantize:
             counts = np.round(counts)
         dtype = np.uint8 if o.bit_depth == 8 else np.uint16
         return counts.astype(dtype)
 
-    def capture(self, light: str, azimuth_deg: float | None = None, period_mm: float | None = None,
-                phase_rad: float = 0.0, frame_key=(), *, drive=None,
-                level: float | None = None) -> np.ndarray:
+    def capture(
+        self,
+        light: str,
+        azimuth_deg: float | None = None,
+        period_mm: float | None = None,
+        phase_rad: float = 0.0,
+        frame_key=(),
+        *,
+        drive=None,
+        level: float | None = None,
+    ) -> np.ndarray:
         """One recorded frame for a projector setting (see :meth:`irradiance`): the irradiance
         through the camera optics, then the sensor (:meth:`expose`)."""
         img = self.irradiance(light, azimuth_deg, period_mm, phase_rad, drive=drive, level=level)
@@ -449,9 +507,11 @@ class SimulatedRig:
 
     def truth(self, azimuths) -> dict:
         """The rig's true geometry at ``azimuths`` (nominal, degrees), for truth/result.json."""
-        return {"visit": self.visit,
-                "azimuths_true_deg": [self.true_azimuth_deg(a) for a in azimuths],
-                "polar_angle_true_deg": self.optics.true_polar_angle_deg}
+        return {
+            "visit": self.visit,
+            "azimuths_true_deg": [self.true_azimuth_deg(a) for a in azimuths],
+            "polar_angle_true_deg": self.optics.true_polar_angle_deg,
+        }
 
 
 # --- camera optics ----------------------------------------------------------------------
@@ -463,6 +523,7 @@ AIRY_SIGMA_PER_LAMBDA_N = 0.42
 def _gaussian_taps(sigma_px: float) -> np.ndarray:
     """1-D Gaussian integrated over each pixel (exact flux: the taps sum to 1)."""
     from scipy.special import erf
+
     r = int(np.ceil(4.0 * sigma_px)) + 1
     edges = (np.arange(-r, r + 2) - 0.5) / (np.sqrt(2.0) * sigma_px)
     taps = 0.5 * np.diff(erf(edges))
@@ -472,6 +533,7 @@ def _gaussian_taps(sigma_px: float) -> np.ndarray:
 def airy_intensity(r_px, sigma_px: float) -> np.ndarray:
     """Airy pattern [2 J1(v)/v]² (peak 1) at radius r (px), v = π r / (λN), λN = σ / 0.42."""
     from scipy.special import j1
+
     v = np.pi * np.asarray(r_px, dtype=np.float64) * AIRY_SIGMA_PER_LAMBDA_N / sigma_px
     with np.errstate(invalid="ignore", divide="ignore"):
         out = np.where(v > 1e-8, (2.0 * j1(v) / np.where(v > 1e-8, v, 1.0)) ** 2, 1.0)
@@ -505,6 +567,7 @@ def psf_kernel(kind: str, sigma_px: float, supersample: int = 9) -> np.ndarray:
 def apply_psf(img: np.ndarray, kind: str, sigma_px: float) -> np.ndarray:
     """Convolve an (H, W) image with :func:`psf_kernel` (edges: nearest pixel repeated)."""
     from scipy import ndimage
+
     img = np.asarray(img, dtype=np.float64)
     if kind == "gaussian":
         g = _gaussian_taps(sigma_px)

@@ -86,8 +86,9 @@ class SimulationConfig:
 
     def __post_init__(self):
         if self.rig_profile not in RIG_PROFILES:
-            raise ValueError(f"rig_profile {self.rig_profile!r}: expected one of "
-                             f"{', '.join(RIG_PROFILES)}")
+            raise ValueError(
+                f"rig_profile {self.rig_profile!r}: expected one of {', '.join(RIG_PROFILES)}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -106,13 +107,19 @@ def fringe_periods(cfg: SimulationConfig, max_height_mm: float, polar_deg: float
         n = 1
         while cfg.finest_period_mm * 2 ** (n - 1) < need:
             n += 1
-    return [round(cfg.finest_period_mm * 2 ** k, 6) for k in range(n)]
+    return [round(cfg.finest_period_mm * 2**k, 6) for k in range(n)]
 
 
-def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *,
-             overwrite: bool = False, progress: ProgressFn | None = None,
-             surface=None, truth_extra: Callable[[Path], None] | None = None,
-             frame_format: str = "tiff") -> Path:
+def simulate(
+    scan_dir: str | Path,
+    cfg: SimulationConfig = SimulationConfig(),
+    *,
+    overwrite: bool = False,
+    progress: ProgressFn | None = None,
+    surface=None,
+    truth_extra: Callable[[Path], None] | None = None,
+    frame_format: str = "tiff",
+) -> Path:
     """Render a scan of a built-in target into ``scan_dir`` (format v1) with ``truth/``.
 
     ``frame_format``: ``"tiff"`` (uncompressed, the default: mapped, not decoded, when read)
@@ -137,7 +144,9 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
         it, unless it is a simulated scan reliefscan wrote: :mod:`acquisition.safety`).
     """
     if surface is None and cfg.target not in TARGETS:
-        raise ReliefscanError(f"unknown target {cfg.target!r}; expected one of {', '.join(TARGETS)}")
+        raise ReliefscanError(
+            f"unknown target {cfg.target!r}; expected one of {', '.join(TARGETS)}"
+        )
     scan_dir = Path(scan_dir)
     # before any work; overwrite replaces only a simulated scan reliefscan wrote
     safety.check_output(scan_dir, kinds=("simulated-scan",), overwrite=overwrite)
@@ -145,9 +154,14 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
     o = cfg.optics
     try:
         if surface is None:
-            surface = make_target(cfg.target, o.pixel_pitch_mm, cfg.background_reflectance,
-                                  seed=cfg.seed + 7, shape=cfg.image_shape,
-                                  tablet_size_mm=cfg.tablet_size_mm)
+            surface = make_target(
+                cfg.target,
+                o.pixel_pitch_mm,
+                cfg.background_reflectance,
+                seed=cfg.seed + 7,
+                shape=cfg.image_shape,
+                tablet_size_mm=cfg.tablet_size_mm,
+            )
     except ValueError as e:
         raise ReliefscanError(f"simulation config: {e}") from None
     H, W = surface.height.shape
@@ -156,41 +170,72 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
     max_h = max(float(surface.height.max()), cfg.calibration_height_mm)
     periods = fringe_periods(cfg, max_h, o.polar_angle_deg)[::-1] if cfg.fringes else []
 
-    geometry = Geometry(pixel_pitch_mm=o.pixel_pitch_mm, height=H, width=W,
-                        polar_angle_deg=o.polar_angle_deg, azimuths_deg=tuple(azimuths))
+    geometry = Geometry(
+        pixel_pitch_mm=o.pixel_pitch_mm,
+        height=H,
+        width=W,
+        polar_angle_deg=o.polar_angle_deg,
+        azimuths_deg=tuple(azimuths),
+    )
     # the frames in the order of every scan (capture.sequence.build_sequence): four steps
     # (Carré's), darks under the object's light; the projected phase increases toward the
     # light: phase = 2π s / p with s along (cos φ, sin φ)
     plan = simulation_plan(cfg, azimuths, periods)
-    captures = build_sequence(replace(
-        plan, steps=4, cap_lens_for_darks=False,
-        phase_step_deg=plan.nominal_step_deg if plan.phase_step_deg is None
-        else plan.phase_step_deg))
+    captures = build_sequence(
+        replace(
+            plan,
+            steps=4,
+            cap_lens_for_darks=False,
+            phase_step_deg=plan.nominal_step_deg
+            if plan.phase_step_deg is None
+            else plan.phase_step_deg,
+        )
+    )
     scenes = {"object": rig, "lens_capped": rig, "background": bg, "calibration": cal}
-    response = Response("gamma", float(o.gamma), None) if o.gamma else Response("linear", None, None)
-    camera = Camera(bit_depth=o.bit_depth, response=response, exposures_averaged=o.exposures_averaged)
-    metadata = {"object": f"simulated {cfg.target}", "collection_number": "",
-                "operator": "reliefscan simulator", "date": time.strftime("%Y-%m-%d"),
-                "notes": f"reliefscan {__version__} simulate; settings in truth/result.json"}
+    response = (
+        Response("gamma", float(o.gamma), None) if o.gamma else Response("linear", None, None)
+    )
+    camera = Camera(
+        bit_depth=o.bit_depth, response=response, exposures_averaged=o.exposures_averaged
+    )
+    metadata = {
+        "object": f"simulated {cfg.target}",
+        "collection_number": "",
+        "operator": "reliefscan simulator",
+        "date": time.strftime("%Y-%m-%d"),
+        "notes": f"reliefscan {__version__} simulate; settings in truth/result.json",
+    }
 
     tmp = safety.prepare_partial(scan_dir, "simulated-scan")  # the marker is its first file
     try:
-        writer = ScanWriter(tmp, geometry=geometry, camera=camera,
-                            background_reflectance=cfg.background_reflectance,
-                            phase_increases="toward_light" if periods else None,
-                            calibration_height_mm=cfg.calibration_height_mm if periods else None,
-                            calibration_edge_regions=(cal.sharp_print.regions() if periods and
-                                                      cal.sharp_print is not None else None),
-                            metadata=metadata, frame_format=frame_format,
-                            # a simulation is rebuilt, not recovered: skip per-frame fsync
-                            fsync=False, journal_interval_s=5.0)
+        writer = ScanWriter(
+            tmp,
+            geometry=geometry,
+            camera=camera,
+            background_reflectance=cfg.background_reflectance,
+            phase_increases="toward_light" if periods else None,
+            calibration_height_mm=cfg.calibration_height_mm if periods else None,
+            calibration_edge_regions=(
+                cal.sharp_print.regions() if periods and cal.sharp_print is not None else None
+            ),
+            metadata=metadata,
+            frame_format=frame_format,
+            # a simulation is rebuilt, not recovered: skip per-frame fsync
+            fsync=False,
+            journal_interval_s=5.0,
+        )
         # one writer thread encodes frame i (PNG compression and file writes release the GIL) while frame
         # i + 1 renders; frames are added in plan order, so the scan is the same either way
         with writer, ThreadPoolExecutor(max_workers=1) as encoder:
             pending = None
             for i, cap in enumerate(captures):
-                img = scenes[cap.scene].capture(cap.light, cap.azimuth_deg, cap.period_mm,
-                                                cap.pattern.phase_rad, frame_key=cap.key)
+                img = scenes[cap.scene].capture(
+                    cap.light,
+                    cap.azimuth_deg,
+                    cap.period_mm,
+                    cap.pattern.phase_rad,
+                    frame_key=cap.key,
+                )
                 if pending is not None:
                     pending.result()
                 pending = encoder.submit(writer.add_frame, img, cap.role, **cap.writer_args())
@@ -198,8 +243,7 @@ def simulate(scan_dir: str | Path, cfg: SimulationConfig = SimulationConfig(), *
                     progress(i + 1, len(captures), cap.role)
             if pending is not None:
                 pending.result()
-        _write_truth(tmp / "truth", surface, cfg, (rig, bg, cal), periods,
-                     time.perf_counter() - t0)
+        _write_truth(tmp / "truth", surface, cfg, (rig, bg, cal), periods, time.perf_counter() - t0)
         if truth_extra is not None:
             truth_extra(tmp / "truth")
         safety.replace_folder(tmp, scan_dir, ("simulated-scan",))
@@ -217,10 +261,17 @@ def simulation_plan(cfg: SimulationConfig, azimuths, periods) -> Plan:
     unset (four unless a user's plan on the simulated rig sets it), and so is the true phase
     step unless ``cfg.true_step_deg`` sets it (the nominal one).
     """
-    return Plan(azimuths_deg=tuple(azimuths), n_dark=cfg.n_dark, colors=cfg.color,
-                periods_mm=tuple(periods), nominal_step_deg=cfg.nominal_step_deg,
-                phase_step_deg=cfg.true_step_deg, averaging=cfg.optics.exposures_averaged,
-                calibration_plate=True, calibration_order="azimuth")
+    return Plan(
+        azimuths_deg=tuple(azimuths),
+        n_dark=cfg.n_dark,
+        colors=cfg.color,
+        periods_mm=tuple(periods),
+        nominal_step_deg=cfg.nominal_step_deg,
+        phase_step_deg=cfg.true_step_deg,
+        averaging=cfg.optics.exposures_averaged,
+        calibration_plate=True,
+        calibration_order="azimuth",
+    )
 
 
 def make_scenes(cfg: SimulationConfig, surface, azimuths) -> tuple[SimulatedRig, ...]:
@@ -230,8 +281,14 @@ def make_scenes(cfg: SimulationConfig, surface, azimuths) -> tuple[SimulatedRig,
     rig = SimulatedRig(surface, o, seed=cfg.seed, visit="object", stage_seed=cfg.seed)
     rig.gain = rig.auto_gain(azimuths)
     rig.azimuths_used = list(azimuths)
-    bg = SimulatedRig(background_plane((H, W), cfg.background_reflectance), o, seed=cfg.seed + 1,
-                      gain=rig.gain, visit="background", stage_seed=cfg.seed)
+    bg = SimulatedRig(
+        background_plane((H, W), cfg.background_reflectance),
+        o,
+        seed=cfg.seed + 1,
+        gain=rig.gain,
+        visit="background",
+        stage_seed=cfg.seed,
+    )
     cal_plate = plate((H, W), cfg.calibration_height_mm, cfg.calibration_albedo)
     target, skipped = None, None
     if o.plate_edge_target_mm > 0:  # a slanted-edge square printed on the plate
@@ -241,10 +298,12 @@ def make_scenes(cfg: SimulationConfig, surface, azimuths) -> tuple[SimulatedRig,
             skipped = str(e)
     if target is not None:
         print_reflectance = target.pixel_reflectance()
-        cal_plate = replace(cal_plate, albedo=(cal_plate.albedo * print_reflectance)
-                            .astype(np.float32))
-    cal = SimulatedRig(cal_plate, o, seed=cfg.seed + 2, gain=rig.gain, visit="calibration",
-                       stage_seed=cfg.seed)
+        cal_plate = replace(
+            cal_plate, albedo=(cal_plate.albedo * print_reflectance).astype(np.float32)
+        )
+    cal = SimulatedRig(
+        cal_plate, o, seed=cfg.seed + 2, gain=rig.gain, visit="calibration", stage_seed=cfg.seed
+    )
     if target is not None:
         cal.sharp_print, cal._print_reflectance = target, print_reflectance
     cal.print_skipped = skipped
@@ -262,18 +321,25 @@ def rig_truth(cfg: SimulationConfig, scenes, azimuths) -> dict:
         "polar_angle_true_deg": o.true_polar_angle_deg,
         "azimuths_nominal_deg": list(azimuths),
         "azimuths_true_deg": per_visit,
-        "note": ("azimuths_true_deg per visit of the stage (object session, background with "
-                 "the reference plane, calibration plate); the manifest keeps the nominal "
-                 "geometry"),
-        "projector_response": resp.to_manifest() if resp is not None else
-        {"type": "linear", "black_level_fringes_only": o.fringe_black},
-        "projector_harmonic_ratio": {"B2/B1": resp.harmonic_ratio(2), "B3/B1":
-                                     resp.harmonic_ratio(3)} if resp is not None else None,
-        "camera_psf": {"kind": o.psf, "sigma_px": o.psf_sigma_px} if o.psf_sigma_px > 0
+        "note": (
+            "azimuths_true_deg per visit of the stage (object session, background with "
+            "the reference plane, calibration plate); the manifest keeps the nominal "
+            "geometry"
+        ),
+        "projector_response": resp.to_manifest()
+        if resp is not None
+        else {"type": "linear", "black_level_fringes_only": o.fringe_black},
+        "projector_harmonic_ratio": {
+            "B2/B1": resp.harmonic_ratio(2),
+            "B3/B1": resp.harmonic_ratio(3),
+        }
+        if resp is not None
         else None,
+        "camera_psf": {"kind": o.psf, "sigma_px": o.psf_sigma_px} if o.psf_sigma_px > 0 else None,
         "plate_edge_target": scenes[2].sharp_print.to_json()
-        if scenes[2].sharp_print is not None else
-        {"skipped": scenes[2].print_skipped} if getattr(scenes[2], "print_skipped", None)
+        if scenes[2].sharp_print is not None
+        else {"skipped": scenes[2].print_skipped}
+        if getattr(scenes[2], "print_skipped", None)
         else None,
     }
 
@@ -286,11 +352,16 @@ def _write_truth(folder: Path, s, cfg: SimulationConfig, scenes, periods, second
         "kind": "truth",
         "software": {"name": "reliefscan", "version": __version__},
         "target": s.name,
-        "brdf": {"model": "ward", "rho_L_object_mean": float(s.albedo[s.object_mask].mean())
-                 if s.object_mask.any() else None,
-                 "rho_s_object": float(s.rho_s[s.object_mask].max()) if s.object_mask.any() else 0.0,
-                 "beta": s.beta, "rho_L_map": "albedo.png",
-                 "note": "rho_L per pixel in albedo.png; rho_s and beta are the object's"},
+        "brdf": {
+            "model": "ward",
+            "rho_L_object_mean": float(s.albedo[s.object_mask].mean())
+            if s.object_mask.any()
+            else None,
+            "rho_s_object": float(s.rho_s[s.object_mask].max()) if s.object_mask.any() else 0.0,
+            "beta": s.beta,
+            "rho_L_map": "albedo.png",
+            "note": "rho_L per pixel in albedo.png; rho_s and beta are the object's",
+        },
         "object": s.info,
         "exposure_gain": rig.gain,
         "fringe_periods_mm": periods,
@@ -303,8 +374,9 @@ def _write_truth(folder: Path, s, cfg: SimulationConfig, scenes, periods, second
     write_png(folder / "object_mask.png", np.where(s.object_mask, 255, 0).astype(np.uint8))
     # how many azimuths light each point (not in cast or attached shadow): where fewer
     # than three do, structured light cannot vote and photometric stereo is underdetermined
-    lit = sum((rig._azimuth_terms(a)["diffuse_cos"] > 0).astype(np.uint8)
-              for a in rig.azimuths_used)
+    lit = sum(
+        (rig._azimuth_terms(a)["diffuse_cos"] > 0).astype(np.uint8) for a in rig.azimuths_used
+    )
     write_png(folder / "lit_count.png", lit.astype(np.uint8))
     write_png(folder / "color.png", encode_unit(s.albedo[..., None] * s.tint))
 
@@ -316,8 +388,9 @@ def profile_optics(profile: str = "ideal", **overrides) -> Optics:
     return Optics(**{**RIG_PROFILES[profile], **overrides})
 
 
-def quick_config(target: str, pitch_mm: float | None = None, *, profile: str = "ideal",
-                 **overrides) -> SimulationConfig:
+def quick_config(
+    target: str, pitch_mm: float | None = None, *, profile: str = "ideal", **overrides
+) -> SimulationConfig:
     """A config for a target with an optional pitch, a rig profile (``RIG_PROFILES``) and
     overrides of SimulationConfig/Optics fields (applied over the profile)."""
     optics_fields = set(Optics.__dataclass_fields__)
@@ -325,5 +398,7 @@ def quick_config(target: str, pitch_mm: float | None = None, *, profile: str = "
     c_over = {k: v for k, v in overrides.items() if k not in optics_fields}
     if pitch_mm is not None:
         o_over["pixel_pitch_mm"] = pitch_mm
-    return replace(SimulationConfig(target=target, rig_profile=profile, **c_over),
-                   optics=profile_optics(profile, **o_over))
+    return replace(
+        SimulationConfig(target=target, rig_profile=profile, **c_over),
+        optics=profile_optics(profile, **o_over),
+    )

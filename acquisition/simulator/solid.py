@@ -27,8 +27,9 @@ from ..raster import face_normals, rasterize
 from .targets import Surface, Wedge, _size
 
 
-def _wave_noise3(p: np.ndarray, rng: np.random.Generator, n_waves: int, lam_min: float,
-                 lam_max: float) -> np.ndarray:
+def _wave_noise3(
+    p: np.ndarray, rng: np.random.Generator, n_waves: int, lam_min: float, lam_max: float
+) -> np.ndarray:
     """Smooth solid noise (a sum of random 3D plane waves), unit RMS, at points (N, 3)."""
     lams = np.exp(rng.uniform(np.log(lam_min), np.log(lam_max), n_waves))
     dirs = rng.normal(size=(n_waves, 3))
@@ -40,8 +41,13 @@ def _wave_noise3(p: np.ndarray, rng: np.random.Generator, n_waves: int, lam_min:
     return out / np.sqrt(0.5 * np.sum(lams / lam_max))
 
 
-def face_wedges(half_u: float, half_v: float, rng: np.random.Generator,
-                fill_u: float = 0.72, fill_v: float = 0.6) -> list[Wedge]:
+def face_wedges(
+    half_u: float,
+    half_v: float,
+    rng: np.random.Generator,
+    fill_u: float = 0.72,
+    fill_v: float = 0.6,
+) -> list[Wedge]:
     """Lines of wedges (depth 0.1-0.5 mm) in a face's (u, v) plane, inside
     ``|u| < fill_u half_u`` and ``|v| < fill_v half_v`` (the flat part of the face)."""
     wedges: list[Wedge] = []
@@ -111,15 +117,21 @@ class TabletSolid:
         return d
 
     def info(self) -> dict:
-        return {"kind": "tablet-solid", "size_mm": list(self.size_mm), "exponent": self.exponent,
-                "seed": self.seed, "frame": "object frame: obverse +z, right edge +x, top edge +y",
-                "wedges": {k: [w.__dict__ for w in ws] for k, ws in self.wedges.items()}}
+        return {
+            "kind": "tablet-solid",
+            "size_mm": list(self.size_mm),
+            "exponent": self.exponent,
+            "seed": self.seed,
+            "frame": "object frame: obverse +z, right edge +x, top edge +y",
+            "wedges": {k: [w.__dict__ for w in ws] for k, ws in self.wedges.items()},
+        }
 
     @staticmethod
     def from_info(d: dict) -> "TabletSolid":
         wedges = {k: [Wedge(**w) for w in ws] for k, ws in d["wedges"].items()}
-        return TabletSolid(tuple(float(v) for v in d["size_mm"]), float(d["exponent"]),
-                           int(d["seed"]), wedges)
+        return TabletSolid(
+            tuple(float(v) for v in d["size_mm"]), float(d["exponent"]), int(d["seed"]), wedges
+        )
 
     # --- the mesh ------------------------------------------------------------------
     def mesh(self, spacing_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -208,9 +220,16 @@ def place(vertices: np.ndarray, rotation: np.ndarray, offset_mm=(0.0, 0.0), name
     return Pose(r, t, name)
 
 
-def posed_surface(solid: TabletSolid, pose: Pose, pitch_mm: float, *, margin_mm: float = 2.0,
-                  shape: tuple[int, int] | None = None, mesh=None,
-                  background_reflectance: float = 1.0) -> Surface:
+def posed_surface(
+    solid: TabletSolid,
+    pose: Pose,
+    pitch_mm: float,
+    *,
+    margin_mm: float = 2.0,
+    shape: tuple[int, int] | None = None,
+    mesh=None,
+    background_reflectance: float = 1.0,
+) -> Surface:
     """The height field the camera sees of the posed solid, as a simulator target.
 
     ``mesh``: (vertices, faces, patch) of ``solid.mesh`` (default: spacing pitch / 2).
@@ -234,7 +253,7 @@ def posed_surface(solid: TabletSolid, pose: Pose, pitch_mm: float, *, margin_mm:
     # the object-frame point of every visible pixel: barycentric mix of its triangle's corners
     tri = faces[ras.face[obj]]
     b = ras.bary[obj]
-    p_obj = (verts[tri[:, 0]] * b[:, :1] + verts[tri[:, 1]] * b[:, 1:2] + verts[tri[:, 2]] * b[:, 2:])
+    p_obj = verts[tri[:, 0]] * b[:, :1] + verts[tri[:, 1]] * b[:, 1:2] + verts[tri[:, 2]] * b[:, 2:]
     alb, tin = solid.albedo_tint(p_obj)
     albedo = np.full((H, W), background_reflectance)
     tint = np.ones((H, W, 3))
@@ -242,6 +261,14 @@ def posed_surface(solid: TabletSolid, pose: Pose, pitch_mm: float, *, margin_mm:
     tint[obj] = tin
     rho_s = np.where(obj, 0.03, 0.0)
     info = {**solid.info(), "pose": pose.to_dict()}
-    return Surface("tablet-solid", height.astype(np.float32), normals.astype(np.float32),
-                   albedo.astype(np.float32), tint.astype(np.float32), rho_s.astype(np.float32),
-                   0.35, obj, info)
+    return Surface(
+        "tablet-solid",
+        height.astype(np.float32),
+        normals.astype(np.float32),
+        albedo.astype(np.float32),
+        tint.astype(np.float32),
+        rho_s.astype(np.float32),
+        0.35,
+        obj,
+        info,
+    )

@@ -35,8 +35,9 @@ POSE_FILE = "pose.json"
 SOLID_PLY = "solid.ply"
 
 
-def pose_for(name: str, vertices: np.ndarray, tilt_deg=(0.0, 0.0, 0.0),
-             offset_mm=(0.0, 0.0)) -> Pose:
+def pose_for(
+    name: str, vertices: np.ndarray, tilt_deg=(0.0, 0.0, 0.0), offset_mm=(0.0, 0.0)
+) -> Pose:
     """The named pose (face ``name`` up), tilted by ``tilt_deg`` (x, y, z, degrees, applied
     after it), resting on the stage and moved by ``offset_mm`` in x, y."""
     if name not in POSES:
@@ -50,19 +51,36 @@ def write_solid_ply(path: Path, solid: TabletSolid, spacing_mm: float) -> None:
     import trimesh
 
     from ..export.mesh import Mesh, write_ply
+
     v, f, _ = solid.mesh(spacing_mm)
     n = trimesh.Trimesh(v, f, process=False).vertex_normals
-    write_ply(path, Mesh(v.astype(np.float32), f.astype(np.int32), n.astype(np.float32), None,
-                         float(spacing_mm)),
-              comments=["frame object (obverse +z, right edge +x, top edge +y)",
-                        f"tablet_solid seed {solid.seed} size_mm {list(solid.size_mm)} "
-                        f"exponent {solid.exponent}"], fsync=False)
+    write_ply(
+        path,
+        Mesh(
+            v.astype(np.float32), f.astype(np.int32), n.astype(np.float32), None, float(spacing_mm)
+        ),
+        comments=[
+            "frame object (obverse +z, right edge +x, top edge +y)",
+            f"tablet_solid seed {solid.seed} size_mm {list(solid.size_mm)} "
+            f"exponent {solid.exponent}",
+        ],
+        fsync=False,
+    )
 
 
-def simulate_solid_pose(scan_dir: str | Path, cfg: SimulationConfig, pose_name: str, *,
-                        solid: TabletSolid | None = None, tilt_deg=(0.0, 0.0, 0.0),
-                        offset_mm=(0.0, 0.0), overwrite: bool = False, progress=None,
-                        mesh=None, pose: Pose | None = None) -> Path:
+def simulate_solid_pose(
+    scan_dir: str | Path,
+    cfg: SimulationConfig,
+    pose_name: str,
+    *,
+    solid: TabletSolid | None = None,
+    tilt_deg=(0.0, 0.0, 0.0),
+    offset_mm=(0.0, 0.0),
+    overwrite: bool = False,
+    progress=None,
+    mesh=None,
+    pose: Pose | None = None,
+) -> Path:
     """Simulate one scan of the tablet solid in a pose; returns the scan folder.
 
     ``cfg``: the rig and scan settings (its target and image shape are ignored: the field
@@ -73,18 +91,22 @@ def simulate_solid_pose(scan_dir: str | Path, cfg: SimulationConfig, pose_name: 
     pitch = cfg.optics.pixel_pitch_mm
     mesh = mesh if mesh is not None else solid.mesh(pitch / 2.0)
     pose = pose if pose is not None else pose_for(pose_name, mesh[0], tilt_deg, offset_mm)
-    surface = posed_surface(solid, pose, pitch, mesh=mesh,
-                            background_reflectance=cfg.background_reflectance)
+    surface = posed_surface(
+        solid, pose, pitch, mesh=mesh, background_reflectance=cfg.background_reflectance
+    )
     cfg = replace(cfg, target="tablet", image_shape=None)
 
     def extra(truth: Path) -> None:
         write_json_atomic(truth / SOLID_FILE, solid.info())
-        write_json_atomic(truth / POSE_FILE, {**pose.to_dict(), "tilt_deg": list(tilt_deg),
-                                              "offset_mm": list(offset_mm)})
+        write_json_atomic(
+            truth / POSE_FILE,
+            {**pose.to_dict(), "tilt_deg": list(tilt_deg), "offset_mm": list(offset_mm)},
+        )
         write_solid_ply(truth / SOLID_PLY, solid, max(TRUTH_PLY_SPACING_MM, pitch))
 
-    return simulate(scan_dir, cfg, overwrite=overwrite, progress=progress, surface=surface,
-                    truth_extra=extra)
+    return simulate(
+        scan_dir, cfg, overwrite=overwrite, progress=progress, surface=surface, truth_extra=extra
+    )
 
 
 def load_truth(folder: str | Path) -> tuple[TabletSolid, Pose]:
@@ -94,15 +116,25 @@ def load_truth(folder: str | Path) -> tuple[TabletSolid, Pose]:
     for base in (folder, folder / "truth"):
         if (base / SOLID_FILE).is_file() and (base / POSE_FILE).is_file():
             try:
-                return (TabletSolid.from_info(json.loads((base / SOLID_FILE).read_text())),
-                        Pose.from_dict(json.loads((base / POSE_FILE).read_text())))
+                return (
+                    TabletSolid.from_info(json.loads((base / SOLID_FILE).read_text())),
+                    Pose.from_dict(json.loads((base / POSE_FILE).read_text())),
+                )
             except (KeyError, TypeError, ValueError) as e:
                 raise ReliefscanError(f"{base}: bad {SOLID_FILE}/{POSE_FILE} ({e})") from None
     raise ReliefscanError(f"{folder}: no {SOLID_FILE} and {POSE_FILE} (not a simulated solid scan)")
 
 
-def write_truth_face(folder: str | Path, solid: TabletSolid, pose: Pose, pitch_mm: float, *,
-                     shape: tuple[int, int] | None = None, mesh=None, overwrite: bool = False) -> Path:
+def write_truth_face(
+    folder: str | Path,
+    solid: TabletSolid,
+    pose: Pose,
+    pitch_mm: float,
+    *,
+    shape: tuple[int, int] | None = None,
+    mesh=None,
+    overwrite: bool = False,
+) -> Path:
     """A face's truth without rendering a scan: the folder ``simulate`` would write as
     ``truth/`` for this pose (height.tif, normals.png, mask.png, color.png, albedo.png,
     result.json, solid.json, pose.json), which ``merge`` reads like a reconstruction: the
@@ -112,14 +144,19 @@ def write_truth_face(folder: str | Path, solid: TabletSolid, pose: Pose, pitch_m
     from .. import safety
     from ..export.outputs import encode_unit, write_height, write_maps
     from ..scan.imageio import write_png
+
     folder = Path(folder)
     safety.check_output(folder, kinds=("simulated-scan",), overwrite=overwrite)
     mesh = mesh if mesh is not None else solid.mesh(pitch_mm / 2.0)
     s = posed_surface(solid, pose, pitch_mm, mesh=mesh, shape=shape)
     tmp = safety.prepare_partial(folder, "simulated-scan")
     try:
-        result = {"kind": "truth", "target": s.name, "object": s.info,
-                  "scan": {"pixel_pitch_mm": pitch_mm, "image_size": list(s.height.shape)}}
+        result = {
+            "kind": "truth",
+            "target": s.name,
+            "object": s.info,
+            "scan": {"pixel_pitch_mm": pitch_mm, "image_size": list(s.height.shape)},
+        }
         write_maps(tmp, s.normals, s.albedo, np.ones(s.height.shape, bool), result)
         write_height(tmp, "height.tif", s.height, pitch_mm)
         write_png(tmp / "object_mask.png", np.where(s.object_mask, 255, 0).astype(np.uint8))

@@ -40,8 +40,9 @@ def pixel_grid(height: int, width: int, pitch: float) -> tuple[np.ndarray, np.nd
     return np.meshgrid(x, y)  # each (H, W)
 
 
-def _size(extent_mm: tuple[float, float], pitch: float,
-          shape: tuple[int, int] | None = None) -> tuple[int, int]:
+def _size(
+    extent_mm: tuple[float, float], pitch: float, shape: tuple[int, int] | None = None
+) -> tuple[int, int]:
     """(H, W) for a field of view (height_mm, width_mm); even sizes.  An explicit camera
     ``shape`` (rows, columns) wins."""
     if shape is not None:
@@ -66,9 +67,18 @@ def _background(shape, reflectance: float):
     return albedo, tint
 
 
-def sphere(name: str, diameter_mm: float, pitch: float, albedo: float, rho_s: float,
-           beta: float, background_reflectance: float, tint=(1.0, 1.0, 1.0),
-           margin_mm: float = 2.0, shape: tuple[int, int] | None = None) -> Surface:
+def sphere(
+    name: str,
+    diameter_mm: float,
+    pitch: float,
+    albedo: float,
+    rho_s: float,
+    beta: float,
+    background_reflectance: float,
+    tint=(1.0, 1.0, 1.0),
+    margin_mm: float = 2.0,
+    shape: tuple[int, int] | None = None,
+) -> Surface:
     """A sphere resting on the background plane (centre at height R)."""
     R = diameter_mm / 2.0
     H, W = _size((diameter_mm + 2 * margin_mm,) * 2, pitch, shape)
@@ -84,16 +94,35 @@ def sphere(name: str, diameter_mm: float, pitch: float, albedo: float, rho_s: fl
     alb[inside] = albedo
     tin[inside] = np.asarray(tint, dtype=np.float64)
     rs = np.where(inside, rho_s, 0.0)
-    info = {"kind": "sphere", "diameter_mm": diameter_mm, "center_mm": [0.0, 0.0, R],
-            "center_px": [H / 2.0 - 0.5, W / 2.0 - 0.5], "radius_px": R / pitch}
-    return Surface(name, height.astype(np.float32), normals.astype(np.float32),
-                   alb.astype(np.float32), tin.astype(np.float32), rs.astype(np.float32),
-                   float(beta), inside, info)
+    info = {
+        "kind": "sphere",
+        "diameter_mm": diameter_mm,
+        "center_mm": [0.0, 0.0, R],
+        "center_px": [H / 2.0 - 0.5, W / 2.0 - 0.5],
+        "radius_px": R / pitch,
+    }
+    return Surface(
+        name,
+        height.astype(np.float32),
+        normals.astype(np.float32),
+        alb.astype(np.float32),
+        tin.astype(np.float32),
+        rs.astype(np.float32),
+        float(beta),
+        inside,
+        info,
+    )
 
 
-def flat_block(pitch: float, height_mm: float = 1.0, side_mm: float = 6.0,
-               albedo: float = 0.6, background_reflectance: float = 1.0,
-               margin_mm: float = 2.0, shape: tuple[int, int] | None = None) -> Surface:
+def flat_block(
+    pitch: float,
+    height_mm: float = 1.0,
+    side_mm: float = 6.0,
+    albedo: float = 0.6,
+    background_reflectance: float = 1.0,
+    margin_mm: float = 2.0,
+    shape: tuple[int, int] | None = None,
+) -> Surface:
     """A square block of known height on the background plane."""
     H, W = _size((side_mm + 2 * margin_mm,) * 2, pitch, shape)
     x, y = pixel_grid(H, W, pitch)
@@ -105,9 +134,17 @@ def flat_block(pitch: float, height_mm: float = 1.0, side_mm: float = 6.0,
     alb[inside] = albedo
     tin[inside] = (1.02, 1.0, 0.97)
     info = {"kind": "block", "height_mm": height_mm, "side_mm": side_mm}
-    return Surface("flat", height.astype(np.float32), normals.astype(np.float32),
-                   alb.astype(np.float32), tin.astype(np.float32),
-                   np.zeros((H, W), np.float32), 0.2, inside, info)
+    return Surface(
+        "flat",
+        height.astype(np.float32),
+        normals.astype(np.float32),
+        alb.astype(np.float32),
+        tin.astype(np.float32),
+        np.zeros((H, W), np.float32),
+        0.2,
+        inside,
+        info,
+    )
 
 
 def plate(shape: tuple[int, int], height_mm: float, albedo: float) -> Surface:
@@ -115,20 +152,37 @@ def plate(shape: tuple[int, int], height_mm: float, albedo: float) -> Surface:
     H, W = shape
     normals = np.zeros((H, W, 3), np.float32)
     normals[..., 2] = 1.0
-    return Surface("calibration_plate", np.full(shape, height_mm, np.float32), normals,
-                   np.full(shape, albedo, np.float32), np.ones((H, W, 3), np.float32),
-                   np.zeros(shape, np.float32), 0.2, np.ones(shape, bool),
-                   {"kind": "plate", "height_mm": height_mm})
+    return Surface(
+        "calibration_plate",
+        np.full(shape, height_mm, np.float32),
+        normals,
+        np.full(shape, albedo, np.float32),
+        np.ones((H, W, 3), np.float32),
+        np.zeros(shape, np.float32),
+        0.2,
+        np.ones(shape, bool),
+        {"kind": "plate", "height_mm": height_mm},
+    )
 
 
 def background_plane(shape: tuple[int, int], reflectance: float) -> Surface:
     """The bare white background (reference plane z = 0)."""
     s = plate(shape, 0.0, reflectance)
-    return Surface("background", s.height, s.normals, s.albedo, s.tint, s.rho_s, s.beta,
-                   np.zeros(shape, bool), {"kind": "plane", "height_mm": 0.0})
+    return Surface(
+        "background",
+        s.height,
+        s.normals,
+        s.albedo,
+        s.tint,
+        s.rho_s,
+        s.beta,
+        np.zeros(shape, bool),
+        {"kind": "plane", "height_mm": 0.0},
+    )
 
 
 # --- tablet --------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class Wedge:
@@ -199,16 +253,23 @@ def tablet_wedges(a: float, b: float, rng: np.random.Generator) -> list[Wedge]:
             width = rng.uniform(0.8, 1.1)
             depth = rng.uniform(0.1, 0.5)
             yy = ly + (0.6 if kind != "h" else 0.0)
-            wedges.append(Wedge(float(xpos), float(yy), float(ang), float(length),
-                                float(width), float(depth)))
+            wedges.append(
+                Wedge(float(xpos), float(yy), float(ang), float(length), float(width), float(depth))
+            )
             xpos += (length if kind == "h" else width) + rng.uniform(0.35, 0.7)
             del dx
     return wedges
 
 
-def tablet(pitch: float, seed: int = 7, size_mm=(24.0, 16.0), thickness_mm: float = 6.0,
-           background_reflectance: float = 1.0, margin_mm: float = 2.0,
-           shape: tuple[int, int] | None = None) -> Surface:
+def tablet(
+    pitch: float,
+    seed: int = 7,
+    size_mm=(24.0, 16.0),
+    thickness_mm: float = 6.0,
+    background_reflectance: float = 1.0,
+    margin_mm: float = 2.0,
+    shape: tuple[int, int] | None = None,
+) -> Surface:
     """A pillow-shaped clay tablet with wedge impressions, clay texture and colour.
 
     ``size_mm`` is (width along x, height along y); the field is the tablet plus
@@ -226,8 +287,10 @@ def tablet(pitch: float, seed: int = 7, size_mm=(24.0, 16.0), thickness_mm: floa
         cut = np.zeros_like(xx)
         for w in wedges:  # each wedge only on its bounding box: it is zero outside
             rows, cols = _wedge_window(w, xx, yy)
-            cut[rows, cols] = np.maximum(cut[rows, cols], w.depth_at(xx[rows, cols], yy[rows, cols]))
-        inner = rho4 < 0.85 ** 4
+            cut[rows, cols] = np.maximum(
+                cut[rows, cols], w.depth_at(xx[rows, cols], yy[rows, cols])
+            )
+        inner = rho4 < 0.85**4
         return np.where(rho4 < 1.0, base - np.where(inner, cut, 0.0), 0.0), rho4 < 1.0
 
     h, inside = height_fn(x, y)
@@ -247,16 +310,34 @@ def tablet(pitch: float, seed: int = 7, size_mm=(24.0, 16.0), thickness_mm: floa
     tint = np.stack([1.18 + 0.05 * warm, 0.98 + 0.0 * warm, 0.80 - 0.05 * warm], axis=-1)
     tin[inside] = tint[inside]
     rho_s = np.where(inside, 0.03, 0.0)
-    info = {"kind": "tablet", "size_mm": list(size_mm), "thickness_mm": thickness_mm,
-            "wedges": [w.__dict__ for w in wedges], "seed": seed}
-    return Surface("tablet", h.astype(np.float32), normals.astype(np.float32),
-                   alb.astype(np.float32), tin.astype(np.float32), rho_s.astype(np.float32),
-                   0.35, inside, info)
+    info = {
+        "kind": "tablet",
+        "size_mm": list(size_mm),
+        "thickness_mm": thickness_mm,
+        "wedges": [w.__dict__ for w in wedges],
+        "seed": seed,
+    }
+    return Surface(
+        "tablet",
+        h.astype(np.float32),
+        normals.astype(np.float32),
+        alb.astype(np.float32),
+        tin.astype(np.float32),
+        rho_s.astype(np.float32),
+        0.35,
+        inside,
+        info,
+    )
 
 
-def make_target(name: str, pitch: float, background_reflectance: float = 1.0,
-                seed: int = 7, shape: tuple[int, int] | None = None,
-                tablet_size_mm: tuple[float, float] | None = None) -> Surface:
+def make_target(
+    name: str,
+    pitch: float,
+    background_reflectance: float = 1.0,
+    seed: int = 7,
+    shape: tuple[int, int] | None = None,
+    tablet_size_mm: tuple[float, float] | None = None,
+) -> Surface:
     """Build a named built-in target at the given pixel pitch (mm).
 
     ``shape``: camera (rows, columns), centred on the target (default: the target's own
@@ -266,19 +347,42 @@ def make_target(name: str, pitch: float, background_reflectance: float = 1.0,
     if tablet_size_mm is not None and name != "tablet":
         raise ValueError(f"tablet_size_mm is for the tablet target, not {name!r}")
     if name == "mouseball":
-        return sphere("mouseball", 22.7, pitch, albedo=0.85, rho_s=0.0, beta=0.2,
-                      background_reflectance=background_reflectance, tint=(1.0, 1.0, 1.0),
-                      shape=shape)
+        return sphere(
+            "mouseball",
+            22.7,
+            pitch,
+            albedo=0.85,
+            rho_s=0.0,
+            beta=0.2,
+            background_reflectance=background_reflectance,
+            tint=(1.0, 1.0, 1.0),
+            shape=shape,
+        )
     if name == "ballbearing":
-        return sphere("ballbearing", 12.7, pitch, albedo=0.22, rho_s=0.15, beta=0.25,
-                      background_reflectance=background_reflectance, tint=(0.95, 1.0, 1.05),
-                      shape=shape)
+        return sphere(
+            "ballbearing",
+            12.7,
+            pitch,
+            albedo=0.22,
+            rho_s=0.15,
+            beta=0.25,
+            background_reflectance=background_reflectance,
+            tint=(0.95, 1.0, 1.05),
+            shape=shape,
+        )
     if name == "flat":
         return flat_block(pitch, background_reflectance=background_reflectance, shape=shape)
     if name == "tablet":
-        size = tuple(float(v) for v in tablet_size_mm) if tablet_size_mm is not None else (24.0, 16.0)
+        size = (
+            tuple(float(v) for v in tablet_size_mm) if tablet_size_mm is not None else (24.0, 16.0)
+        )
         if len(size) != 2 or min(size) <= 0:
             raise ValueError(f"tablet_size_mm {tablet_size_mm!r}: expected (width, height) > 0")
-        return tablet(pitch, seed=seed, size_mm=size, background_reflectance=background_reflectance,
-                      shape=shape)
+        return tablet(
+            pitch,
+            seed=seed,
+            size_mm=size,
+            background_reflectance=background_reflectance,
+            shape=shape,
+        )
     raise ValueError(f"unknown target {name!r}; expected one of {', '.join(TARGETS)}")

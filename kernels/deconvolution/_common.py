@@ -43,11 +43,13 @@ def _fill_missing(stack: np.ndarray) -> np.ndarray | None:
     if not bad.any():
         return None
     from scipy import ndimage
+
     for k in range(stack.shape[0]):
         if bad[k].all():
             stack[k] = 0.0
         elif bad[k].any():
-            idx = ndimage.distance_transform_edt(bad[k], return_distances=False,
-                                                 return_indices=True)
+            idx = ndimage.distance_transform_edt(
+                bad[k], return_distances=False, return_indices=True
+            )
             stack[k] = stack[k][idx[0], idx[1]]
     return bad

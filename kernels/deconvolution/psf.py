@@ -92,11 +92,17 @@ class SeparableFilter:
     @property
     def noise_gain(self) -> float:
         """Std of the output over the std of white input noise: ‖k‖₂."""
-        return float(np.sqrt(np.sum(self.kernel ** 2)))
+        return float(np.sqrt(np.sum(self.kernel**2)))
 
 
-def wiener_filter(psf_taps, regularization: float, *, radius: int | None = None,
-                  rank_tol: float = 1e-6, grid: int = 256) -> SeparableFilter:
+def wiener_filter(
+    psf_taps,
+    regularization: float,
+    *,
+    radius: int | None = None,
+    rank_tol: float = 1e-6,
+    grid: int = 256,
+) -> SeparableFilter:
     """Regularised inverse of the separable PSF ``h ⊗ h``, as a few separable terms.
 
     The filter's transfer function is
@@ -142,15 +148,20 @@ def wiener_filter(psf_taps, regularization: float, *, radius: int | None = None,
     w = hh / (hh * hh + lam * (s2[:, None] + s2[None, :]))
     k = np.fft.fftshift(np.real(np.fft.ifft2(w)))
     c = grid // 2
-    k = k[c - R:c + R + 1, c - R:c + R + 1]
+    k = k[c - R : c + R + 1, c - R : c + R + 1]
     k = k / k.sum()  # the truncation's DC loss put back
     u, s, vt = np.linalg.svd(k)
-    energy = np.cumsum(s ** 2) / np.sum(s ** 2)
+    energy = np.cumsum(s**2) / np.sum(s**2)
     rank = int(np.searchsorted(energy, 1.0 - rank_tol) + 1)
     approx = sum(np.outer(u[:, j], vt[j]) * s[j] for j in range(rank))
     dc = float(approx.sum())  # the rank truncation moves the DC gain a little: put it back
     rows = tuple(np.ascontiguousarray(u[:, j] * math.sqrt(s[j]) / dc) for j in range(rank))
     cols = tuple(np.ascontiguousarray(vt[j] * math.sqrt(s[j])) for j in range(rank))
-    design = {"kind": "wiener", "regularization": lam, "radius": R, "rank": rank,
-              "energy_left_out": float(1.0 - energy[rank - 1])}
+    design = {
+        "kind": "wiener",
+        "regularization": lam,
+        "radius": R,
+        "rank": rank,
+        "energy_left_out": float(1.0 - energy[rank - 1]),
+    }
     return SeparableFilter(rows, cols, design)

@@ -13,6 +13,7 @@ from .psf import SeparableFilter
 # Taichi kernels: separable correlation passes (``lanes``: see _common)
 # ----------------------------------------------------------------------------------------------
 
+
 @ti.func
 def _mirror(i, n):
     """Index i reflected into [0, n) (edge pixel repeated: d c b a | a b c d), |overhang| <= n."""
@@ -25,9 +26,12 @@ def _mirror(i, n):
 
 
 @ti.kernel
-def _pass_cols_mirror(src: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                      taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                      dst: ti.types.ndarray(dtype=ti.f32, ndim=3), lanes: ti.template()):
+def _pass_cols_mirror(
+    src: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    dst: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lanes: ti.template(),
+):
     n_img, height, width = src.shape[0], src.shape[1], src.shape[2]
     r = (taps.shape[0] - 1) // 2
     for k, i, run in ti.ndrange(n_img, height, (width + lanes - 1) // lanes):
@@ -43,9 +47,12 @@ def _pass_cols_mirror(src: ti.types.ndarray(dtype=ti.f32, ndim=3),
 
 
 @ti.kernel
-def _pass_rows_mirror(src: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                      taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                      dst: ti.types.ndarray(dtype=ti.f32, ndim=3), lanes: ti.template()):
+def _pass_rows_mirror(
+    src: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    dst: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lanes: ti.template(),
+):
     """dst += the pass along the rows (the terms of a SeparableFilter accumulate)."""
     n_img, height, width = src.shape[0], src.shape[1], src.shape[2]
     r = (taps.shape[0] - 1) // 2
@@ -66,8 +73,9 @@ def _check_filter(filt: SeparableFilter, height: int, width: int) -> None:
     if not isinstance(filt, SeparableFilter):
         raise ValueError(f"filt must be a SeparableFilter, got {type(filt).__name__}")
     if filt.radius >= min(height, width):
-        raise ValueError(f"filter radius {filt.radius} must be below the image size "
-                         f"({height} x {width})")
+        raise ValueError(
+            f"filter radius {filt.radius} must be below the image size ({height} x {width})"
+        )
 
 
 def filter_stack(images, filt: SeparableFilter, *, per_pixel: bool | None = None) -> np.ndarray:
@@ -121,7 +129,7 @@ def filter_stack_reference(images, filt: SeparableFilter) -> np.ndarray:
     out = np.zeros(stack.shape, np.float64)
     for di in range(2 * R + 1):
         for dj in range(2 * R + 1):
-            out += k[di, dj] * padded[:, di:di + height, dj:dj + width]
+            out += k[di, dj] * padded[:, di : di + height, dj : dj + width]
     out = out.astype(np.float32)
     if bad is not None:
         out[bad] = np.nan

@@ -24,10 +24,14 @@ for the dual step σ_d = 0.95 (1/τ − 1/2) / 8 used here."""
 # the blur of u is the "valid" correlation onto the frame (K, H, W), and its adjoint the "full"
 # convolution back onto the extended frame.  With symmetric taps the adjoint uses the same taps.
 
+
 @ti.kernel
-def _blur_cols_valid(u: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                     taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                     a: ti.types.ndarray(dtype=ti.f32, ndim=3), lanes: ti.template()):
+def _blur_cols_valid(
+    u: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    a: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lanes: ti.template(),
+):
     n_img, height_e, width = a.shape[0], a.shape[1], a.shape[2]
     for k, i, run in ti.ndrange(n_img, height_e, (width + lanes - 1) // lanes):
         j0 = run * lanes
@@ -42,11 +46,14 @@ def _blur_cols_valid(u: ti.types.ndarray(dtype=ti.f32, ndim=3),
 
 
 @ti.kernel
-def _blur_rows_residual(a: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                        taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                        g: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                        m: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                        res: ti.types.ndarray(dtype=ti.f32, ndim=3), lanes: ti.template()):
+def _blur_rows_residual(
+    a: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    g: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    m: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    res: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lanes: ti.template(),
+):
     """res = m (blur(u) − g): m is 1 where observed, 0 where missing."""
     n_img, height, width = res.shape[0], res.shape[1], res.shape[2]
     for k, i, run in ti.ndrange(n_img, height, (width + lanes - 1) // lanes):
@@ -62,9 +69,12 @@ def _blur_rows_residual(a: ti.types.ndarray(dtype=ti.f32, ndim=3),
 
 
 @ti.kernel
-def _adjoint_rows(res: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                  taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                  c: ti.types.ndarray(dtype=ti.f32, ndim=3), lanes: ti.template()):
+def _adjoint_rows(
+    res: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    c: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lanes: ti.template(),
+):
     n_img, height_e, width = c.shape[0], c.shape[1], c.shape[2]
     height = res.shape[1]
     for k, i, run in ti.ndrange(n_img, height_e, (width + lanes - 1) // lanes):
@@ -82,9 +92,12 @@ def _adjoint_rows(res: ti.types.ndarray(dtype=ti.f32, ndim=3),
 
 
 @ti.kernel
-def _adjoint_cols(c: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                  taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                  d: ti.types.ndarray(dtype=ti.f32, ndim=3), lanes: ti.template()):
+def _adjoint_cols(
+    c: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    d: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lanes: ti.template(),
+):
     n_img, height_e, width_e = d.shape[0], d.shape[1], d.shape[2]
     width = c.shape[2]
     for k, i, run in ti.ndrange(n_img, height_e, (width_e + lanes - 1) // lanes):
@@ -102,10 +115,14 @@ def _adjoint_cols(c: ti.types.ndarray(dtype=ti.f32, ndim=3),
 
 
 @ti.kernel
-def _dual_step(ubar: ti.types.ndarray(dtype=ti.f32, ndim=3),
-               px: ti.types.ndarray(dtype=ti.f32, ndim=3),
-               py: ti.types.ndarray(dtype=ti.f32, ndim=3), sigma: ti.f32, weight: ti.f32,
-               lanes: ti.template()):
+def _dual_step(
+    ubar: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    px: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    py: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    sigma: ti.f32,
+    weight: ti.f32,
+    lanes: ti.template(),
+):
     """p ← projection onto {|p(x)| <= μ} of p + σ ∇ū (forward differences, Neumann; the
     norm of p(x) is taken over all K images jointly)."""
     n_img, height_e, width_e = ubar.shape[0], ubar.shape[1], ubar.shape[2]
@@ -137,11 +154,15 @@ def _dual_step(ubar: ti.types.ndarray(dtype=ti.f32, ndim=3),
 
 
 @ti.kernel
-def _primal_step(u: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                 ubar: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                 d: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                 px: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                 py: ti.types.ndarray(dtype=ti.f32, ndim=3), tau: ti.f32, lanes: ti.template()):
+def _primal_step(
+    u: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    ubar: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    d: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    px: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    py: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    tau: ti.f32,
+    lanes: ti.template(),
+):
     """u ← u − τ (Hᵀ r − div p); ū ← 2 u_new − u (div = −∇ᵀ; p is 0 on the last column/row)."""
     n_img, height_e, width_e = u.shape[0], u.shape[1], u.shape[2]
     for k, i, run in ti.ndrange(n_img, height_e, (width_e + lanes - 1) // lanes):
@@ -251,13 +272,14 @@ class TVDeconvolution:
         self.iterations += int(iterations)
         r = self.r
         h, w = self.shape
-        out = np.ascontiguousarray(self._u.to_numpy()[:, r:r + h, r:r + w])
+        out = np.ascontiguousarray(self._u.to_numpy()[:, r : r + h, r : r + w])
         out[self._missing] = np.nan
         return out[0] if self._two_d else out
 
 
-def tv_deconvolve(stack, psf_taps, weight: float, iterations: int = 300, *,
-                  per_pixel: bool | None = None) -> np.ndarray:
+def tv_deconvolve(
+    stack, psf_taps, weight: float, iterations: int = 300, *, per_pixel: bool | None = None
+) -> np.ndarray:
     """Joint (vectorial) total-variation deconvolution of images of one scene (Taichi kernels).
 
     Minimizes ``½ Σ_k Σ_x m_k(x) ((h⊗h ∗ u_k)(x) − g_k(x))² + μ Σ_x sqrt(Σ_k |∇u_k(x)|²)``
@@ -301,8 +323,7 @@ def tv_deconvolve(stack, psf_taps, weight: float, iterations: int = 300, *,
 def tv_deconvolve_reference(stack, psf_taps, weight: float, iterations: int = 300) -> np.ndarray:
     """Plain numpy version of :func:`tv_deconvolve` (float64 arithmetic, float32 result): the
     same iteration written with array slicing and ``np.convolve``-style sums."""
-    g, two_d, taps, weight, iterations, observed = _tv_prepare(stack, psf_taps, weight,
-                                                                iterations)
+    g, two_d, taps, weight, iterations, observed = _tv_prepare(stack, psf_taps, weight, iterations)
     g = g.astype(np.float64)
     m = observed.astype(np.float64)
     n_img, height, width = g.shape
@@ -325,21 +346,21 @@ def tv_deconvolve_reference(stack, psf_taps, weight: float, iterations: int = 30
         scale = np.where(norm > weight, weight / np.maximum(norm, 1e-300), 1.0)
         px *= scale
         py *= scale
-        a = sum(taps[t] * u[:, :, t:t + width] for t in range(n))  # (K, H+2r, W)
-        b = sum(taps[t] * a[:, t:t + height, :] for t in range(n))  # (K, H, W)
+        a = sum(taps[t] * u[:, :, t : t + width] for t in range(n))  # (K, H+2r, W)
+        b = sum(taps[t] * a[:, t : t + height, :] for t in range(n))  # (K, H, W)
         res = m * (b - g)
         c = np.zeros((n_img, height + 2 * r, width))
         for t in range(n):
-            c[:, t:t + height, :] += taps[t] * res
+            c[:, t : t + height, :] += taps[t] * res
         d = np.zeros_like(u)
         for t in range(n):
-            d[:, :, t:t + width] += taps[t] * c
+            d[:, :, t : t + width] += taps[t] * c
         div = px + py
         div[:, :, 1:] -= px[:, :, :-1]
         div[:, 1:, :] -= py[:, :-1, :]
         new = u - tau * (d - div)
         ubar = 2.0 * new - u
         u = new
-    out = u[:, r:r + height, r:r + width].astype(np.float32)
+    out = u[:, r : r + height, r : r + width].astype(np.float32)
     out[~observed] = np.nan
     return out[0] if two_d else out

@@ -28,14 +28,14 @@ from .lsq_reference import fuse_lsq_reference, lsq_terms_reference, normal_matri
 from .median import MEDIAN_MAX_SIZE, MedianFilter, median_filter_sl, median_filter_sl_reference
 from .multigrid import COARSE_SCALE, LsqSolver, SolveResult, apply_operator_reference
 from .paper import (
-                    DEFAULT_OMEGA,
-                    FusionResult,
-                    SweepProblem,
-                    SweepResult,
-                    SweepSolver,
-                    fuse_height,
-                    fusion_sweep,
-                    sweep_problem,
+    DEFAULT_OMEGA,
+    FusionResult,
+    SweepProblem,
+    SweepResult,
+    SweepSolver,
+    fuse_height,
+    fusion_sweep,
+    sweep_problem,
 )
 from .paper_reference import fusion_energy, fusion_sweep_reference
 from .slopes import MIN_NORMAL_Z, photometric_slopes

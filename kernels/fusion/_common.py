@@ -26,7 +26,6 @@ def _is_finite(v):
     return (ti.bit_cast(v, ti.i32) & 0x7F800000) != 0x7F800000
 
 
-
 def _check_map(x, name: str, shape=None) -> np.ndarray:
     a = _as_real_array(x, name)
     if a.ndim != 2 or 0 in a.shape:
@@ -88,4 +87,3 @@ def _check_median_size(size) -> int:
     if size % 2 == 0 or size > MEDIAN_MAX_SIZE:
         raise ValueError(f"median_size must be odd and <= {MEDIAN_MAX_SIZE}, got {size}")
     return size
-

@@ -42,8 +42,18 @@ def _slope(n: ti.template(), valid: ti.template(), r, c):
 
 
 @ti.kernel
-def _inputs_kernel(h: F32, sl: F32, n: ti.types.ndarray(dtype=ti.f32, ndim=3), valid: U8,
-                   use_x: U8, use_y: U8, given: ti.i32, chi: ti.f32, d1: F32, rhs: F32):
+def _inputs_kernel(
+    h: F32,
+    sl: F32,
+    n: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    valid: U8,
+    use_x: U8,
+    use_y: U8,
+    given: ti.i32,
+    chi: ti.f32,
+    d1: F32,
+    rhs: F32,
+):
     """d1 = h - sl (0 where either is missing) and rhs = D^T e with e = grad h - d on the
     constrained edges (x edge (p, q = p + col): -e at p, +e at q; y edge (p, q = p + row):
     +e at p, -e at q), gathered per pixel from its four edges."""
@@ -98,8 +108,7 @@ def _band_edges(shape) -> list:
     return edges
 
 
-def frequency_bands(height, h_sl, normals, pitch_mm, *, use_x=None, use_y=None,
-                    valid=None) -> dict:
+def frequency_bands(height, h_sl, normals, pitch_mm, *, use_x=None, use_y=None, valid=None) -> dict:
     """Band table of ``final - SL`` and ``final - normals`` (see the module notes).
 
     Parameters
@@ -132,12 +141,18 @@ def frequency_bands(height, h_sl, normals, pitch_mm, *, use_x=None, use_y=None,
     sl = np.ascontiguousarray(h_sl, np.float32)
     n = np.ascontiguousarray(normals, np.float32)
     if h.ndim != 2 or sl.shape != h.shape or n.shape != h.shape + (3,):
-        raise ValueError(f"height (H, W), h_sl (H, W) and normals (H, W, 3) must agree, got "
-                         f"{h.shape}, {sl.shape}, {n.shape}")
+        raise ValueError(
+            f"height (H, W), h_sl (H, W) and normals (H, W, 3) must agree, got "
+            f"{h.shape}, {sl.shape}, {n.shape}"
+        )
     chi = float(pitch_mm)
     shape = h.shape
     runtime.ensure_initialized()
-    v = np.ones(shape, np.uint8) if valid is None else np.ascontiguousarray(valid, bool).view(np.uint8)
+    v = (
+        np.ones(shape, np.uint8)
+        if valid is None
+        else np.ascontiguousarray(valid, bool).view(np.uint8)
+    )
     given = use_x is not None and use_y is not None
     ux = np.ascontiguousarray(use_x, bool).view(np.uint8) if given else v
     uy = np.ascontiguousarray(use_y, bool).view(np.uint8) if given else v
@@ -162,9 +177,9 @@ def frequency_bands(height, h_sl, normals, pitch_mm, *, use_x=None, use_y=None,
     fl2 = (np.arange(shape[1], dtype=np.float32) / (2.0 * shape[1])) ** 2
     f2 = fk2[:, None] + fl2[None, :]
     # wavelength >= e  <=>  f2 <= 1 / e^2; band index = number of edges the wavelength passes
-    bounds = np.array([1.0 / (e * e) for e in edges], np.float32)[::-1]   # ascending
-    idx = len(edges) - np.searchsorted(bounds, f2.ravel(), side="left")   # 0: below edges[0]
-    idx[0] = len(edges)                                                   # (0, 0): infinite
+    bounds = np.array([1.0 / (e * e) for e in edges], np.float32)[::-1]  # ascending
+    idx = len(edges) - np.searchsorted(bounds, f2.ravel(), side="left")  # 0: below edges[0]
+    idx[0] = len(edges)  # (0, 0): infinite
     n_px = float(h.size)
     e1 = np.bincount(idx, weights=(c1.ravel().astype(np.float64) ** 2), minlength=len(edges) + 1)
     e2 = np.bincount(idx, weights=(c2.ravel().astype(np.float64) ** 2), minlength=len(edges) + 1)
@@ -173,14 +188,23 @@ def frequency_bands(height, h_sl, normals, pitch_mm, *, use_x=None, use_y=None,
     for k, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
         if counts[k + 1] == 0:
             continue
-        bands.append({"wavelength_px": [lo, hi], "wavelength_mm": [lo * chi, hi * chi],
-                      "final_minus_sl_rms_mm": float(math.sqrt(e1[k + 1] / n_px)),
-                      "final_minus_normals_rms_mm": float(math.sqrt(e2[k + 1] / n_px))})
-    c1sq = float(np.sum(e1[:len(edges)]))        # the mean (DC) excluded
-    c2sq = float(np.sum(e2[:len(edges)]))
-    return {"bands": bands,
-            "total_rms_mm": {"final_minus_sl": float(math.sqrt(c1sq / n_px)),
-                             "final_minus_normals": float(math.sqrt(c2sq / n_px))},
-            "method": "orthonormal 2-D DCT of final - SL and of final - (least-squares integral "
-                      "of the photometric normals, Neumann boundaries), octave bands of "
-                      "wavelength; the means (DC) are left out"}
+        bands.append(
+            {
+                "wavelength_px": [lo, hi],
+                "wavelength_mm": [lo * chi, hi * chi],
+                "final_minus_sl_rms_mm": float(math.sqrt(e1[k + 1] / n_px)),
+                "final_minus_normals_rms_mm": float(math.sqrt(e2[k + 1] / n_px)),
+            }
+        )
+    c1sq = float(np.sum(e1[: len(edges)]))  # the mean (DC) excluded
+    c2sq = float(np.sum(e2[: len(edges)]))
+    return {
+        "bands": bands,
+        "total_rms_mm": {
+            "final_minus_sl": float(math.sqrt(c1sq / n_px)),
+            "final_minus_normals": float(math.sqrt(c2sq / n_px)),
+        },
+        "method": "orthonormal 2-D DCT of final - SL and of final - (least-squares integral "
+        "of the photometric normals, Neumann boundaries), octave bands of "
+        "wavelength; the means (DC) are left out",
+    }

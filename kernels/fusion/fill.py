@@ -152,7 +152,7 @@ def unanchored_holes(has_sl: np.ndarray, link_x: np.ndarray, link_y: np.ndarray)
         both = dst >= 0
         a.append(src[both])
         b.append(dst[both])
-        anchored_px[src[~both]] = True            # linked to a pixel with structured light
+        anchored_px[src[~both]] = True  # linked to a pixel with structured light
     # links from a pixel with structured light into a hole (to the right / downward)
     for dr, dc, links in ((0, 1, lx), (1, 0, ly)):
         ok = (rows - dr >= 0) & (cols - dc >= 0)

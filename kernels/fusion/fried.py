@@ -14,23 +14,28 @@ from .slopes import photometric_slopes
 
 __all__ = ["FriedStart", "fried_block_start", "fried_block_start_reference"]
 
+
 @ti.kernel
-def _fried_kernel(slopes: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                  usable: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                  hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  rows: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                  cols: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                  owner_r: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                  owner_c: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                  solve: ti.types.ndarray(dtype=ti.f32, ndim=2), chi: ti.f32,
-                  shape_px: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  stats: ti.types.ndarray(dtype=ti.f64, ndim=3),
-                  bh: ti.template(), bw: ti.template()):
+def _fried_kernel(
+    slopes: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    usable: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    rows: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    cols: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    owner_r: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    owner_c: ti.types.ndarray(dtype=ti.i32, ndim=1),
+    solve: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    chi: ti.f32,
+    shape_px: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    stats: ti.types.ndarray(dtype=ti.f64, ndim=3),
+    bh: ti.template(),
+    bw: ti.template(),
+):
     """One thread per block: the Fried solve (see :func:`_fried_matrix` for the layout of the
     slope vector), the block's zero-mean shape into the pixels it owns, and its statistics."""
     for a, b in ti.ndrange(rows.shape[0], cols.shape[0]):
         r0, c0 = rows[a], cols[b]
-        s = ti.Vector([0.0] * (2 * bh * bw), dt=ti.f32)       # (S_Px, S_Py) per pixel
+        s = ti.Vector([0.0] * (2 * bh * bw), dt=ti.f32)  # (S_Px, S_Py) per pixel
         u = ti.Vector([0.0] * (bh * bw), dt=ti.f32)
         for k in ti.static(range(bh * bw)):
             w = ti.cast(usable[r0 + k // bw, c0 + k % bw] != 0, ti.f32)
@@ -43,16 +48,28 @@ def _fried_kernel(slopes: ti.types.ndarray(dtype=ti.f32, ndim=3),
         for k in ti.static(range(n_c)):
             p00 = (k // (bw - 1)) * bw + k % (bw - 1)
             cu = ti.max(u[p00] + u[p00 + 1] + u[p00 + bw] + u[p00 + bw + 1], 1.0)
-            g[k] = (s[2 * p00] + s[2 * p00 + 2] + s[2 * p00 + 2 * bw]
-                    + s[2 * p00 + 2 * bw + 2]) * chi / cu
-            g[n_c + k] = (s[2 * p00 + 1] + s[2 * p00 + 3] + s[2 * p00 + 2 * bw + 1]
-                          + s[2 * p00 + 2 * bw + 3]) * chi / cu
+            g[k] = (
+                (s[2 * p00] + s[2 * p00 + 2] + s[2 * p00 + 2 * bw] + s[2 * p00 + 2 * bw + 2])
+                * chi
+                / cu
+            )
+            g[n_c + k] = (
+                (
+                    s[2 * p00 + 1]
+                    + s[2 * p00 + 3]
+                    + s[2 * p00 + 2 * bw + 1]
+                    + s[2 * p00 + 2 * bw + 3]
+                )
+                * chi
+                / cu
+            )
         for k in ti.static(range(bh * (bw - 1))):
             p = (k // (bw - 1)) * bw + k % (bw - 1)
             g[2 * n_c + k] = (s[2 * p] + s[2 * p + 2]) * chi / ti.max(u[p] + u[p + 1], 1.0)
         for k in ti.static(range((bh - 1) * bw)):
-            g[2 * n_c + bh * (bw - 1) + k] = (s[2 * k + 1] + s[2 * k + 2 * bw + 1]) * chi / \
-                ti.max(u[k] + u[k + bw], 1.0)
+            g[2 * n_c + bh * (bw - 1) + k] = (
+                (s[2 * k + 1] + s[2 * k + 2 * bw + 1]) * chi / ti.max(u[k] + u[k + bw], 1.0)
+            )
         shape = ti.Vector([0.0] * (bh * bw), dt=ti.f32)
         for k in ti.static(range(bh * bw)):
             acc = 0.0
@@ -79,8 +96,6 @@ def _fried_kernel(slopes: ti.types.ndarray(dtype=ti.f32, ndim=3),
         stats[a, b, 2] = sum_x
         stats[a, b, 3] = sum_y
         stats[a, b, 4] = n_used
-
-
 
 
 # ----------------------------------------------------------------------------------------------
@@ -140,8 +155,9 @@ def _fried_matrix(bh: int, bw: int) -> np.ndarray:
         u = aw / (aw @ aw)
         m = np.concatenate([(np.eye(npx) - np.outer(w, u @ a_s)) @ p_f, np.outer(w, u)], axis=1)
     else:
-        m = np.concatenate([np.zeros((npx, 0)),
-                            np.linalg.pinv(a_s) if len(a_s) else np.zeros((npx, 0))], axis=1)
+        m = np.concatenate(
+            [np.zeros((npx, 0)), np.linalg.pinv(a_s) if len(a_s) else np.zeros((npx, 0))], axis=1
+        )
     _FRIED_CACHE[key] = m
     return m
 
@@ -155,8 +171,13 @@ def _block_origins(n: int, b: int) -> np.ndarray:
     return np.asarray(starts)
 
 
-def _fill_block_means(means: np.ndarray, slope_x: np.ndarray, slope_y: np.ndarray,
-                      centre_x: np.ndarray, centre_y: np.ndarray) -> np.ndarray:
+def _fill_block_means(
+    means: np.ndarray,
+    slope_x: np.ndarray,
+    slope_y: np.ndarray,
+    centre_x: np.ndarray,
+    centre_y: np.ndarray,
+) -> np.ndarray:
     """Give empty (NaN) blocks a mean height from their finite 8-neighbours, repeated until all
     are filled (a hole of blocks fills from its rim inward).
 
@@ -171,7 +192,7 @@ def _fill_block_means(means: np.ndarray, slope_x: np.ndarray, slope_y: np.ndarra
     cy = np.broadcast_to(centre_y[:, None], m.shape)
 
     def shifted(a, di, dj, fill):
-        return np.pad(a, 1, constant_values=fill)[1 + di:1 + di + nbr, 1 + dj:1 + dj + nbc]
+        return np.pad(a, 1, constant_values=fill)[1 + di : 1 + di + nbr, 1 + dj : 1 + dj + nbc]
 
     while np.isnan(m).any():
         total = np.zeros_like(m)
@@ -264,8 +285,9 @@ class FriedStart:
     >>> h0 = start.solve()
     """
 
-    def __init__(self, normals, h_sl_filtered, pitch_mm, block=4, *, valid=None, slopes=None,
-                 usable=None):
+    def __init__(
+        self, normals, h_sl_filtered, pitch_mm, block=4, *, valid=None, slopes=None, usable=None
+    ):
         self.prep = _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid, slopes, usable)
 
     def solve(self) -> np.ndarray:
@@ -279,7 +301,7 @@ class FriedStart:
 
 def _fried_start(prep: "_FriedPrep") -> np.ndarray:
     """The Taichi path of :func:`fried_block_start` on checked inputs."""
-    if prep.bh < 2 or prep.bw < 2:           # a map one pixel thin: no Fried cells
+    if prep.bh < 2 or prep.bw < 2:  # a map one pixel thin: no Fried cells
         return _fried_start_reference(prep)
     runtime.ensure_initialized()
     nbr, nbc = len(prep.rows), len(prep.cols)
@@ -288,16 +310,27 @@ def _fried_start(prep: "_FriedPrep") -> np.ndarray:
     with warnings.catch_warnings():
         # The per-block solve is unrolled on purpose (a fixed 16 x 42 matrix for 4 x 4 blocks).
         warnings.filterwarnings("ignore", message=".*unrolling", category=SyntaxWarning)
-        _fried_kernel(prep.slopes, prep.usable.view(np.uint8), prep.hsl,
-                      prep.rows.astype(np.int32), prep.cols.astype(np.int32),
-                      prep.owner_r.astype(np.int32), prep.owner_c.astype(np.int32),
-                      _fried_matrix(prep.bh, prep.bw).astype(np.float32), prep.chi, shape_px,
-                      stats, prep.bh, prep.bw)
+        _fried_kernel(
+            prep.slopes,
+            prep.usable.view(np.uint8),
+            prep.hsl,
+            prep.rows.astype(np.int32),
+            prep.cols.astype(np.int32),
+            prep.owner_r.astype(np.int32),
+            prep.owner_c.astype(np.int32),
+            _fried_matrix(prep.bh, prep.bw).astype(np.float32),
+            prep.chi,
+            shape_px,
+            stats,
+            prep.bh,
+            prep.bw,
+        )
     return _finish_h0(prep, shape_px, stats)
 
 
-def fried_block_start_reference(normals, h_sl_filtered, pitch_mm, block=4, *,
-                                valid=None) -> np.ndarray:
+def fried_block_start_reference(
+    normals, h_sl_filtered, pitch_mm, block=4, *, valid=None
+) -> np.ndarray:
     """numpy reference of :func:`fried_block_start` (float64; same parameters, result, errors)."""
     return _fried_start_reference(_fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid))
 
@@ -310,7 +343,7 @@ def _fried_start_reference(prep: "_FriedPrep") -> np.ndarray:
     u = prep.usable.astype(np.float64)
     cs = s[:-1, :-1] + s[:-1, 1:] + s[1:, :-1] + s[1:, 1:]
     cu = u[:-1, :-1] + u[:-1, 1:] + u[1:, :-1] + u[1:, 1:]
-    cell = cs / np.maximum(cu, 1.0)[..., None] * chi            # (H-1, W-1, 2), mm
+    cell = cs / np.maximum(cu, 1.0)[..., None] * chi  # (H-1, W-1, 2), mm
     edge_h = (s[:, :-1, 0] + s[:, 1:, 0]) / np.maximum(u[:, :-1] + u[:, 1:], 1.0) * chi
     edge_v = (s[:-1, :, 1] + s[1:, :, 1]) / np.maximum(u[:-1, :] + u[1:, :], 1.0) * chi
 
@@ -328,7 +361,7 @@ def _fried_start_reference(prep: "_FriedPrep") -> np.ndarray:
     if bh > 1:
         parts.append(gather(edge_v, bh - 1, bw))
     if parts:
-        shape = np.concatenate(parts, axis=2) @ _fried_matrix(bh, bw).T   # (nbr, nbc, bh*bw)
+        shape = np.concatenate(parts, axis=2) @ _fried_matrix(bh, bw).T  # (nbr, nbc, bh*bw)
     else:
         shape = np.zeros((nbr, nbc, 1))
     shape -= shape.mean(axis=2, keepdims=True)
@@ -336,38 +369,46 @@ def _fried_start_reference(prep: "_FriedPrep") -> np.ndarray:
     finite = np.isfinite(prep.hsl)
     ok = gather(finite, bh, bw)
     vals = gather(np.where(finite, prep.hsl.astype(np.float64), 0.0), bh, bw)
-    stats = np.stack([ok.sum(axis=2), np.where(ok, vals - shape, 0.0).sum(axis=2),
-                      gather(s[..., 0], bh, bw).sum(axis=2), gather(s[..., 1], bh, bw).sum(axis=2),
-                      gather(u, bh, bw).sum(axis=2)], axis=2)
+    stats = np.stack(
+        [
+            ok.sum(axis=2),
+            np.where(ok, vals - shape, 0.0).sum(axis=2),
+            gather(s[..., 0], bh, bw).sum(axis=2),
+            gather(s[..., 1], bh, bw).sum(axis=2),
+            gather(u, bh, bw).sum(axis=2),
+        ],
+        axis=2,
+    )
 
     # Assemble in order, so that a shifted last block overwrites (owns) the overlap.
     blocks = shape.reshape(nbr, nbc, bh, bw)
     shape_px = np.empty(prep.hsl.shape, np.float64)
     last_c = nbc - 1
-    col_idx = cols[:last_c, None] + np.arange(bw)[None, :]         # (last_c, bw), disjoint
+    col_idx = cols[:last_c, None] + np.arange(bw)[None, :]  # (last_c, bw), disjoint
     for a, r0 in enumerate(rows):
-        shape_px[r0:r0 + bh, col_idx] = blocks[a, :last_c].transpose(1, 0, 2)
+        shape_px[r0 : r0 + bh, col_idx] = blocks[a, :last_c].transpose(1, 0, 2)
         c0 = cols[last_c]
-        shape_px[r0:r0 + bh, c0:c0 + bw] = blocks[a, last_c]
+        shape_px[r0 : r0 + bh, c0 : c0 + bw] = blocks[a, last_c]
     return _finish_h0(prep, shape_px, stats)
 
 
 @dataclass(frozen=True)
 class _FriedPrep:
-    slopes: np.ndarray      # (H, W, 2) float32, 0 where not usable
-    usable: np.ndarray      # (H, W) bool
-    hsl: np.ndarray         # (H, W) float32, NaN in holes
+    slopes: np.ndarray  # (H, W, 2) float32, 0 where not usable
+    usable: np.ndarray  # (H, W) bool
+    hsl: np.ndarray  # (H, W) float32, NaN in holes
     chi: float
-    bh: int                 # block shape (block, clipped to the map)
+    bh: int  # block shape (block, clipped to the map)
     bw: int
-    rows: np.ndarray        # block origins
+    rows: np.ndarray  # block origins
     cols: np.ndarray
-    owner_r: np.ndarray     # (H,) block row owning each pixel row
-    owner_c: np.ndarray     # (W,)
+    owner_r: np.ndarray  # (H,) block row owning each pixel row
+    owner_c: np.ndarray  # (W,)
 
 
-def _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid, slopes=None,
-                   usable=None) -> _FriedPrep:
+def _fried_prepare(
+    normals, h_sl_filtered, pitch_mm, block, valid, slopes=None, usable=None
+) -> _FriedPrep:
     """Checked inputs of the Fried start (``slopes, usable`` of :func:`photometric_slopes` may
     be passed in when already known)."""
     n = _check_normals(normals)
@@ -379,15 +420,23 @@ def _fried_prepare(normals, h_sl_filtered, pitch_mm, block, valid, slopes=None,
         slopes, usable = photometric_slopes(n, valid)
     finite = np.isfinite(hsl)
     if not finite.any():
-        raise ValueError("h_sl_filtered has no finite value: the block means need structured "
-                         "light somewhere")
+        raise ValueError(
+            "h_sl_filtered has no finite value: the block means need structured light somewhere"
+        )
     bh, bw = min(block, height), min(block, width)
     rows, cols = _block_origins(height, bh), _block_origins(width, bw)
     return _FriedPrep(
-        slopes=slopes, usable=usable, hsl=np.where(finite, hsl, np.float32(np.nan)), chi=chi,
-        bh=bh, bw=bw, rows=rows, cols=cols,
+        slopes=slopes,
+        usable=usable,
+        hsl=np.where(finite, hsl, np.float32(np.nan)),
+        chi=chi,
+        bh=bh,
+        bw=bw,
+        rows=rows,
+        cols=cols,
         owner_r=np.searchsorted(rows, np.arange(height), side="right") - 1,
-        owner_c=np.searchsorted(cols, np.arange(width), side="right") - 1)
+        owner_c=np.searchsorted(cols, np.arange(width), side="right") - 1,
+    )
 
 
 def _finish_h0(prep: _FriedPrep, shape_px: np.ndarray, stats: np.ndarray) -> np.ndarray:
@@ -397,9 +446,12 @@ def _finish_h0(prep: _FriedPrep, shape_px: np.ndarray, stats: np.ndarray) -> np.
     with np.errstate(invalid="ignore", divide="ignore"):
         means = np.where(cnt > 0, res / cnt, np.nan)
     n_used = np.maximum(n_used, 1)
-    means = _fill_block_means(means, sum_x / n_used, sum_y / n_used,
-                              (prep.cols + (prep.bw - 1) / 2) * prep.chi,
-                              -(prep.rows + (prep.bh - 1) / 2) * prep.chi)
+    means = _fill_block_means(
+        means,
+        sum_x / n_used,
+        sum_y / n_used,
+        (prep.cols + (prep.bw - 1) / 2) * prep.chi,
+        -(prep.rows + (prep.bh - 1) / 2) * prep.chi,
+    )
     h0 = shape_px + means[prep.owner_r[:, None], prep.owner_c[None, :]]
     return h0.astype(np.float32)
-

@@ -96,8 +96,9 @@ from .surface import surface_normals
 __all__ = ["LSQ_DEFAULTS", "LsqResult", "fuse_lsq", "estimate_sl_sigma"]
 
 
-def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal_weight=None,
-             **options) -> LsqResult:
+def fuse_lsq(
+    normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal_weight=None, **options
+) -> LsqResult:
     """Fuse photometric normals and structured-light height by weighted least squares (Taichi).
 
     Parameters
@@ -190,26 +191,48 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
 
     distrust = np.zeros(shape, bool)
     strip_holes = np.zeros(shape, bool)
-    hpos = hsl      # the structured light trusted as positions (NaN: hole or distrusted)
+    hpos = hsl  # the structured light trusted as positions (NaN: hole or distrusted)
 
     def terms(u):
         nonlocal hpos
-        _terms_kernel(n, v, hsl, u, dx, dy, evx, evy, flags, chi,
-                      math.cos(math.radians(o["max_slope_deg"])),
-                      math.cos(math.radians(o["crease_deg"])), o["step_sigmas"] ** 2,
-                      math.radians(o["step_normal_sigma_deg"]) ** 2, lanes)
+        _terms_kernel(
+            n,
+            v,
+            hsl,
+            u,
+            dx,
+            dy,
+            evx,
+            evy,
+            flags,
+            chi,
+            math.cos(math.radians(o["max_slope_deg"])),
+            math.cos(math.radians(o["crease_deg"])),
+            o["step_sigmas"] ** 2,
+            math.radians(o["step_normal_sigma_deg"]) ** 2,
+            lanes,
+        )
         if o["rim_test"]:
             # the rim test (:mod:`.rim`): the cuts stay where the structured light put them,
             # the pixels of a blurred step lose their position term (no HAS_SL: the system
             # treats them as holes)
-            distrust[...], strip_holes[...] = rim_strips((flags & HAS_SL) != 0, (flags & LINK_X) != 0,
-                                       (flags & LINK_Y) != 0,
-                                       ((flags & CUT_X) != 0) & ((flags & CREASE_X) == 0),
-                                       ((flags & CUT_Y) != 0) & ((flags & CREASE_Y) == 0),
-                                       silhouette_zone(hsl, n, (flags & USABLE) != 0, chi, u,
-                                                       k=o["step_sigmas"],
-                                                       radius_px=o["rim_zone_px"],
-                                                       max_slope_deg=o["max_slope_deg"]))
+            distrust[...], strip_holes[...] = rim_strips(
+                (flags & HAS_SL) != 0,
+                (flags & LINK_X) != 0,
+                (flags & LINK_Y) != 0,
+                ((flags & CUT_X) != 0) & ((flags & CREASE_X) == 0),
+                ((flags & CUT_Y) != 0) & ((flags & CREASE_Y) == 0),
+                silhouette_zone(
+                    hsl,
+                    n,
+                    (flags & USABLE) != 0,
+                    chi,
+                    u,
+                    k=o["step_sigmas"],
+                    radius_px=o["rim_zone_px"],
+                    max_slope_deg=o["max_slope_deg"],
+                ),
+            )
             if distrust.any():
                 flags[distrust] &= np.uint8(~HAS_SL & 0xFF)
                 hpos = np.where(distrust, np.float32(np.nan), hsl)
@@ -231,8 +254,11 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
             c = c[np.isfinite(c)]
             if c.size >= 16:
                 sig = 1.4826 * float(np.median(np.abs(c - np.median(c))))
-        sigma_n = max(sig, math.radians(NORMAL_SIGMA_FLOOR_DEG)) if np.isfinite(sig) else \
-            math.radians(NORMAL_SIGMA_FALLBACK_DEG)
+        sigma_n = (
+            max(sig, math.radians(NORMAL_SIGMA_FLOOR_DEG))
+            if np.isfinite(sig)
+            else math.radians(NORMAL_SIGMA_FALLBACK_DEG)
+        )
     else:
         sigma_n = math.radians(float(o["normal_sigma_deg"]))
 
@@ -254,19 +280,33 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     def drop_unmeasured():
         if o["rim_test"]:
             # holes across a silhouette are not filled (:func:`.rim.silhouette_holes`)
-            sil = silhouette_holes(hpos, n, (flags & USABLE) != 0, chi, u, k=o["step_sigmas"],
-                                   max_slope_deg=o["max_slope_deg"], grow_px=o["rim_grow_px"])
+            sil = silhouette_holes(
+                hpos,
+                n,
+                (flags & USABLE) != 0,
+                chi,
+                u,
+                k=o["step_sigmas"],
+                max_slope_deg=o["max_slope_deg"],
+                grow_px=o["rim_grow_px"],
+            )
             sil |= strip_holes
-            if o["fill_sigma_ratio"] > 0:   # holes the normals cannot carry the height into
-                sil |= steep_holes(np.isfinite(hpos), evx, evy, (flags & LINK_X) != 0,
-                                   (flags & LINK_Y) != 0,
-                                   (o["fill_sigma_ratio"] * u_med) ** 2
-                                   / math.radians(o["step_normal_sigma_deg"]) ** 2)
+            if o["fill_sigma_ratio"] > 0:  # holes the normals cannot carry the height into
+                sil |= steep_holes(
+                    np.isfinite(hpos),
+                    evx,
+                    evy,
+                    (flags & LINK_X) != 0,
+                    (flags & LINK_Y) != 0,
+                    (o["fill_sigma_ratio"] * u_med) ** 2
+                    / math.radians(o["step_normal_sigma_deg"]) ** 2,
+                )
             if sil.any():
                 drop_x = sil | np.roll(sil, -1, axis=1)
                 drop_y = sil | np.roll(sil, -1, axis=0)
-                flags[...] &= ~(drop_x * np.uint8(LINK_X)
-                                | drop_y * np.uint8(LINK_Y)).astype(np.uint8)
+                flags[...] &= ~(drop_x * np.uint8(LINK_X) | drop_y * np.uint8(LINK_Y)).astype(
+                    np.uint8
+                )
         um = unanchored_holes(np.isfinite(hpos), (flags & LINK_X) != 0, (flags & LINK_Y) != 0)
         if um.any():
             drop_x = um | np.roll(um, -1, axis=1)
@@ -294,24 +334,55 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     buf = solver.buffers
 
     def system(sl_scale, start):
-        _system_kernel(flags, evx, evy, wp, u, hpos, fill, pinned, dx, dy, inv_var, sl_scale,
-                       o["fill_weight"] * mu_med, mu_med, 1 if start else 0, buf["wx"],
-                       buf["wy"], buf["mu"], buf["t"], buf["dx"], buf["dy"], buf["dinv"],
-                       buf["x"], lanes)
+        _system_kernel(
+            flags,
+            evx,
+            evy,
+            wp,
+            u,
+            hpos,
+            fill,
+            pinned,
+            dx,
+            dy,
+            inv_var,
+            sl_scale,
+            o["fill_weight"] * mu_med,
+            mu_med,
+            1 if start else 0,
+            buf["wx"],
+            buf["wy"],
+            buf["mu"],
+            buf["t"],
+            buf["dx"],
+            buf["dy"],
+            buf["dinv"],
+            buf["x"],
+            lanes,
+        )
         solver.rebuild(with_diagonal=False)
 
     system(o["sl_weight"], True)
     ev_links = _sample(evx[(flags & LINK_X) != 0])
-    crossover = (2 * math.pi * math.sqrt(inv_var / float(np.median(ev_links)) / mu_med)
-                 if ev_links.size else float("inf"))
+    crossover = (
+        2 * math.pi * math.sqrt(inv_var / float(np.median(ev_links)) / mu_med)
+        if ev_links.size
+        else float("inf")
+    )
     solves = []
     tol_mm = o["tol_sl_fraction"] * u_med
 
     def solve():
         res = solver.solve(tol=tol_mm, max_iter=o["max_iterations"], energy=True)
-        solves.append({"iterations": res.iterations, "converged": bool(res.converged),
-                       "seconds": res.seconds, "residuals": [float(x) for x in res.residuals],
-                       "rms_update_mm": [float(x) for x in res.steps]})
+        solves.append(
+            {
+                "iterations": res.iterations,
+                "converged": bool(res.converged),
+                "seconds": res.seconds,
+                "residuals": [float(x) for x in res.residuals],
+                "rms_update_mm": [float(x) for x in res.steps],
+            }
+        )
         return res.x
 
     h = solve()
@@ -321,6 +392,7 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     t = time.perf_counter()
     scale = o["sl_weight"]
     down = 0
+
     def reweight():
         # Cauchy weights on the normals' misfit in units of their noise sigma_n (a scale
         # taken from the misfit itself, which smooth photometric errors widen, let the
@@ -384,19 +456,35 @@ def fuse_lsq(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal
     link_x, link_y = (flags & LINK_X) != 0, (flags & LINK_Y) != 0
 
     counts = {
-        "pixels": int(h.size), "usable_normals": int(usable.sum()),
+        "pixels": int(h.size),
+        "usable_normals": int(usable.sum()),
         "links": int(link_x.sum() + link_y.sum()),
         "creases": int(np.count_nonzero(flags & CREASE_X) + np.count_nonzero(flags & CREASE_Y)),
-        "steps": int(np.count_nonzero(cut_x & ((flags & CREASE_X) == 0))
-                     + np.count_nonzero(cut_y & ((flags & CREASE_Y) == 0))),
-        "holes": int((~has).sum()), "unmeasured": int(unmeasured.sum()),
+        "steps": int(
+            np.count_nonzero(cut_x & ((flags & CREASE_X) == 0))
+            + np.count_nonzero(cut_y & ((flags & CREASE_Y) == 0))
+        ),
+        "holes": int((~has).sum()),
+        "unmeasured": int(unmeasured.sum()),
         "rim_distrusted": int(distrust.sum()),
         "downweighted_fraction": down / max(int(usable.sum()), 1),
     }
     return LsqResult(
-        height=h, normals=normals_out, link_x=link_x, link_y=link_y, cut_x=cut_x, cut_y=cut_y,
-        normal_sigma_deg=math.degrees(sigma_n), sl_sigma_median_mm=u_med,
-        sl_noise_ratio=ratio, sl_weight_scale=scale / o["sl_weight"], crossover_px=crossover,
-        solves=tuple(solves), counts=counts, bias_rms_mm=bias_rms,
-        seconds=time.perf_counter() - t_all, timings=timings, sl_blur_rms_mm=blur_rms)
-
+        height=h,
+        normals=normals_out,
+        link_x=link_x,
+        link_y=link_y,
+        cut_x=cut_x,
+        cut_y=cut_y,
+        normal_sigma_deg=math.degrees(sigma_n),
+        sl_sigma_median_mm=u_med,
+        sl_noise_ratio=ratio,
+        sl_weight_scale=scale / o["sl_weight"],
+        crossover_px=crossover,
+        solves=tuple(solves),
+        counts=counts,
+        bias_rms_mm=bias_rms,
+        seconds=time.perf_counter() - t_all,
+        timings=timings,
+        sl_blur_rms_mm=blur_rms,
+    )

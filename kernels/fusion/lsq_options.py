@@ -10,11 +10,27 @@ __all__ = ["LSQ_DEFAULTS", "LsqResult", "estimate_sl_sigma"]
 
 
 LSQ_DEFAULTS = dict(
-    max_slope_deg=87.0, crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3,
-    uncertainty_floor=0.25, sl_weight=1.0, normal_sigma_deg=None, bias_window_px=0,
-    robust_iterations=2, robust_c=2.0, sl_noise_ratio=4.0, fill_weight=1e-6, sl_blur_px=0.0,
-    tol_sl_fraction=0.1, max_iterations=100, levels=None, rim_test=True, rim_grow_px=2,
-    rim_zone_px=2, fill_sigma_ratio=2.0)
+    max_slope_deg=87.0,
+    crease_deg=10.0,
+    step_sigmas=8.0,
+    step_normal_sigma_deg=0.3,
+    uncertainty_floor=0.25,
+    sl_weight=1.0,
+    normal_sigma_deg=None,
+    bias_window_px=0,
+    robust_iterations=2,
+    robust_c=2.0,
+    sl_noise_ratio=4.0,
+    fill_weight=1e-6,
+    sl_blur_px=0.0,
+    tol_sl_fraction=0.1,
+    max_iterations=100,
+    levels=None,
+    rim_test=True,
+    rim_grow_px=2,
+    rim_zone_px=2,
+    fill_sigma_ratio=2.0,
+)
 """Defaults of :func:`fuse_lsq`'s options (see its docstring); measured on the simulated
 targets, see README (Fusion)."""
 
@@ -76,7 +92,7 @@ class LsqResult:
 
 def _sample(a: np.ndarray) -> np.ndarray:
     a = a.ravel()
-    return a[::max(1, a.size // _SAMPLE)]
+    return a[:: max(1, a.size // _SAMPLE)]
 
 
 def estimate_sl_sigma(h_sl: np.ndarray) -> float:
@@ -94,7 +110,9 @@ def estimate_sl_sigma(h_sl: np.ndarray) -> float:
 def _check_options(opts: dict) -> dict:
     unknown = set(opts) - set(LSQ_DEFAULTS)
     if unknown:
-        raise ValueError(f"unknown lsq option(s) {sorted(unknown)}; expected {sorted(LSQ_DEFAULTS)}")
+        raise ValueError(
+            f"unknown lsq option(s) {sorted(unknown)}; expected {sorted(LSQ_DEFAULTS)}"
+        )
     o = {**LSQ_DEFAULTS, **opts}
     for name in ("max_slope_deg", "crease_deg"):
         if not 0.0 < float(o[name]) < 90.0:
@@ -102,16 +120,26 @@ def _check_options(opts: dict) -> dict:
     for name in ("step_sigmas", "sl_weight", "robust_c", "tol_sl_fraction", "sl_noise_ratio"):
         if not (np.isfinite(float(o[name])) and float(o[name]) > 0):
             raise ValueError(f"{name} must be positive, got {o[name]}")
-    for name in ("step_normal_sigma_deg", "uncertainty_floor", "fill_weight", "sl_blur_px",
-                 "fill_sigma_ratio"):
+    for name in (
+        "step_normal_sigma_deg",
+        "uncertainty_floor",
+        "fill_weight",
+        "sl_blur_px",
+        "fill_sigma_ratio",
+    ):
         if not (np.isfinite(float(o[name])) and float(o[name]) >= 0):
             raise ValueError(f"{name} must be >= 0, got {o[name]}")
     if o["normal_sigma_deg"] is not None and not float(o["normal_sigma_deg"]) > 0:
         raise ValueError(f"normal_sigma_deg must be positive or None, got {o['normal_sigma_deg']}")
     if not isinstance(o["rim_test"], (bool, np.bool_)):
         raise ValueError(f"rim_test must be True or False, got {o['rim_test']!r}")
-    for name, low in (("bias_window_px", 0), ("robust_iterations", 0), ("max_iterations", 1),
-                      ("rim_grow_px", 0), ("rim_zone_px", 1)):
+    for name, low in (
+        ("bias_window_px", 0),
+        ("robust_iterations", 0),
+        ("max_iterations", 1),
+        ("rim_grow_px", 0),
+        ("rim_zone_px", 1),
+    ):
         v = o[name]
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
             raise ValueError(f"{name} must be an integer >= {low}, got {v!r}")

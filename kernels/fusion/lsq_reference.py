@@ -18,8 +18,18 @@ from .surface import surface_normals_reference
 __all__ = ["fuse_lsq_reference", "lsq_terms_reference", "normal_matrix_reference"]
 
 
-def lsq_terms_reference(normals, h_sl, unc, pitch_mm, valid=None, *, max_slope_deg=87.0,
-                        crease_deg=10.0, step_sigmas=8.0, step_normal_sigma_deg=0.3) -> dict:
+def lsq_terms_reference(
+    normals,
+    h_sl,
+    unc,
+    pitch_mm,
+    valid=None,
+    *,
+    max_slope_deg=87.0,
+    crease_deg=10.0,
+    step_sigmas=8.0,
+    step_normal_sigma_deg=0.3,
+) -> dict:
     """Edge targets dx, dy (mm), variance factors evx, evy, and the masks usable, has_sl,
     link_x, link_y, crease_x, crease_y, cut_x, cut_y (edge maps (H, W), the last column /
     row absent), as :mod:`.lsq_terms` defines them; float64."""
@@ -34,8 +44,8 @@ def lsq_terms_reference(normals, h_sl, unc, pitch_mm, valid=None, *, max_slope_d
     nn = np.where(usable[..., None], n, np.array([0.0, 0.0, 1.0]))
     nz = nn[..., 2]
     sx, sy = -nn[..., 0] / nz, -nn[..., 1] / nz
-    vx = 0.5 * (nn[..., 0] ** 2 + nz ** 2) / nz ** 4
-    vy = 0.5 * (nn[..., 1] ** 2 + nz ** 2) / nz ** 4
+    vx = 0.5 * (nn[..., 0] ** 2 + nz**2) / nz**4
+    vy = 0.5 * (nn[..., 1] ** 2 + nz**2) / nz**4
     has = np.isfinite(hsl)
     out = {"usable": usable, "has_sl": has}
     for axis, (s, var) in enumerate(((sx, vx), (sy, vy))):
@@ -44,14 +54,22 @@ def lsq_terms_reference(normals, h_sl, unc, pitch_mm, valid=None, *, max_slope_d
         both = usable[a] & usable[b]
         d = np.where(both, 0.5 * chi * (s[a] + s[b]), 0.0)
         ev = np.where(both, 0.25 * chi * chi * (var[a] + var[b]), 0.0)
-        cos = np.sum(nn[a] * nn[b], axis=-1) / np.sqrt(np.sum(nn[a] ** 2, axis=-1)
-                                                        * np.sum(nn[b] ** 2, axis=-1))
+        cos = np.sum(nn[a] * nn[b], axis=-1) / np.sqrt(
+            np.sum(nn[a] ** 2, axis=-1) * np.sum(nn[b] ** 2, axis=-1)
+        )
         crease = both & (cos < math.cos(math.radians(crease_deg)))
         with np.errstate(invalid="ignore"):
             dsl = hsl[b] - hsl[a] if axis == 0 else hsl[a] - hsl[b]
             err = dsl - d
-            step = has[a] & has[b] & (err * err > step_sigmas ** 2 * (
-                u[a] ** 2 + u[b] ** 2 + math.radians(step_normal_sigma_deg) ** 2 * ev))
+            step = (
+                has[a]
+                & has[b]
+                & (
+                    err * err
+                    > step_sigmas**2
+                    * (u[a] ** 2 + u[b] ** 2 + math.radians(step_normal_sigma_deg) ** 2 * ev)
+                )
+            )
         name = "xy"[axis]
 
         def full(x, fill=0.0):  # used within this iteration only
@@ -85,17 +103,20 @@ def normal_matrix_reference(wx, wy, mu):
         rows += [p, q, p, q]
         cols += [p, q, q, p]
         vals += [ww, ww, -ww, -ww]
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                         shape=(h * w, h * w))
+    return sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(h * w, h * w)
+    )
 
 
 def _box(a, k):
     from scipy.ndimage import uniform_filter
+
     return uniform_filter(np.asarray(a, np.float64), k, mode="constant") * (k * k)
 
 
-def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None,
-                       normal_weight=None, **options) -> dict:
+def fuse_lsq_reference(
+    normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=None, normal_weight=None, **options
+) -> dict:
     """numpy / scipy reference of :func:`~kernels.fusion.fuse_lsq` (direct sparse solves).
 
     Same parameters.  Returns a dict: ``height``, ``normals``, ``link_x``, ``link_y``,
@@ -129,18 +150,37 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         # the step test sees all the structured light; the rim test's pixels then lose their
         # position term (hsl, has: the trusted positions)
         nonlocal hsl, has
-        t = lsq_terms_reference(n, hsl_all, u, chi, v, max_slope_deg=o["max_slope_deg"],
-                                crease_deg=o["crease_deg"], step_sigmas=o["step_sigmas"],
-                                step_normal_sigma_deg=o["step_normal_sigma_deg"])
+        t = lsq_terms_reference(
+            n,
+            hsl_all,
+            u,
+            chi,
+            v,
+            max_slope_deg=o["max_slope_deg"],
+            crease_deg=o["crease_deg"],
+            step_sigmas=o["step_sigmas"],
+            step_normal_sigma_deg=o["step_normal_sigma_deg"],
+        )
         t["distrust"] = np.zeros(shape, bool)
         t["strip_holes"] = np.zeros(shape, bool)
         if o["rim_test"]:
-            t["distrust"], t["strip_holes"] = rim_strips(has_all, t["link_x"], t["link_y"],
-                                       t["cut_x"] & ~t["crease_x"], t["cut_y"] & ~t["crease_y"],
-                                       silhouette_zone(hsl_all, n, t["usable"], chi, u,
-                                                       k=o["step_sigmas"],
-                                                       radius_px=o["rim_zone_px"],
-                                                       max_slope_deg=o["max_slope_deg"]))
+            t["distrust"], t["strip_holes"] = rim_strips(
+                has_all,
+                t["link_x"],
+                t["link_y"],
+                t["cut_x"] & ~t["crease_x"],
+                t["cut_y"] & ~t["crease_y"],
+                silhouette_zone(
+                    hsl_all,
+                    n,
+                    t["usable"],
+                    chi,
+                    u,
+                    k=o["step_sigmas"],
+                    radius_px=o["rim_zone_px"],
+                    max_slope_deg=o["max_slope_deg"],
+                ),
+            )
         has = has_all & ~t["distrust"]
         hsl = np.where(has, hsl_all, np.nan)
         return t
@@ -155,8 +195,11 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         var = evx[:-1, :-1] + evx[1:, :-1] + evy[:-1, :-1] + evy[:-1, 1:]
         c = (curl / np.sqrt(np.maximum(var, 1e-30)))[ok & (var > 0)]
         sig = 1.4826 * np.median(np.abs(c - np.median(c))) if c.size >= 16 else math.nan
-        sigma_n = max(sig, math.radians(NORMAL_SIGMA_FLOOR_DEG)) if np.isfinite(sig) else \
-            math.radians(NORMAL_SIGMA_FALLBACK_DEG)
+        sigma_n = (
+            max(sig, math.radians(NORMAL_SIGMA_FLOOR_DEG))
+            if np.isfinite(sig)
+            else math.radians(NORMAL_SIGMA_FALLBACK_DEG)
+        )
     else:
         sigma_n = math.radians(o["normal_sigma_deg"])
 
@@ -172,12 +215,27 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
 
     def drop_unmeasured(lx, ly):
         if o["rim_test"]:
-            sil = silhouette_holes(hsl, n, t["usable"], chi, u, k=o["step_sigmas"],
-                                   max_slope_deg=o["max_slope_deg"], grow_px=o["rim_grow_px"])
+            sil = silhouette_holes(
+                hsl,
+                n,
+                t["usable"],
+                chi,
+                u,
+                k=o["step_sigmas"],
+                max_slope_deg=o["max_slope_deg"],
+                grow_px=o["rim_grow_px"],
+            )
             sil |= t["strip_holes"]
             if o["fill_sigma_ratio"] > 0:
-                sil |= steep_holes(has, evx, evy, lx, ly, (o["fill_sigma_ratio"] * u_med) ** 2
-                                   / math.radians(o["step_normal_sigma_deg"]) ** 2)
+                sil |= steep_holes(
+                    has,
+                    evx,
+                    evy,
+                    lx,
+                    ly,
+                    (o["fill_sigma_ratio"] * u_med) ** 2
+                    / math.radians(o["step_normal_sigma_deg"]) ** 2,
+                )
             lx = lx & ~(sil | np.roll(sil, -1, axis=1))
             ly = ly & ~(sil | np.roll(sil, -1, axis=0))
         um = unanchored_holes(has, lx, ly)
@@ -187,15 +245,15 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         bias(dx, dy, lx, ly)
     unmeasured, lx, ly = drop_unmeasured(lx, ly)
     fill = push_pull_fill_reference(hsl, has).astype(np.float64)
-    inv_var = 1.0 / sigma_n ** 2
-    mu_med = o["sl_weight"] / u_med ** 2
+    inv_var = 1.0 / sigma_n**2
+    mu_med = o["sl_weight"] / u_med**2
 
     def system(wp, scale):
         rwx = np.minimum(wp, np.roll(wp, -1, axis=1))
         rwy = np.minimum(wp, np.roll(wp, -1, axis=0))
         wx = np.where(lx, rwx * inv_var / np.maximum(evx, 1e-30), 0.0)
         wy = np.where(ly, rwy * inv_var / np.maximum(evy, 1e-30), 0.0)
-        mu = np.where(has, scale / u ** 2, o["fill_weight"] * mu_med)
+        mu = np.where(has, scale / u**2, o["fill_weight"] * mu_med)
         mu = np.where(unmeasured, mu_med, mu)
         target = np.where(has, hsl, fill)
         b = mu * target - wx * dx + wy * dy
@@ -229,11 +287,11 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
         nn = np.where(us[..., None], n, np.array([0.0, 0.0, 1.0]))
         nz = nn[..., 2]
         sx, sy = -nn[..., 0] / nz, -nn[..., 1] / nz
-        vx = 0.5 * (nn[..., 0] ** 2 + nz ** 2) / nz ** 4
-        vy = 0.5 * (nn[..., 1] ** 2 + nz ** 2) / nz ** 4
+        vx = 0.5 * (nn[..., 0] ** 2 + nz**2) / nz**4
+        vy = 0.5 * (nn[..., 1] ** 2 + nz**2) / nz**4
         ex = np.where(cx > 0, gx / (np.maximum(cx, 1) * chi) - sx, 0.0)
         ey = np.where(cy > 0, gy / (np.maximum(cy, 1) * chi) - sy, 0.0)
-        rho2 = (ex ** 2 / vx + ey ** 2 / vy) * inv_var
+        rho2 = (ex**2 / vx + ey**2 / vy) * inv_var
         wp = np.where(us, 1.0 / (1.0 + rho2 / o["robust_c"] ** 2), 1.0) * nw
         return wp
 
@@ -247,7 +305,7 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
             lap = np.zeros(shape)
             lap[1:-1, :] += h[:-2, :] + h[2:, :] - 2 * h[1:-1, :]
             lap[:, 1:-1] += h[:, :-2] + h[:, 2:] - 2 * h[:, 1:-1]
-            u = np.sqrt(u ** 2 + (0.5 * o["sl_blur_px"] ** 2 * lap) ** 2)
+            u = np.sqrt(u**2 + (0.5 * o["sl_blur_px"] ** 2 * lap) ** 2)
             t = terms(u)
             dx, dy, evx, evy = t["dx"], t["dy"], t["evx"], t["evy"]
             if o["bias_window_px"] > 0:
@@ -261,14 +319,23 @@ def fuse_lsq_reference(normals, h_sl, pitch_mm, *, sl_uncertainty=None, valid=No
     s3, n3 = _box(res, 3), _box(has, 3)
     s9, n9 = _box(res, 9), np.maximum(_box(has, 9), 1.0)
     band = s3 / np.maximum(n3, 1.0) - s9 / n9
-    expected = u ** 2 * np.maximum(1.0 / np.maximum(n3, 1.0) - 1.0 / n9, 1e-6)
-    ratio = float(np.median((band ** 2 / expected)[has]) / 0.4549)
+    expected = u**2 * np.maximum(1.0 / np.maximum(n3, 1.0) - 1.0 / n9, 1e-6)
+    ratio = float(np.median((band**2 / expected)[has]) / 0.4549)
     if ratio > o["sl_noise_ratio"]:
         a, b = system(wp, o["sl_weight"] / ratio)
         h = spsolve(a.tocsc(), b.ravel()).reshape(shape)
     h = np.where(unmeasured, np.nan, h)
     fb = n if v is None else np.where(v[..., None], n, np.nan)
     normals_out = surface_normals_reference(h.astype(np.float32), chi, t["cut_x"], t["cut_y"], fb)
-    return {"height": h.astype(np.float32), "normals": normals_out, "link_x": lx, "link_y": ly,
-            "cut_x": t["cut_x"], "cut_y": t["cut_y"], "normal_sigma_deg": math.degrees(sigma_n),
-            "sl_noise_ratio": ratio, "unmeasured": unmeasured, "distrust": t["distrust"]}
+    return {
+        "height": h.astype(np.float32),
+        "normals": normals_out,
+        "link_x": lx,
+        "link_y": ly,
+        "cut_x": t["cut_x"],
+        "cut_y": t["cut_y"],
+        "normal_sigma_deg": math.degrees(sigma_n),
+        "sl_noise_ratio": ratio,
+        "unmeasured": unmeasured,
+        "distrust": t["distrust"],
+    }

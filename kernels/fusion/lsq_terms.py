@@ -19,13 +19,13 @@ U8 = ti.types.ndarray(dtype=ti.u8, ndim=2)
 N3 = ti.types.ndarray(dtype=ti.f32, ndim=3)
 
 # Flag bits per pixel (edge bits refer to the pixel's x edge and y edge).
-LINK_X = 1        # the x edge carries a normal constraint
+LINK_X = 1  # the x edge carries a normal constraint
 LINK_Y = 2
-CUT_X = 4         # the x edge crosses a discontinuity (crease or step)
+CUT_X = 4  # the x edge crosses a discontinuity (crease or step)
 CUT_Y = 8
-HAS_SL = 16       # structured-light height present
-USABLE = 32       # the pixel's normal is usable
-CREASE_X = 64     # the x edge's normals differ by more than the crease angle
+HAS_SL = 16  # structured-light height present
+USABLE = 32  # the pixel's normal is usable
+CREASE_X = 64  # the x edge's normals differ by more than the crease angle
 CREASE_Y = 128
 
 
@@ -36,8 +36,12 @@ def _slope_var(nx, ny, nz):
     var(S_x) = (n_x^2 + n_z^2) / (2 n_z^4), likewise y."""
     inv = 1.0 / nz
     inv2 = inv * inv
-    return (-nx * inv, -ny * inv, 0.5 * (nx * nx + nz * nz) * inv2 * inv2,
-            0.5 * (ny * ny + nz * nz) * inv2 * inv2)
+    return (
+        -nx * inv,
+        -ny * inv,
+        0.5 * (nx * nx + nz * nz) * inv2 * inv2,
+        0.5 * (ny * ny + nz * nz) * inv2 * inv2,
+    )
 
 
 @ti.func
@@ -48,8 +52,19 @@ def _usable(n: ti.template(), valid: ti.template(), r, c, min_nz):
 
 
 @ti.func
-def _pixel_terms(n: ti.template(), valid: ti.template(), hsl: ti.template(),
-                 unc: ti.template(), r, c, chi, min_nz, cos_crease, step_k2, step_var_angle):
+def _pixel_terms(
+    n: ti.template(),
+    valid: ti.template(),
+    hsl: ti.template(),
+    unc: ti.template(),
+    r,
+    c,
+    chi,
+    min_nz,
+    cos_crease,
+    step_k2,
+    step_var_angle,
+):
     """Targets, variance factors and flags of the x and y edges of pixel (r, c)."""
     height, width = hsl.shape[0], hsl.shape[1]
     ok, nx, ny, nz = _usable(n, valid, r, c, min_nz)
@@ -85,8 +100,12 @@ def _pixel_terms(n: ti.template(), valid: ti.template(), hsl: ti.template(),
         crease = both & (cosang < cos_crease * ti.sqrt(norm2))
         u2 = unc[r2, c2]
         err = dsl - d
-        step = inside & has & _is_finite(z2) & (
-            err * err > step_k2 * (u * u + u2 * u2 + step_var_angle * ev))
+        step = (
+            inside
+            & has
+            & _is_finite(z2)
+            & (err * err > step_k2 * (u * u + u2 * u2 + step_var_angle * ev))
+        )
         link = both & (not crease) & (not step)
         cut = crease | step
         fx = ti.select(link, LINK_X, 0) | ti.select(cut, CUT_X, 0) | ti.select(crease, CREASE_X, 0)
@@ -97,9 +116,23 @@ def _pixel_terms(n: ti.template(), valid: ti.template(), hsl: ti.template(),
 
 
 @ti.kernel
-def _terms_kernel(n: N3, valid: U8, hsl: F32, unc: F32, dx: F32, dy: F32, evx: F32, evy: F32,
-                  flags: U8, chi: ti.f32, min_nz: ti.f32, cos_crease: ti.f32, step_k2: ti.f32,
-                  step_var_angle: ti.f32, lanes: ti.template()):
+def _terms_kernel(
+    n: N3,
+    valid: U8,
+    hsl: F32,
+    unc: F32,
+    dx: F32,
+    dy: F32,
+    evx: F32,
+    evy: F32,
+    flags: U8,
+    chi: ti.f32,
+    min_nz: ti.f32,
+    cos_crease: ti.f32,
+    step_k2: ti.f32,
+    step_var_angle: ti.f32,
+    lanes: ti.template(),
+):
     """Per pixel: its x and y edges' targets (mm), variance factors (mm^2 / rad^2), flags.
 
     Link: both normals usable, their angle below the crease angle, and no step: with
@@ -117,7 +150,8 @@ def _terms_kernel(n: N3, valid: U8, hsl: F32, unc: F32, dx: F32, dy: F32, evx: F
         fl = ti.Vector([0] * lanes, dt=ti.i32)
         for u in range(m):
             a[u], b[u], ea[u], eb[u], fl[u] = _pixel_terms(
-                n, valid, hsl, unc, r, c0 + u, chi, min_nz, cos_crease, step_k2, step_var_angle)
+                n, valid, hsl, unc, r, c0 + u, chi, min_nz, cos_crease, step_k2, step_var_angle
+            )
         for u in range(m):
             dx[r, c0 + u] = a[u]
             dy[r, c0 + u] = b[u]
@@ -133,16 +167,21 @@ def _curl_kernel(dx: F32, dy: F32, evx: F32, evy: F32, flags: U8, out: F32, stri
     (dx[r] - dy[r, c+1] - dx[r+1] + dy[r, c]) / sqrt(sum of ev)."""
     for k, c in ti.ndrange(out.shape[0], out.shape[1]):
         r = k * stride
-        ok = ((flags[r, c] & LINK_X) != 0) & ((flags[r + 1, c] & LINK_X) != 0) & \
-             ((flags[r, c] & LINK_Y) != 0) & ((flags[r, c + 1] & LINK_Y) != 0)
+        ok = (
+            ((flags[r, c] & LINK_X) != 0)
+            & ((flags[r + 1, c] & LINK_X) != 0)
+            & ((flags[r, c] & LINK_Y) != 0)
+            & ((flags[r, c + 1] & LINK_Y) != 0)
+        )
         curl = dx[r, c] - dy[r, c + 1] - dx[r + 1, c] + dy[r, c]
         var = evx[r, c] + evx[r + 1, c] + evy[r, c] + evy[r, c + 1]
         out[k, c] = ti.select(ok & (var > 0.0), curl / ti.sqrt(ti.max(var, 1e-30)), ti.math.nan)
 
 
 @ti.kernel
-def _bias_residual_kernel(dx: F32, dy: F32, hsl: F32, flags: U8, rx: F32, okx: F32, ry: F32,
-                          oky: F32):
+def _bias_residual_kernel(
+    dx: F32, dy: F32, hsl: F32, flags: U8, rx: F32, okx: F32, ry: F32, oky: F32
+):
     """Edge residuals dh_SL - d where the edge is linked and both ends have structured light
     (else 0), and those indicators (the inputs of the bias correction)."""
     height, width = hsl.shape[0], hsl.shape[1]
@@ -165,16 +204,20 @@ def _bias_apply_kernel(d: F32, num: F32, den: F32, flags: U8, bit: ti.i32) -> ti
     squared corrections."""
     total = ti.f64(0.0)
     for r, c in d:
-        corr = ti.select(((ti.cast(flags[r, c], ti.i32) & bit) != 0) & (den[r, c] > 1e-6),
-                         num[r, c] / ti.max(den[r, c], 1e-6), 0.0)
+        corr = ti.select(
+            ((ti.cast(flags[r, c], ti.i32) & bit) != 0) & (den[r, c] > 1e-6),
+            num[r, c] / ti.max(den[r, c], 1e-6),
+            0.0,
+        )
         d[r, c] += corr
         total += corr * corr
     return total
 
 
 @ti.func
-def _edge_weight(flags: ti.template(), ev: ti.template(), wp: ti.template(), r, c, r2, c2,
-                 bit, inv_var_angle):
+def _edge_weight(
+    flags: ti.template(), ev: ti.template(), wp: ti.template(), r, c, r2, c2, bit, inv_var_angle
+):
     """Weight of the edge of pixel (r, c) to (r2, c2) with link ``bit``: robust weight (the
     smaller of the two pixels') / (s^2 ev); 0 without a link."""
     link = (ti.cast(flags[r, c], ti.i32) & bit) != 0
@@ -183,9 +226,22 @@ def _edge_weight(flags: ti.template(), ev: ti.template(), wp: ti.template(), r, 
 
 
 @ti.func
-def _system_px(flags: ti.template(), evx: ti.template(), evy: ti.template(), wp: ti.template(),
-               unc: ti.template(), hsl: ti.template(), fill: ti.template(), pinned: ti.template(),
-               r, c, inv_var_angle, sl_scale, fill_mu, pin_mu):
+def _system_px(
+    flags: ti.template(),
+    evx: ti.template(),
+    evy: ti.template(),
+    wp: ti.template(),
+    unc: ti.template(),
+    hsl: ti.template(),
+    fill: ti.template(),
+    pinned: ti.template(),
+    r,
+    c,
+    inv_var_angle,
+    sl_scale,
+    fill_mu,
+    pin_mu,
+):
     """(wx, wy, mu, t, 1 / diag) of pixel (r, c) (see :func:`_system_kernel`)."""
     height, width = hsl.shape[0], hsl.shape[1]
     cr = ti.min(c + 1, width - 1)
@@ -207,17 +263,32 @@ def _system_px(flags: ti.template(), evx: ti.template(), evy: ti.template(), wp:
 
 
 @ti.kernel
-def _system_kernel(flags: U8, evx: F32, evy: F32, wp: F32, unc: F32, hsl: F32, fill: F32,
-                   pinned: U8, dx: F32, dy: F32, inv_var_angle: ti.f32, sl_scale: ti.f32,
-                   fill_mu: ti.f32, pin_mu: ti.f32, set_start: ti.i32,
-                   wxp: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   wyp: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   mup: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   tp: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   dxp: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   dyp: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   dinvp: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   xp: ti.types.ndarray(dtype=ti.f32, ndim=2), lanes: ti.template()):
+def _system_kernel(
+    flags: U8,
+    evx: F32,
+    evy: F32,
+    wp: F32,
+    unc: F32,
+    hsl: F32,
+    fill: F32,
+    pinned: U8,
+    dx: F32,
+    dy: F32,
+    inv_var_angle: ti.f32,
+    sl_scale: ti.f32,
+    fill_mu: ti.f32,
+    pin_mu: ti.f32,
+    set_start: ti.i32,
+    wxp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    wyp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    mup: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    tp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    dxp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    dyp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    dinvp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    xp: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    lanes: ti.template(),
+):
     """The energy into the solver's padded buffers (pixel (r, c) at [r+1, c+1]): edge weights,
     mu = scale / u^2 (``fill_mu`` in holes, ``pin_mu`` where pinned), the target t (h_SL, or
     the fill in holes), the edge targets, 1 / diag of the normal matrix, and, with
@@ -233,8 +304,21 @@ def _system_kernel(flags: U8, evx: F32, evy: F32, wp: F32, unc: F32, hsl: F32, f
         vd = ti.Vector([0.0] * lanes, dt=ti.f32)
         for u in range(m):
             vwx[u], vwy[u], vmu[u], vt[u], vd[u] = _system_px(
-                flags, evx, evy, wp, unc, hsl, fill, pinned, r, c0 + u, inv_var_angle,
-                sl_scale, fill_mu, pin_mu)
+                flags,
+                evx,
+                evy,
+                wp,
+                unc,
+                hsl,
+                fill,
+                pinned,
+                r,
+                c0 + u,
+                inv_var_angle,
+                sl_scale,
+                fill_mu,
+                pin_mu,
+            )
         for u in range(m):
             c = c0 + u
             wxp[r + 1, c + 1] = vwx[u]
@@ -249,8 +333,7 @@ def _system_kernel(flags: U8, evx: F32, evy: F32, wp: F32, unc: F32, hsl: F32, f
 
 
 @ti.kernel
-def _slope_residual_kernel(h: F32, n: N3, flags: U8, chi: ti.f32, inv_var_angle: ti.f32,
-                           rho2: F32):
+def _slope_residual_kernel(h: F32, n: N3, flags: U8, chi: ti.f32, inv_var_angle: ti.f32, rho2: F32):
     """rho^2 per pixel: the squared difference between the surface's slope at the pixel (mean
     of its linked forward differences, per axis) and the photometric slope, over its variance
     (NaN where the normal is not usable)."""
@@ -296,8 +379,15 @@ def _robust_weights_kernel(rho2: F32, inv_c2: ti.f32, wp: F32) -> ti.i32:
 
 
 @ti.func
-def _band_px(h: ti.template(), hsl: ti.template(), unc: ti.template(), box_res: ti.template(),
-             box_has: ti.template(), r, c):
+def _band_px(
+    h: ti.template(),
+    hsl: ti.template(),
+    unc: ti.template(),
+    box_res: ti.template(),
+    box_has: ti.template(),
+    r,
+    c,
+):
     height, width = h.shape[0], h.shape[1]
     z = hsl[r, c]
     val = ti.math.nan
@@ -319,8 +409,9 @@ def _band_px(h: ti.template(), hsl: ti.template(), unc: ti.template(), box_res: 
 
 
 @ti.kernel
-def _band_kernel(h: F32, hsl: F32, unc: F32, box_res: F32, box_has: F32, out: F32,
-                 lanes: ti.template()):
+def _band_kernel(
+    h: F32, hsl: F32, unc: F32, box_res: F32, box_has: F32, out: F32, lanes: ti.template()
+):
     """Structured-light residual t - h in the 3-9 px band, squared, over its prediction for
     white noise of the pixel's variance u^2: (m3 - m9)^2 / (u^2 (1/n3 - 1/n9)), m_k the mean
     residual over the k x k box (``box_res`` / ``box_has``: the 9 x 9 sums), NaN in holes."""

@@ -43,9 +43,12 @@ _NETWORKS = {size: _sorting_network(size * size) for size in range(3, MEDIAN_MAX
 
 
 @ti.kernel
-def _median_kernel(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   out: ti.types.ndarray(dtype=ti.f32, ndim=2), size: ti.template(),
-                   network: ti.template()):
+def _median_kernel(
+    src: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    size: ti.template(),
+    network: ti.template(),
+):
     """Median of the finite values of each size x size window; ``src`` is the map padded by
     size // 2 with NaN (so that windows are truncated at the edges), ``out`` is (H, W).
 
@@ -82,8 +85,6 @@ def _median_kernel(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
             res[u] = ti.select(_is_finite(centre), med, centre)
         for u in range(n):
             out[r, j0 + u] = res[u]
-
-
 
 
 def median_filter_sl(h_sl, size=5) -> np.ndarray:
@@ -140,8 +141,9 @@ class MedianFilter:
         self.size = _check_median_size(size)
         self.shape = tuple(int(n) for n in shape)
         half = self.size // 2
-        self._padded = np.full((self.shape[0] + 2 * half, self.shape[1] + 2 * half), np.nan,
-                               np.float32)
+        self._padded = np.full(
+            (self.shape[0] + 2 * half, self.shape[1] + 2 * half), np.nan, np.float32
+        )
         self._out = np.empty(self.shape, np.float32)
 
     def apply(self, h_sl) -> np.ndarray:
@@ -151,7 +153,7 @@ class MedianFilter:
             return src.copy()
         runtime.ensure_initialized()
         half = self.size // 2
-        self._padded[half:half + self.shape[0], half:half + self.shape[1]] = src
+        self._padded[half : half + self.shape[0], half : half + self.shape[1]] = src
         with warnings.catch_warnings():
             # The sorting network is unrolled on purpose (140 comparators for 5 x 5).
             warnings.filterwarnings("ignore", message=".*unrolling", category=SyntaxWarning)
@@ -173,7 +175,6 @@ def median_filter_sl_reference(h_sl, size=5) -> np.ndarray:
     padded = np.pad(np.where(finite, src, np.nan), half, constant_values=np.nan)
     windows = np.lib.stride_tricks.sliding_window_view(padded, (size, size))
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)   # all-NaN windows (only at holes)
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows (only at holes)
         med = np.nanmedian(windows.reshape(src.shape + (size * size,)), axis=-1)
     return np.where(finite, med, src).astype(np.float32)
-

@@ -77,10 +77,10 @@ _SERIAL_MAX = 4096
 """The coarsest level is solved by the serial kernel up to this many pixels."""
 
 
-
 # ----------------------------------------------------------------------------------------------
 # Host side
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class SolveResult:
@@ -109,12 +109,13 @@ class _Level:
         self.h, self.w = h + h % 2, w + w % 2
         shape = (self.h + 2, self.w + 2)
         self.wx, self.wy, self.mu, self.dinv, self.x, self.f = (
-            ti.ndarray(dtype=ti.f32, shape=shape) for _ in range(6))
+            ti.ndarray(dtype=ti.f32, shape=shape) for _ in range(6)
+        )
 
 
 def _padded(a: np.ndarray, lv: "_Level") -> np.ndarray:
     out = np.zeros((lv.h + 2, lv.w + 2), np.float32)
-    out[1:1 + a.shape[0], 1:1 + a.shape[1]] = a
+    out[1 : 1 + a.shape[0], 1 : 1 + a.shape[1]] = a
     return out
 
 
@@ -178,8 +179,9 @@ class LsqSolver:
         self._dense = ti.ndarray(dtype=ti.f64, shape=(_DIRECT_MAX, _DIRECT_MAX + 1))
         fine = self.levels[0]
         self.r, self.p, self.p_old, self.b, self.xs = (
-            ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2)) for _ in range(5))
-        self._terms = None                 # t, dx, dy of the energy form (see buffers)
+            ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2)) for _ in range(5)
+        )
+        self._terms = None  # t, dx, dy of the energy form (see buffers)
 
     @property
     def buffers(self) -> dict:
@@ -189,11 +191,21 @@ class LsqSolver:
         :meth:`solve` with ``energy=True``, ``t``, ``dx``, ``dy`` (allocated on first use)."""
         fine = self.levels[0]
         if self._terms is None:
-            self._terms = tuple(ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2))
-                                for _ in range(3))
+            self._terms = tuple(
+                ti.ndarray(dtype=ti.f32, shape=(fine.h + 2, fine.w + 2)) for _ in range(3)
+            )
         t, dx, dy = self._terms
-        return {"wx": fine.wx, "wy": fine.wy, "mu": fine.mu, "dinv": fine.dinv, "b": self.b,
-                "x": self.xs, "t": t, "dx": dx, "dy": dy}
+        return {
+            "wx": fine.wx,
+            "wy": fine.wy,
+            "mu": fine.mu,
+            "dinv": fine.dinv,
+            "b": self.b,
+            "x": self.xs,
+            "t": t,
+            "dx": dx,
+            "dy": dy,
+        }
 
     def set_weights(self, wx, wy, mu) -> None:
         """Load the weights from (H, W) arrays and :meth:`rebuild`."""
@@ -228,8 +240,9 @@ class LsqSolver:
 
     def _smooth(self, lv: _Level, f, order, first_from_zero: bool) -> None:
         for k, colour in enumerate(order):
-            _gs_kernel(lv.x, f, lv.wx, lv.wy, lv.dinv, colour, first_from_zero and k == 0,
-                       self.lanes)
+            _gs_kernel(
+                lv.x, f, lv.wx, lv.wy, lv.dinv, colour, first_from_zero and k == 0, self.lanes
+            )
 
     def _vcycle(self, k: int, f=None, with_dot: bool = False):
         """Approximate solve of A_k x = f on level k from x = 0, into ``levels[k].x``
@@ -244,14 +257,13 @@ class LsqSolver:
                 _direct_kernel(lv.x, f, lv.wx, lv.wy, lv.mu, self._dense)
             elif lv.h * lv.w <= _SERIAL_MAX:
                 _coarsest_kernel(lv.x, f, lv.wx, lv.wy, lv.dinv, _COARSE_SWEEPS)
-            else:                       # a one-level solver: one symmetric sweep
+            else:  # a one-level solver: one symmetric sweep
                 self._smooth(lv, f, (0, 1, 1, 0), True)
             return _dot_kernel(f, lv.x, self.lanes) if with_dot else None
         nxt = self.levels[k + 1]
         _presmooth_restrict_kernel(f, lv.dinv, lv.wx, lv.wy, nxt.f, self.lanes)
         self._vcycle(k + 1)
-        _prolong_black_kernel(lv.x, f, lv.dinv, lv.wx, lv.wy, nxt.x, self.coarse_scale,
-                              self.lanes)
+        _prolong_black_kernel(lv.x, f, lv.dinv, lv.wx, lv.wy, nxt.x, self.coarse_scale, self.lanes)
         dot = _red_kernel(lv.x, f, lv.wx, lv.wy, lv.dinv, self.lanes)
         return dot if with_dot else None
 
@@ -266,13 +278,14 @@ class LsqSolver:
         """A x for an (H, W) array ``x`` (Taichi)."""
         fine = self.levels[0]
         self.p_old.from_numpy(_padded(np.asarray(x, np.float32), fine))
-        _direction_apply_kernel(self.p_old, self.p_old, 0.0, fine.wx, fine.wy, fine.mu, self.p,
-                                self.r, self.lanes)
+        _direction_apply_kernel(
+            self.p_old, self.p_old, 0.0, fine.wx, fine.wy, fine.mu, self.p, self.r, self.lanes
+        )
         return self._crop(self.r)
 
     def _crop(self, a) -> np.ndarray:
         h, w = self.shape
-        return a.to_numpy()[1:1 + h, 1:1 + w].copy()
+        return a.to_numpy()[1 : 1 + h, 1 : 1 + w].copy()
 
     def solution(self) -> np.ndarray:
         """The current x (H, W) float32 (a copy)."""
@@ -280,8 +293,9 @@ class LsqSolver:
 
     # -- conjugate gradients -------------------------------------------------------------
 
-    def solve(self, b=None, x0=None, *, tol=1e-5, rtol=0.0, max_iter=200,
-              energy=False) -> SolveResult:
+    def solve(
+        self, b=None, x0=None, *, tol=1e-5, rtol=0.0, max_iter=200, energy=False
+    ) -> SolveResult:
         """Preconditioned conjugate gradients.
 
         ``b`` (H, W): the right-hand side (None: the ``b`` buffer as filled); ``x0``: the
@@ -321,17 +335,18 @@ class LsqSolver:
         converged = res0 == 0.0
         it = 0
         rz = 0.0
-        _fill_kernel(self.p, 0.0)          # the first direction is z: p_old = 0
+        _fill_kernel(self.p, 0.0)  # the first direction is z: p_old = 0
         while not converged and it < max_iter:
-            rz_new = self._vcycle(0, self.r, with_dot=True)   # z = M r in fine.x, r . z
+            rz_new = self._vcycle(0, self.r, with_dot=True)  # z = M r in fine.x, r . z
             beta = rz_new / rz if it > 0 else 0.0
             self.p, self.p_old = self.p_old, self.p
-            pq = _direction_apply_kernel(fine.x, self.p_old, beta, fine.wx, fine.wy, fine.mu,
-                                         self.p, self.b, lanes)
+            pq = _direction_apply_kernel(
+                fine.x, self.p_old, beta, fine.wx, fine.wy, fine.mu, self.p, self.b, lanes
+            )
             rz = rz_new
             if not pq > 0.0:
                 converged = rz == 0.0
-                break            # the operator is singular on p (or rounding); stop here
+                break  # the operator is singular on p (or rounding); stop here
             out = _cg_update_kernel(xs, self.r, self.p, self.b, rz / pq, lanes)
             it += 1
             history.append(math.sqrt(max(float(out[0]), 0.0)))
@@ -339,8 +354,14 @@ class LsqSolver:
             converged = steps[-1] < tol or history[-1] <= rtol * res0
         runtime.sync()
         seconds = time.perf_counter() - t0
-        return SolveResult(x=self.solution(), iterations=it, residuals=tuple(history),
-                           steps=tuple(steps), converged=converged, seconds=seconds)
+        return SolveResult(
+            x=self.solution(),
+            iterations=it,
+            residuals=tuple(history),
+            steps=tuple(steps),
+            converged=converged,
+            seconds=seconds,
+        )
 
 
 def apply_operator_reference(x, wx, wy, mu) -> np.ndarray:

@@ -20,11 +20,16 @@ exactly there."""
 # Kernels (padded (h+2, w+2) arrays; interior i in [1, h], j in [1, w])
 # ----------------------------------------------------------------------------------------------
 
+
 @ti.func
 def _neighbours(x: ti.template(), wx: ti.template(), wy: ti.template(), i, j):
     """sum_q w_pq x_q over the 4 neighbours of (i, j)."""
-    return (wx[i, j] * x[i, j + 1] + wx[i, j - 1] * x[i, j - 1]
-            + wy[i, j] * x[i + 1, j] + wy[i - 1, j] * x[i - 1, j])
+    return (
+        wx[i, j] * x[i, j + 1]
+        + wx[i, j - 1] * x[i, j - 1]
+        + wy[i, j] * x[i + 1, j]
+        + wy[i - 1, j] * x[i - 1, j]
+    )
 
 
 @ti.kernel
@@ -36,8 +41,9 @@ def _diag_kernel(wx: F32, wy: F32, mu: F32, dinv: F32):
 
 
 @ti.kernel
-def _residual_kernel(x: F32, b: F32, wx: F32, wy: F32, mu: F32, out: F32,
-                     lanes: ti.template()) -> ti.f64:
+def _residual_kernel(
+    x: F32, b: F32, wx: F32, wy: F32, mu: F32, out: F32, lanes: ti.template()
+) -> ti.f64:
     """out = b - A x; returns |out|^2."""
     h, w = x.shape[0] - 2, x.shape[1] - 2
     total = ti.f64(0.0)
@@ -59,8 +65,9 @@ def _residual_kernel(x: F32, b: F32, wx: F32, wy: F32, mu: F32, out: F32,
 
 
 @ti.kernel
-def _edge_residual_kernel(x: F32, t: F32, dx: F32, dy: F32, wx: F32, wy: F32, mu: F32, out: F32,
-                          lanes: ti.template()) -> ti.f64:
+def _edge_residual_kernel(
+    x: F32, t: F32, dx: F32, dy: F32, wx: F32, wy: F32, mu: F32, out: F32, lanes: ti.template()
+) -> ti.f64:
     """out = b - A x for the energy sum w (x_q - x_p - d)^2 + sum mu (x - t)^2, formed from
     the terms' own residuals (mu (t - x) and w (x_q - x_p - d)), not as b - A x: heights are
     differenced before the large weights multiply them, so no float32 cancellation swamps the
@@ -77,9 +84,9 @@ def _edge_residual_kernel(x: F32, t: F32, dx: F32, dy: F32, wx: F32, wy: F32, mu
             j = j0 + u
             c = x[i, j]
             a = mu[i, j] * (t[i, j] - c)
-            a += wx[i, j] * ((x[i, j + 1] - c) - dx[i, j])          # edge to the right
+            a += wx[i, j] * ((x[i, j + 1] - c) - dx[i, j])  # edge to the right
             a -= wx[i, j - 1] * ((c - x[i, j - 1]) - dx[i, j - 1])  # edge from the left
-            a -= wy[i, j] * ((c - x[i + 1, j]) - dy[i, j])          # edge downward
+            a -= wy[i, j] * ((c - x[i + 1, j]) - dy[i, j])  # edge downward
             a += wy[i - 1, j] * ((x[i - 1, j] - c) - dy[i - 1, j])  # edge from above
             v[u] = a
             acc += a * a
@@ -90,8 +97,16 @@ def _edge_residual_kernel(x: F32, t: F32, dx: F32, dy: F32, wx: F32, wy: F32, mu
 
 
 @ti.kernel
-def _gs_kernel(x: F32, f: F32, wx: F32, wy: F32, dinv: F32, colour: ti.template(),
-               from_zero: ti.template(), lanes: ti.template()):
+def _gs_kernel(
+    x: F32,
+    f: F32,
+    wx: F32,
+    wy: F32,
+    dinv: F32,
+    colour: ti.template(),
+    from_zero: ti.template(),
+    lanes: ti.template(),
+):
     """Red-black Gauss-Seidel half-sweep in place: pixels with (i + j) % 2 == colour get
     x = (f + sum w x_q) / diag.  ``from_zero``: the first half-sweep from x = 0 (x of the
     other colour is set to 0 and no neighbour is read)."""
@@ -137,8 +152,9 @@ def _red_from_zero(f: ti.template(), dinv: ti.template(), i, j):
 
 
 @ti.func
-def _black_after_red(f: ti.template(), dinv: ti.template(), wx: ti.template(),
-                     wy: ti.template(), i, j):
+def _black_after_red(
+    f: ti.template(), dinv: ti.template(), wx: ti.template(), wy: ti.template(), i, j
+):
     """x of a black pixel after the pre-smoothing (red from 0, then black).  (i, j) may be
     a halo pixel (its weights are 0, its value is never used): the indices are clamped so
     that no read leaves the array."""
@@ -147,16 +163,19 @@ def _black_after_red(f: ti.template(), dinv: ti.template(), wx: ti.template(),
     ii, jj = ti.min(ti.max(i, 0), f.shape[0] - 1), ti.min(ti.max(j, 0), f.shape[1] - 1)
     jw = ti.max(jj - 1, 0)
     iw = ti.max(ii - 1, 0)
-    nb = (wx[ii, jj] * _red_from_zero(f, dinv, ii, j_hi)
-          + wx[ii, jw] * _red_from_zero(f, dinv, ii, j_lo)
-          + wy[ii, jj] * _red_from_zero(f, dinv, i_hi, jj)
-          + wy[iw, jj] * _red_from_zero(f, dinv, i_lo, jj))
+    nb = (
+        wx[ii, jj] * _red_from_zero(f, dinv, ii, j_hi)
+        + wx[ii, jw] * _red_from_zero(f, dinv, ii, j_lo)
+        + wy[ii, jj] * _red_from_zero(f, dinv, i_hi, jj)
+        + wy[iw, jj] * _red_from_zero(f, dinv, i_lo, jj)
+    )
     return (f[ii, jj] + nb) * dinv[ii, jj]
 
 
 @ti.kernel
-def _direct_kernel(x: F32, f: F32, wx: F32, wy: F32, mu: F32,
-                   a: ti.types.ndarray(dtype=ti.f64, ndim=2)):
+def _direct_kernel(
+    x: F32, f: F32, wx: F32, wy: F32, mu: F32, a: ti.types.ndarray(dtype=ti.f64, ndim=2)
+):
     """Exact solve of a small level (h w <= DIRECT_MAX pixels) in one serial thread: the
     dense matrix with the right-hand side as its last column, Gaussian elimination in
     float64 (symmetric positive definite; a pixel without any weight gets x = 0)."""
@@ -180,14 +199,14 @@ def _direct_kernel(x: F32, f: F32, wx: F32, wy: F32, mu: F32,
                 a[k, k + w] = -ti.cast(wy[i, j], ti.f64)
             if i > 1:
                 a[k, k - w] = -ti.cast(wy[i - 1, j], ti.f64)
-        for p in range(m):                                   # forward elimination
+        for p in range(m):  # forward elimination
             piv = a[p, p]
             for q in range(p + 1, m):
                 g = a[q, p] / piv
                 if g != 0.0:
                     for l in range(p, m + 1):
                         a[q, l] -= g * a[p, l]
-        for pp in range(m):                                  # back substitution
+        for pp in range(m):  # back substitution
             p = m - 1 - pp
             acc = a[p, m]
             for l in range(p + 1, m):
@@ -198,8 +217,9 @@ def _direct_kernel(x: F32, f: F32, wx: F32, wy: F32, mu: F32,
 
 
 @ti.kernel
-def _presmooth_restrict_kernel(f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32,
-                               lanes: ti.template()):
+def _presmooth_restrict_kernel(
+    f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32, lanes: ti.template()
+):
     """Pre-smoothing from x = 0 (red, then black half-sweep) and the restriction of its
     residual, in one pass that stores no fine x: coarse[I, J] = sum over block (I, J) of
     f - A x.  After the black half-sweep only the block's two red pixels have a residual,
@@ -213,11 +233,13 @@ def _presmooth_restrict_kernel(f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32,
         for u in range(n):
             acc = 0.0
             for di in ti.static(range(2)):
-                i, j = 2 * a - 1 + di, 2 * (b0 + u) - 1 + di       # the red pixels
-                res = (wx[i, j] * _black_after_red(f, dinv, wx, wy, i, j + 1)
-                       + wx[i, j - 1] * _black_after_red(f, dinv, wx, wy, i, j - 1)
-                       + wy[i, j] * _black_after_red(f, dinv, wx, wy, i + 1, j)
-                       + wy[i - 1, j] * _black_after_red(f, dinv, wx, wy, i - 1, j))
+                i, j = 2 * a - 1 + di, 2 * (b0 + u) - 1 + di  # the red pixels
+                res = (
+                    wx[i, j] * _black_after_red(f, dinv, wx, wy, i, j + 1)
+                    + wx[i, j - 1] * _black_after_red(f, dinv, wx, wy, i, j - 1)
+                    + wy[i, j] * _black_after_red(f, dinv, wx, wy, i + 1, j)
+                    + wy[i - 1, j] * _black_after_red(f, dinv, wx, wy, i - 1, j)
+                )
                 acc += res + ti.select(dinv[i, j] == 0.0, f[i, j], 0.0)
             v[u] = acc
         for u in range(n):
@@ -225,8 +247,9 @@ def _presmooth_restrict_kernel(f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32,
 
 
 @ti.kernel
-def _prolong_black_kernel(x: F32, f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32,
-                          scale: ti.f32, lanes: ti.template()):
+def _prolong_black_kernel(
+    x: F32, f: F32, dinv: F32, wx: F32, wy: F32, coarse: F32, scale: ti.f32, lanes: ti.template()
+):
     """The coarse correction and the first post-smoothing half-sweep (black) in one pass:
     black x = (f + sum_q w_q (x_q + scale e_c(q))) / diag with the red x_q of the
     pre-smoothing (formed on the fly) and e_c(q) the coarse value of q's block.  Red pixels
@@ -239,14 +262,16 @@ def _prolong_black_kernel(x: F32, f: F32, dinv: F32, wx: F32, wy: F32, coarse: F
         for u in range(n):
             j = j0 + u
             black = ((i + j) & 1) == 1
-            nb = (wx[i, j] * (_red_from_zero(f, dinv, i, j + 1)
-                              + scale * coarse[(i + 1) // 2, (j + 2) // 2])
-                  + wx[i, j - 1] * (_red_from_zero(f, dinv, i, j - 1)
-                                    + scale * coarse[(i + 1) // 2, j // 2])
-                  + wy[i, j] * (_red_from_zero(f, dinv, i + 1, j)
-                                + scale * coarse[(i + 2) // 2, (j + 1) // 2])
-                  + wy[i - 1, j] * (_red_from_zero(f, dinv, i - 1, j)
-                                    + scale * coarse[i // 2, (j + 1) // 2]))
+            nb = (
+                wx[i, j]
+                * (_red_from_zero(f, dinv, i, j + 1) + scale * coarse[(i + 1) // 2, (j + 2) // 2])
+                + wx[i, j - 1]
+                * (_red_from_zero(f, dinv, i, j - 1) + scale * coarse[(i + 1) // 2, j // 2])
+                + wy[i, j]
+                * (_red_from_zero(f, dinv, i + 1, j) + scale * coarse[(i + 2) // 2, (j + 1) // 2])
+                + wy[i - 1, j]
+                * (_red_from_zero(f, dinv, i - 1, j) + scale * coarse[i // 2, (j + 1) // 2])
+            )
             v[u] = ti.select(black, (f[i, j] + nb) * dinv[i, j], 0.0)
         for u in range(n):
             x[i, j0 + u] = v[u]
@@ -289,8 +314,9 @@ def _coarse_weights_kernel(wx: F32, wy: F32, mu: F32, cwx: F32, cwy: F32, cmu: F
 
 
 @ti.kernel
-def _cg_update_kernel(x: F32, r: F32, p: F32, q: F32, alpha: ti.f32,
-                      lanes: ti.template()) -> ti.types.vector(2, ti.f64):
+def _cg_update_kernel(
+    x: F32, r: F32, p: F32, q: F32, alpha: ti.f32, lanes: ti.template()
+) -> ti.types.vector(2, ti.f64):
     """x += alpha p, r -= alpha q; returns (|r|^2, |alpha p|^2)."""
     h, w = x.shape[0] - 2, x.shape[1] - 2
     total = ti.f64(0.0)
@@ -333,8 +359,17 @@ def _dot_kernel(a: F32, b: F32, lanes: ti.template()) -> ti.f64:
 
 
 @ti.kernel
-def _direction_apply_kernel(z: F32, p_old: F32, beta: ti.f32, wx: F32, wy: F32, mu: F32,
-                            p: F32, q: F32, lanes: ti.template()) -> ti.f64:
+def _direction_apply_kernel(
+    z: F32,
+    p_old: F32,
+    beta: ti.f32,
+    wx: F32,
+    wy: F32,
+    mu: F32,
+    p: F32,
+    q: F32,
+    lanes: ti.template(),
+) -> ti.f64:
     """p = z + beta p_old and q = A p in one pass (p_old and p are different buffers, so
     neighbours' p are formed on the fly); returns p . q."""
     h, w = p.shape[0] - 2, p.shape[1] - 2
@@ -368,5 +403,3 @@ def _direction_apply_kernel(z: F32, p_old: F32, beta: ti.f32, wx: F32, wy: F32, 
 def _fill_kernel(a: F32, value: ti.f32):
     for i, j in a:
         a[i, j] = value
-
-

@@ -61,8 +61,17 @@ from .paper_kernels import (
 )
 from .slopes import photometric_slopes
 
-__all__ = ["DEFAULT_OMEGA", "FusionResult", "METHODS", "SweepProblem", "SweepResult",
-           "SweepSolver", "fuse_height", "fusion_sweep", "sweep_problem"]
+__all__ = [
+    "DEFAULT_OMEGA",
+    "FusionResult",
+    "METHODS",
+    "SweepProblem",
+    "SweepResult",
+    "SweepSolver",
+    "fuse_height",
+    "fusion_sweep",
+    "sweep_problem",
+]
 
 DEFAULT_OMEGA = 1.6
 """Over-relaxation factor of ``method="sor"``.  Measured: the fewest sweeps to a tight tolerance
@@ -73,6 +82,7 @@ classical near-2 optimum of a bare Poisson problem does not apply."""
 # ----------------------------------------------------------------------------------------------
 # Results
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass(frozen=True)
 class SweepResult:
@@ -121,13 +131,14 @@ class FusionResult:
 # Steps 3-4: the energy, the sweeps and their numpy references
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class SweepProblem:
     """Checked inputs of the paper's sweep (:func:`sweep_problem`), float32, C-contiguous."""
 
-    slopes: np.ndarray     # (H, W, 2) S_P, 0 where not usable
-    usable: np.ndarray     # (H, W) bool
-    h_sl: np.ndarray       # (H, W) float32, NaN in holes
+    slopes: np.ndarray  # (H, W, 2) S_P, 0 where not usable
+    usable: np.ndarray  # (H, W) bool
+    h_sl: np.ndarray  # (H, W) float32, NaN in holes
     chi: float
 
 
@@ -159,7 +170,6 @@ def _links_np(wx: np.ndarray, wy: np.ndarray):
     px = np.pad(wx.astype(np.float64), 1)
     py = np.pad(wy.astype(np.float64), 1)
     return px[1:-1, 2:], px[1:-1, :-2], py[:-2, 1:-1], py[2:, 1:-1]
-
 
 
 class SweepSolver:
@@ -220,9 +230,22 @@ class SweepSolver:
         self.h_next = dev(h_start, np.float32, ti.f32)
 
     def _launch(self, src, dst, sor: bool, omega: float, colour: int, with_energy: bool):
-        return _sweep_kernel(src, self.b, self.hsl, self.flags, self.sx, self.sy, dst,
-                             self.inv_chi2, self.inv_2chi, omega, colour, sor, with_energy,
-                             self.per_pixel)
+        return _sweep_kernel(
+            src,
+            self.b,
+            self.hsl,
+            self.flags,
+            self.sx,
+            self.sy,
+            dst,
+            self.inv_chi2,
+            self.inv_2chi,
+            omega,
+            colour,
+            sor,
+            with_energy,
+            self.per_pixel,
+        )
 
     def sweep(self, method: str, omega: float = DEFAULT_OMEGA, with_energy: bool = False):
         """One sweep.  Returns (sum |adjustment| in mm, E of the input or None)."""
@@ -241,8 +264,16 @@ class SweepSolver:
 
     def energy(self) -> float:
         """E(h) of the current height (dimensionless)."""
-        out = _energy_kernel(self.h, self.hsl, self.flags, self.sx, self.sy, self.inv_2chi,
-                             self.inv_chi2, self.per_pixel)
+        out = _energy_kernel(
+            self.h,
+            self.hsl,
+            self.flags,
+            self.sx,
+            self.sy,
+            self.inv_2chi,
+            self.inv_chi2,
+            self.per_pixel,
+        )
         return float(out[0] + out[1])
 
     def height(self) -> np.ndarray:
@@ -250,8 +281,9 @@ class SweepSolver:
         return np.ascontiguousarray(self.h.to_numpy()[_PAD:-_PAD, _PAD:-_PAD])
 
 
-def fusion_sweep(height, normals, h_sl, pitch_mm, valid=None, *, method="paper",
-                 omega=DEFAULT_OMEGA) -> SweepResult:
+def fusion_sweep(
+    height, normals, h_sl, pitch_mm, valid=None, *, method="paper", omega=DEFAULT_OMEGA
+) -> SweepResult:
     """One fusion sweep h_n -> h_(n+1) (Taichi kernel).
 
     Parameters
@@ -318,9 +350,22 @@ def fusion_sweep(height, normals, h_sl, pitch_mm, valid=None, *, method="paper",
 # The whole fusion
 # ----------------------------------------------------------------------------------------------
 
-def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_sweeps=10,
-                max_sweeps=2000, tol=None, median_size=5, block=4, omega=DEFAULT_OMEGA,
-                energy_every=1) -> FusionResult:
+
+def fuse_height(
+    normals,
+    h_sl,
+    pitch_mm,
+    valid=None,
+    *,
+    method="paper",
+    min_sweeps=10,
+    max_sweeps=2000,
+    tol=None,
+    median_size=5,
+    block=4,
+    omega=DEFAULT_OMEGA,
+    energy_every=1,
+) -> FusionResult:
     """Fuse photometric normals and structured-light height into one surface (Eq. 9-15).
 
     Parameters
@@ -400,23 +445,24 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
         raise ValueError("h_sl has no finite value")
 
     h_sl_f = median_filter_sl(p.h_sl, median_size)
-    h0 = FriedStart(normals, h_sl_f, chi, block, valid=valid, slopes=p.slopes,
-                    usable=p.usable).solve()
+    h0 = FriedStart(
+        normals, h_sl_f, chi, block, valid=valid, slopes=p.slopes, usable=p.usable
+    ).solve()
     pf = SweepProblem(slopes=p.slopes, usable=p.usable, h_sl=h_sl_f, chi=chi)
     solver = SweepSolver(h0, pf)
     n_active = max(solver.n_active, 1)
 
-    def wants_energy(n):            # record E(h_n)?
+    def wants_energy(n):  # record E(h_n)?
         return energy_every > 0 and n % energy_every == 0
 
     history = []
-    energy_start = None if wants_energy(0) else solver.energy()   # else from the first sweep
+    energy_start = None if wants_energy(0) else solver.energy()  # else from the first sweep
     converged = False
     runtime.sync()
     t0 = time.perf_counter()
     for n in range(1, max_sweeps + 1):
         total, e_prev = solver.sweep(method, omega, with_energy=wants_energy(n - 1))
-        if e_prev is not None:                     # E(h_(n-1)), computed by this sweep
+        if e_prev is not None:  # E(h_(n-1)), computed by this sweep
             if n == 1:
                 energy_start = e_prev
             else:
@@ -431,7 +477,16 @@ def fuse_height(normals, h_sl, pitch_mm, valid=None, *, method="paper", min_swee
     seconds = time.perf_counter() - t0
     height = solver.height()
     return FusionResult(
-        height=height, h0=h0, h_sl_filtered=h_sl_f, sweeps=len(history), history=tuple(history),
-        converged=converged, method=method, seconds=seconds,
-        seconds_total=time.perf_counter() - t_all, tol_mm=tol, energy_start=energy_start,
-        omega=omega if method == "sor" else None)
+        height=height,
+        h0=h0,
+        h_sl_filtered=h_sl_f,
+        sweeps=len(history),
+        history=tuple(history),
+        converged=converged,
+        method=method,
+        seconds=seconds,
+        seconds_total=time.perf_counter() - t_all,
+        tol_mm=tol,
+        energy_start=energy_start,
+        omega=omega if method == "sor" else None,
+    )

@@ -17,13 +17,13 @@ _PAD = 2
 
 # Bits of the per-pixel flag byte.  A "link" is a slope term of a neighbour that involves this
 # pixel: the x slope at (r, c+1) couples h[r, c] and h[r, c+2], and so on.
-_LINK_E = 1      # x slope term at (r, c+1) exists
-_LINK_W = 2      # x slope term at (r, c-1) exists
-_LINK_N = 4      # y slope term at (r-1, c) exists
-_LINK_S = 8      # y slope term at (r+1, c) exists
-_HAS_SL = 16     # structured-light height present (not a hole)
-_OWN_X = 32      # x slope term at this pixel exists (energy)
-_OWN_Y = 64      # y slope term at this pixel exists (energy)
+_LINK_E = 1  # x slope term at (r, c+1) exists
+_LINK_W = 2  # x slope term at (r, c-1) exists
+_LINK_N = 4  # y slope term at (r-1, c) exists
+_LINK_S = 8  # y slope term at (r+1, c) exists
+_HAS_SL = 16  # structured-light height present (not a hole)
+_OWN_X = 32  # x slope term at this pixel exists (energy)
+_OWN_Y = 64  # y slope term at this pixel exists (energy)
 _ACTIVE = _LINK_E | _LINK_W | _LINK_N | _LINK_S | _HAS_SL
 
 
@@ -36,8 +36,12 @@ _LN2_MINUS_1 = math.log(2.0) - 1.0
 @ti.func
 def _links(f):
     """Slope-link weights (E, W, N, S) of a flag byte, as 0.0 / 1.0."""
-    return (ti.cast(f & _LINK_E, ti.f32), ti.cast((f >> 1) & 1, ti.f32),
-            ti.cast((f >> 2) & 1, ti.f32), ti.cast((f >> 3) & 1, ti.f32))
+    return (
+        ti.cast(f & _LINK_E, ti.f32),
+        ti.cast((f >> 1) & 1, ti.f32),
+        ti.cast((f >> 2) & 1, ti.f32),
+        ti.cast((f >> 3) & 1, ti.f32),
+    )
 
 
 @ti.func
@@ -50,20 +54,25 @@ def _dh_p(h: ti.template(), b: ti.template(), f, i, j):
     """
     we, ww, wn, ws = _links(f)
     c = h[i, j]
-    lap = (we * (h[i, j + 2] - c) + ww * (h[i, j - 2] - c)
-           + wn * (h[i - 2, j] - c) + ws * (h[i + 2, j] - c))
+    lap = (
+        we * (h[i, j + 2] - c)
+        + ww * (h[i, j - 2] - c)
+        + wn * (h[i - 2, j] - c)
+        + ws * (h[i + 2, j] - c)
+    )
     return 0.125 * lap + b[i, j], we + ww + wn + ws
 
 
 @ti.func
-def _paper_step(h: ti.template(), b: ti.template(), hsl: ti.template(), flags: ti.template(),
-                i, j, inv_chi2):
+def _paper_step(
+    h: ti.template(), b: ti.template(), hsl: ti.template(), flags: ti.template(), i, j, inv_chi2
+):
     """Eq. 9-11: (1 - lambda) dh_P + lambda dh_SL at padded pixel (i, j)."""
     f = ti.cast(flags[i, j], ti.i32)
     dp, nl = _dh_p(h, b, f, i, j)
-    d = hsl[i, j] - h[i, j]                                   # Eq. 10
+    d = hsl[i, j] - h[i, j]  # Eq. 10
     has_sl = ti.cast((f >> 4) & 1, ti.f32)
-    lam = has_sl * ti.min(0.5 * d * d * inv_chi2, 0.5)        # Eq. 11; 0 in holes
+    lam = has_sl * ti.min(0.5 * d * d * inv_chi2, 0.5)  # Eq. 11; 0 in holes
     return (1.0 - lam) * dp + lam * d
 
 
@@ -76,19 +85,28 @@ def _kappa(q):
 
 
 @ti.func
-def _sor_step(h: ti.template(), b: ti.template(), hsl: ti.template(), flags: ti.template(),
-              i, j, inv_chi2, omega, color):
+def _sor_step(
+    h: ti.template(),
+    b: ti.template(),
+    hsl: ti.template(),
+    flags: ti.template(),
+    i,
+    j,
+    inv_chi2,
+    omega,
+    color,
+):
     """Over-relaxed, curvature-safeguarded Newton step on the fusion energy at padded pixel
     (i, j); 0 unless the pixel has the colour being updated.  See :func:`fusion_sweep`."""
     f = ti.cast(flags[i, j], ti.i32)
     dp, nl = _dh_p(h, b, f, i, j)
     d = hsl[i, j] - h[i, j]
     has_sl = ti.cast((f >> 4) & 1, ti.f32)
-    q = d * d * inv_chi2                                      # (dh_SL / chi)^2
+    q = d * d * inv_chi2  # (dh_SL / chi)^2
     lam = has_sl * ti.min(0.5 * q, 0.5)
-    grad = dp + (lam / (1.0 - lam)) * d                       # -(chi^2/4) dE/dh
+    grad = dp + (lam / (1.0 - lam)) * d  # -(chi^2/4) dE/dh
     k_slope = 0.125 * nl
-    curv = k_slope + has_sl * _kappa(q)                       # (chi^2/4) d2E/dh2 at h
+    curv = k_slope + has_sl * _kappa(q)  # (chi^2/4) d2E/dh2 at h
     trial = omega * grad / ti.max(curv, 1e-30)
     # Largest structured-light curvature between h and h + trial (kappa rises with |e| up to
     # chi, then drops to 1): a majorizer, so the step below lowers the energy for omega < 2.
@@ -116,14 +134,38 @@ def _phi_scaled(x):
     inv = 1.0 / (2.0 - xl)
     t = xl * inv
     t2 = t * t
-    tail = 2.0 * t * t2 * (1.0 / 3.0 + t2 * (0.2 + t2 * (1.0 / 7.0 + t2 * (1.0 / 9.0 + t2 * (
-        1.0 / 11.0 + t2 * (1.0 / 13.0 + t2 * (1.0 / 15.0)))))))
+    tail = (
+        2.0
+        * t
+        * t2
+        * (
+            1.0 / 3.0
+            + t2
+            * (
+                0.2
+                + t2
+                * (
+                    1.0 / 7.0
+                    + t2 * (1.0 / 9.0 + t2 * (1.0 / 11.0 + t2 * (1.0 / 13.0 + t2 * (1.0 / 15.0))))
+                )
+            )
+        )
+    )
     return ti.select(x < 0.5, xl * xl * inv + tail, _LN2_MINUS_1 + x)
 
 
 @ti.func
-def _energy_px(h: ti.template(), sx: ti.template(), sy: ti.template(), hsl: ti.template(),
-               flags: ti.template(), i, j, inv_2chi, inv_chi2):
+def _energy_px(
+    h: ti.template(),
+    sx: ti.template(),
+    sy: ti.template(),
+    hsl: ti.template(),
+    flags: ti.template(),
+    i,
+    j,
+    inv_2chi,
+    inv_chi2,
+):
     """Energy terms of padded pixel (i, j): (slope part, structured-light part)."""
     f = ti.cast(flags[i, j], ti.i32)
     wx = ti.cast((f >> 5) & 1, ti.f32)
@@ -136,16 +178,22 @@ def _energy_px(h: ti.template(), sx: ti.template(), sy: ti.template(), hsl: ti.t
 
 
 @ti.kernel
-def _sweep_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  b: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  flags: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                  sx: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  sy: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  out: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  inv_chi2: ti.f32, inv_2chi: ti.f32, omega: ti.f32, color: ti.i32,
-                  sor: ti.template(), with_energy: ti.template(),
-                  per_pixel: ti.template()) -> ti.types.vector(3, ti.f64):
+def _sweep_kernel(
+    h: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    b: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    flags: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    sx: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    sy: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    inv_chi2: ti.f32,
+    inv_2chi: ti.f32,
+    omega: ti.f32,
+    color: ti.i32,
+    sor: ti.template(),
+    with_energy: ti.template(),
+    per_pixel: ti.template(),
+) -> ti.types.vector(3, ti.f64):
     """One Jacobi sweep (``sor`` False) or one SOR half-sweep of ``color`` (``sor`` True), from
     ``h`` into ``out`` (padded (H+4, W+4) buffers; the halo is never written).
 
@@ -201,13 +249,16 @@ def _sweep_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
 
 
 @ti.kernel
-def _energy_kernel(h: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   flags: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                   sx: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   sy: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   inv_2chi: ti.f32, inv_chi2: ti.f32,
-                   per_pixel: ti.template()) -> ti.types.vector(2, ti.f64):
+def _energy_kernel(
+    h: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    hsl: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    flags: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    sx: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    sy: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    inv_2chi: ti.f32,
+    inv_chi2: ti.f32,
+    per_pixel: ti.template(),
+) -> ti.types.vector(2, ti.f64):
     """(slope energy, structured-light energy) of the padded height ``h``."""
     height = h.shape[0] - 2 * _PAD
     width = h.shape[1] - 2 * _PAD

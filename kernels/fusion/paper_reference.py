@@ -15,6 +15,7 @@ from .paper_kernels import _LN2_MINUS_1
 
 __all__ = ["fusion_energy", "fusion_sweep_reference"]
 
+
 def _phi_scaled_np(x: np.ndarray) -> np.ndarray:
     """float64 twin of :func:`_phi_scaled`."""
     xl = np.minimum(x, 0.5)
@@ -76,8 +77,9 @@ def fusion_energy(height, normals, h_sl, pitch_mm, valid=None) -> float:
     has = np.isfinite(p.h_sl)
     e = np.where(has, h - p.h_sl, 0.0)
     x = e * e / (2 * chi * chi)
-    return float(np.sum(dsx ** 2) + np.sum(dsy ** 2) + 4.0 * np.sum(np.where(has,
-                                                                             _phi_scaled_np(x), 0)))
+    return float(
+        np.sum(dsx**2) + np.sum(dsy**2) + 4.0 * np.sum(np.where(has, _phi_scaled_np(x), 0))
+    )
 
 
 def _kappa_np(q: np.ndarray) -> np.ndarray:
@@ -92,20 +94,21 @@ def _reference_terms(h: np.ndarray, p: SweepProblem):
     wx, wy = _slope_weights(p.usable)
     sx = np.zeros_like(h)
     sy = np.zeros_like(h)
-    sx[:, 1:-1] = (h[:, 2:] - h[:, :-2]) / (2 * chi)                  # Eq. 14, x = +col
-    sy[1:-1, :] = (h[:-2, :] - h[2:, :]) / (2 * chi)                  # Eq. 14, y = -row
-    dsx = np.pad(np.where(wx, sx - p.slopes[..., 0], 0.0), 1)        # Eq. 13, 0 outside
+    sx[:, 1:-1] = (h[:, 2:] - h[:, :-2]) / (2 * chi)  # Eq. 14, x = +col
+    sy[1:-1, :] = (h[:-2, :] - h[2:, :]) / (2 * chi)  # Eq. 14, y = -row
+    dsx = np.pad(np.where(wx, sx - p.slopes[..., 0], 0.0), 1)  # Eq. 13, 0 outside
     dsy = np.pad(np.where(wy, sy - p.slopes[..., 1], 0.0), 1)
     # Eq. 12 in our frame: x+1 -> col+1, y+1 -> row-1.
     dh_p = (chi / 4) * (dsx[1:-1, 2:] - dsx[1:-1, :-2] + dsy[:-2, 1:-1] - dsy[2:, 1:-1])
     n_links = sum(_links_np(wx, wy))
     has = np.isfinite(p.h_sl)
-    d_sl = np.where(has, p.h_sl - h, 0.0)                             # Eq. 10
+    d_sl = np.where(has, p.h_sl - h, 0.0)  # Eq. 10
     return dh_p, n_links, d_sl, has
 
 
-def fusion_sweep_reference(height, normals, h_sl, pitch_mm, valid=None, *, method="paper",
-                           omega=DEFAULT_OMEGA) -> SweepResult:
+def fusion_sweep_reference(
+    height, normals, h_sl, pitch_mm, valid=None, *, method="paper", omega=DEFAULT_OMEGA
+) -> SweepResult:
     """numpy reference of one sweep, written from Eq. 9-15 directly (float64 inside).
 
     Same parameters and result as :func:`fusion_sweep`.
@@ -120,8 +123,8 @@ def fusion_sweep_reference(height, normals, h_sl, pitch_mm, valid=None, *, metho
     h_in = h.copy()
     if method == "paper":
         dh_p, _, d_sl, has = _reference_terms(h, p)
-        lam = np.where(has, np.minimum((d_sl / chi) ** 2 / 2, 0.5), 0.0)   # Eq. 11
-        h = h + (1 - lam) * dh_p + lam * d_sl                              # Eq. 9
+        lam = np.where(has, np.minimum((d_sl / chi) ** 2 / 2, 0.5), 0.0)  # Eq. 11
+        h = h + (1 - lam) * dh_p + lam * d_sl  # Eq. 9
     else:
         rows, cols = np.indices(h.shape)
         colour = ((rows // 2) + (cols // 2)) % 2
@@ -144,5 +147,3 @@ def fusion_sweep_reference(height, normals, h_sl, pitch_mm, valid=None, *, metho
     n_active = int(active.sum())
     mean = float(np.abs(h - h_in)[active].sum() / n_active) if n_active else 0.0
     return SweepResult(height=h.astype(np.float32), mean_adjustment_mm=mean)
-
-

@@ -93,9 +93,18 @@ def rim_strips(has_sl, link_x, link_y, step_x, step_y, zone=None):
     return distrusted, ~has & (nl > 0) & ~with_core[lab]
 
 
-def silhouette_holes(h_sl: np.ndarray, normals: np.ndarray, usable: np.ndarray, chi: float,
-                     sigma: np.ndarray, *, radius_px: int = 2, k: float = 8.0, grow_px: int = 2,
-                     max_slope_deg: float = 87.0) -> np.ndarray:
+def silhouette_holes(
+    h_sl: np.ndarray,
+    normals: np.ndarray,
+    usable: np.ndarray,
+    chi: float,
+    sigma: np.ndarray,
+    *,
+    radius_px: int = 2,
+    k: float = 8.0,
+    grow_px: int = 2,
+    max_slope_deg: float = 87.0,
+) -> np.ndarray:
     """Holes of the structured light that lie across a silhouette: not to be filled.
 
     Within ``radius_px`` of the hole pixel the trusted structured light spans a height range
@@ -127,15 +136,25 @@ def silhouette_holes(h_sl: np.ndarray, normals: np.ndarray, usable: np.ndarray, 
     hole = ~np.isfinite(h)
     if not hole.any():
         return hole
-    sil = hole & silhouette_zone(h, normals, usable, chi, sigma, radius_px=radius_px, k=k,
-                                 max_slope_deg=max_slope_deg)
-    if sil.any() and grow_px > 0:   # the hole's pixels near them: the same extrapolation
+    sil = hole & silhouette_zone(
+        h, normals, usable, chi, sigma, radius_px=radius_px, k=k, max_slope_deg=max_slope_deg
+    )
+    if sil.any() and grow_px > 0:  # the hole's pixels near them: the same extrapolation
         sil = ndimage.binary_dilation(sil, iterations=int(grow_px), mask=hole)
     return sil
 
 
-def silhouette_zone(h_sl, normals, usable, chi, sigma, *, radius_px: int = 2, k: float = 8.0,
-                    max_slope_deg: float = 87.0) -> np.ndarray:
+def silhouette_zone(
+    h_sl,
+    normals,
+    usable,
+    chi,
+    sigma,
+    *,
+    radius_px: int = 2,
+    k: float = 8.0,
+    max_slope_deg: float = 87.0,
+) -> np.ndarray:
     """Pixels within ``radius_px`` of which the trusted structured light spans more height
     than the photometric slopes there can climb over the window (plus ``k`` sigma): a
     silhouette or a cliff is near (see :func:`silhouette_holes`)."""
@@ -146,13 +165,20 @@ def silhouette_zone(h_sl, normals, usable, chi, sigma, *, radius_px: int = 2, k:
     size = 2 * int(radius_px) + 1
     hi = ndimage.maximum_filter(np.where(hole, -np.inf, h), size=size, mode="nearest")
     lo = ndimage.minimum_filter(np.where(hole, np.inf, h), size=size, mode="nearest")
-    nz = np.clip(np.abs(np.nan_to_num(np.asarray(normals, np.float32)[..., 2])),
-                 np.cos(np.radians(max_slope_deg)), 1.0)
-    slope = np.where(usable, np.sqrt(np.maximum(1.0 - nz * nz, 0.0)) / nz,
-                     np.float32(np.tan(np.radians(max_slope_deg))))
+    nz = np.clip(
+        np.abs(np.nan_to_num(np.asarray(normals, np.float32)[..., 2])),
+        np.cos(np.radians(max_slope_deg)),
+        1.0,
+    )
+    slope = np.where(
+        usable,
+        np.sqrt(np.maximum(1.0 - nz * nz, 0.0)) / nz,
+        np.float32(np.tan(np.radians(max_slope_deg))),
+    )
     climb = ndimage.maximum_filter(slope, size=size, mode="nearest") * np.float32((size - 1) * chi)
-    s = ndimage.maximum_filter(np.where(hole, 0.0, np.asarray(sigma, np.float32)), size=size,
-                               mode="nearest")
+    s = ndimage.maximum_filter(
+        np.where(hole, 0.0, np.asarray(sigma, np.float32)), size=size, mode="nearest"
+    )
     with np.errstate(invalid="ignore"):
         return np.isfinite(hi) & np.isfinite(lo) & (hi - lo > climb + k * s)
 

@@ -42,4 +42,3 @@ def photometric_slopes(normals, valid=None):
     slopes[..., 0] = np.where(usable, -n[..., 0] / nz, 0)
     slopes[..., 1] = np.where(usable, -n[..., 1] / nz, 0)
     return slopes, usable
-

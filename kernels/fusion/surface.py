@@ -31,8 +31,8 @@ def _derivative(h: ti.template(), cut: ti.template(), r, c, dr, dc, n):
     along the axis."""
     k = r * dr + c * dc
     centre = h[r, c]
-    fwd_ok = (k + 1 < n)
-    bwd_ok = (k > 0)
+    fwd_ok = k + 1 < n
+    bwd_ok = k > 0
     fwd = 0.0
     bwd = 0.0
     if fwd_ok:
@@ -57,8 +57,15 @@ def _derivative(h: ti.template(), cut: ti.template(), r, c, dr, dc, n):
 
 
 @ti.func
-def _normal(h: ti.template(), cut_x: ti.template(), cut_y: ti.template(),
-            fallback: ti.template(), inv_chi, r, c):
+def _normal(
+    h: ti.template(),
+    cut_x: ti.template(),
+    cut_y: ti.template(),
+    fallback: ti.template(),
+    inv_chi,
+    r,
+    c,
+):
     height, width = h.shape[0], h.shape[1]
     nxo, nyo, nzo = 0.0, 0.0, 0.0
     if _is_finite(h[r, c]):
@@ -75,9 +82,15 @@ def _normal(h: ti.template(), cut_x: ti.template(), cut_y: ti.template(),
 
 
 @ti.kernel
-def _normals_kernel(h: F32, cut_x: U8, cut_y: U8, fallback: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                    inv_chi: ti.f32, out: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                    lanes: ti.template()):
+def _normals_kernel(
+    h: F32,
+    cut_x: U8,
+    cut_y: U8,
+    fallback: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    inv_chi: ti.f32,
+    out: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lanes: ti.template(),
+):
     height, width = h.shape[0], h.shape[1]
     for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
         c0 = t * lanes
@@ -106,8 +119,11 @@ def _check_inputs(height, pitch_mm, cut_x, cut_y, fallback):
             raise ValueError(f"{name} must be (H, W) = {shape}, got {a.shape}")
         return np.ascontiguousarray(a.astype(bool).view(np.uint8))
 
-    fb = np.full(shape + (3,), np.nan, np.float32) if fallback is None else \
-        np.ascontiguousarray(fallback, np.float32)
+    fb = (
+        np.full(shape + (3,), np.nan, np.float32)
+        if fallback is None
+        else np.ascontiguousarray(fallback, np.float32)
+    )
     if fb.shape != shape + (3,):
         raise ValueError(f"fallback must be (H, W, 3) = {shape + (3,)}, got {fb.shape}")
     return h, chi, cut(cut_x, "cut_x"), cut(cut_y, "cut_y"), fb
@@ -147,21 +163,25 @@ def surface_normals(height, pitch_mm, cut_x=None, cut_y=None, fallback=None) -> 
     return out
 
 
-def surface_normals_reference(height, pitch_mm, cut_x=None, cut_y=None,
-                              fallback=None) -> np.ndarray:
+def surface_normals_reference(
+    height, pitch_mm, cut_x=None, cut_y=None, fallback=None
+) -> np.ndarray:
     """numpy reference of :func:`surface_normals` (float64 inside; same parameters)."""
     h, chi, cx, cy, fb = _check_inputs(height, pitch_mm, cut_x, cut_y, fallback)
     h = h.astype(np.float64)
 
-    def deriv(hh, cut):           # along axis 1
+    def deriv(hh, cut):  # along axis 1
         fwd = np.full(hh.shape, np.nan)
         bwd = np.full(hh.shape, np.nan)
         d = np.where(cut[:, :-1] != 0, np.nan, hh[:, 1:] - hh[:, :-1])
         fwd[:, :-1] = d
         bwd[:, 1:] = d
         ff, fbk = np.isfinite(fwd), np.isfinite(bwd)
-        val = np.where(ff & fbk, 0.5 * (np.nan_to_num(fwd) + np.nan_to_num(bwd)),
-                       np.where(ff, fwd, np.where(fbk, bwd, np.nan)))
+        val = np.where(
+            ff & fbk,
+            0.5 * (np.nan_to_num(fwd) + np.nan_to_num(bwd)),
+            np.where(ff, fwd, np.where(fbk, bwd, np.nan)),
+        )
         return val
 
     ddc = deriv(h, cx)

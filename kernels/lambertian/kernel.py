@@ -42,8 +42,11 @@ def _inverse_det(m00, m01, m02, m11, m12, m22, count, inside, min_observations, 
     """
     det = sym3_cofactors(m00, m01, m02, m11, m12, m22)[6]
     trace = m00 + m11 + m22
-    ok = (inside != 0) & (count >= min_observations) & \
-        (27.0 * det > min_rel_det * (trace * trace * trace))
+    ok = (
+        (inside != 0)
+        & (count >= min_observations)
+        & (27.0 * det > min_rel_det * (trace * trace * trace))
+    )
     return ti.select(ok, 1.0 / ti.select(ok, det, 1.0), 0.0)
 
 
@@ -51,9 +54,13 @@ def _inverse_det(m00, m01, m02, m11, m12, m22, count, inside, min_observations, 
 def _solve3(m00, m01, m02, m11, m12, m22, x0, x1, x2, inv_det):
     """M^-1 x for the symmetric M, by cofactors (adj(M) x / det(M))."""
     c = sym3_cofactors(m00, m01, m02, m11, m12, m22)
-    return ti.Vector([(c[0] * x0 + c[1] * x1 + c[2] * x2) * inv_det,
-                      (c[1] * x0 + c[3] * x1 + c[4] * x2) * inv_det,
-                      (c[2] * x0 + c[4] * x1 + c[5] * x2) * inv_det])
+    return ti.Vector(
+        [
+            (c[0] * x0 + c[1] * x1 + c[2] * x2) * inv_det,
+            (c[1] * x0 + c[3] * x1 + c[4] * x2) * inv_det,
+            (c[2] * x0 + c[4] * x1 + c[5] * x2) * inv_det,
+        ]
+    )
 
 
 @ti.func
@@ -74,9 +81,16 @@ def _finish(b, rss, count, inv_det):
     good = (inv_det != 0.0) & (q > 0.0)
     inv_q = 1.0 / ti.select(good, q, 1.0)
     rms = ti.sqrt(rss / ti.max(count, 1.0))
-    return ti.Vector([ti.select(good, b[0] * inv_q, 0.0), ti.select(good, b[1] * inv_q, 0.0),
-                      ti.select(good, b[2] * inv_q, 0.0), ti.select(good, q, 0.0),
-                      ti.select(good, rms, 0.0), ti.select(good, 1.0, 0.0)])
+    return ti.Vector(
+        [
+            ti.select(good, b[0] * inv_q, 0.0),
+            ti.select(good, b[1] * inv_q, 0.0),
+            ti.select(good, b[2] * inv_q, 0.0),
+            ti.select(good, q, 0.0),
+            ti.select(good, rms, 0.0),
+            ti.select(good, 1.0, 0.0),
+        ]
+    )
 
 
 @ti.func
@@ -88,10 +102,24 @@ def _inside(mask: ti.template(), use_mask, i, j):
 
 
 @ti.func
-def _solve_pixel(images: ti.template(), lights: ti.template(), mask: ti.template(), use_mask,
-                 shadow_fraction, has_saturation, saturation, min_observations, min_rel_det,
-                 normals: ti.template(), albedo: ti.template(), n_used: ti.template(),
-                 valid: ti.template(), residual_rms: ti.template(), i, j):
+def _solve_pixel(
+    images: ti.template(),
+    lights: ti.template(),
+    mask: ti.template(),
+    use_mask,
+    shadow_fraction,
+    has_saturation,
+    saturation,
+    min_observations,
+    min_rel_det,
+    normals: ti.template(),
+    albedo: ti.template(),
+    n_used: ti.template(),
+    valid: ti.template(),
+    residual_rms: ti.template(),
+    i,
+    j,
+):
     """One pixel, scalar code (GPU driver).  Same passes as _solve_lanes."""
     n_obs = images.shape[0]
     brightest = 0.0
@@ -117,8 +145,9 @@ def _solve_pixel(images: ti.template(), lights: ti.template(), mask: ti.template
         g2 += w * v * lz
         count += w
     inside = _inside(mask, use_mask, i, j)
-    inv_det = _inverse_det(m00, m01, m02, m11, m12, m22, count, inside, min_observations,
-                           min_rel_det)
+    inv_det = _inverse_det(
+        m00, m01, m02, m11, m12, m22, count, inside, min_observations, min_rel_det
+    )
     b = _solve3(m00, m01, m02, m11, m12, m22, g0, g1, g2, inv_det)
 
     # One step of iterative refinement, the residual taken against A itself: float32 normal
@@ -146,10 +175,25 @@ def _solve_pixel(images: ti.template(), lights: ti.template(), mask: ti.template
 
 
 @ti.func
-def _solve_lanes(images: ti.template(), lights: ti.template(), mask: ti.template(), use_mask,
-                 shadow_fraction, has_saturation, saturation, min_observations, min_rel_det,
-                 normals: ti.template(), albedo: ti.template(), n_used: ti.template(),
-                 valid: ti.template(), residual_rms: ti.template(), i, j0, n_lanes):
+def _solve_lanes(
+    images: ti.template(),
+    lights: ti.template(),
+    mask: ti.template(),
+    use_mask,
+    shadow_fraction,
+    has_saturation,
+    saturation,
+    min_observations,
+    min_rel_det,
+    normals: ti.template(),
+    albedo: ti.template(),
+    n_used: ti.template(),
+    valid: ti.template(),
+    residual_rms: ti.template(),
+    i,
+    j0,
+    n_lanes,
+):
     """Pixels (i, j0) .. (i, j0 + n_lanes - 1), n_lanes <= _LANES (CPU driver).
 
     Same passes as _solve_pixel, with per-pixel state in small local arrays.
@@ -199,8 +243,18 @@ def _solve_lanes(images: ti.template(), lights: ti.template(), mask: ti.template
     b2 = ti.Vector([0.0] * _LANES, dt=ti.f32)
     inv_det = ti.Vector([0.0] * _LANES, dt=ti.f32)
     for t in range(n_lanes):
-        inv = _inverse_det(m00[t], m01[t], m02[t], m11[t], m12[t], m22[t], count[t],
-                           inside[t], min_observations, min_rel_det)
+        inv = _inverse_det(
+            m00[t],
+            m01[t],
+            m02[t],
+            m11[t],
+            m12[t],
+            m22[t],
+            count[t],
+            inside[t],
+            min_observations,
+            min_rel_det,
+        )
         b = _solve3(m00[t], m01[t], m02[t], m11[t], m12[t], m22[t], g0[t], g1[t], g2[t], inv)
         b0[t], b1[t], b2[t], inv_det[t] = b[0], b[1], b[2], inv
 
@@ -226,12 +280,17 @@ def _solve_lanes(images: ti.template(), lights: ti.template(), mask: ti.template
     rms = ti.Vector([0.0] * _LANES, dt=ti.f32)
     good = ti.Vector([0.0] * _LANES, dt=ti.f32)
     for t in range(n_lanes):
-        d = _solve3(m00[t], m01[t], m02[t], m11[t], m12[t], m22[t], e0[t], e1[t], e2[t],
-                    inv_det[t])
+        d = _solve3(m00[t], m01[t], m02[t], m11[t], m12[t], m22[t], e0[t], e1[t], e2[t], inv_det[t])
         rss_t = _refined_rss(rss[t], d, e0[t], e1[t], e2[t], count[t])
         out = _finish(ti.Vector([b0[t], b1[t], b2[t]]) + d, rss_t, count[t], inv_det[t])
-        n_x[t], n_y[t], n_z[t], q[t], rms[t], good[t] = \
-            out[0], out[1], out[2], out[3], out[4], out[5]
+        n_x[t], n_y[t], n_z[t], q[t], rms[t], good[t] = (
+            out[0],
+            out[1],
+            out[2],
+            out[3],
+            out[4],
+            out[5],
+        )
 
     # One output array per loop: a loop storing to several arrays that may alias would need
     # more runtime overlap checks than LLVM allows, and stay scalar.
@@ -250,27 +309,64 @@ def _solve_lanes(images: ti.template(), lights: ti.template(), mask: ti.template
 
 
 @ti.kernel
-def _lambertian_kernel(images: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                       lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                       mask: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                       use_mask: ti.i32, shadow_fraction: ti.f32, has_saturation: ti.i32,
-                       saturation: ti.f32, min_observations: ti.i32, min_rel_det: ti.f32,
-                       normals: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                       albedo: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                       n_used: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                       valid: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                       residual_rms: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                       per_pixel: ti.template()):
+def _lambertian_kernel(
+    images: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    mask: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    use_mask: ti.i32,
+    shadow_fraction: ti.f32,
+    has_saturation: ti.i32,
+    saturation: ti.f32,
+    min_observations: ti.i32,
+    min_rel_det: ti.f32,
+    normals: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    albedo: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    n_used: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    valid: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    residual_rms: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    per_pixel: ti.template(),
+):
     height = images.shape[1]
     width = images.shape[2]
     if ti.static(per_pixel):
         for i, j in ti.ndrange(height, width):
-            _solve_pixel(images, lights, mask, use_mask, shadow_fraction, has_saturation,
-                         saturation, min_observations, min_rel_det, normals, albedo, n_used,
-                         valid, residual_rms, i, j)
+            _solve_pixel(
+                images,
+                lights,
+                mask,
+                use_mask,
+                shadow_fraction,
+                has_saturation,
+                saturation,
+                min_observations,
+                min_rel_det,
+                normals,
+                albedo,
+                n_used,
+                valid,
+                residual_rms,
+                i,
+                j,
+            )
     else:
         for i, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
             j0 = t * _LANES
-            _solve_lanes(images, lights, mask, use_mask, shadow_fraction, has_saturation,
-                         saturation, min_observations, min_rel_det, normals, albedo, n_used,
-                         valid, residual_rms, i, j0, ti.min(_LANES, width - j0))
+            _solve_lanes(
+                images,
+                lights,
+                mask,
+                use_mask,
+                shadow_fraction,
+                has_saturation,
+                saturation,
+                min_observations,
+                min_rel_det,
+                normals,
+                albedo,
+                n_used,
+                valid,
+                residual_rms,
+                i,
+                j0,
+                ti.min(_LANES, width - j0),
+            )

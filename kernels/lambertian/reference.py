@@ -7,8 +7,9 @@ from kernels._drop_rule import _drop_rule_reference
 from .solve import MIN_RELATIVE_DETERMINANT, LambertianResult, _prepare
 
 
-def lambertian_stereo_reference(images, lights, *, shadow_fraction=0.1, saturation=None,
-                                min_observations=3, mask=None) -> LambertianResult:
+def lambertian_stereo_reference(
+    images, lights, *, shadow_fraction=0.1, saturation=None, min_observations=3, mask=None
+) -> LambertianResult:
     """Plain numpy reference for :func:`lambertian_stereo` (same rule, float64 solve).
 
     Vectorized numpy: a (K, H, W) mask of used observations, batched normal equations and
@@ -33,16 +34,16 @@ def lambertian_stereo_reference(images, lights, *, shadow_fraction=0.1, saturati
     n_used = used.sum(axis=0).astype(np.int32)
 
     # Normal equations per pixel: M = sum_k w_k L_k L_k^T, g = sum_k w_k I_k L_k (Eq. 2).
-    a = p.lights.astype(np.float64)                          # (K, 3)
-    w = used.reshape(n_obs, -1).astype(np.float64)           # (K, P)
-    wi = w * intensity.reshape(n_obs, -1)                    # (K, P)
+    a = p.lights.astype(np.float64)  # (K, 3)
+    w = used.reshape(n_obs, -1).astype(np.float64)  # (K, P)
+    wi = w * intensity.reshape(n_obs, -1)  # (K, P)
     outer = (a[:, :, None] * a[:, None, :]).reshape(n_obs, 9)
-    m = (w.T @ outer).reshape(-1, 3, 3)                      # (P, 3, 3)
-    g = wi.T @ a                                             # (P, 3)
+    m = (w.T @ outer).reshape(-1, 3, 3)  # (P, 3, 3)
+    g = wi.T @ a  # (P, 3)
 
     trace = np.trace(m, axis1=1, axis2=2)
     det = np.linalg.det(m)
-    well = 27.0 * det > MIN_RELATIVE_DETERMINANT * trace ** 3
+    well = 27.0 * det > MIN_RELATIVE_DETERMINANT * trace**3
     ok = (n_used.reshape(-1) >= p.min_observations) & well
 
     b = np.zeros((height * width, 3))
@@ -51,9 +52,9 @@ def lambertian_stereo_reference(images, lights, *, shadow_fraction=0.1, saturati
     ok &= q > 0
 
     # RMS of I - b.L over the used observations.
-    pred = b @ a.T                                           # (P, K)
+    pred = b @ a.T  # (P, K)
     res = (intensity.reshape(n_obs, -1).T - pred) * w.T
-    rss = np.sum(res ** 2, axis=1)
+    rss = np.sum(res**2, axis=1)
     rms = np.sqrt(rss / np.maximum(n_used.reshape(-1), 1))
 
     normals = np.zeros_like(b)

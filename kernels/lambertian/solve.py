@@ -44,12 +44,13 @@ class LambertianResult:
 # Argument checks shared by the kernel wrapper and the reference
 # ----------------------------------------------------------------------------------------------
 
+
 @dataclass(frozen=True)
 class _Prepared:
-    images: np.ndarray        # (K, H, W) float32, C-contiguous
-    lights: np.ndarray        # (K, 3) float32, C-contiguous
-    mask: np.ndarray | None   # (H, W) bool, C-contiguous, or None
-    shadow_fraction: float    # exactly representable in float32
+    images: np.ndarray  # (K, H, W) float32, C-contiguous
+    lights: np.ndarray  # (K, 3) float32, C-contiguous
+    mask: np.ndarray | None  # (H, W) bool, C-contiguous, or None
+    shadow_fraction: float  # exactly representable in float32
     saturation: float | None  # exactly representable in float32, or None
     min_observations: int
 
@@ -63,13 +64,20 @@ def _prepare(images, lights, shadow_fraction, saturation, min_observations, mask
         raise ValueError(f"min_observations must be an integer, got {min_observations!r}")
     min_observations = int(min_observations)
     if min_observations < 3:
-        raise ValueError("min_observations must be >= 3 (albedo and normal are three unknowns), "
-                         f"got {min_observations}")
+        raise ValueError(
+            "min_observations must be >= 3 (albedo and normal are three unknowns), "
+            f"got {min_observations}"
+        )
     if mask is not None:
         mask = _check_pixel_mask(mask, height, width, "mask")
-    return _Prepared(images=images, lights=np.ascontiguousarray(lights, dtype=np.float32),
-                     mask=mask, shadow_fraction=shadow_fraction, saturation=saturation,
-                     min_observations=min_observations)
+    return _Prepared(
+        images=images,
+        lights=np.ascontiguousarray(lights, dtype=np.float32),
+        mask=mask,
+        shadow_fraction=shadow_fraction,
+        saturation=saturation,
+        min_observations=min_observations,
+    )
 
 
 def _empty_result(height: int, width: int) -> LambertianResult:
@@ -99,16 +107,31 @@ def _launch(p: _Prepared, out: LambertianResult, per_pixel: bool | None = None) 
         per_pixel = info.on_gpu
     mask = _NO_MASK if p.mask is None else p.mask.view(np.uint8)
     _lambertian_kernel(
-        p.images, p.lights, mask, int(p.mask is not None), p.shadow_fraction,
-        int(p.saturation is not None), 0.0 if p.saturation is None else p.saturation,
-        p.min_observations, MIN_RELATIVE_DETERMINANT,
-        out.normals, out.albedo, out.n_used, out.valid.view(np.uint8), out.residual_rms,
-        bool(per_pixel))
+        p.images,
+        p.lights,
+        mask,
+        int(p.mask is not None),
+        p.shadow_fraction,
+        int(p.saturation is not None),
+        0.0 if p.saturation is None else p.saturation,
+        p.min_observations,
+        MIN_RELATIVE_DETERMINANT,
+        out.normals,
+        out.albedo,
+        out.n_used,
+        out.valid.view(np.uint8),
+        out.residual_rms,
+        bool(per_pixel),
+    )
 
 
-_OUTPUT_LAYOUT = (("normals", (3,), np.float32), ("albedo", (), np.float32),
-                  ("n_used", (), np.int32), ("valid", (), np.bool_),
-                  ("residual_rms", (), np.float32))
+_OUTPUT_LAYOUT = (
+    ("normals", (3,), np.float32),
+    ("albedo", (), np.float32),
+    ("n_used", (), np.int32),
+    ("valid", (), np.bool_),
+    ("residual_rms", (), np.float32),
+)
 
 
 class LambertianSolve:
@@ -149,10 +172,12 @@ class LambertianSolve:
     (True, 0.8)
     """
 
-    def __init__(self, images, lights, *, shadow_fraction=0.1, saturation=None,
-                 min_observations=3, mask=None):
-        self._prepared = _prepare(images, lights, shadow_fraction, saturation,
-                                  min_observations, mask)
+    def __init__(
+        self, images, lights, *, shadow_fraction=0.1, saturation=None, min_observations=3, mask=None
+    ):
+        self._prepared = _prepare(
+            images, lights, shadow_fraction, saturation, min_observations, mask
+        )
         self.shape = (self._prepared.images.shape[1], self._prepared.images.shape[2])
         self._output = None
 
@@ -186,8 +211,10 @@ class LambertianSolve:
 # Public API
 # ----------------------------------------------------------------------------------------------
 
-def lambertian_stereo(images, lights, *, shadow_fraction=0.1, saturation=None,
-                      min_observations=3, mask=None) -> LambertianResult:
+
+def lambertian_stereo(
+    images, lights, *, shadow_fraction=0.1, saturation=None, min_observations=3, mask=None
+) -> LambertianResult:
     """Lambertian photometric stereo: albedo and normal per pixel by least squares (Taichi).
 
     Each pixel solves b = (A^T A)^{-1} A^T I over its usable observations, A being the rows of
@@ -263,5 +290,11 @@ def lambertian_stereo(images, lights, *, shadow_fraction=0.1, saturation=None,
     >>> bool(np.allclose(res.normals[0, 0], [0, 0, 1], atol=1e-6))
     True
     """
-    return LambertianSolve(images, lights, shadow_fraction=shadow_fraction, saturation=saturation,
-                           min_observations=min_observations, mask=mask).run()
+    return LambertianSolve(
+        images,
+        lights,
+        shadow_fraction=shadow_fraction,
+        saturation=saturation,
+        min_observations=min_observations,
+        mask=mask,
+    ).run()

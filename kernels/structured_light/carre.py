@@ -58,20 +58,29 @@ PHASE_OUTPUTS = ("phase", "modulation", "mean", "ratio", "saturated")
 """The fields of a :class:`PhaseResult` a kernel can compute (``phase`` always)."""
 
 
-def empty_result(height: int, width: int, step: float, estimator: str,
-                 outputs=PHASE_OUTPUTS) -> PhaseResult:
+def empty_result(
+    height: int, width: int, step: float, estimator: str, outputs=PHASE_OUTPUTS
+) -> PhaseResult:
     """Uninitialized (H, W) outputs for a phase kernel to fill (None where not in outputs)."""
+
     def make(name, dtype):
         return np.empty((height, width), dtype) if name in outputs else None
-    return PhaseResult(phase=make("phase", np.float32), modulation=make("modulation", np.float32),
-                       mean=make("mean", np.float32), ratio=make("ratio", np.float32),
-                       saturated=make("saturated", bool), step_rad=float(step),
-                       estimator=estimator)
+
+    return PhaseResult(
+        phase=make("phase", np.float32),
+        modulation=make("modulation", np.float32),
+        mean=make("mean", np.float32),
+        ratio=make("ratio", np.float32),
+        saturated=make("saturated", bool),
+        step_rad=float(step),
+        estimator=estimator,
+    )
 
 
 # ----------------------------------------------------------------------------------------------
 # Four-frame step and fringe mean (numpy)
 # ----------------------------------------------------------------------------------------------
+
 
 def carre_step(frames: np.ndarray, valid: np.ndarray | None = None) -> float:
     """Global Carré phase step delta (radians) of four phase-shifted frames (numpy).
@@ -125,7 +134,7 @@ def fringe_mean_coefficients(step_rad: float) -> tuple[float, float, float]:
     c1, c3 = np.cos(step_rad / 2.0), np.cos(1.5 * step_rad)
     den = 2.0 * (c1 - c3)
     w03, w12 = c1 / den, -c3 / den
-    return float(w03), float(w12), float(2.0 * (w03 ** 2 + w12 ** 2))
+    return float(w03), float(w12), float(2.0 * (w03**2 + w12**2))
 
 
 def fringe_mean(frames: np.ndarray, step_rad: float = np.pi / 2) -> np.ndarray:
@@ -154,6 +163,7 @@ def fringe_mean(frames: np.ndarray, step_rad: float = np.pi / 2) -> np.ndarray:
 # Taichi: Carré phase and the step reduction
 # ----------------------------------------------------------------------------------------------
 
+
 @ti.func
 def _carre_math(v0, v1, v2, v3, has_saturation, saturation, offset, inv_scale, w03, w12):
     """(Phi, B, A, B / A, flag) of one pixel's frames; flag 0 ok, 1 saturated, 2 not finite."""
@@ -163,16 +173,17 @@ def _carre_math(v0, v1, v2, v3, has_saturation, saturation, offset, inv_scale, w
     v1 = ti.select(ok, v1, 0.0)
     v2 = ti.select(ok, v2, 0.0)
     v3 = ti.select(ok, v3, 0.0)
-    sat = (has_saturation != 0) & ((v0 >= saturation) | (v1 >= saturation)
-                                   | (v2 >= saturation) | (v3 >= saturation))
-    d03 = v0 - v3                      # I_0 - I_3 = 2B sin(psi) sin(3 delta / 2)
-    d12 = v1 - v2                      # I_1 - I_2 = 2B sin(psi) sin(delta / 2)   (Eq. 7)
+    sat = (has_saturation != 0) & (
+        (v0 >= saturation) | (v1 >= saturation) | (v2 >= saturation) | (v3 >= saturation)
+    )
+    d03 = v0 - v3  # I_0 - I_3 = 2B sin(psi) sin(3 delta / 2)
+    d12 = v1 - v2  # I_1 - I_2 = 2B sin(psi) sin(delta / 2)   (Eq. 7)
     # Eq. 6 numerator; negative only through noise: clamp to 0.  Its root is
     # 8B |sin psi| sin^2(delta/2) cos(delta/2), signed like I_1 - I_2 (Eq. 7).
     root = ti.sqrt(ti.max((d03 + d12) * (3.0 * d12 - d03), 0.0))
     sin_part = ti.select(d12 < 0.0, -root, root)
-    cos_part = (v1 + v2) - (v0 + v3)   # Eq. 8: 8B cos(psi) sin^2(delta/2) cos(delta/2)
-    phi = atan2(sin_part, cos_part) - offset     # psi - 3 delta / 2 = Phi
+    cos_part = (v1 + v2) - (v0 + v3)  # Eq. 8: 8B cos(psi) sin^2(delta/2) cos(delta/2)
+    phi = atan2(sin_part, cos_part) - offset  # psi - 3 delta / 2 = Phi
     phi = ti.select(phi <= -PI32, phi + 2.0 * PI32, phi)
     b = ti.sqrt(sin_part * sin_part + cos_part * cos_part) * inv_scale
     a = w03 * (v0 + v3) + w12 * (v1 + v2)
@@ -182,8 +193,20 @@ def _carre_math(v0, v1, v2, v3, has_saturation, saturation, offset, inv_scale, w
 
 
 @ti.func
-def store_phase(phase: ti.template(), modulation: ti.template(), mean: ti.template(),
-                ratio: ti.template(), saturated: ti.template(), i, j, phi, b, a, q, flag):
+def store_phase(
+    phase: ti.template(),
+    modulation: ti.template(),
+    mean: ti.template(),
+    ratio: ti.template(),
+    saturated: ti.template(),
+    i,
+    j,
+    phi,
+    b,
+    a,
+    q,
+    flag,
+):
     """One pixel's outputs (flag 0 ok, 1 saturated, 2 not finite: NaN outputs)."""
     bad = flag > 1.5
     phase[i, j] = nan_where(bad, phi)
@@ -194,21 +217,37 @@ def store_phase(phase: ti.template(), modulation: ti.template(), mean: ti.templa
 
 
 @ti.kernel
-def _carre_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3), has_saturation: ti.i32,
-                  saturation: ti.f32, offset: ti.f32, inv_scale: ti.f32, w03: ti.f32, w12: ti.f32,
-                  phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  modulation: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  ratio: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  saturated: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                  per_pixel: ti.template()):
+def _carre_kernel(
+    frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    has_saturation: ti.i32,
+    saturation: ti.f32,
+    offset: ti.f32,
+    inv_scale: ti.f32,
+    w03: ti.f32,
+    w12: ti.f32,
+    phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    modulation: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    ratio: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    saturated: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    per_pixel: ti.template(),
+):
     height = frames.shape[1]
     width = frames.shape[2]
     if ti.static(per_pixel):
         for i, j in ti.ndrange(height, width):
-            phi, b, a, q, flag = _carre_math(frames[0, i, j], frames[1, i, j], frames[2, i, j],
-                                             frames[3, i, j], has_saturation, saturation, offset,
-                                             inv_scale, w03, w12)
+            phi, b, a, q, flag = _carre_math(
+                frames[0, i, j],
+                frames[1, i, j],
+                frames[2, i, j],
+                frames[3, i, j],
+                has_saturation,
+                saturation,
+                offset,
+                inv_scale,
+                w03,
+                w12,
+            )
             store_phase(phase, modulation, mean, ratio, saturated, i, j, phi, b, a, q, flag)
     else:
         # A run of LANES pixels per thread: the math loop only loads from ndarrays and writes
@@ -225,16 +264,41 @@ def _carre_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3), has_saturation
             for u in range(n):
                 j = j0 + u
                 phi[u], b[u], a[u], q[u], flag[u] = _carre_math(
-                    frames[0, i, j], frames[1, i, j], frames[2, i, j], frames[3, i, j],
-                    has_saturation, saturation, offset, inv_scale, w03, w12)
+                    frames[0, i, j],
+                    frames[1, i, j],
+                    frames[2, i, j],
+                    frames[3, i, j],
+                    has_saturation,
+                    saturation,
+                    offset,
+                    inv_scale,
+                    w03,
+                    w12,
+                )
             for u in range(n):
-                store_phase(phase, modulation, mean, ratio, saturated, i, j0 + u,
-                            phi[u], b[u], a[u], q[u], flag[u])
+                store_phase(
+                    phase,
+                    modulation,
+                    mean,
+                    ratio,
+                    saturated,
+                    i,
+                    j0 + u,
+                    phi[u],
+                    b[u],
+                    a[u],
+                    q[u],
+                    flag[u],
+                )
 
 
 @ti.kernel
-def _step_sums_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3), has_saturation: ti.i32,
-                      saturation: ti.f32, sums: ti.types.ndarray(dtype=ti.f64, ndim=1)):
+def _step_sums_kernel(
+    frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    has_saturation: ti.i32,
+    saturation: ti.f32,
+    sums: ti.types.ndarray(dtype=ti.f64, ndim=1),
+):
     """sums[0] += sum (d03 - d12) d12, sums[1] += sum d12^2 over usable pixels (carre_step)."""
     height = frames.shape[1]
     width = frames.shape[2]
@@ -247,8 +311,10 @@ def _step_sums_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3), has_satura
             v2 = frames[2, i, j]
             v3 = frames[3, i, j]
             ok = is_finite(v0) & is_finite(v1) & is_finite(v2) & is_finite(v3)
-            ok = ok & ((has_saturation == 0) | ((v0 < saturation) & (v1 < saturation)
-                                                & (v2 < saturation) & (v3 < saturation)))
+            ok = ok & (
+                (has_saturation == 0)
+                | ((v0 < saturation) & (v1 < saturation) & (v2 < saturation) & (v3 < saturation))
+            )
             d03 = ti.select(ok, v0 - v3, 0.0)
             d12 = ti.select(ok, v1 - v2, 0.0)
             num += (d03 - d12) * d12
@@ -260,8 +326,9 @@ def _step_sums_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3), has_satura
 def check_carre_step(step_rad) -> float:
     step = float(step_rad)
     if not (np.isfinite(step) and 0.0 < step < math.pi):
-        raise ValueError(f"step_rad must be in (0, pi) (Carré's formula needs cos(step/2) > 0), "
-                         f"got {step_rad!r}")
+        raise ValueError(
+            f"step_rad must be in (0, pi) (Carré's formula needs cos(step/2) > 0), got {step_rad!r}"
+        )
     return step
 
 
@@ -282,8 +349,10 @@ def carre_constants(step: float):
 def _check_frames(frames) -> np.ndarray:
     frames = _as_real_array(frames, "frames")
     if frames.ndim != 3 or frames.shape[0] != CARRE_FRAMES:
-        raise ValueError(f"frames must be (4, H, W) (the four steps of one azimuth and period), "
-                         f"got {_shape_str(frames)}")
+        raise ValueError(
+            f"frames must be (4, H, W) (the four steps of one azimuth and period), "
+            f"got {_shape_str(frames)}"
+        )
     return np.ascontiguousarray(frames, dtype=np.float32)
 
 
@@ -323,16 +392,21 @@ class CarreKernel:
         self.saturation = _check_saturation(saturation)
         self.per_pixel = per_pixel
         _, h, w = self.frames.shape
-        self.out = empty_result(h, w, math.pi / 2 if self.step_rad is None else self.step_rad,
-                                "carre")
+        self.out = empty_result(
+            h, w, math.pi / 2 if self.step_rad is None else self.step_rad, "carre"
+        )
 
     def estimate_step(self) -> float:
         """The global Carré step of the frames (Taichi reduction, carre_step's rule)."""
         runtime.ensure_initialized()
         sums = np.zeros(2, np.float64)
         if self.frames.shape[1] * self.frames.shape[2] > 0:
-            _step_sums_kernel(self.frames, int(self.saturation is not None),
-                              0.0 if self.saturation is None else self.saturation, sums)
+            _step_sums_kernel(
+                self.frames,
+                int(self.saturation is not None),
+                0.0 if self.saturation is None else self.saturation,
+                sums,
+            )
         return _step_from_sums(float(sums[0]), float(sums[1]))
 
     def launch(self) -> PhaseResult:
@@ -345,10 +419,21 @@ class CarreKernel:
             return self.out
         offset, inv_scale, w03, w12 = carre_constants(step)
         o = self.out
-        _carre_kernel(self.frames, int(self.saturation is not None),
-                      0.0 if self.saturation is None else self.saturation, offset, inv_scale,
-                      w03, w12, o.phase, o.modulation, o.mean, o.ratio,
-                      o.saturated.view(np.uint8), bool(per_pixel))
+        _carre_kernel(
+            self.frames,
+            int(self.saturation is not None),
+            0.0 if self.saturation is None else self.saturation,
+            offset,
+            inv_scale,
+            w03,
+            w12,
+            o.phase,
+            o.modulation,
+            o.mean,
+            o.ratio,
+            o.saturated.view(np.uint8),
+            bool(per_pixel),
+        )
         return self.out
 
 
@@ -474,8 +559,8 @@ def carre_phase_reference(frames, *, step_rad=None, saturation=None) -> PhaseRes
     i0, i1, i2, i3 = np.where(finite, f, np.float32(0))
     d03, d12 = i0 - i3, i1 - i2
     root = np.sqrt(np.maximum((d03 + d12) * (np.float32(3) * d12 - d03), np.float32(0)))
-    sin_part = np.where(d12 < 0, -root, root)                    # Eq. 6-7
-    cos_part = (i1 + i2) - (i0 + i3)                             # Eq. 8
+    sin_part = np.where(d12 < 0, -root, root)  # Eq. 6-7
+    cos_part = (i1 + i2) - (i0 + i3)  # Eq. 8
     phase = np.arctan2(sin_part, cos_part) - offset
     pi32 = np.float32(np.pi)
     phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
@@ -484,8 +569,12 @@ def carre_phase_reference(frames, *, step_rad=None, saturation=None) -> PhaseRes
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(mean > 0, modulation / mean, np.float32(0))
     nan = np.float32(np.nan)
-    return PhaseResult(phase=np.where(finite, phase, nan).astype(np.float32),
-                       modulation=np.where(finite, modulation, nan).astype(np.float32),
-                       mean=np.where(finite, mean, nan).astype(np.float32),
-                       ratio=np.where(finite, ratio, nan).astype(np.float32),
-                       saturated=saturated, step_rad=float(step), estimator="carre")
+    return PhaseResult(
+        phase=np.where(finite, phase, nan).astype(np.float32),
+        modulation=np.where(finite, modulation, nan).astype(np.float32),
+        mean=np.where(finite, mean, nan).astype(np.float32),
+        ratio=np.where(finite, ratio, nan).astype(np.float32),
+        saturated=saturated,
+        step_rad=float(step),
+        estimator="carre",
+    )

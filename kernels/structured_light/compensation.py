@@ -51,12 +51,13 @@ MIN_SLOPE = 0.1
 # Correction (Taichi kernel through a lookup table, numpy reference)
 # ----------------------------------------------------------------------------------------------
 
+
 @ti.func
 def _lut_at(lut: ti.template(), t, size):
     """Linear interpolation of lut (size + 1 entries over [-pi, pi]) at wrapped t."""
     x = (t + math.pi) * (size / TWO_PI)
     x = ti.min(ti.max(x, 0.0), size - 1e-3)
-    i0 = ti.cast(x, ti.i32)                 # x >= 0: truncation is the floor
+    i0 = ti.cast(x, ti.i32)  # x >= 0: truncation is the floor
     f = x - ti.cast(i0, ti.f32)
     return lut[i0] + f * (lut[i0 + 1] - lut[i0])
 
@@ -95,10 +96,13 @@ def _divide(a, t, lut: ti.template(), size):
 
 
 @ti.kernel
-def _compensate_phase_kernel(phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                             lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                             out: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                             iterations: ti.template(), per_pixel: ti.template()):
+def _compensate_phase_kernel(
+    phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    iterations: ti.template(),
+    per_pixel: ti.template(),
+):
     size = lut.shape[0] - 1
     width = phase.shape[1]
     if ti.static(per_pixel):
@@ -117,10 +121,13 @@ def _compensate_phase_kernel(phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
 
 
 @ti.kernel
-def _correct_mean_kernel(mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                         phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                         lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                         out: ti.types.ndarray(dtype=ti.f32, ndim=2), per_pixel: ti.template()):
+def _correct_mean_kernel(
+    mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    lut: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    out: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    per_pixel: ti.template(),
+):
     size = lut.shape[0] - 1
     width = mean.shape[1]
     if ti.static(per_pixel):
@@ -159,16 +166,23 @@ class CompensationKernel:
         The curves sampled over one period.
     """
 
-    def __init__(self, curve: "HarmonicCurve | None", mean_curve: "HarmonicCurve | None" = None,
-                 *, iterations: "int | None" = None, per_pixel=None):
+    def __init__(
+        self,
+        curve: "HarmonicCurve | None",
+        mean_curve: "HarmonicCurve | None" = None,
+        *,
+        iterations: "int | None" = None,
+        per_pixel=None,
+    ):
         self.curve = curve
         self.per_pixel = per_pixel
         if iterations is None:
             iterations = newton_steps(curve)
         self.mean_curve = mean_curve
         self.lut = None if curve is None else np.ascontiguousarray(curve.lut(), np.float32)
-        self.mean_lut = (None if mean_curve is None
-                         else np.ascontiguousarray(mean_curve.lut(), np.float32))
+        self.mean_lut = (
+            None if mean_curve is None else np.ascontiguousarray(mean_curve.lut(), np.float32)
+        )
         self.iterations = _check_integer(iterations, "iterations", 1)
 
     def phase(self, phase, out=None) -> np.ndarray:
@@ -190,8 +204,9 @@ class CompensationKernel:
         mean = np.ascontiguousarray(_check_phase_map(mean, "mean"))
         phase = np.ascontiguousarray(_check_phase_map(phase))
         if mean.shape != phase.shape:
-            raise ValueError(f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have "
-                             "the same shape")
+            raise ValueError(
+                f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have the same shape"
+            )
         if self.mean_lut is None:
             return mean
         out = np.empty_like(mean) if out is None else out
@@ -221,8 +236,7 @@ def newton_steps(curve: "HarmonicCurve | None") -> int:
     return steps
 
 
-def compensate_phase(phase, curve: "HarmonicCurve | None", *,
-                     iterations=None) -> np.ndarray:
+def compensate_phase(phase, curve: "HarmonicCurve | None", *, iterations=None) -> np.ndarray:
     """``phase`` with the phase error ``curve`` removed (Taichi; see :class:`CompensationKernel`).
 
     Parameters
@@ -243,8 +257,9 @@ def compensate_phase(phase, curve: "HarmonicCurve | None", *,
     return CompensationKernel(curve, iterations=iterations).phase(phase)
 
 
-def compensate_phase_reference(phase, curve: "HarmonicCurve | None", *,
-                               iterations=None) -> np.ndarray:
+def compensate_phase_reference(
+    phase, curve: "HarmonicCurve | None", *, iterations=None
+) -> np.ndarray:
     """Plain numpy reference for :func:`compensate_phase` (the curve and its derivative
     themselves, no table)."""
     phase = _check_phase_map(phase)
@@ -253,8 +268,9 @@ def compensate_phase_reference(phase, curve: "HarmonicCurve | None", *,
     v = np.where(np.isfinite(phase), phase, 0.0).astype(np.float64)
     t = _wrap64(v - curve(v))
     for _ in range(int(newton_steps(curve) if iterations is None else iterations)):
-        t = _wrap64(t - _wrap64(t + curve(t) - v) / np.maximum(1.0 + curve.derivative(t),
-                                                                  MIN_SLOPE))
+        t = _wrap64(
+            t - _wrap64(t + curve(t) - v) / np.maximum(1.0 + curve.derivative(t), MIN_SLOPE)
+        )
     return np.where(np.isfinite(phase), wrap_np(t.astype(np.float32)), np.nan).astype(np.float32)
 
 

@@ -56,8 +56,9 @@ def geometric_height_per_radian(period_mm, polar_deg, phase_increases) -> float:
     -0.132404
     """
     if phase_increases not in PHASE_INCREASES:
-        raise ValueError(f"phase_increases must be one of {', '.join(PHASE_INCREASES)}, "
-                         f"got {phase_increases!r}")
+        raise ValueError(
+            f"phase_increases must be one of {', '.join(PHASE_INCREASES)}, got {phase_increases!r}"
+        )
     p = float(period_mm)
     if not (np.isfinite(p) and p > 0):
         raise ValueError(f"period_mm must be finite and positive, got {period_mm!r}")
@@ -138,4 +139,3 @@ def phase_to_height(dphi, height_per_radian) -> np.ndarray:
     if not np.isfinite(c):
         raise ValueError(f"height_per_radian must be finite, got {height_per_radian!r}")
     return (np.asarray(dphi, dtype=np.float32) * np.float32(c)).astype(np.float32)
-

@@ -51,6 +51,7 @@ MAX_CONDITION = 1.0e3
 # Least-squares weights
 # ----------------------------------------------------------------------------------------------
 
+
 def lsq_weights(n_frames: int, step_rad=None, steps_rad=None) -> np.ndarray:
     """(3, N) float64 weights W with (A, B cos Phi, B sin Phi) = W @ (I_0 .. I_{N-1}).
 
@@ -70,8 +71,9 @@ def lsq_weights(n_frames: int, step_rad=None, steps_rad=None) -> np.ndarray:
     if steps_rad is not None:
         deltas = np.asarray(steps_rad, dtype=np.float64)
         if deltas.shape != (n,):
-            raise ValueError(f"steps_rad must be ({n},), one step per frame, got "
-                             f"{_shape_str(deltas)}")
+            raise ValueError(
+                f"steps_rad must be ({n},), one step per frame, got {_shape_str(deltas)}"
+            )
     else:
         step = TWO_PI / n if step_rad is None else float(step_rad)
         deltas = step * np.arange(n, dtype=np.float64)
@@ -80,8 +82,10 @@ def lsq_weights(n_frames: int, step_rad=None, steps_rad=None) -> np.ndarray:
     m = np.stack([np.ones(n), np.cos(deltas), -np.sin(deltas)], axis=1)
     cond = np.linalg.cond(m)
     if not cond < MAX_CONDITION:
-        raise ValueError(f"phase steps {np.degrees(deltas).round(3).tolist()} deg do not "
-                         f"determine the phase (condition number {cond:.3g})")
+        raise ValueError(
+            f"phase steps {np.degrees(deltas).round(3).tolist()} deg do not "
+            f"determine the phase (condition number {cond:.3g})"
+        )
     w = np.linalg.pinv(m)
     # pinv's rounding residue (~1e-17) on weights that are exactly 0 (e.g. I_1 in B cos Phi for
     # 90-degree steps) would give a zero-modulation pixel an arbitrary phase: drop it
@@ -98,9 +102,20 @@ def mean_variance_factor(weights: np.ndarray) -> float:
 # Taichi kernels
 # ----------------------------------------------------------------------------------------------
 
+
 @ti.func
-def _lsq_math(frames: ti.template(), i, j, wa, wc, ws, n: ti.template(), four: ti.template(),
-              has_saturation, saturation):
+def _lsq_math(
+    frames: ti.template(),
+    i,
+    j,
+    wa,
+    wc,
+    ws,
+    n: ti.template(),
+    four: ti.template(),
+    has_saturation,
+    saturation,
+):
     """(Phi, B, A, B / A, flag) of one pixel; flag 0 ok, 1 saturated, 2 not finite."""
     ok = True
     sat = False
@@ -118,8 +133,8 @@ def _lsq_math(frames: ti.template(), i, j, wa, wc, ws, n: ti.template(), four: t
         v2 = ti.select(ok, v2, 0.0)
         v3 = ti.select(ok, v3, 0.0)
         sat = (v0 >= saturation) | (v1 >= saturation) | (v2 >= saturation) | (v3 >= saturation)
-        c = 0.5 * (v0 - v2)            # B cos Phi
-        s = 0.5 * (v3 - v1)            # B sin Phi
+        c = 0.5 * (v0 - v2)  # B cos Phi
+        s = 0.5 * (v3 - v1)  # B sin Phi
         a = 0.25 * ((v0 + v1) + (v2 + v3))
     else:
         for k in ti.static(range(n)):
@@ -165,24 +180,32 @@ def _store_runs(out: ti.template(), i, j0, m, vals, enabled: ti.template()):
 
 
 @ti.kernel
-def _lsq_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                weights: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                has_saturation: ti.i32, saturation: ti.f32,
-                phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                modulation: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                ratio: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                saturated: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                n: ti.template(), four: ti.template(), per_pixel: ti.template(),
-                want_mod: ti.template(), want_mean: ti.template(), want_ratio: ti.template(),
-                want_sat: ti.template()):
+def _lsq_kernel(
+    frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    weights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    has_saturation: ti.i32,
+    saturation: ti.f32,
+    phase: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    modulation: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    mean: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    ratio: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    saturated: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    n: ti.template(),
+    four: ti.template(),
+    per_pixel: ti.template(),
+    want_mod: ti.template(),
+    want_mean: ti.template(),
+    want_ratio: ti.template(),
+    want_sat: ti.template(),
+):
     height = frames.shape[1]
     width = frames.shape[2]
     if ti.static(per_pixel):
         for i, j in ti.ndrange(height, width):
             wa, wc, ws = _load_weights(weights, n)
-            phi, b, a, q, flag = _lsq_math(frames, i, j, wa, wc, ws, n, four, has_saturation,
-                                           saturation)
+            phi, b, a, q, flag = _lsq_math(
+                frames, i, j, wa, wc, ws, n, four, has_saturation, saturation
+            )
             bad = flag > 1.5
             phase[i, j] = nan_where(bad, phi)
             if ti.static(want_mod):
@@ -206,8 +229,9 @@ def _lsq_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
             q = ti.Vector([0.0] * LANES, dt=ti.f32)
             flag = ti.Vector([0.0] * LANES, dt=ti.f32)
             for u in range(m):
-                pu, bu, au, qu, fu = _lsq_math(frames, i, j0 + u, wa, wc, ws, n, four,
-                                               has_saturation, saturation)
+                pu, bu, au, qu, fu = _lsq_math(
+                    frames, i, j0 + u, wa, wc, ws, n, four, has_saturation, saturation
+                )
                 bad = fu > 1.5
                 phi[u] = nan_where(bad, pu)
                 if ti.static(want_mod):
@@ -242,8 +266,10 @@ def check_outputs(outputs) -> tuple:
     names = tuple(outputs)
     unknown = [o for o in names if o not in PHASE_OUTPUTS]
     if unknown or "phase" not in names:
-        raise ValueError(f"outputs must include 'phase' and name only "
-                         f"{', '.join(PHASE_OUTPUTS)}; got {list(names)!r}")
+        raise ValueError(
+            f"outputs must include 'phase' and name only "
+            f"{', '.join(PHASE_OUTPUTS)}; got {list(names)!r}"
+        )
     return tuple(o for o in PHASE_OUTPUTS if o in names)
 
 
@@ -256,8 +282,10 @@ def check_estimator(estimator: str) -> str:
 def _check_frames(frames, min_frames: int = 3) -> np.ndarray:
     frames = _as_real_array(frames, "frames")
     if frames.ndim != 3 or not min_frames <= frames.shape[0] <= MAX_FRAMES:
-        raise ValueError(f"frames must be (N, H, W) with {min_frames} <= N <= {MAX_FRAMES} "
-                         f"phase steps of one azimuth and period, got {_shape_str(frames)}")
+        raise ValueError(
+            f"frames must be (N, H, W) with {min_frames} <= N <= {MAX_FRAMES} "
+            f"phase steps of one azimuth and period, got {_shape_str(frames)}"
+        )
     return np.ascontiguousarray(frames, dtype=np.float32)
 
 
@@ -292,8 +320,17 @@ class LsqKernel:
         :func:`lsq_weights` of the steps.
     """
 
-    def __init__(self, frames, *, step_rad=None, steps_rad=None, saturation=None,
-                 four_step=False, outputs=None, per_pixel=None):
+    def __init__(
+        self,
+        frames,
+        *,
+        step_rad=None,
+        steps_rad=None,
+        saturation=None,
+        four_step=False,
+        outputs=None,
+        per_pixel=None,
+    ):
         self.frames = _check_frames(frames, 4 if four_step else 3)
         self.outputs = check_outputs(outputs)
         n = self.frames.shape[0]
@@ -302,10 +339,13 @@ class LsqKernel:
         if four_step:
             if n != 4:
                 raise ValueError(f"the four_step estimator takes 4 frames, got {n}")
-            if steps_rad is not None or (step_rad is not None
-                                         and abs(float(step_rad) - math.pi / 2) > 1e-6):
-                raise ValueError("the four_step estimator assumes a 90-degree step; use "
-                                 "estimator 'lsq' for another known step")
+            if steps_rad is not None or (
+                step_rad is not None and abs(float(step_rad) - math.pi / 2) > 1e-6
+            ):
+                raise ValueError(
+                    "the four_step estimator assumes a 90-degree step; use "
+                    "estimator 'lsq' for another known step"
+                )
             step_rad = math.pi / 2
         w = lsq_weights(n, step_rad, steps_rad)
         self.weights = np.ascontiguousarray(w, dtype=np.float32)
@@ -313,10 +353,18 @@ class LsqKernel:
         self.four_step = bool(four_step)
         self.saturation = _check_saturation(saturation)
         self.per_pixel = per_pixel
-        step = (TWO_PI / n if step_rad is None else float(step_rad)) if steps_rad is None else \
-            float(np.polyfit(np.arange(n), np.asarray(steps_rad, np.float64), 1)[0])
-        self.out = empty_result(self.frames.shape[1], self.frames.shape[2], step,
-                                "four_step" if four_step else "lsq", self.outputs)
+        step = (
+            (TWO_PI / n if step_rad is None else float(step_rad))
+            if steps_rad is None
+            else float(np.polyfit(np.arange(n), np.asarray(steps_rad, np.float64), 1)[0])
+        )
+        self.out = empty_result(
+            self.frames.shape[1],
+            self.frames.shape[2],
+            step,
+            "four_step" if four_step else "lsq",
+            self.outputs,
+        )
 
     def launch(self) -> PhaseResult:
         """Run the kernel into ``out`` and return it."""
@@ -326,12 +374,22 @@ class LsqKernel:
             return self.out
         o = self.out
         want = [name in self.outputs for name in PHASE_OUTPUTS[1:]]
-        _lsq_kernel(self.frames, self.weights, int(self.saturation is not None),
-                    0.0 if self.saturation is None else self.saturation, o.phase,
-                    *(_DUMMY_F32 if getattr(o, name) is None else getattr(o, name)
-                      for name in ("modulation", "mean", "ratio")),
-                    _DUMMY_U8 if o.saturated is None else o.saturated.view(np.uint8),
-                    n, self.four_step, bool(per_pixel), *want)
+        _lsq_kernel(
+            self.frames,
+            self.weights,
+            int(self.saturation is not None),
+            0.0 if self.saturation is None else self.saturation,
+            o.phase,
+            *(
+                _DUMMY_F32 if getattr(o, name) is None else getattr(o, name)
+                for name in ("modulation", "mean", "ratio")
+            ),
+            _DUMMY_U8 if o.saturated is None else o.saturated.view(np.uint8),
+            n,
+            self.four_step,
+            bool(per_pixel),
+            *want,
+        )
         return self.out
 
 
@@ -345,18 +403,34 @@ class PhaseKernel:
     computed whatever ``outputs`` says.
     """
 
-    def __init__(self, frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_rad=None,
-                 saturation=None, outputs=None, per_pixel=None):
+    def __init__(
+        self,
+        frames,
+        *,
+        estimator=DEFAULT_ESTIMATOR,
+        step_rad=None,
+        steps_rad=None,
+        saturation=None,
+        outputs=None,
+        per_pixel=None,
+    ):
         self.estimator = check_estimator(estimator)
         if estimator == "carre":
             if steps_rad is not None:
                 raise ValueError("Carré's formula takes one equal step, not steps_rad")
-            self.kernel = CarreKernel(frames, step_rad=step_rad, saturation=saturation,
-                                      per_pixel=per_pixel)
+            self.kernel = CarreKernel(
+                frames, step_rad=step_rad, saturation=saturation, per_pixel=per_pixel
+            )
         else:
-            self.kernel = LsqKernel(frames, step_rad=step_rad, steps_rad=steps_rad,
-                                    saturation=saturation, four_step=estimator == "four_step",
-                                    outputs=outputs, per_pixel=per_pixel)
+            self.kernel = LsqKernel(
+                frames,
+                step_rad=step_rad,
+                steps_rad=steps_rad,
+                saturation=saturation,
+                four_step=estimator == "four_step",
+                outputs=outputs,
+                per_pixel=per_pixel,
+            )
 
     @property
     def out(self) -> PhaseResult:
@@ -366,8 +440,15 @@ class PhaseKernel:
         return self.kernel.launch()
 
 
-def estimate_phase(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_rad=None,
-                   saturation=None, outputs=None) -> PhaseResult:
+def estimate_phase(
+    frames,
+    *,
+    estimator=DEFAULT_ESTIMATOR,
+    step_rad=None,
+    steps_rad=None,
+    saturation=None,
+    outputs=None,
+) -> PhaseResult:
     """Wrapped phase, modulation and mean of N frames of one (azimuth, period) (Taichi).
 
     Parameters
@@ -429,12 +510,19 @@ def estimate_phase(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_
     >>> bool(np.allclose(res.phase, phi, atol=1e-5)), bool(np.allclose(res.modulation, 0.3))
     (True, True)
     """
-    return PhaseKernel(frames, estimator=estimator, step_rad=step_rad, steps_rad=steps_rad,
-                       saturation=saturation, outputs=outputs).launch()
+    return PhaseKernel(
+        frames,
+        estimator=estimator,
+        step_rad=step_rad,
+        steps_rad=steps_rad,
+        saturation=saturation,
+        outputs=outputs,
+    ).launch()
 
 
-def estimate_phase_reference(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None,
-                             steps_rad=None, saturation=None) -> PhaseResult:
+def estimate_phase_reference(
+    frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=None, steps_rad=None, saturation=None
+) -> PhaseResult:
     """Plain numpy reference for :func:`estimate_phase` (float32, ``np.arctan2``).
 
     Parameters, returns and errors as :func:`estimate_phase`.
@@ -445,8 +533,13 @@ def estimate_phase_reference(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=No
             raise ValueError("Carré's formula takes one equal step, not steps_rad")
         return carre_phase_reference(frames, step_rad=step_rad, saturation=saturation)
     # the same checks and weights as the kernel
-    k = LsqKernel(frames, step_rad=step_rad, steps_rad=steps_rad, saturation=saturation,
-                  four_step=estimator == "four_step")
+    k = LsqKernel(
+        frames,
+        step_rad=step_rad,
+        steps_rad=steps_rad,
+        saturation=saturation,
+        four_step=estimator == "four_step",
+    )
     f = k.frames
     finite = np.isfinite(f).all(axis=0)
     saturated = ~finite
@@ -459,8 +552,7 @@ def estimate_phase_reference(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=No
         s = np.float32(0.5) * (x[3] - x[1])
         a = np.float32(0.25) * ((x[0] + x[1]) + (x[2] + x[3]))
     else:
-        a, c, s = (np.tensordot(k.weights[r], x, axes=(0, 0)).astype(np.float32)
-                   for r in range(3))
+        a, c, s = (np.tensordot(k.weights[r], x, axes=(0, 0)).astype(np.float32) for r in range(3))
     phase = np.arctan2(s, c)
     pi32 = np.float32(np.pi)
     phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
@@ -468,11 +560,15 @@ def estimate_phase_reference(frames, *, estimator=DEFAULT_ESTIMATOR, step_rad=No
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(a > 0, b / a, np.float32(0))
     nan = np.float32(np.nan)
-    return PhaseResult(phase=np.where(finite, phase, nan).astype(np.float32),
-                       modulation=np.where(finite, b, nan).astype(np.float32),
-                       mean=np.where(finite, a, nan).astype(np.float32),
-                       ratio=np.where(finite, ratio, nan).astype(np.float32),
-                       saturated=saturated, step_rad=k.out.step_rad, estimator=estimator)
+    return PhaseResult(
+        phase=np.where(finite, phase, nan).astype(np.float32),
+        modulation=np.where(finite, b, nan).astype(np.float32),
+        mean=np.where(finite, a, nan).astype(np.float32),
+        ratio=np.where(finite, ratio, nan).astype(np.float32),
+        saturated=saturated,
+        step_rad=k.out.step_rad,
+        estimator=estimator,
+    )
 
 
 def four_step_phase(frames, *, saturation=None) -> PhaseResult:
@@ -488,6 +584,6 @@ def lsq_phase(frames, *, step_rad=None, steps_rad=None, saturation=None) -> Phas
 
     ``estimate_phase(frames, estimator="lsq", ...)``; see :func:`estimate_phase`.
     """
-    return estimate_phase(frames, estimator="lsq", step_rad=step_rad, steps_rad=steps_rad,
-                          saturation=saturation)
-
+    return estimate_phase(
+        frames, estimator="lsq", step_rad=step_rad, steps_rad=steps_rad, saturation=saturation
+    )

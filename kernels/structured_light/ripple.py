@@ -54,8 +54,9 @@ def _check_orders(harmonics) -> tuple:
         return tuple(range(1, int(harmonics) + 1))
     orders = tuple(int(m) for m in harmonics)
     if not orders or any(m < 1 or m > 64 for m in orders) or len(set(orders)) != len(orders):
-        raise ValueError(f"harmonics must be an order count or distinct orders in [1, 64], "
-                         f"got {harmonics!r}")
+        raise ValueError(
+            f"harmonics must be an order count or distinct orders in [1, 64], got {harmonics!r}"
+        )
     return tuple(sorted(orders))
 
 
@@ -82,7 +83,7 @@ class HarmonicCurve:
     @property
     def rms(self) -> float:
         """RMS of the curve over a period, sqrt(sum (a^2 + b^2) / 2)."""
-        return float(math.sqrt(0.5 * float(np.sum(self.coefficients ** 2))))
+        return float(math.sqrt(0.5 * float(np.sum(self.coefficients**2))))
 
     def __call__(self, t) -> np.ndarray:
         t = np.asarray(t, dtype=np.float64)
@@ -95,8 +96,9 @@ class HarmonicCurve:
         t = np.asarray(t, dtype=np.float64)
         m = np.asarray(self.orders, dtype=np.float64)
         mt = t[..., None] * m
-        return (np.cos(mt) @ (m * self.coefficients[:, 1])
-                - np.sin(mt) @ (m * self.coefficients[:, 0]))
+        return np.cos(mt) @ (m * self.coefficients[:, 1]) - np.sin(mt) @ (
+            m * self.coefficients[:, 0]
+        )
 
     def min_slope(self, samples: int = 4096) -> float:
         """min over the period of 1 + f'(t): where <= 0, Phi + f(Phi) folds over and cannot be
@@ -112,16 +114,21 @@ class HarmonicCurve:
         return v.astype(np.float32)
 
     def to_json(self) -> dict:
-        return {"orders": [int(m) for m in self.orders],
-                "cos_sin": [[float(a), float(b)] for a, b in self.coefficients],
-                "rms": self.rms, "samples": int(self.samples), "period_px": float(self.period_px),
-                "residual_rms": float(self.residual_rms),
-                "validated_rms": None if self.validated_rms is None else float(self.validated_rms)}
+        return {
+            "orders": [int(m) for m in self.orders],
+            "cos_sin": [[float(a), float(b)] for a, b in self.coefficients],
+            "rms": self.rms,
+            "samples": int(self.samples),
+            "period_px": float(self.period_px),
+            "residual_rms": float(self.residual_rms),
+            "validated_rms": None if self.validated_rms is None else float(self.validated_rms),
+        }
 
 
 # ----------------------------------------------------------------------------------------------
 # Estimation (numpy, on a sample of windows)
 # ----------------------------------------------------------------------------------------------
+
 
 def _check_phase_map(phase, name: str = "phase") -> np.ndarray:
     phase = _as_real_array(phase, name)
@@ -160,8 +167,11 @@ def fringe_period_px(phase, valid=None, *, max_rows: int = 32, max_cols: int = 4
     gy = np.angle(np.exp(1j * (phase[np.ix_(rows + 1, cols)] - p)))
     both = np.isfinite(gx) & np.isfinite(gy)
     if valid is not None:
-        both &= (valid[np.ix_(rows, cols)] & valid[np.ix_(rows, cols + 1)]
-                 & valid[np.ix_(rows + 1, cols)])
+        both &= (
+            valid[np.ix_(rows, cols)]
+            & valid[np.ix_(rows, cols + 1)]
+            & valid[np.ix_(rows + 1, cols)]
+        )
     if not both.any():
         return math.inf
     g = float(np.median(np.hypot(gx[both], gy[both])))
@@ -170,15 +180,16 @@ def fringe_period_px(phase, valid=None, *, max_rows: int = 32, max_cols: int = 4
 
 @dataclass(frozen=True)
 class _Windows:
-    t: np.ndarray           # (S,) float64 local-linear (true) phase of each sampled pixel
-    r: np.ndarray           # (S,) float64 residual phase (estimate minus true)
-    values: np.ndarray      # (S,) float64 relative residual of the optional values map
-    window: np.ndarray      # (S,) int window index of each sample (for cross-validation)
+    t: np.ndarray  # (S,) float64 local-linear (true) phase of each sampled pixel
+    r: np.ndarray  # (S,) float64 residual phase (estimate minus true)
+    values: np.ndarray  # (S,) float64 relative residual of the optional values map
+    window: np.ndarray  # (S,) int window index of each sample (for cross-validation)
     period_px: float
 
 
-def _window_samples(phase: np.ndarray, valid, values, max_samples: int,
-                    window_periods: float) -> "_Windows | None":
+def _window_samples(
+    phase: np.ndarray, valid, values, max_samples: int, window_periods: float
+) -> "_Windows | None":
     """Local linear fits of the phase over windows of ~window_periods periods (module doc)."""
     h, w = phase.shape
     period = fringe_period_px(phase, valid)
@@ -196,7 +207,7 @@ def _window_samples(phase: np.ndarray, valid, values, max_samples: int,
     u = np.arange(side)
     rows = r0[:, None, None] + u[None, :, None]
     cols = c0[:, None, None] + u[None, None, :]
-    ph = phase[rows, cols].astype(np.float64)            # (n, side, side)
+    ph = phase[rows, cols].astype(np.float64)  # (n, side, side)
     good = _usable(ph, None if valid is None else valid[rows, cols])
     ph = np.where(good, ph, 0.0)
     # local gradient: mean wrapped differences between valid neighbours
@@ -211,7 +222,7 @@ def _window_samples(phase: np.ndarray, valid, values, max_samples: int,
     carrier = gy[:, None, None] * uu[None, :, None] + gx[:, None, None] * uu[None, None, :]
     z = np.where(good, np.exp(1j * (ph - carrier)), 0.0).sum(axis=(1, 2))
     centre = np.angle(z)
-    model = centre[:, None, None] + carrier              # the true phase under the linear fit
+    model = centre[:, None, None] + carrier  # the true phase under the linear fit
     use = good & (good.reshape(len(r0), -1).mean(axis=1) >= 0.5)[:, None, None]
     use &= np.isfinite(gx)[:, None, None] & np.isfinite(gy)[:, None, None]
     t = np.angle(np.exp(1j * model[use]))
@@ -267,8 +278,14 @@ def _solve(design: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.linalg.solve(design.T @ design + 1e-12 * np.eye(design.shape[1]), design.T @ r)
 
 
-def _fit_curve(t: np.ndarray, r: np.ndarray, orders: tuple, period_px: float, clip: float,
-               groups: "np.ndarray | None" = None) -> "HarmonicCurve | None":
+def _fit_curve(
+    t: np.ndarray,
+    r: np.ndarray,
+    orders: tuple,
+    period_px: float,
+    clip: float,
+    groups: "np.ndarray | None" = None,
+) -> "HarmonicCurve | None":
     """Robust least squares of r by the Fourier series in t; ``groups`` (e.g. the window of
     each sample) splits the samples in two halves for the cross-validated residual."""
     keep = np.isfinite(t) & np.isfinite(r)
@@ -281,7 +298,7 @@ def _fit_curve(t: np.ndarray, r: np.ndarray, orders: tuple, period_px: float, cl
     r = r - np.median(r)
     inl = np.abs(r) <= clip
     coef = None
-    for _ in range(2):          # fit, drop outliers (5 robust sigmas), refit
+    for _ in range(2):  # fit, drop outliers (5 robust sigmas), refit
         if inl.sum() < 8 * harmonics:
             return None
         coef = _solve(design[inl], r[inl] - r[inl].mean())
@@ -298,17 +315,26 @@ def _fit_curve(t: np.ndarray, r: np.ndarray, orders: tuple, period_px: float, cl
             ca = _solve(design[half], r[half] - r[half].mean())
             rb = r[other] - design[other] @ ca
             cb = _solve(design[other], rb - rb.mean())
-            validated = float(math.sqrt(0.5 * float(np.sum(cb ** 2))))
+            validated = float(math.sqrt(0.5 * float(np.sum(cb**2))))
     coefficients = np.stack([coef[:harmonics], coef[harmonics:]], axis=1)
-    return HarmonicCurve(orders=tuple(orders), coefficients=coefficients, samples=int(inl.sum()),
-                         period_px=period_px,
-                         residual_rms=float(np.sqrt(np.mean((res - res.mean()) ** 2))),
-                         validated_rms=validated)
+    return HarmonicCurve(
+        orders=tuple(orders),
+        coefficients=coefficients,
+        samples=int(inl.sum()),
+        period_px=period_px,
+        residual_rms=float(np.sqrt(np.mean((res - res.mean()) ** 2))),
+        validated_rms=validated,
+    )
 
 
-def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
-                         max_samples=DEFAULT_MAX_SAMPLES,
-                         window_periods=DEFAULT_WINDOW_PERIODS) -> "HarmonicCurve | None":
+def estimate_phase_error(
+    phase,
+    valid=None,
+    *,
+    harmonics=DEFAULT_HARMONICS,
+    max_samples=DEFAULT_MAX_SAMPLES,
+    window_periods=DEFAULT_WINDOW_PERIODS,
+) -> "HarmonicCurve | None":
     """The phase error e(Phi) of a flat reference plane's wrapped phase map (numpy).
 
     Parameters
@@ -360,25 +386,36 @@ def estimate_phase_error(phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
         if curve is None or curve.rms < REFINE_ABOVE_RAD:
             break
         from .compensation import compensate_phase_reference  # its numpy reference
+
         fixed = compensate_phase_reference(phase, curve)
         again = _window_samples(fixed, valid, None, int(max_samples), float(window_periods))
         if again is None:
             break
-        extra = _fit_curve(again.t, again.r, curve.orders, again.period_px, clip=0.5,
-                           groups=again.window)
+        extra = _fit_curve(
+            again.t, again.r, curve.orders, again.period_px, clip=0.5, groups=again.window
+        )
         if extra is None or extra.orders != curve.orders:
             break
-        curve = HarmonicCurve(orders=curve.orders,
-                              coefficients=curve.coefficients + extra.coefficients,
-                              samples=extra.samples, period_px=curve.period_px,
-                              residual_rms=extra.residual_rms,
-                              validated_rms=extra.validated_rms)
+        curve = HarmonicCurve(
+            orders=curve.orders,
+            coefficients=curve.coefficients + extra.coefficients,
+            samples=extra.samples,
+            period_px=curve.period_px,
+            residual_rms=extra.residual_rms,
+            validated_rms=extra.validated_rms,
+        )
     return curve
 
 
-def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
-                         max_samples=DEFAULT_MAX_SAMPLES,
-                         window_periods=DEFAULT_WINDOW_PERIODS) -> "HarmonicCurve | None":
+def estimate_mean_ripple(
+    mean,
+    phase,
+    valid=None,
+    *,
+    harmonics=DEFAULT_HARMONICS,
+    max_samples=DEFAULT_MAX_SAMPLES,
+    window_periods=DEFAULT_WINDOW_PERIODS,
+) -> "HarmonicCurve | None":
     """The relative ripple m(Phi) of a flat plane's fringe mean, A = A_true (1 + m(Phi)) (numpy).
 
     ``mean`` is the plane's fringe mean (``PhaseResult.mean``, flat-fielded so that it is
@@ -390,8 +427,9 @@ def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS
     phase = _check_phase_map(phase)
     mean = _check_phase_map(mean, "mean")
     if mean.shape != phase.shape:
-        raise ValueError(f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have the "
-                         "same shape")
+        raise ValueError(
+            f"mean {_shape_str(mean)} and phase {_shape_str(phase)} must have the same shape"
+        )
     valid = _check_valid(phase, valid)
     ok = np.isfinite(mean) & (np.nan_to_num(mean) > 0)
     ok = ok if valid is None else ok & valid
@@ -402,8 +440,9 @@ def estimate_mean_ripple(mean, phase, valid=None, *, harmonics=DEFAULT_HARMONICS
     return _fit_curve(win.t, win.values, orders, win.period_px, clip=0.5, groups=win.window)
 
 
-def estimate_ratio_ripple(ratio, phase, valid=None, *, harmonics=DEFAULT_HARMONICS,
-                          max_samples=DEFAULT_MAX_SAMPLES) -> "HarmonicCurve | None":
+def estimate_ratio_ripple(
+    ratio, phase, valid=None, *, harmonics=DEFAULT_HARMONICS, max_samples=DEFAULT_MAX_SAMPLES
+) -> "HarmonicCurve | None":
     """The relative ripple m(Phi) of a ratio that should be constant, q = q0 (1 + m(Phi)) (numpy).
 
     For a fringe mean against the white frame of the same light (``ratio`` = A / white, the
@@ -416,8 +455,9 @@ def estimate_ratio_ripple(ratio, phase, valid=None, *, harmonics=DEFAULT_HARMONI
     phase = _check_phase_map(phase)
     ratio = _check_phase_map(ratio, "ratio")
     if ratio.shape != phase.shape:
-        raise ValueError(f"ratio {_shape_str(ratio)} and phase {_shape_str(phase)} must have "
-                         "the same shape")
+        raise ValueError(
+            f"ratio {_shape_str(ratio)} and phase {_shape_str(phase)} must have the same shape"
+        )
     valid = _check_valid(phase, valid)
     orders = _check_fit_options(harmonics, max_samples, 1.0)
     # a random sample of the pixels first (a stride could alias with a lattice of phases),
@@ -430,15 +470,16 @@ def estimate_ratio_ripple(ratio, phase, valid=None, *, harmonics=DEFAULT_HARMONI
     ok = np.isfinite(t) & np.isfinite(q)
     if valid is not None:
         ok &= valid.ravel()[idx]
-    idx_ok = np.flatnonzero(ok)[:int(max_samples)]
+    idx_ok = np.flatnonzero(ok)[: int(max_samples)]
     if idx_ok.size == 0:
         return None
     t, q = t[idx_ok], q[idx_ok]
     level = float(np.median(q))
     if not level > 0:
         return None
-    return _fit_curve(t, q / level - 1.0, orders, math.nan, clip=0.5,
-                      groups=np.arange(t.size) // 64)
+    return _fit_curve(
+        t, q / level - 1.0, orders, math.nan, clip=0.5, groups=np.arange(t.size) // 64
+    )
 
 
 def _check_fit_options(harmonics, max_samples, window_periods) -> tuple:
@@ -466,6 +507,8 @@ def compensable(curve: "HarmonicCurve | None") -> tuple:
     if curve.validated_rms is None or not curve.validated_rms < REPRODUCIBLE * curve.rms:
         return False, "no reproducible phase error"
     if curve.min_slope() < MIN_INVERTIBLE_SLOPE:
-        return False, (f"the phase error folds the phase over (1 + e' down to "
-                       f"{curve.min_slope():.2f}): it cannot be inverted")
+        return False, (
+            f"the phase error folds the phase over (1 + e' down to "
+            f"{curve.min_slope():.2f}): it cannot be inverted"
+        )
     return True, ""

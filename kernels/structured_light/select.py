@@ -30,10 +30,22 @@ class HeightSelection:
 
 
 @ti.func
-def _select_pixel(heights: ti.template(), weights: ti.template(), tol_map: ti.template(),
-                  use_tol_map, tolerance, min_agree, min_weight, min_rel_weight,
-                  height: ti.template(), n_agree: ti.template(), n_valid: ti.template(),
-                  uncertainty: ti.template(), i, j):
+def _select_pixel(
+    heights: ti.template(),
+    weights: ti.template(),
+    tol_map: ti.template(),
+    use_tol_map,
+    tolerance,
+    min_agree,
+    min_weight,
+    min_rel_weight,
+    height: ti.template(),
+    n_agree: ti.template(),
+    n_valid: ti.template(),
+    uncertainty: ti.template(),
+    i,
+    j,
+):
     n_az = heights.shape[0]
     # Validity: finite height and weight, weight > 0, >= min_weight and >= min_rel * best.
     best = 0.0
@@ -105,18 +117,37 @@ def _select_pixel(heights: ti.template(), weights: ti.template(), tol_map: ti.te
 
 
 @ti.kernel
-def _select_kernel(heights: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                   weights: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                   tol_map: ti.types.ndarray(dtype=ti.f32, ndim=2), use_tol_map: ti.i32,
-                   tolerance: ti.f32, min_agree: ti.i32, min_weight: ti.f32,
-                   min_rel_weight: ti.f32,
-                   height: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   n_agree: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                   n_valid: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                   uncertainty: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+def _select_kernel(
+    heights: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    weights: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    tol_map: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    use_tol_map: ti.i32,
+    tolerance: ti.f32,
+    min_agree: ti.i32,
+    min_weight: ti.f32,
+    min_rel_weight: ti.f32,
+    height: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    n_agree: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    n_valid: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    uncertainty: ti.types.ndarray(dtype=ti.f32, ndim=2),
+):
     for i, j in ti.ndrange(heights.shape[1], heights.shape[2]):
-        _select_pixel(heights, weights, tol_map, use_tol_map, tolerance, min_agree, min_weight,
-                      min_rel_weight, height, n_agree, n_valid, uncertainty, i, j)
+        _select_pixel(
+            heights,
+            weights,
+            tol_map,
+            use_tol_map,
+            tolerance,
+            min_agree,
+            min_weight,
+            min_rel_weight,
+            height,
+            n_agree,
+            n_valid,
+            uncertainty,
+            i,
+            j,
+        )
 
 
 # Up to this many azimuths the selection is compiled for the exact count (one kernel per count):
@@ -127,16 +158,21 @@ SELECT_UNROLL_MAX_AZIMUTHS = 16
 
 
 @ti.kernel
-def _select_kernel_unrolled(heights: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                            weights: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                            tol_map: ti.types.ndarray(dtype=ti.f32, ndim=2), use_tol_map: ti.i32,
-                            tolerance: ti.f32, min_agree: ti.i32, min_weight: ti.f32,
-                            min_rel_weight: ti.f32,
-                            height: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                            n_agree: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                            n_valid: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                            uncertainty: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                            n_az: ti.template()):
+def _select_kernel_unrolled(
+    heights: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    weights: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    tol_map: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    use_tol_map: ti.i32,
+    tolerance: ti.f32,
+    min_agree: ti.i32,
+    min_weight: ti.f32,
+    min_rel_weight: ti.f32,
+    height: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    n_agree: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    n_valid: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    uncertainty: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    n_az: ti.template(),
+):
     for i, j in ti.ndrange(heights.shape[1], heights.shape[2]):
         h = ti.Vector.zero(ti.f32, n_az)
         w = ti.Vector.zero(ti.f32, n_az)
@@ -214,16 +250,28 @@ class SelectKernel:
         The outputs every :meth:`launch` writes (allocated once).
     """
 
-    def __init__(self, heights, modulation, *, min_agree=3, tolerance_mm=0.1,
-                 min_modulation=0.0, min_relative_modulation=0.1, generic=False):
+    def __init__(
+        self,
+        heights,
+        modulation,
+        *,
+        min_agree=3,
+        tolerance_mm=0.1,
+        min_modulation=0.0,
+        min_relative_modulation=0.1,
+        generic=False,
+    ):
         heights = _as_real_array(heights, "heights")
         if heights.ndim != 3 or heights.shape[0] < 1:
-            raise ValueError(f"heights must be (A, H, W), one height map per azimuth, "
-                             f"got {_shape_str(heights)}")
+            raise ValueError(
+                f"heights must be (A, H, W), one height map per azimuth, got {_shape_str(heights)}"
+            )
         modulation = _as_real_array(modulation, "modulation")
         if modulation.shape != heights.shape:
-            raise ValueError(f"modulation must have the shape of heights {_shape_str(heights)}, "
-                             f"got {_shape_str(modulation)}")
+            raise ValueError(
+                f"modulation must have the shape of heights {_shape_str(heights)}, "
+                f"got {_shape_str(modulation)}"
+            )
         min_agree = _check_integer(min_agree, "min_agree", 1)
         tol_map = None
         tolerance = None
@@ -235,8 +283,10 @@ class SelectKernel:
             tolerance = float(np.float32(tolerance))
         else:
             if tol.shape != heights.shape[1:]:
-                raise ValueError(f"tolerance_mm must be a scalar or (H, W) = {heights.shape[1:]}, "
-                                 f"got {_shape_str(tol)}")
+                raise ValueError(
+                    f"tolerance_mm must be a scalar or (H, W) = {heights.shape[1:]}, "
+                    f"got {_shape_str(tol)}"
+                )
             if not (np.all(np.isfinite(tol)) and np.all(tol >= 0)):
                 raise ValueError("tolerance_mm map must be finite and >= 0")
             tol_map = np.ascontiguousarray(tol, dtype=np.float32)
@@ -245,8 +295,9 @@ class SelectKernel:
             raise ValueError(f"min_modulation must be finite and >= 0, got {min_modulation!r}")
         rel = float(min_relative_modulation)
         if not (np.isfinite(rel) and 0.0 <= rel <= 1.0):
-            raise ValueError(f"min_relative_modulation must be in [0, 1], "
-                             f"got {min_relative_modulation!r}")
+            raise ValueError(
+                f"min_relative_modulation must be in [0, 1], got {min_relative_modulation!r}"
+            )
         self.heights = np.ascontiguousarray(heights, dtype=np.float32)
         self.weights = np.ascontiguousarray(modulation, dtype=np.float32)
         self.tolerance = tolerance
@@ -256,10 +307,12 @@ class SelectKernel:
         self.min_rel_weight = float(np.float32(rel))
         self.generic = bool(generic)
         _, hh, ww = self.heights.shape
-        self.out = HeightSelection(height=np.empty((hh, ww), np.float32),
-                                   n_agree=np.empty((hh, ww), np.int32),
-                                   n_valid=np.empty((hh, ww), np.int32),
-                                   uncertainty=np.empty((hh, ww), np.float32))
+        self.out = HeightSelection(
+            height=np.empty((hh, ww), np.float32),
+            n_agree=np.empty((hh, ww), np.int32),
+            n_valid=np.empty((hh, ww), np.int32),
+            uncertainty=np.empty((hh, ww), np.float32),
+        )
 
     def launch(self) -> HeightSelection:
         """Run the kernel into ``out`` and return it."""
@@ -268,10 +321,20 @@ class SelectKernel:
         if hh * ww == 0:
             return self.out
         o = self.out
-        args = (self.heights, self.weights, _NO_MAP if self.tol_map is None else self.tol_map,
-                int(self.tol_map is not None), 0.0 if self.tolerance is None else self.tolerance,
-                self.min_agree, self.min_weight, self.min_rel_weight,
-                o.height, o.n_agree, o.n_valid, o.uncertainty)
+        args = (
+            self.heights,
+            self.weights,
+            _NO_MAP if self.tol_map is None else self.tol_map,
+            int(self.tol_map is not None),
+            0.0 if self.tolerance is None else self.tolerance,
+            self.min_agree,
+            self.min_weight,
+            self.min_rel_weight,
+            o.height,
+            o.n_agree,
+            o.n_valid,
+            o.uncertainty,
+        )
         if n_az <= SELECT_UNROLL_MAX_AZIMUTHS and not self.generic:
             _select_kernel_unrolled(*args, n_az)
         else:
@@ -279,8 +342,15 @@ class SelectKernel:
         return self.out
 
 
-def select_height(heights, modulation, *, min_agree=3, tolerance_mm=0.1, min_modulation=0.0,
-                  min_relative_modulation=0.1) -> HeightSelection:
+def select_height(
+    heights,
+    modulation,
+    *,
+    min_agree=3,
+    tolerance_mm=0.1,
+    min_modulation=0.0,
+    min_relative_modulation=0.1,
+) -> HeightSelection:
     """One height per pixel from the per-azimuth heights, or a hole (Taichi).
 
     The rule, per pixel, over the A azimuths:
@@ -337,19 +407,37 @@ def select_height(heights, modulation, *, min_agree=3, tolerance_mm=0.1, min_mod
     .. [1] Hahn, Baldwin & Duncan, Applied Optics 46 (2007), Section 3B ("statistical analysis to
        intelligently select an appropriate final value").
     """
-    return SelectKernel(heights, modulation, min_agree=min_agree, tolerance_mm=tolerance_mm,
-                        min_modulation=min_modulation,
-                        min_relative_modulation=min_relative_modulation).launch()
+    return SelectKernel(
+        heights,
+        modulation,
+        min_agree=min_agree,
+        tolerance_mm=tolerance_mm,
+        min_modulation=min_modulation,
+        min_relative_modulation=min_relative_modulation,
+    ).launch()
 
 
-def select_height_reference(heights, modulation, *, min_agree=3, tolerance_mm=0.1,
-                            min_modulation=0.0, min_relative_modulation=0.1) -> HeightSelection:
+def select_height_reference(
+    heights,
+    modulation,
+    *,
+    min_agree=3,
+    tolerance_mm=0.1,
+    min_modulation=0.0,
+    min_relative_modulation=0.1,
+) -> HeightSelection:
     """Plain numpy reference for :func:`select_height` (same rule, float64, by sorting).
 
     Parameters, returns and errors as :func:`select_height`.
     """
-    p = SelectKernel(heights, modulation, min_agree=min_agree, tolerance_mm=tolerance_mm,
-                     min_modulation=min_modulation, min_relative_modulation=min_relative_modulation)
+    p = SelectKernel(
+        heights,
+        modulation,
+        min_agree=min_agree,
+        tolerance_mm=tolerance_mm,
+        min_modulation=min_modulation,
+        min_relative_modulation=min_relative_modulation,
+    )
     h = p.heights.astype(np.float64)
     w = p.weights.astype(np.float64)
     ok = np.isfinite(h) & np.isfinite(w) & (np.where(np.isfinite(w), w, 0) > 0)
@@ -364,8 +452,8 @@ def select_height_reference(heights, modulation, *, min_agree=3, tolerance_mm=0.
     ws = np.take_along_axis(np.where(valid, w, 0.0), order, axis=0)
     vs = np.take_along_axis(valid, order, axis=0)
     total = ws.sum(axis=0)
-    below = np.cumsum(ws, axis=0)                       # W(h <= h_(k)), sorted order
-    above = np.cumsum(ws[::-1], axis=0)[::-1]           # W(h >= h_(k))
+    below = np.cumsum(ws, axis=0)  # W(h <= h_(k)), sorted order
+    above = np.cumsum(ws[::-1], axis=0)[::-1]  # W(h >= h_(k))
     lower_ok = vs & (2 * below >= total[None])
     upper_ok = vs & (2 * above >= total[None])
     lower = np.min(np.where(lower_ok, hs, np.inf), axis=0)
@@ -384,6 +472,9 @@ def select_height_reference(heights, modulation, *, min_agree=3, tolerance_mm=0.
         ss = (wa * (np.where(agree, h, 0.0) - mean[None]) ** 2).sum(axis=0)
         unc = np.sqrt(ss / (sw * np.maximum(n - 1, 1)))
     hole = (n < p.min_agree) | (n == 0)
-    return HeightSelection(height=np.where(hole, np.nan, mean).astype(np.float32),
-                           n_agree=n, n_valid=n_valid,
-                           uncertainty=np.where(hole | (n < 2), np.nan, unc).astype(np.float32))
+    return HeightSelection(
+        height=np.where(hole, np.nan, mean).astype(np.float32),
+        n_agree=n,
+        n_valid=n_valid,
+        uncertainty=np.where(hole | (n < 2), np.nan, unc).astype(np.float32),
+    )

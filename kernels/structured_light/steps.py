@@ -18,10 +18,15 @@ from .phase import _check_frames, _load_weights, lsq_weights
 
 
 @ti.kernel
-def _step_moments_kernel(frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                         weights: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                         has_saturation: ti.i32, saturation: ti.f32, row_stride: ti.i32,
-                         sums: ti.types.ndarray(dtype=ti.f64, ndim=1), n: ti.template()):
+def _step_moments_kernel(
+    frames: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    weights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    has_saturation: ti.i32,
+    saturation: ti.f32,
+    row_stride: ti.i32,
+    sums: ti.types.ndarray(dtype=ti.f64, ndim=1),
+    n: ti.template(),
+):
     """The sums of the frame-wise regression I_k = a_k + p_k cos Phi + q_k sin Phi over the
     usable pixels, with cos Phi, sin Phi = (C, S) / |(C, S)| of the least-squares estimate:
     sums[0..5] the Gram matrix of (1, c, s) (11, 1c, 1s, cc, cs, ss), sums[6 + 3k ..] the
@@ -86,20 +91,24 @@ def _steps_from_moments(sums: np.ndarray, n: int, nominal: float) -> PhaseSteps:
     gram = np.array([[g11, g1c, g1s], [g1c, gcc, gcs], [g1s, gcs, gss]])
     if pixels < 3 or not np.all(np.isfinite(sums)) or np.linalg.cond(gram) > 1e8:
         raise ValueError("no fringe modulation to estimate the phase steps from")
-    coef = np.linalg.solve(gram, sums[6:6 + 3 * n].reshape(n, 3).T)     # (3, n): a, p, q
-    delta = np.arctan2(-coef[2], coef[1])            # p = b cos(delta), q = -b sin(delta)
+    coef = np.linalg.solve(gram, sums[6 : 6 + 3 * n].reshape(n, 3).T)  # (3, n): a, p, q
+    delta = np.arctan2(-coef[2], coef[1])  # p = b cos(delta), q = -b sin(delta)
     k = np.arange(n, dtype=np.float64)
     rel = delta - delta[0]
-    rel = k * nominal + np.angle(np.exp(1j * (rel - k * nominal)))   # unwrapped near nominal
+    rel = k * nominal + np.angle(np.exp(1j * (rel - k * nominal)))  # unwrapped near nominal
     slope = float(np.polyfit(k, rel, 1)[0])
-    return PhaseSteps(steps_rad=tuple(float(v) for v in rel), step_rad=slope,
-                      nominal_rad=float(nominal),
-                      max_deviation_rad=float(np.max(np.abs(rel - k * nominal))),
-                      pixels=pixels)
+    return PhaseSteps(
+        steps_rad=tuple(float(v) for v in rel),
+        step_rad=slope,
+        nominal_rad=float(nominal),
+        max_deviation_rad=float(np.max(np.abs(rel - k * nominal))),
+        pixels=pixels,
+    )
 
 
-def estimate_phase_steps(frames, *, nominal_step_rad=None, saturation=None, row_stride=1,
-                         iterations=4) -> PhaseSteps:
+def estimate_phase_steps(
+    frames, *, nominal_step_rad=None, saturation=None, row_stride=1, iterations=4
+) -> PhaseSteps:
     """The phase step of each frame, measured on the frames (Taichi reduction).
 
     The advanced iterative algorithm of Wang & Han: the pixels' phase Phi by least squares with
@@ -151,17 +160,25 @@ def estimate_phase_steps(frames, *, nominal_step_rad=None, saturation=None, row_
         w = lsq_weights(n, nominal if deltas is None else None, deltas)
         sums = np.zeros(6 + 3 * n, np.float64)
         if f.shape[1] * f.shape[2] > 0:
-            _step_moments_kernel(f, np.ascontiguousarray(w, np.float32), int(sat is not None),
-                                 0.0 if sat is None else sat, stride, sums, n)
+            _step_moments_kernel(
+                f,
+                np.ascontiguousarray(w, np.float32),
+                int(sat is not None),
+                0.0 if sat is None else sat,
+                stride,
+                sums,
+                n,
+            )
         result = _steps_from_moments(sums, n, nominal)
         deltas = np.asarray(result.steps_rad)
     return result
 
 
-def estimate_phase_steps_reference(frames, *, nominal_step_rad=None, saturation=None,
-                                   row_stride=1, iterations=4) -> PhaseSteps:
+def estimate_phase_steps_reference(
+    frames, *, nominal_step_rad=None, saturation=None, row_stride=1, iterations=4
+) -> PhaseSteps:
     """Plain numpy reference for :func:`estimate_phase_steps` (float64 sums)."""
-    f = _check_frames(frames)[:, ::int(row_stride)].astype(np.float64)
+    f = _check_frames(frames)[:, :: int(row_stride)].astype(np.float64)
     n = f.shape[0]
     nominal = TWO_PI / n if nominal_step_rad is None else float(nominal_step_rad)
     sat = _check_saturation(saturation)
@@ -178,10 +195,14 @@ def estimate_phase_steps_reference(frames, *, nominal_step_rad=None, saturation=
         mag = np.hypot(c, s)
         use = mag > 0
         c, s, xx = c[use] / mag[use], s[use] / mag[use], x[:, use]
-        basis = np.stack([np.ones_like(c), c, s])                 # (3, P)
+        basis = np.stack([np.ones_like(c), c, s])  # (3, P)
         gram = basis @ basis.T
-        sums = np.concatenate([[gram[0, 0], gram[0, 1], gram[0, 2], gram[1, 1], gram[1, 2],
-                                gram[2, 2]], (xx @ basis.T).reshape(-1)])
+        sums = np.concatenate(
+            [
+                [gram[0, 0], gram[0, 1], gram[0, 2], gram[1, 1], gram[1, 2], gram[2, 2]],
+                (xx @ basis.T).reshape(-1),
+            ]
+        )
         result = _steps_from_moments(sums, n, nominal)
         deltas = np.asarray(result.steps_rad)
     return result

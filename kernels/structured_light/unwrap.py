@@ -41,7 +41,6 @@ class UnwrapResult:
     the tolerance (0: the coarsest beyond its limit); -1 where none did."""
 
 
-
 def phase_difference(object_phase, reference_phase) -> np.ndarray:
     """Object minus reference phase, wrapped to (-pi, pi], float32 (NaN propagates).
 
@@ -62,17 +61,27 @@ def phase_difference(object_phase, reference_phase) -> np.ndarray:
     a = np.asarray(object_phase, dtype=np.float32)
     b = np.asarray(reference_phase, dtype=np.float32)
     if a.shape != b.shape:
-        raise ValueError(f"object_phase {_shape_str(a)} and reference_phase {_shape_str(b)} "
-                         "must have the same shape")
+        raise ValueError(
+            f"object_phase {_shape_str(a)} and reference_phase {_shape_str(b)} "
+            "must have the same shape"
+        )
     return wrap_np(a - b)
 
 
-
 @ti.func
-def _unwrap_run(phase: ti.template(), ratios: ti.template(), tolerance, coarsest_limit,
-                unwrapped: ti.template(), order_error: ti.template(),
-                max_disagreement: ti.template(), first_error_level: ti.template(),
-                i, j0, n):
+def _unwrap_run(
+    phase: ti.template(),
+    ratios: ti.template(),
+    tolerance,
+    coarsest_limit,
+    unwrapped: ti.template(),
+    order_error: ti.template(),
+    max_disagreement: ti.template(),
+    first_error_level: ti.template(),
+    i,
+    j0,
+    n,
+):
     """Pixels (i, j0) .. (i, j0 + n - 1), n <= LANES: levels outer, pixels inner.
 
     Per-pixel state lives in small local arrays so that each pass over a level is a straight loop
@@ -87,9 +96,9 @@ def _unwrap_run(phase: ti.template(), ratios: ti.template(), tolerance, coarsest
         v = phase[0, i, j0 + t]
         ok = is_finite(v)
         bad[t] = ti.select(ok, 0, 1)
-        coarse = wrap(ti.select(ok, v, 0.0))       # the coarsest is taken as unwrapped ...
+        coarse = wrap(ti.select(ok, v, 0.0))  # the coarsest is taken as unwrapped ...
         prev[t] = coarse
-        first[t] = ti.select(ti.abs(coarse) > coarsest_limit, 0, -1)   # ... within its range
+        first[t] = ti.select(ti.abs(coarse) > coarsest_limit, 0, -1)  # ... within its range
     for level in range(1, levels):
         r = ratios[level]
         for t in range(n):
@@ -97,7 +106,7 @@ def _unwrap_run(phase: ti.template(), ratios: ti.template(), tolerance, coarsest
             ok = is_finite(v)
             v = ti.select(ok, v, 0.0)
             predicted = r * prev[t]
-            m = ti.floor((predicted - v) * (1.0 / TWO_PI) + 0.5)   # fringe order
+            m = ti.floor((predicted - v) * (1.0 / TWO_PI) + 0.5)  # fringe order
             u = v + TWO_PI * m
             d = ti.abs(predicted - u)
             worst[t] = ti.max(worst[t], d)
@@ -114,9 +123,18 @@ def _unwrap_run(phase: ti.template(), ratios: ti.template(), tolerance, coarsest
 
 
 @ti.func
-def _unwrap_pixel(phase: ti.template(), ratios: ti.template(), tolerance, coarsest_limit,
-                  unwrapped: ti.template(), order_error: ti.template(),
-                  max_disagreement: ti.template(), first_error_level: ti.template(), i, j):
+def _unwrap_pixel(
+    phase: ti.template(),
+    ratios: ti.template(),
+    tolerance,
+    coarsest_limit,
+    unwrapped: ti.template(),
+    order_error: ti.template(),
+    max_disagreement: ti.template(),
+    first_error_level: ti.template(),
+    i,
+    j,
+):
     """One pixel, scalar code (GPU driver).  Same rule as _unwrap_run."""
     levels = phase.shape[0]
     v0 = phase[0, i, j]
@@ -146,25 +164,49 @@ def _unwrap_pixel(phase: ti.template(), ratios: ti.template(), tolerance, coarse
 
 
 @ti.kernel
-def _unwrap_kernel(phase: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                   ratios: ti.types.ndarray(dtype=ti.f32, ndim=1), tolerance: ti.f32,
-                   coarsest_limit: ti.f32,
-                   unwrapped: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   order_error: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                   max_disagreement: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   first_error_level: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                   per_pixel: ti.template()):
+def _unwrap_kernel(
+    phase: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    ratios: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    tolerance: ti.f32,
+    coarsest_limit: ti.f32,
+    unwrapped: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    order_error: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    max_disagreement: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    first_error_level: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    per_pixel: ti.template(),
+):
     height = phase.shape[1]
     width = phase.shape[2]
     if ti.static(per_pixel):
         for i, j in ti.ndrange(height, width):
-            _unwrap_pixel(phase, ratios, tolerance, coarsest_limit, unwrapped, order_error,
-                          max_disagreement, first_error_level, i, j)
+            _unwrap_pixel(
+                phase,
+                ratios,
+                tolerance,
+                coarsest_limit,
+                unwrapped,
+                order_error,
+                max_disagreement,
+                first_error_level,
+                i,
+                j,
+            )
     else:
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
             j0 = t * LANES
-            _unwrap_run(phase, ratios, tolerance, coarsest_limit, unwrapped, order_error,
-                        max_disagreement, first_error_level, i, j0, ti.min(LANES, width - j0))
+            _unwrap_run(
+                phase,
+                ratios,
+                tolerance,
+                coarsest_limit,
+                unwrapped,
+                order_error,
+                max_disagreement,
+                first_error_level,
+                i,
+                j0,
+                ti.min(LANES, width - j0),
+            )
 
 
 class UnwrapKernel:
@@ -190,21 +232,33 @@ class UnwrapKernel:
         The outputs every :meth:`launch` writes (allocated once).
     """
 
-    def __init__(self, wrapped, periods_mm, *, tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD,
-                 coarsest_limit_rad=math.pi, per_pixel=None):
+    def __init__(
+        self,
+        wrapped,
+        periods_mm,
+        *,
+        tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD,
+        coarsest_limit_rad=math.pi,
+        per_pixel=None,
+    ):
         wrapped = _as_real_array(wrapped, "wrapped")
         if wrapped.ndim != 3 or wrapped.shape[0] < 1:
-            raise ValueError("wrapped must be (L, H, W): one wrapped phase difference per "
-                             f"period, coarsest first, got {_shape_str(wrapped)}")
+            raise ValueError(
+                "wrapped must be (L, H, W): one wrapped phase difference per "
+                f"period, coarsest first, got {_shape_str(wrapped)}"
+            )
         periods = _as_real_array(periods_mm, "periods_mm").astype(np.float64)
         if periods.shape != (wrapped.shape[0],):
-            raise ValueError(f"periods_mm must be (L,) with L = wrapped.shape[0] = "
-                             f"{wrapped.shape[0]}, got {_shape_str(periods)}")
+            raise ValueError(
+                f"periods_mm must be (L,) with L = wrapped.shape[0] = "
+                f"{wrapped.shape[0]}, got {_shape_str(periods)}"
+            )
         if not (np.all(np.isfinite(periods)) and np.all(periods > 0)):
             raise ValueError(f"periods_mm must be finite and positive, got {periods.tolist()}")
         if np.any(np.diff(periods) >= 0):
-            raise ValueError("periods_mm must decrease strictly (coarsest first), "
-                             f"got {periods.tolist()}")
+            raise ValueError(
+                f"periods_mm must decrease strictly (coarsest first), got {periods.tolist()}"
+            )
         tolerance = float(tolerance_rad)
         if not (np.isfinite(tolerance) and 0.0 < tolerance <= math.pi):
             raise ValueError(f"tolerance_rad must be in (0, pi], got {tolerance_rad!r}")
@@ -219,10 +273,12 @@ class UnwrapKernel:
         self.coarsest_limit = float(np.float32(limit))
         self.per_pixel = per_pixel
         _, h, w = self.phase.shape
-        self.out = UnwrapResult(unwrapped=np.empty((h, w), np.float32),
-                                order_error=np.empty((h, w), bool),
-                                max_disagreement=np.empty((h, w), np.float32),
-                                first_error_level=np.empty((h, w), np.int32))
+        self.out = UnwrapResult(
+            unwrapped=np.empty((h, w), np.float32),
+            order_error=np.empty((h, w), bool),
+            max_disagreement=np.empty((h, w), np.float32),
+            first_error_level=np.empty((h, w), np.int32),
+        )
 
     def launch(self) -> UnwrapResult:
         """Run the kernel into ``out`` and return it."""
@@ -230,14 +286,23 @@ class UnwrapKernel:
         if self.phase.shape[1] * self.phase.shape[2] == 0:
             return self.out
         o = self.out
-        _unwrap_kernel(self.phase, self.ratios, self.tolerance, self.coarsest_limit, o.unwrapped,
-                       o.order_error.view(np.uint8), o.max_disagreement, o.first_error_level,
-                       bool(per_pixel))
+        _unwrap_kernel(
+            self.phase,
+            self.ratios,
+            self.tolerance,
+            self.coarsest_limit,
+            o.unwrapped,
+            o.order_error.view(np.uint8),
+            o.max_disagreement,
+            o.first_error_level,
+            bool(per_pixel),
+        )
         return self.out
 
 
-def unwrap_phase(wrapped, periods_mm, *, tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD,
-                 coarsest_limit_rad=math.pi) -> UnwrapResult:
+def unwrap_phase(
+    wrapped, periods_mm, *, tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD, coarsest_limit_rad=math.pi
+) -> UnwrapResult:
     """Hierarchical temporal unwrapping over the doubled frequencies, coarsest first (Taichi).
 
     Parameters
@@ -301,18 +366,21 @@ def unwrap_phase(wrapped, periods_mm, *, tolerance_rad=DEFAULT_ORDER_TOLERANCE_R
     >>> bool(np.allclose(res.unwrapped, true[0], atol=1e-4)), bool(res.order_error.any())
     (True, False)
     """
-    return UnwrapKernel(wrapped, periods_mm, tolerance_rad=tolerance_rad,
-                        coarsest_limit_rad=coarsest_limit_rad).launch()
+    return UnwrapKernel(
+        wrapped, periods_mm, tolerance_rad=tolerance_rad, coarsest_limit_rad=coarsest_limit_rad
+    ).launch()
 
 
-def unwrap_phase_reference(wrapped, periods_mm, *, tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD,
-                           coarsest_limit_rad=math.pi) -> UnwrapResult:
+def unwrap_phase_reference(
+    wrapped, periods_mm, *, tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD, coarsest_limit_rad=math.pi
+) -> UnwrapResult:
     """Plain numpy reference for :func:`unwrap_phase` (same rule, float32, a loop over levels).
 
     Parameters, returns and errors as :func:`unwrap_phase`.
     """
-    p = UnwrapKernel(wrapped, periods_mm, tolerance_rad=tolerance_rad,
-                     coarsest_limit_rad=coarsest_limit_rad)
+    p = UnwrapKernel(
+        wrapped, periods_mm, tolerance_rad=tolerance_rad, coarsest_limit_rad=coarsest_limit_rad
+    )
     phase = p.phase
     finite = np.isfinite(phase).all(axis=0)
     x = np.where(np.isfinite(phase), phase, np.float32(0))
@@ -330,8 +398,9 @@ def unwrap_phase_reference(wrapped, periods_mm, *, tolerance_rad=DEFAULT_ORDER_T
         prev = u
     err = (first >= 0) & finite
     nan = np.float32(np.nan)
-    return UnwrapResult(unwrapped=np.where(finite & ~err, prev, nan).astype(np.float32),
-                        order_error=err,
-                        max_disagreement=np.where(finite, worst, nan).astype(np.float32),
-                        first_error_level=np.where(err, first, -1).astype(np.int32))
-
+    return UnwrapResult(
+        unwrapped=np.where(finite & ~err, prev, nan).astype(np.float32),
+        order_error=err,
+        max_disagreement=np.where(finite, worst, nan).astype(np.float32),
+        first_error_level=np.where(err, first, -1).astype(np.int32),
+    )

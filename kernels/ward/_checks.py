@@ -25,8 +25,10 @@ def _check_lights(lights, n_obs) -> np.ndarray:
     lights = _check_light_matrix(lights, n_obs)
     norms = np.linalg.norm(lights.astype(np.float64), axis=1)
     if np.any(np.abs(norms - 1.0) > _LIGHT_UNIT_TOL):
-        raise ValueError("lights must be unit vectors (the half vector L + V assumes |L| = 1), "
-                         f"got lengths {np.round(norms, 4).tolist()}")
+        raise ValueError(
+            "lights must be unit vectors (the half vector L + V assumes |L| = 1), "
+            f"got lengths {np.round(norms, 4).tolist()}"
+        )
     return np.ascontiguousarray(lights, dtype=np.float32)
 
 
@@ -39,13 +41,15 @@ def _check_unit_lights(lights) -> np.ndarray:
 def _check_normals(normals, height, width, name) -> np.ndarray:
     normals = _as_real_array(normals, name)
     if normals.shape != (height, width, 3):
-        raise ValueError(f"{name} must be (H, W, 3) = ({height}, {width}, 3), "
-                         f"got {_shape_str(normals)}")
+        raise ValueError(
+            f"{name} must be (H, W, 3) = ({height}, {width}, 3), got {_shape_str(normals)}"
+        )
     return np.ascontiguousarray(normals, dtype=np.float32)
 
 
-def _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation,
-                        normals_name="normals"):
+def _check_observations(
+    mode, images, lights, normals, valid, shadow_fraction, saturation, normals_name="normals"
+):
     """The checks every Ward entry point makes, in order: the mode, the (K, H, W) image stack,
     K unit lights, (H, W, 3) normals, the (H, W) ``valid`` mask and the drop rule.  Returns
     (per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation)."""
@@ -90,8 +94,7 @@ def _check_betas_initial(betas, initial):
     if initial is not None:
         initial = np.asarray(initial, np.float64)
         if initial.shape != (3,) or not np.all(np.isfinite(initial)) or initial[2] <= 0:
-            raise ValueError("initial must be (rho_L, rho_s, beta) with beta > 0, "
-                             f"got {initial!r}")
+            raise ValueError(f"initial must be (rho_L, rho_s, beta) with beta > 0, got {initial!r}")
     return [float(b) for b in betas], initial
 
 

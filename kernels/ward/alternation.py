@@ -69,14 +69,21 @@ def _brdf_scan(obs_c, normals_c, lights32, directions, n_steps, per_pixel):
     work = _empty_normals(1, obs.shape[2], None, None)
     fractions = (1.0,) if per_pixel else SCAN_DIFFUSE_FRACTIONS
     candidates = [(q, 0.0, BETA_GRID[0])] + [
-        (f * q, r * 4 * b * b * q, b) for b in SCAN_BETAS for r in SCAN_PEAK_RATIOS
-        for f in fractions]
+        (f * q, r * 4 * b * b * q, b)
+        for b in SCAN_BETAS
+        for r in SCAN_PEAK_RATIOS
+        for f in fractions
+    ]
     scores = []
     for rho_L, rho_s, beta in candidates:
         plan = _search_plan(directions, lights32, rho_L, rho_s, beta, per_pixel, n_steps)
         _launch_search(obs, valid, start, plan, work)
-        scores.append((float(np.sum(work.psi[0, :n_pix], dtype=np.float64)),
-                       float(np.median(work.albedo[0, :n_pix]))))
+        scores.append(
+            (
+                float(np.sum(work.psi[0, :n_pix], dtype=np.float64)),
+                float(np.median(work.albedo[0, :n_pix])),
+            )
+        )
     best = int(np.argmin([sc[0] for sc in scores]))
     if best == 0 or scores[best][0] > (1 - LOBE_MIN_IMPROVEMENT) * scores[0][0]:
         return None
@@ -84,8 +91,9 @@ def _brdf_scan(obs_c, normals_c, lights32, directions, n_steps, per_pixel):
     return rho_L, candidates[best][1], candidates[best][2]
 
 
-def _coarse_alternation(obs_c, normals_c, lights32, directions, n_steps, per_pixel,
-                        profile_steps, theta, tol):
+def _coarse_alternation(
+    obs_c, normals_c, lights32, directions, n_steps, per_pixel, profile_steps, theta, tol
+):
     """The alternation on the scan's pixels from the scan's BRDF: normal search, then a fit
     whose profile searches the whole grid (basin changes happen inside the fit, affordable on
     SCAN_MAX_PIXELS pixels), until the parameters change by less than ``tol``.
@@ -96,12 +104,16 @@ def _coarse_alternation(obs_c, normals_c, lights32, directions, n_steps, per_pix
     n_pix = obs_c.shape[1]
     work = _empty_normals(1, obs.shape[2], None, None)
     for _ in range(COARSE_MAX_ITERATIONS):
-        plan = _search_plan(directions, lights32, theta[0], theta[1], theta[2], per_pixel,
-                            n_steps)
+        plan = _search_plan(directions, lights32, theta[0], theta[1], theta[2], per_pixel, n_steps)
         _launch_search(obs, valid, start, plan, work)
-        problem = WardFitProblem._from_checked(obs_c, work.normals[0, :n_pix], lights32,
-                                               per_pixel, max(profile_steps, 1),
-                                               profile_grid=directions)
+        problem = WardFitProblem._from_checked(
+            obs_c,
+            work.normals[0, :n_pix],
+            lights32,
+            per_pixel,
+            max(profile_steps, 1),
+            profile_grid=directions,
+        )
         fit = _fit(problem, BETA_GRID, theta)
         if not fit.lobe_observed:
             return None
@@ -117,7 +129,7 @@ def _lambertian_albedo(obs, normals32, lights32, valid, per_pixel, rho_L):
     """Diffuse coefficient for the Lambertian result: rho_L, or per pixel sum wDI / sum wD^2."""
     if not per_pixel:
         return np.where(valid, np.float32(rho_L), np.float32(0)).astype(np.float32)
-    obs = obs[:lights32.shape[0], :, :normals32.shape[1]]
+    obs = obs[: lights32.shape[0], :, : normals32.shape[1]]
     d = np.maximum(np.einsum("kc,hwc->khw", lights32, normals32), 0)
     w = obs > 0
     sdd = np.sum(w * d * d, axis=0)
@@ -126,12 +138,26 @@ def _lambertian_albedo(obs, normals32, lights32, valid, per_pixel, rho_L):
     return np.where(valid, a, 0).astype(np.float32)
 
 
-def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global",
-                            shadow_fraction=0.1, saturation=None, tol=1e-3, max_iterations=10,
-                            grid=GRID_SIZE, gn_steps=GN_STEPS,
-                            max_fit_pixels=FIT_MAX_PIXELS,
-                            profile_steps=PROFILE_STEPS, scan=True, warm_search=True,
-                            coarse_max_pixels=COARSE_MAX_PIXELS, progress=None) -> WardResult:
+def ward_photometric_stereo(
+    images,
+    lights,
+    init_normals,
+    valid,
+    *,
+    mode="global",
+    shadow_fraction=0.1,
+    saturation=None,
+    tol=1e-3,
+    max_iterations=10,
+    grid=GRID_SIZE,
+    gn_steps=GN_STEPS,
+    max_fit_pixels=FIT_MAX_PIXELS,
+    profile_steps=PROFILE_STEPS,
+    scan=True,
+    warm_search=True,
+    coarse_max_pixels=COARSE_MAX_PIXELS,
+    progress=None,
+) -> WardResult:
     """Ward photometric stereo (paper Section 3A): alternate BRDF fit and normal search.
 
     Each iteration fits the BRDF (:func:`fit_ward_brdf`), then searches every valid pixel's
@@ -228,9 +254,16 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     .. [2] G. H. Golub, V. Pereyra, "Separable nonlinear least squares: the variable
        projection method and its applications", Inverse Problems 19 (2003) R1-R26.
     """
-    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = \
-        _check_observations(mode, images, lights, init_normals, valid, shadow_fraction,
-                            saturation, normals_name="init_normals")
+    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = _check_observations(
+        mode,
+        images,
+        lights,
+        init_normals,
+        valid,
+        shadow_fraction,
+        saturation,
+        normals_name="init_normals",
+    )
     n_obs, height, width = images32.shape
     directions = _grid_directions(grid)
     n_steps = _check_steps(gn_steps)
@@ -242,8 +275,9 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     max_fit_pixels, _, _ = _check_fit_options(max_fit_pixels, BETA_GRID, None)
 
     # The frame's search holds the usable observations, shared by all fits and searches.
-    frame = WardSearch._from_checked(per_pixel, images32, lights32, valid, shadow_fraction,
-                                     saturation, directions, n_steps)
+    frame = WardSearch._from_checked(
+        per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
+    )
     obs, valid_out = frame._obs, frame.valid
     fit_valid = valid_out & _usable_normals(start)
     idx = _fit_subsample(fit_valid, max_fit_pixels)
@@ -254,13 +288,27 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     searched_with = None  # the BRDF of the last full-frame search (None: none yet)
     if scan:
         sub = idx[_fit_subsample(np.ones(idx.size, bool), SCAN_MAX_PIXELS)]
-        scanned = _brdf_scan(_gather_obs(obs, sub, n_obs, width), start.reshape(-1, 3)[sub],
-                             lights32, directions, n_steps, per_pixel)
+        scanned = _brdf_scan(
+            _gather_obs(obs, sub, n_obs, width),
+            start.reshape(-1, 3)[sub],
+            lights32,
+            directions,
+            n_steps,
+            per_pixel,
+        )
         if scanned is not None:
             sub = idx[_fit_subsample(np.ones(idx.size, bool), coarse_max_pixels)]
-            scanned = _coarse_alternation(_gather_obs(obs, sub, n_obs, width),
-                                          start.reshape(-1, 3)[sub], lights32, directions,
-                                          n_steps, per_pixel, profile_steps, scanned, tol)
+            scanned = _coarse_alternation(
+                _gather_obs(obs, sub, n_obs, width),
+                start.reshape(-1, 3)[sub],
+                lights32,
+                directions,
+                n_steps,
+                per_pixel,
+                profile_steps,
+                scanned,
+                tol,
+            )
     if progress is not None:
         progress("ward start scan", 1, 1)
     if scanned is not None:
@@ -275,13 +323,22 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
     search = None
     iterations = 0
     for iterations in range(1, int(max_iterations) + 1):
-        problem = WardFitProblem._from_checked(obs_c, normals.reshape(-1, 3)[idx], lights32,
-                                               per_pixel, profile_steps)
-        initial = scanned if previous is None else (previous.rho_L if not per_pixel else 0.0,
-                                                    previous.rho_s, previous.beta)
+        problem = WardFitProblem._from_checked(
+            obs_c, normals.reshape(-1, 3)[idx], lights32, per_pixel, profile_steps
+        )
+        initial = (
+            scanned
+            if previous is None
+            else (previous.rho_L if not per_pixel else 0.0, previous.rho_s, previous.beta)
+        )
         fit = _fit(problem, BETA_GRID, initial)
-        entry = {"rho_L": fit.rho_L, "rho_s": fit.rho_s, "beta": fit.beta, "psi": fit.psi,
-                 "psi_normals": None}
+        entry = {
+            "rho_L": fit.rho_L,
+            "rho_s": fit.rho_s,
+            "beta": fit.beta,
+            "psi": fit.psi,
+            "psi_normals": None,
+        }
         history.append(entry)
         if not fit.lobe_observed:
             search = None
@@ -289,15 +346,24 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
         frame._set_brdf(fit.rho_L, fit.rho_s, fit.beta)
         brdf = np.array([fit.rho_L, fit.rho_s, fit.beta])
         used = slice(1, 3) if per_pixel else slice(0, 3)  # per pixel, the search solves rho_L
-        warm = warm_search and searched_with is not None and bool(np.all(
-            np.abs(brdf - searched_with)[used] <= WARM_SEARCH_MAX_CHANGE * np.abs(searched_with)[used]))
+        warm = (
+            warm_search
+            and searched_with is not None
+            and bool(
+                np.all(
+                    np.abs(brdf - searched_with)[used]
+                    <= WARM_SEARCH_MAX_CHANGE * np.abs(searched_with)[used]
+                )
+            )
+        )
         search = frame._launch(normals, use_grid=not warm, out=frame.new_output())
         searched_with = brdf
         normals = search.normals
         entry["psi_normals"] = float(np.sum(search.psi[valid_out], dtype=np.float64))
         if progress is not None:
-            progress(f"ward alternation: psi {entry['psi_normals']:.5g}", iterations,
-                     int(max_iterations))
+            progress(
+                f"ward alternation: psi {entry['psi_normals']:.5g}", iterations, int(max_iterations)
+            )
         if previous is not None:
             old = np.array([previous.rho_L, previous.rho_s, previous.beta])
             new = np.array([fit.rho_L, fit.rho_s, fit.beta])
@@ -306,20 +372,39 @@ def ward_photometric_stereo(images, lights, init_normals, valid, *, mode="global
                 break
         previous = fit
 
-    params = dict(fit.params(), psi=fit.psi, psi_lambertian=fit.psi_lambertian,
-                  scan_rho_s=0.0 if scanned is None else float(scanned[1]),
-                  scan_beta=float("nan") if scanned is None else float(scanned[2]))
-    if search is None:      # no lobe: the Lambertian result stands
-        lam_rho = _lambertian_rho(obs_c, start.reshape(-1, 3)[idx], lights32) if not per_pixel \
-            else 0.0
+    params = dict(
+        fit.params(),
+        psi=fit.psi,
+        psi_lambertian=fit.psi_lambertian,
+        scan_rho_s=0.0 if scanned is None else float(scanned[1]),
+        scan_beta=float("nan") if scanned is None else float(scanned[2]),
+    )
+    if search is None:  # no lobe: the Lambertian result stands
+        lam_rho = (
+            _lambertian_rho(obs_c, start.reshape(-1, 3)[idx], lights32) if not per_pixel else 0.0
+        )
         out_normals = np.where(valid_out[..., None], start, 0).astype(np.float32)
         albedo = _lambertian_albedo(obs, start, lights32, valid_out, per_pixel, lam_rho)
-        return WardResult(normals=out_normals, albedo=albedo, params=params, lobe_observed=False,
-                          history=history, iterations=iterations, converged=converged,
-                          valid=valid_out)
-    return WardResult(normals=search.normals, albedo=search.albedo, params=params,
-                      lobe_observed=True, history=history, iterations=iterations,
-                      converged=converged, valid=valid_out)
+        return WardResult(
+            normals=out_normals,
+            albedo=albedo,
+            params=params,
+            lobe_observed=False,
+            history=history,
+            iterations=iterations,
+            converged=converged,
+            valid=valid_out,
+        )
+    return WardResult(
+        normals=search.normals,
+        albedo=search.albedo,
+        params=params,
+        lobe_observed=True,
+        history=history,
+        iterations=iterations,
+        converged=converged,
+        valid=valid_out,
+    )
 
 
 def _lambertian_rho(obs_c, normals_c, lights32) -> float:

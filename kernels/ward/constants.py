@@ -60,15 +60,15 @@ pixels of a row, so that LLVM vectorizes across them); GPU backends take one pix
 _LM_LAMBDA0 = 1e-3
 _LM_DOWN = 0.2
 _LM_UP = 10.0
-_LM_EPS = 1e-12         # added to the damped diagonal: keeps a zero column solvable
-_BIG = 3.0e38           # "no candidate yet" (float32 max is 3.4e38)
+_LM_EPS = 1e-12  # added to the damped diagonal: keeps a zero column solvable
+_BIG = 3.0e38  # "no candidate yet" (float32 max is 3.4e38)
 
 # BRDF fit (host LM, float64).
 _FIT_MAX_ITERATIONS = 100
-_FIT_FTOL = 1e-9        # relative psi decrease that ends the fit
-_FIT_XTOL = 1e-7        # relative parameter step that ends the fit
-_FIT_RUNS = 16          # pixel runs per thread in the fit's reductions
-_ACC_SIZE = 13          # psi, A00 A01 A02 A11 A12 A22, g0 g1 g2, n_obs, sum_a, n_pix
+_FIT_FTOL = 1e-9  # relative psi decrease that ends the fit
+_FIT_XTOL = 1e-7  # relative parameter step that ends the fit
+_FIT_RUNS = 16  # pixel runs per thread in the fit's reductions
+_ACC_SIZE = 13  # psi, A00 A01 A02 A11 A12 A22, g0 g1 g2, n_obs, sum_a, n_pix
 _LIGHT_UNIT_TOL = 1e-3
 
 _K_BLOCK = 4

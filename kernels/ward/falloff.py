@@ -40,7 +40,8 @@ from kernels.ward.model import _model_tables
 __all__ = ["FALLOFF_CANDIDATES", "FALLOFF_PASSES", "FalloffFit", "falloff", "fit_falloff"]
 
 FALLOFF_CANDIDATES = ((0.0, 1.0),) + tuple(
-    (a, b) for a in (0.1, 0.2, 0.3, 0.4, 0.5) for b in (1.0, 1.5, 2.0, 3.0, 4.0))
+    (a, b) for a in (0.1, 0.2, 0.3, 0.4, 0.5) for b in (1.0, 1.5, 2.0, 3.0, 4.0)
+)
 """(a, b) of f(c) = 1 - a (1 - c)^b tried by :func:`fit_falloff` (the first: no falloff)."""
 FALLOFF_PASSES = 2
 """Fixed-point passes (divide by f, search) per candidate in :func:`fit_falloff`."""
@@ -72,8 +73,20 @@ def _model(n, alb, theta, lights32, per_pixel, ab):
     return f.T, (f * (diffuse * d + np.float32(theta[1]) * sp)).T
 
 
-def fit_falloff(intensity, use, normals, albedo, lights32, theta, *, per_pixel, reject,
-                search, candidates=FALLOFF_CANDIDATES, passes=FALLOFF_PASSES) -> FalloffFit:
+def fit_falloff(
+    intensity,
+    use,
+    normals,
+    albedo,
+    lights32,
+    theta,
+    *,
+    per_pixel,
+    reject,
+    search,
+    candidates=FALLOFF_CANDIDATES,
+    passes=FALLOFF_PASSES,
+) -> FalloffFit:
     """Choose the falloff (a, b) by the profiled residual on a pixel sample (module doc).
 
     Parameters
@@ -102,6 +115,7 @@ def fit_falloff(intensity, use, normals, albedo, lights32, theta, *, per_pixel, 
     -------
     FalloffFit
     """
+
     def score(ab):
         n, alb = normals, albedo
         for _ in range(int(passes)):
@@ -140,8 +154,11 @@ def fit_falloff(intensity, use, normals, albedo, lights32, theta, *, per_pixel, 
         here = best_of([ab for ab in grid if ab[0] == a_best])
         while True:  # then downhill over the grid's 8 neighbours (the valley runs diagonally)
             i, j = a_values.index(here[0]), b_values.index(here[1])
-            near = [ab for ab in grid if abs(a_values.index(ab[0]) - i) <= 1
-                    and abs(b_values.index(ab[1]) - j) <= 1]
+            near = [
+                ab
+                for ab in grid
+                if abs(a_values.index(ab[0]) - i) <= 1 and abs(b_values.index(ab[1]) - j) <= 1
+            ]
             step = best_of(near)
             if step == here:
                 break

@@ -84,8 +84,7 @@ def _check_compact(observations, normals):
         raise ValueError("observations must be finite and >= 0 (0 marks an unusable one)")
     normals = _as_real_array(normals, "normals")
     if normals.shape != (obs.shape[1], 3):
-        raise ValueError(f"normals must be (P, 3) = ({obs.shape[1]}, 3), "
-                         f"got {_shape_str(normals)}")
+        raise ValueError(f"normals must be (P, 3) = ({obs.shape[1]}, 3), got {_shape_str(normals)}")
     return obs, np.asarray(normals, np.float32)
 
 
@@ -139,8 +138,9 @@ class WardFitProblem:
         vectors, an unknown mode, profile_steps < 0.
     """
 
-    def __init__(self, observations, normals, lights, *, mode="global", profile_steps=0,
-                 profile_grid=None):
+    def __init__(
+        self, observations, normals, lights, *, mode="global", profile_steps=0, profile_grid=None
+    ):
         per_pixel = _check_mode(mode)
         obs_c, normals_c = _check_compact(observations, normals)
         lights32 = _check_lights(lights, obs_c.shape[0])
@@ -149,8 +149,9 @@ class WardFitProblem:
         self._setup(obs_c, normals_c, lights32, per_pixel, profile_steps, grid)
 
     @classmethod
-    def _from_checked(cls, obs_c, normals_c, lights32, per_pixel, profile_steps=0,
-                      profile_grid=None) -> "WardFitProblem":
+    def _from_checked(
+        cls, obs_c, normals_c, lights32, per_pixel, profile_steps=0, profile_grid=None
+    ) -> "WardFitProblem":
         """From checked arrays: obs_c (K, P), normals_c (P, 3), lights32 (K, 3) float32."""
         self = cls.__new__(cls)
         self._setup(obs_c, normals_c, lights32, per_pixel, profile_steps, profile_grid)
@@ -160,47 +161,80 @@ class WardFitProblem:
         self.obs, self.start, self.valid = _compact(obs_c, normals_c)
         self.observations = obs_c
         self.n_pixels = obs_c.shape[1]
-        self.normals = self.start[0, :self.n_pixels]
+        self.normals = self.start[0, : self.n_pixels]
         self.obs2 = self.obs[:, 0, :]
         self.normals_t = np.ascontiguousarray(self.start[0].T)
         self.lights32 = lights32
         self.lights = _pad_lights(lights32)
         self.per_pixel = per_pixel
         self.profile_steps = profile_steps
-        self.profile_grid = profile_grid     # (G, 3) directions: the profile searches the grid
+        self.profile_grid = profile_grid  # (G, 3) directions: the profile searches the grid
         self.pixel_indices = None
         self.evaluations = 0
         self._work = None
 
     @classmethod
-    def from_images(cls, images, lights, normals, valid, *, mode="global",
-                    shadow_fraction=0.1, saturation=None, max_pixels=FIT_MAX_PIXELS,
-                    profile_steps=0) -> "WardFitProblem":
+    def from_images(
+        cls,
+        images,
+        lights,
+        normals,
+        valid,
+        *,
+        mode="global",
+        shadow_fraction=0.1,
+        saturation=None,
+        max_pixels=FIT_MAX_PIXELS,
+        profile_steps=0,
+    ) -> "WardFitProblem":
         """The problem :func:`fit_ward_brdf` fits: the drop rule on the stack, then at most
         ``max_pixels`` of the valid pixels with usable normals (evenly strided, row-major).
 
         Parameters, defaults and errors as :func:`fit_ward_brdf`; ``pixel_indices`` records
         the chosen pixels.
         """
-        per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = \
+        per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = (
             _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation)
+        )
         n_obs, height, width = images32.shape
         max_pixels = _check_max_pixels(max_pixels)
-        return cls._from_stack(per_pixel, images32, lights32, normals32, valid,
-                               shadow_fraction, saturation, max_pixels,
-                               _check_steps(profile_steps, "profile_steps"))
+        return cls._from_stack(
+            per_pixel,
+            images32,
+            lights32,
+            normals32,
+            valid,
+            shadow_fraction,
+            saturation,
+            max_pixels,
+            _check_steps(profile_steps, "profile_steps"),
+        )
 
     @classmethod
-    def _from_stack(cls, per_pixel, images32, lights32, normals32, valid, shadow_fraction,
-                    saturation, max_pixels, profile_steps) -> "WardFitProblem":
+    def _from_stack(
+        cls,
+        per_pixel,
+        images32,
+        lights32,
+        normals32,
+        valid,
+        shadow_fraction,
+        saturation,
+        max_pixels,
+        profile_steps,
+    ) -> "WardFitProblem":
         n_obs, _, width = images32.shape
         runtime.ensure_initialized()
         obs, _, valid_out = _prepare_obs(images32, valid, shadow_fraction, saturation)
         valid_out = valid_out & _usable_normals(normals32)
         idx = _fit_subsample(valid_out, max_pixels)
-        problem = cls._from_checked(_gather_obs(obs, idx, n_obs, width),
-                                    normals32.reshape(-1, 3)[idx], lights32, per_pixel,
-                                    profile_steps)
+        problem = cls._from_checked(
+            _gather_obs(obs, idx, n_obs, width),
+            normals32.reshape(-1, 3)[idx],
+            lights32,
+            per_pixel,
+            profile_steps,
+        )
         problem.pixel_indices = idx
         return problem
 
@@ -217,25 +251,52 @@ class WardFitProblem:
         if self.n_pixels and profile and self.profile_steps > 0:
             beta = math.exp(theta[2])
             grid = _POLE if self.profile_grid is None else self.profile_grid
-            plan = _search_plan(grid, self.lights32, theta[0], theta[1], beta, self.per_pixel,
-                                self.profile_steps)
+            plan = _search_plan(
+                grid, self.lights32, theta[0], theta[1], beta, self.per_pixel, self.profile_steps
+            )
             if self._work is None:
                 self._work = _empty_normals(1, self.obs.shape[2], None, None)
-            _launch_search(self.obs, self.valid, self.start, plan, self._work,
-                           use_grid=self.profile_grid is not None)
+            _launch_search(
+                self.obs,
+                self.valid,
+                self.start,
+                plan,
+                self._work,
+                use_grid=self.profile_grid is not None,
+            )
             normals_t = np.ascontiguousarray(self._work.normals[0].T)
-            _schur_kernel(self.obs2, normals_t, self._work.albedo[0], self.lights,
-                          plan.rho_L, plan.rho_s, plan.ib2, _FIT_RUNS, acc,
-                          bool(self.per_pixel), _lanes())
+            _schur_kernel(
+                self.obs2,
+                normals_t,
+                self._work.albedo[0],
+                self.lights,
+                plan.rho_L,
+                plan.rho_s,
+                plan.ib2,
+                _FIT_RUNS,
+                acc,
+                bool(self.per_pixel),
+                _lanes(),
+            )
         elif self.n_pixels:
-            _fit_kernel(self.obs2, self.normals_t, self.lights, float(theta[0]),
-                        float(theta[1]), ib2, _FIT_RUNS, acc, bool(self.per_pixel), _lanes())
+            _fit_kernel(
+                self.obs2,
+                self.normals_t,
+                self.lights,
+                float(theta[0]),
+                float(theta[1]),
+                ib2,
+                _FIT_RUNS,
+                acc,
+                bool(self.per_pixel),
+                _lanes(),
+            )
         self.evaluations += 1
-        a = np.array([[acc[1], acc[2], acc[3]], [acc[2], acc[4], acc[5]],
-                      [acc[3], acc[5], acc[6]]])
+        a = np.array([[acc[1], acc[2], acc[3]], [acc[2], acc[4], acc[5]], [acc[3], acc[5], acc[6]]])
         mean_a = acc[11] / acc[12] if acc[12] > 0 else 0.0
-        return FitReduction(float(acc[0]), a, acc[7:10].copy(), int(round(acc[10])), mean_a,
-                            int(round(acc[12])))
+        return FitReduction(
+            float(acc[0]), a, acc[7:10].copy(), int(round(acc[10])), mean_a, int(round(acc[12]))
+        )
 
     def fit(self, betas=BETA_GRID, initial=None) -> WardFit:
         """Fit (rho_L, rho_s, beta) on these pixels, as :func:`fit_ward_brdf` describes.
@@ -355,7 +416,7 @@ def _fit(problem, betas, initial) -> WardFit:
         if per_pixel:
             x, v = _nnls2(a[1:2, 1:2], g[1:2])
             rho = np.array([0.0, x[0]])
-            lam_psi = psi0                       # = sum |P_perp I|^2: the per-pixel Lambertian
+            lam_psi = psi0  # = sum |P_perp I|^2: the per-pixel Lambertian
         else:
             x, v = _nnls2(a[:2, :2], g[:2])
             rho = x
@@ -368,8 +429,10 @@ def _fit(problem, betas, initial) -> WardFit:
         # Profiled objectives: the grid's start and the Lambertian reference re-evaluated with
         # the normals free.
         psi_start = problem.evaluate(theta0)[0]
-        psi_lambertian = min(psi_lambertian, problem.evaluate(
-            np.array([min(max(rho_lambertian, 0.0), RHO_MAX), 0.0, theta0[2]]))[0])
+        psi_lambertian = min(
+            psi_lambertian,
+            problem.evaluate(np.array([min(max(rho_lambertian, 0.0), RHO_MAX), 0.0, theta0[2]]))[0],
+        )
     if initial is not None:
         th_i = np.clip(np.array([initial[0], initial[1], math.log(initial[2])]), lower, upper)
         psi_i = problem.evaluate(th_i)[0]
@@ -387,19 +450,42 @@ def _fit(problem, betas, initial) -> WardFit:
     beta = math.exp(theta[2])
     rho_s = float(theta[1])
     psi_lambertian = max(float(psi_lambertian), 0.0)
-    lobe = bool(rho_s > LOBE_SIGMAS * sig[1]
-                and psi_lambertian - psi > LOBE_MIN_IMPROVEMENT * psi_lambertian)
+    lobe = bool(
+        rho_s > LOBE_SIGMAS * sig[1]
+        and psi_lambertian - psi > LOBE_MIN_IMPROVEMENT * psi_lambertian
+    )
     return WardFit(
         mode="per_pixel" if per_pixel else "global",
-        rho_L=float(mean_a if per_pixel else theta[0]), rho_s=rho_s, beta=beta,
-        sigma_rho_L=float(sig[0]), sigma_rho_s=float(sig[1]), sigma_beta=float(beta * sig[2]),
-        psi=float(psi), psi_lambertian=psi_lambertian, n_pixels=n_pix, n_observations=n_obs,
-        lobe_observed=lobe, iterations=iterations, converged=converged)
+        rho_L=float(mean_a if per_pixel else theta[0]),
+        rho_s=rho_s,
+        beta=beta,
+        sigma_rho_L=float(sig[0]),
+        sigma_rho_s=float(sig[1]),
+        sigma_beta=float(beta * sig[2]),
+        psi=float(psi),
+        psi_lambertian=psi_lambertian,
+        n_pixels=n_pix,
+        n_observations=n_obs,
+        lobe_observed=lobe,
+        iterations=iterations,
+        converged=converged,
+    )
 
 
-def fit_ward_brdf(images, lights, normals, valid, *, mode="global", shadow_fraction=0.1,
-                  saturation=None, max_pixels=FIT_MAX_PIXELS, betas=BETA_GRID,
-                  initial=None, profile_steps=0) -> WardFit:
+def fit_ward_brdf(
+    images,
+    lights,
+    normals,
+    valid,
+    *,
+    mode="global",
+    shadow_fraction=0.1,
+    saturation=None,
+    max_pixels=FIT_MAX_PIXELS,
+    betas=BETA_GRID,
+    initial=None,
+    profile_steps=0,
+) -> WardFit:
     """Fit the Ward parameters (rho_L, rho_s, beta) with the normals fixed (Eq. 4-5).
 
     Minimizes psi = sum over pixels p and usable observations k of (I_pk - I_model)^2 by
@@ -468,11 +554,20 @@ def fit_ward_brdf(images, lights, normals, valid, *, mode="global", shadow_fract
     .. [1] E. Hahn, J. Baldwin, P. Duncan, Applied Optics 46 (2007), Section 3A, Eq. 4-5.
     .. [2] G. J. Ward, "Measuring and modeling anisotropic reflection", SIGGRAPH 1992.
     """
-    per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = \
+    per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = (
         _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation)
+    )
     n_obs, height, width = images32.shape
     max_pixels, betas, initial = _check_fit_options(max_pixels, betas, initial)
-    problem = WardFitProblem._from_stack(per_pixel, images32, lights32, normals32, valid,
-                                         shadow_fraction, saturation, max_pixels,
-                                         _check_steps(profile_steps, "profile_steps"))
+    problem = WardFitProblem._from_stack(
+        per_pixel,
+        images32,
+        lights32,
+        normals32,
+        valid,
+        shadow_fraction,
+        saturation,
+        max_pixels,
+        _check_steps(profile_steps, "profile_steps"),
+    )
     return _fit(problem, betas, initial)

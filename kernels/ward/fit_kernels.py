@@ -20,13 +20,20 @@ from kernels.ward.model import _slope_model, _ward_value
 # Per pixel the K terms are summed in float32, then added to float64 per-thread sums, then
 # atomically to ``acc``: 1e7 terms lose no more than the float32 rounding of 12-term sums.
 
+
 @ti.kernel
-def _fit_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, runs_per_thread: ti.i32,
-                acc: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                per_pixel_diffuse: ti.template(), lanes: ti.template()):
+def _fit_kernel(
+    obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    rho_L: ti.f32,
+    rho_s: ti.f32,
+    ib2: ti.f32,
+    runs_per_thread: ti.i32,
+    acc: ti.types.ndarray(dtype=ti.f64, ndim=1),
+    per_pixel_diffuse: ti.template(),
+    lanes: ti.template(),
+):
     """Normals fixed.  In per_pixel mode each pixel's diffuse coefficient a takes its
     closed-form value for theta (clamped >= 0) and the Jacobian is the projected one (variable
     projection: J_theta minus its projection on D), d/d rho_L = 0.
@@ -51,8 +58,15 @@ def _fit_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
                     for t in range(lanes):
                         o = obs[k, u0 + t]
                         w = ti.select(o > 0.0, 1.0, 0.0)
-                        v = _ward_value(normals[0, u0 + t], normals[1, u0 + t],
-                                        normals[2, u0 + t], ib2, lx, ly, lz)
+                        v = _ward_value(
+                            normals[0, u0 + t],
+                            normals[1, u0 + t],
+                            normals[2, u0 + t],
+                            ib2,
+                            lx,
+                            ly,
+                            lz,
+                        )
                         wd = w * v[0]
                         sdd[t] += wd * v[0]
                         sdi[t] += wd * o
@@ -73,8 +87,9 @@ def _fit_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
                 for t in range(lanes):
                     o = obs[k, u0 + t]
                     w = ti.select(o > 0.0, 1.0, 0.0)
-                    v = _ward_value(normals[0, u0 + t], normals[1, u0 + t], normals[2, u0 + t],
-                                    ib2, lx, ly, lz)
+                    v = _ward_value(
+                        normals[0, u0 + t], normals[1, u0 + t], normals[2, u0 + t], ib2, lx, ly, lz
+                    )
                     su = v[1] * (2.0 * v[2] * ib2 - 2.0)
                     r = w * (o - la[t] * v[0] - rho_s * v[1])
                     j0 = 0.0
@@ -95,10 +110,24 @@ def _fit_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
                     s_n[t] += w
             for t in range(lanes):
                 used = s_n[t] > 0.0
-                tot += ti.Vector([s_psi[t], s00[t], s01[t], s02[t], s11[t], s12[t], s22[t],
-                                  s_g0[t], s_g1[t], s_g2[t], s_n[t],
-                                  ti.select(used, la[t], 0.0), ti.select(used, 1.0, 0.0)],
-                                 dt=ti.f64)
+                tot += ti.Vector(
+                    [
+                        s_psi[t],
+                        s00[t],
+                        s01[t],
+                        s02[t],
+                        s11[t],
+                        s12[t],
+                        s22[t],
+                        s_g0[t],
+                        s_g1[t],
+                        s_g2[t],
+                        s_n[t],
+                        ti.select(used, la[t], 0.0),
+                        ti.select(used, 1.0, 0.0),
+                    ],
+                    dt=ti.f64,
+                )
         for e in ti.static(range(_ACC_SIZE)):
             acc[e] += tot[e]
 
@@ -113,13 +142,19 @@ def _sym3_inverse(m00, m01, m02, m11, m12, m22):
 
 
 @ti.kernel
-def _schur_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  diffuse: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                  lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, runs_per_thread: ti.i32,
-                  acc: ti.types.ndarray(dtype=ti.f64, ndim=1),
-                  per_pixel_diffuse: ti.template(), lanes: ti.template()):
+def _schur_kernel(
+    obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    diffuse: ti.types.ndarray(dtype=ti.f32, ndim=1),
+    lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    rho_L: ti.f32,
+    rho_s: ti.f32,
+    ib2: ti.f32,
+    runs_per_thread: ti.i32,
+    acc: ti.types.ndarray(dtype=ti.f64, ndim=1),
+    per_pixel_diffuse: ti.template(),
+    lanes: ti.template(),
+):
     """The reduced (Schur complement) normal equations of theta with each pixel's x = (p, q)
     (and a, per_pixel) eliminated to first order, at the given normals (and a = ``diffuse``),
     which should minimize the pixel's psi for theta (the normal search's output):
@@ -148,11 +183,28 @@ def _schur_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
                     ca[t] = diffuse[u0 + t]
             # x = (p, q, a), theta = (rho_L, rho_s, log beta): the blocks of [J_x J_t]^T [J_x J_t].
             x00, x01, x02, x11, x12, x22 = zero, zero, zero, zero, zero, zero
-            c00, c01, c02, c10, c11, c12, c20, c21, c22 = (zero, zero, zero, zero, zero, zero,
-                                                           zero, zero, zero)
+            c00, c01, c02, c10, c11, c12, c20, c21, c22 = (
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+            )
             t00, t01, t02, t11, t12, t22 = zero, zero, zero, zero, zero, zero
-            bx0, bx1, bx2, bt0, bt1, bt2, s_psi, s_n = (zero, zero, zero, zero, zero, zero,
-                                                        zero, zero)
+            bx0, bx1, bx2, bt0, bt1, bt2, s_psi, s_n = (
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+                zero,
+            )
             for k in range(n_obs):
                 lx, ly, lz = lights[k, 0], lights[k, 1], lights[k, 2]
                 for t in range(lanes):
@@ -203,19 +255,35 @@ def _schur_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=2),
                 if ti.static(not per_pixel_diffuse):
                     a22 = 1.0
                 reg = 1e-6 * (x00[t] + x11[t] + a22) + 1e-20
-                xinv = _sym3_inverse(x00[t] + reg, x01[t], x02[t], x11[t] + reg, x12[t],
-                                     a22 + reg)
-                cross = ti.Matrix([[c00[t], c01[t], c02[t]], [c10[t], c11[t], c12[t]],
-                                   [c20[t], c21[t], c22[t]]])
-                att = ti.Matrix([[t00[t], t01[t], t02[t]], [t01[t], t11[t], t12[t]],
-                                 [t02[t], t12[t], t22[t]]])
+                xinv = _sym3_inverse(x00[t] + reg, x01[t], x02[t], x11[t] + reg, x12[t], a22 + reg)
+                cross = ti.Matrix(
+                    [[c00[t], c01[t], c02[t]], [c10[t], c11[t], c12[t]], [c20[t], c21[t], c22[t]]]
+                )
+                att = ti.Matrix(
+                    [[t00[t], t01[t], t02[t]], [t01[t], t11[t], t12[t]], [t02[t], t12[t], t22[t]]]
+                )
                 red = att - cross.transpose() @ (xinv @ cross)
                 gred = ti.Vector([bt0[t], bt1[t], bt2[t]]) - cross.transpose() @ (
-                    xinv @ ti.Vector([bx0[t], bx1[t], bx2[t]]))
+                    xinv @ ti.Vector([bx0[t], bx1[t], bx2[t]])
+                )
                 used = s_n[t] > 0.0
-                tot += ti.Vector([s_psi[t], red[0, 0], red[0, 1], red[0, 2], red[1, 1],
-                                  red[1, 2], red[2, 2], gred[0], gred[1], gred[2], s_n[t],
-                                  ti.select(used, ca[t], 0.0), ti.select(used, 1.0, 0.0)],
-                                 dt=ti.f64)
+                tot += ti.Vector(
+                    [
+                        s_psi[t],
+                        red[0, 0],
+                        red[0, 1],
+                        red[0, 2],
+                        red[1, 1],
+                        red[1, 2],
+                        red[2, 2],
+                        gred[0],
+                        gred[1],
+                        gred[2],
+                        s_n[t],
+                        ti.select(used, ca[t], 0.0),
+                        ti.select(used, 1.0, 0.0),
+                    ],
+                    dt=ti.f64,
+                )
         for e in ti.static(range(_ACC_SIZE)):
             acc[e] += tot[e]

@@ -24,13 +24,19 @@ from kernels._tifuncs import exp_nonpositive
 from kernels.brdf import MIN_COS
 from kernels.ward._checks import _check_unit_lights
 
-__all__ = ["slope_model_reference", "slope_model_terms", "ward_intensity", "ward_terms",
-           "ward_terms_reference"]
+__all__ = [
+    "slope_model_reference",
+    "slope_model_terms",
+    "ward_intensity",
+    "ward_terms",
+    "ward_terms_reference",
+]
 
 
 # ----------------------------------------------------------------------------------------------
 # Taichi
 # ----------------------------------------------------------------------------------------------
+
 
 @ti.func
 def _ward_value(mx, my, mz, ib2, lx, ly, lz):
@@ -52,10 +58,14 @@ def _ward_value(mx, my, mz, ib2, lx, ly, lz):
     cz = hx * my - hy * mx
     imh = 1.0 / ti.select(lobe, mh, 1.0)
     tan2 = (cx * cx + cy * cy + cz * cz) * imh * imh
-    spec = exp_nonpositive(-tan2 * ib2) * (0.25 * ib2) / ti.sqrt(
-        ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
-    return ti.Vector([ti.select(lit, ci, 0.0), ti.select(lobe, spec * ci, 0.0),
-                      ti.select(lobe, tan2, 0.0)])
+    spec = (
+        exp_nonpositive(-tan2 * ib2)
+        * (0.25 * ib2)
+        / ti.sqrt(ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
+    )
+    return ti.Vector(
+        [ti.select(lit, ci, 0.0), ti.select(lobe, spec * ci, 0.0), ti.select(lobe, tan2, 0.0)]
+    )
 
 
 @ti.func
@@ -72,13 +82,16 @@ def _slope_model(p, q, a, rho_s, ib2, lx, ly, lz):
     mh = hz - p * hx - q * hy
     lit = ci > 0.0
     lobe = lit & (mh > 0.0)
-    cx = hy + hz * q            # H x m, m = (-p, -q, 1)
+    cx = hy + hz * q  # H x m, m = (-p, -q, 1)
     cy = -hz * p - hx
     cz = hy * p - hx * q
     imh = 1.0 / ti.select(lobe, mh, 1.0)
     tan2 = (cx * cx + cy * cy + cz * cz) * imh * imh
-    spec = exp_nonpositive(-tan2 * ib2) * (0.25 * ib2) / ti.sqrt(
-        ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
+    spec = (
+        exp_nonpositive(-tan2 * ib2)
+        * (0.25 * ib2)
+        / ti.sqrt(ti.max(ci, MIN_COS) * ti.max(cr, MIN_COS))
+    )
     dci_p = -(lx + ci * p * ir) * ir
     dci_q = -(ly + ci * q * ir) * ir
     # d tan^2 / dp from dm/dp = (-1, 0, 0): d(H x m)/dp = (0, -Hz, Hy), d(H.m)/dp = -Hx.
@@ -98,28 +111,43 @@ def _slope_model(p, q, a, rho_s, ib2, lx, ly, lz):
 
 
 @ti.kernel
-def _model_kernel(normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  lights: ti.types.ndarray(dtype=ti.f32, ndim=2), ib2: ti.f32,
-                  out_d: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  out_s: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                  out_t: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+def _model_kernel(
+    normals: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    ib2: ti.f32,
+    out_d: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    out_s: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    out_t: ti.types.ndarray(dtype=ti.f32, ndim=2),
+):
     """D, S, tan^2 d of every (normal, light) pair, (N, K) each (the grid table, the tests)."""
     for u, k in ti.ndrange(normals.shape[0], lights.shape[0]):
-        v = _ward_value(normals[u, 0], normals[u, 1], normals[u, 2], ib2,
-                        lights[k, 0], lights[k, 1], lights[k, 2])
+        v = _ward_value(
+            normals[u, 0],
+            normals[u, 1],
+            normals[u, 2],
+            ib2,
+            lights[k, 0],
+            lights[k, 1],
+            lights[k, 2],
+        )
         out_d[u, k] = v[0]
         out_s[u, k] = v[1]
         out_t[u, k] = v[2]
 
 
 @ti.kernel
-def _slope_model_kernel(pqa: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                        lights: ti.types.ndarray(dtype=ti.f32, ndim=2), rho_s: ti.f32,
-                        ib2: ti.f32, out: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+def _slope_model_kernel(
+    pqa: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    rho_s: ti.f32,
+    ib2: ti.f32,
+    out: ti.types.ndarray(dtype=ti.f32, ndim=3),
+):
     """_slope_model of every (pixel, light) pair: out (P, K, 6)."""
     for u, k in ti.ndrange(pqa.shape[0], lights.shape[0]):
-        m = _slope_model(pqa[u, 0], pqa[u, 1], pqa[u, 2], rho_s, ib2, lights[k, 0],
-                         lights[k, 1], lights[k, 2])
+        m = _slope_model(
+            pqa[u, 0], pqa[u, 1], pqa[u, 2], rho_s, ib2, lights[k, 0], lights[k, 1], lights[k, 2]
+        )
         for c in ti.static(range(6)):
             out[u, k, c] = m[c]
 
@@ -139,6 +167,7 @@ def _model_tables(directions, lights32, beta):
 # numpy twins
 # ----------------------------------------------------------------------------------------------
 
+
 def _np_value(m, lights, ib2):
     """numpy float64 twin of _ward_value: m (..., 3), lights (K, 3) -> D, S, tan^2, (K, ...)."""
     m = np.asarray(m, np.float64)
@@ -152,9 +181,12 @@ def _np_value(m, lights, ib2):
     lobe = lit & (mh > 0)
     cross = np.cross(H.reshape((L.shape[0],) + (1,) * (m.ndim - 1) + (3,)), m)
     mh_safe = np.where(lobe, mh, 1.0)
-    tan2 = np.sum(cross ** 2, axis=-1) / mh_safe ** 2
-    spec = np.exp(-tan2 * ib2) * (0.25 * ib2) / np.sqrt(
-        np.maximum(ci, MIN_COS) * np.maximum(cr, MIN_COS))
+    tan2 = np.sum(cross**2, axis=-1) / mh_safe**2
+    spec = (
+        np.exp(-tan2 * ib2)
+        * (0.25 * ib2)
+        / np.sqrt(np.maximum(ci, MIN_COS) * np.maximum(cr, MIN_COS))
+    )
     return np.where(lit, ci, 0.0), np.where(lobe, spec * ci, 0.0), np.where(lobe, tan2, 0.0)
 
 
@@ -175,8 +207,11 @@ def _np_slope_model(p, q, a, rho_s, ib2, lights):
     cz = hy * p - hx * q
     imh = 1.0 / np.where(lobe, mh, 1.0)
     tan2 = (cx * cx + cy * cy + cz * cz) * imh * imh
-    spec = np.exp(-tan2 * ib2) * (0.25 * ib2) / np.sqrt(
-        np.maximum(ci, MIN_COS) * np.maximum(cr, MIN_COS))
+    spec = (
+        np.exp(-tan2 * ib2)
+        * (0.25 * ib2)
+        / np.sqrt(np.maximum(ci, MIN_COS) * np.maximum(cr, MIN_COS))
+    )
     dci_p = -(lx + ci * p * ir) * ir
     dci_q = -(ly + ci * q * ir) * ir
     dt_p = 2.0 * imh * imh * (cz * hy - cy * hz) + 2.0 * tan2 * hx * imh
@@ -226,6 +261,7 @@ def ward_intensity(normals, lights, rho_L, rho_s, beta) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 # Public: the model's terms, Taichi and numpy
 # ----------------------------------------------------------------------------------------------
+
 
 def _check_directions(normals, name="normals") -> np.ndarray:
     a = _as_real_array(normals, name)
@@ -322,17 +358,19 @@ def slope_model_terms(p, q, a, rho_s, beta, lights):
     """
     pqa = [_as_real_array(x, name) for x, name in ((p, "p"), (q, "q"), (a, "a"))]
     if any(x.ndim != 1 for x in pqa) or len({x.size for x in pqa}) != 1:
-        raise ValueError("p, q and a must be 1-D arrays of one length, got shapes "
-                         f"{_shape_str(p)}, {_shape_str(q)}, {_shape_str(a)}")
+        raise ValueError(
+            "p, q and a must be 1-D arrays of one length, got shapes "
+            f"{_shape_str(p)}, {_shape_str(q)}, {_shape_str(a)}"
+        )
     pqa = np.ascontiguousarray(np.stack(pqa, 1), dtype=np.float32)
     lights32 = _check_unit_lights(lights)
     beta = _check_beta(beta)
     runtime.ensure_initialized()
     out = np.empty((pqa.shape[0], lights32.shape[0], 6), np.float32)
     if out.size:
-        _slope_model_kernel(pqa, lights32,
-                            float(np.float32(rho_s)), float(np.float32(1.0 / (beta * beta))),
-                            out)
+        _slope_model_kernel(
+            pqa, lights32, float(np.float32(rho_s)), float(np.float32(1.0 / (beta * beta))), out
+        )
     return out
 
 
@@ -341,6 +379,11 @@ def slope_model_reference(p, q, a, rho_s, beta, lights):
 
     Parameters as :func:`slope_model_terms` (p, q, a broadcast together); no float32 rounding.
     """
-    return _np_slope_model(np.asarray(p, np.float64), np.asarray(q, np.float64),
-                           np.asarray(a, np.float64), float(rho_s),
-                           1.0 / _check_beta(beta) ** 2, lights)
+    return _np_slope_model(
+        np.asarray(p, np.float64),
+        np.asarray(q, np.float64),
+        np.asarray(a, np.float64),
+        float(rho_s),
+        1.0 / _check_beta(beta) ** 2,
+        lights,
+    )

@@ -24,13 +24,17 @@ __all__ = ["usable_observations", "usable_observations_reference"]
 
 
 @ti.kernel
-def _prepare_kernel(images: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                    valid_in: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                    shadow_fraction: ti.f32, has_saturation: ti.i32, saturation: ti.f32,
-                    min_observations: ti.i32,
-                    obs: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                    n_used: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                    valid: ti.types.ndarray(dtype=ti.u8, ndim=2)):
+def _prepare_kernel(
+    images: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    valid_in: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    shadow_fraction: ti.f32,
+    has_saturation: ti.i32,
+    saturation: ti.f32,
+    min_observations: ti.i32,
+    obs: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    n_used: ti.types.ndarray(dtype=ti.i32, ndim=2),
+    valid: ti.types.ndarray(dtype=ti.u8, ndim=2),
+):
     """obs = I where usable else 0 (usable observations are > 0, so 0 marks the others).
 
     obs may be wider than images (padding for the search's pixel runs) and have more planes
@@ -66,7 +70,7 @@ def _padded_k(n_obs: int) -> int:
 def _pad_columns(a, n):
     """(R, C) -> (R, n) with zero columns appended."""
     out = np.zeros((a.shape[0], n), np.float32)
-    out[:, :a.shape[1]] = a
+    out[:, : a.shape[1]] = a
     return out
 
 
@@ -74,7 +78,7 @@ def _pad_lights(lights32):
     """(K, 3) -> (Kp, 3), padded with (0, 0, 1) (their observations are all unusable)."""
     out = np.zeros((_padded_k(lights32.shape[0]), 3), np.float32)
     out[:, 2] = 1.0
-    out[:lights32.shape[0]] = lights32
+    out[: lights32.shape[0]] = lights32
     return out
 
 
@@ -94,10 +98,17 @@ def _prepare_obs(images32, valid, shadow_fraction, saturation):
     n_used = np.empty((height, width), np.int32)
     valid_out = np.empty((height, width), np.uint8)
     if height * width:
-        _prepare_kernel(images32, valid.view(np.uint8), shadow_fraction,
-                        int(saturation is not None),
-                        0.0 if saturation is None else saturation, MIN_OBSERVATIONS,
-                        obs, n_used, valid_out)
+        _prepare_kernel(
+            images32,
+            valid.view(np.uint8),
+            shadow_fraction,
+            int(saturation is not None),
+            0.0 if saturation is None else saturation,
+            MIN_OBSERVATIONS,
+            obs,
+            n_used,
+            valid_out,
+        )
     return obs, n_used, valid_out.view(bool)
 
 

@@ -49,11 +49,12 @@ def _reference_search(obs, start, lights, directions, rho_L, rho_s, beta, per_pi
         return a, np.maximum(see - a * (2 * sde - a * sdd), 0.0)
 
     # 1. Grid (sums expanded into matrix products; the kernel sums directly).
-    dg, sg, _ = _np_value(directions, lights, ib2)            # (K, G)
-    dg, sg = dg.T, rho_s * sg.T                                # (G, K)
+    dg, sg, _ = _np_value(directions, lights, ib2)  # (K, G)
+    dg, sg = dg.T, rho_s * sg.T  # (G, K)
     if per_pixel:
-        a_grid, psi_grid = closed_form((dg * dg) @ w, dg @ obs - (dg * sg) @ w,
-                                       ii - 2 * sg @ obs + (sg * sg) @ w)
+        a_grid, psi_grid = closed_form(
+            (dg * dg) @ w, dg @ obs - (dg * sg) @ w, ii - 2 * sg @ obs + (sg * sg) @ w
+        )
     else:
         tg = rho_L * dg + sg
         psi_grid = ii - 2 * tg @ obs + (tg * tg) @ w
@@ -71,7 +72,7 @@ def _reference_search(obs, start, lights, directions, rho_L, rho_s, beta, per_pi
     inz = 1.0 / np.where(s_ok, s[:, 2], 1.0)
     p0, q0 = -s[:, 0] * inz, -s[:, 1] * inz
     s2 = p0 * p0 + q0 * q0
-    sc = np.where(s2 > max_slope ** 2, max_slope / np.sqrt(np.where(s2 > 0, s2, 1.0)), 1.0)
+    sc = np.where(s2 > max_slope**2, max_slope / np.sqrt(np.where(s2 > 0, s2, 1.0)), 1.0)
     p0, q0 = np.where(s_ok, p0 * sc, 0.0), np.where(s_ok, q0 * sc, 0.0)
     d0, sv0, _ = _np_value(np.stack([-p0, -q0, np.ones_like(p0)], axis=1), lights, ib2)
     if per_pixel:
@@ -101,8 +102,7 @@ def _reference_search(obs, start, lights, directions, rho_L, rho_s, beta, per_pi
             d[good] = np.linalg.solve(m[good], c_b[good][:, :, None])[:, :, 0]
             np_, nq = cp + d[:, 0], cq + d[:, 1]
             s2 = np_ * np_ + nq * nq
-            sc = np.where(s2 > max_slope ** 2, max_slope / np.sqrt(np.where(s2 > 0, s2, 1.0)),
-                          1.0)
+            sc = np.where(s2 > max_slope**2, max_slope / np.sqrt(np.where(s2 > 0, s2, 1.0)), 1.0)
             tp, tq, ta = np_ * sc, nq * sc, np.maximum(ca + d[:, 2], 0.0)
         i_m, di_p, di_q, dd = _np_slope_model(tp, tq, ta, rho_s, ib2, lights)
         r = w * (obs - i_m)
@@ -123,18 +123,53 @@ def _reference_search(obs, start, lights, directions, rho_L, rho_s, beta, per_pi
     return np.stack([-cp * ir, -cq * ir, ir], axis=1), ca, cur_psi
 
 
-def ward_normal_search_reference(images, lights, init_normals, valid, rho_L, rho_s, beta, *,
-                                 mode="global", shadow_fraction=0.1, saturation=None,
-                                 grid=GRID_SIZE, gn_steps=GN_STEPS) -> WardNormals:
+def ward_normal_search_reference(
+    images,
+    lights,
+    init_normals,
+    valid,
+    rho_L,
+    rho_s,
+    beta,
+    *,
+    mode="global",
+    shadow_fraction=0.1,
+    saturation=None,
+    grid=GRID_SIZE,
+    gn_steps=GN_STEPS,
+) -> WardNormals:
     """Plain numpy (float64) reference for :func:`ward_normal_search`: same rule, grid, steps.
 
     Vectorized over pixels with (G, P) arrays: meant for tests on small patches.  Parameters,
     returns and errors as :func:`ward_normal_search`.
     """
-    (per_pixel, images32, lights32, start, valid, rho_L, rho_s, beta, shadow_fraction,
-     saturation, directions, n_steps) = _search_args(images, lights, init_normals, valid, rho_L,
-                                                     rho_s, beta, mode, shadow_fraction,
-                                                     saturation, grid, gn_steps)
+    (
+        per_pixel,
+        images32,
+        lights32,
+        start,
+        valid,
+        rho_L,
+        rho_s,
+        beta,
+        shadow_fraction,
+        saturation,
+        directions,
+        n_steps,
+    ) = _search_args(
+        images,
+        lights,
+        init_normals,
+        valid,
+        rho_L,
+        rho_s,
+        beta,
+        mode,
+        shadow_fraction,
+        saturation,
+        grid,
+        gn_steps,
+    )
     n_obs, height, width = images32.shape
     obs, n_used = _usable_reference(images32, valid, shadow_fraction, saturation)
     ok = valid & (n_used >= MIN_OBSERVATIONS)
@@ -144,14 +179,26 @@ def ward_normal_search_reference(images, lights, init_normals, valid, rho_L, rho
     if ok.any():
         # The kernel's parameters are float32: use the same values.
         rho_L32, rho_s32 = float(np.float32(rho_L)), float(np.float32(rho_s))
-        beta32 = 1.0 / math.sqrt(float(np.float32(1.0 / beta ** 2)))
-        n, a, p = _reference_search(obs[:, ok], start[ok], lights32.astype(np.float64),
-                                    directions.astype(np.float32).astype(np.float64),
-                                    rho_L32, rho_s32, beta32, per_pixel, n_steps)
+        beta32 = 1.0 / math.sqrt(float(np.float32(1.0 / beta**2)))
+        n, a, p = _reference_search(
+            obs[:, ok],
+            start[ok],
+            lights32.astype(np.float64),
+            directions.astype(np.float32).astype(np.float64),
+            rho_L32,
+            rho_s32,
+            beta32,
+            per_pixel,
+            n_steps,
+        )
         normals[ok], albedo[ok], psi[ok] = n, a, p
-    return WardNormals(normals=normals.astype(np.float32), albedo=albedo.astype(np.float32),
-                       psi=psi.astype(np.float32), n_used=np.where(valid, n_used, 0),
-                       valid=ok)
+    return WardNormals(
+        normals=normals.astype(np.float32),
+        albedo=albedo.astype(np.float32),
+        psi=psi.astype(np.float32),
+        n_used=np.where(valid, n_used, 0),
+        valid=ok,
+    )
 
 
 class WardFitProblemReference:
@@ -197,12 +244,18 @@ class WardFitProblemReference:
         """psi, J^T J, J^T r at theta = (rho_L, rho_s, log beta), as
         :meth:`kernels.ward.WardFitProblem.evaluate` (``profile`` is ignored: normals fixed)."""
         rho_L, rho_s = float(theta[0]), float(theta[1])
-        ib2 = float(np.float32(math.exp(-2.0 * theta[2])))    # as the kernel gets it
-        diffuse, lobe, tan2 = _np_value(self.normals, self.lights, ib2)    # (K, P) each
+        ib2 = float(np.float32(math.exp(-2.0 * theta[2])))  # as the kernel gets it
+        diffuse, lobe, tan2 = _np_value(self.normals, self.lights, ib2)  # (K, P) each
         w = self.used
         # I = rho_L D + rho_s S; dS / d(log beta) = S (2 tan^2 / beta^2 - 2).
-        jac = np.stack([np.where(w, diffuse, 0.0), np.where(w, lobe, 0.0),
-                        np.where(w, rho_s * lobe * (2.0 * tan2 * ib2 - 2.0), 0.0)], axis=-1)
+        jac = np.stack(
+            [
+                np.where(w, diffuse, 0.0),
+                np.where(w, lobe, 0.0),
+                np.where(w, rho_s * lobe * (2.0 * tan2 * ib2 - 2.0), 0.0),
+            ],
+            axis=-1,
+        )
         r = np.where(w, self.obs - rho_L * diffuse - rho_s * lobe, 0.0)
         self.evaluations += 1
         a = np.einsum("kpi,kpj->ij", jac, jac)

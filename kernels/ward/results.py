@@ -41,9 +41,14 @@ class WardFit:
 
     def params(self) -> dict:
         """rho_L, rho_s, beta and their sigmas as a plain dict of floats."""
-        return {"rho_L": self.rho_L, "rho_s": self.rho_s, "beta": self.beta,
-                "sigma_rho_L": self.sigma_rho_L, "sigma_rho_s": self.sigma_rho_s,
-                "sigma_beta": self.sigma_beta}
+        return {
+            "rho_L": self.rho_L,
+            "rho_s": self.rho_s,
+            "beta": self.beta,
+            "sigma_rho_L": self.sigma_rho_L,
+            "sigma_rho_s": self.sigma_rho_s,
+            "sigma_beta": self.sigma_beta,
+        }
 
 
 @dataclass(frozen=True)

@@ -51,9 +51,19 @@ from kernels.ward.fit import fit_ward_brdf
 from kernels.ward.model import _model_tables
 from kernels.ward.search import WardSearch
 
-__all__ = ["FALLOFF_FIT_PIXELS", "ROBUST_FIT_PIXELS", "ROBUST_MIN_LIGHTS", "ROBUST_MIN_SCALE",
-           "ROBUST_ROUNDS", "ROBUST_TOL", "ROBUST_SPECULAR_CONE_DEG", "ROBUST_THRESHOLD", "RobustWardResult",
-           "rejection_rule", "robust_ward_refine"]
+__all__ = [
+    "FALLOFF_FIT_PIXELS",
+    "ROBUST_FIT_PIXELS",
+    "ROBUST_MIN_LIGHTS",
+    "ROBUST_MIN_SCALE",
+    "ROBUST_ROUNDS",
+    "ROBUST_TOL",
+    "ROBUST_SPECULAR_CONE_DEG",
+    "ROBUST_THRESHOLD",
+    "RobustWardResult",
+    "rejection_rule",
+    "robust_ward_refine",
+]
 
 ROBUST_MIN_LIGHTS = 20
 """Fewest lights for which the pipeline runs the robust refinement: with fewer, rejecting a few
@@ -115,9 +125,18 @@ def _median_abs(r, use):
     return np.take_along_axis(a, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
 
 
-def rejection_rule(intensity, model, use, normals, lights, albedo, *,
-                   threshold=ROBUST_THRESHOLD, min_scale=ROBUST_MIN_SCALE,
-                   specular_cone_deg=ROBUST_SPECULAR_CONE_DEG):
+def rejection_rule(
+    intensity,
+    model,
+    use,
+    normals,
+    lights,
+    albedo,
+    *,
+    threshold=ROBUST_THRESHOLD,
+    min_scale=ROBUST_MIN_SCALE,
+    specular_cone_deg=ROBUST_SPECULAR_CONE_DEG,
+):
     """The rejection of one round on compact pixels (numpy).
 
     Parameters
@@ -157,12 +176,29 @@ def rejection_rule(intensity, model, use, normals, lights, albedo, *,
     return bad
 
 
-def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, beta, *,
-                       mode="per_pixel", shadow_fraction=0.1, saturation=None,
-                       rounds=ROBUST_ROUNDS, tol=ROBUST_TOL, threshold=ROBUST_THRESHOLD,
-                       min_scale=ROBUST_MIN_SCALE, specular_cone_deg=ROBUST_SPECULAR_CONE_DEG,
-                       fit_pixels=ROBUST_FIT_PIXELS, refit=True, diffuse_falloff=True,
-                       progress=None) -> RobustWardResult:
+def robust_ward_refine(
+    images,
+    lights,
+    normals,
+    albedo,
+    valid,
+    rho_L,
+    rho_s,
+    beta,
+    *,
+    mode="per_pixel",
+    shadow_fraction=0.1,
+    saturation=None,
+    rounds=ROBUST_ROUNDS,
+    tol=ROBUST_TOL,
+    threshold=ROBUST_THRESHOLD,
+    min_scale=ROBUST_MIN_SCALE,
+    specular_cone_deg=ROBUST_SPECULAR_CONE_DEG,
+    fit_pixels=ROBUST_FIT_PIXELS,
+    refit=True,
+    diffuse_falloff=True,
+    progress=None,
+) -> RobustWardResult:
     """Trimmed Ward photometric stereo from a first estimate (module docstring).
 
     Parameters
@@ -217,9 +253,11 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
     if rounds < 1:
         raise ValueError(f"rounds must be >= 1, got {rounds}")
     if not (threshold > 0 and min_scale >= 0 and specular_cone_deg >= 0 and fit_pixels >= 16):
-        raise ValueError("threshold > 0, min_scale >= 0, specular_cone_deg >= 0 and "
-                         f"fit_pixels >= 16 expected, got {threshold}, {min_scale}, "
-                         f"{specular_cone_deg}, {fit_pixels}")
+        raise ValueError(
+            "threshold > 0, min_scale >= 0, specular_cone_deg >= 0 and "
+            f"fit_pixels >= 16 expected, got {threshold}, {min_scale}, "
+            f"{specular_cone_deg}, {fit_pixels}"
+        )
     intensity, used = _drop_rule_reference(images32, shadow_fraction, saturation, valid)
     n_usable = used.sum(axis=0)
     valid = valid & (n_usable >= MIN_OBSERVATIONS)
@@ -239,14 +277,29 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
         return a if per_pixel else np.full(a.shape, theta[0], np.float32)
 
     def reject(i, model, u, n, a):
-        return rejection_rule(i, model, u, n, lights32, floor(a), threshold=threshold,
-                              min_scale=min_scale, specular_cone_deg=specular_cone_deg)
+        return rejection_rule(
+            i,
+            model,
+            u,
+            n,
+            lights32,
+            floor(a),
+            threshold=threshold,
+            min_scale=min_scale,
+            specular_cone_deg=specular_cone_deg,
+        )
 
     def run_search(clean, n):
-        s = WardSearch(clean[:, None, :], lights32, np.ones((1, n.shape[0]), bool), mode=mode,
-                       shadow_fraction=0.0)
+        s = WardSearch(
+            clean[:, None, :],
+            lights32,
+            np.ones((1, n.shape[0]), bool),
+            mode=mode,
+            shadow_fraction=0.0,
+        )
         return s.set_brdf(theta[0] if not per_pixel else 0.0, theta[1], theta[2]).run(
-            n[None], use_grid=False)
+            n[None], use_grid=False
+        )
 
     def search(clean, n):
         out = run_search(clean, n)
@@ -256,11 +309,20 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
         if idx.size == 0:
             break
         if k == 1 and diffuse_falloff and idx.size >= 16:
-            fs = np.round(np.linspace(0, idx.size - 1, min(idx.size, FALLOFF_FIT_PIXELS))
-                          ).astype(int)
-            fall_fit = fit_falloff(i_c[:, fs], u_c[:, fs], n_c[fs], a_c[fs], lights32,
-                                   tuple(theta), per_pixel=per_pixel, reject=reject,
-                                   search=search)
+            fs = np.round(np.linspace(0, idx.size - 1, min(idx.size, FALLOFF_FIT_PIXELS))).astype(
+                int
+            )
+            fall_fit = fit_falloff(
+                i_c[:, fs],
+                u_c[:, fs],
+                n_c[fs],
+                a_c[fs],
+                lights32,
+                tuple(theta),
+                per_pixel=per_pixel,
+                reject=reject,
+                search=search,
+            )
             fall = (fall_fit.a, fall_fit.b)
         d, sp, _ = _model_tables(n_c, lights32, max(theta[2], 1e-6))  # (P, K), Taichi
         f = falloff(d, *fall).T
@@ -269,22 +331,35 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
         bad = reject(i_c, model, u_c, n_c, a_c)
         clean = np.where(u_c & ~bad, i_c / f, np.float32(np.nan)).astype(np.float32)[:, None, :]
         if refit and sample.size >= 16:
-            fit = fit_ward_brdf(clean[:, :, sample], lights32, n_c[None, sample],
-                                one[:, sample], mode=mode, shadow_fraction=0.0,
-                                initial=(theta[0] if not per_pixel else 0.0, theta[1], theta[2]))
+            fit = fit_ward_brdf(
+                clean[:, :, sample],
+                lights32,
+                n_c[None, sample],
+                one[:, sample],
+                mode=mode,
+                shadow_fraction=0.0,
+                initial=(theta[0] if not per_pixel else 0.0, theta[1], theta[2]),
+            )
             theta = [fit.rho_L if not per_pixel else 0.0, fit.rho_s, fit.beta]
         out = run_search(clean[:, 0, :], n_c)
         ok = out.valid[0]
         n_c = np.where(ok[:, None], out.normals[0], n_c).astype(np.float32)
         if per_pixel:
             a_c = np.where(ok, out.albedo[0], a_c).astype(np.float32)
-        history.append({"round": k, "rejected": int(bad.sum()),
-                        "psi_kept": float(np.sum(out.psi[0][ok], dtype=np.float64)),
-                        "rho_s": theta[1], "beta": theta[2]})
+        history.append(
+            {
+                "round": k,
+                "rejected": int(bad.sum()),
+                "psi_kept": float(np.sum(out.psi[0][ok], dtype=np.float64)),
+                "rho_s": theta[1],
+                "beta": theta[2],
+            }
+        )
         if progress is not None:
             progress("robust rejection round", k, rounds)
-        if k > 1 and abs(history[-1]["rejected"] - history[-2]["rejected"]) <= \
-                tol * max(history[-2]["rejected"], 1):
+        if k > 1 and abs(history[-1]["rejected"] - history[-2]["rejected"]) <= tol * max(
+            history[-2]["rejected"], 1
+        ):
             break
     n_out = np.zeros((height * width, 3), np.float32)
     n_out[idx] = n_c / np.maximum(np.linalg.norm(n_c, axis=1, keepdims=True), 1e-12)
@@ -297,12 +372,22 @@ def robust_ward_refine(images, lights, normals, albedo, valid, rho_L, rho_s, bet
     n_u = np.where(valid, n_usable, 0).astype(np.int32)
     conf = np.zeros(height * width, np.float32)
     conf[idx] = 1.0 - rej[idx] / np.maximum(n_usable.reshape(-1)[idx], 1)
-    params = {"rho_L": theta[0] if not per_pixel else None, "rho_s": theta[1], "beta": theta[2],
-              "falloff_a": fall[0], "falloff_b": fall[1],
-              "falloff_scored": len(fall_fit.scores) if fall_fit is not None else 0}
-    return RobustWardResult(normals=n_out.reshape(height, width, 3),
-                            albedo=a_out.reshape(height, width),
-                            rejected=rej.reshape(height, width), usable=n_u,
-                            confidence=conf.reshape(height, width),
-                            rejected_observations=rej_obs.reshape(n_obs, height, width),
-                            valid=valid, params=params, history=history)
+    params = {
+        "rho_L": theta[0] if not per_pixel else None,
+        "rho_s": theta[1],
+        "beta": theta[2],
+        "falloff_a": fall[0],
+        "falloff_b": fall[1],
+        "falloff_scored": len(fall_fit.scores) if fall_fit is not None else 0,
+    }
+    return RobustWardResult(
+        normals=n_out.reshape(height, width, 3),
+        albedo=a_out.reshape(height, width),
+        rejected=rej.reshape(height, width),
+        usable=n_u,
+        confidence=conf.reshape(height, width),
+        rejected_observations=rej_obs.reshape(n_obs, height, width),
+        valid=valid,
+        params=params,
+        history=history,
+    )

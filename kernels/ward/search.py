@@ -30,8 +30,11 @@ from kernels.ward.search_kernel import _search_kernel
 
 __all__ = ["WardSearch", "ward_normal_search"]
 
-_OUTPUT_LAYOUT = (("normals", (3,), np.float32), ("albedo", (), np.float32),
-                  ("psi", (), np.float32))
+_OUTPUT_LAYOUT = (
+    ("normals", (3,), np.float32),
+    ("albedo", (), np.float32),
+    ("psi", (), np.float32),
+)
 """The arrays of a WardNormals the kernel writes (``run(out=...)`` checks them)."""
 
 
@@ -43,10 +46,10 @@ def _max_slope() -> float:
 class _SearchPlan:
     """Everything the search kernel needs besides the pixels (built once per BRDF)."""
 
-    grid_pq: np.ndarray      # (G, 2) float32 slopes of the grid directions
-    tab_a: np.ndarray        # (G, K) float32: I_model (global) or D (per_pixel)
-    tab_b: np.ndarray        # (G, K) float32: rho_s S (per_pixel; unused in global)
-    lights: np.ndarray       # (K, 3) float32; K, tab_a and tab_b padded to a multiple of _K_BLOCK
+    grid_pq: np.ndarray  # (G, 2) float32 slopes of the grid directions
+    tab_a: np.ndarray  # (G, K) float32: I_model (global) or D (per_pixel)
+    tab_b: np.ndarray  # (G, K) float32: rho_s S (per_pixel; unused in global)
+    lights: np.ndarray  # (K, 3) float32; K, tab_a and tab_b padded to a multiple of _K_BLOCK
     rho_L: float
     rho_s: float
     ib2: float
@@ -64,14 +67,22 @@ def _search_plan(directions, lights32, rho_L, rho_s, beta, per_pixel, n_steps) -
     g32 = directions.astype(np.float32)
     grid_pq = np.ascontiguousarray(-g32[:, :2] / g32[:, 2:3], dtype=np.float32)
     kp = _padded_k(lights32.shape[0])
-    return _SearchPlan(grid_pq, _pad_columns(tab_a, kp),
-                       _pad_columns(tab_b, kp) if per_pixel else tab_b, _pad_lights(lights32),
-                       float(r32), float(s32), float(np.float32(1.0 / (beta * beta))),
-                       per_pixel, n_steps)
+    return _SearchPlan(
+        grid_pq,
+        _pad_columns(tab_a, kp),
+        _pad_columns(tab_b, kp) if per_pixel else tab_b,
+        _pad_lights(lights32),
+        float(r32),
+        float(s32),
+        float(np.float32(1.0 / (beta * beta))),
+        per_pixel,
+        n_steps,
+    )
 
 
-def _launch_search(obs, valid, start, plan: _SearchPlan, out: WardNormals,
-                   lanes=None, use_grid=True) -> None:
+def _launch_search(
+    obs, valid, start, plan: _SearchPlan, out: WardNormals, lanes=None, use_grid=True
+) -> None:
     """Run the search kernel into the preallocated ``out`` (normals, albedo, psi).
 
     obs comes from _prepare_obs (padded), plan from _search_plan.  ``use_grid=False``: LM
@@ -80,36 +91,97 @@ def _launch_search(obs, valid, start, plan: _SearchPlan, out: WardNormals,
     runtime.ensure_initialized()
     if start.shape[0] * start.shape[1] == 0:
         return
-    _search_kernel(obs, valid.view(np.uint8), start, plan.lights, plan.grid_pq, plan.tab_a,
-                   plan.tab_b, plan.tab_a.shape[0] if use_grid else 0, plan.rho_L, plan.rho_s,
-                   plan.ib2, plan.n_steps,
-                   _max_slope(), out.normals, out.albedo, out.psi, bool(plan.per_pixel),
-                   int(lanes if lanes is not None else _lanes()))
+    _search_kernel(
+        obs,
+        valid.view(np.uint8),
+        start,
+        plan.lights,
+        plan.grid_pq,
+        plan.tab_a,
+        plan.tab_b,
+        plan.tab_a.shape[0] if use_grid else 0,
+        plan.rho_L,
+        plan.rho_s,
+        plan.ib2,
+        plan.n_steps,
+        _max_slope(),
+        out.normals,
+        out.albedo,
+        out.psi,
+        bool(plan.per_pixel),
+        int(lanes if lanes is not None else _lanes()),
+    )
 
 
-def _search_args(images, lights, init_normals, valid, rho_L, rho_s, beta, mode, shadow_fraction,
-                 saturation, grid, gn_steps):
-    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = \
-        _check_observations(mode, images, lights, init_normals, valid, shadow_fraction,
-                            saturation, normals_name="init_normals")
+def _search_args(
+    images,
+    lights,
+    init_normals,
+    valid,
+    rho_L,
+    rho_s,
+    beta,
+    mode,
+    shadow_fraction,
+    saturation,
+    grid,
+    gn_steps,
+):
+    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = _check_observations(
+        mode,
+        images,
+        lights,
+        init_normals,
+        valid,
+        shadow_fraction,
+        saturation,
+        normals_name="init_normals",
+    )
     n_obs, height, width = images32.shape
     rho_L, rho_s, beta = _check_brdf(rho_L, rho_s, beta, per_pixel)
     directions = _grid_directions(grid)
     n_steps = _check_steps(gn_steps)
-    return (per_pixel, images32, lights32, start, valid, rho_L, rho_s, beta, shadow_fraction,
-            saturation, directions, n_steps)
+    return (
+        per_pixel,
+        images32,
+        lights32,
+        start,
+        valid,
+        rho_L,
+        rho_s,
+        beta,
+        shadow_fraction,
+        saturation,
+        directions,
+        n_steps,
+    )
 
 
 def _empty_normals(height, width, n_used, valid) -> WardNormals:
-    return WardNormals(normals=np.empty((height, width, 3), np.float32),
-                       albedo=np.empty((height, width), np.float32),
-                       psi=np.empty((height, width), np.float32),
-                       n_used=n_used, valid=valid)
+    return WardNormals(
+        normals=np.empty((height, width, 3), np.float32),
+        albedo=np.empty((height, width), np.float32),
+        psi=np.empty((height, width), np.float32),
+        n_used=n_used,
+        valid=valid,
+    )
 
 
-def ward_normal_search(images, lights, init_normals, valid, rho_L, rho_s, beta, *,
-                       mode="global", shadow_fraction=0.1, saturation=None, grid=GRID_SIZE,
-                       gn_steps=GN_STEPS) -> WardNormals:
+def ward_normal_search(
+    images,
+    lights,
+    init_normals,
+    valid,
+    rho_L,
+    rho_s,
+    beta,
+    *,
+    mode="global",
+    shadow_fraction=0.1,
+    saturation=None,
+    grid=GRID_SIZE,
+    gn_steps=GN_STEPS,
+) -> WardNormals:
     """Per-pixel normal that minimizes psi_p = sum_k (I_k - I_model(n, L_k))^2, BRDF fixed (Taichi).
 
     The "Ward normal search" of the paper (Section 3A): a coarse grid over the upper hemisphere,
@@ -184,12 +256,36 @@ def ward_normal_search(images, lights, init_normals, valid, rho_L, rho_s, beta, 
     .. [2] D. B. Goldman et al., "Shape and spatially-varying BRDFs from photometric stereo",
        ICCV 2005.
     """
-    (per_pixel, images32, lights32, start, valid, rho_L, rho_s, beta, shadow_fraction,
-     saturation, directions, n_steps) = _search_args(images, lights, init_normals, valid, rho_L,
-                                                     rho_s, beta, mode, shadow_fraction,
-                                                     saturation, grid, gn_steps)
-    search = WardSearch._from_checked(per_pixel, images32, lights32, valid, shadow_fraction,
-                                      saturation, directions, n_steps)
+    (
+        per_pixel,
+        images32,
+        lights32,
+        start,
+        valid,
+        rho_L,
+        rho_s,
+        beta,
+        shadow_fraction,
+        saturation,
+        directions,
+        n_steps,
+    ) = _search_args(
+        images,
+        lights,
+        init_normals,
+        valid,
+        rho_L,
+        rho_s,
+        beta,
+        mode,
+        shadow_fraction,
+        saturation,
+        grid,
+        gn_steps,
+    )
+    search = WardSearch._from_checked(
+        per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
+    )
     search._set_brdf(rho_L, rho_s, beta)
     return search._launch(start)
 
@@ -245,8 +341,18 @@ class WardSearch:
     (H, W, 3)
     """
 
-    def __init__(self, images, lights, valid, *, mode="global", shadow_fraction=0.1,
-                 saturation=None, grid=GRID_SIZE, gn_steps=GN_STEPS):
+    def __init__(
+        self,
+        images,
+        lights,
+        valid,
+        *,
+        mode="global",
+        shadow_fraction=0.1,
+        saturation=None,
+        grid=GRID_SIZE,
+        gn_steps=GN_STEPS,
+    ):
         per_pixel = _check_mode(mode)
         images32 = _check_image_stack(images)
         n_obs, height, width = images32.shape
@@ -255,27 +361,32 @@ class WardSearch:
         shadow_fraction, saturation = _check_drop_rule(shadow_fraction, saturation)
         directions = _grid_directions(grid)
         n_steps = _check_steps(gn_steps)
-        self._setup(per_pixel, images32, lights32, valid, shadow_fraction, saturation,
-                    directions, n_steps)
+        self._setup(
+            per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
+        )
 
     @classmethod
-    def _from_checked(cls, per_pixel, images32, lights32, valid, shadow_fraction, saturation,
-                      directions, n_steps) -> "WardSearch":
+    def _from_checked(
+        cls, per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
+    ) -> "WardSearch":
         """From arguments already checked (by ``_search_args`` or the alternation's checks)."""
         self = cls.__new__(cls)
-        self._setup(per_pixel, images32, lights32, valid, shadow_fraction, saturation,
-                    directions, n_steps)
+        self._setup(
+            per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
+        )
         return self
 
-    def _setup(self, per_pixel, images32, lights32, valid, shadow_fraction, saturation,
-               directions, n_steps):
+    def _setup(
+        self, per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
+    ):
         runtime.ensure_initialized()
         self._per_pixel = bool(per_pixel)
         self._lights32 = lights32
         self._directions = directions
         self._n_steps = n_steps
-        self._obs, self.n_used, self.valid = _prepare_obs(images32, valid, shadow_fraction,
-                                                          saturation)
+        self._obs, self.n_used, self.valid = _prepare_obs(
+            images32, valid, shadow_fraction, saturation
+        )
         self.shape = (images32.shape[1], images32.shape[2])
         self.mode = "per_pixel" if per_pixel else "global"
         self._output = None
@@ -301,8 +412,9 @@ class WardSearch:
         return self
 
     def _set_brdf(self, rho_L, rho_s, beta):
-        self._plan = _search_plan(self._directions, self._lights32, rho_L, rho_s, beta,
-                                  self._per_pixel, self._n_steps)
+        self._plan = _search_plan(
+            self._directions, self._lights32, rho_L, rho_s, beta, self._per_pixel, self._n_steps
+        )
         self.brdf = (rho_L, rho_s, beta)
 
     def run(self, init_normals, *, use_grid=True, lanes=None, out=None) -> WardNormals:
@@ -317,17 +429,17 @@ class WardSearch:
         if self._plan is None:
             raise RuntimeError("WardSearch.run: call set_brdf(rho_L, rho_s, beta) first")
         start = _check_normals(init_normals, self.shape[0], self.shape[1], "init_normals")
-        if lanes is not None and (isinstance(lanes, bool) or int(lanes) != lanes
-                                  or int(lanes) < 1):
+        if lanes is not None and (isinstance(lanes, bool) or int(lanes) != lanes or int(lanes) < 1):
             raise ValueError(f"lanes must be a positive integer or None, got {lanes!r}")
         if out is not None:
             _check_output(out, WardNormals, self.shape, _OUTPUT_LAYOUT)
         if np.may_share_memory(start, (self.output if out is None else out).normals):
-            start = start.copy()        # the kernel reads the start while writing the normals
+            start = start.copy()  # the kernel reads the start while writing the normals
         return self._launch(start, use_grid=bool(use_grid), lanes=lanes, out=out)
 
     def _launch(self, start, use_grid=True, lanes=None, out=None) -> WardNormals:
         out = self.output if out is None else out
-        _launch_search(self._obs, self.valid, start, self._plan, out, lanes=lanes,
-                       use_grid=use_grid)
+        _launch_search(
+            self._obs, self.valid, start, self._plan, out, lanes=lanes, use_grid=use_grid
+        )
         return out

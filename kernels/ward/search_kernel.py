@@ -23,6 +23,7 @@ from kernels.ward.model import _slope_model, _ward_value
 #   3. LM in slope coordinates (p, q) (and the diffuse coefficient a in per_pixel mode) from the
 #      best candidate, n_steps steps, a step kept only when it lowers psi.
 
+
 @ti.func
 def _closed_form(sdd, sde, see):
     """Best a >= 0 for sum w (e - a D)^2 from sdd = sum w D^2, sde = sum w D e, see = sum w e^2.
@@ -43,17 +44,39 @@ def _lm_step(app, apq, aqq, apa, aqa, aaa, bp, bq, ba, lam):
     c = sym3_cofactors(m00, apq, apa, m11, aqa, m22)
     det = c[6]
     inv = ti.select(det > 0.0, 1.0 / ti.select(det > 0.0, det, 1.0), 0.0)
-    return ti.Vector([(c[0] * bp + c[1] * bq + c[2] * ba) * inv,
-                      (c[1] * bp + c[3] * bq + c[4] * ba) * inv,
-                      (c[2] * bp + c[4] * bq + c[5] * ba) * inv])
+    return ti.Vector(
+        [
+            (c[0] * bp + c[1] * bq + c[2] * ba) * inv,
+            (c[1] * bp + c[3] * bq + c[4] * ba) * inv,
+            (c[2] * bp + c[4] * bq + c[5] * ba) * inv,
+        ]
+    )
 
 
 @ti.func
-def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template(),
-                  lights: ti.template(), grid_pq: ti.template(), tab_a: ti.template(),
-                  tab_b: ti.template(), n_grid, rho_L, rho_s, ib2, n_steps, max_slope,
-                  normals: ti.template(), albedo: ti.template(), psi: ti.template(),
-                  i, j0, n_lanes, per_pixel_diffuse: ti.template(), lanes: ti.template()):
+def _search_lanes(
+    obs: ti.template(),
+    valid: ti.template(),
+    start: ti.template(),
+    lights: ti.template(),
+    grid_pq: ti.template(),
+    tab_a: ti.template(),
+    tab_b: ti.template(),
+    n_grid,
+    rho_L,
+    rho_s,
+    ib2,
+    n_steps,
+    max_slope,
+    normals: ti.template(),
+    albedo: ti.template(),
+    psi: ti.template(),
+    i,
+    j0,
+    n_lanes,
+    per_pixel_diffuse: ti.template(),
+    lanes: ti.template(),
+):
     n_obs = obs.shape[0]
     zero = ti.Vector([0.0] * lanes, dt=ti.f32)
 
@@ -127,7 +150,7 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
     ca = zero
     s_ok = ti.Vector([0] * lanes, dt=ti.i32)
     for t in range(lanes):
-        js = ti.min(j0 + t, start.shape[1] - 1)    # lanes past the row's end: any pixel
+        js = ti.min(j0 + t, start.shape[1] - 1)  # lanes past the row's end: any pixel
         nx = finite_or_zero(start[i, js, 0])
         ny = finite_or_zero(start[i, js, 1])
         nz = finite_or_zero(start[i, js, 2])
@@ -137,8 +160,9 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
         p0 = -nx * inz
         q0 = -ny * inz
         s2 = p0 * p0 + q0 * q0
-        sc = ti.select(s2 > max_slope * max_slope,
-                       max_slope / ti.sqrt(ti.select(s2 > 0.0, s2, 1.0)), 1.0)
+        sc = ti.select(
+            s2 > max_slope * max_slope, max_slope / ti.sqrt(ti.select(s2 > 0.0, s2, 1.0)), 1.0
+        )
         cp[t] = ti.select(ok, p0 * sc, 0.0)
         cq[t] = ti.select(ok, q0 * sc, 0.0)
         s_ok[t] = ti.select(ok, 1, 0)
@@ -185,13 +209,26 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
             if step == 0:
                 tp[t], tq[t], ta[t] = cp[t], cq[t], ca[t]
             else:
-                d = _lm_step(c_app[t], c_apq[t], c_aqq[t], c_apa[t], c_aqa[t], c_aaa[t],
-                             c_bp[t], c_bq[t], c_ba[t], lam[t])
+                d = _lm_step(
+                    c_app[t],
+                    c_apq[t],
+                    c_aqq[t],
+                    c_apa[t],
+                    c_aqa[t],
+                    c_aaa[t],
+                    c_bp[t],
+                    c_bq[t],
+                    c_ba[t],
+                    lam[t],
+                )
                 np_ = cp[t] + d[0]
                 nq = cq[t] + d[1]
                 s2 = np_ * np_ + nq * nq
-                sc = ti.select(s2 > max_slope * max_slope,
-                               max_slope / ti.sqrt(ti.select(s2 > 0.0, s2, 1.0)), 1.0)
+                sc = ti.select(
+                    s2 > max_slope * max_slope,
+                    max_slope / ti.sqrt(ti.select(s2 > 0.0, s2, 1.0)),
+                    1.0,
+                )
                 tp[t] = np_ * sc
                 tq[t] = nq * sc
                 ta[t] = ti.max(ca[t] + d[2], 0.0)
@@ -250,23 +287,50 @@ def _search_lanes(obs: ti.template(), valid: ti.template(), start: ti.template()
 
 
 @ti.kernel
-def _search_kernel(obs: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                   valid: ti.types.ndarray(dtype=ti.u8, ndim=2),
-                   start: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                   lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   grid_pq: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   tab_a: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   tab_b: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   n_grid: ti.i32, rho_L: ti.f32, rho_s: ti.f32, ib2: ti.f32, n_steps: ti.i32,
-                   max_slope: ti.f32,
-                   normals: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                   albedo: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   psi: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   per_pixel_diffuse: ti.template(), lanes: ti.template()):
+def _search_kernel(
+    obs: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    valid: ti.types.ndarray(dtype=ti.u8, ndim=2),
+    start: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    lights: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    grid_pq: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    tab_a: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    tab_b: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    n_grid: ti.i32,
+    rho_L: ti.f32,
+    rho_s: ti.f32,
+    ib2: ti.f32,
+    n_steps: ti.i32,
+    max_slope: ti.f32,
+    normals: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    albedo: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    psi: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    per_pixel_diffuse: ti.template(),
+    lanes: ti.template(),
+):
     height = start.shape[0]
-    width = start.shape[1]     # obs is padded to a multiple of lanes: (K, H, >= width)
+    width = start.shape[1]  # obs is padded to a multiple of lanes: (K, H, >= width)
     for i, c in ti.ndrange(height, (width + lanes - 1) // lanes):
         j0 = c * lanes
-        _search_lanes(obs, valid, start, lights, grid_pq, tab_a, tab_b, n_grid, rho_L, rho_s,
-                      ib2, n_steps, max_slope, normals, albedo, psi, i, j0,
-                      ti.min(lanes, width - j0), per_pixel_diffuse, lanes)
+        _search_lanes(
+            obs,
+            valid,
+            start,
+            lights,
+            grid_pq,
+            tab_a,
+            tab_b,
+            n_grid,
+            rho_L,
+            rho_s,
+            ib2,
+            n_steps,
+            max_slope,
+            normals,
+            albedo,
+            psi,
+            i,
+            j0,
+            ti.min(lanes, width - j0),
+            per_pixel_diffuse,
+            lanes,
+        )

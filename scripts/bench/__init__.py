@@ -34,23 +34,37 @@ JSON file with the machine, versions, commit and arch.
 """
 
 from scripts.bench.command import (
-           DESCRIPTION,
-           cmd_bench,
-           format_table,
-           kernel_list,
-           main,
-           register,
+    DESCRIPTION,
+    cmd_bench,
+    format_table,
+    kernel_list,
+    main,
+    register,
 )
 from scripts.bench.common import (
-           QUICK_REPEATS,
-           QUICK_SIZES,
-           Scenes,
-           agreement,
-           parse_sizes,
+    QUICK_REPEATS,
+    QUICK_SIZES,
+    Scenes,
+    agreement,
+    parse_sizes,
 )
 from scripts.bench.specs import KERNELS, KernelSpec
 from scripts.bench.suite import run_case, run_suite
 
-__all__ = ["DESCRIPTION", "KERNELS", "KernelSpec", "QUICK_REPEATS", "QUICK_SIZES", "Scenes",
-           "agreement", "cmd_bench", "format_table", "kernel_list", "main", "parse_sizes",
-           "register", "run_case", "run_suite"]
+__all__ = [
+    "DESCRIPTION",
+    "KERNELS",
+    "KernelSpec",
+    "QUICK_REPEATS",
+    "QUICK_SIZES",
+    "Scenes",
+    "agreement",
+    "cmd_bench",
+    "format_table",
+    "kernel_list",
+    "main",
+    "parse_sizes",
+    "register",
+    "run_case",
+    "run_suite",
+]

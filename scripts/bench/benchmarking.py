@@ -27,8 +27,9 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 def git_commit():
     """The repository's ``git rev-parse HEAD``, or None if git fails or is missing."""
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT,
-                             capture_output=True, text=True, timeout=10)
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     commit = out.stdout.strip()
@@ -98,8 +99,12 @@ def timing_stats(times, unit="s"):
     """Median, min, max (as ``median_s`` ..., or ``median_ms`` ... for ``unit="ms"``) and the
     number of runs of a list of timings in seconds."""
     scale = {"s": 1.0, "ms": 1e3}[unit]
-    return {f"median_{unit}": float(np.median(times)) * scale, f"min_{unit}": min(times) * scale,
-            f"max_{unit}": max(times) * scale, "repeats": len(times)}
+    return {
+        f"median_{unit}": float(np.median(times)) * scale,
+        f"min_{unit}": min(times) * scale,
+        f"max_{unit}": max(times) * scale,
+        "repeats": len(times),
+    }
 
 
 def print_header(header: str) -> None:
@@ -136,9 +141,11 @@ def write_json(path: Path, result, default=None, announce=True) -> None:
 
 # --- the bandwidth yardstick ------------------------------------------------------------------
 
+
 @ti.kernel
-def taichi_copy_3d(src: ti.types.ndarray(dtype=ti.f32, ndim=3),
-                   dst: ti.types.ndarray(dtype=ti.f32, ndim=3)):
+def taichi_copy_3d(
+    src: ti.types.ndarray(dtype=ti.f32, ndim=3), dst: ti.types.ndarray(dtype=ti.f32, ndim=3)
+):
     """dst = src for a (K, H, W) float32 stack: reads and writes 4 B per element."""
     # One thread per (k, row), a plain loop along the row: the fastest simple Taichi copy on
     # CPUs (a thread per element runs at a fraction of this).
@@ -148,8 +155,9 @@ def taichi_copy_3d(src: ti.types.ndarray(dtype=ti.f32, ndim=3),
 
 
 @ti.kernel
-def taichi_copy_2d(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                   dst: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+def taichi_copy_2d(
+    src: ti.types.ndarray(dtype=ti.f32, ndim=2), dst: ti.types.ndarray(dtype=ti.f32, ndim=2)
+):
     """dst = src for an (H, W) float32 map (numpy array or ``ti.ndarray``)."""
     for i in range(src.shape[0]):
         for j in range(src.shape[1]):
@@ -157,6 +165,7 @@ def taichi_copy_2d(src: ti.types.ndarray(dtype=ti.f32, ndim=2),
 
 
 # --- process memory ----------------------------------------------------------------------------
+
 
 def mem_available_bytes():
     """``MemAvailable`` of /proc/meminfo in bytes, or None where there is no such file."""
@@ -219,12 +228,16 @@ class PeakMemory:
         """Peak RSS in bytes since the last ``reset()`` (see the class notes)."""
         if self.method == "vmhwm":
             return _status_bytes("VmHWM")
-        maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024   # KiB on Linux
+        maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024  # KiB on Linux
         return max(maxrss, self.rss_at_reset or 0)
 
     def description(self) -> str:
         if self.method == "vmhwm":
-            return ("VmHWM of /proc/self/status, reset before each measurement by writing 5 "
-                    "to /proc/self/clear_refs")
-        return ("ru_maxrss (lifetime high-water mark; /proc/self/clear_refs not writable), "
-                "so a measurement shows only a new record")
+            return (
+                "VmHWM of /proc/self/status, reset before each measurement by writing 5 "
+                "to /proc/self/clear_refs"
+            )
+        return (
+            "ru_maxrss (lifetime high-water mark; /proc/self/clear_refs not writable), "
+            "so a measurement shows only a new record"
+        )

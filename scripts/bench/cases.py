@@ -1,7 +1,6 @@
 """The benchmark cases of the photometric and structured-light kernels: each ``setup_*``
 builds its inputs at one size and returns a :class:`~scripts.bench.common.Case`."""
 
-
 import numpy as np
 
 from scripts.bench.common import (
@@ -41,11 +40,21 @@ def setup_lambertian(sc: Scenes) -> Case:
 
     return Case(
         taichi=lambda: solve.run(),
-        numpy_parts=[("lambertian_stereo_reference", last.keep("numpy", lambda: (
-            lambertian.lambertian_stereo_reference(images[:, :rows], lights))), h / rows)],
-        numpy_pixels=rows * w, check=check,
+        numpy_parts=[
+            (
+                "lambertian_stereo_reference",
+                last.keep(
+                    "numpy",
+                    lambda: lambertian.lambertian_stereo_reference(images[:, :rows], lights),
+                ),
+                h / rows,
+            )
+        ],
+        numpy_pixels=rows * w,
+        check=check,
         timed="LambertianSolve.run: the kernel on prepared inputs into preallocated outputs",
-        numpy_timed="lambertian_stereo_reference")
+        numpy_timed="lambertian_stereo_reference",
+    )
 
 
 def _setup_ward_search(sc: Scenes, mode: str) -> Case:
@@ -63,12 +72,14 @@ def _setup_ward_search(sc: Scenes, mode: str) -> Case:
     last = Last()
 
     def search():
-        return ward.ward_normal_search(images, lights, lam.normals, lam.valid, *BALLBEARING,
-                                       mode=mode)
+        return ward.ward_normal_search(
+            images, lights, lam.normals, lam.valid, *BALLBEARING, mode=mode
+        )
 
     def reference():
-        return ward.ward_normal_search_reference(images[:, band], lights, lam.normals[band],
-                                                 lam.valid[band], *BALLBEARING, mode=mode)
+        return ward.ward_normal_search_reference(
+            images[:, band], lights, lam.normals[band], lam.valid[band], *BALLBEARING, mode=mode
+        )
 
     def check():
         got, ref = last["taichi"], last["numpy"]
@@ -80,14 +91,27 @@ def _setup_ward_search(sc: Scenes, mode: str) -> Case:
 
     return Case(
         taichi=last.keep("taichi", search),
-        numpy_parts=[("ward_normal_search_reference", last.keep("numpy", reference),
-                      n_valid / max(band_valid, 1))],
-        numpy_pixels=band_valid, check=check,
+        numpy_parts=[
+            (
+                "ward_normal_search_reference",
+                last.keep("numpy", reference),
+                n_valid / max(band_valid, 1),
+            )
+        ],
+        numpy_pixels=band_valid,
+        check=check,
         timed=f"ward_normal_search (mode={mode}; drop rule, grid table, kernel)",
-        numpy_timed=(f"ward_normal_search_reference on {n_rows} middle rows, scaled by valid "
-                     "pixels"),
-        extra={"mode": mode, "valid_pixels": n_valid, "grid": ward.GRID_SIZE,
-               "gn_steps": ward.GN_STEPS, "brdf": list(BALLBEARING)})
+        numpy_timed=(
+            f"ward_normal_search_reference on {n_rows} middle rows, scaled by valid pixels"
+        ),
+        extra={
+            "mode": mode,
+            "valid_pixels": n_valid,
+            "grid": ward.GRID_SIZE,
+            "gn_steps": ward.GN_STEPS,
+            "brdf": list(BALLBEARING),
+        },
+    )
 
 
 def setup_ward_search(sc: Scenes) -> Case:
@@ -124,29 +148,46 @@ def setup_ward_fit(sc: Scenes) -> Case:
         got = last["numpy_fit"]
         ours = np.array([taichi_sub.rho_L, taichi_sub.rho_s, taichi_sub.beta])
         theirs = np.array([got.rho_L, got.rho_s, got.beta])
-        out = agreement(np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-12), 1e-3,
-                         unit="relative (rho_L, rho_s, beta)")
-        out["note"] = (f"Taichi and numpy reductions under the same LM (WardFitProblem.fit, "
-                       f"WardFitProblemReference.fit) on the same {pick.size} fitted pixels")
+        out = agreement(
+            np.abs(ours - theirs) / np.maximum(np.abs(theirs), 1e-12),
+            1e-3,
+            unit="relative (rho_L, rho_s, beta)",
+        )
+        out["note"] = (
+            f"Taichi and numpy reductions under the same LM (WardFitProblem.fit, "
+            f"WardFitProblemReference.fit) on the same {pick.size} fitted pixels"
+        )
         return out
 
     scale_fit = (n_fit * full.evaluations) / (pick.size * probe.evaluations)
     return Case(
         taichi=lambda: ward.fit_ward_brdf(images, lights, lam.normals, lam.valid),
         numpy_parts=[
-            ("drop rule (ward.usable_observations_reference)",
-             lambda: ward.usable_observations_reference(images32[:, :rows], lam.valid[:rows]),
-             h / rows),
-            ("LM fit, numpy reductions", last.keep("numpy_fit", numpy_fit), scale_fit)],
-        numpy_pixels=int(pick.size), check=check,
-        timed=(f"fit_ward_brdf (mode=global; drop rule over the frame, then the LM fit on "
-               f"{n_fit} fitted pixels)"),
-        numpy_timed=(f"the drop rule in numpy on {rows * w} pixels (scaled to the frame) + "
-                     f"the same LM with numpy float64 reductions (WardFitProblemReference) on "
-                     f"{pick.size} of the fitted pixels, scaled by fitted pixels x reductions "
-                     f"({n_fit} x {full.evaluations} / {pick.size} x {probe.evaluations})"),
-        extra={"fitted_pixels": int(n_fit), "reductions": full.evaluations,
-               "numpy_reductions": probe.evaluations})
+            (
+                "drop rule (ward.usable_observations_reference)",
+                lambda: ward.usable_observations_reference(images32[:, :rows], lam.valid[:rows]),
+                h / rows,
+            ),
+            ("LM fit, numpy reductions", last.keep("numpy_fit", numpy_fit), scale_fit),
+        ],
+        numpy_pixels=int(pick.size),
+        check=check,
+        timed=(
+            f"fit_ward_brdf (mode=global; drop rule over the frame, then the LM fit on "
+            f"{n_fit} fitted pixels)"
+        ),
+        numpy_timed=(
+            f"the drop rule in numpy on {rows * w} pixels (scaled to the frame) + "
+            f"the same LM with numpy float64 reductions (WardFitProblemReference) on "
+            f"{pick.size} of the fitted pixels, scaled by fitted pixels x reductions "
+            f"({n_fit} x {full.evaluations} / {pick.size} x {probe.evaluations})"
+        ),
+        extra={
+            "fitted_pixels": int(n_fit),
+            "reductions": full.evaluations,
+            "numpy_reductions": probe.evaluations,
+        },
+    )
 
 
 def setup_carre(sc: Scenes) -> Case:
@@ -163,19 +204,29 @@ def setup_carre(sc: Scenes) -> Case:
     def check():
         ref = last["numpy"]
         ok = np.isfinite(ref.phase) & np.isfinite(out.phase[:rows])
-        d = np.abs(np.angle(np.exp(1j * (out.phase[:rows][ok].astype(np.float64)
-                                         - ref.phase[ok]))))
+        d = np.abs(np.angle(np.exp(1j * (out.phase[:rows][ok].astype(np.float64) - ref.phase[ok]))))
         mism = int(np.sum(out.saturated[:rows] != ref.saturated))
         return agreement(d, 1e-4, mism, ref.saturated.size, "rad (wrapped)")
 
     return Case(
         taichi=kernel.launch,
-        numpy_parts=[("carre_phase_reference", last.keep("numpy", lambda: (
-            sl.carre_phase_reference(frames[:, :rows], step_rad=NOMINAL_STEP,
-                                     saturation=1.0))), h / rows)],
-        numpy_pixels=rows * w, check=check,
+        numpy_parts=[
+            (
+                "carre_phase_reference",
+                last.keep(
+                    "numpy",
+                    lambda: sl.carre_phase_reference(
+                        frames[:, :rows], step_rad=NOMINAL_STEP, saturation=1.0
+                    ),
+                ),
+                h / rows,
+            )
+        ],
+        numpy_pixels=rows * w,
+        check=check,
         timed="structured_light.CarreKernel.launch: the kernel on prepared frames, step given",
-        numpy_timed="carre_phase_reference, step given")
+        numpy_timed="carre_phase_reference, step given",
+    )
 
 
 def _one_liner(frames):
@@ -202,12 +253,15 @@ def _setup_known_step(sc: Scenes, estimator: str, outputs) -> Case:
     names = ", ".join(outputs)
     return Case(
         taichi=kernel.launch,
-        numpy_parts=[("atan2(I3 - I1, I0 - I2)", last.keep("numpy", lambda: _one_liner(frames)),
-                      1.0)],
-        numpy_pixels=h * w, check=check,
+        numpy_parts=[
+            ("atan2(I3 - I1, I0 - I2)", last.keep("numpy", lambda: _one_liner(frames)), 1.0)
+        ],
+        numpy_pixels=h * w,
+        check=check,
         timed=f"structured_light.PhaseKernel(estimator={estimator!r}, outputs=({names})).launch",
         numpy_timed="the numpy one-liner np.arctan2(I3 - I1, I0 - I2) (phase only)",
-        extra={"outputs": list(outputs)})
+        extra={"outputs": list(outputs)},
+    )
 
 
 def setup_four_step(sc: Scenes) -> Case:
@@ -237,11 +291,19 @@ def setup_unwrap(sc: Scenes) -> Case:
 
     return Case(
         taichi=kernel.launch,
-        numpy_parts=[("unwrap_phase_reference", last.keep("numpy", lambda: (
-            sl.unwrap_phase_reference(wrapped[:, :rows], periods))), h / rows)],
-        numpy_pixels=rows * w, check=check,
+        numpy_parts=[
+            (
+                "unwrap_phase_reference",
+                last.keep("numpy", lambda: sl.unwrap_phase_reference(wrapped[:, :rows], periods)),
+                h / rows,
+            )
+        ],
+        numpy_pixels=rows * w,
+        check=check,
         timed=f"structured_light.UnwrapKernel.launch: the kernel on {N_LEVELS} prepared levels",
-        numpy_timed="unwrap_phase_reference", extra={"levels": N_LEVELS})
+        numpy_timed="unwrap_phase_reference",
+        extra={"levels": N_LEVELS},
+    )
 
 
 def setup_select(sc: Scenes) -> Case:
@@ -261,8 +323,19 @@ def setup_select(sc: Scenes) -> Case:
 
     return Case(
         taichi=last.keep("taichi", lambda: sl.select_height(heights, modulation)),
-        numpy_parts=[("select_height_reference", last.keep("numpy", lambda: (
-            sl.select_height_reference(heights[:, :rows], modulation[:, :rows]))), h / rows)],
-        numpy_pixels=rows * w, check=check,
+        numpy_parts=[
+            (
+                "select_height_reference",
+                last.keep(
+                    "numpy",
+                    lambda: sl.select_height_reference(heights[:, :rows], modulation[:, :rows]),
+                ),
+                h / rows,
+            )
+        ],
+        numpy_pixels=rows * w,
+        check=check,
         timed=f"select_height over {N_AZIMUTHS} azimuths (checks, output allocation, kernel)",
-        numpy_timed="select_height_reference", extra={"azimuths": N_AZIMUTHS})
+        numpy_timed="select_height_reference",
+        extra={"azimuths": N_AZIMUTHS},
+    )

@@ -34,13 +34,18 @@ def setup_fried(sc: Scenes) -> Case:
     # result, so the numpy version always runs on the whole frame.
     return Case(
         taichi=last.keep("taichi", start.solve),
-        numpy_parts=[("FriedStart.solve_reference", last.keep(
-            "numpy", start.solve_reference), 1.0)],
-        numpy_pixels=sc.height * sc.width, check=check,
-        timed=("fusion.FriedStart.solve: the block-solve kernel and the host's block-mean pass, "
-               "on prepared slopes (fried_block_start minus its checks)"),
+        numpy_parts=[
+            ("FriedStart.solve_reference", last.keep("numpy", start.solve_reference), 1.0)
+        ],
+        numpy_pixels=sc.height * sc.width,
+        check=check,
+        timed=(
+            "fusion.FriedStart.solve: the block-solve kernel and the host's block-mean pass, "
+            "on prepared slopes (fried_block_start minus its checks)"
+        ),
         numpy_timed="fusion.FriedStart.solve_reference on the same prepared inputs",
-        extra={"block": 4, "pitch_mm": PAPER_PITCH_MM})
+        extra={"block": 4, "pitch_mm": PAPER_PITCH_MM},
+    )
 
 
 def setup_fusion_sweep(sc: Scenes) -> Case:
@@ -62,14 +67,27 @@ def setup_fusion_sweep(sc: Scenes) -> Case:
 
     return Case(
         taichi=lambda: solver.sweep("paper"),
-        numpy_parts=[("fusion_sweep_reference", last.keep("numpy", lambda: (
-            fusion.fusion_sweep_reference(h0, normals, h_sl_f, chi, valid,
-                                          method="paper"))), 1.0)],
-        numpy_pixels=sc.height * sc.width, check=check,
+        numpy_parts=[
+            (
+                "fusion_sweep_reference",
+                last.keep(
+                    "numpy",
+                    lambda: fusion.fusion_sweep_reference(
+                        h0, normals, h_sl_f, chi, valid, method="paper"
+                    ),
+                ),
+                1.0,
+            )
+        ],
+        numpy_pixels=sc.height * sc.width,
+        check=check,
         timed="fusion.SweepSolver.sweep('paper'): one Jacobi sweep on device buffers",
-        numpy_timed=("fusion_sweep_reference(method='paper'), its per-call set-up (slopes "
-                     "from the normals) included"),
-        extra={"method": "paper", "pitch_mm": chi})
+        numpy_timed=(
+            "fusion_sweep_reference(method='paper'), its per-call set-up (slopes "
+            "from the normals) included"
+        ),
+        extra={"method": "paper", "pitch_mm": chi},
+    )
 
 
 LSQ_NUMPY_PIXELS = 60_000
@@ -84,6 +102,7 @@ def setup_fusion_lsq(sc: Scenes) -> Case:
     def build():
         _, normals, h_sl, valid = bench_fusion.synthetic_scene(sc.height, sc.width, seed=sc.seed)
         return normals, h_sl, valid, np.full(h_sl.shape, SYNTHETIC_SL_SIGMA_MM, np.float32)
+
     normals, h_sl, valid, unc = sc.get("fusion_lsq", build)
     chi = PAPER_PITCH_MM
     h, w = sc.height, sc.width
@@ -93,24 +112,43 @@ def setup_fusion_lsq(sc: Scenes) -> Case:
 
     def check():
         # the same crop through the Taichi path, solved tightly, against the direct solve
-        got = fusion.fuse_lsq(normals[crop], h_sl[crop], chi, sl_uncertainty=unc[crop],
-                              valid=valid[crop], tol_sl_fraction=1e-4)
+        got = fusion.fuse_lsq(
+            normals[crop],
+            h_sl[crop],
+            chi,
+            sl_uncertainty=unc[crop],
+            valid=valid[crop],
+            tol_sl_fraction=1e-4,
+        )
         d, mism, n = nan_pattern_diff(got.height, last["numpy"]["height"])
         return agreement(d, 2e-4, mism, n, "mm")
 
     return Case(
-        taichi=last.keep("taichi", lambda: fusion.fuse_lsq(normals, h_sl, chi, sl_uncertainty=unc,
-                                                           valid=valid)),
-        numpy_parts=[("fuse_lsq_reference (scipy spsolve, top crop; time scaled by area, "
-                      "which flatters a direct solve)", last.keep("numpy", lambda: (
-                          fusion.fuse_lsq_reference(normals[crop], h_sl[crop], chi,
-                                                    sl_uncertainty=unc[crop],
-                                                    valid=valid[crop]))), h / rows)],
-        numpy_pixels=rows * w, check=check,
-        timed=("fusion.fuse_lsq: the whole least-squares fusion (terms, weights, multigrid-CG "
-               "solves, reweighting, surface normals), default options"),
+        taichi=last.keep(
+            "taichi", lambda: fusion.fuse_lsq(normals, h_sl, chi, sl_uncertainty=unc, valid=valid)
+        ),
+        numpy_parts=[
+            (
+                "fuse_lsq_reference (scipy spsolve, top crop; time scaled by area, "
+                "which flatters a direct solve)",
+                last.keep(
+                    "numpy",
+                    lambda: fusion.fuse_lsq_reference(
+                        normals[crop], h_sl[crop], chi, sl_uncertainty=unc[crop], valid=valid[crop]
+                    ),
+                ),
+                h / rows,
+            )
+        ],
+        numpy_pixels=rows * w,
+        check=check,
+        timed=(
+            "fusion.fuse_lsq: the whole least-squares fusion (terms, weights, multigrid-CG "
+            "solves, reweighting, surface normals), default options"
+        ),
         numpy_timed="fusion.fuse_lsq_reference on a top crop (direct sparse solves)",
-        extra={"pitch_mm": chi, "numpy_rows": rows})
+        extra={"pitch_mm": chi, "numpy_rows": rows},
+    )
 
 
 def synthetic_color_stacks(n_azimuths: int, height: int, width: int, seed: int = 3):
@@ -121,8 +159,10 @@ def synthetic_color_stacks(n_azimuths: int, height: int, width: int, seed: int =
     rows = np.arange(height, dtype=np.float32)[:, None]
     cols = np.arange(width, dtype=np.float32)[None, :]
     albedo = (0.5 + 0.3 * np.sin(cols / 200.0) * np.cos(rows / 170.0)).astype(np.float32)
-    chroma = [np.float32(c) * (1 + 0.2 * np.sin(cols / (90.0 + 40 * i) + rows / 130.0))
-              for i, c in enumerate((1.2, 1.0, 0.8))]
+    chroma = [
+        np.float32(c) * (1 + 0.2 * np.sin(cols / (90.0 + 40 * i) + rows / 130.0))
+        for i, c in enumerate((1.2, 1.0, 0.8))
+    ]
     stacks = []
     for tint in chroma:
         stack = np.empty((n_azimuths, height, width), np.float32)
@@ -147,13 +187,18 @@ def setup_color(sc: Scenes) -> Case:
         def check():
             out = last["taichi"]
             return agreement(np.zeros(1), 0.0, unit="(numpy is the implementation)") | {
-                "finite": bool(np.isfinite(out).all())}
+                "finite": bool(np.isfinite(out).all())
+            }
+
         return Case(
             taichi=last.keep("taichi", lambda: color.color_map(albedo, red, green, blue)),
-            numpy_parts=[], numpy_pixels=h * w, check=check,
+            numpy_parts=[],
+            numpy_pixels=h * w,
+            check=check,
             timed=f"color.color_map over {N_AZIMUTHS} azimuths (numpy: there is no Taichi kernel)",
             numpy_timed="none: the implementation is numpy, speed-up 1 by definition",
-            extra={"azimuths": N_AZIMUTHS, "implementation": "numpy"})
+            extra={"azimuths": N_AZIMUTHS, "implementation": "numpy"},
+        )
     rows = crop_rows(h, w, NUMPY_MAX_PIXELS)
 
     def check():
@@ -163,7 +208,21 @@ def setup_color(sc: Scenes) -> Case:
 
     return Case(
         taichi=last.keep("taichi", lambda: color.color_map(albedo, red, green, blue)),
-        numpy_parts=[("color_map_reference", last.keep("numpy", lambda: reference(
-            albedo[:rows], red[:, :rows], green[:, :rows], blue[:, :rows])), h / rows)],
-        numpy_pixels=rows * w, check=check, timed=f"color.color_map over {N_AZIMUTHS} azimuths",
-        numpy_timed="color_map_reference", extra={"azimuths": N_AZIMUTHS})
+        numpy_parts=[
+            (
+                "color_map_reference",
+                last.keep(
+                    "numpy",
+                    lambda: reference(
+                        albedo[:rows], red[:, :rows], green[:, :rows], blue[:, :rows]
+                    ),
+                ),
+                h / rows,
+            )
+        ],
+        numpy_pixels=rows * w,
+        check=check,
+        timed=f"color.color_map over {N_AZIMUTHS} azimuths",
+        numpy_timed="color_map_reference",
+        extra={"azimuths": N_AZIMUTHS},
+    )

@@ -15,22 +15,23 @@ DEFAULT_SIZES = "0.3,1.3,5"
 QUICK_SIZES = "0.01"
 QUICK_REPEATS = 2
 
-N_LIGHTS = 12            # K: photometric images per scan (the paper's ring)
-N_LEVELS = 5             # L: fringe periods unwrapped per azimuth
-N_AZIMUTHS = 12          # A: azimuths (the simulator's default), for selection and colour
-COPY_PLANES = 12         # the copy yardstick moves a (COPY_PLANES, H, W) float32 stack
+N_LIGHTS = 12  # K: photometric images per scan (the paper's ring)
+N_LEVELS = 5  # L: fringe periods unwrapped per azimuth
+N_AZIMUTHS = 12  # A: azimuths (the simulator's default), for selection and colour
+COPY_PLANES = 12  # the copy yardstick moves a (COPY_PLANES, H, W) float32 stack
 TARGET_FRACTION_OF_COPY = 0.5
-NUMPY_MAX_PIXELS = 5_100_000     # cheap numpy versions: the whole frame up to 5 Mpx, else a crop
+NUMPY_MAX_PIXELS = 5_100_000  # cheap numpy versions: the whole frame up to 5 Mpx, else a crop
 WARD_SEARCH_NUMPY_PIXELS = 2048  # valid pixels the numpy Ward search runs on
-WARD_FIT_NUMPY_PIXELS = 20_000   # fitted pixels the numpy Ward fit runs on
-MEMORY_SAFETY = 0.85             # use at most this fraction of MemAvailable
-AGREE_MISMATCH_FRACTION = 1e-3   # flags (valid, saturated, holes) may differ at this fraction
-AGREE_QUANTILE = 99.9            # values must agree within the tolerance at this percentile
+WARD_FIT_NUMPY_PIXELS = 20_000  # fitted pixels the numpy Ward fit runs on
+MEMORY_SAFETY = 0.85  # use at most this fraction of MemAvailable
+AGREE_MISMATCH_FRACTION = 1e-3  # flags (valid, saturated, holes) may differ at this fraction
+AGREE_QUANTILE = 99.9  # values must agree within the tolerance at this percentile
 
 
 # ----------------------------------------------------------------------------------------------
 # Sizes
 # ----------------------------------------------------------------------------------------------
+
 
 def parse_sizes(text: str) -> list:
     """``"0.3,1.3,5"`` or ``"480x640"`` items -> [(label, rows, cols)].
@@ -54,8 +55,9 @@ def parse_sizes(text: str) -> list:
         try:
             mpx = float(item)
         except ValueError:
-            raise InputValueError(f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS") \
-                from None
+            raise InputValueError(
+                f"--sizes: {item!r} is neither a number of Mpx nor ROWSxCOLS"
+            ) from None
         if not (math.isfinite(mpx) and mpx > 0):
             raise InputValueError(f"--sizes: {item!r} must be a positive number of Mpx")
         named = next((k for k in NAMED_SIZES if abs(float(k) - mpx) < 1e-9), None)
@@ -79,17 +81,22 @@ def crop_rows(height: int, width: int, max_pixels: int) -> int:
 # Agreement of a kernel and its numpy version
 # ----------------------------------------------------------------------------------------------
 
+
 def agreement(diff, tolerance, mismatches=0, compared_flags=1, unit=""):
     """Summary of |kernel - numpy| over the compared pixels and of the flag mismatches."""
     diff = np.asarray(diff, np.float64).ravel()
     diff = diff[np.isfinite(diff)]
     q = float(np.percentile(diff, AGREE_QUANTILE)) if diff.size else 0.0
     frac = mismatches / max(compared_flags, 1)
-    return {"compared": int(diff.size), "max_abs_diff": float(diff.max()) if diff.size else 0.0,
-            f"p{AGREE_QUANTILE:g}_abs_diff": q, "tolerance": tolerance, "unit": unit,
-            "flag_mismatch_fraction": frac,
-            "agrees": bool(q <= tolerance and frac <= AGREE_MISMATCH_FRACTION
-                           and diff.size > 0)}
+    return {
+        "compared": int(diff.size),
+        "max_abs_diff": float(diff.max()) if diff.size else 0.0,
+        f"p{AGREE_QUANTILE:g}_abs_diff": q,
+        "tolerance": tolerance,
+        "unit": unit,
+        "flag_mismatch_fraction": frac,
+        "agrees": bool(q <= tolerance and frac <= AGREE_MISMATCH_FRACTION and diff.size > 0),
+    }
 
 
 def nan_pattern_diff(a, b):
@@ -102,6 +109,7 @@ def nan_pattern_diff(a, b):
 # ----------------------------------------------------------------------------------------------
 # The cases
 # ----------------------------------------------------------------------------------------------
+
 
 @dataclass
 class Case:
@@ -129,6 +137,7 @@ class Last:
     def keep(self, key, fn):
         def run():
             self.values[key] = fn()
+
         return run
 
     def __getitem__(self, key):
@@ -158,6 +167,7 @@ def ward_scene(sc: Scenes):
     def build():
         images, _, lights = bench_ward.relief_scene(sc.height, N_LIGHTS, sc.seed, width=sc.width)
         return images, lights, lambertian.lambertian_stereo(images, lights)
+
     return sc.get("ward", build)
 
 
@@ -166,7 +176,7 @@ def fusion_scene(sc: Scenes):
     from scripts.bench import fusion as bench_fusion
 
     def build():
-        _, normals, h_sl, valid = bench_fusion.synthetic_scene(sc.height, sc.width,
-                                                               seed=sc.seed)
+        _, normals, h_sl, valid = bench_fusion.synthetic_scene(sc.height, sc.width, seed=sc.seed)
         return normals, fusion.median_filter_sl(h_sl, 5), valid
+
     return sc.get("fusion", build)

@@ -26,9 +26,20 @@ from pathlib import Path
 
 import numpy as np
 
-IGNORED_KEYS = {"timings_s", "timeline", "cpu_s", "software", "runtime", "seconds", "path",
-                "source_scan",
-                "scan", "created", "date", "elapsed_s"}
+IGNORED_KEYS = {
+    "timings_s",
+    "timeline",
+    "cpu_s",
+    "software",
+    "runtime",
+    "seconds",
+    "path",
+    "source_scan",
+    "scan",
+    "created",
+    "date",
+    "elapsed_s",
+}
 """result.json keys whose values depend on the run, not on the numbers (anywhere in the tree)."""
 
 
@@ -36,6 +47,7 @@ def convert(scan: Path, out: Path, frame_format: str) -> Path:
     """``scan``'s frames rewritten as ``frame_format`` into ``out`` (a new folder)."""
     from acquisition.scan import load_scan
     from acquisition.scan.imageio import write_json_atomic, write_png, write_tiff
+
     src = load_scan(scan)
     if out.exists():
         raise SystemExit(f"{out} exists")
@@ -94,16 +106,21 @@ def _walk(a, b, path: str, rtol: float, atol: float, diffs: list, worst: list) -
 def compare(out_a: Path, out_b: Path, rtol: float = 1e-5, atol: float = 1e-6) -> list[str]:
     """Differences beyond tolerance between two reconstructions (empty: they agree)."""
     from acquisition.scan.imageio import read_image
+
     diffs: list[str] = []
     worst: list = []
     ra = json.loads((out_a / "result.json").read_text())
     rb = json.loads((out_b / "result.json").read_text())
     _walk(ra, rb, "", rtol, atol, diffs, worst)
     worst.sort(reverse=True)
-    print(f"result.json: {len(worst)} numbers compared; largest relative differences: "
-          + ", ".join(f"{p} {d:.1e}" for d, p in worst[:3]))
-    names = sorted({p.name for p in out_a.iterdir() if p.suffix in (".tif", ".png")}
-                   | {p.name for p in out_b.iterdir() if p.suffix in (".tif", ".png")})
+    print(
+        f"result.json: {len(worst)} numbers compared; largest relative differences: "
+        + ", ".join(f"{p} {d:.1e}" for d, p in worst[:3])
+    )
+    names = sorted(
+        {p.name for p in out_a.iterdir() if p.suffix in (".tif", ".png")}
+        | {p.name for p in out_b.iterdir() if p.suffix in (".tif", ".png")}
+    )
     for name in names:
         if not (out_a / name).is_file() or not (out_b / name).is_file():
             diffs.append(f"{name}: only in {'A' if (out_a / name).is_file() else 'B'}")
@@ -132,8 +149,11 @@ def compare(out_a: Path, out_b: Path, rtol: float = 1e-5, atol: float = 1e-6) ->
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m scripts.bench.e2e_compare", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.bench.e2e_compare",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = p.add_subparsers(dest="what", required=True)
     c = sub.add_parser("convert")
     c.add_argument("scan", type=Path)

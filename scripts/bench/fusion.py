@@ -49,9 +49,9 @@ from scripts.bench.benchmarking import (
 )
 
 TARGET_MPX_SWEEPS = 200.0
-TARGET_LSQ_SECONDS = 5.0         # the fusion issue: lsq fusion of a 5 Mpx scan <= 5 s (2 cores)
-PAPER_PITCH_MM = 0.0268          # 6.7 um / 4x (the paper's chi)
-SYNTHETIC_SL_SIGMA_MM = 0.010    # the scene's structured-light noise (its uncertainty map)
+TARGET_LSQ_SECONDS = 5.0  # the fusion issue: lsq fusion of a 5 Mpx scan <= 5 s (2 cores)
+PAPER_PITCH_MM = 0.0268  # 6.7 um / 4x (the paper's chi)
+SYNTHETIC_SL_SIGMA_MM = 0.010  # the scene's structured-light noise (its uncertainty map)
 
 
 def _box_blur(a: np.ndarray, radius: int, axis: int) -> np.ndarray:
@@ -67,7 +67,7 @@ def _box_blur(a: np.ndarray, radius: int, axis: int) -> np.ndarray:
 
 def gaussian_like_blur(a: np.ndarray, sigma_px: float) -> np.ndarray:
     """Three box blurs per axis (close to a Gaussian of the given sigma), numpy only."""
-    radius = max(1, int(round((np.sqrt(4 * sigma_px ** 2 + 1) - 1) / 2)))
+    radius = max(1, int(round((np.sqrt(4 * sigma_px**2 + 1) - 1) / 2)))
     out = a.astype(np.float64)
     for axis in (0, 1):
         for _ in range(3):
@@ -87,8 +87,8 @@ def synthetic_scene(height: int, width: int, pitch_mm: float = PAPER_PITCH_MM, s
     ax, ay = 0.6 * width * pitch_mm, 0.6 * height * pitch_mm
     # Dome 3 mm high: h = 3 (1 - (x/ax)^2 - (y/ay)^2).
     h = 3.0 * (1 - (x / ax) ** 2 - (y / ay) ** 2)
-    gx = -6.0 * x / ax ** 2
-    gy = -6.0 * y / ay ** 2
+    gx = -6.0 * x / ax**2
+    gy = -6.0 * y / ay**2
     # V grooves ("wedges"): depth 0.25 mm, half-width 0.5 mm, random lines.
     groove = np.zeros_like(h)
     for _ in range(40):
@@ -97,8 +97,8 @@ def synthetic_scene(height: int, width: int, pitch_mm: float = PAPER_PITCH_MM, s
         x0 = rng.uniform(-0.4, 0.4) * width * pitch_mm
         y0 = rng.uniform(-0.4, 0.4) * height * pitch_mm
         length = rng.uniform(2.0, 8.0)
-        t = (x - x0) * ux + (y - y0) * uy                 # along the groove
-        d = -(x - x0) * uy + (y - y0) * ux                # across
+        t = (x - x0) * ux + (y - y0) * uy  # along the groove
+        d = -(x - x0) * uy + (y - y0) * ux  # across
         inside = (np.abs(d) < 0.5) & (np.abs(t) < length / 2)
         depth = np.where(inside, 0.25 * (1 - np.abs(d) / 0.5), 0.0)
         deeper = depth > groove
@@ -107,8 +107,8 @@ def synthetic_scene(height: int, width: int, pitch_mm: float = PAPER_PITCH_MM, s
         dgx = np.where(inside, -0.5 * sgn * -uy, 0.0)
         dgy = np.where(inside, -0.5 * sgn * ux, 0.0)
         groove = np.where(deeper, depth, groove)
-        gx = np.where(deeper, -6.0 * x / ax ** 2 - dgx, gx)
-        gy = np.where(deeper, -6.0 * y / ay ** 2 - dgy, gy)
+        gx = np.where(deeper, -6.0 * x / ax**2 - dgx, gx)
+        gy = np.where(deeper, -6.0 * y / ay**2 - dgy, gy)
     h = h - groove
     # Gaussian bumps, 0.1-0.3 mm high, 1-3 mm wide.
     for _ in range(30):
@@ -123,7 +123,7 @@ def synthetic_scene(height: int, width: int, pitch_mm: float = PAPER_PITCH_MM, s
     noise = np.deg2rad(0.3)
     px = gx + rng.normal(0, noise, gx.shape)
     py = gy + rng.normal(0, noise, gy.shape)
-    nz = 1 / np.sqrt(1 + px ** 2 + py ** 2)
+    nz = 1 / np.sqrt(1 + px**2 + py**2)
     normals = np.stack([-px * nz, -py * nz, nz], axis=-1).astype(np.float32)
     # Structured light: blurred over ~3 px, 10 um noise, holes at groove bottoms and at random.
     h_sl = gaussian_like_blur(h, 3.0) + rng.normal(0, 0.010, h.shape)
@@ -179,24 +179,35 @@ def lsq_benchmark(normals, h_sl, valid, chi, truth, inner, repeats) -> dict:
     runs.sort(key=lambda x: x[0])
     med_s, res = runs[len(runs) // 2]
     err = (res.height.astype(np.float64) - truth)[inner & np.isfinite(res.height)]
-    return {"warm_up_s": first_s, "median_s": med_s, "min_s": runs[0][0], "max_s": runs[-1][0],
-            "runs": repeats, "phases_s": res.timings,
-            "iterations": [s["iterations"] for s in res.solves],
-            "solve_seconds": [s["seconds"] for s in res.solves],
-            "rms_vs_truth_um": float(np.sqrt(np.mean(err ** 2)) * 1e3),
-            "normal_sigma_deg": res.normal_sigma_deg, "crossover_px": res.crossover_px,
-            "counts": res.counts}
+    return {
+        "warm_up_s": first_s,
+        "median_s": med_s,
+        "min_s": runs[0][0],
+        "max_s": runs[-1][0],
+        "runs": repeats,
+        "phases_s": res.timings,
+        "iterations": [s["iterations"] for s in res.solves],
+        "solve_seconds": [s["seconds"] for s in res.solves],
+        "rms_vs_truth_um": float(np.sqrt(np.mean(err**2)) * 1e3),
+        "normal_sigma_deg": res.normal_sigma_deg,
+        "crossover_px": res.crossover_px,
+        "counts": res.counts,
+    }
 
 
 def print_lsq(info, h, w, lsq, sl_rms):
     print()
     print(f"arch={info.arch} backend={info.backend} map {h} x {w} ({h * w / 1e6:.2f} Mpx)")
-    print(f"fuse_lsq: median {lsq['median_s']:.2f} s (min {lsq['min_s']:.2f}, max "
-          f"{lsq['max_s']:.2f}, {lsq['runs']} runs; warm-up {lsq['warm_up_s']:.2f} s), "
-          f"iterations per solve {lsq['iterations']}")
+    print(
+        f"fuse_lsq: median {lsq['median_s']:.2f} s (min {lsq['min_s']:.2f}, max "
+        f"{lsq['max_s']:.2f}, {lsq['runs']} runs; warm-up {lsq['warm_up_s']:.2f} s), "
+        f"iterations per solve {lsq['iterations']}"
+    )
     print("  phases: " + ", ".join(f"{k} {v:.2f} s" for k, v in lsq["phases_s"].items()))
-    print(f"  RMS vs truth {lsq['rms_vs_truth_um']:.2f} um (structured light alone "
-          f"{sl_rms:.2f} um); crossover {lsq['crossover_px']:.0f} px")
+    print(
+        f"  RMS vs truth {lsq['rms_vs_truth_um']:.2f} um (structured light alone "
+        f"{sl_rms:.2f} um); crossover {lsq['crossover_px']:.0f} px"
+    )
     verdict = "met" if lsq["median_s"] <= TARGET_LSQ_SECONDS else "MISSED"
     print(f"target fuse_lsq <= {TARGET_LSQ_SECONDS:.0f} s: {lsq['median_s']:.2f} s ({verdict})")
 
@@ -209,12 +220,24 @@ def main(argv=None):
     ap.add_argument("--pitch", type=float, default=PAPER_PITCH_MM, help="chi, mm")
     ap.add_argument("--repeats", type=int, default=10, help="timed sweeps of each case")
     ap.add_argument("--omega", type=float, default=fusion.DEFAULT_OMEGA)
-    ap.add_argument("--fuse-repeats", type=int, default=3,
-                    help="runs of each fuse_height case (median time reported)")
-    ap.add_argument("--reference-sweeps", type=int, default=600,
-                    help="SOR sweeps for the converged minimizer (0 skips the comparison)")
-    ap.add_argument("--reach-max-sweeps", type=int, default=1500,
-                    help="cap on the sweeps of the distance-to-minimizer table")
+    ap.add_argument(
+        "--fuse-repeats",
+        type=int,
+        default=3,
+        help="runs of each fuse_height case (median time reported)",
+    )
+    ap.add_argument(
+        "--reference-sweeps",
+        type=int,
+        default=600,
+        help="SOR sweeps for the converged minimizer (0 skips the comparison)",
+    )
+    ap.add_argument(
+        "--reach-max-sweeps",
+        type=int,
+        default=1500,
+        help="cap on the sweeps of the distance-to-minimizer table",
+    )
     ap.add_argument("--lsq-repeats", type=int, default=3, help="timed runs of fuse_lsq")
     ap.add_argument("--only-lsq", action="store_true", help="part 4 (fuse_lsq) only")
     ap.add_argument("--seed", type=int, default=0)
@@ -235,10 +258,17 @@ def main(argv=None):
     print_lsq(info, h, w, lsq, sl_rms)
     if args.only_lsq:
         if args.json:
-            write_json(args.json, {"benchmark": "fusion", "shape": {"height": h, "width": w,
-                                                                    "pitch_mm": chi},
-                                   "machine": machine_info(info), "lsq": lsq,
-                                   "structured_light_rms_um": sl_rms, "args": args_dict(args)})
+            write_json(
+                args.json,
+                {
+                    "benchmark": "fusion",
+                    "shape": {"height": h, "width": w, "pitch_mm": chi},
+                    "machine": machine_info(info),
+                    "lsq": lsq,
+                    "structured_light_rms_um": sl_rms,
+                    "args": args_dict(args),
+                },
+            )
         return
 
     # 1. Sweep throughput on the scene's own buffers.
@@ -256,44 +286,81 @@ def main(argv=None):
         ("taichi copy", lambda: taichi_copy_2d(copy_src, copy_dst)),
     ]
     print(f"timing sweeps, {args.repeats} interleaved rounds ...", flush=True)
-    first, times = time_interleaved([(name, fn, args.repeats) for name, fn in cases],
-                                    announce=False)
+    first, times = time_interleaved(
+        [(name, fn, args.repeats) for name, fn in cases], announce=False
+    )
     sweep_rows = {}
     for name, _ in cases:
         t = times[name]
         med = float(np.median(t))
-        sweep_rows[name] = {"first_call_s": first[name], **timing_stats(t, "ms"),
-                            "mpx_sweeps_per_s": pixels / med / 1e6}
+        sweep_rows[name] = {
+            "first_call_s": first[name],
+            **timing_stats(t, "ms"),
+            "mpx_sweeps_per_s": pixels / med / 1e6,
+        }
 
     # 2. Time to converge.  Warm-up on a crop compiles every kernel variant first.
     crop = (slice(0, 64), slice(0, 64))
     for method in fusion.METHODS:
-        fusion.fuse_height(normals[crop], h_sl[crop], chi, valid[crop], method=method,
-                           omega=args.omega, max_sweeps=12)
+        fusion.fuse_height(
+            normals[crop],
+            h_sl[crop],
+            chi,
+            valid[crop],
+            method=method,
+            omega=args.omega,
+            max_sweeps=12,
+        )
     minimizer = None
     if args.reference_sweeps > 0:
         print(f"converged minimizer: {args.reference_sweeps} SOR sweeps ...", flush=True)
-        minimizer = fusion.fuse_height(normals, h_sl, chi, valid, method="sor", omega=args.omega,
-                                       min_sweeps=args.reference_sweeps,
-                                       max_sweeps=args.reference_sweeps, energy_every=0)
+        minimizer = fusion.fuse_height(
+            normals,
+            h_sl,
+            chi,
+            valid,
+            method="sor",
+            omega=args.omega,
+            min_sweeps=args.reference_sweeps,
+            max_sweeps=args.reference_sweeps,
+            energy_every=0,
+        )
     runs = {}
     for rule, tol in (("chi/100", chi / 100), ("chi/1e4", chi / 1e4)):
         for method in fusion.METHODS:
-            print(f"fuse_height method={method} tol={rule}, {args.fuse_repeats} runs ...",
-                  flush=True)
-            results = [fusion.fuse_height(normals, h_sl, chi, valid, method=method,
-                                          omega=args.omega, tol=tol, max_sweeps=5000)
-                       for _ in range(args.fuse_repeats)]
+            print(
+                f"fuse_height method={method} tol={rule}, {args.fuse_repeats} runs ...", flush=True
+            )
+            results = [
+                fusion.fuse_height(
+                    normals,
+                    h_sl,
+                    chi,
+                    valid,
+                    method=method,
+                    omega=args.omega,
+                    tol=tol,
+                    max_sweeps=5000,
+                )
+                for _ in range(args.fuse_repeats)
+            ]
             res = results[0]
             sweep_s = [r.seconds for r in results]
             total_s = [r.seconds_total for r in results]
-            row = {"method": method, "tol_rule": rule, "tol_mm": tol, "sweeps": res.sweeps,
-                   "converged": res.converged, "sweep_seconds": float(np.median(sweep_s)),
-                   "sweep_seconds_min": min(sweep_s), "sweep_seconds_max": max(sweep_s),
-                   "total_seconds": float(np.median(total_s)),
-                   "energy": res.history[-1]["energy"],
-                   "rms_vs_truth_um": rms_um(res.height, truth, inner),
-                   "rms_h0_vs_truth_um": rms_um(res.h0, truth, inner)}
+            row = {
+                "method": method,
+                "tol_rule": rule,
+                "tol_mm": tol,
+                "sweeps": res.sweeps,
+                "converged": res.converged,
+                "sweep_seconds": float(np.median(sweep_s)),
+                "sweep_seconds_min": min(sweep_s),
+                "sweep_seconds_max": max(sweep_s),
+                "total_seconds": float(np.median(total_s)),
+                "energy": res.history[-1]["energy"],
+                "rms_vs_truth_um": rms_um(res.height, truth, inner),
+                "rms_h0_vs_truth_um": rms_um(res.h0, truth, inner),
+            }
             if minimizer is not None:
                 row["rms_vs_minimizer_um"] = rms_um(res.height, minimizer.height, inner)
             runs[f"{method} {rule}"] = row
@@ -303,60 +370,96 @@ def main(argv=None):
     if minimizer is not None:
         for method in fusion.METHODS:
             print(f"distance to the minimizer per sweep, method={method} ...", flush=True)
-            reach[method] = sweeps_to_reach(method, h0, problem_raw(normals, h_sl, chi, valid),
-                                            minimizer.height, inner, args.omega,
-                                            args.reach_max_sweeps)
-        med = {"paper": sweep_rows["paper"]["median_ms"] / 1e3,
-               "sor": sweep_rows["sor"]["median_ms"] / 1e3}
+            reach[method] = sweeps_to_reach(
+                method,
+                h0,
+                problem_raw(normals, h_sl, chi, valid),
+                minimizer.height,
+                inner,
+                args.omega,
+                args.reach_max_sweeps,
+            )
+        med = {
+            "paper": sweep_rows["paper"]["median_ms"] / 1e3,
+            "sor": sweep_rows["sor"]["median_ms"] / 1e3,
+        }
         for method, rows in reach.items():
             for row in rows:
-                row["sweep_seconds"] = (row["sweeps"] * med[method]
-                                        if row["sweeps"] is not None else None)
+                row["sweep_seconds"] = (
+                    row["sweeps"] * med[method] if row["sweeps"] is not None else None
+                )
     print()
-    print(f"arch={info.arch} backend={info.backend} map {h} x {w} ({pixels / 1e6:.2f} Mpx), "
-          f"chi = {chi} mm, omega = {args.omega}")
-    header = (f"{'sweep case':<16}{'first s':>9}{'median ms':>11}{'min ms':>9}{'max ms':>9}"
-              f"{'Mpx*sweeps/s':>14}")
+    print(
+        f"arch={info.arch} backend={info.backend} map {h} x {w} ({pixels / 1e6:.2f} Mpx), "
+        f"chi = {chi} mm, omega = {args.omega}"
+    )
+    header = (
+        f"{'sweep case':<16}{'first s':>9}{'median ms':>11}{'min ms':>9}{'max ms':>9}"
+        f"{'Mpx*sweeps/s':>14}"
+    )
     print_header(header)
     for name, r in sweep_rows.items():
-        print(f"{name:<16}{r['first_call_s']:>9.2f}{r['median_ms']:>11.2f}{r['min_ms']:>9.2f}"
-              f"{r['max_ms']:>9.2f}{r['mpx_sweeps_per_s']:>14.0f}")
+        print(
+            f"{name:<16}{r['first_call_s']:>9.2f}{r['median_ms']:>11.2f}{r['min_ms']:>9.2f}"
+            f"{r['max_ms']:>9.2f}{r['mpx_sweeps_per_s']:>14.0f}"
+        )
     print()
-    print(f"structured light alone: RMS {sl_rms:.2f} um vs truth (finite pixels, 16 px border "
-          "excluded)")
+    print(
+        f"structured light alone: RMS {sl_rms:.2f} um vs truth (finite pixels, 16 px border "
+        "excluded)"
+    )
     if minimizer is not None:
-        print(f"minimizer ({args.reference_sweeps} SOR sweeps): RMS "
-              f"{rms_um(minimizer.height, truth, inner):.3f} um vs truth, "
-              f"E = {minimizer.history[-1]['energy']:.6g}")
-    header = (f"{'fusion':<18}{'sweeps':>7}{'conv':>6}{'sweeps s':>10}{'total s':>9}"
-              f"{'energy':>12}{'RMS truth um':>14}{'RMS min. um':>13}")
+        print(
+            f"minimizer ({args.reference_sweeps} SOR sweeps): RMS "
+            f"{rms_um(minimizer.height, truth, inner):.3f} um vs truth, "
+            f"E = {minimizer.history[-1]['energy']:.6g}"
+        )
+    header = (
+        f"{'fusion':<18}{'sweeps':>7}{'conv':>6}{'sweeps s':>10}{'total s':>9}"
+        f"{'energy':>12}{'RMS truth um':>14}{'RMS min. um':>13}"
+    )
     print_header(header)
     for name, r in runs.items():
         vs_min = f"{r['rms_vs_minimizer_um']:.3f}" if "rms_vs_minimizer_um" in r else "-"
-        print(f"{name:<18}{r['sweeps']:>7}{str(r['converged']):>6}{r['sweep_seconds']:>10.2f}"
-              f"{r['total_seconds']:>9.2f}{r['energy']:>12.6g}{r['rms_vs_truth_um']:>14.3f}"
-              f"{vs_min:>13}")
+        print(
+            f"{name:<18}{r['sweeps']:>7}{str(r['converged']):>6}{r['sweep_seconds']:>10.2f}"
+            f"{r['total_seconds']:>9.2f}{r['energy']:>12.6g}{r['rms_vs_truth_um']:>14.3f}"
+            f"{vs_min:>13}"
+        )
     speedups = {}
     for rule in ("chi/100", "chi/1e4"):
         p, s = runs[f"paper {rule}"], runs[f"sor {rule}"]
-        speedups[rule] = {"sweeps": p["sweeps"] / s["sweeps"],
-                          "time": p["sweep_seconds"] / s["sweep_seconds"]}
-        print(f"sor vs paper, tol {rule}: {speedups[rule]['sweeps']:.2f}x fewer sweeps, "
-              f"{speedups[rule]['time']:.2f}x less sweep time")
+        speedups[rule] = {
+            "sweeps": p["sweeps"] / s["sweeps"],
+            "time": p["sweep_seconds"] / s["sweep_seconds"],
+        }
+        print(
+            f"sor vs paper, tol {rule}: {speedups[rule]['sweeps']:.2f}x fewer sweeps, "
+            f"{speedups[rule]['time']:.2f}x less sweep time"
+        )
     if reach:
         print()
-        header = (f"{'within um of min.':<18}{'paper sweeps':>13}{'paper s':>9}{'sor sweeps':>12}"
-                  f"{'sor s':>8}{'time ratio':>12}")
+        header = (
+            f"{'within um of min.':<18}{'paper sweeps':>13}{'paper s':>9}{'sor sweeps':>12}"
+            f"{'sor s':>8}{'time ratio':>12}"
+        )
         print_header(header)
         for p_row, s_row in zip(reach["paper"], reach["sor"]):
+
             def cell(row, key, fmt):
                 return fmt.format(row[key]) if row[key] is not None else "-"
-            ratio = (p_row["sweep_seconds"] / s_row["sweep_seconds"]
-                     if p_row["sweeps"] is not None and s_row["sweeps"] is not None else None)
-            print(f"{p_row['within_um']:<18}{cell(p_row, 'sweeps', '{:d}'):>13}"
-                  f"{cell(p_row, 'sweep_seconds', '{:.2f}'):>9}{cell(s_row, 'sweeps', '{:d}'):>12}"
-                  f"{cell(s_row, 'sweep_seconds', '{:.2f}'):>8}"
-                  f"{(f'{ratio:.1f}x' if ratio else '-'):>12}")
+
+            ratio = (
+                p_row["sweep_seconds"] / s_row["sweep_seconds"]
+                if p_row["sweeps"] is not None and s_row["sweeps"] is not None
+                else None
+            )
+            print(
+                f"{p_row['within_um']:<18}{cell(p_row, 'sweeps', '{:d}'):>13}"
+                f"{cell(p_row, 'sweep_seconds', '{:.2f}'):>9}{cell(s_row, 'sweeps', '{:d}'):>12}"
+                f"{cell(s_row, 'sweep_seconds', '{:.2f}'):>8}"
+                f"{(f'{ratio:.1f}x' if ratio else '-'):>12}"
+            )
     measured = sweep_rows["paper"]["mpx_sweeps_per_s"]
     verdict = "met" if measured >= TARGET_MPX_SWEEPS else "MISSED"
     print(f"target paper sweep >= {TARGET_MPX_SWEEPS:.0f} Mpx*sweeps/s: {measured:.0f} ({verdict})")
@@ -372,10 +475,15 @@ def main(argv=None):
             "sweeps_to_reach_minimizer": reach,
             "lsq": lsq,
             "structured_light_rms_um": sl_rms,
-            "minimizer_rms_vs_truth_um": (rms_um(minimizer.height, truth, inner)
-                                          if minimizer is not None else None),
-            "target": {"paper_mpx_sweeps_per_s": TARGET_MPX_SWEEPS, "measured": measured,
-                       "lsq_seconds": TARGET_LSQ_SECONDS, "lsq_measured": lsq["median_s"]},
+            "minimizer_rms_vs_truth_um": (
+                rms_um(minimizer.height, truth, inner) if minimizer is not None else None
+            ),
+            "target": {
+                "paper_mpx_sweeps_per_s": TARGET_MPX_SWEEPS,
+                "measured": measured,
+                "lsq_seconds": TARGET_LSQ_SECONDS,
+                "lsq_measured": lsq["median_s"],
+            },
             "args": args_dict(args),
         }
         write_json(args.json, result)

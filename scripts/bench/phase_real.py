@@ -20,7 +20,7 @@ ESTIMATOR_NOTES = {
     "carre": "Carré, step estimated (as the pipeline ran it before)",
     "lsq + compensation": "phase-error curve (orders N, 2N, ...) estimated on the board itself",
     "carre + compensation": "phase-error curve (orders 1..8) estimated on the board itself; "
-                            "refused where it folds the phase over (not invertible)",
+    "refused where it folds the phase over (not invertible)",
     "lsq, measured steps": "least squares with the per-frame steps measured on the frames",
 }
 
@@ -29,8 +29,9 @@ def format_table(result: dict) -> str:
     from acquisition.evaluation.phase_real import summary_table
 
     rows = summary_table(result)
-    refused = {(r["estimator"], r["n_steps"]) for r in result["rows"]
-               if r.get("compensated") is False}
+    refused = {
+        (r["estimator"], r["n_steps"]) for r in result["rows"] if r.get("compensated") is False
+    }
     freqs = sorted({f for r in rows for f in r if isinstance(f, int)}, reverse=True)
     head = "| estimator | N | " + " | ".join(f"F={f} worst / mean (rad RMS)" for f in freqs)
     lines = [head + " |", "|---|---|" + "---|" * len(freqs)]
@@ -41,8 +42,10 @@ def format_table(result: dict) -> str:
             cells.append("-" if v is None else f"{v['max']:.4f} / {v['mean']:.4f} ({v['sets']})")
         name = r["estimator"] + (" (split halves)" if r["n_steps"] == 12 else "")
         if (r["estimator"], r["n_steps"]) in refused:
-            name += " (refused on some or all sets: the curve is not invertible or not "\
-                    "reproducible; those sets stay uncompensated)"
+            name += (
+                " (refused on some or all sets: the curve is not invertible or not "
+                "reproducible; those sets stay uncompensated)"
+            )
         lines.append(f"| {name} | {r['n_steps']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -58,9 +61,11 @@ def run(folder=None, json_path=None, quiet=False) -> dict:
     result["machine"] = machine_info(info)
     result["estimators"] = ESTIMATOR_NOTES
     if not quiet:
-        print(f"real board {board.folder}: phase error against the 12-step least-squares phase, "
-              f"degree-{result['surface_degree']} surface removed over the mask; worst / mean "
-              f"over the disjoint sets (their number)")
+        print(
+            f"real board {board.folder}: phase error against the 12-step least-squares phase, "
+            f"degree-{result['surface_degree']} surface removed over the mask; worst / mean "
+            f"over the disjoint sets (their number)"
+        )
         print(format_table(result))
     if json_path:
         write_json(json_path, result, default=float, announce=not quiet)

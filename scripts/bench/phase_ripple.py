@@ -66,15 +66,19 @@ def _true_reference_phase(measured, nominal, ok):
 
 def _phases(scan, corrector, cfg, a):
     from acquisition.reconstruction.structured_light import _reference, _role_phases
-    ref, comps, report, _ = _reference(scan, corrector, cfg, a, scan.periods("fringe"),
-                                       measure_steps=False)
-    obj = _role_phases(scan, corrector, cfg, "fringe", a, scan.periods("fringe"),
-                       steps=ref.steps, comps=comps)
+
+    ref, comps, report, _ = _reference(
+        scan, corrector, cfg, a, scan.periods("fringe"), measure_steps=False
+    )
+    obj = _role_phases(
+        scan, corrector, cfg, "fringe", a, scan.periods("fringe"), steps=ref.steps, comps=comps
+    )
     return ref, obj, report
 
 
-def measure(scan_dir: Path, estimator: str = "lsq", erode_px: int = 4,
-            baseline_dir: Path | None = None) -> dict:
+def measure(
+    scan_dir: Path, estimator: str = "lsq", erode_px: int = 4, baseline_dir: Path | None = None
+) -> dict:
     import tifffile
     from scipy.ndimage import binary_erosion
 
@@ -103,13 +107,19 @@ def measure(scan_dir: Path, estimator: str = "lsq", erode_px: int = 4,
     with Corrector(scan) as corrector:
         for a in g.azimuths_deg:
             b_phases = {}
-            for comp in ((False, True) if base is not None else ()):
+            for comp in (False, True) if base is not None else ():
                 # the baseline rig's phases, compensated alike: the compensation fits the
                 # phase-locked errors both rigs share (projector pixelation) in both
-                bref, bobj, _ = _phases(base, base_corr, StructuredLightConfig(
-                    estimator=estimator, compensation=comp), a)
-                b_phases[comp] = (bref.phases[-1].astype(np.float64),
-                                  bobj.phases[-1].astype(np.float64))
+                bref, bobj, _ = _phases(
+                    base,
+                    base_corr,
+                    StructuredLightConfig(estimator=estimator, compensation=comp),
+                    a,
+                )
+                b_phases[comp] = (
+                    bref.phases[-1].astype(np.float64),
+                    bobj.phases[-1].astype(np.float64),
+                )
             c, sn = math.cos(math.radians(a)), math.sin(math.radians(a))
             nominal = s * 2 * math.pi * (x * c + y * sn) / p
             row = {"azimuth_deg": float(a)}
@@ -126,28 +136,40 @@ def measure(scan_dir: Path, estimator: str = "lsq", erode_px: int = 4,
                 e_r = _wrap(rp - true_ref)
                 e_o = _wrap(op - true_obj)
                 key = "compensated" if comp else "uncompensated"
-                region = ok_r & obj_mask & smooth      # the reference over the object's pixels
-                row[key] = {"reference_ripple_rad": _ripple(e_r[ok_r], true_ref[ok_r], orders),
-                            "reference_ripple_object_region_rad": _ripple(
-                                e_r[region], true_ref[region], orders),
-                            "object_ripple_rad": _ripple(e_o[ok_o], true_obj[ok_o], orders),
-                            "object_pixels": int(ok_o.sum()),
-                            "reference_plane_report": report}
+                region = ok_r & obj_mask & smooth  # the reference over the object's pixels
+                row[key] = {
+                    "reference_ripple_rad": _ripple(e_r[ok_r], true_ref[ok_r], orders),
+                    "reference_ripple_object_region_rad": _ripple(
+                        e_r[region], true_ref[region], orders
+                    ),
+                    "object_ripple_rad": _ripple(e_o[ok_o], true_obj[ok_o], orders),
+                    "object_pixels": int(ok_o.sum()),
+                    "reference_plane_report": report,
+                }
                 if base is not None:  # what this rig adds to the baseline's phase
                     b_rp, b_op = b_phases[comp]
                     d_r, d_o = _wrap(rp - b_rp), _wrap(op - b_op)
                     okr, oko = ok_r & np.isfinite(d_r), ok_o & np.isfinite(d_o)
                     regb = region & np.isfinite(d_r)
-                    row[key].update({
-                        "added_reference_ripple_rad": _ripple(d_r[okr], true_ref[okr], orders),
-                        "added_reference_ripple_object_region_rad": _ripple(
-                            d_r[regb], true_ref[regb], orders),
-                        "added_object_ripple_rad": _ripple(d_o[oko], true_obj[oko], orders)})
+                    row[key].update(
+                        {
+                            "added_reference_ripple_rad": _ripple(d_r[okr], true_ref[okr], orders),
+                            "added_reference_ripple_object_region_rad": _ripple(
+                                d_r[regb], true_ref[regb], orders
+                            ),
+                            "added_object_ripple_rad": _ripple(d_o[oko], true_obj[oko], orders),
+                        }
+                    )
             rows.append(row)
     if base_corr is not None:
         base_corr.close()
-    out = {"scan": str(scan_dir), "estimator": estimator, "orders": list(orders),
-           "azimuths": rows, "baseline": str(baseline_dir) if baseline_dir else None}
+    out = {
+        "scan": str(scan_dir),
+        "estimator": estimator,
+        "orders": list(orders),
+        "azimuths": rows,
+        "baseline": str(baseline_dir) if baseline_dir else None,
+    }
     keys = ["reference_ripple_rad", "reference_ripple_object_region_rad", "object_ripple_rad"]
     if base is not None:
         keys += ["added_" + k for k in keys]
@@ -155,12 +177,16 @@ def measure(scan_dir: Path, estimator: str = "lsq", erode_px: int = 4,
         before = float(np.mean([r["uncompensated"][where] for r in rows]))
         after = float(np.mean([r["compensated"][where] for r in rows]))
         out[where] = {"before": before, "after": after, "ratio": after / before}
-    plane = [r["compensated"]["reference_plane_report"] for r in rows
-             if r["compensated"]["reference_plane_report"].get("estimated")]
+    plane = [
+        r["compensated"]["reference_plane_report"]
+        for r in rows
+        if r["compensated"]["reference_plane_report"].get("estimated")
+    ]
     out["reference_plane_as_the_stage_measures_it"] = {
         "before": float(np.mean([q["before_rms_rad"] for q in plane])) if plane else None,
         "after": float(np.mean([q["after_rms_rad"] for q in plane])) if plane else None,
-        "azimuths_compensated": len(plane)}
+        "azimuths_compensated": len(plane),
+    }
     return out
 
 
@@ -180,17 +206,30 @@ def main(argv=None):
     ap.add_argument("--target", default="tablet")
     ap.add_argument("--pitch", type=float, default=0.05)
     ap.add_argument("--shape", default="216x216")
-    ap.add_argument("--options", default="projector_gamma=2.2",
-                    help="comma-separated SimulationConfig/Optics overrides (KEY=VALUE)")
-    ap.add_argument("--baseline-options", default=None,
-                    help="also simulate with these options (\"\" = the ideal rig), same seed, "
-                         "and measure the ripple of the phase difference to it")
+    ap.add_argument(
+        "--options",
+        default="projector_gamma=2.2",
+        help="comma-separated SimulationConfig/Optics overrides (KEY=VALUE)",
+    )
+    ap.add_argument(
+        "--baseline-options",
+        default=None,
+        help='also simulate with these options ("" = the ideal rig), same seed, '
+        "and measure the ripple of the phase difference to it",
+    )
     ap.add_argument("--estimator", default="lsq")
-    ap.add_argument("--samples", type=int, default=None,
-                    help="reference-plane pixels the stage fits its curve on (default the "
-                         "stage's COMPENSATION_SAMPLES)")
-    ap.add_argument("--work-dir", type=Path,
-                    default=Path.home() / ".cache" / "reliefscan" / "bench-phase-ripple")
+    ap.add_argument(
+        "--samples",
+        type=int,
+        default=None,
+        help="reference-plane pixels the stage fits its curve on (default the "
+        "stage's COMPENSATION_SAMPLES)",
+    )
+    ap.add_argument(
+        "--work-dir",
+        type=Path,
+        default=Path.home() / ".cache" / "reliefscan" / "bench-phase-ripple",
+    )
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
@@ -203,14 +242,19 @@ def main(argv=None):
     rows, cols = (int(v) for v in args.shape.lower().split("x"))
 
     def scan_for(over):
-        name = f"{args.target}_{args.pitch}_{args.shape}_" + "_".join(f"{k}{v}" for k, v in
-                                                                      sorted(over.items()))
+        name = f"{args.target}_{args.pitch}_{args.shape}_" + "_".join(
+            f"{k}{v}" for k, v in sorted(over.items())
+        )
         scan_dir = args.work_dir / name
         if not (scan_dir / "scan.json").is_file():
             over = dict(over)
             profile = over.pop("profile", "ideal")
-            simulate(scan_dir, quick_config(args.target, args.pitch, profile=profile,
-                                            image_shape=(rows, cols), **over))
+            simulate(
+                scan_dir,
+                quick_config(
+                    args.target, args.pitch, profile=profile, image_shape=(rows, cols), **over
+                ),
+            )
         return scan_dir
 
     scan_dir = scan_for(over)
@@ -219,15 +263,20 @@ def main(argv=None):
         base_dir = scan_for(_options(args.baseline_options))
     if args.samples:
         import acquisition.reconstruction.structured_light as structured
+
         structured.COMPENSATION_SAMPLES = int(args.samples)
     out = measure(scan_dir, args.estimator, baseline_dir=base_dir)
     for where in [k for k in out if k.endswith("_rad")]:
         r = out[where]
-        print(f"{where} (against the true phase, mean over the azimuths): {r['before']:.5f} -> "
-              f"{r['after']:.5f} rad ({100 * r['ratio']:.1f} %)")
+        print(
+            f"{where} (against the true phase, mean over the azimuths): {r['before']:.5f} -> "
+            f"{r['after']:.5f} rad ({100 * r['ratio']:.1f} %)"
+        )
     r = out["reference_plane_as_the_stage_measures_it"]
-    print(f"reference plane as the stage measures it ({r['azimuths_compensated']} azimuths "
-          f"compensated): {r['before']} -> {r['after']}")
+    print(
+        f"reference plane as the stage measures it ({r['azimuths_compensated']} azimuths "
+        f"compensated): {r['before']} -> {r['after']}"
+    )
     if args.json:
         write_json(args.json, out, default=float)
 

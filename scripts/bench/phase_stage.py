@@ -61,15 +61,24 @@ def accuracy(folders: dict, log=print) -> list:
                 cfg = ReconstructConfig(
                     photometric=PhotometricConfig(model="lambertian", fringe_mean=False),
                     structured=StructuredLightConfig(estimator=est, compensation=comp),
-                    fusion=FusionConfig(enabled=False))
+                    fusion=FusionConfig(enabled=False),
+                )
                 h = reconstruct(folder, None, cfg).structured.height
                 ok = mask & np.isfinite(h)
                 d = (h - truth)[ok]
-                rows.append({"scan": label, "estimator": est, "compensation": comp,
-                             "rms_um": 1000 * float(np.sqrt(np.mean(d ** 2))),
-                             "holes": float(1 - ok.sum() / mask.sum())})
-                log(f"  {label}: {est:9s} compensation {str(comp):5s}: structured-light RMS "
-                    f"{rows[-1]['rms_um']:.3f} um, holes {100 * rows[-1]['holes']:.2f} %")
+                rows.append(
+                    {
+                        "scan": label,
+                        "estimator": est,
+                        "compensation": comp,
+                        "rms_um": 1000 * float(np.sqrt(np.mean(d**2))),
+                        "holes": float(1 - ok.sum() / mask.sum()),
+                    }
+                )
+                log(
+                    f"  {label}: {est:9s} compensation {str(comp):5s}: structured-light RMS "
+                    f"{rows[-1]['rms_um']:.3f} um, holes {100 * rows[-1]['holes']:.2f} %"
+                )
     return rows
 
 
@@ -78,7 +87,7 @@ def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
 
     if (folder / "scan.json").is_file():
         return folder
-    periods = [0.6 * 2 ** k for k in range(4, -1, -1)]
+    periods = [0.6 * 2**k for k in range(4, -1, -1)]
     azs = tuple(round(360.0 * k / azimuths, 6) for k in range(azimuths))
     rows = np.arange(height, dtype=np.float32)[:, None]
     cols = np.arange(width, dtype=np.float32)[None, :]
@@ -93,11 +102,17 @@ def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
         img = 0.85 * v + 0.002 * rng.standard_normal(v.shape, dtype=np.float32)
         return np.clip(np.round(img * fs), 0, fs).astype(np.uint16)
 
-    geometry = Geometry(pixel_pitch_mm=PITCH, height=height, width=width, polar_angle_deg=THETA,
-                        azimuths_deg=azs)
-    with ScanWriter(folder, geometry=geometry, camera=Camera(16, Response("linear")),
-                    phase_increases="toward_light", metadata={"object": "bench dome, gamma 2.2"},
-                    fsync=False) as w:
+    geometry = Geometry(
+        pixel_pitch_mm=PITCH, height=height, width=width, polar_angle_deg=THETA, azimuths_deg=azs
+    )
+    with ScanWriter(
+        folder,
+        geometry=geometry,
+        camera=Camera(16, Response("linear")),
+        phase_increases="toward_light",
+        metadata={"object": "bench dome, gamma 2.2"},
+        fsync=False,
+    ) as w:
         w.add_frame(np.zeros((height, width), np.uint16), "dark")
         for a in azs:
             c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
@@ -108,8 +123,14 @@ def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
                     phi = (2 * np.pi / p) * (x * c + y * s - height_map * tan)
                     for k in range(4):
                         v = (0.5 + 0.5 * np.cos(phi + k * np.pi / 2)) ** GAMMA
-                        w.add_frame(frame(refl * v), role, azimuth_deg=a, period_mm=p,
-                                    step_index=k, nominal_step_deg=90)
+                        w.add_frame(
+                            frame(refl * v),
+                            role,
+                            azimuth_deg=a,
+                            period_mm=p,
+                            step_index=k,
+                            nominal_step_deg=90,
+                        )
     return folder
 
 
@@ -133,18 +154,26 @@ def time_components(folder: Path, repeats: int) -> dict:
     periods = scan.periods("fringe")
     a = scan.geometry.azimuths_deg[0]
     with Corrector(scan) as c:
-        stacks = {(r, p): c.corrected_stack(scan.select(r, azimuth_deg=a, period_mm=p))
-                  for r in ("reference_fringe", "fringe") for p in periods}
-    kernels = {k: PhaseKernel(s, outputs=("phase", "modulation", "mean") if k[1] == periods[-1]
-                              else ("phase",)) for k, s in stacks.items()}
+        stacks = {
+            (r, p): c.corrected_stack(scan.select(r, azimuth_deg=a, period_mm=p))
+            for r in ("reference_fringe", "fringe")
+            for p in periods
+        }
+    kernels = {
+        k: PhaseKernel(
+            s, outputs=("phase", "modulation", "mean") if k[1] == periods[-1] else ("phase",)
+        )
+        for k, s in stacks.items()
+    }
     state = {}
 
     def stage():
         ref = [kernels[("reference_fringe", p)].launch().phase.copy() for p in periods]
         obj = [kernels[("fringe", p)].launch().phase.copy() for p in periods]
         for p in periods[1:]:
-            estimate_phase_steps(stacks[("reference_fringe", p)], nominal_step_rad=np.pi / 2,
-                                 row_stride=8)
+            estimate_phase_steps(
+                stacks[("reference_fringe", p)], nominal_step_rad=np.pi / 2, row_stride=8
+            )
         unwrap_phase(np.stack([phase_difference(o, r) for o, r in zip(obj, ref)]), periods)
         runtime.sync()
         state["ref"], state["obj"] = ref[-1], obj[-1]
@@ -154,8 +183,9 @@ def time_components(folder: Path, repeats: int) -> dict:
         mod = state["mod"]
         with np.errstate(invalid="ignore"):
             valid = mod >= 0.5 * float(np.nanmedian(mod[::7, ::7]))
-        curve = estimate_phase_error(state["ref"], valid, harmonics=ripple_orders("lsq", 4),
-                                     max_samples=1 << 14)
+        curve = estimate_phase_error(
+            state["ref"], valid, harmonics=ripple_orders("lsq", 4), max_samples=1 << 14
+        )
         k = CompensationKernel(curve)
         k.phase(state["ref"].copy())
         k.phase(state["obj"].copy())
@@ -169,6 +199,7 @@ def time_components(folder: Path, repeats: int) -> dict:
         correct_object_visit,
         perpendicular_coordinate,
     )
+
     H, W = scan.geometry.height, scan.geometry.width
     n_az = 12
     rng = np.random.default_rng(0)
@@ -179,47 +210,63 @@ def time_components(folder: Path, repeats: int) -> dict:
     for k, az in enumerate(np.arange(0.0, 360.0, 360.0 / n_az)):
         u = perpendicular_coordinate((H, W), PITCH, az)
         delta = math.radians(rng.normal(0.0, 0.02))
-        visits[k] = dome + c * 2 * math.pi / periods[-1] * delta * u \
+        visits[k] = (
+            dome
+            + c * 2 * math.pi / periods[-1] * delta * u
             + 1e-3 * rng.standard_normal((H, W)).astype(np.float32)
+        )
         visits[k][u > 0.8 * u.max()] = np.nan
         dirs.append(AzimuthEstimate(az, az, 0.001, periods[-1], 0.0, 1, periods[-1]))
 
     def visit():
-        correct_object_visit(visits.copy(), dirs, [c] * n_az, periods[-1], PITCH,
-                             "toward_light")
+        correct_object_visit(visits.copy(), dirs, [c] * n_az, periods[-1], PITCH, "toward_light")
 
     stage()
-    first, times = time_interleaved([("stage compute", stage, 3 * repeats),
-                                     ("compensation", compensation, 3 * repeats),
-                                     ("object visit", visit, repeats)],
-                                    announce=False)
+    first, times = time_interleaved(
+        [
+            ("stage compute", stage, 3 * repeats),
+            ("compensation", compensation, 3 * repeats),
+            ("object visit", visit, repeats),
+        ],
+        announce=False,
+    )
     s, c, v = times["stage compute"], times["compensation"], times["object visit"]
-    return {"stage_compute_s": {"min": float(np.min(s)), "median": float(np.median(s))},
-            "compensation_s": {"min": float(np.min(c)), "median": float(np.median(c))},
-            "ratio_of_min": float(np.min(c) / np.min(s)),
-            "ratio_of_median": float(np.median(c) / np.median(s)),
-            "object_visit_12_azimuths_s": {"min": float(np.min(v)),
-                                           "median": float(np.median(v))},
-            "object_visit_ratio_of_min": float(np.min(v) / (n_az * np.min(s))),
-            "object_visit_ratio_of_median": float(np.median(v) / (n_az * np.median(s)))}
+    return {
+        "stage_compute_s": {"min": float(np.min(s)), "median": float(np.median(s))},
+        "compensation_s": {"min": float(np.min(c)), "median": float(np.median(c))},
+        "ratio_of_min": float(np.min(c) / np.min(s)),
+        "ratio_of_median": float(np.median(c) / np.median(s)),
+        "object_visit_12_azimuths_s": {"min": float(np.min(v)), "median": float(np.median(v))},
+        "object_visit_ratio_of_min": float(np.min(v) / (n_az * np.min(s))),
+        "object_visit_ratio_of_median": float(np.median(v) / (n_az * np.median(s))),
+    }
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--work-dir", type=Path,
-                    default=Path.home() / ".cache" / "reliefscan" / "bench-phase-stage-v1")
+    ap.add_argument(
+        "--work-dir",
+        type=Path,
+        default=Path.home() / ".cache" / "reliefscan" / "bench-phase-stage-v1",
+    )
     ap.add_argument("--azimuths", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--height", type=int, default=2048)
     ap.add_argument("--width", type=int, default=2448)
     ap.add_argument("--arch", default="cpu")
     ap.add_argument("--json", type=Path, default=None)
-    ap.add_argument("--components-only", action="store_true",
-                    help="only the in-memory component timing (no reconstructions)")
-    ap.add_argument("--accuracy", action="store_true",
-                    help="instead: every estimator with and without compensation, structured-"
-                         "light RMS against the truth, on this gamma-2.2 dome scan and on the "
-                         "simulator's flat block at 0.05 mm (rendered into --work-dir)")
+    ap.add_argument(
+        "--components-only",
+        action="store_true",
+        help="only the in-memory component timing (no reconstructions)",
+    )
+    ap.add_argument(
+        "--accuracy",
+        action="store_true",
+        help="instead: every estimator with and without compensation, structured-"
+        "light RMS against the truth, on this gamma-2.2 dome scan and on the "
+        "simulator's flat block at 0.05 mm (rendered into --work-dir)",
+    )
     args = ap.parse_args(argv)
 
     from acquisition.reconstruction.pipeline import (
@@ -242,16 +289,20 @@ def main(argv=None):
 
         from acquisition.scan.imageio import read_image
         from acquisition.simulator import quick_config, simulate
+
         sim = args.work_dir / "sim_flat_0.05"
         if not (sim / "scan.json").is_file():
             simulate(sim, quick_config("flat", 0.05))
         inner = np.zeros((args.height, args.width), bool)
-        inner[args.height // 10:-args.height // 10, args.width // 10:-args.width // 10] = True
-        folders = {"gamma 2.2 dome (this script)": (folder, dome_height(args.height, args.width),
-                                                    inner),
-                   "simulator flat block 0.05 mm": (
-                       sim, tifffile.imread(sim / "truth" / "height.tif"),
-                       read_image(sim / "truth" / "object_mask.png") > 0)}
+        inner[args.height // 10 : -args.height // 10, args.width // 10 : -args.width // 10] = True
+        folders = {
+            "gamma 2.2 dome (this script)": (folder, dome_height(args.height, args.width), inner),
+            "simulator flat block 0.05 mm": (
+                sim,
+                tifffile.imread(sim / "truth" / "height.tif"),
+                read_image(sim / "truth" / "object_mask.png") > 0,
+            ),
+        }
         rows = accuracy(folders)
         if args.json:
             write_json(args.json, {"accuracy": rows, "machine": machine_info(info)})
@@ -265,12 +316,13 @@ def main(argv=None):
     runs = {True: [], False: []}
     per_az = {True: [], False: []}
     ripple = None
-    for r in range(args.repeats + 1):          # round 0 warms up (compiles, page cache)
+    for r in range(args.repeats + 1):  # round 0 warms up (compiles, page cache)
         for comp in (False, True):
-            cfg = ReconstructConfig(photometric=PhotometricConfig(model="lambertian",
-                                                                  fringe_mean=False),
-                                    structured=StructuredLightConfig(compensation=comp),
-                                    fusion=FusionConfig(enabled=False))
+            cfg = ReconstructConfig(
+                photometric=PhotometricConfig(model="lambertian", fringe_mean=False),
+                structured=StructuredLightConfig(compensation=comp),
+                fusion=FusionConfig(enabled=False),
+            )
             rec = reconstruct(folder, None, cfg)
             if r == 0:
                 continue
@@ -278,38 +330,55 @@ def main(argv=None):
             per_az[comp] += [a["seconds"] for a in rec.result["structured_light"]["per_azimuth"]]
             if comp:
                 ripple = rec.result["structured_light"]["phase_ripple_rad"]
-            print(f"  round {r} compensation {comp}: structured light "
-                  f"{runs[comp][-1]:.2f} s", flush=True)
+            print(
+                f"  round {r} compensation {comp}: structured light {runs[comp][-1]:.2f} s",
+                flush=True,
+            )
     off, on = float(np.median(runs[False])), float(np.median(runs[True]))
     overhead = on / off - 1.0
     # a shared machine's load spikes inflate single runs: the fastest run of each is the other
     # estimate (both are printed)
     off_min, on_min = float(np.min(runs[False])), float(np.min(runs[True]))
-    print(f"fastest runs: {off_min:.2f} s without, {on_min:.2f} s with: "
-          f"+{100 * (on_min / off_min - 1):.1f} %")
-    print(f"{args.height} x {args.width}, {args.azimuths} azimuths, 5 periods x 4 steps: "
-          f"structured-light stage median {off:.2f} s without, {on:.2f} s with compensation: "
-          f"+{100 * overhead:.1f} % (target <= {100 * TARGET_OVERHEAD:.0f} %: "
-          f"{'met' if overhead <= TARGET_OVERHEAD else 'MISSED'})")
-    print(f"reference-plane ripple (finest period): before {ripple['before_rms_max']:.4f} rad, "
-          f"after {ripple['after_rms_max']:.5f} rad RMS (worst azimuth)")
+    print(
+        f"fastest runs: {off_min:.2f} s without, {on_min:.2f} s with: "
+        f"+{100 * (on_min / off_min - 1):.1f} %"
+    )
+    print(
+        f"{args.height} x {args.width}, {args.azimuths} azimuths, 5 periods x 4 steps: "
+        f"structured-light stage median {off:.2f} s without, {on:.2f} s with compensation: "
+        f"+{100 * overhead:.1f} % (target <= {100 * TARGET_OVERHEAD:.0f} %: "
+        f"{'met' if overhead <= TARGET_OVERHEAD else 'MISSED'})"
+    )
+    print(
+        f"reference-plane ripple (finest period): before {ripple['before_rms_max']:.4f} rad, "
+        f"after {ripple['after_rms_max']:.5f} rad RMS (worst azimuth)"
+    )
     comp = time_components(folder, args.repeats)
-    print(f"one azimuth, frames in memory: the stage's compute {comp['stage_compute_s']['min']:.3f}"
-          f" s (min; median {comp['stage_compute_s']['median']:.3f}), the compensation "
-          f"{comp['compensation_s']['min']:.3f} s (median {comp['compensation_s']['median']:.3f}): "
-          f"{100 * comp['ratio_of_min']:.1f} % of the compute (min), "
-          f"{100 * comp['ratio_of_median']:.1f} % (median)")
+    print(
+        f"one azimuth, frames in memory: the stage's compute {comp['stage_compute_s']['min']:.3f}"
+        f" s (min; median {comp['stage_compute_s']['median']:.3f}), the compensation "
+        f"{comp['compensation_s']['min']:.3f} s (median {comp['compensation_s']['median']:.3f}): "
+        f"{100 * comp['ratio_of_min']:.1f} % of the compute (min), "
+        f"{100 * comp['ratio_of_median']:.1f} % (median)"
+    )
     if args.json:
-        write_json(args.json, {"components_one_azimuth": comp,
-                               "benchmark": "phase compensation, structured-light stage",
-                               "machine": machine_info(info), "shape": [args.height, args.width],
-                               "azimuths": args.azimuths, "stage_s": {"off": runs[False],
-                                                                      "on": runs[True]},
-                               "per_azimuth_s": {"off": per_az[False], "on": per_az[True]},
-                               "median_s": {"off": off, "on": on}, "overhead": overhead,
-                               "min_s": {"off": off_min, "on": on_min},
-                               "overhead_of_fastest": on_min / off_min - 1.0,
-                               "ripple": ripple})
+        write_json(
+            args.json,
+            {
+                "components_one_azimuth": comp,
+                "benchmark": "phase compensation, structured-light stage",
+                "machine": machine_info(info),
+                "shape": [args.height, args.width],
+                "azimuths": args.azimuths,
+                "stage_s": {"off": runs[False], "on": runs[True]},
+                "per_azimuth_s": {"off": per_az[False], "on": per_az[True]},
+                "median_s": {"off": off, "on": on},
+                "overhead": overhead,
+                "min_s": {"off": off_min, "on": on_min},
+                "overhead_of_fastest": on_min / off_min - 1.0,
+                "ripple": ripple,
+            },
+        )
 
 
 if __name__ == "__main__":

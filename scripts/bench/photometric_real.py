@@ -23,8 +23,10 @@ import time
 from pathlib import Path
 
 DEFAULT_OBJECTS = ("ballPNG", "catPNG")
-PUBLISHED_DEG = {"ballPNG": {"LS": 4.10, "PS-FCN": 2.82, "ST14": 1.74},
-                 "catPNG": {"LS": 8.41, "PS-FCN": 6.16, "ST14": 6.12}}
+PUBLISHED_DEG = {
+    "ballPNG": {"LS": 4.10, "PS-FCN": 2.82, "ST14": 1.74},
+    "catPNG": {"LS": 8.41, "PS-FCN": 6.16, "ST14": 6.12},
+}
 """Published mean angular errors (Shi et al. 2016's table; PS-FCN: Chen et al. 2018)."""
 STAGES = ("load_photos", "lambertian", "ward", "robust")
 TARGET_WALL_S = 8.0
@@ -41,13 +43,20 @@ def verdict(rows: list[dict], load=None) -> str:
     for r in rows:
         wall, deg = r["process"]["wall_s"], r["mean_deg"]
         target = TARGET_DEG.get(r["object"])
-        acc = "" if target is None else \
-            f", mean error {deg:.2f}° {'<=' if deg <= target else '>'} {target}°"
-        lines.append(f"done-when {r['object']}: wall {wall:.2f} s "
-                     f"{'<=' if wall <= TARGET_WALL_S else '>'} {TARGET_WALL_S:.0f} s{acc}")
+        acc = (
+            ""
+            if target is None
+            else f", mean error {deg:.2f}° {'<=' if deg <= target else '>'} {target}°"
+        )
+        lines.append(
+            f"done-when {r['object']}: wall {wall:.2f} s "
+            f"{'<=' if wall <= TARGET_WALL_S else '>'} {TARGET_WALL_S:.0f} s{acc}"
+        )
     if load is not None and load[0] > 1.0:
-        lines.append(f"(load average {load[0]:.1f}: other work shared the cores, so the wall "
-                     "times are not the quiet machine's)")
+        lines.append(
+            f"(load average {load[0]:.1f}: other work shared the cores, so the wall "
+            "times are not the quiet machine's)"
+        )
     return "\n".join(lines)
 
 
@@ -60,12 +69,22 @@ def default_folder() -> Path:
 
 def _run_once(photos: Path, out: Path, extra: list[str]) -> dict:
     """One ``reliefscan photometric`` process: wall seconds and its CPU seconds."""
-    cmd = [sys.executable, "-m", "scripts.cli", "photometric", str(photos), str(out), "-q",
-           "--overwrite", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "scripts.cli",
+        "photometric",
+        str(photos),
+        str(out),
+        "-q",
+        "--overwrite",
+        *extra,
+    ]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[2], capture_output=True,
-                          text=True)
+    proc = subprocess.run(
+        cmd, cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True
+    )
     wall = time.perf_counter() - t
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
@@ -76,8 +95,9 @@ def _run_once(photos: Path, out: Path, extra: list[str]) -> dict:
 
 def bench_object(folder: Path, name: str, work: Path, extra: list[str]) -> dict:
     from acquisition.evaluation.metrics import evaluate_photos
+
     out = work / name
-    _run_once(folder / name, out, extra)            # warm the kernel cache (not timed)
+    _run_once(folder / name, out, extra)  # warm the kernel cache (not timed)
     run = _run_once(folder / name, out, extra)
     result = json.loads((out / "result.json").read_text())
     ev = {k: v for k, v in evaluate_photos(out, folder / name).items() if not k.startswith("_")}
@@ -85,39 +105,59 @@ def bench_object(folder: Path, name: str, work: Path, extra: list[str]) -> dict:
     for s in STAGES:
         if s in result["timings_s"]:
             w, c = result["timings_s"][s], result.get("cpu_s", {}).get(s)
-            stages[s] = {"wall_s": w, "cpu_s": c,
-                         "cpu_percent": None if c is None or w <= 0 else 100.0 * c / w}
+            stages[s] = {
+                "wall_s": w,
+                "cpu_s": c,
+                "cpu_percent": None if c is None or w <= 0 else 100.0 * c / w,
+            }
     pm = result["photometric"]
-    return {"object": name, "process": run, "stages": stages,
-            "pipeline_total_s": result["timings_s"].get("total"),
-            "mean_deg": ev["mean_deg"],
-            "evaluation": ev, "valid_fraction_of_mask": pm["valid_fraction_of_mask"],
-            "rejected_per_pixel": (pm.get("robust") or {}).get("rejected_per_pixel"),
-            "published_deg": PUBLISHED_DEG.get(name)}
+    return {
+        "object": name,
+        "process": run,
+        "stages": stages,
+        "pipeline_total_s": result["timings_s"].get("total"),
+        "mean_deg": ev["mean_deg"],
+        "evaluation": ev,
+        "valid_fraction_of_mask": pm["valid_fraction_of_mask"],
+        "rejected_per_pixel": (pm.get("robust") or {}).get("rejected_per_pixel"),
+        "published_deg": PUBLISHED_DEG.get(name),
+    }
 
 
 def format_table(rows: list[dict]) -> str:
-    head = ("| object | mean error | wall (process) | CPU | " +
-            " | ".join(f"{s} wall / CPU" for s in STAGES) + " | published LS / PS-FCN / ST14 |")
+    head = (
+        "| object | mean error | wall (process) | CPU | "
+        + " | ".join(f"{s} wall / CPU" for s in STAGES)
+        + " | published LS / PS-FCN / ST14 |"
+    )
     lines = [head, "|---" * (5 + len(STAGES)) + "|"]
     for r in rows:
         cells = []
         for s in STAGES:
             st = r["stages"].get(s)
-            cells.append("-" if st is None else
-                         f"{st['wall_s']:.2f} s / {st['cpu_percent']:.0f} %"
-                         if st["cpu_percent"] is not None else f"{st['wall_s']:.2f} s")
+            cells.append(
+                "-"
+                if st is None
+                else f"{st['wall_s']:.2f} s / {st['cpu_percent']:.0f} %"
+                if st["cpu_percent"] is not None
+                else f"{st['wall_s']:.2f} s"
+            )
         pub = r["published_deg"] or {}
-        lines.append(f"| {r['object']} | {r['mean_deg']:.2f}° | {r['process']['wall_s']:.2f} s | "
-                     f"{r['process']['cpu_percent']:.0f} % | " + " | ".join(cells) + " | " +
-                     " / ".join(f"{pub[k]:.2f}°" for k in ("LS", "PS-FCN", "ST14") if k in pub)
-                     + " |")
+        lines.append(
+            f"| {r['object']} | {r['mean_deg']:.2f}° | {r['process']['wall_s']:.2f} s | "
+            f"{r['process']['cpu_percent']:.0f} % | "
+            + " | ".join(cells)
+            + " | "
+            + " / ".join(f"{pub[k]:.2f}°" for k in ("LS", "PS-FCN", "ST14") if k in pub)
+            + " |"
+        )
     return "\n".join(lines)
 
 
 def run(folder=None, json_path=None, quiet=False, objects=DEFAULT_OBJECTS, extra=()) -> dict:
     from kernels import runtime
     from scripts.bench.benchmarking import machine_info, write_json
+
     folder = Path(folder) if folder else default_folder()
     if not folder.is_dir():
         raise SystemExit(f"bench --photometric-real: no DiLiGenT folder at {folder}")
@@ -128,11 +168,18 @@ def run(folder=None, json_path=None, quiet=False, objects=DEFAULT_OBJECTS, extra
         load = os.getloadavg()
     except OSError:
         load = None
-    result = {"kind": "bench-photometric-real", "folder": str(folder), "rows": rows,
-              "load_average": load, "machine": machine_info(info)}
+    result = {
+        "kind": "bench-photometric-real",
+        "folder": str(folder),
+        "rows": rows,
+        "load_average": load,
+        "machine": machine_info(info),
+    }
     if not quiet:
-        print(f"photometric stereo on {folder} (default command, warm kernel cache, fresh "
-              f"process; CPU 200 % = 2 cores; load average {load})")
+        print(
+            f"photometric stereo on {folder} (default command, warm kernel cache, fresh "
+            f"process; CPU 200 % = 2 cores; load average {load})"
+        )
         print(format_table(rows))
         print(verdict(rows, load))
     if json_path:

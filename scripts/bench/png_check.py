@@ -29,17 +29,20 @@ def _best_ms(fn, n: int = 7) -> float:
 
 def _synthetic(folder: Path) -> Path:
     from acquisition.scan.imageio import write_png
+
     rng = np.random.default_rng(0)
     cols = np.arange(2448)[None, :]
     img = 30000 + 20000 * np.sin(cols / 7.0) + rng.normal(0, 300, (2048, 2448))
-    return write_png(folder / "frame_5mpx.png", np.clip(img, 0, 65535).astype(np.uint16),
-                     fsync=False)
+    return write_png(
+        folder / "frame_5mpx.png", np.clip(img, 0, 65535).astype(np.uint16), fsync=False
+    )
 
 
 def measure(path: Path) -> dict:
     import cv2
 
     from acquisition.scan import png_check
+
     data = path.read_bytes()
     full = _best_ms(lambda: png_check.check_png_chunks(path, data))
     inflate = png_check._check_idat_stream
@@ -50,8 +53,13 @@ def measure(path: Path) -> dict:
         png_check._check_idat_stream = inflate
     buf = np.frombuffer(data, np.uint8)
     decode = _best_ms(lambda: cv2.imdecode(buf, cv2.IMREAD_UNCHANGED))
-    return {"file": str(path), "mb": len(data) / 1e6, "crc_ms": crc, "check_ms": full,
-            "decode_ms": decode}
+    return {
+        "file": str(path),
+        "mb": len(data) / 1e6,
+        "crc_ms": crc,
+        "check_ms": full,
+        "decode_ms": decode,
+    }
 
 
 def main(argv: list[str]) -> int:
@@ -59,8 +67,10 @@ def main(argv: list[str]) -> int:
         files = [Path(a) for a in argv] or [_synthetic(Path(tmp))]
         for f in files:
             r = measure(f)
-            print(f"{r['file']}: {r['mb']:.1f} MB: CRCs {r['crc_ms']:.1f} ms, CRCs + inflate "
-                  f"{r['check_ms']:.1f} ms, OpenCV decode {r['decode_ms']:.1f} ms")
+            print(
+                f"{r['file']}: {r['mb']:.1f} MB: CRCs {r['crc_ms']:.1f} ms, CRCs + inflate "
+                f"{r['check_ms']:.1f} ms, OpenCV decode {r['decode_ms']:.1f} ms"
+            )
     return 0
 
 

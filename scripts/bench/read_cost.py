@@ -52,6 +52,7 @@ def synthetic_frame(shape: tuple[int, int], seed: int = 0) -> np.ndarray:
 
 def _write(folder: Path, layout: str, frame: np.ndarray) -> Path:
     from acquisition.scan.imageio import write_png, write_tiff
+
     if layout == "png_deflate":
         return write_png(folder / "deflate.png", frame, compression=3, fsync=False)
     if layout == "png_stored":
@@ -61,11 +62,14 @@ def _write(folder: Path, layout: str, frame: np.ndarray) -> Path:
 
 def _reader(layout: str, path: Path):
     from acquisition.scan.imageio import map_tiff, read_image
+
     if layout == "tiff_map":
+
         def read():
             m = map_tiff(path)
             np.maximum.reduce(m, axis=None)  # touch every page
             return m
+
         return read
     return lambda: read_image(path)
 
@@ -83,18 +87,27 @@ def _time(fn, repeats: int) -> tuple[list[float], list[float]]:
 def measure(shape: tuple[int, int], repeats: int = 7, folder: Path | None = None) -> dict:
     """Read costs of one frame size in every layout; a JSON-able dict."""
     from acquisition.scan.imageio import map_tiff
+
     frame = synthetic_frame(shape)
-    out: dict = {"height": shape[0], "width": shape[1], "megapixels": shape[0] * shape[1] / 1e6,
-                 "layouts": {}}
+    out: dict = {
+        "height": shape[0],
+        "width": shape[1],
+        "megapixels": shape[0] * shape[1] / 1e6,
+        "layouts": {},
+    }
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
         for layout in LAYOUTS:
             path = _write(Path(tmp), layout, frame)
             read = _reader(layout, path)
             same = bool(np.array_equal(read(), frame))  # also the warm-up read
             walls, cpus = _time(read, repeats)
-            entry = {"ms": statistics.median(walls), "ms_best": min(walls),
-                     "cpu_ms": statistics.median(cpus), "mb": path.stat().st_size / 1e6,
-                     "equal": same}
+            entry = {
+                "ms": statistics.median(walls),
+                "ms_best": min(walls),
+                "cpu_ms": statistics.median(cpus),
+                "mb": path.stat().st_size / 1e6,
+                "equal": same,
+            }
             if layout == "tiff_map":
                 mwalls, _ = _time(lambda p=path: map_tiff(p), repeats)
                 entry["map_ms"] = statistics.median(mwalls)
@@ -106,6 +119,7 @@ def measure_corrections(shape: tuple[int, int], repeats: int = 7) -> dict:
     """CPU / wall ms of one frame's correction: the Taichi pass and the numpy passes."""
     from acquisition.scan import Response
     from kernels.corrections import CorrectFrame, correct_frame_reference, count_table
+
     rng = np.random.default_rng(1)
     raw = synthetic_frame(shape)
     dark = rng.uniform(0, 0.02, shape).astype(np.float32)
@@ -117,21 +131,37 @@ def measure_corrections(shape: tuple[int, int], repeats: int = 7) -> dict:
         k.launch(raw, flat, plane)  # compile / cache load, not timed
         ref = correct_frame_reference(raw, 65535, response.linearize, 65405, dark, flat)
         same = bool(np.array_equal(plane, ref, equal_nan=True))
-        for label, fn in (("taichi", lambda k=k, p=plane: k.launch(raw, flat, p)),
-                          ("numpy", lambda r=response: correct_frame_reference(
-                              raw, 65535, r.linearize, 65405, dark, flat))):
+        for label, fn in (
+            ("taichi", lambda k=k, p=plane: k.launch(raw, flat, p)),
+            (
+                "numpy",
+                lambda r=response: correct_frame_reference(
+                    raw, 65535, r.linearize, 65405, dark, flat
+                ),
+            ),
+        ):
             walls, cpus = _time(fn, repeats)
-            out[f"{name}_{label}"] = {"ms": statistics.median(walls),
-                                      "cpu_ms": statistics.median(cpus), "equal": same}
+            out[f"{name}_{label}"] = {
+                "ms": statistics.median(walls),
+                "cpu_ms": statistics.median(cpus),
+                "equal": same,
+            }
     return out
 
 
-def run(sizes=("1.3", "5"), repeats: int = 7, json_path: Path | None = None,
-        quiet: bool = False) -> dict:
+def run(
+    sizes=("1.3", "5"), repeats: int = 7, json_path: Path | None = None, quiet: bool = False
+) -> dict:
     from scripts.bench.benchmarking import git_commit
-    result = {"kind": "bench_read_cost", "repeats": repeats, "page_cache": "warm",
-              "load_avg_before": list(os.getloadavg()), "git_commit": git_commit(),
-              "sizes": {}}
+
+    result = {
+        "kind": "bench_read_cost",
+        "repeats": repeats,
+        "page_cache": "warm",
+        "load_avg_before": list(os.getloadavg()),
+        "git_commit": git_commit(),
+        "sizes": {},
+    }
     for s in sizes:
         shape = SIZES.get(s) or tuple(int(v) for v in s.split("x"))
         result["sizes"][s] = measure(shape, repeats)
@@ -141,33 +171,47 @@ def run(sizes=("1.3", "5"), repeats: int = 7, json_path: Path | None = None,
         print(format_table(result))
     if json_path is not None:
         from scripts.bench.benchmarking import write_json
+
         write_json(json_path, result)
     return result
 
 
 def format_table(result: dict) -> str:
-    lines = ["| frame | layout | MB | read ms (median / best) | CPU ms | map only ms |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "| frame | layout | MB | read ms (median / best) | CPU ms | map only ms |",
+        "|---|---|---|---|---|---|",
+    ]
     for r in result["sizes"].values():
         for layout, e in r["layouts"].items():
             extra = f"{e['map_ms']:.2f}" if "map_ms" in e else "—"
-            lines.append(f"| {r['megapixels']:.1f} Mpx 16-bit | {layout} | {e['mb']:.1f} | "
-                         f"{e['ms']:.1f} / {e['ms_best']:.1f} | {e['cpu_ms']:.1f} | {extra} |"
-                         + ("" if e["equal"] else " (samples DIFFER)"))
+            lines.append(
+                f"| {r['megapixels']:.1f} Mpx 16-bit | {layout} | {e['mb']:.1f} | "
+                f"{e['ms']:.1f} / {e['ms_best']:.1f} | {e['cpu_ms']:.1f} | {extra} |"
+                + ("" if e["equal"] else " (samples DIFFER)")
+            )
     for r in result["sizes"].values():
         for name, e in r.get("corrections", {}).items():
-            lines.append(f"| {r['megapixels']:.1f} Mpx | correct ({name}) | — | {e['ms']:.1f} | "
-                         f"{e['cpu_ms']:.1f} | — |" + ("" if e["equal"] else " (DIFFER)"))
+            lines.append(
+                f"| {r['megapixels']:.1f} Mpx | correct ({name}) | — | {e['ms']:.1f} | "
+                f"{e['cpu_ms']:.1f} | — |" + ("" if e["equal"] else " (DIFFER)")
+            )
     la = result["load_avg_before"]
-    lines.append(f"(load average before: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f}; "
-                 f"{result['repeats']} reads each, page cache warm)")
+    lines.append(
+        f"(load average before: {la[0]:.2f}, {la[1]:.2f}, {la[2]:.2f}; "
+        f"{result['repeats']} reads each, page cache warm)"
+    )
     return "\n".join(lines)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m scripts.bench.read_cost", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--sizes", default="1.3,5", help="1.3, 5, 20 (Mpx) or ROWSxCOLS, comma-separated")
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.bench.read_cost",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--sizes", default="1.3,5", help="1.3, 5, 20 (Mpx) or ROWSxCOLS, comma-separated"
+    )
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)

@@ -43,7 +43,7 @@ BENCH_SCAN_VERSION = 2
 """2: frames as uncompressed TIFF (issue 20; 1 was 16-bit PNG, stored)."""
 BENCH_FRAME_FORMAT = "tiff"
 TARGET_WALL_S = 60.0
-TARGET_PEAK_BYTES = 3 * 10 ** 9  # "3 GB", decimal: the stricter reading
+TARGET_PEAK_BYTES = 3 * 10**9  # "3 GB", decimal: the stricter reading
 SETTINGS_FILE = "bench_settings.json"
 
 
@@ -57,16 +57,33 @@ def default_scan_dir(quick: bool = False) -> Path:
 def bench_scan_config(quick: bool = False):
     """The benchmark scan's SimulationConfig (``quick``: a tiny tablet for tests)."""
     from acquisition.simulator import quick_config
+
     if quick:
         # 0.4 mm pitch: a 70 x 50 px tablet, every role present, seconds end to end
         return quick_config("tablet", 0.4, n_azimuths=4, n_dark=2)
-    return quick_config("tablet", 0.0268, image_shape=(2048, 2448), tablet_size_mm=(56.0, 44.0),
-                        n_azimuths=12, n_periods=5, color=True, fringes=True, n_dark=16)
+    return quick_config(
+        "tablet",
+        0.0268,
+        image_shape=(2048, 2448),
+        tablet_size_mm=(56.0, 44.0),
+        n_azimuths=12,
+        n_periods=5,
+        color=True,
+        fringes=True,
+        n_dark=16,
+    )
 
 
 def settings_hash(cfg) -> str:
-    text = json.dumps({"bench_scan_version": BENCH_SCAN_VERSION, "simulation": cfg.to_dict(),
-                       "frame_format": BENCH_FRAME_FORMAT}, sort_keys=True, default=list)
+    text = json.dumps(
+        {
+            "bench_scan_version": BENCH_SCAN_VERSION,
+            "simulation": cfg.to_dict(),
+            "frame_format": BENCH_FRAME_FORMAT,
+        },
+        sort_keys=True,
+        default=list,
+    )
     return hashlib.sha256(text.encode()).hexdigest()
 
 
@@ -74,6 +91,7 @@ def _scan_complete(scan_dir: Path, digest: str) -> bool:
     """The cached scan validates (manifest and every frame header) and has these settings."""
     from acquisition.errors import ReliefscanError
     from acquisition.scan import load_scan
+
     try:
         stored = json.loads((scan_dir / SETTINGS_FILE).read_text())
     except (OSError, ValueError):
@@ -94,6 +112,7 @@ def ensure_scan(scan_dir: Path, quick: bool = False, log=print) -> tuple[Path, d
     """
     from acquisition.scan.imageio import write_json_atomic
     from acquisition.simulator import simulate
+
     cfg = bench_scan_config(quick)
     digest = settings_hash(cfg)
     scan_dir = Path(scan_dir)
@@ -110,13 +129,23 @@ def ensure_scan(scan_dir: Path, quick: bool = False, log=print) -> tuple[Path, d
             last[0] = now
             log(f"  {done}/{total} frames ({now - t:.0f} s)")
 
-    simulate(scan_dir, cfg, overwrite=True, progress=None if quick else progress,
-             frame_format=BENCH_FRAME_FORMAT)
+    simulate(
+        scan_dir,
+        cfg,
+        overwrite=True,
+        progress=None if quick else progress,
+        frame_format=BENCH_FRAME_FORMAT,
+    )
     seconds = time.perf_counter() - t
-    write_json_atomic(scan_dir / SETTINGS_FILE, {"settings_hash": digest,
-                                                 "bench_scan_version": BENCH_SCAN_VERSION,
-                                                 "simulation": cfg.to_dict(),
-                                                 "simulate_s": seconds})
+    write_json_atomic(
+        scan_dir / SETTINGS_FILE,
+        {
+            "settings_hash": digest,
+            "bench_scan_version": BENCH_SCAN_VERSION,
+            "simulation": cfg.to_dict(),
+            "simulate_s": seconds,
+        },
+    )
     return scan_dir, {"reused": False, "simulate_s": seconds, "settings_hash": digest}
 
 
@@ -129,11 +158,14 @@ def scan_frames(scan_dir: Path) -> dict:
         r["frames"] += 1
         r["bytes"] += (scan_dir / f["file"]).stat().st_size
     g = manifest["geometry"]
-    return {"image_size": [g["image_height"], g["image_width"]],
-            "megapixels": g["image_height"] * g["image_width"] / 1e6,
-            "azimuths": len(g["azimuths_deg"]),
-            "frames": sum(r["frames"] for r in roles.values()),
-            "bytes": sum(r["bytes"] for r in roles.values()), "by_role": roles}
+    return {
+        "image_size": [g["image_height"], g["image_width"]],
+        "megapixels": g["image_height"] * g["image_width"] / 1e6,
+        "azimuths": len(g["azimuths_deg"]),
+        "frames": sum(r["frames"] for r in roles.values()),
+        "bytes": sum(r["bytes"] for r in roles.values()),
+        "by_role": roles,
+    }
 
 
 def reliefscan_command() -> list[str]:
@@ -161,8 +193,12 @@ def run_child(args: list[str], log_path: Path, cwd: Path | None = None) -> dict:
     peak = [0]
     with open(log_path, "wb") as log:
         t = time.perf_counter()
-        proc = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT,
-                                cwd=cwd or Path(__file__).resolve().parents[1])
+        proc = subprocess.Popen(
+            args,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=cwd or Path(__file__).resolve().parents[1],
+        )
         done = threading.Event()
 
         def poll():  # VmHWM while it runs: a cross-check of ru_maxrss
@@ -178,9 +214,14 @@ def run_child(args: list[str], log_path: Path, cwd: Path | None = None) -> dict:
         done.set()
         poller.join()
         proc.returncode = os.waitstatus_to_exitcode(status)
-    return {"wall_s": wall, "peak_rss_bytes": int(usage.ru_maxrss) * 1024,
-            "peak_rss_polled_bytes": peak[0] or None, "user_s": usage.ru_utime,
-            "system_s": usage.ru_stime, "returncode": proc.returncode}
+    return {
+        "wall_s": wall,
+        "peak_rss_bytes": int(usage.ru_maxrss) * 1024,
+        "peak_rss_polled_bytes": peak[0] or None,
+        "user_s": usage.ru_utime,
+        "system_s": usage.ru_stime,
+        "returncode": proc.returncode,
+    }
 
 
 def _tail(path: Path, n: int = 2000) -> str:
@@ -190,12 +231,14 @@ def _tail(path: Path, n: int = 2000) -> str:
         return ""
 
 
-def reconstruct_once(scan_dir: Path, out: Path, log_path: Path,
-                     calibration: Path | None = None) -> dict:
+def reconstruct_once(
+    scan_dir: Path, out: Path, log_path: Path, calibration: Path | None = None
+) -> dict:
     """One timed ``reliefscan reconstruct`` into ``out`` (removed first, only if it is a
     reconstruction reliefscan wrote)."""
     if out.exists():
         from acquisition.safety import remove_output_folder
+
         remove_output_folder(out, ("reconstruction",))
     cmd = reliefscan_command() + ["reconstruct", str(scan_dir), str(out), "-q"]
     if calibration is not None:
@@ -206,8 +249,9 @@ def reconstruct_once(scan_dir: Path, out: Path, log_path: Path,
     run["load_avg_after"] = list(os.getloadavg())
     run["command"] = " ".join(cmd)
     if run["returncode"] != 0:
-        raise RuntimeError(f"reconstruct failed (exit {run['returncode']}); log {log_path}:\n"
-                           + _tail(log_path))
+        raise RuntimeError(
+            f"reconstruct failed (exit {run['returncode']}); log {log_path}:\n" + _tail(log_path)
+        )
     result = json.loads((out / "result.json").read_text())
     run["timings_s"] = result.get("timings_s", {})
     # where each second went: stages' [name, start, end], gaps, frame reading and waits
@@ -228,24 +272,37 @@ def _summary(runs: list[dict]) -> dict:
     peaks = [r["peak_rss_bytes"] for r in runs]
     stages = sorted({k for r in runs for k in r["timings_s"]})
     median_wall = statistics.median(walls)
-    return {"repeats": len(runs), "wall_s_median": median_wall, "wall_s_min": min(walls),
-            "wall_s_max": max(walls), "peak_rss_bytes_max": max(peaks),
-            "peak_rss_gb_max": max(peaks) / 1e9,
-            "stage_s_median": {k: statistics.median(r["timings_s"][k] for r in runs
-                                                    if k in r["timings_s"]) for k in stages},
-            "meets_wall_target": median_wall <= TARGET_WALL_S,
-            "meets_memory_target": max(peaks) <= TARGET_PEAK_BYTES}
+    return {
+        "repeats": len(runs),
+        "wall_s_median": median_wall,
+        "wall_s_min": min(walls),
+        "wall_s_max": max(walls),
+        "peak_rss_bytes_max": max(peaks),
+        "peak_rss_gb_max": max(peaks) / 1e9,
+        "stage_s_median": {
+            k: statistics.median(r["timings_s"][k] for r in runs if k in r["timings_s"])
+            for k in stages
+        },
+        "meets_wall_target": median_wall <= TARGET_WALL_S,
+        "meets_memory_target": max(peaks) <= TARGET_PEAK_BYTES,
+    }
 
 
 def _machine() -> dict:
     from scripts.bench.benchmarking import git_commit
+
     try:
         cpus = len(os.sched_getaffinity(0))
     except AttributeError:
         cpus = os.cpu_count()
-    return {"platform": platform.platform(), "machine": platform.machine(),
-            "cpu_count": os.cpu_count(), "usable_cpus": cpus,
-            "python": platform.python_version(), "git_commit": git_commit()}
+    return {
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "cpu_count": os.cpu_count(),
+        "usable_cpus": cpus,
+        "python": platform.python_version(),
+        "git_commit": git_commit(),
+    }
 
 
 # the rig calibration a lab saves once: phase-to-height constants (as `reliefscan calibrate`)
@@ -262,9 +319,16 @@ with Corrector(scan) as c:
 """
 
 
-def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
-                   scan_dir: Path | None = None, calibration_file: bool = False,
-                   warmup: bool = True, log=print) -> dict:
+def run_end_to_end(
+    work_dir: Path,
+    quick: bool = False,
+    *,
+    repeats: int = 1,
+    scan_dir: Path | None = None,
+    calibration_file: bool = False,
+    warmup: bool = True,
+    log=print,
+) -> dict:
     """Benchmark ``reliefscan reconstruct`` end to end; a JSON-able dict.
 
     Parameters
@@ -297,10 +361,13 @@ def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
     if scan_dir is None:
         scan_dir = work_dir / "quick-scan" if quick else default_scan_dir()
     scan_dir, cache = ensure_scan(Path(scan_dir), quick, log)
-    result = {"kind": "bench_end_to_end", "quick": quick,
-              "targets": {"wall_s": TARGET_WALL_S, "peak_rss_bytes": TARGET_PEAK_BYTES},
-              "machine": _machine(),
-              "scan": {"path": str(scan_dir), **cache, **scan_frames(scan_dir)}}
+    result = {
+        "kind": "bench_end_to_end",
+        "quick": quick,
+        "targets": {"wall_s": TARGET_WALL_S, "peak_rss_bytes": TARGET_PEAK_BYTES},
+        "machine": _machine(),
+        "scan": {"path": str(scan_dir), **cache, **scan_frames(scan_dir)},
+    }
     # warm-up: one untimed run fills Taichi's offline kernel cache, so the timed runs measure
     # what a user sees from the second scan on (cache load, not first compile)
     result["warmup_wall_s"] = None
@@ -312,30 +379,39 @@ def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
         warm = reconstruct_once(small, work_dir / "warmup-out", work_dir / "warmup.log")
         result["warmup_wall_s"] = warm["wall_s"]
         from acquisition.safety import remove_output_folder
+
         remove_output_folder(work_dir / "warmup-out", ("reconstruction",))
     runs = []
     for i in range(max(1, repeats)):
         log(f"timed run {i + 1}/{max(1, repeats)} ...")
         runs.append(reconstruct_once(scan_dir, work_dir / "out", work_dir / f"run{i}.log"))
-        log(f"  {runs[-1]['wall_s']:.1f} s, peak {runs[-1]['peak_rss_bytes'] / 1e9:.2f} GB, "
-            f"load {runs[-1]['load_avg_before'][0]:.2f}")
+        log(
+            f"  {runs[-1]['wall_s']:.1f} s, peak {runs[-1]['peak_rss_bytes'] / 1e9:.2f} GB, "
+            f"load {runs[-1]['load_avg_before'][0]:.2f}"
+        )
     result["runs"] = runs
     result["summary"] = _summary(runs)
     if calibration_file:
         cal = work_dir / "rig-calibration.json"
-        c = run_child([sys.executable, "-c", _RIG_CALIBRATION, str(scan_dir), str(cal)],
-                      work_dir / "calibrate.log")
+        c = run_child(
+            [sys.executable, "-c", _RIG_CALIBRATION, str(scan_dir), str(cal)],
+            work_dir / "calibrate.log",
+        )
         if c["returncode"] != 0:
-            raise RuntimeError("saving the rig calibration failed:\n"
-                               + _tail(work_dir / "calibrate.log"))
+            raise RuntimeError(
+                "saving the rig calibration failed:\n" + _tail(work_dir / "calibrate.log")
+            )
         result["calibrate_s"] = c["wall_s"]
         maps = cal.parent / f"{cal.stem}.maps"
         result["calibration_maps_bytes"] = sum(p.stat().st_size for p in maps.iterdir())
         cruns = []
         for i in range(max(1, repeats)):
             log(f"timed run with the saved calibration {i + 1}/{max(1, repeats)} ...")
-            cruns.append(reconstruct_once(scan_dir, work_dir / "out-cal", work_dir / f"cal{i}.log",
-                                          calibration=cal))
+            cruns.append(
+                reconstruct_once(
+                    scan_dir, work_dir / "out-cal", work_dir / f"cal{i}.log", calibration=cal
+                )
+            )
             log(f"  {cruns[-1]['wall_s']:.1f} s, peak {cruns[-1]['peak_rss_bytes'] / 1e9:.2f} GB")
         result["calibration_file_runs"] = cruns
         result["calibration_file_summary"] = _summary(cruns)
@@ -344,43 +420,70 @@ def run_end_to_end(work_dir: Path, quick: bool = False, *, repeats: int = 1,
 
 def _report(res: dict) -> None:
     s, sc = res["summary"], res["scan"]
-    print(f"\nscan {sc['image_size'][1]}x{sc['image_size'][0]} ({sc['megapixels']:.2f} Mpx), "
-          f"{sc['frames']} frames, {sc['bytes'] / 1e9:.2f} GB")
-    for name, key in (("scan's own calibration frames", "summary"),
-                      ("saved rig calibration", "calibration_file_summary")):
+    print(
+        f"\nscan {sc['image_size'][1]}x{sc['image_size'][0]} ({sc['megapixels']:.2f} Mpx), "
+        f"{sc['frames']} frames, {sc['bytes'] / 1e9:.2f} GB"
+    )
+    for name, key in (
+        ("scan's own calibration frames", "summary"),
+        ("saved rig calibration", "calibration_file_summary"),
+    ):
         if key not in res:
             continue
         s = res[key]
-        print(f"{name}: wall {s['wall_s_median']:.1f} s (median of {s['repeats']}; "
-              f"{s['wall_s_min']:.1f}-{s['wall_s_max']:.1f}), peak RSS {s['peak_rss_gb_max']:.2f} GB; "
-              f"targets: wall {'met' if s['meets_wall_target'] else 'NOT met'}, memory "
-              f"{'met' if s['meets_memory_target'] else 'NOT met'}")
+        print(
+            f"{name}: wall {s['wall_s_median']:.1f} s (median of {s['repeats']}; "
+            f"{s['wall_s_min']:.1f}-{s['wall_s_max']:.1f}), peak RSS {s['peak_rss_gb_max']:.2f} GB; "
+            f"targets: wall {'met' if s['meets_wall_target'] else 'NOT met'}, memory "
+            f"{'met' if s['meets_memory_target'] else 'NOT met'}"
+        )
         for k, v in s["stage_s_median"].items():
             print(f"  {k:<18} {v:8.2f} s")
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m scripts.bench.reconstruct", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--work-dir", type=Path, default=None,
-                   help="outputs and logs (default: a folder under the system temp dir)")
-    p.add_argument("--scan-dir", type=Path, default=None,
-                   help="benchmark scan cache (default ~/.cache/reliefscan/bench-scan-v2)")
+    p = argparse.ArgumentParser(
+        prog="python -m scripts.bench.reconstruct",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--work-dir",
+        type=Path,
+        default=None,
+        help="outputs and logs (default: a folder under the system temp dir)",
+    )
+    p.add_argument(
+        "--scan-dir",
+        type=Path,
+        default=None,
+        help="benchmark scan cache (default ~/.cache/reliefscan/bench-scan-v2)",
+    )
     p.add_argument("--quick", action="store_true", help="tiny scan (seconds); for smoke tests")
     p.add_argument("--json", type=Path, default=None, help="write the result here")
     p.add_argument("--repeats", type=int, default=1, help="timed runs, each a fresh process")
-    p.add_argument("--calibration-file", action="store_true",
-                   help="also time reconstruct --calibration with a saved rig calibration")
+    p.add_argument(
+        "--calibration-file",
+        action="store_true",
+        help="also time reconstruct --calibration with a saved rig calibration",
+    )
     args = p.parse_args(argv)
     work = args.work_dir
     if work is None:
         import tempfile
+
         work = Path(tempfile.gettempdir()) / "reliefscan-bench-e2e"
-    res = run_end_to_end(work, args.quick, repeats=args.repeats, scan_dir=args.scan_dir,
-                         calibration_file=args.calibration_file)
+    res = run_end_to_end(
+        work,
+        args.quick,
+        repeats=args.repeats,
+        scan_dir=args.scan_dir,
+        calibration_file=args.calibration_file,
+    )
     _report(res)
     if args.json is not None:
         from scripts.bench.benchmarking import write_json
+
         write_json(args.json, res)
     return 0
 

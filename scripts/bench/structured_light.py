@@ -68,7 +68,8 @@ def synthetic_wrapped(levels: int, height: int, width: int, seed: int = 1):
     rows = np.arange(height)[:, None]
     cols = np.arange(width)[None, :]
     h = (periods[0] / (2.4 * np.tan(np.radians(POLAR_DEG)))) * (
-        0.5 + 0.5 * np.sin(cols / 400.0) * np.cos(rows / 350.0))
+        0.5 + 0.5 * np.sin(cols / 400.0) * np.cos(rows / 350.0)
+    )
     wrapped = np.empty((levels, height, width), np.float32)
     for i, p in enumerate(periods):
         dphi = -2 * np.pi * h * np.tan(np.radians(POLAR_DEG)) / p
@@ -116,8 +117,10 @@ def main(argv=None):
     info = runtime.init(args.arch)
     h, w, levels = args.height, args.width, args.levels
     pixels = h * w
-    print(f"building ({4}, {h}, {w}) frames and ({levels}, {h}, {w}) phase differences ...",
-          flush=True)
+    print(
+        f"building ({4}, {h}, {w}) frames and ({levels}, {h}, {w}) phase differences ...",
+        flush=True,
+    )
     frames = synthetic_frames(h, w, seed=args.seed)
     wrapped, periods = synthetic_wrapped(levels, h, w, seed=args.seed + 1)
 
@@ -130,24 +133,41 @@ def main(argv=None):
 
     # (name, fn, repeats, group)
     cases = [
-        ("carre_phase", lambda: sl.carre_phase(frames, step_rad=NOMINAL_STEP, saturation=1.0),
-         args.repeats, "carre"),
-        ("carre_phase est. step", lambda: sl.carre_phase(frames, saturation=1.0),
-         args.repeats, "carre"),
+        (
+            "carre_phase",
+            lambda: sl.carre_phase(frames, step_rad=NOMINAL_STEP, saturation=1.0),
+            args.repeats,
+            "carre",
+        ),
+        (
+            "carre_phase est. step",
+            lambda: sl.carre_phase(frames, saturation=1.0),
+            args.repeats,
+            "carre",
+        ),
         ("carre kernel", ck.launch, args.repeats, "carre"),
-        ("carre kernel 1 px/thread", ck_pp.launch,
-         args.repeats, "carre"),
-        ("carre numpy", lambda: sl.carre_phase_reference(frames, step_rad=NOMINAL_STEP,
-                                                         saturation=1.0),
-         args.numpy_repeats, "carre"),
-        ("carre numpy est. step", lambda: sl.carre_phase_reference(frames, saturation=1.0),
-         args.numpy_repeats, "carre"),
+        ("carre kernel 1 px/thread", ck_pp.launch, args.repeats, "carre"),
+        (
+            "carre numpy",
+            lambda: sl.carre_phase_reference(frames, step_rad=NOMINAL_STEP, saturation=1.0),
+            args.numpy_repeats,
+            "carre",
+        ),
+        (
+            "carre numpy est. step",
+            lambda: sl.carre_phase_reference(frames, saturation=1.0),
+            args.numpy_repeats,
+            "carre",
+        ),
         ("unwrap_phase", lambda: sl.unwrap_phase(wrapped, periods), args.repeats, "unwrap"),
         ("unwrap kernel", uk.launch, args.repeats, "unwrap"),
-        ("unwrap kernel 1 px/thread", uk_pp.launch,
-         args.repeats, "unwrap"),
-        ("unwrap numpy", lambda: sl.unwrap_phase_reference(wrapped, periods),
-         args.numpy_repeats, "unwrap"),
+        ("unwrap kernel 1 px/thread", uk_pp.launch, args.repeats, "unwrap"),
+        (
+            "unwrap numpy",
+            lambda: sl.unwrap_phase_reference(wrapped, periods),
+            args.numpy_repeats,
+            "unwrap",
+        ),
     ]
     print(f"timing, {args.repeats} interleaved rounds ...", flush=True)
     first, times = time_interleaved([(name, fn, repeats) for name, fn, repeats, _ in cases])
@@ -158,8 +178,12 @@ def main(argv=None):
     for name, _, _, group in cases:
         t = times[name]
         med = float(np.median(t))
-        rows[name] = {"group": group, "first_call_s": first[name], **timing_stats(t),
-                      "mpx_per_s": pixels / med / 1e6}
+        rows[name] = {
+            "group": group,
+            "first_call_s": first[name],
+            **timing_stats(t),
+            "mpx_per_s": pixels / med / 1e6,
+        }
         if group == "unwrap":
             rows[name]["mpx_levels_per_s"] = pixels * levels / med / 1e6
     for name, row in rows.items():
@@ -168,35 +192,49 @@ def main(argv=None):
 
     # Check the outputs once against the references on a crop (catches a broken build).
     crop = (slice(0, 64), slice(0, 256))
-    ref_c = sl.carre_phase_reference(frames[:, crop[0], crop[1]], step_rad=NOMINAL_STEP,
-                                     saturation=1.0)
+    ref_c = sl.carre_phase_reference(
+        frames[:, crop[0], crop[1]], step_rad=NOMINAL_STEP, saturation=1.0
+    )
     ok = np.isfinite(ref_c.phase)
-    agree_c = bool(np.array_equal(ref_c.saturated, c_out.saturated[crop]) and np.abs(
-        np.angle(np.exp(1j * (c_out.phase[crop][ok] - ref_c.phase[ok])))).max() < 1e-5)
+    agree_c = bool(
+        np.array_equal(ref_c.saturated, c_out.saturated[crop])
+        and np.abs(np.angle(np.exp(1j * (c_out.phase[crop][ok] - ref_c.phase[ok])))).max() < 1e-5
+    )
     ref_u = sl.unwrap_phase_reference(wrapped[:, crop[0], crop[1]], periods)
-    agree_u = bool(np.array_equal(ref_u.order_error, u_out.order_error[crop]) and np.allclose(
-        ref_u.unwrapped, u_out.unwrapped[crop], atol=1e-4, equal_nan=True))
+    agree_u = bool(
+        np.array_equal(ref_u.order_error, u_out.order_error[crop])
+        and np.allclose(ref_u.unwrapped, u_out.unwrapped[crop], atol=1e-4, equal_nan=True)
+    )
 
     print()
-    print(f"arch={info.arch} backend={info.backend} frame {h} x {w} = {pixels / 1e6:.2f} Mpx; "
-          f"Carré on 4 frames of one (azimuth, period); unwrapping {levels} levels "
-          f"(periods {', '.join(f'{p:g}' for p in periods)} mm) of one azimuth")
-    header = (f"{'case':<27}{'first s':>9}{'median ms':>11}{'min ms':>9}{'max ms':>9}"
-              f"{'Mpx/s':>9}{'Mpx*lvl/s':>11}{'x numpy':>9}")
+    print(
+        f"arch={info.arch} backend={info.backend} frame {h} x {w} = {pixels / 1e6:.2f} Mpx; "
+        f"Carré on 4 frames of one (azimuth, period); unwrapping {levels} levels "
+        f"(periods {', '.join(f'{p:g}' for p in periods)} mm) of one azimuth"
+    )
+    header = (
+        f"{'case':<27}{'first s':>9}{'median ms':>11}{'min ms':>9}{'max ms':>9}"
+        f"{'Mpx/s':>9}{'Mpx*lvl/s':>11}{'x numpy':>9}"
+    )
     print_header(header)
     for name, r in rows.items():
         lvl = f"{r['mpx_levels_per_s']:.0f}" if "mpx_levels_per_s" in r else "-"
-        print(f"{name:<27}{r['first_call_s']:>9.2f}{r['median_s'] * 1e3:>11.1f}"
-              f"{r['min_s'] * 1e3:>9.1f}{r['max_s'] * 1e3:>9.1f}{r['mpx_per_s']:>9.1f}"
-              f"{lvl:>11}{r['speedup_vs_numpy']:>9.1f}")
-    targets = {name: {"target": TARGET_SPEEDUP, "measured": rows[name]["speedup_vs_numpy"]}
-               for name in ("carre_phase", "carre_phase est. step", "unwrap_phase")}
+        print(
+            f"{name:<27}{r['first_call_s']:>9.2f}{r['median_s'] * 1e3:>11.1f}"
+            f"{r['min_s'] * 1e3:>9.1f}{r['max_s'] * 1e3:>9.1f}{r['mpx_per_s']:>9.1f}"
+            f"{lvl:>11}{r['speedup_vs_numpy']:>9.1f}"
+        )
+    targets = {
+        name: {"target": TARGET_SPEEDUP, "measured": rows[name]["speedup_vs_numpy"]}
+        for name in ("carre_phase", "carre_phase est. step", "unwrap_phase")
+    }
     print()
     for name, t in targets.items():
         verdict = "met" if t["measured"] >= t["target"] else "MISSED"
         print(f"target {name} >= {t['target']:.0f}x numpy: {t['measured']:.1f}x ({verdict})")
-    print(f"outputs agree with the references on a 64x256 crop: Carré {agree_c}, "
-          f"unwrapping {agree_u}")
+    print(
+        f"outputs agree with the references on a 64x256 crop: Carré {agree_c}, unwrapping {agree_u}"
+    )
 
     if args.json:
         result = {

@@ -21,6 +21,7 @@ from scripts.bench.specs import KERNELS, KernelSpec
 # Running the suite
 # ----------------------------------------------------------------------------------------------
 
+
 class Log:
     def __init__(self, quiet):
         self.quiet = quiet
@@ -33,6 +34,7 @@ class Log:
 def profiler_on() -> bool:
     try:
         from taichi.lang import impl
+
         return bool(impl.current_cfg().kernel_profiler)
     except Exception:
         return False
@@ -40,6 +42,7 @@ def profiler_on() -> bool:
 
 def _profiler_clear() -> None:
     import taichi as ti
+
     ti.profiler.clear_kernel_profiler_info()
 
 
@@ -60,18 +63,26 @@ def _profiler_records(repeats: int) -> dict:
         t.append(float(rec.kernel_time))
     out = {}
     for name, times in sorted(tasks.items(), key=lambda kv: -sum(kv[1])):
-        out[name] = {"launches": len(times), "total_ms": sum(times),
-                     "mean_ms": sum(times) / len(times), "min_ms": min(times),
-                     "max_ms": max(times)}
+        out[name] = {
+            "launches": len(times),
+            "total_ms": sum(times),
+            "mean_ms": sum(times) / len(times),
+            "min_ms": min(times),
+            "max_ms": max(times),
+        }
     kernel_ms = sum(v["total_ms"] for k, v in out.items() if not k.startswith("taichi_copy"))
-    return {"tasks": out, "total_s": float(ti.profiler.get_kernel_profiler_total_time()),
-            "kernel_ms_per_call": kernel_ms / max(repeats, 1),
-            "note": "kernel_ms_per_call: the kernel's tasks (copy yardstick excluded) over the "
-                    "timed calls"}
+    return {
+        "tasks": out,
+        "total_s": float(ti.profiler.get_kernel_profiler_total_time()),
+        "kernel_ms_per_call": kernel_ms / max(repeats, 1),
+        "note": "kernel_ms_per_call: the kernel's tasks (copy yardstick excluded) over the "
+        "timed calls",
+    }
 
 
 def runtime_sync():
     from kernels import runtime
+
     runtime.sync()
 
 
@@ -91,8 +102,9 @@ def _numpy_pixels_estimate(name: str, pixels: int) -> int:
     return min(pixels, NUMPY_MAX_PIXELS)
 
 
-def run_case(name, sc: Scenes, repeats, numpy_repeats, copy_src, copy_dst, memory, profile,
-             log) -> dict:
+def run_case(
+    name, sc: Scenes, repeats, numpy_repeats, copy_src, copy_dst, memory, profile, log
+) -> dict:
     """Set up, time, measure and check one kernel at one size."""
     from scripts.bench.benchmarking import (
         taichi_copy_3d,
@@ -107,8 +119,10 @@ def run_case(name, sc: Scenes, repeats, numpy_repeats, copy_src, copy_dst, memor
     memory.reset()
     case_start = memory.rss_at_reset
     case = spec.setup(sc)
-    cases = [("kernel", case.taichi, repeats), ("copy", lambda: taichi_copy_3d(copy_src, copy_dst),
-                                                repeats)]
+    cases = [
+        ("kernel", case.taichi, repeats),
+        ("copy", lambda: taichi_copy_3d(copy_src, copy_dst), repeats),
+    ]
     cases += [(f"numpy:{label}", fn, numpy_repeats) for label, fn, _ in case.numpy_parts]
     log(f"  {name}: warm-up and {repeats} interleaved rounds ...")
     if profile:
@@ -161,29 +175,43 @@ def run_case(name, sc: Scenes, repeats, numpy_repeats, copy_src, copy_dst, memor
         numpy_full, speedup, scaled = med, 1.0, False
     fraction = gbs / copy_gbs
     row = {
-        "label": spec.label, "module": spec.module,
+        "label": spec.label,
+        "module": spec.module,
         "implementation": case.extra.get("implementation", "taichi"),
-        "bound": spec.bound, "bound_reason": spec.bound_reason,
-        "timed": case.timed, "numpy_timed": case.numpy_timed,
-        "bytes_model": spec.bytes_model, "bytes_per_pixel": spec.bytes_per_pixel,
+        "bound": spec.bound,
+        "bound_reason": spec.bound_reason,
+        "timed": case.timed,
+        "numpy_timed": case.numpy_timed,
+        "bytes_model": spec.bytes_model,
+        "bytes_per_pixel": spec.bytes_per_pixel,
         "bytes_per_call": nbytes,
-        "first_call_s": first["kernel"], "compile_s": first["kernel"] - med,
+        "first_call_s": first["kernel"],
+        "compile_s": first["kernel"] - med,
         **timing_stats(times["kernel"]),
-        "mpx_per_s": pixels / med / 1e6, "gb_per_s": gbs,
-        "numpy": {"parts": parts, "full_frame_s": numpy_full,
-                  "first_call_s": {p["label"]: first[f"numpy:{p['label']}"] for p in parts}},
-        "numpy_pixels": case.numpy_pixels, "numpy_scaled": scaled,
+        "mpx_per_s": pixels / med / 1e6,
+        "gb_per_s": gbs,
+        "numpy": {
+            "parts": parts,
+            "full_frame_s": numpy_full,
+            "first_call_s": {p["label"]: first[f"numpy:{p['label']}"] for p in parts},
+        },
+        "numpy_pixels": case.numpy_pixels,
+        "numpy_scaled": scaled,
         "speedup_vs_numpy": speedup,
-        "copy_median_s": copy_med, "copy_gb_per_s": copy_gbs,
+        "copy_median_s": copy_med,
+        "copy_gb_per_s": copy_gbs,
         "fraction_of_copy_bandwidth": fraction,
-        "meets_copy_target": (bool(fraction >= TARGET_FRACTION_OF_COPY)
-                              if spec.bound == "memory" else None),
-        "peak_rss_bytes": peak, "rss_before_call_bytes": base,
+        "meets_copy_target": (
+            bool(fraction >= TARGET_FRACTION_OF_COPY) if spec.bound == "memory" else None
+        ),
+        "peak_rss_bytes": peak,
+        "rss_before_call_bytes": base,
         "peak_rss_increase_bytes": (peak - base) if peak and base else None,
-        "numpy_peak_rss_bytes": np_peak, "case_peak_rss_bytes": case_peak,
+        "numpy_peak_rss_bytes": np_peak,
+        "case_peak_rss_bytes": case_peak,
         "case_rss_increase_bytes": (case_peak - case_start) if case_peak and case_start else None,
-        "agreement": agreement, **{k: v for k, v in case.extra.items()
-                                   if k != "implementation"},
+        "agreement": agreement,
+        **{k: v for k, v in case.extra.items() if k != "implementation"},
     }
     if prof is not None:
         row["profile"] = prof
@@ -205,8 +233,10 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
         copy_need = 2 * COPY_PLANES * 4 * pixels
         avail = mem_available_bytes()
         if avail is not None and copy_need > MEMORY_SAFETY * avail:
-            entry["skipped"] = (f"the copy yardstick alone needs {copy_need / 1e9:.1f} GB, "
-                                f"{avail / 1e9:.1f} GB available")
+            entry["skipped"] = (
+                f"the copy yardstick alone needs {copy_need / 1e9:.1f} GB, "
+                f"{avail / 1e9:.1f} GB available"
+            )
             log(f"{label} Mpx ({h} x {w}): skipped: {entry['skipped']}")
             continue
         log(f"{label} Mpx ({h} x {w}):")
@@ -219,14 +249,21 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
             est = _estimate_bytes(spec, pixels, _numpy_pixels_estimate(name, pixels))
             avail = mem_available_bytes()
             if avail is not None and est > MEMORY_SAFETY * avail:
-                reason = (f"estimated {est / 1e9:.1f} GB needed, {avail / 1e9:.1f} GB available "
-                          f"(MemAvailable x {MEMORY_SAFETY})")
-                entry["kernels"][name] = {"label": spec.label, "skipped": reason,
-                                          "estimated_bytes": est, "available_bytes": avail}
+                reason = (
+                    f"estimated {est / 1e9:.1f} GB needed, {avail / 1e9:.1f} GB available "
+                    f"(MemAvailable x {MEMORY_SAFETY})"
+                )
+                entry["kernels"][name] = {
+                    "label": spec.label,
+                    "skipped": reason,
+                    "estimated_bytes": est,
+                    "available_bytes": avail,
+                }
                 log(f"  {name}: skipped: {reason}")
                 continue
-            row = run_case(name, scenes, repeats, numpy_repeats, copy_src, copy_dst, memory,
-                           profile, log)
+            row = run_case(
+                name, scenes, repeats, numpy_repeats, copy_src, copy_dst, memory, profile, log
+            )
             row["estimated_bytes"] = est
             copy_times += row.pop("_copy_times")
             entry["kernels"][name] = row
@@ -241,9 +278,11 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
         del copy_src, copy_dst, scenes
         if copy_times:
             med = float(np.median(copy_times))
-            entry["copy"] = {"what": f"taichi_copy_3d of a ({COPY_PLANES}, H, W) float32 stack, "
-                                     "timed beside every kernel; median over all its runs",
-                             "bytes_per_call": 2 * COPY_PLANES * 4 * pixels,
-                             **timing_stats(copy_times),
-                             "gb_per_s": 2 * COPY_PLANES * 4 * pixels / med / 1e9}
+            entry["copy"] = {
+                "what": f"taichi_copy_3d of a ({COPY_PLANES}, H, W) float32 stack, "
+                "timed beside every kernel; median over all its runs",
+                "bytes_per_call": 2 * COPY_PLANES * 4 * pixels,
+                **timing_stats(copy_times),
+                "gb_per_s": 2 * COPY_PLANES * 4 * pixels / med / 1e9,
+            }
     return results

@@ -37,8 +37,16 @@ import time
 from pathlib import Path
 
 PAPER_PITCH_MM = 0.0268
-LAUNCH_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-               "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+LAUNCH_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 
 def synthesize(out: Path, shape: tuple[int, int], pitch: float = PAPER_PITCH_MM) -> Path:
@@ -49,6 +57,7 @@ def synthesize(out: Path, shape: tuple[int, int], pitch: float = PAPER_PITCH_MM)
     from acquisition.export.outputs import encode_normals, encode_unit, write_height
     from acquisition.scan.imageio import write_json_atomic, write_png
     from acquisition.simulator.targets import tablet
+
     H, W = shape
     tmp = out.parent / f".{out.name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
@@ -60,11 +69,22 @@ def synthesize(out: Path, shape: tuple[int, int], pitch: float = PAPER_PITCH_MM)
     write_png(tmp / "albedo.png", encode_unit(s.albedo))
     write_png(tmp / "mask.png", np.full((H, W), 255, np.uint8))
     write_png(tmp / "color.png", encode_unit(s.albedo[..., None] * s.tint))
-    result = {"kind": "reconstruction", "software": {"name": "reliefscan"},
-              "scan": {"pixel_pitch_mm": pitch, "polar_angle_deg": 35.8,
-                       "metadata": {"object": f"synthetic tablet {W}x{H} (benchmark)"}},
-              "photometric": {"ward": {"lobe_observed": True, "mode": "per_pixel",
-                                       "params": {"rho_s": 0.03, "beta": float(s.beta)}}}}
+    result = {
+        "kind": "reconstruction",
+        "software": {"name": "reliefscan"},
+        "scan": {
+            "pixel_pitch_mm": pitch,
+            "polar_angle_deg": 35.8,
+            "metadata": {"object": f"synthetic tablet {W}x{H} (benchmark)"},
+        },
+        "photometric": {
+            "ward": {
+                "lobe_observed": True,
+                "mode": "per_pixel",
+                "params": {"rho_s": 0.03, "beta": float(s.beta)},
+            }
+        },
+    }
     write_json_atomic(tmp / "result.json", result)
     safety.write_marker(tmp, "reconstruction", command="python -m scripts.bench.viewer")
     if out.exists():
@@ -82,30 +102,45 @@ def _chromium() -> str:
 
 def measure(index: Path, repeats: int) -> list[dict]:
     from playwright.sync_api import sync_playwright
-    ready = ("() => window.reliefscanViewer && (window.reliefscanViewer.ready || "
-             "window.reliefscanViewer.error)")
+
+    ready = (
+        "() => window.reliefscanViewer && (window.reliefscanViewer.ready || "
+        "window.reliefscanViewer.error)"
+    )
     runs = []
     with sync_playwright() as p:
         for _ in range(repeats):
             profile = tempfile.mkdtemp(prefix="reliefscan-bench-")
             ctx = p.chromium.launch_persistent_context(
-                profile, executable_path=_chromium(), headless=True, args=LAUNCH_ARGS,
-                viewport={"width": 1600, "height": 1000}, device_scale_factor=1)
+                profile,
+                executable_path=_chromium(),
+                headless=True,
+                args=LAUNCH_ARGS,
+                viewport={"width": 1600, "height": 1000},
+                device_scale_factor=1,
+            )
             try:
                 ctx.set_offline(True)
                 page = ctx.new_page()
                 errors = []
-                page.on("console", lambda m, errors=errors:
-                        errors.append(m.text) if m.type == "error" else None)
+                page.on(
+                    "console",
+                    lambda m, errors=errors: errors.append(m.text) if m.type == "error" else None,
+                )
                 page.goto(index.resolve().as_uri(), wait_until="commit")
                 page.wait_for_function(ready, timeout=600_000, polling=20)
                 t = page.evaluate("() => window.reliefscanViewer.timing")
-                r = {"open_s": t["firstPicture"] / 1000.0, "first_ready_s": t["firstReady"] / 1000.0,
-                     "view": page.evaluate("() => window.reliefscanViewer.view")}
-                page.wait_for_function("() => window.reliefscanViewer.levelsComplete",
-                                       timeout=600_000, polling=50)
-                r["all_whole_levels_s"] = page.evaluate(
-                    "() => window.reliefscanViewer.timing.levelsComplete") / 1000.0
+                r = {
+                    "open_s": t["firstPicture"] / 1000.0,
+                    "first_ready_s": t["firstReady"] / 1000.0,
+                    "view": page.evaluate("() => window.reliefscanViewer.view"),
+                }
+                page.wait_for_function(
+                    "() => window.reliefscanViewer.levelsComplete", timeout=600_000, polling=50
+                )
+                r["all_whole_levels_s"] = (
+                    page.evaluate("() => window.reliefscanViewer.timing.levelsComplete") / 1000.0
+                )
 
                 def timed(action, page=page) -> float:
                     t0 = time.perf_counter()
@@ -118,7 +153,9 @@ def measure(index: Path, repeats: int) -> list[dict]:
                     def act():
                         page.fill("#theta", str(theta))
                         page.press("#theta", "Enter")
+
                     return act
+
                 r["light_change_fit_s"] = timed(light(78))
                 r["drag_fit_fps"] = drag_fps(page)
                 r["zoom_1to1_s"] = timed(lambda page=page: page.click("#zoom-1"))
@@ -136,6 +173,7 @@ def drag_fps(page, moves: int = 20) -> float:
     """Frames per second while the light is dragged round the hemisphere widget (the page
     draws at half resolution meanwhile); each move waits for the frame it caused."""
     import math
+
     box = page.locator("#hemisphere").bounding_box()
     cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
     page.mouse.move(cx + 60, cy)
@@ -145,7 +183,9 @@ def drag_fps(page, moves: int = 20) -> float:
     for k in range(moves):
         a = math.radians(9 * k)
         page.mouse.move(cx + 60 * math.cos(a), cy - 60 * math.sin(a))
-        page.evaluate("() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))")
+        page.evaluate(
+            "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
+        )
     dt = time.perf_counter() - t0
     frames = page.evaluate("() => window.reliefscanViewer.frames") - f0
     page.mouse.up()
@@ -159,17 +199,29 @@ def _shape(text: str) -> tuple[int, int]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m scripts.bench.viewer", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "reliefscan-bench-viewer")
-    ap.add_argument("--shape", type=_shape, default=(3648, 5472), help="ROWSxCOLS (default 3648x5472)")
+    ap = argparse.ArgumentParser(
+        prog="python -m scripts.bench.viewer", description=__doc__.split("\n\n")[0]
+    )
+    ap.add_argument(
+        "--work-dir", type=Path, default=Path(tempfile.gettempdir()) / "reliefscan-bench-viewer"
+    )
+    ap.add_argument(
+        "--shape", type=_shape, default=(3648, 5472), help="ROWSxCOLS (default 3648x5472)"
+    )
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     from acquisition.export.viewer import write_viewer
+
     H, W = args.shape
     out = args.work_dir / f"out_{H}x{W}"
-    report = {"shape": [H, W], "megapixels": H * W / 1e6, "machine": platform.machine(),
-              "cpus": os.cpu_count(), "python": platform.python_version()}
+    report = {
+        "shape": [H, W],
+        "megapixels": H * W / 1e6,
+        "machine": platform.machine(),
+        "cpus": os.cpu_count(),
+        "python": platform.python_version(),
+    }
     if not (out / "height.tif").is_file():
         t = time.perf_counter()
         synthesize(out, (H, W))
@@ -181,14 +233,21 @@ def main(argv=None) -> int:
     report["viewer_files"] = len(files)
     report["viewer_mb"] = sum(f.stat().st_size for f in files) / 1e6
     try:
-        report["chromium"] = subprocess.run([_chromium(), "--version"], capture_output=True,
-                                            text=True, timeout=60).stdout.strip()
+        report["chromium"] = subprocess.run(
+            [_chromium(), "--version"], capture_output=True, text=True, timeout=60
+        ).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         report["chromium"] = None
     runs = measure(index, args.repeats)
     report["runs"] = runs
-    for k in ("open_s", "all_whole_levels_s", "light_change_fit_s", "drag_fit_fps", "zoom_1to1_s",
-              "light_change_1to1_s"):
+    for k in (
+        "open_s",
+        "all_whole_levels_s",
+        "light_change_fit_s",
+        "drag_fit_fps",
+        "zoom_1to1_s",
+        "light_change_1to1_s",
+    ):
         report[f"median_{k}"] = statistics.median(r[k] for r in runs)
     print(json.dumps({k: v for k, v in report.items() if k != "runs"}, indent=1))
     if args.json:

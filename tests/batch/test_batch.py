@@ -27,7 +27,13 @@ from scripts.cli import main
 CFG = ReconstructConfig(photometric=PhotometricConfig(model="lambertian"))
 GOOD = [f"t{i}" for i in range(1, 6)]
 MAP_FILES = ("normals.png", "albedo.png", "mask.png")
-IGNORED_KEYS = {"timings_s", "seconds", "batch", "path", "timeline"}  # run-dependent, not result numbers
+IGNORED_KEYS = {
+    "timings_s",
+    "seconds",
+    "batch",
+    "path",
+    "timeline",
+}  # run-dependent, not result numbers
 
 
 def _numbers(d):
@@ -43,6 +49,7 @@ def _numbers(d):
 def scans(tmp_path_factory):
     """Five good scans and one corrupt one (a white-background frame truncated to 200 bytes)."""
     from acquisition.simulator import quick_config, simulate
+
     base = tmp_path_factory.mktemp("collection")
     paths = {}
     for i, name in enumerate(GOOD):
@@ -102,23 +109,39 @@ def _no_leftovers(outroot: Path):
 @pytest.mark.slow  # a Dask cluster of worker processes, each starting Taichi
 @pytest.mark.slow
 def test_local_cluster_reconstructs_skips_and_redoes_only_the_touched_scan(
-        scans, references, taichi_runtime, tmp_path):
+    scans, references, taichi_runtime, tmp_path
+):
     base, paths = scans
     coll = _csv(base, GOOD[:3] + ["bad"] + GOOD[3:])
     outroot = tmp_path / "outroot"
-    opts = dict(config=CFG, workers=2, arch=taichi_runtime.arch,
-                cache_dir=taichi_runtime.cache_dir)
+    opts = dict(config=CFG, workers=2, arch=taichi_runtime.arch, cache_dir=taichi_runtime.cache_dir)
     # the first pass through the Python API on a client of our own, which batch leaves open
     from distributed import Client, LocalCluster
-    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address="127.0.0.1:0", memory_limit=0,
-                      resources={"memory": 2e9}, silence_logs=50) as cluster, \
-            Client(cluster) as client:
-        records = batch(coll, outroot, client, progress=False,
-                        **{k: v for k, v in opts.items() if k != "workers"})
+
+    with (
+        LocalCluster(
+            n_workers=2,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address="127.0.0.1:0",
+            memory_limit=0,
+            resources={"memory": 2e9},
+            silence_logs=50,
+        ) as cluster,
+        Client(cluster) as client,
+    ):
+        records = batch(
+            coll,
+            outroot,
+            client,
+            progress=False,
+            **{k: v for k, v in opts.items() if k != "workers"},
+        )
         assert client.status == "running"
         assert client.submit(os.getpid, pure=False).result(timeout=60) in {
-            r["pid"] for r in records if r["status"] == "ok"}
+            r["pid"] for r in records if r["status"] == "ok"
+        }
     by = {r["object"]: r for r in records}
     assert [r["object"] for r in records] == GOOD[:3] + ["bad"] + GOOD[3:]  # collection order
     assert {r["status"] for n, r in by.items() if n != "bad"} == {"ok"}
@@ -147,8 +170,10 @@ def test_local_cluster_reconstructs_skips_and_redoes_only_the_touched_scan(
 
     # a second run (through the command line) does nothing: no cluster, nothing rewritten
     mtimes = {n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns for n in GOOD}
-    assert main(["batch", str(coll), str(outroot), "--model", "lambertian", "-q",
-                 "--workers", "2"]) == 2
+    assert (
+        main(["batch", str(coll), str(outroot), "--model", "lambertian", "-q", "--workers", "2"])
+        == 2
+    )
     doc = json.loads((outroot / "collection.json").read_text())
     assert doc["cluster"] is None
     assert doc["counts"] == {"ok": 0, "skipped": 5, "failed": 1, "pending": 0}
@@ -167,23 +192,33 @@ def test_local_cluster_reconstructs_skips_and_redoes_only_the_touched_scan(
     killed = _kill_holder_in_background(outroot)
     records = batch(coll, outroot, progress=False, retries=1, viewer=True, **opts)
     assert killed.get("item") == "t2"
-    assert "local cluster: 2 worker" in json.loads(
-        (outroot / "collection.json").read_text())["cluster"]  # the embedded cluster
+    assert (
+        "local cluster: 2 worker"
+        in json.loads((outroot / "collection.json").read_text())["cluster"]
+    )  # the embedded cluster
     assert (outroot / "t2" / "reverse" / "viewer" / "index.html").is_file()  # --viewer
     assert 'href="t2/reverse/viewer/index.html"' in (outroot / "index.html").read_text()
     status = {r["object"]: r["status"] for r in records}
-    assert status == {"t1": "skipped", "t2": "ok", "t3": "skipped", "bad": "failed",
-                      "t4": "skipped", "t5": "skipped"}
+    assert status == {
+        "t1": "skipped",
+        "t2": "ok",
+        "t3": "skipped",
+        "bad": "failed",
+        "t4": "skipped",
+        "t5": "skipped",
+    }
     t2 = next(r for r in records if r["object"] == "t2")
     assert t2["previous"] == "stale" and t2["attempts"] == 2 and t2["pid"] != killed["pid"]
     new_fp = json.loads((outroot / "t2/reverse/result.json").read_text())["batch"]["fingerprint"]
     assert new_fp != old_fp
     _assert_same_as_alone(outroot / "t2" / "reverse", references / "t2")
-    assert {n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns
-            for n in GOOD if n != "t2"} == {n: m for n, m in mtimes.items() if n != "t2"}
+    assert {
+        n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns for n in GOOD if n != "t2"
+    } == {n: m for n, m in mtimes.items() if n != "t2"}
     _no_leftovers(outroot)
     # --force plans every item again, the corrupt one too (planning only: no cluster)
     from acquisition.batch.engine import plan_items
+
     plan = plan_items(load_collection(coll), outroot, BatchOptions(**opts, force=True))
     assert sorted(plan.tasks) == list(range(6))
     plan = plan_items(load_collection(coll), outroot, BatchOptions(**opts))
@@ -232,40 +267,84 @@ def _wait_port(port: int, proc, timeout: float = 60.0):
 @pytest.mark.slow  # a Dask cluster of worker processes, each starting Taichi
 @pytest.mark.slow
 def test_external_scheduler_survives_a_worker_killed_while_holding_an_item(
-        scans, references, taichi_runtime, tmp_path):
+    scans, references, taichi_runtime, tmp_path
+):
     base, paths = scans
     coll = _csv(base, GOOD, "cluster.csv")
     outroot = tmp_path / "outroot"
     port = _free_port()
     sfile = tmp_path / "scheduler.json"
-    env = dict(os.environ, ENABLE_TAICHI_HEADER_PRINT="0", TI_SKIP_VERSION_CHECK="ON",
-               RELIEFSCAN_CACHE_DIR=taichi_runtime.cache_dir)
+    env = dict(
+        os.environ,
+        ENABLE_TAICHI_HEADER_PRINT="0",
+        TI_SKIP_VERSION_CHECK="ON",
+        RELIEFSCAN_CACHE_DIR=taichi_runtime.cache_dir,
+    )
     dask = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
     logs = tmp_path / "logs"
     logs.mkdir()
     procs = []
     try:
-        sched = subprocess.Popen(dask + ["--host", "127.0.0.1", "--port", str(port),
-                                         "--no-dashboard", "--scheduler-file", str(sfile)],
-                                 env=env,
-                                 stdout=open(logs / "scheduler.log", "w"), stderr=subprocess.STDOUT)
+        sched = subprocess.Popen(
+            dask
+            + [
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--no-dashboard",
+                "--scheduler-file",
+                str(sfile),
+            ],
+            env=env,
+            stdout=open(logs / "scheduler.log", "w"),
+            stderr=subprocess.STDOUT,
+        )
         procs.append(sched)
         _wait_port(port, sched)
         addr = f"tcp://127.0.0.1:{port}"
         workers = []
         for k in range(2):  # no nanny: the worker process is the one we kill, and stays dead
-            w = subprocess.Popen([sys.executable, "-m", "distributed.cli.dask_worker",
-                                  "--scheduler-file", str(sfile), "--nthreads", "1",
-                                  "--no-nanny", "--no-dashboard", "--host", "127.0.0.1",
-                                  "--resources", "memory=2e9", "--name", f"w{k}"], env=env,
-                                 stdout=open(logs / f"worker{k}.log", "w"),
-                                 stderr=subprocess.STDOUT)
+            w = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "distributed.cli.dask_worker",
+                    "--scheduler-file",
+                    str(sfile),
+                    "--nthreads",
+                    "1",
+                    "--no-nanny",
+                    "--no-dashboard",
+                    "--host",
+                    "127.0.0.1",
+                    "--resources",
+                    "memory=2e9",
+                    "--name",
+                    f"w{k}",
+                ],
+                env=env,
+                stdout=open(logs / f"worker{k}.log", "w"),
+                stderr=subprocess.STDOUT,
+            )
             procs.append(w)
             workers.append(w)
         pids = {w.pid for w in workers}
         killed = _kill_holder_in_background(outroot, pids)
-        rc = main(["batch", str(coll), str(outroot), "--scheduler", addr, "--model",
-                   "lambertian", "--retries", "1", "-q"])
+        rc = main(
+            [
+                "batch",
+                str(coll),
+                str(outroot),
+                "--scheduler",
+                addr,
+                "--model",
+                "lambertian",
+                "--retries",
+                "1",
+                "-q",
+            ]
+        )
         assert killed, "no worker was seen holding an item"
         assert rc == 0
         records = json.loads((outroot / "collection.json").read_text())["items"]
@@ -282,24 +361,41 @@ def test_external_scheduler_survives_a_worker_killed_while_holding_an_item(
         frame = paths["t3"] / "frames" / "a000_white.png"
         st = frame.stat()
         os.utime(frame, ns=(st.st_atime_ns, st.st_mtime_ns + 5_000_000_000))
-        by_file = ["batch", str(coll), str(outroot), "--scheduler-file", str(sfile), "--model",
-                   "lambertian", "-q"]
+        by_file = [
+            "batch",
+            str(coll),
+            str(outroot),
+            "--scheduler-file",
+            str(sfile),
+            "--model",
+            "lambertian",
+            "-q",
+        ]
         assert main(by_file) == 0
         doc = json.loads((outroot / "collection.json").read_text())
         assert doc["cluster"] == f"scheduler {addr}"
-        assert [r["status"] for r in doc["items"]] == ["skipped", "skipped", "ok", "skipped",
-                                                       "skipped"]
+        assert [r["status"] for r in doc["items"]] == [
+            "skipped",
+            "skipped",
+            "ok",
+            "skipped",
+            "skipped",
+        ]
         assert doc["items"][2]["pid"] in pids - {killed["pid"]}
         _assert_same_as_alone(outroot / "t3" / "obverse", references / "t3")
-        assert {n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns
-                for n in GOOD if n != "t3"} == {n: m for n, m in mtimes.items() if n != "t3"}
+        assert {
+            n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns
+            for n in GOOD
+            if n != "t3"
+        } == {n: m for n, m in mtimes.items() if n != "t3"}
         # and once more by scheduler file: every item is done, nothing runs
         mtimes = {n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns for n in GOOD}
         assert main(by_file) == 0
         doc = json.loads((outroot / "collection.json").read_text())
         assert [r["status"] for r in doc["items"]] == ["skipped"] * 5 and doc["cluster"] is None
-        assert {n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns
-                for n in GOOD} == mtimes
+        assert {
+            n: (outroot / n / _face(n) / "result.json").stat().st_mtime_ns for n in GOOD
+        } == mtimes
         _no_leftovers(outroot)
     finally:
         for p in reversed(procs):
@@ -321,10 +417,13 @@ def test_outroot_safety(scans, tmp_path):
     base, paths = scans
     coll = _csv(base, ["t1"], "one.csv")
     from acquisition.safety import OutputSafetyError
-    for outroot, expected in ((paths["t1"] / "out", "lies inside the scan folder"),
-                              (base, "contains the"),
-                              (coll, "is the collection file"),
-                              (_file(tmp_path / "afile"), "exists and is a file")):
+
+    for outroot, expected in (
+        (paths["t1"] / "out", "lies inside the scan folder"),
+        (base, "contains the"),
+        (coll, "is the collection file"),
+        (_file(tmp_path / "afile"), "exists and is a file"),
+    ):
         with pytest.raises(OutputSafetyError, match=expected):
             batch(coll, outroot, config=CFG, progress=False)
     foreign = tmp_path / "mine"
@@ -338,6 +437,7 @@ def test_outroot_safety(scans, tmp_path):
     (outroot / "t1" / "obverse").mkdir(parents=True)
     (outroot / "t1" / "obverse" / "notes.txt").write_text("not ours")
     from acquisition import safety
+
     safety.write_marker(outroot, "collection")
     records = batch(coll, outroot, options=BatchOptions(config=CFG), progress=False)
     assert records[0]["status"] == "failed" and records[0]["exit_class"] == "input"
@@ -350,9 +450,11 @@ def test_report_page_opens_offline_sorts_and_shows_thumbnails(scans, references,
     """index.html in headless Chromium (the system's, as tests/test_viewer.py drives it): every
     thumbnail loads, nothing but file:// is requested, a header click sorts by that column."""
     from tests.viewer.test_viewer import CHROMIUM, LAUNCH_ARGS, _browser_skip_reason
+
     if _browser_skip_reason():
         pytest.skip(_browser_skip_reason())
     from acquisition.batch.report import figures, thumbnail_path, write_report, write_thumbnail
+
     outroot = tmp_path / "outroot"
     records = []
     for k, name in enumerate(GOOD):
@@ -360,23 +462,56 @@ def test_report_page_opens_offline_sorts_and_shows_thumbnails(scans, references,
         shutil.copytree(references / name, out)
         write_thumbnail(out, thumbnail_path(outroot, name, "obverse"))
         result = json.loads((out / "result.json").read_text())
-        records.append({"object": name, "face": "obverse", "key": f"{name}/obverse",
-                        "out": str(out), "out_rel": f"{name}/obverse", "status": "ok",
-                        "seconds": 10.0 - k, "figures": figures(result)})
-    records.append({"object": "bad", "face": "obverse", "key": "bad/obverse", "out": "x",
-                    "out_rel": "bad/obverse", "status": "failed", "seconds": 0.5,
-                    "exit_class": "input", "error": "frames/a090.png: truncated PNG"})
-    write_report(outroot, records, {"collection": "demo.csv", "counts": {"ok": 5, "failed": 1},
-                                    "seconds": 12.0, "finished": "now", "cluster": "test"})
+        records.append(
+            {
+                "object": name,
+                "face": "obverse",
+                "key": f"{name}/obverse",
+                "out": str(out),
+                "out_rel": f"{name}/obverse",
+                "status": "ok",
+                "seconds": 10.0 - k,
+                "figures": figures(result),
+            }
+        )
+    records.append(
+        {
+            "object": "bad",
+            "face": "obverse",
+            "key": "bad/obverse",
+            "out": "x",
+            "out_rel": "bad/obverse",
+            "status": "failed",
+            "seconds": 0.5,
+            "exit_class": "input",
+            "error": "frames/a090.png: truncated PNG",
+        }
+    )
+    write_report(
+        outroot,
+        records,
+        {
+            "collection": "demo.csv",
+            "counts": {"ok": 5, "failed": 1},
+            "seconds": 12.0,
+            "finished": "now",
+            "cluster": "test",
+        },
+    )
     import tempfile
 
     from playwright.sync_api import sync_playwright
+
     profile = tempfile.mkdtemp(prefix="reliefscan-chromium-")
     try:
         with sync_playwright() as p:
             ctx = p.chromium.launch_persistent_context(
-                profile, executable_path=CHROMIUM, headless=True, args=LAUNCH_ARGS,
-                viewport={"width": 1400, "height": 900})
+                profile,
+                executable_path=CHROMIUM,
+                headless=True,
+                args=LAUNCH_ARGS,
+                viewport={"width": 1400, "height": 900},
+            )
             page = ctx.new_page()
             requests, errors = [], []
             page.on("request", lambda r: requests.append(r.url))
@@ -387,14 +522,20 @@ def test_report_page_opens_offline_sorts_and_shows_thumbnails(scans, references,
             # the thumbnails load lazily (a collection has hundreds): bring each into view
             for k in range(5):
                 page.locator("img").nth(k).scroll_into_view_if_needed()
-            page.wait_for_function("() => Array.from(document.images).every(i => i.complete "
-                                   "&& i.naturalWidth > 0)", timeout=30_000)
+            page.wait_for_function(
+                "() => Array.from(document.images).every(i => i.complete && i.naturalWidth > 0)",
+                timeout=30_000,
+            )
 
             def column(i):
-                return page.evaluate(f"() => Array.from(document.querySelector('tbody').rows)"
-                                     f".map(r => r.cells[{i}].textContent)")
-            names = page.evaluate("() => Array.from(document.querySelectorAll('th'))"
-                                  ".map(h => h.textContent)")
+                return page.evaluate(
+                    f"() => Array.from(document.querySelector('tbody').rows)"
+                    f".map(r => r.cells[{i}].textContent)"
+                )
+
+            names = page.evaluate(
+                "() => Array.from(document.querySelectorAll('th')).map(h => h.textContent)"
+            )
             t = names.index("time s")
             page.click("th:has-text('time s')")
             times = [float(v) for v in column(t)]
@@ -407,5 +548,3 @@ def test_report_page_opens_offline_sorts_and_shows_thumbnails(scans, references,
             ctx.close()
     finally:
         shutil.rmtree(profile, ignore_errors=True)
-
-

@@ -16,8 +16,10 @@ def test_collection_files_and_their_errors(tmp_path):
     (scan).mkdir(parents=True)
     (scan / "scan.json").write_text("{}")
     toml = tmp_path / "c.toml"
-    toml.write_text('[[scan]]\npath = "scans/a"\nobject = "K 1"\nface = "obverse"\n'
-                    'period = "Ur III"\n[scan.extra]\nshelf = 4\n')
+    toml.write_text(
+        '[[scan]]\npath = "scans/a"\nobject = "K 1"\nface = "obverse"\n'
+        'period = "Ur III"\n[scan.extra]\nshelf = 4\n'
+    )
     c = load_collection(toml)
     assert c.kind == "toml" and c.items[0].scan == scan and c.items[0].key == "K 1/obverse"
     assert c.items[0].metadata == {"period": "Ur III", "extra": {"shelf": 4}}
@@ -27,18 +29,22 @@ def test_collection_files_and_their_errors(tmp_path):
     c = load_collection(tmp_path / "scans")
     assert [i.key for i in c] == ["a/main", "b/rev"] and c.kind == "folder"
     # errors name the file, the line or table, and the field
-    bad = {"nopath.csv": ("object,face\nx,y\n", "nopath.csv:1: the header"),
-           "fields.csv": ("path,object\nscans/a,x\nscans/a,y,z\n", "fields.csv:3: 3 fields"),
-           "name.csv": ("path,object\nscans/a,../up\n", "name.csv:2: field 'object'"),
-           "twice.csv": ("path,object\nscans/a,x\n# comment\nscans/b/rev,x\n",
-                         "twice.csv:4: object 'x', face 'main' is listed twice (first at"),
-           "empty.csv": ("path\n", "a header but no scan rows"),
-           "t.toml": ('[[scan]]\nobject = "x"\n', "t.toml [[scan]] #1: field 'path' is missing"),
-           "u.toml": ('scans = 1\n', "unknown top-level key 'scans'"),
-           "v.toml": ('[[scan]\n', "not valid TOML"),
-           "w.toml": ('[[scan]]\npath = 3\n', "field 'path' must be a string"),
-           "res.csv": ("path,object\nscans/a,thumbnails\n", "is a name batch writes"),
-           "x.txt": ("", "unknown collection file type")}
+    bad = {
+        "nopath.csv": ("object,face\nx,y\n", "nopath.csv:1: the header"),
+        "fields.csv": ("path,object\nscans/a,x\nscans/a,y,z\n", "fields.csv:3: 3 fields"),
+        "name.csv": ("path,object\nscans/a,../up\n", "name.csv:2: field 'object'"),
+        "twice.csv": (
+            "path,object\nscans/a,x\n# comment\nscans/b/rev,x\n",
+            "twice.csv:4: object 'x', face 'main' is listed twice (first at",
+        ),
+        "empty.csv": ("path\n", "a header but no scan rows"),
+        "t.toml": ('[[scan]]\nobject = "x"\n', "t.toml [[scan]] #1: field 'path' is missing"),
+        "u.toml": ("scans = 1\n", "unknown top-level key 'scans'"),
+        "v.toml": ("[[scan]\n", "not valid TOML"),
+        "w.toml": ("[[scan]]\npath = 3\n", "field 'path' must be a string"),
+        "res.csv": ("path,object\nscans/a,thumbnails\n", "is a name batch writes"),
+        "x.txt": ("", "unknown collection file type"),
+    }
     for name, (text, expected) in bad.items():
         (tmp_path / name).write_text(text)
         with pytest.raises(CollectionError) as e:
@@ -51,6 +57,7 @@ def test_collection_files_and_their_errors(tmp_path):
 def test_local_cluster_size_from_cores_and_memory():
     from acquisition.batch.engine import WORKER_OVERHEAD_BYTES as O
     from acquisition.batch.engine import local_cluster_size
+
     G = 1 << 30
     assert local_cluster_size([G] * 8, cores=2, available=10 * G) == (2, 5 * G - O)
     assert local_cluster_size([G] * 8, cores=16, available=8 * G)[0] == 8 * G // (G + O)  # 7
@@ -64,17 +71,20 @@ def test_local_cluster_size_from_cores_and_memory():
 
 def test_scale_out_table_and_bench_dispatch(monkeypatch):
     from scripts.bench import batch as bench_batch
+
     rows = bench_batch.scale_out(item_s=36.0, worker_start_s=100.0, item_bytes=2e9)
     assert [r["workers"] for r in rows] == list(bench_batch.SCALE_WORKERS)
     one = rows[0]
     assert one["compute_items_per_hour"] == pytest.approx(3600 / 37.0)
     for r in rows:  # storage bounds the rate: 1 GB/s reads 1800 items of 2 GB an hour
         assert r["items_per_hour_at_1GBps"] == pytest.approx(min(r["compute_items_per_hour"], 1800))
-        assert r["items_per_hour_at_10GBps"] == pytest.approx(min(r["compute_items_per_hour"],
-                                                                  18000))
+        assert r["items_per_hour_at_10GBps"] == pytest.approx(
+            min(r["compute_items_per_hour"], 18000)
+        )
     called = {}
-    monkeypatch.setattr(bench_batch, "cmd", lambda args: called.setdefault("n", args.batch_scans)
-                        and 0)
+    monkeypatch.setattr(
+        bench_batch, "cmd", lambda args: called.setdefault("n", args.batch_scans) and 0
+    )
     assert main(["bench", "--batch", "--batch-scans", "3", "-q"]) == 0 and called == {"n": 3}
 
 
@@ -82,19 +92,22 @@ def test_batch_takes_every_option_of_reconstruct():
     """batch maps reconstruct's options through scripts/cli_reconstruct.reconstruct_config: an option
     added to reconstruct must be added to batch too (only the per-scan ones are not)."""
     from scripts.cli import build_parser
+
     sub = next(a for a in build_parser()._actions if a.dest == "command").choices
     per_scan = {"scan", "out", "overwrite", "rrd", "rerun_spawn", "help"}
     recon = {a.dest for a in sub["reconstruct"]._actions} - per_scan
     assert recon - {a.dest for a in sub["batch"]._actions} == set()
 
 
-def test_old_results_moved_aside_by_a_killed_worker_are_removed_only_when_ours(tmp_path,
-                                                                                monkeypatch):
+def test_old_results_moved_aside_by_a_killed_worker_are_removed_only_when_ours(
+    tmp_path, monkeypatch
+):
     """A worker killed inside replace_folder leaves ``.<face>.old-<hex>``: remove_set_aside
     removes exactly those (even half-removed, marker gone), only beside an OUT that holds a
     reconstruction, only inside OUTROOT; nothing else, and never through a link."""
     from acquisition import safety
     from acquisition.batch.worker import remove_set_aside
+
     outroot = tmp_path / "outroot"
     out = outroot / "K1" / "obverse"
     out.mkdir(parents=True)
@@ -107,10 +120,14 @@ def test_old_results_moved_aside_by_a_killed_worker_are_removed_only_when_ours(t
     elsewhere = tmp_path / "precious"
     elsewhere.mkdir()
     (elsewhere / "keep.txt").write_text("keep")
-    kept = [out.parent / ".obverse.old-0123456789abc",  # not replace_folder's naming
-            out.parent / ".obverse.old-0123456789AB", out.parent / ".obverse.old-",
-            out.parent / "obverse.old-0123456789ab", out.parent / ".reverse.old-0123456789ab",
-            out.parent / ".obverse.batch-1-0123abcd"]
+    kept = [
+        out.parent / ".obverse.old-0123456789abc",  # not replace_folder's naming
+        out.parent / ".obverse.old-0123456789AB",
+        out.parent / ".obverse.old-",
+        out.parent / "obverse.old-0123456789ab",
+        out.parent / ".reverse.old-0123456789ab",
+        out.parent / ".obverse.batch-1-0123abcd",
+    ]
     for p in kept:
         p.mkdir()
         (p / "f").write_text("f")

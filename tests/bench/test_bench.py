@@ -12,7 +12,7 @@ import pytest
 
 from scripts import bench
 
-TINY = "48x64"            # rows x cols: every kernel, a fraction of a second each
+TINY = "48x64"  # rows x cols: every kernel, a fraction of a second each
 
 
 def _parser():
@@ -54,9 +54,20 @@ def test_smoke_run_reports_every_kernel(smoke):
     for name, r in entry["kernels"].items():
         assert "skipped" not in r, name
         assert r["bound"] in ("memory", "compute")
-        for key in ("median_s", "min_s", "max_s", "mpx_per_s", "gb_per_s", "speedup_vs_numpy",
-                    "copy_gb_per_s", "fraction_of_copy_bandwidth", "first_call_s",
-                    "bytes_per_call", "numpy_pixels", "peak_rss_bytes"):
+        for key in (
+            "median_s",
+            "min_s",
+            "max_s",
+            "mpx_per_s",
+            "gb_per_s",
+            "speedup_vs_numpy",
+            "copy_gb_per_s",
+            "fraction_of_copy_bandwidth",
+            "first_call_s",
+            "bytes_per_call",
+            "numpy_pixels",
+            "peak_rss_bytes",
+        ):
             assert r[key] > 0, (name, key)
         assert r["min_s"] <= r["median_s"] <= r["max_s"]
         assert r["repeats"] == bench.QUICK_REPEATS
@@ -92,9 +103,13 @@ def test_agreement_detects_a_difference():
 
 
 def test_sizes():
-    assert bench.parse_sizes("0.3,1.3,5,20") == [("0.3", 480, 640), ("1.3", 1024, 1280),
-                                                  ("5", 2048, 2448), ("20", 3648, 5472)]
-    (label, rows, cols), = bench.parse_sizes("0.01")
+    assert bench.parse_sizes("0.3,1.3,5,20") == [
+        ("0.3", 480, 640),
+        ("1.3", 1024, 1280),
+        ("5", 2048, 2448),
+        ("20", 3648, 5472),
+    ]
+    ((label, rows, cols),) = bench.parse_sizes("0.01")
     assert label == "0.01" and rows % 8 == 0 and cols % 8 == 0
     assert abs(rows * cols / 1e4 - 1) < 0.2 and cols > rows
     assert bench.parse_sizes("64x96") == [("64x96", 64, 96)]
@@ -107,10 +122,11 @@ def test_sizes():
 
 def test_case_beyond_available_memory_is_skipped(monkeypatch):
     from scripts.bench import benchmarking
-    monkeypatch.setattr(benchmarking, "mem_available_bytes", lambda: 10 ** 5)
+
+    monkeypatch.setattr(benchmarking, "mem_available_bytes", lambda: 10**5)
     res = bench.run_suite([("big", 64, 64)], ["carre"], 1, 1)
     assert "skipped" in res["big"] and "GB available" in res["big"]["skipped"]
-    monkeypatch.setattr(benchmarking, "mem_available_bytes", lambda: 10 ** 6)
+    monkeypatch.setattr(benchmarking, "mem_available_bytes", lambda: 10**6)
     res = bench.run_suite([("big", 64, 64)], ["carre"], 1, 1)
     assert "estimated" in res["big"]["kernels"]["carre"]["skipped"]
 
@@ -122,12 +138,30 @@ def test_end_to_end_calls_bench_reconstruct(tmp_path, monkeypatch):
         calls.append((work_dir, quick, repeats, scan_dir, calibration_file))
         return {"total_s": 1.5, "mpx": 5.0}
 
-    monkeypatch.setitem(sys.modules, "scripts.bench.reconstruct",
-                        types.SimpleNamespace(run_end_to_end=fake))
+    monkeypatch.setitem(
+        sys.modules, "scripts.bench.reconstruct", types.SimpleNamespace(run_end_to_end=fake)
+    )
     path = tmp_path / "e2e.json"
-    _run(["--quick", "--sizes", "16x32", "--kernels", "carre", "--end-to-end", "--work-dir",
-          str(tmp_path / "work"), "--json", str(path), "-q", "--e2e-repeats", "2",
-          "--calibration-file", "--scan-dir", str(tmp_path / "scan")])
+    _run(
+        [
+            "--quick",
+            "--sizes",
+            "16x32",
+            "--kernels",
+            "carre",
+            "--end-to-end",
+            "--work-dir",
+            str(tmp_path / "work"),
+            "--json",
+            str(path),
+            "-q",
+            "--e2e-repeats",
+            "2",
+            "--calibration-file",
+            "--scan-dir",
+            str(tmp_path / "scan"),
+        ]
+    )
     assert calls == [(tmp_path / "work", True, 2, tmp_path / "scan", True)]
     assert json.loads(path.read_text())["end_to_end"] == {"total_s": 1.5, "mpx": 5.0}
 
@@ -135,8 +169,19 @@ def test_end_to_end_calls_bench_reconstruct(tmp_path, monkeypatch):
 def test_profile_without_profiler_says_why(tmp_path):
     # The session's runtime was initialized without kernel_profiler (tests/conftest.py).
     path = tmp_path / "p.json"
-    _run(["--quick", "--sizes", "16x32", "--kernels", "unwrap", "--profile", "--json",
-          str(path), "-q"])
+    _run(
+        [
+            "--quick",
+            "--sizes",
+            "16x32",
+            "--kernels",
+            "unwrap",
+            "--profile",
+            "--json",
+            str(path),
+            "-q",
+        ]
+    )
     out = json.loads(path.read_text())
     assert out["settings"]["profile"] is False and "profile_unavailable" in out["settings"]
 

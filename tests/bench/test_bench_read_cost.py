@@ -17,6 +17,7 @@ def test_every_layout_reads_back_the_same_samples(tmp_path):
 
 def test_correction_costs_compare_equal_passes():
     from scripts.bench.read_cost import measure_corrections
+
     r = measure_corrections((16, 24), repeats=1)
     assert set(r) == {"linear_taichi", "linear_numpy", "gamma_taichi", "gamma_numpy"}
     assert all(e["equal"] for e in r.values())  # the Taichi pass equals the numpy passes

@@ -34,9 +34,16 @@ def test_run_end_to_end_quick_reports_wall_memory_stages(tmp_path):
     assert sc["by_role"]["fringe"]["frames"] > 0 and sc["by_role"]["red"]["frames"] > 0
     assert len(res["runs"]) == 1
     run = res["runs"][0]
-    assert run["returncode"] == 0 and run["wall_s"] > 0 and run["peak_rss_bytes"] > 10 ** 7
-    for stage in ("corrections", "structured_light", "lambertian", "fusion", "color", "total",
-                  "write_outputs"):
+    assert run["returncode"] == 0 and run["wall_s"] > 0 and run["peak_rss_bytes"] > 10**7
+    for stage in (
+        "corrections",
+        "structured_light",
+        "lambertian",
+        "fusion",
+        "color",
+        "total",
+        "write_outputs",
+    ):
         assert run["timings_s"][stage] >= 0
     assert run["outputs"]["result.json"] > 0 and "height.tif" in run["outputs"]
     s = res["summary"]

@@ -13,9 +13,15 @@ from scripts.bench.e2e_compare import compare, convert
 
 def _out(folder, height, value, seconds):
     folder.mkdir()
-    (folder / "result.json").write_text(json.dumps({
-        "structured_light": {"rms_um": value, "ok": True, "per_azimuth": [1.0, 2.0]},
-        "timings_s": {"total": seconds}, "timeline": {"stages": [["x", 0, seconds]]}}))
+    (folder / "result.json").write_text(
+        json.dumps(
+            {
+                "structured_light": {"rms_um": value, "ok": True, "per_azimuth": [1.0, 2.0]},
+                "timings_s": {"total": seconds},
+                "timeline": {"stages": [["x", 0, seconds]]},
+            }
+        )
+    )
     write_tiff_float32(folder / "height.tif", height, fsync=False)
     write_png(folder / "mask.png", (height > 0).astype(np.uint8) * 255, fsync=False)
     return folder
@@ -34,8 +40,13 @@ def test_equal_outputs_agree_and_changed_ones_do_not(tmp_path):
 
 
 def test_converted_scan_holds_the_same_samples(tmp_path):
-    geo = Geometry(pixel_pitch_mm=0.05, height=6, width=7, polar_angle_deg=35.0,
-                   azimuths_deg=(0.0, 120.0, 240.0))
+    geo = Geometry(
+        pixel_pitch_mm=0.05,
+        height=6,
+        width=7,
+        polar_angle_deg=35.0,
+        azimuths_deg=(0.0, 120.0, 240.0),
+    )
     cam = Camera(16)
     rng = np.random.default_rng(1)
     with ScanWriter(tmp_path / "s", geometry=geo, camera=cam, fsync=False) as w:

@@ -31,7 +31,17 @@ def test_a_png_scan_resumes_as_png_and_the_default_is_tiff(tmp_path):
 def test_simulate_command_writes_the_frame_format_asked_for(tmp_path):
     for fmt, ext in (("png", ".png"), (None, ".tif")):
         s = tmp_path / f"s_{fmt}"
-        args = ["simulate", "flat", str(s), "--pitch", "1.0", "--azimuths", "3", "--no-fringes",
-                "--no-color", "-q"] + (["--frame-format", fmt] if fmt else [])
+        args = [
+            "simulate",
+            "flat",
+            str(s),
+            "--pitch",
+            "1.0",
+            "--azimuths",
+            "3",
+            "--no-fringes",
+            "--no-color",
+            "-q",
+        ] + (["--frame-format", fmt] if fmt else [])
         assert main(args) == 0
         assert {f.file[-4:] for f in load_scan(s).frames} == {ext}

@@ -18,6 +18,7 @@ from .test_sequence import SPEC, TOTAL, _scan
 
 # ----------------------------------------------------------------------------- plans
 
+
 def test_builtin_plan_is_the_papers_scan():
     rig = open_rig("sim:flat,pitch=0.5", open_devices=False)
     rig.default_plan = None  # a rig without plan defaults: the built-in plan
@@ -62,8 +63,9 @@ def test_plan_with_six_phase_steps(tmp_path):
     assert p.steps == 6 and p.nominal_step_deg == pytest.approx(60.0) == p.phase_step_deg
     seq = build_sequence(p)
     fr = [c for c in seq if c.role == "fringe" and c.azimuth_deg == p.azimuths_deg[0]]
-    assert [(c.period_mm, c.step_index) for c in fr] == [(q, k) for q in p.periods_mm
-                                                         for k in range(6)]
+    assert [(c.period_mm, c.step_index) for c in fr] == [
+        (q, k) for q in p.periods_mm for k in range(6)
+    ]
     assert fr[1].pattern.phase_rad == pytest.approx(np.pi / 3)
     # a nominal step the plan sets is kept
     assert resolve_plan(Plan(steps=5, nominal_step_deg=72.0), rig).nominal_step_deg == 72.0
@@ -74,9 +76,11 @@ def test_plan_with_six_phase_steps(tmp_path):
 
 def test_plan_toml(tmp_path):
     path = tmp_path / "plan.toml"
-    path.write_text('azimuths_deg = [0, 90, 180, 270]\nperiods_mm = [2.4, 1.2]\n'
-                    'averaging = 2\ncalibration_order = "azimuth"\n'
-                    '[exposure_ms]\nwhite = 20\ndefault = 10\n[metadata]\nobject = "YBC 1"\n')
+    path.write_text(
+        "azimuths_deg = [0, 90, 180, 270]\nperiods_mm = [2.4, 1.2]\n"
+        'averaging = 2\ncalibration_order = "azimuth"\n'
+        '[exposure_ms]\nwhite = 20\ndefault = 10\n[metadata]\nobject = "YBC 1"\n'
+    )
     plan = load_plan(path)
     assert plan.azimuths_deg == (0, 90, 180, 270) and plan.periods_mm == (2.4, 1.2)
     assert plan.exposure_ms == {"white": 20.0, "default": 10.0}
@@ -84,17 +88,20 @@ def test_plan_toml(tmp_path):
     assert Plan.from_dict(plan.to_dict()) == Plan(**{**plan.__dict__, "metadata": None})
 
 
-@pytest.mark.parametrize("text, message", [
-    ("n_drak = 3", "did you mean 'n_dark'"),
-    ("steps = 2", "expected 3 to 32 phase steps"),
-    ("azimuths_deg = [0, 90]", "at least 3"),
-    ("azimuths_deg = [0, 90, 180]\nn_azimuths = 4", "not both"),
-    ("periods_mm = [1.2, 1.2]", "appears twice"),
-    ('calibration_order = "random"', "calibration_order"),
-    ("[exposure_ms]\nultraviolet = 3", "unknown light"),
-    ("colors = 1", "colors"),
-    ("n_dark = ", "invalid TOML"),
-])
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("n_drak = 3", "did you mean 'n_dark'"),
+        ("steps = 2", "expected 3 to 32 phase steps"),
+        ("azimuths_deg = [0, 90]", "at least 3"),
+        ("azimuths_deg = [0, 90, 180]\nn_azimuths = 4", "not both"),
+        ("periods_mm = [1.2, 1.2]", "appears twice"),
+        ('calibration_order = "random"', "calibration_order"),
+        ("[exposure_ms]\nultraviolet = 3", "unknown light"),
+        ("colors = 1", "colors"),
+        ("n_dark = ", "invalid TOML"),
+    ],
+)
 def test_plan_errors_are_clear(tmp_path, text, message):
     path = tmp_path / "plan.toml"
     path.write_text(text + "\n")
@@ -103,6 +110,7 @@ def test_plan_errors_are_clear(tmp_path, text, message):
 
 
 # ----------------------------------------------------------------------------- the command line
+
 
 def test_scan_subcommand_registers_on_a_parser(capsys):
     import argparse
@@ -151,15 +159,20 @@ def test_cli_plan_file_and_overwrite(tmp_path):
 
 # ----------------------------------------------------------------------------- scripted sessions
 
+
 @pytest.mark.slow
 def test_scan_objects_scans_and_reconstructs_each(tmp_path):
     from scripts.scan_objects import scan_objects
 
     frames, stages = [], []
     spec = "sim:{name},pitch=0.5,no_color,azimuths=4,dark=4,no_fringes"
-    summaries = scan_objects(spec, ["flat", "mouseball"], tmp_path,
-                             frame_progress=lambda *a: frames.append(a[:3]),
-                             object_progress=lambda *a: stages.append(a[2:]))
+    summaries = scan_objects(
+        spec,
+        ["flat", "mouseball"],
+        tmp_path,
+        frame_progress=lambda *a: frames.append(a[:3]),
+        object_progress=lambda *a: stages.append(a[2:]),
+    )
     assert [s["name"] for s in summaries] == ["flat", "mouseball"]
     for name in ("flat", "mouseball"):
         assert load_scan(tmp_path / name / "scan").metadata["object"] == name
@@ -173,5 +186,12 @@ def test_scan_objects_scans_and_reconstructs_each(tmp_path):
 def test_builtin_plan_constant_is_complete():
     # every field but the alternatives and optional settings has a built-in default
     unset = {k for k, v in BUILTIN_PLAN.__dict__.items() if v is None}
-    assert unset == {"azimuths_deg", "n_azimuths", "periods_mm", "phase_step_deg", "gain",
-                     "elevation_mm", "projector_calibration"}
+    assert unset == {
+        "azimuths_deg",
+        "n_azimuths",
+        "periods_mm",
+        "phase_step_deg",
+        "gain",
+        "elevation_mm",
+        "projector_calibration",
+    }

@@ -34,7 +34,9 @@ def test_fit_recovers_a_known_response_from_an_exact_ramp():
     assert v.size == 17 and v[0] == 0 and v[-1] == 1 and np.all(np.diff(v) > 0)
     true = ProjectorResponse("gamma", 2.4, 0.015)
     r, rms = fit_projector_response(v, 3.7 * true.irradiance(v))  # any camera scale
-    assert r.gamma == pytest.approx(2.4, abs=1e-5) and r.black_level == pytest.approx(0.015, abs=1e-7)
+    assert r.gamma == pytest.approx(2.4, abs=1e-5) and r.black_level == pytest.approx(
+        0.015, abs=1e-7
+    )
     assert rms < 1e-8
     lut, _ = fit_projector_response(v, 3.7 * true.irradiance(v), kind="lut")
     np.testing.assert_allclose(lut.irradiance(v), true.irradiance(v), atol=1e-12)
@@ -55,8 +57,9 @@ def test_the_ramp_measures_the_simulated_projector():
     assert len(cal.levels) == 21 and cal.pixels > 100
     assert cal.response.gamma == pytest.approx(2.2, abs=0.02)
     assert cal.response.black_level == pytest.approx(0.03, abs=0.001)
-    np.testing.assert_allclose(cal.signal, ProjectorResponse("gamma", 2.2, 0.03).irradiance(
-        cal.levels), atol=0.003)
+    np.testing.assert_allclose(
+        cal.signal, ProjectorResponse("gamma", 2.2, 0.03).irradiance(cal.levels), atol=0.003
+    )
 
 
 def test_precompensated_simulated_fringes_lose_their_harmonics():
@@ -90,13 +93,13 @@ def test_window_projector_drives_fringes_at_the_inverse_response():
 def test_scan_with_a_projector_calibration_records_it_and_old_scans_stay_valid(tmp_path):
     from scripts import cli_scan
     from scripts.cli import main
+
     cal = tmp_path / "projector.json"
     assert main(["calibrate-projector", "--rig", SPEC, str(cal), "-q"]) == 0
     assert load_projector_calibration(cal).response.gamma == pytest.approx(2.2, abs=0.02)
     assert main(["calibrate-projector", "--rig", SPEC, str(cal), "-q"]) == 2  # exists
     scan = tmp_path / "scan"
-    assert cli_scan.main(["--rig", SPEC, str(scan), "--projector-calibration", str(cal),
-                          "-q"]) == 0
+    assert cli_scan.main(["--rig", SPEC, str(scan), "--projector-calibration", str(cal), "-q"]) == 0
     s = load_scan(scan)
     assert s.projector_precompensated and s.projector_response == load_projector_response(cal)
     assert s.manifest["projector"]["source"] == str(cal)
@@ -115,8 +118,10 @@ def test_scan_with_a_projector_calibration_records_it_and_old_scans_stay_valid(t
     (scan / "scan.json").write_text(json.dumps(m))
     with pytest.raises(ScanFormatError, match="projector.response.gamma"):
         load_scan(scan)
-    m["projector"] = {"response": {"type": "lut", "levels": [0, 0.6, 0.5, 1],
-                                   "table": [0, 0.2, 0.3, 1]}, "precompensated": False}
+    m["projector"] = {
+        "response": {"type": "lut", "levels": [0, 0.6, 0.5, 1], "table": [0, 0.2, 0.3, 1]},
+        "precompensated": False,
+    }
     (scan / "scan.json").write_text(json.dumps(m))
     with pytest.raises(ScanFormatError, match="strictly increasing"):
         load_scan(scan)
@@ -138,6 +143,7 @@ def test_plan_ramp_measures_at_the_start_and_resume_keeps_it(tmp_path):
             if key and key[0] == "fringe" and key[1] == 90.0:
                 raise DeviceTimeout("simulated camera", "no frame")
             return real_capture(*a, **kw)
+
         rig.camera.capture = flaky
         with pytest.raises(ScanInterrupted):
             run_scan(rig, plan, folder, metadata=META)
@@ -152,5 +158,9 @@ def test_plan_ramp_measures_at_the_start_and_resume_keeps_it(tmp_path):
     assert s.manifest["projector"] == first  # the journal's response, not a new ramp
     with pytest.raises(PlanError, match="projector_calibration"):
         with open_rig(SPEC) as rig:
-            run_scan(rig, Plan(projector_calibration=str(tmp_path / "missing.json")),
-                     tmp_path / "other", metadata=META)
+            run_scan(
+                rig,
+                Plan(projector_calibration=str(tmp_path / "missing.json")),
+                tmp_path / "other",
+                metadata=META,
+            )

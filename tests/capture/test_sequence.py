@@ -74,15 +74,31 @@ def reference(tmp_path_factory):
 
 # ----------------------------------------------------------------------------- equal to simulate
 
+
 @pytest.mark.slow
 def test_cli_scan_of_the_simulated_rig_equals_reliefscan_simulate(tmp_path):
     from scripts.cli import main as cli_main
 
     sim, scan = tmp_path / "sim", tmp_path / "scan"
-    assert cli_main(["simulate", "tablet", str(sim), "--pitch", "0.5", "--azimuths", "4",
-                     "--no-color", "-q"]) == 0
-    assert cli_scan.main(["--rig", "sim:tablet,pitch=0.5,azimuths=4,no_color", str(scan),
-                          "-q"]) == 0
+    assert (
+        cli_main(
+            [
+                "simulate",
+                "tablet",
+                str(sim),
+                "--pitch",
+                "0.5",
+                "--azimuths",
+                "4",
+                "--no-color",
+                "-q",
+            ]
+        )
+        == 0
+    )
+    assert (
+        cli_scan.main(["--rig", "sim:tablet,pitch=0.5,azimuths=4,no_color", str(scan), "-q"]) == 0
+    )
     A, B = load_scan(sim), load_scan(scan)
     assert A.manifest["frames"] == B.manifest["frames"]
     for k in ("geometry", "camera", "background", "fringes", "calibration_object"):
@@ -122,6 +138,7 @@ def test_exposures_and_averaging_reach_the_camera_and_the_manifest(tmp_path, ref
 
 # ----------------------------------------------------------------------------- interruptions
 
+
 def _faulty_camera(rig, at: int, exc: Exception):
     real = rig.camera.capture
     calls = {"n": 0}
@@ -139,8 +156,9 @@ def _faulty_camera(rig, at: int, exc: Exception):
 def test_device_fault_mid_scan_then_resume_equals_an_uninterrupted_scan(tmp_path, reference):
     out = tmp_path / "scan"
     with open_rig(SPEC) as rig:
-        _faulty_camera(rig, 40, DeviceTimeout("simulated camera", "no frame within 5 s",
-                                              port="cam0"))
+        _faulty_camera(
+            rig, 40, DeviceTimeout("simulated camera", "no frame within 5 s", port="cam0")
+        )
         exc = pytest.raises(ScanInterrupted, run_scan, rig, None, out, metadata=META).value
     assert exc.frames_kept == 39 and exc.total == TOTAL
     assert isinstance(exc.__cause__, DeviceTimeout) and "cam0" in str(exc)
@@ -181,9 +199,12 @@ def test_ctrl_c_mid_scan_then_resume(tmp_path, reference):
 @pytest.mark.slow
 def test_resume_recaptures_a_damaged_frame_and_cleans_temporaries(tmp_path, reference):
     out = tmp_path / "scan"
-    pytest.raises(KeyboardInterrupt, _scan, out,
-                  progress=lambda d, n, c: (_ for _ in ()).throw(KeyboardInterrupt)
-                  if d == 50 else None)
+    pytest.raises(
+        KeyboardInterrupt,
+        _scan,
+        out,
+        progress=lambda d, n, c: (_ for _ in ()).throw(KeyboardInterrupt) if d == 50 else None,
+    )
     entries = _journal(out)["frames"]
     damaged = out / entries[30]["file"]
     damaged.write_bytes(damaged.read_bytes()[:100])  # truncated
@@ -202,13 +223,17 @@ def test_resume_recaptures_a_damaged_frame_and_cleans_temporaries(tmp_path, refe
 @pytest.mark.slow
 def test_resume_refuses_another_plan_or_rig(tmp_path):
     out = tmp_path / "scan"
-    pytest.raises(KeyboardInterrupt, _scan, out,
-                  progress=lambda d, n, c: (_ for _ in ()).throw(KeyboardInterrupt)
-                  if d == 20 else None)
+    pytest.raises(
+        KeyboardInterrupt,
+        _scan,
+        out,
+        progress=lambda d, n, c: (_ for _ in ()).throw(KeyboardInterrupt) if d == 20 else None,
+    )
     exc = pytest.raises(ResumeError, _scan, out, plan=Plan(n_dark=5), resume=True).value
     assert "n_dark" in str(exc)
-    exc = pytest.raises(ResumeError, _scan, out, spec=SPEC.replace("pitch=0.5", "pitch=0.6"),
-                        resume=True).value
+    exc = pytest.raises(
+        ResumeError, _scan, out, spec=SPEC.replace("pitch=0.5", "pitch=0.6"), resume=True
+    ).value
     assert "geometry" in str(exc)
     assert len(_journal(out)["frames"]) == 20  # untouched
     r = _scan(out, overwrite=True)  # starting over is allowed
@@ -230,10 +255,18 @@ def test_resume_of_a_complete_scan_does_nothing(tmp_path, reference):
 def test_sigkill_mid_scan_then_resume(tmp_path, reference):
     out = tmp_path / "scan"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    cmd = [sys.executable, "-m", "scripts.cli_scan", "--rig", SPEC + ",delay=0.05", str(out),
-           "-q", "--meta", "date=2000-01-01"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE)
+    cmd = [
+        sys.executable,
+        "-m",
+        "scripts.cli_scan",
+        "--rig",
+        SPEC + ",delay=0.05",
+        str(out),
+        "-q",
+        "--meta",
+        "date=2000-01-01",
+    ]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
         n = 0
@@ -281,8 +314,10 @@ retries = 1
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("fault, value", [("disconnect_on_move", True), ("never_idle", True),
-                                          ("silent", True), ("garble", 10 ** 6)])
+@pytest.mark.parametrize(
+    "fault, value",
+    [("disconnect_on_move", True), ("never_idle", True), ("silent", True), ("garble", 10**6)],
+)
 def test_stage_fault_over_serial_then_resume(tmp_path, reference, fault, value):
     pytest.importorskip("serial")
     from tests.emulators import ZaberEmulator
@@ -298,11 +333,16 @@ def test_stage_fault_over_serial_then_resume(tmp_path, reference, fault, value):
         with open_rig(rig_file) as rig:
             assert rig.stage.driver == "zaber" and not rig.needs_operator
             t = time.monotonic()
-            exc = pytest.raises(ScanInterrupted, run_scan, rig, None, out, metadata=META,
-                                progress=progress).value
+            exc = pytest.raises(
+                ScanInterrupted, run_scan, rig, None, out, metadata=META, progress=progress
+            ).value
             took = time.monotonic() - t
-    cause = {"disconnect_on_move": DeviceDisconnected, "never_idle": DeviceTimeout,
-             "silent": DeviceTimeout, "garble": DeviceProtocolError}[fault]
+    cause = {
+        "disconnect_on_move": DeviceDisconnected,
+        "never_idle": DeviceTimeout,
+        "silent": DeviceTimeout,
+        "garble": DeviceProtocolError,
+    }[fault]
     assert isinstance(exc.__cause__, cause), repr(exc.__cause__)
     assert "zaber" in str(exc) and "/dev/" in str(exc) and took < 30
     # a silent or garbling stage fails at once (the simulated camera asks it where it is for
@@ -318,14 +358,22 @@ def test_stage_fault_over_serial_then_resume(tmp_path, reference, fault, value):
 
 # ----------------------------------------------------------------------------- operator prompts
 
+
 def _operated_rig():
     """The simulated devices as a 'real' rig: a person (the callback) swaps the scenes."""
     sim = open_rig(SPEC, open_devices=False)
-    rig = Rig(camera=sim.camera, projector=sim.projector, stage=sim.stage,
-              pixel_pitch_mm=sim.pixel_pitch_mm, polar_angle_deg=sim.polar_angle_deg,
-              azimuths_deg=sim.azimuths_deg, background_reflectance=sim.background_reflectance,
-              calibration_height_mm=sim.calibration_height_mm, source="operated",
-              default_plan=sim.default_plan)
+    rig = Rig(
+        camera=sim.camera,
+        projector=sim.projector,
+        stage=sim.stage,
+        pixel_pitch_mm=sim.pixel_pitch_mm,
+        polar_angle_deg=sim.polar_angle_deg,
+        azimuths_deg=sim.azimuths_deg,
+        background_reflectance=sim.background_reflectance,
+        calibration_height_mm=sim.calibration_height_mm,
+        source="operated",
+        default_plan=sim.default_plan,
+    )
     return rig, sim.bench
 
 
@@ -375,5 +423,3 @@ def test_resuming_a_real_rig_asks_to_check_the_scene_first(tmp_path):
     # frame 49 (the 50th) is the first calibration-plate frame at azimuth 0
     assert prompts[0][0] == "calibration" and prompts[0][1].startswith("Resuming")
     assert load_scan(tmp_path / "scan")
-
-

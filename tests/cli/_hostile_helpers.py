@@ -48,13 +48,19 @@ def refused(capsys, names: str | Path | list, *argv, code: int = 2) -> str:
     assert rc == code, err
     assert err.startswith("reliefscan: error:"), err
     assert err.count("\n") == 1, err
-    for name in (names if isinstance(names, list) else [names]):
+    for name in names if isinstance(names, list) else [names]:
         assert str(name) in err, (name, err)
     return err
 
 
-LIGHTS = [(0.3, 0.1, 0.9), (-0.3, 0.2, 0.9), (0.05, -0.4, 0.9), (0.4, -0.3, 0.85),
-          (-0.2, -0.3, 0.9), (0.0, 0.45, 0.88)]
+LIGHTS = [
+    (0.3, 0.1, 0.9),
+    (-0.3, 0.2, 0.9),
+    (0.05, -0.4, 0.9),
+    (0.4, -0.3, 0.85),
+    (-0.2, -0.3, 0.9),
+    (0.0, 0.45, 0.88),
+]
 
 
 def make_photos(folder: Path, lp: bool = False, bits: int = 16, ext: str = ".png") -> Path:
@@ -71,19 +77,25 @@ def manifest(scan: Path) -> dict:
 
 
 def frames_of(scan: Path, role: str, azimuth=None, period=None) -> list[Path]:
-    return [scan / f["file"] for f in manifest(scan)["frames"] if f["role"] == role
-            and (azimuth is None or abs(f.get("azimuth_deg", -1) - azimuth) < 1e-6)
-            and (period is None or abs(f.get("period_mm", -1) - period) < 1e-9)]
+    return [
+        scan / f["file"]
+        for f in manifest(scan)["frames"]
+        if f["role"] == role
+        and (azimuth is None or abs(f.get("azimuth_deg", -1) - azimuth) < 1e-6)
+        and (period is None or abs(f.get("period_mm", -1) - period) < 1e-9)
+    ]
 
 
 def periods_of(scan: Path, role: str = "fringe") -> list[float]:
-    return sorted({f["period_mm"] for f in manifest(scan)["frames"] if f["role"] == role},
-                  reverse=True)
+    return sorted(
+        {f["period_mm"] for f in manifest(scan)["frames"] if f["role"] == role}, reverse=True
+    )
 
 
 def overwrite_frames(paths, value=None, like: Path | None = None):
     """Replace frame files by a constant 16-bit image or by a copy of another frame."""
     import cv2
+
     for p in paths:
         if like is not None:
             shutil.copyfile(like, p)
@@ -96,10 +108,13 @@ def png_with_header(path: Path, width: int, height: int, bit_depth=16, color_typ
     """A valid tiny PNG whose IHDR claims ``width`` x ``height`` (a few hundred bytes)."""
     import struct
     import zlib
+
     ihdr = struct.pack(">IIBBBBB", width, height, bit_depth, color_type, 0, 0, 0)
     idat = zlib.compress(b"\0" * 64)
 
     def chunk(t, d):
         return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d))
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat)
-                     + chunk(b"IEND", b""))
+
+    path.write_bytes(
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", idat) + chunk(b"IEND", b"")
+    )

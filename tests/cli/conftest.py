@@ -22,26 +22,43 @@ def base(tmp_path_factory) -> Path:
 def scan_fringes(base) -> Path:
     """A tiny simulated mouseball scan with fringes and calibration frames (built once)."""
     from acquisition.simulator import quick_config, simulate
-    return simulate(base / "pristine" / "scan_fringes",
-                    quick_config("mouseball", 0.5, n_azimuths=4, color=False, image_shape=(48, 48),
-                                 n_periods=2, n_dark=2),
-                    frame_format="png")  # the hostile tests damage PNG frames (TIFF: test_tiff_map)
+
+    return simulate(
+        base / "pristine" / "scan_fringes",
+        quick_config(
+            "mouseball", 0.5, n_azimuths=4, color=False, image_shape=(48, 48), n_periods=2, n_dark=2
+        ),
+        frame_format="png",
+    )  # the hostile tests damage PNG frames (TIFF: test_tiff_map)
 
 
 @pytest.fixture(scope="package")
 def scan_ps(base) -> Path:
     """A tiny photometric-only scan (no fringes, no colour)."""
     from acquisition.simulator import quick_config, simulate
-    return simulate(base / "pristine" / "scan_ps",
-                    quick_config("mouseball", 0.5, n_azimuths=4, color=False, fringes=False,
-                                 image_shape=(48, 48), n_dark=2), frame_format="png")
+
+    return simulate(
+        base / "pristine" / "scan_ps",
+        quick_config(
+            "mouseball",
+            0.5,
+            n_azimuths=4,
+            color=False,
+            fringes=False,
+            image_shape=(48, 48),
+            n_dark=2,
+        ),
+        frame_format="png",
+    )
 
 
 @pytest.fixture
 def no_work(monkeypatch):
     """Refusals must come before any work: starting the compute runtime fails the case."""
+
     def started(*a, **k):
         raise AssertionError("the command started working before refusing")
+
     monkeypatch.setattr("scripts.cli_common.init_runtime", started)
 
 

@@ -10,8 +10,26 @@ from scripts.cli import main
 @pytest.mark.slow
 def test_simulate_shape_tablet_size_periods_and_calibrate_maps(tmp_path, capsys):
     scan = tmp_path / "s"
-    assert main(["simulate", "tablet", str(scan), "--pitch", "0.25", "--shape", "72x100",
-                 "--tablet-size", "18x10", "--periods", "3", "--no-color", "-q"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "tablet",
+                str(scan),
+                "--pitch",
+                "0.25",
+                "--shape",
+                "72x100",
+                "--tablet-size",
+                "18x10",
+                "--periods",
+                "3",
+                "--no-color",
+                "-q",
+            ]
+        )
+        == 0
+    )
     m = json.loads((scan / "scan.json").read_text())
     assert (m["geometry"]["image_height"], m["geometry"]["image_width"]) == (72, 100)
     assert sorted({f["period_mm"] for f in m["frames"] if "period_mm" in f}) == [0.6, 1.2, 2.4]

@@ -24,12 +24,14 @@ from ._hostile_helpers import (
 
 # --------------------------------------- 8. the ordinary broken inputs (most were refused already)
 
+
 def _set(path: list, value):
     def edit(m):
         node = m
         for k in path[:-1]:
             node = node[k]
         node[path[-1]] = value
+
     return edit
 
 
@@ -39,6 +41,7 @@ def _del(path: list):
         for k in path[:-1]:
             node = node[k]
         del node[path[-1]]
+
     return edit
 
 
@@ -49,6 +52,7 @@ def _frame_index(m, role, k=0):
 def _edit_frames(fn):
     def edit(m):
         fn(m["frames"], m)
+
     return edit
 
 
@@ -62,23 +66,37 @@ MANIFEST_CASES = {
     "duplicate azimuths": (_set(["geometry", "azimuths_deg"], [0, 90, 90, 270]), "azimuths_deg"),
     "no polar angle": (_del(["geometry", "polar_angle_deg"]), "polar_angle_deg"),
     "bit depth 7": (_set(["camera", "bit_depth"], 7), "camera.bit_depth"),
-    "negative gamma": (_set(["camera", "response"], {"type": "gamma", "gamma": -2.2}),
-                       "camera.response"),
+    "negative gamma": (
+        _set(["camera", "response"], {"type": "gamma", "gamma": -2.2}),
+        "camera.response",
+    ),
     "unknown response": (_set(["camera", "response"], {"type": "log"}), "camera.response"),
     "no frames": (_del(["frames"]), "frames"),
     "frames not a list": (_set(["frames"], {"a": 1}), "frames"),
-    "unknown role": (_edit_frames(lambda fr, m: fr[_frame_index(m, "white")].update(role="uv")),
-                     "uv"),
-    "duplicate frame": (_edit_frames(lambda fr, m: fr.append(dict(fr[_frame_index(m, "white")]))),
-                        "duplicate"),
-    "missing white entry": (_edit_frames(lambda fr, m: fr.pop(_frame_index(m, "white", 1))),
-                            "white"),
-    "frame outside the folder": (_edit_frames(lambda fr, m: fr[0].update(file="../notes.txt")),
-                                 "../notes.txt"),
-    "absolute frame path": (_edit_frames(lambda fr, m: fr[0].update(file="/etc/hostname")),
-                            "/etc/hostname"),
-    "frame azimuth not in geometry": (_edit_frames(
-        lambda fr, m: fr[_frame_index(m, "white")].update(azimuth_deg=45)), "45"),
+    "unknown role": (
+        _edit_frames(lambda fr, m: fr[_frame_index(m, "white")].update(role="uv")),
+        "uv",
+    ),
+    "duplicate frame": (
+        _edit_frames(lambda fr, m: fr.append(dict(fr[_frame_index(m, "white")]))),
+        "duplicate",
+    ),
+    "missing white entry": (
+        _edit_frames(lambda fr, m: fr.pop(_frame_index(m, "white", 1))),
+        "white",
+    ),
+    "frame outside the folder": (
+        _edit_frames(lambda fr, m: fr[0].update(file="../notes.txt")),
+        "../notes.txt",
+    ),
+    "absolute frame path": (
+        _edit_frames(lambda fr, m: fr[0].update(file="/etc/hostname")),
+        "/etc/hostname",
+    ),
+    "frame azimuth not in geometry": (
+        _edit_frames(lambda fr, m: fr[_frame_index(m, "white")].update(azimuth_deg=45)),
+        "45",
+    ),
     "wrong format": (_set(["format"], "someone-else"), "format"),
     "format version 2": (_set(["format_version"], 2), "format_version"),
     "negative reflectance": (_set(["background", "reflectance"], -1), "background.reflectance"),
@@ -104,12 +122,15 @@ TEXT_CASES = {
     "invalid JSON": (lambda t: t[: len(t) // 2], "invalid JSON at line"),
     "not UTF-8": (lambda t: b"\xff\xfe" + t, "not UTF-8"),
     "top-level list": (lambda t: b"[" + t + b"]", "JSON object"),
-    "NaN pitch": (lambda t: t.replace(b'"pixel_pitch_mm": 0.5', b'"pixel_pitch_mm": NaN'),
-                  "NaN"),
-    "Infinity": (lambda t: t.replace(b'"polar_angle_deg": 35.8', b'"polar_angle_deg": Infinity'),
-                 "Infinity"),
-    "duplicate key": (lambda t: t.replace(b'"format_version": 1', b'"format_version": 1, '
-                                          b'"format_version": 1'), "appears twice"),
+    "NaN pitch": (lambda t: t.replace(b'"pixel_pitch_mm": 0.5', b'"pixel_pitch_mm": NaN'), "NaN"),
+    "Infinity": (
+        lambda t: t.replace(b'"polar_angle_deg": 35.8', b'"polar_angle_deg": Infinity'),
+        "Infinity",
+    ),
+    "duplicate key": (
+        lambda t: t.replace(b'"format_version": 1', b'"format_version": 1, "format_version": 1'),
+        "appears twice",
+    ),
     "empty file": (lambda t: b"", "scan.json"),
 }
 
@@ -128,24 +149,28 @@ def test_unparsable_manifests_are_refused_naming_the_file(work, no_work, capsys,
 
 def _rgb_frame(p):
     import cv2
+
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     write_png(p, np.stack([img] * 3, -1))
 
 
 def _eight_bit(p):
     import cv2
+
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     write_png(p, (img >> 8).astype(np.uint8))
 
 
 def _resized(p):
     import cv2
+
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     write_png(p, img[:-2])
 
 
 def _jpeg(p):
     import cv2
+
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     p.write_bytes(cv2.imencode(".jpg", (img >> 8).astype(np.uint8))[1].tobytes())
 
@@ -154,6 +179,7 @@ def _corrupt_tiff(p):
     import cv2
 
     from acquisition.scan.imageio import write_tiff
+
     img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     write_tiff(p, img)
     data = p.read_bytes()
@@ -178,8 +204,11 @@ FILE_CASES = {
     "empty file": (lambda p: p.write_bytes(b""), "empty", False),
     "text file": (lambda p: p.write_text("hello"), "not a PNG or TIFF", False),
     "truncated header": (lambda p: p.write_bytes(p.read_bytes()[:20]), "truncated PNG", False),
-    "truncated data": (lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]),
-                       "truncated PNG", True),
+    "truncated data": (
+        lambda p: p.write_bytes(p.read_bytes()[: p.stat().st_size // 2]),
+        "truncated PNG",
+        True,
+    ),
     "8-bit in a 16-bit scan": (_eight_bit, "8-bit", False),
     "RGB frame": (_rgb_frame, "grayscale", False),
     "wrong size": (_resized, "expected 48x48", False),
@@ -215,8 +244,14 @@ def test_an_unreadable_frame_is_named(work, capsys):
 
 def test_scan_folder_problems_are_named(work, no_work, capsys):
     refused(capsys, [work / "nope", "not found"], "reconstruct", work / "nope", work / "o", "-q")
-    refused(capsys, [work / "notes.txt", "not a folder"], "reconstruct", work / "notes.txt",
-            work / "o", "-q")
+    refused(
+        capsys,
+        [work / "notes.txt", "not a folder"],
+        "reconstruct",
+        work / "notes.txt",
+        work / "o",
+        "-q",
+    )
     (work / "SP" / "scan.json").rename(work / "SP" / "scan.json.partial")
     refused(capsys, ["did not finish"], "reconstruct", work / "SP", work / "o", "-q")
 
@@ -262,6 +297,7 @@ def test_dead_fringe_frames_read_only_for_their_mean_are_named_too(work, capsys)
     from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct
     from acquisition.reconstruction.preflight import SignalError
     from acquisition.reconstruction.structured_light import StructuredLightConfig
+
     s = work / "S"
     az = manifest(s)["geometry"]["azimuths_deg"][0]
     group = frames_of(s, "fringe", az, periods_of(s)[0])

@@ -24,6 +24,7 @@ from ._hostile_helpers import SIM_RIG, digest, make_photos, refused, run
 
 # ------------------------------------------------------------------- 1. output safety (data loss)
 
+
 def test_reconstruct_into_its_own_scan_with_overwrite_is_refused(work, no_work, capsys):
     before = digest(work)
     refused(capsys, work / "S", "reconstruct", work / "S", work / "S", "--overwrite", "-q")
@@ -40,7 +41,9 @@ def test_reconstruct_into_the_scans_parent_with_overwrite_is_refused(work, no_wo
 def test_reconstruct_into_a_folder_inside_the_scan_is_refused(work, no_work, capsys, overwrite):
     before = digest(work)
     out = work / "S" / "frames" / "out"
-    refused(capsys, out, "reconstruct", work / "S", out, "-q", *(["--overwrite"] if overwrite else []))
+    refused(
+        capsys, out, "reconstruct", work / "S", out, "-q", *(["--overwrite"] if overwrite else [])
+    )
     assert digest(work) == before and not out.exists()
 
 
@@ -52,7 +55,9 @@ def test_reconstruct_through_a_symlink_to_the_scan_is_refused(work, no_work, cap
     assert digest(work) == before
 
 
-def test_reconstruct_into_the_folder_of_symlinked_frames_is_refused(work, no_work, capsys, tmp_path):
+def test_reconstruct_into_the_folder_of_symlinked_frames_is_refused(
+    work, no_work, capsys, tmp_path
+):
     """The scan's frames/ is a link to a folder elsewhere: that folder is an input too."""
     elsewhere = tmp_path / "frames_store"
     shutil.move(str(work / "S" / "frames"), elsewhere)
@@ -116,7 +121,9 @@ def test_photometric_lp_file_outputs_that_hold_its_photographs_are_refused(work,
     assert digest(work) == before
 
 
-def test_photometric_lp_listing_photographs_elsewhere_protects_them(work, no_work, capsys, tmp_path):
+def test_photometric_lp_listing_photographs_elsewhere_protects_them(
+    work, no_work, capsys, tmp_path
+):
     """A .lp file may list images in another folder: that folder is an input as well."""
     store = tmp_path / "store"
     make_photos(store, lp=True)
@@ -151,6 +158,7 @@ def test_read_only_parent_is_refused_before_any_work(work, no_work, capsys, monk
     """A parent folder that cannot be written (simulated: the tests may run as root, whom
     chmod does not stop) is named before the computation starts."""
     from acquisition import safety
+
     ro = work / "ro"
     ro.mkdir()
     monkeypatch.setattr(safety, "_writable", lambda p: Path(p) != ro)
@@ -171,8 +179,16 @@ def test_read_only_parent_really(work, no_work, capsys):
 
 def test_rrd_inside_the_scan_is_refused(work, no_work, capsys):
     before = digest(work)
-    refused(capsys, work / "S", "reconstruct", work / "S", work / "o", "--rrd",
-            work / "S" / "rec.rrd", "-q")
+    refused(
+        capsys,
+        work / "S",
+        "reconstruct",
+        work / "S",
+        work / "o",
+        "--rrd",
+        work / "S" / "rec.rrd",
+        "-q",
+    )
     assert digest(work) == before and not (work / "o").exists()
 
 
@@ -188,14 +204,16 @@ def test_overwrite_replaces_a_marked_reconstruction(reconstructed, scan_ps, tmp_
 
 
 def test_overwrite_replaces_a_legacy_reconstruction_only_when_all_names_are_ours(
-        reconstructed, scan_ps, tmp_path, capsys):
+    reconstructed, scan_ps, tmp_path, capsys
+):
     out = tmp_path / "o"
     shutil.copytree(reconstructed, out)
     (out / ".reliefscan-output.json").unlink()  # as written before the marker existed
     (out / "notes.txt").write_text("mine\n")
     before = digest(out)
-    err = refused(capsys, out, "reconstruct", scan_ps, out, "--model", "lambertian",
-                  "--overwrite", "-q")
+    err = refused(
+        capsys, out, "reconstruct", scan_ps, out, "--model", "lambertian", "--overwrite", "-q"
+    )
     assert digest(out) == before and "not written by reliefscan" in err
     (out / "notes.txt").unlink()
     rc, err = run(capsys, "reconstruct", scan_ps, out, "--model", "lambertian", "--overwrite", "-q")
@@ -243,33 +261,52 @@ def test_scan_writes_its_marker_and_overwrite_then_replaces_it(tmp_path, capsys)
 def test_calibrate_outputs_are_checked_before_any_work(work, no_work, capsys):
     before = digest(work)
     refused(capsys, work / "S", "calibrate", work / "S", work / "S" / "cal.json", "-q")
-    refused(capsys, work / "S", "calibrate", work / "S", work / "S" / "scan.json", "--overwrite",
-            "-q")
+    refused(
+        capsys, work / "S", "calibrate", work / "S", work / "S" / "scan.json", "--overwrite", "-q"
+    )
     (work / "cal.json").mkdir()
     refused(capsys, work / "cal.json", "calibrate", work / "S", work / "cal.json", "-q")
     (work / "cal.json").rmdir()
     # an existing file that is not a calibration is not replaced by --overwrite
-    err = refused(capsys, work / "notes.txt", "calibrate", work / "S", work / "notes.txt",
-                  "--overwrite", "-q")
+    err = refused(
+        capsys, work / "notes.txt", "calibrate", work / "S", work / "notes.txt", "--overwrite", "-q"
+    )
     assert "not a reliefscan calibration" in err
     # the rig-maps folder beside it: a foreign folder of that name is not replaced
     (work / "cal.maps").mkdir()
     (work / "cal.maps" / "mine.txt").write_text("mine\n")
     before = digest(work)
-    refused(capsys, work / "cal.maps", "calibrate", work / "S", work / "cal.json", "--maps",
-            "--overwrite", "-q")
+    refused(
+        capsys,
+        work / "cal.maps",
+        "calibrate",
+        work / "S",
+        work / "cal.json",
+        "--maps",
+        "--overwrite",
+        "-q",
+    )
     assert digest(work) == before and not (work / "cal.json").exists()
 
 
 def _fake_output(folder: Path) -> Path:
     """A minimal fused output folder (height.tif, result.json, maps) for render/export/evaluate."""
     from acquisition.export.outputs import write_height, write_maps
+
     n, inside = sphere_normals()
     folder.mkdir(parents=True)
     h = np.where(inside, 1.0, 0.0).astype(np.float32)
-    write_maps(folder, n.astype(np.float32), np.full(inside.shape, 0.5, np.float32), inside,
-               {"kind": "reconstruction", "software": {"name": "reliefscan"},
-                "scan": {"pixel_pitch_mm": 0.5}})
+    write_maps(
+        folder,
+        n.astype(np.float32),
+        np.full(inside.shape, 0.5, np.float32),
+        inside,
+        {
+            "kind": "reconstruction",
+            "software": {"name": "reliefscan"},
+            "scan": {"pixel_pitch_mm": 0.5},
+        },
+    )
     write_height(folder, "height.tif", h, 0.5)
     return folder
 
@@ -294,12 +331,16 @@ def test_evaluate_report_may_not_touch_the_truth_or_the_maps(work, capsys):
     refused(capsys, truth, "evaluate", out, truth, "--report", truth, "-q")
     refused(capsys, truth, "evaluate", out, truth, "--report", truth / "sub", "-q")
     refused(capsys, out, "evaluate", out, truth, "--report", out, "-q")
-    refused(capsys, work / "notes.txt", "evaluate", out, truth, "--report", work / "notes.txt", "-q")
+    refused(
+        capsys, work / "notes.txt", "evaluate", out, truth, "--report", work / "notes.txt", "-q"
+    )
     assert digest(work) == before
 
 
 def test_paper_and_bench_outputs_are_checked_before_any_work(work, no_work, capsys, monkeypatch):
-    monkeypatch.setattr("acquisition.evaluation.paper.run_paper", lambda *a, **k: pytest.fail("work started"))
+    monkeypatch.setattr(
+        "acquisition.evaluation.paper.run_paper", lambda *a, **k: pytest.fail("work started")
+    )
     (work / "d.json").mkdir()
     refused(capsys, work / "d.json", "paper", "--json", work / "d.json", "-q")
     refused(capsys, work / "notes.txt", "paper", "--markdown", work / "notes.txt" / "t.md", "-q")
@@ -315,13 +356,23 @@ def test_paper_and_bench_outputs_are_checked_before_any_work(work, no_work, caps
 
 # ---------------------------------------------------------------------------- 6. exit statuses
 
-@pytest.mark.parametrize("exc", [ValueError("x must be > 0"), RuntimeError("kernel failed"),
-                                 KeyError("k"), ZeroDivisionError("float division by zero")])
+
+@pytest.mark.parametrize(
+    "exc",
+    [
+        ValueError("x must be > 0"),
+        RuntimeError("kernel failed"),
+        KeyError("k"),
+        ZeroDivisionError("float division by zero"),
+    ],
+)
 def test_an_exception_from_inside_the_code_is_an_internal_error(work, capsys, monkeypatch, exc):
     """README: 1 = internal error.  A ValueError/RuntimeError from our own code is a bug, not
     bad input (today these exit 2, "bad input")."""
+
     def boom(*a, **k):
         raise exc
+
     monkeypatch.setattr("acquisition.scan.load_scan", boom)
     rc, err = run(capsys, "validate", work / "S")
     assert rc == 1, err
@@ -332,20 +383,24 @@ def test_an_exception_from_inside_the_code_is_an_internal_error(work, capsys, mo
 def test_a_missing_path_from_the_os_is_bad_input_naming_the_path(work, capsys, monkeypatch):
     def gone(*a, **k):
         raise FileNotFoundError(2, "No such file or directory", str(work / "gone.png"))
+
     monkeypatch.setattr("acquisition.scan.load_scan", gone)
     refused(capsys, work / "gone.png", "validate", work / "S")
 
 
-@pytest.mark.parametrize("argv, field", [
-    (["simulate", "flat", "{w}/x", "--pitch", "0"], "--pitch"),
-    (["simulate", "flat", "{w}/x", "--azimuths", "0"], "--azimuths"),
-    (["simulate", "flat", "{w}/x", "--pitch", "-1"], "--pitch"),
-    (["reconstruct", "{w}/S", "{w}/o", "--shadow-fraction", "2"], "--shadow-fraction"),
-    (["reconstruct", "{w}/S", "{w}/o", "--flatfield-sigma", "nan"], "--flatfield-sigma"),
-    (["render", "{w}/S", "--ambient", "5"], "--ambient"),
-    (["render", "{w}/S", "--azimuth", "inf"], "--azimuth"),
-    (["export", "{w}/S", "{w}/m.ply", "--step", "0"], "--step"),
-])
+@pytest.mark.parametrize(
+    "argv, field",
+    [
+        (["simulate", "flat", "{w}/x", "--pitch", "0"], "--pitch"),
+        (["simulate", "flat", "{w}/x", "--azimuths", "0"], "--azimuths"),
+        (["simulate", "flat", "{w}/x", "--pitch", "-1"], "--pitch"),
+        (["reconstruct", "{w}/S", "{w}/o", "--shadow-fraction", "2"], "--shadow-fraction"),
+        (["reconstruct", "{w}/S", "{w}/o", "--flatfield-sigma", "nan"], "--flatfield-sigma"),
+        (["render", "{w}/S", "--ambient", "5"], "--ambient"),
+        (["render", "{w}/S", "--azimuth", "inf"], "--azimuth"),
+        (["export", "{w}/S", "{w}/m.ply", "--step", "0"], "--step"),
+    ],
+)
 def test_option_values_out_of_range_are_usage_errors(work, no_work, capsys, argv, field):
     """Refused by the parser (exit 2, naming the option), not by a ZeroDivisionError or a
     ValueError deep inside (exit 1 today for --pitch 0 and --azimuths 0)."""

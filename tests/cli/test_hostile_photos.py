@@ -23,18 +23,21 @@ from ._hostile_helpers import LIGHTS, digest, make_photos, refused, run
 
 # ------------------------------------------------------------------------- 4. the Zaber driver
 
+
 @pytest.fixture
 def zaber_factory():
     pytest.importorskip("serial", reason="the stage drivers need pyserial (extra 'stage')")
     if not hasattr(os, "openpty"):
         pytest.skip("emulated controllers need a POSIX pseudo-terminal")
     from tests.emulators import ZaberEmulator
+
     emus = []
 
     def make(**kw):
         emu = ZaberEmulator(move_s=0.03, **kw).start()
         emus.append(emu)
         return emu
+
     yield make
     for e in emus:
         e.stop()
@@ -42,13 +45,22 @@ def zaber_factory():
 
 def _stage(emu, **kw):
     from acquisition.devices.zaber import ZaberRotationStage
-    return ZaberRotationStage(emu.port, steps_per_unit=1000, timeout_s=0.2, move_timeout_s=0.6,
-                              poll_s=0.01, retries=0, **kw)
+
+    return ZaberRotationStage(
+        emu.port,
+        steps_per_unit=1000,
+        timeout_s=0.2,
+        move_timeout_s=0.6,
+        poll_s=0.01,
+        retries=0,
+        **kw,
+    )
 
 
 def test_zaber_rejection_without_a_message_id_is_reported_verbatim(zaber_factory):
     """Today: the id-less ``RJ ... BADCOMMAND`` is dropped as late: "no reply within 0.2 s"."""
     from acquisition.devices import DeviceError, DeviceTimeout
+
     emu = zaber_factory(reply_ids="not_on_rejection")
     with _stage(emu) as stage:
         exc = pytest.raises(DeviceError, stage._command, "frobnicate").value
@@ -72,6 +84,7 @@ def test_zaber_device_that_never_echoes_ids_is_heard(zaber_factory):
 
 def test_zaber_rejection_reason_words_are_verbatim(zaber_factory):
     from acquisition.devices import DeviceError
+
     emu = zaber_factory()
     with _stage(emu) as stage:
         exc = pytest.raises(DeviceError, stage._command, "move abs -5").value
@@ -80,16 +93,27 @@ def test_zaber_rejection_reason_words_are_verbatim(zaber_factory):
 
 # ------------------------------------------- 5. JPEG photographs, --images, evaluate's object check
 
+
 def test_an_lp_file_of_8bit_jpeg_photographs_is_accepted(work, capsys):
     """The usual RTI capture (and photos.py's own docstring example): refused today."""
     lp_dir = make_photos(work / "J", lp=True, bits=8, ext=".jpg")
-    rc, err = run(capsys, "photometric", lp_dir / "lights.lp", work / "o", "-q", "--model",
-                  "lambertian")
+    rc, err = run(
+        capsys, "photometric", lp_dir / "lights.lp", work / "o", "-q", "--model", "lambertian"
+    )
     assert rc == 0, err
     r = json.loads((work / "o" / "result.json").read_text())
     assert r["photos"]["response"] == "srgb"  # auto: JPEG is sRGB-encoded camera output
-    rc, err = run(capsys, "photometric", lp_dir, work / "o2", "-q", "--model", "lambertian",
-                  "--response", "linear")
+    rc, err = run(
+        capsys,
+        "photometric",
+        lp_dir,
+        work / "o2",
+        "-q",
+        "--model",
+        "lambertian",
+        "--response",
+        "linear",
+    )
     assert rc == 0, err
     assert json.loads((work / "o2" / "result.json").read_text())["photos"]["response"] == "linear"
 
@@ -103,6 +127,7 @@ def test_srgb_response_recovers_the_normals_of_an_srgb_encodedsphere_normals(tmp
         ReconstructConfig,
         reconstruct_photos,
     )
+
     n, inside = sphere_normals(48, 48)
     folder = tmp_path / "srgb"
     folder.mkdir()
@@ -131,20 +156,38 @@ def test_a_truncated_jpeg_is_named(work, capsys):
     refused(capsys, f, "photometric", lp_dir, work / "o", "-q")
 
 
-@pytest.mark.parametrize("spec, numbers", [("2-5", [2, 3, 4, 5]), ("1,3,5-6", [1, 3, 5, 6]),
-                                           ("6,1-3", [1, 2, 3, 6])])
+@pytest.mark.parametrize(
+    "spec, numbers", [("2-5", [2, 3, 4, 5]), ("1,3,5-6", [1, 3, 5, 6]), ("6,1-3", [1, 2, 3, 6])]
+)
 def test_images_selects_a_subset_numbered_from_one(work, capsys, spec, numbers):
-    rc, err = run(capsys, "photometric", work / "P", work / "o", "-q", "--model", "lambertian",
-                  "--images", spec)
+    rc, err = run(
+        capsys,
+        "photometric",
+        work / "P",
+        work / "o",
+        "-q",
+        "--model",
+        "lambertian",
+        "--images",
+        spec,
+    )
     assert rc == 0, err
     r = json.loads((work / "o" / "result.json").read_text())
     assert r["photos"]["image_numbers"] == numbers and r["photos"]["images"] == len(numbers)
     assert r["photos"]["selection"] == spec
 
 
-@pytest.mark.parametrize("spec, why", [("0-3", "1 <= FIRST"), ("4-2", "1 <= FIRST"),
-                                       ("1-7", "has 6 images"), ("a-b", "not an image number"),
-                                       ("1,2", "at least 3"), ("1--3", "not an image number")])
+@pytest.mark.parametrize(
+    "spec, why",
+    [
+        ("0-3", "1 <= FIRST"),
+        ("4-2", "1 <= FIRST"),
+        ("1-7", "has 6 images"),
+        ("a-b", "not an image number"),
+        ("1,2", "at least 3"),
+        ("1--3", "not an image number"),
+    ],
+)
 def test_bad_image_selections_are_refused_naming_the_option(work, no_work, capsys, spec, why):
     err = refused(capsys, "--images", "photometric", work / "P", work / "o", "-q", "--images", spec)
     assert why in err and not (work / "o").exists()
@@ -155,6 +198,7 @@ def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_
     from acquisition.evaluation.figures import EvaluationError
     from acquisition.evaluation.metrics import evaluate
     from acquisition.export.outputs import write_maps
+
     scipy_io = pytest.importorskip("scipy.io")
     n, inside = sphere_normals()
     truths = {}
@@ -166,13 +210,27 @@ def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_
         truths[name] = t
     out = tmp_path / "out"
     out.mkdir()
-    write_maps(out, n.astype(np.float32), np.full(inside.shape, 0.5, np.float32), inside,
-               {"kind": "reconstruction", "software": {"name": "reliefscan"},
-                "photos": {"path": str(truths["catPNG"]), "image_size": [32, 32]}})
+    write_maps(
+        out,
+        n.astype(np.float32),
+        np.full(inside.shape, 0.5, np.float32),
+        inside,
+        {
+            "kind": "reconstruction",
+            "software": {"name": "reliefscan"},
+            "photos": {"path": str(truths["catPNG"]), "image_size": [32, 32]},
+        },
+    )
     assert evaluate(out, truths["catPNG"])["mean_deg"] < 0.1
     before = digest(tmp_path)
-    err = refused(capsys, [out / "result.json", "catPNG", "ballPNG", "--force"], "evaluate", out,
-                  truths["ballPNG"], "--no-report")
+    err = refused(
+        capsys,
+        [out / "result.json", "catPNG", "ballPNG", "--force"],
+        "evaluate",
+        out,
+        truths["ballPNG"],
+        "--no-report",
+    )
     assert digest(tmp_path) == before
     rc, err = run(capsys, "evaluate", out, truths["ballPNG"], "--no-report", "--force")
     assert rc == 0, err
@@ -187,10 +245,19 @@ def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_
 def test_evaluate_refuses_a_simulated_truth_of_another_target(work, capsys, reconstructed):
     """A mouseball reconstruction against a flat block's truth of the same size."""
     from acquisition.simulator import quick_config, simulate
-    flat = simulate(work / "F", quick_config("flat", 0.5, n_azimuths=4, color=False,
-                                             fringes=False, image_shape=(48, 48)))
-    err = refused(capsys, [reconstructed / "result.json", "simulated mouseball", "flat"],
-                  "evaluate", reconstructed, flat, "--no-report")
+
+    flat = simulate(
+        work / "F",
+        quick_config("flat", 0.5, n_azimuths=4, color=False, fringes=False, image_shape=(48, 48)),
+    )
+    err = refused(
+        capsys,
+        [reconstructed / "result.json", "simulated mouseball", "flat"],
+        "evaluate",
+        reconstructed,
+        flat,
+        "--no-report",
+    )
     assert "--force" in err
     rc, err = run(capsys, "evaluate", reconstructed, flat, "--no-report", "--force")
     assert rc == 0, err
@@ -198,28 +265,57 @@ def test_evaluate_refuses_a_simulated_truth_of_another_target(work, capsys, reco
 
 PHOTO_CASES = {
     # name: (damage to the DiLiGenT folder P, text the message must hold)
-    "NaN light": (lambda p: (p / "light_directions.txt").write_text(
-        (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "nan 0.1 0.9")), "finite"),
-    "light below the object": (lambda p: (p / "light_directions.txt").write_text(
-        (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1 -0.9")), "z <= 0"),
-    "two numbers": (lambda p: (p / "light_directions.txt").write_text(
-        (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1")),
-        "light_directions.txt:1"),
-    "more names than lights": (lambda p: (p / "filenames.txt").write_text(
-        (p / "filenames.txt").read_text() + "img_000.png\n"), "7 images but 6 light directions"),
+    "NaN light": (
+        lambda p: (p / "light_directions.txt").write_text(
+            (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "nan 0.1 0.9")
+        ),
+        "finite",
+    ),
+    "light below the object": (
+        lambda p: (p / "light_directions.txt").write_text(
+            (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1 -0.9")
+        ),
+        "z <= 0",
+    ),
+    "two numbers": (
+        lambda p: (p / "light_directions.txt").write_text(
+            (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1")
+        ),
+        "light_directions.txt:1",
+    ),
+    "more names than lights": (
+        lambda p: (p / "filenames.txt").write_text(
+            (p / "filenames.txt").read_text() + "img_000.png\n"
+        ),
+        "7 images but 6 light directions",
+    ),
     "missing image": (lambda p: (p / "img_003.png").unlink(), "img_003.png"),
-    "image of another size": (lambda p: write_png(p / "img_004.png", np.zeros((16, 16), np.uint16)),
-                              "img_004.png"),
-    "zero intensity": (lambda p: (p / "light_intensities.txt").write_text(
-        "\n".join(["1 1 1"] * 5 + ["0 1 1"])), "light_intensities.txt:6"),
-    "binary light file": (lambda p: (p / "light_directions.txt").write_bytes(b"\xff\xd8\xff\x00"),
-                          "not UTF-8"),
-    "mask of another size": (lambda p: write_png(p / "mask.png", np.zeros((8, 8), np.uint8)),
-                             "mask.png"),
-    "float TIFF photo": (lambda p: __import__("acquisition.scan.imageio", fromlist=["x"]).write_tiff_float32(
-        p / "img_001.png", np.zeros((32, 32), np.float32)), "img_001.png"),
-    "corrupt PNG photo": (lambda p: (p / "img_002.png").write_bytes(
-        (p / "img_002.png").read_bytes()[:60]), "img_002.png"),
+    "image of another size": (
+        lambda p: write_png(p / "img_004.png", np.zeros((16, 16), np.uint16)),
+        "img_004.png",
+    ),
+    "zero intensity": (
+        lambda p: (p / "light_intensities.txt").write_text("\n".join(["1 1 1"] * 5 + ["0 1 1"])),
+        "light_intensities.txt:6",
+    ),
+    "binary light file": (
+        lambda p: (p / "light_directions.txt").write_bytes(b"\xff\xd8\xff\x00"),
+        "not UTF-8",
+    ),
+    "mask of another size": (
+        lambda p: write_png(p / "mask.png", np.zeros((8, 8), np.uint8)),
+        "mask.png",
+    ),
+    "float TIFF photo": (
+        lambda p: __import__("acquisition.scan.imageio", fromlist=["x"]).write_tiff_float32(
+            p / "img_001.png", np.zeros((32, 32), np.float32)
+        ),
+        "img_001.png",
+    ),
+    "corrupt PNG photo": (
+        lambda p: (p / "img_002.png").write_bytes((p / "img_002.png").read_bytes()[:60]),
+        "img_002.png",
+    ),
     "neither layout": (lambda p: (p / "light_directions.txt").unlink(), "one .lp file"),
 }
 

@@ -30,17 +30,22 @@ from ._hostile_helpers import (
 
 # ------------------------------------------------------------ 2. pre-flight: memory, huge frames
 
+
 def test_max_memory_refuses_before_any_work_with_the_figure(work, no_work, capsys):
-    err = refused(capsys, work / "S", "reconstruct", work / "S", work / "o", "--max-memory", "10M",
-                  "-q")
+    err = refused(
+        capsys, work / "S", "reconstruct", work / "S", work / "o", "--max-memory", "10M", "-q"
+    )
     assert "needs about" in err and "--max-memory" in err and "MiB" in err
-    err = refused(capsys, work / "P", "photometric", work / "P", work / "o", "--max-memory", "1M",
-                  "-q")
+    err = refused(
+        capsys, work / "P", "photometric", work / "P", work / "o", "--max-memory", "1M", "-q"
+    )
     assert "6 images of 32 x 32 px" in err and not (work / "o").exists()
 
 
 def test_memory_above_what_is_available_is_refused(work, no_work, capsys, monkeypatch):
-    monkeypatch.setattr("acquisition.reconstruction.preflight.available_memory_bytes", lambda: 50 << 20)
+    monkeypatch.setattr(
+        "acquisition.reconstruction.preflight.available_memory_bytes", lambda: 50 << 20
+    )
     err = refused(capsys, work / "S", "reconstruct", work / "S", work / "o", "-q")
     assert "MemAvailable" in err and "50 MiB" in err
     # --max-memory replaces the limit (to run anyway on a machine with swap): the command gets
@@ -65,6 +70,7 @@ def test_manifest_claiming_60000_square_frames_is_refused_naming_the_field(work,
 
 def test_frames_too_large_for_this_machine_are_refused_before_allocating(work, no_work, capsys):
     from acquisition.reconstruction import preflight
+
     s = work / "SP"
     m = manifest(s)
     m["geometry"]["image_width"] = m["geometry"]["image_height"] = 30000
@@ -94,10 +100,11 @@ def rewrite_idat(data: bytes, change) -> bytes:
     chunk, every chunk's CRC right: damage that only the zlib stream shows."""
     import struct
     import zlib
+
     pos, chunks = 8, []
     while pos < len(data):
         length, ctype = struct.unpack_from(">I4s", data, pos)
-        chunks.append((ctype, data[pos + 8:pos + 8 + length]))
+        chunks.append((ctype, data[pos + 8 : pos + 8 + length]))
         pos += 12 + length
     stream = change(b"".join(body for ctype, body in chunks if ctype == b"IDAT"))
     out, done = bytearray(data[:8]), False
@@ -113,19 +120,21 @@ def rewrite_idat(data: bytes, change) -> bytes:
 
 def _corrupt_deflate(z: bytes) -> bytes:
     b = bytearray(z)
-    b[len(b) // 2:len(b) // 2 + 16] = b"\x13" * 16
+    b[len(b) // 2 : len(b) // 2 + 16] = b"\x13" * 16
     return bytes(b)
 
 
 _IDAT_DAMAGE = {  # each makes libpng print its own line ("libpng error: ..." or a warning)
-    "zlib": _corrupt_deflate,                                           # IDAT: invalid ...
-    "adler": lambda z: z[:-1] + bytes([z[-1] ^ 0xFF]),                   # incorrect data check
+    "zlib": _corrupt_deflate,  # IDAT: invalid ...
+    "adler": lambda z: z[:-1] + bytes([z[-1] ^ 0xFF]),  # incorrect data check
     "short": lambda z: __import__("zlib").compress(
-        __import__("zlib").decompress(z)[:-7]),                         # Not enough image data
+        __import__("zlib").decompress(z)[:-7]
+    ),  # Not enough image data
     "long": lambda z: __import__("zlib").compress(
-        __import__("zlib").decompress(z) + b"\0" * 99),                # Too much image data
-    "extra": lambda z: z + b"\x00\x01",                                 # Extra compressed data
-    "cut": lambda z: z[:-9],                                            # Not enough image data
+        __import__("zlib").decompress(z) + b"\0" * 99
+    ),  # Too much image data
+    "extra": lambda z: z + b"\x00\x01",  # Extra compressed data
+    "cut": lambda z: z[:-9],  # Not enough image data
 }
 
 
@@ -161,6 +170,7 @@ def test_a_damaged_png_frame_is_one_line_naming_it_without_libpng_noise(work, ca
 
 # --------------------------------------------------------------------- 3. signal-level checks
 
+
 def test_a_scan_whose_white_frames_are_dark_is_refused_naming_azimuth_and_figure(work, capsys):
     """Today: exit 0, "valid 49.5 %, median albedo 0.004", normals fitted to noise."""
     s = work / "SP"
@@ -180,8 +190,9 @@ def test_one_dark_azimuth_is_named(work, capsys):
     assert "white frame" in err
 
 
-@pytest.mark.parametrize("how, cause", [("black", "dark"), ("saturated", "saturated"),
-                                        ("uniform", "uniform")])
+@pytest.mark.parametrize(
+    "how, cause", [("black", "dark"), ("saturated", "saturated"), ("uniform", "uniform")]
+)
 def test_fringe_frames_without_fringes_are_refused_naming_the_frames(work, capsys, how, cause):
     """Today: "no fringe modulation to estimate the phase step from" (no frame, no cause), or
     a height from noise."""
@@ -196,8 +207,14 @@ def test_fringe_frames_without_fringes_are_refused_naming_the_frames(work, capsy
     else:
         overwrite_frames(group, like=frames_of(s, "white", az)[0])
     before = digest(work)
-    err = refused(capsys, [f"azimuth {az:g}°", f"period {p:g} mm", group[0].name], "reconstruct",
-                  s, work / "o", "-q")
+    err = refused(
+        capsys,
+        [f"azimuth {az:g}°", f"period {p:g} mm", group[0].name],
+        "reconstruct",
+        s,
+        work / "o",
+        "-q",
+    )
     assert cause in err
     assert digest(work) == before and not (work / "o").exists()
 
@@ -211,14 +228,18 @@ def test_the_fringe_check_uses_the_runs_configured_thresholds(scan_fringes, tmp_
     from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct
     from acquisition.reconstruction.preflight import ChecksConfig, SignalError
     from acquisition.reconstruction.structured_light import StructuredLightConfig
+
     before = digest(scan_fringes)
-    strict = ReconstructConfig(structured=StructuredLightConfig(enabled=structured,
-                                                                min_modulation=0.9))
+    strict = ReconstructConfig(
+        structured=StructuredLightConfig(enabled=structured, min_modulation=0.9)
+    )
     with pytest.raises(SignalError, match=r"fringe amplitude reaches 0\.9 on 0 %") as e:
         reconstruct(scan_fringes, tmp_path / "o", strict)
     assert "fringe frames at azimuth 0°" in str(e.value) and ".png" in str(e.value)
-    every_pixel = ReconstructConfig(structured=StructuredLightConfig(enabled=structured),
-                                    checks=ChecksConfig(min_modulated_fraction=1.0))
+    every_pixel = ReconstructConfig(
+        structured=StructuredLightConfig(enabled=structured),
+        checks=ChecksConfig(min_modulated_fraction=1.0),
+    )
     with pytest.raises(SignalError, match=r"\(at least 100\.0 %"):
         reconstruct(scan_fringes, tmp_path / "o", every_pixel)  # the background is unmodulated
     assert not (tmp_path / "o").exists() and digest(scan_fringes) == before
@@ -229,6 +250,7 @@ def test_no_structured_light_height_names_the_cause_per_azimuth(scan_fringes, tm
     from acquisition.errors import ReliefscanError
     from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct
     from acquisition.reconstruction.structured_light import StructuredLightConfig
+
     cfg = ReconstructConfig(structured=StructuredLightConfig(min_agree=9))  # 4 azimuths
     with pytest.raises(ReliefscanError) as e:
         reconstruct(scan_fringes, tmp_path / "o", cfg)
@@ -241,6 +263,7 @@ def test_a_mostly_invalid_photo_set_fails_unless_allow_partial(work, capsys):
     """The mask says the whole frame is the object, but the upper 60 % of every image is
     black: the result is valid on ~30 % of the object.  Today: exit 0."""
     import cv2
+
     p = work / "P"
     for name in (p / "filenames.txt").read_text().split():
         img = cv2.imread(str(p / name), cv2.IMREAD_UNCHANGED)
@@ -252,7 +275,9 @@ def test_a_mostly_invalid_photo_set_fails_unless_allow_partial(work, capsys):
     rc, err = run(capsys, "photometric", p, work / "o", "-q", "--allow-partial")
     assert rc == 0, err
     checks = json.loads((work / "o" / "result.json").read_text())["checks"]
-    assert checks["partial"] and checks["allow_partial"] and checks["valid_fraction_of_object"] < 0.5
+    assert (
+        checks["partial"] and checks["allow_partial"] and checks["valid_fraction_of_object"] < 0.5
+    )
 
 
 def test_a_mostly_dark_scan_fails_unless_allow_partial(work, capsys):
@@ -261,6 +286,7 @@ def test_a_mostly_dark_scan_fails_unless_allow_partial(work, capsys):
     photometric-only scan's object).  Exit 2 and nothing written; ``--allow-partial`` keeps
     it, flagged in result.json."""
     import cv2
+
     s = work / "SP"
     for f in frames_of(s, "white"):
         img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
@@ -273,18 +299,22 @@ def test_a_mostly_dark_scan_fails_unless_allow_partial(work, capsys):
     rc, err = run(capsys, "reconstruct", s, work / "o", "-q", "--allow-partial")
     assert rc == 0, err
     checks = json.loads((work / "o" / "result.json").read_text())["checks"]
-    assert checks["partial"] and checks["allow_partial"] and checks["valid_fraction_of_object"] < 0.5
+    assert (
+        checks["partial"] and checks["allow_partial"] and checks["valid_fraction_of_object"] < 0.5
+    )
     assert digest(s) == {k[3:]: v for k, v in before.items() if k.startswith("SP/")}
 
 
 def test_valid_fraction_threshold_is_a_config_field(scan_ps, tmp_path):
     from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct
     from acquisition.reconstruction.preflight import ChecksConfig, PartialResultError
+
     cfg = ReconstructConfig(checks=ChecksConfig(min_valid_fraction=1.01))
     with pytest.raises(PartialResultError, match="valid on"):
         reconstruct(scan_ps, tmp_path / "o", cfg)
     assert not (tmp_path / "o").exists()
     rec = reconstruct(scan_ps, None, cfg, allow_partial=True)
-    assert rec.result["checks"]["partial"] and rec.result["config"]["checks"]["min_valid_fraction"] == 1.01
-
-
+    assert (
+        rec.result["checks"]["partial"]
+        and rec.result["config"]["checks"]["min_valid_fraction"] == 1.01
+    )

@@ -9,8 +9,17 @@ from acquisition.errors import ScanFormatError
 from kernels import runtime
 from scripts.cli import build_parser, main
 
-COMMANDS = ["simulate", "scan", "reconstruct", "calibrate", "photometric", "render", "export", "validate",
-            "evaluate"]
+COMMANDS = [
+    "simulate",
+    "scan",
+    "reconstruct",
+    "calibrate",
+    "photometric",
+    "render",
+    "export",
+    "validate",
+    "evaluate",
+]
 
 
 def test_runtime_is_initialized_once_and_refuses_to_switch_arch():
@@ -29,8 +38,10 @@ def test_runtime_rejects_unknown_arch():
 
 
 def test_importing_the_packages_does_not_initialize_taichi():
-    code = ("import kernels.lambertian, kernels.shadows, acquisition.reconstruction.pipeline, scripts.cli;"
-            "from kernels import runtime; import sys; sys.exit(0 if runtime.info() is None else 3)")
+    code = (
+        "import kernels.lambertian, kernels.shadows, acquisition.reconstruction.pipeline, scripts.cli;"
+        "from kernels import runtime; import sys; sys.exit(0 if runtime.info() is None else 3)"
+    )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 

@@ -34,8 +34,9 @@ def loopback_up() -> None:
         fcntl.ioctl(s, SIOCSIFFLAGS, struct.pack("16sH14x", b"lo", flags | IFF_UP))
 
 
-def rig_toml(pixel_format: str, *, width=64, height=48, timeout_s=1.0, retries=2,
-             plan: str = "") -> str:
+def rig_toml(
+    pixel_format: str, *, width=64, height=48, timeout_s=1.0, retries=2, plan: str = ""
+) -> str:
     return f'''name = "fake GigE camera, simulated projector and stage"
 
 [geometry]
@@ -95,10 +96,16 @@ def scan(out: Path, name: str, pixel_format: str, serial: str, plan: str = "") -
     with FakeGigECamera(serial=serial):
         t = time.perf_counter()
         with open_rig(rig_file) as rig:
-            r = run_scan(rig, None, out / name, operator=prompts, fsync=False,
-                         metadata={"object": name})
-        return {"frames": r.total, "captured": r.captured, "seconds": time.perf_counter() - t,
-                "scenes": prompts.scenes, "folder": str(out / name)}
+            r = run_scan(
+                rig, None, out / name, operator=prompts, fsync=False, metadata={"object": name}
+            )
+        return {
+            "frames": r.total,
+            "captured": r.captured,
+            "seconds": time.perf_counter() - t,
+            "scenes": prompts.scenes,
+            "folder": str(out / name),
+        }
 
 
 def kill_and_resume(out: Path) -> dict:
@@ -108,9 +115,15 @@ def kill_and_resume(out: Path) -> dict:
 
     name = "scan_killed"
     rig_file = out / f"{name}.toml"
-    rig_file.write_text(rig_toml("Mono8", timeout_s=1.0, retries=2,
-                                 plan="colors = false\nperiods_mm = [2.0]\n"
-                                      "calibration_plate = false"), "utf-8")
+    rig_file.write_text(
+        rig_toml(
+            "Mono8",
+            timeout_s=1.0,
+            retries=2,
+            plan="colors = false\nperiods_mm = [2.0]\ncalibration_plate = false",
+        ),
+        "utf-8",
+    )
     folder = out / name
     res: dict = {"folder": str(folder), "timeout_s": 1.0, "kill_after": 9}
     first = FakeGigECamera(serial="KILLED")
@@ -129,9 +142,13 @@ def kill_and_resume(out: Path) -> dict:
             run_scan(rig, None, folder, operator=Prompts(), fsync=False, progress=progress)
             res["interrupted"] = False
         except ScanInterrupted as exc:
-            res.update(interrupted=True, error=str(exc), kept=exc.frames_kept,
-                       cause=type(exc.__cause__).__name__,
-                       seconds_to_error=time.perf_counter() - t_kill["t"])
+            res.update(
+                interrupted=True,
+                error=str(exc),
+                kept=exc.frames_kept,
+                cause=type(exc.__cause__).__name__,
+                seconds_to_error=time.perf_counter() - t_kill["t"],
+            )
         t = time.perf_counter()
         rig.close()
         res["close_seconds"] = time.perf_counter() - t
@@ -155,20 +172,26 @@ def lost_packets(out: Path) -> dict:
 
     res: dict = {}
     with FakeGigECamera(serial="LOSTALL", lost_packets_per_thousand=1000):
-        cam = GenICamCamera("127.0.0.1", pixel_format="Mono8", width=16, height=16,
-                            timeout_s=0.3, retries=2).open()
+        cam = GenICamCamera(
+            "127.0.0.1", pixel_format="Mono8", width=16, height=16, timeout_s=0.3, retries=2
+        ).open()
         t = time.perf_counter()
         try:
             cam.capture()
             res["all_lost"] = {"raised": False}
         except DeviceError as exc:
-            res["all_lost"] = {"raised": True, "type": type(exc).__name__, "error": str(exc),
-                               "seconds": time.perf_counter() - t,
-                               "attempts_failed": cam.attempts_failed}
+            res["all_lost"] = {
+                "raised": True,
+                "type": type(exc).__name__,
+                "error": str(exc),
+                "seconds": time.perf_counter() - t,
+                "attempts_failed": cam.attempts_failed,
+            }
         cam.close()
     with FakeGigECamera(serial="LOSTSOME", lost_packets_per_thousand=100):
-        cam = GenICamCamera("127.0.0.1", pixel_format="Mono8", width=16, height=16,
-                            timeout_s=0.5, retries=12).open()
+        cam = GenICamCamera(
+            "127.0.0.1", pixel_format="Mono8", width=16, height=16, timeout_s=0.5, retries=12
+        ).open()
         frames = [cam.capture() for _ in range(12)]
         np.save(out / "lost_some.npy", np.stack(frames))
         res["some_lost"] = {"frames": len(frames), "attempts_failed": cam.attempts_failed}
@@ -183,8 +206,10 @@ def open_errors(out: Path) -> dict:
 
     res = {}
     with FakeGigECamera(serial="FORMATS"):
-        for key, kw in (("mono12", {"pixel_format": "Mono12"}),
-                        ("exposure", {"pixel_format": "Mono8", "exposure_ms": 1e6})):
+        for key, kw in (
+            ("mono12", {"pixel_format": "Mono12"}),
+            ("exposure", {"pixel_format": "Mono8", "exposure_ms": 1e6}),
+        ):
             cam = GenICamCamera("127.0.0.1", timeout_s=1.0, **kw)
             try:
                 cam.open()
@@ -198,8 +223,12 @@ def open_errors(out: Path) -> dict:
         cam.open()
         res["absent"] = {"raised": False}
     except DeviceError as exc:
-        res["absent"] = {"raised": True, "type": type(exc).__name__, "error": str(exc),
-                         "seconds": time.perf_counter() - t}
+        res["absent"] = {
+            "raised": True,
+            "type": type(exc).__name__,
+            "error": str(exc),
+            "seconds": time.perf_counter() - t,
+        }
     return res
 
 
@@ -207,20 +236,32 @@ def devices(out: Path) -> dict:
     from tests.emulators import FakeGigECamera
 
     with FakeGigECamera(serial="LISTED"):
-        p = subprocess.run([sys.executable, "-m", "scripts.cli", "devices", "--only",
-                            "genicam,serial", "--json"], capture_output=True, text=True,
-                           timeout=60)
-    return {"rc": p.returncode, "report": json.loads(p.stdout) if p.returncode == 0 else None,
-            "stderr": p.stderr[-2000:]}
+        p = subprocess.run(
+            [sys.executable, "-m", "scripts.cli", "devices", "--only", "genicam,serial", "--json"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+    return {
+        "rc": p.returncode,
+        "report": json.loads(p.stdout) if p.returncode == 0 else None,
+        "stderr": p.stderr[-2000:],
+    }
 
 
 SCENARIOS = {
     # every light and session; the fake camera answers a trigger on its 25 Hz clock
-    "scan_mono8": lambda out: scan(out, "scan_mono8", "Mono8", "MONO8",
-                                   plan="colors = false\nperiods_mm = [2.0]"),
+    "scan_mono8": lambda out: scan(
+        out, "scan_mono8", "Mono8", "MONO8", plan="colors = false\nperiods_mm = [2.0]"
+    ),
     # 16 bits, two exposures averaged into each frame; no fringes (a shorter scan)
-    "scan_mono16": lambda out: scan(out, "scan_mono16", "Mono16", "MONO16",
-                                    plan="averaging = 2\ncolors = false\nperiods_mm = []"),
+    "scan_mono16": lambda out: scan(
+        out,
+        "scan_mono16",
+        "Mono16",
+        "MONO16",
+        plan="averaging = 2\ncolors = false\nperiods_mm = []",
+    ),
     "kill_and_resume": kill_and_resume,
     "lost_packets": lost_packets,
     "open_errors": open_errors,
@@ -238,8 +279,11 @@ def main(argv) -> int:
         try:
             results[name] = {"ok": True, **fn(out)}
         except BaseException as exc:  # reported to the parent test, which fails on it
-            results[name] = {"ok": False, "error": f"{type(exc).__name__}: {exc}",
-                             "traceback": traceback.format_exc()}
+            results[name] = {
+                "ok": False,
+                "error": f"{type(exc).__name__}: {exc}",
+                "traceback": traceback.format_exc(),
+            }
         results[name]["scenario_seconds"] = time.perf_counter() - t
     (out / "results.json").write_text(json.dumps(results, indent=2, default=str), "utf-8")
     return 0

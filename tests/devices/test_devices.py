@@ -76,13 +76,27 @@ def _timed(fn):
 
 # ----------------------------------------------------------------------------- Zaber
 
+
 def test_zaber_reply_parser_and_checksum():
     r = parse_reply("@01 1 07 OK BUSY WR 0")
-    assert (r.device, r.axis, r.message_id, r.ok, r.busy, r.warning, r.data) == \
-        (1, 1, 7, True, True, "WR", "0")
+    assert (r.device, r.axis, r.message_id, r.ok, r.busy, r.warning, r.data) == (
+        1,
+        1,
+        7,
+        True,
+        True,
+        "WR",
+        "0",
+    )
     r = parse_reply("@02 1 RJ IDLE -- BADDATA")
-    assert (r.device, r.message_id, r.ok, r.busy, r.warning, r.data) == \
-        (2, None, False, False, None, "BADDATA")
+    assert (r.device, r.message_id, r.ok, r.busy, r.warning, r.data) == (
+        2,
+        None,
+        False,
+        False,
+        None,
+        "BADDATA",
+    )
     body = "01 1 OK IDLE -- 1234"
     assert parse_reply(f"@{body}:{lrc(body)}").data == "1234"
     bad = f"{(int(lrc(body), 16) + 1) % 256:02X}"
@@ -107,8 +121,14 @@ def test_zaber_moves_homes_and_reports_position(zaber):
 
 
 def test_zaber_checksums_and_linear_stage(zaber):
-    with ZaberLinearStage(zaber.port, steps_per_unit=200, timeout_s=T, checksum=True,
-                          move_timeout_s=MOVE_T, poll_s=0.01) as z:
+    with ZaberLinearStage(
+        zaber.port,
+        steps_per_unit=200,
+        timeout_s=T,
+        checksum=True,
+        move_timeout_s=MOVE_T,
+        poll_s=0.01,
+    ) as z:
         z.move_to(2.5)
         assert z.position_mm() == pytest.approx(2.5)
     assert all(":" in c for c in zaber.received)
@@ -198,6 +218,7 @@ def test_zaber_late_reply_to_a_timed_out_command_is_not_taken_for_the_next(zaber
 
 # ----------------------------------------------------------------------------- GRBL
 
+
 def test_grbl_status_parser():
     s = parse_status("<Idle|MPos:30.000,1.500,-2.000|FS:0,0>")
     assert (s.state, s.mpos) == ("Idle", (30.0, 1.5, -2.0))
@@ -267,12 +288,14 @@ def test_grbl_disconnect_mid_move(grbl):
 
 
 def test_missing_port_is_device_not_available(tmp_path):
-    exc = pytest.raises(DeviceNotAvailable, ZaberRotationStage(
-        str(tmp_path / "ttyNOPE"), steps_per_unit=1).open).value
+    exc = pytest.raises(
+        DeviceNotAvailable, ZaberRotationStage(str(tmp_path / "ttyNOPE"), steps_per_unit=1).open
+    ).value
     assert "ttyNOPE" in str(exc)
 
 
 # ----------------------------------------------------------------------------- the link
+
 
 def test_serial_link_rejects_non_ascii_and_endless_lines():
     link = SerialLink("loop://", baudrate=10_000_000, device="loop", timeout_s=T).open()
@@ -293,8 +316,13 @@ def test_serial_link_rejects_non_ascii_and_endless_lines():
 
 
 def test_device_errors_are_one_line_and_pickle():
-    e = DeviceTimeout("zaber stage", "no reply\nwithin 1 s", port="/dev/ttyUSB0",
-                      command="/1 1 get pos", reply=b"\x00junk")
+    e = DeviceTimeout(
+        "zaber stage",
+        "no reply\nwithin 1 s",
+        port="/dev/ttyUSB0",
+        command="/1 1 get pos",
+        reply=b"\x00junk",
+    )
     text = str(e)
     assert "\n" not in text and "/dev/ttyUSB0" in text and "get pos" in text
     e2 = pickle.loads(pickle.dumps(e))
@@ -302,6 +330,7 @@ def test_device_errors_are_one_line_and_pickle():
 
 
 # ----------------------------------------------------------------------------- camera
+
 
 def test_opencv_camera_reads_an_image_sequence_with_averaging(tmp_path):
     import cv2
@@ -341,16 +370,25 @@ def test_average_frames_rounds_and_checks_shapes():
 
 # ----------------------------------------------------------------------------- projector
 
+
 def test_pattern_image_fringes_have_the_requested_period_and_phase():
     img = pattern_image(Pattern("fringe", 1.6, np.pi / 2, 0.0), 64, 4, mm_per_pixel=0.1)
     assert img.shape == (4, 64, 3) and img.dtype == np.uint8
     line = img[0, :, 0].astype(float) / 255
     s = (np.arange(64) + 0.5) * 0.1
-    np.testing.assert_allclose(line, 0.5 * (1 + np.cos(2 * np.pi * s / 1.6 + np.pi / 2)),
-                               atol=0.5 / 255 + 1e-9)
+    np.testing.assert_allclose(
+        line, 0.5 * (1 + np.cos(2 * np.pi * s / 1.6 + np.pi / 2)), atol=0.5 / 255 + 1e-9
+    )
     assert (img[1] == img[0]).all() and (img[..., 1] == img[..., 0]).all()
-    rows = pattern_image(Pattern("fringe", 1.6, 0.0), 4, 64, mm_per_pixel=0.1, fringe_axis="y",
-                         fringe_sign=-1, gamma=2.2)
+    rows = pattern_image(
+        Pattern("fringe", 1.6, 0.0),
+        4,
+        64,
+        mm_per_pixel=0.1,
+        fringe_axis="y",
+        fringe_sign=-1,
+        gamma=2.2,
+    )
     assert (rows[:, 0] == rows[:, 3]).all() and rows[:, 0, 0].std() > 50
 
 
@@ -370,13 +408,16 @@ def test_projector_window_without_pygame_is_a_clear_error(monkeypatch):
 
 
 def test_importing_the_devices_needs_no_hardware_library():
-    code = ("import sys, acquisition.devices, acquisition.capture.rig, acquisition.capture.sequence;"
-            "bad = [m for m in ('serial', 'pygame', 'gi') if m in sys.modules];"
-            "sys.exit(3 if bad else 0)")
+    code = (
+        "import sys, acquisition.devices, acquisition.capture.rig, acquisition.capture.sequence;"
+        "bad = [m for m in ('serial', 'pygame', 'gi') if m in sys.modules];"
+        "sys.exit(3 if bad else 0)"
+    )
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
 
 
 # ----------------------------------------------------------------------------- simulated devices
+
 
 def test_simulated_camera_renders_what_the_simulator_renders():
     from acquisition.devices.simulated import build_simulated
@@ -394,8 +435,12 @@ def test_simulated_camera_renders_what_the_simulator_renders():
     setup.bench.set_scene("background")
     proj.show_white()
     bg = cam.capture(key=("background_white", 90.0, None, None, 0))
-    np.testing.assert_array_equal(bg, setup.bench.scenes["background"].capture(
-        "white", 90.0, frame_key=("background_white", 90.0, None, None, 0)))
+    np.testing.assert_array_equal(
+        bg,
+        setup.bench.scenes["background"].capture(
+            "white", 90.0, frame_key=("background_white", 90.0, None, None, 0)
+        ),
+    )
     proj.show_fringes(1.2, 0.0, 180.0)  # made for another azimuth than the stage's
     assert "stage is at 90" in str(pytest.raises(DeviceError, cam.capture).value)
     pytest.raises(DeviceError, setup.bench.set_scene, "moon")
@@ -405,8 +450,17 @@ def test_simulated_camera_exposure_scales_the_signal():
     from acquisition.devices.simulated import build_simulated
     from acquisition.simulator import quick_config
 
-    setup = build_simulated(quick_config("flat", 0.5, n_azimuths=4, noise_sigma=0.0,
-                                         dark_level=0.0, dark_fixed_pattern=0.0, flicker=0.0))
+    setup = build_simulated(
+        quick_config(
+            "flat",
+            0.5,
+            n_azimuths=4,
+            noise_sigma=0.0,
+            dark_level=0.0,
+            dark_fixed_pattern=0.0,
+            flicker=0.0,
+        )
+    )
     setup.projector.show_white()
     a = setup.camera.capture(key=("white", 0.0, None, None, 0)).astype(float)
     setup.camera.exposure_ms = 5.0
@@ -453,8 +507,10 @@ def test_rig_file_builds_the_named_drivers(tmp_path, zaber):
     from acquisition.devices.grbl import GrblLinearStage
 
     path = tmp_path / "rig.toml"
-    path.write_text(RIG_TOML.format(camera=tmp_path / "img_%02d.png", port=zaber.port)
-                    + f'[elevation]\ndriver = "grbl"\nport = "{zaber.port}x"\n')
+    path.write_text(
+        RIG_TOML.format(camera=tmp_path / "img_%02d.png", port=zaber.port)
+        + f'[elevation]\ndriver = "grbl"\nport = "{zaber.port}x"\n'
+    )
     rig = open_rig(path, open_devices=False)  # no window, no camera opened
     assert rig.camera.driver == "opencv" and rig.projector.driver == "window"
     assert isinstance(rig.stage, ZaberRotationStage) and rig.stage.steps_per_unit == 1000
@@ -470,23 +526,31 @@ def test_two_axes_on_one_port_share_the_link(tmp_path):
     from acquisition.capture.rig import open_rig
 
     path = tmp_path / "rig.toml"
-    path.write_text(RIG_TOML.format(camera="x", port="/dev/ttyUSB7")
-                    + '[elevation]\ndriver = "zaber"\nport = "/dev/ttyUSB7"\ndevice = 2\n'
-                      'steps_per_mm = 100\n')
+    path.write_text(
+        RIG_TOML.format(camera="x", port="/dev/ttyUSB7")
+        + '[elevation]\ndriver = "zaber"\nport = "/dev/ttyUSB7"\ndevice = 2\n'
+        "steps_per_mm = 100\n"
+    )
     rig = open_rig(path, open_devices=False)
     assert rig.stage.link is rig.elevation.link and rig.elevation.device == 2
 
 
-@pytest.mark.parametrize("edit, message", [
-    (lambda t: t.replace("steps_per_degree", "steps_per_degre"), "did you mean 'steps_per_degree'"),
-    (lambda t: t.replace('driver = "zaber"', 'driver = "acme"'), "expected 'zaber' or 'grbl'"),
-    (lambda t: t.replace("[geometry]", "[geometry]\nfoo = 1"), "unknown key 'foo'"),
-    (lambda t: t.replace("polar_angle_deg = 35.8", "polar_angle_deg = 95"), "0 < θ < 90"),
-    (lambda t: t.replace("[projector]", "[projektor]"), "unknown key 'projektor'"),
-    (lambda t: t.replace("n_dark = 4", "n_darks = 4"), "did you mean 'n_dark'"),
-    (lambda t: t.replace("timeout_s = 0.2", 'timeout_s = "fast"'), "expected a float"),
-    (lambda t: t + "[[", "invalid TOML"),
-])
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (
+            lambda t: t.replace("steps_per_degree", "steps_per_degre"),
+            "did you mean 'steps_per_degree'",
+        ),
+        (lambda t: t.replace('driver = "zaber"', 'driver = "acme"'), "expected 'zaber' or 'grbl'"),
+        (lambda t: t.replace("[geometry]", "[geometry]\nfoo = 1"), "unknown key 'foo'"),
+        (lambda t: t.replace("polar_angle_deg = 35.8", "polar_angle_deg = 95"), "0 < θ < 90"),
+        (lambda t: t.replace("[projector]", "[projektor]"), "unknown key 'projektor'"),
+        (lambda t: t.replace("n_dark = 4", "n_darks = 4"), "did you mean 'n_dark'"),
+        (lambda t: t.replace("timeout_s = 0.2", 'timeout_s = "fast"'), "expected a float"),
+        (lambda t: t + "[[", "invalid TOML"),
+    ],
+)
 def test_rig_file_errors_name_the_key(tmp_path, edit, message):
     from acquisition.capture.rig import open_rig
 
@@ -506,11 +570,19 @@ def test_missing_rig_file(tmp_path):
 def test_sim_spec_parsing():
     from acquisition.capture.rig import open_rig, parse_sim_spec
 
-    assert parse_sim_spec("sim:tablet,pitch=0.5,no_color,periods=2,seed=3,gamma=none") == \
-        {"target": "tablet", "pitch": 0.5, "no_color": True, "periods": 2, "seed": 3,
-         "gamma": None}
-    for bad, message in [("sim:", "sim:TARGET"), ("sim:flat,pich=0.5", "did you mean 'pitch'"),
-                         ("sim:moon", "unknown simulated target")]:
+    assert parse_sim_spec("sim:tablet,pitch=0.5,no_color,periods=2,seed=3,gamma=none") == {
+        "target": "tablet",
+        "pitch": 0.5,
+        "no_color": True,
+        "periods": 2,
+        "seed": 3,
+        "gamma": None,
+    }
+    for bad, message in [
+        ("sim:", "sim:TARGET"),
+        ("sim:flat,pich=0.5", "did you mean 'pitch'"),
+        ("sim:moon", "unknown simulated target"),
+    ]:
         assert message in str(pytest.raises(ReliefscanError, open_rig, bad).value)
     rig = open_rig("sim:flat,pitch=0.5,azimuths=4,no_fringes")
     assert rig.azimuths_deg == (0, 90, 180, 270) and not rig.needs_operator

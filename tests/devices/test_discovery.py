@@ -16,8 +16,16 @@ from acquisition.devices import discovery
 
 
 def _port(device, vid=None, pid=None, **kw):
-    base = dict(device=device, description="n/a", vid=vid, pid=pid, serial_number=None,
-                manufacturer=None, product=None, location=None)
+    base = dict(
+        device=device,
+        description="n/a",
+        vid=vid,
+        pid=pid,
+        serial_number=None,
+        manufacturer=None,
+        product=None,
+        location=None,
+    )
     base.update(kw)
     return types.SimpleNamespace(**base)
 
@@ -26,17 +34,31 @@ def test_serial_ports_carry_their_usb_ids(monkeypatch):
     pytest.importorskip("serial")
     from serial.tools import list_ports
 
-    ports = [_port("/dev/ttyUSB0", 0x0403, 0x6001, description="FT232R USB UART",
-                   serial_number="A10K1LJ7", manufacturer="FTDI", location="1-1.2:1.0"),
-             _port("/dev/ttyACM0", 0x2341, 0x0043, description="Arduino Uno"),
-             _port("/dev/ttyS0")]
+    ports = [
+        _port(
+            "/dev/ttyUSB0",
+            0x0403,
+            0x6001,
+            description="FT232R USB UART",
+            serial_number="A10K1LJ7",
+            manufacturer="FTDI",
+            location="1-1.2:1.0",
+        ),
+        _port("/dev/ttyACM0", 0x2341, 0x0043, description="Arduino Uno"),
+        _port("/dev/ttyS0"),
+    ]
     monkeypatch.setattr(list_ports, "comports", lambda: ports)
     sec = discovery.list_serial()
     assert sec["available"]
     by = {d["device"]: d for d in sec["devices"]}
-    assert by["/dev/ttyUSB0"] == {"device": "/dev/ttyUSB0", "description": "FT232R USB UART",
-                                  "usb": "0403:6001", "serial_number": "A10K1LJ7",
-                                  "manufacturer": "FTDI", "location": "1-1.2:1.0"}
+    assert by["/dev/ttyUSB0"] == {
+        "device": "/dev/ttyUSB0",
+        "description": "FT232R USB UART",
+        "usb": "0403:6001",
+        "serial_number": "A10K1LJ7",
+        "manufacturer": "FTDI",
+        "location": "1-1.2:1.0",
+    }
     assert by["/dev/ttyACM0"]["usb"] == "2341:0043"
     assert by["/dev/ttyS0"] == {"device": "/dev/ttyS0", "description": ""}  # no USB, no "n/a"
     text = discovery.format_report({"serial": sec})
@@ -51,10 +73,16 @@ def test_v4l2_capture_nodes_and_their_usb_ids(tmp_path):
     (usb / "idProduct").write_text("0825\n")
     cls = tmp_path / "class"
     cls.mkdir()
-    for n, index, name in ((0, "0", "UVC Camera (046d:0825)"), (1, "1", "UVC Camera (046d:0825)"),
-                           (10, "0", "bcm2835-isp")):
-        node = usb / "1-1:1.0" / "video4linux" / f"video{n}" if n < 10 else \
-            tmp_path / "devices" / "platform" / f"video{n}"
+    for n, index, name in (
+        (0, "0", "UVC Camera (046d:0825)"),
+        (1, "1", "UVC Camera (046d:0825)"),
+        (10, "0", "bcm2835-isp"),
+    ):
+        node = (
+            usb / "1-1:1.0" / "video4linux" / f"video{n}"
+            if n < 10
+            else tmp_path / "devices" / "platform" / f"video{n}"
+        )
         node.mkdir(parents=True)
         (node / "index").write_text(index + "\n")
         (node / "name").write_text(name + "\n")
@@ -63,9 +91,10 @@ def test_v4l2_capture_nodes_and_their_usb_ids(tmp_path):
     sec = discovery.list_opencv(sysfs=cls)
     assert sec["available"] and sec["method"] == "v4l2"
     # video1 is the camera's metadata node: not a camera of its own
-    assert sec["devices"] == [{"device": "/dev/video0", "name": "UVC Camera (046d:0825)",
-                               "usb": "046d:0825"},
-                              {"device": "/dev/video10", "name": "bcm2835-isp"}]
+    assert sec["devices"] == [
+        {"device": "/dev/video0", "name": "UVC Camera (046d:0825)", "usb": "046d:0825"},
+        {"device": "/dev/video10", "name": "bcm2835-isp"},
+    ]
 
 
 def test_without_sysfs_opencv_needs_probe(tmp_path):
@@ -81,8 +110,10 @@ def test_missing_libraries_are_reasons_not_failures(monkeypatch):
     monkeypatch.setitem(sys.modules, "serial", None)
     monkeypatch.setitem(sys.modules, "serial.tools", None)
     rep = discovery.discover(("genicam", "serial", "displays"))
-    assert "PyGObject" in rep["genicam"]["reason"] and "reliefscan[genicam]" in \
-        rep["genicam"]["reason"]
+    assert (
+        "PyGObject" in rep["genicam"]["reason"]
+        and "reliefscan[genicam]" in rep["genicam"]["reason"]
+    )
     assert "pyserial is not installed" in rep["serial"]["reason"]
     assert "reliefscan[projector]" in rep["displays"]["reason"]
     text = discovery.format_report(rep)

@@ -36,14 +36,16 @@ ROOT = Path(__file__).resolve().parents[2]
 # MonoNPacked puts the 8 high bits of each pixel in bytes 0 and 2 and their low bits
 # in the two nibbles of byte 1; PFNC MonoNp is one little-endian bit stream.
 
+
 def _pack_gige(img: np.ndarray, bits: int) -> bytes:
     out = bytearray()
     low = bits - 8
     for row in img:
         px = [int(v) for v in row] + ([0] if len(row) % 2 else [])
         for a, b in zip(px[0::2], px[1::2]):
-            out += bytes([a >> low, (a & ((1 << low) - 1)) | ((b & ((1 << low) - 1)) << 4),
-                          b >> low])
+            out += bytes(
+                [a >> low, (a & ((1 << low) - 1)) | ((b & ((1 << low) - 1)) << 4), b >> low]
+            )
         if len(row) % 2:
             del out[-1]  # the last pixel's partner does not exist: its byte is not sent
     return bytes(out)
@@ -56,8 +58,10 @@ def _pack_lsb(img: np.ndarray, bits: int) -> bytes:
         for v in row:
             stream += [(int(v) >> k) & 1 for k in range(bits)]
         stream += [0] * (-len(stream) % 8)
-        out += bytes(sum(bit << k for k, bit in enumerate(stream[i:i + 8]))
-                     for i in range(0, len(stream), 8))
+        out += bytes(
+            sum(bit << k for k, bit in enumerate(stream[i : i + 8]))
+            for i in range(0, len(stream), 8)
+        )
     return bytes(out)
 
 
@@ -66,8 +70,8 @@ def _pack_lsb(img: np.ndarray, bits: int) -> bytes:
 def test_decode_pixels_matches_the_format_definition(fmt, width):
     bits, layout = PIXEL_FORMATS[fmt]
     rng = np.random.default_rng(bits + width)
-    img = rng.integers(0, 2 ** bits, size=(5, width))
-    img[0, :2] = (0, 2 ** bits - 1)  # both extremes
+    img = rng.integers(0, 2**bits, size=(5, width))
+    img[0, :2] = (0, 2**bits - 1)  # both extremes
     if layout == "u8":
         data = img.astype(np.uint8).tobytes()
     elif layout == "u16":
@@ -97,10 +101,13 @@ def test_decode_pixels_line_padding_and_short_buffers():
 
 # ----------------------------------------------------------------------------- rig files
 
-def _rig_file(tmp_path, camera: str, projector='driver = "simulated"',
-              stage='driver = "simulated"') -> Path:
+
+def _rig_file(
+    tmp_path, camera: str, projector='driver = "simulated"', stage='driver = "simulated"'
+) -> Path:
     p = tmp_path / "rig.toml"
-    p.write_text(f"""
+    p.write_text(
+        f"""
 [geometry]
 pixel_pitch_mm = 0.1
 polar_angle_deg = 35.8
@@ -111,7 +118,9 @@ n_azimuths = 3
 {projector}
 [stage]
 {stage}
-""", "utf-8")
+""",
+        "utf-8",
+    )
     return p
 
 
@@ -119,7 +128,10 @@ def test_rig_file_genicam_camera_and_simulated_stand_ins(tmp_path):
     from acquisition.capture.rig import open_rig
     from acquisition.devices.simulated import SimulatedProjector, SimulatedStage
 
-    rig = open_rig(_rig_file(tmp_path, '''driver = "genicam"
+    rig = open_rig(
+        _rig_file(
+            tmp_path,
+            """driver = "genicam"
 device = "Basler-21512345"
 pixel_format = "Mono12Packed"
 bit_depth = 12
@@ -136,8 +148,11 @@ height = 480
 binning = 2
 packet_size = "auto"
 features = {ReverseX = false, LUTEnable = false}
-response = {type = "linear"}''', projector='driver = "simulated"\nphase_increases = '
-                            '"away_from_light"'), open_devices=False)
+response = {type = "linear"}""",
+            projector='driver = "simulated"\nphase_increases = "away_from_light"',
+        ),
+        open_devices=False,
+    )
     cam = rig.camera
     assert isinstance(cam, GenICamCamera)
     assert (cam.device, cam.pixel_format, cam.bit_depth) == ("Basler-21512345", "Mono12Packed", 12)
@@ -151,17 +166,22 @@ response = {type = "linear"}''', projector='driver = "simulated"\nphase_increase
     assert rig.needs_operator  # a real camera: someone changes what lies under it
 
 
-@pytest.mark.parametrize("camera, match", [
-    ('driver = "genicam"\npixel_format = "Mono12"\nbit_depth = 16',
-     "bit_depth 16 does not match pixel_format Mono12"),
-    ('driver = "genicam"\npixel_format = "Mono24"', "pixel_format 'Mono24'; supported"),
-    ('driver = "genicam"\ntrigger = "Line0"', "trigger 'Line0'; expected one of software, off"),
-    ('driver = "genicam"\nretries = -1', "retries -1; expected an integer >= 0"),
-    ('driver = "genicam"\nexposure = 10', "unknown key 'exposure' .did you mean 'exposure_ms'"),
-    ('driver = "genicam"\npacket_size = "jumbo"', "packet_size = 'jumbo'"),
-    ('driver = "genicam"\nfeatures = {Gamma = [1, 2]}', "features: expected a table"),
-    ('driver = "gencam"', "driver 'gencam': expected 'genicam'"),
-])
+@pytest.mark.parametrize(
+    "camera, match",
+    [
+        (
+            'driver = "genicam"\npixel_format = "Mono12"\nbit_depth = 16',
+            "bit_depth 16 does not match pixel_format Mono12",
+        ),
+        ('driver = "genicam"\npixel_format = "Mono24"', "pixel_format 'Mono24'; supported"),
+        ('driver = "genicam"\ntrigger = "Line0"', "trigger 'Line0'; expected one of software, off"),
+        ('driver = "genicam"\nretries = -1', "retries -1; expected an integer >= 0"),
+        ('driver = "genicam"\nexposure = 10', "unknown key 'exposure' .did you mean 'exposure_ms'"),
+        ('driver = "genicam"\npacket_size = "jumbo"', "packet_size = 'jumbo'"),
+        ('driver = "genicam"\nfeatures = {Gamma = [1, 2]}', "features: expected a table"),
+        ('driver = "gencam"', "driver 'gencam': expected 'genicam'"),
+    ],
+)
 def test_rig_file_genicam_errors_name_the_key(tmp_path, camera, match):
     from acquisition.capture.rig import open_rig
 
@@ -173,15 +193,23 @@ def test_rig_file_simulated_stand_in_errors(tmp_path):
     from acquisition.capture.rig import open_rig
 
     with pytest.raises(RigConfigError, match=r"\[projector\]: unknown key 'display'"):
-        open_rig(_rig_file(tmp_path, 'driver = "genicam"',
-                           projector='driver = "simulated"\ndisplay = 1'), open_devices=False)
+        open_rig(
+            _rig_file(
+                tmp_path, 'driver = "genicam"', projector='driver = "simulated"\ndisplay = 1'
+            ),
+            open_devices=False,
+        )
     with pytest.raises(RigConfigError, match=r"\[stage\]: unknown key 'port'"):
-        open_rig(_rig_file(tmp_path, 'driver = "genicam"',
-                           stage='driver = "simulated"\nport = "/dev/ttyUSB0"'),
-                 open_devices=False)
+        open_rig(
+            _rig_file(
+                tmp_path, 'driver = "genicam"', stage='driver = "simulated"\nport = "/dev/ttyUSB0"'
+            ),
+            open_devices=False,
+        )
 
 
 # ----------------------------------------------------------------------------- retries (stubbed)
+
 
 class _Status:
     def __init__(self, nick):
@@ -255,6 +283,7 @@ def _stubbed_camera(script, retries=2, alive=True):
     def read_register(_address):
         if not alive:
             from gi.repository import GLib
+
             raise GLib.Error("GigEVision read_register timeout")
         return 0
 
@@ -264,21 +293,34 @@ def _stubbed_camera(script, retries=2, alive=True):
 
 def test_incomplete_buffers_are_retried_a_bounded_number_of_times():
     good = bytes(range(8))
-    cam, triggers = _stubbed_camera([_Buffer(_Status("missing-packets")),
-                                     _Buffer(_Status("size-mismatch")), _Buffer(
-                                         _FakeAravis.BufferStatus.SUCCESS, good)], retries=2)
+    cam, triggers = _stubbed_camera(
+        [
+            _Buffer(_Status("missing-packets")),
+            _Buffer(_Status("size-mismatch")),
+            _Buffer(_FakeAravis.BufferStatus.SUCCESS, good),
+        ],
+        retries=2,
+    )
     img = cam.capture()
     np.testing.assert_array_equal(img, np.arange(8, dtype=np.uint8).reshape(2, 4))
     assert len(triggers) == 3 and cam.attempts_failed == 2
     assert cam.last_problems == ["MISSING_PACKETS", "SIZE_MISMATCH"]
     assert cam._stream.pushed == 3  # every buffer went back to the stream
 
-    cam, triggers = _stubbed_camera([_Buffer(_Status("missing-packets")), None,
-                                     _Buffer(_Status("aborted")),
-                                     _Buffer(_FakeAravis.BufferStatus.SUCCESS, good)],
-                                    retries=2)
-    with pytest.raises(DeviceError, match=r"no complete frame in 3 attempts \(MISSING_PACKETS; "
-                                          r"no frame within 0.2 s; ABORTED\)"):
+    cam, triggers = _stubbed_camera(
+        [
+            _Buffer(_Status("missing-packets")),
+            None,
+            _Buffer(_Status("aborted")),
+            _Buffer(_FakeAravis.BufferStatus.SUCCESS, good),
+        ],
+        retries=2,
+    )
+    with pytest.raises(
+        DeviceError,
+        match=r"no complete frame in 3 attempts \(MISSING_PACKETS; "
+        r"no frame within 0.2 s; ABORTED\)",
+    ):
         cam.capture()
     assert len(triggers) == 3  # bounded: the fourth buffer was never asked for
 
@@ -299,14 +341,14 @@ def test_a_hung_call_fails_within_its_deadline():
     cam, _ = _stubbed_camera([])
     cam._cam = types.SimpleNamespace(software_trigger=lambda: time.sleep(2.0))
     t = time.perf_counter()
-    with pytest.raises(DeviceDisconnected, match="no answer to the software trigger within "
-                                                 "0.2 s"):
+    with pytest.raises(DeviceDisconnected, match="no answer to the software trigger within 0.2 s"):
         cam.capture()
     assert time.perf_counter() - t < 1.0
     cam.close()  # does not wait for the hung call
 
 
 # ----------------------------------------------------------------------------- over GigE Vision
+
 
 def _skip_reason() -> str | None:
     from acquisition.devices.errors import DeviceNotAvailable
@@ -318,8 +360,10 @@ def _skip_reason() -> str | None:
     except DeviceNotAvailable as exc:
         return f"Aravis is not usable here: {exc.message} (.ci/run installs it with apt)"
     if FakeGigECamera.available() is None:
-        return ("arv-fake-gv-camera-0.8 is not installed (Debian/Ubuntu: apt install "
-                "aravis-tools; .ci/run installs it)")
+        return (
+            "arv-fake-gv-camera-0.8 is not installed (Debian/Ubuntu: apt install "
+            "aravis-tools; .ci/run installs it)"
+        )
     if sys.platform != "linux" or shutil.which("unshare") is None:
         return "needs Linux network namespaces (unshare) to keep GigE Vision traffic private"
     return None
@@ -344,13 +388,21 @@ def gige(tmp_path_factory):
         pytest.skip(reason)
     prefix = _netns_prefix()
     if prefix is None:
-        pytest.skip("cannot make a private network namespace here (unshare --net needs root "
-                    "or user namespaces); the fake camera's traffic would meet the real network")
+        pytest.skip(
+            "cannot make a private network namespace here (unshare --net needs root "
+            "or user namespaces); the fake camera's traffic would meet the real network"
+        )
     out = tmp_path_factory.mktemp("gige")
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    p = subprocess.run(prefix + [sys.executable, str(ROOT / "tests" / "devices" / "genicam_scenarios.py"),
-                                 str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
-                       timeout=300)
+    p = subprocess.run(
+        prefix
+        + [sys.executable, str(ROOT / "tests" / "devices" / "genicam_scenarios.py"), str(out)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     results = json.loads((out / "results.json").read_text("utf-8"))
     return out, results
@@ -408,10 +460,12 @@ def _check_frames(folder, bits, averaged: bool = False) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name, bits, averaged", [("scan_mono8", 8, False),
-                                                  ("scan_mono16", 16, True)])
-def test_scan_with_the_fake_gige_camera_validates_and_carries_its_pattern(gige, name, bits,
-                                                                          averaged):
+@pytest.mark.parametrize(
+    "name, bits, averaged", [("scan_mono8", 8, False), ("scan_mono16", 16, True)]
+)
+def test_scan_with_the_fake_gige_camera_validates_and_carries_its_pattern(
+    gige, name, bits, averaged
+):
     r = _scenario(gige, name)
     assert r["captured"] == r["frames"] > 0
     # the operator was asked for each scene (no calibration plate without fringes)
@@ -445,11 +499,13 @@ def test_killing_the_camera_mid_scan_is_a_clear_error_and_resume_completes(gige)
     assert r["captured"] == r["total"] - r["kill_after"]
     _validate_deep(r["folder"])
     _check_frames(r["folder"], 8)
-    log = [json.loads(line) for line in
-           (Path(r["folder"]) / "acquisition.log").read_text("utf-8").splitlines()]
-    assert [e["event"] for e in log if e["event"] in ("start", "interrupted", "resume",
-                                                      "complete")] == \
-        ["start", "interrupted", "resume", "complete"]
+    log = [
+        json.loads(line)
+        for line in (Path(r["folder"]) / "acquisition.log").read_text("utf-8").splitlines()
+    ]
+    assert [
+        e["event"] for e in log if e["event"] in ("start", "interrupted", "resume", "complete")
+    ] == ["start", "interrupted", "resume", "complete"]
 
 
 @pytest.mark.slow
@@ -483,9 +539,14 @@ def test_devices_lists_the_fake_camera(gige):
     r = _scenario(gige, "devices")
     assert r["rc"] == 0, r["stderr"]
     cams = r["report"]["genicam"]["devices"]
-    assert {"id": "Aravis-Fake-LISTED", "vendor": "Aravis", "model": "Fake",
-            "serial": "LISTED", "protocol": "GigEVision", "address": "127.0.0.1"}.items() \
-        <= cams[0].items()
+    assert {
+        "id": "Aravis-Fake-LISTED",
+        "vendor": "Aravis",
+        "model": "Fake",
+        "serial": "LISTED",
+        "protocol": "GigEVision",
+        "address": "127.0.0.1",
+    }.items() <= cams[0].items()
     assert len(cams) == 1 and r["report"]["serial"]["available"] in (True, False)
 
 
@@ -499,9 +560,10 @@ def test_the_worked_rig_file_in_acquisition_md_builds(tmp_path):
 
     pytest.importorskip("serial")
     text = (ROOT / "acquisition" / "capture" / "ACQUISITION.md").read_text("utf-8")
-    section = text[text.index("### A worked rig file: GigE camera"):]
-    (tmp_path / "bench2.toml").write_text(re.findall(r"```toml\n(.*?)```", section, re.S)[0],
-                                          "utf-8")
+    section = text[text.index("### A worked rig file: GigE camera") :]
+    (tmp_path / "bench2.toml").write_text(
+        re.findall(r"```toml\n(.*?)```", section, re.S)[0], "utf-8"
+    )
     rig = open_rig(tmp_path / "bench2.toml", open_devices=False)
     assert isinstance(rig.camera, GenICamCamera)
     assert (rig.camera.pixel_format, rig.camera.bit_depth) == ("Mono12Packed", 12)

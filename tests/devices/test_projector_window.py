@@ -31,8 +31,10 @@ W, H = 200, 120
 def _xvfb_reason() -> str | None:
     if shutil.which("Xvfb") is None:
         return "Xvfb is not installed (Debian/Ubuntu: apt install xvfb; .ci/run installs it)"
-    for mod, what in (("pygame", "pygame (pip install 'reliefscan[projector]')"),
-                      ("Xlib", "python-xlib (a test dependency)")):
+    for mod, what in (
+        ("pygame", "pygame (pip install 'reliefscan[projector]')"),
+        ("Xlib", "python-xlib (a test dependency)"),
+    ):
         try:
             __import__(mod)
         except ImportError:
@@ -47,9 +49,22 @@ def xdisplay():
     if reason:
         pytest.skip(reason)
     r, w = os.pipe()
-    proc = subprocess.Popen(["Xvfb", "-displayfd", str(w), "-screen", "0", f"{W}x{H}x24",
-                             "-nolisten", "tcp", "-noreset"], pass_fds=(w,),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            "Xvfb",
+            "-displayfd",
+            str(w),
+            "-screen",
+            "0",
+            f"{W}x{H}x24",
+            "-nolisten",
+            "tcp",
+            "-noreset",
+        ],
+        pass_fds=(w,),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     os.close(w)
     try:
         number = b""
@@ -88,8 +103,12 @@ def grab_screen(display_name: str) -> np.ndarray:
         scr = d.screen()
         geo = scr.root.get_geometry()
         reply = scr.root.get_image(0, 0, geo.width, geo.height, X.ZPixmap, 0xFFFFFFFF)
-        visual = next(v for depth in scr.allowed_depths for v in depth.visuals
-                      if v.visual_id == scr.root_visual)
+        visual = next(
+            v
+            for depth in scr.allowed_depths
+            for v in depth.visuals
+            if v.visual_id == scr.root_visual
+        )
         fmt = next(f for f in d.display.info.pixmap_formats if f.depth == reply.depth)
         assert fmt.bits_per_pixel == 32, "the test reads 32-bit pixels"
         order = "<" if d.display.info.image_byte_order == X.LSBFirst else ">"
@@ -99,14 +118,17 @@ def grab_screen(display_name: str) -> np.ndarray:
             shift = (mask & -mask).bit_length() - 1
             return ((px & mask) >> shift).astype(np.uint8)
 
-        return np.stack([channel(visual.red_mask), channel(visual.green_mask),
-                         channel(visual.blue_mask)], axis=-1)
+        return np.stack(
+            [channel(visual.red_mask), channel(visual.green_mask), channel(visual.blue_mask)],
+            axis=-1,
+        )
     finally:
         d.close()
 
 
-def fringe_levels(n: int, period_mm: float, phase: float, mm_per_pixel: float, sign: int = 1,
-                  drive=lambda t: t) -> np.ndarray:
+def fringe_levels(
+    n: int, period_mm: float, phase: float, mm_per_pixel: float, sign: int = 1, drive=lambda t: t
+) -> np.ndarray:
     """8-bit levels along the fringe axis, from the pattern's definition."""
     s = (np.arange(n) + 0.5) * mm_per_pixel
     t = 0.5 * (1.0 + np.cos(sign * 2.0 * math.pi * s / period_mm + phase))
@@ -137,10 +159,14 @@ def _max_error(grabbed: np.ndarray, want: np.ndarray) -> float:
 def test_window_lights_exactly_the_requested_patterns(xdisplay, projector):
     p = projector(mm_per_pixel=0.05)
     assert p.size == (W, H)
-    for pattern, rgb in ((Pattern("white"), (255, 255, 255)), (Pattern("black"), (0, 0, 0)),
-                         (Pattern("red"), (255, 0, 0)), (Pattern("green"), (0, 255, 0)),
-                         (Pattern("blue"), (0, 0, 255)), (Pattern("gray", level=0.5),
-                                                          (128, 128, 128))):
+    for pattern, rgb in (
+        (Pattern("white"), (255, 255, 255)),
+        (Pattern("black"), (0, 0, 0)),
+        (Pattern("red"), (255, 0, 0)),
+        (Pattern("green"), (0, 255, 0)),
+        (Pattern("blue"), (0, 0, 255)),
+        (Pattern("gray", level=0.5), (128, 128, 128)),
+    ):
         p.show(pattern)
         screen = grab_screen(xdisplay)
         assert screen.shape == (H, W, 3)
@@ -155,8 +181,10 @@ def test_window_lights_exactly_the_requested_patterns(xdisplay, projector):
     # and the phase moves the fringes: a quarter period shifts them by 6.5 pixels
     p.show(Pattern("fringe", 1.3, 0.7 + math.pi / 2, 0.0))
     shifted = grab_screen(xdisplay)
-    assert _max_error(shifted, fringe_levels(W, 1.3, 0.7 + math.pi / 2, 0.05)[None, :, None]) \
+    assert (
+        _max_error(shifted, fringe_levels(W, 1.3, 0.7 + math.pi / 2, 0.05)[None, :, None])
         <= 0.5 + 1e-9
+    )
     assert _max_error(shifted, want) > 100  # not the same image
 
 
@@ -189,8 +217,7 @@ def test_window_lights_the_precompensated_fringes(xdisplay, projector):
     # white, black and the colours are never pre-compensated
     p.show(Pattern("white"))
     assert grab_screen(xdisplay).min() == 255
-    assert p.describe()["precompensation"] == {"type": "gamma", "gamma": 1.8,
-                                               "black_level": 0.02}
+    assert p.describe()["precompensation"] == {"type": "gamma", "gamma": 1.8, "black_level": 0.02}
 
 
 def test_self_check_reads_back_the_framebuffer_and_catches_a_stray_pixel(xdisplay, projector):
@@ -202,20 +229,29 @@ def test_self_check_reads_back_the_framebuffer_and_catches_a_stray_pixel(xdispla
     np.testing.assert_array_equal(p.framebuffer(), p.image)
     np.testing.assert_array_equal(grab_screen(xdisplay), p.image)
     p._screen.set_at((3, 4), (1, 2, 3))  # another hand draws into the window
-    with pytest.raises(DeviceError, match=r"does not hold the fringes .*1 of 24000 pixels "
-                                          r"differ"):
+    with pytest.raises(
+        DeviceError,
+        match=r"does not hold the fringes .*1 of 24000 pixels "
+        r"differ",
+    ):
         p.check_framebuffer()
 
 
 def test_window_errors_name_the_display(xdisplay):
     from acquisition.devices.projector_window import WindowProjector
 
-    with pytest.raises(DeviceNotAvailable, match=r"there is no display 2; the displays are "
-                                                 rf"0: {W}x{H}"):
+    with pytest.raises(
+        DeviceNotAvailable,
+        match=r"there is no display 2; the displays are "
+        rf"0: {W}x{H}",
+    ):
         WindowProjector(display=2).open()
-    with pytest.raises(DeviceNotAvailable, match=rf"display 0 is {W}x{H}, the rig file asks "
-                                                 r"for 1920x1080: set the projector's "
-                                                 r"resolution"):
+    with pytest.raises(
+        DeviceNotAvailable,
+        match=rf"display 0 is {W}x{H}, the rig file asks "
+        r"for 1920x1080: set the projector's "
+        r"resolution",
+    ):
         WindowProjector(display=0, size=(1920, 1080)).open()
     p = WindowProjector(display=0, size=(80, 50), windowed=True, settle_s=0).open()
     try:

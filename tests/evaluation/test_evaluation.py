@@ -21,8 +21,10 @@ from acquisition.scan.imageio import read_image
 from acquisition.simulator.targets import Wedge, pixel_grid
 from scripts.cli import main
 
-DATA = Path(os.environ.get("RELIEFSCAN_DATA",
-                           Path(__file__).resolve().parents[3] / "shared" / "data")) / "DiLiGenT"
+DATA = (
+    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+    / "DiLiGenT"
+)
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
 
 SAME = dict(rel=1e-9, abs=1e-12)  # the report and the test compute the same numbers
@@ -51,7 +53,7 @@ def test_sphere_fit_recovers_an_offset_sphere_and_its_noise():
     assert d["deviation"]["std_mm"] == pytest.approx(expect.std(), rel=0.02)
     assert d["deviation"]["within_0.2mm"] == 1.0
     # the top half is the visible disk less its rim pixel
-    assert sel.sum() == pytest.approx(np.pi * (R - pitch) ** 2 / pitch ** 2, rel=0.01)
+    assert sel.sum() == pytest.approx(np.pi * (R - pitch) ** 2 / pitch**2, rel=0.01)
 
 
 def test_sphere_deviation_ignores_a_height_offset_and_counts_holes():
@@ -77,7 +79,8 @@ def test_wedge_depth_on_a_tilted_curved_base_is_the_cut():
     assert wedge_depth(h, x, y, w, pitch, all_cut) == pytest.approx(np.median(cut[core]), abs=1e-9)
     # a groove 20 µm too shallow is reported 20 µm shallow
     assert wedge_depth(base - cut + 0.02 * (cut > 0), x, y, w, pitch, all_cut) == pytest.approx(
-        np.median(cut[core]) - 0.02, abs=1e-9)
+        np.median(cut[core]) - 0.02, abs=1e-9
+    )
 
 
 @pytest.mark.slow
@@ -93,7 +96,8 @@ def test_evaluate_reproduces_the_mouseball_figures_of_the_pipeline_tests(sims, t
     d = (h - truth)[has]
     o = rep["heights"]["height.tif"]["object"]
     assert rep["heights"]["height.tif"]["hole_fraction_object"] == pytest.approx(
-        1 - has.sum() / obj.sum(), **SAME)
+        1 - has.sum() / obj.sum(), **SAME
+    )
     assert o["mean_abs_mm"] == pytest.approx(np.abs(d).mean(), **SAME)
     assert o["std_mm"] == pytest.approx(d.std(), **SAME)
     H, W = h.shape
@@ -101,10 +105,15 @@ def test_evaluate_reproduces_the_mouseball_figures_of_the_pipeline_tests(sims, t
     in95 = np.hypot(xx + 0.5 - W / 2, yy + 0.5 - H / 2) * 0.1 < 0.95 * 22.7 / 2
     e = angular_error_deg(read_maps(out).normals, read_maps(scan / "truth").normals)[in95]
     r95 = rep["regions"]["sphere_r95"]["normals_deg"]
-    assert r95["mean"] == pytest.approx(e.mean(), rel=1e-6) and r95["std"] == pytest.approx(e.std(), rel=1e-5)
+    assert r95["mean"] == pytest.approx(e.mean(), rel=1e-6) and r95["std"] == pytest.approx(
+        e.std(), rel=1e-5
+    )
     # the paper's comparison on the same maps: at least as good as the paper's hardware
     sph = rep["sphere"]
-    for key, (mean_max, std_max) in {"structured_light": (0.067, 0.085), "final": (0.059, 0.076)}.items():
+    for key, (mean_max, std_max) in {
+        "structured_light": (0.067, 0.085),
+        "final": (0.059, 0.076),
+    }.items():
         dev = sph[key]["deviation"]
         assert dev["mean_abs_mm"] <= mean_max and dev["std_mm"] <= std_max, (key, dev)
         assert dev["within_0.2mm"] >= 0.98 and dev["p98_abs_mm"] <= 0.2
@@ -117,7 +126,8 @@ def test_evaluate_reproduces_the_mouseball_figures_of_the_pipeline_tests(sims, t
     assert img.ndim == 3 and img.shape[2] == 3 and img.dtype == np.uint8 and img.std() > 0
     on_disk = json.loads(Path(files["report"]).read_text())
     assert on_disk["sphere"]["final"]["deviation"]["mean_abs_mm"] == pytest.approx(
-        sph["final"]["deviation"]["mean_abs_mm"])
+        sph["final"]["deviation"]["mean_abs_mm"]
+    )
 
 
 @pytest.mark.slow
@@ -129,7 +139,8 @@ def test_evaluate_flat_block_and_tablet(sims):
     c = 20  # ±1 mm at 0.05 mm, as tests/reconstruction/test_fusion_pipeline.py
     b = rep["block"]["final"]
     assert b["region_mm"] == [2.0, 2.0] and b["std_mm"] == pytest.approx(
-        h[H // 2 - c:H // 2 + c, W // 2 - c:W // 2 + c].std(), **SAME)
+        h[H // 2 - c : H // 2 + c, W // 2 - c : W // 2 + c].std(), **SAME
+    )
     assert b["std_detrended_mm"] <= b["std_mm"] and b["true_mm"] == 1.0
     assert rep["block"]["structured_light"]["std_mm"] <= 0.009  # the paper's structured light: 9 µm
 
@@ -156,7 +167,10 @@ def test_evaluate_flat_block_and_tablet(sims):
 def test_evaluate_cli_reproduces_the_diligent_baseline_file(capsys, tmp_path):
     pytest.importorskip("scipy.io")
     est = DATA / "estNormalNonLambert" / "ballPNG_Normal_l2.mat"
-    assert main(["evaluate", str(est), str(DATA / "ballPNG"), "--json", "--report", str(tmp_path)]) == 0
+    assert (
+        main(["evaluate", str(est), str(DATA / "ballPNG"), "--json", "--report", str(tmp_path)])
+        == 0
+    )
     rep = json.loads(capsys.readouterr().out)
     assert rep["mean_deg"] == pytest.approx(4.10, abs=0.01)
     assert rep["valid_fraction"] == 1.0 and rep["mask_pixels"] > 15000
@@ -168,7 +182,9 @@ def test_evaluate_cli_errors_name_the_file(tmp_path, capsys, sims):
     assert main(["evaluate", str(tmp_path / "none"), str(tmp_path / "nowhere")]) == 2
     assert "nowhere" in capsys.readouterr().err
     out = sims.out("flat", 0.05)
-    assert main(["evaluate", str(tmp_path / "none"), str(sims.scan("flat", 0.05)), "--no-report"]) == 2
+    assert (
+        main(["evaluate", str(tmp_path / "none"), str(sims.scan("flat", 0.05)), "--no-report"]) == 2
+    )
     assert "none" in capsys.readouterr().err
     if DATA.is_dir():
         pytest.importorskip("scipy.io")

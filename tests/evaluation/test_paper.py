@@ -23,12 +23,15 @@ def test_rows_are_the_evaluations_figures(coarse):
     assert len(rows) == sum(r.target in ("mouseball", "flat") for r in ROWS)
     sph = report["evaluations"]["mouseball"]["sphere"]
     assert rows["structured light mean absolute height deviation"]["ours"] == pytest.approx(
-        1000 * sph["structured_light"]["deviation"]["mean_abs_mm"])
+        1000 * sph["structured_light"]["deviation"]["mean_abs_mm"]
+    )
     assert rows["final normals angular error std"]["ours"] == pytest.approx(
-        sph["normals_top_half"]["normals_deg"]["std"])
+        sph["normals_top_half"]["normals_deg"]["std"]
+    )
     blk = report["evaluations"]["flat"]["block"]
     assert rows["final surface height std over 2 × 2 mm"]["ours"] == pytest.approx(
-        1000 * blk["final"]["std_mm"])
+        1000 * blk["final"]["std_mm"]
+    )
     # the verdict follows the comparison, for every row with a published number
     for r in report["rows"]:
         if r["paper"] is not None:
@@ -54,8 +57,25 @@ def test_markdown_table_says_when_the_rig_is_not_the_papers(coarse):
 
 @pytest.mark.slow
 def test_paper_cli_json_and_errors(tmp_path, capsys):
-    assert main(["paper", "--targets", "flat", "--pitch", "0.25", "--work-dir", str(tmp_path / "w"),
-                 "--json", str(tmp_path / "p.json"), "--markdown", str(tmp_path / "p.md"), "-q"]) == 0
+    assert (
+        main(
+            [
+                "paper",
+                "--targets",
+                "flat",
+                "--pitch",
+                "0.25",
+                "--work-dir",
+                str(tmp_path / "w"),
+                "--json",
+                str(tmp_path / "p.json"),
+                "--markdown",
+                str(tmp_path / "p.md"),
+                "-q",
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert "| flat |" in out
     rep = json.loads((tmp_path / "p.json").read_text())

@@ -29,16 +29,16 @@ from kernels.relight import (
 trimesh = pytest.importorskip("trimesh")
 
 # Tolerances, stated once.
-COLOR_EXACT_RTOL = 1e-5      # noise-free color map (float32 output)
-COLOR_NOISY_RTOL = 0.01      # the brief: chromaticity and albedo within 1 % with camera noise
-COLOR_NOISE = 0.001          # per-frame σ of the corrected color images (≈ 4 counts of 12 bits)
-FLOAT32_ATOL = 1e-6          # mm; positions written as float32 (values of order 1 mm)
-OBJ_ATOL = 1e-7              # mm; OBJ text holds 8 decimals
+COLOR_EXACT_RTOL = 1e-5  # noise-free color map (float32 output)
+COLOR_NOISY_RTOL = 0.01  # the brief: chromaticity and albedo within 1 % with camera noise
+COLOR_NOISE = 0.001  # per-frame σ of the corrected color images (≈ 4 counts of 12 bits)
+FLOAT32_ATOL = 1e-6  # mm; positions written as float32 (values of order 1 mm)
+OBJ_ATOL = 1e-7  # mm; OBJ text holds 8 decimals
 NORMAL_ATOL = 1e-6
-SHADE_ATOL = 1e-5            # relit value vs analytic on a plane
-SPHERE_NORMAL_ATOL = 1e-4    # central-difference normals of a sphere cap vs analytic (interior)
+SHADE_ATOL = 1e-5  # relit value vs analytic on a plane
+SPHERE_NORMAL_ATOL = 1e-4  # central-difference normals of a sphere cap vs analytic (interior)
 SPHERE_BORDER_NORMAL_ATOL = 5e-3  # one-sided differences on the border: error ~ χ/(2R)
-SHADOW_TOL_PX = 1.0          # shadow length vs analytic: the edge lies between two pixel centres
+SHADOW_TOL_PX = 1.0  # shadow length vs analytic: the edge lies between two pixel centres
 
 PAPER_POLAR_DEG = 35.8
 
@@ -47,11 +47,13 @@ PAPER_POLAR_DEG = 35.8
 # Color map
 # ----------------------------------------------------------------------------------------------
 
+
 def ring_lights(polar_deg=PAPER_POLAR_DEG, n=12):
     th = np.deg2rad(polar_deg)
     ph = np.deg2rad(np.arange(n) * 360.0 / n)
-    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph),
-                     np.full(n, np.cos(th))], axis=-1)
+    return np.stack(
+        [np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.full(n, np.cos(th))], axis=-1
+    )
 
 
 def random_normals(shape, rng, min_z=0.5):
@@ -108,15 +110,17 @@ def test_color_recovers_reflectance_exactly_without_noise():
     shape = (16, 16)
     n = random_normals(shape, rng)
     refl = rng.uniform(0.05, 0.95, size=shape + (3,))
-    Q = refl.mean(axis=-1)   # white light = equal mix of the primaries
+    Q = refl.mean(axis=-1)  # white light = equal mix of the primaries
     R, G, B = color_stacks(refl, n, ring_lights())
     np.testing.assert_allclose(color_map(Q, R, G, B), refl, rtol=COLOR_EXACT_RTOL)
     out_n = color_map(Q, R, G, B, normalization="norm")
     chroma = refl / np.linalg.norm(refl, axis=-1, keepdims=True)
-    np.testing.assert_allclose(out_n / np.linalg.norm(out_n, axis=-1, keepdims=True), chroma,
-                               rtol=COLOR_EXACT_RTOL)
-    np.testing.assert_allclose(np.linalg.norm(out_n, axis=-1) / np.sqrt(3.0), Q,
-                               rtol=COLOR_EXACT_RTOL)
+    np.testing.assert_allclose(
+        out_n / np.linalg.norm(out_n, axis=-1, keepdims=True), chroma, rtol=COLOR_EXACT_RTOL
+    )
+    np.testing.assert_allclose(
+        np.linalg.norm(out_n, axis=-1) / np.sqrt(3.0), Q, rtol=COLOR_EXACT_RTOL
+    )
 
 
 def test_color_recovers_reflectance_and_chromaticity_with_noise():
@@ -124,8 +128,8 @@ def test_color_recovers_reflectance_and_chromaticity_with_noise():
     shape = (32, 32)
     n = random_normals(shape, rng)
     refl = np.empty(shape + (3,))
-    refl[:, :16] = [0.72, 0.45, 0.21]                     # terracotta
-    refl[:, 16:] = [0.20, 0.55, 0.35]                     # a green patch
+    refl[:, :16] = [0.72, 0.45, 0.21]  # terracotta
+    refl[:, 16:] = [0.20, 0.55, 0.35]  # a green patch
     Q = refl.mean(axis=-1)
     R, G, B = color_stacks(refl, n, ring_lights(), noise=COLOR_NOISE, rng=rng)
 
@@ -134,12 +138,15 @@ def test_color_recovers_reflectance_and_chromaticity_with_noise():
     err = _rel_err(out, refl)
     assert np.quantile(err, 0.99) < COLOR_NOISY_RTOL
     for sl in (np.s_[:, :16], np.s_[:, 16:]):  # each patch's mean color
-        assert np.all(_rel_err(out[sl].reshape(-1, 3).mean(0), refl[sl][0, 0]) < 0.1 * COLOR_NOISY_RTOL)
+        assert np.all(
+            _rel_err(out[sl].reshape(-1, 3).mean(0), refl[sl][0, 0]) < 0.1 * COLOR_NOISY_RTOL
+        )
 
     chroma = refl / np.linalg.norm(refl, axis=-1, keepdims=True)
     out_n = color_map(Q, R, G, B, normalization="norm")
-    np.testing.assert_allclose(np.linalg.norm(out_n, axis=-1) / np.sqrt(3.0), Q,
-                               rtol=COLOR_EXACT_RTOL)
+    np.testing.assert_allclose(
+        np.linalg.norm(out_n, axis=-1) / np.sqrt(3.0), Q, rtol=COLOR_EXACT_RTOL
+    )
     err_c = _rel_err(out_n / np.linalg.norm(out_n, axis=-1, keepdims=True), chroma)
     assert np.quantile(err_c, 0.99) < COLOR_NOISY_RTOL
 
@@ -152,8 +159,11 @@ def test_color_albedo_scales_result():
     R, G, B = color_stacks(refl, n, ring_lights())
     Q = np.full(shape, 0.5)
     out = color_map(Q, R, G, B)
-    np.testing.assert_allclose(out, np.broadcast_to(0.5 * np.array([0.6, 0.3, 0.3]) / 0.4, out.shape),
-                               rtol=COLOR_EXACT_RTOL)
+    np.testing.assert_allclose(
+        out,
+        np.broadcast_to(0.5 * np.array([0.6, 0.3, 0.3]) / 0.4, out.shape),
+        rtol=COLOR_EXACT_RTOL,
+    )
 
 
 def test_color_dark_invalid_and_dropped_observations():
@@ -231,6 +241,7 @@ def small_map_with_hole(rng, H=6, W=5, hole=(2, 2)):
 def sphere_cap(H=64, W=64, R=10.0, pitch=PITCH):
     """A shallow cap of a sphere of radius R over the full grid (no holes)."""
     from acquisition.simulator.targets import pixel_grid
+
     x, y = pixel_grid(H, W, pitch)
     zc = np.sqrt(R * R - x * x - y * y)
     h = (zc - (R - 1.0)).astype(np.float32)
@@ -256,7 +267,7 @@ def test_mesh_counts_with_hole(tmp_path):
     m = height_to_mesh(h, PITCH)
     n_quads = (H - 1) * (W - 1)
     assert len(m.vertices) == H * W - 1
-    assert len(m.faces) == 2 * (n_quads - 4)      # an interior hole removes four quads
+    assert len(m.faces) == 2 * (n_quads - 4)  # an interior hole removes four quads
     path = write_ply(tmp_path / "m.ply", m)
     t = load(path)
     assert len(t.vertices) == H * W - 1
@@ -273,6 +284,7 @@ def test_mesh_counts_with_hole(tmp_path):
 
 def test_mesh_vertices_at_pixel_centres():
     from acquisition.simulator.targets import pixel_grid
+
     rng = np.random.default_rng(6)
     h = small_map_with_hole(rng, 6, 5, (2, 2))
     m = height_to_mesh(h, PITCH)
@@ -297,8 +309,9 @@ def test_ply_sphere_cap_extents_normals_colors(tmp_path):
     np.testing.assert_allclose(ext[0], (W - 1) * PITCH, atol=FLOAT32_ATOL)
     np.testing.assert_allclose(ext[1], (H - 1) * PITCH, atol=FLOAT32_ATOL)
     np.testing.assert_allclose(ext[2], float(h.max() - h.min()), atol=FLOAT32_ATOL)
-    np.testing.assert_allclose(t.bounds[0, :2], [(0.5 - W / 2) * PITCH, (0.5 - H / 2) * PITCH],
-                               atol=FLOAT32_ATOL)
+    np.testing.assert_allclose(
+        t.bounds[0, :2], [(0.5 - W / 2) * PITCH, (0.5 - H / 2) * PITCH], atol=FLOAT32_ATOL
+    )
     # normals: round trip exactly, and the default (central differences) match the sphere
     np.testing.assert_allclose(t.vertex_normals, m.normals, atol=NORMAL_ATOL)
     n_mesh = m.normals.reshape(H, W, 3)
@@ -308,8 +321,9 @@ def test_ply_sphere_cap_extents_normals_colors(tmp_path):
     assert np.all(t.face_normals[:, 2] > 0)
     assert np.all(np.einsum("fc,fc->f", t.face_normals, m.normals[m.faces[:, 0]]) > 0.99)
     # colors: uint8, round trip exactly
-    np.testing.assert_array_equal(t.visual.vertex_colors[:, :3],
-                                  np.round(colors.reshape(-1, 3) * 255).astype(np.uint8))
+    np.testing.assert_array_equal(
+        t.visual.vertex_colors[:, :3], np.round(colors.reshape(-1, 3) * 255).astype(np.uint8)
+    )
 
 
 def test_ply_given_normals_round_trip(tmp_path):
@@ -339,8 +353,11 @@ def test_ply_header_and_layout(tmp_path):
     assert f"element vertex {len(m.vertices)}" in lines
     assert f"element face {len(m.faces)}" in lines
     assert "property list uchar int vertex_indices" in lines
-    props = [ln.split()[-1] for ln in lines if ln.startswith("property float")
-             or ln.startswith("property uchar")]
+    props = [
+        ln.split()[-1]
+        for ln in lines
+        if ln.startswith("property float") or ln.startswith("property uchar")
+    ]
     assert props == ["x", "y", "z", "nx", "ny", "nz", "red", "green", "blue"]
     assert len(body) == len(m.vertices) * (6 * 4 + 3) + len(m.faces) * (1 + 3 * 4)
     assert read_ply_comments(path) == ply_header_comments(m, meta, ["fused surface\nfinal"])
@@ -400,7 +417,7 @@ def test_mesh_writes_are_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(mesh_mod, "_ply_face_records", boom)
     with pytest.raises(RuntimeError, match="disk full"):
         write_ply(path, height_to_mesh(h + 1, PITCH))
-    assert path.read_bytes() == before           # the old file is untouched
+    assert path.read_bytes() == before  # the old file is untouched
     assert no_temp_files(tmp_path)
     with pytest.raises(ValueError, match="unsupported"):
         write_mesh(tmp_path / "a.fbx", m)
@@ -440,8 +457,10 @@ def test_mesh_valid_mask_acts_as_hole():
 # Relit rendering
 # ----------------------------------------------------------------------------------------------
 
+
 def plane(slope_x, H=32, W=32, pitch=PITCH):
     from acquisition.simulator.targets import pixel_grid
+
     x, _ = pixel_grid(H, W, pitch)
     return (slope_x * x).astype(np.float32)
 
@@ -449,10 +468,12 @@ def plane(slope_x, H=32, W=32, pitch=PITCH):
 def test_light_direction():
     """The relit views' light at azimuth az and elevation el is light_direction(90 - el, az)."""
     np.testing.assert_allclose(light_direction(90 - 90, 0), [0, 0, 1], atol=1e-12)
-    np.testing.assert_allclose(light_direction(90 - 30, 90), [0, np.cos(np.pi / 6), 0.5],
-                               atol=1e-12)
-    np.testing.assert_allclose(light_direction(90 - (0.0 + 45), 180),
-                               [-np.sqrt(0.5), 0, np.sqrt(0.5)], atol=1e-12)
+    np.testing.assert_allclose(
+        light_direction(90 - 30, 90), [0, np.cos(np.pi / 6), 0.5], atol=1e-12
+    )
+    np.testing.assert_allclose(
+        light_direction(90 - (0.0 + 45), 180), [-np.sqrt(0.5), 0, np.sqrt(0.5)], atol=1e-12
+    )
     h = plane(0.0, 8, 8)
     for bad in (0.0, -5.0, 91.0):
         with pytest.raises(ValueError, match="elevation"):
@@ -494,8 +515,11 @@ def test_relit_colour_normals_and_holes():
     h = plane(0.0, 16, 16)
     rgb = np.broadcast_to([0.9, 0.5, 0.1], (16, 16, 3))
     img = render_relit(h, PITCH, rgb, 30.0, 60.0, ambient=0.0)
-    np.testing.assert_allclose(img, np.broadcast_to(np.array([0.9, 0.5, 0.1]) * np.sin(np.pi / 3),
-                                                    img.shape), atol=SHADE_ATOL)
+    np.testing.assert_allclose(
+        img,
+        np.broadcast_to(np.array([0.9, 0.5, 0.1]) * np.sin(np.pi / 3), img.shape),
+        atol=SHADE_ATOL,
+    )
     # given normals are used for shading (the height only casts shadows)
     n = np.zeros((16, 16, 3))
     n[..., 0] = 1.0  # facing +x, light from +x at elevation 0+30 deg
@@ -524,8 +548,8 @@ def test_relit_step_casts_shadow_of_analytic_length():
     img = render_relit(h, PITCH, 1.0, 180.0, el, ambient=ambient)  # light from the left
     row = img[H // 2, :, 0]
     lit_floor = ambient + (1 - ambient) * np.sin(np.deg2rad(el))
-    np.testing.assert_allclose(row[:edge - 1], lit_floor, atol=SHADE_ATOL)   # block top
-    np.testing.assert_allclose(row[-5:], lit_floor, atol=SHADE_ATOL)         # far floor
+    np.testing.assert_allclose(row[: edge - 1], lit_floor, atol=SHADE_ATOL)  # block top
+    np.testing.assert_allclose(row[-5:], lit_floor, atol=SHADE_ATOL)  # far floor
     dark = row < ambient + 1e-4
     # the shadow starts at the block's edge pixel (the top corner of the step) ...
     first_dark = int(np.argmax(dark))
@@ -546,8 +570,10 @@ def test_relit_step_casts_shadow_of_analytic_length():
 
 def test_raking_preset_and_errors():
     h = _step(16, 48, 10, 0.1)
-    np.testing.assert_array_equal(render_raking(h, PITCH, 0.7, 180.0),
-                                  render_relit(h, PITCH, 0.7, 180.0, RAKING_ELEVATION_DEG))
+    np.testing.assert_array_equal(
+        render_raking(h, PITCH, 0.7, 180.0),
+        render_relit(h, PITCH, 0.7, 180.0, RAKING_ELEVATION_DEG),
+    )
     assert 10.0 <= RAKING_ELEVATION_DEG <= 15.0
     with pytest.raises(ValueError, match="elevation"):
         render_relit(h, PITCH, 1.0, 0.0, 0.0)

@@ -15,17 +15,21 @@ from scripts.cli import main
 def flat_scan(tmp_path_factory):
     """A tiny flat-block scan with fringes (so structured light and fusion run) and colour."""
     from acquisition.simulator import quick_config, simulate
+
     return simulate(tmp_path_factory.mktemp("rec") / "scan", quick_config("flat", 0.4))
 
 
 def _read(rrd: Path) -> dict:
     """entity path → {archetypes, rows, timelines: {name: [values]}, formats, meter, ...}."""
     from rerun.chunk import RrdReader
+
     entities: dict = {}
     for chunk in RrdReader(rrd).stream():
         rb = chunk.to_record_batch()
-        e = entities.setdefault(chunk.entity_path.lstrip("/"),
-                                {"archetypes": set(), "rows": 0, "timelines": {}, "columns": {}})
+        e = entities.setdefault(
+            chunk.entity_path.lstrip("/"),
+            {"archetypes": set(), "rows": 0, "timelines": {}, "columns": {}},
+        )
         e["rows"] += chunk.num_rows
         for name in chunk.timeline_names:
             e["timelines"].setdefault(name, []).extend(rb.column(name).to_pylist())
@@ -69,15 +73,17 @@ def test_recording_holds_every_stage(recorded, flat_scan):
     for a in azimuths:
         e = arch(f"frames/white/az_{round(a):03d}", "Image")
         assert _image_size(e, "Image")[:2] == (H, W)
-    for path, name in (("photometric/lambertian/normals", "Image"),
-                       ("photometric/lambertian/albedo", "Image"),
-                       ("photometric/lambertian/valid", "SegmentationImage"),
-                       ("photometric/normals", "Image"),
-                       ("photometric/albedo", "Image"),
-                       ("structured_light/agreement", "SegmentationImage"),
-                       ("surface/normals", "Image"),
-                       ("surface/mask", "SegmentationImage"),
-                       ("surface/color", "Image")):
+    for path, name in (
+        ("photometric/lambertian/normals", "Image"),
+        ("photometric/lambertian/albedo", "Image"),
+        ("photometric/lambertian/valid", "SegmentationImage"),
+        ("photometric/normals", "Image"),
+        ("photometric/albedo", "Image"),
+        ("structured_light/agreement", "SegmentationImage"),
+        ("surface/normals", "Image"),
+        ("surface/mask", "SegmentationImage"),
+        ("surface/color", "Image"),
+    ):
         assert _image_size(arch(path, name), name)[:2] == (H, W), path
     # normals and colour are RGB (color model 2), the photometric images grey
     assert _image_size(entities["surface/normals"], "Image")[2] == 2
@@ -96,8 +102,10 @@ def test_recording_holds_every_stage(recorded, flat_scan):
     assert len(mesh["Mesh3D:vertex_colors"][-1]) == n_vertices
     assert len(mesh["Mesh3D:triangle_indices"][-1]) > 0
 
-    docs = {p: json.loads(arch(f"documents/{p}", "TextDocument")["columns"]["TextDocument:text"][-1][0])
-            for p in ("scan.json", "result.json")}
+    docs = {
+        p: json.loads(arch(f"documents/{p}", "TextDocument")["columns"]["TextDocument:text"][-1][0])
+        for p in ("scan.json", "result.json")
+    }
     assert docs["scan.json"] == manifest
     assert docs["result.json"]["fusion"]["iterations"] == result["fusion"]["iterations"]
 
@@ -113,12 +121,21 @@ def test_recording_holds_the_structured_light_per_azimuth_and_period(recorded):
     for az in sl["per_azimuth"]:
         base = f"structured_light/az_{round(az['azimuth_deg']):03d}"
         for p in periods:
-            for name in ("object_phase", "reference_phase", "wrapped_difference",
-                         "unwrapped_difference", "modulation"):
+            for name in (
+                "object_phase",
+                "reference_phase",
+                "wrapped_difference",
+                "unwrapped_difference",
+                "modulation",
+            ):
                 e = entities[f"{base}/p{p:.3f}/{name}"]
                 assert "Image" in e["archetypes"] and _image_size(e, "Image")[:2] == (H, W)
-        for name, arch in (("unwrapped", "Image"), ("modulation", "Image"),
-                           ("order_error", "SegmentationImage"), ("height", "DepthImage")):
+        for name, arch in (
+            ("unwrapped", "Image"),
+            ("modulation", "Image"),
+            ("order_error", "SegmentationImage"),
+            ("height", "DepthImage"),
+        ):
             e = entities[f"{base}/{name}"]
             assert arch in e["archetypes"] and _image_size(e, arch)[:2] == (H, W), name
         curve = f"{base}/phase_error_curve"
@@ -131,8 +148,8 @@ def test_recording_holds_the_structured_light_per_azimuth_and_period(recorded):
 @pytest.mark.slow
 def test_recording_series_follow_the_histories(recorded):
     entities, result = recorded
-    history = result["fusion"]["history"]          # the default fusion (lsq): one row per
-    assert len(history) == result["fusion"]["iterations"] > 0     # conjugate-gradient iteration
+    history = result["fusion"]["history"]  # the default fusion (lsq): one row per
+    assert len(history) == result["fusion"]["iterations"] > 0  # conjugate-gradient iteration
     for path, key in (("fusion/residual", "residual"), ("fusion/rms_update_mm", "rms_update_mm")):
         e = entities[path]
         assert "Scalars" in e["archetypes"]
@@ -150,9 +167,9 @@ def test_recording_series_follow_the_histories(recorded):
             continue
         # a flat target may report no lobe: its single fit is still recorded
         assert sorted(entities[path]["timelines"]["iteration"]) == list(range(1, len(rows) + 1))
-        assert [v[0] for v in entities[path]["columns"]["Scalars:scalars"]] == \
-            pytest.approx([h[key] for h in rows])
-
+        assert [v[0] for v in entities[path]["columns"]["Scalars:scalars"]] == pytest.approx(
+            [h[key] for h in rows]
+        )
 
 
 @pytest.mark.slow
@@ -160,8 +177,12 @@ def test_recording_of_the_paper_fusion_follows_its_sweeps(flat_scan, tmp_path):
     pytest.importorskip("rerun")
     pytest.importorskip("rerun.chunk")
     out, rrd = tmp_path / "out", tmp_path / "paper.rrd"
-    assert main(["reconstruct", str(flat_scan), str(out), "--fusion", "paper", "--rrd", str(rrd),
-                 "-q"]) == 0
+    assert (
+        main(
+            ["reconstruct", str(flat_scan), str(out), "--fusion", "paper", "--rrd", str(rrd), "-q"]
+        )
+        == 0
+    )
     result = json.loads((out / "result.json").read_text())
     entities = _read(rrd)
     history = result["fusion"]["history"]
@@ -174,11 +195,13 @@ def test_recording_of_the_paper_fusion_follows_its_sweeps(flat_scan, tmp_path):
     energies = [h for h in history if h["energy"] is not None]
     assert len(entities["fusion/energy"]["timelines"]["sweep"]) == len(energies)
 
+
 @pytest.mark.slow  # a fresh interpreter: Taichi started and a scan reconstructed there
 def test_recording_off_imports_no_rerun(flat_scan, tmp_path):
     """A reconstruct without a recorder never imports rerun (fresh interpreter)."""
     root = Path(__file__).resolve().parents[2]
     from kernels import runtime
+
     cache = getattr(runtime.ensure_initialized(), "cache_dir", None)
     code = textwrap.dedent(f"""
         import sys
@@ -215,22 +238,30 @@ def test_photometric_command_records(tmp_path):
     pytest.importorskip("rerun")
     pytest.importorskip("rerun.chunk")
     from tests.scan.test_photos import LIGHTS, _sphere_photos
+
     _sphere_photos(tmp_path / "p", LIGHTS, lp=True)
     rrd = tmp_path / "photos.rrd"
-    assert main(["photometric", str(tmp_path / "p"), str(tmp_path / "o"), "--rrd", str(rrd),
-                 "-q"]) == 0
+    assert (
+        main(["photometric", str(tmp_path / "p"), str(tmp_path / "o"), "--rrd", str(rrd), "-q"])
+        == 0
+    )
     entities = _read(rrd)
     result = json.loads((tmp_path / "o" / "result.json").read_text())
     H, W = result["photos"]["image_size"]
-    for path, name in (("photometric/lambertian/normals", "Image"),
-                       ("photometric/lambertian/valid", "SegmentationImage"),
-                       ("photometric/normals", "Image")):
+    for path, name in (
+        ("photometric/lambertian/normals", "Image"),
+        ("photometric/lambertian/valid", "SegmentationImage"),
+        ("photometric/normals", "Image"),
+    ):
         assert name in entities[path]["archetypes"]
         assert _image_size(entities[path], name)[:2] == (H, W)
     assert "TextDocument" in entities["documents/result.json"]["archetypes"]
     assert "photometric/confidence" in entities  # 6 lights: no robust rounds, no rejected map
     assert "photometric/robust/rejected" not in entities
-    assert entities["photometric/lights"]["columns"]["Tensor:data"][-1][0]["shape"] == [len(LIGHTS), 3]
+    assert entities["photometric/lights"]["columns"]["Tensor:data"][-1][0]["shape"] == [
+        len(LIGHTS),
+        3,
+    ]
 
 
 @pytest.mark.slow
@@ -241,6 +272,7 @@ def test_tablet_recording_inside_out_verifies_and_counts_iterations(tmp_path):
     import shutil
 
     from acquisition.simulator import quick_config, simulate
+
     scan = simulate(tmp_path / "S", quick_config("tablet", 0.4))
     out = tmp_path / "O"
     assert main(["reconstruct", str(scan), str(out), "--rrd", str(out / "rec.rrd"), "-q"]) == 0
@@ -252,12 +284,18 @@ def test_tablet_recording_inside_out_verifies_and_counts_iterations(tmp_path):
     assert ward["lobe_observed"]
     # one row per Ward iteration and per fusion (conjugate-gradient) iteration, as in result.json
     assert len(entities["photometric/ward/rho_s"]["timelines"]["iteration"]) == len(ward["history"])
-    assert len(entities["fusion/residual"]["timelines"]["cg_iteration"]) == \
-        result["fusion"]["iterations"]
+    assert (
+        len(entities["fusion/residual"]["timelines"]["cg_iteration"])
+        == result["fusion"]["iterations"]
+    )
     rerun_cli = shutil.which("rerun", path=str(Path(sys.executable).parent))
     if rerun_cli:
-        v = subprocess.run([rerun_cli, "rrd", "verify", str(out / "rec.rrd")], capture_output=True,
-                           text=True, timeout=120)
+        v = subprocess.run(
+            [rerun_cli, "rrd", "verify", str(out / "rec.rrd")],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert v.returncode == 0, v.stderr
 
 
@@ -266,7 +304,18 @@ def test_failed_reconstruction_leaves_no_recording(tmp_path, capsys):
     out = tmp_path / "O"
     out.mkdir()
     (out / "keep.txt").write_text("mine")
-    assert main(["reconstruct", str(tmp_path / "missing"), str(out), "--rrd", str(out / "rec.rrd"),
-                 "-q"]) == 2
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(tmp_path / "missing"),
+                str(out),
+                "--rrd",
+                str(out / "rec.rrd"),
+                "-q",
+            ]
+        )
+        == 2
+    )
     assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]

@@ -1,7 +1,6 @@
 """Shared tolerances and scenes of the kernels.ward tests (the paper's rig, the rendered
 Ward sphere)."""
 
-
 import numpy as np
 
 from kernels import lambertian
@@ -23,18 +22,18 @@ DERIV_ATOL_F32 = 5e-5
 DERIV_RTOL_FD = 1e-5
 DERIV_ATOL_FD = 1e-7
 # Normal search kernel vs numpy reference (same grid and LM steps, float32 vs float64).
-SEARCH_ANGLE_TOL = 1e-4          # rad
+SEARCH_ANGLE_TOL = 1e-4  # rad
 SEARCH_PSI_RTOL = 1e-3
 SEARCH_PSI_ATOL = 1e-7
 SEARCH_ALBEDO_ATOL = 2e-4
-DRIVERS_ANGLE_TOL = 1e-6         # rad, median, pixel-run driver vs one pixel per thread
+DRIVERS_ANGLE_TOL = 1e-6  # rad, median, pixel-run driver vs one pixel per thread
 # Fit reduction vs numpy (float32 per pixel vs float64).
 REDUCTION_RTOL = 1e-4
-GRADIENT_RTOL = 2e-3             # J^T r vs -1/2 d psi / d theta by central differences
+GRADIENT_RTOL = 2e-3  # J^T r vs -1/2 d psi / d theta by central differences
 # The brief's targets for the full alternation on the rendered Ward sphere.
-PARAM_RTOL = 0.05                # rho_L, rho_s, beta within 5 %
-NOISY_MEAN_ANGLE_DEG = 1.0       # mean angular error over tilt <= 60 deg, 0.5 % noise
-IMPROVEMENT_FACTOR = 5.0         # at least 5x below the Lambertian start's error
+PARAM_RTOL = 0.05  # rho_L, rho_s, beta within 5 %
+NOISY_MEAN_ANGLE_DEG = 1.0  # mean angular error over tilt <= 60 deg, 0.5 % noise
+IMPROVEMENT_FACTOR = 5.0  # at least 5x below the Lambertian start's error
 EVAL_MAX_TILT_DEG = 60.0
 # Noise free, the alternation should be exact (measured: 2e-6 deg, parameters to 1e-7 rel).
 CLEAN_PARAM_RTOL = 1e-3
@@ -48,9 +47,9 @@ LAMBERTIAN_ALBEDO_RTOL = 1e-3
 
 # The scenes (the paper's rig and the simulated "ballbearing").
 PAPER_POLAR_DEG = 35.8
-BALLBEARING = (0.22, 0.15, 0.25)     # rho_L, rho_s, beta
+BALLBEARING = (0.22, 0.15, 0.25)  # rho_L, rho_s, beta
 MOUSEBALL_ALBEDO = 0.85
-NOISE = 0.005                        # Gaussian, absolute (0.5 % of the [0, 1] range)
+NOISE = 0.005  # Gaussian, absolute (0.5 % of the [0, 1] range)
 SHAPE = (64, 64)
 
 
@@ -58,18 +57,20 @@ SHAPE = (64, 64)
 # Scenes
 # ----------------------------------------------------------------------------------------------
 
+
 def ring_lights(polar_deg=PAPER_POLAR_DEG, n=12):
     """L = (sin th cos ph, sin th sin ph, cos th), azimuths 0, 30, ..., 330 deg."""
     th = np.deg2rad(polar_deg)
     ph = np.deg2rad(np.arange(n) * 360.0 / n)
-    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph),
-                     np.full(n, np.cos(th))], axis=1)
+    return np.stack(
+        [np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.full(n, np.cos(th))], axis=1
+    )
 
 
 def sphere_normals(shape=SHAPE, radius=29.0, rim=0.97):
     """True normals (H, W, 3) of a sphere centred in the image (CONVENTIONS.md frame: y = -row) and
     the mask of pixels within rim * radius of the centre (the limb left out)."""
-    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    rows, cols = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
     x = (cols - (shape[1] - 1) / 2) / radius
     y = -(rows - (shape[0] - 1) / 2) / radius
     r2 = x * x + y * y
@@ -81,8 +82,9 @@ def sphere_normals(shape=SHAPE, radius=29.0, rim=0.97):
 
 def render(normals, inside, lights, rho_L, rho_s, beta, noise=0.0, seed=1):
     """Images (K, H, W) float32 by kernels.brdf.ward_shading, plus Gaussian noise."""
-    images = np.stack([ward_shading(normals, lights[k], rho_L, rho_s, beta)
-                       for k in range(len(lights))])
+    images = np.stack(
+        [ward_shading(normals, lights[k], rho_L, rho_s, beta) for k in range(len(lights))]
+    )
     images += np.random.default_rng(seed).normal(0, noise, images.shape)
     images[:, ~inside] = 0
     return images.astype(np.float32)
@@ -96,8 +98,7 @@ def lambertian_start(images, lights, inside):
 def angle_deg(a, b):
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
-    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1),
-                                 np.sum(a * b, axis=-1)))
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
 
 
 def tilt_deg(normals):

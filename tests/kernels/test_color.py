@@ -15,7 +15,7 @@ def test_kernel_matches_reference_with_dropped_observations(normalization):
     Q = rng.uniform(0.1, 0.9, (H, W)).astype(np.float32)
     R, G, B = (rng.uniform(-0.01, 0.5, (A, H, W)).astype(np.float32) for _ in range(3))
     R[rng.uniform(size=R.shape) < 0.1] = np.nan  # dropped in one channel only
-    B[:, 0, :5] = np.nan                          # never observed
+    B[:, 0, :5] = np.nan  # never observed
     Q[3, 3] = np.nan
     valid = rng.uniform(size=(H, W)) > 0.1
     out = color_map(Q, R, G, B, valid, normalization=normalization)

@@ -44,6 +44,7 @@ def blur(img, taps):
 
 # --- the PSF --------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("sigma", [0.3, 0.7, 1.0, 2.5])
 def test_taps_are_the_pixel_integrated_gaussian(sigma):
     t = gaussian_psf_taps(sigma)
@@ -57,8 +58,9 @@ def test_transfer_is_gaussian_times_pixel_aperture(sigma):
     """H(f) = Σ_k G(f + k)·sinc(f + k), G(f) = exp(−2π²σ²f²): the lens times the pixel
     aperture, sampled on the pixel grid (Poisson summation: the aliases k ≠ 0)."""
     f = np.linspace(0.0, 0.5, 21)
-    analytic = sum(np.exp(-2 * (np.pi * sigma * (f + k)) ** 2) * np.sinc(f + k)
-                   for k in range(-3, 4))
+    analytic = sum(
+        np.exp(-2 * (np.pi * sigma * (f + k)) ** 2) * np.sinc(f + k) for k in range(-3, 4)
+    )
     np.testing.assert_allclose(psf_transfer(gaussian_psf_taps(sigma), f), analytic, atol=2e-4)
 
 
@@ -69,6 +71,7 @@ def test_taps_reject_bad_sigma(bad):
 
 
 # --- the Wiener-type filter -------------------------------------------------------------------
+
 
 def test_wiener_design_matches_its_formula():
     taps = gaussian_psf_taps(SIGMA)
@@ -82,7 +85,7 @@ def test_wiener_design_matches_its_formula():
         d = 4 * np.sin(np.pi * fr) ** 2 + 4 * np.sin(np.pi * fc) ** 2
         design = h / (h * h + lam * d)
         np.testing.assert_allclose(filt.transfer(fr, fc), design, rtol=0.01, atol=0.01)
-    assert filt.noise_gain == pytest.approx(np.sqrt(np.sum(filt.kernel ** 2)))
+    assert filt.noise_gain == pytest.approx(np.sqrt(np.sum(filt.kernel**2)))
 
 
 @pytest.mark.parametrize("per_pixel", [False, True])
@@ -116,7 +119,9 @@ def test_restored_mtf():
         img = np.broadcast_to(0.5 + 0.3 * np.cos(2 * np.pi * f * cols + 0.4), (48, 256))
         restored = filter_stack(blur(img, taps), filt)[:, 24:-24]
         x = cols[24:-24]
-        design = np.stack([np.ones_like(x), np.cos(2 * np.pi * f * x), np.sin(2 * np.pi * f * x)], 1)
+        design = np.stack(
+            [np.ones_like(x), np.cos(2 * np.pi * f * x), np.sin(2 * np.pi * f * x)], 1
+        )
         c, *_ = np.linalg.lstsq(design, restored[24], rcond=None)
         amp = np.hypot(c[1], c[2]) / 0.3
         predicted = psf_transfer(taps, f) * filt.transfer(0.0, f)
@@ -156,10 +161,11 @@ def test_filter_errors():
 
 # --- the TV deconvolution ---------------------------------------------------------------------
 
+
 def scene(shape=(64, 72), k=3):
     """K images of one piecewise-constant scene (a disk, a bar, a step; shared edges, different
     levels per image), on the frame extended by the PSF radius."""
-    rows, cols = np.mgrid[:shape[0], :shape[1]]
+    rows, cols = np.mgrid[: shape[0], : shape[1]]
     disk = np.hypot(rows - 30.3, cols - 25.7) < 12.5
     bar = (cols > 45.5) & (cols < 53.2) & (rows > 10) & (rows < 55)
     step = rows > 47.4
@@ -179,8 +185,9 @@ def blurred_valid(truth, taps):
 @pytest.mark.parametrize("per_pixel", [False, True])
 def test_tv_kernel_matches_reference(per_pixel):
     rng = np.random.default_rng(2)
-    g = (blurred_valid(scene(), independent_taps(SIGMA)) + 0.01 * rng.standard_normal(
-        (3, 56, 64))).astype(np.float32)
+    g = (
+        blurred_valid(scene(), independent_taps(SIGMA)) + 0.01 * rng.standard_normal((3, 56, 64))
+    ).astype(np.float32)
     g[2, 10, 11] = np.nan
     taps = gaussian_psf_taps(SIGMA)
     got = tv_deconvolve(g, taps, 0.004, 40, per_pixel=per_pixel)
@@ -247,8 +254,9 @@ def test_tv_fills_missing_observations():
     u_missing = TVDeconvolution(g, gaussian_psf_taps(SIGMA), 1e-3)
     out = u_missing.run(200)
     assert np.isnan(out[0, 20:23, 30:33]).all() and np.isfinite(out[1]).all()
-    full = tv_deconvolve(np.nan_to_num(blurred_valid(truth, taps)), gaussian_psf_taps(SIGMA),
-                         1e-3, 200)
+    full = tv_deconvolve(
+        np.nan_to_num(blurred_valid(truth, taps)), gaussian_psf_taps(SIGMA), 1e-3, 200
+    )
     far = np.ones(g.shape[1:], bool)
     far[14:30, 24:40] = False
     assert np.abs(out[0][far] - full[0][far]).max() < 0.01

@@ -20,11 +20,11 @@ from kernels.fusion import (
 
 # Kernel vs numpy reference (float32 kernel vs float64 reference, heights ~0.1-1 mm).
 SWEEP_ATOL_MM = 1e-6
-SWEEP_RTOL = 1e-5           # also for the mean adjustment
-ENERGY_RTOL = 1e-5          # Taichi energy (float32 terms, float64 sums) vs numpy float64
+SWEEP_RTOL = 1e-5  # also for the mean adjustment
+ENERGY_RTOL = 1e-5  # Taichi energy (float32 terms, float64 sums) vs numpy float64
 MEDIAN_RTOL = 1e-6
 FRIED_KERNEL_ATOL_MM = 1e-6  # Taichi (float32 solve) vs numpy (float64) Fried start
-DRIVER_ATOL_MM = 1e-6       # CPU pixel-run driver vs one-pixel-per-thread (GPU) driver
+DRIVER_ATOL_MM = 1e-6  # CPU pixel-run driver vs one-pixel-per-thread (GPU) driver
 # Fried start on exact quadratic data (float32 output of heights up to ~5 mm).
 FRIED_ATOL_MM = 2e-6
 # Energy must not rise from one sweep to the next by more than rounding.
@@ -41,6 +41,7 @@ SL_NOISE_MM, SL_BLUR_PX = 0.030, 2.0
 # ----------------------------------------------------------------------------------------------
 # Scene builders
 # ----------------------------------------------------------------------------------------------
+
 
 def grid(shape, pitch):
     """x = +col, y = -row (CONVENTIONS.md), in mm."""
@@ -72,11 +73,18 @@ def sphere_cap_scene(seed=0):
     holes = np.zeros(truth.shape, bool)
     for _ in range(6):
         i, j = rng.integers(80, 176, 2)
-        holes[i - 3:i + 4, j - 3:j + 4] = True
+        holes[i - 3 : i + 4, j - 3 : j + 4] = True
     h_sl = np.where(cap & ~holes, h_sl, np.nan).astype(np.float32)
     inner = cap & (rho2 < (rad * np.sin(np.deg2rad(SPHERE_POLAR_DEG - 2))) ** 2)
-    return dict(truth=truth, normals=normals.astype(np.float32), h_sl=h_sl, valid=cap,
-                holes=holes & inner, inner=inner, pitch=chi)
+    return dict(
+        truth=truth,
+        normals=normals.astype(np.float32),
+        h_sl=h_sl,
+        valid=cap,
+        holes=holes & inner,
+        inner=inner,
+        pitch=chi,
+    )
 
 
 def rms_um(a, b, mask):
@@ -89,7 +97,7 @@ def random_problem(rng, shape=(37, 71), pitch=0.1):
     n = rng.normal(size=shape + (3,))
     n[..., 2] = np.abs(n[..., 2]) + 0.3
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
-    n[rng.uniform(size=shape) < 0.03, 2] = 0.01            # too steep: not usable
+    n[rng.uniform(size=shape) < 0.03, 2] = 0.01  # too steep: not usable
     valid = rng.uniform(size=shape) > 0.1
     h = (1.0 + rng.normal(scale=0.05, size=shape)).astype(np.float32)
     h_sl = (h + rng.normal(scale=pitch, size=shape)).astype(np.float32)
@@ -120,6 +128,7 @@ def sphere_runs(sphere):
 # Kernels vs references
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("method", fusion.METHODS)
 @pytest.mark.parametrize("seed", [0, 1])
 def test_sweep_kernel_matches_reference(method, seed):
@@ -129,7 +138,7 @@ def test_sweep_kernel_matches_reference(method, seed):
     assert got.height.dtype == np.float32 and got.height.shape == h.shape
     np.testing.assert_allclose(got.height, ref.height, rtol=SWEEP_RTOL, atol=SWEEP_ATOL_MM)
     assert got.mean_adjustment_mm == pytest.approx(ref.mean_adjustment_mm, rel=SWEEP_RTOL)
-    assert np.abs(got.height - h).max() > 1e-3          # the sweep did something
+    assert np.abs(got.height - h).max() > 1e-3  # the sweep did something
 
 
 @pytest.mark.slow  # the one-pixel-per-thread (GPU) driver's compile: ~2 s CPU; CI runs it
@@ -152,9 +161,8 @@ def test_energy_kernel_matches_reference():
     h, n, h_sl, valid, chi = random_problem(np.random.default_rng(3))
     p = fusion.sweep_problem(n, h_sl, chi, valid)
     solver = fusion.SweepSolver(h, p)
-    assert solver.energy() == pytest.approx(fusion_energy(h, n, h_sl, chi, valid),
-                                            rel=ENERGY_RTOL)
-    _, e_in = solver.sweep("paper", with_energy=True)       # E of the sweep's input
+    assert solver.energy() == pytest.approx(fusion_energy(h, n, h_sl, chi, valid), rel=ENERGY_RTOL)
+    _, e_in = solver.sweep("paper", with_energy=True)  # E of the sweep's input
     assert e_in == pytest.approx(fusion_energy(h, n, h_sl, chi, valid), rel=ENERGY_RTOL)
 
 
@@ -165,26 +173,26 @@ def test_energy_small_residuals_no_cancellation():
     h = np.zeros(shape, np.float32)
     n = np.zeros(shape + (3,), np.float32)
     n[..., 2] = 1
-    e = np.linspace(1e-4, 1.5, shape[1]) * chi                 # |e| / chi from 1e-4 to 1.5
+    e = np.linspace(1e-4, 1.5, shape[1]) * chi  # |e| / chi from 1e-4 to 1.5
     h_sl = np.broadcast_to(e, shape).astype(np.float32)
     p = fusion.sweep_problem(n, h_sl, chi, None)
     got = fusion.SweepSolver(h, p).energy()
     ref = fusion_energy(h, n, h_sl, chi)
     assert got == pytest.approx(ref, rel=ENERGY_RTOL)
-    tiny = np.full(shape, 1e-3 * chi, np.float32)             # x = 5e-7
+    tiny = np.full(shape, 1e-3 * chi, np.float32)  # x = 5e-7
     got = fusion.SweepSolver(h, fusion.sweep_problem(n, tiny, chi, None)).energy()
-    assert got == pytest.approx(4 * shape[0] * shape[1] * (5e-7 ** 2 / 2), rel=1e-4)
+    assert got == pytest.approx(4 * shape[0] * shape[1] * (5e-7**2 / 2), rel=1e-4)
 
 
 def test_median_filter_matches_reference():
     rng = np.random.default_rng(4)
     h = rng.normal(size=(33, 47)).astype(np.float32)
     h[rng.uniform(size=h.shape) < 0.2] = np.nan
-    h[5:12, 8:15] = np.nan                                   # a hole bigger than the window
+    h[5:12, 8:15] = np.nan  # a hole bigger than the window
     for size in (3, 5):
         got = median_filter_sl(h, size)
         ref = median_filter_sl_reference(h, size)
-        assert np.array_equal(np.isnan(got), np.isnan(h))     # holes neither filled nor spread
+        assert np.array_equal(np.isnan(got), np.isnan(h))  # holes neither filled nor spread
         np.testing.assert_allclose(got[~np.isnan(h)], ref[~np.isnan(h)], rtol=MEDIAN_RTOL)
     np.testing.assert_array_equal(median_filter_sl(h, 1), h)
 
@@ -197,8 +205,9 @@ def test_median_filter_removes_outlier_keeps_plane():
     got = median_filter_sl(h, 5)
     assert abs(got[10, 10] - plane[10, 10]) < 0.05
     # Away from the edges the median of a plane's window is the plane.
-    np.testing.assert_allclose(got[2:-2, 2:-2][h[2:-2, 2:-2] != 5.0],
-                               plane[2:-2, 2:-2][h[2:-2, 2:-2] != 5.0], atol=1e-6)
+    np.testing.assert_allclose(
+        got[2:-2, 2:-2][h[2:-2, 2:-2] != 5.0], plane[2:-2, 2:-2][h[2:-2, 2:-2] != 5.0], atol=1e-6
+    )
 
 
 # ----------------------------------------------------------------------------------------------
@@ -207,13 +216,21 @@ def test_median_filter_removes_outlier_keeps_plane():
 
 QUADRATICS = {
     # name: (h, dh/dx, dh/dy) as functions of (x, y)
-    "plane": (lambda x, y: 0.3 * x - 0.2 * y + 1.0,
-              lambda x, y: 0.3 + 0 * x, lambda x, y: -0.2 + 0 * x),
-    "paraboloid": (lambda x, y: 2.0 - 0.04 * ((x - 2) ** 2 + (y + 1.5) ** 2),
-                   lambda x, y: -0.08 * (x - 2), lambda x, y: -0.08 * (y + 1.5)),
-    "quadratic with xy": (lambda x, y: 0.05 * (x - 2) ** 2 + 0.08 * (y + 1.5) ** 2 + 0.02 * x * y,
-                          lambda x, y: 0.1 * (x - 2) + 0.02 * y,
-                          lambda x, y: 0.16 * (y + 1.5) + 0.02 * x),
+    "plane": (
+        lambda x, y: 0.3 * x - 0.2 * y + 1.0,
+        lambda x, y: 0.3 + 0 * x,
+        lambda x, y: -0.2 + 0 * x,
+    ),
+    "paraboloid": (
+        lambda x, y: 2.0 - 0.04 * ((x - 2) ** 2 + (y + 1.5) ** 2),
+        lambda x, y: -0.08 * (x - 2),
+        lambda x, y: -0.08 * (y + 1.5),
+    ),
+    "quadratic with xy": (
+        lambda x, y: 0.05 * (x - 2) ** 2 + 0.08 * (y + 1.5) ** 2 + 0.02 * x * y,
+        lambda x, y: 0.1 * (x - 2) + 0.02 * y,
+        lambda x, y: 0.16 * (y + 1.5) + 0.02 * x,
+    ),
 }
 
 
@@ -222,7 +239,7 @@ FRIED = {"kernel": fried_block_start, "reference": fried_block_start_reference}
 
 @pytest.mark.parametrize("impl", list(FRIED))
 @pytest.mark.parametrize("name", list(QUADRATICS))
-@pytest.mark.parametrize("shape", [(32, 40), (30, 41)])      # whole and shifted last blocks
+@pytest.mark.parametrize("shape", [(32, 40), (30, 41)])  # whole and shifted last blocks
 def test_fried_start_exact_on_quadratics(impl, name, shape):
     f, fx, fy = QUADRATICS[name]
     x, y = grid(shape, 0.1)
@@ -233,8 +250,9 @@ def test_fried_start_exact_on_quadratics(impl, name, shape):
     np.testing.assert_allclose(h0, truth, atol=FRIED_ATOL_MM)
 
 
-@pytest.mark.parametrize("shape, block", [((30, 41), 4), ((32, 40), 4), ((13, 22), 3),
-                                          ((5, 7), 4), ((2, 9), 4)])
+@pytest.mark.parametrize(
+    "shape, block", [((30, 41), 4), ((32, 40), 4), ((13, 22), 3), ((5, 7), 4), ((2, 9), 4)]
+)
 def test_fried_kernel_matches_reference(shape, block):
     """Random normals (some unusable) and structured light with holes, whole empty blocks."""
     rng = np.random.default_rng(7)
@@ -257,8 +275,8 @@ def test_fried_start_fills_structured_light_holes_from_normals(name):
     truth = f(x, y)
     n = normals_from_slopes(fx(x, y), fy(x, y))
     h_sl = truth.astype(np.float32)
-    h_sl[6:30, 10:27] = np.nan          # whole blocks and partial blocks without data
-    h_sl[0:3, 0:3] = np.nan             # a corner block with a few pixels left
+    h_sl[6:30, 10:27] = np.nan  # whole blocks and partial blocks without data
+    h_sl[0:3, 0:3] = np.nan  # a corner block with a few pixels left
     h0 = fried_block_start(n, h_sl, 0.1)
     np.testing.assert_allclose(h0, truth, atol=FRIED_ATOL_MM)
 
@@ -269,16 +287,17 @@ def test_fried_start_ignores_unusable_normals_and_thin_maps():
     n = normals_from_slopes(0.3 + 0 * x, -0.2 + 0 * x)
     valid = np.ones(truth.shape, bool)
     valid[1, 5] = False
-    n[1, 5] = np.nan                    # masked out: must not poison its blocks
+    n[1, 5] = np.nan  # masked out: must not poison its blocks
     h0 = fried_block_start(n, truth.astype(np.float32), 0.1, valid=valid)
     np.testing.assert_allclose(h0, truth, atol=FRIED_ATOL_MM)
-    row = fried_block_start(n[:1], truth[:1].astype(np.float32), 0.1)   # one-pixel-thin map
+    row = fried_block_start(n[:1], truth[:1].astype(np.float32), 0.1)  # one-pixel-thin map
     np.testing.assert_allclose(row, truth[:1], atol=FRIED_ATOL_MM)
 
 
 # ----------------------------------------------------------------------------------------------
 # Fusion
 # ----------------------------------------------------------------------------------------------
+
 
 def test_exact_surface_is_a_fixed_point():
     """Exact normals and exact structured light: the true surface does not move (border
@@ -328,10 +347,12 @@ def test_sphere_cap_fusion_paper(sphere, sphere_runs):
     assert energies[-1] < 0.5 * energies[0]
     assert res.energy_start == pytest.approx(
         fusion_energy(res.h0, s["normals"], res.h_sl_filtered, s["pitch"], s["valid"]),
-        rel=ENERGY_RTOL)
+        rel=ENERGY_RTOL,
+    )
     assert res.history[-1]["energy"] == pytest.approx(
         fusion_energy(res.height, s["normals"], res.h_sl_filtered, s["pitch"], s["valid"]),
-        rel=ENERGY_RTOL)
+        rel=ENERGY_RTOL,
+    )
     # Closer to the truth than the structured light and than the start.
     finite = np.isfinite(s["h_sl"]) & s["inner"]
     sl_rms = rms_um(s["h_sl"], s["truth"], finite)
@@ -355,8 +376,9 @@ def test_sphere_cap_sor_same_surface_fewer_sweeps(sphere, sphere_runs):
     assert err["sor"] <= (1 + SAME_ERROR_RTOL) * err["paper"]
     assert sor.sweeps <= paper.sweeps
     assert sor.history[-1]["energy"] <= paper.history[-1]["energy"]
-    assert rms_um(sor.height, s["truth"], s["holes"]) <= \
-        (1 + SAME_ERROR_RTOL) * rms_um(paper.height, s["truth"], s["holes"])
+    assert rms_um(sor.height, s["truth"], s["holes"]) <= (1 + SAME_ERROR_RTOL) * rms_um(
+        paper.height, s["truth"], s["holes"]
+    )
     # Run to a tight tolerance, both reach the same surface (the minimizer of E); SOR in far
     # fewer sweeps.  (Time is reported by the benchmark, not asserted here.)
     pt, st = sphere_runs["paper tight"], sphere_runs["sor tight"]
@@ -391,8 +413,15 @@ def test_energy_every_and_caps(sphere):
     assert res.converged == (res.history[-1]["mean_adjustment_mm"] < res.tol_mm)
     capped = fuse_height(*args, tol=1e-9, max_sweeps=12)
     assert capped.sweeps == 12 and not capped.converged
-    assert [h["energy"] is not None for h in res.history] == \
-        [False, False, True, False, False, True, True]
+    assert [h["energy"] is not None for h in res.history] == [
+        False,
+        False,
+        True,
+        False,
+        False,
+        True,
+        True,
+    ]
     full = fuse_height(*args, min_sweeps=7, max_sweeps=7)
     np.testing.assert_array_equal(res.height, full.height)
     assert res.history[2]["energy"] == pytest.approx(full.history[2]["energy"], rel=1e-9)
@@ -405,37 +434,51 @@ def test_energy_every_and_caps(sphere):
 # Error paths
 # ----------------------------------------------------------------------------------------------
 
+
 def _ok_inputs():
     n = np.zeros((8, 9, 3), np.float32)
     n[..., 2] = 1
     return n, np.zeros((8, 9), np.float32)
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(normals=np.zeros((8, 9)), ), "normals"),
-    (dict(normals=np.zeros((8, 9, 2)), ), "normals"),
-    (dict(h_sl=np.zeros((8, 8))), "h_sl"),
-    (dict(h_sl=np.zeros((8, 9, 1))), "h_sl"),
-    (dict(h_sl=np.full((8, 9), np.nan)), "finite"),
-    (dict(pitch_mm=0.0), "pitch"),
-    (dict(pitch_mm=-1.0), "pitch"),
-    (dict(pitch_mm=np.nan), "pitch"),
-    (dict(pitch_mm="a"), "pitch"),
-    (dict(valid=np.ones((9, 8), bool)), "valid"),
-    (dict(method="multigrid"), "method"),
-    (dict(min_sweeps=-1), "min_sweeps"),
-    (dict(min_sweeps=20, max_sweeps=10), "max_sweeps"),
-    (dict(max_sweeps=0, min_sweeps=0), "max_sweeps"),
-    (dict(min_sweeps=2.5), "min_sweeps"),
-    (dict(tol=0.0), "tol"),
-    (dict(tol=np.inf), "tol"),
-    (dict(median_size=4), "median_size"),
-    (dict(median_size=11), "median_size"),
-    (dict(block=1), "block"),
-    (dict(omega=2.0), "omega"),
-    (dict(omega=0.0), "omega"),
-    (dict(energy_every=-1), "energy_every"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (
+            dict(
+                normals=np.zeros((8, 9)),
+            ),
+            "normals",
+        ),
+        (
+            dict(
+                normals=np.zeros((8, 9, 2)),
+            ),
+            "normals",
+        ),
+        (dict(h_sl=np.zeros((8, 8))), "h_sl"),
+        (dict(h_sl=np.zeros((8, 9, 1))), "h_sl"),
+        (dict(h_sl=np.full((8, 9), np.nan)), "finite"),
+        (dict(pitch_mm=0.0), "pitch"),
+        (dict(pitch_mm=-1.0), "pitch"),
+        (dict(pitch_mm=np.nan), "pitch"),
+        (dict(pitch_mm="a"), "pitch"),
+        (dict(valid=np.ones((9, 8), bool)), "valid"),
+        (dict(method="multigrid"), "method"),
+        (dict(min_sweeps=-1), "min_sweeps"),
+        (dict(min_sweeps=20, max_sweeps=10), "max_sweeps"),
+        (dict(max_sweeps=0, min_sweeps=0), "max_sweeps"),
+        (dict(min_sweeps=2.5), "min_sweeps"),
+        (dict(tol=0.0), "tol"),
+        (dict(tol=np.inf), "tol"),
+        (dict(median_size=4), "median_size"),
+        (dict(median_size=11), "median_size"),
+        (dict(block=1), "block"),
+        (dict(omega=2.0), "omega"),
+        (dict(omega=0.0), "omega"),
+        (dict(energy_every=-1), "energy_every"),
+    ],
+)
 def test_fuse_height_errors(kwargs, match):
     n, h_sl = _ok_inputs()
     args = dict(normals=n, h_sl=h_sl, pitch_mm=0.1)

@@ -21,18 +21,19 @@ from kernels.fusion import (
 )
 from kernels.relight import normals_from_height
 
-CHI = 0.05                 # mm, pixel pitch of the scenes
-SOLVE_RTOL = 1e-4          # CG vs direct solve, relative to the solution's scale
-APPLY_RTOL = 1e-5          # A x, float32 kernel vs float64 reference
-EXACT_UM = 0.05            # exact inputs: fused height within this of the truth
-KERNEL_REF_UM = 0.2        # fuse_lsq (float32 CG, tight tolerance) vs the float64 direct solve
-NORMALS_ATOL = 1e-5        # unit-normal components, kernel vs reference
-FILL_ATOL = 1e-5           # push-pull fill, kernel vs reference (mm)
+CHI = 0.05  # mm, pixel pitch of the scenes
+SOLVE_RTOL = 1e-4  # CG vs direct solve, relative to the solution's scale
+APPLY_RTOL = 1e-5  # A x, float32 kernel vs float64 reference
+EXACT_UM = 0.05  # exact inputs: fused height within this of the truth
+KERNEL_REF_UM = 0.2  # fuse_lsq (float32 CG, tight tolerance) vs the float64 direct solve
+NORMALS_ATOL = 1e-5  # unit-normal components, kernel vs reference
+FILL_ATOL = 1e-5  # push-pull fill, kernel vs reference (mm)
 
 
 # ----------------------------------------------------------------------------------------------
 # Scenes
 # ----------------------------------------------------------------------------------------------
+
 
 def grid(shape, chi=CHI):
     """x = +col, y = -row (CONVENTIONS.md), mm, centred."""
@@ -52,7 +53,11 @@ def tilt_normals(n, sigma_deg, rng):
     a /= np.linalg.norm(a, axis=-1, keepdims=True)
     b = np.cross(n, a)
     s = np.radians(sigma_deg)
-    m = n + a * rng.normal(0, s, n.shape[:2])[..., None] + b * rng.normal(0, s, n.shape[:2])[..., None]
+    m = (
+        n
+        + a * rng.normal(0, s, n.shape[:2])[..., None]
+        + b * rng.normal(0, s, n.shape[:2])[..., None]
+    )
     return (m / np.linalg.norm(m, axis=-1, keepdims=True)).astype(np.float32)
 
 
@@ -65,7 +70,7 @@ def angle_deg(a, b):
 def rms_um(a, b, sel=None):
     d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
     d = d[sel] if sel is not None else d
-    return float(np.sqrt(np.mean(d ** 2)) * 1e3)
+    return float(np.sqrt(np.mean(d**2)) * 1e3)
 
 
 def band_rms_um(err, lo_px, hi_px):
@@ -73,7 +78,9 @@ def band_rms_um(err, lo_px, hi_px):
     zeros = np.zeros(err.shape + (3,), np.float32)
     zeros[..., 2] = 1.0
     rep = frequency_bands(err, np.zeros_like(err), zeros, CHI)
-    sel = [b for b in rep["bands"] if b["wavelength_px"][0] >= lo_px and b["wavelength_px"][1] <= hi_px]
+    sel = [
+        b for b in rep["bands"] if b["wavelength_px"][0] >= lo_px and b["wavelength_px"][1] <= hi_px
+    ]
     return float(np.sqrt(sum(b["final_minus_sl_rms_mm"] ** 2 for b in sel)) * 1e3)
 
 
@@ -81,7 +88,7 @@ def sphere_scene(rng, shape=(128, 128), radius=5.0, sl_um=3.0, normal_deg=0.2):
     x, y = grid(shape)
     r2 = x * x + y * y
     cap = r2 < (0.55 * radius) ** 2
-    z = np.sqrt(np.maximum(radius ** 2 - r2, 0.0))
+    z = np.sqrt(np.maximum(radius**2 - r2, 0.0))
     truth = np.where(cap, z - z[cap].min(), 0.0)
     gx = np.where(cap, -x / np.maximum(z, 1e-9), 0.0)
     gy = np.where(cap, -y / np.maximum(z, 1e-9), 0.0)
@@ -106,11 +113,13 @@ def step_scene(rng, shape=(96, 128), step_mm=0.3, sl_um=2.0):
 def textured_scene(shape=(128, 128)):
     """Smooth bumps plus a fine texture (6 px period, 3 um): what the normals see best."""
     x, y = grid(shape)
-    h = 0.2 * np.exp(-((x - 0.5) ** 2 + y ** 2) / 2.0) + 0.1 * np.exp(-((x + 1) ** 2 + (y - 1) ** 2))
-    gx = -0.2 * (x - 0.5) * np.exp(-((x - 0.5) ** 2 + y ** 2) / 2.0) - 0.2 * (x + 1) * np.exp(
-        -((x + 1) ** 2 + (y - 1) ** 2))
-    gy = -0.2 * y * np.exp(-((x - 0.5) ** 2 + y ** 2) / 2.0) - 0.2 * (y - 1) * np.exp(
-        -((x + 1) ** 2 + (y - 1) ** 2))
+    h = 0.2 * np.exp(-((x - 0.5) ** 2 + y**2) / 2.0) + 0.1 * np.exp(-((x + 1) ** 2 + (y - 1) ** 2))
+    gx = -0.2 * (x - 0.5) * np.exp(-((x - 0.5) ** 2 + y**2) / 2.0) - 0.2 * (x + 1) * np.exp(
+        -((x + 1) ** 2 + (y - 1) ** 2)
+    )
+    gy = -0.2 * y * np.exp(-((x - 0.5) ** 2 + y**2) / 2.0) - 0.2 * (y - 1) * np.exp(
+        -((x + 1) ** 2 + (y - 1) ** 2)
+    )
     w = 2 * np.pi / (6 * CHI)
     h = h + 0.003 * np.sin(w * x) * np.cos(w * y)
     gx = gx + 0.003 * w * np.cos(w * x) * np.cos(w * y)
@@ -122,11 +131,12 @@ def textured_scene(shape=(128, 128)):
 # The solver
 # ----------------------------------------------------------------------------------------------
 
+
 def random_system(rng, shape=(61, 83)):
     wx = rng.uniform(0.5, 1.5, shape) * 1e3 * (rng.uniform(size=shape) > 0.05)
     wy = rng.uniform(0.5, 1.5, shape) * 1e3 * (rng.uniform(size=shape) > 0.05)
     mu = np.full(shape, 1.0)
-    mu[10:30, 20:50] = 0.0                       # a hole: no position term
+    mu[10:30, 20:50] = 0.0  # a hole: no position term
     return wx, wy, mu
 
 
@@ -148,7 +158,9 @@ def test_solver_matches_a_direct_sparse_solve():
     mg.set_weights(wx, wy, mu)
     gs = LsqSolver(mu.shape, levels=1)
     gs.set_weights(wx, wy, mu)
-    assert mg.solve(b, tol=0.0, rtol=1e-6).iterations * 3 < gs.solve(b, tol=0.0, rtol=1e-6).iterations
+    assert (
+        mg.solve(b, tol=0.0, rtol=1e-6).iterations * 3 < gs.solve(b, tol=0.0, rtol=1e-6).iterations
+    )
 
 
 @pytest.mark.slow  # the one-pixel-per-thread (GPU) driver's compile: ~4 s CPU; CI runs it
@@ -199,13 +211,15 @@ def test_solver_errors():
 # Analytic scenes
 # ----------------------------------------------------------------------------------------------
 
+
 def test_plane_exact_inputs_give_the_plane():
     shape = (64, 80)
     x, y = grid(shape)
     truth = 0.3 * x - 0.2 * y + 1.0
     n = normals_from_slopes(np.full(shape, 0.3), np.full(shape, -0.2))
-    res = fuse_lsq(n, truth.astype(np.float32), CHI, sl_uncertainty=np.full(shape, 0.002),
-                   tol_sl_fraction=1e-4)
+    res = fuse_lsq(
+        n, truth.astype(np.float32), CHI, sl_uncertainty=np.full(shape, 0.002), tol_sl_fraction=1e-4
+    )
     assert rms_um(res.height, truth) <= EXACT_UM
     assert angle_deg(res.normals, n).max() <= 0.01
     assert res.counts["creases"] == 0 and res.counts["steps"] == 0 and res.counts["unmeasured"] == 0
@@ -231,9 +245,9 @@ def test_sphere_beats_both_inputs():
     assert rms_um(res.height, truth, inner) <= 0.3 * rms_um(h_sl, truth, inner)
     e_fused = angle_deg(res.normals, n_true)[inner].mean()
     e_photo = angle_deg(n, n_true)[inner].mean()
-    assert e_fused <= e_photo                   # the surface averages the normals' noise
-    assert e_fused <= 1.25 * e_photo            # (the issue's bar)
-    assert 0.1 <= res.normal_sigma_deg / 0.2 / np.sqrt(2) <= 1.5   # the curl sees the noise
+    assert e_fused <= e_photo  # the surface averages the normals' noise
+    assert e_fused <= 1.25 * e_photo  # (the issue's bar)
+    assert 0.1 <= res.normal_sigma_deg / 0.2 / np.sqrt(2) <= 1.5  # the curl sees the noise
 
 
 def test_paraboloid_with_a_step_keeps_the_step_sharp():
@@ -251,7 +265,7 @@ def test_paraboloid_with_a_step_keeps_the_step_sharp():
     # the final normals do not difference across the step: they are the true surface's (one
     # sided at the step and at the map's border, as the same operator on the truth gives)
     ideal = surface_normals(truth.astype(np.float32), CHI, res.cut_x, res.cut_y)
-    assert angle_deg(ideal, n).max() <= 1.0          # one-sided differences of the paraboloid
+    assert angle_deg(ideal, n).max() <= 1.0  # one-sided differences of the paraboloid
     assert angle_deg(res.normals, ideal).max() <= 0.1
     # while central differences across the step would not
     assert angle_deg(normals_from_height(res.height, CHI), n).max() > 45
@@ -265,9 +279,10 @@ def test_noise_in_structured_light_only_is_suppressed_where_normals_own():
     unc = np.full(truth.shape, sigma)
     # exact normals, weighted as if 1 degree noisy: a crossover inside this small map
     clean = fuse_lsq(n, truth.astype(np.float32), CHI, sl_uncertainty=unc, normal_sigma_deg=1.0)
-    noisy = fuse_lsq(n, (truth + noise).astype(np.float32), CHI, sl_uncertainty=unc,
-                     normal_sigma_deg=1.0)
-    leak = noisy.height - clean.height          # what the structured light's noise leaves
+    noisy = fuse_lsq(
+        n, (truth + noise).astype(np.float32), CHI, sl_uncertainty=unc, normal_sigma_deg=1.0
+    )
+    leak = noisy.height - clean.height  # what the structured light's noise leaves
     assert clean.crossover_px == pytest.approx(noisy.crossover_px)
     xo = noisy.crossover_px
     assert 16 < xo < 128
@@ -289,7 +304,7 @@ def test_noise_in_normals_only_is_suppressed_where_positions_own():
     rng = np.random.default_rng(6)
     truth, n_true = textured_scene()
     n = tilt_normals(n_true, 0.5, rng)
-    h_sl = truth.astype(np.float32)                 # exact positions, weighted as 1 um
+    h_sl = truth.astype(np.float32)  # exact positions, weighted as 1 um
     res = fuse_lsq(n, h_sl, CHI, sl_uncertainty=np.full(truth.shape, 0.001))
     err = res.height - truth
     xo = res.crossover_px
@@ -309,16 +324,18 @@ def test_noise_in_normals_only_is_suppressed_where_positions_own():
     # and the fused surface's normals are closer to the truth's own central differences than
     # the noisy normals that went in are to the truth
     ideal = normals_from_height(truth.astype(np.float32), CHI)
-    assert angle_deg(res.normals, ideal)[2:-2, 2:-2].mean() <= \
-        0.8 * angle_deg(n, n_true)[2:-2, 2:-2].mean()
+    assert (
+        angle_deg(res.normals, ideal)[2:-2, 2:-2].mean()
+        <= 0.8 * angle_deg(n, n_true)[2:-2, 2:-2].mean()
+    )
 
 
 def test_holes_and_islands():
     rng = np.random.default_rng(7)
     truth, n_true, n, h_sl, cap = sphere_scene(rng, normal_deg=0.05)
     h = h_sl.copy()
-    h[50:60, 50:62] = np.nan                   # a hole the normals bridge
-    h[5:8, 5:8] = np.nan                       # an island: no SL, normals unusable around it
+    h[50:60, 50:62] = np.nan  # a hole the normals bridge
+    h[5:8, 5:8] = np.nan  # an island: no SL, normals unusable around it
     valid = np.ones(h.shape, bool)
     valid[4:9, 4:9] = False
     valid[6, 6] = True
@@ -332,6 +349,7 @@ def test_holes_and_islands():
 # ----------------------------------------------------------------------------------------------
 # Kernels vs references
 # ----------------------------------------------------------------------------------------------
+
 
 def groove_scene(rng, shape=(72, 90)):
     """A V groove (two creases), a step, holes and outlier normals: every code path."""
@@ -354,8 +372,7 @@ def test_fuse_lsq_matches_the_reference(options):
     rng = np.random.default_rng(8)
     n, h_sl, unc = groove_scene(rng)
     valid = rng.uniform(size=h_sl.shape) > 0.01
-    got = fuse_lsq(n, h_sl, CHI, sl_uncertainty=unc, valid=valid, tol_sl_fraction=1e-4,
-                   **options)
+    got = fuse_lsq(n, h_sl, CHI, sl_uncertainty=unc, valid=valid, tol_sl_fraction=1e-4, **options)
     ref = fuse_lsq_reference(n, h_sl, CHI, sl_uncertainty=unc, valid=valid, **options)
     for key in ("link_x", "link_y", "cut_x", "cut_y"):
         np.testing.assert_array_equal(getattr(got, key), ref[key], err_msg=key)
@@ -374,14 +391,20 @@ def test_surface_normals_kernel_and_reference():
     h = truth.astype(np.float32)
     h[10:12, 20:25] = np.nan
     # without cuts: the central differences of kernels.relight
-    np.testing.assert_allclose(surface_normals(h, CHI), normals_from_height(h, CHI), atol=NORMALS_ATOL)
-    np.testing.assert_allclose(surface_normals_reference(h, CHI), normals_from_height(h, CHI),
-                               atol=NORMALS_ATOL)
+    np.testing.assert_allclose(
+        surface_normals(h, CHI), normals_from_height(h, CHI), atol=NORMALS_ATOL
+    )
+    np.testing.assert_allclose(
+        surface_normals_reference(h, CHI), normals_from_height(h, CHI), atol=NORMALS_ATOL
+    )
     cx = rng.uniform(size=h.shape) < 0.2
     cy = rng.uniform(size=h.shape) < 0.2
     fb = tilt_normals(normals_from_height(h, CHI), 1.0, rng)
-    np.testing.assert_allclose(surface_normals(h, CHI, cx, cy, fb),
-                               surface_normals_reference(h, CHI, cx, cy, fb), atol=NORMALS_ATOL)
+    np.testing.assert_allclose(
+        surface_normals(h, CHI, cx, cy, fb),
+        surface_normals_reference(h, CHI, cx, cy, fb),
+        atol=NORMALS_ATOL,
+    )
     with pytest.raises(ValueError, match="cut_x"):
         surface_normals(h, CHI, np.zeros((3, 3), bool))
 
@@ -402,8 +425,8 @@ def test_push_pull_fill_and_unanchored_holes():
     has[4, 4] = False
     lx = np.zeros((6, 6), bool)
     ly = np.zeros((6, 6), bool)
-    lx[1, 1] = True                               # (1,1)-(1,2): hole to hole
-    ly[3, 4] = True                               # (3,4)-(4,4): measured to hole
+    lx[1, 1] = True  # (1,1)-(1,2): hole to hole
+    ly[3, 4] = True  # (3,4)-(4,4): measured to hole
     out = unanchored_holes(has, lx, ly)
     assert out[1, 1] and out[1, 2] and not out[4, 4] and out.sum() == 2
 
@@ -411,13 +434,15 @@ def test_push_pull_fill_and_unanchored_holes():
 def test_frequency_bands_parseval_and_placement():
     shape = (64, 96)
     x, y = grid(shape)
-    wave = 0.002 * np.cos(2 * np.pi * x / (10 * CHI))           # a 10 px wavelength
+    wave = 0.002 * np.cos(2 * np.pi * x / (10 * CHI))  # a 10 px wavelength
     flat = np.zeros(shape + (3,), np.float32)
     flat[..., 2] = 1.0
     rep = frequency_bands(wave, np.zeros(shape), flat, CHI)
     total = rep["total_rms_mm"]["final_minus_sl"]
     assert total == pytest.approx(np.sqrt(np.mean((wave - wave.mean()) ** 2)), rel=1e-5)
-    assert np.sum([b["final_minus_sl_rms_mm"] ** 2 for b in rep["bands"]]) == pytest.approx(total ** 2)
+    assert np.sum([b["final_minus_sl_rms_mm"] ** 2 for b in rep["bands"]]) == pytest.approx(
+        total**2
+    )
     (peak,) = [b for b in rep["bands"] if b["final_minus_sl_rms_mm"] > 0.5 * total]
     assert peak["wavelength_px"] == [8.0, 16.0]
     # the integrated normals of the flat normals are flat: final - normals is the wave itself

@@ -19,9 +19,9 @@ from .test_fusion_lsq import (
     tilt_normals,
 )
 
-BLUR_PX = 1.0          # Gaussian sigma of the scene's camera blur, pixels
-SL_UM = 2.0            # structured-light noise (and its stated uncertainty), um
-NORMAL_DEG = 0.2       # photometric noise per tangent direction, degrees
+BLUR_PX = 1.0  # Gaussian sigma of the scene's camera blur, pixels
+SL_UM = 2.0  # structured-light noise (and its stated uncertainty), um
+NORMAL_DEG = 0.2  # photometric noise per tangent direction, degrees
 
 
 def blurred_sphere(rng, shape=(112, 112), radius=2.2):
@@ -45,7 +45,7 @@ def test_blurred_rim_is_not_cut_loose_and_the_normals_own_it():
     rng = np.random.default_rng(11)
     truth, n_true, n, h_sl, inside, tilt = blurred_sphere(rng)
     u = np.full(h_sl.shape, SL_UM * 1e-3, np.float32)
-    ring = inside & (tilt > 60) & (tilt < 78)          # steep, still well inside the rim
+    ring = inside & (tilt > 60) & (tilt < 78)  # steep, still well inside the rim
     cap = inside & (tilt < 45)
     plain = fuse_lsq(n, h_sl, CHI, sl_uncertainty=u)
     blur = fuse_lsq(n, h_sl, CHI, sl_uncertainty=u, sl_blur_px=BLUR_PX)
@@ -89,11 +89,12 @@ def test_blur_term_matches_the_reference(options):
     rng = np.random.default_rng(13)
     truth, n_true, n, h_sl, inside, tilt = blurred_sphere(rng, shape=(64, 64), radius=1.2)
     u = np.full(h_sl.shape, SL_UM * 1e-3, np.float32)
-    got = fuse_lsq(n, h_sl, CHI, sl_uncertainty=u, sl_blur_px=BLUR_PX, tol_sl_fraction=1e-4,
-                   **options)
+    got = fuse_lsq(
+        n, h_sl, CHI, sl_uncertainty=u, sl_blur_px=BLUR_PX, tol_sl_fraction=1e-4, **options
+    )
     ref = fuse_lsq_reference(n, h_sl, CHI, sl_uncertainty=u, sl_blur_px=BLUR_PX, **options)
     for key in ("link_x", "link_y", "cut_x", "cut_y"):
-        assert np.mean(getattr(got, key) != ref[key]) <= 0.002, key   # float32 vs float64 ties
+        assert np.mean(getattr(got, key) != ref[key]) <= 0.002, key  # float32 vs float64 ties
     fin = np.isfinite(got.height) & np.isfinite(ref["height"])
     assert np.abs(got.height - ref["height"])[fin].max() * 1e3 <= 5 * KERNEL_REF_UM
 
@@ -108,8 +109,8 @@ def test_fusion_config_passes_the_blur_option_and_reports_it():
     off = fuse(n, h_sl, valid, CHI, FusionConfig(band_report=False), u)
     on = fuse(n, h_sl, valid, CHI, FusionConfig(band_report=False, lsq_sl_blur_px=BLUR_PX), u)
     assert off.report.sl_blur_px == 0.0 and off.report.sl_blur_rms_mm is None
-    assert len(off.report.solves) == 3                         # the default: unchanged
+    assert len(off.report.solves) == 3  # the default: unchanged
     assert on.report.sl_blur_px == BLUR_PX and on.report.sl_blur_rms_mm > 0
-    assert len(on.report.solves) == 4                          # one more solve
+    assert len(on.report.solves) == 4  # one more solve
     ring = inside & (tilt > 60) & (tilt < 78)
     assert rms_um(on.height, truth, ring) < rms_um(off.height, truth, ring)

@@ -12,8 +12,8 @@ from kernels.fusion.rim import rim_strips, silhouette_holes
 from .test_fusion_lsq import CHI, normals_from_slopes, rms_um, tilt_normals
 from .test_fusion_lsq_blur import SL_UM, blurred_sphere
 
-LEVEL_MM = 3.0      # a plateau this high over the background
-BLUR_PX = 1.0       # the structured light's blur (Gaussian sigma, pixels)
+LEVEL_MM = 3.0  # a plateau this high over the background
+BLUR_PX = 1.0  # the structured light's blur (Gaussian sigma, pixels)
 
 
 def plateau(rng, shape=(64, 96), blur=BLUR_PX):
@@ -35,7 +35,7 @@ def test_blurred_cliff_is_not_trusted_and_stays_sharp():
     on = fuse_lsq(n, h_sl, CHI, sl_uncertainty=u)
     off = fuse_lsq(n, h_sl, CHI, sl_uncertainty=u, rim_test=False)
     ramp = np.zeros(truth.shape, bool)
-    ramp[:, 46:50] = True              # within 2 px of the cliff: the blur mixes the sides
+    ramp[:, 46:50] = True  # within 2 px of the cliff: the blur mixes the sides
     far = ~ramp
     # without the test the ramp's mixed heights are kept (hundreds of um off)
     assert rms_um(off.height, truth, ramp) >= 300
@@ -73,7 +73,8 @@ def test_blurred_sphere_rim_is_no_worse():
     assert kept.sum() >= 0.5 * rim.sum()
     assert rms_um(on.height, truth, kept) <= 1.05 * rms_um(off.height, truth, rim)
     assert rms_um(on.height, truth, inside & (tilt < 60)) <= 1.05 * rms_um(
-        off.height, truth, inside & (tilt < 60))
+        off.height, truth, inside & (tilt < 60)
+    )
 
 
 def test_rim_strips_and_silhouette_holes_on_small_maps():
@@ -86,10 +87,10 @@ def test_rim_strips_and_silhouette_holes_on_small_maps():
     ly[-1, :] = False
     cx = np.zeros((H, W), bool)
     cy = np.zeros((H, W), bool)
-    for c in (2, 3):                   # cuts on the edges 2|3 and 3|4: column 3 is a strip
+    for c in (2, 3):  # cuts on the edges 2|3 and 3|4: column 3 is a strip
         lx[:, c] = False
         cx[:, c] = True
-    out = rim_strips(has, lx, ly, cx, cy)[0]   # the cuts are steps
+    out = rim_strips(has, lx, ly, cx, cy)[0]  # the cuts are steps
     assert out[:, 3].all() and out.sum() == H
     # a lone pixel without links that touches a cut is not trusted; one that touches none is
     lx2, ly2, cx2 = lx.copy(), ly.copy(), cx.copy()

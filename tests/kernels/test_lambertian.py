@@ -12,14 +12,14 @@ from kernels.lambertian import (
 )
 
 # Kernel vs reference (float32 kernel with one refinement step vs float64 solve).
-ATOL_NORMAL = 2e-5          # per normal component
+ATOL_NORMAL = 2e-5  # per normal component
 RTOL_ALBEDO = 2e-5
-ATOL_RESIDUAL = 2e-7        # residual RMS, absolute ...
-RTOL_RESIDUAL = 1e-4        # ... plus relative
+ATOL_RESIDUAL = 2e-7  # residual RMS, absolute ...
+RTOL_RESIDUAL = 1e-4  # ... plus relative
 # The two drivers of the kernel (pixel runs on CPU, one pixel per thread on GPU), on the CPU.
 ATOL_DRIVERS = 1e-6
 # Analytic sphere, noise free (the brief's targets).
-SPHERE_ANGLE_TOL = 1e-4     # rad
+SPHERE_ANGLE_TOL = 1e-4  # rad
 SPHERE_ALBEDO_RTOL = 1e-5
 SPHERE_RESIDUAL_TOL = 1e-6
 # Pixels whose light subset has 27 det / trace^3 within this factor of MIN_RELATIVE_DETERMINANT
@@ -27,19 +27,21 @@ SPHERE_RESIDUAL_TOL = 1e-6
 CONDITION_TIE_FACTOR = 2.0
 
 PAPER_POLAR_DEG = 35.8
-SPHERE_ALBEDO = 0.85        # the paper's mouseball
+SPHERE_ALBEDO = 0.85  # the paper's mouseball
 
 
 # ----------------------------------------------------------------------------------------------
 # Scene builders
 # ----------------------------------------------------------------------------------------------
 
+
 def ring_lights(polar_deg=PAPER_POLAR_DEG, n=12):
     """The paper's rig: fixed polar angle, azimuths 0, 30, ..., 330 deg (CONVENTIONS.md frame)."""
     th = np.deg2rad(polar_deg)
     ph = np.deg2rad(np.arange(n) * 360.0 / n)
-    return np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph),
-                     np.full(n, np.cos(th))], axis=1)
+    return np.stack(
+        [np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.full(n, np.cos(th))], axis=1
+    )
 
 
 def random_lights(rng, k, polar_deg):
@@ -74,7 +76,7 @@ def relative_det(lights, used):
     m = np.einsum("khw,ki,kj->hwij", used.astype(np.float64), a, a)
     tr = np.trace(m, axis1=2, axis2=3)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(tr > 0, 27 * np.linalg.det(m) / tr ** 3, 0.0)
+        return np.where(tr > 0, 27 * np.linalg.det(m) / tr**3, 0.0)
 
 
 def scene_all_used(rng, k, shape=(23, 75)):
@@ -95,7 +97,7 @@ def scene_with_drops(rng, k, shape=(23, 75), shadow_fraction=0.1, saturation=0.9
     normals = random_normals(rng, shape, 70)
     albedo = rng.uniform(0.3, 0.9, shape)
     images = albedo[None] * np.maximum(0, np.einsum("hwc,kc->khw", normals, lights))
-    images += rng.normal(0, 1e-3, images.shape)       # below 0.905 < saturation
+    images += rng.normal(0, 1e-3, images.shape)  # below 0.905 < saturation
     u = rng.uniform(size=images.shape)
     images = np.where(u < 0.15, images * rng.uniform(0, 0.03, images.shape), images)  # cast
     images = np.where((u >= 0.15) & (u < 0.20), rng.uniform(0.97, 1.2, images.shape), images)
@@ -110,17 +112,16 @@ def scene_with_drops(rng, k, shape=(23, 75), shadow_fraction=0.1, saturation=0.9
     return images, lights
 
 
-def render_sphere(lights, shape=(96, 107), center=(47.3, 52.8), radius=40.0,
-                  albedo=SPHERE_ALBEDO):
+def render_sphere(lights, shape=(96, 107), center=(47.3, 52.8), radius=40.0, albedo=SPHERE_ALBEDO):
     """Noise-free Lambertian sphere, I = Q max(0, n.L), in the CONVENTIONS.md frame.
 
     Returns images (K, H, W) float32, true normals (H, W, 3) float64 (zero off the sphere) and
     the on-sphere mask.
     """
-    rows, cols = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    rows, cols = np.mgrid[0 : shape[0], 0 : shape[1]].astype(np.float64)
     x = cols - center[1]
-    y = -(rows - center[0])                   # y = -row: up in the image
-    z2 = radius ** 2 - x ** 2 - y ** 2
+    y = -(rows - center[0])  # y = -row: up in the image
+    z2 = radius**2 - x**2 - y**2
     on = z2 > 0
     normals = np.zeros(shape + (3,))
     normals[on] = np.stack([x[on], y[on], np.sqrt(z2[on])], axis=1) / radius
@@ -136,11 +137,11 @@ def angle_between(a, b):
 
 def assert_results_close(got, ref, compare):
     """Numerical fields agree on ``compare`` (pixels valid in both)."""
-    np.testing.assert_allclose(got.normals[compare], ref.normals[compare], rtol=0,
-                               atol=ATOL_NORMAL)
+    np.testing.assert_allclose(got.normals[compare], ref.normals[compare], rtol=0, atol=ATOL_NORMAL)
     np.testing.assert_allclose(got.albedo[compare], ref.albedo[compare], rtol=RTOL_ALBEDO)
-    np.testing.assert_allclose(got.residual_rms[compare], ref.residual_rms[compare],
-                               rtol=RTOL_RESIDUAL, atol=ATOL_RESIDUAL)
+    np.testing.assert_allclose(
+        got.residual_rms[compare], ref.residual_rms[compare], rtol=RTOL_RESIDUAL, atol=ATOL_RESIDUAL
+    )
 
 
 def assert_invalid_zero(res):
@@ -153,6 +154,7 @@ def assert_invalid_zero(res):
 # ----------------------------------------------------------------------------------------------
 # Kernel vs reference
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("k", [3, 5, 12, 20])
 def test_matches_reference_all_observations_used(k):
@@ -179,7 +181,7 @@ def test_matches_reference_with_dropped_observations(k):
     used = used_observations(images, **kwargs)
     np.testing.assert_array_equal(got.n_used, used.sum(axis=0))
     np.testing.assert_array_equal(ref.n_used, used.sum(axis=0))
-    assert got.n_used.min() < k             # the scene does drop observations
+    assert got.n_used.min() < k  # the scene does drop observations
 
     rel = relative_det(lights, used) / MIN_RELATIVE_DETERMINANT
     tie = (rel > 1 / CONDITION_TIE_FACTOR) & (rel < CONDITION_TIE_FACTOR)
@@ -187,7 +189,7 @@ def test_matches_reference_with_dropped_observations(k):
     np.testing.assert_array_equal(got.valid[~tie], ref.valid[~tie])
     assert got.valid.any()
     if k >= 5:
-        assert (~got.valid).any()           # some pixels keep fewer than 3 observations
+        assert (~got.valid).any()  # some pixels keep fewer than 3 observations
     assert_results_close(got, ref, got.valid & ref.valid)
     assert_invalid_zero(got)
     assert_invalid_zero(ref)
@@ -203,8 +205,9 @@ def test_drivers_agree():
     np.testing.assert_array_equal(runs.valid, pixels.valid)
     np.testing.assert_array_equal(runs.n_used, pixels.n_used)
     for name in ("normals", "albedo", "residual_rms"):
-        np.testing.assert_allclose(getattr(runs, name), getattr(pixels, name), rtol=0,
-                                   atol=ATOL_DRIVERS)
+        np.testing.assert_allclose(
+            getattr(runs, name), getattr(pixels, name), rtol=0, atol=ATOL_DRIVERS
+        )
 
 
 def test_min_observations_and_mask():
@@ -224,8 +227,9 @@ def test_min_observations_and_mask():
     np.testing.assert_array_equal(masked.normals[masked.valid], full.normals[masked.valid])
 
 
-@pytest.mark.parametrize("fn", [lambertian_stereo, lambertian_stereo_reference],
-                         ids=["kernel", "reference"])
+@pytest.mark.parametrize(
+    "fn", [lambertian_stereo, lambertian_stereo_reference], ids=["kernel", "reference"]
+)
 def test_drop_rule_edges(fn):
     """Exact threshold values: I == shadow_fraction * max is kept, I == saturation is dropped,
     the brightest counts saturated values, non-finite values are ignored."""
@@ -236,7 +240,7 @@ def test_drop_rule_edges(fn):
     assert fn(images, lights, shadow_fraction=0.5, saturation=1.0).n_used[0, 0] == 3
     assert fn(images, lights, shadow_fraction=0.25).n_used[0, 0] == 5
     assert fn(images, lights, shadow_fraction=0.0, saturation=0.5).n_used[0, 0] == 1
-    zero = np.zeros((8, 1, 3), np.float32)          # I <= 0 is always shadowed
+    zero = np.zeros((8, 1, 3), np.float32)  # I <= 0 is always shadowed
     res = fn(zero, lights, shadow_fraction=0.0)
     assert np.all(res.n_used == 0) and not res.valid.any()
 
@@ -275,9 +279,11 @@ def test_input_conversion_and_output_contract():
 # Analytic truth: a Lambertian sphere under the paper's ring of lights
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("shadow_fraction", [0.0, 0.1, 0.8])
-@pytest.mark.parametrize("fn", [lambertian_stereo, lambertian_stereo_reference],
-                         ids=["kernel", "reference"])
+@pytest.mark.parametrize(
+    "fn", [lambertian_stereo, lambertian_stereo_reference], ids=["kernel", "reference"]
+)
 def test_sphere_analytic(fn, shadow_fraction):
     lights = ring_lights()
     images, normals, on = render_sphere(lights)
@@ -293,7 +299,7 @@ def test_sphere_analytic(fn, shadow_fraction):
     # ... and pixels with fewer than 3 lit observations never are.
     assert not res.valid[lit.sum(axis=0) < 3].any()
     if shadow_fraction == 0.8:
-        assert np.any(res.valid & (res.n_used == 3))   # the 3-observation case is exercised
+        assert np.any(res.valid & (res.n_used == 3))  # the 3-observation case is exercised
     if shadow_fraction == 0.0:
         np.testing.assert_array_equal(res.valid, on & (lit.sum(axis=0) >= 3))
 
@@ -323,23 +329,27 @@ _IMAGES = np.ones((4, 5, 6), np.float32)
 _LIGHTS = ring_lights(n=4)
 
 
-@pytest.mark.parametrize("fn", [lambertian_stereo, lambertian_stereo_reference],
-                         ids=["kernel", "reference"])
-@pytest.mark.parametrize("images, lights, kwargs, match", [
-    (np.ones((5, 6)), _LIGHTS, {}, r"images must be \(K, H, W\) with K >= 3, got \(5, 6\)"),
-    (np.ones((4, 5, 6, 1)), _LIGHTS, {}, r"images must be \(K, H, W\).*got \(4, 5, 6, 1\)"),
-    (np.ones((2, 5, 6)), _LIGHTS[:2], {}, r"K >= 3, got \(2, 5, 6\)"),
-    (_IMAGES, _LIGHTS[:, :2], {}, r"lights must be \(K, 3\), got \(4, 2\)"),
-    (_IMAGES, _LIGHTS.ravel(), {}, r"lights must be \(K, 3\), got \(12,\)"),
-    (_IMAGES, _LIGHTS[:3], {}, r"K = images.shape\[0\] = 4, got \(3, 3\)"),
-    (_IMAGES, np.where(np.eye(4, 3) > 0, np.nan, _LIGHTS), {}, "lights must be finite"),
-    (_IMAGES.astype(complex), _LIGHTS, {}, "images must be a real numeric array"),
-    (_IMAGES, _LIGHTS, {"mask": np.ones((6, 5), bool)}, r"mask must be \(H, W\) = \(5, 6\)"),
-    (_IMAGES, _LIGHTS, {"shadow_fraction": 1.5}, "shadow_fraction must be in"),
-    (_IMAGES, _LIGHTS, {"saturation": np.inf}, "saturation must be finite"),
-    (_IMAGES, _LIGHTS, {"min_observations": 2}, "min_observations must be >= 3"),
-    (_IMAGES, _LIGHTS, {"min_observations": 3.5}, "min_observations must be an integer"),
-])
+@pytest.mark.parametrize(
+    "fn", [lambertian_stereo, lambertian_stereo_reference], ids=["kernel", "reference"]
+)
+@pytest.mark.parametrize(
+    "images, lights, kwargs, match",
+    [
+        (np.ones((5, 6)), _LIGHTS, {}, r"images must be \(K, H, W\) with K >= 3, got \(5, 6\)"),
+        (np.ones((4, 5, 6, 1)), _LIGHTS, {}, r"images must be \(K, H, W\).*got \(4, 5, 6, 1\)"),
+        (np.ones((2, 5, 6)), _LIGHTS[:2], {}, r"K >= 3, got \(2, 5, 6\)"),
+        (_IMAGES, _LIGHTS[:, :2], {}, r"lights must be \(K, 3\), got \(4, 2\)"),
+        (_IMAGES, _LIGHTS.ravel(), {}, r"lights must be \(K, 3\), got \(12,\)"),
+        (_IMAGES, _LIGHTS[:3], {}, r"K = images.shape\[0\] = 4, got \(3, 3\)"),
+        (_IMAGES, np.where(np.eye(4, 3) > 0, np.nan, _LIGHTS), {}, "lights must be finite"),
+        (_IMAGES.astype(complex), _LIGHTS, {}, "images must be a real numeric array"),
+        (_IMAGES, _LIGHTS, {"mask": np.ones((6, 5), bool)}, r"mask must be \(H, W\) = \(5, 6\)"),
+        (_IMAGES, _LIGHTS, {"shadow_fraction": 1.5}, "shadow_fraction must be in"),
+        (_IMAGES, _LIGHTS, {"saturation": np.inf}, "saturation must be finite"),
+        (_IMAGES, _LIGHTS, {"min_observations": 2}, "min_observations must be >= 3"),
+        (_IMAGES, _LIGHTS, {"min_observations": 3.5}, "min_observations must be an integer"),
+    ],
+)
 def test_errors(fn, images, lights, kwargs, match):
     with pytest.raises(ValueError, match=match):
         fn(images, lights, **kwargs)
@@ -348,6 +358,7 @@ def test_errors(fn, images, lights, kwargs, match):
 # ----------------------------------------------------------------------------------------------
 # The prepare/launch object
 # ----------------------------------------------------------------------------------------------
+
 
 def _assert_same_result(a, b):
     for name in LambertianResult.__dataclass_fields__:
@@ -368,7 +379,7 @@ def test_solve_object_is_the_one_call_version():
     first = solve.run()
     assert first is solve.output and isinstance(first, LambertianResult)
     _assert_same_result(first, want)
-    first.normals[:] = np.nan                       # the next run overwrites the same arrays
+    first.normals[:] = np.nan  # the next run overwrites the same arrays
     assert solve.run() is first
     _assert_same_result(first, want)
     other = solve.run(out=solve.new_output())

@@ -24,11 +24,11 @@ from kernels.structured_light import (
     lsq_weights,
 )
 
-PHASE_TOL = 1e-5           # rad: noise-free analytic fringes (float32)
-KERNEL_PHASE_TOL = 1e-5    # rad: kernel vs numpy reference, same frames
+PHASE_TOL = 1e-5  # rad: noise-free analytic fringes (float32)
+KERNEL_PHASE_TOL = 1e-5  # rad: kernel vs numpy reference, same frames
 AMPLITUDE_TOL = 1e-5
-STEP_TOL_DEG = 0.05        # measured steps of noise-free frames with harmonics
-RIPPLE_REL_TOL = 0.05      # measured vs first-order analytic harmonic ripple
+STEP_TOL_DEG = 0.05  # measured steps of noise-free frames with harmonics
+RIPPLE_REL_TOL = 0.05  # measured vs first-order analytic harmonic ripple
 
 
 def _wrap(a):
@@ -59,9 +59,9 @@ def _frames(phi, n, step=None, a=0.5, b=0.3, gamma=None, black=0.0, noise=0.0, s
     k = np.arange(n).reshape(n, 1, 1)
     if gamma is None:
         f = a + b * np.cos(phi + k * step)
-    else:      # a projector response: the pattern 1/2 + 1/2 cos through v^gamma, then a, b
+    else:  # a projector response: the pattern 1/2 + 1/2 cos through v^gamma, then a, b
         v = 0.5 + 0.5 * np.cos(phi + k * step)
-        f = a * (black + (1 - black) * v ** gamma)
+        f = a * (black + (1 - black) * v**gamma)
     rng = np.random.default_rng(seed)
     return (f + noise * rng.standard_normal(f.shape)).astype(np.float32)
 
@@ -79,8 +79,13 @@ def assert_same_phase_result(res, ref):
     ok = ~np.isnan(ref.phase)
     assert np.abs(_wrap(res.phase[ok] - ref.phase[ok])).max() < KERNEL_PHASE_TOL
     for name in ("modulation", "mean", "ratio"):
-        np.testing.assert_allclose(getattr(res, name)[ok], getattr(ref, name)[ok],
-                                   atol=AMPLITUDE_TOL, rtol=1e-5, err_msg=name)
+        np.testing.assert_allclose(
+            getattr(res, name)[ok],
+            getattr(ref, name)[ok],
+            atol=AMPLITUDE_TOL,
+            rtol=1e-5,
+            err_msg=name,
+        )
     assert np.array_equal(res.saturated, ref.saturated)
 
 
@@ -88,13 +93,14 @@ def assert_same_phase_result(res, ref):
 # Kernels against references and analytic fringes
 # ----------------------------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("n", [3, 4, 5, 6, 12])
 @pytest.mark.parametrize("per_pixel", [False, True])
 def test_lsq_kernel_matches_reference_and_truth(n, per_pixel):
     phi = _random_phase()
     f = _frames(phi, n)
     f[1, 3, 5] = np.nan
-    f[0, 7, 9] = 0.95                           # saturated, finite
+    f[0, 7, 9] = 0.95  # saturated, finite
     res = PhaseKernel(f, estimator="lsq", saturation=0.9, per_pixel=per_pixel).launch()
     ref = estimate_phase_reference(f, estimator="lsq", saturation=0.9)
     assert_same_phase_result(res, ref)
@@ -126,7 +132,7 @@ def test_lsq_with_a_known_step_that_is_not_2pi_over_n(step_deg):
     f = _frames(phi, 4, step=step)
     res = estimate_phase(f, step_rad=step)
     assert np.abs(_wrap(res.phase - phi)).max() < PHASE_TOL
-    steps = step * np.arange(4) + np.array([0.0, 0.02, -0.01, 0.03])   # per-frame steps
+    steps = step * np.arange(4) + np.array([0.0, 0.02, -0.01, 0.03])  # per-frame steps
     k = np.arange(4).reshape(4, 1, 1)
     f2 = (0.5 + 0.3 * np.cos(phi + steps.reshape(4, 1, 1) + 0 * k)).astype(np.float32)
     res2 = estimate_phase(f2, steps_rad=steps)
@@ -166,6 +172,7 @@ def test_estimator_errors():
 # A projector gamma: the harmonic content and what each estimator makes of it
 # ----------------------------------------------------------------------------------------------
 
+
 def _ripple_coefficient(err, phi, m):
     """(a, b) of err = a cos(m phi) + b sin(m phi) + ... (least squares over the samples)."""
     d = np.stack([np.cos(m * phi), np.sin(m * phi), np.ones_like(phi)], axis=-1).reshape(-1, 3)
@@ -177,12 +184,12 @@ def _ripple_coefficient(err, phi, m):
 def test_gamma_ripple_matches_the_harmonic_content(n):
     g = 2.2
     b = gamma_harmonics(g, 2 * n + 2)
-    assert b[2] == pytest.approx((g - 1) / (g + 2), rel=1e-12)      # B2 / B1 = 1.2 / 4.2
+    assert b[2] == pytest.approx((g - 1) / (g + 2), rel=1e-12)  # B2 / B1 = 1.2 / 4.2
     phi = np.linspace(-np.pi, np.pi, 4096, endpoint=False).reshape(64, 64)
     res = estimate_phase(_frames(phi, n, gamma=g, a=1.0))
     err = _wrap(res.phase - phi)
     a_c, b_s = _ripple_coefficient(err, phi, n)
-    predicted = b[n + 1] - b[n - 1]                 # first order: e = predicted sin(N Phi)
+    predicted = b[n + 1] - b[n - 1]  # first order: e = predicted sin(N Phi)
     assert abs(a_c) < 1e-3 * max(abs(predicted), 1e-3)
     assert b_s == pytest.approx(predicted, rel=RIPPLE_REL_TOL, abs=2e-5)
     # nothing at the orders least squares cancels (first order)
@@ -196,13 +203,14 @@ def test_carre_under_gamma_is_far_worse_than_least_squares():
     e_lsq = _wrap(estimate_phase(f).phase - phi)
     carre = estimate_phase(f, estimator="carre")
     e_carre = _wrap(carre.phase - phi - np.median(_wrap(carre.phase - phi)))
-    assert np.sqrt(np.mean(e_lsq ** 2)) < 0.015
-    assert np.sqrt(np.mean(e_carre ** 2)) > 5 * np.sqrt(np.mean(e_lsq ** 2))
+    assert np.sqrt(np.mean(e_lsq**2)) < 0.015
+    assert np.sqrt(np.mean(e_carre**2)) > 5 * np.sqrt(np.mean(e_lsq**2))
 
 
 # ----------------------------------------------------------------------------------------------
 # Measured phase steps
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.parametrize("n, true_deg", [(4, 90.0), (4, 84.0), (6, 62.0), (3, 120.0)])
 def test_measured_steps_are_not_biased_by_harmonics(n, true_deg):

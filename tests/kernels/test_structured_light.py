@@ -30,22 +30,33 @@ from kernels.structured_light import (
 from tests.kernels.test_phase_estimators import assert_same_phase_result
 
 # Tolerances, stated once.
-PHASE_TOL = 1e-4          # rad: analytic noise-free phase (the brief's ~1e-4)
-KERNEL_PHASE_TOL = 1e-5   # rad: kernel vs numpy reference on the same float32 frames
-AMPLITUDE_TOL = 1e-5      # intensity units: modulation and mean vs analytic A, B
-STEP_TOL = 1e-4           # rad: estimated step vs the true one, noise-free
-UNWRAP_TOL = 1e-3         # rad: unwrapped finest phase vs analytic (phases up to ~150 rad)
-HEIGHT_TOL_MM = 2e-3      # mm: plate height from the ideal simulated rig
-CALIBRATION_RTOL = 1e-3   # calibrated vs geometric phase-to-height constant, ideal rig
-SELECT_TOL_MM = 1e-5      # mm: selection kernel vs reference, and vs hand-worked values
+PHASE_TOL = 1e-4  # rad: analytic noise-free phase (the brief's ~1e-4)
+KERNEL_PHASE_TOL = 1e-5  # rad: kernel vs numpy reference on the same float32 frames
+AMPLITUDE_TOL = 1e-5  # intensity units: modulation and mean vs analytic A, B
+STEP_TOL = 1e-4  # rad: estimated step vs the true one, noise-free
+UNWRAP_TOL = 1e-3  # rad: unwrapped finest phase vs analytic (phases up to ~150 rad)
+HEIGHT_TOL_MM = 2e-3  # mm: plate height from the ideal simulated rig
+CALIBRATION_RTOL = 1e-3  # calibrated vs geometric phase-to-height constant, ideal rig
+SELECT_TOL_MM = 1e-5  # mm: selection kernel vs reference, and vs hand-worked values
 
 THETA_DEG = 35.8
 TAN_THETA = math.tan(math.radians(THETA_DEG))
 FS = 65535.0
 # an ideal camera and projector (as in test_simulator): only the geometry remains
-IDEAL = Optics(pixel_pitch_mm=0.2, noise_sigma=0.0, quantize=False, dark_level=0.0,
-               dark_fixed_pattern=0.0, nonuniformity=0.0, flicker=0.0, projector_pixel_mm=0.0,
-               projector_blur_mm=0.0, projector_levels=0, fringe_black=0.0, shadows=False)
+IDEAL = Optics(
+    pixel_pitch_mm=0.2,
+    noise_sigma=0.0,
+    quantize=False,
+    dark_level=0.0,
+    dark_fixed_pattern=0.0,
+    nonuniformity=0.0,
+    flicker=0.0,
+    projector_pixel_mm=0.0,
+    projector_blur_mm=0.0,
+    projector_levels=0,
+    fringe_black=0.0,
+    shadows=False,
+)
 
 
 def _wrap(a):
@@ -72,6 +83,7 @@ def _random_fringes(shape=(40, 52), step=np.pi / 2, noise=0.003, seed=3):
 # Carré
 # ----------------------------------------------------------------------------------------------
 
+
 def _assert_carre_equal(res, ref):
     for name in ("phase", "modulation", "mean", "ratio"):
         x, y = getattr(res, name), getattr(ref, name)
@@ -82,16 +94,16 @@ def _assert_carre_equal(res, ref):
 
 def test_carre_kernel_matches_reference_on_random_fringes():
     frames, *_ = _random_fringes()
-    frames[2, 3, 4] = np.nan        # a non-finite observation
+    frames[2, 3, 4] = np.nan  # a non-finite observation
     frames[0, 5, 6] = np.inf
-    frames[1, 7, 8] = 0.99          # a saturated, finite one
+    frames[1, 7, 8] = 0.99  # a saturated, finite one
     res = carre_phase(frames, saturation=0.95)
     ref = carre_phase_reference(frames, saturation=0.95)
     assert res.step_rad == pytest.approx(ref.step_rad, abs=1e-6)
     _assert_carre_equal(res, ref)
     assert res.saturated[3, 4] and res.saturated[5, 6] and res.saturated[7, 8]
     assert np.isnan(res.phase[3, 4]) and np.isnan(res.modulation[5, 6])
-    assert np.isfinite(res.phase[7, 8])      # finite but saturated: computed, flagged
+    assert np.isfinite(res.phase[7, 8])  # finite but saturated: computed, flagged
     assert np.array_equal(res.saturated, ((frames >= 0.95) | ~np.isfinite(frames)).any(axis=0))
     # phases lie in (-pi, pi]
     ph = res.phase[np.isfinite(res.phase)]
@@ -100,7 +112,7 @@ def test_carre_kernel_matches_reference_on_random_fringes():
 
 @pytest.mark.parametrize("per_pixel", [False, True])
 def test_carre_both_drivers_agree(per_pixel):
-    frames, *_ = _random_fringes(shape=(9, 70), seed=8)    # width not a multiple of the run
+    frames, *_ = _random_fringes(shape=(9, 70), seed=8)  # width not a multiple of the run
     frames[3, 2, 69] = np.nan
     out = sl.CarreKernel(frames, step_rad=np.pi / 2, saturation=0.9, per_pixel=per_pixel).launch()
     _assert_carre_equal(out, carre_phase_reference(frames, step_rad=np.pi / 2, saturation=0.9))
@@ -110,12 +122,12 @@ def test_carre_both_drivers_agree(per_pixel):
 def test_carre_recovers_a_phase_ramp_for_any_step(step_deg):
     step = math.radians(step_deg)
     rows, cols = np.mgrid[0:24, 0:40]
-    phi = _wrap(0.37 * cols - 0.21 * rows + 0.5)           # a ramp through every quadrant
+    phi = _wrap(0.37 * cols - 0.21 * rows + 0.5)  # a ramp through every quadrant
     a = 0.5 + 0.1 * np.cos(0.1 * cols)
     b = 0.3 + 0.05 * np.sin(0.2 * rows)
     frames = _fringes(a, b, phi, step)
     for fn in (carre_phase, carre_phase_reference):
-        res = fn(frames)                                    # step estimated from the frames
+        res = fn(frames)  # step estimated from the frames
         assert res.step_rad == pytest.approx(step, abs=STEP_TOL)
         assert np.abs(_wrap(res.phase - phi)).max() < PHASE_TOL
         np.testing.assert_allclose(res.modulation, b, atol=AMPLITUDE_TOL)
@@ -132,7 +144,7 @@ def test_carre_with_a_wrong_step_keeps_fringe_positions_and_phase_differences(tr
     true_step, nominal = math.radians(true_step_deg), math.pi / 2
     rows, cols = np.mgrid[0:20, 0:30]
     phi_ref = _wrap(0.45 * cols + 0.1 * rows)
-    dphi = 1.7 * np.sin(0.15 * cols) * np.cos(0.2 * rows)   # object minus reference
+    dphi = 1.7 * np.sin(0.15 * cols) * np.cos(0.2 * rows)  # object minus reference
     ref = carre_phase(_fringes(0.5, 0.3, phi_ref, true_step), step_rad=nominal)
     obj = carre_phase(_fringes(0.45, 0.2, phi_ref + dphi, true_step), step_rad=nominal)
     assert ref.step_rad == nominal
@@ -165,7 +177,7 @@ def test_carre_errors():
     with pytest.raises(ValueError, match="saturation"):
         carre_phase(good, step_rad=1.0, saturation=float("inf"))
     with pytest.raises(ValueError, match="modulation"):
-        carre_phase(np.ones((4, 3, 5)))             # no fringes: no step to estimate
+        carre_phase(np.ones((4, 3, 5)))  # no fringes: no step to estimate
     with pytest.raises(ValueError, match="modulation"):
         estimate_carre_step(np.ones((4, 3, 5)))
     with pytest.raises(ValueError, match="same shape"):
@@ -173,11 +185,12 @@ def test_carre_errors():
 
 
 def test_phase_difference_wraps_to_half_open_interval():
-    d = phase_difference(np.array([3.0, -3.0, np.pi, 0.0, np.nan]),
-                         np.array([-3.0, 3.0, -np.pi, np.pi, 0.0]))
+    d = phase_difference(
+        np.array([3.0, -3.0, np.pi, 0.0, np.nan]), np.array([-3.0, 3.0, -np.pi, np.pi, 0.0])
+    )
     np.testing.assert_allclose(d[:2], [6.0 - 2 * np.pi, 2 * np.pi - 6.0], atol=1e-6)
     assert d[2] == pytest.approx(0.0, abs=1e-6)
-    assert d[3] == pytest.approx(np.pi, abs=1e-6)          # -pi maps to +pi
+    assert d[3] == pytest.approx(np.pi, abs=1e-6)  # -pi maps to +pi
     assert np.isnan(d[4]) and d.dtype == np.float32
 
 
@@ -185,20 +198,21 @@ def test_phase_difference_wraps_to_half_open_interval():
 # Unwrapping
 # ----------------------------------------------------------------------------------------------
 
-CAP_PERIODS = 0.6 * 2.0 ** np.arange(6, -1, -1)     # 38.4 ... 0.6 mm, coarsest first
+CAP_PERIODS = 0.6 * 2.0 ** np.arange(6, -1, -1)  # 38.4 ... 0.6 mm, coarsest first
 
 
 def _cap_height(shape=(64, 64), cap_mm=20.0, radius_mm=25.0):
     """A sphere cap up to cap_mm high over a 50 x 50 mm field."""
-    y, x = np.meshgrid(np.linspace(-25, 25, shape[0]), np.linspace(-25, 25, shape[1]),
-                       indexing="ij")
-    h = np.sqrt(np.maximum(radius_mm ** 2 - x ** 2 - y ** 2, 0.0)) - (radius_mm - cap_mm)
+    y, x = np.meshgrid(
+        np.linspace(-25, 25, shape[0]), np.linspace(-25, 25, shape[1]), indexing="ij"
+    )
+    h = np.sqrt(np.maximum(radius_mm**2 - x**2 - y**2, 0.0)) - (radius_mm - cap_mm)
     return np.maximum(h, 0.0)
 
 
 def _cap_phases(h, periods=CAP_PERIODS, noise=0.0, seed=0):
     """(true finest dphi, (L, H, W) wrapped dphi) for heights h, "toward_light"."""
-    assert periods[0] > 2 * h.max() * TAN_THETA            # the coarsest never wraps
+    assert periods[0] > 2 * h.max() * TAN_THETA  # the coarsest never wraps
     true = -2 * np.pi * h[None] * TAN_THETA / periods[:, None, None]
     rng = np.random.default_rng(seed)
     wrapped = _wrap(true + noise * rng.standard_normal(true.shape)).astype(np.float32)
@@ -210,14 +224,15 @@ def _assert_unwrap_equal(res, ref):
     assert np.array_equal(res.first_error_level, ref.first_error_level)
     assert np.array_equal(np.isnan(res.unwrapped), np.isnan(ref.unwrapped))
     np.testing.assert_allclose(res.unwrapped, ref.unwrapped, atol=1e-4, equal_nan=True)
-    np.testing.assert_allclose(res.max_disagreement, ref.max_disagreement, atol=1e-4,
-                               equal_nan=True)
+    np.testing.assert_allclose(
+        res.max_disagreement, ref.max_disagreement, atol=1e-4, equal_nan=True
+    )
 
 
 def test_unwrap_recovers_sphere_cap_exactly():
     h = _cap_height()
     true, wrapped = _cap_phases(h)
-    assert np.abs(true).max() > 100                         # many fringe orders to find
+    assert np.abs(true).max() > 100  # many fringe orders to find
     res = unwrap_phase(wrapped, CAP_PERIODS)
     assert not res.order_error.any()
     assert (res.first_error_level == -1).all()
@@ -230,7 +245,7 @@ def test_unwrap_recovers_sphere_cap_exactly():
 
 
 def test_unwrap_uses_the_actual_period_ratios():
-    periods = np.array([30.0, 13.0, 5.5, 2.9, 1.3])            # not a doubling series
+    periods = np.array([30.0, 13.0, 5.5, 2.9, 1.3])  # not a doubling series
     h = _cap_height((32, 40), cap_mm=9.0, radius_mm=25.0)
     true, wrapped = _cap_phases(h, periods)
     res = unwrap_phase(wrapped, periods)
@@ -245,15 +260,15 @@ def test_unwrap_with_noise_flags_every_order_error():
     periods = 0.6 * 2.0 ** np.arange(7, -1, -1)
     h = _cap_height((96, 96))
     true, wrapped = _cap_phases(h, periods, noise=0.4, seed=11)
-    raw = unwrap_phase(wrapped, periods, tolerance_rad=np.pi)      # never flags
+    raw = unwrap_phase(wrapped, periods, tolerance_rad=np.pi)  # never flags
     assert not raw.order_error.any()
     wrong = np.abs(raw.unwrapped - true) > np.pi
-    assert wrong.sum() >= 5                                  # noise made order errors ...
+    assert wrong.sum() >= 5  # noise made order errors ...
     res = unwrap_phase(wrapped, periods)
-    assert res.order_error[wrong].all()                      # ... and every one is flagged
+    assert res.order_error[wrong].all()  # ... and every one is flagged
     assert np.isnan(res.unwrapped[res.order_error]).all()
     good = np.isfinite(res.unwrapped)
-    assert np.abs(res.unwrapped[good] - true[good]).max() < np.pi   # right order where kept
+    assert np.abs(res.unwrapped[good] - true[good]).max() < np.pi  # right order where kept
     # the price of the pi/2 tolerance at this (large) noise: false alarms at the Gaussian rate,
     # d_l = r n_{l-1} - n_l with sigma_d = 0.4 sqrt(5) at each of the 7 finer levels
     p_level = math.erfc(DEFAULT_ORDER_TOLERANCE_RAD / (0.4 * math.sqrt(5) * math.sqrt(2)))
@@ -269,8 +284,7 @@ def test_unwrap_flags_coarsest_values_beyond_the_depth_range():
     res = unwrap_phase(wrapped, CAP_PERIODS, coarsest_limit_rad=2.0)
     assert np.array_equal(res.order_error, coarse > 2.0) and (coarse > 2.0).sum() > 10
     assert (res.first_error_level[coarse > 2.0] == 0).all()
-    _assert_unwrap_equal(res, unwrap_phase_reference(wrapped, CAP_PERIODS,
-                                                     coarsest_limit_rad=2.0))
+    _assert_unwrap_equal(res, unwrap_phase_reference(wrapped, CAP_PERIODS, coarsest_limit_rad=2.0))
 
 
 @pytest.mark.parametrize("level", [0, 3])
@@ -293,11 +307,16 @@ def test_unwrap_flags_a_corrupted_level_region(level):
 def test_unwrap_both_drivers_and_non_finite_input(per_pixel):
     rng = np.random.default_rng(2)
     periods = np.array([8.0, 4.0, 2.0, 1.0, 0.5])
-    wrapped = rng.uniform(-np.pi, np.pi, (5, 7, 45)).astype(np.float32)   # many order errors
+    wrapped = rng.uniform(-np.pi, np.pi, (5, 7, 45)).astype(np.float32)  # many order errors
     wrapped[2, 1, 3] = np.nan
     wrapped[0, 6, 44] = np.inf
-    out = sl.UnwrapKernel(wrapped, periods, tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD,
-                          coarsest_limit_rad=3.0, per_pixel=per_pixel).launch()
+    out = sl.UnwrapKernel(
+        wrapped,
+        periods,
+        tolerance_rad=DEFAULT_ORDER_TOLERANCE_RAD,
+        coarsest_limit_rad=3.0,
+        per_pixel=per_pixel,
+    ).launch()
     ref = unwrap_phase_reference(wrapped, periods, coarsest_limit_rad=3.0)
     assert ref.order_error.sum() > 100 and (ref.first_error_level == 0).sum() > 5
     _assert_unwrap_equal(out, ref)
@@ -335,7 +354,7 @@ def test_unwrap_errors():
 # Phase to height, on the simulated rig
 # ----------------------------------------------------------------------------------------------
 
-SIM_PERIODS = [4.8, 2.4, 1.2, 0.6]      # coarsest > 2 h tan(theta) for h up to 3.3 mm
+SIM_PERIODS = [4.8, 2.4, 1.2, 0.6]  # coarsest > 2 h tan(theta) for h up to 3.3 mm
 SIM_SHAPE = (16, 20)
 
 
@@ -345,9 +364,15 @@ def _rig_dphi(height_mm, azimuth_deg, albedo=0.7):
     pl = SimulatedRig(plate(SIM_SHAPE, height_mm, albedo), IDEAL, gain=0.5)
     wrapped, modulation = [], None
     for p in SIM_PERIODS:
-        ref, obj = (carre_phase(np.stack([r.capture("fringe", azimuth_deg, p, k * np.pi / 2)
-                                          for k in range(4)]).astype(np.float32) / FS)
-                    for r in (bg, pl))
+        ref, obj = (
+            carre_phase(
+                np.stack(
+                    [r.capture("fringe", azimuth_deg, p, k * np.pi / 2) for k in range(4)]
+                ).astype(np.float32)
+                / FS
+            )
+            for r in (bg, pl)
+        )
         assert obj.step_rad == pytest.approx(np.pi / 2, abs=1e-3)
         wrapped.append(phase_difference(obj.phase, ref.phase))
         modulation = obj.modulation
@@ -367,8 +392,9 @@ def test_plate_height_from_rig_with_geometric_constant(azimuth_deg):
     np.testing.assert_allclose(phase_to_height(dphi, c), h, atol=HEIGHT_TOL_MM)
     # fringe amplitude of the ideal rig: gain * albedo * cos(theta) / 2 (the simulator's linear
     # interpolation of its fringe table, 64 samples a period, loses ~0.1% of the contrast)
-    np.testing.assert_allclose(modulation, 0.5 * 0.7 * math.cos(math.radians(THETA_DEG)) / 2,
-                               rtol=3e-3)
+    np.testing.assert_allclose(
+        modulation, 0.5 * 0.7 * math.cos(math.radians(THETA_DEG)) / 2, rtol=3e-3
+    )
 
 
 def test_calibrated_constant_matches_geometry_on_rig():
@@ -378,7 +404,7 @@ def test_calibrated_constant_matches_geometry_on_rig():
     c_geo = geometric_height_per_radian(SIM_PERIODS[-1], THETA_DEG, "toward_light")
     assert abs(cal.height_per_radian - c_geo) / abs(c_geo) < CALIBRATION_RTOL
     assert 0 <= cal.uncertainty < 1e-3 * abs(c_geo)
-    c, u = cal                                               # unpacks as (c, uncertainty)
+    c, u = cal  # unpacks as (c, uncertainty)
     dphi, _ = _rig_dphi(2.1, 300.0)
     np.testing.assert_allclose(phase_to_height(dphi, c), 2.1, atol=HEIGHT_TOL_MM)
 
@@ -390,7 +416,7 @@ def test_phase_to_height_constants_and_calibration_statistics():
     rng = np.random.default_rng(0)
     dphi = -10.0 + 0.1 * rng.standard_normal((50, 60))
     dphi[0, :5] = np.nan
-    dphi[1, :5] = 100.0                                      # excluded through valid
+    dphi[1, :5] = 100.0  # excluded through valid
     valid = np.ones(dphi.shape, bool)
     valid[1, :5] = False
     cal = calibrate_height_per_radian(dphi, 1.5, valid)
@@ -428,21 +454,26 @@ def test_phase_to_height_errors():
 # Selection over the azimuths
 # ----------------------------------------------------------------------------------------------
 
+
 def _hand_cases():
     """Five azimuths, four pixels worked by hand (see the assertions)."""
     nan = np.nan
-    h = np.array([
-        [1.00, 1.02, 0.98, 1.50, nan],       # equal weights; 1.50 an outlier
-        [3.00, 3.01, nan, nan, nan],          # only two azimuths: a hole
-        [5.00, 5.01, 5.02, nan, nan],         # third azimuth's weight below 10% of the best
-        [2.00, 2.05, 2.30, 1.96, nan],        # weighted: 2.00 carries weight 3
-    ]).T.reshape(5, 1, 4)
-    w = np.array([
-        [1.0, 1.0, 1.0, 1.0, 1.0],
-        [1.0, 1.0, 1.0, 1.0, 1.0],
-        [1.0, 1.0, 0.05, 1.0, 1.0],
-        [3.0, 1.0, 1.0, 1.0, nan],
-    ]).T.reshape(5, 1, 4)
+    h = np.array(
+        [
+            [1.00, 1.02, 0.98, 1.50, nan],  # equal weights; 1.50 an outlier
+            [3.00, 3.01, nan, nan, nan],  # only two azimuths: a hole
+            [5.00, 5.01, 5.02, nan, nan],  # third azimuth's weight below 10% of the best
+            [2.00, 2.05, 2.30, 1.96, nan],  # weighted: 2.00 carries weight 3
+        ]
+    ).T.reshape(5, 1, 4)
+    w = np.array(
+        [
+            [1.0, 1.0, 1.0, 1.0, 1.0],
+            [1.0, 1.0, 1.0, 1.0, 1.0],
+            [1.0, 1.0, 0.05, 1.0, 1.0],
+            [3.0, 1.0, 1.0, 1.0, nan],
+        ]
+    ).T.reshape(5, 1, 4)
     return h.astype(np.float32), w.astype(np.float32)
 
 
@@ -460,7 +491,7 @@ def test_selection_rule_on_hand_worked_pixels(fn):
     assert np.isnan(res.height[0, 1:3]).all() and np.isnan(res.uncertainty[0, 1:3]).all()
     # pixel 3: weighted median 2.00, 2.30 rejected, mean (3*2.00 + 2.05 + 1.96) / 5
     assert res.height[0, 3] == pytest.approx(10.01 / 5, abs=SELECT_TOL_MM)
-    ss = 3 * 0.002 ** 2 + 0.048 ** 2 + 0.042 ** 2
+    ss = 3 * 0.002**2 + 0.048**2 + 0.042**2
     assert res.uncertainty[0, 3] == pytest.approx(math.sqrt(ss / (5 * 2)), abs=SELECT_TOL_MM)
     # min_agree = 2 fills pixels 1 and 2
     res2 = fn(h, w, min_agree=2, tolerance_mm=0.1)
@@ -469,7 +500,7 @@ def test_selection_rule_on_hand_worked_pixels(fn):
     # a zero tolerance keeps only values equal to the median: pixel 3's 2.00
     res3 = fn(h, w, min_agree=1, tolerance_mm=0.0)
     assert res3.n_agree[0, 3] == 1 and res3.height[0, 3] == pytest.approx(2.0)
-    assert np.isnan(res3.uncertainty[0, 3])                 # n = 1: no spread to estimate
+    assert np.isnan(res3.uncertainty[0, 3])  # n = 1: no spread to estimate
 
 
 def test_selection_kernel_matches_reference_with_outliers_and_nans():
@@ -479,21 +510,20 @@ def test_selection_kernel_matches_reference_with_outliers_and_nans():
     h = truth[None] + 0.01 * rng.standard_normal((n_az,) + shape)
     outlier = rng.uniform(size=h.shape) < 0.2
     h[outlier] += rng.choice([-1, 1], outlier.sum()) * rng.uniform(0.3, 2.0, outlier.sum())
-    h[rng.uniform(size=h.shape) < 0.3] = np.nan              # shadowed / flagged
-    h[:, 0, :10] = np.nan                                    # no data at all
+    h[rng.uniform(size=h.shape) < 0.3] = np.nan  # shadowed / flagged
+    h[:, 0, :10] = np.nan  # no data at all
     w = rng.uniform(0.05, 1.0, h.shape)
     w[rng.uniform(size=h.shape) < 0.02] = np.nan
     h, w = h.astype(np.float32), w.astype(np.float32)
     tol = np.full(shape, 0.05, np.float32)
-    tol[:, :20] = 0.08                                       # a per-pixel tolerance map
+    tol[:, :20] = 0.08  # a per-pixel tolerance map
     res = select_height(h, w, min_agree=3, tolerance_mm=tol)
     ref = select_height_reference(h, w, min_agree=3, tolerance_mm=tol)
     assert np.array_equal(res.n_valid, ref.n_valid)
     assert np.array_equal(res.n_agree, ref.n_agree)
     assert np.array_equal(np.isnan(res.height), np.isnan(ref.height))
     np.testing.assert_allclose(res.height, ref.height, atol=SELECT_TOL_MM, equal_nan=True)
-    np.testing.assert_allclose(res.uncertainty, ref.uncertainty, atol=SELECT_TOL_MM,
-                               equal_nan=True)
+    np.testing.assert_allclose(res.uncertainty, ref.uncertainty, atol=SELECT_TOL_MM, equal_nan=True)
     # holes exactly where fewer than three agree; outliers never pull the result
     holes = np.isnan(res.height)
     assert np.array_equal(holes, res.n_agree < 3)

@@ -51,12 +51,23 @@ def test_falloff_function():
 def test_robust_rounds_recover_the_falloff_and_unbiased_normals(a, b):
     img, lights, n_true, inside, albedo = _sphere(a, b)
     lam = lambertian_stereo(img, lights, shadow_fraction=0.1, mask=inside)
-    plain = robust_ward_refine(img, lights, lam.normals, lam.albedo, lam.valid, 0.6, 0.0, 1.0,
-                               refit=False, diffuse_falloff=False)
+    plain = robust_ward_refine(
+        img,
+        lights,
+        lam.normals,
+        lam.albedo,
+        lam.valid,
+        0.6,
+        0.0,
+        1.0,
+        refit=False,
+        diffuse_falloff=False,
+    )
     err_plain = angular_error_deg(plain.normals, n_true)[inside]
     assert err_plain.mean() > 1.0  # the falloff biases the Lambertian model's normals
-    r = robust_ward_refine(img, lights, lam.normals, lam.albedo, lam.valid, 0.6, 0.0, 1.0,
-                           refit=False)
+    r = robust_ward_refine(
+        img, lights, lam.normals, lam.albedo, lam.valid, 0.6, 0.0, 1.0, refit=False
+    )
     assert (r.params["falloff_a"], r.params["falloff_b"]) == (a, b)
     err = angular_error_deg(r.normals, n_true)[inside]
     assert err.max() < MAX_ERROR_DEG, err.max()
@@ -66,7 +77,8 @@ def test_robust_rounds_recover_the_falloff_and_unbiased_normals(a, b):
 def test_no_falloff_chosen_on_a_lambertian_sphere():
     img, lights, n_true, inside, _ = _sphere(0.0, 1.0)
     lam = lambertian_stereo(img, lights, shadow_fraction=0.1, mask=inside)
-    r = robust_ward_refine(img, lights, lam.normals, lam.albedo, lam.valid, 0.6, 0.0, 1.0,
-                           refit=False)
+    r = robust_ward_refine(
+        img, lights, lam.normals, lam.albedo, lam.valid, 0.6, 0.0, 1.0, refit=False
+    )
     assert r.params["falloff_a"] == 0.0
     assert angular_error_deg(r.normals, n_true)[inside].max() < MAX_ERROR_DEG

@@ -49,6 +49,7 @@ from ._ward_helpers import (
 # The model
 # ----------------------------------------------------------------------------------------------
 
+
 def _random_unit(rng, n):
     v = rng.normal(size=(n, 3))
     return v / np.linalg.norm(v, axis=1, keepdims=True)
@@ -58,24 +59,31 @@ def test_taichi_model_matches_ward_shading():
     rng = np.random.default_rng(0)
     lights = _random_unit(rng, 9)
     lights[:, 2] = np.abs(lights[:, 2])
-    normals = _random_unit(rng, 4000)            # every direction, back-facing included
+    normals = _random_unit(rng, 4000)  # every direction, back-facing included
     # Singular cases: grazing view (n_z ~ 0), grazing light (n.L ~ 0), n.H <= 0, the pole.
     grazing = np.array([[1.0, 0.0, 1e-5], [0.0, -1.0, 0.0], [0.6, 0.8, 0.0]])
     along = lights[:3] + 1e-6 * rng.normal(size=(3, 3))
     h = lights[0] + [0, 0, 1]
     anti_h = -h / np.linalg.norm(h)
     perp = np.cross(lights[1], [0.0, 0.0, 1.0])
-    normals = np.concatenate([normals, grazing, along, [anti_h], [perp / np.linalg.norm(perp)],
-                              [[0.0, 0.0, 1.0]]])
+    normals = np.concatenate(
+        [normals, grazing, along, [anti_h], [perp / np.linalg.norm(perp)], [[0.0, 0.0, 1.0]]]
+    )
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     for rho_L, rho_s, beta in [BALLBEARING, (0.85, 0.0, 0.2), (0.1, 0.6, 0.05), (0.3, 0.2, 0.9)]:
         d, s, _ = ward.ward_terms(normals, lights, beta)
-        got = rho_L * d.astype(np.float64) + rho_s * s.astype(np.float64)      # (N, K)
-        want = np.stack([ward_shading(normals, lights[k], rho_L, rho_s, beta)
-                         for k in range(len(lights))], axis=1)
+        got = rho_L * d.astype(np.float64) + rho_s * s.astype(np.float64)  # (N, K)
+        want = np.stack(
+            [ward_shading(normals, lights[k], rho_L, rho_s, beta) for k in range(len(lights))],
+            axis=1,
+        )
         np.testing.assert_allclose(got, want, rtol=MODEL_RTOL, atol=MODEL_ATOL)
-        np.testing.assert_allclose(ward_intensity(normals, lights, rho_L, rho_s, beta).T, want,
-                                   rtol=NUMPY_MODEL_RTOL, atol=NUMPY_MODEL_ATOL)
+        np.testing.assert_allclose(
+            ward_intensity(normals, lights, rho_L, rho_s, beta).T,
+            want,
+            rtol=NUMPY_MODEL_RTOL,
+            atol=NUMPY_MODEL_ATOL,
+        )
         assert np.all(np.isfinite(got))
 
 
@@ -99,17 +107,19 @@ def test_slope_model_derivatives():
     np.testing.assert_allclose(i_m, ward_intensity(m, lights, a, rho_s, beta), atol=1e-12)
     # numpy derivatives == central differences, away from the kinks (n.L = 0, the clamps)
     h = 1e-6
-    fd_p = (ward.slope_model_reference(p + h, q, a, rho_s, beta, lights)[0]
-            - ward.slope_model_reference(p - h, q, a, rho_s, beta, lights)[0]) / (2 * h)
-    fd_q = (ward.slope_model_reference(p, q + h, a, rho_s, beta, lights)[0]
-            - ward.slope_model_reference(p, q - h, a, rho_s, beta, lights)[0]) / (2 * h)
+    fd_p = (
+        ward.slope_model_reference(p + h, q, a, rho_s, beta, lights)[0]
+        - ward.slope_model_reference(p - h, q, a, rho_s, beta, lights)[0]
+    ) / (2 * h)
+    fd_q = (
+        ward.slope_model_reference(p, q + h, a, rho_s, beta, lights)[0]
+        - ward.slope_model_reference(p, q - h, a, rho_s, beta, lights)[0]
+    ) / (2 * h)
     ci = ward_intensity(m, lights, 1.0, 0.0, beta)
     smooth = ci > 0.01
     assert smooth.mean() > 0.5
-    np.testing.assert_allclose(di_p[smooth], fd_p[smooth], rtol=DERIV_RTOL_FD,
-                               atol=DERIV_ATOL_FD)
-    np.testing.assert_allclose(di_q[smooth], fd_q[smooth], rtol=DERIV_RTOL_FD,
-                               atol=DERIV_ATOL_FD)
+    np.testing.assert_allclose(di_p[smooth], fd_p[smooth], rtol=DERIV_RTOL_FD, atol=DERIV_ATOL_FD)
+    np.testing.assert_allclose(di_q[smooth], fd_q[smooth], rtol=DERIV_RTOL_FD, atol=DERIV_ATOL_FD)
 
 
 def test_hemisphere_grid():
@@ -135,8 +145,15 @@ _VALID = np.ones((5, 6), bool)
 
 
 def _search(**kw):
-    args = dict(images=_IMAGES, lights=_LIGHTS, init_normals=_NORMALS, valid=_VALID,
-                rho_L=0.2, rho_s=0.1, beta=0.2)
+    args = dict(
+        images=_IMAGES,
+        lights=_LIGHTS,
+        init_normals=_NORMALS,
+        valid=_VALID,
+        rho_L=0.2,
+        rho_s=0.1,
+        beta=0.2,
+    )
     args.update(kw)
     return ward_normal_search(**args)
 
@@ -153,39 +170,42 @@ def _fit(**kw):
     return fit_ward_brdf(**args)
 
 
-@pytest.mark.parametrize("fn, kwargs, match", [
-    (_search, dict(images=np.ones((2, 5, 6))), r"K >= 3"),
-    (_search, dict(images=np.ones((5, 6))), r"\(K, H, W\)"),
-    (_search, dict(images=np.ones((4, 5, 6), bool)), r"real numeric"),
-    (_search, dict(lights=_LIGHTS[:3]), r"K = images.shape\[0\] = 4"),
-    (_search, dict(lights=np.ones((4, 2))), r"lights must be \(K, 3\)"),
-    (_search, dict(lights=2 * _LIGHTS), r"unit vectors"),
-    (_search, dict(lights=np.full((4, 3), np.nan)), r"finite"),
-    (_search, dict(init_normals=np.ones((5, 6))), r"init_normals must be \(H, W, 3\)"),
-    (_search, dict(valid=np.ones((6, 5), bool)), r"valid must be \(H, W\)"),
-    (_search, dict(mode="local"), r"mode must be one of global, per_pixel"),
-    (_search, dict(rho_L=None), r"rho_L"),
-    (_search, dict(rho_s=-0.1), r"rho_s"),
-    (_search, dict(beta=0.0), r"beta"),
-    (_search, dict(shadow_fraction=1.5), r"shadow_fraction"),
-    (_search, dict(saturation=np.inf), r"saturation"),
-    (_search, dict(grid=0), r"grid must be"),
-    (_search, dict(grid=np.ones((3, 2))), r"grid must be"),
-    (_search, dict(grid=[[1.0, 0.0, 0.0]]), r"face the camera"),
-    (_search, dict(gn_steps=-1), r"gn_steps"),
-    (_search, dict(gn_steps=1.5), r"gn_steps"),
-    (_fit, dict(mode="both"), r"mode must be one of"),
-    (_fit, dict(normals=np.ones((5, 6, 2))), r"normals must be \(H, W, 3\)"),
-    (_fit, dict(max_pixels=0), r"max_pixels"),
-    (_fit, dict(betas=[0.1, -0.2]), r"betas"),
-    (_fit, dict(initial=(0.2, 0.1)), r"initial"),
-    (_fit, dict(profile_steps=-2), r"profile_steps"),
-    (_alternation, dict(images=np.ones((2, 5, 6))), r"K >= 3"),
-    (_alternation, dict(mode="pixel"), r"mode must be one of"),
-    (_alternation, dict(tol=0.0), r"tol"),
-    (_alternation, dict(max_iterations=0), r"max_iterations"),
-    (_alternation, dict(init_normals=np.ones((5, 6, 4))), r"init_normals"),
-])
+@pytest.mark.parametrize(
+    "fn, kwargs, match",
+    [
+        (_search, dict(images=np.ones((2, 5, 6))), r"K >= 3"),
+        (_search, dict(images=np.ones((5, 6))), r"\(K, H, W\)"),
+        (_search, dict(images=np.ones((4, 5, 6), bool)), r"real numeric"),
+        (_search, dict(lights=_LIGHTS[:3]), r"K = images.shape\[0\] = 4"),
+        (_search, dict(lights=np.ones((4, 2))), r"lights must be \(K, 3\)"),
+        (_search, dict(lights=2 * _LIGHTS), r"unit vectors"),
+        (_search, dict(lights=np.full((4, 3), np.nan)), r"finite"),
+        (_search, dict(init_normals=np.ones((5, 6))), r"init_normals must be \(H, W, 3\)"),
+        (_search, dict(valid=np.ones((6, 5), bool)), r"valid must be \(H, W\)"),
+        (_search, dict(mode="local"), r"mode must be one of global, per_pixel"),
+        (_search, dict(rho_L=None), r"rho_L"),
+        (_search, dict(rho_s=-0.1), r"rho_s"),
+        (_search, dict(beta=0.0), r"beta"),
+        (_search, dict(shadow_fraction=1.5), r"shadow_fraction"),
+        (_search, dict(saturation=np.inf), r"saturation"),
+        (_search, dict(grid=0), r"grid must be"),
+        (_search, dict(grid=np.ones((3, 2))), r"grid must be"),
+        (_search, dict(grid=[[1.0, 0.0, 0.0]]), r"face the camera"),
+        (_search, dict(gn_steps=-1), r"gn_steps"),
+        (_search, dict(gn_steps=1.5), r"gn_steps"),
+        (_fit, dict(mode="both"), r"mode must be one of"),
+        (_fit, dict(normals=np.ones((5, 6, 2))), r"normals must be \(H, W, 3\)"),
+        (_fit, dict(max_pixels=0), r"max_pixels"),
+        (_fit, dict(betas=[0.1, -0.2]), r"betas"),
+        (_fit, dict(initial=(0.2, 0.1)), r"initial"),
+        (_fit, dict(profile_steps=-2), r"profile_steps"),
+        (_alternation, dict(images=np.ones((2, 5, 6))), r"K >= 3"),
+        (_alternation, dict(mode="pixel"), r"mode must be one of"),
+        (_alternation, dict(tol=0.0), r"tol"),
+        (_alternation, dict(max_iterations=0), r"max_iterations"),
+        (_alternation, dict(init_normals=np.ones((5, 6, 4))), r"init_normals"),
+    ],
+)
 def test_errors(fn, kwargs, match):
     with pytest.raises(ValueError, match=match):
         fn(**kwargs)
@@ -193,8 +213,9 @@ def test_errors(fn, kwargs, match):
 
 def test_reference_errors_like_kernel():
     with pytest.raises(ValueError, match=r"K >= 3"):
-        ward_normal_search_reference(np.ones((2, 5, 6)), _LIGHTS[:2], _NORMALS, _VALID,
-                                     0.2, 0.1, 0.2)
+        ward_normal_search_reference(
+            np.ones((2, 5, 6)), _LIGHTS[:2], _NORMALS, _VALID, 0.2, 0.1, 0.2
+        )
     with pytest.raises(ValueError, match=r"beta must be > 0"):
         ward_intensity(_NORMALS, _LIGHTS, 0.2, 0.1, 0.0)
 
@@ -217,6 +238,7 @@ def test_warm_searches_give_the_gridded_result(mode):
 # ----------------------------------------------------------------------------------------------
 # The prepare/launch objects and the public model and rule
 # ----------------------------------------------------------------------------------------------
+
 
 def assert_same_fit(a, b):
     """Every field equal (NaN equal to NaN: sigma_rho_L in per_pixel mode)."""
@@ -260,8 +282,9 @@ def test_search_object_is_the_one_call_version(mode):
     assert np.median(moved) < DRIVERS_ANGLE_TOL
     if mode == "global":
         assert moved.max() < SEARCH_ANGLE_TOL
-    assert np.all(warm.psi[want.valid] <= want.psi[want.valid] * (1 + SEARCH_PSI_RTOL)
-                  + SEARCH_PSI_ATOL)
+    assert np.all(
+        warm.psi[want.valid] <= want.psi[want.valid] * (1 + SEARCH_PSI_RTOL) + SEARCH_PSI_ATOL
+    )
 
 
 def test_search_object_errors():
@@ -280,10 +303,12 @@ def test_search_object_errors():
     small = WardSearch(_IMAGES[:, :2, :2], _LIGHTS, _VALID[:2, :2]).new_output()
     with pytest.raises(ValueError, match=r"out.normals must be .* shape \(5, 6, 3\)"):
         search.run(_NORMALS, out=small)
-    for kwargs, match in ((dict(images=np.ones((2, 5, 6))), "K >= 3"),
-                          (dict(valid=np.ones((6, 5), bool)), r"valid must be \(H, W\)"),
-                          (dict(lights=2 * _LIGHTS), "unit vectors"),
-                          (dict(mode="both"), "mode must be one of")):
+    for kwargs, match in (
+        (dict(images=np.ones((2, 5, 6))), "K >= 3"),
+        (dict(valid=np.ones((6, 5), bool)), r"valid must be \(H, W\)"),
+        (dict(lights=2 * _LIGHTS), "unit vectors"),
+        (dict(mode="both"), "mode must be one of"),
+    ):
         args = dict(images=_IMAGES, lights=_LIGHTS, valid=_VALID) | kwargs
         with pytest.raises(ValueError, match=match):
             WardSearch(**args)
@@ -295,12 +320,14 @@ def test_fit_problem_is_the_one_call_version(mode):
     its observations and normals gives the same fit."""
     images, lights, _, lam, valid = ward_sphere(NOISE)
     want = fit_ward_brdf(images, lights, lam.normals, valid, mode=mode, max_pixels=900)
-    problem = WardFitProblem.from_images(images, lights, lam.normals, valid, mode=mode,
-                                         max_pixels=900)
+    problem = WardFitProblem.from_images(
+        images, lights, lam.normals, valid, mode=mode, max_pixels=900
+    )
     assert problem.n_pixels == 900 == problem.pixel_indices.size
     assert problem.observations.shape == (len(lights), 900)
-    np.testing.assert_array_equal(problem.normals,
-                                  lam.normals.reshape(-1, 3)[problem.pixel_indices])
+    np.testing.assert_array_equal(
+        problem.normals, lam.normals.reshape(-1, 3)[problem.pixel_indices]
+    )
     assert_same_fit(problem.fit(), want)
     evaluations = problem.evaluations
     assert evaluations > len(ward.BETA_GRID)
@@ -321,14 +348,15 @@ def test_fit_problem_matches_numpy_reference():
     theta = np.array([0.25, 0.18, np.log(0.3)])
     got, want = problem.evaluate(theta), ref.evaluate(theta)
     np.testing.assert_allclose(got.psi, want.psi, rtol=REDUCTION_RTOL)
-    np.testing.assert_allclose(got.jtj, want.jtj, rtol=REDUCTION_RTOL,
-                               atol=REDUCTION_RTOL * abs(want.jtj).max())
-    np.testing.assert_allclose(got.jtr, want.jtr, rtol=REDUCTION_RTOL,
-                               atol=REDUCTION_RTOL * abs(want.jtr).max())
+    np.testing.assert_allclose(
+        got.jtj, want.jtj, rtol=REDUCTION_RTOL, atol=REDUCTION_RTOL * abs(want.jtj).max()
+    )
+    np.testing.assert_allclose(
+        got.jtr, want.jtr, rtol=REDUCTION_RTOL, atol=REDUCTION_RTOL * abs(want.jtr).max()
+    )
     assert (got.n_observations, got.n_pixels) == (want.n_observations, want.n_pixels)
     a, b = problem.fit(), ref.fit()
-    np.testing.assert_allclose([a.rho_L, a.rho_s, a.beta], [b.rho_L, b.rho_s, b.beta],
-                               rtol=1e-4)
+    np.testing.assert_allclose([a.rho_L, a.rho_s, a.beta], [b.rho_L, b.rho_s, b.beta], rtol=1e-4)
     np.testing.assert_allclose([b.rho_L, b.rho_s, b.beta], BALLBEARING, rtol=PARAM_RTOL)
 
 
@@ -336,14 +364,15 @@ def test_fit_problem_errors():
     obs = np.full((4, 7), 0.5)
     n = np.tile([0.0, 0.0, 1.0], (7, 1))
     for args, kwargs, match in (
-            ((np.ones(7), n, _LIGHTS), {}, r"observations must be \(K, P\)"),
-            ((-obs, n, _LIGHTS), {}, "finite and >= 0"),
-            ((np.where(obs > 0, np.nan, obs), n, _LIGHTS), {}, "finite and >= 0"),
-            ((obs, n[:5], _LIGHTS), {}, r"normals must be \(P, 3\) = \(7, 3\)"),
-            ((obs, n, _LIGHTS[:3]), {}, r"K = images.shape\[0\] = 4"),
-            ((obs, n, 2 * _LIGHTS), {}, "unit vectors"),
-            ((obs, n, _LIGHTS), dict(mode="local"), "mode must be one of"),
-            ((obs, n, _LIGHTS), dict(profile_steps=-1), "profile_steps")):
+        ((np.ones(7), n, _LIGHTS), {}, r"observations must be \(K, P\)"),
+        ((-obs, n, _LIGHTS), {}, "finite and >= 0"),
+        ((np.where(obs > 0, np.nan, obs), n, _LIGHTS), {}, "finite and >= 0"),
+        ((obs, n[:5], _LIGHTS), {}, r"normals must be \(P, 3\) = \(7, 3\)"),
+        ((obs, n, _LIGHTS[:3]), {}, r"K = images.shape\[0\] = 4"),
+        ((obs, n, 2 * _LIGHTS), {}, "unit vectors"),
+        ((obs, n, _LIGHTS), dict(mode="local"), "mode must be one of"),
+        ((obs, n, _LIGHTS), dict(profile_steps=-1), "profile_steps"),
+    ):
         with pytest.raises(ValueError, match=match):
             WardFitProblem(*args, **kwargs)
     with pytest.raises(ValueError, match=r"observations must be \(K, P\)"):
@@ -361,10 +390,12 @@ def test_usable_observations_kernel_matches_reference():
     images[rng.uniform(size=images.shape) < 0.02] = np.inf
     valid = rng.uniform(size=images.shape[1:]) < 0.8
     for sat in (None, 1.0):
-        obs, n_used, v = ward.usable_observations(images, valid, shadow_fraction=0.3,
-                                                  saturation=sat)
-        ref, n_ref = ward.usable_observations_reference(images, valid, shadow_fraction=0.3,
-                                                        saturation=sat)
+        obs, n_used, v = ward.usable_observations(
+            images, valid, shadow_fraction=0.3, saturation=sat
+        )
+        ref, n_ref = ward.usable_observations_reference(
+            images, valid, shadow_fraction=0.3, saturation=sat
+        )
         assert obs.shape == images.shape and obs.dtype == np.float32
         np.testing.assert_array_equal(obs, ref)
         np.testing.assert_array_equal(n_used, n_ref)
@@ -395,5 +426,6 @@ def test_model_terms_shapes_and_errors():
         ward.ward_terms_reference(normals, lights, -1.0)
     with pytest.raises(ValueError, match="one length"):
         ward.slope_model_terms(np.zeros(3), np.zeros(4), np.zeros(3), 0.1, 0.3, lights)
-    assert ward.slope_model_terms(np.zeros(0), np.zeros(0), np.zeros(0), 0.1, 0.3,
-                                  lights).shape == (0, 5, 6)
+    assert ward.slope_model_terms(
+        np.zeros(0), np.zeros(0), np.zeros(0), 0.1, 0.3, lights
+    ).shape == (0, 5, 6)

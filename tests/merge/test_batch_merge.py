@@ -26,9 +26,18 @@ CFG = MergeConfig(truth_samples=20_000)
 
 def _records(collection, outroot: Path, status="skipped"):
     """Batch records of items already reconstructed (their output folders exist)."""
-    return [{"object": it.object, "face": it.face, "key": it.key, "out": str(outroot / it.key),
-             "metadata": it.metadata, "status": status, "fingerprint": f"fp-{it.key}"}
-            for it in collection]
+    return [
+        {
+            "object": it.object,
+            "face": it.face,
+            "key": it.key,
+            "out": str(outroot / it.key),
+            "metadata": it.metadata,
+            "status": status,
+            "fingerprint": f"fp-{it.key}",
+        }
+        for it in collection
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -37,16 +46,22 @@ def outroot(tmp_path_factory):
     solid = make_solid(seed=2, size_mm=(16.0, 11.0, 6.0))
     mesh = solid.mesh(PITCH / 2)
     for face, pose in FACES.items():  # object t1: poses in a column, faces named freely
-        write_truth_face(root / "out" / "t1" / face, solid, pose_for(pose, mesh[0]), PITCH,
-                         mesh=mesh)
+        write_truth_face(
+            root / "out" / "t1" / face, solid, pose_for(pose, mesh[0]), PITCH, mesh=mesh
+        )
     for pose in ("obverse", "right-edge"):  # object t2: faces named after their poses
-        write_truth_face(root / "out" / "t2" / pose, solid, pose_for(pose, mesh[0]), PITCH,
-                         mesh=mesh)
+        write_truth_face(
+            root / "out" / "t2" / pose, solid, pose_for(pose, mesh[0]), PITCH, mesh=mesh
+        )
     lines = ["path,object,face,pose"]
     lines += [f"scans/t1-{f},t1,{f},{p}" for f, p in FACES.items()]
-    lines += ["scans/t2-obv,t2,obverse,", "scans/t2-right,t2,right-edge,",
-              "scans/t3-obv,t3,obverse,obverse", "scans/t3-x,t3,x,",  # one pose missing
-              "scans/t4,t4,obverse,obverse"]  # a single face: nothing to merge
+    lines += [
+        "scans/t2-obv,t2,obverse,",
+        "scans/t2-right,t2,right-edge,",
+        "scans/t3-obv,t3,obverse,obverse",
+        "scans/t3-x,t3,x,",  # one pose missing
+        "scans/t4,t4,obverse,obverse",
+    ]  # a single face: nothing to merge
     (root / "collection.csv").write_text("\n".join(lines) + "\n")
     return root
 
@@ -55,8 +70,9 @@ def outroot(tmp_path_factory):
 def first_run(outroot):
     col = load_collection(outroot / "collection.csv")
     recs = _records(col, outroot / "out")
-    return recs, merge_objects(recs, outroot / "out", outroot, cfg_hash="h1", config=CFG,
-                               render=False)
+    return recs, merge_objects(
+        recs, outroot / "out", outroot, cfg_hash="h1", config=CFG, render=False
+    )
 
 
 def test_batch_merges_each_object_from_its_declared_poses(outroot, first_run):
@@ -84,22 +100,28 @@ def test_batch_merge_skips_an_unchanged_object_and_redoes_a_changed_one(outroot,
     recs = [r for r in first_run[0] if r["object"] in ("t1", "t2")]
     first = {m["object"]: m for m in first_run[1]}
     stamp = Path(first["t1"]["model"]).stat().st_mtime_ns
-    again = {m["object"]: m for m in merge_objects(recs, outroot / "out", outroot,
-                                                   cfg_hash="h1", config=CFG, render=False)}
+    again = {
+        m["object"]: m
+        for m in merge_objects(
+            recs, outroot / "out", outroot, cfg_hash="h1", config=CFG, render=False
+        )
+    }
     assert again["t1"]["status"] == "skipped" and again["t2"]["status"] == "skipped"
     assert Path(again["t1"]["model"]).stat().st_mtime_ns == stamp
     assert np.isclose(again["t1"]["truth_rms_um"], first["t1"]["truth_rms_um"])
     # another configuration: merged again; a face reconstructed anew (status ok): merged again
     recs2 = [r for r in recs if r["object"] == "t2"]
-    redo = merge_objects(recs2, outroot / "out", outroot, cfg_hash="h2", config=CFG,
-                         render=False)
+    redo = merge_objects(recs2, outroot / "out", outroot, cfg_hash="h2", config=CFG, render=False)
     assert [m["status"] for m in redo] == ["ok"]
     recs2[0] = {**recs2[0], "status": "ok"}
-    redo = merge_objects(recs2, outroot / "out", outroot, cfg_hash="h2", config=CFG,
-                         render=False)
+    redo = merge_objects(recs2, outroot / "out", outroot, cfg_hash="h2", config=CFG, render=False)
     assert [m["status"] for m in redo] == ["ok"]
-    assert [m["status"] for m in merge_objects(recs, outroot / "out", outroot, cfg_hash="h1",
-                                               config=CFG, render=False)] == ["skipped", "ok"]
+    assert [
+        m["status"]
+        for m in merge_objects(
+            recs, outroot / "out", outroot, cfg_hash="h1", config=CFG, render=False
+        )
+    ] == ["skipped", "ok"]
 
 
 def test_batch_merge_names_a_failed_face(outroot):
@@ -114,6 +136,7 @@ def test_batch_command_has_merge():
     import argparse
 
     from scripts import cli_batch
+
     p = argparse.ArgumentParser()
     sub = p.add_subparsers()
     cli_batch.register(sub)

@@ -24,8 +24,14 @@ def _scan(folder, camera: Camera, frame_format: str, seed: int = 0):
         a[0, :3] = fs  # saturated pixels in every frame
         return a.astype(camera.dtype)
 
-    with ScanWriter(folder, geometry=geo, camera=camera, frame_format=frame_format,
-                    fsync=False, background_reflectance=0.9) as w:
+    with ScanWriter(
+        folder,
+        geometry=geo,
+        camera=camera,
+        frame_format=frame_format,
+        fsync=False,
+        background_reflectance=0.9,
+    ) as w:
         for _ in range(3):
             w.add_frame(img(0.0, 0.03), "dark")
         for a in AZ:

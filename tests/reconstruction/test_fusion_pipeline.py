@@ -26,9 +26,9 @@ TABLET_RMS_MAX_MM = 0.010
 COLOR_REL_MAX = 0.03
 EXTENT_REL = 0.01
 # The fusion issue's bars (done-when), on the default reconstruction of each simulated target:
-NORMALS_RATIO_MAX = 1.25        # final-surface normals' mean error <= this x the photometric
-WEDGE_MARGIN_MM = 0.002         # worst final wedge-depth error <= the SL's worst + this
-RIM_TRIM_MAX = 0.01             # object fraction the final may leave out of the SL's pixels
+NORMALS_RATIO_MAX = 1.25  # final-surface normals' mean error <= this x the photometric
+WEDGE_MARGIN_MM = 0.002  # worst final wedge-depth error <= the SL's worst + this
+RIM_TRIM_MAX = 0.01  # object fraction the final may leave out of the SL's pixels
 # (heights: final RMS and mean |dev| <= the structured light's on the same scan, no margin)
 
 
@@ -65,14 +65,16 @@ def test_fused_surface_beats_both_inputs(sims, target, pitch):
     n_fin = rep["regions"]["object"]["normals_deg"]["mean"]
     n_ps = rep["regions_photometric"]["object"]["normals_deg"]["mean"]
     assert n_fin <= NORMALS_RATIO_MAX * n_ps, (n_fin, n_ps)
-    if "sphere" in rep:             # the paper's comparison (top set equal), mean |dev|
+    if "sphere" in rep:  # the paper's comparison (top set equal), mean |dev|
         d_sl = rep["sphere"]["structured_light"]["deviation"]["mean_abs_mm"]
         d_fin = rep["sphere"]["final"]["deviation"]["mean_abs_mm"]
         assert d_fin <= d_sl, (d_fin, d_sl)
     if "tablet" in rep:
         w = rep["tablet"]["wedge_summary"]
-        assert w["final_error_mm"]["max_abs"] <= w["structured_light_error_mm"]["max_abs"] + \
-            WEDGE_MARGIN_MM, w
+        assert (
+            w["final_error_mm"]["max_abs"]
+            <= w["structured_light_error_mm"]["max_abs"] + WEDGE_MARGIN_MM
+        ), w
     if "block" in rep:
         assert rep["block"]["final"]["std_mm"] <= rep["block"]["structured_light"]["std_mm"]
 
@@ -97,7 +99,9 @@ def test_result_json_reports_the_frequency_split_and_the_solver(ball):
     assert long_["final_minus_normals_rms_mm"] > 3 * short["final_minus_normals_rms_mm"]
     assert long_["final_minus_sl_rms_mm"] < 0.1 * long_["final_minus_normals_rms_mm"]
     total = f["frequency_bands"]["total_rms_mm"]["final_minus_sl"]
-    assert np.sum([b["final_minus_sl_rms_mm"] ** 2 for b in bands]) == pytest.approx(total ** 2, rel=1e-6)
+    assert np.sum([b["final_minus_sl_rms_mm"] ** 2 for b in bands]) == pytest.approx(
+        total**2, rel=1e-6
+    )
 
 
 def test_mouseball_final_surface(ball):
@@ -106,9 +110,12 @@ def test_mouseball_final_surface(ball):
     truth = tifffile.imread(scan / "truth" / "height.tif")
     obj = read_image(scan / "truth" / "object_mask.png") > 0
     d = (h - truth)[obj]
-    assert np.isfinite(d).mean() >= 1 - RIM_TRIM_MAX    # the rim test leaves out a few rim pixels
+    assert np.isfinite(d).mean() >= 1 - RIM_TRIM_MAX  # the rim test leaves out a few rim pixels
     d = d[np.isfinite(d)]
-    assert np.abs(d).mean() <= BALL_MEAN_ABS_MAX_MM and d.std() <= BALL_STD_MAX_MM, (d.mean(), d.std())
+    assert np.abs(d).mean() <= BALL_MEAN_ABS_MAX_MM and d.std() <= BALL_STD_MAX_MM, (
+        d.mean(),
+        d.std(),
+    )
     H, W = h.shape
     yy, xx = np.mgrid[0:H, 0:W]
     in95 = np.hypot(xx + 0.5 - W / 2, yy + 0.5 - H / 2) * 0.1 < 0.95 * 22.7 / 2
@@ -119,8 +126,10 @@ def test_mouseball_final_surface(ball):
 def test_paper_fusion_stays_selectable(sims, tmp_path):
     """--fusion paper: the paper's sweep with its stop rule, the same output files."""
     out = tmp_path / "paper"
-    assert main(["reconstruct", str(sims.scan("flat", 0.05)), str(out), "--fusion", "paper",
-                 "-q"]) == 0
+    assert (
+        main(["reconstruct", str(sims.scan("flat", 0.05)), str(out), "--fusion", "paper", "-q"])
+        == 0
+    )
     f = json.loads((out / "result.json").read_text())["fusion"]
     assert f["method"] == "paper"
     assert f["sweeps"] >= 10 and len(f["history"]) == f["sweeps"]
@@ -136,7 +145,7 @@ def test_flat_block_final_std(sims):
     h = tifffile.imread(out / "height.tif")
     H, W = h.shape
     c = 20  # ±1 mm at 0.05 mm
-    assert h[H // 2 - c:H // 2 + c, W // 2 - c:W // 2 + c].std() <= FLAT_STD_MAX_MM
+    assert h[H // 2 - c : H // 2 + c, W // 2 - c : W // 2 + c].std() <= FLAT_STD_MAX_MM
 
 
 def test_tablet_height_colour_and_mesh(tablet):

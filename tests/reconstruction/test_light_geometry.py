@@ -24,8 +24,9 @@ def _plane_phase(shape, pitch, azimuth_deg, period, sign=1.0, ripple=0.0, noise=
     a = math.radians(azimuth_deg)
     psi = sign * 2 * np.pi * (x * math.cos(a) + y * math.sin(a)) / period + 0.7
     # a projector-gamma-like phase error: a ripple at 4× the fringe frequency
-    psi = psi + ripple * np.sin(4 * psi) + noise * np.random.default_rng(seed).standard_normal(
-        shape)
+    psi = (
+        psi + ripple * np.sin(4 * psi) + noise * np.random.default_rng(seed).standard_normal(shape)
+    )
     return np.angle(np.exp(1j * psi))
 
 
@@ -33,8 +34,10 @@ def _plane_phase(shape, pitch, azimuth_deg, period, sign=1.0, ripple=0.0, noise=
 def test_fringe_direction_recovers_a_known_azimuth_despite_ripple_and_noise(azimuth):
     phi = _plane_phase((180, 200), 0.05, azimuth, 0.6, ripple=0.1, noise=0.02)
     est = reference_fringe_direction(phi, 0.6, 0.05, "toward_light", nominal_deg=round(azimuth))
-    assert est.measured_deg == pytest.approx(azimuth % 360, abs=2e-3) or \
-        abs(est.measured_deg - 360 - azimuth) < 2e-3
+    assert (
+        est.measured_deg == pytest.approx(azimuth % 360, abs=2e-3)
+        or abs(est.measured_deg - 360 - azimuth) < 2e-3
+    )
     assert est.period_mm == pytest.approx(0.6, rel=1e-4)
     assert est.uncertainty_deg < 2e-3
     assert est.difference_deg == pytest.approx(azimuth - round(azimuth), abs=2e-3)
@@ -96,10 +99,17 @@ def test_light_geometry_warns_beyond_the_tolerances_and_gives_the_light_directio
     assert "polar angle" in lg.warnings[1]
     L = lg.light_directions()
     t = math.radians(36.3)
-    np.testing.assert_allclose(L[1], [math.sin(t) * math.cos(math.radians(120.3)),
-                                      math.sin(t) * math.sin(math.radians(120.3)), math.cos(t)])
-    quiet = light_geometry(az, 36.2, _Cal(36.3), "file", "toward_light",
-                           LightGeometryConfig(azimuth_tolerance_deg=0.5))
+    np.testing.assert_allclose(
+        L[1],
+        [
+            math.sin(t) * math.cos(math.radians(120.3)),
+            math.sin(t) * math.sin(math.radians(120.3)),
+            math.cos(t),
+        ],
+    )
+    quiet = light_geometry(
+        az, 36.2, _Cal(36.3), "file", "toward_light", LightGeometryConfig(azimuth_tolerance_deg=0.5)
+    )
     assert quiet.warnings == () and quiet.polar_source == "calibration file"
     none = light_geometry(az, 35.8, None, "geometry", "toward_light")
     assert none.polar_measured_deg is None and none.polar_deg == 35.8
@@ -110,8 +120,14 @@ def test_light_geometry_warns_beyond_the_tolerances_and_gives_the_light_directio
 def test_reconstruct_measures_the_simulated_rig_geometry(sims, capsys):
     """A known stage error and polar error, recovered from the scan and used for the normals."""
     from scripts.cli import main
-    over = dict(n_azimuths=6, color=False, stage_zero_offset_deg=0.15,
-                stage_offset_sigma_deg=0.1, polar_error_deg=0.6)
+
+    over = dict(
+        n_azimuths=6,
+        color=False,
+        stage_zero_offset_deg=0.15,
+        stage_offset_sigma_deg=0.1,
+        polar_error_deg=0.6,
+    )
     scan = sims.scan("mouseball", 0.25, **over)
     truth = json.loads((scan / "truth" / "result.json").read_text())["rig"]
     out = scan.parent / (scan.name + "_lg")
@@ -128,9 +144,9 @@ def test_reconstruct_measures_the_simulated_rig_geometry(sims, capsys):
     assert len(res["warnings"]) == 2
     # photometric stereo with the measured directions beats the nominal ones
     nominal = scan.parent / (scan.name + "_lg_nominal")
-    assert main(["reconstruct", str(scan), str(nominal), "-q", "--light-geometry",
-                 "nominal"]) == 0
+    assert main(["reconstruct", str(scan), str(nominal), "-q", "--light-geometry", "nominal"]) == 0
     from acquisition.evaluation.metrics import evaluate
+
     e_meas = evaluate(out, scan / "truth")["regions_photometric"]["object"]["normals_deg"]
     e_nom = evaluate(nominal, scan / "truth")["regions_photometric"]["object"]["normals_deg"]
     assert e_meas["mean"] < 0.5 * e_nom["mean"], (e_meas, e_nom)
@@ -154,6 +170,10 @@ def test_realistic_profile_light_geometry_within_the_bars(sims):
     obj = np.array([a["object_measured_deg"] for a in lg["azimuths"]])
     true_obj = np.array(truth["azimuths_true_deg"]["object"])
     err_obj = (obj - true_obj + 180) % 360 - 180
-    print("object-visit azimuth errors", err_obj, "reference-visit azimuths against the object "
-          "visit", (measured - true_obj + 180) % 360 - 180)
+    print(
+        "object-visit azimuth errors",
+        err_obj,
+        "reference-visit azimuths against the object visit",
+        (measured - true_obj + 180) % 360 - 180,
+    )
     assert np.abs(err_obj).max() < 0.01

@@ -20,7 +20,7 @@ PITCH, PERIOD, THETA = 0.05, 0.6, 35.0
 
 def _surface(shape):
     x, y = pixel_grid(*shape, PITCH)
-    return 0.4 * np.exp(-((x - 0.3) ** 2 + y ** 2) / 0.8) + 0.05 * np.sin(3 * x) * np.cos(2 * y)
+    return 0.4 * np.exp(-((x - 0.3) ** 2 + y**2) / 0.8) + 0.05 * np.sin(3 * x) * np.cos(2 * y)
 
 
 def _heights(shape, azimuths, offsets_deg, sign=1.0, noise=1e-3, seed=1):
@@ -38,8 +38,13 @@ def _heights(shape, azimuths, offsets_deg, sign=1.0, noise=1e-3, seed=1):
     out = np.empty((len(azimuths), H, W), np.float32)
     for k, (a, d) in enumerate(zip(azimuths, offsets_deg)):
         p, q = math.radians(a), math.radians(a + d)
-        rot = sign * 2 * np.pi / PERIOD * (x * (math.cos(q) - math.cos(p))
-                                          + y * (math.sin(q) - math.sin(p)))
+        rot = (
+            sign
+            * 2
+            * np.pi
+            / PERIOD
+            * (x * (math.cos(q) - math.cos(p)) + y * (math.sin(q) - math.sin(p)))
+        )
         ha = c * (rot + h / c) + noise * rng.standard_normal(shape)
         u = perpendicular_coordinate(shape, PITCH, a)
         ha[(u > 0.2) & (u < 0.5)] = np.nan  # a shadow, different at every azimuth
@@ -50,9 +55,18 @@ def _heights(shape, azimuths, offsets_deg, sign=1.0, noise=1e-3, seed=1):
 
 
 def _dirs(azimuths):
-    return [AzimuthEstimate(nominal_deg=a, measured_deg=a, uncertainty_deg=0.001,
-                            period_mm=PERIOD, period_uncertainty_mm=0.0, pixels=1,
-                            nominal_period_mm=PERIOD) for a in azimuths]
+    return [
+        AzimuthEstimate(
+            nominal_deg=a,
+            measured_deg=a,
+            uncertainty_deg=0.001,
+            period_mm=PERIOD,
+            period_uncertainty_mm=0.0,
+            pixels=1,
+            nominal_period_mm=PERIOD,
+        )
+        for a in azimuths
+    ]
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0])
@@ -62,8 +76,9 @@ def test_known_azimuth_offsets_are_recovered(sign):
     heights, c = _heights((120, 140), az, offsets, sign=sign)
     tilts = visit_tilts(heights, az, PITCH)
     assert tilts is not None and tilts.iterations < 60
-    got, unc = tilts.azimuth_offsets_deg(c, np.full(az.size, PERIOD),
-                                         "toward_light" if sign > 0 else "away_from_light")
+    got, unc = tilts.azimuth_offsets_deg(
+        c, np.full(az.size, PERIOD), "toward_light" if sign > 0 else "away_from_light"
+    )
     # 1 µm height noise over a 6 mm field: the offsets to ~1e-4°
     np.testing.assert_allclose(got, offsets, atol=1e-3)
     assert np.all(unc > 0) and np.all(np.abs(got - offsets) < 6 * unc + 2e-4)

@@ -37,10 +37,17 @@ def analytic_edge(shape, angle_deg, sigma, lo=0.1, hi=0.8, sub=12):
 
 
 # two of the six (angle, sigma) cases in the quick run; the other four are slow (CI runs them)
-@pytest.mark.parametrize("angle, sigma", [
-    (5.0, 0.4), (-8.0, 0.7),
-    *[pytest.param(a, s, marks=pytest.mark.slow)
-      for a, s in ((5.0, 0.7), (5.0, 1.0), (-8.0, 0.4), (-8.0, 1.0))]])
+@pytest.mark.parametrize(
+    "angle, sigma",
+    [
+        (5.0, 0.4),
+        (-8.0, 0.7),
+        *[
+            pytest.param(a, s, marks=pytest.mark.slow)
+            for a, s in ((5.0, 0.7), (5.0, 1.0), (-8.0, 0.4), (-8.0, 1.0))
+        ],
+    ],
+)
 def test_slanted_edge_recovers_the_psf(sigma, angle):
     img = analytic_edge((96, 80), angle, sigma)
     m = measure_slanted_edge(img)
@@ -68,8 +75,9 @@ def test_slanted_edge_errors():
     with pytest.raises(OpticsError, match="slant"):
         measure_slanted_edge(analytic_edge((64, 64), 0.0, 0.7))
     with pytest.raises(OpticsError, match="contrast"):
-        measure_slanted_edge(np.full((64, 64), 0.5) + 1e-3 * np.random.default_rng(1)
-                             .standard_normal((64, 64)))
+        measure_slanted_edge(
+            np.full((64, 64), 0.5) + 1e-3 * np.random.default_rng(1).standard_normal((64, 64))
+        )
     img = analytic_edge((64, 64), 5.0, 0.7)
     img[3, 3] = np.nan
     with pytest.raises(OpticsError, match="non-finite"):
@@ -83,9 +91,11 @@ def test_simulated_edge_frame_gives_the_simulated_psf():
     camera noise) measures the PSF σ it was rendered with."""
     from acquisition.simulator import quick_config
     from acquisition.simulator.edge import render_slanted_edge
+
     for sigma in (0.5, 0.7):
-        cfg = quick_config("tablet", 0.05, image_shape=(128, 128), profile="realistic",
-                           psf_sigma_px=sigma)
+        cfg = quick_config(
+            "tablet", 0.05, image_shape=(128, 128), profile="realistic", psf_sigma_px=sigma
+        )
         edge, darks = render_slanted_edge(cfg)
         assert edge.dtype == np.uint16 and len(darks) == 8
         cal = calibrate_camera_from_frames(edge, darks, 65535)
@@ -94,9 +104,11 @@ def test_simulated_edge_frame_gives_the_simulated_psf():
 
 # --- the calibration file and the option ------------------------------------------------------
 
+
 def test_camera_calibration_file(tmp_path):
-    cal = CameraCalibration(psf=CameraPSF(0.69, 0.002), edge=None, source="edge.png",
-                            date="2024-01-01")
+    cal = CameraCalibration(
+        psf=CameraPSF(0.69, 0.002), edge=None, source="edge.png", date="2024-01-01"
+    )
     path = cal.save(tmp_path / "camera.json")
     back = load_camera_calibration(path)
     assert back.psf == cal.psf and back.source == "edge.png"
@@ -107,8 +119,15 @@ def test_camera_calibration_file(tmp_path):
     with pytest.raises(OpticsError, match="not found"):
         camera_psf_option(str(tmp_path / "missing.json"))
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"format": "reliefscan-camera-calibration", "format_version": 1,
-                               "psf": {"kind": "gaussian"}}))
+    bad.write_text(
+        json.dumps(
+            {
+                "format": "reliefscan-camera-calibration",
+                "format_version": 1,
+                "psf": {"kind": "gaussian"},
+            }
+        )
+    )
     with pytest.raises(OpticsError, match="psf: malformed"):
         load_camera_calibration(bad)
     bad.write_text(json.dumps({"format": "reliefscan-calibration"}))
@@ -127,11 +146,13 @@ def test_noise_sigma_of_structured_images():
 
 def test_config_errors_name_the_field():
     with pytest.raises(ValueError, match="photometric_deconvolution"):
-        restore_photometric(np.zeros((3, 8, 8), np.float32),
-                            CorrectionConfig(photometric_deconvolution="lucy"))
+        restore_photometric(
+            np.zeros((3, 8, 8), np.float32), CorrectionConfig(photometric_deconvolution="lucy")
+        )
     with pytest.raises(ValueError, match="camera_psf_sigma_px"):
-        restore_photometric(np.zeros((3, 8, 8), np.float32),
-                            CorrectionConfig(camera_psf_sigma_px=-1))
+        restore_photometric(
+            np.zeros((3, 8, 8), np.float32), CorrectionConfig(camera_psf_sigma_px=-1)
+        )
 
 
 def test_default_config_restores_nothing():
@@ -144,6 +165,7 @@ def test_default_config_restores_nothing():
 
 # --- in the reconstruction --------------------------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def blurred_tablet(sims):
     """A tablet field at 0.1 mm, 96 x 96 px, camera PSF σ 0.7 px (no colour frames)."""
@@ -153,6 +175,7 @@ def blurred_tablet(sims):
 def test_corrector_restores_fringe_frames_on_request(blurred_tablet):
     from acquisition.scan import load_scan
     from kernels.deconvolution import filter_stack
+
     scan = load_scan(blurred_tablet)
     frames = scan.select("fringe", azimuth_deg=0.0, period_mm=scan.periods("fringe")[-1])
     with Corrector(scan) as plain:
@@ -184,18 +207,33 @@ def test_compensation_from_a_camera_calibration(blurred_tablet, tmp_path):
     which PSF was used and where it came from."""
     from acquisition.evaluation.metrics import evaluate
     from scripts.cli import main
+
     cam = tmp_path / "camera.json"
-    assert main(["calibrate-camera", str(cam), "--rig",
-                 "sim:tablet,pitch=0.1,shape=96x96,psf_sigma_px=0.7,no_color", "-q"]) == 0
+    assert (
+        main(
+            [
+                "calibrate-camera",
+                str(cam),
+                "--rig",
+                "sim:tablet,pitch=0.1,shape=96x96,psf_sigma_px=0.7,no_color",
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert load_camera_calibration(cam).psf.sigma_px == pytest.approx(0.7, abs=0.01)
     outs = {}
     for name, extra in (("plain", []), ("tv", ["--camera-psf", str(cam)])):
         out = tmp_path / name
-        assert main(["reconstruct", str(blurred_tablet), str(out), "-q", "--fusion", "sor"]
-                    + extra) == 0
+        assert (
+            main(["reconstruct", str(blurred_tablet), str(out), "-q", "--fusion", "sor"] + extra)
+            == 0
+        )
         rep = evaluate(out, blurred_tablet, report_dir=None)
-        outs[name] = (rep["regions_photometric"]["object"]["normals_deg"]["mean"],
-                      json.loads((out / "result.json").read_text()))
+        outs[name] = (
+            rep["regions_photometric"]["object"]["normals_deg"]["mean"],
+            json.loads((out / "result.json").read_text()),
+        )
     (e_plain, r_plain), (e_tv, r_tv) = outs["plain"], outs["tv"]
     assert e_plain > 3.0
     assert e_tv < 1.1 and e_tv < PS_GAIN * e_plain
@@ -210,8 +248,20 @@ def test_compensation_from_a_camera_calibration(blurred_tablet, tmp_path):
 
 def test_reconstruct_refuses_a_bad_camera_psf(blurred_tablet, tmp_path, capsys):
     from scripts.cli import main
-    assert main(["reconstruct", str(blurred_tablet), str(tmp_path / "o"), "-q",
-                 "--camera-psf", str(tmp_path / "nope.json")]) == 2
+
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(blurred_tablet),
+                str(tmp_path / "o"),
+                "-q",
+                "--camera-psf",
+                str(tmp_path / "nope.json"),
+            ]
+        )
+        == 2
+    )
     assert "camera calibration file not found" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
 
@@ -222,6 +272,7 @@ def test_calibrate_camera_from_frame_files(tmp_path, capsys):
     from acquisition.simulator import quick_config
     from acquisition.simulator.edge import render_slanted_edge
     from scripts.cli import main
+
     cfg = quick_config("tablet", 0.05, image_shape=(96, 120), psf_sigma_px=0.6)
     edge, darks = render_slanted_edge(cfg, angle_deg=-6.0)
     write_png(tmp_path / "edge.png", edge)
@@ -236,6 +287,8 @@ def test_calibrate_camera_from_frame_files(tmp_path, capsys):
     assert main(args) == 2  # exists: refused without --overwrite
     assert "exists" in capsys.readouterr().err
     write_png(tmp_path / "flat.png", np.full((64, 64), 30000, np.uint16))
-    assert main(["calibrate-camera", str(tmp_path / "c2.json"), "--edge",
-                 str(tmp_path / "flat.png")]) == 2
+    assert (
+        main(["calibrate-camera", str(tmp_path / "c2.json"), "--edge", str(tmp_path / "flat.png")])
+        == 2
+    )
     assert not (tmp_path / "c2.json").exists()

@@ -29,8 +29,8 @@ from kernels.structured_light import (
 )
 from tests.kernels.test_phase_estimators import gamma_harmonics
 
-RESIDUAL_FRACTION_MAX = 0.10     # done-when: ripple after < 10 % of before (gamma 2.2 alone)
-KERNEL_TOL = 2e-5                # rad: LUT kernel vs the curve itself
+RESIDUAL_FRACTION_MAX = 0.10  # done-when: ripple after < 10 % of before (gamma 2.2 alone)
+KERNEL_TOL = 2e-5  # rad: LUT kernel vs the curve itself
 SHAPE = (240, 320)
 PERIOD_PX = 13.7
 
@@ -42,13 +42,13 @@ def _wrap(a):
 def _gamma_frames(phi, n, gamma=2.2, albedo=1.0, black=0.0, noise=0.002, seed=0):
     k = np.arange(n).reshape(n, 1, 1)
     v = 0.5 + 0.5 * np.cos(phi + 2 * np.pi * k / n)
-    f = albedo * (black + (1 - black) * v ** gamma)
+    f = albedo * (black + (1 - black) * v**gamma)
     rng = np.random.default_rng(seed)
     return (f + noise * rng.standard_normal(f.shape)).astype(np.float32)
 
 
 def _scene(seed=0):
-    yy, xx = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(np.float64)
+    yy, xx = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]].astype(np.float64)
     ref = 2 * np.pi * (0.93 * xx + 0.37 * yy) / PERIOD_PX + 0.3
     bump = 6.0 * np.exp(-(((xx - 170) / 60) ** 2 + ((yy - 110) / 45) ** 2))
     obj = ref + bump
@@ -91,7 +91,8 @@ def test_gamma_ripple_is_removed_on_the_reference_and_the_object(n):
         assert after < RESIDUAL_FRACTION_MAX * before, (n, before, after)
         # and the phase itself is no worse anywhere than its noise allows
         assert np.sqrt(np.mean(_wrap(fixed - truth) ** 2)) < np.sqrt(
-            np.mean(_wrap(res.phase - truth) ** 2))
+            np.mean(_wrap(res.phase - truth) ** 2)
+        )
 
 
 def test_height_ripple_of_the_phase_difference_drops():
@@ -111,8 +112,13 @@ def test_height_ripple_of_the_phase_difference_drops():
 
 
 def test_compensation_kernel_matches_reference_and_inverts():
-    curve = HarmonicCurve(orders=(4, 8), coefficients=np.array([[0.02, -0.01], [0.004, 0.003]]),
-                          samples=0, period_px=10.0, residual_rms=0.0)
+    curve = HarmonicCurve(
+        orders=(4, 8),
+        coefficients=np.array([[0.02, -0.01], [0.004, 0.003]]),
+        samples=0,
+        period_px=10.0,
+        residual_rms=0.0,
+    )
     rng = np.random.default_rng(0)
     truth = rng.uniform(-np.pi, np.pi, (37, 91))
     measured = _wrap(truth + curve(truth)).astype(np.float32)
@@ -128,21 +134,29 @@ def test_compensation_kernel_matches_reference_and_inverts():
     # the mean correction
     mean = rng.uniform(0.2, 0.8, truth.shape).astype(np.float32)
     got = CompensationKernel(None, mean_curve=curve).mean(mean, truth.astype(np.float32))
-    np.testing.assert_allclose(got, correct_mean_reference(mean, truth.astype(np.float32), curve),
-                               rtol=1e-4)
-    assert compensate_phase(measured, None) is not None      # no curve: the phase unchanged
+    np.testing.assert_allclose(
+        got, correct_mean_reference(mean, truth.astype(np.float32), curve), rtol=1e-4
+    )
+    assert compensate_phase(measured, None) is not None  # no curve: the phase unchanged
 
 
 def test_only_reproducible_invertible_curves_are_compensable():
     def curve(coef, validated):
-        return HarmonicCurve(orders=(3,), coefficients=np.array([coef]), samples=1,
-                             period_px=10.0, residual_rms=0.0, validated_rms=validated)
+        return HarmonicCurve(
+            orders=(3,),
+            coefficients=np.array([coef]),
+            samples=1,
+            period_px=10.0,
+            residual_rms=0.0,
+            validated_rms=validated,
+        )
+
     assert compensable(curve([0.05, 0.0], 0.001)) == (True, "")
-    ok, why = compensable(curve([0.05, 0.0], 0.03))         # halves disagree: noise
+    ok, why = compensable(curve([0.05, 0.0], 0.03))  # halves disagree: noise
     assert not ok and "reproducible" in why
-    ok, why = compensable(curve([0.3, 0.0], 0.001))         # 1 + e' = 1 - 0.9 somewhere
+    ok, why = compensable(curve([0.3, 0.0], 0.001))  # 1 + e' = 1 - 0.9 somewhere
     assert not ok and "folds" in why
-    assert compensable(curve([0.25, 0.0], 0.001))[0]       # 1 + e' >= 0.25: Newton inverts it
+    assert compensable(curve([0.25, 0.0], 0.001))[0]  # 1 + e' >= 0.25: Newton inverts it
     ok, why = compensable(curve([0.34, 0.0], 0.001))
     assert not ok and "folds" in why
     assert not compensable(None)[0]
@@ -176,12 +190,13 @@ def test_too_few_fringes_give_no_curve():
 # The fringe mean's ripple and the photometric guard
 # ----------------------------------------------------------------------------------------------
 
+
 def test_fringe_mean_ripple_matches_the_harmonic_content_and_is_corrected():
-    g, n = 2.6, 3                   # the 3-step mean keeps harmonics 3, 6, ...: a visible ripple
+    g, n = 2.6, 3  # the 3-step mean keeps harmonics 3, 6, ...: a visible ripple
     ref_phi, obj_phi, albedo = _scene(seed=8)
     frames = _gamma_frames(obj_phi, n, gamma=g, albedo=albedo, noise=0.0005, seed=9)
     res = estimate_phase(frames)
-    white = (albedo * 1.0).astype(np.float32)        # the same light, a uniform pattern of 1
+    white = (albedo * 1.0).astype(np.float32)  # the same light, a uniform pattern of 1
     # the mean of N steps is the profile's mean plus harmonics kN: relative ripple B3 / B0
     b = gamma_harmonics(g, 6)
     rel = b[3] / b[0]

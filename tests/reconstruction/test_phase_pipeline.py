@@ -31,14 +31,14 @@ THETA = 35.8
 PERIODS = (4.8, 2.4, 1.2, 0.6)
 SHAPE = (120, 160)
 AZIMUTHS = (20.0, 140.0, 260.0)
-LEVEL = 0.8            # white level, fraction of full scale
-NOISE = 0.0001         # of full scale: the phase noise (~3e-4 rad) far below the ripple
+LEVEL = 0.8  # white level, fraction of full scale
+NOISE = 0.0001  # of full scale: the phase noise (~3e-4 rad) far below the ripple
 DOME_MM = 0.4
-RIPPLE_REDUCTION = 0.2    # height error RMS with compensation / without, at most (see below)
+RIPPLE_REDUCTION = 0.2  # height error RMS with compensation / without, at most (see below)
 
 
 def _dome():
-    rows, cols = np.mgrid[0:SHAPE[0], 0:SHAPE[1]].astype(np.float64)
+    rows, cols = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]].astype(np.float64)
     r2 = ((cols - 85) / 55.0) ** 2 + ((rows - 58) / 45.0) ** 2
     return DOME_MM * np.clip(1 - r2, 0, None) ** 2, rows, cols
 
@@ -57,12 +57,22 @@ def gamma_scan(tmp_path_factory):
         img = LEVEL * v + NOISE * rng.standard_normal(SHAPE)
         return np.clip(np.round(img * fs), 0, fs).astype(np.uint16)
 
-    geometry = Geometry(pixel_pitch_mm=PITCH, height=SHAPE[0], width=SHAPE[1],
-                        polar_angle_deg=THETA, azimuths_deg=AZIMUTHS)
+    geometry = Geometry(
+        pixel_pitch_mm=PITCH,
+        height=SHAPE[0],
+        width=SHAPE[1],
+        polar_angle_deg=THETA,
+        azimuths_deg=AZIMUTHS,
+    )
     tan = math.tan(math.radians(THETA))
-    with ScanWriter(folder, geometry=geometry, camera=Camera(16, Response("linear")),
-                    phase_increases="toward_light", metadata={"object": "gamma dome"},
-                    fsync=False) as w:
+    with ScanWriter(
+        folder,
+        geometry=geometry,
+        camera=Camera(16, Response("linear")),
+        phase_increases="toward_light",
+        metadata={"object": "gamma dome"},
+        fsync=False,
+    ) as w:
         w.add_frame(np.zeros(SHAPE, np.uint16), "dark")
         for a in AZIMUTHS:
             c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
@@ -73,15 +83,23 @@ def gamma_scan(tmp_path_factory):
                     phi = 2 * np.pi * (x * c + y * s - height * tan) / p
                     for k in range(4):
                         v = (0.5 + 0.5 * np.cos(phi + k * np.pi / 2)) ** GAMMA
-                        w.add_frame(frame(refl * v), role, azimuth_deg=a, period_mm=p,
-                                    step_index=k, nominal_step_deg=90)
+                        w.add_frame(
+                            frame(refl * v),
+                            role,
+                            azimuth_deg=a,
+                            period_mm=p,
+                            step_index=k,
+                            nominal_step_deg=90,
+                        )
     return folder
 
 
 def _run(scan, **structured):
-    cfg = ReconstructConfig(photometric=PhotometricConfig(model="lambertian"),
-                            structured=StructuredLightConfig(**structured),
-                            fusion=FusionConfig(enabled=False))
+    cfg = ReconstructConfig(
+        photometric=PhotometricConfig(model="lambertian"),
+        structured=StructuredLightConfig(**structured),
+        fusion=FusionConfig(enabled=False),
+    )
     return reconstruct(scan, None, cfg)
 
 
@@ -108,8 +126,8 @@ def test_gamma_ripple_compensated_over_a_scan(gamma_scan):
             else:
                 assert not pc["estimated"] and pc["reason"] == "off"
             judged = [row for row in az["steps"] if row["far_from_nominal"] is not None]
-            assert len(judged) >= 2                 # the coarse periods have too few fringes
-            for row in judged:     # 6.7 to 13 fringes across 160 px, B2/B1 = 0.29: within 0.5
+            assert len(judged) >= 2  # the coarse periods have too few fringes
+            for row in judged:  # 6.7 to 13 fringes across 160 px, B2/B1 = 0.29: within 0.5
                 assert abs(row["measured_step_deg"] - 90.0) < 0.5
         if comp:
             assert r["phase_ripple_rad"]["azimuths_compensated"] == len(AZIMUTHS)
@@ -125,8 +143,21 @@ def test_gamma_ripple_compensated_over_a_scan(gamma_scan):
 @pytest.mark.slow
 def test_carre_option_runs_and_is_reported(gamma_scan, tmp_path):
     out = tmp_path / "out"
-    assert main(["reconstruct", str(gamma_scan), str(out), "--phase-estimator", "carre",
-                 "--model", "lambertian", "-q"]) == 0
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(gamma_scan),
+                str(out),
+                "--phase-estimator",
+                "carre",
+                "--model",
+                "lambertian",
+                "-q",
+            ]
+        )
+        == 0
+    )
     r = json.loads((out / "result.json").read_text())
     assert r["config"]["structured"]["estimator"] == "carre"
     sl = r["structured_light"]
@@ -139,6 +170,7 @@ def test_carre_option_runs_and_is_reported(gamma_scan, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # The simulated rig: N steps, a wrong step, rig maps
 # ----------------------------------------------------------------------------------------------
+
 
 @pytest.mark.slow
 def test_six_step_scan_of_the_simulated_rig(tmp_path):
@@ -163,7 +195,7 @@ def test_six_step_scan_of_the_simulated_rig(tmp_path):
     h = rec.structured.height
     H, W = h.shape
     c = int(round(1.0 / 0.2))
-    centre = h[H // 2 - c:H // 2 + c, W // 2 - c:W // 2 + c]
+    centre = h[H // 2 - c : H // 2 + c, W // 2 - c : W // 2 + c]
     assert np.isfinite(centre).all() and abs(float(centre.mean()) - 1.0) < 0.005
     with pytest.raises(ReliefscanError, match="carre estimator takes 4 phase steps"):
         _run(scan, estimator="carre")
@@ -171,12 +203,16 @@ def test_six_step_scan_of_the_simulated_rig(tmp_path):
 
 @pytest.mark.slow
 def test_a_step_far_from_the_nominal_one_is_reported(sims):
-    scan = sims.scan("flat", 0.2, true_step_deg=84.0)      # projected 84, recorded as 90
+    scan = sims.scan("flat", 0.2, true_step_deg=84.0)  # projected 84, recorded as 90
     rec = _run(scan)
     sl = rec.result["structured_light"]
     warns = sl["step_warnings"]
-    judged = [row for az in sl["per_azimuth"] for row in az["steps"]
-              if row["far_from_nominal"] is not None]
+    judged = [
+        row
+        for az in sl["per_azimuth"]
+        for row in az["steps"]
+        if row["far_from_nominal"] is not None
+    ]
     assert len(judged) >= 2 * len(sl["per_azimuth"]) and len(warns) == len(judged)
     for w in warns:
         assert w["nominal_step_deg"] == 90.0 and abs(w["measured_step_deg"] - 84.0) < 0.3
@@ -189,8 +225,33 @@ def test_rig_maps_of_another_estimator_are_refused(sims, tmp_path):
     cal = tmp_path / "cal.json"
     assert main(["calibrate", str(scan), str(cal), "--maps", "-q"]) == 0
     assert json.loads(cal.read_text())["maps"]["estimator"] == "lsq"
-    assert main(["reconstruct", str(scan), str(tmp_path / "ok"), "--calibration", str(cal),
-                 "--phase-estimator", "four_step", "--model", "lambertian", "-q"]) == 0
-    rc = main(["reconstruct", str(scan), str(tmp_path / "bad"), "--calibration", str(cal),
-               "--phase-estimator", "carre", "-q"])
+    assert (
+        main(
+            [
+                "reconstruct",
+                str(scan),
+                str(tmp_path / "ok"),
+                "--calibration",
+                str(cal),
+                "--phase-estimator",
+                "four_step",
+                "--model",
+                "lambertian",
+                "-q",
+            ]
+        )
+        == 0
+    )
+    rc = main(
+        [
+            "reconstruct",
+            str(scan),
+            str(tmp_path / "bad"),
+            "--calibration",
+            str(cal),
+            "--phase-estimator",
+            "carre",
+            "-q",
+        ]
+    )
     assert rc != 0 and not (tmp_path / "bad").exists()

@@ -29,12 +29,13 @@ from kernels.structured_light import (
 )
 
 DATA = default_data_dir()
-needs_data = pytest.mark.skipif(not (DATA / "plane").is_dir(),
-                                reason=f"real fringe data not found at {DATA}")
+needs_data = pytest.mark.skipif(
+    not (DATA / "plane").is_dir(), reason=f"real fringe data not found at {DATA}"
+)
 
-DEFAULT_4_FRAME_MAX_RAD = 0.015     # done-when: the default estimator, any 90-degree 4-frame set
-LSQ_12_MAX_RAD = 0.010              # done-when: 12-step least squares
-CARRE_MIN_RATIO = 10.0              # Carré's error is many times the known-step estimators'
+DEFAULT_4_FRAME_MAX_RAD = 0.015  # done-when: the default estimator, any 90-degree 4-frame set
+LSQ_12_MAX_RAD = 0.010  # done-when: 12-step least squares
+CARRE_MIN_RATIO = 10.0  # Carré's error is many times the known-step estimators'
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +56,7 @@ def test_default_estimator_on_every_90_degree_set(board, references, frequency):
     assert DEFAULT_ESTIMATOR == "lsq"
     for idx in frame_sets(4):
         offset = math.radians(30.0 * idx[0])
-        res = estimate_phase(stack[idx])                     # the default estimator
+        res = estimate_phase(stack[idx])  # the default estimator
         rms = phase_error_rms(res.phase, ref, offset, board.mask)
         assert rms <= DEFAULT_4_FRAME_MAX_RAD, (frequency, idx, rms)
         # and with the pipeline's compensation, curve estimated on the board (the flat plane),
@@ -63,8 +64,9 @@ def test_default_estimator_on_every_90_degree_set(board, references, frequency):
         curve = estimate_phase_error(res.phase, board.mask, harmonics=ripple_orders("lsq", 4))
         assert curve is not None and curve.rms < 0.01
         ok, _ = compensable(curve)
-        rms_c = phase_error_rms(compensate_phase(res.phase, curve if ok else None), ref, offset,
-                                board.mask)
+        rms_c = phase_error_rms(
+            compensate_phase(res.phase, curve if ok else None), ref, offset, board.mask
+        )
         assert rms_c <= DEFAULT_4_FRAME_MAX_RAD, (frequency, idx, rms_c)
         # the textbook 4-step formula is the same estimate
         four = estimate_phase(stack[idx], estimator="four_step").phase
@@ -79,7 +81,7 @@ def test_twelve_step_least_squares_error_from_its_halves(board, frequency):
     even = estimate_phase(stack[1::2]).phase
     half = 0.5 * np.angle(np.exp(1j * (even - odd - math.radians(30.0))))
     _, rms = surface_residual(half, board.mask)
-    assert 0.001 < rms <= LSQ_12_MAX_RAD, rms          # noise is there, and small
+    assert 0.001 < rms <= LSQ_12_MAX_RAD, rms  # noise is there, and small
 
 
 @pytest.mark.slow

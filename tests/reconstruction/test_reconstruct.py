@@ -39,8 +39,10 @@ def mouseball(sims):
 @pytest.fixture(scope="module")
 def small_scan(tmp_path_factory):
     scan = tmp_path_factory.mktemp("small") / "scan"
-    assert main(["simulate", "flat", str(scan), "--pitch", "0.4", "--no-fringes", "--no-color",
-                 "-q"]) == 0
+    assert (
+        main(["simulate", "flat", str(scan), "--pitch", "0.4", "--no-fringes", "--no-color", "-q"])
+        == 0
+    )
     return scan
 
 
@@ -58,9 +60,13 @@ def test_mouseball_normals_and_albedo_meet_the_foundation_figures(mouseball, tmp
     assert disk["normals_deg"]["mean"] <= DISK_MEAN_DEG, disk
     assert abs(rep["albedo"]["median"] / 0.85 - 1) <= ALBEDO_REL, rep["albedo"]
     # the layout
-    for name, dtype, shape in (("normals.png", np.uint16, 3), ("albedo.png", np.uint16, 2),
-                               ("mask.png", np.uint8, 2)):
+    for name, dtype, shape in (
+        ("normals.png", np.uint16, 3),
+        ("albedo.png", np.uint16, 2),
+        ("mask.png", np.uint8, 2),
+    ):
         from acquisition.scan.imageio import read_image
+
         img = read_image(out / name)
         assert img.dtype == dtype and img.ndim == shape, name
     result = json.loads((out / "result.json").read_text())
@@ -79,8 +85,12 @@ def test_white_frames_alone_stay_near_the_noise_floor(mouseball):
     from acquisition import ReconstructConfig, reconstruct
     from acquisition.export.outputs import Maps
     from acquisition.reconstruction.pipeline import PhotometricConfig
-    rec = reconstruct(mouseball, None, ReconstructConfig(
-        photometric=PhotometricConfig(fringe_mean=False, model="lambertian")))
+
+    rec = reconstruct(
+        mouseball,
+        None,
+        ReconstructConfig(photometric=PhotometricConfig(fringe_mean=False, model="lambertian")),
+    )
     assert rec.result["photometric"]["fringe_means_used"] == 0
     rep = evaluate(Maps(_ps(rec), rec.albedo, rec.mask, rec.result), mouseball / "truth")
     assert rep["regions"]["object_tilt50"]["normals_deg"]["mean"] <= WHITE_ONLY_TILT50_MEAN_DEG
@@ -91,11 +101,13 @@ def test_white_frames_alone_stay_near_the_noise_floor(mouseball):
 def test_background_reads_flat_white(mouseball, tmp_path):
     """Outside the ball the background plane must come out as n = z, albedo = 1."""
     from acquisition import reconstruct
+
     rec = reconstruct(mouseball, None)
     from acquisition.scan.imageio import read_image
+
     obj = read_image(mouseball / "truth" / "object_mask.png") > 0
     bg = rec.mask & ~obj
-    assert bg.sum() >= 0.25 * (~obj).sum()     # the medians cover most of the background
+    assert bg.sum() >= 0.25 * (~obj).sum()  # the medians cover most of the background
     nz = _ps(rec)[..., 2][bg]
     assert np.median(nz) > 0.9999
     assert np.median(rec.albedo[bg]) == pytest.approx(1.0, abs=0.01)
@@ -103,10 +115,12 @@ def test_background_reads_flat_white(mouseball, tmp_path):
 
 def test_python_api_reconstruct_returns_the_written_maps(small_scan, tmp_path):
     from acquisition import reconstruct
+
     rec = reconstruct(small_scan, tmp_path / "o")
     back = read_maps(tmp_path / "o")
     np.testing.assert_array_equal(back.mask, rec.mask)
     from acquisition.evaluation.figures import angular_error_deg
+
     ang = angular_error_deg(back.normals, rec.normals)[rec.mask]
     assert ang.max() < 0.005  # 16-bit quantization only
 
@@ -131,6 +145,7 @@ def _broken_copy(src: Path, dst: Path, how: str) -> Path:
         p.write_bytes(p.read_bytes()[: p.stat().st_size // 2])
     elif how == "wrong_bit_depth":
         import cv2
+
         img = cv2.imread(str(dst / white["file"]), cv2.IMREAD_UNCHANGED)
         cv2.imwrite(str(dst / white["file"]), (img >> 8).astype(np.uint8))
     elif how == "no_theta":
@@ -141,13 +156,16 @@ def _broken_copy(src: Path, dst: Path, how: str) -> Path:
     return dst
 
 
-@pytest.mark.parametrize("how, expect", [
-    ("missing_frame", "frames["),
-    ("truncated_png", "frames/"),
-    ("wrong_bit_depth", "bit"),
-    ("no_theta", "polar_angle_deg"),
-    ("unknown_role", "ultraviolet"),
-])
+@pytest.mark.parametrize(
+    "how, expect",
+    [
+        ("missing_frame", "frames["),
+        ("truncated_png", "frames/"),
+        ("wrong_bit_depth", "bit"),
+        ("no_theta", "polar_angle_deg"),
+        ("unknown_role", "ultraviolet"),
+    ],
+)
 def test_broken_scans_fail_cleanly_and_write_nothing(small_scan, tmp_path, capsys, how, expect):
     scan = _broken_copy(small_scan, tmp_path / "broken", how)
     out = tmp_path / "out"
@@ -178,15 +196,22 @@ def test_gamma_scan_with_recorded_response_matches_the_linear_scan(tmp_path):
     """The response is linearized before anything else: a gamma-2.2 camera gives the same normals."""
     from acquisition import reconstruct
     from acquisition.export.outputs import Maps
+
     errs = {}
     for name, extra in (("linear", []), ("gamma", ["--gamma", "2.2"])):
         scan = tmp_path / name
-        assert main(["simulate", "mouseball", str(scan), "--pitch", "0.25", "--no-color", "-q",
-                     *extra]) == 0
+        assert (
+            main(
+                ["simulate", "mouseball", str(scan), "--pitch", "0.25", "--no-color", "-q", *extra]
+            )
+            == 0
+        )
         rec = reconstruct(scan, None)
         rep = evaluate(Maps(_ps(rec), rec.albedo, rec.mask, rec.result), scan / "truth")
         errs[name] = rep["regions"]["object_tilt50"]["normals_deg"]["mean"]
         assert abs(rep["albedo"]["median"] / 0.85 - 1) <= ALBEDO_REL
-    assert json.loads((tmp_path / "gamma" / "scan.json").read_text())["camera"]["response"] == \
-        {"type": "gamma", "gamma": 2.2}
+    assert json.loads((tmp_path / "gamma" / "scan.json").read_text())["camera"]["response"] == {
+        "type": "gamma",
+        "gamma": 2.2,
+    }
     assert errs["gamma"] <= 1.3 * errs["linear"] + 0.05, errs

@@ -10,11 +10,13 @@ from acquisition.evaluation.figures import angular_error_deg
 from kernels.lambertian import lambertian_stereo
 from kernels.ward.robust import rejection_rule, robust_ward_refine
 
-MAX_ERROR_DEG = 0.5      # the issue: normals within 0.5 deg of the truth
+MAX_ERROR_DEG = 0.5  # the issue: normals within 0.5 deg of the truth
 MAX_CLEAN_REJECTED = 0.05  # at most this share of the clean observations rejected
 
-DATA = Path(os.environ.get("RELIEFSCAN_DATA",
-                           Path(__file__).resolve().parents[3] / "shared" / "data")) / "DiLiGenT"
+DATA = (
+    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+    / "DiLiGenT"
+)
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
 
 
@@ -51,8 +53,8 @@ def _corrupted_sphere(seed=2):
         i, j = divmod(int(p), W)
         lit = np.flatnonzero(clean[:, i, j] > 0.3)
         pick = rng.choice(lit, size=5, replace=False)
-        img[pick[:2], i, j] += 0.5             # specular spikes
-        img[pick[2:], i, j] *= 0.5             # cast shadow
+        img[pick[:2], i, j] += 0.5  # specular spikes
+        img[pick[2:], i, j] *= 0.5  # cast shadow
         injected[pick, i, j] = True
     return img.astype(np.float32), L, n, inside, injected
 
@@ -62,8 +64,7 @@ def test_rejection_map_finds_injected_spikes_and_shadows_and_normals_stay_true()
     lam = lambertian_stereo(img, L, shadow_fraction=0.1, mask=inside)
     err_start = angular_error_deg(lam.normals, n_true)[inside]
     assert err_start.max() > 5 * MAX_ERROR_DEG  # the corruption matters to least squares
-    r = robust_ward_refine(img, L, lam.normals, lam.albedo, lam.valid, 0.6, 0.0, 1.0,
-                           refit=False)
+    r = robust_ward_refine(img, L, lam.normals, lam.albedo, lam.valid, 0.6, 0.0, 1.0, refit=False)
     assert r.valid[inside].all()
     rej = r.rejected_observations
     assert rej[injected].all(), f"{(~rej[injected]).sum()} injected observations kept"
@@ -83,17 +84,17 @@ def test_rejection_rule_keeps_half_and_the_scale_floor():
     model = 0.5 * np.maximum(L @ n.T, 0)
     use = model > 0
     # exact data: the MAD is 0, the floor (1 % of 0.5) keeps every observation
-    assert not rejection_rule(model, model, use, n, L, np.array([0.5]),
-                              specular_cone_deg=0).any()
+    assert not rejection_rule(model, model, use, n, L, np.array([0.5]), specular_cone_deg=0).any()
     # most observations off: rejecting them would leave fewer than half, so none is rejected
     wild = model.copy()
-    wild[: 18] += 1.0
+    wild[:18] += 1.0
     assert not rejection_rule(wild, model, use, n, L, np.array([0.5]), specular_cone_deg=0).any()
     # one spike: rejected
     one = model.copy()
     one[3] += 0.2
-    assert np.flatnonzero(rejection_rule(one, model, use, n, L, np.array([0.5]),
-                                         specular_cone_deg=0)).tolist() == [3]
+    assert np.flatnonzero(
+        rejection_rule(one, model, use, n, L, np.array([0.5]), specular_cone_deg=0)
+    ).tolist() == [3]
 
 
 def test_robust_refine_rejects_bad_options():
@@ -111,6 +112,7 @@ def test_diligent_cat_every_pixel_valid_and_rejected_map_written(tmp_path):
     from acquisition.export.outputs import read_maps
     from acquisition.scan.imageio import read_image
     from scripts.cli import main
+
     scipy_io = pytest.importorskip("scipy.io")
     assert main(["photometric", str(DATA / "catPNG"), str(tmp_path / "o"), "-q"]) == 0
     maps = read_maps(tmp_path / "o")

@@ -21,7 +21,7 @@ def test_printed_square_has_its_area_and_one_edge_per_window():
     t = PlateEdgeTarget((200, 240), 0.05, 5.0)
     pr = t.pixel_reflectance()
     dark_area = np.sum(1.0 - pr) / (1.0 - t.relative_reflectance)
-    assert dark_area == pytest.approx(t.side_px ** 2, rel=2e-3)
+    assert dark_area == pytest.approx(t.side_px**2, rel=2e-3)
     for r0, r1, c0, c1 in t.regions():
         w = pr[r0:r1, c0:c1]
         vertical = (r1 - r0) > (c1 - c0)
@@ -44,11 +44,22 @@ def test_a_field_too_small_for_the_print_is_refused():
 
 # --- the measurement against the simulator's truth --------------------------------------------
 
+
 def _plate_scan(tmp_path, sigma, **extra):
     """A small flat scan at 0.1 mm (3 azimuths, one period, no colour) with the print."""
     from acquisition.simulator import quick_config, simulate
-    cfg = quick_config("flat", 0.1, profile="ideal", psf_sigma_px=sigma, n_azimuths=3,
-                       n_periods=1, color=False, plate_edge_target_mm=5.0, **extra)
+
+    cfg = quick_config(
+        "flat",
+        0.1,
+        profile="ideal",
+        psf_sigma_px=sigma,
+        n_azimuths=3,
+        n_periods=1,
+        color=False,
+        plate_edge_target_mm=5.0,
+        **extra,
+    )
     return simulate(tmp_path / f"s{sigma}", cfg)
 
 
@@ -71,10 +82,12 @@ def _check_measurement(path, sigma):
     """σ from the plate's four edges within 0.02 px (and 4 of its stated uncertainties, floored
     at 0.005 px) of the true σ; the manifest names the windows, the truth the target."""
     from acquisition.scan import load_scan
+
     scan = load_scan(path)
     truth = json.loads((scan.path / "truth" / "result.json").read_text())["rig"]
-    assert [list(r) for r in scan.calibration_edge_regions] == \
-        truth["plate_edge_target"]["regions_px"]
+    assert [list(r) for r in scan.calibration_edge_regions] == truth["plate_edge_target"][
+        "regions_px"
+    ]
     with Corrector(scan) as c:
         m = measure_scan_psf(scan, c)
     assert len(m["windows"]) == 4 and not m["failed"]
@@ -89,6 +102,7 @@ def test_sharp_camera_measures_no_psf_and_is_not_compensated(tmp_path):
     captured (today's figures on a sharp rig)."""
     from acquisition.reconstruction.pipeline import ReconstructConfig, _measure_camera_psf, _Run
     from acquisition.scan import load_scan
+
     scan = load_scan(_plate_scan(tmp_path, 0.0))
     config = ReconstructConfig()
     run = _Run(None, None, None, False)
@@ -104,6 +118,7 @@ def test_blurred_camera_switches_the_compensation_on(blurred_plate):
     fringe restoration asked for, the Corrector restores fringe frames with it."""
     from acquisition.reconstruction.pipeline import ReconstructConfig, _measure_camera_psf, _Run
     from acquisition.scan import load_scan
+
     scan = load_scan(blurred_plate)
     config = ReconstructConfig(corrections=CorrectionConfig(fringe_deconvolution="wiener"))
     run = _Run(None, None, None, False)
@@ -122,8 +137,10 @@ def test_blurred_camera_switches_the_compensation_on(blurred_plate):
 
 # --- the manifest field -----------------------------------------------------------------------
 
+
 def test_edge_regions_outside_the_frame_are_named(tmp_path):
     from acquisition.scan.validation import manifest_problems
+
     scan = _plate_scan(tmp_path, 0.0)
     m = json.loads((scan / "scan.json").read_text())
     H = m["geometry"]["image_height"]
@@ -138,6 +155,7 @@ def test_edge_regions_outside_the_frame_are_named(tmp_path):
 
 # --- restored fringe frames: kept only where the blur moved the phase -------------------------
 
+
 def test_selection_keeps_the_as_captured_height_where_both_agree():
     """Where the restored and the as-captured heights agree within k combined uncertainties the
     as-captured one (less noisy) is kept, elsewhere the restored one; restored holes stay."""
@@ -145,10 +163,15 @@ def test_selection_keeps_the_as_captured_height_where_both_agree():
     from acquisition.reconstruction.structured_light import StructuredLightResult
 
     def result(h, u, n):
-        return StructuredLightResult(height=np.array(h, np.float32),
-                                     n_agree=np.array(n, np.int32),
-                                     uncertainty=np.array(u, np.float32), per_azimuth=(),
-                                     calibration=None, calibration_source="geometry")
+        return StructuredLightResult(
+            height=np.array(h, np.float32),
+            n_agree=np.array(n, np.int32),
+            uncertainty=np.array(u, np.float32),
+            per_azimuth=(),
+            calibration=None,
+            calibration_source="geometry",
+        )
+
     u = 0.001
     restored = result([1.000, 1.010, np.nan, 2.0], [u, u, u, u], [9, 9, 0, 8])
     plain = result([1.002, 1.000, 1.0, np.nan], [u, u, u, u], [7, 7, 7, 0])
@@ -169,21 +192,36 @@ def test_scan_on_the_simulated_rig_records_the_print_as_simulate_does(blurred_pl
     from acquisition.devices.errors import RigConfigError
     from acquisition.scan import load_scan
     from scripts import cli_scan
+
     out = tmp_path / "scan"
-    assert cli_scan.main(["--rig", "sim:flat,pitch=0.1,azimuths=3,periods=1,no_color,"
-                          "psf_sigma_px=0.7,plate_edge_target_mm=5", str(out), "-q"]) == 0
+    assert (
+        cli_scan.main(
+            [
+                "--rig",
+                "sim:flat,pitch=0.1,azimuths=3,periods=1,no_color,"
+                "psf_sigma_px=0.7,plate_edge_target_mm=5",
+                str(out),
+                "-q",
+            ]
+        )
+        == 0
+    )
     A, B = load_scan(blurred_plate), load_scan(out)
     assert B.manifest["calibration_object"] == A.manifest["calibration_object"]
     fa = A.select("calibration_fringe")[0]
     np.testing.assert_array_equal(A.read(fa), B.read(B.select("calibration_fringe")[0]))
     from tests.devices.test_devices import RIG_TOML
+
     rig_file = tmp_path / "rig.toml"
     text = RIG_TOML.format(camera="x", port="/dev/null")
-    rig_file.write_text(text.replace("height_mm = 2.0", "height_mm = 2.0\n"
-                                     "edge_regions_px = [[10, 40, 5, 30]]"))
-    assert open_rig(str(rig_file), open_devices=False).calibration_edge_regions == \
-        ((10, 40, 5, 30),)
-    rig_file.write_text(text.replace("height_mm = 2.0", "height_mm = 2.0\n"
-                                     "edge_regions_px = [[1, 2, 3]]"))
+    rig_file.write_text(
+        text.replace("height_mm = 2.0", "height_mm = 2.0\nedge_regions_px = [[10, 40, 5, 30]]")
+    )
+    assert open_rig(str(rig_file), open_devices=False).calibration_edge_regions == (
+        (10, 40, 5, 30),
+    )
+    rig_file.write_text(
+        text.replace("height_mm = 2.0", "height_mm = 2.0\nedge_regions_px = [[1, 2, 3]]")
+    )
     with pytest.raises(RigConfigError, match="edge_regions_px"):
         open_rig(str(rig_file), open_devices=False)

@@ -28,14 +28,21 @@ def reads(monkeypatch):
     return seen
 
 
-@pytest.mark.parametrize("config, field", [
-    (ReconstructConfig(fusion=FusionConfig(method="jacobi")), "fusion.method 'jacobi'"),
-    (ReconstructConfig(photometric=PhotometricConfig(ward_mode="local")),
-     "photometric.ward_mode 'local'"),
-    (ReconstructConfig(photometric=PhotometricConfig(model="phong")),
-     "photometric.model 'phong'"),
-    (ReconstructConfig(colour=ColourConfig(enabled="no")), "colour.enabled 'no'"),
-])
+@pytest.mark.parametrize(
+    "config, field",
+    [
+        (ReconstructConfig(fusion=FusionConfig(method="jacobi")), "fusion.method 'jacobi'"),
+        (
+            ReconstructConfig(photometric=PhotometricConfig(ward_mode="local")),
+            "photometric.ward_mode 'local'",
+        ),
+        (
+            ReconstructConfig(photometric=PhotometricConfig(model="phong")),
+            "photometric.model 'phong'",
+        ),
+        (ReconstructConfig(colour=ColourConfig(enabled="no")), "colour.enabled 'no'"),
+    ],
+)
 def test_bad_mode_fails_before_any_frame_is_read(sims, reads, tmp_path, config, field):
     scan = sims.scan("flat", 0.5)
     with pytest.raises(ReliefscanError, match=field.replace(".", r"\.")):

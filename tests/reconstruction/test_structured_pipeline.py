@@ -39,7 +39,7 @@ def test_flat_block_height(flat):
     h = _sl(out)
     H, W = h.shape
     c = int(round(1.0 / 0.05))  # ±1 mm around the centre
-    centre = h[H // 2 - c:H // 2 + c, W // 2 - c:W // 2 + c]
+    centre = h[H // 2 - c : H // 2 + c, W // 2 - c : W // 2 + c]
     assert np.isfinite(centre).all()
     assert abs(centre.mean() - 1.0) <= FLAT_MEAN_TOL_MM, centre.mean()
     assert centre.std() <= FLAT_STD_MAX_MM, centre.std()
@@ -89,12 +89,16 @@ def test_stored_calibration_is_reused(flat, tmp_path):
     scan, _ = flat
     cal = tmp_path / "cal.json"
     assert main(["calibrate", str(scan), str(cal), "-q"]) == 0
-    assert main(["reconstruct", str(scan), str(tmp_path / "o"), "--calibration", str(cal), "-q"]) == 0
+    assert (
+        main(["reconstruct", str(scan), str(tmp_path / "o"), "--calibration", str(cal), "-q"]) == 0
+    )
     r = json.loads((tmp_path / "o" / "result.json").read_text())["structured_light"]
     assert r["calibration_source"] == "file"
     assert main(["calibrate", str(scan), str(cal), "-q"]) == 2  # refuses to overwrite
     cal.write_text("{}")
-    assert main(["reconstruct", str(scan), str(tmp_path / "o2"), "--calibration", str(cal), "-q"]) == 2
+    assert (
+        main(["reconstruct", str(scan), str(tmp_path / "o2"), "--calibration", str(cal), "-q"]) == 2
+    )
     assert not (tmp_path / "o2").exists()
 
 

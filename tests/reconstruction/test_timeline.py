@@ -22,8 +22,9 @@ def test_result_json_has_an_ordered_timeline_of_the_stages_and_the_reading(sims)
     scan = json.loads((out.parent / out.name.removesuffix("_out") / "scan.json").read_text())
     # every frame once, but the darks and backgrounds (the dark frame and the flat-fields,
     # made from them apart): all read ahead, as the stages announced them
-    once = [f for f in scan["frames"] if f["role"] != "dark"
-            and not f["role"].startswith("background_")]
+    once = [
+        f for f in scan["frames"] if f["role"] != "dark" and not f["role"].startswith("background_")
+    ]
     assert r["frames_read"] == len(once)
     assert r["groups_read_ahead"] > 0 and r["groups_read_on_demand"] == 0
     assert all(a <= b for a, b, _, _ in r["reads"]) and r["wait_s"] >= 0 and r["correct_s"] > 0

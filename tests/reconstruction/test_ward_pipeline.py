@@ -24,8 +24,10 @@ BALLBEARING_TILT60_MAX_DEG = 1.0
 LAMBERTIAN_RATIO_MIN = 5.0
 DILIGENT_MAX_DEG = {"ballPNG": 2.0, "catPNG": 5.1}  # measured 1.90, 5.02 (README)
 
-DATA = Path(os.environ.get("RELIEFSCAN_DATA",
-                           Path(__file__).resolve().parents[3] / "shared" / "data")) / "DiLiGenT"
+DATA = (
+    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+    / "DiLiGenT"
+)
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
 
 
@@ -33,13 +35,17 @@ def _photometric_errors(scan, out):
     tru = read_maps(scan / "truth")
     obj = read_image(scan / "truth" / "object_mask.png") > 0
     tilt = np.degrees(np.arccos(np.clip(tru.normals[..., 2], -1, 1)))
-    n = read_maps(out).normals if not (out / "normals_photometric.png").is_file() else \
-        read_maps_photometric(out)
+    n = (
+        read_maps(out).normals
+        if not (out / "normals_photometric.png").is_file()
+        else read_maps_photometric(out)
+    )
     return angular_error_deg(n, tru.normals), obj, tilt
 
 
 def read_maps_photometric(out):
     from acquisition.export.outputs import decode_normals
+
     return decode_normals(read_image(out / "normals_photometric.png"))[0]
 
 
@@ -58,7 +64,10 @@ def test_ballbearing_global_ward_fit_restores_the_sphere(ballbearing, tmp_path):
     e_w, _, _ = _photometric_errors(ballbearing, out_w)
     sel = obj & (tilt <= 60)
     assert e_w[sel].mean() <= BALLBEARING_TILT60_MAX_DEG, e_w[sel].mean()
-    assert e_l[sel].mean() >= LAMBERTIAN_RATIO_MIN * e_w[sel].mean(), (e_l[sel].mean(), e_w[sel].mean())
+    assert e_l[sel].mean() >= LAMBERTIAN_RATIO_MIN * e_w[sel].mean(), (
+        e_l[sel].mean(),
+        e_w[sel].mean(),
+    )
     w = json.loads((out_w / "result.json").read_text())["photometric"]["ward"]
     assert w["lobe_observed"]
     for k, true in (("rho_L", 0.22), ("rho_s", 0.15), ("beta", 0.25)):
@@ -69,9 +78,13 @@ def test_ballbearing_global_ward_fit_restores_the_sphere(ballbearing, tmp_path):
 @pytest.mark.slow
 def test_mouseball_reports_no_lobe_and_keeps_lambertian_normals(tmp_path):
     scan = simulate(tmp_path / "scan", quick_config("mouseball", 0.25, color=False))
-    lam = reconstruct(scan, None, ReconstructConfig(photometric=PhotometricConfig(model="lambertian")))
+    lam = reconstruct(
+        scan, None, ReconstructConfig(photometric=PhotometricConfig(model="lambertian"))
+    )
     for mode in ("global", "per_pixel"):
-        rec = reconstruct(scan, None, ReconstructConfig(photometric=PhotometricConfig(ward_mode=mode)))
+        rec = reconstruct(
+            scan, None, ReconstructConfig(photometric=PhotometricConfig(ward_mode=mode))
+        )
         w = rec.result["photometric"]["ward"]
         assert not w["lobe_observed"] or w["params"]["rho_s"] < 0.01, w["params"]
         tru = read_maps(scan / "truth").normals

@@ -33,9 +33,17 @@ def _image(camera: Camera, seed: int) -> np.ndarray:
     return rng.integers(0, camera.full_scale + 1, (H, W)).astype(camera.dtype)
 
 
-def _write_scan(folder, *, camera: Camera | None = None, fringes: bool = True,
-                color: bool = False, calibration: bool = True, n_dark: int = 2,
-                frame_format: str = "png", n_steps: int = 4):
+def _write_scan(
+    folder,
+    *,
+    camera: Camera | None = None,
+    fringes: bool = True,
+    color: bool = False,
+    calibration: bool = True,
+    n_dark: int = 2,
+    frame_format: str = "png",
+    n_steps: int = 4,
+):
     """Write a complete valid scan; return (folder, {frame index: image})."""
     camera = camera or Camera(16, Response("gamma", 2.2), exposures_averaged=4)
     images = {}
@@ -43,11 +51,16 @@ def _write_scan(folder, *, camera: Camera | None = None, fringes: bool = True,
     if color:
         roles += ["red", "green", "blue", "background_red", "background_green", "background_blue"]
     fr = ["fringe", "reference_fringe"] + (["calibration_fringe"] if calibration else [])
-    with ScanWriter(folder, geometry=_geometry(), camera=camera, background_reflectance=0.95,
-                    phase_increases="toward_light" if fringes else None,
-                    calibration_height_mm=1.5 if fringes and calibration else None,
-                    metadata={"object": "test tablet", "operator": "pytest", "custom": [1, 2]},
-                    frame_format=frame_format) as w:
+    with ScanWriter(
+        folder,
+        geometry=_geometry(),
+        camera=camera,
+        background_reflectance=0.95,
+        phase_increases="toward_light" if fringes else None,
+        calibration_height_mm=1.5 if fringes and calibration else None,
+        metadata={"object": "test tablet", "operator": "pytest", "custom": [1, 2]},
+        frame_format=frame_format,
+    ) as w:
         for _ in range(n_dark):
             img = _image(camera, len(images))
             images[w.add_frame(img, "dark").index] = img
@@ -60,8 +73,14 @@ def _write_scan(folder, *, camera: Camera | None = None, fringes: bool = True,
                     for p in PERIODS:
                         for s in range(n_steps):
                             img = _image(camera, len(images))
-                            f = w.add_frame(img, r, azimuth_deg=a, period_mm=p, step_index=s,
-                                            nominal_step_deg=360.0 / n_steps)
+                            f = w.add_frame(
+                                img,
+                                r,
+                                azimuth_deg=a,
+                                period_mm=p,
+                                step_index=s,
+                                nominal_step_deg=360.0 / n_steps,
+                            )
                             images[f.index] = img
     return folder, images
 
@@ -84,9 +103,12 @@ def _problems(folder) -> list[str]:
 
 def _index(manifest, role, azimuth=None, period=None, step=None) -> int:
     for i, f in enumerate(manifest["frames"]):
-        if f["role"] == role and (azimuth is None or f["azimuth_deg"] == azimuth) \
-                and (period is None or f["period_mm"] == period) \
-                and (step is None or f["step_index"] == step):
+        if (
+            f["role"] == role
+            and (azimuth is None or f["azimuth_deg"] == azimuth)
+            and (period is None or f["period_mm"] == period)
+            and (step is None or f["step_index"] == step)
+        ):
             return i
     raise LookupError(role)
 

@@ -50,11 +50,19 @@ def fuzz_settings(n: int):
     """Explicit settings: a fixed number of examples, no deadline (a loaded CI machine must
     not turn a slow example into a failure), derandomized unless asked, no example database
     (nothing written into the checkout), shrinking kept short."""
-    return settings(max_examples=examples(n), deadline=None, derandomize=not RANDOM,
-                    database=None, print_blob=True,
-                    suppress_health_check=[HealthCheck.function_scoped_fixture,
-                                           HealthCheck.too_slow, HealthCheck.data_too_large,
-                                           HealthCheck.filter_too_much])
+    return settings(
+        max_examples=examples(n),
+        deadline=None,
+        derandomize=not RANDOM,
+        database=None,
+        print_blob=True,
+        suppress_health_check=[
+            HealthCheck.function_scoped_fixture,
+            HealthCheck.too_slow,
+            HealthCheck.data_too_large,
+            HealthCheck.filter_too_much,
+        ],
+    )
 
 
 # ------------------------------------------------------------------------------- pristine inputs
@@ -68,16 +76,29 @@ def _scan_bytes(folder: Path, frame_format: str) -> dict[str, bytes]:
     rng = np.random.default_rng(1)
     cam = Camera(16, Response("gamma", 2.2), exposures_averaged=2)
     geo = Geometry(pixel_pitch_mm=0.05, height=H, width=W, polar_angle_deg=35.8, azimuths_deg=AZ)
-    with ScanWriter(folder, geometry=geo, camera=cam, phase_increases="toward_light",
-                    calibration_height_mm=1.0, frame_format=frame_format, fsync=False) as w:
+    with ScanWriter(
+        folder,
+        geometry=geo,
+        camera=cam,
+        phase_increases="toward_light",
+        calibration_height_mm=1.0,
+        frame_format=frame_format,
+        fsync=False,
+    ) as w:
         w.add_frame(rng.integers(0, 2000, (H, W)).astype(np.uint16), "dark")
         for a in AZ:
             for r in ("white", "background_white"):
                 w.add_frame(rng.integers(20000, 60000, (H, W)).astype(np.uint16), r, azimuth_deg=a)
             for r in ("fringe", "reference_fringe", "calibration_fringe"):
                 for k in range(4):
-                    w.add_frame(rng.integers(0, 65535, (H, W)).astype(np.uint16), r,
-                                azimuth_deg=a, period_mm=1.0, step_index=k, nominal_step_deg=90)
+                    w.add_frame(
+                        rng.integers(0, 65535, (H, W)).astype(np.uint16),
+                        r,
+                        azimuth_deg=a,
+                        period_mm=1.0,
+                        step_index=k,
+                        nominal_step_deg=90,
+                    )
     return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
 
@@ -114,17 +135,60 @@ class Workspace:
 
 # ------------------------------------------------------------------------------- strategies
 
-FLOATS = st.sampled_from([0.0, -0.0, 1e-300, -1.0, 1e308, math.nan, math.inf, -math.inf, 0.5,
-                          35.8, 89.999, 90.0, 360.0, -360.0, 1e-9])
-SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-2 ** 70, 2 ** 70),
-                    st.integers(-3, 70000), FLOATS, st.floats(allow_nan=True),
-                    st.text(max_size=12),
-                    st.sampled_from(["", "white", "fringe", "dark", "../scan.json", "/etc/passwd",
-                                     "frames", "frames/", "gamma", "lut", "linear", "toward_light",
-                                     "reliefscan-scan", "scan.json", "frames/../../x.png"]))
-JSON = st.recursive(SCALARS, lambda inner: st.one_of(st.lists(inner, max_size=4),
-                                                     st.dictionaries(st.text(max_size=8), inner,
-                                                                     max_size=4)), max_leaves=8)
+FLOATS = st.sampled_from(
+    [
+        0.0,
+        -0.0,
+        1e-300,
+        -1.0,
+        1e308,
+        math.nan,
+        math.inf,
+        -math.inf,
+        0.5,
+        35.8,
+        89.999,
+        90.0,
+        360.0,
+        -360.0,
+        1e-9,
+    ]
+)
+SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.integers(-3, 70000),
+    FLOATS,
+    st.floats(allow_nan=True),
+    st.text(max_size=12),
+    st.sampled_from(
+        [
+            "",
+            "white",
+            "fringe",
+            "dark",
+            "../scan.json",
+            "/etc/passwd",
+            "frames",
+            "frames/",
+            "gamma",
+            "lut",
+            "linear",
+            "toward_light",
+            "reliefscan-scan",
+            "scan.json",
+            "frames/../../x.png",
+        ]
+    ),
+)
+JSON = st.recursive(
+    SCALARS,
+    lambda inner: st.one_of(
+        st.lists(inner, max_size=4), st.dictionaries(st.text(max_size=8), inner, max_size=4)
+    ),
+    max_leaves=8,
+)
 
 
 def _walk(doc, path_picks: list[int]):
@@ -146,11 +210,19 @@ def _walk(doc, path_picks: list[int]):
 
 @st.composite
 def manifest_mutations(draw):
-    ops = draw(st.lists(st.tuples(st.sampled_from(["set", "delete", "duplicate", "swap", "rename"]),
-                                  st.lists(st.integers(0, 1000), min_size=1, max_size=5),
-                                  JSON), min_size=1, max_size=3))
+    ops = draw(
+        st.lists(
+            st.tuples(
+                st.sampled_from(["set", "delete", "duplicate", "swap", "rename"]),
+                st.lists(st.integers(0, 1000), min_size=1, max_size=5),
+                JSON,
+            ),
+            min_size=1,
+            max_size=3,
+        )
+    )
     text_op = draw(st.sampled_from([None, None, None, "truncate", "flip", "insert", "dupkey"]))
-    pos = draw(st.integers(0, 10 ** 6))
+    pos = draw(st.integers(0, 10**6))
     blob = draw(st.binary(min_size=1, max_size=6))
     return ops, text_op, pos, blob
 
@@ -186,7 +258,7 @@ def _mutate_text(text: bytes, text_op, pos: int, blob: bytes) -> bytes:
     if text_op == "truncate":
         return text[:i]
     if text_op == "flip":
-        return text[:i] + bytes([text[i] ^ blob[0] or 1]) + text[i + 1:]
+        return text[:i] + bytes([text[i] ^ blob[0] or 1]) + text[i + 1 :]
     if text_op == "insert":
         return text[:i] + blob + text[i:]
     # a duplicate key at the top level
@@ -194,6 +266,7 @@ def _mutate_text(text: bytes, text_op, pos: int, blob: bytes) -> bytes:
 
 
 # ------------------------------------------------------------------------------- the scan loader
+
 
 def _check_scan(folder: Path, deep: bool = True) -> None:
     """load_scan, then decoding (every frame when ``deep``, else the first and last three)."""
@@ -237,14 +310,36 @@ def test_fuzzed_manifests_give_only_scan_format_errors(pristine, tmp_path, fmt):
 
 @st.composite
 def file_mutations(draw):
-    return (draw(st.integers(0, 10 ** 6)),  # which frame
-            draw(st.sampled_from(["flip", "truncate", "append", "zero", "random", "ihdr",
-                                  "empty", "swap_kind", "delete", "directory", "idat"])),
-            draw(st.lists(st.integers(0, 10 ** 7), min_size=1, max_size=4)),
-            draw(st.binary(min_size=1, max_size=32)),
-            draw(st.tuples(st.integers(0, 2 ** 32 - 1), st.integers(0, 2 ** 32 - 1),
-                           st.sampled_from([1, 2, 4, 8, 16, 3, 0, 255]),
-                           st.sampled_from([0, 2, 3, 4, 6, 1, 7]))))
+    return (
+        draw(st.integers(0, 10**6)),  # which frame
+        draw(
+            st.sampled_from(
+                [
+                    "flip",
+                    "truncate",
+                    "append",
+                    "zero",
+                    "random",
+                    "ihdr",
+                    "empty",
+                    "swap_kind",
+                    "delete",
+                    "directory",
+                    "idat",
+                ]
+            )
+        ),
+        draw(st.lists(st.integers(0, 10**7), min_size=1, max_size=4)),
+        draw(st.binary(min_size=1, max_size=32)),
+        draw(
+            st.tuples(
+                st.integers(0, 2**32 - 1),
+                st.integers(0, 2**32 - 1),
+                st.sampled_from([1, 2, 4, 8, 16, 3, 0, 255]),
+                st.sampled_from([0, 2, 3, 4, 6, 1, 7]),
+            )
+        ),
+    )
 
 
 def _mutate_idat(data: bytes, positions, blob: bytes) -> bytes:
@@ -253,7 +348,7 @@ def _mutate_idat(data: bytes, positions, blob: bytes) -> bytes:
     pos, chunks = 8, []
     while pos + 8 <= len(data):
         length, ctype = struct.unpack_from(">I4s", data, pos)
-        chunks.append((ctype, data[pos + 8:pos + 8 + length]))
+        chunks.append((ctype, data[pos + 8 : pos + 8 + length]))
         pos += 12 + length
     z = bytearray(b"".join(body for ctype, body in chunks if ctype == b"IDAT"))
     if not z:
@@ -290,7 +385,7 @@ def _mutate_file(data: bytes, how: str, positions, blob: bytes, ihdr) -> bytes |
         return data + blob
     if how == "zero":
         i = positions[0] % n
-        return data[:i] + b"\0" * min(len(blob) * 8, n - i) + data[i + len(blob) * 8:]
+        return data[:i] + b"\0" * min(len(blob) * 8, n - i) + data[i + len(blob) * 8 :]
     if how == "random":
         return blob * (1 + positions[0] % 64)
     if how == "ihdr" and data.startswith(b"\x89PNG"):
@@ -301,7 +396,11 @@ def _mutate_file(data: bytes, how: str, positions, blob: bytes, ihdr) -> bytes |
     if how == "empty":
         return b""
     if how == "swap_kind":
-        return b"II*\x00" + data[4:] if data.startswith(b"\x89PNG") else b"\x89PNG\r\n\x1a\n" + data[8:]
+        return (
+            b"II*\x00" + data[4:]
+            if data.startswith(b"\x89PNG")
+            else b"\x89PNG\r\n\x1a\n" + data[8:]
+        )
     if how in ("delete", "directory"):
         return None  # handled by the caller
     return data  # "ihdr" of a file that is not a PNG
@@ -341,14 +440,18 @@ def test_fuzzed_frame_files_give_only_scan_format_errors(pristine, tmp_path, fmt
 
 # ------------------------------------------------------------------------------- the photo loaders
 
+
 def _photo_bytes(folder: Path) -> dict[str, bytes]:
     rng = np.random.default_rng(2)
     folder.mkdir(parents=True)
     lights = [(0.3, 0.1, 0.9), (-0.3, 0.2, 0.9), (0.05, -0.4, 0.9), (0.4, -0.3, 0.85)]
     names = []
     for k in range(len(lights)):
-        write_png(folder / f"{k:03d}.png", rng.integers(0, 65535, (H, W, 3)).astype(np.uint16),
-                  fsync=False)
+        write_png(
+            folder / f"{k:03d}.png",
+            rng.integers(0, 65535, (H, W, 3)).astype(np.uint16),
+            fsync=False,
+        )
         names.append(f"{k:03d}.png")
     write_png(folder / "mask.png", (rng.random((H, W)) > 0.3).astype(np.uint8) * 255, fsync=False)
     (folder / "filenames.txt").write_text("\n".join(names) + "\n")
@@ -358,30 +461,64 @@ def _photo_bytes(folder: Path) -> dict[str, bytes]:
     lp.mkdir()
     for k in range(3):
         write_png(lp / f"i{k}.png", rng.integers(0, 255, (H, W)).astype(np.uint8), fsync=False)
-    (lp / "lights.lp").write_text("3\n" + "\n".join(f"i{k}.png {L[0]} {L[1]} {L[2]}"
-                                                     for k, L in enumerate(lights[:3])) + "\n")
+    (lp / "lights.lp").write_text(
+        "3\n" + "\n".join(f"i{k}.png {L[0]} {L[1]} {L[2]}" for k, L in enumerate(lights[:3])) + "\n"
+    )
     return {str(p.relative_to(folder)): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
 
 
-TEXT_EDITS = st.sampled_from(["nan", "inf", "-inf", "1e400", "-0", "0", "0 0 0", "x", "", "\n",
-                              "1 2", "1 2 3 4", "#", "\x00", "\xff\xfe", "999999999999999999999",
-                              "../001.png", "/dev/null", "lp", "mask.png", "  ", "1,2,3", "-1"])
+TEXT_EDITS = st.sampled_from(
+    [
+        "nan",
+        "inf",
+        "-inf",
+        "1e400",
+        "-0",
+        "0",
+        "0 0 0",
+        "x",
+        "",
+        "\n",
+        "1 2",
+        "1 2 3 4",
+        "#",
+        "\x00",
+        "\xff\xfe",
+        "999999999999999999999",
+        "../001.png",
+        "/dev/null",
+        "lp",
+        "mask.png",
+        "  ",
+        "1,2,3",
+        "-1",
+    ]
+)
 
 
 @st.composite
 def photo_mutations(draw):
-    return (draw(st.integers(0, 10 ** 6)),
-            draw(st.sampled_from(["text", "text", "text", "bytes", "delete"])),
-            draw(st.lists(st.tuples(st.integers(0, 10 ** 6), TEXT_EDITS), min_size=1, max_size=3)),
-            draw(file_mutations()),
-            draw(st.one_of(st.none(), st.sampled_from(["1-3", "2-4", "1,3,4", "0-2", "3-1", "1-9",
-                                                      "a", "1-2", "4", ",", "1-3,2"]))),
-            draw(st.sampled_from(["", "lp", "lp/lights.lp"])),
-            draw(st.sampled_from(["auto", "linear", "srgb"])))
+    return (
+        draw(st.integers(0, 10**6)),
+        draw(st.sampled_from(["text", "text", "text", "bytes", "delete"])),
+        draw(st.lists(st.tuples(st.integers(0, 10**6), TEXT_EDITS), min_size=1, max_size=3)),
+        draw(file_mutations()),
+        draw(
+            st.one_of(
+                st.none(),
+                st.sampled_from(
+                    ["1-3", "2-4", "1,3,4", "0-2", "3-1", "1-9", "a", "1-2", "4", ",", "1-3,2"]
+                ),
+            )
+        ),
+        draw(st.sampled_from(["", "lp", "lp/lights.lp"])),
+        draw(st.sampled_from(["auto", "linear", "srgb"])),
+    )
 
 
 def test_fuzzed_photo_sets_give_only_named_errors(tmp_path):
     from acquisition.scan.photos import load_photo_set, photo_geometry, photo_inputs
+
     folder = tmp_path / "photos"
     files = _photo_bytes(folder)
     ws = Workspace(folder, files)
@@ -418,8 +555,11 @@ def test_fuzzed_photo_sets_give_only_named_errors(tmp_path):
                     lines.insert(i, edit)
             target.write_bytes("\n".join(lines).encode("utf-8", "surrogateescape"))
         where = folder / entry if entry else folder
-        for fn in (lambda: photo_inputs(where), lambda: photo_geometry(where, images),
-                   lambda: load_photo_set(where, images=images, response=response)):
+        for fn in (
+            lambda: photo_inputs(where),
+            lambda: photo_geometry(where, images),
+            lambda: load_photo_set(where, images=images, response=response),
+        ):
             try:
                 fn()
             except ReliefscanError as exc:

@@ -17,8 +17,10 @@ from acquisition.scan.photos import PhotoSetError, load_photo_set
 from scripts.cli import main
 from tests.photo_sets import write_photo_set
 
-DATA = Path(os.environ.get("RELIEFSCAN_DATA",
-                           Path(__file__).resolve().parents[3] / "shared" / "data")) / "DiLiGenT"
+DATA = (
+    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
+    / "DiLiGenT"
+)
 needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
 
 # The benchmark's own least-squares baseline (Shi et al. 2016): every observation used,
@@ -40,8 +42,14 @@ def _sphere_photos(folder: Path, lights, lp: bool, bits=16, color=True):
     return write_photo_set(folder, lights, lp=lp, bits=bits, color=color, size=48)
 
 
-LIGHTS = [(0.3, 0.1, 0.9), (-0.3, 0.2, 0.9), (0.05, -0.4, 0.9), (0.4, -0.3, 0.85),
-          (-0.2, -0.3, 0.9), (0.0, 0.45, 0.88)]
+LIGHTS = [
+    (0.3, 0.1, 0.9),
+    (-0.3, 0.2, 0.9),
+    (0.05, -0.4, 0.9),
+    (0.4, -0.3, 0.85),
+    (-0.2, -0.3, 0.9),
+    (0.0, 0.45, 0.88),
+]
 
 
 @pytest.mark.parametrize("lp", [False, True])
@@ -52,8 +60,11 @@ def test_synthetic_photo_folder_round_trip(tmp_path, lp, bits):
     assert ps.layout == ("lp" if lp else "diligent")
     assert ps.images.shape == (6, 48, 48) and np.array_equal(ps.mask, inside)
     np.testing.assert_allclose(np.linalg.norm(ps.lights, axis=1), 1.0)
-    rec = reconstruct_photos(tmp_path / "p", None, ReconstructConfig(
-        photometric=PhotometricConfig(shadow_fraction=0.0, model="lambertian")))
+    rec = reconstruct_photos(
+        tmp_path / "p",
+        None,
+        ReconstructConfig(photometric=PhotometricConfig(shadow_fraction=0.0, model="lambertian")),
+    )
     lit = inside & (np.sum((n @ ps.lights.T) > 0.05, axis=-1) == 6)
     err = angular_error_deg(rec.normals, n)[lit]
     assert err.max() < (0.5 if bits == 8 else 0.05)
@@ -78,10 +89,14 @@ def test_photo_folder_errors(tmp_path):
 def test_photometric_command_writes_the_layout(tmp_path, capsys):
     _sphere_photos(tmp_path / "p", LIGHTS, lp=True)
     assert main(["photometric", str(tmp_path / "p"), str(tmp_path / "o"), "-q"]) == 0
-    assert {p.name for p in (tmp_path / "o").iterdir()} == {"normals.png", "albedo.png",
-                                                            "mask.png", "result.json",
-                                                            "confidence.png",
-                                                            ".reliefscan-output.json"}
+    assert {p.name for p in (tmp_path / "o").iterdir()} == {
+        "normals.png",
+        "albedo.png",
+        "mask.png",
+        "result.json",
+        "confidence.png",
+        ".reliefscan-output.json",
+    }
     assert main(["photometric", str(tmp_path / "nope"), str(tmp_path / "o2"), "-q"]) == 2
     assert "no such file" in capsys.readouterr().err
     assert not (tmp_path / "o2").exists()
@@ -101,9 +116,10 @@ def test_evaluator_reproduces_the_published_baseline_file():
 def test_plain_least_squares_on_diligent_matches_the_published_baseline(obj):
     gt, m = _truth(obj)
     # every observation, clipped ones included: the baseline's estimator
-    cfg = ReconstructConfig(corrections=CorrectionConfig(saturation=1.0),
-                            photometric=PhotometricConfig(shadow_fraction=0.0, model="lambertian",
-                                                          robust=False))
+    cfg = ReconstructConfig(
+        corrections=CorrectionConfig(saturation=1.0),
+        photometric=PhotometricConfig(shadow_fraction=0.0, model="lambertian", robust=False),
+    )
     rec = reconstruct_photos(DATA / obj, None, cfg)
     assert rec.mask[m].all()
     err = angular_error_deg(rec.normals, gt)[m].mean()

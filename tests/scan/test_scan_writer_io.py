@@ -38,6 +38,7 @@ from ._scanformat_helpers import AZ, H, W, _geometry, _image, _index, _label, _m
 
 # ----------------------------------------------------------------------------- writer
 
+
 def test_writer_rejects_bad_frames(tmp_path):
     camera = Camera(12)
     w = ScanWriter(tmp_path / "s", geometry=_geometry(), camera=camera)
@@ -83,8 +84,10 @@ def test_partial_journal_after_exception_in_writer(tmp_path):
             raise RuntimeError("stage jammed")
     assert not (folder / "scan.json").exists()
     journal = json.loads((folder / "scan.json.partial").read_text())
-    assert [f["file"] for f in journal["frames"]] == ["frames/dark_000.tif",  # the default
-                                                       "frames/a000_white.tif"]
+    assert [f["file"] for f in journal["frames"]] == [
+        "frames/dark_000.tif",  # the default
+        "frames/a000_white.tif",
+    ]
     assert all((folder / f["file"]).is_file() for f in journal["frames"])
     # the journal is a valid-but-incomplete manifest: renamed, it reports only what is missing
     problems = manifest_problems(journal, folder)
@@ -114,6 +117,7 @@ def test_writer_journals_every_frame(tmp_path):
 
 # ----------------------------------------------------------------------------- dataclasses
 
+
 def test_dataclasses_validate():
     with pytest.raises(ValueError, match="polar_angle_deg"):
         _geometry(polar_angle_deg=90)
@@ -133,6 +137,7 @@ def test_dataclasses_validate():
 
 # ----------------------------------------------------------------------------- responses
 
+
 def test_response_gamma():
     r = Response("gamma", 2.2)
     v = np.linspace(0, 1, 101, dtype=np.float32)
@@ -142,7 +147,7 @@ def test_response_gamma():
     np.testing.assert_allclose(r.encode(lin), v, atol=2e-6)
     np.testing.assert_allclose(r.linearize(r.encode(v)), v, atol=2e-6)
     # dark-subtracted values slightly below zero stay finite and odd
-    assert r.linearize(np.float32(-0.25)) == pytest.approx(-(0.25 ** 2.2), rel=1e-5)
+    assert r.linearize(np.float32(-0.25)) == pytest.approx(-(0.25**2.2), rel=1e-5)
     assert r.encode(np.array([-0.1, 1.3])).tolist() == [0.0, 1.0]  # the camera saturates
 
 
@@ -170,6 +175,7 @@ def test_response_linear():
 
 
 # ----------------------------------------------------------------------------- schema
+
 
 def test_schema_validates_good_and_rejects_bad(scan_dir):
     s = schema()
@@ -212,20 +218,23 @@ def test_schema_shipped_with_package():
     path = Path(sf.__file__).parent / "schema" / "scan-v1.schema.json"
     assert json.loads(path.read_text("utf-8")) == schema()
     assert schema()["$schema"] == "https://json-schema.org/draft/2020-12/schema"
-    assert set(schema()["properties"]["frames"]["items"]["properties"]["role"]["enum"]) \
-        == set(ROLES)
+    assert set(schema()["properties"]["frames"]["items"]["properties"]["role"]["enum"]) == set(
+        ROLES
+    )
     assert set(PER_AZIMUTH_ROLES) | set(FRINGE_ROLES) | {"dark"} == set(ROLES)
 
 
 # ----------------------------------------------------------------------------- imageio
+
 
 def test_atomic_writes_leave_no_temp_files(tmp_path):
     target = tmp_path / "a.png"
     write_png(target, np.arange(80, dtype=np.uint16).reshape(H, W))
     write_json_atomic(tmp_path / "m.json", {"a": 1})
     write_tiff(tmp_path / "t.tif", np.zeros((H, W), np.uint8))
-    write_tiff_float32(tmp_path / "f.tif", np.ones((H, W, 3)), pixel_pitch_mm=0.0268,
-                       description="normals")
+    write_tiff_float32(
+        tmp_path / "f.tif", np.ones((H, W, 3)), pixel_pitch_mm=0.0268, description="normals"
+    )
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.png", "f.tif", "m.json", "t.tif"]
     np.testing.assert_array_equal(read_image(tmp_path / "f.tif"), np.ones((H, W, 3), np.float32))
     # a failure inside the block leaves the old file and no temporary behind
@@ -275,8 +284,10 @@ def test_truncated_tiff_frame_found_by_verify(tmp_path):
     (problem,) = info.value.problems
     # an uncompressed frame is mapped, not decoded: its header says where the pixels end
     size = p.stat().st_size
-    assert problem == (f"{_label(m, i)}: truncated TIFF (pixel data end at byte {size + 40}, "
-                       f"the file has {size} bytes)")
+    assert problem == (
+        f"{_label(m, i)}: truncated TIFF (pixel data end at byte {size + 40}, "
+        f"the file has {size} bytes)"
+    )
     assert "\n" not in str(info.value)
 
 
@@ -297,11 +308,20 @@ def _png_of(ihdr: bytes, stream: bytes, palette: bool) -> bytes:
     import zlib
 
     def chunk(ctype: bytes, body: bytes) -> bytes:
-        return (struct.pack(">I", len(body)) + ctype + body
-                + struct.pack(">I", zlib.crc32(ctype + body) & 0xFFFFFFFF))
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
-            + (chunk(b"PLTE", bytes(range(48))) if palette else b"")
-            + chunk(b"IDAT", stream) + chunk(b"IEND", b""))
+        return (
+            struct.pack(">I", len(body))
+            + ctype
+            + body
+            + struct.pack(">I", zlib.crc32(ctype + body) & 0xFFFFFFFF)
+        )
+
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", ihdr)
+        + (chunk(b"PLTE", bytes(range(48))) if palette else b"")
+        + chunk(b"IDAT", stream)
+        + chunk(b"IEND", b"")
+    )
 
 
 def test_png_data_size_agrees_with_libpng_for_every_type_depth_and_interlace(capfd):
@@ -313,14 +333,16 @@ def test_png_data_size_agrees_with_libpng_for_every_type_depth_and_interlace(cap
     import cv2
 
     from acquisition.scan.png_check import check_png_chunks, png_data_size
+
     depths = {0: (1, 2, 4, 8, 16), 2: (8, 16), 3: (1, 2, 4, 8), 4: (8, 16), 6: (8, 16)}
     for color_type, ds in depths.items():
         for depth in ds:
             for width, height in ((1, 1), (3, 5), (9, 9), (17, 4)):
                 for interlace in (0, 1):
                     n = png_data_size(width, height, depth, color_type, interlace)
-                    ihdr = struct.pack(">IIBBBBB", width, height, depth, color_type, 0, 0,
-                                       interlace)
+                    ihdr = struct.pack(
+                        ">IIBBBBB", width, height, depth, color_type, 0, 0, interlace
+                    )
                     good = _png_of(ihdr, zlib.compress(b"\0" * n), color_type == 3)
                     assert check_png_chunks(Path("x.png"), good) == (width, height)
                     img = cv2.imdecode(np.frombuffer(good, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -338,6 +360,7 @@ def test_a_png_claiming_too_many_pixels_is_refused_by_its_size_not_its_data(tmp_
     import zlib
 
     from acquisition.scan.png_check import check_png_chunks
+
     ihdr = struct.pack(">IIBBBBB", 60000, 60000, 16, 0, 0, 0, 0)
     data = _png_of(ihdr, zlib.compress(b"\0" * 100), False)
     with pytest.raises(ImageFileError, match="60000 x 60000 pixels .* exceeds"):

@@ -42,15 +42,24 @@ from ._scanformat_helpers import (
 
 # ----------------------------------------------------------------------------- round trip
 
+
 # the quick run keeps one PNG and one TIFF depth; the others are slow (CI runs them)
-@pytest.mark.parametrize("bit_depth, frame_format", [
-    (8, "png"), (16, "tiff"),
-    *[pytest.param(b, f, marks=pytest.mark.slow)
-      for b, f in ((16, "png"), (12, "png"), (10, "tiff"))]])
+@pytest.mark.parametrize(
+    "bit_depth, frame_format",
+    [
+        (8, "png"),
+        (16, "tiff"),
+        *[
+            pytest.param(b, f, marks=pytest.mark.slow)
+            for b, f in ((16, "png"), (12, "png"), (10, "tiff"))
+        ],
+    ],
+)
 def test_round_trip(tmp_path, bit_depth, frame_format):
     camera = Camera(bit_depth, Response("lut", None, (0.0, 0.2, 0.7, 1.0)), exposures_averaged=3)
-    folder, images = _write_scan(tmp_path / "s", camera=camera, color=True,
-                                 frame_format=frame_format)
+    folder, images = _write_scan(
+        tmp_path / "s", camera=camera, color=True, frame_format=frame_format
+    )
     scan = load_scan(folder)
     assert scan.geometry == _geometry()
     assert scan.camera == camera
@@ -64,8 +73,9 @@ def test_round_trip(tmp_path, bit_depth, frame_format):
         assert raw.dtype == camera.dtype and raw.shape == (H, W)
         np.testing.assert_array_equal(raw, images[f.index])
     f = scan.frames[5]
-    np.testing.assert_allclose(scan.read_normalized(f),
-                               images[5].astype(np.float64) / camera.full_scale, rtol=1e-6)
+    np.testing.assert_allclose(
+        scan.read_normalized(f), images[5].astype(np.float64) / camera.full_scale, rtol=1e-6
+    )
     assert scan.read_normalized(f).dtype == np.float32
     scan.verify()
     assert scan.periods() == PERIODS
@@ -112,8 +122,14 @@ def test_writer_manifest_is_hand_readable(scan_dir):
     assert m["format"] == "reliefscan-scan" and m["format_version"] == 1
     assert m["geometry"]["azimuths_deg"] == [0, 120, 240]
     f = m["frames"][_index(m, "fringe", 120, 0.6, 2)]
-    assert f == {"file": "frames/a120_fringe_p0.600_s2.png", "role": "fringe",
-                 "azimuth_deg": 120, "period_mm": 0.6, "step_index": 2, "nominal_step_deg": 90}
+    assert f == {
+        "file": "frames/a120_fringe_p0.600_s2.png",
+        "role": "fringe",
+        "azimuth_deg": 120,
+        "period_mm": 0.6,
+        "step_index": 2,
+        "nominal_step_deg": 90,
+    }
     assert m["frames"][0] == {"file": "frames/dark_000.png", "role": "dark"}
     assert not (scan_dir / "scan.json.partial").exists()
     assert manifest_problems(m, scan_dir) == []
@@ -121,6 +137,7 @@ def test_writer_manifest_is_hand_readable(scan_dir):
 
 
 # ----------------------------------------------------------------------------- validation errors
+
 
 def test_missing_frame_file(scan_dir):
     m = _manifest(scan_dir)
@@ -170,7 +187,8 @@ def test_wrong_size(scan_dir):
     i = _index(m, "reference_fringe", 120, 1.2, 3)
     write_png(scan_dir / m["frames"][i]["file"], np.zeros((4, 5), np.uint16))
     assert _problems(scan_dir) == [
-        f"{_label(m, i)}: size 5x4 (width x height), expected 10x8 from geometry"]
+        f"{_label(m, i)}: size 5x4 (width x height), expected 10x8 from geometry"
+    ]
 
 
 def test_color_png_and_other_kinds_rejected(scan_dir):
@@ -202,8 +220,10 @@ def test_manifest_without_polar_angle(scan_dir):
     m = _manifest(scan_dir)
     del m["geometry"]["polar_angle_deg"]
     _save(scan_dir, m)
-    assert _problems(scan_dir) == ["geometry.polar_angle_deg: missing (expected the light's "
-                                   "polar angle in degrees, 0 < θ < 90)"]
+    assert _problems(scan_dir) == [
+        "geometry.polar_angle_deg: missing (expected the light's "
+        "polar angle in degrees, 0 < θ < 90)"
+    ]
 
 
 def test_unknown_role(scan_dir):
@@ -212,8 +232,9 @@ def test_unknown_role(scan_dir):
     m["frames"][i]["role"] = "whte"
     _save(scan_dir, m)
     problems = _problems(scan_dir)
-    assert problems[0].startswith(f"{_label(m, i)}: unknown role 'whte'; expected one of dark, "
-                                  "white, background_white")
+    assert problems[0].startswith(
+        f"{_label(m, i)}: unknown role 'whte'; expected one of dark, white, background_white"
+    )
     # the white frame it should have been is now missing at that azimuth
     assert any(p.startswith("white: no frame at azimuth(s) 120") for p in problems)
 
@@ -225,10 +246,14 @@ def test_unknown_keys_are_errors_except_in_metadata(scan_dir):
     m["metadata"]["anything"] = {"goes": True}
     _save(scan_dir, m)
     problems = _problems(scan_dir)
-    assert any(p.startswith(f"{_label(m, 3)}: unknown key 'azimuth'; did you mean 'azimuth_deg'?")
-               for p in problems)
-    assert any(p.startswith("unknown top-level key 'geometery'; did you mean 'geometry'?")
-               for p in problems)
+    assert any(
+        p.startswith(f"{_label(m, 3)}: unknown key 'azimuth'; did you mean 'azimuth_deg'?")
+        for p in problems
+    )
+    assert any(
+        p.startswith("unknown top-level key 'geometery'; did you mean 'geometry'?")
+        for p in problems
+    )
     assert len(problems) == 2
 
 
@@ -243,8 +268,9 @@ def test_role_parameters(scan_dir):
     problems = _problems(scan_dir)
     assert f"{_label(m, i)}: key 'azimuth_deg' is not used by role 'dark'" in problems
     assert f"{_label(m, j)}: key 'period_mm' is not used by role 'white'" in problems
-    assert any(p.startswith(f"{_label(m, k)}: nominal_step_deg: missing (expected")
-               for p in problems)
+    assert any(
+        p.startswith(f"{_label(m, k)}: nominal_step_deg: missing (expected") for p in problems
+    )
     assert any(p.startswith(f"{_label(m, k)}: step_index: found -1") for p in problems)
 
 
@@ -260,7 +286,8 @@ def test_duplicate_frame_and_duplicate_file(scan_dir):
     assert _problems(scan_dir) == [
         f"frames[{n - 2}] (frames/copy.png): duplicate of {_label(m, i)}: both are role "
         "'fringe' at azimuth 240, period 0.6 mm, step_index 1",
-        f"frames[{n - 1}] (frames/dark_000.png): same file as frames[0] (frames/dark_000.png)"]
+        f"frames[{n - 1}] (frames/dark_000.png): same file as frames[0] (frames/dark_000.png)",
+    ]
 
 
 def test_inconsistent_azimuth_sets(tmp_path):
@@ -290,10 +317,12 @@ def test_fringe_step_set_mismatch(scan_dir):
     i = _index(m, "fringe", 120, 0.6, 3)
     del m["frames"][i]
     _save(scan_dir, m)
-    assert _problems(scan_dir) == ["fringe frames: different numbers of phase steps per period "
-                                   "(3 in fringe; 4 in calibration_fringe, fringe, "
-                                   "reference_fringe); every fringe role uses the same N steps "
-                                   "at every azimuth and period"]
+    assert _problems(scan_dir) == [
+        "fringe frames: different numbers of phase steps per period "
+        "(3 in fringe; 4 in calibration_fringe, fringe, "
+        "reference_fringe); every fringe role uses the same N steps "
+        "at every azimuth and period"
+    ]
 
 
 @pytest.mark.parametrize("n_steps", [3, 6, 12])
@@ -313,26 +342,33 @@ def test_fringe_step_indices_must_be_0_to_n_minus_1(scan_dir):
     del m["frames"][i]
     _save(scan_dir, m)
     problems = _problems(scan_dir)
-    assert ("fringe at azimuth 120, period 0.6 mm: step indices 0, 1, 3; expected 0 .. N-1 for "
-            "N = 3 to 32 equal phase steps, each once (the paper's patterns: 0, 1, 2, 3)"
-            in problems)
+    assert (
+        "fringe at azimuth 120, period 0.6 mm: step indices 0, 1, 3; expected 0 .. N-1 for "
+        "N = 3 to 32 equal phase steps, each once (the paper's patterns: 0, 1, 2, 3)" in problems
+    )
 
 
 def test_fringe_period_sets(scan_dir):
     m = _manifest(scan_dir)
     # the reference plane was scanned without the fine period
-    m["frames"] = [f for f in m["frames"]
-                   if not (f["role"] == "reference_fringe" and f["period_mm"] == 0.6)]
+    m["frames"] = [
+        f for f in m["frames"] if not (f["role"] == "reference_fringe" and f["period_mm"] == 0.6)
+    ]
     # and one azimuth of the calibration object lacks the coarse one
-    m["frames"] = [f for f in m["frames"] if not (f["role"] == "calibration_fringe"
-                                                  and f["period_mm"] == 1.2
-                                                  and f["azimuth_deg"] == 0)]
+    m["frames"] = [
+        f
+        for f in m["frames"]
+        if not (
+            f["role"] == "calibration_fringe" and f["period_mm"] == 1.2 and f["azimuth_deg"] == 0
+        )
+    ]
     _save(scan_dir, m)
     assert _problems(scan_dir) == [
         "calibration_fringe at azimuth 0: no frames for period(s) 1.2 mm (the role's periods "
         "are 1.2, 0.6 mm; every azimuth needs them all)",
         "reference_fringe: periods 1.2 mm differ from the fringe periods 1.2, 0.6 mm; each "
-        "fringe frame needs a reference_fringe frame with the same azimuth, period and step"]
+        "fringe frame needs a reference_fringe frame with the same azimuth, period and step",
+    ]
 
 
 def test_fringe_frames_need_reference_and_conventions(scan_dir):
@@ -352,8 +388,10 @@ def test_azimuths_validated(scan_dir):
     m["frames"][_index(m, "white", 120)]["azimuth_deg"] = 45
     _save(scan_dir, m)
     problems = _problems(scan_dir)
-    assert problems[0] == (f"{_label(m, _index(m, 'white', 45))}: azimuth_deg 45 is not one of "
-                           "geometry.azimuths_deg (0, 120, 240)")
+    assert problems[0] == (
+        f"{_label(m, _index(m, 'white', 45))}: azimuth_deg 45 is not one of "
+        "geometry.azimuths_deg (0, 120, 240)"
+    )
     m["geometry"]["azimuths_deg"] = [0, 120, 120.0000000001]
     _save(scan_dir, m)
     assert any("are the same azimuth" in p for p in _problems(scan_dir))
@@ -364,9 +402,11 @@ def test_azimuths_validated(scan_dir):
 
 def test_file_paths_must_stay_inside_the_folder(scan_dir):
     m = _manifest(scan_dir)
-    m["frames"] += [{"file": "/etc/hostname", "role": "dark"},
-                    {"file": "../outside.png", "role": "dark"},
-                    {"file": "frames\\dark_001.png", "role": "dark"}]
+    m["frames"] += [
+        {"file": "/etc/hostname", "role": "dark"},
+        {"file": "../outside.png", "role": "dark"},
+        {"file": "frames\\dark_001.png", "role": "dark"},
+    ]
     _save(scan_dir, m)
     n = len(m["frames"])
     assert _problems(scan_dir) == [
@@ -374,7 +414,8 @@ def test_file_paths_must_stay_inside_the_folder(scan_dir):
         "to the scan folder",
         f"frames[{n - 2}] (../outside.png): file leaves the scan folder ('..'); frames must lie "
         "inside it",
-        f"frames[{n - 1}] (frames\\dark_001.png): file uses '\\'; write paths with '/' separators"]
+        f"frames[{n - 1}] (frames\\dark_001.png): file uses '\\'; write paths with '/' separators",
+    ]
 
 
 def test_all_problems_reported_at_once(scan_dir):
@@ -389,9 +430,13 @@ def test_all_problems_reported_at_once(scan_dir):
         load_scan(scan_dir)
     problems = info.value.problems
     assert len(problems) >= 5
-    for needle in ("geometry.polar_angle_deg: missing", "camera.bit_depth: found 11",
-                   "background.reflectance: found 1.5", "unknown role 'whte'",
-                   f"{_label(m, 7)}: file not found"):
+    for needle in (
+        "geometry.polar_angle_deg: missing",
+        "camera.bit_depth: found 11",
+        "background.reflectance: found 1.5",
+        "unknown role 'whte'",
+        f"{_label(m, 7)}: file not found",
+    ):
         assert any(needle in p for p in problems), needle
     text = str(info.value)
     assert text.startswith(f"{scan_dir}: {len(problems)} problems: ") and "... and" in text
@@ -412,11 +457,13 @@ def test_response_table_checked(scan_dir):
     m["camera"]["response"] = {"type": "lut", "table": [0, 0.5, 0.4, 1], "gamma": 2}
     _save(scan_dir, m)
     assert _problems(scan_dir) == [
-        "camera.response: key 'gamma' is not used by response type 'lut'"]
+        "camera.response: key 'gamma' is not used by response type 'lut'"
+    ]
     del m["camera"]["response"]["gamma"]
     _save(scan_dir, m)
     assert _problems(scan_dir) == [
-        "camera.response.table: must be non-decreasing, but [2] = 0.4 < [1] = 0.5"]
+        "camera.response.table: must be non-decreasing, but [2] = 0.4 < [1] = 0.5"
+    ]
 
 
 def test_bad_json_syntax(scan_dir):
@@ -424,13 +471,15 @@ def test_bad_json_syntax(scan_dir):
     assert text[2].strip() == '"format_version": 1,'
     text[2] = text[2].rstrip(",")  # drop the comma ending line 3
     (scan_dir / "scan.json").write_text("\n".join(text))
-    assert _problems(scan_dir) == ["scan.json: invalid JSON at line 4, column 3: Expecting ',' "
-                                   "delimiter"]
+    assert _problems(scan_dir) == [
+        "scan.json: invalid JSON at line 4, column 3: Expecting ',' delimiter"
+    ]
     (scan_dir / "scan.json").write_text('{"format": NaN}')
     assert "NaN is not a JSON number" in _problems(scan_dir)[0]
     (scan_dir / "scan.json").write_text("[1, 2]")
-    assert _problems(scan_dir) == ["scan.json: expected a JSON object at the top level, "
-                                   "found a list of 2"]
+    assert _problems(scan_dir) == [
+        "scan.json: expected a JSON object at the top level, found a list of 2"
+    ]
 
 
 def test_duplicate_json_keys(scan_dir):
@@ -438,8 +487,10 @@ def test_duplicate_json_keys(scan_dir):
     text = text.replace('"role": "dark"', '"role": "dark", "role": "white"', 1)
     (scan_dir / "scan.json").write_text(text)
     problems = _problems(scan_dir)
-    assert problems[0] == ("scan.json: key 'role' appears twice in one object (the entry with "
-                           "file 'frames/dark_000.png'); JSON keeps only the last")
+    assert problems[0] == (
+        "scan.json: key 'role' appears twice in one object (the entry with "
+        "file 'frames/dark_000.png'); JSON keeps only the last"
+    )
 
 
 def test_missing_folder_and_manifest(tmp_path):

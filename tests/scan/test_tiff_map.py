@@ -55,8 +55,9 @@ def test_contiguous_strips_are_mapped_as_one_run(tmp_path):
     np.testing.assert_array_equal(m, a)
 
 
-@pytest.mark.parametrize("kwargs", [{"compression": "zlib"}, {"tile": (16, 16)},
-                                    {"byteorder": ">"}])
+@pytest.mark.parametrize(
+    "kwargs", [{"compression": "zlib"}, {"tile": (16, 16)}, {"byteorder": ">"}]
+)
 def test_other_layouts_are_decoded_not_mapped(tmp_path, kwargs):
     a = _frame(shape=(32, 48))
     p = tmp_path / "other.tif"
@@ -76,7 +77,7 @@ def test_png_and_multipage_files_are_not_mapped(tmp_path):
 def test_truncated_frame_names_the_file_and_the_bytes(tmp_path):
     p = write_tiff(tmp_path / "short.tif", _frame(), fsync=False)
     size = p.stat().st_size
-    p.write_bytes(p.read_bytes()[:size - 100])
+    p.write_bytes(p.read_bytes()[: size - 100])
     with pytest.raises(ImageFileError) as info:
         read_image(p, mapped=True)
     assert str(p) in str(info.value)

@@ -50,17 +50,27 @@ def test_rendered_frames_gain_the_second_bounce_only_in_the_groove():
     h, n, x = v_groove()
     H, W = h.shape
     alb = np.full((H, W), 0.5, np.float32)
-    s = Surface("groove", h.astype(np.float32), n.astype(np.float32), alb,
-                np.ones((H, W, 3), np.float32), np.zeros((H, W), np.float32), 0.2,
-                np.abs(x)[None, :].repeat(H, 0) < 0.5, {})
+    s = Surface(
+        "groove",
+        h.astype(np.float32),
+        n.astype(np.float32),
+        alb,
+        np.ones((H, W, 3), np.float32),
+        np.zeros((H, W), np.float32),
+        0.2,
+        np.abs(x)[None, :].repeat(H, 0) < 0.5,
+        {},
+    )
     plain = SimulatedRig(s, Optics(pixel_pitch_mm=0.05, shadows=False), gain=1.0)
-    bounce = SimulatedRig(s, Optics(pixel_pitch_mm=0.05, shadows=False,
-                                    interreflection_radius_mm=1.5), gain=1.0)
+    bounce = SimulatedRig(
+        s, Optics(pixel_pitch_mm=0.05, shadows=False, interreflection_radius_mm=1.5), gain=1.0
+    )
     e1 = plain.irradiance("white", 0.0)
     e12 = bounce.second_bounce(e1, "white")
     extra = e12 - e1
     assert np.all(extra[:, np.abs(x) > 0.55] == 0) and np.all(extra[:, np.abs(x) < 0.45] > 0)
-    np.testing.assert_allclose(bounce.second_bounce(2 * e1, "white") - 2 * e1, 2 * extra,
-                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(
+        bounce.second_bounce(2 * e1, "white") - 2 * e1, 2 * extra, rtol=1e-12, atol=1e-15
+    )
     np.testing.assert_allclose(extra, alb * (bounce._bounce @ e1.ravel()).reshape(H, W))
     assert add_bounce(e1, alb, None) is e1

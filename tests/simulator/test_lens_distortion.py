@@ -19,7 +19,7 @@ def test_pixel_shows_the_scene_point_of_the_inverse_model(k1):
     ramp away from the border, where the repeated edge pixels take over)."""
     rig = _rig(k1)
     gx, gy = rig.distort(rig.x), rig.distort(rig.y)
-    r2 = gx ** 2 + gy ** 2
+    r2 = gx**2 + gy**2
     inner = (slice(10, -10), slice(10, -10))  # the spline's border handling decays inward
     np.testing.assert_allclose((gx * (1 + k1 * r2))[inner], rig.x[inner], rtol=0, atol=1e-6)
     np.testing.assert_allclose((gy * (1 + k1 * r2))[inner], rig.y[inner], rtol=0, atol=1e-6)

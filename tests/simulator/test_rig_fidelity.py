@@ -13,9 +13,20 @@ from acquisition.simulator import RIG_PROFILES, Optics, SimulatedRig, quick_conf
 from acquisition.simulator.renderer import PRIMARY_IRRADIANCE, airy_intensity, apply_psf, psf_kernel
 from acquisition.simulator.targets import background_plane, make_target, pixel_grid, plate
 
-IDEAL = Optics(pixel_pitch_mm=0.2, noise_sigma=0.0, quantize=False, dark_level=0.0,
-               dark_fixed_pattern=0.0, nonuniformity=0.0, flicker=0.0, projector_pixel_mm=0.0,
-               projector_blur_mm=0.0, projector_levels=0, fringe_black=0.0, shadows=False)
+IDEAL = Optics(
+    pixel_pitch_mm=0.2,
+    noise_sigma=0.0,
+    quantize=False,
+    dark_level=0.0,
+    dark_fixed_pattern=0.0,
+    nonuniformity=0.0,
+    flicker=0.0,
+    projector_pixel_mm=0.0,
+    projector_blur_mm=0.0,
+    projector_levels=0,
+    fringe_black=0.0,
+    shadows=False,
+)
 
 
 def _four_step(frames):
@@ -59,8 +70,11 @@ def test_linear_response_renders_the_linear_projector():
     a = SimulatedRig(make_target("flat", 0.4), o, gain=0.5)
     b = SimulatedRig(make_target("flat", 0.4), replace(o, projector_gamma=1.0), gain=0.5)
     for k in range(4):
-        np.testing.assert_allclose(a.irradiance("fringe", 30.0, 1.2, k * np.pi / 2),
-                                   b.irradiance("fringe", 30.0, 1.2, k * np.pi / 2), atol=1e-12)
+        np.testing.assert_allclose(
+            a.irradiance("fringe", 30.0, 1.2, k * np.pi / 2),
+            b.irradiance("fringe", 30.0, 1.2, k * np.pi / 2),
+            atol=1e-12,
+        )
     np.testing.assert_allclose(a.irradiance("white", 30.0), b.irradiance("white", 30.0))
 
 
@@ -69,12 +83,14 @@ def test_black_level_lights_the_other_primaries_of_a_colour():
     rig = SimulatedRig(background_plane((8, 8), 1.0), o, gain=1.0)
     cos_t = np.cos(np.radians(35.8))
     red = rig.irradiance("red", 0.0)
-    expect = (PRIMARY_IRRADIANCE["red"] + 0.02 * (PRIMARY_IRRADIANCE["green"]
-                                                  + PRIMARY_IRRADIANCE["blue"])) * cos_t
+    expect = (
+        PRIMARY_IRRADIANCE["red"]
+        + 0.02 * (PRIMARY_IRRADIANCE["green"] + PRIMARY_IRRADIANCE["blue"])
+    ) * cos_t
     np.testing.assert_allclose(red, expect, rtol=1e-12)
     np.testing.assert_allclose(rig.irradiance("white", 0.0), cos_t, rtol=1e-12)
     gray = rig.irradiance("gray", 0.0, level=0.5)
-    np.testing.assert_allclose(gray, (0.02 + 0.98 * 0.5 ** 2.2) * cos_t, rtol=1e-12)
+    np.testing.assert_allclose(gray, (0.02 + 0.98 * 0.5**2.2) * cos_t, rtol=1e-12)
 
 
 def test_precompensated_fringes_are_sinusoidal_again():
@@ -85,8 +101,11 @@ def test_precompensated_fringes_are_sinusoidal_again():
     row = rig.irradiance("fringe", 0.0, 3.2, 0.0, drive=resp.drive)[1]
     c = np.abs(np.fft.rfft(row))
     assert c[8] / c[4] < 1e-6 and c[12] / c[4] < 1e-6
-    lut = ProjectorResponse("lut", levels=tuple(np.linspace(0, 1, 33)),
-                            table=tuple(resp.irradiance(np.linspace(0, 1, 33))))
+    lut = ProjectorResponse(
+        "lut",
+        levels=tuple(np.linspace(0, 1, 33)),
+        table=tuple(resp.irradiance(np.linspace(0, 1, 33))),
+    )
     t = np.linspace(0, 1, 101)
     assert np.abs(lut.drive(t) - resp.drive(t)).max() < 0.02  # a 33-entry table is close
     assert np.abs(lut.irradiance(lut.drive(t)) - (0.02 + 0.98 * t)).max() < 1e-9
@@ -116,6 +135,7 @@ def test_projector_response_checks_its_values():
 
 # ----------------------------------------------------------------------------- camera optics
 
+
 @pytest.mark.parametrize("kind", ["gaussian", "airy"])
 def test_psf_conserves_flux(kind):
     img = np.zeros((41, 41))
@@ -144,11 +164,11 @@ def test_gaussian_psf_blurs_a_rendered_step_by_its_width(sigma):
     row = img[H // 2]
     edge = int(np.argmin(np.abs(x[0] - 3.1)))  # the first background pixel right of the block
     assert sharp[H // 2, edge - 1] < sharp[H // 2, edge]  # sharp: a step there
-    d = np.diff(row[edge - 8: edge + 8])
+    d = np.diff(row[edge - 8 : edge + 8])
     pos = np.arange(d.size) - 7.0  # d[7] straddles the step (pixels edge−1 → edge)
     w = d / d.sum()
     assert np.sum(w * pos) == pytest.approx(0.0, abs=2e-3)
-    assert np.sum(w * pos ** 2) == pytest.approx(sigma ** 2 + 1 / 12, rel=5e-3)
+    assert np.sum(w * pos**2) == pytest.approx(sigma**2 + 1 / 12, rel=5e-3)
 
 
 def test_airy_psf_has_its_zero_and_half_width():
@@ -164,19 +184,28 @@ def test_psf_blurs_fringes_by_its_transfer_function():
     sigma, period_px = 0.8, 8
     o = replace(IDEAL, psf_sigma_px=sigma)
     rig = SimulatedRig(background_plane((24, 64), 1.0), o, gain=0.5)
-    f = [rig.camera_optics(rig.irradiance("fringe", 0.0, period_px * 0.2, k * np.pi / 2))[12]
-         for k in range(4)]
+    f = [
+        rig.camera_optics(rig.irradiance("fringe", 0.0, period_px * 0.2, k * np.pi / 2))[12]
+        for k in range(4)
+    ]
     amp = 0.5 * np.hypot(f[3] - f[1], f[0] - f[2]) / (np.sum(f, axis=0) / 4)
     # the pixel-integrated taps: MTF of the sampled Gaussian, times the pixel box's sinc
-    mtf = np.exp(-2 * np.pi ** 2 * sigma ** 2 / period_px ** 2) * np.sinc(1 / period_px)
+    mtf = np.exp(-2 * np.pi**2 * sigma**2 / period_px**2) * np.sinc(1 / period_px)
     np.testing.assert_allclose(amp[16:48], mtf, rtol=2e-3)
 
 
 # ----------------------------------------------------------------------------- stage and polar
 
+
 def _fringe_direction_deg(rig, azimuth):
-    phases = [_four_step([rig.capture("fringe", azimuth, 2.4, k * np.pi / 2).astype(np.float64)
-                          for k in range(4)])]
+    phases = [
+        _four_step(
+            [
+                rig.capture("fringe", azimuth, 2.4, k * np.pi / 2).astype(np.float64)
+                for k in range(4)
+            ]
+        )
+    ]
     phi = np.unwrap(np.unwrap(phases[0], axis=0), axis=1)
     H, W = phi.shape
     x, y = pixel_grid(H, W, rig.optics.pixel_pitch_mm)
@@ -198,8 +227,10 @@ def test_a_known_azimuth_offset_turns_the_reference_plane_fringes(azimuth):
 def test_stage_offsets_repeat_across_scenes_and_repeatability_does_not():
     o = replace(IDEAL, stage_offset_sigma_deg=0.2, stage_repeatability_deg=0.02)
     shape = (8, 8)
-    rigs = [SimulatedRig(background_plane(shape, 1.0), o, seed=s, visit=v, stage_seed=3)
-            for s, v in ((3, "object"), (4, "background"), (5, "calibration"))]
+    rigs = [
+        SimulatedRig(background_plane(shape, 1.0), o, seed=s, visit=v, stage_seed=3)
+        for s, v in ((3, "object"), (4, "background"), (5, "calibration"))
+    ]
     az = np.arange(0, 360, 30.0)
     err = np.array([[r.stage_error_deg(a) for a in az] for r in rigs])
     # the repeatable part dominates: the visits agree to the repeatability, not the offset
@@ -215,21 +246,33 @@ def test_polar_error_changes_the_plate_phase_as_the_true_angle():
     o = replace(IDEAL, polar_error_deg=0.8)
     bg = SimulatedRig(background_plane((16, 16), 1.0), o, gain=0.5)
     pl = SimulatedRig(plate((16, 16), h, 0.7), o, gain=0.5)
-    ph = [_four_step([r.capture("fringe", 90.0, p, k * np.pi / 2).astype(np.float64)
-                      for k in range(4)]) for r in (bg, pl)]
+    ph = [
+        _four_step(
+            [r.capture("fringe", 90.0, p, k * np.pi / 2).astype(np.float64) for k in range(4)]
+        )
+        for r in (bg, pl)
+    ]
     dphi = _wrap(ph[1] - ph[0])
     np.testing.assert_allclose(dphi, -2 * np.pi * h * np.tan(np.radians(36.6)) / p, atol=1e-4)
 
 
 # ----------------------------------------------------------------------------- the profile
 
+
 def test_realistic_profile_through_quick_config_and_the_sim_spec():
     from acquisition.capture.rig import open_rig
+
     cfg = quick_config("flat", 0.5, profile="realistic", psf_sigma_px=0.5)
     o = cfg.optics
     assert cfg.rig_profile == "realistic"
-    assert (o.projector_gamma, o.fringe_black, o.psf_sigma_px, o.stage_offset_sigma_deg,
-            o.stage_repeatability_deg, o.polar_error_deg) == (2.2, 0.02, 0.5, 0.2, 0.02, 0.5)
+    assert (
+        o.projector_gamma,
+        o.fringe_black,
+        o.psf_sigma_px,
+        o.stage_offset_sigma_deg,
+        o.stage_repeatability_deg,
+        o.polar_error_deg,
+    ) == (2.2, 0.02, 0.5, 0.2, 0.02, 0.5)
     rig = open_rig("sim:flat,pitch=0.5,profile=realistic,shape=40x48", open_devices=False)
     r = rig.bench.scenes["object"]
     assert r.optics == replace(Optics(**RIG_PROFILES["realistic"]), pixel_pitch_mm=0.5)
@@ -241,11 +284,40 @@ def test_realistic_profile_through_quick_config_and_the_sim_spec():
 def test_realistic_scan_records_the_truth_and_the_sim_rig_renders_it_bit_for_bit(tmp_path):
     from scripts import cli_scan
     from scripts.cli import main
+
     sim, scan = tmp_path / "sim", tmp_path / "scan"
-    assert main(["simulate", "flat", str(sim), "--pitch", "0.5", "--azimuths", "4", "--periods",
-                 "2", "--rig-profile", "realistic", "--psf", "airy", "-q"]) == 0
-    assert cli_scan.main(["--rig", "sim:flat,pitch=0.5,azimuths=4,periods=2,profile=realistic,"
-                          "psf=airy", str(scan), "-q"]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "flat",
+                str(sim),
+                "--pitch",
+                "0.5",
+                "--azimuths",
+                "4",
+                "--periods",
+                "2",
+                "--rig-profile",
+                "realistic",
+                "--psf",
+                "airy",
+                "-q",
+            ]
+        )
+        == 0
+    )
+    assert (
+        cli_scan.main(
+            [
+                "--rig",
+                "sim:flat,pitch=0.5,azimuths=4,periods=2,profile=realistic,psf=airy",
+                str(scan),
+                "-q",
+            ]
+        )
+        == 0
+    )
     A, B = load_scan(sim), load_scan(scan)
     assert A.geometry.polar_angle_deg == 35.8 and A.geometry.azimuths_deg == (0, 90, 180, 270)
     assert A.manifest["frames"] == B.manifest["frames"]
@@ -255,7 +327,9 @@ def test_realistic_scan_records_the_truth_and_the_sim_rig_renders_it_bit_for_bit
     rig = truth["rig"]
     assert rig["profile"] == "realistic" and rig["polar_angle_true_deg"] == pytest.approx(36.3)
     true = np.array([rig["azimuths_true_deg"][v] for v in ("object", "background", "calibration")])
-    assert np.all(np.abs(true - [0, 90, 180, 270]) < 1.0) and np.any(np.abs(true - [0, 90, 180, 270]) > 1e-3)
+    assert np.all(np.abs(true - [0, 90, 180, 270]) < 1.0) and np.any(
+        np.abs(true - [0, 90, 180, 270]) > 1e-3
+    )
     assert rig["projector_response"] == {"type": "gamma", "gamma": 2.2, "black_level": 0.02}
     assert rig["camera_psf"] == {"kind": "airy", "sigma_px": 0.7}
     assert truth["simulation"]["optics"]["projector_gamma"] == 2.2

@@ -10,9 +10,20 @@ from acquisition.simulator import Optics, SimulatedRig, light_direction, quick_c
 from acquisition.simulator.targets import background_plane, make_target, pixel_grid, plate
 
 # an ideal camera and projector: only the effect under test remains
-IDEAL = Optics(pixel_pitch_mm=0.2, noise_sigma=0.0, quantize=False, dark_level=0.0,
-               dark_fixed_pattern=0.0, nonuniformity=0.0, flicker=0.0, projector_pixel_mm=0.0,
-               projector_blur_mm=0.0, projector_levels=0, fringe_black=0.0, shadows=False)
+IDEAL = Optics(
+    pixel_pitch_mm=0.2,
+    noise_sigma=0.0,
+    quantize=False,
+    dark_level=0.0,
+    dark_fixed_pattern=0.0,
+    nonuniformity=0.0,
+    flicker=0.0,
+    projector_pixel_mm=0.0,
+    projector_blur_mm=0.0,
+    projector_levels=0,
+    fringe_black=0.0,
+    shadows=False,
+)
 FS = 65535.0
 THETA = np.radians(35.8)
 
@@ -66,8 +77,12 @@ def test_plate_phase_shift_is_minus_2pi_h_tan_theta_over_p():
     p, h = 6.4, 1.3
     bg = SimulatedRig(background_plane((16, 16), 1.0), IDEAL, gain=0.5)
     pl = SimulatedRig(plate((16, 16), h, 0.7), IDEAL, gain=0.5)
-    ph = [_four_step_phase([r.capture("fringe", 90.0, p, k * np.pi / 2).astype(np.float64)
-                            for k in range(4)]) for r in (bg, pl)]
+    ph = [
+        _four_step_phase(
+            [r.capture("fringe", 90.0, p, k * np.pi / 2).astype(np.float64) for k in range(4)]
+        )
+        for r in (bg, pl)
+    ]
     dphi = _wrap(ph[1] - ph[0])
     np.testing.assert_allclose(dphi, -2 * np.pi * h * np.tan(THETA) / p, atol=1e-3)
 
@@ -80,16 +95,25 @@ def test_projector_blur_reduces_fringe_contrast_as_gaussian():
     i1, i2, i3, i4 = frames
     mean = (i1 + i2 + i3 + i4) / 4
     amp = 0.5 * np.hypot(i4 - i2, i1 - i3)
-    expect = np.exp(-2 * np.pi ** 2 * sigma ** 2 / p ** 2)
+    expect = np.exp(-2 * np.pi**2 * sigma**2 / p**2)
     np.testing.assert_allclose(amp / mean, expect, rtol=0.01)
 
 
 def test_sphere_casts_shadow_of_analytic_length():
     """Light from +x: the shadow on the plane ends at x = −R tanθ − R/cosθ."""
     from acquisition.simulator.targets import sphere
+
     R = 5.0
-    s = sphere("ball", 2 * R, 0.1, albedo=0.85, rho_s=0.0, beta=0.2, background_reflectance=1.0,
-               margin_mm=12.0)
+    s = sphere(
+        "ball",
+        2 * R,
+        0.1,
+        albedo=0.85,
+        rho_s=0.0,
+        beta=0.2,
+        background_reflectance=1.0,
+        margin_mm=12.0,
+    )
     rig = SimulatedRig(s, replace(IDEAL, pixel_pitch_mm=0.1, shadows=True), gain=1.0)
     img = rig.capture("white", 0.0).astype(np.float64) / FS
     H, W = img.shape
@@ -146,14 +170,23 @@ def test_simulate_writes_a_valid_scan_with_truth(tmp_path):
     assert len(scan.select("calibration_fringe")) == 12 * 2 * 4
     assert scan.calibration_height_mm == 2.0
     assert scan.phase_increases == "toward_light"
-    for name in ("normals.png", "albedo.png", "mask.png", "result.json", "height.tif",
-                 "object_mask.png", "color.png", "lit_count.png"):
+    for name in (
+        "normals.png",
+        "albedo.png",
+        "mask.png",
+        "result.json",
+        "height.tif",
+        "object_mask.png",
+        "color.png",
+        "lit_count.png",
+    ):
         assert (path / "truth" / name).is_file(), name
     assert not (tmp_path / ".scan.partial").exists()
 
 
 def test_fringe_periods_cover_the_depth_range():
     from acquisition.simulator import fringe_periods
+
     cfg = quick_config("mouseball")
     periods = fringe_periods(cfg, 22.7, 35.8)
     assert periods[0] == 0.6
@@ -173,8 +206,16 @@ def test_image_shape_and_tablet_size_options(tmp_path):
     assert make_target("mouseball", 0.5, shape=(64, 80)).height.shape == (64, 80)
     with pytest.raises(ValueError, match="tablet_size_mm"):
         make_target("flat", 0.2, tablet_size_mm=(5.0, 5.0))
-    cfg = quick_config("tablet", 0.5, image_shape=(48, 72), tablet_size_mm=(16.0, 10.0),
-                       n_azimuths=3, n_periods=2, n_dark=1, color=False)
+    cfg = quick_config(
+        "tablet",
+        0.5,
+        image_shape=(48, 72),
+        tablet_size_mm=(16.0, 10.0),
+        n_azimuths=3,
+        n_periods=2,
+        n_dark=1,
+        color=False,
+    )
     scan = load_scan(simulate(tmp_path / "s", cfg))
     assert scan.geometry.shape == (48, 72)
     assert scan.periods("fringe") == (1.2, 0.6)

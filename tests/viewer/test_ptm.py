@@ -41,10 +41,14 @@ def _out(folder: Path, ward: bool = False) -> Path:
     the image (red grows to the right, blue to the bottom), one hole."""
     from acquisition import safety
     from kernels.relight import normals_from_height
+
     folder.mkdir(parents=True)
-    r, c = np.mgrid[0:SHAPE[0], 0:SHAPE[1]]
-    h = (0.02 * c + 0.4 * np.exp(-((r - 20) ** 2 + (c - 28) ** 2) / 60.0)
-         - 0.15 * np.exp(-((r - 8) ** 2 + (c - 45) ** 2) / 10.0)).astype(np.float32)
+    r, c = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]]
+    h = (
+        0.02 * c
+        + 0.4 * np.exp(-((r - 20) ** 2 + (c - 28) ** 2) / 60.0)
+        - 0.15 * np.exp(-((r - 8) ** 2 + (c - 45) ** 2) / 10.0)
+    ).astype(np.float32)
     h[3, 4] = np.nan
     n = normals_from_height(h, PITCH)
     valid = np.isfinite(h)
@@ -52,11 +56,19 @@ def _out(folder: Path, ward: bool = False) -> Path:
     write_png(folder / "normals.png", encode_normals(n, valid))
     write_png(folder / "color.png", encode_unit(np.where(valid[..., None], col, 0.0)))
     write_height(folder, "height.tif", h, PITCH)
-    result = {"kind": "reconstruction", "software": {"name": "reliefscan"},
-              "scan": {"pixel_pitch_mm": PITCH, "metadata": {}}}
+    result = {
+        "kind": "reconstruction",
+        "software": {"name": "reliefscan"},
+        "scan": {"pixel_pitch_mm": PITCH, "metadata": {}},
+    }
     if ward:
-        result["photometric"] = {"ward": {"lobe_observed": True, "mode": "global",
-                                          "params": {"rho_s": 0.05, "beta": 0.25}}}
+        result["photometric"] = {
+            "ward": {
+                "lobe_observed": True,
+                "mode": "global",
+                "params": {"rho_s": 0.05, "beta": 0.25},
+            }
+        }
     write_json_atomic(folder / "result.json", result)
     safety.write_marker(folder, "reconstruction")
     return folder
@@ -75,11 +87,19 @@ def read_ptm(path: Path) -> dict:
     biases = [int(t) for t in lines[5].split()]
     body = np.frombuffer(data, np.uint8, offset=pos)
     assert body.size == 9 * w * h, (body.size, w, h)  # nothing before, between or after
-    coef_bytes = body[:6 * w * h].reshape(h, w, 6)[::-1]   # file rows: bottom first
-    rgb = body[6 * w * h:].reshape(h, w, 3)[::-1]
+    coef_bytes = body[: 6 * w * h].reshape(h, w, 6)[::-1]  # file rows: bottom first
+    rgb = body[6 * w * h :].reshape(h, w, 3)[::-1]
     a = (coef_bytes.astype(np.float64) - np.asarray(biases, np.float64)) * np.asarray(scales)
-    return {"lines": lines, "width": w, "height": h, "scales": scales, "biases": biases,
-            "bytes": coef_bytes, "a": a, "rgb": rgb}
+    return {
+        "lines": lines,
+        "width": w,
+        "height": h,
+        "scales": scales,
+        "biases": biases,
+        "bytes": coef_bytes,
+        "a": a,
+        "rgb": rgb,
+    }
 
 
 def shown(ptm: dict, az: float, el: float, *, rtiviewer_ints: bool = False) -> np.ndarray:
@@ -89,15 +109,36 @@ def shown(ptm: dict, az: float, el: float, *, rtiviewer_ints: bool = False) -> n
     lu = np.cos(np.radians(el)) * np.cos(np.radians(az))
     lv = np.cos(np.radians(el)) * np.sin(np.radians(az))
     a = np.trunc(ptm["a"]) if rtiviewer_ints else ptm["a"]
-    lum = (a[..., 0] * lu * lu + a[..., 1] * lv * lv + a[..., 2] * lu * lv + a[..., 3] * lu
-           + a[..., 4] * lv + a[..., 5])
+    lum = (
+        a[..., 0] * lu * lu
+        + a[..., 1] * lv * lv
+        + a[..., 2] * lu * lv
+        + a[..., 3] * lu
+        + a[..., 4] * lv
+        + a[..., 5]
+    )
     return np.clip(ptm["rgb"] * lum[..., None] / 255.0, 0, 255) / 255.0
 
 
 def _render(out: Path, tmp: Path, az: float, el: float) -> np.ndarray:
     png = tmp / f"r_{az:g}_{el:g}.png"
-    assert main(["render", str(out), "--azimuth", str(az), "--elevation", str(el),
-                 "--no-shadows", "-o", str(png), "-q"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(out),
+                "--azimuth",
+                str(az),
+                "--elevation",
+                str(el),
+                "--no-shadows",
+                "-o",
+                str(png),
+                "-q",
+            ]
+        )
+        == 0
+    )
     return read_image(png).astype(np.float64) / 255.0
 
 
@@ -110,6 +151,7 @@ def exported(tmp_path_factory):
 
 def test_the_default_lights(exported):
     from acquisition.export.viewer.ptm import FIT_LIGHTS, fit_lights
+
     lights = fit_lights()
     assert len(lights) == FIT_LIGHTS and len({tuple(x) for x in lights}) == FIT_LIGHTS
     assert not {tuple(x) for x in lights} & set(HELD_OUT)  # the held-out ones are held out
@@ -122,8 +164,9 @@ def test_header_fields_are_exact(exported):
     assert len(ptm["scales"]) == 6 and len(ptm["biases"]) == 6
     assert all(s > 0 for s in ptm["scales"]) and all(0 <= b <= 255 for b in ptm["biases"])
     # every coefficient's range is spread over the bytes: some pixel reaches 0 or 255
-    assert all(ptm["bytes"][..., i].max() == 255 or ptm["bytes"][..., i].min() == 0
-               for i in range(6))
+    assert all(
+        ptm["bytes"][..., i].max() == 255 or ptm["bytes"][..., i].min() == 0 for i in range(6)
+    )
     leftovers = [p for p in os.listdir(out) if p.startswith(".")]
     assert leftovers == [".reliefscan-output.json"], leftovers  # written atomically
 
@@ -131,13 +174,14 @@ def test_header_fields_are_exact(exported):
 def test_colour_bytes_are_the_srgb_colour_map_top_row_first(exported):
     out, ptm = exported
     from kernels.relight import to_png8
+
     color = read_image(out / "color.png").astype(np.float32) / 65535.0
     valid = np.isfinite(read_image(out / "height.tif"))
     assert np.array_equal(ptm["rgb"][valid], to_png8(color)[valid])
     assert not ptm["rgb"][~valid].any()
     # orientation: the file's first colour triple is the bottom-left pixel (blue lowest)
     raw = (out / "tablet.ptm").read_bytes()
-    first = np.frombuffer(raw[-3 * SHAPE[0] * SHAPE[1]:][:3], np.uint8)
+    first = np.frombuffer(raw[-3 * SHAPE[0] * SHAPE[1] :][:3], np.uint8)
     assert np.array_equal(first, to_png8(color)[SHAPE[0] - 1, 0])
     assert ptm["rgb"][0, 0, 2] > ptm["rgb"][-1, 0, 2]  # blue falls toward the bottom
 
@@ -168,13 +212,16 @@ def test_the_reported_fit_is_what_a_reader_sees(exported):
     from acquisition.export.viewer import load_maps
     from acquisition.export.viewer.ptm import fit_lights, fit_ptm
     from kernels.relight import render_relit, to_png8
+
     maps = load_maps(out)
     fit = fit_ptm(maps)[0]
     sq, n = 0.0, 0
     h = np.where(maps.valid, 0.0, np.nan)
     for az, el in fit_lights():
-        ref = to_png8(render_relit(h, PITCH, maps.rgb, az, el, shadows=False,
-                                   normals=maps.normals)) / 255.0
+        ref = (
+            to_png8(render_relit(h, PITCH, maps.rgb, az, el, shadows=False, normals=maps.normals))
+            / 255.0
+        )
         d = (ptm["rgb"] / 255.0 * shown_lum(ptm, az, el)[..., None] - ref)[maps.valid]
         sq += float(np.sum(d * d))
         n += d.size
@@ -185,13 +232,20 @@ def shown_lum(ptm, az, el):
     lu = np.cos(np.radians(el)) * np.cos(np.radians(az))
     lv = np.cos(np.radians(el)) * np.sin(np.radians(az))
     a = ptm["a"]
-    return (a[..., 0] * lu * lu + a[..., 1] * lv * lv + a[..., 2] * lu * lv + a[..., 3] * lu
-            + a[..., 4] * lv + a[..., 5]) / 255.0
+    return (
+        a[..., 0] * lu * lu
+        + a[..., 1] * lv * lv
+        + a[..., 2] * lu * lv
+        + a[..., 3] * lu
+        + a[..., 4] * lv
+        + a[..., 5]
+    ) / 255.0
 
 
 def test_coefficient_bytes_decode_to_the_coefficients_within_half_a_step():
     """ptm_bytes/quantization alone, on known coefficients: a_i within scale_i / 2."""
     from acquisition.export.viewer.ptm import _quantize, ptm_bytes
+
     rng = np.random.default_rng(1)
     coef = rng.normal(0, 80, (5, 7, 6)) + np.array([0, 0, 0, 10, -5, 200])
     rgb = rng.integers(0, 256, (5, 7, 3)).astype(np.uint8)
@@ -211,6 +265,7 @@ def test_ward_option_adds_the_fitted_lobe(tmp_path):
     from kernels.brdf import ward_specular
     from kernels.frames import light_direction
     from kernels.relight import to_png8
+
     out = _out(tmp_path / "out", ward=True)
     assert main(["export", str(out), str(tmp_path / "w.ptm"), "--ward", "-q"]) == 0
     assert main(["export", str(out), str(tmp_path / "d.ptm"), "-q"]) == 0
@@ -222,8 +277,10 @@ def test_ward_option_adds_the_fitted_lobe(tmp_path):
         L = light_direction(90.0 - el, az)
         n = maps.normals.astype(np.float64)
         ndl = np.clip(n @ L, 0, None)
-        lin = maps.rgb * (0.1 + 0.9 * ndl)[..., None] + (0.9 * ndl * ward_specular(
-            n, L, 0.05, 0.25))[..., None]
+        lin = (
+            maps.rgb * (0.1 + 0.9 * ndl)[..., None]
+            + (0.9 * ndl * ward_specular(n, L, 0.05, 0.25))[..., None]
+        )
         ref = to_png8(np.where(v[..., None], lin, 0).astype(np.float32)) / 255.0
         err_w.append(float(np.mean(np.abs(shown(w, az, el) - ref)[v])))
         err_d.append(float(np.mean(np.abs(shown(d, az, el) - ref)[v])))

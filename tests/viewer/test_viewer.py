@@ -29,13 +29,21 @@ from scripts.cli import main
 from ._viewer_helpers import _maps, _normals, _tiny_out, _unpack
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-LAUNCH_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-               "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-MATCH_MEAN_TOL = 0.02       # done-when: mean |page - render| <= 2 % of full scale
-EXACT_MEAN_TOL = 0.004      # what the page reaches at level 0 (rounding only): 1 LSB is 0.39 %
+LAUNCH_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+MATCH_MEAN_TOL = 0.02  # done-when: mean |page - render| <= 2 % of full scale
+EXACT_MEAN_TOL = 0.004  # what the page reaches at level 0 (rounding only): 1 LSB is 0.39 %
 SHADOW_TIE_FRACTION = 1e-3  # pixels off by > 2 LSB: shadow ties of the float32 march (as the
-                            # kernel vs its float64 reference in test_render.py)
-BACKGROUND = (32, 33, 36)   # the page's clear colour (0.125, 0.129, 0.141)
+# kernel vs its float64 reference in test_render.py)
+BACKGROUND = (32, 33, 36)  # the page's clear colour (0.125, 0.129, 0.141)
 READY_MS = 120_000
 
 
@@ -45,16 +53,20 @@ def _browser_skip_reason() -> str | None:
     except ImportError:
         return "playwright is not installed (pip install -e '.[test]')"
     if not os.path.exists(CHROMIUM):
-        return ("Debian's chromium is not installed (apt-get install chromium chromium-driver; "
-                ".ci/run installs it)")
+        return (
+            "Debian's chromium is not installed (apt-get install chromium chromium-driver; "
+            ".ci/run installs it)"
+        )
     return None
 
 
-needs_browser = pytest.mark.skipif(_browser_skip_reason() is not None,
-                                   reason=str(_browser_skip_reason()))
+needs_browser = pytest.mark.skipif(
+    _browser_skip_reason() is not None, reason=str(_browser_skip_reason())
+)
 
 
 # --- fixtures ------------------------------------------------------------------------------
+
 
 @pytest.fixture(scope="module")
 def tablet_out(sims, tmp_path_factory):
@@ -69,12 +81,18 @@ def tablet_out(sims, tmp_path_factory):
 @pytest.fixture(scope="module")
 def browser():
     from playwright.sync_api import sync_playwright
-    profile = tempfile.mkdtemp(prefix="reliefscan-chromium-")   # a new empty profile
+
+    profile = tempfile.mkdtemp(prefix="reliefscan-chromium-")  # a new empty profile
     with sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(
-            profile, executable_path=CHROMIUM, headless=True, args=LAUNCH_ARGS,
-            viewport={"width": 1200, "height": 860}, device_scale_factor=1,
-            accept_downloads=True)
+            profile,
+            executable_path=CHROMIUM,
+            headless=True,
+            args=LAUNCH_ARGS,
+            viewport={"width": 1200, "height": 860},
+            device_scale_factor=1,
+            accept_downloads=True,
+        )
         try:
             yield ctx
         finally:
@@ -94,8 +112,11 @@ class _Log:
 
 
 def _wait_ready(page):
-    page.wait_for_function("() => window.reliefscanViewer && (window.reliefscanViewer.ready || "
-                           "window.reliefscanViewer.error)", timeout=READY_MS)
+    page.wait_for_function(
+        "() => window.reliefscanViewer && (window.reliefscanViewer.ready || "
+        "window.reliefscanViewer.error)",
+        timeout=READY_MS,
+    )
     assert page.evaluate("() => window.reliefscanViewer.error") is None
 
 
@@ -137,7 +158,9 @@ def _set_light(page, theta, phi):
     page.fill("#phi", str(phi))
     page.press("#phi", "Enter")
     _wait_ready(page)
-    st = page.evaluate("() => [window.reliefscanViewer.state.theta, window.reliefscanViewer.state.phi]")
+    st = page.evaluate(
+        "() => [window.reliefscanViewer.state.theta, window.reliefscanViewer.state.phi]"
+    )
     assert st == pytest.approx([theta, phi % 360])
 
 
@@ -152,12 +175,19 @@ def _one_to_one(page):
 def _image_shot(page, shape):
     """Screenshot of the image canvas where the image lies (one image pixel per pixel), RGB."""
     import cv2
+
     v = _one_to_one(page)
     box = page.locator("#gl").bounding_box()
     H, W = shape
-    assert v["ox"] >= 0 and v["oy"] >= 0 and v["ox"] + W <= box["width"] and v["oy"] + H <= box["height"]
-    png = page.screenshot(clip={"x": box["x"] + v["ox"], "y": box["y"] + v["oy"],
-                                "width": W, "height": H})
+    assert (
+        v["ox"] >= 0
+        and v["oy"] >= 0
+        and v["ox"] + W <= box["width"]
+        and v["oy"] + H <= box["height"]
+    )
+    png = page.screenshot(
+        clip={"x": box["x"] + v["ox"], "y": box["y"] + v["oy"], "width": W, "height": H}
+    )
     return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].copy()
 
 
@@ -168,12 +198,27 @@ def _diff(a, b):
 
 def _render_cli(out, tmp_path, theta, phi):
     path = tmp_path / f"render_{theta}_{phi}.png"
-    assert main(["render", str(out), "--azimuth", str(phi), "--elevation", str(90 - theta),
-                 "-o", str(path), "-q"]) == 0
+    assert (
+        main(
+            [
+                "render",
+                str(out),
+                "--azimuth",
+                str(phi),
+                "--elevation",
+                str(90 - theta),
+                "-o",
+                str(path),
+                "-q",
+            ]
+        )
+        == 0
+    )
     return read_image(path)
 
 
 # --- the page against reliefscan render ----------------------------------------------------
+
 
 @needs_browser
 @pytest.mark.slow
@@ -183,8 +228,10 @@ def test_page_loads_offline_without_errors_or_network(viewer_page, tablet_out):
     assert log.errors == [] and log.console_errors() == []
     root = (tablet_out / "viewer").resolve().as_uri() + "/"
     assert log.requests and all(u.startswith(root) for u in log.requests), log.requests
-    info = page.evaluate("() => { const g = document.createElement('canvas').getContext('webgl2');"
-                         " return g && g.getParameter(g.VERSION); }")
+    info = page.evaluate(
+        "() => { const g = document.createElement('canvas').getContext('webgl2');"
+        " return g && g.getParameter(g.VERSION); }"
+    )
     assert info and "WebGL 2" in info
 
 
@@ -199,7 +246,7 @@ def test_relit_canvas_matches_reliefscan_render(viewer_page, tablet_out, tmp_pat
     mean, off = _diff(shot, ref)
     assert mean <= MATCH_MEAN_TOL
     assert mean <= EXACT_MEAN_TOL and off <= SHADOW_TIE_FRACTION, (mean, off)
-    if theta == 78.0:   # the comparison can fail: the opposite light is far off
+    if theta == 78.0:  # the comparison can fail: the opposite light is far off
         wrong = _render_cli(tablet_out, tmp_path, theta, phi + 180.0)
         assert _diff(shot, wrong)[0] > 5 * MATCH_MEAN_TOL
     assert log.console_errors() == []
@@ -215,6 +262,7 @@ def test_modes_match_their_references(viewer_page, tablet_out):
     from kernels.relight import DEFAULT_AMBIENT as A
     from kernels.relight import RAKING_ELEVATION_DEG, render_relit, to_png8
     from kernels.shadows import cast_shadows
+
     page, log = viewer_page
     height, pitch, color, result = _maps(tablet_out)
     nrm = _normals(tablet_out, height, pitch)
@@ -239,7 +287,7 @@ def test_modes_match_their_references(viewer_page, tablet_out):
     page.select_option("#mode", "color")
     page.fill("#raking-elevation", str(RAKING_ELEVATION_DEG))
     page.press("#raking-elevation", "Enter")
-    page.fill("#brightness", "1")      # +1 EV: twice the linear light, then clipped
+    page.fill("#brightness", "1")  # +1 EV: twice the linear light, then clipped
     page.dispatch_event("#brightness", "input")
     _wait_ready(page)
     assert _diff(_image_shot(page, shape), to_png8(2.0 * base))[0] <= EXACT_MEAN_TOL
@@ -264,7 +312,7 @@ def test_modes_match_their_references(viewer_page, tablet_out):
     shot = _image_shot(page, shape)
     mean, _ = _diff(shot, to_png8(ref))
     assert mean <= EXACT_MEAN_TOL
-    assert _diff(shot, to_png8(base))[0] > 2 * mean   # the lobe is there
+    assert _diff(shot, to_png8(base))[0] > 2 * mean  # the lobe is there
     assert log.console_errors() == []
 
 
@@ -279,7 +327,7 @@ def test_other_modes_render(viewer_page, tablet_out):
         page.select_option("#mode", mode)
         _wait_ready(page)
         shots[mode] = _image_shot(page, shape)
-        assert shots[mode].std() > 5          # a picture, not a flat fill
+        assert shots[mode].std() > 5  # a picture, not a flat fill
     assert _diff(shots["specular"], shots["color"])[0] > 0.01
     assert _diff(shots["height"], shots["color"])[0] > 0.05
     assert page.locator("#legend").is_visible()
@@ -293,7 +341,7 @@ def test_other_modes_render(viewer_page, tablet_out):
 def test_hemisphere_drag_sets_the_light(viewer_page):
     page, _ = viewer_page
     box = page.locator("#hemisphere").bounding_box()
-    R = 180 / 2 - 14                       # the widget's disk radius (canvas px = CSS px here)
+    R = 180 / 2 - 14  # the widget's disk radius (canvas px = CSS px here)
     cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
     theta, phi = 50.0, 120.0
     s = math.sin(math.radians(theta)) * R
@@ -302,12 +350,16 @@ def test_hemisphere_drag_sets_the_light(viewer_page):
     page.mouse.move(cx + s * math.cos(math.radians(phi)), cy - s * math.sin(math.radians(phi)))
     page.mouse.up()
     _wait_ready(page)
-    st = page.evaluate("() => [window.reliefscanViewer.state.theta, window.reliefscanViewer.state.phi]")
+    st = page.evaluate(
+        "() => [window.reliefscanViewer.state.theta, window.reliefscanViewer.state.phi]"
+    )
     assert st[0] == pytest.approx(theta, abs=1.5) and st[1] == pytest.approx(phi, abs=1.5)
     assert float(page.input_value("#theta")) == pytest.approx(st[0], abs=0.01)
-    page.click("#presets button[data-azimuth='225']")    # raking from SW at the raking elevation
+    page.click("#presets button[data-azimuth='225']")  # raking from SW at the raking elevation
     _wait_ready(page)
-    st = page.evaluate("() => [window.reliefscanViewer.state.theta, window.reliefscanViewer.state.phi]")
+    st = page.evaluate(
+        "() => [window.reliefscanViewer.state.theta, window.reliefscanViewer.state.phi]"
+    )
     assert st == pytest.approx([90 - 12.0, 225.0])
 
 
@@ -322,11 +374,13 @@ def test_two_point_profile_is_height_tif(viewer_page, tablet_out, tmp_path):
     v = _one_to_one(page)
     page.check("input[name=tool][value=measure]")
     box = page.locator("#gl").bounding_box()
-    a, b = (30, 210), (330, 150)          # (col, row): from the background across the tablet's edge
+    a, b = (30, 210), (330, 150)  # (col, row): from the background across the tablet's edge
     for c, r in (a, b):
         page.mouse.click(box["x"] + v["ox"] + c + 0.5, box["y"] + v["oy"] + r + 0.5)
-    page.wait_for_function("() => window.reliefscanViewer.measurement && "
-                           "window.reliefscanViewer.measurement.samples > 0")
+    page.wait_for_function(
+        "() => window.reliefscanViewer.measurement && "
+        "window.reliefscanViewer.measurement.samples > 0"
+    )
     m = page.evaluate("() => window.reliefscanViewer.measurement")
     assert m["a"] == list(a) and m["b"] == list(b)
     assert m["distance"] == pytest.approx(math.hypot(b[0] - a[0], b[1] - a[1]) * pitch, rel=1e-12)
@@ -339,18 +393,20 @@ def test_two_point_profile_is_height_tif(viewer_page, tablet_out, tmp_path):
     cols = np.array([int(r["col"]) for r in rows])
     rws = np.array([int(r["row"]) for r in rows])
     assert (cols[0], rws[0]) == a and (cols[-1], rws[-1]) == b
-    t = np.linspace(0.0, 1.0, n)          # every sample is the pixel nearest the line
+    t = np.linspace(0.0, 1.0, n)  # every sample is the pixel nearest the line
     assert np.all(np.abs(cols - (a[0] + t * (b[0] - a[0]))) <= 0.5)
     assert np.all(np.abs(rws - (a[1] + t * (b[1] - a[1]))) <= 0.5)
     got = np.array([np.float32(r["height_mm"]) for r in rows])
-    np.testing.assert_array_equal(got, height[rws, cols])        # the file's float32 values
-    assert np.ptp(got) > 0.5                                      # it does cross the edge
+    np.testing.assert_array_equal(got, height[rws, cols])  # the file's float32 values
+    assert np.ptp(got) > 0.5  # it does cross the edge
     dist = np.array([float(r["distance_mm"]) for r in rows])
     np.testing.assert_allclose(dist, np.hypot(cols - a[0], rws - a[1]) * pitch, rtol=1e-7)
     H, W = height.shape
-    np.testing.assert_allclose([float(rows[0]["x_mm"]), float(rows[0]["y_mm"])],
-                               [(a[0] + 0.5 - W / 2) * pitch, (H / 2 - a[1] - 0.5) * pitch],
-                               rtol=1e-7)
+    np.testing.assert_allclose(
+        [float(rows[0]["x_mm"]), float(rows[0]["y_mm"])],
+        [(a[0] + 0.5 - W / 2) * pitch, (H / 2 - a[1] - 0.5) * pitch],
+        rtol=1e-7,
+    )
     # the screenshot for the README: the whole page with the measurement
     page.click("#zoom-fit")
     _wait_ready(page)
@@ -367,11 +423,14 @@ def test_two_point_profile_is_height_tif(viewer_page, tablet_out, tmp_path):
 def test_3d_tab_renders_the_mesh_of_surface_ply(viewer_page, tablet_out):
     import cv2
     import trimesh
+
     page, log = viewer_page
     _set_light(page, 40.0, 0.0)
     page.click("#tab-3d")
-    page.wait_for_function("() => window.reliefscanViewer.mesh && window.reliefscanViewer.mesh.drawn > 0",
-                           timeout=READY_MS)
+    page.wait_for_function(
+        "() => window.reliefscanViewer.mesh && window.reliefscanViewer.mesh.drawn > 0",
+        timeout=READY_MS,
+    )
     info = page.evaluate("() => window.reliefscanViewer.mesh")
     assert info["faces"] > 1000
 
@@ -381,10 +440,10 @@ def test_3d_tab_renders_the_mesh_of_surface_ply(viewer_page, tablet_out):
 
     lit_right = shot()
     covered = np.any(np.abs(lit_right - BACKGROUND) > 3, axis=-1).mean()
-    assert covered > 0.25, covered        # the tablet fills a good part of the view
+    assert covered > 0.25, covered  # the tablet fills a good part of the view
     _set_light(page, 40.0, 180.0)
     page.wait_for_function(f"() => window.reliefscanViewer.mesh.drawn > {info['drawn']}")
-    assert np.abs(shot() - lit_right).mean() > 2    # the same light control relights the mesh
+    assert np.abs(shot() - lit_right).mean() > 2  # the same light control relights the mesh
     # every vertex of the page's mesh is a vertex of surface.ply
     text = (tablet_out / "viewer" / "data" / "mesh.js").read_text()
     mesh = json.loads(re.fullmatch(r"RSV_MESH\((.*)\);\s*", text, re.S).group(1))
@@ -415,12 +474,22 @@ def test_tiled_levels_and_coarse_shadows(browser, tablet_out, tmp_path):
     assert page.evaluate("() => window.reliefscanViewer.view.shadowLevel") == 2
     mean, _ = _diff(shot, _render_cli(out, tmp_path, theta, phi))
     assert mean <= MATCH_MEAN_TOL
-    page.uncheck("#shadows")               # without shadows the tiles give render's exact shading
+    page.uncheck("#shadows")  # without shadows the tiles give render's exact shading
     _wait_ready(page)
     from kernels.relight import render_relit, to_png8
+
     height, pitch, color, _ = _maps(out)
-    ref = to_png8(render_relit(height, pitch, color, phi, 90 - theta, shadows=False,
-                               normals=_normals(out, height, pitch)))
+    ref = to_png8(
+        render_relit(
+            height,
+            pitch,
+            color,
+            phi,
+            90 - theta,
+            shadows=False,
+            normals=_normals(out, height, pitch),
+        )
+    )
     assert _diff(_image_shot(page, (400, 560)), ref)[0] <= EXACT_MEAN_TOL
     assert log.console_errors() == [] and log.errors == []
     page.close()
@@ -430,6 +499,7 @@ def test_tiled_levels_and_coarse_shadows(browser, tablet_out, tmp_path):
 @pytest.mark.slow
 def test_serve_on_loopback(browser, tablet_out):
     from acquisition.export.viewer import serve_viewer
+
     server = serve_viewer(tablet_out / "viewer").start()
     try:
         assert server.url.startswith("http://127.0.0.1:")
@@ -450,6 +520,7 @@ def test_photometric_output_without_height(browser, tmp_path):
     it from normals.png without shadows; height modes, shadows and the 3D tab are off."""
     from acquisition.export.outputs import decode_normals
     from kernels.relight import render_relit, to_png8
+
     out = _tiny_out(tmp_path / "out", shape=(60, 80), holes=False)
     (out / "height.tif").unlink()
     r = json.loads((out / "result.json").read_text())
@@ -463,8 +534,9 @@ def test_photometric_output_without_height(browser, tmp_path):
     _set_light(page, theta, phi)
     n, valid = decode_normals(read_image(out / "normals.png"))
     albedo = read_image(out / "albedo.png").astype(np.float32) / 65535.0
-    ref = render_relit(np.zeros(valid.shape, np.float32), 1.0, albedo, phi, 90 - theta,
-                       shadows=False, normals=n)
+    ref = render_relit(
+        np.zeros(valid.shape, np.float32), 1.0, albedo, phi, 90 - theta, shadows=False, normals=n
+    )
     assert _diff(_image_shot(page, valid.shape), to_png8(ref))[0] <= EXACT_MEAN_TOL
     assert "px" in page.inner_text("#scalebar-text")
     assert log.console_errors() == [] and log.errors == []

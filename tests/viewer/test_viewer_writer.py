@@ -17,6 +17,7 @@ from ._viewer_helpers import _read_tile, _tiny_out, _unpack
 
 def test_writer_tiles_hold_the_maps_exactly(tmp_path):
     from kernels.relight import to_png8
+
     out = _tiny_out(tmp_path / "out")
     assert main(["view", str(out), "--tile", "64", "-q"]) == 0
     h = tifffile.imread(out / "height.tif")
@@ -30,17 +31,24 @@ def test_writer_tiles_hold_the_maps_exactly(tmp_path):
     np.testing.assert_array_equal(c[..., 0][np.isfinite(h)], to_png8(alb)[np.isfinite(h)])
     nxy = _unpack(ch["n"], np.int16).reshape(h.shape + (2,)) / 32767.0
     from acquisition.export.outputs import decode_normals
+
     n, valid = decode_normals(read_image(out / "normals.png"))
     np.testing.assert_allclose(nxy[valid], n[valid][:, :2], atol=2e-5)
     marker = json.loads((out / "viewer" / ".reliefscan-output.json").read_text())
     assert marker["kind"] == "viewer"
-    for name in ("index.html", "assets/viewer.js", "assets/viewer.css", "data/manifest.js",
-                 "data/mesh.js"):
+    for name in (
+        "index.html",
+        "assets/viewer.js",
+        "assets/viewer.css",
+        "data/manifest.js",
+        "data/mesh.js",
+    ):
         assert (out / "viewer" / name).is_file(), name
 
 
 def test_pyramid_levels_are_block_means(tmp_path):
     from acquisition.export.viewer import build_levels, load_maps
+
     out = _tiny_out(tmp_path / "out", shape=(37, 70))
     maps = load_maps(out)
     levels = build_levels(maps, 16)
@@ -48,9 +56,9 @@ def test_pyramid_levels_are_block_means(tmp_path):
     h0, h1 = levels[0][3], levels[1][3]
     block = h0[2:4, 6:8]
     assert h1[1, 3] == pytest.approx(np.nanmean(block), rel=1e-6)
-    hole_block = h0[2:4, 4:6]                   # (3, 4) is a hole: the mean of the other three
+    hole_block = h0[2:4, 4:6]  # (3, 4) is a hole: the mean of the other three
     assert h1[1, 2] == pytest.approx(np.nanmean(hole_block), rel=1e-6)
-    assert h1[18, 0] == pytest.approx(h0[36, 0:2].mean(), rel=1e-6)   # odd edge: one row
+    assert h1[18, 0] == pytest.approx(h0[36, 0:2].mean(), rel=1e-6)  # odd edge: one row
     n1 = levels[1][2]
     np.testing.assert_allclose(np.linalg.norm(n1, axis=-1), 1.0, atol=1e-6)
 
@@ -58,12 +66,12 @@ def test_pyramid_levels_are_block_means(tmp_path):
 def test_view_is_as_safe_as_every_output(tmp_path):
     out = _tiny_out(tmp_path / "out")
     assert main(["view", str(out), "-q"]) == 0
-    assert main(["view", str(out), "-q"]) == 2                     # exists: needs --overwrite
+    assert main(["view", str(out), "-q"]) == 2  # exists: needs --overwrite
     assert main(["view", str(out), "-q", "--overwrite"]) == 0
-    assert not list(tmp_path.glob("out/.viewer.*"))                # no temporary left behind
+    assert not list(tmp_path.glob("out/.viewer.*"))  # no temporary left behind
     other = _tiny_out(tmp_path / "other")
     (other / "viewer").mkdir()
-    (other / "viewer" / "notes.txt").write_text("mine")            # a user's folder
+    (other / "viewer" / "notes.txt").write_text("mine")  # a user's folder
     assert main(["view", str(other), "-q", "--overwrite"]) == 2
     assert (other / "viewer" / "notes.txt").read_text() == "mine"
     broken = _tiny_out(tmp_path / "broken")
@@ -74,6 +82,7 @@ def test_view_is_as_safe_as_every_output(tmp_path):
     write_png(wrong / "albedo.png", np.zeros((5, 5), np.uint16))
     from acquisition.errors import ReliefscanError
     from acquisition.export.viewer import write_viewer
+
     with pytest.raises(ReliefscanError, match="albedo.png: 5x5 pixels"):
         write_viewer(wrong)
     assert not (wrong / "viewer").exists() and not (wrong / ".viewer.partial").exists()
@@ -85,11 +94,16 @@ def test_view_serve_command_serves_only_the_viewer_on_loopback(tmp_path):
     import sys
     import urllib.error
     import urllib.request
+
     out = _tiny_out(tmp_path / "out")
     assert main(["view", str(out), "-q"]) == 0
-    proc = subprocess.Popen([sys.executable, "-m", "scripts.cli", "view", str(out), "--serve",
-                             "--no-build"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, cwd=Path(__file__).resolve().parents[2])
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "scripts.cli", "view", str(out), "--serve", "--no-build"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
     try:
         line = proc.stdout.readline()
         url = re.search(r"(http://127\.0\.0\.1:\d+)/index\.html", line)
@@ -99,7 +113,7 @@ def test_view_serve_command_serves_only_the_viewer_on_loopback(tmp_path):
             assert r.status == 200 and b"assets/viewer.js" in r.read()
         with urllib.request.urlopen(root + "/data/manifest.js", timeout=30) as r:
             assert r.headers["Content-Type"].startswith("text/javascript")
-        for path in ("/../result.json", "/%2e%2e/result.json", "/data/"):   # nothing outside,
+        for path in ("/../result.json", "/%2e%2e/result.json", "/data/"):  # nothing outside,
             # no folder listings
             with pytest.raises(urllib.error.HTTPError) as e:
                 urllib.request.urlopen(root + path, timeout=30)

@@ -64,8 +64,16 @@ from ..outputs import (
     json_safe,
 )
 
-__all__ = ["VIEWER_DIR", "VIEWER_KIND", "ViewerConfig", "write_viewer", "viewer_inputs",
-           "load_maps", "ViewerMaps", "build_levels"]
+__all__ = [
+    "VIEWER_DIR",
+    "VIEWER_KIND",
+    "ViewerConfig",
+    "write_viewer",
+    "viewer_inputs",
+    "load_maps",
+    "ViewerMaps",
+    "build_levels",
+]
 
 VIEWER_DIR = "viewer"
 """The viewer folder inside a reconstruction output folder."""
@@ -98,13 +106,13 @@ class ViewerMaps:
     """The maps of an output folder the viewer shows (level 0)."""
 
     def __init__(self, rgb, valid, normals, height, pitch_mm, result, sources):
-        self.rgb = rgb            # (H, W, 3) float32 linear colour (or grey albedo)
-        self.valid = valid        # (H, W) bool
-        self.normals = normals    # (H, W, 3) float32 unit normals, 0 where invalid
-        self.height = height      # (H, W) float32 mm with NaN, or None
+        self.rgb = rgb  # (H, W, 3) float32 linear colour (or grey albedo)
+        self.valid = valid  # (H, W) bool
+        self.normals = normals  # (H, W, 3) float32 unit normals, 0 where invalid
+        self.height = height  # (H, W) float32 mm with NaN, or None
         self.pitch_mm = pitch_mm  # float or None (photographs without a pitch)
-        self.result = result      # result.json
-        self.sources = sources    # file names read
+        self.result = result  # result.json
+        self.sources = sources  # file names read
 
 
 def viewer_inputs(out: str | os.PathLike) -> list[safety.Input]:
@@ -131,8 +139,9 @@ def load_maps(out: str | os.PathLike) -> ViewerMaps:
         raise ReliefscanError(f"{out}: not a folder (expected the OUT of reliefscan reconstruct)")
     for name in (RESULT_FILE, NORMALS_FILE):
         if not (out / name).is_file():
-            raise ReliefscanError(f"{out}: no {name} (expected the OUT of reliefscan reconstruct "
-                                  "or photometric)")
+            raise ReliefscanError(
+                f"{out}: no {name} (expected the OUT of reliefscan reconstruct or photometric)"
+            )
     try:
         result = json.loads((out / RESULT_FILE).read_text(encoding="utf-8"))
     except (OSError, ValueError) as e:
@@ -144,8 +153,9 @@ def load_maps(out: str | os.PathLike) -> ViewerMaps:
         try:
             pitch = float(pitch)
         except (TypeError, ValueError):
-            raise ReliefscanError(f"{out / RESULT_FILE}: scan.pixel_pitch_mm {pitch!r} is not a "
-                                  "number") from None
+            raise ReliefscanError(
+                f"{out / RESULT_FILE}: scan.pixel_pitch_mm {pitch!r} is not a number"
+            ) from None
         if not (math.isfinite(pitch) and pitch > 0):
             raise ReliefscanError(f"{out / RESULT_FILE}: scan.pixel_pitch_mm {pitch} must be > 0")
     sources = [RESULT_FILE, NORMALS_FILE]
@@ -158,8 +168,10 @@ def load_maps(out: str | os.PathLike) -> ViewerMaps:
 
     def same_shape(name, a):
         if a.shape[:2] != shape:
-            raise ReliefscanError(f"{out / name}: {a.shape[1]}x{a.shape[0]} pixels, but "
-                                  f"{NORMALS_FILE} has {shape[1]}x{shape[0]}")
+            raise ReliefscanError(
+                f"{out / name}: {a.shape[1]}x{a.shape[0]} pixels, but "
+                f"{NORMALS_FILE} has {shape[1]}x{shape[0]}"
+            )
         return a
 
     height = None
@@ -169,24 +181,29 @@ def load_maps(out: str | os.PathLike) -> ViewerMaps:
         except Exception as e:
             raise ReliefscanError(f"{out / HEIGHT_FILE}: cannot read the height ({e})") from None
         if height.ndim != 2:
-            raise ReliefscanError(f"{out / HEIGHT_FILE}: expected one float32 page, got shape "
-                                  f"{height.shape}")
+            raise ReliefscanError(
+                f"{out / HEIGHT_FILE}: expected one float32 page, got shape {height.shape}"
+            )
         same_shape(HEIGHT_FILE, height)
         sources.append(HEIGHT_FILE)
         if pitch is None:
-            raise ReliefscanError(f"{out / RESULT_FILE}: no scan.pixel_pitch_mm, but the folder "
-                                  f"has a {HEIGHT_FILE}")
+            raise ReliefscanError(
+                f"{out / RESULT_FILE}: no scan.pixel_pitch_mm, but the folder has a {HEIGHT_FILE}"
+            )
     if (out / COLOR_FILE).is_file():
         rgb = same_shape(COLOR_FILE, _read(out / COLOR_FILE, "colour map"))
         if rgb.ndim != 3 or rgb.shape[2] < 3:
-            raise ReliefscanError(f"{out / COLOR_FILE}: expected an RGB image, got shape "
-                                  f"{rgb.shape}")
+            raise ReliefscanError(
+                f"{out / COLOR_FILE}: expected an RGB image, got shape {rgb.shape}"
+            )
         rgb = rgb[..., :3].astype(np.float32) / float(np.iinfo(rgb.dtype).max)
         sources.append(COLOR_FILE)
     elif (out / ALBEDO_FILE).is_file():
         a = same_shape(ALBEDO_FILE, _read(out / ALBEDO_FILE, "albedo"))
         if a.ndim != 2:
-            raise ReliefscanError(f"{out / ALBEDO_FILE}: expected a gray image, got shape {a.shape}")
+            raise ReliefscanError(
+                f"{out / ALBEDO_FILE}: expected a gray image, got shape {a.shape}"
+            )
         a = a.astype(np.float32) / float(np.iinfo(a.dtype).max)
         rgb = np.repeat(a[..., None], 3, axis=2)
         sources.append(ALBEDO_FILE)
@@ -199,6 +216,7 @@ def load_maps(out: str | os.PathLike) -> ViewerMaps:
         fill = valid & ~nvalid
         if fill.any():
             from kernels.relight import normals_from_height
+
             normals[fill] = normals_from_height(height, pitch)[fill]
     else:
         valid = nvalid
@@ -211,6 +229,7 @@ def load_maps(out: str | os.PathLike) -> ViewerMaps:
 
 
 # --- pyramid -------------------------------------------------------------------------------
+
 
 def _blocks(a: np.ndarray, fill) -> np.ndarray:
     """(H, W, ...) -> (ceil(H/2), ceil(W/2), 4, ...): the 2 × 2 blocks, edges padded with fill."""
@@ -225,7 +244,7 @@ def _blocks(a: np.ndarray, fill) -> np.ndarray:
 
 
 def _halve(rgb, valid, normals, height):
-    vb = _blocks(valid, False)                          # (h, w, 4)
+    vb = _blocks(valid, False)  # (h, w, 4)
     cnt = vb.sum(axis=2)
     v2 = cnt > 0
     wgt = vb[..., None].astype(np.float32)
@@ -255,6 +274,7 @@ def build_levels(maps: ViewerMaps, tile: int) -> list[tuple]:
 
 # --- packing -----------------------------------------------------------------------------------
 
+
 def _pack(a: np.ndarray, level: int) -> str:
     """Little-endian, byte-shuffled, zlib, base64 (see the module notes)."""
     a = np.ascontiguousarray(a)
@@ -267,6 +287,7 @@ def _pack(a: np.ndarray, level: int) -> str:
 
 def _tile_channels(rgb, valid, normals, height, level: int) -> dict:
     from kernels.relight import to_png8
+
     c = np.empty(valid.shape + (4,), np.uint8)
     c[..., :3] = to_png8(rgb)
     c[..., 3] = np.where(valid, 255, 0)
@@ -289,26 +310,35 @@ def _mesh_payload(maps: ViewerMaps, budget: int, level: int) -> dict | None:
     if maps.height is None:
         return None
     from ..mesh import height_to_mesh
+
     finite = int(np.isfinite(maps.height).sum())
     if finite < 4:
         return None
     step = max(1, math.ceil(math.sqrt(finite / budget)))
-    mesh = height_to_mesh(maps.height, maps.pitch_mm, colors=maps.rgb, normals=maps.normals,
-                          step=step)
+    mesh = height_to_mesh(
+        maps.height, maps.pitch_mm, colors=maps.rgb, normals=maps.normals, step=step
+    )
     if len(mesh.faces) == 0:
         return None
     v = mesh.vertices.astype(np.float32)
     nrm = np.round(np.clip(mesh.normals, -1, 1) * 32767).astype(np.int16)
     # the PLY's colours: linear light in uint8; the page shades in linear light too
     col = mesh.colors if mesh.colors is not None else np.full((len(v), 3), 200, np.uint8)
-    return {"vertices": int(len(v)), "faces": int(len(mesh.faces)), "step": step,
-            "bounds_min": v.min(axis=0).tolist(), "bounds_max": v.max(axis=0).tolist(),
-            "p": _pack(v, level), "n": _pack(nrm, level), "c": _pack(col, level),
-            "i": _pack(mesh.faces.astype(np.uint32), level)}
+    return {
+        "vertices": int(len(v)),
+        "faces": int(len(mesh.faces)),
+        "step": step,
+        "bounds_min": v.min(axis=0).tolist(),
+        "bounds_max": v.max(axis=0).tolist(),
+        "p": _pack(v, level),
+        "n": _pack(nrm, level),
+        "c": _pack(col, level),
+        "i": _pack(mesh.faces.astype(np.uint32), level),
+    }
 
 
 def _ward(result: dict) -> dict | None:
-    w = ((result.get("photometric") or {}).get("ward") or {})
+    w = (result.get("photometric") or {}).get("ward") or {}
     p = w.get("params") or {}
     if not w.get("lobe_observed") or p.get("rho_s") is None or not p.get("beta"):
         return None
@@ -319,8 +349,9 @@ def _asset_bytes(name: str) -> bytes:
     return resources.files(__package__).joinpath("assets", name).read_bytes()
 
 
-def write_viewer(out: str | os.PathLike, *, overwrite: bool = False,
-                 config: ViewerConfig | None = None) -> Path:
+def write_viewer(
+    out: str | os.PathLike, *, overwrite: bool = False, config: ViewerConfig | None = None
+) -> Path:
     """Write ``OUT/viewer/`` for the reconstruction output folder ``out``; return its index.html.
 
     Parameters
@@ -339,6 +370,7 @@ def write_viewer(out: str | os.PathLike, *, overwrite: bool = False,
     from kernels.relight import DEFAULT_AMBIENT, RAKING_ELEVATION_DEG
 
     from ... import __version__
+
     cfg = config or ViewerConfig()
     out = Path(out)
     dest = out / VIEWER_DIR
@@ -358,20 +390,32 @@ def write_viewer(out: str | os.PathLike, *, overwrite: bool = False,
             H, W = valid.shape
             (tmp / "data" / f"L{li}").mkdir(parents=True)
             fin = height[np.isfinite(height)] if height is not None else np.empty(0)
-            level_info.append({"width": W, "height": H, "tiles_x": -(-W // T),
-                               "tiles_y": -(-H // T),
-                               "h_max": float(fin.max()) if fin.size else None})
+            level_info.append(
+                {
+                    "width": W,
+                    "height": H,
+                    "tiles_x": -(-W // T),
+                    "tiles_y": -(-H // T),
+                    "h_max": float(fin.max()) if fin.size else None,
+                }
+            )
             for ty in range(-(-H // T)):
                 for tx in range(-(-W // T)):
-                    sl = np.s_[ty * T:(ty + 1) * T, tx * T:(tx + 1) * T]
+                    sl = np.s_[ty * T : (ty + 1) * T, tx * T : (tx + 1) * T]
                     key = f"L{li}/{ty}_{tx}"
 
                     def job(sl=sl, key=key, rgb=rgb, valid=valid, normals=normals, height=height):
-                        ch = _tile_channels(rgb[sl], valid[sl], normals[sl],
-                                            None if height is None else height[sl],
-                                            cfg.compression)
-                        write_bytes_atomic(tmp / "data" / f"{key}.js", _js("RSV_TILE", key, ch),
-                                           fsync=False)
+                        ch = _tile_channels(
+                            rgb[sl],
+                            valid[sl],
+                            normals[sl],
+                            None if height is None else height[sl],
+                            cfg.compression,
+                        )
+                        write_bytes_atomic(
+                            tmp / "data" / f"{key}.js", _js("RSV_TILE", key, ch), fsync=False
+                        )
+
                     jobs.append(job)
         with ThreadPoolExecutor(max_workers=2) as pool:  # zlib releases the GIL
             mesh_future = pool.submit(_mesh_payload, maps, cfg.mesh_vertices, cfg.compression)
@@ -384,26 +428,48 @@ def write_viewer(out: str | os.PathLike, *, overwrite: bool = False,
         fin = h[np.isfinite(h)] if h is not None else np.empty(0)
         scan = maps.result.get("scan") or {}
         manifest = {
-            "format": FORMAT, "format_version": FORMAT_VERSION,
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
             "software": {"name": "reliefscan", "version": __version__},
             "source": {"folder": out.name, "files": maps.sources},
-            "width": int(maps.valid.shape[1]), "height": int(maps.valid.shape[0]),
-            "pixel_pitch_mm": maps.pitch_mm, "tile": T, "levels": level_info,
-            "has_height": h is not None, "has_color": COLOR_FILE in maps.sources,
-            "height_mm": ({"min": float(fin.min()), "max": float(fin.max()),
-                           "p01": float(np.percentile(fin, 1)),
-                           "p99": float(np.percentile(fin, 99))} if fin.size else None),
-            "light": {"ambient": DEFAULT_AMBIENT, "raking_elevation_deg": RAKING_ELEVATION_DEG,
-                      "paper_polar_deg": scan.get("polar_angle_deg"),
-                      "default_polar_deg": 45.0, "default_azimuth_deg": 0.0},
+            "width": int(maps.valid.shape[1]),
+            "height": int(maps.valid.shape[0]),
+            "pixel_pitch_mm": maps.pitch_mm,
+            "tile": T,
+            "levels": level_info,
+            "has_height": h is not None,
+            "has_color": COLOR_FILE in maps.sources,
+            "height_mm": (
+                {
+                    "min": float(fin.min()),
+                    "max": float(fin.max()),
+                    "p01": float(np.percentile(fin, 1)),
+                    "p99": float(np.percentile(fin, 99)),
+                }
+                if fin.size
+                else None
+            ),
+            "light": {
+                "ambient": DEFAULT_AMBIENT,
+                "raking_elevation_deg": RAKING_ELEVATION_DEG,
+                "paper_polar_deg": scan.get("polar_angle_deg"),
+                "default_polar_deg": 45.0,
+                "default_azimuth_deg": 0.0,
+            },
             "ward": _ward(maps.result),
             "metadata": scan.get("metadata") or {},
-            "mesh": ({k: mesh[k] for k in ("vertices", "faces", "step", "bounds_min",
-                                             "bounds_max")} | {"file": "data/mesh.js"}
-                     if mesh is not None else None),
+            "mesh": (
+                {k: mesh[k] for k in ("vertices", "faces", "step", "bounds_min", "bounds_max")}
+                | {"file": "data/mesh.js"}
+                if mesh is not None
+                else None
+            ),
         }
-        text = "window.RSV_MANIFEST = " + json.dumps(json_safe(manifest), indent=1,
-                                                      allow_nan=False) + ";\n"
+        text = (
+            "window.RSV_MANIFEST = "
+            + json.dumps(json_safe(manifest), indent=1, allow_nan=False)
+            + ";\n"
+        )
         write_bytes_atomic(tmp / "data" / "manifest.js", text.encode(), fsync=False)
         safety.replace_folder(tmp, dest, (VIEWER_KIND,))
     except BaseException:

@@ -47,8 +47,17 @@ from kernels.frames import light_direction
 
 from ...errors import ReliefscanError
 
-__all__ = ["PTM_VERSION", "PTM_FORMAT", "FIT_LIGHTS", "PtmFit", "fit_lights", "fit_ptm",
-           "ptm_bytes", "export_ptm", "evaluate_luminance"]
+__all__ = [
+    "PTM_VERSION",
+    "PTM_FORMAT",
+    "FIT_LIGHTS",
+    "PtmFit",
+    "fit_lights",
+    "fit_ptm",
+    "ptm_bytes",
+    "export_ptm",
+    "evaluate_luminance",
+]
 
 PTM_VERSION = "PTM_1.2"
 PTM_FORMAT = "PTM_FORMAT_LRGB"
@@ -89,6 +98,7 @@ def evaluate_luminance(coefficients: np.ndarray, lu: float, lv: float) -> np.nda
 def _srgb_unit(x: np.ndarray) -> np.ndarray:
     """Linear [0, 1] → the sRGB value ``reliefscan render``'s 8-bit PNG holds, in [0, 1]."""
     from kernels.relight import to_png8
+
     return to_png8(np.ascontiguousarray(x, dtype=np.float32)).astype(np.float32) / 255.0
 
 
@@ -97,6 +107,7 @@ def _byte_thresholds() -> np.ndarray:
     ``searchsorted(t, x, 'right')`` is ``to_png8(x)`` exactly (to_png8 is monotone) at a
     fraction of the cost of the sRGB power."""
     from kernels.relight import to_png8
+
     lo = np.zeros(255, np.int64)
     hi = np.full(255, 0x3F800000, np.int64)  # bit pattern of 1.0f
     k = np.arange(1, 256)
@@ -151,6 +162,7 @@ class _Renderer:
 
     def __init__(self, ambient: float, lobe: dict | None):
         from kernels.relight import to_png8
+
         self.ambient = ambient
         self.lobe = lobe
         self.thresholds = np.append(_byte_thresholds(), np.float32(np.inf))
@@ -164,14 +176,17 @@ class _Renderer:
         b += lin >= self.thresholds[b]
         return b.astype(np.float32) / np.float32(255.0)
 
-    def __call__(self, n: np.ndarray, rho: np.ndarray, valid: np.ndarray, az: float,
-                 el: float) -> np.ndarray:
+    def __call__(
+        self, n: np.ndarray, rho: np.ndarray, valid: np.ndarray, az: float, el: float
+    ) -> np.ndarray:
         from kernels.frames import light_direction
+
         L = light_direction(90.0 - el, az)
         ndl = np.clip(n @ L, 0.0, None)
         lin = rho * (self.ambient + (1.0 - self.ambient) * ndl)[..., None]
         if self.lobe is not None:
             from kernels.brdf import ward_specular
+
             spec = ward_specular(n, L, self.lobe["rho_s"], self.lobe["beta"])
             lin = lin + ((1.0 - self.ambient) * ndl * spec)[..., None]
         lin = np.where(valid[..., None], lin, 0.0).astype(np.float32)
@@ -211,13 +226,15 @@ ROWS_PER_BLOCK_PIXELS = 1 << 18
 """Pixels fitted at a time: the block holds N lights' luminance, float32 (75 MB at 75 lights)."""
 
 
-def fit_ptm(maps, *, lights: np.ndarray | None = None, ambient: float | None = None,
-            ward: bool = False) -> tuple[PtmFit, np.ndarray, list[float], list[int]]:
+def fit_ptm(
+    maps, *, lights: np.ndarray | None = None, ambient: float | None = None, ward: bool = False
+) -> tuple[PtmFit, np.ndarray, list[float], list[int]]:
     """Fit the PTM of :class:`~acquisition.export.viewer.build.ViewerMaps` (see the module notes).
 
     Returns the fit and the file's coefficient bytes (H, W, 6), scales and biases.
     """
     from kernels.relight import DEFAULT_AMBIENT
+
     ambient = DEFAULT_AMBIENT if ambient is None else float(ambient)
     if not 0.0 <= ambient <= 1.0:
         raise ReliefscanError(f"--ambient {ambient}: expected a fraction in [0, 1]")
@@ -227,30 +244,33 @@ def fit_ptm(maps, *, lights: np.ndarray | None = None, ambient: float | None = N
     lobe = None
     if ward:
         from .build import _ward
+
         lobe = _ward(maps.result)
         if lobe is None:
-            raise ReliefscanError("--ward: the reconstruction has no fitted Ward lobe "
-                                  "(result.json photometric.ward, lobe observed)")
+            raise ReliefscanError(
+                "--ward: the reconstruction has no fitted Ward lobe "
+                "(result.json photometric.ward, lobe observed)"
+            )
     render = _Renderer(ambient, lobe)
     H, W = maps.valid.shape
-    pinv = np.linalg.pinv(_basis(*_uv(lights)))        # (6, N)
-    rgb = np.rint(_srgb_unit(np.where(maps.valid[..., None], maps.rgb, 0.0)) * 255.0
-                  ).astype(np.uint8)
+    pinv = np.linalg.pinv(_basis(*_uv(lights)))  # (6, N)
+    rgb = np.rint(_srgb_unit(np.where(maps.valid[..., None], maps.rgb, 0.0)) * 255.0).astype(
+        np.uint8
+    )
     coefficients = np.zeros((H, W, 6), np.float32)
     rows = max(1, ROWS_PER_BLOCK_PIXELS // max(W, 1))
     for r0, r1 in _blocks(H, rows):
         valid = maps.valid[r0:r1]
         if not valid.any():
             continue
-        n = _unit_normals(maps.normals[r0:r1][valid])   # (P, 3), the valid pixels only
+        n = _unit_normals(maps.normals[r0:r1][valid])  # (P, 3), the valid pixels only
         rho = np.asarray(maps.rgb[r0:r1][valid], np.float64)
         c = rgb[r0:r1][valid].astype(np.float32) / 255.0
         n2 = np.sum(c * c, axis=-1)
         lum = np.empty((len(lights), len(n)), np.float32)
         for k, (az, el) in enumerate(lights):
             target = render(n, rho, np.ones(len(n), bool), az, el)
-            lum[k] = np.where(n2 > 0, np.sum(c * target, axis=-1) / np.where(n2 > 0, n2, 1.0),
-                              0.0)
+            lum[k] = np.where(n2 > 0, np.sum(c * target, axis=-1) / np.where(n2 > 0, n2, 1.0), 0.0)
         coefficients[r0:r1][valid] = (255.0 * (pinv.astype(np.float32) @ lum)).T
     raw, scales, biases = _quantize(coefficients)
     rms, worst = _fit_error(maps, render, lights, raw, scales, biases, rgb)
@@ -270,8 +290,9 @@ def _fit_error(maps, render, lights, raw, scales, biases, rgb) -> tuple[float, f
     uu, vv = _uv(lights)
     sq, worst = 0.0, 0.0
     for k, (az, el) in enumerate(lights):
-        d = c * (evaluate_luminance(a, uu[k], vv[k]) / 255.0)[:, None] \
-            - render(n, rho, np.ones(len(n), bool), az, el)
+        d = c * (evaluate_luminance(a, uu[k], vv[k]) / 255.0)[:, None] - render(
+            n, rho, np.ones(len(n), bool), az, el
+        )
         sq += float(np.sum(d * d))
         worst = max(worst, float(np.max(np.abs(d))))
     return math.sqrt(sq / (len(lights) * d.size)), worst
@@ -282,17 +303,37 @@ def ptm_bytes(raw: np.ndarray, rgb: np.ndarray, scales, biases) -> bytes:
     top first as in every array here (the file stores them bottom first)."""
     H, W = raw.shape[:2]
     if raw.shape != (H, W, 6) or rgb.shape != (H, W, 3):
-        raise ValueError(f"ptm_bytes: shapes {raw.shape} and {rgb.shape}, expected (H, W, 6) "
-                         "and (H, W, 3)")
-    header = "\n".join([PTM_VERSION, PTM_FORMAT, str(W), str(H),
-                        " ".join(f"{s:.9g}" for s in scales),
-                        " ".join(str(int(b)) for b in biases)]) + "\n"
-    return (header.encode("ascii") + np.ascontiguousarray(raw[::-1], np.uint8).tobytes()
-            + np.ascontiguousarray(rgb[::-1], np.uint8).tobytes())
+        raise ValueError(
+            f"ptm_bytes: shapes {raw.shape} and {rgb.shape}, expected (H, W, 6) and (H, W, 3)"
+        )
+    header = (
+        "\n".join(
+            [
+                PTM_VERSION,
+                PTM_FORMAT,
+                str(W),
+                str(H),
+                " ".join(f"{s:.9g}" for s in scales),
+                " ".join(str(int(b)) for b in biases),
+            ]
+        )
+        + "\n"
+    )
+    return (
+        header.encode("ascii")
+        + np.ascontiguousarray(raw[::-1], np.uint8).tobytes()
+        + np.ascontiguousarray(rgb[::-1], np.uint8).tobytes()
+    )
 
 
-def export_ptm(out: str | os.PathLike, path: str | os.PathLike, *, ambient: float | None = None,
-               ward: bool = False, lights: np.ndarray | None = None) -> tuple[Path, PtmFit]:
+def export_ptm(
+    out: str | os.PathLike,
+    path: str | os.PathLike,
+    *,
+    ambient: float | None = None,
+    ward: bool = False,
+    lights: np.ndarray | None = None,
+) -> tuple[Path, PtmFit]:
     """Fit and write OUT's PTM to ``path`` atomically (checked before any work).
 
     Parameters
@@ -316,6 +357,7 @@ def export_ptm(out: str | os.PathLike, path: str | os.PathLike, *, ambient: floa
     from ... import safety
     from ...scan.imageio import write_bytes_atomic
     from .build import load_maps, viewer_inputs
+
     path = Path(path)
     safety.check_file_output(path, viewer_inputs(out), what="PTM file")  # before any work
     maps = load_maps(out)

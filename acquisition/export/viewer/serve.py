@@ -20,8 +20,12 @@ HOST = "127.0.0.1"
 
 
 class _Handler(http.server.SimpleHTTPRequestHandler):
-    extensions_map = {**http.server.SimpleHTTPRequestHandler.extensions_map,
-                      ".js": "text/javascript", ".css": "text/css", ".html": "text/html"}
+    extensions_map = {
+        **http.server.SimpleHTTPRequestHandler.extensions_map,
+        ".js": "text/javascript",
+        ".css": "text/css",
+        ".html": "text/html",
+    }
 
     def list_directory(self, path):  # no folder listings
         self.send_error(404, "not found")
@@ -46,7 +50,9 @@ class ViewerServer:
         try:
             self.httpd = http.server.ThreadingHTTPServer((HOST, int(port)), handler)
         except OSError as e:
-            raise ReliefscanError(f"--port {port}: cannot listen on {HOST} ({e.strerror})") from None
+            raise ReliefscanError(
+                f"--port {port}: cannot listen on {HOST} ({e.strerror})"
+            ) from None
         self.httpd.daemon_threads = True
         self.port = self.httpd.server_address[1]
         self.url = f"http://{HOST}:{self.port}/index.html"
