@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from acquisition.simulator import Optics, SimulatedRig
+from acquisition.simulator import SimulatedRig
 from acquisition.simulator.targets import background_plane, plate
 from kernels import structured_light as sl
 from kernels.structured_light import (
@@ -27,6 +27,7 @@ from kernels.structured_light import (
     unwrap_phase,
     unwrap_phase_reference,
 )
+from tests.ideal_optics import IDEAL
 from tests.kernels.test_phase_estimators import assert_same_phase_result
 
 # Tolerances, stated once.
@@ -42,21 +43,6 @@ SELECT_TOL_MM = 1e-5  # mm: selection kernel vs reference, and vs hand-worked va
 THETA_DEG = 35.8
 TAN_THETA = math.tan(math.radians(THETA_DEG))
 FS = 65535.0
-# an ideal camera and projector (as in test_simulator): only the geometry remains
-IDEAL = Optics(
-    pixel_pitch_mm=0.2,
-    noise_sigma=0.0,
-    quantize=False,
-    dark_level=0.0,
-    dark_fixed_pattern=0.0,
-    nonuniformity=0.0,
-    flicker=0.0,
-    projector_pixel_mm=0.0,
-    projector_blur_mm=0.0,
-    projector_levels=0,
-    fringe_black=0.0,
-    shadows=False,
-)
 
 
 def _wrap(a):

@@ -12,21 +12,7 @@ from acquisition.scan.projector_response import ProjectorResponse
 from acquisition.simulator import RIG_PROFILES, Optics, SimulatedRig, quick_config
 from acquisition.simulator.renderer import PRIMARY_IRRADIANCE, airy_intensity, apply_psf, psf_kernel
 from acquisition.simulator.targets import background_plane, make_target, pixel_grid, plate
-
-IDEAL = Optics(
-    pixel_pitch_mm=0.2,
-    noise_sigma=0.0,
-    quantize=False,
-    dark_level=0.0,
-    dark_fixed_pattern=0.0,
-    nonuniformity=0.0,
-    flicker=0.0,
-    projector_pixel_mm=0.0,
-    projector_blur_mm=0.0,
-    projector_levels=0,
-    fringe_black=0.0,
-    shadows=False,
-)
+from tests.ideal_optics import IDEAL
 
 
 def _four_step(frames):

@@ -6,24 +6,10 @@ import numpy as np
 import pytest
 
 from acquisition.scan import load_scan
-from acquisition.simulator import Optics, SimulatedRig, light_direction, quick_config, simulate
+from acquisition.simulator import SimulatedRig, light_direction, quick_config, simulate
 from acquisition.simulator.targets import background_plane, make_target, pixel_grid, plate
+from tests.ideal_optics import IDEAL
 
-# an ideal camera and projector: only the effect under test remains
-IDEAL = Optics(
-    pixel_pitch_mm=0.2,
-    noise_sigma=0.0,
-    quantize=False,
-    dark_level=0.0,
-    dark_fixed_pattern=0.0,
-    nonuniformity=0.0,
-    flicker=0.0,
-    projector_pixel_mm=0.0,
-    projector_blur_mm=0.0,
-    projector_levels=0,
-    fringe_black=0.0,
-    shadows=False,
-)
 FS = 65535.0
 THETA = np.radians(35.8)
 
