@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputValueError
+from ..errors import InputValueError, ReliefscanError
 from ..scan.imageio import read_image, write_json_atomic, write_png, write_tiff_float32
 
 NORMALS_FILE = "normals.png"
@@ -131,3 +131,43 @@ def read_maps(folder: Path) -> Maps:
     mask = read_image(folder / MASK_FILE) > 0
     result = json.loads((folder / RESULT_FILE).read_text())
     return Maps(normals, albedo, mask & nvalid, result)
+
+
+def read_height(folder: str | Path) -> tuple[np.ndarray, float, dict]:
+    """A reconstruction folder's (or a simulated scan's ``truth/``) height map, pixel pitch and
+    result.json: ``(height (H, W) float32 mm, pitch mm, result)``.
+
+    The pitch is ``result["scan"]["pixel_pitch_mm"]`` (a reconstruction) or
+    ``result["simulation"]["optics"]["pixel_pitch_mm"]`` (a truth folder).  A missing height
+    map, an unreadable result.json, no pitch or a height map that is not 2-D is a
+    ReliefscanError naming the file.
+    """
+    import tifffile
+
+    folder = Path(folder)
+    hp = folder / HEIGHT_FILE
+    if not hp.is_file():
+        raise ReliefscanError(
+            f"{folder}: no {HEIGHT_FILE} (reconstruct a scan with structured-light frames first)"
+        )
+    rp = folder / RESULT_FILE
+    try:
+        result = json.loads(rp.read_text())
+    except (OSError, ValueError) as e:
+        raise ReliefscanError(f"{rp}: cannot read ({e})") from None
+    pitch = None
+    for keys in (("scan", "pixel_pitch_mm"), ("simulation", "optics", "pixel_pitch_mm")):
+        d = result
+        try:
+            for k in keys:
+                d = d[k]
+            pitch = float(d)
+            break
+        except (KeyError, TypeError, ValueError):
+            continue
+    if pitch is None:
+        raise ReliefscanError(f"{rp}: no pixel pitch (scan.pixel_pitch_mm) in {RESULT_FILE}")
+    height = tifffile.imread(hp).astype(np.float32)
+    if height.ndim != 2:
+        raise ReliefscanError(f"{hp}: expected a 2-D float height map, got shape {height.shape}")
+    return height, pitch, result

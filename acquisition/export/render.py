@@ -2,32 +2,19 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
-import tifffile
 
 from kernels.relight import RAKING_ELEVATION_DEG, render_relit, to_png8, to_png16
 
 from ..errors import ReliefscanError
 from ..scan.imageio import read_image, write_png
-from .outputs import ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, RESULT_FILE, flat_metadata
+from .outputs import ALBEDO_FILE, COLOR_FILE, HEIGHT_FILE, RESULT_FILE, flat_metadata, read_height
 
 
 def _load(out: Path):
-    out = Path(out)
-    hp = out / HEIGHT_FILE
-    if not hp.is_file():
-        raise ReliefscanError(
-            f"{out}: no {HEIGHT_FILE} (reconstruct a scan with structured-light frames first)"
-        )
-    try:
-        result = json.loads((out / RESULT_FILE).read_text())
-        pitch = float(result["scan"]["pixel_pitch_mm"])
-    except (OSError, KeyError, ValueError) as e:
-        raise ReliefscanError(f"{out / RESULT_FILE}: cannot read the pixel pitch ({e})") from None
-    height = tifffile.imread(hp).astype(np.float32)
+    height, pitch, result = read_height(out)
     if (out / COLOR_FILE).is_file():
         color = read_image(out / COLOR_FILE).astype(np.float32) / 65535.0
     else:

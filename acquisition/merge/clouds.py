@@ -13,7 +13,6 @@ one: a steep or noisy view of a region counts less than a frontal, sharp one.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -69,18 +68,6 @@ class FaceCloud:
             self.pitch_mm,
             r @ self.center_mm + t,
         )  # no grid: moved
-
-
-def _pitch(result: dict, where: Path) -> float:
-    for path in (("scan", "pixel_pitch_mm"), ("simulation", "optics", "pixel_pitch_mm")):
-        d = result
-        try:
-            for k in path:
-                d = d[k]
-            return float(d)
-        except (KeyError, TypeError, ValueError):
-            continue
-    raise ReliefscanError(f"{where}: no pixel pitch (scan.pixel_pitch_mm) in result.json")
 
 
 def _erode(mask: np.ndarray, px: int) -> np.ndarray:
@@ -172,22 +159,11 @@ def load_face(folder: str | Path, **options) -> FaceCloud:
     ``truth/``) as a :class:`FaceCloud`; ``options`` as for :func:`heightmap_cloud`."""
     import tifffile
 
-    from ..export.outputs import decode_normals
+    from ..export.outputs import decode_normals, read_height
 
     folder = Path(folder)
-    hp = folder / HEIGHT_FILE
-    if not hp.is_file():
-        raise ReliefscanError(
-            f"{folder}: no {HEIGHT_FILE} (reconstruct the scan with structured-light frames first)"
-        )
-    try:
-        result = json.loads((folder / "result.json").read_text())
-    except (OSError, ValueError) as e:
-        raise ReliefscanError(f"{folder / 'result.json'}: cannot read ({e})") from None
-    pitch = _pitch(result, folder / "result.json")
-    height = tifffile.imread(hp).astype(np.float64)
-    if height.ndim != 2:
-        raise ReliefscanError(f"{hp}: expected a 2-D float height map, got shape {height.shape}")
+    height, pitch, result = read_height(folder)
+    height = height.astype(np.float64)
 
     def same(img, name):
         if img.shape[:2] != height.shape:
