@@ -190,13 +190,24 @@ def fuse(
     sl_uncertainty=None,
     n_used=None,
     *,
+    camera_psf_sigma_px=None,
     progress=None,
     recorder=None,
 ) -> FusionResult:
-    """The fusion stage: :func:`_fuse` timed, its history recorded (``recorder``)."""
+    """The fusion stage: :func:`_fuse` timed, its history recorded (``recorder``).
+
+    ``camera_psf_sigma_px``: the scan's camera blur (declared or measured), when known; the rim
+    test runs only when it is at least ``config.lsq_rim_min_blur_px`` (None: as configured).
+    """
     from ..export.recording import OFF
     from .corrections import release_freed_memory
 
+    if (
+        camera_psf_sigma_px is not None
+        and config.lsq_rim_test
+        and camera_psf_sigma_px < config.lsq_rim_min_blur_px
+    ):
+        config = replace(config, lsq_rim_test=False)  # a sharp image has no mixed pixels
     rr = recorder if recorder is not None else OFF
     t = time.perf_counter()
     height, n, report = _fuse(normals, h_sl, valid, pitch, config, sl_uncertainty, n_used)

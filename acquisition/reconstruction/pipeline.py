@@ -372,17 +372,15 @@ def _stages(
     mask = valid
     if sl is not None and config.fusion.enabled:
         t = time.perf_counter()
-        fc = config.fusion  # the rim test only where a blur made mixed pixels
-        if fc.lsq_rim_test and config.corrections.camera_psf_sigma_px < fc.lsq_rim_min_blur_px:
-            fc = replace(fc, lsq_rim_test=False)
         fused = fuse(
             ps.normals,
             sl.height,
             valid,
             scan.geometry.pixel_pitch_mm,
-            fc,
+            config.fusion,
             sl.uncertainty,
             ps.n_used,
+            camera_psf_sigma_px=config.corrections.camera_psf_sigma_px,
             progress=run.progress,
             recorder=rr,
         )
