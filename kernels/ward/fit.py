@@ -17,6 +17,7 @@ from kernels._checks import (
     _as_real_array,
     _shape_str,
 )
+from kernels.parallel import spread_plan
 from kernels.ward._checks import (
     _check_betas_initial,
     _check_fit_options,
@@ -163,6 +164,8 @@ class WardFitProblem:
         self.n_pixels = obs_c.shape[1]
         self.normals = self.start[0, : self.n_pixels]
         self.obs2 = self.obs[:, 0, :]
+        runs = self.obs2.shape[1] // _lanes()
+        self._spread = spread_plan(-(-runs // _FIT_RUNS))  # the kernels' work items
         self.normals_t = np.ascontiguousarray(self.start[0].T)
         self.lights32 = lights32
         self.lights = _pad_lights(lights32)
@@ -274,6 +277,7 @@ class WardFitProblem:
                 plan.rho_s,
                 plan.ib2,
                 _FIT_RUNS,
+                *self._spread,
                 acc,
                 bool(self.per_pixel),
                 _lanes(),
@@ -287,6 +291,7 @@ class WardFitProblem:
                 float(theta[1]),
                 ib2,
                 _FIT_RUNS,
+                *self._spread,
                 acc,
                 bool(self.per_pixel),
                 _lanes(),

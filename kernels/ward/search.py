@@ -13,6 +13,7 @@ import numpy as np
 
 from kernels import runtime
 from kernels._checks import _check_drop_rule, _check_image_stack, _check_output, _check_pixel_mask
+from kernels.parallel import spread_plan
 from kernels.ward._checks import (
     _check_brdf,
     _check_lights,
@@ -91,6 +92,8 @@ def _launch_search(
     runtime.ensure_initialized()
     if start.shape[0] * start.shape[1] == 0:
         return
+    n_lanes = int(lanes if lanes is not None else _lanes())
+    iterations, chunks = spread_plan(start.shape[0] * -(-start.shape[1] // n_lanes))
     _search_kernel(
         obs,
         valid.view(np.uint8),
@@ -108,8 +111,10 @@ def _launch_search(
         out.normals,
         out.albedo,
         out.psi,
+        iterations,
+        chunks,
         bool(plan.per_pixel),
-        int(lanes if lanes is not None else _lanes()),
+        n_lanes,
     )
 
 

@@ -9,6 +9,7 @@ import taichi as ti
 
 from kernels._tifuncs import finite_or_zero, sym3_cofactors
 from kernels.brdf import MIN_COS
+from kernels.parallel import spread_item
 from kernels.ward.constants import _BIG, _K_BLOCK, _LM_DOWN, _LM_EPS, _LM_LAMBDA0, _LM_UP
 from kernels.ward.model import _slope_model, _ward_value
 
@@ -304,13 +305,23 @@ def _search_kernel(
     normals: ti.types.ndarray(dtype=ti.f32, ndim=3),
     albedo: ti.types.ndarray(dtype=ti.f32, ndim=2),
     psi: ti.types.ndarray(dtype=ti.f32, ndim=2),
+    iterations: ti.i32,
+    chunks: ti.i32,
     per_pixel_diffuse: ti.template(),
     lanes: ti.template(),
 ):
+    """One work item per run of ``lanes`` pixels of a row, ``iterations`` and ``chunks`` from
+    :func:`kernels.parallel.spread_plan` of the run count (so that both cores share a few
+    hundred runs)."""
     height = start.shape[0]
     width = start.shape[1]  # obs is padded to a multiple of lanes: (K, H, >= width)
-    for i, c in ti.ndrange(height, (width + lanes - 1) // lanes):
-        j0 = c * lanes
+    n_runs = (width + lanes - 1) // lanes
+    for it in range(iterations):
+        item = spread_item(it, chunks)
+        if item >= height * n_runs:
+            continue
+        i = item // n_runs
+        j0 = (item % n_runs) * lanes
         _search_lanes(
             obs,
             valid,
