@@ -10,7 +10,8 @@ Eq. 4), ``ward`` (subpackage: Ward fit and normal search, Eq. 4–5), ``structur
 phase-error compensation, unwrapping, phase to height, selection, Eq. 6–8), ``fusion``
 (subpackage: least-squares fusion, multigrid CG, and the paper's Eq. 9–15), ``color``
 (Eq. 16–17), ``shadows`` (cast shadows of a height field), ``relight`` (relit views),
-``deconvolution`` (subpackage: the camera PSF and its regularised inverses).  Private
+``deconvolution`` (subpackage: the camera PSF and its regularised inverses), ``parallel``
+(how small loops and per-pixel numpy steps are shared over the CPU's cores).  Private
 helpers shared by the kernel modules: ``_checks`` (argument checks), ``_tifuncs`` (tiny
 ``ti.func``s: the finite-value bit test, ...),
 ``_drop_rule`` (the photometric drop rule in numpy).
