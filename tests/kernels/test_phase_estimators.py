@@ -94,7 +94,17 @@ def assert_same_phase_result(res, ref):
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n", [3, 4, 5, 6, 12])
+# each step count is its own kernel variant (~1 s to build): the quick run keeps 4 and 12
+@pytest.mark.parametrize(
+    "n",
+    [
+        pytest.param(3, marks=pytest.mark.slow),
+        4,
+        pytest.param(5, marks=pytest.mark.slow),
+        pytest.param(6, marks=pytest.mark.slow),
+        12,
+    ],
+)
 @pytest.mark.parametrize("per_pixel", [False, True])
 def test_lsq_kernel_matches_reference_and_truth(n, per_pixel):
     phi = _random_phase()

@@ -489,6 +489,7 @@ def test_selection_rule_on_hand_worked_pixels(fn):
     assert np.isnan(res3.uncertainty[0, 3])  # n = 1: no spread to estimate
 
 
+@pytest.mark.slow  # 4.5 s; the quick run has the generic and unrolled kernels against the reference
 def test_selection_kernel_matches_reference_with_outliers_and_nans():
     rng = np.random.default_rng(7)
     n_az, shape = 12, (30, 41)

@@ -75,6 +75,7 @@ def first_run(outroot):
     )
 
 
+@pytest.mark.slow  # a batch of simulated faces merged by Open3D
 def test_batch_merges_each_object_from_its_declared_poses(outroot, first_run):
     recs, merges = first_run
     by = {m["object"]: m for m in merges}

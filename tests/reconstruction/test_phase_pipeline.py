@@ -103,6 +103,7 @@ def _run(scan, **structured):
     return reconstruct(scan, None, cfg)
 
 
+@pytest.mark.slow  # a scan simulated and reconstructed
 def test_gamma_ripple_compensated_over_a_scan(gamma_scan):
     truth, _, _ = _dome()
     inner = np.zeros(SHAPE, bool)

@@ -267,6 +267,7 @@ def test_realistic_profile_through_quick_config_and_the_sim_spec():
         quick_config("flat", 0.5, profile="perfect")
 
 
+@pytest.mark.slow  # a realistic scan simulated twice
 def test_realistic_scan_records_the_truth_and_the_sim_rig_renders_it_bit_for_bit(tmp_path):
     from scripts import cli_scan
     from scripts.cli import main
