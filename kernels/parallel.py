@@ -22,10 +22,23 @@ import taichi as ti
 
 from kernels import runtime
 
-__all__ = ["CPU_SPLIT", "MIN_COLUMNS", "column_slices", "for_columns", "spread_item", "spread_plan"]
+__all__ = [
+    "CPU_SPLIT",
+    "MIN_COLUMNS",
+    "SPREAD_MAX_CHUNKS",
+    "column_slices",
+    "for_columns",
+    "spread_item",
+    "spread_plan",
+]
 
 CPU_SPLIT = 512
 """Consecutive iterations of a parallel loop that Taichi's CPU backend gives one thread."""
+
+SPREAD_MAX_CHUNKS = 8
+"""From this many CPU_SPLIT-chunks per thread on, :func:`spread_plan` launches the loop as it is
+(one iteration per item, in order: a thread's last chunk idles it for at most 1/8 of its time,
+and a 5 Mpx map's runs are read in memory order)."""
 
 MIN_COLUMNS = 4096
 """:func:`for_columns` runs fewer columns than this in the calling thread (the threads'
@@ -50,12 +63,15 @@ def spread_plan(n_items: int) -> tuple[int, int]:
     On the CPU: ``chunks`` is a multiple of Taichi's thread count, chunk c (iterations
     c CPU_SPLIT ... (c + 1) CPU_SPLIT - 1) takes the items c, c + chunks, c + 2 chunks, ...,
     so the chunks' shares differ by at most one item (and at most CPU_SPLIT x threads
-    iterations are empty).  On a GPU backend: (n_items, 0), one iteration per item.
+    iterations are empty).  From SPREAD_MAX_CHUNKS chunks per thread on, and on a GPU backend:
+    (n_items, 0), one iteration per item.
     """
     n_items = max(int(n_items), 0)
     if runtime.ensure_initialized().on_gpu or n_items == 0:
         return n_items, 0
     threads = max(int(ti.lang.impl.current_cfg().cpu_max_num_threads), 1)
+    if n_items >= SPREAD_MAX_CHUNKS * CPU_SPLIT * threads:
+        return n_items, 0  # enough chunks to balance as they are, and memory read in order
     chunks = threads * -(-n_items // (CPU_SPLIT * threads))
     return CPU_SPLIT * chunks, chunks
 

@@ -6,7 +6,14 @@ import pytest
 import taichi as ti
 
 from kernels import runtime
-from kernels.parallel import CPU_SPLIT, column_slices, for_columns, spread_item, spread_plan
+from kernels.parallel import (
+    CPU_SPLIT,
+    SPREAD_MAX_CHUNKS,
+    column_slices,
+    for_columns,
+    spread_item,
+    spread_plan,
+)
 
 
 @ti.kernel
@@ -24,7 +31,7 @@ def _visit(
             owner[item] = it // CPU_SPLIT
 
 
-@pytest.mark.parametrize("n", [1, 7, 64, 470, 511, 512, 513, 1024, 3000, 20000])
+@pytest.mark.parametrize("n", [1, 7, 64, 470, 511, 512, 513, 1024, 3000, 8191, 8192, 20000])
 def test_spread_visits_every_item_once_and_balances_the_chunks(n):
     runtime.ensure_initialized()
     iterations, chunks = spread_plan(n)
@@ -33,8 +40,10 @@ def test_spread_visits_every_item_once_and_balances_the_chunks(n):
     owner = np.full(n, -1, np.int32)
     _visit(n, iterations, chunks, visits, owner)
     assert np.array_equal(visits, np.ones(n, np.int32))  # each item exactly once
+    threads = ti.lang.impl.current_cfg().cpu_max_num_threads
+    if not runtime.info().on_gpu:  # interleaved below SPREAD_MAX_CHUNKS chunks per thread
+        assert (chunks > 0) == (n < SPREAD_MAX_CHUNKS * CPU_SPLIT * threads)
     if chunks:  # the CPU backend: the chunks are a multiple of the threads, their shares even
-        threads = ti.lang.impl.current_cfg().cpu_max_num_threads
         assert chunks % threads == 0 and iterations == CPU_SPLIT * chunks
         share = np.bincount(owner, minlength=chunks)
         assert share.max() - share.min() <= 1
