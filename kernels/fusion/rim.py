@@ -33,8 +33,8 @@ def rim_strips(has_sl, link_x, link_y, step_x, step_y, zone=None):
     core-less pieces that touch a step (the structured light's difference disagreeing with
     the normals'), a silhouette zone or a hole of the structured light (a strip between
     trusted creases only, such as a V-groove's bottom, is a true feature), and
-    structured-light pixels without any link that touch a step, are returned: their
-    positions are not trusted.
+    structured-light pixels without any link that touch a step (with a ``zone``: only those in
+    it), are returned: their positions are not trusted.
 
     Parameters
     ----------
@@ -46,7 +46,8 @@ def rim_strips(has_sl, link_x, link_y, step_x, step_y, zone=None):
         Steps (cuts that are not creases) on the same edges.
     zone : (H, W) bool, optional
         Pixels near a silhouette (:func:`silhouette_zone`): a core-less piece with a pixel
-        there is a rim strip too, steps or not.
+        there is a rim strip too, steps or not; a pixel without links beside a step is
+        distrusted only there (without a zone: wherever it is).
 
     Returns
     -------
@@ -89,7 +90,11 @@ def rim_strips(has_sl, link_x, link_y, step_x, step_y, zone=None):
     with_step[lab[has & near]] = True
     if zone is not None:
         with_step[lab[np.asarray(zone, bool)]] = True
-    distrusted = has & np.where(nl > 0, ~with_core[lab] & with_step[lab], touches)
+    # a pixel without any link (its normal unusable, or every edge cut) beside a step: near a
+    # silhouette it is a blurred rim's, elsewhere (a wedge's apex, whose normal is unusable)
+    # its structured light is the only measurement there is
+    lone = touches if zone is None else touches & np.asarray(zone, bool)
+    distrusted = has & np.where(nl > 0, ~with_core[lab] & with_step[lab], lone)
     return distrusted, ~has & (nl > 0) & ~with_core[lab]
 
 

@@ -98,6 +98,12 @@ def test_rim_strips_and_silhouette_holes_on_small_maps():
     assert not rim_strips(has, lx2, ly2, cx2, cy)[0][1, 0]
     cx2[1, 0] = True
     assert rim_strips(has, lx2, ly2, cx2, cy)[0][1, 0]
+    # with a silhouette zone, such a pixel is distrusted only inside it (a wedge's apex with an
+    # unusable normal keeps its structured light; a blurred rim's link-less pixel does not)
+    zone = np.zeros((H, W), bool)
+    assert not rim_strips(has, lx2, ly2, cx2, cy, zone)[0][1, 0]
+    zone[1, 0] = True
+    assert rim_strips(has, lx2, ly2, cx2, cy, zone)[0][1, 0]
     # holes between a 3 mm plateau and the background are across a silhouette; a hole inside
     # the plateau is not
     h = np.zeros((20, 20), np.float32)
