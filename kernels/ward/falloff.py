@@ -35,9 +35,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kernels.parallel import for_columns
 from kernels.ward.model import _model_tables
 
-__all__ = ["FALLOFF_CANDIDATES", "FALLOFF_PASSES", "FalloffFit", "falloff", "fit_falloff"]
+__all__ = [
+    "FALLOFF_CANDIDATES",
+    "FALLOFF_PASSES",
+    "FalloffFit",
+    "falloff",
+    "fit_falloff",
+    "reject_round",
+]
 
 FALLOFF_CANDIDATES = ((0.0, 1.0),) + tuple(
     (a, b) for a in (0.1, 0.2, 0.3, 0.4, 0.5) for b in (1.0, 1.5, 2.0, 3.0, 4.0)
@@ -65,12 +73,39 @@ class FalloffFit:
     """((a, b, mean squared residual of the kept observations), ...) per candidate scored."""
 
 
-def _model(n, alb, theta, lights32, per_pixel, ab):
-    """(f, I_model), (K, P) each, at normals n (P, 3)."""
-    d, sp, _ = _model_tables(n, lights32, max(theta[2], 1e-6))  # (P, K)
+def _model_from_tables(d, sp, alb, theta, per_pixel, ab):
+    """(f, I_model), (K, P) each, from the model tables d, sp (P, K) of the pixels."""
     f = falloff(d, *ab)
     diffuse = alb[:, None] if per_pixel else np.float32(theta[0])
     return f.T, (f * (diffuse * d + np.float32(theta[1]) * sp)).T
+
+
+def _model(n, alb, theta, lights32, per_pixel, ab):
+    """(f, I_model), (K, P) each, at normals n (P, 3)."""
+    d, sp, _ = _model_tables(n, lights32, max(theta[2], 1e-6))  # (P, K)
+    return _model_from_tables(d, sp, alb, theta, per_pixel, ab)
+
+
+def reject_round(intensity, use, normals, albedo, d, sp, ab, theta, per_pixel, reject):
+    """One round's model, rejection and cleaned observations on compact pixels: (bad (K, P)
+    bool, clean (K, 1, P) float32 = intensity / f where kept, NaN elsewhere).
+
+    ``d``, ``sp``: the (P, K) model tables at ``normals``; ``ab``: the falloff; ``reject``: the
+    robust rule (as :func:`fit_falloff` takes it).  The numpy work runs on every core
+    (:func:`kernels.parallel.for_columns`), each pixel as in one call on all of them.
+    """
+    n_obs, n_pix = use.shape
+    bad = np.empty_like(use)
+    clean = np.empty((n_obs, 1, n_pix), np.float32)
+
+    def columns(cols):
+        f, model = _model_from_tables(d[cols], sp[cols], albedo[cols], theta, per_pixel, ab)
+        bad[:, cols] = reject(intensity[:, cols], model, use[:, cols], normals[cols], albedo[cols])
+        kept = use[:, cols] & ~bad[:, cols]
+        clean[:, 0, cols] = np.where(kept, intensity[:, cols] / f, np.float32(np.nan))
+
+    for_columns(columns, n_pix)
+    return bad, clean
 
 
 def fit_falloff(
@@ -119,10 +154,9 @@ def fit_falloff(
     def score(ab):
         n, alb = normals, albedo
         for _ in range(int(passes)):
-            f, model = _model(n, alb, theta, lights32, per_pixel, ab)
-            bad = reject(intensity, model, use, n, alb)
-            clean = np.where(use & ~bad, intensity / f, np.float32(np.nan)).astype(np.float32)
-            n_new, a_new, ok = search(clean, n)
+            d, sp, _ = _model_tables(n, lights32, max(theta[2], 1e-6))  # (P, K)
+            _, clean = reject_round(intensity, use, n, alb, d, sp, ab, theta, per_pixel, reject)
+            n_new, a_new, ok = search(clean[:, 0, :], n)
             n = np.where(ok[:, None], n_new, n).astype(np.float32)
             if per_pixel:
                 alb = np.where(ok, a_new, alb).astype(np.float32)

@@ -44,10 +44,9 @@ import numpy as np
 
 from kernels._checks import _check_drop_rule, _check_image_stack, _check_pixel_mask
 from kernels._drop_rule import _drop_rule_reference
-from kernels.parallel import for_columns
 from kernels.ward._checks import _check_lights, _check_mode, _check_normals
 from kernels.ward.constants import MIN_OBSERVATIONS
-from kernels.ward.falloff import falloff, fit_falloff
+from kernels.ward.falloff import fit_falloff, reject_round
 from kernels.ward.fit import fit_ward_brdf
 from kernels.ward.model import _model_tables
 from kernels.ward.search import WardSearch
@@ -175,27 +174,6 @@ def rejection_rule(
     keep_all = kept < np.maximum(MIN_OBSERVATIONS, -(-n_use // 2))
     bad[:, keep_all] = False
     return bad
-
-
-def _reject_round(intensity, use, normals, albedo, d, sp, fall, theta, per_pixel, reject):
-    """One round's model, rejection and cleaned observations on compact pixels: (bad (K, P)
-    bool, clean (K, 1, P) float32 = intensity / f where kept, NaN elsewhere).  ``d``, ``sp``:
-    the (P, K) model tables; the numpy work runs on every core (:mod:`kernels._columns`),
-    each pixel as in one call on all of them."""
-    n_obs, n_pix = use.shape
-    bad = np.empty_like(use)
-    clean = np.empty((n_obs, 1, n_pix), np.float32)
-
-    def columns(cols):
-        f = falloff(d[cols], *fall).T
-        diffuse = albedo[cols, None] if per_pixel else np.float32(theta[0])
-        model = f * (diffuse * d[cols] + np.float32(theta[1]) * sp[cols]).T
-        bad[:, cols] = reject(intensity[:, cols], model, use[:, cols], normals[cols], albedo[cols])
-        kept = use[:, cols] & ~bad[:, cols]
-        clean[:, 0, cols] = np.where(kept, intensity[:, cols] / f, np.float32(np.nan))
-
-    for_columns(columns, n_pix)
-    return bad, clean
 
 
 def robust_ward_refine(
@@ -347,7 +325,7 @@ def robust_ward_refine(
             )
             fall = (fall_fit.a, fall_fit.b)
         d, sp, _ = _model_tables(n_c, lights32, max(theta[2], 1e-6))  # (P, K), Taichi
-        bad, clean = _reject_round(i_c, u_c, n_c, a_c, d, sp, fall, theta, per_pixel, reject)
+        bad, clean = reject_round(i_c, u_c, n_c, a_c, d, sp, fall, theta, per_pixel, reject)
         if refit and sample.size >= 16:
             fit = fit_ward_brdf(
                 clean[:, :, sample],
