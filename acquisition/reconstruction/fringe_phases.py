@@ -238,7 +238,11 @@ def _compensations(
 
 
 def _dphi_levels(obj_phases, ref_phases):
-    return np.stack([phase_difference(o, r) for o, r in zip(obj_phases, ref_phases)])
+    """(L, H, W) wrapped object minus reference phases, each level written in place."""
+    out = np.empty((len(obj_phases),) + np.shape(obj_phases[0]), np.float32)
+    for i, (o, r) in enumerate(zip(obj_phases, ref_phases)):
+        phase_difference(o, r, out=out[i])
+    return out
 
 
 def _reference(scan, corrector, config, azimuth, periods, measure_steps=True, checks=None):

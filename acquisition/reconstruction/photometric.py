@@ -126,8 +126,7 @@ def merge_fringe_means(
     for item in means:
         fm = _as_fringe_mean(item)
         a = fm.mean
-        ok = np.isfinite(a)
-        sel = np.flatnonzero(ok & lit)
+        sel = np.flatnonzero(np.isfinite(a) & lit)
         # the median ratio of a few hundred thousand lit pixels is as good as all of them
         # (its relative standard error ~1e-5 at the frames' noise) and far cheaper at 5 Mpx
         sel = sel[:: max(1, sel.size // RATIO_SAMPLE_PIXELS)]
@@ -142,23 +141,25 @@ def merge_fringe_means(
             stats.append({**entry, "used": False, "reason": "no fringe mean level"})
             continue
         if max_ripple is not None and fm.phase is not None and fm.orders:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                q = a / white
             before = estimate_ratio_ripple(
-                q, fm.phase, lit, harmonics=fm.orders, max_samples=RIPPLE_SAMPLE_PIXELS
+                a,
+                fm.phase,
+                lit,
+                harmonics=fm.orders,
+                max_samples=RIPPLE_SAMPLE_PIXELS,
+                denominator=white,
             )
             after = before
             if before is not None and before.rms > 0.1 * max_ripple:
                 a = CompensationKernel(None, mean_curve=before).mean(a, fm.phase)
-                ok = np.isfinite(a)
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    after = estimate_ratio_ripple(
-                        a / white,
-                        fm.phase,
-                        lit,
-                        harmonics=fm.orders,
-                        max_samples=RIPPLE_SAMPLE_PIXELS,
-                    )
+                after = estimate_ratio_ripple(
+                    a,
+                    fm.phase,
+                    lit,
+                    harmonics=fm.orders,
+                    max_samples=RIPPLE_SAMPLE_PIXELS,
+                    denominator=white,
+                )
             entry["ripple_rms_before"] = None if before is None else before.rms
             entry["ripple_rms_after"] = None if after is None else after.rms
             entry["ripple_corrected"] = after is not before
@@ -174,8 +175,9 @@ def merge_fringe_means(
                 )
                 continue
         weight = ratio**2 / fm.variance_factor
-        num += np.where(ok, np.float32(weight / ratio) * a, np.float32(0.0))
-        den += np.where(ok, np.float32(weight), np.float32(0.0))
+        ok = np.isfinite(a)  # in place, where the mean is finite (a 5 Mpx period: ~4 passes)
+        np.add(num, np.float32(weight / ratio) * a, out=num, where=ok)
+        np.add(den, np.float32(weight), out=den, where=ok)
         stats.append({**entry, "weight": float(weight), "used": True})
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(den > 0, num / den, np.nan).astype(np.float32)

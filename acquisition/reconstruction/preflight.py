@@ -20,6 +20,7 @@
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -243,6 +244,14 @@ def _sample(a: np.ndarray) -> np.ndarray:
     return flat[..., ::step]
 
 
+def _grid_sample(a: np.ndarray) -> np.ndarray:
+    """An even row-and-column stride sample of the last two axes, flattened: (..., n).  Unlike
+    :func:`_sample` it reads only the sampled rows (a few of a 5 Mpx frame's cache lines)."""
+    h, w = a.shape[-2:]
+    step = max(1, int(math.sqrt(h * w / SAMPLE_PIXELS)))
+    return np.ascontiguousarray(a[..., ::step, ::step]).reshape(a.shape[:-2] + (-1,))
+
+
 def _pct(v: float) -> str:
     return f"{100 * v:.2g} %" if v < 0.1 else f"{100 * v:.1f} %"
 
@@ -327,7 +336,7 @@ def check_fringes(
     fringe amplitude for other steps) must reach ``min_modulation`` on at least
     ``config.min_modulated_fraction`` of the pixels usable in all N frames.
     """
-    s = _sample(np.asarray(stack))
+    s = _grid_sample(np.asarray(stack, dtype=np.float32))
     ok = np.all(np.isfinite(s), axis=0)
     names = ", ".join(f.file for f in frames)
     where = f"{role} frames at azimuth {azimuth_deg:g}°, period {period_mm:g} mm ({names})"
@@ -336,13 +345,15 @@ def check_fringes(
             f"{where}: no pixel is usable in all its frames (saturated, or the "
             "background unlit): nothing to measure a phase from"
         )
-    v = s[:, ok]
-    n = v.shape[0]
-    k = np.arange(n)[:, None]
-    amp = (2.0 / n) * np.hypot(
-        np.sum(v * np.cos(2 * np.pi * k / n), axis=0), np.sum(v * np.sin(2 * np.pi * k / n), axis=0)
-    )
-    level = float(np.mean(v))
+    n = s.shape[0]
+    angle = 2 * np.pi * np.arange(n) / n
+    # the two sums over the steps as float32 matrix-vector products: a 5 Mpx group costs a
+    # few milliseconds (NaN columns give NaN amplitudes, dropped by ``ok``)
+    with np.errstate(invalid="ignore"):
+        cos_sum = np.cos(angle).astype(np.float32) @ s
+        sin_sum = np.sin(angle).astype(np.float32) @ s
+        amp = ((2.0 / n) * np.hypot(cos_sum, sin_sum))[ok]
+        level = float(np.mean(s.mean(axis=0)[ok]))
     frac = float(np.mean(amp >= min_modulation))
     if frac < config.min_modulated_fraction:
         cause = (

@@ -79,8 +79,15 @@ def wrap(x):
     return x - TWO_PI * ti.ceil((x - math.pi) * (1.0 / TWO_PI))
 
 
-def wrap_np(x: np.ndarray) -> np.ndarray:
-    """x - 2 pi ceil((x - pi) / 2 pi): wrapped to (-pi, pi], float32."""
+def wrap_np(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """x - 2 pi ceil((x - pi) / 2 pi): wrapped to (-pi, pi], float32; ``out`` (float32, x's
+    shape; may be x itself) receives it, in place, with one temporary."""
     x = np.asarray(x, dtype=np.float32)
     two_pi = np.float32(TWO_PI)
-    return (x - two_pi * np.ceil((x - np.float32(math.pi)) / two_pi)).astype(np.float32)
+    if out is None:
+        out = np.empty(x.shape, np.float32)
+    t = np.subtract(x, np.float32(math.pi))
+    np.divide(t, two_pi, out=t)
+    np.ceil(t, out=t)
+    np.multiply(t, two_pi, out=t)
+    return np.subtract(x, t, out=out)

@@ -2,6 +2,7 @@
 Fourier series in the wrapped phase (numpy; see :mod:`.compensation` for why, and for the
 kernels that remove them)."""
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -441,7 +442,13 @@ def estimate_mean_ripple(
 
 
 def estimate_ratio_ripple(
-    ratio, phase, valid=None, *, harmonics=DEFAULT_HARMONICS, max_samples=DEFAULT_MAX_SAMPLES
+    ratio,
+    phase,
+    valid=None,
+    *,
+    harmonics=DEFAULT_HARMONICS,
+    max_samples=DEFAULT_MAX_SAMPLES,
+    denominator=None,
 ) -> "HarmonicCurve | None":
     """The relative ripple m(Phi) of a ratio that should be constant, q = q0 (1 + m(Phi)) (numpy).
 
@@ -450,7 +457,9 @@ def estimate_ratio_ripple(
     its own reference.  ``phase`` is the pixels' (compensated) wrapped phase; ``valid`` the
     pixels to use (lit, well modulated).  ``ratio / median(ratio) - 1`` of an even sample of
     at most ``max_samples`` pixels is fitted by its Fourier series (orders as
-    :func:`estimate_phase_error`).  None with too few pixels.
+    :func:`estimate_phase_error`).  ``denominator`` (an (H, W) map, optional): ``ratio`` is
+    then the numerator, divided by it on the sampled pixels only (the same values as passing
+    the whole quotient, without computing it everywhere).  None with too few pixels.
     """
     phase = _check_phase_map(phase)
     ratio = _check_phase_map(ratio, "ratio")
@@ -458,15 +467,24 @@ def estimate_ratio_ripple(
         raise ValueError(
             f"ratio {_shape_str(ratio)} and phase {_shape_str(phase)} must have the same shape"
         )
+    if denominator is not None:
+        denominator = _check_phase_map(denominator, "denominator")
+        if denominator.shape != phase.shape:
+            raise ValueError(
+                f"denominator {_shape_str(denominator)} and phase {_shape_str(phase)} must "
+                "have the same shape"
+            )
     valid = _check_valid(phase, valid)
     orders = _check_fit_options(harmonics, max_samples, 1.0)
     # a random sample of the pixels first (a stride could alias with a lattice of phases),
     # the validity tests on the sample only
-    rng = np.random.default_rng(0)
-    n = min(phase.size, 4 * int(max_samples))
-    idx = np.sort(rng.integers(0, phase.size, n)) if n < phase.size else np.arange(phase.size)
+    idx = _random_sample(phase.size, 4 * int(max_samples))
     t = phase.ravel()[idx].astype(np.float64)
-    q = ratio.ravel()[idx].astype(np.float64)
+    q = ratio.ravel()[idx]
+    if denominator is not None:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            q = q / denominator.ravel()[idx]  # float32, as the quotient of the whole maps
+    q = q.astype(np.float64)
     ok = np.isfinite(t) & np.isfinite(q)
     if valid is not None:
         ok &= valid.ravel()[idx]
@@ -480,6 +498,18 @@ def estimate_ratio_ripple(
     return _fit_curve(
         t, q / level - 1.0, orders, math.nan, clip=0.5, groups=np.arange(t.size) // 64
     )
+
+
+@functools.lru_cache(maxsize=8)
+def _random_sample(size: int, n: int) -> np.ndarray:
+    """Sorted random indices (seed 0) of n of ``size`` pixels, or all of them when n >= size;
+    kept per (size, n): every azimuth and period of a scan draws the same sample (read-only)."""
+    if n >= size:
+        idx = np.arange(size)
+    else:
+        idx = np.sort(np.random.default_rng(0).integers(0, size, n))
+    idx.setflags(write=False)
+    return idx
 
 
 def _check_fit_options(harmonics, max_samples, window_periods) -> tuple:

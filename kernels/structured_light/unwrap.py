@@ -41,31 +41,48 @@ class UnwrapResult:
     the tolerance (0: the coarsest beyond its limit); -1 where none did."""
 
 
-def phase_difference(object_phase, reference_phase) -> np.ndarray:
-    """Object minus reference phase, wrapped to (-pi, pi], float32 (NaN propagates).
+def phase_difference(object_phase, reference_phase, out=None) -> np.ndarray:
+    """Object minus reference phase, wrapped to (-pi, pi], float32 (NaN propagates; an
+    infinite input gives NaN); numpy in place (faster here than a Taichi pass: ``ceil``).
 
     Parameters
     ----------
     object_phase, reference_phase : (..., H, W) array_like
         Wrapped phases of the same (azimuth, period), e.g. ``PhaseResult.phase``.
+    out : float32 C-contiguous array of the same shape, optional
+        Where to write the difference (e.g. one level of an (L, H, W) stack).
 
     Returns
     -------
-    float32 array of the same shape.
+    float32 array of the same shape (``out`` when given).
 
     Raises
     ------
     ValueError
-        Shapes that do not match.
+        Shapes that do not match, or an ``out`` that cannot hold the result.
     """
-    a = np.asarray(object_phase, dtype=np.float32)
-    b = np.asarray(reference_phase, dtype=np.float32)
+    a = np.ascontiguousarray(object_phase, dtype=np.float32)
+    b = np.ascontiguousarray(reference_phase, dtype=np.float32)
     if a.shape != b.shape:
         raise ValueError(
             f"object_phase {_shape_str(a)} and reference_phase {_shape_str(b)} "
             "must have the same shape"
         )
-    return wrap_np(a - b)
+    if out is None:
+        out = np.empty(a.shape, np.float32)
+    elif not (
+        isinstance(out, np.ndarray)
+        and out.shape == a.shape
+        and out.dtype == np.float32
+        and out.flags.c_contiguous
+        and out.flags.writeable
+    ):
+        raise ValueError(
+            f"out must be a writeable C-contiguous float32 array of shape {a.shape}, got "
+            f"{_shape_str(np.asarray(out))} {getattr(out, 'dtype', type(out).__name__)}"
+        )
+    np.subtract(a, b, out=out)
+    return wrap_np(out, out=out)
 
 
 @ti.func

@@ -180,6 +180,27 @@ def test_phase_difference_wraps_to_half_open_interval():
     assert np.isnan(d[4]) and d.dtype == np.float32
 
 
+def test_phase_difference_in_place_equals_the_wrap_formula():
+    """In place into ``out`` (one level of a stack), equal to x - 2 pi ceil((x - pi) / 2 pi)
+    of the float32 difference, written out here in float64 and rounded; NaN where either
+    input is not finite."""
+    rng = np.random.default_rng(5)
+    a = rng.uniform(-4, 4, (3, 37, 41)).astype(np.float32)
+    b = rng.uniform(-4, 4, (3, 37, 41)).astype(np.float32)
+    a[0, 1, 2], b[1, 3, 4], a[2, 5, 6] = np.nan, np.inf, -np.inf
+    stack = np.full((2,) + a.shape, 7.0, np.float32)
+    d = phase_difference(a, b, out=stack[1])
+    assert d is not None and np.shares_memory(d, stack) and np.all(stack[0] == 7.0)
+    bad = ~(np.isfinite(a) & np.isfinite(b))
+    assert np.array_equal(np.isnan(stack[1]), bad)
+    x = (a - b)[~bad].astype(np.float64)
+    expected = x - 2 * np.pi * np.ceil((x - np.pi) / (2 * np.pi))
+    np.testing.assert_allclose(stack[1][~bad], expected, atol=2e-6)
+    assert np.all((stack[1][~bad] > -np.pi - 1e-6) & (stack[1][~bad] <= np.pi + 1e-6))
+    with pytest.raises(ValueError, match="out must be"):
+        phase_difference(a, b, out=np.empty((3, 37, 41), np.float64))
+
+
 # ----------------------------------------------------------------------------------------------
 # Unwrapping
 # ----------------------------------------------------------------------------------------------

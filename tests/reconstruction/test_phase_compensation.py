@@ -203,6 +203,12 @@ def test_fringe_mean_ripple_matches_the_harmonic_content_and_is_corrected():
     q = res.mean / white
     curve = estimate_ratio_ripple(q, obj_phi.astype(np.float32), harmonics=(3, 6))
     assert np.hypot(*curve.coefficients[0]) == pytest.approx(abs(rel), rel=0.05)
+    # the quotient taken on the sampled pixels only is the same fit, bit for bit
+    sampled = estimate_ratio_ripple(
+        res.mean, obj_phi.astype(np.float32), harmonics=(3, 6), denominator=white
+    )
+    assert np.array_equal(sampled.coefficients, curve.coefficients)
+    assert sampled.samples == curve.samples and sampled.residual_rms == curve.residual_rms
     # merge: corrected, then used (what remains is below the tolerance)
     fm = FringeMean(1.0, res.mean, 1.0 / n, obj_phi.astype(np.float32), (3, 6), 2 * np.pi / n)
     stats = []
