@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 from .base import ElevationStage, RotationStage
 from .errors import DeviceError, DeviceProtocolError, DeviceTimeout
-from .serial_link import SerialAxis, SerialLink
+from .serial_link import SerialAxis
 
 __all__ = ["GrblStatus", "GrblRotationStage", "GrblLinearStage", "parse_status", "GRBL_ERRORS"]
 
@@ -98,25 +98,21 @@ class _GrblAxis(SerialAxis):
     ----------
     port : str, optional
         Serial device or pyserial URL.
-    link : SerialLink, optional
-        A shared link (two axes of one controller).
-    baudrate : int
-        115200 for GRBL 1.1 (0.9: 115200; 0.8: 9600).
     axis : str
         The controller axis, X Y Z A B or C.
     units_per_unit : float
         Controller units per degree (rotary) or per mm (linear): 1 when the
         controller is set up in degrees / mm.
-    zero_offset : float
-        Machine position (degrees or mm) that is azimuth 0 / height 0.
-    timeout_s, move_timeout_s, poll_s, settle_s, retries
-        As for the Zaber driver.
     home_command : str
         ``$H``; empty to skip homing (a stage without limit switches).
     startup_s : float
         Time to wait for the start-up banner after opening.
     unlock_on_open : bool
         Send ``$X`` when the controller starts in Alarm (only if you know why).
+    **link_options
+        ``link`` (a shared one: two axes of one controller), ``baudrate`` (115200 for
+        GRBL 1.1 and 0.9; 0.8: 9600), ``zero_offset`` (the machine position), the timing
+        options and the rest of :class:`~.serial_link.SerialAxis`.
     """
 
     driver = "grbl"
@@ -125,42 +121,19 @@ class _GrblAxis(SerialAxis):
         self,
         port: str | None = None,
         *,
-        link: SerialLink | None = None,
-        baudrate: int = 115200,
         axis: str = "X",
         units_per_unit: float = 1.0,
-        zero_offset: float = 0.0,
-        timeout_s: float = 1.0,
-        move_timeout_s: float = 60.0,
-        poll_s: float = 0.05,
-        settle_s: float = 0.0,
-        retries: int = 2,
         home_command: str = "$H",
         startup_s: float = 2.5,
         unlock_on_open: bool = False,
-        home_on_open: bool = False,
-        tolerance: float | None = None,
+        **link_options,
     ):
-        if link is None and port is None:
-            raise ValueError("grbl stage: give a port or a link")
+        self._setup_link(port, **link_options)
         axis = str(axis).upper()
         if axis not in AXES or len(axis) != 1:
             raise ValueError(f"grbl stage: axis {axis!r}; expected one of {', '.join(AXES)}")
         if not (float(units_per_unit) > 0):
             raise ValueError(f"grbl stage: units_per_unit {units_per_unit!r}; expected > 0")
-        self._setup_link(
-            port,
-            link,
-            baudrate,
-            zero_offset=zero_offset,
-            timeout_s=timeout_s,
-            move_timeout_s=move_timeout_s,
-            poll_s=poll_s,
-            settle_s=settle_s,
-            retries=retries,
-            home_on_open=home_on_open,
-            tolerance=tolerance,
-        )
         self.axis = axis
         self.units_per_unit = float(units_per_unit)
         self.home_command = str(home_command)
@@ -239,49 +212,44 @@ class _GrblAxis(SerialAxis):
 
     def _send(self, line: str, timeout_s: float | None = None) -> None:
         """Send a G-code or $ line and wait for its ``ok``; raise on ``error:N``."""
-        with self.link.lock:
-            self.link.discard_input()
-            self.link.write_line(line)
-            timeout = self.timeout_s if timeout_s is None else timeout_s
-            deadline = time.monotonic() + timeout
-            while True:
-                text = self.link.read_line(timeout, line, waiting_for="'ok'", deadline=deadline)
-                if text == "ok":
-                    return
-                if text.startswith("error:"):
-                    code = text[6:].strip()
-                    why = GRBL_ERRORS.get(int(code), "") if code.isdigit() else code
-                    raise self._error(
-                        DeviceError,
-                        f"error {code}" + (f" ({why})" if why and why != code else ""),
-                        line,
-                        text,
-                    )
-                if self._check_unsolicited(text, line):
-                    continue
+
+        def answer(text: str) -> bool | None:
+            if text == "ok":
+                return True
+            if text.startswith("error:"):
+                code = text[6:].strip()
+                why = GRBL_ERRORS.get(int(code), "") if code.isdigit() else code
                 raise self._error(
-                    DeviceProtocolError, "garbled reply (expected 'ok' or 'error:N')", line, text
+                    DeviceError,
+                    f"error {code}" + (f" ({why})" if why and why != code else ""),
+                    line,
+                    text,
                 )
+            if self._check_unsolicited(text, line):
+                return None
+            raise self._error(
+                DeviceProtocolError, "garbled reply (expected 'ok' or 'error:N')", line, text
+            )
+
+        timeout = self.timeout_s if timeout_s is None else timeout_s
+        self.link.exchange(line, answer, timeout, waiting_for="'ok'")
 
     def _status_once(self) -> GrblStatus:
-        with self.link.lock:
-            self.link.discard_input()
-            self.link.write(b"?", "?")
-            deadline = time.monotonic() + self.timeout_s
-            while True:
-                text = self.link.read_line(
-                    self.timeout_s, "?", waiting_for="status report", deadline=deadline
-                )
-                if text.startswith("<"):
-                    st = parse_status(text)
-                    if st is None:
-                        raise self._error(DeviceProtocolError, "garbled status report", "?", text)
-                    return st
-                if text == "ok" or self._check_unsolicited(text, "?"):
-                    continue
-                raise self._error(
-                    DeviceProtocolError, "garbled reply (expected a <status> report)", "?", text
-                )
+        def answer(text: str) -> GrblStatus | None:
+            if text.startswith("<"):
+                st = parse_status(text)
+                if st is None:
+                    raise self._error(DeviceProtocolError, "garbled status report", "?", text)
+                return st
+            if text == "ok" or self._check_unsolicited(text, "?"):
+                return None
+            raise self._error(
+                DeviceProtocolError, "garbled reply (expected a <status> report)", "?", text
+            )
+
+        return self.link.exchange(
+            "?", answer, self.timeout_s, data=b"?", waiting_for="status report"
+        )
 
     def status(self) -> GrblStatus:
         """The status report, retried after a timeout or a garbled reply."""

@@ -260,6 +260,54 @@ class SerialLink:
             if chunk:
                 self._buf.extend(chunk)
 
+    def exchange(
+        self,
+        command: str,
+        answer,
+        timeout_s: float,
+        *,
+        data: bytes | None = None,
+        waiting_for: str = "reply",
+    ):
+        """Send ``command`` and read reply lines until ``answer`` recognizes one.
+
+        The whole exchange holds :attr:`lock`; input that arrived unasked is dropped before
+        sending, and one deadline, ``timeout_s`` from the send, covers every line read.
+
+        Parameters
+        ----------
+        command : str
+            The command line, written with the line terminator; also how errors name it.
+        answer : callable
+            ``answer(line)``: the result of the exchange, or None to skip ``line`` (another
+            device's reply, an unsolicited message) and read the next one.  What it raises
+            (a rejection, a garbled reply) ends the exchange.
+        timeout_s : float
+            Time for the whole exchange.
+        data : bytes, optional
+            Bytes to write instead of ``command`` and a line terminator (a real-time byte).
+        waiting_for : str
+            What a timeout says was awaited.
+
+        Raises
+        ------
+        DeviceTimeout
+            No recognized reply within ``timeout_s``.
+        """
+        with self.lock:
+            self.discard_input()
+            if data is None:
+                self.write_line(command)
+            else:
+                self.write(data, command)
+            deadline = time.monotonic() + timeout_s
+            while True:
+                result = answer(
+                    self.read_line(timeout_s, command, waiting_for=waiting_for, deadline=deadline)
+                )
+                if result is not None:
+                    return result
+
     def __repr__(self) -> str:
         return f"SerialLink({self.port!r}, {self.baudrate} baud, {self.device})"
 
@@ -268,9 +316,36 @@ class SerialAxis:
     """What the serial stage drivers (Zaber, GRBL) share: the link (their own or a shared one),
     the timing settings, and opening and closing.
 
-    A driver calls :meth:`_setup_link` from its constructor and implements :meth:`_on_open`
-    (the first exchange with the controller) and ``home``; :meth:`open` homes after it when
-    ``home_on_open``, and closes the link again when either fails.
+    A driver's constructor takes its own options and passes the rest, the options below, to
+    :meth:`_setup_link`; the driver implements :meth:`_on_open` (the first exchange with the
+    controller) and ``home``; :meth:`open` homes after it when ``home_on_open``, and closes
+    the link again when either fails.
+
+    Parameters
+    ----------
+    port : str, optional
+        Serial device or pyserial URL (``/dev/ttyUSB0``, ``COM3``, ``socket://…``).
+    link : SerialLink, optional
+        A shared link instead of ``port`` (several devices or axes on one port).
+    baudrate : int
+        The port's speed when the axis opens its own link.
+    zero_offset : float
+        Stage (machine) position, in degrees or mm, that is azimuth 0 / height 0.
+    timeout_s : float
+        Time to wait for one reply.
+    move_timeout_s : float
+        Time a move or homing may take before DeviceTimeout.
+    poll_s : float
+        Interval between position polls while waiting.
+    settle_s : float
+        Extra wait after a move has stopped (mechanical ringing).
+    retries : int
+        Extra attempts of an idempotent query after a timeout or garbled reply.
+    home_on_open : bool
+        Home when opened.
+    tolerance : float, optional
+        How close (degrees or mm) a finished move must stop to its target (default: the
+        stage class's).
     """
 
     # ``driver`` comes from the driver class, ``kind`` from the stage class (RotationStage,
@@ -278,19 +353,21 @@ class SerialAxis:
 
     def _setup_link(
         self,
-        port: str | None,
-        link: SerialLink | None,
-        baudrate: int,
+        port: str | None = None,
         *,
-        zero_offset: float,
-        timeout_s: float,
-        move_timeout_s: float,
-        poll_s: float,
-        settle_s: float,
-        retries: int,
-        home_on_open: bool,
-        tolerance: float | None,
+        link: SerialLink | None = None,
+        baudrate: int = 115200,
+        zero_offset: float = 0.0,
+        timeout_s: float = 1.0,
+        move_timeout_s: float = 60.0,
+        poll_s: float = 0.05,
+        settle_s: float = 0.0,
+        retries: int = 2,
+        home_on_open: bool = False,
+        tolerance: float | None = None,
     ) -> None:
+        """Take the options every serial axis has (see the class); raise ValueError when
+        neither a port nor a link is given."""
         if link is None and port is None:
             raise ValueError(f"{self.driver} stage: give a port or a link")
         self.link = (

@@ -48,7 +48,7 @@ from dataclasses import dataclass
 
 from .base import ElevationStage, RotationStage
 from .errors import DeviceError, DeviceProtocolError, DeviceTimeout
-from .serial_link import SerialAxis, SerialLink
+from .serial_link import SerialAxis
 
 __all__ = ["ZaberReply", "ZaberRotationStage", "ZaberLinearStage", "parse_reply", "lrc"]
 
@@ -134,32 +134,18 @@ class _ZaberAxis(SerialAxis):
     ----------
     port : str, optional
         Serial device or pyserial URL (``/dev/ttyUSB0``, ``COM3``, ``socket://…``).
-    link : SerialLink, optional
-        A shared link instead of ``port`` (several devices on one daisy chain).
-    baudrate : int
-        115200 for the ASCII protocol.
     device, axis : int
         Device address (1–99) and axis number (1 for a single-axis device).
     steps_per_unit : float
         Microsteps per degree (rotary) or per mm (linear).
-    zero_offset : float
-        Stage position, in degrees or mm, that is azimuth 0 / height 0.
-    timeout_s : float
-        Time to wait for one reply.
-    move_timeout_s : float
-        Time a move or homing may take before DeviceTimeout.
-    poll_s : float
-        Interval between position polls while waiting.
-    settle_s : float
-        Extra wait after a move has stopped (mechanical ringing).
-    retries : int
-        Extra attempts of an idempotent query after a timeout or garbled reply.
     message_ids : bool
         Send message ids (and insist on them in replies).
     checksum : bool
         Append checksums to commands (replies with checksums are always checked).
-    home_on_open : bool
-        Home when opened.
+    **link_options
+        ``link`` (a shared one: several devices on one daisy chain), ``baudrate`` (115200
+        for the ASCII protocol), ``zero_offset`` (the stage position), the timing options
+        and the rest of :class:`~.serial_link.SerialAxis`.
     """
 
     driver = "zaber"
@@ -168,39 +154,16 @@ class _ZaberAxis(SerialAxis):
         self,
         port: str | None = None,
         *,
-        link: SerialLink | None = None,
-        baudrate: int = 115200,
         device: int = 1,
         axis: int = 1,
         steps_per_unit: float = 1.0,
-        zero_offset: float = 0.0,
-        timeout_s: float = 1.0,
-        move_timeout_s: float = 60.0,
-        poll_s: float = 0.05,
-        settle_s: float = 0.0,
-        retries: int = 2,
         message_ids: bool = True,
         checksum: bool = False,
-        home_on_open: bool = False,
-        tolerance: float | None = None,
+        **link_options,
     ):
-        if link is None and port is None:
-            raise ValueError("zaber stage: give a port or a link")
+        self._setup_link(port, **link_options)
         if not (float(steps_per_unit) > 0):
             raise ValueError(f"zaber stage: steps_per_unit {steps_per_unit!r}; expected > 0")
-        self._setup_link(
-            port,
-            link,
-            baudrate,
-            zero_offset=zero_offset,
-            timeout_s=timeout_s,
-            move_timeout_s=move_timeout_s,
-            poll_s=poll_s,
-            settle_s=settle_s,
-            retries=retries,
-            home_on_open=home_on_open,
-            tolerance=tolerance,
-        )
         self.device = int(device)
         self.axis = int(axis)
         self.steps_per_unit = float(steps_per_unit)
@@ -247,38 +210,38 @@ class _ZaberAxis(SerialAxis):
             body += ":" + lrc(body)
         return "/" + body, mid
 
+    def _answer(self, text: str, line: str, mid: int | None) -> ZaberReply | None:
+        """The reply ``text`` if it answers ``line`` (sent with message id ``mid``), None for a
+        line to skip (an info or alert message, another device's or a late reply)."""
+        if text[:1] in ("#", "!"):
+            return None  # info and alert messages
+        reply = parse_reply(text)
+        if reply is None:
+            raise self._error(
+                DeviceProtocolError,
+                "garbled reply (not a Zaber ASCII reply, or a bad checksum)",
+                line,
+                text,
+            )
+        if reply.device != self.device or reply.axis not in (self.axis, 0):
+            return None  # another device's (or axis') reply
+        if mid is not None and reply.message_id is None:
+            # the device does not echo ids (at least not in this reply): this is the
+            # answer to what was just sent (stale input was discarded before sending);
+            # stop sending ids, which it does not use to pair replies anyway
+            self.ids_ignored = True
+            self.message_ids = False
+            return reply
+        if mid is not None and reply.message_id != mid:
+            return None  # a late reply to an earlier command
+        return reply
+
     def _command(self, command: str, timeout_s: float | None = None) -> ZaberReply:
         """Send one command and return its reply; raise on RJ or a fault flag."""
+        timeout = self.timeout_s if timeout_s is None else timeout_s
         with self.link.lock:
-            self.link.discard_input()
             line, mid = self._format(command)
-            self.link.write_line(line)
-            timeout = self.timeout_s if timeout_s is None else timeout_s
-            deadline = time.monotonic() + timeout
-            while True:
-                text = self.link.read_line(timeout, line, deadline=deadline)
-                if text[:1] in ("#", "!"):
-                    continue  # info and alert messages
-                reply = parse_reply(text)
-                if reply is None:
-                    raise self._error(
-                        DeviceProtocolError,
-                        "garbled reply (not a Zaber ASCII reply, or a bad checksum)",
-                        line,
-                        text,
-                    )
-                if reply.device != self.device or reply.axis not in (self.axis, 0):
-                    continue  # another device's (or axis') reply
-                if mid is not None and reply.message_id is None:
-                    # the device does not echo ids (at least not in this reply): this is the
-                    # answer to what was just sent (stale input was discarded before sending);
-                    # stop sending ids, which it does not use to pair replies anyway
-                    self.ids_ignored = True
-                    self.message_ids = False
-                    break
-                if mid is not None and reply.message_id != mid:
-                    continue  # a late reply to an earlier command
-                break
+            reply = self.link.exchange(line, lambda text: self._answer(text, line, mid), timeout)
         self.last_reply = reply
         if not reply.ok:
             word = reply.data.split()[0] if reply.data.split() else "(no reason given)"
