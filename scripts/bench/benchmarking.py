@@ -6,6 +6,7 @@ statistics, the Taichi copy kernels that serve as the bandwidth yardstick, proce
 No ``from __future__ import annotations`` here: the module defines Taichi kernels.
 """
 
+import argparse
 import json
 import os
 import platform
@@ -105,6 +106,23 @@ def timing_stats(times, unit="s"):
         f"max_{unit}": max(times) * scale,
         "repeats": len(times),
     }
+
+
+def bench_parser(doc: str) -> argparse.ArgumentParser:
+    """The command line of a kernel benchmark: described by the first paragraph of ``doc``
+    (its module docstring), with ``--arch`` first; the benchmark adds its own options and
+    :func:`parse_bench_args` ends the list."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    return ap
+
+
+def parse_bench_args(ap: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
+    """Add the options a kernel benchmark's command line ends with (``--seed``, ``--json``)
+    to ``ap`` (from :func:`bench_parser`) and parse ``argv``."""
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", type=Path, help="write results and machine info here")
+    return ap.parse_args(argv)
 
 
 def print_header(header: str) -> None:

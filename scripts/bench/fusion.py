@@ -30,9 +30,7 @@ Targets (from the issues): paper sweep >= 200 Mpx*sweeps/s, and the lsq fusion <
 2448 x 2048 on the 2-core CPU.  ``--only-lsq`` runs part 4 alone.
 """
 
-import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 import taichi as ti
@@ -40,7 +38,9 @@ import taichi as ti
 from kernels import fusion, runtime
 from scripts.bench.benchmarking import (
     args_dict,
+    bench_parser,
     machine_info,
+    parse_bench_args,
     print_header,
     taichi_copy_2d,
     time_interleaved,
@@ -213,8 +213,7 @@ def print_lsq(info, h, w, lsq, sl_rms):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    ap = bench_parser(__doc__)
     ap.add_argument("--height", type=int, default=2048)
     ap.add_argument("--width", type=int, default=2448)
     ap.add_argument("--pitch", type=float, default=PAPER_PITCH_MM, help="chi, mm")
@@ -240,9 +239,7 @@ def main(argv=None):
     )
     ap.add_argument("--lsq-repeats", type=int, default=3, help="timed runs of fuse_lsq")
     ap.add_argument("--only-lsq", action="store_true", help="part 4 (fuse_lsq) only")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, help="write results and machine info here")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
 
     info = runtime.init(args.arch)
     h, w, chi = args.height, args.width, args.pitch

@@ -19,15 +19,14 @@ Targets (from the issue): kernel >= 2x the numpy reference and >= 50% of the Tai
 effective bandwidth.
 """
 
-import argparse
-from pathlib import Path
-
 import numpy as np
 
 from kernels import lambertian, runtime
 from scripts.bench.benchmarking import (
     args_dict,
+    bench_parser,
     machine_info,
+    parse_bench_args,
     print_header,
     taichi_copy_3d,
     time_interleaved,
@@ -67,8 +66,7 @@ def synthetic_stack(k: int, height: int, width: int, seed: int = 0):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    ap = bench_parser(__doc__)
     ap.add_argument("--height", type=int, default=2048)
     ap.add_argument("--width", type=int, default=2448)
     ap.add_argument("--k", type=int, default=12, help="number of lights / images")
@@ -79,9 +77,7 @@ def main(argv=None):
         default=2,
         help="timed runs of the (slow) numpy reference; 0 skips it",
     )
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, help="write results and machine info here")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
 
     info = runtime.init(args.arch)
     k, h, w = args.k, args.height, args.width

@@ -20,16 +20,15 @@ region:
 Target (from the issue): the Taichi versions >= 3x the numpy versions of the same math.
 """
 
-import argparse
-from pathlib import Path
-
 import numpy as np
 
 from kernels import runtime
 from kernels import structured_light as sl
 from scripts.bench.benchmarking import (
     args_dict,
+    bench_parser,
     machine_info,
+    parse_bench_args,
     print_header,
     time_interleaved,
     timing_stats,
@@ -101,16 +100,13 @@ def synthetic_azimuth_heights(n_azimuths: int, height: int, width: int, seed: in
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    ap = bench_parser(__doc__)
     ap.add_argument("--height", type=int, default=2048)
     ap.add_argument("--width", type=int, default=2448)
     ap.add_argument("--levels", type=int, default=5, help="periods (unwrapping levels)")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs of each Taichi case")
     ap.add_argument("--numpy-repeats", type=int, default=3, help="timed runs of the numpy cases")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, help="write results and machine info here")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
     if args.levels < 2:
         ap.error("--levels must be >= 2")
 

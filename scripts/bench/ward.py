@@ -30,15 +30,21 @@ Targets (from the issue): normal search >= 0.5 Mpx/s for K = 12 on the 2-core CP
 1 Mpx <= 3 s.
 """
 
-import argparse
 import time
-from pathlib import Path
 
 import numpy as np
 
 from kernels import lambertian, runtime, ward
 from scripts.bench import benchmarking
-from scripts.bench.benchmarking import args_dict, print_header, timed, timing_stats, write_json
+from scripts.bench.benchmarking import (
+    args_dict,
+    bench_parser,
+    parse_bench_args,
+    print_header,
+    timed,
+    timing_stats,
+    write_json,
+)
 
 TARGET_SEARCH_MPX_PER_S = 0.5
 TARGET_FIT_S = 3.0
@@ -162,8 +168,7 @@ def machine_info(info):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    ap = bench_parser(__doc__)
     ap.add_argument("--size", type=int, default=1024, help="image is size x size pixels")
     ap.add_argument("--k", type=int, default=12, help="number of lights / images")
     ap.add_argument(
@@ -186,9 +191,7 @@ def main(argv=None):
         default=200,
         help="pixels for the scipy least_squares comparison; 0 skips it",
     )
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", type=Path, help="write results and machine info here")
-    args = ap.parse_args(argv)
+    args = parse_bench_args(ap, argv)
 
     info = runtime.init(args.arch)
     size, k = args.size, args.k
