@@ -93,6 +93,12 @@ def _response(table, where: str) -> Response:
         _fail(where, f"response: {exc}")
 
 
+def _passed_on(table: Mapping, keys, read_here) -> dict:
+    """The entries of ``table`` under ``keys`` (a driver's allowed keys) but not ``read_here``
+    (those the factory reads itself): the driver's keyword arguments, as they are."""
+    return {k: table[k] for k in keys if k in table and k not in read_here}
+
+
 # ----------------------------------------------------------------------------- drivers
 
 _CAMERA_KEYS = (
@@ -150,47 +156,36 @@ _PROJECTOR_KEYS = (
 # and move nothing, and record what they were asked
 _SIM_PROJECTOR_KEYS = ("driver", "phase_increases")
 _SIM_STAGE_KEYS = ("driver",)
-_ZABER_KEYS = (
-    "driver",
-    "port",
-    "baudrate",
-    "device",
-    "axis",
-    "steps_per_degree",
-    "steps_per_mm",
-    "zero_offset_deg",
-    "zero_offset_mm",
-    "timeout_s",
-    "move_timeout_s",
-    "poll_s",
-    "settle_s",
-    "retries",
-    "message_ids",
-    "checksum",
-    "home_on_open",
-    "tolerance_deg",
-    "tolerance_mm",
+
+
+def _serial_stage_keys(scale: tuple, options: tuple) -> tuple:
+    """The keys of a serial stage's table (Zaber, GRBL): the port and the timing options every
+    serial stage takes, with the driver's addressing and scale keys (``scale``) and its own
+    options (``options``) in their places."""
+    return (
+        "driver",
+        "port",
+        "baudrate",
+        *scale,
+        "zero_offset_deg",
+        "zero_offset_mm",
+        "timeout_s",
+        "move_timeout_s",
+        "poll_s",
+        "settle_s",
+        "retries",
+        *options,
+        "home_on_open",
+        "tolerance_deg",
+        "tolerance_mm",
+    )
+
+
+_ZABER_KEYS = _serial_stage_keys(
+    ("device", "axis", "steps_per_degree", "steps_per_mm"), ("message_ids", "checksum")
 )
-_GRBL_KEYS = (
-    "driver",
-    "port",
-    "baudrate",
-    "axis",
-    "units_per_degree",
-    "units_per_mm",
-    "zero_offset_deg",
-    "zero_offset_mm",
-    "timeout_s",
-    "move_timeout_s",
-    "poll_s",
-    "settle_s",
-    "retries",
-    "home_command",
-    "startup_s",
-    "unlock_on_open",
-    "home_on_open",
-    "tolerance_deg",
-    "tolerance_mm",
+_GRBL_KEYS = _serial_stage_keys(
+    ("axis", "units_per_degree", "units_per_mm"), ("home_command", "startup_s", "unlock_on_open")
 )
 
 
@@ -258,22 +253,7 @@ def _make_camera(t: Mapping, where: str) -> Camera:
     _check_keys(t, _CAMERA_KEYS, where)
     from ..devices.opencv_camera import OpenCVCamera
 
-    kw = {
-        k: t[k]
-        for k in (
-            "width",
-            "height",
-            "bit_depth",
-            "exposure_ms",
-            "gain",
-            "exposure_units",
-            "flush_frames",
-            "timeout_s",
-            "backend",
-            "convert_rgb",
-        )
-        if k in t
-    }
+    kw = _passed_on(t, _CAMERA_KEYS, ("driver", "device", "response"))
     try:
         return OpenCVCamera(
             _get(t, "device", where, "port", 0), response=_response(t.get("response"), where), **kw
@@ -302,21 +282,7 @@ def _make_projector(t: Mapping, where: str) -> Projector:
     from ..devices.projector_window import WindowProjector
 
     size = (int(t["width"]), int(t["height"])) if "width" in t and "height" in t else None
-    kw = {
-        k: t[k]
-        for k in (
-            "display",
-            "mm_per_pixel",
-            "fringe_axis",
-            "fringe_sign",
-            "gamma",
-            "phase_increases",
-            "settle_s",
-            "windowed",
-            "verify",
-        )
-        if k in t
-    }
+    kw = _passed_on(t, _PROJECTOR_KEYS, ("driver", "width", "height"))
     if kw.get("phase_increases", "toward_light") not in ("toward_light", "away_from_light"):
         _fail(
             where,
