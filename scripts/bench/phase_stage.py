@@ -83,55 +83,26 @@ def accuracy(folders: dict, log=print) -> list:
 
 
 def build_scan(folder: Path, height: int, width: int, azimuths: int) -> Path:
-    from acquisition.scan import Camera, Geometry, Response, ScanWriter
+    from acquisition.simulator.gamma_scan import write_gamma_scan
 
     if (folder / "scan.json").is_file():
         return folder
-    periods = [0.6 * 2**k for k in range(4, -1, -1)]
-    azs = tuple(round(360.0 * k / azimuths, 6) for k in range(azimuths))
     rows = np.arange(height, dtype=np.float32)[:, None]
     cols = np.arange(width, dtype=np.float32)[None, :]
-    x, y = cols * PITCH, -rows * PITCH
-    h = dome_height(height, width)
     albedo = (0.6 + 0.2 * np.sin(cols / 40.0) * np.cos(rows / 35.0)).astype(np.float32)
-    rng = np.random.default_rng(0)
-    fs = 65535
-    tan = math.tan(math.radians(THETA))
-
-    def frame(v):
-        img = 0.85 * v + 0.002 * rng.standard_normal(v.shape, dtype=np.float32)
-        return np.clip(np.round(img * fs), 0, fs).astype(np.uint16)
-
-    geometry = Geometry(
-        pixel_pitch_mm=PITCH, height=height, width=width, polar_angle_deg=THETA, azimuths_deg=azs
-    )
-    with ScanWriter(
+    return write_gamma_scan(
         folder,
-        geometry=geometry,
-        camera=Camera(16, Response("linear")),
-        phase_increases="toward_light",
-        metadata={"object": "bench dome, gamma 2.2"},
-        fsync=False,
-    ) as w:
-        w.add_frame(np.zeros((height, width), np.uint16), "dark")
-        for a in azs:
-            c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
-            w.add_frame(frame(albedo), "white", azimuth_deg=a)
-            w.add_frame(frame(np.ones_like(albedo)), "background_white", azimuth_deg=a)
-            for role, refl, height_map in (("fringe", albedo, h), ("reference_fringe", 1.0, 0 * h)):
-                for p in periods:
-                    phi = (2 * np.pi / p) * (x * c + y * s - height_map * tan)
-                    for k in range(4):
-                        v = (0.5 + 0.5 * np.cos(phi + k * np.pi / 2)) ** GAMMA
-                        w.add_frame(
-                            frame(refl * v),
-                            role,
-                            azimuth_deg=a,
-                            period_mm=p,
-                            step_index=k,
-                            nominal_step_deg=90,
-                        )
-    return folder
+        dome_height(height, width),
+        albedo,
+        pitch_mm=PITCH,
+        polar_angle_deg=THETA,
+        azimuths_deg=[round(360.0 * k / azimuths, 6) for k in range(azimuths)],
+        periods_mm=[0.6 * 2**k for k in range(4, -1, -1)],
+        gamma=GAMMA,
+        level=0.85,
+        noise=0.002,
+        name="bench dome, gamma 2.2",
+    )
 
 
 def time_components(folder: Path, repeats: int) -> dict:

@@ -9,7 +9,6 @@
 """
 
 import json
-import math
 
 import numpy as np
 import pytest
@@ -22,7 +21,7 @@ from acquisition.reconstruction.pipeline import (
     reconstruct,
 )
 from acquisition.reconstruction.structured_light import StructuredLightConfig
-from acquisition.scan import Camera, Geometry, Response, ScanWriter
+from acquisition.simulator.gamma_scan import write_gamma_scan
 from scripts.cli import main
 
 GAMMA = 2.2
@@ -46,52 +45,20 @@ def _dome():
 @pytest.fixture(scope="module")
 def gamma_scan(tmp_path_factory):
     """A scan whose fringe frames went through a projector response v ** 2.2 (no black level)."""
-    folder = tmp_path_factory.mktemp("gamma") / "scan"
     h, rows, cols = _dome()
-    x, y = cols * PITCH, -rows * PITCH
-    albedo = 0.6 + 0.25 * np.sin(cols / 17.0) * np.cos(rows / 13.0)
-    fs = 65535
-    rng = np.random.default_rng(0)
-
-    def frame(v):
-        img = LEVEL * v + NOISE * rng.standard_normal(SHAPE)
-        return np.clip(np.round(img * fs), 0, fs).astype(np.uint16)
-
-    geometry = Geometry(
-        pixel_pitch_mm=PITCH,
-        height=SHAPE[0],
-        width=SHAPE[1],
+    return write_gamma_scan(
+        tmp_path_factory.mktemp("gamma") / "scan",
+        h,
+        0.6 + 0.25 * np.sin(cols / 17.0) * np.cos(rows / 13.0),
+        pitch_mm=PITCH,
         polar_angle_deg=THETA,
         azimuths_deg=AZIMUTHS,
+        periods_mm=PERIODS,
+        gamma=GAMMA,
+        level=LEVEL,
+        noise=NOISE,
+        name="gamma dome",
     )
-    tan = math.tan(math.radians(THETA))
-    with ScanWriter(
-        folder,
-        geometry=geometry,
-        camera=Camera(16, Response("linear")),
-        phase_increases="toward_light",
-        metadata={"object": "gamma dome"},
-        fsync=False,
-    ) as w:
-        w.add_frame(np.zeros(SHAPE, np.uint16), "dark")
-        for a in AZIMUTHS:
-            c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
-            w.add_frame(frame(albedo), "white", azimuth_deg=a)
-            w.add_frame(frame(np.ones(SHAPE)), "background_white", azimuth_deg=a)
-            for role, refl, height in (("fringe", albedo, h), ("reference_fringe", 1.0, 0 * h)):
-                for p in PERIODS:
-                    phi = 2 * np.pi * (x * c + y * s - height * tan) / p
-                    for k in range(4):
-                        v = (0.5 + 0.5 * np.cos(phi + k * np.pi / 2)) ** GAMMA
-                        w.add_frame(
-                            frame(refl * v),
-                            role,
-                            azimuth_deg=a,
-                            period_mm=p,
-                            step_index=k,
-                            nominal_step_deg=90,
-                        )
-    return folder
 
 
 def _run(scan, **structured):
