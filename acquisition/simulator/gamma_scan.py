@@ -67,10 +67,10 @@ def write_gamma_scan(
     Path
         ``folder``.
     """
-    rows_n, cols_n = height_mm.shape
+    shape = height_mm.shape
     dtype = height_mm.dtype
-    rows = np.arange(rows_n, dtype=dtype)[:, None]
-    cols = np.arange(cols_n, dtype=dtype)[None, :]
+    rows = np.arange(shape[0], dtype=dtype)[:, None]
+    cols = np.arange(shape[1], dtype=dtype)[None, :]
     x, y = cols * pitch_mm, -rows * pitch_mm
     azimuths = tuple(azimuths_deg)
     tan = math.tan(math.radians(polar_angle_deg))
@@ -83,8 +83,8 @@ def write_gamma_scan(
 
     geometry = Geometry(
         pixel_pitch_mm=pitch_mm,
-        height=rows_n,
-        width=cols_n,
+        height=shape[0],
+        width=shape[1],
         polar_angle_deg=polar_angle_deg,
         azimuths_deg=azimuths,
     )
@@ -96,11 +96,11 @@ def write_gamma_scan(
         metadata={"object": name},
         fsync=False,
     ) as w:
-        w.add_frame(np.zeros((rows_n, cols_n), np.uint16), "dark")
+        w.add_frame(np.zeros(shape, np.uint16), "dark")
         for a in azimuths:
             c, s = math.cos(math.radians(a)), math.sin(math.radians(a))
             w.add_frame(frame(albedo), "white", azimuth_deg=a)
-            w.add_frame(frame(np.ones((rows_n, cols_n), dtype)), "background_white", azimuth_deg=a)
+            w.add_frame(frame(np.ones(shape, dtype)), "background_white", azimuth_deg=a)
             for role, refl, h in (
                 ("fringe", albedo, height_mm),
                 ("reference_fringe", 1.0, 0 * height_mm),
