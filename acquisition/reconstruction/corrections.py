@@ -246,8 +246,8 @@ class Corrector:
     ) -> np.ndarray:
         """:meth:`corrected` of several frames as one (K, H, W) float32 stack.
 
-        Taken from the read-ahead when this group was announced with :meth:`prefetch`,
-        else read now.  Fringe frames are restored by the camera PSF when the config asks
+        Taken from the read-ahead when this group was announced with :meth:`prefetch` (read
+        and corrected on a worker thread), else read now and corrected by the Taichi kernel.  Fringe frames are restored by the camera PSF when the config asks
         (``fringe_deconvolution``; on this thread) unless ``restore`` is False.
         """
         key = (tuple(f.index for f in frames), background_role)
@@ -256,16 +256,19 @@ class Corrector:
             self._ahead_order.remove(key)
         self._top_up()
         t = time.perf_counter()
-        raws, flats = (
-            fut.result() if fut is not None else self._read_group(tuple(frames), background_role)
-        )
-        t_got = time.perf_counter()
-        g = self.scan.geometry
-        stack = np.empty((len(frames), g.height, g.width), np.float32)
-        for i, (raw, flat) in enumerate(zip(raws, flats)):
-            self._kernel.launch(raw, flat, stack[i])
-        del raws  # unmap / free the raw frames now
-        self.timeline.consumed(t, t_got, time.perf_counter(), len(frames), fut is not None)
+        if fut is not None:  # read and corrected on a worker thread
+            stack = fut.result()
+            t_got = t_done = time.perf_counter()
+        else:  # read now, corrected by the Taichi kernel (both cores)
+            raws, flats = self._read_group(tuple(frames), background_role)
+            t_got = time.perf_counter()
+            g = self.scan.geometry
+            stack = np.empty((len(frames), g.height, g.width), np.float32)
+            for i, (raw, flat) in enumerate(zip(raws, flats)):
+                self._kernel.launch(raw, flat, stack[i])
+            del raws  # unmap / free the raw frames now
+            t_done = time.perf_counter()
+        self.timeline.consumed(t, t_got, t_done, len(frames), fut is not None)
         if restore and self.restorer is not None and self.restorer.applies(frames):
             stack = self.restorer.restore(stack)
         return stack
@@ -309,7 +312,7 @@ class Corrector:
             key = (tuple(f.index for f in frames), role)
             if key in self._ahead:
                 continue
-            self._ahead[key] = self._pool.submit(self._read_group, frames, role)
+            self._ahead[key] = self._pool.submit(self._read_corrected, frames, role)
             self._ahead_order.append(key)
 
     def _read_group(
@@ -328,6 +331,29 @@ class Corrector:
             self._flat_used((background_role, float(f.azimuth_deg)))
         self.timeline.read(t, time.perf_counter(), len(frames))
         return raws, flats
+
+    def _read_corrected(self, frames: tuple[Frame, ...], background_role: str) -> np.ndarray:
+        """A group read ahead, corrected on this worker thread: ``(table[raw] − dark) ·
+        flat`` in numpy, the same float32 operations as the kernel (:class:`CorrectFrame`),
+        so the same values.  numpy releases the GIL, so the correction overlaps the stages'
+        kernels and Python on the other threads; the kernel on the stage's thread would
+        take both cores away from them (5 Mpx: ~8 ms a frame there, ~17 ms here on one core)."""
+        raws, flats = self._read_group(frames, background_role)
+        t = time.perf_counter()
+        g = self.scan.geometry
+        stack = np.empty((len(frames), g.height, g.width), np.float32)
+        for i, (raw, flat) in enumerate(zip(raws, flats)):
+            if raw.shape != self.dark.shape or flat.shape != self.dark.shape:
+                raise ValueError(  # as CorrectFrame.launch says it
+                    f"raw {raw.shape}, flat {flat.shape}: expected {self.dark.shape}, the "
+                    "dark frame's"
+                )
+            np.take(self._table, raw, out=stack[i])
+            np.subtract(stack[i], self.dark, out=stack[i])
+            np.multiply(stack[i], flat, out=stack[i])
+        del raws
+        self.timeline.corrected(time.perf_counter() - t)
+        return stack
 
     def _flat_used(self, key: tuple[str, float]) -> None:
         with self._lock:
@@ -355,6 +381,11 @@ class ReadTimeline:
     def read(self, t0: float, t1: float, n: int) -> None:
         with self._lock:
             self.reads.append((t0, t1, n, threading.current_thread().name))
+
+    def corrected(self, seconds: float) -> None:
+        """Time a worker thread spent correcting a group it read ahead."""
+        with self._lock:
+            self.correct_s += seconds
 
     def consumed(self, t0: float, t_got: float, t1: float, n: int, ahead: bool) -> None:
         with self._lock:

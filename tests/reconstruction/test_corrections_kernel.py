@@ -1,7 +1,8 @@
 """The corrections' Taichi pass (kernels.corrections, issue 20) against the numpy computation
 it replaces (``Corrector.corrected_reference``, per pixel, no table): equal bit for bit, NaN
 where the numpy path gives NaN, for linear, gamma and LUT responses, 8-, 12- and 16-bit
-cameras, TIFF (mapped) and PNG (decoded) frames, read ahead or on demand."""
+cameras, TIFF (mapped) and PNG (decoded) frames, read ahead (corrected on the worker thread by
+the same table in numpy) or on demand (the kernel)."""
 
 import numpy as np
 import pytest
