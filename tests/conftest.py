@@ -16,6 +16,9 @@ def _taichi_test_cache_dir(tmp_path_factory) -> Path:
     """A persistent kernel cache (reused across runs), or a temporary one if that fails."""
     env = os.environ.get("RELIEFSCAN_CACHE_DIR")
     cache = Path(env) if env else Path.home() / ".cache" / "reliefscan" / "taichi-tests"
+    worker = os.environ.get("PYTEST_XDIST_WORKER")  # pytest -n N: one cache per worker
+    if worker:
+        cache = cache / worker
     try:
         cache.mkdir(parents=True, exist_ok=True)
         return cache
