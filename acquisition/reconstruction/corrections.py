@@ -247,7 +247,8 @@ class Corrector:
         """:meth:`corrected` of several frames as one (K, H, W) float32 stack.
 
         Taken from the read-ahead when this group was announced with :meth:`prefetch` (read
-        and corrected on a worker thread), else read now and corrected by the Taichi kernel.  Fringe frames are restored by the camera PSF when the config asks
+        and corrected on a worker thread), else read now and corrected by the Taichi kernel.
+        Fringe frames are restored by the camera PSF when the config asks
         (``fringe_deconvolution``; on this thread) unless ``restore`` is False.
         """
         key = (tuple(f.index for f in frames), background_role)

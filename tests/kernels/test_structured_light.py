@@ -189,7 +189,8 @@ def test_phase_difference_in_place_equals_the_wrap_formula():
     b = rng.uniform(-4, 4, (3, 37, 41)).astype(np.float32)
     a[0, 1, 2], b[1, 3, 4], a[2, 5, 6] = np.nan, np.inf, -np.inf
     stack = np.full((2,) + a.shape, 7.0, np.float32)
-    d = phase_difference(a, b, out=stack[1])
+    with np.errstate(invalid="ignore"):  # inf - inf
+        d = phase_difference(a, b, out=stack[1])
     assert d is not None and np.shares_memory(d, stack) and np.all(stack[0] == 7.0)
     bad = ~(np.isfinite(a) & np.isfinite(b))
     assert np.array_equal(np.isnan(stack[1]), bad)
