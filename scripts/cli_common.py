@@ -288,6 +288,15 @@ def phase_args(p) -> None:
         help="do not remove the phase error that the reference plane shows as a "
         "function of the wrapped phase (a nonlinear projector's ripple)",
     )
+    p.add_argument(
+        "--coarse-fallback",
+        type=int,
+        metavar="N",
+        default=2,
+        help="where an azimuth's finest fringes are unmodulated (blurred away on a steep "
+        "flank), take its height from a coarser period, at most N periods coarser "
+        "(default 2; 0: the finest period or a hole)",
+    )
 
 
 PATH_ERRORS = (

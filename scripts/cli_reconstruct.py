@@ -174,7 +174,9 @@ def reconstruct_config(args):
             shadow_fraction=args.shadow_fraction, model=args.model, ward_mode=args.ward_mode
         ),
         structured=StructuredLightConfig(
-            estimator=args.phase_estimator, compensation=not args.no_phase_compensation
+            estimator=args.phase_estimator,
+            compensation=not args.no_phase_compensation,
+            coarse_fallback_levels=args.coarse_fallback,
         ),
         fusion=FusionConfig(method=args.fusion),
         light_geometry=LightGeometryConfig(

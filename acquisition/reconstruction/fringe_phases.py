@@ -117,11 +117,13 @@ def _role_phases(
     measure_steps: bool = False,
     want_means: bool = False,
     all_modulations: bool = False,
+    coarse_modulations: int = 0,
     checks: ChecksConfig | None = None,
 ) -> _RolePhases:
     """Phases of one role at one azimuth for every period (coarsest first).
 
-    The modulation is kept for the finest period (for every period: ``all_modulations``, when
+    The modulation is kept for the finest period (and the ``coarse_modulations`` next coarser
+    ones, for the coarse fallback; for every period: ``all_modulations``, when
     a recording wants it).
 
     ``steps``: per period, the estimator's step (Carré: the reference plane's estimate; None:
@@ -152,11 +154,12 @@ def _role_phases(
                 measured = None  # no modulation: nothing to report
         step = steps[i] if steps is not None else _estimator_step(config, nominal, n, where)
         finest = i == n_levels - 1
+        keep_mod = finest or all_modulations or i >= n_levels - 1 - coarse_modulations
         outputs = (
             ("phase", "modulation", "mean")
             if (finest or want_means)
             else ("phase", "modulation")
-            if all_modulations
+            if keep_mod
             else ("phase",)
         )
         res = PhaseKernel(
@@ -168,7 +171,7 @@ def _role_phases(
         if comp is not None:
             phase = comp.phase(phase, out=phase)
         out.phases.append(phase)
-        out.modulation.append(res.modulation if (finest or all_modulations) else None)
+        out.modulation.append(res.modulation if keep_mod else None)
         out.steps.append(float(res.step_rad))
         out.measured.append(measured)
         if want_means:

@@ -74,6 +74,14 @@ class StructuredLightConfig:
     """…or below this fraction of the pixel's best azimuth."""
     order_tolerance_rad: float = math.pi / 2
     """Disagreement between a level and the coarser one's prediction that flags an order error."""
+    coarse_fallback_levels: int = 2
+    """Where an azimuth's finest period is unmodulated (under ``min_modulation``) but a
+    coarser one, at most this many periods coarser, is modulated and unwrapped, take that
+    azimuth's height from the finest such period (2^d times the noise d periods down,
+    weighted as its modulation over the period ratio) instead of leaving it out: a camera's
+    blur flattens the finest fringes first, on steep flanks where they are compressed.  Only
+    at pixels where some azimuth's finest period gave a height (not a silhouette's outermost
+    pixels, mixed with the background).  0: off (the finest period or nothing)."""
     min_agree: int = 3
     """Fewer agreeing azimuths than this → a hole."""
     tolerance_mm: float = 0.05
@@ -87,6 +95,11 @@ class StructuredLightConfig:
         if not (math.isfinite(self.step_tolerance_deg) and self.step_tolerance_deg > 0):
             raise ReliefscanError(
                 f"structured.step_tolerance_deg {self.step_tolerance_deg!r}: expected > 0"
+            )
+        if not (isinstance(self.coarse_fallback_levels, int) and self.coarse_fallback_levels >= 0):
+            raise ReliefscanError(
+                f"structured.coarse_fallback_levels {self.coarse_fallback_levels!r}: expected "
+                "an integer >= 0"
             )
         if not (math.isfinite(self.fringe_mean_max_ripple) and self.fringe_mean_max_ripple >= 0):
             raise ReliefscanError(
@@ -257,6 +270,7 @@ def structured_light(
     weights = np.zeros((A, H, W), np.float32)
     stats = []
     warnings: list = []
+    n_fine = np.zeros((H, W), np.uint8)  # azimuths whose finest period gave a height
     for k, a in enumerate(g.azimuths_deg):
         t = time.perf_counter()
         if source == "file+maps":  # the rig's saved reference phases: no frames read
@@ -289,6 +303,7 @@ def structured_light(
             measure_steps=source == "file+maps",
             want_means=on_azimuth is not None,
             all_modulations=rr.enabled,
+            coarse_modulations=config.coarse_fallback_levels,
             checks=checks,
         )
         if on_azimuth is not None:
@@ -309,8 +324,13 @@ def structured_light(
         mod = np.nan_to_num(obj.modulation[-1], nan=0.0)
         lit = mod >= config.min_modulation
         h = np.where(lit, c * un.unwrapped, np.nan).astype(np.float32)
+        w = np.where(np.isfinite(h), mod, 0.0).astype(np.float32)
+        coarse = None
+        if config.coarse_fallback_levels > 0 and len(periods) >= 2:
+            n_fine += np.isfinite(h)
+            coarse = _coarse_fallback(h, w, lit, dphi, obj.modulation, periods, c, config)
         heights[k] = h
-        weights[k] = np.where(np.isfinite(h), mod, 0.0)
+        weights[k] = w
         if rr.enabled:
             _record_azimuth(rr, a, periods, ref, obj, dphi, un, mod, h, curve)
         stats.append(
@@ -326,6 +346,7 @@ def structured_light(
                 if lit.any()
                 else 0.0,
                 valid_fraction=float(np.isfinite(h).mean()),
+                coarse_fallback_fraction=None if coarse is None else float((coarse > 0).mean()),
                 seconds=time.perf_counter() - t,
             )
         )
@@ -333,6 +354,12 @@ def structured_light(
         release_freed_memory()  # this azimuth's temporaries, some freed on reader threads
         if progress:
             progress("structured light", k + 1, A)
+    if config.coarse_fallback_levels > 0:
+        # a pixel no azimuth measured at the finest period (a silhouette's outermost pixel,
+        # mixed with the background far below) gets no coarse height either
+        unanchored = n_fine == 0
+        heights[:, unanchored] = np.nan
+        weights[:, unanchored] = 0.0
     if self_calibrate:
         calibration = _calibration(scan, periods, own)
     if (
@@ -372,6 +399,40 @@ def structured_light(
         config.estimator,
         tuple(directions) if all(directions) else (),
     )
+
+
+def _coarse_fallback(h, w, lit, dphi, modulations, periods, c, config) -> np.ndarray:
+    """In place: where the finest period is unmodulated (``~lit``), the height of the finest
+    coarser period that is modulated (at least ``min_modulation``) and unwrapped without an
+    order error — its unwrapped phase difference times the period ratio to the finest, times
+    c — down to ``config.coarse_fallback_levels`` periods coarser; its weight in ``w`` is its
+    modulation over that ratio (the height's noise grows with it).  Pixels whose finest
+    period is modulated but in order error are left out (a wrong order there is more likely
+    than blur).  Returns the number of levels down each pixel's height came from (0: the
+    finest or none)."""
+    down = np.zeros(h.shape, np.uint8)
+    todo = ~lit
+    n = len(periods)
+    for d in range(1, min(int(config.coarse_fallback_levels), n - 1) + 1):
+        i = n - 1 - d  # the level (coarsest first) d periods coarser than the finest
+        if not todo.any():
+            break
+        mod = np.nan_to_num(modulations[i], nan=0.0)
+        modulated = mod >= config.min_modulation
+        idx = np.flatnonzero(todo & modulated)
+        if idx.size:  # unwrap those pixels only: levels 0..i, as an (i + 1, 1, n) stack
+            sub = dphi[: i + 1].reshape(i + 1, -1)[:, idx][:, None, :]
+            level = unwrap_phase(
+                sub, periods[: i + 1], tolerance_rad=config.order_tolerance_rad
+            ).unwrapped[0]
+            ok = np.isfinite(level)
+            idx, level = idx[ok], level[ok]
+            ratio = float(periods[i]) / float(periods[-1])
+            h.reshape(-1)[idx] = (c * ratio) * level
+            w.reshape(-1)[idx] = mod.reshape(-1)[idx] / ratio
+            down.reshape(-1)[idx] = d
+        todo &= ~modulated  # filled, or a modulated level in order error: stop there
+    return down
 
 
 def _record_azimuth(rr, azimuth, periods, ref, obj, dphi, un, mod, height, curve) -> None:

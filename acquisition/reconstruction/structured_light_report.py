@@ -38,11 +38,15 @@ class AzimuthReport:
     order_error_fraction_of_modulated: float
     valid_fraction: float
     seconds: float
+    coarse_fallback_fraction: float | None = None
+    """Fraction of the frame whose height came from a coarser period (the finest unmodulated
+    there: ``structured.coarse_fallback_levels``), before the pixels no azimuth measured at
+    the finest period are dropped; None when off."""
     object_visit: dict | None = None
     """The object visit's tilt and azimuth offset (only when it was measured)."""
 
     def to_json(self) -> dict:
-        return fields_json(self, optional=("object_visit",))
+        return fields_json(self, optional=("object_visit", "coarse_fallback_fraction"))
 
 
 @dataclass(frozen=True)
