@@ -19,12 +19,7 @@ def register(sub, common) -> None:
     )
     r.add_argument("scan", type=Path, help="scan folder (with scan.json)")
     r.add_argument("out", type=Path, help="output folder (must be empty or absent)")
-    r.add_argument(
-        "--shadow-fraction",
-        type=cli_common.FRACTION,
-        default=0.1,
-        help="drop observations below this fraction of the pixel's brightest (default 0.1)",
-    )
+    _shadow_fraction_arg(r)
     r.add_argument(
         "--flatfield-sigma",
         type=cli_common.NON_NEGATIVE,
@@ -77,11 +72,7 @@ def register(sub, common) -> None:
         help="warn when the measured polar angle differs from the manifest's by "
         "more (default 0.2°)",
     )
-    r.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace an existing output folder (only one reliefscan wrote)",
-    )
+    _overwrite_arg(r)
     cli_common.preflight_args(r)
     cli_common.recording_args(r)
     from scripts import cli_optics
@@ -123,18 +114,9 @@ def register(sub, common) -> None:
         "photos", type=Path, help="DiLiGenT folder, folder with one .lp file, or a .lp file"
     )
     ph.add_argument("out", type=Path, help="output folder (must be empty or absent)")
-    ph.add_argument(
-        "--shadow-fraction",
-        type=cli_common.FRACTION,
-        default=0.1,
-        help="drop observations below this fraction of the pixel's brightest (default 0.1)",
-    )
+    _shadow_fraction_arg(ph)
     cli_common.photometric_args(ph)
-    ph.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="replace an existing output folder (only one reliefscan wrote)",
-    )
+    _overwrite_arg(ph)
     ph.add_argument(
         "--images",
         default=None,
@@ -154,6 +136,73 @@ def register(sub, common) -> None:
     ph.set_defaults(func=cmd_photometric)
 
 
+def _shadow_fraction_arg(p) -> None:
+    """Add ``--shadow-fraction`` (reconstruct and photometric share it)."""
+    p.add_argument(
+        "--shadow-fraction",
+        type=cli_common.FRACTION,
+        default=0.1,
+        help="drop observations below this fraction of the pixel's brightest (default 0.1)",
+    )
+
+
+def _overwrite_arg(p) -> None:
+    """Add ``--overwrite`` of a command writing an output folder."""
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace an existing output folder (only one reliefscan wrote)",
+    )
+
+
+def _run_into_output(args, inputs, preflight, run):
+    """Check OUT, start the runtime and call ``run`` with a progress bar and recorder.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The command's options (``out``, ``overwrite``, ``quiet`` and the recording ones).
+    inputs : list
+        The paths OUT and the recording file must keep clear of.
+    preflight : callable
+        Called with no arguments after the output checks, before the runtime starts
+        (the memory estimate).
+    run : callable
+        ``run(progress, recorder)``: the reconstruction itself.
+
+    Returns
+    -------
+    object
+        What ``run`` returned; the recording is kept only when it returned.
+    """
+    from acquisition import safety
+    from acquisition.reconstruction.pipeline import OUTPUT_KINDS
+
+    safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
+    cli_common.check_rrd(args, inputs)
+    preflight()
+    cli_common.init_runtime(args)
+    prog = cli_common.Progress(args.quiet)
+    recorder = cli_common.recorder(args)
+    ok = False
+    try:
+        result = run(prog, recorder)
+        ok = True
+    finally:
+        prog.close()
+        cli_common.finish_recording(args, recorder, ok)
+    return result
+
+
+def structured_config(args):
+    """The StructuredLightConfig of the phase options (``--phase-estimator`` and the rest)."""
+    from acquisition.reconstruction.structured_light import StructuredLightConfig
+
+    return StructuredLightConfig(
+        estimator=args.phase_estimator, compensation=not args.no_phase_compensation
+    )
+
+
 def reconstruct_config(args):
     """The ReconstructConfig of reconstruct's options (batch maps its options through it too)."""
     from acquisition.reconstruction.corrections import CorrectionConfig
@@ -163,7 +212,6 @@ def reconstruct_config(args):
         PhotometricConfig,
         ReconstructConfig,
     )
-    from acquisition.reconstruction.structured_light import StructuredLightConfig
     from scripts import cli_optics
 
     return ReconstructConfig(
@@ -173,9 +221,7 @@ def reconstruct_config(args):
         photometric=PhotometricConfig(
             shadow_fraction=args.shadow_fraction, model=args.model, ward_mode=args.ward_mode
         ),
-        structured=StructuredLightConfig(
-            estimator=args.phase_estimator, compensation=not args.no_phase_compensation
-        ),
+        structured=structured_config(args),
         fusion=FusionConfig(method=args.fusion),
         light_geometry=LightGeometryConfig(
             use_measured=args.light_geometry == "measured",
@@ -193,24 +239,18 @@ def cmd_reconstruct(args) -> int:
     cfg = reconstruct_config(args)
     from acquisition import safety
     from acquisition.reconstruction.calibration import load_calibration
-    from acquisition.reconstruction.pipeline import OUTPUT_KINDS
+    from acquisition.reconstruction.preflight import check_reconstruct_memory
     from acquisition.scan import load_scan
 
     scan = load_scan(args.scan)  # validate before the (slow) runtime start
     calibration = load_calibration(args.calibration) if args.calibration else None
     inputs = safety.scan_inputs(scan) + safety.calibration_inputs(args.calibration, calibration)
     inputs += cli_optics.camera_psf_inputs(args)
-    safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
-    cli_common.check_rrd(args, inputs)
-    from acquisition.reconstruction.preflight import check_reconstruct_memory
-
-    check_reconstruct_memory(scan, args.max_memory)
-    cli_common.init_runtime(args)
-    prog = cli_common.Progress(args.quiet)
-    recorder = cli_common.recorder(args)
-    ok = False
-    try:
-        rec = reconstruct(
+    rec = _run_into_output(
+        args,
+        inputs,
+        lambda: check_reconstruct_memory(scan, args.max_memory),
+        lambda prog, recorder: reconstruct(
             scan,
             args.out,
             cfg,
@@ -220,11 +260,8 @@ def cmd_reconstruct(args) -> int:
             recorder=recorder,
             max_memory=args.max_memory,
             allow_partial=args.allow_partial,
-        )
-        ok = True
-    finally:
-        prog.close()
-        cli_common.finish_recording(args, recorder, ok)
+        ),
+    )
     for w in rec.result.get("warnings", ()):  # e.g. the light geometry measured off the manifest's
         print(f"reliefscan: warning: {w}", file=sys.stderr)
     if not args.quiet:
@@ -272,11 +309,7 @@ def cmd_calibrate(args) -> int:
     cli_common.init_runtime(args)
     prog = cli_common.Progress(args.quiet)
     # one corrector (its dark frame, flat-fields and reader threads) for both steps
-    from acquisition.reconstruction.structured_light import StructuredLightConfig
-
-    sc = StructuredLightConfig(
-        estimator=args.phase_estimator, compensation=not args.no_phase_compensation
-    )
+    sc = structured_config(args)
     with Corrector(scan) as corrector:
         try:
             cal = calibrate(scan, corrector, sc, progress=prog)
@@ -318,22 +351,14 @@ def cmd_photometric(args) -> int:
             shadow_fraction=args.shadow_fraction, model=args.model, ward_mode=args.ward_mode
         )
     )
-    from acquisition import safety
-    from acquisition.reconstruction.pipeline import OUTPUT_KINDS
+    from acquisition.reconstruction.preflight import check_photometric_memory
     from acquisition.scan.photos import photo_inputs
 
-    inputs = photo_inputs(args.photos)
-    safety.check_output(args.out, inputs, kinds=OUTPUT_KINDS, overwrite=args.overwrite)
-    cli_common.check_rrd(args, inputs)
-    from acquisition.reconstruction.preflight import check_photometric_memory
-
-    check_photometric_memory(args.photos, args.images, args.max_memory)
-    cli_common.init_runtime(args)
-    prog = cli_common.Progress(args.quiet)
-    recorder = cli_common.recorder(args)
-    ok = False
-    try:
-        rec = reconstruct_photos(
+    rec = _run_into_output(
+        args,
+        photo_inputs(args.photos),
+        lambda: check_photometric_memory(args.photos, args.images, args.max_memory),
+        lambda prog, recorder: reconstruct_photos(
             args.photos,
             args.out,
             cfg,
@@ -344,11 +369,8 @@ def cmd_photometric(args) -> int:
             response=args.response,
             max_memory=args.max_memory,
             allow_partial=args.allow_partial,
-        )
-        ok = True
-    finally:
-        prog.close()
-        cli_common.finish_recording(args, recorder, ok)
+        ),
+    )
     if not args.quiet:
         p = rec.result["photometric"]
         extra = " rejected.png" if p.get("robust") else ""
