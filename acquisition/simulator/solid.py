@@ -261,13 +261,13 @@ def posed_surface(
     tint[obj] = tin
     rho_s = np.where(obj, 0.03, 0.0)
     info = {**solid.info(), "pose": pose.to_dict()}
-    return Surface(
+    return Surface.of_maps(
         "tablet-solid",
-        height.astype(np.float32),
-        normals.astype(np.float32),
-        albedo.astype(np.float32),
-        tint.astype(np.float32),
-        rho_s.astype(np.float32),
+        height,
+        normals,
+        albedo,
+        tint,
+        rho_s,
         0.35,
         obj,
         info,

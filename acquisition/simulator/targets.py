@@ -30,6 +30,40 @@ class Surface:
     object_mask: np.ndarray  # (H, W) bool: the target itself (not the background)
     info: dict = field(default_factory=dict)  # analytic description for evaluation
 
+    @classmethod
+    def of_maps(cls, name, height, normals, albedo, tint, rho_s, beta, object_mask, info):
+        """A Surface of maps in any float type, stored as the float32 the fields hold.
+
+        Parameters
+        ----------
+        name : str
+            The target's name.
+        height, normals, albedo, tint, rho_s : numpy.ndarray
+            The maps of the fields of the same names, cast to float32.
+        beta : float
+            The Ward lobe width.
+        object_mask : numpy.ndarray
+            (H, W) bool: the target itself.
+        info : dict
+            The analytic description.
+
+        Returns
+        -------
+        Surface
+        """
+        f32 = np.float32
+        return cls(
+            name,
+            height.astype(f32),
+            normals.astype(f32),
+            albedo.astype(f32),
+            tint.astype(f32),
+            rho_s.astype(f32),
+            beta,
+            object_mask,
+            info,
+        )
+
 
 def pixel_grid(height: int, width: int, pitch: float) -> tuple[np.ndarray, np.ndarray]:
     """World x, y (mm) of pixel centres; the optical axis is the image centre."""
@@ -101,13 +135,13 @@ def sphere(
         "center_px": [H / 2.0 - 0.5, W / 2.0 - 0.5],
         "radius_px": R / pitch,
     }
-    return Surface(
+    return Surface.of_maps(
         name,
-        height.astype(np.float32),
-        normals.astype(np.float32),
-        alb.astype(np.float32),
-        tin.astype(np.float32),
-        rs.astype(np.float32),
+        height,
+        normals,
+        alb,
+        tin,
+        rs,
         float(beta),
         inside,
         info,
@@ -134,12 +168,12 @@ def flat_block(
     alb[inside] = albedo
     tin[inside] = (1.02, 1.0, 0.97)
     info = {"kind": "block", "height_mm": height_mm, "side_mm": side_mm}
-    return Surface(
+    return Surface.of_maps(
         "flat",
-        height.astype(np.float32),
-        normals.astype(np.float32),
-        alb.astype(np.float32),
-        tin.astype(np.float32),
+        height,
+        normals,
+        alb,
+        tin,
         np.zeros((H, W), np.float32),
         0.2,
         inside,
@@ -317,17 +351,26 @@ def tablet(
         "wedges": [w.__dict__ for w in wedges],
         "seed": seed,
     }
-    return Surface(
+    return Surface.of_maps(
         "tablet",
-        h.astype(np.float32),
-        normals.astype(np.float32),
-        alb.astype(np.float32),
-        tin.astype(np.float32),
-        rho_s.astype(np.float32),
+        h,
+        normals,
+        alb,
+        tin,
+        rho_s,
         0.35,
         inside,
         info,
     )
+
+
+# the sphere targets: diameter (mm) and reflectance
+_SPHERES = {
+    "mouseball": dict(diameter_mm=22.7, albedo=0.85, rho_s=0.0, beta=0.2, tint=(1.0, 1.0, 1.0)),
+    "ballbearing": dict(
+        diameter_mm=12.7, albedo=0.22, rho_s=0.15, beta=0.25, tint=(0.95, 1.0, 1.05)
+    ),
+}
 
 
 def make_target(
@@ -346,29 +389,13 @@ def make_target(
     """
     if tablet_size_mm is not None and name != "tablet":
         raise ValueError(f"tablet_size_mm is for the tablet target, not {name!r}")
-    if name == "mouseball":
+    if name in _SPHERES:
         return sphere(
-            "mouseball",
-            22.7,
-            pitch,
-            albedo=0.85,
-            rho_s=0.0,
-            beta=0.2,
+            name,
+            pitch=pitch,
             background_reflectance=background_reflectance,
-            tint=(1.0, 1.0, 1.0),
             shape=shape,
-        )
-    if name == "ballbearing":
-        return sphere(
-            "ballbearing",
-            12.7,
-            pitch,
-            albedo=0.22,
-            rho_s=0.15,
-            beta=0.25,
-            background_reflectance=background_reflectance,
-            tint=(0.95, 1.0, 1.05),
-            shape=shape,
+            **_SPHERES[name],
         )
     if name == "flat":
         return flat_block(pitch, background_reflectance=background_reflectance, shape=shape)
