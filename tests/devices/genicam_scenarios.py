@@ -166,7 +166,6 @@ def lost_packets(out: Path) -> dict:
     them lost: every frame still arrives whole, after retries."""
     import numpy as np
 
-    from acquisition.devices.errors import DeviceError
     from acquisition.devices.genicam import GenICamCamera
     from tests.emulators import FakeGigECamera
 
@@ -175,18 +174,9 @@ def lost_packets(out: Path) -> dict:
         cam = GenICamCamera(
             "127.0.0.1", pixel_format="Mono8", width=16, height=16, timeout_s=0.3, retries=2
         ).open()
-        t = time.perf_counter()
-        try:
-            cam.capture()
-            res["all_lost"] = {"raised": False}
-        except DeviceError as exc:
-            res["all_lost"] = {
-                "raised": True,
-                "type": type(exc).__name__,
-                "error": str(exc),
-                "seconds": time.perf_counter() - t,
-                "attempts_failed": cam.attempts_failed,
-            }
+        res["all_lost"] = _device_error(cam.capture)
+        if res["all_lost"]["raised"]:
+            res["all_lost"]["attempts_failed"] = cam.attempts_failed
         cam.close()
     with FakeGigECamera(serial="LOSTSOME", lost_packets_per_thousand=100):
         cam = GenICamCamera(
@@ -199,8 +189,36 @@ def lost_packets(out: Path) -> dict:
     return res
 
 
-def open_errors(out: Path) -> dict:
+def _device_error(call, *, timed: bool = True) -> dict:
+    """Call ``call()`` and say whether it raised a DeviceError.
+
+    Parameters
+    ----------
+    call : callable
+        What to try, with no arguments.
+    timed : bool
+        Also record the seconds until the error.
+
+    Returns
+    -------
+    dict
+        ``{"raised": False}``, or ``raised`` True with the error's ``type`` and message
+        (``error``) and, when ``timed``, ``seconds``.
+    """
     from acquisition.devices.errors import DeviceError
+
+    t = time.perf_counter()
+    try:
+        call()
+    except DeviceError as exc:
+        res = {"raised": True, "type": type(exc).__name__, "error": str(exc)}
+        if timed:
+            res["seconds"] = time.perf_counter() - t
+        return res
+    return {"raised": False}
+
+
+def open_errors(out: Path) -> dict:
     from acquisition.devices.genicam import GenICamCamera
     from tests.emulators import FakeGigECamera
 
@@ -211,24 +229,9 @@ def open_errors(out: Path) -> dict:
             ("exposure", {"pixel_format": "Mono8", "exposure_ms": 1e6}),
         ):
             cam = GenICamCamera("127.0.0.1", timeout_s=1.0, **kw)
-            try:
-                cam.open()
-                res[key] = {"raised": False}
-                cam.close()
-            except DeviceError as exc:
-                res[key] = {"raised": True, "type": type(exc).__name__, "error": str(exc)}
+            res[key] = _device_error(lambda cam=cam: cam.open().close(), timed=False)
     cam = GenICamCamera("127.0.0.9", pixel_format="Mono8", timeout_s=1.0)
-    t = time.perf_counter()
-    try:
-        cam.open()
-        res["absent"] = {"raised": False}
-    except DeviceError as exc:
-        res["absent"] = {
-            "raised": True,
-            "type": type(exc).__name__,
-            "error": str(exc),
-            "seconds": time.perf_counter() - t,
-        }
+    res["absent"] = _device_error(cam.open)
     return res
 
 
