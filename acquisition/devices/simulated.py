@@ -299,8 +299,8 @@ def build_simulated(
         driver talking to an emulated controller).
     """
     from ..errors import ReliefscanError
-    from ..simulator.scan import fringe_periods, make_scenes
-    from ..simulator.targets import TARGETS, make_target
+    from ..simulator.scan import config_target, fringe_periods, make_scenes
+    from ..simulator.targets import TARGETS
 
     if cfg.target not in TARGETS:
         raise ReliefscanError(
@@ -308,14 +308,7 @@ def build_simulated(
         )
     o = cfg.optics
     try:
-        surface = make_target(
-            cfg.target,
-            o.pixel_pitch_mm,
-            cfg.background_reflectance,
-            seed=cfg.seed + 7,
-            shape=cfg.image_shape,
-            tablet_size_mm=cfg.tablet_size_mm,
-        )
+        surface = config_target(cfg)
     except ValueError as e:
         raise ReliefscanError(f"simulated rig: {e}") from None
     azimuths = tuple(round(360.0 * k / cfg.n_azimuths, 6) for k in range(cfg.n_azimuths))

@@ -64,19 +64,13 @@ def render_slanted_edge(
     (edge frame, dark frames): uint8/uint16 arrays as the camera stores them.  The exposure
     puts the bright side at the optics' ``exposure_target``.
     """
-    from .targets import make_target
+    from .scan import config_target
 
     o = cfg.optics
     if cfg.image_shape is not None:
         shape = tuple(int(v) for v in cfg.image_shape)
     else:
-        shape = make_target(
-            cfg.target,
-            o.pixel_pitch_mm,
-            cfg.background_reflectance,
-            seed=cfg.seed + 7,
-            tablet_size_mm=cfg.tablet_size_mm,
-        ).height.shape
+        shape = config_target(cfg).height.shape
     seed = cfg.seed if seed is None else int(seed)
     rig = SimulatedRig(
         background_plane(shape, cfg.background_reflectance), o, seed=seed + 31, visit="background"

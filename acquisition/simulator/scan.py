@@ -110,6 +110,34 @@ def fringe_periods(cfg: SimulationConfig, max_height_mm: float, polar_deg: float
     return [round(cfg.finest_period_mm * 2**k, 6) for k in range(n)]
 
 
+def config_target(cfg: SimulationConfig):
+    """The built-in target of a simulation config, at its pixel pitch and camera frame.
+
+    Parameters
+    ----------
+    cfg : SimulationConfig
+        Its target, optics' pixel pitch, background reflectance, seed, camera frame
+        (``image_shape``) and tablet size.
+
+    Returns
+    -------
+    Surface
+
+    Raises
+    ------
+    ValueError
+        An unknown target or a tablet size it does not take.
+    """
+    return make_target(
+        cfg.target,
+        cfg.optics.pixel_pitch_mm,
+        cfg.background_reflectance,
+        seed=cfg.seed + 7,
+        shape=cfg.image_shape,
+        tablet_size_mm=cfg.tablet_size_mm,
+    )
+
+
 def simulate(
     scan_dir: str | Path,
     cfg: SimulationConfig = SimulationConfig(),
@@ -154,14 +182,7 @@ def simulate(
     o = cfg.optics
     try:
         if surface is None:
-            surface = make_target(
-                cfg.target,
-                o.pixel_pitch_mm,
-                cfg.background_reflectance,
-                seed=cfg.seed + 7,
-                shape=cfg.image_shape,
-                tablet_size_mm=cfg.tablet_size_mm,
-            )
+            surface = config_target(cfg)
     except ValueError as e:
         raise ReliefscanError(f"simulation config: {e}") from None
     H, W = surface.height.shape
