@@ -37,6 +37,7 @@ import time
 from pathlib import Path
 
 PAPER_PITCH_MM = 0.0268
+#: Chromium's flags here and in the viewer tests: headless, offline, nothing in the background
 LAUNCH_ARGS = [
     "--headless",
     "--no-sandbox",
@@ -93,6 +94,29 @@ def synthesize(out: Path, shape: tuple[int, int], pitch: float = PAPER_PITCH_MM)
     return out
 
 
+def launch_headless(playwright, profile, executable, **options):
+    """A persistent headless Chromium context with :data:`LAUNCH_ARGS`.
+
+    Parameters
+    ----------
+    playwright : playwright.sync_api.Playwright
+        The running Playwright.
+    profile : str or Path
+        The profile folder (a new empty one).
+    executable : str
+        The Chromium binary (the system's).
+    **options
+        Further options of ``launch_persistent_context`` (viewport and the like).
+
+    Returns
+    -------
+    playwright.sync_api.BrowserContext
+    """
+    return playwright.chromium.launch_persistent_context(
+        profile, executable_path=executable, headless=True, args=LAUNCH_ARGS, **options
+    )
+
+
 def _chromium() -> str:
     path = shutil.which("chromium") or "/usr/bin/chromium"
     if not os.path.exists(path):
@@ -111,11 +135,10 @@ def measure(index: Path, repeats: int) -> list[dict]:
     with sync_playwright() as p:
         for _ in range(repeats):
             profile = tempfile.mkdtemp(prefix="reliefscan-bench-")
-            ctx = p.chromium.launch_persistent_context(
+            ctx = launch_headless(
+                p,
                 profile,
-                executable_path=_chromium(),
-                headless=True,
-                args=LAUNCH_ARGS,
+                _chromium(),
                 viewport={"width": 1600, "height": 1000},
                 device_scale_factor=1,
             )

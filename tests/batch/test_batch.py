@@ -449,7 +449,7 @@ def test_outroot_safety(scans, tmp_path):
 def test_report_page_opens_offline_sorts_and_shows_thumbnails(scans, references, tmp_path):
     """index.html in headless Chromium (the system's, as tests/test_viewer.py drives it): every
     thumbnail loads, nothing but file:// is requested, a header click sorts by that column."""
-    from tests.viewer.test_viewer import CHROMIUM, LAUNCH_ARGS, _browser_skip_reason
+    from tests.viewer.test_viewer import CHROMIUM, _browser_skip_reason, launch_headless
 
     if _browser_skip_reason():
         pytest.skip(_browser_skip_reason())
@@ -505,13 +505,7 @@ def test_report_page_opens_offline_sorts_and_shows_thumbnails(scans, references,
     profile = tempfile.mkdtemp(prefix="reliefscan-chromium-")
     try:
         with sync_playwright() as p:
-            ctx = p.chromium.launch_persistent_context(
-                profile,
-                executable_path=CHROMIUM,
-                headless=True,
-                args=LAUNCH_ARGS,
-                viewport={"width": 1400, "height": 900},
-            )
+            ctx = launch_headless(p, profile, CHROMIUM, viewport={"width": 1400, "height": 900})
             page = ctx.new_page()
             requests, errors = [], []
             page.on("request", lambda r: requests.append(r.url))

@@ -24,21 +24,12 @@ import pytest
 import tifffile
 
 from acquisition.scan.imageio import read_image
+from scripts.bench.viewer import launch_headless
 from scripts.cli import main
 
 from ._viewer_helpers import _maps, _normals, _tiny_out, _unpack
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-LAUNCH_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 MATCH_MEAN_TOL = 0.02  # done-when: mean |page - render| <= 2 % of full scale
 EXACT_MEAN_TOL = 0.004  # what the page reaches at level 0 (rounding only): 1 LSB is 0.39 %
 SHADOW_TIE_FRACTION = 1e-3  # pixels off by > 2 LSB: shadow ties of the float32 march (as the
@@ -84,11 +75,10 @@ def browser():
 
     profile = tempfile.mkdtemp(prefix="reliefscan-chromium-")  # a new empty profile
     with sync_playwright() as p:
-        ctx = p.chromium.launch_persistent_context(
+        ctx = launch_headless(
+            p,
             profile,
-            executable_path=CHROMIUM,
-            headless=True,
-            args=LAUNCH_ARGS,
+            CHROMIUM,
             viewport={"width": 1200, "height": 860},
             device_scale_factor=1,
             accept_downloads=True,
