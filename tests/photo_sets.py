@@ -11,16 +11,43 @@ import numpy as np
 from acquisition.scan.imageio import write_png
 
 
-def sphere_normals(H: int = 32, W: int = 32) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W, 3) normals of a sphere filling most of the frame (+z outside it), its mask."""
+def sphere_frame(H: int, W: int, *, span: float = 2.4, max_r2: float = 1.0):
+    """A unit sphere seen from above in an (H, W) frame.
+
+    Parameters
+    ----------
+    H, W : int
+        The frame's rows and columns.
+    span : float
+        The frame's half-width (and half-height) is ``2 / span`` sphere radii: 2.4 leaves a
+        thin margin.
+    max_r2 : float
+        The mask keeps the pixels with x² + y² below this (1: the whole sphere; 0.8 stops at
+        tilts of 63°).
+
+    Returns
+    -------
+    x, y : numpy.ndarray
+        (H, W) pixel centres in sphere radii (x right, y up).
+    normals : numpy.ndarray
+        (H, W, 3) unit normals, +z outside the mask.
+    inside : numpy.ndarray
+        (H, W) bool mask.
+    """
     yy, xx = np.mgrid[0:H, 0:W]
-    x = (xx + 0.5 - W / 2) / (W / 2.4)
-    y = -(yy + 0.5 - H / 2) / (H / 2.4)
+    x = (xx + 0.5 - W / 2) / (W / span)
+    y = -(yy + 0.5 - H / 2) / (H / span)
     r2 = x * x + y * y
-    inside = r2 < 1
+    inside = r2 < max_r2
     n = np.zeros((H, W, 3))
     n[..., 2] = 1
     n[inside] = np.stack([x[inside], y[inside], np.sqrt(1 - r2[inside])], -1)
+    return x, y, n, inside
+
+
+def sphere_normals(H: int = 32, W: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) normals of a sphere filling most of the frame (+z outside it), its mask."""
+    _, _, n, inside = sphere_frame(H, W)
     return n, inside
 
 

@@ -7,6 +7,7 @@ from acquisition.evaluation.figures import angular_error_deg
 from kernels.lambertian import lambertian_stereo
 from kernels.ward.falloff import FALLOFF_CANDIDATES, falloff
 from kernels.ward.robust import robust_ward_refine
+from tests.photo_sets import sphere_frame
 
 MAX_ERROR_DEG = 0.5
 
@@ -23,15 +24,7 @@ def _sphere(a, b, noise=0.001, seed=4):
     """A sphere (tilts up to 63 deg, albedo varying 0.4-0.8) rendered with
     I = albedo f(cos_i) cos_i, f = 1 - a (1 - cos_i)^b, plus Gaussian noise."""
     rng = np.random.default_rng(seed)
-    h = w = 36
-    yy, xx = np.mgrid[0:h, 0:w]
-    x = (xx + 0.5 - w / 2) / (w / 2.3)
-    y = -(yy + 0.5 - h / 2) / (h / 2.3)
-    r2 = x * x + y * y
-    inside = r2 < 0.8
-    n = np.zeros((h, w, 3))
-    n[..., 2] = 1
-    n[inside] = np.stack([x[inside], y[inside], np.sqrt(1 - r2[inside])], -1)
+    x, y, n, inside = sphere_frame(36, 36, span=2.3, max_r2=0.8)
     albedo = 0.6 + 0.2 * np.sin(3 * x) * np.cos(2 * y)
     lights = _lights()
     c = np.maximum(np.einsum("kc,hwc->khw", lights, n), 0)

@@ -9,6 +9,7 @@ import pytest
 from acquisition.evaluation.figures import angular_error_deg
 from kernels.lambertian import lambertian_stereo
 from kernels.ward.robust import rejection_rule, robust_ward_refine
+from tests.photo_sets import sphere_frame
 
 MAX_ERROR_DEG = 0.5  # the issue: normals within 0.5 deg of the truth
 MAX_CLEAN_REJECTED = 0.05  # at most this share of the clean observations rejected
@@ -35,14 +36,7 @@ def _corrupted_sphere(seed=2):
     them)."""
     rng = np.random.default_rng(seed)
     H = W = 40
-    yy, xx = np.mgrid[0:H, 0:W]
-    x = (xx + 0.5 - W / 2) / (W / 2.3)
-    y = -(yy + 0.5 - H / 2) / (H / 2.3)
-    r2 = x * x + y * y
-    inside = r2 < 0.8  # tilts up to 63 deg
-    n = np.zeros((H, W, 3))
-    n[..., 2] = 1
-    n[inside] = np.stack([x[inside], y[inside], np.sqrt(1 - r2[inside])], -1)
+    _, _, n, inside = sphere_frame(H, W, span=2.3, max_r2=0.8)  # tilts up to 63 deg
     L = _lights()
     clean = 0.6 * np.maximum(np.einsum("kc,hwc->khw", L, n), 0)
     img = clean + rng.normal(0, 0.002, clean.shape)
