@@ -8,7 +8,6 @@ ramp, captures it and fits it (``reliefscan calibrate-projector``, and the plan'
 
 from __future__ import annotations
 
-import sys
 import time
 from typing import Callable
 
@@ -16,7 +15,7 @@ import numpy as np
 
 from ..devices.base import Pattern
 from ..errors import ReliefscanError
-from .sequence import SCENE_PROMPTS, OperatorFn, console_operator
+from .sequence import SCENE_PROMPTS, OperatorFn, rig_operator
 
 __all__ = ["measure_projector_response"]
 
@@ -60,14 +59,12 @@ def measure_projector_response(
 
     v = ramp_levels(levels)
     cam, proj = rig.camera, rig.projector
-    if getattr(rig, "needs_operator", False) and operator is None:
-        if sys.stdin is not None and sys.stdin.isatty():
-            operator = console_operator
-        else:
-            raise ReliefscanError(
-                "the projector calibration needs an operator (cap the lens, "
-                "then show the bare background); run on a terminal"
-            )
+    operator = rig_operator(
+        rig,
+        operator,
+        "the projector calibration needs an operator (cap the lens, "
+        "then show the bare background); run on a terminal",
+    )
     az = float(azimuth_deg if azimuth_deg is not None else rig.azimuths_deg[0])
     total = n_dark + len(v) * repeats
     saved, proj.compensation = getattr(proj, "compensation", None), None

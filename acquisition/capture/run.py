@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +37,7 @@ from .journal import (
 )
 from .plan import Plan, PlanError, resolve_plan
 from .projector import measure_projector_response
-from .sequence import SCENE_PROMPTS, Capture, OperatorFn, build_sequence, console_operator
+from .sequence import SCENE_PROMPTS, Capture, OperatorFn, build_sequence, rig_operator
 
 __all__ = ["ScanResult", "ScanInterrupted", "run_scan", "rig_inputs", "check_scan_folder"]
 
@@ -278,15 +277,13 @@ def run_scan(
     captures = build_sequence(resolved)
     plan_dict = json.loads(json.dumps(resolved.to_dict()))
 
-    if getattr(rig, "needs_operator", False) and operator is None:
-        if sys.stdin is not None and sys.stdin.isatty():
-            operator = console_operator
-        else:
-            raise ReliefscanError(
-                "this rig needs an operator to change what lies under the "
-                "camera (object, background, calibration plate); pass an "
-                "operator callback, or run on a terminal"
-            )
+    operator = rig_operator(
+        rig,
+        operator,
+        "this rig needs an operator to change what lies under the "
+        "camera (object, background, calibration plate); pass an "
+        "operator callback, or run on a terminal",
+    )
 
     camera = rig.camera
     shape = tuple(camera.shape)

@@ -23,6 +23,7 @@ azimuth as ``simulate`` does.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 from typing import Callable
 
@@ -153,3 +154,33 @@ def console_operator(scene: str, message: str) -> None:
         raise ReliefscanError(
             f"the scan needs the operator ({message}) but standard input is closed"
         ) from None
+
+
+def rig_operator(rig, operator: OperatorFn | None, unattended: str) -> OperatorFn | None:
+    """The operator a run on ``rig`` asks: ``operator``, else the terminal where the rig needs one.
+
+    Parameters
+    ----------
+    rig : Rig
+        The rig; its ``needs_operator`` says whether someone must change the scene.
+    operator : callable or None
+        The caller's operator callback.
+    unattended : str
+        The error's message when the rig needs an operator, none is given and standard
+        input is no terminal.
+
+    Returns
+    -------
+    callable or None
+        ``operator``, or :func:`console_operator` when the rig needs one and none is given.
+
+    Raises
+    ------
+    ReliefscanError
+        The rig needs an operator and there is neither a callback nor a terminal.
+    """
+    if getattr(rig, "needs_operator", False) and operator is None:
+        if sys.stdin is not None and sys.stdin.isatty():
+            return console_operator
+        raise ReliefscanError(unattended)
+    return operator
