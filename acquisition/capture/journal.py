@@ -25,7 +25,7 @@ from typing import Any
 from ..devices.base import angle_difference
 from ..errors import ImageFileError, ReliefscanError
 from ..scan.imageio import read_image
-from ..scan.model import FRINGE_ROLES, PERIOD_TOL_MM, Camera, Frame, Geometry
+from ..scan.model import FRINGE_ROLES, Camera, Geometry
 from ..scan.writer import ScanWriter
 from .sequence import Capture
 
@@ -76,29 +76,9 @@ class _ResumingWriter(ScanWriter):
             az_idx = self.geometry.azimuth_index(entry["azimuth_deg"])
             az = self.geometry.azimuths_deg[az_idx]
         if role in FRINGE_ROLES:
-            p = float(entry["period_mm"])
-            period = next((q for q in self._periods if abs(q - p) <= PERIOD_TOL_MM), None)
-            if period is None:
-                period = p
-                self._periods.append(period)
+            period = self._period(float(entry["period_mm"]))
             step, nominal = int(entry["step_index"]), float(entry["nominal_step_deg"])
-        frame = Frame(
-            index=len(self._frames),
-            role=role,
-            file=entry["file"],
-            path=self.folder / entry["file"],
-            azimuth_deg=az,
-            period_mm=period,
-            step_index=step,
-            nominal_step_deg=nominal,
-            azimuth_index=az_idx,
-        )
-        self._frames.append(frame)
-        self._names.add(entry["file"])
-        if role == "dark":
-            self._n_dark += 1
-        else:
-            self._keys[(role, az_idx, period, step)] = frame
+        self._record(role, entry["file"], az_idx, az, period, step, nominal)
 
 
 class _Log:

@@ -252,6 +252,36 @@ class ScanWriter:
             name = f"{FRAMES_DIR}/{stem}_{len(self._frames):04d}{ext}"
         return name
 
+    def _period(self, period_mm: float) -> float:
+        """The period already in the scan within PERIOD_TOL_MM of ``period_mm``, else that
+        one (then in the scan)."""
+        period = next((q for q in self._periods if abs(q - period_mm) <= PERIOD_TOL_MM), None)
+        if period is None:
+            period = float(period_mm)
+            self._periods.append(period)
+        return period
+
+    def _record(self, role, name, az_idx, az, period, step, nominal) -> Frame:
+        """Enter a written frame file (``name`` in the folder) into the scan's frame list."""
+        frame = Frame(
+            index=len(self._frames),
+            role=role,
+            file=name,
+            path=self.folder / name,
+            azimuth_deg=az,
+            period_mm=period,
+            step_index=step,
+            nominal_step_deg=nominal,
+            azimuth_index=az_idx,
+        )
+        self._frames.append(frame)
+        self._names.add(name)
+        if role == "dark":
+            self._n_dark += 1
+        else:
+            self._keys[(role, az_idx, period, step)] = frame
+        return frame
+
     def add_frame(
         self,
         image: np.ndarray,
@@ -330,10 +360,7 @@ class ScanWriter:
                 )
             if not (_is_number(nominal_step_deg) and 0 < nominal_step_deg < 180):
                 raise ValueError(f"nominal_step_deg {nominal_step_deg!r}; expected 0 < step < 180")
-            period = next((q for q in self._periods if abs(q - period_mm) <= PERIOD_TOL_MM), None)
-            if period is None:
-                period = float(period_mm)
-                self._periods.append(period)
+            period = self._period(period_mm)
             step, nominal = int(step_index), float(nominal_step_deg)
         key = (role, az_idx, period, step)
         if role != "dark" and key in self._keys:
@@ -368,23 +395,7 @@ class ScanWriter:
             write_png(path, image, compression=self.png_compression, fsync=self.fsync)
         else:
             write_tiff(path, image, fsync=self.fsync)
-        frame = Frame(
-            index=len(self._frames),
-            role=role,
-            file=name,
-            path=path,
-            azimuth_deg=az,
-            period_mm=period,
-            step_index=step,
-            nominal_step_deg=nominal,
-            azimuth_index=az_idx,
-        )
-        self._frames.append(frame)
-        self._names.add(name)
-        if role == "dark":
-            self._n_dark += 1
-        else:
-            self._keys[key] = frame
+        frame = self._record(role, name, az_idx, az, period, step, nominal)
         if time.monotonic() - self._last_journal >= self.journal_interval_s:
             self._journal()
         return frame
