@@ -10,6 +10,16 @@ import numpy as np
 
 from acquisition.scan.imageio import write_png
 
+#: Six lights 19-31° off the view axis, all around it (the photo tests' and the hostile CLI tests')
+LIGHTS = [
+    (0.3, 0.1, 0.9),
+    (-0.3, 0.2, 0.9),
+    (0.05, -0.4, 0.9),
+    (0.4, -0.3, 0.85),
+    (-0.2, -0.3, 0.9),
+    (0.0, 0.45, 0.88),
+]
+
 
 def sphere_frame(H: int, W: int, *, span: float = 2.4, max_r2: float = 1.0):
     """A unit sphere seen from above in an (H, W) frame.

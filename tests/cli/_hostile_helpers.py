@@ -13,7 +13,7 @@ import numpy as np
 
 from acquisition.scan.imageio import write_png
 from scripts.cli import main
-from tests.photo_sets import write_photo_set
+from tests.photo_sets import LIGHTS, write_photo_set
 
 
 def digest(root: Path) -> dict:
@@ -51,16 +51,6 @@ def refused(capsys, names: str | Path | list, *argv, code: int = 2) -> str:
     for name in names if isinstance(names, list) else [names]:
         assert str(name) in err, (name, err)
     return err
-
-
-LIGHTS = [
-    (0.3, 0.1, 0.9),
-    (-0.3, 0.2, 0.9),
-    (0.05, -0.4, 0.9),
-    (0.4, -0.3, 0.85),
-    (-0.2, -0.3, 0.9),
-    (0.0, 0.45, 0.88),
-]
 
 
 def make_photos(folder: Path, lp: bool = False, bits: int = 16, ext: str = ".png") -> Path:

@@ -15,7 +15,7 @@ from acquisition.reconstruction.pipeline import (
 )
 from acquisition.scan.photos import PhotoSetError, load_photo_set
 from scripts.cli import main
-from tests.photo_sets import write_photo_set
+from tests.photo_sets import LIGHTS, write_photo_set
 
 DATA = (
     Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
@@ -40,16 +40,6 @@ def _truth(obj):
 def _sphere_photos(folder: Path, lights, lp: bool, bits=16, color=True):
     """Render a Lambertian sphere under the given lights into a photo folder."""
     return write_photo_set(folder, lights, lp=lp, bits=bits, color=color, size=48)
-
-
-LIGHTS = [
-    (0.3, 0.1, 0.9),
-    (-0.3, 0.2, 0.9),
-    (0.05, -0.4, 0.9),
-    (0.4, -0.3, 0.85),
-    (-0.2, -0.3, 0.9),
-    (0.0, 0.45, 0.88),
-]
 
 
 @pytest.mark.parametrize("lp", [False, True])
