@@ -106,10 +106,31 @@ def shown(ptm: dict, az: float, el: float, *, rtiviewer_ints: bool = False) -> n
     """What a PTM viewer displays at a light (azimuth from image right toward image up,
     elevation), in [0, 1]; ``rtiviewer_ints``: the coefficients truncated to integers first,
     as RTIViewer's loader stores them."""
+    lum = _polynomial(ptm, az, el, rtiviewer_ints=rtiviewer_ints)
+    return np.clip(ptm["rgb"] * lum[..., None] / 255.0, 0, 255) / 255.0
+
+
+def _polynomial(ptm: dict, az: float, el: float, *, rtiviewer_ints: bool = False) -> np.ndarray:
+    """The PTM's biquadratic luminance at a light, in coefficient units (0-255 is full).
+
+    Parameters
+    ----------
+    ptm : dict
+        The read PTM (its coefficients ``a``, (H, W, 6)).
+    az, el : float
+        The light's azimuth (from image right toward image up) and elevation, in degrees.
+    rtiviewer_ints : bool
+        Truncate the coefficients to integers first, as RTIViewer's loader stores them.
+
+    Returns
+    -------
+    numpy.ndarray
+        (H, W) luminance.
+    """
     lu = np.cos(np.radians(el)) * np.cos(np.radians(az))
     lv = np.cos(np.radians(el)) * np.sin(np.radians(az))
     a = np.trunc(ptm["a"]) if rtiviewer_ints else ptm["a"]
-    lum = (
+    return (
         a[..., 0] * lu * lu
         + a[..., 1] * lv * lv
         + a[..., 2] * lu * lv
@@ -117,7 +138,6 @@ def shown(ptm: dict, az: float, el: float, *, rtiviewer_ints: bool = False) -> n
         + a[..., 4] * lv
         + a[..., 5]
     )
-    return np.clip(ptm["rgb"] * lum[..., None] / 255.0, 0, 255) / 255.0
 
 
 def _render(out: Path, tmp: Path, az: float, el: float) -> np.ndarray:
@@ -229,17 +249,7 @@ def test_the_reported_fit_is_what_a_reader_sees(exported):
 
 
 def shown_lum(ptm, az, el):
-    lu = np.cos(np.radians(el)) * np.cos(np.radians(az))
-    lv = np.cos(np.radians(el)) * np.sin(np.radians(az))
-    a = ptm["a"]
-    return (
-        a[..., 0] * lu * lu
-        + a[..., 1] * lv * lv
-        + a[..., 2] * lu * lv
-        + a[..., 3] * lu
-        + a[..., 4] * lv
-        + a[..., 5]
-    ) / 255.0
+    return _polynomial(ptm, az, el) / 255.0
 
 
 def test_coefficient_bytes_decode_to_the_coefficients_within_half_a_step():
