@@ -8,6 +8,7 @@ stereo (paper Eq. 1-3), then on the object the Ward BRDF fit and normal search (
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -141,25 +142,18 @@ def merge_fringe_means(
             stats.append({**entry, "used": False, "reason": "no fringe mean level"})
             continue
         if max_ripple is not None and fm.phase is not None and fm.orders:
-            before = estimate_ratio_ripple(
-                a,
-                fm.phase,
-                lit,
+            ripple = functools.partial(
+                estimate_ratio_ripple,
+                phase=fm.phase,
+                valid=lit,
                 harmonics=fm.orders,
                 max_samples=RIPPLE_SAMPLE_PIXELS,
                 denominator=white,
             )
-            after = before
+            after = before = ripple(a)
             if before is not None and before.rms > 0.1 * max_ripple:
                 a = CompensationKernel(None, mean_curve=before).mean(a, fm.phase)
-                after = estimate_ratio_ripple(
-                    a,
-                    fm.phase,
-                    lit,
-                    harmonics=fm.orders,
-                    max_samples=RIPPLE_SAMPLE_PIXELS,
-                    denominator=white,
-                )
+                after = ripple(a)
             entry["ripple_rms_before"] = None if before is None else before.rms
             entry["ripple_rms_after"] = None if after is None else after.rms
             entry["ripple_corrected"] = after is not before
