@@ -231,8 +231,9 @@ def structured_light(
     :class:`FringeMean` per period — the photometric stage averages them in.  ``recorder``
     (:mod:`acquisition.export.recording`, default off: nothing is converted) gets, per azimuth and
     period, the wrapped object and reference phases and their difference, and per azimuth the
-    unwrapped phase difference, the finest modulation, the order errors, the height and the
-    phase-error curve.  ``light_geometry``
+    unwrapped phase difference, the finest modulation, the order errors, the height, the
+    period each height came from (``height_source``, the coarse fallback) and the phase-error
+    curve.  ``light_geometry``
     (a :class:`~acquisition.reconstruction.geometry.LightGeometryConfig`, optional): measure
     each azimuth's true φ and fringe period from its reference-plane phase
     (``reference_directions``); the geometric phase-to-height fallback then uses the measured
@@ -332,7 +333,7 @@ def structured_light(
         heights[k] = h
         weights[k] = w
         if rr.enabled:
-            _record_azimuth(rr, a, periods, ref, obj, dphi, un, mod, h, curve)
+            _record_azimuth(rr, a, periods, ref, obj, dphi, un, mod, h, curve, coarse)
         stats.append(
             AzimuthReport(
                 azimuth_deg=float(a),
@@ -435,7 +436,9 @@ def _coarse_fallback(h, w, lit, dphi, modulations, periods, c, config) -> np.nda
     return down
 
 
-def _record_azimuth(rr, azimuth, periods, ref, obj, dphi, un, mod, height, curve) -> None:
+def _record_azimuth(
+    rr, azimuth, periods, ref, obj, dphi, un, mod, height, curve, coarse=None
+) -> None:
     """Per azimuth and period: the wrapped object and reference phases, their difference, its
     unwrapped value at that level and the object's modulation; per azimuth the finest
     unwrapped difference, the order errors, the height and the phase-error curve."""
@@ -461,6 +464,8 @@ def _record_azimuth(rr, azimuth, periods, ref, obj, dphi, un, mod, height, curve
     rr.image(f"{base}/modulation", mod)
     rr.segmentation(f"{base}/order_error", un.order_error)
     rr.depth(f"{base}/height", height)
+    if coarse is not None:  # 0: the finest period's height (or none), d: d periods coarser
+        rr.segmentation(f"{base}/height_source", coarse)
     if curve is not None:
         t = np.linspace(-math.pi, math.pi, 257)
         rr.curve(f"{base}/phase_error_curve", t, curve(t))

@@ -113,7 +113,8 @@ def test_recording_holds_every_stage(recorded, flat_scan):
 @pytest.mark.slow
 def test_recording_holds_the_structured_light_per_azimuth_and_period(recorded):
     """Issue 13, item 6: per azimuth and period the wrapped phases, per azimuth the unwrapped
-    phase, the modulation, the order errors, the height and the phase-error curve."""
+    phase, the modulation, the order errors, the height, where the height came from (the coarse
+    fallback's level) and the phase-error curve."""
     entities, result = recorded
     H, W = result["scan"]["image_size"]
     sl = result["structured_light"]
@@ -138,6 +139,10 @@ def test_recording_holds_the_structured_light_per_azimuth_and_period(recorded):
         ):
             e = entities[f"{base}/{name}"]
             assert arch in e["archetypes"] and _image_size(e, arch)[:2] == (H, W), name
+        if az.get("coarse_fallback_fraction") is not None:  # where each height came from
+            e = entities[f"{base}/height_source"]
+            assert "SegmentationImage" in e["archetypes"]
+            assert _image_size(e, "SegmentationImage")[:2] == (H, W)
         curve = f"{base}/phase_error_curve"
         if az["phase_compensation"]["estimated"]:
             assert "LineStrips2D" in entities[curve]["archetypes"]
