@@ -105,13 +105,7 @@ class CorrectFrame:
         if self.dark.ndim != 2:
             raise ValueError(f"dark: shape {self.dark.shape}, expected (H, W)")
 
-    def launch(self, raw: np.ndarray, flat: np.ndarray, out: np.ndarray) -> np.ndarray:
-        """``out[...] = (table[raw] − dark) · flat``; returns ``out``.
-
-        ``raw`` (H, W) uint8 or uint16 (a memory map is fine: it is read in place); every
-        count it can hold indexes the table (counts above full scale read NaN).
-        ``flat`` (H, W) float32, ``out`` (H, W) float32 C-contiguous (e.g. one plane of a
-        stack)."""
+    def _checked(self, raw: np.ndarray, flat: np.ndarray, out: np.ndarray):
         shape = self.dark.shape
         if raw.shape != shape or flat.shape != shape or out.shape != shape:
             raise ValueError(
@@ -120,14 +114,32 @@ class CorrectFrame:
             )
         if out.dtype != np.float32 or not out.flags.c_contiguous:
             raise ValueError("out must be C-contiguous float32")
-        raw = np.ascontiguousarray(raw)
-        flat = np.ascontiguousarray(flat, dtype=np.float32)
-        if raw.dtype == np.uint16 and self.table.size == 1 << 16:
-            _correct_u16(raw, self.table, self.dark, flat, out)
-        elif raw.dtype == np.uint8:
-            _correct_u8(raw, self.table, self.dark, flat, out)
-        else:
+        if not (raw.dtype == np.uint8 or (raw.dtype == np.uint16 and self.table.size == 1 << 16)):
             raise ValueError(
                 f"raw: dtype {raw.dtype}, expected uint8 (or uint16 with a 65536-entry table)"
             )
+        return np.ascontiguousarray(raw), np.ascontiguousarray(flat, dtype=np.float32)
+
+    def launch(self, raw: np.ndarray, flat: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """``out[...] = (table[raw] − dark) · flat``; returns ``out``.
+
+        ``raw`` (H, W) uint8 or uint16 (a memory map is fine: it is read in place); every
+        count it can hold indexes the table (counts above full scale read NaN).
+        ``flat`` (H, W) float32, ``out`` (H, W) float32 C-contiguous (e.g. one plane of a
+        stack)."""
+        raw, flat = self._checked(raw, flat, out)
+        if raw.dtype == np.uint16:
+            _correct_u16(raw, self.table, self.dark, flat, out)
+        else:
+            _correct_u8(raw, self.table, self.dark, flat, out)
+        return out
+
+    def apply_on_host(self, raw: np.ndarray, flat: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """:meth:`launch` in numpy (a table gather, a subtraction, a product: the same float32
+        operations, so the same values), on the calling thread with the GIL released — for a
+        reader thread, where the kernel would take both cores from the stages' kernels."""
+        raw, flat = self._checked(raw, flat, out)
+        np.take(self.table, raw, out=out)
+        np.subtract(out, self.dark, out=out)
+        np.multiply(out, flat, out=out)
         return out

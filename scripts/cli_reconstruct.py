@@ -201,9 +201,7 @@ def structured_config(args):
     return StructuredLightConfig(
         estimator=args.phase_estimator,
         compensation=not args.no_phase_compensation,
-        coarse_fallback_levels=getattr(
-            args, "coarse_fallback", StructuredLightConfig.coarse_fallback_levels
-        ),
+        coarse_fallback_levels=args.coarse_fallback,
     )
 
 

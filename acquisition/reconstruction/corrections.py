@@ -334,24 +334,17 @@ class Corrector:
         return raws, flats
 
     def _read_corrected(self, frames: tuple[Frame, ...], background_role: str) -> np.ndarray:
-        """A group read ahead, corrected on this worker thread: ``(table[raw] − dark) ·
-        flat`` in numpy, the same float32 operations as the kernel (:class:`CorrectFrame`),
-        so the same values.  numpy releases the GIL, so the correction overlaps the stages'
-        kernels and Python on the other threads; the kernel on the stage's thread would
-        take both cores away from them (5 Mpx: ~8 ms a frame there, ~17 ms here on one core)."""
+        """A group read ahead, corrected on this worker thread
+        (:meth:`CorrectFrame.apply_on_host`: the kernel's values, in numpy, which releases the
+        GIL, so the correction overlaps the stages' kernels and Python on the other threads;
+        the kernel on the stage's thread would take both cores away from them — 5 Mpx: ~8 ms
+        a frame there, ~17 ms here on one core)."""
         raws, flats = self._read_group(frames, background_role)
         t = time.perf_counter()
         g = self.scan.geometry
         stack = np.empty((len(frames), g.height, g.width), np.float32)
         for i, (raw, flat) in enumerate(zip(raws, flats)):
-            if raw.shape != self.dark.shape or flat.shape != self.dark.shape:
-                raise ValueError(  # as CorrectFrame.launch says it
-                    f"raw {raw.shape}, flat {flat.shape}: expected {self.dark.shape}, the "
-                    "dark frame's"
-                )
-            np.take(self._table, raw, out=stack[i])
-            np.subtract(stack[i], self.dark, out=stack[i])
-            np.multiply(stack[i], flat, out=stack[i])
+            self._kernel.apply_on_host(raw, flat, stack[i])
         del raws
         self.timeline.corrected(time.perf_counter() - t)
         return stack

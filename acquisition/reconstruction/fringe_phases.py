@@ -154,7 +154,7 @@ def _role_phases(
                 measured = None  # no modulation: nothing to report
         step = steps[i] if steps is not None else _estimator_step(config, nominal, n, where)
         finest = i == n_levels - 1
-        keep_mod = finest or all_modulations or i >= n_levels - 1 - coarse_modulations
+        keep_mod = all_modulations or i >= n_levels - 1 - coarse_modulations  # finest too
         outputs = (
             ("phase", "modulation", "mean")
             if (finest or want_means)

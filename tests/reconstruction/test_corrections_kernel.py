@@ -93,10 +93,13 @@ def test_kernel_equals_the_reference_function_on_random_frames():
     flat = rng.uniform(0.5, 2.0, raw.shape).astype(np.float32)
     flat[3, 4] = np.nan
     k = CorrectFrame(count_table(65535, r.linearize, 65400), dark)
-    got = k.launch(raw, flat, np.empty(raw.shape, np.float32))
-    _same(got, correct_frame_reference(raw, 65535, r.linearize, 65400, dark, flat))
-    with pytest.raises(ValueError, match="expected"):
-        k.launch(raw[:, :-1], flat, np.empty(raw.shape, np.float32))
+    ref = correct_frame_reference(raw, 65535, r.linearize, 65400, dark, flat)
+    for run in (k.launch, k.apply_on_host):  # the kernel, and its numpy on a reader thread
+        _same(run(raw, flat, np.empty(raw.shape, np.float32)), ref)
+        with pytest.raises(ValueError, match="expected"):
+            run(raw[:, :-1], flat, np.empty(raw.shape, np.float32))
+        with pytest.raises(ValueError, match="dtype"):
+            run(raw.astype(np.int32), flat, np.empty(raw.shape, np.float32))
 
 
 @pytest.mark.parametrize("name", list(CAMERAS))
