@@ -2,7 +2,6 @@
 against the figures the pipeline tests compute on their own."""
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -20,12 +19,7 @@ from acquisition.export.outputs import read_maps
 from acquisition.scan.imageio import read_image
 from acquisition.simulator.targets import Wedge, pixel_grid
 from scripts.cli import main
-
-DATA = (
-    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
-    / "DiLiGenT"
-)
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
+from tests.diligent import DATA, needs_data
 
 SAME = dict(rel=1e-9, abs=1e-12)  # the report and the test compute the same numbers
 

@@ -1,24 +1,16 @@
 """The robust per-pixel refinement (kernels.ward.robust) against analytic truth, and on DiLiGenT."""
 
-import os
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from acquisition.evaluation.figures import angular_error_deg
 from kernels.lambertian import lambertian_stereo
 from kernels.ward.robust import rejection_rule, robust_ward_refine
+from tests.diligent import DATA, needs_data
 from tests.photo_sets import sphere_frame
 
 MAX_ERROR_DEG = 0.5  # the issue: normals within 0.5 deg of the truth
 MAX_CLEAN_REJECTED = 0.05  # at most this share of the clean observations rejected
-
-DATA = (
-    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
-    / "DiLiGenT"
-)
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
 
 
 def _lights(n=40, seed=1):

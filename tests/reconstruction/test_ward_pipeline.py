@@ -1,8 +1,6 @@
 """Ward photometric stereo over simulated scans and real photographs: the issue's figures."""
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,17 +16,12 @@ from acquisition.reconstruction.pipeline import (
 from acquisition.scan.imageio import read_image
 from acquisition.simulator import quick_config, simulate
 from scripts.cli import main
+from tests.diligent import DATA, needs_data
 
 PARAM_REL = 0.05  # fitted ρ_L, ρ_s, β within 5 % of the truth
 BALLBEARING_TILT60_MAX_DEG = 1.0
 LAMBERTIAN_RATIO_MIN = 5.0
 DILIGENT_MAX_DEG = {"ballPNG": 2.0, "catPNG": 5.1}  # measured 1.90, 5.02 (README)
-
-DATA = (
-    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
-    / "DiLiGenT"
-)
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
 
 
 def _photometric_errors(scan, out):

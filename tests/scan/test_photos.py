@@ -1,6 +1,5 @@
 """Photographs with known lights: the DiLiGenT layout, RTI .lp files, and the real data."""
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -15,13 +14,8 @@ from acquisition.reconstruction.pipeline import (
 )
 from acquisition.scan.photos import PhotoSetError, load_photo_set
 from scripts.cli import main
+from tests.diligent import DATA, needs_data
 from tests.photo_sets import LIGHTS, write_photo_set
-
-DATA = (
-    Path(os.environ.get("RELIEFSCAN_DATA", Path(__file__).resolve().parents[3] / "shared" / "data"))
-    / "DiLiGenT"
-)
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"DiLiGenT data not found at {DATA}")
 
 # The benchmark's own least-squares baseline (Shi et al. 2016): every observation used,
 # no shadow handling.  Our least squares with shadow_fraction = 0 is the same estimator
