@@ -11,18 +11,9 @@ from acquisition.scan import load_scan
 from acquisition.scan.projector_response import ProjectorResponse
 from acquisition.simulator import RIG_PROFILES, Optics, SimulatedRig, quick_config
 from acquisition.simulator.renderer import PRIMARY_IRRADIANCE, airy_intensity, apply_psf, psf_kernel
-from acquisition.simulator.targets import background_plane, make_target, pixel_grid, plate
+from acquisition.simulator.targets import background_plane, make_target, pixel_grid
 from tests.ideal_optics import IDEAL
-
-
-def _four_step(frames):
-    i0, i1, i2, i3 = frames
-    return np.arctan2(i3 - i1, i0 - i2)
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
-
+from tests.simulator.fringes import four_step_phase, plate_phase_shift, wrap
 
 # ----------------------------------------------------------------------------- projector response
 
@@ -184,15 +175,7 @@ def test_psf_blurs_fringes_by_its_transfer_function():
 
 
 def _fringe_direction_deg(rig, azimuth):
-    phases = [
-        _four_step(
-            [
-                rig.capture("fringe", azimuth, 2.4, k * np.pi / 2).astype(np.float64)
-                for k in range(4)
-            ]
-        )
-    ]
-    phi = np.unwrap(np.unwrap(phases[0], axis=0), axis=1)
+    phi = np.unwrap(np.unwrap(four_step_phase(rig, azimuth, 2.4), axis=0), axis=1)
     H, W = phi.shape
     x, y = pixel_grid(H, W, rig.optics.pixel_pitch_mm)
     A = np.stack([x.ravel(), y.ravel(), np.ones(x.size)], axis=1)
@@ -205,7 +188,7 @@ def test_a_known_azimuth_offset_turns_the_reference_plane_fringes(azimuth):
     o = replace(IDEAL, stage_zero_offset_deg=0.25)
     rig = SimulatedRig(background_plane((40, 40), 1.0), o, gain=0.5, visit="background")
     direction, period = _fringe_direction_deg(rig, azimuth)
-    assert _wrap(np.radians(direction - azimuth - 0.25)) == pytest.approx(0.0, abs=1e-5)
+    assert wrap(np.radians(direction - azimuth - 0.25)) == pytest.approx(0.0, abs=1e-5)
     assert period == pytest.approx(2.4, rel=1e-5)
     assert rig.true_azimuth_deg(azimuth) == pytest.approx(azimuth + 0.25)
 
@@ -229,16 +212,7 @@ def test_stage_offsets_repeat_across_scenes_and_repeatability_does_not():
 
 def test_polar_error_changes_the_plate_phase_as_the_true_angle():
     p, h = 6.4, 1.3
-    o = replace(IDEAL, polar_error_deg=0.8)
-    bg = SimulatedRig(background_plane((16, 16), 1.0), o, gain=0.5)
-    pl = SimulatedRig(plate((16, 16), h, 0.7), o, gain=0.5)
-    ph = [
-        _four_step(
-            [r.capture("fringe", 90.0, p, k * np.pi / 2).astype(np.float64) for k in range(4)]
-        )
-        for r in (bg, pl)
-    ]
-    dphi = _wrap(ph[1] - ph[0])
+    dphi = plate_phase_shift(replace(IDEAL, polar_error_deg=0.8), p, h)
     np.testing.assert_allclose(dphi, -2 * np.pi * h * np.tan(np.radians(36.6)) / p, atol=1e-4)
 
 

@@ -7,20 +7,12 @@ import pytest
 
 from acquisition.scan import load_scan
 from acquisition.simulator import SimulatedRig, light_direction, quick_config, simulate
-from acquisition.simulator.targets import background_plane, make_target, pixel_grid, plate
+from acquisition.simulator.targets import background_plane, make_target, pixel_grid
 from tests.ideal_optics import IDEAL
+from tests.simulator.fringes import four_step_phase, plate_phase_shift, wrap
 
 FS = 65535.0
 THETA = np.radians(35.8)
-
-
-def _four_step_phase(frames):
-    i1, i2, i3, i4 = frames
-    return np.arctan2(i4 - i2, i1 - i3)  # I_k = a + b cos(φ + kπ/2)
-
-
-def _wrap(a):
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def test_background_white_level_is_gain_times_reflectance_cos_theta():
@@ -51,25 +43,16 @@ def test_reference_fringe_phase_increases_toward_light(az):
     """Phase on the reference plane is 2π (x cosφ + y sinφ)/p in the CONVENTIONS.md frame."""
     p = 3.2
     rig = SimulatedRig(background_plane((24, 28), 1.0), IDEAL, gain=0.5)
-    frames = [rig.capture("fringe", az, p, k * np.pi / 2).astype(np.float64) for k in range(4)]
-    phi = _four_step_phase(frames)
+    phi = four_step_phase(rig, az, p)
     x, y = pixel_grid(24, 28, IDEAL.pixel_pitch_mm)
     u = np.array([np.cos(np.radians(az)), np.sin(np.radians(az))])
     expect = 2 * np.pi * (x * u[0] + y * u[1]) / p
-    assert np.abs(_wrap(phi - expect)).max() < 1e-3
+    assert np.abs(wrap(phi - expect)).max() < 1e-3
 
 
 def test_plate_phase_shift_is_minus_2pi_h_tan_theta_over_p():
     p, h = 6.4, 1.3
-    bg = SimulatedRig(background_plane((16, 16), 1.0), IDEAL, gain=0.5)
-    pl = SimulatedRig(plate((16, 16), h, 0.7), IDEAL, gain=0.5)
-    ph = [
-        _four_step_phase(
-            [r.capture("fringe", 90.0, p, k * np.pi / 2).astype(np.float64) for k in range(4)]
-        )
-        for r in (bg, pl)
-    ]
-    dphi = _wrap(ph[1] - ph[0])
+    dphi = plate_phase_shift(IDEAL, p, h)
     np.testing.assert_allclose(dphi, -2 * np.pi * h * np.tan(THETA) / p, atol=1e-3)
 
 
