@@ -32,16 +32,6 @@ RIM_TRIM_MAX = 0.01  # object fraction the final may leave out of the SL's pixel
 # (heights: final RMS and mean |dev| <= the structured light's on the same scan, no margin)
 
 
-@pytest.fixture(scope="module")
-def ball(sims):
-    return sims.scan("mouseball", 0.1), sims.out("mouseball", 0.1)
-
-
-@pytest.fixture(scope="module")
-def tablet(sims):
-    return sims.scan("tablet", 0.05), sims.out("tablet", 0.05)
-
-
 TARGETS = [("mouseball", 0.1), ("flat", 0.05), ("ballbearing", 0.05), ("tablet", 0.05)]
 
 

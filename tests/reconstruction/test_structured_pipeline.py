@@ -23,16 +23,6 @@ def _sl(out):
     return tifffile.imread(out / "sl_height.tif")
 
 
-@pytest.fixture(scope="module")
-def flat(sims):
-    return sims.scan("flat", 0.05), sims.out("flat", 0.05)
-
-
-@pytest.fixture(scope="module")
-def ball(sims):
-    return sims.scan("mouseball", 0.1), sims.out("mouseball", 0.1)
-
-
 @pytest.mark.slow
 def test_flat_block_height(flat):
     scan, out = flat
