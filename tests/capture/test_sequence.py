@@ -63,6 +63,16 @@ def _journal(folder) -> dict:
     return json.loads((Path(folder) / PARTIAL_NAME).read_text())
 
 
+def _interrupt_at(folder, done: int) -> None:
+    """A scan of SPEC into ``folder``, stopped by Ctrl-C once ``done`` frames are captured."""
+
+    def progress(d, total, cap):
+        if d == done:
+            raise KeyboardInterrupt
+
+    pytest.raises(KeyboardInterrupt, _scan, folder, progress=progress)
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     """An uninterrupted scan of SPEC."""
@@ -183,12 +193,7 @@ def test_device_fault_mid_scan_then_resume_equals_an_uninterrupted_scan(tmp_path
 @pytest.mark.slow
 def test_ctrl_c_mid_scan_then_resume(tmp_path, reference):
     out = tmp_path / "scan"
-
-    def progress(done, total, cap):
-        if done == 70:
-            raise KeyboardInterrupt
-
-    pytest.raises(KeyboardInterrupt, _scan, out, progress=progress)
+    _interrupt_at(out, 70)
     assert len(_journal(out)["frames"]) == 70
     seen = []
     r = _scan(out, resume=True, progress=lambda d, n, c: seen.append(d))
@@ -199,12 +204,7 @@ def test_ctrl_c_mid_scan_then_resume(tmp_path, reference):
 @pytest.mark.slow
 def test_resume_recaptures_a_damaged_frame_and_cleans_temporaries(tmp_path, reference):
     out = tmp_path / "scan"
-    pytest.raises(
-        KeyboardInterrupt,
-        _scan,
-        out,
-        progress=lambda d, n, c: (_ for _ in ()).throw(KeyboardInterrupt) if d == 50 else None,
-    )
+    _interrupt_at(out, 50)
     entries = _journal(out)["frames"]
     damaged = out / entries[30]["file"]
     damaged.write_bytes(damaged.read_bytes()[:100])  # truncated
@@ -223,12 +223,7 @@ def test_resume_recaptures_a_damaged_frame_and_cleans_temporaries(tmp_path, refe
 @pytest.mark.slow
 def test_resume_refuses_another_plan_or_rig(tmp_path):
     out = tmp_path / "scan"
-    pytest.raises(
-        KeyboardInterrupt,
-        _scan,
-        out,
-        progress=lambda d, n, c: (_ for _ in ()).throw(KeyboardInterrupt) if d == 20 else None,
-    )
+    _interrupt_at(out, 20)
     exc = pytest.raises(ResumeError, _scan, out, plan=Plan(n_dark=5), resume=True).value
     assert "n_dark" in str(exc)
     exc = pytest.raises(
