@@ -23,7 +23,7 @@ from acquisition.capture.run import ScanInterrupted, run_scan
 from acquisition.devices import DeviceDisconnected, DeviceProtocolError, DeviceTimeout
 from acquisition.errors import ReliefscanError, ScanFormatError
 from acquisition.scan import PARTIAL_NAME, load_scan
-from scripts import cli_scan
+from tests.sim_rig import assert_same_frames, simulate_and_scan
 
 ROOT = Path(__file__).resolve().parents[2]
 # 4 darks, 4 azimuths, 2 periods, no color: 108 frames of 56 x 40 px
@@ -87,34 +87,14 @@ def reference(tmp_path_factory):
 
 @pytest.mark.slow
 def test_cli_scan_of_the_simulated_rig_equals_reliefscan_simulate(tmp_path):
-    from scripts.cli import main as cli_main
-
-    sim, scan = tmp_path / "sim", tmp_path / "scan"
-    assert (
-        cli_main(
-            [
-                "simulate",
-                "tablet",
-                str(sim),
-                "--pitch",
-                "0.5",
-                "--azimuths",
-                "4",
-                "--no-color",
-                "-q",
-            ]
-        )
-        == 0
+    A, B = simulate_and_scan(
+        tmp_path,
+        "tablet",
+        ["--pitch", "0.5", "--azimuths", "4", "--no-color"],
+        "sim:tablet,pitch=0.5,azimuths=4,no_color",
     )
-    assert (
-        cli_scan.main(["--rig", "sim:tablet,pitch=0.5,azimuths=4,no_color", str(scan), "-q"]) == 0
-    )
-    A, B = load_scan(sim), load_scan(scan)
-    assert A.manifest["frames"] == B.manifest["frames"]
     for k in ("geometry", "camera", "background", "fringes", "calibration_object"):
         assert A.manifest[k] == B.manifest[k]
-    for fa, fb in zip(A.frames, B.frames):
-        np.testing.assert_array_equal(A.read(fa), B.read(fb), err_msg=fa.file)  # bit-identical
     assert B.metadata["object"] == "simulated tablet"
     assert B.metadata["acquisition"]["plan"]["calibration_order"] == "azimuth"
 
@@ -125,10 +105,8 @@ def test_python_api_with_colors_equals_simulate(tmp_path):
 
     simulate(tmp_path / "sim", quick_config("flat", 0.5, n_azimuths=4, n_periods=2, n_dark=3))
     _scan(tmp_path / "scan", "sim:flat,pitch=0.5,azimuths=4,periods=2,dark=3")
-    A, B = load_scan(tmp_path / "sim"), load_scan(tmp_path / "scan")
-    assert A.manifest["frames"] == B.manifest["frames"] and B.has("background_red")
-    for fa, fb in zip(A.frames, B.frames):
-        np.testing.assert_array_equal(A.read(fa), B.read(fb), err_msg=fa.file)
+    _, B = assert_same_frames(tmp_path / "sim", tmp_path / "scan")
+    assert B.has("background_red")
 
 
 @pytest.mark.slow

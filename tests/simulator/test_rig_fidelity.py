@@ -7,12 +7,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from acquisition.scan import load_scan
 from acquisition.scan.projector_response import ProjectorResponse
 from acquisition.simulator import RIG_PROFILES, Optics, SimulatedRig, quick_config
 from acquisition.simulator.renderer import PRIMARY_IRRADIANCE, airy_intensity, apply_psf, psf_kernel
 from acquisition.simulator.targets import background_plane, make_target, pixel_grid
 from tests.ideal_optics import IDEAL
+from tests.sim_rig import simulate_and_scan
 from tests.simulator.fringes import four_step_phase, plate_phase_shift, wrap
 
 # ----------------------------------------------------------------------------- projector response
@@ -243,48 +243,15 @@ def test_realistic_profile_through_quick_config_and_the_sim_spec():
 
 @pytest.mark.slow  # a realistic scan simulated twice
 def test_realistic_scan_records_the_truth_and_the_sim_rig_renders_it_bit_for_bit(tmp_path):
-    from scripts import cli_scan
-    from scripts.cli import main
-
-    sim, scan = tmp_path / "sim", tmp_path / "scan"
-    assert (
-        main(
-            [
-                "simulate",
-                "flat",
-                str(sim),
-                "--pitch",
-                "0.5",
-                "--azimuths",
-                "4",
-                "--periods",
-                "2",
-                "--rig-profile",
-                "realistic",
-                "--psf",
-                "airy",
-                "-q",
-            ]
-        )
-        == 0
+    A, _ = simulate_and_scan(
+        tmp_path,
+        "flat",
+        ["--pitch", "0.5", "--azimuths", "4", "--periods", "2"]
+        + ["--rig-profile", "realistic", "--psf", "airy"],
+        "sim:flat,pitch=0.5,azimuths=4,periods=2,profile=realistic,psf=airy",
     )
-    assert (
-        cli_scan.main(
-            [
-                "--rig",
-                "sim:flat,pitch=0.5,azimuths=4,periods=2,profile=realistic,psf=airy",
-                str(scan),
-                "-q",
-            ]
-        )
-        == 0
-    )
-    A, B = load_scan(sim), load_scan(scan)
     assert A.geometry.polar_angle_deg == 35.8 and A.geometry.azimuths_deg == (0, 90, 180, 270)
-    assert A.manifest["frames"] == B.manifest["frames"]
-    for fa, fb in zip(A.frames, B.frames):
-        np.testing.assert_array_equal(A.read(fa), B.read(fb), err_msg=fa.file)
-    truth = json.loads((sim / "truth" / "result.json").read_text())
+    truth = json.loads((tmp_path / "sim" / "truth" / "result.json").read_text())
     rig = truth["rig"]
     assert rig["profile"] == "realistic" and rig["polar_angle_true_deg"] == pytest.approx(36.3)
     true = np.array([rig["azimuths_true_deg"][v] for v in ("object", "background", "calibration")])
