@@ -64,7 +64,24 @@ class ScanFormatError(ReliefscanError):
         return (type(self), (self.path, self.problems))
 
 
-class ImageFileError(ReliefscanError):
+class _PathError(ReliefscanError):
+    """What is wrong (``reason``) with one path (``path``); ``str()`` is ``"path: reason"``.
+    The base of :class:`ImageFileError` and :class:`acquisition.safety.OutputSafetyError`."""
+
+    def __init__(self, path: str | os.PathLike, reason: str):
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(self.path, reason)
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.reason}"
+
+    def __reduce__(self):
+        # Exception pickles as cls(*args); keep that working for multiprocessing.
+        return (type(self), (self.path, self.reason))
+
+
+class ImageFileError(_PathError):
     """An image file is missing, of an unsupported kind, truncated or corrupt.
 
     Raised by :mod:`acquisition.scan.imageio`; :class:`acquisition.scan.Scan`
@@ -78,13 +95,5 @@ class ImageFileError(ReliefscanError):
         What is wrong, without the path.
     """
 
-    def __init__(self, path: str | os.PathLike, reason: str):
-        self.path = Path(path)
-        self.reason = reason
-        super().__init__(self.path, reason)
-
     def __str__(self) -> str:
         return f"{self.path}: {' '.join(self.reason.split())}"
-
-    def __reduce__(self):
-        return (type(self), (self.path, self.reason))

@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Sequence
 
-from .errors import ReliefscanError
+from .errors import _PathError
 
 __all__ = [
     "MARKER_NAME",
@@ -78,19 +78,9 @@ _RUN_ID = uuid.uuid4().hex
 _COMMAND: str | None = None
 
 
-class OutputSafetyError(ReliefscanError):
-    """An output would overwrite, contain or lie inside an input, or cannot be written."""
-
-    def __init__(self, path: str | os.PathLike, reason: str):
-        self.path = Path(path)
-        self.reason = reason
-        super().__init__(self.path, reason)
-
-    def __str__(self) -> str:
-        return f"{self.path}: {self.reason}"
-
-    def __reduce__(self):
-        return (type(self), (self.path, self.reason))
+class OutputSafetyError(_PathError):
+    """An output would overwrite, contain or lie inside an input, or cannot be written
+    (``path``: the output or input concerned; ``reason``: why)."""
 
 
 @dataclass(frozen=True)
