@@ -1,5 +1,6 @@
 """Shared helpers of the hostile-input tests (issue 14): running the CLI in process, the
-sha256 snapshot of a folder, the photo folders, and the helpers that break a copy of a scan."""
+sha256 snapshot of a folder, the photo folders, a reconstruction folder of the sphere, and the
+helpers that break a copy of a scan."""
 
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ import numpy as np
 
 from acquisition.scan.imageio import write_png
 from scripts.cli import main
-from tests.photo_sets import LIGHTS, write_photo_set
+from tests.photo_sets import LIGHTS, sphere_normals, write_photo_set
 
 
 def digest(root: Path) -> dict:
@@ -60,6 +61,23 @@ def make_photos(folder: Path, lp: bool = False, bits: int = 16, ext: str = ".png
 
 
 SIM_RIG = "sim:flat,pitch=1.0,no_color,periods=1,azimuths=4,dark=1"
+
+
+def write_sphere_maps(folder: Path, **result) -> Path:
+    """The maps of the 32 x 32 sphere (:func:`~tests.photo_sets.sphere_normals`, albedo 0.5)
+    into the existing ``folder``, with a ``result.json`` of kind ``reconstruction`` holding
+    ``result``'s entries too."""
+    from acquisition.export.outputs import write_maps
+
+    n, inside = sphere_normals()
+    write_maps(
+        folder,
+        n.astype(np.float32),
+        np.full(inside.shape, 0.5, np.float32),
+        inside,
+        {"kind": "reconstruction", "software": {"name": "reliefscan"}, **result},
+    )
+    return folder
 
 
 def manifest(scan: Path) -> dict:

@@ -20,7 +20,7 @@ import pytest
 from scripts.cli import main
 from tests.photo_sets import sphere_normals
 
-from ._hostile_helpers import SIM_RIG, digest, make_photos, refused, run
+from ._hostile_helpers import SIM_RIG, digest, make_photos, refused, run, write_sphere_maps
 
 # ------------------------------------------------------------------- 1. output safety (data loss)
 
@@ -291,22 +291,12 @@ def test_calibrate_outputs_are_checked_before_any_work(work, no_work, capsys):
 
 def _fake_output(folder: Path) -> Path:
     """A minimal fused output folder (height.tif, result.json, maps) for render/export/evaluate."""
-    from acquisition.export.outputs import write_height, write_maps
+    from acquisition.export.outputs import write_height
 
-    n, inside = sphere_normals()
+    _, inside = sphere_normals()
     folder.mkdir(parents=True)
     h = np.where(inside, 1.0, 0.0).astype(np.float32)
-    write_maps(
-        folder,
-        n.astype(np.float32),
-        np.full(inside.shape, 0.5, np.float32),
-        inside,
-        {
-            "kind": "reconstruction",
-            "software": {"name": "reliefscan"},
-            "scan": {"pixel_pitch_mm": 0.5},
-        },
-    )
+    write_sphere_maps(folder, scan={"pixel_pitch_mm": 0.5})
     write_height(folder, "height.tif", h, 0.5)
     return folder
 

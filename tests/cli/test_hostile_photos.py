@@ -19,7 +19,7 @@ import pytest
 from acquisition.scan.imageio import write_png
 from tests.photo_sets import sphere_normals
 
-from ._hostile_helpers import LIGHTS, digest, make_photos, refused, run
+from ._hostile_helpers import LIGHTS, digest, make_photos, refused, run, write_sphere_maps
 
 # ------------------------------------------------------------------------- 4. the Zaber driver
 
@@ -197,7 +197,6 @@ def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_
     """Today: DiLiGenT cat's normals scored against ball's truth without a word."""
     from acquisition.evaluation.figures import EvaluationError
     from acquisition.evaluation.metrics import evaluate
-    from acquisition.export.outputs import write_maps
 
     scipy_io = pytest.importorskip("scipy.io")
     n, inside = sphere_normals()
@@ -210,17 +209,7 @@ def test_evaluate_refuses_another_objects_truth_unless_forced(work, capsys, tmp_
         truths[name] = t
     out = tmp_path / "out"
     out.mkdir()
-    write_maps(
-        out,
-        n.astype(np.float32),
-        np.full(inside.shape, 0.5, np.float32),
-        inside,
-        {
-            "kind": "reconstruction",
-            "software": {"name": "reliefscan"},
-            "photos": {"path": str(truths["catPNG"]), "image_size": [32, 32]},
-        },
-    )
+    write_sphere_maps(out, photos={"path": str(truths["catPNG"]), "image_size": [32, 32]})
     assert evaluate(out, truths["catPNG"])["mean_deg"] < 0.1
     before = digest(tmp_path)
     err = refused(
