@@ -252,26 +252,21 @@ def test_evaluate_refuses_a_simulated_truth_of_another_target(work, capsys, reco
     assert rc == 0, err
 
 
+def _first_light(line: str):
+    """Damage that writes ``line`` for the first light (0.3 0.1 0.9) in light_directions.txt."""
+
+    def damage(p):
+        lights = p / "light_directions.txt"
+        lights.write_text(lights.read_text().replace("0.3 0.1 0.9", line))
+
+    return damage
+
+
 PHOTO_CASES = {
     # name: (damage to the DiLiGenT folder P, text the message must hold)
-    "NaN light": (
-        lambda p: (p / "light_directions.txt").write_text(
-            (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "nan 0.1 0.9")
-        ),
-        "finite",
-    ),
-    "light below the object": (
-        lambda p: (p / "light_directions.txt").write_text(
-            (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1 -0.9")
-        ),
-        "z <= 0",
-    ),
-    "two numbers": (
-        lambda p: (p / "light_directions.txt").write_text(
-            (p / "light_directions.txt").read_text().replace("0.3 0.1 0.9", "0.3 0.1")
-        ),
-        "light_directions.txt:1",
-    ),
+    "NaN light": (_first_light("nan 0.1 0.9"), "finite"),
+    "light below the object": (_first_light("0.3 0.1 -0.9"), "z <= 0"),
+    "two numbers": (_first_light("0.3 0.1"), "light_directions.txt:1"),
     "more names than lights": (
         lambda p: (p / "filenames.txt").write_text(
             (p / "filenames.txt").read_text() + "img_000.png\n"
