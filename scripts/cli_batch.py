@@ -19,6 +19,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from scripts import cli_common
+
 DESCRIPTION = (
     "Reconstruct every scan of a collection (a CSV or TOML file listing scans, or a "
     "folder of scan folders) into OUTROOT/<object>/<face>/ with the options of "
@@ -30,32 +32,17 @@ DESCRIPTION = (
 )
 
 
-def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        v = -1
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return v
-
-
 def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     """Add the ``batch`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
     from scripts import cli_optics
-    from scripts.cli_common import (
-        FRACTION,
-        NON_NEGATIVE,
-        POSITIVE_INT,
-        phase_args,
-        photometric_args,
-        preflight_args,
-    )
+    from scripts.cli_common import POSITIVE_INT, number, preflight_args
+    from scripts.cli_reconstruct import reconstruction_args
 
-    parents = [common_parent] if common_parent is not None else []
-    b = subparsers.add_parser(
+    b = cli_common.add_command(
+        subparsers,
         "batch",
-        parents=parents,
+        common_parent,
+        cmd_batch,
         help="reconstruct a collection of scans (local or Dask cluster)",
         description=DESCRIPTION,
     )
@@ -67,57 +54,9 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     )
     b.add_argument("outroot", type=Path, help="output root: OUTROOT/<object>/<face>/ per item")
     g = b.add_argument_group("reconstruction (as reconstruct)")
-    g.add_argument(
-        "--shadow-fraction",
-        type=FRACTION,
-        default=0.1,
-        help="drop observations below this fraction of the pixel's brightest (default 0.1)",
-    )
-    g.add_argument(
-        "--flatfield-sigma",
-        type=NON_NEGATIVE,
-        default=2.0,
-        help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)",
-    )
-    photometric_args(g)
-    g.add_argument(
-        "--fusion",
-        choices=["lsq", "paper", "sor"],
-        default="lsq",
-        help="fusion method (default lsq; see reconstruct --help)",
-    )
-    phase_args(g)
-    g.add_argument(
-        "--calibration",
-        type=Path,
-        default=None,
-        help="one phase-to-height calibration (reliefscan calibrate) for every scan",
-    )
-    g.add_argument(
-        "--light-geometry",
-        choices=["measured", "nominal"],
-        default="measured",
-        help="light directions measured from each scan (default) or the manifest's",
-    )
-    g.add_argument(
-        "--no-object-visit",
-        action="store_true",
-        help="do not measure the object visit's azimuths from the per-azimuth "
-        "heights' relative tilts nor remove those tilts (as reconstruct)",
-    )
-    g.add_argument(
-        "--azimuth-tolerance",
-        type=float,
-        default=0.1,
-        metavar="DEG",
-        help="warn when a measured azimuth differs from the manifest's by more (0.1°)",
-    )
-    g.add_argument(
-        "--polar-tolerance",
-        type=float,
-        default=0.2,
-        metavar="DEG",
-        help="warn when the measured polar angle differs from the manifest's by more (0.2°)",
+    reconstruction_args(
+        g,
+        calibration_help="one phase-to-height calibration (reliefscan calibrate) for every scan",
     )
     preflight_args(g)
     cli_optics.add_reconstruct_args(b)
@@ -127,7 +66,7 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     )
     c.add_argument(
         "--retries",
-        type=_nonneg_int,
+        type=number(int, low=0, what="an integer >= 0"),
         default=2,
         metavar="N",
         help="run an item again at most N times when its worker died (default 2)",
@@ -176,7 +115,6 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         "(reliefscan merge; each face's pose from its 'pose' field, or its face "
         "name when that is a pose name such as obverse or right-edge)",
     )
-    b.set_defaults(func=cmd_batch)
     return b
 
 
@@ -214,7 +152,7 @@ def cmd_batch(args) -> int:
         command=command,
         merge=args.merge,
     )
-    say = (lambda s: None) if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    say = cli_common.stderr_log(args.quiet)
     records = batch(
         args.collection,
         args.outroot,

@@ -92,11 +92,49 @@ class Progress:
             self.bar = None
 
 
-def init_runtime(args):
-    """Start the Taichi runtime with the command's ``--arch`` and ``--cache-dir``."""
+def add_command(subparsers, name: str, common_parent, func, **kwargs) -> argparse.ArgumentParser:
+    """Add the subcommand ``name``, run by ``func(args)``, to ``subparsers`` and return its
+    parser.
+
+    ``common_parent``: the parent parser of the options every subcommand takes
+    (:func:`common_parser`), or None for a parser without them; ``kwargs`` (``help``,
+    ``description``, ...) go to ``add_parser``.
+    """
+    parents = [common_parent] if common_parent is not None else []
+    p = subparsers.add_parser(name, parents=parents, **kwargs)
+    p.set_defaults(func=func)
+    return p
+
+
+def main_as(command: str, argv: list[str] | None = None) -> int:
+    """``python -m scripts.MODULE [COMMAND] ...``: ``reliefscan COMMAND ...`` (``argv``, default
+    ``sys.argv[1:]``, with ``command`` put first unless it is there), with
+    :func:`scripts.cli.main`'s exit-status contract."""
+    from scripts.cli import main as reliefscan
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] != [command]:
+        argv = [command, *argv]
+    return reliefscan(argv)
+
+
+def init_runtime(args, **options):
+    """Start the Taichi runtime with the command's ``--arch`` and ``--cache-dir`` (their
+    defaults on a parser without the common options); ``options`` (``kernel_profiler``) go to
+    :func:`kernels.runtime.init`.  Returns its :class:`~kernels.runtime.RuntimeInfo`."""
     from kernels import runtime
 
-    runtime.init(args.arch, cache_dir=args.cache_dir, debug=False)
+    return runtime.init(
+        getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None), **options
+    )
+
+
+def stderr_log(quiet: bool):
+    """A ``log(line)`` that prints the line to stderr (flushed), or does nothing with
+    ``quiet``."""
+    if quiet:
+        return lambda line: None
+    return lambda line: print(line, file=sys.stderr, flush=True)
 
 
 def recorder(args):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 
+from scripts import cli_common
 from scripts.cli_common import EXIT_OK
 
 DESCRIPTION = (
@@ -23,10 +24,11 @@ DESCRIPTION = (
 
 def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     """Add the ``devices`` subcommand to ``subparsers``."""
-    parents = [common_parent] if common_parent is not None else []
-    d = subparsers.add_parser(
+    d = cli_common.add_command(
+        subparsers,
         "devices",
-        parents=parents,
+        common_parent,
+        cmd_devices,
         help="list attached cameras, serial ports and displays (for writing a rig file)",
         description=DESCRIPTION,
     )
@@ -43,7 +45,6 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         help="open each OpenCV camera to read its frame size (and, where there is "
         "no /sys/class/video4linux, try camera indices 0-3)",
     )
-    d.set_defaults(func=cmd_devices)
     return d
 
 

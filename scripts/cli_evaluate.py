@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 from scripts import cli_common
@@ -13,20 +12,23 @@ def register(sub, common) -> None:
     """Add ``validate``, ``evaluate`` and ``paper`` to ``sub``."""
     from acquisition.simulator import TARGETS
 
-    v = sub.add_parser(
+    v = cli_common.add_command(
+        sub,
         "validate",
-        parents=[common],
+        common,
+        cmd_validate,
         help="check a scan folder",
         description="Validate a scan's manifest and frame headers; --deep decodes every frame.",
     )
     v.add_argument("scan", type=Path)
     v.add_argument("--deep", action="store_true", help="decode every frame")
     v.add_argument("--json", action="store_true", help="machine-readable output")
-    v.set_defaults(func=cmd_validate)
 
-    e = sub.add_parser(
+    e = cli_common.add_command(
+        sub,
         "evaluate",
-        parents=[common],
+        common,
+        cmd_evaluate,
         help="accuracy of a reconstruction against a truth",
         description="The paper's accuracy figures against a simulated truth (SCAN/truth): "
         "normal angular errors; height deviations of the structured light and the "
@@ -60,11 +62,12 @@ def register(sub, common) -> None:
         help="compare even when OUT/result.json says OUT was made from another object "
         "than the truth's (sizes must still match)",
     )
-    e.set_defaults(func=cmd_evaluate)
 
-    pa = sub.add_parser(
+    pa = cli_common.add_command(
+        sub,
         "paper",
-        parents=[common],
+        common,
+        cmd_paper,
         help="the paper's Section 4 experiments, ours beside theirs",
         description="Simulate the paper's targets with the paper's rig (26.8 µm, "
         "35.8°, 12 azimuths), reconstruct and evaluate them, and print "
@@ -96,7 +99,6 @@ def register(sub, common) -> None:
     pa.add_argument(
         "--markdown", type=Path, default=None, help="write the table as a markdown file"
     )
-    pa.set_defaults(func=cmd_paper)
 
 
 def cmd_validate(args) -> int:
@@ -265,11 +267,7 @@ def cmd_paper(args) -> int:
         if path is not None:
             safety.check_file_output(path, inputs, what=what)
     cli_common.init_runtime(args)
-    say = (
-        (lambda line: None)
-        if args.quiet
-        else (lambda line: print(line, file=sys.stderr, flush=True))
-    )
+    say = cli_common.stderr_log(args.quiet)
     report = run_paper(
         args.work_dir,
         targets=targets,

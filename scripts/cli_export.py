@@ -9,9 +9,11 @@ from scripts import cli_common
 
 def register(sub, common) -> None:
     """Add ``render`` and ``export`` to ``sub``."""
-    rd = sub.add_parser(
+    rd = cli_common.add_command(
+        sub,
         "render",
-        parents=[common],
+        common,
+        cmd_render,
         help="relit rendering of a reconstructed surface",
         description="Render OUT/height.tif with its colour (or albedo) under a "
         "directional light with cast shadows: the view the paper compares "
@@ -47,11 +49,12 @@ def register(sub, common) -> None:
         default=None,
         help="output file (default OUT/render_az{A}_el{E}.png)",
     )
-    rd.set_defaults(func=cmd_render)
 
-    ex = sub.add_parser(
+    ex = cli_common.add_command(
+        sub,
         "export",
-        parents=[common],
+        common,
+        cmd_export,
         help="write the surface as PLY, OBJ, GLB or STL, or a PTM for RTIViewer",
         description="Mesh OUT/height.tif (mm, with colours and normals) into the "
         "format given by the file suffix: .ply (binary, GigaMesh/MeshLab "
@@ -82,7 +85,6 @@ def register(sub, common) -> None:
         action="store_true",
         help=".ptm: add the fitted Ward specular lobe (the viewer's Ward mode)",
     )
-    ex.set_defaults(func=cmd_export)
 
 
 def cmd_render(args) -> int:

@@ -15,7 +15,8 @@ import sys
 import time
 from pathlib import Path
 
-EXIT_OK = 0
+from scripts import cli_common
+from scripts.cli_common import EXIT_OK
 
 MERGE_DESCRIPTION = (
     "Register the faces of one object (reconstruction folders, e.g. the obverse, the reverse "
@@ -34,10 +35,11 @@ def _poses_arg(text: str):
 
 def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     """Add ``merge``, ``simulate-solid`` and ``render-mesh`` to ``subparsers``."""
-    parents = [common_parent] if common_parent is not None else []
-    m = subparsers.add_parser(
+    m = cli_common.add_command(
+        subparsers,
         "merge",
-        parents=parents,
+        common_parent,
+        cmd_merge,
         help="merge the faces of an object into one watertight model",
         description=MERGE_DESCRIPTION,
     )
@@ -83,11 +85,12 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     m.add_argument(
         "--no-truth", action="store_true", help="skip the comparison with a simulated solid's truth"
     )
-    m.set_defaults(func=cmd_merge)
 
-    s = subparsers.add_parser(
+    s = cli_common.add_command(
+        subparsers,
         "simulate-solid",
-        parents=parents,
+        common_parent,
+        cmd_simulate_solid,
         help="simulate scans of the closed tablet in several poses",
         description="Simulate the closed tablet (wedges on every face) "
         "lying in each pose: DIR/POSE is a scan folder "
@@ -132,11 +135,12 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         "with --reconstruct, is renamed into place only when complete) and do "
         "the rest: an interrupted long run goes on where it stopped",
     )
-    s.set_defaults(func=cmd_simulate_solid)
 
-    r = subparsers.add_parser(
+    r = cli_common.add_command(
+        subparsers,
         "render-mesh",
-        parents=parents,
+        common_parent,
+        cmd_render_mesh,
         help="six-direction render of a closed mesh",
         description="Render a PLY model from its six sides (obverse, "
         "reverse, four edges) into one PNG.",
@@ -146,7 +150,6 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         "-o", "--output", type=Path, default=None, help="PNG to write (default MESH.views.png)"
     )
     r.add_argument("--tile", type=int, default=320, help="pixels per view (default 320)")
-    r.set_defaults(func=cmd_render_mesh)
     return m
 
 
@@ -236,9 +239,7 @@ def cmd_simulate_solid(args) -> int:
     rng = np.random.default_rng(args.seed)
     args.dir.mkdir(parents=True, exist_ok=True)
     if not args.truth_only or args.reconstruct:
-        from kernels import runtime
-
-        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+        cli_common.init_runtime(args)
     for name in poses:
         base = pose_for(name, mesh[0])
         rot = perturbed(np.eye(4), args.tilt, 0.0, rng)[:3, :3] @ base.rotation

@@ -15,6 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from scripts import cli_common
 from scripts.cli_common import EXIT_OK
 
 DESCRIPTION = (
@@ -29,10 +30,11 @@ DESCRIPTION = (
 
 def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     """Add ``calibrate-camera`` to ``subparsers``."""
-    parents = [common_parent] if common_parent is not None else []
-    c = subparsers.add_parser(
+    c = cli_common.add_command(
+        subparsers,
         "calibrate-camera",
-        parents=parents,
+        common_parent,
+        cmd_calibrate_camera,
         help="measure the camera PSF from a slanted-edge frame",
         description=DESCRIPTION,
     )
@@ -81,7 +83,6 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         help="--rig: the edge's angle from the pixel columns (default 5)",
     )
     c.add_argument("--overwrite", action="store_true", help="replace an existing file")
-    c.set_defaults(func=cmd_calibrate_camera)
     return c
 
 

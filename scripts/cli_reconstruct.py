@@ -10,67 +10,21 @@ from scripts import cli_common
 
 def register(sub, common) -> None:
     """Add ``reconstruct``, ``calibrate`` and ``photometric`` to ``sub``."""
-    r = sub.add_parser(
+    r = cli_common.add_command(
+        sub,
         "reconstruct",
-        parents=[common],
+        common,
+        cmd_reconstruct,
         help="reconstruct a scan folder",
         description="Corrections and photometric stereo on a scan folder; writes "
         "normals.png, albedo.png, mask.png and result.json into OUT.",
     )
     r.add_argument("scan", type=Path, help="scan folder (with scan.json)")
     r.add_argument("out", type=Path, help="output folder (must be empty or absent)")
-    _shadow_fraction_arg(r)
-    r.add_argument(
-        "--flatfield-sigma",
-        type=cli_common.NON_NEGATIVE,
-        default=2.0,
-        help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)",
-    )
-    cli_common.photometric_args(r)
-    r.add_argument(
-        "--fusion",
-        choices=["lsq", "paper", "sor"],
-        default="lsq",
-        help="fusion: weighted least squares solved by multigrid CG (default), the "
-        "paper's sweep of Eq. 9-15, or red-black SOR on the paper's energy",
-    )
-    cli_common.phase_args(r)
-    r.add_argument(
-        "--calibration",
-        type=Path,
-        default=None,
-        help="phase-to-height calibration from `reliefscan calibrate` (default: the "
-        "scan's own calibration frames, else the nominal geometry)",
-    )
-    r.add_argument(
-        "--light-geometry",
-        choices=["measured", "nominal"],
-        default="measured",
-        help="light directions of photometric stereo: measured from the scan "
-        "(azimuths from the reference-plane fringes, the polar angle from the "
-        "calibration constants; default) or the manifest's nominal ones",
-    )
-    r.add_argument(
-        "--no-object-visit",
-        action="store_true",
-        help="do not measure the object visit's azimuths from the per-azimuth "
-        "heights' relative tilts (the stage's repeatability since the "
-        "reference-plane visit) nor remove those tilts from the heights",
-    )
-    r.add_argument(
-        "--azimuth-tolerance",
-        type=float,
-        default=0.1,
-        metavar="DEG",
-        help="warn when a measured azimuth differs from the manifest's by more (default 0.1°)",
-    )
-    r.add_argument(
-        "--polar-tolerance",
-        type=float,
-        default=0.2,
-        metavar="DEG",
-        help="warn when the measured polar angle differs from the manifest's by "
-        "more (default 0.2°)",
+    reconstruction_args(
+        r,
+        calibration_help="phase-to-height calibration from `reliefscan calibrate` (default: "
+        "the scan's own calibration frames, else the nominal geometry)",
     )
     _overwrite_arg(r)
     cli_common.preflight_args(r)
@@ -78,11 +32,12 @@ def register(sub, common) -> None:
     from scripts import cli_optics
 
     cli_optics.add_reconstruct_args(r)
-    r.set_defaults(func=cmd_reconstruct)
 
-    c = sub.add_parser(
+    c = cli_common.add_command(
+        sub,
         "calibrate",
-        parents=[common],
+        common,
+        cmd_calibrate,
         help="phase-to-height calibration from a scan",
         description="Measure the phase-to-height constant per azimuth from a scan's "
         "flat calibration object of known height and store it for later "
@@ -99,11 +54,12 @@ def register(sub, common) -> None:
         "period, flat-fields) in CALIBRATION.maps/: reconstruct --calibration then "
         "reads no reference-plane or background frames of later scans",
     )
-    c.set_defaults(func=cmd_calibrate)
 
-    ph = sub.add_parser(
+    ph = cli_common.add_command(
+        sub,
         "photometric",
-        parents=[common],
+        common,
+        cmd_photometric,
         help="photometric stereo on photographs with known light directions",
         description="Photometric stereo on a folder of photographs: the DiLiGenT "
         "layout (filenames.txt, light_directions.txt, "
@@ -133,7 +89,59 @@ def register(sub, common) -> None:
     )
     cli_common.preflight_args(ph)
     cli_common.recording_args(ph, spawn=False)
-    ph.set_defaults(func=cmd_photometric)
+
+
+def reconstruction_args(p, calibration_help: str) -> None:
+    """Add the options :func:`reconstruct_config` reads (but the camera optics' of
+    :func:`scripts.cli_optics.add_reconstruct_args`) and ``--calibration``: reconstruct's and
+    batch's (``calibration_help``: which scans the calibration applies to)."""
+    _shadow_fraction_arg(p)
+    p.add_argument(
+        "--flatfield-sigma",
+        type=cli_common.NON_NEGATIVE,
+        default=2.0,
+        help="Gaussian σ in pixels smoothing the white background (default 2; 0 = off)",
+    )
+    cli_common.photometric_args(p)
+    p.add_argument(
+        "--fusion",
+        choices=["lsq", "paper", "sor"],
+        default="lsq",
+        help="fusion: weighted least squares solved by multigrid CG (default), the "
+        "paper's sweep of Eq. 9-15, or red-black SOR on the paper's energy",
+    )
+    cli_common.phase_args(p)
+    p.add_argument("--calibration", type=Path, default=None, help=calibration_help)
+    p.add_argument(
+        "--light-geometry",
+        choices=["measured", "nominal"],
+        default="measured",
+        help="light directions of photometric stereo: measured from the scan "
+        "(azimuths from the reference-plane fringes, the polar angle from the "
+        "calibration constants; default) or the manifest's nominal ones",
+    )
+    p.add_argument(
+        "--no-object-visit",
+        action="store_true",
+        help="do not measure the object visit's azimuths from the per-azimuth "
+        "heights' relative tilts (the stage's repeatability since the "
+        "reference-plane visit) nor remove those tilts from the heights",
+    )
+    p.add_argument(
+        "--azimuth-tolerance",
+        type=float,
+        default=0.1,
+        metavar="DEG",
+        help="warn when a measured azimuth differs from the manifest's by more (default 0.1°)",
+    )
+    p.add_argument(
+        "--polar-tolerance",
+        type=float,
+        default=0.2,
+        metavar="DEG",
+        help="warn when the measured polar angle differs from the manifest's by "
+        "more (default 0.2°)",
+    )
 
 
 def _shadow_fraction_arg(p) -> None:

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+from scripts import cli_common
 from scripts.cli_common import EXIT_OK
 
 DESCRIPTION = (
@@ -29,10 +30,11 @@ DESCRIPTION = (
 
 def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     """Add the ``scan`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
-    parents = [common_parent] if common_parent is not None else []
-    s = subparsers.add_parser(
+    s = cli_common.add_command(
+        subparsers,
         "scan",
-        parents=parents,
+        common_parent,
+        cmd_scan,
         help="acquire a scan with a rig (real or simulated); resumable",
         description=DESCRIPTION,
     )
@@ -79,11 +81,12 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         "(from reliefscan calibrate-projector), or measure it first with "
         "'ramp'; recorded in the manifest (the plan's projector_calibration)",
     )
-    s.set_defaults(func=cmd_scan)
 
-    c = subparsers.add_parser(
+    c = cli_common.add_command(
+        subparsers,
         "calibrate-projector",
-        parents=parents,
+        common_parent,
+        cmd_calibrate_projector,
         help="measure the projector's intensity response (gray ramp on the background)",
         description="Cap the lens for dark frames, then show a gray ramp (>= 17 levels from 0 "
         "to 1, 8-bit) on the bare white background and fit the projector's "
@@ -116,7 +119,6 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         help="frames per gray level, averaged (the projector flickers; default 4)",
     )
     c.add_argument("--overwrite", action="store_true", help="replace an existing file")
-    c.set_defaults(func=cmd_calibrate_projector)
     return s
 
 
@@ -161,9 +163,7 @@ def _init_sim_runtime(args) -> None:
     """The simulator renders with Taichi kernels (shadows): initialize it for simulated rigs."""
     rig_text = str(args.rig)
     if rig_text.startswith("sim:") or (rig_text.endswith(".toml") and _is_simulated_file(rig_text)):
-        from kernels import runtime
-
-        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+        cli_common.init_runtime(args)
 
 
 class _Bar:
@@ -226,11 +226,7 @@ def cmd_scan(args) -> int:
     inputs = rig_inputs(args.rig) + ([Input(args.plan, "plan file")] if args.plan else [])
     check_scan_folder(args.out, inputs, overwrite=args.overwrite)  # before a device moves
     quiet = getattr(args, "quiet", False)
-    rig_text = str(args.rig)
-    if rig_text.startswith("sim:") or (rig_text.endswith(".toml") and _is_simulated_file(rig_text)):
-        from kernels import runtime
-
-        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+    _init_sim_runtime(args)
     bar = _Bar(quiet)
     t = time.perf_counter()
     try:
@@ -279,12 +275,7 @@ def _is_simulated_file(path) -> bool:
 def main(argv: list[str] | None = None) -> int:
     """``python -m scripts.cli_scan [scan] --rig RIG OUT ...``: ``reliefscan scan ...``
     (:func:`scripts.cli.main`, its exit-status contract: 0, 2 bad input, 130 Ctrl-C)."""
-    from scripts.cli import main as reliefscan
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] != ["scan"]:
-        argv = ["scan", *argv]
-    return reliefscan(argv)
+    return cli_common.main_as("scan", argv)
 
 
 if __name__ == "__main__":

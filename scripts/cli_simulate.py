@@ -12,9 +12,11 @@ def register(sub, common) -> None:
     """Add ``simulate`` to ``sub`` (``common``: the shared options' parent parser)."""
     from acquisition.simulator import TARGETS
 
-    s = sub.add_parser(
+    s = cli_common.add_command(
+        sub,
         "simulate",
-        parents=[common],
+        common,
+        cmd_simulate,
         help="render a simulated scan of a built-in target",
         description="Render a scan (format v1) of a built-in target with the paper's "
         "rig, and its ground truth in SCAN/truth.",
@@ -171,7 +173,6 @@ def register(sub, common) -> None:
         "off the pixel axes, for the camera PSF measured from the scan "
         "(realistic: 5 mm; 0 = a bare plate)",
     )
-    s.set_defaults(func=cmd_simulate)
 
 
 def cmd_simulate(args) -> int:

@@ -17,6 +17,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from scripts import cli_common
 from scripts.cli_common import EXIT_OK
 
 DESCRIPTION = (
@@ -30,10 +31,11 @@ DESCRIPTION = (
 
 def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
     """Add the ``view`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
-    parents = [common_parent] if common_parent is not None else []
-    v = subparsers.add_parser(
+    v = cli_common.add_command(
+        subparsers,
         "view",
-        parents=parents,
+        common_parent,
+        cmd_view,
         help="write an offline relighting viewer (OUT/viewer/index.html)",
         description=DESCRIPTION,
     )
@@ -64,7 +66,6 @@ def register(subparsers, common_parent: argparse.ArgumentParser | None = None):
         default=250_000,
         help="most vertices of the 3D tab's mesh (default 250000)",
     )
-    v.set_defaults(func=cmd_view)
     return v
 
 

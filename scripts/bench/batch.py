@@ -296,13 +296,15 @@ def cmd(args) -> int:
     """``reliefscan bench --batch`` (dispatched from :func:`scripts.bench.cmd_bench`)."""
     import tempfile
 
+    from scripts.cli_common import stderr_log
+
     work = (
         Path(args.work_dir)
         if args.work_dir
         else Path(tempfile.gettempdir()) / "reliefscan-bench-batch"
     )
     quiet = getattr(args, "quiet", False)
-    log = (lambda s: None) if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    log = stderr_log(quiet)
     res = run(
         work,
         args.batch_scans,

@@ -1,7 +1,6 @@
 """``reliefscan bench``: the command (options, the table, the JSON report) and its dispatch to
 the end-to-end, real-fringe and batch benchmarks."""
 
-import argparse
 import shutil
 import sys
 import tempfile
@@ -9,6 +8,7 @@ import time
 from pathlib import Path
 
 from acquisition.errors import InputValueError
+from scripts import cli_common
 from scripts.bench.common import (
     COPY_PLANES,
     DEFAULT_SIZES,
@@ -21,8 +21,8 @@ from scripts.bench.common import (
     parse_sizes,
 )
 from scripts.bench.specs import KERNELS
-from scripts.bench.suite import Log, profiler_on, run_suite
-from scripts.cli_common import EXIT_OK
+from scripts.bench.suite import profiler_on, run_suite
+from scripts.cli_common import EXIT_OK, POSITIVE_INT
 
 DESCRIPTION = (
     "Benchmark every compute kernel (Lambertian solve, Ward fit and normal search, "
@@ -117,7 +117,6 @@ def _check_outputs(args) -> None:
 
 
 def cmd_bench(args) -> int:
-    from kernels import runtime
     from scripts.bench.benchmarking import (
         PeakMemory,
         args_dict,
@@ -156,14 +155,14 @@ def cmd_bench(args) -> int:
             run as run_phase_real,  # lazily: only for this
         )
 
-        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+        cli_common.init_runtime(args)
         folder = None if args.phase_real is True else args.phase_real
         run_phase_real(folder, args.json, quiet=getattr(args, "quiet", False))
         return EXIT_OK
     if getattr(args, "photometric_real", None) is not None:  # issue 18
         from scripts.bench.photometric_real import run as run_photos  # lazily: only for this
 
-        runtime.init(getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None))
+        cli_common.init_runtime(args)
         folder = None if args.photometric_real is True else args.photometric_real
         run_photos(
             folder,
@@ -180,12 +179,8 @@ def cmd_bench(args) -> int:
     if repeats < 1 or numpy_repeats < 1:
         raise InputValueError("--repeats and --numpy-repeats must be >= 1")
     _check_outputs(args)  # before any work
-    log = Log(getattr(args, "quiet", False))
-    info = runtime.init(
-        getattr(args, "arch", None),
-        cache_dir=getattr(args, "cache_dir", None),
-        kernel_profiler=bool(args.profile),
-    )
+    log = cli_common.stderr_log(getattr(args, "quiet", False))
+    info = cli_common.init_runtime(args, kernel_profiler=bool(args.profile))
     profile = bool(args.profile) and profiler_on()
     t0 = time.perf_counter()
     results = run_suite(
@@ -242,7 +237,7 @@ def cmd_bench(args) -> int:
                 repeats=args.e2e_repeats,
                 scan_dir=args.scan_dir,
                 calibration_file=args.calibration_file,
-                log=lambda line: print(line, file=sys.stderr, flush=True),
+                log=cli_common.stderr_log(False),
             )
         finally:
             if not args.work_dir:
@@ -265,21 +260,15 @@ def cmd_bench(args) -> int:
 # ----------------------------------------------------------------------------------------------
 
 
-def positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        v = 0
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return v
-
-
 def register(subparsers, common_parent=None):
     """Add the ``bench`` subcommand to ``subparsers`` (``common_parent``: shared options)."""
-    parents = [common_parent] if common_parent is not None else []
-    b = subparsers.add_parser(
-        "bench", parents=parents, help="benchmark the compute kernels", description=DESCRIPTION
+    b = cli_common.add_command(
+        subparsers,
+        "bench",
+        common_parent,
+        cmd_bench,
+        help="benchmark the compute kernels",
+        description=DESCRIPTION,
     )
     b.add_argument(
         "--sizes",
@@ -335,7 +324,7 @@ def register(subparsers, common_parent=None):
     )
     b.add_argument(
         "--e2e-repeats",
-        type=positive_int,
+        type=POSITIVE_INT,
         default=1,
         help="timed end-to-end runs, each a fresh process (default 1)",
     )
@@ -405,19 +394,13 @@ def register(subparsers, common_parent=None):
         metavar="FILE",
         help="write every figure, machine info, versions and commit here",
     )
-    b.set_defaults(func=cmd_bench)
     return b
 
 
 def main(argv=None) -> int:
     """``python -m scripts.bench [bench] [options]``: ``reliefscan bench ...``
     (:func:`scripts.cli.main`, its exit-status contract: 0, 2 bad input, 1 internal error)."""
-    from scripts.cli import main as reliefscan
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] != ["bench"]:
-        argv = ["bench", *argv]
-    return reliefscan(argv)
+    return cli_common.main_as("bench", argv)
 
 
 if __name__ == "__main__":

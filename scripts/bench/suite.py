@@ -1,8 +1,6 @@
 """Running the suite: one case at a time, timed interleaved with its numpy version and the
 copy yardstick, within the available memory."""
 
-import sys
-
 import numpy as np
 
 from scripts.bench.cases_fusion import LSQ_NUMPY_PIXELS
@@ -16,19 +14,11 @@ from scripts.bench.common import (
     Scenes,
 )
 from scripts.bench.specs import KERNELS, KernelSpec
+from scripts.cli_common import stderr_log
 
 # ----------------------------------------------------------------------------------------------
 # Running the suite
 # ----------------------------------------------------------------------------------------------
-
-
-class Log:
-    def __init__(self, quiet):
-        self.quiet = quiet
-
-    def __call__(self, msg):
-        if not self.quiet:
-            print(msg, file=sys.stderr, flush=True)
 
 
 def profiler_on() -> bool:
@@ -223,7 +213,7 @@ def run_suite(sizes, kernels, repeats, numpy_repeats, seed=0, profile=False, log
     """Time ``kernels`` at ``sizes`` ([(label, rows, cols)]).  Returns the JSON's ``sizes``."""
     from scripts.bench.benchmarking import PeakMemory, mem_available_bytes, timing_stats
 
-    log = log or Log(True)
+    log = log or stderr_log(True)
     memory = PeakMemory()
     results = {}
     for label, h, w in sizes:
