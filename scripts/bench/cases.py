@@ -16,6 +16,7 @@ from scripts.bench.common import (
     agreement,
     crop_rows,
     nan_pattern_diff,
+    reference_case,
     ward_scene,
 )
 
@@ -38,22 +39,15 @@ def setup_lambertian(sc: Scenes) -> Case:
         diff = np.abs(out.normals[:rows][both] - ref.normals[both]).max(axis=-1)
         return agreement(diff, 1e-4, int(np.sum(valid != ref.valid)), valid.size, "normal")
 
-    return Case(
-        taichi=lambda: solve.run(),
-        numpy_parts=[
-            (
-                "lambertian_stereo_reference",
-                last.keep(
-                    "numpy",
-                    lambda: lambertian.lambertian_stereo_reference(images[:, :rows], lights),
-                ),
-                h / rows,
-            )
-        ],
-        numpy_pixels=rows * w,
+    return reference_case(
+        sc,
+        last,
+        lambda: solve.run(),
+        "lambertian_stereo_reference",
+        lambda: lambertian.lambertian_stereo_reference(images[:, :rows], lights),
+        rows=rows,
         check=check,
         timed="LambertianSolve.run: the kernel on prepared inputs into preallocated outputs",
-        numpy_timed="lambertian_stereo_reference",
     )
 
 
@@ -208,21 +202,13 @@ def setup_carre(sc: Scenes) -> Case:
         mism = int(np.sum(out.saturated[:rows] != ref.saturated))
         return agreement(d, 1e-4, mism, ref.saturated.size, "rad (wrapped)")
 
-    return Case(
-        taichi=kernel.launch,
-        numpy_parts=[
-            (
-                "carre_phase_reference",
-                last.keep(
-                    "numpy",
-                    lambda: sl.carre_phase_reference(
-                        frames[:, :rows], step_rad=NOMINAL_STEP, saturation=1.0
-                    ),
-                ),
-                h / rows,
-            )
-        ],
-        numpy_pixels=rows * w,
+    return reference_case(
+        sc,
+        last,
+        kernel.launch,
+        "carre_phase_reference",
+        lambda: sl.carre_phase_reference(frames[:, :rows], step_rad=NOMINAL_STEP, saturation=1.0),
+        rows=rows,
         check=check,
         timed="structured_light.CarreKernel.launch: the kernel on prepared frames, step given",
         numpy_timed="carre_phase_reference, step given",
@@ -251,12 +237,12 @@ def _setup_known_step(sc: Scenes, estimator: str, outputs) -> Case:
         return agreement(d, 1e-4, 0, 1, "rad (wrapped)")
 
     names = ", ".join(outputs)
-    return Case(
-        taichi=kernel.launch,
-        numpy_parts=[
-            ("atan2(I3 - I1, I0 - I2)", last.keep("numpy", lambda: _one_liner(frames)), 1.0)
-        ],
-        numpy_pixels=h * w,
+    return reference_case(
+        sc,
+        last,
+        kernel.launch,
+        "atan2(I3 - I1, I0 - I2)",
+        lambda: _one_liner(frames),
         check=check,
         timed=f"structured_light.PhaseKernel(estimator={estimator!r}, outputs=({names})).launch",
         numpy_timed="the numpy one-liner np.arctan2(I3 - I1, I0 - I2) (phase only)",
@@ -289,19 +275,15 @@ def setup_unwrap(sc: Scenes) -> Case:
         mism += int(np.sum(out.order_error[:rows] != ref.order_error))
         return agreement(d, 1e-4, mism, 2 * n, "rad")
 
-    return Case(
-        taichi=kernel.launch,
-        numpy_parts=[
-            (
-                "unwrap_phase_reference",
-                last.keep("numpy", lambda: sl.unwrap_phase_reference(wrapped[:, :rows], periods)),
-                h / rows,
-            )
-        ],
-        numpy_pixels=rows * w,
+    return reference_case(
+        sc,
+        last,
+        kernel.launch,
+        "unwrap_phase_reference",
+        lambda: sl.unwrap_phase_reference(wrapped[:, :rows], periods),
+        rows=rows,
         check=check,
         timed=f"structured_light.UnwrapKernel.launch: the kernel on {N_LEVELS} prepared levels",
-        numpy_timed="unwrap_phase_reference",
         extra={"levels": N_LEVELS},
     )
 
@@ -321,21 +303,14 @@ def setup_select(sc: Scenes) -> Case:
         mism += int(np.sum(got.n_agree[:rows] != ref.n_agree))
         return agreement(d, 1e-5, mism, 2 * n, "mm")
 
-    return Case(
-        taichi=last.keep("taichi", lambda: sl.select_height(heights, modulation)),
-        numpy_parts=[
-            (
-                "select_height_reference",
-                last.keep(
-                    "numpy",
-                    lambda: sl.select_height_reference(heights[:, :rows], modulation[:, :rows]),
-                ),
-                h / rows,
-            )
-        ],
-        numpy_pixels=rows * w,
+    return reference_case(
+        sc,
+        last,
+        last.keep("taichi", lambda: sl.select_height(heights, modulation)),
+        "select_height_reference",
+        lambda: sl.select_height_reference(heights[:, :rows], modulation[:, :rows]),
+        rows=rows,
         check=check,
         timed=f"select_height over {N_AZIMUTHS} azimuths (checks, output allocation, kernel)",
-        numpy_timed="select_height_reference",
         extra={"azimuths": N_AZIMUTHS},
     )

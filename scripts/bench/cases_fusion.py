@@ -15,6 +15,7 @@ from scripts.bench.common import (
     crop_rows,
     fusion_scene,
     nan_pattern_diff,
+    reference_case,
 )
 
 
@@ -32,12 +33,12 @@ def setup_fried(sc: Scenes) -> Case:
 
     # Block-wise with a propagation of block means across holes: a crop would change the
     # result, so the numpy version always runs on the whole frame.
-    return Case(
-        taichi=last.keep("taichi", start.solve),
-        numpy_parts=[
-            ("FriedStart.solve_reference", last.keep("numpy", start.solve_reference), 1.0)
-        ],
-        numpy_pixels=sc.height * sc.width,
+    return reference_case(
+        sc,
+        last,
+        last.keep("taichi", start.solve),
+        "FriedStart.solve_reference",
+        start.solve_reference,
         check=check,
         timed=(
             "fusion.FriedStart.solve: the block-solve kernel and the host's block-mean pass, "
@@ -65,21 +66,12 @@ def setup_fusion_sweep(sc: Scenes) -> Case:
         d, mism, n = nan_pattern_diff(once.height(), last["numpy"].height)
         return agreement(d, 1e-4, mism, n, "mm")
 
-    return Case(
-        taichi=lambda: solver.sweep("paper"),
-        numpy_parts=[
-            (
-                "fusion_sweep_reference",
-                last.keep(
-                    "numpy",
-                    lambda: fusion.fusion_sweep_reference(
-                        h0, normals, h_sl_f, chi, valid, method="paper"
-                    ),
-                ),
-                1.0,
-            )
-        ],
-        numpy_pixels=sc.height * sc.width,
+    return reference_case(
+        sc,
+        last,
+        lambda: solver.sweep("paper"),
+        "fusion_sweep_reference",
+        lambda: fusion.fusion_sweep_reference(h0, normals, h_sl_f, chi, valid, method="paper"),
         check=check,
         timed="fusion.SweepSolver.sweep('paper'): one Jacobi sweep on device buffers",
         numpy_timed=(
@@ -123,24 +115,18 @@ def setup_fusion_lsq(sc: Scenes) -> Case:
         d, mism, n = nan_pattern_diff(got.height, last["numpy"]["height"])
         return agreement(d, 2e-4, mism, n, "mm")
 
-    return Case(
-        taichi=last.keep(
+    return reference_case(
+        sc,
+        last,
+        last.keep(
             "taichi", lambda: fusion.fuse_lsq(normals, h_sl, chi, sl_uncertainty=unc, valid=valid)
         ),
-        numpy_parts=[
-            (
-                "fuse_lsq_reference (scipy spsolve, top crop; time scaled by area, "
-                "which flatters a direct solve)",
-                last.keep(
-                    "numpy",
-                    lambda: fusion.fuse_lsq_reference(
-                        normals[crop], h_sl[crop], chi, sl_uncertainty=unc[crop], valid=valid[crop]
-                    ),
-                ),
-                h / rows,
-            )
-        ],
-        numpy_pixels=rows * w,
+        "fuse_lsq_reference (scipy spsolve, top crop; time scaled by area, "
+        "which flatters a direct solve)",
+        lambda: fusion.fuse_lsq_reference(
+            normals[crop], h_sl[crop], chi, sl_uncertainty=unc[crop], valid=valid[crop]
+        ),
+        rows=rows,
         check=check,
         timed=(
             "fusion.fuse_lsq: the whole least-squares fusion (terms, weights, multigrid-CG "
@@ -206,23 +192,14 @@ def setup_color(sc: Scenes) -> Case:
         d, mism, n = nan_pattern_diff(got[:rows], ref)
         return agreement(d, 1e-5, mism, n, "reflectance")
 
-    return Case(
-        taichi=last.keep("taichi", lambda: color.color_map(albedo, red, green, blue)),
-        numpy_parts=[
-            (
-                "color_map_reference",
-                last.keep(
-                    "numpy",
-                    lambda: reference(
-                        albedo[:rows], red[:, :rows], green[:, :rows], blue[:, :rows]
-                    ),
-                ),
-                h / rows,
-            )
-        ],
-        numpy_pixels=rows * w,
+    return reference_case(
+        sc,
+        last,
+        last.keep("taichi", lambda: color.color_map(albedo, red, green, blue)),
+        "color_map_reference",
+        lambda: reference(albedo[:rows], red[:, :rows], green[:, :rows], blue[:, :rows]),
+        rows=rows,
         check=check,
         timed=f"color.color_map over {N_AZIMUTHS} azimuths",
-        numpy_timed="color_map_reference",
         extra={"azimuths": N_AZIMUTHS},
     )

@@ -144,6 +144,26 @@ class Last:
         return self.values[key]
 
 
+def reference_case(
+    sc, last: Last, taichi, label: str, reference, *, rows=None, numpy_timed=None, **fields
+) -> Case:
+    """A :class:`Case` whose numpy version is the one call ``reference`` (named ``label``; its
+    result kept as ``last["numpy"]``) on the top ``rows`` rows of the frame (default all), its
+    time scaled to the whole frame.
+
+    ``numpy_timed`` defaults to ``label``; ``fields``: the Case's ``check``, ``timed`` and
+    ``extra``.
+    """
+    rows = sc.height if rows is None else rows
+    return Case(
+        taichi=taichi,
+        numpy_parts=[(label, last.keep("numpy", reference), sc.height / rows)],
+        numpy_pixels=rows * sc.width,
+        numpy_timed=label if numpy_timed is None else numpy_timed,
+        **fields,
+    )
+
+
 class Scenes:
     """Synthetic scenes of one size, shared by the kernels that use the same one."""
 
