@@ -37,20 +37,24 @@ def git_commit():
     return commit if out.returncode == 0 and commit else None
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity), else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count()
+
+
 def machine_info(info, extra_versions=None):
     """Platform, CPU counts, Python/numpy/Taichi versions, arch/backend (from ``info``, the
     result of ``runtime.init``) and git commit; ``extra_versions`` (a dict) is inserted after
     the Taichi version."""
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
     return {
         "platform": platform.platform(),
         "machine": platform.machine(),
         "processor": platform.processor(),
         "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus,
+        "usable_cpus": usable_cpus(),
         "python": sys.version.split()[0],
         "numpy": np.__version__,
         "taichi": info.taichi_version,

@@ -289,17 +289,13 @@ def _summary(runs: list[dict]) -> dict:
 
 
 def _machine() -> dict:
-    from scripts.bench.benchmarking import git_commit
+    from scripts.bench.benchmarking import git_commit, usable_cpus
 
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cpus = os.cpu_count()
     return {
         "platform": platform.platform(),
         "machine": platform.machine(),
         "cpu_count": os.cpu_count(),
-        "usable_cpus": cpus,
+        "usable_cpus": usable_cpus(),
         "python": platform.python_version(),
         "git_commit": git_commit(),
     }
