@@ -213,24 +213,27 @@ def structured_config(args):
     )
 
 
+def photometric_config(args):
+    """The PhotometricConfig of the photometric options (reconstruct's and photometric's)."""
+    from acquisition.reconstruction.pipeline import PhotometricConfig
+
+    return PhotometricConfig(
+        shadow_fraction=args.shadow_fraction, model=args.model, ward_mode=args.ward_mode
+    )
+
+
 def reconstruct_config(args):
     """The ReconstructConfig of reconstruct's options (batch maps its options through it too)."""
     from acquisition.reconstruction.corrections import CorrectionConfig
     from acquisition.reconstruction.geometry import LightGeometryConfig
-    from acquisition.reconstruction.pipeline import (
-        FusionConfig,
-        PhotometricConfig,
-        ReconstructConfig,
-    )
+    from acquisition.reconstruction.pipeline import FusionConfig, ReconstructConfig
     from scripts import cli_optics
 
     return ReconstructConfig(
         corrections=CorrectionConfig(
             flatfield_sigma_px=args.flatfield_sigma, **cli_optics.correction_options(args)
         ),
-        photometric=PhotometricConfig(
-            shadow_fraction=args.shadow_fraction, model=args.model, ward_mode=args.ward_mode
-        ),
+        photometric=photometric_config(args),
         structured=structured_config(args),
         fusion=FusionConfig(method=args.fusion),
         light_geometry=LightGeometryConfig(
@@ -350,17 +353,9 @@ def cmd_calibrate(args) -> int:
 
 
 def cmd_photometric(args) -> int:
-    from acquisition.reconstruction.pipeline import (
-        PhotometricConfig,
-        ReconstructConfig,
-        reconstruct_photos,
-    )
+    from acquisition.reconstruction.pipeline import ReconstructConfig, reconstruct_photos
 
-    cfg = ReconstructConfig(
-        photometric=PhotometricConfig(
-            shadow_fraction=args.shadow_fraction, model=args.model, ward_mode=args.ward_mode
-        )
-    )
+    cfg = ReconstructConfig(photometric=photometric_config(args))
     from acquisition.reconstruction.preflight import check_photometric_memory
     from acquisition.scan.photos import photo_inputs
 
