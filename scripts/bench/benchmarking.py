@@ -112,12 +112,16 @@ def timing_stats(times, unit="s"):
     }
 
 
-def bench_parser(doc: str) -> argparse.ArgumentParser:
+def bench_parser(doc: str, frame: bool = False) -> argparse.ArgumentParser:
     """The command line of a kernel benchmark: described by the first paragraph of ``doc``
-    (its module docstring), with ``--arch`` first; the benchmark adds its own options and
-    :func:`parse_bench_args` ends the list."""
+    (its module docstring), with ``--arch`` first, then with ``frame`` ``--height`` and
+    ``--width`` (default the 5 Mpx camera frame, 2048 x 2448); the benchmark adds its own
+    options and :func:`parse_bench_args` ends the list."""
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    if frame:
+        ap.add_argument("--height", type=int, default=2048)
+        ap.add_argument("--width", type=int, default=2448)
     return ap
 
 

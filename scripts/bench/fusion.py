@@ -213,9 +213,7 @@ def print_lsq(info, h, w, lsq, sl_rms):
 
 
 def main(argv=None):
-    ap = bench_parser(__doc__)
-    ap.add_argument("--height", type=int, default=2048)
-    ap.add_argument("--width", type=int, default=2448)
+    ap = bench_parser(__doc__, frame=True)
     ap.add_argument("--pitch", type=float, default=PAPER_PITCH_MM, help="chi, mm")
     ap.add_argument("--repeats", type=int, default=10, help="timed sweeps of each case")
     ap.add_argument("--omega", type=float, default=fusion.DEFAULT_OMEGA)

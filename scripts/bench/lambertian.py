@@ -66,9 +66,7 @@ def synthetic_stack(k: int, height: int, width: int, seed: int = 0):
 
 
 def main(argv=None):
-    ap = bench_parser(__doc__)
-    ap.add_argument("--height", type=int, default=2048)
-    ap.add_argument("--width", type=int, default=2448)
+    ap = bench_parser(__doc__, frame=True)
     ap.add_argument("--k", type=int, default=12, help="number of lights / images")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs of each Taichi case")
     ap.add_argument(

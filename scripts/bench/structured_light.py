@@ -100,9 +100,7 @@ def synthetic_azimuth_heights(n_azimuths: int, height: int, width: int, seed: in
 
 
 def main(argv=None):
-    ap = bench_parser(__doc__)
-    ap.add_argument("--height", type=int, default=2048)
-    ap.add_argument("--width", type=int, default=2448)
+    ap = bench_parser(__doc__, frame=True)
     ap.add_argument("--levels", type=int, default=5, help="periods (unwrapping levels)")
     ap.add_argument("--repeats", type=int, default=5, help="timed runs of each Taichi case")
     ap.add_argument("--numpy-repeats", type=int, default=3, help="timed runs of the numpy cases")
