@@ -125,6 +125,16 @@ def bench_parser(doc: str, frame: bool = False) -> argparse.ArgumentParser:
     return ap
 
 
+def folder_bench_parser(doc: str) -> argparse.ArgumentParser:
+    """The command line of a benchmark on a data folder, ``[DIR] [--json FILE]``: described by
+    the first paragraph of ``doc`` (its module docstring); DIR may be left out (None: the
+    benchmark's default folder)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("folder", nargs="?", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None)
+    return ap
+
+
 def parse_bench_args(ap: argparse.ArgumentParser, argv=None) -> argparse.Namespace:
     """Add the options a kernel benchmark's command line ends with (``--seed``, ``--json``)
     to ``ap`` (from :func:`bench_parser`) and parse ``argv``."""

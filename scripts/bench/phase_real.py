@@ -10,9 +10,7 @@ the RMS phase error against the 12-step least-squares phase after a degree-2 sur
 mask (acquisition/phase_real.py), worst and mean over the sets.
 """
 
-import argparse
 import sys
-from pathlib import Path
 
 ESTIMATOR_NOTES = {
     "lsq": "N-step least squares, nominal steps (the pipeline's default)",
@@ -73,10 +71,9 @@ def run(folder=None, json_path=None, quiet=False) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("folder", nargs="?", type=Path, default=None)
-    ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args(argv)
+    from scripts.bench.benchmarking import folder_bench_parser
+
+    args = folder_bench_parser(__doc__).parse_args(argv)
     run(args.folder, args.json)
     return 0
 

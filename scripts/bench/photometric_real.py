@@ -12,7 +12,6 @@ and CPU utilisation (user + system CPU seconds over wall seconds; 200 % is both 
 ``timings_s`` and ``cpu_s``), and the mean angular error against ``Normal_gt.mat``.
 """
 
-import argparse
 import json
 import os
 import resource
@@ -188,10 +187,10 @@ def run(folder=None, json_path=None, quiet=False, objects=DEFAULT_OBJECTS, extra
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("folder", nargs="?", type=Path, default=None)
+    from scripts.bench.benchmarking import folder_bench_parser
+
+    ap = folder_bench_parser(__doc__)
     ap.add_argument("--objects", default=",".join(DEFAULT_OBJECTS))
-    ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
     run(args.folder, args.json, objects=tuple(args.objects.split(",")))
     return 0
