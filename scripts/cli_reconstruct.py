@@ -338,10 +338,7 @@ def cmd_calibrate(args) -> int:
         cal.save(args.calibration)
     if not args.quiet:
         if args.maps:
-            print(
-                f"wrote the rig maps (reference-plane phases, flat-fields) to "
-                f"{args.calibration.parent / (args.calibration.stem + '.maps')}"
-            )
+            print(f"wrote the rig maps (reference-plane phases, flat-fields) to {maps}")
         worst = max(cal.azimuths, key=lambda a: abs(a.relative_difference))
         print(
             f"wrote {args.calibration}: {len(cal.azimuths)} azimuths, known height "
