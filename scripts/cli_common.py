@@ -238,14 +238,18 @@ FINITE = number(float, what="a finite number")
 POSITIVE_INT = number(int, low=1, what="an integer >= 1")
 
 
+def _pair(text: str, kind, expected: str) -> tuple:
+    """``AxB`` as two numbers of ``kind``, refused as not ``expected`` (the form) otherwise."""
+    try:
+        a, b = (kind(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    return a, b
+
+
 def shape_arg(text: str) -> tuple[int, int]:
     """An argparse type: a frame size ``ROWSxCOLS`` of at least 8 x 8 pixels."""
-    try:
-        rows, cols = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected ROWSxCOLS, e.g. 2048x2448, got {text!r}"
-        ) from None
+    rows, cols = _pair(text, int, "ROWSxCOLS, e.g. 2048x2448")
     if rows < 8 or cols < 8:
         raise argparse.ArgumentTypeError(f"a frame of at least 8x8 pixels, got {text!r}")
     return rows, cols
@@ -253,12 +257,7 @@ def shape_arg(text: str) -> tuple[int, int]:
 
 def size_arg(text: str) -> tuple[float, float]:
     """An argparse type: a size ``WIDTHxHEIGHT`` in mm, both positive."""
-    try:
-        w, h = (float(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected WIDTHxHEIGHT in mm, e.g. 56x44, got {text!r}"
-        ) from None
+    w, h = _pair(text, float, "WIDTHxHEIGHT in mm, e.g. 56x44")
     if not (w > 0 and h > 0):
         raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
     return w, h
