@@ -1,6 +1,7 @@
 """What every ``reliefscan`` command shares: the exit-status contract and its one error
-handler (:func:`run_command`), the common options, progress bars, the Rerun recording's
-temporary file, and argparse types for numbers.
+handler (:func:`run_command`), the common options, adding a subcommand (:func:`add_command`)
+and running a module as its command (:func:`main_as`), the runtime's start, progress bars and
+log lines, the Rerun recording's temporary file, and argparse types for numbers.
 
 Exit status: 0 success, 2 bad input or usage (one-line reason on stderr), 1 unexpected internal
 error, 130 Ctrl-C, 141 a closed stdout.  ``--debug`` shows tracebacks.
