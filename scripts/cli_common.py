@@ -1,6 +1,7 @@
 """What every ``reliefscan`` command shares: the exit-status contract and its one error
-handler (:func:`run_command`), the common options, progress bars, the Rerun recording's
-temporary file, and argparse types for numbers.
+handler (:func:`run_command`), the common options, adding a subcommand (:func:`add_command`)
+and running a module as its command (:func:`main_as`), the runtime's start, progress bars and
+log lines, the Rerun recording's temporary file, and argparse types for numbers.
 
 Exit status: 0 success, 2 bad input or usage (one-line reason on stderr), 1 unexpected internal
 error, 130 Ctrl-C, 141 a closed stdout.  ``--debug`` shows tracebacks.
@@ -92,11 +93,49 @@ class Progress:
             self.bar = None
 
 
-def init_runtime(args):
-    """Start the Taichi runtime with the command's ``--arch`` and ``--cache-dir``."""
+def add_command(subparsers, name: str, common_parent, func, **kwargs) -> argparse.ArgumentParser:
+    """Add the subcommand ``name``, run by ``func(args)``, to ``subparsers`` and return its
+    parser.
+
+    ``common_parent``: the parent parser of the options every subcommand takes
+    (:func:`common_parser`), or None for a parser without them; ``kwargs`` (``help``,
+    ``description``, ...) go to ``add_parser``.
+    """
+    parents = [common_parent] if common_parent is not None else []
+    p = subparsers.add_parser(name, parents=parents, **kwargs)
+    p.set_defaults(func=func)
+    return p
+
+
+def main_as(command: str, argv: list[str] | None = None) -> int:
+    """``python -m scripts.MODULE [COMMAND] ...``: ``reliefscan COMMAND ...`` (``argv``, default
+    ``sys.argv[1:]``, with ``command`` put first unless it is there), with
+    :func:`scripts.cli.main`'s exit-status contract."""
+    from scripts.cli import main as reliefscan
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] != [command]:
+        argv = [command, *argv]
+    return reliefscan(argv)
+
+
+def init_runtime(args, **options):
+    """Start the Taichi runtime with the command's ``--arch`` and ``--cache-dir`` (their
+    defaults on a parser without the common options); ``options`` (``kernel_profiler``) go to
+    :func:`kernels.runtime.init`.  Returns its :class:`~kernels.runtime.RuntimeInfo`."""
     from kernels import runtime
 
-    runtime.init(args.arch, cache_dir=args.cache_dir, debug=False)
+    return runtime.init(
+        getattr(args, "arch", None), cache_dir=getattr(args, "cache_dir", None), **options
+    )
+
+
+def stderr_log(quiet: bool):
+    """A ``log(line)`` that prints the line to stderr (flushed), or does nothing with
+    ``quiet``."""
+    if quiet:
+        return lambda line: None
+    return lambda line: print(line, file=sys.stderr, flush=True)
 
 
 def recorder(args):
@@ -200,14 +239,18 @@ FINITE = number(float, what="a finite number")
 POSITIVE_INT = number(int, low=1, what="an integer >= 1")
 
 
+def _pair(text: str, kind, expected: str) -> tuple:
+    """``AxB`` as two numbers of ``kind``, refused as not ``expected`` (the form) otherwise."""
+    try:
+        a, b = (kind(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    return a, b
+
+
 def shape_arg(text: str) -> tuple[int, int]:
     """An argparse type: a frame size ``ROWSxCOLS`` of at least 8 x 8 pixels."""
-    try:
-        rows, cols = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected ROWSxCOLS, e.g. 2048x2448, got {text!r}"
-        ) from None
+    rows, cols = _pair(text, int, "ROWSxCOLS, e.g. 2048x2448")
     if rows < 8 or cols < 8:
         raise argparse.ArgumentTypeError(f"a frame of at least 8x8 pixels, got {text!r}")
     return rows, cols
@@ -215,12 +258,7 @@ def shape_arg(text: str) -> tuple[int, int]:
 
 def size_arg(text: str) -> tuple[float, float]:
     """An argparse type: a size ``WIDTHxHEIGHT`` in mm, both positive."""
-    try:
-        w, h = (float(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected WIDTHxHEIGHT in mm, e.g. 56x44, got {text!r}"
-        ) from None
+    w, h = _pair(text, float, "WIDTHxHEIGHT in mm, e.g. 56x44")
     if not (w > 0 and h > 0):
         raise argparse.ArgumentTypeError(f"sizes must be positive, got {text!r}")
     return w, h

@@ -37,20 +37,24 @@ def git_commit():
     return commit if out.returncode == 0 and commit else None
 
 
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity), else the machine's count."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count()
+
+
 def machine_info(info, extra_versions=None):
     """Platform, CPU counts, Python/numpy/Taichi versions, arch/backend (from ``info``, the
     result of ``runtime.init``) and git commit; ``extra_versions`` (a dict) is inserted after
     the Taichi version."""
-    try:
-        usable_cpus = len(os.sched_getaffinity(0))
-    except AttributeError:
-        usable_cpus = os.cpu_count()
     return {
         "platform": platform.platform(),
         "machine": platform.machine(),
         "processor": platform.processor(),
         "cpu_count": os.cpu_count(),
-        "usable_cpus": usable_cpus,
+        "usable_cpus": usable_cpus(),
         "python": sys.version.split()[0],
         "numpy": np.__version__,
         "taichi": info.taichi_version,
@@ -108,12 +112,26 @@ def timing_stats(times, unit="s"):
     }
 
 
-def bench_parser(doc: str) -> argparse.ArgumentParser:
+def bench_parser(doc: str, frame: bool = False) -> argparse.ArgumentParser:
     """The command line of a kernel benchmark: described by the first paragraph of ``doc``
-    (its module docstring), with ``--arch`` first; the benchmark adds its own options and
-    :func:`parse_bench_args` ends the list."""
+    (its module docstring), with ``--arch`` first, then with ``frame`` ``--height`` and
+    ``--width`` (default the 5 Mpx camera frame, 2048 x 2448); the benchmark adds its own
+    options and :func:`parse_bench_args` ends the list."""
     ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
     ap.add_argument("--arch", default="cpu", choices=runtime.ARCHES)
+    if frame:
+        ap.add_argument("--height", type=int, default=2048)
+        ap.add_argument("--width", type=int, default=2448)
+    return ap
+
+
+def folder_bench_parser(doc: str) -> argparse.ArgumentParser:
+    """The command line of a benchmark on a data folder, ``[DIR] [--json FILE]``: described by
+    the first paragraph of ``doc`` (its module docstring); DIR may be left out (None: the
+    benchmark's default folder)."""
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("folder", nargs="?", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None)
     return ap
 
 
