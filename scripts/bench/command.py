@@ -238,6 +238,7 @@ def cmd_bench(args) -> int:
                 scan_dir=args.scan_dir,
                 calibration_file=args.calibration_file,
                 log=cli_common.stderr_log(False),
+                megapixels=args.e2e_megapixels,
             )
         finally:
             if not args.work_dir:
@@ -321,6 +322,14 @@ def register(subparsers, common_parent=None):
         default=None,
         help="where --end-to-end caches its 5 Mpx benchmark scan (default "
         "~/.cache/reliefscan/bench-scan-v2; rendering it takes ~30 min once)",
+    )
+    b.add_argument(
+        "--e2e-megapixels",
+        type=int,
+        choices=(5, 20),
+        default=5,
+        help="--end-to-end on the 5 Mpx benchmark scan (default) or the same field at 20 Mpx "
+        "(4096 x 4896; ~33 GB, rendered once into ~/.cache/reliefscan/bench-scan-v2-20mpx)",
     )
     b.add_argument(
         "--e2e-repeats",

@@ -17,7 +17,11 @@ validates and its settings hash matches.  Each run's JSON holds the run's ``time
 waits for them) and its CPU seconds.
 
 ``python -m scripts.bench.reconstruct [--work-dir D] [--scan-dir S] [--quick]
-[--json F] [--repeats N] [--calibration-file]``
+[--json F] [--repeats N] [--calibration-file] [--megapixels {5,20}]``
+
+``--megapixels 20`` benchmarks the same field at 4096 × 4896 pixels (χ = 13.4 µm, ~33 GB of
+frames, cached as ``bench-scan-v2-20mpx``): issue 20's scaling bar, ≤ 4.5 × the 5 Mpx run's
+wall time and ≤ 10 GB peak RSS.
 
 ``--calibration-file`` adds a second variant: the rig calibration a lab saves once —
 phase-to-height constants plus the rig maps (reference-plane phases and flat-fields,
@@ -44,27 +48,45 @@ BENCH_SCAN_VERSION = 2
 BENCH_FRAME_FORMAT = "tiff"
 TARGET_WALL_S = 60.0
 TARGET_PEAK_BYTES = 3 * 10**9  # "3 GB", decimal: the stricter reading
+SCAN_SIZES = {5: ((2048, 2448), 0.0268), 20: ((4096, 4896), 0.0134)}
+"""Benchmark scans by megapixels: (camera rows, cols) and pixel pitch in mm.  Both image the
+same 65.6 × 54.9 mm field, so the 20 Mpx scan is the 5 Mpx one at twice the resolution."""
+TARGETS_20MPX = {"peak_rss_bytes": 10 * 10**9, "wall_ratio_to_5mpx": 4.5}
+"""Issue 20's bars for the 20 Mpx scan: peak RSS and wall time as a multiple of the 5 Mpx run's
+(the ratio is for the reader to take from two runs; a run of one size cannot know it)."""
 SETTINGS_FILE = "bench_settings.json"
 
 
-def default_scan_dir(quick: bool = False) -> Path:
-    """Where the benchmark scan is cached (``$RELIEFSCAN_BENCH_SCAN_DIR`` overrides)."""
+def _check_megapixels(megapixels) -> int:
+    if megapixels not in SCAN_SIZES:
+        raise ValueError(
+            f"benchmark scan of {megapixels!r} Mpx: expected one of {sorted(SCAN_SIZES)}"
+        )
+    return int(megapixels)
+
+
+def default_scan_dir(quick: bool = False, megapixels: int = 5) -> Path:
+    """Where the benchmark scan is cached (``$RELIEFSCAN_BENCH_SCAN_DIR`` overrides the parent
+    folder); the 20 Mpx scan beside the 5 Mpx one, with ``-20mpx`` in its name."""
     env = os.environ.get("RELIEFSCAN_BENCH_SCAN_DIR")
     base = Path(env) if env else Path.home() / ".cache" / "reliefscan"
-    return base / (f"bench-scan-v{BENCH_SCAN_VERSION}" + ("-quick" if quick else ""))
+    size = "" if quick or _check_megapixels(megapixels) == 5 else f"-{megapixels}mpx"
+    return base / (f"bench-scan-v{BENCH_SCAN_VERSION}" + ("-quick" if quick else "") + size)
 
 
-def bench_scan_config(quick: bool = False):
-    """The benchmark scan's SimulationConfig (``quick``: a tiny tablet for tests)."""
+def bench_scan_config(quick: bool = False, megapixels: int = 5):
+    """The benchmark scan's SimulationConfig (``quick``: a tiny tablet for tests;
+    ``megapixels``: 5 or 20, :data:`SCAN_SIZES`)."""
     from acquisition.simulator import quick_config
 
     if quick:
         # 0.4 mm pitch: a 70 x 50 px tablet, every role present, seconds end to end
         return quick_config("tablet", 0.4, n_azimuths=4, n_dark=2)
+    shape, pitch = SCAN_SIZES[_check_megapixels(megapixels)]
     return quick_config(
         "tablet",
-        0.0268,
-        image_shape=(2048, 2448),
+        pitch,
+        image_shape=shape,
         tablet_size_mm=(56.0, 44.0),
         n_azimuths=12,
         n_periods=5,
@@ -105,7 +127,9 @@ def _scan_complete(scan_dir: Path, digest: str) -> bool:
     return (scan_dir / "truth" / "result.json").is_file()
 
 
-def ensure_scan(scan_dir: Path, quick: bool = False, log=print) -> tuple[Path, dict]:
+def ensure_scan(
+    scan_dir: Path, quick: bool = False, log=print, megapixels: int = 5
+) -> tuple[Path, dict]:
     """The benchmark scan at ``scan_dir``: reused when complete, else (re)rendered.
 
     Returns (scan folder, {"reused": bool, "simulate_s": float | None, "settings_hash": str}).
@@ -113,7 +137,7 @@ def ensure_scan(scan_dir: Path, quick: bool = False, log=print) -> tuple[Path, d
     from acquisition.scan.imageio import write_json_atomic
     from acquisition.simulator import simulate
 
-    cfg = bench_scan_config(quick)
+    cfg = bench_scan_config(quick, megapixels)
     digest = settings_hash(cfg)
     scan_dir = Path(scan_dir)
     if _scan_complete(scan_dir, digest):
@@ -231,11 +255,29 @@ def _tail(path: Path, n: int = 2000) -> str:
         return ""
 
 
+_TARGETS_5MPX = {"wall_s": TARGET_WALL_S, "peak_rss_bytes": TARGET_PEAK_BYTES}
+
+
+def meets_targets(targets: dict | None, wall_s: float, peak_bytes: int) -> dict:
+    """``meets_wall_target`` (None where ``targets`` has no absolute wall time: the 20 Mpx
+    scan's bar is a ratio) and ``meets_memory_target``."""
+    t = _TARGETS_5MPX if targets is None else targets
+    return {
+        "meets_wall_target": wall_s <= t["wall_s"] if "wall_s" in t else None,
+        "meets_memory_target": peak_bytes <= t["peak_rss_bytes"],
+    }
+
+
 def reconstruct_once(
-    scan_dir: Path, out: Path, log_path: Path, calibration: Path | None = None
+    scan_dir: Path,
+    out: Path,
+    log_path: Path,
+    calibration: Path | None = None,
+    targets: dict | None = None,
 ) -> dict:
     """One timed ``reliefscan reconstruct`` into ``out`` (removed first, only if it is a
-    reconstruction reliefscan wrote)."""
+    reconstruction reliefscan wrote); ``targets`` as in :func:`run_end_to_end`'s result
+    (default the 5 Mpx scan's)."""
     if out.exists():
         from acquisition.safety import remove_output_folder
 
@@ -262,12 +304,11 @@ def reconstruct_once(
     run["outside_pipeline_s"] = run["wall_s"] - inside
     run["outputs"] = {p.name: p.stat().st_size for p in sorted(out.iterdir()) if p.is_file()}
     run["output_bytes"] = sum(run["outputs"].values())
-    run["meets_wall_target"] = run["wall_s"] <= TARGET_WALL_S
-    run["meets_memory_target"] = run["peak_rss_bytes"] <= TARGET_PEAK_BYTES
+    run.update(meets_targets(targets, run["wall_s"], run["peak_rss_bytes"]))
     return run
 
 
-def _summary(runs: list[dict]) -> dict:
+def _summary(runs: list[dict], targets: dict | None = None) -> dict:
     walls = [r["wall_s"] for r in runs]
     peaks = [r["peak_rss_bytes"] for r in runs]
     stages = sorted({k for r in runs for k in r["timings_s"]})
@@ -283,8 +324,7 @@ def _summary(runs: list[dict]) -> dict:
             k: statistics.median(r["timings_s"][k] for r in runs if k in r["timings_s"])
             for k in stages
         },
-        "meets_wall_target": median_wall <= TARGET_WALL_S,
-        "meets_memory_target": max(peaks) <= TARGET_PEAK_BYTES,
+        **meets_targets(targets, median_wall, max(peaks)),
     }
 
 
@@ -324,6 +364,7 @@ def run_end_to_end(
     calibration_file: bool = False,
     warmup: bool = True,
     log=print,
+    megapixels: int = 5,
 ) -> dict:
     """Benchmark ``reliefscan reconstruct`` end to end; a JSON-able dict.
 
@@ -343,6 +384,9 @@ def run_end_to_end(
         and rig maps), after writing it once from the same scan (not timed).
     warmup : bool
         One untimed run first (fills Taichi's offline kernel cache).
+    megapixels : {5, 20}
+        The benchmark scan's size (:data:`SCAN_SIZES`; the 20 Mpx scan is cached apart and
+        takes about an hour to render here, ~33 GB).
 
     Returns
     -------
@@ -355,12 +399,12 @@ def run_end_to_end(
     work_dir = Path(work_dir)
     work_dir.mkdir(parents=True, exist_ok=True)
     if scan_dir is None:
-        scan_dir = work_dir / "quick-scan" if quick else default_scan_dir()
-    scan_dir, cache = ensure_scan(Path(scan_dir), quick, log)
+        scan_dir = work_dir / "quick-scan" if quick else default_scan_dir(megapixels=megapixels)
+    scan_dir, cache = ensure_scan(Path(scan_dir), quick, log, megapixels)
     result = {
         "kind": "bench_end_to_end",
         "quick": quick,
-        "targets": {"wall_s": TARGET_WALL_S, "peak_rss_bytes": TARGET_PEAK_BYTES},
+        "targets": dict(TARGETS_20MPX if megapixels == 20 and not quick else _TARGETS_5MPX),
         "machine": _machine(),
         "scan": {"path": str(scan_dir), **cache, **scan_frames(scan_dir)},
     }
@@ -380,13 +424,17 @@ def run_end_to_end(
     runs = []
     for i in range(max(1, repeats)):
         log(f"timed run {i + 1}/{max(1, repeats)} ...")
-        runs.append(reconstruct_once(scan_dir, work_dir / "out", work_dir / f"run{i}.log"))
+        runs.append(
+            reconstruct_once(
+                scan_dir, work_dir / "out", work_dir / f"run{i}.log", targets=result["targets"]
+            )
+        )
         log(
             f"  {runs[-1]['wall_s']:.1f} s, peak {runs[-1]['peak_rss_bytes'] / 1e9:.2f} GB, "
             f"load {runs[-1]['load_avg_before'][0]:.2f}"
         )
     result["runs"] = runs
-    result["summary"] = _summary(runs)
+    result["summary"] = _summary(runs, result["targets"])
     if calibration_file:
         cal = work_dir / "rig-calibration.json"
         c = run_child(
@@ -405,13 +453,23 @@ def run_end_to_end(
             log(f"timed run with the saved calibration {i + 1}/{max(1, repeats)} ...")
             cruns.append(
                 reconstruct_once(
-                    scan_dir, work_dir / "out-cal", work_dir / f"cal{i}.log", calibration=cal
+                    scan_dir,
+                    work_dir / "out-cal",
+                    work_dir / f"cal{i}.log",
+                    calibration=cal,
+                    targets=result["targets"],
                 )
             )
             log(f"  {cruns[-1]['wall_s']:.1f} s, peak {cruns[-1]['peak_rss_bytes'] / 1e9:.2f} GB")
         result["calibration_file_runs"] = cruns
-        result["calibration_file_summary"] = _summary(cruns)
+        result["calibration_file_summary"] = _summary(cruns, result["targets"])
     return result
+
+
+def _verdict(met) -> str:
+    if met is None:
+        return "a ratio to the 5 Mpx run (compare the two)"
+    return "met" if met else "NOT met"
 
 
 def _report(res: dict) -> None:
@@ -430,8 +488,8 @@ def _report(res: dict) -> None:
         print(
             f"{name}: wall {s['wall_s_median']:.1f} s (median of {s['repeats']}; "
             f"{s['wall_s_min']:.1f}-{s['wall_s_max']:.1f}), peak RSS {s['peak_rss_gb_max']:.2f} GB; "
-            f"targets: wall {'met' if s['meets_wall_target'] else 'NOT met'}, memory "
-            f"{'met' if s['meets_memory_target'] else 'NOT met'}"
+            f"targets: wall {_verdict(s['meets_wall_target'])}, memory "
+            f"{_verdict(s['meets_memory_target'])}"
         )
         for k, v in s["stage_s_median"].items():
             print(f"  {k:<18} {v:8.2f} s")
@@ -456,6 +514,13 @@ def main(argv=None) -> int:
         help="benchmark scan cache (default ~/.cache/reliefscan/bench-scan-v2)",
     )
     p.add_argument("--quick", action="store_true", help="tiny scan (seconds); for smoke tests")
+    p.add_argument(
+        "--megapixels",
+        type=int,
+        choices=sorted(SCAN_SIZES),
+        default=5,
+        help="the benchmark scan's size (default 5; 20: the same field at twice the resolution)",
+    )
     p.add_argument("--json", type=Path, default=None, help="write the result here")
     p.add_argument("--repeats", type=int, default=1, help="timed runs, each a fresh process")
     p.add_argument(
@@ -475,6 +540,7 @@ def main(argv=None) -> int:
         repeats=args.repeats,
         scan_dir=args.scan_dir,
         calibration_file=args.calibration_file,
+        megapixels=args.megapixels,
     )
     _report(res)
     if args.json is not None:
