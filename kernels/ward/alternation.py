@@ -11,7 +11,6 @@ import numpy as np
 from kernels._checks import _check_integer
 from kernels.ward._checks import (
     _check_fit_options,
-    _check_observations,
     _check_steps,
 )
 from kernels.ward.constants import (
@@ -30,10 +29,15 @@ from kernels.ward.constants import (
     WARM_SEARCH_MAX_CHANGE,
 )
 from kernels.ward.fit import WardFitProblem, _fit
-from kernels.ward.grid import _grid_directions
 from kernels.ward.observations import _compact, _fit_subsample, _gather_obs, _usable_normals
 from kernels.ward.results import WardResult
-from kernels.ward.search import WardSearch, _empty_normals, _launch_search, _search_plan
+from kernels.ward.search import (
+    WardSearch,
+    _empty_normals,
+    _launch_search,
+    _search_inputs,
+    _search_plan,
+)
 
 __all__ = ["ward_photometric_stereo"]
 
@@ -254,19 +258,12 @@ def ward_photometric_stereo(
     .. [2] G. H. Golub, V. Pereyra, "Separable nonlinear least squares: the variable
        projection method and its applications", Inverse Problems 19 (2003) R1-R26.
     """
-    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = _check_observations(
-        mode,
-        images,
-        lights,
-        init_normals,
-        valid,
-        shadow_fraction,
-        saturation,
-        normals_name="init_normals",
+    inputs = _search_inputs(
+        mode, images, lights, init_normals, valid, shadow_fraction, saturation, grid, gn_steps
     )
-    n_obs, height, width = images32.shape
-    directions = _grid_directions(grid)
-    n_steps = _check_steps(gn_steps)
+    per_pixel, lights32, start = inputs.per_pixel, inputs.lights32, inputs.start
+    directions, n_steps = inputs.directions, inputs.n_steps
+    n_obs, height, width = inputs.images32.shape
     profile_steps = _check_steps(profile_steps, "profile_steps")
     tol = float(tol)
     if not tol > 0:
@@ -275,9 +272,7 @@ def ward_photometric_stereo(
     max_fit_pixels, _, _ = _check_fit_options(max_fit_pixels, BETA_GRID, None)
 
     # The frame's search holds the usable observations, shared by all fits and searches.
-    frame = WardSearch._from_checked(
-        per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
-    )
+    frame = WardSearch._from_checked(inputs)
     obs, valid_out = frame._obs, frame.valid
     fit_valid = valid_out & _usable_normals(start)
     idx = _fit_subsample(fit_valid, max_fit_pixels)
@@ -286,28 +281,18 @@ def ward_photometric_stereo(
     normals = start
     scanned = None
     searched_with = None  # the BRDF of the last full-frame search (None: none yet)
+
+    def fit_sample(max_pixels):
+        """Observations and start normals of at most ``max_pixels`` of the fit pixels."""
+        sub = idx[_fit_subsample(np.ones(idx.size, bool), max_pixels)]
+        return _gather_obs(obs, sub, n_obs, width), start.reshape(-1, 3)[sub]
+
     if scan:
-        sub = idx[_fit_subsample(np.ones(idx.size, bool), SCAN_MAX_PIXELS)]
-        scanned = _brdf_scan(
-            _gather_obs(obs, sub, n_obs, width),
-            start.reshape(-1, 3)[sub],
-            lights32,
-            directions,
-            n_steps,
-            per_pixel,
-        )
+        search_args = (lights32, directions, n_steps, per_pixel)
+        scanned = _brdf_scan(*fit_sample(SCAN_MAX_PIXELS), *search_args)
         if scanned is not None:
-            sub = idx[_fit_subsample(np.ones(idx.size, bool), coarse_max_pixels)]
             scanned = _coarse_alternation(
-                _gather_obs(obs, sub, n_obs, width),
-                start.reshape(-1, 3)[sub],
-                lights32,
-                directions,
-                n_steps,
-                per_pixel,
-                profile_steps,
-                scanned,
-                tol,
+                *fit_sample(coarse_max_pixels), *search_args, profile_steps, scanned, tol
             )
     if progress is not None:
         progress("ward start scan", 1, 1)

@@ -40,7 +40,7 @@ from kernels.ward.constants import (
     LOBE_SIGMAS,
     RHO_MAX,
 )
-from kernels.ward.fit_kernels import _fit_kernel, _schur_kernel
+from kernels.ward.fit_kernels import _reduce_kernel
 from kernels.ward.grid import _POLE, _grid_directions
 from kernels.ward.observations import (
     _compact,
@@ -55,6 +55,9 @@ from kernels.ward.results import WardFit
 from kernels.ward.search import _empty_normals, _launch_search, _search_plan
 
 __all__ = ["FitReduction", "WardFitProblem", "fit_ward_brdf"]
+
+_NO_DIFFUSE = np.zeros(1, np.float32)
+"""The reduction kernel's ``diffuse`` with the normals fixed (not read there)."""
 
 
 class FitReduction(NamedTuple):
@@ -165,7 +168,7 @@ class WardFitProblem:
         self.normals = self.start[0, : self.n_pixels]
         self.obs2 = self.obs[:, 0, :]
         runs = self.obs2.shape[1] // _lanes()
-        self._spread = spread_plan(-(-runs // _FIT_RUNS))  # the kernels' work items
+        self._spread = spread_plan(-(-runs // _FIT_RUNS))  # the kernel's work items
         self.normals_t = np.ascontiguousarray(self.start[0].T)
         self.lights32 = lights32
         self.lights = _pad_lights(lights32)
@@ -244,14 +247,16 @@ class WardFitProblem:
     def evaluate(self, theta, profile=True) -> FitReduction:
         """The objective at theta = (rho_L, rho_s, log beta): one Taichi reduction.
 
-        Normals fixed (_fit_kernel), or with profile_steps > 0 (and ``profile``) the profile:
+        Normals fixed, or with profile_steps > 0 (and ``profile``) the profile:
         each pixel's normal (and a) re-optimized for theta by profile_steps LM steps of the
         normal search from the stored normals (after the grid too, with ``profile_grid``),
-        then the reduced normal equations (_schur_kernel).
+        then the reduced normal equations (_reduce_kernel's ``schur`` reduction).
         """
         acc = np.zeros(_ACC_SIZE, np.float64)
         ib2 = float(np.float32(math.exp(-2.0 * theta[2])))
-        if self.n_pixels and profile and self.profile_steps > 0:
+        schur = bool(profile and self.profile_steps > 0)
+        normals_t, diffuse, rho_L, rho_s = self.normals_t, _NO_DIFFUSE, theta[0], theta[1]
+        if self.n_pixels and schur:
             beta = math.exp(theta[2])
             grid = _POLE if self.profile_grid is None else self.profile_grid
             plan = _search_plan(
@@ -268,32 +273,21 @@ class WardFitProblem:
                 use_grid=self.profile_grid is not None,
             )
             normals_t = np.ascontiguousarray(self._work.normals[0].T)
-            _schur_kernel(
+            diffuse, rho_L, rho_s, ib2 = self._work.albedo[0], plan.rho_L, plan.rho_s, plan.ib2
+        if self.n_pixels:
+            _reduce_kernel(
                 self.obs2,
                 normals_t,
-                self._work.albedo[0],
+                diffuse,
                 self.lights,
-                plan.rho_L,
-                plan.rho_s,
-                plan.ib2,
-                _FIT_RUNS,
-                *self._spread,
-                acc,
-                bool(self.per_pixel),
-                _lanes(),
-            )
-        elif self.n_pixels:
-            _fit_kernel(
-                self.obs2,
-                self.normals_t,
-                self.lights,
-                float(theta[0]),
-                float(theta[1]),
+                float(rho_L),
+                float(rho_s),
                 ib2,
                 _FIT_RUNS,
                 *self._spread,
                 acc,
                 bool(self.per_pixel),
+                schur,
                 _lanes(),
             )
         self.evaluations += 1

@@ -10,7 +10,7 @@ import math
 import numpy as np
 
 from kernels.brdf import MIN_COS
-from kernels.ward._checks import _check_betas_initial, _check_lights
+from kernels.ward._checks import _check_betas_initial, _check_brdf, _check_lights
 from kernels.ward.constants import (
     _LM_DOWN,
     _LM_EPS,
@@ -26,7 +26,7 @@ from kernels.ward.fit import FitReduction, _check_compact, _fit
 from kernels.ward.model import _np_slope_model, _np_value
 from kernels.ward.observations import _usable_reference
 from kernels.ward.results import WardFit, WardNormals
-from kernels.ward.search import _search_args
+from kernels.ward.search import _search_inputs
 
 __all__ = ["WardFitProblemReference", "ward_normal_search_reference"]
 
@@ -143,35 +143,15 @@ def ward_normal_search_reference(
     Vectorized over pixels with (G, P) arrays: meant for tests on small patches.  Parameters,
     returns and errors as :func:`ward_normal_search`.
     """
-    (
-        per_pixel,
-        images32,
-        lights32,
-        start,
-        valid,
-        rho_L,
-        rho_s,
-        beta,
-        shadow_fraction,
-        saturation,
-        directions,
-        n_steps,
-    ) = _search_args(
-        images,
-        lights,
-        init_normals,
-        valid,
-        rho_L,
-        rho_s,
-        beta,
-        mode,
-        shadow_fraction,
-        saturation,
-        grid,
-        gn_steps,
+    inputs = _search_inputs(
+        mode, images, lights, init_normals, valid, shadow_fraction, saturation, grid, gn_steps
     )
-    n_obs, height, width = images32.shape
-    obs, n_used = _usable_reference(images32, valid, shadow_fraction, saturation)
+    rho_L, rho_s, beta = _check_brdf(rho_L, rho_s, beta, inputs.per_pixel)
+    n_obs, height, width = inputs.images32.shape
+    valid = inputs.valid
+    obs, n_used = _usable_reference(
+        inputs.images32, valid, inputs.shadow_fraction, inputs.saturation
+    )
     ok = valid & (n_used >= MIN_OBSERVATIONS)
     normals = np.zeros((height, width, 3))
     albedo = np.zeros((height, width))
@@ -182,14 +162,14 @@ def ward_normal_search_reference(
         beta32 = 1.0 / math.sqrt(float(np.float32(1.0 / beta**2)))
         n, a, p = _reference_search(
             obs[:, ok],
-            start[ok],
-            lights32.astype(np.float64),
-            directions.astype(np.float32).astype(np.float64),
+            inputs.start[ok],
+            inputs.lights32.astype(np.float64),
+            inputs.directions.astype(np.float32).astype(np.float64),
             rho_L32,
             rho_s32,
             beta32,
-            per_pixel,
-            n_steps,
+            inputs.per_pixel,
+            inputs.n_steps,
         )
         normals[ok], albedo[ok], psi[ok] = n, a, p
     return WardNormals(

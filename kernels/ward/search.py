@@ -118,21 +118,27 @@ def _launch_search(
     )
 
 
-def _search_args(
-    images,
-    lights,
-    init_normals,
-    valid,
-    rho_L,
-    rho_s,
-    beta,
-    mode,
-    shadow_fraction,
-    saturation,
-    grid,
-    gn_steps,
-):
-    per_pixel, images32, lights32, start, valid, shadow_fraction, saturation = _check_observations(
+@dataclass(frozen=True)
+class _SearchInputs:
+    """A normal search's checked inputs (:func:`_search_inputs`)."""
+
+    per_pixel: bool
+    images32: np.ndarray  # (K, H, W) float32
+    lights32: np.ndarray  # (K, 3) float32
+    start: np.ndarray  # (H, W, 3) float32 start normals
+    valid: np.ndarray  # (H, W) bool
+    shadow_fraction: float
+    saturation: float | None
+    directions: np.ndarray  # (G, 3) grid directions
+    n_steps: int
+
+
+def _search_inputs(
+    mode, images, lights, init_normals, valid, shadow_fraction, saturation, grid, gn_steps
+) -> _SearchInputs:
+    """The checks of every normal search's entry point (the search, its reference, the
+    alternation): the observations (:func:`_check_observations`), the grid, the LM steps."""
+    checked = _check_observations(
         mode,
         images,
         lights,
@@ -142,24 +148,7 @@ def _search_args(
         saturation,
         normals_name="init_normals",
     )
-    n_obs, height, width = images32.shape
-    rho_L, rho_s, beta = _check_brdf(rho_L, rho_s, beta, per_pixel)
-    directions = _grid_directions(grid)
-    n_steps = _check_steps(gn_steps)
-    return (
-        per_pixel,
-        images32,
-        lights32,
-        start,
-        valid,
-        rho_L,
-        rho_s,
-        beta,
-        shadow_fraction,
-        saturation,
-        directions,
-        n_steps,
-    )
+    return _SearchInputs(*checked, _grid_directions(grid), _check_steps(gn_steps))
 
 
 def _empty_normals(height, width, n_used, valid) -> WardNormals:
@@ -261,38 +250,13 @@ def ward_normal_search(
     .. [2] D. B. Goldman et al., "Shape and spatially-varying BRDFs from photometric stereo",
        ICCV 2005.
     """
-    (
-        per_pixel,
-        images32,
-        lights32,
-        start,
-        valid,
-        rho_L,
-        rho_s,
-        beta,
-        shadow_fraction,
-        saturation,
-        directions,
-        n_steps,
-    ) = _search_args(
-        images,
-        lights,
-        init_normals,
-        valid,
-        rho_L,
-        rho_s,
-        beta,
-        mode,
-        shadow_fraction,
-        saturation,
-        grid,
-        gn_steps,
+    inputs = _search_inputs(
+        mode, images, lights, init_normals, valid, shadow_fraction, saturation, grid, gn_steps
     )
-    search = WardSearch._from_checked(
-        per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
-    )
+    rho_L, rho_s, beta = _check_brdf(rho_L, rho_s, beta, inputs.per_pixel)
+    search = WardSearch._from_checked(inputs)
     search._set_brdf(rho_L, rho_s, beta)
-    return search._launch(start)
+    return search._launch(inputs.start)
 
 
 class WardSearch:
@@ -371,13 +335,18 @@ class WardSearch:
         )
 
     @classmethod
-    def _from_checked(
-        cls, per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
-    ) -> "WardSearch":
-        """From arguments already checked (by ``_search_args`` or the alternation's checks)."""
+    def _from_checked(cls, inputs: _SearchInputs) -> "WardSearch":
+        """From inputs already checked (by :func:`_search_inputs`)."""
         self = cls.__new__(cls)
         self._setup(
-            per_pixel, images32, lights32, valid, shadow_fraction, saturation, directions, n_steps
+            inputs.per_pixel,
+            inputs.images32,
+            inputs.lights32,
+            inputs.valid,
+            inputs.shadow_fraction,
+            inputs.saturation,
+            inputs.directions,
+            inputs.n_steps,
         )
         return self
 
