@@ -1,4 +1,5 @@
-"""Separable correlation passes (Taichi) and :func:`filter_stack`, which applies a
+"""Separable correlation passes (Taichi; the TV iteration's blur and its adjoint too) and
+:func:`filter_stack`, which applies a
 :class:`~kernels.deconvolution.psf.SeparableFilter` with them; :func:`filter_stack_reference` is
 its numpy version."""
 
@@ -10,7 +11,7 @@ from ._common import _as_stack, _fill_missing, _lanes
 from .psf import SeparableFilter
 
 # ----------------------------------------------------------------------------------------------
-# Taichi kernels: separable correlation passes (``lanes``: see _common)
+# Taichi kernel: the 1-D passes of the filters and of the TV iteration (``lanes``: see _common)
 # ----------------------------------------------------------------------------------------------
 
 
@@ -26,13 +27,28 @@ def _mirror(i, n):
 
 
 @ti.kernel
-def _pass_cols_mirror(
+def _tap_pass(
     src: ti.types.ndarray(dtype=ti.f32, ndim=3),
     taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
     dst: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    g: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    m: ti.types.ndarray(dtype=ti.f32, ndim=3),
+    along_rows: ti.template(),
+    edge: ti.template(),
+    store: ti.template(),
     lanes: ti.template(),
 ):
-    n_img, height, width = src.shape[0], src.shape[1], src.shape[2]
+    """One 1-D pass of ``taps`` over every pixel of ``dst`` (K, H, W): acc = sum_t taps[t] src
+    at offset t along the rows (``along_rows``) or the columns, then ``dst`` = acc
+    (``store`` "set"), ``dst`` += acc ("add", the terms of a SeparableFilter accumulate) or
+    ``dst`` = m (acc - g) ("residual": m is 1 where observed, 0 where missing).
+
+    ``edge``: "mirror", correlation centred on the pixel, src (same shape) mirrored about its
+    edge pixels; "valid", src[x + t], src extended by 2R along the pass; "adjoint", the full
+    convolution src[x - t], src 2R smaller along the pass, 0 outside it (the valid
+    correlation's adjoint for symmetric taps).
+    """
+    n_img, height, width = dst.shape[0], dst.shape[1], dst.shape[2]
     r = (taps.shape[0] - 1) // 2
     for k, i, run in ti.ndrange(n_img, height, (width + lanes - 1) // lanes):
         j0 = run * lanes
@@ -40,33 +56,41 @@ def _pass_cols_mirror(
         acc = ti.Vector.zero(ti.f32, lanes)
         for t in range(taps.shape[0]):
             w = taps[t]
-            for q in range(n):
-                acc[q] += w * src[k, i, _mirror(j0 + q + t - r, width)]
+            if ti.static(along_rows and edge == "adjoint"):
+                s = i - t
+                if 0 <= s < src.shape[1]:
+                    for q in range(n):
+                        acc[q] += w * src[k, s, j0 + q]
+            elif ti.static(along_rows):
+                ii = i + t
+                if ti.static(edge == "mirror"):
+                    ii = _mirror(i + t - r, height)
+                for q in range(n):
+                    acc[q] += w * src[k, ii, j0 + q]
+            elif ti.static(edge == "adjoint"):
+                for q in range(n):
+                    s = j0 + q - t
+                    inside = (s >= 0) & (s < src.shape[2])
+                    acc[q] += ti.select(
+                        inside, w * src[k, i, ti.min(ti.max(s, 0), src.shape[2] - 1)], 0.0
+                    )
+            elif ti.static(edge == "mirror"):
+                for q in range(n):
+                    acc[q] += w * src[k, i, _mirror(j0 + q + t - r, width)]
+            else:
+                for q in range(n):
+                    acc[q] += w * src[k, i, j0 + q + t]
         for q in range(n):
-            dst[k, i, j0 + q] = acc[q]
+            if ti.static(store == "residual"):
+                dst[k, i, j0 + q] = m[k, i, j0 + q] * (acc[q] - g[k, i, j0 + q])
+            elif ti.static(store == "add"):
+                dst[k, i, j0 + q] += acc[q]
+            else:
+                dst[k, i, j0 + q] = acc[q]
 
 
-@ti.kernel
-def _pass_rows_mirror(
-    src: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    dst: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    lanes: ti.template(),
-):
-    """dst += the pass along the rows (the terms of a SeparableFilter accumulate)."""
-    n_img, height, width = src.shape[0], src.shape[1], src.shape[2]
-    r = (taps.shape[0] - 1) // 2
-    for k, i, run in ti.ndrange(n_img, height, (width + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width - j0)
-        acc = ti.Vector.zero(ti.f32, lanes)
-        for t in range(taps.shape[0]):
-            w = taps[t]
-            ii = _mirror(i + t - r, height)
-            for q in range(n):
-                acc[q] += w * src[k, ii, j0 + q]
-        for q in range(n):
-            dst[k, i, j0 + q] += acc[q]
+_UNUSED = np.zeros((1, 1, 1), np.float32)
+"""_tap_pass's ``g`` and ``m`` where ``store`` is not "residual" (not read)."""
 
 
 def _check_filter(filt: SeparableFilter, height: int, width: int) -> None:
@@ -109,8 +133,9 @@ def filter_stack(images, filt: SeparableFilter, *, per_pixel: bool | None = None
     tmp = np.empty_like(stack)
     out = np.zeros_like(stack)
     for a, b in zip(filt.rows, filt.cols):
-        _pass_cols_mirror(stack, np.ascontiguousarray(b, np.float32), tmp, lanes)
-        _pass_rows_mirror(tmp, np.ascontiguousarray(a, np.float32), out, lanes)
+        b32, a32 = np.ascontiguousarray(b, np.float32), np.ascontiguousarray(a, np.float32)
+        _tap_pass(stack, b32, tmp, _UNUSED, _UNUSED, False, "mirror", "set", lanes)
+        _tap_pass(tmp, a32, out, _UNUSED, _UNUSED, True, "mirror", "add", lanes)
     if bad is not None:
         out[bad] = np.nan
     return out[0] if two_d else out

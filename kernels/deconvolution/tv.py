@@ -10,6 +10,7 @@ import taichi as ti
 
 from ._common import _as_stack, _fill_missing, _lanes
 from .psf import _check_taps
+from .separable import _tap_pass
 
 TV_TAU = 0.9
 """Primal step τ of the TV iteration.  With the data term's Lipschitz constant β = ‖h⊗h‖² <= 1
@@ -22,96 +23,8 @@ for the dual step σ_d = 0.95 (1/τ − 1/2) / 8 used here."""
 # ----------------------------------------------------------------------------------------------
 # The unknown u lives on the frame extended by R (the PSF radius) on every side, (K, H+2R, W+2R);
 # the blur of u is the "valid" correlation onto the frame (K, H, W), and its adjoint the "full"
-# convolution back onto the extended frame.  With symmetric taps the adjoint uses the same taps.
-
-
-@ti.kernel
-def _blur_cols_valid(
-    u: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    a: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    lanes: ti.template(),
-):
-    n_img, height_e, width = a.shape[0], a.shape[1], a.shape[2]
-    for k, i, run in ti.ndrange(n_img, height_e, (width + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width - j0)
-        acc = ti.Vector.zero(ti.f32, lanes)
-        for t in range(taps.shape[0]):
-            w = taps[t]
-            for q in range(n):
-                acc[q] += w * u[k, i, j0 + q + t]
-        for q in range(n):
-            a[k, i, j0 + q] = acc[q]
-
-
-@ti.kernel
-def _blur_rows_residual(
-    a: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    g: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    m: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    res: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    lanes: ti.template(),
-):
-    """res = m (blur(u) − g): m is 1 where observed, 0 where missing."""
-    n_img, height, width = res.shape[0], res.shape[1], res.shape[2]
-    for k, i, run in ti.ndrange(n_img, height, (width + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width - j0)
-        acc = ti.Vector.zero(ti.f32, lanes)
-        for t in range(taps.shape[0]):
-            w = taps[t]
-            for q in range(n):
-                acc[q] += w * a[k, i + t, j0 + q]
-        for q in range(n):
-            res[k, i, j0 + q] = m[k, i, j0 + q] * (acc[q] - g[k, i, j0 + q])
-
-
-@ti.kernel
-def _adjoint_rows(
-    res: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    c: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    lanes: ti.template(),
-):
-    n_img, height_e, width = c.shape[0], c.shape[1], c.shape[2]
-    height = res.shape[1]
-    for k, i, run in ti.ndrange(n_img, height_e, (width + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width - j0)
-        acc = ti.Vector.zero(ti.f32, lanes)
-        for t in range(taps.shape[0]):
-            s = i - t
-            if 0 <= s < height:
-                w = taps[t]
-                for q in range(n):
-                    acc[q] += w * res[k, s, j0 + q]
-        for q in range(n):
-            c[k, i, j0 + q] = acc[q]
-
-
-@ti.kernel
-def _adjoint_cols(
-    c: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    taps: ti.types.ndarray(dtype=ti.f32, ndim=1),
-    d: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    lanes: ti.template(),
-):
-    n_img, height_e, width_e = d.shape[0], d.shape[1], d.shape[2]
-    width = c.shape[2]
-    for k, i, run in ti.ndrange(n_img, height_e, (width_e + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width_e - j0)
-        acc = ti.Vector.zero(ti.f32, lanes)
-        for t in range(taps.shape[0]):
-            w = taps[t]
-            for q in range(n):
-                s = j0 + q - t
-                inside = (s >= 0) & (s < width)
-                acc[q] += ti.select(inside, w * c[k, i, ti.min(ti.max(s, 0), width - 1)], 0.0)
-        for q in range(n):
-            d[k, i, j0 + q] = acc[q]
+# convolution back onto the extended frame (both separable._tap_pass).  With symmetric taps the
+# adjoint uses the same taps.
 
 
 @ti.kernel
@@ -264,10 +177,11 @@ class TVDeconvolution:
         for _ in range(iterations):
             lanes = self.lanes
             _dual_step(self._ubar, self._px, self._py, self.sigma, self.weight, lanes)
-            _blur_cols_valid(self._u, self._taps, self._a, lanes)
-            _blur_rows_residual(self._a, self._taps, self._g, self._m, self._res, lanes)
-            _adjoint_rows(self._res, self._taps, self._c, lanes)
-            _adjoint_cols(self._c, self._taps, self._d, lanes)
+            g, m = self._g, self._m
+            _tap_pass(self._u, self._taps, self._a, g, m, False, "valid", "set", lanes)
+            _tap_pass(self._a, self._taps, self._res, g, m, True, "valid", "residual", lanes)
+            _tap_pass(self._res, self._taps, self._c, g, m, True, "adjoint", "set", lanes)
+            _tap_pass(self._c, self._taps, self._d, g, m, False, "adjoint", "set", lanes)
             _primal_step(self._u, self._ubar, self._d, self._px, self._py, self.tau, lanes)
         self.iterations += int(iterations)
         r = self.r
