@@ -26,10 +26,11 @@ from kernels.ward.model import _slope_model, _ward_value
 
 @ti.func
 def _block_runs(it, chunks, runs_per_thread, n_runs):
-    """The runs [lo, hi) of iteration ``it``'s work item, a block of ``runs_per_thread`` runs
-    (:func:`kernels.parallel.spread_item`); lo >= hi past the last block."""
-    lo = spread_item(it, chunks) * runs_per_thread
-    return lo, ti.min(n_runs, lo + runs_per_thread)
+    """Iteration ``it``'s work item, a block of ``runs_per_thread`` runs
+    (:func:`kernels.parallel.spread_item`): (whether it is one, its first run, its end)."""
+    b = spread_item(it, chunks)
+    n_blocks = (n_runs + runs_per_thread - 1) // runs_per_thread
+    return b < n_blocks, b * runs_per_thread, ti.min(n_runs, (b + 1) * runs_per_thread)
 
 
 @ti.func
@@ -291,8 +292,8 @@ def _reduce_kernel(
     """
     n_runs = obs.shape[1] // lanes
     for it in range(iterations):
-        lo, hi = _block_runs(it, chunks, runs_per_thread, n_runs)
-        if lo < hi:
+        is_block, lo, hi = _block_runs(it, chunks, runs_per_thread, n_runs)
+        if is_block:
             tot = ti.Vector([0.0] * _ACC_SIZE, dt=ti.f64)
             for run in range(lo, hi):
                 u0 = run * lanes
