@@ -25,6 +25,14 @@ def finite_or_zero(v):
 
 
 @ti.func
+def store_run(out: ti.template(), i, j0, n, vals):
+    """out[i, j0 + u] = vals[u] for u < n: a run of a row written from its lane array, in a
+    loop of its own (which LLVM vectorizes; a store beside the math would keep it scalar)."""
+    for u in range(n):
+        out[i, j0 + u] = vals[u]
+
+
+@ti.func
 def exp_nonpositive(x):
     """exp(x) for x <= 0 (about 1 ulp), in plain arithmetic so that LLVM vectorizes the loops
     around it (a libm call would keep them scalar).

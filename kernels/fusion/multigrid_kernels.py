@@ -8,6 +8,8 @@ one pixel (``lanes`` = 1).
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
 import taichi as ti
 
+from kernels._tifuncs import store_run
+
 F32 = ti.types.ndarray(dtype=ti.f32, ndim=2)
 
 DIRECT_MAX = 64
@@ -32,11 +34,24 @@ def _neighbours(x: ti.template(), wx: ti.template(), wy: ti.template(), i, j):
     )
 
 
+@ti.func
+def _diagonal(mu: ti.template(), wx: ti.template(), wy: ti.template(), i, j):
+    """The operator's diagonal at (i, j): mu plus the weights of the 4 incident edges."""
+    return mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+
+
+@ti.func
+def _lane_run(r, t, w, lanes):
+    """Run t of interior row r: (its padded row i, first padded column j0, pixel count)."""
+    j0 = t * lanes + 1
+    return r + 1, j0, ti.min(lanes, w + 1 - j0)
+
+
 @ti.kernel
 def _diag_kernel(wx: F32, wy: F32, mu: F32, dinv: F32):
     """dinv = 1 / (mu + sum of incident weights), 0 where that is 0."""
     for i, j in ti.ndrange((1, mu.shape[0] - 1), (1, mu.shape[1] - 1)):
-        d = mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+        d = _diagonal(mu, wx, wy, i, j)
         dinv[i, j] = ti.select(d > 0.0, 1.0 / ti.max(d, 1e-30), 0.0)
 
 
@@ -48,18 +63,16 @@ def _residual_kernel(
     h, w = x.shape[0] - 2, x.shape[1] - 2
     total = ti.f64(0.0)
     for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = r + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(r, t, w, lanes)
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         acc = 0.0
         for u in range(n):
             j = j0 + u
-            d = mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+            d = _diagonal(mu, wx, wy, i, j)
             a = b[i, j] - d * x[i, j] + _neighbours(x, wx, wy, i, j)
             v[u] = a
             acc += a * a
-        for u in range(n):
-            out[i, j0 + u] = v[u]
+        store_run(out, i, j0, n, v)
         total += acc
     return total
 
@@ -76,8 +89,7 @@ def _edge_residual_kernel(
     h, w = x.shape[0] - 2, x.shape[1] - 2
     total = ti.f64(0.0)
     for r, tt in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = r + 1, tt * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(r, tt, w, lanes)
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         acc = 0.0
         for u in range(n):
@@ -90,8 +102,7 @@ def _edge_residual_kernel(
             a += wy[i - 1, j] * ((x[i - 1, j] - c) - dy[i - 1, j])  # edge from above
             v[u] = a
             acc += a * a
-        for u in range(n):
-            out[i, j0 + u] = v[u]
+        store_run(out, i, j0, n, v)
         total += acc
     return total
 
@@ -112,8 +123,7 @@ def _gs_kernel(
     other colour is set to 0 and no neighbour is read)."""
     h, w = x.shape[0] - 2, x.shape[1] - 2
     for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = r + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(r, t, w, lanes)
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         for u in range(n):
             j = j0 + u
@@ -123,8 +133,7 @@ def _gs_kernel(
             else:
                 new = (f[i, j] + _neighbours(x, wx, wy, i, j)) * dinv[i, j]
                 v[u] = ti.select(mine, new, x[i, j])
-        for u in range(n):
-            x[i, j0 + u] = v[u]
+        store_run(x, i, j0, n, v)
 
 
 @ti.kernel
@@ -188,7 +197,7 @@ def _direct_kernel(
                 a[k, l] = 0.0
         for k in range(m):
             i, j = k // w + 1, k % w + 1
-            d = ti.cast(mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j], ti.f64)
+            d = ti.cast(_diagonal(mu, wx, wy, i, j), ti.f64)
             a[k, k] = ti.select(d > 0.0, d, 1.0)
             a[k, m] = ti.select(d > 0.0, ti.cast(f[i, j], ti.f64), 0.0)
             if j < w:
@@ -227,8 +236,7 @@ def _presmooth_restrict_kernel(
     interiors (see :class:`_Level`), so every block is whole."""
     h, w = coarse.shape[0] - 2, coarse.shape[1] - 2
     for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        a, b0 = r + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - b0)
+        a, b0, n = _lane_run(r, t, w, lanes)
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         for u in range(n):
             acc = 0.0
@@ -242,8 +250,7 @@ def _presmooth_restrict_kernel(
                 )
                 acc += res + ti.select(dinv[i, j] == 0.0, f[i, j], 0.0)
             v[u] = acc
-        for u in range(n):
-            coarse[a, b0 + u] = v[u]
+        store_run(coarse, a, b0, n, v)
 
 
 @ti.kernel
@@ -256,8 +263,7 @@ def _prolong_black_kernel(
     get 0: the next (red) half-sweep recomputes them from their black neighbours alone."""
     h, w = x.shape[0] - 2, x.shape[1] - 2
     for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = r + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(r, t, w, lanes)
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         for u in range(n):
             j = j0 + u
@@ -273,8 +279,7 @@ def _prolong_black_kernel(
                 * (_red_from_zero(f, dinv, i - 1, j) + scale * coarse[i // 2, (j + 1) // 2])
             )
             v[u] = ti.select(black, (f[i, j] + nb) * dinv[i, j], 0.0)
-        for u in range(n):
-            x[i, j0 + u] = v[u]
+        store_run(x, i, j0, n, v)
 
 
 @ti.kernel
@@ -284,8 +289,7 @@ def _red_kernel(x: F32, f: F32, wx: F32, wy: F32, dinv: F32, lanes: ti.template(
     h, w = x.shape[0] - 2, x.shape[1] - 2
     total = ti.f64(0.0)
     for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = r + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(r, t, w, lanes)
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         acc = 0.0
         for u in range(n):
@@ -296,8 +300,7 @@ def _red_kernel(x: F32, f: F32, wx: F32, wy: F32, dinv: F32, lanes: ti.template(
             val = ti.select(red, new, x[i, j])
             v[u] = val
             acc += fv * val
-        for u in range(n):
-            x[i, j0 + u] = v[u]
+        store_run(x, i, j0, n, v)
         total += acc
     return total
 
@@ -322,8 +325,7 @@ def _cg_update_kernel(
     total = ti.f64(0.0)
     step = ti.f64(0.0)
     for rr, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = rr + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(rr, t, w, lanes)
         vx = ti.Vector([0.0] * lanes, dt=ti.f32)
         vr = ti.Vector([0.0] * lanes, dt=ti.f32)
         acc = 0.0
@@ -349,8 +351,7 @@ def _dot_kernel(a: F32, b: F32, lanes: ti.template()) -> ti.f64:
     h, w = a.shape[0] - 2, a.shape[1] - 2
     total = ti.f64(0.0)
     for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = r + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(r, t, w, lanes)
         acc = 0.0
         for u in range(n):
             acc += a[i, j0 + u] * b[i, j0 + u]
@@ -375,8 +376,7 @@ def _direction_apply_kernel(
     h, w = p.shape[0] - 2, p.shape[1] - 2
     total = ti.f64(0.0)
     for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0 = r + 1, t * lanes + 1
-        n = ti.min(lanes, w + 1 - j0)
+        i, j0, n = _lane_run(r, t, w, lanes)
         vp = ti.Vector([0.0] * lanes, dt=ti.f32)
         vq = ti.Vector([0.0] * lanes, dt=ti.f32)
         acc = 0.0
@@ -387,7 +387,7 @@ def _direction_apply_kernel(
             ww = z[i, j - 1] + beta * p_old[i, j - 1]
             s_ = z[i + 1, j] + beta * p_old[i + 1, j]
             nn = z[i - 1, j] + beta * p_old[i - 1, j]
-            d = mu[i, j] + wx[i, j] + wx[i, j - 1] + wy[i, j] + wy[i - 1, j]
+            d = _diagonal(mu, wx, wy, i, j)
             a = d * c - (wx[i, j] * e + wx[i, j - 1] * ww + wy[i, j] * s_ + wy[i - 1, j] * nn)
             vp[u] = c
             vq[u] = a

@@ -30,6 +30,40 @@ class HeightSelection:
 
 
 @ti.func
+def _pixel_tolerance(tol_map: ti.template(), use_tol_map, tolerance, i, j):
+    """The agreement tolerance at (i, j): the map's value, or the scalar one."""
+    tol = tolerance
+    if use_tol_map != 0:
+        tol = tol_map[i, j]
+    return tol
+
+
+@ti.func
+def _store_selection(
+    height: ti.template(),
+    n_agree: ti.template(),
+    n_valid: ti.template(),
+    uncertainty: ti.template(),
+    i,
+    j,
+    n,
+    count,
+    sw,
+    mean_h,
+    ss,
+    min_agree,
+):
+    """The outputs at (i, j) from the n agreeing azimuths' weight sum sw, weighted mean
+    mean_h and sum of weighted squared deviations ss, and the count of valid ones."""
+    hole = (n < min_agree) | (n == 0)
+    unc = ti.sqrt(ss / (ti.select(sw > 0.0, sw, 1.0) * ti.cast(ti.max(n - 1, 1), ti.f32)))
+    height[i, j] = nan_where(hole, mean_h)
+    uncertainty[i, j] = nan_where(hole | (n < 2), unc)
+    n_agree[i, j] = n
+    n_valid[i, j] = count
+
+
+@ti.func
 def _select_pixel(
     heights: ti.template(),
     weights: ti.template(),
@@ -86,9 +120,7 @@ def _select_pixel(
             if 2.0 * ge >= total:
                 upper = ti.max(upper, ha)
     median = 0.5 * (lower + upper)
-    tol = tolerance
-    if use_tol_map != 0:
-        tol = tol_map[i, j]
+    tol = _pixel_tolerance(tol_map, use_tol_map, tolerance, i, j)
     n = 0
     sw = 0.0
     swh = 0.0
@@ -100,7 +132,6 @@ def _select_pixel(
             n += 1
             sw += w
             swh += w * h
-    hole = (n < min_agree) | (n == 0)
     mean_h = swh / ti.select(sw > 0.0, sw, 1.0)
     ss = 0.0
     for a in range(n_az):
@@ -109,11 +140,16 @@ def _select_pixel(
         ok = is_finite(h) & is_finite(w) & (w > 0.0) & (w >= thr)
         if ok & (ti.abs(h - median) <= tol):
             ss += w * (h - mean_h) * (h - mean_h)
-    unc = ti.sqrt(ss / (ti.select(sw > 0.0, sw, 1.0) * ti.cast(ti.max(n - 1, 1), ti.f32)))
-    height[i, j] = nan_where(hole, mean_h)
-    uncertainty[i, j] = nan_where(hole | (n < 2), unc)
-    n_agree[i, j] = n
-    n_valid[i, j] = count
+    _store_selection(
+        height, n_agree, n_valid, uncertainty, i, j, n, count, sw, mean_h, ss, min_agree
+    )
+
+
+# Up to this many azimuths the selection is compiled for the exact count (one kernel per count):
+# each pixel's heights and weights are loaded once into registers, and the weighted median's
+# O(A^2) counting is unrolled into straight-line, vectorizable code (~10x faster than the
+# generic _select_pixel above on the CPU for A = 12).  Beyond it the generic code runs.
+SELECT_UNROLL_MAX_AZIMUTHS = 16
 
 
 @ti.kernel
@@ -130,101 +166,75 @@ def _select_kernel(
     n_agree: ti.types.ndarray(dtype=ti.i32, ndim=2),
     n_valid: ti.types.ndarray(dtype=ti.i32, ndim=2),
     uncertainty: ti.types.ndarray(dtype=ti.f32, ndim=2),
-):
-    for i, j in ti.ndrange(heights.shape[1], heights.shape[2]):
-        _select_pixel(
-            heights,
-            weights,
-            tol_map,
-            use_tol_map,
-            tolerance,
-            min_agree,
-            min_weight,
-            min_rel_weight,
-            height,
-            n_agree,
-            n_valid,
-            uncertainty,
-            i,
-            j,
-        )
-
-
-# Up to this many azimuths the selection is compiled for the exact count (one kernel per count):
-# each pixel's heights and weights are loaded once into registers, and the weighted median's
-# O(A^2) counting is unrolled into straight-line, vectorizable code (~10x faster than the
-# generic kernel above on the CPU for A = 12).  Beyond it the generic kernel runs.
-SELECT_UNROLL_MAX_AZIMUTHS = 16
-
-
-@ti.kernel
-def _select_kernel_unrolled(
-    heights: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    weights: ti.types.ndarray(dtype=ti.f32, ndim=3),
-    tol_map: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    use_tol_map: ti.i32,
-    tolerance: ti.f32,
-    min_agree: ti.i32,
-    min_weight: ti.f32,
-    min_rel_weight: ti.f32,
-    height: ti.types.ndarray(dtype=ti.f32, ndim=2),
-    n_agree: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    n_valid: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    uncertainty: ti.types.ndarray(dtype=ti.f32, ndim=2),
     n_az: ti.template(),
 ):
+    """``n_az``: the azimuth count the kernel is unrolled for, or 0: the generic kernel, any
+    count (_select_pixel)."""
     for i, j in ti.ndrange(heights.shape[1], heights.shape[2]):
-        h = ti.Vector.zero(ti.f32, n_az)
-        w = ti.Vector.zero(ti.f32, n_az)
-        best = 0.0
-        for a in ti.static(range(n_az)):
-            ha = heights[a, i, j]
-            wa = weights[a, i, j]
-            ok = is_finite(ha) & is_finite(wa) & (wa > 0.0)
-            h[a] = ti.select(ok, ha, 0.0)
-            w[a] = ti.select(ok, wa, 0.0)  # 0 marks an unusable azimuth from here on
-            best = ti.max(best, w[a])
-        thr = ti.max(min_weight, min_rel_weight * best)
-        total = 0.0
-        count = 0
-        for a in ti.static(range(n_az)):
-            w[a] = ti.select((w[a] > 0.0) & (w[a] >= thr), w[a], 0.0)
-            total += w[a]
-            count += ti.select(w[a] > 0.0, 1, 0)
-        lower = 3.0e38
-        upper = -3.0e38
-        for a in ti.static(range(n_az)):
-            le = 0.0
-            ge = 0.0
-            for b in ti.static(range(n_az)):
-                le += ti.select(h[b] <= h[a], w[b], 0.0)
-                ge += ti.select(h[b] >= h[a], w[b], 0.0)
-            valid = w[a] > 0.0
-            lower = ti.select(valid & (2.0 * le >= total), ti.min(lower, h[a]), lower)
-            upper = ti.select(valid & (2.0 * ge >= total), ti.max(upper, h[a]), upper)
-        median = 0.5 * (lower + upper)
-        tol = tolerance
-        if use_tol_map != 0:
-            tol = tol_map[i, j]
-        n = 0
-        sw = 0.0
-        swh = 0.0
-        for a in ti.static(range(n_az)):
-            agree = (w[a] > 0.0) & (ti.abs(h[a] - median) <= tol)
-            n += ti.select(agree, 1, 0)
-            sw += ti.select(agree, w[a], 0.0)
-            swh += ti.select(agree, w[a] * h[a], 0.0)
-        hole = (n < min_agree) | (n == 0)
-        mean_h = swh / ti.select(sw > 0.0, sw, 1.0)
-        ss = 0.0
-        for a in ti.static(range(n_az)):
-            agree = (w[a] > 0.0) & (ti.abs(h[a] - median) <= tol)
-            ss += ti.select(agree, w[a] * (h[a] - mean_h) * (h[a] - mean_h), 0.0)
-        unc = ti.sqrt(ss / (ti.select(sw > 0.0, sw, 1.0) * ti.cast(ti.max(n - 1, 1), ti.f32)))
-        height[i, j] = nan_where(hole, mean_h)
-        uncertainty[i, j] = nan_where(hole | (n < 2), unc)
-        n_agree[i, j] = n
-        n_valid[i, j] = count
+        if ti.static(n_az == 0):
+            _select_pixel(
+                heights,
+                weights,
+                tol_map,
+                use_tol_map,
+                tolerance,
+                min_agree,
+                min_weight,
+                min_rel_weight,
+                height,
+                n_agree,
+                n_valid,
+                uncertainty,
+                i,
+                j,
+            )
+        else:
+            h = ti.Vector.zero(ti.f32, n_az)
+            w = ti.Vector.zero(ti.f32, n_az)
+            best = 0.0
+            for a in ti.static(range(n_az)):
+                ha = heights[a, i, j]
+                wa = weights[a, i, j]
+                ok = is_finite(ha) & is_finite(wa) & (wa > 0.0)
+                h[a] = ti.select(ok, ha, 0.0)
+                w[a] = ti.select(ok, wa, 0.0)  # 0 marks an unusable azimuth from here on
+                best = ti.max(best, w[a])
+            thr = ti.max(min_weight, min_rel_weight * best)
+            total = 0.0
+            count = 0
+            for a in ti.static(range(n_az)):
+                w[a] = ti.select((w[a] > 0.0) & (w[a] >= thr), w[a], 0.0)
+                total += w[a]
+                count += ti.select(w[a] > 0.0, 1, 0)
+            lower = 3.0e38
+            upper = -3.0e38
+            for a in ti.static(range(n_az)):
+                le = 0.0
+                ge = 0.0
+                for b in ti.static(range(n_az)):
+                    le += ti.select(h[b] <= h[a], w[b], 0.0)
+                    ge += ti.select(h[b] >= h[a], w[b], 0.0)
+                valid = w[a] > 0.0
+                lower = ti.select(valid & (2.0 * le >= total), ti.min(lower, h[a]), lower)
+                upper = ti.select(valid & (2.0 * ge >= total), ti.max(upper, h[a]), upper)
+            median = 0.5 * (lower + upper)
+            tol = _pixel_tolerance(tol_map, use_tol_map, tolerance, i, j)
+            n = 0
+            sw = 0.0
+            swh = 0.0
+            for a in ti.static(range(n_az)):
+                agree = (w[a] > 0.0) & (ti.abs(h[a] - median) <= tol)
+                n += ti.select(agree, 1, 0)
+                sw += ti.select(agree, w[a], 0.0)
+                swh += ti.select(agree, w[a] * h[a], 0.0)
+            mean_h = swh / ti.select(sw > 0.0, sw, 1.0)
+            ss = 0.0
+            for a in ti.static(range(n_az)):
+                agree = (w[a] > 0.0) & (ti.abs(h[a] - median) <= tol)
+                ss += ti.select(agree, w[a] * (h[a] - mean_h) * (h[a] - mean_h), 0.0)
+            _store_selection(
+                height, n_agree, n_valid, uncertainty, i, j, n, count, sw, mean_h, ss, min_agree
+            )
 
 
 _NO_MAP = np.zeros((1, 1), np.float32)
@@ -335,10 +345,8 @@ class SelectKernel:
             o.n_valid,
             o.uncertainty,
         )
-        if n_az <= SELECT_UNROLL_MAX_AZIMUTHS and not self.generic:
-            _select_kernel_unrolled(*args, n_az)
-        else:
-            _select_kernel(*args)
+        unrolled = n_az <= SELECT_UNROLL_MAX_AZIMUTHS and not self.generic
+        _select_kernel(*args, n_az if unrolled else 0)
         return self.out
 
 
