@@ -177,6 +177,36 @@ def _energy_px(
     return dsx * dsx + dsy * dsy, has_sl * 4.0 * _phi_scaled(0.5 * d * d * inv_chi2)
 
 
+@ti.func
+def _energy_run(
+    h: ti.template(),
+    sx: ti.template(),
+    sy: ti.template(),
+    hsl: ti.template(),
+    flags: ti.template(),
+    i,
+    j0,
+    n,
+    inv_2chi,
+    inv_chi2,
+):
+    """_energy_px summed over the n pixels (i, j0 + u) of a run: (slope, structured light)."""
+    acc_s = 0.0
+    acc_l = 0.0
+    for u in range(n):
+        es, el = _energy_px(h, sx, sy, hsl, flags, i, j0 + u, inv_2chi, inv_chi2)
+        acc_s += es
+        acc_l += el
+    return acc_s, acc_l
+
+
+@ti.func
+def _pad_run(r, t, width):
+    """Run t of interior row r in the padded buffers: (row i, first column j0, pixel count)."""
+    j0 = t * _LANES + _PAD
+    return r + _PAD, j0, ti.min(_LANES, width + _PAD - j0)
+
+
 @ti.kernel
 def _sweep_kernel(
     h: ti.types.ndarray(dtype=ti.f32, ndim=2),
@@ -221,9 +251,7 @@ def _sweep_kernel(
                 e_sl += el
     else:
         for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
-            i = r + _PAD
-            j0 = t * _LANES + _PAD
-            n = ti.min(_LANES, width + _PAD - j0)
+            i, j0, n = _pad_run(r, t, width)
             step = ti.Vector([0.0] * _LANES, dt=ti.f32)
             for u in range(n):
                 if ti.static(sor):
@@ -237,12 +265,7 @@ def _sweep_kernel(
                 out[i, j0 + u] = h[i, j0 + u] + step[u]
             total += acc
             if ti.static(with_energy):
-                acc_s = 0.0
-                acc_l = 0.0
-                for u in range(n):
-                    es, el = _energy_px(h, sx, sy, hsl, flags, i, j0 + u, inv_2chi, inv_chi2)
-                    acc_s += es
-                    acc_l += el
+                acc_s, acc_l = _energy_run(h, sx, sy, hsl, flags, i, j0, n, inv_2chi, inv_chi2)
                 e_slope += acc_s
                 e_sl += acc_l
     return ti.Vector([total, e_slope, e_sl], dt=ti.f64)
@@ -271,15 +294,8 @@ def _energy_kernel(
             e_sl += el
     else:
         for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
-            i = r + _PAD
-            j0 = t * _LANES + _PAD
-            n = ti.min(_LANES, width + _PAD - j0)
-            acc_s = 0.0
-            acc_l = 0.0
-            for u in range(n):
-                es, el = _energy_px(h, sx, sy, hsl, flags, i, j0 + u, inv_2chi, inv_chi2)
-                acc_s += es
-                acc_l += el
+            i, j0, n = _pad_run(r, t, width)
+            acc_s, acc_l = _energy_run(h, sx, sy, hsl, flags, i, j0, n, inv_2chi, inv_chi2)
             e_slope += acc_s
             e_sl += acc_l
     return ti.Vector([e_slope, e_sl], dt=ti.f64)

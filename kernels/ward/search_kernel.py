@@ -37,6 +37,20 @@ def _closed_form(sdd, sde, see):
 
 
 @ti.func
+def _candidate(acc0, acc1, acc2, rho_L, per_pixel_diffuse: ti.template()):
+    """(psi, a) of a candidate normal from its sums: global mode psi = acc0 at a = rho_L; per
+    pixel the closed form (_closed_form) of acc0, acc1, acc2 = sum w D^2, sum w D e, sum w e^2.
+    """
+    val = acc0
+    a = rho_L
+    if ti.static(per_pixel_diffuse):
+        cf = _closed_form(acc0, acc1, acc2)
+        a = cf[0]
+        val = cf[1]
+    return val, a
+
+
+@ti.func
 def _lm_step(app, apq, aqq, apa, aqa, aaa, bp, bq, ba, lam):
     """Damped step (A + lam diag(A) + eps) d = b for the symmetric 3x3 A, by cofactors."""
     m00 = app * (1.0 + lam) + _LM_EPS
@@ -130,12 +144,7 @@ def _search_lanes(
                     acc0[t] += ssq
                     acc1[t] += ssq2
         for t in range(lanes):
-            val = acc0[t]
-            a = rho_L
-            if ti.static(per_pixel_diffuse):
-                cf = _closed_form(acc0[t], acc1[t], acc2[t])
-                a = cf[0]
-                val = cf[1]
+            val, a = _candidate(acc0[t], acc1[t], acc2[t], rho_L, per_pixel_diffuse)
             better = val < best[t]
             best[t] = ti.select(better, val, best[t])
             best_g[t] = ti.select(better, g, best_g[t])
@@ -185,12 +194,7 @@ def _search_lanes(
                 r = o - w * (rho_L * v[0] + rho_s * v[1])
                 acc0[t] += r * r
     for t in range(lanes):
-        val = acc0[t]
-        a = rho_L
-        if ti.static(per_pixel_diffuse):
-            cf = _closed_form(acc0[t], acc1[t], acc2[t])
-            a = cf[0]
-            val = cf[1]
+        val, a = _candidate(acc0[t], acc1[t], acc2[t], rho_L, per_pixel_diffuse)
         use_start = (s_ok[t] != 0) & (val < best[t])
         g = best_g[t]
         cp[t] = ti.select(use_start, cp[t], grid_pq[g, 0])
