@@ -165,8 +165,11 @@ def fringe_mean(frames: np.ndarray, step_rad: float = np.pi / 2) -> np.ndarray:
 
 
 @ti.func
-def _carre_math(v0, v1, v2, v3, has_saturation, saturation, offset, inv_scale, w03, w12):
-    """(Phi, B, A, B / A, flag) of one pixel's frames; flag 0 ok, 1 saturated, 2 not finite."""
+def _carre_math(
+    frames: ti.template(), i, j, has_saturation, saturation, offset, inv_scale, w03, w12
+):
+    """(Phi, B, A, B / A, flag) of pixel (i, j)'s frames; flag 0 ok, 1 saturated, 2 not finite."""
+    v0, v1, v2, v3 = frames[0, i, j], frames[1, i, j], frames[2, i, j], frames[3, i, j]
     ok = is_finite(v0) & is_finite(v1) & is_finite(v2) & is_finite(v3)
     # Zero the non-finite values so that no NaN or inf enters the arithmetic of any lane.
     v0 = ti.select(ok, v0, 0.0)
@@ -237,16 +240,7 @@ def _carre_kernel(
     if ti.static(per_pixel):
         for i, j in ti.ndrange(height, width):
             phi, b, a, q, flag = _carre_math(
-                frames[0, i, j],
-                frames[1, i, j],
-                frames[2, i, j],
-                frames[3, i, j],
-                has_saturation,
-                saturation,
-                offset,
-                inv_scale,
-                w03,
-                w12,
+                frames, i, j, has_saturation, saturation, offset, inv_scale, w03, w12
             )
             store_phase(phase, modulation, mean, ratio, saturated, i, j, phi, b, a, q, flag)
     else:
@@ -262,18 +256,8 @@ def _carre_kernel(
             q = ti.Vector([0.0] * LANES, dt=ti.f32)
             flag = ti.Vector([0.0] * LANES, dt=ti.f32)
             for u in range(n):
-                j = j0 + u
                 phi[u], b[u], a[u], q[u], flag[u] = _carre_math(
-                    frames[0, i, j],
-                    frames[1, i, j],
-                    frames[2, i, j],
-                    frames[3, i, j],
-                    has_saturation,
-                    saturation,
-                    offset,
-                    inv_scale,
-                    w03,
-                    w12,
+                    frames, i, j0 + u, has_saturation, saturation, offset, inv_scale, w03, w12
                 )
             for u in range(n):
                 store_phase(

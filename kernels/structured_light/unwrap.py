@@ -86,6 +86,51 @@ def phase_difference(object_phase, reference_phase, out=None) -> np.ndarray:
 
 
 @ti.func
+def _coarsest(v, coarsest_limit):
+    """The coarsest level's phase v, taken as unwrapped (an order error outside
+    +-coarsest_limit): (bad, unwrapped, first error level)."""
+    ok = is_finite(v)
+    coarse = wrap(ti.select(ok, v, 0.0))
+    return ti.select(ok, 0, 1), coarse, ti.select(ti.abs(coarse) > coarsest_limit, 0, -1)
+
+
+@ti.func
+def _next_level(v, r, prev, worst, first, bad, level, tolerance):
+    """Level ``level``'s wrapped phase v unwrapped by the prediction r x the coarser level's
+    ``prev``: the updated (unwrapped, worst disagreement, first error level, bad)."""
+    ok = is_finite(v)
+    v = ti.select(ok, v, 0.0)
+    predicted = r * prev
+    m = ti.floor((predicted - v) * (1.0 / TWO_PI) + 0.5)  # fringe order
+    u = v + TWO_PI * m
+    d = ti.abs(predicted - u)
+    first = ti.select((first < 0) & (d > tolerance), level, first)
+    return u, ti.max(worst, d), first, bad | ti.select(ok, 0, 1)
+
+
+@ti.func
+def _store_unwrap(
+    unwrapped: ti.template(),
+    order_error: ti.template(),
+    max_disagreement: ti.template(),
+    first_error_level: ti.template(),
+    i,
+    j,
+    prev,
+    worst,
+    first,
+    bad,
+):
+    """The outputs at (i, j) from the finest level's state."""
+    nonfinite = bad != 0
+    err = (first >= 0) & (bad == 0)
+    unwrapped[i, j] = nan_where(nonfinite | err, prev)
+    order_error[i, j] = ti.cast(ti.select(err, 1, 0), ti.u8)
+    max_disagreement[i, j] = nan_where(nonfinite, worst)
+    first_error_level[i, j] = ti.select(err, first, -1)
+
+
+@ti.func
 def _unwrap_run(
     phase: ti.template(),
     ratios: ti.template(),
@@ -110,33 +155,26 @@ def _unwrap_run(
     first = ti.Vector([-1] * LANES, dt=ti.i32)
     bad = ti.Vector([0] * LANES, dt=ti.i32)
     for t in range(n):
-        v = phase[0, i, j0 + t]
-        ok = is_finite(v)
-        bad[t] = ti.select(ok, 0, 1)
-        coarse = wrap(ti.select(ok, v, 0.0))  # the coarsest is taken as unwrapped ...
-        prev[t] = coarse
-        first[t] = ti.select(ti.abs(coarse) > coarsest_limit, 0, -1)  # ... within its range
+        bad[t], prev[t], first[t] = _coarsest(phase[0, i, j0 + t], coarsest_limit)
     for level in range(1, levels):
         r = ratios[level]
         for t in range(n):
-            v = phase[level, i, j0 + t]
-            ok = is_finite(v)
-            v = ti.select(ok, v, 0.0)
-            predicted = r * prev[t]
-            m = ti.floor((predicted - v) * (1.0 / TWO_PI) + 0.5)  # fringe order
-            u = v + TWO_PI * m
-            d = ti.abs(predicted - u)
-            worst[t] = ti.max(worst[t], d)
-            first[t] = ti.select((first[t] < 0) & (d > tolerance), level, first[t])
-            bad[t] = bad[t] | ti.select(ok, 0, 1)
-            prev[t] = u
+            prev[t], worst[t], first[t], bad[t] = _next_level(
+                phase[level, i, j0 + t], r, prev[t], worst[t], first[t], bad[t], level, tolerance
+            )
     for t in range(n):
-        nonfinite = bad[t] != 0
-        err = (first[t] >= 0) & (bad[t] == 0)
-        unwrapped[i, j0 + t] = nan_where(nonfinite | err, prev[t])
-        order_error[i, j0 + t] = ti.cast(ti.select(err, 1, 0), ti.u8)
-        max_disagreement[i, j0 + t] = nan_where(nonfinite, worst[t])
-        first_error_level[i, j0 + t] = ti.select(err, first[t], -1)
+        _store_unwrap(
+            unwrapped,
+            order_error,
+            max_disagreement,
+            first_error_level,
+            i,
+            j0 + t,
+            prev[t],
+            worst[t],
+            first[t],
+            bad[t],
+        )
 
 
 @ti.func
@@ -153,31 +191,15 @@ def _unwrap_pixel(
     j,
 ):
     """One pixel, scalar code (GPU driver).  Same rule as _unwrap_run."""
-    levels = phase.shape[0]
-    v0 = phase[0, i, j]
-    ok0 = is_finite(v0)
-    bad = ti.select(ok0, 0, 1)
-    prev = wrap(ti.select(ok0, v0, 0.0))
+    bad, prev, first = _coarsest(phase[0, i, j], coarsest_limit)
     worst = 0.0
-    first = ti.select(ti.abs(prev) > coarsest_limit, 0, -1)
-    for level in range(1, levels):
-        v = phase[level, i, j]
-        ok = is_finite(v)
-        v = ti.select(ok, v, 0.0)
-        predicted = ratios[level] * prev
-        m = ti.floor((predicted - v) * (1.0 / TWO_PI) + 0.5)
-        u = v + TWO_PI * m
-        d = ti.abs(predicted - u)
-        worst = ti.max(worst, d)
-        first = ti.select((first < 0) & (d > tolerance), level, first)
-        bad = bad | ti.select(ok, 0, 1)
-        prev = u
-    nonfinite = bad != 0
-    err = (first >= 0) & (bad == 0)
-    unwrapped[i, j] = nan_where(nonfinite | err, prev)
-    order_error[i, j] = ti.cast(ti.select(err, 1, 0), ti.u8)
-    max_disagreement[i, j] = nan_where(nonfinite, worst)
-    first_error_level[i, j] = ti.select(err, first, -1)
+    for level in range(1, phase.shape[0]):
+        prev, worst, first, bad = _next_level(
+            phase[level, i, j], ratios[level], prev, worst, first, bad, level, tolerance
+        )
+    _store_unwrap(
+        unwrapped, order_error, max_disagreement, first_error_level, i, j, prev, worst, first, bad
+    )
 
 
 @ti.kernel
