@@ -15,7 +15,7 @@ from kernels._checks import (
     _check_pixel_mask,
 )
 
-from .kernel import _lambertian_kernel
+from .kernel import _LANES, _lambertian_kernel
 
 MIN_RELATIVE_DETERMINANT = 1e-4
 """A pixel's normal equations ``M = A^T A`` count as well conditioned when
@@ -121,7 +121,7 @@ def _launch(p: _Prepared, out: LambertianResult, per_pixel: bool | None = None) 
         out.n_used,
         out.valid.view(np.uint8),
         out.residual_rms,
-        bool(per_pixel),
+        1 if per_pixel else _LANES,
     )
 
 

@@ -199,36 +199,16 @@ class WardFitProblem:
         Parameters, defaults and errors as :func:`fit_ward_brdf`; ``pixel_indices`` records
         the chosen pixels.
         """
-        per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = (
-            _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation)
+        checked = _check_observations(
+            mode, images, lights, normals, valid, shadow_fraction, saturation
         )
-        n_obs, height, width = images32.shape
         max_pixels = _check_max_pixels(max_pixels)
-        return cls._from_stack(
-            per_pixel,
-            images32,
-            lights32,
-            normals32,
-            valid,
-            shadow_fraction,
-            saturation,
-            max_pixels,
-            _check_steps(profile_steps, "profile_steps"),
-        )
+        return cls._from_stack(checked, max_pixels, _check_steps(profile_steps, "profile_steps"))
 
     @classmethod
-    def _from_stack(
-        cls,
-        per_pixel,
-        images32,
-        lights32,
-        normals32,
-        valid,
-        shadow_fraction,
-        saturation,
-        max_pixels,
-        profile_steps,
-    ) -> "WardFitProblem":
+    def _from_stack(cls, checked, max_pixels, profile_steps) -> "WardFitProblem":
+        """From the tuple of :func:`_check_observations` and checked options."""
+        per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = checked
         n_obs, _, width = images32.shape
         runtime.ensure_initialized()
         obs, _, valid_out = _prepare_obs(images32, valid, shadow_fraction, saturation)
@@ -553,20 +533,9 @@ def fit_ward_brdf(
     .. [1] E. Hahn, J. Baldwin, P. Duncan, Applied Optics 46 (2007), Section 3A, Eq. 4-5.
     .. [2] G. J. Ward, "Measuring and modeling anisotropic reflection", SIGGRAPH 1992.
     """
-    per_pixel, images32, lights32, normals32, valid, shadow_fraction, saturation = (
-        _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation)
-    )
-    n_obs, height, width = images32.shape
+    checked = _check_observations(mode, images, lights, normals, valid, shadow_fraction, saturation)
     max_pixels, betas, initial = _check_fit_options(max_pixels, betas, initial)
     problem = WardFitProblem._from_stack(
-        per_pixel,
-        images32,
-        lights32,
-        normals32,
-        valid,
-        shadow_fraction,
-        saturation,
-        max_pixels,
-        _check_steps(profile_steps, "profile_steps"),
+        checked, max_pixels, _check_steps(profile_steps, "profile_steps")
     )
     return _fit(problem, betas, initial)
