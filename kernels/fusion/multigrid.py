@@ -47,7 +47,6 @@ from .multigrid_kernels import (
     _direct_kernel,
     _direction_apply_kernel,
     _dot_kernel,
-    _edge_residual_kernel,
     _fill_kernel,
     _gs_kernel,
     _presmooth_restrict_kernel,
@@ -326,9 +325,11 @@ class LsqSolver:
         t0 = time.perf_counter()
         if energy:
             t, dx, dy = self._terms
-            rr = _edge_residual_kernel(xs, t, dx, dy, fine.wx, fine.wy, fine.mu, self.r, lanes)
+            b_in = t  # not read
         else:
-            rr = _residual_kernel(xs, self.b, fine.wx, fine.wy, fine.mu, self.r, lanes)
+            b_in = t = dx = dy = self.b  # t, dx, dy not read
+        weights = (fine.wx, fine.wy, fine.mu)
+        rr = _residual_kernel(xs, b_in, t, dx, dy, *weights, self.r, bool(energy), lanes)
         res0 = math.sqrt(max(rr, 0.0))
         history = [res0]
         steps = []

@@ -55,37 +55,48 @@ def _diag_kernel(wx: F32, wy: F32, mu: F32, dinv: F32):
         dinv[i, j] = ti.select(d > 0.0, 1.0 / ti.max(d, 1e-30), 0.0)
 
 
+@ti.func
+def _terms_residual(
+    x: ti.template(),
+    t: ti.template(),
+    dx: ti.template(),
+    dy: ti.template(),
+    wx: ti.template(),
+    wy: ti.template(),
+    mu: ti.template(),
+    i,
+    j,
+):
+    """(b - A x) at (i, j) for the energy sum w (x_q - x_p - d)^2 + sum mu (x - t)^2, formed
+    from the terms' own residuals (mu (t - x) and w (x_q - x_p - d)).  x edge d: x[r, c+1] -
+    x[r, c]; y edge d: x[r, c] - x[r+1, c]."""
+    c = x[i, j]
+    a = mu[i, j] * (t[i, j] - c)
+    a += wx[i, j] * ((x[i, j + 1] - c) - dx[i, j])  # edge to the right
+    a -= wx[i, j - 1] * ((c - x[i, j - 1]) - dx[i, j - 1])  # edge from the left
+    a -= wy[i, j] * ((c - x[i + 1, j]) - dy[i, j])  # edge downward
+    a += wy[i - 1, j] * ((x[i - 1, j] - c) - dy[i - 1, j])  # edge from above
+    return a
+
+
 @ti.kernel
 def _residual_kernel(
-    x: F32, b: F32, wx: F32, wy: F32, mu: F32, out: F32, lanes: ti.template()
+    x: F32,
+    b: F32,
+    t: F32,
+    dx: F32,
+    dy: F32,
+    wx: F32,
+    wy: F32,
+    mu: F32,
+    out: F32,
+    from_terms: ti.template(),
+    lanes: ti.template(),
 ) -> ti.f64:
-    """out = b - A x; returns |out|^2."""
-    h, w = x.shape[0] - 2, x.shape[1] - 2
-    total = ti.f64(0.0)
-    for r, t in ti.ndrange(h, (w + lanes - 1) // lanes):
-        i, j0, n = _lane_run(r, t, w, lanes)
-        v = ti.Vector([0.0] * lanes, dt=ti.f32)
-        acc = 0.0
-        for u in range(n):
-            j = j0 + u
-            d = _diagonal(mu, wx, wy, i, j)
-            a = b[i, j] - d * x[i, j] + _neighbours(x, wx, wy, i, j)
-            v[u] = a
-            acc += a * a
-        store_run(out, i, j0, n, v)
-        total += acc
-    return total
-
-
-@ti.kernel
-def _edge_residual_kernel(
-    x: F32, t: F32, dx: F32, dy: F32, wx: F32, wy: F32, mu: F32, out: F32, lanes: ti.template()
-) -> ti.f64:
-    """out = b - A x for the energy sum w (x_q - x_p - d)^2 + sum mu (x - t)^2, formed from
-    the terms' own residuals (mu (t - x) and w (x_q - x_p - d)), not as b - A x: heights are
-    differenced before the large weights multiply them, so no float32 cancellation swamps the
-    small position terms.  x edge d: x[r, c+1] - x[r, c]; y edge d: x[r, c] - x[r+1, c].
-    Returns |out|^2."""
+    """out = b - A x; returns |out|^2.  ``from_terms``: formed from the energy's terms
+    (_terms_residual; ``b`` unread), not as b - A x (``t``, ``dx``, ``dy`` unread): heights
+    are differenced before the large weights multiply them, so no float32 cancellation swamps
+    the small position terms."""
     h, w = x.shape[0] - 2, x.shape[1] - 2
     total = ti.f64(0.0)
     for r, tt in ti.ndrange(h, (w + lanes - 1) // lanes):
@@ -94,12 +105,11 @@ def _edge_residual_kernel(
         acc = 0.0
         for u in range(n):
             j = j0 + u
-            c = x[i, j]
-            a = mu[i, j] * (t[i, j] - c)
-            a += wx[i, j] * ((x[i, j + 1] - c) - dx[i, j])  # edge to the right
-            a -= wx[i, j - 1] * ((c - x[i, j - 1]) - dx[i, j - 1])  # edge from the left
-            a -= wy[i, j] * ((c - x[i + 1, j]) - dy[i, j])  # edge downward
-            a += wy[i - 1, j] * ((x[i - 1, j] - c) - dy[i - 1, j])  # edge from above
+            a = (
+                _terms_residual(x, t, dx, dy, wx, wy, mu, i, j)
+                if ti.static(from_terms)
+                else b[i, j] - _diagonal(mu, wx, wy, i, j) * x[i, j] + _neighbours(x, wx, wy, i, j)
+            )
             v[u] = a
             acc += a * a
         store_run(out, i, j0, n, v)

@@ -131,7 +131,7 @@ def _store_unwrap(
 
 
 @ti.func
-def _unwrap_run(
+def _unwrap(
     phase: ti.template(),
     ratios: ti.template(),
     tolerance,
@@ -143,63 +143,67 @@ def _unwrap_run(
     i,
     j0,
     n,
+    lanes: ti.template(),
 ):
-    """Pixels (i, j0) .. (i, j0 + n - 1), n <= LANES: levels outer, pixels inner.
+    """Pixels (i, j0) .. (i, j0 + n - 1), n <= ``lanes``.
 
-    Per-pixel state lives in small local arrays so that each pass over a level is a straight loop
-    over contiguous pixels, which LLVM vectorizes (a loop over the levels innermost would not be).
+    ``lanes`` 1 (GPU driver): one pixel, scalar code.  Else (CPU driver) levels outer, pixels
+    inner, per-pixel state in small local arrays, so that each pass over a level is a straight
+    loop over contiguous pixels, which LLVM vectorizes (a loop over the levels innermost would
+    not be).
     """
-    levels = phase.shape[0]
-    prev = ti.Vector([0.0] * LANES, dt=ti.f32)
-    worst = ti.Vector([0.0] * LANES, dt=ti.f32)
-    first = ti.Vector([-1] * LANES, dt=ti.i32)
-    bad = ti.Vector([0] * LANES, dt=ti.i32)
-    for t in range(n):
-        bad[t], prev[t], first[t] = _coarsest(phase[0, i, j0 + t], coarsest_limit)
-    for level in range(1, levels):
-        r = ratios[level]
-        for t in range(n):
-            prev[t], worst[t], first[t], bad[t] = _next_level(
-                phase[level, i, j0 + t], r, prev[t], worst[t], first[t], bad[t], level, tolerance
+    if ti.static(lanes == 1):
+        bad, prev, first = _coarsest(phase[0, i, j0], coarsest_limit)
+        worst = 0.0
+        for level in range(1, phase.shape[0]):
+            prev, worst, first, bad = _next_level(
+                phase[level, i, j0], ratios[level], prev, worst, first, bad, level, tolerance
             )
-    for t in range(n):
         _store_unwrap(
             unwrapped,
             order_error,
             max_disagreement,
             first_error_level,
             i,
-            j0 + t,
-            prev[t],
-            worst[t],
-            first[t],
-            bad[t],
+            j0,
+            prev,
+            worst,
+            first,
+            bad,
         )
-
-
-@ti.func
-def _unwrap_pixel(
-    phase: ti.template(),
-    ratios: ti.template(),
-    tolerance,
-    coarsest_limit,
-    unwrapped: ti.template(),
-    order_error: ti.template(),
-    max_disagreement: ti.template(),
-    first_error_level: ti.template(),
-    i,
-    j,
-):
-    """One pixel, scalar code (GPU driver).  Same rule as _unwrap_run."""
-    bad, prev, first = _coarsest(phase[0, i, j], coarsest_limit)
-    worst = 0.0
-    for level in range(1, phase.shape[0]):
-        prev, worst, first, bad = _next_level(
-            phase[level, i, j], ratios[level], prev, worst, first, bad, level, tolerance
-        )
-    _store_unwrap(
-        unwrapped, order_error, max_disagreement, first_error_level, i, j, prev, worst, first, bad
-    )
+    else:
+        prev = ti.Vector([0.0] * lanes, dt=ti.f32)
+        worst = ti.Vector([0.0] * lanes, dt=ti.f32)
+        first = ti.Vector([-1] * lanes, dt=ti.i32)
+        bad = ti.Vector([0] * lanes, dt=ti.i32)
+        for t in range(n):
+            bad[t], prev[t], first[t] = _coarsest(phase[0, i, j0 + t], coarsest_limit)
+        for level in range(1, phase.shape[0]):
+            r = ratios[level]
+            for t in range(n):
+                prev[t], worst[t], first[t], bad[t] = _next_level(
+                    phase[level, i, j0 + t],
+                    r,
+                    prev[t],
+                    worst[t],
+                    first[t],
+                    bad[t],
+                    level,
+                    tolerance,
+                )
+        for t in range(n):
+            _store_unwrap(
+                unwrapped,
+                order_error,
+                max_disagreement,
+                first_error_level,
+                i,
+                j0 + t,
+                prev[t],
+                worst[t],
+                first[t],
+                bad[t],
+            )
 
 
 @ti.kernel
@@ -212,40 +216,26 @@ def _unwrap_kernel(
     order_error: ti.types.ndarray(dtype=ti.u8, ndim=2),
     max_disagreement: ti.types.ndarray(dtype=ti.f32, ndim=2),
     first_error_level: ti.types.ndarray(dtype=ti.i32, ndim=2),
-    per_pixel: ti.template(),
+    lanes: ti.template(),
 ):
-    height = phase.shape[1]
+    """A thread per run of ``lanes`` pixels of a row (1: a thread per pixel)."""
     width = phase.shape[2]
-    if ti.static(per_pixel):
-        for i, j in ti.ndrange(height, width):
-            _unwrap_pixel(
-                phase,
-                ratios,
-                tolerance,
-                coarsest_limit,
-                unwrapped,
-                order_error,
-                max_disagreement,
-                first_error_level,
-                i,
-                j,
-            )
-    else:
-        for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
-            j0 = t * LANES
-            _unwrap_run(
-                phase,
-                ratios,
-                tolerance,
-                coarsest_limit,
-                unwrapped,
-                order_error,
-                max_disagreement,
-                first_error_level,
-                i,
-                j0,
-                ti.min(LANES, width - j0),
-            )
+    for i, t in ti.ndrange(phase.shape[1], (width + lanes - 1) // lanes):
+        j0 = t * lanes
+        _unwrap(
+            phase,
+            ratios,
+            tolerance,
+            coarsest_limit,
+            unwrapped,
+            order_error,
+            max_disagreement,
+            first_error_level,
+            i,
+            j0,
+            ti.min(lanes, width - j0),
+            lanes,
+        )
 
 
 class UnwrapKernel:
@@ -334,7 +324,7 @@ class UnwrapKernel:
             o.order_error.view(np.uint8),
             o.max_disagreement,
             o.first_error_level,
-            bool(per_pixel),
+            1 if per_pixel else LANES,
         )
         return self.out
 
