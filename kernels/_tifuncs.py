@@ -25,6 +25,14 @@ def finite_or_zero(v):
 
 
 @ti.func
+def lane_span(t, lanes, width, pad=0):
+    """Run t of a row of ``width`` pixels in runs of ``lanes``: (first column, pixel count),
+    columns offset by ``pad`` (a padded array's halo)."""
+    j0 = t * lanes + pad
+    return j0, ti.min(lanes, width + pad - j0)
+
+
+@ti.func
 def store_run(out: ti.template(), i, j0, n, vals):
     """out[i, j0 + u] = vals[u] for u < n: a run of a row written from its lane array, in a
     loop of its own (which LLVM vectorizes; a store beside the math would keep it scalar)."""

@@ -7,6 +7,8 @@ its numpy version."""
 import numpy as np
 import taichi as ti
 
+from kernels._tifuncs import lane_span
+
 from ._common import _as_stack, _fill_missing, _lanes
 from .psf import SeparableFilter
 
@@ -51,8 +53,7 @@ def _tap_pass(
     n_img, height, width = dst.shape[0], dst.shape[1], dst.shape[2]
     r = (taps.shape[0] - 1) // 2
     for k, i, run in ti.ndrange(n_img, height, (width + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width - j0)
+        j0, n = lane_span(run, lanes, width)
         acc = ti.Vector.zero(ti.f32, lanes)
         for t in range(taps.shape[0]):
             w = taps[t]

@@ -8,6 +8,8 @@ import math
 import numpy as np
 import taichi as ti
 
+from kernels._tifuncs import lane_span
+
 from ._common import _as_stack, _fill_missing, _lanes
 from .psf import _check_taps
 from .separable import _tap_pass
@@ -40,8 +42,7 @@ def _dual_step(
     norm of p(x) is taken over all K images jointly)."""
     n_img, height_e, width_e = ubar.shape[0], ubar.shape[1], ubar.shape[2]
     for i, run in ti.ndrange(height_e, (width_e + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width_e - j0)
+        j0, n = lane_span(run, lanes, width_e)
         i1 = ti.min(i + 1, height_e - 1)
         has_y = ti.select(i + 1 < height_e, 1.0, 0.0)
         norm2 = ti.Vector.zero(ti.f32, lanes)
@@ -79,8 +80,7 @@ def _primal_step(
     """u ← u − τ (Hᵀ r − div p); ū ← 2 u_new − u (div = −∇ᵀ; p is 0 on the last column/row)."""
     n_img, height_e, width_e = u.shape[0], u.shape[1], u.shape[2]
     for k, i, run in ti.ndrange(n_img, height_e, (width_e + lanes - 1) // lanes):
-        j0 = run * lanes
-        n = ti.min(lanes, width_e - j0)
+        j0, n = lane_span(run, lanes, width_e)
         i0 = ti.max(i - 1, 0)
         has_up = ti.select(i > 0, 1.0, 0.0)
         for q in range(n):

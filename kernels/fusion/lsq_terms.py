@@ -12,6 +12,8 @@ buffers directly.  numpy twins of every step are in :mod:`.lsq_reference`.
 import numpy as np
 import taichi as ti
 
+from kernels._tifuncs import lane_span
+
 from ._common import _is_finite
 
 F32 = ti.types.ndarray(dtype=ti.f32, ndim=2)
@@ -141,8 +143,7 @@ def _terms_kernel(
     """
     height, width = hsl.shape[0], hsl.shape[1]
     for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
-        c0 = t * lanes
-        m = ti.min(lanes, width - c0)
+        c0, m = lane_span(t, lanes, width)
         a = ti.Vector([0.0] * lanes, dt=ti.f32)
         b = ti.Vector([0.0] * lanes, dt=ti.f32)
         ea = ti.Vector([0.0] * lanes, dt=ti.f32)
@@ -295,8 +296,7 @@ def _system_kernel(
     ``set_start``, the start x = t."""
     height, width = hsl.shape[0], hsl.shape[1]
     for r, tt in ti.ndrange(height, (width + lanes - 1) // lanes):
-        c0 = tt * lanes
-        m = ti.min(lanes, width - c0)
+        c0, m = lane_span(tt, lanes, width)
         vwx = ti.Vector([0.0] * lanes, dt=ti.f32)
         vwy = ti.Vector([0.0] * lanes, dt=ti.f32)
         vmu = ti.Vector([0.0] * lanes, dt=ti.f32)
@@ -417,8 +417,7 @@ def _band_kernel(
     residual over the k x k box (``box_res`` / ``box_has``: the 9 x 9 sums), NaN in holes."""
     height, width = h.shape[0], h.shape[1]
     for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
-        c0 = t * lanes
-        m = ti.min(lanes, width - c0)
+        c0, m = lane_span(t, lanes, width)
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         for u in range(m):
             v[u] = _band_px(h, hsl, unc, box_res, box_has, r, c0 + u)
@@ -457,8 +456,7 @@ def _box_cols_kernel(src: F32, out: F32, half: ti.i32, lanes: ti.template()):
     pixel from cache, a run of ``lanes`` adjacent columns per thread (vectorized)."""
     height, width = src.shape[0], src.shape[1]
     for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
-        c0 = t * lanes
-        m = ti.min(lanes, width - c0)
+        c0, m = lane_span(t, lanes, width)
         acc = ti.Vector([0.0] * lanes, dt=ti.f32)
         for k in range(ti.max(r - half, 0), ti.min(r + half + 1, height)):
             for u in range(m):

@@ -7,6 +7,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
+from kernels._tifuncs import lane_span
 
 from ._common import _LANES, MEDIAN_MAX_SIZE, _check_map, _check_median_size, _is_finite
 
@@ -59,8 +60,7 @@ def _median_kernel(
     height, width = out.shape[0], out.shape[1]
     half = size // 2
     for r, t in ti.ndrange(height, (width + _LANES - 1) // _LANES):
-        j0 = t * _LANES
-        n = ti.min(_LANES, width - j0)
+        j0, n = lane_span(t, _LANES, width)
         res = ti.Vector([0.0] * _LANES, dt=ti.f32)
         for u in range(n):
             v = ti.Vector([0.0] * (size * size), dt=ti.f32)

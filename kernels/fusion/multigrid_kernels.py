@@ -8,7 +8,7 @@ one pixel (``lanes`` = 1).
 # No ``from __future__ import annotations``: Taichi reads the kernels' annotations as objects.
 import taichi as ti
 
-from kernels._tifuncs import store_run
+from kernels._tifuncs import lane_span, store_run
 
 F32 = ti.types.ndarray(dtype=ti.f32, ndim=2)
 
@@ -43,8 +43,8 @@ def _diagonal(mu: ti.template(), wx: ti.template(), wy: ti.template(), i, j):
 @ti.func
 def _lane_run(r, t, w, lanes):
     """Run t of interior row r: (its padded row i, first padded column j0, pixel count)."""
-    j0 = t * lanes + 1
-    return r + 1, j0, ti.min(lanes, w + 1 - j0)
+    j0, n = lane_span(t, lanes, w, 1)
+    return r + 1, j0, n
 
 
 @ti.kernel

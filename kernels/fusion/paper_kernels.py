@@ -10,6 +10,8 @@ import math
 
 import taichi as ti
 
+from kernels._tifuncs import lane_span
+
 from ._common import _LANES
 
 _PAD = 2
@@ -203,8 +205,8 @@ def _energy_run(
 @ti.func
 def _pad_run(r, t, width):
     """Run t of interior row r in the padded buffers: (row i, first column j0, pixel count)."""
-    j0 = t * _LANES + _PAD
-    return r + _PAD, j0, ti.min(_LANES, width + _PAD - j0)
+    j0, n = lane_span(t, _LANES, width, _PAD)
+    return r + _PAD, j0, n
 
 
 @ti.kernel

@@ -15,6 +15,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
+from kernels._tifuncs import lane_span
 
 from ._common import _GPU_BACKENDS, _LANES, _check_map, _check_pitch, _is_finite
 
@@ -93,8 +94,7 @@ def _normals_kernel(
 ):
     height, width = h.shape[0], h.shape[1]
     for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
-        c0 = t * lanes
-        m = ti.min(lanes, width - c0)
+        c0, m = lane_span(t, lanes, width)
         a = ti.Vector([0.0] * lanes, dt=ti.f32)
         b = ti.Vector([0.0] * lanes, dt=ti.f32)
         z = ti.Vector([0.0] * lanes, dt=ti.f32)

@@ -15,7 +15,7 @@ import taichi as ti
 
 from kernels import runtime
 from kernels._checks import _as_real_array, _check_saturation, _shape_str
-from kernels._tifuncs import is_finite
+from kernels._tifuncs import is_finite, lane_span
 
 from ._common import LANES, PI32, RUN, atan2, nan_where, per_pixel_driver
 
@@ -248,8 +248,7 @@ def _carre_kernel(
         # local arrays, so LLVM hoists the ndarray metadata and vectorizes it; a store to an
         # ndarray inside it would alias that metadata and keep the loop scalar (4-5x slower).
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
-            j0 = t * LANES
-            n = ti.min(LANES, width - j0)
+            j0, n = lane_span(t, LANES, width)
             phi = ti.Vector([0.0] * LANES, dt=ti.f32)
             b = ti.Vector([0.0] * LANES, dt=ti.f32)
             a = ti.Vector([0.0] * LANES, dt=ti.f32)

@@ -34,7 +34,7 @@ import numpy as np
 import taichi as ti
 
 from kernels._checks import _check_integer, _shape_str
-from kernels._tifuncs import is_finite
+from kernels._tifuncs import is_finite, lane_span
 
 from ._common import LANES, TWO_PI, nan_where, per_pixel_driver, wrap, wrap_np
 from .ripple import HarmonicCurve, _check_phase_map
@@ -111,8 +111,7 @@ def _compensate_phase_kernel(
     else:
         # runs of LANES pixels, results in a local array, then one store loop (vectorizes)
         for i, s in ti.ndrange(phase.shape[0], (width + LANES - 1) // LANES):
-            j0 = s * LANES
-            m = ti.min(LANES, width - j0)
+            j0, m = lane_span(s, LANES, width)
             r = ti.Vector([0.0] * LANES, dt=ti.f32)
             for u in range(m):
                 r[u] = _invert(phase[i, j0 + u], lut, size, iterations)
@@ -135,8 +134,7 @@ def _correct_mean_kernel(
             out[i, j] = _divide(mean[i, j], phase[i, j], lut, size)
     else:
         for i, s in ti.ndrange(mean.shape[0], (width + LANES - 1) // LANES):
-            j0 = s * LANES
-            m = ti.min(LANES, width - j0)
+            j0, m = lane_span(s, LANES, width)
             r = ti.Vector([0.0] * LANES, dt=ti.f32)
             for u in range(m):
                 r[u] = _divide(mean[i, j0 + u], phase[i, j0 + u], lut, size)

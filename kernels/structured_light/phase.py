@@ -29,7 +29,7 @@ import numpy as np
 import taichi as ti
 
 from kernels._checks import _as_real_array, _check_saturation, _shape_str
-from kernels._tifuncs import is_finite
+from kernels._tifuncs import is_finite, lane_span
 
 from ._common import LANES, PI32, TWO_PI, atan2, nan_where, per_pixel_driver
 from .carre import PHASE_OUTPUTS, CarreKernel, PhaseResult, carre_phase_reference, empty_result
@@ -221,8 +221,7 @@ def _lsq_kernel(
         # output (see carre._carre_kernel: a store inside the math loop would keep it scalar)
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
             wa, wc, ws = _load_weights(weights, n)
-            j0 = t * LANES
-            m = ti.min(LANES, width - j0)
+            j0, m = lane_span(t, LANES, width)
             phi = ti.Vector([0.0] * LANES, dt=ti.f32)
             b = ti.Vector([0.0] * LANES, dt=ti.f32)
             a = ti.Vector([0.0] * LANES, dt=ti.f32)
