@@ -12,7 +12,7 @@ buffers directly.  numpy twins of every step are in :mod:`.lsq_reference`.
 import numpy as np
 import taichi as ti
 
-from kernels._tifuncs import lane_span
+from kernels._tifuncs import lane_span, store_run
 
 from ._common import _is_finite
 
@@ -144,10 +144,8 @@ def _terms_kernel(
     height, width = hsl.shape[0], hsl.shape[1]
     for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
         c0, m = lane_span(t, lanes, width)
-        a = ti.Vector([0.0] * lanes, dt=ti.f32)
-        b = ti.Vector([0.0] * lanes, dt=ti.f32)
-        ea = ti.Vector([0.0] * lanes, dt=ti.f32)
-        eb = ti.Vector([0.0] * lanes, dt=ti.f32)
+        zero = ti.Vector([0.0] * lanes, dt=ti.f32)
+        a, b, ea, eb = zero, zero, zero, zero
         fl = ti.Vector([0] * lanes, dt=ti.i32)
         for u in range(m):
             a[u], b[u], ea[u], eb[u], fl[u] = _pixel_terms(
@@ -297,11 +295,8 @@ def _system_kernel(
     height, width = hsl.shape[0], hsl.shape[1]
     for r, tt in ti.ndrange(height, (width + lanes - 1) // lanes):
         c0, m = lane_span(tt, lanes, width)
-        vwx = ti.Vector([0.0] * lanes, dt=ti.f32)
-        vwy = ti.Vector([0.0] * lanes, dt=ti.f32)
-        vmu = ti.Vector([0.0] * lanes, dt=ti.f32)
-        vt = ti.Vector([0.0] * lanes, dt=ti.f32)
-        vd = ti.Vector([0.0] * lanes, dt=ti.f32)
+        zero = ti.Vector([0.0] * lanes, dt=ti.f32)
+        vwx, vwy, vmu, vt, vd = zero, zero, zero, zero, zero
         for u in range(m):
             vwx[u], vwy[u], vmu[u], vt[u], vd[u] = _system_px(
                 flags,
@@ -421,8 +416,7 @@ def _band_kernel(
         v = ti.Vector([0.0] * lanes, dt=ti.f32)
         for u in range(m):
             v[u] = _band_px(h, hsl, unc, box_res, box_has, r, c0 + u)
-        for u in range(m):
-            out[r, c0 + u] = v[u]
+        store_run(out, r, c0, m, v)
 
 
 @ti.kernel
@@ -461,8 +455,7 @@ def _box_cols_kernel(src: F32, out: F32, half: ti.i32, lanes: ti.template()):
         for k in range(ti.max(r - half, 0), ti.min(r + half + 1, height)):
             for u in range(m):
                 acc[u] += src[k, c0 + u]
-        for u in range(m):
-            out[r, c0 + u] = acc[u]
+        store_run(out, r, c0, m, acc)
 
 
 def box_sum(a: np.ndarray, size: int, lanes: int = 32) -> np.ndarray:

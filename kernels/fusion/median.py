@@ -7,7 +7,7 @@ import numpy as np
 import taichi as ti
 
 from kernels import runtime
-from kernels._tifuncs import lane_span
+from kernels._tifuncs import lane_span, store_run
 
 from ._common import _LANES, MEDIAN_MAX_SIZE, _check_map, _check_median_size, _is_finite
 
@@ -83,8 +83,7 @@ def _median_kernel(
             med = ti.select(count % 2 == 1, upper, 0.5 * (lower + upper))
             centre = src[r + half, j0 + u + half]
             res[u] = ti.select(_is_finite(centre), med, centre)
-        for u in range(n):
-            out[r, j0 + u] = res[u]
+        store_run(out, r, j0, n, res)
 
 
 def median_filter_sl(h_sl, size=5) -> np.ndarray:

@@ -95,9 +95,8 @@ def _normals_kernel(
     height, width = h.shape[0], h.shape[1]
     for r, t in ti.ndrange(height, (width + lanes - 1) // lanes):
         c0, m = lane_span(t, lanes, width)
-        a = ti.Vector([0.0] * lanes, dt=ti.f32)
-        b = ti.Vector([0.0] * lanes, dt=ti.f32)
-        z = ti.Vector([0.0] * lanes, dt=ti.f32)
+        zero = ti.Vector([0.0] * lanes, dt=ti.f32)
+        a, b, z = zero, zero, zero
         for u in range(m):
             a[u], b[u], z[u] = _normal(h, cut_x, cut_y, fallback, inv_chi, r, c0 + u)
         for u in range(m):

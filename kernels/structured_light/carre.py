@@ -249,11 +249,8 @@ def _carre_kernel(
         # ndarray inside it would alias that metadata and keep the loop scalar (4-5x slower).
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
             j0, n = lane_span(t, LANES, width)
-            phi = ti.Vector([0.0] * LANES, dt=ti.f32)
-            b = ti.Vector([0.0] * LANES, dt=ti.f32)
-            a = ti.Vector([0.0] * LANES, dt=ti.f32)
-            q = ti.Vector([0.0] * LANES, dt=ti.f32)
-            flag = ti.Vector([0.0] * LANES, dt=ti.f32)
+            zero = ti.Vector([0.0] * LANES, dt=ti.f32)
+            phi, b, a, q, flag = zero, zero, zero, zero, zero
             for u in range(n):
                 phi[u], b[u], a[u], q[u], flag[u] = _carre_math(
                     frames, i, j0 + u, has_saturation, saturation, offset, inv_scale, w03, w12

@@ -34,7 +34,7 @@ import numpy as np
 import taichi as ti
 
 from kernels._checks import _check_integer, _shape_str
-from kernels._tifuncs import is_finite, lane_span
+from kernels._tifuncs import is_finite, lane_span, store_run
 
 from ._common import LANES, TWO_PI, nan_where, per_pixel_driver, wrap, wrap_np
 from .ripple import HarmonicCurve, _check_phase_map
@@ -115,8 +115,7 @@ def _compensate_phase_kernel(
             r = ti.Vector([0.0] * LANES, dt=ti.f32)
             for u in range(m):
                 r[u] = _invert(phase[i, j0 + u], lut, size, iterations)
-            for u in range(m):
-                out[i, j0 + u] = r[u]
+            store_run(out, i, j0, m, r)
 
 
 @ti.kernel
@@ -138,8 +137,7 @@ def _correct_mean_kernel(
             r = ti.Vector([0.0] * LANES, dt=ti.f32)
             for u in range(m):
                 r[u] = _divide(mean[i, j0 + u], phase[i, j0 + u], lut, size)
-            for u in range(m):
-                out[i, j0 + u] = r[u]
+            store_run(out, i, j0, m, r)
 
 
 class CompensationKernel:

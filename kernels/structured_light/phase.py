@@ -29,7 +29,7 @@ import numpy as np
 import taichi as ti
 
 from kernels._checks import _as_real_array, _check_saturation, _shape_str
-from kernels._tifuncs import is_finite, lane_span
+from kernels._tifuncs import is_finite, lane_span, store_run
 
 from ._common import LANES, PI32, TWO_PI, atan2, nan_where, per_pixel_driver
 from .carre import PHASE_OUTPUTS, CarreKernel, PhaseResult, carre_phase_reference, empty_result
@@ -175,8 +175,7 @@ def _load_weights(weights: ti.template(), n: ti.template()):
 def _store_runs(out: ti.template(), i, j0, m, vals, enabled: ti.template()):
     """out[i, j0 + u] = vals[u] for u < m, in its own loop (which vectorizes)."""
     if ti.static(enabled):
-        for u in range(m):
-            out[i, j0 + u] = vals[u]
+        store_run(out, i, j0, m, vals)
 
 
 @ti.kernel
@@ -222,11 +221,8 @@ def _lsq_kernel(
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
             wa, wc, ws = _load_weights(weights, n)
             j0, m = lane_span(t, LANES, width)
-            phi = ti.Vector([0.0] * LANES, dt=ti.f32)
-            b = ti.Vector([0.0] * LANES, dt=ti.f32)
-            a = ti.Vector([0.0] * LANES, dt=ti.f32)
-            q = ti.Vector([0.0] * LANES, dt=ti.f32)
-            flag = ti.Vector([0.0] * LANES, dt=ti.f32)
+            zero = ti.Vector([0.0] * LANES, dt=ti.f32)
+            phi, b, a, q, flag = zero, zero, zero, zero, zero
             for u in range(m):
                 pu, bu, au, qu, fu = _lsq_math(
                     frames, i, j0 + u, wa, wc, ws, n, four, has_saturation, saturation
