@@ -58,6 +58,36 @@ PHASE_OUTPUTS = ("phase", "modulation", "mean", "ratio", "saturated")
 """The fields of a :class:`PhaseResult` a kernel can compute (``phase`` always)."""
 
 
+def reference_saturated(frames: np.ndarray, saturation) -> tuple:
+    """The numpy references' masks of (N, H, W) float32 frames: (every frame finite,
+    ``PhaseResult.saturated``: a frame not finite or >= ``saturation`` when given)."""
+    finite = np.isfinite(frames).all(axis=0)
+    saturated = ~finite
+    if saturation is not None:
+        with np.errstate(invalid="ignore"):
+            saturated |= (frames >= np.float32(saturation)).any(axis=0)
+    return finite, saturated
+
+
+def reference_result(finite, saturated, phase, modulation, mean, step_rad, estimator):
+    """The numpy references' PhaseResult from float32 maps: phase wrapped into (-pi, pi],
+    ratio B / A (0 where A <= 0), NaN where a frame is not finite."""
+    pi32 = np.float32(np.pi)
+    phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(mean > 0, modulation / mean, np.float32(0))
+    nan = np.float32(np.nan)
+    return PhaseResult(
+        phase=np.where(finite, phase, nan).astype(np.float32),
+        modulation=np.where(finite, modulation, nan).astype(np.float32),
+        mean=np.where(finite, mean, nan).astype(np.float32),
+        ratio=np.where(finite, ratio, nan).astype(np.float32),
+        saturated=saturated,
+        step_rad=step_rad,
+        estimator=estimator,
+    )
+
+
 def empty_result(
     height: int, width: int, step: float, estimator: str, outputs=PHASE_OUTPUTS
 ) -> PhaseResult:
@@ -528,11 +558,7 @@ def carre_phase_reference(frames, *, step_rad=None, saturation=None) -> PhaseRes
     f = _check_frames(frames)
     step = None if step_rad is None else check_carre_step(step_rad)
     sat_level = _check_saturation(saturation)
-    finite = np.isfinite(f).all(axis=0)
-    saturated = ~finite
-    if sat_level is not None:
-        with np.errstate(invalid="ignore"):
-            saturated |= (f >= np.float32(sat_level)).any(axis=0)
+    finite, saturated = reference_saturated(f, sat_level)
     if step is None:
         step = carre_step(f, valid=~saturated)
     offset, inv_scale, w03, w12 = (np.float32(v) for v in carre_constants(step))
@@ -542,19 +568,6 @@ def carre_phase_reference(frames, *, step_rad=None, saturation=None) -> PhaseRes
     sin_part = np.where(d12 < 0, -root, root)  # Eq. 6-7
     cos_part = (i1 + i2) - (i0 + i3)  # Eq. 8
     phase = np.arctan2(sin_part, cos_part) - offset
-    pi32 = np.float32(np.pi)
-    phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
     modulation = np.hypot(sin_part, cos_part) * inv_scale
     mean = w03 * (i0 + i3) + w12 * (i1 + i2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(mean > 0, modulation / mean, np.float32(0))
-    nan = np.float32(np.nan)
-    return PhaseResult(
-        phase=np.where(finite, phase, nan).astype(np.float32),
-        modulation=np.where(finite, modulation, nan).astype(np.float32),
-        mean=np.where(finite, mean, nan).astype(np.float32),
-        ratio=np.where(finite, ratio, nan).astype(np.float32),
-        saturated=saturated,
-        step_rad=float(step),
-        estimator="carre",
-    )
+    return reference_result(finite, saturated, phase, modulation, mean, float(step), "carre")

@@ -32,7 +32,15 @@ from kernels._checks import _as_real_array, _check_saturation, _shape_str
 from kernels._tifuncs import is_finite, lane_span, store_run
 
 from ._common import LANES, PI32, TWO_PI, atan2, nan_where, per_pixel_driver
-from .carre import PHASE_OUTPUTS, CarreKernel, PhaseResult, carre_phase_reference, empty_result
+from .carre import (
+    PHASE_OUTPUTS,
+    CarreKernel,
+    PhaseResult,
+    carre_phase_reference,
+    empty_result,
+    reference_result,
+    reference_saturated,
+)
 
 ESTIMATORS = ("lsq", "four_step", "carre")
 """The phase estimators of :func:`estimate_phase` (module docstring)."""
@@ -536,11 +544,7 @@ def estimate_phase_reference(
         four_step=estimator == "four_step",
     )
     f = k.frames
-    finite = np.isfinite(f).all(axis=0)
-    saturated = ~finite
-    if k.saturation is not None:
-        with np.errstate(invalid="ignore"):
-            saturated |= (f >= np.float32(k.saturation)).any(axis=0)
+    finite, saturated = reference_saturated(f, k.saturation)
     x = np.where(finite, f, np.float32(0))
     if estimator == "four_step":
         c = np.float32(0.5) * (x[0] - x[2])
@@ -548,22 +552,8 @@ def estimate_phase_reference(
         a = np.float32(0.25) * ((x[0] + x[1]) + (x[2] + x[3]))
     else:
         a, c, s = (np.tensordot(k.weights[r], x, axes=(0, 0)).astype(np.float32) for r in range(3))
-    phase = np.arctan2(s, c)
-    pi32 = np.float32(np.pi)
-    phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
     b = np.hypot(c, s)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(a > 0, b / a, np.float32(0))
-    nan = np.float32(np.nan)
-    return PhaseResult(
-        phase=np.where(finite, phase, nan).astype(np.float32),
-        modulation=np.where(finite, b, nan).astype(np.float32),
-        mean=np.where(finite, a, nan).astype(np.float32),
-        ratio=np.where(finite, ratio, nan).astype(np.float32),
-        saturated=saturated,
-        step_rad=k.out.step_rad,
-        estimator=estimator,
-    )
+    return reference_result(finite, saturated, np.arctan2(s, c), b, a, k.out.step_rad, estimator)
 
 
 def four_step_phase(frames, *, saturation=None) -> PhaseResult:
