@@ -15,7 +15,7 @@ import taichi as ti
 
 from kernels import runtime
 from kernels._checks import _as_real_array, _check_saturation, _shape_str
-from kernels._tifuncs import is_finite
+from kernels._tifuncs import is_finite, lane_span
 
 from ._common import LANES, PI32, RUN, atan2, nan_where, per_pixel_driver
 
@@ -56,6 +56,36 @@ CarreResult = PhaseResult
 
 PHASE_OUTPUTS = ("phase", "modulation", "mean", "ratio", "saturated")
 """The fields of a :class:`PhaseResult` a kernel can compute (``phase`` always)."""
+
+
+def reference_saturated(frames: np.ndarray, saturation) -> tuple:
+    """The numpy references' masks of (N, H, W) float32 frames: (every frame finite,
+    ``PhaseResult.saturated``: a frame not finite or >= ``saturation`` when given)."""
+    finite = np.isfinite(frames).all(axis=0)
+    saturated = ~finite
+    if saturation is not None:
+        with np.errstate(invalid="ignore"):
+            saturated |= (frames >= np.float32(saturation)).any(axis=0)
+    return finite, saturated
+
+
+def reference_result(finite, saturated, phase, modulation, mean, step_rad, estimator):
+    """The numpy references' PhaseResult from float32 maps: phase wrapped into (-pi, pi],
+    ratio B / A (0 where A <= 0), NaN where a frame is not finite."""
+    pi32 = np.float32(np.pi)
+    phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(mean > 0, modulation / mean, np.float32(0))
+    nan = np.float32(np.nan)
+    return PhaseResult(
+        phase=np.where(finite, phase, nan).astype(np.float32),
+        modulation=np.where(finite, modulation, nan).astype(np.float32),
+        mean=np.where(finite, mean, nan).astype(np.float32),
+        ratio=np.where(finite, ratio, nan).astype(np.float32),
+        saturated=saturated,
+        step_rad=step_rad,
+        estimator=estimator,
+    )
 
 
 def empty_result(
@@ -165,8 +195,11 @@ def fringe_mean(frames: np.ndarray, step_rad: float = np.pi / 2) -> np.ndarray:
 
 
 @ti.func
-def _carre_math(v0, v1, v2, v3, has_saturation, saturation, offset, inv_scale, w03, w12):
-    """(Phi, B, A, B / A, flag) of one pixel's frames; flag 0 ok, 1 saturated, 2 not finite."""
+def _carre_math(
+    frames: ti.template(), i, j, has_saturation, saturation, offset, inv_scale, w03, w12
+):
+    """(Phi, B, A, B / A, flag) of pixel (i, j)'s frames; flag 0 ok, 1 saturated, 2 not finite."""
+    v0, v1, v2, v3 = frames[0, i, j], frames[1, i, j], frames[2, i, j], frames[3, i, j]
     ok = is_finite(v0) & is_finite(v1) & is_finite(v2) & is_finite(v3)
     # Zero the non-finite values so that no NaN or inf enters the arithmetic of any lane.
     v0 = ti.select(ok, v0, 0.0)
@@ -237,16 +270,7 @@ def _carre_kernel(
     if ti.static(per_pixel):
         for i, j in ti.ndrange(height, width):
             phi, b, a, q, flag = _carre_math(
-                frames[0, i, j],
-                frames[1, i, j],
-                frames[2, i, j],
-                frames[3, i, j],
-                has_saturation,
-                saturation,
-                offset,
-                inv_scale,
-                w03,
-                w12,
+                frames, i, j, has_saturation, saturation, offset, inv_scale, w03, w12
             )
             store_phase(phase, modulation, mean, ratio, saturated, i, j, phi, b, a, q, flag)
     else:
@@ -254,26 +278,12 @@ def _carre_kernel(
         # local arrays, so LLVM hoists the ndarray metadata and vectorizes it; a store to an
         # ndarray inside it would alias that metadata and keep the loop scalar (4-5x slower).
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
-            j0 = t * LANES
-            n = ti.min(LANES, width - j0)
-            phi = ti.Vector([0.0] * LANES, dt=ti.f32)
-            b = ti.Vector([0.0] * LANES, dt=ti.f32)
-            a = ti.Vector([0.0] * LANES, dt=ti.f32)
-            q = ti.Vector([0.0] * LANES, dt=ti.f32)
-            flag = ti.Vector([0.0] * LANES, dt=ti.f32)
+            j0, n = lane_span(t, LANES, width)
+            zero = ti.Vector([0.0] * LANES, dt=ti.f32)
+            phi, b, a, q, flag = zero, zero, zero, zero, zero
             for u in range(n):
-                j = j0 + u
                 phi[u], b[u], a[u], q[u], flag[u] = _carre_math(
-                    frames[0, i, j],
-                    frames[1, i, j],
-                    frames[2, i, j],
-                    frames[3, i, j],
-                    has_saturation,
-                    saturation,
-                    offset,
-                    inv_scale,
-                    w03,
-                    w12,
+                    frames, i, j0 + u, has_saturation, saturation, offset, inv_scale, w03, w12
                 )
             for u in range(n):
                 store_phase(
@@ -548,11 +558,7 @@ def carre_phase_reference(frames, *, step_rad=None, saturation=None) -> PhaseRes
     f = _check_frames(frames)
     step = None if step_rad is None else check_carre_step(step_rad)
     sat_level = _check_saturation(saturation)
-    finite = np.isfinite(f).all(axis=0)
-    saturated = ~finite
-    if sat_level is not None:
-        with np.errstate(invalid="ignore"):
-            saturated |= (f >= np.float32(sat_level)).any(axis=0)
+    finite, saturated = reference_saturated(f, sat_level)
     if step is None:
         step = carre_step(f, valid=~saturated)
     offset, inv_scale, w03, w12 = (np.float32(v) for v in carre_constants(step))
@@ -562,19 +568,6 @@ def carre_phase_reference(frames, *, step_rad=None, saturation=None) -> PhaseRes
     sin_part = np.where(d12 < 0, -root, root)  # Eq. 6-7
     cos_part = (i1 + i2) - (i0 + i3)  # Eq. 8
     phase = np.arctan2(sin_part, cos_part) - offset
-    pi32 = np.float32(np.pi)
-    phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
     modulation = np.hypot(sin_part, cos_part) * inv_scale
     mean = w03 * (i0 + i3) + w12 * (i1 + i2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(mean > 0, modulation / mean, np.float32(0))
-    nan = np.float32(np.nan)
-    return PhaseResult(
-        phase=np.where(finite, phase, nan).astype(np.float32),
-        modulation=np.where(finite, modulation, nan).astype(np.float32),
-        mean=np.where(finite, mean, nan).astype(np.float32),
-        ratio=np.where(finite, ratio, nan).astype(np.float32),
-        saturated=saturated,
-        step_rad=float(step),
-        estimator="carre",
-    )
+    return reference_result(finite, saturated, phase, modulation, mean, float(step), "carre")

@@ -29,10 +29,18 @@ import numpy as np
 import taichi as ti
 
 from kernels._checks import _as_real_array, _check_saturation, _shape_str
-from kernels._tifuncs import is_finite
+from kernels._tifuncs import is_finite, lane_span, store_run
 
 from ._common import LANES, PI32, TWO_PI, atan2, nan_where, per_pixel_driver
-from .carre import PHASE_OUTPUTS, CarreKernel, PhaseResult, carre_phase_reference, empty_result
+from .carre import (
+    PHASE_OUTPUTS,
+    CarreKernel,
+    PhaseResult,
+    carre_phase_reference,
+    empty_result,
+    reference_result,
+    reference_saturated,
+)
 
 ESTIMATORS = ("lsq", "four_step", "carre")
 """The phase estimators of :func:`estimate_phase` (module docstring)."""
@@ -175,8 +183,7 @@ def _load_weights(weights: ti.template(), n: ti.template()):
 def _store_runs(out: ti.template(), i, j0, m, vals, enabled: ti.template()):
     """out[i, j0 + u] = vals[u] for u < m, in its own loop (which vectorizes)."""
     if ti.static(enabled):
-        for u in range(m):
-            out[i, j0 + u] = vals[u]
+        store_run(out, i, j0, m, vals)
 
 
 @ti.kernel
@@ -221,13 +228,9 @@ def _lsq_kernel(
         # output (see carre._carre_kernel: a store inside the math loop would keep it scalar)
         for i, t in ti.ndrange(height, (width + LANES - 1) // LANES):
             wa, wc, ws = _load_weights(weights, n)
-            j0 = t * LANES
-            m = ti.min(LANES, width - j0)
-            phi = ti.Vector([0.0] * LANES, dt=ti.f32)
-            b = ti.Vector([0.0] * LANES, dt=ti.f32)
-            a = ti.Vector([0.0] * LANES, dt=ti.f32)
-            q = ti.Vector([0.0] * LANES, dt=ti.f32)
-            flag = ti.Vector([0.0] * LANES, dt=ti.f32)
+            j0, m = lane_span(t, LANES, width)
+            zero = ti.Vector([0.0] * LANES, dt=ti.f32)
+            phi, b, a, q, flag = zero, zero, zero, zero, zero
             for u in range(m):
                 pu, bu, au, qu, fu = _lsq_math(
                     frames, i, j0 + u, wa, wc, ws, n, four, has_saturation, saturation
@@ -541,11 +544,7 @@ def estimate_phase_reference(
         four_step=estimator == "four_step",
     )
     f = k.frames
-    finite = np.isfinite(f).all(axis=0)
-    saturated = ~finite
-    if k.saturation is not None:
-        with np.errstate(invalid="ignore"):
-            saturated |= (f >= np.float32(k.saturation)).any(axis=0)
+    finite, saturated = reference_saturated(f, k.saturation)
     x = np.where(finite, f, np.float32(0))
     if estimator == "four_step":
         c = np.float32(0.5) * (x[0] - x[2])
@@ -553,22 +552,8 @@ def estimate_phase_reference(
         a = np.float32(0.25) * ((x[0] + x[1]) + (x[2] + x[3]))
     else:
         a, c, s = (np.tensordot(k.weights[r], x, axes=(0, 0)).astype(np.float32) for r in range(3))
-    phase = np.arctan2(s, c)
-    pi32 = np.float32(np.pi)
-    phase = np.where(phase <= -pi32, phase + 2 * pi32, phase)
     b = np.hypot(c, s)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(a > 0, b / a, np.float32(0))
-    nan = np.float32(np.nan)
-    return PhaseResult(
-        phase=np.where(finite, phase, nan).astype(np.float32),
-        modulation=np.where(finite, b, nan).astype(np.float32),
-        mean=np.where(finite, a, nan).astype(np.float32),
-        ratio=np.where(finite, ratio, nan).astype(np.float32),
-        saturated=saturated,
-        step_rad=k.out.step_rad,
-        estimator=estimator,
-    )
+    return reference_result(finite, saturated, np.arctan2(s, c), b, a, k.out.step_rad, estimator)
 
 
 def four_step_phase(frames, *, saturation=None) -> PhaseResult:
