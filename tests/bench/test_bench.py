@@ -134,8 +134,17 @@ def test_case_beyond_available_memory_is_skipped(monkeypatch):
 def test_end_to_end_calls_bench_reconstruct(tmp_path, monkeypatch):
     calls = []
 
-    def fake(work_dir, quick=False, *, repeats=1, scan_dir=None, calibration_file=False, log=print):
-        calls.append((work_dir, quick, repeats, scan_dir, calibration_file))
+    def fake(
+        work_dir,
+        quick=False,
+        *,
+        repeats=1,
+        scan_dir=None,
+        calibration_file=False,
+        log=print,
+        megapixels=5,
+    ):
+        calls.append((work_dir, quick, repeats, scan_dir, calibration_file, megapixels))
         return {"total_s": 1.5, "mpx": 5.0}
 
     monkeypatch.setitem(
@@ -162,8 +171,13 @@ def test_end_to_end_calls_bench_reconstruct(tmp_path, monkeypatch):
             str(tmp_path / "scan"),
         ]
     )
-    assert calls == [(tmp_path / "work", True, 2, tmp_path / "scan", True)]
+    assert calls == [(tmp_path / "work", True, 2, tmp_path / "scan", True, 5)]
     assert json.loads(path.read_text())["end_to_end"] == {"total_s": 1.5, "mpx": 5.0}
+    e2e = ["--quick", "--sizes", "16x32", "--kernels", "carre", "--end-to-end", "-q"]
+    _run([*e2e, "--work-dir", str(tmp_path / "w20"), "--e2e-megapixels", "20"])
+    assert calls[-1][-1] == 20
+    with pytest.raises(SystemExit):
+        _run([*e2e, "--e2e-megapixels", "10"])
 
 
 def test_profile_without_profiler_says_why(tmp_path):
