@@ -102,15 +102,24 @@ def flat_metadata(metadata: dict | None) -> dict:
     return {str(k): " ".join(str(v).split()) for k, v in (metadata or {}).items() if str(v).strip()}
 
 
+def map_jobs(folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.ndarray) -> list:
+    """The writes of normals.png, albedo.png and mask.png into an existing folder, as three
+    independent callables (to run in any order or on threads: zlib releases the GIL)."""
+    folder = Path(folder)
+    return [
+        lambda: write_png(folder / NORMALS_FILE, encode_normals(normals, mask)),
+        lambda: write_png(folder / ALBEDO_FILE, encode_unit(np.where(mask, albedo, 0.0))),
+        lambda: write_png(folder / MASK_FILE, np.where(mask, 255, 0).astype(np.uint8)),
+    ]
+
+
 def write_maps(
     folder: Path, normals: np.ndarray, albedo: np.ndarray, mask: np.ndarray, result: dict
 ) -> None:
     """Write normals.png, albedo.png, mask.png and result.json into an existing folder."""
-    folder = Path(folder)
-    write_png(folder / NORMALS_FILE, encode_normals(normals, mask))
-    write_png(folder / ALBEDO_FILE, encode_unit(np.where(mask, albedo, 0.0)))
-    write_png(folder / MASK_FILE, np.where(mask, 255, 0).astype(np.uint8))
-    write_json_atomic(folder / RESULT_FILE, json_safe(result))
+    for job in map_jobs(folder, normals, albedo, mask):
+        job()
+    write_json_atomic(Path(folder) / RESULT_FILE, json_safe(result))
 
 
 def write_height(folder: Path, name: str, height_mm: np.ndarray, pixel_pitch_mm: float) -> None:

@@ -34,8 +34,8 @@ from ..export.outputs import (
     encode_normals,
     flat_metadata,
     json_safe,
+    map_jobs,
     write_height,
-    write_maps,
 )
 from ..export.recording import Recorder
 from ..scan import Scan
@@ -159,14 +159,14 @@ def _write_outputs(out: Path, rec: Reconstruction, oc: OutputConfig = OutputConf
             )
         for name, image in rec.extra_png.items():
             jobs.append(lambda name=name, image=image: write_png(tmp / name, image))
+        jobs += map_jobs(tmp, rec.normals, rec.albedo, rec.mask)
         with ThreadPoolExecutor(max_workers=2) as pool:
             for fut in [pool.submit(job) for job in jobs]:
                 fut.result()  # the first failure propagates
-        write_maps(tmp, rec.normals, rec.albedo, rec.mask, rec.result)
         timings = rec.result.get("timings_s")
         if timings is not None:  # the seconds spent writing every output but result.json
             timings["write_outputs"] = time.perf_counter() - t
-            write_json_atomic(tmp / RESULT_FILE, json_safe(rec.result))
+        write_json_atomic(tmp / RESULT_FILE, json_safe(rec.result))
         safety.replace_folder(tmp, out, OUTPUT_KINDS)  # an old OUT only if reliefscan wrote it
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
