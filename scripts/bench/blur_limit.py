@@ -10,10 +10,11 @@ analysis of its structured-light bar; not a test).
 pixels inside its silhouette), RMS from the true height of:
 
 - the structured-light map (``sl_height.tif``) and the final map (``height.tif``);
-- the blurred truth ``G ∗ h``: the true height seen through the camera's PSF (σ from
-  ``--psf-sigma``, default the scan's ``truth/result.json`` ``rig.camera_psf``).  To first
-  order in the phase's variation over the PSF, an exact phase measurement of the blurred
-  fringes returns this, so it is a floor that no phase estimator beats;
+- the blurred truth ``G ∗ h``: the true height seen through the camera's PSF, applied as the
+  simulator applies it (kind and σ from the scan's ``truth/result.json`` ``rig.camera_psf``, or
+  a Gaussian of ``--psf-sigma``).  To first order in the phase's variation over the PSF, an
+  exact phase measurement of the blurred fringes returns this, so it is a floor that no phase
+  estimator beats;
 - the structured-light map restored by the joint TV deconvolution and by the Wiener filter of
   :mod:`kernels.deconvolution` (the same PSF) at the given weights: whether deconvolving the
   heights gets under that floor.
@@ -30,15 +31,16 @@ def _floats(text: str) -> list[float]:
     return [float(x) for x in text.split(",") if x.strip()]
 
 
-def _truth_psf_sigma(scan: Path) -> float:
+def _truth_psf(scan: Path) -> tuple[str, float]:
+    """The simulated camera PSF's (kind, σ px) from ``truth/result.json``; ValueError without."""
     path = scan / "truth" / "result.json"
     try:
         psf = json.loads(path.read_text())["rig"]["camera_psf"]
     except (OSError, ValueError, KeyError, TypeError) as e:
-        raise SystemExit(f"{path}: no rig.camera_psf to read ({e}); pass --psf-sigma") from e
+        raise ValueError(f"{path}: no rig.camera_psf to read ({e}); pass --psf-sigma") from e
     if not psf:
-        raise SystemExit(f"{path}: the scan was simulated without a camera PSF; pass --psf-sigma")
-    return float(psf["sigma_px"])
+        raise ValueError(f"{path}: the scan was simulated without a camera PSF; pass --psf-sigma")
+    return str(psf.get("kind", "gaussian")), float(psf["sigma_px"])
 
 
 def rms_um(h: np.ndarray, truth: np.ndarray, region: np.ndarray) -> dict:
@@ -63,6 +65,7 @@ def blur_limit(
     from scipy import ndimage
 
     from acquisition.scan.imageio import read_image
+    from acquisition.simulator.renderer import apply_psf
     from kernels.deconvolution import (
         filter_stack,
         gaussian_psf_taps,
@@ -74,19 +77,19 @@ def blur_limit(
     truth = read_image(scan / "truth" / "height.tif").astype(np.float64)
     obj = read_image(scan / "truth" / "object_mask.png") > 0
     interior = ndimage.binary_erosion(obj, iterations=erode) if erode > 0 else obj
-    sigma = _truth_psf_sigma(scan) if psf_sigma is None else float(psf_sigma)
-    taps = gaussian_psf_taps(sigma)
+    kind, sigma = _truth_psf(scan) if psf_sigma is None else ("gaussian", float(psf_sigma))
+    taps = gaussian_psf_taps(sigma)  # the restorations model the PSF as a Gaussian
     regions = {"object": obj, "interior": interior}
 
     def report(h):
         return {k: rms_um(h, truth, r) for k, r in regions.items()}
 
-    blurred = ndimage.correlate1d(truth, taps, axis=0, mode="nearest")
-    blurred = ndimage.correlate1d(blurred, taps, axis=1, mode="nearest")
+    blurred = apply_psf(truth, kind, sigma)  # the simulator's own camera optics
     sl = read_image(out / "sl_height.tif").astype(np.float32)
     res = {
         "scan": str(scan),
         "out": str(out),
+        "psf_kind": kind,
         "psf_sigma_px": sigma,
         "erode_px": erode,
         "pixels": {k: int(r.sum()) for k, r in regions.items()},
@@ -109,7 +112,8 @@ def blur_limit(
 
 def _print(res: dict) -> None:
     print(
-        f"PSF σ {res['psf_sigma_px']:.3g} px; object {res['pixels']['object']} px, interior "
+        f"PSF {res['psf_kind']} σ {res['psf_sigma_px']:.3g} px; "
+        f"object {res['pixels']['object']} px, interior "
         f"(less {res['erode_px']} px of the silhouette) {res['pixels']['interior']} px"
     )
     print(f"{'map':<28} {'object RMS':>12} {'interior RMS':>13}")
@@ -144,7 +148,12 @@ def main(argv=None) -> int:
     from kernels import runtime
 
     runtime.init()
-    res = blur_limit(args.scan, args.out, args.psf_sigma, args.erode, args.tv_weights, args.wiener)
+    try:
+        res = blur_limit(
+            args.scan, args.out, args.psf_sigma, args.erode, args.tv_weights, args.wiener
+        )
+    except ValueError as e:
+        raise SystemExit(f"blur_limit: {e}") from e
     _print(res)
     if args.json is not None:
         from scripts.bench.benchmarking import write_json
